@@ -1,0 +1,1 @@
+../../../contracts/tabletop-pick-place.yaml

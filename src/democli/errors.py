@@ -1,0 +1,55 @@
+"""One exception family; the CLI turns each into a message and its exit code.
+
+Exit codes (DESIGN §1): 0 ok, 1 findings in a report-only run, 2 usage or input error.
+"""
+
+from __future__ import annotations
+
+
+class DemocliError(Exception):
+    """Base of every error democli reports to a user instead of a traceback."""
+
+    exit_code = 2
+
+    def __init__(self, message: str, *, hint: str | None = None):
+        super().__init__(message)
+        self.message = message
+        self.hint = hint
+
+    def __str__(self) -> str:
+        return self.message if not self.hint else f"{self.message}\n  {self.hint}"
+
+
+class UsageError(DemocliError):
+    """The command line asks for something impossible (bad option value, missing folder)."""
+
+
+class InputError(DemocliError):
+    """The input data cannot be read as asked (unknown layout, unsupported format)."""
+
+
+class ContractError(DemocliError):
+    """A contract does not parse or breaks its schema; names the file, line and field."""
+
+    def __init__(self, message: str, *, path: str | None = None, line: int | None = None,
+                 field: str | None = None, hint: str | None = None):
+        where = path or "<contract>"
+        if line is not None:
+            where = f"{where}:{line}"
+        full = f"{where}: {message}" if field is None else f"{where}: {field}: {message}"
+        super().__init__(full, hint=hint)
+        self.path = path
+        self.line = line
+        self.field = field
+
+
+class OutputExistsError(DemocliError):
+    """OUT exists and --force was not given."""
+
+
+class LockedError(DemocliError):
+    """Another live process holds the lock on OUT."""
+
+
+class WriteError(DemocliError):
+    """Writing the output failed (disk full, permission denied); nothing partial is left."""

@@ -1,0 +1,105 @@
+"""The contract: the reference form loads, bad ones are refused with file, line and field."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from democli.contract import load_contract, parse_contract
+from democli.errors import ContractError
+
+from conftest import CONTRACT, SHARED_DATA
+
+MINIMAL = """contract: mini
+version: 0.1.0
+control_hz: 10
+observations:
+  q: {shape: [7], dtype: float32, range: [-3, 3]}
+actions:
+  a: {shape: [2], dtype: float32}
+"""
+
+
+def test_reference_contract_loads_as_written():
+    c = load_contract(CONTRACT)
+    assert c.name == "tabletop-pick-place" and c.version == "1.0.0"
+    assert c.control_hz == 10.0
+    assert list(c.observations) == ["image_wrist", "image_external", "joint_positions", "ee_pose"]
+    assert c.observations["ee_pose"].quaternion.start == 3
+    assert c.actions["gripper"].kind == "binary"
+    assert c.actions["delta_ee"].action_type == "delta"
+    assert [str(p) for p in c.positions] == ["ee_pose[0:3]"]
+    assert c.observations["image_wrist"].is_image and not c.observations["joint_positions"].is_image
+    assert c.metadata_allowed["task_variant"] == ("pick_mug", "pick_block", "pick_bottle")
+    assert c.split["group_by"] == "session_id"
+    assert c.normalize_keys == {"gripper": "none"}
+
+
+def test_reference_contract_matches_design_text():
+    design = SHARED_DATA.parent / "DESIGN.md"
+    if not design.exists():
+        pytest.skip("DESIGN.md is not beside the clone")
+    block = re.search(r"```yaml\n(.*?)```", design.read_text(), re.S).group(1)
+    assert CONTRACT.read_text() == block
+
+
+def test_hash_ignores_comments_and_spelling_of_defaults():
+    a = parse_contract(MINIMAL)
+    b = parse_contract("# a comment\n" + MINIMAL + "quality: {max_jerk: 50.0}\n")
+    assert a.sha256 == b.sha256
+    c = parse_contract(MINIMAL.replace("control_hz: 10", "control_hz: 20"))
+    assert c.sha256 != a.sha256
+
+
+def test_normalised_form_round_trips():
+    c = load_contract(CONTRACT)
+    again = parse_contract(c.dump_yaml())
+    assert again.sha256 == c.sha256
+    assert again.to_dict() == c.to_dict()
+
+
+@pytest.mark.parametrize("text, line, needle", [
+    (MINIMAL.replace("control_hz: 10", "control_hz: fast"), 3, "control_hz: expected a number, got a string"),
+    (MINIMAL + "colour: blue\n", 8, "colour: unknown key 'colour'"),
+    (MINIMAL.replace("dtype: float32, range", "dtype: float31, range"), 5,
+     "observations.q.dtype: must be one of"),
+    (MINIMAL.replace("{shape: [2], dtype: float32}", "{shape: [2], dtype: float32"), 8, "YAML syntax error"),
+    (MINIMAL + "control_hz: 20\n", 8, "control_hz: duplicate key 'control_hz'"),
+    (MINIMAL.replace("range: [-3, 3]", "range: [3, -3]"), 5, "range low 3.0 must be below high -3.0"),
+    (MINIMAL + "rules: {X101: error}\n", 8, "rules.X101"),
+    (MINIMAL + "quality: {position: ['nope[0:3]']}\n", 8, "'nope' is not a declared observation key"),
+    (MINIMAL + "export: {state: [a]}\n", 8, "export.state[0]: 'a' is not a declared observation key"),
+])
+def test_bad_contracts_name_file_line_and_field(text, line, needle):
+    with pytest.raises(ContractError) as exc:
+        parse_contract(text, "my.yaml")
+    assert str(exc.value).startswith(f"my.yaml:{line}: "), str(exc.value)
+    assert needle in str(exc.value)
+
+
+def test_missing_required_field():
+    with pytest.raises(ContractError, match=r"my.yaml: version: required field is missing"):
+        parse_contract(MINIMAL.replace("version: 0.1.0\n", ""), "my.yaml")
+
+
+def test_alias_bomb_refused_quickly():
+    bomb = "a: &a [x, x, x, x, x, x, x, x, x]\n"
+    for i, name in enumerate("bcdefghij"):
+        prev = "abcdefghij"[i]
+        bomb += f"{name}: &{name} [" + ", ".join([f"*{prev}"] * 9) + "]\n"
+    with pytest.raises(ContractError, match="alias bomb"):
+        parse_contract(bomb, "bomb.yaml")
+
+
+def test_not_utf8_and_huge_files(tmp_path):
+    bad = tmp_path / "latin1.yaml"
+    bad.write_bytes(MINIMAL.encode() + b"card: {owner: \xe9}\n")
+    with pytest.raises(ContractError, match=r"latin1.yaml:8: not UTF-8 text"):
+        load_contract(bad)
+    huge = tmp_path / "huge.yaml"
+    huge.write_bytes(b"#" * 2_000_000)
+    with pytest.raises(ContractError, match="a contract is at most"):
+        load_contract(huge)
+    with pytest.raises(ContractError, match="no such file"):
+        load_contract(tmp_path / "absent.yaml")
