@@ -1,0 +1,24 @@
+"""Executors map a picklable function over work items; they know nothing of robots."""
+
+from __future__ import annotations
+
+from democli.errors import UsageError
+from democli.executors.base import (
+    Executor, Failure, Limits, SerialExecutor, WorkerStartError,
+)
+
+__all__ = ["Executor", "Failure", "Limits", "SerialExecutor", "WorkerStartError", "get_executor"]
+
+
+def get_executor(name: str = "local", workers: int = 1, limits: Limits | None = None) -> Executor:
+    if name == "local":
+        if workers < 0:
+            raise UsageError(f"workers must be 0 or more, got {workers}")
+        if workers == 0:
+            return SerialExecutor(limits)
+        # Imported here so that commands which never run a map do not load multiprocessing.
+        from democli.executors.local import LocalExecutor
+        return LocalExecutor(workers, limits)
+    # A Ray executor goes here as another branch, importing its module (and so ray) only
+    # when chosen, and joins the list of choices in the message below.
+    raise UsageError(f"unknown executor {name!r}; choose local")

@@ -1,0 +1,258 @@
+"""A small process pool in which one bad item costs one worker, never the run.
+
+concurrent.futures marks the whole pool broken when a worker dies; parsing untrusted files
+means workers will die (segfaults in C readers, memory limits), so this pool owns its
+processes: each holds at most one item, and a dead or overdue one is replaced lazily.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import pickle
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from multiprocessing.connection import wait
+
+from democli.executors.base import (
+    Executor, Failure, Limits, WorkerStartError, describe_exception, memory_failure,
+)
+
+_PROTOCOL = pickle.HIGHEST_PROTOCOL
+_PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
+
+
+class _StartupFailed:
+    """Sent instead of a first result when the worker cannot unpickle fn and context."""
+
+    def __init__(self, message: str):
+        self.message = message
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    # The kernel signal covers a parent killed outright; it is tied to the thread that
+    # started us, so the polling thread covers the rest, and macOS, which has no prctl.
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="democli-parent-watch", daemon=True).start()
+
+
+def _limit_memory(memory_mb: int) -> None:
+    try:
+        import resource
+    except ImportError:  # Windows has no rlimits; the timeout still bounds a runaway item
+        return
+    limit = memory_mb * 1024 * 1024
+    _, hard = resource.getrlimit(resource.RLIMIT_AS)
+    if hard != resource.RLIM_INFINITY:
+        limit = min(limit, hard)
+    try:
+        # The hard limit too, so the parser running here cannot lift it again.
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    except (ValueError, OSError):  # macOS refuses some RLIMIT_AS values; time still bounds
+        pass
+
+
+def _worker_main(conn, parent_pid: int, memory_mb: int | None) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    _die_with_parent(parent_pid)
+    if memory_mb is not None:
+        _limit_memory(memory_mb)
+    try:
+        fn, context = pickle.loads(conn.recv_bytes())
+    except EOFError:
+        return
+    except Exception as exc:
+        conn.send_bytes(pickle.dumps(_StartupFailed(describe_exception(exc)), _PROTOCOL))
+        return
+    while True:
+        try:
+            data = conn.recv_bytes()
+        except EOFError:  # the parent closed our pipe: no more work
+            return
+        try:
+            result = fn(context, pickle.loads(data))
+        except MemoryError:
+            result = memory_failure(memory_mb)
+        except Exception as exc:
+            result = Failure("error", describe_exception(exc))
+        try:
+            payload = pickle.dumps(result, _PROTOCOL)
+        except MemoryError:
+            payload = pickle.dumps(memory_failure(memory_mb), _PROTOCOL)
+        except Exception as exc:
+            failure = Failure("error", f"result cannot be sent back: {describe_exception(exc)}")
+            payload = pickle.dumps(failure, _PROTOCOL)
+        del result  # free it before blocking on the next item
+        conn.send_bytes(payload)
+
+
+def _describe_exit(exitcode: int | None) -> str:
+    if exitcode is None:
+        return "worker closed its connection"
+    if exitcode < 0:
+        try:
+            return f"worker killed by signal {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"worker killed by signal {-exitcode}"
+    return f"worker exited with code {exitcode}"
+
+
+class _Worker:
+    def __init__(self, ctx, setup: bytes, memory_mb: int | None):
+        self.conn, child_conn = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, name="democli-worker", daemon=True,
+                                args=(child_conn, os.getpid(), memory_mb))
+        self.proc.start()
+        child_conn.close()  # so our end sees EOF when the worker dies
+        self.index: int | None = None  # the item in flight, if any
+        self.deadline: float | None = None
+        try:
+            self.conn.send_bytes(setup)
+        except OSError:
+            pass  # it died at once; its first item reports the crash
+
+    def kill(self) -> None:
+        if self.proc.exitcode is None:
+            self.proc.kill()
+        self.proc.join()
+        self.conn.close()
+
+
+class LocalExecutor(Executor):
+    def __init__(self, workers: int = 1, limits: Limits | None = None):
+        if workers < 1:
+            raise ValueError(f"LocalExecutor needs at least one worker, got {workers}")
+        self.workers = workers
+        self.limits = limits or Limits()
+        self._ctx = multiprocessing.get_context("spawn")
+        self._pool: list[_Worker] = []
+        self._setup: bytes | None = None  # the (fn, context) the pool's workers hold
+        self._running = False
+
+    def map(self, fn, items, context=None):
+        # Pickled here, not in the generator, so an unpicklable context fails at the call.
+        return self._run(pickle.dumps((fn, context), _PROTOCOL), items)
+
+    def close(self) -> None:
+        """Stop idle workers and kill any a map left behind."""
+        idle = [w for w in self._pool if w.index is None]
+        for w in idle:
+            w.conn.close()  # the worker sees EOF and exits on its own
+        for w in idle:
+            w.proc.join(timeout=2)
+        for w in self._pool:
+            w.kill()
+        self._pool = []
+        self._setup = None
+
+    def _run(self, setup, items):
+        if self._running:
+            raise RuntimeError("map is already running on this executor; finish or close it first")
+        self._running = True
+        finished = False
+        try:
+            if setup != self._setup:  # workers hold the old fn and context: start afresh
+                self.close()
+                self._setup = setup
+            todo = deque(range(len(items)))
+            while todo or any(w.index is not None for w in self._pool):
+                yield from self._dispatch(todo, items)
+                yield from self._collect()
+            finished = True
+        finally:
+            self._running = False
+            if not finished:  # stopped early, raised or interrupted: leave nothing running
+                for w in self._pool:
+                    w.kill()
+                self._pool = []
+
+    def _idle_worker(self) -> _Worker | None:
+        for w in list(self._pool):
+            if w.index is None:
+                if w.proc.exitcode is None:
+                    return w
+                self._discard(w)
+        if len(self._pool) < self.workers:
+            self._pool.append(_Worker(self._ctx, self._setup, self.limits.memory_mb))
+            return self._pool[-1]
+        return None
+
+    def _dispatch(self, todo, items):
+        while todo and (w := self._idle_worker()) is not None:
+            index = todo.popleft()
+            try:
+                data = pickle.dumps(items[index], _PROTOCOL)
+            except Exception as exc:
+                yield index, Failure("error", f"item cannot be sent to a worker: {describe_exception(exc)}")
+                continue
+            w.index = index
+            timeout = self.limits.timeout_s
+            w.deadline = None if timeout is None else time.monotonic() + timeout
+            try:
+                w.conn.send_bytes(data)
+            except OSError:
+                yield self._finish(w, self._crashed(w))
+
+    def _collect(self):
+        busy = [w for w in self._pool if w.index is not None]
+        if not busy:
+            return
+        deadlines = [w.deadline for w in busy if w.deadline is not None]
+        timeout = max(0.0, min(deadlines) - time.monotonic()) if deadlines else None
+        ready = set(wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout))
+        now = time.monotonic()
+        for w in busy:
+            if w.conn in ready:
+                outcome = self._receive(w)
+            elif w.proc.sentinel in ready:  # dead without closing the pipe (a child holds it)
+                outcome = self._crashed(w)
+            elif w.deadline is not None and now >= w.deadline:
+                self._discard(w)
+                outcome = Failure("timeout", f"exceeded {self.limits.timeout_s:g} s")
+            else:
+                continue
+            yield self._finish(w, outcome)
+
+    def _receive(self, w: _Worker):
+        try:
+            data = w.conn.recv_bytes()
+        except (EOFError, OSError):
+            return self._crashed(w)
+        try:
+            outcome = pickle.loads(data)
+        except Exception as exc:
+            return Failure("error", f"result cannot be read: {describe_exception(exc)}")
+        if isinstance(outcome, _StartupFailed):
+            raise WorkerStartError(f"a worker could not load its task: {outcome.message}")
+        return outcome
+
+    def _crashed(self, w: _Worker) -> Failure:
+        w.proc.join(timeout=1)  # its pipe closed, so it is on its way out
+        message = _describe_exit(w.proc.exitcode)
+        self._discard(w)
+        return Failure("crash", message)
+
+    def _discard(self, w: _Worker) -> None:
+        w.kill()
+        self._pool.remove(w)
+
+    @staticmethod
+    def _finish(w: _Worker, outcome) -> tuple[int, object]:
+        index, w.index, w.deadline = w.index, None, None
+        return index, outcome
