@@ -1,0 +1,512 @@
+"""The dataset version folder (DESIGN §2): manifest, hashes, links, locks, atomic rename.
+
+Everything that writes a version goes through VersionWriter, so a version at OUT is either
+absent or complete, whatever happens to the process that writes it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import re
+import shutil
+import socket
+import stat
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import xxhash
+
+from democli.errors import InputError, LockedError, OutputExistsError, WriteError
+
+FORMAT_VERSION = 1
+MANIFEST = "dataset.json"
+
+_BLOCK = 1 << 20
+_FICLONE = 0x40049409 if sys.platform.startswith("linux") else None
+# Errors that mean "this filesystem cannot do that", so the next way of linking is tried;
+# anything else (disk full, missing source) is a real failure and propagates.
+_NO_REFLINK = {errno.EOPNOTSUPP, errno.ENOTSUP, errno.ENOTTY, errno.EINVAL, errno.EXDEV,
+               errno.EPERM, errno.ENOSYS}
+_NO_HARDLINK = {errno.EXDEV, errno.EPERM, errno.EMLINK, errno.EOPNOTSUPP, errno.ENOTSUP,
+                errno.ENOSYS}
+# The environment, not democli, is at fault: the user gets a message, not a traceback.
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS,
+                 errno.EFBIG, errno.EIO}
+_NOT_SIDECARS = ("episodes", "sources")
+_FORCE_HINT = "pass --force to replace it, or choose another -o"
+
+
+def canonical_json(obj) -> bytes:
+    return (json.dumps(obj, sort_keys=True, indent=2, ensure_ascii=False, allow_nan=False)
+            + "\n").encode("utf-8")
+
+
+def _stream(path, h) -> None:
+    with open(path, "rb") as f:
+        while block := f.read(_BLOCK):
+            h.update(block)
+
+
+def sha256_file(path) -> str:
+    h = hashlib.sha256()
+    _stream(path, h)
+    return h.hexdigest()
+
+
+def file_hash(path) -> str:
+    h = xxhash.xxh3_128()
+    _stream(path, h)
+    return f"xxh3_128:{h.hexdigest()}"
+
+
+def safe_relpath(s: str) -> str:
+    # One spelling per file: "." components are refused too, so a path compares equal to itself.
+    if not isinstance(s, str) or not s:
+        raise InputError(f"invalid path in manifest: {s!r}")
+    if "\x00" in s or "\\" in s or s.startswith("/"):
+        raise InputError(f"unsafe path {s!r}: must be a relative POSIX path")
+    if any(part in ("", ".", "..") for part in s.split("/")):
+        raise InputError(f"unsafe path {s!r}: empty, '.' or '..' component")
+    return s
+
+
+def _check_parent_path(s) -> None:
+    # The parent lives beside this version, so "../v3" is legitimate; only absolute paths
+    # (which would tie the manifest to one machine) and unparsable ones are refused.
+    if not isinstance(s, str) or not s or s.startswith("/") or "\x00" in s or "\\" in s:
+        raise InputError(f"invalid parent path in manifest: {s!r}")
+
+
+def _fsync_dir(path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    except OSError as e:
+        if e.errno != errno.EINVAL:  # some filesystems cannot sync a directory
+            raise
+    finally:
+        os.close(fd)
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def tmp_write(path, data: bytes) -> None:
+    """Replace one file atomically; OSError propagates so the caller decides how much it cares."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def _reflink(src: Path, dst: Path) -> None:
+    if _FICLONE is None:
+        raise OSError(errno.EOPNOTSUPP, "reflink is only tried on Linux")
+    s = os.open(src, os.O_RDONLY)
+    try:
+        d = os.open(dst, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        try:
+            fcntl.ioctl(d, _FICLONE, s)
+            os.fsync(d)
+        except BaseException:
+            os.close(d)
+            os.unlink(dst)
+            raise
+        os.close(d)
+    finally:
+        os.close(s)
+
+
+def bring_in(src: Path, dst: Path) -> str:
+    src, dst = Path(src), Path(dst)
+    if not stat.S_ISREG(os.stat(src).st_mode):  # fails early on a missing src: no dangling link
+        raise InputError(f"{src} is not a regular file")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        _reflink(src, dst)
+        return "reflink"
+    except OSError as e:
+        if e.errno not in _NO_REFLINK:
+            raise
+    try:
+        os.link(src, dst)
+        return "hardlink"
+    except OSError as e:
+        if e.errno not in _NO_HARDLINK:
+            raise
+    # Point at the real file, not at the parent's own reference, so chains stay one hop;
+    # both sides resolved so the relative path is computed in one namespace.
+    real = os.path.realpath(src)
+    os.symlink(os.path.relpath(real, os.path.realpath(dst.parent)), dst)
+    return "reference"
+
+
+def build_manifest(*, name: str, contract: dict, parent: dict | None, stage: dict,
+                   sidecars: dict[str, str], episodes: list[dict]) -> dict:
+    eps, seen = [], set()
+    for ep in episodes:
+        if ep["id"] in seen:
+            raise InputError(f"two episodes with id {ep['id']!r}",
+                             hint="episode ids must be unique within a version (DESIGN §3)")
+        seen.add(ep["id"])
+        src = ep["source"]
+        eps.append({"id": ep["id"],
+                    "source": {"path": safe_relpath(src["path"]), "locator": src.get("locator")},
+                    "hash": ep["hash"], "frames": ep["frames"], "bytes": ep["bytes"]})
+    eps.sort(key=lambda e: e["id"])
+    if parent is not None:
+        _check_parent_path(parent["path"])
+        parent = {"path": parent["path"], "sha256": parent["sha256"]}
+    return {"format": FORMAT_VERSION, "name": name,
+            "contract": {k: contract[k] for k in ("name", "version", "sha256")},
+            "parent": parent,
+            "stage": {k: stage[k] for k in ("command", "options", "democli")},
+            "sidecars": {safe_relpath(k): v for k, v in sorted(sidecars.items())},
+            "episodes": eps}
+
+
+def is_version(path) -> bool:
+    return Path(path).is_dir() and (Path(path) / MANIFEST).is_file()
+
+
+def read_manifest(version_dir: Path) -> dict:
+    path = Path(version_dir) / MANIFEST
+    try:
+        m = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"{path} not found: {version_dir} is not a democli version folder",
+                         hint="make one with: democli validate RAW -o OUT") from None
+    except (ValueError, UnicodeDecodeError) as e:
+        raise InputError(f"{path} is not valid JSON: {e}") from None
+    if not isinstance(m, dict) or m.get("format") != FORMAT_VERSION:
+        found = m.get("format") if isinstance(m, dict) else None
+        raise InputError(f"{path}: format {found!r} is not supported (expected {FORMAT_VERSION})",
+                         hint="this version was written by another democli release")
+    try:
+        for ep in m["episodes"]:
+            safe_relpath(ep["source"]["path"])
+        for rel in m["sidecars"]:
+            safe_relpath(rel)
+        if m["parent"] is not None:
+            _check_parent_path(m["parent"]["path"])
+    except InputError as e:
+        raise InputError(f"{path}: {e.message}") from None
+    except (KeyError, TypeError) as e:
+        raise InputError(f"{path}: malformed manifest ({e!r})") from None
+    return m
+
+
+def _pid_alive(pid) -> bool:
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    try:  # a zombie answers signals but will never release anything
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            return f.read().rsplit(b")", 1)[1].split()[0] != b"Z"
+    except (OSError, IndexError):
+        return True
+
+
+# Forked workers inherit the lock's open file description, which would keep the flock held
+# after the writer itself is killed; closing the child's copy leaves the parent's lock intact.
+_held_locks: set[int] = set()
+
+
+def _drop_inherited_locks() -> None:
+    for fd in _held_locks:
+        os.close(fd)
+    _held_locks.clear()
+
+
+os.register_at_fork(after_in_child=_drop_inherited_locks)
+
+
+class VersionWriter:
+    """Write one version into a temporary folder beside OUT; rename it into place on commit.
+
+    Locking: the lock file is created with O_EXCL and carries {"pid", "host"} for messages and
+    for refusing a writer on another host, but the real guard is an flock on it. The kernel
+    drops an flock when its holder dies (SIGKILL included), so taking over a stale lock is
+    just acquiring the flock on the file that is still linked at the lock path: there is no
+    rename or unlink by the newcomer, hence no moment where two processes both own it. A
+    releaser unlinks the file while still holding the flock, and an acquirer that finds its
+    inode no longer at the path starts again.
+    """
+
+    def __init__(self, out: Path, *, force: bool = False):
+        self.out = Path(out)
+        self.force = force
+        self._abs = Path(os.path.abspath(out))
+        base = self._abs.parent
+        self.lock_path = base / f".{self._abs.name}.lock"
+        self.root = base / f".{self._abs.name}.tmp-{os.getpid()}"
+        self.cleaned: list[Path] = []
+        self._sidecars: set[str] = set()
+        self._lock_fd: int | None = None
+        self._state = "new"
+
+    # -- lock --------------------------------------------------------------------------
+    def _locked(self, holder: dict) -> LockedError:
+        return LockedError(
+            f"{self.out} is being written by another democli run "
+            f"(pid {holder.get('pid', '?')} on {holder.get('host', '?')})",
+            hint="wait for it to finish, or remove the lock file if that process is gone")
+
+    @staticmethod
+    def _holder(fd: int) -> dict:
+        try:
+            h = json.loads(os.pread(fd, 4096, 0) or b"{}")
+            return h if isinstance(h, dict) else {}
+        except ValueError:
+            return {}
+
+    def _same_inode(self, fd: int) -> bool:
+        try:
+            st = os.stat(self.lock_path)
+        except FileNotFoundError:
+            return False
+        mine = os.fstat(fd)
+        return (st.st_dev, st.st_ino) == (mine.st_dev, mine.st_ino)
+
+    def _acquire(self) -> None:
+        me = {"pid": os.getpid(), "host": socket.gethostname()}
+        for _ in range(100):
+            try:
+                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                try:
+                    fd = os.open(self.lock_path, os.O_RDWR)
+                except FileNotFoundError:
+                    continue  # released between our two opens
+            try:
+                if self._own(fd, me):
+                    self._lock_fd = fd
+                    _held_locks.add(fd)
+                    return
+            except BaseException:
+                os.close(fd)
+                raise
+            os.close(fd)
+        raise LockedError(f"{self.out}: could not take the lock {self.lock_path}",
+                          hint="another democli run keeps taking and releasing it; retry")
+
+    def _own(self, fd: int, me: dict) -> bool:
+        """True once fd is the lock; False if the file was released under us (try again)."""
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = self._holder(fd)
+            for _ in range(20):  # a new holder writes its name just after taking the flock
+                if holder:
+                    break
+                time.sleep(0.05)
+                holder = self._holder(fd)
+            raise self._locked(holder) from None
+        if not self._same_inode(fd):
+            return False
+        holder = self._holder(fd)
+        # The flock is free, so an empty holder is a creator killed before it wrote, or one
+        # that lost the flock race to us. The pid check is what refuses a writer that does not
+        # hold an flock (another host's view of a network filesystem, a hand-made lock).
+        if holder and (holder.get("host") != me["host"] or (
+                holder.get("pid") != me["pid"] and _pid_alive(holder.get("pid")))):
+            raise self._locked(holder)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(me).encode(), 0)
+        os.fsync(fd)
+        return True
+
+    def _release(self) -> None:
+        fd, self._lock_fd = self._lock_fd, None
+        if fd is None:
+            return
+        _held_locks.discard(fd)
+        try:
+            if self._same_inode(fd):
+                os.unlink(self.lock_path)
+        finally:
+            os.close(fd)
+
+    # -- lifecycle -----------------------------------------------------------------------
+    def __enter__(self) -> "VersionWriter":
+        # Named at enter, not construction: a writer built before a fork belongs to the child.
+        self.root = self._abs.parent / f".{self._abs.name}.tmp-{os.getpid()}"
+        with self._guard():
+            try:
+                self._abs.parent.mkdir(parents=True, exist_ok=True)
+                self._acquire()
+                self._clean_leftovers()
+                if os.path.lexists(self._abs):
+                    if not self.force:
+                        raise OutputExistsError(f"{self.out} already exists", hint=_FORCE_HINT)
+                    # `--force -o .` must not wipe a folder that democli did not write.
+                    if not (is_version(self._abs) or (self._abs.is_dir()
+                                                      and not any(self._abs.iterdir()))):
+                        raise OutputExistsError(f"{self.out} exists and is not a democli version",
+                                                hint="remove it yourself, or choose another -o")
+                self.root.mkdir()
+            except BaseException:
+                self._release()
+                raise
+        self._state = "open"
+        return self
+
+    def _clean_leftovers(self) -> None:
+        pat = re.compile(rf"\.{re.escape(self._abs.name)}\.(tmp|old)-(\d+)")
+        for p in sorted(self._abs.parent.iterdir()):
+            m = pat.fullmatch(p.name)
+            if not m or (int(m[2]) != os.getpid() and _pid_alive(int(m[2]))):
+                continue
+            if m[1] == "old" and not os.path.lexists(self._abs):
+                # Killed between the two renames of a --force replace: undo the replace.
+                os.rename(p, self._abs)
+            else:
+                shutil.rmtree(p)
+            self.cleaned.append(p)
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        try:
+            if self._state != "committed":
+                shutil.rmtree(self.root, ignore_errors=True)
+        finally:
+            self._release()
+        if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:
+            raise self._write_error(exc) from exc  # e.g. from an HDF5 writer given path()
+        if exc is None and self._state != "committed":
+            raise RuntimeError(f"VersionWriter for {self.out} exited without commit(); "
+                               "nothing was written")
+        return False
+
+    # -- writing ---------------------------------------------------------------------------
+    def _write_error(self, e: OSError, path=None) -> WriteError:
+        where = path if path is not None else (e.filename or self.out)
+        try:  # name the place the user asked for, not our temporary folder
+            where = self.out / Path(where).relative_to(self.root)
+        except ValueError:
+            pass
+        hint = {errno.ENOSPC: "free some space on that filesystem, or choose another -o",
+                errno.EDQUOT: "your disk quota is used up; free some space, or choose another -o",
+                errno.EROFS: "that filesystem is read-only; choose another -o",
+                }.get(e.errno, f"check the permissions of {self.out.parent}, or choose another -o")
+        # os.strerror, not e.strerror: h5py puts its whole error stack (with our temporary
+        # path and a timestamp) in strerror.
+        return WriteError(f"cannot write {where}: {os.strerror(e.errno)}", hint=hint)
+
+    @contextlib.contextmanager
+    def _guard(self, path=None):
+        try:
+            yield
+        except OSError as e:
+            if e.errno not in _WRITE_ERRNOS:
+                raise
+            raise self._write_error(e, path) from e
+
+    def path(self, relpath: str) -> Path:
+        if self._state != "open":
+            raise RuntimeError("VersionWriter is not open")
+        p = self.root / safe_relpath(relpath)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def record_sidecar(self, relpath: str) -> None:
+        rel = safe_relpath(relpath)
+        if rel != MANIFEST and rel.split("/")[0] not in _NOT_SIDECARS:
+            self._sidecars.add(rel)
+
+    def write_bytes(self, relpath: str, data: bytes) -> None:
+        p = self.path(relpath)
+        with self._guard(p):
+            _write_file(p, data)
+        self.record_sidecar(relpath)
+
+    def write_json(self, relpath: str, obj) -> None:
+        self.write_bytes(relpath, canonical_json(obj))
+
+    def write_text(self, relpath: str, text: str) -> None:
+        self.write_bytes(relpath, text.encode("utf-8"))
+
+    def add_episode_file(self, src: Path, relpath: str) -> str:
+        if safe_relpath(relpath).split("/")[0] not in _NOT_SIDECARS:
+            raise ValueError(f"episode files go under episodes/ or sources/, not {relpath!r}")
+        dst = self.path(relpath)
+        with self._guard(dst):
+            return bring_in(src, dst)
+
+    def _discover_sidecars(self) -> None:
+        # A file made through path() and never recorded still gets its hash in the manifest.
+        for d, dirs, files in os.walk(self.root):
+            rel_d = os.path.relpath(d, self.root)
+            if rel_d == ".":
+                dirs[:] = [x for x in dirs if x not in _NOT_SIDECARS]
+            for f in files:
+                rel = f if rel_d == "." else f"{rel_d}/{f}"
+                if rel != MANIFEST and os.path.isfile(os.path.join(d, f)):
+                    self._sidecars.add(rel)
+
+    def _fsync_tree(self) -> None:
+        for d, _dirs, files in os.walk(self.root):
+            for f in files:
+                p = os.path.join(d, f)
+                st = os.lstat(p)
+                # Hard links (nlink > 1) share the parent's already-durable data; only their
+                # directory entries are new, and the directory fsync below covers those.
+                if stat.S_ISREG(st.st_mode) and st.st_nlink == 1:
+                    fd = os.open(p, os.O_RDONLY)
+                    try:
+                        os.fsync(fd)
+                    finally:
+                        os.close(fd)
+            _fsync_dir(d)
+
+    def commit(self, manifest_without_sidecars: dict) -> None:
+        if self._state != "open":
+            raise RuntimeError("VersionWriter is not open")
+        manifest = dict(manifest_without_sidecars)
+        for ep in manifest.get("episodes", []):
+            if not os.path.lexists(self.root / safe_relpath(ep["source"]["path"])):
+                raise ValueError(f"episode {ep['id']!r}: {ep['source']['path']} is not in the version")
+        self._discover_sidecars()
+        manifest["sidecars"] = {rel: sha256_file(self.root / rel) for rel in sorted(self._sidecars)}
+        self.write_bytes(MANIFEST, canonical_json(manifest))
+        self._fsync_tree()
+        old = None
+        if os.path.lexists(self._abs):
+            if not self.force:  # appeared while we were writing
+                raise OutputExistsError(f"{self.out} already exists", hint=_FORCE_HINT)
+            old = self._abs.parent / f".{self._abs.name}.old-{os.getpid()}"
+            os.rename(self._abs, old)
+        try:
+            os.rename(self.root, self._abs)
+        except BaseException:
+            if old is not None:
+                os.rename(old, self._abs)
+            raise
+        self._state = "committed"
+        _fsync_dir(self._abs.parent)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
