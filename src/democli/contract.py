@@ -526,6 +526,9 @@ def parse_contract(text: str, path: str | None = None) -> Contract:
         mark = exc.problem_mark or exc.context_mark
         line = mark.line + 1 if mark is not None else None
         problem = exc.problem or exc.context or "invalid YAML"
+        if exc.context and exc.context_mark is not None and exc.problem_mark is not None \
+                and exc.context_mark.line != exc.problem_mark.line:
+            problem += f" ({exc.context} started on line {exc.context_mark.line + 1})"
         raise ContractError(f"YAML syntax error: {problem}", path=path, line=line) from None
     except yaml.YAMLError as exc:
         raise ContractError(f"YAML syntax error: {exc}", path=path) from None
@@ -546,7 +549,7 @@ def load_contract(path: str | Path) -> Contract:
     except ContractError:
         raise
     except FileNotFoundError:
-        raise ContractError("no such file", path=shown, hint="pass --contract PATH to a contract YAML") from None
+        raise ContractError("no such file", path=shown) from None
     except IsADirectoryError:
         raise ContractError("is a folder, not a contract file", path=shown) from None
     except OSError as exc:

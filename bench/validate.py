@@ -1,0 +1,156 @@
+"""Throughput and memory of `democli validate` against a plain h5py loop reading the same arrays.
+
+    python bench/validate.py [--episodes 200 2000] [--repeats 3] [--work DIR]
+
+For each size: generates synthetic episodes (two 96x96 cameras, realistic faults), then
+times, in one process run and alternating so both see the same page cache:
+  baseline       a plain h5py loop reading exactly the arrays validate reads (no pixels)
+  baseline-deep  the same plus every image chunk (what --deep reads)
+  democli -j1/-j2, and --deep -j2, as subprocesses with the cache off
+and samples the peak RSS of democli's whole process tree (driver plus workers).
+Prints min/median/max and the ratios to the baseline measured in this same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import h5py
+import psutil
+
+ROOT = Path(__file__).resolve().parent.parent
+DEMOCLI = [sys.executable, "-m", "democli"]
+
+
+def baseline(folder: Path, deep: bool) -> int:
+    """Read what validate reads: every non-image array and the metadata; with deep, every image frame."""
+    n = 0
+    for path in sorted(folder.glob("*.h5")):
+        try:
+            f = h5py.File(path, "r")
+        except OSError:
+            continue
+        with f:
+            _ = f.attrs.get("metadata")
+            def visit(name, obj):
+                if isinstance(obj, h5py.Dataset):
+                    image = obj.ndim >= 3 and obj.dtype == "uint8"
+                    if not image:
+                        obj[()]
+                    elif deep:
+                        for i in range(0, obj.shape[0], 16):
+                            obj[i:i + 16]
+            try:
+                f.visititems(visit)
+            except (OSError, KeyError):
+                pass
+        n += 1
+    return n
+
+
+def run_democli(args: list[str]) -> tuple[float, float]:
+    """Wall time and peak RSS (MB, summed over the process tree) of one democli run."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    start = time.perf_counter()
+    proc = subprocess.Popen(DEMOCLI + args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    peak = 0.0
+    stop = threading.Event()
+
+    def sample():
+        nonlocal peak
+        try:
+            root = psutil.Process(proc.pid)
+        except psutil.NoSuchProcess:
+            return
+        while not stop.is_set():
+            try:
+                procs = [root] + root.children(recursive=True)
+                rss = sum(p.memory_info().rss for p in procs if p.is_running())
+                peak = max(peak, rss / 2**20)
+            except psutil.Error:
+                pass
+            time.sleep(0.02)
+
+    t = threading.Thread(target=sample, daemon=True)
+    t.start()
+    _, err = proc.communicate()
+    elapsed = time.perf_counter() - start
+    stop.set()
+    t.join()
+    if proc.returncode not in (0, 1):
+        raise SystemExit(f"democli failed ({proc.returncode}): {err.decode()[-2000:]}")
+    return elapsed, peak
+
+
+def stats(values: list[float]) -> str:
+    return f"min {min(values):7.2f}  median {statistics.median(values):7.2f}  max {max(values):7.2f}"
+
+
+def bench_size(n: int, repeats: int, work: Path) -> dict:
+    folder = work / f"synth-{n}"
+    if not folder.exists():
+        t0 = time.perf_counter()
+        subprocess.run(DEMOCLI + ["synth", str(folder), "--episodes", str(n), "--seed", "1", "--faults",
+                                  "realistic", "--workers", "2"], check=True,
+                       env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+        print(f"  generated {n} episodes in {time.perf_counter() - t0:.1f} s", flush=True)
+    baseline(folder, deep=True)  # warm the page cache for everyone
+    times: dict[str, list[float]] = {k: [] for k in ("baseline", "baseline-deep", "j1", "j2", "deep-j2")}
+    rss: dict[str, list[float]] = {k: [] for k in ("j1", "j2", "deep-j2")}
+    common = ["validate", str(folder), "--no-cache", "--report-format", "json"]
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        baseline(folder, deep=False)
+        times["baseline"].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        baseline(folder, deep=True)
+        times["baseline-deep"].append(time.perf_counter() - t0)
+        for key, extra in (("j1", ["-j", "1"]), ("j2", ["-j", "2"]), ("deep-j2", ["-j", "2", "--deep"])):
+            elapsed, peak = run_democli(common + extra)
+            times[key].append(elapsed)
+            rss[key].append(peak)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    print(f"\n{n} episodes ({sum(p.stat().st_size for p in folder.glob('*.h5')) / 1e6:.0f} MB)")
+    for key, values in times.items():
+        eps = [n / v for v in values]
+        line = f"  {key:<14} s: {stats(values)}   episodes/s: {statistics.median(eps):8.1f}"
+        if key in rss:
+            line += f"   peak RSS MB: {stats(rss[key])}"
+        print(line)
+    ratios = {"j1 / baseline": med["j1"] / med["baseline"], "j2 / baseline": med["j2"] / med["baseline"],
+              "deep-j2 / baseline-deep": med["deep-j2"] / med["baseline-deep"]}
+    for name, value in ratios.items():
+        print(f"  ratio {name:<24} {value:5.2f}x")
+    return {"episodes": n, "times": times, "rss_mb": rss, "ratios": ratios}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, nargs="+", default=[200, 2000])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--work", type=Path, default=None, help="keep generated data here between runs")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    args = ap.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="democli-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    print(f"democli validate benchmark: {os.cpu_count()} cores, python {sys.version.split()[0]}, "
+          f"h5py {h5py.__version__}")
+    results = [bench_size(n, args.repeats, work) for n in args.episodes]
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    if args.work is None:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,41 @@
+"""Every rule, registered on import; `run_rules` applies them to one episode."""
+
+from __future__ import annotations
+
+from democli.checks import file, metadata, quality, schema, timing, values  # noqa: F401  (registers)
+from democli.checks.base import REGISTRY, Finding, Rule, Selection, parse_codes
+from democli.checks.view import EpisodeView
+
+# Structural faults that make every other rule meaningless for the episode.
+STOP_AFTER = ("F102",)
+
+
+def episode_rules(deep: bool) -> list[Rule]:
+    return [r for code, r in sorted(REGISTRY.items()) if r.scope == "episode" and (deep or not r.pixels)]
+
+
+def dataset_rules() -> list[Rule]:
+    return [r for code, r in sorted(REGISTRY.items()) if r.scope == "dataset"]
+
+
+def run_rules(view: EpisodeView) -> tuple[list[Finding], dict[str, object]]:
+    """All per-episode findings (default severities) and each dataset rule's partial result."""
+    findings: list[Finding] = []
+    for r in episode_rules(view.deep):
+        hits = list(r.func(view))
+        findings.extend(Finding(r.code, r.severity, view.id, h.key, h.frames, h.message) for h in hits)
+        if hits and r.code in STOP_AFTER:
+            return findings, {}
+    partials = {r.code: r.func(view) for r in dataset_rules()}
+    return findings, partials
+
+
+def finish_dataset(partials_by_code: dict[str, list], contract) -> list[Finding]:
+    out: list[Finding] = []
+    for r in dataset_rules():
+        out.extend(r.finish(partials_by_code.get(r.code, []), contract, r.severity))
+    return out
+
+
+__all__ = ["REGISTRY", "Finding", "Rule", "Selection", "parse_codes", "EpisodeView", "run_rules",
+           "finish_dataset", "episode_rules", "dataset_rules"]

@@ -1,0 +1,88 @@
+"""Smoothing and derivatives on real (jittered) timestamps, shared by the time and quality rules.
+
+Jerk is a third derivative: on raw samples it measures sensor noise, not motion. The
+documented smoothing (docs/rules.md): positions are linearly resampled onto a uniform grid
+fitted to the frames' own clock (see ``uniform_grid``), then filtered with a Gaussian of sigma = 45 ms, whose gain
+is 0.71 (-3 dB) at 3 Hz and under 0.05 at 8 Hz — human arm motion in teleoperation lives
+below about 3 Hz. Derivatives are finite differences on that grid; results are mapped back
+to the original frames by nearest grid point.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SMOOTHING_SIGMA_S = 0.045
+
+
+def gaussian_smooth(x: np.ndarray, sigma_samples: float) -> np.ndarray:
+    """Gaussian filter along axis 0 with edge values held, so a trajectory at rest stays at rest."""
+    if sigma_samples <= 0.05 or len(x) < 2:
+        return x.copy()
+    radius = max(1, int(np.ceil(4 * sigma_samples)))
+    k = np.arange(-radius, radius + 1, dtype=np.float64)
+    kernel = np.exp(-0.5 * (k / sigma_samples) ** 2)
+    kernel /= kernel.sum()
+    padded = np.concatenate([np.repeat(x[:1], radius, axis=0), x, np.repeat(x[-1:], radius, axis=0)])
+    out = np.empty_like(x, dtype=np.float64)
+    for d in range(x.shape[1]):
+        out[:, d] = np.convolve(padded[:, d], kernel, mode="valid")
+    return out
+
+
+def uniform_grid(t: np.ndarray) -> tuple[np.ndarray, float]:
+    """A uniform grid that sits on the frames: each frame's tick number (dropped ticks counted)
+    is fitted against its time by least squares, so the grid neither drifts nor falls between
+    frames; a one-frame spike stays on one grid point instead of being split over two."""
+    step = float(np.median(np.diff(t)))
+    ticks = np.rint((t - t[0]) / step)
+    if len(t) >= 3 and np.ptp(ticks) > 0:
+        step, start = np.polyfit(ticks, t, 1)
+    else:
+        start = t[0]
+    n = int(ticks[-1]) + 1
+    return start + step * np.arange(n), float(step)
+
+
+def resample(t: np.ndarray, x: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(grid, t, x[:, d]) for d in range(x.shape[1])], axis=1)
+
+
+def to_frames(t: np.ndarray, grid: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Values on the grid, looked up at each original frame's nearest grid point."""
+    idx = np.clip(np.rint((t - grid[0]) / (grid[1] - grid[0])).astype(np.int64), 0, len(grid) - 1)
+    return values[idx]
+
+
+def smoothed(t: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    grid, dt = uniform_grid(t)
+    return grid, gaussian_smooth(resample(t, x, grid), SMOOTHING_SIGMA_S / dt), dt
+
+
+def jerk_magnitude(t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """|d³x/dt³| per original frame, after the documented smoothing; zeros when too short."""
+    if len(t) < 5:
+        return np.zeros(len(t))
+    grid, xs, dt = smoothed(t, x)
+    if len(grid) < 5:
+        return np.zeros(len(t))
+    # A centred third difference over 4 samples sits between samples i+1 and i+2; assign it to both.
+    d3 = np.diff(xs, n=3, axis=0) / dt ** 3
+    mag = np.linalg.norm(d3, axis=1)
+    on_grid = np.zeros(len(grid))
+    on_grid[1:-2] = mag
+    on_grid[2:-1] = np.maximum(on_grid[2:-1], mag)
+    return to_frames(t, grid, on_grid)
+
+
+def speed(t: np.ndarray, x: np.ndarray, window_s: float = 0.5) -> np.ndarray:
+    """Speed per frame as displacement over a window of about ``window_s``: robust to sensor noise."""
+    if len(t) < 2:
+        return np.zeros(len(t))
+    grid, dt = uniform_grid(t)
+    xs = resample(t, x, grid)
+    half = max(1, int(round(window_s / dt / 2)))
+    ahead = np.concatenate([xs[half:], np.repeat(xs[-1:], half, axis=0)])
+    behind = np.concatenate([np.repeat(xs[:1], half, axis=0), xs[:-half]])
+    v = np.linalg.norm(ahead - behind, axis=1) / (2 * half * dt)
+    return to_frames(t, grid, v)

@@ -1,0 +1,218 @@
+"""T1xx: the clocks — control ticks, capture times, raw streams, and idle time."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from democli.checks import smoothing
+from democli.checks.base import Hit, frames_text, rule, run_hits, runs
+from democli.checks.view import EpisodeView
+
+IDLE_SPEED = 0.005       # m/s: below this the end effector is at rest
+IDLE_COMMAND = 0.02      # share of a delta action's half-range that still counts as "no command"
+RATE_TOLERANCE = 0.25    # median period may differ from 1/control_hz by this share
+
+
+@rule("T101", "time.not_increasing", "error")
+def not_increasing(view: EpisodeView):
+    """Control timestamps do not strictly increase (a repeated or backward tick).
+
+    A clock reset, two recorders merged out of order, or a frozen clock. Frames are those
+    whose timestamp is not after the previous one.
+    """
+    ts = view.timestamps
+    if ts is None or len(ts) < 2:
+        return
+    mask = np.zeros(len(ts), dtype=bool)
+    with np.errstate(invalid="ignore"):
+        mask[1:] = np.diff(ts) <= 0
+    yield from run_hits("timestamps", mask,
+                        lambda a, b: f"timestamps do not increase at {frames_text(a, b)} "
+                                     f"({ts[a]:.4f} s after {ts[a - 1]:.4f} s)")
+
+
+@rule("T102", "time.gap", "warning")
+def gap(view: EpisodeView):
+    """A step between control timestamps is longer than ``timestamps.max_gap_periods`` periods.
+
+    Frames [i-1, i] are the two ticks around the gap. A step right after a
+    non-increasing one is part of that T101 finding and not judged again here.
+    """
+    ts = view.timestamps
+    if ts is None or len(ts) < 2:
+        return
+    limit = view.contract.max_gap_periods * view.period
+    d = np.diff(ts)
+    with np.errstate(invalid="ignore"):
+        after_backstep = np.concatenate(([False], d[:-1] <= 0))
+        ends = np.zeros(len(ts), dtype=bool)
+        ends[1:] = (d > limit) & ~after_backstep
+    for a, b in runs(ends):
+        first, last = a - 1, b
+        longest = float(d[a - 1:b].max())
+        yield Hit("timestamps", f"gap of {longest:.3f} s ({longest / view.period:.1f} periods; limit "
+                                f"{view.contract.max_gap_periods:g}) at {frames_text(first, last)}", (first, last))
+
+
+@rule("T103", "time.frame_drop", "error")
+def frame_drop(view: EpisodeView):
+    """More frames are missing than ``quality.max_frame_drop`` allows: the frame count is short of
+    duration × control_hz + 1.
+
+    A recorder that could not keep up drops ticks; the policy then learns from a world
+    that moves in jumps. Expected frames are round(duration × rate) + 1.
+    """
+    ts = view.timestamps
+    if ts is None or len(ts) < 2 or not np.isfinite(ts[[0, -1]]).all():
+        return
+    expected = int(round((ts[-1] - ts[0]) * view.contract.control_hz)) + 1
+    missing = expected - len(ts)
+    if expected > 0 and missing / expected > view.contract.max_frame_drop:
+        yield Hit("timestamps", f"{missing} of {expected} expected frames are missing "
+                                f"({missing / expected:.1%}; limit {view.contract.max_frame_drop:.1%})")
+
+
+@rule("T104", "time.duration", "warning")
+def duration(view: EpisodeView):
+    """The episode is shorter or longer than the contract's ``duration_s`` bounds.
+
+    A two-second pick-and-place is usually a false start; a ten-minute one, a recording
+    left running.
+    """
+    ts = view.timestamps
+    c = view.contract
+    if ts is None or len(ts) < 2 or not np.isfinite(ts[[0, -1]]).all():
+        return
+    dur = float(ts[-1] - ts[0])
+    if c.duration_min is not None and dur < c.duration_min:
+        yield Hit("timestamps", f"episode lasts {dur:.2f} s, under the minimum {c.duration_min:g} s")
+    if c.duration_max is not None and dur > c.duration_max:
+        yield Hit("timestamps", f"episode lasts {dur:.2f} s, over the maximum {c.duration_max:g} s")
+
+
+@rule("T105", "time.capture_skew", "warning")
+def capture_skew(view: EpisodeView):
+    """A sample's capture time (``/observation_timestamps/<key>``) is further from its control tick
+    than ``timestamps.max_sync_skew_ms``.
+
+    The image paired with an action was taken at another moment than the state; a policy
+    learns a lag that is not in the robot.
+    """
+    ts = view.timestamps
+    if ts is None:
+        return
+    limit = view.contract.max_sync_skew_ms / 1000.0
+    for path in view.episode.paths("observation_timestamps"):
+        if not view.length_ok(path) or view.episode.arrays[path].frame_shape != ():
+            continue
+        cap = view.read(path)
+        if cap is None:
+            continue
+        skew = cap.astype(np.float64) - ts
+        with np.errstate(invalid="ignore"):
+            bad = np.abs(skew) > limit
+
+        def describe(a: int, b: int, skew=skew, path=path) -> str:
+            worst = float(np.nanmax(np.abs(skew[a:b + 1]))) * 1000
+            return (f"capture time of {path.split('/', 1)[1]} is up to {worst:.1f} ms off the control tick at "
+                    f"{frames_text(a, b)} (limit {limit * 1000:g} ms)")
+
+        yield from run_hits(path, bad, describe)
+
+
+@rule("T106", "time.raw_gap", "warning")
+def raw_gap(view: EpisodeView):
+    """A raw stream (``/raw/<stream>``) has a gap over ``timestamps.max_gap_periods`` of its own
+    median period.
+
+    Frames are the stream's own sample indices [j-1, j] around the gap. A force sensor
+    or a camera that stalled leaves the resampled signal interpolating over nothing.
+    """
+    for stream in view.episode.raw_streams():
+        path = f"raw/{stream}/timestamps"
+        info = view.episode.arrays.get(path)
+        if info is None or info.frame_shape != () or info.frames < 3:
+            continue
+        rts = view.read(path)
+        if rts is None:
+            continue
+        d = np.diff(rts.astype(np.float64))
+        positive = d[d > 0]
+        if positive.size == 0:
+            continue
+        period = float(np.median(positive))
+        ends = np.zeros(len(rts), dtype=bool)
+        with np.errstate(invalid="ignore"):
+            ends[1:] = d > view.contract.max_gap_periods * period
+        for a, b in runs(ends):
+            longest = float(d[a - 1:b].max())
+            yield Hit(f"raw/{stream}", f"raw/{stream} has a gap of {longest * 1000:.0f} ms "
+                                       f"({longest / period:.1f} of its {period * 1000:.1f} ms periods) at samples "
+                                       f"{a - 1}-{b}", (a - 1, b))
+
+
+def _no_command(view: EpisodeView, n: int) -> np.ndarray:
+    """Frames where no action commands a change: deltas near zero, absolute or binary targets unchanged."""
+    quiet = np.ones(n, dtype=bool)
+    for path, spec in view.value_keys():
+        if not path.startswith("actions/"):
+            continue
+        a = view.values(path)
+        if a is None:
+            continue
+        span = (spec.range[1] - spec.range[0]) if spec is not None and spec.range else 2.0
+        if spec is not None and spec.action_type == "delta" and spec.kind == "continuous":
+            with np.errstate(invalid="ignore"):
+                quiet &= (np.abs(a) <= IDLE_COMMAND * span / 2).all(axis=1)
+        else:
+            change = np.zeros(n, dtype=bool)
+            with np.errstate(invalid="ignore"):
+                change[1:] = (np.abs(np.diff(a, axis=0)) > 1e-3 * span).any(axis=1)
+            quiet &= ~change
+    return quiet
+
+
+@rule("T107", "time.idle_pause", "warning")
+def idle_pause(view: EpisodeView):
+    """The robot is idle for longer than ``quality.max_pause_s``: no motion and no commanded change.
+
+    Idle means the end effector (``quality.position``) moves slower than 5 mm/s, measured
+    over a 0.5 s window, while no action commands anything: delta actions within 2% of
+    their half-range of zero, absolute and binary actions unchanged. Long idle stretches
+    teach a policy to stall.
+    """
+    ts = view.clean_timestamps
+    if ts is None:
+        return
+    still = np.ones(len(ts), dtype=bool)
+    positions = view.positions()
+    for _path, pos in positions:
+        if not np.isfinite(pos).all():
+            return
+        still &= smoothing.speed(ts, pos) < IDLE_SPEED
+    idle = still & _no_command(view, len(ts))
+    long_runs = [(a, b) for a, b in runs(idle) if ts[b] - ts[a] > view.contract.max_pause_s]
+    mask = np.zeros(len(ts), dtype=bool)
+    for a, b in long_runs:
+        mask[a:b + 1] = True
+    yield from run_hits(None, mask, lambda a, b: f"idle for {ts[b] - ts[a]:.1f} s at {frames_text(a, b)} "
+                                                 f"(limit {view.contract.max_pause_s:g} s)")
+
+
+@rule("T108", "time.control_rate", "warning")
+def control_rate(view: EpisodeView):
+    """The median control period differs from 1 / ``control_hz`` by more than 25%.
+
+    An episode recorded at 30 Hz in a 10 Hz dataset would be exported three times too slow.
+    """
+    ts = view.timestamps
+    if ts is None or len(ts) < 3:
+        return
+    d = np.diff(ts)
+    d = d[np.isfinite(d) & (d > 0)]
+    if d.size == 0:
+        return
+    rate = 1.0 / float(np.median(d))
+    hz = view.contract.control_hz
+    if abs(rate / hz - 1.0) > RATE_TOLERANCE:
+        yield Hit("timestamps", f"the control rate is {rate:.2f} Hz; the contract says {hz:g} Hz")

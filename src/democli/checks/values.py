@@ -1,0 +1,172 @@
+"""V1xx per episode, V2xx dataset level: the numbers themselves."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from democli.checks.base import Finding, Hit, dataset_rule, frames_text, rule, run_hits
+from democli.checks.view import EpisodeView
+
+QUATERNION_WARN = 0.01   # |norm - 1| above this: denormalised (repairable by clean)
+QUATERNION_ERROR = 0.1   # above this: not a rotation any more
+
+
+@rule("V101", "values.nan_inf", "error")
+def nan_inf(view: EpisodeView):
+    """NaN or infinite values in the timestamps or a numeric observation or action key.
+
+    One NaN in an action poisons every gradient of the batch that holds it. Reported per
+    contiguous run of frames.
+    """
+    arrays = [("timestamps", None if view.timestamps is None else view.timestamps[:, None])]
+    arrays += [(p, view.values(p)) for p, _ in view.value_keys()]
+    for path, arr in arrays:
+        if arr is None or arr.dtype.kind != "f":
+            continue
+        bad = ~np.isfinite(arr)
+        per_frame = bad.any(axis=1)
+
+        def describe(a: int, b: int, bad=bad, path=path) -> str:
+            n = int(bad[a:b + 1].sum())
+            kind = "NaN" if np.isnan(arr[a:b + 1][bad[a:b + 1]]).all() else "NaN/Inf"
+            return f"{n} {kind} values in {path} at {frames_text(a, b)}"
+
+        yield from run_hits(path, per_frame, describe)
+
+
+@rule("V102", "values.out_of_range", "error")
+def out_of_range(view: EpisodeView):
+    """Values outside the contract's ``range`` for the key.
+
+    Joint positions past their limits or normalised actions beyond [-1, 1] mean a wrong
+    unit, a wrong scale or a sensor glitch. NaN is V101's, not counted here.
+    """
+    for path, spec in view.value_keys():
+        if spec is None or spec.range is None:
+            continue
+        arr = view.values(path)
+        if arr is None:
+            continue
+        lo, hi = spec.range
+        with np.errstate(invalid="ignore"):
+            outside = (arr < lo) | (arr > hi)
+        per_frame = outside.any(axis=1)
+
+        def describe(a: int, b: int, arr=arr, outside=outside, path=path, lo=lo, hi=hi) -> str:
+            seg = np.where(outside[a:b + 1], arr[a:b + 1], np.nan)
+            dims = sorted(set(np.nonzero(outside[a:b + 1])[1].tolist()))
+            worst = float(np.nanmax(np.abs(seg)))
+            return (f"values outside [{lo:g}, {hi:g}] in {path} at {frames_text(a, b)} "
+                    f"(dimension {', '.join(map(str, dims))}; largest magnitude {worst:.4g})")
+
+        yield from run_hits(path, per_frame, describe)
+
+
+@rule("V103", "values.saturation", "warning")
+def saturation(view: EpisodeView):
+    """A continuous key sits at a bound of its range for more than ``quality.saturation_fraction``
+    of an episode's samples in some dimension: the signal was clipped.
+
+    A teleoperation device at its limit, or a controller clamping commands, hides the
+    operator's intent. Binary and discrete keys (grippers) are never "saturated".
+    """
+    for path, spec in view.value_keys():
+        if spec is None or spec.range is None or spec.kind != "continuous":
+            continue
+        arr = view.values(path)
+        if arr is None or len(arr) == 0:
+            continue
+        lo, hi = spec.range
+        tol = 1e-6 * (hi - lo)
+        with np.errstate(invalid="ignore"):
+            at_bound = (np.abs(arr - lo) <= tol) | (np.abs(arr - hi) <= tol)
+        share = at_bound.mean(axis=0)
+        dims = np.flatnonzero(share > view.contract.saturation_fraction)
+        if dims.size:
+            worst = int(dims[np.argmax(share[dims])])
+            yield Hit(path, f"{path} is at a range bound in {share[worst]:.0%} of frames in dimension {worst} "
+                            f"(dimensions {', '.join(map(str, dims.tolist()))} over "
+                            f"{view.contract.saturation_fraction:.0%}): clipped")
+
+
+def _quaternion_deviation(view: EpisodeView):
+    for path, spec in view.value_keys():
+        if spec is None or spec.quaternion is None:
+            continue
+        arr = view.values(path)
+        if arr is None:
+            continue
+        q = arr[:, spec.quaternion.start:spec.quaternion.stop]
+        with np.errstate(invalid="ignore"):
+            dev = np.abs(np.linalg.norm(q, axis=1) - 1.0)
+        yield path, np.where(np.isfinite(dev), dev, 0.0)
+
+
+def _describe_norm(path: str, dev: np.ndarray):
+    def describe(a: int, b: int) -> str:
+        worst = float(dev[a:b + 1].max())
+        return f"quaternion norm of {path} off 1 by up to {worst:.3g} at {frames_text(a, b)}"
+    return describe
+
+
+@rule("V104", "values.quaternion_denormalized", "warning")
+def quaternion_denormalized(view: EpisodeView):
+    """A quaternion's norm is off 1 by more than 0.01 but at most 0.1.
+
+    Small drift from integrating or from float16 storage; ``clean --repair quaternions``
+    renormalises it safely and records by how much.
+    """
+    for path, dev in _quaternion_deviation(view):
+        yield from run_hits(path, (dev > QUATERNION_WARN) & (dev <= QUATERNION_ERROR), _describe_norm(path, dev))
+
+
+@rule("V105", "values.quaternion_invalid", "error")
+def quaternion_invalid(view: EpisodeView):
+    """A quaternion's norm is off 1 by more than 0.1 (or is zero): it is not a rotation.
+
+    Usually the components were written in the wrong order or mixed with positions;
+    renormalising would hide the bug, so clean drops the episode instead.
+    """
+    for path, dev in _quaternion_deviation(view):
+        yield from run_hits(path, dev > QUATERNION_ERROR, _describe_norm(path, dev))
+
+
+def _constant_finish(partials, contract, severity):
+    merged: dict[str, list[np.ndarray]] = {}
+    for partial in partials:
+        for path, (lo, hi, frames) in partial.items():
+            lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+            if path not in merged:
+                merged[path] = [lo, hi, frames]
+            elif merged[path][0].shape == lo.shape:
+                merged[path] = [np.fmin(merged[path][0], lo), np.fmax(merged[path][1], hi),
+                                merged[path][2] + frames]
+    for path, (lo, hi, frames) in sorted(merged.items()):
+        if frames < 2:
+            continue
+        for dim in np.flatnonzero(lo == hi).tolist():
+            yield Finding("V201", severity, None, path,  None,
+                          f"dimension {dim} of {path} is {lo[dim]:.6g} in every frame of every episode "
+                          f"({frames} frames): it carries no information")
+
+
+@dataset_rule("V201", "values.constant_dimension", "warning", finish=_constant_finish)
+def constant_dimension(view: EpisodeView):
+    """A dimension of a key never varies across the whole dataset.
+
+    A disconnected sensor, a placeholder camera slot or an unused action axis looks
+    healthy in every single episode; only the dataset shows it. Its zero variance also
+    breaks mean/std normalisation. Judged across the dataset, never one episode.
+    """
+    partial = {}
+    for path, _spec in view.value_keys():
+        arr = view.values(path)
+        if arr is None or len(arr) == 0:
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN column is V101's
+            lo, hi = np.nanmin(arr, axis=0), np.nanmax(arr, axis=0)
+        partial[path] = (lo.tolist(), hi.tolist(), int(len(arr)))
+    return partial

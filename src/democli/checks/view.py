@@ -1,0 +1,140 @@
+"""What a rule sees of one episode: its arrays read once and shared, and the contract.
+
+Value rules only ever see arrays that are present, not blocked, of the episode's length and
+of the contract's frame shape: a structural fault is reported once, by its own rule, and
+does not cascade into value findings on the same key.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from functools import cached_property
+
+import numpy as np
+
+from democli.contract import Contract, KeySpec
+from democli.formats.canonical import parse_metadata
+from democli.formats.episode import Episode
+
+LENGTH_GROUPS = ("observations", "actions", "observation_timestamps")
+
+
+class EpisodeView:
+    def __init__(self, episode: Episode, contract: Contract, deep: bool = False):
+        self.episode = episode
+        self.contract = contract
+        self.deep = deep
+        self.read_errors: dict[str, str] = {}
+        self._cache: dict[str, np.ndarray | None] = {}
+
+    @property
+    def id(self) -> str:
+        return self.episode.id
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.contract.control_hz
+
+    def spec(self, path: str) -> KeySpec | None:
+        return self.contract.keys.get(path)
+
+    def is_image(self, path: str) -> bool:
+        spec = self.spec(path)
+        if spec is not None:
+            return spec.is_image
+        info = self.episode.arrays.get(path)
+        return info is not None and len(info.frame_shape) >= 2 and info.dtype in ("uint8", "uint16")
+
+    def read(self, path: str) -> np.ndarray | None:
+        """The whole array, or None when it is absent or failed to read (recorded for F105)."""
+        if path in self._cache:
+            return self._cache[path]
+        value = None
+        if path in self.episode.arrays and path not in self.read_errors:
+            try:
+                value = np.asarray(self.episode.read(path))
+            except MemoryError:
+                raise
+            except Exception as exc:  # a corrupt chunk, a decompression error: F105's business
+                self.read_errors[path] = f"{type(exc).__name__}: {exc}"
+        self._cache[path] = value
+        return value
+
+    @cached_property
+    def frames(self) -> int | None:
+        """The episode's length: the timestamps', else the most common length of its keys."""
+        ts = self.episode.arrays.get("timestamps")
+        if ts is not None and len(ts.shape) == 1:
+            return ts.shape[0]
+        lengths = [info.frames for path, info in self.episode.arrays.items()
+                   if path.split("/", 1)[0] in ("observations", "actions") and info.shape]
+        if not lengths:
+            return None
+        return Counter(lengths).most_common(1)[0][0]
+
+    def length_ok(self, path: str) -> bool:
+        info = self.episode.arrays.get(path)
+        return info is not None and bool(info.shape) and info.frames == self.frames
+
+    def usable(self, path: str) -> bool:
+        info = self.episode.arrays.get(path)
+        if info is None or not self.length_ok(path):
+            return False
+        spec = self.spec(path)
+        return spec is None or tuple(info.frame_shape) == tuple(spec.shape)
+
+    def values(self, path: str) -> np.ndarray | None:
+        """A usable key as a (T, D) float64 array (or None), for value rules."""
+        if not self.usable(path) or self.is_image(path):
+            return None
+        arr = self.read(path)
+        if arr is None or arr.dtype.kind not in "fiub":
+            return None
+        return arr.reshape(arr.shape[0], -1).astype(np.float64, copy=False)
+
+    def value_keys(self) -> list[tuple[str, KeySpec | None]]:
+        """Non-image observation and action keys in the file, with their contract spec if any."""
+        out = []
+        for group in ("observations", "actions"):
+            for path in self.episode.paths(group):
+                if not self.is_image(path):
+                    out.append((path, self.spec(path)))
+        return out
+
+    @cached_property
+    def timestamps(self) -> np.ndarray | None:
+        if "timestamps" not in self.episode.arrays or self.episode.arrays["timestamps"].frame_shape != ():
+            return None
+        ts = self.read("timestamps")
+        return None if ts is None or ts.dtype.kind not in "fi" else ts.astype(np.float64, copy=False)
+
+    @cached_property
+    def clean_timestamps(self) -> np.ndarray | None:
+        """Timestamps fit for derivatives: finite and strictly increasing, at least 2."""
+        ts = self.timestamps
+        if ts is None or len(ts) < 2 or not np.isfinite(ts).all() or not (np.diff(ts) > 0).all():
+            return None
+        return ts
+
+    @cached_property
+    def metadata(self) -> tuple[dict | None, str | None]:
+        """(metadata, None) or (None, the reason it is unusable)."""
+        ep = self.episode
+        if ep.metadata_error:
+            return None, ep.metadata_error
+        if ep.metadata_raw is None:
+            return None, "no metadata attribute on the file's root"
+        try:
+            return parse_metadata(ep.metadata_raw), None
+        except (ValueError, json.JSONDecodeError) as exc:
+            return None, f"metadata is not valid JSON: {exc}"
+
+    def positions(self) -> list[tuple[str, np.ndarray]]:
+        """End-effector positions named by the contract's quality.position, (T, 2|3) each."""
+        out = []
+        for ref in self.contract.positions:
+            arr = self.values(f"observations/{ref.key}")
+            if arr is not None:
+                out.append((f"observations/{ref.key}", arr[:, ref.start:ref.stop]))
+        return out

@@ -1,0 +1,89 @@
+"""The Typer app and the one place that turns errors into messages and exit codes.
+
+Exit codes: 0 ok, 1 findings reached --fail-on in a report-only run, 2 usage or input error.
+Heavy modules (numpy, h5py) are imported inside the commands, so --help stays fast.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import typer
+from typer.core import TyperGroup
+
+from democli import __version__
+
+
+class _Group(TyperGroup):
+    """Every subcommand runs through here: DemocliError becomes 'Error: ...' and its exit code."""
+
+    def invoke(self, ctx):
+        from democli.errors import DemocliError
+
+        try:
+            return super().invoke(ctx)
+        except DemocliError as exc:
+            typer.echo(f"Error: {exc}", err=True)
+            raise typer.Exit(exc.exit_code) from None
+
+
+app = typer.Typer(
+    cls=_Group,
+    name="democli",
+    help="Turn raw robot demonstration recordings into training-ready datasets, reproducibly.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+contract_app = typer.Typer(cls=_Group, help="Check and print observation-action contracts.", no_args_is_help=True)
+app.add_typer(contract_app, name="contract")
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"democli {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="Print the version and exit.")) -> None:
+    pass
+
+
+def fail(message: str, code: int = 2) -> "typer.Exit":
+    typer.echo(f"Error: {message}", err=True)
+    return typer.Exit(code)
+
+
+def _register() -> None:
+    from democli.cli import contract, info, rules, synth, validate  # noqa: F401  (each adds its command)
+
+
+_register()
+
+
+def main() -> None:
+    """Console entry point: DemocliError becomes 'Error: ...' and its exit code, never a traceback.
+
+    Click's standalone mode already reports its own usage errors with exit code 2.
+    """
+    from democli.errors import DemocliError
+
+    try:
+        app()
+    except DemocliError as exc:  # raised outside a subcommand, e.g. while parsing
+        typer.echo(f"Error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        typer.echo("Interrupted; nothing was written.", err=True)
+        sys.exit(130)
+    except Exception as exc:
+        if os.environ.get("DEMOCLI_DEBUG"):
+            raise
+        typer.echo(f"Error: internal error: {type(exc).__name__}: {exc}\n"
+                   "  This is a bug in democli; rerun with DEMOCLI_DEBUG=1 for the traceback and report it.",
+                   err=True)
+        sys.exit(2)

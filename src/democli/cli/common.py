@@ -1,0 +1,67 @@
+"""Option bundles shared by stages, and report output."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+REPORT_FORMAT = typer.Option("table", "--report-format", help="table | json | junit | github, to standard output.")
+REPORT_FILE = typer.Option(None, "--report-file", help="Write the report to this file instead of standard output.")
+FAIL_ON = typer.Option("error", "--fail-on", help="Without -o: exit 1 when a finding reaches this severity "
+                                                  "(error | warning | none).")
+CONTRACT = typer.Option(None, "--contract", help="The contract YAML; default: the input version's, "
+                                                 "else IN/contract.yaml.")
+INPUT_FORMAT = typer.Option("auto", "--input-format", help="Layout of IN: auto or canonical.")
+WORKERS = typer.Option(None, "--workers", "-j", help="Worker processes (default: one per core; 0 runs in-process).")
+EXECUTOR = typer.Option("local", "--executor", help="Where the map runs: local.")
+FORCE = typer.Option(False, "--force", help="Replace OUT if it exists.")
+NEW_CONTRACT = typer.Option(False, "--new-contract", help="Accept a contract unlike the one recorded in IN.")
+NO_CACHE = typer.Option(False, "--no-cache", help="Neither read nor write the result cache.")
+MAX_MEMORY = typer.Option(4096, "--max-memory-mb", help="Address-space limit per worker, MB.")
+TIMEOUT = typer.Option(600.0, "--timeout", help="Time limit per episode, seconds.")
+
+
+def check_choice(value: str, choices: tuple[str, ...], option: str) -> str:
+    from democli.errors import UsageError
+
+    if value not in choices:
+        raise UsageError(f"{option} must be one of {', '.join(choices)}; got {value!r}")
+    return value
+
+
+def progress_bar():
+    """A rich progress bar on a terminal; None (no output) when stderr is not one."""
+    if not sys.stderr.isatty():
+        return None, None
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    bar = Progress(TextColumn("[progress.description]{task.description}"), BarColumn(),
+                   MofNCompleteColumn(), TimeRemainingColumn(), transient=True)
+    task = bar.add_task("episodes", total=None)
+
+    def update(done: int, total: int) -> None:
+        bar.update(task, completed=done, total=total)
+
+    return bar, update
+
+
+def emit_report(report: dict, fmt: str, report_file: Optional[Path], fail_on: str) -> None:
+    from rich.console import Console
+
+    from democli.report import render_table, render_text, summary_line
+
+    if report_file is not None:
+        if fmt == "table":
+            with open(report_file, "w", encoding="utf-8") as fh:
+                render_table(report, Console(file=fh, width=160, no_color=True))
+        else:
+            Path(report_file).write_text(render_text(report, fmt, fail_on), encoding="utf-8")
+        typer.echo(summary_line(report))
+        return
+    if fmt == "table":
+        render_table(report, Console(soft_wrap=False))
+    else:
+        sys.stdout.write(render_text(report, fmt, fail_on))

@@ -1,0 +1,97 @@
+"""The episode interface every reader presents: lazy arrays by dataset path, plus metadata.
+
+A dataset path names one array the way the canonical layout stores it: ``timestamps``,
+``observations/<key>``, ``actions/<key>``, ``observation_timestamps/<key>``,
+``raw/<stream>/data``, ``raw/<stream>/timestamps``. Checks speak only in these paths, so a
+reader for another layout only has to map its arrays onto them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class EpisodeRef:
+    """What a worker needs to open one episode: picklable, small, no open handles."""
+
+    id: str
+    path: str  # relative to the input root, POSIX separators
+    locator: str | None = None
+    format: str = "canonical"
+
+
+@dataclass(frozen=True)
+class ArrayInfo:
+    shape: tuple[int, ...]
+    dtype: str
+    chunks: tuple[int, ...] | None = None
+    compression: str | None = None
+
+    @property
+    def frames(self) -> int:
+        return self.shape[0] if self.shape else 0
+
+    @property
+    def frame_shape(self) -> tuple[int, ...]:
+        return self.shape[1:]
+
+
+@dataclass(frozen=True)
+class Blocked:
+    """An entry the reader refused to follow, and why (links out, external storage, filters)."""
+
+    path: str
+    reason: str  # "external" | "filter"
+    message: str
+
+
+@dataclass
+class Episode:
+    """Base of an opened episode. Readers fill ``arrays`` and ``blocked`` and implement ``read``."""
+
+    ref: EpisodeRef
+    arrays: dict[str, ArrayInfo] = field(default_factory=dict)
+    blocked: dict[str, Blocked] = field(default_factory=dict)
+    metadata_raw: str | None = None
+    metadata_error: str | None = None  # set when the metadata exists but is not text
+
+    @property
+    def id(self) -> str:
+        return self.ref.id
+
+    def paths(self, group: str) -> list[str]:
+        prefix = group + "/"
+        return sorted(p for p in self.arrays if p.startswith(prefix) and "/" not in p[len(prefix):])
+
+    def raw_streams(self) -> list[str]:
+        names = set()
+        for p in self.arrays:
+            parts = p.split("/")
+            if len(parts) == 3 and parts[0] == "raw":
+                names.add(parts[1])
+        return sorted(names)
+
+    def read(self, path: str) -> np.ndarray:
+        raise NotImplementedError
+
+    def iter_frames(self, path: str, batch: int = 16) -> Iterator[np.ndarray]:
+        """Read a large array a few frames at a time so memory stays bounded."""
+        n = self.arrays[path].frames
+        for start in range(0, n, batch):
+            yield self.read_slice(path, start, min(n, start + batch))
+
+    def read_slice(self, path: str, start: int, stop: int) -> np.ndarray:
+        return self.read(path)[start:stop]
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> "Episode":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

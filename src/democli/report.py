@@ -1,0 +1,128 @@
+"""Render a stage report (DESIGN §5) as a table, JSON, JUnit XML or GitHub annotations."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+from xml.sax.saxutils import quoteattr
+
+from democli.checks.base import SEVERITY_ORDER
+
+FORMATS = ("table", "json", "junit", "github")
+TABLE_ROWS = 200
+
+
+def reaches(severity: str, fail_on: str) -> bool:
+    return fail_on != "none" and SEVERITY_ORDER[severity] >= SEVERITY_ORDER[fail_on]
+
+
+def summary_line(report: dict[str, Any]) -> str:
+    e = report["episodes"]
+    c = report["contract"]
+    return (f"{report['stage']}: {e['checked']} episodes checked, {e['with_errors']} with errors, "
+            f"{e['with_warnings']} with warnings (contract {c['name']} {c['version']})")
+
+
+def render_json(report: dict[str, Any]) -> str:
+    return json.dumps(report, sort_keys=True, indent=2, ensure_ascii=False) + "\n"
+
+
+def _where(f: dict[str, Any]) -> str:
+    parts = [f["episode"] or "(dataset)"]
+    if f["key"]:
+        parts.append(f["key"])
+    if f["frames"]:
+        a, b = f["frames"]
+        parts.append(f"frame {a}" if a == b else f"frames {a}-{b}")
+    return " ".join(parts)
+
+
+def render_github(report: dict[str, Any]) -> str:
+    """GitHub Actions workflow commands: one annotation per finding."""
+    def esc(text: str) -> str:
+        return text.replace("%", "%25").replace("\r", "%0D").replace("\n", "%0A")
+
+    level = {"error": "error", "warning": "warning", "info": "notice"}
+    lines = [f"::{level[f['severity']]} title={esc(f['code'])}::{esc(_where(f) + ': ' + f['message'])}"
+             for f in report["findings"]]
+    lines.append(summary_line(report))
+    return "\n".join(lines) + "\n"
+
+
+def render_junit(report: dict[str, Any], fail_on: str = "error") -> str:
+    """JUnit XML: a test case per episode; findings at or above fail_on are its failures."""
+    by_episode: dict[str, list[dict]] = {}
+    for f in report["findings"]:
+        by_episode.setdefault(f["episode"] or "(dataset)", []).append(f)
+    names = sorted(by_episode)
+    checked = report["episodes"]["checked"]
+    failures = sum(1 for n in names if any(reaches(f["severity"], fail_on) for f in by_episode[n]))
+    stage = report["stage"]
+    out = ['<?xml version="1.0" encoding="UTF-8"?>',
+           f'<testsuites name="democli" tests="{max(checked, len(names))}" failures="{failures}">',
+           f'  <testsuite name={quoteattr("democli " + stage)} tests="{max(checked, len(names))}" '
+           f'failures="{failures}" errors="0" skipped="0">']
+    for name in names:
+        out.append(f'    <testcase classname={quoteattr("democli." + stage)} name={quoteattr(name)}>')
+        notes = []
+        for f in by_episode[name]:
+            text = f"{f['code']} {_where(f)}: {f['message']}"
+            if reaches(f["severity"], fail_on):
+                out.append(f'      <failure type={quoteattr(f["code"])} message={quoteattr(f["message"])}>'
+                           f'{_xml_text(text)}</failure>')
+            else:
+                notes.append(f"{f['severity']}: {text}")
+        if notes:
+            out.append(f"      <system-out>{_xml_text(chr(10).join(notes))}</system-out>")
+        out.append("    </testcase>")
+    if checked > len(names):
+        out.append(f'    <testcase classname={quoteattr("democli." + stage)} '
+                   f'name={quoteattr(f"{checked - len(names)} episodes without findings")}/>')
+    out += ["  </testsuite>", "</testsuites>"]
+    return "\n".join(out) + "\n"
+
+
+def _xml_text(text: str) -> str:
+    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+
+
+def render_table(report: dict[str, Any], console) -> None:
+    """Rich tables on a console: counts by rule, then the findings themselves."""
+    from rich.table import Table
+
+    findings = report["findings"]
+    colour = {"error": "red", "warning": "yellow", "info": "blue"}
+    if findings:
+        by_code: dict[str, list[dict]] = {}
+        for f in findings:
+            by_code.setdefault(f["code"], []).append(f)
+        table = Table(title="Findings by rule", title_justify="left")
+        for col in ("code", "severity", "findings", "episodes"):
+            table.add_column(col)
+        for code, fs in sorted(by_code.items()):
+            sev = fs[0]["severity"]
+            table.add_row(code, f"[{colour[sev]}]{sev}[/]", str(len(fs)),
+                          str(len({f['episode'] for f in fs if f['episode']})))
+        console.print(table)
+        detail = Table(title="Findings", title_justify="left", show_lines=False)
+        for col in ("code", "episode", "key", "frames", "message"):
+            detail.add_column(col, overflow="fold")
+        for f in findings[:TABLE_ROWS]:
+            frames = "" if not f["frames"] else (str(f["frames"][0]) if f["frames"][0] == f["frames"][1]
+                                                 else f"{f['frames'][0]}-{f['frames'][1]}")
+            detail.add_row(f"[{colour[f['severity']]}]{f['code']}[/]", f["episode"] or "(dataset)",
+                           f["key"] or "", frames, f["message"])
+        console.print(detail)
+        if len(findings) > TABLE_ROWS:
+            console.print(f"... and {len(findings) - TABLE_ROWS} more findings (see --report-format json)")
+    console.print(summary_line(report))
+
+
+def render_text(report: dict[str, Any], fmt: str, fail_on: str = "error") -> str:
+    if fmt == "json":
+        return render_json(report)
+    if fmt == "github":
+        return render_github(report)
+    if fmt == "junit":
+        return render_junit(report, fail_on)
+    raise ValueError(fmt)

@@ -1,0 +1,3 @@
+"""F101: a file truncated to half its bytes."""
+
+FAULT = "corrupt"

@@ -1,0 +1,3 @@
+"""F102: an episode with zero frames."""
+
+FAULT = "empty"

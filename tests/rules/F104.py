@@ -1,0 +1,3 @@
+"""F104: the gripper action one frame shorter than the timestamps."""
+
+FAULT = "unequal_length"

@@ -1,0 +1,3 @@
+"""M101: metadata that is not JSON."""
+
+FAULT = "metadata_invalid"

@@ -1,0 +1,3 @@
+"""M102: metadata without operator_id."""
+
+FAULT = "metadata_missing"

@@ -1,0 +1,3 @@
+"""M103: task_variant pick_banana."""
+
+FAULT = "metadata_not_allowed"

@@ -1,0 +1,3 @@
+"""S101: no gripper action at all."""
+
+FAULT = "missing_key"

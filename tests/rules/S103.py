@@ -1,0 +1,3 @@
+"""S103: joint_positions stored as float64."""
+
+FAULT = "wrong_dtype"

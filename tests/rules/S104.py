@@ -1,0 +1,3 @@
+"""S104: an undeclared observation key."""
+
+FAULT = "unexpected_key"

@@ -1,0 +1,3 @@
+"""T101: one timestamp before its predecessor."""
+
+FAULT = "not_increasing"

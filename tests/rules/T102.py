@@ -1,0 +1,3 @@
+"""T102: two consecutive frames lost (a 3-period gap)."""
+
+FAULT = "gap"

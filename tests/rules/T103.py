@@ -1,0 +1,3 @@
+"""T103: 8% of frames lost, singly."""
+
+FAULT = "frame_drop"

@@ -1,0 +1,3 @@
+"""T104: an episode of 1.5 s."""
+
+FAULT = "duration"

@@ -1,0 +1,3 @@
+"""V101: NaN in delta_ee over a few frames."""
+
+FAULT = "nan"

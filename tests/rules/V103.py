@@ -1,0 +1,3 @@
+"""V103: delta_ee clipped at +-1 for a fifth of its samples."""
+
+FAULT = "saturation"

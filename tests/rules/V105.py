@@ -1,0 +1,3 @@
+"""V105: the orientation quaternion scaled by 1.5."""
+
+FAULT = "quaternion_invalid"

@@ -1,0 +1,75 @@
+"""One case per rule code, one driver: inject a fault into an otherwise clean episode, validate,
+and require exactly that finding — right code, episode, key and frames — and nothing else.
+
+A case file ``tests/rules/<CODE>.py`` either names a synth fault kind (``FAULT``), whose
+ground truth gives the expected finding, or defines ``inject(folder, episode) -> [expected]``
+that damages the files itself. ``DEEP`` and ``MAX_MEMORY_MB`` set validate's options.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+from pathlib import Path
+
+import pytest
+
+from democli.checks import REGISTRY
+from democli.pipeline import RunOptions, validate
+from democli.synth import synthesize, write_one
+
+CASES = Path(__file__).parent / "rules"
+SEED = 3
+TARGET = 1  # the episode that gets the fault; 0 and 2 stay clean
+
+
+def load_case(code: str):
+    spec = importlib.util.spec_from_file_location(f"rule_case_{code}", CASES / f"{code}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("rules") / "base"
+    synthesize(out, episodes=3, seed=SEED, faults="none")
+    return out
+
+
+def test_every_rule_has_a_case():
+    assert sorted(p.stem for p in CASES.glob("*.py")) == sorted(REGISTRY)
+
+
+@pytest.mark.parametrize("code", sorted(REGISTRY))
+def test_rule_case(code, base, tmp_path):
+    case = load_case(code)
+    folder = tmp_path / "data"
+    shutil.copytree(base, folder)
+    episode = folder / f"episode_{TARGET:06d}.h5"
+    if hasattr(case, "FAULT"):
+        episode.unlink()
+        truth = write_one(folder, SEED, TARGET, case.FAULT)
+        expected = [{"code": truth["code"], "key": truth["key"], "frames": truth["frames"],
+                     "tolerance": truth["tolerance"]}]
+    else:
+        expected = case.inject(folder, episode)
+    run = RunOptions(workers=1, max_memory_mb=getattr(case, "MAX_MEMORY_MB", 4096), cache_dir=None)
+    report = validate(folder, deep=getattr(case, "DEEP", False), run=run).report
+
+    findings = list(report["findings"])
+    for exp in expected:
+        want_episode = exp.get("episode", episode.stem)
+        match = [f for f in findings if f["code"] == exp["code"] and f["episode"] == want_episode
+                 and f["key"] == exp["key"]]
+        assert match, f"{exp['code']} did not fire on {want_episode} {exp['key']}; found {findings}"
+        got = match[0]
+        if exp["frames"] is None:
+            assert got["frames"] is None, got
+        else:
+            tol = exp.get("tolerance", 0)
+            assert got["frames"] is not None and all(abs(a - b) <= tol for a, b in zip(got["frames"], exp["frames"])), \
+                f"frames {got['frames']} differ from the injected {exp['frames']} (tolerance {tol})"
+        assert got["severity"] == REGISTRY[exp["code"]].severity
+        findings.remove(got)
+    assert findings == [], f"other findings fired besides {code}: {findings}"
