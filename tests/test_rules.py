@@ -3,7 +3,9 @@ and require exactly that finding — right code, episode, key and frames — and
 
 A case file ``tests/rules/<CODE>.py`` either names a synth fault kind (``FAULT``), whose
 ground truth gives the expected finding, or defines ``inject(folder, episode) -> [expected]``
-that damages the files itself. ``DEEP`` and ``MAX_MEMORY_MB`` set validate's options.
+that damages the files itself. ``DEEP`` and ``MAX_MEMORY_MB`` set validate's options. A rule
+that needs another input than a canonical folder (a LeRobot folder, a pair of datasets)
+defines ``run(tmp_path) -> (report, expected)`` and builds both itself.
 """
 
 from __future__ import annotations
@@ -15,7 +17,8 @@ from pathlib import Path
 import pytest
 
 from democli.checks import REGISTRY
-from democli.pipeline import RunOptions, validate
+from democli.pipeline import RunOptions
+from democli.pipeline.validate import validate
 from democli.synth import synthesize, write_one
 
 CASES = Path(__file__).parent / "rules"
@@ -44,6 +47,10 @@ def test_every_rule_has_a_case():
 @pytest.mark.parametrize("code", sorted(REGISTRY))
 def test_rule_case(code, base, tmp_path):
     case = load_case(code)
+    if hasattr(case, "run"):
+        report, expected = case.run(tmp_path)
+        check_findings(code, report, expected, default_episode=None)
+        return
     folder = tmp_path / "data"
     shutil.copytree(base, folder)
     episode = folder / f"episode_{TARGET:06d}.h5"
@@ -56,10 +63,13 @@ def test_rule_case(code, base, tmp_path):
         expected = case.inject(folder, episode)
     run = RunOptions(workers=1, max_memory_mb=getattr(case, "MAX_MEMORY_MB", 4096), cache_dir=None)
     report = validate(folder, deep=getattr(case, "DEEP", False), run=run).report
+    check_findings(code, report, expected, default_episode=episode.stem)
 
+
+def check_findings(code: str, report: dict, expected: list[dict], default_episode: str | None) -> None:
     findings = list(report["findings"])
     for exp in expected:
-        want_episode = exp.get("episode", episode.stem)
+        want_episode = exp.get("episode", default_episode)
         match = [f for f in findings if f["code"] == exp["code"] and f["episode"] == want_episode
                  and f["key"] == exp["key"]]
         assert match, f"{exp['code']} did not fire on {want_episode} {exp['key']}; found {findings}"

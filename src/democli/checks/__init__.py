@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
-from democli.checks import file, metadata, quality, schema, timing, values  # noqa: F401  (registers)
+import importlib
+import pkgutil
+
 from democli.checks.base import REGISTRY, Finding, Rule, Selection, parse_codes
+
+# Every rule module registers its rules on import; helpers (base, view, smoothing) register none.
+for _module in sorted(m.name for m in pkgutil.iter_modules(__path__)):
+    importlib.import_module(f"democli.checks.{_module}")
 from democli.checks.view import EpisodeView
 
 # Structural faults that make every other rule meaningless for the episode.

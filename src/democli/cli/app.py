@@ -59,7 +59,15 @@ def fail(message: str, code: int = 2) -> "typer.Exit":
 
 
 def _register() -> None:
-    from democli.cli import contract, info, rules, synth, validate  # noqa: F401  (each adds its command)
+    """Import every command module of this package; each adds its command to the app."""
+    import importlib
+    import pkgutil
+
+    import democli.cli as package
+
+    for module in sorted(m.name for m in pkgutil.iter_modules(package.__path__)):
+        if module not in ("app", "common"):
+            importlib.import_module(f"democli.cli.{module}")
 
 
 _register()

@@ -35,7 +35,8 @@ def validate(
 ) -> None:
     """Check every episode against the contract; with -o, write the first version folder."""
     from democli.checks import parse_codes
-    from democli.pipeline import RunOptions, default_workers, validate as run_validate
+    from democli.pipeline import RunOptions, default_workers
+    from democli.pipeline.validate import validate as run_validate
     from democli.report import FORMATS, reaches
     from democli.stages.validate import worst_severity
 

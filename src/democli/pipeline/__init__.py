@@ -1,0 +1,159 @@
+"""Run a stage: open the input, resolve the contract, map over episodes on an executor,
+reduce in episode-id order, and write the output version atomically.
+
+This module holds what every stage shares; ``pipeline/<stage>.py`` holds each stage's run.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from democli import __version__
+from democli.cache import default_cache_dir
+from democli.contract import Contract, load_contract
+from democli.errors import UsageError
+from democli.executors import Failure, Limits, get_executor
+from democli.formats import Input
+from democli.formats.episode import EpisodeRef
+from democli.version import MANIFEST, VersionWriter, build_manifest, sha256_file
+
+Progress = Callable[[int, int], None]  # (done, total)
+
+
+def default_workers() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Options every stage shares; none of them changes what a stage writes."""
+
+    workers: int = field(default_factory=default_workers)
+    executor: str = "local"
+    max_memory_mb: int | None = 4096
+    timeout_s: float | None = 600.0
+    cache_dir: Path | None = field(default_factory=default_cache_dir)  # None: no cache
+    force: bool = False
+    progress: Progress | None = None
+
+
+@dataclass(frozen=True)
+class ResolvedContract:
+    contract: Contract
+    text: str
+    source: str  # where it came from, for messages
+
+
+def resolve_contract(inp: Input, given: Path | None, new_contract: bool) -> ResolvedContract:
+    """--contract PATH, else the input version's frozen contract, else IN/contract.yaml (DESIGN §1)."""
+    recorded = inp.root / "contract.yaml" if inp.manifest is not None else None
+    if given is not None:
+        contract = load_contract(given)
+        if recorded is not None and recorded.is_file() and not new_contract:
+            frozen = load_contract(recorded)
+            if frozen.sha256 != contract.sha256:
+                raise UsageError(
+                    f"{given} differs from the contract recorded in {inp.root} "
+                    f"({frozen.name} {frozen.version})",
+                    hint="pass --new-contract to check this version against the new contract")
+        return ResolvedContract(contract, Path(given).read_text(encoding="utf-8"), str(given))
+    candidate = recorded if recorded is not None else inp.root / "contract.yaml"
+    if candidate.is_file():
+        return ResolvedContract(load_contract(candidate), candidate.read_text(encoding="utf-8"), str(candidate))
+    raise UsageError(f"no contract for {inp.root}: pass --contract PATH or put a contract.yaml in the folder",
+                     hint="democli contract check FILE checks one; contracts/ has a reference")
+
+
+def run_map(fn, context: Any, refs: list[EpisodeRef], run: RunOptions,
+            on_failure: Callable[[EpisodeRef, Failure], dict]) -> list[dict]:
+    """Map fn over refs on the chosen executor; worker failures become results via on_failure."""
+    limits = Limits(memory_mb=run.max_memory_mb, timeout_s=run.timeout_s)
+    results: list[dict | None] = [None] * len(refs)
+    done = 0
+    if run.progress:
+        run.progress(0, len(refs))
+    workers = min(run.workers, len(refs)) if run.workers > 0 else 0
+    with get_executor(run.executor, workers, limits) as executor:
+        for index, result in executor.map(fn, refs, context):
+            results[index] = on_failure(refs[index], result) if isinstance(result, Failure) else result
+            done += 1
+            if run.progress:
+                run.progress(done, len(refs))
+    return [r for r in results if r is not None]
+
+
+CARRIED = ("splits.json", "stats.json", "quality.json")  # describe episodes; follow them downstream
+CARRIED_DIRS = ("annotations",)
+
+
+@dataclass
+class VersionPlan:
+    """Everything a stage decided about its output version; write_version turns it into files.
+
+    ``files`` maps a path inside OUT to an existing file brought in by link (never copied);
+    ``sidecars`` maps a path to JSON-able data (written canonically), str or bytes. Sidecars
+    of the input named in CARRIED are carried unless the stage writes its own, and
+    removed.json never is (DESIGN §2).
+    """
+
+    stage: str
+    options: dict[str, Any]
+    name: str
+    contract: ResolvedContract
+    episodes: list[dict[str, Any]]
+    files: dict[str, Path]
+    sidecars: dict[str, Any]
+    parent: dict[str, str] | None = None
+
+
+def parent_ref(inp: Input, out: Path) -> dict[str, str] | None:
+    """The input version as the output's parent: its path relative to OUT and its manifest hash."""
+    if inp.manifest is None:
+        return None
+    rel = os.path.relpath(inp.root.resolve(), Path(os.path.abspath(out)))
+    return {"path": Path(rel).as_posix(), "sha256": sha256_file(inp.root / MANIFEST)}
+
+
+def carried_sidecars(inp: Input) -> dict[str, bytes]:
+    out: dict[str, bytes] = {}
+    if inp.manifest is None:
+        return out
+    for rel in inp.manifest.get("sidecars", {}):
+        top = rel.split("/", 1)[0]
+        if rel in CARRIED or top in CARRIED_DIRS:
+            out[rel] = (inp.root / rel).read_bytes()
+    return out
+
+
+def require_version(inp: Input, stage: str) -> None:
+    if inp.manifest is None:
+        raise UsageError(f"{stage} -o needs a version folder as input; {inp.root} has no dataset.json",
+                         hint=f"make one first: democli validate {inp.root} -o VERSION")
+
+
+def write_version(out: Path, plan: VersionPlan, force: bool) -> list[Path]:
+    """Write the planned version atomically; returns leftover temp folders that were cleaned."""
+    import json
+
+    with VersionWriter(out, force=force) as writer:
+        for rel, src in sorted(plan.files.items()):
+            writer.add_episode_file(src, rel)
+        writer.write_text("contract.yaml", plan.contract.text)
+        for rel, data in sorted(plan.sidecars.items()):
+            if isinstance(data, bytes):
+                writer.write_bytes(rel, data)
+            elif isinstance(data, str):
+                writer.write_text(rel, data)
+            else:
+                writer.write_json(rel, json.loads(json.dumps(data)))
+        writer.commit(build_manifest(
+            name=plan.name, contract=plan.contract.contract.info(), parent=plan.parent,
+            stage={"command": plan.stage, "options": plan.options, "democli": __version__},
+            sidecars={}, episodes=plan.episodes))
+        return list(writer.cleaned)

@@ -1,0 +1,108 @@
+"""validate: check every episode of an input; with -o, write the first version folder."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from democli.checks import Selection
+from democli.errors import UsageError
+from democli.executors import Failure
+from democli.formats import Input, episode_id, open_input
+from democli.formats.episode import EpisodeRef
+from democli.pipeline import (ResolvedContract, RunOptions, VersionPlan, carried_sidecars, parent_ref,
+                              resolve_contract, run_map, write_version)
+from democli.stages.validate import CheckContext, build_report, check_episode, failure_result
+from democli.version import file_hash
+
+
+@dataclass
+class ValidateResult:
+    report: dict[str, Any]
+    out: Path | None
+    input_format: str
+    cached: int
+    cleaned: list[Path] = field(default_factory=list)
+
+    @property
+    def episodes(self) -> int:
+        return self.report["episodes"]["checked"]
+
+
+def _worker_failure(root: Path):
+    def convert(ref: EpisodeRef, failure: Failure) -> dict:
+        path = root / ref.path
+        try:
+            size, digest = path.stat().st_size, file_hash(path)
+        except OSError:
+            size, digest = 0, None
+        return failure_result(ref, "F106", f"reading {ref.path} failed: {failure.message} ({failure.kind})",
+                              digest=digest, size=size)
+    return convert
+
+
+def validate(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
+             input_format: str = "auto", select: tuple[str, ...] = (), ignore: tuple[str, ...] = (),
+             deep: bool = False, follow_symlinks: bool = False, new_contract: bool = False,
+             run: RunOptions | None = None) -> ValidateResult:
+    """Check every episode of input_path; with ``out``, write the first version folder."""
+    run = run or RunOptions()
+    inp = open_input(Path(input_path), input_format, follow_symlinks=follow_symlinks)
+    resolved = resolve_contract(inp, contract, new_contract)
+    selection = Selection(select, ignore, dict(resolved.contract.rules))
+    _check_rule_overrides(resolved)
+    if out is not None:
+        _refuse_inside(Path(input_path), Path(out))
+    ctx = CheckContext(str(inp.root), resolved.contract, deep,
+                       str(run.cache_dir) if run.cache_dir is not None else None)
+    results = run_map(check_episode, ctx, list(inp.refs), run, _worker_failure(inp.root))
+    results += [failure_result(EpisodeRef(episode_id(rel), rel), "F108",
+                               f"{rel} is a symbolic link to a file outside {input_path}; not followed "
+                               "(pass --follow-symlinks to follow it)", digest=None, size=0)
+                for rel in inp.outside_links]
+    report = build_report(results, resolved.contract, selection, inp.format)
+    cached = sum(1 for r in results if r.get("cached"))
+    result = ValidateResult(report, None, inp.format, cached)
+    if out is not None:
+        result.out = Path(out)
+        result.cleaned = _write_validate_version(inp, Path(input_path), Path(out), resolved, results, report,
+                                                 {"deep": deep, "select": list(select), "ignore": list(ignore),
+                                                  "input_format": inp.format}, run.force)
+    return result
+
+
+def _check_rule_overrides(resolved: ResolvedContract) -> None:
+    from democli.checks import REGISTRY
+    from democli.errors import ContractError
+
+    c = resolved.contract
+    for code in c.rules:
+        if code not in REGISTRY:
+            raise ContractError(f"no rule {code}", path=resolved.source, line=c.line_of(f"rules.{code}"),
+                                field=f"rules.{code}", hint="democli rules lists the codes")
+
+
+def _refuse_inside(input_path: Path, out: Path) -> None:
+    src, dst = input_path.resolve(), out.resolve()
+    if dst == src or src in dst.parents:
+        raise UsageError(f"-o {out} is inside the input {input_path}; write the version beside it",
+                         hint="e.g. -o build/01-validate")
+
+
+def _write_validate_version(inp: Input, input_path: Path, out: Path, resolved: ResolvedContract,
+                            results: list[dict], report: dict, options: dict, force: bool) -> list[Path]:
+    by_id = {r["id"]: r for r in results}
+    name = inp.manifest["name"] if inp.manifest is not None else (
+        input_path.resolve().name if input_path.is_dir() else input_path.stem)
+    episodes, files = [], {}
+    for ref in inp.refs:
+        r = by_id[ref.id]
+        rel = f"episodes/{ref.id}.h5"
+        files[rel] = inp.root / ref.path
+        episodes.append({"id": ref.id, "source": {"path": rel, "locator": ref.locator},
+                         "hash": r["hash"], "frames": r["frames"], "bytes": r["bytes"]})
+    sidecars: dict[str, Any] = dict(carried_sidecars(inp))
+    sidecars["reports/validate.json"] = report
+    plan = VersionPlan("validate", options, name, resolved, episodes, files, sidecars, parent_ref(inp, out))
+    return write_version(out, plan, force)
