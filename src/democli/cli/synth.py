@@ -15,7 +15,7 @@ def synth(
     episodes: int = typer.Option(50, "--episodes", "-n", help="How many episodes."),
     seed: int = typer.Option(0, "--seed", help="Same seed, same bytes."),
     faults: str = typer.Option("none", "--faults",
-                               help="none | all | kind=rate,... (democli synth --list-faults shows the kinds)."),
+                               help="none | all | realistic | kind=rate,... (--list-faults shows the kinds)."),
     workers: int = typer.Option(1, "--workers", "-j", help="Worker processes."),
     list_faults: bool = typer.Option(False, "--list-faults", help="List the fault kinds and their rule codes."),
 ) -> None:

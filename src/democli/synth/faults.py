@@ -65,8 +65,22 @@ _NEIGHBOUR_JITTER = (0.001, 0.002)
 _FAULT_KEY = 1                  # spawn key of the stream that assigns faults to episodes
 
 
+# What a real collection campaign looks like: most episodes are fine, timing and operator
+# faults are the common ones, broken files and schema slips are rare. About 1 in 5 faulty.
+REALISTIC = {
+    "corrupt": 0.005, "empty": 0.005, "external_link": 0.0025, "unequal_length": 0.005,
+    "missing_key": 0.005, "wrong_shape": 0.0025, "wrong_dtype": 0.005, "unexpected_key": 0.01,
+    "nan": 0.01, "out_of_range": 0.01, "saturation": 0.015, "quaternion_scale": 0.01,
+    "quaternion_invalid": 0.005, "not_increasing": 0.005, "gap": 0.02, "frame_drop": 0.015,
+    "duration": 0.01, "capture_skew": 0.02, "raw_gap": 0.01, "idle_pause": 0.03, "control_rate": 0.005,
+    "jerk": 0.01, "metadata_invalid": 0.005, "metadata_missing": 0.01, "metadata_not_allowed": 0.01,
+}
+
+
 def parse_faults(spec: str) -> dict[str, float]:
-    """``none`` | ``all`` | ``kind=rate,kind=rate`` | ``kind,kind`` → {kind: rate}.
+    """``none`` | ``all`` | ``realistic`` | ``kind=rate,kind=rate`` | ``kind,kind`` → {kind: rate}.
+
+    ``realistic`` gives every kind at a rate like a real campaign's (REALISTIC, ~23% faulty).
 
     ``all`` gives every kind at the default rate (``synthesize`` then places each kind
     once when there are enough episodes). A rate is a share of episodes in (0, 1]; a
@@ -77,12 +91,14 @@ def parse_faults(spec: str) -> dict[str, float]:
         return {}
     if text == "all":
         return {kind: DEFAULT_RATE for kind in FAULT_KINDS}
+    if text == "realistic":
+        return dict(REALISTIC)
     rates: dict[str, float] = {}
     for part in text.split(","):
         part = part.strip()
         kind, sep, value = part.partition("=")
         kind = kind.strip()
-        if kind in ("all", "none"):
+        if kind in ("all", "none", "realistic"):
             raise UsageError(f"fault spec {spec!r}: '{kind}' cannot be combined with other kinds",
                              hint="use it alone, or list the kinds")
         if kind not in FAULT_KINDS:

@@ -1,0 +1,176 @@
+"""validate as a library: known truth from synth, determinism, the cache, crash safety."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from democli.pipeline import RunOptions
+from democli.pipeline.validate import validate
+from democli.synth import write_one
+
+from conftest import ROOT, copy_tree, ground_truth, shared_data, snapshot
+
+
+def run_opts(**kw) -> RunOptions:
+    return RunOptions(**{"workers": 2, "cache_dir": None, **kw})
+
+
+def test_clean_sample_has_no_findings(clean_sample):
+    report = validate(clean_sample, run=run_opts()).report
+    assert report["episodes"] == {"checked": 50, "with_errors": 0, "with_warnings": 0}
+    assert report["findings"] == []
+
+
+def test_every_injected_fault_found_and_nothing_else(faulty_sample):
+    report = validate(faulty_sample, run=run_opts()).report
+    truth = {f["episode"]: f for f in ground_truth(faulty_sample)}
+    assert len(truth) == 25  # every fault kind once
+    found: dict[str, list[dict]] = {}
+    for f in report["findings"]:
+        found.setdefault(f["episode"], []).append(f)
+    assert set(found) == set(truth), "findings on clean episodes, or faults missed"
+    for episode, fault in truth.items():
+        [got] = found[episode]
+        assert (got["code"], got["key"]) == (fault["code"], fault["key"]), (episode, fault["kind"])
+        assert got["code"][0] == fault["code"][0]
+        if fault["frames"] is not None:
+            assert all(abs(a - b) <= fault["tolerance"] for a, b in zip(got["frames"], fault["frames"]))
+
+
+def test_version_bytes_identical_across_runs_and_worker_counts(tmp_path, faulty_sample):
+    outs = []
+    for i, workers in enumerate((1, 2, 2)):
+        out = tmp_path / f"v{i}"
+        validate(faulty_sample, out=out, run=run_opts(workers=workers))
+        outs.append(out)
+    for name in ("dataset.json", "reports/validate.json", "contract.yaml"):
+        first = (outs[0] / name).read_bytes()
+        assert all((o / name).read_bytes() == first for o in outs[1:]), name
+    manifest = json.loads((outs[0] / "dataset.json").read_text())
+    assert manifest["format"] == 1 and manifest["parent"] is None
+    assert manifest["stage"] == {"command": "validate", "democli": "0.1.0",
+                                 "options": {"deep": False, "ignore": [], "input_format": "canonical",
+                                             "select": []}}
+    assert [e["id"] for e in manifest["episodes"]] == sorted(e["id"] for e in manifest["episodes"])
+    assert set(manifest["sidecars"]) == {"contract.yaml", "reports/validate.json"}
+    text = (outs[0] / "dataset.json").read_text() + (outs[0] / "reports/validate.json").read_text()
+    assert str(tmp_path) not in text and str(faulty_sample) not in text
+
+
+def test_version_episodes_are_links_not_copies(tmp_path, clean_sample):
+    out = tmp_path / "v1"
+    validate(clean_sample, out=out, run=run_opts())
+    src = clean_sample / "episode_000003.h5"
+    dst = out / "episodes" / "episode_000003.h5"
+    assert os.stat(src).st_ino == os.stat(dst).st_ino or dst.is_symlink()
+
+
+def test_a_version_validates_again_with_its_parent_recorded(tmp_path, clean_sample):
+    v1 = tmp_path / "v1"
+    validate(clean_sample, out=v1, run=run_opts())
+    v2 = tmp_path / "v2"
+    result = validate(v1, out=v2, run=run_opts())
+    assert result.input_format == "version"
+    manifest = json.loads((v2 / "dataset.json").read_text())
+    assert manifest["parent"]["path"] == "../v1"
+    assert len(manifest["episodes"]) == 50
+
+
+def test_cache_reads_only_new_episodes(tmp_path, clean_sample):
+    data = copy_tree(clean_sample, tmp_path / "data")
+    cache = tmp_path / "cache"
+    first = validate(data, run=run_opts(cache_dir=cache))
+    assert first.cached == 0
+    for index in (50, 51):
+        write_one(data, 99, index)
+    second = validate(data, run=run_opts(cache_dir=cache))
+    assert second.episodes == 52 and second.cached == 50
+    assert second.report["findings"] == first.report["findings"]
+    # A file rewritten with new content is read again, not trusted from the cache...
+    write_one(data, 123, 0)
+    third = validate(data, run=run_opts(cache_dir=cache))
+    assert third.cached == 51
+    # ...while content already seen under another name is a cache hit (content-addressed).
+    shutil.copy(data / "episode_000051.h5", data / "episode_000001.h5")
+    assert validate(data, run=run_opts(cache_dir=cache)).cached == 52
+
+
+def test_outside_symlinks_followed_only_when_asked(tmp_path, clean_sample):
+    data = tmp_path / "data"
+    data.mkdir()
+    shutil.copy(clean_sample / "contract.yaml", data)
+    shutil.copy(clean_sample / "episode_000000.h5", data)
+    os.symlink(clean_sample / "episode_000001.h5", data / "episode_000001.h5")
+    report = validate(data, run=run_opts()).report
+    assert [(f["code"], f["episode"]) for f in report["findings"]] == [("F108", "episode_000001")]
+    assert validate(data, follow_symlinks=True, run=run_opts()).report["findings"] == []
+
+
+def test_robosuite_raw_demo_named_not_crashed():
+    path = shared_data("robosuite/lift_panda_v1.hdf5")
+    from democli.errors import InputError
+
+    with pytest.raises(InputError, match="robosuite raw demonstration file .* not robomimic's layout"):
+        validate(path, run=run_opts())
+
+
+SIGKILL_SCRIPT = """
+import sys, time
+from pathlib import Path
+import democli.version as version
+original = version.VersionWriter.commit
+def slow_commit(self, manifest):
+    print("COMMITTING", flush=True)
+    time.sleep(30)
+    original(self, manifest)
+version.VersionWriter.commit = slow_commit
+from democli.pipeline import RunOptions
+from democli.pipeline.validate import validate
+validate(Path(sys.argv[1]), out=Path(sys.argv[2]), run=RunOptions(workers=2, cache_dir=None))
+"""
+
+
+def test_sigkill_during_validate_leaves_no_out_and_input_untouched(tmp_path, clean_sample):
+    data = copy_tree(clean_sample, tmp_path / "data")
+    before = snapshot(data)
+    out = tmp_path / "v1"
+    env = {**os.environ, "PYTHONPATH": f"{ROOT / 'src'}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    proc = subprocess.Popen([sys.executable, "-c", SIGKILL_SCRIPT, str(data), str(out)],
+                            stdout=subprocess.PIPE, env=env)
+    assert proc.stdout.readline().strip() == b"COMMITTING"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not out.exists()
+    assert snapshot(data) == before
+    result = validate(data, out=out, run=run_opts())
+    assert (out / "dataset.json").is_file() and result.episodes == 50
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".v1.")]
+    assert snapshot(data) == before
+
+
+def test_sigkill_mid_map_leaves_no_worker(tmp_path, clean_sample):
+    psutil = pytest.importorskip("psutil")
+    env = {**os.environ, "PYTHONPATH": f"{ROOT / 'src'}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    proc = subprocess.Popen([sys.executable, "-m", "democli", "validate", str(clean_sample), "-o",
+                             str(tmp_path / "v1"), "--workers", "2", "--no-cache", "--deep"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 20
+    children = []
+    while time.time() < deadline and len(children) < 2:
+        children = psutil.Process(proc.pid).children(recursive=True)
+        time.sleep(0.05)
+    assert children, "no workers started"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    gone, alive = psutil.wait_procs(children, timeout=5)
+    assert not alive
+    assert not (tmp_path / "v1").exists()
