@@ -174,3 +174,16 @@ def test_sigkill_mid_map_leaves_no_worker(tmp_path, clean_sample):
     gone, alive = psutil.wait_procs(children, timeout=5)
     assert not alive
     assert not (tmp_path / "v1").exists()
+
+
+def test_a_different_contract_needs_new_contract(tmp_path, clean_sample):
+    from democli.errors import UsageError
+
+    v1 = tmp_path / "v1"
+    validate(clean_sample, out=v1, run=run_opts())
+    other = tmp_path / "other.yaml"
+    other.write_text((clean_sample / "contract.yaml").read_text().replace("max_jerk: 50.0", "max_jerk: 40.0"))
+    with pytest.raises(UsageError, match="differs from the contract recorded in .*v1 "
+                                         r"\(tabletop-pick-place 1.0.0\)"):
+        validate(v1, contract=other, run=run_opts())
+    assert validate(v1, contract=other, new_contract=True, run=run_opts()).report["findings"] == []
