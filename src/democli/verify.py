@@ -1,0 +1,66 @@
+"""Re-check a version folder against its manifest: bit rot, tampering, partial copies.
+
+Every episode file is re-hashed (file content hash for one-episode files) and every
+sidecar's sha256 recomputed; files the manifest does not list are reported as extra.
+Episodes inside multi-episode sources are checked for their source file's presence; their
+per-episode content hashes are the reader's business.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from democli.version import MANIFEST, file_hash, read_manifest, safe_relpath, sha256_file
+
+
+@dataclass
+class VerifyResult:
+    version: Path
+    checked: int = 0
+    missing: list[str] = field(default_factory=list)
+    changed: list[str] = field(default_factory=list)
+    extra: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not (self.missing or self.changed or self.extra)
+
+    def to_dict(self) -> dict:
+        return {"version": str(self.version), "checked": self.checked, "missing": self.missing,
+                "changed": self.changed, "extra": self.extra, "ok": self.ok}
+
+
+def verify(version_dir: Path) -> VerifyResult:
+    root = Path(version_dir)
+    manifest = read_manifest(root)
+    result = VerifyResult(root)
+    listed = {MANIFEST}
+    for rel, digest in sorted(manifest["sidecars"].items()):
+        rel = safe_relpath(rel)
+        listed.add(rel)
+        result.checked += 1
+        path = root / rel
+        if not path.is_file():
+            result.missing.append(rel)
+        elif sha256_file(path) != digest:
+            result.changed.append(rel)
+    for entry in manifest["episodes"]:
+        rel = safe_relpath(entry["source"]["path"])
+        result.checked += 1
+        path = root / rel
+        if rel in listed:  # several episodes of one source: hashed once
+            continue
+        listed.add(rel)
+        if not path.is_file():
+            result.missing.append(rel)
+        elif entry["source"].get("locator") is None and file_hash(path) != entry["hash"]:
+            result.changed.append(rel)
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames.sort()
+        for name in sorted(filenames):
+            rel = (Path(dirpath) / name).relative_to(root).as_posix()
+            if rel not in listed:
+                result.extra.append(rel)
+    return result

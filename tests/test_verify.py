@@ -1,0 +1,47 @@
+"""democli verify: a version is re-checked against its own manifest."""
+
+from __future__ import annotations
+
+from typer.testing import CliRunner
+
+from democli.cli.app import app
+from democli.pipeline import RunOptions
+from democli.pipeline.validate import validate
+from democli.verify import verify
+
+
+def make_version(tmp_path, clean_sample):
+    out = tmp_path / "v1"
+    validate(clean_sample, out=out, run=RunOptions(workers=2, cache_dir=None))
+    return out
+
+
+def test_intact_version(tmp_path, clean_sample):
+    out = make_version(tmp_path, clean_sample)
+    result = verify(out)
+    assert result.ok and result.checked == 52
+    r = CliRunner().invoke(app, ["verify", str(out)])
+    assert r.exit_code == 0 and r.output.endswith("52 files checked, intact\n")
+
+
+def test_changed_missing_and_extra_files_are_reported(tmp_path, clean_sample):
+    out = make_version(tmp_path, clean_sample)
+    # Break the link first: the version's episode files share bytes with the input's.
+    episode = out / "episodes" / "episode_000004.h5"
+    data = bytearray(episode.read_bytes())
+    episode.unlink()
+    data[len(data) // 2] ^= 0xFF
+    episode.write_bytes(bytes(data))
+    (out / "episodes" / "episode_000007.h5").unlink()
+    report = out / "reports" / "validate.json"
+    report.write_text(report.read_text().replace('"checked": 50', '"checked": 49'))
+    (out / "episodes" / "stray.h5").write_bytes(b"x")
+    result = verify(out)
+    assert result.changed == ["reports/validate.json", "episodes/episode_000004.h5"]
+    assert result.missing == ["episodes/episode_000007.h5"]
+    assert result.extra == ["episodes/stray.h5"]
+    r = CliRunner().invoke(app, ["verify", str(out)])
+    assert r.exit_code == 1
+    assert "changed  episodes/episode_000004.h5\n" in r.output
+    assert "missing  episodes/episode_000007.h5\n" in r.output
+    assert "extra    episodes/stray.h5\n" in r.output
