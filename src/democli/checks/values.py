@@ -36,6 +36,16 @@ def nan_inf(view: EpisodeView):
         yield from run_hits(path, per_frame, describe)
 
 
+def _ranged(view: EpisodeView, continuous_only: bool = False):
+    """(path, spec, values) of the non-empty keys the contract gives a range."""
+    for path, spec in view.value_keys():
+        if spec is None or spec.range is None or (continuous_only and spec.kind != "continuous"):
+            continue
+        arr = view.values(path)
+        if arr is not None and len(arr):
+            yield path, spec, arr
+
+
 @rule("V102", "values.out_of_range", "error")
 def out_of_range(view: EpisodeView):
     """Values outside the contract's ``range`` for the key.
@@ -43,12 +53,7 @@ def out_of_range(view: EpisodeView):
     Joint positions past their limits or normalised actions beyond [-1, 1] mean a wrong
     unit, a wrong scale or a sensor glitch. NaN is V101's, not counted here.
     """
-    for path, spec in view.value_keys():
-        if spec is None or spec.range is None:
-            continue
-        arr = view.values(path)
-        if arr is None:
-            continue
+    for path, spec, arr in _ranged(view):
         lo, hi = spec.range
         with np.errstate(invalid="ignore"):
             outside = (arr < lo) | (arr > hi)
@@ -72,12 +77,7 @@ def saturation(view: EpisodeView):
     A teleoperation device at its limit, or a controller clamping commands, hides the
     operator's intent. Binary and discrete keys (grippers) are never "saturated".
     """
-    for path, spec in view.value_keys():
-        if spec is None or spec.range is None or spec.kind != "continuous":
-            continue
-        arr = view.values(path)
-        if arr is None or len(arr) == 0:
-            continue
+    for path, spec, arr in _ranged(view, continuous_only=True):
         lo, hi = spec.range
         tol = 1e-6 * (hi - lo)
         with np.errstate(invalid="ignore"):
