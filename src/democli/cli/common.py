@@ -14,9 +14,12 @@ FAIL_ON = typer.Option("error", "--fail-on", help="Without -o: exit 1 when a fin
                                                   "(error | warning | none).")
 CONTRACT = typer.Option(None, "--contract", help="The contract YAML; default: the input version's, "
                                                  "else IN/contract.yaml.")
-INPUT_FORMAT = typer.Option("auto", "--input-format", help="Layout of IN: auto or canonical.")
+INPUT_FORMAT = typer.Option("auto", "--input-format", help="Layout of IN: auto, canonical, grouped, robomimic, "
+                                                              "aloha, lerobot or rlds.")
 WORKERS = typer.Option(None, "--workers", "-j", help="Worker processes (default: one per core; 0 runs in-process).")
-EXECUTOR = typer.Option("local", "--executor", help="Where the map runs: local.")
+EXECUTOR = typer.Option("local", "--executor", help="Where the map runs: local (a process pool) or ray.")
+RAY_ADDRESS = typer.Option(None, "--ray-address", help="With --executor ray: auto or HOST:PORT of a running "
+                                                       "cluster (default: start one on this machine).")
 FORCE = typer.Option(False, "--force", help="Replace OUT if it exists.")
 NEW_CONTRACT = typer.Option(False, "--new-contract", help="Accept a contract unlike the one recorded in IN.")
 NO_CACHE = typer.Option(False, "--no-cache", help="Neither read nor write the result cache.")

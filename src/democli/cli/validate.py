@@ -27,6 +27,7 @@ def validate(
                                          help="Follow episode symlinks that lead outside IN."),
     workers: Optional[int] = common.WORKERS,
     executor: str = common.EXECUTOR,
+    ray_address: Optional[str] = common.RAY_ADDRESS,
     force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
     no_cache: bool = common.NO_CACHE,
@@ -44,7 +45,7 @@ def validate(
     common.check_choice(fail_on, ("error", "warning", "none"), "--fail-on")
     bar, update = common.progress_bar()
     run = RunOptions(workers=default_workers() if workers is None else workers, executor=executor,
-                     max_memory_mb=max_memory_mb, timeout_s=timeout, force=force, progress=update,
+                     ray_address=ray_address, max_memory_mb=max_memory_mb, timeout_s=timeout, force=force, progress=update,
                      **({"cache_dir": None} if no_cache else {}))
     if bar is not None:
         bar.start()

@@ -36,6 +36,7 @@ class RunOptions:
 
     workers: int = field(default_factory=default_workers)
     executor: str = "local"
+    ray_address: str | None = None
     max_memory_mb: int | None = 4096
     timeout_s: float | None = 600.0
     cache_dir: Path | None = field(default_factory=default_cache_dir)  # None: no cache
@@ -79,7 +80,7 @@ def run_map(fn, context: Any, refs: list[EpisodeRef], run: RunOptions,
     if run.progress:
         run.progress(0, len(refs))
     workers = min(run.workers, len(refs)) if run.workers > 0 else 0
-    with get_executor(run.executor, workers, limits) as executor:
+    with get_executor(run.executor, workers, limits, run.ray_address) as executor:
         for index, result in executor.map(fn, refs, context):
             results[index] = on_failure(refs[index], result) if isinstance(result, Failure) else result
             done += 1
