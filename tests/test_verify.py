@@ -45,3 +45,29 @@ def test_changed_missing_and_extra_files_are_reported(tmp_path, clean_sample):
     assert "changed  episodes/episode_000004.h5\n" in r.output
     assert "missing  episodes/episode_000007.h5\n" in r.output
     assert "extra    episodes/stray.h5\n" in r.output
+
+
+def test_version_from_a_multi_episode_source_verifies(tmp_path):
+    from conftest import shared_data
+
+    src = shared_data("rlds/bridge_debug")
+    data = tmp_path / "bridge"
+    import shutil
+
+    shutil.copytree(src, data)
+    (data / "contract.yaml").write_text(_infer(data))
+    out = tmp_path / "v1"
+    validate(data, out=out, run=RunOptions(workers=2, cache_dir=None))
+    assert verify(out).ok
+    shard = next((out / "sources").rglob("*train.tfrecord*"))
+    blob = bytearray(shard.read_bytes())
+    shard.unlink()
+    blob[100] ^= 0xFF
+    shard.write_bytes(bytes(blob))
+    assert verify(out).changed == [shard.relative_to(out).as_posix()]
+
+
+def _infer(folder):
+    from democli.infer import infer_contract
+
+    return infer_contract(folder).text

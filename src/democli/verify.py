@@ -1,9 +1,8 @@
 """Re-check a version folder against its manifest: bit rot, tampering, partial copies.
 
-Every episode file is re-hashed (file content hash for one-episode files) and every
-sidecar's sha256 recomputed; files the manifest does not list are reported as extra.
-Episodes inside multi-episode sources are checked for their source file's presence; their
-per-episode content hashes are the reader's business.
+Every one-episode file is re-hashed against its episode's content hash, and every sidecar's
+sha256 recomputed — multi-episode source files and the reader metadata carried beside them
+under sources/ are sidecars too — and files the manifest does not list are reported as extra.
 """
 
 from __future__ import annotations

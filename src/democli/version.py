@@ -457,15 +457,16 @@ class VersionWriter:
         with self._guard(dst):
             return bring_in(src, dst)
 
-    def _discover_sidecars(self) -> None:
-        # A file made through path() and never recorded still gets its hash in the manifest.
-        for d, dirs, files in os.walk(self.root):
+    def _discover_sidecars(self, episode_sources: set[str]) -> None:
+        # Every file of the version is either an episode's source (hashed in its episode
+        # entry) or a sidecar with a sha256: a file made through path() and never recorded,
+        # or a reader's metadata carried under sources/ (info.json, features.json), is still
+        # covered, so verify can tell a changed or stray file from a listed one.
+        for d, _dirs, files in os.walk(self.root):
             rel_d = os.path.relpath(d, self.root)
-            if rel_d == ".":
-                dirs[:] = [x for x in dirs if x not in _NOT_SIDECARS]
             for f in files:
                 rel = f if rel_d == "." else f"{rel_d}/{f}"
-                if rel != MANIFEST and os.path.isfile(os.path.join(d, f)):
+                if rel != MANIFEST and rel not in episode_sources and os.path.isfile(os.path.join(d, f)):
                     self._sidecars.add(rel)
 
     def _fsync_tree(self) -> None:
@@ -490,7 +491,10 @@ class VersionWriter:
         for ep in manifest.get("episodes", []):
             if not os.path.lexists(self.root / safe_relpath(ep["source"]["path"])):
                 raise ValueError(f"episode {ep['id']!r}: {ep['source']['path']} is not in the version")
-        self._discover_sidecars()
+        # A multi-episode source (a robomimic file, LeRobot parquet, RLDS shard) is hashed whole as
+        # a sidecar too: its episodes' content hashes cannot be re-checked without its reader.
+        self._discover_sidecars({ep["source"]["path"] for ep in manifest.get("episodes", [])
+                                 if ep["source"].get("locator") is None})
         manifest["sidecars"] = {rel: sha256_file(self.root / rel) for rel in sorted(self._sidecars)}
         self.write_bytes(MANIFEST, canonical_json(manifest))
         self._fsync_tree()

@@ -17,3 +17,19 @@ def check(file: Path = typer.Argument(..., help="The contract YAML to check.")) 
     c = load_contract(file)
     typer.echo(c.dump_yaml(), nl=False)
     typer.echo(f"# sha256: {c.sha256}")
+
+
+@contract_app.command("infer")
+def infer(
+    input: Path = typer.Argument(..., help="An episode folder or file, a LeRobot or RLDS folder, a version."),
+    input_format: str = typer.Option("auto", "--input-format",
+                                     help="Layout of IN: auto, canonical, grouped, robomimic, aloha, lerobot, rlds."),
+    sample: int = typer.Option(20, "--sample", help="Episodes to look at, spread over the input."),
+    name: str = typer.Option(None, "--name", help="The contract's name (default: the input's folder name)."),
+) -> None:
+    """Print a draft contract inferred from a sample of episodes; lines marked CONFIRM need a person."""
+    from democli.infer import infer_contract
+
+    result = infer_contract(input, input_format, sample, name)
+    typer.echo(result.text, nl=False)
+    typer.echo(f"inferred from {result.episodes_sampled} episodes ({result.input_format})", err=True)

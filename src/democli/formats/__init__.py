@@ -1,8 +1,10 @@
 """Readers, registered by format name, and the one function that opens an input.
 
-An input is a raw folder, a single episode file, or a version folder (dataset.json); each
-gives a sorted list of EpisodeRef and a way to open one. Later readers register here under
-their own name and are chosen by ``--input-format``.
+An input is a raw folder, a single episode file, a foreign dataset (robomimic file, LeRobot
+folder, RLDS folder) or a version folder (dataset.json); each gives a sorted list of
+EpisodeRef, a way to open one, and the format-level facts its reader gathered (declared
+totals, declared files, shard lengths) for the F2xx rules. Readers are chosen by
+``--input-format`` or detected (``auto``).
 """
 
 from __future__ import annotations
@@ -10,17 +12,30 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable, Iterator
 
 from democli.errors import InputError, UsageError
-from democli.formats.detect import describe_foreign, is_hdf5_name
+from democli.formats.detect import classify_hdf5, describe_foreign, detect_folder, is_hdf5_name
 from democli.formats.episode import Episode, EpisodeRef
+
+
+@dataclass(frozen=True)
+class Listing:
+    """What a reader found in an input: episodes, files that must travel with them, facts."""
+
+    refs: tuple[EpisodeRef, ...]
+    support: tuple[str, ...] = ()   # metadata files (relative to root) a version must carry along
+    facts: dict | None = None       # format-level facts for checks/format_level.py
+    root: Path | None = None        # the dataset's own root when it differs from the input path
 
 
 @dataclass(frozen=True)
 class Reader:
     name: str
     open: Callable[[Path, EpisodeRef], Episode]
+    list: Callable[[Path, bool], Listing] | None = None   # (input path, IN is one file) -> Listing
+    unit: str = "episode"   # "source": episodes of one source file are read together (TFRecord shards)
+    open_many: Callable[[Path, list[EpisodeRef]], Iterator[Episode]] | None = None
 
 
 READERS: dict[str, Reader] = {}
@@ -33,10 +48,14 @@ def register_reader(reader: Reader) -> None:
 
 
 def _register_builtin() -> None:
-    from democli.formats.canonical import open_canonical
+    from democli.formats import aloha, grouped, lerobot, rlds, robomimic
 
-    register_reader(Reader("canonical", open_canonical))
+    register_reader(Reader("canonical", grouped.open_canonical_or_variant))
+    for module in (grouped, robomimic, aloha, lerobot, rlds):
+        register_reader(module.READER)
 
+
+FORMAT_NAMES = ("canonical", "grouped", "robomimic", "aloha", "lerobot", "rlds")
 
 _register_builtin()
 
@@ -50,15 +69,67 @@ class Input:
     refs: tuple[EpisodeRef, ...]
     manifest: dict | None = None
     outside_links: tuple[str, ...] = field(default=())  # symlinks leading out of the input, not followed
+    facts: dict | None = None       # format-level facts (LeRobot info.json totals, RLDS shard lengths, ...)
+    support: tuple[str, ...] = ()   # metadata files carried into a version under sources/
 
-    def open(self, ref: EpisodeRef) -> Episode:
-        return READERS[ref.format].open(self.root, ref)
+    def open(self, ref: EpisodeRef, contract=None) -> Episode:
+        return open_episode(self.root, ref, contract)
+
+
+def open_episode(root: Path, ref: EpisodeRef, contract=None) -> Episode:
+    """Open one episode; with a contract, its ``source:`` mappings and a derived clock apply."""
+    episode = READERS[ref.format].open(Path(root), ref)
+    if contract is None:
+        return episode
+    from democli.formats.mapping import bind
+
+    return bind(episode, contract)
+
+
+def open_unit(root: Path, refs: list[EpisodeRef], contract=None) -> Iterator[Episode]:
+    """Episodes of one map unit in order: one file, or all records of a TFRecord shard."""
+    reader = READERS[refs[0].format]
+    if reader.open_many is not None:
+        episodes: Iterable[Episode] = reader.open_many(Path(root), refs)
+    else:
+        episodes = (reader.open(Path(root), ref) for ref in refs)
+    if contract is None:
+        yield from episodes
+        return
+    from democli.formats.mapping import bind
+
+    for episode in episodes:
+        yield bind(episode, contract)
+
+
+def units(refs: Iterable[EpisodeRef]) -> list[tuple[EpisodeRef, ...]]:
+    """Group refs into map units: a shard's episodes together when its reader cannot seek."""
+    groups: dict[tuple, list[EpisodeRef]] = {}
+    for ref in refs:
+        key = (ref.format, ref.path) if READERS[ref.format].unit == "source" else (ref.format, ref.path, ref.id)
+        groups.setdefault(key, []).append(ref)
+    return [tuple(g) for g in groups.values()]
 
 
 def episode_id(rel: str) -> str:
     """DESIGN §3: the path relative to IN without its extension, '/' replaced by '__'."""
     stem = rel.rsplit(".", 1)[0] if "." in rel.rsplit("/", 1)[-1] else rel
     return stem.replace("/", "__")
+
+
+def unique(refs: Iterable[EpisodeRef]) -> tuple[EpisodeRef, ...]:
+    """Refs sorted by id; two episodes with one id are an error (DESIGN §3)."""
+    by_id: dict[str, EpisodeRef] = {}
+    for ref in refs:
+        if ref.id in by_id:
+            other = by_id[ref.id]
+            where = (f"{other.path} and {ref.path}" if other.locator is None and ref.locator is None else
+                     f"{other.path} {other.locator or ''} and {ref.path} {ref.locator or ''}")
+            what = "episode files" if other.locator is None and ref.locator is None else "episodes"
+            raise InputError(f"two {what} give the id {ref.id!r}: {where}",
+                             hint="rename one of them; ids must be unique")
+        by_id[ref.id] = ref
+    return tuple(sorted(by_id.values(), key=lambda r: r.id))
 
 
 def _walk(root: Path, follow_symlinks: bool) -> tuple[list[str], list[str]]:
@@ -83,16 +154,36 @@ def _walk(root: Path, follow_symlinks: bool) -> tuple[list[str], list[str]]:
 
 
 def _refs(rels: list[str], fmt: str) -> tuple[EpisodeRef, ...]:
-    by_id: dict[str, str] = {}
-    refs = []
-    for rel in rels:
-        eid = episode_id(rel)
-        if eid in by_id:
-            raise InputError(f"two episode files give the id {eid!r}: {by_id[eid]} and {rel}",
-                             hint="rename one of them; ids must be unique")
-        by_id[eid] = rel
-        refs.append(EpisodeRef(eid, rel, None, fmt))
-    return tuple(sorted(refs, key=lambda r: r.id))
+    return unique(EpisodeRef(episode_id(rel), rel, None, fmt) for rel in rels)
+
+
+# HDF5 layouts each file reader handles; a folder of files may mix the per-episode variants.
+HDF5_FORMATS = {"canonical": "canonical", "actions-dataset": "canonical", "aloha": "aloha",
+                "grouped": "grouped", "robomimic": "robomimic"}
+
+
+def _classify(root: Path, files: list[str]) -> dict[str, str]:
+    """Each file's layout. A sample decides first: when it holds only per-episode files the
+    canonical reader takes (canonical or the seeds' variant), the rest are not opened here."""
+    from democli.formats.detect import SAMPLE_FILES
+
+    sample = {rel: classify_hdf5(root / rel) for rel in files[:SAMPLE_FILES]}
+    if len(files) <= SAMPLE_FILES or any(k not in ("canonical", "actions-dataset") for k in sample.values()):
+        return {rel: sample.get(rel) or classify_hdf5(root / rel) for rel in files}
+    return {rel: sample.get(rel, "canonical") for rel in files}
+
+
+def _version_format(root: Path, rel: str, locator: str | None, cache: dict[str, str]) -> str:
+    """The reader of a manifest entry: canonical files under episodes/, else what sources/ holds."""
+    if not rel.startswith("sources/"):
+        return "canonical"
+    if "sources" not in cache:
+        cache["sources"] = detect_folder(root / "sources") or ""
+    if cache["sources"]:
+        return cache["sources"]
+    if rel not in cache:
+        cache[rel] = HDF5_FORMATS.get(classify_hdf5(root / rel), "canonical")
+    return cache[rel]
 
 
 def open_input(path: Path, input_format: str = "auto", *, follow_symlinks: bool = False) -> Input:
@@ -100,15 +191,34 @@ def open_input(path: Path, input_format: str = "auto", *, follow_symlinks: bool 
 
     if input_format != "auto" and input_format not in READERS:
         raise UsageError(f"unknown input format {input_format!r}; choose auto or one of: "
-                         f"{', '.join(sorted(READERS))}")
+                         f"{', '.join(FORMAT_NAMES)}")
     if not path.exists():
         raise UsageError(f"{path}: no such file or folder")
     if path.is_dir() and is_version(path):
         manifest = read_manifest(path)
+        cache: dict[str, str] = {}
         refs = tuple(EpisodeRef(e["id"], e["source"]["path"], e["source"].get("locator"),
-                                e.get("format", "canonical")) for e in manifest["episodes"])
-        return Input(path, "version", refs, manifest)
+                                e.get("format") or _version_format(path, e["source"]["path"],
+                                                                    e["source"].get("locator"), cache))
+                     for e in manifest["episodes"])
+        facts = None
+        if cache.get("sources"):
+            listing = READERS[cache["sources"]].list(path / "sources", False)
+            facts = listing.facts
+        return Input(path, "version", refs, manifest, facts=facts)
 
+    fmt = input_format
+    if path.is_dir():
+        folder_format = detect_folder(path)
+        if fmt == "auto" and folder_format:
+            fmt = folder_format
+        if fmt in ("lerobot", "rlds"):
+            listing = READERS[fmt].list(path, False)
+            root = listing.root or path
+            return Input(root, fmt, listing.refs, None, (), listing.facts, listing.support)
+
+    if fmt in ("lerobot", "rlds"):
+        raise UsageError(f"--input-format {fmt} needs the dataset folder, not {path}")
     if path.is_file():
         if not is_hdf5_name(path):
             raise InputError(f"{path}: not an episode file (expected .h5 or .hdf5)")
@@ -116,11 +226,39 @@ def open_input(path: Path, input_format: str = "auto", *, follow_symlinks: bool 
     else:
         root = path
         files, outside = _walk(path, follow_symlinks)
-    foreign = describe_foreign(path, [root / f for f in files])
-    if foreign and input_format == "auto":
-        raise InputError(f"{path}: found {foreign}; democli reads only the canonical HDF5 layout so far",
-                         hint="see the README for the canonical layout")
     if not files:
         raise InputError(f"{path}: no episode files found (looked for *.h5 and *.hdf5)",
                          hint="point democli at the folder that holds the episode files")
-    return Input(root, "canonical", _refs(files, "canonical"), None, tuple(outside))
+    kinds = _classify(root, files)
+    if fmt == "auto":
+        foreign = describe_foreign(path, [root / f for f, k in kinds.items() if k not in HDF5_FORMATS])
+        if foreign and not any(k in HDF5_FORMATS for k in kinds.values()):
+            raise InputError(f"{path}: found {foreign}; democli cannot read this layout",
+                             hint="see docs/readers.md for the layouts democli reads")
+    refs: list[EpisodeRef] = []
+    facts: dict = {}
+    one_file = path.is_file()
+    chosen = set()
+    for rel, kind in kinds.items():
+        reader_name = fmt if fmt != "auto" else HDF5_FORMATS.get(kind)
+        if reader_name is None:
+            continue  # unknown or unreadable files go to the canonical reader, which reports F101
+        chosen.add(reader_name)
+        reader = READERS[reader_name]
+        if reader.list is None:
+            refs.append(EpisodeRef(episode_id(rel), rel, None, reader_name))
+        else:
+            listing = reader.list(root / rel, one_file)
+            prefix = "" if one_file else episode_id(rel) + "__"
+            for r in listing.refs:
+                refs.append(EpisodeRef(prefix + r.id, rel, r.locator, reader_name))
+            if listing.facts:
+                facts.setdefault("files", {})[rel] = listing.facts
+    for rel, kind in kinds.items():
+        if fmt == "auto" and kind not in HDF5_FORMATS:
+            refs.append(EpisodeRef(episode_id(rel), rel, None, "canonical"))
+    if fmt == "auto":
+        fmt = "+".join(sorted(chosen)) if chosen else "canonical"
+    if facts:
+        facts["format"] = "hdf5"
+    return Input(root, fmt, unique(refs), None, tuple(outside), facts or None)

@@ -15,8 +15,8 @@ def is_hdf5_name(path: Path) -> bool:
 
 
 def classify_hdf5(path: Path) -> str:
-    """Name the layout of one HDF5 file: canonical, grouped, robomimic, robosuite-raw, aloha,
-    actions-dataset (the seeds' variant), unknown, or unreadable."""
+    """Name the layout of one HDF5 file: canonical, grouped, robomimic, robosuite-raw,
+    legacy-robosuite, aloha, actions-dataset (the seeds' variant), unknown, or unreadable."""
     from democli.formats.canonical import _h5py, looks_canonical
 
     h5py = _h5py()
@@ -30,6 +30,8 @@ def classify_hdf5(path: Path) -> str:
                     first = f["data"][demos[0]]
                     if isinstance(first, h5py.Group) and "obs" in first:
                         return "robomimic"
+                    if isinstance(first, h5py.Group) and "actions" not in first:
+                        return "legacy-robosuite"
                     return "robosuite-raw"
             if any(k.startswith("episode_") for k in keys) and "timestamps" not in keys:
                 return "grouped"
@@ -43,58 +45,50 @@ def classify_hdf5(path: Path) -> str:
             if looks_canonical(f):
                 return "canonical"
             return "unknown"
-    except OSError:
+    except Exception:  # a damaged file is the canonical reader's to report (F101), never a crash here
         return "unreadable"
 
 
 DESCRIPTIONS = {
-    "grouped": "an HDF5 file holding many episodes as /episode_NNNNNN groups",
-    "robomimic": "a robomimic HDF5 file (/data/demo_N/obs)",
     "robosuite-raw": ("a robosuite raw demonstration file (/data/demo_N with states and actions but no obs/ "
                       "group): not robomimic's layout. Convert it with robomimic's dataset_states_to_obs.py "
                       "first"),
-    "aloha": "an ACT/ALOHA episode file (/observations/qpos, /action)",
-    "actions-dataset": "an HDF5 episode with /actions as one dataset (not one dataset per action key)",
+    "legacy-robosuite": ("a legacy robosuite 0.x demonstration file (/data/demo_N without actions or obs/): "
+                         "not robomimic's layout. Replay it with robosuite and convert it with robomimic's "
+                         "dataset_states_to_obs.py first"),
 }
 
 
-def _lerobot(path: Path) -> str | None:
-    info = path / "meta" / "info.json"
-    if not info.is_file():
-        return None
-    try:
-        version = json.loads(info.read_text(encoding="utf-8")).get("codebase_version", "unknown")
-    except (OSError, ValueError, AttributeError):
-        version = "unknown"
-    return f"a LeRobot dataset (codebase_version {version}, meta/info.json)"
+def lerobot_root(path: Path) -> bool:
+    return (path / "meta" / "info.json").is_file()
 
 
-def _rlds(path: Path) -> str | None:
+def rlds_root(path: Path) -> Path | None:
+    """The folder holding dataset_info.json and tfrecord shards: path itself or up to two levels below."""
     for depth in range(3):
-        pattern = "/".join(["*"] * depth + ["dataset_info.json"]) if depth else "dataset_info.json"
+        pattern = "/".join(["*"] * depth + ["dataset_info.json"])
         for hit in sorted(path.glob(pattern)):
             if (hit.parent / "features.json").is_file() or any(hit.parent.glob("*.tfrecord*")):
-                rel = hit.parent.relative_to(path).as_posix() if hit.parent != path else "."
-                return f"an RLDS/TFDS dataset ({rel}: dataset_info.json and tfrecord shards)"
+                return hit.parent
+    return None
+
+
+def detect_folder(path: Path) -> str | None:
+    """The folder layouts: a LeRobot dataset (meta/info.json) or an RLDS/TFDS folder."""
+    if not path.is_dir():
+        return None
+    if lerobot_root(path):
+        return "lerobot"
+    if rlds_root(path) is not None:
+        return "rlds"
     return None
 
 
 def describe_foreign(path: Path, hdf5_files: list[Path]) -> str | None:
-    """Return a description of a layout democli cannot read yet, or None when it can."""
-    if path.is_dir():
-        for probe in (_lerobot, _rlds):
-            found = probe(path)
-            if found:
-                return found
-    seen_canonical = False
-    foreign: str | None = None
+    """Describe the first file among hdf5_files whose layout democli cannot read, or None."""
     for f in hdf5_files[:SAMPLE_FILES]:
         kind = classify_hdf5(f)
-        if kind == "canonical":
-            seen_canonical = True
-        elif kind in DESCRIPTIONS and foreign is None:
+        if kind in DESCRIPTIONS:
             rel = f.name if path.is_file() else f.relative_to(path).as_posix()
-            foreign = f"{DESCRIPTIONS[kind]} ({rel})"
-    if foreign and not seen_canonical:
-        return foreign
+            return f"{DESCRIPTIONS[kind]} ({rel})"
     return None

@@ -51,8 +51,12 @@ class ResolvedContract:
     source: str  # where it came from, for messages
 
 
-def resolve_contract(inp: Input, given: Path | None, new_contract: bool) -> ResolvedContract:
-    """--contract PATH, else the input version's frozen contract, else IN/contract.yaml (DESIGN §1)."""
+def resolve_contract(inp: Input, given: Path | None, new_contract: bool,
+                     input_path: Path | None = None) -> ResolvedContract:
+    """--contract PATH, else the input version's frozen contract, else IN/contract.yaml (DESIGN §1).
+
+    IN is the folder the user named (``input_path``); a reader may have found its data below it.
+    """
     recorded = inp.root / "contract.yaml" if inp.manifest is not None else None
     if given is not None:
         contract = load_contract(given)
@@ -64,9 +68,14 @@ def resolve_contract(inp: Input, given: Path | None, new_contract: bool) -> Reso
                     f"({frozen.name} {frozen.version})",
                     hint="pass --new-contract to check this version against the new contract")
         return ResolvedContract(contract, Path(given).read_text(encoding="utf-8"), str(given))
-    candidate = recorded if recorded is not None else inp.root / "contract.yaml"
-    if candidate.is_file():
-        return ResolvedContract(load_contract(candidate), candidate.read_text(encoding="utf-8"), str(candidate))
+    candidates = [recorded] if recorded is not None else []
+    if input_path is not None and Path(input_path).is_dir():
+        candidates.append(Path(input_path) / "contract.yaml")
+    candidates.append(inp.root / "contract.yaml")
+    for candidate in candidates:
+        if candidate.is_file():
+            return ResolvedContract(load_contract(candidate), candidate.read_text(encoding="utf-8"),
+                                    str(candidate))
     raise UsageError(f"no contract for {inp.root}: pass --contract PATH or put a contract.yaml in the folder",
                      hint="democli contract check FILE checks one; contracts/ has a reference")
 

@@ -9,11 +9,11 @@ from typing import Any
 from democli.checks import Selection
 from democli.errors import UsageError
 from democli.executors import Failure
-from democli.formats import Input, episode_id, open_input
+from democli.formats import Input, episode_id, open_input, units
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (ResolvedContract, RunOptions, VersionPlan, carried_sidecars, parent_ref,
                               resolve_contract, run_map, write_version)
-from democli.stages.validate import CheckContext, build_report, check_episode, failure_result
+from democli.stages.validate import CheckContext, build_report, check_unit, failure_result
 from democli.version import file_hash
 
 
@@ -31,14 +31,18 @@ class ValidateResult:
 
 
 def _worker_failure(root: Path):
-    def convert(ref: EpisodeRef, failure: Failure) -> dict:
-        path = root / ref.path
-        try:
-            size, digest = path.stat().st_size, file_hash(path)
-        except OSError:
-            size, digest = 0, None
-        return failure_result(ref, "F106", f"reading {ref.path} failed: {failure.message} ({failure.kind})",
-                              digest=digest, size=size)
+    def convert(unit: tuple[EpisodeRef, ...], failure: Failure) -> dict:
+        results = []
+        for ref in unit:
+            path = root / ref.path
+            try:
+                size, digest = path.stat().st_size, file_hash(path) if ref.locator is None else None
+            except OSError:
+                size, digest = 0, None
+            results.append(failure_result(ref, "F106", f"reading {ref.path}{' ' + ref.locator if ref.locator else ''}"
+                                                       f" failed: {failure.message} ({failure.kind})",
+                                          digest=digest, size=size))
+        return {"id": unit[0].id, "results": results}
     return convert
 
 
@@ -49,19 +53,21 @@ def validate(input_path: Path, *, out: Path | None = None, contract: Path | None
     """Check every episode of input_path; with ``out``, write the first version folder."""
     run = run or RunOptions()
     inp = open_input(Path(input_path), input_format, follow_symlinks=follow_symlinks)
-    resolved = resolve_contract(inp, contract, new_contract)
+    resolved = resolve_contract(inp, contract, new_contract, Path(input_path))
     selection = Selection(select, ignore, dict(resolved.contract.rules))
     _check_rule_overrides(resolved)
     if out is not None:
         _refuse_inside(Path(input_path), Path(out))
     ctx = CheckContext(str(inp.root), resolved.contract, deep,
                        str(run.cache_dir) if run.cache_dir is not None else None)
-    results = run_map(check_episode, ctx, list(inp.refs), run, _worker_failure(inp.root))
+    # A unit is one episode, or every record of a TFRecord shard (it cannot seek to one).
+    unit_results = run_map(check_unit, ctx, units(inp.refs), run, _worker_failure(inp.root))
+    results = [r for u in unit_results for r in u["results"]]
     results += [failure_result(EpisodeRef(episode_id(rel), rel), "F108",
                                f"{rel} is a symbolic link to a file outside {input_path}; not followed "
                                "(pass --follow-symlinks to follow it)", digest=None, size=0)
                 for rel in inp.outside_links]
-    report = build_report(results, resolved.contract, selection, inp.format)
+    report = build_report(results, resolved.contract, selection, inp.format, inp.facts)
     cached = sum(1 for r in results if r.get("cached"))
     result = ValidateResult(report, None, inp.format, cached)
     if out is not None:
@@ -98,10 +104,22 @@ def _write_validate_version(inp: Input, input_path: Path, out: Path, resolved: R
     episodes, files = [], {}
     for ref in inp.refs:
         r = by_id[ref.id]
-        rel = f"episodes/{ref.id}.h5"
+        if ref.locator is None:
+            rel = f"episodes/{ref.id}.h5"
+        elif inp.manifest is not None:
+            rel = ref.path  # already placed by the version it comes from
+        else:
+            rel = f"sources/{ref.path}"  # a multi-episode source is linked once; episodes point into it
         files[rel] = inp.root / ref.path
         episodes.append({"id": ref.id, "source": {"path": rel, "locator": ref.locator},
                          "hash": r["hash"], "frames": r["frames"], "bytes": r["bytes"]})
+    if inp.manifest is None:
+        for rel in inp.support:  # the metadata a foreign layout needs to be read again from sources/
+            files[f"sources/{rel}"] = inp.root / rel
+    elif (inp.root / "sources").is_dir():
+        for p in sorted((inp.root / "sources").rglob("*")):
+            if p.is_file():
+                files[p.relative_to(inp.root).as_posix()] = p
     sidecars: dict[str, Any] = dict(carried_sidecars(inp))
     sidecars["reports/validate.json"] = report
     plan = VersionPlan("validate", options, name, resolved, episodes, files, sidecars, parent_ref(inp, out))

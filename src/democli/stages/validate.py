@@ -14,9 +14,10 @@ from democli import __version__
 from democli.cache import ResultCache
 from democli.checks import REGISTRY, EpisodeView, Finding, Selection, finish_dataset, run_rules
 from democli.checks.base import SEVERITY_ORDER
+from democli.checks.format_level import format_findings
 from democli.contract import Contract
-from democli.formats import READERS
-from democli.formats.episode import EpisodeRef
+from democli.formats import READERS, open_episode, open_unit
+from democli.formats.episode import Episode, EpisodeRef
 from democli.version import file_hash
 
 
@@ -28,8 +29,13 @@ class CheckContext:
     cache_dir: str | None
 
 
-def check_episode(ctx: CheckContext, ref: EpisodeRef) -> dict[str, Any]:
-    """Findings (default severities), dataset-rule partials, hash, frames and bytes of one episode."""
+def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = None) -> dict[str, Any]:
+    """Findings (default severities), dataset-rule partials, hash, frames and bytes of one episode.
+
+    A one-episode file's hash is the file's; an episode inside a multi-episode source (a
+    robomimic demo, a LeRobot episode, an RLDS record) is hashed on its arrays, so identical
+    content gives an identical hash wherever it sits (DESIGN §2).
+    """
     path = Path(ctx.root) / ref.path
     cache = ResultCache(Path(ctx.cache_dir) if ctx.cache_dir else None)
     size = path.stat().st_size
@@ -37,25 +43,93 @@ def check_episode(ctx: CheckContext, ref: EpisodeRef) -> dict[str, Any]:
     key = cache.result_key("validate", digest, ref.locator, ctx.contract.sha256, __version__, ctx.deep)
     hit = cache.get_result(key)
     if hit is not None:
+        if opened is not None:
+            opened.close()
         return {**hit, "id": ref.id, "findings": [{**f, "episode": ref.id} for f in hit["findings"]],
                 "cached": True}
     try:
-        episode = READERS[ref.format].open(Path(ctx.root), ref)
+        episode = opened if opened is not None else open_episode(Path(ctx.root), ref, ctx.contract)
     except MemoryError:
         raise
     except Exception as exc:
-        findings = [Finding("F101", REGISTRY["F101"].severity, ref.id, None, None,
-                            f"cannot open {ref.path}: {_reason(exc)}")]
-        result = {"hash": digest, "frames": 0, "bytes": size, "findings": [f.to_dict() for f in findings],
-                  "partials": {}}
+        code = getattr(exc, "code", "F101")
+        findings = [Finding(code, REGISTRY[code].severity, ref.id, None, None,
+                            f"cannot open {ref.path}{' ' + ref.locator if ref.locator else ''}: {_reason(exc)}")]
+        result = {"hash": digest if ref.locator is None else None, "frames": 0, "bytes": size,
+                  "findings": [f.to_dict() for f in findings], "partials": {}}
     else:
         with episode:
             view = EpisodeView(episode, ctx.contract, ctx.deep)
             findings, partials = run_rules(view)
-            result = {"hash": digest, "frames": int(view.frames or 0), "bytes": size,
+            episode_hash = digest if ref.locator is None else content_hash(episode)
+            result = {"hash": episode_hash, "frames": int(view.frames or 0),
+                      "bytes": size if ref.locator is None else _episode_bytes(episode),
                       "findings": [f.to_dict() for f in findings], "partials": partials}
     cache.put_result(key, {**result, "findings": [{**f, "episode": None} for f in result["findings"]]})
     return {**result, "id": ref.id, "cached": False}
+
+
+def check_unit(ctx: CheckContext, unit: tuple[EpisodeRef, ...]) -> dict[str, Any]:
+    """One map unit: a file's episode, or every record of a TFRecord shard read in one pass."""
+    if len(unit) == 1 and READERS[unit[0].format].open_many is None:
+        return {"id": unit[0].id, "results": [check_episode(ctx, unit[0])]}
+    results, done = [], set()
+    try:
+        for episode in open_unit(Path(ctx.root), list(unit), ctx.contract):
+            error = getattr(episode, "error", None)
+            if error is not None:  # one bad record; the shard's framing still holds
+                results.append(failure_result(episode.ref, getattr(error, "code", "F101"),
+                                              f"cannot read {episode.ref.path} record {episode.ref.locator}: "
+                                              f"{_reason(error)}", digest=None, size=0))
+            else:
+                results.append(check_episode(ctx, episode.ref, episode))
+            done.add(episode.ref.id)
+    except MemoryError:
+        raise
+    except Exception as exc:  # past a broken length the rest of the shard cannot be reached
+        code = getattr(exc, "code", "F101")
+        for rest in unit:
+            if rest.id not in done:
+                results.append(failure_result(rest, code, f"cannot read {rest.path} record {rest.locator}: "
+                                                          f"{_reason(exc)}", digest=None, size=0))
+    return {"id": unit[0].id, "results": results}
+
+
+def content_hash(episode: Episode) -> str:
+    """xxh3-128 over every presented array (path, dtype, shape, bytes) and the metadata, in path order."""
+    import numpy as np
+    import xxhash
+
+    h = xxhash.xxh3_128()
+    parts = getattr(episode, "content_parts", None)
+    if parts is not None:
+        for name, value in parts():
+            h.update(name.encode("utf-8") + b"\0")
+            if isinstance(value, list):
+                for v in value:
+                    h.update(len(v).to_bytes(8, "little") + v)
+            else:
+                arr = np.ascontiguousarray(value)
+                h.update(f"{arr.dtype.str}{arr.shape}".encode() + arr.tobytes())
+    else:
+        for path in sorted(episode.arrays):
+            info = episode.arrays[path]
+            h.update(f"{path}\0{info.dtype}{info.shape}".encode("utf-8"))
+            if info.compression == "video":
+                continue  # frames live in a separate video file, linked on its own
+            arr = np.ascontiguousarray(episode.read(path))
+            h.update(arr.tobytes())
+    h.update((episode.metadata_raw or "").encode("utf-8"))
+    return f"xxh3_128:{h.hexdigest()}"
+
+
+def _episode_bytes(episode: Episode) -> int:
+    import numpy as np
+
+    total = 0
+    for info in episode.arrays.values():
+        total += int(np.prod(info.shape, dtype=np.int64)) * np.dtype(info.dtype).itemsize
+    return total
 
 
 def _reason(exc: Exception) -> str:
@@ -70,7 +144,7 @@ def failure_result(ref: EpisodeRef, code: str, message: str, *, digest: str | No
 
 
 def build_report(results: Iterable[dict[str, Any]], contract: Contract, selection: Selection,
-                 input_format: str) -> dict[str, Any]:
+                 input_format: str, facts: dict | None = None) -> dict[str, Any]:
     """Merge per-episode results in episode-id order into the JSON report of DESIGN §5."""
     ordered = sorted(results, key=lambda r: r["id"])
     findings: list[Finding] = []
@@ -80,6 +154,7 @@ def build_report(results: Iterable[dict[str, Any]], contract: Contract, selectio
         for code, partial in r.get("partials", {}).items():
             partials.setdefault(code, []).append(partial)
     findings.extend(finish_dataset(partials, contract))
+    findings.extend(format_findings(facts))
     findings = selection.apply(findings)
     with_errors = {f.episode for f in findings if f.episode is not None and f.severity == "error"}
     with_warnings = {f.episode for f in findings if f.episode is not None and f.severity == "warning"}

@@ -1,0 +1,233 @@
+"""F2xx: what a dataset's own metadata declares against what its files hold.
+
+These rules make sense only for one layout (LeRobot ``info.json`` totals, RLDS shard lengths,
+robomimic ``@total``). The reader gathers the facts when the input is listed
+(``Input.facts``, plain data); each rule here is a pure function of those facts, run once
+per input by ``format_findings``. F207 is also raised per record by the RLDS reader.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Iterable, Iterator
+
+from democli.checks.base import REGISTRY, Finding, framework_rule
+
+MAX_LISTED = 3  # file names quoted in one message before "and N more"
+
+_CHECKS: list[tuple[str, Callable[[dict], Iterable[tuple[str | None, str | None, str]]]]] = []
+
+
+def format_rule(code: str, name: str, severity: str):
+    """Register an F2xx rule: ``func(facts) -> Iterable[(episode, key, message)]``."""
+    def wrap(func):
+        framework_rule(code, name, severity)(func)
+        _CHECKS.append((code, func))
+        return func
+    return wrap
+
+
+def _listed(items: list[str]) -> str:
+    head = ", ".join(items[:MAX_LISTED])
+    return head + (f" and {len(items) - MAX_LISTED} more" if len(items) > MAX_LISTED else "")
+
+
+def _parts(facts: dict | None, fmt: str) -> Iterator[dict]:
+    """The facts of one format: the input's own, or each file's (a folder of robomimic files)."""
+    if not facts:
+        return
+    if facts.get("format") == fmt:
+        yield facts
+    for rel, sub in sorted((facts.get("files") or {}).items()):
+        if sub.get("format") == fmt:
+            yield {**sub, "file": rel}
+
+
+@format_rule("F201", "format.declared_totals", "error")
+def declared_totals(facts: dict):
+    """LeRobot ``meta/info.json`` totals (``total_episodes``, ``total_frames``, ``total_videos``) or an
+    episode's declared ``length`` differ from what the data files hold.
+
+    A subset cut from a larger dataset often keeps the parent's info.json; loaders that trust
+    the totals then index past the end, and dataset cards quote the wrong size.
+    Bad: ``total_frames: 14983`` over data files holding 899 rows.
+    """
+    for f in _parts(facts, "lerobot"):
+        d, found = f["declared"], f["found"]
+        if d.get("total_episodes") is not None and int(d["total_episodes"]) != found["episodes_data"]:
+            yield None, "meta/info.json", (f"info.json declares total_episodes {d['total_episodes']}, "
+                                           f"the data holds {found['episodes_data']} episodes")
+        if d.get("total_frames") is not None and int(d["total_frames"]) != found["frames"]:
+            yield None, "meta/info.json", (f"info.json declares total_frames {d['total_frames']}, "
+                                           f"the data holds {found['frames']} frames")
+        if d.get("total_videos") is not None and int(d["total_videos"]) != found["videos"]:
+            yield None, "meta/info.json", (f"info.json declares total_videos {d['total_videos']}, "
+                                           f"the episodes and video features give {found['videos']}")
+        if found["episodes_meta"] and found["episodes_meta"] != found["episodes_data"]:
+            yield None, "meta/episodes", (f"the episode metadata lists {found['episodes_meta']} episodes, "
+                                          f"the data holds {found['episodes_data']}")
+        for row in f["lengths"]:
+            what = row.get("what", "length")
+            yield row["episode"], None, (f"episode metadata {what} says {row['declared']} frames, "
+                                         f"the data holds {row['found']}")
+
+
+@format_rule("F202", "format.splits", "error")
+def splits(facts: dict):
+    """A split range declared in LeRobot ``info.json`` (``splits: {train: "0:50"}``) names episodes
+    that are not in the dataset, or leaves present episodes out of every split.
+
+    Training code that slices episodes by the declared range silently trains on fewer
+    episodes than it was told, or fails when it reaches one that is not there.
+    """
+    for f in _parts(facts, "lerobot"):
+        declared = f["declared"].get("splits") or {}
+        present = set(f["episode_indices"])
+        covered: set[int] = set()
+        for name, text in sorted(declared.items()):
+            try:
+                a, b = (int(x) for x in str(text).split(":"))
+            except ValueError:
+                yield None, f"splits.{name}", f"split {name} is {text!r}, not a range like '0:50'"
+                continue
+            covered |= set(range(a, b))
+            absent = [i for i in range(a, b) if i not in present]
+            if absent:
+                yield None, f"splits.{name}", (f"split {name} is declared as {text} but {len(absent)} of its "
+                                               f"{b - a} episodes are not in the dataset "
+                                               f"({len(present)} episodes present)")
+        if declared:
+            left = sorted(present - covered)
+            if left:
+                yield None, "splits", f"{len(left)} episodes are in no declared split (first: {left[0]})"
+
+
+@format_rule("F203", "format.declared_file_missing", "error")
+def declared_file_missing(facts: dict):
+    """A file the dataset's metadata declares is missing: a LeRobot video of a ``video`` feature.
+
+    A dataset copied without its ``videos/`` folder loads its tabular part and fails at the
+    first frame a training loader asks for. Reported once per feature with the count.
+    """
+    for f in _parts(facts, "lerobot"):
+        for key, v in sorted(f["videos"].items()):
+            if v["missing"]:
+                yield None, key, (f"{len(v['missing'])} of {v['declared']} declared video files of {key} are "
+                                  f"missing: {_listed(v['missing'])}")
+
+
+@format_rule("F204", "format.feature_shape", "error")
+def feature_shape(facts: dict):
+    """A feature's stored shape or dtype differs from what the dataset's metadata declares.
+
+    LeRobot loaders build their buffers from ``info.json``; a 19-D state declared as 20-D,
+    float64 stored as float32, or a video whose declared shape (channel-first ``[3, 720,
+    960]`` or ``[720, 960, 3]``) disagrees with its video info breaks them at load time.
+    """
+    for f in _parts(facts, "lerobot"):
+        for p in f["shapes"]:
+            yield None, p["feature"], p["message"]
+
+
+@format_rule("F205", "format.stale_stats", "warning")
+def stale_stats(facts: dict):
+    """The dataset's statistics are missing, or disagree with the data recomputed on a sample.
+
+    Normalisation statistics left from before episodes were added, removed or edited are a
+    silent bug: the policy trains on mis-scaled inputs and nothing fails. Per-episode
+    statistics are recomputed on the first episodes; the global ``stats.json`` must bound
+    them and count the data's frames.
+    """
+    for f in _parts(facts, "lerobot"):
+        s = f["stats"]
+        if not s["global"] and not s["per_episode"]:
+            yield None, "meta/stats.json", "no statistics: neither meta/stats.json nor per-episode statistics"
+        for p in s["problems"]:
+            yield p.get("episode"), p.get("feature"), p["message"]
+
+
+@format_rule("F206", "format.shard_lengths", "error")
+def shard_lengths(facts: dict):
+    """RLDS ``dataset_info.json`` ``shardLengths`` differ from the records the shards hold, or a
+    declared shard file is missing.
+
+    TFDS trusts these counts for splitting and progress; a shard rewritten without updating
+    them yields fewer (or more) episodes than the dataset claims.
+    """
+    for f in _parts(facts, "rlds"):
+        for s in f["shards"]:
+            if s.get("missing"):
+                yield None, s["file"], f"declared shard {s['file']} is missing"
+            elif s.get("declared") is not None and s["declared"] != s["records"]:
+                yield None, s["file"], (f"dataset_info.json declares {s['declared']} records for {s['file']}, "
+                                        f"it holds {s['records']}")
+
+
+@format_rule("F207", "format.record_corrupt", "error")
+def record_corrupt(facts: dict):
+    """A TFRecord record fails its CRC32C check or is cut short.
+
+    The length and the payload of every record carry a masked CRC32C; a mismatch means the
+    bytes changed after writing (a bad copy, a truncated upload). A broken length ends the
+    shard there: later records cannot be found.
+    """
+    for f in _parts(facts, "rlds"):
+        for s in f["shards"]:
+            if s.get("framing_error"):
+                yield None, s["file"], s["framing_error"]
+
+
+@format_rule("F208", "format.robomimic_counts", "error")
+def robomimic_counts(facts: dict):
+    """A robomimic file's ``/data@total`` or a demo's ``@num_samples`` differ from its arrays.
+
+    robomimic's loader sizes its index from these attributes; wrong values make it sample
+    past a demo's end or skip frames.
+    """
+    for f in _parts(facts, "robomimic"):
+        prefix = f"{f['file']}__" if f.get("file") else ""
+        counted = sum(f["actions"].values())
+        if f.get("total") is not None and f["total"] != counted:
+            yield None, "data@total", f"/data@total is {f['total']}, the demos hold {counted} actions"
+        for demo in f["demos"]:
+            n, a = f["num_samples"].get(demo), f["actions"].get(demo)
+            if n is not None and a is not None and n != a:
+                yield prefix + demo, f"{demo}@num_samples", f"{demo}@num_samples is {n}, its actions hold {a}"
+
+
+@format_rule("F209", "format.mask_unknown_demo", "error")
+def mask_unknown_demo(facts: dict):
+    """A robomimic ``mask/<filter_key>`` names demos the file does not hold.
+
+    Filter keys are how robomimic files carry their train/valid split; a key naming a demo
+    that was deleted fails robomimic's loader, or silently shrinks the split.
+    """
+    for f in _parts(facts, "robomimic"):
+        present = set(f["demos"])
+        for key, demos in sorted(f["masks"].items()):
+            absent = [d for d in demos if d not in present]
+            if absent:
+                yield None, f"mask/{key}", f"mask/{key} names {len(absent)} demos not in /data: {_listed(absent)}"
+
+
+@format_rule("F210", "format.derived_clock", "info")
+def derived_clock(facts: dict):
+    """The layout stores no timestamps (robomimic, ALOHA, grouped files without them): democli
+    uses ``control_hz`` ticks as the clock.
+
+    Said once per input. Checks of a real clock (gaps, frame drops, rate) pass trivially on
+    such a clock; they say nothing about how the data was recorded.
+    """
+    if facts.get("derived_clock") or any(sub.get("derived_clock") for sub in (facts.get("files") or {}).values()):
+        yield None, "timestamps", ("the input stores no timestamps; they are derived from the contract's "
+                                   "control_hz, so time checks cannot see the recording's real clock")
+
+
+def format_findings(facts: dict | None) -> list[Finding]:
+    """Every F2xx finding of one input, at default severity."""
+    if not facts:
+        return []
+    out = []
+    for code, func in _CHECKS:
+        for episode, key, message in func(facts):
+            out.append(Finding(code, REGISTRY[code].severity, episode, key, None, message))
+    return out

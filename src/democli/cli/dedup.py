@@ -1,0 +1,57 @@
+"""democli dedup"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from democli.cli import common
+from democli.cli.app import app
+
+
+@app.command()
+def dedup(
+    input: Path = typer.Argument(..., help="A version folder (with -o), or any readable input (report only)."),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the deduplicated version folder here."),
+    against: Optional[Path] = typer.Option(None, "--against", help="Also compare with this dataset; its "
+                                                                   "episodes are never removed."),
+    exact_resolution: float = typer.Option(0.01, "--exact-resolution", help="Actions are rounded to this "
+                                                                            "step before hashing."),
+    near_threshold: float = typer.Option(0.01, "--near-threshold", help="DTW distance under which two "
+                                                                        "episodes are near duplicates."),
+    keep: str = typer.Option("first", "--keep", help="Which copy stays: first (by episode id) | best."),
+    contract: Optional[Path] = common.CONTRACT,
+    input_format: str = common.INPUT_FORMAT,
+    report_format: str = common.REPORT_FORMAT,
+    report_file: Optional[Path] = common.REPORT_FILE,
+    fail_on: str = common.FAIL_ON,
+    workers: Optional[int] = common.WORKERS,
+    executor: str = common.EXECUTOR,
+    force: bool = common.FORCE,
+    new_contract: bool = common.NEW_CONTRACT,
+    max_memory_mb: int = common.MAX_MEMORY,
+    timeout: float = common.TIMEOUT,
+) -> None:
+    """Find exact and near duplicate episodes; with -o, write a version without them."""
+    from democli.pipeline import RunOptions, default_workers
+    from democli.pipeline.dedup import dedup as run_dedup
+    from democli.report import FORMATS, reaches
+    from democli.stages.validate import worst_severity
+
+    common.check_choice(report_format, FORMATS, "--report-format")
+    common.check_choice(fail_on, ("error", "warning", "none"), "--fail-on")
+    common.check_choice(keep, ("first", "best"), "--keep")
+    run = RunOptions(workers=default_workers() if workers is None else workers, executor=executor,
+                     max_memory_mb=max_memory_mb, timeout_s=timeout, force=force)
+    result = run_dedup(input, out=out, against=against, exact_resolution=exact_resolution,
+                       near_threshold=near_threshold, keep=keep, contract=contract, input_format=input_format,
+                       new_contract=new_contract, run=run)
+    common.emit_report(result.report, report_format, report_file, fail_on)
+    if result.out is not None:
+        typer.echo(f"wrote {result.out} ({result.episodes} episodes, {len(result.removed)} removed)", err=True)
+        return
+    worst = worst_severity(result.report)
+    if worst is not None and reaches(worst, fail_on):
+        raise typer.Exit(1)

@@ -1,0 +1,190 @@
+"""clean: drop episodes whose findings reach --drop-on, apply the opt-in repairs, write OUT."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from democli import __version__
+from democli.errors import UsageError
+from democli.executors import Failure
+from democli.formats import Input, open_input
+from democli.formats.episode import EpisodeRef
+from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
+                              resolve_contract, run_map, write_version)
+from democli.stages.clean import REPAIRS, RepairContext, drop_decision, repair_episode
+from democli.version import sha256_file
+
+DROP_ON = ("error", "warning")
+
+
+@dataclass
+class CleanResult:
+    report: dict[str, Any]
+    removed: list[dict[str, Any]]
+    out: Path | None
+    checks: str                     # "reused": IN's reports/validate.json; "rerun": checked again
+    cleaned: list[Path] = field(default_factory=list)
+
+    @property
+    def episodes(self) -> int:
+        return self.report["episodes"]["checked"] - len(self.removed)
+
+
+def parse_repairs(text: str | None) -> tuple[str, ...]:
+    if not text:
+        return ()
+    out = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if part not in REPAIRS:
+            raise UsageError(f"--repair: unknown repair {part!r}; choose from {', '.join(REPAIRS)}")
+        out.append(part)
+    return tuple(sorted(set(out)))
+
+
+def _stored_report(inp: Input, contract_sha: str) -> dict | None:
+    """IN's validate report when it still describes IN: same contract, democli and episodes."""
+    if inp.manifest is None:
+        return None
+    path = inp.root / "reports" / "validate.json"
+    recorded = inp.manifest.get("sidecars", {}).get("reports/validate.json")
+    if not path.is_file() or recorded is None or sha256_file(path) != recorded:
+        return None
+    try:
+        report = json.loads(path.read_text(encoding="utf-8"))
+    except ValueError:
+        return None
+    ids = {e["id"] for e in inp.manifest["episodes"]}
+    named = {f["episode"] for f in report.get("findings", []) if f.get("episode") is not None}
+    if (report.get("contract", {}).get("sha256") != contract_sha or report.get("democli") != __version__
+            or report.get("episodes", {}).get("checked") != len(ids) or not named <= ids):
+        return None
+    return report
+
+
+def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
+          drop_on: str = "error", repairs: tuple[str, ...] = (), input_format: str = "auto",
+          new_contract: bool = False, run: RunOptions | None = None) -> CleanResult:
+    """Drop episodes with findings at or above ``drop_on``; repair the rest as asked."""
+    from democli.pipeline.validate import validate
+
+    run = run or RunOptions()
+    if drop_on not in DROP_ON:
+        raise UsageError(f"--drop-on must be one of {', '.join(DROP_ON)}; got {drop_on!r}")
+    repairs = tuple(sorted(set(repairs)))
+    for r in repairs:
+        if r not in REPAIRS:
+            raise UsageError(f"--repair: unknown repair {r!r}; choose from {', '.join(REPAIRS)}")
+    inp = open_input(Path(input_path), input_format)
+    if out is not None:
+        require_version(inp, "clean")
+    resolved = resolve_contract(inp, contract, new_contract)
+    report = _stored_report(inp, resolved.contract.sha256)
+    checks = "reused"
+    if report is None:
+        checks = "rerun"
+        report = validate(Path(input_path), contract=contract, input_format=input_format,
+                          new_contract=new_contract, run=run).report
+
+    frames = {e["id"]: e["frames"] for e in inp.manifest["episodes"]} if inp.manifest else {}
+    by_episode: dict[str, list[dict]] = {}
+    for f in report["findings"]:
+        if f.get("episode") is not None:
+            by_episode.setdefault(f["episode"], []).append(f)
+    removed: list[dict[str, Any]] = []
+    keep: list[EpisodeRef] = []
+    for ref in inp.refs:
+        decision = drop_decision(by_episode.get(ref.id, []), drop_on, repairs, frames.get(ref.id))
+        if decision is None:
+            keep.append(ref)
+        else:
+            removed.append(_removal(ref.id, *decision))
+
+    scratch = None
+    if out is not None and repairs:
+        absolute = Path(os.path.abspath(out))
+        scratch = absolute.parent / f".{absolute.name}.clean-{os.getpid()}"
+        shutil.rmtree(scratch, ignore_errors=True)
+        scratch.mkdir(parents=True)
+    try:
+        repaired: dict[str, dict] = {}
+        if repairs and keep:
+            ctx = RepairContext(str(inp.root), resolved.contract, repairs, str(scratch) if scratch else None)
+            results = run_map(repair_episode, ctx, keep, run, _failure)
+            for r in sorted(results, key=lambda r: r["id"]):
+                if r["drop"] is not None:
+                    removed.append(_removal(r["id"], r["drop"]["codes"], r["drop"]["message"]))
+                elif r["repairs"] or r["file"]:
+                    repaired[r["id"]] = r
+        removed.sort(key=lambda r: r["episode"])
+        gone = {r["episode"] for r in removed}
+        clean_report = _clean_report(report, resolved, removed, repaired, drop_on, repairs, checks)
+        result = CleanResult(clean_report, removed, None, checks)
+        if out is not None:
+            result.out = Path(out)
+            result.cleaned = _write(inp, Path(out), resolved, [r for r in keep if r.id not in gone],
+                                    repaired, scratch, clean_report, removed,
+                                    {"drop_on": drop_on, "repair": list(repairs)}, run.force)
+        return result
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _failure(ref: EpisodeRef, failure: Failure) -> dict:
+    return {"id": ref.id, "repairs": {}, "file": None,
+            "drop": {"codes": ["F106"], "message": f"F106: repairing {ref.path} failed: {failure.message} "
+                                                   f"({failure.kind})"}}
+
+
+def _removal(episode: str, codes: list[str], message: str) -> dict[str, Any]:
+    return {"episode": episode, "reason": "finding", "codes": codes, "message": message,
+            "kept": None, "distance": None, "score": None, "metrics": {}}
+
+
+def _clean_report(report: dict, resolved, removed: list[dict], repaired: dict[str, dict], drop_on: str,
+                  repairs: tuple[str, ...], checks: str) -> dict[str, Any]:
+    return {
+        "democli": __version__,
+        "stage": "clean",
+        "contract": resolved.contract.info(),
+        "episodes": dict(report["episodes"]),
+        "counts": dict(report.get("counts", {})),
+        "findings": list(report["findings"]),
+        "checks": checks,
+        "drop_on": drop_on,
+        "repair": list(repairs),
+        "removed": [{"episode": r["episode"], "codes": r["codes"]} for r in removed],
+        "repaired": {eid: r["repairs"] for eid, r in sorted(repaired.items()) if r["repairs"]},
+    }
+
+
+def _write(inp: Input, out: Path, resolved, kept: list[EpisodeRef], repaired: dict[str, dict],
+           scratch: Path | None, report: dict, removed: list[dict], options: dict, force: bool) -> list[Path]:
+    entries = {e["id"]: e for e in inp.manifest["episodes"]}
+    episodes, files = [], {}
+    for ref in kept:
+        entry = entries[ref.id]
+        new = repaired.get(ref.id, {}).get("file")
+        if new is not None:
+            rel = f"episodes/{ref.id}.h5"
+            files[rel] = scratch / new["name"]
+            episodes.append({"id": ref.id, "source": {"path": rel, "locator": None}, "hash": new["hash"],
+                             "frames": new["frames"], "bytes": new["bytes"]})
+        else:
+            rel = entry["source"]["path"]
+            files[rel] = inp.root / rel
+            episodes.append(entry)
+    sidecars: dict[str, Any] = dict(carried_sidecars(inp))
+    sidecars["reports/clean.json"] = report
+    sidecars["removed.json"] = {"stage": "clean", "removed": removed}
+    plan = VersionPlan("clean", options, inp.manifest["name"], resolved, episodes, files, sidecars,
+                       parent_ref(inp, out))
+    return write_version(out, plan, force)

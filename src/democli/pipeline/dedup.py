@@ -1,0 +1,198 @@
+"""dedup: exact and near duplicate episodes, within IN and against another dataset."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from democli import __version__
+from democli.checks import REGISTRY
+from democli.errors import DemocliError, UsageError
+from democli.executors import Failure
+from democli.formats import Input, open_input
+from democli.formats.episode import EpisodeRef
+from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
+                              resolve_contract, run_map, write_version)
+from democli.stages import dedup as stage
+
+KEEP = ("first", "best")
+
+
+@dataclass
+class DedupResult:
+    report: dict[str, Any]
+    removed: list[dict[str, Any]]
+    out: Path | None
+    candidates: int = 0
+    cleaned: list[Path] = field(default_factory=list)
+
+    @property
+    def episodes(self) -> int:
+        return self.report["episodes"]["checked"] - len(self.removed)
+
+
+def _splits(inp: Input) -> dict[str, str]:
+    if inp.manifest is not None and "splits.json" in inp.manifest.get("sidecars", {}):
+        data = json.loads((inp.root / "splits.json").read_text(encoding="utf-8"))
+        return dict(data.get("splits", data))
+    out = {}
+    for ref in inp.refs:  # a reader's split locator: "train:3:12" (split, shard, record)
+        if ref.locator and ref.locator.count(":") == 2:
+            out[ref.id] = ref.locator.split(":", 1)[0]
+    return out
+
+
+def _failure(ref: EpisodeRef, failure: Failure) -> dict:
+    return {"id": ref.id, "error": f"{failure.message} ({failure.kind})"}
+
+
+def _contract_info(inp: Input, contract: Path | None, new_contract: bool):
+    try:
+        return resolve_contract(inp, contract, new_contract)
+    except UsageError:
+        if contract is not None or inp.manifest is not None:
+            raise
+        return None  # a raw folder without a contract: dedup compares actions only
+
+
+def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = None,
+          exact_resolution: float = 0.01, near_threshold: float = stage.NEAR_THRESHOLD,
+          keep: str = "first", contract: Path | None = None, input_format: str = "auto",
+          new_contract: bool = False, run: RunOptions | None = None) -> DedupResult:
+    """Find exact and near duplicates in IN (and against ``against``); with ``out``, drop them."""
+    run = run or RunOptions()
+    if keep not in KEEP:
+        raise UsageError(f"--keep must be one of {', '.join(KEEP)}; got {keep!r}")
+    if not exact_resolution > 0 or not near_threshold >= 0:
+        raise UsageError("--exact-resolution must be above 0 and --near-threshold 0 or more")
+    inp = open_input(Path(input_path), input_format)
+    if out is not None:
+        require_version(inp, "dedup")
+    resolved = _contract_info(inp, contract, new_contract)
+    other = open_input(Path(against), "auto") if against is not None else None
+
+    ctx = stage.FingerprintContext(str(inp.root), exact_resolution)
+    prints = run_map(stage.fingerprint, ctx, list(inp.refs), run, _failure)
+    items = [("", p) for p in prints]
+    if other is not None:
+        octx = stage.FingerprintContext(str(other.root), exact_resolution)
+        items += [("against", p) for p in run_map(stage.fingerprint, octx, list(other.refs), run, _failure)]
+    usable = [(origin, p) for origin, p in items if "error" not in p]
+    skipped = sorted(p["id"] for origin, p in items if "error" in p and origin == "")
+    ids = [p["id"] for _, p in usable]
+    protected = [origin == "against" for origin, _ in usable]
+
+    # Edges: exact (same hash) and near (DTW on LSH candidates only).
+    edges: dict[int, list[tuple[int, float]]] = {}
+    kinds: dict[tuple[int, int], str] = {}
+
+    def add(i: int, j: int, d: float, kind: str) -> None:
+        edges.setdefault(i, []).append((j, d))
+        edges.setdefault(j, []).append((i, d))
+        kinds[(min(i, j), max(i, j))] = kind
+
+    by_hash: dict[str, list[int]] = {}
+    for i, (_, p) in enumerate(usable):
+        by_hash.setdefault(p["hash"], []).append(i)
+    for group in by_hash.values():
+        for a in group[1:]:
+            add(group[0], a, 0.0, "exact")
+    candidates = 0
+    if len(usable) > 1:
+        dims = {p["dims"] for _, p in usable}
+        for dim in sorted(dims):
+            members = [i for i, (_, p) in enumerate(usable) if p["dims"] == dim]
+            sigs = np.array([usable[i][1]["signature"] for i in members])
+            radius = max(near_threshold, 1e-6) * stage.SIGNATURE_RADIUS_FACTOR
+            pairs = stage.lsh_candidates(sigs, radius)
+            candidates += len(pairs)
+            for a, b in pairs.tolist():
+                i, j = members[a], members[b]
+                if (min(i, j), max(i, j)) in kinds:
+                    continue
+                d = stage.dtw_distance(usable[i][1]["sequence"], usable[j][1]["sequence"])
+                if d < near_threshold:
+                    add(i, j, d, "near")
+    scores = _scores(inp, resolved, [p for _, p in usable], protected) if keep == "best" else None
+    order = stage.keep_order(ids, protected, scores)
+    removed_idx = stage.resolve_duplicates(order, edges, protected)
+
+    splits = _splits(inp)
+    findings = []
+    for (i, j), kind in sorted(kinds.items(), key=lambda kv: (ids[kv[0][0]], ids[kv[0][1]])):
+        if protected[i] and protected[j]:
+            continue
+        # The finding sits on the episode that would go: the unprotected one, else the later id.
+        a, b = (i, j) if (protected[j] or (not protected[i] and ids[i] > ids[j])) else (j, i)
+        d = next(dd for jj, dd in edges[a] if jj == b)
+        what = "exact duplicate" if kind == "exact" else f"near duplicate (DTW distance {d:.4g} < {near_threshold:g})"
+        if protected[b]:
+            code, suffix = "Q304", " of the --against dataset"
+        elif splits.get(ids[a]) and splits.get(ids[b]) and splits[ids[a]] != splits[ids[b]]:
+            code, suffix = "Q303", f" ({ids[a]} is in {splits[ids[a]]}, {ids[b]} in {splits[ids[b]]}): split leakage"
+        else:
+            code, suffix = ("Q301" if kind == "exact" else "Q302"), ""
+        findings.append({"code": code, "severity": REGISTRY[code].severity, "episode": ids[a], "key": None,
+                         "frames": None, "message": f"{what} of {ids[b]}{suffix}",
+                         "twin": ids[b], "distance": round(d, 6)})
+    findings.sort(key=lambda f: (f["episode"], f["code"], f["twin"]))
+    removed = []
+    for i, (j, d) in sorted(removed_idx.items(), key=lambda kv: ids[kv[0]]):
+        kind = kinds[(min(i, j), max(i, j))] if (min(i, j), max(i, j)) in kinds else "near"
+        removed.append({"episode": ids[i], "reason": "duplicate",
+                        "codes": ["Q304" if protected[j] else ("Q301" if kind == "exact" else "Q302")],
+                        "message": f"{'exact' if kind == 'exact' else 'near'} duplicate of {ids[j]}"
+                                   + (" (--against dataset)" if protected[j] else ""),
+                        "kept": ids[j], "distance": round(d, 6),
+                        "score": round(scores[i], 6) if scores is not None else None, "metrics": {}})
+    with_errors = {f["episode"] for f in findings if f["severity"] == "error"}
+    with_warnings = {f["episode"] for f in findings if f["severity"] == "warning"}
+    counts: dict[str, int] = {}
+    for f in findings:
+        counts[f["code"]] = counts.get(f["code"], 0) + 1
+    info = resolved.contract.info() if resolved else {"name": "(none)", "version": "-", "sha256": None}
+    report = {"democli": __version__, "stage": "dedup", "contract": info,
+              "episodes": {"checked": len(inp.refs), "with_errors": len(with_errors),
+                           "with_warnings": len(with_warnings)},
+              "counts": dict(sorted(counts.items())), "findings": findings,
+              "skipped": skipped, "near_threshold": near_threshold, "exact_resolution": exact_resolution,
+              "keep": keep}
+    result = DedupResult(report, removed, None, candidates)
+    if out is not None:
+        result.out = Path(out)
+        options = {"exact_resolution": exact_resolution, "near_threshold": near_threshold, "keep": keep,
+                   "against": other.manifest["name"] if other is not None and other.manifest else
+                   (Path(against).name if against is not None else None)}
+        result.cleaned = _write(inp, Path(out), resolved, report, removed, options, run.force)
+    return result
+
+
+def _scores(inp: Input, resolved, prints: list[dict], protected: list[bool]) -> list[float]:
+    """Composite quality scores from the metrics module that filter uses."""
+    try:
+        from democli.stages import metrics
+    except ImportError as exc:
+        raise UsageError(f"--keep best needs democli.stages.metrics, which is not available ({exc})") from None
+    raise UsageError("--keep best is not wired to democli.stages.metrics yet; use --keep first",
+                     hint="see docs/dedup.md")
+
+
+def _write(inp: Input, out: Path, resolved, report: dict, removed: list[dict], options: dict,
+           force: bool) -> list[Path]:
+    gone = {r["episode"] for r in removed}
+    episodes, files = [], {}
+    for entry in inp.manifest["episodes"]:
+        if entry["id"] in gone:
+            continue
+        files[entry["source"]["path"]] = inp.root / entry["source"]["path"]
+        episodes.append(entry)
+    sidecars: dict[str, Any] = dict(carried_sidecars(inp))
+    sidecars["reports/dedup.json"] = report
+    sidecars["removed.json"] = {"stage": "dedup", "removed": removed}
+    plan = VersionPlan("dedup", options, inp.manifest["name"], resolved, episodes, files, sidecars,
+                       parent_ref(inp, out))
+    return write_version(out, plan, force)

@@ -1,0 +1,183 @@
+"""clean: which episodes to drop (from validate's findings) and the opt-in safe repairs.
+
+``drop_decision`` is pure over findings; ``repair_episode`` runs in a worker, applies the
+requested repairs to one episode and, when something changed and a scratch folder is
+given, writes the repaired episode there as a new canonical file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from democli.checks import smoothing
+from democli.checks.base import SEVERITY_ORDER
+from democli.checks.timing import IDLE_SPEED, _no_command
+from democli.checks.values import QUATERNION_ERROR
+from democli.checks.view import EpisodeView
+from democli.contract import Contract
+from democli.formats import READERS
+from democli.formats.episode import EpisodeRef
+from democli.stages import repair
+
+REPAIRS = ("quaternions", "trim-idle", "resample")
+MAX_MESSAGES = 5  # finding messages quoted per removed episode; the codes list them all
+
+
+def resolved_by(repairs: tuple[str, ...], finding: dict, frames: int | None) -> bool:
+    """Whether a requested repair removes the finding, so it does not count toward dropping.
+
+    A denormalised quaternion (V104) is renormalised; an idle pause (T107) is cut when it
+    touches the head or the tail of the episode.
+    """
+    if finding["code"] == "V104" and "quaternions" in repairs:
+        return True
+    if finding["code"] == "T107" and "trim-idle" in repairs and finding.get("frames") and frames:
+        a, b = finding["frames"]
+        return a == 0 or b >= frames - 1
+    return False
+
+
+def drop_decision(findings: list[dict], drop_on: str, repairs: tuple[str, ...],
+                  frames: int | None) -> tuple[list[str], str] | None:
+    """(codes, message) when the episode's findings reach ``drop_on``, else None."""
+    bad = [f for f in findings if SEVERITY_ORDER[f["severity"]] >= SEVERITY_ORDER[drop_on]
+           and not resolved_by(repairs, f, frames)]
+    if not bad:
+        return None
+    codes = sorted({f["code"] for f in bad})
+    messages = [f"{f['code']}: {f['message']}" for f in bad[:MAX_MESSAGES]]
+    if len(bad) > MAX_MESSAGES:
+        messages.append(f"and {len(bad) - MAX_MESSAGES} more findings")
+    return codes, "; ".join(messages)
+
+
+@dataclass(frozen=True)
+class RepairContext:
+    root: str
+    contract: Contract
+    repairs: tuple[str, ...]
+    scratch: str | None      # where repaired files go; None: work out the repairs, write nothing
+
+
+def idle_mask(view: EpisodeView) -> np.ndarray | None:
+    """Idle frames as rule T107 defines them (no motion, no commanded change), or None."""
+    ts = view.clean_timestamps
+    positions = view.positions()
+    if ts is None or not positions:
+        return None
+    still = np.ones(len(ts), dtype=bool)
+    for _path, pos in positions:
+        if not np.isfinite(pos).all():
+            return None
+        still &= smoothing.speed(ts, pos) < IDLE_SPEED
+    return still & _no_command(view, len(ts))
+
+
+def _read_all(view: EpisodeView) -> dict[str, Any]:
+    ep = view.episode
+    arrays = {p: view.read(p) for p in sorted(ep.arrays)}
+    out = {"timestamps": arrays.get("timestamps"), "observations": {}, "observation_timestamps": {},
+           "actions": {}, "raw": {}}
+    for path, value in arrays.items():
+        parts = path.split("/")
+        if len(parts) == 2 and parts[0] in ("observations", "observation_timestamps", "actions"):
+            out[parts[0]][parts[1]] = value
+        elif len(parts) == 3 and parts[0] == "raw" and parts[2] == "data":
+            out["raw"][parts[1]] = (value, arrays.get(f"raw/{parts[1]}/timestamps"))
+    if "actions" in arrays:          # the seeds' variant: /actions as one dataset
+        out["actions"] = arrays["actions"]
+    return out
+
+
+def _trim(content: dict, head: int, tail: int) -> None:
+    n = len(content["timestamps"])
+    keep = slice(head, n - tail)
+    content["timestamps"] = content["timestamps"][keep]
+    for group in ("observations", "observation_timestamps"):
+        content[group] = {k: v[keep] for k, v in content[group].items()}
+    acts = content["actions"]
+    content["actions"] = acts[keep] if isinstance(acts, np.ndarray) else {k: v[keep] for k, v in acts.items()}
+    t0, t1 = content["timestamps"][0], content["timestamps"][-1]
+    for name, (data, stamps) in list(content["raw"].items()):
+        if stamps is None or data is None or len(stamps) != len(data):
+            continue
+        # One sample either side of the kept span, so resampling still has neighbours.
+        lo = max(0, int(np.searchsorted(stamps, t0, side="right")) - 1)
+        hi = min(len(stamps), int(np.searchsorted(stamps, t1, side="left")) + 1)
+        content["raw"][name] = (data[lo:hi], stamps[lo:hi])
+
+
+def repair_episode(ctx: RepairContext, ref: EpisodeRef) -> dict[str, Any]:
+    """Apply the requested repairs to one episode: {"id", "repairs", "drop", "file"}.
+
+    ``drop`` is set when a repair finds what it must not fix (a quaternion beyond the
+    tolerance); ``file`` names the repaired file in the scratch folder, or None when nothing
+    changed (the parent's file is then linked as it is).
+    """
+    from democli.formats.writer import write_episode
+    from democli.version import file_hash
+
+    done: dict[str, Any] = {}
+    with READERS[ref.format].open(Path(ctx.root), ref) as episode:
+        view = EpisodeView(episode, ctx.contract)
+        content = _read_all(view)
+        changed = False
+        if "trim-idle" in ctx.repairs:
+            idle = idle_mask(view)
+            if idle is not None:
+                head, tail = repair.idle_ends(idle)
+                if head or tail:
+                    ts = content["timestamps"]
+                    n = len(ts)
+                    done["trim-idle"] = {"head_frames": head, "tail_frames": tail,
+                                         "head_s": round(float(ts[head] - ts[0]), 4),
+                                         "tail_s": round(float(ts[n - 1] - ts[n - 1 - tail]), 4)}
+                    _trim(content, head, tail)
+                    changed = True
+        if "quaternions" in ctx.repairs:
+            for path, spec in sorted(ctx.contract.keys.items()):
+                group, key = path.split("/", 1)
+                arrays = content.get(group)
+                if spec.quaternion is None or not isinstance(arrays, dict) or arrays.get(key) is None:
+                    continue
+                fixed, account = repair.renormalize_quaternions(arrays[key], spec.quaternion.start,
+                                                                spec.quaternion.stop, QUATERNION_ERROR)
+                if account["beyond_tolerance"]:
+                    return {"id": ref.id, "repairs": done, "file": None,
+                            "drop": {"codes": ["V105"], "message": (
+                                f"V105: quaternion norm of {path} is off 1 by more than {QUATERNION_ERROR:g} in "
+                                f"{account['beyond_tolerance']} frames; not repaired")}}
+                if account["frames"]:
+                    arrays[key] = fixed
+                    done.setdefault("quaternions", {})[path] = {
+                        "frames": account["frames"], "max_deviation": round(account["max_deviation"], 6)}
+                    changed = True
+        if "resample" in ctx.repairs and content["raw"] and content["timestamps"] is not None:
+            ticks = np.asarray(content["timestamps"], dtype=np.float64)
+            for name, (data, stamps) in sorted(content["raw"].items()):
+                if data is None or stamps is None or len(stamps) != len(data) or len(stamps) == 0:
+                    continue
+                if name in content["observations"]:
+                    done.setdefault("resample", {})[name] = {"skipped": f"observations/{name} exists"}
+                    continue
+                values, source, account = repair.resample_stream(stamps, data, ticks)
+                content["observations"][name] = values
+                if account["kind"] == "image":
+                    content["observation_timestamps"][name] = source
+                del content["raw"][name]
+                done.setdefault("resample", {})[name] = account
+                changed = True
+        if not changed or ctx.scratch is None:
+            return {"id": ref.id, "repairs": done, "drop": None, "file": None}
+        metadata = episode.metadata_raw
+    target = Path(ctx.scratch) / f"{ref.id}.h5"
+    write_episode(target, timestamps=content["timestamps"], observations=content["observations"],
+                  actions=content["actions"], metadata=metadata,
+                  observation_timestamps=content["observation_timestamps"] or None, raw=content["raw"] or None)
+    return {"id": ref.id, "repairs": done, "drop": None,
+            "file": {"name": target.name, "hash": file_hash(target), "frames": int(len(content["timestamps"])),
+                     "bytes": target.stat().st_size}}

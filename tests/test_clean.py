@@ -1,0 +1,149 @@
+"""clean against synthetic data with known truth: drops, removed.json, repairs, determinism."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from conftest import ground_truth, snapshot
+from democli.checks import REGISTRY
+from democli.errors import UsageError
+from democli.pipeline import RunOptions
+from democli.pipeline.clean import clean
+from democli.pipeline.validate import validate
+from democli.stages import repair
+from democli.synth import make_episode, write_one
+from democli.formats.writer import write_episode
+
+RUN = RunOptions(workers=2, cache_dir=None)
+ALL = ("quaternions", "resample", "trim-idle")
+
+
+@pytest.fixture(scope="module")
+def faulty_version(faulty_sample, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("clean") / "v1"
+    validate(faulty_sample, out=out, run=RUN)
+    return out
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    return snapshot(folder)
+
+
+def test_drops_exactly_the_episodes_with_errors(faulty_sample, faulty_version, tmp_path):
+    before = _tree(faulty_version)
+    result = clean(faulty_version, out=tmp_path / "v2", repairs=ALL, run=RUN)
+    truth = ground_truth(faulty_sample)
+    errors = sorted(f["episode"] for f in truth if REGISTRY[f["code"]].severity == "error")
+    removed = json.loads((tmp_path / "v2" / "removed.json").read_text())
+    assert removed["stage"] == "clean"
+    assert [r["episode"] for r in removed["removed"]] == errors
+    by_episode = {f["episode"]: f["code"] for f in truth}
+    for r in removed["removed"]:
+        assert set(r) == {"episode", "reason", "codes", "message", "kept", "distance", "score", "metrics"}
+        assert r["reason"] == "finding" and r["kept"] is None and r["distance"] is None
+        assert by_episode[r["episode"]] in r["codes"]
+        assert by_episode[r["episode"]] in r["message"]
+    manifest = json.loads((tmp_path / "v2" / "dataset.json").read_text())
+    ids = [e["id"] for e in manifest["episodes"]]
+    assert set(ids).isdisjoint(errors) and len(ids) == 60 - len(errors)
+    assert manifest["stage"]["options"] == {"drop_on": "error", "repair": list(ALL)}
+    assert result.checks == "reused"
+    assert _tree(faulty_version) == before          # the input is byte-identical afterwards
+    # The denormalised quaternion (a warning) was repaired, not dropped, and is now unit norm.
+    v104 = next(f["episode"] for f in truth if f["code"] == "V104")
+    assert "quaternions" in result.report["repaired"][v104]
+    with h5py.File(tmp_path / "v2" / "episodes" / f"{v104}.h5") as f:
+        q = f["observations/ee_pose"][:, 3:7].astype(np.float64)
+    assert np.abs(np.linalg.norm(q, axis=1) - 1).max() < 1e-5
+    # Repaired episodes are new files whose manifest hash is their own content.
+    from democli.version import file_hash
+    for e in manifest["episodes"]:
+        assert file_hash(tmp_path / "v2" / e["source"]["path"]) == e["hash"]
+
+
+def test_rerun_gives_identical_bytes_with_any_worker_count(faulty_version, tmp_path):
+    clean(faulty_version, out=tmp_path / "a", repairs=ALL, run=RUN)
+    clean(faulty_version, out=tmp_path / "b", repairs=ALL, run=RunOptions(workers=1, cache_dir=None))
+    a, b = _tree(tmp_path / "a"), _tree(tmp_path / "b")
+    assert a == b
+
+
+def test_drop_on_warning_and_stale_report_is_rerun(faulty_sample, faulty_version, tmp_path):
+    result = clean(faulty_version, out=tmp_path / "w", drop_on="warning", run=RUN)
+    truth = ground_truth(faulty_sample)
+    flagged = sorted(f["episode"] for f in truth)
+    assert [r["episode"] for r in result.removed] == flagged
+    # A report-only run on raw data re-runs the checks and writes nothing.
+    report_only = clean(faulty_sample, run=RUN)
+    assert report_only.checks == "rerun" and report_only.out is None
+    assert [r["episode"] for r in report_only.removed] == sorted(
+        f["episode"] for f in truth if REGISTRY[f["code"]].severity == "error")
+
+
+def test_unknown_repair_and_raw_input_with_out_are_refused(faulty_sample, faulty_version, tmp_path):
+    with pytest.raises(UsageError, match="unknown repair"):
+        clean(faulty_version, out=tmp_path / "x", repairs=("smooth",), run=RUN)
+    with pytest.raises(UsageError, match="needs a version folder"):
+        clean(faulty_sample, out=tmp_path / "y", run=RUN)
+
+
+def test_resample_reports_the_injected_worst_discrepancy(tmp_path):
+    """A 30 Hz stream with +-15 ms jitter against the 10 Hz clock: the worst distance from a
+    tick to the sample the value leans on is the largest jitter of the samples at the ticks."""
+    rng = np.random.default_rng(4)
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    write_one(raw, 3, 0)
+    (raw / "contract.yaml").write_bytes((Path(__file__).parent.parent / "contracts" /
+                                         "tabletop-pick-place.yaml").read_bytes())
+    episode, _ = make_episode(3, 0)
+    ticks = episode.timestamps
+    nominal = ticks[0] + np.arange(3 * (len(ticks) - 1) + 1) / 30.0
+    jitter = rng.uniform(-0.015, 0.015, len(nominal))
+    stamps = nominal + jitter
+    signal = np.stack([np.sin(stamps), np.cos(stamps)], axis=1).astype(np.float32)
+    write_episode(raw / "episode_000000.h5", timestamps=ticks, observations=episode.observations,
+                  actions=episode.actions, metadata=episode.metadata,
+                  observation_timestamps=episode.observation_timestamps,
+                  raw={"wrist_force": episode.raw["wrist_force"], "sensor30": (signal, stamps)})
+    v1 = tmp_path / "v1"
+    validate(raw, out=v1, run=RUN)
+    result = clean(v1, out=tmp_path / "v2", repairs=("resample",), run=RUN)
+    account = result.report["repaired"]["episode_000000"]["resample"]["sensor30"]
+    expected = np.abs(stamps[:, None] - ticks[None, :]).min(axis=0).max() * 1000
+    assert account["kind"] == "continuous"
+    assert account["worst_discrepancy_ms"] == pytest.approx(expected, abs=0.01)
+    assert 10.0 < account["worst_discrepancy_ms"] <= 15.0 + 2.5   # the tick clock jitters too
+    with h5py.File(tmp_path / "v2" / "episodes" / "episode_000000.h5") as f:
+        values = f["observations/sensor30"][()]
+        assert "raw/sensor30" not in f
+    assert values.shape == (len(ticks), 2)
+    # Linear interpolation of a smooth signal; the end ticks may lie outside the stream (held).
+    assert np.abs(values[1:-1, 0] - np.sin(ticks[1:-1])).max() < 2e-3
+
+
+def test_repair_functions():
+    q = np.tile(np.array([[0.0, 0.0, 0.0, 1.0]], dtype=np.float32), (5, 1))
+    q[1] *= 1.03
+    q[3] *= 1.5
+    fixed, account = repair.renormalize_quaternions(q, 0, 4, 0.1)
+    assert account == {"frames": 1, "max_deviation": pytest.approx(0.03, abs=1e-6), "beyond_tolerance": 1}
+    assert np.allclose(fixed[1], [0, 0, 0, 1]) and np.allclose(fixed[3], q[3])
+    assert repair.idle_ends(np.array([1, 1, 1, 0, 0, 1, 1], dtype=bool)) == (2, 1)
+    assert repair.idle_ends(np.ones(4, dtype=bool)) == (0, 0)
+    # Images take the nearest earlier frame, never a future one.
+    frames = np.arange(4, dtype=np.uint8)[:, None, None, None] * np.ones((4, 2, 2, 3), dtype=np.uint8)
+    values, source, account = repair.resample_stream(np.array([0.0, 0.1, 0.2, 0.3]), frames,
+                                                     np.array([0.05, 0.19, 0.3]))
+    assert values[:, 0, 0, 0].tolist() == [0, 1, 3] and account["kind"] == "image"
+    assert account["worst_discrepancy_ms"] == pytest.approx(90.0)
+    # Quaternions are interpolated on the sphere: halfway between identity and 90 deg about z.
+    quats = np.array([[0, 0, 0, 1], [0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)]], dtype=np.float32)
+    values, _, account = repair.resample_stream(np.array([0.0, 1.0]), quats, np.array([0.5]))
+    assert account["kind"] == "quaternion"
+    assert np.allclose(values[0], [0, 0, np.sin(np.pi / 8), np.cos(np.pi / 8)], atol=1e-6)

@@ -1,0 +1,283 @@
+"""Readers of foreign layouts: real samples with known defects, and synthetic round trips."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from conftest import CONTRACT, ROOT, shared_data
+from reader_samples import aloha_file, rlds_folder, robomimic_file
+from democli.contract import load_contract, parse_contract
+from democli.formats import open_input
+from democli.formats.protobuf import parse_example
+from democli.formats.tfrecord import iter_payloads
+from democli.infer import infer_contract
+from democli.pipeline import RunOptions
+from democli.pipeline.validate import validate
+from democli.synth import make_episode
+
+RUN = RunOptions(workers=1, cache_dir=None)
+
+
+def _validate_with_inferred(tmp_path, path, **kw):
+    contract = tmp_path / "contract.yaml"
+    contract.write_text(infer_contract(path).text)
+    return validate(path, contract=contract, run=kw.pop("run", RUN), **kw)
+
+
+def _codes(report):
+    return sorted((f["code"], f["key"]) for f in report["findings"])
+
+
+# ------------------------------------------------------------------ LeRobot
+
+
+def test_lerobot_v30_reports_exactly_the_known_defects(tmp_path):
+    path = shared_data("lerobot/reachy2_apple_storage_v30")
+    result = _validate_with_inferred(tmp_path, path)
+    r = result.report
+    assert result.input_format == "lerobot"
+    assert r["episodes"]["checked"] == 3
+    # Action dimension 7 really is one value in all 899 rows (checked below, independently).
+    assert _codes(r) == [("F201", "meta/info.json"), ("F202", "splits.train"),
+                         ("F203", "observation.image"), ("V201", "actions/action")]
+    msgs = {f["code"]: f["message"] for f in r["findings"]}
+    assert "total_frames 14983" in msgs["F201"] and "899" in msgs["F201"]
+    assert "0:50" in msgs["F202"]
+    import pyarrow.parquet as pq
+
+    action = np.stack(pq.read_table(path / "data/chunk-000/file-000.parquet").column("action").to_pylist())
+    assert action.shape == (899, 19) and np.ptp(action[:, 7]) == 0
+
+
+def test_lerobot_v21_sample(tmp_path):
+    path = shared_data("lerobot/unitree_g1_inspire_v21")
+    inp = open_input(path)
+    assert len(inp.refs) == 100 and inp.refs[42].id == "episode_000042"
+    result = _validate_with_inferred(tmp_path, path, run=RunOptions(workers=2, cache_dir=None))
+    r = result.report
+    assert r["episodes"]["checked"] == 100
+    assert sum(result.report["episodes"].values()) == 100
+    assert _codes(r) == [("F203", "observation.images.cam_high")]
+    assert "100 of 100" in r["findings"][0]["message"]
+    contract = parse_contract(infer_contract(path).text)
+    assert contract.observations["state"].names[0] == "kLeftShoulderPitch"  # nested names flattened
+    assert len(contract.observations["state"].names) == 26
+
+
+def test_lerobot_version_links_sources_once_and_reopens(tmp_path):
+    path = shared_data("lerobot/reachy2_apple_storage_v30")
+    contract = tmp_path / "c.yaml"
+    contract.write_text(infer_contract(path).text)
+    out = tmp_path / "v1"
+    validate(path, out=out, contract=contract, run=RUN)
+    manifest = json.loads((out / "dataset.json").read_text())
+    sources = {e["source"]["path"] for e in manifest["episodes"]}
+    assert sources == {"sources/data/chunk-000/file-000.parquet"}
+    assert [e["source"]["locator"] for e in manifest["episodes"]] == ["0", "1", "2"]
+    assert [e["frames"] for e in manifest["episodes"]] == [299, 300, 300]
+    assert (out / "sources/meta/info.json").is_file()
+    assert (out / "sources/data/chunk-000/file-000.parquet").stat().st_nlink >= 2  # linked, not copied
+    again = validate(out, run=RUN).report
+    assert _codes(again) == _codes(validate(path, contract=contract, run=RUN).report)
+    out2 = tmp_path / "v2"
+    validate(out, out=out2, run=RUN)
+    hashes = [e["hash"] for e in json.loads((out2 / "dataset.json").read_text())["episodes"]]
+    assert hashes == [e["hash"] for e in manifest["episodes"]] and len(set(hashes)) == 3
+
+
+def test_source_mapping_slices_a_lerobot_vector(tmp_path):
+    path = shared_data("lerobot/reachy2_apple_storage_v30")
+    text = infer_contract(path).text.replace(
+        '  state: {shape: [19]', '  arm: {shape: [7], dtype: "float32", source: "observation.state[0:7]"}\n'
+                                 '  rest: {shape: [12], dtype: "float32", source: "observation.state[7:19]"}\n'
+                                 '  unused: {shape: [19]')
+    text = text.replace('source: "observation.state"}', 'source: "nothing.here"}')
+    contract = tmp_path / "c.yaml"
+    contract.write_text(text)
+    c = load_contract(contract)
+    inp = open_input(path)
+    with inp.open(inp.refs[0], c) as ep:
+        arm = ep.read("observations/arm")
+        assert ep.arrays["observations/arm"].shape == (299, 7)
+        assert "observations/state" not in ep.arrays  # consumed by the mapping
+    with inp.open(inp.refs[0]) as raw:
+        np.testing.assert_array_equal(arm, raw.read("observations/state")[:, :7])
+    r = validate(path, contract=contract, run=RUN).report
+    assert ("S101", "observations/unused") in _codes(r)
+    assert not any(f["code"] == "S104" for f in r["findings"])
+
+
+# ------------------------------------------------------------------ RLDS
+
+
+def test_rlds_bridge_sample(tmp_path):
+    path = shared_data("rlds/bridge_debug")
+    inp = open_input(path)
+    assert [r.id for r in inp.refs[:2]] == ["train_000000", "train_000001"]
+    assert len(inp.refs) == 50 and sum(r.id.startswith("val_") for r in inp.refs) == 25
+    shard = inp.root / inp.refs[0].path
+    truth = [parse_example(p) for p in iter_payloads(shard)]
+    for ref, record in zip(inp.refs[:25], truth):
+        with inp.open(ref) as ep:
+            assert ep.arrays["observations/image_0"].shape == (10, 64, 64, 3)
+            img = ep.read("observations/image_0")
+            assert img.dtype == np.uint8 and img.shape == (10, 64, 64, 3) and img.std() > 0
+            np.testing.assert_array_equal(ep.read("observations/state").ravel(),
+                                          record["steps/observation/state"])
+            np.testing.assert_array_equal(ep.read("actions/action"), record["steps/action"].reshape(10, 7))
+    r = _validate_with_inferred(tmp_path, path, run=RunOptions(workers=2, cache_dir=None)).report
+    assert r["episodes"]["checked"] == 50
+    assert _codes(r) == [("F210", "timestamps"), ("V202", "observations/image_3")]
+
+
+def test_rlds_round_trip_and_worker_counts(tmp_path):
+    folder, truth = rlds_folder(tmp_path, {"train": 4, "val": 2})
+    inp = open_input(tmp_path / "rlds")
+    assert [r.id for r in inp.refs] == sorted(truth)
+    for ref in inp.refs:
+        with inp.open(ref) as ep:
+            t = truth[ref.id]
+            np.testing.assert_array_equal(ep.read("observations/state"), t["state"])
+            np.testing.assert_array_equal(ep.read("actions/action"), t["action"])
+            assert ep.read("observations/image").shape == (6, 8, 8, 3)
+            index = sorted(truth).index(ref.id)
+            order = [*(f"train_{i:06d}" for i in range(4)), *(f"val_{i:06d}" for i in range(2))]
+            assert json.loads(ep.metadata_raw) == {"file_path": f"ep{order.index(ref.id)}.npy",
+                                                   "language_instruction": "pick the cup"}, index
+    outs = []
+    for workers in (1, 2):
+        out = tmp_path / f"v{workers}"
+        validate(folder, out=out, contract=CONTRACT, run=RunOptions(workers=workers, cache_dir=None))
+        outs.append((out / "dataset.json").read_bytes())
+        assert (out / "reports/validate.json").is_file()
+    assert outs[0] == outs[1]
+
+
+def test_rlds_identical_records_hash_alike(tmp_path):
+    from reader_samples import rlds_episode
+    from democli.formats.tfrecord import write_records
+
+    folder, _ = rlds_folder(tmp_path, {"train": 2})
+    payload, _ = rlds_episode(0)
+    write_records(folder / "toy-train.tfrecord-00000-of-00001", [payload, payload])
+    out = tmp_path / "v"
+    validate(folder, out=out, contract=CONTRACT, run=RUN)
+    eps = json.loads((out / "dataset.json").read_text())["episodes"]
+    assert eps[0]["hash"] == eps[1]["hash"] and eps[0]["hash"].startswith("xxh3_128:")
+    assert [e["source"]["locator"] for e in eps] == ["train:0:0", "train:0:1"]
+
+
+# ------------------------------------------------------------------ HDF5 layouts
+
+
+def test_robosuite_raw_is_refused_clearly():
+    for name in ("lift_panda_v1.hdf5", "sawyer_lift_v03.hdf5"):
+        path = shared_data(f"robosuite/{name}")
+        proc = subprocess.run([sys.executable, "-m", "democli", "validate", str(path), "--contract", str(CONTRACT)],
+                              capture_output=True, text=True, env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""})
+        assert proc.returncode == 2, proc.stderr
+        assert "robosuite" in proc.stderr and "not robomimic" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("first", [0, 1])
+def test_robomimic_round_trip(tmp_path, first):
+    episodes = [make_episode(3, i)[0] for i in range(3)]
+    path = robomimic_file(tmp_path / "demos.hdf5", episodes, first=first, masks={"valid": [f"demo_{first}"]})
+    inp = open_input(path)
+    assert inp.format == "robomimic"
+    assert [r.id for r in inp.refs] == sorted(f"demo_{first + i}" for i in range(3))
+    for i, ep_truth in enumerate(episodes):
+        ref = next(r for r in inp.refs if r.locator == f"demo_{first + i}")
+        with inp.open(ref) as ep:
+            for key, value in ep_truth.observations.items():
+                np.testing.assert_array_equal(ep.read(f"observations/{key}"), value)
+            actions = np.concatenate([ep_truth.actions[k].reshape(len(ep_truth.timestamps), -1)
+                                      for k in sorted(ep_truth.actions)], axis=1)
+            np.testing.assert_array_equal(ep.read("actions/action"), actions)
+            meta = json.loads(ep.metadata_raw)
+            assert meta["env_args"]["env_name"] == "Lift"
+            assert meta["filter_keys"] == (["valid"] if i == 0 else [])
+
+
+def test_robomimic_validates_with_sources_and_derived_clock(tmp_path):
+    episodes = [make_episode(3, i)[0] for i in range(3)]
+    folder = tmp_path / "in"
+    folder.mkdir()
+    robomimic_file(folder / "a.hdf5", episodes)
+    robomimic_file(folder / "b.hdf5", episodes)  # the same content in another file
+    text = CONTRACT.read_text()
+    text = text.replace("delta_ee: {shape: [6], dtype: float32,", "delta_ee: {shape: [6], dtype: float32, "
+                        "source: \"actions[1:7]\",").replace(
+        "gripper:  {shape: [1], dtype: float32,", "gripper:  {shape: [1], dtype: float32, source: \"actions[0:1]\",")
+    contract = tmp_path / "c.yaml"
+    contract.write_text(text)
+    out = tmp_path / "v"
+    r = validate(folder, out=out, contract=contract, run=RUN).report
+    codes = {f["code"] for f in r["findings"]}
+    assert "F210" in codes and not codes & {"S101", "S102", "S103", "S104", "T101", "T103", "T108"}
+    eps = json.loads((out / "dataset.json").read_text())["episodes"]
+    assert [e["id"] for e in eps][:2] == ["a__demo_0", "a__demo_1"]
+    assert {e["source"]["path"] for e in eps} == {"sources/a.hdf5", "sources/b.hdf5"}
+    by_id = {e["id"]: e["hash"] for e in eps}
+    assert by_id["a__demo_1"] == by_id["b__demo_1"] != by_id["a__demo_0"]
+
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_aloha_round_trip(tmp_path, compressed):
+    ep_truth, _ = make_episode(3, 0)
+    path = aloha_file(tmp_path / "episode_0.hdf5", ep_truth, compressed=compressed)
+    inp = open_input(path)
+    assert inp.format == "aloha" and inp.refs[0].id == "episode_0"
+    with inp.open(inp.refs[0]) as ep:
+        np.testing.assert_array_equal(ep.read("observations/qpos"), ep_truth.observations["joint_positions"])
+        assert json.loads(ep.metadata_raw) == {"sim": True}
+        image = ep.read("observations/image_wrist")
+        want = ep_truth.observations["image_wrist"]
+        assert image.shape == want.shape and image.dtype == np.uint8
+        if compressed:
+            assert np.abs(image.astype(int) - want).mean() < 12  # JPEG is lossy
+        else:
+            np.testing.assert_array_equal(image, want)
+        assert ep.read_slice("observations/image_wrist", 2, 4).shape == (2,) + want.shape[1:]
+
+
+def test_grouped_file_and_seed_variant(tmp_path):
+    from democli.formats.writer import write_episode
+
+    episodes = [make_episode(3, i)[0] for i in range(2)]
+    path = tmp_path / "many.h5"
+    with h5py.File(path, "w") as f:
+        for i, ep in enumerate(episodes):
+            g = f.create_group(f"episode_{i:06d}")
+            for k, v in ep.observations.items():
+                g.create_dataset(f"obs/{k}", data=v)
+            g.create_dataset("obs/depth", data=np.zeros((len(ep.timestamps), 4, 5), dtype=np.uint16))
+            g.create_dataset("actions", data=ep.actions["delta_ee"])
+            g.create_dataset("metadata", data=json.dumps({"task_id": "t", "success": True}))
+    inp = open_input(path)
+    assert inp.format == "grouped" and [r.id for r in inp.refs] == ["episode_000000", "episode_000001"]
+    with inp.open(inp.refs[1]) as ep:
+        np.testing.assert_array_equal(ep.read("observations/ee_pose"), episodes[1].observations["ee_pose"])
+        np.testing.assert_array_equal(ep.read("actions/action"), episodes[1].actions["delta_ee"])
+        assert ep.arrays["observations/depth"].shape == (len(episodes[1].timestamps), 4, 5)
+        assert json.loads(ep.metadata_raw)["task_id"] == "t"
+
+    variant = tmp_path / "variant"
+    variant.mkdir()
+    ep = episodes[0]
+    write_episode(variant / "ep.h5", timestamps=ep.timestamps, observations=ep.observations,
+                  actions=ep.actions["delta_ee"], metadata=None)
+    with h5py.File(variant / "ep.h5", "r+") as f:
+        f.attrs["task_id"] = "pick"
+        f.attrs["success"] = True
+    inp = open_input(variant)
+    with inp.open(inp.refs[0]) as e:
+        np.testing.assert_array_equal(e.read("actions/action"), ep.actions["delta_ee"])
+        assert json.loads(e.metadata_raw) == {"success": True, "task_id": "pick"}
