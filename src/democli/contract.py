@@ -12,6 +12,7 @@ import json
 import math
 import re
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -112,7 +113,7 @@ class Contract:
     path: str | None = field(default=None, compare=False)
     lines: dict[str, int] = field(default_factory=dict, compare=False, repr=False)
 
-    @property
+    @cached_property
     def keys(self) -> dict[str, KeySpec]:
         """Every declared key by its dataset path (``observations/x``, ``actions/y``)."""
         out = {spec.path: spec for spec in self.observations.values()}

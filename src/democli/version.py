@@ -49,9 +49,12 @@ def canonical_json(obj) -> bytes:
 
 
 def _stream(path, h) -> None:
-    with open(path, "rb") as f:
-        while block := f.read(_BLOCK):
-            h.update(block)
+    # A reused buffer: reading into fresh bytes objects costs more than hashing them.
+    buf = bytearray(_BLOCK)
+    view = memoryview(buf)
+    with open(path, "rb", buffering=0) as f:
+        while n := f.readinto(buf):
+            h.update(view[:n])
 
 
 def sha256_file(path) -> str:

@@ -54,16 +54,21 @@ def to_frames(t: np.ndarray, grid: np.ndarray, values: np.ndarray) -> np.ndarray
     return values[idx]
 
 
-def smoothed(t: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    grid, dt = uniform_grid(t)
-    return grid, gaussian_smooth(resample(t, x, grid), SMOOTHING_SIGMA_S / dt), dt
+Grid = tuple[np.ndarray, float]
 
 
-def jerk_magnitude(t: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """|d³x/dt³| per original frame, after the documented smoothing; zeros when too short."""
+def smoothed(t: np.ndarray, x: np.ndarray, grid: Grid | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    points, dt = grid if grid is not None else uniform_grid(t)
+    return points, gaussian_smooth(resample(t, x, points), SMOOTHING_SIGMA_S / dt), dt
+
+
+def jerk_magnitude(t: np.ndarray, x: np.ndarray, grid: Grid | None = None) -> np.ndarray:
+    """|d³x/dt³| per original frame, after the documented smoothing; zeros when too short.
+
+    ``grid`` is ``uniform_grid(t)`` when the caller already has it (it is the costly part)."""
     if len(t) < 5:
         return np.zeros(len(t))
-    grid, xs, dt = smoothed(t, x)
+    grid, xs, dt = smoothed(t, x, grid)
     if len(grid) < 5:
         return np.zeros(len(t))
     # A centred third difference over 4 samples sits between samples i+1 and i+2; assign it to both.
@@ -75,11 +80,11 @@ def jerk_magnitude(t: np.ndarray, x: np.ndarray) -> np.ndarray:
     return to_frames(t, grid, on_grid)
 
 
-def speed(t: np.ndarray, x: np.ndarray, window_s: float = 0.5) -> np.ndarray:
+def speed(t: np.ndarray, x: np.ndarray, window_s: float = 0.5, grid: Grid | None = None) -> np.ndarray:
     """Speed per frame as displacement over a window of about ``window_s``: robust to sensor noise."""
     if len(t) < 2:
         return np.zeros(len(t))
-    grid, dt = uniform_grid(t)
+    grid, dt = grid if grid is not None else uniform_grid(t)
     xs = resample(t, x, grid)
     half = max(1, int(round(window_s / dt / 2)))
     ahead = np.concatenate([xs[half:], np.repeat(xs[-1:], half, axis=0)])

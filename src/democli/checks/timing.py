@@ -189,7 +189,7 @@ def idle_pause(view: EpisodeView):
     for _path, pos in positions:
         if not np.isfinite(pos).all():
             return
-        still &= smoothing.speed(ts, pos) < IDLE_SPEED
+        still &= smoothing.speed(ts, pos, grid=view.grid) < IDLE_SPEED
     idle = still & _no_command(view, len(ts))
     long_runs = [(a, b) for a, b in runs(idle) if ts[b] - ts[a] > view.contract.max_pause_s]
     mask = np.zeros(len(ts), dtype=bool)

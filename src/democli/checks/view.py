@@ -118,6 +118,13 @@ class EpisodeView:
         return ts
 
     @cached_property
+    def grid(self):
+        """The uniform smoothing grid of the clean timestamps (shared by jerk and idle rules)."""
+        from democli.checks.smoothing import uniform_grid
+
+        return uniform_grid(self.clean_timestamps) if self.clean_timestamps is not None else None
+
+    @cached_property
     def metadata(self) -> tuple[dict | None, str | None]:
         """(metadata, None) or (None, the reason it is unusable)."""
         ep = self.episode

@@ -33,25 +33,45 @@ def _h5py():
     return h5py
 
 
-def _dataset_problem(h5py, dset, path: str) -> Blocked | None:
-    if dset.is_virtual:
-        for source in dset.virtual_sources():
-            if source.file_name not in (".", ""):
-                return Blocked(path, "external",
-                               f"virtual dataset with a source in another file ({source.file_name}); not followed")
-    if dset.external:
-        name = dset.external[0][0]
-        name = name.decode("utf-8", "replace") if isinstance(name, bytes) else str(name)
+def _text(value) -> str:
+    return value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
+
+
+def _dataset_problem(h5py, dcpl, path: str) -> Blocked | None:
+    """Why a dataset must not be read, from its creation properties alone (nothing is opened)."""
+    layout = dcpl.get_layout()
+    if layout == h5py.h5d.VIRTUAL:
+        for i in range(dcpl.get_virtual_count()):
+            source = _text(dcpl.get_virtual_filename(i))
+            if source not in (".", ""):
+                return Blocked(path, "external", f"virtual dataset with a source in another file ({source}); "
+                                                 "not followed")
+    if dcpl.get_external_count():
+        name = _text(dcpl.get_external(0)[0])
         return Blocked(path, "external", f"external raw storage in another file ({name}); not read")
-    dcpl = dset.id.get_create_plist()
     for i in range(dcpl.get_nfilters()):
         code, _flags, _values, name = dcpl.get_filter(i)
         if not h5py.h5z.filter_avail(code):
-            label = name.decode("utf-8", "replace") if isinstance(name, bytes) else str(name)
             return Blocked(path, "filter",
-                           f"needs HDF5 filter {code} ({label or 'unknown'}), which is not built in; "
+                           f"needs HDF5 filter {code} ({_text(name) or 'unknown'}), which is not built in; "
                            "dynamically loaded filter plugins are disabled")
     return None
+
+
+_FILTER_NAMES = {1: "gzip", 2: "shuffle", 3: "fletcher32", 4: "szip", 32000: "lzf"}
+
+
+def describe_dataset(h5py, path: str, dsid) -> ArrayInfo | Blocked:
+    """Shape, dtype, chunks and compression of a low-level dataset id, or why it must not be read."""
+    dcpl = dsid.get_create_plist()
+    problem = _dataset_problem(h5py, dcpl, path)
+    if problem is not None:
+        return problem
+    chunks = tuple(dcpl.get_chunk()) if dcpl.get_layout() == h5py.h5d.CHUNKED else None
+    filters = [dcpl.get_filter(i)[0] for i in range(dcpl.get_nfilters())]
+    compression = next((_FILTER_NAMES.get(code, str(code)) for code in filters if code not in (2, 3)), None)
+    return ArrayInfo(shape=tuple(int(n) for n in dsid.shape), dtype=str(dsid.dtype), chunks=chunks,
+                     compression=compression)
 
 
 class CanonicalEpisode(Episode):
@@ -68,22 +88,23 @@ class CanonicalEpisode(Episode):
             raise
 
     def _index(self, h5py) -> None:
-        f = self._file
+        """List every link with the low-level API: nothing is resolved or opened except plain
+        datasets reached by hard links, and those only to read their creation properties."""
+        fid = self._file.id
         soft: list[tuple[str, str]] = []
 
-        def visit(name: str) -> None:
-            link = f.get(name, getlink=True)
-            if isinstance(link, h5py.ExternalLink):
-                self.blocked[name] = Blocked(name, "external",
-                                             f"external link to {link.filename}:{link.path}; not followed")
-            elif isinstance(link, h5py.SoftLink):
-                soft.append((name, link.path))
-            else:
-                obj = f.get(name)
-                if isinstance(obj, h5py.Dataset):
-                    self._add(h5py, name, obj)
+        def visit(raw: bytes, info) -> None:
+            name = raw.decode("utf-8", "replace")
+            if info.type == h5py.h5l.TYPE_EXTERNAL:
+                filename, target = fid.links.get_val(raw)
+                self.blocked[name] = Blocked(name, "external", f"external link to {_text(filename)}:"
+                                                               f"{_text(target)}; not followed")
+            elif info.type == h5py.h5l.TYPE_SOFT:
+                soft.append((name, _text(fid.links.get_val(raw))))
+            elif info.type == h5py.h5l.TYPE_HARD and h5py.h5o.get_info(fid, raw).type == h5py.h5o.TYPE_DATASET:
+                self._add(h5py, name, h5py.h5d.open(fid, raw))
 
-        f.visit_links(visit)
+        fid.links.visit(visit, info=True)
         # A soft link is followed only onto a plain dataset of this file already indexed,
         # so it can never lead through an external link.
         for name, target in soft:
@@ -94,16 +115,21 @@ class CanonicalEpisode(Episode):
             elif target in self.blocked:
                 self.blocked[name] = self.blocked[target]
 
-    def _add(self, h5py, name: str, dset) -> None:
-        problem = _dataset_problem(h5py, dset, name)
-        if problem is not None:
-            self.blocked[name] = problem
-            return
-        self._datasets[name] = dset
-        self.arrays[name] = ArrayInfo(
-            shape=tuple(int(s) for s in dset.shape), dtype=str(dset.dtype),
-            chunks=tuple(dset.chunks) if dset.chunks else None, compression=dset.compression,
-        )
+    def _add(self, h5py, name: str, dsid) -> None:
+        described = describe_dataset(h5py, name, dsid)
+        if isinstance(described, Blocked):
+            self.blocked[name] = described
+        else:
+            self._datasets[name] = dsid
+            self.arrays[name] = described
+
+    def _dataset(self, path: str):
+        import h5py
+
+        dset = self._datasets[path]
+        if not isinstance(dset, h5py.Dataset):  # opened low-level while indexing; wrapped on first read
+            dset = self._datasets[path] = h5py.Dataset(dset)
+        return dset
 
     def _read_metadata(self) -> None:
         if "metadata" not in self._file.attrs:
@@ -124,10 +150,10 @@ class CanonicalEpisode(Episode):
             self.metadata_error = f"the metadata attribute is {type(value).__name__}, not a JSON string"
 
     def read(self, path: str) -> np.ndarray:
-        return self._datasets[path][()]
+        return self._dataset(path)[()]
 
     def read_slice(self, path: str, start: int, stop: int) -> np.ndarray:
-        return self._datasets[path][start:stop]
+        return self._dataset(path)[start:stop]
 
     def close(self) -> None:
         self._file.close()

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from democli.formats.canonical import CanonicalEpisode, _dataset_problem, _h5py
-from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef
+from democli.formats.canonical import CanonicalEpisode, _h5py, describe_dataset
+from democli.formats.episode import Blocked, Episode, EpisodeRef
 
 
 def plain(value):
@@ -91,13 +91,12 @@ class MappedH5Episode(Episode):
         dset = f[h5path]
         if not isinstance(dset, h5py.Dataset):
             return
-        problem = _dataset_problem(h5py, dset, path)
-        if problem is not None:
-            self.blocked[path] = problem
+        described = describe_dataset(h5py, path, dset.id)
+        if isinstance(described, Blocked):
+            self.blocked[path] = described
             return
         self._datasets[path] = dset
-        self.arrays[path] = ArrayInfo(tuple(int(s) for s in dset.shape), str(dset.dtype),
-                                      tuple(dset.chunks) if dset.chunks else None, dset.compression)
+        self.arrays[path] = described
 
     def read(self, path: str) -> np.ndarray:
         return self._datasets[path][()]
