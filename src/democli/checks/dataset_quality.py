@@ -1,0 +1,27 @@
+"""Q2xx: dataset-level quality that filter reports (operators, coverage)."""
+
+from __future__ import annotations
+
+from democli.checks.base import framework_rule
+
+
+@framework_rule("Q201", "quality.operator", "warning")
+def operator_flagged():
+    """An operator's success rate is under ``quality.min_operator_success``, or the coefficient of
+    variation of their episode durations is over ``quality.max_duration_variance``.
+
+    One struggling or inconsistent operator can supply a large share of a dataset's bad
+    demonstrations; the fix is retraining or re-collecting, not silent filtering. Emitted by
+    ``democli filter`` with the operator's numbers; ``key`` is ``metadata/operator_id``.
+    """
+
+
+@framework_rule("Q202", "quality.coverage_cell", "warning")
+def coverage_under_filled():
+    """A cell of the contract's ``coverage.axes`` product holds fewer than ``coverage.min_per_cell``
+    episodes (after filtering).
+
+    A policy never shown the bottle on table C will not handle it; the list of under-filled
+    cells is the collection quota a team needs next. Emitted by ``democli filter``; ``key`` names
+    the cell (``coverage/task_variant=pick_mug,object_id=mug_2,...``).
+    """

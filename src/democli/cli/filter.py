@@ -1,0 +1,46 @@
+"""democli filter"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from democli.cli import common
+from democli.cli.app import app
+
+
+@app.command("filter")
+def filter_command(
+    input: Path = typer.Argument(..., help="A version folder (or, without -o, any readable input)."),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the filtered version here."),
+    drop_bottom: float = typer.Option(0.10, "--drop-bottom", help="Share of each task variant's ranked episodes "
+                                                                  "to drop by composite score."),
+    weights: Optional[str] = typer.Option(None, "--weights", help="success=…,smoothness=…,efficiency=…,"
+                                                                  "duration=…,pauses=… (others keep defaults)."),
+    keep_failures: bool = typer.Option(False, "--keep-failures", help="Keep every failed episode, labelled."),
+    contract: Optional[Path] = common.CONTRACT,
+    input_format: str = common.INPUT_FORMAT,
+    report_format: str = common.REPORT_FORMAT,
+    report_file: Optional[Path] = common.REPORT_FILE,
+    fail_on: str = common.FAIL_ON,
+    workers: Optional[int] = common.WORKERS,
+    executor: str = common.EXECUTOR,
+    force: bool = common.FORCE,
+    new_contract: bool = common.NEW_CONTRACT,
+) -> None:
+    """Score episodes (success, smoothness, efficiency, duration, pauses); drop failures and the bottom share."""
+    from democli.cli.split import finish, run_options
+    from democli.pipeline.filter import filter_episodes
+    from democli.report import FORMATS
+
+    common.check_choice(report_format, FORMATS, "--report-format")
+    common.check_choice(fail_on, ("error", "warning", "none"), "--fail-on")
+    result = filter_episodes(input, out=out, contract=contract, drop_bottom=drop_bottom, weights=weights,
+                             keep_failures=keep_failures, new_contract=new_contract, input_format=input_format,
+                             run=run_options(workers, executor, force, None))
+    f = result.report["filter"]
+    typer.echo(f"filter: kept {f['kept']}, dropped {f['removed']['failure']} failures and "
+               f"{f['removed']['score']} by score", err=True)
+    finish(result, report_format, report_file, fail_on, f"wrote {result.out}")

@@ -1,0 +1,42 @@
+"""democli normalize"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from democli.cli import common
+from democli.cli.app import app
+
+
+@app.command()
+def normalize(
+    input: Path = typer.Argument(..., help="A version folder with splits.json."),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the new version (with stats.json) here."),
+    all_episodes: bool = typer.Option(False, "--all-episodes", help="Use every episode, not only train "
+                                                                    "(recorded in stats.json)."),
+    contract: Optional[Path] = common.CONTRACT,
+    input_format: str = common.INPUT_FORMAT,
+    report_format: str = common.REPORT_FORMAT,
+    report_file: Optional[Path] = common.REPORT_FILE,
+    fail_on: str = common.FAIL_ON,
+    workers: Optional[int] = common.WORKERS,
+    executor: str = common.EXECUTOR,
+    force: bool = common.FORCE,
+    new_contract: bool = common.NEW_CONTRACT,
+) -> None:
+    """Per-feature statistics (LeRobot's keys) over the train split; episode files are never rewritten."""
+    from democli.cli.split import finish, run_options
+    from democli.pipeline.normalize import normalize as run_normalize
+    from democli.report import FORMATS
+
+    common.check_choice(report_format, FORMATS, "--report-format")
+    common.check_choice(fail_on, ("error", "warning", "none"), "--fail-on")
+    result = run_normalize(input, out=out, contract=contract, all_episodes=all_episodes,
+                           new_contract=new_contract, input_format=input_format,
+                           run=run_options(workers, executor, force, None))
+    typer.echo(f"normalize: {len(result.stats['features'])} features over {result.stats['episode_count']} "
+               f"{result.stats['episodes']} episodes", err=True)
+    finish(result, report_format, report_file, fail_on, f"wrote {result.out}")

@@ -1,0 +1,135 @@
+"""filter: quality metrics and composite scores; with -o, a version without the dropped episodes."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from democli import __version__
+from democli.checks.view import EpisodeView
+from democli.contract import Contract
+from democli.errors import UsageError
+from democli.executors import Failure
+from democli.formats import READERS, open_input
+from democli.formats.episode import EpisodeRef
+from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
+                              resolve_contract, run_map, write_version)
+from democli.pipeline.split import base_report, same_episodes_plan
+from democli.stages import filter as stage
+from democli.stages.metrics import episode_metrics, parse_weights
+
+
+@dataclass
+class FilterResult:
+    report: dict[str, Any]
+    quality: dict[str, Any]
+    removed: list[dict[str, Any]]
+    out: Path | None = None
+    cleaned: list[Path] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class FilterContext:
+    root: str
+    contract: Contract
+
+
+def measure(ctx: FilterContext, ref: EpisodeRef) -> dict[str, Any]:
+    """Metadata and raw quality metrics of one episode (runs in a worker)."""
+    with READERS[ref.format].open(Path(ctx.root), ref) as episode:
+        view = EpisodeView(episode, ctx.contract)
+        metadata, _ = view.metadata
+        return {"id": ref.id, "metadata": metadata, "metrics": episode_metrics(view)}
+
+
+def _failed(ref: EpisodeRef, failure: Failure) -> dict:
+    return {"id": ref.id, "metadata": None, "metrics": {}, "error": failure.message}
+
+
+def _annotation(root: Path, eid: str) -> dict | None:
+    path = root / "annotations" / f"{eid}.json"
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except ValueError:
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _finding(code: str, key: str, message: str) -> dict[str, Any]:
+    return {"code": code, "severity": "warning", "episode": None, "key": key, "frames": None, "message": message}
+
+
+def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
+                    drop_bottom: float = 0.10, weights: str | None = None, keep_failures: bool = False,
+                    new_contract: bool = False, input_format: str = "auto",
+                    run: RunOptions | None = None) -> FilterResult:
+    """Score every episode, decide drops (DESIGN §6); with ``out``, write the filtered version."""
+    if not 0 <= drop_bottom < 1:
+        raise UsageError(f"--drop-bottom must be at least 0 and below 1, got {drop_bottom:g}")
+    w = parse_weights(weights)
+    run = run or RunOptions()
+    inp = open_input(Path(input_path), input_format)
+    if out is not None:
+        require_version(inp, "filter")
+    resolved = resolve_contract(inp, contract, new_contract)
+    c = resolved.contract
+    raw = run_map(measure, FilterContext(str(inp.root), c), list(inp.refs), run, _failed)
+    findings = [{"code": "F106", "severity": "error", "episode": r["id"], "key": None, "frames": None,
+                 "message": f"reading the episode failed: {r['error']}; kept, unscored"}
+                for r in sorted(raw, key=lambda r: r["id"]) if r.get("error")]
+    records = stage.prepare([{**r, "annotation": _annotation(inp.root, r["id"])} for r in raw if not r.get("error")])
+    decisions = stage.decide(records, w, drop_bottom, keep_failures)
+    operators = stage.operator_report(records, c.min_operator_success, c.max_duration_variance)
+    kept_records = [r for r in records if decisions[r["id"]]["dropped"] is None]
+    coverage = stage.coverage_report(kept_records, c.coverage_axes, c.metadata_allowed, c.min_per_cell)
+    for op, row in operators.items():
+        if row["flags"]:
+            findings.append(_finding("Q201", "metadata/operator_id",
+                                     f"operator {op}: {'; '.join(row['flags'])} ({row['episodes']} episodes)"))
+    for cell in coverage["under_filled"]:
+        name = ",".join(f"{k}={v}" for k, v in cell["cell"].items())
+        findings.append(_finding("Q202", f"coverage/{name}",
+                                 f"{cell['episodes']} episodes in {name}; {cell['needed']} more needed "
+                                 f"(min_per_cell {coverage['min_per_cell']})"))
+    episodes_q, removed = {}, []
+    for r in records:
+        d = decisions[r["id"]]
+        entry = {"metrics": r["metrics"], "success": r["success"], "success_source": r["success_source"],
+                 "variant": r["variant"], "operator": r["operator"], "failure_mode": r["failure_mode"],
+                 **{k: v for k, v in d.items() if k != "dropped"}}
+        if d["dropped"] is None:
+            episodes_q[r["id"]] = entry
+        else:
+            message = ("failed and not tagged as an intended failure (no failure_mode)" if d["dropped"] == "failure"
+                       else f"score {d['score']:.4f} in the bottom {drop_bottom:g} of {r['variant']}")
+            removed.append({"episode": r["id"], "reason": d["dropped"], "codes": [], "message": message,
+                            "kept": None, "distance": None, "score": d.get("score"),
+                            "metrics": {**r["metrics"], **{k: v for k, v in entry.items() if k != "metrics"}}})
+    quality = {"democli": __version__, "weights": w, "drop_bottom": drop_bottom, "keep_failures": keep_failures,
+               "episodes": episodes_q, "operators": operators, "coverage": coverage}
+    report = base_report("filter", c, len(raw), findings)
+    counts = {"failure": sum(1 for x in removed if x["reason"] == "failure"),
+              "score": sum(1 for x in removed if x["reason"] == "score")}
+    report["filter"] = {"kept": len(episodes_q), "removed": counts, "operators": operators,
+                        "under_filled": coverage["under_filled"]}
+    result = FilterResult(report, quality, removed)
+    if out is not None:
+        result.out = Path(out)
+        dropped = {x["episode"] for x in removed}
+        episodes_m, files = same_episodes_plan(inp, {e["id"] for e in inp.manifest["episodes"]} - dropped)
+        sidecars: dict[str, Any] = dict(carried_sidecars(inp))
+        for rel in list(sidecars):  # a dropped episode's annotation leaves with it
+            if rel.startswith("annotations/") and Path(rel).stem in dropped:
+                del sidecars[rel]
+        sidecars["quality.json"] = quality
+        sidecars["removed.json"] = {"stage": "filter", "removed": removed}
+        sidecars["reports/filter.json"] = report
+        options = {"drop_bottom": drop_bottom, "weights": w, "keep_failures": keep_failures}
+        plan = VersionPlan("filter", options, inp.manifest["name"], resolved, episodes_m, files, sidecars,
+                           parent_ref(inp, Path(out)))
+        result.cleaned = write_version(Path(out), plan, run.force)
+    return result

@@ -1,0 +1,181 @@
+"""split: assign every episode to train / val / test; with -o, write splits.json into a new version."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from democli import __version__
+from democli.checks.view import EpisodeView
+from democli.contract import Contract
+from democli.errors import InputError, UsageError
+from democli.executors import Failure
+from democli.formats import Input, open_input
+from democli.formats.episode import EpisodeRef
+from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref,
+                              require_version, resolve_contract, run_map, write_version)
+from democli.stages import split as stage
+from democli.version import MANIFEST, read_manifest
+
+
+@dataclass
+class SplitResult:
+    report: dict[str, Any]
+    splits: dict[str, Any]
+    out: Path | None = None
+    cleaned: list[Path] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class SplitContext:
+    root: str
+    contract: Contract
+
+
+def episode_facts(ctx: SplitContext, ref: EpisodeRef) -> dict[str, Any]:
+    """Metadata and a few action frames of one episode (runs in a worker)."""
+    from democli.formats import READERS
+
+    with READERS[ref.format].open(Path(ctx.root), ref) as episode:
+        view = EpisodeView(episode, ctx.contract)
+        metadata, _ = view.metadata
+        arrays = {p: view.values(p) for p, _spec in view.value_keys() if p.startswith("actions/")}
+        return {"id": ref.id, "metadata": metadata, "samples": stage.sample_actions(arrays)}
+
+
+def _failed(ref: EpisodeRef, failure: Failure) -> dict:
+    return {"id": ref.id, "metadata": None, "samples": {}, "error": failure.message}
+
+
+def parse_ratios(text: str | None, default: dict[str, float]) -> dict[str, float]:
+    if not text:
+        return {k: float(default.get(k, 0.0)) for k in stage.SPLITS}
+    out = {k: 0.0 for k in stage.SPLITS}
+    for part in text.split(","):
+        name, sep, value = part.strip().partition("=")
+        if not sep or name not in stage.SPLITS:
+            raise UsageError(f"--ratios: {part.strip()!r} should be NAME=NUMBER with NAME train, val or test")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise UsageError(f"--ratios: {name}={value!r} is not a number") from None
+        if not 0 <= out[name] <= 1:
+            raise UsageError(f"--ratios: {name} must be between 0 and 1, got {value}")
+    if abs(sum(out.values()) - 1.0) > 1e-6:
+        raise UsageError(f"--ratios must add up to 1, they add up to {sum(out.values()):g}")
+    return out
+
+
+def make_policy(contract: Contract, seed: int | None, ratios: str | None, group_by: str | None,
+                stratify_by: str | None) -> stage.Policy:
+    s = contract.split or {}
+    strat = tuple(x.strip() for x in stratify_by.split(",") if x.strip()) if stratify_by is not None \
+        else tuple(s.get("stratify_by", ()))
+    return stage.Policy(ratios=parse_ratios(ratios, s.get("ratios") or {"train": 0.8, "val": 0.1, "test": 0.1}),
+                        stratify_by=strat,
+                        group_by=(group_by or None) if group_by is not None else s.get("group_by"),
+                        holdout={k: tuple(v) for k, v in (s.get("holdout") or {}).items()},
+                        seed=int(s.get("seed", 0)) if seed is None else seed)
+
+
+def previous_splits(inp: Input, extra: Path | None) -> tuple[dict[str, str], str | None]:
+    """Assignments to keep: --previous (a version or a splits.json), else the lineage's nearest splits.json."""
+    if extra is not None:
+        path = Path(extra) / "splits.json" if Path(extra).is_dir() else Path(extra)
+        if not path.is_file():
+            raise UsageError(f"--previous {extra}: no splits.json there")
+        return _read_splits(path), str(extra)
+    if inp.manifest is None:
+        return {}, None
+    root, manifest, hops = inp.root, inp.manifest, 0
+    while manifest is not None and hops < 1000:
+        if (root / "splits.json").is_file() and "splits.json" in manifest.get("sidecars", {}):
+            return _read_splits(root / "splits.json"), "lineage"
+        parent = manifest.get("parent")
+        if not parent:
+            break
+        root = (root / parent["path"]).resolve()
+        manifest = read_manifest(root) if (root / MANIFEST).is_file() else None
+        hops += 1
+    return {}, None
+
+
+def _read_splits(path: Path) -> dict[str, str]:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        episodes = doc["episodes"]
+        if not isinstance(episodes, dict) or not all(v in stage.SPLITS for v in episodes.values()):
+            raise ValueError("episodes must map ids to train, val or test")
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path} is not a democli splits.json: {exc}") from None
+    return dict(episodes)
+
+
+def same_episodes_plan(inp: Input, keep: set[str] | None = None) -> tuple[list[dict], dict[str, Path]]:
+    """The input's manifest entries (those in ``keep``, or all) and their files, linked not copied."""
+    episodes, files = [], {}
+    for e in inp.manifest["episodes"]:
+        if keep is not None and e["id"] not in keep:
+            continue
+        episodes.append(e)
+        files[e["source"]["path"]] = inp.root / e["source"]["path"]
+    return episodes, files
+
+
+def base_report(stage_name: str, contract: Contract, checked: int, findings: list[dict]) -> dict[str, Any]:
+    counts: dict[str, int] = {}
+    for f in findings:
+        counts[f["code"]] = counts.get(f["code"], 0) + 1
+    errs = {f["episode"] for f in findings if f["episode"] and f["severity"] == "error"}
+    warns = {f["episode"] for f in findings if f["episode"] and f["severity"] == "warning"}
+    return {"democli": __version__, "stage": stage_name, "contract": contract.info(),
+            "episodes": {"checked": checked, "with_errors": len(errs), "with_warnings": len(warns)},
+            "counts": dict(sorted(counts.items())), "findings": findings}
+
+
+def split(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
+          seed: int | None = None, ratios: str | None = None, group_by: str | None = None,
+          stratify_by: str | None = None, previous: Path | None = None, new_contract: bool = False,
+          input_format: str = "auto", run: RunOptions | None = None) -> SplitResult:
+    """Assign every episode of input_path to a split (DESIGN §6); with ``out``, write the version."""
+    run = run or RunOptions()
+    inp = open_input(Path(input_path), input_format)
+    if out is not None:
+        require_version(inp, "split")
+    resolved = resolve_contract(inp, contract, new_contract)
+    policy = make_policy(resolved.contract, seed, ratios, group_by, stratify_by)
+    old, old_source = previous_splits(inp, previous)
+    facts = run_map(episode_facts, SplitContext(str(inp.root), resolved.contract), list(inp.refs), run, _failed)
+    ids = [ref.id for ref in inp.refs]
+    if inp.manifest is not None:
+        ids = [e["id"] for e in inp.manifest["episodes"]]
+    by_id = {f["id"]: f for f in facts}
+    episodes = [{"id": i, "metadata": by_id[i]["metadata"] if i in by_id else None} for i in ids]
+    result, groups = stage.split_episodes(episodes, policy, old)
+    doc = stage.splits_document(result, policy, __version__)
+    findings = [{"code": "F106", "severity": "error", "episode": f["id"], "key": None, "frames": None,
+                 "message": f"reading the episode failed: {f['error']}; assigned by its id alone"}
+                for f in sorted(facts, key=lambda f: f["id"]) if f.get("error")]
+    report = base_report("split", resolved.contract, len(result), findings)
+    kept = sum(1 for i in result if i in old)
+    report["split"] = {
+        "counts": doc["counts"], "groups": len(groups), "policy": policy.to_dict(),
+        "kept_from_previous": kept, "previous": old_source,
+        "strata": stage.strata_deviation(groups, result, policy),
+        "action_distance": stage.action_distances({f["id"]: f["samples"] for f in facts}, result),
+    }
+    res = SplitResult(report, doc)
+    if out is not None:
+        res.out = Path(out)
+        episodes_m, files = same_episodes_plan(inp)
+        sidecars: dict[str, Any] = dict(carried_sidecars(inp))
+        sidecars["splits.json"] = doc
+        sidecars["reports/split.json"] = report
+        options = {"seed": policy.seed, "policy": policy.to_dict(),
+                   "previous": "given" if previous is not None else None}
+        plan = VersionPlan("split", options, inp.manifest["name"], resolved, episodes_m, files, sidecars,
+                           parent_ref(inp, Path(out)))
+        res.cleaned = write_version(Path(out), plan, run.force)
+    return res

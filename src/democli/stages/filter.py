@@ -1,0 +1,107 @@
+"""filter: which episodes to drop, the operator report and the coverage report (docs/filter.md).
+
+Pure functions of per-episode records ``{"id", "metadata", "annotation", "metrics"}``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from democli.stages.metrics import resolve_success, score_episodes
+
+
+def _text(value: Any) -> str:
+    return value if isinstance(value, str) else json.dumps(value, sort_keys=True)
+
+
+def prepare(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Add success (by precedence), its source, variant, operator and failure_mode to each record."""
+    out = []
+    for r in sorted(records, key=lambda r: r["id"]):
+        md = r.get("metadata") or {}
+        success, source = resolve_success(md, r.get("annotation"))
+        out.append({**r, "success": success, "success_source": source, "variant": _text(md.get("task_variant")),
+                    "operator": md.get("operator_id"), "failure_mode": md.get("failure_mode")})
+    return out
+
+
+def decide(records: list[dict[str, Any]], weights: dict[str, float], drop_bottom: float,
+           keep_failures: bool) -> dict[str, dict[str, Any]]:
+    """Per id: ``{"label", "dropped" (None | "failure" | "score"), "score", ...}``.
+
+    Failures not tagged as intended (``failure_mode`` set, or ``keep_failures``) are
+    dropped; tagged ones are kept, labelled and never ranked. Of the rest, the lowest
+    ``floor(drop_bottom * n)`` of each task variant by score, ties by id, are dropped.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    ranked = []
+    for r in records:
+        if r["success"] is False:
+            intended = bool(r["failure_mode"]) or keep_failures
+            out[r["id"]] = {"label": "intended_failure" if intended else "failure",
+                            "dropped": None if intended else "failure", "score": None}
+        else:
+            ranked.append(r)
+    scores = score_episodes(ranked, weights)
+    by_variant: dict[str, list[dict]] = {}
+    for r in ranked:
+        by_variant.setdefault(r["variant"], []).append(r)
+    for variant, group in sorted(by_variant.items()):
+        order = sorted(group, key=lambda r: (scores[r["id"]]["score"], r["id"]))
+        cut = math.floor(drop_bottom * len(group) + 1e-9)
+        for rank, r in enumerate(order):
+            out[r["id"]] = {"label": "ranked", "dropped": "score" if rank < cut else None,
+                            "rank_in_variant": rank, **scores[r["id"]]}
+    return out
+
+
+def operator_report(records: list[dict[str, Any]], min_success: float, max_cv: float) -> dict[str, Any]:
+    """Per operator: episodes, success rate, mean duration and its coefficient of variation, smoothness."""
+    by_op: dict[str, list[dict]] = {}
+    for r in records:
+        by_op.setdefault(_text(r["operator"]), []).append(r)
+    out = {}
+    for op, rs in sorted(by_op.items()):
+        known = [r["success"] for r in rs if r["success"] is not None]
+        durations = np.array([r["metrics"]["duration_s"] for r in rs if r["metrics"].get("duration_s") is not None])
+        smooth = [r["metrics"]["smoothness"] for r in rs if r["metrics"].get("smoothness") is not None]
+        rate = sum(known) / len(known) if known else None
+        mean = float(durations.mean()) if durations.size else None
+        cv = float(durations.std() / durations.mean()) if durations.size and durations.mean() > 0 else None
+        flags = []
+        if rate is not None and rate < min_success:
+            flags.append(f"success rate {rate:.0%} under {min_success:.0%}")
+        if cv is not None and cv > max_cv:
+            flags.append(f"duration coefficient of variation {cv:.2f} over {max_cv:g}")
+        out[op] = {"episodes": len(rs), "success_rate": rate, "mean_duration_s": mean, "duration_cv": cv,
+                   "smoothness": float(np.mean(smooth)) if smooth else None, "flags": flags}
+    return out
+
+
+def coverage_report(records: list[dict[str, Any]], axes: tuple[str, ...], allowed: dict[str, tuple],
+                    min_per_cell: int) -> dict[str, Any]:
+    """Counts over the Cartesian product of the axes' values (declared allowed values plus those seen)."""
+    if not axes:
+        return {"axes": [], "cells": [], "under_filled": [], "min_per_cell": min_per_cell}
+    values = []
+    for a in axes:
+        seen = {_text((r.get("metadata") or {}).get(a)) for r in records}
+        values.append(sorted(seen | {_text(v) for v in allowed.get(a, ())}))
+    counts: dict[tuple, int] = {}
+    for r in records:
+        md = r.get("metadata") or {}
+        cell = tuple(_text(md.get(a)) for a in axes)
+        counts[cell] = counts.get(cell, 0) + 1
+    cells, under = [], []
+    for cell in itertools.product(*values):
+        n = counts.get(cell, 0)
+        row = {"cell": dict(zip(axes, cell)), "episodes": n}
+        cells.append(row)
+        if n < min_per_cell:
+            under.append({**row, "needed": min_per_cell - n})
+    return {"axes": list(axes), "min_per_cell": min_per_cell, "cells": cells, "under_filled": under}

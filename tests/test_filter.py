@@ -1,0 +1,187 @@
+"""filter: injected low-quality episodes rank lowest and go; intended failures stay labelled;
+an operator with a 60% success rate is flagged; coverage names the under-filled cells."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from democli.errors import UsageError
+from democli.formats.writer import write_episode
+from democli.pipeline import RunOptions
+from democli.pipeline.filter import filter_episodes
+from democli.pipeline.validate import validate
+from democli.stages.metrics import parse_weights, resolve_success
+from democli.synth import make_episode, synthesize
+
+RUN = RunOptions(workers=0, cache_dir=None)
+SEED = 13
+N = 48
+
+
+def _write(folder: Path, index: int, ep) -> None:
+    write_episode(folder / f"episode_{index:06d}.h5", timestamps=ep.timestamps, observations=ep.observations,
+                  actions=ep.actions, metadata=ep.metadata, observation_timestamps=ep.observation_timestamps,
+                  raw=ep.raw)
+
+
+def jerky(ep):
+    """A shaky hand: a 2.5 Hz, 4 mm tremor on the end effector throughout."""
+    t = ep.timestamps - ep.timestamps[0]
+    shake = 0.004 * np.sin(2 * math.pi * 2.5 * t)
+    ep.observations["ee_pose"][:, 0] += shake.astype(np.float32)
+    ep.observations["ee_pose"][:, 1] += np.cos(2 * math.pi * 2.5 * t).astype(np.float32) * 0.004
+    return ep
+
+
+def slow(ep):
+    """The same motion at half the speed: twice the frames, every signal stretched in time."""
+    n = len(ep.timestamps)
+    pos = np.arange(2 * n - 1) / 2.0
+    lo = np.floor(pos).astype(int)
+    hi = np.minimum(lo + 1, n - 1)
+    frac = (pos - lo)[:, None]
+    ep.timestamps = ep.timestamps[0] + np.arange(2 * n - 1) / ep.hz
+    for group in (ep.observations, ep.actions):
+        for k, a in list(group.items()):
+            if a.dtype == np.uint8 or k == "gripper":
+                group[k] = a[lo]
+            else:
+                group[k] = (a[lo] * (1 - frac) + a[hi] * frac).astype(a.dtype)
+    ep.actions["delta_ee"] = (ep.actions["delta_ee"] / 2).astype(np.float32)
+    ep.observation_timestamps = {k: ep.timestamps + 0.005 for k in ep.observation_timestamps}
+    ep.raw = {}
+    return ep
+
+
+def detour(ep):
+    """An inefficient path: a 12 cm sideways detour in the middle of the episode."""
+    t = ep.timestamps - ep.timestamps[0]
+    mid = t[-1] / 2
+    ep.observations["ee_pose"][:, 1] += (0.12 * np.exp(-((t - mid) / 0.9) ** 2)).astype(np.float32)
+    return ep
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("filter")
+    raw = root / "raw"
+    synthesize(raw, episodes=N, seed=SEED, faults="none")
+    variants = {i: make_episode(SEED, i)[0].metadata["task_variant"] for i in range(N)}
+    injected: dict[str, str] = {}
+    by_variant: dict[str, list[int]] = {}
+    for i, v in sorted(variants.items()):
+        if make_episode(SEED, i)[0].metadata["success"]:
+            by_variant.setdefault(v, []).append(i)
+    order = sorted(by_variant)
+    plan = [("jerky", order[0]), ("slow", order[1]), ("pause", order[2]), ("detour", order[0])]
+    for kind, variant in plan:
+        i = by_variant[variant].pop(0)
+        ep = make_episode(SEED, i, "idle_pause")[0] if kind == "pause" else make_episode(SEED, i)[0]
+        ep = {"jerky": jerky, "slow": slow, "detour": detour}.get(kind, lambda e: e)(ep)
+        _write(raw, i, ep)
+        injected[f"episode_{i:06d}"] = kind
+    # op9: 10 episodes, 6 successes (60%); two failures tagged as intended, two not
+    extra = {}
+    for j in range(10):
+        i = N + j
+        ep = make_episode(SEED, i)[0]
+        md = dict(ep.metadata, operator_id="op9", session_id="op9-s01", success=j < 6,
+                  failure_mode=None if j < 6 else ("grasp_slip" if j < 8 else None))
+        ep.metadata = md
+        _write(raw, i, ep)
+        extra[f"episode_{i:06d}"] = md
+    validate(raw, out=root / "v1", run=RUN)
+    return root, injected, extra
+
+
+def test_injected_rank_lowest_and_are_dropped(dataset, tmp_path):
+    root, injected, _extra = dataset
+    result = filter_episodes(root / "v1", out=tmp_path / "v2", drop_bottom=0.2, run=RUN)
+    quality = json.loads((tmp_path / "v2" / "quality.json").read_text())
+    removed = json.loads((tmp_path / "v2" / "removed.json").read_text())
+    assert removed["stage"] == "filter"
+    by_id = {r["episode"]: r for r in removed["removed"]}
+    for eid, kind in injected.items():
+        assert by_id[eid]["reason"] == "score", (eid, kind)
+        assert by_id[eid]["metrics"]["rank_in_variant"] == 0 or kind in ("jerky", "detour"), (eid, kind)
+        assert set(by_id[eid]["metrics"]) >= {"mean_jerk", "path_efficiency", "duration_s", "pause_s", "score"}
+    # within each variant, the injected episodes hold the lowest ranks
+    ranks: dict[str, list[tuple[int, str]]] = {}
+    for eid, r in list(by_id.items()):
+        if r["reason"] == "score":
+            ranks.setdefault(r["metrics"]["variant"], []).append((r["metrics"]["rank_in_variant"], eid))
+    for variant, rs in ranks.items():
+        mine = sorted(e for e, k in injected.items() if by_id[e]["metrics"]["variant"] == variant)
+        lowest = [eid for _, eid in sorted(rs)[:len(mine)]]
+        assert sorted(lowest) == mine, (variant, sorted(rs), mine)
+    for eid in by_id:
+        assert eid not in quality["episodes"]
+    kept_ids = {e["id"] for e in json.loads((tmp_path / "v2" / "dataset.json").read_text())["episodes"]}
+    assert kept_ids.isdisjoint(by_id) and len(kept_ids) + len(by_id) == N + 10
+    assert all(0.0 <= q["score"] <= 1.0 for q in quality["episodes"].values() if q["score"] is not None)
+    assert result.report["filter"]["removed"]["failure"] >= 2
+
+
+def test_failures_dropped_or_kept_labelled(dataset):
+    root, _injected, extra = dataset
+    result = filter_episodes(root / "v1", drop_bottom=0.0, run=RUN)
+    removed = {r["episode"]: r for r in result.removed}
+    for eid, md in extra.items():
+        if md["success"]:
+            continue
+        if md["failure_mode"]:
+            q = result.quality["episodes"][eid]
+            assert q["label"] == "intended_failure" and q["score"] is None
+        else:
+            assert removed[eid]["reason"] == "failure"
+    kept_all = filter_episodes(root / "v1", drop_bottom=0.0, keep_failures=True, run=RUN)
+    assert not kept_all.removed
+
+
+def test_operator_with_sixty_percent_success_is_flagged(dataset):
+    root, _injected, _extra = dataset
+    result = filter_episodes(root / "v1", run=RUN)
+    op9 = result.quality["operators"]["op9"]
+    assert op9["episodes"] == 10 and op9["success_rate"] == pytest.approx(0.6)
+    flagged = [f for f in result.report["findings"] if f["code"] == "Q201"]
+    assert any(f["message"].startswith("operator op9: success rate 60% under 80%") for f in flagged)
+    assert not any("operator op1:" in f["message"] and "success" in f["message"] for f in flagged)
+
+
+def test_coverage_lists_under_filled_cells(dataset):
+    root, _injected, _extra = dataset
+    result = filter_episodes(root / "v1", run=RUN)
+    cov = result.quality["coverage"]
+    assert cov["axes"] == ["task_variant", "object_id", "environment_config"]
+    assert sum(c["episodes"] for c in cov["cells"]) == len(result.quality["episodes"])
+    assert all(c["episodes"] < 3 and c["needed"] == 3 - c["episodes"] for c in cov["under_filled"])
+    q202 = [f for f in result.report["findings"] if f["code"] == "Q202"]
+    assert len(q202) == len(cov["under_filled"]) > 0
+
+
+def test_same_bytes_with_one_and_two_workers(dataset, tmp_path):
+    root, _i, _e = dataset
+    filter_episodes(root / "v1", out=tmp_path / "a", run=RUN)
+    filter_episodes(root / "v1", out=tmp_path / "b", run=RunOptions(workers=2, cache_dir=None))
+    for name in ("quality.json", "removed.json", "dataset.json"):
+        a = (tmp_path / "a" / name).read_bytes()
+        b = (tmp_path / "b" / name).read_bytes()
+        assert a == b or name == "dataset.json" and json.loads(a)["episodes"] == json.loads(b)["episodes"]
+
+
+def test_success_precedence_and_weights():
+    md = {"success": True}
+    assert resolve_success(md, {"success": False}) == (False, "annotation")
+    assert resolve_success(md, {"success": {"value": False, "status": "proposed"}}) == (True, "metadata")
+    assert resolve_success({}, {"success": {"value": False, "status": "proposed"}}) == (False, "proposal")
+    assert resolve_success({}, None) == (None, None)
+    assert parse_weights("duration=0")["duration"] == 0.0
+    with pytest.raises(UsageError) as exc:
+        parse_weights("speed=1")
+    assert exc.value.message == ("--weights: 'speed=1' should be NAME=NUMBER with NAME one of success, "
+                                 "smoothness, efficiency, duration, pauses")
