@@ -35,7 +35,7 @@ def test_log_and_diff_after_clean(tmp_path, faulty_sample):
     assert r.exit_code == 0
     first, second = r.output.splitlines()[:2]
     assert first.startswith(f"{v2}: clean (") and f"-> {60 - len(errors)} episodes, removed {len(errors)}" in first
-    assert second.startswith(f"  {v2 / '../01-validate'}: validate (") or second.startswith(f"  {v1}")
+    assert second.startswith(f"  {v1}: validate (")
     r = CliRunner().invoke(app, ["diff", str(v1), str(v2)])
     assert r.exit_code == 0
     assert r.output.splitlines()[-1] == f"0 added, {len(errors)} removed, 0 changed, {60 - len(errors)} unchanged"

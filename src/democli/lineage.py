@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,7 +41,7 @@ def lineage(version: Path) -> list[Step]:
         nxt = None
         ok = None
         if parent:
-            nxt = current / parent["path"]
+            nxt = Path(os.path.normpath(current / parent["path"]))
             ok = (nxt / MANIFEST).is_file() and sha256_file(nxt / MANIFEST) == parent["sha256"]
             if not (nxt / MANIFEST).is_file():
                 steps.append(Step(current, manifest, False))
