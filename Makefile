@@ -14,19 +14,45 @@ FAULTS   ?= realistic
 WORKERS  ?= 2
 PYTEST_ARGS ?=
 
+FORMATS  ?=
+# Options of each stage; changing one re-runs that stage and everything after it.
+SYNTH_OPTS     ?= --episodes $(EPISODES) --seed $(SEED) --faults $(FAULTS)
+VALIDATE_OPTS  ?=
+CLEAN_OPTS     ?= --repair quaternions
+DEDUP_OPTS     ?=
+FILTER_OPTS    ?= --drop-bottom 0.10
+SPLIT_OPTS     ?=
+NORMALIZE_OPTS ?=
+EXPORT_OPTS    ?=
+
+DEMOCLI_VERSION := $(shell sed -n 's/^version = "\(.*\)"/\1/p' pyproject.toml)
+STAMPS := $(OUT)/.stamps
+
 # With no DATA, the embedded default: a deterministic synthetic sample with faults.
 ifeq ($(strip $(DATA)),)
 RAW := $(OUT)/00-sample
+CONTRACT_DEP := $(if $(strip $(CONTRACT)),$(CONTRACT),)
 else
 RAW := $(DATA)
+CONTRACT_DEP := $(if $(strip $(CONTRACT)),$(CONTRACT),$(wildcard $(DATA)/contract.yaml))
 endif
 CONTRACT_OPT := $(if $(strip $(CONTRACT)),--contract $(CONTRACT),)
+
+# A stamp holds a stage's options and democli's version. It is rewritten (at parse time)
+# only when that text changes, so its mtime says exactly when the stage must run again: a
+# folder's mtime alone would miss a changed option or an upgrade. $(1): name, $(2): text.
+stamp = $(shell mkdir -p $(STAMPS) && printf '%s\n' '$(2) democli=$(DEMOCLI_VERSION)' > $(STAMPS)/$(1).new && \
+	{ cmp -s $(STAMPS)/$(1).new $(STAMPS)/$(1) && rm -f $(STAMPS)/$(1).new || mv $(STAMPS)/$(1).new $(STAMPS)/$(1); })$(STAMPS)/$(1)
+
+EXPORTS := $(foreach f,$(FORMATS),$(OUT)/07-export-$(f))
+FINAL   := $(OUT)/06-normalize
 
 .PHONY: all dataset test venv clean bench help
 all: dataset
 
 help:
 	@echo "make dataset   run the pipeline (default: on a generated sample) into $(OUT)/"
+	@echo "               DATA=folder CONTRACT=file OUT=dir FORMATS='lerobot rlds' WORKERS=n"
 	@echo "make test      run the test suite"
 	@echo "make bench     run the benchmarks"
 	@echo "make clean     remove $(OUT)/ (the build outputs) and nothing else"
@@ -39,15 +65,39 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --retries 5 -e '.[dev]'
 	touch $@
 
-$(OUT)/00-sample: | $(STAMP)
-	$(BIN)/democli synth $@ --episodes $(EPISODES) --seed $(SEED) --faults $(FAULTS) --workers $(WORKERS)
+# Every stage writes a new version folder (atomically; --force replaces the stale one when
+# make decides it is out of date) and its report as text beside it.
+$(OUT)/00-sample: $(call stamp,00-sample,$(SYNTH_OPTS)) | $(STAMP)
+	rm -rf $@
+	$(BIN)/democli synth $@ $(SYNTH_OPTS) --workers $(WORKERS)
 
-$(OUT)/01-validate: $(RAW) $(STAMP)
-	$(BIN)/democli validate $(RAW) -o $@ --force $(CONTRACT_OPT) --workers $(WORKERS) \
-		--report-file $(OUT)/01-validate.txt
+$(OUT)/01-validate: $(RAW) $(CONTRACT_DEP) $(call stamp,01-validate,$(CONTRACT_OPT) $(VALIDATE_OPTS)) | $(STAMP)
+	$(BIN)/democli validate $(RAW) -o $@ --force $(CONTRACT_OPT) $(VALIDATE_OPTS) --workers $(WORKERS) --report-file $@.txt
 
-dataset: $(OUT)/01-validate
-	@$(BIN)/democli info $(OUT)/01-validate
+$(OUT)/02-clean: $(OUT)/01-validate $(call stamp,02-clean,$(CLEAN_OPTS)) | $(STAMP)
+	$(BIN)/democli clean $< -o $@ --force $(CLEAN_OPTS) --workers $(WORKERS) --report-file $@.txt
+
+$(OUT)/03-dedup: $(OUT)/02-clean $(call stamp,03-dedup,$(DEDUP_OPTS)) | $(STAMP)
+	$(BIN)/democli dedup $< -o $@ --force $(DEDUP_OPTS) --workers $(WORKERS) --report-file $@.txt
+
+$(OUT)/04-filter: $(OUT)/03-dedup $(call stamp,04-filter,$(FILTER_OPTS)) | $(STAMP)
+	$(BIN)/democli filter $< -o $@ --force $(FILTER_OPTS) --workers $(WORKERS) --report-file $@.txt
+
+$(OUT)/05-split: $(OUT)/04-filter $(call stamp,05-split,$(SPLIT_OPTS)) | $(STAMP)
+	$(BIN)/democli split $< -o $@ --force $(SPLIT_OPTS) --workers $(WORKERS) --report-file $@.txt
+
+$(OUT)/06-normalize: $(OUT)/05-split $(call stamp,06-normalize,$(NORMALIZE_OPTS)) | $(STAMP)
+	$(BIN)/democli normalize $< -o $@ --force $(NORMALIZE_OPTS) --workers $(WORKERS) --report-file $@.txt
+
+$(OUT)/07-export-%: $(FINAL) $(call stamp,07-export,$(EXPORT_OPTS)) | $(STAMP)
+	$(BIN)/democli export $< --to $* -o $@ --force $(EXPORT_OPTS)
+
+# The summary is a file too, so a second `make dataset` has nothing to do.
+$(OUT)/summary.txt: $(FINAL) $(EXPORTS)
+	$(BIN)/democli summary $(FINAL) $(EXPORTS) > $@.tmp && mv $@.tmp $@
+	@cat $@
+
+dataset: $(OUT)/summary.txt
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
@@ -57,3 +107,82 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(OUT)
+
+# ---- Interop: every export loaded by its real consumer, each in its own venv ----------------
+# A consumer whose packages cannot be installed (registry unreachable) is reported SKIPPED
+# loudly and the target goes on; any other failure (import, mismatch) fails the target.
+INTEROP      ?= .venv-interop
+INTEROP_OUT  ?= $(OUT)/interop
+PYTHON311    ?= $(shell (command -v python3.11 >/dev/null 2>&1 && python3.11 -c '' 2>/dev/null && command -v python3.11) || ls $$HOME/.pyenv/versions/3.11*/bin/python3.11 2>/dev/null | tail -1)
+PYTHON312    ?= $(shell (command -v python3.12 >/dev/null 2>&1 && python3.12 -c '' 2>/dev/null && command -v python3.12) || ls $$HOME/.pyenv/versions/3.12*/bin/python3.12 2>/dev/null | tail -1)
+INTEROP_EPISODES ?= 24
+# pip's messages when a registry cannot be reached: the only reason a consumer may be skipped.
+NET_ERRORS := NewConnectionError|Max retries exceeded|Temporary failure in name resolution|Could not fetch URL|ConnectTimeout|ReadTimeoutError|Network is unreachable|No matching distribution found
+
+.PHONY: test-interop interop-venvs interop-data interop-lerobot interop-rlds interop-robomimic interop-layouts
+
+# Makes (or reuses) $(INTEROP)/<name> from interop/requirements-<name>.txt with interpreter $(2).
+# Leaves $(INTEROP)/<name>/.installed on success, $(INTEROP)/<name>/.skipped when pip failed.
+define interop_venv
+	@mkdir -p $(INTEROP)
+	@if [ -f $(INTEROP)/$(1)/.installed ] && [ $(INTEROP)/$(1)/.installed -nt interop/requirements-$(1).txt ]; then \
+		echo "interop venv $(1): ready"; \
+	elif [ -z "$(2)" ]; then \
+		echo "SKIPPED: could not install $(1): no suitable Python interpreter (set PYTHON311/PYTHON312)"; \
+		mkdir -p $(INTEROP)/$(1) && touch $(INTEROP)/$(1)/.skipped; \
+	else \
+		rm -f $(INTEROP)/$(1)/.skipped; \
+		( test -x $(INTEROP)/$(1)/bin/python || $(2) -m venv $(INTEROP)/$(1) ) && \
+		$(INTEROP)/$(1)/bin/python -m pip install --quiet --retries 5 -r interop/requirements-$(1).txt \
+			-e . > $(INTEROP)/$(1).log 2>&1 && touch $(INTEROP)/$(1)/.installed \
+		|| { tail -5 $(INTEROP)/$(1).log; \
+		     if grep -qiE "$(NET_ERRORS)" $(INTEROP)/$(1).log; then \
+		       echo "SKIPPED: could not install $(1): package registry unreachable (see $(INTEROP)/$(1).log)"; \
+		       touch $(INTEROP)/$(1)/.skipped; \
+		     else echo "FAILED: installing $(1) failed for a reason other than the network"; exit 1; fi; }; \
+	fi
+endef
+
+interop-venvs:
+	$(call interop_venv,lerobot,$(PYTHON312))
+	$(call interop_venv,rlds,$(PYTHON311))
+	$(call interop_venv,robomimic,$(PYTHON311))
+
+# A small synthetic dataset, carried through the real chain, exported to every format.
+interop-data: $(STAMP)
+	rm -rf $(INTEROP_OUT)
+	$(BIN)/democli synth $(INTEROP_OUT)/00-raw --episodes $(INTEROP_EPISODES) --seed 3 --faults none --workers $(WORKERS)
+	$(BIN)/democli validate $(INTEROP_OUT)/00-raw -o $(INTEROP_OUT)/01-validate --workers $(WORKERS) --report-file $(INTEROP_OUT)/01-validate.txt
+	$(BIN)/democli split $(INTEROP_OUT)/01-validate -o $(INTEROP_OUT)/02-split --workers $(WORKERS)
+	$(BIN)/democli normalize $(INTEROP_OUT)/02-split -o $(INTEROP_OUT)/03-normalize --workers $(WORKERS)
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to lerobot -o $(INTEROP_OUT)/lerobot
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to lerobot --split-layout separate -o $(INTEROP_OUT)/lerobot-separate
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to rlds -o $(INTEROP_OUT)/rlds
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to robomimic -o $(INTEROP_OUT)/robomimic
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to act -o $(INTEROP_OUT)/act
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to diffusion-policy -o $(INTEROP_OUT)/diffusion-policy
+
+# Runs one consumer check unless its venv was skipped. $(1)=venv, $(2)=script and arguments.
+define interop_check
+	@if [ -f $(INTEROP)/$(1)/.skipped ]; then \
+		echo "SKIPPED: could not install $(1): consumer check not run"; \
+	else \
+		echo "== $(1): $(2)"; HF_HUB_OFFLINE=1 $(INTEROP)/$(1)/bin/python $(2) || exit 1; \
+	fi
+endef
+
+interop-lerobot:
+	$(call interop_check,lerobot,interop/check_lerobot.py $(INTEROP_OUT)/lerobot $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,lerobot,interop/check_lerobot.py $(INTEROP_OUT)/lerobot-separate $(INTEROP_OUT)/03-normalize)
+
+interop-rlds:
+	$(call interop_check,rlds,interop/check_rlds.py $(INTEROP_OUT)/rlds $(INTEROP_OUT)/03-normalize)
+
+interop-robomimic:
+	$(call interop_check,robomimic,interop/check_robomimic.py $(INTEROP_OUT)/robomimic $(INTEROP_OUT)/03-normalize)
+
+interop-layouts: $(STAMP)
+	$(BIN)/python interop/check_layouts.py $(INTEROP_OUT) $(INTEROP_OUT)/03-normalize
+
+test-interop: interop-venvs interop-data
+	$(MAKE) --no-print-directory interop-layouts interop-lerobot interop-rlds interop-robomimic

@@ -42,3 +42,47 @@ def format_summary(s: dict[str, Any]) -> str:
             lines.append(f"    ... {len(counts) - TOP_CODES} more rule codes (reports/{stage}.json)")
     lines.append(f"  files      {Path(s['path']) / MANIFEST}, {Path(s['path']) / 'reports'}/")
     return "\n".join(lines)
+
+
+def run_summary(final: Path, exports: list[Path]) -> str:
+    """What a whole run did, from the final version's lineage: episodes in, drops per stage with
+    their top reasons, the split counts, the statistics, and where the exports and cards are."""
+    from collections import Counter
+
+    from democli.lineage import lineage
+
+    steps = list(reversed(lineage(final)))
+    first = steps[0].manifest
+    lines = [f"democli run: {len(first['episodes'])} episodes in ({first['name']}), contract "
+             f"{first['contract']['name']} {first['contract']['version']}"]
+    previous = len(first["episodes"])
+    for step in steps:
+        m = step.manifest
+        n = len(m["episodes"])
+        stage = m["stage"]["command"]
+        removed = step.removed
+        line = f"  {stage:<10} {step.path.name:<16} {n:>6} episodes"
+        if removed:
+            reasons = Counter(code for r in removed for code in (r.get("codes") or [r["reason"]]))
+            top = ", ".join(f"{code} x{k}" for code, k in sorted(reasons.items(), key=lambda kv: (-kv[1], kv[0]))[:4])
+            line += f"   dropped {len(removed)} ({top})"
+        elif n < previous:
+            line += f"   dropped {previous - n}"
+        report = step.path / "reports" / f"{stage}.json"
+        if stage == "validate" and report.is_file():
+            e = json.loads(report.read_text("utf-8"))["episodes"]
+            line += f"   {e['with_errors']} with errors, {e['with_warnings']} with warnings"
+        lines.append(line)
+        previous = n
+    splits = Path(final) / "splits.json"
+    if splits.is_file():
+        counts = json.loads(splits.read_text("utf-8"))["counts"]
+        lines.append("  splits     " + ", ".join(f"{k} {counts[k]}" for k in ("train", "val", "test") if k in counts))
+    stats = Path(final) / "stats.json"
+    if stats.is_file():
+        lines.append(f"  stats      {stats} (train split only)")
+    for export in exports:
+        card = Path(export) / "README.md"
+        lines.append(f"  export     {export}" + (f"   card {card}" if card.is_file() else ""))
+    lines.append(f"  lineage    democli log {final}")
+    return "\n".join(lines)
