@@ -172,6 +172,21 @@ def _no_command(view: EpisodeView, n: int) -> np.ndarray:
     return quiet
 
 
+def idle_mask(view: EpisodeView) -> np.ndarray | None:
+    """Idle frames as T107 defines them (shared with clean's trim and filter's pause metrics):
+    the end effector slower than IDLE_SPEED and no commanded change. None without clean
+    timestamps or with non-finite positions; with no positions, commands alone decide."""
+    ts = view.clean_timestamps
+    if ts is None:
+        return None
+    still = np.ones(len(ts), dtype=bool)
+    for _path, pos in view.positions():
+        if not np.isfinite(pos).all():
+            return None
+        still &= smoothing.speed(ts, pos, grid=view.grid) < IDLE_SPEED
+    return still & _no_command(view, len(ts))
+
+
 @rule("T107", "time.idle_pause", "warning")
 def idle_pause(view: EpisodeView):
     """The robot is idle for longer than ``quality.max_pause_s``: no motion and no commanded change.
@@ -182,15 +197,9 @@ def idle_pause(view: EpisodeView):
     teach a policy to stall.
     """
     ts = view.clean_timestamps
-    if ts is None:
+    idle = idle_mask(view)
+    if idle is None:
         return
-    still = np.ones(len(ts), dtype=bool)
-    positions = view.positions()
-    for _path, pos in positions:
-        if not np.isfinite(pos).all():
-            return
-        still &= smoothing.speed(ts, pos, grid=view.grid) < IDLE_SPEED
-    idle = still & _no_command(view, len(ts))
     long_runs = [(a, b) for a, b in runs(idle) if ts[b] - ts[a] > view.contract.max_pause_s]
     mask = np.zeros(len(ts), dtype=bool)
     for a, b in long_runs:

@@ -13,9 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from democli.checks import smoothing
+from democli.checks import timing
 from democli.checks.base import SEVERITY_ORDER
-from democli.checks.timing import IDLE_SPEED, _no_command
 from democli.checks.values import QUATERNION_ERROR
 from democli.checks.view import EpisodeView
 from democli.contract import Contract
@@ -64,17 +63,8 @@ class RepairContext:
 
 
 def idle_mask(view: EpisodeView) -> np.ndarray | None:
-    """Idle frames as rule T107 defines them (no motion, no commanded change), or None."""
-    ts = view.clean_timestamps
-    positions = view.positions()
-    if ts is None or not positions:
-        return None
-    still = np.ones(len(ts), dtype=bool)
-    for _path, pos in positions:
-        if not np.isfinite(pos).all():
-            return None
-        still &= smoothing.speed(ts, pos) < IDLE_SPEED
-    return still & _no_command(view, len(ts))
+    """Idle frames as rule T107 defines them; None when there is no position to judge motion by."""
+    return timing.idle_mask(view) if view.positions() else None
 
 
 def _read_all(view: EpisodeView) -> dict[str, Any]:

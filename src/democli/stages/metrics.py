@@ -47,7 +47,7 @@ import numpy as np
 
 from democli.checks import smoothing
 from democli.checks.base import runs
-from democli.checks.timing import IDLE_SPEED, _no_command
+from democli.checks.timing import idle_mask
 from democli.checks.view import EpisodeView
 from democli.errors import UsageError
 
@@ -131,19 +131,17 @@ def episode_metrics(view: EpisodeView) -> dict[str, Any]:
         positions = [(p, x) for p, x in view.positions() if _finite(x)]
         if positions and len(positions) == len(view.contract.positions):
             jerks, effs, lengths = [], [], []
-            still = np.ones(len(ts), dtype=bool)
             for _key, pos in positions:
-                jerks.append(float(np.mean(smoothing.jerk_magnitude(ts, pos))))
-                _grid, xs, _dt = smoothing.smoothed(ts, pos)
+                jerks.append(float(np.mean(smoothing.jerk_magnitude(ts, pos, view.grid))))
+                _grid, xs, _dt = smoothing.smoothed(ts, pos, view.grid)
                 length, straight = _path(xs)
                 lengths.append(length)
                 effs.append(straight / length if length > 1e-9 else 1.0)
-                still &= smoothing.speed(ts, pos) < IDLE_SPEED
             out["mean_jerk"] = float(np.mean(jerks))
             out["smoothness"] = 1.0 / (1.0 + out["mean_jerk"])
             out["path_efficiency"] = float(np.mean(effs))
             out["path_length"] = float(np.sum(lengths))
-            idle = still & _no_command(view, len(ts))
+            idle = idle_mask(view)
             pauses = [ts[b] - ts[a] for a, b in runs(idle) if ts[b] - ts[a] >= MIN_PAUSE_S]
             out["pauses"] = len(pauses)
             out["pause_s"] = float(sum(pauses))
