@@ -76,3 +76,103 @@ def test_bridge_train_val_leakage(tmp_path):
     result = dedup(data, run=RUN)
     leaks = [f for f in result.report["findings"] if f["code"] == "Q303"]
     assert len(leaks) == 25 and len(result.report["findings"]) == 25
+
+
+def _with_contract(folder):
+    from importlib import resources
+
+    (folder / "contract.yaml").write_bytes(
+        resources.files("democli").joinpath("contracts", "tabletop-pick-place.yaml").read_bytes())
+
+
+def test_keep_best_keeps_the_smoother_copy_and_breaks_ties_by_id(tmp_path):
+    from dedup_data import write_actions
+    from democli.synth import make_episode
+
+    folder = tmp_path / "raw"
+    build(folder, base=8, exact=0, near=0)
+    _with_contract(folder)
+    ep, _ = make_episode(21, 3)  # the same episode as ep_003
+    pose = ep.observations["ee_pose"].copy()
+    pose[40, :3] += 0.02  # a 2 cm spike: the jerkier copy, first by id
+    write_actions(folder, "aa_jerky", ep.timestamps, ep.actions, ep.metadata, pose)
+    # An identical copy of ep_005, later by id: same score, so the id decides.
+    ep5, _ = make_episode(21, 5)
+    write_actions(folder, "zz_twin", ep5.timestamps, ep5.actions, ep5.metadata, ep5.observations["ee_pose"])
+
+    first = {r["episode"]: r["kept"] for r in dedup(folder, keep="first", run=RUN).removed}
+    assert first == {"ep_003": "aa_jerky", "zz_twin": "ep_005"}
+    best = dedup(folder, keep="best", run=RUN)
+    removed = {r["episode"]: r for r in best.removed}
+    assert {e: r["kept"] for e, r in removed.items()} == {"aa_jerky": "ep_003", "zz_twin": "ep_005"}
+    assert removed["aa_jerky"]["score"] is not None
+
+
+def test_keep_best_without_a_contract_is_a_usage_error(dup_folder):
+    from democli.errors import UsageError
+
+    folder, _ = dup_folder
+    with pytest.raises(UsageError, match="contract"):
+        dedup(folder, keep="best", run=RUN)
+
+
+def test_candidate_grid_finds_every_pair_within_the_radius():
+    # Brute force over a small cloud: the grid must return exactly the pairs within the radius.
+    rng = np.random.default_rng(3)
+    sigs = rng.normal(size=(400, 12)) * np.linspace(1.0, 0.05, 12)
+    sigs[200:260] = sigs[:60] + rng.normal(0, 0.05, (60, 12))
+    pairs, proposed = stage.candidate_pairs(sigs, 0.3)
+    d = np.sqrt(((sigs[:, None] - sigs[None]) ** 2).sum(-1))
+    ii, jj = np.nonzero(np.triu(d <= 0.3, 1))
+    assert sorted(map(tuple, pairs.tolist())) == sorted(zip(ii.tolist(), jj.tolist()))
+    assert len(ii) >= 60 and proposed < 400 * 399 / 2 / 4
+
+
+def test_signature_ignores_a_few_frames_of_shift_and_noise():
+    from dedup_data import action_episode, rerecord
+
+    rng = np.random.default_rng(1)
+    sig = lambda a: stage.signature(np.concatenate([a["delta_ee"], a["gripper"]], 1).astype(np.float64))
+    radius = stage.NEAR_THRESHOLD * stage.SIGNATURE_RADIUS_FACTOR
+    others = []
+    for i in range(12):
+        ts, a, p, _ = action_episode(4, i)
+        s = sig(a)
+        for shift in (-3, 1, 5):
+            assert np.linalg.norm(sig(rerecord(ts, a, p, rng, shift)[1]) - s) < radius / 2
+        others.append(s)
+    others = np.array(others)
+    d = np.sqrt(((others[:, None] - others[None]) ** 2).sum(-1)) + np.eye(len(others)) * 9
+    assert d.min() > radius
+
+
+def test_cli_exit_codes_json_report_and_existing_out(tmp_path):
+    from typer.testing import CliRunner
+
+    from democli.cli.app import app
+    from democli.pipeline.validate import validate
+
+    runner = CliRunner()
+    folder = tmp_path / "raw"
+    build(folder, base=5, exact=1, near=0)
+    _with_contract(folder)
+    # Duplicates are warnings: the default --fail-on error passes, --fail-on warning fails.
+    assert runner.invoke(app, ["dedup", str(folder)]).exit_code == 0
+    res = runner.invoke(app, ["dedup", str(folder), "--fail-on", "warning", "--report-format", "json"])
+    assert res.exit_code == 1, res.output
+    report = json.loads(res.stdout)
+    assert report["stage"] == "dedup" and report["counts"] == {"Q301": 1}
+    (finding,) = report["findings"]
+    assert (finding["episode"], finding["twin"], finding["distance"]) == ("zz_exact_0", "ep_001", 0.0)
+    # With -o: exit 0 whatever was found; an existing OUT is refused (exit 2) unless --force.
+    validate(folder, out=tmp_path / "v1", run=RUN)
+    out = tmp_path / "v2"
+    assert runner.invoke(app, ["dedup", str(tmp_path / "v1"), "-o", str(out), "--workers", "1"]).exit_code == 0
+    removed = json.loads((out / "removed.json").read_text())
+    assert [(r["episode"], r["kept"]) for r in removed["removed"]] == [("zz_exact_0", "ep_001")]
+    again = runner.invoke(app, ["dedup", str(tmp_path / "v1"), "-o", str(out), "--workers", "1"])
+    assert again.exit_code == 2 and "exists" in again.output
+    assert runner.invoke(app, ["dedup", str(tmp_path / "v1"), "-o", str(out), "--force",
+                               "--workers", "1"]).exit_code == 0
+    # An unknown --keep is a usage error.
+    assert runner.invoke(app, ["dedup", str(tmp_path / "v1"), "--keep", "worst"]).exit_code == 2

@@ -86,7 +86,7 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
     ids = [p["id"] for _, p in usable]
     protected = [origin == "against" for origin, _ in usable]
 
-    # Edges: exact (same hash) and near (DTW on LSH candidates only).
+    # Edges: exact (same hash) and near (DTW only on the candidate pairs of the signature grid).
     edges: dict[int, list[tuple[int, float]]] = {}
     kinds: dict[tuple[int, int], str] = {}
 
@@ -108,7 +108,7 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
             members = [i for i, (_, p) in enumerate(usable) if p["dims"] == dim]
             sigs = np.array([usable[i][1]["signature"] for i in members])
             radius = max(near_threshold, 1e-6) * stage.SIGNATURE_RADIUS_FACTOR
-            pairs = stage.lsh_candidates(sigs, radius)
+            pairs, _proposed = stage.candidate_pairs(sigs, radius)
             candidates += len(pairs)
             for a, b in pairs.tolist():
                 i, j = members[a], members[b]
@@ -117,7 +117,7 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
                 d = stage.dtw_distance(usable[i][1]["sequence"], usable[j][1]["sequence"])
                 if d < near_threshold:
                     add(i, j, d, "near")
-    scores = _scores(inp, resolved, [p for _, p in usable], protected) if keep == "best" else None
+    scores = _scores(inp, resolved, [p for _, p in usable], protected, run) if keep == "best" else None
     order = stage.keep_order(ids, protected, scores)
     removed_idx = stage.resolve_duplicates(order, edges, protected)
 
@@ -171,14 +171,42 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
     return result
 
 
-def _scores(inp: Input, resolved, prints: list[dict], protected: list[bool]) -> list[float]:
-    """Composite quality scores from the metrics module that filter uses."""
-    try:
-        from democli.stages import metrics
-    except ImportError as exc:
-        raise UsageError(f"--keep best needs democli.stages.metrics, which is not available ({exc})") from None
-    raise UsageError("--keep best is not wired to democli.stages.metrics yet; use --keep first",
-                     hint="see docs/dedup.md")
+@dataclass(frozen=True)
+class QualityContext:
+    root: str
+    contract: Any
+
+
+def measure_quality(ctx: QualityContext, ref: EpisodeRef) -> dict[str, Any]:
+    """Variant, success and raw quality metrics of one episode (runs in a worker), as filter's."""
+    from democli.checks.view import EpisodeView
+    from democli.formats import READERS
+    from democli.stages.metrics import episode_metrics, resolve_success
+
+    with READERS[ref.format].open(Path(ctx.root), ref) as episode:
+        view = EpisodeView(episode, ctx.contract)
+        metadata, _ = view.metadata
+        metadata = metadata if isinstance(metadata, dict) else {}
+        success, _source = resolve_success(metadata)
+        return {"id": ref.id, "variant": metadata.get("task_variant"), "success": success,
+                "metrics": episode_metrics(view)}
+
+
+def _scores(inp: Input, resolved, prints: list[dict], protected: list[bool], run: RunOptions) -> list[float]:
+    """Composite quality score (democli.stages.metrics, as filter computes it) of each usable
+    episode; IN's episodes are scored against the others of their variant in IN. ``--against``
+    episodes are kept whatever their score, so they get 0."""
+    from democli.stages.metrics import score_episodes
+
+    if resolved is None:
+        raise UsageError("--keep best needs a contract to compute quality metrics",
+                         hint="pass --contract PATH, or use --keep first")
+    ctx = QualityContext(str(inp.root), resolved.contract)
+    records = run_map(measure_quality, ctx, list(inp.refs), run,
+                      lambda ref, f: {"id": ref.id, "variant": None, "success": None, "metrics": {}})
+    scored = score_episodes(records)
+    return [0.0 if prot else float(scored.get(p["id"], {}).get("score", 0.0))
+            for p, prot in zip(prints, protected)]
 
 
 def _write(inp: Input, out: Path, resolved, report: dict, removed: list[dict], options: dict,

@@ -1,13 +1,14 @@
-"""dedup: action fingerprints, LSH candidate pairs, banded DTW, and who is kept.
+"""dedup: action fingerprints, candidate pairs from a signature grid, banded DTW, and who is kept.
 
 Per episode (in a worker): the action sequence (every action key, concatenated in path
 order, as float64), its exact hash at a resolution, and a fixed-length signature. In the
-driver: candidate pairs from locality-sensitive hashing of the signatures (never all
+driver: candidate pairs from a grid over the signatures' principal directions (never all
 pairs), DTW only on the candidates, then a deterministic keep order.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,14 +26,11 @@ BAND = 0.1                 # Sakoe-Chiba half-width as a share of the longer seq
 # Default near-duplicate threshold on the DTW distance (mean per-step Euclidean distance of
 # aligned action vectors, normalised by n + m); docs/dedup.md tells how it was chosen.
 NEAR_THRESHOLD = 0.01
-# LSH: TABLES tables of PROJECTIONS hashes each, bucket width WIDTH_FACTOR x the radius in
-# signature space within which a near duplicate's signature lies.
-TABLES = 12
-PROJECTIONS = 3
-WIDTH_FACTOR = 4.0
-SIGNATURE_RADIUS_FACTOR = 6.0   # signature distance of a near duplicate, at most this x threshold
-BUCKET_CAP = 64            # beyond this a bucket is paired along a sort, not all with all
-BUCKET_WINDOW = 16
+# Candidates: signatures within SIGNATURE_RADIUS_FACTOR x the threshold (docs/dedup.md: near
+# duplicates measured at most 1.4 x the default threshold, distinct episodes at least 4 x).
+SIGNATURE_RADIUS_FACTOR = 3.0
+GRID_AXES = 6              # principal directions of the candidate grid (3^6 / 2 neighbour cells)
+PCA_SAMPLE = 4096          # signatures the principal directions are computed from (evenly spaced)
 
 
 @dataclass(frozen=True)
@@ -67,27 +65,48 @@ def exact_hash(seq: np.ndarray, resolution: float) -> str:
 REST_TOLERANCE = 0.05      # action change under which leading and trailing frames are rest
 
 
-def _trim_rest(seq: np.ndarray) -> np.ndarray:
-    """Drop the frames at each end that repeat the first (last) action: a re-recording that starts
-    a few frames later differs from the original only there, and the signature must not see it."""
-    head = np.abs(seq - seq[0]).max(axis=1) <= REST_TOLERANCE
-    tail = np.abs(seq - seq[-1]).max(axis=1) <= REST_TOLERANCE
-    if head.all() or tail.all():
-        return seq
-    a = max(0, int(np.argmin(head)) - 1)
-    b = len(seq) - max(0, int(np.argmin(tail[::-1])) - 1)
-    return seq[a:b] if b - a >= 2 else seq
+def _crossing(deviation: np.ndarray, tol: float) -> float:
+    """Fractional frame index where ``deviation`` (0 at frame 0) first exceeds ``tol``.
+
+    Interpolated between frames: a whole-frame cut moves by one frame between two noisy
+    copies of the same ramp, a sub-frame crossing moves by a small fraction of one."""
+    above = np.flatnonzero(deviation > tol)
+    if len(above) == 0 or above[0] == 0:
+        return 0.0
+    k = int(above[0])
+    lo, hi = deviation[k - 1], deviation[k]
+    return k - 1 + float((tol - lo) / (hi - lo)) if hi > lo else float(k)
+
+
+def active_span(seq: np.ndarray) -> tuple[float, float]:
+    """(start, end) in fractional frames of the motion between resting head and tail: a
+    re-recording that starts a few frames earlier or later differs from the original only outside."""
+    n = len(seq)
+    a = _crossing(np.abs(seq - seq[0]).max(axis=1), REST_TOLERANCE)
+    b = n - 1 - _crossing(np.abs(seq - seq[-1]).max(axis=1)[::-1], REST_TOLERANCE)
+    return (a, b) if b - a >= 1.0 else (0.0, float(n - 1))
 
 
 def signature(seq: np.ndarray, points: int = SIGNATURE_POINTS) -> np.ndarray:
-    """The sequence resampled to ``points`` steps over normalised time, flattened, scaled so the
-    Euclidean distance of two signatures is the RMS per-step distance of the resampled sequences."""
-    seq = _trim_rest(seq)
+    """The active span cut into ``points`` equal bins, each the mean of the (piecewise-linear)
+    sequence over its bin, flattened and scaled so that the Euclidean distance of two signatures
+    is the RMS per-bin distance.
+
+    Bin means, not point samples: a step (a gripper closing) sampled at a point flips between
+    its two levels under a sub-frame shift, while its bin mean moves by the shifted fraction;
+    averaging also divides the sensor noise by the square root of the frames per bin."""
+    seq = np.asarray(seq, dtype=np.float64)
     n = len(seq)
-    src = np.linspace(0.0, 1.0, n) if n > 1 else np.zeros(1)
-    grid = np.linspace(0.0, 1.0, points)
-    out = np.stack([np.interp(grid, src, seq[:, d]) for d in range(seq.shape[1])], axis=1)
-    return (out / math.sqrt(points)).ravel()
+    if n < 2:
+        return np.repeat(seq[:1], points, axis=0).ravel() / math.sqrt(points)
+    a, b = active_span(seq)
+    cum = np.concatenate([np.zeros((1, seq.shape[1])), np.cumsum((seq[1:] + seq[:-1]) / 2, axis=0)])
+    edges = np.linspace(a, b, points + 1)
+    i = np.clip(np.floor(edges).astype(np.int64), 0, n - 2)
+    f = (edges - i)[:, None]
+    integral = cum[i] + seq[i] * f + (seq[i + 1] - seq[i]) * f * f / 2
+    means = np.diff(integral, axis=0) / ((b - a) / points)
+    return (means / math.sqrt(points)).ravel()
 
 
 def fingerprint(ctx: FingerprintContext, ref: EpisodeRef) -> dict[str, Any]:
@@ -191,43 +210,67 @@ def dtw_distance(a: np.ndarray, b: np.ndarray, *, use_numba: bool = True) -> flo
 
 # --- candidates ---------------------------------------------------------------------------
 
-def lsh_candidates(signatures: np.ndarray, radius: float, seed: int = 0) -> np.ndarray:
-    """Pairs (i < j) whose signatures share a bucket in at least one LSH table, as a (P, 2) array.
+def candidate_pairs(signatures: np.ndarray, radius: float, axes: int = GRID_AXES,
+                    sample: int = PCA_SAMPLE) -> tuple[np.ndarray, int]:
+    """Every pair (i < j) whose signatures are within ``radius``, as a (P, 2) array, and the
+    number of pairs the grid proposed before the exact distance check.
 
-    E2LSH: each table hashes a signature by PROJECTIONS Gaussian projections quantised to
-    buckets of width WIDTH_FACTOR x radius. Two signatures within ``radius`` collide in one
-    table with probability about (1 - 0.4 / WIDTH_FACTOR)^PROJECTIONS, so missing in all
-    TABLES is rare; far-apart pairs almost never collide, which keeps the count near-linear.
+    The signatures are projected on their top ``axes`` principal directions and put in a grid
+    of cells of side ``radius``. A projection on a unit vector never lengthens a difference,
+    so two signatures within ``radius`` differ by at most ``radius`` on every axis and sit in
+    the same or adjacent cells: looking in the 3^axes neighbouring cells misses none of them
+    (no probability involved, unlike LSH). Principal, not random, directions: the signatures
+    spread mostly along a few, and random ones would shrink every difference by about
+    sqrt(dim), putting almost everything in neighbouring cells. Proposed pairs are then kept
+    only if their full signature distance is within ``radius``.
     """
     n, dim = signatures.shape
+    empty = np.zeros((0, 2), dtype=np.int64)
     if n < 2:
-        return np.zeros((0, 2), dtype=np.int64)
-    rng = np.random.default_rng(seed)
-    width = WIDTH_FACTOR * max(radius, 1e-12)
+        return empty, 0
+    x = signatures - signatures.mean(axis=0)
+    rows = x if n <= sample else x[np.linspace(0, n - 1, sample).astype(np.int64)]
+    _, _, vt = np.linalg.svd(rows, full_matrices=False)
+    m = min(axes, vt.shape[0])
+    cells = np.floor(x @ vt[:m].T / max(radius, 1e-12)).astype(np.int64)
+    cells -= cells.min(axis=0) - 1
+    span = cells.max(axis=0) + 2
+    mult = np.cumprod(np.concatenate([[1], span[:-1]]))
+    keys = cells @ mult
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
     found = []
-    for _ in range(TABLES):
-        proj = rng.normal(size=(dim, PROJECTIONS))
-        offset = rng.uniform(0.0, width, PROJECTIONS)
-        values = signatures @ proj
-        keys = np.floor((values + offset) / width).astype(np.int64)
-        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-        inverse = inverse.ravel()
-        order = np.argsort(inverse, kind="stable")
-        starts = np.concatenate(([0], np.cumsum(counts)))
-        for g in np.flatnonzero(counts > 1):
-            members = order[starts[g]:starts[g + 1]]
-            if len(members) <= BUCKET_CAP:
-                ii, jj = np.triu_indices(len(members), 1)
-                found.append(np.stack([members[ii], members[jj]], axis=1))
-            else:
-                members = members[np.argsort(values[members, 0], kind="stable")]
-                for k in range(1, BUCKET_WINDOW + 1):
-                    found.append(np.stack([members[:-k], members[k:]], axis=1))
+    for offset in itertools.product((-1, 0, 1), repeat=m):
+        offset = np.asarray(offset)
+        nonzero = np.flatnonzero(offset)
+        if len(nonzero) and offset[nonzero[0]] < 0:
+            continue  # the mirrored offset finds the same pairs
+        # Needles in sorted order (the sorted keys, shifted) make searchsorted cache-friendly.
+        wanted = sorted_keys + int(offset @ mult)
+        lo = np.searchsorted(sorted_keys, wanted, "left")
+        hi = np.searchsorted(sorted_keys, wanted, "right")
+        count = hi - lo
+        total = int(count.sum())
+        if total == 0:
+            continue
+        src = np.repeat(order, count)
+        first = np.repeat(lo - (np.cumsum(count) - count), count)
+        dst = order[first + np.arange(total)]
+        if not len(nonzero):
+            keep = dst > src
+            src, dst = src[keep], dst[keep]
+        found.append(np.stack([np.minimum(src, dst), np.maximum(src, dst)], axis=1))
     if not found:
-        return np.zeros((0, 2), dtype=np.int64)
+        return empty, 0
     pairs = np.concatenate(found)
-    pairs = np.sort(pairs, axis=1)
-    return np.unique(pairs, axis=0)
+    proposed = len(pairs)
+    close = np.empty(len(pairs), dtype=bool)
+    chunk = 1 << 18
+    for s in range(0, len(pairs), chunk):
+        p = pairs[s:s + chunk]
+        close[s:s + len(p)] = ((signatures[p[:, 0]] - signatures[p[:, 1]]) ** 2).sum(axis=1) <= radius * radius
+    pairs = pairs[close]
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))], proposed
 
 
 def keep_order(ids: list[str], protected: list[bool], scores: list[float] | None) -> list[int]:
