@@ -187,3 +187,16 @@ def test_a_different_contract_needs_new_contract(tmp_path, clean_sample):
                                          r"\(tabletop-pick-place 1.0.0\)"):
         validate(v1, contract=other, run=run_opts())
     assert validate(v1, contract=other, new_contract=True, run=run_opts()).report["findings"] == []
+
+
+def test_against_reports_copies_of_existing_episodes(tmp_path, clean_sample):
+    version = tmp_path / "v1"
+    validate(clean_sample, out=version, run=run_opts())
+    batch = tmp_path / "batch"
+    batch.mkdir()
+    for index in (70, 71, 72):
+        write_one(batch, 5, index)
+    shutil.copy(clean_sample / "episode_000009.h5", batch / "episode_000090.h5")
+    report = validate(batch, against=version, run=run_opts()).report   # no contract.yaml in the batch
+    assert [(f["code"], f["episode"]) for f in report["findings"]] == [("Q304", "episode_000090")]
+    assert "episode_000009" in report["findings"][0]["message"]

@@ -23,6 +23,8 @@ def validate(
     select: Optional[str] = typer.Option(None, "--select", help="Only these rule codes or prefixes (V101,T)."),
     ignore: Optional[str] = typer.Option(None, "--ignore", help="Skip these rule codes or prefixes."),
     deep: bool = typer.Option(False, "--deep", help="Also decompress every image frame."),
+    against: Optional[Path] = typer.Option(None, "--against", help="An existing version: use its contract and "
+                                           "report episodes that duplicate one of its episodes."),
     follow_symlinks: bool = typer.Option(False, "--follow-symlinks",
                                          help="Follow episode symlinks that lead outside IN."),
     workers: Optional[int] = common.WORKERS,
@@ -52,7 +54,8 @@ def validate(
     try:
         result = run_validate(input, out=out, contract=contract, input_format=input_format,
                               select=parse_codes(select, "--select"), ignore=parse_codes(ignore, "--ignore"),
-                              deep=deep, follow_symlinks=follow_symlinks, new_contract=new_contract, run=run)
+                              deep=deep, follow_symlinks=follow_symlinks, new_contract=new_contract,
+                              against=against, run=run)
     finally:
         if bar is not None:
             bar.stop()

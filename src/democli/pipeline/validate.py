@@ -6,13 +6,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from democli.checks import Selection
+from democli.checks import Finding, Selection
 from democli.errors import UsageError
 from democli.executors import Failure
 from democli.formats import Input, episode_id, open_input, units
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (ResolvedContract, RunOptions, VersionPlan, carried_sidecars, parent_ref,
-                              resolve_contract, run_map, write_version)
+                              require_version, resolve_contract, run_map, write_version)
 from democli.stages.validate import CheckContext, build_report, check_unit, failure_result
 from democli.version import file_hash
 
@@ -24,6 +24,7 @@ class ValidateResult:
     input_format: str
     cached: int
     cleaned: list[Path] = field(default_factory=list)
+    episode_facts: list[dict[str, Any]] = field(default_factory=list)  # id, hash, frames, bytes
 
     @property
     def episodes(self) -> int:
@@ -49,10 +50,17 @@ def _worker_failure(root: Path):
 def validate(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
              input_format: str = "auto", select: tuple[str, ...] = (), ignore: tuple[str, ...] = (),
              deep: bool = False, follow_symlinks: bool = False, new_contract: bool = False,
-             run: RunOptions | None = None) -> ValidateResult:
-    """Check every episode of input_path; with ``out``, write the first version folder."""
+             against: Path | None = None, run: RunOptions | None = None) -> ValidateResult:
+    """Check every episode of input_path; with ``out``, write the first version folder.
+
+    ``against``: an existing version; its frozen contract is the default, and episodes of
+    the input that duplicate one of its episodes are reported (Q304)."""
     run = run or RunOptions()
     inp = open_input(Path(input_path), input_format, follow_symlinks=follow_symlinks)
+    if against is not None:
+        require_version(open_input(Path(against)), "validate --against")
+        if contract is None:
+            contract = Path(against) / "contract.yaml"
     resolved = resolve_contract(inp, contract, new_contract, Path(input_path))
     selection = Selection(select, ignore, dict(resolved.contract.rules))
     _check_rule_overrides(resolved)
@@ -67,15 +75,27 @@ def validate(input_path: Path, *, out: Path | None = None, contract: Path | None
                                f"{rel} is a symbolic link to a file outside {input_path}; not followed "
                                "(pass --follow-symlinks to follow it)", digest=None, size=0)
                 for rel in inp.outside_links]
-    report = build_report(results, resolved.contract, selection, inp.format, inp.facts)
+    extra = _duplicates_of(Path(input_path), Path(against), resolved, input_format, run) if against else []
+    report = build_report(results, resolved.contract, selection, inp.format, inp.facts, extra)
     cached = sum(1 for r in results if r.get("cached"))
-    result = ValidateResult(report, None, inp.format, cached)
+    facts = [{k: r[k] for k in ("id", "hash", "frames", "bytes")} for r in sorted(results, key=lambda r: r["id"])]
+    result = ValidateResult(report, None, inp.format, cached, episode_facts=facts)
     if out is not None:
         result.out = Path(out)
         result.cleaned = _write_validate_version(inp, Path(input_path), Path(out), resolved, results, report,
                                                  {"deep": deep, "select": list(select), "ignore": list(ignore),
                                                   "input_format": inp.format}, run.force)
     return result
+
+
+def _duplicates_of(input_path: Path, against: Path, resolved: ResolvedContract, input_format: str,
+                   run: RunOptions) -> list[Finding]:
+    """Findings for input episodes that duplicate an episode of ``against`` (never within the input)."""
+    from democli.pipeline.dedup import dedup
+
+    report = dedup(input_path, against=against, contract=Path(resolved.source), input_format=input_format,
+                   new_contract=True, run=run).report
+    return [Finding.from_dict(f) for f in report["findings"] if f["code"] == "Q304"]
 
 
 def _check_rule_overrides(resolved: ResolvedContract) -> None:

@@ -144,8 +144,11 @@ def failure_result(ref: EpisodeRef, code: str, message: str, *, digest: str | No
 
 
 def build_report(results: Iterable[dict[str, Any]], contract: Contract, selection: Selection,
-                 input_format: str, facts: dict | None = None) -> dict[str, Any]:
-    """Merge per-episode results in episode-id order into the JSON report of DESIGN §5."""
+                 input_format: str, facts: dict | None = None,
+                 extra: Iterable[Finding] = ()) -> dict[str, Any]:
+    """Merge per-episode results in episode-id order into the JSON report of DESIGN §5.
+
+    ``extra``: findings made outside the rules' map (duplicates of an existing dataset)."""
     ordered = sorted(results, key=lambda r: r["id"])
     findings: list[Finding] = []
     partials: dict[str, list] = {}
@@ -155,6 +158,7 @@ def build_report(results: Iterable[dict[str, Any]], contract: Contract, selectio
             partials.setdefault(code, []).append(partial)
     findings.extend(finish_dataset(partials, contract))
     findings.extend(format_findings(facts))
+    findings.extend(extra)
     findings = selection.apply(findings)
     with_errors = {f.episode for f in findings if f.episode is not None and f.severity == "error"}
     with_warnings = {f.episode for f in findings if f.episode is not None and f.severity == "warning"}

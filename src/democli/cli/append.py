@@ -1,0 +1,38 @@
+"""democli append"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from democli.cli import common
+from democli.cli.app import app
+
+
+@app.command()
+def append(
+    version: Path = typer.Argument(..., help="The version the batch joins."),
+    batch: Path = typer.Argument(..., help="A folder of new episode files."),
+    out: Path = typer.Option(..., "-o", "--out", help="The new version folder."),
+    id_prefix: str = typer.Option("", "--id-prefix", help="Put before every new episode id (keeps ids unique)."),
+    contract: Optional[Path] = common.CONTRACT,
+    new_contract: bool = common.NEW_CONTRACT,
+    report_format: str = common.REPORT_FORMAT,
+    report_file: Optional[Path] = common.REPORT_FILE,
+    workers: Optional[int] = common.WORKERS,
+    force: bool = common.FORCE,
+) -> None:
+    """Add a batch of new episodes to a version, validating only the new ones; a later split keeps
+    every existing assignment and assigns only the new groups."""
+    from democli.pipeline import RunOptions, default_workers
+    from democli.pipeline.append import append as run_append
+    from democli.report import FORMATS
+
+    common.check_choice(report_format, FORMATS, "--report-format")
+    run = RunOptions(workers=default_workers() if workers is None else workers, force=force)
+    result = run_append(version, batch, out=out, id_prefix=id_prefix, contract=contract,
+                        new_contract=new_contract, run=run)
+    common.emit_report(result.report, report_format, report_file, "error")
+    typer.echo(f"wrote {result.out} ({len(result.added)} episodes added)", err=True)
