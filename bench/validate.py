@@ -96,7 +96,7 @@ def stats(values: list[float]) -> str:
     return f"min {min(values):7.2f}  median {statistics.median(values):7.2f}  max {max(values):7.2f}"
 
 
-def bench_size(n: int, repeats: int, work: Path) -> dict:
+def bench_size(n: int, repeats: int, work: Path, deep: bool = True) -> dict:
     folder = work / f"synth-{n}"
     if not folder.exists():
         t0 = time.perf_counter()
@@ -104,18 +104,21 @@ def bench_size(n: int, repeats: int, work: Path) -> dict:
                                   "realistic", "--workers", "2"], check=True,
                        env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
         print(f"  generated {n} episodes in {time.perf_counter() - t0:.1f} s", flush=True)
-    baseline(folder, deep=True)  # warm the page cache for everyone
-    times: dict[str, list[float]] = {k: [] for k in ("baseline", "baseline-deep", "j1", "j2", "deep-j2")}
-    rss: dict[str, list[float]] = {k: [] for k in ("j1", "j2", "deep-j2")}
+    baseline(folder, deep=True)  # warm the page cache for everyone (and read every image once)
+    keys = ("baseline", "baseline-deep", "j1", "j2", "deep-j2") if deep else ("baseline", "j1", "j2")
+    times: dict[str, list[float]] = {k: [] for k in keys}
+    rss: dict[str, list[float]] = {k: [] for k in keys if not k.startswith("baseline")}
     common = ["validate", str(folder), "--no-cache", "--report-format", "json"]
     for _ in range(repeats):
         t0 = time.perf_counter()
         baseline(folder, deep=False)
         times["baseline"].append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        baseline(folder, deep=True)
-        times["baseline-deep"].append(time.perf_counter() - t0)
-        for key, extra in (("j1", ["-j", "1"]), ("j2", ["-j", "2"]), ("deep-j2", ["-j", "2", "--deep"])):
+        if deep:
+            t0 = time.perf_counter()
+            baseline(folder, deep=True)
+            times["baseline-deep"].append(time.perf_counter() - t0)
+        runs = [("j1", ["-j", "1"]), ("j2", ["-j", "2"])] + ([("deep-j2", ["-j", "2", "--deep"])] if deep else [])
+        for key, extra in runs:
             elapsed, peak = run_democli(common + extra)
             times[key].append(elapsed)
             rss[key].append(peak)
@@ -127,8 +130,9 @@ def bench_size(n: int, repeats: int, work: Path) -> dict:
         if key in rss:
             line += f"   peak RSS MB: {stats(rss[key])}"
         print(line)
-    ratios = {"j1 / baseline": med["j1"] / med["baseline"], "j2 / baseline": med["j2"] / med["baseline"],
-              "deep-j2 / baseline-deep": med["deep-j2"] / med["baseline-deep"]}
+    ratios = {"j1 / baseline": med["j1"] / med["baseline"], "j2 / baseline": med["j2"] / med["baseline"]}
+    if deep:
+        ratios["deep-j2 / baseline-deep"] = med["deep-j2"] / med["baseline-deep"]
     for name, value in ratios.items():
         print(f"  ratio {name:<24} {value:5.2f}x")
     return {"episodes": n, "times": times, "rss_mb": rss, "ratios": ratios}
@@ -140,12 +144,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--work", type=Path, default=None, help="keep generated data here between runs")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    ap.add_argument("--deep-max", type=int, default=500, help="measure --deep only up to this many episodes")
     args = ap.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="democli-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     print(f"democli validate benchmark: {os.cpu_count()} cores, python {sys.version.split()[0]}, "
           f"h5py {h5py.__version__}")
-    results = [bench_size(n, args.repeats, work) for n in args.episodes]
+    results = [bench_size(n, args.repeats, work, deep=n <= args.deep_max) for n in args.episodes]
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     if args.work is None:

@@ -28,9 +28,27 @@ def lerobot_clean(tmp_path: Path) -> Path:
     info["splits"] = {"train": "0:3"}
     info_path.write_text(json.dumps(info, indent=2))
     video = folder / "videos" / "observation.image" / "chunk-000" / "file-000.mp4"
-    video.parent.mkdir(parents=True)
-    video.write_bytes(b"\x00\x00\x00\x18ftypmp42")
+    write_video(video, frames=899, fps=info["fps"])
     return folder
+
+
+def write_video(path: Path, *, frames: int, fps: int, size: tuple[int, int] = (32, 24)) -> Path:
+    """A real (tiny) MP4 with exactly ``frames`` frames at ``fps``, encoded with PyAV."""
+    import av
+    import numpy as np
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("mpeg4", rate=fps)
+        stream.width, stream.height = size
+        stream.pix_fmt = "yuv420p"
+        for i in range(frames):
+            image = np.full((size[1], size[0], 3), i % 256, dtype=np.uint8)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path
 
 
 def edit_info(folder: Path, fn) -> None:

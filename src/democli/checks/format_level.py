@@ -115,6 +115,19 @@ def declared_file_missing(facts: dict):
                                   f"missing: {_listed(v['missing'])}")
 
 
+@format_rule("F211", "format.video_mismatch", "error")
+def video_mismatch(facts: dict):
+    """A video's frame count or duration disagrees with the episodes it is declared to hold.
+
+    Read from the MP4's boxes (``mdhd``, ``stts``) without decoding: a re-encoded or cut
+    video shifts every later frame against its state and action, silently.
+    """
+    for f in _parts(facts, "lerobot"):
+        for key, v in sorted(f["videos"].items()):
+            for message in v.get("mismatched", []):
+                yield None, key, message
+
+
 @format_rule("F204", "format.feature_shape", "error")
 def feature_shape(facts: dict):
     """A feature's stored shape or dtype differs from what the dataset's metadata declares.

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from struct import error as struct_error
 
 import numpy as np
 
@@ -174,6 +175,37 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
     return facts
 
 
+def _video_mismatches(root: Path, meta: Meta, refs, key: str, rows: dict[int, int], missing: set[str]) -> list[str]:
+    """Videos whose frame count or duration (read from the MP4 boxes, not decoded) disagree with
+    the episodes they are declared to hold."""
+    from democli.formats.mp4 import Mp4Error, video_facts
+
+    fps = float(meta.fps or 0)
+    by_file: dict[str, list[int]] = {}
+    for r in refs:
+        by_file.setdefault(meta.video_rel(int(r.locator), key), []).append(int(r.locator))
+    out = []
+    for rel, indices in sorted(by_file.items()):
+        if rel in missing:
+            continue
+        try:
+            found = video_facts(root / rel)
+        except (Mp4Error, OSError, struct_error) as exc:
+            out.append(f"{rel}: cannot read its video track ({exc})")
+            continue
+        frames = sum(rows.get(i, 0) for i in indices)
+        if meta.v3:
+            ends = [float(meta.episodes.get(i, {}).get(f"videos/{key}/to_timestamp", 0.0)) for i in indices]
+            if fps and ends and found.duration_s + 1.0 / fps < max(ends) - 1e-6:
+                out.append(f"{rel}: video lasts {found.duration_s:.3f} s but episodes in it are declared up to "
+                           f"{max(ends):.3f} s")
+            elif found.frames < frames:
+                out.append(f"{rel}: video has {found.frames} frames, its {len(indices)} episodes have {frames}")
+        elif found.frames != frames:
+            out.append(f"{rel}: video has {found.frames} frames, episode_{indices[0]:06d} has {frames}")
+    return out
+
+
 def gather(root: Path, meta: Meta, refs) -> dict:
     rows, unreadable = _rows_per_episode(root)
     info = meta.info
@@ -182,7 +214,8 @@ def gather(root: Path, meta: Meta, refs) -> dict:
     for key in video_keys:
         declared = sorted({meta.video_rel(int(r.locator), key) for r in refs})
         missing = [rel for rel in declared if not (root / rel).is_file()]
-        videos[key] = {"declared": len(declared), "missing": missing}
+        videos[key] = {"declared": len(declared), "missing": missing,
+                       "mismatched": _video_mismatches(root, meta, refs, key, rows, set(missing))}
     lengths = []
     for index, ep in sorted(meta.episodes.items()):
         declared = ep.get("length")
