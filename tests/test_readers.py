@@ -281,3 +281,17 @@ def test_grouped_file_and_seed_variant(tmp_path):
     with inp.open(inp.refs[0]) as e:
         np.testing.assert_array_equal(e.read("actions/action"), ep.actions["delta_ee"])
         assert json.loads(e.metadata_raw) == {"success": True, "task_id": "pick"}
+
+
+def test_lerobot_videos_decode_under_deep(tmp_path):
+    from reader_samples import lerobot_clean, write_video
+
+    folder = lerobot_clean(tmp_path)
+    run = RunOptions(workers=1, cache_dir=None)
+    report = validate(folder, contract=CONTRACT, select=("F1",), deep=True, run=run).report
+    assert report["findings"] == []
+    # A video cut short: the last episode's frames cannot be decoded, F105 names it.
+    write_video(folder / "videos" / "observation.image" / "chunk-000" / "file-000.mp4", frames=700, fps=30)
+    report = validate(folder, contract=CONTRACT, select=("F105",), deep=True, run=run).report
+    assert [f["episode"] for f in report["findings"]] == ["episode_000002"]
+    assert "decoded" in report["findings"][0]["message"]

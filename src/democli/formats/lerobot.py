@@ -188,6 +188,7 @@ class LeRobotEpisode(Episode):
         self.index = int(ref.locator)
         self.native: dict[str, str] = {}
         self._columns: dict[str, str] = {}  # canonical path -> parquet column
+        self._videos: dict[str, str] = {}  # canonical path -> video feature name
         self._path = root / ref.path
         ep = self.meta.episodes.get(self.index, {})
         features = self.meta.features
@@ -209,6 +210,7 @@ class LeRobotEpisode(Episode):
                 rel = self.meta.video_rel(self.index, name)
                 if (self.meta.root / rel).is_file():
                     self.arrays[path] = ArrayInfo((n,) + frame_shape(feature), "uint8", None, "video")
+                    self._videos[path] = name
                 else:
                     self.blocked[path] = Blocked(path, "missing", f"declared video {rel} is missing")
                 continue
@@ -235,7 +237,7 @@ class LeRobotEpisode(Episode):
     def read_slice(self, path: str, start: int, stop: int) -> np.ndarray:
         info = self.arrays[path]
         if info.compression == "video":
-            raise ValueError("video frames are not decoded (presence, frame count and duration are checked)")
+            return self._decode_video(self._videos[path], start, stop)
         col = self._table.column(self._columns[path]).slice(start, stop - start)
         if info.compression == "image":
             from democli.formats.aloha import decode_jpeg
@@ -243,6 +245,34 @@ class LeRobotEpisode(Episode):
             return np.stack([decode_jpeg(v["bytes"]) for v in col.to_pylist()])
         arr = column_array(col)
         return arr.astype(np.float64) if path == "timestamps" else arr
+
+
+    def _decode_video(self, name: str, start: int, stop: int) -> np.ndarray:
+        """Frames [start, stop) of this episode from its video (only --deep asks for pixels)."""
+        try:
+            import av
+        except ImportError:
+            raise ImportError("decoding LeRobot videos (--deep) needs PyAV: pip install 'democli[video]'") from None
+        rel = self.meta.video_rel(self.index, name)
+        ep = self.meta.episodes.get(self.index, {})
+        fps = float(self.meta.fps or 0) or 30.0
+        t0 = float(ep.get(f"videos/{name}/from_timestamp", 0.0)) if self.meta.v3 else 0.0
+        first, last = t0 + start / fps, t0 + (stop - 1) / fps
+        frames = []
+        with av.open(str(self.meta.root / rel)) as container:
+            stream = container.streams.video[0]
+            container.seek(max(0, int(first / stream.time_base)), stream=stream, backward=True)
+            for frame in container.decode(stream):
+                t = float(frame.pts * stream.time_base) if frame.pts is not None else None
+                if t is None or t < first - 0.5 / fps:
+                    continue
+                if t > last + 0.5 / fps:
+                    break
+                frames.append(frame.to_ndarray(format="rgb24"))
+        if len(frames) != stop - start:
+            raise ValueError(f"{rel}: decoded {len(frames)} frames where frames {start}-{stop - 1} of "
+                             f"episode_{self.index:06d} should be")
+        return np.stack(frames)
 
 
 _METAS: dict[tuple, Meta] = {}
