@@ -14,6 +14,7 @@ this run, and the RSS at each size (bounded by the workers' episodes: it should 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import subprocess
 import sys
@@ -49,7 +50,8 @@ def run_democli(version: Path, out: Path, workers: int) -> tuple[float, int]:
     start = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "democli", "normalize", str(version), "--all-episodes",
                               "-o", str(out), "-j", str(workers), "--report-format", "json"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
     watched = psutil.Process(proc.pid)
     peak = [0]
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from democli import __version__
 from democli.cache import default_cache_dir
@@ -82,20 +82,31 @@ def resolve_contract(inp: Input, given: Path | None, new_contract: bool,
 
 def run_map(fn, context: Any, refs: list[EpisodeRef], run: RunOptions,
             on_failure: Callable[[EpisodeRef, Failure], dict]) -> list[dict]:
-    """Map fn over refs on the chosen executor; worker failures become results via on_failure."""
+    """Map fn over refs on the chosen executor; results in the order of refs, worker failures
+    turned into results by on_failure."""
+    return list(run_map_ordered(fn, context, refs, run, on_failure))
+
+
+def run_map_ordered(fn, context: Any, refs: list[EpisodeRef], run: RunOptions,
+                    on_failure: Callable[[EpisodeRef, Failure], dict]) -> Iterator[dict]:
+    """Like run_map, but yield results one by one in the order of refs, as soon as each one's
+    predecessors are in: a reduce can fold them in a fixed order (deterministic floating-point
+    sums) without holding every partial result at once. Only results that arrived ahead of a
+    slower predecessor are buffered."""
     limits = Limits(memory_mb=run.max_memory_mb, timeout_s=run.timeout_s)
-    results: list[dict | None] = [None] * len(refs)
-    done = 0
+    pending: dict[int, dict] = {}
+    following = 0
     if run.progress:
         run.progress(0, len(refs))
     workers = min(run.workers, len(refs)) if run.workers > 0 else 0
     with get_executor(run.executor, workers, limits, run.ray_address) as executor:
-        for index, result in executor.map(fn, refs, context):
-            results[index] = on_failure(refs[index], result) if isinstance(result, Failure) else result
-            done += 1
+        for done, (index, result) in enumerate(executor.map(fn, refs, context), start=1):
+            pending[index] = on_failure(refs[index], result) if isinstance(result, Failure) else result
             if run.progress:
                 run.progress(done, len(refs))
-    return [r for r in results if r is not None]
+            while following in pending:
+                yield pending.pop(following)
+                following += 1
 
 
 CARRIED = ("splits.json", "stats.json", "quality.json")  # describe episodes; follow them downstream

@@ -16,7 +16,7 @@ from democli.executors import Failure
 from democli.formats import READERS, Input, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
-                              resolve_contract, run_map, write_version)
+                              resolve_contract, run_map_ordered, write_version)
 from democli.pipeline.split import base_report, same_episodes_plan
 from democli.stages import normalize as stage
 
@@ -117,10 +117,12 @@ def normalize(input_path: Path, *, out: Path | None = None, contract: Path | Non
     ids, which = _train_ids(inp, all_episodes)
     refs = [ref for ref in inp.refs if ref.id in set(ids)]
     features = _plan(inp, resolved.contract, refs[0])
-    results = run_map(episode_partials, NormalizeContext(str(inp.root), tuple(features)), refs, run, _failed)
+    refs = sorted(refs, key=lambda ref: ref.id)
     accs = {f.path: stage.Accumulator(f) for f in features}
     findings = []
-    for r in sorted(results, key=lambda r: r["id"]):
+    # Partials are folded in episode-id order as they arrive, never all held at once.
+    for r in run_map_ordered(episode_partials, NormalizeContext(str(inp.root), tuple(features)), refs, run,
+                             _failed):
         if r.get("error"):
             findings.append({"code": "F106", "severity": "error", "episode": r["id"], "key": None, "frames": None,
                              "message": f"reading the episode failed: {r['error']}; left out of the statistics"})
