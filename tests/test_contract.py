@@ -103,3 +103,14 @@ def test_not_utf8_and_huge_files(tmp_path):
         load_contract(huge)
     with pytest.raises(ContractError, match="no such file"):
         load_contract(tmp_path / "absent.yaml")
+
+
+@pytest.mark.parametrize("text, line, needle", [
+    (MINIMAL + "card: !0 1\n", 8, "card: cannot read this value"),
+    (MINIMAL + "card: !!python/object:os.system ls\n", 8, "could not determine a constructor"),
+    ("? [a, b]\n: 1\n", 1, "mapping keys must be plain scalars"),
+])
+def test_tags_and_complex_keys_are_refused_not_constructed(text, line, needle):
+    with pytest.raises(ContractError) as exc:
+        parse_contract(text, "t.yaml")
+    assert str(exc.value).startswith(f"t.yaml:{line}: ") and needle in str(exc.value)

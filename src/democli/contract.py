@@ -211,7 +211,9 @@ class _Nodes:
         if isinstance(node, yaml.MappingNode):
             out: dict[str, Any] = {}
             for key_node, value_node in node.value:
-                key = self._scalars.construct_object(key_node)
+                if not isinstance(key_node, yaml.ScalarNode):
+                    raise self.fail("mapping keys must be plain scalars", key_node, dotted)
+                key = self._scalar(key_node, dotted)
                 if not isinstance(key, (str, int, float, bool)) or key is None:
                     raise self.fail("mapping keys must be plain scalars", key_node, dotted)
                 key = str(key)
@@ -222,7 +224,14 @@ class _Nodes:
             return out
         if isinstance(node, yaml.SequenceNode):
             return [self.value(item, f"{dotted}[{i}]") for i, item in enumerate(node.value)]
-        return self._scalars.construct_object(node)
+        return self._scalar(node, dotted)
+
+    def _scalar(self, node: yaml.Node, dotted: str | None) -> Any:
+        try:
+            return self._scalars.construct_object(node)
+        except yaml.YAMLError as exc:  # an unknown tag (!python/object, !0): never constructed
+            problem = getattr(exc, "problem", None) or str(exc)
+            raise self.fail(f"cannot read this value: {problem}", node, dotted) from None
 
 
 class _Schema:
