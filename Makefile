@@ -14,7 +14,7 @@ FAULTS   ?= realistic
 WORKERS  ?= 2
 PYTEST_ARGS ?=
 
-FORMATS  ?=
+FORMATS  ?= lerobot rlds
 # Options of each stage; changing one re-runs that stage and everything after it.
 SYNTH_OPTS     ?= --episodes $(EPISODES) --seed $(SEED) --faults $(FAULTS)
 VALIDATE_OPTS  ?=
@@ -116,10 +116,13 @@ INTEROP_OUT  ?= $(OUT)/interop
 PYTHON311    ?= $(shell (command -v python3.11 >/dev/null 2>&1 && python3.11 -c '' 2>/dev/null && command -v python3.11) || ls $$HOME/.pyenv/versions/3.11*/bin/python3.11 2>/dev/null | tail -1)
 PYTHON312    ?= $(shell (command -v python3.12 >/dev/null 2>&1 && python3.12 -c '' 2>/dev/null && command -v python3.12) || ls $$HOME/.pyenv/versions/3.12*/bin/python3.12 2>/dev/null | tail -1)
 INTEROP_EPISODES ?= 24
+TRAIN_ARGS = --dataset.repo_id=democli/export --dataset.root=$(INTEROP_OUT)/lerobot --policy.device=cpu \
+	--policy.push_to_hub=false --policy.pretrained_backbone_weights=null --steps=2 --batch_size=2 \
+	--num_workers=0 --save_checkpoint=false --wandb.enable=false --log_freq=1
 # pip's messages when a registry cannot be reached: the only reason a consumer may be skipped.
 NET_ERRORS := NewConnectionError|Max retries exceeded|Temporary failure in name resolution|Could not fetch URL|ConnectTimeout|ReadTimeoutError|Network is unreachable|No matching distribution found
 
-.PHONY: test-interop interop-venvs interop-data interop-lerobot interop-rlds interop-robomimic interop-layouts
+.PHONY: test-interop interop-ffmpeg interop-venvs interop-data interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-layouts
 
 # Makes (or reuses) $(INTEROP)/<name> from interop/requirements-<name>.txt with interpreter $(2).
 # Leaves $(INTEROP)/<name>/.installed on success, $(INTEROP)/<name>/.skipped when pip failed.
@@ -157,7 +160,10 @@ interop-data: $(STAMP)
 	$(BIN)/democli normalize $(INTEROP_OUT)/02-split -o $(INTEROP_OUT)/03-normalize --workers $(WORKERS)
 	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to lerobot -o $(INTEROP_OUT)/lerobot
 	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to lerobot --split-layout separate -o $(INTEROP_OUT)/lerobot-separate
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to lerobot --video -o $(INTEROP_OUT)/lerobot-video
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to lerobot --video --codec h264 -o $(INTEROP_OUT)/lerobot-h264
 	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to rlds -o $(INTEROP_OUT)/rlds
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to rlds --split-layout separate -o $(INTEROP_OUT)/rlds-separate
 	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to robomimic -o $(INTEROP_OUT)/robomimic
 	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to act -o $(INTEROP_OUT)/act
 	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to diffusion-policy -o $(INTEROP_OUT)/diffusion-policy
@@ -174,15 +180,36 @@ endef
 interop-lerobot:
 	$(call interop_check,lerobot,interop/check_lerobot.py $(INTEROP_OUT)/lerobot $(INTEROP_OUT)/03-normalize)
 	$(call interop_check,lerobot,interop/check_lerobot.py $(INTEROP_OUT)/lerobot-separate $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,lerobot,interop/check_lerobot.py $(INTEROP_OUT)/lerobot-video $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,lerobot,interop/check_lerobot.py $(INTEROP_OUT)/lerobot-h264 $(INTEROP_OUT)/03-normalize)
+
+# The strongest proof that policies train on the export: two CPU steps of ACT and of Diffusion
+# Policy with lerobot-train, offline, backbones initialised randomly (no download).
+interop-lerobot-train:
+	$(call interop_check,lerobot,-m lerobot.scripts.lerobot_train $(TRAIN_ARGS) --policy.type=act --output_dir=$(INTEROP_OUT)/train-act)
+	$(call interop_check,lerobot,-m lerobot.scripts.lerobot_train $(TRAIN_ARGS) --policy.type=diffusion --output_dir=$(INTEROP_OUT)/train-diffusion)
 
 interop-rlds:
 	$(call interop_check,rlds,interop/check_rlds.py $(INTEROP_OUT)/rlds $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,rlds,interop/check_rlds.py $(INTEROP_OUT)/rlds-separate $(INTEROP_OUT)/03-normalize)
 
 interop-robomimic:
 	$(call interop_check,robomimic,interop/check_robomimic.py $(INTEROP_OUT)/robomimic $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,robomimic,interop/check_loader.py $(INTEROP_OUT)/03-normalize)
 
 interop-layouts: $(STAMP)
 	$(BIN)/python interop/check_layouts.py $(INTEROP_OUT) $(INTEROP_OUT)/03-normalize
 
-test-interop: interop-venvs interop-data
-	$(MAKE) --no-print-directory interop-layouts interop-lerobot interop-rlds interop-robomimic
+# lerobot's torchcodec decoder needs the system's FFmpeg libraries; without them lerobot falls
+# back to PyAV (with a long warning), so a missing ffmpeg is a note, never a skip.
+interop-ffmpeg:
+	@if command -v ffmpeg >/dev/null 2>&1; then echo "ffmpeg: $$(command -v ffmpeg)"; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+		{ apt-get install -y -qq --no-install-recommends ffmpeg >/dev/null 2>&1 || \
+		  { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq --no-install-recommends ffmpeg >/dev/null 2>&1; }; } \
+		&& echo "ffmpeg installed with apt-get (torchcodec decodes lerobot video)" \
+		|| echo "NOTE: could not install ffmpeg; lerobot decodes video with PyAV instead"; \
+	else echo "NOTE: no ffmpeg and no root apt-get; lerobot decodes video with PyAV instead"; fi
+
+test-interop: interop-ffmpeg interop-venvs interop-data
+	$(MAKE) --no-print-directory interop-layouts interop-lerobot interop-lerobot-train interop-rlds interop-robomimic

@@ -1,6 +1,5 @@
 """Q303: a train episode duplicated in the val split of the same version (split leakage)."""
 
-import json
 
 from dedup_data import build
 from democli.pipeline import RunOptions

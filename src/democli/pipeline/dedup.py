@@ -11,7 +11,7 @@ import numpy as np
 
 from democli import __version__
 from democli.checks import REGISTRY
-from democli.errors import DemocliError, UsageError
+from democli.errors import UsageError
 from democli.executors import Failure
 from democli.formats import Input, open_input
 from democli.formats.episode import EpisodeRef

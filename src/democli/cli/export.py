@@ -1,0 +1,56 @@
+"""democli export"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from democli.cli import common
+from democli.cli.app import app
+
+
+@app.command()
+def export(
+    input: Path = typer.Argument(..., help="A version folder (splits.json and stats.json are carried)."),
+    to: str = typer.Option(..., "--to", help="lerobot | rlds | robomimic | act | diffusion-policy."),
+    out: Path = typer.Option(..., "-o", "--out", help="The export folder to write."),
+    split_layout: str = typer.Option("single", "--split-layout", help="single (one dataset, splits as a sidecar "
+                                     "or the format's own) | separate (OUT/train, OUT/val, OUT/test)."),
+    video: bool = typer.Option(False, "--video/--no-video", help="LeRobot: cameras as MP4 video (PyAV) instead "
+                               "of PNG images."),
+    codec: str = typer.Option("libsvtav1", "--codec", help="With --video: libsvtav1 (AV1, lerobot's default) or h264."),
+    chunk: int = typer.Option(16, "--chunk", help="Action chunk length (Diffusion Policy horizon, the loader)."),
+    history: int = typer.Option(2, "--history", help="Observation history length (n_obs_steps)."),
+    verify: bool = typer.Option(False, "--verify", help="After writing, load the export with its real consumer "
+                                "(when installed) and compare every value with the source."),
+    contract: Optional[Path] = common.CONTRACT,
+    input_format: str = common.INPUT_FORMAT,
+    report_format: str = common.REPORT_FORMAT,
+    report_file: Optional[Path] = common.REPORT_FILE,
+    workers: Optional[int] = common.WORKERS,
+    executor: str = common.EXECUTOR,
+    force: bool = common.FORCE,
+    new_contract: bool = common.NEW_CONTRACT,
+) -> None:
+    """Write a training format (LeRobot v3.0, RLDS, robomimic, ACT, Diffusion Policy) with splits, train
+    statistics, an episode map and a dataset card."""
+    from democli.cli.split import run_options
+    from democli.pipeline.export import export as run_export
+    from democli.report import FORMATS
+
+    common.check_choice(report_format, FORMATS, "--report-format")
+    result = run_export(input, to=to, out=out,
+                        split_layout=split_layout, video=video, codec=codec, chunk=chunk, history=history,
+                        verify=verify, contract=contract, new_contract=new_contract, input_format=input_format,
+                        run=run_options(workers, executor, force, None))
+    common.emit_report(result.report, report_format, report_file, "none")
+    typer.echo(f"wrote {result.out} ({result.format}: {result.episodes} episodes, {result.frames} frames)", err=True)
+    if result.verify is not None:
+        v = result.verify
+        typer.echo(f"verify: {v['status']}: {v.get('message') or v['consumer']}"
+                   + (f" ({v.get('episodes')} episodes, {v.get('frames')} frames equal)" if v["status"] == "ok" else ""),
+                   err=True)
+        if v["status"] == "mismatch":
+            raise typer.Exit(1)

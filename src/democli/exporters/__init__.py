@@ -1,0 +1,143 @@
+"""Exporters, registered by name: each writes one training format from a version folder.
+
+An exporter is a ``write(job, out, episodes)`` function that writes the given episodes (in
+export order: train, then val, then test) into the folder ``out`` and returns each episode's
+place in the export (``{id: {"index": i, ...}}``) for ``episode_map.json``; and an optional
+``verify(out, source)`` that loads the export with the format's real consumer and compares
+every value (raising ``Mismatch``), with the pip extra that provides that consumer.
+The pipeline (``democli.pipeline.export``) does the rest: the clock check, statistics,
+splits, the card, the atomic rename.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from democli.exporters.vectors import Layout
+
+CODECS = {"libsvtav1": "av1", "h264": "h264"}  # encoder -> the codec name info.json records
+
+
+class Mismatch(AssertionError):
+    """The consumer's view of an export differs from the source: names key, episode and frame."""
+
+    def __init__(self, key: str, episode: str, frame: int | None, detail: str = ""):
+        where = f"{key}, episode {episode}" + (f", frame {frame}" if frame is not None else "")
+        super().__init__(f"mismatch at {where}" + (f": {detail}" if detail else ""))
+        self.key, self.episode, self.frame = key, episode, frame
+
+
+class ConsumerMissing(ImportError):
+    """The real consumer of a format is not importable here; names the extra that gives it."""
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    """What the map learned about one episode (small, plain): used by writers and the card."""
+
+    id: str
+    split: str
+    frames: int
+    task: str
+    start_time: float | None
+    metadata: dict[str, Any]
+    stats: dict[str, dict[str, Any]]  # per-episode statistics by export feature name
+
+
+@dataclass
+class Job:
+    """Everything an exporter needs; episodes are opened one at a time through ``open``."""
+
+    root: Path
+    contract: Any
+    layout: Layout
+    name: str
+    episodes: list[EpisodeInfo]            # export order
+    refs: dict[str, Any]                   # id -> EpisodeRef
+    stats: dict[str, dict[str, Any]]       # train statistics by export feature name (lists)
+    video: bool = False
+    codec: str = "libsvtav1"
+    chunk: int = 16
+    history: int = 2
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def codec_name(self) -> str:
+        return CODECS[self.codec]
+
+    def open(self, episode_id: str):
+        from democli.formats import open_episode
+
+        return open_episode(self.root, self.refs[episode_id], self.contract)
+
+
+@dataclass(frozen=True)
+class Exporter:
+    name: str
+    write: Callable[[Job, Path, list[EpisodeInfo]], dict[str, dict[str, Any]]]
+    description: str
+    consumer: str                      # what loads it, for the card and --verify
+    verify: Callable[[Path, Path], dict] | None = None
+    extra: str | None = None           # the pip extra that installs the consumer
+    consumer_verified: bool = True     # False: layout-checked only (the consumer is not on a registry)
+    video: bool = False                # supports --video
+    split_folders: bool = False        # always one folder per split (--split-layout has nothing to change)
+
+
+EXPORTERS: dict[str, Exporter] = {}
+
+
+def register(exporter: Exporter) -> Exporter:
+    if exporter.name in EXPORTERS:
+        raise ValueError(f"exporter {exporter.name!r} registered twice")
+    EXPORTERS[exporter.name] = exporter
+    return exporter
+
+
+def _register_builtin() -> None:
+    from democli.exporters import act, diffusion_policy, lerobot, rlds, robomimic
+
+    for module in (lerobot, rlds, robomimic, act, diffusion_policy):
+        register(module.EXPORTER)
+
+
+def get(name: str) -> Exporter:
+    if not EXPORTERS:
+        _register_builtin()
+    return EXPORTERS[name]
+
+
+def names() -> tuple[str, ...]:
+    if not EXPORTERS:
+        _register_builtin()
+    return tuple(EXPORTERS)
+
+
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+
+
+def exact_stats(x: np.ndarray) -> dict[str, list]:
+    """LeRobot's statistics of a (N, D) array, computed exactly (population std, true quantiles)."""
+    x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
+    out = {"count": [int(len(x))], "min": x.min(axis=0).tolist(), "max": x.max(axis=0).tolist(),
+           "mean": x.mean(axis=0).tolist(), "std": x.std(axis=0).tolist()}
+    for name, q in QUANTILES.items():
+        out[name] = np.quantile(x, q, axis=0).tolist()
+    return out
+
+
+def image_stats(frames: np.ndarray) -> dict[str, list]:
+    """Per-channel statistics of uint8 (N, H, W, C) frames scaled to [0, 1], shaped (C, 1, 1)."""
+    x = np.asarray(frames)
+    c = x.shape[-1]
+    flat = x.reshape(-1, c)
+    out = exact_stats(flat.astype(np.float64) / 255.0)
+    shaped: dict[str, list] = {"count": [int(x.shape[0])]}
+    for k, v in out.items():
+        if k != "count":
+            shaped[k] = [[[float(e)]] for e in v]
+    return shaped

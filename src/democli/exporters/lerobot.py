@@ -1,0 +1,319 @@
+"""LeRobot v3.0, written with pyarrow (and PyAV for ``--video``); no torch, no lerobot needed.
+
+The layout is the one lerobot 0.6.1 reads (facts in docs/export.md):
+
+    meta/info.json                         codebase_version v3.0, fps, features, totals, path templates
+    meta/stats.json                        train statistics by feature (population std; images (C,1,1) in [0,1])
+    meta/tasks.parquet                     task_index, with the task text as the pandas index
+    meta/episodes/chunk-000/file-000.parquet   one row per episode: length, file places, stats/<feature>/<stat>
+    data/chunk-CCC/file-FFF.parquet        one row per frame
+    videos/<key>/chunk-CCC/file-FFF.mp4    with --video: one file per camera, episodes back to back
+
+A feature of shape (1,) is a scalar column (lerobot maps it to ``datasets.Value``); wider
+vectors are ``fixed_size_list<float>[n]``; images without video are ``struct<bytes, path>``
+holding PNG bytes, which decode to exactly the source pixels.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch
+from democli.exporters.vectors import read_frames
+
+CHUNKS_SIZE = 1000
+DATA_FILE_MB = 100
+VIDEO_FILE_MB = 200
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+STAT_NAMES = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
+MEASURED = "timestamp_measured"  # not observation.*: lerobot would take it for a second state input
+
+
+def image_key(camera: str) -> str:
+    return f"observation.images.{camera}"
+
+
+def fps_value(hz: float):
+    return int(hz) if float(hz).is_integer() else float(hz)
+
+
+def features(job: Job, video: bool) -> dict[str, dict]:
+    lay = job.layout
+    out: dict[str, dict] = {
+        "observation.state": {"dtype": "float32", "shape": [lay.state_dim], "names": lay.state_names},
+        "action": {"dtype": "float32", "shape": [lay.action_dim], "names": lay.action_names},
+    }
+    for cam in lay.cameras:
+        h, w, c = lay.image_shapes[cam]
+        ft: dict[str, Any] = {"dtype": "video" if video else "image", "shape": [h, w, c],
+                              "names": ["height", "width", "channels"]}
+        if video:
+            ft["info"] = {"video.height": h, "video.width": w, "video.codec": job.codec_name,
+                          "video.pix_fmt": "yuv420p", "video.is_depth_map": False,
+                          "video.fps": fps_value(lay.hz), "video.channels": c, "has_audio": False}
+        out[image_key(cam)] = ft
+    out[MEASURED] = {"dtype": "float32", "shape": [1], "names": None}  # lerobot yields float32 anyway
+    for name, dtype in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
+                        ("index", "int64"), ("task_index", "int64")):
+        out[name] = {"dtype": dtype, "shape": [1], "names": None}
+    return out
+
+
+def png_bytes(frame: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def _vector_column(arr: np.ndarray):
+    import pyarrow as pa
+
+    n = arr.shape[1]
+    return pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1), type=pa.float32()), n)
+
+
+def _table(job: Job, fr, images: dict[str, list[bytes]], episode_index: int, start: int, task_index: int,
+           video: bool):
+    import pyarrow as pa
+
+    n = fr.frames
+    cols: dict[str, Any] = {"observation.state": _vector_column(fr.state), "action": _vector_column(fr.action)}
+    if not video:
+        for cam in job.layout.cameras:
+            cols[image_key(cam)] = pa.StructArray.from_arrays(
+                [pa.array(images[cam], type=pa.binary()), pa.array([None] * n, type=pa.string())],
+                names=["bytes", "path"])
+    frame_index = np.arange(n, dtype=np.int64)
+    cols[MEASURED] = pa.array(fr.measured.astype(np.float32), type=pa.float32())
+    cols["timestamp"] = pa.array((frame_index / job.layout.hz).astype(np.float32), type=pa.float32())
+    cols["frame_index"] = pa.array(frame_index)
+    cols["episode_index"] = pa.array(np.full(n, episode_index, dtype=np.int64))
+    cols["index"] = pa.array(np.arange(start, start + n, dtype=np.int64))
+    cols["task_index"] = pa.array(np.full(n, task_index, dtype=np.int64))
+    return pa.table(cols)
+
+
+class _Files:
+    """Rolls data (or video) files at a size limit, numbering chunk/file as lerobot does."""
+
+    def __init__(self, limit_mb: float):
+        self.limit = limit_mb * 1024 * 1024
+        self.chunk = self.file = 0
+        self.size = 0
+        self.used = False
+
+    def place(self, nbytes: int) -> tuple[int, int]:
+        if self.used and self.size + nbytes > self.limit:
+            self.file += 1
+            if self.file >= CHUNKS_SIZE:
+                self.chunk, self.file = self.chunk + 1, 0
+            self.size = 0
+        self.used = True
+        self.size += nbytes
+        return self.chunk, self.file
+
+
+def _pandas_meta(index: str, columns: list[tuple[str, str, str]]) -> bytes:
+    """The schema metadata pandas writes, so ``pd.read_parquet`` restores ``index`` as the index."""
+    return json.dumps({
+        "index_columns": [index],
+        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
+                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [{"name": n, "field_name": n, "pandas_type": pt, "numpy_type": nt, "metadata": None}
+                    for n, pt, nt in columns],
+        "creator": {"library": "pyarrow", "version": "democli"}, "pandas_version": "2.2.3",
+    }).encode()
+
+
+def write_tasks(root: Path, tasks: list[str]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.table({"task_index": pa.array(np.arange(len(tasks), dtype=np.int64)),
+                      "task": pa.array(tasks, type=pa.string())})
+    table = table.replace_schema_metadata({b"pandas": _pandas_meta(
+        "task", [("task_index", "int64", "int64"), ("task", "unicode", "object")])})
+    (root / "meta").mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, root / "meta" / "tasks.parquet")
+
+
+def _episodes_table(rows: list[dict]):
+    import pyarrow as pa
+
+    keys = list(rows[0])
+    return pa.table({k: pa.array([r[k] for r in rows]) for k in keys})
+
+
+def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[str, Any]]:
+    import pyarrow.parquet as pq
+
+    video = job.video
+    out.mkdir(parents=True, exist_ok=True)
+    feats = features(job, video)
+    tasks: list[str] = []
+    for ep in episodes:
+        if ep.task not in tasks:
+            tasks.append(ep.task)
+    data_files = _Files(DATA_FILE_MB)
+    writers: dict[tuple[int, int], Any] = {}
+    encoders = {}
+    if video:
+        from democli.exporters.video import VideoFiles
+
+        encoders = {cam: VideoFiles(out, image_key(cam), job.layout.hz, job.codec, VIDEO_FILE_MB)
+                    for cam in job.layout.cameras}
+    rows: list[dict] = []
+    places: dict[str, dict[str, Any]] = {}
+    start = 0
+    try:
+        for index, info in enumerate(episodes):
+            with job.open(info.id) as episode:
+                fr = read_frames(episode, job.layout)
+                images: dict[str, list[bytes]] = {}
+                row: dict[str, Any] = {"episode_index": index, "tasks": [info.task], "length": fr.frames}
+                video_cols: dict[str, Any] = {}
+                for path, cam in job.layout.images:
+                    frames = np.asarray(episode.read(path))
+                    if video:
+                        video_cols.update(encoders[cam].add(frames))
+                    else:
+                        images[cam] = [png_bytes(f) for f in frames]
+            table = _table(job, fr, images, index, start, tasks.index(info.task), video)
+            place = data_files.place(table.nbytes)
+            if place not in writers:
+                for w in writers.values():
+                    w.close()
+                path = out / DATA_PATH.format(chunk_index=place[0], file_index=place[1])
+                path.parent.mkdir(parents=True, exist_ok=True)
+                writers.clear()
+                writers[place] = pq.ParquetWriter(path, table.schema)
+            writers[place].write_table(table)
+            row.update({"data/chunk_index": place[0], "data/file_index": place[1],
+                        "dataset_from_index": start, "dataset_to_index": start + fr.frames})
+            row.update(video_cols)
+            for feature in ("observation.state", "action", *[image_key(c) for c in job.layout.cameras]):
+                stats = info.stats.get(feature) or {}
+                for stat in STAT_NAMES:
+                    if stat in stats:
+                        row[f"stats/{feature}/{stat}"] = stats[stat]
+            row["meta/episodes/chunk_index"] = 0
+            row["meta/episodes/file_index"] = 0
+            rows.append(row)
+            places[info.id] = {"index": index, "split": info.split,
+                               "data": DATA_PATH.format(chunk_index=place[0], file_index=place[1]),
+                               "from_index": start, "to_index": start + fr.frames}
+            start += fr.frames
+    finally:
+        for w in writers.values():
+            w.close()
+        for enc in encoders.values():
+            enc.close()
+    write_tasks(out, tasks)
+    epath = out / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    epath.parent.mkdir(parents=True, exist_ok=True)
+    if rows:
+        pq.write_table(_episodes_table(rows), epath)
+    splits: dict[str, str] = {}
+    pos = 0
+    for split in ("train", "val", "test"):
+        n = sum(1 for e in episodes if e.split == split)
+        if n:
+            splits[split] = f"{pos}:{pos + n}"
+            pos += n
+    info = {
+        "codebase_version": "v3.0", "robot_type": str((job.contract.robot or {}).get("platform") or "unknown"),
+        "total_episodes": len(episodes), "total_frames": start, "total_tasks": len(tasks),
+        "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILE_MB, "video_files_size_in_mb": VIDEO_FILE_MB,
+        "fps": fps_value(job.layout.hz), "splits": splits, "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH if video else None, "features": feats,
+    }
+    (out / "meta" / "info.json").write_text(json.dumps(info, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+    stats = {k: v for k, v in job.stats.items() if k in feats}
+    (out / "meta" / "stats.json").write_text(json.dumps(stats, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    return places
+
+
+# -- verification with lerobot itself -------------------------------------------------------------
+
+def verify(out: Path, source: Path) -> dict:
+    """Load ``out`` with ``LeRobotDataset`` and compare every frame with the source version."""
+    try:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    except ImportError as exc:
+        from democli.exporters import ConsumerMissing
+
+        raise ConsumerMissing(f"lerobot is not importable ({exc}); install it with "
+                              "pip install 'democli[lerobot]' (Python >= 3.12)") from None
+    from democli.exporters.check import SourceEpisodes
+
+    out = Path(out)
+    src = SourceEpisodes(source)
+    roots = [out] if (out / "meta" / "info.json").is_file() else \
+        [out / s for s in ("train", "val", "test") if (out / s / "meta" / "info.json").is_file()]
+    if not roots:
+        raise Mismatch("meta/info.json", "-", None, f"{out} holds no LeRobot dataset")
+    checked: dict = {"datasets": 0, "episodes": 0, "frames": 0}
+    worst = 0.0
+    for root in roots:
+        emap = json.loads((root / "episode_map.json").read_text(encoding="utf-8"))["episodes"]
+        ds = LeRobotDataset("democli/export", root=root)
+        if ds.num_episodes != len(emap):
+            raise Mismatch("meta/info.json total_episodes", "-", None,
+                           f"lerobot sees {ds.num_episodes} episodes, the export map has {len(emap)}")
+        video = bool(ds.meta.video_keys)
+        for eid, place in sorted(emap.items(), key=lambda kv: kv[1]["index"]):
+            want = src.frames(eid)
+            ep = ds.meta.episodes[place["index"]]
+            lo, hi = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
+            if hi - lo != want.frames:
+                raise Mismatch("length", eid, None, f"lerobot has {hi - lo} frames, the source {want.frames}")
+            images = src.images(eid)
+            for i in range(want.frames):
+                item = ds[lo + i]
+                for key, arr in (("observation.state", want.state), ("action", want.action)):
+                    got = item[key].numpy()
+                    if got.shape != arr[i].shape or not np.array_equal(got, arr[i]):
+                        raise Mismatch(key, eid, i, f"lerobot {got.tolist()} != source {arr[i].tolist()}")
+                if int(item["frame_index"]) != i or int(item["episode_index"]) != place["index"]:
+                    raise Mismatch("frame_index", eid, i)
+                if abs(float(item["timestamp"]) - np.float32(i / ds.fps)) > 0:
+                    raise Mismatch("timestamp", eid, i, f"{float(item['timestamp'])} != {i}/{ds.fps}")
+                if float(item[MEASURED]) != float(np.float32(want.measured[i])):
+                    raise Mismatch(MEASURED, eid, i)
+                if item["task"] != want.task:
+                    raise Mismatch("task", eid, i, f"{item['task']!r} != {want.task!r}")
+                for cam, frames in images.items():
+                    got = item[image_key(cam)].numpy()  # (C, H, W) float in [0, 1]
+                    got8 = np.round(np.moveaxis(got, 0, -1) * 255.0)
+                    diff = np.abs(got8 - frames[i].astype(np.float64))
+                    tol = src.video_tolerance if video else 0.0
+                    worst = max(worst, float(diff.mean()))
+                    if diff.mean() > tol:
+                        raise Mismatch(image_key(cam), eid, i, f"mean absolute pixel error {diff.mean():.3f} "
+                                       f"over the tolerance {tol}")
+                    if video:  # lossy, so also: the decoded frame is nearest its own source frame
+                        for j in (i - 1, i + 1):
+                            if 0 <= j < want.frames:
+                                other = float(np.abs(got8 - frames[j].astype(np.float64)).mean())
+                                apart = float(np.abs(frames[j].astype(np.float64) - frames[i]).mean())
+                                if apart > 2 * tol and other < diff.mean():
+                                    raise Mismatch(image_key(cam), eid, i, f"the decoded frame is nearer source "
+                                                   f"frame {j} ({other:.2f}) than its own ({diff.mean():.2f})")
+            checked["episodes"] += 1
+            checked["frames"] += want.frames
+        checked["datasets"] += 1
+    checked["worst_mean_pixel_error"] = round(worst, 4)
+    return checked
+
+
+EXPORTER = Exporter(
+    "lerobot", write, "LeRobot v3.0 dataset (parquet, PNG images or AV1/h264 video)",
+    "lerobot 0.6.1 LeRobotDataset", verify=verify, extra="lerobot", video=True)

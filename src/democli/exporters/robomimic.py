@@ -1,0 +1,179 @@
+"""robomimic: one HDF5 file, ``dataset.hdf5``.
+
+    /data@total, /data@env_args (JSON)
+    /data/demo_N@num_samples
+    /data/demo_N/obs/<key>, /data/demo_N/next_obs/<key>   each state key on its own (robomimic keeps
+                                                          low-dim keys apart), images as <camera>_image
+    /data/demo_N/actions (T, A) float32, rewards (T,), dones (T,)
+    /data/demo_N/timestamp_measured (T,) float32           extra; robomimic ignores it
+    /mask/train, /mask/valid, /mask/test                   demo names as byte strings (val is "valid")
+
+``next_obs`` is ``obs`` shifted one step, the last frame repeated (robomimic's SequenceDataset
+loads it by default). The reward is 1 on the last step of a successful episode, else 0;
+``dones`` is 1 on the last step.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch
+from democli.exporters.vectors import read_frames
+
+FILE = "dataset.hdf5"
+MASKS = {"train": "train", "val": "valid", "test": "test"}
+
+
+def obs_keys(job: Job) -> tuple[list[str], list[str]]:
+    """(low-dim keys, image keys) as the file names them."""
+    low = [p.path.split("/", 1)[1] for p in job.layout.state]
+    return low, [f"{cam}_image" for cam in job.layout.cameras]
+
+
+def _next(a: np.ndarray) -> np.ndarray:
+    return np.concatenate([a[1:], a[-1:]], axis=0) if len(a) else a
+
+
+def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[str, Any]]:
+    import h5py
+
+    out.mkdir(parents=True, exist_ok=True)
+    places: dict[str, dict[str, Any]] = {}
+    masks: dict[str, list[bytes]] = {m: [] for m in MASKS.values()}
+    total = 0
+    with h5py.File(out / FILE, "w", track_order=True) as f:
+        data = f.create_group("data", track_order=True)
+        for index, info in enumerate(episodes):
+            demo = f"demo_{index}"
+            g = data.create_group(demo)
+            with job.open(info.id) as episode:
+                fr = read_frames(episode, job.layout)
+                n = fr.frames
+                obs, nxt = g.create_group("obs"), g.create_group("next_obs")
+                for part in job.layout.state:
+                    name = part.path.split("/", 1)[1]
+                    arr = fr.state[:, part.start:part.stop]
+                    obs.create_dataset(name, data=arr)
+                    nxt.create_dataset(name, data=_next(arr))
+                for path, cam in job.layout.images:
+                    frames = np.asarray(episode.read(path))
+                    chunks = (1, *frames.shape[1:]) if n else None
+                    obs.create_dataset(f"{cam}_image", data=frames, chunks=chunks, compression="gzip",
+                                       compression_opts=1)
+                    nxt.create_dataset(f"{cam}_image", data=_next(frames), chunks=chunks, compression="gzip",
+                                       compression_opts=1)
+            g.create_dataset("actions", data=fr.action)
+            rewards = np.zeros(n, dtype=np.float64)
+            dones = np.zeros(n, dtype=np.int64)
+            if n:
+                dones[-1] = 1
+                rewards[-1] = 1.0 if fr.metadata.get("success") else 0.0
+            g.create_dataset("rewards", data=rewards)
+            g.create_dataset("dones", data=dones)
+            g.create_dataset("timestamp_measured", data=fr.measured.astype(np.float32))
+            g.attrs["num_samples"] = n
+            g.attrs["democli_episode"] = info.id
+            total += n
+            masks[MASKS[info.split]].append(demo.encode("utf-8"))
+            places[info.id] = {"index": index, "split": info.split, "demo": demo}
+        data.attrs["total"] = total
+        data.attrs["env_args"] = json.dumps({
+            "env_name": job.contract.name, "type": 2,
+            "env_kwargs": {"note": "recorded demonstrations exported by democli; no simulator"}}, sort_keys=True)
+        mask = f.create_group("mask")
+        for name, demos in masks.items():
+            if demos:
+                mask.create_dataset(name, data=np.array(demos, dtype=f"S{max(len(d) for d in demos)}"))
+    return places
+
+
+# -- verification with robomimic's SequenceDataset -------------------------------------------------
+
+def verify(out: Path, source: Path) -> dict:
+    """Load ``out`` with robomimic's SequenceDataset (train and valid filter keys), compare every value."""
+    try:
+        import robomimic.utils.obs_utils as obs_utils
+        from robomimic.utils.dataset import SequenceDataset
+    except ImportError as exc:
+        from democli.exporters import ConsumerMissing
+
+        raise ConsumerMissing(f"robomimic is not importable ({exc}); install it with "
+                              "pip install 'democli[robomimic]'") from None
+    import h5py
+
+    from democli.exporters.check import SourceEpisodes
+
+    src = SourceEpisodes(source)
+    checked = {"datasets": 0, "episodes": 0, "frames": 0, "filters": []}
+    for path in sorted(Path(out).glob(f"**/{FILE}")):
+        top = path.parent
+        emap = json.loads((top / "episode_map.json").read_text(encoding="utf-8"))["episodes"]
+        by_demo = {v["demo"]: k for k, v in emap.items()}
+        with h5py.File(path, "r") as f:
+            first = f["data"][next(iter(f["data"]))]
+            images = [k for k in first["obs"] if k.endswith("_image")]
+            low = [k for k in first["obs"] if k not in images]
+            filters = [k for k in ("train", "valid", "test") if k in f.get("mask", {})]
+        obs_utils.initialize_obs_utils_with_obs_specs({"obs": {"low_dim": low, "rgb": images}})
+        for filt in filters:
+            ds = SequenceDataset(hdf5_path=str(path), obs_keys=tuple(low + images),
+                                 dataset_keys=("actions", "rewards", "dones"), frame_stack=1, seq_length=1,
+                                 pad_frame_stack=True, pad_seq_length=True, get_pad_mask=False, goal_mode=None,
+                                 hdf5_cache_mode=None, hdf5_use_swmr=True, hdf5_normalize_obs=False,
+                                 filter_by_attribute=filt, load_next_obs=True)
+            index = 0
+            for demo in ds.demos:
+                eid = by_demo[demo]
+                want = src.frames(eid)
+                pix = src.images(eid)
+                if ds._demo_id_to_demo_length[demo] != want.frames:
+                    raise Mismatch("num_samples", eid, None)
+                for i in range(want.frames):
+                    item = ds[index]
+                    index += 1
+                    for part in src.layout.state:
+                        name = part.path.split("/", 1)[1]
+                        got = np.asarray(item["obs"][name])[0]
+                        if not np.array_equal(got, want.state[i, part.start:part.stop]):
+                            raise Mismatch(f"obs/{name}", eid, i, f"{got.tolist()}")
+                        got_next = np.asarray(item["next_obs"][name])[0]
+                        j = min(i + 1, want.frames - 1)
+                        if not np.array_equal(got_next, want.state[j, part.start:part.stop]):
+                            raise Mismatch(f"next_obs/{name}", eid, i)
+                    if not np.array_equal(np.asarray(item["actions"])[0], want.action[i]):
+                        raise Mismatch("actions", eid, i, f"{np.asarray(item['actions'])[0].tolist()}")
+                    for cam, frames in pix.items():
+                        got = np.asarray(item["obs"][f"{cam}_image"])[0]
+                        if got.shape != frames[i].shape:  # processed: (C, H, W) float in [0, 1]
+                            got = np.round(np.moveaxis(got, 0, -1) * 255.0)
+                        if not np.array_equal(got.astype(np.uint8), frames[i]):
+                            raise Mismatch(f"obs/{cam}_image", eid, i)
+                checked["episodes"] += 1
+                checked["frames"] += want.frames
+            if index != len(ds):
+                raise Mismatch(f"mask/{filt}", "-", None, f"{len(ds)} samples, the source has {index}")
+            checked["filters"].append(filt)
+        # A batch, as a training loop draws it.
+        import torch.utils.data
+
+        ds = SequenceDataset(hdf5_path=str(path), obs_keys=tuple(low + images), dataset_keys=("actions",),
+                             frame_stack=2, seq_length=4, filter_by_attribute="train")
+        batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=8, shuffle=True)))
+        span = 2 - 1 + 4  # robomimic fetches frame_stack - 1 + seq_length steps
+        if tuple(batch["actions"].shape) != (8, span, src.layout.action_dim):
+            raise Mismatch("batch actions", "-", None, f"shape {tuple(batch['actions'].shape)}")
+        for part in src.layout.state:
+            name = part.path.split("/", 1)[1]
+            if tuple(batch["obs"][name].shape) != (8, span, part.stop - part.start):
+                raise Mismatch(f"batch obs/{name}", "-", None, f"shape {tuple(batch['obs'][name].shape)}")
+        checked["batch_actions_shape"] = list(batch["actions"].shape)
+        checked["datasets"] += 1
+    return checked
+
+
+EXPORTER = Exporter("robomimic", write, "robomimic HDF5 (one file, train/valid/test masks)",
+                    "robomimic 0.3.0 SequenceDataset", verify=verify, extra="robomimic")

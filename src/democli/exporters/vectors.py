@@ -1,0 +1,180 @@
+"""The contract's ``export:`` block turned into the vectors training code reads (DESIGN §4).
+
+``state`` keys are concatenated in order into one state vector and ``action`` keys into one
+action vector, each dimension named from its key and the contract's ``names`` (else its
+index); image keys travel per camera. A contract without an ``export:`` block exports every
+non-image observation as state and every action as action, in name order, and every image
+key under its camera (else its key name).
+
+The export's clock is ``control_hz``: frame ``i`` is at ``i / control_hz``. An episode whose
+measured timestamps stray from that grid by more than a quarter period, or that has a gap
+over ``timestamps.max_gap_periods``, is refused (resampling is ``clean``'s job); the measured
+times, relative to the first frame, travel as an extra feature.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from democli.contract import Contract, KeySpec
+
+VECTOR_DTYPE = np.float32  # every consumer trains on float32; float64 sources are narrowed (stated in the card)
+
+
+@dataclass(frozen=True)
+class Part:
+    """One contract key's slice of an exported vector."""
+
+    path: str            # dataset path, e.g. observations/joint_positions
+    start: int
+    stop: int
+    names: tuple[str, ...]
+    units: str | None = None
+    frame: str | None = None
+    dtype: str = "float32"
+
+
+@dataclass(frozen=True)
+class Layout:
+    hz: float
+    state: tuple[Part, ...]
+    action: tuple[Part, ...]
+    images: tuple[tuple[str, str], ...]          # (dataset path, camera name), contract order
+    image_shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)  # by camera
+    language: str | None = None                  # metadata field, or a fixed task text
+    max_gap_periods: float = 2.0
+
+    @property
+    def state_names(self) -> list[str]:
+        return [n for p in self.state for n in p.names]
+
+    @property
+    def action_names(self) -> list[str]:
+        return [n for p in self.action for n in p.names]
+
+    @property
+    def state_dim(self) -> int:
+        return self.state[-1].stop if self.state else 0
+
+    @property
+    def action_dim(self) -> int:
+        return self.action[-1].stop if self.action else 0
+
+    @property
+    def cameras(self) -> list[str]:
+        return [cam for _path, cam in self.images]
+
+
+def _parts(specs: list[KeySpec]) -> tuple[Part, ...]:
+    out, start = [], 0
+    for spec in specs:
+        n = int(np.prod(spec.shape)) if spec.shape else 1
+        names = tuple(f"{spec.name}.{x}" for x in (spec.names or range(n)))
+        out.append(Part(spec.path, start, start + n, names, spec.units, spec.frame, spec.dtype))
+        start += n
+    return tuple(out)
+
+
+def layout_of(contract: Contract) -> Layout:
+    e = contract.export or {}
+    obs, act = contract.observations, contract.actions
+    if e.get("state") or e.get("action") or e.get("images"):
+        state = [obs[k] for k in e.get("state") or ()]
+        action = [act[k] for k in e.get("action") or ()]
+        images = [(obs[k].path, str(cam)) for k, cam in (e.get("images") or {}).items()]
+    else:
+        state = [s for _k, s in sorted(obs.items()) if not s.is_image]
+        action = [s for _k, s in sorted(act.items())]
+        images = [(s.path, s.camera or s.name) for _k, s in sorted(obs.items()) if s.is_image]
+    shapes = {cam: tuple(contract.keys[path].shape) for path, cam in images}
+    return Layout(float(contract.control_hz), _parts(state), _parts(action), tuple(images), shapes,
+                  contract.metadata_language, float(contract.max_gap_periods))
+
+
+def metadata_of(episode) -> dict[str, Any]:
+    if not episode.metadata_raw:
+        return {}
+    try:
+        value = json.loads(episode.metadata_raw)
+    except (ValueError, RecursionError):
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def task_text(metadata: dict[str, Any], layout: Layout) -> str:
+    """The contract's ``metadata.language``: a metadata field's value, else the text itself."""
+    lang = layout.language
+    if lang is None:
+        return str(metadata.get("language") or metadata.get("task_id") or "")
+    if lang in metadata and metadata[lang] is not None:
+        return str(metadata[lang])
+    return lang
+
+
+def concat(episode, parts: tuple[Part, ...], frames: int) -> np.ndarray:
+    cols = [np.asarray(episode.read(p.path)).reshape(frames, -1).astype(VECTOR_DTYPE, copy=False) for p in parts]
+    if not cols:
+        return np.zeros((frames, 0), dtype=VECTOR_DTYPE)
+    return np.ascontiguousarray(np.concatenate(cols, axis=1))
+
+
+@dataclass
+class Frames:
+    """One episode in export form; images are read on demand (they dominate memory)."""
+
+    id: str
+    state: np.ndarray            # (T, S) float32
+    action: np.ndarray           # (T, A) float32
+    measured: np.ndarray         # (T,) float64 seconds since the first frame
+    start_time: float | None     # the first timestamp (seconds since the epoch when recorded so)
+    metadata: dict[str, Any]
+    task: str
+
+    @property
+    def frames(self) -> int:
+        return len(self.state)
+
+
+def read_frames(episode, layout: Layout) -> Frames:
+    ts = np.asarray(episode.read("timestamps"), dtype=np.float64)
+    frames = len(ts)
+    meta = metadata_of(episode)
+    return Frames(episode.id, concat(episode, layout.state, frames), concat(episode, layout.action, frames),
+                  ts - ts[0] if frames else ts, float(ts[0]) if frames else None, meta, task_text(meta, layout))
+
+
+def images_of(episode, path: str) -> np.ndarray:
+    return np.asarray(episode.read(path))
+
+
+def clock_problem(timestamps: np.ndarray, hz: float, max_gap_periods: float) -> dict | None:
+    """A T finding when the episode is not on the ``control_hz`` grid; None when it is.
+
+    T102: a step longer than ``max_gap_periods`` periods. T108: a frame further than a quarter
+    period from the grid ``c + i / hz`` the export writes, ``c`` the median offset of the frames
+    from it (anchoring at the first frame would let that frame's own jitter count twice).
+    """
+    ts = np.asarray(timestamps, dtype=np.float64)
+    if len(ts) < 2:
+        return None
+    period = 1.0 / hz
+    steps = np.diff(ts)
+    gap = np.flatnonzero(steps > max_gap_periods * period)
+    if len(gap):
+        i = int(gap[0])
+        return {"code": "T102", "frames": [i, i + 1],
+                "message": f"a gap of {steps[i]:.4g} s after frame {i} (over {max_gap_periods:g} periods at "
+                           f"{hz:g} Hz)"}
+    offset = ts - np.arange(len(ts)) * period
+    dev = np.abs(offset - np.median(offset))
+    bad = np.flatnonzero(dev > 0.25 * period)
+    if len(bad):
+        i, j = int(bad[0]), int(bad[-1])
+        span = f"frame {i} is" if i == j else f"{len(bad)} frames in {i}-{j} are up to"
+        return {"code": "T108", "frames": [i, j],
+                "message": f"{span} {dev[bad].max():.4g} s off the {hz:g} Hz clock (more than a quarter period)"}
+    return None

@@ -1,0 +1,404 @@
+"""democli export: every format written from a synthetic version and read back, value by value,
+with democli's own readers, pyarrow, h5py and zarr 2. The real consumers (lerobot,
+tensorflow-datasets, robomimic) load the same exports in `make test-interop`."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from democli.errors import InputError, OutputExistsError, UsageError
+from democli.exporters import Mismatch
+from democli.exporters.check import SourceEpisodes
+from democli.pipeline import RunOptions
+from democli.pipeline.export import export
+
+RUN = RunOptions(workers=2, cache_dir=None)
+
+
+@pytest.fixture(scope="module")
+def version(tmp_path_factory) -> Path:
+    """A clean synthetic version with splits.json and stats.json (read-only: copy before writing)."""
+    from democli.pipeline.normalize import normalize
+    from democli.pipeline.split import split
+    from democli.pipeline.validate import validate
+    from democli.synth import synthesize
+
+    base = tmp_path_factory.mktemp("export")
+    synthesize(base / "raw", episodes=10, seed=5, faults="none", workers=2)
+    validate(base / "raw", out=base / "v1", run=RUN)
+    split(base / "v1", out=base / "v2", run=RUN)
+    normalize(base / "v2", out=base / "v3", run=RUN)
+    return base / "v3"
+
+
+@pytest.fixture(scope="module")
+def source(version) -> SourceEpisodes:
+    return SourceEpisodes(version)
+
+
+def _splits(version: Path) -> dict[str, str]:
+    return json.loads((version / "splits.json").read_text())["episodes"]
+
+
+def _order(version: Path) -> list[str]:
+    s = _splits(version)
+    return sorted(s, key=lambda i: (("train", "val", "test").index(s[i]), i))
+
+
+def _map(out: Path) -> dict:
+    return json.loads((out / "episode_map.json").read_text())["episodes"]
+
+
+# -- LeRobot v3.0 ---------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def lerobot_out(version, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("lr") / "lerobot"
+    export(version, to="lerobot", out=out, run=RUN)
+    return out
+
+
+def test_lerobot_info_follows_v3(lerobot_out, version, source):
+    info = json.loads((lerobot_out / "meta" / "info.json").read_text())
+    order = _order(version)
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 10
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    assert info["video_path"] is None and info["robot_type"] == "franka-panda"
+    assert info["total_episodes"] == len(order)
+    assert info["total_frames"] == sum(source.frames(i).frames for i in order)
+    feats = info["features"]
+    assert feats["observation.state"]["shape"] == [14] and feats["action"]["shape"] == [7]
+    assert feats["observation.state"]["names"][:2] == ["joint_positions.0", "joint_positions.1"]
+    assert feats["action"]["names"][-1] == "gripper.0"
+    assert feats["observation.images.wrist"] == {"dtype": "image", "shape": [96, 96, 3],
+                                                 "names": ["height", "width", "channels"]}
+    for k in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        assert feats[k]["shape"] == [1]
+    n_train = sum(1 for s in _splits(version).values() if s == "train")
+    assert info["splits"]["train"] == f"0:{n_train}"
+
+
+def test_lerobot_data_equals_the_source(lerobot_out, version, source):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from PIL import Image
+
+    table = pq.read_table(lerobot_out / "data" / "chunk-000" / "file-000.parquet")
+    assert table.schema.field("observation.state").type == pa.list_(pa.float32(), 14)
+    assert table.schema.field("observation.images.wrist").type == pa.struct(
+        [("bytes", pa.binary()), ("path", pa.string())])
+    assert table.schema.field("timestamp").type == pa.float32()
+    emap = _map(lerobot_out)
+    order = _order(version)
+    assert [k for k, _ in sorted(emap.items(), key=lambda kv: kv[1]["index"])] == order
+    ep_col = table.column("episode_index").to_numpy()
+    assert (table.column("index").to_numpy() == np.arange(len(table))).all()
+    for eid in order:
+        rows = np.flatnonzero(ep_col == emap[eid]["index"])
+        want = source.frames(eid)
+        state = np.stack(table.column("observation.state").to_numpy(zero_copy_only=False)[rows])
+        action = np.stack(table.column("action").to_numpy(zero_copy_only=False)[rows])
+        assert np.array_equal(state, want.state) and np.array_equal(action, want.action)
+        frame = table.column("frame_index").to_numpy()[rows]
+        ts = table.column("timestamp").to_numpy()[rows]
+        assert np.array_equal(ts, (frame / 10.0).astype(np.float32))
+        png = table.column("observation.images.wrist")[int(rows[3])].as_py()["bytes"]
+        assert np.array_equal(np.asarray(Image.open(io.BytesIO(png))), source.images(eid)["wrist"][3])
+
+
+def test_lerobot_meta_files(lerobot_out, version):
+    import pyarrow.parquet as pq
+
+    tasks = pq.read_table(lerobot_out / "meta" / "tasks.parquet")
+    assert tasks.column_names == ["task_index", "task"]
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
+    eps = pq.read_table(lerobot_out / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    assert [e["episode_index"] for e in eps] == list(range(len(eps)))
+    assert eps[0]["dataset_from_index"] == 0
+    assert all(a["dataset_to_index"] == b["dataset_from_index"] for a, b in zip(eps, eps[1:]))
+    assert {"stats/action/q99", "stats/observation.state/std", "data/chunk_index", "tasks"} <= set(eps[0])
+    stats = json.loads((lerobot_out / "meta" / "stats.json").read_text())
+    src = json.loads((version / "stats.json").read_text())["features"]
+    assert stats["action"]["mean"][:6] == src["actions/delta_ee"]["mean"]  # train stats carried
+    assert len(stats["action"]["mean"]) == 7  # the gripper (policy none) measured by export
+    assert np.asarray(stats["observation.images.wrist"]["mean"]).shape == (3, 1, 1)
+    assert json.loads((lerobot_out / "splits.json").read_text()) == json.loads((version / "splits.json").read_text())
+
+
+def test_lerobot_export_reads_back_with_democlis_reader(lerobot_out, version, source):
+    from democli.formats import open_input
+
+    inp = open_input(lerobot_out)
+    assert inp.format == "lerobot" and len(inp.refs) == len(_order(version))
+    emap = _map(lerobot_out)
+    by_index = {v["index"]: k for k, v in emap.items()}
+    ref = inp.refs[1]
+    with inp.open(ref) as ep:
+        eid = by_index[int(ref.locator)]
+        assert np.array_equal(ep.read("observations/state"), source.frames(eid).state)
+
+
+def test_separate_layout_has_train_stats_in_every_split(version, tmp_path):
+    out = tmp_path / "sep"
+    export(version, to="lerobot", out=out, split_layout="separate", run=RUN)
+    present = sorted({s for s in _splits(version).values()})
+    assert sorted(p.name for p in out.iterdir() if (p / "meta").is_dir()) == present
+    stats = {s: (out / s / "meta" / "stats.json").read_bytes() for s in present}
+    assert len(set(stats.values())) == 1
+    for s in present:
+        info = json.loads((out / s / "meta" / "info.json").read_text())
+        assert info["splits"] == {s: f"0:{info['total_episodes']}"}
+    assert (out / "README.md").is_file() and len(_map(out)) == len(_splits(version))
+
+
+@pytest.mark.slow
+def test_same_bytes_with_one_or_two_workers(version, tmp_path, lerobot_out):
+    a, b = tmp_path / "a", lerobot_out
+    export(version, to="lerobot", out=a, run=RunOptions(workers=1, cache_dir=None))
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    for rel in files:
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+
+
+# -- RLDS -----------------------------------------------------------------------------------------
+
+def test_rlds_folder_as_tfds_expects(version, tmp_path, source):
+    from democli.formats import open_input
+
+    out = tmp_path / "rlds"
+    export(version, to="rlds", out=out, run=RUN)
+    root = out / "raw" / "1.0.0"
+    info = json.loads((root / "dataset_info.json").read_text())
+    assert set(info) <= {"name", "version", "splits", "fileFormat", "description", "releaseNotes"}
+    assert info["name"] == "raw" and info["fileFormat"] == "tfrecord"
+    feats = json.loads((root / "features.json").read_text())
+    steps = feats["featuresDict"]["features"]["steps"]
+    assert steps["sequence"]["length"] == "-1"
+    assert steps["pythonClassName"].endswith("dataset_feature.Dataset")
+    obs = steps["sequence"]["feature"]["featuresDict"]["features"]["observation"]["featuresDict"]["features"]
+    assert obs["wrist"]["image"]["encodingFormat"] == "png"
+    assert obs["state"]["tensor"] == {"shape": {"dimensions": ["14"]}, "dtype": "float32", "encoding": "none"}
+    counts = {s["name"]: sum(int(n) for n in s["shardLengths"]) for s in info["splits"]}
+    assert counts == {s: list(_splits(version).values()).count(s) for s in counts}
+    train = next(s for s in info["splits"] if s["name"] == "train")
+    assert len(train["shardLengths"]) == min(4, counts["train"])
+    assert (root / f"raw-train.tfrecord-00000-of-{len(train['shardLengths']):05d}").is_file()
+    inp = open_input(root)  # democli's own RLDS reader checks both CRCs of every record
+    emap = _map(out)
+    for ref in inp.refs:
+        eid = next(k for k, v in emap.items() if v["locator"] == ref.locator)
+        with inp.open(ref) as ep:
+            assert np.array_equal(ep.read("observations/state"), source.frames(eid).state)
+            assert np.array_equal(ep.read("observations/wrist"), source.images(eid)["wrist"])
+
+
+# -- robomimic, ACT, Diffusion Policy --------------------------------------------------------------
+
+def test_robomimic_file(version, tmp_path, source):
+    import h5py
+
+    out = tmp_path / "rm"
+    export(version, to="robomimic", out=out, run=RUN)
+    emap = _map(out)
+    with h5py.File(out / "dataset.hdf5", "r") as f:
+        assert f["data"].attrs["total"] == sum(source.frames(i).frames for i in emap)
+        assert json.loads(f["data"].attrs["env_args"])["env_name"] == "tabletop-pick-place"
+        masks = {k: sorted(x.decode() for x in f["mask"][k][()]) for k in f["mask"]}
+        for eid, place in emap.items():
+            want = source.frames(eid)
+            g = f["data"][place["demo"]]
+            assert g.attrs["num_samples"] == want.frames
+            assert np.array_equal(g["obs/joint_positions"][()], want.state[:, :7])
+            assert np.array_equal(g["next_obs/ee_pose"][:-1], want.state[1:, 7:])
+            assert np.array_equal(g["actions"][()], want.action)
+            assert g["dones"][-1] == 1 and g["dones"][:-1].sum() == 0
+            assert place["demo"] in masks[{"train": "train", "val": "valid", "test": "test"}[place["split"]]]
+
+
+def test_act_layout_check_finds_a_changed_value(version, tmp_path):
+    import h5py
+
+    from democli.exporters import act
+
+    out = tmp_path / "act"
+    export(version, to="act", out=out, run=RUN)
+    assert act.check_layout(out, version)["episodes"] == len(_splits(version))
+    eid, place = sorted(_map(out).items(), key=lambda kv: kv[1]["index"])[1]
+    with h5py.File(out / place["file"], "r+") as f:
+        f["/action"][5, 2] += 1e-3
+    with pytest.raises(Mismatch) as err:
+        act.check_layout(out, version)
+    assert (err.value.key, err.value.episode, err.value.frame) == ("/action", eid, 5)
+
+
+def test_diffusion_policy_zarr_v2_with_real_zarr(version, tmp_path, source):
+    zarr = pytest.importorskip("zarr")
+    assert zarr.__version__.startswith("2.")
+    import yaml
+
+    from democli.exporters import diffusion_policy
+
+    out = tmp_path / "dp"
+    export(version, to="diffusion-policy", out=out, chunk=8, history=3, run=RUN)
+    group = zarr.open(str(out / "replay_buffer.zarr"), mode="r")
+    ends = group["meta/episode_ends"][:]
+    order = _order(version)
+    assert ends.tolist() == np.cumsum([source.frames(i).frames for i in order]).tolist()
+    lo = int(ends[0])
+    assert np.array_equal(group["data/action"][lo:int(ends[1])], source.frames(order[1]).action)
+    assert np.array_equal(group["data/external"][lo:lo + 3], source.images(order[1])["external"][:3])
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert (cfg["horizon"], cfg["n_obs_steps"], cfg["n_action_steps"]) == (8, 3, 4)
+    assert cfg["shape_meta"]["obs"]["wrist"] == {"shape": [3, 96, 96], "type": "rgb"}
+    assert diffusion_policy.check_layout(out, version)["reader"].startswith("zarr 2.")
+
+
+# -- card, refusals, CLI -----------------------------------------------------------------------------
+
+def test_card_says_what_the_dataset_is(lerobot_out, version):
+    card = (lerobot_out / "README.md").read_text()
+    from democli.version import sha256_file
+
+    assert sha256_file(version / "dataset.json") in card
+    assert "CC-BY-4.0" in card and "all operators right-handed" in card
+    assert "franka-panda" in card and "| train |" in card and "episodes=[" in card
+    assert "pick_" not in card or "Per task" in card
+    assert "Per operator" in card and "Date range: 20" in card
+
+
+def test_off_clock_episode_is_refused_with_a_t_code(version, tmp_path):
+    import h5py
+
+    work = tmp_path / "v"
+    shutil.copytree(version, work)
+    victim = sorted((work / "episodes").glob("*.h5"))[2]
+    data = victim.read_bytes()
+    victim.unlink()
+    victim.write_bytes(data)  # break the hard link before changing it
+    with h5py.File(victim, "r+") as f:
+        ts = f["timestamps"][()]
+        ts[40:] += 0.05  # half a period late from frame 40 on
+        f["timestamps"][...] = ts
+    with pytest.raises(InputError) as err:
+        export(work, to="robomimic", out=tmp_path / "out", run=RUN)
+    # the later, longer run of frames sets the grid, so the 40 frames before the jump are off it
+    assert "T108" in str(err.value) and victim.stem in str(err.value) and "40 frames in 0-39" in str(err.value)
+    assert not (tmp_path / "out").exists()
+
+
+def test_existing_out_needs_force(version, tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    with pytest.raises(OutputExistsError):
+        export(version, to="act", out=out, run=RUN)
+    with pytest.raises(OutputExistsError, match="not a democli export"):
+        export(version, to="act", out=out, run=RunOptions(workers=2, cache_dir=None, force=True))
+    (out / "keep.txt").unlink()
+    export(version, to="act", out=out, run=RUN.__class__(workers=2, cache_dir=None, force=True))
+    export(version, to="act", out=out, run=RUN.__class__(workers=2, cache_dir=None, force=True))
+    assert (out / "export.json").is_file() and not list(tmp_path.glob(".o.*"))
+
+
+def test_cli_refusals_and_verify_without_consumer(version, tmp_path):
+    from typer.testing import CliRunner
+
+    from democli.cli.app import app
+
+    r = CliRunner().invoke(app, ["export", str(version), "--to", "parquet", "-o", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "--to must be one of lerobot, rlds, robomimic, act, diffusion-policy" in r.output
+    r = CliRunner().invoke(app, ["export", str(version), "--to", "act", "--video", "-o", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "--video is not supported by --to act" in r.output
+    with pytest.raises(UsageError):
+        export(version, to="rlds", out=tmp_path / "y", chunk=0, run=RUN)
+    pytest.importorskip("h5py")
+    try:
+        import robomimic  # noqa: F401
+        pytest.skip("robomimic is installed here; the not-installed message cannot be shown")
+    except ImportError:
+        pass
+    r = CliRunner().invoke(app, ["export", str(version), "--to", "robomimic", "--verify", "-o", str(tmp_path / "z"),
+                                 "--report-format", "json", "--workers", "2"])
+    assert r.exit_code == 0, r.output
+    assert "verify: not-installed" in r.output and "pip install 'democli[robomimic]'" in r.output
+
+
+def test_loader_windows(version):
+    torch = pytest.importorskip("torch", reason="the loader needs torch (not a dev dependency)")
+    if torch.__version__.split("+")[0] != "2.13.0":
+        pytest.skip(f"torch {torch.__version__} is not the tested 2.13.0")
+    from democli.loader import EpisodeDataset
+
+    ds = EpisodeDataset(version, split="train", chunk=4, history=2, normalize=False)
+    item = ds[0]
+    assert item["observation.state"].shape == (2, 14) and item["action"].shape == (4, 7)
+    assert bool(item["observation_pad"][0]) and not bool(item["observation_pad"][1])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("codec", ["h264", "libsvtav1"])
+def test_lerobot_video_frames_and_timestamps(version, tmp_path, source, codec):
+    av = pytest.importorskip("av")
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "v"
+    export(version, to="lerobot", out=out, video=True, codec=codec, run=RUN)
+    info = json.loads((out / "meta" / "info.json").read_text())
+    ft = info["features"]["observation.images.wrist"]
+    assert ft["dtype"] == "video" and ft["info"]["video.codec"] == {"h264": "h264", "libsvtav1": "av1"}[codec]
+    assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    data = pq.read_table(out / "data" / "chunk-000" / "file-000.parquet")
+    assert "observation.images.wrist" not in data.column_names
+    eps = pq.read_table(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    with av.open(str(out / "videos" / "observation.images.wrist" / "chunk-000" / "file-000.mp4")) as f:
+        stream = f.streams.video[0]
+        frames = [(float(fr.pts * stream.time_base), fr.to_ndarray(format="rgb24")) for fr in f.decode(video=0)]
+    assert len(frames) == info["total_frames"]
+    order = _order(version)
+    for e in (eps[0], eps[-1]):
+        lo, hi = e["videos/observation.images.wrist/from_timestamp"], e["videos/observation.images.wrist/to_timestamp"]
+        assert hi - lo == pytest.approx(e["length"] / 10.0)
+        k = round(lo * 10)
+        assert frames[k][0] == pytest.approx(lo, abs=1e-4)
+        want = source.images(order[e["episode_index"]])["wrist"]
+        err = np.abs(frames[k + 3][1].astype(float) - want[3]).mean()
+        assert err < SourceEpisodes.video_tolerance, err
+
+
+def test_vectors_follow_the_export_block_and_fall_back_without_one():
+    import re
+
+    from democli.contract import parse_contract
+    from democli.exporters.vectors import layout_of
+
+    from conftest import CONTRACT
+
+    text = CONTRACT.read_text()
+    lay = layout_of(parse_contract(text))
+    assert [p.path for p in lay.state] == ["observations/joint_positions", "observations/ee_pose"]
+    assert [(p.start, p.stop) for p in lay.action] == [(0, 6), (6, 7)]
+    assert lay.images == (("observations/image_wrist", "wrist"), ("observations/image_external", "external"))
+    bare = parse_contract(re.sub(r"\nexport:.*?\nrules:", "\nrules:", text, flags=re.S))
+    lay = layout_of(bare)
+    assert [p.path for p in lay.state] == ["observations/ee_pose", "observations/joint_positions"]
+    assert [p.path for p in lay.action] == ["actions/delta_ee", "actions/gripper"]
+    assert [cam for _p, cam in lay.images] == ["external", "wrist"]
+
+
+def test_clock_rules():
+    from democli.exporters.vectors import clock_problem
+
+    t = np.arange(50) / 10.0 + 1e9
+    assert clock_problem(t + np.random.default_rng(0).uniform(-0.02, 0.02, 50), 10.0, 2.0) is None
+    gap = np.concatenate([t[:20], t[20:] + 0.3])
+    assert clock_problem(gap, 10.0, 2.0)["code"] == "T102"
+    drift = np.arange(50) / 9.5
+    p = clock_problem(drift, 10.0, 2.0)
+    assert p["code"] == "T108" and p["frames"] == [0, 49]  # 5 % slow: both ends drift past a quarter period
