@@ -287,10 +287,14 @@ def test_off_clock_episode_is_refused_with_a_t_code(version, tmp_path):
         ts[40:] += 0.05  # half a period late from frame 40 on
         f["timestamps"][...] = ts
     with pytest.raises(InputError) as err:
-        export(work, to="robomimic", out=tmp_path / "out", run=RUN)
+        export(work, to="robomimic", out=tmp_path / "out", strict=True, run=RUN)
     # the later, longer run of frames sets the grid, so the 40 frames before the jump are off it
     assert "T108" in str(err.value) and victim.stem in str(err.value) and "40 frames in 0-39" in str(err.value)
     assert not (tmp_path / "out").exists()
+    # By default the episode is left out and named in the export's report; the rest is exported.
+    result = export(work, to="robomimic", out=tmp_path / "out", run=RUN)
+    assert [(f["code"], f["episode"]) for f in result.report["findings"]] == [("T108", victim.stem)]
+    assert victim.stem not in json.loads((tmp_path / "out" / "episode_map.json").read_text())["episodes"]
 
 
 def test_existing_out_needs_force(version, tmp_path):

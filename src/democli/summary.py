@@ -83,6 +83,13 @@ def run_summary(final: Path, exports: list[Path]) -> str:
         lines.append(f"  stats      {stats} (train split only)")
     for export in exports:
         card = Path(export) / "README.md"
-        lines.append(f"  export     {export}" + (f"   card {card}" if card.is_file() else ""))
+        line = f"  export     {export}" + (f"   card {card}" if card.is_file() else "")
+        report = Path(export) / "reports" / "export.json"
+        if report.is_file():
+            data = json.loads(report.read_text("utf-8"))
+            refused = [f for f in data["findings"] if f["episode"]]
+            line += f"   {data['export']['episodes']} episodes" + (
+                f", refused {len(refused)} ({', '.join(sorted({f['code'] for f in refused}))})" if refused else "")
+        lines.append(line)
     lines.append(f"  lineage    democli log {final}")
     return "\n".join(lines)

@@ -25,6 +25,8 @@ def export(
     history: int = typer.Option(2, "--history", help="Observation history length (n_obs_steps)."),
     verify: bool = typer.Option(False, "--verify", help="After writing, load the export with its real consumer "
                                 "(when installed) and compare every value with the source."),
+    strict: bool = typer.Option(False, "--strict", help="Refuse the whole export when an episode is off the "
+                                "control clock (default: leave it out, reported with its T code)."),
     contract: Optional[Path] = common.CONTRACT,
     input_format: str = common.INPUT_FORMAT,
     report_format: str = common.REPORT_FORMAT,
@@ -44,6 +46,7 @@ def export(
     result = run_export(input, to=to, out=out,
                         split_layout=split_layout, video=video, codec=codec, chunk=chunk, history=history,
                         verify=verify, contract=contract, new_contract=new_contract, input_format=input_format,
+                        strict=strict,
                         run=run_options(workers, executor, force, None))
     common.emit_report(result.report, report_format, report_file, "none")
     typer.echo(f"wrote {result.out} ({result.format}: {result.episodes} episodes, {result.frames} frames)", err=True)

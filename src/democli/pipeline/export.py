@@ -189,8 +189,11 @@ def _sidecar(root: Path, rel: str, data: Any) -> None:
 def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single", video: bool = False,
            codec: str = "libsvtav1", chunk: int = 16, history: int = 2, verify: bool = False,
            contract: Path | None = None, new_contract: bool = False, input_format: str = "auto",
-           run: RunOptions | None = None) -> ExportResult:
-    """Write input_path as format ``to`` into ``out`` (DESIGN §6 export); see docs/export.md."""
+           strict: bool = False, run: RunOptions | None = None) -> ExportResult:
+    """Write input_path as format ``to`` into ``out`` (DESIGN §6 export); see docs/export.md.
+
+    An episode off the export clock is refused: left out, with its T finding in the export's
+    report (exit 0, as every stage with -o); ``strict`` refuses the whole export instead."""
     from democli.exporters import card as card_mod
     from democli.stages import normalize as nstage
 
@@ -247,12 +250,19 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
         raise InputError(f"episode {f['id']} cannot be read: {f['error']}",
                          hint="validate and clean the version first; export needs every episode readable")
     off = [(r.id, by_id[r.id]["clock"]) for r in refs if by_id[r.id]["clock"]]
-    if off:
+    if off and strict:
         lines = "; ".join(f"{i}: {p['code']} {p['message']}" for i, p in off[:5])
         more = f" (and {len(off) - 5} more)" if len(off) > 5 else ""
         raise InputError(f"{len(off)} episode(s) are off the {layout.hz:g} Hz export clock: {lines}{more}",
                          hint="resample them with democli clean --repair resample, or drop them "
                               "(democli clean) before exporting")
+    refused = [{"code": p["code"], "severity": "error", "episode": i, "key": "timestamps", "frames": None,
+                "message": f"refused from the export: {p['message']}"} for i, p in off]
+    refs = [r for r in refs if not by_id[r.id]["clock"]]
+    checked = len(refs) + len(refused)
+    if not any(r.id in train for r in refs):
+        raise UsageError(f"{input_path}: every train episode is off the {layout.hz:g} Hz export clock",
+                         hint="resample them with democli clean --repair resample")
     # Train statistics of each exported feature: stats.json's where it has the key, else measured here.
     per_key: dict[str, dict] = {p: dict(have[p]) for p in have}
     computed = []
@@ -288,7 +298,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                               "chunk": chunk, "history": history},
                   "stats": {"from_stats_json": sorted(p for p in have), "computed_by_export": sorted(computed)},
                   "float64_narrowed": float64}
-    report = base_report("export", c, len(refs), [])
+    report = base_report("export", c, checked, refused)
     total_frames = sum(i.frames for i in infos)
     report["export"] = {"format": to, "episodes": len(refs), "frames": total_frames,
                         "splits": {s: sum(1 for i in infos if i.split == s) for s in SPLIT_ORDER}}
