@@ -26,12 +26,10 @@ def append(
 ) -> None:
     """Add a batch of new episodes to a version, validating only the new ones; a later split keeps
     every existing assignment and assigns only the new groups."""
-    from democli.pipeline import RunOptions, default_workers
     from democli.pipeline.append import append as run_append
-    from democli.report import FORMATS
 
-    common.check_choice(report_format, FORMATS, "--report-format")
-    run = RunOptions(workers=default_workers() if workers is None else workers, force=force)
+    common.check_report_options(report_format)
+    run = common.run_options(workers, force=force)
     result = run_append(version, batch, out=out, id_prefix=id_prefix, contract=contract,
                         new_contract=new_contract, run=run)
     common.emit_report(result.report, report_format, report_file, "error")

@@ -33,35 +33,18 @@ def clean(
     timeout: float = common.TIMEOUT,
 ) -> None:
     """Drop episodes with errors (or warnings) and apply opt-in safe repairs; with -o, write a version."""
-    from democli.pipeline import RunOptions, default_workers
     from democli.pipeline.clean import clean as run_clean
     from democli.pipeline.clean import parse_repairs
-    from democli.report import FORMATS, reaches
-    from democli.stages.validate import worst_severity
 
-    common.check_choice(report_format, FORMATS, "--report-format")
-    common.check_choice(fail_on, ("error", "warning", "none"), "--fail-on")
+    common.check_report_options(report_format, fail_on)
     common.check_choice(drop_on, ("error", "warning"), "--drop-on")
-    bar, update = common.progress_bar()
-    run = RunOptions(workers=default_workers() if workers is None else workers, executor=executor,
-                     max_memory_mb=max_memory_mb, timeout_s=timeout, force=force, progress=update,
-                     **({"cache_dir": None} if no_cache else {}))
-    if bar is not None:
-        bar.start()
-    try:
+    with common.progress() as update:
+        run = common.run_options(workers, executor, force, no_cache=no_cache, max_memory_mb=max_memory_mb,
+                                 timeout=timeout, progress=update)
         result = run_clean(input, out=out, contract=contract, drop_on=drop_on, repairs=parse_repairs(repair),
                            input_format=input_format, new_contract=new_contract, run=run)
-    finally:
-        if bar is not None:
-            bar.stop()
-    common.emit_report(result.report, report_format, report_file, fail_on)
     verb = "dropped" if result.out is not None else "would drop"
     typer.echo(f"clean: {verb} {len(result.removed)} episodes, "
                f"{'repaired' if result.out is not None else 'would repair'} {len(result.report['repaired'])}"
                f" (checks {result.checks})", err=True)
-    if result.out is not None:
-        typer.echo(f"wrote {result.out} ({result.episodes} episodes)", err=True)
-        return
-    worst = worst_severity(result.report)
-    if worst is not None and reaches(worst, fail_on):
-        raise typer.Exit(1)
+    common.finish(result, report_format, report_file, fail_on, f"wrote {result.out} ({result.episodes} episodes)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from pathlib import Path
 from typing import Optional
@@ -33,6 +34,51 @@ def check_choice(value: str, choices: tuple[str, ...], option: str) -> str:
     if value not in choices:
         raise UsageError(f"{option} must be one of {', '.join(choices)}; got {value!r}")
     return value
+
+
+def check_report_options(report_format: str, fail_on: str = "error") -> None:
+    from democli.report import FORMATS
+
+    check_choice(report_format, FORMATS, "--report-format")
+    check_choice(fail_on, ("error", "warning", "none"), "--fail-on")
+
+
+def run_options(workers: Optional[int] = None, executor: str = "local", force: bool = False, *,
+                no_cache: bool = False, max_memory_mb: Optional[int] = 4096, timeout: Optional[float] = 600.0,
+                ray_address: Optional[str] = None, progress=None):
+    """The RunOptions every stage takes from its command line."""
+    from democli.pipeline import RunOptions, default_workers
+
+    return RunOptions(workers=default_workers() if workers is None else workers, executor=executor,
+                      ray_address=ray_address, max_memory_mb=max_memory_mb, timeout_s=timeout, force=force,
+                      progress=progress, **({"cache_dir": None} if no_cache else {}))
+
+
+@contextlib.contextmanager
+def progress():
+    """Yields a progress callback: a rich bar on a terminal, None otherwise."""
+    bar, update = progress_bar()
+    if bar is not None:
+        bar.start()
+    try:
+        yield update
+    finally:
+        if bar is not None:
+            bar.stop()
+
+
+def finish(result, report_format: str, report_file: Optional[Path], fail_on: str, out_message: str) -> None:
+    """Emit the report; with -o say what was written, else exit 1 when a finding reaches fail_on."""
+    from democli.report import reaches
+    from democli.stages.validate import worst_severity
+
+    emit_report(result.report, report_format, report_file, fail_on)
+    if result.out is not None:
+        typer.echo(out_message, err=True)
+        return
+    worst = worst_severity(result.report)
+    if worst is not None and reaches(worst, fail_on):
+        raise typer.Exit(1)
 
 
 def progress_bar():

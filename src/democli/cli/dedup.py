@@ -35,23 +35,13 @@ def dedup(
     timeout: float = common.TIMEOUT,
 ) -> None:
     """Find exact and near duplicate episodes; with -o, write a version without them."""
-    from democli.pipeline import RunOptions, default_workers
     from democli.pipeline.dedup import dedup as run_dedup
-    from democli.report import FORMATS, reaches
-    from democli.stages.validate import worst_severity
 
-    common.check_choice(report_format, FORMATS, "--report-format")
-    common.check_choice(fail_on, ("error", "warning", "none"), "--fail-on")
+    common.check_report_options(report_format, fail_on)
     common.check_choice(keep, ("first", "best"), "--keep")
-    run = RunOptions(workers=default_workers() if workers is None else workers, executor=executor,
-                     max_memory_mb=max_memory_mb, timeout_s=timeout, force=force)
+    run = common.run_options(workers, executor, force, max_memory_mb=max_memory_mb, timeout=timeout)
     result = run_dedup(input, out=out, against=against, exact_resolution=exact_resolution,
                        near_threshold=near_threshold, keep=keep, contract=contract, input_format=input_format,
                        new_contract=new_contract, run=run)
-    common.emit_report(result.report, report_format, report_file, fail_on)
-    if result.out is not None:
-        typer.echo(f"wrote {result.out} ({result.episodes} episodes, {len(result.removed)} removed)", err=True)
-        return
-    worst = worst_severity(result.report)
-    if worst is not None and reaches(worst, fail_on):
-        raise typer.Exit(1)
+    common.finish(result, report_format, report_file, fail_on,
+                  f"wrote {result.out} ({result.episodes} episodes, {len(result.removed)} removed)")

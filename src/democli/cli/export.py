@@ -38,16 +38,14 @@ def export(
 ) -> None:
     """Write a training format (LeRobot v3.0, RLDS, robomimic, ACT, Diffusion Policy) with splits, train
     statistics, an episode map and a dataset card."""
-    from democli.cli.split import run_options
     from democli.pipeline.export import export as run_export
-    from democli.report import FORMATS
 
-    common.check_choice(report_format, FORMATS, "--report-format")
+    common.check_report_options(report_format)
     result = run_export(input, to=to, out=out,
                         split_layout=split_layout, video=video, codec=codec, chunk=chunk, history=history,
                         verify=verify, contract=contract, new_contract=new_contract, input_format=input_format,
                         strict=strict,
-                        run=run_options(workers, executor, force, None))
+                        run=common.run_options(workers, executor, force))
     common.emit_report(result.report, report_format, report_file, "none")
     typer.echo(f"wrote {result.out} ({result.format}: {result.episodes} episodes, {result.frames} frames)", err=True)
     if result.verify is not None:

@@ -31,16 +31,13 @@ def filter_command(
     new_contract: bool = common.NEW_CONTRACT,
 ) -> None:
     """Score episodes (success, smoothness, efficiency, duration, pauses); drop failures and the bottom share."""
-    from democli.cli.split import finish, run_options
     from democli.pipeline.filter import filter_episodes
-    from democli.report import FORMATS
 
-    common.check_choice(report_format, FORMATS, "--report-format")
-    common.check_choice(fail_on, ("error", "warning", "none"), "--fail-on")
+    common.check_report_options(report_format, fail_on)
     result = filter_episodes(input, out=out, contract=contract, drop_bottom=drop_bottom, weights=weights,
                              keep_failures=keep_failures, new_contract=new_contract, input_format=input_format,
-                             run=run_options(workers, executor, force, None))
+                             run=common.run_options(workers, executor, force))
     f = result.report["filter"]
     typer.echo(f"filter: kept {f['kept']}, dropped {f['removed']['failure']} failures and "
                f"{f['removed']['score']} by score", err=True)
-    finish(result, report_format, report_file, fail_on, f"wrote {result.out}")
+    common.finish(result, report_format, report_file, fail_on, f"wrote {result.out}")

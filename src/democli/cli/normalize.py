@@ -28,15 +28,12 @@ def normalize(
     new_contract: bool = common.NEW_CONTRACT,
 ) -> None:
     """Per-feature statistics (LeRobot's keys) over the train split; episode files are never rewritten."""
-    from democli.cli.split import finish, run_options
     from democli.pipeline.normalize import normalize as run_normalize
-    from democli.report import FORMATS
 
-    common.check_choice(report_format, FORMATS, "--report-format")
-    common.check_choice(fail_on, ("error", "warning", "none"), "--fail-on")
+    common.check_report_options(report_format, fail_on)
     result = run_normalize(input, out=out, contract=contract, all_episodes=all_episodes,
                            new_contract=new_contract, input_format=input_format,
-                           run=run_options(workers, executor, force, None))
+                           run=common.run_options(workers, executor, force))
     typer.echo(f"normalize: {len(result.stats['features'])} features over {result.stats['episode_count']} "
                f"{result.stats['episodes']} episodes", err=True)
-    finish(result, report_format, report_file, fail_on, f"wrote {result.out}")
+    common.finish(result, report_format, report_file, fail_on, f"wrote {result.out}")

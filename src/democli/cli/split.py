@@ -11,26 +11,6 @@ from democli.cli import common
 from democli.cli.app import app
 
 
-def run_options(workers, executor, force, update):
-    from democli.pipeline import RunOptions, default_workers
-
-    return RunOptions(workers=default_workers() if workers is None else workers, executor=executor,
-                      force=force, progress=update, cache_dir=None)
-
-
-def finish(result, report_format, report_file, fail_on, out_message: str) -> None:
-    from democli.report import reaches
-    from democli.stages.validate import worst_severity
-
-    common.emit_report(result.report, report_format, report_file, fail_on)
-    if result.out is not None:
-        typer.echo(out_message, err=True)
-        return
-    worst = worst_severity(result.report)
-    if worst is not None and reaches(worst, fail_on):
-        raise typer.Exit(1)
-
-
 @app.command()
 def split(
     input: Path = typer.Argument(..., help="A version folder (or, without -o, any readable input)."),
@@ -54,17 +34,15 @@ def split(
 ) -> None:
     """Assign episodes to train / val / test by group, stratified, sticky on growth; writes splits.json."""
     from democli.pipeline.split import split as run_split
-    from democli.report import FORMATS
 
-    common.check_choice(report_format, FORMATS, "--report-format")
-    common.check_choice(fail_on, ("error", "warning", "none"), "--fail-on")
+    common.check_report_options(report_format, fail_on)
     result = run_split(input, out=out, contract=contract, seed=seed, ratios=ratios, group_by=group_by,
                        stratify_by=stratify_by, previous=previous, new_contract=new_contract,
-                       input_format=input_format, run=run_options(workers, executor, force, None))
+                       input_format=input_format, run=common.run_options(workers, executor, force))
     c = result.splits["counts"]
     typer.echo(f"split: train {c['train']}, val {c['val']}, test {c['test']}", err=True)
     largest = result.report["split"]["action_distance"]["largest"]
     if largest:
         typer.echo(f"largest action distance to train: {largest['key']} dimension {largest['dimension']} "
                    f"({largest['split']}) {largest['distance']:.4g}", err=True)
-    finish(result, report_format, report_file, fail_on, f"wrote {result.out}")
+    common.finish(result, report_format, report_file, fail_on, f"wrote {result.out}")

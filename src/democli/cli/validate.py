@@ -38,31 +38,14 @@ def validate(
 ) -> None:
     """Check every episode against the contract; with -o, write the first version folder."""
     from democli.checks import parse_codes
-    from democli.pipeline import RunOptions, default_workers
     from democli.pipeline.validate import validate as run_validate
-    from democli.report import FORMATS, reaches
-    from democli.stages.validate import worst_severity
 
-    common.check_choice(report_format, FORMATS, "--report-format")
-    common.check_choice(fail_on, ("error", "warning", "none"), "--fail-on")
-    bar, update = common.progress_bar()
-    run = RunOptions(workers=default_workers() if workers is None else workers, executor=executor,
-                     ray_address=ray_address, max_memory_mb=max_memory_mb, timeout_s=timeout, force=force, progress=update,
-                     **({"cache_dir": None} if no_cache else {}))
-    if bar is not None:
-        bar.start()
-    try:
+    common.check_report_options(report_format, fail_on)
+    with common.progress() as update:
+        run = common.run_options(workers, executor, force, no_cache=no_cache, max_memory_mb=max_memory_mb,
+                                 timeout=timeout, ray_address=ray_address, progress=update)
         result = run_validate(input, out=out, contract=contract, input_format=input_format,
                               select=parse_codes(select, "--select"), ignore=parse_codes(ignore, "--ignore"),
                               deep=deep, follow_symlinks=follow_symlinks, new_contract=new_contract,
                               against=against, run=run)
-    finally:
-        if bar is not None:
-            bar.stop()
-    common.emit_report(result.report, report_format, report_file, fail_on)
-    if result.out is not None:
-        typer.echo(f"wrote {result.out} ({result.episodes} episodes)", err=True)
-        return
-    worst = worst_severity(result.report)
-    if worst is not None and reaches(worst, fail_on):
-        raise typer.Exit(1)
+    common.finish(result, report_format, report_file, fail_on, f"wrote {result.out} ({result.episodes} episodes)")
