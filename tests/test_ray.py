@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import pytest
 
 from democli.executors import Failure, Limits, get_executor
@@ -13,8 +16,19 @@ import executor_tasks  # noqa: E402  (the same module-level task functions the l
 
 @pytest.fixture(scope="module")
 def ray_executor():
-    with get_executor("ray", 2, Limits(timeout_s=5)) as ex:
-        yield ex
+    # Ray's workers are separate processes started from the environment Ray starts with: they can
+    # import this test directory's task module only if it is on their PYTHONPATH.
+    tests = str(Path(__file__).resolve().parent)
+    old = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (tests, old) if p)
+    try:
+        with get_executor("ray", 2, Limits(timeout_s=5)) as ex:
+            yield ex
+    finally:
+        if old is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = old
 
 
 def test_results_equal_serial(ray_executor):
