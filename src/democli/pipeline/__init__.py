@@ -14,11 +14,11 @@ from typing import Any, Callable, Iterator
 from democli import __version__
 from democli.cache import default_cache_dir
 from democli.contract import Contract, load_contract
-from democli.errors import UsageError
+from democli.errors import DemocliError, UsageError
 from democli.executors import Failure, Limits, get_executor
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
-from democli.version import MANIFEST, VersionWriter, build_manifest, sha256_file
+from democli.version import MANIFEST, VersionWriter, build_manifest, read_manifest, sha256_file
 
 Progress = Callable[[int, int], None]  # (done, total)
 
@@ -158,12 +158,27 @@ def require_version(inp: Input, stage: str) -> None:
                          hint=f"make one first: democli validate {inp.root} -o VERSION")
 
 
+def _parent_sources(out: Path, plan: VersionPlan) -> dict[str, Path]:
+    """The parent's files under sources/ (multi-episode sources and the reader metadata beside them,
+    such as an RLDS dataset_info.json): linked into every later version, so a reader can open it."""
+    if plan.parent is None:
+        return {}
+    parent = Path(os.path.normpath(Path(os.path.abspath(out)) / plan.parent["path"]))
+    try:
+        sidecars = read_manifest(parent).get("sidecars", {})
+    except DemocliError:
+        return {}
+    return {rel: parent / rel for rel in sidecars if rel.startswith("sources/") and (parent / rel).is_file()}
+
+
 def write_version(out: Path, plan: VersionPlan, force: bool) -> list[Path]:
     """Write the planned version atomically; returns leftover temp folders that were cleaned."""
     import json
 
+    files = dict(plan.files)
+    files.update({rel: src for rel, src in _parent_sources(out, plan).items() if rel not in files})
     with VersionWriter(out, force=force) as writer:
-        for rel, src in sorted(plan.files.items()):
+        for rel, src in sorted(files.items()):
             writer.add_episode_file(src, rel)
         writer.write_text("contract.yaml", plan.contract.text)
         for rel, data in sorted(plan.sidecars.items()):

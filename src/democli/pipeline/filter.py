@@ -12,7 +12,7 @@ from democli.checks.view import EpisodeView
 from democli.contract import Contract
 from democli.errors import UsageError
 from democli.executors import Failure
-from democli.formats import READERS, open_input
+from democli.formats import open_episode, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
                               resolve_contract, run_map, write_version)
@@ -38,7 +38,7 @@ class FilterContext:
 
 def measure(ctx: FilterContext, ref: EpisodeRef) -> dict[str, Any]:
     """Metadata and raw quality metrics of one episode (runs in a worker)."""
-    with READERS[ref.format].open(Path(ctx.root), ref) as episode:
+    with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
         view = EpisodeView(episode, ctx.contract)
         metadata, _ = view.metadata
         return {"id": ref.id, "metadata": metadata, "metrics": episode_metrics(view)}

@@ -13,7 +13,7 @@ from democli import __version__
 from democli.contract import Contract
 from democli.errors import InputError, UsageError
 from democli.executors import Failure
-from democli.formats import READERS, Input, open_input
+from democli.formats import Input, open_episode, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
                               resolve_contract, run_map_ordered, write_version)
@@ -33,6 +33,7 @@ class NormalizeResult:
 class NormalizeContext:
     root: str
     features: tuple[stage.Feature, ...]
+    contract: Contract | None = None  # applies a foreign layout's source: mappings
 
 
 def features_of(contract: Contract) -> list[tuple[str, str, str]]:
@@ -51,7 +52,7 @@ def features_of(contract: Contract) -> list[tuple[str, str, str]]:
 
 def episode_partials(ctx: NormalizeContext, ref: EpisodeRef) -> dict[str, Any]:
     """Each feature's partial for one episode (runs in a worker; images a few frames at a time)."""
-    with READERS[ref.format].open(Path(ctx.root), ref) as episode:
+    with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
         out: dict[str, Any] = {}
         for f in ctx.features:
             info = episode.arrays.get(f.path)
@@ -121,7 +122,7 @@ def normalize(input_path: Path, *, out: Path | None = None, contract: Path | Non
     accs = {f.path: stage.Accumulator(f) for f in features}
     findings = []
     # Partials are folded in episode-id order as they arrive, never all held at once.
-    for r in run_map_ordered(episode_partials, NormalizeContext(str(inp.root), tuple(features)), refs, run,
+    for r in run_map_ordered(episode_partials, NormalizeContext(str(inp.root), tuple(features), resolved.contract), refs, run,
                              _failed):
         if r.get("error"):
             findings.append({"code": "F106", "severity": "error", "episode": r["id"], "key": None, "frames": None,

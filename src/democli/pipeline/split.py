@@ -36,9 +36,9 @@ class SplitContext:
 
 def episode_facts(ctx: SplitContext, ref: EpisodeRef) -> dict[str, Any]:
     """Metadata and a few action frames of one episode (runs in a worker)."""
-    from democli.formats import READERS
+    from democli.formats import open_episode
 
-    with READERS[ref.format].open(Path(ctx.root), ref) as episode:
+    with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
         view = EpisodeView(episode, ctx.contract)
         metadata, _ = view.metadata
         arrays = {p: view.values(p) for p, _spec in view.value_keys() if p.startswith("actions/")}
