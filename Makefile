@@ -47,14 +47,14 @@ stamp = $(shell mkdir -p $(STAMPS) && printf '%s\n' '$(2) democli=$(DEMOCLI_VERS
 EXPORTS := $(foreach f,$(FORMATS),$(OUT)/07-export-$(f))
 FINAL   := $(OUT)/06-normalize
 
-.PHONY: all dataset test venv clean bench help
+.PHONY: all dataset test test-chromium venv clean bench bench-quick help
 all: dataset
 
 help:
 	@echo "make dataset   run the pipeline (default: on a generated sample) into $(OUT)/"
 	@echo "               DATA=folder CONTRACT=file OUT=dir FORMATS='lerobot rlds' WORKERS=n"
 	@echo "make test      run the test suite"
-	@echo "make bench     run the benchmarks"
+	@echo "make bench     run the benchmarks (bench/RESULTS.md); make bench-quick the small sizes"
 	@echo "make clean     remove $(OUT)/ (the build outputs) and nothing else"
 
 venv: $(STAMP)
@@ -99,11 +99,26 @@ $(OUT)/summary.txt: $(FINAL) $(EXPORTS)
 
 dataset: $(OUT)/summary.txt
 
-test: $(STAMP)
+test: $(STAMP) test-chromium
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
+# The HTML report is rendered in headless Chromium by the tests; under CI=true that test fails
+# rather than skips, so CI installs Debian's chromium where it may (as root with apt-get).
+test-chromium:
+	@if command -v chromium >/dev/null 2>&1; then echo "chromium: $$(command -v chromium)"; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+		{ apt-get install -y -qq --no-install-recommends chromium >/dev/null 2>&1 || \
+		  { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq --no-install-recommends chromium >/dev/null 2>&1; }; } \
+		&& echo "chromium installed with apt-get (the report is rendered headless in tests)" \
+		|| echo "NOTE: could not install chromium; the report rendering test skips locally and fails under CI=true"; \
+	else echo "NOTE: no chromium and no root apt-get; the report rendering test skips locally and fails under CI=true"; fi
+
+# Every comparison in bench/, written to bench/RESULTS.md; bench-quick runs the small sizes only.
 bench: $(STAMP)
-	$(BIN)/python bench/validate.py
+	$(BIN)/python bench/run.py
+
+bench-quick: $(STAMP)
+	$(BIN)/python bench/run.py --quick
 
 clean:
 	rm -rf $(OUT)
