@@ -137,7 +137,7 @@ TRAIN_ARGS = --dataset.repo_id=democli/export --dataset.root=$(INTEROP_OUT)/lero
 # pip's messages when a registry cannot be reached: the only reason a consumer may be skipped.
 NET_ERRORS := NewConnectionError|Max retries exceeded|Temporary failure in name resolution|Could not fetch URL|ConnectTimeout|ReadTimeoutError|Network is unreachable|No matching distribution found
 
-.PHONY: test-interop interop-ffmpeg interop-venvs interop-data interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-layouts
+.PHONY: test-interop interop-ffmpeg interop-venvs interop-data interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-layouts interop-labelstudio
 
 # Makes (or reuses) $(INTEROP)/<name> from interop/requirements-<name>.txt with interpreter $(2).
 # Leaves $(INTEROP)/<name>/.installed on success, $(INTEROP)/<name>/.skipped when pip failed.
@@ -165,6 +165,7 @@ interop-venvs:
 	$(call interop_venv,lerobot,$(PYTHON312))
 	$(call interop_venv,rlds,$(PYTHON311))
 	$(call interop_venv,robomimic,$(PYTHON311))
+	$(call interop_venv,labelstudio,$(PYTHON311))
 
 # A small synthetic dataset, carried through the real chain, exported to every format.
 interop-data: $(STAMP)
@@ -212,6 +213,14 @@ interop-robomimic:
 	$(call interop_check,robomimic,interop/check_robomimic.py $(INTEROP_OUT)/robomimic $(INTEROP_OUT)/03-normalize)
 	$(call interop_check,robomimic,interop/check_loader.py $(INTEROP_OUT)/03-normalize)
 
+# Label Studio's own code (label-studio-sdk) reads democli's labelling config, tasks and
+# predictions, and the hand-written export fixture the import tests use.
+interop-labelstudio: $(STAMP)
+	rm -rf $(INTEROP_OUT)/04-annotate $(INTEROP_OUT)/label-studio
+	$(BIN)/democli annotate auto $(INTEROP_OUT)/03-normalize -o $(INTEROP_OUT)/04-annotate --workers $(WORKERS)
+	$(BIN)/democli annotate export $(INTEROP_OUT)/04-annotate --label-studio -o $(INTEROP_OUT)/label-studio --workers $(WORKERS)
+	$(call interop_check,labelstudio,interop/check_labelstudio.py $(INTEROP_OUT)/label-studio/labeling_config.xml $(INTEROP_OUT)/label-studio/tasks.json tests/annotate_data/label_studio_export.json)
+
 interop-layouts: $(STAMP)
 	$(BIN)/python interop/check_layouts.py $(INTEROP_OUT) $(INTEROP_OUT)/03-normalize
 
@@ -227,4 +236,4 @@ interop-ffmpeg:
 	else echo "NOTE: no ffmpeg and no root apt-get; lerobot decodes video with PyAV instead"; fi
 
 test-interop: interop-ffmpeg interop-venvs interop-data
-	$(MAKE) --no-print-directory interop-layouts interop-lerobot interop-lerobot-train interop-rlds interop-robomimic
+	$(MAKE) --no-print-directory interop-layouts interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-labelstudio

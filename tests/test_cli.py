@@ -48,7 +48,7 @@ def test_no_contract(tmp_path, clean_sample):
     (lambda t: t.replace("control_hz: 10", "control_hz: ten"), "{p}:4: control_hz: expected a number, got a string"),
     (lambda t: t + "colour: blue\n", "{p}:54: colour: unknown key 'colour'; expected one of: contract, version, "
                                      "robot, control_hz, duration_s, timestamps, cameras, observations, actions, "
-                                     "metadata, quality, coverage, split, normalize, export, rules, card"),
+                                     "metadata, quality, coverage, split, normalize, export, rules, card, annotation"),
     (lambda t: t.replace("robot: {platform: franka-panda, end_effector: parallel-jaw}",
                          "robot: {platform: franka-panda, end_effector: parallel-jaw"),
      "{p}:4: YAML syntax error: expected ',' or '}}', but got ':' (while parsing a flow mapping started on line 3)"),

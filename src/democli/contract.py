@@ -79,6 +79,41 @@ class PositionRef:
         return f"{self.key}[{self.start}:{self.stop}]"
 
 
+SUBTASKS = ("reach", "grasp", "transport", "place")
+
+
+@dataclass(frozen=True)
+class SuccessCriterion:
+    """What ``annotate auto`` proposes as success, from the data alone (docs/annotations.md)."""
+
+    gripper: str | None = None            # binary action key, 1 open (None: the only binary action)
+    open_at_end: bool = True              # released in the last frame, after closing at least once
+    region: tuple[PositionRef, tuple[float, ...], tuple[float, ...]] | None = None  # last position in a box
+    load: tuple[str, int, float] | None = None   # (raw stream, axis, min change) held through transport
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"gripper": self.gripper, "open_at_end": self.open_at_end}
+        if self.region is not None:
+            d["region"] = {"position": str(self.region[0]), "min": list(self.region[1]),
+                           "max": list(self.region[2])}
+        if self.load is not None:
+            d["load"] = {"stream": self.load[0], "axis": self.load[1], "min": self.load[2]}
+        return d
+
+
+@dataclass(frozen=True)
+class AnnotationSpec:
+    min_agreement: float = 0.95
+    boundary_tolerance_frames: int = 5
+    subtasks: tuple[str, ...] = SUBTASKS
+    success: SuccessCriterion = field(default_factory=SuccessCriterion)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"min_agreement": self.min_agreement,
+                "boundary_tolerance_frames": self.boundary_tolerance_frames,
+                "subtasks": list(self.subtasks), "success": self.success.to_dict()}
+
+
 @dataclass(frozen=True)
 class Contract:
     name: str
@@ -110,6 +145,7 @@ class Contract:
     export: dict[str, Any] = field(default_factory=dict)
     rules: dict[str, str] = field(default_factory=dict)
     card: dict[str, Any] = field(default_factory=dict)
+    annotation: "AnnotationSpec | None" = None
     path: str | None = field(default=None, compare=False)
     lines: dict[str, int] = field(default_factory=dict, compare=False, repr=False)
 
@@ -144,7 +180,7 @@ class Contract:
                 d["names"] = list(spec.names)
             return d
 
-        return {
+        out = {
             "contract": self.name,
             "version": self.version,
             "robot": dict(self.robot),
@@ -171,6 +207,9 @@ class Contract:
             "rules": dict(self.rules),
             "card": dict(self.card),
         }
+        if self.annotation is not None:  # only when declared: older contracts keep their hash
+            out["annotation"] = self.annotation.to_dict()
+        return out
 
     @property
     def sha256(self) -> str:
@@ -366,7 +405,7 @@ class _Schema:
     def contract(self, raw: Any, path: str | None) -> Contract:
         top = ("contract", "version", "robot", "control_hz", "duration_s", "timestamps", "cameras",
                "observations", "actions", "metadata", "quality", "coverage", "split", "normalize",
-               "export", "rules", "card")
+               "export", "rules", "card", "annotation")
         if not isinstance(raw, dict):
             raise ContractError(f"a contract is a mapping of fields, got {_kind(raw)}", path=path, line=1)
         d = self.mapping(raw, "", top, required=("contract", "version", "control_hz", "observations", "actions"))
@@ -464,6 +503,7 @@ class _Schema:
                                           choices=NORMALIZE_POLICIES),
             normalize_keys=norm_keys, export=export, rules=rules,
             card=self.mapping(d.get("card"), "card", None),
+            annotation=self._annotation(d["annotation"], groups) if "annotation" in d else None,
             path=path, lines=dict(self.nodes.lines),
         )
 
@@ -501,6 +541,59 @@ class _Schema:
             "holdout": holdout,
             "seed": self.integer(s.get("seed", 0), "split.seed"),
         }
+
+    def _annotation(self, value: Any, groups: dict[str, dict[str, KeySpec]]) -> AnnotationSpec:
+        a = self.mapping(value, "annotation", ("min_agreement", "boundary_tolerance_frames", "subtasks", "success"))
+        subtasks = self.strings(a.get("subtasks", list(SUBTASKS)), "annotation.subtasks")
+        if not subtasks:
+            raise self.fail("list at least one sub-task label", "annotation.subtasks")
+        for i, label in enumerate(subtasks):
+            if not KEY_RE.match(label):
+                raise self.fail("sub-task labels may hold letters, digits, '_', '.', '-' only",
+                                f"annotation.subtasks[{i}]")
+        if len(set(subtasks)) != len(subtasks):
+            raise self.fail("sub-task labels must be distinct", "annotation.subtasks")
+        s = self.mapping(a.get("success"), "annotation.success", ("gripper", "open_at_end", "region", "load"))
+        gripper = self.string(s.get("gripper"), "annotation.success.gripper", optional=True)
+        if gripper is not None:
+            spec = groups["actions"].get(gripper)
+            if spec is None:
+                raise self.fail(f"{gripper!r} is not a declared action key", "annotation.success.gripper")
+            if spec.kind != "binary":
+                raise self.fail(f"{gripper!r} must be a binary action (kind: binary)", "annotation.success.gripper")
+        open_at_end = s.get("open_at_end", True)
+        if not isinstance(open_at_end, bool):
+            raise self.fail(f"expected true/false, got {_kind(open_at_end)}", "annotation.success.open_at_end")
+        region = None
+        if s.get("region") is not None:
+            where = "annotation.success.region"
+            r = self.mapping(s["region"], where, ("position", "min", "max"), required=("position", "min", "max"))
+            ref = self._position(self.string(r["position"], f"{where}.position"), f"{where}.position",
+                                 groups["observations"])
+            bounds = []
+            for side in ("min", "max"):
+                v = r[side]
+                if not isinstance(v, list) or len(v) != ref.stop - ref.start:
+                    raise self.fail(f"expected {ref.stop - ref.start} numbers, one per coordinate of {ref}",
+                                    f"{where}.{side}")
+                bounds.append(tuple(self.number(x, f"{where}.{side}[{i}]") for i, x in enumerate(v)))
+            if any(lo >= hi for lo, hi in zip(*bounds)):
+                raise self.fail("each min must be below its max", where)
+            region = (ref, bounds[0], bounds[1])
+        load = None
+        if s.get("load") is not None:
+            where = "annotation.success.load"
+            ld = self.mapping(s["load"], where, ("stream", "axis", "min"), required=("stream", "min"))
+            load = (self.string(ld["stream"], f"{where}.stream", pattern=KEY_RE),
+                    self.integer(ld.get("axis", 0), f"{where}.axis"),
+                    self.number(ld["min"], f"{where}.min", positive=True))
+        return AnnotationSpec(
+            min_agreement=self.number(a.get("min_agreement", 0.95), "annotation.min_agreement",
+                                      minimum=0, maximum=1),
+            boundary_tolerance_frames=self.integer(a.get("boundary_tolerance_frames", 5),
+                                                   "annotation.boundary_tolerance_frames"),
+            subtasks=subtasks,
+            success=SuccessCriterion(gripper=gripper, open_at_end=open_at_end, region=region, load=load))
 
     def _export(self, value: Any, groups: dict[str, dict[str, KeySpec]]) -> dict[str, Any]:
         e = self.mapping(value, "export", ("state", "action", "images"))

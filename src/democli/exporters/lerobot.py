@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from democli.annotations.sidecar import export_fields, subtasks_json
 from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch
 from democli.exporters.vectors import read_frames
 
@@ -173,6 +174,7 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     rows: list[dict] = []
     places: dict[str, dict[str, Any]] = {}
     start = 0
+    any_annotation = any((job.root / "annotations" / f"{e.id}.json").is_file() for e in episodes)
     try:
         for index, info in enumerate(episodes):
             with job.open(info.id) as episode:
@@ -206,6 +208,15 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
                         row[f"stats/{feature}/{stat}"] = stats[stat]
             row["meta/episodes/chunk_index"] = 0
             row["meta/episodes/file_index"] = 0
+            if any_annotation:  # docs/annotations.md: columns only in exports of annotated versions
+                fields = export_fields(job.root, info.id, fr.metadata) or {
+                    "success": fr.metadata.get("success"), "success_source": "metadata",
+                    "failure_mode": fr.metadata.get("failure_mode"), "segments": [], "segments_set_by": None}
+                row["annotation/success"] = fields["success"] if isinstance(fields["success"], bool) else None
+                row["annotation/success_source"] = fields["success_source"]
+                row["annotation/failure_mode"] = fields["failure_mode"]
+                row["annotation/subtasks"] = subtasks_json(fields["segments"])
+                row["annotation/subtasks_set_by"] = fields["segments_set_by"]
             rows.append(row)
             places[info.id] = {"index": index, "split": info.split,
                                "data": DATA_PATH.format(chunk_index=place[0], file_index=place[1]),

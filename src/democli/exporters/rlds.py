@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from democli.annotations.sidecar import export_fields, frame_labels, subtasks_json
 from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch
 from democli.exporters.lerobot import png_bytes
 from democli.exporters.vectors import read_frames
@@ -33,6 +34,7 @@ MIN_SHARDS = 4            # ... and at least this many shards (when there are ep
 META_TEXT = ("episode_id", "task_id", "task_variant", "operator_id", "session_id", "object_id",
              "environment_config")
 CLS = "tensorflow_datasets.core.features."
+ANNOTATION_TEXT = ("success_source", "failure_mode", "subtasks", "subtasks_set_by")
 
 
 def snake(name: str) -> str:
@@ -79,9 +81,18 @@ def features_json(job: Job) -> dict:
                    "language_instruction": _text()})
     meta = {k: _text() for k in META_TEXT}
     meta["success"] = _scalar("bool")
+    if annotated(job):  # docs/annotations.md: only exports of annotated versions grow these
+        for k in ANNOTATION_TEXT:
+            meta[k] = _text()
+        steps["featuresDict"]["features"]["subtask"] = _text()
     return _dict({"steps": {"pythonClassName": CLS + "dataset_feature.Dataset",
                             "sequence": {"feature": steps, "length": "-1"}},
                   "episode_metadata": _dict(meta)})
+
+
+def annotated(job: Job) -> bool:
+    """Whether any exported episode has an annotation sidecar (then every episode gets the fields)."""
+    return any((job.root / "annotations" / f"{e.id}.json").is_file() for e in job.episodes)
 
 
 def _text_bytes(v) -> bytes:
@@ -98,7 +109,8 @@ def encode_episode(job: Job, info: EpisodeInfo, episode) -> bytes:
     first = np.zeros(n, dtype=np.int64)
     if n:
         first[0] = 1
-    success = bool(fr.metadata.get("success"))
+    fields = export_fields(job.root, info.id, fr.metadata) if annotated(job) else None
+    success = bool(fr.metadata.get("success") if fields is None else fields["success"])
     reward = last.astype(np.float32) * (1.0 if success else 0.0)
     feats: dict[str, Any] = {
         "steps/observation/state": fr.state.reshape(-1),
@@ -112,6 +124,14 @@ def encode_episode(job: Job, info: EpisodeInfo, episode) -> bytes:
     }
     for k in META_TEXT[1:]:
         feats[f"episode_metadata/{k}"] = [_text_bytes(fr.metadata.get(k))]
+    if annotated(job):
+        f = fields or {"success_source": None, "failure_mode": fr.metadata.get("failure_mode"), "segments": [],
+                       "segments_set_by": None}
+        feats["episode_metadata/success_source"] = [_text_bytes(f["success_source"])]
+        feats["episode_metadata/failure_mode"] = [_text_bytes(f["failure_mode"])]
+        feats["episode_metadata/subtasks"] = [subtasks_json(f["segments"]).encode("utf-8")]
+        feats["episode_metadata/subtasks_set_by"] = [_text_bytes(f["segments_set_by"])]
+        feats["steps/subtask"] = [x.encode("utf-8") for x in frame_labels(f["segments"], n)]
     for path, cam in lay.images:
         feats[f"steps/observation/{cam}"] = [png_bytes(f) for f in np.asarray(episode.read(path))]
     return encode_example(feats)

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from democli.annotations.sidecar import export_fields, subtasks_json
 from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch
 from democli.exporters.vectors import read_frames
 
@@ -69,14 +70,22 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
             g.create_dataset("actions", data=fr.action)
             rewards = np.zeros(n, dtype=np.float64)
             dones = np.zeros(n, dtype=np.int64)
+            annotated = export_fields(job.root, info.id, fr.metadata)
+            success = fr.metadata.get("success") if annotated is None else annotated["success"]
             if n:
                 dones[-1] = 1
-                rewards[-1] = 1.0 if fr.metadata.get("success") else 0.0
+                rewards[-1] = 1.0 if success else 0.0
             g.create_dataset("rewards", data=rewards)
             g.create_dataset("dones", data=dones)
             g.create_dataset("timestamp_measured", data=fr.measured.astype(np.float32))
             g.attrs["num_samples"] = n
             g.attrs["democli_episode"] = info.id
+            if annotated is not None:  # docs/annotations.md; absent without a sidecar
+                g.attrs["success"] = bool(success)
+                g.attrs["success_source"] = annotated["success_source"] or ""
+                g.attrs["failure_mode"] = annotated["failure_mode"] or ""
+                g.attrs["subtasks"] = subtasks_json(annotated["segments"])
+                g.attrs["subtasks_set_by"] = annotated["segments_set_by"] or ""
             total += n
             masks[MASKS[info.split]].append(demo.encode("utf-8"))
             places[info.id] = {"index": index, "split": info.split, "demo": demo}

@@ -124,6 +124,27 @@ def same_episodes_plan(inp: Input, keep: set[str] | None = None) -> tuple[list[d
     return episodes, files
 
 
+def _annotated_success(inp: Input, episodes: list[dict[str, Any]]) -> int:
+    """Where an episode has an annotation sidecar, its ``success`` as filter resolves it (an
+    adjudicated or agreed label, else metadata, else the machine proposal) replaces the
+    metadata's, so ``--stratify-by success`` balances the labels people checked. Returns how
+    many episodes had one."""
+    if inp.manifest is None or not (inp.root / "annotations").is_dir():
+        return 0
+    from democli.annotations.sidecar import for_filter, read
+    from democli.stages.metrics import resolve_success
+
+    count = 0
+    for ep in episodes:
+        doc = read(inp.root, ep["id"])
+        if doc is None:
+            continue
+        value, _source = resolve_success(ep["metadata"], for_filter(doc))
+        ep["metadata"] = {**(ep["metadata"] or {}), "success": value}
+        count += 1
+    return count
+
+
 def base_report(stage_name: str, contract: Contract, checked: int, findings: list[dict]) -> dict[str, Any]:
     counts: dict[str, int] = {}
     for f in findings:
@@ -153,6 +174,7 @@ def split(input_path: Path, *, out: Path | None = None, contract: Path | None = 
         ids = [e["id"] for e in inp.manifest["episodes"]]
     by_id = {f["id"]: f for f in facts}
     episodes = [{"id": i, "metadata": by_id[i]["metadata"] if i in by_id else None} for i in ids]
+    annotated = _annotated_success(inp, episodes)
     result, groups = stage.split_episodes(episodes, policy, old)
     doc = stage.splits_document(result, policy, __version__)
     findings = [{"code": "F106", "severity": "error", "episode": f["id"], "key": None, "frames": None,
@@ -166,6 +188,8 @@ def split(input_path: Path, *, out: Path | None = None, contract: Path | None = 
         "strata": stage.strata_deviation(groups, result, policy),
         "action_distance": stage.action_distances({f["id"]: f["samples"] for f in facts}, result),
     }
+    if annotated:
+        report["split"]["success_from_annotations"] = annotated
     res = SplitResult(report, doc)
     if out is not None:
         res.out = Path(out)

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from democli.annotations.sidecar import for_filter, human_failure_mode
 from democli.stages.metrics import resolve_success, score_episodes
 
 
@@ -24,9 +25,11 @@ def prepare(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     out = []
     for r in sorted(records, key=lambda r: r["id"]):
         md = r.get("metadata") or {}
-        success, source = resolve_success(md, r.get("annotation"))
+        # A sidecar (docs/annotations.md): a person's label outranks metadata, a machine's does not.
+        success, source = resolve_success(md, for_filter(r.get("annotation")))
+        failure_mode = human_failure_mode(r.get("annotation")) or md.get("failure_mode")
         out.append({**r, "success": success, "success_source": source, "variant": _text(md.get("task_variant")),
-                    "operator": md.get("operator_id"), "failure_mode": md.get("failure_mode")})
+                    "operator": md.get("operator_id"), "failure_mode": failure_mode})
     return out
 
 

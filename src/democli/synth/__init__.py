@@ -6,6 +6,7 @@ and measured against:
     out/episode_000000.h5 …    canonical episode files (DESIGN §3)
     out/contract.yaml          the reference contract they follow
     out/faults.json            what was injected where: the findings validate must produce
+    out/phases.json            each episode's true sub-task segments (reach, grasp, transport, place)
 
 Episode i is drawn from ``np.random.default_rng([seed, i])`` alone, so the bytes depend on
 the seed and never on ``workers``.
@@ -21,12 +22,16 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import OutputExistsError, UsageError
 from .episode import generate
 from .faults import DEFAULT_RATE, FAULT_KINDS, Injection, assign, parse_faults
 
 __all__ = ["FAULT_KINDS", "DEFAULT_RATE", "SynthResult", "make_episode", "parse_faults",
-           "synthesize"]
+           "phase_truth", "synthesize"]
+
+PHASES = ("reach", "grasp", "transport", "place")
 
 CONTRACT = "tabletop-pick-place.yaml"
 
@@ -49,6 +54,25 @@ def make_episode(seed: int, index: int, kind: str | None = None):
     if injection:
         injection.apply(episode, rng)
     return episode, injection
+
+
+def phase_truth(episode) -> dict:
+    """The generator's own sub-task segments, in frames of the episode as written.
+
+    reach ends when the gripper is commanded closed; grasp (close, hold, lift) ends when the
+    lift stops and transport starts; transport ends when the hand stops over the target and
+    place (descend, release, retreat) runs to the last frame. A boundary is the first frame
+    at or after the plan's time, so dropped frames shift it the way they shift the data.
+    """
+    plan = episode.plan
+    t = np.asarray(episode.timestamps, dtype=np.float64) - episode.t0
+    n = len(t)
+    first = [int(min(n, np.searchsorted(t, x))) for x in
+             (plan.close_time, plan.transport[0], plan.transport[1])]
+    starts = [0, *first]
+    ends = [*(s - 1 for s in first), n - 1]
+    return {"frames": n, "segments": [{"label": label, "start": a, "end": b}
+                                      for label, a, b in zip(PHASES, starts, ends)]}
 
 
 def synthesize(out: Path, *, episodes: int, seed: int = 0, faults: str = "none",
@@ -78,15 +102,19 @@ def synthesize(out: Path, *, episodes: int, seed: int = 0, faults: str = "none",
     try:
         jobs = [(seed, i, kinds[i], str(tmp)) for i in range(episodes)]
         if workers == 1 or episodes < 2:
-            records = [_write_one(job) for job in jobs]
+            pairs = [_write_one(job) for job in jobs]
         else:
-            records = _run_pool(jobs, workers)
+            pairs = _run_pool(jobs, workers)
+        records = [record for record, _ in pairs]
         (tmp / "contract.yaml").write_bytes(
             resources.files("democli").joinpath("contracts", CONTRACT).read_bytes())
         truth = [r for r in records if r is not None]
         text = json.dumps({"seed": seed, "episodes": episodes, "faults": truth},
                           indent=2, sort_keys=True)
         (tmp / "faults.json").write_text(text + "\n", encoding="utf-8")
+        phases = {episode_id(i): truth_i for i, (_, truth_i) in enumerate(pairs)}
+        text = json.dumps({"seed": seed, "phases": list(PHASES), "episodes": phases}, indent=2, sort_keys=True)
+        (tmp / "phases.json").write_text(text + "\n", encoding="utf-8")
         if out.exists() or out.is_symlink():
             raise OutputExistsError(f"{out} already exists", hint="choose another folder")
         os.rename(tmp, out)
@@ -109,6 +137,10 @@ def _run_pool(jobs: list, workers: int) -> list:
 
 def write_one(folder: Path, seed: int, index: int, kind: str | None = None) -> dict | None:
     """Write episode ``index`` of ``seed`` into ``folder`` with ``kind`` injected; its ground truth."""
+    return _write(folder, seed, index, kind)[0]
+
+
+def _write(folder: Path, seed: int, index: int, kind: str | None) -> tuple[dict | None, dict]:
     from ..formats.writer import write_episode
 
     episode, injection = make_episode(seed, index, kind)
@@ -116,12 +148,13 @@ def write_one(folder: Path, seed: int, index: int, kind: str | None = None) -> d
     write_episode(path, timestamps=episode.timestamps, observations=episode.observations,
                   actions=episode.actions, metadata=episode.metadata,
                   observation_timestamps=episode.observation_timestamps, raw=episode.raw)
+    phases = phase_truth(episode)
     if injection is None:
-        return None
+        return None, phases
     injection.after_write(path)
-    return injection.record(episode_id(index))
+    return injection.record(episode_id(index)), phases
 
 
-def _write_one(job: tuple) -> dict | None:
+def _write_one(job: tuple) -> tuple[dict | None, dict]:
     seed, index, kind, folder = job
-    return write_one(Path(folder), seed, index, kind)
+    return _write(Path(folder), seed, index, kind)
