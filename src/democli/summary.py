@@ -93,3 +93,75 @@ def run_summary(final: Path, exports: list[Path]) -> str:
         lines.append(line)
     lines.append(f"  lineage    democli log {final}")
     return "\n".join(lines)
+
+
+def sidecar_facts(version_dir: Path) -> dict[str, Any]:
+    """What the version's sidecars say in a few numbers: split counts, statistics, kept/dropped."""
+    root = Path(version_dir)
+    manifest = read_manifest(root)
+    sidecars = manifest.get("sidecars", {})
+    out: dict[str, Any] = {}
+    if "splits.json" in sidecars:
+        out["splits"] = json.loads((root / "splits.json").read_text("utf-8")).get("counts", {})
+    if "stats.json" in sidecars:
+        stats = json.loads((root / "stats.json").read_text("utf-8"))
+        out["stats"] = {"features": sorted(stats.get("features", {})), "episodes": stats.get("episodes"),
+                        "episode_count": stats.get("episode_count")}
+    if "quality.json" in sidecars:
+        q = json.loads((root / "quality.json").read_text("utf-8"))
+        out["quality"] = {"scored": len(q.get("episodes", {})),
+                          "flagged_operators": sorted(op for op, r in q.get("operators", {}).items() if r.get("flags")),
+                          "under_filled": len(q.get("coverage", {}).get("under_filled", []))}
+    removed = root / "removed.json"
+    if removed.is_file():
+        out["removed"] = len(json.loads(removed.read_text("utf-8")).get("removed", []))
+    return out
+
+
+def render_summary(s: dict[str, Any], facts: dict[str, Any], console) -> None:
+    """The summary as rich tables, for a terminal (democli info)."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    c = s["contract"]
+    overview = Table(title=escape(str(s["path"])), show_header=False, title_justify="left")
+    overview.add_column(style="bold")
+    overview.add_column()
+    overview.add_row("name", escape(str(s["name"])))
+    overview.add_row("made by", f"democli {s['stage']['command']} (democli {s['stage']['democli']})")
+    overview.add_row("contract", f"{c['name']} {c['version']} (sha256 {c['sha256'][:12]}…)")
+    overview.add_row("episodes", f"{s['episodes']} ({s['frames']} frames, {s['bytes'] / 1e6:.1f} MB)")
+    if "removed" in facts:
+        overview.add_row("removed here", f"{facts['removed']} (removed.json)")
+    if "splits" in facts:
+        overview.add_row("splits", ", ".join(f"{k} {v}" for k, v in sorted(facts["splits"].items())))
+    if "stats" in facts:
+        st = facts["stats"]
+        overview.add_row("statistics", f"{len(st['features'])} features over {st['episode_count']} "
+                                       f"{st['episodes']} episodes (stats.json)")
+    if "quality" in facts:
+        q = facts["quality"]
+        overview.add_row("quality", f"{q['scored']} scored; flagged operators: "
+                                    f"{', '.join(q['flagged_operators']) or 'none'}; "
+                                    f"{q['under_filled']} coverage cells under-filled")
+    console.print(overview)
+    for stage, report in s["reports"].items():
+        e = report["episodes"]
+        table = Table(title=f"reports/{stage}.json: {e['checked']} checked, {e['with_errors']} with errors, "
+                            f"{e['with_warnings']} with warnings", title_justify="left")
+        table.add_column("code", style="bold")
+        table.add_column("count", justify="right")
+        table.add_column("severity")
+        table.add_column("example")
+        counts = sorted(report.get("counts", {}).items(), key=lambda kv: (-kv[1], kv[0]))
+        colour = {"error": "red", "warning": "yellow", "info": "dim"}
+        for code, n in counts[:TOP_CODES]:
+            example = next(f for f in report["findings"] if f["code"] == code)
+            sev = example["severity"]
+            table.add_row(code, str(n), f"[{colour.get(sev, 'default')}]{sev}[/]", escape(example["message"][:90]))
+        if len(counts) > TOP_CODES:
+            table.add_row("…", "", "", f"{len(counts) - TOP_CODES} more rule codes (reports/{stage}.json)")
+        if counts:
+            console.print(table)
+        else:
+            console.print(f"reports/{stage}.json: {e['checked']} checked, no findings")

@@ -10,8 +10,16 @@ from democli.cli.app import app
 
 
 @app.command()
-def info(version: Path = typer.Argument(..., help="A version folder (it holds dataset.json).")) -> None:
-    """Summarise a version folder from its manifest and reports: episodes, findings by rule."""
-    from democli.summary import format_summary, summarize
+def info(version: Path = typer.Argument(..., help="A version folder (it holds dataset.json)."),
+         plain: bool = typer.Option(False, "--plain", help="Plain text lines instead of tables.")) -> None:
+    """Summarise a version folder from its manifest, reports and sidecars: episodes, findings by rule,
+    splits, statistics; `democli report` draws the figures."""
+    from democli.summary import format_summary, render_summary, sidecar_facts, summarize
 
-    typer.echo(format_summary(summarize(version)))
+    s = summarize(version)
+    if plain:
+        typer.echo(format_summary(s))
+        return
+    from rich.console import Console
+
+    render_summary(s, sidecar_facts(version), Console(soft_wrap=False))

@@ -1,0 +1,74 @@
+"""democli report"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from democli.cli import common
+from democli.cli.app import app
+
+
+@app.command("report")
+def report_cmd(
+    version: Path = typer.Argument(..., help="A version folder."),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the self-contained HTML report here."),
+    report_format: str = typer.Option("table", "--report-format",
+                                      help="table (a short summary) | json (every figure's numbers), "
+                                           "to standard output."),
+    report_file: Optional[Path] = common.REPORT_FILE,
+    contract: Optional[Path] = common.CONTRACT,
+    workers: Optional[int] = common.WORKERS,
+    executor: str = common.EXECUTOR,
+    ray_address: Optional[str] = common.RAY_ADDRESS,
+    max_memory_mb: int = common.MAX_MEMORY,
+    timeout: float = common.TIMEOUT,
+    force: bool = common.FORCE,
+    new_contract: bool = common.NEW_CONTRACT,
+) -> None:
+    """Figures of a version: histograms, workspace and coverage, operators, quality, splits and
+    statistics, as one HTML page (-o) or as JSON for dashboards; nothing in the version changes."""
+    from democli.pipeline.report import render_json, report
+
+    common.check_choice(report_format, ("table", "json"), "--report-format")
+    if out is not None and out.suffix.lower() not in (".html", ".htm"):
+        from democli.errors import UsageError
+
+        raise UsageError(f"-o {out}: the report is an HTML page; name it *.html",
+                         hint="for the numbers use --report-format json")
+    with common.progress() as update:
+        result = report(version, out=out, contract=contract, new_contract=new_contract, force=force,
+                        run=common.run_options(workers, executor, force, max_memory_mb=max_memory_mb,
+                                               timeout=timeout, ray_address=ray_address, progress=update,
+                                               no_cache=True))
+    doc = result.document
+    if report_format == "json":
+        text = render_json(doc)
+        if report_file is not None:
+            report_file.write_text(text, encoding="utf-8")
+        else:
+            typer.echo(text, nl=False)
+    else:
+        s = doc["summary"]
+        lines = [f"report: {s['episodes']} episodes, {s['frames']} frames, {s['hours']:.2f} h "
+                 f"(contract {doc['contract']['name']} {doc['contract']['version']})",
+                 f"  findings   " + (", ".join(f"{v} {k}" for k, v in doc["findings"]["by_severity"].items())
+                                     or "none"),
+                 f"  coverage   {len(doc['coverage']['under_filled'])} of {len(doc['coverage']['cells'])} cells "
+                 f"under min_per_cell {doc['coverage']['min_per_cell']}",
+                 "  operators  " + (", ".join(op for op, r in doc["operators"]["rows"].items() if r["flags"])
+                                    or "none") + " flagged"]
+        flagged = [f"{p}[{d['dim']}]" for p, e in doc["histograms"].items() for d in e["dims"]
+                   if d.get("saturated") or d.get("bimodal")]
+        lines.append("  dimensions " + (", ".join(flagged) or "none") + " saturated or bimodal")
+        text = "\n".join(lines) + "\n"
+        if report_file is not None:
+            report_file.write_text(text, encoding="utf-8")
+        else:
+            typer.echo(text, nl=False)
+    for f in result.failures:
+        typer.echo(f"warning: {f['episode']} could not be read and is left out: {f['message']}", err=True)
+    if result.out is not None:
+        typer.echo(f"wrote {result.out}", err=True)

@@ -1,0 +1,33 @@
+"""democli show"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from democli.cli import common
+from democli.cli.app import app
+
+
+@app.command()
+def show(
+    version: Path = typer.Argument(..., help="A version folder."),
+    episode: str = typer.Argument(..., help="The episode id (as in dataset.json)."),
+    out: Optional[Path] = typer.Option(None, "-o", "--out",
+                                       help="EPISODE.png (default: a contact sheet) or EPISODE.mp4 (a playback)."),
+    every: int = typer.Option(1, "--every", help="In an .mp4, draw every Nth frame (played at the control "
+                                                 "rate divided by N)."),
+    contract: Optional[Path] = common.CONTRACT,
+    force: bool = common.FORCE,
+    new_contract: bool = common.NEW_CONTRACT,
+) -> None:
+    """Look at one episode: camera frames over time, the end-effector path in 3-D with findings at their
+    frames, every action dimension over time; an .mp4 plays it back with the plots advancing."""
+    from democli.pipeline.report import show as run_show
+
+    result = run_show(version, episode, out=out, contract=contract, new_contract=new_contract, force=force,
+                      every=every)
+    extra = f", {result.video_frames} video frames" if result.video_frames is not None else ""
+    typer.echo(f"wrote {result.out} ({result.episode}: {result.frames} frames{extra})", err=True)
