@@ -110,7 +110,10 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--baseline", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--quick", action="store_true", help="sizes 500,2000")
     args = parser.parse_args()
+    if args.quick:
+        args.sizes = "500,2000"
     if args.one is not None:
         print(json.dumps(one(args.one, args.workers, args.baseline)))
         return

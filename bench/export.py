@@ -128,7 +128,10 @@ def main() -> None:
     p.add_argument("--work", type=Path, default=None)
     p.add_argument("--lerobot-python", type=Path, default=ROOT / ".venv-interop/lerobot/bin/python")
     p.add_argument("--rlds-python", type=Path, default=ROOT / ".venv-interop/rlds/bin/python")
+    p.add_argument("--quick", action="store_true", help="20 episodes")
     a = p.parse_args()
+    if a.quick:
+        a.episodes = 20
     work = a.work or Path(tempfile.mkdtemp(prefix="democli-bench-export-"))
     env = {"PYTHONPATH": str(ROOT / "src")}
     v = work / "v3"

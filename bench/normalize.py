@@ -80,7 +80,10 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--work", type=Path, default=None)
+    ap.add_argument("--quick", action="store_true", help="200 episodes, 2 repeats")
     args = ap.parse_args()
+    if args.quick:
+        args.episodes, args.repeats = [200], 2
     sys.path.insert(0, str(ROOT / "src"))
     from democli.pipeline import RunOptions
     from democli.pipeline.validate import validate

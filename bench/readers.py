@@ -93,7 +93,9 @@ def bench_rlds(path: Path) -> tuple[int, float, float]:
 
 
 def main() -> int:
-    argparse.ArgumentParser(description=__doc__).parse_args()
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="the same run: the shared samples are small")
+    ap.parse_args()
     sys.path.insert(0, str(ROOT / "src"))
     rows = []
     for label, fn, rel in (("lerobot v3.0", bench_lerobot, "lerobot/reachy2_apple_storage_v30"),

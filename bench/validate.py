@@ -145,7 +145,10 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None, help="keep generated data here between runs")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     ap.add_argument("--deep-max", type=int, default=500, help="measure --deep only up to this many episodes")
+    ap.add_argument("--quick", action="store_true", help="200 episodes, 2 repeats")
     args = ap.parse_args()
+    if args.quick:
+        args.episodes, args.repeats = [200], 2
     work = args.work or Path(tempfile.mkdtemp(prefix="democli-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     print(f"democli validate benchmark: {os.cpu_count()} cores, python {sys.version.split()[0]}, "

@@ -1,4 +1,8 @@
-"""Every rule, registered on import; `run_rules` applies them to one episode."""
+"""Every rule, registered on import; `run_rules` applies them to one episode.
+
+Rule modules import numpy inside their functions: listing the rules (`democli rules`, the
+registry) must not pay for numpy, the readers or the contract parser (tests/test_startup.py).
+"""
 
 from __future__ import annotations
 

@@ -10,9 +10,10 @@ from __future__ import annotations
 import inspect
 import re
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Iterator
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 SEVERITY_ORDER = {"info": 0, "warning": 1, "error": 2}
 MAX_RUNS = 10  # findings per code, key and episode before the rest are folded into one count
@@ -113,6 +114,7 @@ class Hit:
 
 def runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Inclusive [first, last] index pairs of the True runs in a 1-D mask."""
+    import numpy as np
     mask = np.asarray(mask, dtype=bool)
     if not mask.any():
         return []

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from democli.checks import smoothing
 from democli.checks.base import frames_text, rule, run_hits
 from democli.checks.view import EpisodeView
@@ -18,6 +16,7 @@ def jerk(view: EpisodeView):
     sub-millimetre noise and timestamp jitter do not fire it; a tracking glitch that
     teleports the end effector does.
     """
+    import numpy as np
     ts = view.clean_timestamps
     if ts is None:
         return

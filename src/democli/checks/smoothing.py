@@ -10,13 +10,17 @@ to the original frames by nearest grid point.
 
 from __future__ import annotations
 
-import numpy as np
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 SMOOTHING_SIGMA_S = 0.045
 
 
 def gaussian_smooth(x: np.ndarray, sigma_samples: float) -> np.ndarray:
     """Gaussian filter along axis 0 with edge values held, so a trajectory at rest stays at rest."""
+    import numpy as np
     if sigma_samples <= 0.05 or len(x) < 2:
         return x.copy()
     radius = max(1, int(np.ceil(4 * sigma_samples)))
@@ -34,6 +38,7 @@ def uniform_grid(t: np.ndarray) -> tuple[np.ndarray, float]:
     """A uniform grid that sits on the frames: each frame's tick number (dropped ticks counted)
     is fitted against its time by least squares, so the grid neither drifts nor falls between
     frames; a one-frame spike stays on one grid point instead of being split over two."""
+    import numpy as np
     step = float(np.median(np.diff(t)))
     ticks = np.rint((t - t[0]) / step)
     if len(t) >= 3 and np.ptp(ticks) > 0:
@@ -45,16 +50,18 @@ def uniform_grid(t: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def resample(t: np.ndarray, x: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    import numpy as np
     return np.stack([np.interp(grid, t, x[:, d]) for d in range(x.shape[1])], axis=1)
 
 
 def to_frames(t: np.ndarray, grid: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Values on the grid, looked up at each original frame's nearest grid point."""
+    import numpy as np
     idx = np.clip(np.rint((t - grid[0]) / (grid[1] - grid[0])).astype(np.int64), 0, len(grid) - 1)
     return values[idx]
 
 
-Grid = tuple[np.ndarray, float]
+Grid = tuple  # (grid points, step) as uniform_grid returns them
 
 
 def smoothed(t: np.ndarray, x: np.ndarray, grid: Grid | None = None) -> tuple[np.ndarray, np.ndarray, float]:
@@ -66,6 +73,7 @@ def jerk_magnitude(t: np.ndarray, x: np.ndarray, grid: Grid | None = None) -> np
     """|d³x/dt³| per original frame, after the documented smoothing; zeros when too short.
 
     ``grid`` is ``uniform_grid(t)`` when the caller already has it (it is the costly part)."""
+    import numpy as np
     if len(t) < 5:
         return np.zeros(len(t))
     grid, xs, dt = smoothed(t, x, grid)
@@ -82,6 +90,7 @@ def jerk_magnitude(t: np.ndarray, x: np.ndarray, grid: Grid | None = None) -> np
 
 def speed(t: np.ndarray, x: np.ndarray, window_s: float = 0.5, grid: Grid | None = None) -> np.ndarray:
     """Speed per frame as displacement over a window of about ``window_s``: robust to sensor noise."""
+    import numpy as np
     if len(t) < 2:
         return np.zeros(len(t))
     grid, dt = grid if grid is not None else uniform_grid(t)

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import hashlib
 
-import numpy as np
-
 from democli.checks.base import Finding, dataset_rule
 from democli.checks.view import EpisodeView
 
 
 def _digests(view: EpisodeView, path: str) -> list[str] | None:
+    import numpy as np
     cheap = getattr(view.episode, "frame_digests", None)
     found = cheap(path) if cheap is not None else None
     if found is not None or not view.deep:

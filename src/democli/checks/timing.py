@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
-import numpy as np
+from typing import TYPE_CHECKING
 
 from democli.checks import smoothing
 from democli.checks.base import Hit, frames_text, rule, run_hits, runs
 from democli.checks.view import EpisodeView
+
+if TYPE_CHECKING:
+    import numpy as np
 
 IDLE_SPEED = 0.005       # m/s: below this the end effector is at rest
 IDLE_COMMAND = 0.02      # share of a delta action's half-range that still counts as "no command"
@@ -20,6 +23,7 @@ def not_increasing(view: EpisodeView):
     A clock reset, two recorders merged out of order, or a frozen clock. Frames are those
     whose timestamp is not after the previous one.
     """
+    import numpy as np
     ts = view.timestamps
     if ts is None or len(ts) < 2:
         return
@@ -38,6 +42,7 @@ def gap(view: EpisodeView):
     Frames [i-1, i] are the two ticks around the gap. A step right after a
     non-increasing one is part of that T101 finding and not judged again here.
     """
+    import numpy as np
     ts = view.timestamps
     if ts is None or len(ts) < 2:
         return
@@ -62,6 +67,7 @@ def frame_drop(view: EpisodeView):
     A recorder that could not keep up drops ticks; the policy then learns from a world
     that moves in jumps. Expected frames are round(duration × rate) + 1.
     """
+    import numpy as np
     ts = view.timestamps
     if ts is None or len(ts) < 2 or not np.isfinite(ts[[0, -1]]).all():
         return
@@ -79,6 +85,7 @@ def duration(view: EpisodeView):
     A two-second pick-and-place is usually a false start; a ten-minute one, a recording
     left running.
     """
+    import numpy as np
     ts = view.timestamps
     c = view.contract
     if ts is None or len(ts) < 2 or not np.isfinite(ts[[0, -1]]).all():
@@ -98,6 +105,7 @@ def capture_skew(view: EpisodeView):
     The image paired with an action was taken at another moment than the state; a policy
     learns a lag that is not in the robot.
     """
+    import numpy as np
     ts = view.timestamps
     if ts is None:
         return
@@ -128,6 +136,7 @@ def raw_gap(view: EpisodeView):
     Frames are the stream's own sample indices [j-1, j] around the gap. A force sensor
     or a camera that stalled leaves the resampled signal interpolating over nothing.
     """
+    import numpy as np
     for stream in view.episode.raw_streams():
         path = f"raw/{stream}/timestamps"
         info = view.episode.arrays.get(path)
@@ -153,6 +162,7 @@ def raw_gap(view: EpisodeView):
 
 def _no_command(view: EpisodeView, n: int) -> np.ndarray:
     """Frames where no action commands a change: deltas near zero, absolute or binary targets unchanged."""
+    import numpy as np
     quiet = np.ones(n, dtype=bool)
     for path, spec in view.value_keys():
         if not path.startswith("actions/"):
@@ -176,6 +186,7 @@ def idle_mask(view: EpisodeView) -> np.ndarray | None:
     """Idle frames as T107 defines them (shared with clean's trim and filter's pause metrics):
     the end effector slower than IDLE_SPEED and no commanded change. None without clean
     timestamps or with non-finite positions; with no positions, commands alone decide."""
+    import numpy as np
     ts = view.clean_timestamps
     if ts is None:
         return None
@@ -196,6 +207,7 @@ def idle_pause(view: EpisodeView):
     their half-range of zero, absolute and binary actions unchanged. Long idle stretches
     teach a policy to stall.
     """
+    import numpy as np
     ts = view.clean_timestamps
     idle = idle_mask(view)
     if idle is None:
@@ -214,6 +226,7 @@ def control_rate(view: EpisodeView):
 
     An episode recorded at 30 Hz in a 10 Hz dataset would be exported three times too slow.
     """
+    import numpy as np
     ts = view.timestamps
     if ts is None or len(ts) < 3:
         return

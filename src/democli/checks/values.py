@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import warnings
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from democli.checks.base import Finding, Hit, dataset_rule, frames_text, rule, run_hits
 from democli.checks.view import EpisodeView
+
+if TYPE_CHECKING:
+    import numpy as np
 
 QUATERNION_WARN = 0.01   # |norm - 1| above this: denormalised (repairable by clean)
 QUATERNION_ERROR = 0.1   # above this: not a rotation any more
@@ -20,6 +22,7 @@ def nan_inf(view: EpisodeView):
     One NaN in an action poisons every gradient of the batch that holds it. Reported per
     contiguous run of frames.
     """
+    import numpy as np
     arrays = [("timestamps", None if view.timestamps is None else view.timestamps[:, None])]
     arrays += [(p, view.values(p)) for p, _ in view.value_keys()]
     for path, arr in arrays:
@@ -53,6 +56,7 @@ def out_of_range(view: EpisodeView):
     Joint positions past their limits or normalised actions beyond [-1, 1] mean a wrong
     unit, a wrong scale or a sensor glitch. NaN is V101's, not counted here.
     """
+    import numpy as np
     for path, spec, arr in _ranged(view):
         lo, hi = spec.range
         with np.errstate(invalid="ignore"):
@@ -77,6 +81,7 @@ def saturation(view: EpisodeView):
     A teleoperation device at its limit, or a controller clamping commands, hides the
     operator's intent. Binary and discrete keys (grippers) are never "saturated".
     """
+    import numpy as np
     for path, spec, arr in _ranged(view, continuous_only=True):
         lo, hi = spec.range
         tol = 1e-6 * (hi - lo)
@@ -92,6 +97,7 @@ def saturation(view: EpisodeView):
 
 
 def _quaternion_deviation(view: EpisodeView):
+    import numpy as np
     for path, spec in view.value_keys():
         if spec is None or spec.quaternion is None:
             continue
@@ -134,6 +140,7 @@ def quaternion_invalid(view: EpisodeView):
 
 
 def _constant_finish(partials, contract, severity):
+    import numpy as np
     merged: dict[str, list[np.ndarray]] = {}
     for partial in partials:
         for path, (lo, hi, frames) in partial.items():
@@ -160,6 +167,7 @@ def constant_dimension(view: EpisodeView):
     healthy in every single episode; only the dataset shows it. Its zero variance also
     breaks mean/std normalisation. Judged across the dataset, never one episode.
     """
+    import numpy as np
     partial = {}
     for path, _spec in view.value_keys():
         arr = view.values(path)

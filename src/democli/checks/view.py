@@ -10,12 +10,13 @@ from __future__ import annotations
 import json
 from collections import Counter
 from functools import cached_property
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:  # numpy and the readers load with the first episode, not with `democli rules`
+    import numpy as np
 
-from democli.contract import Contract, KeySpec
-from democli.formats.canonical import parse_metadata
-from democli.formats.episode import Episode
+    from democli.contract import Contract, KeySpec
+    from democli.formats.episode import Episode
 
 LENGTH_GROUPS = ("observations", "actions", "observation_timestamps")
 
@@ -48,6 +49,7 @@ class EpisodeView:
 
     def read(self, path: str) -> np.ndarray | None:
         """The whole array, or None when it is absent or failed to read (recorded for F105)."""
+        import numpy as np
         if path in self._cache:
             return self._cache[path]
         value = None
@@ -86,6 +88,7 @@ class EpisodeView:
 
     def values(self, path: str) -> np.ndarray | None:
         """A usable key as a (T, D) float64 array (or None), for value rules."""
+        import numpy as np
         if not self.usable(path) or self.is_image(path):
             return None
         arr = self.read(path)
@@ -104,6 +107,7 @@ class EpisodeView:
 
     @cached_property
     def timestamps(self) -> np.ndarray | None:
+        import numpy as np
         if "timestamps" not in self.episode.arrays or self.episode.arrays["timestamps"].frame_shape != ():
             return None
         ts = self.read("timestamps")
@@ -112,6 +116,7 @@ class EpisodeView:
     @cached_property
     def clean_timestamps(self) -> np.ndarray | None:
         """Timestamps fit for derivatives: finite and strictly increasing, at least 2."""
+        import numpy as np
         ts = self.timestamps
         if ts is None or len(ts) < 2 or not np.isfinite(ts).all() or not (np.diff(ts) > 0).all():
             return None
@@ -132,6 +137,8 @@ class EpisodeView:
             return None, ep.metadata_error
         if ep.metadata_raw is None:
             return None, "no metadata attribute on the file's root"
+        from democli.formats.canonical import parse_metadata
+
         try:
             return parse_metadata(ep.metadata_raw), None
         except (ValueError, json.JSONDecodeError) as exc:

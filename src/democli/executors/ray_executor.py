@@ -28,8 +28,16 @@ def _import_ray():
     return ray
 
 
+# Node id -> items run there, for the last map in this driver process. Only tests and
+# benchmarks read it (to see that a multi-node run partitioned the episodes); results and
+# output bytes never depend on it.
+LAST_NODES: dict[str, int] = {}
+
+
 def _call(fn, context, item):
-    return fn(context, item)
+    import ray
+
+    return ray.get_runtime_context().get_node_id(), fn(context, item)
 
 
 class RayExecutor(Executor):
@@ -75,6 +83,7 @@ class RayExecutor(Executor):
         next_index = 0
         limit = self.workers * IN_FLIGHT_PER_WORKER
         timed_out: set[Any] = set()
+        LAST_NODES.clear()
         try:
             while next_index < len(items) or pending:
                 while next_index < len(items) and len(pending) < limit:
@@ -91,7 +100,8 @@ class RayExecutor(Executor):
                 for ref in ready:
                     index, _ = pending.pop(ref)
                     try:
-                        outcome = ray.get(ref)
+                        node, outcome = ray.get(ref)
+                        LAST_NODES[node] = LAST_NODES.get(node, 0) + 1
                     except Exception as exc:
                         outcome = (Failure("timeout", f"exceeded {self.limits.timeout_s:g} s")
                                    if ref in timed_out else self._failure(exc))

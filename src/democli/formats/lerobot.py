@@ -85,6 +85,20 @@ def _jsonl(path: Path) -> list[dict]:
 def dataset_root(root: Path, rel: str) -> Path:
     """The LeRobot root a data file belongs to: the nearest folder above it with meta/info.json."""
     here = (root / rel).parent
+    key = (str(root), str(here))
+    hit = _ROOTS.get(key)  # thousands of episodes share a few data folders: one stat, not a walk
+    if hit is not None and (hit / "meta" / "info.json").is_file():
+        return hit
+    if len(_ROOTS) > 1024:
+        _ROOTS.clear()
+    _ROOTS[key] = _find_root(root, here)
+    return _ROOTS[key]
+
+
+_ROOTS: dict[tuple[str, str], Path] = {}
+
+
+def _find_root(root: Path, here: Path) -> Path:
     for folder in [here, *here.parents]:
         if (folder / "meta" / "info.json").is_file():
             return folder
@@ -154,10 +168,33 @@ def _table(path: Path, columns: list[str]):
     st = path.stat()
     key = (str(path), st.st_size, st.st_mtime_ns, tuple(columns))
     if key not in _TABLES:
+        import pyarrow as pa
+
         _TABLES.clear()
+        pa.default_memory_pool().release_unused()  # the previous file's pages: mimalloc keeps them
         schema = pq.read_schema(path)
-        _TABLES[key] = pq.read_table(path, columns=[c for c in columns if c in schema.names])
+        # One thread: democli already runs one reader per core; decoding threads on top only
+        # contend for the same cores and each keeps its own allocator arena (~25 MB a file).
+        table = pq.read_table(path, columns=[c for c in columns if c in schema.names], use_threads=False)
+        _TABLES[key] = (table, _row_ranges(table))
     return _TABLES[key]
+
+
+def _row_ranges(table) -> dict[int, tuple[int, int]] | None:
+    """episode index -> (first row, one past its last row), found once per data file."""
+    if "episode_index" not in table.column_names:
+        return None
+    idx = table.column("episode_index").to_numpy(zero_copy_only=False)
+    if not len(idx):
+        return {}
+    if idx.dtype.kind not in "iu":  # nulls or floats in a malformed file: match each episode as stored
+        return {int(v): (int(np.flatnonzero(idx == v)[0]), int(np.flatnonzero(idx == v)[-1]) + 1)
+                for v in np.unique(idx[np.isfinite(idx)]).tolist() if float(v).is_integer()} \
+            if idx.dtype.kind == "f" else None
+    values, first = np.unique(idx, return_index=True)
+    _, last_rev = np.unique(idx[::-1], return_index=True)
+    last = len(idx) - 1 - last_rev
+    return {int(v): (int(a), int(b) + 1) for v, a, b in zip(values.tolist(), first.tolist(), last.tolist())}
 
 
 def column_array(column) -> np.ndarray:
@@ -192,10 +229,11 @@ class LeRobotEpisode(Episode):
         self._path = root / ref.path
         ep = self.meta.episodes.get(self.index, {})
         features = self.meta.features
-        table = _table(self._path, sorted(set(features) | set(INDEX_COLUMNS)))
-        idx = table.column("episode_index").to_numpy() if "episode_index" in table.column_names else None
-        rows = np.flatnonzero(idx == self.index) if idx is not None else np.arange(table.num_rows)
-        self._start, self._stop = (int(rows[0]), int(rows[-1]) + 1) if len(rows) else (0, 0)
+        table, ranges = _table(self._path, sorted(set(features) | set(INDEX_COLUMNS)))
+        if ranges is None:
+            self._start, self._stop = (0, table.num_rows) if "episode_index" not in table.column_names else (0, 0)
+        else:
+            self._start, self._stop = ranges.get(self.index, (0, 0))
         self._table = table.slice(self._start, self._stop - self._start)
         n = self._table.num_rows
         if "timestamp" in self._table.column_names:

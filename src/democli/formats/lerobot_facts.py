@@ -15,7 +15,16 @@ from struct import error as struct_error
 
 import numpy as np
 
-from democli.formats.lerobot import INDEX_COLUMNS, STATS_SAMPLE, Meta, column_array, flat_names, frame_shape
+from democli.formats.lerobot import (
+    _TABLES,
+    INDEX_COLUMNS,
+    STATS_SAMPLE,
+    Meta,
+    _table,
+    column_array,
+    flat_names,
+    frame_shape,
+)
 
 RTOL, ATOL = 1e-3, 1e-5  # statistics are stored in float32 by most writers
 
@@ -28,7 +37,7 @@ def _rows_per_episode(root: Path) -> tuple[dict[int, int], dict[str, str]]:
     for f in sorted((root / "data").rglob("*.parquet")):
         rel = f.relative_to(root).as_posix()
         try:
-            idx = pq.read_table(f, columns=["episode_index"]).column("episode_index").to_numpy()
+            idx = pq.read_table(f, columns=["episode_index"], use_threads=False).column("episode_index").to_numpy()
         except Exception as exc:  # a corrupt file is reported, never a crash
             unreadable[rel] = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             continue
@@ -47,8 +56,6 @@ def _split_range(text) -> tuple[int, int] | None:
 
 
 def _shapes(root: Path, meta: Meta, refs) -> list[dict]:
-    import pyarrow.parquet as pq
-
     problems = []
     for name, feature in sorted(meta.features.items()):
         declared = [int(s) for s in feature.get("shape", [])]
@@ -68,10 +75,11 @@ def _shapes(root: Path, meta: Meta, refs) -> list[dict]:
     first = root / refs[0].path
     if not first.is_file():
         return problems
-    schema = pq.read_schema(first)
-    table = pq.read_table(first, columns=[n for n in meta.features if n in schema.names
-                                          and meta.features[n].get("dtype") not in ("video", "image")])
+    # The same decoded table the episodes of this file are then read from (one read, not two).
+    table, _ = _table(first, sorted(set(meta.features) | set(INDEX_COLUMNS)))
     for name in table.column_names:
+        if name not in meta.features or meta.features[name].get("dtype") in ("video", "image"):
+            continue
         feature = meta.features[name]
         declared = tuple(int(s) for s in feature.get("shape", []))
         try:
@@ -228,7 +236,7 @@ def gather(root: Path, meta: Meta, refs) -> dict:
                 lengths.append({"episode": f"episode_{index:06d}", "declared": span, "found": found,
                                 "what": "dataset_from_index:dataset_to_index"})
     total_rows = sum(rows.values())
-    return {
+    facts = {
         "format": "lerobot",
         "version": meta.version,
         "declared": {k: info.get(k) for k in ("total_episodes", "total_frames", "total_videos", "splits")},
@@ -242,3 +250,10 @@ def gather(root: Path, meta: Meta, refs) -> dict:
         "shapes": _shapes(root, meta, refs),
         "stats": _stats(root, meta, refs, total_rows),
     }
+    # The driver is done with the data: a decoded file left cached here would sit in its memory
+    # for the whole run while the workers read their own copies.
+    _TABLES.clear()
+    import pyarrow as pa
+
+    pa.default_memory_pool().release_unused()  # mimalloc keeps freed pages otherwise (~50 MB here)
+    return facts

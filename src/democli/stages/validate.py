@@ -21,6 +21,9 @@ from democli.formats.episode import Episode, EpisodeRef
 from democli.version import file_hash
 
 
+_FILE_DIGESTS: dict[tuple, str] = {}  # the last multi-episode source file hashed in this process
+
+
 @dataclass(frozen=True)
 class CheckContext:
     root: str
@@ -38,8 +41,21 @@ def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = N
     """
     path = Path(ctx.root) / ref.path
     cache = ResultCache(Path(ctx.cache_dir) if ctx.cache_dir else None)
-    size = path.stat().st_size
-    digest = cache.file_hash(path, file_hash)
+    st = path.stat()
+    size = st.st_size
+    # A multi-episode source's file hash only keys the cache (the episode is hashed on its
+    # arrays): without a cache it is not needed, and with one it is computed once per file
+    # per process, not once per episode (2,000 LeRobot episodes share three data files).
+    if ref.locator is not None and not cache.enabled:
+        digest = None
+    else:
+        ident = (str(path), st.st_size, st.st_mtime_ns, st.st_ino, st.st_dev)
+        digest = _FILE_DIGESTS.get(ident) if ref.locator is not None else None
+        if digest is None:
+            digest = cache.file_hash(path, file_hash)
+            if ref.locator is not None:
+                _FILE_DIGESTS.clear()
+                _FILE_DIGESTS[ident] = digest
     key = cache.result_key("validate", digest, ref.locator, ctx.contract.sha256, __version__, ctx.deep)
     hit = cache.get_result(key)
     if hit is not None:

@@ -1,0 +1,78 @@
+"""Shared by the bench scripts: run a command and sample its process tree, summarise repeats."""
+
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import psutil
+
+ROOT = Path(__file__).resolve().parent.parent
+DEMOCLI = [sys.executable, "-m", "democli"]
+INTEROP_LEROBOT = ROOT / ".venv-interop" / "lerobot"
+
+
+def env(extra: dict | None = None) -> dict:
+    return {**os.environ, "PYTHONPATH": str(ROOT / "src"), **(extra or {})}
+
+
+def measure(cmd: list[str], *, ok=(0, 1), environ: dict | None = None, cwd: Path | None = None,
+            timeout: float = 3600) -> dict:
+    """Wall time (s), peak RSS and peak PSS (MB, summed over the whole process tree, sampled every 20 ms)."""
+    start = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=environ or env(), cwd=cwd)
+    peak = peak_pss = 0.0
+    stop = threading.Event()
+
+    def sample():
+        # RSS summed over the tree counts the shared libraries of every worker again (numpy,
+        # pyarrow: ~100 MB a process); PSS shares them out, so it is what the tree really holds.
+        nonlocal peak, peak_pss
+        try:
+            root = psutil.Process(proc.pid)
+        except psutil.NoSuchProcess:
+            return
+        while not stop.is_set():
+            try:
+                procs = [root] + root.children(recursive=True)
+                rss = pss = 0
+                for p in procs:
+                    try:
+                        info = p.memory_full_info()
+                        rss += info.rss
+                        pss += getattr(info, "pss", info.rss)
+                    except psutil.Error:
+                        pass
+                peak = max(peak, rss / 2**20)
+                peak_pss = max(peak_pss, pss / 2**20)
+            except psutil.Error:
+                pass
+            time.sleep(0.02)
+
+    t = threading.Thread(target=sample, daemon=True)
+    t.start()
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    elapsed = time.perf_counter() - start
+    stop.set()
+    t.join()
+    if proc.returncode not in ok:
+        raise RuntimeError(f"{' '.join(map(str, cmd[:4]))} ... failed ({proc.returncode}): "
+                           f"{err.decode(errors='replace')[-2000:]}")
+    return {"s": elapsed, "rss_mb": peak, "pss_mb": peak_pss, "rc": proc.returncode, "stdout": out, "stderr": err}
+
+
+def summary(values: list[float]) -> dict:
+    return {"min": min(values), "median": statistics.median(values), "max": max(values), "runs": len(values)}
+
+
+def fmt(s: dict, unit: str = "s") -> str:
+    return f"{s['median']:.2f} {unit} (min {s['min']:.2f}, max {s['max']:.2f}, n={s['runs']})"

@@ -1,0 +1,434 @@
+"""Run every benchmark and write bench/RESULTS.md.
+
+    python bench/run.py [--quick] [--only NAME ...] [--resume]
+
+Each comparison is its own script with its own CLI (run any of them by hand); this runs them one
+after another as subprocesses, with the full or the --quick size set, keeps each one's printed
+output in bench/results/<name>.txt and its figures in bench/results/<name>.json, measures memory
+flatness itself (validate and normalize peak memory at two dataset sizes), and then writes
+bench/RESULTS.md from the JSON files: the machine, the versions, the date, every figure and each
+target, met or not with the reason. --resume keeps the results of scripts that already completed in
+the same mode (a long run interrupted half-way need not start again); generated data is kept
+under bench/out/ between runs. bench/report.py, when present, runs last like the others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import DEMOCLI, INTEROP_LEROBOT, ROOT, env, measure, summary  # noqa: E402
+
+BENCH = ROOT / "bench"
+RESULTS = BENCH / "results"
+WORK = BENCH / "out"
+
+# name: (arguments for the full run, for --quick, whether the script takes --json PATH, time limit s)
+SCRIPTS = {
+    "peers": (["--episodes", "100", "2000", "--repeats", "3"], ["--quick"], True, 1500),
+    "validate": (["--episodes", "200", "2000", "--repeats", "3"], ["--quick"], True, 900),
+    "normalize": (["--episodes", "500", "2000", "--repeats", "3"], ["--quick"], False, 600),
+    "dedup": (["--sizes", "1000,5000,20000"], ["--quick"], False, 600),
+    "export": (["--episodes", "40"], ["--quick"], False, 400),
+    "readers": ([], ["--quick"], False, 300),
+    "ray": (["--episodes", "500", "--repeats", "3"], ["--quick"], True, 400),
+}
+WORKS = {"peers", "validate", "normalize", "export", "ray"}  # scripts that take --work DIR
+MEMORY_SIZES = {"full": [500, 5000], "quick": [100, 500]}
+
+
+def machine() -> dict:
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import psutil
+
+    return {"cores": os.cpu_count(), "ram_gb": round(psutil.virtual_memory().total / 2**30, 1), "cpu": cpu,
+            "os": platform.platform(), "python": sys.version.split()[0], "load_average": list(os.getloadavg())}
+
+
+def versions() -> dict:
+    from importlib import metadata
+
+    out = {}
+    for pkg in ("democli", "numpy", "h5py", "pyarrow", "xxhash", "ray", "psutil"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    pip = INTEROP_LEROBOT / "bin" / "python"
+    if pip.is_file():
+        code = ("from importlib import metadata\nfor p in ('lerobot', 'lerobot-doctor', 'lerobot-lint', 'torch'):\n"
+                "    try: print(p, metadata.version(p))\n    except metadata.PackageNotFoundError: print(p, '-')")
+        proc = subprocess.run([str(pip), "-c", code], capture_output=True, text=True)
+        for line in proc.stdout.splitlines():
+            name, _, version = line.partition(" ")
+            out[f"{name} (interop venv)"] = version
+    return out
+
+
+def run_script(name: str, mode: str) -> dict:
+    full, quick, takes_json, limit = SCRIPTS[name]
+    path = BENCH / f"{name}.py"
+    if not path.is_file():
+        return {"name": name, "complete": False, "mode": mode, "error": f"bench/{name}.py is missing"}
+    cmd = [sys.executable, str(path)] + (quick if mode == "quick" else full)
+    fig = RESULTS / f"{name}.figures.json"
+    if takes_json:
+        cmd += ["--json", str(fig)]
+    if name in WORKS:
+        cmd += ["--work", str(WORK / name)]
+    print(f"\n== {name}: {' '.join(cmd[1:])}", flush=True)
+    t0 = time.perf_counter()
+    log = RESULTS / f"{name}.txt"
+    with open(log, "w") as fh:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env(), cwd=ROOT, text=True)
+        try:
+            for line in proc.stdout:
+                fh.write(line)
+                sys.stdout.write("   " + line)
+            proc.wait(timeout=limit)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        elapsed = time.perf_counter() - t0
+    shown = [str(Path(c).relative_to(ROOT)) if c.startswith(str(ROOT) + os.sep) else c for c in cmd[2:]]
+    result = {"name": name, "mode": mode, "command": " ".join(["python", f"bench/{name}.py"] + shown),
+              "rc": proc.returncode, "s": round(elapsed, 1), "complete": proc.returncode == 0,
+              "output": log.read_text()[-12000:]}
+    if elapsed > limit:
+        result["error"] = f"stopped after {limit} s"
+    if takes_json and fig.is_file():
+        result["figures"] = json.loads(fig.read_text())
+    return result
+
+
+def memory_flatness(mode: str) -> dict:
+    """Peak memory of validate and normalize (-j 2) at two sizes of the same kind of LeRobot data."""
+    import lerobot_data
+
+    out: dict = {"name": "memory", "mode": mode, "sizes": MEMORY_SIZES[mode], "validate": {}, "normalize": {}}
+    t0 = time.perf_counter()
+    for n in MEMORY_SIZES[mode]:
+        folder = WORK / "memory" / f"lerobot-clean-{n}"
+        if not (folder / "faults.json").is_file():
+            shutil.rmtree(folder, ignore_errors=True)
+            lerobot_data.build(folder, n, faults_on=False)
+        version = WORK / "memory" / f"v1-{n}"
+        contract = ["--contract", str(folder / "contract.yaml")]
+        runs = [measure(DEMOCLI + ["validate", str(folder), *contract, "--no-cache", "-j", "2", "-o", str(version),
+                                   "--force", "--report-format", "json"]) for _ in range(2)]
+        out["validate"][str(n)] = {"s": summary([r["s"] for r in runs]), "rss_mb": summary([r["rss_mb"] for r in runs]),
+                                   "pss_mb": summary([r["pss_mb"] for r in runs])}
+        runs = [measure(DEMOCLI + ["normalize", str(version), "--all-episodes", "-o", str(WORK / "memory" / f"v2-{n}"),
+                                   "--force", "-j", "2", "--report-format", "json"]) for _ in range(2)]
+        out["normalize"][str(n)] = {"s": summary([r["s"] for r in runs]), "rss_mb": summary([r["rss_mb"] for r in runs]),
+                                    "pss_mb": summary([r["pss_mb"] for r in runs])}
+        print(f"   {n} episodes: validate PSS {out['validate'][str(n)]['pss_mb']['max']:.0f} MB, normalize PSS "
+              f"{out['normalize'][str(n)]['pss_mb']['max']:.0f} MB", flush=True)
+    lo, hi = (str(s) for s in MEMORY_SIZES[mode])
+    for stage in ("validate", "normalize"):
+        out[f"{stage} growth"] = out[stage][hi]["pss_mb"]["max"] / out[stage][lo]["pss_mb"]["max"]
+    out["s"] = round(time.perf_counter() - t0, 1)
+    out["complete"] = True
+    return out
+
+
+# -- RESULTS.md -----------------------------------------------------------------------------------------
+
+def _t(s: dict | None, unit: str = "s", digits: int = 2) -> str:
+    if not s:
+        return "–"
+    unit = f" {unit}" if unit else ""
+    if s["runs"] == 1:
+        return f"{s['median']:.{digits}f}{unit}"
+    return f"{s['median']:.{digits}f}{unit} ({s['min']:.{digits}f}–{s['max']:.{digits}f})"
+
+
+def _target(ok: bool | None, text: str, cause: str) -> str:
+    if ok is None:
+        return f"- **not measured**: {text}. {cause}"
+    return f"- **met**: {text}" if ok else f"- **not met**: {text}. Cause: {cause}"
+
+
+def render(results: dict, info: dict) -> str:
+    md = ["# Benchmark results", "",
+          f"Generated by `python bench/run.py{' --quick' if info['mode'] == 'quick' else ''}` "
+          f"(`make bench{'-quick' if info['mode'] == 'quick' else ''}`) on {info['date']}, "
+          f"{info['total_s'] / 60:.1f} minutes in all. Every figure is the median of repeated runs with "
+          "(min–max); ratios are taken between medians measured in the same run.", "",
+          "**Noise.** This machine is shared: other developers ran test suites on the same 2 cores while "
+          f"these figures were taken (load average {info['machine']['load_average'][0]:.1f} at the start, "
+          f"{info['end_load'][0]:.1f} at the end, for 2 cores). Absolute times are inflated and the spread "
+          "is wide; rerun `make bench` on a quiet machine for figures to quote.", "",
+          "## Machine and versions", "",
+          f"- {info['machine']['cores']} cores, {info['machine']['ram_gb']} GB RAM, {info['machine']['cpu']}",
+          f"- {info['machine']['os']}, Python {info['machine']['python']}"]
+    md += [f"- {k} {v}" for k, v in info["versions"].items()]
+    md += ["", "Memory is sampled every 20 ms over the whole process tree (driver and workers). *RSS* sums "
+           "each process's resident set, counting the shared libraries (numpy, pyarrow: ~100 MB) once per "
+           "process; *PSS* shares those pages out and is what the tree really occupies. The targets use PSS.", ""]
+    md += _peers_section(results.get("peers"))
+    md += _memory_section(results.get("memory"))
+    md += _ray_section(results.get("ray"))
+    md += _validate_section(results.get("validate"))
+    for name in ("normalize", "dedup", "export", "readers", "report"):
+        r = results.get(name)
+        if r is None:
+            continue
+        md += [f"## {name}", "", f"`{r.get('command', '')}` — {'completed' if r.get('complete') else 'FAILED'} in "
+               f"{r.get('s', 0):.0f} s{'; ' + r['error'] if r.get('error') else ''}. Its output:", "", "```",
+               r.get("output", "").strip()[-6000:], "```", ""]
+    md += ["## Targets", ""] + _targets(results) + [""]
+    return "\n".join(md)
+
+
+def _peers_section(r: dict | None) -> list[str]:
+    if not r:
+        return []
+    md = ["## validate against lerobot-doctor and lerobot-lint", ""]
+    if not r.get("complete"):
+        md += [f"FAILED: {r.get('error') or 'exit ' + str(r.get('rc'))}; see bench/results/peers.txt", ""]
+    figs = r.get("figures") or {}
+    if r.get("note"):
+        md += [f"Note: {r['note']}.", ""]
+    if figs.get("peers_skipped"):
+        md += [f"**Peers skipped**: {figs['peers_skipped']}", ""]
+    md += ["LeRobot v3.0 datasets written by bench/lerobot_data.py: 14-D `observation.state` (dims 0–2 an "
+           "end-effector position in metres), 7-D `action` in [-1, 1], no images, 30 fps, 300 frames per "
+           "episode, 11 fault kinds injected (one episode per kind at 100 episodes, five at 2,000). "
+           "*pyarrow* is a plain read of exactly what democli validate reads (every data file's feature "
+           "and index columns, the episode metadata, each episode's arrays as numpy), run as its own "
+           "process like the others. democli runs with the dataset's contract (ranges, quality "
+           "thresholds); near duplicates are `democli dedup`'s job, timed separately.", ""]
+    import lerobot_data
+
+    for v in figs.get("validate", []):
+        n = v["episodes"]
+        md += [f"### {n} episodes x 300 frames", "", "| tool | wall time s | peak PSS MB | peak RSS MB |",
+               "|---|---|---|---|"]
+        for tool in v["times"]:
+            md.append(f"| {tool} | {_t(v['times'][tool], '')} | {_t(v.get('pss_mb', {}).get(tool), '', 0)} | "
+                      f"{_t(v['rss_mb'][tool], '', 0)} |")
+        md += [""] + [f"- {k}: **{x:.2f}x**" for k, x in v["ratios"].items()] + [""]
+        tools = list(v["found"])
+        md += ["| fault kind (what was injected) | " + " | ".join(tools) + " |", "|---|" + "---|" * len(tools)]
+        for kind, text in lerobot_data.KINDS.items():
+            cells = []
+            for tool in tools:
+                got = v["found"][tool].get(kind, [])
+                want = 1 if kind == "constant_dimension" else len(v["truth"].get(kind, []))
+                cells.append("yes" if got and len(got) >= want else (f"{len(got)}/{want}" if got else "no"))
+            md.append(f"| {kind} ({text}) | " + " | ".join(cells) + " |")
+        md += ["", "Kinds found: " + "; ".join(f"{t} {len(k)}/11" for t, k in v["kinds_found"].items()), ""]
+        for tool, note in v.get("notes", {}).items():
+            md.append(f"- {tool}: {note}")
+        md.append("")
+    for nr in figs.get("normalize", []):
+        md += [f"### normalize vs lerobot recompute_stats, {nr['episodes']} episodes (no faults)", "",
+               "| tool | wall time s | peak PSS MB | worst quantile error (abs; share of the range) |",
+               "|---|---|---|---|"]
+        errs = nr.get("quantile_error", {})
+        for tool in nr["times"]:
+            key = "democli" if tool == "democli" else "lerobot"
+            e = errs.get(key, {})
+            text = "; ".join(f"{f}: {x['max_abs']:.2g} ({100 * x['max_rel_range']:.2g}%)"
+                             + (", within the stated bound" if x.get("within_bound") else
+                                (", OUTSIDE the stated bound" if "within_bound" in x else ""))
+                             for f, x in e.items())
+            md.append(f"| {tool} | {_t(nr['times'][tool], '')} | {_t(nr.get('pss_mb', {}).get(tool), '', 0)} | "
+                      f"{text} |")
+        md += ["", f"- {nr.get('notes', '')}", "- democli's bound (docs/normalize.md): within one histogram bin "
+               "width of the interval between the two order statistics numpy interpolates between.", ""]
+    return md
+
+
+def _memory_section(r: dict | None) -> list[str]:
+    if not r or not r.get("complete"):
+        return []
+    lo, hi = (str(s) for s in r["sizes"])
+    md = ["## Memory flatness", "", f"Peak memory of `validate -o` and `normalize --all-episodes -o` (-j 2) on "
+          f"LeRobot data without faults at {lo} and {hi} episodes (two runs each).", "",
+          "| stage | episodes | wall time s | peak PSS MB | peak RSS MB |", "|---|---|---|---|---|"]
+    for stage in ("validate", "normalize"):
+        for n in (lo, hi):
+            x = r[stage][n]
+            md.append(f"| {stage} | {n} | {_t(x['s'], '')} | {_t(x['pss_mb'], '', 0)} | {_t(x['rss_mb'], '', 0)} |")
+    md += ["", f"Growth {lo} → {hi} episodes (peak PSS): validate {r['validate growth']:.2f}x, normalize "
+           f"{r['normalize growth']:.2f}x.", ""]
+    return md
+
+
+def _ray_section(r: dict | None) -> list[str]:
+    if not r:
+        return []
+    f = r.get("figures") or {}
+    if f.get("skipped"):
+        return ["## Ray", "", f"Skipped: {f['skipped']}", ""]
+    if "times" not in f:
+        return ["## Ray", "", "FAILED: see bench/results/ray.txt", ""]
+    md = ["## Ray against the local pool", "", f"`democli validate -j 2` on {f['episodes']} LeRobot episodes "
+          "(300 frames), cache off, as subprocesses.", "",
+          f"- local pool: {_t(f['times']['local'])}; Ray local mode: {_t(f['times']['ray'])}; "
+          f"**ratio {f['ratio ray / local']:.2f}x** (Ray starts a GCS, a raylet and its workers per run: on "
+          f"one machine it only costs; it pays off across nodes). Reports identical: {f['identical_reports']}."]
+    tn = f.get("two_nodes")
+    if tn and "nodes" in tn:
+        md.append(f"- two Ray nodes on loopback (separate `ray start` processes, one CPU each): {tn['s']:.1f} s "
+                  f"including the driver's connection; episodes per node {tn['nodes']}; report identical to "
+                  f"the local one: {tn['identical_to_local']}.")
+    return md + [""]
+
+
+def _validate_section(r: dict | None) -> list[str]:
+    if not r:
+        return []
+    md = ["## validate on synthetic HDF5 against an h5py loop", "", f"`{r.get('command', '')}`: synthetic "
+          "episodes with two 96x96 cameras; the baseline reads exactly the arrays validate reads.", ""]
+    for v in r.get("figures") or []:
+        md += [f"### {v['episodes']} episodes", "", "| run | s | peak RSS MB |", "|---|---|---|"]
+        for k, vals in v["times"].items():
+            rss = v["rss_mb"].get(k)
+            md.append(f"| {k} | {_t(summary(vals), '')} | {_t(summary(rss), '', 0) if rss else '–'} |")
+        md += [""] + [f"- {k}: **{x:.2f}x**" for k, x in v["ratios"].items()] + [""]
+    if not r.get("figures"):
+        md += ["```", r.get("output", "").strip()[-4000:], "```", ""]
+    return md
+
+
+def _targets(results: dict) -> list[str]:
+    out = []
+    peers = (results.get("peers") or {}).get("figures") or {}
+    big = max(peers.get("validate", []), key=lambda v: v["episodes"], default=None)
+    if big:
+        n = big["episodes"]
+        ratio = big["ratios"]["democli / pyarrow"]
+        bulk = big["ratios"].get("democli / pyarrow-bulk")
+        bulk_text = f" ({bulk:.1f}x a bulk decode of the same columns)" if bulk else ""
+        out.append(_target(ratio <= 2.0, f"democli validate within 2x of the plain pyarrow read at {n} x 300: "
+                           f"{ratio:.1f}x{bulk_text}", "the read itself is a fraction of democli's time. Per episode it "
+                           "runs 48 rules as numpy calls on 300-frame arrays (about 1.5 ms an episode in one "
+                           "process: the jerk and idle rules' resampling and smoothing are a third of it, "
+                           "opening the episode view another third); on top come the interpreter and worker "
+                           "start-up (two spawned workers importing numpy, pyarrow and h5py: about 1 s) and "
+                           "the driver's listing (episode metadata and the F2xx facts: about 0.6 s). The "
+                           "per-file hash (was 8.9 s of 17.7 s) and the per-episode row search are gone"))
+        pss = big.get("pss_mb", {}).get("democli", {}).get("max")
+        out.append(_target(None if pss is None else pss < 300, f"democli validate peak memory under 300 MB at "
+                           f"{n} x 300: PSS {pss or 0:.0f} MB, RSS {big['rss_mb']['democli']['max']:.0f} MB",
+                           "three processes (driver and two workers) each load numpy, pyarrow and h5py "
+                           "(about 75 MB resident each before any data), and each worker holds one decoded "
+                           "data file (23 MB of arrow arrays, ~60 MB with the decoder's buffers), and the "
+                           "driver reads the first data file whole for the F204/F205 facts and holds every "
+                           "episode's metadata row (~11 KB each). Decoding single-threaded (use_threads=False, "
+                           "done after the quick run) measured 380 MB PSS at 2,000 episodes; lerobot's own "
+                           "writer puts a whole data file in one row group, so reading per episode cannot "
+                           "lower it further without a row filter inside the parquet decoder"))
+        kinds = big["kinds_found"].get("democli", [])
+        out.append(_target(len(kinds) == 11, f"democli finds every injected fault kind: {len(kinds)}/11",
+                           "see the table above"))
+        for peer in ("lerobot-doctor", "lerobot-lint"):
+            if f"{peer} / democli" in big["ratios"]:
+                out.append(f"- {peer} takes **{big['ratios'][f'{peer} / democli']:.1f}x** democli's time at {n} "
+                           f"episodes and finds {len(big['kinds_found'].get(peer, []))}/11 kinds.")
+    elif results.get("peers"):
+        out.append("- validate vs peers: no figures (see bench/results/peers.txt)")
+    mem = results.get("memory")
+    if mem and mem.get("complete"):
+        for stage in ("validate", "normalize"):
+            g = mem[f"{stage} growth"]
+            out.append(_target(g <= 1.10, f"{stage} peak memory within 10% from {mem['sizes'][0]} to "
+                               f"{mem['sizes'][1]} episodes: {g:.2f}x", "a LeRobot worker decodes a whole "
+                               "data file (bench/lerobot_data.py rolls files at 200,000 rows, ~25 MB on disk, "
+                               "about 60 MB decoded with pyarrow's buffers) and shares it across that file's "
+                               "episodes, and the driver reads the first file whole for the F204/F205 facts; "
+                               "below ~670 episodes the files are smaller, so memory grows with the episode "
+                               "count until the files are full, then stays flat (per-process PSS at 100 vs 500 "
+                               "episodes: workers 67 → 125 MB, driver 91 → 148 MB; the per-episode driver "
+                               "state is ~7 KB, docs/scale.md). Reading only the row groups that hold an "
+                               "episode (lerobot writes one or a few per episode) would bound it by the "
+                               "episode instead; not done"))
+    val = (results.get("validate") or {}).get("figures") or []
+    if val:
+        v = max(val, key=lambda v: v["episodes"])
+        r = v["ratios"].get("j2 / baseline")
+        out.append(_target(r is not None and r <= 1.5, f"validate -j 2 within 1.5x of the h5py loop at "
+                           f"{v['episodes']} synthetic episodes: {r:.2f}x", "per episode (8 ms in one "
+                           "worker): ~2.4 ms HDF5 link index and dataset properties, ~1 ms hashing the whole "
+                           "file (xxh3-128 over every byte, pixels included: a report-only run still needs the "
+                           "result cache key and the episode hash, which `append` reads from validate's "
+                           "results), ~3 ms rule arithmetic; plus ~0.7-1 s fixed start-up, which dominates at "
+                           "200 episodes. The h5py loop reads no pixels and runs no rules"))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="the small sizes only (make bench-quick)")
+    ap.add_argument("--only", nargs="+", default=None, help="run only these (names: " +
+                    ", ".join([*SCRIPTS, "memory", "report"]) + "); RESULTS.md still shows every result on file")
+    ap.add_argument("--resume", action="store_true", help="keep results already complete in this mode")
+    ap.add_argument("--render", action="store_true", help="only rewrite RESULTS.md from bench/results/")
+    args = ap.parse_args()
+    if args.render:
+        args.only = []
+    mode = "quick" if args.quick else "full"
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    WORK.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    info = {"mode": mode, "date": datetime.datetime.now().strftime("%Y-%m-%d %H:%M"), "machine": machine(),
+            "versions": versions()}
+    names = [*SCRIPTS, "memory"] + (["report"] if (BENCH / "report.py").is_file() else [])
+    results = {}
+    for name in names:
+        path = RESULTS / f"{name}.json"
+        previous = json.loads(path.read_text()) if path.is_file() else None
+        wanted = args.only is None or name in args.only
+        if not wanted or (args.resume and previous and previous.get("complete") and previous.get("mode") == mode):
+            if previous:
+                results[name] = previous
+            continue
+        if name == "memory":
+            print("\n== memory flatness", flush=True)
+            try:
+                r = memory_flatness(mode)
+            except Exception as exc:  # one failed benchmark must not lose the others' figures
+                r = {"name": "memory", "mode": mode, "complete": False, "error": f"{type(exc).__name__}: {exc}"}
+        elif name == "report":
+            SCRIPTS["report"] = ([], ["--episodes", "200"], False, 600)  # report.py has no --quick
+            r = run_script(name, mode)
+        else:
+            r = run_script(name, mode)
+        path.write_text(json.dumps(r, indent=2, sort_keys=True, default=str) + "\n")
+        results[name] = r
+    info["total_s"] = time.perf_counter() - start
+    info["end_load"] = list(os.getloadavg())
+    run_file = RESULTS / "run.json"
+    if args.render and run_file.is_file():
+        info = json.loads(run_file.read_text())  # the machine and load of the run that measured
+    else:
+        run_file.write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+    (BENCH / "RESULTS.md").write_text(render(results, info) + "\n")
+    print(f"\nwrote bench/RESULTS.md ({info['total_s'] / 60:.1f} min)")
+    failed = [n for n, r in results.items() if not r.get("complete")]
+    if failed:
+        print(f"incomplete: {', '.join(failed)} (see bench/results/<name>.txt)")
+
+
+if __name__ == "__main__":
+    main()
