@@ -97,7 +97,11 @@ $(OUT)/summary.txt: $(FINAL) $(EXPORTS)
 	$(BIN)/democli summary $(FINAL) $(EXPORTS) > $@.tmp && mv $@.tmp $@
 	@cat $@
 
-dataset: $(OUT)/summary.txt
+# The dataset drawn into one self-contained page (democli report; matplotlib is in the dev extra).
+$(OUT)/report.html: $(FINAL) | $(STAMP)
+	$(BIN)/democli report $(FINAL) -o $@ --force --workers $(WORKERS)
+
+dataset: $(OUT)/summary.txt $(OUT)/report.html
 
 test: $(STAMP) test-chromium
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)

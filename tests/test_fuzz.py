@@ -5,7 +5,7 @@ from __future__ import annotations
 import shutil
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from democli.contract import parse_contract
@@ -63,3 +63,402 @@ def test_mutated_episode_files_never_crash_validate(data, tmp_path_factory, clea
     assert report["episodes"]["checked"] == 1
     for f in report["findings"]:
         assert set(f) == {"code", "severity", "episode", "key", "frames", "message"}
+
+
+# -- LeRobot parquet + info.json, RLDS TFRecord shards -------------------------------------------
+# Each example damages a copy of a real sample and runs the real command line: democli either
+# processes it (exit 0 or 1) or stops with a clear error (exit 2); an uncaught exception would be
+# "internal error" (the app's last resort), which fails the test.
+
+import json
+import struct
+
+from typer.testing import CliRunner
+
+from democli.cli.app import app
+from democli.formats.tfrecord import masked_crc
+
+from conftest import shared_data
+
+FUZZ = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# While the LeRobot reader still crashes, shrinking each failure would only cost minutes.
+FUZZ_NO_SHRINK = settings(FUZZ, phases=[Phase.explicit, Phase.reuse, Phase.generate])
+# Crashes these found in the LeRobot reader (formats/lerobot.py, lerobot_facts.py: another
+# developer's files); the minimal repros below are strict xfails until it is fixed.
+LEROBOT_CRASHES = pytest.mark.xfail(strict=False, reason="the LeRobot reader raises on some damaged inputs; "
+                                                         "see the strict repros below")
+
+
+def run_validate(folder, contract):
+    r = CliRunner().invoke(app, ["validate", str(folder), "--contract", str(contract), "-j", "0",
+                                 "--report-format", "json"])
+    # CliRunner calls the app itself, not main(): an uncaught exception shows up here.
+    assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    assert r.exit_code in (0, 1, 2), (r.exit_code, r.output)
+    if r.exit_code == 2:
+        assert r.output.startswith("Error: ") or "\nError: " in r.output, r.output
+    return r
+
+
+def lerobot_samples(base):
+    """Small copies of both real LeRobot samples: v3.0 as it is, v2.1 cut to its first 3 episodes."""
+    from democli.infer import infer_contract
+
+    v3 = base / "v30"
+    shutil.copytree(shared_data("lerobot/reachy2_apple_storage_v30"), v3)
+    v21 = base / "v21"
+    src = shared_data("lerobot/unitree_g1_inspire_v21")
+    shutil.copytree(src / "meta", v21 / "meta")
+    (v21 / "data" / "chunk-000").mkdir(parents=True)
+    frames = 0
+    for i in range(3):
+        shutil.copy(src / "data" / "chunk-000" / f"episode_{i:06d}.parquet", v21 / "data" / "chunk-000")
+    for name in ("episodes.jsonl", "episodes_stats.jsonl"):
+        lines = (v21 / "meta" / name).read_text().splitlines()[:3]
+        (v21 / "meta" / name).write_text("\n".join(lines) + "\n")
+        if name == "episodes.jsonl":
+            frames = sum(json.loads(x)["length"] for x in lines)
+    info = json.loads((v21 / "meta" / "info.json").read_text())
+    info.update(total_episodes=3, total_frames=frames, total_videos=3, splits={"train": "0:3"})
+    (v21 / "meta" / "info.json").write_text(json.dumps(info, indent=2))
+    for p in base.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    contracts = {}
+    for name, folder in (("v30", v3), ("v21", v21)):
+        contracts[name] = base / f"{name}.yaml"
+        contracts[name].write_text(infer_contract(folder).text)
+    return {"v30": v3, "v21": v21}, contracts
+
+
+@pytest.fixture(scope="module")
+def lerobot_pristine(tmp_path_factory):
+    return lerobot_samples(tmp_path_factory.mktemp("lerobot"))
+
+
+def fresh_copy(pristine_folder, tmp_path_factory):
+    dst = tmp_path_factory.mktemp("case") / pristine_folder.name
+    shutil.copytree(pristine_folder, dst)
+    return dst
+
+
+def parquet_files(folder):
+    return sorted((folder / "data").rglob("*.parquet"))
+
+
+def mutate_bytes(data, raw: bytearray) -> bytearray:
+    if data.draw(st.booleans(), label="truncate"):
+        raw = raw[: data.draw(st.integers(0, len(raw)), label="cut at")]
+    for _ in range(data.draw(st.integers(0, 30), label="flips")):
+        if raw:
+            raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    return raw
+
+
+@pytest.mark.parametrize("sample", ["v30", "v21"])
+def test_the_lerobot_samples_validate_unmutated(lerobot_pristine, tmp_path_factory, sample):
+    folders, contracts = lerobot_pristine
+    r = run_validate(fresh_copy(folders[sample], tmp_path_factory), contracts[sample])
+    assert r.exit_code in (0, 1)
+
+
+@pytest.mark.slow
+@LEROBOT_CRASHES
+@FUZZ_NO_SHRINK
+@given(data=st.data(), sample=st.sampled_from(["v30", "v21"]))
+def test_damaged_parquet_bytes_never_crash(data, sample, lerobot_pristine, tmp_path_factory):
+    folders, contracts = lerobot_pristine
+    folder = fresh_copy(folders[sample], tmp_path_factory)
+    target = data.draw(st.sampled_from(parquet_files(folder) + sorted((folder / "meta").rglob("*.parquet"))),
+                       label="file")
+    target.write_bytes(bytes(mutate_bytes(data, bytearray(target.read_bytes()))))
+    run_validate(folder, contracts[sample])
+
+
+def _rewrite(table, op, column, data):
+    import pyarrow as pa
+
+    names = table.column_names
+    i = names.index(column)
+    if op == "drop":
+        return table.remove_column(i)
+    if op == "rename":
+        return table.rename_columns([n + "_x" if n == column else n for n in names])
+    if op == "as-string":
+        return table.set_column(i, column, pa.array([str(v) for v in table.column(i).to_pylist()]))
+    if op == "shorter-vectors":
+        values = table.column(i).to_pylist()
+        if values and isinstance(values[0], list) and len(values[0]) > 1:
+            return table.set_column(i, column, pa.array([v[:-1] for v in values]))
+        return table.set_column(i, column, pa.array([None] * len(values), pa.float32()))
+    if op == "nulls":
+        return table.set_column(i, column, pa.nulls(len(table), table.schema.field(i).type))
+    if op == "rows":
+        return table.slice(0, data.draw(st.integers(0, max(0, len(table) - 1)), label="keep rows"))
+    raise AssertionError(op)
+
+
+SCHEMA_OPS = ["drop", "rename", "as-string", "shorter-vectors", "nulls", "rows"]
+
+
+@pytest.mark.slow
+@LEROBOT_CRASHES
+@FUZZ_NO_SHRINK
+@given(data=st.data(), sample=st.sampled_from(["v30", "v21"]), op=st.sampled_from(SCHEMA_OPS))
+def test_a_parquet_schema_unlike_info_json_never_crashes(data, sample, op, lerobot_pristine, tmp_path_factory):
+    import pyarrow.parquet as pq
+
+    folders, contracts = lerobot_pristine
+    folder = fresh_copy(folders[sample], tmp_path_factory)
+    target = data.draw(st.sampled_from(parquet_files(folder)), label="file")
+    table = pq.read_table(target)
+    column = data.draw(st.sampled_from(table.column_names), label="column")
+    pq.write_table(_rewrite(table, op, column, data), target)
+    run_validate(folder, contracts[sample])
+
+
+@pytest.mark.xfail(strict=True, reason="formats/lerobot.py reports a declared feature absent from the parquet "
+                                       "file only as the contract's S101, not as an F204 against info.json")
+@pytest.mark.parametrize("sample", ["v30", "v21"])
+def test_a_missing_feature_column_is_a_clear_finding(lerobot_pristine, tmp_path_factory, sample):
+    """info.json declares observation.state; the parquet file does not hold it."""
+    import pyarrow.parquet as pq
+
+    folders, contracts = lerobot_pristine
+    folder = fresh_copy(folders[sample], tmp_path_factory)
+    for target in parquet_files(folder):
+        table = pq.read_table(target)
+        pq.write_table(table.remove_column(table.column_names.index("observation.state")), target)
+    r = run_validate(folder, contracts[sample])
+    assert r.exit_code in (1, 2)
+    text = r.output if r.exit_code == 2 else json.dumps(json.loads(r.stdout)["findings"])
+    assert "observation.state" in text and "info.json" in text
+
+
+@pytest.mark.parametrize("sample", ["v30", "v21"])
+def test_a_feature_of_another_shape_or_dtype_is_a_clear_finding(lerobot_pristine, tmp_path_factory, sample):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    folders, contracts = lerobot_pristine
+    folder = fresh_copy(folders[sample], tmp_path_factory)
+    for target in parquet_files(folder):
+        table = pq.read_table(target)
+        i = table.column_names.index("observation.state")
+        table = table.set_column(i, "observation.state", pa.array([v[:-1] for v in table.column(i).to_pylist()]))
+        pq.write_table(table, target)
+    r = run_validate(folder, contracts[sample])
+    f204 = [f["message"] for f in json.loads(r.stdout)["findings"] if f["code"] == "F204"]
+    assert any("observation.state holds frames of shape" in m and "info.json declares" in m for m in f204), f204
+
+
+@pytest.mark.xfail(strict=True, reason="formats/lerobot_facts.py _stats casts a column to float64 without "
+                                       "checking its type: a string column is a ValueError, not an F204")
+def test_repro_a_string_column_where_info_json_declares_floats(lerobot_pristine, tmp_path_factory):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    folders, contracts = lerobot_pristine
+    folder = fresh_copy(folders["v30"], tmp_path_factory)
+    target = parquet_files(folder)[0]
+    table = pq.read_table(target)
+    i = table.column_names.index("observation.state")
+    pq.write_table(table.set_column(i, "observation.state", pa.array(["[0.1, 0.2]"] * len(table))), target)
+    run_validate(folder, contracts["v30"])
+
+
+@pytest.mark.xfail(strict=True, reason="formats/lerobot.py opens data parquet files with pyarrow outside a "
+                                       "try: a truncated file raises ArrowInvalid instead of an F finding")
+def test_repro_a_truncated_data_parquet_file(lerobot_pristine, tmp_path_factory):
+    folders, contracts = lerobot_pristine
+    folder = fresh_copy(folders["v30"], tmp_path_factory)
+    target = parquet_files(folder)[0]
+    target.write_bytes(target.read_bytes()[:1])
+    run_validate(folder, contracts["v30"])
+
+
+@pytest.mark.slow
+@LEROBOT_CRASHES
+@FUZZ_NO_SHRINK
+@given(data=st.data(), sample=st.sampled_from(["v30", "v21"]))
+def test_a_mutated_info_json_never_crashes(data, sample, lerobot_pristine, tmp_path_factory):
+    folders, contracts = lerobot_pristine
+    folder = fresh_copy(folders[sample], tmp_path_factory)
+    path = folder / "meta" / "info.json"
+    info = json.loads(path.read_text())
+    junk = st.one_of(st.none(), st.booleans(), st.integers(-2, 10**12), st.text(max_size=8),
+                     st.lists(st.integers(-1, 5), max_size=3),
+                     st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+    for _ in range(data.draw(st.integers(1, 4), label="edits")):
+        keys = sorted(info) + [f"features.{k}" for k in sorted(info.get("features") or {})]
+        key = data.draw(st.sampled_from(keys), label="key")
+        holder, leaf = (info["features"], key.split(".", 1)[1]) if key.startswith("features.") else (info, key)
+        if not isinstance(holder, dict):
+            continue
+        if data.draw(st.booleans(), label="delete"):
+            holder.pop(leaf, None)
+        else:
+            holder[leaf] = data.draw(junk, label="value")
+    path.write_text(json.dumps(info))
+    run_validate(folder, contracts[sample])
+
+
+# -- RLDS TFRecord shards -------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def rlds_pristine(tmp_path_factory):
+    from democli.infer import infer_contract
+
+    base = tmp_path_factory.mktemp("rlds")
+    folder = base / "bridge" / "1.0.0"
+    src = shared_data("rlds/bridge_debug/1.0.0")
+    folder.mkdir(parents=True)
+    for p in src.iterdir():
+        shutil.copy(p, folder)
+        (folder / p.name).chmod(0o644)
+    contract = base / "bridge.yaml"
+    contract.write_text(infer_contract(folder.parent).text)
+    return folder.parent, contract
+
+
+def frame(payload: bytes, length: int | None = None, good_crcs: bool = True) -> bytes:
+    header = struct.pack("<Q", len(payload) if length is None else length)
+    return (header + struct.pack("<I", masked_crc(header) if good_crcs else 0) + payload
+            + struct.pack("<I", masked_crc(payload) if good_crcs else 0))
+
+
+def shards(folder):
+    return sorted(folder.rglob("*.tfrecord-*"))
+
+
+def test_the_rlds_sample_validates_unmutated(rlds_pristine, tmp_path_factory):
+    folder, contract = rlds_pristine
+    assert run_validate(fresh_copy(folder, tmp_path_factory), contract).exit_code in (0, 1)
+
+
+@pytest.mark.slow
+@FUZZ
+@given(data=st.data())
+def test_damaged_tfrecord_bytes_never_crash(data, rlds_pristine, tmp_path_factory):
+    folder, contract = rlds_pristine
+    folder = fresh_copy(folder, tmp_path_factory)
+    target = data.draw(st.sampled_from(shards(folder)), label="shard")
+    target.write_bytes(bytes(mutate_bytes(data, bytearray(target.read_bytes()))))
+    run_validate(folder, contract)
+
+
+@pytest.mark.parametrize("damage", ["huge-length", "huge-length-at-end", "bad-length-crc", "bad-payload-crc",
+                                    "cut-in-header", "cut-in-payload", "garbage-payload"])
+def test_forged_tfrecord_framing_is_a_finding_or_error(rlds_pristine, tmp_path_factory, damage):
+    folder, contract = rlds_pristine
+    folder = fresh_copy(folder, tmp_path_factory)
+    target = shards(folder)[0]
+    raw = target.read_bytes()
+    first_len = struct.unpack("<Q", raw[:8])[0]
+    first = raw[: 16 + first_len]
+    if damage == "huge-length":  # a valid CRC over a length of 2**62: must not be allocated
+        raw = frame(b"x" * 16, length=1 << 62) + raw
+    elif damage == "huge-length-at-end":
+        raw = raw + frame(b"", length=(1 << 40))
+    elif damage == "bad-length-crc":
+        raw = raw[:8] + b"\0\0\0\0" + raw[12:]
+    elif damage == "bad-payload-crc":
+        raw = first[:-4] + b"\0\0\0\0" + raw[len(first):]
+    elif damage == "cut-in-header":
+        raw = raw + raw[:6]
+    elif damage == "cut-in-payload":
+        raw = raw[: len(first) + 12 + 10]
+    else:  # framing intact, payload not a tf.train.Example
+        raw = frame(bytes(range(256)) * 4) + raw[len(first):]
+    target.write_bytes(raw)
+    r = run_validate(folder, contract)
+    if r.exit_code != 2:
+        findings = json.loads(r.stdout)["findings"]
+        assert any(f["code"].startswith("F") for f in findings), findings
+
+
+@pytest.mark.xfail(strict=True, reason="formats/lerobot.py trusts info.json's types and keys: features not "
+                                       "an object, or a v3.0 layout without codebase_version, raise instead "
+                                       "of an F finding or an InputError")
+@pytest.mark.parametrize("edit", ["features-not-an-object", "no-codebase-version"])
+def test_repro_info_json_of_the_wrong_shape(lerobot_pristine, tmp_path_factory, edit):
+    folders, contracts = lerobot_pristine
+    folder = fresh_copy(folders["v30"], tmp_path_factory)
+    path = folder / "meta" / "info.json"
+    info = json.loads(path.read_text())
+    if edit == "features-not-an-object":
+        info["features"] = 1
+    else:
+        del info["codebase_version"]
+    path.write_text(json.dumps(info))
+    run_validate(folder, contracts["v30"])
+
+
+# -- the atheris harnesses under fuzz/, and the crashes they found --------------------------------
+
+import importlib
+import os
+import re
+import subprocess
+import sys
+
+from conftest import ROOT
+
+FUZZ_DIR = ROOT / "fuzz"
+HARNESSES = ["canonical", "tfrecord", "lerobot", "contract", "manifest"]
+FUZZ_SECONDS = 15
+# Crashes found and not fixed yet, each in another developer's file (see fuzz/README.md).
+OPEN_CRASHES = {
+    "lerobot/empty-data-parquet.bin": "formats/lerobot_facts.py reads a data parquet file outside a try: "
+                                      "ArrowInvalid on an empty or truncated file",
+    "lerobot/info-json-data-path-to-no-file.json": "formats/lerobot.py lists episodes in a data file that "
+                                                   "does not exist; check_episode's stat() then raises",
+}
+
+
+@pytest.fixture(scope="module")
+def fuzz_corpus(tmp_path_factory):
+    sys.path.insert(0, str(FUZZ_DIR))
+    from corpus import make_corpus
+
+    out = make_corpus(tmp_path_factory.mktemp("fuzz-corpus"))
+    os.environ["DEMOCLI_FUZZ_CORPUS"] = str(out)
+    return out
+
+
+def regressions():
+    return sorted(p.relative_to(FUZZ_DIR / "regressions").as_posix()
+                  for p in (FUZZ_DIR / "regressions").rglob("*") if p.is_file())
+
+
+@pytest.mark.parametrize("case", regressions())
+def test_fuzz_regressions_replay(case, fuzz_corpus, request):
+    if case in OPEN_CRASHES:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=OPEN_CRASHES[case]))
+    harness = importlib.import_module(f"fuzz_{case.split('/')[0]}")
+    common = importlib.import_module("common")
+    common.guarded(harness.one_input)((FUZZ_DIR / "regressions" / case).read_bytes())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", HARNESSES)
+def test_atheris_harness_finds_no_crash(name, fuzz_corpus, tmp_path, request):
+    pytest.importorskip("atheris")
+    if name == "lerobot":
+        request.applymarker(pytest.mark.xfail(strict=False, reason="open LeRobot reader crashes: "
+                                                                   + "; ".join(OPEN_CRASHES.values())))
+    seeds = tmp_path / "corpus"
+    shutil.copytree(fuzz_corpus / name, seeds)  # libFuzzer adds what it finds to this folder
+    scratch = tmp_path / "scratch"  # the harness's work folders: libFuzzer exits without removing them
+    scratch.mkdir()
+    env = {**os.environ, "DEMOCLI_FUZZ_CORPUS": str(fuzz_corpus), "PYTHONPATH": str(ROOT / "src"),
+           "TMPDIR": str(scratch)}
+    r = subprocess.run([sys.executable, str(FUZZ_DIR / f"fuzz_{name}.py"), str(seeds),
+                        f"-max_total_time={FUZZ_SECONDS}", "-timeout=20", "-rss_limit_mb=3072",
+                        f"-artifact_prefix={tmp_path}/"], env=env, capture_output=True, text=True,
+                       timeout=FUZZ_SECONDS + 120)
+    done = re.search(r"Done (\d+) runs", r.stderr)
+    crashes = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(("crash-", "timeout-", "oom-")))
+    assert r.returncode == 0 and not crashes, (
+        f"fuzz_{name} found {crashes}: copy it under fuzz/regressions/{name}/ and fix it\n{r.stderr[-3000:]}")
+    assert done and int(done[1]) > 0
+    print(f"fuzz_{name}: {done[1]} runs in {FUZZ_SECONDS} s")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 
 import h5py
@@ -123,3 +124,155 @@ def test_timeout_becomes_a_finding_and_the_run_goes_on(tmp_path, clean_sample):
     report = validate(data, run=run_opts(timeout_s=0.001)).report
     assert [f["code"] for f in report["findings"]] == ["F106", "F106"]
     assert "exceeded" in report["findings"][0]["message"]
+
+
+# -- symbolic links out of a version, on every stage that reads episodes -----------------------
+
+SPLIT_ARGS = ["--group-by", "", "--ratios", "train=0.5,val=0.25,test=0.25"]
+READING_STAGES = {
+    "clean": ["clean"],
+    "filter": ["filter"],
+    "split": ["split", *SPLIT_ARGS],
+    "normalize": ["normalize"],
+    "dedup": ["dedup"],
+    "export": ["export", "--to", "lerobot"],
+}
+
+
+@pytest.fixture
+def split_version(tmp_path, clean_sample):
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    shutil.copy(clean_sample / "contract.yaml", raw)
+    for i in range(4):
+        shutil.copy(clean_sample / f"episode_{i:06d}.h5", raw)
+    assert CliRunner().invoke(app, ["validate", str(raw), "-o", str(tmp_path / "v1"), "-j", "0"]).exit_code == 0
+    r = CliRunner().invoke(app, ["split", str(tmp_path / "v1"), *SPLIT_ARGS, "-o", str(tmp_path / "v2"), "-j", "0"])
+    assert r.exit_code == 0, r.output
+    return tmp_path / "v2"
+
+
+def link_out(version, target_of):
+    """Replace episode_000001 of the version by a symlink to a copy of ``target_of`` outside it."""
+    outside = version.parent / "outside.h5"
+    shutil.copy(version / "episodes" / f"{target_of}.h5", outside)
+    link = version / "episodes" / "episode_000001.h5"
+    link.unlink()
+    link.symlink_to(os.path.relpath(outside, link.parent))
+    return outside
+
+
+def stage_run(stage, version, *extra):
+    argv = READING_STAGES[stage]
+    return CliRunner().invoke(app, [argv[0], str(version), *argv[1:], "-j", "0", "--report-format", "json", *extra])
+
+
+@pytest.mark.parametrize("stage", sorted(READING_STAGES))
+def test_a_symlink_out_of_the_version_is_not_read(split_version, stage):
+    link_out(split_version, "episode_000002")  # another episode's bytes: not what the manifest records
+    r = stage_run(stage, split_version)
+    if stage == "export":
+        r = stage_run(stage, split_version, "-o", str(split_version.parent / "out"))
+        assert r.exit_code == 2
+        assert "episode_000001.h5 is a symbolic link to a file outside" in r.output
+        assert "--follow-symlinks" in r.output
+        return
+    refused = [f for f in json.loads(r.stdout)["findings"]
+               if f["episode"] == "episode_000001" and "symbolic link" in f["message"]]
+    if stage == "dedup":  # dedup's report does not carry read failures; it must not read it either
+        assert r.exit_code in (0, 1)
+    else:
+        assert [f["severity"] for f in refused] == ["error"]
+        assert "--follow-symlinks" in refused[0]["message"]
+    out = split_version.parent / "out"
+    r = stage_run(stage, split_version, "-o", str(out))
+    if stage == "clean":  # clean drops what it cannot read
+        assert r.exit_code == 0
+        removed = json.loads((out / "removed.json").read_text())["removed"]
+        assert [x["episode"] for x in removed] == ["episode_000001"]
+    else:  # the others keep such an episode, so they refuse to link it into OUT
+        assert r.exit_code == 2
+        assert "is a symbolic link to a file outside the input; it is not linked into" in r.output
+        assert not out.exists()
+
+
+@pytest.mark.parametrize("stage", sorted(READING_STAGES))
+def test_follow_symlinks_reads_it(split_version, stage):
+    link_out(split_version, "episode_000002")
+    out = split_version.parent / "out"
+    r = stage_run(stage, split_version, "--follow-symlinks", "-o", str(out))
+    assert r.exit_code == 0, r.output
+    assert "symbolic link" not in r.output
+    assert "symbolic link" not in (out / "reports" / f"{stage}.json").read_text()
+
+
+@pytest.mark.parametrize("stage", ["clean", "filter", "normalize"])
+def test_a_link_whose_content_the_manifest_vouches_for_is_read(split_version, stage):
+    """democli links a version's files to its parent's where hard links are impossible; a link to
+    exactly the bytes the manifest records reveals nothing and is read without the flag."""
+    link_out(split_version, "episode_000001")
+    out = split_version.parent / "out"
+    r = stage_run(stage, split_version, "-o", str(out))
+    assert r.exit_code == 0, r.output
+    assert "symbolic link" not in r.output
+    assert "episode_000001" in [e["id"] for e in json.loads((out / "dataset.json").read_text())["episodes"]]
+
+
+# -- chunk shapes that make reading one frame decompress gigabytes ------------------------------
+
+def add_chunk_bomb(episode, rows=2048):
+    """A dataset of ``frames`` x rows x 1024 bytes stored as ONE gzip chunk of zeros: a few hundred
+    KB on disk, but reading any frame would decompress the whole chunk (over 256 MiB)."""
+    import zlib
+
+    with h5py.File(episode, "r+") as f:
+        frames = f["timestamps"].shape[0]
+        shape = (frames, rows, 1024)
+        dset = f["observations"].create_dataset("depth_front", shape=shape, dtype="u1", chunks=shape,
+                                                compression="gzip")
+        packer = zlib.compressobj(1)
+        block = bytes(rows * 1024)
+        data = b"".join(packer.compress(block) for _ in range(frames)) + packer.flush()
+        dset.id.write_direct_chunk((0, 0, 0), data)
+    return frames * rows * 1024
+
+
+def test_a_chunk_bomb_is_refused_from_its_declared_shape(tmp_path, clean_sample):
+    import time
+
+    from democli.formats import open_episode, open_input
+    from democli.formats.canonical import MAX_CHUNK_BYTES
+
+    data, episode = one_episode(tmp_path, clean_sample)
+    assert add_chunk_bomb(episode) > MAX_CHUNK_BYTES
+    assert episode.stat().st_size < 8 << 20
+    inp = open_input(data)
+    with open_episode(inp.root, inp.refs[0]) as ep:
+        assert "observations/depth_front" not in ep.arrays
+        assert ep.blocked["observations/depth_front"].reason == "chunk"
+        assert "MiB each (limit 256 MiB); not read" in ep.blocked["observations/depth_front"].message
+    # Under a worker memory limit far below the chunk: had it been read, this would be F106.
+    start = time.monotonic()
+    report = validate(data, run=run_opts(max_memory_mb=1024)).report
+    assert time.monotonic() - start < 30
+    assert "F106" not in [c for c, _ in codes(report)]
+
+
+def test_a_chunk_under_the_bound_is_read(tmp_path, clean_sample):
+    from democli.formats import open_episode, open_input
+
+    data, episode = one_episode(tmp_path, clean_sample)
+    add_chunk_bomb(episode, rows=8)
+    inp = open_input(data)
+    with open_episode(inp.root, inp.refs[0]) as ep:
+        assert "observations/depth_front" in ep.arrays
+        assert not ep.read("observations/depth_front").any()
+
+
+@pytest.mark.xfail(strict=True, reason="needs rule F109 file.chunk_too_large in checks/file.py, which the "
+                                       "checks developer owns: it must report Blocked entries of reason 'chunk'")
+def test_a_chunk_bomb_is_an_f_finding(tmp_path, clean_sample):
+    data, episode = one_episode(tmp_path, clean_sample)
+    add_chunk_bomb(episode)
+    report = validate(data, run=run_opts()).report
+    assert ("F109", "observations/depth_front") in codes(report)

@@ -14,6 +14,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import socket
 import stat
 import sys
@@ -41,6 +42,25 @@ _WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.ER
                  errno.EFBIG, errno.EIO}
 _NOT_SIDECARS = ("episodes", "sources")
 _FORCE_HINT = "pass --force to replace it, or choose another -o"
+
+# The crash-test hook (tests/test_crash.py, docs/security.md): DEMOCLI_KILL_AT="POINT:N" makes
+# this process SIGKILL itself the N-th time it reaches POINT, so a test can stop a run at an exact
+# step (after N results merged, N files linked, during the manifest write, between the renames)
+# instead of racing a timer. Unset, it costs one environment lookup per point.
+KILL_ENV = "DEMOCLI_KILL_AT"
+_reached: dict[str, int] = {}
+
+
+def crash_point(name: str) -> None:
+    spec = os.environ.get(KILL_ENV)
+    if not spec:
+        return
+    point, _, n = spec.rpartition(":")
+    if point != name:
+        return
+    _reached[name] = _reached.get(name, 0) + 1
+    if str(_reached[name]) == n:
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def canonical_json(obj) -> bytes:
@@ -206,6 +226,7 @@ def read_manifest(version_dir: Path) -> dict:
         raise InputError(f"{path}: format {found!r} is not supported (expected {FORMAT_VERSION})",
                          hint="this version was written by another democli release")
     try:
+        _check_shape(m)
         for ep in m["episodes"]:
             safe_relpath(ep["source"]["path"])
         for rel in m["sidecars"]:
@@ -217,6 +238,63 @@ def read_manifest(version_dir: Path) -> dict:
     except (KeyError, TypeError) as e:
         raise InputError(f"{path}: malformed manifest ({e!r})") from None
     return m
+
+
+def _check_shape(m: dict) -> None:
+    """Every field a reader of the manifest indexes, with its type: whatever opens a version after
+    read_manifest may then trust it (a hand-edited or damaged dataset.json is refused here)."""
+    def need(ok: bool, where: str, what: str) -> None:
+        if not ok:
+            raise InputError(f"malformed manifest: {where} must be {what}")
+
+    def is_int(v) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+    need(isinstance(m.get("name"), str), "name", "a string")
+    need(isinstance(m.get("episodes"), list), "episodes", "a list")
+    need(isinstance(m.get("sidecars"), dict), "sidecars", "an object")
+    need(isinstance(m.get("stage"), dict), "stage", "an object")
+    need(isinstance(m.get("contract"), dict), "contract", "an object")
+    need("parent" in m and (m["parent"] is None or isinstance(m["parent"], dict)), "parent", "null or an object")
+    if m["parent"] is not None:
+        need(isinstance(m["parent"].get("sha256"), str), "parent.sha256", "a string")
+    for rel, digest in m["sidecars"].items():
+        need(isinstance(digest, str), f"sidecars[{rel!r}]", "a sha256 string")
+    for i, ep in enumerate(m["episodes"]):
+        where = f"episodes[{i}]"
+        need(isinstance(ep, dict), where, "an object")
+        need(isinstance(ep.get("id"), str) and ep["id"] != "", f"{where}.id", "a non-empty string")
+        need(ep.get("hash") is None or isinstance(ep["hash"], str), f"{where}.hash", "a string or null")
+        need("hash" in ep, f"{where}.hash", "present")
+        need(is_int(ep.get("frames")), f"{where}.frames", "a whole number")
+        need(is_int(ep.get("bytes")), f"{where}.bytes", "a whole number")
+        src = ep.get("source")
+        need(isinstance(src, dict) and isinstance(src.get("path"), str), f"{where}.source.path", "a string")
+        need(src.get("locator") is None or isinstance(src["locator"], str), f"{where}.source.locator",
+             "a string or null")
+
+
+def clean_leftovers(out: Path) -> list[Path]:
+    """Remove what dead writers of OUT left beside it; call it holding OUT's lock.
+
+    ``.OUT.tmp-PID`` is a half-written output and ``.OUT.clean-PID`` the scratch folder of clean's
+    repaired episodes (both removed); ``.OUT.old-PID`` with no OUT is a --force replace killed
+    between its two renames (renamed back, so the old output survives)."""
+    out = Path(os.path.abspath(out))
+    pat = re.compile(rf"\.{re.escape(out.name)}\.(tmp|old|clean)-(\d+)")
+    cleaned = []
+    for p in sorted(out.parent.iterdir()):
+        m = pat.fullmatch(p.name)
+        if not m or (int(m[2]) != os.getpid() and _pid_alive(int(m[2]))):
+            continue
+        if m[1] == "clean" and int(m[2]) == os.getpid():
+            continue  # this run's own scratch: clean is linking its repaired episodes from it
+        if m[1] == "old" and not os.path.lexists(out):
+            os.rename(p, out)
+        else:
+            shutil.rmtree(p)
+        cleaned.append(p)
+    return cleaned
 
 
 def _pid_alive(pid) -> bool:
@@ -380,17 +458,7 @@ class VersionWriter:
         return self
 
     def _clean_leftovers(self) -> None:
-        pat = re.compile(rf"\.{re.escape(self._abs.name)}\.(tmp|old)-(\d+)")
-        for p in sorted(self._abs.parent.iterdir()):
-            m = pat.fullmatch(p.name)
-            if not m or (int(m[2]) != os.getpid() and _pid_alive(int(m[2]))):
-                continue
-            if m[1] == "old" and not os.path.lexists(self._abs):
-                # Killed between the two renames of a --force replace: undo the replace.
-                os.rename(p, self._abs)
-            else:
-                shutil.rmtree(p)
-            self.cleaned.append(p)
+        self.cleaned += clean_leftovers(self._abs)
 
     def __exit__(self, exc_type, exc, tb) -> bool:
         try:
@@ -446,6 +514,7 @@ class VersionWriter:
         with self._guard(p):
             _write_file(p, data)
         self.record_sidecar(relpath)
+        crash_point("manifest" if relpath == MANIFEST else "sidecar")
 
     def write_json(self, relpath: str, obj) -> None:
         self.write_bytes(relpath, canonical_json(obj))
@@ -458,7 +527,9 @@ class VersionWriter:
             raise ValueError(f"episode files go under episodes/ or sources/, not {relpath!r}")
         dst = self.path(relpath)
         with self._guard(dst):
-            return bring_in(src, dst)
+            how = bring_in(src, dst)
+        crash_point("link")
+        return how
 
     def _discover_sidecars(self, episode_sources: set[str]) -> None:
         # Every file of the version is either an episode's source (hashed in its episode
@@ -507,6 +578,8 @@ class VersionWriter:
                 raise OutputExistsError(f"{self.out} already exists", hint=_FORCE_HINT)
             old = self._abs.parent / f".{self._abs.name}.old-{os.getpid()}"
             os.rename(self._abs, old)
+            crash_point("replace")
+        crash_point("rename")
         try:
             os.rename(self.root, self._abs)
         except BaseException:
@@ -514,6 +587,7 @@ class VersionWriter:
                 os.rename(old, self._abs)
             raise
         self._state = "committed"
+        crash_point("committed")
         _fsync_dir(self._abs.parent)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)

@@ -22,6 +22,7 @@ def append(
     report_format: str = common.REPORT_FORMAT,
     report_file: Optional[Path] = common.REPORT_FILE,
     workers: Optional[int] = common.WORKERS,
+    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
     force: bool = common.FORCE,
 ) -> None:
     """Add a batch of new episodes to a version, validating only the new ones; a later split keeps
@@ -29,7 +30,7 @@ def append(
     from democli.pipeline.append import append as run_append
 
     common.check_report_options(report_format)
-    run = common.run_options(workers, force=force)
+    run = common.run_options(workers, force=force, follow_symlinks=follow_symlinks)
     result = run_append(version, batch, out=out, id_prefix=id_prefix, contract=contract,
                         new_contract=new_contract, run=run)
     common.emit_report(result.report, report_format, report_file, "error")

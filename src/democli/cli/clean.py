@@ -25,6 +25,7 @@ def clean(
     report_file: Optional[Path] = common.REPORT_FILE,
     fail_on: str = common.FAIL_ON,
     workers: Optional[int] = common.WORKERS,
+    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
     executor: str = common.EXECUTOR,
     force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
@@ -40,7 +41,7 @@ def clean(
     common.check_choice(drop_on, ("error", "warning"), "--drop-on")
     with common.progress() as update:
         run = common.run_options(workers, executor, force, no_cache=no_cache, max_memory_mb=max_memory_mb,
-                                 timeout=timeout, progress=update)
+                                 timeout=timeout, progress=update, follow_symlinks=follow_symlinks)
         result = run_clean(input, out=out, contract=contract, drop_on=drop_on, repairs=parse_repairs(repair),
                            input_format=input_format, new_contract=new_contract, run=run)
     verb = "dropped" if result.out is not None else "would drop"

@@ -26,6 +26,7 @@ NEW_CONTRACT = typer.Option(False, "--new-contract", help="Accept a contract unl
 NO_CACHE = typer.Option(False, "--no-cache", help="Neither read nor write the result cache.")
 MAX_MEMORY = typer.Option(4096, "--max-memory-mb", help="Address-space limit per worker, MB.")
 TIMEOUT = typer.Option(600.0, "--timeout", help="Time limit per episode, seconds.")
+FOLLOW_SYMLINKS = typer.Option(False, "--follow-symlinks", help="Follow episode symlinks that lead outside IN.")
 
 
 def check_choice(value: str, choices: tuple[str, ...], option: str) -> str:
@@ -45,13 +46,14 @@ def check_report_options(report_format: str, fail_on: str = "error") -> None:
 
 def run_options(workers: Optional[int] = None, executor: str = "local", force: bool = False, *,
                 no_cache: bool = False, max_memory_mb: Optional[int] = 4096, timeout: Optional[float] = 600.0,
-                ray_address: Optional[str] = None, progress=None):
+                ray_address: Optional[str] = None, progress=None, follow_symlinks: bool = False):
     """The RunOptions every stage takes from its command line."""
     from democli.pipeline import RunOptions, default_workers
 
     return RunOptions(workers=default_workers() if workers is None else workers, executor=executor,
                       ray_address=ray_address, max_memory_mb=max_memory_mb, timeout_s=timeout, force=force,
-                      progress=progress, **({"cache_dir": None} if no_cache else {}))
+                      progress=progress, follow_symlinks=follow_symlinks,
+                      **({"cache_dir": None} if no_cache else {}))
 
 
 @contextlib.contextmanager

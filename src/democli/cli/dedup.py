@@ -28,6 +28,7 @@ def dedup(
     report_file: Optional[Path] = common.REPORT_FILE,
     fail_on: str = common.FAIL_ON,
     workers: Optional[int] = common.WORKERS,
+    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
     executor: str = common.EXECUTOR,
     force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
@@ -39,7 +40,8 @@ def dedup(
 
     common.check_report_options(report_format, fail_on)
     common.check_choice(keep, ("first", "best"), "--keep")
-    run = common.run_options(workers, executor, force, max_memory_mb=max_memory_mb, timeout=timeout)
+    run = common.run_options(workers, executor, force, max_memory_mb=max_memory_mb, timeout=timeout,
+                             follow_symlinks=follow_symlinks)
     result = run_dedup(input, out=out, against=against, exact_resolution=exact_resolution,
                        near_threshold=near_threshold, keep=keep, contract=contract, input_format=input_format,
                        new_contract=new_contract, run=run)

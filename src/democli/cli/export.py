@@ -32,6 +32,7 @@ def export(
     report_format: str = common.REPORT_FORMAT,
     report_file: Optional[Path] = common.REPORT_FILE,
     workers: Optional[int] = common.WORKERS,
+    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
     executor: str = common.EXECUTOR,
     force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
@@ -45,7 +46,7 @@ def export(
                         split_layout=split_layout, video=video, codec=codec, chunk=chunk, history=history,
                         verify=verify, contract=contract, new_contract=new_contract, input_format=input_format,
                         strict=strict,
-                        run=common.run_options(workers, executor, force))
+                        run=common.run_options(workers, executor, force, follow_symlinks=follow_symlinks))
     common.emit_report(result.report, report_format, report_file, "none")
     typer.echo(f"wrote {result.out} ({result.format}: {result.episodes} episodes, {result.frames} frames)", err=True)
     if result.verify is not None:

@@ -26,6 +26,7 @@ def filter_command(
     report_file: Optional[Path] = common.REPORT_FILE,
     fail_on: str = common.FAIL_ON,
     workers: Optional[int] = common.WORKERS,
+    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
     executor: str = common.EXECUTOR,
     force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
@@ -36,7 +37,7 @@ def filter_command(
     common.check_report_options(report_format, fail_on)
     result = filter_episodes(input, out=out, contract=contract, drop_bottom=drop_bottom, weights=weights,
                              keep_failures=keep_failures, new_contract=new_contract, input_format=input_format,
-                             run=common.run_options(workers, executor, force))
+                             run=common.run_options(workers, executor, force, follow_symlinks=follow_symlinks))
     f = result.report["filter"]
     typer.echo(f"filter: kept {f['kept']}, dropped {f['removed']['failure']} failures and "
                f"{f['removed']['score']} by score", err=True)

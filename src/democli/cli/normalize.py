@@ -23,6 +23,7 @@ def normalize(
     report_file: Optional[Path] = common.REPORT_FILE,
     fail_on: str = common.FAIL_ON,
     workers: Optional[int] = common.WORKERS,
+    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
     executor: str = common.EXECUTOR,
     force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
@@ -33,7 +34,7 @@ def normalize(
     common.check_report_options(report_format, fail_on)
     result = run_normalize(input, out=out, contract=contract, all_episodes=all_episodes,
                            new_contract=new_contract, input_format=input_format,
-                           run=common.run_options(workers, executor, force))
+                           run=common.run_options(workers, executor, force, follow_symlinks=follow_symlinks))
     typer.echo(f"normalize: {len(result.stats['features'])} features over {result.stats['episode_count']} "
                f"{result.stats['episodes']} episodes", err=True)
     common.finish(result, report_format, report_file, fail_on, f"wrote {result.out}")

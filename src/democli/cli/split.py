@@ -28,6 +28,7 @@ def split(
     report_file: Optional[Path] = common.REPORT_FILE,
     fail_on: str = common.FAIL_ON,
     workers: Optional[int] = common.WORKERS,
+    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
     executor: str = common.EXECUTOR,
     force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
@@ -38,7 +39,8 @@ def split(
     common.check_report_options(report_format, fail_on)
     result = run_split(input, out=out, contract=contract, seed=seed, ratios=ratios, group_by=group_by,
                        stratify_by=stratify_by, previous=previous, new_contract=new_contract,
-                       input_format=input_format, run=common.run_options(workers, executor, force))
+                       input_format=input_format,
+                       run=common.run_options(workers, executor, force, follow_symlinks=follow_symlinks))
     c = result.splits["counts"]
     typer.echo(f"split: train {c['train']}, val {c['val']}, test {c['test']}", err=True)
     largest = result.report["split"]["action_distance"]["largest"]

@@ -25,8 +25,7 @@ def validate(
     deep: bool = typer.Option(False, "--deep", help="Also decompress every image frame."),
     against: Optional[Path] = typer.Option(None, "--against", help="An existing version: use its contract and "
                                            "report episodes that duplicate one of its episodes."),
-    follow_symlinks: bool = typer.Option(False, "--follow-symlinks",
-                                         help="Follow episode symlinks that lead outside IN."),
+    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
     workers: Optional[int] = common.WORKERS,
     executor: str = common.EXECUTOR,
     ray_address: Optional[str] = common.RAY_ADDRESS,
@@ -43,7 +42,8 @@ def validate(
     common.check_report_options(report_format, fail_on)
     with common.progress() as update:
         run = common.run_options(workers, executor, force, no_cache=no_cache, max_memory_mb=max_memory_mb,
-                                 timeout=timeout, ray_address=ray_address, progress=update)
+                                 timeout=timeout, ray_address=ray_address, progress=update,
+                                 follow_symlinks=follow_symlinks)
         result = run_validate(input, out=out, contract=contract, input_format=input_format,
                               select=parse_codes(select, "--select"), ignore=parse_codes(ignore, "--ignore"),
                               deep=deep, follow_symlinks=follow_symlinks, new_contract=new_contract,

@@ -18,6 +18,11 @@ from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef
 
 GROUPS = ("observations", "actions", "observation_timestamps", "raw")
 
+# HDF5 decompresses a whole chunk to read any element of it, so a compressed chunk larger than
+# this (a few KB of gzip'd zeros can declare gigabytes) is refused from its declared shape,
+# before anything is read. 256 MiB is over 20x a 1080p RGB frame: real writers chunk far smaller.
+MAX_CHUNK_BYTES = 256 << 20
+
 
 def _h5py():
     """h5py with dynamically loaded filter plugins disabled, in whichever process opens files.
@@ -37,7 +42,7 @@ def _text(value) -> str:
     return value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
 
 
-def _dataset_problem(h5py, dcpl, path: str) -> Blocked | None:
+def _dataset_problem(h5py, dcpl, path: str, itemsize: int = 1) -> Blocked | None:
     """Why a dataset must not be read, from its creation properties alone (nothing is opened)."""
     layout = dcpl.get_layout()
     if layout == h5py.h5d.VIRTUAL:
@@ -55,6 +60,12 @@ def _dataset_problem(h5py, dcpl, path: str) -> Blocked | None:
             return Blocked(path, "filter",
                            f"needs HDF5 filter {code} ({_text(name) or 'unknown'}), which is not built in; "
                            "dynamically loaded filter plugins are disabled")
+    if layout == h5py.h5d.CHUNKED and dcpl.get_nfilters():
+        chunk = tuple(int(n) for n in dcpl.get_chunk())
+        size = int(np.prod(chunk, dtype=np.float64)) * max(1, itemsize)
+        if size > MAX_CHUNK_BYTES:
+            return Blocked(path, "chunk", f"compressed chunks of shape {chunk} decompress to {size / 2**20:,.0f} MiB "
+                                          f"each (limit {MAX_CHUNK_BYTES >> 20} MiB); not read")
     return None
 
 
@@ -64,7 +75,7 @@ _FILTER_NAMES = {1: "gzip", 2: "shuffle", 3: "fletcher32", 4: "szip", 32000: "lz
 def describe_dataset(h5py, path: str, dsid) -> ArrayInfo | Blocked:
     """Shape, dtype, chunks and compression of a low-level dataset id, or why it must not be read."""
     dcpl = dsid.get_create_plist()
-    problem = _dataset_problem(h5py, dcpl, path)
+    problem = _dataset_problem(h5py, dcpl, path, dsid.dtype.itemsize)
     if problem is not None:
         return problem
     chunks = tuple(dcpl.get_chunk()) if dcpl.get_layout() == h5py.h5d.CHUNKED else None

@@ -7,6 +7,7 @@ A file cannot be indexed without reading every length, so readers scan it front 
 
 from __future__ import annotations
 
+import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -96,6 +97,7 @@ def iter_records(path: Path) -> Iterator[tuple[int, bytes | RecordError]]:
     """(index, payload) front to back, both CRCs checked; a bad payload is yielded as its error
     (later records are still reachable), a broken length raises (they are not)."""
     with open(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
         index = 0
         while True:
             header = fh.read(12)
@@ -106,6 +108,9 @@ def iter_records(path: Path) -> Iterator[tuple[int, bytes | RecordError]]:
             length, crc = struct.unpack("<QI", header)
             if masked_crc(header[:8]) != crc:
                 raise RecordError(f"record {index}: the length's CRC32C does not match")
+            # Checked before reading: a forged length with a valid CRC must not allocate it.
+            if fh.tell() + length + 4 > size:
+                raise RecordError(f"record {index}: file ends inside its payload")
             data = fh.read(length + 4)
             if len(data) < length + 4:
                 raise RecordError(f"record {index}: file ends inside its payload")
@@ -121,11 +126,14 @@ def iter_records(path: Path) -> Iterator[tuple[int, bytes | RecordError]]:
 def iter_payloads(path: Path, verify: bool = True) -> Iterator[bytes]:
     """Plain sequential read of every payload: the baseline readers are measured against."""
     with open(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
         while True:
             header = fh.read(12)
             if len(header) < 12:
                 return
             length = struct.unpack("<Q", header[:8])[0]
+            if fh.tell() + length + 4 > size:
+                raise RecordError("a record's length runs past the end of the file")
             data = fh.read(length + 4)
             if verify and masked_crc(data[:length]) != struct.unpack("<I", data[length:])[0]:
                 raise RecordError("payload CRC32C mismatch")

@@ -14,11 +14,11 @@ from typing import Any, Callable, Iterator
 from democli import __version__
 from democli.cache import default_cache_dir
 from democli.contract import Contract, load_contract
-from democli.errors import DemocliError, UsageError
+from democli.errors import DemocliError, InputError, UsageError
 from democli.executors import Failure, Limits, get_executor
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
-from democli.version import MANIFEST, VersionWriter, build_manifest, read_manifest, sha256_file
+from democli.version import MANIFEST, VersionWriter, build_manifest, crash_point, read_manifest, sha256_file
 
 Progress = Callable[[int, int], None]  # (done, total)
 
@@ -42,6 +42,8 @@ class RunOptions:
     cache_dir: Path | None = field(default_factory=default_cache_dir)  # None: no cache
     force: bool = False
     progress: Progress | None = None
+    # Read episode files that are symbolic links to outside the input (DVC, git-annex, NAS).
+    follow_symlinks: bool = False
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,27 @@ def run_map_ordered(fn, context: Any, refs: list[EpisodeRef], run: RunOptions,
     predecessors are in: a reduce can fold them in a fixed order (deterministic floating-point
     sums) without holding every partial result at once. Only results that arrived ahead of a
     slower predecessor are buffered."""
+    root = getattr(context, "root", None)
+    refused = {} if run.follow_symlinks else outside_links(root, refs, run)
+    if root is not None:  # this run's verdict on each file replaces an earlier run's in this process
+        for index, item in enumerate(refs):
+            ref = _first_ref(item)
+            if ref is not None:
+                path = os.path.abspath(os.path.join(root, ref.path))
+                (_REFUSED_LINKS.add if index in refused else _REFUSED_LINKS.discard)(path)
+    if not refused:
+        yield from _map_ordered(fn, context, refs, run, on_failure)
+        return
+    # Refused in the driver, before any worker opens them; the others keep their places.
+    results = _map_ordered(fn, context, [r for i, r in enumerate(refs) if i not in refused], run, on_failure)
+    for index, ref in enumerate(refs):
+        yield on_failure(ref, refused[index]) if index in refused else next(results)
+    for _ in results:
+        pass
+
+
+def _map_ordered(fn, context: Any, refs: list[EpisodeRef], run: RunOptions,
+                 on_failure: Callable[[EpisodeRef, Failure], dict]) -> Iterator[dict]:
     limits = Limits(memory_mb=run.max_memory_mb, timeout_s=run.timeout_s)
     pending: dict[int, dict] = {}
     following = 0
@@ -102,11 +125,77 @@ def run_map_ordered(fn, context: Any, refs: list[EpisodeRef], run: RunOptions,
     with get_executor(run.executor, workers, limits, run.ray_address) as executor:
         for done, (index, result) in enumerate(executor.map(fn, refs, context), start=1):
             pending[index] = on_failure(refs[index], result) if isinstance(result, Failure) else result
+            crash_point("result")
             if run.progress:
                 run.progress(done, len(refs))
             while following in pending:
                 yield pending.pop(following)
                 following += 1
+
+
+# Episode files refused by outside_links in this process: write_version will not link them into an
+# output either (a stage may keep an episode it could not read, e.g. split assigns it by id alone).
+_REFUSED_LINKS: set[str] = set()
+
+
+def outside_links(root: str | None, refs: list[EpisodeRef], run: RunOptions) -> dict[int, Failure]:
+    """Refs of a version whose file resolves to outside it (a symbolic link, or a folder that is
+    one), as Failures: not read unless --follow-symlinks.
+
+    A link that a version vouches for is read: democli itself links a version's files to the
+    parent's (a "reference", where the filesystem has no hard links), and a file whose content
+    matches the hash recorded in the manifest reveals nothing the manifest's author did not know.
+    """
+    # A raw folder's episode files were already sorted by open_input, which leaves out (and
+    # validate reports, F108) the links that lead outside unless --follow-symlinks.
+    if root is None or not refs or not os.path.isfile(os.path.join(root, MANIFEST)):
+        return {}
+    real_root = os.path.realpath(root)
+    recorded: dict | None = None
+    refused: dict[int, Failure] = {}
+    for index, item in enumerate(refs):
+        ref = _first_ref(item)
+        if ref is None:
+            continue
+        real = os.path.realpath(os.path.join(root, ref.path))
+        if real.startswith(real_root + os.sep):
+            continue
+        if recorded is None:
+            recorded = _recorded_hashes(Path(root))
+        if not _vouched(recorded, ref, Path(real), run):
+            refused[index] = Failure("symlink", f"{ref.path} is a symbolic link to a file outside {root}; "
+                                                "not followed (pass --follow-symlinks to follow it)")
+    return refused
+
+
+def _first_ref(item) -> EpisodeRef | None:
+    """An item is one episode, or a unit of episodes sharing one file (validate's TFRecord shard)."""
+    if isinstance(item, tuple) and item:
+        item = item[0]
+    return item if isinstance(item, EpisodeRef) else None
+
+
+def _recorded_hashes(root: Path) -> dict:
+    """What a version's manifest vouches for: episode id -> hash, and sidecar path -> sha256."""
+    try:
+        manifest = read_manifest(root) if (root / MANIFEST).is_file() else {}
+    except DemocliError:
+        manifest = {}
+    return {"episodes": {e["id"]: e.get("hash") for e in manifest.get("episodes", [])},
+            "sidecars": dict(manifest.get("sidecars", {}))}
+
+
+def _vouched(recorded: dict, ref: EpisodeRef, real: Path, run: RunOptions) -> bool:
+    from democli.cache import ResultCache
+    from democli.version import file_hash
+
+    if not real.is_file():
+        return False
+    if ref.locator is None:
+        want = recorded["episodes"].get(ref.id)
+        return want is not None and ResultCache(run.cache_dir).file_hash(real, file_hash) == want
+    want = recorded["sidecars"].get(ref.path)
+    return want is not None and sha256_file(real) == want
 
 
 CARRIED = ("splits.json", "stats.json", "quality.json")  # describe episodes; follow them downstream
@@ -177,6 +266,10 @@ def write_version(out: Path, plan: VersionPlan, force: bool) -> list[Path]:
 
     files = dict(plan.files)
     files.update({rel: src for rel, src in _parent_sources(out, plan).items() if rel not in files})
+    for rel, src in sorted(files.items()):
+        if os.path.abspath(src) in _REFUSED_LINKS:
+            raise InputError(f"{src} is a symbolic link to a file outside the input; it is not linked into {out}",
+                             hint="pass --follow-symlinks to follow it, or replace the link with the file")
     with VersionWriter(out, force=force) as writer:
         for rel, src in sorted(files.items()):
             writer.add_episode_file(src, rel)

@@ -143,6 +143,10 @@ class _Output:
             raise LockedError(f"{self.shown} is being written by another democli run",
                               hint="wait for it to finish") from None
         self._fd = fd
+        from democli.version import clean_leftovers
+
+        # Before the OUT check: a --force export killed between its renames is rolled back first.
+        self.cleaned = clean_leftovers(self.out)
         if os.path.lexists(self.out):
             if not self.force:
                 self._release()
@@ -151,15 +155,19 @@ class _Output:
                 self._release()
                 raise OutputExistsError(f"{self.shown} exists and is not a democli export",
                                         hint="remove it yourself, or choose another -o")
-        shutil.rmtree(self.tmp, ignore_errors=True)
         self.tmp.mkdir()
         return self.tmp
 
     def commit(self) -> None:
+        from democli.version import crash_point
+
         old = self.out.parent / f".{self.out.name}.old-{os.getpid()}"
         if os.path.lexists(self.out):
             os.rename(self.out, old)
+            crash_point("replace")
+        crash_point("rename")
         os.rename(self.tmp, self.out)
+        crash_point("committed")
         shutil.rmtree(old, ignore_errors=True)
 
     def _release(self) -> None:
@@ -178,12 +186,15 @@ class _Output:
 
 
 def _sidecar(root: Path, rel: str, data: Any) -> None:
+    from democli.version import crash_point
+
     path = root / rel
     path.parent.mkdir(parents=True, exist_ok=True)
     if isinstance(data, str):
         path.write_text(data, encoding="utf-8")
     else:
         path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    crash_point("sidecar")
 
 
 def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single", video: bool = False,

@@ -1,0 +1,209 @@
+"""Crash safety of every stage (issue 7): SIGKILL at exact points, then check what is left.
+
+Each run is a forked child that runs the real command line with DEMOCLI_KILL_AT=POINT:N
+(democli.version.crash_point), so it dies at one exact step: after N episode results are merged,
+after N files are linked into the temporary folder, after N sidecars, right after the manifest is
+written, just before the rename into place, between the two renames of a --force replace, and
+right after the rename. After every kill:
+
+- OUT is absent, or complete: byte-identical to an uninterrupted run (or, with --force, to the
+  output it was replacing), and `democli verify` finds nothing;
+- every file of the input (raw folder and every version) is byte-identical to before;
+- a rerun with --force exits 0, writes exactly the uninterrupted run's bytes, and leaves no
+  temporary folder, old folder or lock file beside OUT.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import shutil
+import signal
+from pathlib import Path
+
+import pytest
+
+from democli.version import KILL_ENV
+from democli.verify import verify
+
+from conftest import CONTRACT
+
+FORK = mp.get_context("fork")
+EPISODES = 6
+SPLIT = ["--group-by", "", "--ratios", "train=0.6,val=0.2,test=0.2"]  # six episodes fill three splits
+
+
+def _child(argv: list[str], kill: str | None) -> None:
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    os.dup2(devnull, 2)
+    if kill:
+        os.environ[KILL_ENV] = kill
+    from democli.cli.app import app
+
+    try:
+        app(argv, prog_name="democli", standalone_mode=True)
+    except SystemExit as e:
+        os._exit(e.code if isinstance(e.code, int) else 1)
+    os._exit(0)
+
+
+def cli(argv, kill: str | None = None) -> int:
+    child = FORK.Process(target=_child, args=([str(a) for a in argv], kill))
+    child.start()
+    child.join(120)
+    assert child.exitcode is not None, f"{argv} hung"
+    return child.exitcode
+
+
+def snapshot(root: Path) -> dict[str, str]:
+    """Every file and link below root, with its content hash (links: their target text)."""
+    out = {}
+    for d, dirs, files in os.walk(root):
+        dirs.sort()
+        for name in sorted(files) + [x for x in dirs if os.path.islink(os.path.join(d, x))]:
+            p = Path(d) / name
+            rel = p.relative_to(root).as_posix()
+            if p.is_symlink():
+                out[rel] = "link:" + os.readlink(p)
+            else:
+                out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def leftovers(out: Path) -> list[str]:
+    return sorted(p.name for p in out.parent.iterdir() if p.name.startswith(f".{out.name}."))
+
+
+@pytest.fixture(scope="module")
+def lineage(tmp_path_factory):
+    """raw -> v1 (validate) -> v2 (split) -> v3 (normalize), and a batch for append."""
+    from democli.synth import synthesize, write_one
+
+    base = tmp_path_factory.mktemp("crash")
+    os.environ.setdefault("DEMOCLI_CACHE_DIR", str(base / "cache"))
+    synthesize(base / "raw", episodes=EPISODES, seed=5, faults="none", workers=1)
+    write_one(base / "raw", 5, 2, "quaternion_scale")  # so clean --repair writes a repaired episode
+    shutil.copy(CONTRACT, base / "raw" / "contract.yaml")
+    synthesize(base / "batch", episodes=2, seed=9, faults="none", workers=1)
+    assert cli(["validate", base / "raw", "-o", base / "v1", "-j", "0"]) == 0
+    assert cli(["split", base / "v1", *SPLIT, "-o", base / "v2", "-j", "0"]) == 0
+    assert cli(["normalize", base / "v2", "-o", base / "v3", "-j", "0"]) == 0
+    return base
+
+
+# stage -> (argv without -o, whether OUT is a democli version)
+def stages(base: Path) -> dict[str, tuple[list, bool]]:
+    return {
+        "validate": (["validate", base / "raw"], True),
+        "clean": (["clean", base / "v1", "--repair", "quaternions"], True),
+        "dedup": (["dedup", base / "v1"], True),
+        "filter": (["filter", base / "v1"], True),
+        "split": (["split", base / "v1", *SPLIT], True),
+        "normalize": (["normalize", base / "v2"], True),
+        "append": (["append", base / "v1", base / "batch", "--id-prefix", "b_"], True),
+        "export-lerobot": (["export", base / "v3", "--to", "lerobot"], False),
+        "export-rlds": (["export", base / "v3", "--to", "rlds"], False),
+    }
+
+
+def results(base: Path, stage: str) -> int:
+    """How many episode results the stage's map merges: its kill points after the first, half, last."""
+    if stage == "append":
+        return 2  # only the batch is checked
+    if stage == "normalize":  # statistics come from train only
+        splits = json.loads((base / "v2" / "splits.json").read_text())["episodes"]
+        return sum(1 for s in splits.values() if s == "train")
+    return EPISODES
+
+
+def fresh_points(base: Path, stage: str) -> list[str]:
+    """Kill points of a run writing a new OUT."""
+    n = results(base, stage)
+    merged = [f"result:{k}" for k in sorted({1, (n + 1) // 2, n})]
+    if stage.startswith("export"):  # not a version: its writer writes files, then renames
+        return [*merged, "sidecar:1", "sidecar:3", "rename:1", "committed:1"]
+    return [*merged, "link:1", f"link:{EPISODES - 1}", "sidecar:1", "sidecar:2", "manifest:1", "rename:1",
+            "committed:1"]
+
+
+# Kill points of a --force run replacing an existing OUT.
+REPLACE = ["replace:1", "rename:1", "committed:1"]
+
+
+def check_kill(base: Path, argv: list, is_version: bool, point: str, reference: dict, *,
+               replacing: dict | None = None, workers: str = "0") -> None:
+    out = base / "out"
+    before = {name: snapshot(base / name) for name in ("raw", "batch", "v1", "v2", "v3")}
+    force = ["--force"] if replacing is not None else []
+    code = cli([*argv, "-o", out, "-j", workers, *force], kill=point)
+    assert code == -signal.SIGKILL, f"{point} was never reached (exit {code})"
+    if os.path.lexists(out):
+        now = snapshot(out)
+        assert now == reference or (replacing is not None and now == replacing), \
+            f"after a kill at {point}, OUT is neither absent nor a complete output"
+        if is_version:
+            assert verify(out).ok
+    assert {name: snapshot(base / name) for name in before} == before, f"kill at {point} changed the input"
+    assert cli([*argv, "-o", out, "-j", "0", "--force"]) == 0
+    assert snapshot(out) == reference, f"the rerun after a kill at {point} differs from an uninterrupted run"
+    assert leftovers(out) == [], f"left beside OUT after the rerun: {leftovers(out)}"
+
+
+def run_matrix(base: Path, stage: str, fresh: list[str], replace: list[str]) -> int:
+    """Kill the stage at every point; returns the number of kill points tried (all must pass)."""
+    argv, is_version = stages(base)[stage]
+    out = base / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    assert cli([*argv, "-o", out, "-j", "0"]) == 0
+    reference = snapshot(out)
+    if is_version:
+        assert verify(out).ok
+    if stage == "clean":  # the kills must hit a run that writes a repaired episode from its scratch folder
+        assert json.loads((out / "reports" / "clean.json").read_text())["repaired"]
+    tried = 0
+    for point in fresh:
+        shutil.rmtree(out, ignore_errors=True)
+        check_kill(base, argv, is_version, point, reference)
+        tried += 1
+    for point in replace:
+        # The output being replaced is a different complete output: v1, or another format's export.
+        shutil.rmtree(out, ignore_errors=True)
+        if is_version:
+            shutil.copytree(base / "v1", out, symlinks=True)
+        else:
+            other = "rlds" if "lerobot" in argv else "lerobot"
+            assert cli(["export", base / "v3", "--to", other, "-o", out, "-j", "0"]) == 0
+        old = snapshot(out)
+        check_kill(base, argv, is_version, point, reference, replacing=old)
+        tried += 1
+    shutil.rmtree(out, ignore_errors=True)
+    print(f"{stage}: {tried} kill points, none left a bad state")
+    return tried
+
+
+def test_kill_points_of_validate(lineage):
+    """The fast subset: validate, which every lineage starts with, at every point."""
+    fresh = fresh_points(lineage, "validate")
+    assert run_matrix(lineage, "validate", fresh, REPLACE) == len(fresh) + len(REPLACE) == 13
+
+
+def test_a_kill_with_worker_processes_leaves_no_partial_output(lineage):
+    argv, _ = stages(lineage)["filter"]
+    out = lineage / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    assert cli([*argv, "-o", out, "-j", "0"]) == 0
+    reference = snapshot(out)
+    shutil.rmtree(out)
+    check_kill(lineage, argv, True, "result:2", reference, workers="2")
+    shutil.rmtree(out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stage", ["clean", "dedup", "filter", "split", "normalize", "append",
+                                   "export-lerobot", "export-rlds"])
+def test_kill_points_of_every_stage(lineage, stage):
+    fresh = fresh_points(lineage, stage)
+    assert run_matrix(lineage, stage, fresh, REPLACE) == len(fresh) + len(REPLACE)
