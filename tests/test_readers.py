@@ -294,3 +294,198 @@ def test_lerobot_videos_decode_under_deep(tmp_path):
     report = validate(folder, contract=CONTRACT, select=("F105",), deep=True, run=run).report
     assert [f["episode"] for f in report["findings"]] == ["episode_000002"]
     assert "decoded" in report["findings"][0]["message"]
+
+
+# ------------------------------------------------------------------ LeRobot: damaged inputs
+# Each case damages a copy of the real v3.0 sample (known findings: F201, F202, F203, V201) and
+# checks the exact finding or error democli gives instead of a traceback.
+
+REACHY_KNOWN = [("F201", "meta/info.json"), ("F202", "splits.train"), ("F203", "observation.image"),
+                ("V201", "actions/action")]
+REACHY_DATA = "data/chunk-000/file-000.parquet"
+
+
+@pytest.fixture
+def reachy(tmp_path):
+    import shutil
+
+    folder = tmp_path / "reachy"
+    shutil.copytree(shared_data("lerobot/reachy2_apple_storage_v30"), folder)
+    for p in folder.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    contract = tmp_path / "contract.yaml"
+    contract.write_text(infer_contract(folder).text)  # from the undamaged copy
+    return folder, contract
+
+
+def _edit_info(folder, edit):
+    path = folder / "meta" / "info.json"
+    info = json.loads(path.read_text())
+    edit(info)
+    path.write_text(json.dumps(info))
+
+
+def _rewrite_data(folder, edit):
+    import pyarrow.parquet as pq
+
+    path = folder / REACHY_DATA
+    pq.write_table(edit(pq.read_table(path)), path)
+
+
+def test_lerobot_without_codebase_version_is_read_by_its_layout(reachy):
+    folder, contract = reachy
+    _edit_info(folder, lambda info: info.pop("codebase_version"))
+    r = validate(folder, contract=contract, run=RUN).report
+    assert r["episodes"]["checked"] == 3 and _codes(r) == REACHY_KNOWN
+
+
+@pytest.mark.parametrize("where, value, said", [
+    (("features",), 1, "features is 1, not an object"),
+    (("features", "action"), [19], "features.action is [19], not an object"),
+    (("features", "action", "shape"), "19", "features.action.shape is '19', not a list of sizes"),
+    (("features", "observation.image", "info"), 3, "features.observation.image.info is 3, not an object"),
+    (("data_path",), 7, "data_path is 7, not a path template"),
+    (("data_path",), "data/{chunk}.parquet", "data_path 'data/{chunk}.parquet' is not a path template"),
+    (("data_path",), "../../{chunk_index}.parquet", "leads outside the dataset folder"),
+    (("chunks_size",), 0, "chunks_size is 0, not a positive count"),
+    (("fps",), "thirty", "fps is 'thirty', not a number"),
+])
+def test_lerobot_info_json_of_the_wrong_type_is_an_input_error(reachy, where, value, said):
+    from democli.errors import InputError
+
+    folder, _ = reachy
+
+    def edit(info):
+        holder = info
+        for key in where[:-1]:
+            holder = holder[key]
+        holder[where[-1]] = value
+
+    _edit_info(folder, edit)
+    with pytest.raises(InputError) as err:
+        open_input(folder)
+    assert "info.json" in str(err.value) and said in str(err.value)
+
+
+def test_lerobot_declared_totals_and_splits_of_the_wrong_type_are_findings(reachy):
+    folder, contract = reachy
+    _edit_info(folder, lambda info: info.update(total_frames="many", splits=["0:3"]))
+    r = validate(folder, contract=contract, run=RUN).report
+    msgs = [f["message"] for f in r["findings"] if f["code"] in ("F201", "F202")]
+    assert "info.json declares total_frames 'many', not a count; the data holds 899 frames" in msgs
+    assert "splits is ['0:3'], not an object like {\"train\": \"0:50\"}" in msgs
+
+
+def test_lerobot_a_huge_split_range_is_counted_not_walked(reachy):
+    folder, contract = reachy
+    _edit_info(folder, lambda info: info.update(splits={"train": f"0:{10**15}"}))
+    r = validate(folder, contract=contract, run=RUN).report
+    f202 = [f["message"] for f in r["findings"] if f["code"] == "F202"]
+    assert f202 == [f"split train is declared as 0:{10**15} but {10**15 - 3} of its {10**15} episodes are not "
+                    f"in the dataset (3 episodes present)"]
+
+
+def test_lerobot_data_path_to_a_missing_file_is_one_F203(reachy):
+    folder, contract = reachy
+    _edit_info(folder, lambda info: info.update(data_path="data/moved-{chunk_index}-{file_index}.parquet"))
+    r = validate(folder, contract=contract, run=RUN).report
+    assert r["episodes"]["checked"] == 0
+    f203 = [f for f in r["findings"] if f["code"] == "F203" and f["key"] == "data/moved-0-0.parquet"]
+    assert len(f203) == 1 and "of 3 episodes (episode_000000, episode_000001, episode_000002)" \
+        in f203[0]["message"]
+    assert not any(f["code"] == "F101" for f in r["findings"])
+
+
+def test_lerobot_truncated_data_file_is_F101_per_episode(reachy):
+    folder, contract = reachy
+    path = folder / REACHY_DATA
+    path.write_bytes(path.read_bytes()[:100])
+    r = validate(folder, contract=contract, run=RUN).report
+    f101 = [f for f in r["findings"] if f["code"] == "F101"]
+    assert [f["episode"] for f in f101] == ["episode_000000", "episode_000001", "episode_000002"]
+    assert all(f["message"].startswith(f"cannot open {REACHY_DATA} ") for f in f101)
+    assert "info.json declares total_frames 14983, the data holds 0 frames" in \
+        [f["message"] for f in r["findings"] if f["code"] == "F201"]
+
+
+def test_lerobot_unreadable_data_file_without_episode_metadata_is_one_F101(reachy):
+    import shutil
+
+    folder, contract = reachy
+    shutil.rmtree(folder / "meta" / "episodes")  # episodes are then listed from the data files
+    (folder / REACHY_DATA).write_bytes(b"")
+    r = validate(folder, contract=contract, run=RUN).report
+    f101 = [f for f in r["findings"] if f["code"] == "F101"]
+    assert len(f101) == 1 and f101[0]["key"] == REACHY_DATA and f101[0]["episode"] is None
+    assert str(folder) not in f101[0]["message"]  # no machine path in a report
+
+
+def test_lerobot_declared_column_missing_from_the_data_is_F204(reachy):
+    folder, contract = reachy
+    _rewrite_data(folder, lambda t: t.remove_column(t.column_names.index("observation.state")))
+    r = validate(folder, contract=contract, run=RUN).report
+    assert [f["message"] for f in r["findings"] if f["code"] == "F204"] == [
+        f"observation.state is declared in info.json but {REACHY_DATA} has no such column"]
+    assert ("S101", "observations/state") in _codes(r)
+
+
+def test_lerobot_string_column_declared_float_is_F204_and_not_presented(reachy):
+    import pyarrow as pa
+
+    folder, contract = reachy
+    _rewrite_data(folder, lambda t: t.set_column(t.column_names.index("observation.state"), "observation.state",
+                                                 pa.array(["[0.1, 0.2]"] * len(t))))
+    r = validate(folder, contract=contract, run=RUN).report
+    assert [f["message"] for f in r["findings"] if f["code"] == "F204"] == [
+        f"observation.state in {REACHY_DATA} holds string, info.json declares float32"]
+    inp = open_input(folder)
+    with inp.open(inp.refs[0]) as ep:
+        assert "observations/state" not in ep.arrays and ep.blocked["observations/state"].reason == "type"
+
+
+def test_lerobot_ragged_vectors_are_F204(reachy):
+    import pyarrow as pa
+
+    folder, contract = reachy
+
+    def ragged(t):
+        i = t.column_names.index("action")
+        rows = t.column(i).to_pylist()
+        rows[5] = rows[5][:-2]
+        return t.set_column(i, "action", pa.array(rows, pa.list_(pa.float32())))
+
+    _rewrite_data(folder, ragged)
+    r = validate(folder, contract=contract, run=RUN).report
+    assert [f["message"] for f in r["findings"] if f["code"] == "F204"] == [
+        f"action in {REACHY_DATA} holds lists of different lengths (17-19)"]
+
+
+@pytest.mark.parametrize("statistics", [True, False])
+def test_lerobot_episode_reads_only_the_row_groups_that_hold_it(reachy, statistics):
+    """Row groups of 100 rows cut across episodes (299, 300, 300 frames): an episode must read as
+    from the one-row-group file, decoding only its groups when the file has episode_index
+    statistics and the whole file when it has none."""
+    import pyarrow.parquet as pq
+
+    from democli.formats import lerobot
+
+    folder, contract = reachy
+    path = folder / REACHY_DATA
+    inp = open_input(folder)
+    whole = {}
+    for ref in inp.refs:
+        with inp.open(ref) as ep:
+            whole[ref.id] = {p: ep.read(p) for p in ep.arrays if ep.arrays[p].compression is None}
+    table = pq.read_table(path)
+    pq.write_table(table, path, row_group_size=100, write_statistics=statistics)
+    assert pq.ParquetFile(path).metadata.num_row_groups == 9
+    inp = open_input(folder)
+    for ref in inp.refs:
+        with inp.open(ref) as ep:
+            held = next(iter(lerobot._TABLES.values()))[0].num_rows
+            assert held == (899 if not statistics else {"episode_000000": 300, "episode_000001": 400,
+                                                       "episode_000002": 399}[ref.id])
+            assert sorted(whole[ref.id]) == sorted(p for p in ep.arrays if ep.arrays[p].compression is None)
+            for p, arr in whole[ref.id].items():
+                np.testing.assert_array_equal(ep.read(p), arr)
+    assert _codes(validate(folder, contract=contract, run=RUN).report) == REACHY_KNOWN

@@ -26,6 +26,10 @@ def format_rule(code: str, name: str, severity: str):
     return wrap
 
 
+def _is_count(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def _listed(items: list[str]) -> str:
     head = ", ".join(items[:MAX_LISTED])
     return head + (f" and {len(items) - MAX_LISTED} more" if len(items) > MAX_LISTED else "")
@@ -53,15 +57,17 @@ def declared_totals(facts: dict):
     """
     for f in _parts(facts, "lerobot"):
         d, found = f["declared"], f["found"]
-        if d.get("total_episodes") is not None and int(d["total_episodes"]) != found["episodes_data"]:
-            yield None, "meta/info.json", (f"info.json declares total_episodes {d['total_episodes']}, "
-                                           f"the data holds {found['episodes_data']} episodes")
-        if d.get("total_frames") is not None and int(d["total_frames"]) != found["frames"]:
-            yield None, "meta/info.json", (f"info.json declares total_frames {d['total_frames']}, "
-                                           f"the data holds {found['frames']} frames")
-        if d.get("total_videos") is not None and int(d["total_videos"]) != found["videos"]:
-            yield None, "meta/info.json", (f"info.json declares total_videos {d['total_videos']}, "
-                                           f"the episodes and video features give {found['videos']}")
+        for key, have, what in (("total_episodes", found["episodes_data"], "the data holds {} episodes"),
+                                ("total_frames", found["frames"], "the data holds {} frames"),
+                                ("total_videos", found["videos"], "the episodes and video features give {}")):
+            value = d.get(key)
+            if value is None:
+                continue
+            if not _is_count(value):
+                yield None, "meta/info.json", (f"info.json declares {key} {value!r:.40}, not a count; "
+                                               + what.format(have))
+            elif int(value) != have:
+                yield None, "meta/info.json", f"info.json declares {key} {value}, " + what.format(have)
         if found["episodes_meta"] and found["episodes_meta"] != found["episodes_data"]:
             yield None, "meta/episodes", (f"the episode metadata lists {found['episodes_meta']} episodes, "
                                           f"the data holds {found['episodes_data']}")
@@ -81,34 +87,43 @@ def splits(facts: dict):
     """
     for f in _parts(facts, "lerobot"):
         declared = f["declared"].get("splits") or {}
+        if not isinstance(declared, dict):
+            yield None, "splits", f"splits is {declared!r:.40}, not an object like {{\"train\": \"0:50\"}}"
+            continue
         present = set(f["episode_indices"])
-        covered: set[int] = set()
+        ranges = []
         for name, text in sorted(declared.items()):
             try:
                 a, b = (int(x) for x in str(text).split(":"))
             except ValueError:
                 yield None, f"splits.{name}", f"split {name} is {text!r}, not a range like '0:50'"
                 continue
-            covered |= set(range(a, b))
-            absent = [i for i in range(a, b) if i not in present]
-            if absent:
-                yield None, f"splits.{name}", (f"split {name} is declared as {text} but {len(absent)} of its "
+            ranges.append((a, b))
+            # counted from the present episodes, not by walking the range: a junk '0:10**12' is cheap
+            inside = sum(1 for i in present if a <= i < b)
+            if max(0, b - a) > inside:
+                yield None, f"splits.{name}", (f"split {name} is declared as {text} but {b - a - inside} of its "
                                                f"{b - a} episodes are not in the dataset "
                                                f"({len(present)} episodes present)")
         if declared:
-            left = sorted(present - covered)
+            left = sorted(i for i in present if not any(a <= i < b for a, b in ranges))
             if left:
                 yield None, "splits", f"{len(left)} episodes are in no declared split (first: {left[0]})"
 
 
 @format_rule("F203", "format.declared_file_missing", "error")
 def declared_file_missing(facts: dict):
-    """A file the dataset's metadata declares is missing: a LeRobot video of a ``video`` feature.
+    """A file the dataset's metadata declares is missing: a LeRobot video or data file.
 
+    The video of a ``video`` feature, or the parquet file ``data_path`` gives for an episode.
     A dataset copied without its ``videos/`` folder loads its tabular part and fails at the
-    first frame a training loader asks for. Reported once per feature with the count.
+    first frame a training loader asks for. Reported once per feature (or data file) with the
+    count; an episode whose data file is missing is not listed, so nothing else checks it.
     """
     for f in _parts(facts, "lerobot"):
+        for rel, ids in sorted((f.get("data_missing") or {}).items()):
+            yield None, rel, (f"data file {rel} of {len(ids)} episodes ({_listed(ids)}) is missing; "
+                              f"info.json data_path and the episode metadata point to it")
         for key, v in sorted(f["videos"].items()):
             if v["missing"]:
                 yield None, key, (f"{len(v['missing'])} of {v['declared']} declared video files of {key} are "
@@ -240,6 +255,10 @@ def format_findings(facts: dict | None) -> list[Finding]:
     if not facts:
         return []
     out = []
+    # A data file no listed episode points to is opened by no worker, so its F101 is said here.
+    for f in _parts(facts, "lerobot"):
+        for rel, why in sorted((f.get("unreadable_unlisted") or {}).items()):
+            out.append(Finding("F101", REGISTRY["F101"].severity, None, rel, None, f"cannot read {rel}: {why}"))
     for code, func in _CHECKS:
         for episode, key, message in func(facts):
             out.append(Finding(code, REGISTRY[code].severity, episode, key, None, message))

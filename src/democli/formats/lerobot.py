@@ -79,7 +79,15 @@ def _read_json(path: Path) -> dict:
 def _jsonl(path: Path) -> list[dict]:
     if not path.is_file():
         return []
-    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    rows, n = [], 0
+    try:
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            if line.strip():
+                rows.append(json.loads(line))
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}:{n}: cannot read LeRobot metadata: {exc}",
+                         hint="each line must be one JSON object; restore the file from the original dataset") from None
+    return rows
 
 
 def dataset_root(root: Path, rel: str) -> Path:
@@ -107,77 +115,302 @@ def _find_root(root: Path, here: Path) -> Path:
     return root
 
 
+INFO_HINT = "fix meta/info.json (LeRobot's own writer gives every field its type) or re-export the dataset"
+TEMPLATE_FIELDS = {"data_path": {"chunk_index": 0, "file_index": 0, "episode_chunk": 0, "episode_index": 0},
+                   "video_path": {"chunk_index": 0, "file_index": 0, "episode_chunk": 0, "episode_index": 0,
+                                  "video_key": "k"}}
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _check_info(info, where: Path) -> None:
+    """Raise InputError unless info.json has the types the reader relies on to find the data.
+
+    Only what locating and decoding depend on is checked here; declared totals and splits of
+    the wrong type are findings (F201, F202), since the data itself can still be read.
+    """
+    def bad(what: str) -> InputError:
+        return InputError(f"{where}: {what}", hint=INFO_HINT)
+
+    if not isinstance(info, dict):
+        raise bad(f"the file holds {type(info).__name__}, not a JSON object")
+    features = info.get("features")
+    if not isinstance(features, dict):
+        raise bad(f"features is {features!r:.40}, not an object of feature name -> description")
+    for name, feature in features.items():
+        if not isinstance(feature, dict):
+            raise bad(f"features.{name} is {feature!r:.40}, not an object with dtype and shape")
+        shape = feature.get("shape", [])
+        if not isinstance(shape, list) or not all(_is_int(s) and s >= 0 for s in shape):
+            raise bad(f"features.{name}.shape is {shape!r:.40}, not a list of sizes")
+        if not isinstance(feature.get("dtype"), (str, type(None))):
+            raise bad(f"features.{name}.dtype is {feature['dtype']!r:.40}, not a type name")
+        if not isinstance(feature.get("info"), (dict, type(None))):
+            raise bad(f"features.{name}.info is {feature['info']!r:.40}, not an object")
+        vinfo = feature.get("info") or {}
+        for k in ("video.height", "video.width", "video.channels"):
+            if vinfo.get(k) is not None and not _is_int(vinfo[k]):
+                raise bad(f"features.{name}.info.{k} is {vinfo[k]!r:.40}, not a size")
+    for key in ("codebase_version",):
+        if not isinstance(info.get(key), (str, type(None))):
+            raise bad(f"{key} is {info[key]!r:.40}, not a version like 'v3.0'")
+    if not isinstance(info.get("fps"), (int, float, type(None))) or isinstance(info.get("fps"), bool):
+        raise bad(f"fps is {info['fps']!r:.40}, not a number")
+    chunks = info.get("chunks_size")
+    if chunks is not None and not (_is_int(chunks) and chunks > 0):
+        raise bad(f"chunks_size is {chunks!r:.40}, not a positive count")
+    for key, fields in TEMPLATE_FIELDS.items():
+        template = info.get(key)
+        if template is None and key == "video_path":
+            continue
+        if not isinstance(template, str) or not template:
+            raise bad(f"{key} is {template!r:.40}, not a path template like "
+                      f"'data/chunk-{{chunk_index:03d}}/file-{{file_index:03d}}.parquet'")
+        try:
+            rel = template.format(**fields)
+        except (KeyError, ValueError, IndexError, AttributeError) as exc:
+            raise bad(f"{key} {template!r} is not a path template LeRobot writes ({type(exc).__name__}: "
+                      f"{exc}); it may use {', '.join('{' + f + '}' for f in sorted(fields))}") from None
+        if Path(rel).is_absolute() or ".." in Path(rel).parts:
+            raise bad(f"{key} {template!r} leads outside the dataset folder")
+
+
+def _layout_version(root: Path) -> str:
+    """The version a layout without ``codebase_version`` is written in: v3.0 keeps its episode
+    metadata as parquet files under meta/episodes/, v2.x as meta/episodes.jsonl."""
+    return "v3.0" if any((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")) else "v2.1"
+
+
 class Meta:
     """info.json and the per-episode metadata of either version."""
 
     def __init__(self, root: Path):
-        import pyarrow.parquet as pq
-
         self.root = root
         self.info = _read_json(root / "meta" / "info.json")
-        self.version = str(self.info.get("codebase_version", "unknown"))
-        self.features: dict = self.info.get("features") or {}
+        _check_info(self.info, root / "meta" / "info.json")
+        declared = self.info.get("codebase_version")
+        self.version = declared if declared else _layout_version(root)
+        self.features: dict = self.info["features"]
         self.fps = self.info.get("fps")
+        self.chunks = int(self.info.get("chunks_size") or 1000)
         self.episodes: dict[int, dict] = {}
         self.tasks: dict[int, str] = {}
-        if self.version.startswith("v3"):
+        if self.v3:
             for f in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
-                for row in pq.read_table(f).to_pylist():
-                    self.episodes[int(row["episode_index"])] = row
+                # per-episode statistics are most of these files and only the driver's sample
+                # needs them (lerobot_facts reads those rows): ~40 MB a process at 2,000 episodes
+                for row in _parquet_rows(f, skip_prefix="stats/"):
+                    self.episodes[_row_index(row, "episode_index", f)] = row
             tasks = root / "meta" / "tasks.parquet"
             if tasks.is_file():
-                t = pq.read_table(tasks).to_pylist()
-                for row in t:
+                for row in _parquet_rows(tasks):
                     name = row.get("task", row.get("__index_level_0__"))
-                    self.tasks[int(row["task_index"])] = name
+                    self.tasks[_row_index(row, "task_index", tasks)] = name
         else:
-            for row in _jsonl(root / "meta" / "episodes.jsonl"):
-                self.episodes[int(row["episode_index"])] = row
-            for row in _jsonl(root / "meta" / "tasks.jsonl"):
-                self.tasks[int(row["task_index"])] = row.get("task")
+            f = root / "meta" / "episodes.jsonl"
+            for row in _jsonl(f):
+                self.episodes[_row_index(row, "episode_index", f)] = row
+            f = root / "meta" / "tasks.jsonl"
+            for row in _jsonl(f):
+                self.tasks[_row_index(row, "task_index", f)] = row.get("task")
 
     @property
     def v3(self) -> bool:
         return self.version.startswith("v3")
 
-    def data_rel(self, index: int) -> str:
-        template = self.info.get("data_path", "")
+    def _file_of(self, index: int, prefix: str) -> tuple[int, int]:
         ep = self.episodes.get(index, {})
-        chunks = int(self.info.get("chunks_size") or 1000)
+        try:
+            return int(ep.get(f"{prefix}chunk_index") or 0), int(ep.get(f"{prefix}file_index") or 0)
+        except (TypeError, ValueError):
+            raise InputError(f"{self.root / 'meta' / 'episodes'}: episode {index} names its {prefix}chunk_index/"
+                             f"file_index as {ep.get(prefix + 'chunk_index')!r:.20}/"
+                             f"{ep.get(prefix + 'file_index')!r:.20}, not numbers",
+                             hint="re-write the episode metadata with LeRobot or re-export the dataset") from None
+
+    def data_rel(self, index: int) -> str:
+        template = self.info["data_path"]
         if self.v3:
-            return template.format(chunk_index=int(ep.get("data/chunk_index", 0)),
-                                   file_index=int(ep.get("data/file_index", 0)))
-        return template.format(episode_chunk=index // chunks, episode_index=index)
+            chunk, file = self._file_of(index, "data/")
+            return template.format(chunk_index=chunk, file_index=file, episode_chunk=chunk, episode_index=index)
+        return template.format(episode_chunk=index // self.chunks, episode_index=index, chunk_index=0,
+                               file_index=0)
 
     def video_keys(self) -> list[str]:
         return sorted(k for k, v in self.features.items() if v.get("dtype") == "video")
 
     def video_rel(self, index: int, key: str) -> str:
         template = self.info.get("video_path") or ""
-        ep = self.episodes.get(index, {})
-        chunks = int(self.info.get("chunks_size") or 1000)
         if self.v3:
-            return template.format(video_key=key, chunk_index=int(ep.get(f"videos/{key}/chunk_index", 0)),
-                                   file_index=int(ep.get(f"videos/{key}/file_index", 0)))
-        return template.format(episode_chunk=index // chunks, video_key=key, episode_index=index)
+            chunk, file = self._file_of(index, f"videos/{key}/")
+            return template.format(video_key=key, chunk_index=chunk, file_index=file, episode_chunk=chunk,
+                                   episode_index=index)
+        return template.format(episode_chunk=index // self.chunks, video_key=key, episode_index=index,
+                               chunk_index=0, file_index=0)
 
 
-def _table(path: Path, columns: list[str]):
-    import pyarrow.parquet as pq
+class ParquetUnreadable(ValueError):
+    """A parquet file pyarrow cannot decode; the message names the file, not the machine path."""
 
+
+BATCH_ROWS = 1 << 16  # rows decoded at a time: an episode's slice spans at most two batches
+
+
+def read_parquet(path: Path, columns: list[str] | None = None, schema_filter: bool = False,
+                 row_groups: tuple[int, ...] | None = None):
+    """The columns of ``path`` (those it holds, with ``schema_filter``) from the given row groups
+    (all when None), decoded on one thread.
+
+    Read as batches through a buffered stream rather than ``read_table``: pyarrow then holds one
+    column chunk's pages at a time instead of every compressed chunk of the row group, which at
+    lerobot's one row group per file was ~40 MB more peak memory per worker for a 25 MB file.
+    pyarrow's many error types (ArrowInvalid, OSError, ...) become ParquetUnreadable; running
+    out of memory is not a damaged file and propagates (a worker's limit makes it F106).
+    """
+    import pyarrow as pa
+
+    f = _parquet_file(path)
+    try:
+        schema = f.schema_arrow
+        if columns is not None:
+            absent = [c for c in columns if c not in schema.names]
+            if absent and not schema_filter:
+                raise ParquetUnreadable(f"it has no column {absent[0]}")
+            columns = [c for c in columns if c in schema.names]
+        batches = list(f.iter_batches(batch_size=BATCH_ROWS, columns=columns, use_threads=False,
+                                      row_groups=list(row_groups) if row_groups is not None else None))
+        if batches:
+            return pa.Table.from_batches(batches)
+        empty = schema.empty_table()
+        return empty.select(columns) if columns is not None else empty
+    except (MemoryError, ParquetUnreadable):
+        raise
+    except Exception as exc:
+        raise ParquetUnreadable(_first_line(exc).replace(str(path), path.name)) from None
+
+
+def _parquet_rows(path: Path, skip_prefix: str | None = None) -> list[dict]:
+    try:
+        columns = None
+        if skip_prefix:
+            columns = [n for n in _parquet_file(path).schema_arrow.names if not n.startswith(skip_prefix)]
+        return read_parquet(path, columns).to_pylist()
+    except ParquetUnreadable as exc:
+        raise InputError(f"{path}: cannot read LeRobot metadata: {exc}",
+                         hint="restore this file from the original dataset") from None
+
+
+def _row_index(row, key: str, path: Path) -> int:
+    value = row.get(key) if isinstance(row, dict) else None
+    try:
+        if float(value) == int(value):
+            return int(value)
+    except (TypeError, ValueError, OverflowError):
+        pass
+    raise InputError(f"{path}: a row has {key} {value!r:.30}, not an index",
+                     hint="restore this file from the original dataset")
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _table(path: Path, columns: list[str], index: int | None = None):
+    """The decoded rows of ``path`` that can hold episode ``index`` (every row when None), and
+    their episode row ranges. One such table is kept per process: the episodes of one row group
+    are read from one decode.
+
+    Only the row groups whose ``episode_index`` statistics admit the episode are decoded: a
+    writer that starts a row group per episode (or per few) then costs one episode's rows, not
+    the file's. A file of one row group, as lerobot writes them, is decoded whole, as before.
+    """
     st = path.stat()
-    key = (str(path), st.st_size, st.st_mtime_ns, tuple(columns))
+    ident = (str(path), st.st_size, st.st_mtime_ns)
+    groups = _groups_holding(path, ident, index)
+    key = (*ident, tuple(columns), groups)
     if key not in _TABLES:
         import pyarrow as pa
 
         _TABLES.clear()
         pa.default_memory_pool().release_unused()  # the previous file's pages: mimalloc keeps them
-        schema = pq.read_schema(path)
         # One thread: democli already runs one reader per core; decoding threads on top only
         # contend for the same cores and each keeps its own allocator arena (~25 MB a file).
-        table = pq.read_table(path, columns=[c for c in columns if c in schema.names], use_threads=False)
+        table = read_parquet(path, columns, schema_filter=True, row_groups=groups)
         _TABLES[key] = (table, _row_ranges(table))
     return _TABLES[key]
+
+
+_GROUPS: dict[tuple, list[tuple[int, int]] | None] = {}  # file -> each row group's episode_index (min, max)
+
+
+def _groups_holding(path: Path, ident: tuple, index: int | None) -> tuple[int, ...] | None:
+    """Row groups whose episode_index range includes ``index``; None means all of them (one row
+    group, no statistics, no index asked, or statistics that admit every group)."""
+    if index is None:
+        return None
+    if ident not in _GROUPS:
+        if len(_GROUPS) > 64:
+            _GROUPS.clear()
+        _GROUPS[ident] = _episode_ranges_of_groups(path)
+    ranges = _GROUPS[ident]
+    if not ranges or len(ranges) == 1:
+        return None
+    hits = tuple(i for i, (lo, hi) in enumerate(ranges) if lo <= index <= hi)
+    return hits if len(hits) < len(ranges) else None
+
+
+def _parquet_file(path: Path):
+    """One open ParquetFile per process: its footer (a few hundred bytes a row group) is parsed
+    once, not once per episode read from it."""
+    import pyarrow.parquet as pq
+
+    st = path.stat()
+    key = (str(path), st.st_size, st.st_mtime_ns)
+    if key not in _OPEN:
+        close_files()
+        try:
+            _OPEN[key] = pq.ParquetFile(path, buffer_size=1 << 20, pre_buffer=False)
+        except MemoryError:
+            raise
+        except Exception as exc:
+            raise ParquetUnreadable(_first_line(exc).replace(str(path), path.name)) from None
+    return _OPEN[key]
+
+
+_OPEN: dict[tuple, object] = {}
+
+
+def close_files() -> None:
+    """Close the open data file: the driver calls it once done, so forked workers share no handle."""
+    for f in _OPEN.values():
+        f.close()
+    _OPEN.clear()
+
+
+def _episode_ranges_of_groups(path: Path) -> list[tuple[int, int]] | None:
+    try:
+        meta = _parquet_file(path).metadata
+        out = []
+        for g in range(meta.num_row_groups):
+            group = meta.row_group(g)
+            stats = None
+            for c in range(group.num_columns):
+                column = group.column(c)
+                if column.path_in_schema == "episode_index":
+                    stats = column.statistics
+                    break
+            if stats is None or not stats.has_min_max or stats.null_count or \
+                    not isinstance(stats.min, int) or not isinstance(stats.max, int):
+                return None  # no usable statistics in one group: read the whole file
+            out.append((stats.min, stats.max))
+        return out
+    except MemoryError:
+        raise
+    except Exception:  # a damaged footer (names not UTF-8, ...): read_parquet then reports the file
+        return None
 
 
 def _row_ranges(table) -> dict[int, tuple[int, int]] | None:
@@ -217,6 +450,34 @@ def column_array(column) -> np.ndarray:
     return col.to_numpy(zero_copy_only=False)
 
 
+def _numeric(t) -> bool:
+    import pyarrow as pa
+
+    if pa.types.is_fixed_size_list(t) or pa.types.is_list(t) or pa.types.is_large_list(t):
+        return _numeric(t.value_type)
+    return pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_boolean(t)
+
+
+def unpresentable(column, feature: dict) -> str | None:
+    """Why a column declared numeric cannot be presented as one array, or None."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if feature.get("dtype") in ("string", "image", "video"):
+        return None
+    t = column.type
+    if not _numeric(t):
+        return f"holds {t}, info.json declares {feature.get('dtype')}"
+    if pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t):
+        if column.null_count:
+            return "has empty (null) rows"
+    if pa.types.is_list(t) or pa.types.is_large_list(t):
+        lengths = pc.min_max(pc.list_value_length(column))
+        if lengths["min"].as_py() != lengths["max"].as_py():
+            return f"holds lists of different lengths ({lengths['min'].as_py()}-{lengths['max'].as_py()})"
+    return None
+
+
 class LeRobotEpisode(Episode):
     def __init__(self, ref: EpisodeRef, root: Path, meta: Meta | None = None):
         super().__init__(ref)
@@ -229,7 +490,7 @@ class LeRobotEpisode(Episode):
         self._path = root / ref.path
         ep = self.meta.episodes.get(self.index, {})
         features = self.meta.features
-        table, ranges = _table(self._path, sorted(set(features) | set(INDEX_COLUMNS)))
+        table, ranges = _table(self._path, sorted(set(features) | set(INDEX_COLUMNS)), self.index)
         if ranges is None:
             self._start, self._stop = (0, table.num_rows) if "episode_index" not in table.column_names else (0, 0)
         else:
@@ -254,6 +515,10 @@ class LeRobotEpisode(Episode):
                 continue
             if name not in self._table.column_names:
                 continue
+            problem = unpresentable(self._table.column(name), feature)
+            if problem:  # F204 names it against info.json; the contract's rules see the key as absent
+                self.blocked[path] = Blocked(path, "type", f"column {name} {problem}")
+                continue
             self._columns[path] = name
             sample = column_array(self._table.column(name).slice(0, 1)) if n else None
             if feature.get("dtype") == "image":
@@ -262,10 +527,11 @@ class LeRobotEpisode(Episode):
                 shape = sample.shape[1:] if sample is not None else frame_shape(feature)
                 dtype = str(sample.dtype) if sample is not None else str(feature.get("dtype"))
                 self.arrays[path] = ArrayInfo((n,) + tuple(shape), dtype)
-        tasks = list(ep.get("tasks") or [])
+        tasks = ep.get("tasks")
+        tasks = [t for t in tasks if isinstance(t, str)] if isinstance(tasks, (list, tuple)) else []
         if not tasks and "task_index" in self._table.column_names and n:
-            t = int(self._table.column("task_index")[0].as_py())
-            tasks = [self.meta.tasks.get(t)] if t in self.meta.tasks else []
+            t = self._table.column("task_index")[0].as_py()
+            tasks = [self.meta.tasks[t]] if isinstance(t, int) and t in self.meta.tasks else []
         meta = {"episode_index": self.index, "tasks": tasks, "task": tasks[0] if tasks else None}
         self.metadata_raw = json.dumps(meta, sort_keys=True)
 
@@ -284,6 +550,21 @@ class LeRobotEpisode(Episode):
         arr = column_array(col)
         return arr.astype(np.float64) if path == "timestamps" else arr
 
+
+    def content_parts(self):
+        """The episode's arrays in path order for its content hash; image columns as their stored
+        bytes, so a corrupt image is F105's finding (the view reads it) rather than a failure of
+        the hash, and hashing decodes no JPEG. Videos live in their own files: not hashed here."""
+        for path in sorted(self.arrays):
+            info = self.arrays[path]
+            if info.compression == "video":
+                continue
+            if info.compression == "image":
+                col = self._table.column(self._columns[path])
+                yield path, [v["bytes"] if isinstance(v, dict) and isinstance(v.get("bytes"), bytes) else b""
+                             for v in col.to_pylist()]
+            else:
+                yield path, self.read(path)
 
     def _decode_video(self, name: str, start: int, stop: int) -> np.ndarray:
         """Frames [start, stop) of this episode from its video (only --deep asks for pixels)."""
@@ -334,23 +615,36 @@ def list_lerobot(path: Path, one_file: bool):
     from democli.formats.lerobot_facts import gather
 
     meta = Meta(path)
-    refs = []
+    refs, missing = [], {}
+    present: dict[str, bool] = {}  # thousands of v3.0 episodes share a few data files: one stat each
     for index in sorted(meta.episodes):
-        refs.append(EpisodeRef(f"episode_{index:06d}", meta.data_rel(index), str(index), "lerobot"))
-    if not refs:
+        rel = meta.data_rel(index)
+        if rel not in present:
+            present[rel] = (path / rel).is_file()
+        ref = EpisodeRef(f"episode_{index:06d}", rel, str(index), "lerobot")
+        if present[rel]:
+            refs.append(ref)
+        else:  # nothing to open: F203 names the file once, not one F101 per episode
+            missing.setdefault(rel, []).append(ref.id)
+    if not refs and not missing:
         # no episode metadata: fall back to what the data files hold
-        refs = _refs_from_data(path, meta)
+        refs = _refs_from_data(path)
     support = tuple(sorted(p.relative_to(path).as_posix() for p in (path / "meta").rglob("*") if p.is_file()))
-    return Listing(tuple(refs), support, gather(path, meta, refs))
+    facts = gather(path, meta, refs)
+    facts["data_missing"] = {rel: ids for rel, ids in sorted(missing.items())}
+    return Listing(tuple(refs), support, facts)
 
 
-def _refs_from_data(path: Path, meta: Meta) -> list[EpisodeRef]:
-    import pyarrow.parquet as pq
-
+def _refs_from_data(path: Path) -> list[EpisodeRef]:
     refs = []
     for f in sorted((path / "data").rglob("*.parquet")):
-        idx = pq.read_table(f, columns=["episode_index"]).column("episode_index").to_numpy()
-        for i in sorted(set(idx.tolist())):
+        try:
+            idx = column_array(read_parquet(f, ["episode_index"], schema_filter=True).column("episode_index"))
+        except (ParquetUnreadable, KeyError, ValueError):  # gather() records the file as unreadable
+            continue
+        if idx.ndim != 1 or idx.dtype.kind not in "iuf":
+            continue
+        for i in sorted({int(v) for v in idx.tolist() if v == v and float(v).is_integer()}):
             refs.append(EpisodeRef(f"episode_{i:06d}", f.relative_to(path).as_posix(), str(i), "lerobot"))
     return refs
 

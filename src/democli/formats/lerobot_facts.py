@@ -20,27 +20,39 @@ from democli.formats.lerobot import (
     INDEX_COLUMNS,
     STATS_SAMPLE,
     Meta,
+    ParquetUnreadable,
+    _parquet_file,
     _table,
+    close_files,
     column_array,
     flat_names,
     frame_shape,
+    read_parquet,
+    unpresentable,
 )
 
 RTOL, ATOL = 1e-3, 1e-5  # statistics are stored in float32 by most writers
 
 
 def _rows_per_episode(root: Path) -> tuple[dict[int, int], dict[str, str]]:
-    import pyarrow.parquet as pq
-
     rows: dict[int, int] = {}
     unreadable: dict[str, str] = {}
     for f in sorted((root / "data").rglob("*.parquet")):
         rel = f.relative_to(root).as_posix()
         try:
-            idx = pq.read_table(f, columns=["episode_index"], use_threads=False).column("episode_index").to_numpy()
-        except Exception as exc:  # a corrupt file is reported, never a crash
-            unreadable[rel] = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            table = read_parquet(f, ["episode_index"], schema_filter=True)
+            if not table.num_columns:
+                raise ParquetUnreadable("it has no episode_index column")
+            idx = column_array(table.column("episode_index"))
+        except (ParquetUnreadable, ValueError) as exc:  # reported, never a crash
+            unreadable[rel] = str(exc)
             continue
+        if idx.ndim != 1 or idx.dtype.kind not in "iuf":
+            unreadable[rel] = f"its episode_index column holds {idx.dtype} values, not episode indices"
+            continue
+        if idx.dtype.kind == "f":
+            idx = idx[np.isfinite(idx)]
+            idx = idx[idx == np.round(idx)].astype(np.int64)
         values, counts = np.unique(idx, return_counts=True)
         for v, c in zip(values.tolist(), counts.tolist()):
             rows[int(v)] = rows.get(int(v), 0) + int(c)
@@ -73,15 +85,24 @@ def _shapes(root: Path, meta: Meta, refs) -> list[dict]:
     if not refs:
         return problems
     first = root / refs[0].path
-    if not first.is_file():
+    try:
+        # The same decoded table the episodes of this file are then read from (one read, not two).
+        table, _ = _table(first, sorted(set(meta.features) | set(INDEX_COLUMNS)), int(refs[0].locator))
+    except ParquetUnreadable:  # each of its episodes gets F101 from the worker that opens it
         return problems
-    # The same decoded table the episodes of this file are then read from (one read, not two).
-    table, _ = _table(first, sorted(set(meta.features) | set(INDEX_COLUMNS)))
-    for name in table.column_names:
+    for name, feature in sorted(meta.features.items()):
+        if feature.get("dtype") != "video" and name not in table.column_names:
+            problems.append({"feature": name, "message": f"{name} is declared in info.json but "
+                             f"{refs[0].path} has no such column"})
+    for name in table.column_names if table.num_rows else ():  # no rows: no stored shape to compare
         if name not in meta.features or meta.features[name].get("dtype") in ("video", "image"):
             continue
         feature = meta.features[name]
         declared = tuple(int(s) for s in feature.get("shape", []))
+        problem = unpresentable(table.column(name), feature)
+        if problem:
+            problems.append({"feature": name, "message": f"{name} in {refs[0].path} {problem}"})
+            continue
         try:
             arr = column_array(table.column(name))
         except ValueError as exc:
@@ -99,26 +120,49 @@ def _shapes(root: Path, meta: Meta, refs) -> list[dict]:
     return problems
 
 
-def _episode_stats(root: Path, meta: Meta) -> dict[int, dict]:
+def _episode_stats(root: Path, meta: Meta, wanted: set[int]) -> tuple[dict[int, dict], bool]:
+    """The declared per-episode statistics of the ``wanted`` episodes (the recomputed sample),
+    and whether the dataset declares per-episode statistics at all.
+
+    Only the sample's rows are kept: the statistics columns of 2,000 v3.0 episodes are ~40 MB
+    as Python objects, which is why ``Meta`` does not load them either.
+    """
+    import pyarrow as pa
+
+    out: dict[int, dict] = {}
     if meta.v3:
-        out = {}
-        for index, row in meta.episodes.items():
-            stats: dict = {}
-            for k, v in row.items():
-                if k.startswith("stats/"):
-                    _, feature, stat = k.split("/", 2)
-                    stats.setdefault(feature, {})[stat] = v
-            out[index] = stats
-        return out
+        for f in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+            try:
+                names = [n for n in _parquet_file(f).schema_arrow.names if n.startswith("stats/")]
+                table = read_parquet(f, ["episode_index"] + names, schema_filter=True)
+            except ParquetUnreadable:
+                continue  # Meta read it already; a file replaced since is the worker's F101
+            if "episode_index" not in table.column_names:
+                continue
+            keep = [i for i, v in enumerate(table.column("episode_index").to_pylist()) if v in wanted]
+            for row in table.take(pa.array(keep, pa.int64())).to_pylist():
+                stats: dict = {}
+                for k, v in row.items():
+                    parts = k.split("/", 2)
+                    if parts[0] == "stats" and len(parts) == 3:
+                        stats.setdefault(parts[1], {})[parts[2]] = v
+                out[int(row["episode_index"])] = stats
+        close_files()
+        return out, bool(meta.episodes)
     path = root / "meta" / "episodes_stats.jsonl"
     if not path.is_file():
-        return {}
-    out = {}
-    for line in path.read_text(encoding="utf-8").splitlines():
-        if line.strip():
-            row = json.loads(line)
-            out[int(row["episode_index"])] = row.get("stats", {})
-    return out
+        return {}, False
+    declared = False
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        try:
+            row = json.loads(line) if line.strip() else None
+            if isinstance(row, dict) and isinstance(row.get("stats"), dict):
+                declared = True
+                if int(row["episode_index"]) in wanted:
+                    out[int(row["episode_index"])] = row["stats"]
+        except (ValueError, TypeError, KeyError):
+            continue  # a damaged line: its episode counts as declaring no statistics (F205 compares)
+    return out, declared
 
 
 def _close(a, b) -> bool:
@@ -134,34 +178,44 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
     from democli.formats.lerobot import LeRobotEpisode, canonical_name
 
     global_path = root / "meta" / "stats.json"
-    per_episode = _episode_stats(root, meta)
-    facts: dict = {"global": global_path.is_file(), "per_episode": bool(per_episode), "problems": []}
+    per_episode, declared_any = _episode_stats(root, meta, {int(r.locator) for r in refs[:STATS_SAMPLE]})
+    facts: dict = {"global": global_path.is_file(), "per_episode": declared_any, "problems": []}
     glob = {}
     if global_path.is_file():
         try:
             glob = json.loads(global_path.read_text(encoding="utf-8"))
         except ValueError as exc:
             facts["problems"].append({"feature": None, "message": f"meta/stats.json is not JSON: {exc}"})
+        if not isinstance(glob, dict):
+            facts["problems"].append({"feature": None, "message": "meta/stats.json is not an object of "
+                                      "feature name -> statistics"})
+            glob = {}
+    glob = {k: v for k, v in glob.items() if isinstance(v, dict)}
     numeric = [n for n, f in sorted(meta.features.items())
                if f.get("dtype") not in ("video", "image", "string") and n not in INDEX_COLUMNS]
     for name in numeric:
         count = (glob.get(name) or {}).get("count")
-        if count is not None and int(np.ravel(count)[0]) != total_rows:
+        counted = _first_number(count)
+        if count is not None and counted != total_rows:
             facts["problems"].append({"feature": name, "message": f"meta/stats.json counts "
-                                      f"{int(np.ravel(count)[0])} frames of {name}, the data holds {total_rows}"})
+                                      f"{counted if counted is not None else repr(count)} frames of {name}, "
+                                      f"the data holds {total_rows}"})
     for ref in refs[:STATS_SAMPLE]:
         index = int(ref.locator)
-        if not (root / ref.path).is_file():
+        try:
+            episode = LeRobotEpisode(ref, root, meta)
+        except MemoryError:
+            raise
+        except Exception:  # the worker opening it reports the same failure as F101
             continue
-        episode = LeRobotEpisode(ref, root, meta)
         for name in numeric:
             path = canonical_name(name)
-            if path not in episode.arrays:
+            if path not in episode.arrays or np.dtype(episode.arrays[path].dtype).kind not in "biuf":
                 continue
             arr = episode.read(path).astype(np.float64)
-            arr = arr.reshape(len(arr), -1)
             if not len(arr):
                 continue
+            arr = arr.reshape(len(arr), -1)
             found = {"min": arr.min(axis=0), "max": arr.max(axis=0), "mean": arr.mean(axis=0),
                      "std": arr.std(axis=0)}
             declared = (per_episode.get(index) or {}).get(name) or {}
@@ -172,15 +226,40 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
                                           f"data (recomputed on {len(arr)} frames)"})
             g = glob.get(name) or {}
             tol = ATOL + RTOL * np.abs(found["max"])
-            if "min" in g and np.asarray(g["min"], dtype=np.float64).ravel().shape == found["min"].shape \
-                    and (np.asarray(g["min"], dtype=np.float64).ravel() > found["min"] + tol).any():
+            g_min, g_max = _numbers(g.get("min")), _numbers(g.get("max"))
+            if g_min is not None and g_min.shape == found["min"].shape and (g_min > found["min"] + tol).any():
                 facts["problems"].append({"feature": name, "episode": ref.id, "message":
                                           f"meta/stats.json min of {name} is above values in {ref.id}"})
-            if "max" in g and np.asarray(g["max"], dtype=np.float64).ravel().shape == found["max"].shape \
-                    and (np.asarray(g["max"], dtype=np.float64).ravel() < found["max"] - tol).any():
+            if g_max is not None and g_max.shape == found["max"].shape and (g_max < found["max"] - tol).any():
                 facts["problems"].append({"feature": name, "episode": ref.id, "message":
                                           f"meta/stats.json max of {name} is below values in {ref.id}"})
     return facts
+
+
+def _numbers(value) -> np.ndarray | None:
+    """A declared statistic as a flat float array, or None when it is not numbers."""
+    if value is None:
+        return None
+    try:
+        return np.asarray(value, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        return None
+
+
+def _first_number(value) -> int | None:
+    arr = _numbers(value)
+    if arr is None or not arr.size or not np.isfinite(arr[0]):
+        return None
+    return int(arr[0])
+
+
+def _count(value) -> int | None:
+    """An episode metadata count (length, row index), or None when it is not a whole number."""
+    try:
+        f = float(value)
+    except (TypeError, ValueError, OverflowError):
+        return None
+    return int(f) if np.isfinite(f) and f.is_integer() else None
 
 
 def _video_mismatches(root: Path, meta: Meta, refs, key: str, rows: dict[int, int], missing: set[str]) -> list[str]:
@@ -203,7 +282,9 @@ def _video_mismatches(root: Path, meta: Meta, refs, key: str, rows: dict[int, in
             continue
         frames = sum(rows.get(i, 0) for i in indices)
         if meta.v3:
-            ends = [float(meta.episodes.get(i, {}).get(f"videos/{key}/to_timestamp", 0.0)) for i in indices]
+            ends = [e for e in (_numbers(meta.episodes.get(i, {}).get(f"videos/{key}/to_timestamp", 0.0))
+                                for i in indices) if e is not None and e.size == 1]
+            ends = [float(e[0]) for e in ends]
             if fps and ends and found.duration_s + 1.0 / fps < max(ends) - 1e-6:
                 out.append(f"{rel}: video lasts {found.duration_s:.3f} s but episodes in it are declared up to "
                            f"{max(ends):.3f} s")
@@ -228,14 +309,18 @@ def gather(root: Path, meta: Meta, refs) -> dict:
     for index, ep in sorted(meta.episodes.items()):
         declared = ep.get("length")
         found = rows.get(index, 0)
-        if declared is not None and int(declared) != found:
-            lengths.append({"episode": f"episode_{index:06d}", "declared": int(declared), "found": found})
+        if declared is not None and _count(declared) != found:
+            lengths.append({"episode": f"episode_{index:06d}", "found": found,
+                            "declared": _count(declared) if _count(declared) is not None else repr(declared)})
         if meta.v3 and "dataset_from_index" in ep and "dataset_to_index" in ep:
-            span = int(ep["dataset_to_index"]) - int(ep["dataset_from_index"])
+            a, b = _count(ep["dataset_from_index"]), _count(ep["dataset_to_index"])
+            span = b - a if a is not None and b is not None else \
+                f"{ep['dataset_from_index']!r}:{ep['dataset_to_index']!r}"
             if span != found:
                 lengths.append({"episode": f"episode_{index:06d}", "declared": span, "found": found,
                                 "what": "dataset_from_index:dataset_to_index"})
     total_rows = sum(rows.values())
+    listed = {r.path for r in refs}
     facts = {
         "format": "lerobot",
         "version": meta.version,
@@ -245,6 +330,8 @@ def gather(root: Path, meta: Meta, refs) -> dict:
                   sum(v["declared"] for v in videos.values())},
         "episode_indices": sorted(set(meta.episodes) | set(rows)),
         "unreadable": unreadable,
+        # An unreadable file no listed episode points to is seen by no worker: format_level says it.
+        "unreadable_unlisted": {rel: why for rel, why in unreadable.items() if rel not in listed},
         "lengths": lengths,
         "videos": videos,
         "shapes": _shapes(root, meta, refs),
@@ -253,6 +340,7 @@ def gather(root: Path, meta: Meta, refs) -> dict:
     # The driver is done with the data: a decoded file left cached here would sit in its memory
     # for the whole run while the workers read their own copies.
     _TABLES.clear()
+    close_files()
     import pyarrow as pa
 
     pa.default_memory_pool().release_unused()  # mimalloc keeps freed pages otherwise (~50 MB here)
