@@ -406,3 +406,81 @@ def test_clock_rules():
     drift = np.arange(50) / 9.5
     p = clock_problem(drift, 10.0, 2.0)
     assert p["code"] == "T108" and p["frames"] == [0, 49]  # 5 % slow: both ends drift past a quarter period
+
+
+# -- two exports to one OUT at once -----------------------------------------------------------------
+
+def _export_child(argv: list[str], stop_at: str) -> None:
+    import os
+
+    from democli.version import STOP_ENV
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    os.dup2(devnull, 2)
+    os.environ[STOP_ENV] = stop_at
+    from democli.cli.app import app
+
+    try:
+        app(argv, prog_name="democli", standalone_mode=True)
+    except SystemExit as e:
+        os._exit(e.code if isinstance(e.code, int) else 1)
+    os._exit(0)
+
+
+def _stopped(pid: int) -> bool:
+    with open(f"/proc/{pid}/stat", "rb") as f:
+        return f.read().rsplit(b")", 1)[1].split()[0] == b"T"
+
+
+def test_two_exports_to_one_out_one_proceeds_the_other_names_the_holder(version, tmp_path):
+    """The first export freezes (SIGSTOP at its first sidecar) holding OUT's lock; the second,
+    run meanwhile, is refused naming the holder's pid; the first then finishes as if alone."""
+    import multiprocessing as mp
+    import os
+    import signal
+    import socket
+    import time
+
+    from typer.testing import CliRunner
+
+    from democli.cli.app import app
+
+    out = tmp_path / "lerobot"
+    argv = ["export", str(version), "--to", "lerobot", "-o", str(out), "-j", "0"]
+    first = mp.get_context("fork").Process(target=_export_child, args=(argv, "sidecar:1"))
+    first.start()
+    try:
+        deadline = time.monotonic() + 60
+        while not _stopped(first.pid):
+            assert first.exitcode is None and time.monotonic() < deadline, "the first export never paused"
+            time.sleep(0.01)
+        r = CliRunner().invoke(app, argv)
+        assert r.exit_code == 2
+        assert r.output == (f"Error: {out} is being written by another democli run "
+                            f"(pid {first.pid} on {socket.gethostname()})\n"
+                            "  wait for it to finish, or remove the lock file if that process is gone\n")
+        assert not out.exists()
+    finally:
+        os.kill(first.pid, signal.SIGCONT)
+        first.join(60)
+    assert first.exitcode == 0
+    assert (out / "export.json").is_file() and (out / "reports" / "export.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no lock, no tmp
+    assert CliRunner().invoke(app, argv).exit_code == 2  # now it exists: a third needs --force
+
+
+def test_an_export_and_a_version_writer_take_the_same_lock(version, tmp_path):
+    import os
+
+    from democli.errors import LockedError
+    from democli.version import VersionWriter, build_manifest
+
+    out = tmp_path / "out"
+    with VersionWriter(out) as writer:
+        with pytest.raises(LockedError, match=rf"^{out} is being written by another democli run \(pid {os.getpid()} "):
+            export(version, to="lerobot", out=out, run=RunOptions(workers=0, cache_dir=None))
+        writer.commit(build_manifest(name="x", contract={"name": "c", "version": "1", "sha256": "0" * 64},
+                                     parent=None, stage={"command": "validate", "options": {}, "democli": "0"},
+                                     sidecars={}, episodes=[]))
+    assert not (tmp_path / ".out.lock").exists()

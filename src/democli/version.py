@@ -46,21 +46,25 @@ _FORCE_HINT = "pass --force to replace it, or choose another -o"
 # The crash-test hook (tests/test_crash.py, docs/security.md): DEMOCLI_KILL_AT="POINT:N" makes
 # this process SIGKILL itself the N-th time it reaches POINT, so a test can stop a run at an exact
 # step (after N results merged, N files linked, during the manifest write, between the renames)
-# instead of racing a timer. Unset, it costs one environment lookup per point.
+# instead of racing a timer. DEMOCLI_STOP_AT="POINT:N" sends SIGSTOP instead: the run freezes there
+# (holding whatever it holds, e.g. OUT's lock) until the test sends SIGCONT. Unset, each costs one
+# environment lookup per point.
 KILL_ENV = "DEMOCLI_KILL_AT"
-_reached: dict[str, int] = {}
+STOP_ENV = "DEMOCLI_STOP_AT"
+_reached: dict[tuple[str, str], int] = {}
 
 
 def crash_point(name: str) -> None:
-    spec = os.environ.get(KILL_ENV)
-    if not spec:
-        return
-    point, _, n = spec.rpartition(":")
-    if point != name:
-        return
-    _reached[name] = _reached.get(name, 0) + 1
-    if str(_reached[name]) == n:
-        os.kill(os.getpid(), signal.SIGKILL)
+    for env, sig in ((KILL_ENV, signal.SIGKILL), (STOP_ENV, signal.SIGSTOP)):
+        spec = os.environ.get(env)
+        if not spec:
+            continue
+        point, _, n = spec.rpartition(":")
+        if point != name:
+            continue
+        _reached[env, name] = _reached.get((env, name), 0) + 1
+        if str(_reached[env, name]) == n:
+            os.kill(os.getpid(), sig)
 
 
 def canonical_json(obj) -> bytes:
@@ -327,34 +331,29 @@ def _drop_inherited_locks() -> None:
 os.register_at_fork(after_in_child=_drop_inherited_locks)
 
 
-class VersionWriter:
-    """Write one version into a temporary folder beside OUT; rename it into place on commit.
+class OutputLock:
+    """The lock that guards OUT against a second writer: ``.OUT.lock`` beside it.
 
-    Locking: the lock file is created with O_EXCL and carries {"pid", "host"} for messages and
-    for refusing a writer on another host, but the real guard is an flock on it. The kernel
-    drops an flock when its holder dies (SIGKILL included), so taking over a stale lock is
-    just acquiring the flock on the file that is still linked at the lock path: there is no
-    rename or unlink by the newcomer, hence no moment where two processes both own it. A
-    releaser unlinks the file while still holding the flock, and an acquirer that finds its
-    inode no longer at the path starts again.
+    The lock file is created with O_EXCL and carries {"pid", "host"} for messages and for
+    refusing a writer on another host, but the real guard is an flock on it. The kernel drops
+    an flock when its holder dies (SIGKILL included), so taking over a stale lock is just
+    acquiring the flock on the file that is still linked at the lock path: there is no rename
+    or unlink by the newcomer, hence no moment where two processes both own it. A releaser
+    unlinks the file while still holding the flock, and an acquirer that finds its inode no
+    longer at the path starts again (it may have flocked the unlinked file while a third
+    process created and locked a new one). Every writer of an output (versions, exports) takes
+    this lock; held, it is not inherited by forked workers.
     """
 
-    def __init__(self, out: Path, *, force: bool = False):
-        self.out = Path(out)
-        self.force = force
-        self._abs = Path(os.path.abspath(out))
-        base = self._abs.parent
-        self.lock_path = base / f".{self._abs.name}.lock"
-        self.root = base / f".{self._abs.name}.tmp-{os.getpid()}"
-        self.cleaned: list[Path] = []
-        self._sidecars: set[str] = set()
-        self._lock_fd: int | None = None
-        self._state = "new"
+    def __init__(self, out: Path, shown: Path | None = None):
+        absolute = Path(os.path.abspath(out))
+        self.path = absolute.parent / f".{absolute.name}.lock"
+        self.shown = Path(out) if shown is None else shown
+        self._fd: int | None = None
 
-    # -- lock --------------------------------------------------------------------------
     def _locked(self, holder: dict) -> LockedError:
         return LockedError(
-            f"{self.out} is being written by another democli run "
+            f"{self.shown} is being written by another democli run "
             f"(pid {holder.get('pid', '?')} on {holder.get('host', '?')})",
             hint="wait for it to finish, or remove the lock file if that process is gone")
 
@@ -368,32 +367,32 @@ class VersionWriter:
 
     def _same_inode(self, fd: int) -> bool:
         try:
-            st = os.stat(self.lock_path)
+            st = os.stat(self.path)
         except FileNotFoundError:
             return False
         mine = os.fstat(fd)
         return (st.st_dev, st.st_ino) == (mine.st_dev, mine.st_ino)
 
-    def _acquire(self) -> None:
+    def acquire(self) -> None:
         me = {"pid": os.getpid(), "host": socket.gethostname()}
         for _ in range(100):
             try:
-                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
             except FileExistsError:
                 try:
-                    fd = os.open(self.lock_path, os.O_RDWR)
+                    fd = os.open(self.path, os.O_RDWR)
                 except FileNotFoundError:
                     continue  # released between our two opens
             try:
                 if self._own(fd, me):
-                    self._lock_fd = fd
+                    self._fd = fd
                     _held_locks.add(fd)
                     return
             except BaseException:
                 os.close(fd)
                 raise
             os.close(fd)
-        raise LockedError(f"{self.out}: could not take the lock {self.lock_path}",
+        raise LockedError(f"{self.shown}: could not take the lock {self.path}",
                           hint="another democli run keeps taking and releasing it; retry")
 
     def _own(self, fd: int, me: dict) -> bool:
@@ -422,16 +421,43 @@ class VersionWriter:
         os.fsync(fd)
         return True
 
-    def _release(self) -> None:
-        fd, self._lock_fd = self._lock_fd, None
+    def release(self) -> None:
+        fd, self._fd = self._fd, None
         if fd is None:
             return
         _held_locks.discard(fd)
         try:
             if self._same_inode(fd):
-                os.unlink(self.lock_path)
+                os.unlink(self.path)
         finally:
             os.close(fd)
+
+    def __enter__(self) -> "OutputLock":
+        self.acquire()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        self.release()
+        return False
+
+
+class VersionWriter:
+    """Write one version into a temporary folder beside OUT; rename it into place on commit.
+
+    Locked by an ``OutputLock`` from enter to exit.
+    """
+
+    def __init__(self, out: Path, *, force: bool = False):
+        self.out = Path(out)
+        self.force = force
+        self._abs = Path(os.path.abspath(out))
+        base = self._abs.parent
+        self._lock = OutputLock(self._abs, shown=self.out)
+        self.lock_path = self._lock.path
+        self.root = base / f".{self._abs.name}.tmp-{os.getpid()}"
+        self.cleaned: list[Path] = []
+        self._sidecars: set[str] = set()
+        self._state = "new"
 
     # -- lifecycle -----------------------------------------------------------------------
     def __enter__(self) -> "VersionWriter":
@@ -440,7 +466,7 @@ class VersionWriter:
         with self._guard():
             try:
                 self._abs.parent.mkdir(parents=True, exist_ok=True)
-                self._acquire()
+                self._lock.acquire()
                 self._clean_leftovers()
                 if os.path.lexists(self._abs):
                     if not self.force:
@@ -452,7 +478,7 @@ class VersionWriter:
                                                 hint="remove it yourself, or choose another -o")
                 self.root.mkdir()
             except BaseException:
-                self._release()
+                self._lock.release()
                 raise
         self._state = "open"
         return self
@@ -465,7 +491,7 @@ class VersionWriter:
             if self._state != "committed":
                 shutil.rmtree(self.root, ignore_errors=True)
         finally:
-            self._release()
+            self._lock.release()
         if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:
             raise self._write_error(exc) from exc  # e.g. from an HDF5 writer given path()
         if exc is None and self._state != "committed":

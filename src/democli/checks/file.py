@@ -117,3 +117,21 @@ def link_outside():
     Not followed unless ``--follow-symlinks`` is given (for DVC, git-annex or NAS layouts
     that link into a store you trust).
     """
+
+
+@rule("F109", "file.chunk_too_large", "error")
+def chunk_too_large(view: EpisodeView):
+    """A compressed dataset's chunks would each decompress to over 256 MiB: a chunk bomb.
+
+    HDF5 decompresses a whole chunk to read any element of it, so a few KB of gzip'd zeros
+    can declare a chunk of gigabytes (a "chunk bomb"), and a careless writer that stores a
+    whole episode as one chunk makes every frame read cost the whole episode. A compressed
+    chunk over ``MAX_CHUNK_BYTES`` (256 MiB, over 20 times a 1080p RGB frame) is refused
+    from its declared chunk shape and dtype, before anything is read.
+    Bad: ``create_dataset("q", shape=(T, 7), chunks=(T, 7), compression="gzip")`` for a huge T.
+    Good: one frame, or a few, per chunk; rechunk with ``h5repack -l KEY:CHUNK=1x480x640x3``.
+    """
+    for path, blocked in sorted(view.episode.blocked.items()):
+        if blocked.reason == "chunk":
+            yield Hit(path, f"{path}: {blocked.message}; rechunk it to a frame or a few per chunk: "
+                            f"h5repack -l {path}:CHUNK=DIMxDIM... IN.h5 OUT.h5")

@@ -82,7 +82,7 @@ def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     for r in repairs:
         if r not in REPAIRS:
             raise UsageError(f"--repair: unknown repair {r!r}; choose from {', '.join(REPAIRS)}")
-    inp = open_input(Path(input_path), input_format)
+    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
     if out is not None:
         require_version(inp, "clean")
     resolved = resolve_contract(inp, contract, new_contract)
@@ -90,8 +90,9 @@ def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     checks = "reused"
     if report is None:
         checks = "rerun"
+        # validate reports a raw folder's links that lead outside it (F108), as clean must.
         report = validate(Path(input_path), contract=contract, input_format=input_format,
-                          new_contract=new_contract, run=run).report
+                          follow_symlinks=run.follow_symlinks, new_contract=new_contract, run=run).report
 
     frames = {e["id"]: e["frames"] for e in inp.manifest["episodes"]} if inp.manifest else {}
     by_episode: dict[str, list[dict]] = {}

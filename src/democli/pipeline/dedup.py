@@ -17,6 +17,7 @@ from democli.formats import Input, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
                               resolve_contract, run_map, write_version)
+from democli.pipeline.links import outside_link_findings
 from democli.stages import dedup as stage
 
 KEEP = ("first", "best")
@@ -69,11 +70,11 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
         raise UsageError(f"--keep must be one of {', '.join(KEEP)}; got {keep!r}")
     if not exact_resolution > 0 or not near_threshold >= 0:
         raise UsageError("--exact-resolution must be above 0 and --near-threshold 0 or more")
-    inp = open_input(Path(input_path), input_format)
+    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
     if out is not None:
         require_version(inp, "dedup")
     resolved = _contract_info(inp, contract, new_contract)
-    other = open_input(Path(against), "auto") if against is not None else None
+    other = open_input(Path(against), "auto", follow_symlinks=run.follow_symlinks) if against is not None else None
 
     ctx = stage.FingerprintContext(str(inp.root), exact_resolution)
     prints = run_map(stage.fingerprint, ctx, list(inp.refs), run, _failure)
@@ -139,7 +140,9 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
         findings.append({"code": code, "severity": REGISTRY[code].severity, "episode": ids[a], "key": None,
                          "frames": None, "message": f"{what} of {ids[b]}{suffix}",
                          "twin": ids[b], "distance": round(d, 6)})
-    findings.sort(key=lambda f: (f["episode"], f["code"], f["twin"]))
+    findings += _unread(items, inp, Path(input_path), other, against, resolved)
+    # --against's own problems (no episode of IN) first, then by episode.
+    findings.sort(key=lambda f: (f["episode"] is not None, f["episode"] or "", f["code"], f.get("twin", "")))
     removed = []
     for i, (j, d) in sorted(removed_idx.items(), key=lambda kv: ids[kv[0]]):
         kind = kinds[(min(i, j), max(i, j))] if (min(i, j), max(i, j)) in kinds else "near"
@@ -149,14 +152,14 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
                                    + (" (--against dataset)" if protected[j] else ""),
                         "kept": ids[j], "distance": round(d, 6),
                         "score": round(scores[i], 6) if scores is not None else None, "metrics": {}})
-    with_errors = {f["episode"] for f in findings if f["severity"] == "error"}
-    with_warnings = {f["episode"] for f in findings if f["severity"] == "warning"}
+    with_errors = {f["episode"] for f in findings if f["severity"] == "error" and f["episode"] is not None}
+    with_warnings = {f["episode"] for f in findings if f["severity"] == "warning" and f["episode"] is not None}
     counts: dict[str, int] = {}
     for f in findings:
         counts[f["code"]] = counts.get(f["code"], 0) + 1
     info = resolved.contract.info() if resolved else {"name": "(none)", "version": "-", "sha256": None}
     report = {"democli": __version__, "stage": "dedup", "contract": info,
-              "episodes": {"checked": len(inp.refs), "with_errors": len(with_errors),
+              "episodes": {"checked": len(inp.refs) + len(inp.outside_links), "with_errors": len(with_errors),
                            "with_warnings": len(with_warnings)},
               "counts": dict(sorted(counts.items())), "findings": findings,
               "skipped": skipped, "near_threshold": near_threshold, "exact_resolution": exact_resolution,
@@ -165,10 +168,39 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
     if out is not None:
         result.out = Path(out)
         options = {"exact_resolution": exact_resolution, "near_threshold": near_threshold, "keep": keep,
-                   "against": other.manifest["name"] if other is not None and other.manifest else
-                   (Path(against).name if against is not None else None)}
+                   "against": _name(other, against) if other is not None else None}
         result.cleaned = _write(inp, Path(out), resolved, report, removed, options, run.force)
     return result
+
+
+def _unread(items: list[tuple[str, dict]], inp: Input, input_path: Path, other: Input | None,
+            against: Path | None, resolved) -> list[dict]:
+    """F106 for each episode whose fingerprint could not be read and F108 for each link left
+    out: none of them was compared, so a duplicate among them would go unseen. An --against
+    episode's finding has no episode (its id is not one of IN's) and names the folder instead."""
+    severity = REGISTRY["F106"].severity
+    contract = resolved.contract if resolved is not None else None
+    out = []
+    for origin, p in items:
+        if "error" not in p:
+            continue
+        if origin == "":
+            out.append({"code": "F106", "severity": severity, "episode": p["id"], "key": None, "frames": None,
+                        "message": f"reading the episode failed: {p['error']}; not compared for duplicates"})
+        else:
+            out.append({"code": "F106", "severity": severity, "episode": None, "key": None, "frames": None,
+                        "message": f"--against {_name(other, against)}: reading episode {p['id']} failed: "
+                                   f"{p['error']}; not compared for duplicates"})
+    out += outside_link_findings(inp, input_path, contract)
+    if other is not None:
+        out += outside_link_findings(other, f"the --against folder {_name(other, against)}", contract,
+                                     episodes=False)
+    return out
+
+
+def _name(other: Input, against: Path) -> str:
+    """How the --against dataset is named in what dedup writes: never a machine path."""
+    return other.manifest["name"] if other.manifest else Path(against).name
 
 
 @dataclass(frozen=True)

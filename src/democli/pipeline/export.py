@@ -9,7 +9,6 @@ format's writer reads the episodes one at a time.
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import shutil
@@ -20,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from democli import __version__
-from democli.errors import InputError, LockedError, OutputExistsError, UsageError
+from democli.errors import InputError, OutputExistsError, UsageError
 from democli.executors import Failure
 from democli.exporters import (
     CODECS,
@@ -38,6 +37,7 @@ from democli.exporters.vectors import Layout, clock_problem, layout_of, read_fra
 from democli.formats import open_episode, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import RunOptions, resolve_contract, run_map
+from democli.pipeline.links import outside_link_findings
 from democli.pipeline.split import base_report
 
 SPLIT_ORDER = ("train", "val", "test")
@@ -123,39 +123,41 @@ def _concat_stats(parts, per_key: dict[str, dict]) -> dict[str, list]:
 
 
 class _Output:
-    """OUT written into ``.OUT.tmp-PID`` beside it under an flock, renamed into place on success."""
+    """OUT written into ``.OUT.tmp-PID`` beside it under OUT's lock (the one versions take),
+    renamed into place on success."""
 
     def __init__(self, out: Path, force: bool):
+        from democli.version import OutputLock
+
         self.out = Path(os.path.abspath(out))
         self.shown = Path(out)
         self.force = force
         self.tmp = self.out.parent / f".{self.out.name}.tmp-{os.getpid()}"
-        self.lock_path = self.out.parent / f".{self.out.name}.lock"
-        self._fd: int | None = None
+        self._lock = OutputLock(self.out, shown=self.shown)
+        self.lock_path = self._lock.path
+        self.cleaned: list[Path] = []
 
     def __enter__(self) -> Path:
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise LockedError(f"{self.shown} is being written by another democli run",
-                              hint="wait for it to finish") from None
-        self._fd = fd
         from democli.version import clean_leftovers
 
-        # Before the OUT check: a --force export killed between its renames is rolled back first.
-        self.cleaned = clean_leftovers(self.out)
-        if os.path.lexists(self.out):
-            if not self.force:
-                self._release()
-                raise OutputExistsError(f"{self.shown} already exists", hint="pass --force to replace it")
-            if not ((self.out / EXPORT_MANIFEST).is_file() or (self.out.is_dir() and not any(self.out.iterdir()))):
-                self._release()
-                raise OutputExistsError(f"{self.shown} exists and is not a democli export",
-                                        hint="remove it yourself, or choose another -o")
-        self.tmp.mkdir()
+        # Named at enter: an output built before a fork belongs to the child.
+        self.tmp = self.out.parent / f".{self.out.name}.tmp-{os.getpid()}"
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self._lock.acquire()
+        try:
+            # Before the OUT check: a --force export killed between its renames is rolled back first.
+            self.cleaned = clean_leftovers(self.out)
+            if os.path.lexists(self.out):
+                if not self.force:
+                    raise OutputExistsError(f"{self.shown} already exists", hint="pass --force to replace it")
+                if not ((self.out / EXPORT_MANIFEST).is_file()
+                        or (self.out.is_dir() and not any(self.out.iterdir()))):
+                    raise OutputExistsError(f"{self.shown} exists and is not a democli export",
+                                            hint="remove it yourself, or choose another -o")
+            self.tmp.mkdir()
+        except BaseException:
+            self._lock.release()
+            raise
         return self.tmp
 
     def commit(self) -> None:
@@ -170,18 +172,11 @@ class _Output:
         crash_point("committed")
         shutil.rmtree(old, ignore_errors=True)
 
-    def _release(self) -> None:
-        if self._fd is not None:
-            try:
-                os.unlink(self.lock_path)
-            except FileNotFoundError:
-                pass
-            os.close(self._fd)
-            self._fd = None
-
     def __exit__(self, exc_type, exc, tb) -> bool:
-        shutil.rmtree(self.tmp, ignore_errors=True)
-        self._release()
+        try:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+        finally:
+            self._lock.release()
         return False
 
 
@@ -221,7 +216,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                          hint="drop --video")
     if chunk < 1 or history < 1:
         raise UsageError("--chunk and --history must be at least 1")
-    inp = open_input(Path(input_path), input_format)
+    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
     resolved = resolve_contract(inp, contract, new_contract, Path(input_path))
     c = resolved.contract
     layout = layout_of(c)
@@ -270,7 +265,9 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
     refused = [{"code": p["code"], "severity": "error", "episode": i, "key": "timestamps", "frames": None,
                 "message": f"refused from the export: {p['message']}"} for i, p in off]
     refs = [r for r in refs if not by_id[r.id]["clock"]]
-    checked = len(refs) + len(refused)
+    # A raw folder's links out of it were left out by open_input; the report says so (no paths: it is in OUT).
+    checked = len(refs) + len(refused) + len(inp.outside_links)
+    refused = sorted(refused + outside_link_findings(inp, None, c), key=lambda f: f["episode"])
     if not any(r.id in train for r in refs):
         raise UsageError(f"{input_path}: every train episode is off the {layout.hz:g} Hz export clock",
                          hint="resample them with democli clean --repair resample")

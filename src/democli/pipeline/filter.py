@@ -16,6 +16,7 @@ from democli.formats import open_episode, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
                               resolve_contract, run_map, write_version)
+from democli.pipeline.links import outside_link_findings
 from democli.pipeline.split import base_report, same_episodes_plan
 from democli.stages import filter as stage
 from democli.stages.metrics import episode_metrics, parse_weights
@@ -72,7 +73,7 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
         raise UsageError(f"--drop-bottom must be at least 0 and below 1, got {drop_bottom:g}")
     w = parse_weights(weights)
     run = run or RunOptions()
-    inp = open_input(Path(input_path), input_format)
+    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
     if out is not None:
         require_version(inp, "filter")
     resolved = resolve_contract(inp, contract, new_contract)
@@ -80,7 +81,9 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
     raw = run_map(measure, FilterContext(str(inp.root), c), list(inp.refs), run, _failed)
     findings = [{"code": "F106", "severity": "error", "episode": r["id"], "key": None, "frames": None,
                  "message": f"reading the episode failed: {r['error']}; kept, unscored"}
-                for r in sorted(raw, key=lambda r: r["id"]) if r.get("error")]
+                for r in raw if r.get("error")]
+    links = outside_link_findings(inp, input_path, c)
+    findings = sorted(findings + links, key=lambda f: f["episode"])
     records = stage.prepare([{**r, "annotation": _annotation(inp.root, r["id"])} for r in raw if not r.get("error")])
     decisions = stage.decide(records, w, drop_bottom, keep_failures)
     operators = stage.operator_report(records, c.min_operator_success, c.max_duration_variance)
@@ -111,7 +114,7 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
                             "metrics": {**r["metrics"], **{k: v for k, v in entry.items() if k != "metrics"}}})
     quality = {"democli": __version__, "weights": w, "drop_bottom": drop_bottom, "keep_failures": keep_failures,
                "episodes": episodes_q, "operators": operators, "coverage": coverage}
-    report = base_report("filter", c, len(raw), findings)
+    report = base_report("filter", c, len(raw) + len(inp.outside_links), findings)
     counts = {"failure": sum(1 for x in removed if x["reason"] == "failure"),
               "score": sum(1 for x in removed if x["reason"] == "score")}
     report["filter"] = {"kept": len(episodes_q), "removed": counts, "operators": operators,

@@ -16,6 +16,7 @@ from democli.formats import Input, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref,
                               require_version, resolve_contract, run_map, write_version)
+from democli.pipeline.links import outside_link_findings
 from democli.stages import split as stage
 from democli.version import MANIFEST, read_manifest
 
@@ -162,7 +163,7 @@ def split(input_path: Path, *, out: Path | None = None, contract: Path | None = 
           input_format: str = "auto", run: RunOptions | None = None) -> SplitResult:
     """Assign every episode of input_path to a split (DESIGN §6); with ``out``, write the version."""
     run = run or RunOptions()
-    inp = open_input(Path(input_path), input_format)
+    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
     if out is not None:
         require_version(inp, "split")
     resolved = resolve_contract(inp, contract, new_contract)
@@ -179,8 +180,11 @@ def split(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     doc = stage.splits_document(result, policy, __version__)
     findings = [{"code": "F106", "severity": "error", "episode": f["id"], "key": None, "frames": None,
                  "message": f"reading the episode failed: {f['error']}; assigned by its id alone"}
-                for f in sorted(facts, key=lambda f: f["id"]) if f.get("error")]
-    report = base_report("split", resolved.contract, len(result), findings)
+                for f in facts if f.get("error")]
+    # A link left out is not assigned: the split is of the episodes that were read.
+    links = outside_link_findings(inp, input_path, resolved.contract)
+    findings = sorted(findings + links, key=lambda f: f["episode"])
+    report = base_report("split", resolved.contract, len(result) + len(inp.outside_links), findings)
     kept = sum(1 for i in result if i in old)
     report["split"] = {
         "counts": doc["counts"], "groups": len(groups), "policy": policy.to_dict(),

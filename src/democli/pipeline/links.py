@@ -1,0 +1,42 @@
+"""Episode files of a raw folder that are symbolic links leading outside it (F108).
+
+``open_input`` leaves such a file out of the run unless ``--follow-symlinks``; a stage that
+reads a raw folder reports each one, so a link is never dropped without a word. (A version's
+links are refused later, in ``pipeline.run_map``, as the stage's read failure.)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from democli.formats import Input, episode_id
+
+
+def link_message(rel: str, root: Path | str | None = None) -> str:
+    where = str(root) if root is not None else "the input folder"
+    return (f"{rel} is a symbolic link to a file outside {where}; not followed "
+            "(pass --follow-symlinks to follow it)")
+
+
+def outside_link_findings(inp: Input, root: Path | str | None = None, contract=None, *,
+                          episodes: bool = True) -> list[dict[str, Any]]:
+    """One F108 finding per link ``inp`` left out, sorted by file, at the contract's severity.
+
+    ``root`` is the folder as the user named it, for the message (None: "the input folder",
+    for reports written into an output, which hold no machine paths). ``episodes=False`` for
+    a folder other than IN's (dedup's --against): its ids are not IN's episodes, so the
+    finding names the file in its message only.
+    """
+    from democli.checks import REGISTRY
+
+    if not inp.outside_links:
+        return []
+    severity = REGISTRY["F108"].severity
+    if contract is not None:
+        severity = dict(contract.rules).get("F108", severity)
+        if severity == "off":
+            return []
+    return [{"code": "F108", "severity": severity, "episode": episode_id(rel) if episodes else None,
+             "key": None, "frames": None, "message": link_message(rel, root)}
+            for rel in sorted(inp.outside_links)]
