@@ -370,9 +370,8 @@ def _targets(results: dict) -> list[str]:
         out.append(_target(r is not None and r <= 1.5, f"validate -j 2 within 1.5x of the h5py loop at "
                            f"{v['episodes']} synthetic episodes: {r:.2f}x", "per episode (8 ms in one "
                            "worker): ~2.4 ms HDF5 link index and dataset properties, ~1 ms hashing the whole "
-                           "file (xxh3-128 over every byte, pixels included: a report-only run still needs the "
-                           "result cache key and the episode hash, which `append` reads from validate's "
-                           "results), ~3 ms rule arithmetic; plus ~0.7-1 s fixed start-up, which dominates at "
+                           "file (xxh3-128 over every byte, pixels included; now skipped by a report-only "
+                           "--no-cache run, as the bench runs it), ~3 ms rule arithmetic; plus ~0.7-1 s fixed start-up, which dominates at "
                            "200 episodes. The h5py loop reads no pixels and runs no rules"))
     return out
 

@@ -179,11 +179,9 @@ def test_a_symlink_out_of_the_version_is_not_read(split_version, stage):
         return
     refused = [f for f in json.loads(r.stdout)["findings"]
                if f["episode"] == "episode_000001" and "symbolic link" in f["message"]]
-    if stage == "dedup":  # dedup's report does not carry read failures; it must not read it either
-        assert r.exit_code in (0, 1)
-    else:
-        assert [f["severity"] for f in refused] == ["error"]
-        assert "--follow-symlinks" in refused[0]["message"]
+    assert r.exit_code == 1
+    assert [(f["code"], f["severity"]) for f in refused] == [("F106", "error")]
+    assert "--follow-symlinks" in refused[0]["message"]
     out = split_version.parent / "out"
     r = stage_run(stage, split_version, "-o", str(out))
     if stage == "clean":  # clean drops what it cannot read
@@ -216,6 +214,119 @@ def test_a_link_whose_content_the_manifest_vouches_for_is_read(split_version, st
     assert r.exit_code == 0, r.output
     assert "symbolic link" not in r.output
     assert "episode_000001" in [e["id"] for e in json.loads((out / "dataset.json").read_text())["episodes"]]
+
+
+# -- symbolic links out of a raw folder: reported (F108), not silently left out ---------------
+
+RAW_LINK_MESSAGE = "episode_000004.h5 is a symbolic link to a file outside {raw}; not followed " \
+                   "(pass --follow-symlinks to follow it)"
+
+
+@pytest.fixture
+def raw_with_link(tmp_path, clean_sample):
+    """Four episodes, and episode_000004.h5 a link to a copy of episode_000002 outside the folder."""
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    shutil.copy(clean_sample / "contract.yaml", raw)
+    for i in range(4):
+        shutil.copy(clean_sample / f"episode_{i:06d}.h5", raw)
+    outside = tmp_path / "store" / "episode_000004.h5"
+    outside.parent.mkdir()
+    shutil.copy(clean_sample / "episode_000002.h5", outside)
+    (raw / "episode_000004.h5").symlink_to(os.path.relpath(outside, raw))
+    return raw
+
+
+def raw_run(stage, raw, *extra):
+    # A raw folder has no splits.json: normalize is asked for statistics over every episode.
+    argv = READING_STAGES[stage] + (["--all-episodes"] if stage == "normalize" else [])
+    r = CliRunner().invoke(app, [argv[0], str(raw), *argv[1:], "-j", "0", "--report-format", "json", *extra])
+    assert r.exit_code in (0, 1), r.output
+    return r, json.loads(r.stdout)
+
+
+@pytest.mark.parametrize("stage", ["clean", "dedup", "filter", "split", "normalize"])
+def test_a_raw_folders_link_out_is_reported(raw_with_link, stage):
+    r, report = raw_run(stage, raw_with_link)
+    links = [f for f in report["findings"] if f["code"] == "F108"]
+    assert links == [{"code": "F108", "severity": "error", "episode": "episode_000004", "key": None,
+                      "frames": None, "message": RAW_LINK_MESSAGE.format(raw=raw_with_link)}]
+    assert r.exit_code == 1  # an error finding fails a report-only run
+    assert report["episodes"]["checked"] == 5 and report["episodes"]["with_errors"] >= 1
+    if stage == "dedup":  # not read, so its duplicate of episode_000002 is not seen
+        assert [f["code"] for f in report["findings"]] == ["F108"]
+    if stage == "split":
+        assert sum(report["split"]["counts"].values()) == 4
+
+
+@pytest.mark.parametrize("stage", ["clean", "dedup", "filter", "split", "normalize"])
+def test_a_raw_folders_link_out_is_read_with_follow_symlinks(raw_with_link, stage):
+    r, report = raw_run(stage, raw_with_link, "--follow-symlinks")
+    assert "symbolic link" not in r.output
+    assert report["episodes"]["checked"] == 5
+    if stage == "dedup":  # read: it is an exact duplicate of episode_000002
+        assert [(f["code"], f["episode"], f["twin"]) for f in report["findings"]] == \
+            [("Q301", "episode_000004", "episode_000002")]
+    if stage == "split":
+        assert sum(report["split"]["counts"].values()) == 5
+    if stage == "filter":
+        assert report["filter"]["kept"] + sum(report["filter"]["removed"].values()) == 5
+    if stage == "normalize":  # the statistics are over all five episodes
+        assert report["normalize"]["episodes"] == "all"
+
+
+def test_a_contract_can_turn_f108_off_on_every_stage(raw_with_link):
+    contract = raw_with_link / "contract.yaml"
+    text = contract.read_text()
+    assert "\nrules: {}" in text
+    contract.write_text(text.replace("\nrules: {}", "\nrules: {F108: off}"))
+    for stage in ("clean", "filter", "split", "dedup", "normalize"):
+        _, report = raw_run(stage, raw_with_link)
+        assert "F108" not in [f["code"] for f in report["findings"]], stage
+        assert report["episodes"]["checked"] == 5, stage  # turned off, still counted, still not read
+
+
+def test_an_export_of_a_raw_folder_reports_the_link_it_left_out(raw_with_link):
+    out = raw_with_link.parent / "out"
+    r = CliRunner().invoke(app, ["export", str(raw_with_link), "--to", "lerobot", "-o", str(out), "-j", "0"])
+    assert r.exit_code == 0, r.output
+    report = json.loads((out / "reports" / "export.json").read_text())
+    assert [(f["code"], f["episode"], f["message"]) for f in report["findings"]] == [
+        ("F108", "episode_000004", RAW_LINK_MESSAGE.format(raw="the input folder"))]
+    assert report["export"]["episodes"] == 4
+    r = CliRunner().invoke(app, ["export", str(raw_with_link), "--to", "lerobot", "-o", str(out), "-j", "0",
+                                 "--force", "--follow-symlinks"])
+    assert r.exit_code == 0, r.output
+    report = json.loads((out / "reports" / "export.json").read_text())
+    assert report["findings"] == [] and report["export"]["episodes"] == 5
+
+
+def test_dedup_reports_an_episode_it_cannot_read(raw_with_link):
+    (raw_with_link / "episode_000001.h5").write_bytes(b"not an HDF5 file\n" * 64)
+    _, report = raw_run("dedup", raw_with_link, "--follow-symlinks")
+    unread = [f for f in report["findings"] if f["code"] == "F106"]
+    assert [(f["episode"], f["severity"]) for f in unread] == [("episode_000001", "error")]
+    assert unread[0]["message"].startswith("reading the episode failed: ")
+    assert unread[0]["message"].endswith("; not compared for duplicates")
+    assert report["episodes"]["with_errors"] == 1 and report["skipped"] == ["episode_000001"]
+
+
+def test_dedup_reports_what_it_cannot_read_in_the_against_dataset(tmp_path, raw_with_link, clean_sample):
+    against = tmp_path / "against"
+    against.mkdir()
+    shutil.copy(clean_sample / "contract.yaml", against)
+    shutil.copy(clean_sample / "episode_000010.h5", against)
+    (against / "episode_000011.h5").write_bytes(b"not an HDF5 file\n" * 64)
+    (against / "episode_000012.h5").symlink_to(os.path.relpath(tmp_path / "store" / "episode_000004.h5", against))
+    _, report = raw_run("dedup", raw_with_link, "--against", str(against))
+    # No episode for the --against dataset's: its ids are not IN's.
+    assert [(f["code"], f["episode"]) for f in report["findings"]] == [("F106", None), ("F108", None),
+                                                                       ("F108", "episode_000004")]
+    assert report["findings"][0]["message"].startswith("--against against: reading episode episode_000011 failed")
+    assert report["findings"][1]["message"] == ("episode_000012.h5 is a symbolic link to a file outside the "
+                                                "--against folder against; not followed (pass --follow-symlinks "
+                                                "to follow it)")
+    assert report["episodes"]["with_errors"] == 1
 
 
 # -- chunk shapes that make reading one frame decompress gigabytes ------------------------------
@@ -269,10 +380,16 @@ def test_a_chunk_under_the_bound_is_read(tmp_path, clean_sample):
         assert not ep.read("observations/depth_front").any()
 
 
-@pytest.mark.xfail(strict=True, reason="needs rule F109 file.chunk_too_large in checks/file.py, which the "
-                                       "checks developer owns: it must report Blocked entries of reason 'chunk'")
 def test_a_chunk_bomb_is_an_f_finding(tmp_path, clean_sample):
+    import time
+
     data, episode = one_episode(tmp_path, clean_sample)
     add_chunk_bomb(episode)
-    report = validate(data, run=run_opts()).report
-    assert ("F109", "observations/depth_front") in codes(report)
+    start = time.monotonic()
+    report = validate(data, run=run_opts(max_memory_mb=1024)).report
+    assert time.monotonic() - start < 30
+    # Reported once, by F109 alone: not as a crash (F106), a read error (F105) or a missing key.
+    assert codes(report) == [("F109", "observations/depth_front")]
+    message = report["findings"][0]["message"]
+    assert message.startswith("observations/depth_front: compressed chunks of shape (")
+    assert "MiB each (limit 256 MiB)" in message and "h5repack -l observations/depth_front:CHUNK=" in message

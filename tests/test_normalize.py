@@ -152,3 +152,31 @@ def test_image_stats_equal_numpy_on_the_sampled_frames(versions):
         np.testing.assert_allclose(np.array(f[name]).ravel(), ref, rtol=1e-6, atol=1e-12)
     for name, q in stage.QUANTILES.items():
         np.testing.assert_allclose(np.array(f[name]).ravel(), np.quantile(x, q, axis=0), atol=1e-9)
+
+
+def test_histogram_merge_with_outliers_is_exact_and_order_free():
+    """Bins far outside the declared range spill past the dense window; totals stay exact."""
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-0.9, 0.9, (6000, 3))
+    x[::97, 0] = 1e6        # far beyond any window: the sparse overflow
+    x[5:400, 1] += 3.0      # a few episodes past the range: the window widens
+    x[-50:, 2] = -5.0
+    f = stage.plan_feature("actions/a", "vector", "mean_std", (-1.0, 1.0), None, 3)
+    chunks = np.array_split(x, 40)
+    results = []
+    for order in (range(40), rng.permutation(40)):
+        acc = stage.Accumulator(f)
+        for i in order:
+            acc.add(stage.vector_partial(f, chunks[i]))
+        bins = np.floor((x - np.asarray(f.origin)) / np.asarray(f.width)).astype(np.int64)
+        for d in range(3):
+            keys, counts = np.unique(bins[:, d], return_counts=True)
+            got_keys, got_counts = acc.hist.occupied(d)
+            assert got_keys.tolist() == keys.tolist() and got_counts.tolist() == counts.tolist()
+        results.append(acc.result())
+    assert acc.hist.overflow, "the 1e6 values should not fit the dense window"
+    for name in stage.QUANTILES:
+        assert results[0][name] == results[1][name]
+    for name, q in stage.QUANTILES.items():
+        for d in range(3):
+            check_quantile(x[:, d], results[0][name][d], q, f.width[d])

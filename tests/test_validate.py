@@ -199,3 +199,36 @@ def test_against_reports_copies_of_existing_episodes(tmp_path, clean_sample):
     report = validate(batch, against=version, run=run_opts()).report   # no contract.yaml in the batch
     assert [(f["code"], f["episode"]) for f in report["findings"]] == [("Q304", "episode_000090")]
     assert "episode_000009" in report["findings"][0]["message"]
+
+
+def test_report_only_run_skips_hashes_and_reports_the_same(tmp_path, faulty_sample):
+    plain = validate(faulty_sample, run=run_opts())
+    hashed = validate(faulty_sample, hashes=True, run=run_opts())
+    cached = validate(faulty_sample, run=run_opts(cache_dir=tmp_path / "cache"))
+    assert json.dumps(plain.report, sort_keys=True) == json.dumps(hashed.report, sort_keys=True)
+    assert json.dumps(plain.report, sort_keys=True) == json.dumps(cached.report, sort_keys=True)
+    assert plain.episode_facts and all(f["hash"] is None for f in plain.episode_facts)
+    without = [{k: f[k] for k in ("id", "frames", "bytes")} for f in plain.episode_facts]
+    assert without == [{k: f[k] for k in ("id", "frames", "bytes")} for f in hashed.episode_facts]
+    validate(faulty_sample, out=tmp_path / "v1", run=run_opts())
+    manifest = json.loads((tmp_path / "v1" / "dataset.json").read_text())["episodes"]
+    recorded = {e["id"]: e["hash"] for e in manifest}
+    assert all(h and h.startswith("xxh3_128:") for h in recorded.values())
+    assert {f["id"]: f["hash"] for f in hashed.episode_facts} == recorded
+    assert {f["id"]: f["hash"] for f in cached.episode_facts} == recorded
+
+
+def test_append_without_a_cache_still_records_hashes(tmp_path):
+    from democli.pipeline.append import append
+    from democli.synth import synthesize
+    from democli.version import file_hash
+
+    run = run_opts(workers=0)
+    synthesize(tmp_path / "raw", episodes=3, seed=5, faults="none")
+    synthesize(tmp_path / "batch", episodes=2, seed=6, faults="none")
+    validate(tmp_path / "raw", out=tmp_path / "v1", run=run)
+    result = append(tmp_path / "v1", tmp_path / "batch", out=tmp_path / "v2", id_prefix="b__", run=run)
+    manifest = {e["id"]: e for e in json.loads((tmp_path / "v2" / "dataset.json").read_text())["episodes"]}
+    for new_id in result.added:
+        path = tmp_path / "batch" / f"{new_id.removeprefix('b__')}.h5"
+        assert manifest[new_id]["hash"] == file_hash(path)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import warnings
 from typing import TYPE_CHECKING
 
 from democli.checks.base import Finding, Hit, dataset_rule, frames_text, rule, run_hits
@@ -173,8 +172,8 @@ def constant_dimension(view: EpisodeView):
         arr = view.values(path)
         if arr is None or len(arr) == 0:
             continue
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN column is V101's
-            lo, hi = np.nanmin(arr, axis=0), np.nanmax(arr, axis=0)
+        # What nanmin/nanmax compute, without their all-NaN warning (that column is V101's)
+        # and the cost of silencing it on every key of every episode.
+        lo, hi = np.fmin.reduce(arr, axis=0), np.fmax.reduce(arr, axis=0)
         partial[path] = (lo.tolist(), hi.tolist(), int(len(arr)))
     return partial

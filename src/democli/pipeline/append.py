@@ -35,10 +35,10 @@ def append(version: Path, batch: Path, *, out: Path, id_prefix: str = "", contra
     if id_prefix and ("/" in id_prefix or "\x00" in id_prefix or id_prefix.startswith(".")):
         raise UsageError(f"--id-prefix {id_prefix!r} must be usable in a file name")
     checked = validate(Path(batch), contract=Path(resolved.source) if contract is None else contract,
-                       new_contract=True, run=run)
+                       new_contract=True, hashes=True, follow_symlinks=run.follow_symlinks, run=run)  # the new manifest entries need them
     # Every new episode joins, findings and all, as with validate -o: clean decides what goes.
     report = {**checked.report, "stage": "append"}
-    fresh = open_input(Path(batch))
+    fresh = open_input(Path(batch), follow_symlinks=run.follow_symlinks)
     existing = {e["id"] for e in base.manifest["episodes"]}
     episodes = [dict(e) for e in base.manifest["episodes"]]
     files = {e["source"]["path"]: base.root / e["source"]["path"] for e in base.manifest["episodes"]}

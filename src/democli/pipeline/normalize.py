@@ -17,6 +17,7 @@ from democli.formats import Input, open_episode, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
                               resolve_contract, run_map_ordered, write_version)
+from democli.pipeline.links import outside_link_findings
 from democli.pipeline.split import base_report, same_episodes_plan
 from democli.stages import normalize as stage
 
@@ -111,12 +112,13 @@ def normalize(input_path: Path, *, out: Path | None = None, contract: Path | Non
               run: RunOptions | None = None) -> NormalizeResult:
     """Statistics over the train episodes of input_path (DESIGN §6); with ``out``, write the version."""
     run = run or RunOptions()
-    inp = open_input(Path(input_path), input_format)
+    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
     if out is not None:
         require_version(inp, "normalize")
     resolved = resolve_contract(inp, contract, new_contract)
     ids, which = _train_ids(inp, all_episodes)
-    refs = [ref for ref in inp.refs if ref.id in set(ids)]
+    wanted = set(ids)
+    refs = [ref for ref in inp.refs if ref.id in wanted]
     features = _plan(inp, resolved.contract, refs[0])
     refs = sorted(refs, key=lambda ref: ref.id)
     accs = {f.path: stage.Accumulator(f) for f in features}
@@ -156,7 +158,10 @@ def normalize(input_path: Path, *, out: Path | None = None, contract: Path | Non
                    "scale": "uint8 colour divided by 255; depth in its own units"},
         "zero_variance": zero, "zero_variance_policy": stage.ZERO_VARIANCE_POLICY,
     }
-    report = base_report("normalize", resolved.contract, len(refs), findings)
+    # A link left out of a raw folder is named, never dropped without a word (F108).
+    findings = sorted(findings + outside_link_findings(inp, input_path, resolved.contract),
+                      key=lambda f: (f["episode"] is not None, f["episode"] or ""))
+    report = base_report("normalize", resolved.contract, len(refs) + len(inp.outside_links), findings)
     report["normalize"] = {"episodes": which, "features": sorted(feats), "zero_variance": zero}
     res = NormalizeResult(report, stats)
     if out is not None:

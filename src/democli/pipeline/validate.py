@@ -24,20 +24,20 @@ class ValidateResult:
     input_format: str
     cached: int
     cleaned: list[Path] = field(default_factory=list)
-    episode_facts: list[dict[str, Any]] = field(default_factory=list)  # id, hash, frames, bytes
+    episode_facts: list[dict[str, Any]] = field(default_factory=list)  # id, hash (None unless hashed), frames, bytes
 
     @property
     def episodes(self) -> int:
         return self.report["episodes"]["checked"]
 
 
-def _worker_failure(root: Path):
+def _worker_failure(root: Path, hashes: bool):
     def convert(unit: tuple[EpisodeRef, ...], failure: Failure) -> dict:
         results = []
         for ref in unit:
             path = root / ref.path
             try:
-                size, digest = path.stat().st_size, file_hash(path) if ref.locator is None else None
+                size, digest = path.stat().st_size, file_hash(path) if ref.locator is None and hashes else None
             except OSError:
                 size, digest = 0, None
             results.append(failure_result(ref, "F106", f"reading {ref.path}{' ' + ref.locator if ref.locator else ''}"
@@ -50,13 +50,22 @@ def _worker_failure(root: Path):
 def validate(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
              input_format: str = "auto", select: tuple[str, ...] = (), ignore: tuple[str, ...] = (),
              deep: bool = False, follow_symlinks: bool = False, new_contract: bool = False,
-             against: Path | None = None, run: RunOptions | None = None) -> ValidateResult:
+             against: Path | None = None, hashes: bool | None = None,
+             run: RunOptions | None = None) -> ValidateResult:
     """Check every episode of input_path; with ``out``, write the first version folder.
 
     ``against``: an existing version; its frozen contract is the default, and episodes of
-    the input that duplicate one of its episodes are reported (Q304)."""
+    the input that duplicate one of its episodes are reported (Q304).
+    ``hashes``: put each episode's content hash in ``episode_facts``. By default only when
+    something keeps it: with ``out`` (the manifest) or a result cache (its key); a
+    report-only run without a cache skips hashing (the report holds no hash). A caller that
+    reads the hashes of a report-only run (append) passes True."""
     run = run or RunOptions()
-    inp = open_input(Path(input_path), input_format, follow_symlinks=follow_symlinks)
+    if hashes is None:
+        hashes = out is not None or run.cache_dir is not None
+    elif out is not None and not hashes:
+        raise UsageError("validate -o records every episode's hash in the manifest; hashes=False cannot be used with out")
+    inp = open_input(Path(input_path), input_format, follow_symlinks=follow_symlinks or run.follow_symlinks)
     if against is not None:
         require_version(open_input(Path(against)), "validate --against")
         if contract is None:
@@ -67,9 +76,9 @@ def validate(input_path: Path, *, out: Path | None = None, contract: Path | None
     if out is not None:
         _refuse_inside(Path(input_path), Path(out))
     ctx = CheckContext(str(inp.root), resolved.contract, deep,
-                       str(run.cache_dir) if run.cache_dir is not None else None)
+                       str(run.cache_dir) if run.cache_dir is not None else None, hashes)
     # A unit is one episode, or every record of a TFRecord shard (it cannot seek to one).
-    unit_results = run_map(check_unit, ctx, units(inp.refs), run, _worker_failure(inp.root))
+    unit_results = run_map(check_unit, ctx, units(inp.refs), run, _worker_failure(inp.root, hashes))
     results = [r for u in unit_results for r in u["results"]]
     results += [failure_result(EpisodeRef(episode_id(rel), rel), "F108",
                                f"{rel} is a symbolic link to a file outside {input_path}; not followed "

@@ -86,13 +86,23 @@ def vector_partial(feature: Feature, arr: np.ndarray) -> dict[str, Any] | None:
         return None  # a wrongly shaped key is S102's business
     x = x - origin
     out = _moments(x)
-    bins = np.floor(x / width).astype(np.int64)
-    hist = []
-    for d in range(x.shape[1]):
-        keys, counts = np.unique(bins[:, d], return_counts=True)
-        hist.append([keys.tolist(), counts.tolist()])
-    out["hist"] = hist
+    out["hist"] = _column_counts(np.floor(x / width).astype(np.int64))
     return out
+
+
+def _column_counts(bins: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(dim, bin, count) of every occupied bin of a (N, D) array, sorted by dim then bin.
+
+    One flat triple instead of a list per dimension: the driver adds it to its dense
+    histogram in a handful of numpy calls, whatever the number of dimensions.
+    """
+    runs = np.sort(bins.T, axis=1)  # (D, N)
+    dims, n = runs.shape
+    start = np.ones(runs.shape, dtype=bool)
+    start[:, 1:] = runs[:, 1:] != runs[:, :-1]  # every row opens a run, so no run spans two dims
+    pos = np.flatnonzero(start)
+    counts = np.diff(np.append(pos, dims * n))
+    return pos // n, runs.ravel()[pos], counts.astype(np.int64)
 
 
 def image_partial(feature: Feature, episode, path: str, frames: int) -> dict[str, Any] | None:
@@ -116,15 +126,103 @@ def image_partial(feature: Feature, episode, path: str, frames: int) -> dict[str
         out = {"n": int(n), "mean": mean.tolist(), "m2": m2.tolist(),
                "min": [float(levels[np.argmax(p)]) for p in present],
                "max": [float(levels[255 - np.argmax(p[::-1])]) for p in present],
-               "hist": [[list(range(256)), counts[c].astype(np.int64).tolist()] for c in range(channels)]}
-        return _sparse(out)
+               "hist": _level_counts(counts)}
+        return out
     return vector_partial(feature, raw)
 
 
-def _sparse(partial: dict[str, Any]) -> dict[str, Any]:
-    partial["hist"] = [[[k for k, c in zip(keys, counts) if c], [c for c in counts if c]]
-                       for keys, counts in partial["hist"]]
-    return partial
+def _level_counts(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (dim, bin, count) triple of a (C, 256) table of level counts, empty levels left out."""
+    dims, levels = np.nonzero(counts)
+    return dims.astype(np.int64), levels.astype(np.int64), counts[dims, levels].astype(np.int64)
+
+
+WINDOW_CAP = 4 * HIST_BINS  # dense bins per dimension at most; bins beyond go to a sparse overflow
+
+
+class Histogram:
+    """Integer counts of (dimension, bin) pairs: a dense window plus a sparse overflow.
+
+    Bins near the grid's origin (every bin of in-range data) are counted in a dense
+    (D, span) int64 array, so adding an episode is a few numpy calls; a bin too far out to
+    widen the window within WINDOW_CAP (a wild outlier) goes to the overflow, merged by
+    sorting. Counts are integers, so the totals, and every quantile, do not depend on the
+    order partials arrive in or on which bins were dense.
+    """
+
+    def __init__(self, dims: int):
+        self.dims = dims
+        self.base = 0
+        self.dense: np.ndarray | None = None  # (dims, span); column j counts bin base + j
+        self.overflow: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._overflow_size = 0
+
+    def add(self, dims: np.ndarray, keys: np.ndarray, counts: np.ndarray) -> None:
+        dims, keys, counts = (np.asarray(a, dtype=np.int64) for a in (dims, keys, counts))
+        if keys.size == 0:
+            return
+        lo, hi = int(keys.min()), int(keys.max())
+        if self.dense is None or lo < self.base or hi >= self.base + self.dense.shape[1]:
+            self._widen(lo, hi)
+        assert self.dense is not None
+        span = self.dense.shape[1]
+        inside = (keys >= self.base) & (keys < self.base + span)
+        if not inside.all():
+            out = ~inside
+            self._spill(dims[out], keys[out], counts[out])
+            dims, keys, counts = dims[inside], keys[inside], counts[inside]
+        np.add.at(self.dense.reshape(-1), dims * span + (keys - self.base), counts)
+
+    def _widen(self, lo: int, hi: int) -> None:
+        if self.dense is not None:
+            lo, hi = min(lo, self.base), max(hi, self.base + self.dense.shape[1] - 1)
+        need = hi - lo + 1
+        if need > WINDOW_CAP:
+            if self.dense is None:  # the first episode alone is wider: start the window at its low end
+                self.base, self.dense = lo, np.zeros((self.dims, WINDOW_CAP), dtype=np.int64)
+            return
+        pad = min((WINDOW_CAP - need) // 2, need // 2 + 64)  # room to grow without copying each time
+        base, dense = lo - pad, np.zeros((self.dims, need + 2 * pad), dtype=np.int64)
+        if self.dense is not None:
+            at = self.base - base
+            dense[:, at:at + self.dense.shape[1]] = self.dense
+        self.base, self.dense = base, dense
+
+    def _spill(self, dims: np.ndarray, keys: np.ndarray, counts: np.ndarray) -> None:
+        self.overflow.append((dims, keys, counts))
+        self._overflow_size += keys.size
+        if len(self.overflow) > 1 and self._overflow_size > 4 * WINDOW_CAP:
+            self.overflow = [_merge_pairs(self.overflow)]
+            self._overflow_size = self.overflow[0][1].size
+
+    def occupied(self, d: int) -> tuple[np.ndarray, np.ndarray]:
+        """(bins, counts) of dimension d, ascending by bin, empty bins left out."""
+        keys, counts = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        if self.dense is not None:
+            nz = np.flatnonzero(self.dense[d])
+            keys, counts = nz + self.base, self.dense[d, nz]
+        if self.overflow:
+            pieces = [(np.zeros(keys.size, dtype=np.int64), keys, counts)]
+            for dims, more, n in self.overflow:
+                mine = dims == d
+                pieces.append((np.zeros(int(mine.sum()), dtype=np.int64), more[mine], n[mine]))
+            _, keys, counts = _merge_pairs(pieces)
+        return keys, counts
+
+
+def _merge_pairs(pieces: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sum the counts of equal (dim, bin) pairs; the result is sorted by dim, then bin."""
+    dims = np.concatenate([p[0] for p in pieces])
+    keys = np.concatenate([p[1] for p in pieces])
+    counts = np.concatenate([p[2] for p in pieces])
+    order = np.lexsort((keys, dims))
+    dims, keys, counts = dims[order], keys[order], counts[order]
+    if keys.size == 0:
+        return dims, keys, counts
+    start = np.ones(keys.size, dtype=bool)
+    start[1:] = (keys[1:] != keys[:-1]) | (dims[1:] != dims[:-1])
+    at = np.flatnonzero(start)
+    return dims[at], keys[at], np.add.reduceat(counts, at)
 
 
 class Accumulator:
@@ -137,7 +235,7 @@ class Accumulator:
         self.m2: np.ndarray | None = None
         self.min: np.ndarray | None = None
         self.max: np.ndarray | None = None
-        self.hist: list[dict[int, int]] = []
+        self.hist: Histogram | None = None
 
     def add(self, p: dict[str, Any] | None) -> None:
         if not p or p["n"] == 0:
@@ -146,7 +244,7 @@ class Accumulator:
         if self.mean is None:
             self.n, self.mean, self.m2 = p["n"], mean, m2
             self.min, self.max = np.asarray(p["min"]), np.asarray(p["max"])
-            self.hist = [dict() for _ in p["hist"]]
+            self.hist = Histogram(mean.size)
         elif mean.shape != self.mean.shape:
             return  # a wrongly shaped key is S102's business
         else:
@@ -157,30 +255,30 @@ class Accumulator:
             self.n = n
             self.min = np.minimum(self.min, p["min"])
             self.max = np.maximum(self.max, p["max"])
-        for h, (keys, counts) in zip(self.hist, p["hist"]):
-            for k, c in zip(keys, counts):
-                h[k] = h.get(k, 0) + c
+        assert self.hist is not None
+        self.hist.add(*p["hist"])
 
-    def quantile(self, d: int, q: float) -> float:
-        items = sorted(self.hist[d].items())
+    def quantile(self, d: int, q: float, occupied: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+        assert self.hist is not None
+        keys, counts = occupied if occupied is not None else self.hist.occupied(d)
+        seen_upto = np.cumsum(counts)
         rank = q * (self.n - 1)
         target = math.floor(rank)
-        seen = 0
-        for k, c in items:
-            seen += c
-            if seen > target:
-                if self.feature.kind == "image" and self.feature.width[d] == 1.0 / 255.0:
-                    centre = k / 255.0
-                    if rank > target:  # numpy interpolates toward the next order statistic
-                        nxt = k if seen > target + 1 else _next_key(items, k)
-                        centre += (rank - target) * (nxt - k) / 255.0
-                    return float(centre)
-                centre = (k + 0.5) * self.feature.width[d]
-                return float(min(max(centre, self.min[d]), self.max[d]) + self.feature.origin[d])
-        return float(self.max[d] + self.feature.origin[d])
+        i = int(np.searchsorted(seen_upto, target, side="right"))  # the first bin whose running count passes target
+        if i == keys.size:
+            return float(self.max[d] + self.feature.origin[d])
+        k, seen = int(keys[i]), int(seen_upto[i])
+        if self.feature.kind == "image" and self.feature.width[d] == 1.0 / 255.0:
+            centre = k / 255.0
+            if rank > target:  # numpy interpolates toward the next order statistic
+                nxt = k if seen > target + 1 else (int(keys[i + 1]) if i + 1 < keys.size else k)
+                centre += (rank - target) * (nxt - k) / 255.0
+            return float(centre)
+        centre = (k + 0.5) * self.feature.width[d]
+        return float(min(max(centre, self.min[d]), self.max[d]) + self.feature.origin[d])
 
     def result(self) -> dict[str, Any] | None:
-        if self.mean is None:
+        if self.mean is None or self.hist is None:
             return None
         std = np.sqrt(np.maximum(self.m2 / self.n, 0.0))
         std[self.max == self.min] = 0.0  # identical values: rounding in the mean must not invent spread
@@ -188,19 +286,13 @@ class Accumulator:
         origin = np.asarray(self.feature.origin)
         out = {"count": [int(self.n)], "mean": (self.mean + origin).tolist(), "std": std.tolist(),
                "min": (self.min + origin).tolist(), "max": (self.max + origin).tolist()}
+        occupied = [self.hist.occupied(d) for d in range(dims)]
         for name, q in QUANTILES.items():
-            out[name] = [self.quantile(d, q) for d in range(dims)]
+            out[name] = [self.quantile(d, q, occupied[d]) for d in range(dims)]
         if self.feature.kind in ("image", "depth"):
             for k in ("mean", "std", "min", "max", *QUANTILES):
                 out[k] = [[[v]] for v in out[k]]  # (C, 1, 1): broadcasts over H, W as LeRobot's
         return out
-
-
-def _next_key(items: list[tuple[int, int]], k: int) -> int:
-    for key, _ in items:
-        if key > k:
-            return key
-    return k
 
 
 def zero_variance(acc: Accumulator) -> list[int]:

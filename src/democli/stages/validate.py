@@ -30,10 +30,13 @@ class CheckContext:
     contract: Contract
     deep: bool
     cache_dir: str | None
+    hashes: bool = True  # hash every episode (a version's manifest, append); a cache always needs them
 
 
 def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = None) -> dict[str, Any]:
     """Findings (default severities), dataset-rule partials, hash, frames and bytes of one episode.
+
+    The hash is None when ``ctx.hashes`` is false and no cache is used.
 
     A one-episode file's hash is the file's; an episode inside a multi-episode source (a
     robomimic demo, a LeRobot episode, an RLDS record) is hashed on its arrays, so identical
@@ -46,7 +49,10 @@ def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = N
     # A multi-episode source's file hash only keys the cache (the episode is hashed on its
     # arrays): without a cache it is not needed, and with one it is computed once per file
     # per process, not once per episode (2,000 LeRobot episodes share three data files).
-    if ref.locator is not None and not cache.enabled:
+    # Without a cache and without a caller that records hashes (a report-only run), no
+    # episode is hashed at all: the report carries no hash, and hashing reads every byte.
+    hashes = ctx.hashes or cache.enabled  # a cached result must hold its hash for later runs
+    if not cache.enabled and (ref.locator is not None or not hashes):
         digest = None
     else:
         ident = (str(path), st.st_size, st.st_mtime_ns, st.st_ino, st.st_dev)
@@ -77,7 +83,7 @@ def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = N
         with episode:
             view = EpisodeView(episode, ctx.contract, ctx.deep)
             findings, partials = run_rules(view)
-            episode_hash = digest if ref.locator is None else content_hash(episode)
+            episode_hash = digest if ref.locator is None else (content_hash(episode) if hashes else None)
             result = {"hash": episode_hash, "frames": int(view.frames or 0),
                       "bytes": size if ref.locator is None else _episode_bytes(episode),
                       "findings": [f.to_dict() for f in findings], "partials": partials}
