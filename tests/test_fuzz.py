@@ -5,7 +5,7 @@ from __future__ import annotations
 import shutil
 
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from democli.contract import parse_contract
@@ -81,12 +81,6 @@ from democli.formats.tfrecord import masked_crc
 from conftest import shared_data
 
 FUZZ = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-# While the LeRobot reader still crashes, shrinking each failure would only cost minutes.
-FUZZ_NO_SHRINK = settings(FUZZ, phases=[Phase.explicit, Phase.reuse, Phase.generate])
-# Crashes these found in the LeRobot reader (formats/lerobot.py, lerobot_facts.py: another
-# developer's files); the minimal repros below are strict xfails until it is fixed.
-LEROBOT_CRASHES = pytest.mark.xfail(strict=False, reason="the LeRobot reader raises on some damaged inputs; "
-                                                         "see the strict repros below")
 
 
 def run_validate(folder, contract):
@@ -162,8 +156,7 @@ def test_the_lerobot_samples_validate_unmutated(lerobot_pristine, tmp_path_facto
 
 
 @pytest.mark.slow
-@LEROBOT_CRASHES
-@FUZZ_NO_SHRINK
+@FUZZ
 @given(data=st.data(), sample=st.sampled_from(["v30", "v21"]))
 def test_damaged_parquet_bytes_never_crash(data, sample, lerobot_pristine, tmp_path_factory):
     folders, contracts = lerobot_pristine
@@ -201,8 +194,7 @@ SCHEMA_OPS = ["drop", "rename", "as-string", "shorter-vectors", "nulls", "rows"]
 
 
 @pytest.mark.slow
-@LEROBOT_CRASHES
-@FUZZ_NO_SHRINK
+@FUZZ
 @given(data=st.data(), sample=st.sampled_from(["v30", "v21"]), op=st.sampled_from(SCHEMA_OPS))
 def test_a_parquet_schema_unlike_info_json_never_crashes(data, sample, op, lerobot_pristine, tmp_path_factory):
     import pyarrow.parquet as pq
@@ -216,8 +208,6 @@ def test_a_parquet_schema_unlike_info_json_never_crashes(data, sample, op, lerob
     run_validate(folder, contracts[sample])
 
 
-@pytest.mark.xfail(strict=True, reason="formats/lerobot.py reports a declared feature absent from the parquet "
-                                       "file only as the contract's S101, not as an F204 against info.json")
 @pytest.mark.parametrize("sample", ["v30", "v21"])
 def test_a_missing_feature_column_is_a_clear_finding(lerobot_pristine, tmp_path_factory, sample):
     """info.json declares observation.state; the parquet file does not hold it."""
@@ -251,8 +241,6 @@ def test_a_feature_of_another_shape_or_dtype_is_a_clear_finding(lerobot_pristine
     assert any("observation.state holds frames of shape" in m and "info.json declares" in m for m in f204), f204
 
 
-@pytest.mark.xfail(strict=True, reason="formats/lerobot_facts.py _stats casts a column to float64 without "
-                                       "checking its type: a string column is a ValueError, not an F204")
 def test_repro_a_string_column_where_info_json_declares_floats(lerobot_pristine, tmp_path_factory):
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -266,8 +254,6 @@ def test_repro_a_string_column_where_info_json_declares_floats(lerobot_pristine,
     run_validate(folder, contracts["v30"])
 
 
-@pytest.mark.xfail(strict=True, reason="formats/lerobot.py opens data parquet files with pyarrow outside a "
-                                       "try: a truncated file raises ArrowInvalid instead of an F finding")
 def test_repro_a_truncated_data_parquet_file(lerobot_pristine, tmp_path_factory):
     folders, contracts = lerobot_pristine
     folder = fresh_copy(folders["v30"], tmp_path_factory)
@@ -277,8 +263,7 @@ def test_repro_a_truncated_data_parquet_file(lerobot_pristine, tmp_path_factory)
 
 
 @pytest.mark.slow
-@LEROBOT_CRASHES
-@FUZZ_NO_SHRINK
+@FUZZ
 @given(data=st.data(), sample=st.sampled_from(["v30", "v21"]))
 def test_a_mutated_info_json_never_crashes(data, sample, lerobot_pristine, tmp_path_factory):
     folders, contracts = lerobot_pristine
@@ -376,9 +361,6 @@ def test_forged_tfrecord_framing_is_a_finding_or_error(rlds_pristine, tmp_path_f
         assert any(f["code"].startswith("F") for f in findings), findings
 
 
-@pytest.mark.xfail(strict=True, reason="formats/lerobot.py trusts info.json's types and keys: features not "
-                                       "an object, or a v3.0 layout without codebase_version, raise instead "
-                                       "of an F finding or an InputError")
 @pytest.mark.parametrize("edit", ["features-not-an-object", "no-codebase-version"])
 def test_repro_info_json_of_the_wrong_shape(lerobot_pristine, tmp_path_factory, edit):
     folders, contracts = lerobot_pristine
@@ -400,6 +382,8 @@ import os
 import re
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 from conftest import ROOT
 
@@ -407,12 +391,7 @@ FUZZ_DIR = ROOT / "fuzz"
 HARNESSES = ["canonical", "tfrecord", "lerobot", "contract", "manifest"]
 FUZZ_SECONDS = 15
 # Crashes found and not fixed yet, each in another developer's file (see fuzz/README.md).
-OPEN_CRASHES = {
-    "lerobot/empty-data-parquet.bin": "formats/lerobot_facts.py reads a data parquet file outside a try: "
-                                      "ArrowInvalid on an empty or truncated file",
-    "lerobot/info-json-data-path-to-no-file.json": "formats/lerobot.py lists episodes in a data file that "
-                                                   "does not exist; check_episode's stat() then raises",
-}
+OPEN_CRASHES: dict[str, str] = {}
 
 
 @pytest.fixture(scope="module")
@@ -439,13 +418,36 @@ def test_fuzz_regressions_replay(case, fuzz_corpus, request):
     common.guarded(harness.one_input)((FUZZ_DIR / "regressions" / case).read_bytes())
 
 
+def hangs():
+    return sorted(p.relative_to(FUZZ_DIR / "hangs").as_posix()
+                  for p in (FUZZ_DIR / "hangs").rglob("*") if p.is_file())
+
+
+def bounded_by_the_worker(episode_file: Path, tmp_path: Path) -> list[tuple[str, str]]:
+    """Validate one episode file the way the CLI does, in a worker under a 5 s limit."""
+    folder = tmp_path / "hang"
+    folder.mkdir()
+    shutil.copy(episode_file, folder / "episode_000000.h5")
+    shutil.copy(CONTRACT, folder / "contract.yaml")
+    report = validate(folder, run=RunOptions(workers=1, cache_dir=None, max_memory_mb=1024, timeout_s=5)).report
+    return [(f["code"], f["message"]) for f in report["findings"]]
+
+
+# Inputs on which the HDF5 C library itself never returns (atheris' in-process harness reports
+# them as libFuzzer timeouts). democli cannot interrupt a C call; the worker's time limit is the
+# defence, so each one must end as F106 (timeout) and the run go on.
+@pytest.mark.parametrize("case", hangs())
+def test_a_file_that_hangs_the_hdf5_library_is_f106_by_the_worker_time_limit(case, tmp_path):
+    t0 = time.monotonic()
+    findings = bounded_by_the_worker(FUZZ_DIR / "hangs" / case, tmp_path)
+    assert findings == [("F106", "reading episode_000000.h5 failed: exceeded 5 s (timeout)")]
+    assert time.monotonic() - t0 < 60
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", HARNESSES)
-def test_atheris_harness_finds_no_crash(name, fuzz_corpus, tmp_path, request):
+def test_atheris_harness_finds_no_crash(name, fuzz_corpus, tmp_path):
     pytest.importorskip("atheris")
-    if name == "lerobot":
-        request.applymarker(pytest.mark.xfail(strict=False, reason="open LeRobot reader crashes: "
-                                                                   + "; ".join(OPEN_CRASHES.values())))
     seeds = tmp_path / "corpus"
     shutil.copytree(fuzz_corpus / name, seeds)  # libFuzzer adds what it finds to this folder
     scratch = tmp_path / "scratch"  # the harness's work folders: libFuzzer exits without removing them
@@ -457,8 +459,17 @@ def test_atheris_harness_finds_no_crash(name, fuzz_corpus, tmp_path, request):
                         f"-artifact_prefix={tmp_path}/"], env=env, capture_output=True, text=True,
                        timeout=FUZZ_SECONDS + 120)
     done = re.search(r"Done (\d+) runs", r.stderr)
-    crashes = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(("crash-", "timeout-", "oom-")))
-    assert r.returncode == 0 and not crashes, (
+    crashes = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(("crash-", "oom-")))
+    for hang in sorted(p for p in tmp_path.iterdir() if p.name.startswith("timeout-")):
+        # An HDF5 file on which the library never returns is bounded by the worker (F106); any
+        # other harness's timeout, or one the worker limit does not end, is a bug.
+        if name != "canonical" or [c for c, _ in bounded_by_the_worker(hang, tmp_path / hang.name)] != ["F106"]:
+            crashes.append(hang.name)
+        else:
+            print(f"fuzz_{name}: {hang.name} hangs the HDF5 library; F106 by the worker time limit "
+                  f"(keep it under fuzz/hangs/{name}/)")
+    r_ok = r.returncode == 0 or (r.returncode == 70 and "libFuzzer: timeout" in r.stderr and not crashes)
+    assert r_ok and not crashes, (
         f"fuzz_{name} found {crashes}: copy it under fuzz/regressions/{name}/ and fix it\n{r.stderr[-3000:]}")
-    assert done and int(done[1]) > 0
-    print(f"fuzz_{name}: {done[1]} runs in {FUZZ_SECONDS} s")
+    assert done or "libFuzzer: timeout" in r.stderr
+    print(f"fuzz_{name}: {done[1] if done else 'stopped at a hang after some'} runs in {FUZZ_SECONDS} s")
