@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ from democli.pipeline.links import outside_link_findings
 from democli.pipeline.split import base_report, same_episodes_plan
 from democli.stages import filter as stage
 from democli.stages.metrics import episode_metrics, parse_weights
+from democli.annotations.sidecar import read as read_annotation
 
 
 @dataclass
@@ -49,17 +49,6 @@ def _failed(ref: EpisodeRef, failure: Failure) -> dict:
     return {"id": ref.id, "metadata": None, "metrics": {}, "error": failure.message}
 
 
-def _annotation(root: Path, eid: str) -> dict | None:
-    path = root / "annotations" / f"{eid}.json"
-    if not path.is_file():
-        return None
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except ValueError:
-        return None
-    return data if isinstance(data, dict) else None
-
-
 def _finding(code: str, key: str, message: str) -> dict[str, Any]:
     return {"code": code, "severity": "warning", "episode": None, "key": key, "frames": None, "message": message}
 
@@ -84,7 +73,7 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
                 for r in raw if r.get("error")]
     links = outside_link_findings(inp, input_path, c)
     findings = sorted(findings + links, key=lambda f: f["episode"])
-    records = stage.prepare([{**r, "annotation": _annotation(inp.root, r["id"])} for r in raw if not r.get("error")])
+    records = stage.prepare([{**r, "annotation": read_annotation(inp.root, r["id"])} for r in raw if not r.get("error")])
     decisions = stage.decide(records, w, drop_bottom, keep_failures)
     operators = stage.operator_report(records, c.min_operator_success, c.max_duration_variance)
     kept_records = [r for r in records if decisions[r["id"]]["dropped"] is None]

@@ -23,6 +23,7 @@ from democli.formats import open_episode, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import RunOptions, resolve_contract, run_map_ordered
 from democli.visual import accumulate as acc
+from democli.annotations.sidecar import read as read_annotation
 
 WORST = 10            # episodes with the most findings that get a section of their own
 TRACE_POINTS = 300    # samples per action dimension kept for a worst episode's plot
@@ -105,17 +106,6 @@ def _read_json(path: Path) -> Any:
     except (OSError, ValueError) as exc:
         raise InputError(f"{path} is not readable JSON: {exc}",
                          hint="democli verify VERSION re-checks the version's files") from None
-
-
-def _annotation(root: Path, eid: str) -> dict | None:
-    path = root / "annotations" / f"{eid}.json"
-    if not path.is_file():
-        return None
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except ValueError:
-        return None
-    return data if isinstance(data, dict) else None
 
 
 def _text(value: Any) -> str:
@@ -305,7 +295,7 @@ def report(version: Path, *, out: Path | None = None, contract: Path | None = No
         if "trace" in p:
             traces[p["id"]] = p["trace"]
         records.append({"id": p["id"], "metadata": p["metadata"], "metrics": p["metrics"], "frames": p["frames"],
-                        "annotation": _annotation(inp.root, p["id"]), "split": split})
+                        "annotation": read_annotation(inp.root, p["id"]), "split": split})
     document = _document(version, manifest, c, lineage_rows, findings, records, hists, per_split, ranges, grid,
                          quality, filter_removed, present, splits_doc, reports, stats, traces, failures)
     result = ReportResult(document, failures=failures)
