@@ -14,18 +14,16 @@ this run, and the RSS at each size (bounded by the workers' episodes: it should 
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import h5py
 import numpy as np
-import psutil
+
+from common import measure
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = ("observations/joint_positions", "observations/ee_pose", "actions/delta_ee")
@@ -46,32 +44,11 @@ def baseline(version: Path) -> None:
 
 
 def run_democli(version: Path, out: Path, workers: int) -> tuple[float, int]:
+    """Wall time (s) and peak RSS (bytes) of the driver and its workers."""
     shutil.rmtree(out, ignore_errors=True)
-    start = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "democli", "normalize", str(version), "--all-episodes",
-                              "-o", str(out), "-j", str(workers), "--report-format", "json"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
-    watched = psutil.Process(proc.pid)
-    peak = [0]
-
-    def sample() -> None:
-        while proc.poll() is None:
-            try:
-                rss = watched.memory_info().rss + sum(c.memory_info().rss
-                                                      for c in watched.children(recursive=True))
-                peak[0] = max(peak[0], rss)
-            except psutil.Error:
-                pass
-            time.sleep(0.02)
-
-    t = threading.Thread(target=sample)
-    t.start()
-    code = proc.wait()
-    t.join()
-    if code != 0:
-        raise SystemExit(f"democli normalize exited {code}")
-    return time.perf_counter() - start, peak[0]
+    run = measure([sys.executable, "-m", "democli", "normalize", str(version), "--all-episodes",
+                   "-o", str(out), "-j", str(workers), "--report-format", "json"], ok=(0,))
+    return run["s"], int(run["rss_mb"] * 2**20)
 
 
 def main() -> None:

@@ -21,13 +21,13 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import h5py
 import numpy as np
-import psutil
+
+from common import measure
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = ("timestamps", "observations/joint_positions", "observations/ee_pose", "actions/delta_ee", "actions/gripper")
@@ -44,31 +44,10 @@ def baseline(version: Path) -> None:
 
 
 def run_democli(version: Path, out: Path, workers: int) -> tuple[float, int]:
+    """Wall time (s) and peak RSS (bytes) of the driver and its workers."""
     out.unlink(missing_ok=True)
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    start = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "democli", "report", str(version), "-o", str(out),
-                             "-j", str(workers)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-    watched = psutil.Process(proc.pid)
-    peak = [0]
-
-    def sample() -> None:
-        while proc.poll() is None:
-            try:
-                rss = watched.memory_info().rss + sum(c.memory_info().rss
-                                                      for c in watched.children(recursive=True))
-                peak[0] = max(peak[0], rss)
-            except psutil.Error:
-                pass
-            time.sleep(0.02)
-
-    t = threading.Thread(target=sample)
-    t.start()
-    code = proc.wait()
-    t.join()
-    if code != 0:
-        raise SystemExit(f"democli report exited {code}")
-    return time.perf_counter() - start, peak[0]
+    run = measure([sys.executable, "-m", "democli", "report", str(version), "-o", str(out), "-j", str(workers)], ok=(0,))
+    return run["s"], int(run["rss_mb"] * 2**20)
 
 
 def prepare(work: Path, n: int, workers: int) -> Path:
