@@ -11,6 +11,7 @@ splits, the card, the atomic rename.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -33,6 +34,15 @@ class Mismatch(AssertionError):
 
 class ConsumerMissing(ImportError):
     """The real consumer of a format is not importable here; names the extra that gives it."""
+
+
+@contextmanager
+def consumer(name: str, install: str):
+    """Import a format's real consumer inside this block; if it is missing, say how to get it."""
+    try:
+        yield
+    except ImportError as exc:
+        raise ConsumerMissing(f"{name} is not importable ({exc}); install it with {install}") from None
 
 
 @dataclass(frozen=True)

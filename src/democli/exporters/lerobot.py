@@ -256,13 +256,10 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
 
 def verify(out: Path, source: Path) -> dict:
     """Load ``out`` with ``LeRobotDataset`` and compare every frame with the source version."""
-    try:
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    except ImportError as exc:
-        from democli.exporters import ConsumerMissing
+    from democli.exporters import consumer
 
-        raise ConsumerMissing(f"lerobot is not importable ({exc}); install it with "
-                              "pip install 'democli[lerobot]' (Python >= 3.12)") from None
+    with consumer("lerobot", "pip install 'democli[lerobot]' (Python >= 3.12)"):
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from democli.exporters.check import SourceEpisodes
 
     out = Path(out)

@@ -229,13 +229,10 @@ def _compare(eid: str, got: dict, src, images: dict) -> int:
 
 def verify(out: Path, source: Path) -> dict:
     """Read ``out`` with ``tfds.builder_from_directory`` (and ``tfds.builder``) and compare every value."""
-    try:
-        import tensorflow_datasets as tfds
-    except ImportError as exc:
-        from democli.exporters import ConsumerMissing
+    from democli.exporters import consumer
 
-        raise ConsumerMissing(f"tensorflow-datasets is not importable ({exc}); install it with "
-                              "pip install 'democli[rlds]'") from None
+    with consumer("tensorflow-datasets", "pip install 'democli[rlds]'"):
+        import tensorflow_datasets as tfds
     from democli.exporters.check import SourceEpisodes
 
     src = SourceEpisodes(source)

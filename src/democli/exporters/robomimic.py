@@ -104,14 +104,11 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
 
 def verify(out: Path, source: Path) -> dict:
     """Load ``out`` with robomimic's SequenceDataset (train and valid filter keys), compare every value."""
-    try:
+    from democli.exporters import consumer
+
+    with consumer("robomimic", "pip install 'democli[robomimic]'"):
         import robomimic.utils.obs_utils as obs_utils
         from robomimic.utils.dataset import SequenceDataset
-    except ImportError as exc:
-        from democli.exporters import ConsumerMissing
-
-        raise ConsumerMissing(f"robomimic is not importable ({exc}); install it with "
-                              "pip install 'democli[robomimic]'") from None
     import h5py
 
     from democli.exporters.check import SourceEpisodes
