@@ -21,12 +21,12 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import h5py
-import psutil
+
+from common import measure
 
 ROOT = Path(__file__).resolve().parent.parent
 DEMOCLI = [sys.executable, "-m", "democli"]
@@ -60,36 +60,8 @@ def baseline(folder: Path, deep: bool) -> int:
 
 def run_democli(args: list[str]) -> tuple[float, float]:
     """Wall time and peak RSS (MB, summed over the process tree) of one democli run."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    start = time.perf_counter()
-    proc = subprocess.Popen(DEMOCLI + args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    peak = 0.0
-    stop = threading.Event()
-
-    def sample():
-        nonlocal peak
-        try:
-            root = psutil.Process(proc.pid)
-        except psutil.NoSuchProcess:
-            return
-        while not stop.is_set():
-            try:
-                procs = [root] + root.children(recursive=True)
-                rss = sum(p.memory_info().rss for p in procs if p.is_running())
-                peak = max(peak, rss / 2**20)
-            except psutil.Error:
-                pass
-            time.sleep(0.02)
-
-    t = threading.Thread(target=sample, daemon=True)
-    t.start()
-    _, err = proc.communicate()
-    elapsed = time.perf_counter() - start
-    stop.set()
-    t.join()
-    if proc.returncode not in (0, 1):
-        raise SystemExit(f"democli failed ({proc.returncode}): {err.decode()[-2000:]}")
-    return elapsed, peak
+    run = measure(DEMOCLI + args)
+    return run["s"], run["rss_mb"]
 
 
 def stats(values: list[float]) -> str:
