@@ -83,3 +83,32 @@ def check_findings(code: str, report: dict, expected: list[dict], default_episod
         assert got["severity"] == REGISTRY[exp["code"]].severity
         findings.remove(got)
     assert findings == [], f"other findings fired besides {code}: {findings}"
+
+
+# Dataset rules fold each episode's partial into one as results stream in, in whatever order
+# the episodes finish: the findings must not depend on that order.
+DATASET_PARTIALS = {
+    "V201": [{"a": ([0.0, 1.0], [0.0, 2.0], 10), "b": ([1.0], [1.0], 10)},
+             {"a": ([0.0, 0.5], [0.0, 1.5], 5), "b": ([1.0, 2.0], [1.0, 2.0], 5)},  # b changes width
+             {"a": ([0.0, 3.0], [0.0, 3.0], 1)}],
+    "V202": [{"cam": ("d1", 10), "still": ("d2", 4), "moving": (None, 3)},
+             {"cam": ("d1", 5), "still": ("d2", 2), "moving": ("d3", 3)},
+             {"cam": ("d9", 5), "still": ("d2", 1)}],
+}
+DATASET_EXPECTED = {"V201": [("a", "dimension 0 of a is 0 in every frame of every episode (16 frames)")],
+                    "V202": [("still", "still shows the same frame in every frame of every episode (7 frames)")]}
+
+
+@pytest.mark.parametrize("code", sorted(c for c, r in REGISTRY.items() if r.scope == "dataset"))
+def test_dataset_rule_merge_is_order_independent(code):
+    import itertools
+
+    rule = REGISTRY[code]
+    outcomes = set()
+    for order in itertools.permutations(DATASET_PARTIALS[code]):
+        merged = None
+        for partial in order:
+            merged = rule.merge(merged, partial)
+        outcomes.add(tuple((f.key, f.message.split(":")[0]) for f in rule.finish(merged, None, rule.severity)))
+    assert outcomes == {tuple(DATASET_EXPECTED[code])}
+    assert list(rule.finish(None, None, rule.severity)) == []

@@ -10,6 +10,7 @@ import contextlib
 import errno
 import fcntl
 import hashlib
+import itertools
 import json
 import os
 import re
@@ -72,6 +73,22 @@ def canonical_json(obj) -> bytes:
             + "\n").encode("utf-8")
 
 
+def canonical_json_chunks(obj, size: int = 1 << 16):
+    """canonical_json's bytes in pieces of about ``size``: an indented dump is encoded in pure
+    Python, one small string per token, and joining those for a manifest of 5,000 episodes
+    costs several megabytes at once."""
+    encoder = json.JSONEncoder(sort_keys=True, indent=2, ensure_ascii=False, allow_nan=False)
+    pending, length = [], 0
+    for piece in itertools.chain(encoder.iterencode(obj), ("\n",)):
+        pending.append(piece)
+        length += len(piece)
+        if length >= size:
+            yield "".join(pending).encode("utf-8")
+            pending, length = [], 0
+    if pending:
+        yield "".join(pending).encode("utf-8")
+
+
 def _stream(path, h) -> None:
     # A reused buffer: reading into fresh bytes objects costs more than hashing them.
     buf = bytearray(_BLOCK)
@@ -122,9 +139,14 @@ def _fsync_dir(path) -> None:
         os.close(fd)
 
 
-def _write_file(path: Path, data: bytes) -> None:
+def _write_file(path: Path, data) -> None:
+    """Write bytes, or an iterable of bytes pieces, and fsync."""
     with open(path, "wb") as f:
-        f.write(data)
+        if isinstance(data, (bytes, bytearray)):
+            f.write(data)
+        else:
+            for piece in data:
+                f.write(piece)
         f.flush()
         os.fsync(f.fileno())
 
@@ -188,6 +210,10 @@ def bring_in(src: Path, dst: Path) -> str:
     return "reference"
 
 
+_ENTRY_KEYS = {"id", "source", "hash", "frames", "bytes"}
+_SOURCE_KEYS = {"path", "locator"}
+
+
 def build_manifest(*, name: str, contract: dict, parent: dict | None, stage: dict,
                    sidecars: dict[str, str], episodes: list[dict]) -> dict:
     eps, seen = [], set()
@@ -197,9 +223,14 @@ def build_manifest(*, name: str, contract: dict, parent: dict | None, stage: dic
                              hint="episode ids must be unique within a version (DESIGN §3)")
         seen.add(ep["id"])
         src = ep["source"]
-        eps.append({"id": ep["id"],
-                    "source": {"path": safe_relpath(src["path"]), "locator": src.get("locator")},
-                    "hash": ep["hash"], "frames": ep["frames"], "bytes": ep["bytes"]})
+        safe_relpath(src["path"])
+        # An entry already in the manifest's shape is kept, not copied: at 5,000 episodes each
+        # copy is another megabyte or two of the driver's peak.
+        if ep.keys() == _ENTRY_KEYS and src.keys() == _SOURCE_KEYS:
+            eps.append(ep)
+        else:
+            eps.append({"id": ep["id"], "source": {"path": src["path"], "locator": src.get("locator")},
+                        "hash": ep["hash"], "frames": ep["frames"], "bytes": ep["bytes"]})
     eps.sort(key=lambda e: e["id"])
     if parent is not None:
         _check_parent_path(parent["path"])
@@ -535,7 +566,8 @@ class VersionWriter:
         if rel != MANIFEST and rel.split("/")[0] not in _NOT_SIDECARS:
             self._sidecars.add(rel)
 
-    def write_bytes(self, relpath: str, data: bytes) -> None:
+    def write_bytes(self, relpath: str, data) -> None:
+        """Write ``data`` (bytes, or an iterable of bytes pieces) at relpath inside the version."""
         p = self.path(relpath)
         with self._guard(p):
             _write_file(p, data)
@@ -543,7 +575,7 @@ class VersionWriter:
         crash_point("manifest" if relpath == MANIFEST else "sidecar")
 
     def write_json(self, relpath: str, obj) -> None:
-        self.write_bytes(relpath, canonical_json(obj))
+        self.write_bytes(relpath, canonical_json_chunks(obj))
 
     def write_text(self, relpath: str, text: str) -> None:
         self.write_bytes(relpath, text.encode("utf-8"))
@@ -596,7 +628,7 @@ class VersionWriter:
         self._discover_sidecars({ep["source"]["path"] for ep in manifest.get("episodes", [])
                                  if ep["source"].get("locator") is None})
         manifest["sidecars"] = {rel: sha256_file(self.root / rel) for rel in sorted(self._sidecars)}
-        self.write_bytes(MANIFEST, canonical_json(manifest))
+        self.write_json(MANIFEST, manifest)
         self._fsync_tree()
         old = None
         if os.path.lexists(self._abs):

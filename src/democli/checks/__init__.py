@@ -40,12 +40,18 @@ def run_rules(view: EpisodeView) -> tuple[list[Finding], dict[str, object]]:
     return findings, partials
 
 
-def finish_dataset(partials_by_code: dict[str, list], contract) -> list[Finding]:
+def merge_partials(merged: dict[str, object], partials: dict[str, object]) -> None:
+    """Fold one episode's dataset-rule partials into ``merged`` (code -> merged partial)."""
+    for code, partial in partials.items():
+        merged[code] = REGISTRY[code].merge(merged.get(code), partial)
+
+
+def finish_dataset(merged: dict[str, object], contract) -> list[Finding]:
     out: list[Finding] = []
     for r in dataset_rules():
-        out.extend(r.finish(partials_by_code.get(r.code, []), contract, r.severity))
+        out.extend(r.finish(merged.get(r.code), contract, r.severity))
     return out
 
 
 __all__ = ["REGISTRY", "Finding", "Rule", "Selection", "parse_codes", "EpisodeView", "run_rules",
-           "finish_dataset", "episode_rules", "dataset_rules"]
+           "finish_dataset", "merge_partials", "episode_rules", "dataset_rules"]

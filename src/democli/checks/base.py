@@ -2,7 +2,8 @@
 
 A rule's docstring is its documentation (`democli rules`, docs/rules.md). Per-episode rules
 are pure functions of an EpisodeView; dataset-level rules are a map (``partial``) over
-episodes and a reduce (``finish``) over the partials, merged in episode-id order.
+episodes, a ``merge`` that folds each partial into one as results stream in (so the driver
+never holds one per episode; it must not depend on the order) and a ``finish`` on the result.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ class Rule:
     scope: str = "episode"  # "episode" | "dataset" | "framework" (emitted by the pipeline itself)
     pixels: bool = False  # needs image pixels: runs only with --deep
     finish: Callable[..., Any] | None = None
+    merge: Callable[[Any, Any], Any] | None = None
 
     @property
     def summary(self) -> str:
@@ -95,10 +97,12 @@ def framework_rule(code: str, name: str, severity: str):
     return wrap
 
 
-def dataset_rule(code: str, name: str, severity: str, *, finish: Callable[..., Any]):
-    """Register a dataset-level rule: ``func(view) -> partial`` per episode, ``finish(partials, contract)``."""
+def dataset_rule(code: str, name: str, severity: str, *, merge: Callable[[Any, Any], Any],
+                 finish: Callable[..., Any]):
+    """Register a dataset-level rule: ``func(view) -> partial`` per episode,
+    ``merge(merged or None, partial) -> merged`` and ``finish(merged or None, contract, severity)``."""
     def wrap(func):
-        _register(Rule(code, name, severity, func, "dataset", False, finish))
+        _register(Rule(code, name, severity, func, "dataset", False, finish, merge))
         return func
     return wrap
 

@@ -21,21 +21,27 @@ def _digests(view: EpisodeView, path: str) -> list[str] | None:
     return out
 
 
-def _finish(partials: list[dict], contract, severity: str):
-    seen: dict[str, set] = {}
-    frames: dict[str, int] = {}
-    for partial in partials:
-        for path, (digest, n) in partial.items():
-            seen.setdefault(path, set()).add(digest)
-            frames[path] = frames.get(path, 0) + n
-    for path in sorted(seen):
-        if len(seen[path]) == 1 and None not in seen[path] and frames[path] > 1:
+def _merge(merged, partial):
+    """Per key: the one digest every frame so far shares (None once two differ) and the frame count."""
+    merged = {} if merged is None else merged
+    for path, (digest, n) in partial.items():
+        if path in merged:
+            have, frames = merged[path]
+            merged[path] = (digest if digest == have else None, frames + n)
+        else:
+            merged[path] = (digest, n)
+    return merged
+
+
+def _finish(merged, contract, severity: str):
+    for path, (digest, frames) in sorted((merged or {}).items()):
+        if digest is not None and frames > 1:
             yield Finding("V202", severity, None, path, None,
-                          f"{path} shows the same frame in every frame of every episode ({frames[path]} frames): "
+                          f"{path} shows the same frame in every frame of every episode ({frames} frames): "
                           "a placeholder or disconnected camera")
 
 
-@dataset_rule("V202", "values.constant_stream", "warning", finish=_finish)
+@dataset_rule("V202", "values.constant_stream", "warning", merge=_merge, finish=_finish)
 def constant_stream(view: EpisodeView):
     """A camera stream holds one identical frame throughout the whole dataset.
 

@@ -138,18 +138,30 @@ def quaternion_invalid(view: EpisodeView):
         yield from run_hits(path, dev > QUATERNION_ERROR, _describe_norm(path, dev))
 
 
-def _constant_finish(partials, contract, severity):
+def _constant_merge(merged, partial):
+    """Per key: elementwise min and max and the frame count; a key whose width differs between
+    episodes (a schema finding) is dropped whichever episode comes first."""
     import numpy as np
-    merged: dict[str, list[np.ndarray]] = {}
-    for partial in partials:
-        for path, (lo, hi, frames) in partial.items():
-            lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-            if path not in merged:
-                merged[path] = [lo, hi, frames]
-            elif merged[path][0].shape == lo.shape:
-                merged[path] = [np.fmin(merged[path][0], lo), np.fmax(merged[path][1], hi),
-                                merged[path][2] + frames]
-    for path, (lo, hi, frames) in sorted(merged.items()):
+    merged = {} if merged is None else merged
+    for path, (lo, hi, frames) in partial.items():
+        lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+        if path not in merged:
+            merged[path] = [lo, hi, frames]
+        elif merged[path] is not None:
+            have = merged[path]
+            if have[0].shape != lo.shape:
+                merged[path] = None
+            else:
+                have[0], have[1], have[2] = np.fmin(have[0], lo), np.fmax(have[1], hi), have[2] + frames
+    return merged
+
+
+def _constant_finish(merged, contract, severity):
+    import numpy as np
+    for path, acc in sorted((merged or {}).items()):
+        if acc is None:
+            continue
+        lo, hi, frames = acc
         if frames < 2:
             continue
         for dim in np.flatnonzero(lo == hi).tolist():
@@ -158,7 +170,7 @@ def _constant_finish(partials, contract, severity):
                           f"({frames} frames): it carries no information")
 
 
-@dataset_rule("V201", "values.constant_dimension", "warning", finish=_constant_finish)
+@dataset_rule("V201", "values.constant_dimension", "warning", merge=_constant_merge, finish=_constant_finish)
 def constant_dimension(view: EpisodeView):
     """A dimension of a key never varies across the whole dataset.
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -12,8 +13,8 @@ from democli.executors import Failure
 from democli.formats import Input, episode_id, open_input, units
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (ResolvedContract, RunOptions, VersionPlan, carried_sidecars, parent_ref,
-                              require_version, resolve_contract, run_map, write_version)
-from democli.stages.validate import CheckContext, build_report, check_unit, failure_result
+                              require_version, resolve_contract, run_map_ordered, write_version)
+from democli.stages.validate import CheckContext, ReportBuilder, check_unit, failure_result
 from democli.version import file_hash
 
 
@@ -78,22 +79,27 @@ def validate(input_path: Path, *, out: Path | None = None, contract: Path | None
     ctx = CheckContext(str(inp.root), resolved.contract, deep,
                        str(run.cache_dir) if run.cache_dir is not None else None, hashes)
     # A unit is one episode, or every record of a TFRecord shard (it cannot seek to one).
-    unit_results = run_map(check_unit, ctx, units(inp.refs), run, _worker_failure(inp.root, hashes))
-    results = [r for u in unit_results for r in u["results"]]
-    results += [failure_result(EpisodeRef(episode_id(rel), rel), "F108",
-                               f"{rel} is a symbolic link to a file outside {input_path}; not followed "
-                               "(pass --follow-symlinks to follow it)", digest=None, size=0)
-                for rel in inp.outside_links]
+    # Results are folded into the report as they arrive; only each episode's facts are kept.
+    builder, facts = ReportBuilder(), []
+    links = [failure_result(EpisodeRef(episode_id(rel), rel), "F108",
+                            f"{rel} is a symbolic link to a file outside {input_path}; not followed "
+                            "(pass --follow-symlinks to follow it)", digest=None, size=0)
+             for rel in inp.outside_links]
+    unit_results = run_map_ordered(check_unit, ctx, units(inp.refs), run, _worker_failure(inp.root, hashes))
+    for r in itertools.chain((r for u in unit_results for r in u["results"]), links):
+        builder.add(r)
+        facts.append((r["id"], r["hash"], r["frames"], r["bytes"]))  # a tuple: a quarter of a dict's size
+    facts.sort(key=lambda f: f[0])
     extra = _duplicates_of(Path(input_path), Path(against), resolved, input_format, run) if against else []
-    report = build_report(results, resolved.contract, selection, inp.format, inp.facts, extra)
-    cached = sum(1 for r in results if r.get("cached"))
-    facts = [{k: r[k] for k in ("id", "hash", "frames", "bytes")} for r in sorted(results, key=lambda r: r["id"])]
-    result = ValidateResult(report, None, inp.format, cached, episode_facts=facts)
+    report = builder.report(resolved.contract, selection, inp.format, inp.facts, extra)
+    cached = builder.cached
+    result = ValidateResult(report, None, inp.format, cached)
     if out is not None:
         result.out = Path(out)
-        result.cleaned = _write_validate_version(inp, Path(input_path), Path(out), resolved, results, report,
+        result.cleaned = _write_validate_version(inp, Path(input_path), Path(out), resolved, facts, report,
                                                  {"deep": deep, "select": list(select), "ignore": list(ignore),
                                                   "input_format": inp.format}, run.force)
+    result.episode_facts = [dict(zip(("id", "hash", "frames", "bytes"), f)) for f in facts]
     return result
 
 
@@ -126,13 +132,12 @@ def _refuse_inside(input_path: Path, out: Path) -> None:
 
 
 def _write_validate_version(inp: Input, input_path: Path, out: Path, resolved: ResolvedContract,
-                            results: list[dict], report: dict, options: dict, force: bool) -> list[Path]:
-    by_id = {r["id"]: r for r in results}
+                            facts: list[tuple], report: dict, options: dict, force: bool) -> list[Path]:
+    by_id = {f[0]: f for f in facts}
     name = inp.manifest["name"] if inp.manifest is not None else (
         input_path.resolve().name if input_path.is_dir() else input_path.stem)
     episodes, files = [], {}
     for ref in inp.refs:
-        r = by_id[ref.id]
         if ref.locator is None:
             rel = f"episodes/{ref.id}.h5"
         elif inp.manifest is not None:
@@ -140,8 +145,9 @@ def _write_validate_version(inp: Input, input_path: Path, out: Path, resolved: R
         else:
             rel = f"sources/{ref.path}"  # a multi-episode source is linked once; episodes point into it
         files[rel] = inp.root / ref.path
+        _, digest, frames, size = by_id[ref.id]
         episodes.append({"id": ref.id, "source": {"path": rel, "locator": ref.locator},
-                         "hash": r["hash"], "frames": r["frames"], "bytes": r["bytes"]})
+                         "hash": digest, "frames": frames, "bytes": size})
     if inp.manifest is None:
         for rel in inp.support:  # the metadata a foreign layout needs to be read again from sources/
             files[f"sources/{rel}"] = inp.root / rel

@@ -12,7 +12,7 @@ from typing import Any, Iterable
 
 from democli import __version__
 from democli.cache import ResultCache
-from democli.checks import REGISTRY, EpisodeView, Finding, Selection, finish_dataset, run_rules
+from democli.checks import REGISTRY, EpisodeView, Finding, Selection, finish_dataset, merge_partials, run_rules
 from democli.checks.base import SEVERITY_ORDER
 from democli.checks.format_level import format_findings
 from democli.contract import Contract
@@ -165,38 +165,44 @@ def failure_result(ref: EpisodeRef, code: str, message: str, *, digest: str | No
             "partials": {}, "cached": False}
 
 
-def build_report(results: Iterable[dict[str, Any]], contract: Contract, selection: Selection,
-                 input_format: str, facts: dict | None = None,
-                 extra: Iterable[Finding] = ()) -> dict[str, Any]:
-    """Merge per-episode results in episode-id order into the JSON report of DESIGN §5.
+class ReportBuilder:
+    """The JSON report of DESIGN §5, folded from per-episode results as they stream in.
 
-    ``extra``: findings made outside the rules' map (duplicates of an existing dataset)."""
-    ordered = sorted(results, key=lambda r: r["id"])
-    findings: list[Finding] = []
-    partials: dict[str, list] = {}
-    for r in ordered:
-        findings.extend(Finding.from_dict(f) for f in r["findings"])
-        for code, partial in r.get("partials", {}).items():
-            partials.setdefault(code, []).append(partial)
-    findings.extend(finish_dataset(partials, contract))
-    findings.extend(format_findings(facts))
-    findings.extend(extra)
-    findings = selection.apply(findings)
-    with_errors = {f.episode for f in findings if f.episode is not None and f.severity == "error"}
-    with_warnings = {f.episode for f in findings if f.episode is not None and f.severity == "warning"}
-    counts: dict[str, int] = {}
-    for f in findings:
-        counts[f.code] = counts.get(f.code, 0) + 1
-    return {
-        "democli": __version__,
-        "stage": "validate",
-        "contract": contract.info(),
-        "input_format": input_format,
-        "episodes": {"checked": len(ordered), "with_errors": len(with_errors),
-                     "with_warnings": len(with_warnings)},
-        "counts": dict(sorted(counts.items())),
-        "findings": [f.to_dict() for f in findings],
-    }
+    It keeps the findings and one merged partial per dataset rule, never the results, so a
+    run's memory does not grow with the episodes' partials (a key's ranges, frame digests)."""
+
+    def __init__(self) -> None:
+        self.findings: list[Finding] = []
+        self.merged: dict[str, object] = {}
+        self.checked = 0
+        self.cached = 0
+
+    def add(self, result: dict[str, Any]) -> None:
+        self.checked += 1
+        self.cached += bool(result.get("cached"))
+        self.findings.extend(Finding.from_dict(f) for f in result["findings"])
+        merge_partials(self.merged, result.get("partials", {}))
+
+    def report(self, contract: Contract, selection: Selection, input_format: str, facts: dict | None = None,
+               extra: Iterable[Finding] = ()) -> dict[str, Any]:
+        """``extra``: findings made outside the rules' map (duplicates of an existing dataset)."""
+        findings = [*self.findings, *finish_dataset(self.merged, contract), *format_findings(facts), *extra]
+        findings = selection.apply(findings)
+        with_errors = {f.episode for f in findings if f.episode is not None and f.severity == "error"}
+        with_warnings = {f.episode for f in findings if f.episode is not None and f.severity == "warning"}
+        counts: dict[str, int] = {}
+        for f in findings:
+            counts[f.code] = counts.get(f.code, 0) + 1
+        return {
+            "democli": __version__,
+            "stage": "validate",
+            "contract": contract.info(),
+            "input_format": input_format,
+            "episodes": {"checked": self.checked, "with_errors": len(with_errors),
+                         "with_warnings": len(with_warnings)},
+            "counts": dict(sorted(counts.items())),
+            "findings": [f.to_dict() for f in findings],
+        }
 
 
 def worst_severity(report: dict[str, Any]) -> str | None:
