@@ -211,9 +211,11 @@ class Contract:
             out["annotation"] = self.annotation.to_dict()
         return out
 
-    @property
+    @cached_property
     def sha256(self) -> str:
-        """Hash of the normalised form, so comments, key order and spelling of defaults don't matter."""
+        """Hash of the normalised form, so comments, key order and spelling of defaults don't matter.
+
+        Computed once: every episode's result cache key carries it."""
         text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"), ensure_ascii=False)
         return hashlib.sha256(text.encode("utf-8")).hexdigest()
 

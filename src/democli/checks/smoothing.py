@@ -42,7 +42,11 @@ def uniform_grid(t: np.ndarray) -> tuple[np.ndarray, float]:
     step = float(np.median(np.diff(t)))
     ticks = np.rint((t - t[0]) / step)
     if len(t) >= 3 and np.ptp(ticks) > 0:
-        step, start = np.polyfit(ticks, t, 1)
+        # The least-squares line t = start + step * tick, in closed form (np.polyfit's general
+        # solver costs more than the rest of the grid).
+        dk, dt = ticks - ticks.mean(), t - t.mean()
+        step = float(dk @ dt / (dk @ dk))
+        start = float(t.mean() - step * ticks.mean())
     else:
         start = t[0]
     n = int(ticks[-1]) + 1

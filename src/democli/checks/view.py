@@ -28,6 +28,7 @@ class EpisodeView:
         self.deep = deep
         self.read_errors: dict[str, str] = {}
         self._cache: dict[str, np.ndarray | None] = {}
+        self._values: dict[str, np.ndarray | None] = {}
 
     @property
     def id(self) -> str:
@@ -87,14 +88,19 @@ class EpisodeView:
         return spec is None or tuple(info.frame_shape) == tuple(spec.shape)
 
     def values(self, path: str) -> np.ndarray | None:
-        """A usable key as a (T, D) float64 array (or None), for value rules."""
+        """A usable key as a (T, D) float64 array (or None), for value rules: converted once and
+        shared, so a rule must not write into it."""
         import numpy as np
-        if not self.usable(path) or self.is_image(path):
-            return None
-        arr = self.read(path)
-        if arr is None or arr.dtype.kind not in "fiub":
-            return None
-        return arr.reshape(arr.shape[0], -1).astype(np.float64, copy=False)
+        if path in self._values:
+            return self._values[path]
+        value = None
+        if self.usable(path) and not self.is_image(path):
+            arr = self.read(path)
+            if arr is not None and arr.dtype.kind in "fiub":
+                value = arr.reshape(arr.shape[0], -1).astype(np.float64, copy=False)
+                value.flags.writeable = False
+        self._values[path] = value
+        return value
 
     def value_keys(self) -> list[tuple[str, KeySpec | None]]:
         """Non-image observation and action keys in the file, with their contract spec if any."""

@@ -334,8 +334,11 @@ def _table(path: Path, columns: list[str], index: int | None = None):
     if key not in _TABLES:
         import pyarrow as pa
 
+        if any(k[0] != ident[0] for k in _TABLES):
+            # The previous file's pages: mimalloc keeps them. Not between row groups of one
+            # file: the next decode would fault every page in afresh (0.4 ms an episode).
+            pa.default_memory_pool().release_unused()
         _TABLES.clear()
-        pa.default_memory_pool().release_unused()  # the previous file's pages: mimalloc keeps them
         # One thread: democli already runs one reader per core; decoding threads on top only
         # contend for the same cores and each keeps its own allocator arena (~25 MB a file).
         table = read_parquet(path, columns, schema_filter=True, row_groups=groups)
@@ -343,7 +346,8 @@ def _table(path: Path, columns: list[str], index: int | None = None):
     return _TABLES[key]
 
 
-_GROUPS: dict[tuple, list[tuple[int, int]] | None] = {}  # file -> each row group's episode_index (min, max)
+# file -> each row group's episode_index (min, max), and the groups of each index when narrow
+_GROUPS: dict[tuple, tuple[list[tuple[int, int]], dict[int, tuple[int, ...]] | None] | None] = {}
 
 
 def _groups_holding(path: Path, ident: tuple, index: int | None) -> tuple[int, ...] | None:
@@ -354,12 +358,29 @@ def _groups_holding(path: Path, ident: tuple, index: int | None) -> tuple[int, .
     if ident not in _GROUPS:
         if len(_GROUPS) > 64:
             _GROUPS.clear()
-        _GROUPS[ident] = _episode_ranges_of_groups(path)
-    ranges = _GROUPS[ident]
-    if not ranges or len(ranges) == 1:
+        ranges = _episode_ranges_of_groups(path)
+        _GROUPS[ident] = (ranges, _index_groups(ranges)) if ranges else None
+    found = _GROUPS[ident]
+    if found is None:
         return None
-    hits = tuple(i for i, (lo, hi) in enumerate(ranges) if lo <= index <= hi)
+    ranges, by_index = found
+    if len(ranges) == 1:
+        return None
+    hits = by_index.get(index, ()) if by_index is not None else \
+        tuple(i for i, (lo, hi) in enumerate(ranges) if lo <= index <= hi)
     return hits if len(hits) < len(ranges) else None
+
+
+def _index_groups(ranges: list[tuple[int, int]]) -> dict[int, tuple[int, ...]] | None:
+    """episode index -> the row groups that can hold it, when the ranges are narrow (a row group
+    per episode or per few, as writers make them); None for wide ones, scanned per episode."""
+    if sum(hi - lo + 1 for lo, hi in ranges) > 4 * len(ranges) + 64:
+        return None
+    out: dict[int, list[int]] = {}
+    for g, (lo, hi) in enumerate(ranges):
+        for index in range(lo, hi + 1):
+            out.setdefault(index, []).append(g)
+    return {k: tuple(v) for k, v in out.items()}
 
 
 def _parquet_file(path: Path):
@@ -420,6 +441,8 @@ def _row_ranges(table) -> dict[int, tuple[int, int]] | None:
     idx = table.column("episode_index").to_numpy(zero_copy_only=False)
     if not len(idx):
         return {}
+    if idx.dtype.kind in "iu" and idx[0] == idx[-1] and (idx == idx[0]).all():  # one episode's row group
+        return {int(idx[0]): (0, len(idx))}
     if idx.dtype.kind not in "iu":  # nulls or floats in a malformed file: match each episode as stored
         return {int(v): (int(np.flatnonzero(idx == v)[0]), int(np.flatnonzero(idx == v)[-1]) + 1)
                 for v in np.unique(idx[np.isfinite(idx)]).tolist() if float(v).is_integer()} \
