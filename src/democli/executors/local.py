@@ -2,7 +2,8 @@
 
 concurrent.futures marks the whole pool broken when a worker dies; parsing untrusted files
 means workers will die (segfaults in C readers, memory limits), so this pool owns its
-processes: each holds at most one item, and a dead or overdue one is replaced lazily.
+processes: each holds at most two items (one running, one waiting in its pipe), and a dead
+or overdue one is replaced lazily; the item it was running fails, the waiting one runs elsewhere.
 """
 
 from __future__ import annotations
@@ -23,6 +24,11 @@ from democli.executors.base import (
 
 _PROTOCOL = pickle.HIGHEST_PROTOCOL
 _PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
+# Items sent to a worker ahead of its results: the next one is waiting in its pipe when it
+# finishes, instead of the worker idling while the driver reads the result and sends another
+# (~0.2 ms an item, 10-20% of a LeRobot episode's validate). More would only delay the
+# items a crash sends back to the queue.
+QUEUE_DEPTH = 2
 
 
 class _StartupFailed:
@@ -120,8 +126,8 @@ class _Worker:
                                 args=(child_conn, os.getpid(), memory_mb))
         self.proc.start()
         child_conn.close()  # so our end sees EOF when the worker dies
-        self.index: int | None = None  # the item in flight, if any
-        self.deadline: float | None = None
+        self.queue: deque[int] = deque()  # items sent, in order: the head is running
+        self.deadline: float | None = None  # the head's
         try:
             self.conn.send_bytes(setup)
         except OSError:
@@ -151,7 +157,7 @@ class LocalExecutor(Executor):
 
     def close(self) -> None:
         """Stop idle workers and kill any a map left behind."""
-        idle = [w for w in self._pool if w.index is None]
+        idle = [w for w in self._pool if not w.queue]
         for w in idle:
             w.conn.close()  # the worker sees EOF and exits on its own
         for w in idle:
@@ -171,9 +177,9 @@ class LocalExecutor(Executor):
                 self.close()
                 self._setup = setup
             todo = deque(range(len(items)))
-            while todo or any(w.index is not None for w in self._pool):
+            while todo or any(w.queue for w in self._pool):
                 yield from self._dispatch(todo, items)
-                yield from self._collect()
+                yield from self._collect(todo)
             finished = True
         finally:
             self._running = False
@@ -182,35 +188,41 @@ class LocalExecutor(Executor):
                     w.kill()
                 self._pool = []
 
-    def _idle_worker(self) -> _Worker | None:
+    def _worker_with_room(self) -> _Worker | None:
+        """An idle worker, else a new one, else one with a single item queued."""
         for w in list(self._pool):
-            if w.index is None:
-                if w.proc.exitcode is None:
-                    return w
+            if not w.queue and w.proc.exitcode is not None:
                 self._discard(w)
+        idle = next((w for w in self._pool if not w.queue), None)
+        if idle is not None:
+            return idle
         if len(self._pool) < self.workers:
             self._pool.append(_Worker(self._ctx, self._setup, self.limits.memory_mb))
             return self._pool[-1]
-        return None
+        return next((w for w in self._pool if len(w.queue) < QUEUE_DEPTH), None)
 
     def _dispatch(self, todo, items):
-        while todo and (w := self._idle_worker()) is not None:
+        while todo and (w := self._worker_with_room()) is not None:
             index = todo.popleft()
             try:
                 data = pickle.dumps(items[index], _PROTOCOL)
             except Exception as exc:
                 yield index, Failure("error", f"item cannot be sent to a worker: {describe_exception(exc)}")
                 continue
-            w.index = index
-            timeout = self.limits.timeout_s
-            w.deadline = None if timeout is None else time.monotonic() + timeout
+            w.queue.append(index)
+            if len(w.queue) == 1:
+                self._start_clock(w)
             try:
                 w.conn.send_bytes(data)
             except OSError:
-                yield self._finish(w, self._crashed(w))
+                yield self._finish(w, self._crashed(w), todo)
 
-    def _collect(self):
-        busy = [w for w in self._pool if w.index is not None]
+    def _start_clock(self, w: _Worker) -> None:
+        timeout = self.limits.timeout_s
+        w.deadline = None if timeout is None else time.monotonic() + timeout
+
+    def _collect(self, todo):
+        busy = [w for w in self._pool if w.queue]
         if not busy:
             return
         deadlines = [w.deadline for w in busy if w.deadline is not None]
@@ -227,7 +239,7 @@ class LocalExecutor(Executor):
                 outcome = Failure("timeout", f"exceeded {self.limits.timeout_s:g} s")
             else:
                 continue
-            yield self._finish(w, outcome)
+            yield self._finish(w, outcome, todo)
 
     def _receive(self, w: _Worker):
         try:
@@ -252,7 +264,16 @@ class LocalExecutor(Executor):
         w.kill()
         self._pool.remove(w)
 
-    @staticmethod
-    def _finish(w: _Worker, outcome) -> tuple[int, object]:
-        index, w.index, w.deadline = w.index, None, None
+    def _finish(self, w: _Worker, outcome, todo) -> tuple[int, object]:
+        """The outcome belongs to the item at the head of w's queue: a worker runs its items in
+        order. The items queued behind it go on running there, or, when the worker is gone
+        (crashed, timed out), back to the front of todo for another worker."""
+        index = w.queue.popleft()
+        if w not in self._pool:
+            todo.extendleft(reversed(w.queue))
+            w.queue.clear()
+        if w.queue:
+            self._start_clock(w)
+        else:
+            w.deadline = None
         return index, outcome
