@@ -23,7 +23,8 @@ def env(extra: dict | None = None) -> dict:
 
 def measure(cmd: list[str], *, ok=(0, 1), environ: dict | None = None, cwd: Path | None = None,
             timeout: float = 3600) -> dict:
-    """Wall time (s), peak RSS and peak PSS (MB, summed over the whole process tree, sampled every 20 ms)."""
+    """Wall time (s), peak RSS and peak PSS (MB, summed over the whole process tree; RSS sampled
+    every 20 ms, PSS every 100 ms)."""
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=environ or env(), cwd=cwd)
     peak = peak_pss = 0.0
@@ -32,26 +33,36 @@ def measure(cmd: list[str], *, ok=(0, 1), environ: dict | None = None, cwd: Path
     def sample():
         # RSS summed over the tree counts the shared libraries of every worker again (numpy,
         # pyarrow: ~100 MB a process); PSS shares them out, so it is what the tree really holds.
+        # The sampler must not slow what it measures: listing the tree (a /proc scan, 0.5 ms)
+        # and PSS (smaps_rollup, 0.65 ms a process) every 20 ms took ~10% of a core, on two
+        # cores enough to add 0.3 s to a 2.8 s democli run and far less to a one-process
+        # baseline. So RSS (statm, 8 us) is read every 20 ms, PSS every 100 ms and the tree
+        # every 200 ms; a process's peak lasts longer than that (its decoded data).
         nonlocal peak, peak_pss
         try:
             root = psutil.Process(proc.pid)
         except psutil.NoSuchProcess:
             return
+        procs, tick = [root], 0
         while not stop.is_set():
-            try:
-                procs = [root] + root.children(recursive=True)
-                rss = pss = 0
-                for p in procs:
-                    try:
+            if tick % 10 == 0:
+                try:
+                    procs = [root] + root.children(recursive=True)
+                except psutil.Error:
+                    pass
+            rss = pss = 0
+            for p in procs:
+                try:
+                    rss += p.memory_info().rss
+                    if tick % 5 == 0:
                         info = p.memory_full_info()
-                        rss += info.rss
                         pss += getattr(info, "pss", info.rss)
-                    except psutil.Error:
-                        pass
-                peak = max(peak, rss / 2**20)
+                except psutil.Error:
+                    pass
+            peak = max(peak, rss / 2**20)
+            if tick % 5 == 0:
                 peak_pss = max(peak_pss, pss / 2**20)
-            except psutil.Error:
-                pass
+            tick += 1
             time.sleep(0.02)
 
     t = threading.Thread(target=sample, daemon=True)

@@ -182,9 +182,12 @@ def render(results: dict, info: dict) -> str:
           f"- {info['machine']['cores']} cores, {info['machine']['ram_gb']} GB RAM, {info['machine']['cpu']}",
           f"- {info['machine']['os']}, Python {info['machine']['python']}"]
     md += [f"- {k} {v}" for k, v in info["versions"].items()]
-    md += ["", "Memory is sampled every 20 ms over the whole process tree (driver and workers). *RSS* sums "
-           "each process's resident set, counting the shared libraries (numpy, pyarrow: ~100 MB) once per "
-           "process; *PSS* shares those pages out and is what the tree really occupies. The targets use PSS.", ""]
+    md += ["", "Memory is sampled over the whole process tree (driver and workers): RSS every 20 ms, PSS every "
+           "100 ms (reading PSS costs 0.65 ms a process; sampling it every 20 ms slowed a three-process run "
+           "by ~10%). *RSS* sums each process's resident set, counting the shared libraries (numpy, pyarrow: "
+           "~100 MB) once per process; *PSS* shares those pages out and is what the tree really occupies. "
+           "The targets use PSS. PSS also divides shared pages with any other process mapping the same "
+           "libraries, so it reads low while other Python processes run beside the benchmark.", ""]
     md += _peers_section(results.get("peers"))
     md += _memory_section(results.get("memory"))
     md += _ray_section(results.get("ray"))

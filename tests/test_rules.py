@@ -112,3 +112,15 @@ def test_dataset_rule_merge_is_order_independent(code):
         outcomes.add(tuple((f.key, f.message.split(":")[0]) for f in rule.finish(merged, None, rule.severity)))
     assert outcomes == {tuple(DATASET_EXPECTED[code])}
     assert list(rule.finish(None, None, rule.severity)) == []
+
+
+def test_finite_median_is_numpys_median_bit_for_bit():
+    import numpy as np
+
+    from democli.checks.smoothing import finite_median
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 4, 299, 300):
+        for scale in (1e-3, 1.0, 1e6):
+            x = rng.normal(size=n) * scale
+            assert finite_median(x) == float(np.median(x))

@@ -34,12 +34,21 @@ def gaussian_smooth(x: np.ndarray, sigma_samples: float) -> np.ndarray:
     return out
 
 
+def finite_median(x: np.ndarray) -> float:
+    """np.median of a non-empty 1-D array of finite values, bit for bit, at a fraction of its
+    overhead on the few hundred values of an episode (every episode pays it twice)."""
+    import numpy as np
+    s = np.sort(x)
+    n = len(s)
+    return float((s[(n - 1) // 2] + s[n // 2]) / 2)
+
+
 def uniform_grid(t: np.ndarray) -> tuple[np.ndarray, float]:
     """A uniform grid that sits on the frames: each frame's tick number (dropped ticks counted)
     is fitted against its time by least squares, so the grid neither drifts nor falls between
     frames; a one-frame spike stays on one grid point instead of being split over two."""
     import numpy as np
-    step = float(np.median(np.diff(t)))
+    step = finite_median(np.diff(t))
     ticks = np.rint((t - t[0]) / step)
     if len(t) >= 3 and np.ptp(ticks) > 0:
         # The least-squares line t = start + step * tick, in closed form (np.polyfit's general

@@ -234,7 +234,7 @@ def control_rate(view: EpisodeView):
     d = d[np.isfinite(d) & (d > 0)]
     if d.size == 0:
         return
-    rate = 1.0 / float(np.median(d))
+    rate = 1.0 / smoothing.finite_median(d)
     hz = view.contract.control_hz
     if abs(rate / hz - 1.0) > RATE_TOLERANCE:
         yield Hit("timestamps", f"the control rate is {rate:.2f} Hz; the contract says {hz:g} Hz")
