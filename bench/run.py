@@ -174,10 +174,11 @@ def render(results: dict, info: dict) -> str:
           "bench/results/, each from the last run of its script (`--only` reruns one), and says which "
           "sizes it covers. Every figure is the median of repeated runs with "
           "(min–max); ratios are taken between medians measured in the same run.", "",
-          "**Noise.** This machine was not quiet: other test suites ran on the same 2 cores while "
-          f"these figures were taken (load average {info['machine']['load_average'][0]:.1f} at the start, "
-          f"{info['end_load'][0]:.1f} at the end, for 2 cores). Absolute times are inflated and the spread "
-          "is wide; rerun `make bench` on a quiet machine for figures to quote.", "",
+          f"**Noise.** Load average {info['machine']['load_average'][0]:.1f} at the start of the run and "
+          f"{info['end_load'][0]:.1f} at its end, for {info['machine']['cores']} cores (the benchmarks "
+          "themselves keep it near 2). Anything else running on the machine inflates absolute times and "
+          "widens the spread; the ratios are taken within one run, against a baseline that saw the same "
+          "conditions.", "",
           "## Machine and versions", "",
           f"- {info['machine']['cores']} cores, {info['machine']['ram_gb']} GB RAM, {info['machine']['cpu']}",
           f"- {info['machine']['os']}, Python {info['machine']['python']}"]
@@ -326,31 +327,56 @@ def _targets(results: dict) -> list[str]:
         bulk = big["ratios"].get("democli / pyarrow-bulk")
         bulk_text = f" ({bulk:.1f}x a bulk decode of the same columns)" if bulk else ""
         out.append(_target(ratio <= 2.0, f"democli validate within 2x of the plain pyarrow read at {n} x 300: "
-                           f"{ratio:.1f}x{bulk_text}", "the read itself is a fraction of democli's time. Per episode it "
-                           "runs 48 rules as numpy calls on 300-frame arrays (about 1.5 ms an episode in one "
-                           "process: the jerk and idle rules' resampling and smoothing are a third of it, "
-                           "opening the episode view another third); on top come the interpreter and worker "
-                           "start-up (two spawned workers importing numpy, pyarrow and h5py: about 1 s) and "
-                           "the driver's listing (episode metadata and the F2xx facts: about 0.6 s). The "
-                           "per-file hash (was 8.9 s of 17.7 s) and the per-episode row search are gone"))
+                           f"{ratio:.1f}x{bulk_text}", "the read itself is a fraction of democli's time. Per episode, in "
+                           "one process, validate costs about 1.5 ms (-j 0 on these 2,000 episodes: 3.1 s): 48 "
+                           "rules as numpy calls on 300-frame arrays about 1 ms of it (the jerk and idle rules' "
+                           "resampling and smoothing the biggest), opening the episode about 0.4 ms (pyarrow's "
+                           "decode of its row group 0.12 ms of that); two workers on two cores reach about 1.6x "
+                           "one, the driver taking about 0.2 ms of a core per episode to receive and fold each "
+                           "result. On top: about 0.3 s of interpreter and CLI imports, 0.3 s for the spawned "
+                           "workers to import numpy and pyarrow, 0.2 s of listing (episode metadata, F2xx facts). "
+                           "This round took it from 3.7x to the figure above: a per-row-group release of "
+                           "pyarrow's pool that made every decode fault its pages in afresh (0.74 -> 0.16 ms an "
+                           "episode), two items in flight per worker, values converted once per episode. Next: "
+                           "vectorise the per-key value and timing rules across keys, several episodes per task"))
         pss = big.get("pss_mb", {}).get("democli", {}).get("max")
         out.append(_target(None if pss is None else pss < 300, f"democli validate peak memory under 300 MB at "
                            f"{n} x 300: PSS {pss or 0:.0f} MB, RSS {big['rss_mb']['democli']['max']:.0f} MB",
                            "three processes (driver and two workers) each load numpy, pyarrow and h5py "
-                           "(about 75 MB resident each before any data), and each worker holds one decoded "
-                           "data file (23 MB of arrow arrays, ~60 MB with the decoder's buffers), and the "
-                           "driver reads the first data file whole for the F204/F205 facts and holds every "
-                           "episode's metadata row (~11 KB each). Decoding single-threaded (use_threads=False, "
-                           "done after the quick run) measured 380 MB PSS at 2,000 episodes; lerobot's own "
-                           "writer puts a whole data file in one row group, so reading per episode cannot "
-                           "lower it further without a row filter inside the parquet decoder"))
+                           "(about 75 MB resident each before any data), each worker holds the row groups of "
+                           "its episode (a whole data file when the file is one row group, as lerobot's own "
+                           "writer makes it) and the driver reads the first data file whole for the "
+                           "F204/F205 facts"))
         kinds = big["kinds_found"].get("democli", [])
         out.append(_target(len(kinds) == 11, f"democli finds every injected fault kind: {len(kinds)}/11",
                            "see the table above"))
+        # The issue's speed-ups over the peers follow from the 2x target with the peers' times it
+        # measured (doctor ~43 s, lint 320-400 s at 2,000 episodes); here they are stated as found.
+        wanted = {"lerobot-doctor": 20, "lerobot-lint": 150}
         for peer in ("lerobot-doctor", "lerobot-lint"):
             if f"{peer} / democli" in big["ratios"]:
-                out.append(f"- {peer} takes **{big['ratios'][f'{peer} / democli']:.1f}x** democli's time at {n} "
-                           f"episodes and finds {len(big['kinds_found'].get(peer, []))}/11 kinds.")
+                x = big["ratios"][f"{peer} / democli"]
+                peer_s = big["times"][peer]["median"]
+                out.append(_target(x >= wanted[peer], f"democli at least {wanted[peer]}x faster than {peer} at {n} "
+                                   f"episodes: {x:.1f}x ({peer} {peer_s:.1f} s, finding "
+                                   f"{len(big['kinds_found'].get(peer, []))}/11 kinds)",
+                                   f"democli is {big['ratios']['democli / pyarrow']:.1f}x the pyarrow read, not 2x "
+                                   f"(above), and {peer} took {peer_s:.0f} s here"))
+        # lerobot-lint runs at the small size only (0.1-0.6 s an episode); it opens one dataset per
+        # episode, so its time is linear in the episodes and can be carried to the large size.
+        small = min(peers.get("validate", []), key=lambda v: v["episodes"])
+        lint = small["times"].get("lerobot-lint")
+        if lint and small["episodes"] < n and "lerobot-lint / democli" not in big["ratios"]:
+            per = lint["median"] / small["episodes"]
+            ours = big["times"]["democli"]["median"]
+            out.append(_target(per * n / ours >= 150, f"democli at least 150x faster than lerobot-lint at {n} "
+                               f"episodes: about {per * n / ours:.0f}x, an extrapolation (lint runs at "
+                               f"{small['episodes']} episodes only: {per:.2f} s an episode, its start-up "
+                               f"included, so on the high side; carried linearly to {n}: about {per * n:.0f} s "
+                               f"against democli's measured {ours:.1f} s), finding "
+                               f"{len(small['kinds_found'].get('lerobot-lint', []))}/11 kinds",
+                               f"democli is {big['ratios']['democli / pyarrow']:.1f}x the pyarrow read, not 2x "
+                               "(above); lint's own time is about what the issue measured (320-400 s)"))
     elif results.get("peers"):
         out.append("- validate vs peers: no figures (see bench/results/peers.txt)")
     mem = results.get("memory")
@@ -358,22 +384,21 @@ def _targets(results: dict) -> list[str]:
         for stage in ("validate", "normalize"):
             g = mem[f"{stage} growth"]
             out.append(_target(g <= 1.10, f"{stage} peak memory within 10% from {mem['sizes'][0]} to "
-                               f"{mem['sizes'][1]} episodes: {g:.2f}x", "the workers now hold only the row groups of "
-                               "their episode, so what grows is the driver: validate keeps every episode's "
-                               "result (findings, dataset-rule partials, facts: ~6 KB an episode, docs/scale.md) "
-                               "until the report is built, about 25 MB more at 5,000 episodes; normalize folds "
-                               "its partials as they arrive. Folding validate's results into the report as "
-                               "they stream would flatten it; not done"))
+                               f"{mem['sizes'][1]} episodes: {g:.2f}x", "what still grows is the driver: the episode "
+                               "references and LeRobot metadata rows (~0.7 KB an episode), each episode's hash, "
+                               "frames and bytes (~0.2 KB), the manifest entries while a version is written "
+                               "(~0.4 KB); docs/scale.md"))
     val = (results.get("validate") or {}).get("figures") or []
     if val:
         v = max(val, key=lambda v: v["episodes"])
         r = v["ratios"].get("j2 / baseline")
         out.append(_target(r is not None and r <= 1.5, f"validate -j 2 within 1.5x of the h5py loop at "
-                           f"{v['episodes']} synthetic episodes: {r:.2f}x", "per episode (8 ms in one "
-                           "worker): ~2.4 ms HDF5 link index and dataset properties, ~1 ms hashing the whole "
-                           "file (xxh3-128 over every byte, pixels included; now skipped by a report-only "
-                           "--no-cache run, as the bench runs it), ~3 ms rule arithmetic; plus ~0.7-1 s fixed start-up, which dominates at "
-                           "200 episodes. The h5py loop reads no pixels and runs no rules"))
+                           f"{v['episodes']} synthetic episodes: {r:.2f}x", "the h5py loop runs inside the benchmark's "
+                           "own process, reads no pixels and runs no rules; democli is a subprocess that pays "
+                           "about 0.6 s of start-up (interpreter, CLI, two spawned workers), which alone exceeds "
+                           "1.5x at 200 episodes, and per episode (~3.4 ms in one worker: -j 1 on 2,000 took 7.5 s) "
+                           "it indexes every link and dataset of the file, cameras included (HDF5 parses each "
+                           "file's metadata on first touch), and runs the rules"))
     return out
 
 
