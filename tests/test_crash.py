@@ -104,6 +104,7 @@ def stages(base: Path) -> dict[str, tuple[list, bool]]:
         "split": (["split", base / "v1", *SPLIT], True),
         "normalize": (["normalize", base / "v2"], True),
         "append": (["append", base / "v1", base / "batch", "--id-prefix", "b_"], True),
+        "annotate": (["annotate", "auto", base / "v1"], True),
         "export-lerobot": (["export", base / "v3", "--to", "lerobot"], False),
         "export-rlds": (["export", base / "v3", "--to", "rlds"], False),
     }
@@ -202,7 +203,7 @@ def test_a_kill_with_worker_processes_leaves_no_partial_output(lineage):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("stage", ["clean", "dedup", "filter", "split", "normalize", "append",
+@pytest.mark.parametrize("stage", ["clean", "dedup", "filter", "split", "normalize", "append", "annotate",
                                    "export-lerobot", "export-rlds"])
 def test_kill_points_of_every_stage(lineage, stage):
     fresh = fresh_points(lineage, stage)
