@@ -87,3 +87,29 @@ def summary(values: list[float]) -> dict:
 
 def fmt(s: dict, unit: str = "s") -> str:
     return f"{s['median']:.2f} {unit} (min {s['min']:.2f}, max {s['max']:.2f}, n={s['runs']})"
+
+
+def interleaved(baseline, democli, repeats: int) -> tuple[list[float], list[float], list[int]]:
+    """Alternate the in-process baseline and democli ``repeats`` times, so both see the same page
+    cache and machine load: (baseline seconds, democli seconds, democli peak RSS bytes)."""
+    base, ours, peaks = [], [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        baseline()
+        base.append(time.perf_counter() - t)
+        elapsed, peak = democli()
+        ours.append(elapsed)
+        peaks.append(peak)
+    return base, ours, peaks
+
+
+def finish(results: dict, json_path: Path | None, work: Path, keep: bool) -> None:
+    """Write the figures as JSON when asked, and drop a work folder nobody asked to keep."""
+    import json
+    import shutil
+
+    if json_path:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(results, indent=2, sort_keys=True, default=str) + "\n")
+    if not keep:
+        shutil.rmtree(work, ignore_errors=True)

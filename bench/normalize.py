@@ -17,13 +17,12 @@ import argparse
 import shutil
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from common import measure
+from common import interleaved, measure
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = ("observations/joint_positions", "observations/ee_pose", "actions/delta_ee")
@@ -73,14 +72,9 @@ def main() -> None:
         if not version.exists():
             synthesize(raw, episodes=n, seed=0, faults="none", workers=args.workers)
             validate(raw, out=version, run=RunOptions(workers=args.workers, cache_dir=None))
-        base, ours, peaks = [], [], []
-        for _ in range(args.repeats):
-            t = time.perf_counter()
-            baseline(version)
-            base.append(time.perf_counter() - t)
-            elapsed, peak = run_democli(version, work / f"v2-{n}", args.workers)
-            ours.append(elapsed)
-            peaks.append(peak)
+        base, ours, peaks = interleaved(lambda: baseline(version),
+                                        lambda: run_democli(version, work / f"v2-{n}", args.workers),
+                                        args.repeats)
         rss_by_size[n] = max(peaks)
         print(f"{n} episodes: baseline {min(base):.2f} s, democli -j{args.workers} {min(ours):.2f} s, "
               f"ratio {min(ours) / min(base):.2f} (target <= 1.5); peak RSS {max(peaks) / 2**20:.0f} MB")

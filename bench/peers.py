@@ -38,7 +38,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import DEMOCLI, INTEROP_LEROBOT, ROOT, env, fmt, measure, summary  # noqa: E402
+from common import DEMOCLI, INTEROP_LEROBOT, ROOT, env, finish, fmt, measure, summary  # noqa: E402
 
 import lerobot_data  # noqa: E402
 
@@ -366,11 +366,7 @@ def main() -> None:
             print(f"  {name:<24} {fmt(nr['times'][name])}   peak RSS {fmt(nr['rss_mb'][name], 'MB')}")
         for tool, errs in nr["quantile_error"].items():
             print(f"  {tool:<24} quantile error: {json.dumps(errs)}")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2, sort_keys=True, default=str) + "\n")
-    if args.work is None:
-        shutil.rmtree(work, ignore_errors=True)
+    finish(results, args.json, work, keep=args.work is not None)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import DEMOCLI, env, fmt, measure, summary  # noqa: E402
+from common import DEMOCLI, env, finish, fmt, measure, summary  # noqa: E402
 
 import lerobot_data  # noqa: E402
 
@@ -139,11 +139,7 @@ def main() -> None:
     if not args.no_nodes:
         out["two_nodes"] = two_nodes(folder, work)
         print(f"two nodes on loopback: {json.dumps(out['two_nodes'])}")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=2, sort_keys=True, default=str) + "\n")
-    if args.work is None:
-        shutil.rmtree(work, ignore_errors=True)
+    finish(out, args.json, work, keep=args.work is not None)
 
 
 if __name__ == "__main__":

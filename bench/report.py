@@ -21,13 +21,12 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from common import measure
+from common import interleaved, measure
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = ("timestamps", "observations/joint_positions", "observations/ee_pose", "actions/delta_ee", "actions/gripper")
@@ -85,14 +84,9 @@ def main() -> None:
     rss_by_size = {}
     for n in args.episodes:
         version = prepare(work, n, args.workers)
-        base, ours, peaks = [], [], []
-        for _ in range(args.repeats):
-            t = time.perf_counter()
-            baseline(version)
-            base.append(time.perf_counter() - t)
-            elapsed, peak = run_democli(version, work / f"report-{n}.html", args.workers)
-            ours.append(elapsed)
-            peaks.append(peak)
+        base, ours, peaks = interleaved(lambda: baseline(version),
+                                        lambda: run_democli(version, work / f"report-{n}.html", args.workers),
+                                        args.repeats)
         rss_by_size[n] = max(peaks)
         size = (work / f"report-{n}.html").stat().st_size
         print(f"{n} episodes: baseline {min(base):.2f} s, democli report -j{args.workers} {min(ours):.2f} s, "
