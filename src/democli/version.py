@@ -69,8 +69,7 @@ def crash_point(name: str) -> None:
 
 
 def canonical_json(obj) -> bytes:
-    return (json.dumps(obj, sort_keys=True, indent=2, ensure_ascii=False, allow_nan=False)
-            + "\n").encode("utf-8")
+    return b"".join(canonical_json_chunks(obj))
 
 
 def canonical_json_chunks(obj, size: int = 1 << 16):
