@@ -53,3 +53,15 @@ class LockedError(DemocliError):
 
 class WriteError(DemocliError):
     """Writing the output failed (disk full, permission denied); nothing partial is left."""
+
+
+def read_json(path, *, message: str | None = None, hint: str | None = None):
+    """The parsed JSON file at path; a file that is missing, unreadable or not JSON is an
+    InputError, "MESSAGE: why" (by default "PATH is not readable JSON: why"), never a traceback."""
+    import json
+    from pathlib import Path
+
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{message or f'{path} is not readable JSON'}: {exc}", hint=hint) from None

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from democli.errors import InputError
+from democli.errors import InputError, read_json
 from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef
 
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -69,11 +69,8 @@ def frame_shape(feature: dict) -> tuple[int, ...]:
 
 
 def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: cannot read LeRobot metadata: {exc}",
-                         hint="a LeRobot dataset needs a readable meta/info.json") from None
+    return read_json(path, message=f"{path}: cannot read LeRobot metadata",
+                     hint="a LeRobot dataset needs a readable meta/info.json")
 
 
 def _jsonl(path: Path) -> list[dict]:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from democli import __version__
-from democli.errors import InputError, OutputExistsError, UsageError
+from democli.errors import InputError, OutputExistsError, UsageError, read_json
 from democli.executors import Failure
 from democli.exporters import (
     CODECS,
@@ -104,10 +104,7 @@ def _failed(ref: EpisodeRef, failure: Failure) -> dict:
 def _read_json(path: Path, what: str) -> dict | None:
     if not path.is_file():
         return None
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except ValueError as exc:
-        raise InputError(f"{path} is not valid JSON: {exc}", hint=f"re-run democli {what} to rewrite it") from None
+    return read_json(path, message=f"{path} is not valid JSON", hint=f"re-run democli {what} to rewrite it")
 
 
 def _concat_stats(parts, per_key: dict[str, dict]) -> dict[str, list]:

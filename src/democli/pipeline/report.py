@@ -17,7 +17,7 @@ import numpy as np
 from democli import __version__
 from democli.checks.view import EpisodeView
 from democli.contract import Contract
-from democli.errors import InputError, OutputExistsError, UsageError
+from democli.errors import OutputExistsError, UsageError, read_json
 from democli.executors import Failure
 from democli.formats import open_episode, open_input
 from democli.formats.episode import EpisodeRef
@@ -101,11 +101,7 @@ def _failed(ref: EpisodeRef, failure: Failure) -> dict:
 
 
 def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path} is not readable JSON: {exc}",
-                         hint="democli verify VERSION re-checks the version's files") from None
+    return read_json(path, hint="democli verify VERSION re-checks the version's files")
 
 
 def _text(value: Any) -> str:
