@@ -35,19 +35,28 @@ CONTRACT_DEP := $(if $(strip $(CONTRACT)),$(CONTRACT),)
 else
 RAW := $(DATA)
 CONTRACT_DEP := $(if $(strip $(CONTRACT)),$(CONTRACT),$(wildcard $(DATA)/contract.yaml))
+# Which data validate read: DATA's absolute path and a fingerprint of its listing (every file's
+# path, size and modification time), so another folder, or files changed inside this one, re-run
+# validate even when DATA is older than the build (a folder's own mtime says neither).
+DATA_ID := data=$(abspath $(DATA)) listing=$(shell find -H $(DATA) -type f -printf '%P %s %T@\n' 2>/dev/null | LC_ALL=C sort | sha256sum | cut -c1-16)
 endif
 CONTRACT_OPT := $(if $(strip $(CONTRACT)),--contract $(CONTRACT),)
 
 # A stamp holds a stage's options and democli's version. It is rewritten (at parse time)
 # only when that text changes, so its mtime says exactly when the stage must run again: a
 # folder's mtime alone would miss a changed option or an upgrade. $(1): name, $(2): text.
-stamp = $(shell mkdir -p $(STAMPS) && printf '%s\n' '$(2) democli=$(DEMOCLI_VERSION)' > $(STAMPS)/$(1).new && \
-	{ cmp -s $(STAMPS)/$(1).new $(STAMPS)/$(1) && rm -f $(STAMPS)/$(1).new || mv $(STAMPS)/$(1).new $(STAMPS)/$(1); })$(STAMPS)/$(1)
+# Under `make -n` nothing is written: a stamp whose text changed stands as the phony FORCE.
+DRY_RUN := $(findstring n,$(firstword -$(MAKEFLAGS)))
+stamp_text = '$(2) democli=$(DEMOCLI_VERSION)'
+stamp = $(if $(DRY_RUN),$(shell printf '%s\n' $(stamp_text) | cmp -s - $(STAMPS)/$(1) && echo $(STAMPS)/$(1) || echo FORCE),$(shell \
+	mkdir -p $(STAMPS) && printf '%s\n' $(stamp_text) > $(STAMPS)/$(1).new && \
+	{ cmp -s $(STAMPS)/$(1).new $(STAMPS)/$(1) && rm -f $(STAMPS)/$(1).new || mv $(STAMPS)/$(1).new $(STAMPS)/$(1); })$(STAMPS)/$(1))
 
 EXPORTS := $(foreach f,$(FORMATS),$(OUT)/07-export-$(f))
 FINAL   := $(OUT)/06-normalize
 
-.PHONY: all dataset test test-chromium venv clean bench bench-quick help
+.PHONY: all dataset test test-chromium venv clean bench bench-quick help FORCE
+FORCE:
 all: dataset
 
 help:
@@ -71,7 +80,7 @@ $(OUT)/00-sample: $(call stamp,00-sample,$(SYNTH_OPTS)) | $(STAMP)
 	rm -rf $@
 	$(BIN)/democli synth $@ $(SYNTH_OPTS) --workers $(WORKERS)
 
-$(OUT)/01-validate: $(RAW) $(CONTRACT_DEP) $(call stamp,01-validate,$(CONTRACT_OPT) $(VALIDATE_OPTS)) | $(STAMP)
+$(OUT)/01-validate: $(RAW) $(CONTRACT_DEP) $(call stamp,01-validate,$(DATA_ID) $(CONTRACT_OPT) $(VALIDATE_OPTS)) | $(STAMP)
 	$(BIN)/democli validate $(RAW) -o $@ --force $(CONTRACT_OPT) $(VALIDATE_OPTS) --workers $(WORKERS) --report-file $@.txt
 
 $(OUT)/02-clean: $(OUT)/01-validate $(call stamp,02-clean,$(CLEAN_OPTS)) | $(STAMP)

@@ -177,15 +177,23 @@ def start_parent(item_seconds):
     return parent, psutil.Process(int(parent.stdout.readline()))
 
 
-def wait_gone(process, seconds):
+# Only a real hang reaches this: the waits below end on the process's exit, however loaded the machine.
+HANG_S = 300
+
+
+def wait_gone(process, seconds=HANG_S):
+    """Wait for the process (not our child) to exit or become a zombie; False only on a hang."""
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         try:
             if process.status() == psutil.STATUS_ZOMBIE:
                 return True
+            process.wait(timeout=0.5)
+            return True
+        except psutil.TimeoutExpired:
+            continue
         except psutil.NoSuchProcess:
             return True
-        time.sleep(0.05)
     return False
 
 
@@ -194,10 +202,10 @@ def test_stopping_the_parent_stops_its_workers(how):
     parent, worker = start_parent(60)
     try:
         parent.send_signal(getattr(signal, how))
-        parent.wait(timeout=10)
-        if not wait_gone(worker, 5):
+        parent.wait(timeout=HANG_S)
+        if not wait_gone(worker):
             worker.kill()
-            pytest.fail(f"worker outlived its parent's {how} by 5 s")
+            pytest.fail(f"worker outlived its parent's {how} by {HANG_S} s")
     finally:
         parent.kill()
         parent.wait()

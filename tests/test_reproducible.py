@@ -70,3 +70,41 @@ def test_make_dataset_from_a_fresh_clone_then_nothing_to_do(tmp_path):
     second = subprocess.run(args, cwd=clone, env=env, capture_output=True, text=True)
     assert second.returncode == 0
     assert "Nothing to be done for 'dataset'" in second.stdout, second.stdout
+
+
+def test_make_reruns_validate_when_data_changes_even_if_older_than_the_build(tmp_path):
+    """DATA's path and listing are part of validate's stamp: a folder replaced by an older one, or a
+    file rewritten with an old mtime, re-runs validate; `make -n` reports it without touching stamps."""
+    import json
+    import sys
+
+    venv = Path(sys.prefix)
+    if shutil.which("make") is None or not (venv / ".installed").is_file():
+        pytest.skip("needs make and the venv that `make test` installs")
+    democli = str(venv / "bin" / "democli")
+    out, data = tmp_path / "build", tmp_path / "data"
+
+    def synth(n: int) -> None:
+        shutil.rmtree(data, ignore_errors=True)
+        subprocess.run([democli, "synth", str(data), "--episodes", str(n), "--seed", "1", "--faults", "none",
+                        "--workers", "1"], check=True, capture_output=True)
+        for path in [*data.rglob("*"), data]:
+            os.utime(path, (1_500_000_000, 1_500_000_000))  # older than any build
+
+    def make(*flags: str) -> subprocess.CompletedProcess:
+        args = ["make", *flags, f"VENV={venv}", f"OUT={out}", f"DATA={data}", "WORKERS=0", f"{out}/01-validate"]
+        return subprocess.run(args, cwd=ROOT, capture_output=True, text=True)
+
+    def episodes() -> int:
+        return len(json.loads((out / "01-validate" / "dataset.json").read_text())["episodes"])
+
+    synth(4)
+    assert make().returncode == 0 and episodes() == 4
+    assert "is up to date" in make().stdout
+    synth(6)  # another batch in the same place, every file older than build/01-validate
+    stamp = out / ".stamps" / "01-validate"
+    before = (stamp.read_bytes(), stamp.stat().st_mtime_ns)
+    dry = make("-n")
+    assert dry.returncode == 0 and "democli validate" in dry.stdout
+    assert (stamp.read_bytes(), stamp.stat().st_mtime_ns) == before and episodes() == 4
+    assert make().returncode == 0 and episodes() == 6
