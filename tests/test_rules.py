@@ -94,9 +94,13 @@ DATASET_PARTIALS = {
     "V202": [{"cam": ("d1", 10), "still": ("d2", 4), "moving": (None, 3)},
              {"cam": ("d1", 5), "still": ("d2", 2), "moving": ("d3", 3)},
              {"cam": ("d9", 5), "still": ("d2", 1)}],
+    "V203": [{"a": ([[0, 3], [1, 2]], [0, 3], 4), "b": ([[0, 1]], [0, 1], 2)},
+             {"a": ([[0, 3]], [1, 2], 4), "b": ([[0, 1]], [0, 1], 3)},   # b changes width
+             {"a": ([[0, 3], [1, 2]], [], 4)}],                          # 1, 2 equal but never vary
 }
 DATASET_EXPECTED = {"V201": [("a", "dimension 0 of a is 0 in every frame of every episode (16 frames)")],
-                    "V202": [("still", "still shows the same frame in every frame of every episode (7 frames)")]}
+                    "V202": [("still", "still shows the same frame in every frame of every episode (7 frames)")],
+                    "V203": [("a", "dimensions 0, 3 of a are exactly equal in every frame of every episode")]}
 
 
 @pytest.mark.parametrize("code", sorted(c for c, r in REGISTRY.items() if r.scope == "dataset"))

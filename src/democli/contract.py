@@ -30,6 +30,8 @@ NORMALIZE_POLICIES = ("mean_std", "min_max", "quantile", "none")
 CODE_RE = re.compile(r"^[FSVTMQ][0-9]{3}$")
 KEY_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
 SLICE_RE = re.compile(r"^(?P<key>[A-Za-z_][A-Za-z0-9_.\-]*)(\[(?P<a>\d+):(?P<b>\d+)\])?$")
+NAME_HELP = ("a contract name starts with a letter or '_' and holds letters, digits, '_', '.', '-' only "
+             "(e.g. dataset-2024-05-01)")
 VERSION_RE = re.compile(r"^\d+\.\d+\.\d+([.\-+][0-9A-Za-z.\-]+)?$")
 
 
@@ -48,7 +50,7 @@ class KeySpec:
     dtype: str
     units: str | None = None
     frame: str | None = None
-    range: tuple[float, float] | None = None
+    range: tuple[float, float] | None = None   # the envelope [low, high] over every dimension
     camera: str | None = None
     quaternion: Quaternion | None = None
     kind: str = "continuous"
@@ -56,6 +58,7 @@ class KeySpec:
     source: str | None = None
     names: tuple[str, ...] | None = None
     description: str | None = None
+    ranges: tuple[tuple[float, float], ...] | None = None  # per dimension of the last axis, when declared so
 
     @property
     def path(self) -> str:
@@ -167,7 +170,9 @@ class Contract:
                 value = getattr(spec, name)
                 if value is not None:
                     d[name] = value
-            if spec.range is not None:
+            if spec.ranges is not None:
+                d["range"] = [list(r) for r in spec.ranges]
+            elif spec.range is not None:
                 d["range"] = list(spec.range)
             if spec.quaternion is not None:
                 d["quaternion"] = {"slice": [spec.quaternion.start, spec.quaternion.stop],
@@ -361,16 +366,7 @@ class _Schema:
                                                   for s in shape):
             raise self.fail("shape must be a list of positive whole numbers (per frame)", f"{dotted}.shape")
         dtype = self.string(v["dtype"], f"{dotted}.dtype", choices=DTYPES)
-        rng = None
-        if v.get("range") is not None:
-            r = v["range"]
-            if not isinstance(r, list) or len(r) != 2:
-                raise self.fail("range must be [low, high]", f"{dotted}.range")
-            lo = self.number(r[0], f"{dotted}.range[0]")
-            hi = self.number(r[1], f"{dotted}.range[1]")
-            if lo >= hi:
-                raise self.fail(f"range low {lo} must be below high {hi}", f"{dotted}.range")
-            rng = (lo, hi)
+        rng, ranges = self._range(v.get("range"), f"{dotted}.range", shape)
         quat = None
         if v.get("quaternion") is not None:
             q = self.mapping(v["quaternion"], f"{dotted}.quaternion", ("slice", "order"), required=("slice",))
@@ -396,13 +392,35 @@ class _Schema:
             name=name, group=group, shape=tuple(shape), dtype=dtype,
             units=self.string(v.get("units"), f"{dotted}.units", optional=True),
             frame=self.string(v.get("frame"), f"{dotted}.frame", optional=True),
-            range=rng, camera=camera, quaternion=quat,
+            range=rng, ranges=ranges, camera=camera, quaternion=quat,
             kind=self.string(v.get("kind", "continuous"), f"{dotted}.kind", choices=KINDS),
             action_type=action_type,
             source=self.string(v.get("source"), f"{dotted}.source", optional=True),
             names=names,
             description=self.string(v.get("description"), f"{dotted}.description", optional=True),
         )
+
+    def _pair(self, r: Any, dotted: str) -> tuple[float, float]:
+        if not isinstance(r, list) or len(r) != 2:
+            raise self.fail("range must be [low, high], or one [low, high] per dimension", dotted)
+        lo = self.number(r[0], f"{dotted}[0]")
+        hi = self.number(r[1], f"{dotted}[1]")
+        if lo >= hi:
+            raise self.fail(f"range low {lo} must be below high {hi}", dotted)
+        return lo, hi
+
+    def _range(self, r: Any, dotted: str, shape: list[int]):
+        """``[low, high]`` for every dimension, or ``[[low, high], ...]``, one per dimension of the
+        last axis: (the envelope, the per-dimension bounds or None)."""
+        if r is None:
+            return None, None
+        if isinstance(r, list) and r and all(isinstance(x, list) for x in r):
+            if len(r) != shape[-1]:
+                raise self.fail(f"range has {len(r)} [low, high] pairs but the last dimension is {shape[-1]}",
+                                dotted)
+            ranges = tuple(self._pair(x, f"{dotted}[{i}]") for i, x in enumerate(r))
+            return (min(lo for lo, _ in ranges), max(hi for _, hi in ranges)), ranges
+        return self._pair(r, dotted), None
 
     def contract(self, raw: Any, path: str | None) -> Contract:
         top = ("contract", "version", "robot", "control_hz", "duration_s", "timestamps", "cameras",
@@ -411,7 +429,9 @@ class _Schema:
         if not isinstance(raw, dict):
             raise ContractError(f"a contract is a mapping of fields, got {_kind(raw)}", path=path, line=1)
         d = self.mapping(raw, "", top, required=("contract", "version", "control_hz", "observations", "actions"))
-        name = self.string(d["contract"], "contract", pattern=KEY_RE)
+        name = self.string(d["contract"], "contract")
+        if not KEY_RE.match(name):
+            raise self.fail(f"{name!r} is not a valid name: {NAME_HELP}", "contract")
         version = self.string(d["version"], "version", pattern=VERSION_RE)
         robot = self.mapping(d.get("robot"), "robot", None)
         control_hz = self.number(d["control_hz"], "control_hz", positive=True)
