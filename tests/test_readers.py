@@ -61,10 +61,14 @@ def test_lerobot_v21_sample(tmp_path):
     assert len(inp.refs) == 100 and inp.refs[42].id == "episode_000042"
     result = _validate_with_inferred(tmp_path, path, run=RunOptions(workers=2, cache_dir=None))
     r = result.report
-    assert r["episodes"]["checked"] == 100
-    assert sum(result.report["episodes"].values()) == 100
-    assert _codes(r) == [("F203", "observation.images.cam_high")]
-    assert "100 of 100" in r["findings"][0]["message"]
+    assert r["episodes"]["checked"] == 100 and r["episodes"]["with_errors"] == 0
+    assert sorted(set(_codes(r))) == [("F203", "observation.images.cam_high"), ("V103", "actions/action"),
+                                      ("V103", "observations/state")]
+    # the right hand's thumb sits at its limit for a third of the frames: the draft keeps that bound
+    # (saturation stays visible) and nothing else is at a bound
+    assert {f["message"].split("(")[1].split(")")[0] for f in r["findings"] if f["code"] == "V103"} <= \
+        {"kRightHandThumbBend", "kRightHandThumbRotation", "kRightHandIndex"}
+    assert "100 of 100" in next(f for f in r["findings"] if f["code"] == "F203")["message"]
     contract = parse_contract(infer_contract(path).text)
     assert contract.observations["state"].names[0] == "kLeftShoulderPitch"  # nested names flattened
     assert len(contract.observations["state"].names) == 26

@@ -105,7 +105,8 @@ def saturation(view: EpisodeView):
         dims = np.flatnonzero(share > view.contract.saturation_fraction)
         if dims.size:
             worst = int(dims[np.argmax(share[dims])])
-            yield Hit(path, f"{path} is at a range bound in {share[worst]:.0%} of frames in dimension {worst} "
+            label = f" ({spec.names[worst]})" if spec.names and arr.shape[1] == len(spec.names) else ""
+            yield Hit(path, f"{path} is at a range bound in {share[worst]:.0%} of frames in dimension {worst}{label} "
                             f"(dimensions {', '.join(map(str, dims.tolist()))} over "
                             f"{view.contract.saturation_fraction:.0%}): clipped")
 

@@ -24,7 +24,7 @@ def infer(
     input: Path = typer.Argument(..., help="An episode folder or file, a LeRobot or RLDS folder, a version."),
     input_format: str = typer.Option("auto", "--input-format",
                                      help="Layout of IN: auto, canonical, grouped, robomimic, aloha, lerobot, rlds."),
-    sample: int = typer.Option(20, "--sample", help="Episodes to look at, spread over the input."),
+    sample: int = typer.Option(100, "--sample", help="Episodes to look at, spread over the input."),
     name: str = typer.Option(None, "--name", help="The contract's name (default: the input's folder name)."),
 ) -> None:
     """Print a draft contract inferred from a sample of episodes; lines marked CONFIRM need a person."""
