@@ -50,7 +50,10 @@ def register_reader(reader: Reader) -> None:
 def _register_builtin() -> None:
     from democli.formats import aloha, grouped, lerobot, rlds, robomimic
 
+    from democli.formats.detect import open_unknown
+
     register_reader(Reader("canonical", grouped.open_canonical_or_variant))
+    register_reader(Reader("unknown", open_unknown))  # never chosen by name: detection only
     for module in (grouped, robomimic, aloha, lerobot, rlds):
         register_reader(module.READER)
 
@@ -189,7 +192,7 @@ def _version_format(root: Path, rel: str, locator: str | None, cache: dict[str, 
 def open_input(path: Path, input_format: str = "auto", *, follow_symlinks: bool = False) -> Input:
     from democli.version import is_version, read_manifest
 
-    if input_format != "auto" and input_format not in READERS:
+    if input_format != "auto" and (input_format not in READERS or input_format == "unknown"):
         raise UsageError(f"unknown input format {input_format!r}; choose auto or one of: "
                          f"{', '.join(FORMAT_NAMES)}")
     if not path.exists():
@@ -233,8 +236,11 @@ def open_input(path: Path, input_format: str = "auto", *, follow_symlinks: bool 
     if fmt == "auto":
         foreign = describe_foreign(path, [root / f for f, k in kinds.items() if k not in HDF5_FORMATS])
         if foreign and not any(k in HDF5_FORMATS for k in kinds.values()):
+            from democli.formats.detect import DESCRIPTIONS, UNKNOWN_HINT
+
+            known = any(k in DESCRIPTIONS for k in kinds.values())
             raise InputError(f"{path}: found {foreign}; democli cannot read this layout",
-                             hint="see docs/readers.md for the layouts democli reads")
+                             hint="see docs/readers.md for the layouts democli reads" if known else UNKNOWN_HINT)
     refs: list[EpisodeRef] = []
     facts: dict = {}
     one_file = path.is_file()
@@ -255,8 +261,8 @@ def open_input(path: Path, input_format: str = "auto", *, follow_symlinks: bool 
             if listing.facts:
                 facts.setdefault("files", {})[rel] = listing.facts
     for rel, kind in kinds.items():
-        if fmt == "auto" and kind not in HDF5_FORMATS:
-            refs.append(EpisodeRef(episode_id(rel), rel, None, "canonical"))
+        if fmt == "auto" and kind not in HDF5_FORMATS:  # unreadable: the canonical reader reports why
+            refs.append(EpisodeRef(episode_id(rel), rel, None, "unknown" if kind == "unknown" else "canonical"))
     if fmt == "auto":
         fmt = "+".join(sorted(chosen)) if chosen else "canonical"
     if facts:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 HDF5_SUFFIXES = (".h5", ".hdf5", ".hdf")
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 SAMPLE_FILES = 5
+TREE_ENTRIES = 12   # groups and datasets shown when describing a layout democli does not know
 
 
 def is_hdf5_name(path: Path) -> bool:
@@ -41,12 +43,76 @@ def classify_hdf5(path: Path) -> str:
             if "actions" in keys and isinstance(f.get("actions", getlink=True), h5py.HardLink) \
                     and isinstance(f["actions"], h5py.Dataset):
                 return "actions-dataset"
-            if looks_canonical(f):
+            if not keys or (looks_canonical(f) and _canonical_shape(h5py, f)):
                 return "canonical"
             return "unknown"
     except Exception:  # a damaged file is the canonical reader's to report (F101), never a crash here
         return "unreadable"
 
+
+def _canonical_shape(h5py, f) -> bool:
+    """The canonical layout's own entries: /timestamps, or an entry directly under /observations or
+    /actions (links included: where they point is F103's). A file whose /observations holds only
+    groups is not canonical; an empty file is (F102 reports it)."""
+    if not len(f.keys()) or "timestamps" in f.keys():
+        return True
+    for group in ("observations", "actions"):
+        g = f.get(group) if isinstance(f.get(group, getlink=True), h5py.HardLink) else None
+        if isinstance(g, h5py.Group):
+            for key in g.keys():
+                link = g.get(key, getlink=True)
+                if not isinstance(link, h5py.HardLink) or not isinstance(g[key], h5py.Group):
+                    return True
+    return False
+
+
+def describe_tree(path: Path, limit: int = TREE_ENTRIES) -> str:
+    """What an HDF5 file holds, briefly: groups and datasets with shape and dtype, numbered
+    siblings (demo_0, demo_1, ...) shown once with their count, cut after ``limit`` entries."""
+    from democli.formats.canonical import _h5py
+
+    h5py = _h5py()
+    shown: list[str] = []
+    more = [0]
+
+    def walk(group, prefix: str) -> None:
+        seen: dict[str, list[str]] = {}
+        for key in sorted(group.keys()):
+            seen.setdefault(re.sub(r"\d+", "N", key), []).append(key)
+        for keys in seen.values():
+            key = keys[0]
+            name = f"{prefix}{key}"
+            link = group.get(key, getlink=True)
+            if not isinstance(link, h5py.HardLink):
+                entry, obj = f"{name} (link, not followed)", None
+            else:
+                obj = group[key]
+                if isinstance(obj, h5py.Dataset):
+                    entry = f"{name} {list(obj.shape)} {obj.dtype}"
+                else:
+                    entry = f"{name}/"
+            if len(keys) > 1:
+                entry += f" (and {len(keys) - 1} more like it)"
+            if len(shown) >= limit:
+                more[0] += 1
+                continue
+            shown.append(entry)
+            if isinstance(obj, h5py.Group):
+                walk(obj, name + "/")
+
+    try:
+        with h5py.File(path, "r") as f:
+            walk(f, "")
+    except Exception as exc:  # a damaged file: say so rather than fail to describe it
+        return f"nothing readable ({type(exc).__name__})"
+    if not shown:
+        return "no groups or datasets"
+    return ", ".join(shown) + (f", ... ({more[0]} more)" if more[0] else "")
+
+
+UNKNOWN_HINT = ("name where each contract key lives with source: (e.g. source: traj/joint_pos, see "
+                "docs/readers.md) and read the file with --input-format canonical, or convert it to a layout "
+                "democli reads; --input-format names the readers")
 
 DESCRIPTIONS = {
     "robosuite-raw": ("a robosuite raw demonstration file (/data/demo_N with states and actions but no obs/ "
@@ -84,10 +150,20 @@ def detect_folder(path: Path) -> str | None:
 
 
 def describe_foreign(path: Path, hdf5_files: list[Path]) -> str | None:
-    """Describe the first file among hdf5_files whose layout democli cannot read, or None."""
+    """Describe the first file among hdf5_files whose layout democli cannot read, or None:
+    what kind of file it is and what it holds."""
     for f in hdf5_files[:SAMPLE_FILES]:
         kind = classify_hdf5(f)
-        if kind in DESCRIPTIONS:
+        if kind in DESCRIPTIONS or kind == "unknown":
             rel = f.name if path.is_file() else f.relative_to(path).as_posix()
-            return f"{DESCRIPTIONS[kind]} ({rel})"
+            what = DESCRIPTIONS.get(kind, "an HDF5 file in a layout democli does not know (unknown layout)")
+            return f"{what} ({rel} holds: {describe_tree(f)})"
     return None
+
+
+def open_unknown(root: Path, ref):
+    """The reader of a file in an unknown layout beside readable ones: opening it says what it holds,
+    so validate reports one F101 naming the layout instead of blaming the contract."""
+    from democli.errors import InputError
+
+    raise InputError(f"unknown layout: {describe_tree(root / ref.path)}", hint=UNKNOWN_HINT)
