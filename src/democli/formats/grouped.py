@@ -109,17 +109,28 @@ class MappedH5Episode(Episode):
             self._file.close()
 
 
-def group_arrays(h5py, group, prefix: str, canonical_group: str) -> tuple[dict[str, str], dict[str, str]]:
-    """Datasets directly under ``group`` as (canonical path -> HDF5 path, native name -> canonical path)."""
+def group_arrays(h5py, group, prefix: str, canonical_group: str, *, nested: bool = False,
+                 _key: str = "") -> tuple[dict[str, str], dict[str, str]]:
+    """Datasets under ``group`` as (canonical path -> HDF5 path, native name -> canonical path).
+
+    Only those directly under it, unless ``nested``: then a dataset in a subgroup
+    (``obs/datagen_info/eef_pose``) is presented as ``<canonical_group>/datagen_info.eef_pose``,
+    its native name the full path below the episode."""
     mapping, native = {}, {}
     for key in sorted(group.keys()):
         link = group.get(key, getlink=True)
         obj = group.get(key) if isinstance(link, h5py.HardLink) else None
+        name = f"{_key}.{key}" if _key else key
+        here = f"{prefix}/{key}" if prefix else key
         if obj is not None and not isinstance(obj, h5py.Dataset):
+            if nested and isinstance(obj, h5py.Group):
+                m, n = group_arrays(h5py, obj, here, canonical_group, nested=True, _key=name)
+                mapping.update(m)
+                native.update(n)
             continue
-        canonical = f"{canonical_group}/{key}"
+        canonical = f"{canonical_group}/{name}"
         mapping[canonical] = f"{group.name}/{key}"
-        native[f"{prefix}/{key}" if prefix else key] = canonical
+        native[here] = canonical
     return mapping, native
 
 

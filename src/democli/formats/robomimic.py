@@ -2,7 +2,9 @@
 
 Each demo is an episode (locator ``demo_N``). ``obs/<key>`` is presented as
 ``observations/<key>`` and ``actions`` as ``actions/action``; native names are robomimic's
-own (``obs/eef_pos``, ``actions``), which a contract's ``source:`` uses. The file has no
+own (``obs/eef_pos``, ``actions``), which a contract's ``source:`` uses. Keys nested below
+``obs/`` (MimicGen's ``obs/datagen_info/eef_pose``) are presented with dots
+(``observations/datagen_info.eef_pose``) and reached by their path (``source: obs/datagen_info/eef_pose``). The file has no
 clock: timestamps are derived from the contract's control rate (F210 says so once).
 Metadata: ``/data@env_args`` (parsed), the demo's attributes, and the filter keys of
 ``mask/`` that list the demo. The facts for F208/F209: ``@total``, each demo's
@@ -46,7 +48,7 @@ def open_robomimic(root: Path, ref: EpisodeRef) -> Episode:
         demo = handle["data"][ref.locator]
         mapping, native = {}, {}
         if "obs" in demo and isinstance(demo["obs"], h5py.Group):
-            mapping, native = group_arrays(h5py, demo["obs"], "obs", "observations")
+            mapping, native = group_arrays(h5py, demo["obs"], "obs", "observations", nested=True)
         if "actions" in demo:
             mapping["actions/action"] = f"{demo.name}/actions"
             native["actions"] = "actions/action"
