@@ -68,6 +68,15 @@ def test_normalised_form_round_trips():
     (MINIMAL + "control_hz: 20\n", 8, "control_hz: duplicate key 'control_hz'"),
     (MINIMAL.replace("range: [-3, 3]", "range: [3, -3]"), 5, "range low 3.0 must be below high -3.0"),
     (MINIMAL + "rules: {X101: error}\n", 8, "rules.X101"),
+    (MINIMAL.replace("contract: mini", "contract: 00-sample"), 1,
+     "contract: '00-sample' is not a valid name: a contract name starts with a letter or '_' and holds letters, "
+     "digits, '_', '.', '-' only"),
+    (MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], [0, 40]]"), 5,
+     "observations.q.range: range has 2 [low, high] pairs but the last dimension is 7"),
+    (MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], [0, 40], [1, 1], [0, 1], [0, 1], [0, 1], [0, 1]]"), 5,
+     "observations.q.range[2]: range low 1.0 must be below high 1.0"),
+    (MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], 5]"), 5, "range must be [low, high], or one [low, high] "
+                                                                     "per dimension"),
     (MINIMAL + "quality: {position: ['nope[0:3]']}\n", 8, "'nope' is not a declared observation key"),
     (MINIMAL + "export: {state: [a]}\n", 8, "export.state[0]: 'a' is not a declared observation key"),
 ])
@@ -114,3 +123,45 @@ def test_tags_and_complex_keys_are_refused_not_constructed(text, line, needle):
     with pytest.raises(ContractError) as exc:
         parse_contract(text, "t.yaml")
     assert str(exc.value).startswith(f"t.yaml:{line}: ") and needle in str(exc.value)
+
+
+PER_DIM = MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], [0, 40], [-1, 1], [-1, 1], [-1, 1], [-1, 1], [-2, 2]]")
+
+
+def test_range_may_be_one_pair_per_dimension():
+    c = parse_contract(PER_DIM)
+    q = c.observations["q"]
+    assert q.ranges[1] == (0.0, 40.0) and q.range == (-3.0, 40.0)   # the envelope, for readers of one pair
+    again = parse_contract(c.dump_yaml())
+    assert again.to_dict() == c.to_dict() and again.sha256 == c.sha256
+    assert c.sha256 != parse_contract(MINIMAL).sha256
+    scalar = parse_contract(MINIMAL).observations["q"]
+    assert scalar.range == (-3.0, 3.0) and scalar.ranges is None
+    assert parse_contract(MINIMAL).to_dict()["observations"]["q"]["range"] == [-3.0, 3.0]  # old hashes unchanged
+
+
+def test_validate_judges_each_dimension_by_its_own_range(tmp_path):
+    """A gripper at 35 inside [0, 40] passes; a joint at 2.5 outside its own [-2, 2] is V102 naming dimension 6,
+    though 2.5 is inside the key's envelope."""
+    import numpy as np
+
+    from democli.checks.values import out_of_range, saturation
+    from democli.checks.view import EpisodeView
+    from democli.formats.episode import ArrayInfo, Episode, EpisodeRef
+
+    values = np.zeros((10, 7))
+    values[:, 1] = 35.0
+    values[4, 6] = 2.5
+    values[:, 0] = 3.0  # at dimension 0's high bound in every frame: clipped
+
+    class Ep(Episode):
+        def read(self, path):
+            return values
+
+    ep = Ep(EpisodeRef("e", "e.h5"), arrays={"observations/q": ArrayInfo((10, 7), "float32")})
+    view = EpisodeView(ep, parse_contract(PER_DIM))
+    hits = list(out_of_range(view))
+    assert [(h.key, h.frames) for h in hits] == [("observations/q", (4, 4))]
+    assert "dimension 6;" in hits[0].message and "[-2, 2] (its per-dimension range)" in hits[0].message
+    sat = list(saturation(view))
+    assert len(sat) == 1 and "in dimension 0 " in sat[0].message and "dimensions 0 over" in sat[0].message

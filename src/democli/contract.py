@@ -420,6 +420,8 @@ class _Schema:
                                 dotted)
             ranges = tuple(self._pair(x, f"{dotted}[{i}]") for i, x in enumerate(r))
             return (min(lo for lo, _ in ranges), max(hi for _, hi in ranges)), ranges
+        if isinstance(r, list) and any(isinstance(x, list) for x in r):
+            raise self.fail("range must be [low, high], or one [low, high] per dimension", dotted)
         return self._pair(r, dotted), None
 
     def contract(self, raw: Any, path: str | None) -> Contract:
