@@ -64,6 +64,19 @@ class KeySpec:
     def path(self) -> str:
         return f"{self.group}/{self.name}"
 
+    def bounds(self, width: int):
+        """(low, high) as float64 arrays over the ``width`` flattened dimensions of a frame: a
+        per-dimension range repeats along the leading axes, one pair fills every dimension."""
+        import numpy as np
+
+        if self.range is None:
+            raise ValueError(f"{self.path} declares no range")
+        if self.ranges is None:
+            return np.full(width, self.range[0]), np.full(width, self.range[1])
+        pairs = np.asarray(self.ranges, dtype=np.float64)
+        reps = max(1, width // len(pairs))
+        return np.tile(pairs[:, 0], reps), np.tile(pairs[:, 1], reps)
+
     @property
     def is_image(self) -> bool:
         """Camera streams: colour H×W×C uint8 or depth H×W; their pixels are read only with --deep."""

@@ -41,21 +41,13 @@ def nan_inf(view: EpisodeView):
 def _ranged(view: EpisodeView, continuous_only: bool = False):
     """(path, spec, values, low, high) of the non-empty keys the contract gives a range; low and
     high are per flattened dimension (a per-dimension range repeats along the leading axes)."""
-    import numpy as np
     for path, spec in view.value_keys():
         if spec is None or spec.range is None or (continuous_only and spec.kind != "continuous"):
             continue
         arr = view.values(path)
         if arr is None or not len(arr):
             continue
-        if spec.ranges is not None:
-            pairs = np.asarray(spec.ranges, dtype=np.float64)
-            reps = arr.shape[1] // len(pairs)
-            lo, hi = np.tile(pairs[:, 0], reps), np.tile(pairs[:, 1], reps)
-        else:
-            lo = np.full(arr.shape[1], spec.range[0])
-            hi = np.full(arr.shape[1], spec.range[1])
-        yield path, spec, arr, lo, hi
+        yield path, spec, arr, *spec.bounds(arr.shape[1])
 
 
 def _bounds_text(spec, lo, hi, dims) -> str:

@@ -45,7 +45,7 @@ class ReportContext:
     traced: frozenset[str]  # episodes whose action traces the report draws
 
 
-def _range_counts(arr: np.ndarray, lo: float, hi: float, continuous: bool, fraction: float) -> dict[str, list[int]]:
+def _range_counts(arr: np.ndarray, lo, hi, continuous: bool, fraction: float) -> dict[str, list[int]]:
     tol = 1e-6 * (hi - lo)  # V103's notion of "at a bound"
     with np.errstate(invalid="ignore"):
         at = (np.abs(arr - lo) <= tol) | (np.abs(arr - hi) <= tol)
@@ -80,7 +80,7 @@ def episode_partial(ctx: ReportContext, ref: EpisodeRef) -> dict[str, Any]:
                 continue
             hist[path] = [acc.dyadic_partial(arr[:, d]) for d in range(arr.shape[1])]
             if spec.range is not None:
-                ranges[path] = _range_counts(arr, *spec.range, spec.kind == "continuous",
+                ranges[path] = _range_counts(arr, *spec.bounds(arr.shape[1]), spec.kind == "continuous",
                                              ctx.contract.saturation_fraction)
             if path.startswith("actions/"):
                 actions[path] = arr

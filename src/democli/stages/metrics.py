@@ -175,7 +175,7 @@ def _actions(view: EpisodeView) -> tuple[float | None, float | None]:
         if path.startswith("actions/"):
             continuous.append(arr)
         if spec.range is not None:
-            lo, hi = spec.range
+            lo, hi = spec.bounds(arr.shape[1])  # per dimension when the contract says so
             tol = 1e-6 * (hi - lo)  # as rule V103
             at_bound += int(((np.abs(arr - lo) <= tol) | (np.abs(arr - hi) <= tol)).sum())
             samples += arr.size
