@@ -69,14 +69,14 @@ def test_normalised_form_round_trips():
     (MINIMAL.replace("range: [-3, 3]", "range: [3, -3]"), 5, "range low 3.0 must be below high -3.0"),
     (MINIMAL + "rules: {X101: error}\n", 8, "rules.X101"),
     (MINIMAL.replace("contract: mini", "contract: 00-sample"), 1,
-     "contract: '00-sample' is not a valid name: a contract name starts with a letter or '_' and holds letters, "
-     "digits, '_', '.', '-' only"),
+     ("contract: '00-sample' is not a valid name: a contract name starts with a letter or '_' and holds letters, "
+      "digits, '_', '.', '-' only")),
     (MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], [0, 40]]"), 5,
      "observations.q.range: range has 2 [low, high] pairs but the last dimension is 7"),
     (MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], [0, 40], [1, 1], [0, 1], [0, 1], [0, 1], [0, 1]]"), 5,
      "observations.q.range[2]: range low 1.0 must be below high 1.0"),
-    (MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], 5]"), 5, "range must be [low, high], or one [low, high] "
-                                                                     "per dimension"),
+    (MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], 5]"), 5,
+     "range must be [low, high], or one [low, high] per dimension"),
     (MINIMAL + "quality: {position: ['nope[0:3]']}\n", 8, "'nope' is not a declared observation key"),
     (MINIMAL + "export: {state: [a]}\n", 8, "export.state[0]: 'a' is not a declared observation key"),
 ])

@@ -25,7 +25,7 @@ DOBOT = "lerobot/dobot_cr5_v21"
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "democli", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "democli", *map(str, args)], check=False, capture_output=True, text=True,
                           env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""})
 
 
@@ -190,7 +190,8 @@ def test_ranges_are_per_dimension_and_a_pinned_joint_stays_visible(tmp_path):
     q = c.observations["joint_positions"]
     assert q.ranges is not None and len(q.ranges) == 7
     delta = c.actions["delta_ee"]
-    assert delta.ranges[5][0] < 0 < 40 < delta.ranges[5][1] < 55      # the 0-40 dimension keeps its own bounds
+    lo, hi = delta.ranges[5]
+    assert lo < 0 and 40 < hi < 55                                    # the 0-40 dimension keeps its own bounds
     assert all(hi - lo < 5 for lo, hi in delta.ranges[:5])            # and does not widen the others
     report = validate(folder, contract=path, run=RUN).report
     sat = [f for f in report["findings"] if f["code"] == "V103"]
@@ -293,7 +294,7 @@ def test_an_unknown_hdf5_layout_is_named_with_what_it_holds(tmp_path):
 def test_an_unknown_file_beside_readable_ones_is_one_F101(tmp_path, clean_sample):
     folder = tmp_path / "mixed"
     folder.mkdir()
-    shutil.copy(sorted(clean_sample.glob("*.h5"))[0], folder / "a.h5")
+    shutil.copy(min(clean_sample.glob("*.h5")), folder / "a.h5")
     _unknown_file(folder / "b.hdf5")
     report = validate(folder, contract=CONTRACT, run=RUN).report
     on_b = [f for f in report["findings"] if f["episode"] == "b"]

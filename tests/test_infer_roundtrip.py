@@ -29,7 +29,7 @@ EXPORTS = ["lerobot", "rlds", "robomimic", "act"]
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "democli", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "democli", *map(str, args)], check=False, capture_output=True, text=True,
                           env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""})
 
 

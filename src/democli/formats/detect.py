@@ -54,12 +54,12 @@ def _canonical_shape(h5py, f) -> bool:
     """The canonical layout's own entries: /timestamps, or an entry directly under /observations or
     /actions (links included: where they point is F103's). A file whose /observations holds only
     groups is not canonical; an empty file is (F102 reports it)."""
-    if not len(f.keys()) or "timestamps" in f.keys():
+    if not len(f) or "timestamps" in f:
         return True
     for group in ("observations", "actions"):
         g = f.get(group) if isinstance(f.get(group, getlink=True), h5py.HardLink) else None
         if isinstance(g, h5py.Group):
-            for key in g.keys():
+            for key in g:
                 link = g.get(key, getlink=True)
                 if not isinstance(link, h5py.HardLink) or not isinstance(g[key], h5py.Group):
                     return True
@@ -77,7 +77,7 @@ def describe_tree(path: Path, limit: int = TREE_ENTRIES) -> str:
 
     def walk(group, prefix: str) -> None:
         seen: dict[str, list[str]] = {}
-        for key in sorted(group.keys()):
+        for key in sorted(group):
             seen.setdefault(re.sub(r"\d+", "N", key), []).append(key)
         for keys in seen.values():
             key = keys[0]
@@ -103,7 +103,7 @@ def describe_tree(path: Path, limit: int = TREE_ENTRIES) -> str:
     try:
         with h5py.File(path, "r") as f:
             walk(f, "")
-    except Exception as exc:  # a damaged file: say so rather than fail to describe it
+    except Exception as exc:  # noqa: BLE001  a damaged file: say so rather than fail to describe it
         return f"nothing readable ({type(exc).__name__})"
     if not shown:
         return "no groups or datasets"
