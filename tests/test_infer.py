@@ -201,6 +201,26 @@ def test_ranges_are_per_dimension_and_a_pinned_joint_stays_visible(tmp_path):
     assert "joint_positions: dimension 2 sits at" in path.read_text()
 
 
+def test_pinned_needs_a_continuous_dimension_held_at_one_extreme_while_the_rest_moves():
+    from democli.infer import KeyStats
+
+    t = np.linspace(0, 1, 200)
+    ramp = np.sin(6 * t)
+    cases = {  # name: (values, pinned (low, high) of dimension 0)
+        "clipped joint": (np.stack([np.minimum(ramp, 0.6), t], axis=1), (False, True)),
+        "robot at rest": (np.stack([np.where(t < 0.3, ramp.min(), ramp), np.where(t < 0.3, 0.0, t)], axis=1),
+                          (False, False)),    # nothing else moves while it sits at its minimum
+        "gripper open and closed": (np.stack([np.clip((ramp + 0.2) / 0.4 * 40, 0, 40), t], axis=1),
+                                    (False, False)),
+        "switch": (np.stack([np.round(ramp * 2), t], axis=1), (False, False)),
+        "1-D clipped": (np.maximum(ramp, -0.5)[:, None], (True, False)),
+    }
+    for name, (values, want) in cases.items():
+        ks = KeyStats((values.shape[1],), "float32", False, None)
+        ks.add(values)
+        assert ks.pinned(0) == want, name
+
+
 def test_unit_quaternion_slices_are_declared(tmp_path, clean_sample):
     _, c = _draft(tmp_path, clean_sample, sample=5)
     quat = c.observations["ee_pose"].quaternion

@@ -73,11 +73,13 @@ class KeyStats:
             return
         lo = np.fmin.reduce(np.where(finite, arr, np.inf), axis=0)
         hi = np.fmax.reduce(np.where(finite, arr, -np.inf), axis=0)
-        moved = np.zeros(arr.shape, dtype=bool)
-        if len(arr) > 1:
-            step = np.abs(np.diff(arr, axis=0)) > 0
-            others = step.sum(axis=1, keepdims=True) - step  # how many other dimensions changed
-            moved[1:] = others > 0 if arr.shape[1] > 1 else step
+        if arr.shape[1] == 1:  # nothing else to move: every frame counts
+            moved = np.ones(arr.shape, dtype=bool)
+        else:
+            moved = np.zeros(arr.shape, dtype=bool)
+            if len(arr) > 1:
+                step = np.abs(np.diff(arr, axis=0)) > 0
+                moved[1:] = (step.sum(axis=1, keepdims=True) - step) > 0  # another dimension changed
         n_lo = ((arr == lo) & moved).sum(axis=0)
         n_hi = ((arr == hi) & moved).sum(axis=0)
         if self.lo is None:
