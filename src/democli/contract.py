@@ -27,7 +27,7 @@ KINDS = ("continuous", "binary", "discrete")
 ACTION_TYPES = ("delta", "absolute")
 SEVERITIES = ("error", "warning", "info", "off")
 NORMALIZE_POLICIES = ("mean_std", "min_max", "quantile", "none")
-CODE_RE = re.compile(r"^[FSVTMQ][0-9]{3}$")
+CODE_RE = re.compile(r"^[FSVTMQCP][0-9]{3}$")
 KEY_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
 SLICE_RE = re.compile(r"^(?P<key>[A-Za-z_][A-Za-z0-9_.\-]*)(\[(?P<a>\d+):(?P<b>\d+)\])?$")
 NAME_HELP = ("a contract name starts with a letter or '_' and holds letters, digits, '_', '.', '-' only "
@@ -506,7 +506,7 @@ class _Schema:
         rules = {}
         for code, sev in rules_raw.items():
             if not CODE_RE.match(code):
-                raise self.fail("rule codes look like V101 (family letter F, S, V, T, M or Q and three digits)",
+                raise self.fail("rule codes look like V101 (family letter F, S, V, T, M, Q, C or P and three digits)",
                                 f"rules.{code}")
             if sev is False:  # YAML 1.1 reads a bare `off` as false
                 sev = "off"
