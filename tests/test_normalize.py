@@ -180,3 +180,31 @@ def test_histogram_merge_with_outliers_is_exact_and_order_free():
     for name, q in stage.QUANTILES.items():
         for d in range(3):
             check_quantile(x[:, d], results[0][name][d], q, f.width[d])
+
+
+def test_constants_are_exact_and_the_mean_lies_within_min_and_max():
+    """An all-zero dimension under a declared range whose low end is not a float (−3.2) and a
+    constant 0.1: shifting by the origin and back must not leave 8.9e-16 as a mean or a spread,
+    and no mean may leave [min, max], whatever the chunking (worker count)."""
+    rng = np.random.default_rng(1)
+    x = np.zeros((3001, 4), dtype=np.float64)
+    x[:, 1] = np.float32(0.1)
+    x[:, 2] = 0.7 + rng.normal(0.0, 1e-9, len(x))       # near-constant
+    x[:, 3] = rng.uniform(-3.2, 3.2, len(x))
+    f = stage.plan_feature("observations/q", "vector", "mean_std", (-3.2, 3.2), None, 4)
+    results = []
+    for parts in (1, 7, 50):
+        acc = stage.Accumulator(f)
+        for chunk in np.array_split(x, parts):
+            acc.add(stage.vector_partial(f, chunk))
+        res = acc.result()
+        assert res["mean"][0] == 0.0 and res["std"][0] == 0.0
+        assert res["mean"][1] == float(np.float32(0.1)) and res["std"][1] == 0.0
+        assert res["min"] == x.min(0).tolist() and res["max"] == x.max(0).tolist()
+        for d in range(4):
+            assert res["min"][d] <= res["mean"][d] <= res["max"][d], (d, res["min"][d], res["mean"][d])
+            for name in stage.QUANTILES:
+                assert res["min"][d] <= res[name][d] <= res["max"][d]
+        np.testing.assert_allclose(res["mean"], x.mean(0), rtol=1e-12, atol=1e-15)
+        results.append(res)
+    assert results[0]["min"] == results[1]["min"] == results[2]["min"]

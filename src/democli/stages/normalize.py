@@ -66,13 +66,15 @@ def plan_feature(path: str, kind: str, policy: str, rng: tuple[float, float] | N
     return Feature(path, kind, policy, tuple(lo.tolist()), tuple(width.tolist()))
 
 
-def _moments(x: np.ndarray) -> dict[str, Any]:
-    """count, mean, M2, min, max per column of a (N, D) float64 array, in two passes."""
+def _moments(x: np.ndarray, raw: np.ndarray | None = None) -> dict[str, Any]:
+    """count, mean, M2 per column of a (N, D) float64 array, in two passes; min and max of
+    ``raw`` (the unshifted values, so the extremes are the data's own numbers, bit for bit)."""
+    raw = x if raw is None else raw
     n = x.shape[0]
     mean = x.mean(axis=0)
     d = x - mean
     return {"n": int(n), "mean": mean.tolist(), "m2": np.einsum("ij,ij->j", d, d).tolist(),
-            "min": x.min(axis=0).tolist(), "max": x.max(axis=0).tolist()}
+            "min": raw.min(axis=0).tolist(), "max": raw.max(axis=0).tolist()}
 
 
 def vector_partial(feature: Feature, arr: np.ndarray) -> dict[str, Any] | None:
@@ -84,9 +86,9 @@ def vector_partial(feature: Feature, arr: np.ndarray) -> dict[str, Any] | None:
     origin, width = np.asarray(feature.origin), np.asarray(feature.width)
     if x.shape[1] != origin.size:
         return None  # a wrongly shaped key is S102's business
-    x = x - origin
-    out = _moments(x)
-    out["hist"] = _column_counts(np.floor(x / width).astype(np.int64))
+    shifted = x - origin
+    out = _moments(shifted, x)
+    out["hist"] = _column_counts(np.floor(shifted / width).astype(np.int64))
     return out
 
 
@@ -266,7 +268,7 @@ class Accumulator:
         target = math.floor(rank)
         i = int(np.searchsorted(seen_upto, target, side="right"))  # the first bin whose running count passes target
         if i == keys.size:
-            return float(self.max[d] + self.feature.origin[d])
+            return float(self.max[d])
         k, seen = int(keys[i]), int(seen_upto[i])
         if self.feature.kind == "image" and self.feature.width[d] == 1.0 / 255.0:
             centre = k / 255.0
@@ -274,18 +276,23 @@ class Accumulator:
                 nxt = k if seen > target + 1 else (int(keys[i + 1]) if i + 1 < keys.size else k)
                 centre += (rank - target) * (nxt - k) / 255.0
             return float(centre)
-        centre = (k + 0.5) * self.feature.width[d]
-        return float(min(max(centre, self.min[d]), self.max[d]) + self.feature.origin[d])
+        centre = (k + 0.5) * self.feature.width[d] + self.feature.origin[d]
+        return float(min(max(centre, self.min[d]), self.max[d]))
 
     def result(self) -> dict[str, Any] | None:
         if self.mean is None or self.hist is None:
             return None
         std = np.sqrt(np.maximum(self.m2 / self.n, 0.0))
-        std[self.max == self.min] = 0.0  # identical values: rounding in the mean must not invent spread
+        # The origin comes back with one rounding, which can put the mean an ulp outside the
+        # data: clip it into [min, max] (the data's own extremes), and a dimension whose values
+        # are all identical gets that value as its mean and exactly 0 as its std.
+        mean = np.clip(self.mean + np.asarray(self.feature.origin), self.min, self.max)
+        constant = self.max == self.min
+        mean[constant] = self.min[constant]
+        std[constant] = 0.0
         dims = len(self.mean)
-        origin = np.asarray(self.feature.origin)
-        out = {"count": [int(self.n)], "mean": (self.mean + origin).tolist(), "std": std.tolist(),
-               "min": (self.min + origin).tolist(), "max": (self.max + origin).tolist()}
+        out = {"count": [int(self.n)], "mean": mean.tolist(), "std": std.tolist(),
+               "min": self.min.tolist(), "max": self.max.tolist()}
         occupied = [self.hist.occupied(d) for d in range(dims)]
         for name, q in QUANTILES.items():
             out[name] = [self.quantile(d, q, occupied[d]) for d in range(dims)]
