@@ -185,3 +185,53 @@ def test_success_precedence_and_weights():
         parse_weights("speed=1")
     assert exc.value.message == ("--weights: 'speed=1' should be NAME=NUMBER with NAME one of success, "
                                  "smoothness, efficiency, duration, pauses")
+
+
+def _bare_records(n: int) -> list[dict]:
+    """Episodes as a dataset without operator_id, success or end-effector positions gives them:
+    duration is the only metric there is."""
+    from democli.stages.filter import prepare
+    return prepare([{"id": f"episode_{i:06d}", "metadata": {"task_variant": "pick"}, "annotation": None,
+                     "metrics": {"duration_s": 5.0 + i, "mean_jerk": None, "path_efficiency": None,
+                                 "pause_s": None, "frames": 50 + 10 * i}} for i in range(n)])
+
+
+def test_a_score_on_one_signal_says_so_and_drops_nothing_by_default():
+    from democli.stages.filter import decide, operator_report, score_basis, unknown_operators
+    records = _bare_records(20)
+    w = parse_weights(None)
+    decided = decide(records, w, None, False)
+    assert [i for i, d in decided.items() if d["dropped"]] == []
+    basis = score_basis(records, w, None)
+    assert basis["pick"]["signals"] == ["duration"] and basis["pick"]["drop_bottom"] == 0.0
+    assert "1 signal (duration)" in basis["pick"]["reason"]
+    # asked for explicitly, the longest two go
+    asked = decide(records, w, 0.10, False)
+    assert sorted(i for i, d in asked.items() if d["dropped"]) == ["episode_000018", "episode_000019"]
+    # unknown success is not a failure, and a missing operator is no operator called "null"
+    assert all(r["success"] is None for r in records)
+    assert all(d["label"] == "ranked" for d in decided.values())
+    assert operator_report(records, 0.8, 0.2) == {} and unknown_operators(records) == 20
+
+
+def test_missing_operator_is_unknown_end_to_end(tmp_path):
+    """Ten episodes without operator_id, four of them failed: no Q201 on an operator "null"."""
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for i in range(10):
+        ep = make_episode(5, i)[0]
+        md = {k: v for k, v in ep.metadata.items() if k != "operator_id"}
+        md.update(success=i < 6, failure_mode=None if i < 6 else "grasp_slip")
+        ep.metadata = md
+        _write(raw, i, ep)
+    from conftest import CONTRACT
+    (raw / "contract.yaml").write_text(CONTRACT.read_text().replace("min_per_cell: 3", "min_per_cell: 0")
+                                       .replace("operator_id, ", ""))
+    result = filter_episodes(raw, run=RUN)
+    assert [f for f in result.report["findings"] if f["code"] == "Q201"] == []
+    assert result.report["filter"]["operators"] == {} and result.report["filter"]["unknown_operators"] == 10
+    assert "null" not in json.dumps(result.quality["operators"])
+    # the score rests on five signals here: the default share is dropped
+    assert result.report["filter"]["score_basis"]
+    assert all(len(b["signals"]) == 5 and b["drop_bottom"] == 0.10
+               for b in result.report["filter"]["score_basis"].values())

@@ -15,8 +15,9 @@ from democli.cli.app import app
 def filter_command(
     input: Path = typer.Argument(..., help="A version folder (or, without -o, any readable input)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the filtered version here."),
-    drop_bottom: float = typer.Option(0.10, "--drop-bottom", help="Share of each task variant's ranked episodes "
-                                                                  "to drop by composite score."),
+    drop_bottom: Optional[float] = typer.Option(None, "--drop-bottom", help="Share of each task variant's ranked "
+                                                "episodes to drop by composite score (default 0.10 where the score "
+                                                "rests on two or more signals, else 0)."),
     weights: Optional[str] = typer.Option(None, "--weights", help="success=…,smoothness=…,efficiency=…,"
                                                                   "duration=…,pauses=… (others keep defaults)."),
     keep_failures: bool = typer.Option(False, "--keep-failures", help="Keep every failed episode, labelled."),
@@ -41,4 +42,7 @@ def filter_command(
     f = result.report["filter"]
     typer.echo(f"filter: kept {f['kept']}, dropped {f['removed']['failure']} failures and "
                f"{f['removed']['score']} by score", err=True)
+    for variant, basis in f["score_basis"].items():
+        if len(basis["signals"]) < 2:
+            typer.echo(f"filter: {variant}: {basis['reason']}", err=True)
     common.finish(result, report_format, report_file, fail_on, f"wrote {result.out}")

@@ -54,11 +54,11 @@ def _finding(code: str, key: str, message: str) -> dict[str, Any]:
 
 
 def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
-                    drop_bottom: float = 0.10, weights: str | None = None, keep_failures: bool = False,
+                    drop_bottom: float | None = None, weights: str | None = None, keep_failures: bool = False,
                     new_contract: bool = False, input_format: str = "auto",
                     run: RunOptions | None = None) -> FilterResult:
     """Score every episode, decide drops (DESIGN §6); with ``out``, write the filtered version."""
-    if not 0 <= drop_bottom < 1:
+    if drop_bottom is not None and not 0 <= drop_bottom < 1:
         raise UsageError(f"--drop-bottom must be at least 0 and below 1, got {drop_bottom:g}")
     w = parse_weights(weights)
     run = run or RunOptions()
@@ -75,6 +75,7 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
     findings = sorted(findings + links, key=lambda f: f["episode"])
     records = stage.prepare([{**r, "annotation": read_annotation(inp.root, r["id"])} for r in raw if not r.get("error")])
     decisions = stage.decide(records, w, drop_bottom, keep_failures)
+    basis = stage.score_basis(records, w, drop_bottom)
     operators = stage.operator_report(records, c.min_operator_success, c.max_duration_variance)
     kept_records = [r for r in records if decisions[r["id"]]["dropped"] is None]
     coverage = stage.coverage_report(kept_records, c.coverage_axes, c.metadata_allowed, c.min_per_cell)
@@ -97,16 +98,19 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
             episodes_q[r["id"]] = entry
         else:
             message = ("failed and not tagged as an intended failure (no failure_mode)" if d["dropped"] == "failure"
-                       else f"score {d['score']:.4f} in the bottom {drop_bottom:g} of {r['variant']}")
+                       else f"score {d['score']:.4f} in the bottom {basis[r['variant']]['drop_bottom']:g} of "
+                            f"{r['variant']}")
             removed.append({"episode": r["id"], "reason": d["dropped"], "codes": [], "message": message,
                             "kept": None, "distance": None, "score": d.get("score"),
                             "metrics": {**r["metrics"], **{k: v for k, v in entry.items() if k != "metrics"}}})
     quality = {"democli": __version__, "weights": w, "drop_bottom": drop_bottom, "keep_failures": keep_failures,
-               "episodes": episodes_q, "operators": operators, "coverage": coverage}
+               "episodes": episodes_q, "operators": operators, "unknown_operators": stage.unknown_operators(records),
+               "score_basis": basis, "coverage": coverage}
     report = base_report("filter", c, len(raw) + len(inp.outside_links), findings)
     counts = {"failure": sum(1 for x in removed if x["reason"] == "failure"),
               "score": sum(1 for x in removed if x["reason"] == "score")}
     report["filter"] = {"kept": len(episodes_q), "removed": counts, "operators": operators,
+                        "unknown_operators": quality["unknown_operators"], "score_basis": basis,
                         "under_filled": coverage["under_filled"]}
     result = FilterResult(report, quality, removed)
     if out is not None:

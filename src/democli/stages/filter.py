@@ -13,7 +13,10 @@ from typing import Any
 import numpy as np
 
 from democli.annotations.sidecar import for_filter, human_failure_mode
-from democli.stages.metrics import resolve_success, score_episodes
+from democli.stages.metrics import SIGNAL_METRIC, resolve_success, score_episodes
+
+DEFAULT_DROP_BOTTOM = 0.10
+MIN_SIGNALS = 2   # a score resting on fewer informative signals drops nothing unless asked to
 
 
 def _text(value: Any) -> str:
@@ -33,13 +36,34 @@ def prepare(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def decide(records: list[dict[str, Any]], weights: dict[str, float], drop_bottom: float,
+def signals(group: list[dict[str, Any]], weights: dict[str, float]) -> list[str]:
+    """The score components that tell this group's episodes apart: a weighted component with a
+    known value (a success label, a metric that could be computed) on at least one episode.
+    Without positions there is no jerk, efficiency or pause; without labels, no success."""
+    out = []
+    for name in sorted(weights):
+        if weights[name] <= 0:
+            continue
+        if name == "success":
+            known = any(r["success"] is not None for r in group)
+        else:
+            metric = SIGNAL_METRIC[name]
+            known = any(r["metrics"].get(metric) is not None for r in group)
+        if known:
+            out.append(name)
+    return out
+
+
+def decide(records: list[dict[str, Any]], weights: dict[str, float], drop_bottom: float | None,
            keep_failures: bool) -> dict[str, dict[str, Any]]:
     """Per id: ``{"label", "dropped" (None | "failure" | "score"), "score", ...}``.
 
     Failures not tagged as intended (``failure_mode`` set, or ``keep_failures``) are
     dropped; tagged ones are kept, labelled and never ranked. Of the rest, the lowest
     ``floor(drop_bottom * n)`` of each task variant by score, ties by id, are dropped.
+    ``drop_bottom`` None is the default: DEFAULT_DROP_BOTTOM where the variant's score rests
+    on at least MIN_SIGNALS signals, else nothing (a score built on duration alone would just
+    drop the longest demonstrations). An unknown success is never a failure.
     """
     out: dict[str, dict[str, Any]] = {}
     ranked = []
@@ -56,18 +80,47 @@ def decide(records: list[dict[str, Any]], weights: dict[str, float], drop_bottom
         by_variant.setdefault(r["variant"], []).append(r)
     for variant, group in sorted(by_variant.items()):
         order = sorted(group, key=lambda r: (scores[r["id"]]["score"], r["id"]))
-        cut = math.floor(drop_bottom * len(group) + 1e-9)
+        used = signals(group, weights)
+        share = drop_bottom if drop_bottom is not None else (
+            DEFAULT_DROP_BOTTOM if len(used) >= MIN_SIGNALS else 0.0)
+        cut = math.floor(share * len(group) + 1e-9)
         for rank, r in enumerate(order):
             out[r["id"]] = {"label": "ranked", "dropped": "score" if rank < cut else None,
-                            "rank_in_variant": rank, **scores[r["id"]]}
+                            "rank_in_variant": rank, "signals": used, **scores[r["id"]]}
+    return out
+
+
+def score_basis(records: list[dict[str, Any]], weights: dict[str, float],
+                drop_bottom: float | None) -> dict[str, Any]:
+    """Per variant, the signals its score rests on, the share dropped by score and why."""
+    by_variant: dict[str, list[dict]] = {}
+    for r in records:
+        if r["success"] is not False:
+            by_variant.setdefault(r["variant"], []).append(r)
+    out = {}
+    for variant, group in sorted(by_variant.items()):
+        used = signals(group, weights)
+        if drop_bottom is not None:
+            share, why = drop_bottom, "--drop-bottom given"
+        elif len(used) >= MIN_SIGNALS:
+            share, why = DEFAULT_DROP_BOTTOM, f"default: the score rests on {len(used)} signals"
+        else:
+            share, why = 0.0, (f"the score rests on {len(used)} signal{'s' if len(used) != 1 else ''}"
+                               f"{' (' + ', '.join(used) + ')' if used else ''}; nothing is dropped by score "
+                               f"unless --drop-bottom is given")
+        out[variant] = {"signals": used, "drop_bottom": share, "reason": why}
     return out
 
 
 def operator_report(records: list[dict[str, Any]], min_success: float, max_cv: float) -> dict[str, Any]:
-    """Per operator: episodes, success rate, mean duration and its coefficient of variation, smoothness."""
+    """Per operator: episodes, success rate, mean duration and its coefficient of variation, smoothness.
+
+    An episode without ``operator_id`` has an unknown operator: it is in no row (there is no
+    operator called "null" to flag); ``unknown_operators`` counts such episodes."""
     by_op: dict[str, list[dict]] = {}
     for r in records:
-        by_op.setdefault(_text(r["operator"]), []).append(r)
+        if r["operator"] is not None:
+            by_op.setdefault(_text(r["operator"]), []).append(r)
     out = {}
     for op, rs in sorted(by_op.items()):
         known = [r["success"] for r in rs if r["success"] is not None]
@@ -84,6 +137,10 @@ def operator_report(records: list[dict[str, Any]], min_success: float, max_cv: f
         out[op] = {"episodes": len(rs), "success_rate": rate, "mean_duration_s": mean, "duration_cv": cv,
                    "smoothness": float(np.mean(smooth)) if smooth else None, "flags": flags}
     return out
+
+
+def unknown_operators(records: list[dict[str, Any]]) -> int:
+    return sum(1 for r in records if r["operator"] is None)
 
 
 def coverage_report(records: list[dict[str, Any]], axes: tuple[str, ...], allowed: dict[str, tuple],

@@ -67,6 +67,8 @@ _SCORED = {
     "pauses": ("pause_s", float, -1, 0.5),
 }
 
+SIGNAL_METRIC = {name: spec[0] for name, spec in _SCORED.items()}  # score component -> the metric it reads
+
 
 def parse_weights(text: str | None) -> dict[str, float]:
     """``success=0.3,duration=0.1``: listed weights replace the defaults, others keep theirs."""
