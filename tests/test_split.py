@@ -114,9 +114,9 @@ def test_appending_a_batch_keeps_every_old_assignment(raw, tmp_path):
 
 def test_refusals_have_exact_messages(v1, tmp_path):
     with pytest.raises(UsageError) as exc:
-        split(v1, group_by="task_id", run=RUN)
-    assert exc.value.message == ("split 'val' would be empty: 1 group (task_id) cannot fill ratios "
-                                 "train 0.8, val 0.1, test 0.1")
+        split(v1, ratios="train=0.1,val=0.45,test=0.45", group_by="task_id", run=RUN)
+    assert exc.value.message == ("split 'train' would be empty: 1 group (task_id) cannot fill ratios "
+                                 "train 0.1, val 0.45, test 0.45")
     dup = tmp_path / "dup"
     shutil.copytree(v1, dup)
     manifest = json.loads((dup / "dataset.json").read_text())
@@ -125,7 +125,41 @@ def test_refusals_have_exact_messages(v1, tmp_path):
     with pytest.raises(UsageError) as exc:
         split(dup, run=RUN)
     assert exc.value.message == "episode id 'episode_000000' appears twice in the input"
-    r = CliRunner().invoke(app, ["split", str(v1), "--group-by", "task_id", "--workers", "0"])
+    r = CliRunner().invoke(app, ["split", str(v1), "--ratios", "train=0.1,val=0.45,test=0.45", "--group-by", "task_id",
+                                 "--workers", "0"])
     assert r.exit_code == 2
-    assert r.output.startswith("Error: split 'val' would be empty: 1 group (task_id) cannot fill ratios")
+    assert r.output.startswith("Error: split 'train' would be empty: 1 group (task_id) cannot fill ratios")
     assert not (tmp_path / "out").exists()
+
+
+def _q210(report: dict) -> list[tuple]:
+    return [(f["code"], f["severity"], f["key"]) for f in report["findings"]]
+
+
+def test_four_episodes_go_through_with_an_empty_test_split(tmp_path):
+    """4 episodes cannot fill 0.8 / 0.1 / 0.1: train 3, val 1, test empty with a Q210 warning,
+    and the version is written (exit 0 through the CLI)."""
+    synthesize(tmp_path / "raw", episodes=4, seed=2, faults="none")
+    validate(tmp_path / "raw", out=tmp_path / "v1", run=RUN)
+    result = split(tmp_path / "v1", out=tmp_path / "v2", run=RUN)
+    assert result.splits["counts"] == {"train": 3, "val": 1, "test": 0}
+    assert _q210(result.report) == [("Q210", "warning", "splits/test")]
+    assert result.report["split"]["empty"] == ["test"]
+    assert "split 'test' is empty: 4 groups (session_id) cannot fill ratios train 0.8, val 0.1, test 0.1; left empty" == \
+        result.report["findings"][0]["message"]
+    assert json.loads((tmp_path / "v2" / "splits.json").read_text())["counts"]["test"] == 0
+    r = CliRunner().invoke(app, ["split", str(tmp_path / "v1"), "-o", str(tmp_path / "v2b"), "--workers", "0"])
+    assert r.exit_code == 0, r.output
+
+
+def test_the_three_episode_real_sample_goes_through_split(tmp_path):
+    from conftest import shared_data
+    from democli.infer import infer_contract
+
+    sample = shared_data("lerobot/reachy2_apple_storage_v30")
+    contract = tmp_path / "c.yaml"
+    contract.write_text(infer_contract(sample).text)
+    validate(sample, out=tmp_path / "v1", contract=contract, run=RUN)
+    result = split(tmp_path / "v1", out=tmp_path / "v2", run=RUN)
+    assert result.splits["counts"] == {"train": 3, "val": 0, "test": 0}
+    assert _q210(result.report) == [("Q210", "warning", "splits/val"), ("Q210", "warning", "splits/test")]

@@ -1,4 +1,4 @@
-"""Q2xx: dataset-level quality that filter reports (operators, coverage)."""
+"""Q2xx: dataset-level quality that filter reports (operators, coverage) and split (empty splits)."""
 
 from __future__ import annotations
 
@@ -24,4 +24,16 @@ def coverage_under_filled():
     A policy never shown the bottle on table C will not handle it; the list of under-filled
     cells is the collection quota a team needs next. Emitted by ``democli filter``; ``key`` names
     the cell (``coverage/task_variant=pick_mug,object_id=mug_2,...``).
+    """
+
+
+@framework_rule("Q210", "quality.split_empty", "warning")
+def split_empty():
+    """A split with a ratio above 0 got no episode: there are too few groups to fill every split.
+
+    Three or four episodes (a pilot batch, a small public sample) cannot fill train 0.8, val 0.1
+    and test 0.1; ``democli split`` then leaves val or test empty rather than refusing, so the chain
+    goes on, and says so here with the counts. A model trained on it has nothing held out to be
+    judged on: collect more groups before trusting a validation score. An empty train split is
+    still refused (exit 2): normalisation statistics come from train. ``key`` is ``splits/<name>``.
     """

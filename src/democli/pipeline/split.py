@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from democli import __version__
+from democli.checks import REGISTRY
 from democli.checks.view import EpisodeView
 from democli.contract import Contract
 from democli.errors import InputError, UsageError
@@ -176,7 +177,7 @@ def split(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     by_id = {f["id"]: f for f in facts}
     episodes = [{"id": i, "metadata": by_id[i]["metadata"] if i in by_id else None} for i in ids]
     annotated = _annotated_success(inp, episodes)
-    result, groups = stage.split_episodes(episodes, policy, old)
+    result, groups, empty = stage.split_episodes(episodes, policy, old)
     doc = stage.splits_document(result, policy, __version__)
     findings = [{"code": "F106", "severity": "error", "episode": f["id"], "key": None, "frames": None,
                  "message": f"reading the episode failed: {f['error']}; assigned by its id alone"}
@@ -184,11 +185,13 @@ def split(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     # A link left out is not assigned: the split is of the episodes that were read.
     links = outside_link_findings(inp, input_path, resolved.contract)
     findings = sorted(findings + links, key=lambda f: f["episode"])
+    findings += [{"code": "Q210", "severity": REGISTRY["Q210"].severity, "episode": None, "key": f"splits/{k}",
+                  "frames": None, "message": f"{why}; left empty"} for k, why in empty.items()]
     report = base_report("split", resolved.contract, len(result) + len(inp.outside_links), findings)
     kept = sum(1 for i in result if i in old)
     report["split"] = {
         "counts": doc["counts"], "groups": len(groups), "policy": policy.to_dict(),
-        "kept_from_previous": kept, "previous": old_source,
+        "kept_from_previous": kept, "previous": old_source, "empty": sorted(empty),
         "strata": stage.strata_deviation(groups, result, policy),
         "action_distance": stage.action_distances({f["id"]: f["samples"] for f in facts}, result),
     }

@@ -132,26 +132,32 @@ def assign(groups: list[Group], policy: Policy) -> dict[str, str]:
     return out
 
 
-def check_not_empty(counts: dict[str, int], policy: Policy, groups: int) -> None:
+def empty_splits(counts: dict[str, int], policy: Policy, groups: int) -> dict[str, str]:
+    """Splits with a ratio above 0 and no episode -> why. An empty train is refused (statistics
+    and training need it); an empty val or test is returned, for a Q210 warning."""
+    unit = ("group" if groups == 1 else "groups") + (f" ({policy.group_by})" if policy.group_by else "")
+    out = {}
     for k in SPLITS:
         if policy.ratios.get(k, 0.0) > 0 and counts.get(k, 0) == 0:
-            unit = ("group" if groups == 1 else "groups") + (f" ({policy.group_by})" if policy.group_by else "")
-            raise UsageError(
-                f"split {k!r} would be empty: {groups} {unit} cannot fill ratios "
-                + ", ".join(f"{s} {policy.ratios.get(s, 0.0):g}" for s in SPLITS),
-                hint="collect more groups, or set that split's ratio to 0")
+            why = (f"split {k!r} is empty: {groups} {unit} cannot fill ratios "
+                   + ", ".join(f"{s} {policy.ratios.get(s, 0.0):g}" for s in SPLITS))
+            if k == "train":
+                raise UsageError(why.replace("is empty", "would be empty"),
+                                 hint="collect more groups, or lower the holdout and the other ratios")
+            out[k] = why
+    return out
 
 
 def split_episodes(episodes: list[dict[str, Any]], policy: Policy,
-                   previous: dict[str, str] | None = None) -> tuple[dict[str, str], list[Group]]:
-    """Episode id -> split, and the groups it was decided on."""
+                   previous: dict[str, str] | None = None) -> tuple[dict[str, str], list[Group], dict[str, str]]:
+    """Episode id -> split, the groups it was decided on, and the empty splits (name -> why)."""
     previous = previous or {}
     groups = build_groups(episodes, policy, previous)
     by_group = assign(groups, policy)
     result = {eid: by_group[g.name] for g in groups for eid in g.episodes}
     counts = Counter(result.values())
-    check_not_empty(counts, policy, len(groups))
-    return dict(sorted(result.items())), groups
+    empty = empty_splits(counts, policy, len(groups))
+    return dict(sorted(result.items())), groups, empty
 
 
 def strata_deviation(groups: list[Group], result: dict[str, str], policy: Policy) -> dict[str, Any]:
