@@ -235,3 +235,17 @@ def test_missing_operator_is_unknown_end_to_end(tmp_path):
     assert result.report["filter"]["score_basis"]
     assert all(len(b["signals"]) == 5 and b["drop_bottom"] == 0.10
                for b in result.report["filter"]["score_basis"].values())
+
+
+def test_unknown_success_is_never_a_failure():
+    """success missing, null, or the string "False" (M104): unknown, ranked, not dropped as failed."""
+    from democli.stages.filter import decide, prepare
+    metrics = {"duration_s": 5.0, "mean_jerk": 1.0, "path_efficiency": 0.9, "pause_s": 0.0}
+    rows = [{}, {"success": None}, {"success": "False"}, {"success": False}, {"success": True}]
+    records = prepare([{"id": f"e{i}", "metadata": {**md, "task_variant": "v"}, "annotation": None,
+                        "metrics": metrics} for i, md in enumerate(rows)])
+    assert [r["success"] for r in records] == [None, None, None, False, True]
+    decided = decide(records, parse_weights(None), 0.0, False)
+    assert {i: d["dropped"] for i, d in decided.items()} == {"e0": None, "e1": None, "e2": None,
+                                                            "e3": "failure", "e4": None}
+    assert decided["e0"]["components"]["success"] == 0.5

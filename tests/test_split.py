@@ -163,3 +163,12 @@ def test_the_three_episode_real_sample_goes_through_split(tmp_path):
     result = split(tmp_path / "v1", out=tmp_path / "v2", run=RUN)
     assert result.splits["counts"] == {"train": 3, "val": 0, "test": 0}
     assert _q210(result.report) == [("Q210", "warning", "splits/val"), ("Q210", "warning", "splits/test")]
+
+
+def test_unknown_success_is_its_own_stratum_not_null():
+    from democli.stages.split import Policy, build_groups
+    eps = [{"id": "a", "metadata": {"success": True}}, {"id": "b", "metadata": {}},
+           {"id": "c", "metadata": {"success": None}}, {"id": "d", "metadata": {"success": False}}]
+    groups = build_groups(eps, Policy({"train": 1.0}, stratify_by=("success",)), {})
+    assert [g.stratum for g in groups] == ["success=true", "success=(unknown)", "success=(unknown)",
+                                           "success=false"]

@@ -44,3 +44,27 @@ def not_allowed(view: EpisodeView):
         if field in md and md[field] is not None and md[field] not in allowed:
             yield Hit(f"metadata/{field}", f"metadata {field} is {md[field]!r}; allowed: "
                                            f"{', '.join(map(str, allowed))}")
+
+
+SUCCESS_TEXT = {"true": True, "false": False}
+
+
+@rule("M104", "metadata.success_not_boolean", "warning")
+def success_not_boolean(view: EpisodeView):
+    """The metadata's ``success`` is neither true, false nor null.
+
+    Success is three-valued: ``true``, ``false`` or ``null`` (unknown). A string ("True", "null"),
+    a number (1, 0) or anything else is read as **unknown** by filter, split and the exports, never
+    as a failure — write a JSON boolean, or null when nobody knows. A missing ``success`` is
+    unknown too (M102 flags it only when the contract requires it).
+    """
+    md, _ = view.metadata
+    if md is None or "success" not in md:
+        return
+    value = md["success"]
+    if value is None or isinstance(value, bool):
+        return
+    hint = ""
+    if isinstance(value, str) and value.strip().lower() in SUCCESS_TEXT:
+        hint = f"; write {value.strip().lower()} without quotes"
+    yield Hit("metadata/success", f"metadata success is {value!r}, not true, false or null; read as unknown{hint}")

@@ -17,6 +17,7 @@ import numpy as np
 from democli.errors import UsageError
 
 SPLITS = ("train", "val", "test")
+UNKNOWN = "(unknown)"  # the stratum of episodes without the field: success null is unknown, not a value
 ACTION_SAMPLES = 50  # frames per episode, evenly spaced, kept for the distribution distance
 
 
@@ -40,6 +41,11 @@ def _value(metadata: dict | None, name: str) -> Any:
 
 def _text(value: Any) -> str:
     return json.dumps(value, sort_keys=True) if not isinstance(value, str) else value
+
+
+def _stratum_text(value: Any) -> str:
+    """A stratum's value as text; a missing one (no field, or null) is unknown, never "null"."""
+    return UNKNOWN if value is None else _text(value)
 
 
 def _key(seed: int, name: str) -> str:
@@ -72,7 +78,7 @@ def build_groups(episodes: list[dict[str, Any]], policy: Policy, previous: dict[
     groups = []
     for name in sorted(members):
         eps = sorted(members[name], key=lambda e: e["id"])
-        strata = Counter("|".join(f"{k}={_text(_value(e['metadata'], k))}" for k in policy.stratify_by)
+        strata = Counter("|".join(f"{k}={_stratum_text(_value(e['metadata'], k))}" for k in policy.stratify_by)
                          for e in eps)
         top = max(strata.values())
         stratum = min(s for s, c in strata.items() if c == top)
