@@ -147,3 +147,58 @@ def test_repair_functions():
     values, _, account = repair.resample_stream(np.array([0.0, 1.0]), quats, np.array([0.5]))
     assert account["kind"] == "quaternion"
     assert np.allclose(values[0], [0, 0, np.sin(np.pi / 8), np.cos(np.pi / 8)], atol=1e-6)
+
+
+def test_float64_stored_for_a_declared_float32_is_cast_or_dropped(tmp_path):
+    """S103 on float64 joint positions: dropped without a repair, kept with --repair cast, which
+    records the largest rounding; nothing else is flagged or changed."""
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for i in range(3):
+        write_one(raw, 3, i)
+    (raw / "contract.yaml").write_bytes((Path(__file__).parent.parent / "contracts" /
+                                         "tabletop-pick-place.yaml").read_bytes())
+    episode, _ = make_episode(3, 1)
+    wide = episode.observations["joint_positions"].astype(np.float64) + 1e-9
+    write_episode(raw / "episode_000001.h5", timestamps=episode.timestamps,
+                  observations={**episode.observations, "joint_positions": wide}, actions=episode.actions,
+                  metadata=episode.metadata, observation_timestamps=episode.observation_timestamps, raw=episode.raw)
+    v1 = tmp_path / "v1"
+    report = validate(raw, out=v1, run=RUN).report
+    assert [(f["code"], f["episode"]) for f in report["findings"]] == [("S103", "episode_000001")]
+    assert [r["episode"] for r in clean(v1, run=RUN).removed] == ["episode_000001"]
+    result = clean(v1, out=tmp_path / "v2", repairs=("cast",), run=RUN)
+    assert result.removed == []
+    cast = result.report["repaired"]["episode_000001"]["cast"]["observations/joint_positions"]
+    expected = float(np.abs(wide.astype(np.float32).astype(np.float64) - wide).max())
+    assert cast == {"from": "float64", "to": "float32", "max_rounding": expected}
+    again = validate(tmp_path / "v2", run=RUN).report
+    assert again["findings"] == []
+
+
+def test_dataset_level_errors_are_counted_and_clean_says_what_it_did(tmp_path):
+    """A stray unreadable parquet file in a real LeRobot sample: F101 with no episode. The report
+    counts it (the summary does not say a bare "0 with errors"), and clean names its policy."""
+    import shutil
+
+    from conftest import shared_data
+    from democli.infer import infer_contract
+    from democli.report import summary_line
+
+    sample = tmp_path / "reachy2"
+    shutil.copytree(shared_data("lerobot/reachy2_apple_storage_v30"), sample)
+    contract = tmp_path / "c.yaml"
+    contract.write_text(infer_contract(sample).text)
+    stray = next((sample / "data").rglob("*.parquet")).parent / "file-999.parquet"
+    stray.write_bytes(b"not a parquet file")
+    report = validate(sample, contract=contract, out=tmp_path / "v1", run=RUN).report
+    f101 = [f for f in report["findings"] if f["code"] == "F101"]
+    assert len(f101) == 1 and f101[0]["episode"] is None
+    assert report["episodes"]["dataset_errors"] == sum(
+        1 for f in report["findings"] if f["episode"] is None and f["severity"] == "error")
+    assert report["episodes"]["dataset_errors"] >= 1
+    line = summary_line(report)
+    assert f"({report['episodes']['dataset_errors']} dataset-level errors" in line
+    cleaned = clean(tmp_path / "v1", run=RUN).report
+    actions = {d["code"]: d["action"] for d in cleaned["dataset_errors"]}
+    assert actions["F101"].startswith("not carried")

@@ -25,7 +25,8 @@ def run_opts(**kw) -> RunOptions:
 
 def test_clean_sample_has_no_findings(clean_sample):
     report = validate(clean_sample, run=run_opts()).report
-    assert report["episodes"] == {"checked": 50, "with_errors": 0, "with_warnings": 0}
+    assert report["episodes"] == {"checked": 50, "with_errors": 0, "with_warnings": 0,
+                                  "dataset_errors": 0, "dataset_warnings": 0}
     assert report["findings"] == []
 
 

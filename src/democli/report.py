@@ -16,11 +16,29 @@ def reaches(severity: str, fail_on: str) -> bool:
     return fail_on != "none" and SEVERITY_ORDER[severity] >= SEVERITY_ORDER[fail_on]
 
 
+def episode_counts(findings: list[dict[str, Any]], checked: int) -> dict[str, int]:
+    """The report's ``episodes`` block: episodes with errors and with warnings, and the
+    dataset-level findings (no episode: a stray or missing file, a declared dtype) counted
+    apart, so a report never reads "0 with errors" while such errors exist."""
+    errs = {f["episode"] for f in findings if f["episode"] is not None and f["severity"] == "error"}
+    warns = {f["episode"] for f in findings if f["episode"] is not None and f["severity"] == "warning"}
+    return {"checked": checked, "with_errors": len(errs), "with_warnings": len(warns),
+            "dataset_errors": sum(1 for f in findings if f["episode"] is None and f["severity"] == "error"),
+            "dataset_warnings": sum(1 for f in findings if f["episode"] is None and f["severity"] == "warning")}
+
+
+def counts_text(e: dict[str, Any]) -> str:
+    """``2 with errors, 1 with warnings`` and, when there are any, the dataset-level errors and warnings."""
+    text = f"{e['with_errors']} with errors, {e['with_warnings']} with warnings"
+    extra = [f"{e[k]} dataset-level {k.split('_')[1]}" for k in ("dataset_errors", "dataset_warnings") if e.get(k)]
+    return text + (f" ({', '.join(extra)})" if extra else "")
+
+
 def summary_line(report: dict[str, Any]) -> str:
     e = report["episodes"]
     c = report["contract"]
-    return (f"{report['stage']}: {e['checked']} episodes checked, {e['with_errors']} with errors, "
-            f"{e['with_warnings']} with warnings (contract {c['name']} {c['version']})")
+    return (f"{report['stage']}: {e['checked']} episodes checked, {counts_text(e)} "
+            f"(contract {c['name']} {c['version']})")
 
 
 def render_json(report: dict[str, Any]) -> str:

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from democli.report import counts_text
 from democli.version import MANIFEST, read_manifest
 
 TOP_CODES = 8
@@ -32,8 +33,7 @@ def format_summary(s: dict[str, Any]) -> str:
              f"  episodes   {s['episodes']} ({s['frames']} frames, {s['bytes'] / 1e6:.1f} MB)"]
     for stage, report in s["reports"].items():
         e = report["episodes"]
-        lines.append(f"  {stage:<10} {e['checked']} checked: {e['with_errors']} with errors, "
-                     f"{e['with_warnings']} with warnings")
+        lines.append(f"  {stage:<10} {e['checked']} checked: {counts_text(e)}")
         counts = sorted(report.get("counts", {}).items(), key=lambda kv: (-kv[1], kv[0]))
         for code, n in counts[:TOP_CODES]:
             example = next(f for f in report["findings"] if f["code"] == code)
@@ -71,7 +71,7 @@ def run_summary(final: Path, exports: list[Path]) -> str:
         report = step.path / "reports" / f"{stage}.json"
         if stage == "validate" and report.is_file():
             e = json.loads(report.read_text("utf-8"))["episodes"]
-            line += f"   {e['with_errors']} with errors, {e['with_warnings']} with warnings"
+            line += f"   {counts_text(e)}"
         lines.append(line)
         previous = n
     splits = Path(final) / "splits.json"
@@ -147,8 +147,7 @@ def render_summary(s: dict[str, Any], facts: dict[str, Any], console) -> None:
     console.print(overview)
     for stage, report in s["reports"].items():
         e = report["episodes"]
-        table = Table(title=f"reports/{stage}.json: {e['checked']} checked, {e['with_errors']} with errors, "
-                            f"{e['with_warnings']} with warnings", title_justify="left")
+        table = Table(title=f"reports/{stage}.json: {e['checked']} checked, {counts_text(e)}", title_justify="left")
         table.add_column("code", style="bold")
         table.add_column("count", justify="right")
         table.add_column("severity")

@@ -18,7 +18,7 @@ def clean(
     drop_on: str = typer.Option("error", "--drop-on", help="Drop episodes with a finding at or above this "
                                                            "severity: error | warning."),
     repair: Optional[str] = typer.Option(None, "--repair", help="Safe repairs to apply, comma-separated: "
-                                                                "quaternions, trim-idle, resample."),
+                                                                "cast, quaternions, resample, retime, trim-idle (docs/clean.md)."),
     contract: Optional[Path] = common.CONTRACT,
     input_format: str = common.INPUT_FORMAT,
     report_format: str = common.REPORT_FORMAT,

@@ -16,7 +16,8 @@ from democli.formats import Input, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
                               resolve_contract, run_map, write_version)
-from democli.stages.clean import REPAIRS, RepairContext, drop_decision, repair_episode
+from democli.stages.clean import (DATASET_DEFAULT, DATASET_POLICY, REPAIRS, RepairContext, drop_decision,
+                                  repair_episode)
 from democli.version import sha256_file
 
 DROP_ON = ("error", "warning")
@@ -163,6 +164,8 @@ def _clean_report(report: dict, resolved, removed: list[dict], repaired: dict[st
         "drop_on": drop_on,
         "repair": list(repairs),
         "removed": [{"episode": r["episode"], "codes": r["codes"]} for r in removed],
+        "dataset_errors": [{"code": f["code"], "key": f["key"], "action": DATASET_POLICY.get(f["code"], DATASET_DEFAULT)}
+                           for f in report["findings"] if f.get("episode") is None and f["severity"] == "error"],
         "repaired": {eid: r["repairs"] for eid, r in sorted(repaired.items()) if r["repairs"]},
     }
 

@@ -11,6 +11,7 @@ import numpy as np
 
 from democli import __version__
 from democli.checks import REGISTRY
+from democli.report import episode_counts
 from democli.errors import UsageError
 from democli.executors import Failure
 from democli.formats import Input, open_input
@@ -152,15 +153,12 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
                                    + (" (--against dataset)" if protected[j] else ""),
                         "kept": ids[j], "distance": round(d, 6),
                         "score": round(scores[i], 6) if scores is not None else None, "metrics": {}})
-    with_errors = {f["episode"] for f in findings if f["severity"] == "error" and f["episode"] is not None}
-    with_warnings = {f["episode"] for f in findings if f["severity"] == "warning" and f["episode"] is not None}
     counts: dict[str, int] = {}
     for f in findings:
         counts[f["code"]] = counts.get(f["code"], 0) + 1
     info = resolved.contract.info() if resolved else {"name": "(none)", "version": "-", "sha256": None}
     report = {"democli": __version__, "stage": "dedup", "contract": info,
-              "episodes": {"checked": len(inp.refs) + len(inp.outside_links), "with_errors": len(with_errors),
-                           "with_warnings": len(with_warnings)},
+              "episodes": episode_counts(findings, len(inp.refs) + len(inp.outside_links)),
               "counts": dict(sorted(counts.items())), "findings": findings,
               "skipped": skipped, "near_threshold": near_threshold, "exact_resolution": exact_resolution,
               "keep": keep}

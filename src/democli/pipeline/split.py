@@ -151,10 +151,9 @@ def base_report(stage_name: str, contract: Contract, checked: int, findings: lis
     counts: dict[str, int] = {}
     for f in findings:
         counts[f["code"]] = counts.get(f["code"], 0) + 1
-    errs = {f["episode"] for f in findings if f["episode"] and f["severity"] == "error"}
-    warns = {f["episode"] for f in findings if f["episode"] and f["severity"] == "warning"}
+    from democli.report import episode_counts
     return {"democli": __version__, "stage": stage_name, "contract": contract.info(),
-            "episodes": {"checked": checked, "with_errors": len(errs), "with_warnings": len(warns)},
+            "episodes": episode_counts(findings, checked),
             "counts": dict(sorted(counts.items())), "findings": findings}
 
 

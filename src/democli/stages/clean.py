@@ -22,7 +22,18 @@ from democli.formats import READERS
 from democli.formats.episode import EpisodeRef
 from democli.stages import repair
 
-REPAIRS = ("quaternions", "trim-idle", "resample")
+REPAIRS = ("cast", "quaternions", "resample", "retime", "trim-idle")
+CASTS = {("float64", "float32")}   # stored -> declared dtype pairs the cast repair may narrow
+
+# What clean does about each dataset-level error (a finding with no episode; docs/clean.md).
+DATASET_POLICY = {
+    "F101": "not carried: the unreadable file belongs to no listed episode, so no episode is dropped for it",
+    "F203": ("an episode whose declared video is missing has the camera key absent (S101) and is dropped for "
+             "that; an episode whose data file is missing is not listed, so it is not in the version"),
+    "F204": ("a column stored unlike its declaration is absent to the contract (S101) or of another dtype "
+             "(S103): dropped for that, or narrowed by --repair cast (float64 to a declared float32)"),
+}
+DATASET_DEFAULT = "carried: democli writes its own manifest, and an export writes the target's metadata afresh"
 MAX_MESSAGES = 5  # finding messages quoted per removed episode; the codes list them all
 
 
@@ -34,6 +45,8 @@ def resolved_by(repairs: tuple[str, ...], finding: dict, frames: int | None) -> 
     """
     if finding["code"] == "V104" and "quaternions" in repairs:
         return True
+    if finding["code"] == "S103" and "cast" in repairs:
+        return any(finding["message"].endswith(f"is {a}, the contract says {b}") for a, b in CASTS)
     if finding["code"] == "T107" and "trim-idle" in repairs and finding.get("frames") and frames:
         a, b = finding["frames"]
         return a == 0 or b >= frames - 1
@@ -128,6 +141,22 @@ def repair_episode(ctx: RepairContext, ref: EpisodeRef) -> dict[str, Any]:
                                          "tail_s": round(float(ts[n - 1] - ts[n - 1 - tail]), 4)}
                     _trim(content, head, tail)
                     changed = True
+        if "cast" in ctx.repairs:
+            for path, spec in sorted(ctx.contract.keys.items()):
+                group, key = path.split("/", 1)
+                arrays = content.get(group)
+                value = arrays.get(key) if isinstance(arrays, dict) else None
+                if value is None or (str(value.dtype), spec.dtype) not in CASTS:
+                    continue
+                narrowed, worst = repair.narrow(value, np.dtype(spec.dtype))
+                if narrowed is None:
+                    return {"id": ref.id, "repairs": done, "file": None,
+                            "drop": {"codes": ["S103"], "message": (
+                                f"S103: {path} is {value.dtype} with values beyond {spec.dtype}'s range; not cast")}}
+                arrays[key] = narrowed
+                done.setdefault("cast", {})[path] = {"from": str(value.dtype), "to": spec.dtype,
+                                                     "max_rounding": worst}
+                changed = True
         if "quaternions" in ctx.repairs:
             for path, spec in sorted(ctx.contract.keys.items()):
                 group, key = path.split("/", 1)

@@ -115,3 +115,17 @@ def resample_stream(t_src: np.ndarray, data: np.ndarray, t: np.ndarray) -> tuple
         source = t.copy()
     return values, source, {"kind": kind, "samples": int(len(t_src)),
                             "worst_discrepancy_ms": round(float(discrepancy.max()) * 1000.0, 3)}
+
+
+def narrow(arr: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray | None, float]:
+    """``arr`` stored wider than declared (float64 where float32 was declared), cast down:
+    (narrowed, the largest absolute rounding), or (None, inf) when a finite value is beyond
+    the narrower type's range (it would become infinite: a fault, not a storage choice)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = arr.astype(dtype)
+        finite = np.isfinite(arr)
+        if (finite & ~np.isfinite(out)).any():
+            return None, float("inf")
+        diff = np.abs(out.astype(np.float64) - arr.astype(np.float64))
+    worst = float(diff[finite].max()) if finite.any() else 0.0
+    return out, worst

@@ -16,6 +16,7 @@ from democli.checks import REGISTRY, EpisodeView, Finding, Selection, finish_dat
 from democli.checks.base import SEVERITY_ORDER
 from democli.checks.format_level import format_findings
 from democli.contract import Contract
+from democli.report import episode_counts
 from democli.formats import READERS, open_episode, open_unit
 from democli.formats.episode import Episode, EpisodeRef
 from democli.version import file_hash
@@ -188,20 +189,18 @@ class ReportBuilder:
         """``extra``: findings made outside the rules' map (duplicates of an existing dataset)."""
         findings = [*self.findings, *finish_dataset(self.merged, contract), *format_findings(facts), *extra]
         findings = selection.apply(findings)
-        with_errors = {f.episode for f in findings if f.episode is not None and f.severity == "error"}
-        with_warnings = {f.episode for f in findings if f.episode is not None and f.severity == "warning"}
         counts: dict[str, int] = {}
         for f in findings:
             counts[f.code] = counts.get(f.code, 0) + 1
+        rows = [f.to_dict() for f in findings]
         return {
             "democli": __version__,
             "stage": "validate",
             "contract": contract.info(),
             "input_format": input_format,
-            "episodes": {"checked": self.checked, "with_errors": len(with_errors),
-                         "with_warnings": len(with_warnings)},
+            "episodes": episode_counts(rows, self.checked),
             "counts": dict(sorted(counts.items())),
-            "findings": [f.to_dict() for f in findings],
+            "findings": rows,
         }
 
 
