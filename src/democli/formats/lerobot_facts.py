@@ -165,13 +165,38 @@ def _episode_stats(root: Path, meta: Meta, wanted: set[int]) -> tuple[dict[int, 
     return out, declared
 
 
-def _close(a, b) -> bool:
+NOISE_ULPS = 64  # float rounding a writer's statistics may carry, in units of eps x the dimension's magnitude
+
+
+def stats_tolerance(arr: np.ndarray, dtype) -> dict[str, np.ndarray]:
+    """Per statistic and dimension, how far a declared value may lie from the recomputed one and
+    still be the same, scaled to the dimension's magnitude and the column's dtype (its machine
+    epsilon, float32's at the finest: most writers compute in float32). min, max and mean: ATOL
+    plus NOISE_ULPS epsilons times the magnitude. std also allows the cancellation of a writer
+    that takes sqrt(E[x²] - E[x]²) in float32: sqrt(NOISE_ULPS x eps) times the magnitude. On the
+    dobot sample's near-constant joint (std 4.1e-4 at -1.59) that writer is off by 1.1e-3, which
+    is float32 noise, not staleness; a stale statistic is off by the order of the spread."""
+    kind = np.dtype(dtype)
+    eps = max(float(np.finfo(kind).eps) if kind.kind == "f" else 0.0, float(np.finfo(np.float32).eps))
+    scale = np.max(np.abs(arr), axis=0)
+    base = ATOL + NOISE_ULPS * eps * scale
+    return {"min": base, "max": base, "mean": base, "std": base + np.sqrt(NOISE_ULPS * eps) * scale}
+
+
+def _close(a, b, tol: np.ndarray | float = ATOL) -> bool:
     try:
         a = np.asarray(a, dtype=np.float64).ravel()
         b = np.asarray(b, dtype=np.float64).ravel()
     except (TypeError, ValueError):
         return False
-    return a.shape == b.shape and bool(np.allclose(a, b, rtol=RTOL, atol=ATOL, equal_nan=True))
+    if a.shape != b.shape:
+        return False
+    tol = np.asarray(tol, dtype=np.float64).ravel()
+    if tol.size not in (1, b.size):
+        tol = np.asarray([ATOL])
+    with np.errstate(invalid="ignore"):
+        ok = (np.abs(a - b) <= tol) | (np.isnan(a) & np.isnan(b))
+    return bool(ok.all())
 
 
 def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
@@ -212,20 +237,23 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
             path = canonical_name(name)
             if path not in episode.arrays or np.dtype(episode.arrays[path].dtype).kind not in "biuf":
                 continue
-            arr = episode.read(path).astype(np.float64)
+            stored = episode.read(path)
+            arr = stored.astype(np.float64)
             if not len(arr):
                 continue
             arr = arr.reshape(len(arr), -1)
+            noise = stats_tolerance(arr, stored.dtype)
             found = {"min": arr.min(axis=0), "max": arr.max(axis=0), "mean": arr.mean(axis=0),
                      "std": arr.std(axis=0)}
             declared = (per_episode.get(index) or {}).get(name) or {}
-            stale = [s for s in ("min", "max", "mean", "std") if s in declared and not _close(declared[s], found[s])]
+            stale = [s for s in ("min", "max", "mean", "std")
+                     if s in declared and not _close(declared[s], found[s], noise[s])]
             if stale:
                 facts["problems"].append({"feature": name, "episode": ref.id, "message":
                                           f"declared {'/'.join(stale)} of {name} for {ref.id} differ from the "
                                           f"data (recomputed on {len(arr)} frames)"})
             g = glob.get(name) or {}
-            tol = ATOL + RTOL * np.abs(found["max"])
+            tol = noise["max"] + RTOL * np.abs(found["max"])
             g_min, g_max = _numbers(g.get("min")), _numbers(g.get("max"))
             if g_min is not None and g_min.shape == found["min"].shape and (g_min > found["min"] + tol).any():
                 facts["problems"].append({"feature": name, "episode": ref.id, "message":
