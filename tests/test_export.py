@@ -289,11 +289,11 @@ def test_off_clock_episode_is_refused_with_a_t_code(version, tmp_path):
     with pytest.raises(InputError) as err:
         export(work, to="robomimic", out=tmp_path / "out", strict=True, run=RUN)
     # the later, longer run of frames sets the grid, so the 40 frames before the jump are off it
-    assert "T108" in str(err.value) and victim.stem in str(err.value) and "40 frames in 0-39" in str(err.value)
+    assert "T110" in str(err.value) and victim.stem in str(err.value) and "40 frames in 0-39" in str(err.value)
     assert not (tmp_path / "out").exists()
     # By default the episode is left out and named in the export's report; the rest is exported.
     result = export(work, to="robomimic", out=tmp_path / "out", run=RUN)
-    assert [(f["code"], f["episode"]) for f in result.report["findings"]] == [("T108", victim.stem)]
+    assert [(f["code"], f["episode"]) for f in result.report["findings"]] == [("T110", victim.stem)]
     assert victim.stem not in json.loads((tmp_path / "out" / "episode_map.json").read_text())["episodes"]
 
 
@@ -405,7 +405,12 @@ def test_clock_rules():
     assert clock_problem(gap, 10.0, 2.0)["code"] == "T102"
     drift = np.arange(50) / 9.5
     p = clock_problem(drift, 10.0, 2.0)
-    assert p["code"] == "T108" and p["frames"] == [0, 49]  # 5 % slow: both ends drift past a quarter period
+    # 5 % slow in regular steps: another clock (retime), not jitter
+    assert p["code"] == "T109" and p["repair"] == "retime" and p["frames"] == [0, 49]
+    jitter = t + np.concatenate([np.zeros(25), np.full(25, 0.04)]) + np.random.default_rng(1).uniform(-0.01, 0.01, 50)
+    jitter[10] += 0.06
+    p = clock_problem(jitter, 10.0, 2.0)
+    assert p["code"] == "T110" and p["repair"] == "resample"
 
 
 # -- two exports to one OUT at once -----------------------------------------------------------------

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from democli.checks import smoothing
-from democli.checks.base import Hit, frames_text, rule, run_hits, runs
+from democli.checks.base import Finding, Hit, dataset_rule, frames_text, rule, run_hits, runs
 from democli.checks.view import EpisodeView
 
 if TYPE_CHECKING:
@@ -14,6 +14,71 @@ if TYPE_CHECKING:
 IDLE_SPEED = 0.005       # m/s: below this the end effector is at rest
 IDLE_COMMAND = 0.02      # share of a delta action's half-range that still counts as "no command"
 RATE_TOLERANCE = 0.25    # median period may differ from 1/control_hz by this share
+RATE_MISMATCH = 0.03     # a regular clock this far from control_hz runs at another rate (T109, T111)
+REGULAR_STEP = 1.5       # every step within this many median steps: a regular clock, no drops
+GRID_SHARE = 0.25        # a frame further than this share of a period from the control grid is off it
+
+
+def clock_verdict(timestamps, hz: float, max_gap_periods: float) -> dict | None:
+    """The one clock policy, shared by validate's T rules, clean's resample / retime decision and
+    export's refusal: None when the episode is on the ``hz`` grid, else
+    ``{"code", "frames", "message", "repair"}`` with ``repair`` the clean repair that puts it
+    there ("retime", "resample") or None when none can (a clock that goes backwards).
+
+    In order: T101 a non-finite or non-increasing stamp (no repair); T109 a regular clock (no
+    step over REGULAR_STEP median steps) at a rate more than RATE_MISMATCH from ``hz``: the
+    stamps are wall-clock while the rows are on the declared clock (retime from the frame
+    index); T102 a step longer than ``max_gap_periods`` periods; T110 a frame further than a
+    quarter period from the grid ``c + i / hz``, ``c`` the median offset of the frames from it
+    (anchoring at the first frame would let its own jitter count twice): both resample.
+    """
+    import numpy as np
+    ts = np.asarray(timestamps, dtype=np.float64)
+    if len(ts) < 2:
+        return None
+    steps = np.diff(ts)
+    with np.errstate(invalid="ignore"):
+        backward = ~np.isfinite(ts[1:]) | ~np.isfinite(ts[:-1]) | (steps <= 0)
+    if backward.any():
+        i = int(np.flatnonzero(backward)[0])
+        return {"code": "T101", "frames": [i, i + 1], "repair": None,
+                "message": f"timestamps do not increase at frame {i + 1}"}
+    period = 1.0 / hz
+    measured = rate_of(ts)
+    if (measured is not None and abs(measured / hz - 1.0) > RATE_MISMATCH
+            and steps.max() <= REGULAR_STEP * float(np.median(steps))):
+        return {"code": "T109", "frames": [0, len(ts) - 1], "repair": "retime",
+                "message": f"the timestamps run at {measured:.2f} Hz in regular steps where the clock is "
+                           f"{hz:g} Hz: every frame is there, the stamps are on another clock"}
+    gap = np.flatnonzero(steps > max_gap_periods * period)
+    if len(gap):
+        i = int(gap[0])
+        return {"code": "T102", "frames": [i, i + 1], "repair": "resample",
+                "message": f"a gap of {steps[i]:.4g} s after frame {i} (over {max_gap_periods:g} periods at "
+                           f"{hz:g} Hz)"}
+    offset = ts - np.arange(len(ts)) * period
+    dev = np.abs(offset - np.median(offset))
+    bad = np.flatnonzero(dev > GRID_SHARE * period)
+    if len(bad):
+        i, j = int(bad[0]), int(bad[-1])
+        span = f"frame {i} is" if i == j else f"{len(bad)} frames in {i}-{j} are up to"
+        return {"code": "T110", "frames": [i, j], "repair": "resample",
+                "message": f"{span} {dev[bad].max():.4g} s off the {hz:g} Hz clock (more than a quarter period)"}
+    return None
+
+
+def rate_of(ts) -> float | None:
+    """The median rate of a clock's positive finite steps, or None."""
+    import numpy as np
+    d = np.diff(np.asarray(ts, dtype=np.float64))
+    d = d[np.isfinite(d) & (d > 0)]
+    return None if d.size == 0 else 1.0 / smoothing.finite_median(d)
+
+
+def _regular_other_rate(view: EpisodeView) -> bool:
+    ts = view.timestamps
+    verdict = clock_verdict(ts, view.contract.control_hz, view.contract.max_gap_periods) if ts is not None else None
+    return verdict is not None and verdict["code"] == "T109"
 
 
 @rule("T101", "time.not_increasing", "error")
@@ -65,12 +130,13 @@ def frame_drop(view: EpisodeView):
     duration × control_hz + 1.
 
     A recorder that could not keep up drops ticks; the policy then learns from a world
-    that moves in jumps. Expected frames are round(duration × rate) + 1.
+    that moves in jumps. Expected frames are round(duration × rate) + 1. A clock that runs
+    regularly at another rate (T109) has dropped nothing and is not judged here.
     """
     import numpy as np
     ts = view.timestamps
-    if ts is None or len(ts) < 2 or not np.isfinite(ts[[0, -1]]).all():
-        return
+    if ts is None or len(ts) < 2 or not np.isfinite(ts[[0, -1]]).all() or _regular_other_rate(view):
+        return  # a regular clock at another rate drops nothing: T109 names it
     expected = int(round((ts[-1] - ts[0]) * view.contract.control_hz)) + 1
     missing = expected - len(ts)
     if expected > 0 and missing / expected > view.contract.max_frame_drop:
@@ -238,3 +304,78 @@ def control_rate(view: EpisodeView):
     hz = view.contract.control_hz
     if abs(rate / hz - 1.0) > RATE_TOLERANCE:
         yield Hit("timestamps", f"the control rate is {rate:.2f} Hz; the contract says {hz:g} Hz")
+
+
+@rule("T109", "time.other_clock", "warning")
+def other_clock(view: EpisodeView):
+    """The timestamps advance in regular steps at a rate more than 3% from ``control_hz``.
+
+    Every step is within 1.5 median steps, so no frame is missing: the rows are on the declared
+    clock (one per video frame in a LeRobot dataset) and the stamps are wall-clock, e.g. 18 Hz
+    stamps in a 20 Hz dataset. Not frame drops (T103 stays quiet); ``clean --repair retime``
+    rebuilds the stamps from the frame index at the declared rate. A rate more than 25% off is
+    T108's business as well: check which clock is right before retiming.
+    """
+    ts = view.timestamps
+    if ts is None:
+        return
+    verdict = clock_verdict(ts, view.contract.control_hz, view.contract.max_gap_periods)
+    if verdict is None or verdict["code"] != "T109":
+        return
+    videos = sorted(p for p, info in view.episode.arrays.items() if getattr(info, "compression", None) == "video")
+    one_to_one = f"; its {len(ts)} rows match the frames of {', '.join(videos)} one to one" if videos else ""
+    yield Hit("timestamps", verdict["message"] + one_to_one + "; clean --repair retime rebuilds them",
+              tuple(verdict["frames"]))
+
+
+@rule("T110", "time.off_grid", "warning")
+def off_grid(view: EpisodeView):
+    """A frame lies more than a quarter period from the control grid ``c + i / control_hz``.
+
+    ``c`` is the median offset of the frames from the grid. Wall-clock stamps that jitter
+    (steps of 0.06-0.27 s at a declared 10 Hz) drift off the grid an export writes (frame ``i`` at
+    ``i / control_hz``); export refuses such an episode. ``clean --repair resample`` brings state
+    and action onto the grid (linear, slerp for quaternions, hold for binary keys, the nearest frame
+    for images). Not raised where T101, T102 or T109 already name the clock.
+    """
+    ts = view.timestamps
+    if ts is None:
+        return
+    verdict = clock_verdict(ts, view.contract.control_hz, view.contract.max_gap_periods)
+    if verdict is not None and verdict["code"] == "T110":
+        yield Hit("timestamps", verdict["message"] + "; clean --repair resample puts it on the grid",
+                  tuple(verdict["frames"]))
+
+
+def _rate_merge(merged, partial):
+    """Per episode its median step count and rate: kept as a sorted tuple (order-free)."""
+    merged = merged or ()
+    return tuple(sorted(tuple(merged) + ((tuple(partial),) if partial else ())))
+
+
+def _rate_finish(merged, contract, severity):
+    import numpy as np
+    rates = [r for _n, r in (merged or ())]
+    if len(rates) < 1:
+        return
+    rate = float(np.median(rates))
+    hz = contract.control_hz
+    if abs(rate / hz - 1.0) > RATE_MISMATCH:
+        yield Finding("T111", severity, None, "timestamps", None,
+                      f"the data's median rate is {rate:.2f} Hz over {len(rates)} episodes; the contract "
+                      f"(and a LeRobot dataset's info.json fps) declares {hz:g} Hz")
+
+
+@dataset_rule("T111", "time.declared_rate", "warning", merge=_rate_merge, finish=_rate_finish)
+def declared_rate(view: EpisodeView):
+    """The median of the episodes' median rates differs from ``control_hz`` by more than 3%.
+
+    The declared rate (LeRobot ``info.json`` ``fps``, carried into the contract) and the data
+    disagree across the dataset: either the stamps are on another clock (T109 per episode) or
+    the declaration is wrong. Said once per dataset, with both rates.
+    """
+    ts = view.timestamps
+    if ts is None or len(ts) < 3:
+        return None
+    rate = rate_of(ts)
+    return None if rate is None else (len(ts), round(rate, 9))

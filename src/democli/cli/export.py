@@ -27,6 +27,8 @@ def export(
                                 "(when installed) and compare every value with the source."),
     strict: bool = typer.Option(False, "--strict", help="Refuse the whole export when an episode is off the "
                                 "control clock (default: leave it out, reported with its T code)."),
+    max_refused: float = typer.Option(0.10, "--max-refused", help="Fail (exit 2) when more than this share of "
+                                      "the episodes is off the control clock (docs/export.md)."),
     contract: Optional[Path] = common.CONTRACT,
     input_format: str = common.INPUT_FORMAT,
     report_format: str = common.REPORT_FORMAT,
@@ -45,7 +47,7 @@ def export(
     result = run_export(input, to=to, out=out,
                         split_layout=split_layout, video=video, codec=codec, chunk=chunk, history=history,
                         verify=verify, contract=contract, new_contract=new_contract, input_format=input_format,
-                        strict=strict,
+                        strict=strict, max_refused=max_refused,
                         run=common.run_options(workers, executor, force, follow_symlinks=follow_symlinks))
     common.emit_report(result.report, report_format, report_file, "none")
     typer.echo(f"wrote {result.out} ({result.format}: {result.episodes} episodes, {result.frames} frames)", err=True)

@@ -152,29 +152,9 @@ def images_of(episode, path: str) -> np.ndarray:
 
 
 def clock_problem(timestamps: np.ndarray, hz: float, max_gap_periods: float) -> dict | None:
-    """A T finding when the episode is not on the ``control_hz`` grid; None when it is.
+    """A T finding when the episode is not on the ``control_hz`` grid; None when it is: the one
+    clock policy of ``checks.timing.clock_verdict``, which validate's T rules and clean's
+    repairs share, so what clean repairs export accepts."""
+    from democli.checks.timing import clock_verdict
 
-    T102: a step longer than ``max_gap_periods`` periods. T108: a frame further than a quarter
-    period from the grid ``c + i / hz`` the export writes, ``c`` the median offset of the frames
-    from it (anchoring at the first frame would let that frame's own jitter count twice).
-    """
-    ts = np.asarray(timestamps, dtype=np.float64)
-    if len(ts) < 2:
-        return None
-    period = 1.0 / hz
-    steps = np.diff(ts)
-    gap = np.flatnonzero(steps > max_gap_periods * period)
-    if len(gap):
-        i = int(gap[0])
-        return {"code": "T102", "frames": [i, i + 1],
-                "message": f"a gap of {steps[i]:.4g} s after frame {i} (over {max_gap_periods:g} periods at "
-                           f"{hz:g} Hz)"}
-    offset = ts - np.arange(len(ts)) * period
-    dev = np.abs(offset - np.median(offset))
-    bad = np.flatnonzero(dev > 0.25 * period)
-    if len(bad):
-        i, j = int(bad[0]), int(bad[-1])
-        span = f"frame {i} is" if i == j else f"{len(bad)} frames in {i}-{j} are up to"
-        return {"code": "T108", "frames": [i, j],
-                "message": f"{span} {dev[bad].max():.4g} s off the {hz:g} Hz clock (more than a quarter period)"}
-    return None
+    return clock_verdict(timestamps, hz, max_gap_periods)

@@ -189,14 +189,19 @@ def _sidecar(root: Path, rel: str, data: Any) -> None:
     crash_point("sidecar")
 
 
+MAX_REFUSED = 0.10  # share of the episodes export may leave out as off the clock before it fails the run
+
+
 def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single", video: bool = False,
            codec: str = "libsvtav1", chunk: int = 16, history: int = 2, verify: bool = False,
            contract: Path | None = None, new_contract: bool = False, input_format: str = "auto",
-           strict: bool = False, run: RunOptions | None = None) -> ExportResult:
+           strict: bool = False, max_refused: float = MAX_REFUSED, run: RunOptions | None = None) -> ExportResult:
     """Write input_path as format ``to`` into ``out`` (DESIGN §6 export); see docs/export.md.
 
     An episode off the export clock is refused: left out, with its T finding in the export's
-    report (exit 0, as every stage with -o); ``strict`` refuses the whole export instead."""
+    report (exit 0, as every stage with -o); ``strict`` refuses the whole export instead, and
+    so does a share of refused episodes over ``max_refused`` (exit 2: a run must not quietly
+    export a fraction of what clean kept)."""
     from democli.exporters import card as card_mod
     from democli.stages import normalize as nstage
 
@@ -253,12 +258,17 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
         raise InputError(f"episode {f['id']} cannot be read: {f['error']}",
                          hint="validate and clean the version first; export needs every episode readable")
     off = [(r.id, by_id[r.id]["clock"]) for r in refs if by_id[r.id]["clock"]]
-    if off and strict:
+    if not 0 <= max_refused <= 1:
+        raise UsageError(f"--max-refused must be a share from 0 to 1, got {max_refused:g}")
+    if off and (strict or len(off) > max_refused * len(refs)):
         lines = "; ".join(f"{i}: {p['code']} {p['message']}" for i, p in off[:5])
         more = f" (and {len(off) - 5} more)" if len(off) > 5 else ""
-        raise InputError(f"{len(off)} episode(s) are off the {layout.hz:g} Hz export clock: {lines}{more}",
-                         hint="resample them with democli clean --repair resample, or drop them "
-                              "(democli clean) before exporting")
+        share = "" if strict else (f" ({len(off)} of {len(refs)}, over the --max-refused share "
+                                   f"{max_refused:g})")
+        fixes = sorted({p["repair"] for _i, p in off if p.get("repair")})
+        raise InputError(f"{len(off)} episode(s) are off the {layout.hz:g} Hz export clock{share}: {lines}{more}",
+                         hint=(f"repair them with democli clean --repair {','.join(fixes)}" if fixes else
+                               "drop them with democli clean") + " before exporting")
     refused = [{"code": p["code"], "severity": "error", "episode": i, "key": "timestamps", "frames": None,
                 "message": f"refused from the export: {p['message']}"} for i, p in off]
     refs = [r for r in refs if not by_id[r.id]["clock"]]
@@ -267,7 +277,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
     refused = sorted(refused + outside_link_findings(inp, None, c), key=lambda f: f["episode"])
     if not any(r.id in train for r in refs):
         raise UsageError(f"{input_path}: every train episode is off the {layout.hz:g} Hz export clock",
-                         hint="resample them with democli clean --repair resample")
+                         hint="repair them with democli clean --repair resample (or retime, as their T finding says)")
     # Train statistics of each exported feature: stats.json's where it has the key, else measured here.
     per_key: dict[str, dict] = {p: dict(have[p]) for p in have}
     computed = []
