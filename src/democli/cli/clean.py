@@ -19,6 +19,8 @@ def clean(
                                                            "severity: error | warning."),
     repair: Optional[str] = typer.Option(None, "--repair", help="Safe repairs to apply, comma-separated: "
                                                                 "cast, quaternions, resample, retime, trim-idle (docs/clean.md)."),
+    max_bridge: Optional[float] = typer.Option(None, "--max-bridge", help="The longest step (seconds) --repair "
+                                               "resample may bridge on the control clock (default 5 periods)."),
     contract: Optional[Path] = common.CONTRACT,
     input_format: str = common.INPUT_FORMAT,
     report_format: str = common.REPORT_FORMAT,
@@ -43,7 +45,7 @@ def clean(
         run = common.run_options(workers, executor, force, no_cache=no_cache, max_memory_mb=max_memory_mb,
                                  timeout=timeout, progress=update, follow_symlinks=follow_symlinks)
         result = run_clean(input, out=out, contract=contract, drop_on=drop_on, repairs=parse_repairs(repair),
-                           input_format=input_format, new_contract=new_contract, run=run)
+                           max_bridge_s=max_bridge, input_format=input_format, new_contract=new_contract, run=run)
     verb = "dropped" if result.out is not None else "would drop"
     typer.echo(f"clean: {verb} {len(result.removed)} episodes, "
                f"{'repaired' if result.out is not None else 'would repair'} {len(result.report['repaired'])}"

@@ -72,7 +72,8 @@ def _stored_report(inp: Input, contract_sha: str) -> dict | None:
 
 def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
           drop_on: str = "error", repairs: tuple[str, ...] = (), input_format: str = "auto",
-          new_contract: bool = False, run: RunOptions | None = None) -> CleanResult:
+          new_contract: bool = False, max_bridge_s: float | None = None,
+          run: RunOptions | None = None) -> CleanResult:
     """Drop episodes with findings at or above ``drop_on``; repair the rest as asked."""
     from democli.pipeline.validate import validate
 
@@ -80,6 +81,8 @@ def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     if drop_on not in DROP_ON:
         raise UsageError(f"--drop-on must be one of {', '.join(DROP_ON)}; got {drop_on!r}")
     repairs = tuple(sorted(set(repairs)))
+    if max_bridge_s is not None and not max_bridge_s > 0:
+        raise UsageError(f"--max-bridge must be a positive number of seconds, got {max_bridge_s:g}")
     for r in repairs:
         if r not in REPAIRS:
             raise UsageError(f"--repair: unknown repair {r!r}; choose from {', '.join(REPAIRS)}")
@@ -118,7 +121,8 @@ def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     try:
         repaired: dict[str, dict] = {}
         if repairs and keep:
-            ctx = RepairContext(str(inp.root), resolved.contract, repairs, str(scratch) if scratch else None)
+            ctx = RepairContext(str(inp.root), resolved.contract, repairs, str(scratch) if scratch else None,
+                                max_bridge_s)
             results = run_map(repair_episode, ctx, keep, run, _failure)
             for r in sorted(results, key=lambda r: r["id"]):
                 if r["drop"] is not None:
@@ -133,7 +137,8 @@ def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = 
             result.out = Path(out)
             result.cleaned = _write(inp, Path(out), resolved, [r for r in keep if r.id not in gone],
                                     repaired, scratch, clean_report, removed,
-                                    {"drop_on": drop_on, "repair": list(repairs)}, run.force)
+                                    {"drop_on": drop_on, "repair": list(repairs), "max_bridge_s": max_bridge_s},
+                                    run.force)
         return result
     finally:
         if scratch is not None:
@@ -167,7 +172,20 @@ def _clean_report(report: dict, resolved, removed: list[dict], repaired: dict[st
         "dataset_errors": [{"code": f["code"], "key": f["key"], "action": DATASET_POLICY.get(f["code"], DATASET_DEFAULT)}
                            for f in report["findings"] if f.get("episode") is None and f["severity"] == "error"],
         "repaired": {eid: r["repairs"] for eid, r in sorted(repaired.items()) if r["repairs"]},
+        "clock": _clock_summary(repaired, removed),
     }
+
+
+def _clock_summary(repaired: dict[str, dict], removed: list[dict]) -> dict[str, Any]:
+    """Every episode the clock repairs changed, with its worst discrepancy, and those they refused."""
+    resampled = {eid: r["repairs"]["resample"]["control"] for eid, r in sorted(repaired.items())
+                 if "control" in (r["repairs"].get("resample") or {})}
+    retimed = {eid: r["repairs"]["retime"] for eid, r in sorted(repaired.items()) if "retime" in r["repairs"]}
+    worst = max((a["worst_discrepancy_ms"] for a in resampled.values()), default=None)
+    return {"resampled": {eid: a["worst_discrepancy_ms"] for eid, a in resampled.items()},
+            "retimed": {eid: a["max_shift_s"] for eid, a in retimed.items()},
+            "worst_discrepancy_ms": worst,
+            "refused": [r["episode"] for r in removed if "may bridge" in r["message"]]}
 
 
 def _write(inp: Input, out: Path, resolved, kept: list[EpisodeRef], repaired: dict[str, dict],

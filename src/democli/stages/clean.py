@@ -33,6 +33,10 @@ DATASET_POLICY = {
     "F204": ("a column stored unlike its declaration is absent to the contract (S101) or of another dtype "
              "(S103): dropped for that, or narrowed by --repair cast (float64 to a declared float32)"),
 }
+# What a clock repair resolves (the policy is checks.timing.clock_verdict): a gap, dropped
+# frames or jitter off the grid by resampling; a regular clock at another rate by retiming.
+CLOCK_FINDINGS = {"T102": {"resample"}, "T103": {"resample", "retime"}, "T110": {"resample"},
+                  "T109": {"retime"}}
 DATASET_DEFAULT = "carried: democli writes its own manifest, and an export writes the target's metadata afresh"
 MAX_MESSAGES = 5  # finding messages quoted per removed episode; the codes list them all
 
@@ -45,6 +49,8 @@ def resolved_by(repairs: tuple[str, ...], finding: dict, frames: int | None) -> 
     """
     if finding["code"] == "V104" and "quaternions" in repairs:
         return True
+    if finding["code"] in CLOCK_FINDINGS and CLOCK_FINDINGS[finding["code"]] & set(repairs):
+        return True  # the clock repair puts it on the grid, or drops the episode when it cannot
     if finding["code"] == "S103" and "cast" in repairs:
         return any(finding["message"].endswith(f"is {a}, the contract says {b}") for a, b in CASTS)
     if finding["code"] == "T107" and "trim-idle" in repairs and finding.get("frames") and frames:
@@ -73,6 +79,7 @@ class RepairContext:
     contract: Contract
     repairs: tuple[str, ...]
     scratch: str | None      # where repaired files go; None: work out the repairs, write nothing
+    max_bridge_s: float | None = None   # the longest step the control resample bridges; None: 5 periods
 
 
 def idle_mask(view: EpisodeView) -> np.ndarray | None:
@@ -114,6 +121,64 @@ def _trim(content: dict, head: int, tail: int) -> None:
         content["raw"][name] = (data[lo:hi], stamps[lo:hi])
 
 
+def _how(spec, arr: np.ndarray) -> str:
+    """How a key of the control stream is resampled, as the contract says: images take the
+    nearest frame, binary and discrete keys (and integers) hold, the rest is linear."""
+    if (spec is not None and spec.is_image) or (arr.dtype.kind == "u" and arr.ndim >= 3):
+        return "nearest"
+    if (spec is not None and spec.kind in ("binary", "discrete")) or arr.dtype.kind in "biu":
+        return "hold"
+    return "linear"
+
+
+def _clock_repair(ctx: RepairContext, content: dict, done: dict) -> str | None:
+    """Retime or resample the control stream as the clock policy says; returns a drop message
+    when the resample may not bridge a gap, else None. ``done`` gets the account."""
+    ts = content["timestamps"]
+    if ts is None or len(ts) < 2:
+        return None
+    c = ctx.contract
+    verdict = timing.clock_verdict(ts, c.control_hz, c.max_gap_periods)
+    if verdict is None or verdict["repair"] not in ctx.repairs:
+        return None
+    ts = np.asarray(ts, dtype=np.float64)
+    if verdict["repair"] == "retime":
+        new, account = repair.retime(ts, c.control_hz)
+        for k, cap in list(content["observation_timestamps"].items()):
+            if cap is not None and len(cap) == len(ts):
+                content["observation_timestamps"][k] = cap + (new - ts)
+        content["timestamps"] = new
+        done["retime"] = {"finding": verdict["code"], **account}
+        return None
+    keys: dict[str, tuple] = {}
+    for group in ("observations", "actions", "observation_timestamps"):
+        arrays = content[group]
+        if isinstance(arrays, np.ndarray):        # the seeds' variant: /actions as one dataset
+            keys[group] = (arrays, "linear", None)
+            continue
+        for k, arr in arrays.items():
+            if arr is None or len(arr) != len(ts):
+                continue
+            spec = c.keys.get(f"{'observations' if group == 'observation_timestamps' else group}/{k}")
+            how = _how(spec, arr)
+            q = (spec.quaternion.start, spec.quaternion.stop) if (
+                group != "observation_timestamps" and spec is not None and spec.quaternion is not None) else None
+            keys[f"{group}/{k}"] = (arr, how, q)
+    bridge = ctx.max_bridge_s if ctx.max_bridge_s is not None else repair.MAX_BRIDGE_PERIODS / c.control_hz
+    ticks, values, account = repair.resample_control(ts, c.control_hz, keys, bridge)
+    if ticks is None:
+        return f"{verdict['code']}: {account['refused']}; not resampled (--max-bridge raises the bound)"
+    for path, value in values.items():
+        if "/" not in path:
+            content[path] = value
+        else:
+            group, k = path.split("/", 1)
+            content[group][k] = value
+    content["timestamps"] = ticks
+    done.setdefault("resample", {})["control"] = {"finding": verdict["code"], **account}
+    return None
+
+
 def repair_episode(ctx: RepairContext, ref: EpisodeRef) -> dict[str, Any]:
     """Apply the requested repairs to one episode: {"id", "repairs", "drop", "file"}.
 
@@ -141,6 +206,13 @@ def repair_episode(ctx: RepairContext, ref: EpisodeRef) -> dict[str, Any]:
                                          "tail_s": round(float(ts[n - 1] - ts[n - 1 - tail]), 4)}
                     _trim(content, head, tail)
                     changed = True
+        if "resample" in ctx.repairs or "retime" in ctx.repairs:
+            before = content["timestamps"]
+            refused = _clock_repair(ctx, content, done)
+            if refused is not None:
+                return {"id": ref.id, "repairs": done, "file": None,
+                        "drop": {"codes": [refused.split(":", 1)[0]], "message": refused}}
+            changed = changed or content["timestamps"] is not before
         if "cast" in ctx.repairs:
             for path, spec in sorted(ctx.contract.keys.items()):
                 group, key = path.split("/", 1)

@@ -19,7 +19,12 @@ DEFAULT_DROP_BOTTOM = 0.10
 MIN_SIGNALS = 2   # a score resting on fewer informative signals drops nothing unless asked to
 
 
+UNKNOWN = "(unknown)"  # a missing or null metadata value: unknown, never a value called "null"
+
+
 def _text(value: Any) -> str:
+    if value is None:
+        return UNKNOWN
     return value if isinstance(value, str) else json.dumps(value, sort_keys=True)
 
 

@@ -129,3 +129,81 @@ def narrow(arr: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray | None, float]:
         diff = np.abs(out.astype(np.float64) - arr.astype(np.float64))
     worst = float(diff[finite].max()) if finite.any() else 0.0
     return out, worst
+
+
+MAX_BRIDGE_PERIODS = 5.0   # the longest step (in control periods) the control resample may bridge by default
+
+
+def control_grid(ts: np.ndarray, hz: float) -> np.ndarray:
+    """The ticks ``ts[0] + i / hz`` from the first stamp to the last (within a microsecond)."""
+    n = int(np.floor((ts[-1] - ts[0]) * hz + 1e-6)) + 1
+    return ts[0] + np.arange(n, dtype=np.float64) / hz
+
+
+def resample_key(t_src: np.ndarray, arr: np.ndarray, t: np.ndarray, how: str,
+                 quaternion: tuple[int, int] | None = None) -> np.ndarray:
+    """One key of the control stream on the ticks ``t``.
+
+    ``how``: "linear" (continuous; a quaternion slice, when given, by slerp), "hold" (binary and
+    discrete keys: the value of the nearest earlier sample, never one that did not happen) or
+    "nearest" (images: the frame nearest in time). Edges are held, never extrapolated."""
+    after = np.searchsorted(t_src, t, side="right")
+    earlier = np.clip(after - 1, 0, len(t_src) - 1)
+    if how == "hold":
+        return arr[earlier]
+    if how == "nearest":
+        later = np.clip(after, 0, len(t_src) - 1)
+        pick = np.where(np.abs(t_src[later] - t) < np.abs(t - t_src[earlier]), later, earlier)
+        return arr[pick]
+    out = _interp_linear(t_src, arr, t)
+    if quaternion is not None:
+        a, b = quaternion
+        flat = arr.reshape(len(arr), -1)
+        q = flat[:, a:b].astype(np.float64)
+        norms = np.linalg.norm(q, axis=1)
+        if np.isfinite(q).all() and (norms > 0).all():
+            out = out.reshape(len(t), -1)
+            out[:, a:b] = _slerp(t_src, q, t)
+            out = out.reshape((len(t),) + arr.shape[1:])
+    return out.astype(arr.dtype if arr.dtype.kind == "f" else np.float32)
+
+
+def resample_control(ts: np.ndarray, hz: float, keys: dict[str, tuple[np.ndarray, str, tuple | None]],
+                     max_bridge_s: float) -> tuple[np.ndarray | None, dict[str, np.ndarray], dict]:
+    """Every key of the control stream onto the grid ``ts[0] + i / hz``: (ticks, values, account),
+    or (None, {}, account with ``refused``) when a step is longer than ``max_bridge_s`` (a gap
+    that long is missing data, not jitter: nothing is invented across it).
+
+    ``keys``: path -> (array, how, quaternion slice or None). The account: source and new frame
+    counts, the longest bridged step, and the worst discrepancy, the largest distance from a
+    tick to the nearest source sample (what the interpolation leans on), in ms."""
+    ts = np.asarray(ts, dtype=np.float64)
+    steps = np.diff(ts)
+    longest = float(steps.max()) if len(steps) else 0.0
+    account = {"frames_before": int(len(ts)), "longest_step_s": round(longest, 6)}
+    if longest > max_bridge_s:
+        i = int(np.argmax(steps))
+        account["refused"] = (f"a step of {longest:.3f} s after frame {i} is longer than the {max_bridge_s:g} s "
+                              f"the resample may bridge")
+        return None, {}, account
+    t = control_grid(ts, hz)
+    after = np.searchsorted(ts, t, side="right")
+    earlier = np.clip(after - 1, 0, len(ts) - 1)
+    later = np.clip(after, 0, len(ts) - 1)
+    nearest = np.minimum(np.abs(t - ts[earlier]), np.abs(ts[later] - t))
+    values = {path: resample_key(ts, arr, t, how, q) for path, (arr, how, q) in sorted(keys.items())}
+    account.update({"frames_after": int(len(t)), "hz": hz,
+                    "worst_discrepancy_ms": round(float(nearest.max()) * 1000.0, 3)})
+    return t, values, account
+
+
+def retime(ts: np.ndarray, hz: float) -> tuple[np.ndarray, dict]:
+    """Timestamps rebuilt from the frame index at the declared rate: ``ts[0] + i / hz``. For a
+    clock that ran regularly at another rate while the rows were on the declared one (one row
+    per video frame). The account: the measured and declared rates and the largest shift."""
+    ts = np.asarray(ts, dtype=np.float64)
+    new = ts[0] + np.arange(len(ts), dtype=np.float64) / hz
+    d = np.diff(ts)
+    measured = 1.0 / float(np.median(d)) if len(d) and np.median(d) > 0 else None
+    return new, {"measured_hz": round(measured, 4) if measured else None, "hz": hz,
+                 "max_shift_s": round(float(np.abs(new - ts).max()), 6)}
