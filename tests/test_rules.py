@@ -94,9 +94,12 @@ DATASET_PARTIALS = {
     "V202": [{"cam": ("d1", 10), "still": ("d2", 4), "moving": (None, 3)},
              {"cam": ("d1", 5), "still": ("d2", 2), "moving": ("d3", 3)},
              {"cam": ("d9", 5), "still": ("d2", 1)}],
+    "T111": [(9.0, 10.0), (9.2, 10.0), (9.1, 10.0), (10.0, 10.0)],
 }
 DATASET_EXPECTED = {"V201": [("a", "dimension 0 of a is 0 in every frame of every episode (16 frames)")],
-                    "V202": [("still", "still shows the same frame in every frame of every episode (7 frames)")]}
+                    "V202": [("still", "still shows the same frame in every frame of every episode (7 frames)")],
+                    "T111": [("timestamps", "the data's median rate is 9.15 Hz over 4 episodes; the contract "
+                                            "(and a LeRobot dataset's info.json fps) declares 10 Hz")]}
 
 
 @pytest.mark.parametrize("code", sorted(c for c, r in REGISTRY.items() if r.scope == "dataset"))

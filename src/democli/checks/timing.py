@@ -25,9 +25,10 @@ def clock_verdict(timestamps, hz: float, max_gap_periods: float) -> dict | None:
     ``{"code", "frames", "message", "repair"}`` with ``repair`` the clean repair that puts it
     there ("retime", "resample") or None when none can (a clock that goes backwards).
 
-    In order: T101 a non-finite or non-increasing stamp (no repair); T109 a regular clock (no
-    step over REGULAR_STEP median steps) at a rate more than RATE_MISMATCH from ``hz``: the
-    stamps are wall-clock while the rows are on the declared clock (retime from the frame
+    In order: T101 a non-finite or non-increasing stamp (no repair); T108 a regular clock (no
+    step over REGULAR_STEP median steps) more than RATE_TOLERANCE from ``hz`` (recorded at
+    another rate: no safe repair); T109 a regular clock more than RATE_MISMATCH from ``hz``:
+    the stamps are wall-clock while the rows are on the declared clock (retime from the frame
     index); T102 a step longer than ``max_gap_periods`` periods; T110 a frame further than a
     quarter period from the grid ``c + i / hz``, ``c`` the median offset of the frames from it
     (anchoring at the first frame would let its own jitter count twice): both resample.
@@ -45,8 +46,12 @@ def clock_verdict(timestamps, hz: float, max_gap_periods: float) -> dict | None:
                 "message": f"timestamps do not increase at frame {i + 1}"}
     period = 1.0 / hz
     measured = rate_of(ts)
-    if (measured is not None and abs(measured / hz - 1.0) > RATE_MISMATCH
-            and steps.max() <= REGULAR_STEP * float(np.median(steps))):
+    regular = steps.max() <= REGULAR_STEP * float(np.median(steps))
+    if measured is not None and regular and abs(measured / hz - 1.0) > RATE_TOLERANCE:
+        return {"code": "T108", "frames": [0, len(ts) - 1], "repair": None,
+                "message": f"the control rate is {measured:.2f} Hz; the contract says {hz:g} Hz (no repair: "
+                           f"fix the contract's control_hz, or drop the episode)"}
+    if measured is not None and regular and abs(measured / hz - 1.0) > RATE_MISMATCH:
         return {"code": "T109", "frames": [0, len(ts) - 1], "repair": "retime",
                 "message": f"the timestamps run at {measured:.2f} Hz in regular steps where the clock is "
                            f"{hz:g} Hz: every frame is there, the stamps are on another clock"}
@@ -133,15 +138,24 @@ def frame_drop(view: EpisodeView):
     that moves in jumps. Expected frames are round(duration × rate) + 1. A clock that runs
     regularly at another rate (T109) has dropped nothing and is not judged here.
     """
+    drop = _frame_drop(view)
+    if drop is not None:
+        missing, expected = drop
+        yield Hit("timestamps", f"{missing} of {expected} expected frames are missing "
+                                f"({missing / expected:.1%}; limit {view.contract.max_frame_drop:.1%})")
+
+
+def _frame_drop(view: EpisodeView) -> tuple[int, int] | None:
+    """(missing, expected) when more frames are missing than ``quality.max_frame_drop`` allows."""
     import numpy as np
     ts = view.timestamps
     if ts is None or len(ts) < 2 or not np.isfinite(ts[[0, -1]]).all() or _regular_other_rate(view):
-        return  # a regular clock at another rate drops nothing: T109 names it
+        return None  # a regular clock at another rate drops nothing: T109 names it
     expected = int(round((ts[-1] - ts[0]) * view.contract.control_hz)) + 1
     missing = expected - len(ts)
     if expected > 0 and missing / expected > view.contract.max_frame_drop:
-        yield Hit("timestamps", f"{missing} of {expected} expected frames are missing "
-                                f"({missing / expected:.1%}; limit {view.contract.max_frame_drop:.1%})")
+        return missing, expected
+    return None
 
 
 @rule("T104", "time.duration", "warning")
@@ -308,13 +322,13 @@ def control_rate(view: EpisodeView):
 
 @rule("T109", "time.other_clock", "warning")
 def other_clock(view: EpisodeView):
-    """The timestamps advance in regular steps at a rate more than 3% from ``control_hz``.
+    """The timestamps advance in regular steps at a rate 3% to 25% from ``control_hz``.
 
     Every step is within 1.5 median steps, so no frame is missing: the rows are on the declared
     clock (one per video frame in a LeRobot dataset) and the stamps are wall-clock, e.g. 18 Hz
     stamps in a 20 Hz dataset. Not frame drops (T103 stays quiet); ``clean --repair retime``
     rebuilds the stamps from the frame index at the declared rate. A rate more than 25% off is
-    T108's business as well: check which clock is right before retiming.
+    T108's (an episode recorded at another rate), which no repair fixes.
     """
     ts = view.timestamps
     if ts is None:
@@ -336,30 +350,30 @@ def off_grid(view: EpisodeView):
     (steps of 0.06-0.27 s at a declared 10 Hz) drift off the grid an export writes (frame ``i`` at
     ``i / control_hz``); export refuses such an episode. ``clean --repair resample`` brings state
     and action onto the grid (linear, slerp for quaternions, hold for binary keys, the nearest frame
-    for images). Not raised where T101, T102 or T109 already name the clock.
+    for images). Not raised where T101, T102, T103 or T109 already name the clock.
     """
     ts = view.timestamps
     if ts is None:
         return
     verdict = clock_verdict(ts, view.contract.control_hz, view.contract.max_gap_periods)
-    if verdict is not None and verdict["code"] == "T110":
+    if verdict is not None and verdict["code"] == "T110" and _frame_drop(view) is None:
         yield Hit("timestamps", verdict["message"] + "; clean --repair resample puts it on the grid",
                   tuple(verdict["frames"]))
 
 
 def _rate_merge(merged, partial):
-    """Per episode its median step count and rate: kept as a sorted tuple (order-free)."""
+    """Per episode (its median rate, the declared rate): kept as a sorted tuple (order-free)."""
     merged = merged or ()
     return tuple(sorted(tuple(merged) + ((tuple(partial),) if partial else ())))
 
 
 def _rate_finish(merged, contract, severity):
     import numpy as np
-    rates = [r for _n, r in (merged or ())]
+    rates = [r for r, _hz in (merged or ())]
     if len(rates) < 1:
         return
     rate = float(np.median(rates))
-    hz = contract.control_hz
+    hz = merged[0][1]
     if abs(rate / hz - 1.0) > RATE_MISMATCH:
         yield Finding("T111", severity, None, "timestamps", None,
                       f"the data's median rate is {rate:.2f} Hz over {len(rates)} episodes; the contract "
@@ -378,4 +392,4 @@ def declared_rate(view: EpisodeView):
     if ts is None or len(ts) < 3:
         return None
     rate = rate_of(ts)
-    return None if rate is None else (len(ts), round(rate, 9))
+    return None if rate is None else (round(rate, 9), float(view.contract.control_hz))
