@@ -38,10 +38,15 @@ def test_drops_exactly_the_episodes_with_errors(faulty_sample, faulty_version, t
     before = _tree(faulty_version)
     result = clean(faulty_version, out=tmp_path / "v2", repairs=ALL, run=RUN)
     truth = ground_truth(faulty_sample)
-    errors = sorted(f["episode"] for f in truth if REGISTRY[f["code"]].severity == "error")
+    # Dropped frames (T103, an error) are what the control resample repairs: those episodes stay.
+    drops = sorted(f["episode"] for f in truth if f["code"] == "T103")
+    errors = sorted(f["episode"] for f in truth if REGISTRY[f["code"]].severity == "error"
+                    and f["code"] != "T103")
     removed = json.loads((tmp_path / "v2" / "removed.json").read_text())
     assert removed["stage"] == "clean"
     assert [r["episode"] for r in removed["removed"]] == errors
+    assert drops and sorted(result.report["clock"]["resampled"]) == sorted(
+        f["episode"] for f in truth if f["code"] in ("T102", "T103"))
     by_episode = {f["episode"]: f["code"] for f in truth}
     for r in removed["removed"]:
         assert set(r) == {"episode", "reason", "codes", "message", "kept", "distance", "score", "metrics"}
@@ -51,7 +56,7 @@ def test_drops_exactly_the_episodes_with_errors(faulty_sample, faulty_version, t
     manifest = json.loads((tmp_path / "v2" / "dataset.json").read_text())
     ids = [e["id"] for e in manifest["episodes"]]
     assert set(ids).isdisjoint(errors) and len(ids) == 60 - len(errors)
-    assert manifest["stage"]["options"] == {"drop_on": "error", "repair": list(ALL)}
+    assert manifest["stage"]["options"] == {"drop_on": "error", "repair": list(ALL), "max_bridge_s": None}
     assert result.checks == "reused"
     assert _tree(faulty_version) == before          # the input is byte-identical afterwards
     # The denormalised quaternion (a warning) was repaired, not dropped, and is now unit norm.
