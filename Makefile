@@ -18,9 +18,9 @@ FORMATS  ?= lerobot rlds
 # Options of each stage; changing one re-runs that stage and everything after it.
 SYNTH_OPTS     ?= --episodes $(EPISODES) --seed $(SEED) --faults $(FAULTS)
 VALIDATE_OPTS  ?=
-CLEAN_OPTS     ?= --repair quaternions
+CLEAN_OPTS     ?= --repair quaternions,resample,retime
 DEDUP_OPTS     ?=
-FILTER_OPTS    ?= --drop-bottom 0.10
+FILTER_OPTS    ?=
 SPLIT_OPTS     ?=
 NORMALIZE_OPTS ?=
 EXPORT_OPTS    ?=
