@@ -30,7 +30,8 @@ def episode_counts(findings: list[dict[str, Any]], checked: int) -> dict[str, in
 def counts_text(e: dict[str, Any]) -> str:
     """``2 with errors, 1 with warnings`` and, when there are any, the dataset-level errors and warnings."""
     text = f"{e['with_errors']} with errors, {e['with_warnings']} with warnings"
-    extra = [f"{e[k]} dataset-level {k.split('_')[1]}" for k in ("dataset_errors", "dataset_warnings") if e.get(k)]
+    extra = [f"{e[k]} dataset-level {k.split('_')[1][:-1] if e[k] == 1 else k.split('_')[1]}"
+             for k in ("dataset_errors", "dataset_warnings") if e.get(k)]
     return text + (f" ({', '.join(extra)})" if extra else "")
 
 
