@@ -38,10 +38,15 @@ def test_drops_exactly_the_episodes_with_errors(faulty_sample, faulty_version, t
     before = _tree(faulty_version)
     result = clean(faulty_version, out=tmp_path / "v2", repairs=ALL, run=RUN)
     truth = ground_truth(faulty_sample)
-    errors = sorted(f["episode"] for f in truth if REGISTRY[f["code"]].severity == "error")
+    # Dropped frames (T103, an error) are what the control resample repairs: those episodes stay.
+    drops = sorted(f["episode"] for f in truth if f["code"] == "T103")
+    errors = sorted(f["episode"] for f in truth if REGISTRY[f["code"]].severity == "error"
+                    and f["code"] != "T103")
     removed = json.loads((tmp_path / "v2" / "removed.json").read_text())
     assert removed["stage"] == "clean"
     assert [r["episode"] for r in removed["removed"]] == errors
+    assert drops and sorted(result.report["clock"]["resampled"]) == sorted(
+        f["episode"] for f in truth if f["code"] in ("T102", "T103"))
     by_episode = {f["episode"]: f["code"] for f in truth}
     for r in removed["removed"]:
         assert set(r) == {"episode", "reason", "codes", "message", "kept", "distance", "score", "metrics"}
@@ -51,7 +56,7 @@ def test_drops_exactly_the_episodes_with_errors(faulty_sample, faulty_version, t
     manifest = json.loads((tmp_path / "v2" / "dataset.json").read_text())
     ids = [e["id"] for e in manifest["episodes"]]
     assert set(ids).isdisjoint(errors) and len(ids) == 60 - len(errors)
-    assert manifest["stage"]["options"] == {"drop_on": "error", "repair": list(ALL)}
+    assert manifest["stage"]["options"] == {"drop_on": "error", "repair": list(ALL), "max_bridge_s": None}
     assert result.checks == "reused"
     assert _tree(faulty_version) == before          # the input is byte-identical afterwards
     # The denormalised quaternion (a warning) was repaired, not dropped, and is now unit norm.
@@ -147,3 +152,58 @@ def test_repair_functions():
     values, _, account = repair.resample_stream(np.array([0.0, 1.0]), quats, np.array([0.5]))
     assert account["kind"] == "quaternion"
     assert np.allclose(values[0], [0, 0, np.sin(np.pi / 8), np.cos(np.pi / 8)], atol=1e-6)
+
+
+def test_float64_stored_for_a_declared_float32_is_cast_or_dropped(tmp_path):
+    """S103 on float64 joint positions: dropped without a repair, kept with --repair cast, which
+    records the largest rounding; nothing else is flagged or changed."""
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for i in range(3):
+        write_one(raw, 3, i)
+    (raw / "contract.yaml").write_bytes((Path(__file__).parent.parent / "contracts" /
+                                         "tabletop-pick-place.yaml").read_bytes())
+    episode, _ = make_episode(3, 1)
+    wide = episode.observations["joint_positions"].astype(np.float64) + 1e-9
+    write_episode(raw / "episode_000001.h5", timestamps=episode.timestamps,
+                  observations={**episode.observations, "joint_positions": wide}, actions=episode.actions,
+                  metadata=episode.metadata, observation_timestamps=episode.observation_timestamps, raw=episode.raw)
+    v1 = tmp_path / "v1"
+    report = validate(raw, out=v1, run=RUN).report
+    assert [(f["code"], f["episode"]) for f in report["findings"]] == [("S103", "episode_000001")]
+    assert [r["episode"] for r in clean(v1, run=RUN).removed] == ["episode_000001"]
+    result = clean(v1, out=tmp_path / "v2", repairs=("cast",), run=RUN)
+    assert result.removed == []
+    cast = result.report["repaired"]["episode_000001"]["cast"]["observations/joint_positions"]
+    expected = float(np.abs(wide.astype(np.float32).astype(np.float64) - wide).max())
+    assert cast == {"from": "float64", "to": "float32", "max_rounding": expected}
+    again = validate(tmp_path / "v2", run=RUN).report
+    assert again["findings"] == []
+
+
+def test_dataset_level_errors_are_counted_and_clean_says_what_it_did(tmp_path):
+    """A stray unreadable parquet file in a real LeRobot sample: F101 with no episode. The report
+    counts it (the summary does not say a bare "0 with errors"), and clean names its policy."""
+    import shutil
+
+    from conftest import shared_data
+    from democli.infer import infer_contract
+    from democli.report import summary_line
+
+    sample = tmp_path / "reachy2"
+    shutil.copytree(shared_data("lerobot/reachy2_apple_storage_v30"), sample)
+    contract = tmp_path / "c.yaml"
+    contract.write_text(infer_contract(sample).text)
+    stray = next((sample / "data").rglob("*.parquet")).parent / "file-999.parquet"
+    stray.write_bytes(b"not a parquet file")
+    report = validate(sample, contract=contract, out=tmp_path / "v1", run=RUN).report
+    f101 = [f for f in report["findings"] if f["code"] == "F101"]
+    assert len(f101) == 1 and f101[0]["episode"] is None
+    assert report["episodes"]["dataset_errors"] == sum(
+        1 for f in report["findings"] if f["episode"] is None and f["severity"] == "error")
+    assert report["episodes"]["dataset_errors"] >= 1
+    line = summary_line(report)
+    assert f"({report['episodes']['dataset_errors']} dataset-level errors" in line
+    cleaned = clean(tmp_path / "v1", run=RUN).report
+    actions = {d["code"]: d["action"] for d in cleaned["dataset_errors"]}
+    assert actions["F101"].startswith("not carried")

@@ -97,10 +97,13 @@ DATASET_PARTIALS = {
     "V203": [{"a": ([[0, 3], [1, 2]], [0, 3], 4), "b": ([[0, 1]], [0, 1], 2)},
              {"a": ([[0, 3]], [1, 2], 4), "b": ([[0, 1]], [0, 1], 3)},   # b changes width
              {"a": ([[0, 3], [1, 2]], [], 4)}],                          # 1, 2 equal but never vary
+    "T111": [(9.0, 10.0), (9.2, 10.0), (9.1, 10.0), (10.0, 10.0)],
 }
 DATASET_EXPECTED = {"V201": [("a", "dimension 0 of a is 0 in every frame of every episode (16 frames)")],
                     "V202": [("still", "still shows the same frame in every frame of every episode (7 frames)")],
-                    "V203": [("a", "dimensions 0, 3 of a are exactly equal in every frame of every episode")]}
+                    "V203": [("a", "dimensions 0, 3 of a are exactly equal in every frame of every episode")],
+                    "T111": [("timestamps", "the data's median rate is 9.15 Hz over 4 episodes; the contract "
+                                            "(and a LeRobot dataset's info.json fps) declares 10 Hz")]}
 
 
 @pytest.mark.parametrize("code", sorted(c for c, r in REGISTRY.items() if r.scope == "dataset"))
