@@ -330,8 +330,10 @@ def test_cli_refusals_and_verify_without_consumer(version, tmp_path):
         pass
     r = CliRunner().invoke(app, ["export", str(version), "--to", "robomimic", "--verify", "-o", str(tmp_path / "z"),
                                  "--report-format", "json", "--workers", "2"])
-    assert r.exit_code == 0, r.output
-    assert "verify: not-installed" in r.output and "pip install 'democli[robomimic]'" in r.output
+    # Without the consumer nothing is verified, so nothing is written and the run says what to install.
+    assert r.exit_code == 2, r.output
+    assert "robomimic is not installed" in r.output and "pip install 'democli[robomimic]'" in r.output
+    assert not (tmp_path / "z").exists()
 
 
 def test_loader_windows(version):

@@ -82,7 +82,7 @@ def infer_contract(path: Path, input_format: str = "auto", sample: int = SAMPLE,
     metadata_seen: list[set[str]] = []
     language = None
     derived = bool((inp.facts or {}).get("derived_clock"))
-    fps = None
+    fps = (inp.facts or {}).get("fps")  # a rate the layout declares (an RLDS metadata.json)
     features = {}
     if (inp.facts or {}).get("format") == "lerobot":
         from democli.formats.lerobot import Meta, flat_names

@@ -96,6 +96,36 @@ class Exporter:
     consumer_verified: bool = True     # False: layout-checked only (the consumer is not on a registry)
     video: bool = False                # supports --video
     split_folders: bool = False        # always one folder per split (--split-layout has nothing to change)
+    requires: tuple[str, ...] = ()     # modules --verify imports: checked before anything is written
+    distribution: str | None = None    # the installed package whose version a verification names
+    checks: tuple[str, ...] = ()       # what --verify compares, for reports/export.json "verified"
+    drops: Callable[[Job], list[dict]] | None = None  # what this format cannot hold: [{field, reason}]
+
+    @property
+    def install(self) -> str:
+        return f"pip install 'democli[{self.extra}]'" if self.extra else ""
+
+    def missing(self) -> str | None:
+        """The first module --verify needs that is not importable here, else None."""
+        import importlib.util
+
+        for module in self.requires:
+            try:
+                if importlib.util.find_spec(module) is None:
+                    return module
+            except (ImportError, ValueError):
+                return module
+        return None
+
+    def consumer_version(self) -> str | None:
+        from importlib import metadata
+
+        if not self.distribution:
+            return None
+        try:
+            return metadata.version(self.distribution)
+        except metadata.PackageNotFoundError:
+            return None
 
 
 EXPORTERS: dict[str, Exporter] = {}
@@ -125,6 +155,23 @@ def names() -> tuple[str, ...]:
     if not EXPORTERS:
         _register_builtin()
     return tuple(EXPORTERS)
+
+
+def success_of(root: Path, episode_id: str, metadata: dict[str, Any]) -> bool | None:
+    """Three-valued success (DESIGN §5): an annotation's or the metadata's bool, else None (unknown).
+
+    Never a guess: a missing label, ``null`` or anything not a bool is unknown."""
+    from democli.annotations.sidecar import export_fields
+
+    fields = export_fields(root, episode_id, metadata)
+    value = metadata.get("success") if fields is None else fields["success"]
+    return value if isinstance(value, bool) else None
+
+
+def not_carried(entries) -> list[dict[str, str]]:
+    """``[{field, reason}]`` sorted and without repeats: the one shape reports/export.json and the card use."""
+    seen = {(str(e["field"]), str(e["reason"])) for e in entries}
+    return [{"field": f, "reason": r} for f, r in sorted(seen)]
 
 
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}

@@ -99,4 +99,15 @@ def check_layout(out: Path, source: Path) -> dict:
 
 EXPORTER = Exporter("act", write, "ACT/ALOHA per-episode HDF5, one folder per split",
                     "ACT (tonyzhaozh/act) load_data", verify=check_layout, consumer_verified=False,
-                    split_folders=True)
+                    split_folders=True, distribution="h5py",
+                    checks=("h5py: every episode's /observations/qpos, /action and images equal the source; qvel "
+                            "shaped as qpos; @sim present; episode_N.hdf5 numbered 0..N-1 per split",),
+                    drops=lambda job: drops(job))
+
+
+def drops(job: Job) -> list[dict]:
+    out = [{"field": f, "reason": "ACT's episode files hold only qpos, qvel, images and action"}
+           for f in ("dimension names", "robot_type", "task text")]
+    held = {k for e in job.episodes for k, v in e.metadata.items() if v is not None}
+    out += [{"field": f"metadata.{k}", "reason": "ACT's episode files have no metadata"} for k in sorted(held)]
+    return out

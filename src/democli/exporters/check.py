@@ -22,6 +22,7 @@ class SourceEpisodes:
         from democli.formats import open_input
 
         self.input = open_input(Path(version))
+        self.root = self.input.root
         self.contract = load_contract(Path(version) / "contract.yaml")
         self.layout = layout_of(self.contract)
         self.refs = {r.id: r for r in self.input.refs}

@@ -128,4 +128,15 @@ def check_layout(out: Path, source: Path) -> dict:
 
 
 EXPORTER = Exporter("diffusion-policy", write, "Diffusion Policy zarr v2 replay buffer",
-                    "diffusion_policy ReplayBuffer", verify=check_layout, consumer_verified=False)
+                    "diffusion_policy ReplayBuffer", verify=check_layout, consumer_verified=False,
+                    distribution="zarr",
+                    checks=("zarr v2 groups and arrays; meta/episode_ends consistent with the data; every "
+                            "episode's data/state, data/action and cameras equal the source",),
+                    drops=lambda job: drops(job))
+
+
+def drops(job: Job) -> list[dict]:
+    out = [{"field": "task text", "reason": "a replay buffer holds arrays only"}]
+    held = {k for e in job.episodes for k, v in e.metadata.items() if v is not None}
+    out += [{"field": f"metadata.{k}", "reason": "a replay buffer has no per-episode metadata"} for k in sorted(held)]
+    return out

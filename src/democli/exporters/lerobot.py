@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from democli.annotations.sidecar import export_fields, subtasks_json
-from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch
+from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, success_of
 from democli.exporters.vectors import read_frames
 
 CHUNKS_SIZE = 1000
@@ -33,6 +33,7 @@ VIDEO_FILE_MB = 200
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 STAT_NAMES = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
+STATS_COVER = "stats_cover"      # info.json key: the episodes meta/stats.json covers
 MEASURED = "timestamp_measured"  # not observation.*: lerobot would take it for a second state input
 
 
@@ -42,6 +43,13 @@ def image_key(camera: str) -> str:
 
 def fps_value(hz: float):
     return int(hz) if float(hz).is_integer() else float(hz)
+
+
+def stats_cover(episodes: list[EpisodeInfo]) -> dict[str, Any]:
+    """What meta/stats.json covers: the train split, as export indices (train comes first)."""
+    n = sum(1 for e in episodes if e.split == "train")
+    return {"split": "train", "episodes": n, "episode_index": [0, n],
+            "frames": sum(e.frames for e in episodes if e.split == "train")}
 
 
 def features(job: Job, video: bool) -> dict[str, dict]:
@@ -175,6 +183,7 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     places: dict[str, dict[str, Any]] = {}
     start = 0
     any_annotation = any((job.root / "annotations" / f"{e.id}.json").is_file() for e in episodes)
+    any_success = any(success_of(job.root, e.id, e.metadata) is not None for e in episodes)
     try:
         for index, info in enumerate(episodes):
             with job.open(info.id) as episode:
@@ -206,6 +215,8 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
                 for stat in STAT_NAMES:
                     if stat in stats:
                         row[f"stats/{feature}/{stat}"] = stats[stat]
+            if any_success:  # null where unknown: never False for a missing label
+                row["success"] = success_of(job.root, info.id, fr.metadata)
             row["meta/episodes/chunk_index"] = 0
             row["meta/episodes/file_index"] = 0
             if any_annotation:  # docs/annotations.md: columns only in exports of annotated versions
@@ -240,16 +251,25 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
             splits[split] = f"{pos}:{pos + n}"
             pos += n
     info = {
-        "codebase_version": "v3.0", "robot_type": str((job.contract.robot or {}).get("platform") or "unknown"),
+        "codebase_version": "v3.0", "robot_type": job.extra.get("robot_type") or "unknown",
         "total_episodes": len(episodes), "total_frames": start, "total_tasks": len(tasks),
         "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILE_MB, "video_files_size_in_mb": VIDEO_FILE_MB,
         "fps": fps_value(job.layout.hz), "splits": splits, "data_path": DATA_PATH,
         "video_path": VIDEO_PATH if video else None, "features": feats,
+        # meta/stats.json is over the train split only; readers (democli's F205) check it against those rows.
+        STATS_COVER: stats_cover(episodes),
     }
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=2, sort_keys=False) + "\n", encoding="utf-8")
     stats = {k: v for k, v in job.stats.items() if k in feats}
     (out / "meta" / "stats.json").write_text(json.dumps(stats, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     return places
+
+
+def drops(job: Job) -> list[dict]:
+    """Per-episode metadata LeRobot v3.0 has no field for (the task travels as the task text)."""
+    held = {k for e in job.episodes for k, v in e.metadata.items() if v is not None and k != "success"}
+    return [{"field": f"metadata.{k}", "reason": "LeRobot v3.0 has no per-episode metadata field for it"}
+            for k in sorted(held)]
 
 
 # -- verification with lerobot itself -------------------------------------------------------------
@@ -324,4 +344,8 @@ def verify(out: Path, source: Path) -> dict:
 
 EXPORTER = Exporter(
     "lerobot", write, "LeRobot v3.0 dataset (parquet, PNG images or AV1/h264 video)",
-    "lerobot 0.6.1 LeRobotDataset", verify=verify, extra="lerobot", video=True)
+    "lerobot 0.6.1 LeRobotDataset", verify=verify, extra="lerobot", video=True,
+    requires=("lerobot",), distribution="lerobot",
+    checks=("LeRobotDataset(root=OUT): every frame's observation.state, action, frame_index, episode_index, "
+            "timestamp, timestamp_measured and task equal the source", "images exact (PNG) or within the "
+            "video tolerance and nearest their own source frame"), drops=lambda job: drops(job))

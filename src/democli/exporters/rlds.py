@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from democli.annotations.sidecar import export_fields, frame_labels, subtasks_json
-from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch
+from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, success_of
 from democli.exporters.lerobot import png_bytes
 from democli.exporters.vectors import read_frames
 from democli.formats.protobuf import encode_example
@@ -34,6 +34,8 @@ MIN_SHARDS = 4            # ... and at least this many shards (when there are ep
 META_TEXT = ("episode_id", "task_id", "task_variant", "operator_id", "session_id", "object_id",
              "environment_config")
 CLS = "tensorflow_datasets.core.features."
+SUCCESS_UNKNOWN = -1
+METADATA = "metadata.json"  # beside dataset_info.json: what tfds's metadata file holds; tfds ignores unknown keys
 ANNOTATION_TEXT = ("success_source", "failure_mode", "subtasks", "subtasks_set_by")
 
 
@@ -80,7 +82,7 @@ def features_json(job: Job) -> dict:
                    "is_first": _scalar("bool"), "is_last": _scalar("bool"), "is_terminal": _scalar("bool"),
                    "language_instruction": _text()})
     meta = {k: _text() for k in META_TEXT}
-    meta["success"] = _scalar("bool")
+    meta["success"] = _scalar("int32")  # 1 true, 0 false, -1 unknown (a bool cannot say unknown)
     if annotated(job):  # docs/annotations.md: only exports of annotated versions grow these
         for k in ANNOTATION_TEXT:
             meta[k] = _text()
@@ -110,8 +112,10 @@ def encode_episode(job: Job, info: EpisodeInfo, episode) -> bytes:
     if n:
         first[0] = 1
     fields = export_fields(job.root, info.id, fr.metadata) if annotated(job) else None
-    success = bool(fr.metadata.get("success") if fields is None else fields["success"])
-    reward = last.astype(np.float32) * (1.0 if success else 0.0)
+    success = success_of(job.root, info.id, fr.metadata)
+    # The last step's reward: 1 success, 0 failure, NaN unknown (never 0 for a missing label).
+    reward = last.astype(np.float32) * (np.float32("nan") if success is None else np.float32(success))
+    reward[:-1] = 0.0
     feats: dict[str, Any] = {
         "steps/observation/state": fr.state.reshape(-1),
         "steps/observation/timestamp_measured": fr.measured.astype(np.float32),
@@ -120,7 +124,8 @@ def encode_episode(job: Job, info: EpisodeInfo, episode) -> bytes:
         "steps/is_first": first, "steps/is_last": last, "steps/is_terminal": last,
         "steps/language_instruction": [fr.task.encode("utf-8")] * n,
         "episode_metadata/episode_id": [info.id.encode("utf-8")],
-        "episode_metadata/success": np.asarray([int(success)], dtype=np.int64),
+        "episode_metadata/success": np.asarray([SUCCESS_UNKNOWN if success is None else int(success)],
+                                               dtype=np.int64),
     }
     for k in META_TEXT[1:]:
         feats[f"episode_metadata/{k}"] = [_text_bytes(fr.metadata.get(k))]
@@ -175,12 +180,32 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
                        "filepathTemplate": TEMPLATE})
     info = {"name": name, "version": version, "fileFormat": "tfrecord", "splits": splits,
             "description": f"{job.name} exported by democli from contract {job.contract.name} "
-                           f"{job.contract.version}; see README.md beside this folder.",
+                           f"{job.contract.version} at {job.layout.hz:g} Hz (metadata.json: control_hz); "
+                           "see README.md beside this folder.",
             "releaseNotes": {version: "exported by democli"}}
     (root / "dataset_info.json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    (root / METADATA).write_text(json.dumps(metadata_of(job), indent=2, sort_keys=True) + "\n", encoding="utf-8")
     (root / "features.json").write_text(json.dumps(features_json(job), indent=2, sort_keys=True) + "\n",
                                         encoding="utf-8")
     return places
+
+
+def metadata_of(job: Job) -> dict[str, Any]:
+    """What RLDS features cannot say: the rate, the robot, the dimension names, what success -1 means."""
+    lay = job.layout
+    return {"control_hz": lay.hz, "robot_type": job.extra.get("robot_type"),
+            "state_names": lay.state_names, "action_names": lay.action_names,
+            "success": {"1": True, "0": False, str(SUCCESS_UNKNOWN): None},
+            "reward": "1 on the last step of a successful episode, 0 of a failed one, NaN when success is unknown",
+            "clock": "steps/observation/timestamp_measured: seconds since the episode's first frame"}
+
+
+def drops(job: Job) -> list[dict]:
+    out = []
+    if any(success_of(job.root, e.id, e.metadata) is None for e in job.episodes):
+        out.append({"field": "steps/reward", "reason": "an episode of unknown success has episode_metadata/success "
+                                                       "-1 and a NaN reward on its last step (metadata.json)"})
+    return out
 
 
 # -- verification with tensorflow-datasets ---------------------------------------------------------
@@ -224,6 +249,10 @@ def _compare(eid: str, got: dict, src, images: dict) -> int:
             raise Mismatch("steps/language_instruction", eid, i, f"{t!r} != {want.task!r}")
     if got["episode_metadata"]["episode_id"].decode("utf-8") != eid:
         raise Mismatch("episode_metadata/episode_id", eid, None)
+    success = success_of(src.root, eid, want.metadata)
+    code = SUCCESS_UNKNOWN if success is None else int(success)
+    if int(got["episode_metadata"]["success"]) != code:
+        raise Mismatch("episode_metadata/success", eid, None, f"{got['episode_metadata']['success']} != {code}")
     return want.frames
 
 
@@ -264,4 +293,9 @@ def verify(out: Path, source: Path) -> dict:
 
 
 EXPORTER = Exporter("rlds", write, "RLDS episodes in a TFDS folder (TFRecord shards, PNG images)",
-                    "tensorflow-datasets builder_from_directory", verify=verify, extra="rlds")
+                    "tensorflow-datasets builder_from_directory", verify=verify, extra="rlds",
+                    requires=("tensorflow_datasets", "tensorflow"), distribution="tensorflow-datasets",
+                    checks=("builder_from_directory(...).as_dataset per split: every step's state, action, "
+                            "timestamp_measured, images, is_first/is_last, language_instruction and the "
+                            "episode's id and success equal the source", "tfds.builder by name and a "
+                            "percent slice"), drops=drops)

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from democli.annotations.sidecar import export_fields, subtasks_json
-from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch
+from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, success_of
 from democli.exporters.vectors import read_frames
 
 FILE = "dataset.hdf5"
@@ -33,6 +33,39 @@ def obs_keys(job: Job) -> tuple[list[str], list[str]]:
     """(low-dim keys, image keys) as the file names them."""
     low = [p.path.split("/", 1)[1] for p in job.layout.state]
     return low, [f"{cam}_image" for cam in job.layout.cameras]
+
+
+WRITTEN = ("obs", "next_obs", "actions", "rewards", "dones", "timestamp_measured")
+META_ATTRS = ("task_id", "task_variant", "operator_id", "session_id", "object_id", "environment_config",
+              "failure_mode", "language")
+
+
+def _robomimic_source(job: Job, episode_id: str) -> tuple[Path, str] | None:
+    """(file, demo) when the episode is read straight from a robomimic file's demo, else None."""
+    ref = job.refs[episode_id]
+    if getattr(ref, "format", None) != "robomimic":
+        return None
+    return (job.root / ref.path if ref.path else job.root), ref.locator
+
+
+def demo_names(job: Job, episodes: list[EpisodeInfo]) -> list[str]:
+    """The source's own demo names when every episode comes from one robomimic file's demos
+    (robomimic sorts demos by number, so they keep their order), else ``demo_<export index>``."""
+    srcs = [_robomimic_source(job, e.id) for e in episodes]
+    if srcs and all(srcs) and len({f for f, _d in srcs}) == 1 and len({d for _f, d in srcs}) == len(srcs):
+        return [d for _f, d in srcs]
+    return [f"demo_{i}" for i in range(len(episodes))]
+
+
+def _copy_source_demo(h5py, src: h5py.Group, g, n: int) -> None:
+    """What the source demo holds beyond what the export writes: ``states``, ``initial_state``,
+    the demo's attributes (``model_file``, ...), copied as they are."""
+    for name in src:
+        if name not in WRITTEN and name not in g:
+            src.file.copy(src[name], g, name=name)
+    for k, v in src.attrs.items():
+        if k not in g.attrs and k != "num_samples":
+            g.attrs[k] = v
 
 
 def _next(a: np.ndarray) -> np.ndarray:
@@ -46,10 +79,11 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     places: dict[str, dict[str, Any]] = {}
     masks: dict[str, list[bytes]] = {m: [] for m in MASKS.values()}
     total = 0
+    names = demo_names(job, episodes)
     with h5py.File(out / FILE, "w", track_order=True) as f:
         data = f.create_group("data", track_order=True)
         for index, info in enumerate(episodes):
-            demo = f"demo_{index}"
+            demo = names[index]
             g = data.create_group(demo)
             with job.open(info.id) as episode:
                 fr = read_frames(episode, job.layout)
@@ -71,17 +105,28 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
             rewards = np.zeros(n, dtype=np.float64)
             dones = np.zeros(n, dtype=np.int64)
             annotated = export_fields(job.root, info.id, fr.metadata)
-            success = fr.metadata.get("success") if annotated is None else annotated["success"]
+            success = success_of(job.root, info.id, fr.metadata)
             if n:
                 dones[-1] = 1
-                rewards[-1] = 1.0 if success else 0.0
+                rewards[-1] = 1.0 if success else 0.0  # robomimic's sparse reward; unknown: no @success
             g.create_dataset("rewards", data=rewards)
             g.create_dataset("dones", data=dones)
             g.create_dataset("timestamp_measured", data=fr.measured.astype(np.float32))
             g.attrs["num_samples"] = n
             g.attrs["democli_episode"] = info.id
+            if success is not None:  # three-valued: the attribute is absent when success is unknown
+                g.attrs["success"] = success
+            for k in META_ATTRS:
+                v = fr.metadata.get(k)
+                if isinstance(v, (str, int, float)) and not isinstance(v, bool):
+                    g.attrs[k] = v
+            if fr.task:
+                g.attrs["task"] = fr.task
+            source = _robomimic_source(job, info.id)
+            if source is not None:
+                with h5py.File(source[0], "r") as sf:
+                    _copy_source_demo(h5py, sf["data"][source[1]], g, n)
             if annotated is not None:  # docs/annotations.md; absent without a sidecar
-                g.attrs["success"] = bool(success)
                 g.attrs["success_source"] = annotated["success_source"] or ""
                 g.attrs["failure_mode"] = annotated["failure_mode"] or ""
                 g.attrs["subtasks"] = subtasks_json(annotated["segments"])
@@ -90,14 +135,47 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
             masks[MASKS[info.split]].append(demo.encode("utf-8"))
             places[info.id] = {"index": index, "split": info.split, "demo": demo}
         data.attrs["total"] = total
-        data.attrs["env_args"] = json.dumps({
-            "env_name": job.contract.name, "type": 2,
-            "env_kwargs": {"note": "recorded demonstrations exported by democli; no simulator"}}, sort_keys=True)
+        kept = _source_data_attrs(h5py, job, episodes)
+        for k, v in kept.items():
+            data.attrs[k] = v
+        if "env_args" not in kept:
+            data.attrs["env_args"] = json.dumps({
+                "env_name": job.contract.name, "type": 2,
+                "env_kwargs": {"note": "recorded demonstrations exported by democli; no simulator",
+                               "control_freq": job.layout.hz}}, sort_keys=True)
         mask = f.create_group("mask")
         for name, demos in masks.items():
             if demos:
                 mask.create_dataset(name, data=np.array(demos, dtype=f"S{max(len(d) for d in demos)}"))
     return places
+
+
+def _source_data_attrs(h5py, job: Job, episodes: list[EpisodeInfo]) -> dict:
+    """The source robomimic file's ``/data`` attributes but ``total`` (``env_args`` verbatim), when
+    every exported episode comes from that one file."""
+    files = {s[0] for s in (_robomimic_source(job, e.id) for e in episodes) if s is not None}
+    if len(files) != 1 or any(_robomimic_source(job, e.id) is None for e in episodes):
+        return {}
+    with h5py.File(next(iter(files)), "r") as sf:
+        return {k: v for k, v in sf["data"].attrs.items() if k != "total"}
+
+
+def drops(job: Job) -> list[dict]:
+    out = [{"field": "dimension names", "reason": "robomimic keeps each key apart but has no per-dimension "
+                                                  "names; the card lists them"},
+           {"field": "robot_type", "reason": "robomimic has no robot field (env_args names the environment)"}]
+    if any(_robomimic_source(job, e.id) is None for e in job.episodes) and \
+            any(_robomimic_source(job, e.id) is not None for e in job.episodes):
+        out.append({"field": "env_args", "reason": "the episodes come from more than one source: "
+                                                   "env_args is democli's, not the source's"})
+    srcs = {s[0] for s in (_robomimic_source(job, e.id) for e in job.episodes) if s}
+    if len(srcs) > 1:
+        out.append({"field": "demo ids", "reason": "the episodes come from several robomimic files: demos are "
+                                                   "renumbered demo_<export index> (episode_map.json maps them)"})
+    if any(success_of(job.root, e.id, e.metadata) is None for e in job.episodes):
+        out.append({"field": "rewards", "reason": "robomimic's reward cannot say unknown: an episode of unknown "
+                                                  "success has no @success attribute and rewards 0"})
+    return out
 
 
 # -- verification with robomimic's SequenceDataset -------------------------------------------------
@@ -182,4 +260,8 @@ def verify(out: Path, source: Path) -> dict:
 
 
 EXPORTER = Exporter("robomimic", write, "robomimic HDF5 (one file, train/valid/test masks)",
-                    "robomimic 0.3.0 SequenceDataset", verify=verify, extra="robomimic")
+                    "robomimic 0.3.0 SequenceDataset", verify=verify, extra="robomimic",
+                    requires=("robomimic", "torch"), distribution="robomimic",
+                    checks=("SequenceDataset with each filter key (train, valid, test): every sample's obs, "
+                            "next_obs and actions equal the source", "a DataLoader batch (frame_stack 2, "
+                            "seq_length 4) has the source's shapes"), drops=drops)

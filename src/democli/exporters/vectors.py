@@ -70,10 +70,17 @@ class Layout:
 
 
 def _parts(specs: list[KeySpec]) -> tuple[Part, ...]:
+    """Dimension names as the contract (and so the source) has them; ``<key>.<i>`` for a key
+    without ``names:``, and ``<key>.<name>`` only where two keys of one vector share a name."""
+    given = [n for spec in specs for n in (spec.names or ())]
+    clash = {n for n in given if given.count(n) > 1}
     out, start = [], 0
     for spec in specs:
         n = int(np.prod(spec.shape)) if spec.shape else 1
-        names = tuple(f"{spec.name}.{x}" for x in (spec.names or range(n)))
+        if spec.names:
+            names = tuple(f"{spec.name}.{x}" if x in clash else str(x) for x in spec.names)
+        else:
+            names = tuple(f"{spec.name}.{x}" for x in range(n))
         out.append(Part(spec.path, start, start + n, names, spec.units, spec.frame, spec.dtype))
         start += n
     return tuple(out)

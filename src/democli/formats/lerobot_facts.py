@@ -193,13 +193,16 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
     glob = {k: v for k, v in glob.items() if isinstance(v, dict)}
     numeric = [n for n, f in sorted(meta.features.items())
                if f.get("dtype") not in ("video", "image", "string") and n not in INDEX_COLUMNS]
+    cover = _cover(meta.info)  # stats over a declared subset (democli's train-only export): checked on it
+    rows = cover[2] if cover else total_rows
     for name in numeric:
         count = (glob.get(name) or {}).get("count")
         counted = _first_number(count)
-        if count is not None and counted != total_rows:
+        if count is not None and counted != rows:
             facts["problems"].append({"feature": name, "message": f"meta/stats.json counts "
                                       f"{counted if counted is not None else repr(count)} frames of {name}, "
-                                      f"the data holds {total_rows}"})
+                                      f"the data holds {total_rows}"
+                                      + (f" ({rows} in the episodes info.json stats_cover names)" if cover else "")})
     for ref in refs[:STATS_SAMPLE]:
         index = int(ref.locator)
         try:
@@ -224,7 +227,7 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
                 facts["problems"].append({"feature": name, "episode": ref.id, "message":
                                           f"declared {'/'.join(stale)} of {name} for {ref.id} differ from the "
                                           f"data (recomputed on {len(arr)} frames)"})
-            g = glob.get(name) or {}
+            g = {} if cover and not cover[0] <= index < cover[1] else glob.get(name) or {}
             tol = ATOL + RTOL * np.abs(found["max"])
             g_min, g_max = _numbers(g.get("min")), _numbers(g.get("max"))
             if g_min is not None and g_min.shape == found["min"].shape and (g_min > found["min"] + tol).any():
@@ -234,6 +237,17 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
                 facts["problems"].append({"feature": name, "episode": ref.id, "message":
                                           f"meta/stats.json max of {name} is below values in {ref.id}"})
     return facts
+
+
+def _cover(info: dict) -> tuple[int, int, int] | None:
+    """info.json ``stats_cover`` (``{"split", "episode_index": [lo, hi], "frames"}``): the episodes
+    ``meta/stats.json`` was computed on, when it is not all of them. None when absent or malformed."""
+    c = info.get("stats_cover")
+    try:
+        lo, hi = (int(x) for x in c["episode_index"])
+        return lo, hi, int(c["frames"])
+    except (TypeError, KeyError, ValueError):
+        return None
 
 
 def _numbers(value) -> np.ndarray | None:

@@ -29,6 +29,9 @@ from democli.formats.tfrecord import RecordError, iter_records, scan
 
 SHARD_RE = re.compile(r"^(?P<name>.+)-(?P<split>[^-]+)\.tfrecord-(?P<x>\d+)-of-(?P<y>\d+)$")
 BOOKKEEPING = ("is_first", "is_last", "is_terminal", "reward", "discount")
+# A float step feature that is the recording's clock (seconds): read as the episode's timestamps.
+CLOCK_FEATURES = ("steps/timestamp", "steps/observation/timestamp", "steps/observation/timestamp_measured")
+SUCCESS_UNKNOWN = -1  # democli's RLDS export: episode_metadata/success 1, 0 or -1 (unknown; metadata.json says so)
 
 
 def feature_specs(features_json: dict) -> dict[str, dict]:
@@ -76,6 +79,19 @@ class Layout:
             raise InputError(f"{root / 'dataset_info.json'}: cannot read it: {exc}") from None
         features = root / "features.json"
         self.specs = feature_specs(json.loads(features.read_text(encoding="utf-8"))) if features.is_file() else {}
+        self.clock = next((k for k in CLOCK_FEATURES if self.specs.get(k, {}).get("kind") == "tensor"
+                           and not self.specs[k]["shape"] and self.specs[k]["dtype"].startswith("float")), None)
+        self.metadata = {}
+        try:  # tfds's metadata file; democli's export writes control_hz there
+            meta = json.loads((root / "metadata.json").read_text(encoding="utf-8"))
+            self.metadata = meta if isinstance(meta, dict) else {}
+        except (OSError, ValueError):
+            pass
+
+    @property
+    def fps(self) -> float | None:
+        hz = self.metadata.get("control_hz", self.metadata.get("fps"))
+        return float(hz) if isinstance(hz, (int, float)) and not isinstance(hz, bool) and hz > 0 else None
 
     def shards(self) -> list[dict]:
         """Declared shards (from dataset_info.json) and shard files found, by split then number."""
@@ -96,9 +112,9 @@ class Layout:
 
 
 class RLDSEpisode(Episode):
-    def __init__(self, ref: EpisodeRef, payload: bytes, specs: dict[str, dict]):
+    def __init__(self, ref: EpisodeRef, payload: bytes, specs: dict[str, dict], clock: str | None = None):
         super().__init__(ref)
-        self.derived_clock = True
+        self.derived_clock = clock is None
         self.native: dict[str, str] = {}
         self.hidden: dict[str, ArrayInfo] = {}
         self._values = parse_example(payload)
@@ -117,7 +133,9 @@ class RLDSEpisode(Episode):
             shape = (steps,) + tuple(spec["shape"])
             dtype = spec["dtype"] if spec["kind"] == "image" else spec["dtype"]
             info = ArrayInfo(shape, dtype, None, spec.get("encoding") if spec["kind"] == "image" else None)
-            path = canonical_name(key)
+            path = "timestamps" if key == clock else canonical_name(key)
+            if key == clock:
+                info = ArrayInfo((steps,), "float64")
             if path is None:
                 self.hidden[key] = info
                 self.native[key] = key
@@ -128,7 +146,12 @@ class RLDSEpisode(Episode):
         meta: dict = {}
         for key, value in sorted(self._values.items()):
             if key.startswith("episode_metadata/"):
-                meta[key.split("/", 1)[1]] = _scalar(value)
+                name = key.split("/", 1)[1]
+                meta[name] = _scalar(value)
+                if specs.get(key, {}).get("dtype") == "bool" and isinstance(meta[name], int):
+                    meta[name] = bool(meta[name])  # booleans travel as int64
+        if isinstance(meta.get("success"), int) and not isinstance(meta["success"], bool):
+            meta["success"] = None if meta["success"] == SUCCESS_UNKNOWN else bool(meta["success"])
         instr = self._values.get("steps/language_instruction")
         if instr:
             meta["language_instruction"] = instr[0].decode("utf-8", "replace")
@@ -150,6 +173,8 @@ class RLDSEpisode(Episode):
             frames = [decode_jpeg(v) for v in value[start:stop]]
             return np.stack(frames) if frames else np.zeros((0,) + info.frame_shape, dtype=info.dtype)
         arr = np.asarray(value)
+        if path == "timestamps":
+            return arr.astype(np.float64)[start:stop]
         dtype = np.bool_ if info.dtype == "bool" else np.dtype(info.dtype)
         arr = arr.reshape(info.shape).astype(dtype, copy=False)
         return arr[start:stop]
@@ -220,7 +245,7 @@ def open_many_rlds(root: Path, refs: list[EpisodeRef]) -> Iterator[Episode]:
         if isinstance(payload, RecordError):
             yield BrokenRecord(ref, payload)
         else:
-            yield RLDSEpisode(ref, payload, layout.specs)
+            yield RLDSEpisode(ref, payload, layout.specs, layout.clock)
         if not wanted:
             return
     if wanted:
@@ -251,7 +276,9 @@ def list_rlds(path: Path, one_file: bool):
             refs.append(EpisodeRef(f"{s['split']}_{n:06d}", s["file"], f"{s['split']}:{s['shard']}:{r.index}",
                                    "rlds"))
     support = tuple(n for n in ("dataset_info.json", "features.json") if (root / n).is_file())
-    facts = {"format": "rlds", "derived_clock": True, "shards": shards}
+    facts = {"format": "rlds", "derived_clock": layout.clock is None, "shards": shards}
+    if layout.fps is not None:
+        facts["fps"] = layout.fps
     return Listing(tuple(refs), support, facts, root)
 
 

@@ -20,6 +20,7 @@ from democli.formats.episode import Episode, EpisodeRef
 from democli.formats.grouped import MappedH5Episode, group_arrays, plain, text_of
 
 DEMO_RE = re.compile(r"^demo_(\d+)$")
+CLOCK = "timestamp_measured"  # a demo's measured seconds (democli's robomimic export): read as its clock
 
 
 def _demos(h5py, f) -> list[str]:
@@ -64,9 +65,12 @@ def open_robomimic(root: Path, ref: EpisodeRef) -> Episode:
             if name in demo and isinstance(demo[name], h5py.Dataset):
                 mapping[f"observations/{name}"] = f"{demo.name}/{name}"
                 native[name] = f"observations/{name}"
+        clock = CLOCK in demo and isinstance(demo[CLOCK], h5py.Dataset) and len(demo[CLOCK].shape) == 1
+        if clock:
+            mapping["timestamps"] = f"{demo.name}/{CLOCK}"
         episode = MappedH5Episode(ref, root / ref.path, mapping, native,
                                   json.dumps(meta, sort_keys=True, default=str),
-                                  derived_clock=True, handle=handle)
+                                  derived_clock=not clock, handle=handle)
     except Exception:
         handle.close()
         raise
@@ -79,7 +83,8 @@ def inspect_robomimic(file_path: Path) -> dict:
     with h5py.File(file_path, "r") as f:
         demos = _demos(h5py, f)
         total = f["data"].attrs.get("total")
-        facts = {"format": "robomimic", "derived_clock": True, "demos": demos,
+        clocked = bool(demos) and all(CLOCK in f["data"][d] for d in demos)
+        facts = {"format": "robomimic", "derived_clock": not clocked, "demos": demos,
                  "total": None if total is None else int(plain(total)),
                  "num_samples": {}, "actions": {}, "masks": _masks(h5py, f)}
         for d in demos:

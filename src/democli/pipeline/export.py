@@ -32,7 +32,10 @@ from democli.exporters import (
     get,
     image_stats,
     names,
+    not_carried,
+    success_of,
 )
+from democli.exporters.source import source_facts
 from democli.exporters.vectors import Layout, clock_problem, layout_of, read_frames
 from democli.formats import open_episode, open_input
 from democli.formats.episode import EpisodeRef
@@ -57,6 +60,7 @@ class ExportResult:
     verify: dict[str, Any] | None = None
     card: str = ""
     episode_map: dict[str, Any] = field(default_factory=dict)
+    not_carried: list[dict[str, str]] = field(default_factory=list)  # [{field, reason}], sorted
 
 
 @dataclass(frozen=True)
@@ -213,6 +217,9 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                          hint="drop --video")
     if chunk < 1 or history < 1:
         raise UsageError("--chunk and --history must be at least 1")
+    if verify and exporter.missing():
+        raise UsageError(f"--verify loads the export with {exporter.consumer}, and {exporter.missing()} is not "
+                         "installed here", hint=f"install it with {exporter.install}, or drop --verify")
     inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
     resolved = resolve_contract(inp, contract, new_contract, Path(input_path))
     c = resolved.contract
@@ -238,6 +245,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
     missing: list = []
     first_train = next(r for r in refs if r.id in train)
     with open_episode(inp.root, first_train, c) as ep0:
+        left_out = source_keys_left_out(ep0, layout, c)
         for part in (*layout.state, *layout.action):
             if part.path not in have and part.path in ep0.arrays:
                 spec = c.keys[part.path]
@@ -291,6 +299,10 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                          by_id[r.id]["metadata"], by_id[r.id]["stats"]) for r in refs]
     job = Job(inp.root, c, layout, inp.manifest["name"] if inp.manifest else Path(input_path).name, infos,
               {r.id: r for r in refs}, stats, video=video, codec=codec, chunk=chunk, history=history)
+    facts_of_source = source_facts(inp.root, refs)
+    job.extra.update(source=facts_of_source, robot_type=robot_type(c, facts_of_source))
+    dropped = not_carried([*left_out, *(exporter.drops(job) if exporter.drops else ()),
+                           *common_drops(job, facts_of_source)])
     float64 = sorted({p for f in facts for p in f.get("float64", [])})
     source_hash = None
     if inp.manifest is not None:
@@ -302,8 +314,11 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                   "options": {"split_layout": split_layout, "video": video, "codec": codec if video else None,
                               "chunk": chunk, "history": history},
                   "stats": {"from_stats_json": sorted(p for p in have), "computed_by_export": sorted(computed)},
-                  "float64_narrowed": float64}
+                  "float64_narrowed": float64, "not_carried": dropped,
+                  "stats_cover": {"split": "train", "episodes": sum(1 for i in infos if i.split == "train")}}
     report = base_report("export", c, checked, refused)
+    report["not_carried"] = dropped
+    report["verified"] = None
     total_frames = sum(i.frames for i in infos)
     report["export"] = {"format": to, "episodes": len(refs), "frames": total_frames,
                         "splits": {s: sum(1 for i in infos if i.split == s) for s in SPLIT_ORDER}}
@@ -314,18 +329,26 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
     episode_map: dict[str, Any] = {}
     text = ""
     output = _Output(Path(out), run.force)
+    verified = None
     with output as tmp:
+        written = []
         for split, eps in groups:
             root = tmp if split is None else tmp / split
             places = exporter.write(job, root, eps)
             emap = {"format": to, "episodes": {k: places[k] for k in sorted(places)}}
+            _sidecar(root, "episode_map.json", emap)
+            written.append((split, eps, root))
+            episode_map.update(emap["episodes"])
+        if verify:  # before the card and the report, so both say what was verified
+            verified = run_verify(to, tmp, Path(input_path))
+            provenance["verified"] = report["verified"] = verified
+        for split, eps, root in written:
             text = card_mod.render(job, exporter, eps, provenance, split)
-            for rel, data in (("episode_map.json", emap), ("README.md", text), (EXPORT_MANIFEST, provenance),
+            for rel, data in (("README.md", text), (EXPORT_MANIFEST, provenance),
                               ("splits.json", splits_doc or {"episodes": split_of, "note": "no splits.json: all train"}),
                               ("stats.json", stats_doc or {"features": {}, "note": "no stats.json in the source"}),
                               ("export_stats.json", stats)):
                 _sidecar(root, rel, data)
-            episode_map.update(emap["episodes"])
         if split_layout == "separate":
             text = card_mod.render(job, exporter, infos, provenance, None)
             _sidecar(tmp, "README.md", text)
@@ -333,25 +356,65 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
             _sidecar(tmp, "episode_map.json", {"format": to, "episodes": dict(sorted(episode_map.items()))})
         _sidecar(tmp, "reports/export.json", report)
         output.commit()
-    result = ExportResult(report, Path(out), to, len(refs), total_frames, card=text, episode_map=episode_map)
-    if verify:
-        result.verify = run_verify(to, Path(out), Path(input_path))
-        report["export"]["verify"] = result.verify
-    return result
+    return ExportResult(report, Path(out), to, len(refs), total_frames, card=text, episode_map=episode_map,
+                        verify=verified, not_carried=dropped)
+
+
+def source_keys_left_out(episode, layout: Layout, contract) -> list[dict[str, str]]:
+    """The source's observation and action keys (cameras included) no exported vector or image holds."""
+    exported = {p.path for p in (*layout.state, *layout.action)} | {path for path, _cam in layout.images}
+    out = []
+    for path, info in sorted(episode.arrays.items()):
+        if path.split("/", 1)[0] not in ("observations", "actions") or path in exported:
+            continue
+        camera = len(info.frame_shape) >= 2 and info.dtype in ("uint8", "uint16")
+        what = "a camera" if camera else "a key"
+        why = "the contract does not declare it" if path not in contract.keys else \
+            "the contract's export: block does not name it"
+        out.append({"field": path, "reason": f"{what} of the source that {why}"})
+    return out
+
+
+def robot_type(contract, facts) -> str | None:
+    """The contract's robot.platform, else what the source declares; None when neither says."""
+    platform = (contract.robot or {}).get("platform")
+    if platform and str(platform).lower() != "unknown":
+        return str(platform)
+    return facts.robot_type
+
+
+def common_drops(job: Job, facts) -> list[dict[str, str]]:
+    out = []
+    if job.extra.get("robot_type") is None:
+        out.append({"field": "robot_type", "reason": "neither the contract's robot.platform nor the source "
+                                                     "declares it: written as unknown"})
+    known = [e for e in job.episodes if success_of(job.root, e.id, e.metadata) is not None]
+    if len(known) < len(job.episodes) and job.episodes:
+        out.append({"field": "success", "reason": f"unknown for {len(job.episodes) - len(known)} of "
+                                                  f"{len(job.episodes)} episodes (no label in the source); "
+                                                  "see docs/export.md for how each format says unknown"})
+    for cam in facts.cameras:
+        name = cam.rsplit(".", 1)[-1]
+        if name not in job.layout.cameras and f"observations/{name}" not in {p for p, _c in job.layout.images}:
+            out.append({"field": cam, "reason": "a camera the source declares that this export does not carry "
+                                                "(its frames are absent, or the contract leaves it out)"})
+    return out
 
 
 def run_verify(to: str, out: Path, source: Path) -> dict[str, Any]:
-    """Load ``out`` with the format's real consumer when importable; say which extra gives it otherwise."""
+    """Load ``out`` with the format's real consumer and compare every value; what was checked, by which
+    consumer and version (reports/export.json ``verified``). A missing consumer is refused before writing."""
     exporter = EXPORTERS[to]
+    base = {"consumer": exporter.consumer, "version": exporter.consumer_version(), "checks": list(exporter.checks)}
     try:
         checked = exporter.verify(out, source)
-    except ConsumerMissing as exc:
-        return {"consumer": exporter.consumer, "status": "not-installed", "message": str(exc)}
+    except ConsumerMissing as exc:  # importable at the start, gone since: still no verification
+        raise UsageError(str(exc), hint=f"install it with {exporter.install}, or drop --verify") from None
     except Mismatch as exc:
-        return {"consumer": exporter.consumer, "status": "mismatch", "message": str(exc),
+        return {**base, "status": "mismatch", "message": str(exc),
                 "key": exc.key, "episode": exc.episode, "frame": exc.frame}
     if not exporter.consumer_verified:
-        return {"consumer": exporter.consumer, "status": "layout-checked", **checked,
+        return {**base, "status": "layout-checked", **checked,
                 "message": f"{exporter.consumer} is not on a package registry: its loader's expectations were "
                            "checked value by value, not the loader itself"}
-    return {"consumer": exporter.consumer, "status": "ok", **checked}
+    return {**base, "status": "ok", **checked}
