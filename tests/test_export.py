@@ -486,3 +486,144 @@ def test_an_export_and_a_version_writer_take_the_same_lock(version, tmp_path):
                                      parent=None, stage={"command": "validate", "options": {}, "democli": "0"},
                                      sidecars={}, episodes=[]))
     assert not (tmp_path / ".out.lock").exists()
+
+
+# -- what an export carries from its source, and the round trip ------------------------------------
+
+def _codes(report: dict) -> set[str]:
+    return {f["code"] for f in report["findings"]}
+
+
+def _readable(out: Path, to: str) -> Path:
+    """The folder democli's readers open for an export: the RLDS dataset folder, else OUT."""
+    return next(out.glob("*/*/dataset_info.json")).parent if to == "rlds" else out
+
+
+def _round_trip(version: Path, to: str, tmp_path: Path) -> tuple[set[str], set[str], Path]:
+    """(codes validate finds in the source, codes it finds in the export with its inferred draft, OUT)."""
+    from democli.infer import infer_contract
+    from democli.pipeline.validate import validate
+
+    out = tmp_path / f"x-{to}"
+    export(version, to=to, out=out, run=RUN)
+    target = _readable(out, to)
+    draft = tmp_path / f"{to}.yaml"
+    draft.write_text(infer_contract(target).text)
+    return _codes(validate(version, run=RUN).report), _codes(validate(target, contract=draft, run=RUN).report), out
+
+
+@pytest.mark.parametrize("to", ["lerobot", "rlds", "robomimic", "act"])
+def test_round_trip_adds_no_finding(version, tmp_path, to):
+    # export -> contract infer -> validate finds nothing the source did not have: no F205 for the
+    # train-only LeRobot stats (info.json stats_cover), no F210 (the measured clock travels).
+    before, after, out = _round_trip(version, to, tmp_path)
+    assert after <= before, sorted(after - before)
+    if to == "lerobot":
+        info = json.loads((out / "meta" / "info.json").read_text())
+        n_train = sum(1 for s in _splits(version).values() if s == "train")
+        assert info["stats_cover"]["split"] == "train" and info["stats_cover"]["episode_index"] == [0, n_train]
+
+
+def test_f205_still_catches_stale_stats_on_the_covered_episodes(lerobot_out, tmp_path):
+    # The mark narrows F205 to the train rows; it does not switch it off.
+    from democli.infer import infer_contract
+    from democli.pipeline.validate import validate
+
+    work = tmp_path / "lr"
+    shutil.copytree(lerobot_out, work)
+    path = work / "meta" / "stats.json"
+    stats = json.loads(path.read_text())
+    stats["action"]["count"] = [stats["action"]["count"][0] + 1]
+    path.write_text(json.dumps(stats))
+    draft = tmp_path / "c.yaml"
+    draft.write_text(infer_contract(work).text)
+    found = [f for f in validate(work, contract=draft, run=RUN).report["findings"]]
+    assert [(f["code"], f["key"]) for f in found] == [("F205", "action")]
+
+
+def _unlabelled(version: Path, tmp_path: Path, victim_index: int = 1) -> tuple[Path, str]:
+    """A copy of the version whose one episode has no success label (the metadata field removed)."""
+    import h5py
+
+    work = tmp_path / "v"
+    shutil.copytree(version, work)
+    victim = sorted((work / "episodes").glob("*.h5"))[victim_index]
+    data = victim.read_bytes()
+    victim.unlink()
+    victim.write_bytes(data)  # break the hard link before changing it
+    with h5py.File(victim, "r+") as f:
+        meta = json.loads(f.attrs["metadata"])
+        assert isinstance(meta.pop("success"), bool)
+        f.attrs["metadata"] = json.dumps(meta)
+    return work, victim.stem
+
+
+def test_success_is_three_valued_in_every_export(version, tmp_path):
+    import h5py
+    import pyarrow.parquet as pq
+
+    from democli.formats import open_input
+
+    work, victim = _unlabelled(version, tmp_path)
+    src = SourceEpisodes(version)
+    truth = {eid: src.frames(eid).metadata["success"] for eid in _splits(version)}
+    truth[victim] = None
+    assert {True, False} <= set(truth.values())  # the synthetic data has both, so each value is seen
+    # RLDS: episode_metadata/success 1 / 0 / -1, the last reward 1 / 0 / NaN; democli's reader gives None back.
+    r = export(work, to="rlds", out=tmp_path / "rlds", run=RUN)
+    assert any(e["field"] == "steps/reward" and "NaN" in e["reason"] for e in r.not_carried)
+    assert any(e["field"] == "success" and "unknown for 1 of" in e["reason"] for e in r.not_carried)
+    inp = open_input(_readable(tmp_path / "rlds", "rlds"))
+    emap = _map(tmp_path / "rlds")
+    for ref in inp.refs:
+        eid = next(k for k, v in emap.items() if v["locator"] == ref.locator)
+        with inp.open(ref) as ep:
+            assert json.loads(ep.metadata_raw)["success"] is truth[eid]
+            reward = ep.read("steps/reward")
+            want = np.nan if truth[eid] is None else float(truth[eid])
+            assert reward[:-1].tolist() == [0.0] * (len(reward) - 1)
+            assert np.array_equal(reward[-1:], [want], equal_nan=True)
+    report = json.loads((tmp_path / "rlds" / "reports" / "export.json").read_text())
+    assert report["not_carried"] == r.not_carried and report["verified"] is None
+    # robomimic: @success only where known; LeRobot: a nullable per-episode success column.
+    export(work, to="robomimic", out=tmp_path / "rm", run=RUN)
+    with h5py.File(tmp_path / "rm" / "dataset.hdf5", "r") as f:
+        for eid, place in _map(tmp_path / "rm").items():
+            g = f["data"][place["demo"]]
+            assert (bool(g.attrs["success"]) if "success" in g.attrs else None) is truth[eid]
+    export(work, to="lerobot", out=tmp_path / "lr", run=RUN)
+    rows = pq.read_table(tmp_path / "lr" / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    by_index = {v["index"]: k for k, v in _map(tmp_path / "lr").items()}
+    assert {by_index[row["episode_index"]]: row["success"] for row in rows} == truth
+
+
+def test_verify_names_consumer_version_and_checks(version, tmp_path):
+    import h5py
+
+    r = export(version, to="act", out=tmp_path / "act", verify=True, run=RUN)
+    report = json.loads((tmp_path / "act" / "reports" / "export.json").read_text())
+    v = report["verified"]
+    assert v == r.verify and v["status"] == "layout-checked" and v["version"] == h5py.__version__
+    assert v["consumer"].startswith("ACT") and v["checks"] and v["episodes"] == len(_splits(version))
+    assert json.loads((tmp_path / "act" / "export.json").read_text())["verified"] == v
+    # ACT holds no metadata and no task text: the export says so, field by field.
+    fields = {e["field"] for e in r.not_carried}
+    assert {"task text", "dimension names", "metadata.operator_id", "metadata.task_variant"} <= fields
+
+
+def test_dimension_names_are_the_sources():
+    from democli.contract import parse_contract
+    from democli.exporters.vectors import layout_of
+
+    from conftest import CONTRACT
+
+    text = CONTRACT.read_text().replace(
+        "joint_positions: {shape: [7], dtype: float32,",
+        "joint_positions: {shape: [7], dtype: float32, names: [j1, j2, j3, j4, j5, j6, x],")
+    text = text.replace("gripper:  {shape: [1], dtype: float32,", "gripper:  {shape: [1], dtype: float32, names: [x],")
+    assert "names: [j1" in text and "names: [x]" in text
+    lay = layout_of(parse_contract(text))
+    # Names as the contract (and so the source) has them; the key only where two keys of a vector share one.
+    assert lay.state_names[:7] == ["j1", "j2", "j3", "j4", "j5", "j6", "x"]
+    assert lay.state_names[7:9] == ["ee_pose.0", "ee_pose.1"]
+    assert lay.action_names[-1] == "x"
