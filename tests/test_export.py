@@ -627,3 +627,101 @@ def test_dimension_names_are_the_sources():
     assert lay.state_names[:7] == ["j1", "j2", "j3", "j4", "j5", "j6", "x"]
     assert lay.state_names[7:9] == ["ee_pose.0", "ee_pose.1"]
     assert lay.action_names[-1] == "x"
+
+
+def _real_version(tmp_path: Path, sample: str) -> Path:
+    """A real sample validated with its inferred draft into a first version."""
+    from conftest import shared_data
+    from democli.infer import infer_contract
+    from democli.pipeline.validate import validate
+
+    path = shared_data(sample)
+    draft = tmp_path / "draft.yaml"
+    draft.write_text(infer_contract(path).text)
+    validate(path, contract=draft, out=tmp_path / "v1", run=RUN)
+    return tmp_path / "v1"
+
+
+def test_real_lerobot_sample_keeps_robot_names_rate_and_says_what_it_drops(tmp_path):
+    from democli.formats import open_input
+    from democli.infer import infer_contract
+
+    from conftest import shared_data
+
+    src = json.loads((shared_data("lerobot/unitree_g1_inspire_v21") / "meta" / "info.json").read_text())
+    v1 = _real_version(tmp_path, "lerobot/unitree_g1_inspire_v21")
+    r = export(v1, to="lerobot", out=tmp_path / "lr", run=RUN)
+    info = json.loads((tmp_path / "lr" / "meta" / "info.json").read_text())
+    # The draft says platform: unknown; the source's robot_type is carried instead.
+    assert info["robot_type"] == src["robot_type"] == "Unitree_G1_Inspire"
+    want = [n for group in src["features"]["observation.state"]["names"] for n in
+            (group if isinstance(group, list) else [group])]
+    assert info["features"]["observation.state"]["names"] == want and want[0] == "kLeftShoulderPitch"
+    assert len(info["features"]["action"]["names"]) == 26 and not any(
+        n.startswith(("state.", "action.")) for n in info["features"]["action"]["names"])
+    # The declared camera has no video files here: named, with why, in the report and on the result.
+    report = json.loads((tmp_path / "lr" / "reports" / "export.json").read_text())
+    assert report["not_carried"] == r.not_carried
+    assert [e["field"] for e in r.not_carried if "camera" in e["reason"]] == ["observation.images.cam_high"]
+    # RLDS: the 30 Hz rate is in metadata.json, where democli's reader (and infer) take it from.
+    export(v1, to="rlds", out=tmp_path / "rlds", run=RUN)
+    root = _readable(tmp_path / "rlds", "rlds")
+    assert json.loads((root / "metadata.json").read_text())["control_hz"] == 30.0
+    assert open_input(root).facts["fps"] == 30.0
+    assert "control_hz: 30" in infer_contract(root).text
+
+
+@pytest.mark.parametrize("to", ["lerobot", "rlds", "robomimic", "act"])
+def test_real_sample_round_trip_adds_no_finding(tmp_path, to):
+    from democli.infer import infer_contract
+    from democli.pipeline.validate import validate
+
+    v1 = _real_version(tmp_path, "lerobot/reachy2_apple_storage_v30")
+    before = _codes(json.loads((v1 / "reports" / "validate.json").read_text()))
+    out = tmp_path / "x"
+    export(v1, to=to, out=out, run=RUN)
+    target = _readable(out, to)
+    draft = tmp_path / "x.yaml"
+    draft.write_text(infer_contract(target).text)
+    assert "control_hz: 30" in draft.read_text()  # the rate travels (T107 idles would follow from 10 Hz)
+    after = _codes(validate(target, contract=draft, run=RUN).report)
+    assert after <= before, sorted(after - before)
+
+
+def test_robomimic_export_keeps_the_sources_demos_env_and_states(tmp_path):
+    import h5py
+
+    from democli.infer import infer_contract
+    from democli.pipeline.validate import validate
+    from democli.synth import make_episode
+
+    from reader_samples import robomimic_file
+
+    episodes = [make_episode(3, i)[0] for i in range(3)]
+    path = robomimic_file(tmp_path / "demos.hdf5", episodes, first=4)  # demo_4, demo_5, demo_6
+    env_args = json.dumps({"env_name": "Lift", "type": 1, "env_kwargs": {"robots": ["Panda"], "control_freq": 10}})
+    with h5py.File(path, "r+") as f:
+        f["data"].attrs["env_args"] = env_args
+        f["data"].attrs["repository_version"] = "1.4.1"
+        for i, name in enumerate(sorted(f["data"])):
+            g = f["data"][name]
+            n = g.attrs["num_samples"]
+            g.create_dataset("states", data=np.arange(n * 5, dtype=np.float64).reshape(n, 5) + i)
+            g.create_group("initial_state").create_dataset("joint_pos", data=np.full(7, float(i)))
+            g.attrs["model_file"] = f"<mujoco model {i}/>"
+    draft = tmp_path / "c.yaml"
+    draft.write_text(infer_contract(path).text)
+    validate(path, contract=draft, out=tmp_path / "v1", run=RUN)
+    r = export(tmp_path / "v1", to="robomimic", out=tmp_path / "rm", run=RUN)
+    with h5py.File(path, "r") as src, h5py.File(tmp_path / "rm" / "dataset.hdf5", "r") as f:
+        assert sorted(f["data"]) == ["demo_4", "demo_5", "demo_6"]  # the source's ids, not renumbered
+        assert f["data"].attrs["env_args"] == env_args and f["data"].attrs["repository_version"] == "1.4.1"
+        for name in ("demo_4", "demo_5", "demo_6"):
+            g, s = f["data"][name], src["data"][name]
+            assert np.array_equal(g["states"][()], s["states"][()])
+            assert np.array_equal(g["initial_state/joint_pos"][()], s["initial_state/joint_pos"][()])
+            assert g.attrs["model_file"] == s.attrs["model_file"]
+            assert np.array_equal(g["actions"][()], s["actions"][()].astype(np.float32))
+            assert "success" not in g.attrs  # no label in the source: unknown, not False
+    assert {place["demo"] for place in r.episode_map.values()} == {"demo_4", "demo_5", "demo_6"}
+    assert any(e["field"] == "rewards" for e in r.not_carried)

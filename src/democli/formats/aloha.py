@@ -5,7 +5,8 @@ Presented as ``observations/qpos`` (…), ``observations/image_<cam>`` and ``act
 native names are ALOHA's paths (``observations/qpos``, ``action``). The compressed variant
 stores each camera as (T, L) uint8 padded JPEG bytes with ``/compress_len`` (cameras × T)
 giving each frame's length; those frames are decoded (Pillow) only when the pixels are read.
-ALOHA has no clock dataset: timestamps are derived from the contract's control rate.
+ALOHA has no clock dataset: timestamps are derived from the contract's control rate, unless
+the file holds ``/timestamp_measured`` (democli's ACT export), which is then the clock.
 """
 
 from __future__ import annotations
@@ -27,6 +28,9 @@ def decode_jpeg(data: bytes) -> np.ndarray:
         return np.asarray(im.convert("RGB") if im.mode not in ("L", "RGB") else im)
 
 
+CLOCK = "timestamp_measured"
+
+
 class AlohaEpisode(MappedH5Episode):
     def __init__(self, ref: EpisodeRef, file_path: Path):
         h5py = _h5py()
@@ -46,8 +50,12 @@ class AlohaEpisode(MappedH5Episode):
             if "action" in handle:
                 mapping["actions/action"] = "/action"
                 native["action"] = "actions/action"
+            # democli's ACT export keeps the measured seconds beside: then that is the clock.
+            clock = isinstance(handle.get(CLOCK), h5py.Dataset) and len(handle[CLOCK].shape) == 1
+            if clock:
+                mapping["timestamps"] = f"/{CLOCK}"
             super().__init__(ref, file_path, mapping, native, attrs_json(handle.attrs),
-                             derived_clock=True, handle=handle)
+                             derived_clock=not clock, handle=handle)
             self._own = True
             self._compressed: dict[str, np.ndarray] = {}
             if "compress_len" in handle:
