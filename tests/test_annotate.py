@@ -446,11 +446,16 @@ def test_exports_carry_annotations(adjudicated, tmp_path):
 def test_exports_without_annotations_have_no_annotation_fields(versions, tmp_path):
     import h5py
 
+    from democli.exporters.check import SourceEpisodes
     from democli.pipeline.export import export
 
     export(versions / "v1", to="robomimic", out=tmp_path / "rm", run=RUN)
     with h5py.File(next((tmp_path / "rm").rglob("*.hdf5")), "r") as f:
-        assert "success" not in f["data/demo_0"].attrs
+        attrs = f["data/demo_0"].attrs
+        assert not {"success_source", "subtasks", "subtasks_set_by"} & set(attrs)
+        # the metadata's own success label travels (three-valued: absent when unknown)
+        meta = SourceEpisodes(versions / "v1").frames(attrs["democli_episode"]).metadata
+        assert isinstance(meta.get("success"), bool) and attrs["success"] == meta["success"]
 
 
 def test_cli_help_lists_the_subcommands():
