@@ -193,16 +193,18 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
     glob = {k: v for k, v in glob.items() if isinstance(v, dict)}
     numeric = [n for n, f in sorted(meta.features.items())
                if f.get("dtype") not in ("video", "image", "string") and n not in INDEX_COLUMNS]
-    cover = _cover(meta.info)  # stats over a declared subset (democli's train-only export): checked on it
-    rows = cover[2] if cover else total_rows
+    # Statistics over a declared subset (info.json stats_cover: democli's train-only export) count that
+    # subset's frames and bound its episodes; a copy other tools re-counted over all rows passes too.
+    cover = _cover(meta.info)
     for name in numeric:
         count = (glob.get(name) or {}).get("count")
         counted = _first_number(count)
-        if count is not None and counted != rows:
+        if count is not None and counted != total_rows and not (cover and counted == cover[2]):
             facts["problems"].append({"feature": name, "message": f"meta/stats.json counts "
                                       f"{counted if counted is not None else repr(count)} frames of {name}, "
                                       f"the data holds {total_rows}"
-                                      + (f" ({rows} in the episodes info.json stats_cover names)" if cover else "")})
+                                      + (f" ({cover[2]} in the episodes info.json stats_cover names)"
+                                         if cover else "")})
     for ref in refs[:STATS_SAMPLE]:
         index = int(ref.locator)
         try:
