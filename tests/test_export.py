@@ -595,6 +595,9 @@ def test_success_is_three_valued_in_every_export(version, tmp_path):
     rows = pq.read_table(tmp_path / "lr" / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
     by_index = {v["index"]: k for k, v in _map(tmp_path / "lr").items()}
     assert {by_index[row["episode_index"]]: row["success"] for row in rows} == truth
+    # ... and the other metadata the source holds, as text columns lerobot loads with the episodes.
+    assert {by_index[row["episode_index"]]: row["metadata/operator_id"] for row in rows} == \
+        {eid: str(src.frames(eid).metadata["operator_id"]) for eid in truth}
 
 
 def test_verify_names_consumer_version_and_checks(version, tmp_path):

@@ -184,6 +184,7 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     start = 0
     any_annotation = any((job.root / "annotations" / f"{e.id}.json").is_file() for e in episodes)
     any_success = any(success_of(job.root, e.id, e.metadata) is not None for e in episodes)
+    carried = metadata_columns(episodes)
     try:
         for index, info in enumerate(episodes):
             with job.open(info.id) as episode:
@@ -217,6 +218,9 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
                         row[f"stats/{feature}/{stat}"] = stats[stat]
             if any_success:  # null where unknown: never False for a missing label
                 row["success"] = success_of(job.root, info.id, fr.metadata)
+            for k in carried:  # the source's per-episode metadata, as text (null where absent)
+                v = info.metadata.get(k)
+                row[f"metadata/{k}"] = None if v is None else str(v)
             row["meta/episodes/chunk_index"] = 0
             row["meta/episodes/file_index"] = 0
             if any_annotation:  # docs/annotations.md: columns only in exports of annotated versions
@@ -265,11 +269,10 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     return places
 
 
-def drops(job: Job) -> list[dict]:
-    """Per-episode metadata LeRobot v3.0 has no field for (the task travels as the task text)."""
-    held = {k for e in job.episodes for k, v in e.metadata.items() if v is not None and k != "success"}
-    return [{"field": f"metadata.{k}", "reason": "LeRobot v3.0 has no per-episode metadata field for it"}
-            for k in sorted(held)]
+def metadata_columns(episodes: list[EpisodeInfo]) -> list[str]:
+    """The metadata fields (but success, its own column) some episode has: ``meta/episodes`` columns
+    ``metadata/<field>``, which lerobot loads with the episode table and otherwise ignores."""
+    return sorted({k for e in episodes for k, v in e.metadata.items() if v is not None and k != "success"})
 
 
 # -- verification with lerobot itself -------------------------------------------------------------
@@ -348,4 +351,4 @@ EXPORTER = Exporter(
     requires=("lerobot",), distribution="lerobot",
     checks=("LeRobotDataset(root=OUT): every frame's observation.state, action, frame_index, episode_index, "
             "timestamp, timestamp_measured and task equal the source", "images exact (PNG) or within the "
-            "video tolerance and nearest their own source frame"), drops=lambda job: drops(job))
+            "video tolerance and nearest their own source frame"))
