@@ -728,3 +728,31 @@ def test_robomimic_export_keeps_the_sources_demos_env_and_states(tmp_path):
             assert "success" not in g.attrs  # no label in the source: unknown, not False
     assert {place["demo"] for place in r.episode_map.values()} == {"demo_4", "demo_5", "demo_6"}
     assert any(e["field"] == "rewards" for e in r.not_carried)
+
+
+def test_a_declared_camera_is_named_only_when_the_export_leaves_it_out(tmp_path):
+    # Dobot CR5 (real, its AV1 videos present): the draft exports the camera, so nothing is said;
+    # a contract without it gets the camera named as not carried.
+    import re
+    from types import SimpleNamespace
+
+    from conftest import shared_data
+    from democli.contract import parse_contract
+    from democli.exporters.source import source_facts
+    from democli.exporters.vectors import layout_of
+    from democli.formats import open_input
+    from democli.infer import infer_contract
+    from democli.pipeline.export import common_drops
+
+    path = shared_data("lerobot/dobot_cr5_v21")
+    inp = open_input(path)
+    facts = source_facts(inp.root, inp.refs)
+    assert facts.robot_type == "cr5" and facts.cameras == ("observation.images.top",)
+    text = infer_contract(path).text
+    without = re.sub(r"\ncameras:\n  images\.top:[^\n]*|\n  images\.top: \{shape[^\n]*", "", text)
+    assert "images.top" in text and "images.top" not in without
+    for draft, named in ((text, []), (without, ["observation.images.top"])):
+        c = parse_contract(draft)
+        job = SimpleNamespace(layout=layout_of(c), contract=c, extra={"robot_type": "cr5"}, episodes=[],
+                              root=inp.root)
+        assert [e["field"] for e in common_drops(job, facts)] == named

@@ -393,9 +393,13 @@ def common_drops(job: Job, facts) -> list[dict[str, str]]:
         out.append({"field": "success", "reason": f"unknown for {len(job.episodes) - len(known)} of "
                                                   f"{len(job.episodes)} episodes (no label in the source); "
                                                   "see docs/export.md for how each format says unknown"})
+    from democli.formats.lerobot import canonical_name
+
+    carried = set()
+    for path, _cam in job.layout.images:
+        carried |= {path, job.contract.keys[path].source}
     for cam in facts.cameras:
-        name = cam.rsplit(".", 1)[-1]
-        if name not in job.layout.cameras and f"observations/{name}" not in {p for p, _c in job.layout.images}:
+        if canonical_name(cam) not in carried and cam not in carried:
             out.append({"field": cam, "reason": "a camera the source declares that this export does not carry "
                                                 "(its frames are absent, or the contract leaves it out)"})
     return out
