@@ -499,8 +499,8 @@ def _readable(out: Path, to: str) -> Path:
     return next(out.glob("*/*/dataset_info.json")).parent if to == "rlds" else out
 
 
-def _round_trip(version: Path, to: str, tmp_path: Path) -> tuple[set[str], set[str], Path]:
-    """(codes validate finds in the source, codes it finds in the export with its inferred draft, OUT)."""
+def _round_trip(version: Path, to: str, tmp_path: Path) -> tuple[set[str], Path, str]:
+    """(codes validate finds in the export with the draft infer made of it, OUT, the draft)."""
     from democli.infer import infer_contract
     from democli.pipeline.validate import validate
 
@@ -509,15 +509,22 @@ def _round_trip(version: Path, to: str, tmp_path: Path) -> tuple[set[str], set[s
     target = _readable(out, to)
     draft = tmp_path / f"{to}.yaml"
     draft.write_text(infer_contract(target).text)
-    return _codes(validate(version, run=RUN).report), _codes(validate(target, contract=draft, run=RUN).report), out
+    return _codes(validate(target, contract=draft, run=RUN).report), out, draft.read_text()
+
+
+@pytest.fixture(scope="module")
+def source_codes(version) -> set[str]:
+    from democli.pipeline.validate import validate
+
+    return _codes(validate(version, run=RUN).report)
 
 
 @pytest.mark.parametrize("to", ["lerobot", "rlds", "robomimic", "act"])
-def test_round_trip_adds_no_finding(version, tmp_path, to):
+def test_round_trip_adds_no_finding(version, source_codes, tmp_path, to):
     # export -> contract infer -> validate finds nothing the source did not have: no F205 for the
     # train-only LeRobot stats (info.json stats_cover), no F210 (the measured clock travels).
-    before, after, out = _round_trip(version, to, tmp_path)
-    assert after <= before, sorted(after - before)
+    after, out, _draft = _round_trip(version, to, tmp_path)
+    assert after <= source_codes, sorted(after - source_codes)
     if to == "lerobot":
         info = json.loads((out / "meta" / "info.json").read_text())
         n_train = sum(1 for s in _splits(version).values() if s == "train")
@@ -632,6 +639,11 @@ def test_dimension_names_are_the_sources():
     assert lay.action_names[-1] == "x"
 
 
+@pytest.fixture(scope="module")
+def reachy(tmp_path_factory) -> Path:
+    return _real_version(tmp_path_factory.mktemp("reachy"), "lerobot/reachy2_apple_storage_v30")
+
+
 def _real_version(tmp_path: Path, sample: str) -> Path:
     """A real sample validated with its inferred draft into a first version."""
     from conftest import shared_data
@@ -645,10 +657,7 @@ def _real_version(tmp_path: Path, sample: str) -> Path:
     return tmp_path / "v1"
 
 
-def test_real_lerobot_sample_keeps_robot_names_rate_and_says_what_it_drops(tmp_path):
-    from democli.formats import open_input
-    from democli.infer import infer_contract
-
+def test_real_lerobot_sample_keeps_robot_names_and_says_what_it_drops(tmp_path):
     from conftest import shared_data
 
     src = json.loads((shared_data("lerobot/unitree_g1_inspire_v21") / "meta" / "info.json").read_text())
@@ -666,29 +675,20 @@ def test_real_lerobot_sample_keeps_robot_names_rate_and_says_what_it_drops(tmp_p
     report = json.loads((tmp_path / "lr" / "reports" / "export.json").read_text())
     assert report["not_carried"] == r.not_carried
     assert [e["field"] for e in r.not_carried if "camera" in e["reason"]] == ["observation.images.cam_high"]
-    # RLDS: the 30 Hz rate is in metadata.json, where democli's reader (and infer) take it from.
-    export(v1, to="rlds", out=tmp_path / "rlds", run=RUN)
-    root = _readable(tmp_path / "rlds", "rlds")
-    assert json.loads((root / "metadata.json").read_text())["control_hz"] == 30.0
-    assert open_input(root).facts["fps"] == 30.0
-    assert "control_hz: 30" in infer_contract(root).text
 
 
 @pytest.mark.parametrize("to", ["lerobot", "rlds", "robomimic", "act"])
-def test_real_sample_round_trip_adds_no_finding(tmp_path, to):
-    from democli.infer import infer_contract
-    from democli.pipeline.validate import validate
+def test_real_sample_round_trip_adds_no_finding(reachy, tmp_path, to):
+    from democli.formats import open_input
 
-    v1 = _real_version(tmp_path, "lerobot/reachy2_apple_storage_v30")
-    before = _codes(json.loads((v1 / "reports" / "validate.json").read_text()))
-    out = tmp_path / "x"
-    export(v1, to=to, out=out, run=RUN)
-    target = _readable(out, to)
-    draft = tmp_path / "x.yaml"
-    draft.write_text(infer_contract(target).text)
-    assert "control_hz: 30" in draft.read_text()  # the rate travels (T107 idles would follow from 10 Hz)
-    after = _codes(validate(target, contract=draft, run=RUN).report)
+    before = _codes(json.loads((reachy / "reports" / "validate.json").read_text()))
+    after, out, draft = _round_trip(reachy, to, tmp_path)
+    assert "control_hz: 30" in draft  # the rate travels (at 10 Hz the idle tails become T107)
     assert after <= before, sorted(after - before)
+    if to == "rlds":  # the rate is in metadata.json, where democli's reader (and infer) take it from
+        root = _readable(out, to)
+        assert json.loads((root / "metadata.json").read_text())["control_hz"] == 30.0
+        assert open_input(root).facts["fps"] == 30.0
 
 
 def test_robomimic_export_keeps_the_sources_demos_env_and_states(tmp_path):
