@@ -618,7 +618,8 @@ def test_verify_names_consumer_version_and_checks(version, tmp_path):
     assert json.loads((tmp_path / "act" / "export.json").read_text())["verified"] == v
     # ACT holds no metadata and no task text: the export says so, field by field.
     fields = {e["field"] for e in r.not_carried}
-    assert {"task text", "dimension names", "metadata.operator_id", "metadata.task_variant"} <= fields
+    assert {"task text", "robot_type", "metadata.operator_id", "metadata.task_variant"} <= fields
+    assert "dimension names" not in fields  # no key declares names: <key>.<index> is all there was
 
 
 def test_dimension_names_are_the_sources():

@@ -168,6 +168,11 @@ def success_of(root: Path, episode_id: str, metadata: dict[str, Any]) -> bool | 
     return value if isinstance(value, bool) else None
 
 
+def declares_names(job: Job) -> bool:
+    """Whether any exported vector key has dimension names of its own (not just key and index)."""
+    return any(job.contract.keys[p.path].names for p in (*job.layout.state, *job.layout.action))
+
+
 def not_carried(entries) -> list[dict[str, str]]:
     """``[{field, reason}]`` sorted and without repeats: the one shape reports/export.json and the card use."""
     seen = {(str(e["field"]), str(e["reason"])) for e in entries}

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch
+from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, declares_names
 from democli.exporters.vectors import read_frames
 
 
@@ -107,7 +107,7 @@ EXPORTER = Exporter("act", write, "ACT/ALOHA per-episode HDF5, one folder per sp
 
 def drops(job: Job) -> list[dict]:
     out = [{"field": f, "reason": "ACT's episode files hold only qpos, qvel, images and action"}
-           for f in ("dimension names", "robot_type", "task text")]
+           for f in ("dimension names", "robot_type", "task text") if f != "dimension names" or declares_names(job)]
     held = {k for e in job.episodes for k, v in e.metadata.items() if v is not None}
     out += [{"field": f"metadata.{k}", "reason": "ACT's episode files have no metadata"} for k in sorted(held)]
     return out

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from democli.annotations.sidecar import export_fields, subtasks_json
-from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, success_of
+from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, declares_names, success_of
 from democli.exporters.vectors import read_frames
 
 FILE = "dataset.hdf5"
@@ -161,9 +161,10 @@ def _source_data_attrs(h5py, job: Job, episodes: list[EpisodeInfo]) -> dict:
 
 
 def drops(job: Job) -> list[dict]:
-    out = [{"field": "dimension names", "reason": "robomimic keeps each key apart but has no per-dimension "
-                                                  "names; the card lists them"},
-           {"field": "robot_type", "reason": "robomimic has no robot field (env_args names the environment)"}]
+    out = [{"field": "robot_type", "reason": "robomimic has no robot field (env_args names the environment)"}]
+    if declares_names(job):
+        out.append({"field": "dimension names", "reason": "robomimic keeps each key apart but has no "
+                                                          "per-dimension names; the card lists them"})
     if any(_robomimic_source(job, e.id) is None for e in job.episodes) and \
             any(_robomimic_source(job, e.id) is not None for e in job.episodes):
         out.append({"field": "env_args", "reason": "the episodes come from more than one source: "
