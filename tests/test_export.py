@@ -757,3 +757,18 @@ def test_a_declared_camera_is_named_only_when_the_export_leaves_it_out(tmp_path)
         job = SimpleNamespace(layout=layout_of(c), contract=c, extra={"robot_type": "cr5"}, episodes=[],
                               root=inp.root)
         assert [e["field"] for e in common_drops(job, facts)] == named
+
+
+def test_real_rlds_sample_round_trips(tmp_path):
+    # BridgeData (real RLDS, no rate stored, no success labels) exported as RLDS: what validate found
+    # in the source is all the round trip may find; the instruction travels, unknown success stays unknown.
+    from democli.formats import open_input
+
+    v1 = _real_version(tmp_path, "rlds/bridge_debug")
+    before = _codes(json.loads((v1 / "reports" / "validate.json").read_text()))
+    after, out, _draft = _round_trip(v1, "rlds", tmp_path)
+    assert after <= before, sorted(after - before)
+    inp = open_input(_readable(tmp_path / "x-rlds", "rlds"))
+    with inp.open(inp.refs[0]) as ep:
+        meta = json.loads(ep.metadata_raw)
+    assert meta["language_instruction"] and meta["success"] is None  # unknown stays unknown
