@@ -766,7 +766,7 @@ def test_real_rlds_sample_round_trips(tmp_path):
 
     v1 = _real_version(tmp_path, "rlds/bridge_debug")
     before = _codes(json.loads((v1 / "reports" / "validate.json").read_text()))
-    after, out, _draft = _round_trip(v1, "rlds", tmp_path)
+    after, _out, _draft = _round_trip(v1, "rlds", tmp_path)
     assert after <= before, sorted(after - before)
     inp = open_input(_readable(tmp_path / "x-rlds", "rlds"))
     with inp.open(inp.refs[0]) as ep:

@@ -57,7 +57,7 @@ def demo_names(job: Job, episodes: list[EpisodeInfo]) -> list[str]:
     return [f"demo_{i}" for i in range(len(episodes))]
 
 
-def _copy_source_demo(h5py, src: h5py.Group, g, n: int) -> None:
+def _copy_source_demo(h5py, src, g, n: int) -> None:
     """What the source demo holds beyond what the export writes: ``states``, ``initial_state``,
     the demo's attributes (``model_file``, ...), copied as they are."""
     for name in src:
