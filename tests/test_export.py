@@ -330,8 +330,10 @@ def test_cli_refusals_and_verify_without_consumer(version, tmp_path):
         pass
     r = CliRunner().invoke(app, ["export", str(version), "--to", "robomimic", "--verify", "-o", str(tmp_path / "z"),
                                  "--report-format", "json", "--workers", "2"])
-    assert r.exit_code == 0, r.output
-    assert "verify: not-installed" in r.output and "pip install 'democli[robomimic]'" in r.output
+    # Without the consumer nothing is verified, so nothing is written and the run says what to install.
+    assert r.exit_code == 2, r.output
+    assert "robomimic is not installed" in r.output and "pip install 'democli[robomimic]'" in r.output
+    assert not (tmp_path / "z").exists()
 
 
 def test_loader_windows(version):
@@ -489,3 +491,289 @@ def test_an_export_and_a_version_writer_take_the_same_lock(version, tmp_path):
                                      parent=None, stage={"command": "validate", "options": {}, "democli": "0"},
                                      sidecars={}, episodes=[]))
     assert not (tmp_path / ".out.lock").exists()
+
+
+# -- what an export carries from its source, and the round trip ------------------------------------
+
+def _codes(report: dict) -> set[str]:
+    return {f["code"] for f in report["findings"]}
+
+
+def _readable(out: Path, to: str) -> Path:
+    """The folder democli's readers open for an export: the RLDS dataset folder, else OUT."""
+    return next(out.glob("*/*/dataset_info.json")).parent if to == "rlds" else out
+
+
+def _round_trip(version: Path, to: str, tmp_path: Path) -> tuple[set[str], Path, str]:
+    """(codes validate finds in the export with the draft infer made of it, OUT, the draft)."""
+    from democli.infer import infer_contract
+    from democli.pipeline.validate import validate
+
+    out = tmp_path / f"x-{to}"
+    export(version, to=to, out=out, run=RUN)
+    target = _readable(out, to)
+    draft = tmp_path / f"{to}.yaml"
+    draft.write_text(infer_contract(target).text)
+    return _codes(validate(target, contract=draft, run=RUN).report), out, draft.read_text()
+
+
+@pytest.fixture(scope="module")
+def source_codes(version) -> set[str]:
+    from democli.pipeline.validate import validate
+
+    return _codes(validate(version, run=RUN).report)
+
+
+@pytest.mark.parametrize("to", ["lerobot", "rlds", "robomimic", "act"])
+def test_round_trip_adds_no_finding(version, source_codes, tmp_path, to):
+    # export -> contract infer -> validate finds nothing the source did not have: no F205 for the
+    # train-only LeRobot stats (info.json stats_cover), no F210 (the measured clock travels).
+    after, out, _draft = _round_trip(version, to, tmp_path)
+    assert after <= source_codes, sorted(after - source_codes)
+    if to == "lerobot":
+        info = json.loads((out / "meta" / "info.json").read_text())
+        n_train = sum(1 for s in _splits(version).values() if s == "train")
+        assert info["stats_cover"]["split"] == "train" and info["stats_cover"]["episode_index"] == [0, n_train]
+
+
+def test_f205_still_catches_stale_stats_on_the_covered_episodes(lerobot_out, tmp_path):
+    # The mark narrows F205 to the train rows; it does not switch it off.
+    from democli.infer import infer_contract
+    from democli.pipeline.validate import validate
+
+    work = tmp_path / "lr"
+    shutil.copytree(lerobot_out, work)
+    path = work / "meta" / "stats.json"
+    stats = json.loads(path.read_text())
+    stats["action"]["count"] = [stats["action"]["count"][0] + 1]
+    path.write_text(json.dumps(stats))
+    draft = tmp_path / "c.yaml"
+    draft.write_text(infer_contract(work).text)
+    found = [f for f in validate(work, contract=draft, run=RUN).report["findings"]]
+    assert [(f["code"], f["key"]) for f in found] == [("F205", "action")]
+
+
+def _unlabelled(version: Path, tmp_path: Path, victim_index: int = 1) -> tuple[Path, str]:
+    """A copy of the version whose one episode has no success label (the metadata field removed)."""
+    import h5py
+
+    work = tmp_path / "v"
+    shutil.copytree(version, work)
+    victim = sorted((work / "episodes").glob("*.h5"))[victim_index]
+    data = victim.read_bytes()
+    victim.unlink()
+    victim.write_bytes(data)  # break the hard link before changing it
+    with h5py.File(victim, "r+") as f:
+        meta = json.loads(f.attrs["metadata"])
+        assert isinstance(meta.pop("success"), bool)
+        f.attrs["metadata"] = json.dumps(meta)
+    return work, victim.stem
+
+
+def test_success_is_three_valued_in_every_export(version, tmp_path):
+    import h5py
+    import pyarrow.parquet as pq
+
+    from democli.formats import open_input
+
+    work, victim = _unlabelled(version, tmp_path)
+    src = SourceEpisodes(version)
+    truth = {eid: src.frames(eid).metadata["success"] for eid in _splits(version)}
+    truth[victim] = None
+    assert {True, False} <= set(truth.values())  # the synthetic data has both, so each value is seen
+    # RLDS: episode_metadata/success 1 / 0 / -1, the last reward 1 / 0 / NaN; democli's reader gives None back.
+    r = export(work, to="rlds", out=tmp_path / "rlds", run=RUN)
+    assert any(e["field"] == "steps/reward" and "NaN" in e["reason"] for e in r.not_carried)
+    assert any(e["field"] == "success" and "unknown for 1 of" in e["reason"] for e in r.not_carried)
+    inp = open_input(_readable(tmp_path / "rlds", "rlds"))
+    emap = _map(tmp_path / "rlds")
+    for ref in inp.refs:
+        eid = next(k for k, v in emap.items() if v["locator"] == ref.locator)
+        with inp.open(ref) as ep:
+            assert json.loads(ep.metadata_raw)["success"] is truth[eid]
+            reward = ep.read("steps/reward")
+            want = np.nan if truth[eid] is None else float(truth[eid])
+            assert reward[:-1].tolist() == [0.0] * (len(reward) - 1)
+            assert np.array_equal(reward[-1:], [want], equal_nan=True)
+    report = json.loads((tmp_path / "rlds" / "reports" / "export.json").read_text())
+    assert report["not_carried"] == r.not_carried and report["verified"] is None
+    # robomimic: @success only where known; LeRobot: a nullable per-episode success column.
+    export(work, to="robomimic", out=tmp_path / "rm", run=RUN)
+    with h5py.File(tmp_path / "rm" / "dataset.hdf5", "r") as f:
+        for eid, place in _map(tmp_path / "rm").items():
+            g = f["data"][place["demo"]]
+            assert (bool(g.attrs["success"]) if "success" in g.attrs else None) is truth[eid]
+    export(work, to="lerobot", out=tmp_path / "lr", run=RUN)
+    rows = pq.read_table(tmp_path / "lr" / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    by_index = {v["index"]: k for k, v in _map(tmp_path / "lr").items()}
+    assert {by_index[row["episode_index"]]: row["success"] for row in rows} == truth
+    # ... and the other metadata the source holds, as text columns lerobot loads with the episodes.
+    assert {by_index[row["episode_index"]]: row["metadata/operator_id"] for row in rows} == \
+        {eid: str(src.frames(eid).metadata["operator_id"]) for eid in truth}
+
+
+def test_verify_names_consumer_version_and_checks(version, tmp_path):
+    import h5py
+
+    r = export(version, to="act", out=tmp_path / "act", verify=True, run=RUN)
+    report = json.loads((tmp_path / "act" / "reports" / "export.json").read_text())
+    v = report["verified"]
+    assert v == r.verify and v["status"] == "layout-checked" and v["version"] == h5py.__version__
+    assert v["consumer"].startswith("ACT") and v["checks"] and v["episodes"] == len(_splits(version))
+    assert json.loads((tmp_path / "act" / "export.json").read_text())["verified"] == v
+    # ACT holds no metadata and no task text: the export says so, field by field.
+    fields = {e["field"] for e in r.not_carried}
+    assert {"task text", "robot_type", "metadata.operator_id", "metadata.task_variant"} <= fields
+    assert "dimension names" not in fields  # no key declares names: <key>.<index> is all there was
+
+
+def test_dimension_names_are_the_sources():
+    from democli.contract import parse_contract
+    from democli.exporters.vectors import layout_of
+
+    from conftest import CONTRACT
+
+    text = CONTRACT.read_text().replace(
+        "joint_positions: {shape: [7], dtype: float32,",
+        "joint_positions: {shape: [7], dtype: float32, names: [j1, j2, j3, j4, j5, j6, x],")
+    text = text.replace("gripper:  {shape: [1], dtype: float32,", "gripper:  {shape: [1], dtype: float32, names: [x],")
+    assert "names: [j1" in text and "names: [x]" in text
+    lay = layout_of(parse_contract(text))
+    # Names as the contract (and so the source) has them; the key only where two keys of a vector share one.
+    assert lay.state_names[:7] == ["j1", "j2", "j3", "j4", "j5", "j6", "x"]
+    assert lay.state_names[7:9] == ["ee_pose.0", "ee_pose.1"]
+    assert lay.action_names[-1] == "x"
+
+
+@pytest.fixture(scope="module")
+def reachy(tmp_path_factory) -> Path:
+    return _real_version(tmp_path_factory.mktemp("reachy"), "lerobot/reachy2_apple_storage_v30")
+
+
+def _real_version(tmp_path: Path, sample: str) -> Path:
+    """A real sample validated with its inferred draft into a first version."""
+    from conftest import shared_data
+    from democli.infer import infer_contract
+    from democli.pipeline.validate import validate
+
+    path = shared_data(sample)
+    draft = tmp_path / "draft.yaml"
+    draft.write_text(infer_contract(path).text)
+    validate(path, contract=draft, out=tmp_path / "v1", run=RUN)
+    return tmp_path / "v1"
+
+
+def test_real_lerobot_sample_keeps_robot_names_and_says_what_it_drops(tmp_path):
+    from conftest import shared_data
+
+    src = json.loads((shared_data("lerobot/unitree_g1_inspire_v21") / "meta" / "info.json").read_text())
+    v1 = _real_version(tmp_path, "lerobot/unitree_g1_inspire_v21")
+    r = export(v1, to="lerobot", out=tmp_path / "lr", run=RUN)
+    info = json.loads((tmp_path / "lr" / "meta" / "info.json").read_text())
+    # The draft says platform: unknown; the source's robot_type is carried instead.
+    assert info["robot_type"] == src["robot_type"] == "Unitree_G1_Inspire"
+    want = [n for group in src["features"]["observation.state"]["names"] for n in
+            (group if isinstance(group, list) else [group])]
+    assert info["features"]["observation.state"]["names"] == want and want[0] == "kLeftShoulderPitch"
+    assert len(info["features"]["action"]["names"]) == 26 and not any(
+        n.startswith(("state.", "action.")) for n in info["features"]["action"]["names"])
+    # The declared camera has no video files here: named, with why, in the report and on the result.
+    report = json.loads((tmp_path / "lr" / "reports" / "export.json").read_text())
+    assert report["not_carried"] == r.not_carried
+    assert [e["field"] for e in r.not_carried if "camera" in e["reason"]] == ["observation.images.cam_high"]
+
+
+@pytest.mark.parametrize("to", ["lerobot", "rlds", "robomimic", "act"])
+def test_real_sample_round_trip_adds_no_finding(reachy, tmp_path, to):
+    from democli.formats import open_input
+
+    before = _codes(json.loads((reachy / "reports" / "validate.json").read_text()))
+    after, out, draft = _round_trip(reachy, to, tmp_path)
+    assert "control_hz: 30" in draft  # the rate travels (at 10 Hz the idle tails become T107)
+    assert after <= before, sorted(after - before)
+    if to == "rlds":  # the rate is in metadata.json, where democli's reader (and infer) take it from
+        root = _readable(out, to)
+        assert json.loads((root / "metadata.json").read_text())["control_hz"] == 30.0
+        assert open_input(root).facts["fps"] == 30.0
+
+
+def test_robomimic_export_keeps_the_sources_demos_env_and_states(tmp_path):
+    import h5py
+
+    from democli.infer import infer_contract
+    from democli.pipeline.validate import validate
+    from democli.synth import make_episode
+
+    from reader_samples import robomimic_file
+
+    episodes = [make_episode(3, i)[0] for i in range(3)]
+    path = robomimic_file(tmp_path / "demos.hdf5", episodes, first=4)  # demo_4, demo_5, demo_6
+    env_args = json.dumps({"env_name": "Lift", "type": 1, "env_kwargs": {"robots": ["Panda"], "control_freq": 10}})
+    with h5py.File(path, "r+") as f:
+        f["data"].attrs["env_args"] = env_args
+        f["data"].attrs["repository_version"] = "1.4.1"
+        for i, name in enumerate(sorted(f["data"])):
+            g = f["data"][name]
+            n = g.attrs["num_samples"]
+            g.create_dataset("states", data=np.arange(n * 5, dtype=np.float64).reshape(n, 5) + i)
+            g.create_group("initial_state").create_dataset("joint_pos", data=np.full(7, float(i)))
+            g.attrs["model_file"] = f"<mujoco model {i}/>"
+    draft = tmp_path / "c.yaml"
+    draft.write_text(infer_contract(path).text)
+    validate(path, contract=draft, out=tmp_path / "v1", run=RUN)
+    r = export(tmp_path / "v1", to="robomimic", out=tmp_path / "rm", run=RUN)
+    with h5py.File(path, "r") as src, h5py.File(tmp_path / "rm" / "dataset.hdf5", "r") as f:
+        assert sorted(f["data"]) == ["demo_4", "demo_5", "demo_6"]  # the source's ids, not renumbered
+        assert f["data"].attrs["env_args"] == env_args and f["data"].attrs["repository_version"] == "1.4.1"
+        for name in ("demo_4", "demo_5", "demo_6"):
+            g, s = f["data"][name], src["data"][name]
+            assert np.array_equal(g["states"][()], s["states"][()])
+            assert np.array_equal(g["initial_state/joint_pos"][()], s["initial_state/joint_pos"][()])
+            assert g.attrs["model_file"] == s.attrs["model_file"]
+            assert np.array_equal(g["actions"][()], s["actions"][()].astype(np.float32))
+            assert "success" not in g.attrs  # no label in the source: unknown, not False
+    assert {place["demo"] for place in r.episode_map.values()} == {"demo_4", "demo_5", "demo_6"}
+    assert any(e["field"] == "rewards" for e in r.not_carried)
+
+
+def test_a_declared_camera_is_named_only_when_the_export_leaves_it_out(tmp_path):
+    # Dobot CR5 (real, its AV1 videos present): the draft exports the camera, so nothing is said;
+    # a contract without it gets the camera named as not carried.
+    import re
+    from types import SimpleNamespace
+
+    from conftest import shared_data
+    from democli.contract import parse_contract
+    from democli.exporters.source import source_facts
+    from democli.exporters.vectors import layout_of
+    from democli.formats import open_input
+    from democli.infer import infer_contract
+    from democli.pipeline.export import common_drops
+
+    path = shared_data("lerobot/dobot_cr5_v21")
+    inp = open_input(path)
+    facts = source_facts(inp.root, inp.refs)
+    assert facts.robot_type == "cr5" and facts.cameras == ("observation.images.top",)
+    text = infer_contract(path).text
+    without = re.sub(r"\ncameras:\n  images\.top:[^\n]*|\n  images\.top: \{shape[^\n]*", "", text)
+    assert "images.top" in text and "images.top" not in without
+    for draft, named in ((text, []), (without, ["observation.images.top"])):
+        c = parse_contract(draft)
+        job = SimpleNamespace(layout=layout_of(c), contract=c, extra={"robot_type": "cr5"}, episodes=[],
+                              root=inp.root)
+        assert [e["field"] for e in common_drops(job, facts)] == named
+
+
+def test_real_rlds_sample_round_trips(tmp_path):
+    # BridgeData (real RLDS, no rate stored, no success labels) exported as RLDS: what validate found
+    # in the source is all the round trip may find; the instruction travels, unknown success stays unknown.
+    from democli.formats import open_input
+
+    v1 = _real_version(tmp_path, "rlds/bridge_debug")
+    before = _codes(json.loads((v1 / "reports" / "validate.json").read_text()))
+    after, _out, _draft = _round_trip(v1, "rlds", tmp_path)
+    assert after <= before, sorted(after - before)
+    inp = open_input(_readable(tmp_path / "x-rlds", "rlds"))
+    with inp.open(inp.refs[0]) as ep:
+        meta = json.loads(ep.metadata_raw)
+    assert meta["language_instruction"] and meta["success"] is None  # unknown stays unknown

@@ -195,6 +195,8 @@ def _declared(inp) -> Declared:
         return Declared(float(fps) if isinstance(fps, (int, float)) and not isinstance(fps, bool) and fps > 0
                         else None, robot if isinstance(robot, str) and robot and robot != "unknown" else None,
                         "meta/info.json")
+    if facts.get("format") == "rlds" and facts.get("fps"):  # democli's own RLDS export: metadata.json
+        return Declared(float(facts["fps"]), None, "metadata.json")
     if facts.get("format") == "rlds":
         info_path = Path(inp.root) / "dataset_info.json"
         try:
