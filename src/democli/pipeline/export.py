@@ -198,6 +198,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
     An episode off the export clock is refused: left out, with its T finding in the export's
     report (exit 0, as every stage with -o); ``strict`` refuses the whole export instead."""
     from democli.exporters import card as card_mod
+    from democli.exporters import package
     from democli.stages import normalize as nstage
 
     run = run or RunOptions()
@@ -323,7 +324,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
             for rel, data in (("episode_map.json", emap), ("README.md", text), (EXPORT_MANIFEST, provenance),
                               ("splits.json", splits_doc or {"episodes": split_of, "note": "no splits.json: all train"}),
                               ("stats.json", stats_doc or {"features": {}, "note": "no stats.json in the source"}),
-                              ("export_stats.json", stats)):
+                              ("export_stats.json", stats), *package.files(job, to).items()):
                 _sidecar(root, rel, data)
             episode_map.update(emap["episodes"])
         if split_layout == "separate":
