@@ -141,7 +141,7 @@ TRAIN_ARGS = --dataset.repo_id=democli/export --dataset.root=$(INTEROP_OUT)/lero
 # pip's messages when a registry cannot be reached: the only reason a consumer may be skipped.
 NET_ERRORS := NewConnectionError|Max retries exceeded|Temporary failure in name resolution|Could not fetch URL|ConnectTimeout|ReadTimeoutError|Network is unreachable|No matching distribution found
 
-.PHONY: test-interop interop-ffmpeg interop-venvs interop-data interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-layouts interop-labelstudio
+.PHONY: test-interop interop-ffmpeg interop-venvs interop-data interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-layouts interop-labelstudio interop-package
 
 # Makes (or reuses) $(INTEROP)/<name> from interop/requirements-<name>.txt with interpreter $(2).
 # Leaves $(INTEROP)/<name>/.installed on success, $(INTEROP)/<name>/.skipped when pip failed.
@@ -170,6 +170,7 @@ interop-venvs:
 	$(call interop_venv,rlds,$(PYTHON311))
 	$(call interop_venv,robomimic,$(PYTHON311))
 	$(call interop_venv,labelstudio,$(PYTHON311))
+	$(call interop_venv,package,$(PYTHON311))
 
 # A small synthetic dataset, carried through the real chain, exported to every format.
 interop-data: $(STAMP)
@@ -225,6 +226,18 @@ interop-labelstudio: $(STAMP)
 	$(BIN)/democli annotate export $(INTEROP_OUT)/04-annotate --label-studio -o $(INTEROP_OUT)/label-studio --workers $(WORKERS)
 	$(call interop_check,labelstudio,interop/check_labelstudio.py $(INTEROP_OUT)/label-studio/labeling_config.xml $(INTEROP_OUT)/label-studio/tasks.json tests/annotate_data/label_studio_export.json)
 
+# Each export's own load_dataset.py (batches of the documented shapes, values equal to democli's
+# loader on the source, normalisation included) and visualize_episodes.ipynb (executed headless,
+# five figures). Video exports are read with lerobot's own loader (interop-lerobot).
+interop-package:
+	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/lerobot $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/lerobot-separate/train $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/lerobot-separate/val $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/rlds $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/robomimic $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/act $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/diffusion-policy $(INTEROP_OUT)/03-normalize)
+
 interop-layouts: $(STAMP)
 	$(BIN)/python interop/check_layouts.py $(INTEROP_OUT) $(INTEROP_OUT)/03-normalize
 
@@ -240,4 +253,4 @@ interop-ffmpeg:
 	else echo "NOTE: no ffmpeg and no root apt-get; lerobot decodes video with PyAV instead"; fi
 
 test-interop: interop-ffmpeg interop-venvs interop-data
-	$(MAKE) --no-print-directory interop-layouts interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-labelstudio
+	$(MAKE) --no-print-directory interop-layouts interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-labelstudio interop-package
