@@ -269,8 +269,8 @@ def test_card_says_what_the_dataset_is(lerobot_out, version):
     assert sha256_file(version / "dataset.json") in card
     assert "CC-BY-4.0" in card and "all operators right-handed" in card
     assert "franka-panda" in card and "| train |" in card and "episodes=[" in card
-    assert "pick_" not in card or "Per task" in card
-    assert "Per operator" in card and "Date range: 20" in card
+    assert "## Episodes per task" in card and "| pick_block |" in card
+    assert "| operator | episodes |" in card and "## Collection date range\n\n20" in card
 
 
 def test_off_clock_episode_is_refused_with_a_t_code(version, tmp_path):

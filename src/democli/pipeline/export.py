@@ -320,7 +320,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
             root = tmp if split is None else tmp / split
             places = exporter.write(job, root, eps)
             emap = {"format": to, "episodes": {k: places[k] for k in sorted(places)}}
-            text = card_mod.render(job, exporter, eps, provenance, split)
+            text = card_mod.render(job, exporter, eps, provenance, split, report)
             for rel, data in (("episode_map.json", emap), ("README.md", text), (EXPORT_MANIFEST, provenance),
                               ("splits.json", splits_doc or {"episodes": split_of, "note": "no splits.json: all train"}),
                               ("stats.json", stats_doc or {"features": {}, "note": "no stats.json in the source"}),
@@ -328,7 +328,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                 _sidecar(root, rel, data)
             episode_map.update(emap["episodes"])
         if split_layout == "separate":
-            text = card_mod.render(job, exporter, infos, provenance, None)
+            text = card_mod.render(job, exporter, infos, provenance, None, report)
             _sidecar(tmp, "README.md", text)
             _sidecar(tmp, EXPORT_MANIFEST, provenance)
             _sidecar(tmp, "episode_map.json", {"format": to, "episodes": dict(sorted(episode_map.items()))})
