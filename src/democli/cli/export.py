@@ -27,6 +27,9 @@ def export(
                                 "(when installed) and compare every value with the source."),
     strict: bool = typer.Option(False, "--strict", help="Refuse the whole export when an episode is off the "
                                 "control clock (default: leave it out, reported with its T code)."),
+    card_only: bool = typer.Option(False, "--card-only", help="OUT is an existing export of INPUT: write its "
+                                   "README.md (the card), load_dataset.py and visualize_episodes.ipynb again, "
+                                   "nothing else."),
     contract: Optional[Path] = common.CONTRACT,
     input_format: str = common.INPUT_FORMAT,
     report_format: str = common.REPORT_FORMAT,
@@ -45,9 +48,12 @@ def export(
     result = run_export(input, to=to, out=out,
                         split_layout=split_layout, video=video, codec=codec, chunk=chunk, history=history,
                         verify=verify, contract=contract, new_contract=new_contract, input_format=input_format,
-                        strict=strict,
+                        strict=strict, card_only=card_only,
                         run=common.run_options(workers, executor, force, follow_symlinks=follow_symlinks))
     common.emit_report(result.report, report_format, report_file, "none")
+    if card_only:
+        typer.echo(f"wrote the card, load_dataset.py and visualize_episodes.ipynb of {result.out}", err=True)
+        return
     typer.echo(f"wrote {result.out} ({result.format}: {result.episodes} episodes, {result.frames} frames)", err=True)
     if result.verify is not None:
         v = result.verify

@@ -192,11 +192,13 @@ def _sidecar(root: Path, rel: str, data: Any) -> None:
 def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single", video: bool = False,
            codec: str = "libsvtav1", chunk: int = 16, history: int = 2, verify: bool = False,
            contract: Path | None = None, new_contract: bool = False, input_format: str = "auto",
-           strict: bool = False, run: RunOptions | None = None) -> ExportResult:
+           strict: bool = False, card_only: bool = False, run: RunOptions | None = None) -> ExportResult:
     """Write input_path as format ``to`` into ``out`` (DESIGN §6 export); see docs/export.md.
 
     An episode off the export clock is refused: left out, with its T finding in the export's
-    report (exit 0, as every stage with -o); ``strict`` refuses the whole export instead."""
+    report (exit 0, as every stage with -o); ``strict`` refuses the whole export instead.
+    ``card_only``: ``out`` is an existing export of input_path; only its card, load_dataset.py
+    and notebook are written again (with the options it was exported with)."""
     from democli.exporters import card as card_mod
     from democli.exporters import package
     from democli.stages import normalize as nstage
@@ -205,6 +207,11 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
     if to not in names():
         raise UsageError(f"--to must be one of {', '.join(names())}; got {to!r}")
     exporter = get(to)
+    prior = _prior_export(Path(out), to) if card_only else None
+    if prior is not None:
+        opts = prior.get("options") or {}
+        split_layout, video = opts.get("split_layout", split_layout), bool(opts.get("video", video))
+        codec, chunk, history = opts.get("codec") or codec, opts.get("chunk", chunk), opts.get("history", history)
     if split_layout not in ("single", "separate"):
         raise UsageError(f"--split-layout must be single or separate; got {split_layout!r}")
     if codec not in CODECS:
@@ -312,6 +319,8 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
         split_layout = "single"
     groups = [(None, infos)] if split_layout == "single" else \
         [(s, [i for i in infos if i.split == s]) for s in SPLIT_ORDER if any(i.split == s for i in infos)]
+    if prior is not None:
+        return _rewrite_card(Path(out), prior, job, exporter, groups, infos, split_layout, source_hash)
     episode_map: dict[str, Any] = {}
     text = ""
     output = _Output(Path(out), run.force)
@@ -339,6 +348,51 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
         result.verify = run_verify(to, Path(out), Path(input_path))
         report["export"]["verify"] = result.verify
     return result
+
+
+def _prior_export(out: Path, to: str) -> dict:
+    """OUT's export.json, for --card-only: OUT must be a democli export in format ``to``."""
+    doc = _read_json(out / EXPORT_MANIFEST, "export")
+    if doc is None:
+        raise InputError(f"{out} is not a democli export (no {EXPORT_MANIFEST})",
+                         hint="--card-only rewrites the card of an existing export; export without it first")
+    if doc.get("format") != to:
+        raise UsageError(f"{out} is an export to {doc.get('format')}, not {to}", hint=f"pass --to {doc.get('format')}")
+    return doc
+
+
+def _rewrite_card(out: Path, prior: dict, job: Job, exporter, groups, infos, split_layout: str,
+                  source_hash: str | None) -> ExportResult:
+    """--card-only: README.md, load_dataset.py and the notebook of each dataset root, each replaced
+    atomically under OUT's lock; nothing else in OUT changes."""
+    from democli.exporters import card as card_mod
+    from democli.exporters import package
+    from democli.version import OutputLock, tmp_write
+
+    if (prior.get("source") or {}).get("manifest_sha256") != source_hash:
+        raise InputError(f"{out} was exported from another version than {job.root} (its dataset.json differs)",
+                         hint="pass the version it was exported from, or export again without --card-only")
+    roots = [(out if split is None else out / split, split, eps) for split, eps in groups]
+    for root, _split, eps in roots:
+        have = set(((_read_json(root / "episode_map.json", "export") or {}).get("episodes") or {}))
+        if have != {e.id for e in eps}:
+            raise InputError(f"{root / 'episode_map.json'} lists other episodes than {job.root} exports now",
+                             hint="export again without --card-only")
+    report = _read_json(out / "reports" / EXPORT_MANIFEST, "export") or {}
+    lock = OutputLock(Path(os.path.abspath(out)), shown=out)
+    lock.acquire()
+    try:
+        text = ""
+        for root, split, eps in roots:
+            text = card_mod.render(job, exporter, eps, prior, split, report)
+            for rel, data in (("README.md", text), *package.files(job, exporter.name).items()):
+                tmp_write(root / rel, data.encode("utf-8"))
+        if split_layout == "separate":
+            text = card_mod.render(job, exporter, infos, prior, None, report)
+            tmp_write(out / "README.md", text.encode("utf-8"))
+    finally:
+        lock.release()
+    return ExportResult(report, out, exporter.name, len(infos), sum(i.frames for i in infos), card=text)
 
 
 def run_verify(to: str, out: Path, source: Path) -> dict[str, Any]:
