@@ -210,7 +210,7 @@ def test_card_counts_are_the_data(chain):
     for task, n in Counter(m["task_variant"] for m in meta.values()).items():
         assert f"| {task} | {n} |" in text
     ops = Counter(m["operator_id"] for m in meta.values())
-    assert f"{len(ops)} operators." in text
+    assert f"{len(ops)} operators (from the episodes' operator_id)." in text
     for op, n in ops.items():
         assert f"| {op} | {n} |" in text
     # What clean removed is what was injected: one row per stage, the codes counted.

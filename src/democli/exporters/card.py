@@ -32,7 +32,8 @@ FIELDS = ("Robot platform and end effector", "Cameras: models and calibration", 
 # Where each human-supplied field lives in the contract.
 CARD_KEYS = {"teleoperation": "card.teleoperation", "license": "card.license",
              "known_biases": "card.known_biases", "known_limitations": "card.known_limitations",
-             "operator_demographics": "card.operator_demographics", "collection_dates": "card.collection_dates"}
+             "operator_demographics": "card.operator_demographics", "collection_dates": "card.collection_dates",
+             "operator_count": "card.operator_count"}
 
 LOAD_HINT = {
     "lerobot": ("```python\nfrom lerobot.datasets.lerobot_dataset import LeRobotDataset\n"
@@ -66,7 +67,10 @@ def unknown(field: str) -> str:
 
 
 def _known(value: Any) -> bool:
-    return value not in (None, "", [], {})
+    """Given, and not a placeholder (``contract infer`` writes ``platform: unknown``)."""
+    if isinstance(value, str):
+        return value.strip().lower() not in ("", "unknown", "null", "none")
+    return value not in (None, [], {})
 
 
 def _table(rows: list[tuple], head: tuple) -> str:
@@ -152,9 +156,10 @@ def _action_space(c, lay) -> list[str]:
     for p in lay.action:
         spec = c.keys[p.path]
         binary = spec.kind == "binary"
-        units = md(p.units) if p.units else ("binary (0/1, no unit)" if binary else unknown(f"{p.path}.units"))
-        frame = md(p.frame) if p.frame else ("not applicable (binary)" if binary else unknown(f"{p.path}.frame"))
-        rng = f"[{_num(spec.range[0])}, {_num(spec.range[1])}]" if spec.range else unknown(f"{p.path}.range")
+        field = f"actions.{spec.name}"
+        units = md(p.units) if p.units else ("binary (0/1, no unit)" if binary else unknown(f"{field}.units"))
+        frame = md(p.frame) if p.frame else ("not applicable (binary)" if binary else unknown(f"{field}.frame"))
+        rng = f"[{_num(spec.range[0])}, {_num(spec.range[1])}]" if spec.range else unknown(f"{field}.range")
         rows.append((f"{p.start}:{p.stop}", md(spec.name), units, frame, md(spec.kind),
                      md(spec.action_type) if spec.action_type else "-", rng))
     if not rows:
@@ -243,8 +248,13 @@ def render(job: Job, exporter: Exporter, episodes: list[EpisodeInfo], provenance
 
     ops = Counter(str(e.metadata["operator_id"]) for e in episodes if e.metadata.get("operator_id") is not None)
     untagged = sum(1 for e in episodes if e.metadata.get("operator_id") is None)
-    out += [f"## {FIELDS[6]}", "",
-            (f"{len(ops)} operators" if ops else unknown("metadata operator_id"))
+    if ops:
+        count = f"{len(ops)} operators (from the episodes' operator_id)"
+    elif _known(card.get("operator_count")):
+        count = md(card["operator_count"]) + " operators (from the contract)"
+    else:
+        count = unknown(CARD_KEYS["operator_count"]) + " (no episode names its operator_id)"
+    out += [f"## {FIELDS[6]}", "", count
             + (f"; {untagged} episodes name no operator" if ops and untagged else "") + ".", "",
             "Demographics: " + _card_text(card, "operator_demographics"), ""]
     if ops:
