@@ -295,3 +295,41 @@ def test_card_only_from_the_cli(chain, tmp_path):
     r = CliRunner().invoke(app, ["export", str(chain["version"]), "--to", "diffusion-policy",
                                  "-o", str(tmp_path / "missing"), "--card-only"])
     assert r.exit_code == 2 and "not a democli export" in r.output and "Traceback" not in r.output
+
+
+def test_real_rlds_sample_card_and_loader(tmp_path):
+    """BridgeData (RLDS, 4 JPEG cameras, no robot or camera facts in its inferred contract)."""
+    from democli.contract import load_contract
+    from democli.exporters.vectors import layout_of, read_frames
+    from democli.formats import open_episode, open_input
+    from democli.infer import infer_contract
+
+    data = shared_data("rlds/bridge_debug")
+    contract = tmp_path / "bridge.yaml"
+    contract.write_text(infer_contract(data).text)
+    out = tmp_path / "act"
+    export(data, to="act", out=out, contract=contract, run=RUN)
+    text = (out / "README.md").read_text()
+    heads = [line for line in text.splitlines() if line.startswith("## ")]
+    assert all(h in heads for h in GUIDE.values())
+    assert "| platform | unknown — fill in `robot.platform` |" in text       # infer's placeholder is not a fact
+    for cam in ("image_0", "image_1", "image_2", "image_3"):
+        assert f"| {cam} | 64x64x3 | unknown — fill in `cameras.{cam}.model` |" in text
+    c = load_contract(contract)
+    inp = open_input(data)
+    tasks = Counter()
+    for ref in inp.refs:
+        with open_episode(inp.root, ref, c) as ep:
+            tasks[read_frames(ep, layout_of(c)).task] += 1
+    assert f"{sum(tasks.values())} episodes" in text
+    for task, n in tasks.items():
+        assert f"| {card.md(task)} | {n} |" in text
+    spec = _spec(out)
+    assert spec["state_dim"] == 7 and spec["action_dim"] == 7 and spec["end_effector"] is None
+    assert [x["camera"] for x in spec["cameras"]] == ["image_0", "image_1", "image_2", "image_3"]
+    python = _torch_python()
+    r = subprocess.run([python, package.LOADER, "--batch-size", "2", "--chunk-size", "3"], cwd=out,
+                       capture_output=True, text=True, env={**os.environ, "PYTHONPATH": ""})
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "observation.state: (2, 2, 7) float32" in r.stdout and "action: (2, 3, 7) float32" in r.stdout
+    assert "observation.images.image_3: (2, 2, 3, 64, 64) float32" in r.stdout
