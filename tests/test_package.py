@@ -271,6 +271,15 @@ def test_card_only_regenerates_the_card_and_package(chain, tmp_path):
     for name in (*package.FILES, "README.md"):
         assert (out / name).read_bytes() == (chain["outs"]["act"] / name).read_bytes(), name
     assert (out / "train" / "episode_0.hdf5").read_bytes() == data_before
+    # What the format could not carry, and who loaded it, come from reports/export.json when it has them.
+    report = json.loads((out / "reports" / "export.json").read_text())
+    report["not_carried"] = [{"field": "metadata.<b>object_id</b>", "reason": "ACT has no metadata slot"}]
+    report["verified"] = {"consumer": "act-loader", "version": "1.2", "checks": ["qpos", "action"]}
+    (out / "reports" / "export.json").write_text(json.dumps(report))
+    export(chain["version"], to="act", out=out, card_only=True, run=RUN)
+    text = (out / "README.md").read_text()
+    assert "- Not carried into this format: metadata.&lt;b&gt;object_id&lt;/b&gt; (ACT has no metadata slot)." in text
+    assert "## Verified\n\nLoaded by act-loader 1.2: qpos, action." in text
     with pytest.raises(UsageError, match="export to act, not rlds"):
         export(chain["version"], to="rlds", out=out, card_only=True, run=RUN)
     with pytest.raises(InputError, match="exported from another version"):

@@ -359,9 +359,10 @@ def render(job: Job, exporter: Exporter, episodes: list[EpisodeInfo], provenance
             f"`{package.LOADER}` beside this card is a standalone PyTorch `Dataset` and `make_loader()` "
             f"(torch, numpy and {package.READERS[exporter.name]}; nothing of democli): observation history, action "
             "chunks (`chunk_size`), image transforms, this card's train statistics, one split at a time.", "",
-            "```", f"python {package.LOADER} --split train --batch-size 8 --chunk-size {job.chunk}", "```", "",
-            "```python", f"from load_dataset import make_loader",
-            f"loader = make_loader(split='train', batch_size=32, chunk_size={job.chunk}, history={job.history})",
+            "```", f"python {package.LOADER} --split {split or 'train'} --batch-size 8 --chunk-size {job.chunk}", "```",
+            "", "```python", "from load_dataset import make_loader",
+            f"loader = make_loader(split='{split or 'train'}', batch_size=32, chunk_size={job.chunk}, "
+            f"history={job.history})",
             "```", "",
             f"`{package.NOTEBOOK}` renders {package.NOTEBOOK_EPISODES} random episodes: RGB frames, the end-effector "
             "trajectory, the action profiles.", "",
