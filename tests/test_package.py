@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from conftest import CONTRACT, shared_data
+
 from democli.errors import InputError, UsageError
 from democli.exporters import EpisodeInfo, card, package
 from democli.pipeline import RunOptions
@@ -220,7 +220,7 @@ def test_card_counts_are_the_data(chain):
     assert f"| clean | {sum(injected.values())} | {why} |" in text
     assert "| validate | 0 | - |" in text and "| normalize | 0 | - |" in text
     std = json.loads((chain["outs"]["rlds"] / "export_stats.json").read_text())["action"]["std"]
-    assert f"| action | delta_ee.0 | mean_std | " in text and f"| {std[0]:.4g} |" in text
+    assert "| action | delta_ee.0 | mean_std | " in text and f"| {std[0]:.4g} |" in text
 
 
 def test_metadata_and_card_block_are_escaped(tmp_path):
