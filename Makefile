@@ -228,9 +228,11 @@ interop-labelstudio: $(STAMP)
 
 # Each export's own load_dataset.py (batches of the documented shapes, values equal to democli's
 # loader on the source, normalisation included) and visualize_episodes.ipynb (executed headless,
-# five figures). Video exports are read with lerobot's own loader (interop-lerobot).
+# five figures).
 interop-package:
 	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/lerobot $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/lerobot-video $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/lerobot-h264 $(INTEROP_OUT)/03-normalize)
 	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/lerobot-separate/train $(INTEROP_OUT)/03-normalize)
 	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/lerobot-separate/val $(INTEROP_OUT)/03-normalize)
 	$(call interop_check,package,interop/check_package.py $(INTEROP_OUT)/rlds $(INTEROP_OUT)/03-normalize)

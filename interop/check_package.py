@@ -7,7 +7,7 @@
 - for every split, every stored state and action equals the source's, the items at both ends
   and in the middle of every episode (observation history, action chunk, padding masks,
   camera frames, normalised by stats.json) equal democli.loader.EpisodeDataset's on the
-  source, and make_loader's batches have the documented shapes;
+  source (video frames: within democli's video tolerance per frame), and make_loader's batches have the documented shapes;
 - the notebook executes headless (nbclient) and its outputs hold five figures.
 """
 
@@ -63,6 +63,8 @@ def compare(folder: Path, source: Path) -> tuple[int, str | None]:
     mod = load_module(folder)
     src = SourceEpisodes(source)
     places = json.loads((folder / "episode_map.json").read_text())["episodes"]
+    info = folder / "meta" / "info.json"
+    lossy = info.is_file() and bool(json.loads(info.read_text()).get("video_path"))
     checked = 0
     for split in sorted({p["split"] for p in places.values()}):
         got = mod.EpisodeDataset(folder, split=split, chunk_size=CHUNK, history=HISTORY)
@@ -87,7 +89,11 @@ def compare(folder: Path, source: Path) -> tuple[int, str | None]:
                     return checked, f"{key}, episode {a['episode']}, frame {a['frame_index']}"
             for cam in mod.SPEC["cameras"]:
                 key = f"observation.images.{cam['camera']}"
-                if not torch.equal(a[key], b[key]):
+                if lossy:  # per frame, the mean absolute error democli's own video checks allow
+                    err = (a[key] - b[key]).abs().mean(dim=(1, 2, 3)).max().item() * 255.0
+                    if err > src.video_tolerance:
+                        return checked, f"{key}, episode {a['episode']}, frame {a['frame_index']}: video error {err:.3g}"
+                elif not torch.equal(a[key], b[key]):
                     return checked, f"{key}, episode {a['episode']}, frame {a['frame_index']}"
             checked += 1
         batch = next(iter(mod.make_loader(split, batch_size=BATCH, chunk_size=CHUNK, history=HISTORY)))

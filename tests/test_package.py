@@ -34,7 +34,8 @@ from democli.pipeline.export import export
 RUN = RunOptions(workers=2, cache_dir=None)
 FORMATS = ("lerobot", "rlds", "robomimic", "act", "diffusion-policy")
 # What load_dataset.py may import: the standard library, numpy, torch and the formats' readers.
-ALLOWED = {"__future__", "argparse", "json", "io", "pathlib", "numpy", "torch", "PIL", "pyarrow", "h5py", "zarr"}
+ALLOWED = {"__future__", "argparse", "json", "io", "pathlib", "numpy", "torch", "PIL", "pyarrow", "h5py", "zarr",
+           "av"}
 # The dataset-card guide's list, in its words, and the card section that holds each.
 GUIDE = {"robot platform and end-effector": "## Robot platform and end effector",
          "camera models and calibration parameters": "## Cameras: models and calibration",

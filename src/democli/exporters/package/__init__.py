@@ -24,7 +24,7 @@ NOTEBOOK_SEED = 0
 NOTEBOOK_EPISODES = 5
 
 # What each format's load_dataset.py reads with (the card names it).
-READERS = {"lerobot": "pyarrow (parquet) and Pillow (PNG frames)",
+READERS = {"lerobot": "pyarrow (parquet), Pillow (PNG frames) or PyAV (a --video export)",
            "rlds": "a TFRecord reader inside the script (no TensorFlow) and Pillow (PNG frames)",
            "robomimic": "h5py", "act": "h5py", "diffusion-policy": "zarr 2"}
 

@@ -46,16 +46,19 @@ def _png(data: bytes) -> np.ndarray:
 
 
 class LeRobotReader:
-    """meta/info.json, data/*.parquet (pyarrow); images as PNG bytes in the parquet rows."""
+    """meta/info.json, data/*.parquet (pyarrow); images as PNG bytes in the parquet rows, or (an
+    export with --video) MP4 files decoded with PyAV, episodes back to back at ``fps``."""
 
     def __init__(self, root: Path):
         import pyarrow.parquet as pq
 
         self.pq, self.root, self.tables = pq, root, {}
-        info = json.loads((root / "meta" / "info.json").read_text(encoding="utf-8"))
-        if info.get("video_path"):
-            raise SystemExit(f"{root} stores its cameras as video: read it with lerobot's LeRobotDataset "
-                             "(see README.md), or export without --video")
+        self.info = json.loads((root / "meta" / "info.json").read_text(encoding="utf-8"))
+        self.videos = {}
+        if self.info.get("video_path"):
+            for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+                for row in pq.read_table(path).to_pylist():
+                    self.videos[row["episode_index"]] = row
 
     def _rows(self, place: dict):
         path = place["data"]
@@ -75,8 +78,28 @@ class LeRobotReader:
         return out[0], out[1]
 
     def images(self, place: dict, camera: str) -> np.ndarray:
-        col = self._rows(place).column(f"observation.images.{camera}").to_pylist()
-        return np.stack([_png(c["bytes"]) for c in col])
+        key = f"observation.images.{camera}"
+        if not self.videos:
+            return np.stack([_png(c["bytes"]) for c in self._rows(place).column(key).to_pylist()])
+        import av
+
+        row, fps = self.videos[place["index"]], float(self.info["fps"])
+        path = self.root / self.info["video_path"].format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
+                                                          file_index=row[f"videos/{key}/file_index"])
+        first, n = round(row[f"videos/{key}/from_timestamp"] * fps), place["to_index"] - place["from_index"]
+        frames = []
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            container.seek(int(first / fps / stream.time_base), stream=stream, backward=True)
+            for frame in container.decode(stream):
+                k = round(float(frame.pts * stream.time_base) * fps)
+                if k >= first:
+                    frames.append(frame.to_ndarray(format="rgb24"))
+                if len(frames) == n:
+                    break
+        if len(frames) != n:
+            raise SystemExit(f"{path}: {len(frames)} frames from {first}, the episode has {n}")
+        return np.stack(frames)
 
 
 def _varint(buf: bytes, pos: int):
