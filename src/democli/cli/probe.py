@@ -1,0 +1,50 @@
+"""democli probe"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from democli.cli import common
+from democli.cli.app import app
+
+
+@app.command()
+def probe(
+    input: Path = typer.Argument(..., help="A version folder with splits.json (and stats.json)."),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write a new version (with reports/probe.json) "
+                                                                 "here."),
+    epochs: int = typer.Option(50, "--epochs", help="Training epochs of the policy."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the weights and the minibatch order."),
+    backend: str = typer.Option("auto", "--backend", help="auto (torch if importable, else numpy), numpy or torch."),
+    max_frames: int = typer.Option(200_000, "--max-frames", help="Train + val frames read at most; beyond it, "
+                                                                 "evenly spaced episodes of each split."),
+    lag_tolerance: int = typer.Option(0, "--lag-tolerance", help="A best action shift within this many frames "
+                                                                 "of 0 is not reported (T109)."),
+    contract: Optional[Path] = common.CONTRACT,
+    input_format: str = common.INPUT_FORMAT,
+    report_format: str = common.REPORT_FORMAT,
+    report_file: Optional[Path] = common.REPORT_FILE,
+    fail_on: str = common.FAIL_ON,
+    workers: Optional[int] = common.WORKERS,
+    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
+    executor: str = common.EXECUTOR,
+    force: bool = common.FORCE,
+    new_contract: bool = common.NEW_CONTRACT,
+) -> None:
+    """Train a small behaviour-cloning policy on the train split and evaluate it on val: loss curves,
+    a verdict against the mean action, per-dimension R², and action lag, normalisation and per-group checks."""
+    from democli.pipeline.probe import probe as run_probe
+
+    common.check_report_options(report_format, fail_on)
+    result = run_probe(input, out=out, contract=contract, epochs=epochs, seed=seed, backend=backend,
+                       max_frames=max_frames, lag_tolerance=lag_tolerance, new_contract=new_contract,
+                       input_format=input_format,
+                       run=common.run_options(workers, executor, force, follow_symlinks=follow_symlinks))
+    p = result.probe
+    typer.echo(f"probe: {p['verdict']} after {len(p['val_loss'])} epochs, val loss {p['val_loss'][-1]} "
+               f"(mean action {p['baseline_val_loss']}), best action shift {p['alignment']['best_shift']:+d}",
+               err=True)
+    common.finish(result, report_format, report_file, fail_on, f"wrote {result.out}")
