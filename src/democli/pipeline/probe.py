@@ -277,12 +277,15 @@ def _analyse(c: Contract, layout: Layout, episodes: dict[str, list[dict]], stats
             xs, ys = inverse(train, k)
             xsv, ysv = inverse(val, k)
             scan[k] = stage.ridge_loss(xs, ys, xsv, ysv)
-        lag = stage.best_shift(scan, lag_tolerance)
+        xs, ys = inverse(train, 0)
+        xsv, ysv = inverse(val, 0)
+        scan_baseline = stage.mse(np.broadcast_to(ys.astype(np.float64).mean(0), ysv.shape), ysv)
+        lag = stage.best_shift(scan, scan_baseline, lag_tolerance)
         # Frame consistency: each group's mean residual against the other episodes'.
         all_eps = episodes["train"] + episodes["val"]
         xa, ya, owner = bc([(e["state"], e["action"]) for e in all_eps], (sx, sd, sy))
         offsets: list[dict] = []
-        if verdict != "diverged":
+        if verdict not in ("diverged", "no_better_than_baseline"):  # residuals of a policy that learnt
             resid = (ya.astype(np.float64) - stage.predict(w, xa))
             per_episode = np.stack([resid[owner == i].mean(0) if (owner == i).any() else np.zeros(resid.shape[1])
                                     for i in range(len(all_eps))])
@@ -324,6 +327,7 @@ def _analyse(c: Contract, layout: Layout, episodes: dict[str, list[dict]], stats
         "baseline_val_loss": _rounded([baseline])[0], "verdict": verdict,
         "r2": dict(zip(names, _rounded(r2, 4))),
         "alignment": {"val_loss_by_shift": {str(k): _rounded([v])[0] for k, v in scan.items()}, "best_shift": lag,
+                      "baseline_val_loss": _rounded([scan_baseline])[0],
                       "probe": "inverse dynamics (state, next state change) -> action, ridge", "tolerance": lag_tolerance},
         "normalisation": normalisation,
         "groups": offsets,

@@ -227,12 +227,17 @@ PLATEAU_CHANGE = 0.05    # ... when it moves by less than this share of its leve
 BASELINE_MARGIN = 0.9    # a policy must beat the mean action's val loss by 10% to count as learning
 
 
-def diverged(train_curve: list[float], val_curve: list[float]) -> bool:
-    """A non-finite loss, a training loss that ends above where it started, or a val loss
-    that ends more than 3x its best."""
+DIVERGED_OVER_BASELINE = 10.0  # a val loss this many times the mean action's is a blow-up, not a failure to learn
+
+
+def diverged(train_curve: list[float], val_curve: list[float], baseline: float | None = None) -> bool:
+    """A non-finite loss, a training loss that ends above where it started, a val loss that
+    ends more than 3x its best, or one that never comes within 10x the mean action's."""
     if not train_curve or not all(math.isfinite(v) for v in train_curve + val_curve):
         return True
     if train_curve[-1] > train_curve[0]:
+        return True
+    if baseline is not None and min(val_curve) > DIVERGED_OVER_BASELINE * baseline:
         return True
     return val_curve[-1] > 3 * min(val_curve)
 
@@ -244,7 +249,7 @@ def verdict(train_curve: list[float], val_curve: list[float], baseline: float) -
     epochs; overfitting: it ends over 1.5x its best; plateau otherwise (the guide's "plateaus at
     a reasonable level": flat, or drifting up a little past its best).
     """
-    if diverged(train_curve, val_curve):
+    if diverged(train_curve, val_curve, baseline):
         return "diverged"
     best = min(val_curve)
     if best >= BASELINE_MARGIN * baseline:
@@ -282,14 +287,15 @@ LAG_TOLERANCE = 0        # frames: a best shift within this of 0 is a convention
 LAG_GAIN = 0.05          # the best shift must beat shift 0's val loss by this share
 
 
-def best_shift(losses: dict[int, float], tolerance: int = LAG_TOLERANCE) -> int:
-    """The shift whose val loss is lowest, when it beats shift 0 by LAG_GAIN and lies beyond
-    ``tolerance``; otherwise 0."""
+def best_shift(losses: dict[int, float], baseline: float, tolerance: int = LAG_TOLERANCE) -> int:
+    """The shift whose val loss is lowest, when it beats shift 0 by LAG_GAIN, lies beyond
+    ``tolerance`` and beats the mean action (``baseline``) by BASELINE_MARGIN; otherwise 0
+    (where no shift explains the action, there is no alignment to judge)."""
     finite = {k: v for k, v in losses.items() if math.isfinite(v)}
     if 0 not in finite:
         return 0
     k = min(finite, key=lambda s: (finite[s], abs(s), s))
-    if abs(k) <= tolerance or finite[k] > (1 - LAG_GAIN) * finite[0]:
+    if abs(k) <= tolerance or finite[k] > (1 - LAG_GAIN) * finite[0] or finite[k] >= BASELINE_MARGIN * baseline:
         return 0
     return k
 
@@ -321,7 +327,8 @@ def stats_mismatch(recorded: dict[str, Any], path: str, mean: np.ndarray, std: n
 
 
 GROUP_Z = 6.0            # a group's mean residual must sit this many standard errors from the rest
-GROUP_EFFECT = 0.5       # and this far (in normalised action units, i.e. train stds)
+GROUP_EFFECT = 0.2       # and this far (in normalised action units, i.e. train stds)
+GROUP_MIN_EPISODES = 3   # a group of fewer episodes is not judged
 
 
 def group_offsets(episode_residuals: np.ndarray, groups: dict[str, list[int]]) -> list[dict]:
@@ -337,7 +344,7 @@ def group_offsets(episode_residuals: np.ndarray, groups: dict[str, list[int]]) -
     for name, members in sorted(groups.items()):
         inside = np.zeros(n, dtype=bool)
         inside[members] = True
-        if inside.sum() < 2 or (~inside).sum() < 4:
+        if inside.sum() < GROUP_MIN_EPISODES or (~inside).sum() < 4:
             continue
         rest = episode_residuals[~inside]
         centre = np.median(rest, axis=0)
