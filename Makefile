@@ -23,6 +23,8 @@ DEDUP_OPTS     ?=
 FILTER_OPTS    ?= --drop-bottom 0.10
 SPLIT_OPTS     ?=
 NORMALIZE_OPTS ?=
+PROBE_OPTS     ?=
+PROBE          ?=
 EXPORT_OPTS    ?=
 
 DEMOCLI_VERSION := $(shell sed -n 's/^version = "\(.*\)"/\1/p' pyproject.toml)
@@ -47,12 +49,13 @@ stamp = $(shell mkdir -p $(STAMPS) && printf '%s\n' '$(2) democli=$(DEMOCLI_VERS
 EXPORTS := $(foreach f,$(FORMATS),$(OUT)/07-export-$(f))
 FINAL   := $(OUT)/06-normalize
 
-.PHONY: all dataset test test-chromium venv clean bench bench-quick help
+.PHONY: all dataset probe test test-chromium venv clean bench bench-quick help
 all: dataset
 
 help:
 	@echo "make dataset   run the pipeline (default: on a generated sample) into $(OUT)/"
 	@echo "               DATA=folder CONTRACT=file OUT=dir FORMATS='lerobot rlds' WORKERS=n"
+	@echo "make probe     train the BC probe on $(OUT)/06-normalize (PROBE=1 make dataset runs it too)"
 	@echo "make test      run the test suite"
 	@echo "make bench     run the benchmarks (bench/RESULTS.md); make bench-quick the small sizes"
 	@echo "make clean     remove $(OUT)/ (the build outputs) and nothing else"
@@ -89,6 +92,13 @@ $(OUT)/05-split: $(OUT)/04-filter $(call stamp,05-split,$(SPLIT_OPTS)) | $(STAMP
 $(OUT)/06-normalize: $(OUT)/05-split $(call stamp,06-normalize,$(NORMALIZE_OPTS)) | $(STAMP)
 	$(BIN)/democli normalize $< -o $@ --force $(NORMALIZE_OPTS) --workers $(WORKERS) --report-file $@.txt
 
+# The final validation (docs/probe.md): a BC policy trained on the train split, judged on val.
+# Off in `make dataset` unless PROBE=1; its version beside 06-normalize holds reports/probe.json.
+$(OUT)/06-probe: $(FINAL) $(call stamp,06-probe,$(PROBE_OPTS)) | $(STAMP)
+	$(BIN)/democli probe $< -o $@ --force $(PROBE_OPTS) --workers $(WORKERS) --report-file $@.txt
+
+probe: $(OUT)/06-probe
+
 $(OUT)/07-export-%: $(FINAL) $(call stamp,07-export,$(EXPORT_OPTS)) | $(STAMP)
 	$(BIN)/democli export $< --to $* -o $@ --force $(EXPORT_OPTS)
 
@@ -101,7 +111,7 @@ $(OUT)/summary.txt: $(FINAL) $(EXPORTS)
 $(OUT)/report.html: $(FINAL) | $(STAMP)
 	$(BIN)/democli report $(FINAL) -o $@ --force --workers $(WORKERS)
 
-dataset: $(OUT)/summary.txt $(OUT)/report.html
+dataset: $(OUT)/summary.txt $(OUT)/report.html $(if $(strip $(PROBE)),$(OUT)/06-probe,)
 
 test: $(STAMP) test-chromium
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)

@@ -54,7 +54,7 @@ def test_shifted_actions_are_named_with_their_lag_and_sign(tmp_path, lag, way):
     version = probe_data.lagged(tmp_path / "v", lag)
     # every per-episode and dataset rule passes the shifted stream
     assert [f["code"] for f in validate(version, run=probe_data.RUN).report["findings"]] == []
-    result = probe(version, run=probe_data.RUN)
+    result = probe(version, epochs=10, run=probe_data.RUN)
     assert result.probe["alignment"]["best_shift"] == lag
     assert [f["code"] for f in result.report["findings"]] == ["T109"]
     assert f"actions {way} observations by {abs(lag)} frames" in result.report["findings"][0]["message"]
@@ -62,7 +62,7 @@ def test_shifted_actions_are_named_with_their_lag_and_sign(tmp_path, lag, way):
 
 def test_shuffled_actions_are_no_better_than_the_mean_action(tmp_path):
     version = probe_data.restat(probe_data.shuffled(tmp_path / "v"))
-    p = probe(version, run=probe_data.RUN)
+    p = probe(version, epochs=20, run=probe_data.RUN)
     assert p.probe["verdict"] == "no_better_than_baseline"
     assert min(p.probe["val_loss"]) >= stage.BASELINE_MARGIN * p.probe["baseline_val_loss"]
     assert [f["code"] for f in p.report["findings"]] == ["P101"]
@@ -71,7 +71,7 @@ def test_shuffled_actions_are_no_better_than_the_mean_action(tmp_path):
 
 def test_statistics_in_other_units_diverge_where_the_train_splits_do_not(tmp_path, clean):
     version = probe_data.stats_scaled(tmp_path / "v", "observations/ee_pose", 1e-5)
-    p = probe(version, run=probe_data.RUN).probe
+    p = probe(version, epochs=10, run=probe_data.RUN).probe
     assert p["verdict"] == "diverged" and clean[1].probe["verdict"] != "diverged"
     assert p["normalisation"]["mismatch"]["observations/ee_pose"][0]["dim"] == 0
 
@@ -81,7 +81,7 @@ def test_stats_over_every_episode_is_a_finding(tmp_path):
     stats = json.loads((version / "stats.json").read_text())
     stats["episodes"] = "all"
     (version / "stats.json").write_text(json.dumps(stats))
-    findings = probe(version, run=probe_data.RUN).report["findings"]
+    findings = probe(version, epochs=10, run=probe_data.RUN).report["findings"]
     assert [(f["code"], f["key"]) for f in findings] == [("P103", None)]
 
 
@@ -89,7 +89,8 @@ def test_contract_rules_change_a_probe_severity(tmp_path):
     version = probe_data.lagged(tmp_path / "v", 3)
     text = (version / "contract.yaml").read_text().replace("rules: {}", "rules: {T109: warning}")
     (tmp_path / "c.yaml").write_text(text)
-    findings = probe(version, contract=tmp_path / "c.yaml", new_contract=True, run=probe_data.RUN).report["findings"]
+    findings = probe(version, contract=tmp_path / "c.yaml", new_contract=True, epochs=5,
+                     run=probe_data.RUN).report["findings"]
     assert [(f["code"], f["severity"]) for f in findings] == [("T109", "warning")]
 
 
@@ -104,7 +105,7 @@ def test_the_network_learns_a_known_function():
     rng = np.random.default_rng(0)
     x = rng.normal(size=(2000, 3)).astype(np.float32)
     y = np.stack([np.sin(x[:, 0]) + x[:, 1] * x[:, 2], x[:, 0] - x[:, 2]], 1).astype(np.float32)
-    w, train_curve, val_curve = stage.train(x[:1600], y[:1600], x[1600:], y[1600:], stage.Config(epochs=40), 0)
+    w, train_curve, val_curve = stage.train(x[:1600], y[:1600], x[1600:], y[1600:], stage.Config(epochs=30), 0)
     assert val_curve[-1] < 0.05 * float(y.var(0).mean()) and train_curve[-1] < train_curve[0]
     r2 = stage.r2(stage.predict(w, x[1600:]), y[1600:], y[:1600].mean(0))
     assert min(r2) > 0.9

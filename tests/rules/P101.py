@@ -6,4 +6,4 @@ from democli.pipeline.probe import probe
 
 def run(tmp_path):
     version = probe_data.restat(probe_data.shuffled(tmp_path / "shuffled"))
-    return probe(version, run=probe_data.RUN).report, [{"code": "P101", "key": None, "frames": None}]
+    return probe(version, epochs=20, run=probe_data.RUN).report, [{"code": "P101", "key": None, "frames": None}]

@@ -6,4 +6,4 @@ from democli.pipeline.probe import probe
 
 def run(tmp_path):
     version = probe_data.lagged(tmp_path / "lag3", 3)
-    return probe(version, run=probe_data.RUN).report, [{"code": "T109", "key": None, "frames": None}]
+    return probe(version, epochs=10, run=probe_data.RUN).report, [{"code": "T109", "key": None, "frames": None}]

@@ -159,6 +159,11 @@ def train(x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndarray, cfg: Con
     w = init_weights([x.shape[1], cfg.hidden, cfg.hidden, y.shape[1]], cfg.seed, run)
     if cfg.backend == "torch":
         return _train_torch(w, x, y, xv, yv, cfg, run, epochs)
+    with one_blas_thread():
+        return _train_numpy(w, x, y, xv, yv, cfg, run, epochs)
+
+
+def _train_numpy(w, x, y, xv, yv, cfg: Config, run: int, epochs: int):
     m = [np.zeros_like(p) for p in w]
     v = [np.zeros_like(p) for p in w]
     b1, b2, step = 0.9, 0.999, 0
@@ -186,7 +191,6 @@ def _train_torch(w0, x, y, xv, yv, cfg: Config, run: int, epochs: int):
     """The same network, initial weights, batches and Adam in torch (CPU, float32)."""
     import torch
 
-    torch.use_deterministic_algorithms(True)
     params = [torch.tensor(p, requires_grad=True) for p in w0]
     opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8)
     tx, ty = torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(np.ascontiguousarray(y))
