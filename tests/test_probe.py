@@ -60,6 +60,15 @@ def test_shifted_actions_are_named_with_their_lag_and_sign(tmp_path, lag, way):
     assert f"actions {way} observations by {abs(lag)} frames" in result.report["findings"][0]["message"]
 
 
+def test_an_absolute_target_lead_is_measured_not_judged(tmp_path):
+    version = probe_data.lagged(tmp_path / "v", 3)
+    text = (version / "contract.yaml").read_text().replace("action_type: delta", "action_type: absolute")
+    (tmp_path / "c.yaml").write_text(text)
+    p = probe(version, contract=tmp_path / "c.yaml", new_contract=True, epochs=5, run=probe_data.RUN)
+    assert p.probe["alignment"]["best_shift"] == 3 and not p.probe["alignment"]["judged"]
+    assert p.report["findings"] == []
+
+
 def test_shuffled_actions_are_no_better_than_the_mean_action(tmp_path):
     version = probe_data.restat(probe_data.shuffled(tmp_path / "v"))
     p = probe(version, epochs=20, run=probe_data.RUN)

@@ -52,11 +52,13 @@ def group_offset():
 
 @framework_rule("T109", "time.action_lag", "error")
 def action_lag():
-    """Actions lead or lag the observations by k frames: an inverse-dynamics probe (the state and
-    the state's next change → the action) fits the action k frames away better than the action
-    at the same frame.
+    """Delta actions lead or lag the observations by k frames: an inverse-dynamics probe (the
+    state and the state's next change → the action) fits the action k frames away better than
+    the action at the same frame.
 
-    The action recorded at frame t should be the one that moves the state from t to t+1. A
+    The delta action recorded at frame t should be the one that moves the state from t to t+1
+    (keys with ``action_type: delta``; an absolute target leads the measured state by the
+    controller's tracking delay, which the probe reports but does not judge). A
     recorder that logs commands and states on separate threads, or with a buffered stream,
     offsets them by whole frames; every per-episode check passes, and a policy learns to react
     late. Positive k: actions lag (arrive k frames late); negative: they lead. Emitted by

@@ -247,9 +247,15 @@ def _analyse(c: Contract, layout: Layout, episodes: dict[str, list[dict]], stats
                                   for s, a in eps], shift)
         return x, y, owner
 
+    # The lag is judged on delta actions: the command at t is what moves the state from t to t+1.
+    # An absolute target leads the measured state by the controller's tracking delay, which the
+    # scan measures but cannot tell from a recording offset.
+    judged = [p for p in layout.action if getattr(c.keys.get(p.path), "action_type", None) == "delta"]
+    cols = np.concatenate([np.arange(p.start, p.stop) for p in (judged or layout.action)])
+
     def inverse(eps, shift):
         """Inverse-dynamics inputs: the state and its next change, against the action ``shift`` away."""
-        x, y, _ = stage.rows([(np.concatenate([sx(s[:-1]), sd(np.diff(s, axis=0))], axis=1), sy(a[:-1]))
+        x, y, _ = stage.rows([(np.concatenate([sx(s[:-1]), sd(np.diff(s, axis=0))], axis=1), sy(a[:-1])[:, cols])
                               for s, a in eps], shift)
         return x, y
 
@@ -304,7 +310,7 @@ def _analyse(c: Contract, layout: Layout, episodes: dict[str, list[dict]], stats
         findings.append(_finding(c, "P101", None, (
             f"the policy's best val loss {min(val_curve):.4f} is no better than the mean action's {baseline:.4f}: "
             f"the state does not predict the action (actions shuffled or misassigned across episodes?)")))
-    if lag:
+    if lag and judged:
         way = "lag" if lag > 0 else "lead"
         findings.append(_finding(c, "T109", None, (
             f"actions {way} observations by {abs(lag)} frame{'s' if abs(lag) != 1 else ''}: the inverse-dynamics "
@@ -328,6 +334,10 @@ def _analyse(c: Contract, layout: Layout, episodes: dict[str, list[dict]], stats
         "r2": dict(zip(names, _rounded(r2, 4))),
         "alignment": {"val_loss_by_shift": {str(k): _rounded([v])[0] for k, v in scan.items()}, "best_shift": lag,
                       "baseline_val_loss": _rounded([scan_baseline])[0],
+                      "keys": [p.path for p in (judged or layout.action)], "judged": bool(judged),
+                      "note": None if judged else "no action key declares action_type: delta; the best shift "
+                                                  "is the absolute target's lead over the measured state "
+                                                  "(tracking delay), reported but not judged",
                       "probe": "inverse dynamics (state, next state change) -> action, ridge", "tolerance": lag_tolerance},
         "normalisation": normalisation,
         "groups": offsets,
