@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import tempfile
 from pathlib import Path
@@ -50,18 +51,25 @@ def main() -> None:
     work = args.work or Path(tempfile.mkdtemp(prefix="bench-probe-"))
     work.mkdir(parents=True, exist_ok=True)
     version = build(work, args.episodes, args.workers)
-    runs = [measure(DEMOCLI + ["probe", str(version), "-j", str(args.workers), "--report-format", "json"], ok=(0, 1))
-            for _ in range(1 if args.quick else args.repeats)]
+    runs = []
+    for _ in range(1 if args.quick else args.repeats):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        run = measure(DEMOCLI + ["probe", str(version), "-j", str(args.workers), "--report-format", "json"], ok=(0, 1))
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        # CPU seconds of the run's process tree: what the wall time would be on an idle core
+        run["cpu_s"] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        runs.append(run)
     report = json.loads(runs[-1]["stdout"])
     p = report["probe"]
     results = {"name": "probe", "episodes": args.episodes, "workers": args.workers,
-               "s": summary([r["s"] for r in runs]), "pss_mb": summary([r["pss_mb"] for r in runs]),
+               "s": summary([r["s"] for r in runs]), "cpu_s": summary([r["cpu_s"] for r in runs]),
+               "load_1min": __import__("os").getloadavg()[0], "pss_mb": summary([r["pss_mb"] for r in runs]),
                "rows": p["rows"], "verdict": p["verdict"], "best_shift": p["alignment"]["best_shift"],
                "val_loss": p["val_loss"][-1], "baseline_val_loss": p["baseline_val_loss"],
                "findings": [f"{f['code']} {f['key'] or ''}".strip() for f in report["findings"]],
                "target_s": 60, "ok": max(r["s"] for r in runs) < 60}
     print(f"probe on {args.episodes} episodes ({p['rows']['train']} train rows, {p['rows']['val']} val): "
-          f"{fmt(results['s'])}, peak PSS {results['pss_mb']['max']:.0f} MB; {p['verdict']}, best shift "
+          f"{fmt(results['s'])} wall, {fmt(results['cpu_s'])} CPU (1-min load {results['load_1min']:.1f}), peak PSS {results['pss_mb']['max']:.0f} MB; {p['verdict']}, best shift "
           f"{p['alignment']['best_shift']:+d}, findings {results['findings'] or 'none'}; "
           f"target under 60 s: {'met' if results['ok'] else 'MISSED'}", flush=True)
     finish(results, args.json, work, keep)

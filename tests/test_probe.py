@@ -103,6 +103,12 @@ def test_contract_rules_change_a_probe_severity(tmp_path):
     assert [(f["code"], f["severity"]) for f in findings] == [("T109", "warning")]
 
 
+def test_without_stats_json_the_train_moments_normalise(clean):
+    split_only = probe_data.base().parent / "v2"
+    p = probe(split_only, epochs=3, run=probe_data.RUN)
+    assert p.probe["normalisation"]["stats"].startswith("absent") and p.report["findings"] == []
+
+
 def test_a_cap_on_frames_reads_evenly_spaced_episodes(clean):
     version, _ = clean
     p = probe(version, max_frames=2000, epochs=3, run=probe_data.RUN).probe
