@@ -126,6 +126,17 @@ def test_the_network_learns_a_known_function():
     assert min(r2) > 0.9
 
 
+def test_torch_backend_matches_numpy_within_one_percent():
+    pytest.importorskip("torch")
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(3000, 6)).astype(np.float32)
+    y = np.stack([np.sin(x[:, 0]) + x[:, 1] * x[:, 2], x[:, 0] - x[:, 2]], 1).astype(np.float32)
+    curves = {b: stage.train(x[:2500], y[:2500], x[2500:], y[2500:], stage.Config(epochs=20, backend=b), 0)[1:]
+              for b in ("numpy", "torch")}
+    for numpy_curve, torch_curve in zip(curves["numpy"], curves["torch"]):
+        np.testing.assert_allclose(torch_curve, numpy_curve, rtol=0.01)
+
+
 def test_verdicts_and_best_shift_on_known_curves():
     assert stage.verdict([1.0, 0.5, float("nan")], [1.0, 0.6, float("nan")], 1.0) == "diverged"
     assert stage.verdict([1.0, 2.0], [1.0, 2.0], 1.0) == "diverged"

@@ -191,6 +191,15 @@ def _train_torch(w0, x, y, xv, yv, cfg: Config, run: int, epochs: int):
     """The same network, initial weights, batches and Adam in torch (CPU, float32)."""
     import torch
 
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as one_blas_thread: small products, one summation order
+    try:
+        return _torch_loop(torch, w0, x, y, xv, yv, cfg, run, epochs)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _torch_loop(torch, w0, x, y, xv, yv, cfg: Config, run: int, epochs: int):
     params = [torch.tensor(p, requires_grad=True) for p in w0]
     opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8)
     tx, ty = torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(np.ascontiguousarray(y))
