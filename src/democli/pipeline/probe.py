@@ -52,6 +52,9 @@ def episode_vectors(ctx: ProbeContext, ref: EpisodeRef) -> dict[str, Any]:
         if missing:
             return {"id": ref.id, "skip": f"no {', '.join(missing)}"}
         frames = episode.arrays[ctx.layout.state[0].path].frames
+        if frames < 2 * stage.MAX_SHIFT + 2:
+            return {"id": ref.id, "skip": f"{frames} frames: too short for the probe (it needs "
+                                          f"{2 * stage.MAX_SHIFT + 2})"}
         try:
             state = concat(episode, ctx.layout.state, frames)
             action = concat(episode, ctx.layout.action, frames)
@@ -125,7 +128,8 @@ def probe(input_path: Path, *, out: Path | None = None, contract: Path | None = 
         backend = "torch" if stage.torch_available() else "numpy"
     run = run or RunOptions()
     inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
-    require_version(inp, "probe")
+    if out is not None:
+        require_version(inp, "probe")
     resolved = resolve_contract(inp, contract, new_contract)
     c = resolved.contract
     layout = layout_of(c)
