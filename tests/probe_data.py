@@ -119,3 +119,12 @@ def stats_scaled(dst: Path, key: str, factor: float) -> Path:
     feat["std"] = [x * factor for x in feat["std"]]
     (version / "stats.json").write_text(json.dumps(stats, sort_keys=True))
     return version
+
+
+def pose_offset(dst: Path, metres: float = 0.03) -> tuple[Path, str]:
+    """One session's ee_pose x offset by ``metres``: its end-effector frame is not the others'."""
+    version = copy(dst)
+    session, paths = session_of_most_episodes(version)
+    for path in paths:
+        rewrite(path, "observations/ee_pose", lambda x: x + np.array([metres, 0, 0, 0, 0, 0, 0], x.dtype))
+    return restat(version), session

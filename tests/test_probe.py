@@ -60,6 +60,13 @@ def test_shifted_actions_are_named_with_their_lag_and_sign(tmp_path, lag, way):
     assert f"actions {way} observations by {abs(lag)} frames" in result.report["findings"][0]["message"]
 
 
+def test_an_end_effector_frame_offset_in_one_session_is_named(tmp_path):
+    version, session = probe_data.pose_offset(tmp_path / "v", 0.03)
+    findings = probe(version, epochs=10, run=probe_data.RUN).report["findings"]
+    assert {(f["code"], f["key"]) for f in findings} == {("P104", f"metadata/session_id={session}")}
+    assert any("observations/ee_pose sits at ee_pose.0 +" in f["message"] for f in findings)
+
+
 def test_an_absolute_target_lead_is_measured_not_judged(tmp_path):
     version = probe_data.lagged(tmp_path / "v", 3)
     text = (version / "contract.yaml").read_text().replace("action_type: delta", "action_type: absolute")

@@ -40,8 +40,9 @@ def stats_mismatch():
 
 @framework_rule("P104", "probe.group_offset", "warning")
 def group_offset():
-    """The probe's residuals (action minus prediction) of one session's or operator's episodes sit
-    apart from every other episode's: a level the policy cannot explain.
+    """One session's or operator's episodes sit apart from every other episode's in a level the
+    data cannot explain: the policy's residual (action minus prediction), or a state key's level
+    against what the other state keys predict (the end-effector pose from the joints).
 
     A calibration or frame change between sessions (a camera or base moved, an offset in the
     end-effector frame, another controller's action scaling) shifts one group's data coherently;

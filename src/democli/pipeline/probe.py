@@ -304,6 +304,12 @@ def _analyse(c: Contract, layout: Layout, episodes: dict[str, list[dict]], stats
                 for fld, value in sorted(e["groups"].items()):
                     groups.setdefault(f"metadata/{fld}={value}", []).append(i)
             offsets = stage.group_offsets(per_episode, groups)
+            for g in offsets:
+                g["source"] = "policy"
+            # An observation key's level against what the other state keys predict (an end-effector
+            # pose from the joints: forward kinematics), fitted on train in closed form.
+            offsets += _observation_offsets(layout, [e["state"] for e in episodes["train"]],
+                                            [e["state"] for e in all_eps], sx, groups, cfg)
     names = layout.action_names
     if verdict == "diverged":
         findings.append(_finding(c, "P102", None, f"training on normalised data diverged (train loss "
@@ -320,10 +326,16 @@ def _analyse(c: Contract, layout: Layout, episodes: dict[str, list[dict]], stats
             f"actions {way} observations by {abs(lag)} frame{'s' if abs(lag) != 1 else ''}: the inverse-dynamics "
             f"probe's val loss is {scan[lag]:.4f} at shift {lag:+d} against {scan[0]:.4f} at 0")))
     for g in offsets:
-        dims = ", ".join(f"{names[d]} {o:+.2f}" for d, o in zip(g["dims"], g["offset"]))
-        findings.append(_finding(c, "P104", g["group"], (
-            f"{g['group'].split('/', 1)[1]} ({g['episodes']} episodes): the policy leaves a mean residual of "
-            f"{dims} (train stds) that no other episode shares; check that group's calibration and frames")))
+        who = f"{g['group'].split('/', 1)[1]} ({g['episodes']} episodes)"
+        if g["source"] == "policy":
+            dims = ", ".join(f"{names[d]} {o:+.2f}" for d, o in zip(g["dims"], g["offset"]))
+            text = (f"{who}: the policy leaves a mean residual of {dims} (train stds) that no other episode "
+                    f"shares; check that group's calibration and frames")
+        else:
+            dims = ", ".join(f"{g['names'][d]} {o:+.2f}" for d, o in zip(g["dims"], g["offset"]))
+            text = (f"{who}: {g['source']} sits at {dims} (train stds) from what the other state keys predict, "
+                    f"unlike every other episode; check that group's calibration and frames")
+        findings.append(_finding(c, "P104", g["group"], text))
     normalisation["unnormalised"] = {"train_loss": _rounded(raw_train), "val_loss": _rounded(raw_val),
                                      "baseline_val_loss": _rounded([raw_baseline])[0], "verdict": raw_verdict,
                                      "diverges_where_normalised_does_not": raw_verdict == "diverged"
@@ -347,6 +359,25 @@ def _analyse(c: Contract, layout: Layout, episodes: dict[str, list[dict]], stats
         "groups": offsets,
         "findings": [f for f in findings if f is not None],
     }
+
+
+def _observation_offsets(layout: Layout, train_states: list[np.ndarray], all_states: list[np.ndarray],
+                         sx: stage.Scaler, groups: dict[str, list[int]], cfg: stage.Config) -> list[dict]:
+    """Groups whose level of one state key differs from what the other state keys predict."""
+    out: list[dict] = []
+    if len(layout.state) < 2:
+        return out
+    train = np.concatenate([sx(s) for s in train_states])
+    idx = stage.every_nth(len(train), cfg.scan_frames)
+    for part in layout.state:
+        own = np.arange(part.start, part.stop)
+        rest = np.setdiff1d(np.arange(train.shape[1]), own)
+        fit = stage.ridge_fit(stage.random_features(train[idx][:, rest], cfg.seed), train[idx][:, own])
+        per_episode = np.stack([
+            (sx(s)[:, own] - fit(stage.random_features(sx(s)[:, rest], cfg.seed))).mean(0) for s in all_states])
+        for g in stage.group_offsets(per_episode, groups):
+            out.append({**g, "source": part.path, "names": list(part.names)})
+    return out
 
 
 def _fmt(v: float) -> str:

@@ -296,6 +296,24 @@ def ridge_loss(x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndarray, alp
     return mse((xv.astype(np.float64) - mx) @ coef + my, yv)
 
 
+def random_features(x: np.ndarray, seed: int, features: int = 256) -> np.ndarray:
+    """cos(x W / 2 + b): a fixed random basis (Gaussian W, uniform phase) for a closed-form
+    nonlinear fit; seeded, so every run draws the same basis."""
+    rng = np.random.default_rng([seed, 7, x.shape[1]])
+    w = rng.normal(size=(x.shape[1], features))
+    b = rng.uniform(-math.pi, math.pi, features)
+    return np.cos(x.astype(np.float64) @ w * 0.5 + b)
+
+
+def ridge_fit(f: np.ndarray, y: np.ndarray, alpha: float = 1e-3):
+    """Ridge on features ``f`` (intercept unpenalised): returns predict(features) -> y."""
+    f64, y64 = f.astype(np.float64), y.astype(np.float64)
+    mf, my = f64.mean(0), y64.mean(0)
+    fc = f64 - mf
+    coef = np.linalg.solve(fc.T @ fc + alpha * len(f) * np.eye(f.shape[1]), fc.T @ (y64 - my))
+    return lambda g: (g.astype(np.float64) - mf) @ coef + my
+
+
 LAG_TOLERANCE = 0        # frames: a best shift within this of 0 is a convention, not a bug
 LAG_GAIN = 0.05          # the best shift must beat shift 0's val loss by this share
 
