@@ -42,8 +42,9 @@ SCRIPTS = {
     "export": (["--episodes", "40"], ["--quick"], False, 400),
     "readers": ([], ["--quick"], False, 300),
     "ray": (["--episodes", "500", "--repeats", "3"], ["--quick"], True, 400),
+    "probe": ([], ["--quick"], True, 600),
 }
-WORKS = {"peers", "validate", "normalize", "export", "ray"}  # scripts that take --work DIR
+WORKS = {"peers", "validate", "normalize", "export", "ray", "probe"}  # scripts that take --work DIR
 MEMORY_SIZES = {"full": [500, 5000], "quick": [100, 500]}
 
 
