@@ -110,6 +110,8 @@ def infer_contract(path: Path, input_format: str = "auto", sample: int = SAMPLE,
                     continue
                 image = len(info.frame_shape) >= 2 and info.dtype in ("uint8", "uint16")
                 src = native_of.get(p)
+                if src is not None and info.compression == "video":
+                    src = "video:" + src
                 ks = keys.get(p)
                 if ks is None:
                     ks = keys[p] = KeyStats(tuple(info.frame_shape), info.dtype, image,

@@ -27,7 +27,7 @@ def _av():
         from democli.errors import UsageError
 
         raise UsageError("--video needs PyAV, which is not installed",
-                         hint="pip install 'democli[video]', or export without --video (PNG images)") from None
+                         hint="pip install av (a dependency of democli), or export without --video (PNG images)") from None
     return av
 
 

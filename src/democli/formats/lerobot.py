@@ -586,30 +586,51 @@ class LeRobotEpisode(Episode):
             else:
                 yield path, self.read(path)
 
-    def _decode_video(self, name: str, start: int, stop: int) -> np.ndarray:
-        """Frames [start, stop) of this episode from its video (only --deep asks for pixels)."""
-        try:
-            import av
-        except ImportError:
-            raise ImportError("decoding LeRobot videos (--deep) needs PyAV: pip install 'democli[video]'") from None
-        rel = self.meta.video_rel(self.index, name)
+    def video_segment(self, path: str):
+        """(file, index, [start_s, stop_s)) of a video-backed key: the file's container index (no
+        decoding) and this episode's time range in it (v3.0 concatenates episodes; v2.1 is the file).
+        Raises ``VideoError`` when the file cannot be indexed."""
+        from democli.formats.video import read_index
+
+        name = self._videos[path]
+        file = self.meta.root / self.meta.video_rel(self.index, name)
+        index = read_index(file)
+        if not self.meta.v3:
+            return file, index, (0.0, None)
         ep = self.meta.episodes.get(self.index, {})
-        fps = float(self.meta.fps or 0) or 30.0
-        t0 = float(ep.get(f"videos/{name}/from_timestamp", 0.0)) if self.meta.v3 else 0.0
-        first, last = t0 + start / fps, t0 + (stop - 1) / fps
-        frames = []
-        with av.open(str(self.meta.root / rel)) as container:
-            stream = container.streams.video[0]
-            container.seek(max(0, int(first / stream.time_base)), stream=stream, backward=True)
-            for frame in container.decode(stream):
-                t = float(frame.pts * stream.time_base) if frame.pts is not None else None
-                if t is None or t < first - 0.5 / fps:
-                    continue
-                if t > last + 0.5 / fps:
-                    break
-                frames.append(frame.to_ndarray(format="rgb24"))
+        t0 = float(ep.get(f"videos/{name}/from_timestamp", 0.0) or 0.0)
+        t1 = ep.get(f"videos/{name}/to_timestamp")
+        return file, index, (t0, float(t1) if t1 is not None else None)
+
+    def frame_times(self, path: str) -> np.ndarray | None:
+        """Presentation times of a video-backed key's frames in this episode, seconds from the
+        episode's start in its file (lerobot's query is ``from_timestamp + timestamp``); None for a
+        key that is not a video. From the container index: nothing is decoded."""
+        if path not in self._videos:
+            return None
+        _file, index, (t0, t1) = self.video_segment(path)
+        first, stop = index.segment(t0, t1)
+        return index.times[first:stop] - t0
+
+    def video_keys(self) -> list[str]:
+        return sorted(self._videos)
+
+    def _decode_video(self, name: str, start: int, stop: int) -> np.ndarray:
+        """Frames [start, stop) of this episode from its video, decoded with PyAV (threaded)."""
+        from democli.formats.video import VideoError, decode
+
+        path = next(p for p, n in self._videos.items() if n == name)
+        file, index, (t0, t1) = self.video_segment(path)
+        first, end = index.segment(t0, t1)
+        if stop > end - first:
+            raise VideoError(f"{file.name}: holds {end - first} frames of episode_{self.index:06d}, "
+                             f"frames {start}-{stop - 1} were asked for")
+        if stop <= start:
+            return np.zeros((0,) + self.arrays[path].frame_shape, dtype=np.uint8)
+        times = index.times[first + start:first + stop]
+        frames = [f for _t, f in decode(file, float(times[0]), float(times[-1]) + index.frame_s)]
         if len(frames) != stop - start:
-            raise ValueError(f"{rel}: decoded {len(frames)} frames where frames {start}-{stop - 1} of "
+            raise VideoError(f"{file.name}: decoded {len(frames)} frames where frames {start}-{stop - 1} of "
                              f"episode_{self.index:06d} should be")
         return np.stack(frames)
 
@@ -649,10 +670,27 @@ def list_lerobot(path: Path, one_file: bool):
     if not refs and not missing:
         # no episode metadata: fall back to what the data files hold
         refs = _refs_from_data(path)
-    support = tuple(sorted(p.relative_to(path).as_posix() for p in (path / "meta").rglob("*") if p.is_file()))
+    support = tuple(sorted([p.relative_to(path).as_posix() for p in (path / "meta").rglob("*") if p.is_file()]
+                           + video_files(path, meta, refs)))
     facts = gather(path, meta, refs)
     facts["data_missing"] = {rel: ids for rel, ids in sorted(missing.items())}
     return Listing(tuple(refs), support, facts)
+
+
+def video_files(path: Path, meta: Meta, refs) -> list[str]:
+    """The present video files the listed episodes' cameras live in: carried into a version's
+    sources/ beside the parquet and meta/, so a video-backed camera reads there as it does here.
+    A missing one is F-level (the reader blocks the key and names the file)."""
+    found: dict[str, bool] = {}
+    for ref in refs:
+        for key in meta.video_keys():
+            try:
+                rel = meta.video_rel(int(ref.locator), key)
+            except (KeyError, ValueError, IndexError, InputError):
+                continue
+            if rel and rel not in found:
+                found[rel] = (path / rel).is_file()
+    return [rel for rel, present in found.items() if present]
 
 
 def _refs_from_data(path: Path) -> list[EpisodeRef]:

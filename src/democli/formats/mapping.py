@@ -1,7 +1,8 @@
 """The contract's ``source:`` mappings and the derived clock, applied once in the reader layer.
 
 A contract key may say where it lives in a foreign layout: ``source: obs/eef_pos``,
-``source: actions[0:6]``, ``source: observation.state[0:7]``. Readers name every array they
+``source: actions[0:6]``, ``source: observation.state[0:7]``, ``source: video:observation.images.top``
+(a camera whose frames are a LeRobot video, decoded on read). Readers name every array they
 present by its native name (``Episode.native``); ``bind`` presents the contract key under its
 canonical path, sliced along the last axis when asked, and hides the native array it came
 from, so every rule sees the contract's keys and nothing else changes. Layouts without a
@@ -20,8 +21,14 @@ from democli.formats.episode import ArrayInfo, Episode
 SOURCE_RE = re.compile(r"^(?P<name>[^\[\]]+?)(\[(?P<a>\d*):(?P<b>\d*)\])?$")
 
 
+VIDEO_PREFIX = "video:"  # ``source: video:observation.images.top``: a camera stored as a LeRobot video
+
+
 def parse_source(text: str) -> tuple[str, int | None, int | None]:
-    m = SOURCE_RE.match(text.strip())
+    text = text.strip()
+    if text.startswith(VIDEO_PREFIX):  # the camera reads like any other key; the prefix documents where
+        text = text[len(VIDEO_PREFIX):].strip()
+    m = SOURCE_RE.match(text)
     if not m:
         raise ValueError(f"source {text!r} is not NAME or NAME[a:b]")
     a = int(m.group("a")) if m.group("a") else None
@@ -106,6 +113,24 @@ class BoundEpisode(Episode):
         if path == "timestamps" and self._period is not None:
             return np.arange(start, stop, dtype=np.float64) * self._period
         return self.inner.read_slice(path, start, stop)
+
+    def _whole(self, path: str) -> str | None:
+        """The inner path a key presents whole (no slice), or None."""
+        if path in self._views:
+            src, a, b = self._views[path]
+            return src if a is None and b is None else None
+        return path
+
+    def frame_times(self, path: str):
+        fn, src = getattr(self.inner, "frame_times", None), self._whole(path)
+        return fn(src) if fn is not None and src is not None else None
+
+    def video_segment(self, path: str):
+        return self.inner.video_segment(self._whole(path))
+
+    def video_keys(self) -> list[str]:
+        inner = set(getattr(self.inner, "video_keys", lambda: [])())
+        return sorted(p for p in self.arrays if self._whole(p) in inner)
 
     def frame_digests(self, path: str):
         fn = getattr(self.inner, "frame_digests", None)

@@ -1,0 +1,146 @@
+"""Video-backed cameras: a video file's container index read without decoding, and its frames
+decoded with PyAV (threaded), for one episode's segment of the file.
+
+A LeRobot v2.1 camera keeps one MP4 per episode; v3.0 concatenates episodes in one file and
+names each episode's ``[from_timestamp, to_timestamp)`` range. The *index* is what demuxing
+the packets gives — each packet's presentation time and keyframe flag — which costs a read
+of the file but no decoding: enough for frame counts, per-frame times and where the segment
+can be cut. Decoding seeks to the keyframe before the segment and stops at its end, so a
+worker never decodes (or holds) more than one batch of frames beyond the segment.
+
+Every failure (no such stream, a codec this PyAV cannot decode, a truncated or corrupt
+file) is a ``VideoError`` naming the file; the C1xx rules turn it into a finding.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+DECODE_THREADS = 2  # per worker: frame threading; workers already spread episodes over the cores
+_INDEX_CACHE: dict[tuple, "VideoIndex"] = {}  # v3.0: thousands of episodes share a few files
+
+
+class VideoError(ValueError):
+    """A video file that cannot be indexed or decoded as asked; the message names the file."""
+
+
+@dataclass(frozen=True)
+class VideoIndex:
+    """What the container says about a file's first video stream, without decoding."""
+
+    codec: str
+    width: int
+    height: int
+    times: np.ndarray      # (N,) float64 presentation times, seconds, sorted
+    keyframes: np.ndarray  # (K,) float64 presentation times of the keyframes, sorted
+    frame_s: float         # the nominal frame duration (1 / average rate), seconds
+
+    def segment(self, start_s: float, stop_s: float | None) -> tuple[int, int]:
+        """[first, stop) indices of the frames presented in ``[start_s, stop_s)``, half a frame of slack."""
+        half = 0.5 * self.frame_s
+        first = int(np.searchsorted(self.times, start_s - half, "left"))
+        stop = len(self.times) if stop_s is None else int(np.searchsorted(self.times, stop_s - half, "left"))
+        return first, max(first, stop)
+
+
+def _av():
+    try:
+        import av
+    except ImportError:
+        raise VideoError("reading video-backed cameras needs PyAV: pip install av") from None
+    return av
+
+
+def _open(path: Path):
+    av = _av()
+    try:
+        container = av.open(str(path))
+    except (av.error.FFmpegError, OSError, ValueError) as exc:
+        raise VideoError(f"{path.name}: cannot be opened as a video ({exc})") from None
+    if not container.streams.video:
+        container.close()
+        raise VideoError(f"{path.name}: holds no video stream")
+    return container
+
+
+def read_index(path: Path) -> VideoIndex:
+    """Demux every packet of the first video stream (no decoding); cached per file and mtime."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except OSError as exc:
+        raise VideoError(f"{path.name}: {exc.strerror or exc}") from None
+    key = (str(path), st.st_mtime_ns, st.st_size)
+    if key in _INDEX_CACHE:
+        return _INDEX_CACHE[key]
+    av = _av()
+    container = _open(path)
+    try:
+        stream = container.streams.video[0]
+        codec = stream.codec_context.name
+        try:
+            av.codec.Codec(codec, "r")
+        except Exception:
+            raise VideoError(f"{path.name}: codec {codec!r} cannot be decoded by this PyAV build") from None
+        tb = float(stream.time_base)
+        rate = stream.average_rate or stream.guessed_rate
+        times, keys = [], []
+        try:
+            for packet in container.demux(stream):
+                if packet.pts is None:
+                    continue  # the flush packet
+                t = packet.pts * tb
+                times.append(t)
+                if packet.is_keyframe:
+                    keys.append(t)
+        except av.error.FFmpegError as exc:
+            raise VideoError(f"{path.name}: the container is corrupt after {len(times)} packets ({exc})") from None
+        index = VideoIndex(codec, int(stream.codec_context.width), int(stream.codec_context.height),
+                           np.sort(np.asarray(times, dtype=np.float64)), np.asarray(sorted(keys), dtype=np.float64),
+                           1.0 / float(rate) if rate else (float(np.median(np.diff(np.sort(times))))
+                                                           if len(times) > 1 else 0.0))
+    finally:
+        container.close()
+    if len(_INDEX_CACHE) > 64:
+        _INDEX_CACHE.clear()
+    _INDEX_CACHE[key] = index
+    return index
+
+
+def decode(path: Path, start_s: float, stop_s: float | None, *, gray: bool = False,
+           size: tuple[int, int] | None = None, threads: int = DECODE_THREADS) -> Iterator[tuple[float, np.ndarray]]:
+    """(presentation time, frame) for the frames presented in ``[start_s, stop_s)`` (half a frame
+    of slack, as ``VideoIndex.segment``): RGB (H, W, 3) uint8, or luminance (H, W) with ``gray``;
+    resized to ``size`` = (H, W) when given. Seeks to the keyframe at or before ``start_s``."""
+    av = _av()
+    path = Path(path)
+    container = _open(path)
+    try:
+        stream = container.streams.video[0]
+        stream.thread_type = "FRAME"
+        stream.codec_context.thread_count = max(1, int(threads))
+        tb = float(stream.time_base)
+        rate = stream.average_rate or stream.guessed_rate
+        half = 0.5 / float(rate) if rate else 0.0
+        fmt = "gray" if gray else "rgb24"
+        kw = {} if size is None else {"height": int(size[0]), "width": int(size[1])}
+        try:
+            if start_s > half:
+                container.seek(max(0, int((start_s - half) / tb)), stream=stream, backward=True, any_frame=False)
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    continue
+                t = frame.pts * tb
+                if t < start_s - half:
+                    continue
+                if stop_s is not None and t >= stop_s - half:
+                    break
+                yield t, frame.to_ndarray(format=fmt, **kw)
+        except av.error.FFmpegError as exc:
+            raise VideoError(f"{path.name}: decoding failed near {start_s:.3f} s ({exc})") from None
+    finally:
+        container.close()

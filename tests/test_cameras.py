@@ -1,0 +1,96 @@
+"""Video-backed cameras: read like any other key, carried through a version, exported, checked."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import CONTRACT, shared_data
+from democli.formats import open_episode, open_input
+from democli.infer import infer_contract
+from democli.pipeline import RunOptions
+from democli.pipeline.export import export
+from democli.pipeline.normalize import normalize
+from democli.pipeline.split import split
+from democli.pipeline.validate import validate
+
+DOBOT = "lerobot/dobot_cr5_v21"
+RUN = RunOptions(workers=1, cache_dir=None)
+
+
+def _chain(src: Path, contract: Path, tmp: Path) -> Path:
+    validate(src, contract=contract, out=tmp / "v1", run=RUN)
+    split(tmp / "v1", out=tmp / "v2", ratios="train=0.5,val=0.25,test=0.25", run=RUN)
+    normalize(tmp / "v2", out=tmp / "v3", run=RUN)
+    return tmp / "v3"
+
+
+@pytest.fixture(scope="module")
+def video_lerobot(tmp_path_factory) -> Path:
+    """A LeRobot v3.0 dataset whose two cameras are h264 videos (4 synthetic episodes)."""
+    from democli.synth import synthesize
+
+    tmp = tmp_path_factory.mktemp("videods")
+    synthesize(tmp / "raw", episodes=4, seed=5, faults="none")
+    version = _chain(tmp / "raw", CONTRACT, tmp)
+    export(version, to="lerobot", out=tmp / "lr", video=True, codec="h264", run=RUN)
+    return tmp / "lr"
+
+
+def _inferred(src: Path, tmp: Path) -> Path:
+    text = infer_contract(src).text
+    path = tmp / "c.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_infer_names_the_video_source(video_lerobot, tmp_path):
+    text = _inferred(video_lerobot, tmp_path).read_text()
+    assert 'source: "video:observation.images.wrist"' in text
+    assert 'source: "video:observation.images.external"' in text
+
+
+def test_video_backed_cameras_export_to_lerobot_and_rlds(video_lerobot, tmp_path):
+    """The chain from a video-backed input exports its cameras: the PNG frames of the LeRobot
+    export are the source video's decoded frames, bit for bit."""
+    contract = _inferred(video_lerobot, tmp_path)
+    version = _chain(video_lerobot, contract, tmp_path)
+    assert sorted(p.name for p in (version / "sources" / "videos").iterdir()) == [
+        "observation.images.external", "observation.images.wrist"]
+    out = export(version, to="lerobot", out=tmp_path / "e1", run=RUN)
+    assert out.episodes == 4
+    rlds = export(version, to="rlds", out=tmp_path / "e2", run=RUN)
+    assert rlds.episodes == 4
+
+    src = open_input(video_lerobot)
+    exported = open_input(tmp_path / "e1")
+    for ref_src, ref_out in zip(src.refs, exported.refs):
+        a = open_episode(src.root, ref_src).read("observations/images.wrist")
+        out_ep = open_episode(exported.root, ref_out)
+        (key,) = [k for k in out_ep.arrays if k.endswith("images.wrist")]
+        b = out_ep.read(key)
+        assert a.shape == b.shape and a.dtype == np.uint8
+        assert np.array_equal(a, b)
+
+
+def test_real_dobot_version_carries_its_videos(tmp_path):
+    """The real AV1 sample: validate -o links every video into sources/, and the version's
+    episodes decode their camera there (the export used to fail with KeyError on it)."""
+    data = shared_data(DOBOT)
+    contract = _inferred(data, tmp_path)
+    validate(data, contract=contract, out=tmp_path / "v1", run=RunOptions(workers=2, cache_dir=None))
+    videos = sorted((tmp_path / "v1" / "sources" / "videos").rglob("*.mp4"))
+    assert len(videos) == 10
+    inp = open_input(tmp_path / "v1")
+    from democli.contract import load_contract
+
+    c = load_contract(tmp_path / "v1" / "contract.yaml")
+    ep = open_episode(inp.root, inp.refs[3], c)
+    key = "observations/images.top"
+    assert ep.arrays[key].shape == (209, 480, 640, 3)
+    times = ep.frame_times(key)
+    assert len(times) == 209 and np.allclose(np.diff(times), 0.1)
+    frames = ep.read_slice(key, 200, 209)
+    assert frames.shape == (9, 480, 640, 3) and frames.dtype == np.uint8
