@@ -27,7 +27,10 @@ KINDS = ("continuous", "binary", "discrete")
 ACTION_TYPES = ("delta", "absolute")
 SEVERITIES = ("error", "warning", "info", "off")
 NORMALIZE_POLICIES = ("mean_std", "min_max", "quantile", "none")
-CODE_RE = re.compile(r"^[FSVTMQ][0-9]{3}$")
+CODE_RE = re.compile(r"^[FSVTMQCP][0-9]{3}$")
+# quality.cameras: the camera rules' thresholds (checks/cameras.py documents each), with their defaults
+CAMERA_DEFAULTS = {"video_tolerance_s": 1e-4, "max_frozen_s": 1.0, "frozen_diff": 1.0,
+                   "black_luma": 16.0, "blank_spread": 2.0, "saturated_luma": 245.0}
 KEY_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
 SLICE_RE = re.compile(r"^(?P<key>[A-Za-z_][A-Za-z0-9_.\-]*)(\[(?P<a>\d+):(?P<b>\d+)\])?$")
 VERSION_RE = re.compile(r"^\d+\.\d+\.\d+([.\-+][0-9A-Za-z.\-]+)?$")
@@ -137,6 +140,7 @@ class Contract:
     saturation_fraction: float = 0.05
     min_operator_success: float = 0.8
     max_duration_variance: float = 0.2
+    camera_quality: dict[str, float] = field(default_factory=dict)  # quality.cameras: the C rules' thresholds
     coverage_axes: tuple[str, ...] = ()
     min_per_cell: int = 1
     split: dict[str, Any] = field(default_factory=dict)
@@ -199,7 +203,8 @@ class Contract:
                         "max_frame_drop": self.max_frame_drop,
                         "saturation_fraction": self.saturation_fraction,
                         "min_operator_success": self.min_operator_success,
-                        "max_duration_variance": self.max_duration_variance},
+                        "max_duration_variance": self.max_duration_variance,
+                        **({"cameras": dict(self.camera_quality)} if self.camera_quality else {})},
             "coverage": {"axes": list(self.coverage_axes), "min_per_cell": self.min_per_cell},
             "split": self.split,
             "normalize": {"default": self.normalize_default, "keys": dict(self.normalize_keys)},
@@ -451,7 +456,9 @@ class _Schema:
 
         q = self.mapping(d.get("quality"), "quality",
                          ("position", "max_pause_s", "max_jerk", "max_frame_drop", "saturation_fraction",
-                          "min_operator_success", "max_duration_variance"))
+                          "min_operator_success", "max_duration_variance", "cameras"))
+        cam_q = self.mapping(q.get("cameras"), "quality.cameras", tuple(CAMERA_DEFAULTS))
+        camera_quality = {k: self.number(v, f"quality.cameras.{k}", minimum=0) for k, v in sorted(cam_q.items())}
         positions = []
         for i, ref in enumerate(self.strings(q.get("position"), "quality.position")):
             positions.append(self._position(ref, f"quality.position[{i}]", groups["observations"]))
@@ -471,7 +478,7 @@ class _Schema:
         rules = {}
         for code, sev in rules_raw.items():
             if not CODE_RE.match(code):
-                raise self.fail("rule codes look like V101 (family letter F, S, V, T, M or Q and three digits)",
+                raise self.fail("rule codes look like V101 (family letter F, S, V, T, M, Q, C or P and three digits)",
                                 f"rules.{code}")
             if sev is False:  # YAML 1.1 reads a bare `off` as false
                 sev = "off"
@@ -498,6 +505,7 @@ class _Schema:
                                              minimum=0, maximum=1),
             max_duration_variance=self.number(q.get("max_duration_variance", 0.2),
                                               "quality.max_duration_variance", minimum=0),
+            camera_quality=camera_quality,
             coverage_axes=self.strings(cov.get("axes"), "coverage.axes"),
             min_per_cell=self.integer(cov.get("min_per_cell", 1), "coverage.min_per_cell"),
             split=split,

@@ -18,7 +18,7 @@ if TYPE_CHECKING:
 
 SEVERITY_ORDER = {"info": 0, "warning": 1, "error": 2}
 MAX_RUNS = 10  # findings per code, key and episode before the rest are folded into one count
-CODE_RE = re.compile(r"^[FSVTMQ][0-9]{3}$")
+CODE_RE = re.compile(r"^[FSVTMQCP][0-9]{3}$")
 
 
 @dataclass(frozen=True)
@@ -183,7 +183,7 @@ def parse_codes(text: str | None, option: str) -> tuple[str, ...]:
         part = part.strip().upper()
         if not part:
             continue
-        if not re.match(r"^[FSVTMQ][0-9]{0,3}$", part):
+        if not re.match(r"^[FSVTMQCP][0-9]{0,3}$", part):
             raise UsageError(f"{option}: {part!r} is not a rule code or prefix (like V101, V1 or T)",
                              hint="democli rules lists the codes")
         if len(part) == 4 and part not in REGISTRY:
