@@ -94,3 +94,38 @@ def test_real_dobot_version_carries_its_videos(tmp_path):
     assert len(times) == 209 and np.allclose(np.diff(times), 0.1)
     frames = ep.read_slice(key, 200, 209)
     assert frames.shape == (9, 480, 640, 3) and frames.dtype == np.uint8
+
+
+def test_untouched_real_video_stays_quiet(tmp_path):
+    """The real AV1 episodes (their rows put on the video's 10 Hz clock): no C finding at either
+    cost level, while the sample's own capture times are C102 on every episode."""
+    from camera_samples import KEY, contract_for, dobot_copy, validate_cameras
+
+    folder = dobot_copy(tmp_path, (0, 5))
+    contract = contract_for(folder, tmp_path)
+    for deep in (False, True):
+        assert validate_cameras(folder, contract, deep)["findings"] == []
+    original = validate_cameras(shared_data(DOBOT), contract, False)["findings"]
+    assert {(f["code"], f["key"]) for f in original} == {("C102", KEY)}
+    assert {f["episode"] for f in original} == {f"episode_{i:06d}" for i in range(10)}
+
+
+def test_hdf5_image_stream_black_second(tmp_path):
+    """The content rules see HDF5 image streams too: a black second in the wrist camera of a
+    canonical episode is C202 on exactly those frames; the clean episodes stay quiet."""
+    import h5py
+
+    from democli.synth import synthesize
+
+    synthesize(tmp_path / "raw", episodes=3, seed=3, faults="none")
+    episode = tmp_path / "raw" / "episode_000001.h5"
+    with h5py.File(episode, "r+") as f:
+        images = f["observations/image_wrist"]
+        images[20:30] = np.zeros((10,) + images.shape[1:], dtype=images.dtype)
+    for deep in (False, True):
+        report = validate(tmp_path / "raw", contract=CONTRACT, select=("C",), deep=deep, run=RUN).report
+        got = [(f["code"], f["episode"], f["key"], f["frames"]) for f in report["findings"]]
+        if deep:
+            assert got == [("C202", "episode_000001", "observations/image_wrist", [20, 29])]
+        else:  # the sample may or may not land in the black second; nothing else may fire
+            assert all(g[0] == "C202" and 20 <= g[3][0] <= g[3][1] <= 29 for g in got)
