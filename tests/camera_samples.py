@@ -108,3 +108,18 @@ def rows(episode: int = 0) -> int:
 
 def info(folder: Path) -> dict:
     return json.loads((folder / "meta" / "info.json").read_text())
+
+
+def validate_format(folder: Path, contract: Path) -> dict:
+    from democli.pipeline import RunOptions
+    from democli.pipeline.validate import validate
+
+    return validate(folder, contract=contract, select=("F2",), run=RunOptions(workers=1, cache_dir=None)).report
+
+
+def format_case(tmp_path: Path, edit) -> dict:
+    """The whole real v2.1 sample copied (quiet on every F2 rule), ``edit(folder)`` applied."""
+    folder = dobot_copy(tmp_path, range(10))
+    contract = contract_for(folder, tmp_path)
+    edit(folder)
+    return validate_format(folder, contract)

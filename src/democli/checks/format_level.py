@@ -143,6 +143,65 @@ def video_mismatch(facts: dict):
                 yield None, key, message
 
 
+@format_rule("F212", "format.v3_placeholder_in_v21", "error")
+def v3_placeholder_in_v21(facts: dict):
+    """A LeRobot v2.1 ``info.json`` path template uses a v3.0 placeholder (``{chunk_index}``,
+    ``{file_index}``): LeRobot v2.1 formats ``data_path`` with ``episode_chunk`` and
+    ``episode_index`` only, and fails with a KeyError on the first episode.
+
+    Bad: ``data_path: data/chunk-{chunk_index:03d}/episode_{episode_index:06d}.parquet`` in a
+    v2.1 dataset. Good: ``data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet``.
+    """
+    for f in _parts(facts, "lerobot"):
+        for t in (f.get("layout") or {}).get("templates", []):
+            yield None, f"meta/info.json:{t['key']}", (
+                f"info.json {t['key']} {t['template']!r} uses a v3.0 placeholder in a {f.get('version')} "
+                f"dataset; LeRobot v2.1 cannot format it (use {{episode_chunk}})")
+
+
+@format_rule("F213", "format.required_columns", "error")
+def required_columns(facts: dict):
+    """A LeRobot data file lacks a column the loader indexes rows by: ``index`` (the global row),
+    ``frame_index`` (the row within its episode) or ``task_index`` (its task).
+
+    Checked on the schemas of the first data files (``SCHEMA_SAMPLE`` in lerobot_facts): a
+    writer that drops a column drops it everywhere. A column info.json declares but the data
+    lacks is F204's; this rule names the ones missing from both. The episode's rows can still be read by
+    democli; LeRobot fails when it builds its index.
+    """
+    for f in _parts(facts, "lerobot"):
+        layout = f.get("layout") or {}
+        for col, files in sorted((layout.get("missing_columns") or {}).items()):
+            yield None, col, (f"column {col} is missing from {len(files)} of {layout.get('schemas_read')} data "
+                              f"files checked ({_listed(files)}); LeRobot indexes rows by it")
+
+
+@format_rule("F214", "format.episodes_stats_missing", "warning")
+def episodes_stats_missing(facts: dict):
+    """A LeRobot v2.1 dataset has no ``meta/episodes_stats.jsonl``: the per-episode statistics
+    v2.1 introduced, which LeRobot aggregates into the dataset's statistics and needs to
+    subset or merge episodes. A v2.0 dataset converted by hand often lacks it.
+    """
+    for f in _parts(facts, "lerobot"):
+        if (f.get("layout") or {}).get("episodes_stats_missing"):
+            yield None, "meta/episodes_stats.jsonl", (
+                f"meta/episodes_stats.jsonl is missing in a {f.get('version')} dataset; LeRobot v2.1 reads "
+                f"per-episode statistics from it (recompute them with LeRobot's conversion script)")
+
+
+@format_rule("F215", "format.stray_index_column", "info")
+def stray_index_column(facts: dict):
+    """A LeRobot data file carries pandas' ``__index_level_0__`` column: a DataFrame written
+    with its index. Harmless to loaders that select their columns, but it is not a feature,
+    costs space, and shows the file was written outside LeRobot's writer.
+    """
+    for f in _parts(facts, "lerobot"):
+        files = (f.get("layout") or {}).get("stray_index") or []
+        if files:
+            yield None, "__index_level_0__", (f"{len(files)} data files carry a pandas __index_level_0__ column "
+                                              f"({_listed(files)})")
+
+
 @format_rule("F204", "format.feature_shape", "error")
 def feature_shape(facts: dict):
     """A feature's stored shape or dtype differs from what the dataset's metadata declares.
@@ -167,7 +226,8 @@ def stale_stats(facts: dict):
     """
     for f in _parts(facts, "lerobot"):
         s = f["stats"]
-        if not s["global"] and not s["per_episode"]:
+        # a v2.1 dataset without episodes_stats.jsonl is F214's
+        if not s["global"] and not s["per_episode"] and not (f.get("layout") or {}).get("episodes_stats_missing"):
             yield None, "meta/stats.json", "no statistics: neither meta/stats.json nor per-episode statistics"
         for p in s["problems"]:
             yield p.get("episode"), p.get("feature"), p["message"]

@@ -295,6 +295,41 @@ def _video_mismatches(root: Path, meta: Meta, refs, key: str, rows: dict[int, in
     return out
 
 
+REQUIRED_COLUMNS = ("index", "frame_index", "task_index")  # lerobot indexes, orders and labels rows by them
+SCHEMA_SAMPLE = 8  # data files whose schema is read for the column checks (a v2.1 dataset has one per episode)
+V3_PLACEHOLDERS = ("{chunk_index", "{file_index")
+
+
+def _layout(root: Path, meta: Meta, refs) -> dict:
+    """What LeRobot's loader needs of the layout: templates its version can format, the columns
+    it indexes by, v2.1's per-episode statistics, and no stray pandas index column."""
+    import pyarrow.parquet as pq
+
+    templates = []
+    if not meta.v3:
+        for key in ("data_path", "video_path"):
+            t = meta.info.get(key)
+            if isinstance(t, str) and any(p in t for p in V3_PLACEHOLDERS):
+                templates.append({"key": key, "template": t})
+    missing: dict[str, list[str]] = {}
+    stray: list[str] = []
+    files = sorted({r.path for r in refs})
+    for rel in files[:SCHEMA_SAMPLE]:
+        try:
+            names = set(pq.read_schema(root / rel).names)
+        except Exception:  # unreadable files are F101/F203's; this check only reads schemas
+            continue
+        for col in REQUIRED_COLUMNS:
+            if col not in names and col not in meta.features:  # a declared one is F204's
+                missing.setdefault(col, []).append(rel)
+        if "__index_level_0__" in names:
+            stray.append(rel)
+    return {"templates": templates, "missing_columns": missing, "stray_index": stray,
+            "schemas_read": min(len(files), SCHEMA_SAMPLE), "data_files": len(files),
+            "episodes_stats_missing": (not meta.v3 and (root / "meta" / "episodes.jsonl").is_file()
+                                       and not (root / "meta" / "episodes_stats.jsonl").is_file())}
+
+
 def gather(root: Path, meta: Meta, refs) -> dict:
     rows, unreadable = _rows_per_episode(root)
     info = meta.info
@@ -336,6 +371,7 @@ def gather(root: Path, meta: Meta, refs) -> dict:
         "videos": videos,
         "shapes": _shapes(root, meta, refs),
         "stats": _stats(root, meta, refs, total_rows),
+        "layout": _layout(root, meta, refs),
     }
     # The driver is done with the data: a decoded file left cached here would sit in its memory
     # for the whole run while the workers read their own copies.
