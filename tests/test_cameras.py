@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -129,3 +130,60 @@ def test_hdf5_image_stream_black_second(tmp_path):
             assert got == [("C202", "episode_000001", "observations/image_wrist", [20, 29])]
         else:  # the sample may or may not land in the black second; nothing else may fire
             assert all(g[0] == "C202" and 20 <= g[3][0] <= g[3][1] <= 29 for g in got)
+
+
+def _version_of_real_video(tmp_path: Path, episodes=(0, 5)) -> Path:
+    from camera_samples import contract_for, dobot_copy
+
+    folder = dobot_copy(tmp_path, episodes)
+    contract = contract_for(folder, tmp_path)
+    validate(folder, contract=contract, out=tmp_path / "v1", run=RUN)
+    split(tmp_path / "v1", out=tmp_path / "v2", ratios="train=1,val=0,test=0", run=RUN)
+    normalize(tmp_path / "v2", out=tmp_path / "v3", run=RUN)
+    return tmp_path / "v3"
+
+
+def test_lerobot_to_lerobot_copies_the_encoded_video(tmp_path):
+    """The real AV1 episodes (on the 10 Hz clock) exported to LeRobot with --video: the packets
+    are copied, so every decoded frame of the export equals the source's bit for bit, and the
+    export's episodes point at their segments."""
+    from camera_samples import KEY, VIDEO, decoded
+
+    version = _version_of_real_video(tmp_path)
+    result = export(version, to="lerobot", out=tmp_path / "e", video=True, run=RUN)
+    assert result.episodes == 2
+    out = open_input(tmp_path / "e")
+    info = json.loads((tmp_path / "e" / "meta" / "info.json").read_text())
+    (feature,) = [k for k, v in info["features"].items() if v["dtype"] == "video"]
+    assert info["features"][feature]["info"]["video.codec"] == "av1"
+    src = tmp_path / "dobot"
+    for ref, index in zip(out.refs, (0, 5)):
+        ep = open_episode(out.root, ref)
+        (key,) = [k for k in ep.arrays if k.endswith("images.top")]
+        assert np.array_equal(ep.read(key), np.stack(decoded(src / VIDEO.format(index))))
+        assert len(ep.frame_times(key)) == ep.arrays[key].frames
+    assert KEY
+
+
+def test_stream_copy_refused_with_a_reason_when_the_codec_differs(tmp_path):
+    """--codec h264 over an AV1 source: re-encoded, and the plan names why."""
+    from democli.exporters import Job
+    from democli.exporters.video import copy_plan
+
+    version = _version_of_real_video(tmp_path, (5,))
+    from democli.contract import load_contract
+    from democli.exporters.vectors import layout_of
+
+    contract = load_contract(version / "contract.yaml")
+    inp = open_input(version)
+    layout = layout_of(contract)
+    job = Job(inp.root, contract, layout, "x", [], {r.id: r for r in inp.refs}, {}, video=True, codec="h264")
+
+    class Info:
+        id = inp.refs[0].id
+
+    plan = copy_plan(job, layout.images[0][0], [Info()])
+    assert plan.codec is None and plan.reason == (
+        "episode_000005: observations/images.top is av1, --codec h264 asks for another codec")
+    job.codec = "libsvtav1"
+    assert copy_plan(job, layout.images[0][0], [Info()]).reason is None

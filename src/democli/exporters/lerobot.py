@@ -166,9 +166,15 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     data_files = _Files(DATA_FILE_MB)
     writers: dict[tuple[int, int], Any] = {}
     encoders = {}
+    plans = {}
     if video:
-        from democli.exporters.video import VideoFiles
+        from democli.exporters.video import VideoFiles, copy_plan
 
+        plans = {cam: copy_plan(job, path, episodes) for path, cam in job.layout.images}
+        for cam, plan in plans.items():
+            job.extra.setdefault("video_copy", {})[image_key(cam)] = plan.reason or "stream copy"
+            if plan.reason is None:
+                feats[image_key(cam)]["info"]["video.codec"] = plan.codec
         encoders = {cam: VideoFiles(out, image_key(cam), job.layout.hz, job.codec, VIDEO_FILE_MB)
                     for cam in job.layout.cameras}
     rows: list[dict] = []
@@ -183,6 +189,9 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
                 row: dict[str, Any] = {"episode_index": index, "tasks": [info.task], "length": fr.frames}
                 video_cols: dict[str, Any] = {}
                 for path, cam in job.layout.images:
+                    if video and plans[cam].reason is None:  # encoded packets copied, nothing decoded
+                        video_cols.update(encoders[cam].add_copy(episode, path, fr.frames))
+                        continue
                     frames = np.asarray(episode.read(path))
                     if video:
                         video_cols.update(encoders[cam].add(frames))

@@ -81,11 +81,10 @@ def read_index(path: Path) -> VideoIndex:
     container = _open(path)
     try:
         stream = container.streams.video[0]
-        codec = stream.codec_context.name
         try:
-            av.codec.Codec(codec, "r")
+            codec = stream.codec_context.codec.canonical_name  # av1, h264: not the decoder's name
         except Exception:
-            raise VideoError(f"{path.name}: codec {codec!r} cannot be decoded by this PyAV build") from None
+            raise VideoError(f"{path.name}: its codec cannot be decoded by this PyAV build") from None
         tb = float(stream.time_base)
         rate = stream.average_rate or stream.guessed_rate
         times, keys = [], []
