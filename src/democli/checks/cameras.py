@@ -299,11 +299,15 @@ def blank_frames(view: EpisodeView):
     a lens cap, a camera that lost its stream, a frame of one colour (a white one is C203's).
 
     Checked on a sample of frames by default, on every frame with ``--deep``; one finding per run.
+    An episode whose every decoded frame is one constant picture (an unused camera slot filled
+    with zeros) is left to V202: a real camera, even capped, shows sensor noise.
     """
     black, flat, high = threshold(view, "black_luma"), threshold(view, "blank_spread"), threshold(view, "saturated_luma")
     for path in cameras(view):
-        mask = _bad_frames(view, path, lambda s: (s.mean < black) | ((s.spread < flat) & (s.mean <= high)))
         s = scan(view, path)
+        if len(s.mean) and not s.spread.any() and (s.mean == s.mean[0]).all():
+            continue  # one constant picture throughout: a placeholder slot, V202's (a real camera has noise)
+        mask = _bad_frames(view, path, lambda s: (s.mean < black) | ((s.spread < flat) & (s.mean <= high)))
         yield from run_hits(path, mask, lambda a, b, path=path, s=s: (
             f"{path}: {frames_text(a, b)} are black or blank (luminance mean "
             f"{s.mean[(s.indices >= a) & (s.indices <= b)].min():.3g}, spread "
