@@ -86,13 +86,55 @@ class Scan:
     error_frame: int | None = None
 
 
-def _luma(frames: np.ndarray) -> np.ndarray:
+def _luma(frames: np.ndarray, step: int = LUMA_STEP) -> np.ndarray:
     import numpy as np
 
-    small = np.asarray(frames)[:, ::LUMA_STEP, ::LUMA_STEP]
+    small = np.asarray(frames)[:, ::step, ::step]
     if small.ndim == 4 and small.shape[-1] == 3:
         return small @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
     return small.reshape(small.shape[:3]).astype(np.float32)
+
+
+def _batches(view: EpisodeView, path: str, starts: list[int], n: int):
+    """(first frame, frames, subsampling step) batches to measure; a read that fails ends the
+    batches with (the frame it failed at, the exception, 0). A video with --deep is decoded in one
+    pass, scaled down by the decoder (1/LUMA_STEP a side) so no full-size frame is converted or
+    held; otherwise the reader's slices (sampled frames, or HDF5 batches subsampled by ``_luma``)."""
+    import numpy as np
+
+    if view.deep and path in video_keys(view):
+        h, w = view.episode.arrays[path].frame_shape[:2]
+        size = (max(1, h // LUMA_STEP), max(1, w // LUMA_STEP))
+        batch, first = [], 0
+        try:
+            for frame in view.episode.iter_video(path, size):
+                batch.append(frame)
+                if len(batch) == BATCH:
+                    yield first, np.stack(batch), 1
+                    first, batch = first + BATCH, []
+                if first + len(batch) >= n:
+                    break
+        except MemoryError:
+            raise
+        except Exception as exc:  # a corrupt packet: C101
+            yield first + len(batch), exc, 0
+            return
+        if batch:
+            yield first, np.stack(batch), 1
+        if first + len(batch) < n:
+            yield first + len(batch), ValueError(
+                f"decoded {first + len(batch)} of the {n} frames the video's index lists"), 0
+        return
+    for s in starts:
+        stop = min(n, s + BATCH) if view.deep else s + 1
+        try:
+            frames = view.episode.read_slice(path, s, stop)
+        except MemoryError:
+            raise
+        except Exception as exc:  # a corrupt packet or chunk: C101 (video) / F105 (HDF5)
+            yield s, exc, 0
+            return
+        yield s, frames, LUMA_STEP
 
 
 def scan(view: EpisodeView, path: str) -> Scan:
@@ -117,16 +159,11 @@ def scan(view: EpisodeView, path: str) -> Scan:
     same = threshold(view, "frozen_diff")
     error = error_frame = None
     prev = None
-    for s in starts:
-        stop = min(n, s + BATCH) if view.deep else s + 1
-        try:
-            frames = view.episode.read_slice(path, s, stop)
-        except MemoryError:
-            raise
-        except Exception as exc:  # a corrupt packet or chunk: C101 (video) / F105 (HDF5)
-            error, error_frame = f"{type(exc).__name__}: {exc}", s
+    for s, frames, step in _batches(view, path, starts, n):
+        if isinstance(frames, BaseException):
+            error, error_frame = f"{type(frames).__name__}: {frames}", s
             break
-        luma = _luma(frames)
+        luma = _luma(frames, step)
         means.append(luma.mean(axis=(1, 2)))
         spreads.append(luma.std(axis=(1, 2)))
         done.append(np.arange(s, s + len(luma)))

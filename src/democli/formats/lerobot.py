@@ -615,6 +615,19 @@ class LeRobotEpisode(Episode):
     def video_keys(self) -> list[str]:
         return sorted(self._videos)
 
+    def iter_video(self, path: str, size: tuple[int, int] | None = None):
+        """This episode's frames of a video-backed key in one decoding pass, RGB, resized to
+        ``size`` = (H, W) by the decoder's scaler when given (the checks look at small frames)."""
+        from democli.formats.video import decode
+
+        file, index, (t0, t1) = self.video_segment(path)
+        first, stop = index.segment(t0, t1)
+        if stop <= first:
+            return
+        times = index.times[first:stop]
+        for _t, frame in decode(file, float(times[0]), float(times[-1]) + index.frame_s, size=size):
+            yield frame
+
     def _decode_video(self, name: str, start: int, stop: int) -> np.ndarray:
         """Frames [start, stop) of this episode from its video, decoded with PyAV (threaded)."""
         from democli.formats.video import VideoError, decode

@@ -128,6 +128,9 @@ class BoundEpisode(Episode):
     def video_segment(self, path: str):
         return self.inner.video_segment(self._whole(path))
 
+    def iter_video(self, path: str, size=None):
+        return self.inner.iter_video(self._whole(path), size)
+
     def video_keys(self) -> list[str]:
         inner = set(getattr(self.inner, "video_keys", lambda: [])())
         return sorted(p for p in self.arrays if self._whole(p) in inner)
