@@ -289,14 +289,12 @@ def test_lerobot_videos_decode_under_deep(tmp_path):
     run = RunOptions(workers=1, cache_dir=None)
     report = validate(folder, contract=CONTRACT, select=("F1",), deep=True, run=run).report
     assert report["findings"] == []
-    # A video cut short: the last episode's frames cannot be read (F105), and its container
-    # index shows which rows have no frame (C103), without decoding.
+    # A video cut short: its container index shows which rows of the last episode have no
+    # frame (C103); the frames it holds decode (no C101), and F105 leaves videos to C101.
     write_video(folder / "videos" / "observation.image" / "chunk-000" / "file-000.mp4", frames=700, fps=30)
-    report = validate(folder, contract=CONTRACT, select=("F105", "C103"), deep=True, run=run).report
-    assert [(f["code"], f["episode"]) for f in report["findings"]] == [("C103", "episode_000002"),
-                                                                       ("F105", "episode_000002")]
-    assert "holds 101 frames of episode_000002" in report["findings"][1]["message"]
-    assert report["findings"][0]["frames"][0] == 101
+    report = validate(folder, contract=CONTRACT, select=("F105", "C1"), deep=True, run=run).report
+    assert [(f["code"], f["episode"], f["frames"]) for f in report["findings"]] == [
+        ("C103", "episode_000002", [101, 299])]
 
 
 # ------------------------------------------------------------------ LeRobot: damaged inputs

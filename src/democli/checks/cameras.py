@@ -292,7 +292,8 @@ def frozen(view: EpisodeView):
     against the first frame, not the previous one, so a slow drift does not pass for still and
     a lossy encoder's noise on a repeated frame does not break the run); moving means a state
     or action dimension travels over 5% of its range in the episode during the run, so an idle
-    robot in a still scene is not frozen. One finding per run, with its frame range.
+    robot in a still scene is not frozen. One finding per run, with its frame range. A camera
+    that is one constant picture throughout (no sensor noise: an unused slot) is V202's.
     """
     import numpy as np
 
@@ -300,7 +301,7 @@ def frozen(view: EpisodeView):
     same = threshold(view, "frozen_diff")
     for path in cameras(view):
         s = scan(view, path)
-        if s.change is None or not len(s.change):
+        if s.change is None or not len(s.change) or _placeholder(s):
             continue
         mask = np.zeros(view.episode.arrays[path].frames, dtype=bool)
         mask[s.indices] = s.change < same
@@ -317,6 +318,12 @@ def _runs(mask):
     from democli.checks.base import runs
 
     return runs(mask)
+
+
+def _placeholder(s: Scan) -> bool:
+    """One constant picture in every decoded frame: an unused camera slot (zeros, a fixed
+    value), which V202 names once for the dataset; a real camera, even capped, shows noise."""
+    return bool(len(s.mean)) and not s.spread.any() and bool((s.mean == s.mean[0]).all())
 
 
 def _bad_frames(view: EpisodeView, path: str, bad_of) -> np.ndarray:
@@ -342,8 +349,8 @@ def blank_frames(view: EpisodeView):
     black, flat, high = threshold(view, "black_luma"), threshold(view, "blank_spread"), threshold(view, "saturated_luma")
     for path in cameras(view):
         s = scan(view, path)
-        if len(s.mean) and not s.spread.any() and (s.mean == s.mean[0]).all():
-            continue  # one constant picture throughout: a placeholder slot, V202's (a real camera has noise)
+        if _placeholder(s):
+            continue
         mask = _bad_frames(view, path, lambda s: (s.mean < black) | ((s.spread < flat) & (s.mean <= high)))
         yield from run_hits(path, mask, lambda a, b, path=path, s=s: (
             f"{path}: {frames_text(a, b)} are black or blank (luminance mean "

@@ -70,9 +70,12 @@ def read_error(view: EpisodeView):
     """A dataset exists but reading it fails (a corrupt chunk, a decompression error).
 
     The file opens and lists its keys, so only reading every array finds this; with
-    ``--deep`` the image chunks are decompressed frame by frame too.
+    ``--deep`` the image chunks are decompressed frame by frame too. A camera stored as video
+    is C101's (decoded once there).
     """
     for path in sorted(view.episode.arrays):
+        if view.episode.arrays[path].compression == "video":
+            continue  # a video-backed camera's decoding is C101's (one pass, in checks/cameras.py)
         if view.is_image(path):
             if view.deep and path not in view.read_errors:
                 try:
