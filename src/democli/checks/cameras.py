@@ -12,6 +12,7 @@ episode. Thresholds live in the contract's ``quality.cameras`` (defaults in
 
 from __future__ import annotations
 
+import hashlib
 import weakref
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -84,6 +85,7 @@ class Scan:
                                # still run it extends (inf where a new picture starts)
     error: str | None = None   # decoding stopped here: C101
     error_frame: int | None = None
+    digests: list[str] | None = None  # --deep video: a digest per decoded (scaled) frame, for V202
 
 
 def _luma(frames: np.ndarray, step: int = LUMA_STEP) -> np.ndarray:
@@ -159,10 +161,13 @@ def scan(view: EpisodeView, path: str) -> Scan:
     same = threshold(view, "frozen_diff")
     error = error_frame = None
     prev = None
+    digests: list[str] | None = [] if view.deep and path in video_keys(view) else None
     for s, frames, step in _batches(view, path, starts, n):
         if isinstance(frames, BaseException):
             error, error_frame = f"{type(frames).__name__}: {frames}", s
             break
+        if digests is not None:
+            digests.extend(hashlib.blake2b(f.tobytes(), digest_size=8).hexdigest() for f in frames)
         luma = _luma(frames, step)
         means.append(luma.mean(axis=(1, 2)))
         spreads.append(luma.std(axis=(1, 2)))
@@ -175,7 +180,7 @@ def scan(view: EpisodeView, path: str) -> Scan:
                 changes.append(d)
     cat = (lambda xs: np.concatenate(xs) if xs else np.zeros(0))
     result = Scan(cat(done).astype(int), cat(means), cat(spreads), np.asarray(changes) if view.deep else None,
-                  error, error_frame)
+                  error, error_frame, digests)
     cache[key] = result
     return result
 

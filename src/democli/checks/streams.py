@@ -14,6 +14,10 @@ def _digests(view: EpisodeView, path: str) -> list[str] | None:
     found = cheap(path) if cheap is not None else None
     if found is not None or not view.deep:
         return found
+    if view.episode.arrays[path].compression == "video":  # the camera checks' one decoding pass
+        from democli.checks.cameras import scan
+
+        return scan(view, path).digests
     out = []
     for batch in view.episode.iter_frames(path):
         for frame in np.asarray(batch):
@@ -49,7 +53,7 @@ def constant_stream(view: EpisodeView):
     camera that delivered one frame and froze looks healthy in each episode; a policy given it
     as input learns nothing from it and wastes capacity. Frames are compared by the digest of
     their stored bytes when the reader has them cheaply (encoded RLDS images); otherwise only
-    with ``--deep``.
+    with ``--deep`` (a video's frames by the digest of their decoded, 4× scaled-down pixels).
     """
     partial = {}
     for group in ("observations",):
