@@ -1,0 +1,189 @@
+"""Video-backed cameras: read like any other key, carried through a version, exported, checked."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import CONTRACT, shared_data
+from democli.formats import open_episode, open_input
+from democli.infer import infer_contract
+from democli.pipeline import RunOptions
+from democli.pipeline.export import export
+from democli.pipeline.normalize import normalize
+from democli.pipeline.split import split
+from democli.pipeline.validate import validate
+
+DOBOT = "lerobot/dobot_cr5_v21"
+RUN = RunOptions(workers=1, cache_dir=None)
+
+
+def _chain(src: Path, contract: Path, tmp: Path) -> Path:
+    validate(src, contract=contract, out=tmp / "v1", run=RUN)
+    split(tmp / "v1", out=tmp / "v2", ratios="train=0.5,val=0.25,test=0.25", run=RUN)
+    normalize(tmp / "v2", out=tmp / "v3", run=RUN)
+    return tmp / "v3"
+
+
+@pytest.fixture(scope="module")
+def video_lerobot(tmp_path_factory) -> Path:
+    """A LeRobot v3.0 dataset whose two cameras are h264 videos (4 synthetic episodes)."""
+    from democli.synth import synthesize
+
+    tmp = tmp_path_factory.mktemp("videods")
+    synthesize(tmp / "raw", episodes=4, seed=5, faults="none")
+    version = _chain(tmp / "raw", CONTRACT, tmp)
+    export(version, to="lerobot", out=tmp / "lr", video=True, codec="h264", run=RUN)
+    return tmp / "lr"
+
+
+def _inferred(src: Path, tmp: Path) -> Path:
+    text = infer_contract(src).text
+    path = tmp / "c.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_infer_names_the_video_source(video_lerobot, tmp_path):
+    text = _inferred(video_lerobot, tmp_path).read_text()
+    assert 'source: "video:observation.images.wrist"' in text
+    assert 'source: "video:observation.images.external"' in text
+
+
+def test_video_backed_cameras_export_to_lerobot_and_rlds(video_lerobot, tmp_path):
+    """The chain from a video-backed input exports its cameras: the PNG frames of the LeRobot
+    export are the source video's decoded frames, bit for bit."""
+    contract = _inferred(video_lerobot, tmp_path)
+    version = _chain(video_lerobot, contract, tmp_path)
+    assert sorted(p.name for p in (version / "sources" / "videos").iterdir()) == [
+        "observation.images.external", "observation.images.wrist"]
+    out = export(version, to="lerobot", out=tmp_path / "e1", run=RUN)
+    assert out.episodes == 4
+    rlds = export(version, to="rlds", out=tmp_path / "e2", run=RUN)
+    assert rlds.episodes == 4
+
+    src = open_input(video_lerobot)
+    exported = open_input(tmp_path / "e1")
+    for ref_src, ref_out in zip(src.refs, exported.refs):
+        a = open_episode(src.root, ref_src).read("observations/images.wrist")
+        out_ep = open_episode(exported.root, ref_out)
+        (key,) = [k for k in out_ep.arrays if k.endswith("images.wrist")]
+        b = out_ep.read(key)
+        assert a.shape == b.shape and a.dtype == np.uint8
+        assert np.array_equal(a, b)
+
+
+def test_real_dobot_version_carries_its_videos(tmp_path):
+    """The real AV1 sample: validate -o links every video into sources/, and the version's
+    episodes decode their camera there (the export used to fail with KeyError on it)."""
+    data = shared_data(DOBOT)
+    contract = _inferred(data, tmp_path)
+    validate(data, contract=contract, out=tmp_path / "v1", run=RunOptions(workers=2, cache_dir=None))
+    videos = sorted((tmp_path / "v1" / "sources" / "videos").rglob("*.mp4"))
+    assert len(videos) == 10
+    inp = open_input(tmp_path / "v1")
+    from democli.contract import load_contract
+
+    c = load_contract(tmp_path / "v1" / "contract.yaml")
+    ep = open_episode(inp.root, inp.refs[3], c)
+    key = "observations/images.top"
+    assert ep.arrays[key].shape == (209, 480, 640, 3)
+    times = ep.frame_times(key)
+    assert len(times) == 209 and np.allclose(np.diff(times), 0.1)
+    frames = ep.read_slice(key, 200, 209)
+    assert frames.shape == (9, 480, 640, 3) and frames.dtype == np.uint8
+
+
+def test_untouched_real_video_stays_quiet(tmp_path):
+    """The real AV1 episodes (their rows put on the video's 10 Hz clock): no C finding at either
+    cost level, while the sample's own capture times are C102 on every episode."""
+    from camera_samples import KEY, contract_for, dobot_copy, validate_cameras
+
+    folder = dobot_copy(tmp_path, (0, 5))
+    contract = contract_for(folder, tmp_path)
+    for deep in (False, True):
+        assert validate_cameras(folder, contract, deep)["findings"] == []
+    original = validate_cameras(shared_data(DOBOT), contract, False)["findings"]
+    assert {(f["code"], f["key"]) for f in original} == {("C102", KEY)}
+    assert {f["episode"] for f in original} == {f"episode_{i:06d}" for i in range(10)}
+
+
+def test_hdf5_image_stream_black_second(tmp_path):
+    """The content rules see HDF5 image streams too: a black second in the wrist camera of a
+    canonical episode is C202 on exactly those frames; the clean episodes stay quiet."""
+    import h5py
+
+    from democli.synth import synthesize
+
+    synthesize(tmp_path / "raw", episodes=3, seed=3, faults="none")
+    episode = tmp_path / "raw" / "episode_000001.h5"
+    with h5py.File(episode, "r+") as f:
+        images = f["observations/image_wrist"]
+        images[20:30] = np.zeros((10,) + images.shape[1:], dtype=images.dtype)
+    for deep in (False, True):
+        report = validate(tmp_path / "raw", contract=CONTRACT, select=("C",), deep=deep, run=RUN).report
+        got = [(f["code"], f["episode"], f["key"], f["frames"]) for f in report["findings"]]
+        if deep:
+            assert got == [("C202", "episode_000001", "observations/image_wrist", [20, 29])]
+        else:  # the sample may or may not land in the black second; nothing else may fire
+            assert all(g[0] == "C202" and 20 <= g[3][0] <= g[3][1] <= 29 for g in got)
+
+
+def _version_of_real_video(tmp_path: Path, episodes=(0, 5)) -> Path:
+    from camera_samples import contract_for, dobot_copy
+
+    folder = dobot_copy(tmp_path, episodes)
+    contract = contract_for(folder, tmp_path)
+    validate(folder, contract=contract, out=tmp_path / "v1", run=RUN)
+    split(tmp_path / "v1", out=tmp_path / "v2", ratios="train=1,val=0,test=0", run=RUN)
+    normalize(tmp_path / "v2", out=tmp_path / "v3", run=RUN)
+    return tmp_path / "v3"
+
+
+def test_lerobot_to_lerobot_copies_the_encoded_video(tmp_path):
+    """The real AV1 episodes (on the 10 Hz clock) exported to LeRobot with --video: the packets
+    are copied, so every decoded frame of the export equals the source's bit for bit, and the
+    export's episodes point at their segments."""
+    from camera_samples import KEY, VIDEO, decoded
+
+    version = _version_of_real_video(tmp_path)
+    result = export(version, to="lerobot", out=tmp_path / "e", video=True, run=RUN)
+    assert result.episodes == 2
+    out = open_input(tmp_path / "e")
+    info = json.loads((tmp_path / "e" / "meta" / "info.json").read_text())
+    (feature,) = [k for k, v in info["features"].items() if v["dtype"] == "video"]
+    assert info["features"][feature]["info"]["video.codec"] == "av1"
+    src = tmp_path / "dobot"
+    for ref, index in zip(out.refs, (0, 5)):
+        ep = open_episode(out.root, ref)
+        (key,) = [k for k in ep.arrays if k.endswith("images.top")]
+        assert np.array_equal(ep.read(key), np.stack(decoded(src / VIDEO.format(index))))
+        assert len(ep.frame_times(key)) == ep.arrays[key].frames
+    assert KEY
+
+
+def test_stream_copy_refused_with_a_reason_when_the_codec_differs(tmp_path):
+    """--codec h264 over an AV1 source: re-encoded, and the plan names why."""
+    from democli.exporters import Job
+    from democli.exporters.video import copy_plan
+
+    version = _version_of_real_video(tmp_path, (5,))
+    from democli.contract import load_contract
+    from democli.exporters.vectors import layout_of
+
+    contract = load_contract(version / "contract.yaml")
+    inp = open_input(version)
+    layout = layout_of(contract)
+    job = Job(inp.root, contract, layout, "x", [], {r.id: r for r in inp.refs}, {}, video=True, codec="h264")
+
+    class Info:
+        id = inp.refs[0].id
+
+    plan = copy_plan(job, layout.images[0][0], [Info()])
+    assert plan.codec is None and plan.reason == (
+        "episode_000005: observations/images.top is av1, --codec h264 asks for another codec")
+    job.codec = "libsvtav1"
+    assert copy_plan(job, layout.images[0][0], [Info()]).reason is None
