@@ -27,7 +27,7 @@ def dup_folder(tmp_path_factory):
 def test_finds_every_injected_duplicate_and_no_hard_negative(dup_folder):
     folder, truth = dup_folder
     result = dedup(folder, run=RUN)
-    found = {f["episode"]: (f["twin"], f["code"]) for f in result.report["findings"]}
+    found = {p["episode"]: (p["twin"], p["code"]) for p in result.report["dedup"]["pairs"]}
     assert found == {copy: (orig, "Q301" if kind == "exact" else "Q302") for copy, (orig, kind) in truth.items()}
     removed = {r["episode"]: r["kept"] for r in result.removed}
     assert removed == {copy: orig for copy, (orig, _) in truth.items()}
@@ -51,7 +51,7 @@ def test_against_never_removes_the_other_dataset(dup_folder, tmp_path):
         shutil.copy(folder / f"{name}.h5", old / f"{name}.h5")
     before = snapshot(old)
     result = dedup(new, against=old, run=RUN)
-    assert {f["episode"]: (f["twin"], f["code"]) for f in result.report["findings"]} == {
+    assert {p["episode"]: (p["twin"], p["code"]) for p in result.report["dedup"]["pairs"]} == {
         "zz_exact_0": ("ep_001", "Q304"), "zz_near_0": ("ep_010", "Q304")}
     assert {r["episode"] for r in result.removed} == {"zz_exact_0", "zz_near_0"}
     assert snapshot(old) == before
@@ -163,7 +163,9 @@ def test_cli_exit_codes_json_report_and_existing_out(tmp_path):
     report = json.loads(res.stdout)
     assert report["stage"] == "dedup" and report["counts"] == {"Q301": 1}
     (finding,) = report["findings"]
-    assert (finding["episode"], finding["twin"], finding["distance"]) == ("zz_exact_0", "ep_001", 0.0)
+    assert set(finding) == {"code", "severity", "episode", "key", "frames", "message"}  # DESIGN §5's keys
+    (pair,) = report["dedup"]["pairs"]
+    assert (finding["episode"], pair["twin"], pair["distance"]) == ("zz_exact_0", "ep_001", 0.0)
     # With -o: exit 0 whatever was found; an existing OUT is refused (exit 2) unless --force.
     validate(folder, out=tmp_path / "v1", run=RUN)
     out = tmp_path / "v2"

@@ -265,7 +265,7 @@ def test_a_raw_folders_link_out_is_read_with_follow_symlinks(raw_with_link, stag
     assert "symbolic link" not in r.output
     assert report["episodes"]["checked"] == 5
     if stage == "dedup":  # read: it is an exact duplicate of episode_000002
-        assert [(f["code"], f["episode"], f["twin"]) for f in report["findings"]] == \
+        assert [(p["code"], p["episode"], p["twin"]) for p in report["dedup"]["pairs"]] == \
             [("Q301", "episode_000004", "episode_000002")]
     if stage == "split":
         assert sum(report["split"]["counts"].values()) == 5

@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-from democli.checks.base import REGISTRY, Finding, Rule, Selection, parse_codes
+from democli.checks.base import REGISTRY, Finding, Rule, Selection, emit, parse_codes
 
 # Every rule module registers its rules on import; helpers (base, view, smoothing) register none.
 for _module in sorted(m.name for m in pkgutil.iter_modules(__path__)):
@@ -53,5 +53,5 @@ def finish_dataset(merged: dict[str, object], contract) -> list[Finding]:
     return out
 
 
-__all__ = ["REGISTRY", "Finding", "Rule", "Selection", "parse_codes", "EpisodeView", "run_rules",
+__all__ = ["REGISTRY", "Finding", "Rule", "Selection", "emit", "parse_codes", "EpisodeView", "run_rules",
            "finish_dataset", "merge_partials", "episode_rules", "dataset_rules"]

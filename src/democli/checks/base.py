@@ -63,6 +63,12 @@ class Rule:
     def doc(self) -> str:
         return inspect.cleandoc(self.func.__doc__ or "")
 
+    def finding(self, message: str, *, episode: str | None = None, key: str | None = None,
+                frames: tuple[int, int] | None = None) -> dict[str, Any]:
+        """This rule's finding (DESIGN §5's keys) at its registered severity; the stage's
+        Selection then applies the contract's ``rules:`` and --select/--ignore."""
+        return Finding(self.code, self.severity, episode, key, frames, message).to_dict()
+
 
 REGISTRY: dict[str, Rule] = {}
 _NAMES: set[str] = set()
@@ -79,6 +85,12 @@ def _register(rule: Rule) -> None:
         raise ValueError(f"rule {rule.code} has no docstring")
     REGISTRY[rule.code] = rule
     _NAMES.add(rule.name)
+
+
+def emit(code: str, message: str, *, episode: str | None = None, key: str | None = None,
+         frames: tuple[int, int] | None = None) -> dict[str, Any]:
+    """A finding of the registered rule ``code``: the one way a stage makes a finding."""
+    return REGISTRY[code].finding(message, episode=episode, key=key, frames=frames)
 
 
 def rule(code: str, name: str, severity: str, *, pixels: bool = False):
@@ -162,6 +174,15 @@ class Selection:
             return None
         sev = self.overrides.get(code, REGISTRY[code].severity)
         return None if sev == "off" else sev
+
+    def keep(self, findings: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+        """Finding dicts that stay on, at their effective severity, in the order given."""
+        out = []
+        for f in findings:
+            sev = self.severity(f["code"])
+            if sev is not None:
+                out.append(f if sev == f["severity"] else {**f, "severity": sev})
+        return out
 
     def apply(self, findings: Iterable[Finding]) -> list[Finding]:
         out = []

@@ -44,6 +44,107 @@ class RunOptions:
     progress: Progress | None = None
     # Read episode files that are symbolic links to outside the input (DVC, git-annex, NAS).
     follow_symlinks: bool = False
+    # --select / --ignore: which rules the report keeps (with the contract's rules:), every stage.
+    select: tuple[str, ...] = ()
+    ignore: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Removal:
+    """One episode a stage removed, as every removed.json lists it (DESIGN §2)."""
+
+    episode: str
+    reason: str  # "finding" (clean), "duplicate" (dedup), "failure" | "score" (filter)
+    message: str
+    codes: tuple[str, ...] = ()
+    kept: str | None = None  # dedup: the copy that stays
+    distance: float | None = None  # dedup: DTW distance to it
+    score: float | None = None  # filter, dedup --keep best: the composite score
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"episode": self.episode, "reason": self.reason, "codes": list(self.codes), "message": self.message,
+                "kept": self.kept, "distance": self.distance, "score": self.score, "metrics": dict(self.metrics)}
+
+
+def removed_sidecar(stage: str, removed) -> dict[str, Any]:
+    """removed.json of a stage: its Removals in episode order."""
+    rows = [r.to_dict() if isinstance(r, Removal) else r for r in removed]
+    return {"stage": stage, "removed": rows}
+
+
+def failed(ref: EpisodeRef, failure: Failure) -> dict[str, Any]:
+    """The result of an episode whose worker failed (crashed, timed out, out of memory, refused
+    link), for every stage: ``read_failures`` turns these into F106 findings."""
+    return {"id": ref.id, "error": failure.message, "kind": failure.kind}
+
+
+def read_failures(results, consequence: str) -> list[dict[str, Any]]:
+    """One F106 finding per failed result, saying what the stage did with the episode instead."""
+    from democli.checks import emit
+
+    return [emit("F106", f"reading the episode failed: {r['error']}; {consequence}", episode=r["id"])
+            for r in results if r.get("error")]
+
+
+def selection(contract: Contract | None, run: RunOptions):
+    """The contract's rules: and the run's --select/--ignore, applied once to every stage's report."""
+    from democli.checks import Selection
+
+    return Selection(run.select, run.ignore, dict(contract.rules) if contract is not None else {})
+
+
+def stage_report(stage: str, contract: Contract | dict | None, checked: int, findings,
+                 run: RunOptions | None = None, **sections: Any) -> dict[str, Any]:
+    """DESIGN §5's report of a stage: its findings after the selection, counted; ``sections``
+    are the stage's own keys (``filter``, ``split``, ...)."""
+    info = contract.info() if isinstance(contract, Contract) else contract or {
+        "name": "(none)", "version": "-", "sha256": None}
+    kept = selection(contract if isinstance(contract, Contract) else None, run or RunOptions()).keep(
+        f.to_dict() if hasattr(f, "to_dict") else f for f in findings)
+    counts: dict[str, int] = {}
+    for f in kept:
+        counts[f["code"]] = counts.get(f["code"], 0) + 1
+    errs = {f["episode"] for f in kept if f["episode"] and f["severity"] == "error"}
+    warns = {f["episode"] for f in kept if f["episode"] and f["severity"] == "warning"}
+    return {"democli": __version__, "stage": stage, "contract": info,
+            "episodes": {"checked": checked, "with_errors": len(errs), "with_warnings": len(warns)},
+            "counts": dict(sorted(counts.items())), "findings": kept, **sections}
+
+
+def check_output(input_path: Path | None, out: Path | None, option: str = "-o") -> None:
+    """Refuse an output that is the input, inside it, or a version the input descends from
+    (symbolic links resolved first): writing there would modify what the user gave, or loop the
+    lineage. Every writer calls this before it writes anything."""
+    if out is None or input_path is None:
+        return
+    src, dst = Path(input_path).resolve(), Path(out).resolve()
+    if dst == src or src in dst.parents:
+        raise UsageError(f"{option} {out} is inside the input {input_path}; nothing is written into the input",
+                         hint="write it beside the input, e.g. -o build/01-validate")
+    for ancestor in _lineage(src):
+        if dst == ancestor or ancestor in dst.parents:
+            raise UsageError(f"{option} {out} is {ancestor.name}, a version {input_path} was made from; "
+                             "replacing it would break the lineage",
+                             hint="write the new version beside it, e.g. under another name")
+
+
+def _lineage(root: Path) -> list[Path]:
+    """The resolved folders of root's parent versions, nearest first (a loop or a damaged manifest ends it)."""
+    seen: list[Path] = []
+    current = root
+    while current.is_dir() and (current / MANIFEST).is_file() and len(seen) < 1000:
+        try:
+            parent = read_manifest(current).get("parent")
+        except DemocliError:
+            break
+        if not isinstance(parent, dict) or not isinstance(parent.get("path"), str):
+            break
+        current = (current / parent["path"]).resolve()
+        if current in seen or current == root:
+            break
+        seen.append(current)
+    return seen
 
 
 @dataclass(frozen=True)
@@ -239,6 +340,39 @@ def carried_sidecars(inp: Input) -> dict[str, bytes]:
         if rel in CARRIED or top in CARRIED_DIRS:
             out[rel] = (inp.root / rel).read_bytes()
     return out
+
+
+def open_stage(stage: str, input_path: Path, out: Path | None, *, contract: Path | None, new_contract: bool,
+               run: RunOptions, input_format: str = "auto", version_needed: bool = True,
+               contract_optional: bool = False) -> tuple[Input, ResolvedContract | None]:
+    """What every stage does first: refuse an -o inside the input or its lineage, open the input,
+    require a version folder when it writes one, and resolve the contract (``contract_optional``:
+    a raw folder without one gives None)."""
+    from democli.formats import open_input
+
+    check_output(input_path, out)
+    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
+    if out is not None and version_needed:
+        require_version(inp, stage)
+    try:
+        resolved = resolve_contract(inp, contract, new_contract, Path(input_path))
+    except UsageError:
+        if not contract_optional or contract is not None or inp.manifest is not None:
+            raise
+        return inp, None
+    _check_rule_overrides(resolved)
+    return inp, resolved
+
+
+def _check_rule_overrides(resolved: ResolvedContract) -> None:
+    from democli.checks import REGISTRY
+    from democli.errors import ContractError
+
+    c = resolved.contract
+    for code in c.rules:
+        if code not in REGISTRY:
+            raise ContractError(f"no rule {code}", path=resolved.source, line=c.line_of(f"rules.{code}"),
+                                field=f"rules.{code}", hint="democli rules lists the codes")
 
 
 def require_version(inp: Input, stage: str) -> None:

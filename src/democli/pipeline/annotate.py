@@ -22,20 +22,11 @@ from democli.annotations.agreement import agreement as measure_agreement
 from democli.checks.view import EpisodeView
 from democli.contract import AnnotationSpec, Contract
 from democli.errors import InputError, UsageError
-from democli.executors import Failure
-from democli.formats import Input, open_episode, open_input
+from democli.formats import Input, open_episode
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (
-    RunOptions,
-    VersionPlan,
-    carried_sidecars,
-    parent_ref,
-    require_version,
-    resolve_contract,
-    run_map,
-    write_version,
-)
-from democli.pipeline.split import base_report, same_episodes_plan
+from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, check_output, failed, open_stage,
+                              parent_ref, read_failures, require_version, run_map, stage_report, write_version)
+from democli.pipeline.split import same_episodes_plan
 from democli.version import sha256_file
 
 AUTO_BY = "democli annotate auto"
@@ -113,16 +104,6 @@ def propose(ctx: AutoContext, ref: EpisodeRef) -> dict[str, Any]:
         return {**out, "success": verdict, "segments": segments, "evidence": evidence, "tests": tests}
 
 
-def _failed(ref: EpisodeRef, failure: Failure) -> dict:
-    return {"id": ref.id, "error": failure.message}
-
-
-def _read_failures(results: list[dict]) -> list[dict]:
-    return [{"code": "F106", "severity": "error", "episode": r["id"], "key": None, "frames": None,
-             "message": f"reading the episode failed: {r['error']}; its annotation is unchanged"}
-            for r in sorted(results, key=lambda r: r["id"]) if r.get("error")]
-
-
 def _write(inp: Input, out: Path, resolved, command: str, options: dict, docs: dict[str, dict],
            report: dict, run: RunOptions) -> list[Path]:
     episodes_m, files = same_episodes_plan(inp)
@@ -137,10 +118,10 @@ def _write(inp: Input, out: Path, resolved, command: str, options: dict, docs: d
 
 def _open(input_path: Path, out: Path | None, contract: Path | None, new_contract: bool, stage: str,
           needs_version: bool = False):
-    inp = open_input(Path(input_path), "auto")
-    if out is not None or needs_version:
+    inp, resolved = open_stage(stage, input_path, out, contract=contract, new_contract=new_contract,
+                               run=RunOptions())
+    if needs_version:
         require_version(inp, stage)
-    resolved = resolve_contract(inp, contract, new_contract)
     return inp, resolved
 
 
@@ -151,7 +132,7 @@ def auto(input_path: Path, *, out: Path | None = None, contract: Path | None = N
     inp, resolved = _open(input_path, out, contract, new_contract, "annotate auto")
     c = resolved.contract
     spec = spec_of(c)
-    results = run_map(propose, AutoContext(str(inp.root), c, spec), list(inp.refs), run, _failed)
+    results = run_map(propose, AutoContext(str(inp.root), c, spec), list(inp.refs), run, failed)
     docs: dict[str, dict] = {}
     unsegmented: list[dict] = []
     counts = {"success": 0, "failure": 0, "unknown": 0, "segmented": 0}
@@ -169,9 +150,10 @@ def auto(input_path: Path, *, out: Path | None = None, contract: Path | None = N
             counts["segmented"] += 1
         else:
             unsegmented.append({"episode": r["id"], "reason": r["evidence"].get("reason")})
-    report = base_report("annotate", c, len(results), _read_failures(results))
-    report["annotate"] = {"mode": "auto", "proposals": counts, "unsegmented": unsegmented,
-                          "subtasks": list(spec.subtasks)}
+    report = stage_report("annotate", c, len(results),
+                          read_failures(sorted(results, key=lambda r: r["id"]), "its annotation is unchanged"), run,
+                          annotate={"mode": "auto", "proposals": counts, "unsegmented": unsegmented,
+                                    "subtasks": list(spec.subtasks)})
     result = AnnotateResult(report, docs)
     if out is not None:
         result.out = Path(out)
@@ -214,7 +196,7 @@ def import_label_studio(input_path: Path, export_file: Path, *, out: Path | None
     if adjudicator is not None and not any(adjudicator in parsed[e] for e in parsed):
         raise UsageError(f"--adjudicator {adjudicator}: no annotation in {export_file} is by them",
                          hint="annotators are named by their email, or user_ID without one")
-    report = base_report("annotate", resolved.contract, len(docs), [])
+    report = stage_report("annotate", resolved.contract, len(docs), [])
     set_by: dict[str, int] = {}
     for d in docs.values():
         key = (d.get("success") or {}).get("set_by") or "none"
@@ -245,7 +227,7 @@ def agreement(input_path: Path, *, contract: Path | None = None, new_contract: b
     figures = measure_agreement(docs, tol)
     raw = figures["success"]["raw_agreement"]
     passed = raw is not None and raw >= need
-    report = base_report("annotate", resolved.contract, len(docs), [])
+    report = stage_report("annotate", resolved.contract, len(docs), [])
     report["agreement"] = {**figures, "min_agreement": need, "passed": passed}
     return AgreementResult(report, figures, need, passed)
 
@@ -285,6 +267,7 @@ def export_label_studio(input_path: Path, *, out: Path, url_prefix: str = "/data
     from democli.pipeline.export import EXPORT_MANIFEST, _Output, _sidecar
 
     run = run or RunOptions()
+    check_output(input_path, out)
     inp, resolved = _open(input_path, None, contract, new_contract, "annotate export")
     c = resolved.contract
     spec = spec_of(c)
@@ -298,7 +281,7 @@ def export_label_studio(input_path: Path, *, out: Path, url_prefix: str = "/data
 
         check_encoder()
     results = run_map(render, VideoContext(str(inp.root), c, cameras, c.control_hz, video), list(inp.refs),
-                      run, _failed)
+                      run, failed)
     broken = [r for r in results if r.get("error")]
     if broken:
         raise InputError(f"episode {broken[0]['id']} cannot be read: {broken[0]['error']}",
@@ -323,7 +306,7 @@ def export_label_studio(input_path: Path, *, out: Path, url_prefix: str = "/data
                                         "cameras": list(cameras), "fps": c.control_hz, "video": video,
                                         "url_prefix": url_prefix, "episodes": len(tasks)})
         output.commit()
-    report = base_report("annotate", c, len(tasks), [])
+    report = stage_report("annotate", c, len(tasks), [])
     report["annotate"] = {"mode": "export", "format": "label-studio", "tasks": len(tasks),
                           "videos": sum(1 for r in results if r.get("video") is not None)}
     result = AnnotateResult(report, {})

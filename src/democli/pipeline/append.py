@@ -7,14 +7,14 @@ later ``split`` keeps every existing assignment and assigns only the new groups.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from democli.errors import InputError, UsageError
 from democli.formats import open_input
-from democli.pipeline import RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version, \
-    resolve_contract, write_version
+from democli.pipeline import RunOptions, VersionPlan, carried_sidecars, check_output, open_stage, parent_ref, \
+    write_version
 from democli.pipeline.validate import validate
 
 
@@ -29,9 +29,9 @@ class AppendResult:
 def append(version: Path, batch: Path, *, out: Path, id_prefix: str = "", contract: Path | None = None,
            new_contract: bool = False, run: RunOptions | None = None) -> AppendResult:
     run = run or RunOptions()
-    base = open_input(Path(version))
-    require_version(base, "append")
-    resolved = resolve_contract(base, contract, new_contract)
+    check_output(batch, out)
+    base, resolved = open_stage("append", version, out, contract=contract, new_contract=new_contract,
+                                run=replace(run, follow_symlinks=False))
     if id_prefix and ("/" in id_prefix or "\x00" in id_prefix or id_prefix.startswith(".")):
         raise UsageError(f"--id-prefix {id_prefix!r} must be usable in a file name")
     checked = validate(Path(batch), contract=Path(resolved.source) if contract is None else contract,

@@ -12,10 +12,10 @@ from typing import Any
 from democli import __version__
 from democli.errors import UsageError
 from democli.executors import Failure
-from democli.formats import Input, open_input
+from democli.formats import Input
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
-                              resolve_contract, run_map, write_version)
+from democli.pipeline import (Removal, RunOptions, VersionPlan, carried_sidecars, open_stage, parent_ref,
+                              removed_sidecar, run_map, selection, stage_report, write_version)
 from democli.stages.clean import REPAIRS, RepairContext, drop_decision, repair_episode
 from democli.version import sha256_file
 
@@ -82,10 +82,8 @@ def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     for r in repairs:
         if r not in REPAIRS:
             raise UsageError(f"--repair: unknown repair {r!r}; choose from {', '.join(REPAIRS)}")
-    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
-    if out is not None:
-        require_version(inp, "clean")
-    resolved = resolve_contract(inp, contract, new_contract)
+    inp, resolved = open_stage("clean", input_path, out, contract=contract, new_contract=new_contract,
+                               run=run, input_format=input_format)
     report = _stored_report(inp, resolved.contract.sha256)
     checks = "reused"
     if report is None:
@@ -96,6 +94,7 @@ def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = 
 
     frames = {e["id"]: e["frames"] for e in inp.manifest["episodes"]} if inp.manifest else {}
     by_episode: dict[str, list[dict]] = {}
+    report = {**report, "findings": selection(resolved.contract, run).keep(report["findings"])}
     for f in report["findings"]:
         if f.get("episode") is not None:
             by_episode.setdefault(f["episode"], []).append(f)
@@ -126,7 +125,7 @@ def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = 
                     repaired[r["id"]] = r
         removed.sort(key=lambda r: r["episode"])
         gone = {r["episode"] for r in removed}
-        clean_report = _clean_report(report, resolved, removed, repaired, drop_on, repairs, checks)
+        clean_report = _clean_report(report, resolved, removed, repaired, drop_on, repairs, checks, run)
         result = CleanResult(clean_report, removed, None, checks)
         if out is not None:
             result.out = Path(out)
@@ -146,25 +145,16 @@ def _failure(ref: EpisodeRef, failure: Failure) -> dict:
 
 
 def _removal(episode: str, codes: list[str], message: str) -> dict[str, Any]:
-    return {"episode": episode, "reason": "finding", "codes": codes, "message": message,
-            "kept": None, "distance": None, "score": None, "metrics": {}}
+    return Removal(episode, "finding", message, tuple(codes)).to_dict()
 
 
 def _clean_report(report: dict, resolved, removed: list[dict], repaired: dict[str, dict], drop_on: str,
-                  repairs: tuple[str, ...], checks: str) -> dict[str, Any]:
-    return {
-        "democli": __version__,
-        "stage": "clean",
-        "contract": resolved.contract.info(),
-        "episodes": dict(report["episodes"]),
-        "counts": dict(report.get("counts", {})),
-        "findings": list(report["findings"]),
-        "checks": checks,
-        "drop_on": drop_on,
-        "repair": list(repairs),
-        "removed": [{"episode": r["episode"], "codes": r["codes"]} for r in removed],
-        "repaired": {eid: r["repairs"] for eid, r in sorted(repaired.items()) if r["repairs"]},
-    }
+                  repairs: tuple[str, ...], checks: str, run: RunOptions) -> dict[str, Any]:
+    return stage_report(
+        "clean", resolved.contract, report["episodes"]["checked"], report["findings"], run,
+        checks=checks, drop_on=drop_on, repair=list(repairs),
+        removed=[{"episode": r["episode"], "codes": r["codes"]} for r in removed],
+        repaired={eid: r["repairs"] for eid, r in sorted(repaired.items()) if r["repairs"]})
 
 
 def _write(inp: Input, out: Path, resolved, kept: list[EpisodeRef], repaired: dict[str, dict],
@@ -185,7 +175,7 @@ def _write(inp: Input, out: Path, resolved, kept: list[EpisodeRef], repaired: di
             episodes.append(entry)
     sidecars: dict[str, Any] = dict(carried_sidecars(inp))
     sidecars["reports/clean.json"] = report
-    sidecars["removed.json"] = {"stage": "clean", "removed": removed}
+    sidecars["removed.json"] = removed_sidecar("clean", removed)
     plan = VersionPlan("clean", options, inp.manifest["name"], resolved, episodes, files, sidecars,
                        parent_ref(inp, out))
     return write_version(out, plan, force)

@@ -9,14 +9,13 @@ from typing import Any
 
 import numpy as np
 
-from democli import __version__
-from democli.checks import REGISTRY
+from democli.checks import emit
 from democli.errors import UsageError
-from democli.executors import Failure
 from democli.formats import Input, open_input
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
-                              resolve_contract, run_map, write_version)
+from democli.pipeline import (Removal, RunOptions, VersionPlan, carried_sidecars, failed, open_stage, parent_ref,
+                              removed_sidecar, stage_report,
+                              run_map, write_version)
 from democli.pipeline.links import outside_link_findings
 from democli.stages import dedup as stage
 
@@ -47,19 +46,6 @@ def _splits(inp: Input) -> dict[str, str]:
     return out
 
 
-def _failure(ref: EpisodeRef, failure: Failure) -> dict:
-    return {"id": ref.id, "error": f"{failure.message} ({failure.kind})"}
-
-
-def _contract_info(inp: Input, contract: Path | None, new_contract: bool):
-    try:
-        return resolve_contract(inp, contract, new_contract)
-    except UsageError:
-        if contract is not None or inp.manifest is not None:
-            raise
-        return None  # a raw folder without a contract: dedup compares actions only
-
-
 def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = None,
           exact_resolution: float = 0.01, near_threshold: float = stage.NEAR_THRESHOLD,
           keep: str = "first", contract: Path | None = None, input_format: str = "auto",
@@ -70,18 +56,16 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
         raise UsageError(f"--keep must be one of {', '.join(KEEP)}; got {keep!r}")
     if not exact_resolution > 0 or not near_threshold >= 0:
         raise UsageError("--exact-resolution must be above 0 and --near-threshold 0 or more")
-    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
-    if out is not None:
-        require_version(inp, "dedup")
-    resolved = _contract_info(inp, contract, new_contract)
+    inp, resolved = open_stage("dedup", input_path, out, contract=contract, new_contract=new_contract, run=run,
+                               input_format=input_format, contract_optional=True)
     other = open_input(Path(against), "auto", follow_symlinks=run.follow_symlinks) if against is not None else None
 
     ctx = stage.FingerprintContext(str(inp.root), exact_resolution)
-    prints = run_map(stage.fingerprint, ctx, list(inp.refs), run, _failure)
+    prints = run_map(stage.fingerprint, ctx, list(inp.refs), run, failed)
     items = [("", p) for p in prints]
     if other is not None:
         octx = stage.FingerprintContext(str(other.root), exact_resolution)
-        items += [("against", p) for p in run_map(stage.fingerprint, octx, list(other.refs), run, _failure)]
+        items += [("against", p) for p in run_map(stage.fingerprint, octx, list(other.refs), run, failed)]
     usable = [(origin, p) for origin, p in items if "error" not in p]
     skipped = sorted(p["id"] for origin, p in items if "error" in p and origin == "")
     ids = [p["id"] for _, p in usable]
@@ -123,7 +107,7 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
     removed_idx = stage.resolve_duplicates(order, edges, protected)
 
     splits = _splits(inp)
-    findings = []
+    findings, pairs = [], []
     for (i, j), kind in sorted(kinds.items(), key=lambda kv: (ids[kv[0][0]], ids[kv[0][1]])):
         if protected[i] and protected[j]:
             continue
@@ -137,33 +121,25 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
             code, suffix = "Q303", f" ({ids[a]} is in {splits[ids[a]]}, {ids[b]} in {splits[ids[b]]}): split leakage"
         else:
             code, suffix = ("Q301" if kind == "exact" else "Q302"), ""
-        findings.append({"code": code, "severity": REGISTRY[code].severity, "episode": ids[a], "key": None,
-                         "frames": None, "message": f"{what} of {ids[b]}{suffix}",
-                         "twin": ids[b], "distance": round(d, 6)})
-    findings += _unread(items, inp, Path(input_path), other, against, resolved)
+        findings.append((ids[b], emit(code, f"{what} of {ids[b]}{suffix}", episode=ids[a])))
+        pairs.append({"episode": ids[a], "twin": ids[b], "code": code, "distance": round(d, 6)})
+    findings += [("", f) for f in _unread(items, inp, Path(input_path), other, against)]
     # --against's own problems (no episode of IN) first, then by episode.
-    findings.sort(key=lambda f: (f["episode"] is not None, f["episode"] or "", f["code"], f.get("twin", "")))
+    findings.sort(key=lambda tf: (tf[1]["episode"] is not None, tf[1]["episode"] or "", tf[1]["code"], tf[0]))
+    pairs.sort(key=lambda p: (p["episode"], p["code"], p["twin"]))
     removed = []
     for i, (j, d) in sorted(removed_idx.items(), key=lambda kv: ids[kv[0]]):
         kind = kinds[(min(i, j), max(i, j))] if (min(i, j), max(i, j)) in kinds else "near"
-        removed.append({"episode": ids[i], "reason": "duplicate",
-                        "codes": ["Q304" if protected[j] else ("Q301" if kind == "exact" else "Q302")],
-                        "message": f"{'exact' if kind == 'exact' else 'near'} duplicate of {ids[j]}"
-                                   + (" (--against dataset)" if protected[j] else ""),
-                        "kept": ids[j], "distance": round(d, 6),
-                        "score": round(scores[i], 6) if scores is not None else None, "metrics": {}})
-    with_errors = {f["episode"] for f in findings if f["severity"] == "error" and f["episode"] is not None}
-    with_warnings = {f["episode"] for f in findings if f["severity"] == "warning" and f["episode"] is not None}
-    counts: dict[str, int] = {}
-    for f in findings:
-        counts[f["code"]] = counts.get(f["code"], 0) + 1
-    info = resolved.contract.info() if resolved else {"name": "(none)", "version": "-", "sha256": None}
-    report = {"democli": __version__, "stage": "dedup", "contract": info,
-              "episodes": {"checked": len(inp.refs) + len(inp.outside_links), "with_errors": len(with_errors),
-                           "with_warnings": len(with_warnings)},
-              "counts": dict(sorted(counts.items())), "findings": findings,
-              "skipped": skipped, "near_threshold": near_threshold, "exact_resolution": exact_resolution,
-              "keep": keep}
+        removed.append(Removal(
+            ids[i], "duplicate", f"{'exact' if kind == 'exact' else 'near'} duplicate of {ids[j]}"
+                                 + (" (--against dataset)" if protected[j] else ""),
+            ("Q304" if protected[j] else ("Q301" if kind == "exact" else "Q302"),), kept=ids[j],
+            distance=round(d, 6), score=round(scores[i], 6) if scores is not None else None).to_dict())
+    report = stage_report("dedup", resolved.contract if resolved else None, len(inp.refs) + len(inp.outside_links),
+                          [f for _, f in findings], run, skipped=skipped, near_threshold=near_threshold,
+                          exact_resolution=exact_resolution, keep=keep)
+    on = {(f["episode"], f["code"]) for f in report["findings"]}
+    report["dedup"] = {"pairs": [p for p in pairs if (p["episode"], p["code"]) in on]}
     result = DedupResult(report, removed, None, candidates)
     if out is not None:
         result.out = Path(out)
@@ -174,27 +150,24 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
 
 
 def _unread(items: list[tuple[str, dict]], inp: Input, input_path: Path, other: Input | None,
-            against: Path | None, resolved) -> list[dict]:
+            against: Path | None) -> list[dict]:
     """F106 for each episode whose fingerprint could not be read and F108 for each link left
     out: none of them was compared, so a duplicate among them would go unseen. An --against
     episode's finding has no episode (its id is not one of IN's) and names the folder instead."""
-    severity = REGISTRY["F106"].severity
-    contract = resolved.contract if resolved is not None else None
     out = []
     for origin, p in items:
         if "error" not in p:
             continue
+        error = f"{p['error']} ({p['kind']})"
         if origin == "":
-            out.append({"code": "F106", "severity": severity, "episode": p["id"], "key": None, "frames": None,
-                        "message": f"reading the episode failed: {p['error']}; not compared for duplicates"})
+            out.append(emit("F106", f"reading the episode failed: {error}; not compared for duplicates",
+                            episode=p["id"]))
         else:
-            out.append({"code": "F106", "severity": severity, "episode": None, "key": None, "frames": None,
-                        "message": f"--against {_name(other, against)}: reading episode {p['id']} failed: "
-                                   f"{p['error']}; not compared for duplicates"})
-    out += outside_link_findings(inp, input_path, contract)
+            out.append(emit("F106", f"--against {_name(other, against)}: reading episode {p['id']} failed: "
+                                    f"{error}; not compared for duplicates"))
+    out += outside_link_findings(inp, input_path)
     if other is not None:
-        out += outside_link_findings(other, f"the --against folder {_name(other, against)}", contract,
-                                     episodes=False)
+        out += outside_link_findings(other, f"the --against folder {_name(other, against)}", episodes=False)
     return out
 
 
@@ -252,7 +225,7 @@ def _write(inp: Input, out: Path, resolved, report: dict, removed: list[dict], o
         episodes.append(entry)
     sidecars: dict[str, Any] = dict(carried_sidecars(inp))
     sidecars["reports/dedup.json"] = report
-    sidecars["removed.json"] = {"stage": "dedup", "removed": removed}
+    sidecars["removed.json"] = removed_sidecar("dedup", removed)
     plan = VersionPlan("dedup", options, inp.manifest["name"], resolved, episodes, files, sidecars,
                        parent_ref(inp, out))
     return write_version(out, plan, force)

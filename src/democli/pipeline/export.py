@@ -20,7 +20,6 @@ import numpy as np
 
 from democli import __version__
 from democli.errors import InputError, OutputExistsError, UsageError, read_json
-from democli.executors import Failure
 from democli.exporters import (
     CODECS,
     EXPORTERS,
@@ -34,11 +33,12 @@ from democli.exporters import (
     names,
 )
 from democli.exporters.vectors import Layout, clock_problem, layout_of, read_frames
-from democli.formats import open_episode, open_input
+from democli.formats import open_episode
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import RunOptions, resolve_contract, run_map
+from democli.pipeline import RunOptions, run_map
 from democli.pipeline.links import outside_link_findings
-from democli.pipeline.split import base_report
+from democli.checks import emit
+from democli.pipeline import failed, open_stage, stage_report
 
 SPLIT_ORDER = ("train", "val", "test")
 IMAGE_STAT_FRAMES = 8       # per-episode image statistics, as normalize samples them
@@ -95,10 +95,6 @@ def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
                 "start": fr.start_time, "metadata": meta, "stats": stats, "partials": partials,
                 "float64": [p.path for p in (*lay.state, *lay.action)
                             if str(episode.arrays[p.path].dtype) == "float64"]}
-
-
-def _failed(ref: EpisodeRef, failure: Failure) -> dict:
-    return {"id": ref.id, "error": failure.message}
 
 
 def _read_json(path: Path, what: str) -> dict | None:
@@ -213,8 +209,8 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                          hint="drop --video")
     if chunk < 1 or history < 1:
         raise UsageError("--chunk and --history must be at least 1")
-    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
-    resolved = resolve_contract(inp, contract, new_contract, Path(input_path))
+    inp, resolved = open_stage("export", input_path, out, contract=contract, new_contract=new_contract, run=run,
+                               input_format=input_format, version_needed=False)
     c = resolved.contract
     layout = layout_of(c)
     if not layout.state and not layout.action:
@@ -245,7 +241,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                     part.path, "vector", "none", spec.range, np.asarray(ep0.read(part.path)),
                     part.stop - part.start)))
     ctx = FactsContext(str(inp.root), c, layout, frozenset(r.id for r in refs), tuple(missing), train)
-    facts = run_map(episode_facts, ctx, refs, run, _failed)
+    facts = run_map(episode_facts, ctx, refs, run, failed)
     by_id = {f["id"]: f for f in facts}
     broken = [f for f in facts if f.get("error")]
     if broken:
@@ -259,12 +255,12 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
         raise InputError(f"{len(off)} episode(s) are off the {layout.hz:g} Hz export clock: {lines}{more}",
                          hint="resample them with democli clean --repair resample, or drop them "
                               "(democli clean) before exporting")
-    refused = [{"code": p["code"], "severity": "error", "episode": i, "key": "timestamps", "frames": None,
-                "message": f"refused from the export: {p['message']}"} for i, p in off]
+    refused = [emit(p["code"], f"refused from the export: {p['message']}", episode=i, key="timestamps")
+               for i, p in off]
     refs = [r for r in refs if not by_id[r.id]["clock"]]
     # A raw folder's links out of it were left out by open_input; the report says so (no paths: it is in OUT).
     checked = len(refs) + len(refused) + len(inp.outside_links)
-    refused = sorted(refused + outside_link_findings(inp, None, c), key=lambda f: f["episode"])
+    refused = sorted(refused + outside_link_findings(inp, None), key=lambda f: f["episode"])
     if not any(r.id in train for r in refs):
         raise UsageError(f"{input_path}: every train episode is off the {layout.hz:g} Hz export clock",
                          hint="resample them with democli clean --repair resample")
@@ -303,10 +299,10 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                               "chunk": chunk, "history": history},
                   "stats": {"from_stats_json": sorted(p for p in have), "computed_by_export": sorted(computed)},
                   "float64_narrowed": float64}
-    report = base_report("export", c, checked, refused)
     total_frames = sum(i.frames for i in infos)
-    report["export"] = {"format": to, "episodes": len(refs), "frames": total_frames,
-                        "splits": {s: sum(1 for i in infos if i.split == s) for s in SPLIT_ORDER}}
+    report = stage_report("export", c, checked, refused, run,
+                          export={"format": to, "episodes": len(refs), "frames": total_frames,
+                                  "splits": {s: sum(1 for i in infos if i.split == s) for s in SPLIT_ORDER}})
     if exporter.split_folders:
         split_layout = "single"
     groups = [(None, infos)] if split_layout == "single" else \

@@ -10,13 +10,13 @@ from democli import __version__
 from democli.checks.view import EpisodeView
 from democli.contract import Contract
 from democli.errors import UsageError
-from democli.executors import Failure
-from democli.formats import open_episode, open_input
+from democli.formats import open_episode
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
-                              resolve_contract, run_map, write_version)
+from democli.checks import emit
+from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, failed, open_stage, parent_ref,
+                              read_failures, run_map, stage_report, write_version)
 from democli.pipeline.links import outside_link_findings
-from democli.pipeline.split import base_report, same_episodes_plan
+from democli.pipeline.split import same_episodes_plan
 from democli.stages import filter as stage
 from democli.stages.metrics import episode_metrics, parse_weights
 from democli.annotations.sidecar import read as read_annotation
@@ -45,14 +45,6 @@ def measure(ctx: FilterContext, ref: EpisodeRef) -> dict[str, Any]:
         return {"id": ref.id, "metadata": metadata, "metrics": episode_metrics(view)}
 
 
-def _failed(ref: EpisodeRef, failure: Failure) -> dict:
-    return {"id": ref.id, "metadata": None, "metrics": {}, "error": failure.message}
-
-
-def _finding(code: str, key: str, message: str) -> dict[str, Any]:
-    return {"code": code, "severity": "warning", "episode": None, "key": key, "frames": None, "message": message}
-
-
 def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
                     drop_bottom: float = 0.10, weights: str | None = None, keep_failures: bool = False,
                     new_contract: bool = False, input_format: str = "auto",
@@ -62,16 +54,12 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
         raise UsageError(f"--drop-bottom must be at least 0 and below 1, got {drop_bottom:g}")
     w = parse_weights(weights)
     run = run or RunOptions()
-    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
-    if out is not None:
-        require_version(inp, "filter")
-    resolved = resolve_contract(inp, contract, new_contract)
+    inp, resolved = open_stage("filter", input_path, out, contract=contract, new_contract=new_contract,
+                               run=run, input_format=input_format)
     c = resolved.contract
-    raw = run_map(measure, FilterContext(str(inp.root), c), list(inp.refs), run, _failed)
-    findings = [{"code": "F106", "severity": "error", "episode": r["id"], "key": None, "frames": None,
-                 "message": f"reading the episode failed: {r['error']}; kept, unscored"}
-                for r in raw if r.get("error")]
-    links = outside_link_findings(inp, input_path, c)
+    raw = run_map(measure, FilterContext(str(inp.root), c), list(inp.refs), run, failed)
+    findings = read_failures(raw, "kept, unscored")
+    links = outside_link_findings(inp, input_path)
     findings = sorted(findings + links, key=lambda f: f["episode"])
     records = stage.prepare([{**r, "annotation": read_annotation(inp.root, r["id"])} for r in raw if not r.get("error")])
     decisions = stage.decide(records, w, drop_bottom, keep_failures)
@@ -80,12 +68,12 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
     coverage = stage.coverage_report(kept_records, c.coverage_axes, c.metadata_allowed, c.min_per_cell)
     for op, row in operators.items():
         if row["flags"]:
-            findings.append(_finding("Q201", "metadata/operator_id",
-                                     f"operator {op}: {'; '.join(row['flags'])} ({row['episodes']} episodes)"))
+            findings.append(emit("Q201", key="metadata/operator_id",
+                                 message=f"operator {op}: {'; '.join(row['flags'])} ({row['episodes']} episodes)"))
     for cell in coverage["under_filled"]:
         name = ",".join(f"{k}={v}" for k, v in cell["cell"].items())
-        findings.append(_finding("Q202", f"coverage/{name}",
-                                 f"{cell['episodes']} episodes in {name}; {cell['needed']} more needed "
+        findings.append(emit("Q202", key=f"coverage/{name}",
+                             message=f"{cell['episodes']} episodes in {name}; {cell['needed']} more needed "
                                  f"(min_per_cell {coverage['min_per_cell']})"))
     episodes_q, removed = {}, []
     for r in records:
@@ -103,11 +91,11 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
                             "metrics": {**r["metrics"], **{k: v for k, v in entry.items() if k != "metrics"}}})
     quality = {"democli": __version__, "weights": w, "drop_bottom": drop_bottom, "keep_failures": keep_failures,
                "episodes": episodes_q, "operators": operators, "coverage": coverage}
-    report = base_report("filter", c, len(raw) + len(inp.outside_links), findings)
     counts = {"failure": sum(1 for x in removed if x["reason"] == "failure"),
               "score": sum(1 for x in removed if x["reason"] == "score")}
-    report["filter"] = {"kept": len(episodes_q), "removed": counts, "operators": operators,
-                        "under_filled": coverage["under_filled"]}
+    report = stage_report("filter", c, len(raw) + len(inp.outside_links), findings, run,
+                          filter={"kept": len(episodes_q), "removed": counts, "operators": operators,
+                                  "under_filled": coverage["under_filled"]})
     result = FilterResult(report, quality, removed)
     if out is not None:
         result.out = Path(out)

@@ -19,24 +19,17 @@ def link_message(rel: str, root: Path | str | None = None) -> str:
             "(pass --follow-symlinks to follow it)")
 
 
-def outside_link_findings(inp: Input, root: Path | str | None = None, contract=None, *,
+def outside_link_findings(inp: Input, root: Path | str | None = None, *,
                           episodes: bool = True) -> list[dict[str, Any]]:
-    """One F108 finding per link ``inp`` left out, sorted by file, at the contract's severity.
+    """One F108 finding per link ``inp`` left out, sorted by file (the stage's report applies the
+    contract's severity).
 
     ``root`` is the folder as the user named it, for the message (None: "the input folder",
     for reports written into an output, which hold no machine paths). ``episodes=False`` for
     a folder other than IN's (dedup's --against): its ids are not IN's episodes, so the
     finding names the file in its message only.
     """
-    from democli.checks import REGISTRY
+    from democli.checks import emit
 
-    if not inp.outside_links:
-        return []
-    severity = REGISTRY["F108"].severity
-    if contract is not None:
-        severity = dict(contract.rules).get("F108", severity)
-        if severity == "off":
-            return []
-    return [{"code": "F108", "severity": severity, "episode": episode_id(rel) if episodes else None,
-             "key": None, "frames": None, "message": link_message(rel, root)}
+    return [emit("F108", link_message(rel, root), episode=episode_id(rel) if episodes else None)
             for rel in sorted(inp.outside_links)]

@@ -12,13 +12,13 @@ import numpy as np
 from democli import __version__
 from democli.contract import Contract
 from democli.errors import InputError, UsageError
-from democli.executors import Failure
-from democli.formats import Input, open_episode, open_input
+from democli.formats import Input, open_episode
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
-                              resolve_contract, run_map_ordered, write_version)
+from democli.checks import emit
+from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, failed, open_stage, parent_ref,
+                              read_failures, run_map_ordered, stage_report, write_version)
 from democli.pipeline.links import outside_link_findings
-from democli.pipeline.split import base_report, same_episodes_plan
+from democli.pipeline.split import same_episodes_plan
 from democli.stages import normalize as stage
 
 
@@ -68,10 +68,6 @@ def episode_partials(ctx: NormalizeContext, ref: EpisodeRef) -> dict[str, Any]:
         return {"id": ref.id, "partials": out}
 
 
-def _failed(ref: EpisodeRef, failure: Failure) -> dict:
-    return {"id": ref.id, "partials": {}, "error": failure.message}
-
-
 def _train_ids(inp: Input, all_episodes: bool) -> tuple[list[str], str]:
     ids = [ref.id for ref in inp.refs]
     if all_episodes:
@@ -112,10 +108,8 @@ def normalize(input_path: Path, *, out: Path | None = None, contract: Path | Non
               run: RunOptions | None = None) -> NormalizeResult:
     """Statistics over the train episodes of input_path (DESIGN §6); with ``out``, write the version."""
     run = run or RunOptions()
-    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
-    if out is not None:
-        require_version(inp, "normalize")
-    resolved = resolve_contract(inp, contract, new_contract)
+    inp, resolved = open_stage("normalize", input_path, out, contract=contract, new_contract=new_contract,
+                               run=run, input_format=input_format)
     ids, which = _train_ids(inp, all_episodes)
     wanted = set(ids)
     refs = [ref for ref in inp.refs if ref.id in wanted]
@@ -125,11 +119,9 @@ def normalize(input_path: Path, *, out: Path | None = None, contract: Path | Non
     findings = []
     # Partials are folded in episode-id order as they arrive, never all held at once.
     for r in run_map_ordered(episode_partials, NormalizeContext(str(inp.root), tuple(features), resolved.contract), refs, run,
-                             _failed):
-        if r.get("error"):
-            findings.append({"code": "F106", "severity": "error", "episode": r["id"], "key": None, "frames": None,
-                             "message": f"reading the episode failed: {r['error']}; left out of the statistics"})
-        for path, p in r["partials"].items():
+                             failed):
+        findings += read_failures([r], "left out of the statistics")
+        for path, p in r.get("partials", {}).items():
             accs[path].add(p)
     feats: dict[str, Any] = {}
     zero: dict[str, list[int]] = {}
@@ -142,9 +134,8 @@ def normalize(input_path: Path, *, out: Path | None = None, contract: Path | Non
         dims = stage.zero_variance(accs[f.path])
         if dims:
             zero[f.path] = dims
-            findings.append({"code": "V201", "severity": "warning", "episode": None, "key": f.path, "frames": None,
-                             "message": f"dimension {', '.join(map(str, dims))} of {f.path} never varies over "
-                                        f"the {which} episodes: std is 0 (see zero_variance_policy in stats.json)"})
+            findings.append(emit("V201", key=f.path, message=f"dimension {', '.join(map(str, dims))} of {f.path} never varies over "
+                                        f"the {which} episodes: std is 0 (see zero_variance_policy in stats.json)"))
     stats = {
         "democli": __version__, "episodes": which, "episode_count": len(refs),
         "features": feats,
@@ -159,10 +150,10 @@ def normalize(input_path: Path, *, out: Path | None = None, contract: Path | Non
         "zero_variance": zero, "zero_variance_policy": stage.ZERO_VARIANCE_POLICY,
     }
     # A link left out of a raw folder is named, never dropped without a word (F108).
-    findings = sorted(findings + outside_link_findings(inp, input_path, resolved.contract),
+    findings = sorted(findings + outside_link_findings(inp, input_path),
                       key=lambda f: (f["episode"] is not None, f["episode"] or ""))
-    report = base_report("normalize", resolved.contract, len(refs) + len(inp.outside_links), findings)
-    report["normalize"] = {"episodes": which, "features": sorted(feats), "zero_variance": zero}
+    report = stage_report("normalize", resolved.contract, len(refs) + len(inp.outside_links), findings, run,
+                          normalize={"episodes": which, "features": sorted(feats), "zero_variance": zero})
     res = NormalizeResult(report, stats)
     if out is not None:
         res.out = Path(out)

@@ -18,10 +18,9 @@ from democli import __version__
 from democli.checks.view import EpisodeView
 from democli.contract import Contract
 from democli.errors import OutputExistsError, UsageError, read_json
-from democli.executors import Failure
 from democli.formats import open_episode, open_input
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import RunOptions, resolve_contract, run_map_ordered
+from democli.pipeline import RunOptions, check_output, failed, resolve_contract, run_map_ordered
 from democli.visual import accumulate as acc
 from democli.annotations.sidecar import read as read_annotation
 
@@ -94,10 +93,6 @@ def episode_partial(ctx: ReportContext, ref: EpisodeRef) -> dict[str, Any]:
         if ref.id in ctx.traced and frames:
             out["trace"] = _trace(view.timestamps, actions, frames)
         return out
-
-
-def _failed(ref: EpisodeRef, failure: Failure) -> dict:
-    return {"id": ref.id, "error": failure.message}
 
 
 def _read_json(path: Path) -> Any:
@@ -247,6 +242,7 @@ def report(version: Path, *, out: Path | None = None, contract: Path | None = No
     """Every figure's numbers for ``version``; with ``out``, the self-contained HTML page too."""
     run = run or RunOptions()
     version = Path(version)
+    check_output(version, out)
     inp = open_input(version)
     if inp.manifest is None:
         raise UsageError(f"report needs a version folder; {version} has no dataset.json",
@@ -271,7 +267,7 @@ def report(version: Path, *, out: Path | None = None, contract: Path | None = No
     records, failures, traces = [], [], {}
     traced = frozenset(w["episode"] for w in findings["worst"])
     ctx = ReportContext(str(inp.root), c, traced)
-    for p in run_map_ordered(episode_partial, ctx, list(inp.refs), run, _failed):
+    for p in run_map_ordered(episode_partial, ctx, list(inp.refs), run, failed):
         if p.get("error"):
             failures.append({"episode": p["id"], "message": p["error"]})
             continue
@@ -422,6 +418,7 @@ def show(version: Path, episode: str, *, out: Path | None = None, contract: Path
         raise UsageError(f"{version} has no episode {episode!r}" + (f"; did you mean {', '.join(close)}?" if close else ""),
                          hint=f"democli info {version} lists the version; ids are in its dataset.json")
     out = Path(out) if out is not None else Path(f"{episode}.png")
+    check_output(version, out)
     suffix = out.suffix.lower()
     if suffix not in (".png", ".mp4"):
         raise UsageError(f"-o {out}: the file must end in .png (a picture) or .mp4 (a playback)")

@@ -11,11 +11,10 @@ from democli import __version__
 from democli.checks.view import EpisodeView
 from democli.contract import Contract
 from democli.errors import InputError, UsageError
-from democli.executors import Failure
-from democli.formats import Input, open_input
+from democli.formats import Input
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref,
-                              require_version, resolve_contract, run_map, write_version)
+from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, failed, open_stage, parent_ref,
+                              read_failures, run_map, stage_report, write_version)
 from democli.pipeline.links import outside_link_findings
 from democli.stages import split as stage
 from democli.version import MANIFEST, read_manifest
@@ -44,10 +43,6 @@ def episode_facts(ctx: SplitContext, ref: EpisodeRef) -> dict[str, Any]:
         metadata, _ = view.metadata
         arrays = {p: view.values(p) for p, _spec in view.value_keys() if p.startswith("actions/")}
         return {"id": ref.id, "metadata": metadata, "samples": stage.sample_actions(arrays)}
-
-
-def _failed(ref: EpisodeRef, failure: Failure) -> dict:
-    return {"id": ref.id, "metadata": None, "samples": {}, "error": failure.message}
 
 
 def parse_ratios(text: str | None, default: dict[str, float]) -> dict[str, float]:
@@ -146,52 +141,36 @@ def _annotated_success(inp: Input, episodes: list[dict[str, Any]]) -> int:
     return count
 
 
-def base_report(stage_name: str, contract: Contract, checked: int, findings: list[dict]) -> dict[str, Any]:
-    counts: dict[str, int] = {}
-    for f in findings:
-        counts[f["code"]] = counts.get(f["code"], 0) + 1
-    errs = {f["episode"] for f in findings if f["episode"] and f["severity"] == "error"}
-    warns = {f["episode"] for f in findings if f["episode"] and f["severity"] == "warning"}
-    return {"democli": __version__, "stage": stage_name, "contract": contract.info(),
-            "episodes": {"checked": checked, "with_errors": len(errs), "with_warnings": len(warns)},
-            "counts": dict(sorted(counts.items())), "findings": findings}
-
-
 def split(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
           seed: int | None = None, ratios: str | None = None, group_by: str | None = None,
           stratify_by: str | None = None, previous: Path | None = None, new_contract: bool = False,
           input_format: str = "auto", run: RunOptions | None = None) -> SplitResult:
     """Assign every episode of input_path to a split (DESIGN §6); with ``out``, write the version."""
     run = run or RunOptions()
-    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
-    if out is not None:
-        require_version(inp, "split")
-    resolved = resolve_contract(inp, contract, new_contract)
+    inp, resolved = open_stage("split", input_path, out, contract=contract, new_contract=new_contract,
+                               run=run, input_format=input_format)
     policy = make_policy(resolved.contract, seed, ratios, group_by, stratify_by)
     old, old_source = previous_splits(inp, previous)
-    facts = run_map(episode_facts, SplitContext(str(inp.root), resolved.contract), list(inp.refs), run, _failed)
+    facts = run_map(episode_facts, SplitContext(str(inp.root), resolved.contract), list(inp.refs), run, failed)
     ids = [ref.id for ref in inp.refs]
     if inp.manifest is not None:
         ids = [e["id"] for e in inp.manifest["episodes"]]
     by_id = {f["id"]: f for f in facts}
-    episodes = [{"id": i, "metadata": by_id[i]["metadata"] if i in by_id else None} for i in ids]
+    episodes = [{"id": i, "metadata": by_id[i].get("metadata") if i in by_id else None} for i in ids]
     annotated = _annotated_success(inp, episodes)
     result, groups = stage.split_episodes(episodes, policy, old)
     doc = stage.splits_document(result, policy, __version__)
-    findings = [{"code": "F106", "severity": "error", "episode": f["id"], "key": None, "frames": None,
-                 "message": f"reading the episode failed: {f['error']}; assigned by its id alone"}
-                for f in facts if f.get("error")]
+    findings = read_failures(facts, "assigned by its id alone")
     # A link left out is not assigned: the split is of the episodes that were read.
-    links = outside_link_findings(inp, input_path, resolved.contract)
+    links = outside_link_findings(inp, input_path)
     findings = sorted(findings + links, key=lambda f: f["episode"])
-    report = base_report("split", resolved.contract, len(result) + len(inp.outside_links), findings)
     kept = sum(1 for i in result if i in old)
-    report["split"] = {
+    report = stage_report("split", resolved.contract, len(result) + len(inp.outside_links), findings, run, split={
         "counts": doc["counts"], "groups": len(groups), "policy": policy.to_dict(),
         "kept_from_previous": kept, "previous": old_source,
         "strata": stage.strata_deviation(groups, result, policy),
-        "action_distance": stage.action_distances({f["id"]: f["samples"] for f in facts}, result),
-    }
+        "action_distance": stage.action_distances({f["id"]: f.get("samples", {}) for f in facts}, result),
+    })
     if annotated:
         report["split"]["success_from_annotations"] = annotated
     res = SplitResult(report, doc)

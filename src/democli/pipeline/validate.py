@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from democli.checks import Finding, Selection
+from democli.checks import Finding
 from democli.errors import UsageError
 from democli.executors import Failure
 from democli.formats import Input, episode_id, open_input, units
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (ResolvedContract, RunOptions, VersionPlan, carried_sidecars, parent_ref,
-                              require_version, resolve_contract, run_map_ordered, write_version)
+from democli.pipeline import (ResolvedContract, RunOptions, VersionPlan, carried_sidecars, open_stage, parent_ref,
+                              require_version, run_map_ordered, selection, write_version)
+from democli.pipeline.links import link_message
 from democli.stages.validate import CheckContext, ReportBuilder, check_unit, failure_result
 from democli.version import file_hash
 
@@ -66,24 +67,21 @@ def validate(input_path: Path, *, out: Path | None = None, contract: Path | None
         hashes = out is not None or run.cache_dir is not None
     elif out is not None and not hashes:
         raise UsageError("validate -o records every episode's hash in the manifest; hashes=False cannot be used with out")
-    inp = open_input(Path(input_path), input_format, follow_symlinks=follow_symlinks or run.follow_symlinks)
+    run = replace(run, follow_symlinks=follow_symlinks or run.follow_symlinks,
+                  select=tuple(select) + run.select, ignore=tuple(ignore) + run.ignore)
     if against is not None:
         require_version(open_input(Path(against)), "validate --against")
         if contract is None:
             contract = Path(against) / "contract.yaml"
-    resolved = resolve_contract(inp, contract, new_contract, Path(input_path))
-    selection = Selection(select, ignore, dict(resolved.contract.rules))
-    _check_rule_overrides(resolved)
-    if out is not None:
-        _refuse_inside(Path(input_path), Path(out))
+    inp, resolved = open_stage("validate", input_path, out, contract=contract, new_contract=new_contract,
+                               run=run, input_format=input_format, version_needed=False)
     ctx = CheckContext(str(inp.root), resolved.contract, deep,
                        str(run.cache_dir) if run.cache_dir is not None else None, hashes)
     # A unit is one episode, or every record of a TFRecord shard (it cannot seek to one).
     # Results are folded into the report as they arrive; only each episode's facts are kept.
     builder, facts = ReportBuilder(), []
-    links = [failure_result(EpisodeRef(episode_id(rel), rel), "F108",
-                            f"{rel} is a symbolic link to a file outside {input_path}; not followed "
-                            "(pass --follow-symlinks to follow it)", digest=None, size=0)
+    links = [failure_result(EpisodeRef(episode_id(rel), rel), "F108", link_message(rel, input_path),
+                            digest=None, size=0)
              for rel in inp.outside_links]
     unit_results = run_map_ordered(check_unit, ctx, units(inp.refs), run, _worker_failure(inp.root, hashes))
     for r in itertools.chain((r for u in unit_results for r in u["results"]), links):
@@ -91,13 +89,13 @@ def validate(input_path: Path, *, out: Path | None = None, contract: Path | None
         facts.append((r["id"], r["hash"], r["frames"], r["bytes"]))  # a tuple: a quarter of a dict's size
     facts.sort(key=lambda f: f[0])
     extra = _duplicates_of(Path(input_path), Path(against), resolved, input_format, run) if against else []
-    report = builder.report(resolved.contract, selection, inp.format, inp.facts, extra)
+    report = builder.report(resolved.contract, selection(resolved.contract, run), inp.format, inp.facts, extra)
     cached = builder.cached
     result = ValidateResult(report, None, inp.format, cached)
     if out is not None:
         result.out = Path(out)
         result.cleaned = _write_validate_version(inp, Path(input_path), Path(out), resolved, facts, report,
-                                                 {"deep": deep, "select": list(select), "ignore": list(ignore),
+                                                 {"deep": deep, "select": list(run.select), "ignore": list(run.ignore),
                                                   "input_format": inp.format}, run.force)
     result.episode_facts = [dict(zip(("id", "hash", "frames", "bytes"), f)) for f in facts]
     return result
@@ -111,24 +109,6 @@ def _duplicates_of(input_path: Path, against: Path, resolved: ResolvedContract, 
     report = dedup(input_path, against=against, contract=Path(resolved.source), input_format=input_format,
                    new_contract=True, run=run).report
     return [Finding.from_dict(f) for f in report["findings"] if f["code"] == "Q304"]
-
-
-def _check_rule_overrides(resolved: ResolvedContract) -> None:
-    from democli.checks import REGISTRY
-    from democli.errors import ContractError
-
-    c = resolved.contract
-    for code in c.rules:
-        if code not in REGISTRY:
-            raise ContractError(f"no rule {code}", path=resolved.source, line=c.line_of(f"rules.{code}"),
-                                field=f"rules.{code}", hint="democli rules lists the codes")
-
-
-def _refuse_inside(input_path: Path, out: Path) -> None:
-    src, dst = input_path.resolve(), out.resolve()
-    if dst == src or src in dst.parents:
-        raise UsageError(f"-o {out} is inside the input {input_path}; write the version beside it",
-                         hint="e.g. -o build/01-validate")
 
 
 def _write_validate_version(inp: Input, input_path: Path, out: Path, resolved: ResolvedContract,
