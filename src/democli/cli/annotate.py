@@ -18,31 +18,27 @@ app.add_typer(annotate_app, name="annotate")
 
 
 @annotate_app.command("auto")
+@common.stage_options("annotate auto")
 def auto_command(
     input: Path = typer.Argument(..., help="A version folder (or, without -o, any readable input)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the version with the proposals here."),
     contract: Optional[Path] = common.CONTRACT,
-    report_format: str = common.REPORT_FORMAT,
-    report_file: Optional[Path] = common.REPORT_FILE,
-    fail_on: str = common.FAIL_ON,
-    workers: Optional[int] = common.WORKERS,
-    executor: str = common.EXECUTOR,
-    force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
+    run=None,
+    report=None,
 ) -> None:
     """Propose success (the contract's criterion) and sub-task segments (gripper changes, speed minima)."""
     from democli.pipeline.annotate import auto
 
-    common.check_report_options(report_format, fail_on)
-    result = auto(input, out=out, contract=contract, new_contract=new_contract,
-                  run=common.run_options(workers, executor, force))
+    result = auto(input, out=out, contract=contract, new_contract=new_contract, run=run)
     p = result.report["annotate"]["proposals"]
     typer.echo(f"annotate auto: success {p['success']}, failure {p['failure']}, unknown {p['unknown']}; "
                f"segmented {p['segmented']}", err=True)
-    common.finish(result, report_format, report_file, fail_on, f"wrote {result.out}")
+    common.finish(result, report, f"wrote {result.out}")
 
 
 @annotate_app.command("export")
+@common.stage_options("annotate export", report=False)
 def export_command(
     input: Path = typer.Argument(..., help="A version folder."),
     out: Path = typer.Option(..., "-o", "--out", help="Folder for tasks.json, labeling_config.xml and videos/."),
@@ -53,10 +49,8 @@ def export_command(
                                         "set LOCAL_FILES_DOCUMENT_ROOT to OUT)."),
     video: bool = typer.Option(True, "--video/--no-video", help="Render each episode's cameras to MP4."),
     contract: Optional[Path] = common.CONTRACT,
-    workers: Optional[int] = common.WORKERS,
-    executor: str = common.EXECUTOR,
-    force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
+    run=None,
 ) -> None:
     """Write a Label Studio project import: tasks with video and the machine proposals as predictions."""
     from democli.errors import UsageError
@@ -65,7 +59,7 @@ def export_command(
     if not label_studio:
         raise UsageError("name the target format: --label-studio")
     result = export_label_studio(input, out=out, url_prefix=url_prefix, video=video, contract=contract,
-                                 new_contract=new_contract, run=common.run_options(workers, executor, force))
+                                 new_contract=new_contract, run=run)
     a = result.report["annotate"]
     typer.echo(f"annotate export: {a['tasks']} tasks, {a['videos']} videos; wrote {result.out}", err=True)
 
@@ -88,7 +82,7 @@ def import_command(
     """Merge a Label Studio JSON export into the sidecars, keeping every annotator's entry."""
     from democli.pipeline.annotate import import_label_studio
 
-    common.check_report_options(report_format, fail_on)
+    report = common.report_output(input, report_format, report_file, fail_on)
     result = import_label_studio(input, export_file, out=out, adjudicator=adjudicator, contract=contract,
                                  new_contract=new_contract, run=common.run_options(0, "local", force))
     a = result.report["annotate"]
@@ -96,7 +90,7 @@ def import_command(
     if a["unknown_episodes"]:
         shown = ", ".join(a["unknown_episodes"][:5])
         typer.echo(f"warning: {len(a['unknown_episodes'])} exported episodes are not in {input}: {shown}", err=True)
-    common.finish(result, report_format, report_file, fail_on, f"wrote {result.out}")
+    common.finish(result, report, f"wrote {result.out}")
 
 
 @annotate_app.command("agreement")
@@ -116,6 +110,7 @@ def agreement_command(
     from democli.pipeline.annotate import agreement
 
     common.check_choice(report_format, ("table", "json"), "--report-format")
+    common.report_output(input, "json", report_file)
     result = agreement(input, contract=contract, new_contract=new_contract, tolerance=tolerance,
                        threshold=min_agreement)
     text = (json.dumps(result.report, indent=2, sort_keys=True) + "\n" if report_format == "json"

@@ -12,6 +12,7 @@ from democli.cli.app import app
 
 
 @app.command()
+@common.stage_options("append")
 def append(
     version: Path = typer.Argument(..., help="The version the batch joins."),
     batch: Path = typer.Argument(..., help="A folder of new episode files."),
@@ -19,19 +20,13 @@ def append(
     id_prefix: str = typer.Option("", "--id-prefix", help="Put before every new episode id (keeps ids unique)."),
     contract: Optional[Path] = common.CONTRACT,
     new_contract: bool = common.NEW_CONTRACT,
-    report_format: str = common.REPORT_FORMAT,
-    report_file: Optional[Path] = common.REPORT_FILE,
-    workers: Optional[int] = common.WORKERS,
-    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
-    force: bool = common.FORCE,
+    run=None,
+    report=None,
 ) -> None:
     """Add a batch of new episodes to a version, validating only the new ones; a later split keeps
     every existing assignment and assigns only the new groups."""
     from democli.pipeline.append import append as run_append
 
-    common.check_report_options(report_format)
-    run = common.run_options(workers, force=force, follow_symlinks=follow_symlinks)
     result = run_append(version, batch, out=out, id_prefix=id_prefix, contract=contract,
                         new_contract=new_contract, run=run)
-    common.emit_report(result.report, report_format, report_file, "error")
-    typer.echo(f"wrote {result.out} ({len(result.added)} episodes added)", err=True)
+    common.finish(result, report, f"wrote {result.out} ({len(result.added)} episodes added)")

@@ -12,6 +12,7 @@ from democli.cli.app import app
 
 
 @app.command()
+@common.stage_options("clean")
 def clean(
     input: Path = typer.Argument(..., help="A version folder (with -o), or any readable input (report only)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the cleaned version folder here."),
@@ -21,31 +22,19 @@ def clean(
                                                                 "quaternions, trim-idle, resample."),
     contract: Optional[Path] = common.CONTRACT,
     input_format: str = common.INPUT_FORMAT,
-    report_format: str = common.REPORT_FORMAT,
-    report_file: Optional[Path] = common.REPORT_FILE,
-    fail_on: str = common.FAIL_ON,
-    workers: Optional[int] = common.WORKERS,
-    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
-    executor: str = common.EXECUTOR,
-    force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
-    no_cache: bool = common.NO_CACHE,
-    max_memory_mb: int = common.MAX_MEMORY,
-    timeout: float = common.TIMEOUT,
+    run=None,
+    report=None,
 ) -> None:
     """Drop episodes with errors (or warnings) and apply opt-in safe repairs; with -o, write a version."""
     from democli.pipeline.clean import clean as run_clean
     from democli.pipeline.clean import parse_repairs
 
-    common.check_report_options(report_format, fail_on)
     common.check_choice(drop_on, ("error", "warning"), "--drop-on")
-    with common.progress() as update:
-        run = common.run_options(workers, executor, force, no_cache=no_cache, max_memory_mb=max_memory_mb,
-                                 timeout=timeout, progress=update, follow_symlinks=follow_symlinks)
-        result = run_clean(input, out=out, contract=contract, drop_on=drop_on, repairs=parse_repairs(repair),
-                           input_format=input_format, new_contract=new_contract, run=run)
+    result = run_clean(input, out=out, contract=contract, drop_on=drop_on, repairs=parse_repairs(repair),
+                       input_format=input_format, new_contract=new_contract, run=run)
     verb = "dropped" if result.out is not None else "would drop"
     typer.echo(f"clean: {verb} {len(result.removed)} episodes, "
                f"{'repaired' if result.out is not None else 'would repair'} {len(result.report['repaired'])}"
                f" (checks {result.checks})", err=True)
-    common.finish(result, report_format, report_file, fail_on, f"wrote {result.out} ({result.episodes} episodes)")
+    common.finish(result, report, f"wrote {result.out} ({result.episodes} episodes)")

@@ -1,11 +1,18 @@
-"""Option bundles shared by stages, and report output."""
+"""Option bundles shared by stages, and report output.
+
+``stage_options`` declares the run options (and the report options) once: a stage command
+lists only its own options and receives ``run`` (RunOptions) and ``report`` (ReportOutput).
+"""
 
 from __future__ import annotations
 
 import contextlib
+import functools
+import inspect
 import sys
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Any, Callable, Optional
 
 import typer
 
@@ -29,6 +36,89 @@ TIMEOUT = typer.Option(600.0, "--timeout", help="Time limit per episode, seconds
 FOLLOW_SYMLINKS = typer.Option(False, "--follow-symlinks", help="Follow episode symlinks that lead outside IN.")
 
 
+SELECT = typer.Option(None, "--select", help="Only these rule codes or prefixes in the report (V101,T).")
+IGNORE = typer.Option(None, "--ignore", help="Leave these rule codes or prefixes out of the report.")
+
+# name -> (annotation, typer option): the run options every stage that maps over episodes takes.
+_RUN_PARAMS: dict[str, tuple[Any, Any]] = {
+    "workers": (Optional[int], WORKERS),
+    "executor": (str, EXECUTOR),
+    "ray_address": (Optional[str], RAY_ADDRESS),
+    "max_memory_mb": (int, MAX_MEMORY),
+    "timeout": (float, TIMEOUT),
+    "follow_symlinks": (bool, FOLLOW_SYMLINKS),
+    "force": (bool, FORCE),
+    "no_cache": (bool, NO_CACHE),
+    "select": (Optional[str], SELECT),
+    "ignore": (Optional[str], IGNORE),
+}
+_REPORT_PARAMS: dict[str, tuple[Any, Any]] = {
+    "report_format": (str, REPORT_FORMAT),
+    "report_file": (Optional[Path], REPORT_FILE),
+    "fail_on": (str, FAIL_ON),
+}
+
+
+@dataclass(frozen=True)
+class ReportOutput:
+    """Where and how a stage's report goes: --report-format, --report-file, --fail-on."""
+
+    format: str = "table"
+    file: Optional[Path] = None
+    fail_on: str = "error"
+
+
+def stage_options(stage: str, *, report: bool = True, cache: bool = True) -> Callable:
+    """Add the run options (and with ``report`` the report options) to a stage command.
+
+    The command declares ``run`` (and ``report``) parameters; it gets a RunOptions with a
+    progress bar labelled ``stage`` (and a checked ReportOutput). Its first parameter is the
+    input: a --report-file inside it is refused before anything runs. ``cache=False``: the
+    stage never uses the result cache (no --no-cache)."""
+    def wrap(func: Callable) -> Callable:
+        sig = inspect.signature(func)
+        own = [p for p in sig.parameters.values() if p.name not in ("run", "report")]
+        added = dict(_RUN_PARAMS)
+        if not cache:
+            del added["no_cache"]
+        if report:
+            added.update(_REPORT_PARAMS)
+        params = own + [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=ann)
+                        for name, (ann, option) in added.items()]
+        input_name = own[0].name
+
+        @functools.wraps(func)
+        def command(**kwargs: Any) -> Any:
+            values = {name: kwargs.pop(name) for name in added}
+            if report:
+                kwargs["report"] = report_output(kwargs[input_name], values["report_format"],
+                                                 values["report_file"], values["fail_on"])
+            with progress(stage) as update:
+                kwargs["run"] = run_options(
+                    values["workers"], values["executor"], values["force"], no_cache=values.get("no_cache", True),
+                    max_memory_mb=values["max_memory_mb"], timeout=values["timeout"],
+                    ray_address=values["ray_address"], progress=update, follow_symlinks=values["follow_symlinks"],
+                    select=values["select"], ignore=values["ignore"])
+                return func(**kwargs)
+
+        command.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+        command.__annotations__ = {**func.__annotations__, **{name: ann for name, (ann, _) in added.items()}}
+        for name in ("run", "report"):
+            command.__annotations__.pop(name, None)
+        return command
+    return wrap
+
+
+def report_output(input_path: Path, report_format: str, report_file: Optional[Path],
+                  fail_on: str = "error") -> ReportOutput:
+    """The checked report options; a --report-file inside the input is refused."""
+    from democli.pipeline import check_output
+
+    check_report_options(report_format, fail_on)
+    check_output(input_path, report_file, "--report-file")
+    return ReportOutput(report_format, report_file, fail_on)
+
+
 def check_choice(value: str, choices: tuple[str, ...], option: str) -> str:
     from democli.errors import UsageError
 
@@ -46,20 +136,30 @@ def check_report_options(report_format: str, fail_on: str = "error") -> None:
 
 def run_options(workers: Optional[int] = None, executor: str = "local", force: bool = False, *,
                 no_cache: bool = False, max_memory_mb: Optional[int] = 4096, timeout: Optional[float] = 600.0,
-                ray_address: Optional[str] = None, progress=None, follow_symlinks: bool = False):
+                ray_address: Optional[str] = None, progress=None, follow_symlinks: bool = False,
+                select: Optional[str] = None, ignore: Optional[str] = None):
     """The RunOptions every stage takes from its command line."""
+    from democli.checks import parse_codes
+    from democli.errors import UsageError
     from democli.pipeline import RunOptions, default_workers
 
+    if workers is not None and workers < 0:
+        raise UsageError(f"--workers must be 0 (in-process) or more; got {workers}")
+    if max_memory_mb is not None and max_memory_mb <= 0:
+        raise UsageError(f"--max-memory-mb must be above 0; got {max_memory_mb}")
+    if timeout is not None and not timeout > 0:
+        raise UsageError(f"--timeout must be above 0 seconds; got {timeout:g}")
     return RunOptions(workers=default_workers() if workers is None else workers, executor=executor,
                       ray_address=ray_address, max_memory_mb=max_memory_mb, timeout_s=timeout, force=force,
                       progress=progress, follow_symlinks=follow_symlinks,
+                      select=parse_codes(select, "--select"), ignore=parse_codes(ignore, "--ignore"),
                       **({"cache_dir": None} if no_cache else {}))
 
 
 @contextlib.contextmanager
-def progress():
-    """Yields a progress callback: a rich bar on a terminal, None otherwise."""
-    bar, update = progress_bar()
+def progress(stage: str = "episodes"):
+    """Yields a progress callback: a rich bar labelled with the stage on a terminal, None otherwise."""
+    bar, update = progress_bar(stage)
     if bar is not None:
         bar.start()
     try:
@@ -69,12 +169,13 @@ def progress():
             bar.stop()
 
 
-def finish(result, report_format: str, report_file: Optional[Path], fail_on: str, out_message: str) -> None:
-    """Emit the report; with -o say what was written, else exit 1 when a finding reaches fail_on."""
+def finish(result, report: ReportOutput, out_message: str) -> None:
+    """Emit the report; with -o say what was written, else exit 1 when a finding reaches --fail-on."""
     from democli.report import reaches
     from democli.stages.validate import worst_severity
 
-    emit_report(result.report, report_format, report_file, fail_on)
+    fail_on = report.fail_on
+    emit_report(result.report, report.format, report.file, fail_on)
     if result.out is not None:
         typer.echo(out_message, err=True)
         return
@@ -83,7 +184,7 @@ def finish(result, report_format: str, report_file: Optional[Path], fail_on: str
         raise typer.Exit(1)
 
 
-def progress_bar():
+def progress_bar(stage: str = "episodes"):
     """A rich progress bar on a terminal; None (no output) when stderr is not one."""
     if not sys.stderr.isatty():
         return None, None
@@ -91,7 +192,7 @@ def progress_bar():
 
     bar = Progress(TextColumn("[progress.description]{task.description}"), BarColumn(),
                    MofNCompleteColumn(), TimeRemainingColumn(), transient=True)
-    task = bar.add_task("episodes", total=None)
+    task = bar.add_task(stage, total=None)
 
     def update(done: int, total: int) -> None:
         bar.update(task, completed=done, total=total)

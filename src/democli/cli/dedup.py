@@ -12,6 +12,7 @@ from democli.cli.app import app
 
 
 @app.command()
+@common.stage_options("dedup")
 def dedup(
     input: Path = typer.Argument(..., help="A version folder (with -o), or any readable input (report only)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the deduplicated version folder here."),
@@ -24,26 +25,16 @@ def dedup(
     keep: str = typer.Option("first", "--keep", help="Which copy stays: first (by episode id) | best."),
     contract: Optional[Path] = common.CONTRACT,
     input_format: str = common.INPUT_FORMAT,
-    report_format: str = common.REPORT_FORMAT,
-    report_file: Optional[Path] = common.REPORT_FILE,
-    fail_on: str = common.FAIL_ON,
-    workers: Optional[int] = common.WORKERS,
-    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
-    executor: str = common.EXECUTOR,
-    force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
-    max_memory_mb: int = common.MAX_MEMORY,
-    timeout: float = common.TIMEOUT,
+    run=None,
+    report=None,
 ) -> None:
     """Find exact and near duplicate episodes; with -o, write a version without them."""
     from democli.pipeline.dedup import dedup as run_dedup
 
-    common.check_report_options(report_format, fail_on)
     common.check_choice(keep, ("first", "best"), "--keep")
-    run = common.run_options(workers, executor, force, max_memory_mb=max_memory_mb, timeout=timeout,
-                             follow_symlinks=follow_symlinks)
     result = run_dedup(input, out=out, against=against, exact_resolution=exact_resolution,
                        near_threshold=near_threshold, keep=keep, contract=contract, input_format=input_format,
                        new_contract=new_contract, run=run)
-    common.finish(result, report_format, report_file, fail_on,
+    common.finish(result, report,
                   f"wrote {result.out} ({result.episodes} episodes, {len(result.removed)} removed)")

@@ -12,6 +12,7 @@ from democli.cli.app import app
 
 
 @app.command()
+@common.stage_options("export")
 def export(
     input: Path = typer.Argument(..., help="A version folder (splits.json and stats.json are carried)."),
     to: str = typer.Option(..., "--to", help="lerobot | rlds | robomimic | act | diffusion-policy."),
@@ -29,26 +30,21 @@ def export(
                                 "control clock (default: leave it out, reported with its T code)."),
     contract: Optional[Path] = common.CONTRACT,
     input_format: str = common.INPUT_FORMAT,
-    report_format: str = common.REPORT_FORMAT,
-    report_file: Optional[Path] = common.REPORT_FILE,
-    workers: Optional[int] = common.WORKERS,
-    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
-    executor: str = common.EXECUTOR,
-    force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
+    run=None,
+    report=None,
 ) -> None:
     """Write a training format (LeRobot v3.0, RLDS, robomimic, ACT, Diffusion Policy) with splits, train
     statistics, an episode map and a dataset card."""
     from democli.pipeline.export import export as run_export
 
-    common.check_report_options(report_format)
     result = run_export(input, to=to, out=out,
                         split_layout=split_layout, video=video, codec=codec, chunk=chunk, history=history,
                         verify=verify, contract=contract, new_contract=new_contract, input_format=input_format,
                         strict=strict,
-                        run=common.run_options(workers, executor, force, follow_symlinks=follow_symlinks))
-    common.emit_report(result.report, report_format, report_file, "none")
-    typer.echo(f"wrote {result.out} ({result.format}: {result.episodes} episodes, {result.frames} frames)", err=True)
+                        run=run)
+    common.finish(result, report, f"wrote {result.out} ({result.format}: {result.episodes} episodes, "
+                                  f"{result.frames} frames)")
     if result.verify is not None:
         v = result.verify
         typer.echo(f"verify: {v['status']}: {v.get('message') or v['consumer']}"

@@ -12,6 +12,7 @@ from democli.cli.app import app
 
 
 @app.command("filter")
+@common.stage_options("filter")
 def filter_command(
     input: Path = typer.Argument(..., help="A version folder (or, without -o, any readable input)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the filtered version here."),
@@ -22,23 +23,17 @@ def filter_command(
     keep_failures: bool = typer.Option(False, "--keep-failures", help="Keep every failed episode, labelled."),
     contract: Optional[Path] = common.CONTRACT,
     input_format: str = common.INPUT_FORMAT,
-    report_format: str = common.REPORT_FORMAT,
-    report_file: Optional[Path] = common.REPORT_FILE,
-    fail_on: str = common.FAIL_ON,
-    workers: Optional[int] = common.WORKERS,
-    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
-    executor: str = common.EXECUTOR,
-    force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
+    run=None,
+    report=None,
 ) -> None:
     """Score episodes (success, smoothness, efficiency, duration, pauses); drop failures and the bottom share."""
     from democli.pipeline.filter import filter_episodes
 
-    common.check_report_options(report_format, fail_on)
     result = filter_episodes(input, out=out, contract=contract, drop_bottom=drop_bottom, weights=weights,
                              keep_failures=keep_failures, new_contract=new_contract, input_format=input_format,
-                             run=common.run_options(workers, executor, force, follow_symlinks=follow_symlinks))
+                             run=run)
     f = result.report["filter"]
     typer.echo(f"filter: kept {f['kept']}, dropped {f['removed']['failure']} failures and "
                f"{f['removed']['score']} by score", err=True)
-    common.finish(result, report_format, report_file, fail_on, f"wrote {result.out}")
+    common.finish(result, report, f"wrote {result.out}")

@@ -12,6 +12,7 @@ from democli.cli.app import app
 
 
 @app.command()
+@common.stage_options("normalize")
 def normalize(
     input: Path = typer.Argument(..., help="A version folder with splits.json."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the new version (with stats.json) here."),
@@ -19,22 +20,16 @@ def normalize(
                                                                     "(recorded in stats.json)."),
     contract: Optional[Path] = common.CONTRACT,
     input_format: str = common.INPUT_FORMAT,
-    report_format: str = common.REPORT_FORMAT,
-    report_file: Optional[Path] = common.REPORT_FILE,
-    fail_on: str = common.FAIL_ON,
-    workers: Optional[int] = common.WORKERS,
-    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
-    executor: str = common.EXECUTOR,
-    force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
+    run=None,
+    report=None,
 ) -> None:
     """Per-feature statistics (LeRobot's keys) over the train split; episode files are never rewritten."""
     from democli.pipeline.normalize import normalize as run_normalize
 
-    common.check_report_options(report_format, fail_on)
     result = run_normalize(input, out=out, contract=contract, all_episodes=all_episodes,
                            new_contract=new_contract, input_format=input_format,
-                           run=common.run_options(workers, executor, force, follow_symlinks=follow_symlinks))
+                           run=run)
     typer.echo(f"normalize: {len(result.stats['features'])} features over {result.stats['episode_count']} "
                f"{result.stats['episodes']} episodes", err=True)
-    common.finish(result, report_format, report_file, fail_on, f"wrote {result.out}")
+    common.finish(result, report, f"wrote {result.out}")

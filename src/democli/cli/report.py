@@ -12,6 +12,7 @@ from democli.cli.app import app
 
 
 @app.command("report")
+@common.stage_options("report", report=False, cache=False)
 def report_cmd(
     version: Path = typer.Argument(..., help="A version folder."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the self-contained HTML report here."),
@@ -20,13 +21,8 @@ def report_cmd(
                                            "to standard output."),
     report_file: Optional[Path] = common.REPORT_FILE,
     contract: Optional[Path] = common.CONTRACT,
-    workers: Optional[int] = common.WORKERS,
-    executor: str = common.EXECUTOR,
-    ray_address: Optional[str] = common.RAY_ADDRESS,
-    max_memory_mb: int = common.MAX_MEMORY,
-    timeout: float = common.TIMEOUT,
-    force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
+    run=None,
 ) -> None:
     """Figures of a version: histograms, workspace and coverage, operators, quality, splits and
     statistics, as one HTML page (-o) or as JSON for dashboards; nothing in the version changes."""
@@ -38,11 +34,10 @@ def report_cmd(
 
         raise UsageError(f"-o {out}: the report is an HTML page; name it *.html",
                          hint="for the numbers use --report-format json")
-    with common.progress() as update:
-        result = report(version, out=out, contract=contract, new_contract=new_contract, force=force,
-                        run=common.run_options(workers, executor, force, max_memory_mb=max_memory_mb,
-                                               timeout=timeout, ray_address=ray_address, progress=update,
-                                               no_cache=True))
+    from democli.pipeline import check_output
+
+    check_output(version, report_file, "--report-file")
+    result = report(version, out=out, contract=contract, new_contract=new_contract, force=run.force, run=run)
     doc = result.document
     if report_format == "json":
         text = render_json(doc)
@@ -54,7 +49,7 @@ def report_cmd(
         s = doc["summary"]
         lines = [f"report: {s['episodes']} episodes, {s['frames']} frames, {s['hours']:.2f} h "
                  f"(contract {doc['contract']['name']} {doc['contract']['version']})",
-                 f"  findings   " + (", ".join(f"{v} {k}" for k, v in doc["findings"]["by_severity"].items())
+                 "  findings   " + (", ".join(f"{v} {k}" for k, v in doc["findings"]["by_severity"].items())
                                      or "none"),
                  f"  coverage   {len(doc['coverage']['under_filled'])} of {len(doc['coverage']['cells'])} cells "
                  f"under min_per_cell {doc['coverage']['min_per_cell']}",

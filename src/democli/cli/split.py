@@ -12,6 +12,7 @@ from democli.cli.app import app
 
 
 @app.command()
+@common.stage_options("split")
 def split(
     input: Path = typer.Argument(..., help="A version folder (or, without -o, any readable input)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the new version here."),
@@ -24,27 +25,21 @@ def split(
                                                                     "or splits.json (default: IN's lineage)."),
     contract: Optional[Path] = common.CONTRACT,
     input_format: str = common.INPUT_FORMAT,
-    report_format: str = common.REPORT_FORMAT,
-    report_file: Optional[Path] = common.REPORT_FILE,
-    fail_on: str = common.FAIL_ON,
-    workers: Optional[int] = common.WORKERS,
-    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
-    executor: str = common.EXECUTOR,
-    force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
+    run=None,
+    report=None,
 ) -> None:
     """Assign episodes to train / val / test by group, stratified, sticky on growth; writes splits.json."""
     from democli.pipeline.split import split as run_split
 
-    common.check_report_options(report_format, fail_on)
     result = run_split(input, out=out, contract=contract, seed=seed, ratios=ratios, group_by=group_by,
                        stratify_by=stratify_by, previous=previous, new_contract=new_contract,
                        input_format=input_format,
-                       run=common.run_options(workers, executor, force, follow_symlinks=follow_symlinks))
+                       run=run)
     c = result.splits["counts"]
     typer.echo(f"split: train {c['train']}, val {c['val']}, test {c['test']}", err=True)
     largest = result.report["split"]["action_distance"]["largest"]
     if largest:
         typer.echo(f"largest action distance to train: {largest['key']} dimension {largest['dimension']} "
                    f"({largest['split']}) {largest['distance']:.4g}", err=True)
-    common.finish(result, report_format, report_file, fail_on, f"wrote {result.out}")
+    common.finish(result, report, f"wrote {result.out}")
