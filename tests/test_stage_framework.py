@@ -1,0 +1,225 @@
+"""What every stage shares: the output check, the rule selection, the run options, F106 from a
+worker's limit. One behaviour, asserted on every stage that has it."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import pytest
+from typer.testing import CliRunner
+
+from democli.cli.app import app
+
+SPLIT_ARGS = ["--group-by", "", "--ratios", "train=0.5,val=0.25,test=0.25"]
+
+
+def invoke(*argv):
+    return CliRunner().invoke(app, [str(a) for a in argv])
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory, clean_sample):
+    """raw (5 episodes, episode_000004 an exact copy of episode_000002) -> v1 (validate) -> v2 (split)."""
+    root = tmp_path_factory.mktemp("chain")
+    raw = root / "raw"
+    raw.mkdir()
+    shutil.copy(clean_sample / "contract.yaml", raw)
+    for i in range(4):
+        shutil.copy(clean_sample / f"episode_{i:06d}.h5", raw)
+    shutil.copy(clean_sample / "episode_000002.h5", raw / "episode_000004.h5")
+    assert invoke("validate", raw, "-o", root / "v1", "-j", "0").exit_code == 0
+    r = invoke("split", root / "v1", *SPLIT_ARGS, "-o", root / "v2", "-j", "0")
+    assert r.exit_code == 0, r.output
+    return root
+
+
+def listing(folder):
+    return sorted((p.relative_to(folder).as_posix(), p.stat().st_mtime_ns) for p in folder.rglob("*"))
+
+
+# stage -> (input name in the chain, argv after the input, -o given as a file name or not)
+WRITERS = {
+    "validate": ("raw", [], None),
+    "clean": ("v2", [], None),
+    "dedup": ("v2", [], None),
+    "filter": ("v2", [], None),
+    "split": ("v2", SPLIT_ARGS, None),
+    "normalize": ("v2", [], None),
+    "export": ("v2", ["--to", "lerobot"], None),
+    "annotate auto": ("v2", [], None),
+    "annotate export": ("v2", ["--label-studio", "--no-video"], None),
+    "append": ("v2", ["{raw}"], None),
+    "report": ("v2", [], "report.html"),
+    "show": ("v2", ["episode_000000"], "sheet.png"),
+}
+
+
+def writer_argv(chain, stage, out):
+    name, extra, _ = WRITERS[stage]
+    return [*stage.split(), chain / name, *[a.format(raw=chain / "raw") for a in extra], "-o", out]
+
+
+@pytest.mark.parametrize("stage", sorted(WRITERS))
+@pytest.mark.parametrize("where", ["equal", "inside"])
+def test_an_output_in_the_input_is_refused_and_nothing_is_written(chain, stage, where):
+    name, _, filename = WRITERS[stage]
+    inp = chain / name
+    if where == "equal" and filename is not None:
+        pytest.skip("a file output cannot be the input folder itself")
+    out = inp if where == "equal" else inp / "sub" / (filename or "out")
+    before = listing(chain)
+    r = invoke(*writer_argv(chain, stage, out), "--force")
+    assert r.exit_code == 2, r.output
+    assert "is inside the input" in r.output and "Traceback" not in r.output
+    assert listing(chain) == before
+
+
+def test_an_output_through_a_symlink_into_the_input_is_refused(chain, tmp_path):
+    (tmp_path / "alias").symlink_to(chain / "v2")
+    before = listing(chain)
+    r = invoke("normalize", chain / "v2", "-o", tmp_path / "alias" / "sub", "-j", "0")
+    assert r.exit_code == 2 and "is inside the input" in r.output, r.output
+    assert listing(chain) == before
+
+
+@pytest.mark.parametrize("stage", ["clean", "filter", "normalize", "split"])
+def test_replacing_a_version_the_input_descends_from_is_refused(chain, stage):
+    before = listing(chain)
+    argv = [stage, chain / "v2", *(SPLIT_ARGS if stage == "split" else []), "-o", chain / "v1", "--force", "-j", "0"]
+    r = invoke(*argv)
+    assert r.exit_code == 2, r.output
+    assert "v1, a version" in r.output and "lineage" in r.output
+    assert listing(chain) == before
+    r = invoke("log", chain / "v2")
+    assert r.exit_code == 0, r.output
+
+
+@pytest.mark.parametrize("stage", ["validate", "dedup", "filter", "split", "normalize", "clean"])
+def test_a_report_file_inside_the_input_is_refused(chain, stage):
+    before = listing(chain)
+    r = invoke(stage, chain / "v2", *(SPLIT_ARGS if stage == "split" else []), "-j", "0",
+               "--report-file", chain / "v2" / "report.json")
+    assert r.exit_code == 2 and "--report-file" in r.output, r.output
+    assert listing(chain) == before
+
+
+@pytest.mark.parametrize("stage", ["validate", "dedup", "filter", "split", "normalize", "export", "report"])
+def test_negative_workers_are_refused(chain, tmp_path, stage):
+    argv = {"split": SPLIT_ARGS, "export": ["--to", "lerobot", "-o", tmp_path / "e"]}.get(stage, [])
+    r = invoke(stage, chain / "v2", *argv, "--workers", "-1")
+    assert r.exit_code == 2 and "--workers must be 0" in r.output, r.output
+    assert not (tmp_path / "e").exists()
+
+
+def test_every_stage_takes_the_same_run_options():
+    import inspect
+
+    from democli.cli import common
+
+    # The commands as registered: each stage that maps over episodes has every run option.
+    wanted = set(common._RUN_PARAMS) - {"no_cache"}
+    commands = {c.name: c for c in app.registered_commands}
+    groups = {g.name: g for g in app.registered_groups}
+    annotate = {c.name: c for c in groups["annotate"].typer_instance.registered_commands}
+    for name, cmd in [*((n, commands[n]) for n in ("validate", "clean", "dedup", "filter", "split",
+                                                   "normalize", "export", "append", "report")),
+                      ("annotate auto", annotate["auto"]), ("annotate export", annotate["export"])]:
+        params = set(inspect.signature(cmd.callback).parameters)
+        assert wanted <= params, (name, wanted - params)
+
+
+def exact_duplicate_findings(chain, *extra):
+    r = invoke("dedup", chain / "raw", "-j", "0", "--report-format", "json", *extra)
+    assert r.exit_code in (0, 1), r.output
+    return [f["code"] for f in json.loads(r.stdout)["findings"]]
+
+
+def test_dedup_findings_follow_ignore_and_the_contracts_rules(chain, tmp_path):
+    assert exact_duplicate_findings(chain) == ["Q301"]
+    assert exact_duplicate_findings(chain, "--ignore", "Q301") == []
+    assert exact_duplicate_findings(chain, "--select", "F") == []
+    contract = tmp_path / "contract.yaml"
+    contract.write_text((chain / "raw" / "contract.yaml").read_text().replace("\nrules: {}", "\nrules: {Q301: off}"))
+    assert exact_duplicate_findings(chain, "--contract", contract) == []
+    contract.write_text((chain / "raw" / "contract.yaml").read_text().replace("\nrules: {}", "\nrules: {Q301: error}"))
+    r = invoke("dedup", chain / "raw", "-j", "0", "--report-format", "json", "--contract", contract)
+    assert r.exit_code == 1  # the contract made it an error: a report-only run fails
+    assert [f["severity"] for f in json.loads(r.stdout)["findings"]] == ["error"]
+
+
+# -- a worker that never finishes: F106 at the contract's severity ---------------------------------
+
+TIMED = {
+    "validate": [],
+    "dedup": [],
+    "filter": [],
+    "split": SPLIT_ARGS,
+    "normalize": ["--all-episodes"],
+    "annotate auto": [],
+}
+
+
+def variants(version, root):
+    """The version's contract with F106 at warning, and with F106 off."""
+    text = (version / "contract.yaml").read_text()
+    contract, off = root / "contract.yaml", root / "off.yaml"
+    contract.write_text(text.replace("\nrules: {}", "\nrules: {F106: warning}"))
+    off.write_text(text.replace("\nrules: {}", "\nrules: {F106: off}"))
+    return contract, off
+
+
+@pytest.fixture(scope="module")
+def stuck(chain, tmp_path_factory):
+    """A copy of v2 whose last episode file is a FIFO nobody writes: a worker opening it blocks
+    until the time limit ends it (an event, not a race: it never returns by itself)."""
+    root = tmp_path_factory.mktemp("stuck")
+    version = root / "v2"
+    shutil.copytree(chain / "v2", version, symlinks=True)
+    (root / "v1").symlink_to(chain / "v1")
+    episode = version / "episodes" / "episode_000004.h5"
+    episode.unlink()
+    os.mkfifo(episode)
+    return version, *variants(version, root)
+
+
+@pytest.fixture(scope="module")
+def refused(chain, tmp_path_factory):
+    """A copy of v2 whose last episode is a link out of it to a file the manifest does not vouch
+    for: every stage refuses to read it, a worker failure (F106) at once."""
+    root = tmp_path_factory.mktemp("refused")
+    version = root / "v2"
+    shutil.copytree(chain / "v2", version, symlinks=True)
+    (root / "v1").symlink_to(chain / "v1")
+    outside = root / "outside.h5"
+    shutil.copy(chain / "raw" / "episode_000001.h5", outside)
+    episode = version / "episodes" / "episode_000004.h5"
+    episode.unlink()
+    episode.symlink_to(os.path.relpath(outside, episode.parent))
+    return version, *variants(version, root)
+
+
+def f106(stage, version, *extra):
+    r = invoke(*stage.split(), version, *TIMED[stage], "--no-cache", "--report-format", "json", *extra)
+    assert r.exit_code in (0, 1), r.output
+    return [(f["code"], f["severity"], f["episode"]) for f in json.loads(r.stdout)["findings"] if f["code"] == "F106"]
+
+
+@pytest.mark.parametrize("stage", sorted(TIMED))
+def test_a_worker_failure_is_f106_at_the_contracts_severity_and_can_be_silenced(refused, stage):
+    version, contract, off = refused
+    assert f106(stage, version, "-j", "0") == [("F106", "error", "episode_000004")]
+    assert f106(stage, version, "-j", "0", "--contract", contract, "--new-contract") == \
+        [("F106", "warning", "episode_000004")]
+    assert f106(stage, version, "-j", "0", "--contract", off, "--new-contract") == []
+    assert f106(stage, version, "-j", "0", "--ignore", "F106") == []
+    assert f106(stage, version, "-j", "0", "--select", "F1") == [("F106", "error", "episode_000004")]
+
+
+@pytest.mark.parametrize("stage", sorted(TIMED))
+def test_a_timeout_is_f106_at_the_contracts_severity(stuck, stage):
+    # The limit is generous for a real episode (a few hundred ms here) and only the FIFO trips it.
+    version, contract, _ = stuck
+    assert f106(stage, version, "-j", "1", "--timeout", "8", "--contract", contract, "--new-contract") == \
+        [("F106", "warning", "episode_000004")]
