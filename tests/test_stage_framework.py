@@ -114,20 +114,20 @@ def test_negative_workers_are_refused(chain, tmp_path, stage):
 
 
 def test_every_stage_takes_the_same_run_options():
-    import inspect
+    import typer
 
     from democli.cli import common
 
-    # The commands as registered: each stage that maps over episodes has every run option.
+    # The commands as the user gets them: each stage that maps over episodes has every run option.
     wanted = set(common._RUN_PARAMS) - {"no_cache"}
-    commands = {c.name: c for c in app.registered_commands}
-    groups = {g.name: g for g in app.registered_groups}
-    annotate = {c.name: c for c in groups["annotate"].typer_instance.registered_commands}
-    for name, cmd in [*((n, commands[n]) for n in ("validate", "clean", "dedup", "filter", "split",
-                                                   "normalize", "export", "append", "report")),
-                      ("annotate auto", annotate["auto"]), ("annotate export", annotate["export"])]:
-        params = set(inspect.signature(cmd.callback).parameters)
-        assert wanted <= params, (name, wanted - params)
+    root = typer.main.get_command(app)
+    for path in ("validate", "clean", "dedup", "filter", "split", "normalize", "export", "append", "report",
+                 "annotate auto", "annotate export"):
+        cmd = root
+        for part in path.split():
+            cmd = cmd.commands[part]
+        params = {p.name for p in cmd.params}
+        assert wanted <= params, (path, wanted - params)
 
 
 def exact_duplicate_findings(chain, *extra):
