@@ -107,6 +107,7 @@ def stages(base: Path) -> dict[str, tuple[list, bool]]:
         "annotate": (["annotate", "auto", base / "v1"], True),
         "export-lerobot": (["export", base / "v3", "--to", "lerobot"], False),
         "export-rlds": (["export", base / "v3", "--to", "rlds"], False),
+        "annotate-export": (["annotate", "export", base / "v1", "--label-studio", "--no-video"], False),
     }
 
 
@@ -124,7 +125,7 @@ def fresh_points(base: Path, stage: str) -> list[str]:
     """Kill points of a run writing a new OUT."""
     n = results(base, stage)
     merged = [f"result:{k}" for k in sorted({1, (n + 1) // 2, n})]
-    if stage.startswith("export"):  # not a version: its writer writes files, then renames
+    if not stages(base)[stage][1]:  # not a version: its writer writes files, then renames
         return [*merged, "sidecar:1", "sidecar:3", "rename:1", "committed:1"]
     return [*merged, "link:1", f"link:{EPISODES - 1}", "sidecar:1", "sidecar:2", "manifest:1", "rename:1",
             "committed:1"]
@@ -174,6 +175,8 @@ def run_matrix(base: Path, stage: str, fresh: list[str], replace: list[str]) -> 
         shutil.rmtree(out, ignore_errors=True)
         if is_version:
             shutil.copytree(base / "v1", out, symlinks=True)
+        elif stage == "annotate-export":  # another project of the same version
+            assert cli([*argv, "--url-prefix", "/other/", "-o", out, "-j", "0"]) == 0
         else:
             other = "rlds" if "lerobot" in argv else "lerobot"
             assert cli(["export", base / "v3", "--to", other, "-o", out, "-j", "0"]) == 0
@@ -204,7 +207,38 @@ def test_a_kill_with_worker_processes_leaves_no_partial_output(lineage):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("stage", ["clean", "dedup", "filter", "split", "normalize", "append", "annotate",
-                                   "export-lerobot", "export-rlds"])
+                                   "export-lerobot", "export-rlds", "annotate-export"])
 def test_kill_points_of_every_stage(lineage, stage):
     fresh = fresh_points(lineage, stage)
     assert run_matrix(lineage, stage, fresh, REPLACE) == len(fresh) + len(REPLACE)
+
+
+def test_kill_points_of_synth(tmp_path):
+    """synth writes through the same atomic folder: a kill leaves no OUT or a complete one."""
+    out = tmp_path / "synth"
+    argv = ["synth", out, "--episodes", "3", "--seed", "4"]
+    assert cli(argv) == 0
+    reference = snapshot(out)
+    for point in ("sidecar:1", "sidecar:3", "rename:1", "committed:1"):
+        shutil.rmtree(out)
+        assert cli(argv, kill=point) == -signal.SIGKILL, f"{point} was never reached"
+        assert not os.path.lexists(out) or snapshot(out) == reference, point
+        shutil.rmtree(out, ignore_errors=True)
+        assert cli(argv) == 0
+        assert snapshot(out) == reference, f"the rerun after a kill at {point} differs"
+        assert leftovers(out) == [], f"left beside OUT after the rerun: {leftovers(out)}"
+
+
+def test_kill_points_of_a_report_file(lineage, tmp_path):
+    """A rendered page (report -o) is written whole beside itself and renamed: a kill leaves the
+    old page or none, never half of one."""
+    out = tmp_path / "report.html"
+    argv = ["report", lineage / "v3", "-o", out, "-j", "0", "--force"]
+    assert cli(argv) == 0
+    reference = out.read_bytes()
+    for point in ("rename:1", "committed:1"):
+        out.write_bytes(b"the previous page")
+        assert cli(argv, kill=point) == -signal.SIGKILL, f"{point} was never reached"
+        assert out.read_bytes() in (b"the previous page", reference), point
+        assert cli(argv) == 0 and out.read_bytes() == reference
+        assert leftovers(out) == [], f"left beside OUT after the rerun: {leftovers(out)}"

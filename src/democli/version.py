@@ -22,6 +22,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import xxhash
 
@@ -139,8 +140,9 @@ def _fsync_dir(path) -> None:
 
 
 def _write_file(path: Path, data) -> None:
-    """Write bytes, or an iterable of bytes pieces, and fsync."""
-    with open(path, "wb") as f:
+    """Write bytes, or an iterable of bytes pieces, and fsync (never through a symbolic link)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
+    with os.fdopen(fd, "wb") as f:
         if isinstance(data, (bytes, bytearray)):
             f.write(data)
         else:
@@ -172,7 +174,7 @@ def _reflink(src: Path, dst: Path) -> None:
         raise OSError(errno.EOPNOTSUPP, "reflink is only tried on Linux")
     s = os.open(src, os.O_RDONLY)
     try:
-        d = os.open(dst, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        d = os.open(dst, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
         try:
             fcntl.ioctl(d, _FICLONE, s)
             os.fsync(d)
@@ -315,7 +317,7 @@ def clean_leftovers(out: Path) -> list[Path]:
     repaired episodes (both removed); ``.OUT.old-PID`` with no OUT is a --force replace killed
     between its two renames (renamed back, so the old output survives)."""
     out = Path(os.path.abspath(out))
-    pat = re.compile(rf"\.{re.escape(out.name)}\.(tmp|old|clean)-(\d+)")
+    pat = re.compile(rf"\.{re.escape(out.name)}\.(tmp|old|clean)-(\d+)(\.[A-Za-z0-9]+)?")
     cleaned = []
     for p in sorted(out.parent.iterdir()):
         m = pat.fullmatch(p.name)
@@ -325,8 +327,10 @@ def clean_leftovers(out: Path) -> list[Path]:
             continue  # this run's own scratch: clean is linking its repaired episodes from it
         if m[1] == "old" and not os.path.lexists(out):
             os.rename(p, out)
-        else:
+        elif p.is_dir() and not p.is_symlink():
             shutil.rmtree(p)
+        else:
+            p.unlink()  # a single file's temporary (atomic_file)
         cleaned.append(p)
     return cleaned
 
@@ -407,10 +411,10 @@ class OutputLock:
         me = {"pid": os.getpid(), "host": socket.gethostname()}
         for _ in range(100):
             try:
-                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
             except FileExistsError:
                 try:
-                    fd = os.open(self.path, os.O_RDWR)
+                    fd = os.open(self.path, os.O_RDWR | os.O_NOFOLLOW)
                 except FileNotFoundError:
                     continue  # released between our two opens
             try:
@@ -471,40 +475,87 @@ class OutputLock:
         return False
 
 
-class VersionWriter:
-    """Write one version into a temporary folder beside OUT; rename it into place on commit.
+@contextlib.contextmanager
+def atomic_file(path: Path, *, force: bool = True):
+    """Yield a new temporary path beside ``path`` (created O_EXCL, never through a link) to write
+    the whole file into; on success it is fsynced and renamed over ``path`` under path's lock,
+    so a reader never sees half a file; on any error it is removed. ``force=False``: an existing
+    ``path`` is refused."""
+    path = Path(path)
+    absolute = Path(os.path.abspath(path))
+    absolute.parent.mkdir(parents=True, exist_ok=True)
+    with OutputLock(absolute, shown=path):
+        if not force and os.path.lexists(absolute):
+            raise OutputExistsError(f"{path} already exists", hint="pass --force to replace it")
+        clean_leftovers(absolute)
+        tmp = absolute.parent / f".{absolute.name}.tmp-{os.getpid()}{absolute.suffix}"
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644))
+        try:
+            yield tmp
+            fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            crash_point("rename")
+            os.replace(tmp, absolute)
+            crash_point("committed")
+            _fsync_dir(absolute.parent)
+        finally:
+            if os.path.lexists(tmp):
+                os.unlink(tmp)
 
-    Locked by an ``OutputLock`` from enter to exit.
+
+def write_file_atomically(path: Path, data: bytes | str, *, force: bool = True) -> None:
+    """Replace one file (a report, a rendered page) atomically: atomic_file with its content."""
+    with atomic_file(path, force=force) as tmp:
+        _write_file(tmp, data.encode("utf-8") if isinstance(data, str) else data)
+
+
+class AtomicFolder:
+    """A folder written into ``.OUT.tmp-PID`` beside OUT and renamed into place on commit: the
+    one atomic output under every writer (versions, exports, annotation projects).
+
+    From enter to exit it holds OUT's ``OutputLock``; it removes the leftovers of a run that was
+    killed (rolling back one killed between its renames) before it looks at OUT; an existing OUT
+    is replaced only with ``force`` and only when ``replaceable(OUT)`` says democli wrote it (so
+    ``--force -o .`` never wipes a folder of the user's). Commit fsyncs every file and folder,
+    renames the old OUT aside, the new one into place (renaming the old back if that fails),
+    and only then removes the old one. Nothing is left behind on any error.
     """
 
-    def __init__(self, out: Path, *, force: bool = False):
+    kind = "folder"  # named in the refusal of an OUT that democli did not write
+
+    def __init__(self, out: Path, *, force: bool = False,
+                 replaceable: Callable[[Path], bool] | None = None, kind: str | None = None):
+        if kind is not None:
+            self.kind = kind
         self.out = Path(out)
         self.force = force
         self._abs = Path(os.path.abspath(out))
-        base = self._abs.parent
+        self._replaceable = replaceable or is_version
         self._lock = OutputLock(self._abs, shown=self.out)
         self.lock_path = self._lock.path
-        self.root = base / f".{self._abs.name}.tmp-{os.getpid()}"
+        self.root = self._abs.parent / f".{self._abs.name}.tmp-{os.getpid()}"
         self.cleaned: list[Path] = []
         self._sidecars: set[str] = set()
         self._state = "new"
 
     # -- lifecycle -----------------------------------------------------------------------
-    def __enter__(self) -> "VersionWriter":
+    def __enter__(self):
         # Named at enter, not construction: a writer built before a fork belongs to the child.
         self.root = self._abs.parent / f".{self._abs.name}.tmp-{os.getpid()}"
         with self._guard():
             try:
                 self._abs.parent.mkdir(parents=True, exist_ok=True)
                 self._lock.acquire()
-                self._clean_leftovers()
+                self.cleaned += clean_leftovers(self._abs)
                 if os.path.lexists(self._abs):
                     if not self.force:
                         raise OutputExistsError(f"{self.out} already exists", hint=_FORCE_HINT)
-                    # `--force -o .` must not wipe a folder that democli did not write.
-                    if not (is_version(self._abs) or (self._abs.is_dir()
-                                                      and not any(self._abs.iterdir()))):
-                        raise OutputExistsError(f"{self.out} exists and is not a democli version",
+                    if not (self._replaceable(self._abs) or (self._abs.is_dir()
+                                                             and not any(self._abs.iterdir()))):
+                        raise OutputExistsError(f"{self.out} exists and is not a democli {self.kind}",
                                                 hint="remove it yourself, or choose another -o")
                 self.root.mkdir()
             except BaseException:
@@ -512,9 +563,6 @@ class VersionWriter:
                 raise
         self._state = "open"
         return self
-
-    def _clean_leftovers(self) -> None:
-        self.cleaned += clean_leftovers(self._abs)
 
     def __exit__(self, exc_type, exc, tb) -> bool:
         try:
@@ -525,7 +573,7 @@ class VersionWriter:
         if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:
             raise self._write_error(exc) from exc  # e.g. from an HDF5 writer given path()
         if exc is None and self._state != "committed":
-            raise RuntimeError(f"VersionWriter for {self.out} exited without commit(); "
+            raise RuntimeError(f"{type(self).__name__} for {self.out} exited without commit(); "
                                "nothing was written")
         return False
 
@@ -555,7 +603,7 @@ class VersionWriter:
 
     def path(self, relpath: str) -> Path:
         if self._state != "open":
-            raise RuntimeError("VersionWriter is not open")
+            raise RuntimeError(f"{type(self).__name__} is not open")
         p = self.root / safe_relpath(relpath)
         p.parent.mkdir(parents=True, exist_ok=True)
         return p
@@ -576,6 +624,11 @@ class VersionWriter:
     def write_json(self, relpath: str, obj) -> None:
         self.write_bytes(relpath, canonical_json_chunks(obj))
 
+    def write_document(self, relpath: str, data) -> None:
+        """A text file, or JSON indented for people (an export's card, maps, tasks)."""
+        text = data if isinstance(data, str) else json.dumps(data, indent=2, sort_keys=True) + "\n"
+        self.write_bytes(relpath, text.encode("utf-8"))
+
     def write_text(self, relpath: str, text: str) -> None:
         self.write_bytes(relpath, text.encode("utf-8"))
 
@@ -587,18 +640,6 @@ class VersionWriter:
             how = bring_in(src, dst)
         crash_point("link")
         return how
-
-    def _discover_sidecars(self, episode_sources: set[str]) -> None:
-        # Every file of the version is either an episode's source (hashed in its episode
-        # entry) or a sidecar with a sha256: a file made through path() and never recorded,
-        # or a reader's metadata carried under sources/ (info.json, features.json), is still
-        # covered, so verify can tell a changed or stray file from a listed one.
-        for d, _dirs, files in os.walk(self.root):
-            rel_d = os.path.relpath(d, self.root)
-            for f in files:
-                rel = f if rel_d == "." else f"{rel_d}/{f}"
-                if rel != MANIFEST and rel not in episode_sources and os.path.isfile(os.path.join(d, f)):
-                    self._sidecars.add(rel)
 
     def _fsync_tree(self) -> None:
         for d, _dirs, files in os.walk(self.root):
@@ -615,19 +656,10 @@ class VersionWriter:
                         os.close(fd)
             _fsync_dir(d)
 
-    def commit(self, manifest_without_sidecars: dict) -> None:
+    def commit(self) -> None:
+        """fsync the folder and rename it into place (the old OUT renamed back if that fails)."""
         if self._state != "open":
-            raise RuntimeError("VersionWriter is not open")
-        manifest = dict(manifest_without_sidecars)
-        for ep in manifest.get("episodes", []):
-            if not os.path.lexists(self.root / safe_relpath(ep["source"]["path"])):
-                raise ValueError(f"episode {ep['id']!r}: {ep['source']['path']} is not in the version")
-        # A multi-episode source (a robomimic file, LeRobot parquet, RLDS shard) is hashed whole as
-        # a sidecar too: its episodes' content hashes cannot be re-checked without its reader.
-        self._discover_sidecars({ep["source"]["path"] for ep in manifest.get("episodes", [])
-                                 if ep["source"].get("locator") is None})
-        manifest["sidecars"] = {rel: sha256_file(self.root / rel) for rel in sorted(self._sidecars)}
-        self.write_json(MANIFEST, manifest)
+            raise RuntimeError(f"{type(self).__name__} is not open")
         self._fsync_tree()
         old = None
         if os.path.lexists(self._abs):
@@ -648,3 +680,44 @@ class VersionWriter:
         _fsync_dir(self._abs.parent)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+
+
+class VersionWriter(AtomicFolder):
+    """Write one version (DESIGN §1) atomically: an AtomicFolder whose commit writes the
+    manifest, with every sidecar's sha256, last."""
+
+    kind = "version"
+
+    def __init__(self, out: Path, *, force: bool = False):
+        super().__init__(out, force=force, replaceable=is_version)
+
+    def __enter__(self) -> "VersionWriter":
+        super().__enter__()
+        return self
+
+    def _discover_sidecars(self, episode_sources: set[str]) -> None:
+        # Every file of the version is either an episode's source (hashed in its episode
+        # entry) or a sidecar with a sha256: a file made through path() and never recorded,
+        # or a reader's metadata carried under sources/ (info.json, features.json), is still
+        # covered, so verify can tell a changed or stray file from a listed one.
+        for d, _dirs, files in os.walk(self.root):
+            rel_d = os.path.relpath(d, self.root)
+            for f in files:
+                rel = f if rel_d == "." else f"{rel_d}/{f}"
+                if rel != MANIFEST and rel not in episode_sources and os.path.isfile(os.path.join(d, f)):
+                    self._sidecars.add(rel)
+
+    def commit(self, manifest_without_sidecars: dict) -> None:  # type: ignore[override]
+        if self._state != "open":
+            raise RuntimeError("VersionWriter is not open")
+        manifest = dict(manifest_without_sidecars)
+        for ep in manifest.get("episodes", []):
+            if not os.path.lexists(self.root / safe_relpath(ep["source"]["path"])):
+                raise ValueError(f"episode {ep['id']!r}: {ep['source']['path']} is not in the version")
+        # A multi-episode source (a robomimic file, LeRobot parquet, RLDS shard) is hashed whole as
+        # a sidecar too: its episodes' content hashes cannot be re-checked without its reader.
+        self._discover_sidecars({ep["source"]["path"] for ep in manifest.get("episodes", [])
+                                 if ep["source"].get("locator") is None})
+        manifest["sidecars"] = {rel: sha256_file(self.root / rel) for rel in sorted(self._sidecars)}
+        self.write_json(MANIFEST, manifest)
+        super().commit()

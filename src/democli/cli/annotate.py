@@ -116,7 +116,7 @@ def agreement_command(
     text = (json.dumps(result.report, indent=2, sort_keys=True) + "\n" if report_format == "json"
             else _table(result))
     if report_file is not None:
-        Path(report_file).write_text(text, encoding="utf-8")
+        common.write_report_file(report_file, text)
     else:
         typer.echo(text, nl=False)
     if not result.passed:

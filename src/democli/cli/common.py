@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import inspect
+import io
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -200,6 +201,13 @@ def progress_bar(stage: str = "episodes"):
     return bar, update
 
 
+def write_report_file(path: Path, text: str) -> None:
+    """--report-file: written whole beside itself and renamed into place (fsync, OUT's lock)."""
+    from democli.version import write_file_atomically
+
+    write_file_atomically(path, text)
+
+
 def emit_report(report: dict, fmt: str, report_file: Optional[Path], fail_on: str) -> None:
     from rich.console import Console
 
@@ -207,10 +215,11 @@ def emit_report(report: dict, fmt: str, report_file: Optional[Path], fail_on: st
 
     if report_file is not None:
         if fmt == "table":
-            with open(report_file, "w", encoding="utf-8") as fh:
-                render_table(report, Console(file=fh, width=160, no_color=True))
+            buffer = io.StringIO()
+            render_table(report, Console(file=buffer, width=160, no_color=True))
+            write_report_file(report_file, buffer.getvalue())
         else:
-            Path(report_file).write_text(render_text(report, fmt, fail_on), encoding="utf-8")
+            write_report_file(report_file, render_text(report, fmt, fail_on))
         typer.echo(summary_line(report))
         return
     if fmt == "table":

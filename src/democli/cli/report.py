@@ -42,7 +42,7 @@ def report_cmd(
     if report_format == "json":
         text = render_json(doc)
         if report_file is not None:
-            report_file.write_text(text, encoding="utf-8")
+            common.write_report_file(report_file, text)
         else:
             typer.echo(text, nl=False)
     else:
@@ -60,7 +60,7 @@ def report_cmd(
         lines.append("  dimensions " + (", ".join(flagged) or "none") + " saturated or bimodal")
         text = "\n".join(lines) + "\n"
         if report_file is not None:
-            report_file.write_text(text, encoding="utf-8")
+            common.write_report_file(report_file, text)
         else:
             typer.echo(text, nl=False)
     for f in result.failures:

@@ -27,7 +27,7 @@ from democli.formats.episode import EpisodeRef
 from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, check_output, failed, open_stage,
                               parent_ref, read_failures, require_version, run_map, stage_report, write_version)
 from democli.pipeline.split import same_episodes_plan
-from democli.version import sha256_file
+from democli.version import AtomicFolder, sha256_file
 
 AUTO_BY = "democli annotate auto"
 
@@ -264,7 +264,7 @@ def export_label_studio(input_path: Path, *, out: Path, url_prefix: str = "/data
                         video: bool = True, contract: Path | None = None, new_contract: bool = False,
                         run: RunOptions | None = None) -> AnnotateResult:
     """tasks.json, labeling_config.xml and videos/<id>.mp4 for a Label Studio project."""
-    from democli.pipeline.export import EXPORT_MANIFEST, _Output, _sidecar
+    from democli.pipeline.export import EXPORT_MANIFEST, is_export
 
     run = run or RunOptions()
     check_output(input_path, out)
@@ -287,20 +287,18 @@ def export_label_studio(input_path: Path, *, out: Path, url_prefix: str = "/data
         raise InputError(f"episode {broken[0]['id']} cannot be read: {broken[0]['error']}",
                          hint="validate and clean the version first")
     tasks = []
-    output = _Output(Path(out), run.force)
-    with output as tmp:
+    output = AtomicFolder(Path(out), force=run.force, replaceable=is_export, kind="export")
+    with output:
         for r in sorted(results, key=lambda r: r["id"]):
             rel = f"videos/{r['id']}.mp4"
             if r["video"] is not None:
-                path = tmp / rel
-                path.parent.mkdir(parents=True, exist_ok=True)
-                path.write_bytes(r["video"])
+                output.write_bytes(rel, r["video"])
             doc = sidecar.read(inp.root, r["id"])
             tasks.append(labelstudio.task(r["id"], url_prefix + rel, r["frames"], c.control_hz,
                                           r["task_variant"], (doc or {}).get("proposal")))
-        _sidecar(tmp, "tasks.json", tasks)
-        _sidecar(tmp, "labeling_config.xml", labelstudio.labeling_config(spec.subtasks, c.control_hz))
-        _sidecar(tmp, EXPORT_MANIFEST, {"democli": __version__, "format": "label-studio",
+        output.write_document("tasks.json", tasks)
+        output.write_document("labeling_config.xml", labelstudio.labeling_config(spec.subtasks, c.control_hz))
+        output.write_document(EXPORT_MANIFEST, {"democli": __version__, "format": "label-studio",
                                         "source": {"name": inp.manifest["name"] if inp.manifest else
                                                    Path(input_path).name, "contract": c.info()},
                                         "cameras": list(cameras), "fps": c.control_hz, "video": video,

@@ -9,9 +9,6 @@ format's writer reads the episodes one at a time.
 
 from __future__ import annotations
 
-import json
-import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from democli import __version__
-from democli.errors import InputError, OutputExistsError, UsageError, read_json
+from democli.errors import InputError, UsageError, read_json
 from democli.exporters import (
     CODECS,
     EXPORTERS,
@@ -39,6 +36,7 @@ from democli.pipeline import RunOptions, run_map
 from democli.pipeline.links import outside_link_findings
 from democli.checks import emit
 from democli.pipeline import failed, open_stage, stage_report
+from democli.version import AtomicFolder
 
 SPLIT_ORDER = ("train", "val", "test")
 IMAGE_STAT_FRAMES = 8       # per-episode image statistics, as normalize samples them
@@ -115,74 +113,9 @@ def _concat_stats(parts, per_key: dict[str, dict]) -> dict[str, list]:
     return out
 
 
-class _Output:
-    """OUT written into ``.OUT.tmp-PID`` beside it under OUT's lock (the one versions take),
-    renamed into place on success."""
-
-    def __init__(self, out: Path, force: bool):
-        from democli.version import OutputLock
-
-        self.out = Path(os.path.abspath(out))
-        self.shown = Path(out)
-        self.force = force
-        self.tmp = self.out.parent / f".{self.out.name}.tmp-{os.getpid()}"
-        self._lock = OutputLock(self.out, shown=self.shown)
-        self.lock_path = self._lock.path
-        self.cleaned: list[Path] = []
-
-    def __enter__(self) -> Path:
-        from democli.version import clean_leftovers
-
-        # Named at enter: an output built before a fork belongs to the child.
-        self.tmp = self.out.parent / f".{self.out.name}.tmp-{os.getpid()}"
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        self._lock.acquire()
-        try:
-            # Before the OUT check: a --force export killed between its renames is rolled back first.
-            self.cleaned = clean_leftovers(self.out)
-            if os.path.lexists(self.out):
-                if not self.force:
-                    raise OutputExistsError(f"{self.shown} already exists", hint="pass --force to replace it")
-                if not ((self.out / EXPORT_MANIFEST).is_file()
-                        or (self.out.is_dir() and not any(self.out.iterdir()))):
-                    raise OutputExistsError(f"{self.shown} exists and is not a democli export",
-                                            hint="remove it yourself, or choose another -o")
-            self.tmp.mkdir()
-        except BaseException:
-            self._lock.release()
-            raise
-        return self.tmp
-
-    def commit(self) -> None:
-        from democli.version import crash_point
-
-        old = self.out.parent / f".{self.out.name}.old-{os.getpid()}"
-        if os.path.lexists(self.out):
-            os.rename(self.out, old)
-            crash_point("replace")
-        crash_point("rename")
-        os.rename(self.tmp, self.out)
-        crash_point("committed")
-        shutil.rmtree(old, ignore_errors=True)
-
-    def __exit__(self, exc_type, exc, tb) -> bool:
-        try:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-        finally:
-            self._lock.release()
-        return False
-
-
-def _sidecar(root: Path, rel: str, data: Any) -> None:
-    from democli.version import crash_point
-
-    path = root / rel
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if isinstance(data, str):
-        path.write_text(data, encoding="utf-8")
-    else:
-        path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    crash_point("sidecar")
+def is_export(path: Path) -> bool:
+    """A folder democli exported (``--force`` may replace it)."""
+    return (Path(path) / EXPORT_MANIFEST).is_file()
 
 
 def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single", video: bool = False,
@@ -309,8 +242,9 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
         [(s, [i for i in infos if i.split == s]) for s in SPLIT_ORDER if any(i.split == s for i in infos)]
     episode_map: dict[str, Any] = {}
     text = ""
-    output = _Output(Path(out), run.force)
-    with output as tmp:
+    output = AtomicFolder(Path(out), force=run.force, replaceable=is_export, kind="export")
+    with output:
+        tmp = output.root
         for split, eps in groups:
             root = tmp if split is None else tmp / split
             places = exporter.write(job, root, eps)
@@ -320,14 +254,15 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                               ("splits.json", splits_doc or {"episodes": split_of, "note": "no splits.json: all train"}),
                               ("stats.json", stats_doc or {"features": {}, "note": "no stats.json in the source"}),
                               ("export_stats.json", stats)):
-                _sidecar(root, rel, data)
+                output.write_document(rel if split is None else f"{split}/{rel}", data)
             episode_map.update(emap["episodes"])
         if split_layout == "separate":
             text = card_mod.render(job, exporter, infos, provenance, None)
-            _sidecar(tmp, "README.md", text)
-            _sidecar(tmp, EXPORT_MANIFEST, provenance)
-            _sidecar(tmp, "episode_map.json", {"format": to, "episodes": dict(sorted(episode_map.items()))})
-        _sidecar(tmp, "reports/export.json", report)
+            output.write_document("README.md", text)
+            output.write_document(EXPORT_MANIFEST, provenance)
+            output.write_document("episode_map.json",
+                                  {"format": to, "episodes": dict(sorted(episode_map.items()))})
+        output.write_document("reports/export.json", report)
         output.commit()
     result = ExportResult(report, Path(out), to, len(refs), total_frames, card=text, episode_map=episode_map)
     if verify:

@@ -21,6 +21,7 @@ from democli.errors import OutputExistsError, UsageError, read_json
 from democli.formats import open_episode, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import RunOptions, check_output, failed, resolve_contract, run_map_ordered
+from democli.version import atomic_file, write_file_atomically
 from democli.visual import accumulate as acc
 from democli.annotations.sidecar import read as read_annotation
 
@@ -296,9 +297,7 @@ def report(version: Path, *, out: Path | None = None, contract: Path | None = No
 
         html = render_html(document)
         out = Path(out)
-        tmp = out.with_name(f".{out.name}.tmp")
-        tmp.write_text(html, encoding="utf-8")
-        tmp.replace(out)  # a reader never sees half a page
+        write_file_atomically(out, html, force=force)  # a reader never sees half a page
         result.out = out
     return result
 
@@ -436,16 +435,11 @@ def show(version: Path, episode: str, *, out: Path | None = None, contract: Path
     findings = sorted(unique.values(), key=lambda f: ((f["frames"] or [-1])[0], f["code"]))
     with open_episode(inp.root, refs[episode], resolved.contract) as ep:
         data = render.load(EpisodeView(ep, resolved.contract))
-    tmp = out.with_name(f".{out.name}.tmp{suffix}")
-    try:
+    with atomic_file(out, force=force) as tmp:  # rendered whole beside OUT, then renamed into place
         if suffix == ".png":
             render.contact_sheet(data, findings, tmp)
             result = ShowResult(out, episode, data["frames"])
         else:
             n = render.playback(data, findings, tmp, every=every)
             result = ShowResult(out, episode, data["frames"], n)
-        tmp.replace(out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return result

@@ -14,10 +14,6 @@ the seed and never on ``workers``.
 
 from __future__ import annotations
 
-import json
-import os
-import secrets
-import shutil
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -95,32 +91,22 @@ def synthesize(out: Path, *, episodes: int, seed: int = 0, faults: str = "none",
         raise OutputExistsError(f"{out} already exists", hint="choose another folder")
     kinds = assign(faults, rates, episodes, seed)
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    # Named by hand rather than by mkdtemp, so the folder gets the user's usual permissions.
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    tmp.mkdir()
-    try:
-        jobs = [(seed, i, kinds[i], str(tmp)) for i in range(episodes)]
+    from democli.version import AtomicFolder
+
+    # The one atomic output: a temporary folder beside OUT under OUT's lock, renamed into place.
+    with AtomicFolder(out, kind="synthetic folder") as folder:
+        jobs = [(seed, i, kinds[i], str(folder.root)) for i in range(episodes)]
         if workers == 1 or episodes < 2:
             pairs = [_write_one(job) for job in jobs]
         else:
             pairs = _run_pool(jobs, workers)
         records = [record for record, _ in pairs]
-        (tmp / "contract.yaml").write_bytes(
-            resources.files("democli").joinpath("contracts", CONTRACT).read_bytes())
+        folder.write_bytes("contract.yaml", resources.files("democli").joinpath("contracts", CONTRACT).read_bytes())
         truth = [r for r in records if r is not None]
-        text = json.dumps({"seed": seed, "episodes": episodes, "faults": truth},
-                          indent=2, sort_keys=True)
-        (tmp / "faults.json").write_text(text + "\n", encoding="utf-8")
+        folder.write_document("faults.json", {"seed": seed, "episodes": episodes, "faults": truth})
         phases = {episode_id(i): truth_i for i, (_, truth_i) in enumerate(pairs)}
-        text = json.dumps({"seed": seed, "phases": list(PHASES), "episodes": phases}, indent=2, sort_keys=True)
-        (tmp / "phases.json").write_text(text + "\n", encoding="utf-8")
-        if out.exists() or out.is_symlink():
-            raise OutputExistsError(f"{out} already exists", hint="choose another folder")
-        os.rename(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        folder.write_document("phases.json", {"seed": seed, "phases": list(PHASES), "episodes": phases})
+        folder.commit()
     return SynthResult(path=out, episodes=episodes, faults=truth)
 
 
