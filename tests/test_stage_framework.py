@@ -223,3 +223,25 @@ def test_a_timeout_is_f106_at_the_contracts_severity(stuck, stage):
     version, contract, _ = stuck
     assert f106(stage, version, "-j", "1", "--timeout", "8", "--contract", contract, "--new-contract") == \
         [("F106", "warning", "episode_000004")]
+
+
+def test_rules_code_prints_the_whole_documentation_with_its_example():
+    from democli.checks import REGISTRY
+
+    r = invoke("rules", "q301")
+    assert r.exit_code == 0, r.output
+    assert r.output.startswith("Q301 duplicates.exact (warning, framework)")
+    assert REGISTRY["Q301"].doc in r.output and "Bad:" in r.output and "Good:" in r.output
+    r = invoke("rules", "Q999")
+    assert r.exit_code == 2 and "no rule Q999" in r.output
+
+
+def test_every_stage_computed_rule_has_a_bad_and_good_example():
+    from democli.checks import REGISTRY
+
+    # Computed by a stage rather than by a rule function over one episode.
+    stage_rules = [r for r in REGISTRY.values() if r.scope == "framework" and r.code[0] == "Q" or
+                   r.code in ("F106", "F108")]
+    assert {r.code for r in stage_rules} == {"F106", "F108", "Q201", "Q202", "Q301", "Q302", "Q303", "Q304"}
+    for r in stage_rules:
+        assert "\nBad: " in r.doc and "\nGood: " in r.doc, r.code

@@ -1,6 +1,11 @@
 """Rules: registered units with a stable code, a dotted name, a default severity and a rationale.
 
-A rule's docstring is its documentation (`democli rules`, docs/rules.md). Per-episode rules
+A rule's docstring is its documentation (`democli rules CODE`, docs/rules.md): a summary
+line, why it matters, and a short "Bad: ... / Good: ..." example. Adding a rule is one
+decorated function in the family's module plus its case file tests/rules/<CODE>.py.
+Rules a stage computes itself (F106, F108, Q2xx, Q3xx) are ``framework_rule``s: defined here
+like the others, emitted only through ``emit(code, ...)``, so the contract's ``rules:`` and
+--select/--ignore apply to them in every stage's report. Per-episode rules
 are pure functions of an EpisodeView; dataset-level rules are a map (``partial``) over
 episodes, a ``merge`` that folds each partial into one as results stream in (so the driver
 never holds one per episode; it must not depend on the order) and a ``finish`` on the result.

@@ -13,6 +13,9 @@ def operator_flagged():
     One struggling or inconsistent operator can supply a large share of a dataset's bad
     demonstrations; the fix is retraining or re-collecting, not silent filtering. Emitted by
     ``democli filter`` with the operator's numbers; ``key`` is ``metadata/operator_id``.
+
+    Bad: operator ``op_3`` succeeds in 40% of episodes with ``min_operator_success: 0.8``.
+    Good: every operator over the minimum, durations within ``max_duration_variance``.
     """
 
 
@@ -24,4 +27,7 @@ def coverage_under_filled():
     A policy never shown the bottle on table C will not handle it; the list of under-filled
     cells is the collection quota a team needs next. Emitted by ``democli filter``; ``key`` names
     the cell (``coverage/task_variant=pick_mug,object_id=mug_2,...``).
+
+    Bad: ``task_variant=pick_mug,object_id=mug_2`` holds 3 episodes with ``min_per_cell: 10``.
+    Good: every cell of the coverage axes holds at least ``min_per_cell`` episodes.
     """

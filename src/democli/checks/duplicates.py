@@ -12,6 +12,10 @@ def exact():
     A file copied twice into a batch, or an export re-imported, counts one demonstration
     twice: it is over-weighted in training and, across splits, leaks. dedup keeps one copy
     (by episode id, or by quality score with ``--keep best``) and names it.
+
+    Bad: ``episode_000007.h5`` copied as ``episode_000031.h5``: Q301 on episode_000031.
+    Good: each demonstration recorded once; dedup -o keeps episode_000007 and lists the copy
+    in removed.json.
     """
 
 
@@ -22,6 +26,9 @@ def near():
     An operator re-recording the same scene without a reset produces the same motion shifted
     by a few frames with sensor noise; DTW (banded) aligns the shift. Two demonstrations of the
     same task from different starts stay well above the threshold (docs/dedup.md).
+
+    Bad: the same pick re-recorded 3 frames later with sensor noise (DTW 0.002 < 0.01).
+    Good: the same task from a different start pose (DTW well above the threshold).
     """
 
 
@@ -31,6 +38,10 @@ def split_leakage():
 
     The evaluation then measures memorisation, not generalisation. Splits come from the
     version's splits.json or the reader's split locator (RLDS ``train:3:12``).
+
+    Bad: episode_000012 in train and its copy episode_000040 in test.
+    Good: duplicates removed before ``split``, or grouped with ``--group-by`` so both land in
+    one split.
     """
 
 
@@ -40,4 +51,7 @@ def against():
 
     A new batch that repeats demonstrations already collected adds no information; against a
     test set it is leakage. The ``--against`` dataset's episodes are never removed.
+
+    Bad: a new batch's ``batch2__episode_000003`` equal to an episode of the ``--against`` test set.
+    Good: a batch of new demonstrations only.
     """

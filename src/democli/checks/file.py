@@ -95,6 +95,10 @@ def worker_failure():
     Untrusted files are parsed in worker processes under limits (``--max-memory-mb``,
     ``--timeout``); a file that crashes or exhausts the HDF5 library becomes this finding
     and the run goes on.
+
+    Bad: an episode file whose HDF5 structure sends the library into a loop; the worker is
+    killed at ``--timeout`` seconds: ``F106 reading episode_000004.h5 failed: exceeded 600 s (timeout)``.
+    Good: the same episode re-recorded or repaired opens within the limits and is checked.
     """
 
 
@@ -116,6 +120,9 @@ def link_outside():
 
     Not followed unless ``--follow-symlinks`` is given (for DVC, git-annex or NAS layouts
     that link into a store you trust).
+
+    Bad: ``raw/episode_000004.h5 -> /mnt/store/episode_000004.h5`` (left out, reported).
+    Good: the file itself in the folder, or ``--follow-symlinks`` for a store you trust.
     """
 
 

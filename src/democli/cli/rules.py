@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Optional
+
 import typer
 
 from democli.cli import common
@@ -9,13 +11,22 @@ from democli.cli.app import app
 
 
 @app.command()
-def rules(fmt: str = typer.Option("table", "--format", help="table | json | markdown")) -> None:
-    """List every rule: code, name, default severity and what it checks."""
+def rules(code: Optional[str] = typer.Argument(None, help="One rule's code (V101): print its whole documentation."),
+          fmt: str = typer.Option("table", "--format", help="table | json | markdown")) -> None:
+    """List every rule: code, name, default severity and what it checks; with CODE, that rule's
+    documentation with its bad / good example."""
     import json
 
     from democli.checks import REGISTRY
+    from democli.errors import UsageError
 
     common.check_choice(fmt, ("table", "json", "markdown"), "--format")
+    if code is not None:
+        rule = REGISTRY.get(code.strip().upper())
+        if rule is None:
+            raise UsageError(f"no rule {code}", hint="democli rules lists the codes")
+        typer.echo(f"{rule.code} {rule.name} ({rule.severity}, {rule.scope})\n\n{rule.doc}")
+        return
     rows = [(r.code, r.name, r.severity, r.summary, r.doc) for _, r in sorted(REGISTRY.items())]
     if fmt == "json":
         typer.echo(json.dumps([{"code": c, "name": n, "severity": s, "summary": m, "doc": d}
