@@ -53,11 +53,6 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
     pass
 
 
-def fail(message: str, code: int = 2) -> "typer.Exit":
-    typer.echo(f"Error: {message}", err=True)
-    return typer.Exit(code)
-
-
 def _register() -> None:
     """Import every command module of this package; each adds its command to the app."""
     import importlib

@@ -153,10 +153,6 @@ def _walk(root: Path, follow_symlinks: bool) -> tuple[list[str], list[str]]:
     return files, outside
 
 
-def _refs(rels: list[str], fmt: str) -> tuple[EpisodeRef, ...]:
-    return unique(EpisodeRef(episode_id(rel), rel, None, fmt) for rel in rels)
-
-
 # HDF5 layouts each file reader handles; a folder of files may mix the per-episode variants.
 HDF5_FORMATS = {"canonical": "canonical", "actions-dataset": "canonical", "aloha": "aloha",
                 "grouped": "grouped", "robomimic": "robomimic"}

@@ -16,8 +16,6 @@ import numpy as np
 
 from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef
 
-GROUPS = ("observations", "actions", "observation_timestamps", "raw")
-
 # HDF5 decompresses a whole chunk to read any element of it, so a compressed chunk larger than
 # this (a few KB of gzip'd zeros can declare gigabytes) is refused from its declared shape,
 # before anything is read. 256 MiB is over 20x a 1080p RGB frame: real writers chunk far smaller.
@@ -168,10 +166,6 @@ class CanonicalEpisode(Episode):
 
     def close(self) -> None:
         self._file.close()
-
-
-def open_canonical(root: Path, ref: EpisodeRef) -> CanonicalEpisode:
-    return CanonicalEpisode(ref, root / ref.path)
 
 
 def looks_canonical(h5file) -> bool:

@@ -68,7 +68,7 @@ def _feature(buf: bytes):
             parts = []
             for n, w, v in fields(value):
                 if n == 1:
-                    parts.append(np.frombuffer(v, dtype="<f4") if w == 2 else np.frombuffer(v, dtype="<f4"))
+                    parts.append(np.frombuffer(v, dtype="<f4"))
             return np.concatenate(parts) if parts else np.zeros(0, dtype=np.float32)
         if number == 3:
             out: list[int] = []

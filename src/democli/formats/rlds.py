@@ -28,9 +28,6 @@ from democli.formats.protobuf import parse_example
 from democli.formats.tfrecord import RecordError, iter_records, scan
 
 SHARD_RE = re.compile(r"^(?P<name>.+)-(?P<split>[^-]+)\.tfrecord-(?P<x>\d+)-of-(?P<y>\d+)$")
-BOOKKEEPING = ("is_first", "is_last", "is_terminal", "reward", "discount")
-
-
 def feature_specs(features_json: dict) -> dict[str, dict]:
     """Flattened TFDS features: {'steps/observation/image_0': {kind, shape, dtype}, ...}."""
     out: dict[str, dict] = {}
@@ -115,7 +112,7 @@ class RLDSEpisode(Episode):
             if not key.startswith("steps/") or key not in self._values or spec["kind"] == "text":
                 continue
             shape = (steps,) + tuple(spec["shape"])
-            dtype = spec["dtype"] if spec["kind"] == "image" else spec["dtype"]
+            dtype = spec["dtype"]
             info = ArrayInfo(shape, dtype, None, spec.get("encoding") if spec["kind"] == "image" else None)
             path = canonical_name(key)
             if path is None:

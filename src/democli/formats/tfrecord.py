@@ -11,7 +11,7 @@ import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Iterator
+from typing import Iterator
 
 MASK_DELTA = 0xA282EAD8
 
@@ -80,17 +80,6 @@ def scan(path: Path) -> tuple[list[Record], str | None]:
             pos += 12 + length + 4
             fh.seek(pos)
     return records, None
-
-
-def read_payload(fh: BinaryIO, record: Record, verify: bool = True) -> bytes:
-    fh.seek(record.offset)
-    data = fh.read(record.length + 4)
-    if len(data) < record.length + 4:
-        raise RecordError(f"record {record.index} is cut short")
-    payload = data[:record.length]
-    if verify and masked_crc(payload) != struct.unpack("<I", data[record.length:])[0]:
-        raise RecordError(f"record {record.index}: the payload's CRC32C does not match (bytes changed after writing)")
-    return payload
 
 
 def iter_records(path: Path) -> Iterator[tuple[int, bytes | RecordError]]:
