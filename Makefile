@@ -47,23 +47,41 @@ stamp = $(shell mkdir -p $(STAMPS) && printf '%s\n' '$(2) democli=$(DEMOCLI_VERS
 EXPORTS := $(foreach f,$(FORMATS),$(OUT)/07-export-$(f))
 FINAL   := $(OUT)/06-normalize
 
-.PHONY: all dataset test test-chromium venv clean bench bench-quick help
+.PHONY: all dataset test test-chromium venv clean bench bench-quick help lint constraints
 all: dataset
 
 help:
 	@echo "make dataset   run the pipeline (default: on a generated sample) into $(OUT)/"
 	@echo "               DATA=folder CONTRACT=file OUT=dir FORMATS='lerobot rlds' WORKERS=n"
 	@echo "make test      run the test suite"
+	@echo "make lint      ruff (check and format), mypy and the import layers (pyproject.toml)"
 	@echo "make bench     run the benchmarks (bench/RESULTS.md); make bench-quick the small sizes"
 	@echo "make clean     remove $(OUT)/ (the build outputs) and nothing else"
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml
+# Pinned by constraints.txt: byte-for-byte outputs depend on the numpy, h5py and pyarrow versions.
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --retries 5 --upgrade pip
-	$(BIN)/python -m pip install --quiet --retries 5 -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --retries 5 -c constraints.txt -e '.[dev]'
 	touch $@
+
+# Regenerate the pins from the current venv after changing dependencies (then run make test).
+constraints: $(STAMP)
+	$(BIN)/python .ci/constraints.py > constraints.txt
+
+# What ruff checks and formats. The rest of the tree joins once it has been through
+# `ruff check --fix` and `ruff format`; then both become: src tests bench fuzz interop .ci
+LINT_PATHS   ?= src/democli/pipeline src/democli/cli src/democli/version.py src/democli/checks/base.py \
+	src/democli/executors tests/test_stage_framework.py .ci/constraints.py
+FORMAT_PATHS ?= src/democli/cli/common.py tests/test_stage_framework.py .ci/constraints.py
+
+lint: $(STAMP)
+	$(BIN)/ruff check $(LINT_PATHS)
+	$(BIN)/ruff format --check $(FORMAT_PATHS)
+	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 # Every stage writes a new version folder (atomically; --force replaces the stale one when
 # make decides it is out of date) and its report as text beside it.

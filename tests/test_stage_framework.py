@@ -99,8 +99,15 @@ def test_replacing_a_version_the_input_descends_from_is_refused(chain, stage):
 @pytest.mark.parametrize("stage", ["validate", "dedup", "filter", "split", "normalize", "clean"])
 def test_a_report_file_inside_the_input_is_refused(chain, stage):
     before = listing(chain)
-    r = invoke(stage, chain / "v2", *(SPLIT_ARGS if stage == "split" else []), "-j", "0",
-               "--report-file", chain / "v2" / "report.json")
+    r = invoke(
+        stage,
+        chain / "v2",
+        *(SPLIT_ARGS if stage == "split" else []),
+        "-j",
+        "0",
+        "--report-file",
+        chain / "v2" / "report.json",
+    )
     assert r.exit_code == 2 and "--report-file" in r.output, r.output
     assert listing(chain) == before
 
@@ -121,8 +128,19 @@ def test_every_stage_takes_the_same_run_options():
     # The commands as the user gets them: each stage that maps over episodes has every run option.
     wanted = set(common._RUN_PARAMS) - {"no_cache"}
     root = typer.main.get_command(app)
-    for path in ("validate", "clean", "dedup", "filter", "split", "normalize", "export", "append", "report",
-                 "annotate auto", "annotate export"):
+    for path in (
+        "validate",
+        "clean",
+        "dedup",
+        "filter",
+        "split",
+        "normalize",
+        "export",
+        "append",
+        "report",
+        "annotate auto",
+        "annotate export",
+    ):
         cmd = root
         for part in path.split():
             cmd = cmd.commands[part]
@@ -210,8 +228,9 @@ def f106(stage, version, *extra):
 def test_a_worker_failure_is_f106_at_the_contracts_severity_and_can_be_silenced(refused, stage):
     version, contract, off = refused
     assert f106(stage, version, "-j", "0") == [("F106", "error", "episode_000004")]
-    assert f106(stage, version, "-j", "0", "--contract", contract, "--new-contract") == \
-        [("F106", "warning", "episode_000004")]
+    assert f106(stage, version, "-j", "0", "--contract", contract, "--new-contract") == [
+        ("F106", "warning", "episode_000004")
+    ]
     assert f106(stage, version, "-j", "0", "--contract", off, "--new-contract") == []
     assert f106(stage, version, "-j", "0", "--ignore", "F106") == []
     assert f106(stage, version, "-j", "0", "--select", "F1") == [("F106", "error", "episode_000004")]
@@ -221,8 +240,9 @@ def test_a_worker_failure_is_f106_at_the_contracts_severity_and_can_be_silenced(
 def test_a_timeout_is_f106_at_the_contracts_severity(stuck, stage):
     # The limit is generous for a real episode (a few hundred ms here) and only the FIFO trips it.
     version, contract, _ = stuck
-    assert f106(stage, version, "-j", "1", "--timeout", "8", "--contract", contract, "--new-contract") == \
-        [("F106", "warning", "episode_000004")]
+    assert f106(stage, version, "-j", "1", "--timeout", "8", "--contract", contract, "--new-contract") == [
+        ("F106", "warning", "episode_000004")
+    ]
 
 
 def test_rules_code_prints_the_whole_documentation_with_its_example():
@@ -240,8 +260,9 @@ def test_every_stage_computed_rule_has_a_bad_and_good_example():
     from democli.checks import REGISTRY
 
     # Computed by a stage rather than by a rule function over one episode.
-    stage_rules = [r for r in REGISTRY.values() if r.scope == "framework" and r.code[0] == "Q" or
-                   r.code in ("F106", "F108")]
+    stage_rules = [
+        r for r in REGISTRY.values() if r.scope == "framework" and r.code[0] == "Q" or r.code in ("F106", "F108")
+    ]
     assert {r.code for r in stage_rules} == {"F106", "F108", "Q201", "Q202", "Q301", "Q302", "Q303", "Q304"}
     for r in stage_rules:
         assert "\nBad: " in r.doc and "\nGood: " in r.doc, r.code

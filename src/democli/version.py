@@ -22,11 +22,15 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
+from types import TracebackType
+from typing import Any, Callable, Iterable, Iterator, Literal, Union
 
 import xxhash
 
 from democli.errors import InputError, LockedError, OutputExistsError, WriteError
+
+PathLike = Union[str, "os.PathLike[str]"]
+Data = Union[bytes, bytearray, Iterable[bytes]]  # a file's content, whole or in pieces
 
 FORMAT_VERSION = 1
 MANIFEST = "dataset.json"
@@ -69,11 +73,11 @@ def crash_point(name: str) -> None:
             os.kill(os.getpid(), sig)
 
 
-def canonical_json(obj) -> bytes:
+def canonical_json(obj: Any) -> bytes:
     return b"".join(canonical_json_chunks(obj))
 
 
-def canonical_json_chunks(obj, size: int = 1 << 16):
+def canonical_json_chunks(obj: Any, size: int = 1 << 16) -> Iterator[bytes]:
     """canonical_json's bytes in pieces of about ``size``: an indented dump is encoded in pure
     Python, one small string per token, and joining those for a manifest of 5,000 episodes
     costs several megabytes at once."""
@@ -89,7 +93,7 @@ def canonical_json_chunks(obj, size: int = 1 << 16):
         yield "".join(pending).encode("utf-8")
 
 
-def _stream(path, h) -> None:
+def _stream(path: PathLike, h: Any) -> None:
     # A reused buffer: reading into fresh bytes objects costs more than hashing them.
     buf = bytearray(_BLOCK)
     view = memoryview(buf)
@@ -98,13 +102,13 @@ def _stream(path, h) -> None:
             h.update(view[:n])
 
 
-def sha256_file(path) -> str:
+def sha256_file(path: PathLike) -> str:
     h = hashlib.sha256()
     _stream(path, h)
     return h.hexdigest()
 
 
-def file_hash(path) -> str:
+def file_hash(path: PathLike) -> str:
     h = xxhash.xxh3_128()
     _stream(path, h)
     return f"xxh3_128:{h.hexdigest()}"
@@ -121,14 +125,14 @@ def safe_relpath(s: str) -> str:
     return s
 
 
-def _check_parent_path(s) -> None:
+def _check_parent_path(s: Any) -> None:
     # The parent lives beside this version, so "../v3" is legitimate; only absolute paths
     # (which would tie the manifest to one machine) and unparsable ones are refused.
     if not isinstance(s, str) or not s or s.startswith("/") or "\x00" in s or "\\" in s:
         raise InputError(f"invalid parent path in manifest: {s!r}")
 
 
-def _fsync_dir(path) -> None:
+def _fsync_dir(path: PathLike) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -139,7 +143,7 @@ def _fsync_dir(path) -> None:
         os.close(fd)
 
 
-def _write_file(path: Path, data) -> None:
+def _write_file(path: PathLike, data: Data) -> None:
     """Write bytes, or an iterable of bytes pieces, and fsync (never through a symbolic link)."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
     with os.fdopen(fd, "wb") as f:
@@ -152,7 +156,7 @@ def _write_file(path: Path, data) -> None:
         os.fsync(f.fileno())
 
 
-def tmp_write(path, data: bytes) -> None:
+def tmp_write(path: PathLike, data: bytes) -> None:
     """Replace one file atomically; OSError propagates so the caller decides how much it cares."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -215,8 +219,8 @@ _ENTRY_KEYS = {"id", "source", "hash", "frames", "bytes"}
 _SOURCE_KEYS = {"path", "locator"}
 
 
-def build_manifest(*, name: str, contract: dict, parent: dict | None, stage: dict,
-                   sidecars: dict[str, str], episodes: list[dict]) -> dict:
+def build_manifest(*, name: str, contract: dict[str, Any], parent: dict[str, str] | None, stage: dict[str, Any],
+                   sidecars: dict[str, str], episodes: list[dict[str, Any]]) -> dict[str, Any]:
     eps, seen = [], set()
     for ep in episodes:
         if ep["id"] in seen:
@@ -244,11 +248,11 @@ def build_manifest(*, name: str, contract: dict, parent: dict | None, stage: dic
             "episodes": eps}
 
 
-def is_version(path) -> bool:
+def is_version(path: PathLike) -> bool:
     return Path(path).is_dir() and (Path(path) / MANIFEST).is_file()
 
 
-def read_manifest(version_dir: Path) -> dict:
+def read_manifest(version_dir: Path) -> dict[str, Any]:
     path = Path(version_dir) / MANIFEST
     try:
         m = json.loads(path.read_text(encoding="utf-8"))
@@ -276,14 +280,14 @@ def read_manifest(version_dir: Path) -> dict:
     return m
 
 
-def _check_shape(m: dict) -> None:
+def _check_shape(m: dict[str, Any]) -> None:
     """Every field a reader of the manifest indexes, with its type: whatever opens a version after
     read_manifest may then trust it (a hand-edited or damaged dataset.json is refused here)."""
     def need(ok: bool, where: str, what: str) -> None:
         if not ok:
             raise InputError(f"malformed manifest: {where} must be {what}")
 
-    def is_int(v) -> bool:
+    def is_int(v: Any) -> bool:
         return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
     need(isinstance(m.get("name"), str), "name", "a string")
@@ -335,7 +339,7 @@ def clean_leftovers(out: Path) -> list[Path]:
     return cleaned
 
 
-def _pid_alive(pid) -> bool:
+def _pid_alive(pid: object) -> bool:
     if not isinstance(pid, int) or pid <= 0:
         return False
     try:
@@ -385,14 +389,14 @@ class OutputLock:
         self.shown = Path(out) if shown is None else shown
         self._fd: int | None = None
 
-    def _locked(self, holder: dict) -> LockedError:
+    def _locked(self, holder: dict[str, Any]) -> LockedError:
         return LockedError(
             f"{self.shown} is being written by another democli run "
             f"(pid {holder.get('pid', '?')} on {holder.get('host', '?')})",
             hint="wait for it to finish, or remove the lock file if that process is gone")
 
     @staticmethod
-    def _holder(fd: int) -> dict:
+    def _holder(fd: int) -> dict[str, Any]:
         try:
             h = json.loads(os.pread(fd, 4096, 0) or b"{}")
             return h if isinstance(h, dict) else {}
@@ -429,7 +433,7 @@ class OutputLock:
         raise LockedError(f"{self.shown}: could not take the lock {self.path}",
                           hint="another democli run keeps taking and releasing it; retry")
 
-    def _own(self, fd: int, me: dict) -> bool:
+    def _own(self, fd: int, me: dict[str, Any]) -> bool:
         """True once fd is the lock; False if the file was released under us (try again)."""
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -470,13 +474,14 @@ class OutputLock:
         self.acquire()
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> Literal[False]:
         self.release()
         return False
 
 
 @contextlib.contextmanager
-def atomic_file(path: Path, *, force: bool = True):
+def atomic_file(path: Path, *, force: bool = True) -> Iterator[Path]:
     """Yield a new temporary path beside ``path`` (created O_EXCL, never through a link) to write
     the whole file into; on success it is fsynced and renamed over ``path`` under path's lock,
     so a reader never sees half a file; on any error it is removed. ``force=False``: an existing
@@ -542,7 +547,7 @@ class AtomicFolder:
         self._state = "new"
 
     # -- lifecycle -----------------------------------------------------------------------
-    def __enter__(self):
+    def __enter__(self) -> AtomicFolder:
         # Named at enter, not construction: a writer built before a fork belongs to the child.
         self.root = self._abs.parent / f".{self._abs.name}.tmp-{os.getpid()}"
         with self._guard():
@@ -564,7 +569,8 @@ class AtomicFolder:
         self._state = "open"
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> Literal[False]:
         try:
             if self._state != "committed":
                 shutil.rmtree(self.root, ignore_errors=True)
@@ -578,7 +584,7 @@ class AtomicFolder:
         return False
 
     # -- writing ---------------------------------------------------------------------------
-    def _write_error(self, e: OSError, path=None) -> WriteError:
+    def _write_error(self, e: OSError, path: PathLike | None = None) -> WriteError:
         where = path if path is not None else (e.filename or self.out)
         try:  # name the place the user asked for, not our temporary folder
             where = self.out / Path(where).relative_to(self.root)
@@ -587,13 +593,13 @@ class AtomicFolder:
         hint = {errno.ENOSPC: "free some space on that filesystem, or choose another -o",
                 errno.EDQUOT: "your disk quota is used up; free some space, or choose another -o",
                 errno.EROFS: "that filesystem is read-only; choose another -o",
-                }.get(e.errno, f"check the permissions of {self.out.parent}, or choose another -o")
+                }.get(e.errno or 0, f"check the permissions of {self.out.parent}, or choose another -o")
         # os.strerror, not e.strerror: h5py puts its whole error stack (with our temporary
         # path and a timestamp) in strerror.
-        return WriteError(f"cannot write {where}: {os.strerror(e.errno)}", hint=hint)
+        return WriteError(f"cannot write {where}: {os.strerror(e.errno or 0)}", hint=hint)
 
     @contextlib.contextmanager
-    def _guard(self, path=None):
+    def _guard(self, path: PathLike | None = None) -> Iterator[None]:
         try:
             yield
         except OSError as e:
@@ -613,7 +619,7 @@ class AtomicFolder:
         if rel != MANIFEST and rel.split("/")[0] not in _NOT_SIDECARS:
             self._sidecars.add(rel)
 
-    def write_bytes(self, relpath: str, data) -> None:
+    def write_bytes(self, relpath: str, data: Data) -> None:
         """Write ``data`` (bytes, or an iterable of bytes pieces) at relpath inside the version."""
         p = self.path(relpath)
         with self._guard(p):
@@ -621,10 +627,10 @@ class AtomicFolder:
         self.record_sidecar(relpath)
         crash_point("manifest" if relpath == MANIFEST else "sidecar")
 
-    def write_json(self, relpath: str, obj) -> None:
+    def write_json(self, relpath: str, obj: Any) -> None:
         self.write_bytes(relpath, canonical_json_chunks(obj))
 
-    def write_document(self, relpath: str, data) -> None:
+    def write_document(self, relpath: str, data: Any) -> None:
         """A text file, or JSON indented for people (an export's card, maps, tasks)."""
         text = data if isinstance(data, str) else json.dumps(data, indent=2, sort_keys=True) + "\n"
         self.write_bytes(relpath, text.encode("utf-8"))
@@ -707,7 +713,7 @@ class VersionWriter(AtomicFolder):
                 if rel != MANIFEST and rel not in episode_sources and os.path.isfile(os.path.join(d, f)):
                     self._sidecars.add(rel)
 
-    def commit(self, manifest_without_sidecars: dict) -> None:  # type: ignore[override]
+    def commit(self, manifest_without_sidecars: dict[str, Any]) -> None:  # type: ignore[override]
         if self._state != "open":
             raise RuntimeError("VersionWriter is not open")
         manifest = dict(manifest_without_sidecars)

@@ -19,16 +19,22 @@ import typer
 
 REPORT_FORMAT = typer.Option("table", "--report-format", help="table | json | junit | github, to standard output.")
 REPORT_FILE = typer.Option(None, "--report-file", help="Write the report to this file instead of standard output.")
-FAIL_ON = typer.Option("error", "--fail-on", help="Without -o: exit 1 when a finding reaches this severity "
-                                                  "(error | warning | none).")
-CONTRACT = typer.Option(None, "--contract", help="The contract YAML; default: the input version's, "
-                                                 "else IN/contract.yaml.")
-INPUT_FORMAT = typer.Option("auto", "--input-format", help="Layout of IN: auto, canonical, grouped, robomimic, "
-                                                              "aloha, lerobot or rlds.")
+FAIL_ON = typer.Option(
+    "error", "--fail-on", help="Without -o: exit 1 when a finding reaches this severity (error | warning | none)."
+)
+CONTRACT = typer.Option(
+    None, "--contract", help="The contract YAML; default: the input version's, else IN/contract.yaml."
+)
+INPUT_FORMAT = typer.Option(
+    "auto", "--input-format", help="Layout of IN: auto, canonical, grouped, robomimic, aloha, lerobot or rlds."
+)
 WORKERS = typer.Option(None, "--workers", "-j", help="Worker processes (default: one per core; 0 runs in-process).")
 EXECUTOR = typer.Option("local", "--executor", help="Where the map runs: local (a process pool) or ray.")
-RAY_ADDRESS = typer.Option(None, "--ray-address", help="With --executor ray: auto or HOST:PORT of a running "
-                                                       "cluster (default: start one on this machine).")
+RAY_ADDRESS = typer.Option(
+    None,
+    "--ray-address",
+    help="With --executor ray: auto or HOST:PORT of a running cluster (default: start one on this machine).",
+)
 FORCE = typer.Option(False, "--force", help="Replace OUT if it exists.")
 NEW_CONTRACT = typer.Option(False, "--new-contract", help="Accept a contract unlike the one recorded in IN.")
 NO_CACHE = typer.Option(False, "--no-cache", help="Neither read nor write the result cache.")
@@ -76,6 +82,7 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True) -> Cal
     progress bar labelled ``stage`` (and a checked ReportOutput). Its first parameter is the
     input: a --report-file inside it is refused before anything runs. ``cache=False``: the
     stage never uses the result cache (no --no-cache)."""
+
     def wrap(func: Callable) -> Callable:
         sig = inspect.signature(func)
         own = [p for p in sig.parameters.values() if p.name not in ("run", "report")]
@@ -84,22 +91,33 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True) -> Cal
             del added["no_cache"]
         if report:
             added.update(_REPORT_PARAMS)
-        params = own + [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=ann)
-                        for name, (ann, option) in added.items()]
+        params = own + [
+            inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=ann)
+            for name, (ann, option) in added.items()
+        ]
         input_name = own[0].name
 
         @functools.wraps(func)
         def command(**kwargs: Any) -> Any:
             values = {name: kwargs.pop(name) for name in added}
             if report:
-                kwargs["report"] = report_output(kwargs[input_name], values["report_format"],
-                                                 values["report_file"], values["fail_on"])
+                kwargs["report"] = report_output(
+                    kwargs[input_name], values["report_format"], values["report_file"], values["fail_on"]
+                )
             with progress(stage) as update:
                 kwargs["run"] = run_options(
-                    values["workers"], values["executor"], values["force"], no_cache=values.get("no_cache", True),
-                    max_memory_mb=values["max_memory_mb"], timeout=values["timeout"],
-                    ray_address=values["ray_address"], progress=update, follow_symlinks=values["follow_symlinks"],
-                    select=values["select"], ignore=values["ignore"])
+                    values["workers"],
+                    values["executor"],
+                    values["force"],
+                    no_cache=values.get("no_cache", True),
+                    max_memory_mb=values["max_memory_mb"],
+                    timeout=values["timeout"],
+                    ray_address=values["ray_address"],
+                    progress=update,
+                    follow_symlinks=values["follow_symlinks"],
+                    select=values["select"],
+                    ignore=values["ignore"],
+                )
                 return func(**kwargs)
 
         command.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
@@ -107,11 +125,13 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True) -> Cal
         for name in ("run", "report"):
             command.__annotations__.pop(name, None)
         return command
+
     return wrap
 
 
-def report_output(input_path: Path, report_format: str, report_file: Optional[Path],
-                  fail_on: str = "error") -> ReportOutput:
+def report_output(
+    input_path: Path, report_format: str, report_file: Optional[Path], fail_on: str = "error"
+) -> ReportOutput:
     """The checked report options; a --report-file inside the input is refused."""
     from democli.pipeline import check_output
 
@@ -135,10 +155,20 @@ def check_report_options(report_format: str, fail_on: str = "error") -> None:
     check_choice(fail_on, ("error", "warning", "none"), "--fail-on")
 
 
-def run_options(workers: Optional[int] = None, executor: str = "local", force: bool = False, *,
-                no_cache: bool = False, max_memory_mb: Optional[int] = 4096, timeout: Optional[float] = 600.0,
-                ray_address: Optional[str] = None, progress=None, follow_symlinks: bool = False,
-                select: Optional[str] = None, ignore: Optional[str] = None):
+def run_options(
+    workers: Optional[int] = None,
+    executor: str = "local",
+    force: bool = False,
+    *,
+    no_cache: bool = False,
+    max_memory_mb: Optional[int] = 4096,
+    timeout: Optional[float] = 600.0,
+    ray_address: Optional[str] = None,
+    progress=None,
+    follow_symlinks: bool = False,
+    select: Optional[str] = None,
+    ignore: Optional[str] = None,
+):
     """The RunOptions every stage takes from its command line."""
     from democli.checks import parse_codes
     from democli.errors import UsageError
@@ -150,11 +180,19 @@ def run_options(workers: Optional[int] = None, executor: str = "local", force: b
         raise UsageError(f"--max-memory-mb must be above 0; got {max_memory_mb}")
     if timeout is not None and not timeout > 0:
         raise UsageError(f"--timeout must be above 0 seconds; got {timeout:g}")
-    return RunOptions(workers=default_workers() if workers is None else workers, executor=executor,
-                      ray_address=ray_address, max_memory_mb=max_memory_mb, timeout_s=timeout, force=force,
-                      progress=progress, follow_symlinks=follow_symlinks,
-                      select=parse_codes(select, "--select"), ignore=parse_codes(ignore, "--ignore"),
-                      **({"cache_dir": None} if no_cache else {}))
+    return RunOptions(
+        workers=default_workers() if workers is None else workers,
+        executor=executor,
+        ray_address=ray_address,
+        max_memory_mb=max_memory_mb,
+        timeout_s=timeout,
+        force=force,
+        progress=progress,
+        follow_symlinks=follow_symlinks,
+        select=parse_codes(select, "--select"),
+        ignore=parse_codes(ignore, "--ignore"),
+        **({"cache_dir": None} if no_cache else {}),
+    )
 
 
 @contextlib.contextmanager
@@ -191,8 +229,13 @@ def progress_bar(stage: str = "episodes"):
         return None, None
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    bar = Progress(TextColumn("[progress.description]{task.description}"), BarColumn(),
-                   MofNCompleteColumn(), TimeRemainingColumn(), transient=True)
+    bar = Progress(
+        TextColumn("[progress.description]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        transient=True,
+    )
     task = bar.add_task(stage, total=None)
 
     def update(done: int, total: int) -> None:

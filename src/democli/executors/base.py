@@ -47,10 +47,10 @@ class Executor(Protocol):
         ...
 
     # Executors that subclass this protocol inherit these, so every one is a context manager.
-    def __enter__(self):
+    def __enter__(self) -> Any:
         return self
 
-    def __exit__(self, *exc_info) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self.close()
 
 
@@ -74,7 +74,8 @@ class SerialExecutor(Executor):
     def __init__(self, limits: Limits | None = None):
         self.limits = limits or Limits()
 
-    def map(self, fn, items, context=None):
+    def map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
+            context: Any = None) -> Iterator[tuple[int, Any]]:
         for index, item in enumerate(items):
             try:
                 outcome = fn(context, item)

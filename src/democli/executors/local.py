@@ -17,6 +17,7 @@ import threading
 import time
 from collections import deque
 from multiprocessing.connection import wait
+from typing import Any, Callable, Iterator, Sequence
 
 from democli.executors.base import (
     Executor, Failure, Limits, WorkerStartError, describe_exception, memory_failure,
@@ -74,7 +75,7 @@ def _limit_memory(memory_mb: int) -> None:
         pass
 
 
-def _worker_main(conn, parent_pid: int, memory_mb: int | None) -> None:
+def _worker_main(conn: Any, parent_pid: int, memory_mb: int | None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     _die_with_parent(parent_pid)
     if memory_mb is not None:
@@ -120,7 +121,7 @@ def _describe_exit(exitcode: int | None) -> str:
 
 
 class _Worker:
-    def __init__(self, ctx, setup: bytes, memory_mb: int | None):
+    def __init__(self, ctx: Any, setup: bytes, memory_mb: int | None):
         self.conn, child_conn = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, name="democli-worker", daemon=True,
                                 args=(child_conn, os.getpid(), memory_mb))
@@ -151,7 +152,8 @@ class LocalExecutor(Executor):
         self._setup: bytes | None = None  # the (fn, context) the pool's workers hold
         self._running = False
 
-    def map(self, fn, items, context=None):
+    def map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
+            context: Any = None) -> Iterator[tuple[int, Any]]:
         # Pickled here, not in the generator, so an unpicklable context fails at the call.
         return self._run(pickle.dumps((fn, context), _PROTOCOL), items)
 
@@ -167,7 +169,7 @@ class LocalExecutor(Executor):
         self._pool = []
         self._setup = None
 
-    def _run(self, setup, items):
+    def _run(self, setup: bytes, items: Sequence[Any]) -> Iterator[tuple[int, Any]]:
         if self._running:
             raise RuntimeError("map is already running on this executor; finish or close it first")
         self._running = True
@@ -197,11 +199,12 @@ class LocalExecutor(Executor):
         if idle is not None:
             return idle
         if len(self._pool) < self.workers:
+            assert self._setup is not None  # set by _run before any worker is wanted
             self._pool.append(_Worker(self._ctx, self._setup, self.limits.memory_mb))
             return self._pool[-1]
         return next((w for w in self._pool if len(w.queue) < QUEUE_DEPTH), None)
 
-    def _dispatch(self, todo, items):
+    def _dispatch(self, todo: deque[int], items: Sequence[Any]) -> Iterator[tuple[int, object]]:
         while todo and (w := self._worker_with_room()) is not None:
             index = todo.popleft()
             try:
@@ -221,7 +224,7 @@ class LocalExecutor(Executor):
         timeout = self.limits.timeout_s
         w.deadline = None if timeout is None else time.monotonic() + timeout
 
-    def _collect(self, todo):
+    def _collect(self, todo: deque[int]) -> Iterator[tuple[int, object]]:
         busy = [w for w in self._pool if w.queue]
         if not busy:
             return
@@ -241,7 +244,7 @@ class LocalExecutor(Executor):
                 continue
             yield self._finish(w, outcome, todo)
 
-    def _receive(self, w: _Worker):
+    def _receive(self, w: _Worker) -> Any:
         try:
             data = w.conn.recv_bytes()
         except (EOFError, OSError):
@@ -264,7 +267,7 @@ class LocalExecutor(Executor):
         w.kill()
         self._pool.remove(w)
 
-    def _finish(self, w: _Worker, outcome, todo) -> tuple[int, object]:
+    def _finish(self, w: _Worker, outcome: Any, todo: deque[int]) -> tuple[int, object]:
         """The outcome belongs to the item at the head of w's queue: a worker runs its items in
         order. The items queued behind it go on running there, or, when the worker is gone
         (crashed, timed out), back to the front of todo for another worker."""

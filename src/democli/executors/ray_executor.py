@@ -11,7 +11,7 @@ shared Ray worker process would break Ray itself.
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Callable, Iterator, Sequence
 
 from democli.errors import UsageError
 from democli.executors.base import Executor, Failure, Limits, describe_exception
@@ -19,7 +19,7 @@ from democli.executors.base import Executor, Failure, Limits, describe_exception
 IN_FLIGHT_PER_WORKER = 2
 
 
-def _import_ray():
+def _import_ray() -> Any:
     try:
         import ray
     except ImportError:
@@ -34,7 +34,7 @@ def _import_ray():
 LAST_NODES: dict[str, int] = {}
 
 
-def _call(fn, context, item):
+def _call(fn: Callable[[Any, Any], Any], context: Any, item: Any) -> tuple[str, Any]:
     import ray
 
     return ray.get_runtime_context().get_node_id(), fn(context, item)
@@ -76,7 +76,8 @@ class RayExecutor(Executor):
             return Failure("error", describe_exception(cause if cause is not None else exc))
         return Failure("error", describe_exception(exc))
 
-    def map(self, fn, items, context=None):
+    def map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
+            context: Any = None) -> Iterator[tuple[int, Any]]:
         ray = self.ray
         context_ref = ray.put(context)
         pending: dict[Any, tuple[int, float]] = {}

@@ -400,7 +400,7 @@ def write_version(out: Path, plan: VersionPlan, force: bool) -> list[Path]:
 
     files = dict(plan.files)
     files.update({rel: src for rel, src in _parent_sources(out, plan).items() if rel not in files})
-    for rel, src in sorted(files.items()):
+    for _rel, src in sorted(files.items()):
         if os.path.abspath(src) in _REFUSED_LINKS:
             raise InputError(f"{src} is a symbolic link to a file outside the input; it is not linked into {out}",
                              hint="pass --follow-symlinks to follow it, or replace the link with the file")

@@ -218,7 +218,7 @@ def _quality_section(quality: dict | None, filter_removed: dict | None, present:
     kept = {eid: q for eid, q in quality.get("episodes", {}).items() if eid in present}
     removed = [r for r in (filter_removed or {}).get("removed", []) if r.get("reason") == "score"]
     variants: dict[str, dict[str, list]] = {}
-    for eid, q in sorted(kept.items()):
+    for _eid, q in sorted(kept.items()):
         if q.get("score") is not None:
             variants.setdefault(_text(q.get("variant")), {"kept": [], "removed": []})["kept"].append(q["score"])
     for r in removed:
