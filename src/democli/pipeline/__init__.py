@@ -1,7 +1,18 @@
 """Run a stage: open the input, resolve the contract, map over episodes on an executor,
 reduce in episode-id order, and write the output version atomically.
 
-This module holds what every stage shares; ``pipeline/<stage>.py`` holds each stage's run.
+This module is the one runner every stage goes through; ``pipeline/<stage>.py`` wires one
+stage's logic (in ``stages/<stage>.py``) through it, in this order:
+
+1. ``open_stage``: refuse an ``-o`` that is the input, inside it or a version of its lineage
+   (``check_output``), open the input, require a version when writing one, resolve the contract;
+2. ``run_map`` / ``run_map_ordered`` with the stage's per-episode function: the executor, its
+   limits, refused links, progress; a worker's failure becomes ``failed(ref, failure)``;
+3. the stage's reduce, its findings made by ``checks.emit(code, ...)`` (``read_failures`` for
+   F106), its removals as ``Removal``;
+4. ``stage_report``: DESIGN §5's report with the contract's ``rules:`` and --select/--ignore;
+5. ``write_version`` of a ``VersionPlan`` (episodes, linked files, sidecars) through the one
+   atomic writer (``version.AtomicFolder``).
 """
 
 from __future__ import annotations
