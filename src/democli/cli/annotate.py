@@ -18,14 +18,11 @@ app.add_typer(annotate_app, name="annotate")
 
 
 @annotate_app.command("auto")
-@common.stage_options("annotate auto")
+@common.stage_options("annotate auto", input_format=False)
 def auto_command(
     input: Path = typer.Argument(..., help="A version folder (or, without -o, any readable input)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the version with the proposals here."),
-    contract: Optional[Path] = common.CONTRACT,
-    new_contract: bool = common.NEW_CONTRACT,
-    run=None,
-    report=None,
+    contract=None, new_contract=False, run=None, report=None,  # given by stage_options
 ) -> None:
     """Propose success (the contract's criterion) and sub-task segments (gripper changes, speed minima)."""
     from democli.pipeline.annotate import auto
@@ -38,7 +35,7 @@ def auto_command(
 
 
 @annotate_app.command("export")
-@common.stage_options("annotate export", report=False)
+@common.stage_options("annotate export", report=False, input_format=False)
 def export_command(
     input: Path = typer.Argument(..., help="A version folder."),
     out: Path = typer.Option(..., "-o", "--out", help="Folder for tasks.json, labeling_config.xml and videos/."),
@@ -48,9 +45,7 @@ def export_command(
                                    help="Prepended to videos/<id>.mp4 in each task (Label Studio local files: "
                                         "set LOCAL_FILES_DOCUMENT_ROOT to OUT)."),
     video: bool = typer.Option(True, "--video/--no-video", help="Render each episode's cameras to MP4."),
-    contract: Optional[Path] = common.CONTRACT,
-    new_contract: bool = common.NEW_CONTRACT,
-    run=None,
+    contract=None, new_contract=False, run=None,  # given by stage_options
 ) -> None:
     """Write a Label Studio project import: tasks with video and the machine proposals as predictions."""
     from democli.errors import UsageError

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -12,16 +11,13 @@ from democli.cli.app import app
 
 
 @app.command()
-@common.stage_options("append")
+@common.stage_options("append", input_format=False)
 def append(
     version: Path = typer.Argument(..., help="The version the batch joins."),
     batch: Path = typer.Argument(..., help="A folder of new episode files."),
     out: Path = typer.Option(..., "-o", "--out", help="The new version folder."),
     id_prefix: str = typer.Option("", "--id-prefix", help="Put before every new episode id (keeps ids unique)."),
-    contract: Optional[Path] = common.CONTRACT,
-    new_contract: bool = common.NEW_CONTRACT,
-    run=None,
-    report=None,
+    contract=None, new_contract=False, run=None, report=None,  # given by stage_options
 ) -> None:
     """Add a batch of new episodes to a version, validating only the new ones; a later split keeps
     every existing assignment and assigns only the new groups."""

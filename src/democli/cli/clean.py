@@ -20,11 +20,7 @@ def clean(
                                                            "severity: error | warning."),
     repair: Optional[str] = typer.Option(None, "--repair", help="Safe repairs to apply, comma-separated: "
                                                                 "quaternions, trim-idle, resample."),
-    contract: Optional[Path] = common.CONTRACT,
-    input_format: str = common.INPUT_FORMAT,
-    new_contract: bool = common.NEW_CONTRACT,
-    run=None,
-    report=None,
+    contract=None, new_contract=False, input_format="auto", run=None, report=None,  # given by stage_options
 ) -> None:
     """Drop episodes with errors (or warnings) and apply opt-in safe repairs; with -o, write a version."""
     from democli.pipeline.clean import clean as run_clean

@@ -59,6 +59,11 @@ _RUN_PARAMS: dict[str, tuple[Any, Any]] = {
     "select": (Optional[str], SELECT),
     "ignore": (Optional[str], IGNORE),
 }
+_INPUT_PARAMS: dict[str, tuple[Any, Any]] = {
+    "contract": (Optional[Path], CONTRACT),
+    "new_contract": (bool, NEW_CONTRACT),
+    "input_format": (str, INPUT_FORMAT),
+}
 _REPORT_PARAMS: dict[str, tuple[Any, Any]] = {
     "report_format": (str, REPORT_FORMAT),
     "report_file": (Optional[Path], REPORT_FILE),
@@ -75,17 +80,25 @@ class ReportOutput:
     fail_on: str = "error"
 
 
-def stage_options(stage: str, *, report: bool = True, cache: bool = True) -> Callable:
-    """Add the run options (and with ``report`` the report options) to a stage command.
+def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_format: bool = True) -> Callable:
+    """Add the input options (--contract, --new-contract, --input-format), the run options
+    and, with ``report``, the report options to a stage command.
 
-    The command declares ``run`` (and ``report``) parameters; it gets a RunOptions with a
+    The command declares ``run`` (and ``report``) parameters, and ``contract``,
+    ``new_contract`` (and ``input_format``) ones without defaults; it gets a RunOptions with a
     progress bar labelled ``stage`` (and a checked ReportOutput). Its first parameter is the
     input: a --report-file inside it is refused before anything runs. ``cache=False``: the
-    stage never uses the result cache (no --no-cache)."""
+    stage never uses the result cache (no --no-cache); ``input_format=False``: the input is a
+    version folder, whose layout is known."""
 
     def wrap(func: Callable) -> Callable:
         sig = inspect.signature(func)
-        own = [p for p in sig.parameters.values() if p.name not in ("run", "report")]
+        inputs = dict(_INPUT_PARAMS)
+        if not input_format:
+            del inputs["input_format"]
+        own = [p for p in sig.parameters.values() if p.name not in ("run", "report", *_INPUT_PARAMS)]
+        own += [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=ann)
+                for name, (ann, option) in inputs.items()]
         added = dict(_RUN_PARAMS)
         if not cache:
             del added["no_cache"]
@@ -121,7 +134,8 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True) -> Cal
                 return func(**kwargs)
 
         command.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
-        command.__annotations__ = {**func.__annotations__, **{name: ann for name, (ann, _) in added.items()}}
+        command.__annotations__ = {**func.__annotations__,
+                                   **{name: ann for name, (ann, _) in {**inputs, **added}.items()}}
         for name in ("run", "report"):
             command.__annotations__.pop(name, None)
         return command

@@ -23,11 +23,7 @@ def dedup(
     near_threshold: float = typer.Option(0.01, "--near-threshold", help="DTW distance under which two "
                                                                         "episodes are near duplicates."),
     keep: str = typer.Option("first", "--keep", help="Which copy stays: first (by episode id) | best."),
-    contract: Optional[Path] = common.CONTRACT,
-    input_format: str = common.INPUT_FORMAT,
-    new_contract: bool = common.NEW_CONTRACT,
-    run=None,
-    report=None,
+    contract=None, new_contract=False, input_format="auto", run=None, report=None,  # given by stage_options
 ) -> None:
     """Find exact and near duplicate episodes; with -o, write a version without them."""
     from democli.pipeline.dedup import dedup as run_dedup

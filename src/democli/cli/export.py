@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -28,11 +27,7 @@ def export(
                                 "(when installed) and compare every value with the source."),
     strict: bool = typer.Option(False, "--strict", help="Refuse the whole export when an episode is off the "
                                 "control clock (default: leave it out, reported with its T code)."),
-    contract: Optional[Path] = common.CONTRACT,
-    input_format: str = common.INPUT_FORMAT,
-    new_contract: bool = common.NEW_CONTRACT,
-    run=None,
-    report=None,
+    contract=None, new_contract=False, input_format="auto", run=None, report=None,  # given by stage_options
 ) -> None:
     """Write a training format (LeRobot v3.0, RLDS, robomimic, ACT, Diffusion Policy) with splits, train
     statistics, an episode map and a dataset card."""

@@ -21,11 +21,7 @@ def filter_command(
     weights: Optional[str] = typer.Option(None, "--weights", help="success=…,smoothness=…,efficiency=…,"
                                                                   "duration=…,pauses=… (others keep defaults)."),
     keep_failures: bool = typer.Option(False, "--keep-failures", help="Keep every failed episode, labelled."),
-    contract: Optional[Path] = common.CONTRACT,
-    input_format: str = common.INPUT_FORMAT,
-    new_contract: bool = common.NEW_CONTRACT,
-    run=None,
-    report=None,
+    contract=None, new_contract=False, input_format="auto", run=None, report=None,  # given by stage_options
 ) -> None:
     """Score episodes (success, smoothness, efficiency, duration, pauses); drop failures and the bottom share."""
     from democli.pipeline.filter import filter_episodes

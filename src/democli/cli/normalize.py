@@ -18,11 +18,7 @@ def normalize(
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the new version (with stats.json) here."),
     all_episodes: bool = typer.Option(False, "--all-episodes", help="Use every episode, not only train "
                                                                     "(recorded in stats.json)."),
-    contract: Optional[Path] = common.CONTRACT,
-    input_format: str = common.INPUT_FORMAT,
-    new_contract: bool = common.NEW_CONTRACT,
-    run=None,
-    report=None,
+    contract=None, new_contract=False, input_format="auto", run=None, report=None,  # given by stage_options
 ) -> None:
     """Per-feature statistics (LeRobot's keys) over the train split; episode files are never rewritten."""
     from democli.pipeline.normalize import normalize as run_normalize

@@ -12,7 +12,7 @@ from democli.cli.app import app
 
 
 @app.command("report")
-@common.stage_options("report", report=False, cache=False)
+@common.stage_options("report", report=False, cache=False, input_format=False)
 def report_cmd(
     version: Path = typer.Argument(..., help="A version folder."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the self-contained HTML report here."),
@@ -20,9 +20,7 @@ def report_cmd(
                                       help="table (a short summary) | json (every figure's numbers), "
                                            "to standard output."),
     report_file: Optional[Path] = common.REPORT_FILE,
-    contract: Optional[Path] = common.CONTRACT,
-    new_contract: bool = common.NEW_CONTRACT,
-    run=None,
+    contract=None, new_contract=False, run=None,  # given by stage_options
 ) -> None:
     """Figures of a version: histograms, workspace and coverage, operators, quality, splits and
     statistics, as one HTML page (-o) or as JSON for dashboards; nothing in the version changes."""

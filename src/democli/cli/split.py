@@ -23,11 +23,7 @@ def split(
     stratify_by: Optional[str] = typer.Option(None, "--stratify-by", help="Comma-separated metadata fields."),
     previous: Optional[Path] = typer.Option(None, "--previous", help="Keep the assignments of this version "
                                                                     "or splits.json (default: IN's lineage)."),
-    contract: Optional[Path] = common.CONTRACT,
-    input_format: str = common.INPUT_FORMAT,
-    new_contract: bool = common.NEW_CONTRACT,
-    run=None,
-    report=None,
+    contract=None, new_contract=False, input_format="auto", run=None, report=None,  # given by stage_options
 ) -> None:
     """Assign episodes to train / val / test by group, stratified, sticky on growth; writes splits.json."""
     from democli.pipeline.split import split as run_split

@@ -16,14 +16,10 @@ from democli.cli.app import app
 def validate(
     input: Path = typer.Argument(..., help="Raw episode folder, an episode file, or a version folder."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the first version folder here."),
-    contract: Optional[Path] = common.CONTRACT,
-    input_format: str = common.INPUT_FORMAT,
     deep: bool = typer.Option(False, "--deep", help="Also decompress every image frame."),
     against: Optional[Path] = typer.Option(None, "--against", help="An existing version: use its contract and "
                                            "report episodes that duplicate one of its episodes."),
-    new_contract: bool = common.NEW_CONTRACT,
-    run=None,
-    report=None,
+    contract=None, new_contract=False, input_format="auto", run=None, report=None,  # given by stage_options
 ) -> None:
     """Check every episode against the contract; with -o, write the first version folder."""
     from democli.pipeline.validate import validate as run_validate

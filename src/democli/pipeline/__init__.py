@@ -17,6 +17,7 @@ stage's logic (in ``stages/<stage>.py``) through it, in this order:
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +59,25 @@ class RunOptions:
     # --select / --ignore: which rules the report keeps (with the contract's rules:), every stage.
     select: tuple[str, ...] = ()
     ignore: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What a stage's per-episode function gets in its worker: the input's root and the
+    contract (a stage that needs more subclasses it)."""
+
+    root: str
+    contract: Contract
+
+
+@contextlib.contextmanager
+def episode_view(ctx: StageContext, ref: EpisodeRef) -> Iterator[Any]:
+    """Open one episode of ``ctx.root`` and view it through the contract (in a worker)."""
+    from democli.checks.view import EpisodeView
+    from democli.formats import open_episode
+
+    with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
+        yield EpisodeView(episode, ctx.contract)
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ from democli.contract import AnnotationSpec, Contract
 from democli.errors import InputError, UsageError
 from democli.formats import Input, open_episode
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, check_output, failed, open_stage,
+from democli.pipeline import (StageContext, episode_view, RunOptions, VersionPlan, carried_sidecars, check_output, failed, open_stage,
                               parent_ref, read_failures, require_version, run_map, stage_report, write_version)
 from democli.pipeline.split import same_episodes_plan
 from democli.version import AtomicFolder, sha256_file
@@ -236,9 +236,7 @@ def agreement(input_path: Path, *, contract: Path | None = None, new_contract: b
 
 
 @dataclass(frozen=True)
-class VideoContext:
-    root: str
-    contract: Contract
+class VideoContext(StageContext):
     cameras: tuple[str, ...]
     fps: float
     video: bool
@@ -248,8 +246,7 @@ def render(ctx: VideoContext, ref: EpisodeRef) -> dict[str, Any]:
     """One episode's cameras side by side as an H.264 MP4 (runs in a worker; bytes go back)."""
     from democli.annotations.video import encode, side_by_side
 
-    with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
-        view = EpisodeView(episode, ctx.contract)
+    with episode_view(ctx, ref) as view:
         metadata, _ = view.metadata
         streams = [view.read(k) for k in ctx.cameras]
         streams = [s for s in streams if s is not None and s.ndim == 4 and s.dtype == np.uint8]

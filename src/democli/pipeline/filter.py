@@ -7,13 +7,10 @@ from pathlib import Path
 from typing import Any
 
 from democli import __version__
-from democli.checks.view import EpisodeView
-from democli.contract import Contract
 from democli.errors import UsageError
-from democli.formats import open_episode
 from democli.formats.episode import EpisodeRef
 from democli.checks import emit
-from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, failed, open_stage, parent_ref,
+from democli.pipeline import (StageContext, episode_view, RunOptions, VersionPlan, carried_sidecars, failed, open_stage, parent_ref,
                               read_failures, run_map, stage_report, write_version)
 from democli.pipeline.links import outside_link_findings
 from democli.pipeline.split import same_episodes_plan
@@ -31,16 +28,9 @@ class FilterResult:
     cleaned: list[Path] = field(default_factory=list)
 
 
-@dataclass(frozen=True)
-class FilterContext:
-    root: str
-    contract: Contract
-
-
-def measure(ctx: FilterContext, ref: EpisodeRef) -> dict[str, Any]:
+def measure(ctx: StageContext, ref: EpisodeRef) -> dict[str, Any]:
     """Metadata and raw quality metrics of one episode (runs in a worker)."""
-    with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
-        view = EpisodeView(episode, ctx.contract)
+    with episode_view(ctx, ref) as view:
         metadata, _ = view.metadata
         return {"id": ref.id, "metadata": metadata, "metrics": episode_metrics(view)}
 
@@ -57,7 +47,7 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
     inp, resolved = open_stage("filter", input_path, out, contract=contract, new_contract=new_contract,
                                run=run, input_format=input_format)
     c = resolved.contract
-    raw = run_map(measure, FilterContext(str(inp.root), c), list(inp.refs), run, failed)
+    raw = run_map(measure, StageContext(str(inp.root), c), list(inp.refs), run, failed)
     findings = read_failures(raw, "kept, unscored")
     links = outside_link_findings(inp, input_path)
     findings = sorted(findings + links, key=lambda f: f["episode"])

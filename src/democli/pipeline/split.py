@@ -8,12 +8,11 @@ from pathlib import Path
 from typing import Any
 
 from democli import __version__
-from democli.checks.view import EpisodeView
 from democli.contract import Contract
 from democli.errors import InputError, UsageError
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, failed, open_stage, parent_ref,
+from democli.pipeline import (StageContext, episode_view, RunOptions, VersionPlan, carried_sidecars, failed, open_stage, parent_ref,
                               read_failures, run_map, stage_report, write_version)
 from democli.pipeline.links import outside_link_findings
 from democli.stages import split as stage
@@ -28,18 +27,9 @@ class SplitResult:
     cleaned: list[Path] = field(default_factory=list)
 
 
-@dataclass(frozen=True)
-class SplitContext:
-    root: str
-    contract: Contract
-
-
-def episode_facts(ctx: SplitContext, ref: EpisodeRef) -> dict[str, Any]:
+def episode_facts(ctx: StageContext, ref: EpisodeRef) -> dict[str, Any]:
     """Metadata and a few action frames of one episode (runs in a worker)."""
-    from democli.formats import open_episode
-
-    with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
-        view = EpisodeView(episode, ctx.contract)
+    with episode_view(ctx, ref) as view:
         metadata, _ = view.metadata
         arrays = {p: view.values(p) for p, _spec in view.value_keys() if p.startswith("actions/")}
         return {"id": ref.id, "metadata": metadata, "samples": stage.sample_actions(arrays)}
@@ -151,7 +141,7 @@ def split(input_path: Path, *, out: Path | None = None, contract: Path | None = 
                                run=run, input_format=input_format)
     policy = make_policy(resolved.contract, seed, ratios, group_by, stratify_by)
     old, old_source = previous_splits(inp, previous)
-    facts = run_map(episode_facts, SplitContext(str(inp.root), resolved.contract), list(inp.refs), run, failed)
+    facts = run_map(episode_facts, StageContext(str(inp.root), resolved.contract), list(inp.refs), run, failed)
     ids = [ref.id for ref in inp.refs]
     if inp.manifest is not None:
         ids = [e["id"] for e in inp.manifest["episodes"]]
