@@ -266,3 +266,15 @@ def test_every_stage_computed_rule_has_a_bad_and_good_example():
     assert {r.code for r in stage_rules} == {"F106", "F108", "Q201", "Q202", "Q301", "Q302", "Q303", "Q304"}
     for r in stage_rules:
         assert "\nBad: " in r.doc and "\nGood: " in r.doc, r.code
+
+
+def test_dedup_of_a_split_version_reports_leakage_across_splits(chain):
+    # episode_000004 copies episode_000002; v2's splits.json decides whether that is leakage.
+    splits = json.loads((chain / "v2" / "splits.json").read_text())["episodes"]
+    r = invoke("dedup", chain / "v2", "-j", "0", "--report-format", "json")
+    assert r.exit_code in (0, 1), r.output
+    (finding,) = json.loads(r.stdout)["findings"]
+    leaked = splits["episode_000002"] != splits["episode_000004"]
+    assert finding["code"] == ("Q303" if leaked else "Q301") and finding["episode"] == "episode_000004"
+    if leaked:
+        assert splits["episode_000002"] in finding["message"] and splits["episode_000004"] in finding["message"]

@@ -38,7 +38,7 @@ class DedupResult:
 def _splits(inp: Input) -> dict[str, str]:
     if inp.manifest is not None and "splits.json" in inp.manifest.get("sidecars", {}):
         data = json.loads((inp.root / "splits.json").read_text(encoding="utf-8"))
-        return dict(data.get("splits", data))
+        return dict(data.get("episodes", data.get("splits", {})))  # splits.json: {"episodes": {id: split}}
     out = {}
     for ref in inp.refs:  # a reader's split locator: "train:3:12" (split, shard, record)
         if ref.locator and ref.locator.count(":") == 2:
