@@ -22,10 +22,15 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from types import TracebackType
+from typing import Any, Callable, Iterable, Iterator, Literal, Union
 
 import xxhash
 
 from democli.errors import InputError, LockedError, OutputExistsError, WriteError
+
+PathLike = Union[str, "os.PathLike[str]"]
+Data = Union[bytes, bytearray, Iterable[bytes]]  # a file's content, whole or in pieces
 
 FORMAT_VERSION = 1
 MANIFEST = "dataset.json"
@@ -68,11 +73,11 @@ def crash_point(name: str) -> None:
             os.kill(os.getpid(), sig)
 
 
-def canonical_json(obj) -> bytes:
+def canonical_json(obj: Any) -> bytes:
     return b"".join(canonical_json_chunks(obj))
 
 
-def canonical_json_chunks(obj, size: int = 1 << 16):
+def canonical_json_chunks(obj: Any, size: int = 1 << 16) -> Iterator[bytes]:
     """canonical_json's bytes in pieces of about ``size``: an indented dump is encoded in pure
     Python, one small string per token, and joining those for a manifest of 5,000 episodes
     costs several megabytes at once."""
@@ -88,7 +93,7 @@ def canonical_json_chunks(obj, size: int = 1 << 16):
         yield "".join(pending).encode("utf-8")
 
 
-def _stream(path, h) -> None:
+def _stream(path: PathLike, h: Any) -> None:
     # A reused buffer: reading into fresh bytes objects costs more than hashing them.
     buf = bytearray(_BLOCK)
     view = memoryview(buf)
@@ -97,13 +102,13 @@ def _stream(path, h) -> None:
             h.update(view[:n])
 
 
-def sha256_file(path) -> str:
+def sha256_file(path: PathLike) -> str:
     h = hashlib.sha256()
     _stream(path, h)
     return h.hexdigest()
 
 
-def file_hash(path) -> str:
+def file_hash(path: PathLike) -> str:
     h = xxhash.xxh3_128()
     _stream(path, h)
     return f"xxh3_128:{h.hexdigest()}"
@@ -120,14 +125,14 @@ def safe_relpath(s: str) -> str:
     return s
 
 
-def _check_parent_path(s) -> None:
+def _check_parent_path(s: Any) -> None:
     # The parent lives beside this version, so "../v3" is legitimate; only absolute paths
     # (which would tie the manifest to one machine) and unparsable ones are refused.
     if not isinstance(s, str) or not s or s.startswith("/") or "\x00" in s or "\\" in s:
         raise InputError(f"invalid parent path in manifest: {s!r}")
 
 
-def _fsync_dir(path) -> None:
+def _fsync_dir(path: PathLike) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -138,9 +143,10 @@ def _fsync_dir(path) -> None:
         os.close(fd)
 
 
-def _write_file(path: Path, data) -> None:
-    """Write bytes, or an iterable of bytes pieces, and fsync."""
-    with open(path, "wb") as f:
+def _write_file(path: PathLike, data: Data) -> None:
+    """Write bytes, or an iterable of bytes pieces, and fsync (never through a symbolic link)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
+    with os.fdopen(fd, "wb") as f:
         if isinstance(data, (bytes, bytearray)):
             f.write(data)
         else:
@@ -150,7 +156,7 @@ def _write_file(path: Path, data) -> None:
         os.fsync(f.fileno())
 
 
-def tmp_write(path, data: bytes) -> None:
+def tmp_write(path: PathLike, data: bytes) -> None:
     """Replace one file atomically; OSError propagates so the caller decides how much it cares."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -172,7 +178,7 @@ def _reflink(src: Path, dst: Path) -> None:
         raise OSError(errno.EOPNOTSUPP, "reflink is only tried on Linux")
     s = os.open(src, os.O_RDONLY)
     try:
-        d = os.open(dst, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        d = os.open(dst, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
         try:
             fcntl.ioctl(d, _FICLONE, s)
             os.fsync(d)
@@ -213,8 +219,8 @@ _ENTRY_KEYS = {"id", "source", "hash", "frames", "bytes"}
 _SOURCE_KEYS = {"path", "locator"}
 
 
-def build_manifest(*, name: str, contract: dict, parent: dict | None, stage: dict,
-                   sidecars: dict[str, str], episodes: list[dict]) -> dict:
+def build_manifest(*, name: str, contract: dict[str, Any], parent: dict[str, str] | None, stage: dict[str, Any],
+                   sidecars: dict[str, str], episodes: list[dict[str, Any]]) -> dict[str, Any]:
     eps, seen = [], set()
     for ep in episodes:
         if ep["id"] in seen:
@@ -242,11 +248,11 @@ def build_manifest(*, name: str, contract: dict, parent: dict | None, stage: dic
             "episodes": eps}
 
 
-def is_version(path) -> bool:
+def is_version(path: PathLike) -> bool:
     return Path(path).is_dir() and (Path(path) / MANIFEST).is_file()
 
 
-def read_manifest(version_dir: Path) -> dict:
+def read_manifest(version_dir: Path) -> dict[str, Any]:
     path = Path(version_dir) / MANIFEST
     try:
         m = json.loads(path.read_text(encoding="utf-8"))
@@ -274,14 +280,14 @@ def read_manifest(version_dir: Path) -> dict:
     return m
 
 
-def _check_shape(m: dict) -> None:
+def _check_shape(m: dict[str, Any]) -> None:
     """Every field a reader of the manifest indexes, with its type: whatever opens a version after
     read_manifest may then trust it (a hand-edited or damaged dataset.json is refused here)."""
     def need(ok: bool, where: str, what: str) -> None:
         if not ok:
             raise InputError(f"malformed manifest: {where} must be {what}")
 
-    def is_int(v) -> bool:
+    def is_int(v: Any) -> bool:
         return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
     need(isinstance(m.get("name"), str), "name", "a string")
@@ -315,7 +321,7 @@ def clean_leftovers(out: Path) -> list[Path]:
     repaired episodes (both removed); ``.OUT.old-PID`` with no OUT is a --force replace killed
     between its two renames (renamed back, so the old output survives)."""
     out = Path(os.path.abspath(out))
-    pat = re.compile(rf"\.{re.escape(out.name)}\.(tmp|old|clean)-(\d+)")
+    pat = re.compile(rf"\.{re.escape(out.name)}\.(tmp|old|clean)-(\d+)(\.[A-Za-z0-9]+)?")
     cleaned = []
     for p in sorted(out.parent.iterdir()):
         m = pat.fullmatch(p.name)
@@ -325,13 +331,15 @@ def clean_leftovers(out: Path) -> list[Path]:
             continue  # this run's own scratch: clean is linking its repaired episodes from it
         if m[1] == "old" and not os.path.lexists(out):
             os.rename(p, out)
-        else:
+        elif p.is_dir() and not p.is_symlink():
             shutil.rmtree(p)
+        else:
+            p.unlink()  # a single file's temporary (atomic_file)
         cleaned.append(p)
     return cleaned
 
 
-def _pid_alive(pid) -> bool:
+def _pid_alive(pid: object) -> bool:
     if not isinstance(pid, int) or pid <= 0:
         return False
     try:
@@ -381,14 +389,14 @@ class OutputLock:
         self.shown = Path(out) if shown is None else shown
         self._fd: int | None = None
 
-    def _locked(self, holder: dict) -> LockedError:
+    def _locked(self, holder: dict[str, Any]) -> LockedError:
         return LockedError(
             f"{self.shown} is being written by another democli run "
             f"(pid {holder.get('pid', '?')} on {holder.get('host', '?')})",
             hint="wait for it to finish, or remove the lock file if that process is gone")
 
     @staticmethod
-    def _holder(fd: int) -> dict:
+    def _holder(fd: int) -> dict[str, Any]:
         try:
             h = json.loads(os.pread(fd, 4096, 0) or b"{}")
             return h if isinstance(h, dict) else {}
@@ -407,10 +415,10 @@ class OutputLock:
         me = {"pid": os.getpid(), "host": socket.gethostname()}
         for _ in range(100):
             try:
-                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
             except FileExistsError:
                 try:
-                    fd = os.open(self.path, os.O_RDWR)
+                    fd = os.open(self.path, os.O_RDWR | os.O_NOFOLLOW)
                 except FileNotFoundError:
                     continue  # released between our two opens
             try:
@@ -425,7 +433,7 @@ class OutputLock:
         raise LockedError(f"{self.shown}: could not take the lock {self.path}",
                           hint="another democli run keeps taking and releasing it; retry")
 
-    def _own(self, fd: int, me: dict) -> bool:
+    def _own(self, fd: int, me: dict[str, Any]) -> bool:
         """True once fd is the lock; False if the file was released under us (try again)."""
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -466,45 +474,93 @@ class OutputLock:
         self.acquire()
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> Literal[False]:
         self.release()
         return False
 
 
-class VersionWriter:
-    """Write one version into a temporary folder beside OUT; rename it into place on commit.
+@contextlib.contextmanager
+def atomic_file(path: Path, *, force: bool = True) -> Iterator[Path]:
+    """Yield a new temporary path beside ``path`` (created O_EXCL, never through a link) to write
+    the whole file into; on success it is fsynced and renamed over ``path`` under path's lock,
+    so a reader never sees half a file; on any error it is removed. ``force=False``: an existing
+    ``path`` is refused."""
+    path = Path(path)
+    absolute = Path(os.path.abspath(path))
+    absolute.parent.mkdir(parents=True, exist_ok=True)
+    with OutputLock(absolute, shown=path):
+        if not force and os.path.lexists(absolute):
+            raise OutputExistsError(f"{path} already exists", hint="pass --force to replace it")
+        clean_leftovers(absolute)
+        tmp = absolute.parent / f".{absolute.name}.tmp-{os.getpid()}{absolute.suffix}"
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644))
+        try:
+            yield tmp
+            fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            crash_point("rename")
+            os.replace(tmp, absolute)
+            crash_point("committed")
+            _fsync_dir(absolute.parent)
+        finally:
+            if os.path.lexists(tmp):
+                os.unlink(tmp)
 
-    Locked by an ``OutputLock`` from enter to exit.
+
+def write_file_atomically(path: Path, data: bytes | str, *, force: bool = True) -> None:
+    """Replace one file (a report, a rendered page) atomically: atomic_file with its content."""
+    with atomic_file(path, force=force) as tmp:
+        _write_file(tmp, data.encode("utf-8") if isinstance(data, str) else data)
+
+
+class AtomicFolder:
+    """A folder written into ``.OUT.tmp-PID`` beside OUT and renamed into place on commit: the
+    one atomic output under every writer (versions, exports, annotation projects).
+
+    From enter to exit it holds OUT's ``OutputLock``; it removes the leftovers of a run that was
+    killed (rolling back one killed between its renames) before it looks at OUT; an existing OUT
+    is replaced only with ``force`` and only when ``replaceable(OUT)`` says democli wrote it (so
+    ``--force -o .`` never wipes a folder of the user's). Commit fsyncs every file and folder,
+    renames the old OUT aside, the new one into place (renaming the old back if that fails),
+    and only then removes the old one. Nothing is left behind on any error.
     """
 
-    def __init__(self, out: Path, *, force: bool = False):
+    kind = "folder"  # named in the refusal of an OUT that democli did not write
+
+    def __init__(self, out: Path, *, force: bool = False,
+                 replaceable: Callable[[Path], bool] | None = None, kind: str | None = None):
+        if kind is not None:
+            self.kind = kind
         self.out = Path(out)
         self.force = force
         self._abs = Path(os.path.abspath(out))
-        base = self._abs.parent
+        self._replaceable = replaceable or is_version
         self._lock = OutputLock(self._abs, shown=self.out)
         self.lock_path = self._lock.path
-        self.root = base / f".{self._abs.name}.tmp-{os.getpid()}"
+        self.root = self._abs.parent / f".{self._abs.name}.tmp-{os.getpid()}"
         self.cleaned: list[Path] = []
         self._sidecars: set[str] = set()
         self._state = "new"
 
     # -- lifecycle -----------------------------------------------------------------------
-    def __enter__(self) -> "VersionWriter":
+    def __enter__(self) -> AtomicFolder:
         # Named at enter, not construction: a writer built before a fork belongs to the child.
         self.root = self._abs.parent / f".{self._abs.name}.tmp-{os.getpid()}"
         with self._guard():
             try:
                 self._abs.parent.mkdir(parents=True, exist_ok=True)
                 self._lock.acquire()
-                self._clean_leftovers()
+                self.cleaned += clean_leftovers(self._abs)
                 if os.path.lexists(self._abs):
                     if not self.force:
                         raise OutputExistsError(f"{self.out} already exists", hint=_FORCE_HINT)
-                    # `--force -o .` must not wipe a folder that democli did not write.
-                    if not (is_version(self._abs) or (self._abs.is_dir()
-                                                      and not any(self._abs.iterdir()))):
-                        raise OutputExistsError(f"{self.out} exists and is not a democli version",
+                    if not (self._replaceable(self._abs) or (self._abs.is_dir()
+                                                             and not any(self._abs.iterdir()))):
+                        raise OutputExistsError(f"{self.out} exists and is not a democli {self.kind}",
                                                 hint="remove it yourself, or choose another -o")
                 self.root.mkdir()
             except BaseException:
@@ -513,10 +569,8 @@ class VersionWriter:
         self._state = "open"
         return self
 
-    def _clean_leftovers(self) -> None:
-        self.cleaned += clean_leftovers(self._abs)
-
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> Literal[False]:
         try:
             if self._state != "committed":
                 shutil.rmtree(self.root, ignore_errors=True)
@@ -525,12 +579,12 @@ class VersionWriter:
         if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:
             raise self._write_error(exc) from exc  # e.g. from an HDF5 writer given path()
         if exc is None and self._state != "committed":
-            raise RuntimeError(f"VersionWriter for {self.out} exited without commit(); "
+            raise RuntimeError(f"{type(self).__name__} for {self.out} exited without commit(); "
                                "nothing was written")
         return False
 
     # -- writing ---------------------------------------------------------------------------
-    def _write_error(self, e: OSError, path=None) -> WriteError:
+    def _write_error(self, e: OSError, path: PathLike | None = None) -> WriteError:
         where = path if path is not None else (e.filename or self.out)
         try:  # name the place the user asked for, not our temporary folder
             where = self.out / Path(where).relative_to(self.root)
@@ -539,13 +593,13 @@ class VersionWriter:
         hint = {errno.ENOSPC: "free some space on that filesystem, or choose another -o",
                 errno.EDQUOT: "your disk quota is used up; free some space, or choose another -o",
                 errno.EROFS: "that filesystem is read-only; choose another -o",
-                }.get(e.errno, f"check the permissions of {self.out.parent}, or choose another -o")
+                }.get(e.errno or 0, f"check the permissions of {self.out.parent}, or choose another -o")
         # os.strerror, not e.strerror: h5py puts its whole error stack (with our temporary
         # path and a timestamp) in strerror.
-        return WriteError(f"cannot write {where}: {os.strerror(e.errno)}", hint=hint)
+        return WriteError(f"cannot write {where}: {os.strerror(e.errno or 0)}", hint=hint)
 
     @contextlib.contextmanager
-    def _guard(self, path=None):
+    def _guard(self, path: PathLike | None = None) -> Iterator[None]:
         try:
             yield
         except OSError as e:
@@ -555,7 +609,7 @@ class VersionWriter:
 
     def path(self, relpath: str) -> Path:
         if self._state != "open":
-            raise RuntimeError("VersionWriter is not open")
+            raise RuntimeError(f"{type(self).__name__} is not open")
         p = self.root / safe_relpath(relpath)
         p.parent.mkdir(parents=True, exist_ok=True)
         return p
@@ -565,7 +619,7 @@ class VersionWriter:
         if rel != MANIFEST and rel.split("/")[0] not in _NOT_SIDECARS:
             self._sidecars.add(rel)
 
-    def write_bytes(self, relpath: str, data) -> None:
+    def write_bytes(self, relpath: str, data: Data) -> None:
         """Write ``data`` (bytes, or an iterable of bytes pieces) at relpath inside the version."""
         p = self.path(relpath)
         with self._guard(p):
@@ -573,8 +627,13 @@ class VersionWriter:
         self.record_sidecar(relpath)
         crash_point("manifest" if relpath == MANIFEST else "sidecar")
 
-    def write_json(self, relpath: str, obj) -> None:
+    def write_json(self, relpath: str, obj: Any) -> None:
         self.write_bytes(relpath, canonical_json_chunks(obj))
+
+    def write_document(self, relpath: str, data: Any) -> None:
+        """A text file, or JSON indented for people (an export's card, maps, tasks)."""
+        text = data if isinstance(data, str) else json.dumps(data, indent=2, sort_keys=True) + "\n"
+        self.write_bytes(relpath, text.encode("utf-8"))
 
     def write_text(self, relpath: str, text: str) -> None:
         self.write_bytes(relpath, text.encode("utf-8"))
@@ -587,18 +646,6 @@ class VersionWriter:
             how = bring_in(src, dst)
         crash_point("link")
         return how
-
-    def _discover_sidecars(self, episode_sources: set[str]) -> None:
-        # Every file of the version is either an episode's source (hashed in its episode
-        # entry) or a sidecar with a sha256: a file made through path() and never recorded,
-        # or a reader's metadata carried under sources/ (info.json, features.json), is still
-        # covered, so verify can tell a changed or stray file from a listed one.
-        for d, _dirs, files in os.walk(self.root):
-            rel_d = os.path.relpath(d, self.root)
-            for f in files:
-                rel = f if rel_d == "." else f"{rel_d}/{f}"
-                if rel != MANIFEST and rel not in episode_sources and os.path.isfile(os.path.join(d, f)):
-                    self._sidecars.add(rel)
 
     def _fsync_tree(self) -> None:
         for d, _dirs, files in os.walk(self.root):
@@ -615,19 +662,10 @@ class VersionWriter:
                         os.close(fd)
             _fsync_dir(d)
 
-    def commit(self, manifest_without_sidecars: dict) -> None:
+    def commit(self) -> None:
+        """fsync the folder and rename it into place (the old OUT renamed back if that fails)."""
         if self._state != "open":
-            raise RuntimeError("VersionWriter is not open")
-        manifest = dict(manifest_without_sidecars)
-        for ep in manifest.get("episodes", []):
-            if not os.path.lexists(self.root / safe_relpath(ep["source"]["path"])):
-                raise ValueError(f"episode {ep['id']!r}: {ep['source']['path']} is not in the version")
-        # A multi-episode source (a robomimic file, LeRobot parquet, RLDS shard) is hashed whole as
-        # a sidecar too: its episodes' content hashes cannot be re-checked without its reader.
-        self._discover_sidecars({ep["source"]["path"] for ep in manifest.get("episodes", [])
-                                 if ep["source"].get("locator") is None})
-        manifest["sidecars"] = {rel: sha256_file(self.root / rel) for rel in sorted(self._sidecars)}
-        self.write_json(MANIFEST, manifest)
+            raise RuntimeError(f"{type(self).__name__} is not open")
         self._fsync_tree()
         old = None
         if os.path.lexists(self._abs):
@@ -648,3 +686,44 @@ class VersionWriter:
         _fsync_dir(self._abs.parent)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+
+
+class VersionWriter(AtomicFolder):
+    """Write one version (DESIGN §1) atomically: an AtomicFolder whose commit writes the
+    manifest, with every sidecar's sha256, last."""
+
+    kind = "version"
+
+    def __init__(self, out: Path, *, force: bool = False):
+        super().__init__(out, force=force, replaceable=is_version)
+
+    def __enter__(self) -> "VersionWriter":
+        super().__enter__()
+        return self
+
+    def _discover_sidecars(self, episode_sources: set[str]) -> None:
+        # Every file of the version is either an episode's source (hashed in its episode
+        # entry) or a sidecar with a sha256: a file made through path() and never recorded,
+        # or a reader's metadata carried under sources/ (info.json, features.json), is still
+        # covered, so verify can tell a changed or stray file from a listed one.
+        for d, _dirs, files in os.walk(self.root):
+            rel_d = os.path.relpath(d, self.root)
+            for f in files:
+                rel = f if rel_d == "." else f"{rel_d}/{f}"
+                if rel != MANIFEST and rel not in episode_sources and os.path.isfile(os.path.join(d, f)):
+                    self._sidecars.add(rel)
+
+    def commit(self, manifest_without_sidecars: dict[str, Any]) -> None:  # type: ignore[override]
+        if self._state != "open":
+            raise RuntimeError("VersionWriter is not open")
+        manifest = dict(manifest_without_sidecars)
+        for ep in manifest.get("episodes", []):
+            if not os.path.lexists(self.root / safe_relpath(ep["source"]["path"])):
+                raise ValueError(f"episode {ep['id']!r}: {ep['source']['path']} is not in the version")
+        # A multi-episode source (a robomimic file, LeRobot parquet, RLDS shard) is hashed whole as
+        # a sidecar too: its episodes' content hashes cannot be re-checked without its reader.
+        self._discover_sidecars({ep["source"]["path"] for ep in manifest.get("episodes", [])
+                                 if ep["source"].get("locator") is None})
+        manifest["sidecars"] = {rel: sha256_file(self.root / rel) for rel in sorted(self._sidecars)}
+        self.write_json(MANIFEST, manifest)
+        super().commit()

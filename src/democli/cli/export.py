@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -12,6 +11,7 @@ from democli.cli.app import app
 
 
 @app.command()
+@common.stage_options("export")
 def export(
     input: Path = typer.Argument(..., help="A version folder (splits.json and stats.json are carried)."),
     to: str = typer.Option(..., "--to", help="lerobot | rlds | robomimic | act | diffusion-policy."),
@@ -33,31 +33,21 @@ def export(
     card_only: bool = typer.Option(False, "--card-only", help="OUT is an existing export of INPUT: write its "
                                    "README.md (the card), load_dataset.py and visualize_episodes.ipynb again, "
                                    "nothing else."),
-    contract: Optional[Path] = common.CONTRACT,
-    input_format: str = common.INPUT_FORMAT,
-    report_format: str = common.REPORT_FORMAT,
-    report_file: Optional[Path] = common.REPORT_FILE,
-    workers: Optional[int] = common.WORKERS,
-    follow_symlinks: bool = common.FOLLOW_SYMLINKS,
-    executor: str = common.EXECUTOR,
-    force: bool = common.FORCE,
-    new_contract: bool = common.NEW_CONTRACT,
+    contract=None, new_contract=False, input_format="auto", run=None, report=None,  # given by stage_options
 ) -> None:
     """Write a training format (LeRobot v3.0, RLDS, robomimic, ACT, Diffusion Policy) with splits, train
     statistics, an episode map and a dataset card."""
     from democli.pipeline.export import export as run_export
 
-    common.check_report_options(report_format)
     result = run_export(input, to=to, out=out,
                         split_layout=split_layout, video=video, codec=codec, chunk=chunk, history=history,
                         verify=verify, contract=contract, new_contract=new_contract, input_format=input_format,
-                        strict=strict, max_refused=max_refused, card_only=card_only,
-                        run=common.run_options(workers, executor, force, follow_symlinks=follow_symlinks))
-    common.emit_report(result.report, report_format, report_file, "none")
+                        strict=strict, max_refused=max_refused, card_only=card_only, run=run)
     if card_only:
-        typer.echo(f"wrote the card, load_dataset.py and visualize_episodes.ipynb of {result.out}", err=True)
+        common.finish(result, report, f"wrote the card, load_dataset.py and visualize_episodes.ipynb of {result.out}")
         return
-    typer.echo(f"wrote {result.out} ({result.format}: {result.episodes} episodes, {result.frames} frames)", err=True)
+    common.finish(result, report, f"wrote {result.out} ({result.format}: {result.episodes} episodes, "
+                                  f"{result.frames} frames)")
     if result.verify is not None:
         v = result.verify
         typer.echo(f"verify: {v['status']}: {v.get('message') or v['consumer']}"

@@ -28,7 +28,6 @@ from democli.formats.protobuf import parse_example
 from democli.formats.tfrecord import RecordError, iter_records, scan
 
 SHARD_RE = re.compile(r"^(?P<name>.+)-(?P<split>[^-]+)\.tfrecord-(?P<x>\d+)-of-(?P<y>\d+)$")
-BOOKKEEPING = ("is_first", "is_last", "is_terminal", "reward", "discount")
 # A float step feature that is the recording's clock (seconds): read as the episode's timestamps.
 CLOCK_FEATURES = ("steps/timestamp", "steps/observation/timestamp", "steps/observation/timestamp_measured")
 SUCCESS_UNKNOWN = -1  # democli's RLDS export: episode_metadata/success 1, 0 or -1 (unknown; metadata.json says so)
@@ -131,7 +130,7 @@ class RLDSEpisode(Episode):
             if not key.startswith("steps/") or key not in self._values or spec["kind"] == "text":
                 continue
             shape = (steps,) + tuple(spec["shape"])
-            dtype = spec["dtype"] if spec["kind"] == "image" else spec["dtype"]
+            dtype = spec["dtype"]
             info = ArrayInfo(shape, dtype, None, spec.get("encoding") if spec["kind"] == "image" else None)
             path = "timestamps" if key == clock else canonical_name(key)
             if key == clock:

@@ -9,9 +9,7 @@ format's writer reads the episodes one at a time.
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,8 +17,7 @@ from typing import Any
 import numpy as np
 
 from democli import __version__
-from democli.errors import InputError, OutputExistsError, UsageError, read_json
-from democli.executors import Failure
+from democli.errors import InputError, UsageError, read_json
 from democli.exporters import (
     CODECS,
     EXPORTERS,
@@ -37,11 +34,13 @@ from democli.exporters import (
 )
 from democli.exporters.source import source_facts
 from democli.exporters.vectors import Layout, clock_problem, layout_of, read_frames
-from democli.formats import open_episode, open_input
+from democli.formats import open_episode
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import RunOptions, resolve_contract, run_map
+from democli.pipeline import RunOptions, run_map
 from democli.pipeline.links import outside_link_findings
-from democli.pipeline.split import base_report
+from democli.checks import emit
+from democli.pipeline import failed, open_stage, stage_report
+from democli.version import AtomicFolder
 
 SPLIT_ORDER = ("train", "val", "test")
 IMAGE_STAT_FRAMES = 8       # per-episode image statistics, as normalize samples them
@@ -101,10 +100,6 @@ def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
                             if str(episode.arrays[p.path].dtype) == "float64"]}
 
 
-def _failed(ref: EpisodeRef, failure: Failure) -> dict:
-    return {"id": ref.id, "error": failure.message}
-
-
 def _read_json(path: Path, what: str) -> dict | None:
     if not path.is_file():
         return None
@@ -123,74 +118,9 @@ def _concat_stats(parts, per_key: dict[str, dict]) -> dict[str, list]:
     return out
 
 
-class _Output:
-    """OUT written into ``.OUT.tmp-PID`` beside it under OUT's lock (the one versions take),
-    renamed into place on success."""
-
-    def __init__(self, out: Path, force: bool):
-        from democli.version import OutputLock
-
-        self.out = Path(os.path.abspath(out))
-        self.shown = Path(out)
-        self.force = force
-        self.tmp = self.out.parent / f".{self.out.name}.tmp-{os.getpid()}"
-        self._lock = OutputLock(self.out, shown=self.shown)
-        self.lock_path = self._lock.path
-        self.cleaned: list[Path] = []
-
-    def __enter__(self) -> Path:
-        from democli.version import clean_leftovers
-
-        # Named at enter: an output built before a fork belongs to the child.
-        self.tmp = self.out.parent / f".{self.out.name}.tmp-{os.getpid()}"
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        self._lock.acquire()
-        try:
-            # Before the OUT check: a --force export killed between its renames is rolled back first.
-            self.cleaned = clean_leftovers(self.out)
-            if os.path.lexists(self.out):
-                if not self.force:
-                    raise OutputExistsError(f"{self.shown} already exists", hint="pass --force to replace it")
-                if not ((self.out / EXPORT_MANIFEST).is_file()
-                        or (self.out.is_dir() and not any(self.out.iterdir()))):
-                    raise OutputExistsError(f"{self.shown} exists and is not a democli export",
-                                            hint="remove it yourself, or choose another -o")
-            self.tmp.mkdir()
-        except BaseException:
-            self._lock.release()
-            raise
-        return self.tmp
-
-    def commit(self) -> None:
-        from democli.version import crash_point
-
-        old = self.out.parent / f".{self.out.name}.old-{os.getpid()}"
-        if os.path.lexists(self.out):
-            os.rename(self.out, old)
-            crash_point("replace")
-        crash_point("rename")
-        os.rename(self.tmp, self.out)
-        crash_point("committed")
-        shutil.rmtree(old, ignore_errors=True)
-
-    def __exit__(self, exc_type, exc, tb) -> bool:
-        try:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-        finally:
-            self._lock.release()
-        return False
-
-
-def _sidecar(root: Path, rel: str, data: Any) -> None:
-    from democli.version import crash_point
-
-    path = root / rel
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if isinstance(data, str):
-        path.write_text(data, encoding="utf-8")
-    else:
-        path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    crash_point("sidecar")
+def is_export(path: Path) -> bool:
+    """A folder democli exported (``--force`` may replace it)."""
+    return (Path(path) / EXPORT_MANIFEST).is_file()
 
 
 MAX_REFUSED = 0.10  # share of the episodes export may leave out as off the clock before it fails the run
@@ -234,8 +164,8 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
     if verify and exporter.missing():
         raise UsageError(f"--verify loads the export with {exporter.consumer}, and {exporter.missing()} is not "
                          "installed here", hint=f"install it with {exporter.install}, or drop --verify")
-    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
-    resolved = resolve_contract(inp, contract, new_contract, Path(input_path))
+    inp, resolved = open_stage("export", input_path, out, contract=contract, new_contract=new_contract, run=run,
+                               input_format=input_format, version_needed=False)
     c = resolved.contract
     layout = layout_of(c)
     if not layout.state and not layout.action:
@@ -267,7 +197,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                     part.path, "vector", "none", spec.range, np.asarray(ep0.read(part.path)),
                     part.stop - part.start)))
     ctx = FactsContext(str(inp.root), c, layout, frozenset(r.id for r in refs), tuple(missing), train)
-    facts = run_map(episode_facts, ctx, refs, run, _failed)
+    facts = run_map(episode_facts, ctx, refs, run, failed)
     by_id = {f["id"]: f for f in facts}
     broken = [f for f in facts if f.get("error")]
     if broken:
@@ -286,12 +216,12 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
         raise InputError(f"{len(off)} episode(s) are off the {layout.hz:g} Hz export clock{share}: {lines}{more}",
                          hint=(f"repair them with democli clean --repair {','.join(fixes)}" if fixes else
                                "drop them with democli clean") + " before exporting")
-    refused = [{"code": p["code"], "severity": "error", "episode": i, "key": "timestamps", "frames": None,
-                "message": f"refused from the export: {p['message']}"} for i, p in off]
+    refused = [emit(p["code"], f"refused from the export: {p['message']}", episode=i, key="timestamps")
+               for i, p in off]
     refs = [r for r in refs if not by_id[r.id]["clock"]]
     # A raw folder's links out of it were left out by open_input; the report says so (no paths: it is in OUT).
     checked = len(refs) + len(refused) + len(inp.outside_links)
-    refused = sorted(refused + outside_link_findings(inp, None, c), key=lambda f: f["episode"])
+    refused = sorted(refused + outside_link_findings(inp, None), key=lambda f: f["episode"])
     if not any(r.id in train for r in refs):
         raise UsageError(f"{input_path}: every train episode is off the {layout.hz:g} Hz export clock",
                          hint="repair them with democli clean --repair resample (or retime, as their T finding says)")
@@ -335,12 +265,12 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                   "stats": {"from_stats_json": sorted(p for p in have), "computed_by_export": sorted(computed)},
                   "float64_narrowed": float64, "not_carried": dropped,
                   "stats_cover": {"split": "train", "episodes": sum(1 for i in infos if i.split == "train")}}
-    report = base_report("export", c, checked, refused)
+    total_frames = sum(i.frames for i in infos)
+    report = stage_report("export", c, checked, refused, run,
+                          export={"format": to, "episodes": len(refs), "frames": total_frames,
+                                  "splits": {s: sum(1 for i in infos if i.split == s) for s in SPLIT_ORDER}})
     report["not_carried"] = dropped
     report["verified"] = None
-    total_frames = sum(i.frames for i in infos)
-    report["export"] = {"format": to, "episodes": len(refs), "frames": total_frames,
-                        "splits": {s: sum(1 for i in infos if i.split == s) for s in SPLIT_ORDER}}
     if exporter.split_folders:
         split_layout = "single"
     groups = [(None, infos)] if split_layout == "single" else \
@@ -349,15 +279,16 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
         return _rewrite_card(Path(out), prior, job, exporter, groups, infos, split_layout, source_hash)
     episode_map: dict[str, Any] = {}
     text = ""
-    output = _Output(Path(out), run.force)
+    output = AtomicFolder(Path(out), force=run.force, replaceable=is_export, kind="export")
     verified = None
-    with output as tmp:
+    with output:
+        tmp = output.root
         written = []
         for split, eps in groups:
             root = tmp if split is None else tmp / split
             places = exporter.write(job, root, eps)
             emap = {"format": to, "episodes": {k: places[k] for k in sorted(places)}}
-            _sidecar(root, "episode_map.json", emap)
+            output.write_document("episode_map.json" if split is None else f"{split}/episode_map.json", emap)
             written.append((split, eps, root))
             episode_map.update(emap["episodes"])
         if verify:  # before the card and the report, so both say what was verified
@@ -369,13 +300,14 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                               ("splits.json", splits_doc or {"episodes": split_of, "note": "no splits.json: all train"}),
                               ("stats.json", stats_doc or {"features": {}, "note": "no stats.json in the source"}),
                               ("export_stats.json", stats), *package.files(job, to).items()):
-                _sidecar(root, rel, data)
+                output.write_document(rel if split is None else f"{split}/{rel}", data)
         if split_layout == "separate":
             text = card_mod.render(job, exporter, infos, provenance, None, report)
-            _sidecar(tmp, "README.md", text)
-            _sidecar(tmp, EXPORT_MANIFEST, provenance)
-            _sidecar(tmp, "episode_map.json", {"format": to, "episodes": dict(sorted(episode_map.items()))})
-        _sidecar(tmp, "reports/export.json", report)
+            output.write_document("README.md", text)
+            output.write_document(EXPORT_MANIFEST, provenance)
+            output.write_document("episode_map.json",
+                                  {"format": to, "episodes": dict(sorted(episode_map.items()))})
+        output.write_document("reports/export.json", report)
         output.commit()
     return ExportResult(report, Path(out), to, len(refs), total_frames, card=text, episode_map=episode_map,
                         verify=verified, not_carried=dropped)

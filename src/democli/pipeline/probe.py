@@ -19,11 +19,11 @@ from democli.contract import Contract
 from democli.errors import InputError, UsageError
 from democli.executors import Failure
 from democli.exporters.vectors import Layout, concat, layout_of, metadata_of
-from democli.formats import Input, open_episode, open_input
+from democli.formats import Input, open_episode
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, parent_ref, require_version,
-                              resolve_contract, run_map_ordered, write_version)
-from democli.pipeline.split import base_report, same_episodes_plan
+from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, open_stage, parent_ref, run_map_ordered,
+                              stage_report, write_version)
+from democli.pipeline.split import same_episodes_plan
 from democli.stages import probe as stage
 
 MAX_FRAMES = 200_000     # train + val frames read; beyond it, evenly spaced episodes of each split
@@ -71,14 +71,11 @@ def _failed(ref: EpisodeRef, failure: Failure) -> dict:
     return {"id": ref.id, "error": failure.message}
 
 
-def _finding(contract: Contract, code: str, key: str | None, message: str, episode: str | None = None) -> dict | None:
-    """A finding at its registered severity after the contract's ``rules:`` (None when turned off)."""
-    from democli.checks import Selection
+def _finding(code: str, key: str | None, message: str, episode: str | None = None) -> dict:
+    """A finding of the registered rule; stage_report applies the contract's rules: and --select/--ignore."""
+    from democli.checks import emit
 
-    severity = Selection(overrides=dict(contract.rules)).severity(code)
-    if severity is None:
-        return None
-    return {"code": code, "severity": severity, "episode": episode, "key": key, "frames": None, "message": message}
+    return emit(code, message, episode=episode, key=key)
 
 
 def _splits(inp: Input) -> dict[str, str]:
@@ -127,10 +124,9 @@ def probe(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     if backend == "auto":
         backend = "torch" if stage.torch_available() else "numpy"
     run = run or RunOptions()
-    inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
-    if out is not None:
-        require_version(inp, "probe")
-    resolved = resolve_contract(inp, contract, new_contract)
+    inp, resolved = open_stage("probe", input_path, out, contract=contract, new_contract=new_contract, run=run,
+                               input_format=input_format)
+    assert resolved is not None  # contract_optional is off: no contract is a usage error
     c = resolved.contract
     layout = layout_of(c)
     if not layout.state or not layout.action:
@@ -159,7 +155,7 @@ def probe(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     ctx = ProbeContext(str(inp.root), layout, c)
     for r in run_map_ordered(episode_vectors, ctx, refs, run, _failed):
         if r.get("error"):
-            f = _finding(c, "F106", None, f"reading the episode failed: {r['error']}; left out of the probe", r["id"])
+            f = _finding("F106", None, f"reading the episode failed: {r['error']}; left out of the probe", r["id"])
             findings += [f] if f else []
         elif r.get("skip"):
             skipped[r["id"]] = r["skip"]
@@ -177,9 +173,8 @@ def probe(input_path: Path, *, out: Path | None = None, contract: Path | None = 
                                 "skipped": dict(sorted(skipped.items())), "sampled": sampled,
                                 "max_frames": max_frames}})
     findings = sorted(findings, key=lambda f: (f["episode"] is not None, f["episode"] or "", f["code"], f["key"] or ""))
-    report = base_report("probe", c, len(refs), findings)
+    report = stage_report("probe", c, len(refs), findings, run, probe=result)
     report["schema"] = 1
-    report["probe"] = result
     res = ProbeResult(report, result)
     if out is not None:
         res.out = Path(out)
@@ -214,7 +209,7 @@ def _analyse(c: Contract, layout: Layout, episodes: dict[str, list[dict]], stats
     normalisation: dict[str, Any] = {"stats": "stats.json" if stats else "absent: train-split moments used",
                                      "mismatch": {}}
     if stats is not None and stats.get("episodes") == "all":
-        findings.append(_finding(c, "P103", None, "stats.json was computed over every episode, not the train "
+        findings.append(_finding("P103", None, "stats.json was computed over every episode, not the train "
                                                   "split: validation data leaks into the normalisation"))
     for parts, arr in ((layout.state, s_all), (layout.action, a_all)):
         for p in parts:
@@ -226,7 +221,7 @@ def _analyse(c: Contract, layout: Layout, episodes: dict[str, list[dict]], stats
                 normalisation["mismatch"][p.path] = bad
                 dims = ", ".join(str(b["dim"]) for b in bad[:8]) + (" …" if len(bad) > 8 else "")
                 first = bad[0]
-                findings.append(_finding(c, "P103", p.path, (
+                findings.append(_finding("P103", p.path, (
                     f"stats.json's mean/std of {p.path} differ from the train split's in dimension {dims} "
                     f"(dimension {first['dim']}: recorded {first['recorded'][0]:.4g}/{first['recorded'][1]:.4g}, "
                     f"train {first['train'][0]:.4g}/{first['train'][1]:.4g}); rerun democli normalize")
@@ -312,17 +307,17 @@ def _analyse(c: Contract, layout: Layout, episodes: dict[str, list[dict]], stats
                                             [e["state"] for e in all_eps], sx, groups, cfg)
     names = layout.action_names
     if verdict == "diverged":
-        findings.append(_finding(c, "P102", None, f"training on normalised data diverged (train loss "
+        findings.append(_finding("P102", None, f"training on normalised data diverged (train loss "
                                                   f"{_fmt(train_curve[0])} -> {_fmt(train_curve[-1])}, best val "
                                                   f"{_fmt(min(val_curve, default=float('nan')))}); check the "
                                                   f"action normalisation and the units of each key"))
     elif verdict == "no_better_than_baseline":
-        findings.append(_finding(c, "P101", None, (
+        findings.append(_finding("P101", None, (
             f"the policy's best val loss {min(val_curve):.4f} is no better than the mean action's {baseline:.4f}: "
             f"the state does not predict the action (actions shuffled or misassigned across episodes?)")))
     if lag and judged:
         way = "lag" if lag > 0 else "lead"
-        findings.append(_finding(c, "T112", None, (
+        findings.append(_finding("T112", None, (
             f"actions {way} observations by {abs(lag)} frame{'s' if abs(lag) != 1 else ''}: the inverse-dynamics "
             f"probe's val loss is {scan[lag]:.4f} at shift {lag:+d} against {scan[0]:.4f} at 0")))
     for g in offsets:
@@ -335,7 +330,7 @@ def _analyse(c: Contract, layout: Layout, episodes: dict[str, list[dict]], stats
             dims = ", ".join(f"{g['names'][d]} {o:+.2f}" for d, o in zip(g["dims"], g["offset"]))
             text = (f"{who}: {g['source']} sits at {dims} (train stds) from what the other state keys predict, "
                     f"unlike every other episode; check that group's calibration and frames")
-        findings.append(_finding(c, "P104", g["group"], text))
+        findings.append(_finding("P104", g["group"], text))
     normalisation["unnormalised"] = {"train_loss": _rounded(raw_train), "val_loss": _rounded(raw_val),
                                      "baseline_val_loss": _rounded([raw_baseline])[0], "verdict": raw_verdict,
                                      "diverges_where_normalised_does_not": raw_verdict == "diverged"

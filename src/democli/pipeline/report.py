@@ -18,10 +18,10 @@ from democli import __version__
 from democli.checks.view import EpisodeView
 from democli.contract import Contract
 from democli.errors import OutputExistsError, UsageError, read_json
-from democli.executors import Failure
 from democli.formats import open_episode, open_input
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import RunOptions, resolve_contract, run_map_ordered
+from democli.pipeline import RunOptions, check_output, failed, resolve_contract, run_map_ordered
+from democli.version import atomic_file, write_file_atomically
 from democli.visual import accumulate as acc
 from democli.annotations.sidecar import read as read_annotation
 
@@ -94,10 +94,6 @@ def episode_partial(ctx: ReportContext, ref: EpisodeRef) -> dict[str, Any]:
         if ref.id in ctx.traced and frames:
             out["trace"] = _trace(view.timestamps, actions, frames)
         return out
-
-
-def _failed(ref: EpisodeRef, failure: Failure) -> dict:
-    return {"id": ref.id, "error": failure.message}
 
 
 def _read_json(path: Path) -> Any:
@@ -222,7 +218,7 @@ def _quality_section(quality: dict | None, filter_removed: dict | None, present:
     kept = {eid: q for eid, q in quality.get("episodes", {}).items() if eid in present}
     removed = [r for r in (filter_removed or {}).get("removed", []) if r.get("reason") == "score"]
     variants: dict[str, dict[str, list]] = {}
-    for eid, q in sorted(kept.items()):
+    for _eid, q in sorted(kept.items()):
         if q.get("score") is not None:
             variants.setdefault(_text(q.get("variant")), {"kept": [], "removed": []})["kept"].append(q["score"])
     for r in removed:
@@ -247,6 +243,7 @@ def report(version: Path, *, out: Path | None = None, contract: Path | None = No
     """Every figure's numbers for ``version``; with ``out``, the self-contained HTML page too."""
     run = run or RunOptions()
     version = Path(version)
+    check_output(version, out)
     inp = open_input(version)
     if inp.manifest is None:
         raise UsageError(f"report needs a version folder; {version} has no dataset.json",
@@ -271,7 +268,7 @@ def report(version: Path, *, out: Path | None = None, contract: Path | None = No
     records, failures, traces = [], [], {}
     traced = frozenset(w["episode"] for w in findings["worst"])
     ctx = ReportContext(str(inp.root), c, traced)
-    for p in run_map_ordered(episode_partial, ctx, list(inp.refs), run, _failed):
+    for p in run_map_ordered(episode_partial, ctx, list(inp.refs), run, failed):
         if p.get("error"):
             failures.append({"episode": p["id"], "message": p["error"]})
             continue
@@ -300,9 +297,7 @@ def report(version: Path, *, out: Path | None = None, contract: Path | None = No
 
         html = render_html(document)
         out = Path(out)
-        tmp = out.with_name(f".{out.name}.tmp")
-        tmp.write_text(html, encoding="utf-8")
-        tmp.replace(out)  # a reader never sees half a page
+        write_file_atomically(out, html, force=force)  # a reader never sees half a page
         result.out = out
     return result
 
@@ -423,6 +418,7 @@ def show(version: Path, episode: str, *, out: Path | None = None, contract: Path
         raise UsageError(f"{version} has no episode {episode!r}" + (f"; did you mean {', '.join(close)}?" if close else ""),
                          hint=f"democli info {version} lists the version; ids are in its dataset.json")
     out = Path(out) if out is not None else Path(f"{episode}.png")
+    check_output(version, out)
     suffix = out.suffix.lower()
     if suffix not in (".png", ".mp4"):
         raise UsageError(f"-o {out}: the file must end in .png (a picture) or .mp4 (a playback)")
@@ -440,16 +436,11 @@ def show(version: Path, episode: str, *, out: Path | None = None, contract: Path
     findings = sorted(unique.values(), key=lambda f: ((f["frames"] or [-1])[0], f["code"]))
     with open_episode(inp.root, refs[episode], resolved.contract) as ep:
         data = render.load(EpisodeView(ep, resolved.contract))
-    tmp = out.with_name(f".{out.name}.tmp{suffix}")
-    try:
+    with atomic_file(out, force=force) as tmp:  # rendered whole beside OUT, then renamed into place
         if suffix == ".png":
             render.contact_sheet(data, findings, tmp)
             result = ShowResult(out, episode, data["frames"])
         else:
             n = render.playback(data, findings, tmp, every=every)
             result = ShowResult(out, episode, data["frames"], n)
-        tmp.replace(out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return result
