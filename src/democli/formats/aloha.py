@@ -18,6 +18,7 @@ import numpy as np
 from democli.formats.canonical import _h5py
 from democli.formats.episode import ArrayInfo, Episode, EpisodeRef
 from democli.formats.grouped import MappedH5Episode, attrs_json
+from democli.safepath import h5_open
 
 
 def decode_jpeg(data: bytes) -> np.ndarray:
@@ -30,7 +31,7 @@ def decode_jpeg(data: bytes) -> np.ndarray:
 class AlohaEpisode(MappedH5Episode):
     def __init__(self, ref: EpisodeRef, file_path: Path):
         h5py = _h5py()
-        handle = h5py.File(file_path, "r")
+        handle = h5_open(h5py, file_path)
         try:
             mapping, native, cams = {}, {}, []
             obs = handle["observations"]

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef
+from democli.safepath import h5_open
 
 GROUPS = ("observations", "actions", "observation_timestamps", "raw")
 
@@ -89,7 +90,7 @@ class CanonicalEpisode(Episode):
     def __init__(self, ref: EpisodeRef, file_path: Path):
         super().__init__(ref)
         h5py = _h5py()
-        self._file = h5py.File(file_path, "r")
+        self._file = h5_open(h5py, file_path)
         self._datasets: dict[str, object] = {}
         try:
             self._index(h5py)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from democli.safepath import h5_open
+
 HDF5_SUFFIXES = (".h5", ".hdf5", ".hdf")
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 SAMPLE_FILES = 5
@@ -22,7 +24,7 @@ def classify_hdf5(path: Path) -> str:
 
     h5py = _h5py()
     try:
-        with h5py.File(path, "r") as f:
+        with h5_open(h5py, path) as f:
             keys = set(f.keys())
             if "data" in keys and isinstance(f.get("data", getlink=True), h5py.HardLink) \
                     and isinstance(f["data"], h5py.Group):
@@ -101,7 +103,7 @@ def describe_tree(path: Path, limit: int = TREE_ENTRIES) -> str:
                 walk(obj, name + "/")
 
     try:
-        with h5py.File(path, "r") as f:
+        with h5_open(h5py, path) as f:
             walk(f, "")
     except Exception as exc:  # noqa: BLE001  a damaged file: say so rather than fail to describe it
         return f"nothing readable ({type(exc).__name__})"

@@ -19,6 +19,7 @@ import numpy as np
 
 from democli.formats.canonical import CanonicalEpisode, _h5py, describe_dataset
 from democli.formats.episode import Blocked, Episode, EpisodeRef
+from democli.safepath import h5_open
 
 
 def plain(value):
@@ -64,7 +65,7 @@ class MappedH5Episode(Episode):
                  metadata_raw: str | None, *, derived_clock: bool = False, handle=None):
         super().__init__(ref)
         h5py = _h5py()
-        self._file = handle if handle is not None else h5py.File(file_path, "r")
+        self._file = handle if handle is not None else h5_open(h5py, file_path)
         self._own = handle is None
         self._datasets: dict[str, object] = {}
         self.native = dict(native)
@@ -184,7 +185,7 @@ def _grouped_episode(h5py, handle, ref: EpisodeRef, file_path: Path) -> MappedH5
 
 def open_grouped(root: Path, ref: EpisodeRef) -> Episode:
     h5py = _h5py()
-    handle = h5py.File(root / ref.path, "r")
+    handle = h5_open(h5py, root / ref.path)
     try:
         episode = _grouped_episode(h5py, handle, ref, root / ref.path)
     except Exception:
@@ -198,7 +199,7 @@ def list_grouped(file_path: Path, one_file: bool):
     from democli.formats import Listing
 
     h5py = _h5py()
-    with h5py.File(file_path, "r") as f:
+    with h5_open(h5py, file_path) as f:
         groups = sorted(k for k in f.keys() if k.startswith("episode_") and isinstance(f[k], h5py.Group))
         clock = any("timestamps" in f[k] for k in groups)
     refs = tuple(EpisodeRef(g, "", g, "grouped") for g in groups)

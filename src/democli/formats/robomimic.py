@@ -20,6 +20,7 @@ from pathlib import Path
 from democli.formats.canonical import _h5py
 from democli.formats.episode import Episode, EpisodeRef
 from democli.formats.grouped import MappedH5Episode, group_arrays, plain, text_of
+from democli.safepath import h5_open
 
 DEMO_RE = re.compile(r"^demo_(\d+)$")
 
@@ -43,7 +44,7 @@ def _masks(h5py, f) -> dict[str, list[str]]:
 
 def open_robomimic(root: Path, ref: EpisodeRef) -> Episode:
     h5py = _h5py()
-    handle = h5py.File(root / ref.path, "r")
+    handle = h5_open(h5py, root / ref.path)
     try:
         demo = handle["data"][ref.locator]
         mapping, native = {}, {}
@@ -78,7 +79,7 @@ def open_robomimic(root: Path, ref: EpisodeRef) -> Episode:
 
 def inspect_robomimic(file_path: Path) -> dict:
     h5py = _h5py()
-    with h5py.File(file_path, "r") as f:
+    with h5_open(h5py, file_path) as f:
         demos = _demos(h5py, f)
         total = f["data"].attrs.get("total")
         facts = {"format": "robomimic", "derived_clock": True, "demos": demos,
