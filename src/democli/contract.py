@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import re
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -291,6 +292,9 @@ class _Nodes:
         except yaml.YAMLError as exc:  # an unknown tag (!python/object, !0): never constructed
             problem = getattr(exc, "problem", None) or str(exc)
             raise self.fail(f"cannot read this value: {problem}", node, dotted) from None
+        except ValueError:  # Python refuses int() of over 4300 digits: no contract value is that long
+            raise self.fail(f"a number of {len(str(node.value))} digits; a contract's numbers are short",
+                            node, dotted) from None
 
 
 class _Schema:
@@ -661,6 +665,14 @@ def parse_contract(text: str, path: str | None = None) -> Contract:
     """Parse contract text; every failure is a ContractError naming file, line and field."""
     nodes = _Nodes(path)
     try:
+        return _parse(nodes, text, path)
+    except RecursionError:  # YAML's composer recurses once per level: [[[[...]]]] 50,000 deep
+        raise ContractError("nested too deeply; a contract is a few levels of mappings and lists",
+                            path=path) from None
+
+
+def _parse(nodes: _Nodes, text: str, path: str | None) -> Contract:
+    try:
         root = yaml.compose(text, Loader=yaml.SafeLoader)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
@@ -679,15 +691,20 @@ def parse_contract(text: str, path: str | None = None) -> Contract:
 
 
 def load_contract(path: str | Path) -> Contract:
-    p = Path(path)
+    """The contract in the file at path. Only a regular file is read (a FIFO or /dev/zero is
+    refused at once, not read), and at most MAX_CONTRACT_BYTES + 1 of its bytes."""
+    from democli.safepath import FileTooLarge, NotRegularFile, read_regular
+
     shown = str(path)
     try:
-        size = p.stat().st_size
-        if size > MAX_CONTRACT_BYTES:
-            raise ContractError(f"file is {size} bytes; a contract is at most {MAX_CONTRACT_BYTES}", path=shown)
-        data = p.read_bytes()
-    except ContractError:
-        raise
+        data = read_regular(path, MAX_CONTRACT_BYTES, follow_symlinks=True, what="contract")
+    except FileTooLarge:
+        raise ContractError(f"over {MAX_CONTRACT_BYTES} bytes; a contract is at most {MAX_CONTRACT_BYTES}",
+                            path=shown) from None
+    except NotRegularFile as exc:
+        if os.path.isdir(path):
+            raise ContractError("is a folder, not a contract file", path=shown) from None
+        raise ContractError(exc.message.split(": ", 1)[-1], path=shown, hint=exc.hint) from None
     except FileNotFoundError:
         raise ContractError("no such file", path=shown) from None
     except IsADirectoryError:
