@@ -15,7 +15,7 @@ from democli.cli.app import app
 from democli.pipeline import RunOptions
 from democli.pipeline.validate import validate
 
-from conftest import copy_tree
+from conftest import CONTRACT, copy_tree
 
 
 def run_opts(**kw):
@@ -393,3 +393,155 @@ def test_a_chunk_bomb_is_an_f_finding(tmp_path, clean_sample):
     message = report["findings"][0]["message"]
     assert message.startswith("observations/depth_front: compressed chunks of shape (")
     assert "MiB each (limit 256 MiB)" in message and "h5repack -l observations/depth_front:CHUNK=" in message
+
+
+# -- special files: only regular files are read (docs/security.md, "Special files") -----------
+
+HANG_GUARD_S = 300  # a hang guard only: a run that finishes at all proves nothing blocked on the FIFO
+
+
+def democli(*argv, cwd=None):
+    """democli in its own process, so a regression that blocks on a FIFO fails the test instead
+    of hanging the suite."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import democli as pkg
+
+    src = str(Path(pkg.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return subprocess.run([sys.executable, "-m", "democli", *map(str, argv)], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=HANG_GUARD_S, check=False)
+
+
+def three_episodes(tmp_path, clean_sample):
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    shutil.copy(clean_sample / "contract.yaml", raw)
+    for i in range(3):
+        shutil.copy(clean_sample / f"episode_{i:06d}.h5", raw)
+    return raw
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev-zero", "link-to-fifo"])
+def test_a_special_file_as_contract_is_refused_at_once(tmp_path, clean_sample, kind):
+    raw = three_episodes(tmp_path, clean_sample)
+    target = tmp_path / "contract.yaml"
+    if kind == "dev-zero":
+        target = "/dev/zero"
+    else:
+        fifo = tmp_path / "pipe"
+        os.mkfifo(fifo)
+        if kind == "fifo":
+            target = fifo
+        else:
+            target.symlink_to(fifo)
+    r = democli("validate", raw, "--contract", target, "-j", "0", "--no-cache")
+    what = {"fifo": "a FIFO (named pipe)", "dev-zero": "a character device",
+            "link-to-fifo": "a link to a FIFO (named pipe)"}[kind]
+    assert (r.returncode, r.stdout) == (2, "")
+    assert r.stderr == (f"Error: {target}: {what}, not a regular file; democli reads only regular files\n"
+                        "  replace it with the file itself\n")
+
+
+def test_a_contract_over_the_limit_is_refused_from_the_bytes_read(tmp_path, monkeypatch):
+    from democli import safepath
+    from democli.contract import MAX_CONTRACT_BYTES, load_contract
+    from democli.errors import ContractError
+
+    big = tmp_path / "big.yaml"
+    big.write_bytes(b"#" * (3 * MAX_CONTRACT_BYTES))
+    read = []
+    real_read = os.read
+    monkeypatch.setattr(safepath.os, "read", lambda fd, n: read.append(real_read(fd, n)) or read[-1])
+    with pytest.raises(ContractError) as exc:
+        load_contract(big)
+    assert str(exc.value) == f"{big}: over {MAX_CONTRACT_BYTES} bytes; a contract is at most {MAX_CONTRACT_BYTES}"
+    assert sum(map(len, read)) == MAX_CONTRACT_BYTES + 1
+
+
+def test_read_regular_never_trusts_stat_for_the_size(tmp_path, monkeypatch):
+    from democli import safepath
+
+    f = tmp_path / "f"
+    f.write_bytes(b"x" * 101)
+    real_fstat = os.fstat
+
+    class Lying:  # a stat result claiming 0 bytes, as /proc and /dev files do
+        def __init__(self, st):
+            self._st = st
+
+        def __getattr__(self, name):
+            return 0 if name == "st_size" else getattr(self._st, name)
+
+    monkeypatch.setattr(safepath.os, "fstat", lambda fd: Lying(real_fstat(fd)))
+    monkeypatch.setattr(safepath.os, "lstat", lambda p: Lying(os.stat(p, follow_symlinks=False)))
+    assert safepath.read_regular(f, 101) == b"x" * 101
+    with pytest.raises(safepath.FileTooLarge, match="over 100 bytes"):
+        safepath.read_regular(f, 100)
+
+
+def findings_of(r):
+    assert r.returncode == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    return [(f["code"], f["episode"], f["message"]) for f in json.loads(r.stdout)["findings"]]
+
+
+def test_a_fifo_named_like_an_episode_is_f101_not_a_hang(tmp_path, clean_sample):
+    raw = three_episodes(tmp_path, clean_sample)
+    os.mkfifo(raw / "episode_000003.h5")
+    r = democli("validate", raw, "-j", "1", "--no-cache", "--report-format", "json")
+    message = (f"cannot open episode_000003.h5: {raw}/episode_000003.h5: a FIFO (named pipe), not a regular "
+               "file; democli reads only regular files")
+    assert findings_of(r) == [("F101", "episode_000003", message)]
+    assert json.loads(r.stdout)["episodes"]["checked"] == 4
+
+
+@pytest.mark.parametrize("fmt", ["robomimic", "aloha"])
+def test_a_fifo_beside_other_layouts_is_f101(tmp_path, fmt):
+    from reader_samples import aloha_file, robomimic_file
+
+    from democli.synth import make_episode
+
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    episodes = [make_episode(3, i)[0] for i in range(2)]
+    if fmt == "robomimic":
+        robomimic_file(raw / "demos.hdf5", episodes)
+    else:
+        aloha_file(raw / "episode_0.hdf5", episodes[0])
+    os.mkfifo(raw / "zz_pipe.hdf5")
+    r = democli("validate", raw, "-j", "1", "--no-cache", "--report-format", "json", "--contract", CONTRACT)
+    assert "Traceback" not in r.stderr and r.returncode in (1, 2), r.stderr
+    report = json.loads(r.stdout)
+    fifo = [(f["code"], f["message"]) for f in report["findings"] if f["episode"] == "zz_pipe"]
+    message = (f"cannot open zz_pipe.hdf5: {raw}/zz_pipe.hdf5: a FIFO (named pipe), not a regular file; "
+               "democli reads only regular files")
+    assert fifo == [("F101", message)]
+
+
+def test_follow_symlinks_onto_dev_zero_is_f101_not_a_hang(tmp_path, clean_sample):
+    raw = three_episodes(tmp_path, clean_sample)
+    (raw / "episode_000003.h5").symlink_to("/dev/zero")
+    r = democli("validate", raw, "-j", "1", "--no-cache", "--follow-symlinks", "--report-format", "json")
+    message = (f"cannot open episode_000003.h5: {raw}/episode_000003.h5: a link to a character device, not a "
+               "regular file; democli reads only regular files")
+    assert findings_of(r) == [("F101", "episode_000003", message)]
+
+
+# -- contracts that exhaust the parser: a ContractError naming the file --------------------------
+
+@pytest.mark.parametrize("body,message", [
+    ("a: " + "[" * 50_000 + "]" * 50_000, "nested too deeply; a contract is a few levels of mappings and lists"),
+    ("{a: " * 50_000 + "}" * 50_000, "nested too deeply; a contract is a few levels of mappings and lists"),
+    ("control_hz: " + "9" * 5001, "1: control_hz: a number of 5001 digits; a contract's numbers are short"),
+])
+def test_a_contract_that_exhausts_the_parser_is_exit_2(tmp_path, clean_sample, body, message):
+    raw = three_episodes(tmp_path, clean_sample)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(body)
+    r = CliRunner().invoke(app, ["validate", str(raw), "--contract", str(bad), "-j", "0", "--no-cache"])
+    assert r.exit_code == 2
+    sep = ":" if message[0].isdigit() else ": "
+    assert r.output == f"Error: {bad}{sep}{message}\n"
