@@ -545,3 +545,67 @@ def test_a_contract_that_exhausts_the_parser_is_exit_2(tmp_path, clean_sample, b
     assert r.exit_code == 2
     sep = ":" if message[0].isdigit() else ": "
     assert r.output == f"Error: {bad}{sep}{message}\n"
+
+
+# -- directory links never take over detection or listing (docs/security.md) ------------------
+
+def tree_hash(folder):
+    """sha256 of every path, kind and content below folder (links not followed)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for dirpath, dirnames, filenames in sorted(os.walk(folder)):
+        dirnames.sort()
+        for name in sorted(dirnames + filenames):
+            p = os.path.join(dirpath, name)
+            h.update(os.path.relpath(p, folder).encode() + b"\0")
+            if os.path.islink(p):
+                h.update(b"L" + os.readlink(p).encode())
+            elif os.path.isfile(p):
+                with open(p, "rb") as fh:
+                    h.update(b"F" + fh.read())
+    return h.hexdigest()
+
+
+def test_a_directory_link_to_an_rlds_folder_does_not_take_over_detection(tmp_path, clean_sample):
+    from democli.formats import open_input
+    from reader_samples import rlds_folder
+
+    raw = three_episodes(tmp_path, clean_sample)
+    elsewhere, _truth = rlds_folder(tmp_path / "elsewhere", {"train": 2})
+    (raw / "notes").symlink_to(elsewhere, target_is_directory=True)
+    before = tree_hash(tmp_path)
+    inp = open_input(raw)
+    assert (inp.format, [r.id for r in inp.refs]) == (
+        "canonical", ["episode_000000", "episode_000001", "episode_000002"])
+    r = CliRunner().invoke(app, ["validate", str(raw), "-j", "0", "--no-cache", "--report-format", "json"])
+    assert r.exit_code == 0, r.output
+    report = json.loads(r.stdout)
+    assert (report["episodes"]["checked"], report["findings"]) == (3, [])
+    assert tree_hash(tmp_path) == before
+
+
+def test_a_directory_link_one_level_down_is_not_searched_for_rlds(tmp_path, clean_sample):
+    from democli.formats.detect import detect_folder
+    from reader_samples import rlds_folder
+
+    raw = three_episodes(tmp_path, clean_sample)
+    elsewhere, _truth = rlds_folder(tmp_path / "elsewhere", {"train": 2})
+    (raw / "sub").mkdir()
+    (raw / "sub" / "notes").symlink_to(elsewhere, target_is_directory=True)
+    assert detect_folder(raw) is None
+    # The same RLDS folder really inside IN is found (the rule is about links out, not depth).
+    shutil.copytree(elsewhere, raw / "sub" / "real")
+    assert detect_folder(raw) == "rlds"
+
+
+def test_a_meta_link_out_does_not_make_a_folder_lerobot(tmp_path, clean_sample):
+    from democli.formats import open_input
+
+    raw = three_episodes(tmp_path, clean_sample)
+    meta = tmp_path / "elsewhere" / "meta"
+    meta.mkdir(parents=True)
+    (meta / "info.json").write_text(json.dumps({"codebase_version": "v2.1", "fps": 10}))
+    (raw / "meta").symlink_to(meta, target_is_directory=True)
+    inp = open_input(raw)
+    assert (inp.format, len(inp.refs)) == ("canonical", 3)

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
-from democli.safepath import h5_open
+from democli.safepath import h5_open, is_inside
 
 HDF5_SUFFIXES = (".h5", ".hdf5", ".hdf")
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
@@ -127,16 +128,33 @@ DESCRIPTIONS = {
 
 
 def lerobot_root(path: Path) -> bool:
-    return (path / "meta" / "info.json").is_file()
+    """Whether path holds meta/info.json, itself and not through a link that leads out of it."""
+    marker = path / "meta" / "info.json"
+    return marker.is_file() and is_inside(path, marker)
+
+
+def _subfolders(top: Path, folder: Path) -> list[Path]:
+    """folder's visible subfolders, sorted, leaving out links whose target is outside top: detection
+    never looks through a directory link out of the input (docs/security.md)."""
+    try:
+        entries = sorted(os.scandir(folder), key=lambda e: e.name)
+    except OSError:
+        return []
+    return [Path(e.path) for e in entries
+            if not e.name.startswith(".") and e.is_dir() and (not e.is_symlink() or is_inside(top, e.path))]
 
 
 def rlds_root(path: Path) -> Path | None:
-    """The folder holding dataset_info.json and tfrecord shards: path itself or up to two levels below."""
-    for depth in range(3):
-        pattern = "/".join(["*"] * depth + ["dataset_info.json"])
-        for hit in sorted(path.glob(pattern)):
-            if (hit.parent / "features.json").is_file() or any(hit.parent.glob("*.tfrecord*")):
-                return hit.parent
+    """The folder holding dataset_info.json and tfrecord shards: path itself or up to two levels below,
+    never reached through a directory link that leads out of path."""
+    level = [path]
+    for _depth in range(3):
+        for folder in level:
+            hit = folder / "dataset_info.json"
+            if hit.is_file() and is_inside(path, hit) and (
+                    (folder / "features.json").is_file() or any(folder.glob("*.tfrecord*"))):
+                return folder
+        level = [sub for folder in level for sub in _subfolders(path, folder)]
     return None
 
 
