@@ -609,3 +609,74 @@ def test_a_meta_link_out_does_not_make_a_folder_lerobot(tmp_path, clean_sample):
     (raw / "meta").symlink_to(meta, target_is_directory=True)
     inp = open_input(raw)
     assert (inp.format, len(inp.refs)) == ("canonical", 3)
+
+
+# -- paths built from metadata: safe_join, check_component, check_template -----------------------
+
+def test_safe_join_keeps_paths_inside_root(tmp_path):
+    from democli.safepath import UnsafePath, safe_join
+
+    root = tmp_path / "in"
+    (root / "data").mkdir(parents=True)
+    assert safe_join(root, "data", "chunk-000/file-000.parquet") == root / "data" / "chunk-000" / "file-000.parquet"
+    assert safe_join(root, "./data/./x") == root / "data" / "x"
+    (tmp_path / "outside").mkdir()
+    (root / "data" / "inner").symlink_to(root / "data", target_is_directory=True)
+    assert safe_join(root, "data/inner/x") == root / "data" / "inner" / "x"  # a link that stays inside
+    (root / "escape").symlink_to(tmp_path / "outside", target_is_directory=True)
+    refused = {"/etc/passwd": "an absolute path", "../x": "'..' leads out", "data/../../x": "'..' leads out",
+               "a\x00b": "not a relative path", "": "not a relative path", "escape/secret": "through a symbolic link",
+               "C:\\x": "an absolute path", "..\\x": "'..' leads out"}
+    for part, why in refused.items():
+        with pytest.raises(UnsafePath, match=why.replace("(", r"\(")):
+            safe_join(root, part)
+    with pytest.raises(UnsafePath, match="an absolute path"):
+        safe_join(root, "data", "/abs")
+
+
+def test_check_component_refuses_separators_and_dots():
+    from democli.safepath import UnsafePath, check_component
+
+    for good in ("observation.images.top", "toy", "bridge_dataset", "é"):
+        assert check_component(good) == good
+    for bad in ("../../x", "a/b", "a\\b", "..", ".", "", "x\x00", "x" * 256, 7, None):
+        with pytest.raises(UnsafePath):
+            check_component(bad)
+
+
+LEROBOT_FIELDS = ("chunk_index", "file_index", "episode_chunk", "episode_index", "video_key")
+
+
+@pytest.mark.parametrize("template", [
+    "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+    "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+    "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+    "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+    "x/{episode_index:>32}", "{{literal}}/{file_index}",
+])
+def test_check_template_accepts_what_lerobot_writes(template):
+    from democli.safepath import check_template
+
+    assert check_template(template, LEROBOT_FIELDS) == template
+
+
+@pytest.mark.parametrize("template,why", [
+    ("data/{file_index:>300000000}.parquet", "at most a width of 32"),
+    ("data/{file_index:033d}.parquet", "at most a width of 32"),
+    ("data/{file_index:.300000000f}", "no precision"),
+    ("data/{file_index:{file_index}}", "no precision"),
+    ("data/{secret}.parquet", "field {secret} is not one of"),
+    ("data/{file_index.__class__}", "is not one of"),
+    ("data/{file_index[0]}", "is not one of"),
+    ("data/{0}", "is not one of"),
+    ("data/{}", "is not one of"),
+    ("data/{file_index!r}", "conversion !r is not allowed"),
+    ("data/{file_index", "expected '}'"),
+    ("x" * 1025, "at most 1024"),
+])
+def test_check_template_refuses_fields_widths_and_tricks(template, why):
+    from democli.safepath import UnsafePath, check_template
+
+    with pytest.raises(UnsafePath, match=why.replace("{", r"\{").replace("}", r"\}").replace(".", r"\.")) as exc:
+        check_template(template, LEROBOT_FIELDS, what="data_path")
+    assert len(str(exc.value)) < 400  # the message never repeats a huge template

@@ -12,6 +12,8 @@ path built from metadata, goes through here (docs/security.md).
   (``/proc/self/fd/N`` on Linux), so what HDF5 opens is the file that was checked.
 - ``safe_join`` builds a path from metadata parts and refuses absolute parts, ``..``
   escapes and results whose real path leaves the root.
+- ``check_component`` refuses a metadata name used as one path component that holds a
+  separator, NUL, or is '.' or '..'.
 - ``check_template`` refuses a path template with fields outside an allowed set or with a
   width, fill or precision over a small bound.
 """
@@ -165,6 +167,19 @@ def safe_join(root: str | os.PathLike, *parts: str, what: str = "path") -> Path:
     if not is_inside(root, out):
         raise UnsafePath(f"{what} {'/'.join(parts)!r}: leads out of {root} through a symbolic link")
     return out
+
+
+def check_component(name: str, *, what: str = "name") -> str:
+    """name itself when it can be one component of a file name built from metadata (an RLDS
+    dataset ``name``, a LeRobot video feature key): non-empty text of at most 255 bytes with
+    no '/', '\\' or NUL, not '.' or '..'; UnsafePath otherwise."""
+    if not isinstance(name, str) or not name:
+        raise UnsafePath(f"{what} {name!r:.60}: not a non-empty name")
+    if any(c in name for c in ("/", "\\", "\x00")) or name in (".", "..") \
+            or len(name.encode("utf-8", "replace")) > 255:
+        raise UnsafePath(f"{what} {name!r:.60}: not a plain name (no '/', '\\', NUL, '.' or '..', at most "
+                         "255 bytes); it would build a path outside the dataset folder")
+    return name
 
 
 def check_template(template: str, allowed: Iterable[str], *, what: str = "path template",
