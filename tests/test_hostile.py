@@ -15,7 +15,7 @@ from democli.cli.app import app
 from democli.pipeline import RunOptions
 from democli.pipeline.validate import validate
 
-from conftest import copy_tree
+from conftest import CONTRACT, copy_tree
 
 
 def run_opts(**kw):
@@ -393,3 +393,290 @@ def test_a_chunk_bomb_is_an_f_finding(tmp_path, clean_sample):
     message = report["findings"][0]["message"]
     assert message.startswith("observations/depth_front: compressed chunks of shape (")
     assert "MiB each (limit 256 MiB)" in message and "h5repack -l observations/depth_front:CHUNK=" in message
+
+
+# -- special files: only regular files are read (docs/security.md, "Special files") -----------
+
+HANG_GUARD_S = 300  # a hang guard only: a run that finishes at all proves nothing blocked on the FIFO
+
+
+def democli(*argv, cwd=None):
+    """democli in its own process, so a regression that blocks on a FIFO fails the test instead
+    of hanging the suite."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import democli as pkg
+
+    src = str(Path(pkg.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return subprocess.run([sys.executable, "-m", "democli", *map(str, argv)], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=HANG_GUARD_S, check=False)
+
+
+def three_episodes(tmp_path, clean_sample):
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    shutil.copy(clean_sample / "contract.yaml", raw)
+    for i in range(3):
+        shutil.copy(clean_sample / f"episode_{i:06d}.h5", raw)
+    return raw
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev-zero", "link-to-fifo"])
+def test_a_special_file_as_contract_is_refused_at_once(tmp_path, clean_sample, kind):
+    raw = three_episodes(tmp_path, clean_sample)
+    target = tmp_path / "contract.yaml"
+    if kind == "dev-zero":
+        target = "/dev/zero"
+    else:
+        fifo = tmp_path / "pipe"
+        os.mkfifo(fifo)
+        if kind == "fifo":
+            target = fifo
+        else:
+            target.symlink_to(fifo)
+    r = democli("validate", raw, "--contract", target, "-j", "0", "--no-cache")
+    what = {"fifo": "a FIFO (named pipe)", "dev-zero": "a character device",
+            "link-to-fifo": "a link to a FIFO (named pipe)"}[kind]
+    assert (r.returncode, r.stdout) == (2, "")
+    assert r.stderr == (f"Error: {target}: {what}, not a regular file; democli reads only regular files\n"
+                        "  replace it with the file itself\n")
+
+
+def test_a_contract_over_the_limit_is_refused_from_the_bytes_read(tmp_path, monkeypatch):
+    from democli import safepath
+    from democli.contract import MAX_CONTRACT_BYTES, load_contract
+    from democli.errors import ContractError
+
+    big = tmp_path / "big.yaml"
+    big.write_bytes(b"#" * (3 * MAX_CONTRACT_BYTES))
+    read = []
+    real_read = os.read
+    monkeypatch.setattr(safepath.os, "read", lambda fd, n: read.append(real_read(fd, n)) or read[-1])
+    with pytest.raises(ContractError) as exc:
+        load_contract(big)
+    assert str(exc.value) == f"{big}: over {MAX_CONTRACT_BYTES} bytes; a contract is at most {MAX_CONTRACT_BYTES}"
+    assert sum(map(len, read)) == MAX_CONTRACT_BYTES + 1
+
+
+def test_read_regular_never_trusts_stat_for_the_size(tmp_path, monkeypatch):
+    from democli import safepath
+
+    f = tmp_path / "f"
+    f.write_bytes(b"x" * 101)
+    real_fstat = os.fstat
+
+    class Lying:  # a stat result claiming 0 bytes, as /proc and /dev files do
+        def __init__(self, st):
+            self._st = st
+
+        def __getattr__(self, name):
+            return 0 if name == "st_size" else getattr(self._st, name)
+
+    monkeypatch.setattr(safepath.os, "fstat", lambda fd: Lying(real_fstat(fd)))
+    monkeypatch.setattr(safepath.os, "lstat", lambda p: Lying(os.stat(p, follow_symlinks=False)))
+    assert safepath.read_regular(f, 101) == b"x" * 101
+    with pytest.raises(safepath.FileTooLarge, match="over 100 bytes"):
+        safepath.read_regular(f, 100)
+
+
+def findings_of(r):
+    assert r.returncode == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    return [(f["code"], f["episode"], f["message"]) for f in json.loads(r.stdout)["findings"]]
+
+
+def test_a_fifo_named_like_an_episode_is_f101_not_a_hang(tmp_path, clean_sample):
+    raw = three_episodes(tmp_path, clean_sample)
+    os.mkfifo(raw / "episode_000003.h5")
+    r = democli("validate", raw, "-j", "1", "--no-cache", "--report-format", "json")
+    message = (f"cannot open episode_000003.h5: {raw}/episode_000003.h5: a FIFO (named pipe), not a regular "
+               "file; democli reads only regular files")
+    assert findings_of(r) == [("F101", "episode_000003", message)]
+    assert json.loads(r.stdout)["episodes"]["checked"] == 4
+
+
+@pytest.mark.parametrize("fmt", ["robomimic", "aloha"])
+def test_a_fifo_beside_other_layouts_is_f101(tmp_path, fmt):
+    from reader_samples import aloha_file, robomimic_file
+
+    from democli.synth import make_episode
+
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    episodes = [make_episode(3, i)[0] for i in range(2)]
+    if fmt == "robomimic":
+        robomimic_file(raw / "demos.hdf5", episodes)
+    else:
+        aloha_file(raw / "episode_0.hdf5", episodes[0])
+    os.mkfifo(raw / "zz_pipe.hdf5")
+    r = democli("validate", raw, "-j", "1", "--no-cache", "--report-format", "json", "--contract", CONTRACT)
+    assert "Traceback" not in r.stderr and r.returncode in (1, 2), r.stderr
+    report = json.loads(r.stdout)
+    fifo = [(f["code"], f["message"]) for f in report["findings"] if f["episode"] == "zz_pipe"]
+    message = (f"cannot open zz_pipe.hdf5: {raw}/zz_pipe.hdf5: a FIFO (named pipe), not a regular file; "
+               "democli reads only regular files")
+    assert fifo == [("F101", message)]
+
+
+def test_follow_symlinks_onto_dev_zero_is_f101_not_a_hang(tmp_path, clean_sample):
+    raw = three_episodes(tmp_path, clean_sample)
+    (raw / "episode_000003.h5").symlink_to("/dev/zero")
+    r = democli("validate", raw, "-j", "1", "--no-cache", "--follow-symlinks", "--report-format", "json")
+    message = (f"cannot open episode_000003.h5: {raw}/episode_000003.h5: a link to a character device, not a "
+               "regular file; democli reads only regular files")
+    assert findings_of(r) == [("F101", "episode_000003", message)]
+
+
+# -- contracts that exhaust the parser: a ContractError naming the file --------------------------
+
+@pytest.mark.parametrize("body,message", [
+    ("a: " + "[" * 50_000 + "]" * 50_000, "nested too deeply; a contract is a few levels of mappings and lists"),
+    ("{a: " * 50_000 + "}" * 50_000, "nested too deeply; a contract is a few levels of mappings and lists"),
+    ("control_hz: " + "9" * 5001, "1: control_hz: a number of 5001 digits; a contract's numbers are short"),
+])
+def test_a_contract_that_exhausts_the_parser_is_exit_2(tmp_path, clean_sample, body, message):
+    raw = three_episodes(tmp_path, clean_sample)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(body)
+    r = CliRunner().invoke(app, ["validate", str(raw), "--contract", str(bad), "-j", "0", "--no-cache"])
+    assert r.exit_code == 2
+    sep = ":" if message[0].isdigit() else ": "
+    assert r.output == f"Error: {bad}{sep}{message}\n"
+
+
+# -- directory links never take over detection or listing (docs/security.md) ------------------
+
+def tree_hash(folder):
+    """sha256 of every path, kind and content below folder (links not followed)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for dirpath, dirnames, filenames in sorted(os.walk(folder)):
+        dirnames.sort()
+        for name in sorted(dirnames + filenames):
+            p = os.path.join(dirpath, name)
+            h.update(os.path.relpath(p, folder).encode() + b"\0")
+            if os.path.islink(p):
+                h.update(b"L" + os.readlink(p).encode())
+            elif os.path.isfile(p):
+                with open(p, "rb") as fh:
+                    h.update(b"F" + fh.read())
+    return h.hexdigest()
+
+
+def test_a_directory_link_to_an_rlds_folder_does_not_take_over_detection(tmp_path, clean_sample):
+    from democli.formats import open_input
+    from reader_samples import rlds_folder
+
+    raw = three_episodes(tmp_path, clean_sample)
+    elsewhere, _truth = rlds_folder(tmp_path / "elsewhere", {"train": 2})
+    (raw / "notes").symlink_to(elsewhere, target_is_directory=True)
+    before = tree_hash(tmp_path)
+    inp = open_input(raw)
+    assert (inp.format, [r.id for r in inp.refs]) == (
+        "canonical", ["episode_000000", "episode_000001", "episode_000002"])
+    r = CliRunner().invoke(app, ["validate", str(raw), "-j", "0", "--no-cache", "--report-format", "json"])
+    assert r.exit_code == 0, r.output
+    report = json.loads(r.stdout)
+    assert (report["episodes"]["checked"], report["findings"]) == (3, [])
+    assert tree_hash(tmp_path) == before
+
+
+def test_a_directory_link_one_level_down_is_not_searched_for_rlds(tmp_path, clean_sample):
+    from democli.formats.detect import detect_folder
+    from reader_samples import rlds_folder
+
+    raw = three_episodes(tmp_path, clean_sample)
+    elsewhere, _truth = rlds_folder(tmp_path / "elsewhere", {"train": 2})
+    (raw / "sub").mkdir()
+    (raw / "sub" / "notes").symlink_to(elsewhere, target_is_directory=True)
+    assert detect_folder(raw) is None
+    # The same RLDS folder really inside IN is found (the rule is about links out, not depth).
+    shutil.copytree(elsewhere, raw / "sub" / "real")
+    assert detect_folder(raw) == "rlds"
+
+
+def test_a_meta_link_out_does_not_make_a_folder_lerobot(tmp_path, clean_sample):
+    from democli.formats import open_input
+
+    raw = three_episodes(tmp_path, clean_sample)
+    meta = tmp_path / "elsewhere" / "meta"
+    meta.mkdir(parents=True)
+    (meta / "info.json").write_text(json.dumps({"codebase_version": "v2.1", "fps": 10}))
+    (raw / "meta").symlink_to(meta, target_is_directory=True)
+    inp = open_input(raw)
+    assert (inp.format, len(inp.refs)) == ("canonical", 3)
+
+
+# -- paths built from metadata: safe_join, check_component, check_template -----------------------
+
+def test_safe_join_keeps_paths_inside_root(tmp_path):
+    from democli.safepath import UnsafePath, safe_join
+
+    root = tmp_path / "in"
+    (root / "data").mkdir(parents=True)
+    assert safe_join(root, "data", "chunk-000/file-000.parquet") == root / "data" / "chunk-000" / "file-000.parquet"
+    assert safe_join(root, "./data/./x") == root / "data" / "x"
+    (tmp_path / "outside").mkdir()
+    (root / "data" / "inner").symlink_to(root / "data", target_is_directory=True)
+    assert safe_join(root, "data/inner/x") == root / "data" / "inner" / "x"  # a link that stays inside
+    (root / "escape").symlink_to(tmp_path / "outside", target_is_directory=True)
+    refused = {"/etc/passwd": "an absolute path", "../x": "'..' leads out", "data/../../x": "'..' leads out",
+               "a\x00b": "not a relative path", "": "not a relative path", "escape/secret": "through a symbolic link",
+               "C:\\x": "an absolute path", "..\\x": "'..' leads out"}
+    for part, why in refused.items():
+        with pytest.raises(UnsafePath, match=why.replace("(", r"\(")):
+            safe_join(root, part)
+    with pytest.raises(UnsafePath, match="an absolute path"):
+        safe_join(root, "data", "/abs")
+
+
+def test_check_component_refuses_separators_and_dots():
+    from democli.safepath import UnsafePath, check_component
+
+    for good in ("observation.images.top", "toy", "bridge_dataset", "é"):
+        assert check_component(good) == good
+    for bad in ("../../x", "a/b", "a\\b", "..", ".", "", "x\x00", "x" * 256, 7, None):
+        with pytest.raises(UnsafePath):
+            check_component(bad)
+
+
+LEROBOT_FIELDS = ("chunk_index", "file_index", "episode_chunk", "episode_index", "video_key")
+
+
+@pytest.mark.parametrize("template", [
+    "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+    "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+    "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+    "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+    "x/{episode_index:>32}", "{{literal}}/{file_index}",
+])
+def test_check_template_accepts_what_lerobot_writes(template):
+    from democli.safepath import check_template
+
+    assert check_template(template, LEROBOT_FIELDS) == template
+
+
+@pytest.mark.parametrize("template,why", [
+    ("data/{file_index:>300000000}.parquet", "at most a width of 32"),
+    ("data/{file_index:033d}.parquet", "at most a width of 32"),
+    ("data/{file_index:.300000000f}", "no precision"),
+    ("data/{file_index:{file_index}}", "no precision"),
+    ("data/{secret}.parquet", "field {secret} is not one of"),
+    ("data/{file_index.__class__}", "is not one of"),
+    ("data/{file_index[0]}", "is not one of"),
+    ("data/{0}", "is not one of"),
+    ("data/{}", "is not one of"),
+    ("data/{file_index!r}", "conversion !r is not allowed"),
+    ("data/{file_index", "expected '}'"),
+    ("x" * 1025, "at most 1024"),
+])
+def test_check_template_refuses_fields_widths_and_tricks(template, why):
+    from democli.safepath import UnsafePath, check_template
+
+    with pytest.raises(UnsafePath, match=why.replace("{", r"\{").replace("}", r"\}").replace(".", r"\.")) as exc:
+        check_template(template, LEROBOT_FIELDS, what="data_path")
+    assert len(str(exc.value)) < 400  # the message never repeats a huge template
