@@ -187,3 +187,21 @@ def test_stream_copy_refused_with_a_reason_when_the_codec_differs(tmp_path):
         "episode_000005: observations/images.top is av1, --codec h264 asks for another codec")
     job.codec = "libsvtav1"
     assert copy_plan(job, layout.images[0][0], [Info()]).reason is None
+
+
+def test_a_changed_video_is_not_answered_from_the_result_cache(tmp_path):
+    """The result cache keys a LeRobot episode on its video files too: a video cut short after a cached
+    run is read again (C103), never served the earlier, clean result."""
+    from camera_samples import VIDEO, contract_for, dobot_copy, reencode
+
+    folder = dobot_copy(tmp_path)
+    contract = contract_for(folder, tmp_path)
+    run = RunOptions(workers=0, cache_dir=tmp_path / "cache")
+    first = validate(folder, contract=contract, select=("C",), run=run)
+    assert first.report["findings"] == [] and first.cached == 0
+    again = validate(folder, contract=contract, select=("C",), run=run)
+    assert again.cached == 1 and again.report["findings"] == []
+    reencode(folder / VIDEO.format(0), lambda frames: frames[:-30])
+    changed = validate(folder, contract=contract, select=("C",), run=run)
+    assert changed.cached == 0
+    assert [f["code"] for f in changed.report["findings"]] == ["C103"]

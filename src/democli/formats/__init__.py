@@ -36,6 +36,9 @@ class Reader:
     list: Callable[[Path, bool], Listing] | None = None   # (input path, IN is one file) -> Listing
     unit: str = "episode"   # "source": episodes of one source file are read together (TFRecord shards)
     open_many: Callable[[Path, list[EpisodeRef]], Iterator[Episode]] | None = None
+    # Files beside the episode's source that its values are read from too (a LeRobot episode's
+    # videos): a result cached for the episode is keyed on them as well.
+    companions: Callable[[Path, EpisodeRef], list[str]] | None = None
 
 
 READERS: dict[str, Reader] = {}
@@ -87,6 +90,12 @@ def open_episode(root: Path, ref: EpisodeRef, contract=None) -> Episode:
     from democli.formats.mapping import bind
 
     return bind(episode, contract)
+
+
+def companion_files(root: Path, ref: EpisodeRef) -> list[str]:
+    """The episode's companion files (Reader.companions), relative to root; [] for most formats."""
+    companions = READERS[ref.format].companions
+    return companions(Path(root), ref) if companions is not None else []
 
 
 def open_unit(root: Path, refs: list[EpisodeRef], contract=None) -> Iterator[Episode]:

@@ -720,10 +720,22 @@ def _refs_from_data(path: Path) -> list[EpisodeRef]:
     return refs
 
 
+def episode_videos(root: Path, ref: EpisodeRef) -> list[str]:
+    """The present video files (relative to root) the episode's cameras are decoded from."""
+    data_root = dataset_root(root, ref.path)
+    try:
+        meta = _meta(data_root)
+        rels = [meta.video_rel(int(ref.locator), key) for key in meta.video_keys()]
+    except (OSError, KeyError, ValueError, IndexError, TypeError, InputError):
+        return []
+    prefix = data_root.relative_to(root).as_posix() if data_root != root else ""
+    return sorted({f"{prefix}/{rel}" if prefix else rel for rel in rels if rel and (data_root / rel).is_file()})
+
+
 def _reader():
     from democli.formats import Reader
 
-    return Reader("lerobot", open_lerobot, list_lerobot)
+    return Reader("lerobot", open_lerobot, list_lerobot, companions=episode_videos)
 
 
 READER = _reader()

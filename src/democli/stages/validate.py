@@ -63,7 +63,13 @@ def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = N
             if ref.locator is not None:
                 _FILE_DIGESTS.clear()
                 _FILE_DIGESTS[ident] = digest
-    key = cache.result_key("validate", digest, ref.locator, ctx.contract.sha256, __version__, ctx.deep)
+    if cache.enabled:  # a replaced or damaged video must not reuse the result of the one before
+        from democli.formats import companion_files
+
+        companions = [cache.file_hash(Path(ctx.root) / rel, file_hash) for rel in companion_files(Path(ctx.root), ref)]
+    else:
+        companions = []
+    key = cache.result_key("validate", digest, ref.locator, ctx.contract.sha256, __version__, ctx.deep, *companions)
     hit = cache.get_result(key)
     if hit is not None:
         if opened is not None:
