@@ -294,7 +294,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
         if verify:  # before the card and the report, so both say what was verified
             verified = run_verify(to, tmp, Path(input_path))
             provenance["verified"] = report["verified"] = verified
-        for split, eps, root in written:
+        for split, eps, _root in written:
             text = card_mod.render(job, exporter, eps, provenance, split, report)
             for rel, data in (("README.md", text), (EXPORT_MANIFEST, provenance),
                               ("splits.json", splits_doc or {"episodes": split_of, "note": "no splits.json: all train"}),
