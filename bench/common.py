@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -23,8 +24,12 @@ def env(extra: dict | None = None) -> dict:
 
 def measure(cmd: list[str], *, ok=(0, 1), environ: dict | None = None, cwd: Path | None = None,
             timeout: float = 3600) -> dict:
-    """Wall time (s), peak RSS and peak PSS (MB, summed over the whole process tree; RSS sampled
-    every 20 ms, PSS every 100 ms)."""
+    """Wall time (s), CPU time (s: user and system of the command and every process it waited
+    for, its workers included), the 1-minute load average before and after, and peak RSS and peak
+    PSS (MB, summed over the whole process tree; RSS sampled every 20 ms, PSS every 100 ms).
+    Measured commands run one at a time, so the children's rusage delta is this command's."""
+    load_before = os.getloadavg()[0]
+    cpu_before = children_cpu()
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=environ or env(), cwd=cwd)
     peak = peak_pss = 0.0
@@ -73,12 +78,36 @@ def measure(cmd: list[str], *, ok=(0, 1), environ: dict | None = None, cwd: Path
         proc.kill()
         out, err = proc.communicate()
     elapsed = time.perf_counter() - start
+    cpu = children_cpu() - cpu_before
     stop.set()
     t.join()
     if proc.returncode not in ok:
         raise RuntimeError(f"{' '.join(map(str, cmd[:4]))} ... failed ({proc.returncode}): "
                            f"{err.decode(errors='replace')[-2000:]}")
-    return {"s": elapsed, "rss_mb": peak, "pss_mb": peak_pss, "rc": proc.returncode, "stdout": out, "stderr": err}
+    return {"s": elapsed, "cpu_s": cpu, "load": [load_before, os.getloadavg()[0]], "rss_mb": peak,
+            "pss_mb": peak_pss, "rc": proc.returncode, "stdout": out, "stderr": err}
+
+
+def children_cpu() -> float:
+    """User and system seconds of every child process waited for so far."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def loaded(loads: list[float]) -> bool:
+    """Whether a 1-minute load average over 1.0 a core (at a start or an end) makes wall times
+    untrustworthy: the command shared its cores with something else."""
+    return max(loads) > (os.cpu_count() or 1)
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
 
 
 def summary(values: list[float]) -> dict:
@@ -89,15 +118,21 @@ def fmt(s: dict, unit: str = "s") -> str:
     return f"{s['median']:.2f} {unit} (min {s['min']:.2f}, max {s['max']:.2f}, n={s['runs']})"
 
 
-def interleaved(baseline, democli, repeats: int) -> tuple[list[float], list[float], list[int]]:
+def interleaved(baseline, democli, repeats: int, cpu: dict | None = None) -> tuple[list[float], list[float], list[int]]:
     """Alternate the in-process baseline and democli ``repeats`` times, so both see the same page
-    cache and machine load: (baseline seconds, democli seconds, democli peak RSS bytes)."""
+    cache and machine load: (baseline seconds, democli seconds, democli peak RSS bytes). With
+    ``cpu`` (a dict), its "baseline" and "democli" lists receive each run's CPU seconds too."""
     base, ours, peaks = [], [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         baseline()
         base.append(time.perf_counter() - t)
+        if cpu is not None:
+            cpu.setdefault("baseline", []).append(time.process_time() - c)
+            c = children_cpu()
         elapsed, peak = democli()
+        if cpu is not None:
+            cpu.setdefault("democli", []).append(children_cpu() - c)
         ours.append(elapsed)
         peaks.append(peak)
     return base, ours, peaks

@@ -201,10 +201,11 @@ def bench_faults(n: int, repeats: int, work: Path, peers: Path | None, lint_max:
                 continue  # about 0.3-0.6 s an episode: fewer repeats keep the quick run quick
             r = measure(cmd, ok=(0, 1, 2), environ=environ)
             runs.setdefault(name, []).append(r)
-            print(f"    {name:<15} {r['s']:7.2f} s  RSS {r['rss_mb']:5.0f} MB  PSS {r['pss_mb']:5.0f} MB  "
+            print(f"    {name:<15} {r['s']:7.2f} s  CPU {r['cpu_s']:7.2f} s  RSS {r['rss_mb']:5.0f} MB  PSS {r['pss_mb']:5.0f} MB  "
                   f"(exit {r['rc']})", flush=True)
     for name, rs in runs.items():
         out["times"][name] = summary([r["s"] for r in rs])
+        out.setdefault("cpu_s", {})[name] = summary([r["cpu_s"] for r in rs])
         out["rss_mb"][name] = summary([r["rss_mb"] for r in rs])
         out.setdefault("pss_mb", {})[name] = summary([r["pss_mb"] for r in rs])
     last = {name: rs[-1] for name, rs in runs.items()}
@@ -235,6 +236,8 @@ def bench_faults(n: int, repeats: int, work: Path, peers: Path | None, lint_max:
     for peer in ("lerobot-doctor", "lerobot-lint"):
         if peer in med:
             out["ratios"][f"{peer} / democli"] = med[peer] / med["democli"]
+    cmed = {k: v["median"] for k, v in out["cpu_s"].items()}
+    out["cpu_ratios"] = {k: cmed[k.split(" / ")[0]] / cmed[k.split(" / ")[1]] for k in out["ratios"]}
     out["truth"] = truth["faults"]
     return out
 

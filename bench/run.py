@@ -27,7 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import DEMOCLI, INTEROP_LEROBOT, ROOT, env, measure, summary  # noqa: E402
+from common import DEMOCLI, INTEROP_LEROBOT, ROOT, children_cpu, cpu_model, env, loaded, measure, summary  # noqa: E402
 
 BENCH = ROOT / "bench"
 RESULTS = BENCH / "results"
@@ -49,14 +49,7 @@ MEMORY_SIZES = {"full": [500, 5000], "quick": [100, 500]}
 
 
 def machine() -> dict:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     import psutil
 
     return {"cores": os.cpu_count(), "ram_gb": round(psutil.virtual_memory().total / 2**30, 1), "cpu": cpu,
@@ -95,6 +88,8 @@ def run_script(name: str, mode: str) -> dict:
     if name in WORKS:
         cmd += ["--work", str(WORK / name)]
     print(f"\n== {name}: {' '.join(cmd[1:])}", flush=True)
+    load_before = list(os.getloadavg())
+    cpu0 = children_cpu()
     t0 = time.perf_counter()
     log = RESULTS / f"{name}.txt"
     with open(log, "w") as fh:
@@ -108,9 +103,11 @@ def run_script(name: str, mode: str) -> dict:
             proc.kill()
             proc.wait()
         elapsed = time.perf_counter() - t0
+    cpu = children_cpu() - cpu0
     shown = [str(Path(c).relative_to(ROOT)) if c.startswith(str(ROOT) + os.sep) else c for c in cmd[2:]]
     result = {"name": name, "mode": mode, "command": " ".join(["python", f"bench/{name}.py"] + shown),
-              "rc": proc.returncode, "s": round(elapsed, 1), "complete": proc.returncode == 0,
+              "rc": proc.returncode, "s": round(elapsed, 1), "cpu_s": round(cpu, 1), "complete": proc.returncode == 0,
+              "load": [load_before, list(os.getloadavg())], "cpu": cpu_model(),
               "output": log.read_text()[-12000:]}
     if elapsed > limit:
         result["error"] = f"stopped after {limit} s"
@@ -123,7 +120,10 @@ def memory_flatness(mode: str) -> dict:
     """Peak memory of validate and normalize (-j 2) at two sizes of the same kind of LeRobot data."""
     import lerobot_data
 
-    out: dict = {"name": "memory", "mode": mode, "sizes": MEMORY_SIZES[mode], "validate": {}, "normalize": {}}
+    out: dict = {"name": "memory", "mode": mode, "sizes": MEMORY_SIZES[mode], "validate": {}, "normalize": {},
+                 "cpu": cpu_model()}
+    load_before = list(os.getloadavg())
+    cpu0 = children_cpu()
     t0 = time.perf_counter()
     for n in MEMORY_SIZES[mode]:
         folder = WORK / "memory" / f"lerobot-clean-{n}"
@@ -134,11 +134,13 @@ def memory_flatness(mode: str) -> dict:
         contract = ["--contract", str(folder / "contract.yaml")]
         runs = [measure(DEMOCLI + ["validate", str(folder), *contract, "--no-cache", "-j", "2", "-o", str(version),
                                    "--force", "--report-format", "json"]) for _ in range(2)]
-        out["validate"][str(n)] = {"s": summary([r["s"] for r in runs]), "rss_mb": summary([r["rss_mb"] for r in runs]),
+        out["validate"][str(n)] = {"s": summary([r["s"] for r in runs]), "cpu_s": summary([r["cpu_s"] for r in runs]),
+                                   "rss_mb": summary([r["rss_mb"] for r in runs]),
                                    "pss_mb": summary([r["pss_mb"] for r in runs])}
         runs = [measure(DEMOCLI + ["normalize", str(version), "--all-episodes", "-o", str(WORK / "memory" / f"v2-{n}"),
                                    "--force", "-j", "2", "--report-format", "json"]) for _ in range(2)]
-        out["normalize"][str(n)] = {"s": summary([r["s"] for r in runs]), "rss_mb": summary([r["rss_mb"] for r in runs]),
+        out["normalize"][str(n)] = {"s": summary([r["s"] for r in runs]), "cpu_s": summary([r["cpu_s"] for r in runs]),
+                                    "rss_mb": summary([r["rss_mb"] for r in runs]),
                                     "pss_mb": summary([r["pss_mb"] for r in runs])}
         print(f"   {n} episodes: validate PSS {out['validate'][str(n)]['pss_mb']['max']:.0f} MB, normalize PSS "
               f"{out['normalize'][str(n)]['pss_mb']['max']:.0f} MB", flush=True)
@@ -146,6 +148,8 @@ def memory_flatness(mode: str) -> dict:
     for stage in ("validate", "normalize"):
         out[f"{stage} growth"] = out[stage][hi]["pss_mb"]["max"] / out[stage][lo]["pss_mb"]["max"]
     out["s"] = round(time.perf_counter() - t0, 1)
+    out["cpu_s"] = round(children_cpu() - cpu0, 1)
+    out["load"] = [load_before, list(os.getloadavg())]
     out["complete"] = True
     return out
 
@@ -177,9 +181,12 @@ def render(results: dict, info: dict) -> str:
           "(min–max); ratios are taken between medians measured in the same run.", "",
           f"**Noise.** Load average {info['machine']['load_average'][0]:.1f} at the start of the run and "
           f"{info['end_load'][0]:.1f} at its end, for {info['machine']['cores']} cores (the benchmarks "
-          "themselves keep it near 2). Anything else running on the machine inflates absolute times and "
+          "themselves keep it near 2)"
+          + (": **the run was under load** (over 1.0 a core), so its wall times are not this machine's quiet "
+             "figures; prefer the CPU-time ratios" if loaded([info['machine']['load_average'][0], info['end_load'][0]])
+             else "") + ". Anything else running on the machine inflates absolute times and "
           "widens the spread; the ratios are taken within one run, against a baseline that saw the same "
-          "conditions.", "",
+          "conditions, and each figure is given as wall and CPU time where the script measures both.", "",
           "## Machine and versions", "",
           f"- {info['machine']['cores']} cores, {info['machine']['ram_gb']} GB RAM, {info['machine']['cpu']}",
           f"- {info['machine']['os']}, Python {info['machine']['python']}"]
@@ -190,6 +197,7 @@ def render(results: dict, info: dict) -> str:
            "~100 MB) once per process; *PSS* shares those pages out and is what the tree really occupies. "
            "The targets use PSS. PSS also divides shared pages with any other process mapping the same "
            "libraries, so it reads low while other Python processes run beside the benchmark.", ""]
+    md += _load_section(results)
     md += _peers_section(results.get("peers"))
     md += _memory_section(results.get("memory"))
     md += _ray_section(results.get("ray"))
@@ -203,6 +211,26 @@ def render(results: dict, info: dict) -> str:
                r.get("output", "").strip()[-6000:], "```", ""]
     md += ["## Targets", ""] + _targets(results) + [""]
     return "\n".join(md)
+
+
+def _load_section(results: dict) -> list[str]:
+    """Each script's load, wall and CPU time: figures taken under load are marked as such."""
+    md = ["## Load while each script ran", "",
+          "1-minute load average at each script's start and end, against the cores. A script marked "
+          "**under load** started or ended with more than one runnable task a core: its wall times (and "
+          "wall-time ratios) include waiting for a core and are not the machine's quiet figures; its CPU "
+          "times and CPU-time ratios hold up better, though caches shared with other work still skew them.",
+          "", "| script | mode | CPU | load start → end | wall s | CPU s | under load |", "|---|---|---|---|---|---|---|"]
+    cores = os.cpu_count() or 1
+    for name, r in results.items():
+        load = r.get("load")
+        if not load:
+            md.append(f"| {name} | {r.get('mode', '–')} | – | not recorded | {r.get('s', 0):.0f} | – | unknown |")
+            continue
+        start, end = load[0][0], load[1][0]
+        md.append(f"| {name} | {r.get('mode')} | {r.get('cpu', '–')} | {start:.1f} → {end:.1f} ({cores} cores) | "
+                  f"{r.get('s', 0):.0f} | {r.get('cpu_s', 0):.0f} | {'**under load**' if loaded([start, end]) else 'no'} |")
+    return md + [""]
 
 
 def _peers_section(r: dict | None) -> list[str]:
@@ -227,12 +255,13 @@ def _peers_section(r: dict | None) -> list[str]:
 
     for v in figs.get("validate", []):
         n = v["episodes"]
-        md += [f"### {n} episodes x 300 frames", "", "| tool | wall time s | peak PSS MB | peak RSS MB |",
-               "|---|---|---|---|"]
+        md += [f"### {n} episodes x 300 frames", "", "| tool | wall time s | CPU time s | peak PSS MB | peak RSS MB |",
+               "|---|---|---|---|---|"]
         for tool in v["times"]:
-            md.append(f"| {tool} | {_t(v['times'][tool], '')} | {_t(v.get('pss_mb', {}).get(tool), '', 0)} | "
-                      f"{_t(v['rss_mb'][tool], '', 0)} |")
-        md += [""] + [f"- {k}: **{x:.2f}x**" for k, x in v["ratios"].items()] + [""]
+            md.append(f"| {tool} | {_t(v['times'][tool], '')} | {_t(v.get('cpu_s', {}).get(tool), '')} | "
+                      f"{_t(v.get('pss_mb', {}).get(tool), '', 0)} | {_t(v['rss_mb'][tool], '', 0)} |")
+        md += [""] + [f"- {k}: **{x:.2f}x** wall" + (f", **{v['cpu_ratios'][k]:.2f}x** CPU" if k in v.get("cpu_ratios", {})
+                                                      else "") for k, x in v["ratios"].items()] + [""]
         tools = list(v["found"])
         md += ["| fault kind (what was injected) | " + " | ".join(tools) + " |", "|---|" + "---|" * len(tools)]
         for kind, text in lerobot_data.KINDS.items():
@@ -308,11 +337,14 @@ def _validate_section(r: dict | None) -> list[str]:
     md = ["## validate on synthetic HDF5 against an h5py loop", "", f"`{r.get('command', '')}`: synthetic "
           "episodes with two 96x96 cameras; the baseline reads exactly the arrays validate reads.", ""]
     for v in r.get("figures") or []:
-        md += [f"### {v['episodes']} episodes", "", "| run | s | peak RSS MB |", "|---|---|---|"]
+        md += [f"### {v['episodes']} episodes", "", "| run | wall s | CPU s | peak RSS MB |", "|---|---|---|---|"]
         for k, vals in v["times"].items():
             rss = v["rss_mb"].get(k)
-            md.append(f"| {k} | {_t(summary(vals), '')} | {_t(summary(rss), '', 0) if rss else '–'} |")
-        md += [""] + [f"- {k}: **{x:.2f}x**" for k, x in v["ratios"].items()] + [""]
+            cpu = v.get("cpu_s", {}).get(k)
+            md.append(f"| {k} | {_t(summary(vals), '')} | {_t(summary(cpu), '') if cpu else '–'} | "
+                      f"{_t(summary(rss), '', 0) if rss else '–'} |")
+        md += [""] + [f"- {k}: **{x:.2f}x** wall" + (f", **{v['cpu_ratios'][k]:.2f}x** CPU" if k in v.get("cpu_ratios", {})
+                                                      else "") for k, x in v["ratios"].items()] + [""]
     if not r.get("figures"):
         md += ["```", r.get("output", "").strip()[-4000:], "```", ""]
     return md

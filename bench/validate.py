@@ -26,7 +26,7 @@ from pathlib import Path
 
 import h5py
 
-from common import measure
+from common import loaded, measure
 
 ROOT = Path(__file__).resolve().parent.parent
 DEMOCLI = [sys.executable, "-m", "democli"]
@@ -58,10 +58,11 @@ def baseline(folder: Path, deep: bool) -> int:
     return n
 
 
-def run_democli(args: list[str]) -> tuple[float, float]:
-    """Wall time and peak RSS (MB, summed over the process tree) of one democli run."""
+def run_democli(args: list[str]) -> tuple[float, float, float]:
+    """Wall time, CPU time (driver and workers) and peak RSS (MB, summed over the process tree) of
+    one democli run."""
     run = measure(DEMOCLI + args)
-    return run["s"], run["rss_mb"]
+    return run["s"], run["cpu_s"], run["rss_mb"]
 
 
 def stats(values: list[float]) -> str:
@@ -79,35 +80,47 @@ def bench_size(n: int, repeats: int, work: Path, deep: bool = True) -> dict:
     baseline(folder, deep=True)  # warm the page cache for everyone (and read every image once)
     keys = ("baseline", "baseline-deep", "j1", "j2", "deep-j2") if deep else ("baseline", "j1", "j2")
     times: dict[str, list[float]] = {k: [] for k in keys}
+    cpu: dict[str, list[float]] = {k: [] for k in keys}
     rss: dict[str, list[float]] = {k: [] for k in keys if not k.startswith("baseline")}
+    load = [os.getloadavg()[0]]
     common = ["validate", str(folder), "--no-cache", "--report-format", "json"]
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         baseline(folder, deep=False)
         times["baseline"].append(time.perf_counter() - t0)
+        cpu["baseline"].append(time.process_time() - c0)
         if deep:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             baseline(folder, deep=True)
             times["baseline-deep"].append(time.perf_counter() - t0)
+            cpu["baseline-deep"].append(time.process_time() - c0)
         runs = [("j1", ["-j", "1"]), ("j2", ["-j", "2"])] + ([("deep-j2", ["-j", "2", "--deep"])] if deep else [])
         for key, extra in runs:
-            elapsed, peak = run_democli(common + extra)
+            elapsed, spent, peak = run_democli(common + extra)
             times[key].append(elapsed)
+            cpu[key].append(spent)
             rss[key].append(peak)
+    load.append(os.getloadavg()[0])
     med = {k: statistics.median(v) for k, v in times.items()}
+    cmed = {k: statistics.median(v) for k, v in cpu.items()}
     print(f"\n{n} episodes ({sum(p.stat().st_size for p in folder.glob('*.h5')) / 1e6:.0f} MB)")
     for key, values in times.items():
         eps = [n / v for v in values]
-        line = f"  {key:<14} s: {stats(values)}   episodes/s: {statistics.median(eps):8.1f}"
+        line = (f"  {key:<14} s: {stats(values)}   CPU s: {stats(cpu[key])}   "
+                f"episodes/s: {statistics.median(eps):8.1f}")
         if key in rss:
             line += f"   peak RSS MB: {stats(rss[key])}"
         print(line)
     ratios = {"j1 / baseline": med["j1"] / med["baseline"], "j2 / baseline": med["j2"] / med["baseline"]}
     if deep:
         ratios["deep-j2 / baseline-deep"] = med["deep-j2"] / med["baseline-deep"]
+    cpu_ratios = {k: cmed[k.split(" / ")[0]] / cmed[k.split(" / ")[1]] for k in ratios}
     for name, value in ratios.items():
-        print(f"  ratio {name:<24} {value:5.2f}x")
-    return {"episodes": n, "times": times, "rss_mb": rss, "ratios": ratios}
+        print(f"  ratio {name:<24} {value:5.2f}x wall  {cpu_ratios[name]:5.2f}x CPU")
+    print(f"  1-minute load {load[0]:.1f} -> {load[1]:.1f} on {os.cpu_count()} cores"
+          + ("  (UNDER LOAD: wall times are not quiet figures)" if loaded(load) else ""))
+    return {"episodes": n, "times": times, "cpu_s": cpu, "rss_mb": rss, "ratios": ratios, "cpu_ratios": cpu_ratios,
+            "load": load}
 
 
 def main() -> None:
