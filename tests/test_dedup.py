@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -65,6 +69,27 @@ def test_dtw_numpy_and_numba_agree_and_band_tolerates_shift():
     c = a + rng.normal(0, 0.5, a.shape)
     assert stage.dtw_distance(a, c) == pytest.approx(stage.dtw_distance(a, c, use_numba=False), rel=1e-9)
     assert stage.exact_hash(a, 0.01) == stage.exact_hash(a + 1e-6, 0.01)
+
+
+_CACHE_PROBE = """
+import numpy as np
+from democli.stages import dedup
+dedup.dtw_distance(np.zeros((20, 2)), np.ones((18, 2)))
+kernel = dedup._numba_kernel()
+print(sum(kernel.stats.cache_hits.values()), sum(kernel.stats.cache_misses.values()))
+"""
+
+
+def test_numba_dtw_is_compiled_once_and_loaded_from_the_cache_after(tmp_path):
+    pytest.importorskip("numba")
+    src = str(Path(stage.__file__).resolve().parents[2])
+    environ = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path),
+               "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])}
+    runs = [subprocess.run([sys.executable, "-c", _CACHE_PROBE], env=environ, capture_output=True, text=True,
+                           check=True).stdout.split() for _ in range(2)]
+    assert runs[0] == ["0", "1"]  # the first process compiles and writes the cache
+    assert sorted(p.suffix for p in tmp_path.rglob("*_dtw_banded*")) == [".nbc", ".nbi"]
+    assert runs[1] == ["1", "0"]  # a second process loads it: no compile
 
 
 def test_bridge_train_val_leakage(tmp_path):

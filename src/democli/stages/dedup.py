@@ -151,10 +151,42 @@ def _dtw_numpy(a: np.ndarray, b: np.ndarray, w: int) -> float:
     return float(prev[m]) / (n + m)
 
 
+def _dtw_banded(a, b, w):  # pragma: no cover - compiled by numba when it is installed
+    """The banded DTW loop of ``_dtw_numpy`` written element by element for numba."""
+    n, m = a.shape[0], b.shape[0]
+    d = a.shape[1]
+    prev = np.full(m + 1, np.inf)
+    prev[0] = 0.0
+    cur = np.empty(m + 1)
+    for i in range(1, n + 1):
+        centre = i * m / n
+        lo = max(1, int(math.floor(centre - w)))
+        hi = min(m, int(math.ceil(centre + w)))
+        for j in range(m + 1):
+            cur[j] = np.inf
+        for j in range(lo, hi + 1):
+            s = 0.0
+            for k in range(d):
+                diff = a[i - 1, k] - b[j - 1, k]
+                s += diff * diff
+            best = prev[j - 1]
+            if prev[j] < best:
+                best = prev[j]
+            if cur[j - 1] < best:
+                best = cur[j - 1]
+            cur[j] = math.sqrt(s) + best
+        for j in range(m + 1):
+            prev[j] = cur[j]
+    return prev[m] / (n + m)
+
+
 _NUMBA = None
 
 
 def _numba_kernel():
+    """The compiled ``_dtw_banded``, or False without numba. Compiled with ``cache=True``: the
+    machine code is written beside this module (or under NUMBA_CACHE_DIR) the first time, and
+    every later process, each worker included, loads it instead of compiling again (~0.9 s)."""
     global _NUMBA
     if _NUMBA is None:
         try:
@@ -162,36 +194,7 @@ def _numba_kernel():
         except ImportError:
             _NUMBA = False
             return _NUMBA
-
-        @numba.njit(cache=False, nogil=True)
-        def kernel(a, b, w):  # pragma: no cover - compiled
-            n, m = a.shape[0], b.shape[0]
-            d = a.shape[1]
-            prev = np.full(m + 1, np.inf)
-            prev[0] = 0.0
-            cur = np.empty(m + 1)
-            for i in range(1, n + 1):
-                centre = i * m / n
-                lo = max(1, int(math.floor(centre - w)))
-                hi = min(m, int(math.ceil(centre + w)))
-                for j in range(m + 1):
-                    cur[j] = np.inf
-                for j in range(lo, hi + 1):
-                    s = 0.0
-                    for k in range(d):
-                        diff = a[i - 1, k] - b[j - 1, k]
-                        s += diff * diff
-                    best = prev[j - 1]
-                    if prev[j] < best:
-                        best = prev[j]
-                    if cur[j - 1] < best:
-                        best = cur[j - 1]
-                    cur[j] = math.sqrt(s) + best
-                for j in range(m + 1):
-                    prev[j] = cur[j]
-            return prev[m] / (n + m)
-
-        _NUMBA = kernel
+        _NUMBA = numba.njit(cache=True, nogil=True)(_dtw_banded)
     return _NUMBA
 
 
