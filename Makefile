@@ -77,6 +77,9 @@ $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --retries 5 --upgrade pip
 	$(BIN)/python -m pip install --quiet --retries 5 -c constraints.txt -e '.[dev]'
+	# An editable install leaves src/ uncompiled: without this every process (each worker
+	# too) compiles democli's source again wherever bytecode is not written back.
+	$(BIN)/python -m compileall -q src
 	touch $@
 
 # Regenerate the pins from the current venv after changing dependencies (then run make test).
