@@ -41,9 +41,12 @@ def _text(value) -> str:
     return value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
 
 
-def _dataset_problem(h5py, dcpl, path: str, itemsize: int = 1) -> Blocked | None:
-    """Why a dataset must not be read, from its creation properties alone (nothing is opened)."""
-    layout = dcpl.get_layout()
+def _dataset_problem(h5py, dcpl, path: str, itemsize: int = 1, layout: int | None = None,
+                     filters: list | None = None) -> Blocked | None:
+    """Why a dataset must not be read, from its creation properties alone (nothing is opened).
+    ``layout`` and ``filters`` (each ``dcpl.get_filter(i)``) when the caller has them already."""
+    if layout is None:
+        layout = dcpl.get_layout()
     if layout == h5py.h5d.VIRTUAL:
         for i in range(dcpl.get_virtual_count()):
             source = _text(dcpl.get_virtual_filename(i))
@@ -53,13 +56,14 @@ def _dataset_problem(h5py, dcpl, path: str, itemsize: int = 1) -> Blocked | None
     if dcpl.get_external_count():
         name = _text(dcpl.get_external(0)[0])
         return Blocked(path, "external", f"external raw storage in another file ({name}); not read")
-    for i in range(dcpl.get_nfilters()):
-        code, _flags, _values, name = dcpl.get_filter(i)
+    if filters is None:
+        filters = [dcpl.get_filter(i) for i in range(dcpl.get_nfilters())]
+    for code, _flags, _values, name in filters:
         if not h5py.h5z.filter_avail(code):
             return Blocked(path, "filter",
                            f"needs HDF5 filter {code} ({_text(name) or 'unknown'}), which is not built in; "
                            "dynamically loaded filter plugins are disabled")
-    if layout == h5py.h5d.CHUNKED and dcpl.get_nfilters():
+    if layout == h5py.h5d.CHUNKED and filters:
         chunk = tuple(int(n) for n in dcpl.get_chunk())
         size = int(np.prod(chunk, dtype=np.float64)) * max(1, itemsize)
         if size > MAX_CHUNK_BYTES:
@@ -72,15 +76,18 @@ _FILTER_NAMES = {1: "gzip", 2: "shuffle", 3: "fletcher32", 4: "szip", 32000: "lz
 
 
 def describe_dataset(h5py, path: str, dsid) -> ArrayInfo | Blocked:
-    """Shape, dtype, chunks and compression of a low-level dataset id, or why it must not be read."""
+    """Shape, dtype, chunks and compression of a low-level dataset id, or why it must not be read.
+    Each creation property is read once (opening is most of a small episode's cost)."""
     dcpl = dsid.get_create_plist()
-    problem = _dataset_problem(h5py, dcpl, path, dsid.dtype.itemsize)
+    dtype = dsid.dtype
+    layout = dcpl.get_layout()
+    filters = [dcpl.get_filter(i) for i in range(dcpl.get_nfilters())]
+    problem = _dataset_problem(h5py, dcpl, path, dtype.itemsize, layout, filters)
     if problem is not None:
         return problem
-    chunks = tuple(dcpl.get_chunk()) if dcpl.get_layout() == h5py.h5d.CHUNKED else None
-    filters = [dcpl.get_filter(i)[0] for i in range(dcpl.get_nfilters())]
-    compression = next((_FILTER_NAMES.get(code, str(code)) for code in filters if code not in (2, 3)), None)
-    return ArrayInfo(shape=tuple(int(n) for n in dsid.shape), dtype=str(dsid.dtype), chunks=chunks,
+    chunks = tuple(dcpl.get_chunk()) if layout == h5py.h5d.CHUNKED else None
+    compression = next((_FILTER_NAMES.get(f[0], str(f[0])) for f in filters if f[0] not in (2, 3)), None)
+    return ArrayInfo(shape=tuple(int(n) for n in dsid.shape), dtype=str(dtype), chunks=chunks,
                      compression=compression)
 
 
@@ -111,8 +118,17 @@ class CanonicalEpisode(Episode):
                                                                f"{_text(target)}; not followed")
             elif info.type == h5py.h5l.TYPE_SOFT:
                 soft.append((name, _text(fid.links.get_val(raw))))
-            elif info.type == h5py.h5l.TYPE_HARD and h5py.h5o.get_info(fid, raw).type == h5py.h5o.TYPE_DATASET:
-                self._add(h5py, name, h5py.h5d.open(fid, raw))
+            elif info.type == h5py.h5l.TYPE_HARD:
+                # Opened as a dataset straight away: asking the object's type first (h5o.get_info)
+                # cost as much again for every dataset. A group or named type refuses to open;
+                # only then is its type asked, so a dataset that fails to open still raises.
+                try:
+                    dsid = h5py.h5d.open(fid, raw)
+                except Exception:
+                    if h5py.h5o.get_info(fid, raw).type == h5py.h5o.TYPE_DATASET:
+                        raise
+                    return
+                self._add(h5py, name, dsid)
 
         fid.links.visit(visit, info=True)
         # A soft link is followed only onto a plain dataset of this file already indexed,
