@@ -43,8 +43,9 @@ SCRIPTS = {
     "readers": ([], ["--quick"], False, 300),
     "ray": (["--episodes", "500", "--repeats", "3"], ["--quick"], True, 400),
     "probe": ([], ["--quick"], True, 600),
+    "startup": (["--repeats", "5"], ["--quick"], True, 300),
 }
-WORKS = {"peers", "validate", "normalize", "export", "ray", "probe"}  # scripts that take --work DIR
+WORKS = {"peers", "validate", "normalize", "export", "ray", "probe", "startup"}  # scripts that take --work DIR
 MEMORY_SIZES = {"full": [500, 5000], "quick": [100, 500]}
 
 
@@ -202,6 +203,7 @@ def render(results: dict, info: dict) -> str:
     md += _memory_section(results.get("memory"))
     md += _ray_section(results.get("ray"))
     md += _validate_section(results.get("validate"))
+    md += _startup_section(results.get("startup"))
     for name in ("normalize", "dedup", "export", "readers", "report"):
         r = results.get(name)
         if r is None:
@@ -348,6 +350,24 @@ def _validate_section(r: dict | None) -> list[str]:
     if not r.get("figures"):
         md += ["```", r.get("output", "").strip()[-4000:], "```", ""]
     return md
+
+
+def _startup_section(r: dict | None) -> list[str]:
+    f = (r or {}).get("figures")
+    if not f:
+        return []
+    md = ["## Worker start-up", "", f"`democli validate` on {f['episodes']} synthetic episodes, started like the "
+          "installed entry point, -j 0, 1 and 2 interleaved" + (" (**under load**: compare the CPU times)" if
+                                                              f.get("under_load") else "") + ".", "",
+          "| run | wall s | CPU s | load |", "|---|---|---|---|"]
+    for key, x in f["runs"].items():
+        md.append(f"| {key} | {x['s']:.2f} | {x['cpu_s']:.2f} | {x['load'][0]:.1f}–{x['load'][1]:.1f} |")
+    for tree in ("this", "against"):
+        if tree in f:
+            t = f[tree]
+            md.append(f"\n- {tree}: one worker's start-up (CPU of -j 1 less -j 0) {t['worker start-up cpu_s']:.2f} s; "
+                      f"-j 2 / -j 0 {t['j2 / j0 wall']:.2f}x wall, {t['j2 / j0 cpu']:.2f}x CPU")
+    return md + [""]
 
 
 def _targets(results: dict) -> list[str]:

@@ -99,7 +99,7 @@ class CanonicalEpisode(Episode):
         self._datasets: dict[str, object] = {}
         try:
             self._index(h5py)
-            self._read_metadata()
+            self._read_metadata(h5py)
         except Exception:
             self._file.close()
             raise
@@ -157,8 +157,37 @@ class CanonicalEpisode(Episode):
             dset = self._datasets[path] = h5py.Dataset(dset)
         return dset
 
-    def _read_metadata(self) -> None:
-        if "metadata" not in self._file.attrs:
+    def _metadata_text(self, h5py) -> str | None:
+        """The metadata attribute read low-level when it is what writers make it, a scalar
+        variable-length UTF-8 (or plain ASCII) string: the same text as ``attrs["metadata"]``
+        at a third of its cost. None for anything else, which the high-level read handles."""
+        attr = h5py.h5a.open(self._file.id, b"metadata")
+        htype = attr.get_type()
+        if attr.shape != () or not isinstance(htype, h5py.h5t.TypeStringID) or not htype.is_variable_str():
+            return None
+        cset = htype.get_cset()
+        if cset not in (h5py.h5t.CSET_UTF8, h5py.h5t.CSET_ASCII):
+            return None
+        dtype = h5py.string_dtype("utf-8" if cset == h5py.h5t.CSET_UTF8 else "ascii")
+        out = np.empty((), dtype=dtype)
+        attr.read(out, mtype=h5py.h5t.py_create(dtype))
+        raw = out[()]
+        if not isinstance(raw, bytes) or (cset == h5py.h5t.CSET_ASCII and not raw.isascii()):
+            return None
+        try:
+            return raw.decode("utf-8")
+        except UnicodeDecodeError:
+            return None
+
+    def _read_metadata(self, h5py) -> None:
+        if not h5py.h5a.exists(self._file.id, b"metadata"):
+            return
+        try:
+            text = self._metadata_text(h5py)
+        except Exception:
+            text = None  # the high-level read below reports it as before
+        if text is not None:
+            self.metadata_raw = text
             return
         value = self._file.attrs["metadata"]
         if isinstance(value, bytes):
