@@ -26,7 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import ROOT, cpu_model, env, loaded, measure  # noqa: E402
+from common import cpu_model, env, loaded, measure  # noqa: E402
 
 ENTRY = "import sys\nfrom democli.cli.app import main\nif __name__ == '__main__':\n    sys.exit(main())\n"
 
