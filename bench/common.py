@@ -27,16 +27,12 @@ def measure(cmd: list[str], *, ok=(0, 1), environ: dict | None = None, cwd: Path
     """Wall time (s), CPU time (s: user and system of the command and every process it waited
     for, its workers included), the 1-minute load average before and after, and peak RSS and peak
     PSS (MB, summed over the whole process tree; RSS sampled every 20 ms, PSS every 100 ms).
-    CPU time is the larger of two counts: the children's rusage delta (exact for the command and
-    every descendant it waited for; measured commands run one at a time) and the sum of each
-    process's last sampled CPU time (which also sees processes nobody waited for, such as the
-    workers of a forkserver that exits with the driver, to within a sampling interval)."""
+    Measured commands run one at a time, so the children's rusage delta is this command's."""
     load_before = os.getloadavg()[0]
     cpu_before = children_cpu()
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=environ or env(), cwd=cwd)
     peak = peak_pss = 0.0
-    seen_cpu: dict[int, float] = {}
     stop = threading.Event()
 
     def sample():
@@ -62,8 +58,6 @@ def measure(cmd: list[str], *, ok=(0, 1), environ: dict | None = None, cwd: Path
             rss = pss = 0
             for p in procs:
                 try:
-                    t = p.cpu_times()
-                    seen_cpu[p.pid] = t.user + t.system
                     rss += p.memory_info().rss
                     if tick % 5 == 0:
                         info = p.memory_full_info()
@@ -87,7 +81,6 @@ def measure(cmd: list[str], *, ok=(0, 1), environ: dict | None = None, cwd: Path
     cpu = children_cpu() - cpu_before
     stop.set()
     t.join()
-    cpu = max(cpu, sum(seen_cpu.values()))
     if proc.returncode not in ok:
         raise RuntimeError(f"{' '.join(map(str, cmd[:4]))} ... failed ({proc.returncode}): "
                            f"{err.decode(errors='replace')[-2000:]}")

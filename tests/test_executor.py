@@ -28,14 +28,10 @@ def run(executor, fn, items, context=None):
 
 
 def _spawned_workers() -> set[int]:
-    """Live worker processes under this one: spawned ones, and those forked by a forkserver
-    (whose command line is the forkserver's; the forkserver itself is no worker)."""
     pids = set()
     for child in psutil.Process().children(recursive=True):
         try:
-            parent = child.parent()
-            forked = parent is not None and "multiprocessing.forkserver" in " ".join(parent.cmdline())
-            if ("spawn_main" in " ".join(child.cmdline()) or forked) and child.status() != psutil.STATUS_ZOMBIE:
+            if "spawn_main" in " ".join(child.cmdline()) and child.status() != psutil.STATUS_ZOMBIE:
                 pids.add(child.pid)
         except psutil.NoSuchProcess:
             pass

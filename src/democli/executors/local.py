@@ -4,11 +4,6 @@ concurrent.futures marks the whole pool broken when a worker dies; parsing untru
 means workers will die (segfaults in C readers, memory limits), so this pool owns its
 processes: each holds at most two items (one running, one waiting in its pipe), and a dead
 or overdue one is replaced lazily; the item it was running fails, the waiting one runs elsewhere.
-
-Workers start warm: on platforms that have it, each is forked from a multiprocessing forkserver
-that imported democli's modules and its numeric libraries once (whatever of them the driver had
-loaded when it first needed a worker), so a worker costs a fork instead of an interpreter start
-and ~0.5 s of imports; a forked worker then runs exactly as a spawned one would (bench/startup.py).
 """
 
 from __future__ import annotations
@@ -35,29 +30,6 @@ _PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
 # (~0.2 ms an item, 10-20% of a LeRobot episode's validate). More would only delay the
 # items a crash sends back to the queue.
 QUEUE_DEPTH = 2
-# Packages the forkserver imports before forking workers, when the driver has them loaded: what
-# a task's unpickling would import in each worker anyway. Others (ray, torch) stay out of it.
-PRELOAD_PACKAGES = ("democli", "numpy", "h5py", "pyarrow", "numba", "xxhash", "PIL", "yaml")
-
-_CONTEXT: Any = None
-
-
-def _context() -> Any:
-    """The forkserver context, with the driver's modules preloaded, else spawn. Never fork: the
-    driver may hold threads and locks a forked child would inherit half-taken. Called when the
-    first worker is wanted, so the task's modules are among those the driver has loaded; the
-    forkserver starts with that worker and serves every pool of this process after it."""
-    global _CONTEXT
-    if _CONTEXT is None:
-        if "forkserver" in multiprocessing.get_all_start_methods():
-            ctx = multiprocessing.get_context("forkserver")
-            preload = sorted(name for name in sys.modules
-                             if name.split(".")[0] in PRELOAD_PACKAGES and not name.endswith(".__main__"))
-            ctx.set_forkserver_preload(preload)
-            _CONTEXT = ctx
-        else:
-            _CONTEXT = multiprocessing.get_context("spawn")
-    return _CONTEXT
 
 
 class _StartupFailed:
@@ -67,30 +39,16 @@ class _StartupFailed:
         self.message = message
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _die_with_parent(driver_pid: int) -> None:
+def _die_with_parent(parent_pid: int) -> None:
     # The kernel signal covers a parent killed outright; it is tied to the thread that
     # started us, so the polling thread covers the rest, and macOS, which has no prctl.
-    # The parent is the driver for a spawned worker, the forkserver for a forked one; the
-    # forkserver exits when the driver does (its pipe from the driver closes), so watching
-    # the parent covers both.
-    parent_pid = os.getppid()
     if sys.platform.startswith("linux"):
         try:
             import ctypes
             ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
         except (OSError, AttributeError):
             pass
-    if os.getppid() != parent_pid or not _alive(driver_pid):  # died before the signal was armed
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
         os._exit(1)
 
     def watch() -> None:
@@ -189,7 +147,7 @@ class LocalExecutor(Executor):
             raise ValueError(f"LocalExecutor needs at least one worker, got {workers}")
         self.workers = workers
         self.limits = limits or Limits()
-        self._ctx: Any = None  # chosen when the first worker starts
+        self._ctx = multiprocessing.get_context("spawn")
         self._pool: list[_Worker] = []
         self._setup: bytes | None = None  # the (fn, context) the pool's workers hold
         self._running = False
@@ -242,7 +200,6 @@ class LocalExecutor(Executor):
             return idle
         if len(self._pool) < self.workers:
             assert self._setup is not None  # set by _run before any worker is wanted
-            self._ctx = self._ctx or _context()
             self._pool.append(_Worker(self._ctx, self._setup, self.limits.memory_mb))
             return self._pool[-1]
         return next((w for w in self._pool if len(w.queue) < QUEUE_DEPTH), None)
