@@ -249,3 +249,69 @@ def test_unknown_success_is_never_a_failure():
     assert {i: d["dropped"] for i, d in decided.items()} == {"e0": None, "e1": None, "e2": None,
                                                             "e3": "failure", "e4": None}
     assert decided["e0"]["components"]["success"] == 0.5
+
+
+def _folder_state(path: Path) -> list[tuple[str, int]]:
+    return sorted((str(p.relative_to(path)), p.stat().st_size) for p in path.rglob("*"))
+
+
+def test_drop_ids_with_an_unknown_id_exits_2_and_writes_nothing(dataset, tmp_path):
+    from typer.testing import CliRunner
+
+    from democli.cli.app import app
+
+    root, _injected, _extra = dataset
+    before = _folder_state(root / "v1")
+    ids = tmp_path / "drop.txt"
+    ids.write_text("episode_000003\nepisod_000004\n")  # a typo in the second one
+    out = tmp_path / "v2"
+    result = CliRunner().invoke(app, ["filter", str(root / "v1"), "-o", str(out), "--drop-ids", str(ids),
+                                      "--workers", "0", "--no-cache"])
+    assert result.exit_code == 2, result.output
+    assert "episod_000004 (nearest: episode_000004" in result.output and str(ids) in result.output
+    assert "Traceback" not in result.output
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith("v2")]
+    assert _folder_state(root / "v1") == before
+
+
+def test_drop_ids_drops_exactly_the_listed_episodes(dataset, tmp_path):
+    root, _injected, _extra = dataset
+    everything = sorted(e["id"] for e in json.loads((root / "v1" / "dataset.json").read_text())["episodes"])
+    listed = ["episode_000005", "episode_000050", "episode_000002"]
+    ids = tmp_path / "drop.txt"
+    ids.write_text("# bad takes\n" + "\n".join(listed) + "\n\nepisode_000005\n")
+    result = filter_episodes(root / "v1", out=tmp_path / "v2", drop_ids=ids, run=RUN)
+    manifest = json.loads((tmp_path / "v2" / "dataset.json").read_text())
+    assert sorted(e["id"] for e in manifest["episodes"]) == sorted(set(everything) - set(listed))
+    removed = json.loads((tmp_path / "v2" / "removed.json").read_text())["removed"]
+    assert [r["episode"] for r in removed] == sorted(listed)
+    assert {r["reason"] for r in removed} == {"list"}
+    assert all(r["message"] == "listed in --drop-ids drop.txt" for r in removed)
+    assert result.report["filter"]["removed"] == {"failure": 0, "score": 0, "list": 3}
+    assert manifest["stage"]["options"]["drop_ids"] == sorted(listed)
+
+
+def test_keep_ids_from_report_json_keeps_exactly_those(dataset, tmp_path):
+    root, _injected, _extra = dataset
+    report = {"findings": [{"code": "Q101", "episode": "episode_000007"}, {"code": "T107", "episode": "episode_000011"},
+                           {"code": "Q101", "episode": "episode_000007"}]}
+    ids = tmp_path / "report.json"
+    ids.write_text(json.dumps(report))
+    filter_episodes(root / "v1", out=tmp_path / "v2", keep_ids=ids, run=RUN)
+    manifest = json.loads((tmp_path / "v2" / "dataset.json").read_text())
+    assert [e["id"] for e in manifest["episodes"]] == ["episode_000007", "episode_000011"]
+    quality = json.loads((tmp_path / "v2" / "quality.json").read_text())
+    assert sorted(quality["episodes"]) == ["episode_000007", "episode_000011"]
+
+
+def test_id_lists_refuse_bad_combinations(dataset, tmp_path):
+    root, _injected, _extra = dataset
+    ids = tmp_path / "ids.txt"
+    ids.write_text("episode_000001\n")
+    with pytest.raises(UsageError, match="together"):
+        filter_episodes(root / "v1", keep_ids=ids, drop_ids=ids, run=RUN)
+    with pytest.raises(UsageError, match="--drop-bottom"):
+        filter_episodes(root / "v1", drop_ids=ids, drop_bottom=0.2, run=RUN)
+    (tmp_path / "empty.json").write_text("{}")
+    with pytest.raises(UsageError, match="no episode ids"):
+        filter_episodes(root / "v1", drop_ids=tmp_path / "empty.json", run=RUN)

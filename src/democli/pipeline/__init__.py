@@ -85,7 +85,7 @@ class Removal:
     """One episode a stage removed, as every removed.json lists it (DESIGN §2)."""
 
     episode: str
-    reason: str  # "finding" (clean), "duplicate" (dedup), "failure" | "score" (filter)
+    reason: str  # "finding" (clean), "duplicate" (dedup), "failure" | "score" | "list" (filter)
     message: str
     codes: tuple[str, ...] = ()
     kept: str | None = None  # dedup: the copy that stays
