@@ -19,6 +19,9 @@ FORMATS  ?= lerobot rlds
 SYNTH_OPTS     ?= --episodes $(EPISODES) --seed $(SEED) --faults $(FAULTS)
 VALIDATE_OPTS  ?=
 CLEAN_OPTS     ?= --repair quaternions,resample,retime
+# trim runs between clean and dedup only when asked: TRIM=1 (idle ends) or TRIM_OPTS (e.g. --inside).
+TRIM           ?=
+TRIM_OPTS      ?=
 DEDUP_OPTS     ?=
 FILTER_OPTS    ?=
 SPLIT_OPTS     ?=
@@ -107,7 +110,13 @@ $(OUT)/01-validate: $(RAW) $(CONTRACT_DEP) $(call stamp,01-validate,$(DATA_ID) $
 $(OUT)/02-clean: $(OUT)/01-validate $(call stamp,02-clean,$(CLEAN_OPTS)) | $(STAMP)
 	$(BIN)/democli clean $< -o $@ --force $(CLEAN_OPTS) --workers $(WORKERS) --report-file $@.txt
 
-$(OUT)/03-dedup: $(OUT)/02-clean $(call stamp,03-dedup,$(DEDUP_OPTS)) | $(STAMP)
+$(OUT)/02-trim: $(OUT)/02-clean $(call stamp,02-trim,$(TRIM_OPTS)) | $(STAMP)
+	$(BIN)/democli trim $< -o $@ --force $(TRIM_OPTS) --workers $(WORKERS) --report-file $@.txt
+
+DEDUP_IN := $(if $(strip $(TRIM)$(TRIM_OPTS)),$(OUT)/02-trim,$(OUT)/02-clean)
+
+# (the stamp names trim's output when it is dedup's input, so turning trim off re-runs dedup)
+$(OUT)/03-dedup: $(DEDUP_IN) $(call stamp,03-dedup,$(DEDUP_OPTS)$(if $(strip $(TRIM)$(TRIM_OPTS)), after-trim,)) | $(STAMP)
 	$(BIN)/democli dedup $< -o $@ --force $(DEDUP_OPTS) --workers $(WORKERS) --report-file $@.txt
 
 $(OUT)/04-filter: $(OUT)/03-dedup $(call stamp,04-filter,$(FILTER_OPTS)) | $(STAMP)
