@@ -150,7 +150,8 @@ def report_output(
     from democli.pipeline import check_output
 
     check_report_options(report_format, fail_on)
-    check_output(input_path, report_file, "--report-file")
+    for path in input_path if isinstance(input_path, (list, tuple)) else [input_path]:  # merge: several
+        check_output(path, report_file, "--report-file")
     return ReportOutput(report_format, report_file, fail_on)
 
 
