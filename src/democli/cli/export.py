@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -33,6 +34,8 @@ def export(
     card_only: bool = typer.Option(False, "--card-only", help="OUT is an existing export of INPUT: write its "
                                    "README.md (the card), load_dataset.py and visualize_episodes.ipynb again, "
                                    "nothing else."),
+    fps: Optional[float] = typer.Option(None, "--fps", help="Export at this rate: control_hz divided by a whole "
+                                        "number k keeps every k-th frame (docs/export.md)."),
     contract=None, new_contract=False, input_format="auto", run=None, report=None,  # given by stage_options
 ) -> None:
     """Write a training format (LeRobot v3.0, RLDS, robomimic, ACT, Diffusion Policy) with splits, train
@@ -42,7 +45,7 @@ def export(
     result = run_export(input, to=to, out=out,
                         split_layout=split_layout, video=video, codec=codec, chunk=chunk, history=history,
                         verify=verify, contract=contract, new_contract=new_contract, input_format=input_format,
-                        strict=strict, max_refused=max_refused, card_only=card_only, run=run)
+                        strict=strict, max_refused=max_refused, card_only=card_only, fps=fps, run=run)
     if card_only:
         common.finish(result, report, f"wrote the card, load_dataset.py and visualize_episodes.ipynb of {result.out}")
         return

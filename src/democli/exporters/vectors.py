@@ -165,3 +165,68 @@ def clock_problem(timestamps: np.ndarray, hz: float, max_gap_periods: float) -> 
     from democli.checks.timing import clock_verdict
 
     return clock_verdict(timestamps, hz, max_gap_periods)
+
+
+# --- export --fps: every k-th frame of the control stream --------------------------------------
+
+STRIDED_GROUPS = ("observations/", "actions/", "observation_timestamps/")
+
+
+def downsample_factor(control_hz: float, fps: float | None) -> int:
+    """The integer k with ``fps * k == control_hz`` (export --fps); 1 without fps. ValueError
+    (message for the user) when fps is not control_hz divided by a whole number."""
+    if fps is None:
+        return 1
+    if not fps > 0:
+        raise ValueError(f"--fps must be above 0, got {fps:g}")
+    k = control_hz / fps
+    if abs(k - round(k)) > 1e-9 or round(k) < 1:
+        rates = [control_hz / d for d in range(1, 13) if control_hz / d >= 1]
+        whole = [x for x in rates if x == int(x)] or rates
+        raise ValueError(f"--fps {fps:g} does not divide the control rate {control_hz:g} Hz by a whole number; "
+                         f"choose one of {', '.join(f'{x:g}' for x in whole)}")
+    return int(round(k))
+
+
+def strided(path: str) -> bool:
+    """Whether a dataset path is on the control clock (one row per frame), so --fps strides it."""
+    return path == "timestamps" or path.startswith(STRIDED_GROUPS) or path == "actions"
+
+
+class Downsampled:
+    """An opened episode seen at every ``k``-th frame (frames 0, k, 2k, ...) of its control-rate
+    arrays: timestamps, observations (cameras too), capture timestamps and actions; raw streams and
+    metadata as they are. Every exporter and the export's statistics read through it, so what is
+    exported, and only that, is what the statistics describe."""
+
+    def __init__(self, episode, k: int):
+        from dataclasses import replace
+
+        self._episode, self._k = episode, k
+        self.arrays = {p: (replace(a, shape=(-(-a.shape[0] // k),) + tuple(a.shape[1:]))
+                           if strided(p) and a.shape else a) for p, a in episode.arrays.items()}
+
+    def __getattr__(self, name: str):
+        return getattr(self._episode, name)
+
+    def read(self, path: str) -> np.ndarray:
+        value = self._episode.read(path)
+        return value[::self._k] if strided(path) else value
+
+    def read_slice(self, path: str, start: int, stop: int) -> np.ndarray:
+        if not strided(path):
+            return self._episode.read_slice(path, start, stop)
+        rows = [self._episode.read_slice(path, i * self._k, i * self._k + 1) for i in range(start, stop)]
+        return np.concatenate(rows) if rows else self._episode.read_slice(path, 0, 0)
+
+    def iter_frames(self, path: str, batch: int = 16):
+        n = self.arrays[path].frames
+        for start in range(0, n, batch):
+            yield self.read_slice(path, start, min(n, start + batch))
+
+    def __enter__(self) -> "Downsampled":
+        self._episode.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._episode.__exit__(*exc)

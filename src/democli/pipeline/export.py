@@ -33,7 +33,7 @@ from democli.exporters import (
     success_of,
 )
 from democli.exporters.source import source_facts
-from democli.exporters.vectors import Layout, clock_problem, layout_of, read_frames
+from democli.exporters.vectors import Downsampled, Layout, clock_problem, downsample_factor, layout_of, read_frames
 from democli.formats import open_episode
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import RunOptions, run_map
@@ -70,6 +70,17 @@ class FactsContext:
     stats_for: frozenset          # ids whose per-episode statistics the format stores
     partial_keys: tuple           # (path, Feature) of keys stats.json lacks, measured on train episodes
     train: frozenset
+    stride: int = 1               # --fps: every stride-th frame is exported
+
+
+@dataclass
+class DownsampledJob(Job):
+    """A Job whose episodes every exporter reads at every ``stride``-th frame (export --fps)."""
+
+    stride: int = 1
+
+    def open(self, episode_id: str):
+        return Downsampled(super().open(episode_id), self.stride)
 
 
 def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
@@ -77,7 +88,8 @@ def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
     from democli.stages import normalize as nstage
 
     lay = ctx.layout
-    with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
+    with open_episode(Path(ctx.root), ref, ctx.contract) as opened:
+        episode = Downsampled(opened, ctx.stride) if ctx.stride > 1 else opened
         ts = np.asarray(episode.read("timestamps"), dtype=np.float64)
         problem = clock_problem(ts, lay.hz, lay.max_gap_periods)
         fr = read_frames(episode, lay)
@@ -130,7 +142,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
            codec: str = "libsvtav1", chunk: int = 16, history: int = 2, verify: bool = False,
            contract: Path | None = None, new_contract: bool = False, input_format: str = "auto",
            strict: bool = False, max_refused: float = MAX_REFUSED, card_only: bool = False,
-           run: RunOptions | None = None) -> ExportResult:
+           fps: float | None = None, run: RunOptions | None = None) -> ExportResult:
     """Write input_path as format ``to`` into ``out`` (DESIGN §6 export); see docs/export.md.
 
     An episode off the export clock is refused: left out, with its T finding in the export's
@@ -152,6 +164,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
         opts = prior.get("options") or {}
         split_layout, video = opts.get("split_layout", split_layout), bool(opts.get("video", video))
         codec, chunk, history = opts.get("codec") or codec, opts.get("chunk", chunk), opts.get("history", history)
+        fps = opts.get("fps", fps)
     if split_layout not in ("single", "separate"):
         raise UsageError(f"--split-layout must be single or separate; got {split_layout!r}")
     if codec not in CODECS:
@@ -168,6 +181,18 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                                input_format=input_format, version_needed=False)
     c = resolved.contract
     layout = layout_of(c)
+    try:
+        stride = downsample_factor(float(c.control_hz), fps)
+    except ValueError as exc:
+        raise UsageError(str(exc), hint="export --fps takes every k-th frame; resample to another rate is not "
+                                        "done here") from None
+    if stride > 1:
+        if verify:
+            raise UsageError("--verify compares every frame with the source, which --fps leaves out",
+                             hint="drop --verify, or export at the control rate")
+        from dataclasses import replace
+
+        layout = replace(layout, hz=float(c.control_hz) / stride)
     if not layout.state and not layout.action:
         raise UsageError(f"the contract {c.name} exports no state and no action keys",
                          hint="name them in the contract's export: block (state: [...], action: [...])")
@@ -186,9 +211,12 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
         raise UsageError(f"{input_path}: no episode is in train; the export's statistics come from train")
 
     have = (stats_doc or {}).get("features") or {}
+    if stride > 1:  # stats.json describes every frame; the vectors' statistics are computed on what is exported
+        have = {p: v for p, v in have.items() if p in {path for path, _cam in layout.images}}
     missing: list = []
     first_train = next(r for r in refs if r.id in train)
-    with open_episode(inp.root, first_train, c) as ep0:
+    with open_episode(inp.root, first_train, c) as opened0:
+        ep0 = Downsampled(opened0, stride) if stride > 1 else opened0
         left_out = source_keys_left_out(ep0, layout, c)
         for part in (*layout.state, *layout.action):
             if part.path not in have and part.path in ep0.arrays:
@@ -196,7 +224,7 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
                 missing.append((part.path, nstage.plan_feature(
                     part.path, "vector", "none", spec.range, np.asarray(ep0.read(part.path)),
                     part.stop - part.start)))
-    ctx = FactsContext(str(inp.root), c, layout, frozenset(r.id for r in refs), tuple(missing), train)
+    ctx = FactsContext(str(inp.root), c, layout, frozenset(r.id for r in refs), tuple(missing), train, stride)
     facts = run_map(episode_facts, ctx, refs, run, failed)
     by_id = {f["id"]: f for f in facts}
     broken = [f for f in facts if f.get("error")]
@@ -246,8 +274,10 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
             stats[f"observation.images.{cam}"] = {k: v for k, v in per_key[path].items() if k != "policy"}
     infos = [EpisodeInfo(r.id, split_of[r.id], by_id[r.id]["frames"], by_id[r.id]["task"], by_id[r.id]["start"],
                          by_id[r.id]["metadata"], by_id[r.id]["stats"]) for r in refs]
-    job = Job(inp.root, c, layout, inp.manifest["name"] if inp.manifest else Path(input_path).name, infos,
-              {r.id: r for r in refs}, stats, video=video, codec=codec, chunk=chunk, history=history)
+    job = (DownsampledJob if stride > 1 else Job)(
+        inp.root, c, layout, inp.manifest["name"] if inp.manifest else Path(input_path).name, infos,
+        {r.id: r for r in refs}, stats, video=video, codec=codec, chunk=chunk, history=history,
+        **({"stride": stride} if stride > 1 else {}))
     facts_of_source = source_facts(inp.root, refs)
     job.extra.update(source=facts_of_source, robot_type=robot_type(c, facts_of_source))
     dropped = not_carried([*left_out, *(exporter.drops(job) if exporter.drops else ()),
@@ -261,7 +291,9 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
     provenance = {"democli": __version__, "format": to, "source": {"name": job.name, "manifest_sha256": source_hash,
                                                                     "contract": c.info()},
                   "options": {"split_layout": split_layout, "video": video, "codec": codec if video else None,
-                              "chunk": chunk, "history": history},
+                              "chunk": chunk, "history": history, "fps": fps},
+                  "rate": {"control_hz": float(c.control_hz), "fps": layout.hz, "every": stride,
+                           "frames": "0, k, 2k, ... of each episode (k = every)"},
                   "stats": {"from_stats_json": sorted(p for p in have), "computed_by_export": sorted(computed)},
                   "float64_narrowed": float64, "not_carried": dropped,
                   "stats_cover": {"split": "train", "episodes": sum(1 for i in infos if i.split == "train")}}
