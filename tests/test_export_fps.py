@@ -4,7 +4,6 @@ statistics describe exactly the exported frames; a rate that is not control_hz /
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import h5py
 import numpy as np

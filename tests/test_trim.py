@@ -122,7 +122,7 @@ def test_idle_head_tail_and_inside_are_cut_in_every_stream(version, tmp_path):
     assert (got["delta"] == 0.3).all()
     # the control clock stays regular: the head's cut starts it 3 s later, the inside cut closes up
     np.testing.assert_allclose(got["timestamps"], T0 + 3.0 + np.arange(m) / HZ, rtol=0, atol=1e-9)
-    for cam, caps in got["caps"].items():
+    for caps in got["caps"].values():
         np.testing.assert_allclose(caps, got["timestamps"] + 0.005, rtol=0, atol=1e-9)
     # raw at 100 Hz: one sample kept at each end's tick; the inside's 5 s of samples gone, later ones 5 s earlier
     first, pause, resume, last = HEAD * 10, (HEAD + MID + 1) * 10, (HEAD + MID + 1 + INSIDE) * 10, \

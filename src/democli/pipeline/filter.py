@@ -158,14 +158,14 @@ def read_id_list(path: Path, option: str) -> list[str]:
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"{option} {path} cannot be read: {exc}", hint="give a text file with one episode id a line")
+        raise UsageError(f"{option} {path} cannot be read: {exc}", hint="give a text file with one episode id a line") from None
     stripped = text.lstrip()
     if stripped[:1] in ("[", "{"):
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
             raise UsageError(f"{option} {path} is not valid JSON (line {exc.lineno}: {exc.msg})",
-                             hint="give one episode id a line, or the JSON that democli report prints")
+                             hint="give one episode id a line, or the JSON that democli report prints") from None
         ids = _json_ids(data)
         if not ids:
             raise UsageError(f"{option} {path} holds no episode ids",
