@@ -190,7 +190,7 @@ TRAIN_ARGS = --dataset.repo_id=democli/export --dataset.root=$(INTEROP_OUT)/lero
 # pip's messages when a registry cannot be reached: the only reason a consumer may be skipped.
 NET_ERRORS := NewConnectionError|Max retries exceeded|Temporary failure in name resolution|Could not fetch URL|ConnectTimeout|ReadTimeoutError|Network is unreachable|No matching distribution found
 
-.PHONY: test-interop interop-ffmpeg interop-venvs interop-data interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-layouts interop-labelstudio interop-package
+.PHONY: test-interop interop-ffmpeg interop-venvs interop-data interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-layouts interop-labelstudio interop-package interop-real interop-real-check
 
 # Makes (or reuses) $(INTEROP)/<name> from interop/requirements-<name>.txt with interpreter $(2).
 # Leaves $(INTEROP)/<name>/.installed on success, $(INTEROP)/<name>/.skipped when pip failed.
@@ -292,6 +292,27 @@ interop-package:
 interop-layouts: $(STAMP)
 	$(BIN)/python interop/check_layouts.py $(INTEROP_OUT) $(INTEROP_OUT)/03-normalize
 
+# A real LeRobot dataset with its AV1 camera, as a new user runs it: the inferred draft contract,
+# unedited, through `make dataset`; lerobot and tensorflow-datasets then load both exports and
+# compare every value (state, action, timestamps, task, frames) with the resampled version.
+REAL_LEROBOT ?= ../shared/data/lerobot/dobot_cr5_v21
+REAL_OUT     := $(INTEROP_OUT)/real
+interop-real: $(STAMP)
+	@if [ ! -d $(REAL_LEROBOT) ]; then \
+		if [ "$$CI" = true ]; then echo "FAILED: $(REAL_LEROBOT) is absent (the shared real samples)"; exit 1; fi; \
+		echo "SKIPPED: $(REAL_LEROBOT) is absent: the real-sample interop check needs ../shared/data"; exit 0; fi; \
+	rm -rf $(REAL_OUT) && mkdir -p $(REAL_OUT) && \
+	$(BIN)/democli contract infer $(REAL_LEROBOT) > $(REAL_OUT)/contract.yaml && \
+	$(MAKE) --no-print-directory dataset DATA=$(REAL_LEROBOT) CONTRACT=$(REAL_OUT)/contract.yaml \
+		OUT=$(REAL_OUT)/build WORKERS=$(WORKERS) > $(REAL_OUT)/make.log 2>&1 || { tail -20 $(REAL_OUT)/make.log; exit 1; }; \
+	tail -14 $(REAL_OUT)/build/summary.txt
+	@if [ -d $(REAL_OUT)/build/07-export-lerobot ]; then \
+		$(MAKE) --no-print-directory interop-real-check; fi
+
+interop-real-check:
+	$(call interop_check,lerobot,interop/check_lerobot.py $(REAL_OUT)/build/07-export-lerobot $(REAL_OUT)/build/06-normalize)
+	$(call interop_check,rlds,interop/check_rlds.py $(REAL_OUT)/build/07-export-rlds $(REAL_OUT)/build/06-normalize)
+
 # lerobot's torchcodec decoder needs the system's FFmpeg libraries; without them lerobot falls
 # back to PyAV (with a long warning), so a missing ffmpeg is a note, never a skip.
 interop-ffmpeg:
@@ -304,4 +325,4 @@ interop-ffmpeg:
 	else echo "NOTE: no ffmpeg and no root apt-get; lerobot decodes video with PyAV instead"; fi
 
 test-interop: interop-ffmpeg interop-venvs interop-data
-	$(MAKE) --no-print-directory interop-layouts interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-labelstudio interop-package
+	$(MAKE) --no-print-directory interop-layouts interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-labelstudio interop-package interop-real
