@@ -680,3 +680,67 @@ def test_check_template_refuses_fields_widths_and_tricks(template, why):
     with pytest.raises(UnsafePath, match=why.replace("{", r"\{").replace("}", r"\}").replace(".", r"\.")) as exc:
         check_template(template, LEROBOT_FIELDS, what="data_path")
     assert len(str(exc.value)) < 400  # the message never repeats a huge template
+
+
+# -- ids read from a manifest are checked before any filesystem call (docs/security.md) --------
+
+BAD_IDS = ["../raw/episode_000001", "../../../../tmp/planted", "/etc/passwd", "a/b", "..", "x\x00y"]
+
+
+def manifest_with_id(version, bad):
+    manifest = json.loads((version / "dataset.json").read_text())
+    manifest["episodes"][1]["id"] = bad
+    (version / "dataset.json").write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize("bad", BAD_IDS)
+def test_clean_repair_with_an_escaping_id_writes_nothing_anywhere(tmp_path, clean_sample, bad):
+    raw = three_episodes(tmp_path, clean_sample)
+    assert CliRunner().invoke(app, ["validate", str(raw), "-o", str(tmp_path / "v1"), "-j", "0"]).exit_code == 0
+    manifest_with_id(tmp_path / "v1", bad)
+    before = tree_hash(tmp_path)
+    r = CliRunner().invoke(app, ["clean", str(tmp_path / "v1"), "-o", str(tmp_path / "v2"), "-j", "0",
+                                 "--repair", "cast,quaternions,resample,retime,trim-idle"])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"Error: {tmp_path / 'v1' / 'dataset.json'}: unsafe episode id {bad!r:.60}: "
+                               "not a plain name"), r.output
+    assert "Traceback" not in r.output
+    assert tree_hash(tmp_path) == before
+    assert not (tmp_path / "v2").exists() and not os.path.exists("/tmp/planted")
+
+
+@pytest.mark.parametrize("stage", sorted(READING_STAGES))
+def test_every_stage_refuses_an_escaping_id_before_reading(split_version, stage):
+    manifest_with_id(split_version, "../v1/episodes/episode_000001")
+    before = tree_hash(split_version.parent)
+    out = split_version.parent / "out"
+    r = stage_run(stage, split_version, "-o", str(out))
+    assert r.exit_code == 2, r.output
+    assert "unsafe episode id '../v1/episodes/episode_000001'" in r.output
+    assert tree_hash(split_version.parent) == before and not out.exists()
+
+
+def versions_of_every_format(tmp_path, clean_sample):
+    from reader_samples import rlds_folder, robomimic_file
+
+    from democli.synth import make_episode
+
+    yield "canonical", three_episodes(tmp_path, clean_sample)
+    robo = tmp_path / "robo"
+    robo.mkdir()
+    robomimic_file(robo / "demos.hdf5", [make_episode(3, i)[0] for i in range(3)])
+    yield "robomimic", robo
+    yield "rlds", rlds_folder(tmp_path, {"train": 3})[0]
+
+
+def test_an_escaping_id_is_refused_in_a_version_of_every_format(tmp_path, clean_sample):
+    for fmt, raw in versions_of_every_format(tmp_path, clean_sample):
+        v = tmp_path / f"v-{fmt}"
+        r = CliRunner().invoke(app, ["validate", str(raw), "-o", str(v), "-j", "0", "--contract", CONTRACT])
+        assert r.exit_code in (0, 1) and v.is_dir(), (fmt, r.output)
+        manifest_with_id(v, "../" + fmt)
+        before = tree_hash(tmp_path)
+        r = CliRunner().invoke(app, ["clean", str(v), "-o", str(tmp_path / f"c-{fmt}"), "-j", "0"])
+        assert r.exit_code == 2, (fmt, r.output)
+        assert f"unsafe episode id '../{fmt}'" in r.output, (fmt, r.output)
+        assert tree_hash(tmp_path) == before, fmt

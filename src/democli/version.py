@@ -125,6 +125,18 @@ def safe_relpath(s: str) -> str:
     return s
 
 
+def safe_id(s: Any) -> str:
+    """s itself when it is an episode id safe as one file name (DESIGN §3): non-empty text of at
+    most 255 bytes with no '/', '\\' or NUL, not '.' or '..'. Checked on every id read from a
+    manifest before anything builds a path from it (clean writes ``episodes/ID.h5``)."""
+    from democli.safepath import UnsafePath, check_component
+
+    try:
+        return check_component(s, what="episode id")
+    except UnsafePath as e:
+        raise InputError(f"unsafe {e.message}") from None
+
+
 def _check_parent_path(s: Any) -> None:
     # The parent lives beside this version, so "../v3" is legitimate; only absolute paths
     # (which would tie the manifest to one machine) and unparsable ones are refused.
@@ -227,6 +239,7 @@ def build_manifest(*, name: str, contract: dict[str, Any], parent: dict[str, str
             raise InputError(f"two episodes with id {ep['id']!r}",
                              hint="episode ids must be unique within a version (DESIGN §3)")
         seen.add(ep["id"])
+        safe_id(ep["id"])
         src = ep["source"]
         safe_relpath(src["path"])
         # An entry already in the manifest's shape is kept, not copied: at 5,000 episodes each
@@ -268,6 +281,7 @@ def read_manifest(version_dir: Path) -> dict[str, Any]:
     try:
         _check_shape(m)
         for ep in m["episodes"]:
+            safe_id(ep["id"])
             safe_relpath(ep["source"]["path"])
         for rel in m["sidecars"]:
             safe_relpath(rel)
