@@ -744,3 +744,70 @@ def test_an_escaping_id_is_refused_in_a_version_of_every_format(tmp_path, clean_
         assert r.exit_code == 2, (fmt, r.output)
         assert f"unsafe episode id '../{fmt}'" in r.output, (fmt, r.output)
         assert tree_hash(tmp_path) == before, fmt
+
+
+# -- RLDS metadata: names are plain file-name parts, fields are of their type (docs/security.md) -
+
+RLDS_INFO_ATTACKS = {
+    "absolute name": (lambda i: i.update(name="/etc/toy"),
+                      "dataset name '/etc/toy': not a plain name"),
+    "escaping name": (lambda i: i.update(name="../../toy"),
+                      "dataset name '../../toy': not a plain name"),
+    "escaping split": (lambda i: i["splits"][0].update(name="../train"),
+                       "splits[0].name '../train': not a plain name"),
+    "shardLengths text": (lambda i: i["splits"][0].update(shardLengths="abc"),
+                          "splits[0].shardLengths must be a list of at most 100000 record counts"),
+    "shardLengths of text": (lambda i: i["splits"][0].update(shardLengths=["abc"]),
+                             "splits[0].shardLengths must be a list of whole record counts, not 'abc'"),
+    "shardLengths huge": (lambda i: i["splits"][0].update(shardLengths=["1"] * 100_001),
+                          "splits[0].shardLengths must be a list of at most 100000 record counts"),
+    "splits text": (lambda i: i.update(splits="train"), "splits must be a list"),
+    "split not an object": (lambda i: i.update(splits=[3]), "splits[0] must be an object"),
+    "name a number": (lambda i: i.update(name=5), "name must be text"),
+}
+
+
+@pytest.mark.parametrize("attack", sorted(RLDS_INFO_ATTACKS))
+def test_hostile_rlds_dataset_info_is_exit_2_naming_the_file(tmp_path, attack):
+    from reader_samples import rlds_folder
+
+    edit, message = RLDS_INFO_ATTACKS[attack]
+    folder, _ = rlds_folder(tmp_path, {"train": 2})
+    outside = tmp_path / "toy-train.tfrecord-00000-of-00001"  # what an escaping name would reach
+    shutil.copy(folder / "toy-train.tfrecord-00000-of-00001", outside)
+    info = json.loads((folder / "dataset_info.json").read_text())
+    edit(info)
+    (folder / "dataset_info.json").write_text(json.dumps(info))
+    before = tree_hash(tmp_path)
+    r = CliRunner().invoke(app, ["validate", str(folder), "-o", str(tmp_path / "v1"), "-j", "0"])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"Error: {folder / 'dataset_info.json'}: {message}"), r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit)
+    assert tree_hash(tmp_path) == before and not (tmp_path / "v1").exists()
+
+
+@pytest.mark.parametrize("body, message", [
+    ("[" * 100_000 + "]" * 100_000, "cannot read it: JSON nested too deeply"),
+    (json.dumps({"featuresDict": 3}), "not a TFDS features description (TypeError"),
+    ("\xff\xfe", "cannot read it:"),
+])
+def test_hostile_rlds_features_json_is_exit_2(tmp_path, body, message):
+    from reader_samples import rlds_folder
+
+    folder, _ = rlds_folder(tmp_path, {"train": 2})
+    (folder / "features.json").write_bytes(body.encode("latin-1"))
+    r = CliRunner().invoke(app, ["validate", str(folder), "-j", "0"])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"Error: {folder / 'features.json'}: {message}"), r.output
+
+
+def test_a_fifo_as_rlds_metadata_is_refused_at_once(tmp_path):
+    from reader_samples import rlds_folder
+
+    folder, _ = rlds_folder(tmp_path, {"train": 2})
+    (folder / "features.json").unlink()
+    os.mkfifo(folder / "features.json")
+    r = democli("validate", folder, "-j", "0", "--no-cache")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert f"{folder / 'features.json'}: cannot read it: " in r.stderr
+    assert "a FIFO (named pipe), not a regular file" in r.stderr

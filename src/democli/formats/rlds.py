@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import re
 from pathlib import Path
 from typing import Iterator
@@ -69,28 +70,96 @@ def canonical_name(native: str) -> str | None:
     return None
 
 
+META_LIMIT = 64 << 20   # dataset_info.json, features.json, metadata.json: JSON, never this large
+MAX_SHARDS = 100_000     # per split; a bigger shardLengths list is an attack, not a dataset
+
+
+def _read_json(path: Path, *, required: bool = True):
+    """A metadata file of the folder, read as a regular file under a byte limit; a link, FIFO,
+    device, oversize, undecodable or too deeply nested file is an InputError naming it."""
+    from democli.safepath import read_regular
+
+    try:
+        return json.loads(read_regular(path, META_LIMIT, what="RLDS metadata file").decode("utf-8"))
+    except FileNotFoundError:
+        if not required:
+            return None
+        raise InputError(f"{path}: cannot read it: no such file") from None
+    except InputError as exc:
+        raise InputError(f"{path}: cannot read it: {exc.message}", hint=exc.hint) from None
+    except RecursionError:
+        raise InputError(f"{path}: cannot read it: JSON nested too deeply") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: cannot read it: {exc}") from None
+
+
+def _bad(path: Path, field: str, what: str) -> InputError:
+    return InputError(f"{path}: {field} must be {what}", hint="fix or regenerate the RLDS metadata (tfds writes it)")
+
+
+def _check_info(path: Path, info) -> dict:
+    """dataset_info.json with every field democli uses of the type it uses it as; the dataset
+    name and split names become shard file names, so each must be one plain file-name part."""
+    from democli.safepath import UnsafePath, check_component
+
+    if not isinstance(info, dict):
+        raise _bad(path, "the file", "a JSON object")
+    name = info.get("name", "")
+    if not isinstance(name, str):
+        raise _bad(path, "name", "text")
+    try:
+        if name:
+            check_component(name, what="dataset name")
+    except UnsafePath as exc:
+        raise InputError(f"{path}: {exc.message}") from None
+    splits = info.get("splits", [])
+    if not isinstance(splits, list):
+        raise _bad(path, "splits", "a list")
+    for i, split in enumerate(splits):
+        if not isinstance(split, dict):
+            raise _bad(path, f"splits[{i}]", "an object")
+        try:
+            check_component(split.get("name"), what=f"splits[{i}].name")
+        except UnsafePath as exc:
+            raise InputError(f"{path}: {exc.message}") from None
+        if "-" in split["name"]:
+            raise _bad(path, f"splits[{i}].name", "a name without '-' (it is part of the shard file names)")
+        lengths = split.get("shardLengths", [])
+        if not isinstance(lengths, list) or len(lengths) > MAX_SHARDS:
+            raise _bad(path, f"splits[{i}].shardLengths", f"a list of at most {MAX_SHARDS} record counts")
+        for n in lengths:
+            if isinstance(n, bool) or not isinstance(n, (int, str)) or not str(n).isdigit() or len(str(n)) > 18:
+                raise _bad(path, f"splits[{i}].shardLengths", f"a list of whole record counts, not {n!r:.40}")
+    return info
+
+
 class Layout:
     def __init__(self, root: Path):
         self.root = root
-        try:
-            self.info = json.loads((root / "dataset_info.json").read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise InputError(f"{root / 'dataset_info.json'}: cannot read it: {exc}") from None
+        self.info = _check_info(root / "dataset_info.json", _read_json(root / "dataset_info.json"))
         features = root / "features.json"
-        self.specs = feature_specs(json.loads(features.read_text(encoding="utf-8"))) if features.is_file() else {}
+        raw = _read_json(features, required=False)
+        try:
+            self.specs = feature_specs(raw) if raw is not None else {}
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise InputError(f"{features}: not a TFDS features description ({type(exc).__name__}: "
+                             f"{str(exc)[:80]})", hint="fix or regenerate it (tfds writes it)") from None
+        except RecursionError:
+            raise InputError(f"{features}: features nested too deeply") from None
         self.clock = next((k for k in CLOCK_FEATURES if self.specs.get(k, {}).get("kind") == "tensor"
-                           and not self.specs[k]["shape"] and self.specs[k]["dtype"].startswith("float")), None)
+                           and not self.specs[k]["shape"] and str(self.specs[k]["dtype"]).startswith("float")), None)
         self.metadata = {}
         try:  # tfds's metadata file; democli's export writes control_hz there
-            meta = json.loads((root / "metadata.json").read_text(encoding="utf-8"))
+            meta = _read_json(root / "metadata.json", required=False)
             self.metadata = meta if isinstance(meta, dict) else {}
-        except (OSError, ValueError):
+        except InputError:
             pass
 
     @property
     def fps(self) -> float | None:
         hz = self.metadata.get("control_hz", self.metadata.get("fps"))
-        return float(hz) if isinstance(hz, (int, float)) and not isinstance(hz, bool) and hz > 0 else None
+        ok = isinstance(hz, (int, float)) and not isinstance(hz, bool) and math.isfinite(hz) and hz > 0
+        return float(hz) if ok else None
 
     def shards(self) -> list[dict]:
         """Declared shards (from dataset_info.json) and shard files found, by split then number."""

@@ -58,14 +58,22 @@ class Record:
     length: int
 
 
+def _open(path: Path):
+    """A shard opened as a regular file only (docs/security.md): a FIFO or device named like a
+    shard is refused at once instead of blocking or reading for ever."""
+    from democli.safepath import open_regular
+
+    return os.fdopen(open_regular(path, follow_symlinks=True), "rb")
+
+
 def scan(path: Path) -> tuple[list[Record], str | None]:
     """Every record's place, checking the length CRCs only (payloads are skipped, not read).
 
     Returns the records before the first framing error and that error's description.
     """
     records: list[Record] = []
-    size = Path(path).stat().st_size
-    with open(path, "rb") as fh:
+    with _open(path) as fh:
+        size = os.fstat(fh.fileno()).st_size
         pos = 0
         while pos < size:
             header = fh.read(12)
@@ -85,7 +93,7 @@ def scan(path: Path) -> tuple[list[Record], str | None]:
 def iter_records(path: Path) -> Iterator[tuple[int, bytes | RecordError]]:
     """(index, payload) front to back, both CRCs checked; a bad payload is yielded as its error
     (later records are still reachable), a broken length raises (they are not)."""
-    with open(path, "rb") as fh:
+    with _open(path) as fh:
         size = os.fstat(fh.fileno()).st_size
         index = 0
         while True:
@@ -114,7 +122,7 @@ def iter_records(path: Path) -> Iterator[tuple[int, bytes | RecordError]]:
 
 def iter_payloads(path: Path, verify: bool = True) -> Iterator[bytes]:
     """Plain sequential read of every payload: the baseline readers are measured against."""
-    with open(path, "rb") as fh:
+    with _open(path) as fh:
         size = os.fstat(fh.fileno()).st_size
         while True:
             header = fh.read(12)
