@@ -811,3 +811,87 @@ def test_a_fifo_as_rlds_metadata_is_refused_at_once(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert f"{folder / 'features.json'}: cannot read it: " in r.stderr
     assert "a FIFO (named pipe), not a regular file" in r.stderr
+
+
+# -- LeRobot info.json: templates, video names, fps, depth (docs/security.md) ------------------
+
+def lerobot_of(version, tmp_path):
+    """The real v3.0 sample (repaired) or v2.1 sample, copied into tmp_path."""
+    if version == "v3.0":
+        from reader_samples import lerobot_clean
+
+        return lerobot_clean(tmp_path)
+    from camera_samples import dobot_copy
+
+    return dobot_copy(tmp_path, range(2))
+
+
+def set_video_key(info, new):
+    key = next(k for k, v in info["features"].items() if v.get("dtype") == "video")
+    info["features"][new] = info["features"].pop(key)
+
+
+LEROBOT_INFO_ATTACKS = {
+    "wide data_path": (lambda i: i.update(data_path="data/{file_index:>300000000}.parquet"),
+                       "data_path 'data/{file_index:>300000000}.parquet': format {file_index:>300000000} "
+                       "is not allowed"),
+    "field outside": (lambda i: i.update(data_path="data/{episode_index.__class__}.parquet"),
+                      "data_path 'data/{episode_index.__class__}.parquet': field {episode_index.__class__} "
+                      "is not one of"),
+    "wide video_path": (lambda i: i.update(video_path="videos/{video_key:<99}.mp4"),
+                        "video_path 'videos/{video_key:<99}.mp4': format {video_key:<99} is not allowed"),
+    "escaping video feature": (lambda i: set_video_key(i, "../../x"),
+                               "video feature '../../x': not a plain name"),
+    "escaping data_path": (lambda i: i.update(data_path="../../{episode_index}.parquet"),
+                           "data_path '../../{episode_index}.parquet' leads outside the dataset folder"),
+}
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+@pytest.mark.parametrize("attack", sorted(LEROBOT_INFO_ATTACKS))
+def test_hostile_lerobot_info_is_exit_2_with_a_short_message(tmp_path, version, attack):
+    from reader_samples import edit_info
+
+    folder = lerobot_of(version, tmp_path)
+    edit, message = LEROBOT_INFO_ATTACKS[attack]
+    edit_info(folder, edit)
+    before = tree_hash(tmp_path)
+    r = CliRunner().invoke(app, ["validate", str(folder), "-o", str(tmp_path / "v1"), "-j", "0",
+                                 "--contract", CONTRACT])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"Error: {folder / 'meta' / 'info.json'}: {message}"), r.output
+    assert len(r.output) < 1000 and (r.exception is None or isinstance(r.exception, SystemExit))
+    assert tree_hash(tmp_path) == before and not (tmp_path / "v1").exists()
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_lerobot_info_nested_deeply_is_exit_2(tmp_path, version):
+    folder = lerobot_of(version, tmp_path)
+    (folder / "meta" / "info.json").write_text("[" * 100_000 + "]" * 100_000)
+    r = CliRunner().invoke(app, ["validate", str(folder), "-j", "0", "--contract", CONTRACT])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"Error: {folder / 'meta' / 'info.json'}: cannot read LeRobot metadata: "
+                               "JSON nested too deeply"), r.output
+
+
+def test_a_fifo_as_lerobot_info_is_refused_at_once(tmp_path):
+    folder = lerobot_of("v2.1", tmp_path)
+    (folder / "meta" / "info.json").unlink()
+    os.mkfifo(folder / "meta" / "info.json")
+    r = democli("validate", folder, "-j", "0", "--no-cache", "--contract", CONTRACT, "--input-format", "lerobot")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.startswith(f"Error: {folder / 'meta' / 'info.json'}: cannot read LeRobot metadata: "
+                               f"{folder / 'meta' / 'info.json'}: a FIFO (named pipe), not a regular file"), r.stderr
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+@pytest.mark.parametrize("fps, shown", [(0, "0"), (-30, "-30"), (float("nan"), "nan"), (float("inf"), "inf")])
+def test_lerobot_fps_that_is_no_rate_is_f216(tmp_path, version, fps, shown):
+    from reader_samples import edit_info
+
+    folder = lerobot_of(version, tmp_path)
+    edit_info(folder, lambda info: info.update(fps=fps))
+    report = validate(folder, contract=CONTRACT, select=("F2",), run=run_opts()).report
+    f216 = [f["message"] for f in report["findings"] if f["code"] == "F216"]
+    assert f216 == [f"info.json declares fps {shown}; a frame rate is a finite number above 0 "
+                    "(the recording's control rate, e.g. 30)"]

@@ -350,7 +350,7 @@ def test_lerobot_without_codebase_version_is_read_by_its_layout(reachy):
     (("features", "action", "shape"), "19", "features.action.shape is '19', not a list of sizes"),
     (("features", "observation.image", "info"), 3, "features.observation.image.info is 3, not an object"),
     (("data_path",), 7, "data_path is 7, not a path template"),
-    (("data_path",), "data/{chunk}.parquet", "data_path 'data/{chunk}.parquet' is not a path template"),
+    (("data_path",), "data/{chunk}.parquet", "data_path 'data/{chunk}.parquet': field {chunk} is not one of"),
     (("data_path",), "../../{chunk_index}.parquet", "leads outside the dataset folder"),
     (("chunks_size",), 0, "chunks_size is 0, not a positive count"),
     (("fps",), "thirty", "fps is 'thirty', not a number"),

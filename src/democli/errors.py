@@ -55,13 +55,24 @@ class WriteError(DemocliError):
     """Writing the output failed (disk full, permission denied); nothing partial is left."""
 
 
-def read_json(path, *, message: str | None = None, hint: str | None = None):
-    """The parsed JSON file at path; a file that is missing, unreadable or not JSON is an
-    InputError, "MESSAGE: why" (by default "PATH is not readable JSON: why"), never a traceback."""
-    import json
-    from pathlib import Path
+JSON_LIMIT = 256 << 20  # a metadata JSON file democli reads whole is never this large
 
+
+def read_json(path, *, message: str | None = None, hint: str | None = None, limit: int = JSON_LIMIT):
+    """The parsed JSON file at path, read as a regular file (links followed) under a limit on the
+    bytes actually read; a file that is missing, unreadable, special (a FIFO, a device), too
+    large, not JSON or nested too deeply is an InputError, "MESSAGE: why" (by default "PATH is
+    not readable JSON: why"), never a traceback and never a hang."""
+    import json
+
+    from democli.safepath import read_regular
+
+    what = message or f"{path} is not readable JSON"
     try:
-        return json.loads(Path(path).read_text(encoding="utf-8"))
+        return json.loads(read_regular(path, limit, follow_symlinks=True, what="JSON file").decode("utf-8"))
+    except InputError as exc:
+        raise InputError(f"{what}: {exc.message}", hint=hint or exc.hint) from None
+    except RecursionError:
+        raise InputError(f"{what}: JSON nested too deeply", hint=hint) from None
     except (OSError, ValueError) as exc:
-        raise InputError(f"{message or f'{path} is not readable JSON'}: {exc}", hint=hint) from None
+        raise InputError(f"{what}: {exc}", hint=hint) from None

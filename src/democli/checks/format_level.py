@@ -323,3 +323,15 @@ def format_findings(facts: dict | None) -> list[Finding]:
         for episode, key, message in func(facts):
             out.append(Finding(code, REGISTRY[code].severity, episode, key, None, message))
     return out
+
+
+@format_rule("F216", "format.fps", "error")
+def declared_fps(facts: dict):
+    """LeRobot ``meta/info.json`` declares an ``fps`` that is no rate: zero, negative, NaN or
+    infinite. Loaders build the frame clock and video queries from it (``1 / fps`` steps), so
+    such a dataset cannot be indexed by time. democli derives no clock from it.
+    """
+    for f in _parts(facts, "lerobot"):
+        if f.get("fps_invalid") is not None:
+            yield None, "meta/info.json", (f"info.json declares fps {f['fps_invalid']:.40}; a frame rate is a "
+                                           "finite number above 0 (the recording's control rate, e.g. 30)")

@@ -19,14 +19,17 @@ F2xx rules compare (totals, splits, declared shapes, videos, statistics on a sam
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 
 from democli.errors import InputError, read_json
+from democli.safepath import UnsafePath, check_component, check_template, read_regular, safe_join
 from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef
 
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+JSONL_LIMIT = 1 << 30   # meta/*.jsonl: a million episodes' rows fit; a FIFO or /dev/zero does not
 STATS_SAMPLE = 5  # episodes whose statistics are recomputed from the data
 _TABLES: dict[tuple, object] = {}  # one decoded data file per process: v3 files hold many episodes
 
@@ -73,14 +76,25 @@ def _read_json(path: Path) -> dict:
                      hint="a LeRobot dataset needs a readable meta/info.json")
 
 
+def valid_fps(fps) -> bool:
+    """Whether info.json's fps is a rate a clock can be built from: finite and above zero."""
+    return _is_int(fps) and fps > 0 or isinstance(fps, float) and math.isfinite(fps) and fps > 0
+
+
 def _jsonl(path: Path) -> list[dict]:
     if not path.is_file():
         return []
     rows, n = [], 0
     try:
-        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        text = read_regular(path, JSONL_LIMIT, follow_symlinks=True, what="LeRobot metadata file").decode("utf-8")
+        for n, line in enumerate(text.splitlines(), 1):
             if line.strip():
                 rows.append(json.loads(line))
+    except RecursionError:
+        raise InputError(f"{path}:{n}: cannot read LeRobot metadata: JSON nested too deeply",
+                         hint="restore the file from the original dataset") from None
+    except InputError as exc:
+        raise InputError(f"{path}: cannot read LeRobot metadata: {exc.message}", hint=exc.hint) from None
     except (OSError, ValueError) as exc:
         raise InputError(f"{path}:{n}: cannot read LeRobot metadata: {exc}",
                          hint="each line must be one JSON object; restore the file from the original dataset") from None
@@ -165,13 +179,25 @@ def _check_info(info, where: Path) -> None:
         if not isinstance(template, str) or not template:
             raise bad(f"{key} is {template!r:.40}, not a path template like "
                       f"'data/chunk-{{chunk_index:03d}}/file-{{file_index:03d}}.parquet'")
+        # Checked before it is ever formatted: no field outside the allowed ones, no width that
+        # would allocate gigabytes ({file_index:>300000000}), no attribute or index access.
+        try:
+            check_template(template, fields, what=key)
+        except UnsafePath as exc:
+            raise bad(f"{exc.message}; it may use {', '.join('{' + f + '}' for f in sorted(fields))}") from None
         try:
             rel = template.format(**fields)
         except (KeyError, ValueError, IndexError, AttributeError) as exc:
-            raise bad(f"{key} {template!r} is not a path template LeRobot writes ({type(exc).__name__}: "
-                      f"{exc}); it may use {', '.join('{' + f + '}' for f in sorted(fields))}") from None
+            raise bad(f"{key} {template[:80]!r} is not a path template LeRobot writes ({type(exc).__name__}: "
+                      f"{str(exc)[:80]}); it may use {', '.join('{' + f + '}' for f in sorted(fields))}") from None
         if Path(rel).is_absolute() or ".." in Path(rel).parts:
-            raise bad(f"{key} {template!r} leads outside the dataset folder")
+            raise bad(f"{key} {template[:80]!r} leads outside the dataset folder")
+    for name, feature in features.items():
+        if feature.get("dtype") == "video":  # its name is the {video_key} of a video file's path
+            try:
+                check_component(name, what="video feature")
+            except UnsafePath as exc:
+                raise bad(exc.message) from None
 
 
 def _layout_version(root: Path) -> str:
@@ -190,7 +216,8 @@ class Meta:
         declared = self.info.get("codebase_version")
         self.version = declared if declared else _layout_version(root)
         self.features: dict = self.info["features"]
-        self.fps = self.info.get("fps")
+        # 0, negative, NaN or Inf is no rate (F216 says so): nothing divides by it
+        self.fps = self.info.get("fps") if valid_fps(self.info.get("fps")) else None
         self.chunks = int(self.info.get("chunks_size") or 1000)
         self.episodes: dict[int, dict] = {}
         self.tasks: dict[int, str] = {}
@@ -227,13 +254,20 @@ class Meta:
                              f"{ep.get(prefix + 'file_index')!r:.20}, not numbers",
                              hint="re-write the episode metadata with LeRobot or re-export the dataset") from None
 
+    def _inside(self, rel: str, what: str) -> str:
+        """rel, refused (UnsafePath, exit 2) when the built path would leave the dataset folder."""
+        safe_join(self.root, rel, what=f"{self.root / 'meta' / 'info.json'}: {what}")
+        return rel
+
     def data_rel(self, index: int) -> str:
         template = self.info["data_path"]
         if self.v3:
             chunk, file = self._file_of(index, "data/")
-            return template.format(chunk_index=chunk, file_index=file, episode_chunk=chunk, episode_index=index)
-        return template.format(episode_chunk=index // self.chunks, episode_index=index, chunk_index=0,
-                               file_index=0)
+            rel = template.format(chunk_index=chunk, file_index=file, episode_chunk=chunk, episode_index=index)
+        else:
+            rel = template.format(episode_chunk=index // self.chunks, episode_index=index, chunk_index=0,
+                                  file_index=0)
+        return self._inside(rel, "data_path")
 
     def video_keys(self) -> list[str]:
         return sorted(k for k, v in self.features.items() if v.get("dtype") == "video")
@@ -242,10 +276,12 @@ class Meta:
         template = self.info.get("video_path") or ""
         if self.v3:
             chunk, file = self._file_of(index, f"videos/{key}/")
-            return template.format(video_key=key, chunk_index=chunk, file_index=file, episode_chunk=chunk,
-                                   episode_index=index)
-        return template.format(episode_chunk=index // self.chunks, video_key=key, episode_index=index,
-                               chunk_index=0, file_index=0)
+            rel = template.format(video_key=key, chunk_index=chunk, file_index=file, episode_chunk=chunk,
+                                  episode_index=index)
+        else:
+            rel = template.format(episode_chunk=index // self.chunks, video_key=key, episode_index=index,
+                                  chunk_index=0, file_index=0)
+        return self._inside(rel, "video_path")
 
 
 class ParquetUnreadable(ValueError):

@@ -416,6 +416,8 @@ def gather(root: Path, meta: Meta, refs) -> dict:
         "shapes": _shapes(root, meta, refs),
         "stats": _stats(root, meta, refs, total_rows),
         "layout": _layout(root, meta, refs),
+        # fps 0, negative, NaN or Inf (F216): kept as its spelling, since NaN is no JSON
+        "fps_invalid": None if info.get("fps") is None or meta.fps is not None else repr(info.get("fps")),
     }
     # The driver is done with the data: a decoded file left cached here would sit in its memory
     # for the whole run while the workers read their own copies.
