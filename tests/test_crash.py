@@ -242,3 +242,55 @@ def test_kill_points_of_a_report_file(lineage, tmp_path):
         assert out.read_bytes() in (b"the previous page", reference), point
         assert cli(argv) == 0 and out.read_bytes() == reference
         assert leftovers(out) == [], f"left beside OUT after the rerun: {leftovers(out)}"
+
+
+# -- Ctrl-C: exit 130, one line, nothing written (docs/security.md) ---------------------------
+
+HANG_GUARD_S = 300  # only so a regression fails instead of hanging the suite
+
+
+def interrupt_at(argv: list, point: str, cwd: Path) -> tuple[int, str, str]:
+    """Run democli in its own process group, frozen by DEMOCLI_STOP_AT at ``point`` (the test waits
+    for that stop, an event, not a timer); then Ctrl-C the whole group as a terminal does, and
+    let it go on."""
+    import subprocess
+    import sys
+
+    import democli as pkg
+
+    src = str(Path(pkg.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", ""),
+           "DEMOCLI_STOP_AT": point}
+    env.pop(KILL_ENV, None)
+    p = subprocess.Popen([sys.executable, "-m", "democli", *map(str, argv)], cwd=cwd, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        _, status = os.waitpid(p.pid, os.WUNTRACED)
+        assert os.WIFSTOPPED(status), f"{argv} ended before reaching {point}: {p.communicate()}"
+        os.killpg(p.pid, signal.SIGINT)
+        os.killpg(p.pid, signal.SIGCONT)
+        out, err = p.communicate(timeout=HANG_GUARD_S)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    return p.returncode, out, err
+
+
+@pytest.mark.parametrize("stage", ["validate", "clean", "split", "normalize", "export-lerobot"])
+def test_ctrl_c_is_exit_130_one_line_and_nothing_written(lineage, tmp_path, stage):
+    argv, _ = stages(lineage)[stage]
+    before = snapshot(lineage)
+    out = tmp_path / "out"
+    code, stdout, stderr = interrupt_at([*argv, "-o", out, "-j", "2"], "result:1", tmp_path)
+    assert (code, stderr) == (130, "Interrupted; nothing was written.\n"), stdout
+    assert not out.exists() and leftovers(out) == []
+    assert sorted(os.listdir(tmp_path)) == []
+    assert snapshot(lineage) == before
+
+
+def test_ctrl_c_during_the_manifest_write_writes_nothing(lineage, tmp_path):
+    out = tmp_path / "out"
+    code, _, stderr = interrupt_at(["validate", lineage / "raw", "-o", out, "-j", "0"], "manifest:1", tmp_path)
+    assert (code, stderr) == (130, "Interrupted; nothing was written.\n")
+    assert sorted(os.listdir(tmp_path)) == []

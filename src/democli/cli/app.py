@@ -26,6 +26,26 @@ class _Group(TyperGroup):
         except DemocliError as exc:
             typer.echo(f"Error: {exc}", err=True)
             raise typer.Exit(exc.exit_code) from None
+        except KeyboardInterrupt:
+            # Caught here, before click turns it into "Aborted!" and exit 1. Every writer has
+            # already rolled back (AtomicFolder and atomic_file undo on any BaseException).
+            _interrupted()
+
+
+INTERRUPTED = "Interrupted; nothing was written."
+
+
+def _interrupted() -> None:
+    """Ctrl-C: the one line, exit 130 (128 + SIGINT), no traceback, whatever was running."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C cannot interrupt the exit itself
+    try:
+        sys.stdout.flush()
+    except (OSError, ValueError):
+        pass
+    typer.echo(INTERRUPTED, err=True)
+    raise SystemExit(130)
 
 
 app = typer.Typer(
@@ -81,8 +101,7 @@ def main() -> None:
         typer.echo(f"Error: {exc}", err=True)
         sys.exit(exc.exit_code)
     except KeyboardInterrupt:
-        typer.echo("Interrupted; nothing was written.", err=True)
-        sys.exit(130)
+        _interrupted()
     except Exception as exc:
         if os.environ.get("DEMOCLI_DEBUG"):
             raise

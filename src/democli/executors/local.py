@@ -120,12 +120,28 @@ def _describe_exit(exitcode: int | None) -> str:
     return f"worker exited with code {exitcode}"
 
 
+def _start_ignoring_sigint(proc: Any) -> None:
+    """Start proc with SIGINT ignored from its first instruction: an ignored signal stays ignored
+    across exec, so a Ctrl-C while the worker is still importing prints no KeyboardInterrupt
+    traceback; the parent alone decides (it kills its workers and says it was interrupted)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        proc.start()
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        proc.start()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 class _Worker:
     def __init__(self, ctx: Any, setup: bytes, memory_mb: int | None):
         self.conn, child_conn = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, name="democli-worker", daemon=True,
                                 args=(child_conn, os.getpid(), memory_mb))
-        self.proc.start()
+        _start_ignoring_sigint(self.proc)
         child_conn.close()  # so our end sees EOF when the worker dies
         self.queue: deque[int] = deque()  # items sent, in order: the head is running
         self.deadline: float | None = None  # the head's
