@@ -895,3 +895,93 @@ def test_lerobot_fps_that_is_no_rate_is_f216(tmp_path, version, fps, shown):
     f216 = [f["message"] for f in report["findings"] if f["code"] == "F216"]
     assert f216 == [f"info.json declares fps {shown}; a frame rate is a finite number above 0 "
                     "(the recording's control rate, e.g. 30)"]
+
+
+# -- the environment failing a write is a run error, never a finding (docs/security.md) -------
+
+@pytest.fixture
+def full_tmpfs(tmp_path):
+    """A 1 MB tmpfs, mounted for the test and unmounted whatever happens."""
+    import subprocess
+
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or 'not root'})")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=True)
+
+
+def fill(mnt, leave_kb=0):
+    """Fill the tmpfs, leaving about leave_kb free."""
+    fd = os.open(mnt / "fill", os.O_WRONLY | os.O_CREAT, 0o644)
+    try:
+        while os.write(fd, b"\0" * 4096):
+            pass
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    if leave_kb:
+        os.truncate(mnt / "fill", max(0, os.path.getsize(mnt / "fill") - leave_kb * 1024))
+
+
+@pytest.fixture
+def v1_of_three(tmp_path, clean_sample):
+    from democli.synth import write_one
+
+    raw = three_episodes(tmp_path, clean_sample)
+    write_one(raw, 3, 1, "quaternion_scale")  # so clean --repair writes a repaired episode
+    assert CliRunner().invoke(app, ["validate", str(raw), "-o", str(tmp_path / "v1"), "-j", "0"]).exit_code == 0
+    return tmp_path / "v1"
+
+
+DISK_FULL_RUNS = {
+    "validate -o": lambda v1, mnt: ["validate", v1.parent / "raw", "-o", mnt / "out"],
+    "clean --repair": lambda v1, mnt: ["clean", v1, "--repair", "quaternions", "-o", mnt / "out"],
+    "export": lambda v1, mnt: ["export", v1, "--to", "lerobot", "-o", mnt / "out"],
+    "report -o": lambda v1, mnt: ["report", v1, "-o", mnt / "out.html"],
+    "--report-file": lambda v1, mnt: ["validate", v1, "--report-file", mnt / "out"],
+}
+
+
+@pytest.mark.parametrize("run", sorted(DISK_FULL_RUNS))
+def test_a_full_disk_is_exit_2_and_leaves_nothing(full_tmpfs, v1_of_three, run):
+    fill(full_tmpfs)
+    before = tree_hash(v1_of_three.parent / "raw"), tree_hash(v1_of_three)
+    r = democli(*DISK_FULL_RUNS[run](v1_of_three, full_tmpfs), "-j", "0")
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.endswith(": No space left on device\n  free some space on that filesystem, or choose "
+                             "another -o\n"), r.stderr
+    assert r.stderr.startswith(f"Error: cannot write {full_tmpfs}/"), r.stderr
+    assert "internal error" not in r.stderr and "Traceback" not in r.stderr
+    assert os.listdir(full_tmpfs) == ["fill"]  # no OUT, no 0-byte lock, no temp folder
+    assert (tree_hash(v1_of_three.parent / "raw"), tree_hash(v1_of_three)) == before
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_a_disk_filling_during_clean_repair_drops_no_episode(full_tmpfs, v1_of_three, workers):
+    fill(full_tmpfs, leave_kb=200)  # room for the lock and links, not for the repaired episode
+    r = democli("clean", v1_of_three, "--repair", "quaternions", "-o", full_tmpfs / "out", "-j", workers)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.endswith(f"Error: cannot write {full_tmpfs / 'out'}: No space left on device\n"
+                             "  free some space on that filesystem, or choose another -o\n"), r.stderr
+    assert "F106" not in r.stdout + r.stderr
+    assert os.listdir(full_tmpfs) == ["fill"]
+
+
+@pytest.mark.parametrize("out, message", [
+    ("x" * 250, "the name is too long (250 bytes;"),
+    ("/proc/x", "No such file or directory\n  /proc cannot hold democli's files; choose another -o"),
+])
+def test_an_out_that_cannot_be_created_is_exit_2(tmp_path, clean_sample, out, message):
+    raw = three_episodes(tmp_path, clean_sample)
+    for argv in (["validate", raw, "-o", out], ["validate", raw, "--report-file", out]):
+        r = democli(*argv, "-j", "0", cwd=tmp_path)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.startswith("Error: cannot write ") and message in r.stderr, r.stderr
+        assert "internal error" not in r.stderr
+    assert sorted(os.listdir(tmp_path)) == ["raw"]

@@ -45,7 +45,32 @@ _NO_HARDLINK = {errno.EXDEV, errno.EPERM, errno.EMLINK, errno.EOPNOTSUPP, errno.
                 errno.ENOSYS}
 # The environment, not democli, is at fault: the user gets a message, not a traceback.
 _WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS,
-                 errno.EFBIG, errno.EIO}
+                 errno.EFBIG, errno.EIO, errno.ENAMETOOLONG}
+# Creating the lock beside OUT is the first write of every output: there these also mean the
+# place cannot hold democli's files (-o /proc/x: ENOENT for a folder that exists).
+_PLACE_ERRNOS = _WRITE_ERRNOS | {errno.ENOENT, errno.ENOTDIR, errno.EINVAL, errno.EOPNOTSUPP,
+                                 errno.EMLINK, errno.ENXIO, errno.ENODEV}
+
+
+def write_error(e: OSError, out: Path, where: PathLike | None = None) -> WriteError:
+    """The run error for an OSError met writing the output ``out`` (at ``where``): exit 2 with
+    what to do, never an "internal error" and never a finding about an episode."""
+    out = Path(out)
+    where = out if where is None else where
+    if e.errno == errno.ENAMETOOLONG:
+        return WriteError(f"cannot write {out}: the name is too long ({len(os.fsencode(out.name))} bytes; "
+                          "democli writes a lock and a temporary beside it that add up to 20)",
+                          hint="choose a shorter -o (a file name of at most 230 bytes)")
+    hint = {errno.ENOSPC: "free some space on that filesystem, or choose another -o",
+            errno.EDQUOT: "your disk quota is used up; free some space, or choose another -o",
+            errno.EROFS: "that filesystem is read-only; choose another -o",
+            errno.EIO: "the device reported an input/output error; check it, or choose another -o",
+            }.get(e.errno or 0, f"check the permissions of {out.parent}, or choose another -o")
+    if e.errno not in _WRITE_ERRNOS:
+        hint = f"{out.parent} cannot hold democli's files; choose another -o"
+    # os.strerror, not e.strerror: h5py puts its whole error stack (with our temporary
+    # path and a timestamp) in strerror.
+    return WriteError(f"cannot write {where}: {os.strerror(e.errno or 0)}", hint=hint)
 _NOT_SIDECARS = ("episodes", "sources")
 _FORCE_HINT = "pass --force to replace it, or choose another -o"
 
@@ -426,11 +451,21 @@ class OutputLock:
         return (st.st_dev, st.st_ino) == (mine.st_dev, mine.st_ino)
 
     def acquire(self) -> None:
+        try:
+            self._acquire()
+        except OSError as e:
+            if e.errno not in _PLACE_ERRNOS:
+                raise
+            raise write_error(e, self.shown, self.path) from None
+
+    def _acquire(self) -> None:
         me = {"pid": os.getpid(), "host": socket.gethostname()}
         for _ in range(100):
+            created = True
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
             except FileExistsError:
+                created = False
                 try:
                     fd = os.open(self.path, os.O_RDWR | os.O_NOFOLLOW)
                 except FileNotFoundError:
@@ -441,6 +476,10 @@ class OutputLock:
                     _held_locks.add(fd)
                     return
             except BaseException:
+                # A lock we created and could not write (disk full) is not left behind empty.
+                if created and self._same_inode(fd):
+                    with contextlib.suppress(OSError):
+                        os.unlink(self.path)
                 os.close(fd)
                 raise
             os.close(fd)
@@ -502,6 +541,17 @@ def atomic_file(path: Path, *, force: bool = True) -> Iterator[Path]:
     ``path`` is refused."""
     path = Path(path)
     absolute = Path(os.path.abspath(path))
+    try:
+        with _atomic_file(path, absolute, force) as tmp:
+            yield tmp
+    except OSError as e:
+        if e.errno not in _WRITE_ERRNOS:
+            raise
+        raise write_error(e, path) from e
+
+
+@contextlib.contextmanager
+def _atomic_file(path: Path, absolute: Path, force: bool) -> Iterator[Path]:
     absolute.parent.mkdir(parents=True, exist_ok=True)
     with OutputLock(absolute, shown=path):
         if not force and os.path.lexists(absolute):
@@ -602,15 +652,9 @@ class AtomicFolder:
         where = path if path is not None else (e.filename or self.out)
         try:  # name the place the user asked for, not our temporary folder
             where = self.out / Path(where).relative_to(self.root)
-        except ValueError:
+        except (ValueError, TypeError):
             pass
-        hint = {errno.ENOSPC: "free some space on that filesystem, or choose another -o",
-                errno.EDQUOT: "your disk quota is used up; free some space, or choose another -o",
-                errno.EROFS: "that filesystem is read-only; choose another -o",
-                }.get(e.errno or 0, f"check the permissions of {self.out.parent}, or choose another -o")
-        # os.strerror, not e.strerror: h5py puts its whole error stack (with our temporary
-        # path and a timestamp) in strerror.
-        return WriteError(f"cannot write {where}: {os.strerror(e.errno or 0)}", hint=hint)
+        return write_error(e, self.out, where)
 
     @contextlib.contextmanager
     def _guard(self, path: PathLike | None = None) -> Iterator[None]:

@@ -20,7 +20,8 @@ from multiprocessing.connection import wait
 from typing import Any, Callable, Iterator, Sequence
 
 from democli.executors.base import (
-    Executor, Failure, Limits, WorkerStartError, describe_exception, memory_failure,
+    Executor, Failure, Limits, WorkerStartError, describe_exception, environment_errors, item_failure,
+    memory_failure,
 )
 
 _PROTOCOL = pickle.HIGHEST_PROTOCOL
@@ -97,7 +98,7 @@ def _worker_main(conn: Any, parent_pid: int, memory_mb: int | None) -> None:
         except MemoryError:
             result = memory_failure(memory_mb)
         except Exception as exc:
-            result = Failure("error", describe_exception(exc))
+            result = item_failure(exc)
         try:
             payload = pickle.dumps(result, _PROTOCOL)
         except MemoryError:
@@ -171,7 +172,7 @@ class LocalExecutor(Executor):
     def map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
             context: Any = None) -> Iterator[tuple[int, Any]]:
         # Pickled here, not in the generator, so an unpicklable context fails at the call.
-        return self._run(pickle.dumps((fn, context), _PROTOCOL), items)
+        return environment_errors(self._run(pickle.dumps((fn, context), _PROTOCOL), items))
 
     def close(self) -> None:
         """Stop idle workers and kill any a map left behind."""

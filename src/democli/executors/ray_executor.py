@@ -14,7 +14,7 @@ import time
 from typing import Any, Callable, Iterator, Sequence
 
 from democli.errors import UsageError
-from democli.executors.base import Executor, Failure, Limits, describe_exception
+from democli.executors.base import Executor, Failure, Limits, describe_exception, environment_errors, item_failure
 
 IN_FLIGHT_PER_WORKER = 2
 
@@ -73,11 +73,15 @@ class RayExecutor(Executor):
             cause = getattr(exc, "cause", None)
             if isinstance(cause, MemoryError):
                 return Failure("memory", "out of memory")
-            return Failure("error", describe_exception(cause if cause is not None else exc))
+            return item_failure(cause if cause is not None else exc)
         return Failure("error", describe_exception(exc))
 
     def map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
             context: Any = None) -> Iterator[tuple[int, Any]]:
+        return environment_errors(self._map(fn, items, context))
+
+    def _map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
+             context: Any = None) -> Iterator[tuple[int, Any]]:
         ray = self.ray
         context_ref = ray.put(context)
         pending: dict[Any, tuple[int, float]] = {}
