@@ -52,3 +52,4 @@ def test_log_notices_a_changed_parent(tmp_path, clean_sample):
     assert lineage(v2)[0].parent_ok is False
     r = CliRunner().invoke(app, ["log", str(v2)])
     assert "parent ../v1 is missing or changed since" in r.output
+    assert r.exit_code == 1

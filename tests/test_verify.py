@@ -19,9 +19,9 @@ def make_version(tmp_path, clean_sample):
 def test_intact_version(tmp_path, clean_sample):
     out = make_version(tmp_path, clean_sample)
     result = verify(out)
-    assert result.ok and result.checked == 52
+    assert result.ok and result.checked == 53
     r = CliRunner().invoke(app, ["verify", str(out)])
-    assert r.exit_code == 0 and r.output.endswith("52 files checked, intact\n")
+    assert r.exit_code == 0 and r.output.endswith("53 files checked, intact\n")
 
 
 def test_changed_missing_and_extra_files_are_reported(tmp_path, clean_sample):
@@ -71,3 +71,17 @@ def _infer(folder):
     from democli.infer import infer_contract
 
     return infer_contract(folder).text
+
+
+def test_an_edited_manifest_is_reported(tmp_path, clean_sample):
+    import json
+
+    out = make_version(tmp_path, clean_sample)
+    manifest = json.loads((out / "dataset.json").read_text())
+    manifest["episodes"][0]["frames"] += 1
+    (out / "dataset.json").write_text(json.dumps(manifest))
+    result = verify(out)
+    assert result.changed == ["dataset.json"] and not result.missing and not result.extra
+    r = CliRunner().invoke(app, ["verify", str(out)])
+    assert r.exit_code == 1
+    assert r.output.startswith("changed  dataset.json\n")

@@ -227,6 +227,7 @@ def test_commit_writes_the_exact_manifest_with_sidecar_hashes(tmp_path):
              "hash": "xxh3_128:" + xxhash.xxh3_128_hexdigest(n.encode() * 100),
              "frames": 10, "bytes": 400} for n in ("ep_a", "ep_b")],
     }
+    expected["digest"] = "sha256:" + sha(canonical_json(expected))
     assert json.loads((out / MANIFEST).read_bytes()) == expected
     assert (out / MANIFEST).read_bytes() == canonical_json(expected)
     assert read_manifest(out) == expected and is_version(out)

@@ -1,6 +1,7 @@
 """Re-check a version folder against its manifest: bit rot, tampering, partial copies.
 
-Every one-episode file is re-hashed against its episode's content hash, and every sidecar's
+The manifest itself is checked first against its own ``digest`` (an edited ``frames`` count is
+reported as ``changed dataset.json``). Every one-episode file is re-hashed against its episode's content hash, and every sidecar's
 sha256 recomputed — multi-episode source files and the reader metadata carried beside them
 under sources/ are sidecars too — and files the manifest does not list are reported as extra.
 """
@@ -11,7 +12,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from democli.version import MANIFEST, file_hash, read_manifest, safe_relpath, sha256_file
+from democli.version import MANIFEST, file_hash, manifest_digest, read_manifest, safe_relpath, sha256_file
 
 
 @dataclass
@@ -36,6 +37,9 @@ def verify(version_dir: Path) -> VerifyResult:
     manifest = read_manifest(root)
     result = VerifyResult(root)
     listed = {MANIFEST}
+    result.checked += 1
+    if manifest.get("digest") is not None and manifest["digest"] != manifest_digest(manifest):
+        result.changed.append(MANIFEST)  # edited by hand: its frames, hashes or ids are not what was written
     for rel, digest in sorted(manifest["sidecars"].items()):
         rel = safe_relpath(rel)
         listed.add(rel)

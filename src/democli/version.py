@@ -286,6 +286,13 @@ def build_manifest(*, name: str, contract: dict[str, Any], parent: dict[str, str
             "episodes": eps}
 
 
+def manifest_digest(manifest: dict[str, Any]) -> str:
+    """The manifest's own checksum, over its canonical JSON without the ``digest`` field: verify
+    recomputes it, so an edited ``frames`` count or hash in dataset.json is reported, not trusted."""
+    body = {k: v for k, v in manifest.items() if k != "digest"}
+    return "sha256:" + hashlib.sha256(canonical_json(body)).hexdigest()
+
+
 def is_version(path: PathLike) -> bool:
     return Path(path).is_dir() and (Path(path) / MANIFEST).is_file()
 
@@ -330,6 +337,7 @@ def _check_shape(m: dict[str, Any]) -> None:
         return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
     need(isinstance(m.get("name"), str), "name", "a string")
+    need(m.get("digest") is None or isinstance(m["digest"], str), "digest", "a string")
     need(isinstance(m.get("episodes"), list), "episodes", "a list")
     need(isinstance(m.get("sidecars"), dict), "sidecars", "an object")
     need(isinstance(m.get("stage"), dict), "stage", "an object")
@@ -783,5 +791,7 @@ class VersionWriter(AtomicFolder):
         self._discover_sidecars({ep["source"]["path"] for ep in manifest.get("episodes", [])
                                  if ep["source"].get("locator") is None})
         manifest["sidecars"] = {rel: sha256_file(self.root / rel) for rel in sorted(self._sidecars)}
+        manifest.pop("digest", None)
+        manifest["digest"] = manifest_digest(manifest)
         self.write_json(MANIFEST, manifest)
         super().commit()

@@ -11,10 +11,14 @@ from democli.cli.app import app
 
 @app.command()
 def log(version: Path = typer.Argument(..., help="A version folder.")) -> None:
-    """Print the chain of versions back to the raw input, from the manifests alone."""
+    """Print the chain of versions back to the raw input, from the manifests alone; exit 1 when
+    a parent is missing or changed since its child was made."""
     from democli.lineage import format_lineage, lineage
 
-    typer.echo(format_lineage(lineage(version)))
+    steps = lineage(version)
+    typer.echo(format_lineage(steps))
+    if any(step.parent_ok is False for step in steps):
+        raise typer.Exit(1)
 
 
 @app.command("diff")
