@@ -85,3 +85,26 @@ def test_an_edited_manifest_is_reported(tmp_path, clean_sample):
     r = CliRunner().invoke(app, ["verify", str(out)])
     assert r.exit_code == 1
     assert r.output.startswith("changed  dataset.json\n")
+
+
+def test_an_export_is_verified_against_its_checksums(tmp_path, clean_sample):
+    out = make_version(tmp_path, clean_sample)
+    exp = tmp_path / "exp"
+    r = CliRunner().invoke(app, ["export", str(out), "--to", "lerobot", "-o", str(exp), "-j", "0"])
+    assert r.exit_code == 0, r.output
+    result = verify(exp)
+    assert result.ok and result.checked == sum(1 for p in exp.rglob("*") if p.is_file()) - 1
+    r = CliRunner().invoke(app, ["verify", str(exp)])
+    assert r.exit_code == 0 and r.output.endswith(" files checked, intact\n"), r.output
+    data = next(exp.glob("data/**/*.parquet"))
+    rel = data.relative_to(exp).as_posix()
+    blob = bytearray(data.read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    data.unlink()
+    data.write_bytes(bytes(blob))
+    (exp / "meta" / "stray.json").write_text("{}")
+    (exp / "README.md").unlink()
+    result = verify(exp)
+    assert (result.changed, result.missing, result.extra) == ([rel], ["README.md"], ["meta/stray.json"])
+    r = CliRunner().invoke(app, ["verify", str(exp)])
+    assert r.exit_code == 1 and f"changed  {rel}\n" in r.output

@@ -1,7 +1,8 @@
 """Re-check a version folder against its manifest: bit rot, tampering, partial copies.
 
 The manifest itself is checked first against its own ``digest`` (an edited ``frames`` count is
-reported as ``changed dataset.json``). Every one-episode file is re-hashed against its episode's content hash, and every sidecar's
+reported as ``changed dataset.json``). An export folder (no dataset.json) is re-hashed against
+its ``checksums.json``. Every one-episode file is re-hashed against its episode's content hash, and every sidecar's
 sha256 recomputed — multi-episode source files and the reader metadata carried beside them
 under sources/ are sidecars too — and files the manifest does not list are reported as extra.
 """
@@ -12,7 +13,11 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from democli.version import MANIFEST, file_hash, manifest_digest, read_manifest, safe_relpath, sha256_file
+from democli.errors import InputError, read_json
+from democli.version import (
+    EXPORT_CHECKSUMS, MANIFEST, file_hash, folder_checksums, manifest_digest, read_manifest, safe_relpath,
+    sha256_file,
+)
 
 
 @dataclass
@@ -32,8 +37,29 @@ class VerifyResult:
                 "changed": self.changed, "extra": self.extra, "ok": self.ok}
 
 
+def verify_export(root: Path) -> VerifyResult:
+    """An export folder re-hashed against its checksums.json (written when it was committed)."""
+    doc = read_json(root / EXPORT_CHECKSUMS, hint="re-export it; the checksums are written with the export")
+    listed = doc.get("files") if isinstance(doc, dict) else None
+    if not isinstance(listed, dict) or not all(isinstance(v, str) for v in listed.values()):
+        raise InputError(f"{root / EXPORT_CHECKSUMS}: malformed (files must map paths to hashes)")
+    result = VerifyResult(root)
+    found = folder_checksums(root)["files"]
+    for rel, digest in sorted(listed.items()):
+        safe_relpath(rel)
+        result.checked += 1
+        if rel not in found:
+            result.missing.append(rel)
+        elif found[rel] != digest:
+            result.changed.append(rel)
+    result.extra = sorted(set(found) - set(listed))
+    return result
+
+
 def verify(version_dir: Path) -> VerifyResult:
     root = Path(version_dir)
+    if not (root / MANIFEST).is_file() and (root / EXPORT_CHECKSUMS).is_file():
+        return verify_export(root)
     manifest = read_manifest(root)
     result = VerifyResult(root)
     listed = {MANIFEST}

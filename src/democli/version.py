@@ -286,6 +286,29 @@ def build_manifest(*, name: str, contract: dict[str, Any], parent: dict[str, str
             "episodes": eps}
 
 
+EXPORT_CHECKSUMS = "checksums.json"  # an export's own manifest: every file's content hash
+
+
+def folder_checksums(root: Path) -> dict[str, Any]:
+    """{"format": 1, "files": {relpath: xxh3_128 hash}} of every regular file below root but the
+    checksums file itself (links are listed by their target text): ``democli verify EXPORT``
+    re-hashes them."""
+    files: dict[str, str] = {}
+    for d, dirs, names in os.walk(root):
+        dirs.sort()
+        rel_d = os.path.relpath(d, root)
+        for name in sorted(names):
+            rel = name if rel_d == "." else f"{rel_d}/{name}"
+            p = os.path.join(d, name)
+            if rel == EXPORT_CHECKSUMS:
+                continue
+            if os.path.islink(p):
+                files[rel] = "link:" + os.readlink(p)
+            elif os.path.isfile(p):
+                files[rel] = file_hash(p)
+    return {"format": FORMAT_VERSION, "files": files}
+
+
 def manifest_digest(manifest: dict[str, Any]) -> str:
     """The manifest's own checksum, over its canonical JSON without the ``digest`` field: verify
     recomputes it, so an edited ``frames`` count or hash in dataset.json is reported, not trusted."""
@@ -732,6 +755,9 @@ class AtomicFolder:
         """fsync the folder and rename it into place (the old OUT renamed back if that fails)."""
         if self._state != "open":
             raise RuntimeError(f"{type(self).__name__} is not open")
+        if self.kind == "export":  # the folders people train on carry their own files' hashes
+            with self._guard():
+                _write_file(self.root / EXPORT_CHECKSUMS, canonical_json(folder_checksums(self.root)))
         self._fsync_tree()
         old = None
         if os.path.lexists(self._abs):
