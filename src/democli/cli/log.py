@@ -11,8 +11,8 @@ from democli.cli.app import app
 
 @app.command()
 def log(version: Path = typer.Argument(..., help="A version folder.")) -> None:
-    """Print the chain of versions back to the raw input, from the manifests alone; exit 1 when
-    a parent is missing or changed since its child was made."""
+    """Print the chain of versions back to the raw input, from the manifests alone."""
+    # exit 1 when a parent is missing or changed since its child was made
     from democli.lineage import format_lineage, lineage
 
     steps = lineage(version)
