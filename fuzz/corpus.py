@@ -77,12 +77,42 @@ def make_corpus(out: Path) -> Path:
     shutil.copy(work / "lerobot" / "meta" / "info.json", out / "lerobot" / "info.json")
     for i, p in enumerate(sorted((work / "lerobot" / "data").rglob("*.parquet"))):
         shutil.copy(p, out / "lerobot" / f"data-{i}.parquet")
+    _hostile_seeds(out, work)
     shutil.copy(raw / "contract.yaml", out / "contract" / "contract.yaml")
     shutil.copy(raw / "contract.yaml", out / "templates" / "contract.yaml")
     shutil.copy(work / "v1" / "dataset.json", out / "manifest" / "dataset.json")
     shutil.copytree(work / "v1", out / "templates" / "version", symlinks=True)
     shutil.rmtree(work)
     return out
+
+
+def _hostile_seeds(out: Path, work: Path) -> None:
+    """Seeds of the attack classes docs/security.md lists, so the fuzzer starts from them:
+    info.json with an allocating template width, a foreign field, an escaping video key, fps
+    that is no rate, deep nesting; a manifest whose episode id leads out of the version."""
+    import json
+
+    info = json.loads((work / "lerobot" / "meta" / "info.json").read_text())
+    video = next((k for k, v in info.get("features", {}).items() if v.get("dtype") == "video"), None)
+    variants = {
+        "wide-template": {**info, "data_path": "data/{file_index:>300000000}.parquet"},
+        "foreign-field": {**info, "data_path": "data/{episode_index.__class__}.parquet"},
+        "escaping-path": {**info, "data_path": "../../{episode_index}.parquet"},
+        "fps-zero": {**info, "fps": 0},
+        "fps-negative": {**info, "fps": -30},
+    }
+    if video is not None:
+        features = dict(info["features"])
+        features["../../x"] = features.pop(video)
+        variants["escaping-video-key"] = {**info, "features": features}
+    for name, doc in variants.items():
+        (out / "lerobot" / f"info-{name}.json").write_text(json.dumps(doc))
+    (out / "lerobot" / "info-fps-nan.json").write_text(json.dumps({**info, "fps": float("nan")}))
+    (out / "lerobot" / "info-nested.json").write_text("{" + '"a":[' * 50_000 + "]" * 50_000 + "}")
+    manifest = json.loads((work / "v1" / "dataset.json").read_text())
+    if manifest.get("episodes"):
+        manifest["episodes"][0]["id"] = "../raw/episode_000000"
+        (out / "manifest" / "dataset-escaping-id.json").write_text(json.dumps(manifest))
 
 
 if __name__ == "__main__":
