@@ -680,3 +680,308 @@ def test_check_template_refuses_fields_widths_and_tricks(template, why):
     with pytest.raises(UnsafePath, match=why.replace("{", r"\{").replace("}", r"\}").replace(".", r"\.")) as exc:
         check_template(template, LEROBOT_FIELDS, what="data_path")
     assert len(str(exc.value)) < 400  # the message never repeats a huge template
+
+
+# -- ids read from a manifest are checked before any filesystem call (docs/security.md) --------
+
+BAD_IDS = ["../raw/episode_000001", "../../../../tmp/planted", "/etc/passwd", "a/b", "..", "x\x00y"]
+
+
+def manifest_with_id(version, bad):
+    manifest = json.loads((version / "dataset.json").read_text())
+    manifest["episodes"][1]["id"] = bad
+    (version / "dataset.json").write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize("bad", BAD_IDS)
+def test_clean_repair_with_an_escaping_id_writes_nothing_anywhere(tmp_path, clean_sample, bad):
+    raw = three_episodes(tmp_path, clean_sample)
+    assert CliRunner().invoke(app, ["validate", str(raw), "-o", str(tmp_path / "v1"), "-j", "0"]).exit_code == 0
+    manifest_with_id(tmp_path / "v1", bad)
+    before = tree_hash(tmp_path)
+    r = CliRunner().invoke(app, ["clean", str(tmp_path / "v1"), "-o", str(tmp_path / "v2"), "-j", "0",
+                                 "--repair", "cast,quaternions,resample,retime,trim-idle"])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"Error: {tmp_path / 'v1' / 'dataset.json'}: unsafe episode id {bad!r:.60}: "
+                               "not a plain name"), r.output
+    assert "Traceback" not in r.output
+    assert tree_hash(tmp_path) == before
+    assert not (tmp_path / "v2").exists() and not os.path.exists("/tmp/planted")
+
+
+@pytest.mark.parametrize("stage", sorted(READING_STAGES))
+def test_every_stage_refuses_an_escaping_id_before_reading(split_version, stage):
+    manifest_with_id(split_version, "../v1/episodes/episode_000001")
+    before = tree_hash(split_version.parent)
+    out = split_version.parent / "out"
+    r = stage_run(stage, split_version, "-o", str(out))
+    assert r.exit_code == 2, r.output
+    assert "unsafe episode id '../v1/episodes/episode_000001'" in r.output
+    assert tree_hash(split_version.parent) == before and not out.exists()
+
+
+def versions_of_every_format(tmp_path, clean_sample):
+    from reader_samples import rlds_folder, robomimic_file
+
+    from democli.synth import make_episode
+
+    yield "canonical", three_episodes(tmp_path, clean_sample)
+    robo = tmp_path / "robo"
+    robo.mkdir()
+    robomimic_file(robo / "demos.hdf5", [make_episode(3, i)[0] for i in range(3)])
+    yield "robomimic", robo
+    yield "rlds", rlds_folder(tmp_path, {"train": 3})[0]
+
+
+def test_an_escaping_id_is_refused_in_a_version_of_every_format(tmp_path, clean_sample):
+    for fmt, raw in versions_of_every_format(tmp_path, clean_sample):
+        v = tmp_path / f"v-{fmt}"
+        r = CliRunner().invoke(app, ["validate", str(raw), "-o", str(v), "-j", "0", "--contract", CONTRACT])
+        assert r.exit_code in (0, 1) and v.is_dir(), (fmt, r.output)
+        manifest_with_id(v, "../" + fmt)
+        before = tree_hash(tmp_path)
+        r = CliRunner().invoke(app, ["clean", str(v), "-o", str(tmp_path / f"c-{fmt}"), "-j", "0"])
+        assert r.exit_code == 2, (fmt, r.output)
+        assert f"unsafe episode id '../{fmt}'" in r.output, (fmt, r.output)
+        assert tree_hash(tmp_path) == before, fmt
+
+
+# -- RLDS metadata: names are plain file-name parts, fields are of their type (docs/security.md) -
+
+RLDS_INFO_ATTACKS = {
+    "absolute name": (lambda i: i.update(name="/etc/toy"),
+                      "dataset name '/etc/toy': not a plain name"),
+    "escaping name": (lambda i: i.update(name="../../toy"),
+                      "dataset name '../../toy': not a plain name"),
+    "escaping split": (lambda i: i["splits"][0].update(name="../train"),
+                       "splits[0].name '../train': not a plain name"),
+    "shardLengths text": (lambda i: i["splits"][0].update(shardLengths="abc"),
+                          "splits[0].shardLengths must be a list of at most 100000 record counts"),
+    "shardLengths of text": (lambda i: i["splits"][0].update(shardLengths=["abc"]),
+                             "splits[0].shardLengths must be a list of whole record counts, not 'abc'"),
+    "shardLengths huge": (lambda i: i["splits"][0].update(shardLengths=["1"] * 100_001),
+                          "splits[0].shardLengths must be a list of at most 100000 record counts"),
+    "splits text": (lambda i: i.update(splits="train"), "splits must be a list"),
+    "split not an object": (lambda i: i.update(splits=[3]), "splits[0] must be an object"),
+    "name a number": (lambda i: i.update(name=5), "name must be text"),
+}
+
+
+@pytest.mark.parametrize("attack", sorted(RLDS_INFO_ATTACKS))
+def test_hostile_rlds_dataset_info_is_exit_2_naming_the_file(tmp_path, attack):
+    from reader_samples import rlds_folder
+
+    edit, message = RLDS_INFO_ATTACKS[attack]
+    folder, _ = rlds_folder(tmp_path, {"train": 2})
+    outside = tmp_path / "toy-train.tfrecord-00000-of-00001"  # what an escaping name would reach
+    shutil.copy(folder / "toy-train.tfrecord-00000-of-00001", outside)
+    info = json.loads((folder / "dataset_info.json").read_text())
+    edit(info)
+    (folder / "dataset_info.json").write_text(json.dumps(info))
+    before = tree_hash(tmp_path)
+    r = CliRunner().invoke(app, ["validate", str(folder), "-o", str(tmp_path / "v1"), "-j", "0"])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"Error: {folder / 'dataset_info.json'}: {message}"), r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit)
+    assert tree_hash(tmp_path) == before and not (tmp_path / "v1").exists()
+
+
+@pytest.mark.parametrize("body, message", [
+    ("[" * 100_000 + "]" * 100_000, "cannot read it: JSON nested too deeply"),
+    (json.dumps({"featuresDict": 3}), "not a TFDS features description (TypeError"),
+    ("\xff\xfe", "cannot read it:"),
+])
+def test_hostile_rlds_features_json_is_exit_2(tmp_path, body, message):
+    from reader_samples import rlds_folder
+
+    folder, _ = rlds_folder(tmp_path, {"train": 2})
+    (folder / "features.json").write_bytes(body.encode("latin-1"))
+    r = CliRunner().invoke(app, ["validate", str(folder), "-j", "0"])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"Error: {folder / 'features.json'}: {message}"), r.output
+
+
+def test_a_fifo_as_rlds_metadata_is_refused_at_once(tmp_path):
+    from reader_samples import rlds_folder
+
+    folder, _ = rlds_folder(tmp_path, {"train": 2})
+    (folder / "features.json").unlink()
+    os.mkfifo(folder / "features.json")
+    r = democli("validate", folder, "-j", "0", "--no-cache")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert f"{folder / 'features.json'}: cannot read it: " in r.stderr
+    assert "a FIFO (named pipe), not a regular file" in r.stderr
+
+
+# -- LeRobot info.json: templates, video names, fps, depth (docs/security.md) ------------------
+
+def lerobot_of(version, tmp_path):
+    """The real v3.0 sample (repaired) or v2.1 sample, copied into tmp_path."""
+    if version == "v3.0":
+        from reader_samples import lerobot_clean
+
+        return lerobot_clean(tmp_path)
+    from camera_samples import dobot_copy
+
+    return dobot_copy(tmp_path, range(2))
+
+
+def set_video_key(info, new):
+    key = next(k for k, v in info["features"].items() if v.get("dtype") == "video")
+    info["features"][new] = info["features"].pop(key)
+
+
+LEROBOT_INFO_ATTACKS = {
+    "wide data_path": (lambda i: i.update(data_path="data/{file_index:>300000000}.parquet"),
+                       "data_path 'data/{file_index:>300000000}.parquet': format {file_index:>300000000} "
+                       "is not allowed"),
+    "field outside": (lambda i: i.update(data_path="data/{episode_index.__class__}.parquet"),
+                      "data_path 'data/{episode_index.__class__}.parquet': field {episode_index.__class__} "
+                      "is not one of"),
+    "wide video_path": (lambda i: i.update(video_path="videos/{video_key:<99}.mp4"),
+                        "video_path 'videos/{video_key:<99}.mp4': format {video_key:<99} is not allowed"),
+    "escaping video feature": (lambda i: set_video_key(i, "../../x"),
+                               "video feature '../../x': not a plain name"),
+    "escaping data_path": (lambda i: i.update(data_path="../../{episode_index}.parquet"),
+                           "data_path '../../{episode_index}.parquet' leads outside the dataset folder"),
+}
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+@pytest.mark.parametrize("attack", sorted(LEROBOT_INFO_ATTACKS))
+def test_hostile_lerobot_info_is_exit_2_with_a_short_message(tmp_path, version, attack):
+    from reader_samples import edit_info
+
+    folder = lerobot_of(version, tmp_path)
+    edit, message = LEROBOT_INFO_ATTACKS[attack]
+    edit_info(folder, edit)
+    before = tree_hash(tmp_path)
+    r = CliRunner().invoke(app, ["validate", str(folder), "-o", str(tmp_path / "v1"), "-j", "0",
+                                 "--contract", CONTRACT])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"Error: {folder / 'meta' / 'info.json'}: {message}"), r.output
+    assert len(r.output) < 1000 and (r.exception is None or isinstance(r.exception, SystemExit))
+    assert tree_hash(tmp_path) == before and not (tmp_path / "v1").exists()
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_lerobot_info_nested_deeply_is_exit_2(tmp_path, version):
+    folder = lerobot_of(version, tmp_path)
+    (folder / "meta" / "info.json").write_text("[" * 100_000 + "]" * 100_000)
+    r = CliRunner().invoke(app, ["validate", str(folder), "-j", "0", "--contract", CONTRACT])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"Error: {folder / 'meta' / 'info.json'}: cannot read LeRobot metadata: "
+                               "JSON nested too deeply"), r.output
+
+
+def test_a_fifo_as_lerobot_info_is_refused_at_once(tmp_path):
+    folder = lerobot_of("v2.1", tmp_path)
+    (folder / "meta" / "info.json").unlink()
+    os.mkfifo(folder / "meta" / "info.json")
+    r = democli("validate", folder, "-j", "0", "--no-cache", "--contract", CONTRACT, "--input-format", "lerobot")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.startswith(f"Error: {folder / 'meta' / 'info.json'}: cannot read LeRobot metadata: "
+                               f"{folder / 'meta' / 'info.json'}: a FIFO (named pipe), not a regular file"), r.stderr
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+@pytest.mark.parametrize("fps, shown", [(0, "0"), (-30, "-30"), (float("nan"), "nan"), (float("inf"), "inf")])
+def test_lerobot_fps_that_is_no_rate_is_f216(tmp_path, version, fps, shown):
+    from reader_samples import edit_info
+
+    folder = lerobot_of(version, tmp_path)
+    edit_info(folder, lambda info: info.update(fps=fps))
+    report = validate(folder, contract=CONTRACT, select=("F2",), run=run_opts()).report
+    f216 = [f["message"] for f in report["findings"] if f["code"] == "F216"]
+    assert f216 == [f"info.json declares fps {shown}; a frame rate is a finite number above 0 "
+                    "(the recording's control rate, e.g. 30)"]
+
+
+# -- the environment failing a write is a run error, never a finding (docs/security.md) -------
+
+@pytest.fixture
+def full_tmpfs(tmp_path):
+    """A 1 MB tmpfs, mounted for the test and unmounted whatever happens."""
+    import subprocess
+
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or 'not root'})")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=True)
+
+
+def fill(mnt, leave_kb=0):
+    """Fill the tmpfs, leaving about leave_kb free."""
+    fd = os.open(mnt / "fill", os.O_WRONLY | os.O_CREAT, 0o644)
+    try:
+        while os.write(fd, b"\0" * 4096):
+            pass
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    if leave_kb:
+        os.truncate(mnt / "fill", max(0, os.path.getsize(mnt / "fill") - leave_kb * 1024))
+
+
+@pytest.fixture
+def v1_of_three(tmp_path, clean_sample):
+    from democli.synth import write_one
+
+    raw = three_episodes(tmp_path, clean_sample)
+    write_one(raw, 3, 1, "quaternion_scale")  # so clean --repair writes a repaired episode
+    assert CliRunner().invoke(app, ["validate", str(raw), "-o", str(tmp_path / "v1"), "-j", "0"]).exit_code == 0
+    return tmp_path / "v1"
+
+
+DISK_FULL_RUNS = {
+    "validate -o": lambda v1, mnt: ["validate", v1.parent / "raw", "-o", mnt / "out"],
+    "clean --repair": lambda v1, mnt: ["clean", v1, "--repair", "quaternions", "-o", mnt / "out"],
+    "export": lambda v1, mnt: ["export", v1, "--to", "lerobot", "-o", mnt / "out"],
+    "report -o": lambda v1, mnt: ["report", v1, "-o", mnt / "out.html"],
+    "--report-file": lambda v1, mnt: ["validate", v1, "--report-file", mnt / "out"],
+}
+
+
+@pytest.mark.parametrize("run", sorted(DISK_FULL_RUNS))
+def test_a_full_disk_is_exit_2_and_leaves_nothing(full_tmpfs, v1_of_three, run):
+    fill(full_tmpfs)
+    before = tree_hash(v1_of_three.parent / "raw"), tree_hash(v1_of_three)
+    r = democli(*DISK_FULL_RUNS[run](v1_of_three, full_tmpfs), "-j", "0")
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.endswith(": No space left on device\n  free some space on that filesystem, or choose "
+                             "another -o\n"), r.stderr
+    assert r.stderr.startswith(f"Error: cannot write {full_tmpfs}/"), r.stderr
+    assert "internal error" not in r.stderr and "Traceback" not in r.stderr
+    assert os.listdir(full_tmpfs) == ["fill"]  # no OUT, no 0-byte lock, no temp folder
+    assert (tree_hash(v1_of_three.parent / "raw"), tree_hash(v1_of_three)) == before
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_a_disk_filling_during_clean_repair_drops_no_episode(full_tmpfs, v1_of_three, workers):
+    fill(full_tmpfs, leave_kb=200)  # room for the lock and links, not for the repaired episode
+    r = democli("clean", v1_of_three, "--repair", "quaternions", "-o", full_tmpfs / "out", "-j", workers)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.endswith(f"Error: cannot write {full_tmpfs / 'out'}: No space left on device\n"
+                             "  free some space on that filesystem, or choose another -o\n"), r.stderr
+    assert "F106" not in r.stdout + r.stderr
+    assert os.listdir(full_tmpfs) == ["fill"]
+
+
+@pytest.mark.parametrize("out, message", [
+    ("x" * 250, "the name is too long (250 bytes;"),
+    ("/proc/x", "No such file or directory\n  /proc cannot hold democli's files; choose another -o"),
+])
+def test_an_out_that_cannot_be_created_is_exit_2(tmp_path, clean_sample, out, message):
+    raw = three_episodes(tmp_path, clean_sample)
+    for argv in (["validate", raw, "-o", out], ["validate", raw, "--report-file", out]):
+        r = democli(*argv, "-j", "0", cwd=tmp_path)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.startswith("Error: cannot write ") and message in r.stderr, r.stderr
+        assert "internal error" not in r.stderr
+    assert sorted(os.listdir(tmp_path)) == ["raw"]

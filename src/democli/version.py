@@ -45,7 +45,32 @@ _NO_HARDLINK = {errno.EXDEV, errno.EPERM, errno.EMLINK, errno.EOPNOTSUPP, errno.
                 errno.ENOSYS}
 # The environment, not democli, is at fault: the user gets a message, not a traceback.
 _WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS,
-                 errno.EFBIG, errno.EIO}
+                 errno.EFBIG, errno.EIO, errno.ENAMETOOLONG}
+# Creating the lock beside OUT is the first write of every output: there these also mean the
+# place cannot hold democli's files (-o /proc/x: ENOENT for a folder that exists).
+_PLACE_ERRNOS = _WRITE_ERRNOS | {errno.ENOENT, errno.ENOTDIR, errno.EINVAL, errno.EOPNOTSUPP,
+                                 errno.EMLINK, errno.ENXIO, errno.ENODEV}
+
+
+def write_error(e: OSError, out: Path, where: PathLike | None = None) -> WriteError:
+    """The run error for an OSError met writing the output ``out`` (at ``where``): exit 2 with
+    what to do, never an "internal error" and never a finding about an episode."""
+    out = Path(out)
+    where = out if where is None else where
+    if e.errno == errno.ENAMETOOLONG:
+        return WriteError(f"cannot write {out}: the name is too long ({len(os.fsencode(out.name))} bytes; "
+                          "democli writes a lock and a temporary beside it that add up to 20)",
+                          hint="choose a shorter -o (a file name of at most 230 bytes)")
+    hint = {errno.ENOSPC: "free some space on that filesystem, or choose another -o",
+            errno.EDQUOT: "your disk quota is used up; free some space, or choose another -o",
+            errno.EROFS: "that filesystem is read-only; choose another -o",
+            errno.EIO: "the device reported an input/output error; check it, or choose another -o",
+            }.get(e.errno or 0, f"check the permissions of {out.parent}, or choose another -o")
+    if e.errno not in _WRITE_ERRNOS:
+        hint = f"{out.parent} cannot hold democli's files; choose another -o"
+    # os.strerror, not e.strerror: h5py puts its whole error stack (with our temporary
+    # path and a timestamp) in strerror.
+    return WriteError(f"cannot write {where}: {os.strerror(e.errno or 0)}", hint=hint)
 _NOT_SIDECARS = ("episodes", "sources")
 _FORCE_HINT = "pass --force to replace it, or choose another -o"
 
@@ -123,6 +148,18 @@ def safe_relpath(s: str) -> str:
     if any(part in ("", ".", "..") for part in s.split("/")):
         raise InputError(f"unsafe path {s!r}: empty, '.' or '..' component")
     return s
+
+
+def safe_id(s: Any) -> str:
+    """s itself when it is an episode id safe as one file name (DESIGN §3): non-empty text of at
+    most 255 bytes with no '/', '\\' or NUL, not '.' or '..'. Checked on every id read from a
+    manifest before anything builds a path from it (clean writes ``episodes/ID.h5``)."""
+    from democli.safepath import UnsafePath, check_component
+
+    try:
+        return check_component(s, what="episode id")
+    except UnsafePath as e:
+        raise InputError(f"unsafe {e.message}") from None
 
 
 def _check_parent_path(s: Any) -> None:
@@ -227,6 +264,7 @@ def build_manifest(*, name: str, contract: dict[str, Any], parent: dict[str, str
             raise InputError(f"two episodes with id {ep['id']!r}",
                              hint="episode ids must be unique within a version (DESIGN §3)")
         seen.add(ep["id"])
+        safe_id(ep["id"])
         src = ep["source"]
         safe_relpath(src["path"])
         # An entry already in the manifest's shape is kept, not copied: at 5,000 episodes each
@@ -246,6 +284,36 @@ def build_manifest(*, name: str, contract: dict[str, Any], parent: dict[str, str
             "stage": {k: stage[k] for k in ("command", "options", "democli")},
             "sidecars": {safe_relpath(k): v for k, v in sorted(sidecars.items())},
             "episodes": eps}
+
+
+EXPORT_CHECKSUMS = "checksums.json"  # an export's own manifest: every file's content hash
+
+
+def folder_checksums(root: Path) -> dict[str, Any]:
+    """{"format": 1, "files": {relpath: xxh3_128 hash}} of every regular file below root but the
+    checksums file itself (links are listed by their target text): ``democli verify EXPORT``
+    re-hashes them."""
+    files: dict[str, str] = {}
+    for d, dirs, names in os.walk(root):
+        dirs.sort()
+        rel_d = os.path.relpath(d, root)
+        for name in sorted(names):
+            rel = name if rel_d == "." else f"{rel_d}/{name}"
+            p = os.path.join(d, name)
+            if rel == EXPORT_CHECKSUMS:
+                continue
+            if os.path.islink(p):
+                files[rel] = "link:" + os.readlink(p)
+            elif os.path.isfile(p):
+                files[rel] = file_hash(p)
+    return {"format": FORMAT_VERSION, "files": files}
+
+
+def manifest_digest(manifest: dict[str, Any]) -> str:
+    """The manifest's own checksum, over its canonical JSON without the ``digest`` field: verify
+    recomputes it, so an edited ``frames`` count or hash in dataset.json is reported, not trusted."""
+    body = {k: v for k, v in manifest.items() if k != "digest"}
+    return "sha256:" + hashlib.sha256(canonical_json(body)).hexdigest()
 
 
 def is_version(path: PathLike) -> bool:
@@ -268,6 +336,7 @@ def read_manifest(version_dir: Path) -> dict[str, Any]:
     try:
         _check_shape(m)
         for ep in m["episodes"]:
+            safe_id(ep["id"])
             safe_relpath(ep["source"]["path"])
         for rel in m["sidecars"]:
             safe_relpath(rel)
@@ -291,6 +360,7 @@ def _check_shape(m: dict[str, Any]) -> None:
         return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
     need(isinstance(m.get("name"), str), "name", "a string")
+    need(m.get("digest") is None or isinstance(m["digest"], str), "digest", "a string")
     need(isinstance(m.get("episodes"), list), "episodes", "a list")
     need(isinstance(m.get("sidecars"), dict), "sidecars", "an object")
     need(isinstance(m.get("stage"), dict), "stage", "an object")
@@ -412,11 +482,21 @@ class OutputLock:
         return (st.st_dev, st.st_ino) == (mine.st_dev, mine.st_ino)
 
     def acquire(self) -> None:
+        try:
+            self._acquire()
+        except OSError as e:
+            if e.errno not in _PLACE_ERRNOS:
+                raise
+            raise write_error(e, self.shown, self.path) from None
+
+    def _acquire(self) -> None:
         me = {"pid": os.getpid(), "host": socket.gethostname()}
         for _ in range(100):
+            created = True
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
             except FileExistsError:
+                created = False
                 try:
                     fd = os.open(self.path, os.O_RDWR | os.O_NOFOLLOW)
                 except FileNotFoundError:
@@ -427,6 +507,10 @@ class OutputLock:
                     _held_locks.add(fd)
                     return
             except BaseException:
+                # A lock we created and could not write (disk full) is not left behind empty.
+                if created and self._same_inode(fd):
+                    with contextlib.suppress(OSError):
+                        os.unlink(self.path)
                 os.close(fd)
                 raise
             os.close(fd)
@@ -488,6 +572,17 @@ def atomic_file(path: Path, *, force: bool = True) -> Iterator[Path]:
     ``path`` is refused."""
     path = Path(path)
     absolute = Path(os.path.abspath(path))
+    try:
+        with _atomic_file(path, absolute, force) as tmp:
+            yield tmp
+    except OSError as e:
+        if e.errno not in _WRITE_ERRNOS:
+            raise
+        raise write_error(e, path) from e
+
+
+@contextlib.contextmanager
+def _atomic_file(path: Path, absolute: Path, force: bool) -> Iterator[Path]:
     absolute.parent.mkdir(parents=True, exist_ok=True)
     with OutputLock(absolute, shown=path):
         if not force and os.path.lexists(absolute):
@@ -588,15 +683,9 @@ class AtomicFolder:
         where = path if path is not None else (e.filename or self.out)
         try:  # name the place the user asked for, not our temporary folder
             where = self.out / Path(where).relative_to(self.root)
-        except ValueError:
+        except (ValueError, TypeError):
             pass
-        hint = {errno.ENOSPC: "free some space on that filesystem, or choose another -o",
-                errno.EDQUOT: "your disk quota is used up; free some space, or choose another -o",
-                errno.EROFS: "that filesystem is read-only; choose another -o",
-                }.get(e.errno or 0, f"check the permissions of {self.out.parent}, or choose another -o")
-        # os.strerror, not e.strerror: h5py puts its whole error stack (with our temporary
-        # path and a timestamp) in strerror.
-        return WriteError(f"cannot write {where}: {os.strerror(e.errno or 0)}", hint=hint)
+        return write_error(e, self.out, where)
 
     @contextlib.contextmanager
     def _guard(self, path: PathLike | None = None) -> Iterator[None]:
@@ -666,6 +755,9 @@ class AtomicFolder:
         """fsync the folder and rename it into place (the old OUT renamed back if that fails)."""
         if self._state != "open":
             raise RuntimeError(f"{type(self).__name__} is not open")
+        if self.kind == "export":  # the folders people train on carry their own files' hashes
+            with self._guard():
+                _write_file(self.root / EXPORT_CHECKSUMS, canonical_json(folder_checksums(self.root)))
         self._fsync_tree()
         old = None
         if os.path.lexists(self._abs):
@@ -725,5 +817,7 @@ class VersionWriter(AtomicFolder):
         self._discover_sidecars({ep["source"]["path"] for ep in manifest.get("episodes", [])
                                  if ep["source"].get("locator") is None})
         manifest["sidecars"] = {rel: sha256_file(self.root / rel) for rel in sorted(self._sidecars)}
+        manifest.pop("digest", None)
+        manifest["digest"] = manifest_digest(manifest)
         self.write_json(MANIFEST, manifest)
         super().commit()

@@ -20,7 +20,8 @@ from multiprocessing.connection import wait
 from typing import Any, Callable, Iterator, Sequence
 
 from democli.executors.base import (
-    Executor, Failure, Limits, WorkerStartError, describe_exception, memory_failure,
+    Executor, Failure, Limits, WorkerStartError, describe_exception, environment_errors, item_failure,
+    memory_failure,
 )
 
 _PROTOCOL = pickle.HIGHEST_PROTOCOL
@@ -97,7 +98,7 @@ def _worker_main(conn: Any, parent_pid: int, memory_mb: int | None) -> None:
         except MemoryError:
             result = memory_failure(memory_mb)
         except Exception as exc:
-            result = Failure("error", describe_exception(exc))
+            result = item_failure(exc)
         try:
             payload = pickle.dumps(result, _PROTOCOL)
         except MemoryError:
@@ -120,12 +121,28 @@ def _describe_exit(exitcode: int | None) -> str:
     return f"worker exited with code {exitcode}"
 
 
+def _start_ignoring_sigint(proc: Any) -> None:
+    """Start proc with SIGINT ignored from its first instruction: an ignored signal stays ignored
+    across exec, so a Ctrl-C while the worker is still importing prints no KeyboardInterrupt
+    traceback; the parent alone decides (it kills its workers and says it was interrupted)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        proc.start()
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        proc.start()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 class _Worker:
     def __init__(self, ctx: Any, setup: bytes, memory_mb: int | None):
         self.conn, child_conn = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, name="democli-worker", daemon=True,
                                 args=(child_conn, os.getpid(), memory_mb))
-        self.proc.start()
+        _start_ignoring_sigint(self.proc)
         child_conn.close()  # so our end sees EOF when the worker dies
         self.queue: deque[int] = deque()  # items sent, in order: the head is running
         self.deadline: float | None = None  # the head's
@@ -155,7 +172,7 @@ class LocalExecutor(Executor):
     def map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
             context: Any = None) -> Iterator[tuple[int, Any]]:
         # Pickled here, not in the generator, so an unpicklable context fails at the call.
-        return self._run(pickle.dumps((fn, context), _PROTOCOL), items)
+        return environment_errors(self._run(pickle.dumps((fn, context), _PROTOCOL), items))
 
     def close(self) -> None:
         """Stop idle workers and kill any a map left behind."""
