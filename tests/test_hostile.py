@@ -400,7 +400,7 @@ def test_a_chunk_bomb_is_an_f_finding(tmp_path, clean_sample):
 HANG_GUARD_S = 300  # a hang guard only: a run that finishes at all proves nothing blocked on the FIFO
 
 
-def democli(*argv, cwd=None):
+def democli(*argv, cwd=None, env=None):
     """democli in its own process, so a regression that blocks on a FIFO fails the test instead
     of hanging the suite."""
     import subprocess
@@ -410,7 +410,7 @@ def democli(*argv, cwd=None):
     import democli as pkg
 
     src = str(Path(pkg.__file__).resolve().parents[1])
-    env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    env = {**os.environ, **(env or {}), "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
     return subprocess.run([sys.executable, "-m", "democli", *map(str, argv)], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=HANG_GUARD_S, check=False)
 
@@ -488,10 +488,14 @@ def findings_of(r):
     return [(f["code"], f["episode"], f["message"]) for f in json.loads(r.stdout)["findings"]]
 
 
-def test_a_fifo_named_like_an_episode_is_f101_not_a_hang(tmp_path, clean_sample):
+@pytest.mark.parametrize("cache", ["--no-cache", "cached"])
+def test_a_fifo_named_like_an_episode_is_f101_not_a_hang(tmp_path, clean_sample, cache):
+    """Also with the result cache on, whose key hashes each episode file before it is opened."""
     raw = three_episodes(tmp_path, clean_sample)
     os.mkfifo(raw / "episode_000003.h5")
-    r = democli("validate", raw, "-j", "1", "--no-cache", "--report-format", "json")
+    flags = ["--no-cache"] if cache == "--no-cache" else []
+    env = {"XDG_CACHE_HOME": str(tmp_path / "cache")}
+    r = democli("validate", raw, "-j", "1", *flags, "--report-format", "json", env=env)
     message = (f"cannot open episode_000003.h5: {raw}/episode_000003.h5: a FIFO (named pipe), not a regular "
                "file; democli reads only regular files")
     assert findings_of(r) == [("F101", "episode_000003", message)]

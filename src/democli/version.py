@@ -122,7 +122,10 @@ def _stream(path: PathLike, h: Any) -> None:
     # A reused buffer: reading into fresh bytes objects costs more than hashing them.
     buf = bytearray(_BLOCK)
     view = memoryview(buf)
-    with open(path, "rb", buffering=0) as f:
+    from democli.safepath import open_regular
+
+    # Regular files only: a FIFO named like an episode would block the hash for ever.
+    with os.fdopen(open_regular(path, follow_symlinks=True), "rb", buffering=0) as f:
         while n := f.readinto(buf):
             h.update(view[:n])
 

@@ -15,6 +15,7 @@ from democli.cache import ResultCache
 from democli.checks import REGISTRY, EpisodeView, Finding, Selection, finish_dataset, merge_partials, run_rules
 from democli.checks.base import SEVERITY_ORDER
 from democli.checks.format_level import format_findings
+from democli.errors import InputError
 from democli.contract import Contract
 from democli.report import episode_counts
 from democli.formats import READERS, open_episode, open_unit
@@ -59,7 +60,12 @@ def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = N
         ident = (str(path), st.st_size, st.st_mtime_ns, st.st_ino, st.st_dev)
         digest = _FILE_DIGESTS.get(ident) if ref.locator is not None else None
         if digest is None:
-            digest = cache.file_hash(path, file_hash)
+            try:
+                digest = cache.file_hash(path, file_hash)
+            except InputError as exc:  # not a regular file (a FIFO, a device): the episode's F101
+                if opened is not None:
+                    opened.close()
+                return failure_result(ref, "F101", f"cannot open {ref.path}: {_reason(exc)}", digest=None, size=size)
             if ref.locator is not None:
                 _FILE_DIGESTS.clear()
                 _FILE_DIGESTS[ident] = digest
