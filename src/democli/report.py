@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from typing import Any
 from xml.sax.saxutils import quoteattr
 
@@ -40,6 +41,29 @@ def summary_line(report: dict[str, Any]) -> str:
     c = report["contract"]
     return (f"{report['stage']}: {e['checked']} episodes checked, {counts_text(e)} "
             f"(contract {c['name']} {c['version']})")
+
+
+# The contract's top-level keys a rule's threshold can live under (DESIGN §4).
+_CONTRACT_FIELD = re.compile(r"``((?:quality|timestamps|coverage|metadata|split|normalize|export)(?:\.[a-z_]+)+"
+                             r"|control_hz|duration_s)``")
+
+
+def explain_rule(rule) -> str:
+    """``democli rules CODE``: the rule's docstring (what, why, its example) and, generated where
+    the docstring has none, the contract fields that set its thresholds, an example pointer and
+    how to silence it or change its severity."""
+    from democli.checks.base import plain
+
+    doc = rule.doc
+    out = [f"{rule.code} {rule.name} (default severity {rule.severity}, {rule.scope} rule)", "", plain(doc), ""]
+    fields = list(dict.fromkeys(_CONTRACT_FIELD.findall(doc)))
+    out.append("Thresholds: " + (", ".join(f"contract {f}" for f in fields) if fields
+                                 else "none; the rule has no setting in the contract") + ".")
+    if "Bad:" not in doc:
+        out.append(f"Example: tests/rules/{rule.code}.py holds an episode that fails this rule and one that passes.")
+    out += ["Silence: in the contract, rules: {%s: off} (or another severity: error, warning, info);" % rule.code,
+            f"  for one run, --ignore {rule.code} (or --select to keep only some codes).", ""]
+    return "\n".join(out)
 
 
 def render_json(report: dict[str, Any]) -> str:

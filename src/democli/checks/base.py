@@ -62,7 +62,8 @@ class Rule:
 
     @property
     def summary(self) -> str:
-        return self.doc.split("\n", 1)[0]
+        """The docstring's first paragraph on one line, without the ````code```` markup."""
+        return plain(" ".join(self.doc.split("\n\n", 1)[0].split()))
 
     @property
     def doc(self) -> str:
@@ -73,6 +74,11 @@ class Rule:
         """This rule's finding (DESIGN §5's keys) at its registered severity; the stage's
         Selection then applies the contract's ``rules:`` and --select/--ignore."""
         return Finding(self.code, self.severity, episode, key, frames, message).to_dict()
+
+
+def plain(text: str) -> str:
+    """Text without reStructuredText's ````code```` markup (for terminals and tables)."""
+    return text.replace("``", "")
 
 
 REGISTRY: dict[str, Rule] = {}

@@ -14,7 +14,8 @@ from democli.cli.app import app
 def rules(code: Optional[str] = typer.Argument(None, help="One rule's code (V101): print its whole documentation."),
           fmt: str = typer.Option("table", "--format", help="table | json | markdown")) -> None:
     """List every rule: code, name, default severity and what it checks; with CODE, that rule's
-    documentation with its bad / good example."""
+    documentation: what and why, the contract fields that set its thresholds, a bad / good
+    example and how to silence it."""
     import json
 
     from democli.checks import REGISTRY
@@ -25,7 +26,9 @@ def rules(code: Optional[str] = typer.Argument(None, help="One rule's code (V101
         rule = REGISTRY.get(code.strip().upper())
         if rule is None:
             raise UsageError(f"no rule {code}", hint="democli rules lists the codes")
-        typer.echo(f"{rule.code} {rule.name} ({rule.severity}, {rule.scope})\n\n{rule.doc}")
+        from democli.report import explain_rule
+
+        typer.echo(explain_rule(rule), nl=False)
         return
     rows = [(r.code, r.name, r.severity, r.summary, r.doc) for _, r in sorted(REGISTRY.items())]
     if fmt == "json":
