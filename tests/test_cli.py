@@ -102,7 +102,7 @@ def test_report_formats(tmp_path, faulty_sample):
     assert int(suite.get("failures")) == report["episodes"]["with_errors"]
     r = invoke("validate", faulty_sample, "--report-format", "github")
     lines = r.stdout.splitlines()
-    assert all(line.startswith(("::error title=", "::warning title=", "::notice title=")) for line in lines[:-1])
+    assert all(line.startswith(("::error file=", "::warning file=", "::notice file=")) for line in lines[:-1])
     assert len(lines) - 1 == len(report["findings"])
     target = tmp_path / "report.xml"
     r = invoke("validate", faulty_sample, "--report-format", "junit", "--report-file", target)
@@ -113,7 +113,7 @@ def test_report_formats(tmp_path, faulty_sample):
 def test_bad_option_values(clean_sample):
     r = invoke("validate", clean_sample, "--report-format", "yaml")
     assert r.exit_code == 2
-    assert r.output == "Error: --report-format must be one of table, json, junit, github; got 'yaml'\n"
+    assert r.output == "Error: --report-format must be one of lines, table, json, junit, github; got 'yaml'\n"
     r = invoke("validate", clean_sample, "--select", "X9")
     assert r.exit_code == 2
     assert r.output.startswith("Error: --select: 'X9' is not a rule code or prefix")

@@ -57,3 +57,166 @@ def test_rules_unknown_code():
     r = invoke("rules", "V199")
     assert r.exit_code == 2
     assert r.output == "Error: no rule V199\n  democli rules lists the codes\n"
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def small_faulty(tmp_path_factory):
+    """12 synthetic episodes with injected faults (seed 11): nine findings with known text."""
+    from democli.synth import synthesize
+
+    out = tmp_path_factory.mktemp("small") / "raw"
+    synthesize(out, episodes=12, seed=11, faults="all", workers=1)
+    return out
+
+
+LINES = [
+    "{p}/episode_000001.h5:episode_000001:41-42 T102 gap of 0.299 s (3.0 periods; limit 2) at frames 41-42",
+    "{p}/episode_000002.h5:episode_000002:48-54 T105 capture time of image_wrist is up to 47.4 ms off the "
+    "control tick at frames 48-54 (limit 15 ms)",
+    "{p}/episode_000003.h5:episode_000003:- M101 metadata is not valid JSON: Expecting property name enclosed "
+    "in double quotes: line 1 column 2 (char 1)",
+    "{p}/episode_000004.h5:episode_000004:64-66 V101 18 NaN values in actions/delta_ee at frames 64-66",
+    "{p}/episode_000005.h5:episode_000005:120-124 V105 quaternion norm of observations/ee_pose off 1 by up to "
+    "0.5 at frames 120-124",
+    "{p}/episode_000008.h5:episode_000008:- T108 the control rate is 30.08 Hz; the contract says 10 Hz",
+    "{p}/episode_000009.h5:episode_000009:24-28 V102 values outside [-3.2, 3.2] in observations/joint_positions "
+    "at frames 24-28 (dimension 2; largest magnitude 3.5)",
+    "{p}/episode_000010.h5:episode_000010:- F104 actions/gripper has 147 frames, the episode has 148",
+    "{p}/episode_000011.h5:episode_000011:- S103 observations/joint_positions is float64, the contract says float32",
+]
+SUMMARY = ("validate: 12 episodes checked, 6 with errors, 3 with warnings, 9 findings "
+           "(contract tabletop-pick-place 1.0.0)\n")
+
+
+def test_findings_are_lines_by_default(small_faulty):
+    r = invoke("validate", small_faulty, "-j", "0")
+    assert r.exit_code == 1
+    assert r.stdout == "\n".join(LINES).format(p=small_faulty.as_posix()) + "\n" + SUMMARY
+
+
+def test_statistics_counts_per_code(small_faulty):
+    r = invoke("validate", small_faulty, "-j", "0", "--statistics", "--select", "V,T")
+    assert r.stdout == ("1  T102  warning  time.gap\n"
+                        "1  T105  warning  time.capture_skew\n"
+                        "1  T108  warning  time.control_rate\n"
+                        "1  V101  error    values.nan_inf\n"
+                        "1  V102  error    values.out_of_range\n"
+                        "1  V105  error    values.quaternion_invalid\n"
+                        "validate: 12 episodes checked, 3 with errors, 3 with warnings, 6 findings "
+                        "(contract tabletop-pick-place 1.0.0)\n")
+
+
+def test_lines_of_a_version_name_its_episode_files(small_faulty, tmp_path):
+    v1 = tmp_path / "v1"
+    assert invoke("validate", small_faulty, "-o", v1, "-j", "0", "--report-file", tmp_path / "r.txt").exit_code == 0
+    r = invoke("clean", v1, "-j", "0", "--select", "V101", "--fail-on", "none")
+    assert r.stdout.splitlines()[0].startswith(f"{v1.as_posix()}/episodes/episode_000004.h5:episode_000004:")
+
+
+def test_table_off_a_terminal_is_plain_aligned_text(small_faulty, tmp_path):
+    target = tmp_path / "r.txt"
+    r = invoke("validate", small_faulty, "-j", "0", "--report-format", "table", "--report-file", target)
+    assert r.stdout == SUMMARY
+    text = target.read_text()
+    assert not any(ch in text for ch in "┃━│─┏┡╇")
+    lines = text.splitlines()
+    assert lines[:3] == ["Findings by rule", "code  severity  findings  episodes", "F104  error     1         1"]
+    long = next(line for line in lines if line.startswith("V102  episode_"))  # never wrapped, aligned
+    assert long.endswith("at frames 24-28 (dimension 2; largest magnitude 3.5)")
+    header = next(line for line in lines if line.startswith("code  episode"))
+    assert long.index("observations/joint_positions") == header.index("key")
+    # a pipe gets the same plain text as the file
+    assert invoke("validate", small_faulty, "-j", "0", "--report-format", "table").stdout == text
+    assert text.endswith(SUMMARY)
+
+
+def test_github_annotations_attach_to_the_episode_file(small_faulty):
+    r = invoke("validate", small_faulty, "-j", "0", "--report-format", "github", "--select", "V101")
+    p = small_faulty.as_posix().replace(":", "%3A").replace(",", "%2C")
+    assert r.stdout.splitlines()[0] == (f"::error file={p}/episode_000004.h5,title=V101::episode_000004 "
+                                        "actions/delta_ee frames 64-66: 18 NaN values in actions/delta_ee at "
+                                        "frames 64-66")
+
+
+# Top-level keys of each stage's JSON report at schema 1: a change here needs REPORT_SCHEMA bumped.
+REPORT_KEYS = {
+    "validate": {"schema", "democli", "stage", "contract", "input_format", "episodes", "counts", "findings"},
+    "clean": {"schema", "democli", "stage", "contract", "episodes", "counts", "findings", "checks", "clock",
+              "dataset_errors", "drop_on", "removed", "repair", "repaired"},
+}
+
+
+def test_json_reports_carry_the_schema_and_its_shape_is_pinned(small_faulty, tmp_path):
+    import json
+
+    from democli.report import REPORT_SCHEMA
+
+    v1 = tmp_path / "v1"
+    assert invoke("validate", small_faulty, "-o", v1, "-j", "0", "--report-file", tmp_path / "r.txt").exit_code == 0
+    assert invoke("clean", v1, "-o", tmp_path / "v2", "-j", "0", "--report-file", tmp_path / "r2.txt").exit_code == 0
+    for stage, folder in (("validate", v1), ("clean", tmp_path / "v2")):
+        report = json.loads((folder / "reports" / f"{stage}.json").read_text())
+        assert report["schema"] == REPORT_SCHEMA == 1
+        assert set(report) == REPORT_KEYS[stage], f"{stage}'s report changed shape: bump REPORT_SCHEMA"
+    removed = json.loads((tmp_path / "v2" / "removed.json").read_text())
+    assert removed["schema"] == 1 and removed["stage"] == "clean" and len(removed["removed"]) == 6
+
+
+def test_episode_listing_and_nearest_ids(small_faulty, tmp_path):
+    v1, v2 = tmp_path / "v1", tmp_path / "v2"
+    invoke("validate", small_faulty, "-o", v1, "-j", "0", "--report-file", tmp_path / "r.txt")
+    invoke("clean", v1, "-o", v2, "-j", "0", "--report-file", tmp_path / "r2.txt")
+    r = invoke("info", v2, "--episodes")
+    assert r.exit_code == 0
+    lines = r.output.splitlines()
+    assert lines[0] == "id              frames  duration_s  task         operator  success  split"
+    assert lines[1] == "episode_000000  88      8.697       pick_mug     op1       true     -"
+    assert [line.split()[0] for line in lines[1:]] == ["episode_000000", "episode_000001", "episode_000002",
+                                                       "episode_000006", "episode_000007", "episode_000008"]
+    assert invoke("show", v2, "--list").output == r.output
+    r = invoke("show", v2, "episode_000004")  # clean removed it (NaN actions)
+    assert r.exit_code == 2
+    assert r.output == (f"Error: {v2} has no episode 'episode_000004'; nearest: episode_000002, episode_000006, "
+                        "episode_000001\n"
+                        f"  democli show {v2} --list lists its episodes; democli diff OLDER {v2} says which stage "
+                        "removed one and why\n")
+    r = invoke("info", small_faulty, "--episodes")
+    assert r.exit_code == 2 and r.output.startswith(f"Error: {small_faulty} is not a version folder")
+
+
+def test_workers_below_zero_refused(small_faulty):
+    r = invoke("validate", small_faulty, "--workers", "-3")
+    assert r.exit_code == 2
+    assert r.output == "Error: --workers must be 0 (in-process) or more; got -3\n"
+
+
+def test_a_report_without_contract_says_so():
+    from democli.report import summary_line
+
+    report = {"stage": "dedup", "contract": {"name": "(none)", "version": "-", "sha256": None},
+              "episodes": {"checked": 4, "with_errors": 0, "with_warnings": 1}, "findings": [{}]}
+    assert summary_line(report) == "dedup: 4 episodes checked, 0 with errors, 1 with warnings, 1 finding (no contract)"
+
+
+def test_every_help_ends_with_exit_codes_and_commands_come_in_pipeline_order():
+    from democli.cli.reference import commands
+
+    for args in commands():
+        out = runner.invoke(app, args + ["--help"], env={"COLUMNS": "100"}).output
+        assert "\n  Exit codes:\n    0  " in out, args
+        tail = out.split("\n  Exit codes:\n", 1)[1]
+        assert "usage or input error" in tail, args
+    out = invoke("clean", "--help").output
+    assert out.endswith("  Exit codes:\n    0  done (with -o: OUT is complete, whatever was found)\n"
+                        "    1  without -o: a finding reached --fail-on\n    2  usage or input error\n\n"
+                        "  Examples:\n    democli clean build/01-validate -o build/02-clean\n"
+                        "    democli clean build/01-validate --statistics\n")
+    assert "--report-format lines|table|json|junit|github" in out
+    listed = [line.split()[0] for line in invoke("--help").output.split("Commands:\n", 1)[1].splitlines()
+              if line.startswith("  ") and not line.startswith("   ")]
+    stages = ["validate", "clean", "dedup", "filter", "split", "normalize", "export"]
+    assert [n for n in listed if n in stages] == stages and listed[:len(stages)] == stages
+    assert "--install-completion" in invoke("--help").output

@@ -67,7 +67,7 @@ def test_github_workflow_commands_fail_a_bad_batch_and_pass_a_good_one(tmp_path,
         assert all(c in (0, 1) for c in codes), [r.stderr for r in results]
         assert (1 in codes) == expect_failure, codes
         annotations = results[0].stdout
-        assert ("::error title=" in annotations) == expect_failure
+        assert ("::error file=" in annotations) == expect_failure
         assert (work / "democli.xml").is_file()
 
 

@@ -124,14 +124,18 @@ def test_histograms_count_every_frame_and_call_out_clipping(chain, built):
     assert doc["workspace"]["frames"] == frames
     for p in doc["workspace"]["projections"].values():
         assert sum(map(sum, p["counts"])) == frames
-    # the clipped episodes V103 found are the ones the histogram calls saturated
+    # the clipped episodes V103 found are the ones the histogram counts; the dimension is called
+    # saturated only when over the contract's saturation_fraction of all its frames sit at a bound
     present = {e["id"] for e in manifest["episodes"]}
     v103 = {f["episode"] for f in _read(chain / "v1" / "reports" / "validate.json")["findings"]
             if f["code"] == "V103" and f["episode"] in present}
     assert v103, "the fixture must keep clipped episodes"
     delta = doc["histograms"]["actions/delta_ee"]["dims"]
-    assert any(d["saturated"] for d in delta)
-    assert max(d["saturated_episodes"] for d in delta) <= len(v103)
+    assert 0 < max(d["saturated_episodes"] for d in delta) <= len(v103)
+    from democli.contract import load_contract
+
+    fraction = load_contract(chain / "v5" / "contract.yaml").saturation_fraction
+    assert [d["saturated"] for d in delta] == [d["at_bound_share"] > fraction for d in delta]
     gripper = doc["histograms"]["actions/gripper"]["dims"][0]
     assert not gripper["saturated"] and not gripper["bimodal"]  # binary keys are never either
 

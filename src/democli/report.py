@@ -9,7 +9,12 @@ from xml.sax.saxutils import quoteattr
 
 from democli.checks.base import SEVERITY_ORDER
 
-FORMATS = ("table", "json", "junit", "github")
+# The shape of every JSON report democli writes (reports/<stage>.json, removed.json, the figures'
+# document of ``democli report``): bumped when a top-level key is added, removed or changes
+# meaning. docs/reports.md documents it; tests/test_cli_surface.py pins the keys per stage.
+REPORT_SCHEMA = 1
+
+FORMATS = ("lines", "table", "json", "junit", "github")
 TABLE_ROWS = 200
 
 
@@ -36,11 +41,62 @@ def counts_text(e: dict[str, Any]) -> str:
     return text + (f" ({', '.join(extra)})" if extra else "")
 
 
+def contract_text(c: dict[str, Any] | None) -> str:
+    """``contract NAME VERSION``, or ``no contract`` for a stage run without one."""
+    if not c or c.get("name") in (None, "(none)"):
+        return "no contract"
+    return f"contract {c['name']} {c['version']}"
+
+
 def summary_line(report: dict[str, Any]) -> str:
     e = report["episodes"]
-    c = report["contract"]
-    return (f"{report['stage']}: {e['checked']} episodes checked, {counts_text(e)} "
-            f"(contract {c['name']} {c['version']})")
+    n = len(report["findings"])
+    return (f"{report['stage']}: {e['checked']} episodes checked, {counts_text(e)}, "
+            f"{n} finding{'' if n == 1 else 's'} ({contract_text(report['contract'])})")
+
+
+def frames_text(frames) -> str:
+    if not frames:
+        return "-"
+    a, b = frames
+    return str(a) if a == b else f"{a}-{b}"
+
+
+def by_episode(findings: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Findings grouped by episode in id order, dataset-level ones last; order kept within one."""
+    return sorted(findings, key=lambda f: (f["episode"] is None, f["episode"] or ""))
+
+
+def finding_path(f: dict[str, Any], files: dict[str, str], root: str) -> str:
+    """The file a finding belongs to: its episode's file where known, else the input."""
+    return files.get(f["episode"] or "", root)
+
+
+def render_lines(report: dict[str, Any], files: dict[str, str] | None = None, root: str = ".",
+                 statistics: bool = False) -> str:
+    """One line per finding, ``PATH:EPISODE:FRAMES CODE message``, grouped by episode, then the
+    one-line summary; ``statistics``: a count per rule code instead of the lines."""
+    files = files or {}
+    findings = report["findings"]
+    if statistics:
+        from democli.checks import REGISTRY
+
+        counts: dict[str, int] = {}
+        for f in findings:
+            counts[f["code"]] = counts.get(f["code"], 0) + 1
+        rows = sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
+        width = max((len(str(n)) for _, n in rows), default=1)
+        severity = {f["code"]: f["severity"] for f in findings}
+        lines = [f"{n:>{width}}  {code}  {severity[code]:<7}  "
+                 f"{REGISTRY[code].name if code in REGISTRY else ''}".rstrip() for code, n in rows]
+    else:
+        lines = [f"{finding_path(f, files, root)}:{f['episode'] or '(dataset)'}:{frames_text(f['frames'])} "
+                 f"{f['code']} {one_line(f['message'])}" for f in by_episode(findings)]
+    return "\n".join(lines + [summary_line(report)]) + "\n"
+
+
+def one_line(text: str) -> str:
+    return " ".join(str(text).split())
 
 
 # The contract's top-level keys a rule's threshold can live under (DESIGN §4).
@@ -80,14 +136,18 @@ def _where(f: dict[str, Any]) -> str:
     return " ".join(parts)
 
 
-def render_github(report: dict[str, Any]) -> str:
-    """GitHub Actions workflow commands: one annotation per finding."""
+def render_github(report: dict[str, Any], files: dict[str, str] | None = None, root: str = ".") -> str:
+    """GitHub Actions workflow commands: one annotation per finding, attached to its episode's file."""
     def esc(text: str) -> str:
         return text.replace("%", "%25").replace("\r", "%0D").replace("\n", "%0A")
 
+    def prop(text: str) -> str:
+        return esc(text).replace(":", "%3A").replace(",", "%2C")
+
+    files = files or {}
     level = {"error": "error", "warning": "warning", "info": "notice"}
-    lines = [f"::{level[f['severity']]} title={esc(f['code'])}::{esc(_where(f) + ': ' + f['message'])}"
-             for f in report["findings"]]
+    lines = [f"::{level[f['severity']]} file={prop(finding_path(f, files, root))},title={prop(f['code'])}::"
+             f"{esc(_where(f) + ': ' + f['message'])}" for f in by_episode(report["findings"])]
     lines.append(summary_line(report))
     return "\n".join(lines) + "\n"
 
@@ -129,9 +189,14 @@ def _xml_text(text: str) -> str:
     return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
 
 
-def render_table(report: dict[str, Any], console) -> None:
-    """Rich tables on a console: counts by rule, then the findings themselves."""
+def render_table(report: dict[str, Any], console, plain: bool = False) -> None:
+    """Rich tables on a console: counts by rule, then the findings themselves; ``plain``: aligned
+    columns without box drawing or wrapping (for a file or a pipe; give the console a wide width)."""
+    from rich import box as boxes
+    from rich.markup import escape
     from rich.table import Table
+
+    style = {"box": None, "pad_edge": False} if plain else {"box": boxes.HEAVY_HEAD}
 
     findings = report["findings"]
     colour = {"error": "red", "warning": "yellow", "info": "blue"}
@@ -139,7 +204,7 @@ def render_table(report: dict[str, Any], console) -> None:
         by_code: dict[str, list[dict]] = {}
         for f in findings:
             by_code.setdefault(f["code"], []).append(f)
-        table = Table(title="Findings by rule", title_justify="left")
+        table = Table(title="Findings by rule", title_justify="left", **style)
         for col in ("code", "severity", "findings", "episodes"):
             table.add_column(col)
         for code, fs in sorted(by_code.items()):
@@ -147,25 +212,37 @@ def render_table(report: dict[str, Any], console) -> None:
             table.add_row(code, f"[{colour[sev]}]{sev}[/]", str(len(fs)),
                           str(len({f['episode'] for f in fs if f['episode']})))
         console.print(table)
-        detail = Table(title="Findings", title_justify="left", show_lines=False)
+        detail = Table(title="Findings", title_justify="left", show_lines=False, **style)
         for col in ("code", "episode", "key", "frames", "message"):
-            detail.add_column(col, overflow="fold")
+            detail.add_column(col, overflow="fold", no_wrap=plain)
         for f in findings[:TABLE_ROWS]:
             frames = "" if not f["frames"] else (str(f["frames"][0]) if f["frames"][0] == f["frames"][1]
                                                  else f"{f['frames'][0]}-{f['frames'][1]}")
-            detail.add_row(f"[{colour[f['severity']]}]{f['code']}[/]", f["episode"] or "(dataset)",
-                           f["key"] or "", frames, f["message"])
+            detail.add_row(f"[{colour[f['severity']]}]{f['code']}[/]", escape(f["episode"] or "(dataset)"),
+                           escape(f["key"] or ""), frames, escape(f["message"]))
         console.print(detail)
         if len(findings) > TABLE_ROWS:
             console.print(f"... and {len(findings) - TABLE_ROWS} more findings (see --report-format json)")
     console.print(summary_line(report))
 
 
-def render_text(report: dict[str, Any], fmt: str, fail_on: str = "error") -> str:
+def render_text(report: dict[str, Any], fmt: str, fail_on: str = "error", files: dict[str, str] | None = None,
+                root: str = ".", statistics: bool = False) -> str:
+    """Every format as text; ``table`` as plain aligned columns (what a file or a pipe gets)."""
+    if fmt == "lines":
+        return render_lines(report, files, root, statistics)
+    if fmt == "table":
+        import io
+
+        from rich.console import Console
+
+        buffer = io.StringIO()
+        render_table(report, Console(file=buffer, width=100_000, no_color=True, highlight=False), plain=True)
+        return "".join(line.rstrip() + "\n" for line in buffer.getvalue().splitlines())
     if fmt == "json":
         return render_json(report)
     if fmt == "github":
-        return render_github(report)
+        return render_github(report, files, root)
     if fmt == "junit":
         return render_junit(report, fail_on)
     raise ValueError(fmt)

@@ -164,3 +164,77 @@ def render_summary(s: dict[str, Any], facts: dict[str, Any], console) -> None:
             console.print(table)
         else:
             console.print(f"reports/{stage}.json: {e['checked']} checked, no findings")
+
+
+EPISODE_COLUMNS = ("id", "frames", "duration_s", "task", "operator", "success", "split")
+
+
+def episode_rows(version_dir: Path) -> list[dict[str, Any]]:
+    """One row per episode of a version (``democli info --episodes``, ``show --list``): id and
+    frames from the manifest, duration from its timestamps, task, operator and success from its
+    metadata, split from splits.json. Each episode's metadata and clock are read; an episode
+    that does not open still gets its row, with the unknown values None."""
+    import json as _json
+
+    from democli.contract import load_contract
+    from democli.errors import DemocliError
+    from democli.formats import open_input
+    from democli.formats import open_episode
+
+    root = Path(version_dir)
+    manifest = read_manifest(root)
+    frames = {e["id"]: e["frames"] for e in manifest["episodes"]}
+    splits = {}
+    if (root / "splits.json").is_file():
+        splits = _json.loads((root / "splits.json").read_text("utf-8")).get("episodes", {})
+    contract = load_contract(root / "contract.yaml") if (root / "contract.yaml").is_file() else None
+    language = contract.metadata_language if contract is not None else None
+    inp = open_input(root)
+    rows = []
+    for ref in sorted(inp.refs, key=lambda r: r.id):
+        meta: dict[str, Any] = {}
+        duration = None
+        try:
+            with open_episode(inp.root, ref, contract) as episode:
+                value = _json.loads(episode.metadata_raw) if episode.metadata_raw else {}
+                meta = value if isinstance(value, dict) else {}
+                if "timestamps" in episode.arrays and episode.arrays["timestamps"].frames > 1:
+                    t = episode.read("timestamps")
+                    duration = round(float(t[-1] - t[0]), 3)
+        except (DemocliError, OSError, ValueError, KeyError, RecursionError):
+            pass
+        task = meta.get(language) if language in meta else (language if language else meta.get("task_id"))
+        rows.append({"id": ref.id, "frames": frames.get(ref.id), "duration_s": duration, "task": task,
+                     "operator": meta.get("operator_id"), "success": meta.get("success"),
+                     "split": splits.get(ref.id)})
+    return rows
+
+
+def format_rows(rows: list[dict[str, Any]], columns: tuple[str, ...] = EPISODE_COLUMNS) -> str:
+    """Plain aligned columns, one row a line; unknown values as ``-``."""
+    def cell(v: Any) -> str:
+        if v is None:
+            return "-"
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        return " ".join(str(v).split())
+
+    table = [list(columns)] + [[cell(r.get(c)) for c in columns] for r in rows]
+    widths = [max(len(row[i]) for row in table) for i in range(len(columns))]
+    return "".join("  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip() + "\n" for row in table)
+
+
+def nearest_ids(wanted: str, ids: list[str], n: int = 3) -> list[str]:
+    """The ids closest to a mistyped or removed one: same prefix and nearest number first
+    (episode_000012 -> episode_000011, episode_000013), else by spelling."""
+    import difflib
+    import re
+
+    m = re.fullmatch(r"(.*?)(\d+)", wanted)
+    if m:
+        prefix, number = m.group(1), int(m.group(2))
+        numbered = [(abs(int(mm.group(2)) - number), i) for i in ids
+                    if (mm := re.fullmatch(r"(.*?)(\d+)", i)) and mm.group(1) == prefix]
+        if numbered:
+            return [i for _, i in sorted(numbered)[:n]]
+    return difflib.get_close_matches(wanted, ids, n=n, cutoff=0.5)

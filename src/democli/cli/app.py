@@ -16,7 +16,14 @@ from democli import __version__
 
 
 class _Group(TyperGroup):
-    """Every subcommand runs through here: DemocliError becomes 'Error: ...' and its exit code."""
+    """Every subcommand runs through here: DemocliError becomes 'Error: ...' and its exit code.
+    Commands are listed in pipeline order (cli/help.py), the others after them by name."""
+
+    def list_commands(self, ctx):
+        from democli.cli.help import ORDER
+
+        names = super().list_commands(ctx)
+        return sorted(names, key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n))
 
     def invoke(self, ctx):
         from democli.errors import DemocliError
@@ -33,7 +40,7 @@ app = typer.Typer(
     name="democli",
     help="Turn raw robot demonstration recordings into training-ready datasets, reproducibly.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # democli --install-completion (bash, zsh, fish, PowerShell)
     pretty_exceptions_enable=False,
     rich_markup_mode=None,
 )
@@ -66,6 +73,27 @@ def _register() -> None:
 
 
 _register()
+
+
+def _add_epilogs() -> None:
+    """Every command's --help ends with its exit codes and examples (cli/help.py)."""
+    import inspect
+
+    from democli.cli.help import epilog
+
+    def walk(typer_app, prefix: str) -> None:
+        for info in typer_app.registered_commands:
+            name = info.name or info.callback.__name__.replace("_", "-")
+            stage_like = "fail_on" in inspect.signature(info.callback).parameters
+            if info.epilog is None:
+                info.epilog = epilog(f"{prefix}{name}", stage_like)
+        for group in typer_app.registered_groups:
+            walk(group.typer_instance, f"{prefix}{group.name} ")
+
+    walk(app, "")
+
+
+_add_epilogs()
 
 
 def main() -> None:

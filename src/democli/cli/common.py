@@ -17,19 +17,23 @@ from typing import Any, Callable, Optional
 
 import typer
 
-REPORT_FORMAT = typer.Option("table", "--report-format", help="table | json | junit | github, to standard output.")
+REPORT_FORMAT = typer.Option(
+    "lines", "--report-format", metavar="lines|table|json|junit|github",
+    help="lines (one per finding: PATH:EPISODE:FRAMES CODE message), table, json, junit or github, "
+         "to standard output.")
+STATISTICS = typer.Option(False, "--statistics", help="With lines: a count per rule code instead of every finding.")
 REPORT_FILE = typer.Option(None, "--report-file", help="Write the report to this file instead of standard output.")
 FAIL_ON = typer.Option(
-    "error", "--fail-on", help="Without -o: exit 1 when a finding reaches this severity (error | warning | none)."
+    "error", "--fail-on", metavar="error|warning|none", help="Without -o: exit 1 when a finding reaches this severity (error | warning | none)."
 )
 CONTRACT = typer.Option(
     None, "--contract", help="The contract YAML; default: the input version's, else IN/contract.yaml."
 )
 INPUT_FORMAT = typer.Option(
-    "auto", "--input-format", help="Layout of IN: auto, canonical, grouped, robomimic, aloha, lerobot or rlds."
+    "auto", "--input-format", metavar="auto|canonical|grouped|robomimic|aloha|lerobot|rlds", help="Layout of IN: auto, canonical, grouped, robomimic, aloha, lerobot or rlds."
 )
 WORKERS = typer.Option(None, "--workers", "-j", help="Worker processes (default: one per core; 0 runs in-process).")
-EXECUTOR = typer.Option("local", "--executor", help="Where the map runs: local (a process pool) or ray.")
+EXECUTOR = typer.Option("local", "--executor", metavar="local|ray", help="Where the map runs: local (a process pool) or ray.")
 RAY_ADDRESS = typer.Option(
     None,
     "--ray-address",
@@ -68,6 +72,7 @@ _REPORT_PARAMS: dict[str, tuple[Any, Any]] = {
     "report_format": (str, REPORT_FORMAT),
     "report_file": (Optional[Path], REPORT_FILE),
     "fail_on": (str, FAIL_ON),
+    "statistics": (bool, STATISTICS),
 }
 
 
@@ -75,9 +80,11 @@ _REPORT_PARAMS: dict[str, tuple[Any, Any]] = {
 class ReportOutput:
     """Where and how a stage's report goes: --report-format, --report-file, --fail-on."""
 
-    format: str = "table"
+    format: str = "lines"
     file: Optional[Path] = None
     fail_on: str = "error"
+    input: Optional[Path] = None  # the stage's IN: findings' lines name its episode files
+    statistics: bool = False
 
 
 def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_format: bool = True) -> Callable:
@@ -115,8 +122,8 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
             values = {name: kwargs.pop(name) for name in added}
             if report:
                 kwargs["report"] = report_output(
-                    kwargs[input_name], values["report_format"], values["report_file"], values["fail_on"]
-                )
+                    kwargs[input_name], values["report_format"], values["report_file"], values["fail_on"],
+                    statistics=values["statistics"])
             with progress(stage) as update:
                 kwargs["run"] = run_options(
                     values["workers"],
@@ -144,14 +151,15 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
 
 
 def report_output(
-    input_path: Path, report_format: str, report_file: Optional[Path], fail_on: str = "error"
+    input_path: Path, report_format: str, report_file: Optional[Path], fail_on: str = "error",
+    statistics: bool = False,
 ) -> ReportOutput:
     """The checked report options; a --report-file inside the input is refused."""
     from democli.pipeline import check_output
 
     check_report_options(report_format, fail_on)
     check_output(input_path, report_file, "--report-file")
-    return ReportOutput(report_format, report_file, fail_on)
+    return ReportOutput(report_format, report_file, fail_on, input_path, statistics)
 
 
 def check_choice(value: str, choices: tuple[str, ...], option: str) -> str:
@@ -228,7 +236,7 @@ def finish(result, report: ReportOutput, out_message: str) -> None:
     from democli.stages.validate import worst_severity
 
     fail_on = report.fail_on
-    emit_report(result.report, report.format, report.file, fail_on)
+    emit_report(result.report, report.format, report.file, fail_on, report.input, report.statistics)
     if result.out is not None:
         typer.echo(out_message, err=True)
         return
@@ -265,21 +273,48 @@ def write_report_file(path: Path, text: str) -> None:
     write_file_atomically(path, text)
 
 
-def emit_report(report: dict, fmt: str, report_file: Optional[Path], fail_on: str) -> None:
+def episode_files(input_path: Optional[Path], report: dict) -> dict[str, str]:
+    """Episode id -> the file it lives in (as the user would type it), for the findings' lines
+    and GitHub annotations: from a version's manifest, else from the input's listing; {} when
+    the input cannot be listed again (the lines then name the input)."""
+    from democli.errors import DemocliError
+    from democli.version import MANIFEST, read_manifest
+
+    wanted = {f["episode"] for f in report["findings"] if f["episode"]}
+    if input_path is None or not wanted:
+        return {}
+    root = Path(input_path)
+    try:
+        if (root / MANIFEST).is_file():
+            pairs = [(e["id"], e["source"]["path"]) for e in read_manifest(root)["episodes"]]
+        elif root.is_file():
+            return {e: str(root) for e in wanted}
+        else:
+            from democli.formats import open_input
+
+            inp = open_input(root)
+            root = inp.root
+            pairs = [(ref.id, ref.path) for ref in inp.refs]
+    except (DemocliError, OSError, KeyError, TypeError):
+        return {}
+    return {i: (root / p).as_posix() for i, p in pairs if i in wanted}
+
+
+def emit_report(report: dict, fmt: str, report_file: Optional[Path], fail_on: str,
+                input_path: Optional[Path] = None, statistics: bool = False) -> None:
+    """The report to --report-file (then its summary line to standard output) or to standard
+    output: ``table`` is a rich table on a terminal and plain aligned text otherwise."""
     from rich.console import Console
 
     from democli.report import render_table, render_text, summary_line
 
+    files = episode_files(input_path, report) if fmt in ("lines", "github") else {}
+    root = str(input_path) if input_path is not None else "."
     if report_file is not None:
-        if fmt == "table":
-            buffer = io.StringIO()
-            render_table(report, Console(file=buffer, width=160, no_color=True))
-            write_report_file(report_file, buffer.getvalue())
-        else:
-            write_report_file(report_file, render_text(report, fmt, fail_on))
+        write_report_file(report_file, render_text(report, fmt, fail_on, files, root, statistics))
         typer.echo(summary_line(report))
         return
-    if fmt == "table":
+    if fmt == "table" and sys.stdout.isatty():
         render_table(report, Console(soft_wrap=False))
     else:
-        sys.stdout.write(render_text(report, fmt, fail_on))
+        sys.stdout.write(render_text(report, fmt, fail_on, files, root, statistics))

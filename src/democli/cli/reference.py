@@ -23,7 +23,7 @@ def commands() -> list[list[str]]:
     def walk(cmd, prefix: list[str]) -> None:
         subs = getattr(cmd, "commands", None)
         if subs:
-            for name in sorted(subs):
+            for name in cmd.list_commands(None):  # pipeline order, as democli --help lists them
                 walk(subs[name], prefix + [name])
         else:
             out.append(prefix)

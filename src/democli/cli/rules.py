@@ -12,7 +12,8 @@ from democli.cli.app import app
 
 @app.command()
 def rules(code: Optional[str] = typer.Argument(None, help="One rule's code (V101): print its whole documentation."),
-          fmt: str = typer.Option("table", "--format", help="table | json | markdown")) -> None:
+          fmt: str = typer.Option("table", "--format", metavar="table|json|markdown",
+                                   help="table (one line a rule) | json | markdown (docs/rules.md)")) -> None:
     """List every rule: code, name, default severity and what it checks; with CODE, that rule's
     documentation: what and why, the contract fields that set its thresholds, a bad / good
     example and how to silence it."""

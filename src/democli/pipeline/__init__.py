@@ -100,8 +100,10 @@ class Removal:
 
 def removed_sidecar(stage: str, removed) -> dict[str, Any]:
     """removed.json of a stage: its Removals in episode order."""
+    from democli.report import REPORT_SCHEMA
+
     rows = [r.to_dict() if isinstance(r, Removal) else r for r in removed]
-    return {"stage": stage, "removed": rows}
+    return {"schema": REPORT_SCHEMA, "stage": stage, "removed": rows}
 
 
 def failed(ref: EpisodeRef, failure: Failure) -> dict[str, Any]:
@@ -133,12 +135,12 @@ def stage_report(stage: str, contract: Contract | dict | None, checked: int, fin
         "name": "(none)", "version": "-", "sha256": None}
     kept = selection(contract if isinstance(contract, Contract) else None, run or RunOptions()).keep(
         f.to_dict() if hasattr(f, "to_dict") else f for f in findings)
-    from democli.report import episode_counts
+    from democli.report import REPORT_SCHEMA, episode_counts
 
     counts: dict[str, int] = {}
     for f in kept:
         counts[f["code"]] = counts.get(f["code"], 0) + 1
-    return {"democli": __version__, "stage": stage, "contract": info,
+    return {"schema": REPORT_SCHEMA, "democli": __version__, "stage": stage, "contract": info,
             "episodes": episode_counts(kept, checked),
             "counts": dict(sorted(counts.items())), "findings": kept, **sections}
 

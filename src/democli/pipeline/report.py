@@ -21,6 +21,7 @@ from democli.errors import OutputExistsError, UsageError, read_json
 from democli.formats import open_episode, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import RunOptions, check_output, failed, resolve_contract, run_map_ordered
+from democli.report import REPORT_SCHEMA
 from democli.version import atomic_file, write_file_atomically
 from democli.visual import accumulate as acc
 from democli.annotations.sidecar import read as read_annotation
@@ -199,8 +200,9 @@ def _histogram_section(contract: Contract, hists: dict[str, list[acc.Histogram]]
                 row.update({"below": int(r["below"][d]), "above": int(r["above"][d]),
                             "at_bound": int(r["at_bound"][d]), "at_bound_share": share,
                             "saturated_episodes": clipped,
-                            "saturated": bool(spec.kind == "continuous"
-                                              and (clipped > 0 or share > contract.saturation_fraction))})
+                            # the dataset's call, by the contract's saturation_fraction over all its
+                            # frames; the episodes clipped past it (V103's call) are counted apart
+                            "saturated": bool(spec.kind == "continuous" and share > contract.saturation_fraction)})
             dims.append(row)
         out[path] = {"units": spec.units if spec else None, "kind": spec.kind if spec else None,
                      "range": list(spec.range) if spec and spec.range else None, "dims": dims,
@@ -345,8 +347,10 @@ def _document(version, manifest, c, lineage_rows, findings, records, hists, per_
                       "trace": traces.get(w["episode"])})
     findings = {**findings, "worst": worst}
     return {
+        "schema": REPORT_SCHEMA,
         "democli": __version__,
-        "version": {"name": manifest["name"], "folder": Path(version).name, "stage": manifest["stage"]["command"]},
+        "version": {"name": manifest["name"], "folder": Path(version).name, "path": Path(version).as_posix(),
+                    "stage": manifest["stage"]["command"]},
         "contract": c.info(),
         "summary": {"episodes": len(manifest["episodes"]), "frames": frames, "hours": seconds / 3600.0,
                     "control_hz": c.control_hz,
@@ -414,9 +418,12 @@ def show(version: Path, episode: str, *, out: Path | None = None, contract: Path
                          hint=f"make one first: democli validate {version} -o VERSION")
     refs = {ref.id: ref for ref in inp.refs}
     if episode not in refs:
-        close = sorted(i for i in refs if episode in i)[:5]
-        raise UsageError(f"{version} has no episode {episode!r}" + (f"; did you mean {', '.join(close)}?" if close else ""),
-                         hint=f"democli info {version} lists the version; ids are in its dataset.json")
+        from democli.summary import nearest_ids
+
+        close = nearest_ids(episode, sorted(refs))
+        raise UsageError(f"{version} has no episode {episode!r}" + (f"; nearest: {', '.join(close)}" if close else ""),
+                         hint=f"democli show {version} --list lists its episodes; democli diff OLDER {version} "
+                              "says which stage removed one and why")
     out = Path(out) if out is not None else Path(f"{episode}.png")
     check_output(version, out)
     suffix = out.suffix.lower()

@@ -16,7 +16,7 @@ from democli.checks import REGISTRY, EpisodeView, Finding, Selection, finish_dat
 from democli.checks.base import SEVERITY_ORDER
 from democli.checks.format_level import format_findings
 from democli.contract import Contract
-from democli.report import episode_counts
+from democli.report import REPORT_SCHEMA, episode_counts
 from democli.formats import READERS, open_episode, open_unit
 from democli.formats.episode import Episode, EpisodeRef
 from democli.version import file_hash
@@ -194,6 +194,7 @@ class ReportBuilder:
             counts[f.code] = counts.get(f.code, 0) + 1
         rows = [f.to_dict() for f in findings]
         return {
+            "schema": REPORT_SCHEMA,
             "democli": __version__,
             "stage": "validate",
             "contract": contract.info(),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import json
+import shlex
 from html import escape
 from typing import Any
 
@@ -134,8 +135,9 @@ def _histograms(doc: dict[str, Any], group: str, title: str, section: str) -> st
         return ""
     parts = [f'<section id="{section}"><h2>{escape(title)}</h2>',
              '<p class="muted">Frame counts per dimension; dashed red lines are the contract\'s range. '
-             'A dimension is <span class="error">saturated</span> when, in some episode, more than the '
-             'contract\'s saturation_fraction of its frames sit at a bound (rule V103), <span class="warning">bimodal</span> '
+             'A dimension is <span class="error">saturated</span> when more than the contract\'s '
+             'saturation_fraction of all its frames sit at a bound; the episodes where more than that share of '
+             'their own frames do (rule V103) are counted apart. <span class="warning">Bimodal</span> '
              'when two separated modes each hold over 10% of the frames.</p>']
     flagged = []
     for path, e in entries.items():
@@ -264,13 +266,14 @@ def _episodes(doc: dict[str, Any]) -> str:
     if not worst:
         return ""
     units = {p: e.get("units") for p, e in doc["histograms"].items()}
+    version = doc["version"].get("path") or doc["version"]["folder"]
     parts = ['<section id="episodes"><h2>Worst episodes</h2>']
     for w in worst:
         md = w.get("metadata") or {}
         parts.append(f'<h3 id="{anchor(w["episode"])}">{escape(w["episode"])}</h3>')
         facts = ", ".join(f"{escape(k)}: {escape(json.dumps(md[k]) if not isinstance(md[k], str) else md[k])}"
                           for k in ("task_variant", "operator_id", "session_id", "object_id", "success") if k in md)
-        parts.append(f'<p class="muted">{facts}. Look closer: <code>democli show VERSION {escape(w["episode"])} '
+        parts.append(f'<p class="muted">{facts}. Look closer: <code>democli show {escape(shlex.quote(version))} {escape(w["episode"])} '
                      f'-o {escape(w["episode"])}.png</code></p>')
         parts.append(_img(figures.episode_trace(w, units), f"actions of {w['episode']}"))
         rows = [[escape(f["code"]), f'<span class="{escape(f["severity"])}">{escape(f["severity"])}</span>',
