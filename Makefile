@@ -57,7 +57,7 @@ stamp = $(if $(DRY_RUN),$(shell printf '%s\n' $(stamp_text) | cmp -s - $(STAMPS)
 EXPORTS := $(foreach f,$(FORMATS),$(OUT)/07-export-$(f))
 FINAL   := $(OUT)/06-normalize
 
-.PHONY: all dataset probe test test-chromium venv clean bench bench-quick help lint constraints FORCE
+.PHONY: all dataset dataset-status probe test test-chromium venv clean bench bench-quick help lint constraints FORCE
 FORCE:
 all: dataset
 
@@ -138,7 +138,11 @@ $(OUT)/summary.txt: $(FINAL) $(EXPORTS)
 $(OUT)/report.html: $(FINAL) | $(STAMP)
 	$(BIN)/democli report $(FINAL) -o $@ --force --workers $(WORKERS)
 
-dataset: $(OUT)/summary.txt $(OUT)/report.html $(if $(strip $(PROBE)),$(OUT)/06-probe,)
+# Before the chain: what it will redo and why (democli status); says nothing while OUT is new.
+dataset-status: | $(STAMP)
+	@if [ -d $(OUT) ]; then $(BIN)/democli status $(OUT) || true; fi
+
+dataset: dataset-status $(OUT)/summary.txt $(OUT)/report.html $(if $(strip $(PROBE)),$(OUT)/06-probe,)
 
 test: $(STAMP) test-chromium
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)

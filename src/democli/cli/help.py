@@ -26,6 +26,7 @@ HELP: dict[str, tuple[str, tuple[str, ...]]] = {
     "export": (STAGE_EXIT, ("democli export build/06-normalize --to lerobot -o build/07-export-lerobot",)),
     "probe": (STAGE_EXIT, ("democli probe build/06-normalize",)),
     "append": (STAGE_EXIT, ("democli append build/06-normalize new_batch/ -o build/06-appended",)),
+    "status": (PLAIN_EXIT, ("democli status build", "make dataset   # prints democli status build first")),
     "info": (PLAIN_EXIT, ("democli info build/06-normalize", "democli info build/06-normalize --episodes")),
     "show": (PLAIN_EXIT, ("democli show build/06-normalize --list",
                           "democli show build/06-normalize episode_000000 -o ep.png")),
