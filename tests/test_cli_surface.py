@@ -220,3 +220,12 @@ def test_every_help_ends_with_exit_codes_and_commands_come_in_pipeline_order():
     stages = ["validate", "clean", "dedup", "filter", "split", "normalize", "export"]
     assert [n for n in listed if n in stages] == stages and listed[:len(stages)] == stages
     assert "--install-completion" in invoke("--help").output
+
+
+def test_info_examples_are_cut_with_an_ellipsis():
+    from democli.summary import clip
+
+    assert clip("a" * 90) == "a" * 90
+    assert clip("word " * 30) == ("word " * 18).rstrip()[:89].rstrip() + "…"
+    assert len(clip("x" * 200)) == 90 and clip("x" * 200).endswith("…")
+    assert clip("two\nlines") == "two lines"

@@ -247,11 +247,12 @@ def test_a_timeout_is_f106_at_the_contracts_severity(stuck, stage):
 
 def test_rules_code_prints_the_whole_documentation_with_its_example():
     from democli.checks import REGISTRY
+    from democli.checks.base import plain
 
     r = invoke("rules", "q301")
     assert r.exit_code == 0, r.output
-    assert r.output.startswith("Q301 duplicates.exact (warning, framework)")
-    assert REGISTRY["Q301"].doc in r.output and "Bad:" in r.output and "Good:" in r.output
+    assert r.output.startswith("Q301 duplicates.exact (default severity warning, framework rule)\n")
+    assert plain(REGISTRY["Q301"].doc) in r.output and "Bad:" in r.output and "Good:" in r.output
     r = invoke("rules", "Q999")
     assert r.exit_code == 2 and "no rule Q999" in r.output
 

@@ -10,6 +10,13 @@ from democli.report import counts_text
 from democli.version import MANIFEST, read_manifest
 
 TOP_CODES = 8
+EXAMPLE_WIDTH = 90
+
+
+def clip(text: str, width: int = EXAMPLE_WIDTH) -> str:
+    """One line of at most ``width`` characters, an ellipsis where it was cut."""
+    text = " ".join(str(text).split())
+    return text if len(text) <= width else text[:width - 1].rstrip() + "…"
 
 
 def summarize(version_dir: Path) -> dict[str, Any]:
@@ -37,7 +44,7 @@ def format_summary(s: dict[str, Any]) -> str:
         counts = sorted(report.get("counts", {}).items(), key=lambda kv: (-kv[1], kv[0]))
         for code, n in counts[:TOP_CODES]:
             example = next(f for f in report["findings"] if f["code"] == code)
-            lines.append(f"    {code} x{n:<4} {example['severity']:<8} e.g. {example['message'][:90]}")
+            lines.append(f"    {code} x{n:<4} {example['severity']:<8} e.g. {clip(example['message'])}")
         if len(counts) > TOP_CODES:
             lines.append(f"    ... {len(counts) - TOP_CODES} more rule codes (reports/{stage}.json)")
     lines.append(f"  files      {Path(s['path']) / MANIFEST}, {Path(s['path']) / 'reports'}/")
@@ -141,8 +148,10 @@ def render_summary(s: dict[str, Any], facts: dict[str, Any], console) -> None:
                                        f"{st['episodes']} episodes (stats.json)")
     if "quality" in facts:
         q = facts["quality"]
-        overview.add_row("quality", f"{q['scored']} scored; flagged operators: "
-                                    f"{', '.join(q['flagged_operators']) or 'none'}; "
+        # quality.json describes the episodes filter scored (before it dropped any): say so, so that
+        # `democli report`'s operator flags over this version's episodes do not read as a contradiction
+        overview.add_row("quality", f"{q['scored']} scored by filter, before its drops (quality.json); flagged "
+                                    f"operators there: {', '.join(q['flagged_operators']) or 'none'}; "
                                     f"{q['under_filled']} coverage cells under-filled")
     console.print(overview)
     for stage, report in s["reports"].items():
@@ -157,7 +166,7 @@ def render_summary(s: dict[str, Any], facts: dict[str, Any], console) -> None:
         for code, n in counts[:TOP_CODES]:
             example = next(f for f in report["findings"] if f["code"] == code)
             sev = example["severity"]
-            table.add_row(code, str(n), f"[{colour.get(sev, 'default')}]{sev}[/]", escape(example["message"][:90]))
+            table.add_row(code, str(n), f"[{colour.get(sev, 'default')}]{sev}[/]", escape(clip(example["message"])))
         if len(counts) > TOP_CODES:
             table.add_row("…", "", "", f"{len(counts) - TOP_CODES} more rule codes (reports/{stage}.json)")
         if counts:

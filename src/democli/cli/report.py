@@ -52,7 +52,7 @@ def report_cmd(
                  f"  coverage   {len(doc['coverage']['under_filled'])} of {len(doc['coverage']['cells'])} cells "
                  f"under min_per_cell {doc['coverage']['min_per_cell']}",
                  "  operators  " + (", ".join(op for op, r in doc["operators"]["rows"].items() if r["flags"])
-                                    or "none") + " flagged"]
+                                    or "none") + f" flagged over this version's {s['episodes']} episodes"]
         flagged = [f"{p}[{d['dim']}]" for p, e in doc["histograms"].items() for d in e["dims"]
                    if d.get("saturated") or d.get("bimodal")]
         lines.append("  dimensions " + (", ".join(flagged) or "none") + " saturated or bimodal")
