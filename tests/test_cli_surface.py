@@ -229,3 +229,16 @@ def test_info_examples_are_cut_with_an_ellipsis():
     assert clip("word " * 30) == ("word " * 18).rstrip()[:89].rstrip() + "…"
     assert len(clip("x" * 200)) == 90 and clip("x" * 200).endswith("…")
     assert clip("two\nlines") == "two lines"
+
+
+def test_a_raw_stream_finding_is_drawn_at_its_time_not_the_last_control_frame():
+    import numpy as np
+
+    from democli.visual.show import span
+
+    data = {"t": np.arange(100) / 10.0,  # 10 Hz control clock, 10 s
+            "raw_t": {"raw/force": np.arange(1000) / 100.0}}  # 100 Hz raw stream
+    t106 = {"code": "T106", "key": "raw/force", "frames": [449, 460]}  # samples at 4.49-4.60 s
+    assert span(data, t106) == (44, 46)
+    assert span(data, {"code": "V101", "key": "actions/delta_ee", "frames": [17, 19]}) == (17, 19)
+    assert span(data, {"code": "V101", "key": "actions/delta_ee", "frames": [95, 140]}) == (95, 99)

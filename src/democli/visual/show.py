@@ -41,9 +41,28 @@ def load(view: EpisodeView) -> dict[str, Any]:
                 units[path] = spec.units if spec is not None else None
     positions = [p for _k, p in view.positions() if p.shape[1] == 3]
     metadata, _ = view.metadata
+    # A raw stream's findings (T106) count the stream's own samples: their times come from its clock.
+    t0 = float(ts[0]) if ts is not None and len(ts) else 0.0
+    raw_t = {}
+    for stream in view.episode.raw_streams():
+        rts = view.read(f"raw/{stream}/timestamps") if f"raw/{stream}/timestamps" in view.episode.arrays else None
+        if rts is not None and rts.ndim == 1 and len(rts):
+            raw_t[f"raw/{stream}"] = np.asarray(rts, dtype=float) - t0
     return {"id": view.id, "frames": frames, "t": np.asarray(t, dtype=float), "cameras": cameras,
             "actions": actions, "units": units, "position": positions[0] if positions else None,
-            "metadata": metadata or {}, "hz": view.contract.control_hz}
+            "metadata": metadata or {}, "hz": view.contract.control_hz, "raw_t": raw_t}
+
+
+def span(data: dict[str, Any], f: dict) -> tuple[int, int]:
+    """A finding's control frames [a, b]: its own frames, or, for a raw stream's finding (whose
+    frames are that stream's samples), the control frames at those samples' times."""
+    t = data["t"]
+    a, b = (int(x) for x in f["frames"])
+    raw = data.get("raw_t", {}).get(f.get("key") or "")
+    if raw is not None and len(t):
+        ta, tb = raw[min(max(a, 0), len(raw) - 1)], raw[min(max(b, 0), len(raw) - 1)]
+        a, b = (int(np.searchsorted(t, x, side="right")) - 1 for x in (ta, tb))
+    return tuple(min(max(x, 0), len(t) - 1) for x in (a, b))  # type: ignore[return-value]
 
 
 def _as_rgb(frame: np.ndarray) -> tuple[np.ndarray, str | None]:
@@ -72,7 +91,7 @@ def _trajectory(ax, data: dict[str, Any], findings: list[dict]) -> None:
     marked = False
     for f in findings:
         if f.get("frames"):
-            a, b = (min(max(int(x), 0), len(p) - 1) for x in f["frames"])
+            a, b = span(data, f)
             seg = p[a:b + 1]
             ax.scatter(seg[:, 0], seg[:, 1], seg[:, 2], color=FINDING_COLOUR, s=18, marker="x",
                        label=None if marked else "findings")
@@ -94,7 +113,7 @@ def _actions(axes, data: dict[str, Any], findings: list[dict]) -> list:
             ax.plot(t, arr[:, d], linewidth=0.9, label=f"[{d}]")
         for f in findings:
             if f.get("frames") and (f.get("key") in (None, path) or not str(f.get("key", "")).startswith("actions/")):
-                a, b = (min(max(int(x), 0), len(t) - 1) for x in f["frames"])
+                a, b = span(data, f)
                 ax.axvspan(t[a], max(t[b], t[a] + 0.5 / data["hz"]), color=FINDING_COLOUR, alpha=0.18)
         units = data["units"].get(path)
         ax.set_ylabel(f"{path.split('/', 1)[1]}{' (' + units + ')' if units else ''}", fontsize=8)
@@ -128,7 +147,7 @@ def contact_sheet(data: dict[str, Any], findings: list[dict], out: Path) -> None
             ax.imshow(img, cmap=cmap)
             ax.set_xticks([])
             ax.set_yticks([])
-            hit = any(f.get("frames") and f["frames"][0] <= i <= f["frames"][1] for f in findings)
+            hit = any(f.get("frames") and span(data, f)[0] <= i <= span(data, f)[1] for f in findings)
             ax.set_title(f"frame {i}, {data['t'][i]:.1f} s", fontsize=7, color=FINDING_COLOUR if hit else "black")
             if col == 0:
                 ax.set_ylabel(cam.split("/", 1)[1], fontsize=8)
