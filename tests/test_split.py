@@ -48,7 +48,7 @@ def v1(raw, tmp_path_factory) -> Path:
 def test_groups_never_straddle_and_ratios_hold(v1, tmp_path):
     result = split(v1, out=tmp_path / "v2", run=RUN)
     doc = json.loads((tmp_path / "v2" / "splits.json").read_text())
-    assert doc == result.splits and sorted(doc) == ["counts", "democli", "episodes", "policy", "seed"]
+    assert doc == result.splits and sorted(doc) == ["counts", "democli", "episodes", "policy", "schema", "seed"]
     meta = metadata(v1)
     by_session = defaultdict(set)
     for eid, s in doc["episodes"].items():

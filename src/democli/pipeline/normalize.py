@@ -136,8 +136,10 @@ def normalize(input_path: Path, *, out: Path | None = None, contract: Path | Non
             zero[f.path] = dims
             findings.append(emit("V201", key=f.path, message=f"dimension {', '.join(map(str, dims))} of {f.path} never varies over "
                                         f"the {which} episodes: std is 0 (see zero_variance_policy in stats.json)"))
+    from democli.report import REPORT_SCHEMA
+
     stats = {
-        "democli": __version__, "episodes": which, "episode_count": len(refs),
+        "schema": REPORT_SCHEMA, "democli": __version__, "episodes": which, "episode_count": len(refs),
         "features": feats,
         "quantiles": {
             "method": "fixed-width sparse histogram",

@@ -228,5 +228,7 @@ def action_distances(samples: dict[str, dict[str, list]], result: dict[str, str]
 
 def splits_document(result: dict[str, str], policy: Policy, version: str) -> dict[str, Any]:
     counts = Counter(result.values())
-    return {"democli": version, "seed": policy.seed, "policy": policy.to_dict(),
+    from democli.report import REPORT_SCHEMA
+
+    return {"schema": REPORT_SCHEMA, "democli": version, "seed": policy.seed, "policy": policy.to_dict(),
             "episodes": dict(sorted(result.items())), "counts": {k: counts.get(k, 0) for k in SPLITS}}
