@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import inspect
-import io
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,22 +17,32 @@ from typing import Any, Callable, Optional
 import typer
 
 REPORT_FORMAT = typer.Option(
-    "lines", "--report-format", metavar="lines|table|json|junit|github",
-    help="lines (one per finding: PATH:EPISODE:FRAMES CODE message), table, json, junit or github, "
-         "to standard output.")
+    "lines",
+    "--report-format",
+    metavar="lines|table|json|junit|github",
+    help="lines (one per finding: PATH:EPISODE:FRAMES CODE message), table, json, junit or github, to standard output.",
+)
 STATISTICS = typer.Option(False, "--statistics", help="With lines: a count per rule code instead of every finding.")
 REPORT_FILE = typer.Option(None, "--report-file", help="Write the report to this file instead of standard output.")
 FAIL_ON = typer.Option(
-    "error", "--fail-on", metavar="error|warning|none", help="Without -o: exit 1 when a finding reaches this severity (error | warning | none)."
+    "error",
+    "--fail-on",
+    metavar="error|warning|none",
+    help="Without -o: exit 1 when a finding reaches this severity (error | warning | none).",
 )
 CONTRACT = typer.Option(
     None, "--contract", help="The contract YAML; default: the input version's, else IN/contract.yaml."
 )
 INPUT_FORMAT = typer.Option(
-    "auto", "--input-format", metavar="auto|canonical|grouped|robomimic|aloha|lerobot|rlds", help="Layout of IN: auto, canonical, grouped, robomimic, aloha, lerobot or rlds."
+    "auto",
+    "--input-format",
+    metavar="auto|canonical|grouped|robomimic|aloha|lerobot|rlds",
+    help="Layout of IN: auto, canonical, grouped, robomimic, aloha, lerobot or rlds.",
 )
 WORKERS = typer.Option(None, "--workers", "-j", help="Worker processes (default: one per core; 0 runs in-process).")
-EXECUTOR = typer.Option("local", "--executor", metavar="local|ray", help="Where the map runs: local (a process pool) or ray.")
+EXECUTOR = typer.Option(
+    "local", "--executor", metavar="local|ray", help="Where the map runs: local (a process pool) or ray."
+)
 RAY_ADDRESS = typer.Option(
     None,
     "--ray-address",
@@ -104,8 +113,10 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
         if not input_format:
             del inputs["input_format"]
         own = [p for p in sig.parameters.values() if p.name not in ("run", "report", *_INPUT_PARAMS)]
-        own += [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=ann)
-                for name, (ann, option) in inputs.items()]
+        own += [
+            inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=ann)
+            for name, (ann, option) in inputs.items()
+        ]
         added = dict(_RUN_PARAMS)
         if not cache:
             del added["no_cache"]
@@ -122,8 +133,12 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
             values = {name: kwargs.pop(name) for name in added}
             if report:
                 kwargs["report"] = report_output(
-                    kwargs[input_name], values["report_format"], values["report_file"], values["fail_on"],
-                    statistics=values["statistics"])
+                    kwargs[input_name],
+                    values["report_format"],
+                    values["report_file"],
+                    values["fail_on"],
+                    statistics=values["statistics"],
+                )
             with progress(stage) as update:
                 kwargs["run"] = run_options(
                     values["workers"],
@@ -141,8 +156,10 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
                 return func(**kwargs)
 
         command.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
-        command.__annotations__ = {**func.__annotations__,
-                                   **{name: ann for name, (ann, _) in {**inputs, **added}.items()}}
+        command.__annotations__ = {
+            **func.__annotations__,
+            **{name: ann for name, (ann, _) in {**inputs, **added}.items()},
+        }
         for name in ("run", "report"):
             command.__annotations__.pop(name, None)
         return command
@@ -151,7 +168,10 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
 
 
 def report_output(
-    input_path: Path, report_format: str, report_file: Optional[Path], fail_on: str = "error",
+    input_path: Path,
+    report_format: str,
+    report_file: Optional[Path],
+    fail_on: str = "error",
     statistics: bool = False,
 ) -> ReportOutput:
     """The checked report options; a --report-file inside the input is refused."""
@@ -300,8 +320,14 @@ def episode_files(input_path: Optional[Path], report: dict) -> dict[str, str]:
     return {i: (root / p).as_posix() for i, p in pairs if i in wanted}
 
 
-def emit_report(report: dict, fmt: str, report_file: Optional[Path], fail_on: str,
-                input_path: Optional[Path] = None, statistics: bool = False) -> None:
+def emit_report(
+    report: dict,
+    fmt: str,
+    report_file: Optional[Path],
+    fail_on: str,
+    input_path: Optional[Path] = None,
+    statistics: bool = False,
+) -> None:
     """The report to --report-file (then its summary line to standard output) or to standard
     output: ``table`` is a rich table on a terminal and plain aligned text otherwise."""
     from rich.console import Console
