@@ -235,6 +235,10 @@ def episode_trace(w: dict[str, Any], units: dict[str, str | None]) -> bytes | No
         for d in range(values.shape[1]):
             ax.plot(t - t0, values[:, d], linewidth=0.9, label=f"[{d}]")
         for f in w["findings"]:
+            # a raw stream's finding (T106) counts that stream's own samples, not control frames:
+            # the trace has no clock for it, so it is listed below the figure, not shaded at a wrong time
+            if str(f.get("key") or "").startswith("raw/"):
+                continue
             if f.get("frames") and rows.size:
                 a, b = f["frames"]
                 ta = t[min(np.searchsorted(rows, a), len(t) - 1)] - t0
