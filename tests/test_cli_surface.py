@@ -217,7 +217,7 @@ def test_every_help_ends_with_exit_codes_and_commands_come_in_pipeline_order():
     assert "--report-format lines|table|json|junit|github" in out
     listed = [line.split()[0] for line in invoke("--help").output.split("Commands:\n", 1)[1].splitlines()
               if line.startswith("  ") and not line.startswith("   ")]
-    stages = ["validate", "clean", "dedup", "filter", "split", "normalize", "export"]
+    stages = ["validate", "clean", "trim", "dedup", "merge", "filter", "split", "normalize", "export"]
     assert [n for n in listed if n in stages] == stages and listed[:len(stages)] == stages
     assert "--install-completion" in invoke("--help").output
 

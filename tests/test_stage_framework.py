@@ -15,8 +15,8 @@ from democli.cli.app import app
 SPLIT_ARGS = ["--group-by", "", "--ratios", "train=0.5,val=0.25,test=0.25"]
 
 
-def invoke(*argv):
-    return CliRunner().invoke(app, [str(a) for a in argv])
+def invoke(*argv, env=None):
+    return CliRunner().invoke(app, [str(a) for a in argv], env=env)
 
 
 @pytest.fixture(scope="module")
@@ -190,15 +190,12 @@ def variants(version, root):
 
 @pytest.fixture(scope="module")
 def stuck(chain, tmp_path_factory):
-    """A copy of v2 whose last episode file is a FIFO nobody writes: a worker opening it blocks
-    until the time limit ends it (an event, not a race: it never returns by itself)."""
+    """A copy of v2 whose last episode the worker never answers: DEMOCLI_STOP_AT=worker-item:5 makes
+    the one worker stop itself on its fifth item, until the time limit ends it (an event, not a race)."""
     root = tmp_path_factory.mktemp("stuck")
     version = root / "v2"
     shutil.copytree(chain / "v2", version, symlinks=True)
     (root / "v1").symlink_to(chain / "v1")
-    episode = version / "episodes" / "episode_000004.h5"
-    episode.unlink()
-    os.mkfifo(episode)
     return version, *variants(version, root)
 
 
@@ -218,8 +215,8 @@ def refused(chain, tmp_path_factory):
     return version, *variants(version, root)
 
 
-def f106(stage, version, *extra):
-    r = invoke(*stage.split(), version, *TIMED[stage], "--no-cache", "--report-format", "json", *extra)
+def f106(stage, version, *extra, env=None):
+    r = invoke(*stage.split(), version, *TIMED[stage], "--no-cache", "--report-format", "json", *extra, env=env)
     assert r.exit_code in (0, 1), r.output
     return [(f["code"], f["severity"], f["episode"]) for f in json.loads(r.stdout)["findings"] if f["code"] == "F106"]
 
@@ -238,11 +235,11 @@ def test_a_worker_failure_is_f106_at_the_contracts_severity_and_can_be_silenced(
 
 @pytest.mark.parametrize("stage", sorted(TIMED))
 def test_a_timeout_is_f106_at_the_contracts_severity(stuck, stage):
-    # The limit is generous for a real episode (a few hundred ms here) and only the FIFO trips it.
+    # The limit is generous for a real episode (a few hundred ms here); only the stopped worker trips it.
     version, contract, _ = stuck
-    assert f106(stage, version, "-j", "1", "--timeout", "8", "--contract", contract, "--new-contract") == [
-        ("F106", "warning", "episode_000004")
-    ]
+    stop = {"DEMOCLI_STOP_AT": "worker-item:5"}
+    assert f106(stage, version, "-j", "1", "--timeout", "8", "--contract", contract, "--new-contract",
+                env=stop) == [("F106", "warning", "episode_000004")]
 
 
 def test_rules_code_prints_the_whole_documentation_with_its_example():
@@ -264,7 +261,7 @@ def test_every_stage_computed_rule_has_a_bad_and_good_example():
     stage_rules = [
         r for r in REGISTRY.values() if r.scope == "framework" and r.code[0] == "Q" or r.code in ("F106", "F108")
     ]
-    assert {r.code for r in stage_rules} == {"F106", "F108", "Q201", "Q202", "Q301", "Q302", "Q303", "Q304"}
+    assert {r.code for r in stage_rules} == {"F106", "F108", "Q201", "Q202", "Q210", "Q301", "Q302", "Q303", "Q304"}
     for r in stage_rules:
         assert "\nBad: " in r.doc and "\nGood: " in r.doc, r.code
 

@@ -23,7 +23,7 @@ def run(tmp_path):
     resolved = resolve_contract(inp, None, False)
     files = {e["source"]["path"]: tmp_path / "v1" / e["source"]["path"] for e in inp.manifest["episodes"]}
     plan = VersionPlan("split", {}, inp.manifest["name"], resolved, inp.manifest["episodes"], files,
-                       {"splits.json": splits}, None)
+                       {"splits.json": {"episodes": splits}}, None)
     write_version(tmp_path / "v2", plan, False)
     report = dedup(tmp_path / "v2", run=run_options).report
     return report, [{"code": "Q303", "episode": "zz_exact_0", "key": None, "frames": None}]

@@ -42,4 +42,7 @@ def split_empty():
     goes on, and says so here with the counts. A model trained on it has nothing held out to be
     judged on: collect more groups before trusting a validation score. An empty train split is
     still refused (exit 2): normalisation statistics come from train. ``key`` is ``splits/<name>``.
+
+    Bad: 3 sessions split with ratios ``{train: 0.8, val: 0.1, test: 0.1}``: val and test stay empty.
+    Good: enough groups (``split.group_by``) that every split with a ratio above 0 gets one.
     """

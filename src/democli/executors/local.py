@@ -8,6 +8,7 @@ or overdue one is replaced lazily; the item it was running fails, the waiting on
 
 from __future__ import annotations
 
+import itertools
 import multiprocessing
 import os
 import pickle
@@ -88,11 +89,18 @@ def _worker_main(conn: Any, parent_pid: int, memory_mb: int | None) -> None:
     except Exception as exc:
         conn.send_bytes(pickle.dumps(_StartupFailed(describe_exception(exc)), _PROTOCOL))
         return
-    while True:
+    # A test hook like version.crash_point's (tests/test_stage_framework.py): DEMOCLI_STOP_AT=
+    # "worker-item:N" makes a worker SIGSTOP itself on its N-th item, so a test trips --timeout
+    # on an event (a worker that never answers) rather than on a slow episode racing the clock.
+    stop_at = os.environ.get("DEMOCLI_STOP_AT", "")
+    stop_item = int(stop_at.rpartition(":")[2]) if stop_at.startswith("worker-item:") else 0
+    for done in itertools.count(1):
         try:
             data = conn.recv_bytes()
         except EOFError:  # the parent closed our pipe: no more work
             return
+        if done == stop_item:
+            os.kill(os.getpid(), signal.SIGSTOP)
         try:
             result = fn(context, pickle.loads(data))
         except MemoryError:
