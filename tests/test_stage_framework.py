@@ -238,8 +238,9 @@ def test_a_timeout_is_f106_at_the_contracts_severity(stuck, stage):
     # The limit is generous for a real episode (a few hundred ms here); only the stopped worker trips it.
     version, contract, _ = stuck
     stop = {"DEMOCLI_STOP_AT": "worker-item:5"}
-    assert f106(stage, version, "-j", "1", "--timeout", "8", "--contract", contract, "--new-contract",
-                env=stop) == [("F106", "warning", "episode_000004")]
+    assert f106(stage, version, "-j", "1", "--timeout", "8", "--contract", contract, "--new-contract", env=stop) == [
+        ("F106", "warning", "episode_000004")
+    ]
 
 
 def test_rules_code_prints_the_whole_documentation_with_its_example():
