@@ -89,11 +89,11 @@ $(STAMP): pyproject.toml constraints.txt
 constraints: $(STAMP)
 	$(BIN)/python .ci/constraints.py > constraints.txt
 
-# What ruff checks and formats. The rest of the tree joins once it has been through
-# `ruff check --fix` and `ruff format`; then both become: src tests bench fuzz interop .ci
+# What ruff checks and formats: every Python file is formatted; `ruff check` covers the layers
+# held strictly so far (the rest of the tree joins it once its ~15 B0xx findings are fixed).
 LINT_PATHS   ?= src/democli/pipeline src/democli/cli src/democli/version.py src/democli/checks/base.py \
 	src/democli/executors tests/test_stage_framework.py .ci/constraints.py
-FORMAT_PATHS ?= src/democli/cli/common.py tests/test_stage_framework.py .ci/constraints.py
+FORMAT_PATHS ?= src tests bench fuzz interop .ci
 
 lint: $(STAMP)
 	$(BIN)/ruff check $(LINT_PATHS)

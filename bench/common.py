@@ -22,8 +22,9 @@ def env(extra: dict | None = None) -> dict:
     return {**os.environ, "PYTHONPATH": str(ROOT / "src"), **(extra or {})}
 
 
-def measure(cmd: list[str], *, ok=(0, 1), environ: dict | None = None, cwd: Path | None = None,
-            timeout: float = 3600) -> dict:
+def measure(
+    cmd: list[str], *, ok=(0, 1), environ: dict | None = None, cwd: Path | None = None, timeout: float = 3600
+) -> dict:
     """Wall time (s), CPU time (s: user and system of the command and every process it waited
     for, its workers included), the 1-minute load average before and after, and peak RSS and peak
     PSS (MB, summed over the whole process tree; RSS sampled every 20 ms, PSS every 100 ms).
@@ -82,10 +83,19 @@ def measure(cmd: list[str], *, ok=(0, 1), environ: dict | None = None, cwd: Path
     stop.set()
     t.join()
     if proc.returncode not in ok:
-        raise RuntimeError(f"{' '.join(map(str, cmd[:4]))} ... failed ({proc.returncode}): "
-                           f"{err.decode(errors='replace')[-2000:]}")
-    return {"s": elapsed, "cpu_s": cpu, "load": [load_before, os.getloadavg()[0]], "rss_mb": peak,
-            "pss_mb": peak_pss, "rc": proc.returncode, "stdout": out, "stderr": err}
+        raise RuntimeError(
+            f"{' '.join(map(str, cmd[:4]))} ... failed ({proc.returncode}): {err.decode(errors='replace')[-2000:]}"
+        )
+    return {
+        "s": elapsed,
+        "cpu_s": cpu,
+        "load": [load_before, os.getloadavg()[0]],
+        "rss_mb": peak,
+        "pss_mb": peak_pss,
+        "rc": proc.returncode,
+        "stdout": out,
+        "stderr": err,
+    }
 
 
 def children_cpu() -> float:

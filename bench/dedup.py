@@ -82,13 +82,23 @@ def one(n: int, workers: int, baseline: bool) -> dict:
         near = [c for c, (_, k) in truth.items() if k == "near"]
         exact = [c for c, (_, k) in truth.items() if k == "exact"]
         false = [e for e, tw in pairs.items() if e not in truth or not right(e)]
-        out = {"n": n, "build_s": round(build_s, 1), "wall_s": round(wall, 2),
-               "candidates_per_episode": round(result.candidates / n, 4),
-               "near_recall": sum(map(right, near)) / max(1, len(near)),
-               "exact_recall": sum(map(right, exact)) / max(1, len(exact)),
-               "false_findings": len(false),
-               "peak_rss_mb": round((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-                                     + resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024, 1)}
+        out = {
+            "n": n,
+            "build_s": round(build_s, 1),
+            "wall_s": round(wall, 2),
+            "candidates_per_episode": round(result.candidates / n, 4),
+            "near_recall": sum(map(right, near)) / max(1, len(near)),
+            "exact_recall": sum(map(right, exact)) / max(1, len(exact)),
+            "false_findings": len(false),
+            "peak_rss_mb": round(
+                (
+                    resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+                    + resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+                )
+                / 1024,
+                1,
+            ),
+        }
         if baseline:
             from democli.formats import open_input
 

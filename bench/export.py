@@ -30,7 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 DEMOCLI = [sys.executable, "-m", "democli"]
 
-LEROBOT_WRITER = r'''
+LEROBOT_WRITER = r"""
 import sys, time, numpy as np
 from democli.exporters.check import SourceEpisodes
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -55,9 +55,9 @@ for fr, pix in eps:
     ds.save_episode()
 ds.finalize()
 print("RESULT", n, time.perf_counter() - t)
-'''
+"""
 
-TFDS_BUILDER = r'''
+TFDS_BUILDER = r"""
 import sys, time, numpy as np, tensorflow_datasets as tfds
 from democli.exporters.check import SourceEpisodes
 src = SourceEpisodes(sys.argv[1])
@@ -88,7 +88,7 @@ class BenchSet(tfds.core.GeneratorBasedBuilder):
 t = time.perf_counter()
 BenchSet(data_dir=sys.argv[2]).download_and_prepare()
 print("RESULT", sum(eps[i][0].frames for i in ids), time.perf_counter() - t)
-'''
+"""
 
 
 def run(cmd, env=None) -> subprocess.CompletedProcess:
@@ -112,8 +112,10 @@ def baseline(python: Path, script: str, args: list[str], workdir: Path) -> tuple
     pkg.mkdir(exist_ok=True)
     (pkg / "__init__.py").write_text("")
     (pkg / "job.py").write_text(script)
-    r = run([str(python), "-c", "import benchpkg.job", *args],
-            {"PYTHONPATH": f"{workdir}:{ROOT / 'src'}", "HF_HUB_OFFLINE": "1", "TF_CPP_MIN_LOG_LEVEL": "3"})
+    r = run(
+        [str(python), "-c", "import benchpkg.job", *args],
+        {"PYTHONPATH": f"{workdir}:{ROOT / 'src'}", "HF_HUB_OFFLINE": "1", "TF_CPP_MIN_LOG_LEVEL": "3"},
+    )
     line = [x for x in r.stdout.splitlines() if x.startswith("RESULT")]
     if not line:
         print("  baseline failed:", (r.stderr or r.stdout)[-800:])
@@ -136,10 +138,12 @@ def main() -> None:
     env = {"PYTHONPATH": str(ROOT / "src")}
     v = work / "v3"
     if not v.exists():
-        for args in (["synth", str(work / "raw"), "--episodes", str(a.episodes), "--faults", "none", "--workers", "2"],
-                     ["validate", str(work / "raw"), "-o", str(work / "v1"), "--workers", "2", "--report-file", "/dev/null"],
-                     ["split", str(work / "v1"), "-o", str(work / "v2"), "--workers", "2", "--report-file", "/dev/null"],
-                     ["normalize", str(work / "v2"), "-o", str(v), "--workers", "2", "--report-file", "/dev/null"]):
+        for args in (
+            ["synth", str(work / "raw"), "--episodes", str(a.episodes), "--faults", "none", "--workers", "2"],
+            ["validate", str(work / "raw"), "-o", str(work / "v1"), "--workers", "2", "--report-file", "/dev/null"],
+            ["split", str(work / "v1"), "-o", str(work / "v2"), "--workers", "2", "--report-file", "/dev/null"],
+            ["normalize", str(work / "v2"), "-o", str(v), "--workers", "2", "--report-file", "/dev/null"],
+        ):
             democli(args, env)
     frames = json.loads((v / "dataset.json").read_text())["episodes"]
     total = sum(e["frames"] for e in frames)
@@ -148,8 +152,22 @@ def main() -> None:
     for label, extra, mode in (("lerobot", [], "image"), ("lerobot --video", ["--video"], "video")):
         out = work / f"out-{mode}"
         shutil.rmtree(out, ignore_errors=True)
-        secs = democli(["export", str(v), "--to", "lerobot", "-o", str(out), "--workers", "2",
-                        "--report-file", "/dev/null", *extra], env)
+        secs = democli(
+            [
+                "export",
+                str(v),
+                "--to",
+                "lerobot",
+                "-o",
+                str(out),
+                "--workers",
+                "2",
+                "--report-file",
+                "/dev/null",
+                *extra,
+            ],
+            env,
+        )
         ours = total / secs
         print(f"democli {label:16s} {ours:9.1f} frames/s")
         ref_out = work / f"lerobot-{mode}"
@@ -161,7 +179,9 @@ def main() -> None:
             results[label] = ours / theirs
     out = work / "out-rlds"
     shutil.rmtree(out, ignore_errors=True)
-    secs = democli(["export", str(v), "--to", "rlds", "-o", str(out), "--workers", "2", "--report-file", "/dev/null"], env)
+    secs = democli(
+        ["export", str(v), "--to", "rlds", "-o", str(out), "--workers", "2", "--report-file", "/dev/null"], env
+    )
     ours = total / secs
     print(f"democli rlds             {ours:9.1f} steps/s")
     ref_out = work / "tfds"

@@ -48,8 +48,9 @@ def clean_episode(rng: np.random.Generator, frames: int) -> tuple[np.ndarray, np
     state = amp * np.sin(2 * np.pi * freq * t[:, None] + phase)
     state[:, 0:3] = 0.4 + 0.05 * np.sin(2 * np.pi * freq[0:3] * t[:, None] + phase[0:3])  # metres
     state[:, 13] = 0.25
-    action = 0.7 * np.sin(2 * np.pi * rng.uniform(0.05, 0.25, ACTION_DIM) * t[:, None]
-                          + rng.uniform(0, 2 * np.pi, ACTION_DIM))
+    action = 0.7 * np.sin(
+        2 * np.pi * rng.uniform(0.05, 0.25, ACTION_DIM) * t[:, None] + rng.uniform(0, 2 * np.pi, ACTION_DIM)
+    )
     return state.astype(np.float32), action.astype(np.float32)
 
 
@@ -58,7 +59,7 @@ def plan_faults(n: int, rng: np.random.Generator) -> dict[str, list[int]]:
     per = 1 if n <= 100 else max(2, n // 400)
     kinds = [k for k in KINDS if k != "constant_dimension"]
     picks = rng.choice(np.arange(1, n), size=per * len(kinds), replace=False).tolist()
-    return {k: sorted(picks[i * per:(i + 1) * per]) for i, k in enumerate(kinds)}
+    return {k: sorted(picks[i * per : (i + 1) * per]) for i, k in enumerate(kinds)}
 
 
 def build(out: Path, n: int, frames: int = 300, seed: int = 0, faults_on: bool = True) -> dict:
@@ -95,7 +96,7 @@ def build(out: Path, n: int, frames: int = 300, seed: int = 0, faults_on: bool =
             elif kind == "duplicate_timestamp":
                 ts[frames // 2] = ts[frames // 2 - 1]
             elif kind == "dropped_frames":
-                keep = np.r_[0:frames // 2, frames // 2 + 12:frames]
+                keep = np.r_[0 : frames // 2, frames // 2 + 12 : frames]
                 state, action, ts = state[keep], action[keep], ts[keep]
             elif kind == "out_of_range_action":
                 action[100:106, 0] = 1.6
@@ -111,28 +112,34 @@ def build(out: Path, n: int, frames: int = 300, seed: int = 0, faults_on: bool =
             if ep in sources:
                 clean[ep] = (state, action)
             m = len(state)
-            table = pa.table({
-                "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(state.reshape(-1)), STATE_DIM),
-                "action": pa.FixedSizeListArray.from_arrays(pa.array(action.reshape(-1)), ACTION_DIM),
-                "timestamp": pa.array(ts.astype(np.float32)),
-                "frame_index": pa.array(np.arange(m, dtype=np.int64)),
-                "episode_index": pa.array(np.full(m, ep, dtype=np.int64)),
-                "index": pa.array(np.arange(start, start + m, dtype=np.int64)),
-                "task_index": pa.array(np.full(m, ep % 2, dtype=np.int64)),
-            })
+            table = pa.table(
+                {
+                    "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(state.reshape(-1)), STATE_DIM),
+                    "action": pa.FixedSizeListArray.from_arrays(pa.array(action.reshape(-1)), ACTION_DIM),
+                    "timestamp": pa.array(ts.astype(np.float32)),
+                    "frame_index": pa.array(np.arange(m, dtype=np.int64)),
+                    "episode_index": pa.array(np.full(m, ep, dtype=np.int64)),
+                    "index": pa.array(np.arange(start, start + m, dtype=np.int64)),
+                    "task_index": pa.array(np.full(m, ep % 2, dtype=np.int64)),
+                }
+            )
             if writer is None or file_rows + m > DATA_FILE_ROWS:
                 if writer is not None:
                     writer.close()
                     file_index += 1
-                writer = pq.ParquetWriter(out / "data" / "chunk-000" / f"file-{file_index:03d}.parquet",
-                                          table.schema)
+                writer = pq.ParquetWriter(out / "data" / "chunk-000" / f"file-{file_index:03d}.parquet", table.schema)
                 file_rows = 0
             writer.write_table(table)
             file_rows += m
-            row = {"episode_index": ep, "tasks": [TASKS[ep % 2]],
-                   "length": m + (1 if kind == "length_mismatch" else 0),
-                   "data/chunk_index": 0, "data/file_index": file_index,
-                   "dataset_from_index": start, "dataset_to_index": start + m}
+            row = {
+                "episode_index": ep,
+                "tasks": [TASKS[ep % 2]],
+                "length": m + (1 if kind == "length_mismatch" else 0),
+                "data/chunk_index": 0,
+                "data/file_index": file_index,
+                "dataset_from_index": start,
+                "dataset_to_index": start + m,
+            }
             for name, arr in (("observation.state", state), ("action", action)):
                 row.update({f"stats/{name}/{k}": v for k, v in _stats(arr).items()})
             row["meta/episodes/chunk_index"] = 0
@@ -144,30 +151,50 @@ def build(out: Path, n: int, frames: int = 300, seed: int = 0, faults_on: bool =
     finally:
         if writer is not None:
             writer.close()
-    pq.write_table(pa.table({k: pa.array([r[k] for r in rows]) for k in rows[0]}),
-                   out / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    pq.write_table(
+        pa.table({k: pa.array([r[k] for r in rows]) for k in rows[0]}),
+        out / "meta" / "episodes" / "chunk-000" / "file-000.parquet",
+    )
     _write_tasks(out)
     feats = {
-        "observation.state": {"dtype": "float32", "shape": [STATE_DIM],
-                              "names": [f"s{i}" for i in range(STATE_DIM)]},
+        "observation.state": {"dtype": "float32", "shape": [STATE_DIM], "names": [f"s{i}" for i in range(STATE_DIM)]},
         "action": {"dtype": "float32", "shape": [ACTION_DIM], "names": [f"a{i}" for i in range(ACTION_DIM)]},
     }
-    for name, dtype in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
-                        ("index", "int64"), ("task_index", "int64")):
+    for name, dtype in (
+        ("timestamp", "float32"),
+        ("frame_index", "int64"),
+        ("episode_index", "int64"),
+        ("index", "int64"),
+        ("task_index", "int64"),
+    ):
         feats[name] = {"dtype": dtype, "shape": [1], "names": None}
-    info = {"codebase_version": "v3.0", "robot_type": "bench_arm", "total_episodes": n, "total_frames": start,
-            "total_tasks": len(TASKS), "chunks_size": 1000, "data_files_size_in_mb": 100,
-            "video_files_size_in_mb": 200, "fps": FPS, "splits": {"train": f"0:{n}"},
-            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "video_path": None,
-            "features": feats}
+    info = {
+        "codebase_version": "v3.0",
+        "robot_type": "bench_arm",
+        "total_episodes": n,
+        "total_frames": start,
+        "total_tasks": len(TASKS),
+        "chunks_size": 1000,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 200,
+        "fps": FPS,
+        "splits": {"train": f"0:{n}"},
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": None,
+        "features": feats,
+    }
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=2) + "\n")
     stats = {"observation.state": _stats(np.concatenate(all_state)), "action": _stats(np.concatenate(all_action))}
     (out / "meta" / "stats.json").write_text(json.dumps(stats, indent=2) + "\n")
     (out / "contract.yaml").write_text(CONTRACT)
-    truth = {"episodes": n, "frames": frames, "kinds": KINDS,
-             "faults": {k: [f"episode_{i:06d}" for i in v] for k, v in faults.items()},
-             "constant_dimension": "observation.state[13]",
-             "near_duplicate_of": {f"episode_{i:06d}": f"episode_{j:06d}" for i, j in dup_source.items()}}
+    truth = {
+        "episodes": n,
+        "frames": frames,
+        "kinds": KINDS,
+        "faults": {k: [f"episode_{i:06d}" for i in v] for k, v in faults.items()},
+        "constant_dimension": "observation.state[13]",
+        "near_duplicate_of": {f"episode_{i:06d}": f"episode_{j:06d}" for i, j in dup_source.items()},
+    }
     (out / "faults.json").write_text(json.dumps(truth, indent=2, sort_keys=True) + "\n")
     return truth
 
@@ -198,8 +225,17 @@ quality:
 def _stats(arr: np.ndarray) -> dict:
     a = np.asarray(arr, dtype=np.float64)
     q = np.nanquantile(a, [0.01, 0.10, 0.50, 0.90, 0.99], axis=0)
-    out = {"min": np.nanmin(a, axis=0), "max": np.nanmax(a, axis=0), "mean": np.nanmean(a, axis=0),
-           "std": np.nanstd(a, axis=0), "q01": q[0], "q10": q[1], "q50": q[2], "q90": q[3], "q99": q[4]}
+    out = {
+        "min": np.nanmin(a, axis=0),
+        "max": np.nanmax(a, axis=0),
+        "mean": np.nanmean(a, axis=0),
+        "std": np.nanstd(a, axis=0),
+        "q01": q[0],
+        "q10": q[1],
+        "q50": q[2],
+        "q90": q[3],
+        "q99": q[4],
+    }
     res = {k: [float(x) for x in v] for k, v in out.items()}
     res["count"] = [int(len(a))]
     return res
@@ -209,14 +245,25 @@ def _write_tasks(out: Path) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    pandas_meta = {"index_columns": ["task"], "column_indexes": [],
-                   "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-                                "numpy_type": "int64", "metadata": None},
-                               {"name": "task", "field_name": "task", "pandas_type": "unicode",
-                                "numpy_type": "object", "metadata": None}],
-                   "creator": {"library": "pyarrow", "version": "bench"}, "pandas_version": "2.2.3"}
-    table = pa.table({"task_index": pa.array(np.arange(len(TASKS), dtype=np.int64)),
-                      "task": pa.array(TASKS, type=pa.string())})
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [],
+        "columns": [
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
+        ],
+        "creator": {"library": "pyarrow", "version": "bench"},
+        "pandas_version": "2.2.3",
+    }
+    table = pa.table(
+        {"task_index": pa.array(np.arange(len(TASKS), dtype=np.int64)), "task": pa.array(TASKS, type=pa.string())}
+    )
     table = table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
     pq.write_table(table, out / "meta" / "tasks.parquet")
 

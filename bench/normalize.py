@@ -45,8 +45,23 @@ def baseline(version: Path) -> None:
 def run_democli(version: Path, out: Path, workers: int) -> tuple[float, int]:
     """Wall time (s) and peak RSS (bytes) of the driver and its workers."""
     shutil.rmtree(out, ignore_errors=True)
-    run = measure([sys.executable, "-m", "democli", "normalize", str(version), "--all-episodes",
-                   "-o", str(out), "-j", str(workers), "--report-format", "json"], ok=(0,))
+    run = measure(
+        [
+            sys.executable,
+            "-m",
+            "democli",
+            "normalize",
+            str(version),
+            "--all-episodes",
+            "-o",
+            str(out),
+            "-j",
+            str(workers),
+            "--report-format",
+            "json",
+        ],
+        ok=(0,),
+    )
     return run["s"], int(run["rss_mb"] * 2**20)
 
 
@@ -72,12 +87,14 @@ def main() -> None:
         if not version.exists():
             synthesize(raw, episodes=n, seed=0, faults="none", workers=args.workers)
             validate(raw, out=version, run=RunOptions(workers=args.workers, cache_dir=None))
-        base, ours, peaks = interleaved(lambda: baseline(version),
-                                        lambda: run_democli(version, work / f"v2-{n}", args.workers),
-                                        args.repeats)
+        base, ours, peaks = interleaved(
+            lambda: baseline(version), lambda: run_democli(version, work / f"v2-{n}", args.workers), args.repeats
+        )
         rss_by_size[n] = max(peaks)
-        print(f"{n} episodes: baseline {min(base):.2f} s, democli -j{args.workers} {min(ours):.2f} s, "
-              f"ratio {min(ours) / min(base):.2f} (target <= 1.5); peak RSS {max(peaks) / 2**20:.0f} MB")
+        print(
+            f"{n} episodes: baseline {min(base):.2f} s, democli -j{args.workers} {min(ours):.2f} s, "
+            f"ratio {min(ours) / min(base):.2f} (target <= 1.5); peak RSS {max(peaks) / 2**20:.0f} MB"
+        )
     sizes = sorted(rss_by_size)
     if len(sizes) > 1:
         lo, hi = rss_by_size[sizes[0]], rss_by_size[sizes[-1]]

@@ -49,8 +49,9 @@ print(min(per[1:]) * 1e3, len(files))
 
 
 def run(folder: Path, passes: int, environ: dict) -> tuple[float, int]:
-    out = subprocess.run([sys.executable, "-c", PROBE, str(folder), str(passes)], env=environ, check=True,
-                         capture_output=True, text=True).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE, str(folder), str(passes)], env=environ, check=True, capture_output=True, text=True
+    ).stdout.split()
     return float(out[0]), int(out[1])
 
 
@@ -73,10 +74,18 @@ def main() -> None:
             x, n = run(args.folder, args.passes, environ)
             ms[t].append(x)
     load.append(os.getloadavg()[0])
-    out = {"episodes": n, "cpu": cpu_model(), "load": load, "under_load": loaded(load),
-           "open_ms_cpu": {t: statistics.median(v) for t, v in ms.items()}, "all": ms}
-    print(f"opening {n} canonical episodes, {cpu_model()}, load {load[0]:.1f} -> {load[1]:.1f}"
-          + (" UNDER LOAD" if out["under_load"] else ""))
+    out = {
+        "episodes": n,
+        "cpu": cpu_model(),
+        "load": load,
+        "under_load": loaded(load),
+        "open_ms_cpu": {t: statistics.median(v) for t, v in ms.items()},
+        "all": ms,
+    }
+    print(
+        f"opening {n} canonical episodes, {cpu_model()}, load {load[0]:.1f} -> {load[1]:.1f}"
+        + (" UNDER LOAD" if out["under_load"] else "")
+    )
     for t, v in ms.items():
         print(f"  {t}: {statistics.median(v):.3f} ms CPU an episode ({min(v):.3f}-{max(v):.3f})")
     if args.against:

@@ -48,32 +48,59 @@ FEATURES = {"observation.state": "observations/state", "action": "actions/action
 # Which finding names each fault kind, per tool: democli rule codes; lerobot-doctor message
 # patterns; lerobot-lint check ids. A fault counts as found only when the tool names the kind and
 # (for per-episode kinds) the faulty episode.
-DEMOCLI_CODES = {"nan": {"V101"}, "duplicate_timestamp": {"T101"}, "dropped_frames": {"T102", "T103"},
-                 "constant_dimension": {"V201"}, "out_of_range_action": {"V102"}, "near_duplicate": {"Q302"},
-                 "saturation": {"V103"}, "jerk": {"Q101"}, "length_mismatch": {"F201"}, "idle": {"T107"},
-                 "short_episode": {"T104"}}
-DOCTOR_PATTERNS = {"nan": r"\bNaN\b", "duplicate_timestamp": r"non-monotonic", "dropped_frames": r"dropped frame",
-                   "constant_dimension": r"constant|zero variance", "out_of_range_action": r"out of range|outside",
-                   "near_duplicate": r"near-duplicate", "saturation": r"clipping|at (minimum|maximum)",
-                   "jerk": r"jump|jerk|spike", "length_mismatch": r"length mismatch", "idle": r"frozen|stuck|idle",
-                   "short_episode": r"short"}
-LINT_CHECKS = {"nan": {"NAN", "NON_FINITE"}, "duplicate_timestamp": {"TIMESTAMP_NON_MONOTONIC"},
-               "dropped_frames": {"FRAME_DROPS"}, "constant_dimension": {"DEAD_JOINT"},
-               "out_of_range_action": {"ACTION_RANGE_MISMATCH"}, "near_duplicate": {"LOW_DIVERSITY"},
-               "saturation": {"SATURATED_JOINT"}, "jerk": {"DISCONTINUITY", "JITTER"},
-               "length_mismatch": {"VIDEO_LENGTH_MISMATCH"}, "idle": {"FROZEN_STATE"},
-               "short_episode": {"SHORT_EPISODE", "DURATION_OUTLIER"}}
+DEMOCLI_CODES = {
+    "nan": {"V101"},
+    "duplicate_timestamp": {"T101"},
+    "dropped_frames": {"T102", "T103"},
+    "constant_dimension": {"V201"},
+    "out_of_range_action": {"V102"},
+    "near_duplicate": {"Q302"},
+    "saturation": {"V103"},
+    "jerk": {"Q101"},
+    "length_mismatch": {"F201"},
+    "idle": {"T107"},
+    "short_episode": {"T104"},
+}
+DOCTOR_PATTERNS = {
+    "nan": r"\bNaN\b",
+    "duplicate_timestamp": r"non-monotonic",
+    "dropped_frames": r"dropped frame",
+    "constant_dimension": r"constant|zero variance",
+    "out_of_range_action": r"out of range|outside",
+    "near_duplicate": r"near-duplicate",
+    "saturation": r"clipping|at (minimum|maximum)",
+    "jerk": r"jump|jerk|spike",
+    "length_mismatch": r"length mismatch",
+    "idle": r"frozen|stuck|idle",
+    "short_episode": r"short",
+}
+LINT_CHECKS = {
+    "nan": {"NAN", "NON_FINITE"},
+    "duplicate_timestamp": {"TIMESTAMP_NON_MONOTONIC"},
+    "dropped_frames": {"FRAME_DROPS"},
+    "constant_dimension": {"DEAD_JOINT"},
+    "out_of_range_action": {"ACTION_RANGE_MISMATCH"},
+    "near_duplicate": {"LOW_DIVERSITY"},
+    "saturation": {"SATURATED_JOINT"},
+    "jerk": {"DISCONTINUITY", "JITTER"},
+    "length_mismatch": {"VIDEO_LENGTH_MISMATCH"},
+    "idle": {"FROZEN_STATE"},
+    "short_episode": {"SHORT_EPISODE", "DURATION_OUTLIER"},
+}
 DATASET_LEVEL = {"constant_dimension"}
 
 
 # -- the I/O baseline ---------------------------------------------------------------------------------
+
 
 def baseline_bulk(root: Path) -> int:
     """The same files' columns decoded by pyarrow in bulk, with no per-episode numpy arrays."""
     import pyarrow.parquet as pq
 
     columns = ["observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index"]
-    return sum(pq.read_table(f, columns=columns).num_rows for f in sorted((root / "data").glob("chunk-*/file-*.parquet")))
+    return sum(
+        pq.read_table(f, columns=columns).num_rows for f in sorted((root / "data").glob("chunk-*/file-*.parquet"))
+    )
 
 
 def baseline(root: Path) -> int:
@@ -103,18 +130,22 @@ def baseline(root: Path) -> int:
 
 # -- running each tool -----------------------------------------------------------------------------------
 
+
 def peer_env() -> tuple[Path | None, str]:
     """The interop venv's bin folder with both peers installed, or None and why not."""
     python = INTEROP_LEROBOT / "bin" / "python"
     if not python.is_file():
-        return None, ("no lerobot interop environment at .venv-interop/lerobot (make test-interop creates "
-                      "it); peer figures skipped")
+        return None, (
+            "no lerobot interop environment at .venv-interop/lerobot (make test-interop creates "
+            "it); peer figures skipped"
+        )
     missing = [tool for tool in ("lerobot-doctor", "lelint") if not (INTEROP_LEROBOT / "bin" / tool).is_file()]
     if missing:
         req = ROOT / "interop" / "requirements-peers.txt"
         print(f"  installing the peers into .venv-interop/lerobot from {req.relative_to(ROOT)}", flush=True)
-        proc = subprocess.run([str(INTEROP_LEROBOT / "bin" / "pip"), "install", "-q", "-r", str(req)],
-                              capture_output=True, text=True)
+        proc = subprocess.run(
+            [str(INTEROP_LEROBOT / "bin" / "pip"), "install", "-q", "-r", str(req)], capture_output=True, text=True
+        )
         if proc.returncode != 0:
             return None, f"pip install -r {req.relative_to(ROOT)} failed: {proc.stderr.strip()[-600:]}"
     return INTEROP_LEROBOT / "bin", ""
@@ -128,13 +159,18 @@ def peer_environ() -> dict:
 def found_democli(report: dict, dedup_report: dict, truth: dict) -> dict[str, list[str]]:
     hits = {(f["code"], f["episode"]) for f in report["findings"] + dedup_report["findings"]}
     codes = {c for c, _ in hits}
-    return _score(truth, lambda kind, ep: bool(DEMOCLI_CODES[kind] & codes) if ep is None
-                  else any((c, ep) in hits for c in DEMOCLI_CODES[kind]))
+    return _score(
+        truth,
+        lambda kind, ep: (
+            bool(DEMOCLI_CODES[kind] & codes) if ep is None else any((c, ep) in hits for c in DEMOCLI_CODES[kind])
+        ),
+    )
 
 
 def found_doctor(report: dict, truth: dict) -> dict[str, list[str]]:
-    messages = [m["message"] for c in report.get("checks", []) for m in c.get("messages", [])
-                if m.get("severity") != "PASS"]
+    messages = [
+        m["message"] for c in report.get("checks", []) for m in c.get("messages", []) if m.get("severity") != "PASS"
+    ]
 
     def named(kind, ep):
         pattern = re.compile(DOCTOR_PATTERNS[kind], re.I)
@@ -143,14 +179,21 @@ def found_doctor(report: dict, truth: dict) -> dict[str, list[str]]:
             return bool(relevant)
         index = str(int(ep.split("_")[1]))
         return any(re.search(rf"(?<![\d.=]){index}(?![\d.])", m) for m in relevant)
+
     return _score(truth, named)
 
 
 def found_lint(report: dict, truth: dict) -> dict[str, list[str]]:
     hits = {(f["check"], f.get("episode")) for f in report.get("findings", [])}
     checks = {c for c, _ in hits}
-    return _score(truth, lambda kind, ep: bool(LINT_CHECKS[kind] & checks) if ep is None
-                  else any((c, int(ep.split("_")[1])) in hits for c in LINT_CHECKS[kind]))
+    return _score(
+        truth,
+        lambda kind, ep: (
+            bool(LINT_CHECKS[kind] & checks)
+            if ep is None
+            else any((c, int(ep.split("_")[1])) in hits for c in LINT_CHECKS[kind])
+        ),
+    )
 
 
 def _score(truth: dict, named) -> dict[str, list[str]]:
@@ -166,12 +209,10 @@ def _score(truth: dict, named) -> dict[str, list[str]]:
 
 def kinds_found(found: dict, truth: dict) -> list[str]:
     """Kinds of which every injected instance was named."""
-    return sorted(k for k, v in found.items()
-                  if v and (k in DATASET_LEVEL or len(v) == len(truth["faults"][k])))
+    return sorted(k for k, v in found.items() if v and (k in DATASET_LEVEL or len(v) == len(truth["faults"][k])))
 
 
-def bench_faults(n: int, repeats: int, work: Path, peers: Path | None, lint_max: int,
-                 lint_repeats: int) -> dict:
+def bench_faults(n: int, repeats: int, work: Path, peers: Path | None, lint_max: int, lint_repeats: int) -> dict:
     folder = work / f"lerobot-{n}"
     if not (folder / "faults.json").is_file():
         shutil.rmtree(folder, ignore_errors=True)
@@ -183,17 +224,36 @@ def bench_faults(n: int, repeats: int, work: Path, peers: Path | None, lint_max:
     out: dict = {"episodes": n, "times": {}, "rss_mb": {}, "found": {}, "notes": {}}
     runs: dict[str, list[dict]] = {}
     baseline_cmd = [sys.executable, str(Path(__file__).resolve()), "--baseline", str(folder)]
-    validate_cmd = DEMOCLI + ["validate", str(folder), "--contract", str(contract), "--no-cache", "-j", "2",
-                              "--report-format", "json"]
+    validate_cmd = DEMOCLI + [
+        "validate",
+        str(folder),
+        "--contract",
+        str(contract),
+        "--no-cache",
+        "-j",
+        "2",
+        "--report-format",
+        "json",
+    ]
     dedup_cmd = DEMOCLI + ["dedup", str(folder), "--contract", str(contract), "-j", "2", "--report-format", "json"]
-    tools = [("pyarrow", baseline_cmd, None), ("pyarrow-bulk", baseline_cmd[:-2] + ["--baseline-bulk", str(folder)], None),
-             ("democli", validate_cmd, None), ("democli-dedup", dedup_cmd, None)]
+    tools = [
+        ("pyarrow", baseline_cmd, None),
+        ("pyarrow-bulk", baseline_cmd[:-2] + ["--baseline-bulk", str(folder)], None),
+        ("democli", validate_cmd, None),
+        ("democli-dedup", dedup_cmd, None),
+    ]
     if peers is not None:
-        tools.append(("lerobot-doctor", [str(peers / "lerobot-doctor"), "check", str(folder), "--json"],
-                      peer_environ()))
+        tools.append(
+            ("lerobot-doctor", [str(peers / "lerobot-doctor"), "check", str(folder), "--json"], peer_environ())
+        )
         if n <= lint_max:
-            tools.append(("lerobot-lint", [str(peers / "lelint"), "check", str(folder), "--no-video", "--json",
-                                           str(work / f"lint-{n}.json")], peer_environ()))
+            tools.append(
+                (
+                    "lerobot-lint",
+                    [str(peers / "lelint"), "check", str(folder), "--no-video", "--json", str(work / f"lint-{n}.json")],
+                    peer_environ(),
+                )
+            )
     measure(baseline_cmd)  # warm the page cache for everyone
     for rep in range(repeats):
         for name, cmd, environ in tools:
@@ -201,8 +261,11 @@ def bench_faults(n: int, repeats: int, work: Path, peers: Path | None, lint_max:
                 continue  # about 0.3-0.6 s an episode: fewer repeats keep the quick run quick
             r = measure(cmd, ok=(0, 1, 2), environ=environ)
             runs.setdefault(name, []).append(r)
-            print(f"    {name:<15} {r['s']:7.2f} s  CPU {r['cpu_s']:7.2f} s  RSS {r['rss_mb']:5.0f} MB  PSS {r['pss_mb']:5.0f} MB  "
-                  f"(exit {r['rc']})", flush=True)
+            print(
+                f"    {name:<15} {r['s']:7.2f} s  CPU {r['cpu_s']:7.2f} s  RSS {r['rss_mb']:5.0f} MB  PSS {r['pss_mb']:5.0f} MB  "
+                f"(exit {r['rc']})",
+                flush=True,
+            )
     for name, rs in runs.items():
         out["times"][name] = summary([r["s"] for r in rs])
         out.setdefault("cpu_s", {})[name] = summary([r["cpu_s"] for r in rs])
@@ -224,15 +287,19 @@ def bench_faults(n: int, repeats: int, work: Path, peers: Path | None, lint_max:
             out["found"]["lerobot-lint"] = found_lint(lint, truth)
             crashed = sorted({f["check"] for f in lint.get("findings", []) if f["check"].endswith("_CRASHED")})
             if crashed:
-                out["notes"]["lerobot-lint"] = (f"checks that crashed on every episode: {', '.join(crashed)} "
-                                                f"(they index the action by state joint; here action has 7 "
-                                                f"dims and state 14)")
+                out["notes"]["lerobot-lint"] = (
+                    f"checks that crashed on every episode: {', '.join(crashed)} "
+                    f"(they index the action by state joint; here action has 7 "
+                    f"dims and state 14)"
+                )
         else:
             out["notes"]["lerobot-lint"] = "no JSON report: " + last["lerobot-lint"]["stderr"].decode()[-300:]
     out["kinds_found"] = {tool: kinds_found(f, truth) for tool, f in out["found"].items()}
     med = {k: v["median"] for k, v in out["times"].items()}
-    out["ratios"] = {"democli / pyarrow": med["democli"] / med["pyarrow"],
-                     "democli / pyarrow-bulk": med["democli"] / med["pyarrow-bulk"]}
+    out["ratios"] = {
+        "democli / pyarrow": med["democli"] / med["pyarrow"],
+        "democli / pyarrow-bulk": med["democli"] / med["pyarrow-bulk"],
+    }
     for peer in ("lerobot-doctor", "lerobot-lint"):
         if peer in med:
             out["ratios"][f"{peer} / democli"] = med[peer] / med["democli"]
@@ -244,6 +311,7 @@ def bench_faults(n: int, repeats: int, work: Path, peers: Path | None, lint_max:
 
 # -- normalize vs lerobot's recompute_stats -----------------------------------------------------------
 
+
 def exact_quantiles(root: Path) -> dict[str, dict]:
     import numpy as np
     import pyarrow.parquet as pq
@@ -251,8 +319,9 @@ def exact_quantiles(root: Path) -> dict[str, dict]:
     out = {}
     tables = [pq.read_table(f, columns=list(FEATURES)) for f in sorted((root / "data").glob("chunk-*/*.parquet"))]
     for name in FEATURES:
-        arr = np.concatenate([t.column(name).combine_chunks().flatten().to_numpy().reshape(t.num_rows, -1)
-                              for t in tables]).astype(np.float64)
+        arr = np.concatenate(
+            [t.column(name).combine_chunks().flatten().to_numpy().reshape(t.num_rows, -1) for t in tables]
+        ).astype(np.float64)
         srt = np.sort(arr, axis=0)
         out[name] = {"sorted": srt, **{q: np.quantile(arr, p, axis=0) for q, p in LEVELS.items()}}
     return out
@@ -280,8 +349,11 @@ def quantile_errors(exact: dict, stats: dict, keyed, bin_width=None) -> dict:
                 lo, hi = srt[int(np.floor(pos))], srt[int(np.ceil(pos))]
                 bw = np.asarray(bin_width[keyed(name)], dtype=np.float64)
                 within &= bool((err <= bw + (hi - lo) + 1e-9).all())
-        out[name] = {"max_abs": worst, "max_rel_range": worst_rel, **({"within_bound": within}
-                                                                        if bin_width is not None else {})}
+        out[name] = {
+            "max_abs": worst,
+            "max_rel_range": worst_rel,
+            **({"within_bound": within} if bin_width is not None else {}),
+        }
     return out
 
 
@@ -292,22 +364,54 @@ def bench_normalize(n: int, repeats: int, work: Path, peers: Path | None) -> dic
         lerobot_data.build(folder, n, faults_on=False)
     version = work / f"lerobot-clean-{n}-v1"
     if not (version / "dataset.json").is_file():
-        subprocess.run(DEMOCLI + ["validate", str(folder), "--contract", str(folder / "contract.yaml"), "-o",
-                                  str(version), "--force", "--no-cache", "-j", "2"], check=True, env=env(),
-                       stdout=subprocess.DEVNULL)
+        subprocess.run(
+            DEMOCLI
+            + [
+                "validate",
+                str(folder),
+                "--contract",
+                str(folder / "contract.yaml"),
+                "-o",
+                str(version),
+                "--force",
+                "--no-cache",
+                "-j",
+                "2",
+            ],
+            check=True,
+            env=env(),
+            stdout=subprocess.DEVNULL,
+        )
     exact = exact_quantiles(folder)
     out: dict = {"episodes": n, "times": {}, "rss_mb": {}, "quantile_error": {}}
     runs: dict[str, list[dict]] = {}
     for _ in range(repeats):
-        cmd = DEMOCLI + ["normalize", str(version), "--all-episodes", "-o", str(work / f"norm-{n}"), "--force",
-                         "-j", "2"]
+        cmd = DEMOCLI + [
+            "normalize",
+            str(version),
+            "--all-episodes",
+            "-o",
+            str(work / f"norm-{n}"),
+            "--force",
+            "-j",
+            "2",
+        ]
         runs.setdefault("democli", []).append(measure(cmd))
         if peers is not None:
             target = work / f"recomputed-{n}"
             shutil.rmtree(target, ignore_errors=True)
             shutil.rmtree(target.with_name(target.name + "_old"), ignore_errors=True)
-            cmd = [str(peers / "lerobot-edit-dataset"), "--repo_id", f"bench/lerobot-clean-{n}", "--root",
-                   str(folder), "--new_root", str(target), "--operation.type", "recompute_stats"]
+            cmd = [
+                str(peers / "lerobot-edit-dataset"),
+                "--repo_id",
+                f"bench/lerobot-clean-{n}",
+                "--root",
+                str(folder),
+                "--new_root",
+                str(target),
+                "--operation.type",
+                "recompute_stats",
+            ]
             runs.setdefault("lerobot recompute_stats", []).append(measure(cmd, ok=(0,), environ=peer_environ()))
         for name, rs in runs.items():
             print(f"    {name:<24} {rs[-1]['s']:7.2f} s  {rs[-1]['rss_mb']:7.0f} MB", flush=True)
@@ -316,13 +420,16 @@ def bench_normalize(n: int, repeats: int, work: Path, peers: Path | None) -> dic
         out["rss_mb"][name] = summary([r["rss_mb"] for r in rs])
         out.setdefault("pss_mb", {})[name] = summary([r["pss_mb"] for r in rs])
     ours = json.loads((work / f"norm-{n}" / "stats.json").read_text())
-    out["quantile_error"]["democli"] = quantile_errors(exact, ours["features"], FEATURES.get,
-                                                       ours["quantiles"]["bin_width"])
+    out["quantile_error"]["democli"] = quantile_errors(
+        exact, ours["features"], FEATURES.get, ours["quantiles"]["bin_width"]
+    )
     if peers is not None:
         theirs = json.loads((work / f"recomputed-{n}" / "meta" / "stats.json").read_text())
         out["quantile_error"]["lerobot"] = quantile_errors(exact, theirs, lambda k: k)
-        out["notes"] = ("lerobot's time includes copying the dataset to --new_root (it refuses to write in "
-                        "place without --operation.overwrite); its quantiles average per-episode quantiles")
+        out["notes"] = (
+            "lerobot's time includes copying the dataset to --new_root (it refuses to write in "
+            "place without --operation.overwrite); its quantiles average per-episode quantiles"
+        )
     return out
 
 

@@ -20,20 +20,43 @@ from pathlib import Path
 
 from common import DEMOCLI, finish, fmt, measure, summary
 
-CHAIN = (("01-validate", ["validate"]), ("02-clean", ["clean", "--repair", "quaternions"]), ("03-dedup", ["dedup"]),
-         ("04-filter", ["filter", "--drop-bottom", "0.10"]), ("05-split", ["split"]), ("06-normalize", ["normalize"]))
+CHAIN = (
+    ("01-validate", ["validate"]),
+    ("02-clean", ["clean", "--repair", "quaternions"]),
+    ("03-dedup", ["dedup"]),
+    ("04-filter", ["filter", "--drop-bottom", "0.10"]),
+    ("05-split", ["split"]),
+    ("06-normalize", ["normalize"]),
+)
 
 
 def build(work: Path, episodes: int, workers: int) -> Path:
     previous = work / "00-sample"
     if not previous.exists():
-        measure(DEMOCLI + ["synth", str(previous), "--episodes", str(episodes), "--seed", "0",
-                           "--faults", "realistic", "--workers", str(workers)], ok=(0,))
+        measure(
+            DEMOCLI
+            + [
+                "synth",
+                str(previous),
+                "--episodes",
+                str(episodes),
+                "--seed",
+                "0",
+                "--faults",
+                "realistic",
+                "--workers",
+                str(workers),
+            ],
+            ok=(0,),
+        )
     for name, (stage, *opts) in CHAIN:
         out = work / name
         if not out.exists():
-            measure(DEMOCLI + [stage, str(previous), "-o", str(out), *opts, "--workers", str(workers),
-                               "--report-format", "json"], ok=(0,))
+            measure(
+                DEMOCLI
+                + [stage, str(previous), "-o", str(out), *opts, "--workers", str(workers), "--report-format", "json"],
+                ok=(0,),
+            )
         previous = out
     return previous
 
@@ -61,17 +84,30 @@ def main() -> None:
         runs.append(run)
     report = json.loads(runs[-1]["stdout"])
     p = report["probe"]
-    results = {"name": "probe", "episodes": args.episodes, "workers": args.workers,
-               "s": summary([r["s"] for r in runs]), "cpu_s": summary([r["cpu_s"] for r in runs]),
-               "load_1min": __import__("os").getloadavg()[0], "pss_mb": summary([r["pss_mb"] for r in runs]),
-               "rows": p["rows"], "verdict": p["verdict"], "best_shift": p["alignment"]["best_shift"],
-               "val_loss": p["val_loss"][-1], "baseline_val_loss": p["baseline_val_loss"],
-               "findings": [f"{f['code']} {f['key'] or ''}".strip() for f in report["findings"]],
-               "target_s": 60, "ok": max(r["s"] for r in runs) < 60}
-    print(f"probe on {args.episodes} episodes ({p['rows']['train']} train rows, {p['rows']['val']} val): "
-          f"{fmt(results['s'])} wall, {fmt(results['cpu_s'])} CPU (1-min load {results['load_1min']:.1f}), peak PSS {results['pss_mb']['max']:.0f} MB; {p['verdict']}, best shift "
-          f"{p['alignment']['best_shift']:+d}, findings {results['findings'] or 'none'}; "
-          f"target under 60 s: {'met' if results['ok'] else 'MISSED'}", flush=True)
+    results = {
+        "name": "probe",
+        "episodes": args.episodes,
+        "workers": args.workers,
+        "s": summary([r["s"] for r in runs]),
+        "cpu_s": summary([r["cpu_s"] for r in runs]),
+        "load_1min": __import__("os").getloadavg()[0],
+        "pss_mb": summary([r["pss_mb"] for r in runs]),
+        "rows": p["rows"],
+        "verdict": p["verdict"],
+        "best_shift": p["alignment"]["best_shift"],
+        "val_loss": p["val_loss"][-1],
+        "baseline_val_loss": p["baseline_val_loss"],
+        "findings": [f"{f['code']} {f['key'] or ''}".strip() for f in report["findings"]],
+        "target_s": 60,
+        "ok": max(r["s"] for r in runs) < 60,
+    }
+    print(
+        f"probe on {args.episodes} episodes ({p['rows']['train']} train rows, {p['rows']['val']} val): "
+        f"{fmt(results['s'])} wall, {fmt(results['cpu_s'])} CPU (1-min load {results['load_1min']:.1f}), peak PSS {results['pss_mb']['max']:.0f} MB; {p['verdict']}, best shift "
+        f"{p['alignment']['best_shift']:+d}, findings {results['findings'] or 'none'}; "
+        f"target under 60 s: {'met' if results['ok'] else 'MISSED'}",
+        flush=True,
+    )
     finish(results, args.json, work, keep)
     sys.exit(0 if results["ok"] else 1)
 

@@ -67,18 +67,51 @@ def two_nodes(folder: Path, work: Path) -> dict:
     procs = []
     e = env({"RAY_USAGE_STATS_ENABLED": "0"})
     try:
-        procs.append(subprocess.Popen([str(ray_bin), "start", "--head", f"--port={port}", f"--temp-dir={temp_dir}",
-                                       "--include-dashboard=false", *common], env=e,
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        procs.append(
+            subprocess.Popen(
+                [
+                    str(ray_bin),
+                    "start",
+                    "--head",
+                    f"--port={port}",
+                    f"--temp-dir={temp_dir}",
+                    "--include-dashboard=false",
+                    *common,
+                ],
+                env=e,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        )
         deadline = time.monotonic() + 60
         while not list(Path(temp_dir).glob("session_*/logs")) and time.monotonic() < deadline:
             time.sleep(0.5)
-        procs.append(subprocess.Popen([str(ray_bin), "start", f"--address={address}", *common], env=e,
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        procs.append(
+            subprocess.Popen(
+                [str(ray_bin), "start", f"--address={address}", *common],
+                env=e,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        )
         nodes_file = work / "nodes.json"
-        args = ["validate", str(folder), "--contract", str(folder / "contract.yaml"), "--no-cache",
-                "--report-format", "json", "--report-file", str(work / "ray-nodes.json"), "--executor", "ray",
-                "--ray-address", address, "-j", "2"]
+        args = [
+            "validate",
+            str(folder),
+            "--contract",
+            str(folder / "contract.yaml"),
+            "--no-cache",
+            "--report-format",
+            "json",
+            "--report-file",
+            str(work / "ray-nodes.json"),
+            "--executor",
+            "ray",
+            "--ray-address",
+            address,
+            "-j",
+            "2",
+        ]
         r = measure([sys.executable, "-c", DRIVER, address, str(nodes_file), *args], environ=e)
         nodes = json.loads(nodes_file.read_text())
     finally:
@@ -92,10 +125,28 @@ def two_nodes(folder: Path, work: Path) -> dict:
                 p.kill()
         shutil.rmtree(temp_dir, ignore_errors=True)
     local = work / "local-report.json"
-    subprocess.run(DEMOCLI + ["validate", str(folder), "--contract", str(folder / "contract.yaml"), "--no-cache",
-                              "--report-format", "json", "--report-file", str(local), "-j", "2"], env=env())
-    return {"s": r["s"], "nodes": sorted(nodes.values()), "identical_to_local":
-            (work / "ray-nodes.json").read_bytes() == local.read_bytes()}
+    subprocess.run(
+        DEMOCLI
+        + [
+            "validate",
+            str(folder),
+            "--contract",
+            str(folder / "contract.yaml"),
+            "--no-cache",
+            "--report-format",
+            "json",
+            "--report-file",
+            str(local),
+            "-j",
+            "2",
+        ],
+        env=env(),
+    )
+    return {
+        "s": r["s"],
+        "nodes": sorted(nodes.values()),
+        "identical_to_local": (work / "ray-nodes.json").read_bytes() == local.read_bytes(),
+    }
 
 
 def main() -> None:
@@ -122,20 +173,34 @@ def main() -> None:
     folder = work / f"lerobot-{args.episodes}"
     if not (folder / "faults.json").is_file():
         lerobot_data.build(folder, args.episodes)
-    base = DEMOCLI + ["validate", str(folder), "--contract", str(folder / "contract.yaml"), "--no-cache",
-                      "--report-format", "json", "-j", "2"]
+    base = DEMOCLI + [
+        "validate",
+        str(folder),
+        "--contract",
+        str(folder / "contract.yaml"),
+        "--no-cache",
+        "--report-format",
+        "json",
+        "-j",
+        "2",
+    ]
     runs: dict[str, list[dict]] = {"local": [], "ray": []}
     for _ in range(args.repeats):
         runs["local"].append(measure(base))
         runs["ray"].append(measure(base + ["--executor", "ray"], environ=env({"RAY_USAGE_STATS_ENABLED": "0"})))
         print(f"  local {runs['local'][-1]['s']:.2f} s   ray {runs['ray'][-1]['s']:.2f} s", flush=True)
     same = runs["local"][-1]["stdout"] == runs["ray"][-1]["stdout"]
-    out = {"episodes": args.episodes, "times": {k: summary([r["s"] for r in v]) for k, v in runs.items()},
-           "pss_mb": {k: summary([r["pss_mb"] for r in v]) for k, v in runs.items()},
-           "identical_reports": same}
+    out = {
+        "episodes": args.episodes,
+        "times": {k: summary([r["s"] for r in v]) for k, v in runs.items()},
+        "pss_mb": {k: summary([r["pss_mb"] for r in v]) for k, v in runs.items()},
+        "identical_reports": same,
+    }
     out["ratio ray / local"] = out["times"]["ray"]["median"] / out["times"]["local"]["median"]
-    print(f"{args.episodes} episodes: local {fmt(out['times']['local'])}, ray local mode {fmt(out['times']['ray'])}; "
-          f"ratio {out['ratio ray / local']:.2f}x; reports identical: {same}")
+    print(
+        f"{args.episodes} episodes: local {fmt(out['times']['local'])}, ray local mode {fmt(out['times']['ray'])}; "
+        f"ratio {out['ratio ray / local']:.2f}x; reports identical: {same}"
+    )
     if not args.no_nodes:
         out["two_nodes"] = two_nodes(folder, work)
         print(f"two nodes on loopback: {json.dumps(out['two_nodes'])}")

@@ -40,8 +40,9 @@ def bench_lerobot(path: Path) -> tuple[int, float, float]:
         for f in files:
             t = pq.read_table(f)
             for name in t.column_names:
-                t.column(name).to_numpy() if not str(t.column(name).type).startswith(("list", "fixed")) \
-                    else t.column(name).combine_chunks().flatten().to_numpy()
+                t.column(name).to_numpy() if not str(t.column(name).type).startswith(("list", "fixed")) else t.column(
+                    name
+                ).combine_chunks().flatten().to_numpy()
 
     frames = [0]
 
@@ -98,9 +99,11 @@ def main() -> int:
     ap.parse_args()
     sys.path.insert(0, str(ROOT / "src"))
     rows = []
-    for label, fn, rel in (("lerobot v3.0", bench_lerobot, "lerobot/reachy2_apple_storage_v30"),
-                           ("lerobot v2.1", bench_lerobot, "lerobot/unitree_g1_inspire_v21"),
-                           ("rlds", bench_rlds, "rlds/bridge_debug")):
+    for label, fn, rel in (
+        ("lerobot v3.0", bench_lerobot, "lerobot/reachy2_apple_storage_v30"),
+        ("lerobot v2.1", bench_lerobot, "lerobot/unitree_g1_inspire_v21"),
+        ("rlds", bench_rlds, "rlds/bridge_debug"),
+    ):
         path = DATA / rel
         if not path.exists():
             print(f"{label}: {path} not here, skipped")

@@ -45,7 +45,9 @@ def baseline(version: Path) -> None:
 def run_democli(version: Path, out: Path, workers: int) -> tuple[float, int]:
     """Wall time (s) and peak RSS (bytes) of the driver and its workers."""
     out.unlink(missing_ok=True)
-    run = measure([sys.executable, "-m", "democli", "report", str(version), "-o", str(out), "-j", str(workers)], ok=(0,))
+    run = measure(
+        [sys.executable, "-m", "democli", "report", str(version), "-o", str(out), "-j", str(workers)], ok=(0,)
+    )
     return run["s"], int(run["rss_mb"] * 2**20)
 
 
@@ -61,8 +63,12 @@ def prepare(work: Path, n: int, workers: int) -> Path:
     if final.exists():
         return final
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    subprocess.run([sys.executable, "-m", "democli", "synth", str(raw), "-n", str(n), "-j", str(workers)],
-                   check=True, env=env, stdout=subprocess.DEVNULL)
+    subprocess.run(
+        [sys.executable, "-m", "democli", "synth", str(raw), "-n", str(n), "-j", str(workers)],
+        check=True,
+        env=env,
+        stdout=subprocess.DEVNULL,
+    )
     run = RunOptions(workers=workers, cache_dir=None)
     validate(raw, out=work / f"v1-{n}", run=run)
     filter_episodes(work / f"v1-{n}", out=work / f"v2-{n}", run=run)
@@ -84,14 +90,18 @@ def main() -> None:
     rss_by_size = {}
     for n in args.episodes:
         version = prepare(work, n, args.workers)
-        base, ours, peaks = interleaved(lambda: baseline(version),
-                                        lambda: run_democli(version, work / f"report-{n}.html", args.workers),
-                                        args.repeats)
+        base, ours, peaks = interleaved(
+            lambda: baseline(version),
+            lambda: run_democli(version, work / f"report-{n}.html", args.workers),
+            args.repeats,
+        )
         rss_by_size[n] = max(peaks)
         size = (work / f"report-{n}.html").stat().st_size
-        print(f"{n} episodes: baseline {min(base):.2f} s, democli report -j{args.workers} {min(ours):.2f} s, "
-              f"ratio {min(ours) / min(base):.2f}; peak RSS {max(peaks) / 2**20:.0f} MB; "
-              f"page {size / 1e6:.1f} MB (target: 2000 episodes under 60 s)")
+        print(
+            f"{n} episodes: baseline {min(base):.2f} s, democli report -j{args.workers} {min(ours):.2f} s, "
+            f"ratio {min(ours) / min(base):.2f}; peak RSS {max(peaks) / 2**20:.0f} MB; "
+            f"page {size / 1e6:.1f} MB (target: 2000 episodes under 60 s)"
+        )
     sizes = sorted(rss_by_size)
     if len(sizes) > 1:
         lo, hi = rss_by_size[sizes[0]], rss_by_size[sizes[-1]]

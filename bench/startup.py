@@ -48,8 +48,12 @@ def main() -> None:
     entry.write_text(ENTRY)
     folder = work / f"synth-{args.episodes}"
     if not folder.exists():
-        subprocess.run([sys.executable, str(entry), "synth", str(folder), "--episodes", str(args.episodes)],
-                       check=True, env=env(), stdout=subprocess.DEVNULL)
+        subprocess.run(
+            [sys.executable, str(entry), "synth", str(folder), "--episodes", str(args.episodes)],
+            check=True,
+            env=env(),
+            stdout=subprocess.DEVNULL,
+        )
     cmd = [sys.executable, str(entry), "validate", str(folder), "--no-cache", "--report-format", "json"]
     trees = {"this": env()}
     if args.against:
@@ -67,11 +71,18 @@ def main() -> None:
         s = [r["s"] for r in rs]
         c = [r["cpu_s"] for r in rs]
         loads = [x for r in rs for x in r["load"]]
-        out["runs"][j] = {"s": statistics.median(s), "cpu_s": statistics.median(c), "s_all": s, "cpu_all": c,
-                          "load": [min(loads), max(loads)]}
-        print(f"  {j}: wall {statistics.median(s):.2f} s ({min(s):.2f}-{max(s):.2f}), CPU "
-              f"{statistics.median(c):.2f} s ({min(c):.2f}-{max(c):.2f}), load {min(loads):.1f}-{max(loads):.1f}"
-              + ("  UNDER LOAD" if loaded(loads) else ""))
+        out["runs"][j] = {
+            "s": statistics.median(s),
+            "cpu_s": statistics.median(c),
+            "s_all": s,
+            "cpu_all": c,
+            "load": [min(loads), max(loads)],
+        }
+        print(
+            f"  {j}: wall {statistics.median(s):.2f} s ({min(s):.2f}-{max(s):.2f}), CPU "
+            f"{statistics.median(c):.2f} s ({min(c):.2f}-{max(c):.2f}), load {min(loads):.1f}-{max(loads):.1f}"
+            + ("  UNDER LOAD" if loaded(loads) else "")
+        )
     r = out["runs"]
     out["under_load"] = loaded([x for j in r.values() for x in j["load"]])
     for t in trees:
@@ -79,8 +90,10 @@ def main() -> None:
         f["worker start-up cpu_s"] = r[f"{t} -j 1"]["cpu_s"] - r[f"{t} -j 0"]["cpu_s"]
         f["j2 / j0 wall"] = r[f"{t} -j 2"]["s"] / r[f"{t} -j 0"]["s"]
         f["j2 / j0 cpu"] = r[f"{t} -j 2"]["cpu_s"] / r[f"{t} -j 0"]["cpu_s"]
-        print(f"  {t}: one worker's start-up, CPU(-j 1) - CPU(-j 0): {f['worker start-up cpu_s']:.2f} s; "
-              f"-j 2 / -j 0: {f['j2 / j0 wall']:.2f}x wall, {f['j2 / j0 cpu']:.2f}x CPU")
+        print(
+            f"  {t}: one worker's start-up, CPU(-j 1) - CPU(-j 0): {f['worker start-up cpu_s']:.2f} s; "
+            f"-j 2 / -j 0: {f['j2 / j0 wall']:.2f}x wall, {f['j2 / j0 cpu']:.2f}x CPU"
+        )
     if args.json:
         args.json.write_text(json.dumps(out, indent=2) + "\n")
 

@@ -42,6 +42,7 @@ def baseline(folder: Path, deep: bool) -> int:
             continue
         with f:
             _ = f.attrs.get("metadata")
+
             def visit(name, obj):
                 if isinstance(obj, h5py.Dataset):
                     image = obj.ndim >= 3 and obj.dtype == "uint8"
@@ -49,7 +50,8 @@ def baseline(folder: Path, deep: bool) -> int:
                         obj[()]
                     elif deep:
                         for i in range(0, obj.shape[0], 16):
-                            obj[i:i + 16]
+                            obj[i : i + 16]
+
             try:
                 f.visititems(visit)
             except (OSError, KeyError):
@@ -73,9 +75,12 @@ def bench_size(n: int, repeats: int, work: Path, deep: bool = True) -> dict:
     folder = work / f"synth-{n}"
     if not folder.exists():
         t0 = time.perf_counter()
-        subprocess.run(DEMOCLI + ["synth", str(folder), "--episodes", str(n), "--seed", "1", "--faults",
-                                  "realistic", "--workers", "2"], check=True,
-                       env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+        subprocess.run(
+            DEMOCLI
+            + ["synth", str(folder), "--episodes", str(n), "--seed", "1", "--faults", "realistic", "--workers", "2"],
+            check=True,
+            env={**os.environ, "PYTHONPATH": str(ROOT / "src")},
+        )
         print(f"  generated {n} episodes in {time.perf_counter() - t0:.1f} s", flush=True)
     baseline(folder, deep=True)  # warm the page cache for everyone (and read every image once)
     keys = ("baseline", "baseline-deep", "j1", "j2", "deep-j2") if deep else ("baseline", "j1", "j2")
@@ -106,8 +111,7 @@ def bench_size(n: int, repeats: int, work: Path, deep: bool = True) -> dict:
     print(f"\n{n} episodes ({sum(p.stat().st_size for p in folder.glob('*.h5')) / 1e6:.0f} MB)")
     for key, values in times.items():
         eps = [n / v for v in values]
-        line = (f"  {key:<14} s: {stats(values)}   CPU s: {stats(cpu[key])}   "
-                f"episodes/s: {statistics.median(eps):8.1f}")
+        line = f"  {key:<14} s: {stats(values)}   CPU s: {stats(cpu[key])}   episodes/s: {statistics.median(eps):8.1f}"
         if key in rss:
             line += f"   peak RSS MB: {stats(rss[key])}"
         print(line)
@@ -117,10 +121,19 @@ def bench_size(n: int, repeats: int, work: Path, deep: bool = True) -> dict:
     cpu_ratios = {k: cmed[k.split(" / ")[0]] / cmed[k.split(" / ")[1]] for k in ratios}
     for name, value in ratios.items():
         print(f"  ratio {name:<24} {value:5.2f}x wall  {cpu_ratios[name]:5.2f}x CPU")
-    print(f"  1-minute load {load[0]:.1f} -> {load[1]:.1f} on {os.cpu_count()} cores"
-          + ("  (UNDER LOAD: wall times are not quiet figures)" if loaded(load) else ""))
-    return {"episodes": n, "times": times, "cpu_s": cpu, "rss_mb": rss, "ratios": ratios, "cpu_ratios": cpu_ratios,
-            "load": load}
+    print(
+        f"  1-minute load {load[0]:.1f} -> {load[1]:.1f} on {os.cpu_count()} cores"
+        + ("  (UNDER LOAD: wall times are not quiet figures)" if loaded(load) else "")
+    )
+    return {
+        "episodes": n,
+        "times": times,
+        "cpu_s": cpu,
+        "rss_mb": rss,
+        "ratios": ratios,
+        "cpu_ratios": cpu_ratios,
+        "load": load,
+    }
 
 
 def main() -> None:
@@ -136,8 +149,9 @@ def main() -> None:
         args.episodes, args.repeats = [200], 2
     work = args.work or Path(tempfile.mkdtemp(prefix="democli-bench-"))
     work.mkdir(parents=True, exist_ok=True)
-    print(f"democli validate benchmark: {os.cpu_count()} cores, python {sys.version.split()[0]}, "
-          f"h5py {h5py.__version__}")
+    print(
+        f"democli validate benchmark: {os.cpu_count()} cores, python {sys.version.split()[0]}, h5py {h5py.__version__}"
+    )
     results = [bench_size(n, args.repeats, work, deep=n <= args.deep_max) for n in args.episodes]
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))

@@ -68,11 +68,30 @@ def main() -> None:
         tmp = Path(tmp)
         contract = tmp / "c.yaml"
         contract.write_text(infer_contract(DATA).text)
-        check = democli + ["validate", str(DATA), "--contract", str(contract), "--select", "C",
-                           "--workers", "1", "--no-cache", "--report-format", "json"]
-        ffmpeg = best(["bash", "-c", " && ".join(
-            f"ffmpeg -nostdin -loglevel error -threads {DECODE_THREADS} -i {v} -f null -" for v in videos)],
-            args.repeat, ok=(0,))
+        check = democli + [
+            "validate",
+            str(DATA),
+            "--contract",
+            str(contract),
+            "--select",
+            "C",
+            "--workers",
+            "1",
+            "--no-cache",
+            "--report-format",
+            "json",
+        ]
+        ffmpeg = best(
+            [
+                "bash",
+                "-c",
+                " && ".join(
+                    f"ffmpeg -nostdin -loglevel error -threads {DECODE_THREADS} -i {v} -f null -" for v in videos
+                ),
+            ],
+            args.repeat,
+            ok=(0,),
+        )
         deep = best(check + ["--deep"], args.repeat)
         default = best(check, args.repeat)
 
@@ -82,25 +101,35 @@ def main() -> None:
 
         folder = dobot_copy(tmp, range(10))
         c2 = contract_for(folder, tmp)
-        env_cmds = [democli + ["validate", str(folder), "--contract", str(c2), "-o", str(tmp / "v1")],
-                    democli + ["split", str(tmp / "v1"), "-o", str(tmp / "v2"), "--ratios", "train=1,val=0,test=0"],
-                    democli + ["normalize", str(tmp / "v2"), "-o", str(tmp / "v3")]]
+        env_cmds = [
+            democli + ["validate", str(folder), "--contract", str(c2), "-o", str(tmp / "v1")],
+            democli + ["split", str(tmp / "v1"), "-o", str(tmp / "v2"), "--ratios", "train=1,val=0,test=0"],
+            democli + ["normalize", str(tmp / "v2"), "-o", str(tmp / "v3")],
+        ]
         for cmd in env_cmds:
             run(cmd, ok=(0,))
 
         def export(codec: str, i: int) -> float:
             out = tmp / f"e-{codec}-{i}"
-            return run(democli + ["export", str(tmp / "v3"), "--to", "lerobot", "--video", "--codec", codec,
-                                  "-o", str(out)], ok=(0,))
+            return run(
+                democli + ["export", str(tmp / "v3"), "--to", "lerobot", "--video", "--codec", codec, "-o", str(out)],
+                ok=(0,),
+            )
+
         copy = min(export("libsvtav1", i) for i in range(args.repeat))
         reencode = min(export("h264", i) for i in range(max(1, args.repeat - 1)))
     result = {
-        "videos": len(videos), "frames": frames, "video_seconds": round(seconds, 1),
+        "videos": len(videos),
+        "frames": frames,
+        "video_seconds": round(seconds, 1),
         "decoder_threads": DECODE_THREADS,
-        "ffmpeg_decode_s": round(ffmpeg, 2), "deep_s": round(deep, 2),
+        "ffmpeg_decode_s": round(ffmpeg, 2),
+        "deep_s": round(deep, 2),
         "deep_vs_ffmpeg": round(ffmpeg / deep, 2),
-        "default_s": round(default, 2), "default_x_realtime": round(seconds / default, 1),
-        "export_copy_s": round(copy, 2), "export_reencode_h264_s": round(reencode, 2),
+        "default_s": round(default, 2),
+        "default_x_realtime": round(seconds / default, 1),
+        "export_copy_s": round(copy, 2),
+        "export_reencode_h264_s": round(reencode, 2),
         "copy_speedup": round(reencode / copy, 1),
     }
     print(json.dumps(result, indent=2))

@@ -77,12 +77,14 @@ def accepted(exc: BaseException) -> bool:
 
 def guarded(one_input):
     """one_input, with the accepted exceptions swallowed (the rest propagate: a crash)."""
+
     def run(data: bytes) -> None:
         try:
             one_input(data)
         except BaseException as exc:
             if not accepted(exc):
                 raise
+
     return run
 
 

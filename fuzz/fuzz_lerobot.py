@@ -20,8 +20,12 @@ _state = {}
 def one_input(data: bytes) -> None:
     if not _state:
         folder = common.workdir("lerobot")
-        _state.update(folder=folder, contract=common.contract(), info=folder / "meta" / "info.json",
-                      data=sorted((folder / "data").rglob("*.parquet"))[0])
+        _state.update(
+            folder=folder,
+            contract=common.contract(),
+            info=folder / "meta" / "info.json",
+            data=sorted((folder / "data").rglob("*.parquet"))[0],
+        )
         _state["pristine"] = {p: p.read_bytes() for p in (_state["info"], _state["data"])}
     for path, content in _state["pristine"].items():  # the other file stays valid
         path.write_bytes(content)

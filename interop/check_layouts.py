@@ -23,6 +23,7 @@ if __name__ == "__main__":
         sys.exit(2)
     root, source = Path(sys.argv[1]), sys.argv[2]
     code = run("act layout", act.check_layout, ["", str(root / "act"), source], __doc__)
-    code = code or run("diffusion-policy layout", diffusion_policy.check_layout,
-                       ["", str(root / "diffusion-policy"), source], __doc__)
+    code = code or run(
+        "diffusion-policy layout", diffusion_policy.check_layout, ["", str(root / "diffusion-policy"), source], __doc__
+    )
     sys.exit(code)

@@ -30,17 +30,40 @@ def edit_dataset(root: Path) -> None:
         shutil.copytree(root, work)
         half = list(range(n // 2))
         splits = json.dumps({"a": half, "b": list(range(n // 2, n))})
-        cmd = [str(exe), "--repo_id", "democli/export", "--root", str(work), "--new_root", f"{tmp}/split",
-               "--operation.type", "split", "--operation.splits", splits]
+        cmd = [
+            str(exe),
+            "--repo_id",
+            "democli/export",
+            "--root",
+            str(work),
+            "--new_root",
+            f"{tmp}/split",
+            "--operation.type",
+            "split",
+            "--operation.splits",
+            splits,
+        ]
         print("$", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         for name, count in (("a", len(half)), ("b", n - len(half))):
             ds = LeRobotDataset(f"democli/export_{name}", root=f"{tmp}/split/{name}")
             assert ds.num_episodes == count, f"split {name}: {ds.num_episodes} episodes, expected {count}"
             ds[len(ds) - 1]
-        cmd = [str(exe), "--repo_id", "democli/export", "--root", str(work), "--new_repo_id", "democli/fewer",
-               "--new_root", f"{tmp}/fewer", "--operation.type", "delete_episodes",
-               "--operation.episode_indices", "[0]"]
+        cmd = [
+            str(exe),
+            "--repo_id",
+            "democli/export",
+            "--root",
+            str(work),
+            "--new_repo_id",
+            "democli/fewer",
+            "--new_root",
+            f"{tmp}/fewer",
+            "--operation.type",
+            "delete_episodes",
+            "--operation.episode_indices",
+            "[0]",
+        ]
         print("$", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         ds = LeRobotDataset("democli/fewer", root=f"{tmp}/fewer")
@@ -62,8 +85,11 @@ def main(argv: list[str]) -> int:
     if code:
         return code
     out = Path(argv[1])
-    roots = [out] if (out / "meta" / "info.json").is_file() else \
-        [out / s for s in ("train", "val", "test") if (out / s / "meta").is_dir()]
+    roots = (
+        [out]
+        if (out / "meta" / "info.json").is_file()
+        else [out / s for s in ("train", "val", "test") if (out / s / "meta").is_dir()]
+    )
     biggest = max(roots, key=lambda r: json.loads((r / "meta" / "info.json").read_text())["total_episodes"])
     edit_dataset(biggest)
     return 0

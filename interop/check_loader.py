@@ -38,8 +38,9 @@ def main(argv):
             if not np.array_equal(item["action"].numpy(), want.action[act]):
                 print(f"FAIL loader: action, episode {ref.id}, frame {t}")
                 return 1
-            if item["observation_pad"].tolist() != [t - 2 + k < 0 for k in range(3)] or \
-                    item["action_pad"].tolist() != [t + k >= want.frames for k in range(5)]:
+            if item["observation_pad"].tolist() != [t - 2 + k < 0 for k in range(3)] or item["action_pad"].tolist() != [
+                t + k >= want.frames for k in range(5)
+            ]:
                 print(f"FAIL loader: padding masks, episode {ref.id}, frame {t}")
                 return 1
             index += 1

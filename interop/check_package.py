@@ -36,11 +36,13 @@ def load_module(folder: Path):
 
 
 def standalone(folder: Path) -> str | None:
-    code = ("import runpy, sys\nsys.argv = ['load_dataset.py', '--batch-size', '2']\n"
-            "try:\n    runpy.run_path('load_dataset.py', run_name='__main__')\nexcept SystemExit as e:\n"
-            "    assert not e.code, e.code\n"
-            "bad = sorted(m for m in sys.modules if m == 'democli' or m.startswith('democli.'))\n"
-            "assert not bad, f'load_dataset.py imported {bad}'\n")
+    code = (
+        "import runpy, sys\nsys.argv = ['load_dataset.py', '--batch-size', '2']\n"
+        "try:\n    runpy.run_path('load_dataset.py', run_name='__main__')\nexcept SystemExit as e:\n"
+        "    assert not e.code, e.code\n"
+        "bad = sorted(m for m in sys.modules if m == 'democli' or m.startswith('democli.'))\n"
+        "assert not bad, f'load_dataset.py imported {bad}'\n"
+    )
     r = subprocess.run([sys.executable, "-c", code], cwd=folder, capture_output=True, text=True)
     return None if r.returncode == 0 else (r.stdout + r.stderr)[-2000:]
 
@@ -73,12 +75,12 @@ def compare(folder: Path, source: Path) -> tuple[int, str | None]:
             return checked, f"{folder}: split {split} episodes differ from the source's"
         if len(got) != len(want):
             return checked, f"{folder}: split {split} has {len(got)} items, the source {len(want)}"
-        for e, (eid, _place) in enumerate(got.episodes):      # every stored value, every frame
+        for e, (eid, _place) in enumerate(got.episodes):  # every stored value, every frame
             raw, frames = got.episode(e, normalize=False), src.frames(eid)
             for key, a, b in (("state", raw["state"], frames.state), ("action", raw["action"], frames.action)):
                 if not np.array_equal(a, b):
                     return checked, f"stored {key}, episode {eid}: differs from the source"
-        for i in sample(got.starts[:-1], got.lengths):        # windows, padding, normalisation, frames
+        for i in sample(got.starts[:-1], got.lengths):  # windows, padding, normalisation, frames
             a, b = got[i], want[i]
             for key in ("observation.state", "action"):
                 if not np.allclose(a[key].numpy(), b[key].numpy(), atol=ATOL, rtol=0):
@@ -92,13 +94,18 @@ def compare(folder: Path, source: Path) -> tuple[int, str | None]:
                 if lossy:  # per frame, the mean absolute error democli's own video checks allow
                     err = (a[key] - b[key]).abs().mean(dim=(1, 2, 3)).max().item() * 255.0
                     if err > src.video_tolerance:
-                        return checked, f"{key}, episode {a['episode']}, frame {a['frame_index']}: video error {err:.3g}"
+                        return (
+                            checked,
+                            f"{key}, episode {a['episode']}, frame {a['frame_index']}: video error {err:.3g}",
+                        )
                 elif not torch.equal(a[key], b[key]):
                     return checked, f"{key}, episode {a['episode']}, frame {a['frame_index']}"
             checked += 1
         batch = next(iter(mod.make_loader(split, batch_size=BATCH, chunk_size=CHUNK, history=HISTORY)))
-        shapes = {"observation.state": (BATCH, HISTORY, mod.SPEC["state_dim"]),
-                  "action": (BATCH, CHUNK, mod.SPEC["action_dim"])}
+        shapes = {
+            "observation.state": (BATCH, HISTORY, mod.SPEC["state_dim"]),
+            "action": (BATCH, CHUNK, mod.SPEC["action_dim"]),
+        }
         for cam in mod.SPEC["cameras"]:
             h, w, c = cam["shape"]
             shapes[f"observation.images.{cam['camera']}"] = (BATCH, HISTORY, c, h, w)
@@ -114,8 +121,13 @@ def notebook(folder: Path) -> tuple[int, str | None]:
 
     nb = nbformat.read(folder / "visualize_episodes.ipynb", as_version=4)
     NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(folder)}}).execute()
-    figures = sum(1 for cell in nb.cells if cell.cell_type == "code" for out in cell.get("outputs", [])
-                  if "image/png" in out.get("data", {}))
+    figures = sum(
+        1
+        for cell in nb.cells
+        if cell.cell_type == "code"
+        for out in cell.get("outputs", [])
+        if "image/png" in out.get("data", {})
+    )
     return figures, None if figures == 5 else f"the notebook drew {figures} figures, not 5"
 
 
@@ -132,8 +144,10 @@ def main(argv) -> int:
     figures, err = notebook(folder)
     if err:
         return fail(f"{folder}: {err}")
-    print(f"OK package {folder} (torch {torch.__version__}): {checked} windows equal to democli's loader, "
-          f"the notebook drew {figures} figures")
+    print(
+        f"OK package {folder} (torch {torch.__version__}): {checked} windows equal to democli's loader, "
+        f"the notebook drew {figures} figures"
+    )
     return 0
 
 

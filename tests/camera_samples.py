@@ -88,12 +88,14 @@ def validate_cameras(folder: Path, contract: Path, deep: bool) -> dict:
     from democli.pipeline import RunOptions
     from democli.pipeline.validate import validate
 
-    return validate(folder, contract=contract, select=("C",), deep=deep,
-                    run=RunOptions(workers=1, cache_dir=None)).report
+    return validate(
+        folder, contract=contract, select=("C",), deep=deep, run=RunOptions(workers=1, cache_dir=None)
+    ).report
 
 
-def case(tmp_path: Path, edit=None, *, shift_s: float = 0.0, shift_from: int = 0, deep: bool = False,
-         episode: int = 0) -> dict:
+def case(
+    tmp_path: Path, edit=None, *, shift_s: float = 0.0, shift_from: int = 0, deep: bool = False, episode: int = 0
+) -> dict:
     folder = dobot_copy(tmp_path, (episode,))
     contract = contract_for(folder, tmp_path)
     reencode(folder / VIDEO.format(episode), edit, shift_s=shift_s, shift_from=shift_from)

@@ -13,8 +13,9 @@ from democli.synth import make_episode
 
 def write_actions(folder: Path, name: str, timestamps, actions: dict, metadata: dict, ee_pose=None) -> None:
     obs = {} if ee_pose is None else {"ee_pose": ee_pose}
-    write_episode(Path(folder) / f"{name}.h5", timestamps=timestamps, observations=obs, actions=actions,
-                  metadata=metadata)
+    write_episode(
+        Path(folder) / f"{name}.h5", timestamps=timestamps, observations=obs, actions=actions, metadata=metadata
+    )
 
 
 def near_copy(episode, rng, shift: int) -> tuple:
@@ -81,9 +82,16 @@ def action_episode(seed: int, index: int):
     delta = motion.delta_command(pos, quat)
     pose = np.concatenate([pos[:-1] + rng.normal(0.0, synth.POSITION_NOISE_M, (n, 3)), quat[:-1]], axis=1)
     gripper = motion.gripper_command(plan, t_rel)[:, None]
-    metadata = {"task_id": synth.TASK_ID, "task_variant": variant, "language": synth.LANGUAGE[variant],
-                "operator_id": operator.id, "environment_config": synth.ENVIRONMENTS[e],
-                "object_id": f"{variant.split('_', 1)[1]}_{o + 1}", "success": True, "failure_mode": None}
+    metadata = {
+        "task_id": synth.TASK_ID,
+        "task_variant": variant,
+        "language": synth.LANGUAGE[variant],
+        "operator_id": operator.id,
+        "environment_config": synth.ENVIRONMENTS[e],
+        "object_id": f"{variant.split('_', 1)[1]}_{o + 1}",
+        "success": True,
+        "failure_mode": None,
+    }
     actions = {"delta_ee": delta.astype(np.float32), "gripper": gripper.astype(np.float32)}
     return 1.7e9 + 40.0 * index + t_rel, actions, pose.astype(np.float32), metadata
 

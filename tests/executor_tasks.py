@@ -29,7 +29,7 @@ def misbehave(context, item):
     if action == "sleep":
         time.sleep(60)
     if action == "allocate":
-        return len(bytearray(2 * 1024 ** 3))
+        return len(bytearray(2 * 1024**3))
     if action == "raise":
         raise ValueError(f"bad item {item}")
     if action == "unpicklable":

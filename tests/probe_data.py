@@ -62,10 +62,12 @@ def lagged(dst: Path, lag: int) -> Path:
     version = copy(dst)
     for path in episodes(version):
         for key in ("actions/delta_ee", "actions/gripper"):
+
             def shift(a):
                 if lag > 0:
                     return np.concatenate([np.repeat(a[:1], lag, 0), a[:-lag]])
                 return np.concatenate([a[-lag:], np.repeat(a[-1:], -lag, 0)])
+
             rewrite(path, key, shift)
     return version
 

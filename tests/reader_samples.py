@@ -58,17 +58,49 @@ def edit_info(folder: Path, fn) -> None:
     path.write_text(json.dumps(info, indent=2))
 
 
-RLDS_FEATURES = {"featuresDict": {"features": {
-    "steps": {"sequence": {"feature": {"featuresDict": {"features": {
-        "observation": {"featuresDict": {"features": {
-            "state": {"tensor": {"shape": {"dimensions": ["3"]}, "dtype": "float32", "encoding": "none"}},
-            "image": {"image": {"shape": {"dimensions": ["8", "8", "3"]}, "dtype": "uint8",
-                                "encodingFormat": "jpeg"}}}}},
-        "action": {"tensor": {"shape": {"dimensions": ["2"]}, "dtype": "float32", "encoding": "none"}},
-        "is_first": {"tensor": {"shape": {}, "dtype": "bool", "encoding": "none"}},
-        "language_instruction": {"text": {}}}}}, "length": "-1"}},
-    "episode_metadata": {"featuresDict": {"features": {
-        "file_path": {"text": {}}}}}}}}
+RLDS_FEATURES = {
+    "featuresDict": {
+        "features": {
+            "steps": {
+                "sequence": {
+                    "feature": {
+                        "featuresDict": {
+                            "features": {
+                                "observation": {
+                                    "featuresDict": {
+                                        "features": {
+                                            "state": {
+                                                "tensor": {
+                                                    "shape": {"dimensions": ["3"]},
+                                                    "dtype": "float32",
+                                                    "encoding": "none",
+                                                }
+                                            },
+                                            "image": {
+                                                "image": {
+                                                    "shape": {"dimensions": ["8", "8", "3"]},
+                                                    "dtype": "uint8",
+                                                    "encodingFormat": "jpeg",
+                                                }
+                                            },
+                                        }
+                                    }
+                                },
+                                "action": {
+                                    "tensor": {"shape": {"dimensions": ["2"]}, "dtype": "float32", "encoding": "none"}
+                                },
+                                "is_first": {"tensor": {"shape": {}, "dtype": "bool", "encoding": "none"}},
+                                "language_instruction": {"text": {}},
+                            }
+                        }
+                    },
+                    "length": "-1",
+                }
+            },
+            "episode_metadata": {"featuresDict": {"features": {"file_path": {"text": {}}}}},
+        }
+    }
+}
 
 
 def jpeg(seed: int) -> bytes:
@@ -87,11 +119,16 @@ def rlds_episode(seed: int, steps: int = 6) -> tuple[bytes, dict]:
     state = rng.normal(size=(steps, 3)).astype(np.float32)
     action = rng.uniform(-1, 1, size=(steps, 2)).astype(np.float32)
     images = [jpeg(seed * 100 + i) for i in range(steps)]
-    payload = encode_example({
-        "steps/observation/state": state.ravel(), "steps/observation/image": images,
-        "steps/action": action.ravel(), "steps/is_first": np.array([1] + [0] * (steps - 1)),
-        "steps/language_instruction": [b"pick the cup"] * steps,
-        "episode_metadata/file_path": [f"ep{seed}.npy".encode()]})
+    payload = encode_example(
+        {
+            "steps/observation/state": state.ravel(),
+            "steps/observation/image": images,
+            "steps/action": action.ravel(),
+            "steps/is_first": np.array([1] + [0] * (steps - 1)),
+            "steps/language_instruction": [b"pick the cup"] * steps,
+            "episode_metadata/file_path": [f"ep{seed}.npy".encode()],
+        }
+    )
     return payload, {"state": state, "action": action, "images": images}
 
 
@@ -109,16 +146,23 @@ def rlds_folder(tmp_path: Path, per_split: dict[str, int], declared: dict[str, i
             payloads.append(payload)
             seed += 1
         write_records(folder / f"toy-{split}.tfrecord-00000-of-00001", payloads)
-        splits.append({"name": split, "shardLengths": [str((declared or per_split)[split])],
-                       "filepathTemplate": "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"})
-    (folder / "dataset_info.json").write_text(json.dumps({"name": "toy", "fileFormat": "tfrecord",
-                                                          "splits": splits, "version": "1.0.0"}))
+        splits.append(
+            {
+                "name": split,
+                "shardLengths": [str((declared or per_split)[split])],
+                "filepathTemplate": "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}",
+            }
+        )
+    (folder / "dataset_info.json").write_text(
+        json.dumps({"name": "toy", "fileFormat": "tfrecord", "splits": splits, "version": "1.0.0"})
+    )
     (folder / "features.json").write_text(json.dumps(RLDS_FEATURES))
     return folder, truth
 
 
-def robomimic_file(path: Path, episodes: list, *, first: int = 0, total: int | None = None,
-                   masks: dict[str, list[str]] | None = None) -> Path:
+def robomimic_file(
+    path: Path, episodes: list, *, first: int = 0, total: int | None = None, masks: dict[str, list[str]] | None = None
+) -> Path:
     """Synthetic episodes written in robomimic's layout: /data/demo_N/{obs/<key>, actions}."""
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
@@ -127,8 +171,9 @@ def robomimic_file(path: Path, episodes: list, *, first: int = 0, total: int | N
             g = data.create_group(f"demo_{first + i}")
             for key in sorted(ep.observations):
                 g.create_dataset(f"obs/{key}", data=ep.observations[key])
-            actions = np.concatenate([ep.actions[k].reshape(len(ep.timestamps), -1)
-                                      for k in sorted(ep.actions)], axis=1)
+            actions = np.concatenate(
+                [ep.actions[k].reshape(len(ep.timestamps), -1) for k in sorted(ep.actions)], axis=1
+            )
             g.create_dataset("actions", data=actions)
             g.attrs["num_samples"] = len(actions)
             count += len(actions)
@@ -162,7 +207,7 @@ def aloha_file(path: Path, ep, *, compressed: bool = False) -> Path:
             width = max(len(e) for e in encoded)
             padded = np.zeros((len(encoded), width), dtype=np.uint8)
             for i, e in enumerate(encoded):
-                padded[i, :len(e)] = e
+                padded[i, : len(e)] = e
             f.create_dataset("observations/images/wrist", data=padded)
             f.create_dataset("compress_len", data=np.array([[len(e) for e in encoded]]))
         else:

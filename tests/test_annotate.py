@@ -74,28 +74,46 @@ def test_block_absent_keeps_the_hash_and_present_is_normalised(tmp_path):
     c = load_contract(with_block(tmp_path))
     assert c.sha256 != before
     assert c.to_dict()["annotation"] == {
-        "min_agreement": 0.95, "boundary_tolerance_frames": 5, "subtasks": list(LABELS),
-        "success": {"gripper": "gripper", "open_at_end": True,
-                    "load": {"stream": "wrist_force", "axis": 2, "min": 0.5}}}
+        "min_agreement": 0.95,
+        "boundary_tolerance_frames": 5,
+        "subtasks": list(LABELS),
+        "success": {
+            "gripper": "gripper",
+            "open_at_end": True,
+            "load": {"stream": "wrist_force", "axis": 2, "min": 0.5},
+        },
+    }
     again = parse_contract(c.dump_yaml())
     assert again.sha256 == c.sha256
     defaults = load_contract(with_block(tmp_path, "\nannotation: {}\n"))
     assert defaults.annotation.min_agreement == 0.95 and defaults.annotation.subtasks == LABELS
 
 
-@pytest.mark.parametrize("block, field, message", [
-    ("annotation: {min_agreement: 1.5}", "annotation.min_agreement", "must be at most 1"),
-    ("annotation: {boundary_tolerance_frames: -1}", "annotation.boundary_tolerance_frames", "must be at least 0"),
-    ("annotation: {subtasks: [reach, reach]}", "annotation.subtasks", "sub-task labels must be distinct"),
-    ("annotation: {tolerance: 5}", "annotation.tolerance", "unknown key 'tolerance'"),
-    ("annotation: {success: {gripper: delta_ee}}", "annotation.success.gripper",
-     "'delta_ee' must be a binary action (kind: binary)"),
-    ("annotation: {success: {gripper: claw}}", "annotation.success.gripper", "'claw' is not a declared action key"),
-    ("annotation: {success: {region: {position: 'ee_pose[0:3]', min: [0, 0], max: [1, 1, 1]}}}",
-     "annotation.success.region.min", "expected 3 numbers, one per coordinate of ee_pose[0:3]"),
-    ("annotation: {success: {load: {stream: wrist_force}}}", "annotation.success.load.min",
-     "required field is missing"),
-])
+@pytest.mark.parametrize(
+    "block, field, message",
+    [
+        ("annotation: {min_agreement: 1.5}", "annotation.min_agreement", "must be at most 1"),
+        ("annotation: {boundary_tolerance_frames: -1}", "annotation.boundary_tolerance_frames", "must be at least 0"),
+        ("annotation: {subtasks: [reach, reach]}", "annotation.subtasks", "sub-task labels must be distinct"),
+        ("annotation: {tolerance: 5}", "annotation.tolerance", "unknown key 'tolerance'"),
+        (
+            "annotation: {success: {gripper: delta_ee}}",
+            "annotation.success.gripper",
+            "'delta_ee' must be a binary action (kind: binary)",
+        ),
+        ("annotation: {success: {gripper: claw}}", "annotation.success.gripper", "'claw' is not a declared action key"),
+        (
+            "annotation: {success: {region: {position: 'ee_pose[0:3]', min: [0, 0], max: [1, 1, 1]}}}",
+            "annotation.success.region.min",
+            "expected 3 numbers, one per coordinate of ee_pose[0:3]",
+        ),
+        (
+            "annotation: {success: {load: {stream: wrist_force}}}",
+            "annotation.success.load.min",
+            "required field is missing",
+        ),
+    ],
+)
 def test_block_is_checked_strictly(tmp_path, block, field, message):
     path = with_block(tmp_path, "\n" + block + "\n")
     with pytest.raises(ContractError) as exc:
@@ -145,8 +163,9 @@ def _auto(ep, criterion=HELD):
     pos = ep.observations["ee_pose"][:, :3].astype(np.float64)
     segs, evidence = auto.segment(ep.timestamps, pos, ep.actions["gripper"], LABELS)
     force, stamps = ep.raw["wrist_force"]
-    verdict, _ = auto.success(criterion, ep.timestamps, ep.actions["gripper"], None,
-                              (stamps, force[:, 2].astype(np.float64)), segs)
+    verdict, _ = auto.success(
+        criterion, ep.timestamps, ep.actions["gripper"], None, (stamps, force[:, 2].astype(np.float64)), segs
+    )
     return segs, evidence, verdict
 
 
@@ -179,9 +198,9 @@ def test_auto_success_needs_a_release_and_a_region():
     g = ep.actions["gripper"]
     never = np.ones_like(g)
     crit = SuccessCriterion()
-    assert auto.success(crit, ep.timestamps, never, None, None, [])[0] is False      # never grasped
+    assert auto.success(crit, ep.timestamps, never, None, None, [])[0] is False  # never grasped
     assert auto.success(crit, ep.timestamps, g, None, None, [])[0] is True
-    assert auto.success(crit, ep.timestamps, None, None, None, [])[0] is None        # cannot tell
+    assert auto.success(crit, ep.timestamps, None, None, None, [])[0] is None  # cannot tell
     last = ep.observations["ee_pose"][-1, :3].astype(float)
     ref = load_contract(REFERENCE).positions[0]
     inside = SuccessCriterion(region=(ref, tuple(last - 0.01), tuple(last + 0.01)))
@@ -235,12 +254,14 @@ def test_import_keeps_every_annotator_and_reads_label_studio_frames(imported):
     assert sorted(doc["annotators"]) == ["carol@example.com", "user_1", "user_2"]
     # Label Studio's frame 1 is democli's frame 0.
     assert doc["annotators"]["user_1"]["segments"] == [
-        {"label": "reach", "start": 0, "end": 29}, {"label": "grasp", "start": 30, "end": 49},
-        {"label": "transport", "start": 50, "end": 69}, {"label": "place", "start": 70, "end": 99}]
+        {"label": "reach", "start": 0, "end": 29},
+        {"label": "grasp", "start": 30, "end": 49},
+        {"label": "transport", "start": 50, "end": 69},
+        {"label": "place", "start": 70, "end": 99},
+    ]
     assert doc["annotators"]["user_1"]["source"] == {"tool": "label-studio", "task": 1, "annotation": 101}
     assert doc["proposal"]["by"] == "democli annotate auto"  # the machine's proposal stays beside them
-    assert doc["success"] == {"value": True, "set_by": "annotator",
-                              "by": ["carol@example.com", "user_1", "user_2"]}
+    assert doc["success"] == {"value": True, "set_by": "annotator", "by": ["carol@example.com", "user_1", "user_2"]}
     # user_2 changed their mind on episode 5: the later annotation counts; all three say failure.
     five = sidecar.read(imported, "episode_000005")
     assert five["annotators"]["user_2"]["success"] is False
@@ -382,10 +403,16 @@ def test_export_writes_tasks_config_and_one_video_per_episode(versions, ls_expor
 def test_accepted_predictions_round_trip_to_the_same_segments(versions, ls_export, tmp_path):
     # What Label Studio exports when an annotator accepts the pre-annotation unchanged.
     tasks = json.loads((ls_export / "tasks.json").read_text())
-    exported = [{"id": n + 1, "data": t["data"],
-                 "annotations": [{"id": 500 + n, "completed_by": 9, "was_cancelled": False,
-                                  "result": t["predictions"][0]["result"]}]}
-                for n, t in enumerate(tasks)]
+    exported = [
+        {
+            "id": n + 1,
+            "data": t["data"],
+            "annotations": [
+                {"id": 500 + n, "completed_by": 9, "was_cancelled": False, "result": t["predictions"][0]["result"]}
+            ],
+        }
+        for n, t in enumerate(tasks)
+    ]
     path = tmp_path / "export.json"
     path.write_text(json.dumps(exported), encoding="utf-8")
     res = pipe.import_label_studio(versions / "v2", path, out=tmp_path / "v", run=RUN)
@@ -407,10 +434,28 @@ def test_label_studio_refusals_name_the_place(versions, tmp_path):
     r = invoke("annotate", "import", versions / "v2", bad, "-o", tmp_path / "o")
     assert r.exit_code == 2 and "sub-task labels ['wave'] are not in the contract's annotation.subtasks" in r.output
     with pytest.raises(InputError, match="timeline range"):
-        labelstudio.parse_export([{"id": 1, "data": {"episode": "e"}, "annotations": [
-            {"id": 2, "completed_by": 1, "result": [{"from_name": "subtasks", "type": "timelinelabels",
-                                                     "value": {"ranges": [{"start": 0, "end": 3}],
-                                                               "timelinelabels": ["reach"]}}]}]}], "x.json")
+        labelstudio.parse_export(
+            [
+                {
+                    "id": 1,
+                    "data": {"episode": "e"},
+                    "annotations": [
+                        {
+                            "id": 2,
+                            "completed_by": 1,
+                            "result": [
+                                {
+                                    "from_name": "subtasks",
+                                    "type": "timelinelabels",
+                                    "value": {"ranges": [{"start": 0, "end": 3}], "timelinelabels": ["reach"]},
+                                }
+                            ],
+                        }
+                    ],
+                }
+            ],
+            "x.json",
+        )
 
 
 # Label Studio's own code (label-studio-sdk) checks the config, the tasks and this fixture in

@@ -59,7 +59,9 @@ def test_video_backed_cameras_export_to_lerobot_and_rlds(video_lerobot, tmp_path
     contract = _inferred(video_lerobot, tmp_path)
     version = _chain(video_lerobot, contract, tmp_path)
     assert sorted(p.name for p in (version / "sources" / "videos").iterdir()) == [
-        "observation.images.external", "observation.images.wrist"]
+        "observation.images.external",
+        "observation.images.wrist",
+    ]
     out = export(version, to="lerobot", out=tmp_path / "e1", run=RUN)
     assert out.episodes == 4
     rlds = export(version, to="rlds", out=tmp_path / "e2", run=RUN)
@@ -184,7 +186,8 @@ def test_stream_copy_refused_with_a_reason_when_the_codec_differs(tmp_path):
 
     plan = copy_plan(job, layout.images[0][0], [Info()])
     assert plan.codec is None and plan.reason == (
-        "episode_000005: observations/images.top is av1, --codec h264 asks for another codec")
+        "episode_000005: observations/images.top is av1, --codec h264 asks for another codec"
+    )
     job.codec = "libsvtav1"
     assert copy_plan(job, layout.images[0][0], [Info()]).reason is None
 

@@ -40,13 +40,13 @@ def test_drops_exactly_the_episodes_with_errors(faulty_sample, faulty_version, t
     truth = ground_truth(faulty_sample)
     # Dropped frames (T103, an error) are what the control resample repairs: those episodes stay.
     drops = sorted(f["episode"] for f in truth if f["code"] == "T103")
-    errors = sorted(f["episode"] for f in truth if REGISTRY[f["code"]].severity == "error"
-                    and f["code"] != "T103")
+    errors = sorted(f["episode"] for f in truth if REGISTRY[f["code"]].severity == "error" and f["code"] != "T103")
     removed = json.loads((tmp_path / "v2" / "removed.json").read_text())
     assert removed["stage"] == "clean"
     assert [r["episode"] for r in removed["removed"]] == errors
     assert drops and sorted(result.report["clock"]["resampled"]) == sorted(
-        f["episode"] for f in truth if f["code"] in ("T102", "T103"))
+        f["episode"] for f in truth if f["code"] in ("T102", "T103")
+    )
     by_episode = {f["episode"]: f["code"] for f in truth}
     for r in removed["removed"]:
         assert set(r) == {"episode", "reason", "codes", "message", "kept", "distance", "score", "metrics"}
@@ -58,7 +58,7 @@ def test_drops_exactly_the_episodes_with_errors(faulty_sample, faulty_version, t
     assert set(ids).isdisjoint(errors) and len(ids) == 60 - len(errors)
     assert manifest["stage"]["options"] == {"drop_on": "error", "repair": list(ALL), "max_bridge_s": None}
     assert result.checks == "reused"
-    assert _tree(faulty_version) == before          # the input is byte-identical afterwards
+    assert _tree(faulty_version) == before  # the input is byte-identical afterwards
     # The denormalised quaternion (a warning) was repaired, not dropped, and is now unit norm.
     v104 = next(f["episode"] for f in truth if f["code"] == "V104")
     assert "quaternions" in result.report["repaired"][v104]
@@ -67,6 +67,7 @@ def test_drops_exactly_the_episodes_with_errors(faulty_sample, faulty_version, t
     assert np.abs(np.linalg.norm(q, axis=1) - 1).max() < 1e-5
     # Repaired episodes are new files whose manifest hash is their own content.
     from democli.version import file_hash
+
     for e in manifest["episodes"]:
         assert file_hash(tmp_path / "v2" / e["source"]["path"]) == e["hash"]
 
@@ -87,7 +88,8 @@ def test_drop_on_warning_and_stale_report_is_rerun(faulty_sample, faulty_version
     report_only = clean(faulty_sample, run=RUN)
     assert report_only.checks == "rerun" and report_only.out is None
     assert [r["episode"] for r in report_only.removed] == sorted(
-        f["episode"] for f in truth if REGISTRY[f["code"]].severity == "error")
+        f["episode"] for f in truth if REGISTRY[f["code"]].severity == "error"
+    )
 
 
 def test_unknown_repair_and_raw_input_with_out_are_refused(faulty_sample, faulty_version, tmp_path):
@@ -104,18 +106,24 @@ def test_resample_reports_the_injected_worst_discrepancy(tmp_path):
     raw = tmp_path / "raw"
     raw.mkdir()
     write_one(raw, 3, 0)
-    (raw / "contract.yaml").write_bytes((Path(__file__).parent.parent / "contracts" /
-                                         "tabletop-pick-place.yaml").read_bytes())
+    (raw / "contract.yaml").write_bytes(
+        (Path(__file__).parent.parent / "contracts" / "tabletop-pick-place.yaml").read_bytes()
+    )
     episode, _ = make_episode(3, 0)
     ticks = episode.timestamps
     nominal = ticks[0] + np.arange(3 * (len(ticks) - 1) + 1) / 30.0
     jitter = rng.uniform(-0.015, 0.015, len(nominal))
     stamps = nominal + jitter
     signal = np.stack([np.sin(stamps), np.cos(stamps)], axis=1).astype(np.float32)
-    write_episode(raw / "episode_000000.h5", timestamps=ticks, observations=episode.observations,
-                  actions=episode.actions, metadata=episode.metadata,
-                  observation_timestamps=episode.observation_timestamps,
-                  raw={"wrist_force": episode.raw["wrist_force"], "sensor30": (signal, stamps)})
+    write_episode(
+        raw / "episode_000000.h5",
+        timestamps=ticks,
+        observations=episode.observations,
+        actions=episode.actions,
+        metadata=episode.metadata,
+        observation_timestamps=episode.observation_timestamps,
+        raw={"wrist_force": episode.raw["wrist_force"], "sensor30": (signal, stamps)},
+    )
     v1 = tmp_path / "v1"
     validate(raw, out=v1, run=RUN)
     result = clean(v1, out=tmp_path / "v2", repairs=("resample",), run=RUN)
@@ -123,7 +131,7 @@ def test_resample_reports_the_injected_worst_discrepancy(tmp_path):
     expected = np.abs(stamps[:, None] - ticks[None, :]).min(axis=0).max() * 1000
     assert account["kind"] == "continuous"
     assert account["worst_discrepancy_ms"] == pytest.approx(expected, abs=0.01)
-    assert 10.0 < account["worst_discrepancy_ms"] <= 15.0 + 2.5   # the tick clock jitters too
+    assert 10.0 < account["worst_discrepancy_ms"] <= 15.0 + 2.5  # the tick clock jitters too
     with h5py.File(tmp_path / "v2" / "episodes" / "episode_000000.h5") as f:
         values = f["observations/sensor30"][()]
         assert "raw/sensor30" not in f
@@ -143,8 +151,9 @@ def test_repair_functions():
     assert repair.idle_ends(np.ones(4, dtype=bool)) == (0, 0)
     # Images take the nearest earlier frame, never a future one.
     frames = np.arange(4, dtype=np.uint8)[:, None, None, None] * np.ones((4, 2, 2, 3), dtype=np.uint8)
-    values, source, account = repair.resample_stream(np.array([0.0, 0.1, 0.2, 0.3]), frames,
-                                                     np.array([0.05, 0.19, 0.3]))
+    values, source, account = repair.resample_stream(
+        np.array([0.0, 0.1, 0.2, 0.3]), frames, np.array([0.05, 0.19, 0.3])
+    )
     assert values[:, 0, 0, 0].tolist() == [0, 1, 3] and account["kind"] == "image"
     assert account["worst_discrepancy_ms"] == pytest.approx(90.0)
     # Quaternions are interpolated on the sphere: halfway between identity and 90 deg about z.
@@ -161,13 +170,20 @@ def test_float64_stored_for_a_declared_float32_is_cast_or_dropped(tmp_path):
     raw.mkdir()
     for i in range(3):
         write_one(raw, 3, i)
-    (raw / "contract.yaml").write_bytes((Path(__file__).parent.parent / "contracts" /
-                                         "tabletop-pick-place.yaml").read_bytes())
+    (raw / "contract.yaml").write_bytes(
+        (Path(__file__).parent.parent / "contracts" / "tabletop-pick-place.yaml").read_bytes()
+    )
     episode, _ = make_episode(3, 1)
     wide = episode.observations["joint_positions"].astype(np.float64) + 1e-9
-    write_episode(raw / "episode_000001.h5", timestamps=episode.timestamps,
-                  observations={**episode.observations, "joint_positions": wide}, actions=episode.actions,
-                  metadata=episode.metadata, observation_timestamps=episode.observation_timestamps, raw=episode.raw)
+    write_episode(
+        raw / "episode_000001.h5",
+        timestamps=episode.timestamps,
+        observations={**episode.observations, "joint_positions": wide},
+        actions=episode.actions,
+        metadata=episode.metadata,
+        observation_timestamps=episode.observation_timestamps,
+        raw=episode.raw,
+    )
     v1 = tmp_path / "v1"
     report = validate(raw, out=v1, run=RUN).report
     assert [(f["code"], f["episode"]) for f in report["findings"]] == [("S103", "episode_000001")]
@@ -200,7 +216,8 @@ def test_dataset_level_errors_are_counted_and_clean_says_what_it_did(tmp_path):
     f101 = [f for f in report["findings"] if f["code"] == "F101"]
     assert len(f101) == 1 and f101[0]["episode"] is None
     assert report["episodes"]["dataset_errors"] == sum(
-        1 for f in report["findings"] if f["episode"] is None and f["severity"] == "error")
+        1 for f in report["findings"] if f["episode"] is None and f["severity"] == "error"
+    )
     assert report["episodes"]["dataset_errors"] >= 1
     line = summary_line(report)
     assert f"({report['episodes']['dataset_errors']} dataset-level errors" in line

@@ -30,8 +30,10 @@ def test_empty_folder(tmp_path):
     (tmp_path / "contract.yaml").write_text(CONTRACT.read_text())
     r = invoke("validate", tmp_path)
     assert r.exit_code == 2
-    assert r.output == (f"Error: {tmp_path}: no episode files found (looked for *.h5 and *.hdf5)\n"
-                        "  point democli at the folder that holds the episode files\n")
+    assert r.output == (
+        f"Error: {tmp_path}: no episode files found (looked for *.h5 and *.hdf5)\n"
+        "  point democli at the folder that holds the episode files\n"
+    )
 
 
 def test_no_contract(tmp_path, clean_sample):
@@ -40,19 +42,33 @@ def test_no_contract(tmp_path, clean_sample):
     shutil.copy(next(clean_sample.glob("*.h5")), data / "ep.h5")
     r = invoke("validate", data)
     assert r.exit_code == 2
-    assert r.output.startswith(f"Error: no contract for {data}: pass --contract PATH or put a contract.yaml "
-                               "in the folder\n")
+    assert r.output.startswith(
+        f"Error: no contract for {data}: pass --contract PATH or put a contract.yaml in the folder\n"
+    )
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda t: t.replace("control_hz: 10", "control_hz: ten"), "{p}:4: control_hz: expected a number, got a string"),
-    (lambda t: t + "colour: blue\n", "{p}:54: colour: unknown key 'colour'; expected one of: contract, version, "
-                                     "robot, control_hz, duration_s, timestamps, cameras, observations, actions, "
-                                     "metadata, quality, coverage, split, normalize, export, rules, card, annotation"),
-    (lambda t: t.replace("robot: {platform: franka-panda, end_effector: parallel-jaw}",
-                         "robot: {platform: franka-panda, end_effector: parallel-jaw"),
-     "{p}:4: YAML syntax error: expected ',' or '}}', but got ':' (while parsing a flow mapping started on line 3)"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (
+            lambda t: t.replace("control_hz: 10", "control_hz: ten"),
+            "{p}:4: control_hz: expected a number, got a string",
+        ),
+        (
+            lambda t: t + "colour: blue\n",
+            "{p}:54: colour: unknown key 'colour'; expected one of: contract, version, "
+            "robot, control_hz, duration_s, timestamps, cameras, observations, actions, "
+            "metadata, quality, coverage, split, normalize, export, rules, card, annotation",
+        ),
+        (
+            lambda t: t.replace(
+                "robot: {platform: franka-panda, end_effector: parallel-jaw}",
+                "robot: {platform: franka-panda, end_effector: parallel-jaw",
+            ),
+            "{p}:4: YAML syntax error: expected ',' or '}}', but got ':' (while parsing a flow mapping started on line 3)",
+        ),
+    ],
+)
 def test_bad_contract_exact_messages(tmp_path, clean_sample, edit, message):
     bad = tmp_path / "bad.yaml"
     bad.write_text(edit(CONTRACT.read_text()))
@@ -128,8 +144,9 @@ def test_rules_lists_every_code_and_docs_are_current():
     r = invoke("rules")
     assert r.exit_code == 0
     assert [line.split()[0] for line in r.output.splitlines()] == sorted(REGISTRY)
-    assert (ROOT / "docs" / "rules.md").read_text() == rules_markdown(), \
+    assert (ROOT / "docs" / "rules.md").read_text() == rules_markdown(), (
         "docs/rules.md is stale: run democli rules --format markdown > docs/rules.md"
+    )
 
 
 def test_every_subcommand_has_help():

@@ -24,12 +24,13 @@ def test_rules_code_explains_what_why_thresholds_example_and_silencing():
         "\n"
         "With a per-dimension range each dimension is judged against its own bounds.\n"
         "A teleoperation device at its limit, or a controller clamping commands, hides the\n"
-        "operator's intent. Binary and discrete keys (grippers) are never \"saturated\".\n"
+        'operator\'s intent. Binary and discrete keys (grippers) are never "saturated".\n'
         "\n"
         "Thresholds: contract quality.saturation_fraction.\n"
         "Example: tests/rules/V103.py holds an episode that fails this rule and one that passes.\n"
         "Silence: in the contract, rules: {V103: off} (or another severity: error, warning, info);\n"
-        "  for one run, --ignore V103 (or --select to keep only some codes).\n")
+        "  for one run, --ignore V103 (or --select to keep only some codes).\n"
+    )
 
 
 def test_rules_code_keeps_the_docstrings_own_example():
@@ -46,11 +47,14 @@ def test_rules_list_prints_whole_summaries_without_markup():
     assert len(lines) == len(REGISTRY)
     assert not any("``" in line for line in lines)
     c102 = next(line for line in lines if line.startswith("C102"))
-    assert c102.endswith("quality.cameras.video_tolerance_s (1e-4 s, lerobot's tolerance_s default): "
-                         "the check lerobot runs when it decodes.")
+    assert c102.endswith(
+        "quality.cameras.video_tolerance_s (1e-4 s, lerobot's tolerance_s default): "
+        "the check lerobot runs when it decodes."
+    )
     # a summary is the docstring's first paragraph, whole: it ends a sentence
-    assert all(r.summary.endswith((".", ")", ":")) for r in REGISTRY.values()), \
-        [c for c, r in REGISTRY.items() if not r.summary.endswith((".", ")", ":"))]
+    assert all(r.summary.endswith((".", ")", ":")) for r in REGISTRY.values()), [
+        c for c, r in REGISTRY.items() if not r.summary.endswith((".", ")", ":"))
+    ]
 
 
 def test_rules_unknown_code():
@@ -87,8 +91,9 @@ LINES = [
     "{p}/episode_000010.h5:episode_000010:- F104 actions/gripper has 147 frames, the episode has 148",
     "{p}/episode_000011.h5:episode_000011:- S103 observations/joint_positions is float64, the contract says float32",
 ]
-SUMMARY = ("validate: 12 episodes checked, 6 with errors, 3 with warnings, 9 findings "
-           "(contract tabletop-pick-place 1.0.0)\n")
+SUMMARY = (
+    "validate: 12 episodes checked, 6 with errors, 3 with warnings, 9 findings (contract tabletop-pick-place 1.0.0)\n"
+)
 
 
 def test_findings_are_lines_by_default(small_faulty):
@@ -99,14 +104,16 @@ def test_findings_are_lines_by_default(small_faulty):
 
 def test_statistics_counts_per_code(small_faulty):
     r = invoke("validate", small_faulty, "-j", "0", "--statistics", "--select", "V,T")
-    assert r.stdout == ("1  T102  warning  time.gap\n"
-                        "1  T105  warning  time.capture_skew\n"
-                        "1  T108  warning  time.control_rate\n"
-                        "1  V101  error    values.nan_inf\n"
-                        "1  V102  error    values.out_of_range\n"
-                        "1  V105  error    values.quaternion_invalid\n"
-                        "validate: 12 episodes checked, 3 with errors, 3 with warnings, 6 findings "
-                        "(contract tabletop-pick-place 1.0.0)\n")
+    assert r.stdout == (
+        "1  T102  warning  time.gap\n"
+        "1  T105  warning  time.capture_skew\n"
+        "1  T108  warning  time.control_rate\n"
+        "1  V101  error    values.nan_inf\n"
+        "1  V102  error    values.out_of_range\n"
+        "1  V105  error    values.quaternion_invalid\n"
+        "validate: 12 episodes checked, 3 with errors, 3 with warnings, 6 findings "
+        "(contract tabletop-pick-place 1.0.0)\n"
+    )
 
 
 def test_lines_of_a_version_name_its_episode_files(small_faulty, tmp_path):
@@ -136,16 +143,32 @@ def test_table_off_a_terminal_is_plain_aligned_text(small_faulty, tmp_path):
 def test_github_annotations_attach_to_the_episode_file(small_faulty):
     r = invoke("validate", small_faulty, "-j", "0", "--report-format", "github", "--select", "V101")
     p = small_faulty.as_posix().replace(":", "%3A").replace(",", "%2C")
-    assert r.stdout.splitlines()[0] == (f"::error file={p}/episode_000004.h5,title=V101::episode_000004 "
-                                        "actions/delta_ee frames 64-66: 18 NaN values in actions/delta_ee at "
-                                        "frames 64-66")
+    assert r.stdout.splitlines()[0] == (
+        f"::error file={p}/episode_000004.h5,title=V101::episode_000004 "
+        "actions/delta_ee frames 64-66: 18 NaN values in actions/delta_ee at "
+        "frames 64-66"
+    )
 
 
 # Top-level keys of each stage's JSON report at schema 1: a change here needs REPORT_SCHEMA bumped.
 REPORT_KEYS = {
     "validate": {"schema", "democli", "stage", "contract", "input_format", "episodes", "counts", "findings"},
-    "clean": {"schema", "democli", "stage", "contract", "episodes", "counts", "findings", "checks", "clock",
-              "dataset_errors", "drop_on", "removed", "repair", "repaired"},
+    "clean": {
+        "schema",
+        "democli",
+        "stage",
+        "contract",
+        "episodes",
+        "counts",
+        "findings",
+        "checks",
+        "clock",
+        "dataset_errors",
+        "drop_on",
+        "removed",
+        "repair",
+        "repaired",
+    },
 }
 
 
@@ -174,15 +197,23 @@ def test_episode_listing_and_nearest_ids(small_faulty, tmp_path):
     lines = r.output.splitlines()
     assert lines[0] == "id              frames  duration_s  task         operator  success  split"
     assert lines[1] == "episode_000000  88      8.697       pick_mug     op1       true     -"
-    assert [line.split()[0] for line in lines[1:]] == ["episode_000000", "episode_000001", "episode_000002",
-                                                       "episode_000006", "episode_000007", "episode_000008"]
+    assert [line.split()[0] for line in lines[1:]] == [
+        "episode_000000",
+        "episode_000001",
+        "episode_000002",
+        "episode_000006",
+        "episode_000007",
+        "episode_000008",
+    ]
     assert invoke("show", v2, "--list").output == r.output
     r = invoke("show", v2, "episode_000004")  # clean removed it (NaN actions)
     assert r.exit_code == 2
-    assert r.output == (f"Error: {v2} has no episode 'episode_000004'; nearest: episode_000002, episode_000006, "
-                        "episode_000001\n"
-                        f"  democli show {v2} --list lists its episodes; democli diff OLDER {v2} says which stage "
-                        "removed one and why\n")
+    assert r.output == (
+        f"Error: {v2} has no episode 'episode_000004'; nearest: episode_000002, episode_000006, "
+        "episode_000001\n"
+        f"  democli show {v2} --list lists its episodes; democli diff OLDER {v2} says which stage "
+        "removed one and why\n"
+    )
     r = invoke("info", small_faulty, "--episodes")
     assert r.exit_code == 2 and r.output.startswith(f"Error: {small_faulty} is not a version folder")
 
@@ -196,8 +227,12 @@ def test_workers_below_zero_refused(small_faulty):
 def test_a_report_without_contract_says_so():
     from democli.report import summary_line
 
-    report = {"stage": "dedup", "contract": {"name": "(none)", "version": "-", "sha256": None},
-              "episodes": {"checked": 4, "with_errors": 0, "with_warnings": 1}, "findings": [{}]}
+    report = {
+        "stage": "dedup",
+        "contract": {"name": "(none)", "version": "-", "sha256": None},
+        "episodes": {"checked": 4, "with_errors": 0, "with_warnings": 1},
+        "findings": [{}],
+    }
     assert summary_line(report) == "dedup: 4 episodes checked, 0 with errors, 1 with warnings, 1 finding (no contract)"
 
 
@@ -210,15 +245,20 @@ def test_every_help_ends_with_exit_codes_and_commands_come_in_pipeline_order():
         tail = out.split("\n  Exit codes:\n", 1)[1]
         assert "usage or input error" in tail, args
     out = invoke("clean", "--help").output
-    assert out.endswith("  Exit codes:\n    0  done (with -o: OUT is complete, whatever was found)\n"
-                        "    1  without -o: a finding reached --fail-on\n    2  usage or input error\n\n"
-                        "  Examples:\n    democli clean build/01-validate -o build/02-clean\n"
-                        "    democli clean build/01-validate --statistics\n")
+    assert out.endswith(
+        "  Exit codes:\n    0  done (with -o: OUT is complete, whatever was found)\n"
+        "    1  without -o: a finding reached --fail-on\n    2  usage or input error\n\n"
+        "  Examples:\n    democli clean build/01-validate -o build/02-clean\n"
+        "    democli clean build/01-validate --statistics\n"
+    )
     assert "--report-format lines|table|json|junit|github" in out
-    listed = [line.split()[0] for line in invoke("--help").output.split("Commands:\n", 1)[1].splitlines()
-              if line.startswith("  ") and not line.startswith("   ")]
+    listed = [
+        line.split()[0]
+        for line in invoke("--help").output.split("Commands:\n", 1)[1].splitlines()
+        if line.startswith("  ") and not line.startswith("   ")
+    ]
     stages = ["validate", "clean", "trim", "dedup", "merge", "filter", "split", "normalize", "export"]
-    assert [n for n in listed if n in stages] == stages and listed[:len(stages)] == stages
+    assert [n for n in listed if n in stages] == stages and listed[: len(stages)] == stages
     assert "--install-completion" in invoke("--help").output
 
 
@@ -236,8 +276,10 @@ def test_a_raw_stream_finding_is_drawn_at_its_time_not_the_last_control_frame():
 
     from democli.visual.show import span
 
-    data = {"t": np.arange(100) / 10.0,  # 10 Hz control clock, 10 s
-            "raw_t": {"raw/force": np.arange(1000) / 100.0}}  # 100 Hz raw stream
+    data = {
+        "t": np.arange(100) / 10.0,  # 10 Hz control clock, 10 s
+        "raw_t": {"raw/force": np.arange(1000) / 100.0},
+    }  # 100 Hz raw stream
     t106 = {"code": "T106", "key": "raw/force", "frames": [449, 460]}  # samples at 4.49-4.60 s
     assert span(data, t106) == (44, 46)
     assert span(data, {"code": "V101", "key": "actions/delta_ee", "frames": [17, 19]}) == (17, 19)

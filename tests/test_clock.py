@@ -46,14 +46,21 @@ def jittered(folder: Path, index: int, rng, gap_after: int | None = 60, gap: flo
     obs = {k: _interp(span, ts, v) if v.dtype.kind == "f" else v for k, v in ep.observations.items()}
     obs["joint_positions"][:, 0] = np.sin(rel).astype(np.float32)
     a = 0.3 * rel
-    obs["ee_pose"][:, 3:7] = np.stack([np.zeros_like(a), np.zeros_like(a), np.sin(a / 2), np.cos(a / 2)],
-                                      axis=1).astype(np.float32)
+    obs["ee_pose"][:, 3:7] = np.stack(
+        [np.zeros_like(a), np.zeros_like(a), np.sin(a / 2), np.cos(a / 2)], axis=1
+    ).astype(np.float32)
     acts = {k: _interp(span, ts, v) for k, v in ep.actions.items()}
     acts["gripper"] = (rel >= 5.0).astype(np.float32)[:, None]
     data, stamps = ep.raw["wrist_force"]
-    write_episode(folder / f"episode_{index:06d}.h5", timestamps=wall, observations=obs, actions=acts,
-                  metadata=ep.metadata, observation_timestamps={k: wall + 0.005 for k in ep.observation_timestamps},
-                  raw={"wrist_force": (data, stamps - ts[0] + wall[0])})
+    write_episode(
+        folder / f"episode_{index:06d}.h5",
+        timestamps=wall,
+        observations=obs,
+        actions=acts,
+        metadata=ep.metadata,
+        observation_timestamps={k: wall + 0.005 for k in ep.observation_timestamps},
+        raw={"wrist_force": (data, stamps - ts[0] + wall[0])},
+    )
     return wall, obs, acts
 
 
@@ -70,15 +77,21 @@ def raw(tmp_path) -> Path:
 def test_resample_puts_the_control_stream_on_the_grid_and_export_accepts_it(raw, tmp_path):
     wall, obs, acts = jittered(raw, 1, np.random.default_rng(0))
     report = validate(raw, out=tmp_path / "v1", run=RUN).report
-    assert {(f["code"], f["episode"]) for f in report["findings"]} == {("T102", "episode_000001"),
-                                                                    ("T103", "episode_000001")}
-    assert clock_verdict(wall, 10.0, 2.0)["repair"] == "resample"          # export would refuse it
+    assert {(f["code"], f["episode"]) for f in report["findings"]} == {
+        ("T102", "episode_000001"),
+        ("T103", "episode_000001"),
+    }
+    assert clock_verdict(wall, 10.0, 2.0)["repair"] == "resample"  # export would refuse it
     result = clean(tmp_path / "v1", out=tmp_path / "v2", repairs=("resample",), run=RUN)
     assert result.removed == []
     grid = wall[0] + np.arange(int(np.floor((wall[-1] - wall[0]) * 10 + 1e-6)) + 1) / 10.0
     nearest = np.min(np.abs(grid[:, None] - wall[None, :]), axis=1).max() * 1000
-    assert result.report["clock"] == {"resampled": {"episode_000001": round(nearest, 3)}, "retimed": {},
-                                      "worst_discrepancy_ms": round(nearest, 3), "refused": []}
+    assert result.report["clock"] == {
+        "resampled": {"episode_000001": round(nearest, 3)},
+        "retimed": {},
+        "worst_discrepancy_ms": round(nearest, 3),
+        "refused": [],
+    }
     account = result.report["repaired"]["episode_000001"]["resample"]["control"]
     assert account["finding"] == "T102" and account["frames_after"] == len(grid)
     with h5py.File(tmp_path / "v2" / "episodes" / "episode_000001.h5") as f:
@@ -87,15 +100,15 @@ def test_resample_puts_the_control_stream_on_the_grid_and_export_accepts_it(raw,
         gripper, image = f["actions/gripper"][()], f["observations/image_wrist"][()]
         capture = f["observation_timestamps/image_wrist"][()]
     np.testing.assert_array_equal(ts, grid)
-    assert clock_verdict(ts, 10.0, 2.0) is None                                # export accepts it now
+    assert clock_verdict(ts, 10.0, 2.0) is None  # export accepts it now
     rel = ts - ts[0]
-    assert np.abs(joints[:, 0] - np.sin(rel)).max() < 5e-3                     # linear
+    assert np.abs(joints[:, 0] - np.sin(rel)).max() < 5e-3  # linear
     q = pose[:, 3:7].astype(np.float64)
-    assert np.abs(np.linalg.norm(q, axis=1) - 1).max() < 1e-6                  # slerp stays a rotation
+    assert np.abs(np.linalg.norm(q, axis=1) - 1).max() < 1e-6  # slerp stays a rotation
     assert np.abs(2 * np.arctan2(q[:, 2], q[:, 3]) - 0.3 * rel).max() < 1e-4
-    held = (wall[np.clip(np.searchsorted(wall, ts, side="right") - 1, 0, None)] - wall[0] >= 5.0)
-    np.testing.assert_array_equal(gripper[:, 0], held.astype(np.float32))      # binary: held, never 0.5
-    pick = [int(np.argmin(np.abs(wall - t))) for t in ts]                       # images: the nearest frame
+    held = wall[np.clip(np.searchsorted(wall, ts, side="right") - 1, 0, None)] - wall[0] >= 5.0
+    np.testing.assert_array_equal(gripper[:, 0], held.astype(np.float32))  # binary: held, never 0.5
+    pick = [int(np.argmin(np.abs(wall - t))) for t in ts]  # images: the nearest frame
     np.testing.assert_array_equal(image, obs["image_wrist"][pick])
     np.testing.assert_allclose(capture, wall[pick] + 0.005)
     again = validate(tmp_path / "v2", run=RUN).report
@@ -110,8 +123,10 @@ def test_a_gap_beyond_the_bound_is_not_bridged(raw, tmp_path):
     validate(raw, out=tmp_path / "v1", run=RUN)
     result = clean(tmp_path / "v1", repairs=("resample",), max_bridge_s=0.4, run=RUN)
     assert [(r["episode"], r["codes"]) for r in result.removed] == [("episode_000001", ["T102"])]
-    assert "a step of 0.450 s after frame 60 is longer than the 0.4 s the resample may bridge" in \
-        result.removed[0]["message"]
+    assert (
+        "a step of 0.450 s after frame 60 is longer than the 0.4 s the resample may bridge"
+        in result.removed[0]["message"]
+    )
     assert result.report["clock"]["refused"] == ["episode_000001"]
     # the default bound (5 periods, 0.5 s) bridges it
     assert clean(tmp_path / "v1", repairs=("resample",), run=RUN).removed == []
@@ -121,10 +136,16 @@ def test_a_regular_clock_at_another_rate_is_named_and_retimed(raw, tmp_path):
     """18 Hz stamps where 20 Hz is declared, every frame present: T109, not frame drops; retime
     rebuilds the stamps from the frame index and the episode is then clean."""
     ep, _ = make_episode(SEED, 1)
-    stamps = ep.timestamps[0] + np.arange(len(ep.timestamps)) / 9.0     # 10% slow, in a 10 Hz dataset
-    write_episode(raw / "episode_000001.h5", timestamps=stamps, observations=ep.observations, actions=ep.actions,
-                  metadata=ep.metadata, observation_timestamps={k: stamps + 0.005 for k in ep.observation_timestamps},
-                  raw=ep.raw)
+    stamps = ep.timestamps[0] + np.arange(len(ep.timestamps)) / 9.0  # 10% slow, in a 10 Hz dataset
+    write_episode(
+        raw / "episode_000001.h5",
+        timestamps=stamps,
+        observations=ep.observations,
+        actions=ep.actions,
+        metadata=ep.metadata,
+        observation_timestamps={k: stamps + 0.005 for k in ep.observation_timestamps},
+        raw=ep.raw,
+    )
     report = validate(raw, out=tmp_path / "v1", run=RUN).report
     assert [(f["code"], f["episode"]) for f in report["findings"]] == [("T109", "episode_000001")]
     assert "9.00 Hz in regular steps" in report["findings"][0]["message"]
@@ -155,8 +176,11 @@ def test_export_fails_loudly_over_its_refused_share(raw, tmp_path):
     assert "democli clean --repair resample" in err.value.hint
     assert not (tmp_path / "out").exists()
     kept = export(tmp_path / "v2", to="robomimic", out=tmp_path / "out", max_refused=0.5, run=RUN)
-    assert sorted(f["episode"] for f in kept.report["findings"]) == ["episode_000001", "episode_000003",
-                                                                     "episode_000004"]
+    assert sorted(f["episode"] for f in kept.report["findings"]) == [
+        "episode_000001",
+        "episode_000003",
+        "episode_000004",
+    ]
     # clean's resample, then the default share: every episode goes out
     clean(tmp_path / "v2", out=tmp_path / "v3", repairs=("resample",), run=RUN)
     full = export(tmp_path / "v3", to="robomimic", out=tmp_path / "out3", run=RUN)

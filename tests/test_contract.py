@@ -59,27 +59,43 @@ def test_normalised_form_round_trips():
     assert again.to_dict() == c.to_dict()
 
 
-@pytest.mark.parametrize("text, line, needle", [
-    (MINIMAL.replace("control_hz: 10", "control_hz: fast"), 3, "control_hz: expected a number, got a string"),
-    (MINIMAL + "colour: blue\n", 8, "colour: unknown key 'colour'"),
-    (MINIMAL.replace("dtype: float32, range", "dtype: float31, range"), 5,
-     "observations.q.dtype: must be one of"),
-    (MINIMAL.replace("{shape: [2], dtype: float32}", "{shape: [2], dtype: float32"), 8, "YAML syntax error"),
-    (MINIMAL + "control_hz: 20\n", 8, "control_hz: duplicate key 'control_hz'"),
-    (MINIMAL.replace("range: [-3, 3]", "range: [3, -3]"), 5, "range low 3.0 must be below high -3.0"),
-    (MINIMAL + "rules: {X101: error}\n", 8, "rules.X101"),
-    (MINIMAL.replace("contract: mini", "contract: 00-sample"), 1,
-     ("contract: '00-sample' is not a valid name: a contract name starts with a letter or '_' and holds letters, "
-      "digits, '_', '.', '-' only")),
-    (MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], [0, 40]]"), 5,
-     "observations.q.range: range has 2 [low, high] pairs but the last dimension is 7"),
-    (MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], [0, 40], [1, 1], [0, 1], [0, 1], [0, 1], [0, 1]]"), 5,
-     "observations.q.range[2]: range low 1.0 must be below high 1.0"),
-    (MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], 5]"), 5,
-     "range must be [low, high], or one [low, high] per dimension"),
-    (MINIMAL + "quality: {position: ['nope[0:3]']}\n", 8, "'nope' is not a declared observation key"),
-    (MINIMAL + "export: {state: [a]}\n", 8, "export.state[0]: 'a' is not a declared observation key"),
-])
+@pytest.mark.parametrize(
+    "text, line, needle",
+    [
+        (MINIMAL.replace("control_hz: 10", "control_hz: fast"), 3, "control_hz: expected a number, got a string"),
+        (MINIMAL + "colour: blue\n", 8, "colour: unknown key 'colour'"),
+        (MINIMAL.replace("dtype: float32, range", "dtype: float31, range"), 5, "observations.q.dtype: must be one of"),
+        (MINIMAL.replace("{shape: [2], dtype: float32}", "{shape: [2], dtype: float32"), 8, "YAML syntax error"),
+        (MINIMAL + "control_hz: 20\n", 8, "control_hz: duplicate key 'control_hz'"),
+        (MINIMAL.replace("range: [-3, 3]", "range: [3, -3]"), 5, "range low 3.0 must be below high -3.0"),
+        (MINIMAL + "rules: {X101: error}\n", 8, "rules.X101"),
+        (
+            MINIMAL.replace("contract: mini", "contract: 00-sample"),
+            1,
+            (
+                "contract: '00-sample' is not a valid name: a contract name starts with a letter or '_' and holds letters, "
+                "digits, '_', '.', '-' only"
+            ),
+        ),
+        (
+            MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], [0, 40]]"),
+            5,
+            "observations.q.range: range has 2 [low, high] pairs but the last dimension is 7",
+        ),
+        (
+            MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], [0, 40], [1, 1], [0, 1], [0, 1], [0, 1], [0, 1]]"),
+            5,
+            "observations.q.range[2]: range low 1.0 must be below high 1.0",
+        ),
+        (
+            MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], 5]"),
+            5,
+            "range must be [low, high], or one [low, high] per dimension",
+        ),
+        (MINIMAL + "quality: {position: ['nope[0:3]']}\n", 8, "'nope' is not a declared observation key"),
+        (MINIMAL + "export: {state: [a]}\n", 8, "export.state[0]: 'a' is not a declared observation key"),
+    ],
+)
 def test_bad_contracts_name_file_line_and_field(text, line, needle):
     with pytest.raises(ContractError) as exc:
         parse_contract(text, "my.yaml")
@@ -114,11 +130,14 @@ def test_not_utf8_and_huge_files(tmp_path):
         load_contract(tmp_path / "absent.yaml")
 
 
-@pytest.mark.parametrize("text, line, needle", [
-    (MINIMAL + "card: !0 1\n", 8, "card: cannot read this value"),
-    (MINIMAL + "card: !!python/object:os.system ls\n", 8, "could not determine a constructor"),
-    ("? [a, b]\n: 1\n", 1, "mapping keys must be plain scalars"),
-])
+@pytest.mark.parametrize(
+    "text, line, needle",
+    [
+        (MINIMAL + "card: !0 1\n", 8, "card: cannot read this value"),
+        (MINIMAL + "card: !!python/object:os.system ls\n", 8, "could not determine a constructor"),
+        ("? [a, b]\n: 1\n", 1, "mapping keys must be plain scalars"),
+    ],
+)
 def test_tags_and_complex_keys_are_refused_not_constructed(text, line, needle):
     with pytest.raises(ContractError) as exc:
         parse_contract(text, "t.yaml")
@@ -131,7 +150,7 @@ PER_DIM = MINIMAL.replace("range: [-3, 3]", "range: [[-3, 3], [0, 40], [-1, 1], 
 def test_range_may_be_one_pair_per_dimension():
     c = parse_contract(PER_DIM)
     q = c.observations["q"]
-    assert q.ranges[1] == (0.0, 40.0) and q.range == (-3.0, 40.0)   # the envelope, for readers of one pair
+    assert q.ranges[1] == (0.0, 40.0) and q.range == (-3.0, 40.0)  # the envelope, for readers of one pair
     again = parse_contract(c.dump_yaml())
     assert again.to_dict() == c.to_dict() and again.sha256 == c.sha256
     assert c.sha256 != parse_contract(MINIMAL).sha256

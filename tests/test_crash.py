@@ -127,16 +127,32 @@ def fresh_points(base: Path, stage: str) -> list[str]:
     merged = [f"result:{k}" for k in sorted({1, (n + 1) // 2, n})]
     if not stages(base)[stage][1]:  # not a version: its writer writes files, then renames
         return [*merged, "sidecar:1", "sidecar:3", "rename:1", "committed:1"]
-    return [*merged, "link:1", f"link:{EPISODES - 1}", "sidecar:1", "sidecar:2", "manifest:1", "rename:1",
-            "committed:1"]
+    return [
+        *merged,
+        "link:1",
+        f"link:{EPISODES - 1}",
+        "sidecar:1",
+        "sidecar:2",
+        "manifest:1",
+        "rename:1",
+        "committed:1",
+    ]
 
 
 # Kill points of a --force run replacing an existing OUT.
 REPLACE = ["replace:1", "rename:1", "committed:1"]
 
 
-def check_kill(base: Path, argv: list, is_version: bool, point: str, reference: dict, *,
-               replacing: dict | None = None, workers: str = "0") -> None:
+def check_kill(
+    base: Path,
+    argv: list,
+    is_version: bool,
+    point: str,
+    reference: dict,
+    *,
+    replacing: dict | None = None,
+    workers: str = "0",
+) -> None:
     out = base / "out"
     before = {name: snapshot(base / name) for name in ("raw", "batch", "v1", "v2", "v3")}
     force = ["--force"] if replacing is not None else []
@@ -144,8 +160,9 @@ def check_kill(base: Path, argv: list, is_version: bool, point: str, reference: 
     assert code == -signal.SIGKILL, f"{point} was never reached (exit {code})"
     if os.path.lexists(out):
         now = snapshot(out)
-        assert now == reference or (replacing is not None and now == replacing), \
+        assert now == reference or (replacing is not None and now == replacing), (
             f"after a kill at {point}, OUT is neither absent nor a complete output"
+        )
         if is_version:
             assert verify(out).ok
     assert {name: snapshot(base / name) for name in before} == before, f"kill at {point} changed the input"
@@ -206,8 +223,21 @@ def test_a_kill_with_worker_processes_leaves_no_partial_output(lineage):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("stage", ["clean", "dedup", "filter", "split", "normalize", "append", "annotate",
-                                   "export-lerobot", "export-rlds", "annotate-export"])
+@pytest.mark.parametrize(
+    "stage",
+    [
+        "clean",
+        "dedup",
+        "filter",
+        "split",
+        "normalize",
+        "append",
+        "annotate",
+        "export-lerobot",
+        "export-rlds",
+        "annotate-export",
+    ],
+)
 def test_kill_points_of_every_stage(lineage, stage):
     fresh = fresh_points(lineage, stage)
     assert run_matrix(lineage, stage, fresh, REPLACE) == len(fresh) + len(REPLACE)
@@ -259,11 +289,17 @@ def interrupt_at(argv: list, point: str, cwd: Path) -> tuple[int, str, str]:
     import democli as pkg
 
     src = str(Path(pkg.__file__).resolve().parents[1])
-    env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", ""),
-           "DEMOCLI_STOP_AT": point}
+    env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", ""), "DEMOCLI_STOP_AT": point}
     env.pop(KILL_ENV, None)
-    p = subprocess.Popen([sys.executable, "-m", "democli", *map(str, argv)], cwd=cwd, env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "democli", *map(str, argv)],
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         _, status = os.waitpid(p.pid, os.WUNTRACED)
         assert os.WIFSTOPPED(status), f"{argv} ended before reaching {point}: {p.communicate()}"

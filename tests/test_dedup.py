@@ -56,7 +56,9 @@ def test_against_never_removes_the_other_dataset(dup_folder, tmp_path):
     before = snapshot(old)
     result = dedup(new, against=old, run=RUN)
     assert {p["episode"]: (p["twin"], p["code"]) for p in result.report["dedup"]["pairs"]} == {
-        "zz_exact_0": ("ep_001", "Q304"), "zz_near_0": ("ep_010", "Q304")}
+        "zz_exact_0": ("ep_001", "Q304"),
+        "zz_near_0": ("ep_010", "Q304"),
+    }
     assert {r["episode"] for r in result.removed} == {"zz_exact_0", "zz_near_0"}
     assert snapshot(old) == before
 
@@ -83,10 +85,17 @@ print(sum(kernel.stats.cache_hits.values()), sum(kernel.stats.cache_misses.value
 def test_numba_dtw_is_compiled_once_and_loaded_from_the_cache_after(tmp_path):
     pytest.importorskip("numba")
     src = str(Path(stage.__file__).resolve().parents[2])
-    environ = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path),
-               "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])}
-    runs = [subprocess.run([sys.executable, "-c", _CACHE_PROBE], env=environ, capture_output=True, text=True,
-                           check=True).stdout.split() for _ in range(2)]
+    environ = {
+        **os.environ,
+        "NUMBA_CACHE_DIR": str(tmp_path),
+        "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")]),
+    }
+    runs = [
+        subprocess.run(
+            [sys.executable, "-c", _CACHE_PROBE], env=environ, capture_output=True, text=True, check=True
+        ).stdout.split()
+        for _ in range(2)
+    ]
     assert runs[0] == ["0", "1"]  # the first process compiles and writes the cache
     assert sorted(p.suffix for p in tmp_path.rglob("*_dtw_banded*")) == [".nbc", ".nbi"]
     assert runs[1] == ["1", "0"]  # a second process loads it: no compile
@@ -107,7 +116,8 @@ def _with_contract(folder):
     from importlib import resources
 
     (folder / "contract.yaml").write_bytes(
-        resources.files("democli").joinpath("contracts", "tabletop-pick-place.yaml").read_bytes())
+        resources.files("democli").joinpath("contracts", "tabletop-pick-place.yaml").read_bytes()
+    )
 
 
 def test_keep_best_keeps_the_smoother_copy_and_breaks_ties_by_id(tmp_path):
@@ -199,7 +209,8 @@ def test_cli_exit_codes_json_report_and_existing_out(tmp_path):
     assert [(r["episode"], r["kept"]) for r in removed["removed"]] == [("zz_exact_0", "ep_001")]
     again = runner.invoke(app, ["dedup", str(tmp_path / "v1"), "-o", str(out), "--workers", "1"])
     assert again.exit_code == 2 and "exists" in again.output
-    assert runner.invoke(app, ["dedup", str(tmp_path / "v1"), "-o", str(out), "--force",
-                               "--workers", "1"]).exit_code == 0
+    assert (
+        runner.invoke(app, ["dedup", str(tmp_path / "v1"), "-o", str(out), "--force", "--workers", "1"]).exit_code == 0
+    )
     # An unknown --keep is a usage error.
     assert runner.invoke(app, ["dedup", str(tmp_path / "v1"), "--keep", "worst"]).exit_code == 2

@@ -17,7 +17,7 @@ from conftest import ROOT
 def test_readme_reference_matches_help():
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
     assert START in readme and END in readme
-    current = readme[readme.index(START):readme.index(END) + len(END)]
+    current = readme[readme.index(START) : readme.index(END) + len(END)]
     assert current == reference_markdown(), "README reference is stale: run python -m democli.cli.reference"
 
 
@@ -43,8 +43,9 @@ def _democli_steps(path):
 def _run(line, env, cwd):
     argv = [os.path.expandvars(a) for a in shlex.split(line)]
     full = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    return subprocess.run([sys.executable, "-m", "democli"] + argv[1:], cwd=cwd, env={**full, **env},
-                          capture_output=True, text=True)
+    return subprocess.run(
+        [sys.executable, "-m", "democli"] + argv[1:], cwd=cwd, env={**full, **env}, capture_output=True, text=True
+    )
 
 
 def test_github_workflow_commands_fail_a_bad_batch_and_pass_a_good_one(tmp_path, faulty_sample, clean_sample):
@@ -55,7 +56,9 @@ def test_github_workflow_commands_fail_a_bad_batch_and_pass_a_good_one(tmp_path,
         (work / "batches").mkdir(parents=True)
         os.symlink(sample, work / "batches" / "new")
         (work / "contracts").mkdir()
-        (work / "contracts" / "tabletop-pick-place.yaml").write_text((ROOT / "contracts/tabletop-pick-place.yaml").read_text())
+        (work / "contracts" / "tabletop-pick-place.yaml").write_text(
+            (ROOT / "contracts/tabletop-pick-place.yaml").read_text()
+        )
         env = {k: str(v) for k, v in variables.items()}
         os.environ.update(env)
         try:

@@ -173,7 +173,10 @@ def start_parent(item_seconds):
     """)
     parent = subprocess.Popen(
         [sys.executable, "-c", script, str(item_seconds), str(here), str(here.parent / "src")],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
     return parent, psutil.Process(int(parent.stdout.readline()))
 
 

@@ -57,6 +57,7 @@ def _map(out: Path) -> dict:
 
 # -- LeRobot v3.0 ---------------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def lerobot_out(version, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("lr") / "lerobot"
@@ -76,8 +77,11 @@ def test_lerobot_info_follows_v3(lerobot_out, version, source):
     assert feats["observation.state"]["shape"] == [14] and feats["action"]["shape"] == [7]
     assert feats["observation.state"]["names"][:2] == ["joint_positions.0", "joint_positions.1"]
     assert feats["action"]["names"][-1] == "gripper.0"
-    assert feats["observation.images.wrist"] == {"dtype": "image", "shape": [96, 96, 3],
-                                                 "names": ["height", "width", "channels"]}
+    assert feats["observation.images.wrist"] == {
+        "dtype": "image",
+        "shape": [96, 96, 3],
+        "names": ["height", "width", "channels"],
+    }
     for k in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
         assert feats[k]["shape"] == [1]
     n_train = sum(1 for s in _splits(version).values() if s == "train")
@@ -92,7 +96,8 @@ def test_lerobot_data_equals_the_source(lerobot_out, version, source):
     table = pq.read_table(lerobot_out / "data" / "chunk-000" / "file-000.parquet")
     assert table.schema.field("observation.state").type == pa.list_(pa.float32(), 14)
     assert table.schema.field("observation.images.wrist").type == pa.struct(
-        [("bytes", pa.binary()), ("path", pa.string())])
+        [("bytes", pa.binary()), ("path", pa.string())]
+    )
     assert table.schema.field("timestamp").type == pa.float32()
     emap = _map(lerobot_out)
     order = _order(version)
@@ -169,6 +174,7 @@ def test_same_bytes_with_one_or_two_workers(version, tmp_path, lerobot_out):
 
 # -- RLDS -----------------------------------------------------------------------------------------
 
+
 def test_rlds_folder_as_tfds_expects(version, tmp_path, source):
     from democli.formats import open_input
 
@@ -200,6 +206,7 @@ def test_rlds_folder_as_tfds_expects(version, tmp_path, source):
 
 
 # -- robomimic, ACT, Diffusion Policy --------------------------------------------------------------
+
 
 def test_robomimic_file(version, tmp_path, source):
     import h5py
@@ -252,8 +259,8 @@ def test_diffusion_policy_zarr_v2_with_real_zarr(version, tmp_path, source):
     order = _order(version)
     assert ends.tolist() == np.cumsum([source.frames(i).frames for i in order]).tolist()
     lo = int(ends[0])
-    assert np.array_equal(group["data/action"][lo:int(ends[1])], source.frames(order[1]).action)
-    assert np.array_equal(group["data/external"][lo:lo + 3], source.images(order[1])["external"][:3])
+    assert np.array_equal(group["data/action"][lo : int(ends[1])], source.frames(order[1]).action)
+    assert np.array_equal(group["data/external"][lo : lo + 3], source.images(order[1])["external"][:3])
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     assert (cfg["horizon"], cfg["n_obs_steps"], cfg["n_action_steps"]) == (8, 3, 4)
     assert cfg["shape_meta"]["obs"]["wrist"] == {"shape": [3, 96, 96], "type": "rgb"}
@@ -261,6 +268,7 @@ def test_diffusion_policy_zarr_v2_with_real_zarr(version, tmp_path, source):
 
 
 # -- card, refusals, CLI -----------------------------------------------------------------------------
+
 
 def test_card_says_what_the_dataset_is(lerobot_out, version):
     card = (lerobot_out / "README.md").read_text()
@@ -325,11 +333,26 @@ def test_cli_refusals_and_verify_without_consumer(version, tmp_path):
     pytest.importorskip("h5py")
     try:
         import robomimic  # noqa: F401
+
         pytest.skip("robomimic is installed here; the not-installed message cannot be shown")
     except ImportError:
         pass
-    r = CliRunner().invoke(app, ["export", str(version), "--to", "robomimic", "--verify", "-o", str(tmp_path / "z"),
-                                 "--report-format", "json", "--workers", "2"])
+    r = CliRunner().invoke(
+        app,
+        [
+            "export",
+            str(version),
+            "--to",
+            "robomimic",
+            "--verify",
+            "-o",
+            str(tmp_path / "z"),
+            "--report-format",
+            "json",
+            "--workers",
+            "2",
+        ],
+    )
     # Without the consumer nothing is verified, so nothing is written and the run says what to install.
     assert r.exit_code == 2, r.output
     assert "robomimic is not installed" in r.output and "pip install 'democli[robomimic]'" in r.output
@@ -417,6 +440,7 @@ def test_clock_rules():
 
 # -- two exports to one OUT at once -----------------------------------------------------------------
 
+
 def _export_child(argv: list[str], stop_at: str) -> None:
     import os
 
@@ -464,9 +488,11 @@ def test_two_exports_to_one_out_one_proceeds_the_other_names_the_holder(version,
             time.sleep(0.01)
         r = CliRunner().invoke(app, argv)
         assert r.exit_code == 2
-        assert r.output == (f"Error: {out} is being written by another democli run "
-                            f"(pid {first.pid} on {socket.gethostname()})\n"
-                            "  wait for it to finish, or remove the lock file if that process is gone\n")
+        assert r.output == (
+            f"Error: {out} is being written by another democli run "
+            f"(pid {first.pid} on {socket.gethostname()})\n"
+            "  wait for it to finish, or remove the lock file if that process is gone\n"
+        )
         assert not out.exists()
     finally:
         os.kill(first.pid, signal.SIGCONT)
@@ -487,13 +513,21 @@ def test_an_export_and_a_version_writer_take_the_same_lock(version, tmp_path):
     with VersionWriter(out) as writer:
         with pytest.raises(LockedError, match=rf"^{out} is being written by another democli run \(pid {os.getpid()} "):
             export(version, to="lerobot", out=out, run=RunOptions(workers=0, cache_dir=None))
-        writer.commit(build_manifest(name="x", contract={"name": "c", "version": "1", "sha256": "0" * 64},
-                                     parent=None, stage={"command": "validate", "options": {}, "democli": "0"},
-                                     sidecars={}, episodes=[]))
+        writer.commit(
+            build_manifest(
+                name="x",
+                contract={"name": "c", "version": "1", "sha256": "0" * 64},
+                parent=None,
+                stage={"command": "validate", "options": {}, "democli": "0"},
+                sidecars={},
+                episodes=[],
+            )
+        )
     assert not (tmp_path / ".out.lock").exists()
 
 
 # -- what an export carries from its source, and the round trip ------------------------------------
+
 
 def _codes(report: dict) -> set[str]:
     return {f["code"] for f in report["findings"]}
@@ -608,8 +642,9 @@ def test_success_is_three_valued_in_every_export(version, tmp_path):
     by_index = {v["index"]: k for k, v in _map(tmp_path / "lr").items()}
     assert {by_index[row["episode_index"]]: row["success"] for row in rows} == truth
     # ... and the other metadata the source holds, as text columns lerobot loads with the episodes.
-    assert {by_index[row["episode_index"]]: row["metadata/operator_id"] for row in rows} == \
-        {eid: str(src.frames(eid).metadata["operator_id"]) for eid in truth}
+    assert {by_index[row["episode_index"]]: row["metadata/operator_id"] for row in rows} == {
+        eid: str(src.frames(eid).metadata["operator_id"]) for eid in truth
+    }
 
 
 def test_verify_names_consumer_version_and_checks(version, tmp_path):
@@ -635,7 +670,8 @@ def test_dimension_names_are_the_sources():
 
     text = CONTRACT.read_text().replace(
         "joint_positions: {shape: [7], dtype: float32,",
-        "joint_positions: {shape: [7], dtype: float32, names: [j1, j2, j3, j4, j5, j6, x],")
+        "joint_positions: {shape: [7], dtype: float32, names: [j1, j2, j3, j4, j5, j6, x],",
+    )
     text = text.replace("gripper:  {shape: [1], dtype: float32,", "gripper:  {shape: [1], dtype: float32, names: [x],")
     assert "names: [j1" in text and "names: [x]" in text
     lay = layout_of(parse_contract(text))
@@ -672,11 +708,15 @@ def test_real_lerobot_sample_keeps_robot_names_and_says_what_it_drops(tmp_path):
     info = json.loads((tmp_path / "lr" / "meta" / "info.json").read_text())
     # The draft says platform: unknown; the source's robot_type is carried instead.
     assert info["robot_type"] == src["robot_type"] == "Unitree_G1_Inspire"
-    want = [n for group in src["features"]["observation.state"]["names"] for n in
-            (group if isinstance(group, list) else [group])]
+    want = [
+        n
+        for group in src["features"]["observation.state"]["names"]
+        for n in (group if isinstance(group, list) else [group])
+    ]
     assert info["features"]["observation.state"]["names"] == want and want[0] == "kLeftShoulderPitch"
     assert len(info["features"]["action"]["names"]) == 26 and not any(
-        n.startswith(("state.", "action.")) for n in info["features"]["action"]["names"])
+        n.startswith(("state.", "action.")) for n in info["features"]["action"]["names"]
+    )
     # The declared camera has no video files here: named, with why, in the report and on the result.
     report = json.loads((tmp_path / "lr" / "reports" / "export.json").read_text())
     assert report["not_carried"] == r.not_carried
@@ -759,8 +799,7 @@ def test_a_declared_camera_is_named_only_when_the_export_leaves_it_out(tmp_path)
     assert "images.top" in text and "images.top" not in without
     for draft, named in ((text, []), (without, ["observation.images.top"])):
         c = parse_contract(draft)
-        job = SimpleNamespace(layout=layout_of(c), contract=c, extra={"robot_type": "cr5"}, episodes=[],
-                              root=inp.root)
+        job = SimpleNamespace(layout=layout_of(c), contract=c, extra={"robot_type": "cr5"}, episodes=[], root=inp.root)
         assert [e["field"] for e in common_drops(job, facts)] == named
 
 

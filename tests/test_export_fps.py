@@ -26,8 +26,11 @@ def version_30hz(tmp_path_factory):
     root = tmp_path_factory.mktemp("fps")
     synthesize(root / "raw", episodes=2, seed=4, faults="none")
     contract = root / "raw" / "contract.yaml"
-    contract.write_text(contract.read_text().replace("control_hz: 10", "control_hz: 30")
-                        .replace("duration_s: {min: 2.0, max: 30.0}", "duration_s: {min: 1.0, max: 30.0}"))
+    contract.write_text(
+        contract.read_text()
+        .replace("control_hz: 10", "control_hz: 30")
+        .replace("duration_s: {min: 2.0, max: 30.0}", "duration_s: {min: 1.0, max: 30.0}")
+    )
     truth = {}
     for path in sorted((root / "raw").glob("*.h5")):
         with h5py.File(path, "r") as f:
@@ -36,8 +39,14 @@ def version_30hz(tmp_path_factory):
             obs = {k: f[f"observations/{k}"][()] for k in f["observations"]}
             acts = {k: f[f"actions/{k}"][()] for k in f["actions"]}
             meta = f.attrs["metadata"]
-        write_episode(path, timestamps=ts, observations=obs, actions=acts, metadata=meta,
-                      observation_timestamps={k: ts for k in obs if k.startswith("image_")})
+        write_episode(
+            path,
+            timestamps=ts,
+            observations=obs,
+            actions=acts,
+            metadata=meta,
+            observation_timestamps={k: ts for k in obs if k.startswith("image_")},
+        )
         truth[path.stem] = (ts, acts)
     validate(root / "raw", out=root / "v1", run=RUN)
     return root, truth
@@ -58,8 +67,9 @@ def test_30_to_10_hz_keeps_every_third_frame_with_exact_timestamps(version_30hz,
             want = np.concatenate([acts["delta_ee"], acts["gripper"]], axis=1)[::3]
             np.testing.assert_array_equal(demo["actions"][()], want)
             # the measured times, since the first frame: exactly frames 0, 3, 6, ... of the 30 Hz clock
-            np.testing.assert_allclose(demo["timestamp_measured"][()], (ts[::3] - ts[0]).astype(np.float32), rtol=0,
-                                       atol=0)
+            np.testing.assert_allclose(
+                demo["timestamp_measured"][()], (ts[::3] - ts[0]).astype(np.float32), rtol=0, atol=0
+            )
             np.testing.assert_allclose(ts[::3] - ts[0], np.arange(len(ts[::3])) / 10, rtol=0, atol=1e-9)
             assert demo.attrs["num_samples"] == len(ts[::3])
             all_actions.append(want)

@@ -24,9 +24,15 @@ N = 48
 
 
 def _write(folder: Path, index: int, ep) -> None:
-    write_episode(folder / f"episode_{index:06d}.h5", timestamps=ep.timestamps, observations=ep.observations,
-                  actions=ep.actions, metadata=ep.metadata, observation_timestamps=ep.observation_timestamps,
-                  raw=ep.raw)
+    write_episode(
+        folder / f"episode_{index:06d}.h5",
+        timestamps=ep.timestamps,
+        observations=ep.observations,
+        actions=ep.actions,
+        metadata=ep.metadata,
+        observation_timestamps=ep.observation_timestamps,
+        raw=ep.raw,
+    )
 
 
 def jerky(ep):
@@ -62,7 +68,7 @@ def detour(ep):
     """An inefficient path: a 12 cm sideways detour in the middle of the episode."""
     t = ep.timestamps - ep.timestamps[0]
     mid = t[-1] / 2
-    ep.observations["ee_pose"][:, 1] += (0.12 * np.exp(-((t - mid) / 0.9) ** 2)).astype(np.float32)
+    ep.observations["ee_pose"][:, 1] += (0.12 * np.exp(-(((t - mid) / 0.9) ** 2))).astype(np.float32)
     return ep
 
 
@@ -90,8 +96,13 @@ def dataset(tmp_path_factory):
     for j in range(10):
         i = N + j
         ep = make_episode(SEED, i)[0]
-        md = dict(ep.metadata, operator_id="op9", session_id="op9-s01", success=j < 6,
-                  failure_mode=None if j < 6 else ("grasp_slip" if j < 8 else None))
+        md = dict(
+            ep.metadata,
+            operator_id="op9",
+            session_id="op9-s01",
+            success=j < 6,
+            failure_mode=None if j < 6 else ("grasp_slip" if j < 8 else None),
+        )
         ep.metadata = md
         _write(raw, i, ep)
         extra[f"episode_{i:06d}"] = md
@@ -117,7 +128,7 @@ def test_injected_rank_lowest_and_are_dropped(dataset, tmp_path):
             ranks.setdefault(r["metrics"]["variant"], []).append((r["metrics"]["rank_in_variant"], eid))
     for variant, rs in ranks.items():
         mine = sorted(e for e, k in injected.items() if by_id[e]["metrics"]["variant"] == variant)
-        lowest = [eid for _, eid in sorted(rs)[:len(mine)]]
+        lowest = [eid for _, eid in sorted(rs)[: len(mine)]]
         assert sorted(lowest) == mine, (variant, sorted(rs), mine)
     for eid in by_id:
         assert eid not in quality["episodes"]
@@ -183,21 +194,38 @@ def test_success_precedence_and_weights():
     assert parse_weights("duration=0")["duration"] == 0.0
     with pytest.raises(UsageError) as exc:
         parse_weights("speed=1")
-    assert exc.value.message == ("--weights: 'speed=1' should be NAME=NUMBER with NAME one of success, "
-                                 "smoothness, efficiency, duration, pauses")
+    assert exc.value.message == (
+        "--weights: 'speed=1' should be NAME=NUMBER with NAME one of success, smoothness, efficiency, duration, pauses"
+    )
 
 
 def _bare_records(n: int) -> list[dict]:
     """Episodes as a dataset without operator_id, success or end-effector positions gives them:
     duration is the only metric there is."""
     from democli.stages.filter import prepare
-    return prepare([{"id": f"episode_{i:06d}", "metadata": {"task_variant": "pick"}, "annotation": None,
-                     "metrics": {"duration_s": 5.0 + i, "mean_jerk": None, "path_efficiency": None,
-                                 "pause_s": None, "frames": 50 + 10 * i}} for i in range(n)])
+
+    return prepare(
+        [
+            {
+                "id": f"episode_{i:06d}",
+                "metadata": {"task_variant": "pick"},
+                "annotation": None,
+                "metrics": {
+                    "duration_s": 5.0 + i,
+                    "mean_jerk": None,
+                    "path_efficiency": None,
+                    "pause_s": None,
+                    "frames": 50 + 10 * i,
+                },
+            }
+            for i in range(n)
+        ]
+    )
 
 
 def test_a_score_on_one_signal_says_so_and_drops_nothing_by_default():
     from democli.stages.filter import decide, operator_report, score_basis, unknown_operators
+
     records = _bare_records(20)
     w = parse_weights(None)
     decided = decide(records, w, None, False)
@@ -225,29 +253,42 @@ def test_missing_operator_is_unknown_end_to_end(tmp_path):
         ep.metadata = md
         _write(raw, i, ep)
     from conftest import CONTRACT
-    (raw / "contract.yaml").write_text(CONTRACT.read_text().replace("min_per_cell: 3", "min_per_cell: 0")
-                                       .replace("operator_id, ", ""))
+
+    (raw / "contract.yaml").write_text(
+        CONTRACT.read_text().replace("min_per_cell: 3", "min_per_cell: 0").replace("operator_id, ", "")
+    )
     result = filter_episodes(raw, run=RUN)
     assert [f for f in result.report["findings"] if f["code"] == "Q201"] == []
     assert result.report["filter"]["operators"] == {} and result.report["filter"]["unknown_operators"] == 10
     assert "null" not in json.dumps(result.quality["operators"])
     # the score rests on five signals here: the default share is dropped
     assert result.report["filter"]["score_basis"]
-    assert all(len(b["signals"]) == 5 and b["drop_bottom"] == 0.10
-               for b in result.report["filter"]["score_basis"].values())
+    assert all(
+        len(b["signals"]) == 5 and b["drop_bottom"] == 0.10 for b in result.report["filter"]["score_basis"].values()
+    )
 
 
 def test_unknown_success_is_never_a_failure():
     """success missing, null, or the string "False" (M104): unknown, ranked, not dropped as failed."""
     from democli.stages.filter import decide, prepare
+
     metrics = {"duration_s": 5.0, "mean_jerk": 1.0, "path_efficiency": 0.9, "pause_s": 0.0}
     rows = [{}, {"success": None}, {"success": "False"}, {"success": False}, {"success": True}]
-    records = prepare([{"id": f"e{i}", "metadata": {**md, "task_variant": "v"}, "annotation": None,
-                        "metrics": metrics} for i, md in enumerate(rows)])
+    records = prepare(
+        [
+            {"id": f"e{i}", "metadata": {**md, "task_variant": "v"}, "annotation": None, "metrics": metrics}
+            for i, md in enumerate(rows)
+        ]
+    )
     assert [r["success"] for r in records] == [None, None, None, False, True]
     decided = decide(records, parse_weights(None), 0.0, False)
-    assert {i: d["dropped"] for i, d in decided.items()} == {"e0": None, "e1": None, "e2": None,
-                                                            "e3": "failure", "e4": None}
+    assert {i: d["dropped"] for i, d in decided.items()} == {
+        "e0": None,
+        "e1": None,
+        "e2": None,
+        "e3": "failure",
+        "e4": None,
+    }
     assert decided["e0"]["components"]["success"] == 0.5
 
 
@@ -265,8 +306,9 @@ def test_drop_ids_with_an_unknown_id_exits_2_and_writes_nothing(dataset, tmp_pat
     ids = tmp_path / "drop.txt"
     ids.write_text("episode_000003\nepisod_000004\n")  # a typo in the second one
     out = tmp_path / "v2"
-    result = CliRunner().invoke(app, ["filter", str(root / "v1"), "-o", str(out), "--drop-ids", str(ids),
-                                      "--workers", "0", "--no-cache"])
+    result = CliRunner().invoke(
+        app, ["filter", str(root / "v1"), "-o", str(out), "--drop-ids", str(ids), "--workers", "0", "--no-cache"]
+    )
     assert result.exit_code == 2, result.output
     assert "episod_000004 (nearest: episode_000004" in result.output and str(ids) in result.output
     assert "Traceback" not in result.output
@@ -293,8 +335,13 @@ def test_drop_ids_drops_exactly_the_listed_episodes(dataset, tmp_path):
 
 def test_keep_ids_from_report_json_keeps_exactly_those(dataset, tmp_path):
     root, _injected, _extra = dataset
-    report = {"findings": [{"code": "Q101", "episode": "episode_000007"}, {"code": "T107", "episode": "episode_000011"},
-                           {"code": "Q101", "episode": "episode_000007"}]}
+    report = {
+        "findings": [
+            {"code": "Q101", "episode": "episode_000007"},
+            {"code": "T107", "episode": "episode_000011"},
+            {"code": "Q101", "episode": "episode_000007"},
+        ]
+    }
     ids = tmp_path / "report.json"
     ids.write_text(json.dumps(report))
     filter_episodes(root / "v1", out=tmp_path / "v2", keep_ids=ids, run=RUN)

@@ -84,8 +84,9 @@ FUZZ = settings(max_examples=15, deadline=None, suppress_health_check=[HealthChe
 
 
 def run_validate(folder, contract):
-    r = CliRunner().invoke(app, ["validate", str(folder), "--contract", str(contract), "-j", "0",
-                                 "--report-format", "json"])
+    r = CliRunner().invoke(
+        app, ["validate", str(folder), "--contract", str(contract), "-j", "0", "--report-format", "json"]
+    )
     # CliRunner calls the app itself, not main(): an uncaught exception shows up here.
     assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
     assert r.exit_code in (0, 1, 2), (r.exit_code, r.output)
@@ -161,8 +162,9 @@ def test_the_lerobot_samples_validate_unmutated(lerobot_pristine, tmp_path_facto
 def test_damaged_parquet_bytes_never_crash(data, sample, lerobot_pristine, tmp_path_factory):
     folders, contracts = lerobot_pristine
     folder = fresh_copy(folders[sample], tmp_path_factory)
-    target = data.draw(st.sampled_from(parquet_files(folder) + sorted((folder / "meta").rglob("*.parquet"))),
-                       label="file")
+    target = data.draw(
+        st.sampled_from(parquet_files(folder) + sorted((folder / "meta").rglob("*.parquet"))), label="file"
+    )
     target.write_bytes(bytes(mutate_bytes(data, bytearray(target.read_bytes()))))
     run_validate(folder, contracts[sample])
 
@@ -270,9 +272,14 @@ def test_a_mutated_info_json_never_crashes(data, sample, lerobot_pristine, tmp_p
     folder = fresh_copy(folders[sample], tmp_path_factory)
     path = folder / "meta" / "info.json"
     info = json.loads(path.read_text())
-    junk = st.one_of(st.none(), st.booleans(), st.integers(-2, 10**12), st.text(max_size=8),
-                     st.lists(st.integers(-1, 5), max_size=3),
-                     st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+    junk = st.one_of(
+        st.none(),
+        st.booleans(),
+        st.integers(-2, 10**12),
+        st.text(max_size=8),
+        st.lists(st.integers(-1, 5), max_size=3),
+        st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
+    )
     for _ in range(data.draw(st.integers(1, 4), label="edits")):
         keys = sorted(info) + [f"features.{k}" for k in sorted(info.get("features") or {})]
         key = data.draw(st.sampled_from(keys), label="key")
@@ -288,6 +295,7 @@ def test_a_mutated_info_json_never_crashes(data, sample, lerobot_pristine, tmp_p
 
 
 # -- RLDS TFRecord shards -------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def rlds_pristine(tmp_path_factory):
@@ -307,8 +315,12 @@ def rlds_pristine(tmp_path_factory):
 
 def frame(payload: bytes, length: int | None = None, good_crcs: bool = True) -> bytes:
     header = struct.pack("<Q", len(payload) if length is None else length)
-    return (header + struct.pack("<I", masked_crc(header) if good_crcs else 0) + payload
-            + struct.pack("<I", masked_crc(payload) if good_crcs else 0))
+    return (
+        header
+        + struct.pack("<I", masked_crc(header) if good_crcs else 0)
+        + payload
+        + struct.pack("<I", masked_crc(payload) if good_crcs else 0)
+    )
 
 
 def shards(folder):
@@ -331,8 +343,18 @@ def test_damaged_tfrecord_bytes_never_crash(data, rlds_pristine, tmp_path_factor
     run_validate(folder, contract)
 
 
-@pytest.mark.parametrize("damage", ["huge-length", "huge-length-at-end", "bad-length-crc", "bad-payload-crc",
-                                    "cut-in-header", "cut-in-payload", "garbage-payload"])
+@pytest.mark.parametrize(
+    "damage",
+    [
+        "huge-length",
+        "huge-length-at-end",
+        "bad-length-crc",
+        "bad-payload-crc",
+        "cut-in-header",
+        "cut-in-payload",
+        "garbage-payload",
+    ],
+)
 def test_forged_tfrecord_framing_is_a_finding_or_error(rlds_pristine, tmp_path_factory, damage):
     folder, contract = rlds_pristine
     folder = fresh_copy(folder, tmp_path_factory)
@@ -347,13 +369,13 @@ def test_forged_tfrecord_framing_is_a_finding_or_error(rlds_pristine, tmp_path_f
     elif damage == "bad-length-crc":
         raw = raw[:8] + b"\0\0\0\0" + raw[12:]
     elif damage == "bad-payload-crc":
-        raw = first[:-4] + b"\0\0\0\0" + raw[len(first):]
+        raw = first[:-4] + b"\0\0\0\0" + raw[len(first) :]
     elif damage == "cut-in-header":
         raw = raw + raw[:6]
     elif damage == "cut-in-payload":
         raw = raw[: len(first) + 12 + 10]
     else:  # framing intact, payload not a tf.train.Example
-        raw = frame(bytes(range(256)) * 4) + raw[len(first):]
+        raw = frame(bytes(range(256)) * 4) + raw[len(first) :]
     target.write_bytes(raw)
     r = run_validate(folder, contract)
     if r.exit_code != 2:
@@ -405,8 +427,9 @@ def fuzz_corpus(tmp_path_factory):
 
 
 def regressions():
-    return sorted(p.relative_to(FUZZ_DIR / "regressions").as_posix()
-                  for p in (FUZZ_DIR / "regressions").rglob("*") if p.is_file())
+    return sorted(
+        p.relative_to(FUZZ_DIR / "regressions").as_posix() for p in (FUZZ_DIR / "regressions").rglob("*") if p.is_file()
+    )
 
 
 @pytest.mark.parametrize("case", regressions())
@@ -419,8 +442,7 @@ def test_fuzz_regressions_replay(case, fuzz_corpus, request):
 
 
 def hangs():
-    return sorted(p.relative_to(FUZZ_DIR / "hangs").as_posix()
-                  for p in (FUZZ_DIR / "hangs").rglob("*") if p.is_file())
+    return sorted(p.relative_to(FUZZ_DIR / "hangs").as_posix() for p in (FUZZ_DIR / "hangs").rglob("*") if p.is_file())
 
 
 def bounded_by_the_worker(episode_file: Path, tmp_path: Path) -> list[tuple[str, str]]:
@@ -452,12 +474,27 @@ def test_atheris_harness_finds_no_crash(name, fuzz_corpus, tmp_path):
     shutil.copytree(fuzz_corpus / name, seeds)  # libFuzzer adds what it finds to this folder
     scratch = tmp_path / "scratch"  # the harness's work folders: libFuzzer exits without removing them
     scratch.mkdir()
-    env = {**os.environ, "DEMOCLI_FUZZ_CORPUS": str(fuzz_corpus), "PYTHONPATH": str(ROOT / "src"),
-           "TMPDIR": str(scratch)}
-    r = subprocess.run([sys.executable, str(FUZZ_DIR / f"fuzz_{name}.py"), str(seeds),
-                        f"-max_total_time={FUZZ_SECONDS}", "-timeout=20", "-rss_limit_mb=3072",
-                        f"-artifact_prefix={tmp_path}/"], env=env, capture_output=True, text=True,
-                       timeout=FUZZ_SECONDS + 120)
+    env = {
+        **os.environ,
+        "DEMOCLI_FUZZ_CORPUS": str(fuzz_corpus),
+        "PYTHONPATH": str(ROOT / "src"),
+        "TMPDIR": str(scratch),
+    }
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(FUZZ_DIR / f"fuzz_{name}.py"),
+            str(seeds),
+            f"-max_total_time={FUZZ_SECONDS}",
+            "-timeout=20",
+            "-rss_limit_mb=3072",
+            f"-artifact_prefix={tmp_path}/",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=FUZZ_SECONDS + 120,
+    )
     done = re.search(r"Done (\d+) runs", r.stderr)
     crashes = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(("crash-", "oom-")))
     for hang in sorted(p for p in tmp_path.iterdir() if p.name.startswith("timeout-")):
@@ -466,10 +503,13 @@ def test_atheris_harness_finds_no_crash(name, fuzz_corpus, tmp_path):
         if name != "canonical" or [c for c, _ in bounded_by_the_worker(hang, tmp_path / hang.name)] != ["F106"]:
             crashes.append(hang.name)
         else:
-            print(f"fuzz_{name}: {hang.name} hangs the HDF5 library; F106 by the worker time limit "
-                  f"(keep it under fuzz/hangs/{name}/)")
+            print(
+                f"fuzz_{name}: {hang.name} hangs the HDF5 library; F106 by the worker time limit "
+                f"(keep it under fuzz/hangs/{name}/)"
+            )
     r_ok = r.returncode == 0 or (r.returncode == 70 and "libFuzzer: timeout" in r.stderr and not crashes)
     assert r_ok and not crashes, (
-        f"fuzz_{name} found {crashes}: copy it under fuzz/regressions/{name}/ and fix it\n{r.stderr[-3000:]}")
+        f"fuzz_{name} found {crashes}: copy it under fuzz/regressions/{name}/ and fix it\n{r.stderr[-3000:]}"
+    )
     assert done or "libFuzzer: timeout" in r.stderr
     print(f"fuzz_{name}: {done[1] if done else 'stopped at a hang after some'} runs in {FUZZ_SECONDS} s")

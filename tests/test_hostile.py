@@ -56,8 +56,9 @@ def test_external_raw_storage_is_not_read(tmp_path, clean_sample):
     raw = tmp_path / "outside.bin"
     raw.write_bytes(np.zeros((10, 3), np.float32).tobytes())
     with h5py.File(episode, "r+") as f:
-        f["observations"].create_dataset("extra_sensor", shape=(10, 3), dtype="f4",
-                                         external=[(str(raw), 0, h5py.h5f.UNLIMITED)])
+        f["observations"].create_dataset(
+            "extra_sensor", shape=(10, 3), dtype="f4", external=[(str(raw), 0, h5py.h5f.UNLIMITED)]
+        )
     report = validate(data, run=run_opts()).report
     assert codes(report) == [("F103", "observations/extra_sensor")]
 
@@ -113,8 +114,10 @@ def test_duplicate_ids_are_an_error(tmp_path, clean_sample):
     shutil.copy(data / "episode_000001.h5", data / "episode_000001.hdf5")
     r = CliRunner().invoke(app, ["validate", str(data)])
     assert r.exit_code == 2
-    assert r.output == ("Error: two episode files give the id 'episode_000001': episode_000001.h5 and "
-                        "episode_000001.hdf5\n  rename one of them; ids must be unique\n")
+    assert r.output == (
+        "Error: two episode files give the id 'episode_000001': episode_000001.h5 and "
+        "episode_000001.hdf5\n  rename one of them; ids must be unique\n"
+    )
 
 
 def test_timeout_becomes_a_finding_and_the_run_goes_on(tmp_path, clean_sample):
@@ -177,8 +180,11 @@ def test_a_symlink_out_of_the_version_is_not_read(split_version, stage):
         assert "episode_000001.h5 is a symbolic link to a file outside" in r.output
         assert "--follow-symlinks" in r.output
         return
-    refused = [f for f in json.loads(r.stdout)["findings"]
-               if f["episode"] == "episode_000001" and "symbolic link" in f["message"]]
+    refused = [
+        f
+        for f in json.loads(r.stdout)["findings"]
+        if f["episode"] == "episode_000001" and "symbolic link" in f["message"]
+    ]
     assert r.exit_code == 1
     assert [(f["code"], f["severity"]) for f in refused] == [("F106", "error")]
     assert "--follow-symlinks" in refused[0]["message"]
@@ -218,8 +224,9 @@ def test_a_link_whose_content_the_manifest_vouches_for_is_read(split_version, st
 
 # -- symbolic links out of a raw folder: reported (F108), not silently left out ---------------
 
-RAW_LINK_MESSAGE = "episode_000004.h5 is a symbolic link to a file outside {raw}; not followed " \
-                   "(pass --follow-symlinks to follow it)"
+RAW_LINK_MESSAGE = (
+    "episode_000004.h5 is a symbolic link to a file outside {raw}; not followed (pass --follow-symlinks to follow it)"
+)
 
 
 @pytest.fixture
@@ -249,8 +256,16 @@ def raw_run(stage, raw, *extra):
 def test_a_raw_folders_link_out_is_reported(raw_with_link, stage):
     r, report = raw_run(stage, raw_with_link)
     links = [f for f in report["findings"] if f["code"] == "F108"]
-    assert links == [{"code": "F108", "severity": "error", "episode": "episode_000004", "key": None,
-                      "frames": None, "message": RAW_LINK_MESSAGE.format(raw=raw_with_link)}]
+    assert links == [
+        {
+            "code": "F108",
+            "severity": "error",
+            "episode": "episode_000004",
+            "key": None,
+            "frames": None,
+            "message": RAW_LINK_MESSAGE.format(raw=raw_with_link),
+        }
+    ]
     assert r.exit_code == 1  # an error finding fails a report-only run
     assert report["episodes"]["checked"] == 5 and report["episodes"]["with_errors"] >= 1
     if stage == "dedup":  # not read, so its duplicate of episode_000002 is not seen
@@ -265,8 +280,9 @@ def test_a_raw_folders_link_out_is_read_with_follow_symlinks(raw_with_link, stag
     assert "symbolic link" not in r.output
     assert report["episodes"]["checked"] == 5
     if stage == "dedup":  # read: it is an exact duplicate of episode_000002
-        assert [(p["code"], p["episode"], p["twin"]) for p in report["dedup"]["pairs"]] == \
-            [("Q301", "episode_000004", "episode_000002")]
+        assert [(p["code"], p["episode"], p["twin"]) for p in report["dedup"]["pairs"]] == [
+            ("Q301", "episode_000004", "episode_000002")
+        ]
     if stage == "split":
         assert sum(report["split"]["counts"].values()) == 5
     if stage == "filter":
@@ -292,10 +308,13 @@ def test_an_export_of_a_raw_folder_reports_the_link_it_left_out(raw_with_link):
     assert r.exit_code == 0, r.output
     report = json.loads((out / "reports" / "export.json").read_text())
     assert [(f["code"], f["episode"], f["message"]) for f in report["findings"]] == [
-        ("F108", "episode_000004", RAW_LINK_MESSAGE.format(raw="the input folder"))]
+        ("F108", "episode_000004", RAW_LINK_MESSAGE.format(raw="the input folder"))
+    ]
     assert report["export"]["episodes"] == 4
-    r = CliRunner().invoke(app, ["export", str(raw_with_link), "--to", "lerobot", "-o", str(out), "-j", "0",
-                                 "--force", "--follow-symlinks"])
+    r = CliRunner().invoke(
+        app,
+        ["export", str(raw_with_link), "--to", "lerobot", "-o", str(out), "-j", "0", "--force", "--follow-symlinks"],
+    )
     assert r.exit_code == 0, r.output
     report = json.loads((out / "reports" / "export.json").read_text())
     assert report["findings"] == [] and report["export"]["episodes"] == 5
@@ -320,16 +339,22 @@ def test_dedup_reports_what_it_cannot_read_in_the_against_dataset(tmp_path, raw_
     (against / "episode_000012.h5").symlink_to(os.path.relpath(tmp_path / "store" / "episode_000004.h5", against))
     _, report = raw_run("dedup", raw_with_link, "--against", str(against))
     # No episode for the --against dataset's: its ids are not IN's.
-    assert [(f["code"], f["episode"]) for f in report["findings"]] == [("F106", None), ("F108", None),
-                                                                       ("F108", "episode_000004")]
+    assert [(f["code"], f["episode"]) for f in report["findings"]] == [
+        ("F106", None),
+        ("F108", None),
+        ("F108", "episode_000004"),
+    ]
     assert report["findings"][0]["message"].startswith("--against against: reading episode episode_000011 failed")
-    assert report["findings"][1]["message"] == ("episode_000012.h5 is a symbolic link to a file outside the "
-                                                "--against folder against; not followed (pass --follow-symlinks "
-                                                "to follow it)")
+    assert report["findings"][1]["message"] == (
+        "episode_000012.h5 is a symbolic link to a file outside the "
+        "--against folder against; not followed (pass --follow-symlinks "
+        "to follow it)"
+    )
     assert report["episodes"]["with_errors"] == 1
 
 
 # -- chunk shapes that make reading one frame decompress gigabytes ------------------------------
+
 
 def add_chunk_bomb(episode, rows=2048):
     """A dataset of ``frames`` x rows x 1024 bytes stored as ONE gzip chunk of zeros: a few hundred
@@ -339,8 +364,9 @@ def add_chunk_bomb(episode, rows=2048):
     with h5py.File(episode, "r+") as f:
         frames = f["timestamps"].shape[0]
         shape = (frames, rows, 1024)
-        dset = f["observations"].create_dataset("depth_front", shape=shape, dtype="u1", chunks=shape,
-                                                compression="gzip")
+        dset = f["observations"].create_dataset(
+            "depth_front", shape=shape, dtype="u1", chunks=shape, compression="gzip"
+        )
         packer = zlib.compressobj(1)
         block = bytes(rows * 1024)
         data = b"".join(packer.compress(block) for _ in range(frames)) + packer.flush()
@@ -411,8 +437,15 @@ def democli(*argv, cwd=None, env=None):
 
     src = str(Path(pkg.__file__).resolve().parents[1])
     env = {**os.environ, **(env or {}), "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    return subprocess.run([sys.executable, "-m", "democli", *map(str, argv)], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=HANG_GUARD_S, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "democli", *map(str, argv)],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=HANG_GUARD_S,
+        check=False,
+    )
 
 
 def three_episodes(tmp_path, clean_sample):
@@ -438,11 +471,16 @@ def test_a_special_file_as_contract_is_refused_at_once(tmp_path, clean_sample, k
         else:
             target.symlink_to(fifo)
     r = democli("validate", raw, "--contract", target, "-j", "0", "--no-cache")
-    what = {"fifo": "a FIFO (named pipe)", "dev-zero": "a character device",
-            "link-to-fifo": "a link to a FIFO (named pipe)"}[kind]
+    what = {
+        "fifo": "a FIFO (named pipe)",
+        "dev-zero": "a character device",
+        "link-to-fifo": "a link to a FIFO (named pipe)",
+    }[kind]
     assert (r.returncode, r.stdout) == (2, "")
-    assert r.stderr == (f"Error: {target}: {what}, not a regular file; democli reads only regular files\n"
-                        "  replace it with the file itself\n")
+    assert r.stderr == (
+        f"Error: {target}: {what}, not a regular file; democli reads only regular files\n"
+        "  replace it with the file itself\n"
+    )
 
 
 def test_a_contract_over_the_limit_is_refused_from_the_bytes_read(tmp_path, monkeypatch):
@@ -496,8 +534,10 @@ def test_a_fifo_named_like_an_episode_is_f101_not_a_hang(tmp_path, clean_sample,
     flags = ["--no-cache"] if cache == "--no-cache" else []
     env = {"XDG_CACHE_HOME": str(tmp_path / "cache")}
     r = democli("validate", raw, "-j", "1", *flags, "--report-format", "json", env=env)
-    message = (f"cannot open episode_000003.h5: {raw}/episode_000003.h5: a FIFO (named pipe), not a regular "
-               "file; democli reads only regular files")
+    message = (
+        f"cannot open episode_000003.h5: {raw}/episode_000003.h5: a FIFO (named pipe), not a regular "
+        "file; democli reads only regular files"
+    )
     assert findings_of(r) == [("F101", "episode_000003", message)]
     assert json.loads(r.stdout)["episodes"]["checked"] == 4
 
@@ -520,8 +560,10 @@ def test_a_fifo_beside_other_layouts_is_f101(tmp_path, fmt):
     assert "Traceback" not in r.stderr and r.returncode in (1, 2), r.stderr
     report = json.loads(r.stdout)
     fifo = [(f["code"], f["message"]) for f in report["findings"] if f["episode"] == "zz_pipe"]
-    message = (f"cannot open zz_pipe.hdf5: {raw}/zz_pipe.hdf5: a FIFO (named pipe), not a regular file; "
-               "democli reads only regular files")
+    message = (
+        f"cannot open zz_pipe.hdf5: {raw}/zz_pipe.hdf5: a FIFO (named pipe), not a regular file; "
+        "democli reads only regular files"
+    )
     assert fifo == [("F101", message)]
 
 
@@ -529,18 +571,24 @@ def test_follow_symlinks_onto_dev_zero_is_f101_not_a_hang(tmp_path, clean_sample
     raw = three_episodes(tmp_path, clean_sample)
     (raw / "episode_000003.h5").symlink_to("/dev/zero")
     r = democli("validate", raw, "-j", "1", "--no-cache", "--follow-symlinks", "--report-format", "json")
-    message = (f"cannot open episode_000003.h5: {raw}/episode_000003.h5: a link to a character device, not a "
-               "regular file; democli reads only regular files")
+    message = (
+        f"cannot open episode_000003.h5: {raw}/episode_000003.h5: a link to a character device, not a "
+        "regular file; democli reads only regular files"
+    )
     assert findings_of(r) == [("F101", "episode_000003", message)]
 
 
 # -- contracts that exhaust the parser: a ContractError naming the file --------------------------
 
-@pytest.mark.parametrize("body,message", [
-    ("a: " + "[" * 50_000 + "]" * 50_000, "nested too deeply; a contract is a few levels of mappings and lists"),
-    ("{a: " * 50_000 + "}" * 50_000, "nested too deeply; a contract is a few levels of mappings and lists"),
-    ("control_hz: " + "9" * 5001, "1: control_hz: a number of 5001 digits; a contract's numbers are short"),
-])
+
+@pytest.mark.parametrize(
+    "body,message",
+    [
+        ("a: " + "[" * 50_000 + "]" * 50_000, "nested too deeply; a contract is a few levels of mappings and lists"),
+        ("{a: " * 50_000 + "}" * 50_000, "nested too deeply; a contract is a few levels of mappings and lists"),
+        ("control_hz: " + "9" * 5001, "1: control_hz: a number of 5001 digits; a contract's numbers are short"),
+    ],
+)
 def test_a_contract_that_exhausts_the_parser_is_exit_2(tmp_path, clean_sample, body, message):
     raw = three_episodes(tmp_path, clean_sample)
     bad = tmp_path / "bad.yaml"
@@ -552,6 +600,7 @@ def test_a_contract_that_exhausts_the_parser_is_exit_2(tmp_path, clean_sample, b
 
 
 # -- directory links never take over detection or listing (docs/security.md) ------------------
+
 
 def tree_hash(folder):
     """sha256 of every path, kind and content below folder (links not followed)."""
@@ -581,7 +630,9 @@ def test_a_directory_link_to_an_rlds_folder_does_not_take_over_detection(tmp_pat
     before = tree_hash(tmp_path)
     inp = open_input(raw)
     assert (inp.format, [r.id for r in inp.refs]) == (
-        "canonical", ["episode_000000", "episode_000001", "episode_000002"])
+        "canonical",
+        ["episode_000000", "episode_000001", "episode_000002"],
+    )
     r = CliRunner().invoke(app, ["validate", str(raw), "-j", "0", "--no-cache", "--report-format", "json"])
     assert r.exit_code == 0, r.output
     report = json.loads(r.stdout)
@@ -617,6 +668,7 @@ def test_a_meta_link_out_does_not_make_a_folder_lerobot(tmp_path, clean_sample):
 
 # -- paths built from metadata: safe_join, check_component, check_template -----------------------
 
+
 def test_safe_join_keeps_paths_inside_root(tmp_path):
     from democli.safepath import UnsafePath, safe_join
 
@@ -628,9 +680,16 @@ def test_safe_join_keeps_paths_inside_root(tmp_path):
     (root / "data" / "inner").symlink_to(root / "data", target_is_directory=True)
     assert safe_join(root, "data/inner/x") == root / "data" / "inner" / "x"  # a link that stays inside
     (root / "escape").symlink_to(tmp_path / "outside", target_is_directory=True)
-    refused = {"/etc/passwd": "an absolute path", "../x": "'..' leads out", "data/../../x": "'..' leads out",
-               "a\x00b": "not a relative path", "": "not a relative path", "escape/secret": "through a symbolic link",
-               "C:\\x": "an absolute path", "..\\x": "'..' leads out"}
+    refused = {
+        "/etc/passwd": "an absolute path",
+        "../x": "'..' leads out",
+        "data/../../x": "'..' leads out",
+        "a\x00b": "not a relative path",
+        "": "not a relative path",
+        "escape/secret": "through a symbolic link",
+        "C:\\x": "an absolute path",
+        "..\\x": "'..' leads out",
+    }
     for part, why in refused.items():
         with pytest.raises(UnsafePath, match=why.replace("(", r"\(")):
             safe_join(root, part)
@@ -651,33 +710,40 @@ def test_check_component_refuses_separators_and_dots():
 LEROBOT_FIELDS = ("chunk_index", "file_index", "episode_chunk", "episode_index", "video_key")
 
 
-@pytest.mark.parametrize("template", [
-    "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-    "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-    "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
-    "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
-    "x/{episode_index:>32}", "{{literal}}/{file_index}",
-])
+@pytest.mark.parametrize(
+    "template",
+    [
+        "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+        "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+        "x/{episode_index:>32}",
+        "{{literal}}/{file_index}",
+    ],
+)
 def test_check_template_accepts_what_lerobot_writes(template):
     from democli.safepath import check_template
 
     assert check_template(template, LEROBOT_FIELDS) == template
 
 
-@pytest.mark.parametrize("template,why", [
-    ("data/{file_index:>300000000}.parquet", "at most a width of 32"),
-    ("data/{file_index:033d}.parquet", "at most a width of 32"),
-    ("data/{file_index:.300000000f}", "no precision"),
-    ("data/{file_index:{file_index}}", "no precision"),
-    ("data/{secret}.parquet", "field {secret} is not one of"),
-    ("data/{file_index.__class__}", "is not one of"),
-    ("data/{file_index[0]}", "is not one of"),
-    ("data/{0}", "is not one of"),
-    ("data/{}", "is not one of"),
-    ("data/{file_index!r}", "conversion !r is not allowed"),
-    ("data/{file_index", "expected '}'"),
-    ("x" * 1025, "at most 1024"),
-])
+@pytest.mark.parametrize(
+    "template,why",
+    [
+        ("data/{file_index:>300000000}.parquet", "at most a width of 32"),
+        ("data/{file_index:033d}.parquet", "at most a width of 32"),
+        ("data/{file_index:.300000000f}", "no precision"),
+        ("data/{file_index:{file_index}}", "no precision"),
+        ("data/{secret}.parquet", "field {secret} is not one of"),
+        ("data/{file_index.__class__}", "is not one of"),
+        ("data/{file_index[0]}", "is not one of"),
+        ("data/{0}", "is not one of"),
+        ("data/{}", "is not one of"),
+        ("data/{file_index!r}", "conversion !r is not allowed"),
+        ("data/{file_index", "expected '}'"),
+        ("x" * 1025, "at most 1024"),
+    ],
+)
 def test_check_template_refuses_fields_widths_and_tricks(template, why):
     from democli.safepath import UnsafePath, check_template
 
@@ -703,11 +769,23 @@ def test_clean_repair_with_an_escaping_id_writes_nothing_anywhere(tmp_path, clea
     assert CliRunner().invoke(app, ["validate", str(raw), "-o", str(tmp_path / "v1"), "-j", "0"]).exit_code == 0
     manifest_with_id(tmp_path / "v1", bad)
     before = tree_hash(tmp_path)
-    r = CliRunner().invoke(app, ["clean", str(tmp_path / "v1"), "-o", str(tmp_path / "v2"), "-j", "0",
-                                 "--repair", "cast,quaternions,resample,retime,trim-idle"])
+    r = CliRunner().invoke(
+        app,
+        [
+            "clean",
+            str(tmp_path / "v1"),
+            "-o",
+            str(tmp_path / "v2"),
+            "-j",
+            "0",
+            "--repair",
+            "cast,quaternions,resample,retime,trim-idle",
+        ],
+    )
     assert r.exit_code == 2, r.output
-    assert r.output.startswith(f"Error: {tmp_path / 'v1' / 'dataset.json'}: unsafe episode id {bad!r:.60}: "
-                               "not a plain name"), r.output
+    assert r.output.startswith(
+        f"Error: {tmp_path / 'v1' / 'dataset.json'}: unsafe episode id {bad!r:.60}: not a plain name"
+    ), r.output
     assert "Traceback" not in r.output
     assert tree_hash(tmp_path) == before
     assert not (tmp_path / "v2").exists() and not os.path.exists("/tmp/planted")
@@ -753,18 +831,21 @@ def test_an_escaping_id_is_refused_in_a_version_of_every_format(tmp_path, clean_
 # -- RLDS metadata: names are plain file-name parts, fields are of their type (docs/security.md) -
 
 RLDS_INFO_ATTACKS = {
-    "absolute name": (lambda i: i.update(name="/etc/toy"),
-                      "dataset name '/etc/toy': not a plain name"),
-    "escaping name": (lambda i: i.update(name="../../toy"),
-                      "dataset name '../../toy': not a plain name"),
-    "escaping split": (lambda i: i["splits"][0].update(name="../train"),
-                       "splits[0].name '../train': not a plain name"),
-    "shardLengths text": (lambda i: i["splits"][0].update(shardLengths="abc"),
-                          "splits[0].shardLengths must be a list of at most 100000 record counts"),
-    "shardLengths of text": (lambda i: i["splits"][0].update(shardLengths=["abc"]),
-                             "splits[0].shardLengths must be a list of whole record counts, not 'abc'"),
-    "shardLengths huge": (lambda i: i["splits"][0].update(shardLengths=["1"] * 100_001),
-                          "splits[0].shardLengths must be a list of at most 100000 record counts"),
+    "absolute name": (lambda i: i.update(name="/etc/toy"), "dataset name '/etc/toy': not a plain name"),
+    "escaping name": (lambda i: i.update(name="../../toy"), "dataset name '../../toy': not a plain name"),
+    "escaping split": (lambda i: i["splits"][0].update(name="../train"), "splits[0].name '../train': not a plain name"),
+    "shardLengths text": (
+        lambda i: i["splits"][0].update(shardLengths="abc"),
+        "splits[0].shardLengths must be a list of at most 100000 record counts",
+    ),
+    "shardLengths of text": (
+        lambda i: i["splits"][0].update(shardLengths=["abc"]),
+        "splits[0].shardLengths must be a list of whole record counts, not 'abc'",
+    ),
+    "shardLengths huge": (
+        lambda i: i["splits"][0].update(shardLengths=["1"] * 100_001),
+        "splits[0].shardLengths must be a list of at most 100000 record counts",
+    ),
     "splits text": (lambda i: i.update(splits="train"), "splits must be a list"),
     "split not an object": (lambda i: i.update(splits=[3]), "splits[0] must be an object"),
     "name a number": (lambda i: i.update(name=5), "name must be text"),
@@ -790,11 +871,14 @@ def test_hostile_rlds_dataset_info_is_exit_2_naming_the_file(tmp_path, attack):
     assert tree_hash(tmp_path) == before and not (tmp_path / "v1").exists()
 
 
-@pytest.mark.parametrize("body, message", [
-    ("[" * 100_000 + "]" * 100_000, "cannot read it: JSON nested too deeply"),
-    (json.dumps({"featuresDict": 3}), "not a TFDS features description (TypeError"),
-    ("\xff\xfe", "cannot read it:"),
-])
+@pytest.mark.parametrize(
+    "body, message",
+    [
+        ("[" * 100_000 + "]" * 100_000, "cannot read it: JSON nested too deeply"),
+        (json.dumps({"featuresDict": 3}), "not a TFDS features description (TypeError"),
+        ("\xff\xfe", "cannot read it:"),
+    ],
+)
 def test_hostile_rlds_features_json_is_exit_2(tmp_path, body, message):
     from reader_samples import rlds_folder
 
@@ -819,6 +903,7 @@ def test_a_fifo_as_rlds_metadata_is_refused_at_once(tmp_path):
 
 # -- LeRobot info.json: templates, video names, fps, depth (docs/security.md) ------------------
 
+
 def lerobot_of(version, tmp_path):
     """The real v3.0 sample (repaired) or v2.1 sample, copied into tmp_path."""
     if version == "v3.0":
@@ -836,18 +921,23 @@ def set_video_key(info, new):
 
 
 LEROBOT_INFO_ATTACKS = {
-    "wide data_path": (lambda i: i.update(data_path="data/{file_index:>300000000}.parquet"),
-                       "data_path 'data/{file_index:>300000000}.parquet': format {file_index:>300000000} "
-                       "is not allowed"),
-    "field outside": (lambda i: i.update(data_path="data/{episode_index.__class__}.parquet"),
-                      "data_path 'data/{episode_index.__class__}.parquet': field {episode_index.__class__} "
-                      "is not one of"),
-    "wide video_path": (lambda i: i.update(video_path="videos/{video_key:<99}.mp4"),
-                        "video_path 'videos/{video_key:<99}.mp4': format {video_key:<99} is not allowed"),
-    "escaping video feature": (lambda i: set_video_key(i, "../../x"),
-                               "video feature '../../x': not a plain name"),
-    "escaping data_path": (lambda i: i.update(data_path="../../{episode_index}.parquet"),
-                           "data_path '../../{episode_index}.parquet' leads outside the dataset folder"),
+    "wide data_path": (
+        lambda i: i.update(data_path="data/{file_index:>300000000}.parquet"),
+        "data_path 'data/{file_index:>300000000}.parquet': format {file_index:>300000000} is not allowed",
+    ),
+    "field outside": (
+        lambda i: i.update(data_path="data/{episode_index.__class__}.parquet"),
+        "data_path 'data/{episode_index.__class__}.parquet': field {episode_index.__class__} is not one of",
+    ),
+    "wide video_path": (
+        lambda i: i.update(video_path="videos/{video_key:<99}.mp4"),
+        "video_path 'videos/{video_key:<99}.mp4': format {video_key:<99} is not allowed",
+    ),
+    "escaping video feature": (lambda i: set_video_key(i, "../../x"), "video feature '../../x': not a plain name"),
+    "escaping data_path": (
+        lambda i: i.update(data_path="../../{episode_index}.parquet"),
+        "data_path '../../{episode_index}.parquet' leads outside the dataset folder",
+    ),
 }
 
 
@@ -860,8 +950,9 @@ def test_hostile_lerobot_info_is_exit_2_with_a_short_message(tmp_path, version, 
     edit, message = LEROBOT_INFO_ATTACKS[attack]
     edit_info(folder, edit)
     before = tree_hash(tmp_path)
-    r = CliRunner().invoke(app, ["validate", str(folder), "-o", str(tmp_path / "v1"), "-j", "0",
-                                 "--contract", CONTRACT])
+    r = CliRunner().invoke(
+        app, ["validate", str(folder), "-o", str(tmp_path / "v1"), "-j", "0", "--contract", CONTRACT]
+    )
     assert r.exit_code == 2, r.output
     assert r.output.startswith(f"Error: {folder / 'meta' / 'info.json'}: {message}"), r.output
     assert len(r.output) < 1000 and (r.exception is None or isinstance(r.exception, SystemExit))
@@ -874,8 +965,9 @@ def test_lerobot_info_nested_deeply_is_exit_2(tmp_path, version):
     (folder / "meta" / "info.json").write_text("[" * 100_000 + "]" * 100_000)
     r = CliRunner().invoke(app, ["validate", str(folder), "-j", "0", "--contract", CONTRACT])
     assert r.exit_code == 2, r.output
-    assert r.output.startswith(f"Error: {folder / 'meta' / 'info.json'}: cannot read LeRobot metadata: "
-                               "JSON nested too deeply"), r.output
+    assert r.output.startswith(
+        f"Error: {folder / 'meta' / 'info.json'}: cannot read LeRobot metadata: JSON nested too deeply"
+    ), r.output
 
 
 def test_a_fifo_as_lerobot_info_is_refused_at_once(tmp_path):
@@ -884,8 +976,10 @@ def test_a_fifo_as_lerobot_info_is_refused_at_once(tmp_path):
     os.mkfifo(folder / "meta" / "info.json")
     r = democli("validate", folder, "-j", "0", "--no-cache", "--contract", CONTRACT, "--input-format", "lerobot")
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
-    assert r.stderr.startswith(f"Error: {folder / 'meta' / 'info.json'}: cannot read LeRobot metadata: "
-                               f"{folder / 'meta' / 'info.json'}: a FIFO (named pipe), not a regular file"), r.stderr
+    assert r.stderr.startswith(
+        f"Error: {folder / 'meta' / 'info.json'}: cannot read LeRobot metadata: "
+        f"{folder / 'meta' / 'info.json'}: a FIFO (named pipe), not a regular file"
+    ), r.stderr
 
 
 @pytest.mark.parametrize("version", ["v2.1", "v3.0"])
@@ -897,11 +991,14 @@ def test_lerobot_fps_that_is_no_rate_is_f216(tmp_path, version, fps, shown):
     edit_info(folder, lambda info: info.update(fps=fps))
     report = validate(folder, contract=CONTRACT, select=("F2",), run=run_opts()).report
     f216 = [f["message"] for f in report["findings"] if f["code"] == "F216"]
-    assert f216 == [f"info.json declares fps {shown}; a frame rate is a finite number above 0 "
-                    "(the recording's control rate, e.g. 30)"]
+    assert f216 == [
+        f"info.json declares fps {shown}; a frame rate is a finite number above 0 "
+        "(the recording's control rate, e.g. 30)"
+    ]
 
 
 # -- the environment failing a write is a run error, never a finding (docs/security.md) -------
+
 
 @pytest.fixture
 def full_tmpfs(tmp_path):
@@ -958,8 +1055,9 @@ def test_a_full_disk_is_exit_2_and_leaves_nothing(full_tmpfs, v1_of_three, run):
     before = tree_hash(v1_of_three.parent / "raw"), tree_hash(v1_of_three)
     r = democli(*DISK_FULL_RUNS[run](v1_of_three, full_tmpfs), "-j", "0")
     assert r.returncode == 2, r.stderr
-    assert r.stderr.endswith(": No space left on device\n  free some space on that filesystem, or choose "
-                             "another -o\n"), r.stderr
+    assert r.stderr.endswith(
+        ": No space left on device\n  free some space on that filesystem, or choose another -o\n"
+    ), r.stderr
     assert r.stderr.startswith(f"Error: cannot write {full_tmpfs}/"), r.stderr
     assert "internal error" not in r.stderr and "Traceback" not in r.stderr
     assert os.listdir(full_tmpfs) == ["fill"]  # no OUT, no 0-byte lock, no temp folder
@@ -971,16 +1069,21 @@ def test_a_disk_filling_during_clean_repair_drops_no_episode(full_tmpfs, v1_of_t
     fill(full_tmpfs, leave_kb=200)  # room for the lock and links, not for the repaired episode
     r = democli("clean", v1_of_three, "--repair", "quaternions", "-o", full_tmpfs / "out", "-j", workers)
     assert r.returncode == 2, r.stderr
-    assert r.stderr.endswith(f"Error: cannot write {full_tmpfs / 'out'}: No space left on device\n"
-                             "  free some space on that filesystem, or choose another -o\n"), r.stderr
+    assert r.stderr.endswith(
+        f"Error: cannot write {full_tmpfs / 'out'}: No space left on device\n"
+        "  free some space on that filesystem, or choose another -o\n"
+    ), r.stderr
     assert "F106" not in r.stdout + r.stderr
     assert os.listdir(full_tmpfs) == ["fill"]
 
 
-@pytest.mark.parametrize("out, message", [
-    ("x" * 250, "the name is too long (250 bytes;"),
-    ("/proc/x", "No such file or directory\n  /proc cannot hold democli's files; choose another -o"),
-])
+@pytest.mark.parametrize(
+    "out, message",
+    [
+        ("x" * 250, "the name is too long (250 bytes;"),
+        ("/proc/x", "No such file or directory\n  /proc cannot hold democli's files; choose another -o"),
+    ],
+)
 def test_an_out_that_cannot_be_created_is_exit_2(tmp_path, clean_sample, out, message):
     raw = three_episodes(tmp_path, clean_sample)
     for argv in (["validate", raw, "-o", out], ["validate", raw, "--report-file", out]):

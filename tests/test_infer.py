@@ -25,8 +25,13 @@ DOBOT = "lerobot/dobot_cr5_v21"
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "democli", *map(str, args)], check=False, capture_output=True, text=True,
-                          env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""})
+    return subprocess.run(
+        [sys.executable, "-m", "democli", *map(str, args)],
+        check=False,
+        capture_output=True,
+        text=True,
+        env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""},
+    )
 
 
 def _draft(tmp_path, path, **kw):
@@ -60,21 +65,24 @@ def _rename_feature(folder, old, new):
 # ------------------------------------------------------------------ 1. roles
 
 
-@pytest.mark.parametrize("native, presented, want", [
-    ("actions", "observations/actions", "actions"),
-    ("action", "actions/action", "actions"),
-    ("action_joint", "observations/action_joint", "actions"),
-    ("action.gripper", "actions/gripper", "actions"),
-    ("observation.state", "observations/state", "observations"),
-    ("observation.actions_prev", "observations/actions_prev", "observations"),
-    ("state", "observations/state", "observations"),
-    ("qpos", "observations/qpos", "observations"),
-    ("qvel", "observations/qvel", "observations"),
-    ("eef_pos", "observations/eef_pos", "observations"),
-    ("joint_positions", "observations/joint_positions", "observations"),
-    ("obs/image", "observations/image", "observations"),
-    (None, "actions/delta_ee", "actions"),
-])
+@pytest.mark.parametrize(
+    "native, presented, want",
+    [
+        ("actions", "observations/actions", "actions"),
+        ("action", "actions/action", "actions"),
+        ("action_joint", "observations/action_joint", "actions"),
+        ("action.gripper", "actions/gripper", "actions"),
+        ("observation.state", "observations/state", "observations"),
+        ("observation.actions_prev", "observations/actions_prev", "observations"),
+        ("state", "observations/state", "observations"),
+        ("qpos", "observations/qpos", "observations"),
+        ("qvel", "observations/qvel", "observations"),
+        ("eef_pos", "observations/eef_pos", "observations"),
+        ("joint_positions", "observations/joint_positions", "observations"),
+        ("obs/image", "observations/image", "observations"),
+        (None, "actions/delta_ee", "actions"),
+    ],
+)
 def test_roles_follow_lerobot_conventions_and_common_names(native, presented, want):
     assert role(native, presented) == want
 
@@ -105,13 +113,23 @@ def test_no_action_at_all_is_exit_2_naming_what_was_found(tmp_path):
 # ------------------------------------------------------------------ 2. names
 
 
-@pytest.mark.parametrize("folder, want", [("00-sample", "dataset-00-sample"), ("2024-05-01", "dataset-2024-05-01"),
-                                          ("07-export-rlds", "dataset-07-export-rlds"), ("my data", "my-data"),
-                                          ("bridge", "bridge"), ("_x", "_x")])
+@pytest.mark.parametrize(
+    "folder, want",
+    [
+        ("00-sample", "dataset-00-sample"),
+        ("2024-05-01", "dataset-2024-05-01"),
+        ("07-export-rlds", "dataset-07-export-rlds"),
+        ("my data", "my-data"),
+        ("bridge", "bridge"),
+        ("_x", "_x"),
+    ],
+)
 def test_a_valid_contract_name_from_any_folder(tmp_path, clean_sample, folder, want):
     assert _name(tmp_path / folder) == want
-    parse_contract(f"contract: {want}\nversion: 0.1.0\ncontrol_hz: 10\nobservations: {{q: {{shape: [1], dtype: "
-                   "float32}}\nactions: {a: {shape: [1], dtype: float32}}\n")
+    parse_contract(
+        f"contract: {want}\nversion: 0.1.0\ncontrol_hz: 10\nobservations: {{q: {{shape: [1], dtype: "
+        "float32}}\nactions: {a: {shape: [1], dtype: float32}}\n"
+    )
 
 
 def test_infer_on_a_digit_named_folder_validates(tmp_path, clean_sample):
@@ -152,8 +170,9 @@ def test_a_declared_rate_the_timestamps_disagree_with_is_kept_and_said(tmp_path)
 def test_robomimic_rate_and_robot_from_env_args(tmp_path):
     path = robomimic_file(tmp_path / "demos.hdf5", [make_episode(3, i)[0] for i in range(2)])
     with h5py.File(path, "r+") as f:
-        f["data"].attrs["env_args"] = json.dumps({"env_name": "Lift", "type": 1,
-                                                  "env_kwargs": {"robots": ["Panda"], "control_freq": 20}})
+        f["data"].attrs["env_args"] = json.dumps(
+            {"env_name": "Lift", "type": 1, "env_kwargs": {"robots": ["Panda"], "control_freq": 20}}
+        )
     text, c = _draft(tmp_path, path)
     assert c.control_hz == 20 and c.robot == {"platform": "Panda"}
     assert "# environment: Lift (from env_args)" in text.read_text()
@@ -171,8 +190,13 @@ def _canonical_with(tmp_path, n, edit):
     for i in range(n):
         ep, _ = make_episode(5, i)
         edit(i, ep)
-        write_episode(folder / f"episode_{i:06d}.h5", timestamps=ep.timestamps, observations=ep.observations,
-                      actions=ep.actions, metadata=ep.metadata)
+        write_episode(
+            folder / f"episode_{i:06d}.h5",
+            timestamps=ep.timestamps,
+            observations=ep.observations,
+            actions=ep.actions,
+            metadata=ep.metadata,
+        )
     return folder
 
 
@@ -180,7 +204,7 @@ def test_ranges_are_per_dimension_and_a_pinned_joint_stays_visible(tmp_path):
     def edit(i, ep):
         q = ep.observations["joint_positions"]
         lim = float(np.quantile(q[:, 2], 0.65))
-        q[:, 2] = np.minimum(q[:, 2], lim).astype(q.dtype)       # joint 2 pinned at its limit in 35% of frames
+        q[:, 2] = np.minimum(q[:, 2], lim).astype(q.dtype)  # joint 2 pinned at its limit in 35% of frames
         ep.observations["joint_positions"] = q
         grip = np.linspace(0, 40, len(q), dtype=np.float32)[:, None]
         ep.actions["delta_ee"] = np.concatenate([ep.actions["delta_ee"][:, :5], grip], axis=1)
@@ -191,8 +215,8 @@ def test_ranges_are_per_dimension_and_a_pinned_joint_stays_visible(tmp_path):
     assert q.ranges is not None and len(q.ranges) == 7
     delta = c.actions["delta_ee"]
     lo, hi = delta.ranges[5]
-    assert lo < 0 and 40 < hi < 55                                    # the 0-40 dimension keeps its own bounds
-    assert all(hi - lo < 5 for lo, hi in delta.ranges[:5])            # and does not widen the others
+    assert lo < 0 and 40 < hi < 55  # the 0-40 dimension keeps its own bounds
+    assert all(hi - lo < 5 for lo, hi in delta.ranges[:5])  # and does not widen the others
     report = validate(folder, contract=path, run=RUN).report
     sat = [f for f in report["findings"] if f["code"] == "V103"]
     assert sat and {f["key"] for f in sat} == {"observations/joint_positions"}
@@ -208,10 +232,11 @@ def test_pinned_needs_a_continuous_dimension_held_at_one_extreme_while_the_rest_
     ramp = np.sin(6 * t)
     cases = {  # name: (values, pinned (low, high) of dimension 0)
         "clipped joint": (np.stack([np.minimum(ramp, 0.6), t], axis=1), (False, True)),
-        "robot at rest": (np.stack([np.where(t < 0.3, ramp.min(), ramp), np.where(t < 0.3, 0.0, t)], axis=1),
-                          (False, False)),    # nothing else moves while it sits at its minimum
-        "gripper open and closed": (np.stack([np.clip((ramp + 0.2) / 0.4 * 40, 0, 40), t], axis=1),
-                                    (False, False)),
+        "robot at rest": (
+            np.stack([np.where(t < 0.3, ramp.min(), ramp), np.where(t < 0.3, 0.0, t)], axis=1),
+            (False, False),
+        ),  # nothing else moves while it sits at its minimum
+        "gripper open and closed": (np.stack([np.clip((ramp + 0.2) / 0.4 * 40, 0, 40), t], axis=1), (False, False)),
         "switch": (np.stack([np.round(ramp * 2), t], axis=1), (False, False)),
         "1-D clipped": (np.maximum(ramp, -0.5)[:, None], (True, False)),
     }
@@ -251,8 +276,11 @@ def test_infer_on_synthetic_canonical(clean_sample, tmp_path):
 def test_metadata_only_is_exit_2_saying_the_data_is_missing(tmp_path):
     folder = _dobot_copy(tmp_path)
     shutil.rmtree(folder / "data")
-    with pytest.raises(InputError, match=r"the metadata lists 10 episodes but their data files are missing "
-                                         r"\(data/chunk-000/episode_000000.parquet"):
+    with pytest.raises(
+        InputError,
+        match=r"the metadata lists 10 episodes but their data files are missing "
+        r"\(data/chunk-000/episode_000000.parquet",
+    ):
         infer_contract(folder)
     proc = _cli("contract", "infer", folder)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and proc.stdout == ""
@@ -263,8 +291,10 @@ def test_videos_only_and_zero_episodes_are_exit_2(tmp_path):
     shutil.rmtree(folder / "data")
     (folder / "meta" / "episodes.jsonl").write_text("")
     (folder / "videos" / "chunk-000" / "observation.images.top").mkdir(parents=True)
-    shutil.copy(shared_data(DOBOT) / "videos/chunk-000/observation.images.top/episode_000000.mp4",
-                folder / "videos/chunk-000/observation.images.top/episode_000000.mp4")
+    shutil.copy(
+        shared_data(DOBOT) / "videos/chunk-000/observation.images.top/episode_000000.mp4",
+        folder / "videos/chunk-000/observation.images.top/episode_000000.mp4",
+    )
     with pytest.raises(InputError, match=r"meta/ lists no episodes .* only videos are here \(1 under videos/\)"):
         infer_contract(folder)
     shutil.rmtree(folder / "videos")
@@ -274,7 +304,7 @@ def test_videos_only_and_zero_episodes_are_exit_2(tmp_path):
 
 
 def test_a_camera_whose_videos_are_all_absent_is_left_out_with_a_comment(tmp_path):
-    folder = _dobot_copy(tmp_path)   # without its videos
+    folder = _dobot_copy(tmp_path)  # without its videos
     path, c = _draft(tmp_path, folder)
     text = path.read_text()
     assert "images.top" not in c.observations and not c.cameras
@@ -306,8 +336,10 @@ def test_an_unknown_hdf5_layout_is_named_with_what_it_holds(tmp_path):
         proc = _cli(*args)
         assert proc.returncode == 2, proc.stderr
         assert "unknown layout" in proc.stderr and "canonical" not in proc.stderr.split("\n")[0]
-        assert "traj/joint_pos [20, 7] float32" in proc.stderr and "observations/images/cam [20, 4, 4, 3] uint8" \
-            in proc.stderr
+        assert (
+            "traj/joint_pos [20, 7] float32" in proc.stderr
+            and "observations/images/cam [20, 4, 4, 3] uint8" in proc.stderr
+        )
         assert "source:" in proc.stderr and "--input-format" in proc.stderr and "Traceback" not in proc.stderr
 
 
@@ -322,8 +354,10 @@ def test_an_unknown_file_beside_readable_ones_is_one_F101(tmp_path, clean_sample
 
 
 def test_robosuite_files_say_what_they_hold():
-    for name, shown in (("lift_panda_v1.hdf5", "data/demo_1/states [412, 32] float64"),
-                        ("sawyer_lift_v03.hdf5", "data/demo_1/ (and 1 more like it)")):
+    for name, shown in (
+        ("lift_panda_v1.hdf5", "data/demo_1/states [412, 32] float64"),
+        ("sawyer_lift_v03.hdf5", "data/demo_1/ (and 1 more like it)"),
+    ):
         proc = _cli("contract", "infer", shared_data(f"robosuite/{name}"))
         assert proc.returncode == 2 and "not robomimic's layout" in proc.stderr and shown in proc.stderr
 
@@ -352,9 +386,11 @@ def test_robomimic_nested_obs_keys_are_found_and_reachable(tmp_path):
     assert c.observations["datagen_info.eef_pose"].shape == (4, 4)
     assert c.observations["datagen_info.subtask_term_signals.grasp"].kind == "binary"
     assert _codes(validate(path, contract=draft, run=RUN).report, "S") == []
-    text = CONTRACT.read_text().replace("joint_positions: {shape: [7], dtype: float32,",
-                                        "eef_pose: {shape: [4, 4], dtype: float32, source: obs/datagen_info/eef_pose}"
-                                        "\n  joint_positions: {shape: [7], dtype: float32,")
+    text = CONTRACT.read_text().replace(
+        "joint_positions: {shape: [7], dtype: float32,",
+        "eef_pose: {shape: [4, 4], dtype: float32, source: obs/datagen_info/eef_pose}"
+        "\n  joint_positions: {shape: [7], dtype: float32,",
+    )
     hand = tmp_path / "hand.yaml"
     hand.write_text(text)
     report = validate(path, contract=hand, run=RUN).report
@@ -372,5 +408,7 @@ def test_every_confirm_line_is_a_comment_and_the_draft_loads_unedited(tmp_path):
         assert confirms and all("#" in line and line.index("#") < line.index("CONFIRM") for line in confirms)
         parse_contract(text)
     with pytest.raises(ContractError, match="starts with a letter"):
-        parse_contract("contract: 00-sample\nversion: 0.1.0\ncontrol_hz: 10\nobservations: {q: {shape: [1], "
-                       "dtype: float32}}\nactions: {a: {shape: [1], dtype: float32}}\n")
+        parse_contract(
+            "contract: 00-sample\nversion: 0.1.0\ncontrol_hz: 10\nobservations: {q: {shape: [1], "
+            "dtype: float32}}\nactions: {a: {shape: [1], dtype: float32}}\n"
+        )

@@ -21,16 +21,28 @@ from conftest import ROOT, shared_data
 from reader_samples import aloha_file, lerobot_clean, rlds_folder, robomimic_file
 from democli.synth import make_episode
 
-REAL = ["lerobot/reachy2_apple_storage_v30", "lerobot/unitree_g1_inspire_v21", "lerobot/dobot_cr5_v21",
-        "lerobot/dobot_cr5_v21 without videos", "rlds/bridge_debug"]
-UNREADABLE = {"robosuite/lift_panda_v1.hdf5": "robosuite raw demonstration file",
-              "robosuite/sawyer_lift_v03.hdf5": "legacy robosuite 0.x demonstration file"}
+REAL = [
+    "lerobot/reachy2_apple_storage_v30",
+    "lerobot/unitree_g1_inspire_v21",
+    "lerobot/dobot_cr5_v21",
+    "lerobot/dobot_cr5_v21 without videos",
+    "rlds/bridge_debug",
+]
+UNREADABLE = {
+    "robosuite/lift_panda_v1.hdf5": "robosuite raw demonstration file",
+    "robosuite/sawyer_lift_v03.hdf5": "legacy robosuite 0.x demonstration file",
+}
 EXPORTS = ["lerobot", "rlds", "robomimic", "act"]
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "democli", *map(str, args)], check=False, capture_output=True, text=True,
-                          env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""})
+    return subprocess.run(
+        [sys.executable, "-m", "democli", *map(str, args)],
+        check=False,
+        capture_output=True,
+        text=True,
+        env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""},
+    )
 
 
 def round_trip(path: Path, tmp_path: Path, *extra) -> dict:
@@ -84,8 +96,13 @@ def _seed_variant(tmp_path):
     folder = tmp_path / "variant"
     folder.mkdir()
     for i, ep in enumerate(_episodes()):
-        write_episode(folder / f"ep{i}.h5", timestamps=ep.timestamps, observations=ep.observations,
-                      actions=ep.actions["delta_ee"], metadata=None)
+        write_episode(
+            folder / f"ep{i}.h5",
+            timestamps=ep.timestamps,
+            observations=ep.observations,
+            actions=ep.actions["delta_ee"],
+            metadata=None,
+        )
         with h5py.File(folder / f"ep{i}.h5", "r+") as f:
             f.attrs["task_id"] = "pick"
     return folder
@@ -113,8 +130,9 @@ def _mimicgen(tmp_path):
     with h5py.File(path, "r+") as f:
         for name in f["data"]:
             n = f[f"data/{name}/actions"].shape[0]
-            f.create_dataset(f"data/{name}/obs/datagen_info/eef_pose",
-                             data=np.tile(np.eye(4, dtype=np.float32), (n, 1, 1)))
+            f.create_dataset(
+                f"data/{name}/obs/datagen_info/eef_pose", data=np.tile(np.eye(4, dtype=np.float32), (n, 1, 1))
+            )
     return path
 
 
@@ -125,6 +143,7 @@ def _aloha(compressed):
         for i, ep in enumerate(_episodes(2)):
             aloha_file(folder / f"episode_{i}.hdf5", ep, compressed=compressed)
         return folder
+
     return make
 
 
@@ -136,9 +155,17 @@ def _lerobot_v30_with_video(tmp_path):
     return lerobot_clean(tmp_path)
 
 
-SYNTHETIC = {"canonical": _canonical, "seed variant": _seed_variant, "grouped": _grouped,
-             "robomimic": _robomimic, "robomimic nested obs": _mimicgen, "aloha": _aloha(False),
-             "aloha jpeg": _aloha(True), "rlds": _rlds, "lerobot v3.0 with video": _lerobot_v30_with_video}
+SYNTHETIC = {
+    "canonical": _canonical,
+    "seed variant": _seed_variant,
+    "grouped": _grouped,
+    "robomimic": _robomimic,
+    "robomimic nested obs": _mimicgen,
+    "aloha": _aloha(False),
+    "aloha jpeg": _aloha(True),
+    "rlds": _rlds,
+    "lerobot v3.0 with video": _lerobot_v30_with_video,
+}
 
 
 @pytest.mark.parametrize("layout", sorted(SYNTHETIC))

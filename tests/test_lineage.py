@@ -23,9 +23,11 @@ def test_log_and_diff_after_clean(tmp_path, faulty_sample):
     assert steps[0].parent_ok is True and steps[1].parent_ok is None
 
     d = diff(v1, v2)
-    errors = {f["episode"] for f in ground_truth(faulty_sample)
-              if f["code"][0] in "FSM" and f["code"] not in ("S104",) or f["code"] in
-              ("V101", "V102", "V105", "T101", "T103")}
+    errors = {
+        f["episode"]
+        for f in ground_truth(faulty_sample)
+        if f["code"][0] in "FSM" and f["code"] not in ("S104",) or f["code"] in ("V101", "V102", "V105", "T101", "T103")
+    }
     assert {r["episode"] for r in d["removed"]} == errors
     assert all(r["stage"] == "clean" and r["reason"] == "finding" and r["codes"] for r in d["removed"])
     assert d["added"] == [] and d["changed"] == []

@@ -29,14 +29,23 @@ def _renamed(src: Path, dst: Path) -> None:
     (dst / "contract.yaml").write_text((src / "contract.yaml").read_text().replace("external", "front"))
     for path in sorted(src.glob("*.h5")):
         with h5py.File(path, "r") as f:
-            obs = {("image_front" if k == "image_external" else k): f[f"observations/{k}"][()]
-                   for k in f["observations"]}
-            caps = {("image_front" if k == "image_external" else k): f[f"observation_timestamps/{k}"][()]
-                    for k in f.get("observation_timestamps", {})}
+            obs = {
+                ("image_front" if k == "image_external" else k): f[f"observations/{k}"][()] for k in f["observations"]
+            }
+            caps = {
+                ("image_front" if k == "image_external" else k): f[f"observation_timestamps/{k}"][()]
+                for k in f.get("observation_timestamps", {})
+            }
             raw = {k: (f[f"raw/{k}/data"][()], f[f"raw/{k}/timestamps"][()]) for k in f.get("raw", {})}
-            write_episode(dst / path.name, timestamps=f["timestamps"][()], observations=obs,
-                          actions={k: f[f"actions/{k}"][()] for k in f["actions"]},
-                          metadata=f.attrs["metadata"], observation_timestamps=caps or None, raw=raw or None)
+            write_episode(
+                dst / path.name,
+                timestamps=f["timestamps"][()],
+                observations=obs,
+                actions={k: f[f"actions/{k}"][()] for k in f["actions"]},
+                metadata=f.attrs["metadata"],
+                observation_timestamps=caps or None,
+                raw=raw or None,
+            )
 
 
 @pytest.fixture(scope="module")
@@ -66,8 +75,7 @@ def _stats_after_split(version: Path, work: Path) -> bytes:
 def test_merge_with_a_renamed_camera_equals_the_union(sources, tmp_path):
     root = sources
     before = {p: p.read_bytes() for p in (root / "b").rglob("*") if p.is_file()}
-    result = merge([root / "a", root / "b"], out=tmp_path / "m", names="a,b", maps=(f"b={root / 'b.yaml'}",),
-                   run=RUN)
+    result = merge([root / "a", root / "b"], out=tmp_path / "m", names="a,b", maps=(f"b={root / 'b.yaml'}",), run=RUN)
     assert {p: p.read_bytes() for p in (root / "b").rglob("*") if p.is_file()} == before
     merged = json.loads((tmp_path / "m" / "dataset.json").read_text())
     union = json.loads((root / "union" / "dataset.json").read_text())
@@ -96,8 +104,9 @@ def test_a_different_rate_is_refused(sources, tmp_path):
     root = sources
     fast = tmp_path / "fast-raw"
     shutil.copytree(root / "a-raw", fast)
-    (fast / "contract.yaml").write_text((fast / "contract.yaml").read_text().replace("control_hz: 10",
-                                                                                      "control_hz: 20"))
+    (fast / "contract.yaml").write_text(
+        (fast / "contract.yaml").read_text().replace("control_hz: 10", "control_hz: 20")
+    )
     validate(fast, out=tmp_path / "fast", run=RUN)
     with pytest.raises(UsageError, match=r"control_hz: a has 10, fast has 20"):
         merge([root / "a", tmp_path / "fast"], out=tmp_path / "m", names="a,fast", run=RUN)
@@ -108,11 +117,13 @@ def test_duplicates_across_sources_are_q304_and_dropped_when_asked(sources, tmp_
     root = sources
     report = merge([root / "a", root / "a"], names="a,again", run=RUN).report
     assert sorted(f["episode"] for f in report["findings"] if f["code"] == "Q304") == [
-        f"again__episode_00000{i}" for i in range(4)]
+        f"again__episode_00000{i}" for i in range(4)
+    ]
     result = merge([root / "a", root / "a"], out=tmp_path / "m", names="a,again", drop_duplicates=True, run=RUN)
     manifest = json.loads((tmp_path / "m" / "dataset.json").read_text())
     assert [e["id"] for e in manifest["episodes"]] == [f"a__episode_00000{i}" for i in range(4)]
     removed = json.loads((tmp_path / "m" / "removed.json").read_text())["removed"]
     assert [(r["episode"], r["reason"], r["kept"]) for r in removed] == [
-        (f"again__episode_00000{i}", "duplicate", f"a__episode_00000{i}") for i in range(4)]
+        (f"again__episode_00000{i}", "duplicate", f"a__episode_00000{i}") for i in range(4)
+    ]
     assert result.episodes == 4

@@ -95,8 +95,9 @@ def test_images_per_channel_in_unit_range(versions):
 def test_refuses_without_splits(versions):
     with pytest.raises(UsageError) as exc:
         normalize(versions / "v1", run=RUN)
-    assert exc.value.message == (f"{versions / 'v1'} has no splits.json: statistics are computed on the "
-                                 "train split only")
+    assert exc.value.message == (
+        f"{versions / 'v1'} has no splits.json: statistics are computed on the train split only"
+    )
     assert normalize(versions / "v1", all_episodes=True, run=RUN).stats["episodes"] == "all"
 
 
@@ -123,7 +124,7 @@ def test_zero_variance_dimension_is_reported(versions, tmp_path):
 
 def test_merge_is_stable_for_large_offsets():
     rng = np.random.default_rng(0)
-    x = (1.7e9 + rng.normal(0.0, 1e-3, (5000, 2)))
+    x = 1.7e9 + rng.normal(0.0, 1e-3, (5000, 2))
     x[:, 1] = np.pi - np.abs(rng.normal(0.0, 1e-4, 5000))
     f = stage.plan_feature("observations/t", "vector", "mean_std", None, x[:100], 2)
     acc = stage.Accumulator(f)
@@ -158,8 +159,8 @@ def test_histogram_merge_with_outliers_is_exact_and_order_free():
     """Bins far outside the declared range spill past the dense window; totals stay exact."""
     rng = np.random.default_rng(3)
     x = rng.uniform(-0.9, 0.9, (6000, 3))
-    x[::97, 0] = 1e6        # far beyond any window: the sparse overflow
-    x[5:400, 1] += 3.0      # a few episodes past the range: the window widens
+    x[::97, 0] = 1e6  # far beyond any window: the sparse overflow
+    x[5:400, 1] += 3.0  # a few episodes past the range: the window widens
     x[-50:, 2] = -5.0
     f = stage.plan_feature("actions/a", "vector", "mean_std", (-1.0, 1.0), None, 3)
     chunks = np.array_split(x, 40)
@@ -189,7 +190,7 @@ def test_constants_are_exact_and_the_mean_lies_within_min_and_max():
     rng = np.random.default_rng(1)
     x = np.zeros((3001, 4), dtype=np.float64)
     x[:, 1] = np.float32(0.1)
-    x[:, 2] = 0.7 + rng.normal(0.0, 1e-9, len(x))       # near-constant
+    x[:, 2] = 0.7 + rng.normal(0.0, 1e-9, len(x))  # near-constant
     x[:, 3] = rng.uniform(-3.2, 3.2, len(x))
     f = stage.plan_feature("observations/q", "vector", "mean_std", (-3.2, 3.2), None, 4)
     results = []

@@ -34,21 +34,22 @@ from democli.pipeline.export import export
 RUN = RunOptions(workers=2, cache_dir=None)
 FORMATS = ("lerobot", "rlds", "robomimic", "act", "diffusion-policy")
 # What load_dataset.py may import: the standard library, numpy, torch and the formats' readers.
-ALLOWED = {"__future__", "argparse", "json", "io", "pathlib", "numpy", "torch", "PIL", "pyarrow", "h5py", "zarr",
-           "av"}
+ALLOWED = {"__future__", "argparse", "json", "io", "pathlib", "numpy", "torch", "PIL", "pyarrow", "h5py", "zarr", "av"}
 # The dataset-card guide's list, in its words, and the card section that holds each.
-GUIDE = {"robot platform and end-effector": "## Robot platform and end effector",
-         "camera models and calibration parameters": "## Cameras: models and calibration",
-         "teleoperation interface": "## Teleoperation interface",
-         "action space definition with units and coordinate frame": "## Action space",
-         "total episodes and hours of data": "## Episodes and hours",
-         "per-task episode counts": "## Episodes per task",
-         "operator count and demographics": "## Operators",
-         "collection date range": "## Collection date range",
-         "known biases and limitations": "## Known biases and limitations",
-         "license terms": "## Licence",
-         "the observation-action contract": "## Observation–action contract",
-         "the normalisation statistics": "## Normalisation statistics"}
+GUIDE = {
+    "robot platform and end-effector": "## Robot platform and end effector",
+    "camera models and calibration parameters": "## Cameras: models and calibration",
+    "teleoperation interface": "## Teleoperation interface",
+    "action space definition with units and coordinate frame": "## Action space",
+    "total episodes and hours of data": "## Episodes and hours",
+    "per-task episode counts": "## Episodes per task",
+    "operator count and demographics": "## Operators",
+    "collection date range": "## Collection date range",
+    "known biases and limitations": "## Known biases and limitations",
+    "license terms": "## Licence",
+    "the observation-action contract": "## Observation–action contract",
+    "the normalisation statistics": "## Normalisation statistics",
+}
 
 
 @pytest.fixture(scope="module")
@@ -70,8 +71,12 @@ def chain(tmp_path_factory) -> dict:
     for fmt in FORMATS:
         outs[fmt] = base / f"x-{fmt}"
         export(base / "v4", to=fmt, out=outs[fmt], run=RUN)
-    return {"base": base, "version": base / "v4", "outs": outs,
-            "faults": json.loads((base / "raw" / "faults.json").read_text())["faults"]}
+    return {
+        "base": base,
+        "version": base / "v4",
+        "outs": outs,
+        "faults": json.loads((base / "raw" / "faults.json").read_text())["faults"],
+    }
 
 
 def _imports(source: str) -> set[str]:
@@ -100,12 +105,19 @@ def test_every_export_ships_a_standalone_loader_and_notebook(chain):
         spec = _spec(out)
         assert spec["format"] == fmt
         # From the contract's export block: state = joint_positions (7) + ee_pose (7), action 6 + 1.
-        assert [(p["key"], p["start"], p["stop"]) for p in spec["state"]] == [("joint_positions", 0, 7),
-                                                                             ("ee_pose", 7, 14)]
+        assert [(p["key"], p["start"], p["stop"]) for p in spec["state"]] == [
+            ("joint_positions", 0, 7),
+            ("ee_pose", 7, 14),
+        ]
         assert [(p["key"], p["start"], p["stop"]) for p in spec["action"]] == [("delta_ee", 0, 6), ("gripper", 6, 7)]
         assert [c["camera"] for c in spec["cameras"]] == ["wrist", "external"]
-        assert spec["end_effector"] == {"key": "observations/ee_pose", "start": 7, "stop": 10, "units": "m",
-                                        "frame": "base"}
+        assert spec["end_effector"] == {
+            "key": "observations/ee_pose",
+            "start": 7,
+            "stop": 10,
+            "units": "m",
+            "frame": "base",
+        }
         nb = json.loads((out / package.NOTEBOOK).read_text())
         assert nb["nbformat"] == 4 and [c["cell_type"] for c in nb["cells"]] == ["markdown", "code", "code", "code"]
         code = "\n".join("".join(c["source"]) for c in nb["cells"][1:])
@@ -122,7 +134,7 @@ def test_package_bytes_are_deterministic(chain, tmp_path):
         assert (again / name).read_bytes() == (chain["outs"]["act"] / name).read_bytes(), name
     # One template for every format: the files differ only in SPEC.
     a, b = ((chain["outs"][f] / package.LOADER).read_text() for f in ("act", "rlds"))
-    strip = lambda t: t[:t.index("SPEC: dict = ")] + t[t.index("\nROOT = "):]  # noqa: E731
+    strip = lambda t: t[: t.index("SPEC: dict = ")] + t[t.index("\nROOT = ") :]  # noqa: E731
     assert strip(a) == strip(b) and a != b
 
 
@@ -132,8 +144,10 @@ def _torch_python() -> str:
     other = os.environ.get("DEMOCLI_TORCH_PYTHON")
     if other and subprocess.run([other, "-c", "import torch"], capture_output=True).returncode == 0:
         return other
-    pytest.skip("torch is not importable here (set DEMOCLI_TORCH_PYTHON to a Python with torch 2.13.0, "
-                "h5py, pyarrow, pillow and zarr<3; make test-interop runs these scripts in such a venv)")
+    pytest.skip(
+        "torch is not importable here (set DEMOCLI_TORCH_PYTHON to a Python with torch 2.13.0, "
+        "h5py, pyarrow, pillow and zarr<3; make test-interop runs these scripts in such a venv)"
+    )
 
 
 PROBE = """
@@ -153,8 +167,9 @@ print(json.dumps({"episode": item["episode"], "state": item["observation.state"]
 def test_load_dataset_runs_and_normalises_with_the_train_statistics(chain, fmt):
     python = _torch_python()
     out = chain["outs"][fmt]
-    r = subprocess.run([python, "-c", PROBE], cwd=out, capture_output=True, text=True,
-                       env={**os.environ, "PYTHONPATH": ""})
+    r = subprocess.run(
+        [python, "-c", PROBE], cwd=out, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": ""}
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     got = json.loads(r.stdout.strip().splitlines()[-1])
     assert got["shapes"]["observation.state"] == [3, 2, 14] and got["shapes"]["action"] == [3, 4, 7]
@@ -170,13 +185,17 @@ def test_load_dataset_runs_and_normalises_with_the_train_statistics(chain, fmt):
     fr = src.frames(first_val)
     stats = json.loads((chain["version"] / "stats.json").read_text())["features"]
     jp, ee, de = (stats[k] for k in ("observations/joint_positions", "observations/ee_pose", "actions/delta_ee"))
-    want_state = np.concatenate([(fr.state[0, :7] - np.float32(jp["mean"])) / np.float32(jp["std"]),
-                                 (fr.state[0, 7:] - np.float32(ee["mean"])) / np.float32(ee["std"])])
+    want_state = np.concatenate(
+        [
+            (fr.state[0, :7] - np.float32(jp["mean"])) / np.float32(jp["std"]),
+            (fr.state[0, 7:] - np.float32(ee["mean"])) / np.float32(ee["std"]),
+        ]
+    )
     np.testing.assert_allclose(got["state"][1], want_state, atol=1e-5)
-    np.testing.assert_allclose(got["state"][0], want_state, atol=1e-5)       # padded: frame 0 repeated
+    np.testing.assert_allclose(got["state"][0], want_state, atol=1e-5)  # padded: frame 0 repeated
     want_action = (fr.action[:4, :6] - np.float32(de["mean"])) / np.float32(de["std"])
     np.testing.assert_allclose(np.asarray(got["action"])[:, :6], want_action, atol=1e-5)
-    np.testing.assert_array_equal(np.asarray(got["action"])[:, 6], fr.action[:4, 6])   # gripper: policy none
+    np.testing.assert_array_equal(np.asarray(got["action"])[:, 6], fr.action[:4, 6])  # gripper: policy none
 
 
 def test_card_has_every_field_of_the_guide(chain):
@@ -188,8 +207,10 @@ def test_card_has_every_field_of_the_guide(chain):
     assert [h for h in heads if h in GUIDE.values()] == list(GUIDE.values())
     contract = yaml.safe_load(CONTRACT.read_text())
     assert f"| platform | {contract['robot']['platform']} |" in text
-    assert "| wrist | 96x96x3 | RealSense D405 | unknown — fill in `cameras.wrist.intrinsics` | unknown — fill in " \
-           "`cameras.wrist.extrinsics` |" in text
+    assert (
+        "| wrist | 96x96x3 | RealSense D405 | unknown — fill in `cameras.wrist.intrinsics` | unknown — fill in "
+        "`cameras.wrist.extrinsics` |" in text
+    )
     assert contract["card"]["teleoperation"] in text and contract["card"]["license"] in text
     assert "| 0:6 | delta_ee | normalized | ee | continuous | delta | [-1, 1] |" in text
     assert "Demographics: unknown — fill in `card.operator_demographics`" in text
@@ -239,8 +260,11 @@ def test_metadata_and_card_block_are_escaped(tmp_path):
         meta["task_variant"] = "<img src=x onerror=alert(1)>|[x](javascript:alert(1))"
         f.attrs["metadata"] = json.dumps(meta)
     doc = yaml.safe_load(CONTRACT.read_text())
-    doc["card"] = {"license": "<img src=x onerror=alert(2)>", "known_biases": ["**all** <b>day</b>"],
-                   "operator_demographics": "# heading\n- list"}
+    doc["card"] = {
+        "license": "<img src=x onerror=alert(2)>",
+        "known_biases": ["**all** <b>day</b>"],
+        "operator_demographics": "# heading\n- list",
+    }
     contract = tmp_path / "hostile.yaml"
     contract.write_text(yaml.safe_dump(doc))
     export(raw, to="act", out=tmp_path / "x", contract=contract, run=RUN)
@@ -256,8 +280,10 @@ def test_dates_from_session_ids_and_unknown_without():
     def info(session, start=0.0):
         return EpisodeInfo("e", "train", 10, "t", start, {"session_id": session}, {})
 
-    assert card.date_range([info("op1-2024-03-05-a"), info("20240310_op2"), info("op3")]) == \
-        ("2024-03-05 to 2024-03-10", "from the dates in the session ids")
+    assert card.date_range([info("op1-2024-03-05-a"), info("20240310_op2"), info("op3")]) == (
+        "2024-03-05 to 2024-03-10",
+        "from the dates in the session ids",
+    )
     assert card.date_range([info("op1-s01"), info("op2-s02")]) is None
     assert card.date_range([info("x", 1.7e9), info("y", 1.7e9 + 86400 * 3)])[0] == "2023-11-14 to 2023-11-17"
 
@@ -297,13 +323,17 @@ def test_card_only_from_the_cli(chain, tmp_path):
     out = tmp_path / "dp"
     shutil.copytree(chain["outs"]["diffusion-policy"], out)
     (out / "README.md").unlink()
-    r = CliRunner().invoke(app, ["export", str(chain["version"]), "--to", "diffusion-policy", "-o", str(out),
-                                 "--card-only", "--workers", "2"])
+    r = CliRunner().invoke(
+        app,
+        ["export", str(chain["version"]), "--to", "diffusion-policy", "-o", str(out), "--card-only", "--workers", "2"],
+    )
     assert r.exit_code == 0, r.output
     assert "wrote the card, load_dataset.py and visualize_episodes.ipynb of" in r.output
     assert (out / "README.md").read_bytes() == (chain["outs"]["diffusion-policy"] / "README.md").read_bytes()
-    r = CliRunner().invoke(app, ["export", str(chain["version"]), "--to", "diffusion-policy",
-                                 "-o", str(tmp_path / "missing"), "--card-only"])
+    r = CliRunner().invoke(
+        app,
+        ["export", str(chain["version"]), "--to", "diffusion-policy", "-o", str(tmp_path / "missing"), "--card-only"],
+    )
     assert r.exit_code == 2 and "not a democli export" in r.output and "Traceback" not in r.output
 
 
@@ -322,7 +352,7 @@ def test_real_rlds_sample_card_and_loader(tmp_path):
     text = (out / "README.md").read_text()
     heads = [line for line in text.splitlines() if line.startswith("## ")]
     assert all(h in heads for h in GUIDE.values())
-    assert "| platform | unknown — fill in `robot.platform` |" in text       # infer's placeholder is not a fact
+    assert "| platform | unknown — fill in `robot.platform` |" in text  # infer's placeholder is not a fact
     for cam in ("image_0", "image_1", "image_2", "image_3"):
         assert f"| {cam} | 64x64x3 | unknown — fill in `cameras.{cam}.model` |" in text
     c = load_contract(contract)
@@ -338,8 +368,13 @@ def test_real_rlds_sample_card_and_loader(tmp_path):
     assert spec["state_dim"] == 7 and spec["action_dim"] == 7 and spec["end_effector"] is None
     assert [x["camera"] for x in spec["cameras"]] == ["image_0", "image_1", "image_2", "image_3"]
     python = _torch_python()
-    r = subprocess.run([python, package.LOADER, "--batch-size", "2", "--chunk-size", "3"], cwd=out,
-                       capture_output=True, text=True, env={**os.environ, "PYTHONPATH": ""})
+    r = subprocess.run(
+        [python, package.LOADER, "--batch-size", "2", "--chunk-size", "3"],
+        cwd=out,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": ""},
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "observation.state: (2, 2, 7) float32" in r.stdout and "action: (2, 3, 7) float32" in r.stdout
     assert "observation.images.image_3: (2, 2, 3, 64, 64) float32" in r.stdout

@@ -105,8 +105,9 @@ def test_contract_rules_change_a_probe_severity(tmp_path):
     version = probe_data.lagged(tmp_path / "v", 3)
     text = (version / "contract.yaml").read_text().replace("rules: {}", "rules: {T112: warning}")
     (tmp_path / "c.yaml").write_text(text)
-    findings = probe(version, contract=tmp_path / "c.yaml", new_contract=True, epochs=5,
-                     run=probe_data.RUN).report["findings"]
+    findings = probe(version, contract=tmp_path / "c.yaml", new_contract=True, epochs=5, run=probe_data.RUN).report[
+        "findings"
+    ]
     assert [(f["code"], f["severity"]) for f in findings] == [("T112", "warning")]
 
 
@@ -138,8 +139,10 @@ def test_torch_backend_matches_numpy_within_one_percent():
     rng = np.random.default_rng(0)
     x = rng.normal(size=(3000, 6)).astype(np.float32)
     y = np.stack([np.sin(x[:, 0]) + x[:, 1] * x[:, 2], x[:, 0] - x[:, 2]], 1).astype(np.float32)
-    curves = {b: stage.train(x[:2500], y[:2500], x[2500:], y[2500:], stage.Config(epochs=20, backend=b), 0)[1:]
-              for b in ("numpy", "torch")}
+    curves = {
+        b: stage.train(x[:2500], y[:2500], x[2500:], y[2500:], stage.Config(epochs=20, backend=b), 0)[1:]
+        for b in ("numpy", "torch")
+    }
     for numpy_curve, torch_curve in zip(curves["numpy"], curves["torch"]):
         np.testing.assert_allclose(torch_curve, numpy_curve, rtol=0.01)
 
@@ -151,9 +154,9 @@ def test_verdicts_and_best_shift_on_known_curves():
     assert stage.verdict([1.0] + [0.2] * 20, [0.3] * 21, 1.0) == "plateau"
     assert stage.verdict([1.0] + [0.2] * 20, [0.3] * 10 + [0.3 - 0.01 * i for i in range(11)], 1.0) == "improving"
     assert stage.best_shift({-1: 0.5, 0: 0.4, 1: 0.2}, 1.0) == 1
-    assert stage.best_shift({-1: 0.5, 0: 0.4, 1: 0.39}, 1.0) == 0    # within LAG_GAIN of shift 0
+    assert stage.best_shift({-1: 0.5, 0: 0.4, 1: 0.39}, 1.0) == 0  # within LAG_GAIN of shift 0
     assert stage.best_shift({-1: 0.5, 0: 0.4, 1: 0.2}, 1.0, tolerance=1) == 0
-    assert stage.best_shift({0: 1.0, 3: 0.95}, 1.0) == 0              # nothing explains the action
+    assert stage.best_shift({0: 1.0, 3: 0.95}, 1.0) == 0  # nothing explains the action
 
 
 def test_cli_exit_codes_and_output_version(tmp_path):
@@ -190,8 +193,10 @@ def test_usage_errors_name_what_to_do(tmp_path):
 
 
 def test_scaler_follows_each_policy():
-    stats = {"a": {"policy": "mean_std", "mean": [1.0], "std": [2.0]},
-             "b": {"policy": "min_max", "min": [0.0, 0.0], "max": [2.0, 4.0]}}
+    stats = {
+        "a": {"policy": "mean_std", "mean": [1.0], "std": [2.0]},
+        "b": {"policy": "min_max", "min": [0.0, 0.0], "max": [2.0, 4.0]},
+    }
     s = stage.scaler_of([("a", 1), ("b", 2), ("c", 1)], stats)
     np.testing.assert_allclose(s(np.array([[3.0, 2.0, 0.0, 5.0]], np.float32)), [[1.0, 1.0, -1.0, 5.0]])
     assert math.isnan(stage.ridge_loss(np.zeros((0, 1)), np.zeros((0, 1)), np.zeros((1, 1)), np.zeros((1, 1))))

@@ -131,38 +131,96 @@ def test_two_nodes_partition_the_episodes_and_match_local(faulty_sample, tmp_pat
     if not ray_bin.is_file():
         pytest.skip("the ray command is not installed beside this Python")
     src = Path(__file__).resolve().parent.parent / "src"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(src)] + ([os.environ["PYTHONPATH"]]
-                                                                       if os.environ.get("PYTHONPATH") else [])),
-           "RAY_USAGE_STATS_ENABLED": "0"}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(
+            [str(src)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])
+        ),
+        "RAY_USAGE_STATS_ENABLED": "0",
+    }
     temp_dir = tempfile.mkdtemp(prefix="dray", dir="/tmp")  # short: Ray's socket paths have a length limit
     port = _free_port()
     address = f"127.0.0.1:{port}"
     common = ["--block", "--num-cpus=1", "--node-ip-address=127.0.0.1", "--disable-usage-stats"]
     procs = []
     try:
-        procs.append(subprocess.Popen([str(ray_bin), "start", "--head", f"--port={port}", f"--temp-dir={temp_dir}",
-                                       "--include-dashboard=false", *common], env=env,
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        procs.append(
+            subprocess.Popen(
+                [
+                    str(ray_bin),
+                    "start",
+                    "--head",
+                    f"--port={port}",
+                    f"--temp-dir={temp_dir}",
+                    "--include-dashboard=false",
+                    *common,
+                ],
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        )
         deadline = time.monotonic() + 60
         while not list(Path(temp_dir).glob("session_*/logs")):  # the head is up once its session exists
             assert procs[0].poll() is None, "ray start --head exited"
             assert time.monotonic() < deadline, "the Ray head did not start"
             time.sleep(0.5)
-        procs.append(subprocess.Popen([str(ray_bin), "start", f"--address={address}", *common], env=env,
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        procs.append(
+            subprocess.Popen(
+                [str(ray_bin), "start", f"--address={address}", *common],
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        )
         nodes_file = tmp_path / "nodes.json"
         common_args = ["validate", str(faulty_sample), "--no-cache", "--report-format", "json"]
-        ray_run = subprocess.run([sys.executable, "-c", DRIVER, address, str(nodes_file), *common_args,
-                                  "-o", str(tmp_path / "ray"), "--report-file", str(tmp_path / "ray.json"),
-                                  "--executor", "ray", "--ray-address", address, "--workers", "2"],
-                                 env=env, capture_output=True, text=True, timeout=240)
+        ray_run = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                DRIVER,
+                address,
+                str(nodes_file),
+                *common_args,
+                "-o",
+                str(tmp_path / "ray"),
+                "--report-file",
+                str(tmp_path / "ray.json"),
+                "--executor",
+                "ray",
+                "--ray-address",
+                address,
+                "--workers",
+                "2",
+            ],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
         assert ray_run.returncode == 0, ray_run.stderr[-3000:]
     finally:
         _stop(procs, temp_dir)
         shutil.rmtree(temp_dir, ignore_errors=True)
-    local = subprocess.run([sys.executable, "-m", "democli", *common_args, "-o", str(tmp_path / "local"),
-                            "--report-file", str(tmp_path / "local.json"), "--workers", "2"],
-                           env=env, capture_output=True, text=True, timeout=240)
+    local = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "democli",
+            *common_args,
+            "-o",
+            str(tmp_path / "local"),
+            "--report-file",
+            str(tmp_path / "local.json"),
+            "--workers",
+            "2",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert local.returncode == 0, local.stderr[-3000:]
     assert (tmp_path / "ray.json").read_bytes() == (tmp_path / "local.json").read_bytes()
     for name in ("dataset.json", "reports/validate.json"):

@@ -44,8 +44,12 @@ def test_lerobot_v30_reports_exactly_the_known_defects(tmp_path):
     assert result.input_format == "lerobot"
     assert r["episodes"]["checked"] == 3
     # Action dimension 7 really is one value in all 899 rows (checked below, independently).
-    assert _codes(r) == [("F201", "meta/info.json"), ("F202", "splits.train"),
-                         ("F203", "observation.image"), ("V201", "actions/action")]
+    assert _codes(r) == [
+        ("F201", "meta/info.json"),
+        ("F202", "splits.train"),
+        ("F203", "observation.image"),
+        ("V201", "actions/action"),
+    ]
     msgs = {f["code"]: f["message"] for f in r["findings"]}
     assert "total_frames 14983" in msgs["F201"] and "899" in msgs["F201"]
     assert "0:50" in msgs["F202"]
@@ -62,12 +66,18 @@ def test_lerobot_v21_sample(tmp_path):
     result = _validate_with_inferred(tmp_path, path, run=RunOptions(workers=2, cache_dir=None))
     r = result.report
     assert r["episodes"]["checked"] == 100 and r["episodes"]["with_errors"] == 0
-    assert sorted(set(_codes(r))) == [("F203", "observation.images.cam_high"), ("V103", "actions/action"),
-                                      ("V103", "observations/state")]
+    assert sorted(set(_codes(r))) == [
+        ("F203", "observation.images.cam_high"),
+        ("V103", "actions/action"),
+        ("V103", "observations/state"),
+    ]
     # the right hand's thumb sits at its limit for a third of the frames: the draft keeps that bound
     # (saturation stays visible) and nothing else is at a bound
-    assert {f["message"].split("(")[1].split(")")[0] for f in r["findings"] if f["code"] == "V103"} <= \
-        {"kRightHandThumbBend", "kRightHandThumbRotation", "kRightHandIndex"}
+    assert {f["message"].split("(")[1].split(")")[0] for f in r["findings"] if f["code"] == "V103"} <= {
+        "kRightHandThumbBend",
+        "kRightHandThumbRotation",
+        "kRightHandIndex",
+    }
     assert "100 of 100" in next(f for f in r["findings"] if f["code"] == "F203")["message"]
     contract = parse_contract(infer_contract(path).text)
     assert contract.observations["state"].names[0] == "kLeftShoulderPitch"  # nested names flattened
@@ -98,9 +108,11 @@ def test_lerobot_version_links_sources_once_and_reopens(tmp_path):
 def test_source_mapping_slices_a_lerobot_vector(tmp_path):
     path = shared_data("lerobot/reachy2_apple_storage_v30")
     text = infer_contract(path).text.replace(
-        '  state: {shape: [19]', '  arm: {shape: [7], dtype: "float32", source: "observation.state[0:7]"}\n'
-                                 '  rest: {shape: [12], dtype: "float32", source: "observation.state[7:19]"}\n'
-                                 '  unused: {shape: [19]')
+        "  state: {shape: [19]",
+        '  arm: {shape: [7], dtype: "float32", source: "observation.state[0:7]"}\n'
+        '  rest: {shape: [12], dtype: "float32", source: "observation.state[7:19]"}\n'
+        "  unused: {shape: [19]",
+    )
     text = text.replace('source: "observation.state"}', 'source: "nothing.here"}')
     contract = tmp_path / "c.yaml"
     contract.write_text(text)
@@ -132,8 +144,7 @@ def test_rlds_bridge_sample(tmp_path):
             assert ep.arrays["observations/image_0"].shape == (10, 64, 64, 3)
             img = ep.read("observations/image_0")
             assert img.dtype == np.uint8 and img.shape == (10, 64, 64, 3) and img.std() > 0
-            np.testing.assert_array_equal(ep.read("observations/state").ravel(),
-                                          record["steps/observation/state"])
+            np.testing.assert_array_equal(ep.read("observations/state").ravel(), record["steps/observation/state"])
             np.testing.assert_array_equal(ep.read("actions/action"), record["steps/action"].reshape(10, 7))
     r = _validate_with_inferred(tmp_path, path, run=RunOptions(workers=2, cache_dir=None)).report
     assert r["episodes"]["checked"] == 50
@@ -152,8 +163,10 @@ def test_rlds_round_trip_and_worker_counts(tmp_path):
             assert ep.read("observations/image").shape == (6, 8, 8, 3)
             index = sorted(truth).index(ref.id)
             order = [*(f"train_{i:06d}" for i in range(4)), *(f"val_{i:06d}" for i in range(2))]
-            assert json.loads(ep.metadata_raw) == {"file_path": f"ep{order.index(ref.id)}.npy",
-                                                   "language_instruction": "pick the cup"}, index
+            assert json.loads(ep.metadata_raw) == {
+                "file_path": f"ep{order.index(ref.id)}.npy",
+                "language_instruction": "pick the cup",
+            }, index
     outs = []
     for workers in (1, 2):
         out = tmp_path / f"v{workers}"
@@ -183,8 +196,12 @@ def test_rlds_identical_records_hash_alike(tmp_path):
 def test_robosuite_raw_is_refused_clearly():
     for name in ("lift_panda_v1.hdf5", "sawyer_lift_v03.hdf5"):
         path = shared_data(f"robosuite/{name}")
-        proc = subprocess.run([sys.executable, "-m", "democli", "validate", str(path), "--contract", str(CONTRACT)],
-                              capture_output=True, text=True, env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""})
+        proc = subprocess.run(
+            [sys.executable, "-m", "democli", "validate", str(path), "--contract", str(CONTRACT)],
+            capture_output=True,
+            text=True,
+            env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""},
+        )
         assert proc.returncode == 2, proc.stderr
         assert "robosuite" in proc.stderr and "not robomimic" in proc.stderr and "Traceback" not in proc.stderr
 
@@ -201,8 +218,9 @@ def test_robomimic_round_trip(tmp_path, first):
         with inp.open(ref) as ep:
             for key, value in ep_truth.observations.items():
                 np.testing.assert_array_equal(ep.read(f"observations/{key}"), value)
-            actions = np.concatenate([ep_truth.actions[k].reshape(len(ep_truth.timestamps), -1)
-                                      for k in sorted(ep_truth.actions)], axis=1)
+            actions = np.concatenate(
+                [ep_truth.actions[k].reshape(len(ep_truth.timestamps), -1) for k in sorted(ep_truth.actions)], axis=1
+            )
             np.testing.assert_array_equal(ep.read("actions/action"), actions)
             meta = json.loads(ep.metadata_raw)
             assert meta["env_args"]["env_name"] == "Lift"
@@ -216,9 +234,11 @@ def test_robomimic_validates_with_sources_and_derived_clock(tmp_path):
     robomimic_file(folder / "a.hdf5", episodes)
     robomimic_file(folder / "b.hdf5", episodes)  # the same content in another file
     text = CONTRACT.read_text()
-    text = text.replace("delta_ee: {shape: [6], dtype: float32,", "delta_ee: {shape: [6], dtype: float32, "
-                        "source: \"actions[1:7]\",").replace(
-        "gripper:  {shape: [1], dtype: float32,", "gripper:  {shape: [1], dtype: float32, source: \"actions[0:1]\",")
+    text = text.replace(
+        "delta_ee: {shape: [6], dtype: float32,", 'delta_ee: {shape: [6], dtype: float32, source: "actions[1:7]",'
+    ).replace(
+        "gripper:  {shape: [1], dtype: float32,", 'gripper:  {shape: [1], dtype: float32, source: "actions[0:1]",'
+    )
     contract = tmp_path / "c.yaml"
     contract.write_text(text)
     out = tmp_path / "v"
@@ -275,8 +295,13 @@ def test_grouped_file_and_seed_variant(tmp_path):
     variant = tmp_path / "variant"
     variant.mkdir()
     ep = episodes[0]
-    write_episode(variant / "ep.h5", timestamps=ep.timestamps, observations=ep.observations,
-                  actions=ep.actions["delta_ee"], metadata=None)
+    write_episode(
+        variant / "ep.h5",
+        timestamps=ep.timestamps,
+        observations=ep.observations,
+        actions=ep.actions["delta_ee"],
+        metadata=None,
+    )
     with h5py.File(variant / "ep.h5", "r+") as f:
         f.attrs["task_id"] = "pick"
         f.attrs["success"] = True
@@ -298,15 +323,20 @@ def test_lerobot_videos_decode_under_deep(tmp_path):
     write_video(folder / "videos" / "observation.image" / "chunk-000" / "file-000.mp4", frames=700, fps=30)
     report = validate(folder, contract=CONTRACT, select=("F105", "C1"), deep=True, run=run).report
     assert [(f["code"], f["episode"], f["frames"]) for f in report["findings"]] == [
-        ("C103", "episode_000002", [101, 299])]
+        ("C103", "episode_000002", [101, 299])
+    ]
 
 
 # ------------------------------------------------------------------ LeRobot: damaged inputs
 # Each case damages a copy of the real v3.0 sample (known findings: F201, F202, F203, V201) and
 # checks the exact finding or error democli gives instead of a traceback.
 
-REACHY_KNOWN = [("F201", "meta/info.json"), ("F202", "splits.train"), ("F203", "observation.image"),
-                ("V201", "actions/action")]
+REACHY_KNOWN = [
+    ("F201", "meta/info.json"),
+    ("F202", "splits.train"),
+    ("F203", "observation.image"),
+    ("V201", "actions/action"),
+]
 REACHY_DATA = "data/chunk-000/file-000.parquet"
 
 
@@ -344,17 +374,20 @@ def test_lerobot_without_codebase_version_is_read_by_its_layout(reachy):
     assert r["episodes"]["checked"] == 3 and _codes(r) == REACHY_KNOWN
 
 
-@pytest.mark.parametrize("where, value, said", [
-    (("features",), 1, "features is 1, not an object"),
-    (("features", "action"), [19], "features.action is [19], not an object"),
-    (("features", "action", "shape"), "19", "features.action.shape is '19', not a list of sizes"),
-    (("features", "observation.image", "info"), 3, "features.observation.image.info is 3, not an object"),
-    (("data_path",), 7, "data_path is 7, not a path template"),
-    (("data_path",), "data/{chunk}.parquet", "data_path 'data/{chunk}.parquet': field {chunk} is not one of"),
-    (("data_path",), "../../{chunk_index}.parquet", "leads outside the dataset folder"),
-    (("chunks_size",), 0, "chunks_size is 0, not a positive count"),
-    (("fps",), "thirty", "fps is 'thirty', not a number"),
-])
+@pytest.mark.parametrize(
+    "where, value, said",
+    [
+        (("features",), 1, "features is 1, not an object"),
+        (("features", "action"), [19], "features.action is [19], not an object"),
+        (("features", "action", "shape"), "19", "features.action.shape is '19', not a list of sizes"),
+        (("features", "observation.image", "info"), 3, "features.observation.image.info is 3, not an object"),
+        (("data_path",), 7, "data_path is 7, not a path template"),
+        (("data_path",), "data/{chunk}.parquet", "data_path 'data/{chunk}.parquet': field {chunk} is not one of"),
+        (("data_path",), "../../{chunk_index}.parquet", "leads outside the dataset folder"),
+        (("chunks_size",), 0, "chunks_size is 0, not a positive count"),
+        (("fps",), "thirty", "fps is 'thirty', not a number"),
+    ],
+)
 def test_lerobot_info_json_of_the_wrong_type_is_an_input_error(reachy, where, value, said):
     from democli.errors import InputError
 
@@ -378,7 +411,7 @@ def test_lerobot_declared_totals_and_splits_of_the_wrong_type_are_findings(reach
     r = validate(folder, contract=contract, run=RUN).report
     msgs = [f["message"] for f in r["findings"] if f["code"] in ("F201", "F202")]
     assert "info.json declares total_frames 'many', not a count; the data holds 899 frames" in msgs
-    assert "splits is ['0:3'], not an object like {\"train\": \"0:50\"}" in msgs
+    assert 'splits is [\'0:3\'], not an object like {"train": "0:50"}' in msgs
 
 
 def test_lerobot_a_huge_split_range_is_counted_not_walked(reachy):
@@ -386,8 +419,10 @@ def test_lerobot_a_huge_split_range_is_counted_not_walked(reachy):
     _edit_info(folder, lambda info: info.update(splits={"train": f"0:{10**15}"}))
     r = validate(folder, contract=contract, run=RUN).report
     f202 = [f["message"] for f in r["findings"] if f["code"] == "F202"]
-    assert f202 == [f"split train is declared as 0:{10**15} but {10**15 - 3} of its {10**15} episodes are not "
-                    f"in the dataset (3 episodes present)"]
+    assert f202 == [
+        f"split train is declared as 0:{10**15} but {10**15 - 3} of its {10**15} episodes are not "
+        f"in the dataset (3 episodes present)"
+    ]
 
 
 def test_lerobot_data_path_to_a_missing_file_is_one_F203(reachy):
@@ -396,8 +431,7 @@ def test_lerobot_data_path_to_a_missing_file_is_one_F203(reachy):
     r = validate(folder, contract=contract, run=RUN).report
     assert r["episodes"]["checked"] == 0
     f203 = [f for f in r["findings"] if f["code"] == "F203" and f["key"] == "data/moved-0-0.parquet"]
-    assert len(f203) == 1 and "of 3 episodes (episode_000000, episode_000001, episode_000002)" \
-        in f203[0]["message"]
+    assert len(f203) == 1 and "of 3 episodes (episode_000000, episode_000001, episode_000002)" in f203[0]["message"]
     assert not any(f["code"] == "F101" for f in r["findings"])
 
 
@@ -409,8 +443,9 @@ def test_lerobot_truncated_data_file_is_F101_per_episode(reachy):
     f101 = [f for f in r["findings"] if f["code"] == "F101"]
     assert [f["episode"] for f in f101] == ["episode_000000", "episode_000001", "episode_000002"]
     assert all(f["message"].startswith(f"cannot open {REACHY_DATA} ") for f in f101)
-    assert "info.json declares total_frames 14983, the data holds 0 frames" in \
-        [f["message"] for f in r["findings"] if f["code"] == "F201"]
+    assert "info.json declares total_frames 14983, the data holds 0 frames" in [
+        f["message"] for f in r["findings"] if f["code"] == "F201"
+    ]
 
 
 def test_lerobot_unreadable_data_file_without_episode_metadata_is_one_F101(reachy):
@@ -430,7 +465,8 @@ def test_lerobot_declared_column_missing_from_the_data_is_F204(reachy):
     _rewrite_data(folder, lambda t: t.remove_column(t.column_names.index("observation.state")))
     r = validate(folder, contract=contract, run=RUN).report
     assert [f["message"] for f in r["findings"] if f["code"] == "F204"] == [
-        f"observation.state is declared in info.json but {REACHY_DATA} has no such column"]
+        f"observation.state is declared in info.json but {REACHY_DATA} has no such column"
+    ]
     assert ("S101", "observations/state") in _codes(r)
 
 
@@ -438,11 +474,16 @@ def test_lerobot_string_column_declared_float_is_F204_and_not_presented(reachy):
     import pyarrow as pa
 
     folder, contract = reachy
-    _rewrite_data(folder, lambda t: t.set_column(t.column_names.index("observation.state"), "observation.state",
-                                                 pa.array(["[0.1, 0.2]"] * len(t))))
+    _rewrite_data(
+        folder,
+        lambda t: t.set_column(
+            t.column_names.index("observation.state"), "observation.state", pa.array(["[0.1, 0.2]"] * len(t))
+        ),
+    )
     r = validate(folder, contract=contract, run=RUN).report
     assert [f["message"] for f in r["findings"] if f["code"] == "F204"] == [
-        f"observation.state in {REACHY_DATA} holds string, info.json declares float32"]
+        f"observation.state in {REACHY_DATA} holds string, info.json declares float32"
+    ]
     inp = open_input(folder)
     with inp.open(inp.refs[0]) as ep:
         assert "observations/state" not in ep.arrays and ep.blocked["observations/state"].reason == "type"
@@ -462,7 +503,8 @@ def test_lerobot_ragged_vectors_are_F204(reachy):
     _rewrite_data(folder, ragged)
     r = validate(folder, contract=contract, run=RUN).report
     assert [f["message"] for f in r["findings"] if f["code"] == "F204"] == [
-        f"action in {REACHY_DATA} holds lists of different lengths (17-19)"]
+        f"action in {REACHY_DATA} holds lists of different lengths (17-19)"
+    ]
 
 
 @pytest.mark.parametrize("statistics", [True, False])
@@ -488,8 +530,9 @@ def test_lerobot_episode_reads_only_the_row_groups_that_hold_it(reachy, statisti
     for ref in inp.refs:
         with inp.open(ref) as ep:
             held = next(iter(lerobot._TABLES.values()))[0].num_rows
-            assert held == (899 if not statistics else {"episode_000000": 300, "episode_000001": 400,
-                                                       "episode_000002": 399}[ref.id])
+            assert held == (
+                899 if not statistics else {"episode_000000": 300, "episode_000001": 400, "episode_000002": 399}[ref.id]
+            )
             assert sorted(whole[ref.id]) == sorted(p for p in ep.arrays if ep.arrays[p].compression is None)
             for p, arr in whole[ref.id].items():
                 np.testing.assert_array_equal(ep.read(p), arr)

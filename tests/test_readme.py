@@ -15,15 +15,19 @@ from democli.cli.app import app
 
 from conftest import ROOT
 
-CHAIN = [("validate", "00-sample", "01-validate", []),
-         ("clean", "01-validate", "02-clean", ["--repair", "quaternions,resample,retime"]),
-         ("dedup", "02-clean", "03-dedup", []), ("filter", "03-dedup", "04-filter", []),
-         ("split", "04-filter", "05-split", []), ("normalize", "05-split", "06-normalize", [])]
+CHAIN = [
+    ("validate", "00-sample", "01-validate", []),
+    ("clean", "01-validate", "02-clean", ["--repair", "quaternions,resample,retime"]),
+    ("dedup", "02-clean", "03-dedup", []),
+    ("filter", "03-dedup", "04-filter", []),
+    ("split", "04-filter", "05-split", []),
+    ("normalize", "05-split", "06-normalize", []),
+]
 
 
 def readme_commands() -> list[str]:
     text = (ROOT / "README.md").read_text(encoding="utf-8")
-    text = text[:text.index("<!-- reference:start -->")]
+    text = text[: text.index("<!-- reference:start -->")]
     lines = []
     for block in re.findall(r"^```[a-z]*\n(.*?)^```", text, re.S | re.M):
         for line in block.splitlines():
@@ -43,8 +47,20 @@ def site(tmp_path_factory):
     synthesize(root / "build" / "00-sample", episodes=24, seed=0, faults="realistic", workers=2)
     runner = CliRunner()
     for stage, src, dst, opts in CHAIN:
-        r = runner.invoke(app, [stage, str(root / "build" / src), "-o", str(root / "build" / dst), "-j", "2",
-                                *opts, "--report-file", str(root / "build" / f"{dst}.txt")])
+        r = runner.invoke(
+            app,
+            [
+                stage,
+                str(root / "build" / src),
+                "-o",
+                str(root / "build" / dst),
+                "-j",
+                "2",
+                *opts,
+                "--report-file",
+                str(root / "build" / f"{dst}.txt"),
+            ],
+        )
         assert r.exit_code == 0, (stage, r.output)
     (root / "data").symlink_to(root / "build" / "00-sample")
     return root

@@ -109,8 +109,9 @@ def test_coverage_cells_equal_a_hand_count(chain, built):
     got = {tuple(row["cell"][a] for a in c.coverage_axes): row["episodes"] for row in cov["cells"]}
     expected = {cell: counts.get(cell, 0) for cell in itertools.product(*(sorted(seen[a]) for a in c.coverage_axes))}
     assert got == expected
-    assert {tuple(u["cell"][a] for a in c.coverage_axes) for u in cov["under_filled"]} == \
-        {cell for cell, n in expected.items() if n < c.min_per_cell}
+    assert {tuple(u["cell"][a] for a in c.coverage_axes) for u in cov["under_filled"]} == {
+        cell for cell, n in expected.items() if n < c.min_per_cell
+    }
 
 
 def test_histograms_count_every_frame_and_call_out_clipping(chain, built):
@@ -127,8 +128,11 @@ def test_histograms_count_every_frame_and_call_out_clipping(chain, built):
     # the clipped episodes V103 found are the ones the histogram counts; the dimension is called
     # saturated only when over the contract's saturation_fraction of all its frames sit at a bound
     present = {e["id"] for e in manifest["episodes"]}
-    v103 = {f["episode"] for f in _read(chain / "v1" / "reports" / "validate.json")["findings"]
-            if f["code"] == "V103" and f["episode"] in present}
+    v103 = {
+        f["episode"]
+        for f in _read(chain / "v1" / "reports" / "validate.json")["findings"]
+        if f["code"] == "V103" and f["episode"] in present
+    }
     assert v103, "the fixture must keep clipped episodes"
     delta = doc["histograms"]["actions/delta_ee"]["dims"]
     assert 0 < max(d["saturated_episodes"] for d in delta) <= len(v103)
@@ -193,10 +197,25 @@ def test_page_renders_in_chromium(built, chain, tmp_path):
     from PIL import Image, ImageStat
 
     shot = tmp_path / "shot.png"
-    subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                    "--disable-component-update", "--disable-sync", "--no-first-run",
-                    f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={shot}", "--window-size=1280,2000",
-                    (chain / "report.html").as_uri()], check=True, capture_output=True, timeout=60)
+    subprocess.run(
+        [
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            f"--screenshot={shot}",
+            "--window-size=1280,2000",
+            (chain / "report.html").as_uri(),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
     with Image.open(shot) as im:
         assert im.size == (1280, 2000)
         stat = ImageStat.Stat(im.convert("L"))
@@ -215,8 +234,10 @@ def test_same_numbers_with_any_worker_count(chain, built):
 
 def test_dyadic_histograms_merge_exactly_in_any_order():
     rng = np.random.default_rng(3)
-    parts = [rng.normal(loc, scale, size=n) for loc, scale, n in
-             ((0, 1, 200), (5, 0.01, 50), (-3, 10, 300), (2.5, 0, 40), (0.1, 1e-6, 30))]
+    parts = [
+        rng.normal(loc, scale, size=n)
+        for loc, scale, n in ((0, 1, 200), (5, 0.01, 50), (-3, 10, 300), (2.5, 0, 40), (0.1, 1e-6, 30))
+    ]
     merged = []
     for order in (parts, parts[::-1]):
         h = acc.Histogram()
@@ -267,8 +288,21 @@ def test_cli_writes_html_and_json_and_refuses_to_overwrite(chain, built, tmp_pat
 
     runner = CliRunner()
     out = tmp_path / "r.html"
-    res = runner.invoke(app, ["report", str(chain / "v5"), "-o", str(out), "-j", "2",
-                              "--report-format", "json", "--report-file", str(tmp_path / "r.json")])
+    res = runner.invoke(
+        app,
+        [
+            "report",
+            str(chain / "v5"),
+            "-o",
+            str(out),
+            "-j",
+            "2",
+            "--report-format",
+            "json",
+            "--report-file",
+            str(tmp_path / "r.json"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert out.read_text(encoding="utf-8").startswith("<!DOCTYPE html>")
     doc = json.loads((tmp_path / "r.json").read_text(encoding="utf-8"))

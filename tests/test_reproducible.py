@@ -86,8 +86,11 @@ def test_make_reruns_validate_when_data_changes_even_if_older_than_the_build(tmp
 
     def synth(n: int) -> None:
         shutil.rmtree(data, ignore_errors=True)
-        subprocess.run([democli, "synth", str(data), "--episodes", str(n), "--seed", "1", "--faults", "none",
-                        "--workers", "1"], check=True, capture_output=True)
+        subprocess.run(
+            [democli, "synth", str(data), "--episodes", str(n), "--seed", "1", "--faults", "none", "--workers", "1"],
+            check=True,
+            capture_output=True,
+        )
         for path in [*data.rglob("*"), data]:
             os.utime(path, (1_500_000_000, 1_500_000_000))  # older than any build
 

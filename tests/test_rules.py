@@ -57,8 +57,9 @@ def test_rule_case(code, base, tmp_path):
     if hasattr(case, "FAULT"):
         episode.unlink()
         truth = write_one(folder, SEED, TARGET, case.FAULT)
-        expected = [{"code": truth["code"], "key": truth["key"], "frames": truth["frames"],
-                     "tolerance": truth["tolerance"]}]
+        expected = [
+            {"code": truth["code"], "key": truth["key"], "frames": truth["frames"], "tolerance": truth["tolerance"]}
+        ]
     else:
         expected = case.inject(folder, episode)
     run = RunOptions(workers=1, max_memory_mb=getattr(case, "MAX_MEMORY_MB", 4096), cache_dir=None)
@@ -70,16 +71,18 @@ def check_findings(code: str, report: dict, expected: list[dict], default_episod
     findings = list(report["findings"])
     for exp in expected:
         want_episode = exp.get("episode", default_episode)
-        match = [f for f in findings if f["code"] == exp["code"] and f["episode"] == want_episode
-                 and f["key"] == exp["key"]]
+        match = [
+            f for f in findings if f["code"] == exp["code"] and f["episode"] == want_episode and f["key"] == exp["key"]
+        ]
         assert match, f"{exp['code']} did not fire on {want_episode} {exp['key']}; found {findings}"
         got = match[0]
         if exp["frames"] is None:
             assert got["frames"] is None, got
         else:
             tol = exp.get("tolerance", 0)
-            assert got["frames"] is not None and all(abs(a - b) <= tol for a, b in zip(got["frames"], exp["frames"])), \
+            assert got["frames"] is not None and all(abs(a - b) <= tol for a, b in zip(got["frames"], exp["frames"])), (
                 f"frames {got['frames']} differ from the injected {exp['frames']} (tolerance {tol})"
+            )
         assert got["severity"] == REGISTRY[exp["code"]].severity
         findings.remove(got)
     assert findings == [], f"other findings fired besides {code}: {findings}"
@@ -88,22 +91,35 @@ def check_findings(code: str, report: dict, expected: list[dict], default_episod
 # Dataset rules fold each episode's partial into one as results stream in, in whatever order
 # the episodes finish: the findings must not depend on that order.
 DATASET_PARTIALS = {
-    "V201": [{"a": ([0.0, 1.0], [0.0, 2.0], 10), "b": ([1.0], [1.0], 10)},
-             {"a": ([0.0, 0.5], [0.0, 1.5], 5), "b": ([1.0, 2.0], [1.0, 2.0], 5)},  # b changes width
-             {"a": ([0.0, 3.0], [0.0, 3.0], 1)}],
-    "V202": [{"cam": ("d1", 10), "still": ("d2", 4), "moving": (None, 3)},
-             {"cam": ("d1", 5), "still": ("d2", 2), "moving": ("d3", 3)},
-             {"cam": ("d9", 5), "still": ("d2", 1)}],
-    "V203": [{"a": ([[0, 3], [1, 2]], [0, 3], 4), "b": ([[0, 1]], [0, 1], 2)},
-             {"a": ([[0, 3]], [1, 2], 4), "b": ([[0, 1]], [0, 1], 3)},   # b changes width
-             {"a": ([[0, 3], [1, 2]], [], 4)}],                          # 1, 2 equal but never vary
+    "V201": [
+        {"a": ([0.0, 1.0], [0.0, 2.0], 10), "b": ([1.0], [1.0], 10)},
+        {"a": ([0.0, 0.5], [0.0, 1.5], 5), "b": ([1.0, 2.0], [1.0, 2.0], 5)},  # b changes width
+        {"a": ([0.0, 3.0], [0.0, 3.0], 1)},
+    ],
+    "V202": [
+        {"cam": ("d1", 10), "still": ("d2", 4), "moving": (None, 3)},
+        {"cam": ("d1", 5), "still": ("d2", 2), "moving": ("d3", 3)},
+        {"cam": ("d9", 5), "still": ("d2", 1)},
+    ],
+    "V203": [
+        {"a": ([[0, 3], [1, 2]], [0, 3], 4), "b": ([[0, 1]], [0, 1], 2)},
+        {"a": ([[0, 3]], [1, 2], 4), "b": ([[0, 1]], [0, 1], 3)},  # b changes width
+        {"a": ([[0, 3], [1, 2]], [], 4)},
+    ],  # 1, 2 equal but never vary
     "T111": [(9.0, 10.0), (9.2, 10.0), (9.1, 10.0), (10.0, 10.0)],
 }
-DATASET_EXPECTED = {"V201": [("a", "dimension 0 of a is 0 in every frame of every episode (16 frames)")],
-                    "V202": [("still", "still shows the same frame in every frame of every episode (7 frames)")],
-                    "V203": [("a", "dimensions 0, 3 of a are exactly equal in every frame of every episode")],
-                    "T111": [("timestamps", "the data's median rate is 9.15 Hz over 4 episodes; the contract "
-                                            "(and a LeRobot dataset's info.json fps) declares 10 Hz")]}
+DATASET_EXPECTED = {
+    "V201": [("a", "dimension 0 of a is 0 in every frame of every episode (16 frames)")],
+    "V202": [("still", "still shows the same frame in every frame of every episode (7 frames)")],
+    "V203": [("a", "dimensions 0, 3 of a are exactly equal in every frame of every episode")],
+    "T111": [
+        (
+            "timestamps",
+            "the data's median rate is 9.15 Hz over 4 episodes; the contract "
+            "(and a LeRobot dataset's info.json fps) declares 10 Hz",
+        )
+    ],
+}
 
 
 @pytest.mark.parametrize("code", sorted(c for c, r in REGISTRY.items() if r.scope == "dataset"))

@@ -115,8 +115,9 @@ def test_appending_a_batch_keeps_every_old_assignment(raw, tmp_path):
 def test_refusals_have_exact_messages(v1, tmp_path):
     with pytest.raises(UsageError) as exc:
         split(v1, ratios="train=0.1,val=0.45,test=0.45", group_by="task_id", run=RUN)
-    assert exc.value.message == ("split 'train' would be empty: 1 group (task_id) cannot fill ratios "
-                                 "train 0.1, val 0.45, test 0.45")
+    assert exc.value.message == (
+        "split 'train' would be empty: 1 group (task_id) cannot fill ratios train 0.1, val 0.45, test 0.45"
+    )
     dup = tmp_path / "dup"
     shutil.copytree(v1, dup)
     manifest = json.loads((dup / "dataset.json").read_text())
@@ -125,8 +126,9 @@ def test_refusals_have_exact_messages(v1, tmp_path):
     with pytest.raises(UsageError) as exc:
         split(dup, run=RUN)
     assert exc.value.message == "episode id 'episode_000000' appears twice in the input"
-    r = CliRunner().invoke(app, ["split", str(v1), "--ratios", "train=0.1,val=0.45,test=0.45", "--group-by", "task_id",
-                                 "--workers", "0"])
+    r = CliRunner().invoke(
+        app, ["split", str(v1), "--ratios", "train=0.1,val=0.45,test=0.45", "--group-by", "task_id", "--workers", "0"]
+    )
     assert r.exit_code == 2
     assert r.output.startswith("Error: split 'train' would be empty: 1 group (task_id) cannot fill ratios")
     assert not (tmp_path / "out").exists()
@@ -145,8 +147,10 @@ def test_four_episodes_go_through_with_an_empty_test_split(tmp_path):
     assert result.splits["counts"] == {"train": 3, "val": 1, "test": 0}
     assert _q210(result.report) == [("Q210", "warning", "splits/test")]
     assert result.report["split"]["empty"] == ["test"]
-    assert "split 'test' is empty: 4 groups (session_id) cannot fill ratios train 0.8, val 0.1, test 0.1; left empty" == \
-        result.report["findings"][0]["message"]
+    assert (
+        "split 'test' is empty: 4 groups (session_id) cannot fill ratios train 0.8, val 0.1, test 0.1; left empty"
+        == result.report["findings"][0]["message"]
+    )
     assert json.loads((tmp_path / "v2" / "splits.json").read_text())["counts"]["test"] == 0
     r = CliRunner().invoke(app, ["split", str(tmp_path / "v1"), "-o", str(tmp_path / "v2b"), "--workers", "0"])
     assert r.exit_code == 0, r.output
@@ -167,8 +171,12 @@ def test_the_three_episode_real_sample_goes_through_split(tmp_path):
 
 def test_unknown_success_is_its_own_stratum_not_null():
     from democli.stages.split import Policy, build_groups
-    eps = [{"id": "a", "metadata": {"success": True}}, {"id": "b", "metadata": {}},
-           {"id": "c", "metadata": {"success": None}}, {"id": "d", "metadata": {"success": False}}]
+
+    eps = [
+        {"id": "a", "metadata": {"success": True}},
+        {"id": "b", "metadata": {}},
+        {"id": "c", "metadata": {"success": None}},
+        {"id": "d", "metadata": {"success": False}},
+    ]
     groups = build_groups(eps, Policy({"train": 1.0}, stratify_by=("success",)), {})
-    assert [g.stratum for g in groups] == ["success=true", "success=(unknown)", "success=(unknown)",
-                                           "success=false"]
+    assert [g.stratum for g in groups] == ["success=true", "success=(unknown)", "success=(unknown)", "success=false"]

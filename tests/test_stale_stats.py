@@ -44,6 +44,7 @@ def _f205(folder) -> list[dict]:
 def _float32_writer_stats(folder) -> dict:
     """Episode 0's statistics as a float32 writer taking sqrt(E[x²] - E[x]²) computes them."""
     import pyarrow.parquet as pq
+
     data = sorted((folder / "data").rglob("*.parquet"))[0]
     x = np.stack(pq.read_table(data).column(FEATURE).to_numpy(zero_copy_only=False)).astype(np.float32)
     mean = x.mean(axis=0, dtype=np.float32)
@@ -53,7 +54,7 @@ def _float32_writer_stats(folder) -> dict:
 
 def test_float32_noise_on_a_near_constant_dimension_is_not_stale(tmp_path):
     folder = _copy(tmp_path)
-    assert _f205(folder) == []          # the sample's own statistics pass as written
+    assert _f205(folder) == []  # the sample's own statistics pass as written
     written = _float32_writer_stats(folder)
     x = written.pop("x")
     # the near-constant joint (std 4.1e-4 at -1.59) comes out of such a writer at 1.5e-3
@@ -62,6 +63,7 @@ def test_float32_noise_on_a_near_constant_dimension_is_not_stale(tmp_path):
 
     def rewrite(s):
         s.update(written)
+
     _edit_stats(folder, rewrite)
     assert _f205(folder) == []
 
@@ -69,12 +71,13 @@ def test_float32_noise_on_a_near_constant_dimension_is_not_stale(tmp_path):
 def test_a_real_change_of_the_spread_is_still_stale(tmp_path):
     folder = _copy(tmp_path)
     stats = json.loads((folder / "meta" / "episodes_stats.jsonl").read_text().splitlines()[0])["stats"][FEATURE]
-    near = int(np.argmin(stats["std"][:5]))           # the near-constant joint: a tenth of its spread
+    near = int(np.argmin(stats["std"][:5]))  # the near-constant joint: a tenth of its spread
     spread = stats["max"][near] - stats["min"][near]
 
     def stale(s):
         s["mean"][near] += 0.5 * spread
-        s["std"][0] *= 1.05                           # a moving joint: 5% more spread
+        s["std"][0] *= 1.05  # a moving joint: 5% more spread
+
     _edit_stats(folder, stale)
     found = _f205(folder)
     assert [(f["episode"], f["key"]) for f in found] == [("episode_000000", FEATURE)]

@@ -37,7 +37,9 @@ def build(raw, tmp_path, monkeypatch):
         stamp.write_text("democli=0.1.0\n")
         os.utime(stamp, (1, 1))
     assert invoke("validate", raw, "-o", "build/01-validate", "-j", "0", "--report-file", "v.txt").exit_code == 0
-    assert invoke("clean", "build/01-validate", "-o", "build/02-clean", "-j", "0", "--report-file", "c.txt").exit_code == 0
+    assert (
+        invoke("clean", "build/01-validate", "-o", "build/02-clean", "-j", "0", "--report-file", "c.txt").exit_code == 0
+    )
     return tmp_path / "build"
 
 
@@ -58,16 +60,22 @@ def test_options_changed(build):
     assert invoke("status", "build").output == (
         UP + "build/02-clean     clean      stale\n"
         "    options changed: make would run it with [--drop-on warning democli=0.1.0] (.stamps/02-clean)\n"
-        "1 of 2 versions stale; make dataset would redo them, from build/02-clean\n")
+        "1 of 2 versions stale; make dataset would redo them, from build/02-clean\n"
+    )
 
 
 def test_input_changed(build, raw):
-    assert invoke("validate", raw, "-o", "build/01-validate", "-j", "0", "--force", "--select", "V",
-                  "--report-file", "v.txt").exit_code == 0
+    assert (
+        invoke(
+            "validate", raw, "-o", "build/01-validate", "-j", "0", "--force", "--select", "V", "--report-file", "v.txt"
+        ).exit_code
+        == 0
+    )
     assert invoke("status", "build").output == (
         UP + "build/02-clean     clean      stale\n"
         "    input changed: build/01-validate was rewritten after this version was made\n"
-        "1 of 2 versions stale; make dataset would redo them, from build/02-clean\n")
+        "1 of 2 versions stale; make dataset would redo them, from build/02-clean\n"
+    )
 
 
 def test_contract_changed(build, raw, tmp_path):
@@ -76,14 +84,29 @@ def test_contract_changed(build, raw, tmp_path):
     from democli.contract import load_contract
 
     old, new = load_contract(CONTRACT).sha256[:12], load_contract(changed).sha256[:12]
-    assert invoke("validate", raw, "-o", "build/01-validate", "-j", "0", "--force", "--contract", changed,
-                  "--report-file", "v.txt").exit_code == 0
+    assert (
+        invoke(
+            "validate",
+            raw,
+            "-o",
+            "build/01-validate",
+            "-j",
+            "0",
+            "--force",
+            "--contract",
+            changed,
+            "--report-file",
+            "v.txt",
+        ).exit_code
+        == 0
+    )
     assert invoke("status", "build").output == (
         UP + "build/02-clean     clean      stale\n"
         "    input changed: build/01-validate was rewritten after this version was made\n"
         f"    contract changed: build/01-validate has tabletop-pick-place 1.1.0 ({new}), this version "
         f"tabletop-pick-place 1.0.0 ({old})\n"
-        "1 of 2 versions stale; make dataset would redo them, from build/02-clean\n")
+        "1 of 2 versions stale; make dataset would redo them, from build/02-clean\n"
+    )
 
 
 def test_democli_version_changed(build, monkeypatch):
@@ -91,12 +114,14 @@ def test_democli_version_changed(build, monkeypatch):
 
     monkeypatch.setattr(democli.status, "__version__", "9.9.9")
     out = invoke("status", "build").output
-    assert out == ("build/01-validate  validate   stale\n"
-                   "    democli version changed: made by democli 0.1.0, this is 9.9.9\n"
-                   "build/02-clean     clean      stale\n"
-                   "    input stale: build/01-validate will be redone first\n"
-                   "    democli version changed: made by democli 0.1.0, this is 9.9.9\n"
-                   "2 of 2 versions stale; make dataset would redo them, from build/01-validate\n")
+    assert out == (
+        "build/01-validate  validate   stale\n"
+        "    democli version changed: made by democli 0.1.0, this is 9.9.9\n"
+        "build/02-clean     clean      stale\n"
+        "    input stale: build/01-validate will be redone first\n"
+        "    democli version changed: made by democli 0.1.0, this is 9.9.9\n"
+        "2 of 2 versions stale; make dataset would redo them, from build/01-validate\n"
+    )
 
 
 def test_a_stale_input_makes_its_children_stale(build):
@@ -110,5 +135,6 @@ def test_a_stale_input_makes_its_children_stale(build):
 def test_missing_build(tmp_path):
     r = invoke("status", tmp_path / "nope")
     assert r.exit_code == 2
-    assert r.output == (f"Error: {tmp_path / 'nope'}: no such build folder\n"
-                        "  make dataset writes one; democli status BUILD\n")
+    assert r.output == (
+        f"Error: {tmp_path / 'nope'}: no such build folder\n  make dataset writes one; democli status BUILD\n"
+    )

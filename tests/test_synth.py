@@ -23,7 +23,7 @@ HZ = CONTRACT["control_hz"]
 PERIOD = 1.0 / HZ
 MAX_GAP = CONTRACT["timestamps"]["max_gap_periods"] * PERIOD
 MAX_SKEW = CONTRACT["timestamps"]["max_sync_skew_ms"] / 1000.0
-EPISODES = len(FAULT_KINDS) + 2        # enough for `all` to place every kind once
+EPISODES = len(FAULT_KINDS) + 2  # enough for `all` to place every kind once
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +55,7 @@ def _rows(mask: np.ndarray) -> list[int]:
 
 
 # --- determinism and the folder ---------------------------------------------------------
+
 
 def test_same_seed_gives_same_bytes_whatever_the_worker_count(runs):
     one, two = runs
@@ -89,9 +90,21 @@ def test_all_injects_every_kind_once_with_its_code(runs):
         assert set(f) == {"episode", "kind", "code", "key", "frames", "tolerance"}
         assert f["code"] == FAULT_KINDS[f["kind"]]
         assert f["tolerance"] == (3 if f["kind"] in ("idle_pause", "jerk") else 0)
-        assert (f["frames"] is None) == (f["kind"] not in {
-            "nan", "out_of_range", "quaternion_scale", "quaternion_invalid", "not_increasing",
-            "gap", "capture_skew", "raw_gap", "idle_pause", "jerk"})
+        assert (f["frames"] is None) == (
+            f["kind"]
+            not in {
+                "nan",
+                "out_of_range",
+                "quaternion_scale",
+                "quaternion_invalid",
+                "not_increasing",
+                "gap",
+                "capture_skew",
+                "raw_gap",
+                "idle_pause",
+                "jerk",
+            }
+        )
 
 
 def test_existing_output_is_refused(tmp_path):
@@ -113,6 +126,7 @@ def test_bad_arguments_are_usage_errors(tmp_path):
 
 # --- the fault spec ---------------------------------------------------------------------
 
+
 def test_parse_faults_accepts_the_documented_forms():
     assert parse_faults("none") == {} and parse_faults("") == {}
     assert parse_faults("all") == {k: DEFAULT_RATE for k in FAULT_KINDS}
@@ -121,18 +135,21 @@ def test_parse_faults_accepts_the_documented_forms():
     assert parse_faults("nan=1") == {"nan": 1.0}
 
 
-@pytest.mark.parametrize("spec, message", [
-    ("banana", "unknown fault kind 'banana'"),
-    ("nan=x", "must be a number in \\(0, 1\\], got 'x'"),
-    ("nan=0", "got '0'"),
-    ("nan=-0.1", "got '-0.1'"),
-    ("nan=1.5", "got '1.5'"),
-    ("nan=", "got ''"),
-    ("nan=nan", "got 'nan'"),
-    ("nan=0.6,gap=0.6", "add up to 1.2"),
-    ("nan,nan", "given twice"),
-    ("all,nan", "cannot be combined"),
-])
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ("banana", "unknown fault kind 'banana'"),
+        ("nan=x", "must be a number in \\(0, 1\\], got 'x'"),
+        ("nan=0", "got '0'"),
+        ("nan=-0.1", "got '-0.1'"),
+        ("nan=1.5", "got '1.5'"),
+        ("nan=", "got ''"),
+        ("nan=nan", "got 'nan'"),
+        ("nan=0.6,gap=0.6", "add up to 1.2"),
+        ("nan,nan", "given twice"),
+        ("all,nan", "cannot be combined"),
+    ],
+)
 def test_parse_faults_rejects_with_a_clear_message(spec, message):
     with pytest.raises(UsageError, match=message):
         parse_faults(spec)
@@ -149,13 +166,14 @@ def test_assignment_follows_rates_and_the_seed():
     assert set(kinds) == {"nan", "gap"} and 60 < kinds.count("nan") < 140
     assert kinds == assign("nan=0.5,gap=0.5", {"nan": 0.5, "gap": 0.5}, 200, seed=1)
     assert assign("none", {}, 10, seed=1) == [None] * 10
-    few = assign("all", parse_faults("all"), 10, seed=1)          # too few: rates instead
+    few = assign("all", parse_faults("all"), 10, seed=1)  # too few: rates instead
     assert len(few) == 10 and set(few) - {None} <= set(FAULT_KINDS)
     many = assign("all", parse_faults("all"), 40, seed=1)
     assert sorted(k for k in many if k) == sorted(FAULT_KINDS)
 
 
 # --- clean episodes ---------------------------------------------------------------------
+
 
 def test_clean_episodes_match_the_contract(clean):
     for ep in clean:
@@ -182,7 +200,7 @@ def test_clean_clock_is_jittered_10hz_on_an_epoch_scale(clean):
         assert (np.diff(t) > 0).all()
         nominal = ep.t0 + np.arange(len(t)) / HZ
         assert np.abs(t - nominal).max() <= 0.002 + 1e-6
-        assert np.abs(t - nominal).max() > 0.001            # it really is jittered
+        assert np.abs(t - nominal).max() > 0.001  # it really is jittered
         assert 6.0 <= t[-1] - t[0] <= 15.0
         for key in ("image_wrist", "image_external"):
             skew = ep.observation_timestamps[key] - t
@@ -242,10 +260,11 @@ def test_images_show_the_scene_and_change_over_the_episode(clean):
         frames = ep.observations[key]
         assert frames.std() > 5.0
         assert np.abs(frames[0].astype(int) - frames[-1].astype(int)).mean() > 1.0
-        assert np.abs(frames[1].astype(int) - frames[2].astype(int)).max() > 0   # sensor noise
+        assert np.abs(frames[1].astype(int) - frames[2].astype(int)).max() > 0  # sensor noise
 
 
 # --- faults in the written files --------------------------------------------------------
+
 
 def test_every_fault_is_where_the_ground_truth_says(runs):
     result = runs[0]
@@ -310,7 +329,7 @@ def _check_fault(path: Path, rec: dict) -> None:
             assert dt.max() < MAX_GAP and dt.min() > 0
             expected = round((t[-1] - t[0]) * HZ) + 1
             assert (expected - len(t)) / expected > 0.05
-            assert ((dt > 1.5 * PERIOD) & (dt[np.r_[1:len(dt), 0]] > 1.5 * PERIOD)).sum() == 0
+            assert ((dt > 1.5 * PERIOD) & (dt[np.r_[1 : len(dt), 0]] > 1.5 * PERIOD)).sum() == 0
         elif kind == "duration":
             assert len(t) == 15 and t[-1] - t[0] < CONTRACT["duration_s"]["min"]
             stamps = f["raw/wrist_force/timestamps"][()]
@@ -324,9 +343,9 @@ def _check_fault(path: Path, rec: dict) -> None:
         elif kind == "idle_pause":
             a, b = frames
             assert b - a + 1 == 40
-            assert not act["delta_ee"][a:b + 1].any()
-            assert np.ptp(obs["ee_pose"][a:b + 1, :3], axis=0).max() < 0.002
-            assert len(np.unique(act["gripper"][a:b + 1])) == 1
+            assert not act["delta_ee"][a : b + 1].any()
+            assert np.ptp(obs["ee_pose"][a : b + 1, :3], axis=0).max() < 0.002
+            assert len(np.unique(act["gripper"][a : b + 1])) == 1
             assert np.abs(act["delta_ee"][a - 3]).max() > 0 and np.abs(act["delta_ee"][b + 2]).max() > 0
         elif kind == "control_rate":
             assert abs(np.median(dt) - 1 / 30) < 0.001 and dt.min() > 0
@@ -346,13 +365,16 @@ def _check_fault(path: Path, rec: dict) -> None:
 
 # --- the writer -------------------------------------------------------------------------
 
+
 def _arrays(frames: int = 20):
     rng = np.random.default_rng(0)
     return dict(
         timestamps=1.7e9 + np.arange(frames) * 0.1,
-        observations={"image": rng.integers(0, 255, (frames, 16, 16, 3), dtype=np.uint8),
-                      "depth": rng.random((frames, 16, 16), dtype=np.float32),
-                      "state": rng.random((frames, 7), dtype=np.float32)},
+        observations={
+            "image": rng.integers(0, 255, (frames, 16, 16, 3), dtype=np.uint8),
+            "depth": rng.random((frames, 16, 16), dtype=np.float32),
+            "state": rng.random((frames, 7), dtype=np.float32),
+        },
         actions={"a": rng.random((frames, 2), dtype=np.float32)},
     )
 
@@ -360,18 +382,27 @@ def _arrays(frames: int = 20):
 def test_writer_layout_storage_and_metadata(tmp_path):
     path = tmp_path / "ep.h5"
     data = _arrays()
-    write_episode(path, **data, metadata={"b": 1, "a": "é"},
-                  observation_timestamps={"image": data["timestamps"] + 0.005},
-                  raw={"force": (np.zeros((50, 6), np.float32), 1.7e9 + np.arange(50) * 0.01)},
-                  compression_level=6)
+    write_episode(
+        path,
+        **data,
+        metadata={"b": 1, "a": "é"},
+        observation_timestamps={"image": data["timestamps"] + 0.005},
+        raw={"force": (np.zeros((50, 6), np.float32), 1.7e9 + np.arange(50) * 0.01)},
+        compression_level=6,
+    )
     with h5py.File(path, "r") as f:
         assert f["timestamps"].dtype == np.float64
         for key in ("image", "depth"):
             d = f["observations"][key]
             assert d.chunks == (1, *d.shape[1:]) and d.compression == "gzip"
             assert d.compression_opts == 6 and d.shuffle
-        for name in ("observations/state", "actions/a", "observation_timestamps/image",
-                     "raw/force/data", "raw/force/timestamps"):
+        for name in (
+            "observations/state",
+            "actions/a",
+            "observation_timestamps/image",
+            "raw/force/data",
+            "raw/force/timestamps",
+        ):
             assert f[name].chunks is None and f[name].compression is None, name
         assert f.attrs["metadata"] == '{"a": "\\u00e9", "b": 1}'
         assert h5py.check_string_dtype(f.attrs.get_id("metadata").dtype).encoding == "utf-8"

@@ -25,8 +25,13 @@ def run_opts(**kw) -> RunOptions:
 
 def test_clean_sample_has_no_findings(clean_sample):
     report = validate(clean_sample, run=run_opts()).report
-    assert report["episodes"] == {"checked": 50, "with_errors": 0, "with_warnings": 0,
-                                  "dataset_errors": 0, "dataset_warnings": 0}
+    assert report["episodes"] == {
+        "checked": 50,
+        "with_errors": 0,
+        "with_warnings": 0,
+        "dataset_errors": 0,
+        "dataset_warnings": 0,
+    }
     assert report["findings"] == []
 
 
@@ -57,9 +62,11 @@ def test_version_bytes_identical_across_runs_and_worker_counts(tmp_path, faulty_
         assert all((o / name).read_bytes() == first for o in outs[1:]), name
     manifest = json.loads((outs[0] / "dataset.json").read_text())
     assert manifest["format"] == 1 and manifest["parent"] is None
-    assert manifest["stage"] == {"command": "validate", "democli": "0.1.0",
-                                 "options": {"deep": False, "ignore": [], "input_format": "canonical",
-                                             "select": []}}
+    assert manifest["stage"] == {
+        "command": "validate",
+        "democli": "0.1.0",
+        "options": {"deep": False, "ignore": [], "input_format": "canonical", "select": []},
+    }
     assert [e["id"] for e in manifest["episodes"]] == sorted(e["id"] for e in manifest["episodes"])
     assert set(manifest["sidecars"]) == {"contract.yaml", "reports/validate.json"}
     text = (outs[0] / "dataset.json").read_text() + (outs[0] / "reports/validate.json").read_text()
@@ -144,8 +151,9 @@ def test_sigkill_during_validate_leaves_no_out_and_input_untouched(tmp_path, cle
     before = snapshot(data)
     out = tmp_path / "v1"
     env = {**os.environ, "PYTHONPATH": f"{ROOT / 'src'}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-    proc = subprocess.Popen([sys.executable, "-c", SIGKILL_SCRIPT, str(data), str(out)],
-                            stdout=subprocess.PIPE, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SIGKILL_SCRIPT, str(data), str(out)], stdout=subprocess.PIPE, env=env
+    )
     assert proc.stdout.readline().strip() == b"COMMITTING"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
@@ -160,9 +168,24 @@ def test_sigkill_during_validate_leaves_no_out_and_input_untouched(tmp_path, cle
 def test_sigkill_mid_map_leaves_no_worker(tmp_path, clean_sample):
     psutil = pytest.importorskip("psutil")
     env = {**os.environ, "PYTHONPATH": f"{ROOT / 'src'}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-    proc = subprocess.Popen([sys.executable, "-m", "democli", "validate", str(clean_sample), "-o",
-                             str(tmp_path / "v1"), "--workers", "2", "--no-cache", "--deep"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "democli",
+            "validate",
+            str(clean_sample),
+            "-o",
+            str(tmp_path / "v1"),
+            "--workers",
+            "2",
+            "--no-cache",
+            "--deep",
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 20
     children = []
     while time.time() < deadline and len(children) < 2:
@@ -183,8 +206,11 @@ def test_a_different_contract_needs_new_contract(tmp_path, clean_sample):
     validate(clean_sample, out=v1, run=run_opts())
     other = tmp_path / "other.yaml"
     other.write_text((clean_sample / "contract.yaml").read_text().replace("max_jerk: 50.0", "max_jerk: 40.0"))
-    with pytest.raises(UsageError, match="differs from the contract recorded in .*v1 "
-                                         r"\(tabletop-pick-place 1.0.0\)"):
+    with pytest.raises(
+        UsageError,
+        match="differs from the contract recorded in .*v1 "
+        r"\(tabletop-pick-place 1.0.0\)",
+    ):
         validate(v1, contract=other, run=run_opts())
     assert validate(v1, contract=other, new_contract=True, run=run_opts()).report["findings"] == []
 
@@ -197,7 +223,7 @@ def test_against_reports_copies_of_existing_episodes(tmp_path, clean_sample):
     for index in (70, 71, 72):
         write_one(batch, 5, index)
     shutil.copy(clean_sample / "episode_000009.h5", batch / "episode_000090.h5")
-    report = validate(batch, against=version, run=run_opts()).report   # no contract.yaml in the batch
+    report = validate(batch, against=version, run=run_opts()).report  # no contract.yaml in the batch
     assert [(f["code"], f["episode"]) for f in report["findings"]] == [("Q304", "episode_000090")]
     assert "episode_000009" in report["findings"][0]["message"]
 

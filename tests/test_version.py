@@ -20,8 +20,18 @@ import xxhash
 from democli import version
 from democli.errors import InputError, LockedError, OutputExistsError, WriteError
 from democli.version import (
-    FORMAT_VERSION, MANIFEST, VersionWriter, bring_in, build_manifest, canonical_json,
-    file_hash, is_version, read_manifest, safe_relpath, sha256_file, tmp_write,
+    FORMAT_VERSION,
+    MANIFEST,
+    VersionWriter,
+    bring_in,
+    build_manifest,
+    canonical_json,
+    file_hash,
+    is_version,
+    read_manifest,
+    safe_relpath,
+    sha256_file,
+    tmp_write,
 )
 
 FORK = mp.get_context("fork")
@@ -30,8 +40,9 @@ STAGE = {"command": "validate", "options": {"fail_on": "error"}, "democli": "0.1
 
 
 def manifest(episodes=(), parent=None):
-    return build_manifest(name="demo", contract=CONTRACT, parent=parent, stage=STAGE,
-                          sidecars={}, episodes=list(episodes))
+    return build_manifest(
+        name="demo", contract=CONTRACT, parent=parent, stage=STAGE, sidecars={}, episodes=list(episodes)
+    )
 
 
 def dead_pid() -> int:
@@ -53,19 +64,19 @@ def write_simple(out: Path, payload: dict | None = None, **kw) -> VersionWriter:
 
 # -- canonical JSON, paths, hashes --------------------------------------------------------
 
+
 def test_canonical_json_is_deterministic():
     a = {"b": 1, "a": {"z": [1.0, 0.1, 1e-300], "y": "é日本"}}
     b = {"a": {"y": "é日本", "z": [1.0, 0.1, 1e-300]}, "b": 1}
     assert canonical_json(a) == canonical_json(b)
     assert canonical_json(a) == (
-        '{\n  "a": {\n    "y": "é日本",\n    "z": [\n      1.0,\n      0.1,\n      1e-300\n'
-        '    ]\n  },\n  "b": 1\n}\n').encode("utf-8")
+        '{\n  "a": {\n    "y": "é日本",\n    "z": [\n      1.0,\n      0.1,\n      1e-300\n    ]\n  },\n  "b": 1\n}\n'
+    ).encode("utf-8")
     with pytest.raises(ValueError):
         canonical_json({"x": float("nan")})
 
 
-@pytest.mark.parametrize("bad", ["../x", "/abs", "a/../b", "a\x00b", "a\\b", "", "a//b", "a/",
-                                 "./a", ".."])
+@pytest.mark.parametrize("bad", ["../x", "/abs", "a/../b", "a\x00b", "a\\b", "", "a//b", "a/", "./a", ".."])
 def test_safe_relpath_rejects(bad):
     with pytest.raises(InputError):
         safe_relpath(bad)
@@ -93,6 +104,7 @@ def test_tmp_write_replaces_atomically_and_leaves_no_temp(tmp_path):
 
 
 # -- bring_in -------------------------------------------------------------------------------
+
 
 def test_bring_in_links_on_one_filesystem_without_copying(tmp_path):
     src = tmp_path / "v1" / "episodes" / "ep.h5"
@@ -148,18 +160,27 @@ def test_bring_in_never_falls_back_on_a_real_failure(tmp_path, monkeypatch):
 
 # -- manifest -------------------------------------------------------------------------------
 
+
 def test_build_manifest_sorts_episodes_and_refuses_duplicate_ids():
-    eps = [{"id": "b", "source": {"path": "episodes/b.h5", "locator": None}, "hash": "h2",
-            "frames": 5, "bytes": 10},
-           {"id": "a", "source": {"path": "sources/robomimic.hdf5", "locator": "demo_7"},
-            "hash": "h1", "frames": 3, "bytes": 6}]
+    eps = [
+        {"id": "b", "source": {"path": "episodes/b.h5", "locator": None}, "hash": "h2", "frames": 5, "bytes": 10},
+        {
+            "id": "a",
+            "source": {"path": "sources/robomimic.hdf5", "locator": "demo_7"},
+            "hash": "h1",
+            "frames": 3,
+            "bytes": 6,
+        },
+    ]
     assert [e["id"] for e in manifest(eps)["episodes"]] == ["a", "b"]
     with pytest.raises(InputError, match="'b'"):
         manifest(eps + [dict(eps[0])])
     with pytest.raises(InputError):
         manifest([{**eps[0], "source": {"path": "../v1/episodes/b.h5", "locator": None}}])
     assert manifest(parent={"path": "../v3-dedup", "sha256": "c" * 64})["parent"] == {
-        "path": "../v3-dedup", "sha256": "c" * 64}
+        "path": "../v3-dedup",
+        "sha256": "c" * 64,
+    }
     with pytest.raises(InputError):
         manifest(parent={"path": "/data/v3", "sha256": "c" * 64})
 
@@ -176,8 +197,7 @@ def test_read_manifest_refuses_what_it_cannot_trust(tmp_path):
     (v / MANIFEST).write_bytes(canonical_json({**manifest(), "format": FORMAT_VERSION + 1}))
     with pytest.raises(InputError, match="format 2 is not supported"):
         read_manifest(v)
-    evil = {"id": "x", "source": {"path": "../../etc/passwd", "locator": None}, "hash": "h",
-            "frames": 1, "bytes": 1}
+    evil = {"id": "x", "source": {"path": "../../etc/passwd", "locator": None}, "hash": "h", "frames": 1, "bytes": 1}
     (v / MANIFEST).write_bytes(canonical_json({**manifest(), "episodes": [evil]}))
     with pytest.raises(InputError, match="unsafe path"):
         read_manifest(v)
@@ -185,6 +205,7 @@ def test_read_manifest_refuses_what_it_cannot_trust(tmp_path):
 
 
 # -- VersionWriter --------------------------------------------------------------------------
+
 
 def test_commit_writes_the_exact_manifest_with_sidecar_hashes(tmp_path):
     raw = tmp_path / "raw"
@@ -205,8 +226,15 @@ def test_commit_writes_the_exact_manifest_with_sidecar_hashes(tmp_path):
             for name in ("ep_b", "ep_a"):
                 rel = f"episodes/{name}.h5"
                 assert w.add_episode_file(raw / f"{name}.h5", rel) in ("reflink", "hardlink")
-                eps.append({"id": name, "source": {"path": rel, "locator": None},
-                            "hash": file_hash(raw / f"{name}.h5"), "frames": 10, "bytes": 400})
+                eps.append(
+                    {
+                        "id": name,
+                        "source": {"path": rel, "locator": None},
+                        "hash": file_hash(raw / f"{name}.h5"),
+                        "frames": 10,
+                        "bytes": 400,
+                    }
+                )
             w.commit(manifest(eps))
         return w
 
@@ -214,7 +242,11 @@ def test_commit_writes_the_exact_manifest_with_sidecar_hashes(tmp_path):
     write(out)
     sha = lambda b: hashlib.sha256(b).hexdigest()  # noqa: E731
     expected = {
-        "format": 1, "name": "demo", "contract": CONTRACT, "parent": None, "stage": STAGE,
+        "format": 1,
+        "name": "demo",
+        "contract": CONTRACT,
+        "parent": None,
+        "stage": STAGE,
         "sidecars": {
             "annotations/ep_a.json": sha(b'{"success": true}\n'),
             "contract.yaml": sha(contract_bytes),
@@ -223,9 +255,15 @@ def test_commit_writes_the_exact_manifest_with_sidecar_hashes(tmp_path):
             "stats.json": sha(b"[]\n"),
         },
         "episodes": [
-            {"id": n, "source": {"path": f"episodes/{n}.h5", "locator": None},
-             "hash": "xxh3_128:" + xxhash.xxh3_128_hexdigest(n.encode() * 100),
-             "frames": 10, "bytes": 400} for n in ("ep_a", "ep_b")],
+            {
+                "id": n,
+                "source": {"path": f"episodes/{n}.h5", "locator": None},
+                "hash": "xxh3_128:" + xxhash.xxh3_128_hexdigest(n.encode() * 100),
+                "frames": 10,
+                "bytes": 400,
+            }
+            for n in ("ep_a", "ep_b")
+        ],
     }
     expected["digest"] = "sha256:" + sha(canonical_json(expected))
     assert json.loads((out / MANIFEST).read_bytes()) == expected
@@ -303,6 +341,7 @@ def test_episode_files_go_under_episodes_or_sources(tmp_path):
 
 # -- locks ----------------------------------------------------------------------------------
 
+
 def test_a_live_lock_refuses_a_second_writer(tmp_path):
     out = tmp_path / "v4"
     sleeper = subprocess.Popen(["sleep", "30"])
@@ -312,10 +351,8 @@ def test_a_live_lock_refuses_a_second_writer(tmp_path):
         lock.write_text(json.dumps({"pid": sleeper.pid, "host": host}))
         with pytest.raises(LockedError) as e:
             write_simple(out)
-        assert e.value.message == (
-            f"{out} is being written by another democli run (pid {sleeper.pid} on {host})")
-        assert e.value.hint == ("wait for it to finish, or remove the lock file if that "
-                                "process is gone")
+        assert e.value.message == (f"{out} is being written by another democli run (pid {sleeper.pid} on {host})")
+        assert e.value.hint == ("wait for it to finish, or remove the lock file if that process is gone")
         assert json.loads(lock.read_text())["pid"] == sleeper.pid  # not taken over
         assert not out.exists() and leftovers(tmp_path, "v4") == [".v4.lock"]
     finally:
@@ -402,8 +439,7 @@ def test_concurrent_writers_exactly_one_wins(tmp_path, n):
     for round_ in range(3):
         out = tmp_path / f"v{round_}"
         barrier, losers, results = FORK.Barrier(n), FORK.Value("i", 0), FORK.Queue()
-        procs = [FORK.Process(target=_race, args=(out, n, barrier, losers, results))
-                 for _ in range(n)]
+        procs = [FORK.Process(target=_race, args=(out, n, barrier, losers, results)) for _ in range(n)]
         for p in procs:
             p.start()
         got = [results.get(timeout=30) for _ in procs]
@@ -474,6 +510,7 @@ def test_a_forked_worker_does_not_keep_a_killed_writers_lock(tmp_path):
 
 # -- write failures -------------------------------------------------------------------------
 
+
 def test_an_injected_disk_full_names_the_path_and_leaves_nothing(tmp_path, monkeypatch):
     def full(path, data):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
@@ -500,8 +537,7 @@ def test_a_disk_full_from_an_external_writer_is_reported_too(tmp_path):
 def tiny_tmpfs(tmp_path):
     mnt = tmp_path / "mnt"
     mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
-                       capture_output=True, text=True)
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or 'not root'})")
     yield mnt

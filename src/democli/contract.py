@@ -30,12 +30,20 @@ SEVERITIES = ("error", "warning", "info", "off")
 NORMALIZE_POLICIES = ("mean_std", "min_max", "quantile", "none")
 CODE_RE = re.compile(r"^[FSVTMQCP][0-9]{3}$")
 # quality.cameras: the camera rules' thresholds (checks/cameras.py documents each), with their defaults
-CAMERA_DEFAULTS = {"video_tolerance_s": 1e-4, "max_frozen_s": 1.0, "frozen_diff": 1.0,
-                   "black_luma": 16.0, "blank_spread": 2.0, "saturated_luma": 245.0}
+CAMERA_DEFAULTS = {
+    "video_tolerance_s": 1e-4,
+    "max_frozen_s": 1.0,
+    "frozen_diff": 1.0,
+    "black_luma": 16.0,
+    "blank_spread": 2.0,
+    "saturated_luma": 245.0,
+}
 KEY_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
 SLICE_RE = re.compile(r"^(?P<key>[A-Za-z_][A-Za-z0-9_.\-]*)(\[(?P<a>\d+):(?P<b>\d+)\])?$")
-NAME_HELP = ("a contract name starts with a letter or '_' and holds letters, digits, '_', '.', '-' only "
-             "(e.g. dataset-2024-05-01)")
+NAME_HELP = (
+    "a contract name starts with a letter or '_' and holds letters, digits, '_', '.', '-' only "
+    "(e.g. dataset-2024-05-01)"
+)
 VERSION_RE = re.compile(r"^\d+\.\d+\.\d+([.\-+][0-9A-Za-z.\-]+)?$")
 
 
@@ -54,7 +62,7 @@ class KeySpec:
     dtype: str
     units: str | None = None
     frame: str | None = None
-    range: tuple[float, float] | None = None   # the envelope [low, high] over every dimension
+    range: tuple[float, float] | None = None  # the envelope [low, high] over every dimension
     camera: str | None = None
     quaternion: Quaternion | None = None
     kind: str = "continuous"
@@ -106,16 +114,15 @@ SUBTASKS = ("reach", "grasp", "transport", "place")
 class SuccessCriterion:
     """What ``annotate auto`` proposes as success, from the data alone (docs/annotations.md)."""
 
-    gripper: str | None = None            # binary action key, 1 open (None: the only binary action)
-    open_at_end: bool = True              # released in the last frame, after closing at least once
+    gripper: str | None = None  # binary action key, 1 open (None: the only binary action)
+    open_at_end: bool = True  # released in the last frame, after closing at least once
     region: tuple[PositionRef, tuple[float, ...], tuple[float, ...]] | None = None  # last position in a box
-    load: tuple[str, int, float] | None = None   # (raw stream, axis, min change) held through transport
+    load: tuple[str, int, float] | None = None  # (raw stream, axis, min change) held through transport
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"gripper": self.gripper, "open_at_end": self.open_at_end}
         if self.region is not None:
-            d["region"] = {"position": str(self.region[0]), "min": list(self.region[1]),
-                           "max": list(self.region[2])}
+            d["region"] = {"position": str(self.region[0]), "min": list(self.region[1]), "max": list(self.region[2])}
         if self.load is not None:
             d["load"] = {"stream": self.load[0], "axis": self.load[1], "min": self.load[2]}
         return d
@@ -129,9 +136,12 @@ class AnnotationSpec:
     success: SuccessCriterion = field(default_factory=SuccessCriterion)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"min_agreement": self.min_agreement,
-                "boundary_tolerance_frames": self.boundary_tolerance_frames,
-                "subtasks": list(self.subtasks), "success": self.success.to_dict()}
+        return {
+            "min_agreement": self.min_agreement,
+            "boundary_tolerance_frames": self.boundary_tolerance_frames,
+            "subtasks": list(self.subtasks),
+            "success": self.success.to_dict(),
+        }
 
 
 @dataclass(frozen=True)
@@ -182,6 +192,7 @@ class Contract:
 
     def to_dict(self) -> dict[str, Any]:
         """The normalised form: every field with defaults applied, in the reference order."""
+
         def key_dict(spec: KeySpec) -> dict[str, Any]:
             d: dict[str, Any] = {"shape": list(spec.shape), "dtype": spec.dtype}
             for name in ("units", "frame", "camera", "source", "description"):
@@ -193,8 +204,10 @@ class Contract:
             elif spec.range is not None:
                 d["range"] = list(spec.range)
             if spec.quaternion is not None:
-                d["quaternion"] = {"slice": [spec.quaternion.start, spec.quaternion.stop],
-                                   "order": spec.quaternion.order}
+                d["quaternion"] = {
+                    "slice": [spec.quaternion.start, spec.quaternion.stop],
+                    "order": spec.quaternion.order,
+                }
             if not spec.is_image:
                 d["kind"] = spec.kind
             if spec.action_type is not None:
@@ -209,21 +222,25 @@ class Contract:
             "robot": dict(self.robot),
             "control_hz": self.control_hz,
             "duration_s": {"min": self.duration_min, "max": self.duration_max},
-            "timestamps": {"max_gap_periods": self.max_gap_periods,
-                           "max_sync_skew_ms": self.max_sync_skew_ms},
+            "timestamps": {"max_gap_periods": self.max_gap_periods, "max_sync_skew_ms": self.max_sync_skew_ms},
             "cameras": {k: dict(v) for k, v in self.cameras.items()},
             "observations": {k: key_dict(v) for k, v in self.observations.items()},
             "actions": {k: key_dict(v) for k, v in self.actions.items()},
-            "metadata": {"required": list(self.metadata_required),
-                         "allowed": {k: list(v) for k, v in self.metadata_allowed.items()},
-                         "language": self.metadata_language},
-            "quality": {"position": [str(p) for p in self.positions],
-                        "max_pause_s": self.max_pause_s, "max_jerk": self.max_jerk,
-                        "max_frame_drop": self.max_frame_drop,
-                        "saturation_fraction": self.saturation_fraction,
-                        "min_operator_success": self.min_operator_success,
-                        "max_duration_variance": self.max_duration_variance,
-                        **({"cameras": dict(self.camera_quality)} if self.camera_quality else {})},
+            "metadata": {
+                "required": list(self.metadata_required),
+                "allowed": {k: list(v) for k, v in self.metadata_allowed.items()},
+                "language": self.metadata_language,
+            },
+            "quality": {
+                "position": [str(p) for p in self.positions],
+                "max_pause_s": self.max_pause_s,
+                "max_jerk": self.max_jerk,
+                "max_frame_drop": self.max_frame_drop,
+                "saturation_fraction": self.saturation_fraction,
+                "min_operator_success": self.min_operator_success,
+                "max_duration_variance": self.max_duration_variance,
+                **({"cameras": dict(self.camera_quality)} if self.camera_quality else {}),
+            },
             "coverage": {"axes": list(self.coverage_axes), "min_per_cell": self.min_per_cell},
             "split": self.split,
             "normalize": {"default": self.normalize_default, "keys": dict(self.normalize_keys)},
@@ -247,8 +264,7 @@ class Contract:
         return {"name": self.name, "version": self.version, "sha256": self.sha256}
 
     def dump_yaml(self) -> str:
-        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None,
-                              allow_unicode=True, width=100)
+        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None, allow_unicode=True, width=100)
 
 
 # --------------------------------------------------------------------------- loading
@@ -270,8 +286,11 @@ class _Nodes:
     def value(self, node: yaml.Node, dotted: str) -> Any:
         self.visited += 1
         if self.visited > MAX_NODES:
-            raise self.fail(f"more than {MAX_NODES} values after expanding aliases; "
-                            "a contract is a short file (alias bomb?)", node, None)
+            raise self.fail(
+                f"more than {MAX_NODES} values after expanding aliases; a contract is a short file (alias bomb?)",
+                node,
+                None,
+            )
         self.lines.setdefault(dotted, node.start_mark.line + 1)
         if isinstance(node, yaml.MappingNode):
             out: dict[str, Any] = {}
@@ -298,8 +317,9 @@ class _Nodes:
             problem = getattr(exc, "problem", None) or str(exc)
             raise self.fail(f"cannot read this value: {problem}", node, dotted) from None
         except ValueError:  # Python refuses int() of over 4300 digits: no contract value is that long
-            raise self.fail(f"a number of {len(str(node.value))} digits; a contract's numbers are short",
-                            node, dotted) from None
+            raise self.fail(
+                f"a number of {len(str(node.value))} digits; a contract's numbers are short", node, dotted
+            ) from None
 
 
 class _Schema:
@@ -315,8 +335,9 @@ class _Schema:
             line = self.nodes.lines.get(dotted.rsplit(".", 1)[0])
         return ContractError(message, path=self.nodes.path, line=line, field=dotted)
 
-    def mapping(self, value: Any, dotted: str, allowed: tuple[str, ...] | None,
-                required: tuple[str, ...] = ()) -> dict[str, Any]:
+    def mapping(
+        self, value: Any, dotted: str, allowed: tuple[str, ...] | None, required: tuple[str, ...] = ()
+    ) -> dict[str, Any]:
         if value is None:
             value = {}
         if not isinstance(value, dict):
@@ -329,13 +350,24 @@ class _Schema:
         for key in required:
             if key not in value:
                 where = f"{dotted}.{key}" if dotted else key
-                raise ContractError("required field is missing", path=self.nodes.path,
-                                    line=self.nodes.lines.get(dotted, 1) if dotted else None,
-                                    field=where)
+                raise ContractError(
+                    "required field is missing",
+                    path=self.nodes.path,
+                    line=self.nodes.lines.get(dotted, 1) if dotted else None,
+                    field=where,
+                )
         return value
 
-    def number(self, value: Any, dotted: str, *, positive: bool = False, minimum: float | None = None,
-               maximum: float | None = None, optional: bool = False) -> float | None:
+    def number(
+        self,
+        value: Any,
+        dotted: str,
+        *,
+        positive: bool = False,
+        minimum: float | None = None,
+        maximum: float | None = None,
+        optional: bool = False,
+    ) -> float | None:
         if value is None and optional:
             return None
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -355,8 +387,15 @@ class _Schema:
             raise self.fail(f"must be at least {minimum}, got {value}", dotted)
         return value
 
-    def string(self, value: Any, dotted: str, *, choices: tuple[str, ...] | None = None,
-               optional: bool = False, pattern: re.Pattern | None = None) -> str | None:
+    def string(
+        self,
+        value: Any,
+        dotted: str,
+        *,
+        choices: tuple[str, ...] | None = None,
+        optional: bool = False,
+        pattern: re.Pattern | None = None,
+    ) -> str | None:
         if value is None and optional:
             return None
         if isinstance(value, (int, float)) and not isinstance(value, bool) and choices is None and pattern is None:
@@ -380,12 +419,25 @@ class _Schema:
         dotted = f"{group}.{name}"
         if not KEY_RE.match(name):
             raise self.fail("key names may hold letters, digits, '_', '.', '-' only", dotted)
-        allowed = ("shape", "dtype", "units", "frame", "range", "camera", "quaternion", "kind",
-                   "action_type", "source", "names", "description")
+        allowed = (
+            "shape",
+            "dtype",
+            "units",
+            "frame",
+            "range",
+            "camera",
+            "quaternion",
+            "kind",
+            "action_type",
+            "source",
+            "names",
+            "description",
+        )
         v = self.mapping(value, dotted, allowed, required=("shape", "dtype"))
         shape = v["shape"]
-        if not isinstance(shape, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0
-                                                  for s in shape):
+        if not isinstance(shape, list) or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in shape
+        ):
             raise self.fail("shape must be a list of positive whole numbers (per frame)", f"{dotted}.shape")
         dtype = self.string(v["dtype"], f"{dotted}.dtype", choices=DTYPES)
         rng, ranges = self._range(v.get("range"), f"{dotted}.range", shape)
@@ -393,28 +445,42 @@ class _Schema:
         if v.get("quaternion") is not None:
             q = self.mapping(v["quaternion"], f"{dotted}.quaternion", ("slice", "order"), required=("slice",))
             s = q["slice"]
-            if (not isinstance(s, list) or len(s) != 2 or not all(isinstance(x, int) for x in s)
-                    or s[1] - s[0] != 4 or s[0] < 0 or s[1] > shape[-1]):
-                raise self.fail(f"quaternion slice must be [a, a+4] inside the last dimension ({shape[-1]})",
-                                f"{dotted}.quaternion.slice")
+            if (
+                not isinstance(s, list)
+                or len(s) != 2
+                or not all(isinstance(x, int) for x in s)
+                or s[1] - s[0] != 4
+                or s[0] < 0
+                or s[1] > shape[-1]
+            ):
+                raise self.fail(
+                    f"quaternion slice must be [a, a+4] inside the last dimension ({shape[-1]})",
+                    f"{dotted}.quaternion.slice",
+                )
             order = self.string(q.get("order", "xyzw"), f"{dotted}.quaternion.order", choices=("xyzw", "wxyz"))
             quat = Quaternion(s[0], s[1], order)
         names = None
         if v.get("names") is not None:
             names = self.strings(v["names"], f"{dotted}.names")
             if len(names) != shape[-1]:
-                raise self.fail(f"names has {len(names)} entries but the last dimension is {shape[-1]}",
-                                f"{dotted}.names")
-        action_type = self.string(v.get("action_type"), f"{dotted}.action_type", choices=ACTION_TYPES,
-                                  optional=True)
+                raise self.fail(
+                    f"names has {len(names)} entries but the last dimension is {shape[-1]}", f"{dotted}.names"
+                )
+        action_type = self.string(v.get("action_type"), f"{dotted}.action_type", choices=ACTION_TYPES, optional=True)
         if action_type is not None and group != "actions":
             raise self.fail("action_type applies to actions only", f"{dotted}.action_type")
         camera = self.string(v.get("camera"), f"{dotted}.camera", optional=True)
         return KeySpec(
-            name=name, group=group, shape=tuple(shape), dtype=dtype,
+            name=name,
+            group=group,
+            shape=tuple(shape),
+            dtype=dtype,
             units=self.string(v.get("units"), f"{dotted}.units", optional=True),
             frame=self.string(v.get("frame"), f"{dotted}.frame", optional=True),
-            range=rng, ranges=ranges, camera=camera, quaternion=quat,
+            range=rng,
+            ranges=ranges,
+            camera=camera,
+            quaternion=quat,
             kind=self.string(v.get("kind", "continuous"), f"{dotted}.kind", choices=KINDS),
             action_type=action_type,
             source=self.string(v.get("source"), f"{dotted}.source", optional=True),
@@ -438,8 +504,7 @@ class _Schema:
             return None, None
         if isinstance(r, list) and r and all(isinstance(x, list) for x in r):
             if len(r) != shape[-1]:
-                raise self.fail(f"range has {len(r)} [low, high] pairs but the last dimension is {shape[-1]}",
-                                dotted)
+                raise self.fail(f"range has {len(r)} [low, high] pairs but the last dimension is {shape[-1]}", dotted)
             ranges = tuple(self._pair(x, f"{dotted}[{i}]") for i, x in enumerate(r))
             return (min(lo for lo, _ in ranges), max(hi for _, hi in ranges)), ranges
         if isinstance(r, list) and any(isinstance(x, list) for x in r):
@@ -447,9 +512,26 @@ class _Schema:
         return self._pair(r, dotted), None
 
     def contract(self, raw: Any, path: str | None) -> Contract:
-        top = ("contract", "version", "robot", "control_hz", "duration_s", "timestamps", "cameras",
-               "observations", "actions", "metadata", "quality", "coverage", "split", "normalize",
-               "export", "rules", "card", "annotation")
+        top = (
+            "contract",
+            "version",
+            "robot",
+            "control_hz",
+            "duration_s",
+            "timestamps",
+            "cameras",
+            "observations",
+            "actions",
+            "metadata",
+            "quality",
+            "coverage",
+            "split",
+            "normalize",
+            "export",
+            "rules",
+            "card",
+            "annotation",
+        )
         if not isinstance(raw, dict):
             raise ContractError(f"a contract is a mapping of fields, got {_kind(raw)}", path=path, line=1)
         d = self.mapping(raw, "", top, required=("contract", "version", "control_hz", "observations", "actions"))
@@ -478,8 +560,9 @@ class _Schema:
             groups[group] = {k: self.key_spec(k, v, group) for k, v in g.items()}
             for spec in groups[group].values():
                 if spec.camera is not None and cameras and spec.camera not in cameras:
-                    raise self.fail(f"camera {spec.camera!r} is not declared under cameras",
-                                    f"{group}.{spec.name}.camera")
+                    raise self.fail(
+                        f"camera {spec.camera!r} is not declared under cameras", f"{group}.{spec.name}.camera"
+                    )
         both = set(groups["observations"]) & set(groups["actions"])
         if both:
             key = sorted(both)[0]
@@ -493,9 +576,20 @@ class _Schema:
                 raise self.fail("expected a non-empty list of allowed values", f"metadata.allowed.{fname}")
             allowed[fname] = tuple(values)
 
-        q = self.mapping(d.get("quality"), "quality",
-                         ("position", "max_pause_s", "max_jerk", "max_frame_drop", "saturation_fraction",
-                          "min_operator_success", "max_duration_variance", "cameras"))
+        q = self.mapping(
+            d.get("quality"),
+            "quality",
+            (
+                "position",
+                "max_pause_s",
+                "max_jerk",
+                "max_frame_drop",
+                "saturation_fraction",
+                "min_operator_success",
+                "max_duration_variance",
+                "cameras",
+            ),
+        )
         cam_q = self.mapping(q.get("cameras"), "quality.cameras", tuple(CAMERA_DEFAULTS))
         camera_quality = {k: self.number(v, f"quality.cameras.{k}", minimum=0) for k, v in sorted(cam_q.items())}
         positions = []
@@ -517,8 +611,10 @@ class _Schema:
         rules = {}
         for code, sev in rules_raw.items():
             if not CODE_RE.match(code):
-                raise self.fail("rule codes look like V101 (family letter F, S, V, T, M, Q, C or P and three digits)",
-                                f"rules.{code}")
+                raise self.fail(
+                    "rule codes look like V101 (family letter F, S, V, T, M, Q, C or P and three digits)",
+                    f"rules.{code}",
+                )
             if sev is False:  # YAML 1.1 reads a bare `off` as false
                 sev = "off"
             rules[code] = self.string(sev, f"rules.{code}", choices=SEVERITIES)
@@ -526,9 +622,16 @@ class _Schema:
         ts_gap = self.number(ts.get("max_gap_periods", 2.0), "timestamps.max_gap_periods", positive=True)
         ts_skew = self.number(ts.get("max_sync_skew_ms", 15.0), "timestamps.max_sync_skew_ms", positive=True)
         return Contract(
-            name=name, version=version, control_hz=control_hz,
-            observations=groups["observations"], actions=groups["actions"], robot=robot,
-            duration_min=dmin, duration_max=dmax, max_gap_periods=ts_gap, max_sync_skew_ms=ts_skew,
+            name=name,
+            version=version,
+            control_hz=control_hz,
+            observations=groups["observations"],
+            actions=groups["actions"],
+            robot=robot,
+            duration_min=dmin,
+            duration_max=dmax,
+            max_gap_periods=ts_gap,
+            max_sync_skew_ms=ts_skew,
             cameras=cameras,
             metadata_required=self.strings(md.get("required"), "metadata.required"),
             metadata_allowed=allowed,
@@ -536,24 +639,30 @@ class _Schema:
             positions=tuple(positions),
             max_pause_s=self.number(q.get("max_pause_s", 3.0), "quality.max_pause_s", positive=True),
             max_jerk=self.number(q.get("max_jerk", 50.0), "quality.max_jerk", positive=True),
-            max_frame_drop=self.number(q.get("max_frame_drop", 0.02), "quality.max_frame_drop",
-                                       minimum=0, maximum=1),
-            saturation_fraction=self.number(q.get("saturation_fraction", 0.05), "quality.saturation_fraction",
-                                            minimum=0, maximum=1),
-            min_operator_success=self.number(q.get("min_operator_success", 0.8), "quality.min_operator_success",
-                                             minimum=0, maximum=1),
-            max_duration_variance=self.number(q.get("max_duration_variance", 0.2),
-                                              "quality.max_duration_variance", minimum=0),
+            max_frame_drop=self.number(q.get("max_frame_drop", 0.02), "quality.max_frame_drop", minimum=0, maximum=1),
+            saturation_fraction=self.number(
+                q.get("saturation_fraction", 0.05), "quality.saturation_fraction", minimum=0, maximum=1
+            ),
+            min_operator_success=self.number(
+                q.get("min_operator_success", 0.8), "quality.min_operator_success", minimum=0, maximum=1
+            ),
+            max_duration_variance=self.number(
+                q.get("max_duration_variance", 0.2), "quality.max_duration_variance", minimum=0
+            ),
             camera_quality=camera_quality,
             coverage_axes=self.strings(cov.get("axes"), "coverage.axes"),
             min_per_cell=self.integer(cov.get("min_per_cell", 1), "coverage.min_per_cell"),
             split=split,
-            normalize_default=self.string(norm.get("default", "mean_std"), "normalize.default",
-                                          choices=NORMALIZE_POLICIES),
-            normalize_keys=norm_keys, export=export, rules=rules,
+            normalize_default=self.string(
+                norm.get("default", "mean_std"), "normalize.default", choices=NORMALIZE_POLICIES
+            ),
+            normalize_keys=norm_keys,
+            export=export,
+            rules=rules,
             card=self.mapping(d.get("card"), "card", None),
             annotation=self._annotation(d["annotation"], groups) if "annotation" in d else None,
-            path=path, lines=dict(self.nodes.lines),
+            path=path,
+            lines=dict(self.nodes.lines),
         )
 
     def _position(self, ref: str, dotted: str, observations: dict[str, KeySpec]) -> PositionRef:
@@ -572,8 +681,9 @@ class _Schema:
 
     def _split(self, value: Any) -> dict[str, Any]:
         s = self.mapping(value, "split", ("ratios", "stratify_by", "group_by", "holdout", "seed"))
-        ratios_raw = self.mapping(s.get("ratios", {"train": 0.8, "val": 0.1, "test": 0.1}), "split.ratios",
-                                  ("train", "val", "test"))
+        ratios_raw = self.mapping(
+            s.get("ratios", {"train": 0.8, "val": 0.1, "test": 0.1}), "split.ratios", ("train", "val", "test")
+        )
         ratios = {k: self.number(v, f"split.ratios.{k}", minimum=0, maximum=1) for k, v in ratios_raw.items()}
         if ratios and abs(sum(ratios.values()) - 1.0) > 1e-6:
             raise self.fail(f"ratios must add up to 1, they add up to {sum(ratios.values()):g}", "split.ratios")
@@ -598,8 +708,9 @@ class _Schema:
             raise self.fail("list at least one sub-task label", "annotation.subtasks")
         for i, label in enumerate(subtasks):
             if not KEY_RE.match(label):
-                raise self.fail("sub-task labels may hold letters, digits, '_', '.', '-' only",
-                                f"annotation.subtasks[{i}]")
+                raise self.fail(
+                    "sub-task labels may hold letters, digits, '_', '.', '-' only", f"annotation.subtasks[{i}]"
+                )
         if len(set(subtasks)) != len(subtasks):
             raise self.fail("sub-task labels must be distinct", "annotation.subtasks")
         s = self.mapping(a.get("success"), "annotation.success", ("gripper", "open_at_end", "region", "load"))
@@ -617,14 +728,16 @@ class _Schema:
         if s.get("region") is not None:
             where = "annotation.success.region"
             r = self.mapping(s["region"], where, ("position", "min", "max"), required=("position", "min", "max"))
-            ref = self._position(self.string(r["position"], f"{where}.position"), f"{where}.position",
-                                 groups["observations"])
+            ref = self._position(
+                self.string(r["position"], f"{where}.position"), f"{where}.position", groups["observations"]
+            )
             bounds = []
             for side in ("min", "max"):
                 v = r[side]
                 if not isinstance(v, list) or len(v) != ref.stop - ref.start:
-                    raise self.fail(f"expected {ref.stop - ref.start} numbers, one per coordinate of {ref}",
-                                    f"{where}.{side}")
+                    raise self.fail(
+                        f"expected {ref.stop - ref.start} numbers, one per coordinate of {ref}", f"{where}.{side}"
+                    )
                 bounds.append(tuple(self.number(x, f"{where}.{side}[{i}]") for i, x in enumerate(v)))
             if any(lo >= hi for lo, hi in zip(*bounds)):
                 raise self.fail("each min must be below its max", where)
@@ -633,16 +746,19 @@ class _Schema:
         if s.get("load") is not None:
             where = "annotation.success.load"
             ld = self.mapping(s["load"], where, ("stream", "axis", "min"), required=("stream", "min"))
-            load = (self.string(ld["stream"], f"{where}.stream", pattern=KEY_RE),
-                    self.integer(ld.get("axis", 0), f"{where}.axis"),
-                    self.number(ld["min"], f"{where}.min", positive=True))
+            load = (
+                self.string(ld["stream"], f"{where}.stream", pattern=KEY_RE),
+                self.integer(ld.get("axis", 0), f"{where}.axis"),
+                self.number(ld["min"], f"{where}.min", positive=True),
+            )
         return AnnotationSpec(
-            min_agreement=self.number(a.get("min_agreement", 0.95), "annotation.min_agreement",
-                                      minimum=0, maximum=1),
-            boundary_tolerance_frames=self.integer(a.get("boundary_tolerance_frames", 5),
-                                                   "annotation.boundary_tolerance_frames"),
+            min_agreement=self.number(a.get("min_agreement", 0.95), "annotation.min_agreement", minimum=0, maximum=1),
+            boundary_tolerance_frames=self.integer(
+                a.get("boundary_tolerance_frames", 5), "annotation.boundary_tolerance_frames"
+            ),
             subtasks=subtasks,
-            success=SuccessCriterion(gripper=gripper, open_at_end=open_at_end, region=region, load=load))
+            success=SuccessCriterion(gripper=gripper, open_at_end=open_at_end, region=region, load=load),
+        )
 
     def _export(self, value: Any, groups: dict[str, dict[str, KeySpec]]) -> dict[str, Any]:
         e = self.mapping(value, "export", ("state", "action", "images"))
@@ -665,8 +781,14 @@ class _Schema:
 def _kind(value: Any) -> str:
     if value is None:
         return "nothing (null)"
-    return {dict: "a mapping", list: "a list", str: "a string", bool: "true/false",
-            int: "a number", float: "a number"}.get(type(value), type(value).__name__)
+    return {
+        dict: "a mapping",
+        list: "a list",
+        str: "a string",
+        bool: "true/false",
+        int: "a number",
+        float: "a number",
+    }.get(type(value), type(value).__name__)
 
 
 def parse_contract(text: str, path: str | None = None) -> Contract:
@@ -675,8 +797,7 @@ def parse_contract(text: str, path: str | None = None) -> Contract:
     try:
         return _parse(nodes, text, path)
     except RecursionError:  # YAML's composer recurses once per level: [[[[...]]]] 50,000 deep
-        raise ContractError("nested too deeply; a contract is a few levels of mappings and lists",
-                            path=path) from None
+        raise ContractError("nested too deeply; a contract is a few levels of mappings and lists", path=path) from None
 
 
 def _parse(nodes: _Nodes, text: str, path: str | None) -> Contract:
@@ -686,8 +807,12 @@ def _parse(nodes: _Nodes, text: str, path: str | None) -> Contract:
         mark = exc.problem_mark or exc.context_mark
         line = mark.line + 1 if mark is not None else None
         problem = exc.problem or exc.context or "invalid YAML"
-        if exc.context and exc.context_mark is not None and exc.problem_mark is not None \
-                and exc.context_mark.line != exc.problem_mark.line:
+        if (
+            exc.context
+            and exc.context_mark is not None
+            and exc.problem_mark is not None
+            and exc.context_mark.line != exc.problem_mark.line
+        ):
             problem += f" ({exc.context} started on line {exc.context_mark.line + 1})"
         raise ContractError(f"YAML syntax error: {problem}", path=path, line=line) from None
     except yaml.YAMLError as exc:
@@ -707,8 +832,9 @@ def load_contract(path: str | Path) -> Contract:
     try:
         data = read_regular(path, MAX_CONTRACT_BYTES, follow_symlinks=True, what="contract")
     except FileTooLarge:
-        raise ContractError(f"over {MAX_CONTRACT_BYTES} bytes; a contract is at most {MAX_CONTRACT_BYTES}",
-                            path=shown) from None
+        raise ContractError(
+            f"over {MAX_CONTRACT_BYTES} bytes; a contract is at most {MAX_CONTRACT_BYTES}", path=shown
+        ) from None
     except NotRegularFile as exc:
         if os.path.isdir(path):
             raise ContractError("is a folder, not a contract file", path=shown) from None

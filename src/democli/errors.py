@@ -31,8 +31,15 @@ class InputError(DemocliError):
 class ContractError(DemocliError):
     """A contract does not parse or breaks its schema; names the file, line and field."""
 
-    def __init__(self, message: str, *, path: str | None = None, line: int | None = None,
-                 field: str | None = None, hint: str | None = None):
+    def __init__(
+        self,
+        message: str,
+        *,
+        path: str | None = None,
+        line: int | None = None,
+        field: str | None = None,
+        hint: str | None = None,
+    ):
         where = path or "<contract>"
         if line is not None:
             where = f"{where}:{line}"

@@ -37,14 +37,14 @@ from democli.errors import InputError, UsageError
 from democli.formats import open_input
 from democli.formats.canonical import parse_metadata
 
-SAMPLE = 100           # episodes read: numeric arrays are cheap, and a range from 20 of 100 misses real episodes
+SAMPLE = 100  # episodes read: numeric arrays are cheap, and a range from 20 of 100 misses real episodes
 NAME_RE = re.compile(r"[^A-Za-z0-9_.\-]")
 ACTION_NAME = re.compile(r"^actions?([._\-].*)?$", re.IGNORECASE)
-MARGIN = 0.25            # of a dimension's observed span: unsampled episodes reach a little further
-PINNED = 0.05            # share of frames at one extreme that makes a dimension pinned (= saturation_fraction)
-DISCRETE_VALUES = 10     # a dimension with at most this many distinct values is a switch, not clipped
-QUATERNION_TOL = 0.01    # |norm - 1| of every sampled frame (V104's threshold)
-RATE_TOL = 0.05          # relative disagreement between declared and measured rates worth a comment
+MARGIN = 0.25  # of a dimension's observed span: unsampled episodes reach a little further
+PINNED = 0.05  # share of frames at one extreme that makes a dimension pinned (= saturation_fraction)
+DISCRETE_VALUES = 10  # a dimension with at most this many distinct values is a switch, not clipped
+QUATERNION_TOL = 0.01  # |norm - 1| of every sampled frame (V104's threshold)
+RATE_TOL = 0.05  # relative disagreement between declared and measured rates worth a comment
 _NUMERIC = ("uint8", "uint16", "int8", "int16", "int32", "int64", "float16", "float32", "float64", "bool")
 
 
@@ -57,13 +57,13 @@ class KeyStats:
     group: str = "observations"
     lo: np.ndarray | None = None
     hi: np.ndarray | None = None
-    at_lo: np.ndarray | None = None      # frames at the running minimum while another dimension moved
+    at_lo: np.ndarray | None = None  # frames at the running minimum while another dimension moved
     at_hi: np.ndarray | None = None
     frames: int = 0
-    distinct: list[set] = field(default_factory=list)   # up to DISCRETE_VALUES + 1 values per dimension
+    distinct: list[set] = field(default_factory=list)  # up to DISCRETE_VALUES + 1 values per dimension
     binary: bool = True
     names: list[str] | None = None
-    quat_dev: np.ndarray | None = None   # worst |norm - 1| per 4-slice start
+    quat_dev: np.ndarray | None = None  # worst |norm - 1| per 4-slice start
     quat_moves: np.ndarray | None = None
 
     def add(self, arr: np.ndarray) -> None:
@@ -92,12 +92,12 @@ class KeyStats:
         self.frames += len(arr)
         for d, seen in enumerate(self.distinct):
             if len(seen) <= DISCRETE_VALUES:
-                seen.update(np.unique(arr[:, d][finite[:, d]])[:DISCRETE_VALUES + 1].tolist())
+                seen.update(np.unique(arr[:, d][finite[:, d]])[: DISCRETE_VALUES + 1].tolist())
         self.binary = self.binary and bool(np.isin(arr[finite], (0.0, 1.0)).all())
         if len(self.shape) == 1 and self.shape[0] >= 4 and self.dtype.startswith("float"):
             width = self.shape[0]
-            dev = np.array([_norm_dev(arr[:, a:a + 4]) for a in range(width - 3)])
-            moves = np.array([bool((np.ptp(arr[:, a:a + 4], axis=0) > 1e-6).any()) for a in range(width - 3)])
+            dev = np.array([_norm_dev(arr[:, a : a + 4]) for a in range(width - 3)])
+            moves = np.array([bool((np.ptp(arr[:, a : a + 4], axis=0) > 1e-6).any()) for a in range(width - 3)])
             self.quat_dev = dev if self.quat_dev is None else np.fmax(self.quat_dev, dev)
             self.quat_moves = moves if self.quat_moves is None else self.quat_moves | moves
 
@@ -192,9 +192,11 @@ def _declared(inp) -> Declared:
         info = Meta(inp.root).info
         robot = info.get("robot_type")
         fps = info.get("fps")
-        return Declared(float(fps) if isinstance(fps, (int, float)) and not isinstance(fps, bool) and fps > 0
-                        else None, robot if isinstance(robot, str) and robot and robot != "unknown" else None,
-                        "meta/info.json")
+        return Declared(
+            float(fps) if isinstance(fps, (int, float)) and not isinstance(fps, bool) and fps > 0 else None,
+            robot if isinstance(robot, str) and robot and robot != "unknown" else None,
+            "meta/info.json",
+        )
     if facts.get("format") == "rlds" and facts.get("fps"):  # democli's own RLDS export: metadata.json
         return Declared(float(facts["fps"]), None, "metadata.json")
     if facts.get("format") == "rlds":
@@ -227,20 +229,22 @@ def _from_env_args(md: dict, declared: Declared) -> Declared:
         robots = "+".join(str(r) for r in robots) if robots else None
     fps = float(fps) if isinstance(fps, (int, float)) and not isinstance(fps, bool) and fps > 0 else None
     name = env.get("env_name") if isinstance(env.get("env_name"), str) else None
-    return Declared(fps, robots if isinstance(robots, str) and robots else None,
-                    "env_args" if fps or robots or name else None, name)
+    return Declared(
+        fps, robots if isinstance(robots, str) and robots else None, "env_args" if fps or robots or name else None, name
+    )
 
 
-def infer_contract(path: Path, input_format: str = "auto", sample: int = SAMPLE,
-                   name: str | None = None) -> Inferred:
+def infer_contract(path: Path, input_format: str = "auto", sample: int = SAMPLE, name: str | None = None) -> Inferred:
     from democli.contract import KEY_RE, NAME_HELP
 
     if name is not None and not KEY_RE.match(name):
         raise UsageError(f"--name {name!r} is not a valid contract name: {NAME_HELP}")
     inp = open_input(Path(path), input_format)
     if not inp.refs:
-        raise InputError(f"{path}: no episodes to infer a contract from: {_nothing_here(inp)}",
-                         hint="point democli at a dataset that holds its episode data")
+        raise InputError(
+            f"{path}: no episodes to infer a contract from: {_nothing_here(inp)}",
+            hint="point democli at a dataset that holds its episode data",
+        )
     declared = _declared(inp)
     refs = _sample(inp.refs, sample)
     keys: dict[str, KeyStats] = {}
@@ -255,7 +259,7 @@ def infer_contract(path: Path, input_format: str = "auto", sample: int = SAMPLE,
 
         features = Meta(inp.root).features
     opened, failures = 0, []
-    absent: dict[str, tuple[str, int]] = {}   # presented path -> (message, episodes where it is absent)
+    absent: dict[str, tuple[str, int]] = {}  # presented path -> (message, episodes where it is absent)
     for ref in refs:
         try:
             episode = inp.open(ref)
@@ -315,12 +319,13 @@ def infer_contract(path: Path, input_format: str = "auto", sample: int = SAMPLE,
                     language = candidate
     if not opened:
         shown = "; ".join(failures[:3]) + (f"; and {len(failures) - 3} more" if len(failures) > 3 else "")
-        raise InputError(f"{path}: none of the {len(refs)} sampled episodes could be read ({shown})",
-                         hint="democli validate names what is wrong with each episode")
+        raise InputError(
+            f"{path}: none of the {len(refs)} sampled episodes could be read ({shown})",
+            hint="democli validate names what is wrong with each episode",
+        )
     for p, k in keys.items():  # a moved key whose name the other group already has stays where it was
         group = p.split("/", 1)[0]
-        if k.group != group and any(q.split("/", 1)[0] == k.group and _key_name(q) == _key_name(p)
-                                    for q in keys):
+        if k.group != group and any(q.split("/", 1)[0] == k.group and _key_name(q) == _key_name(p) for q in keys):
             k.group = group
             if k.source == p:
                 k.source = None
@@ -331,12 +336,26 @@ def infer_contract(path: Path, input_format: str = "auto", sample: int = SAMPLE,
         missing = "action" if not groups["actions"] else "observation"
         found = ", ".join(sorted((keys[p].source or p) for p in keys)) or "no arrays"
         why = f" ({len(omitted)} declared but absent: {', '.join(sorted(omitted))})" if omitted else ""
-        raise InputError(f"{path}: no {missing} key to put in a contract; found {found}{why}",
-                         hint=f"write the contract by hand and name where the {missing} lives with source: "
-                              "(docs/readers.md), or choose the layout with --input-format")
+        raise InputError(
+            f"{path}: no {missing} key to put in a contract; found {found}{why}",
+            hint=f"write the contract by hand and name where the {missing} lives with source: "
+            "(docs/readers.md), or choose the layout with --input-format",
+        )
     measured = None if derived else _rate(periods)
-    text = _render(name or _name(path), inp.format, keys, measured, declared, derived, durations,
-                   metadata_seen, language, len(refs), len(inp.refs), omitted)
+    text = _render(
+        name or _name(path),
+        inp.format,
+        keys,
+        measured,
+        declared,
+        derived,
+        durations,
+        metadata_seen,
+        language,
+        len(refs),
+        len(inp.refs),
+        omitted,
+    )
     return Inferred(text, len(refs), inp.format, keys)
 
 
@@ -349,8 +368,11 @@ def _nothing_here(inp) -> str:
         shown = ", ".join(files[:3]) + (f" and {len(files) - 3} more" if len(files) > 3 else "")
         return f"the metadata lists {n} episodes but their data files are missing ({shown})"
     if facts.get("format") == "lerobot":
-        videos = sorted(p.relative_to(inp.root).as_posix() for p in (Path(inp.root) / "videos").rglob("*.mp4")) \
-            if (Path(inp.root) / "videos").is_dir() else []
+        videos = (
+            sorted(p.relative_to(inp.root).as_posix() for p in (Path(inp.root) / "videos").rglob("*.mp4"))
+            if (Path(inp.root) / "videos").is_dir()
+            else []
+        )
         where = f"; only videos are here ({len(videos)} under videos/)" if videos else ""
         return f"meta/ lists no episodes and data/ holds no parquet file with an episode_index{where}"
     return f"the {inp.format} input holds zero episodes"
@@ -406,8 +428,10 @@ def _ranges(k: KeyStats, margin: float) -> tuple[list, list[str]]:
         if pin_lo or pin_hi:
             share = (k.at_lo[d] if pin_lo else k.at_hi[d]) / k.frames
             label = k.names[d] if k.names and d < len(k.names) else f"dimension {d}"
-            notes.append(f"{label} sits at {lo if pin_lo else hi:.6g} in {share:.0%} of sampled frames while "
-                         "the rest moves: kept as its bound, so validate reports the clipping (V103)")
+            notes.append(
+                f"{label} sits at {lo if pin_lo else hi:.6g} in {share:.0%} of sampled frames while "
+                "the rest moves: kept as its bound, so validate reports the clipping (V103)"
+            )
         pairs.append([a, b])
     if len(k.shape) != 1 or len(pairs) == 1 or all(p == pairs[0] for p in pairs):
         return [min(p[0] for p in pairs), max(p[1] for p in pairs)], notes
@@ -424,19 +448,26 @@ def _camera_lines(keys: dict[str, KeyStats], omitted: dict[str, str]) -> list[st
         for cam in cameras:
             lines.append(f"  {cam}: {{model: null, intrinsics: null, extrinsics: null}}   # CONFIRM: camera model")
     for p, msg in omitted.items():
-        lines.append(f"# {_key_name(p)}: left out of this draft: every sampled episode lacks it ({msg}); "
-                     "validate reports the missing files (F203)")
+        lines.append(
+            f"# {_key_name(p)}: left out of this draft: every sampled episode lacks it ({msg}); "
+            "validate reports the missing files (F203)"
+        )
     return lines
 
 
-def _render(name, fmt, keys, measured, declared, derived, durations, metadata_seen, language, sampled, total,
-            omitted) -> str:
-    lines = [f"# Draft contract inferred by democli from {sampled} of {total} episodes ({fmt}).",
-             "# Lines marked CONFIRM are guesses a person must check before production collection.",
-             f"contract: {json.dumps(name)}", "version: 0.1.0"]
+def _render(
+    name, fmt, keys, measured, declared, derived, durations, metadata_seen, language, sampled, total, omitted
+) -> str:
+    lines = [
+        f"# Draft contract inferred by democli from {sampled} of {total} episodes ({fmt}).",
+        "# Lines marked CONFIRM are guesses a person must check before production collection.",
+        f"contract: {json.dumps(name)}",
+        "version: 0.1.0",
+    ]
     if declared.robot:
-        lines.append(f"robot: {{platform: {json.dumps(declared.robot)}}}   # from {declared.where}; "
-                     "CONFIRM: the end effector")
+        lines.append(
+            f"robot: {{platform: {json.dumps(declared.robot)}}}   # from {declared.where}; CONFIRM: the end effector"
+        )
     else:
         lines.append("robot: {platform: unknown}            # CONFIRM: the robot and end effector")
     if declared.env:
@@ -444,17 +475,22 @@ def _render(name, fmt, keys, measured, declared, derived, durations, metadata_se
     if declared.fps:
         lines.append(f"control_hz: {declared.fps:g}                      # declared in {declared.where}")
         if measured is not None and abs(measured - declared.fps) > RATE_TOL * declared.fps:
-            lines.append(f"# CONFIRM: the timestamps' median step gives {measured:g} Hz, not the declared "
-                         f"{declared.fps:g}; validate's timing rules report the difference")
+            lines.append(
+                f"# CONFIRM: the timestamps' median step gives {measured:g} Hz, not the declared "
+                f"{declared.fps:g}; validate's timing rules report the difference"
+            )
     elif measured is None:
-        lines.append("control_hz: 10                      # CONFIRM: the layout stores no clock; "
-                     "set the recording's rate")
+        lines.append(
+            "control_hz: 10                      # CONFIRM: the layout stores no clock; set the recording's rate"
+        )
     else:
         lines.append(f"control_hz: {measured:g}                      # from the median timestamp step")
     if durations:
         lo, hi = math.floor(min(durations) * 5) / 10, math.ceil(max(durations) * 2 + 1)
-        lines.append(f"duration_s: {{min: {lo:g}, max: {hi:g}}}      # CONFIRM: half the shortest, twice "
-                     "the longest sampled episode")
+        lines.append(
+            f"duration_s: {{min: {lo:g}, max: {hi:g}}}      # CONFIRM: half the shortest, twice "
+            "the longest sampled episode"
+        )
     lines.extend(_camera_lines(keys, omitted))
     margin = MARGIN if sampled < total else MARGIN / 2.5
     for group in ("observations", "actions"):

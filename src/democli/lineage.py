@@ -59,9 +59,11 @@ def format_lineage(steps: list[Step]) -> str:
         options = ", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(stage["options"].items())) or "defaults"
         removed = step.removed
         note = f", removed {len(removed)}" if removed else ""
-        lines.append(f"{'  ' * i}{step.path}: {stage['command']} ({options}) -> {len(m['episodes'])} episodes"
-                     f"{note}; contract {m['contract']['name']} {m['contract']['version']} "
-                     f"{m['contract']['sha256'][:12]}; democli {stage['democli']}")
+        lines.append(
+            f"{'  ' * i}{step.path}: {stage['command']} ({options}) -> {len(m['episodes'])} episodes"
+            f"{note}; contract {m['contract']['name']} {m['contract']['version']} "
+            f"{m['contract']['sha256'][:12]}; democli {stage['democli']}"
+        )
         if step.parent_ok is False:
             lines.append(f"{'  ' * (i + 1)}parent {m['parent']['path']} is missing or changed since")
     return "\n".join(lines)
@@ -75,9 +77,19 @@ def diff(a: Path, b: Path) -> dict[str, Any]:
     reasons: dict[str, dict[str, Any]] = {}
     for step in lineage(b):
         for r in step.removed:
-            reasons.setdefault(r["episode"], {"stage": step.manifest["stage"]["command"], "reason": r["reason"],
-                                              "codes": r.get("codes", []), "message": r.get("message", "")})
+            reasons.setdefault(
+                r["episode"],
+                {
+                    "stage": step.manifest["stage"]["command"],
+                    "reason": r["reason"],
+                    "codes": r.get("codes", []),
+                    "message": r.get("message", ""),
+                },
+            )
     removed = [{"episode": i, **reasons.get(i, {"stage": None, "reason": None})} for i in sorted(set(ea) - set(eb))]
-    return {"added": sorted(set(eb) - set(ea)), "removed": removed,
-            "changed": sorted(i for i in set(ea) & set(eb) if ea[i]["hash"] != eb[i]["hash"]),
-            "unchanged": len([i for i in set(ea) & set(eb) if ea[i]["hash"] == eb[i]["hash"]])}
+    return {
+        "added": sorted(set(eb) - set(ea)),
+        "removed": removed,
+        "changed": sorted(i for i in set(ea) & set(eb) if ea[i]["hash"] != eb[i]["hash"]),
+        "unchanged": len([i for i in set(ea) & set(eb) if ea[i]["hash"] == eb[i]["hash"]]),
+    }

@@ -48,8 +48,15 @@ def _normaliser(stats: dict[str, Any] | None, dims: int) -> Callable[[np.ndarray
 
 
 class EpisodeDataset(Dataset):
-    def __init__(self, version_dir, split: str | None = "train", chunk: int = 16, history: int = 2,
-                 normalize: bool = True, image_transform: Callable | None = None):
+    def __init__(
+        self,
+        version_dir,
+        split: str | None = "train",
+        chunk: int = 16,
+        history: int = 2,
+        normalize: bool = True,
+        image_transform: Callable | None = None,
+    ):
         from democli.contract import load_contract
         from democli.exporters.vectors import layout_of
         from democli.formats import open_input
@@ -79,8 +86,9 @@ class EpisodeDataset(Dataset):
             if not spath.is_file():
                 raise UsageError(f"{self.root} has no stats.json; run democli normalize, or pass normalize=False")
             stats = json.loads(spath.read_text(encoding="utf-8"))["features"]
-        self._norm = {p.path: _normaliser(stats.get(p.path), p.stop - p.start)
-                      for p in (*self.layout.state, *self.layout.action)}
+        self._norm = {
+            p.path: _normaliser(stats.get(p.path), p.stop - p.start) for p in (*self.layout.state, *self.layout.action)
+        }
         self.lengths = []
         for ref in refs:
             with self._open(ref) as ep:
@@ -102,8 +110,10 @@ class EpisodeDataset(Dataset):
         with self._open(self.refs[e]) as ep:
             out = {}
             for name, parts in (("state", self.layout.state), ("action", self.layout.action)):
-                cols = [self._norm[p.path](np.asarray(ep.read(p.path), np.float32).reshape(self.lengths[e], -1))
-                        for p in parts]
+                cols = [
+                    self._norm[p.path](np.asarray(ep.read(p.path), np.float32).reshape(self.lengths[e], -1))
+                    for p in parts
+                ]
                 out[name] = np.concatenate(cols, axis=1).astype(np.float32)
             meta = json.loads(ep.metadata_raw) if ep.metadata_raw else {}
         from democli.exporters.vectors import task_text
@@ -128,8 +138,11 @@ class EpisodeDataset(Dataset):
         item: dict[str, Any] = {
             "observation.state": torch.from_numpy(v["state"][obs_idx]),
             "action": torch.from_numpy(v["action"][act_idx]),
-            "observation_pad": torch.from_numpy(obs_pad), "action_pad": torch.from_numpy(act_pad),
-            "task": v["task"], "episode": self.refs[e].id, "frame_index": t,
+            "observation_pad": torch.from_numpy(obs_pad),
+            "action_pad": torch.from_numpy(act_pad),
+            "task": v["task"],
+            "episode": self.refs[e].id,
+            "frame_index": t,
         }
         if self.layout.images:
             lo, hi = int(obs_idx.min()), int(obs_idx.max()) + 1

@@ -30,7 +30,7 @@ from pathlib import Path
 
 from democli.errors import InputError
 
-MAX_TEMPLATE_WIDTH = 32     # {episode_index:06d} needs 6; anything past this is an attack
+MAX_TEMPLATE_WIDTH = 32  # {episode_index:06d} needs 6; anything past this is an attack
 MAX_TEMPLATE_LENGTH = 1024
 
 
@@ -64,8 +64,9 @@ def _kind(mode: int) -> str:
 
 
 def _refuse(path, what: str) -> NotRegularFile:
-    return NotRegularFile(f"{path}: {what}, not a regular file; democli reads only regular files",
-                          hint="replace it with the file itself")
+    return NotRegularFile(
+        f"{path}: {what}, not a regular file; democli reads only regular files", hint="replace it with the file itself"
+    )
 
 
 def open_regular(path: str | os.PathLike, *, follow_symlinks: bool = False) -> int:
@@ -99,8 +100,7 @@ def open_regular(path: str | os.PathLike, *, follow_symlinks: bool = False) -> i
     return fd
 
 
-def read_regular(path: str | os.PathLike, limit: int, *, follow_symlinks: bool = False,
-                 what: str = "file") -> bytes:
+def read_regular(path: str | os.PathLike, limit: int, *, follow_symlinks: bool = False, what: str = "file") -> bytes:
     """The bytes of the regular file at path, at most ``limit``: reads limit + 1 bytes at most
     and refuses the file when they arrive (a file growing while read, or lying in stat)."""
     fd = open_regular(path, follow_symlinks=follow_symlinks)
@@ -155,8 +155,9 @@ def safe_join(root: str | os.PathLike, *parts: str, what: str = "path") -> Path:
     rel: list[str] = []
     for part in parts:
         if not isinstance(part, str) or not part or "\x00" in part:
-            raise UnsafePath(f"{what} {part!r}: not a relative path", hint="metadata paths are relative to "
-                             "the dataset folder")
+            raise UnsafePath(
+                f"{what} {part!r}: not a relative path", hint="metadata paths are relative to the dataset folder"
+            )
         if part.startswith(("/", "\\")) or os.path.isabs(part) or (len(part) > 1 and part[1] == ":"):
             raise UnsafePath(f"{what} {part!r}: an absolute path; it must stay inside {root}")
         pieces = part.replace("\\", "/").split("/")
@@ -175,15 +176,17 @@ def check_component(name: str, *, what: str = "name") -> str:
     no '/', '\\' or NUL, not '.' or '..'; UnsafePath otherwise."""
     if not isinstance(name, str) or not name:
         raise UnsafePath(f"{what} {name!r:.60}: not a non-empty name")
-    if any(c in name for c in ("/", "\\", "\x00")) or name in (".", "..") \
-            or len(name.encode("utf-8", "replace")) > 255:
-        raise UnsafePath(f"{what} {name!r:.60}: not a plain name (no '/', '\\', NUL, '.' or '..', at most "
-                         "255 bytes); it would build a path outside the dataset folder")
+    if any(c in name for c in ("/", "\\", "\x00")) or name in (".", "..") or len(name.encode("utf-8", "replace")) > 255:
+        raise UnsafePath(
+            f"{what} {name!r:.60}: not a plain name (no '/', '\\', NUL, '.' or '..', at most "
+            "255 bytes); it would build a path outside the dataset folder"
+        )
     return name
 
 
-def check_template(template: str, allowed: Iterable[str], *, what: str = "path template",
-                   max_width: int = MAX_TEMPLATE_WIDTH) -> str:
+def check_template(
+    template: str, allowed: Iterable[str], *, what: str = "path template", max_width: int = MAX_TEMPLATE_WIDTH
+) -> str:
     """template itself when it is a str.format template naming only ``allowed`` fields, with
     no attribute or index access, no conversion, no nested fields, and a format spec of fill,
     align, sign, zero, width up to ``max_width`` and a type letter (no precision); UnsafePath
@@ -201,21 +204,27 @@ def check_template(template: str, allowed: Iterable[str], *, what: str = "path t
         if name is None:
             continue
         if name not in allowed:
-            raise UnsafePath(f"{what} {template[:80]!r}: field {{{name[:40]}}} is not one of "
-                             f"{', '.join(sorted(allowed))}")
+            raise UnsafePath(
+                f"{what} {template[:80]!r}: field {{{name[:40]}}} is not one of {', '.join(sorted(allowed))}"
+            )
         if conversion:
             raise UnsafePath(f"{what} {template[:80]!r}: conversion !{conversion} is not allowed")
         if spec and not _small_spec(spec, max_width):
-            raise UnsafePath(f"{what} {template[:80]!r}: format {{{name}:{spec[:40]}}} is not allowed "
-                             f"(at most a width of {max_width}, no precision)")
+            raise UnsafePath(
+                f"{what} {template[:80]!r}: format {{{name}:{spec[:40]}}} is not allowed "
+                f"(at most a width of {max_width}, no precision)"
+            )
     return template
 
 
 def _small_spec(spec: str, max_width: int) -> bool:
     import re
 
-    m = re.fullmatch(r"(?:(?P<fill>[^{}])?(?P<align>[<>=^]))?(?P<sign>[+\- ]?)(?P<zero>0?)"
-                     r"(?P<width>\d{0,3})(?P<type>[dxXob]?)", spec)
+    m = re.fullmatch(
+        r"(?:(?P<fill>[^{}])?(?P<align>[<>=^]))?(?P<sign>[+\- ]?)(?P<zero>0?)"
+        r"(?P<width>\d{0,3})(?P<type>[dxXob]?)",
+        spec,
+    )
     if m is None:
         return False
     return not m.group("width") or int(m.group("width")) <= max_width

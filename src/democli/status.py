@@ -82,9 +82,11 @@ def status(build: Path) -> BuildStatus:
                     pc = None
                 mc = m.get("contract") or {}
                 if pc is not None and pc.get("sha256") != mc.get("sha256"):
-                    reasons.append(f"contract changed: {shown} has {pc.get('name')} {pc.get('version')} "
-                                   f"({str(pc.get('sha256'))[:12]}), this version {mc.get('name')} "
-                                   f"{mc.get('version')} ({str(mc.get('sha256'))[:12]})")
+                    reasons.append(
+                        f"contract changed: {shown} has {pc.get('name')} {pc.get('version')} "
+                        f"({str(pc.get('sha256'))[:12]}), this version {mc.get('name')} "
+                        f"{mc.get('version')} ({str(mc.get('sha256'))[:12]})"
+                    )
                 if ppath.resolve() in stale_paths and not reasons:
                     reasons.append(f"input stale: {shown} will be redone first")
         made_by = (m.get("stage") or {}).get("democli")
@@ -96,8 +98,9 @@ def status(build: Path) -> BuildStatus:
             reasons.append(f"options changed: make would run it with [{text}] ({STAMPS}/{stamp.name})")
         if reasons:
             stale_paths.add(folder.resolve())
-        result.stages.append(StageStatus(f"{build.as_posix()}/{folder.name}",
-                                         (m.get("stage") or {}).get("command", "?"), tuple(reasons)))
+        result.stages.append(
+            StageStatus(f"{build.as_posix()}/{folder.name}", (m.get("stage") or {}).get("command", "?"), tuple(reasons))
+        )
     return result
 
 
@@ -112,8 +115,9 @@ def format_status(s: BuildStatus) -> str:
         lines += [f"    {r}" for r in st.reasons]
     stale = s.stale
     if stale:
-        lines.append(f"{len(stale)} of {len(s.stages)} versions stale; make dataset would redo them, "
-                     f"from {stale[0].folder}")
+        lines.append(
+            f"{len(stale)} of {len(s.stages)} versions stale; make dataset would redo them, from {stale[0].folder}"
+        )
     else:
         lines.append(f"all {len(s.stages)} versions up to date")
     return "\n".join(lines) + "\n"

@@ -16,7 +16,7 @@ EXAMPLE_WIDTH = 90
 def clip(text: str, width: int = EXAMPLE_WIDTH) -> str:
     """One line of at most ``width`` characters, an ellipsis where it was cut."""
     text = " ".join(str(text).split())
-    return text if len(text) <= width else text[:width - 1].rstrip() + "…"
+    return text if len(text) <= width else text[: width - 1].rstrip() + "…"
 
 
 def summarize(version_dir: Path) -> dict[str, Any]:
@@ -24,20 +24,29 @@ def summarize(version_dir: Path) -> dict[str, Any]:
     reports = {}
     for rel in sorted(manifest["sidecars"]):
         if rel.startswith("reports/") and rel.endswith(".json"):
-            reports[rel[len("reports/"):-len(".json")]] = json.loads((Path(version_dir) / rel).read_text("utf-8"))
+            reports[rel[len("reports/") : -len(".json")]] = json.loads((Path(version_dir) / rel).read_text("utf-8"))
     frames = sum(e["frames"] for e in manifest["episodes"])
     size = sum(e["bytes"] for e in manifest["episodes"])
-    return {"path": str(version_dir), "name": manifest["name"], "stage": manifest["stage"],
-            "contract": manifest["contract"], "episodes": len(manifest["episodes"]), "frames": frames,
-            "bytes": size, "reports": reports}
+    return {
+        "path": str(version_dir),
+        "name": manifest["name"],
+        "stage": manifest["stage"],
+        "contract": manifest["contract"],
+        "episodes": len(manifest["episodes"]),
+        "frames": frames,
+        "bytes": size,
+        "reports": reports,
+    }
 
 
 def format_summary(s: dict[str, Any]) -> str:
     c = s["contract"]
-    lines = [f"{s['path']}: version of '{s['name']}' made by `democli {s['stage']['command']}` "
-             f"(democli {s['stage']['democli']})",
-             f"  contract   {c['name']} {c['version']} (sha256 {c['sha256'][:12]}…)",
-             f"  episodes   {s['episodes']} ({s['frames']} frames, {s['bytes'] / 1e6:.1f} MB)"]
+    lines = [
+        f"{s['path']}: version of '{s['name']}' made by `democli {s['stage']['command']}` "
+        f"(democli {s['stage']['democli']})",
+        f"  contract   {c['name']} {c['version']} (sha256 {c['sha256'][:12]}…)",
+        f"  episodes   {s['episodes']} ({s['frames']} frames, {s['bytes'] / 1e6:.1f} MB)",
+    ]
     for stage, report in s["reports"].items():
         e = report["episodes"]
         lines.append(f"  {stage:<10} {e['checked']} checked: {counts_text(e)}")
@@ -60,8 +69,10 @@ def run_summary(final: Path, exports: list[Path]) -> str:
 
     steps = list(reversed(lineage(final)))
     first = steps[0].manifest
-    lines = [f"democli run: {len(first['episodes'])} episodes in ({first['name']}), contract "
-             f"{first['contract']['name']} {first['contract']['version']}"]
+    lines = [
+        f"democli run: {len(first['episodes'])} episodes in ({first['name']}), contract "
+        f"{first['contract']['name']} {first['contract']['version']}"
+    ]
     previous = len(first["episodes"])
     for step in steps:
         m = step.manifest
@@ -96,7 +107,8 @@ def run_summary(final: Path, exports: list[Path]) -> str:
             data = json.loads(report.read_text("utf-8"))
             refused = [f for f in data["findings"] if f["episode"]]
             line += f"   {data['export']['episodes']} episodes" + (
-                f", refused {len(refused)} ({', '.join(sorted({f['code'] for f in refused}))})" if refused else "")
+                f", refused {len(refused)} ({', '.join(sorted({f['code'] for f in refused}))})" if refused else ""
+            )
         lines.append(line)
     lines.append(f"  lineage    democli log {final}")
     return "\n".join(lines)
@@ -112,13 +124,18 @@ def sidecar_facts(version_dir: Path) -> dict[str, Any]:
         out["splits"] = json.loads((root / "splits.json").read_text("utf-8")).get("counts", {})
     if "stats.json" in sidecars:
         stats = json.loads((root / "stats.json").read_text("utf-8"))
-        out["stats"] = {"features": sorted(stats.get("features", {})), "episodes": stats.get("episodes"),
-                        "episode_count": stats.get("episode_count")}
+        out["stats"] = {
+            "features": sorted(stats.get("features", {})),
+            "episodes": stats.get("episodes"),
+            "episode_count": stats.get("episode_count"),
+        }
     if "quality.json" in sidecars:
         q = json.loads((root / "quality.json").read_text("utf-8"))
-        out["quality"] = {"scored": len(q.get("episodes", {})),
-                          "flagged_operators": sorted(op for op, r in q.get("operators", {}).items() if r.get("flags")),
-                          "under_filled": len(q.get("coverage", {}).get("under_filled", []))}
+        out["quality"] = {
+            "scored": len(q.get("episodes", {})),
+            "flagged_operators": sorted(op for op, r in q.get("operators", {}).items() if r.get("flags")),
+            "under_filled": len(q.get("coverage", {}).get("under_filled", [])),
+        }
     removed = root / "removed.json"
     if removed.is_file():
         out["removed"] = len(json.loads(removed.read_text("utf-8")).get("removed", []))
@@ -144,15 +161,20 @@ def render_summary(s: dict[str, Any], facts: dict[str, Any], console) -> None:
         overview.add_row("splits", ", ".join(f"{k} {v}" for k, v in sorted(facts["splits"].items())))
     if "stats" in facts:
         st = facts["stats"]
-        overview.add_row("statistics", f"{len(st['features'])} features over {st['episode_count']} "
-                                       f"{st['episodes']} episodes (stats.json)")
+        overview.add_row(
+            "statistics",
+            f"{len(st['features'])} features over {st['episode_count']} {st['episodes']} episodes (stats.json)",
+        )
     if "quality" in facts:
         q = facts["quality"]
         # quality.json describes the episodes filter scored (before it dropped any): say so, so that
         # `democli report`'s operator flags over this version's episodes do not read as a contradiction
-        overview.add_row("quality", f"{q['scored']} scored by filter, before its drops (quality.json); flagged "
-                                    f"operators there: {', '.join(q['flagged_operators']) or 'none'}; "
-                                    f"{q['under_filled']} coverage cells under-filled")
+        overview.add_row(
+            "quality",
+            f"{q['scored']} scored by filter, before its drops (quality.json); flagged "
+            f"operators there: {', '.join(q['flagged_operators']) or 'none'}; "
+            f"{q['under_filled']} coverage cells under-filled",
+        )
     console.print(overview)
     for stage, report in s["reports"].items():
         e = report["episodes"]
@@ -213,14 +235,23 @@ def episode_rows(version_dir: Path) -> list[dict[str, Any]]:
         except (DemocliError, OSError, ValueError, KeyError, RecursionError):
             pass
         task = meta.get(language) if language in meta else (language if language else meta.get("task_id"))
-        rows.append({"id": ref.id, "frames": frames.get(ref.id), "duration_s": duration, "task": task,
-                     "operator": meta.get("operator_id"), "success": meta.get("success"),
-                     "split": splits.get(ref.id)})
+        rows.append(
+            {
+                "id": ref.id,
+                "frames": frames.get(ref.id),
+                "duration_s": duration,
+                "task": task,
+                "operator": meta.get("operator_id"),
+                "success": meta.get("success"),
+                "split": splits.get(ref.id),
+            }
+        )
     return rows
 
 
 def format_rows(rows: list[dict[str, Any]], columns: tuple[str, ...] = EPISODE_COLUMNS) -> str:
     """Plain aligned columns, one row a line; unknown values as ``-``."""
+
     def cell(v: Any) -> str:
         if v is None:
             return "-"
@@ -242,8 +273,11 @@ def nearest_ids(wanted: str, ids: list[str], n: int = 3) -> list[str]:
     m = re.fullmatch(r"(.*?)(\d+)", wanted)
     if m:
         prefix, number = m.group(1), int(m.group(2))
-        numbered = [(abs(int(mm.group(2)) - number), i) for i in ids
-                    if (mm := re.fullmatch(r"(.*?)(\d+)", i)) and mm.group(1) == prefix]
+        numbered = [
+            (abs(int(mm.group(2)) - number), i)
+            for i in ids
+            if (mm := re.fullmatch(r"(.*?)(\d+)", i)) and mm.group(1) == prefix
+        ]
         if numbered:
             return [i for _, i in sorted(numbered)[:n]]
     return difflib.get_close_matches(wanted, ids, n=n, cutoff=0.5)

@@ -15,7 +15,13 @@ from pathlib import Path
 
 from democli.errors import InputError, read_json
 from democli.version import (
-    EXPORT_CHECKSUMS, MANIFEST, file_hash, folder_checksums, manifest_digest, read_manifest, safe_relpath,
+    EXPORT_CHECKSUMS,
+    MANIFEST,
+    file_hash,
+    folder_checksums,
+    manifest_digest,
+    read_manifest,
+    safe_relpath,
     sha256_file,
 )
 
@@ -33,8 +39,14 @@ class VerifyResult:
         return not (self.missing or self.changed or self.extra)
 
     def to_dict(self) -> dict:
-        return {"version": str(self.version), "checked": self.checked, "missing": self.missing,
-                "changed": self.changed, "extra": self.extra, "ok": self.ok}
+        return {
+            "version": str(self.version),
+            "checked": self.checked,
+            "missing": self.missing,
+            "changed": self.changed,
+            "extra": self.extra,
+            "ok": self.ok,
+        }
 
 
 def verify_export(root: Path) -> VerifyResult:

@@ -39,17 +39,30 @@ _BLOCK = 1 << 20
 _FICLONE = 0x40049409 if sys.platform.startswith("linux") else None
 # Errors that mean "this filesystem cannot do that", so the next way of linking is tried;
 # anything else (disk full, missing source) is a real failure and propagates.
-_NO_REFLINK = {errno.EOPNOTSUPP, errno.ENOTSUP, errno.ENOTTY, errno.EINVAL, errno.EXDEV,
-               errno.EPERM, errno.ENOSYS}
-_NO_HARDLINK = {errno.EXDEV, errno.EPERM, errno.EMLINK, errno.EOPNOTSUPP, errno.ENOTSUP,
-                errno.ENOSYS}
+_NO_REFLINK = {errno.EOPNOTSUPP, errno.ENOTSUP, errno.ENOTTY, errno.EINVAL, errno.EXDEV, errno.EPERM, errno.ENOSYS}
+_NO_HARDLINK = {errno.EXDEV, errno.EPERM, errno.EMLINK, errno.EOPNOTSUPP, errno.ENOTSUP, errno.ENOSYS}
 # The environment, not democli, is at fault: the user gets a message, not a traceback.
-_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS,
-                 errno.EFBIG, errno.EIO, errno.ENAMETOOLONG}
+_WRITE_ERRNOS = {
+    errno.ENOSPC,
+    errno.EDQUOT,
+    errno.EACCES,
+    errno.EPERM,
+    errno.EROFS,
+    errno.EFBIG,
+    errno.EIO,
+    errno.ENAMETOOLONG,
+}
 # Creating the lock beside OUT is the first write of every output: there these also mean the
 # place cannot hold democli's files (-o /proc/x: ENOENT for a folder that exists).
-_PLACE_ERRNOS = _WRITE_ERRNOS | {errno.ENOENT, errno.ENOTDIR, errno.EINVAL, errno.EOPNOTSUPP,
-                                 errno.EMLINK, errno.ENXIO, errno.ENODEV}
+_PLACE_ERRNOS = _WRITE_ERRNOS | {
+    errno.ENOENT,
+    errno.ENOTDIR,
+    errno.EINVAL,
+    errno.EOPNOTSUPP,
+    errno.EMLINK,
+    errno.ENXIO,
+    errno.ENODEV,
+}
 
 
 def write_error(e: OSError, out: Path, where: PathLike | None = None) -> WriteError:
@@ -58,19 +71,24 @@ def write_error(e: OSError, out: Path, where: PathLike | None = None) -> WriteEr
     out = Path(out)
     where = out if where is None else where
     if e.errno == errno.ENAMETOOLONG:
-        return WriteError(f"cannot write {out}: the name is too long ({len(os.fsencode(out.name))} bytes; "
-                          "democli writes a lock and a temporary beside it that add up to 20)",
-                          hint="choose a shorter -o (a file name of at most 230 bytes)")
-    hint = {errno.ENOSPC: "free some space on that filesystem, or choose another -o",
-            errno.EDQUOT: "your disk quota is used up; free some space, or choose another -o",
-            errno.EROFS: "that filesystem is read-only; choose another -o",
-            errno.EIO: "the device reported an input/output error; check it, or choose another -o",
-            }.get(e.errno or 0, f"check the permissions of {out.parent}, or choose another -o")
+        return WriteError(
+            f"cannot write {out}: the name is too long ({len(os.fsencode(out.name))} bytes; "
+            "democli writes a lock and a temporary beside it that add up to 20)",
+            hint="choose a shorter -o (a file name of at most 230 bytes)",
+        )
+    hint = {
+        errno.ENOSPC: "free some space on that filesystem, or choose another -o",
+        errno.EDQUOT: "your disk quota is used up; free some space, or choose another -o",
+        errno.EROFS: "that filesystem is read-only; choose another -o",
+        errno.EIO: "the device reported an input/output error; check it, or choose another -o",
+    }.get(e.errno or 0, f"check the permissions of {out.parent}, or choose another -o")
     if e.errno not in _WRITE_ERRNOS:
         hint = f"{out.parent} cannot hold democli's files; choose another -o"
     # os.strerror, not e.strerror: h5py puts its whole error stack (with our temporary
     # path and a timestamp) in strerror.
     return WriteError(f"cannot write {where}: {os.strerror(e.errno or 0)}", hint=hint)
+
+
 _NOT_SIDECARS = ("episodes", "sources")
 _FORCE_HINT = "pass --force to replace it, or choose another -o"
 
@@ -259,13 +277,21 @@ _ENTRY_KEYS = {"id", "source", "hash", "frames", "bytes"}
 _SOURCE_KEYS = {"path", "locator"}
 
 
-def build_manifest(*, name: str, contract: dict[str, Any], parent: dict[str, str] | None, stage: dict[str, Any],
-                   sidecars: dict[str, str], episodes: list[dict[str, Any]]) -> dict[str, Any]:
+def build_manifest(
+    *,
+    name: str,
+    contract: dict[str, Any],
+    parent: dict[str, str] | None,
+    stage: dict[str, Any],
+    sidecars: dict[str, str],
+    episodes: list[dict[str, Any]],
+) -> dict[str, Any]:
     eps, seen = [], set()
     for ep in episodes:
         if ep["id"] in seen:
-            raise InputError(f"two episodes with id {ep['id']!r}",
-                             hint="episode ids must be unique within a version (DESIGN §3)")
+            raise InputError(
+                f"two episodes with id {ep['id']!r}", hint="episode ids must be unique within a version (DESIGN §3)"
+            )
         seen.add(ep["id"])
         safe_id(ep["id"])
         src = ep["source"]
@@ -275,18 +301,28 @@ def build_manifest(*, name: str, contract: dict[str, Any], parent: dict[str, str
         if ep.keys() == _ENTRY_KEYS and src.keys() == _SOURCE_KEYS:
             eps.append(ep)
         else:
-            eps.append({"id": ep["id"], "source": {"path": src["path"], "locator": src.get("locator")},
-                        "hash": ep["hash"], "frames": ep["frames"], "bytes": ep["bytes"]})
+            eps.append(
+                {
+                    "id": ep["id"],
+                    "source": {"path": src["path"], "locator": src.get("locator")},
+                    "hash": ep["hash"],
+                    "frames": ep["frames"],
+                    "bytes": ep["bytes"],
+                }
+            )
     eps.sort(key=lambda e: e["id"])
     if parent is not None:
         _check_parent_path(parent["path"])
         parent = {"path": parent["path"], "sha256": parent["sha256"]}
-    return {"format": FORMAT_VERSION, "name": name,
-            "contract": {k: contract[k] for k in ("name", "version", "sha256")},
-            "parent": parent,
-            "stage": {k: stage[k] for k in ("command", "options", "democli")},
-            "sidecars": {safe_relpath(k): v for k, v in sorted(sidecars.items())},
-            "episodes": eps}
+    return {
+        "format": FORMAT_VERSION,
+        "name": name,
+        "contract": {k: contract[k] for k in ("name", "version", "sha256")},
+        "parent": parent,
+        "stage": {k: stage[k] for k in ("command", "options", "democli")},
+        "sidecars": {safe_relpath(k): v for k, v in sorted(sidecars.items())},
+        "episodes": eps,
+    }
 
 
 EXPORT_CHECKSUMS = "checksums.json"  # an export's own manifest: every file's content hash
@@ -328,14 +364,18 @@ def read_manifest(version_dir: Path) -> dict[str, Any]:
     try:
         m = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise InputError(f"{path} not found: {version_dir} is not a democli version folder",
-                         hint="make one with: democli validate RAW -o OUT") from None
+        raise InputError(
+            f"{path} not found: {version_dir} is not a democli version folder",
+            hint="make one with: democli validate RAW -o OUT",
+        ) from None
     except (ValueError, UnicodeDecodeError) as e:
         raise InputError(f"{path} is not valid JSON: {e}") from None
     if not isinstance(m, dict) or m.get("format") != FORMAT_VERSION:
         found = m.get("format") if isinstance(m, dict) else None
-        raise InputError(f"{path}: format {found!r} is not supported (expected {FORMAT_VERSION})",
-                         hint="this version was written by another democli release")
+        raise InputError(
+            f"{path}: format {found!r} is not supported (expected {FORMAT_VERSION})",
+            hint="this version was written by another democli release",
+        )
     try:
         _check_shape(m)
         for ep in m["episodes"]:
@@ -355,6 +395,7 @@ def read_manifest(version_dir: Path) -> dict[str, Any]:
 def _check_shape(m: dict[str, Any]) -> None:
     """Every field a reader of the manifest indexes, with its type: whatever opens a version after
     read_manifest may then trust it (a hand-edited or damaged dataset.json is refused here)."""
+
     def need(ok: bool, where: str, what: str) -> None:
         if not ok:
             raise InputError(f"malformed manifest: {where} must be {what}")
@@ -383,8 +424,9 @@ def _check_shape(m: dict[str, Any]) -> None:
         need(is_int(ep.get("bytes")), f"{where}.bytes", "a whole number")
         src = ep.get("source")
         need(isinstance(src, dict) and isinstance(src.get("path"), str), f"{where}.source.path", "a string")
-        need(src.get("locator") is None or isinstance(src["locator"], str), f"{where}.source.locator",
-             "a string or null")
+        need(
+            src.get("locator") is None or isinstance(src["locator"], str), f"{where}.source.locator", "a string or null"
+        )
 
 
 def clean_leftovers(out: Path) -> list[Path]:
@@ -466,7 +508,8 @@ class OutputLock:
         return LockedError(
             f"{self.shown} is being written by another democli run "
             f"(pid {holder.get('pid', '?')} on {holder.get('host', '?')})",
-            hint="wait for it to finish, or remove the lock file if that process is gone")
+            hint="wait for it to finish, or remove the lock file if that process is gone",
+        )
 
     @staticmethod
     def _holder(fd: int) -> dict[str, Any]:
@@ -517,8 +560,10 @@ class OutputLock:
                 os.close(fd)
                 raise
             os.close(fd)
-        raise LockedError(f"{self.shown}: could not take the lock {self.path}",
-                          hint="another democli run keeps taking and releasing it; retry")
+        raise LockedError(
+            f"{self.shown}: could not take the lock {self.path}",
+            hint="another democli run keeps taking and releasing it; retry",
+        )
 
     def _own(self, fd: int, me: dict[str, Any]) -> bool:
         """True once fd is the lock; False if the file was released under us (try again)."""
@@ -538,8 +583,9 @@ class OutputLock:
         # The flock is free, so an empty holder is a creator killed before it wrote, or one
         # that lost the flock race to us. The pid check is what refuses a writer that does not
         # hold an flock (another host's view of a network filesystem, a hand-made lock).
-        if holder and (holder.get("host") != me["host"] or (
-                holder.get("pid") != me["pid"] and _pid_alive(holder.get("pid")))):
+        if holder and (
+            holder.get("host") != me["host"] or (holder.get("pid") != me["pid"] and _pid_alive(holder.get("pid")))
+        ):
             raise self._locked(holder)
         os.ftruncate(fd, 0)
         os.pwrite(fd, json.dumps(me).encode(), 0)
@@ -561,8 +607,9 @@ class OutputLock:
         self.acquire()
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> Literal[False]:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> Literal[False]:
         self.release()
         return False
 
@@ -629,8 +676,14 @@ class AtomicFolder:
 
     kind = "folder"  # named in the refusal of an OUT that democli did not write
 
-    def __init__(self, out: Path, *, force: bool = False,
-                 replaceable: Callable[[Path], bool] | None = None, kind: str | None = None):
+    def __init__(
+        self,
+        out: Path,
+        *,
+        force: bool = False,
+        replaceable: Callable[[Path], bool] | None = None,
+        kind: str | None = None,
+    ):
         if kind is not None:
             self.kind = kind
         self.out = Path(out)
@@ -656,10 +709,11 @@ class AtomicFolder:
                 if os.path.lexists(self._abs):
                     if not self.force:
                         raise OutputExistsError(f"{self.out} already exists", hint=_FORCE_HINT)
-                    if not (self._replaceable(self._abs) or (self._abs.is_dir()
-                                                             and not any(self._abs.iterdir()))):
-                        raise OutputExistsError(f"{self.out} exists and is not a democli {self.kind}",
-                                                hint="remove it yourself, or choose another -o")
+                    if not (self._replaceable(self._abs) or (self._abs.is_dir() and not any(self._abs.iterdir()))):
+                        raise OutputExistsError(
+                            f"{self.out} exists and is not a democli {self.kind}",
+                            hint="remove it yourself, or choose another -o",
+                        )
                 self.root.mkdir()
             except BaseException:
                 self._lock.release()
@@ -667,8 +721,9 @@ class AtomicFolder:
         self._state = "open"
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> Literal[False]:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> Literal[False]:
         try:
             if self._state != "committed":
                 shutil.rmtree(self.root, ignore_errors=True)
@@ -677,8 +732,7 @@ class AtomicFolder:
         if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:
             raise self._write_error(exc) from exc  # e.g. from an HDF5 writer given path()
         if exc is None and self._state != "committed":
-            raise RuntimeError(f"{type(self).__name__} for {self.out} exited without commit(); "
-                               "nothing was written")
+            raise RuntimeError(f"{type(self).__name__} for {self.out} exited without commit(); nothing was written")
         return False
 
     # -- writing ---------------------------------------------------------------------------
@@ -817,8 +871,9 @@ class VersionWriter(AtomicFolder):
                 raise ValueError(f"episode {ep['id']!r}: {ep['source']['path']} is not in the version")
         # A multi-episode source (a robomimic file, LeRobot parquet, RLDS shard) is hashed whole as
         # a sidecar too: its episodes' content hashes cannot be re-checked without its reader.
-        self._discover_sidecars({ep["source"]["path"] for ep in manifest.get("episodes", [])
-                                 if ep["source"].get("locator") is None})
+        self._discover_sidecars(
+            {ep["source"]["path"] for ep in manifest.get("episodes", []) if ep["source"].get("locator") is None}
+        )
         manifest["sidecars"] = {rel: sha256_file(self.root / rel) for rel in sorted(self._sidecars)}
         manifest.pop("digest", None)
         manifest["digest"] = manifest_digest(manifest)

@@ -14,7 +14,8 @@ def inject(folder, episode):
         # Optional, so HDF5 writes the data unfiltered when the filter is absent, but the
         # pipeline still names it: readers without the plugin must be told.
         dcpl.set_filter(32001, h5py.h5z.FLAG_OPTIONAL, (2, 2, 4, 0, 5, 1, 1))
-        dsid = h5py.h5d.create(f["observations"].id, b"joint_positions", h5py.h5t.py_create(np.float32), space,
-                               dcpl=dcpl)
+        dsid = h5py.h5d.create(
+            f["observations"].id, b"joint_positions", h5py.h5t.py_create(np.float32), space, dcpl=dcpl
+        )
         dsid.write(h5py.h5s.ALL, h5py.h5s.ALL, np.ascontiguousarray(data))
     return [{"code": "F107", "key": "observations/joint_positions", "frames": None}]

@@ -14,8 +14,9 @@ def inject(folder, episode):
         frames = f["observations/joint_positions"].shape[0]
         del f["observations/joint_positions"]
         # A chunk larger than the dataset is allowed only along an extendible dimension.
-        dset = f["observations"].create_dataset("joint_positions", shape=(frames, 7), maxshape=(None, 7),
-                                                chunks=CHUNK, dtype="f4", compression="gzip")
+        dset = f["observations"].create_dataset(
+            "joint_positions", shape=(frames, 7), maxshape=(None, 7), chunks=CHUNK, dtype="f4", compression="gzip"
+        )
         packer = zlib.compressobj(1)
         row_block = bytes(CHUNK[1] * 4 * 10**5)
         data = b"".join(packer.compress(row_block) for _ in range(CHUNK[0] // 10**5)) + packer.flush()

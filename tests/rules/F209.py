@@ -10,6 +10,8 @@ from conftest import CONTRACT
 
 
 def run(tmp_path):
-    path = robomimic_file(tmp_path / "demos.hdf5", [make_episode(3, i)[0] for i in range(2)], masks={"train": ["demo_0", "demo_7"]})
+    path = robomimic_file(
+        tmp_path / "demos.hdf5", [make_episode(3, i)[0] for i in range(2)], masks={"train": ["demo_0", "demo_7"]}
+    )
     report = validate(path, contract=CONTRACT, select=("F209",), run=RunOptions(workers=1, cache_dir=None)).report
     return report, [{"code": "F209", "key": "mask/train", "frames": None, "episode": None}]

@@ -5,10 +5,12 @@ from reader_samples import edit_info
 
 
 def edit(folder):
-    edit_info(folder, lambda info: info.update(
-        data_path="data/chunk-{chunk_index:03d}/episode_{episode_index:06d}.parquet"))
+    edit_info(
+        folder, lambda info: info.update(data_path="data/chunk-{chunk_index:03d}/episode_{episode_index:06d}.parquet")
+    )
 
 
 def run(tmp_path):
     return format_case(tmp_path, edit), [
-        {"code": "F212", "key": "meta/info.json:data_path", "frames": None, "episode": None}]
+        {"code": "F212", "key": "meta/info.json:data_path", "frames": None, "episode": None}
+    ]

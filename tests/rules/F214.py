@@ -9,4 +9,5 @@ def edit(folder):
 
 def run(tmp_path):
     return format_case(tmp_path, edit), [
-        {"code": "F214", "key": "meta/episodes_stats.jsonl", "frames": None, "episode": None}]
+        {"code": "F214", "key": "meta/episodes_stats.jsonl", "frames": None, "episode": None}
+    ]

@@ -13,5 +13,4 @@ def edit(folder):
 
 
 def run(tmp_path):
-    return format_case(tmp_path, edit), [
-        {"code": "F215", "key": "__index_level_0__", "frames": None, "episode": None}]
+    return format_case(tmp_path, edit), [{"code": "F215", "key": "__index_level_0__", "frames": None, "episode": None}]

@@ -9,4 +9,5 @@ def run(tmp_path):
     version = probe_data.stats_scaled(tmp_path / "tiny", "observations/ee_pose", 1e-5)
     return probe(version, epochs=10, run=probe_data.RUN).report, [
         {"code": "P102", "key": None, "frames": None},
-        {"code": "P103", "key": "observations/ee_pose", "frames": None}]
+        {"code": "P103", "key": "observations/ee_pose", "frames": None},
+    ]

@@ -7,4 +7,5 @@ from democli.pipeline.probe import probe
 def run(tmp_path):
     version = probe_data.stats_scaled(tmp_path / "double", "observations/joint_positions", 2.0)
     return probe(version, epochs=10, run=probe_data.RUN).report, [
-        {"code": "P103", "key": "observations/joint_positions", "frames": None}]
+        {"code": "P103", "key": "observations/joint_positions", "frames": None}
+    ]

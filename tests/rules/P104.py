@@ -7,4 +7,5 @@ from democli.pipeline.probe import probe
 def run(tmp_path):
     version, session = probe_data.action_bias(tmp_path / "bias", 0.3)
     return probe(version, run=probe_data.RUN).report, [
-        {"code": "P104", "key": f"metadata/session_id={session}", "frames": None}]
+        {"code": "P104", "key": f"metadata/session_id={session}", "frames": None}
+    ]

@@ -20,7 +20,10 @@ def run(tmp_path):
                 f[f"observation_timestamps/{key}"][...] = f["timestamps"][()] + 0.005
     report = validate(raw, run=RunOptions(workers=1, cache_dir=None)).report
     expected = [{"code": "T111", "key": "timestamps", "frames": None, "episode": None}]
-    expected += [{"code": "T109", "key": "timestamps", "frames": [0, f["frames"][1]], "episode": f["episode"]}
-                 for f in report["findings"] if f["code"] == "T109"]
+    expected += [
+        {"code": "T109", "key": "timestamps", "frames": [0, f["frames"][1]], "episode": f["episode"]}
+        for f in report["findings"]
+        if f["code"] == "T109"
+    ]
     assert len(expected) == 4
     return report, expected

@@ -66,9 +66,16 @@ def agreement(docs: dict[str, dict[str, Any]], tolerance: int) -> dict[str, Any]
                     bn += 1
                     if not ok:
                         disputed.setdefault(eid, {"success": {}, "boundaries": []})["boundaries"].append(
-                            {"label": label, x: fx.get(label), y: fy.get(label)})
-        pair: dict[str, Any] = {"annotators": [x, y], "episodes": len(a), "raw_agreement": None, "kappa": None,
-                                "boundaries": bn, "boundary_agreement": bx / bn if bn else None}
+                            {"label": label, x: fx.get(label), y: fy.get(label)}
+                        )
+        pair: dict[str, Any] = {
+            "annotators": [x, y],
+            "episodes": len(a),
+            "raw_agreement": None,
+            "kappa": None,
+            "boundaries": bn,
+            "boundary_agreement": bx / bn if bn else None,
+        }
         if a:
             pair["raw_agreement"], pair["kappa"] = cohen_kappa(a, b)
             matches += sum(p == q for p, q in zip(a, b))
@@ -81,12 +88,18 @@ def agreement(docs: dict[str, dict[str, Any]], tolerance: int) -> dict[str, Any]
         "annotators": names,
         "episodes": len(docs),
         "pairs": pairs,
-        "success": {"comparisons": comparisons,
-                    "raw_agreement": matches / comparisons if comparisons else None,
-                    "kappa": sum(kappas) / len(kappas) if kappas else None},
-        "boundaries": {"tolerance_frames": tolerance, "comparisons": b_all,
-                       "agreement": b_ok / b_all if b_all else None,
-                       "by_label": {k: {"agree": v[0], "comparisons": v[1], "agreement": v[0] / v[1]}
-                                    for k, v in sorted(by_label.items())}},
+        "success": {
+            "comparisons": comparisons,
+            "raw_agreement": matches / comparisons if comparisons else None,
+            "kappa": sum(kappas) / len(kappas) if kappas else None,
+        },
+        "boundaries": {
+            "tolerance_frames": tolerance,
+            "comparisons": b_all,
+            "agreement": b_ok / b_all if b_all else None,
+            "by_label": {
+                k: {"agree": v[0], "comparisons": v[1], "agreement": v[0] / v[1]} for k, v in sorted(by_label.items())
+            },
+        },
         "disagreements": [{"episode": eid, **disputed[eid]} for eid in sorted(disputed)],
     }

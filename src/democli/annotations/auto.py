@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-PEAK_SHARE = 0.3      # a stroke's peak reaches this share of the fastest one between close and open
-DIP_SHARE = 0.5       # strokes are apart when the speed between them dips under this share of the lower peak
+PEAK_SHARE = 0.3  # a stroke's peak reaches this share of the fastest one between close and open
+DIP_SHARE = 0.5  # strokes are apart when the speed between them dips under this share of the lower peak
 SPEED_WINDOW_S = 0.2
 
 
@@ -40,7 +40,7 @@ def strokes(v: np.ndarray) -> list[int]:
     for p in peaks:
         if merged:
             q = merged[-1]
-            if v[q:p + 1].min() >= DIP_SHARE * min(v[q], v[p]):  # no real stop between: one stroke
+            if v[q : p + 1].min() >= DIP_SHARE * min(v[q], v[p]):  # no real stop between: one stroke
                 if v[p] > v[q]:
                     merged[-1] = p
                 continue
@@ -48,8 +48,9 @@ def strokes(v: np.ndarray) -> list[int]:
     return merged
 
 
-def segment(t: np.ndarray, position: np.ndarray, gripper: np.ndarray,
-            labels: tuple[str, ...]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def segment(
+    t: np.ndarray, position: np.ndarray, gripper: np.ndarray, labels: tuple[str, ...]
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Proposed segments (inclusive frames covering the episode) and the evidence behind them."""
     from democli.checks.smoothing import speed
 
@@ -66,10 +67,12 @@ def segment(t: np.ndarray, position: np.ndarray, gripper: np.ndarray,
     peaks = strokes(window)
     evidence["strokes"] = len(peaks)
     if len(peaks) < 3:
-        return [], {**evidence, "reason": f"{len(peaks)} strokes between close and open; expected lift, "
-                                          "transport and descend"}
-    b1 = c + peaks[0] + int(np.argmin(window[peaks[0]:peaks[1] + 1]))
-    b2 = c + peaks[-2] + int(np.argmin(window[peaks[-2]:peaks[-1] + 1]))
+        return [], {
+            **evidence,
+            "reason": f"{len(peaks)} strokes between close and open; expected lift, transport and descend",
+        }
+    b1 = c + peaks[0] + int(np.argmin(window[peaks[0] : peaks[1] + 1]))
+    b2 = c + peaks[-2] + int(np.argmin(window[peaks[-2] : peaks[-1] + 1]))
     starts = [0, c, b1, b2]
     ends = [c - 1, b1 - 1, b2 - 1, n - 1]
     if not all(0 <= a <= b for a, b in zip(starts, ends)):
@@ -77,8 +80,14 @@ def segment(t: np.ndarray, position: np.ndarray, gripper: np.ndarray,
     return [{"label": lab, "start": int(a), "end": int(b)} for lab, a, b in zip(labels, starts, ends)], evidence
 
 
-def success(criterion, t: np.ndarray, gripper: np.ndarray | None, region_position: np.ndarray | None,
-            load: tuple[np.ndarray, np.ndarray] | None, segments: list[dict[str, Any]]) -> tuple[bool | None, dict]:
+def success(
+    criterion,
+    t: np.ndarray,
+    gripper: np.ndarray | None,
+    region_position: np.ndarray | None,
+    load: tuple[np.ndarray, np.ndarray] | None,
+    segments: list[dict[str, Any]],
+) -> tuple[bool | None, dict]:
     """The contract's criterion on one episode: False when a test fails, None when none fails but
     one cannot be judged from the data, True when every test passes."""
     tests: dict[str, bool | None] = {}

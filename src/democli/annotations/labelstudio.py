@@ -56,23 +56,44 @@ def _region_id(*parts: Any) -> str:
 def result_items(success: bool | None, segments: list[dict[str, Any]], eid: str) -> list[dict[str, Any]]:
     out = []
     for seg in segments:
-        out.append({"id": _region_id(eid, seg["label"]), "from_name": SUBTASKS, "to_name": VIDEO,
-                    "type": "timelinelabels",
-                    "value": {"ranges": [{"start": seg["start"] + 1, "end": seg["end"] + 1}],
-                              "timelinelabels": [seg["label"]]}})
+        out.append(
+            {
+                "id": _region_id(eid, seg["label"]),
+                "from_name": SUBTASKS,
+                "to_name": VIDEO,
+                "type": "timelinelabels",
+                "value": {
+                    "ranges": [{"start": seg["start"] + 1, "end": seg["end"] + 1}],
+                    "timelinelabels": [seg["label"]],
+                },
+            }
+        )
     if success is not None:
-        out.append({"id": _region_id(eid, SUCCESS), "from_name": SUCCESS, "to_name": VIDEO, "type": "choices",
-                    "value": {"choices": ["success" if success else "failure"]}})
+        out.append(
+            {
+                "id": _region_id(eid, SUCCESS),
+                "from_name": SUCCESS,
+                "to_name": VIDEO,
+                "type": "choices",
+                "value": {"choices": ["success" if success else "failure"]},
+            }
+        )
     return out
 
 
-def task(eid: str, url: str, frames: int, fps: float, task_variant: str | None,
-         proposal: dict[str, Any] | None) -> dict[str, Any]:
-    t: dict[str, Any] = {"data": {"video": url, "episode": eid, "frames": frames, "fps": fps,
-                                  "task_variant": task_variant}}
+def task(
+    eid: str, url: str, frames: int, fps: float, task_variant: str | None, proposal: dict[str, Any] | None
+) -> dict[str, Any]:
+    t: dict[str, Any] = {
+        "data": {"video": url, "episode": eid, "frames": frames, "fps": fps, "task_variant": task_variant}
+    }
     if proposal and (proposal.get("segments") or isinstance(proposal.get("success"), bool)):
-        t["predictions"] = [{"model_version": proposal.get("by", "democli annotate auto"),
-                             "result": result_items(proposal.get("success"), proposal.get("segments") or [], eid)}]
+        t["predictions"] = [
+            {
+                "model_version": proposal.get("by", "democli annotate auto"),
+                "result": result_items(proposal.get("success"), proposal.get("segments") or [], eid),
+            }
+        ]
     return t
 
 
@@ -121,8 +142,10 @@ def _entry(result: list[Any], where: str) -> dict[str, Any]:
                 failure_mode = text or None
             elif text:
                 notes.append(text)
-    segments = sorted(({"label": k, "start": v[0], "end": v[1]} for k, v in spans.items()),
-                      key=lambda s: (s["start"], s["end"], s["label"]))
+    segments = sorted(
+        ({"label": k, "start": v[0], "end": v[1]} for k, v in spans.items()),
+        key=lambda s: (s["start"], s["end"], s["label"]),
+    )
     return {"success": success, "failure_mode": failure_mode, "segments": segments, "notes": "\n".join(notes)}
 
 
@@ -130,21 +153,27 @@ def parse_export(tasks: Any, source: str) -> dict[str, dict[str, dict[str, Any]]
     """A Label Studio JSON export → {episode id: {annotator: entry}}. Cancelled (skipped)
     annotations are left out; an annotator's later annotation of a task replaces an earlier one."""
     if not isinstance(tasks, list):
-        raise InputError(f"{source}: a Label Studio JSON export is a list of tasks",
-                         hint="export the project as JSON (not JSON-MIN or CSV)")
+        raise InputError(
+            f"{source}: a Label Studio JSON export is a list of tasks",
+            hint="export the project as JSON (not JSON-MIN or CSV)",
+        )
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for i, t in enumerate(tasks):
         if not isinstance(t, dict) or not isinstance(t.get("data"), dict):
             raise InputError(f"{source}: task {i} has no data object")
         eid = t["data"].get("episode")
         if not isinstance(eid, str) or not eid:
-            raise InputError(f"{source}: task {t.get('id', i)} has no data.episode",
-                             hint="import the tasks written by democli annotate export")
+            raise InputError(
+                f"{source}: task {t.get('id', i)} has no data.episode",
+                hint="import the tasks written by democli annotate export",
+            )
         anns = t.get("annotations") or []
         if not isinstance(anns, list):
             raise InputError(f"{source}: task {t.get('id', i)}: annotations must be a list")
-        ordered = sorted((a for a in anns if isinstance(a, dict)),
-                         key=lambda a: (str(a.get("updated_at") or ""), str(a.get("id") or "")))
+        ordered = sorted(
+            (a for a in anns if isinstance(a, dict)),
+            key=lambda a: (str(a.get("updated_at") or ""), str(a.get("id") or "")),
+        )
         for a in ordered:
             if a.get("was_cancelled"):
                 continue

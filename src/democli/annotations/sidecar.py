@@ -31,15 +31,26 @@ HUMAN = ("annotator", "adjudicated")
 def relpath(episode_id: str) -> str:
     """The sidecar's path inside a version; refuses ids that would leave annotations/."""
     if not isinstance(episode_id, str) or not episode_id or "/" in episode_id or episode_id.startswith("."):
-        raise InputError(f"episode id {episode_id!r} cannot name an annotation file",
-                         hint="episode ids are file names without '/' (DESIGN §3)")
+        raise InputError(
+            f"episode id {episode_id!r} cannot name an annotation file",
+            hint="episode ids are file names without '/' (DESIGN §3)",
+        )
     return safe_relpath(f"{FOLDER}/{episode_id}.json")
 
 
 def empty(episode_id: str, task_variant: str | None = None) -> dict[str, Any]:
-    return {"schema_version": SCHEMA_VERSION, "episode": episode_id, "task_variant": task_variant,
-            "success": None, "failure_mode": None, "segments": [], "segments_set_by": None, "notes": "",
-            "proposal": None, "annotators": {}}
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "episode": episode_id,
+        "task_variant": task_variant,
+        "success": None,
+        "failure_mode": None,
+        "segments": [],
+        "segments_set_by": None,
+        "notes": "",
+        "proposal": None,
+        "annotators": {},
+    }
 
 
 def _segments(value: Any, where: str) -> list[dict[str, Any]]:
@@ -47,9 +58,13 @@ def _segments(value: Any, where: str) -> list[dict[str, Any]]:
         raise InputError(f"{where}: segments must be a list")
     out = []
     for i, seg in enumerate(value):
-        if (not isinstance(seg, dict) or not isinstance(seg.get("label"), str)
-                or not all(isinstance(seg.get(k), int) and not isinstance(seg.get(k), bool) for k in ("start", "end"))
-                or seg["start"] < 0 or seg["end"] < seg["start"]):
+        if (
+            not isinstance(seg, dict)
+            or not isinstance(seg.get("label"), str)
+            or not all(isinstance(seg.get(k), int) and not isinstance(seg.get(k), bool) for k in ("start", "end"))
+            or seg["start"] < 0
+            or seg["end"] < seg["start"]
+        ):
             raise InputError(f"{where}: segment {i} must be {{label, start, end}} with 0 <= start <= end")
         out.append({"label": seg["label"], "start": seg["start"], "end": seg["end"]})
     return out
@@ -61,11 +76,14 @@ def check(doc: Any, where: str) -> dict[str, Any]:
         raise InputError(f"{where}: an annotation is a JSON object")
     version = doc.get("schema_version")
     if version != SCHEMA_VERSION:
-        raise InputError(f"{where}: schema_version {version!r} is not supported (expected {SCHEMA_VERSION})",
-                         hint="it was written by another democli release; re-run democli annotate")
+        raise InputError(
+            f"{where}: schema_version {version!r} is not supported (expected {SCHEMA_VERSION})",
+            hint="it was written by another democli release; re-run democli annotate",
+        )
     s = doc.get("success")
-    if s is not None and (not isinstance(s, dict) or not isinstance(s.get("value"), bool)
-                          or s.get("set_by") not in SET_BY):
+    if s is not None and (
+        not isinstance(s, dict) or not isinstance(s.get("value"), bool) or s.get("set_by") not in SET_BY
+    ):
         raise InputError(f"{where}: success must be null or {{value: bool, set_by: {'|'.join(SET_BY)}}}")
     _segments(doc.get("segments", []), where)
     annotators = doc.get("annotators", {})
@@ -129,8 +147,9 @@ def resolve(doc: dict[str, Any], tolerance: int, adjudicator: str | None = None)
     segmented = [n for n in names if entries[n].get("segments")]
     if judge is not None and entries[judge].get("segments"):
         out["segments"], out["segments_set_by"] = entries[judge]["segments"], "adjudicated"
-    elif segmented and all(boundaries_agree(entries[segmented[0]]["segments"], entries[n]["segments"], tolerance)
-                           for n in segmented[1:]):
+    elif segmented and all(
+        boundaries_agree(entries[segmented[0]]["segments"], entries[n]["segments"], tolerance) for n in segmented[1:]
+    ):
         out["segments"], out["segments_set_by"] = entries[segmented[0]]["segments"], "annotator"
     elif proposal.get("segments"):
         out["segments"], out["segments_set_by"] = proposal["segments"], "machine"
@@ -191,9 +210,13 @@ def export_fields(root: Path, episode_id: str, metadata: dict | None) -> dict[st
         success, source = s["value"], "proposal"
     else:
         success, source = None, None
-    return {"success": success, "success_source": source,
-            "failure_mode": human_failure_mode(doc) or md.get("failure_mode"),
-            "segments": list(doc.get("segments") or []), "segments_set_by": doc.get("segments_set_by")}
+    return {
+        "success": success,
+        "success_source": source,
+        "failure_mode": human_failure_mode(doc) or md.get("failure_mode"),
+        "segments": list(doc.get("segments") or []),
+        "segments_set_by": doc.get("segments_set_by"),
+    }
 
 
 def frame_labels(segments: list[dict[str, Any]], frames: int) -> list[str]:
@@ -206,5 +229,8 @@ def frame_labels(segments: list[dict[str, Any]], frames: int) -> list[str]:
 
 
 def subtasks_json(segments: list[dict[str, Any]]) -> str:
-    return json.dumps([{"label": s["label"], "start": s["start"], "end": s["end"]} for s in segments],
-                      sort_keys=True, separators=(",", ":"))
+    return json.dumps(
+        [{"label": s["label"], "start": s["start"], "end": s["end"]} for s in segments],
+        sort_keys=True,
+        separators=(",", ":"),
+    )

@@ -24,8 +24,10 @@ def check_encoder() -> None:
     if "libx264" not in av.codecs_available:
         from democli.errors import UsageError
 
-        raise UsageError("this PyAV build has no libx264 (H.264) encoder, which browsers need",
-                         hint="install PyAV's wheels (pip install av), or pass --no-video")
+        raise UsageError(
+            "this PyAV build has no libx264 (H.264) encoder, which browsers need",
+            hint="install PyAV's wheels (pip install av), or pass --no-video",
+        )
 
 
 def side_by_side(streams: list[np.ndarray]) -> np.ndarray:

@@ -53,5 +53,17 @@ def finish_dataset(merged: dict[str, object], contract) -> list[Finding]:
     return out
 
 
-__all__ = ["REGISTRY", "Finding", "Rule", "Selection", "emit", "parse_codes", "EpisodeView", "run_rules",
-           "finish_dataset", "merge_partials", "episode_rules", "dataset_rules"]
+__all__ = [
+    "REGISTRY",
+    "Finding",
+    "Rule",
+    "Selection",
+    "emit",
+    "parse_codes",
+    "EpisodeView",
+    "run_rules",
+    "finish_dataset",
+    "merge_partials",
+    "episode_rules",
+    "dataset_rules",
+]

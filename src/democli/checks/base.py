@@ -36,8 +36,14 @@ class Finding:
     message: str
 
     def to_dict(self) -> dict[str, Any]:
-        return {"code": self.code, "severity": self.severity, "episode": self.episode, "key": self.key,
-                "frames": list(self.frames) if self.frames is not None else None, "message": self.message}
+        return {
+            "code": self.code,
+            "severity": self.severity,
+            "episode": self.episode,
+            "key": self.key,
+            "frames": list(self.frames) if self.frames is not None else None,
+            "message": self.message,
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Finding":
@@ -45,8 +51,14 @@ class Finding:
         return cls(d["code"], d["severity"], d.get("episode"), d.get("key"), frames, d["message"])
 
     def sort_key(self) -> tuple:
-        return (self.episode is None, self.episode or "", self.code, self.key or "",
-                self.frames or (-1, -1), self.message)
+        return (
+            self.episode is None,
+            self.episode or "",
+            self.code,
+            self.key or "",
+            self.frames or (-1, -1),
+            self.message,
+        )
 
 
 @dataclass(frozen=True)
@@ -69,8 +81,9 @@ class Rule:
     def doc(self) -> str:
         return inspect.cleandoc(self.func.__doc__ or "")
 
-    def finding(self, message: str, *, episode: str | None = None, key: str | None = None,
-                frames: tuple[int, int] | None = None) -> dict[str, Any]:
+    def finding(
+        self, message: str, *, episode: str | None = None, key: str | None = None, frames: tuple[int, int] | None = None
+    ) -> dict[str, Any]:
         """This rule's finding (DESIGN §5's keys) at its registered severity; the stage's
         Selection then applies the contract's ``rules:`` and --select/--ignore."""
         return Finding(self.code, self.severity, episode, key, frames, message).to_dict()
@@ -98,35 +111,46 @@ def _register(rule: Rule) -> None:
     _NAMES.add(rule.name)
 
 
-def emit(code: str, message: str, *, episode: str | None = None, key: str | None = None,
-         frames: tuple[int, int] | None = None) -> dict[str, Any]:
+def emit(
+    code: str,
+    message: str,
+    *,
+    episode: str | None = None,
+    key: str | None = None,
+    frames: tuple[int, int] | None = None,
+) -> dict[str, Any]:
     """A finding of the registered rule ``code``: the one way a stage makes a finding."""
     return REGISTRY[code].finding(message, episode=episode, key=key, frames=frames)
 
 
 def rule(code: str, name: str, severity: str, *, pixels: bool = False):
     """Register a per-episode rule: ``func(view) -> Iterable[Hit]``."""
+
     def wrap(func):
         _register(Rule(code, name, severity, func, "episode", pixels))
         return func
+
     return wrap
 
 
 def framework_rule(code: str, name: str, severity: str):
     """Register a rule the pipeline emits itself (a file that would not open, a worker that died)."""
+
     def wrap(func):
         _register(Rule(code, name, severity, func, "framework"))
         return func
+
     return wrap
 
 
-def dataset_rule(code: str, name: str, severity: str, *, merge: Callable[[Any, Any], Any],
-                 finish: Callable[..., Any]):
+def dataset_rule(code: str, name: str, severity: str, *, merge: Callable[[Any, Any], Any], finish: Callable[..., Any]):
     """Register a dataset-level rule: ``func(view) -> partial`` per episode,
     ``merge(merged or None, partial) -> merged`` and ``finish(merged or None, contract, severity)``."""
+
     def wrap(func):
         _register(Rule(code, name, severity, func, "dataset", False, finish, merge))
         return func
+
     return wrap
 
 
@@ -142,6 +166,7 @@ class Hit:
 def runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Inclusive [first, last] index pairs of the True runs in a 1-D mask."""
     import numpy as np
+
     mask = np.asarray(mask, dtype=bool)
     if not mask.any():
         return []
@@ -158,8 +183,11 @@ def run_hits(key: str | None, mask: np.ndarray, describe: Callable[[int, int], s
     rest = found[MAX_RUNS:]
     if rest:
         frames = sum(b - a + 1 for a, b in rest)
-        yield Hit(key, f"{len(rest)} more runs like the above ({frames} frames) between frames "
-                       f"{rest[0][0]} and {rest[-1][1]}", (rest[0][0], rest[-1][1]))
+        yield Hit(
+            key,
+            f"{len(rest)} more runs like the above ({frames} frames) between frames {rest[0][0]} and {rest[-1][1]}",
+            (rest[0][0], rest[-1][1]),
+        )
 
 
 def frames_text(a: int, b: int) -> str:
@@ -216,8 +244,10 @@ def parse_codes(text: str | None, option: str) -> tuple[str, ...]:
         if not part:
             continue
         if not re.match(r"^[FSVTMQCP][0-9]{0,3}$", part):
-            raise UsageError(f"{option}: {part!r} is not a rule code or prefix (like V101, V1 or T)",
-                             hint="democli rules lists the codes")
+            raise UsageError(
+                f"{option}: {part!r} is not a rule code or prefix (like V101, V1 or T)",
+                hint="democli rules lists the codes",
+            )
         if len(part) == 4 and part not in REGISTRY:
             raise UsageError(f"{option}: no rule {part}", hint="democli rules lists the codes")
         out.append(part)

@@ -25,8 +25,8 @@ if TYPE_CHECKING:
     from democli.checks.view import EpisodeView
 
 SAMPLE_FRAMES = 8  # decoded per camera and episode at the default level
-LUMA_STEP = 4      # luminance is measured on every 4th pixel of every 4th row
-BATCH = 32         # frames decoded per step with --deep
+LUMA_STEP = 4  # luminance is measured on every 4th pixel of every 4th row
+BATCH = 32  # frames decoded per step with --deep
 MOVING_FRACTION = 0.05  # C201: a state or action dimension moving over 5% of its episode range
 _SCANS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
@@ -57,8 +57,8 @@ def video_keys(view: EpisodeView) -> list[str]:
 
 @dataclass
 class VideoState:
-    times: np.ndarray | None = None   # frame presentation times in the episode (seconds)
-    error: str | None = None          # why the container could not be indexed
+    times: np.ndarray | None = None  # frame presentation times in the episode (seconds)
+    error: str | None = None  # why the container could not be indexed
 
 
 def _video(view: EpisodeView, path: str) -> VideoState:
@@ -78,12 +78,12 @@ def _video(view: EpisodeView, path: str) -> VideoState:
 class Scan:
     """What the decoded frames of one camera showed."""
 
-    indices: np.ndarray        # which frames were decoded (every one with --deep)
-    mean: np.ndarray           # luminance mean per decoded frame, 0-255
-    spread: np.ndarray         # luminance standard deviation per decoded frame
+    indices: np.ndarray  # which frames were decoded (every one with --deep)
+    mean: np.ndarray  # luminance mean per decoded frame, 0-255
+    spread: np.ndarray  # luminance standard deviation per decoded frame
     change: np.ndarray | None  # --deep: mean absolute luminance change from the first frame of the
-                               # still run it extends (inf where a new picture starts)
-    error: str | None = None   # decoding stopped here: C101
+    # still run it extends (inf where a new picture starts)
+    error: str | None = None  # decoding stopped here: C101
     error_frame: int | None = None
     digests: list[str] | None = None  # --deep video: a digest per decoded (scaled) frame, for V202
 
@@ -124,8 +124,11 @@ def _batches(view: EpisodeView, path: str, starts: list[int], n: int):
         if batch:
             yield first, np.stack(batch), 1
         if first + len(batch) < n:
-            yield first + len(batch), ValueError(
-                f"decoded {first + len(batch)} of the {n} frames the video's index lists"), 0
+            yield (
+                first + len(batch),
+                ValueError(f"decoded {first + len(batch)} of the {n} frames the video's index lists"),
+                0,
+            )
         return
     for s in starts:
         stop = min(n, s + BATCH) if view.deep else s + 1
@@ -178,9 +181,16 @@ def scan(view: EpisodeView, path: str) -> Scan:
                 if d >= same:
                     prev = frame
                 changes.append(d)
-    cat = (lambda xs: np.concatenate(xs) if xs else np.zeros(0))
-    result = Scan(cat(done).astype(int), cat(means), cat(spreads), np.asarray(changes) if view.deep else None,
-                  error, error_frame, digests)
+    cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)
+    result = Scan(
+        cat(done).astype(int),
+        cat(means),
+        cat(spreads),
+        np.asarray(changes) if view.deep else None,
+        error,
+        error_frame,
+        digests,
+    )
     cache[key] = result
     return result
 
@@ -202,8 +212,9 @@ def video_undecodable(view: EpisodeView):
             continue
         s = scan(view, path)
         if s.error is not None:
-            yield Hit(path, f"{path}: decoding stopped at frame {s.error_frame}: {s.error}",
-                      (s.error_frame, s.error_frame))
+            yield Hit(
+                path, f"{path}: decoding stopped at frame {s.error_frame}: {s.error}", (s.error_frame, s.error_frame)
+            )
 
 
 @rule("C102", "camera.frame_time_tolerance", "warning")
@@ -239,8 +250,11 @@ def frame_time_tolerance(view: EpisodeView):
         bad = ~(near < tol)
 
         def describe(a: int, b: int, near=near, path=path) -> str:
-            return (f"{path}: {frames_text(a, b)} have no video frame within {tol:g} s of their timestamp "
-                    f"(up to {near[a:b + 1].max():.4g} s off); lerobot would raise FrameTimestampError")
+            return (
+                f"{path}: {frames_text(a, b)} have no video frame within {tol:g} s of their timestamp "
+                f"(up to {near[a : b + 1].max():.4g} s off); lerobot would raise FrameTimestampError"
+            )
+
         yield from run_hits(path, bad, describe)
 
 
@@ -262,11 +276,14 @@ def video_length(view: EpisodeView):
         have = len(state.times)
         if have < n:
             end = f"{state.times[-1]:.3f} s" if have else "its start"
-            yield Hit(path, f"{path}: the video holds {have} frames for this episode's {n} rows; rows "
-                            f"{have}-{n - 1} lie past the video's end ({end})", (have, n - 1))
+            yield Hit(
+                path,
+                f"{path}: the video holds {have} frames for this episode's {n} rows; rows "
+                f"{have}-{n - 1} lie past the video's end ({end})",
+                (have, n - 1),
+            )
         elif have > n:
-            yield Hit(path, f"{path}: the video holds {have} frames for this episode's {n} rows "
-                            f"({have - n} more)")
+            yield Hit(path, f"{path}: the video holds {have} frames for this episode's {n} rows ({have - n} more)")
 
 
 def _moving(view: EpisodeView, a: int, b: int) -> bool:
@@ -279,7 +296,7 @@ def _moving(view: EpisodeView, a: int, b: int) -> bool:
         if v is None or not len(v):
             continue
         span = np.nanmax(v, axis=0) - np.nanmin(v, axis=0)
-        run = v[a:b + 1]
+        run = v[a : b + 1]
         moved = np.nanmax(run, axis=0) - np.nanmin(run, axis=0)
         if np.any((span > 0) & (moved > MOVING_FRACTION * span)):
             return True
@@ -313,10 +330,15 @@ def frozen(view: EpisodeView):
         runs = [(a - 1, b) for a, b in _runs(mask) if b - a + 2 > limit and _moving(view, a - 1, b)]
         keep = np.zeros_like(mask)
         for a, b in runs:
-            keep[a:b + 1] = True
-        yield from run_hits(path, keep, lambda a, b, path=path: (
-            f"{path}: {frames_text(a, b)} show one picture for {(b - a + 1) / view.contract.control_hz:.3g} s "
-            f"while the robot moves (camera frozen)"))
+            keep[a : b + 1] = True
+        yield from run_hits(
+            path,
+            keep,
+            lambda a, b, path=path: (
+                f"{path}: {frames_text(a, b)} show one picture for {(b - a + 1) / view.contract.control_hz:.3g} s "
+                f"while the robot moves (camera frozen)"
+            ),
+        )
 
 
 def _runs(mask):
@@ -351,16 +373,25 @@ def blank_frames(view: EpisodeView):
     An episode whose every decoded frame is one constant picture (an unused camera slot filled
     with zeros) is left to V202: a real camera, even capped, shows sensor noise.
     """
-    black, flat, high = threshold(view, "black_luma"), threshold(view, "blank_spread"), threshold(view, "saturated_luma")
+    black, flat, high = (
+        threshold(view, "black_luma"),
+        threshold(view, "blank_spread"),
+        threshold(view, "saturated_luma"),
+    )
     for path in cameras(view):
         s = scan(view, path)
         if _placeholder(s):
             continue
         mask = _bad_frames(view, path, lambda s: (s.mean < black) | ((s.spread < flat) & (s.mean <= high)))
-        yield from run_hits(path, mask, lambda a, b, path=path, s=s: (
-            f"{path}: {frames_text(a, b)} are black or blank (luminance mean "
-            f"{s.mean[(s.indices >= a) & (s.indices <= b)].min():.3g}, spread "
-            f"{s.spread[(s.indices >= a) & (s.indices <= b)].min():.3g})"))
+        yield from run_hits(
+            path,
+            mask,
+            lambda a, b, path=path, s=s: (
+                f"{path}: {frames_text(a, b)} are black or blank (luminance mean "
+                f"{s.mean[(s.indices >= a) & (s.indices <= b)].min():.3g}, spread "
+                f"{s.spread[(s.indices >= a) & (s.indices <= b)].min():.3g})"
+            ),
+        )
 
 
 @rule("C203", "camera.saturated_frames", "warning")
@@ -373,5 +404,8 @@ def saturated_frames(view: EpisodeView):
     high = threshold(view, "saturated_luma")
     for path in cameras(view):
         mask = _bad_frames(view, path, lambda s: s.mean > high)
-        yield from run_hits(path, mask, lambda a, b, path=path: (
-            f"{path}: {frames_text(a, b)} are saturated (mean luminance over {high:g})"))
+        yield from run_hits(
+            path,
+            mask,
+            lambda a, b, path=path: f"{path}: {frames_text(a, b)} are saturated (mean luminance over {high:g})",
+        )

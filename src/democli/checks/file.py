@@ -61,8 +61,7 @@ def unequal_length(view: EpisodeView):
         data = view.episode.arrays.get(f"raw/{stream}/data")
         ts = view.episode.arrays.get(f"raw/{stream}/timestamps")
         if data is not None and ts is not None and data.frames != ts.frames:
-            yield Hit(f"raw/{stream}", f"raw/{stream}/data has {data.frames} samples, "
-                                       f"its timestamps {ts.frames}")
+            yield Hit(f"raw/{stream}", f"raw/{stream}/data has {data.frames} samples, its timestamps {ts.frames}")
 
 
 @rule("F105", "file.read_error", "error")
@@ -143,5 +142,8 @@ def chunk_too_large(view: EpisodeView):
     """
     for path, blocked in sorted(view.episode.blocked.items()):
         if blocked.reason == "chunk":
-            yield Hit(path, f"{path}: {blocked.message}; rechunk it to a frame or a few per chunk: "
-                            f"h5repack -l {path}:CHUNK=DIMxDIM... IN.h5 OUT.h5")
+            yield Hit(
+                path,
+                f"{path}: {blocked.message}; rechunk it to a frame or a few per chunk: "
+                f"h5repack -l {path}:CHUNK=DIMxDIM... IN.h5 OUT.h5",
+            )

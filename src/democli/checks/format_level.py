@@ -19,10 +19,12 @@ _CHECKS: list[tuple[str, Callable[[dict], Iterable[tuple[str | None, str | None,
 
 def format_rule(code: str, name: str, severity: str):
     """Register an F2xx rule: ``func(facts) -> Iterable[(episode, key, message)]``."""
+
     def wrap(func):
         framework_rule(code, name, severity)(func)
         _CHECKS.append((code, func))
         return func
+
     return wrap
 
 
@@ -57,24 +59,38 @@ def declared_totals(facts: dict):
     """
     for f in _parts(facts, "lerobot"):
         d, found = f["declared"], f["found"]
-        for key, have, what in (("total_episodes", found["episodes_data"], "the data holds {} episodes"),
-                                ("total_frames", found["frames"], "the data holds {} frames"),
-                                ("total_videos", found["videos"], "the episodes and video features give {}")):
+        for key, have, what in (
+            ("total_episodes", found["episodes_data"], "the data holds {} episodes"),
+            ("total_frames", found["frames"], "the data holds {} frames"),
+            ("total_videos", found["videos"], "the episodes and video features give {}"),
+        ):
             value = d.get(key)
             if value is None:
                 continue
             if not _is_count(value):
-                yield None, "meta/info.json", (f"info.json declares {key} {value!r:.40}, not a count; "
-                                               + what.format(have))
+                yield (
+                    None,
+                    "meta/info.json",
+                    (f"info.json declares {key} {value!r:.40}, not a count; " + what.format(have)),
+                )
             elif int(value) != have:
                 yield None, "meta/info.json", f"info.json declares {key} {value}, " + what.format(have)
         if found["episodes_meta"] and found["episodes_meta"] != found["episodes_data"]:
-            yield None, "meta/episodes", (f"the episode metadata lists {found['episodes_meta']} episodes, "
-                                          f"the data holds {found['episodes_data']}")
+            yield (
+                None,
+                "meta/episodes",
+                (
+                    f"the episode metadata lists {found['episodes_meta']} episodes, "
+                    f"the data holds {found['episodes_data']}"
+                ),
+            )
         for row in f["lengths"]:
             what = row.get("what", "length")
-            yield row["episode"], None, (f"episode metadata {what} says {row['declared']} frames, "
-                                         f"the data holds {row['found']}")
+            yield (
+                row["episode"],
+                None,
+                (f"episode metadata {what} says {row['declared']} frames, the data holds {row['found']}"),
+            )
 
 
 @format_rule("F202", "format.splits", "error")
@@ -88,7 +104,7 @@ def splits(facts: dict):
     for f in _parts(facts, "lerobot"):
         declared = f["declared"].get("splits") or {}
         if not isinstance(declared, dict):
-            yield None, "splits", f"splits is {declared!r:.40}, not an object like {{\"train\": \"0:50\"}}"
+            yield None, "splits", f'splits is {declared!r:.40}, not an object like {{"train": "0:50"}}'
             continue
         present = set(f["episode_indices"])
         ranges = []
@@ -102,9 +118,15 @@ def splits(facts: dict):
             # counted from the present episodes, not by walking the range: a junk '0:10**12' is cheap
             inside = sum(1 for i in present if a <= i < b)
             if max(0, b - a) > inside:
-                yield None, f"splits.{name}", (f"split {name} is declared as {text} but {b - a - inside} of its "
-                                               f"{b - a} episodes are not in the dataset "
-                                               f"({len(present)} episodes present)")
+                yield (
+                    None,
+                    f"splits.{name}",
+                    (
+                        f"split {name} is declared as {text} but {b - a - inside} of its "
+                        f"{b - a} episodes are not in the dataset "
+                        f"({len(present)} episodes present)"
+                    ),
+                )
         if declared:
             left = sorted(i for i in present if not any(a <= i < b for a, b in ranges))
             if left:
@@ -122,12 +144,24 @@ def declared_file_missing(facts: dict):
     """
     for f in _parts(facts, "lerobot"):
         for rel, ids in sorted((f.get("data_missing") or {}).items()):
-            yield None, rel, (f"data file {rel} of {len(ids)} episodes ({_listed(ids)}) is missing; "
-                              f"info.json data_path and the episode metadata point to it")
+            yield (
+                None,
+                rel,
+                (
+                    f"data file {rel} of {len(ids)} episodes ({_listed(ids)}) is missing; "
+                    f"info.json data_path and the episode metadata point to it"
+                ),
+            )
         for key, v in sorted(f["videos"].items()):
             if v["missing"]:
-                yield None, key, (f"{len(v['missing'])} of {v['declared']} declared video files of {key} are "
-                                  f"missing: {_listed(v['missing'])}")
+                yield (
+                    None,
+                    key,
+                    (
+                        f"{len(v['missing'])} of {v['declared']} declared video files of {key} are "
+                        f"missing: {_listed(v['missing'])}"
+                    ),
+                )
 
 
 @format_rule("F211", "format.video_mismatch", "error")
@@ -154,9 +188,14 @@ def v3_placeholder_in_v21(facts: dict):
     """
     for f in _parts(facts, "lerobot"):
         for t in (f.get("layout") or {}).get("templates", []):
-            yield None, f"meta/info.json:{t['key']}", (
-                f"info.json {t['key']} {t['template']!r} uses a v3.0 placeholder in a {f.get('version')} "
-                f"dataset; LeRobot v2.1 cannot format it (use {{episode_chunk}})")
+            yield (
+                None,
+                f"meta/info.json:{t['key']}",
+                (
+                    f"info.json {t['key']} {t['template']!r} uses a v3.0 placeholder in a {f.get('version')} "
+                    f"dataset; LeRobot v2.1 cannot format it (use {{episode_chunk}})"
+                ),
+            )
 
 
 @format_rule("F213", "format.required_columns", "error")
@@ -172,8 +211,14 @@ def required_columns(facts: dict):
     for f in _parts(facts, "lerobot"):
         layout = f.get("layout") or {}
         for col, files in sorted((layout.get("missing_columns") or {}).items()):
-            yield None, col, (f"column {col} is missing from {len(files)} of {layout.get('schemas_read')} data "
-                              f"files checked ({_listed(files)}); LeRobot indexes rows by it")
+            yield (
+                None,
+                col,
+                (
+                    f"column {col} is missing from {len(files)} of {layout.get('schemas_read')} data "
+                    f"files checked ({_listed(files)}); LeRobot indexes rows by it"
+                ),
+            )
 
 
 @format_rule("F214", "format.episodes_stats_missing", "warning")
@@ -184,9 +229,14 @@ def episodes_stats_missing(facts: dict):
     """
     for f in _parts(facts, "lerobot"):
         if (f.get("layout") or {}).get("episodes_stats_missing"):
-            yield None, "meta/episodes_stats.jsonl", (
-                f"meta/episodes_stats.jsonl is missing in a {f.get('version')} dataset; LeRobot v2.1 reads "
-                f"per-episode statistics from it (recompute them with LeRobot's conversion script)")
+            yield (
+                None,
+                "meta/episodes_stats.jsonl",
+                (
+                    f"meta/episodes_stats.jsonl is missing in a {f.get('version')} dataset; LeRobot v2.1 reads "
+                    f"per-episode statistics from it (recompute them with LeRobot's conversion script)"
+                ),
+            )
 
 
 @format_rule("F215", "format.stray_index_column", "info")
@@ -198,8 +248,11 @@ def stray_index_column(facts: dict):
     for f in _parts(facts, "lerobot"):
         files = (f.get("layout") or {}).get("stray_index") or []
         if files:
-            yield None, "__index_level_0__", (f"{len(files)} data files carry a pandas __index_level_0__ column "
-                                              f"({_listed(files)})")
+            yield (
+                None,
+                "__index_level_0__",
+                (f"{len(files)} data files carry a pandas __index_level_0__ column ({_listed(files)})"),
+            )
 
 
 @format_rule("F204", "format.feature_shape", "error")
@@ -246,8 +299,11 @@ def shard_lengths(facts: dict):
             if s.get("missing"):
                 yield None, s["file"], f"declared shard {s['file']} is missing"
             elif s.get("declared") is not None and s["declared"] != s["records"]:
-                yield None, s["file"], (f"dataset_info.json declares {s['declared']} records for {s['file']}, "
-                                        f"it holds {s['records']}")
+                yield (
+                    None,
+                    s["file"],
+                    (f"dataset_info.json declares {s['declared']} records for {s['file']}, it holds {s['records']}"),
+                )
 
 
 @format_rule("F207", "format.record_corrupt", "error")
@@ -306,8 +362,14 @@ def derived_clock(facts: dict):
     such a clock; they say nothing about how the data was recorded.
     """
     if facts.get("derived_clock") or any(sub.get("derived_clock") for sub in (facts.get("files") or {}).values()):
-        yield None, "timestamps", ("the input stores no timestamps; they are derived from the contract's "
-                                   "control_hz, so time checks cannot see the recording's real clock")
+        yield (
+            None,
+            "timestamps",
+            (
+                "the input stores no timestamps; they are derived from the contract's "
+                "control_hz, so time checks cannot see the recording's real clock"
+            ),
+        )
 
 
 def format_findings(facts: dict | None) -> list[Finding]:
@@ -333,5 +395,11 @@ def declared_fps(facts: dict):
     """
     for f in _parts(facts, "lerobot"):
         if f.get("fps_invalid") is not None:
-            yield None, "meta/info.json", (f"info.json declares fps {f['fps_invalid']:.40}; a frame rate is a "
-                                           "finite number above 0 (the recording's control rate, e.g. 30)")
+            yield (
+                None,
+                "meta/info.json",
+                (
+                    f"info.json declares fps {f['fps_invalid']:.40}; a frame rate is a "
+                    "finite number above 0 (the recording's control rate, e.g. 30)"
+                ),
+            )

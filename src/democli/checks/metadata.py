@@ -42,8 +42,9 @@ def not_allowed(view: EpisodeView):
         return
     for field, allowed in sorted(view.contract.metadata_allowed.items()):
         if field in md and md[field] is not None and md[field] not in allowed:
-            yield Hit(f"metadata/{field}", f"metadata {field} is {md[field]!r}; allowed: "
-                                           f"{', '.join(map(str, allowed))}")
+            yield Hit(
+                f"metadata/{field}", f"metadata {field} is {md[field]!r}; allowed: {', '.join(map(str, allowed))}"
+            )
 
 
 SUCCESS_TEXT = {"true": True, "false": False}

@@ -17,6 +17,7 @@ def jerk(view: EpisodeView):
     teleports the end effector does.
     """
     import numpy as np
+
     ts = view.clean_timestamps
     if ts is None:
         return
@@ -27,7 +28,6 @@ def jerk(view: EpisodeView):
         limit = view.contract.max_jerk
 
         def describe(a: int, b: int, j=j, path=path) -> str:
-            return (f"jerk of {path} up to {float(j[a:b + 1].max()):.0f} m/s³ at {frames_text(a, b)} "
-                    f"(limit {limit:g})")
+            return f"jerk of {path} up to {float(j[a : b + 1].max()):.0f} m/s³ at {frames_text(a, b)} (limit {limit:g})"
 
         yield from run_hits(path, j > limit, describe)

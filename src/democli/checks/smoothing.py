@@ -21,6 +21,7 @@ SMOOTHING_SIGMA_S = 0.045
 def gaussian_smooth(x: np.ndarray, sigma_samples: float) -> np.ndarray:
     """Gaussian filter along axis 0 with edge values held, so a trajectory at rest stays at rest."""
     import numpy as np
+
     if sigma_samples <= 0.05 or len(x) < 2:
         return x.copy()
     radius = max(1, int(np.ceil(4 * sigma_samples)))
@@ -38,6 +39,7 @@ def finite_median(x: np.ndarray) -> float:
     """np.median of a non-empty 1-D array of finite values, bit for bit, at a fraction of its
     overhead on the few hundred values of an episode (every episode pays it twice)."""
     import numpy as np
+
     s = np.sort(x)
     n = len(s)
     return float((s[(n - 1) // 2] + s[n // 2]) / 2)
@@ -48,6 +50,7 @@ def uniform_grid(t: np.ndarray) -> tuple[np.ndarray, float]:
     is fitted against its time by least squares, so the grid neither drifts nor falls between
     frames; a one-frame spike stays on one grid point instead of being split over two."""
     import numpy as np
+
     step = finite_median(np.diff(t))
     ticks = np.rint((t - t[0]) / step)
     if len(t) >= 3 and np.ptp(ticks) > 0:
@@ -64,12 +67,14 @@ def uniform_grid(t: np.ndarray) -> tuple[np.ndarray, float]:
 
 def resample(t: np.ndarray, x: np.ndarray, grid: np.ndarray) -> np.ndarray:
     import numpy as np
+
     return np.stack([np.interp(grid, t, x[:, d]) for d in range(x.shape[1])], axis=1)
 
 
 def to_frames(t: np.ndarray, grid: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Values on the grid, looked up at each original frame's nearest grid point."""
     import numpy as np
+
     idx = np.clip(np.rint((t - grid[0]) / (grid[1] - grid[0])).astype(np.int64), 0, len(grid) - 1)
     return values[idx]
 
@@ -87,13 +92,14 @@ def jerk_magnitude(t: np.ndarray, x: np.ndarray, grid: Grid | None = None) -> np
 
     ``grid`` is ``uniform_grid(t)`` when the caller already has it (it is the costly part)."""
     import numpy as np
+
     if len(t) < 5:
         return np.zeros(len(t))
     grid, xs, dt = smoothed(t, x, grid)
     if len(grid) < 5:
         return np.zeros(len(t))
     # A centred third difference over 4 samples sits between samples i+1 and i+2; assign it to both.
-    d3 = np.diff(xs, n=3, axis=0) / dt ** 3
+    d3 = np.diff(xs, n=3, axis=0) / dt**3
     mag = np.linalg.norm(d3, axis=1)
     on_grid = np.zeros(len(grid))
     on_grid[1:-2] = mag
@@ -104,6 +110,7 @@ def jerk_magnitude(t: np.ndarray, x: np.ndarray, grid: Grid | None = None) -> np
 def speed(t: np.ndarray, x: np.ndarray, window_s: float = 0.5, grid: Grid | None = None) -> np.ndarray:
     """Speed per frame as displacement over a window of about ``window_s``: robust to sensor noise."""
     import numpy as np
+
     if len(t) < 2:
         return np.zeros(len(t))
     grid, dt = grid if grid is not None else uniform_grid(t)

@@ -10,6 +10,7 @@ from democli.checks.view import EpisodeView
 
 def _digests(view: EpisodeView, path: str) -> list[str] | None:
     import numpy as np
+
     cheap = getattr(view.episode, "frame_digests", None)
     found = cheap(path) if cheap is not None else None
     if found is not None or not view.deep:
@@ -40,9 +41,15 @@ def _merge(merged, partial):
 def _finish(merged, contract, severity: str):
     for path, (digest, frames) in sorted((merged or {}).items()):
         if digest is not None and frames > 1:
-            yield Finding("V202", severity, None, path, None,
-                          f"{path} shows the same frame in every frame of every episode ({frames} frames): "
-                          "a placeholder or disconnected camera")
+            yield Finding(
+                "V202",
+                severity,
+                None,
+                path,
+                None,
+                f"{path} shows the same frame in every frame of every episode ({frames} frames): "
+                "a placeholder or disconnected camera",
+            )
 
 
 @dataset_rule("V202", "values.constant_stream", "warning", merge=_merge, finish=_finish)

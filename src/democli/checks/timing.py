@@ -11,12 +11,12 @@ from democli.checks.view import EpisodeView
 if TYPE_CHECKING:
     import numpy as np
 
-IDLE_SPEED = 0.005       # m/s: below this the end effector is at rest
-IDLE_COMMAND = 0.02      # share of a delta action's half-range that still counts as "no command"
-RATE_TOLERANCE = 0.25    # median period may differ from 1/control_hz by this share
-RATE_MISMATCH = 0.03     # a regular clock this far from control_hz runs at another rate (T109, T111)
-REGULAR_STEP = 1.5       # every step within this many median steps: a regular clock, no drops
-GRID_SHARE = 0.25        # a frame further than this share of a period from the control grid is off it
+IDLE_SPEED = 0.005  # m/s: below this the end effector is at rest
+IDLE_COMMAND = 0.02  # share of a delta action's half-range that still counts as "no command"
+RATE_TOLERANCE = 0.25  # median period may differ from 1/control_hz by this share
+RATE_MISMATCH = 0.03  # a regular clock this far from control_hz runs at another rate (T109, T111)
+REGULAR_STEP = 1.5  # every step within this many median steps: a regular clock, no drops
+GRID_SHARE = 0.25  # a frame further than this share of a period from the control grid is off it
 
 
 def clock_verdict(timestamps, hz: float, max_gap_periods: float) -> dict | None:
@@ -34,6 +34,7 @@ def clock_verdict(timestamps, hz: float, max_gap_periods: float) -> dict | None:
     (anchoring at the first frame would let its own jitter count twice): both resample.
     """
     import numpy as np
+
     ts = np.asarray(timestamps, dtype=np.float64)
     if len(ts) < 2:
         return None
@@ -42,39 +43,59 @@ def clock_verdict(timestamps, hz: float, max_gap_periods: float) -> dict | None:
         backward = ~np.isfinite(ts[1:]) | ~np.isfinite(ts[:-1]) | (steps <= 0)
     if backward.any():
         i = int(np.flatnonzero(backward)[0])
-        return {"code": "T101", "frames": [i, i + 1], "repair": None,
-                "message": f"timestamps do not increase at frame {i + 1}"}
+        return {
+            "code": "T101",
+            "frames": [i, i + 1],
+            "repair": None,
+            "message": f"timestamps do not increase at frame {i + 1}",
+        }
     period = 1.0 / hz
     measured = rate_of(ts)
     regular = steps.max() <= REGULAR_STEP * float(np.median(steps))
     if measured is not None and regular and abs(measured / hz - 1.0) > RATE_TOLERANCE:
-        return {"code": "T108", "frames": [0, len(ts) - 1], "repair": None,
-                "message": f"the control rate is {measured:.2f} Hz; the contract says {hz:g} Hz (no repair: "
-                           f"fix the contract's control_hz, or drop the episode)"}
+        return {
+            "code": "T108",
+            "frames": [0, len(ts) - 1],
+            "repair": None,
+            "message": f"the control rate is {measured:.2f} Hz; the contract says {hz:g} Hz (no repair: "
+            f"fix the contract's control_hz, or drop the episode)",
+        }
     if measured is not None and regular and abs(measured / hz - 1.0) > RATE_MISMATCH:
-        return {"code": "T109", "frames": [0, len(ts) - 1], "repair": "retime",
-                "message": f"the timestamps run at {measured:.2f} Hz in regular steps where the clock is "
-                           f"{hz:g} Hz: every frame is there, the stamps are on another clock"}
+        return {
+            "code": "T109",
+            "frames": [0, len(ts) - 1],
+            "repair": "retime",
+            "message": f"the timestamps run at {measured:.2f} Hz in regular steps where the clock is "
+            f"{hz:g} Hz: every frame is there, the stamps are on another clock",
+        }
     gap = np.flatnonzero(steps > max_gap_periods * period)
     if len(gap):
         i = int(gap[0])
-        return {"code": "T102", "frames": [i, i + 1], "repair": "resample",
-                "message": f"a gap of {steps[i]:.4g} s after frame {i} (over {max_gap_periods:g} periods at "
-                           f"{hz:g} Hz)"}
+        return {
+            "code": "T102",
+            "frames": [i, i + 1],
+            "repair": "resample",
+            "message": f"a gap of {steps[i]:.4g} s after frame {i} (over {max_gap_periods:g} periods at {hz:g} Hz)",
+        }
     offset = ts - np.arange(len(ts)) * period
     dev = np.abs(offset - np.median(offset))
     bad = np.flatnonzero(dev > GRID_SHARE * period)
     if len(bad):
         i, j = int(bad[0]), int(bad[-1])
         span = f"frame {i} is" if i == j else f"{len(bad)} frames in {i}-{j} are up to"
-        return {"code": "T110", "frames": [i, j], "repair": "resample",
-                "message": f"{span} {dev[bad].max():.4g} s off the {hz:g} Hz clock (more than a quarter period)"}
+        return {
+            "code": "T110",
+            "frames": [i, j],
+            "repair": "resample",
+            "message": f"{span} {dev[bad].max():.4g} s off the {hz:g} Hz clock (more than a quarter period)",
+        }
     return None
 
 
 def rate_of(ts) -> float | None:
     """The median rate of a clock's positive finite steps, or None."""
     import numpy as np
+
     d = np.diff(np.asarray(ts, dtype=np.float64))
     d = d[np.isfinite(d) & (d > 0)]
     return None if d.size == 0 else 1.0 / smoothing.finite_median(d)
@@ -94,15 +115,18 @@ def not_increasing(view: EpisodeView):
     whose timestamp is not after the previous one.
     """
     import numpy as np
+
     ts = view.timestamps
     if ts is None or len(ts) < 2:
         return
     mask = np.zeros(len(ts), dtype=bool)
     with np.errstate(invalid="ignore"):
         mask[1:] = np.diff(ts) <= 0
-    yield from run_hits("timestamps", mask,
-                        lambda a, b: f"timestamps do not increase at {frames_text(a, b)} "
-                                     f"({ts[a]:.4f} s after {ts[a - 1]:.4f} s)")
+    yield from run_hits(
+        "timestamps",
+        mask,
+        lambda a, b: f"timestamps do not increase at {frames_text(a, b)} ({ts[a]:.4f} s after {ts[a - 1]:.4f} s)",
+    )
 
 
 @rule("T102", "time.gap", "warning")
@@ -113,6 +137,7 @@ def gap(view: EpisodeView):
     non-increasing one is part of that T101 finding and not judged again here.
     """
     import numpy as np
+
     ts = view.timestamps
     if ts is None or len(ts) < 2:
         return
@@ -124,9 +149,13 @@ def gap(view: EpisodeView):
         ends[1:] = (d > limit) & ~after_backstep
     for a, b in runs(ends):
         first, last = a - 1, b
-        longest = float(d[a - 1:b].max())
-        yield Hit("timestamps", f"gap of {longest:.3f} s ({longest / view.period:.1f} periods; limit "
-                                f"{view.contract.max_gap_periods:g}) at {frames_text(first, last)}", (first, last))
+        longest = float(d[a - 1 : b].max())
+        yield Hit(
+            "timestamps",
+            f"gap of {longest:.3f} s ({longest / view.period:.1f} periods; limit "
+            f"{view.contract.max_gap_periods:g}) at {frames_text(first, last)}",
+            (first, last),
+        )
 
 
 @rule("T103", "time.frame_drop", "error")
@@ -141,13 +170,17 @@ def frame_drop(view: EpisodeView):
     drop = _frame_drop(view)
     if drop is not None:
         missing, expected = drop
-        yield Hit("timestamps", f"{missing} of {expected} expected frames are missing "
-                                f"({missing / expected:.1%}; limit {view.contract.max_frame_drop:.1%})")
+        yield Hit(
+            "timestamps",
+            f"{missing} of {expected} expected frames are missing "
+            f"({missing / expected:.1%}; limit {view.contract.max_frame_drop:.1%})",
+        )
 
 
 def _frame_drop(view: EpisodeView) -> tuple[int, int] | None:
     """(missing, expected) when more frames are missing than ``quality.max_frame_drop`` allows."""
     import numpy as np
+
     ts = view.timestamps
     if ts is None or len(ts) < 2 or not np.isfinite(ts[[0, -1]]).all() or _regular_other_rate(view):
         return None  # a regular clock at another rate drops nothing: T109 names it
@@ -166,6 +199,7 @@ def duration(view: EpisodeView):
     left running.
     """
     import numpy as np
+
     ts = view.timestamps
     c = view.contract
     if ts is None or len(ts) < 2 or not np.isfinite(ts[[0, -1]]).all():
@@ -186,6 +220,7 @@ def capture_skew(view: EpisodeView):
     learns a lag that is not in the robot.
     """
     import numpy as np
+
     ts = view.timestamps
     if ts is None:
         return
@@ -201,9 +236,11 @@ def capture_skew(view: EpisodeView):
             bad = np.abs(skew) > limit
 
         def describe(a: int, b: int, skew=skew, path=path) -> str:
-            worst = float(np.nanmax(np.abs(skew[a:b + 1]))) * 1000
-            return (f"capture time of {path.split('/', 1)[1]} is up to {worst:.1f} ms off the control tick at "
-                    f"{frames_text(a, b)} (limit {limit * 1000:g} ms)")
+            worst = float(np.nanmax(np.abs(skew[a : b + 1]))) * 1000
+            return (
+                f"capture time of {path.split('/', 1)[1]} is up to {worst:.1f} ms off the control tick at "
+                f"{frames_text(a, b)} (limit {limit * 1000:g} ms)"
+            )
 
         yield from run_hits(path, bad, describe)
 
@@ -217,6 +254,7 @@ def raw_gap(view: EpisodeView):
     or a camera that stalled leaves the resampled signal interpolating over nothing.
     """
     import numpy as np
+
     for stream in view.episode.raw_streams():
         path = f"raw/{stream}/timestamps"
         info = view.episode.arrays.get(path)
@@ -234,15 +272,20 @@ def raw_gap(view: EpisodeView):
         with np.errstate(invalid="ignore"):
             ends[1:] = d > view.contract.max_gap_periods * period
         for a, b in runs(ends):
-            longest = float(d[a - 1:b].max())
-            yield Hit(f"raw/{stream}", f"raw/{stream} has a gap of {longest * 1000:.0f} ms "
-                                       f"({longest / period:.1f} of its {period * 1000:.1f} ms periods) at samples "
-                                       f"{a - 1}-{b}", (a - 1, b))
+            longest = float(d[a - 1 : b].max())
+            yield Hit(
+                f"raw/{stream}",
+                f"raw/{stream} has a gap of {longest * 1000:.0f} ms "
+                f"({longest / period:.1f} of its {period * 1000:.1f} ms periods) at samples "
+                f"{a - 1}-{b}",
+                (a - 1, b),
+            )
 
 
 def _no_command(view: EpisodeView, n: int) -> np.ndarray:
     """Frames where no action commands a change: deltas near zero, absolute or binary targets unchanged."""
     import numpy as np
+
     quiet = np.ones(n, dtype=bool)
     for path, spec in view.value_keys():
         if not path.startswith("actions/"):
@@ -267,6 +310,7 @@ def idle_mask(view: EpisodeView) -> np.ndarray | None:
     the end effector slower than IDLE_SPEED and no commanded change. None without clean
     timestamps or with non-finite positions; with no positions, commands alone decide."""
     import numpy as np
+
     ts = view.clean_timestamps
     if ts is None:
         return None
@@ -288,6 +332,7 @@ def idle_pause(view: EpisodeView):
     teach a policy to stall.
     """
     import numpy as np
+
     ts = view.clean_timestamps
     idle = idle_mask(view)
     if idle is None:
@@ -295,9 +340,12 @@ def idle_pause(view: EpisodeView):
     long_runs = [(a, b) for a, b in runs(idle) if ts[b] - ts[a] > view.contract.max_pause_s]
     mask = np.zeros(len(ts), dtype=bool)
     for a, b in long_runs:
-        mask[a:b + 1] = True
-    yield from run_hits(None, mask, lambda a, b: f"idle for {ts[b] - ts[a]:.1f} s at {frames_text(a, b)} "
-                                                 f"(limit {view.contract.max_pause_s:g} s)")
+        mask[a : b + 1] = True
+    yield from run_hits(
+        None,
+        mask,
+        lambda a, b: f"idle for {ts[b] - ts[a]:.1f} s at {frames_text(a, b)} (limit {view.contract.max_pause_s:g} s)",
+    )
 
 
 @rule("T108", "time.control_rate", "warning")
@@ -307,6 +355,7 @@ def control_rate(view: EpisodeView):
     An episode recorded at 30 Hz in a 10 Hz dataset would be exported three times too slow.
     """
     import numpy as np
+
     ts = view.timestamps
     if ts is None or len(ts) < 3:
         return
@@ -338,8 +387,11 @@ def other_clock(view: EpisodeView):
         return
     videos = sorted(p for p, info in view.episode.arrays.items() if getattr(info, "compression", None) == "video")
     one_to_one = f"; its {len(ts)} rows match the frames of {', '.join(videos)} one to one" if videos else ""
-    yield Hit("timestamps", verdict["message"] + one_to_one + "; clean --repair retime rebuilds them",
-              tuple(verdict["frames"]))
+    yield Hit(
+        "timestamps",
+        verdict["message"] + one_to_one + "; clean --repair retime rebuilds them",
+        tuple(verdict["frames"]),
+    )
 
 
 @rule("T110", "time.off_grid", "warning")
@@ -357,8 +409,9 @@ def off_grid(view: EpisodeView):
         return
     verdict = clock_verdict(ts, view.contract.control_hz, view.contract.max_gap_periods)
     if verdict is not None and verdict["code"] == "T110" and _frame_drop(view) is None:
-        yield Hit("timestamps", verdict["message"] + "; clean --repair resample puts it on the grid",
-                  tuple(verdict["frames"]))
+        yield Hit(
+            "timestamps", verdict["message"] + "; clean --repair resample puts it on the grid", tuple(verdict["frames"])
+        )
 
 
 def _rate_merge(merged, partial):
@@ -369,15 +422,22 @@ def _rate_merge(merged, partial):
 
 def _rate_finish(merged, contract, severity):
     import numpy as np
+
     rates = [r for r, _hz in (merged or ())]
     if len(rates) < 1:
         return
     rate = float(np.median(rates))
     hz = merged[0][1]
     if abs(rate / hz - 1.0) > RATE_MISMATCH:
-        yield Finding("T111", severity, None, "timestamps", None,
-                      f"the data's median rate is {rate:.2f} Hz over {len(rates)} episodes; the contract "
-                      f"(and a LeRobot dataset's info.json fps) declares {hz:g} Hz")
+        yield Finding(
+            "T111",
+            severity,
+            None,
+            "timestamps",
+            None,
+            f"the data's median rate is {rate:.2f} Hz over {len(rates)} episodes; the contract "
+            f"(and a LeRobot dataset's info.json fps) declares {hz:g} Hz",
+        )
 
 
 @dataset_rule("T111", "time.declared_rate", "warning", merge=_rate_merge, finish=_rate_finish)

@@ -10,8 +10,8 @@ from democli.checks.view import EpisodeView
 if TYPE_CHECKING:
     import numpy as np
 
-QUATERNION_WARN = 0.01   # |norm - 1| above this: denormalised (repairable by clean)
-QUATERNION_ERROR = 0.1   # above this: not a rotation any more
+QUATERNION_WARN = 0.01  # |norm - 1| above this: denormalised (repairable by clean)
+QUATERNION_ERROR = 0.1  # above this: not a rotation any more
 
 
 @rule("V101", "values.nan_inf", "error")
@@ -22,6 +22,7 @@ def nan_inf(view: EpisodeView):
     contiguous run of frames.
     """
     import numpy as np
+
     arrays = [("timestamps", None if view.timestamps is None else view.timestamps[:, None])]
     arrays += [(p, view.values(p)) for p, _ in view.value_keys()]
     for path, arr in arrays:
@@ -31,8 +32,8 @@ def nan_inf(view: EpisodeView):
         per_frame = bad.any(axis=1)
 
         def describe(a: int, b: int, bad=bad, path=path) -> str:
-            n = int(bad[a:b + 1].sum())
-            kind = "NaN" if np.isnan(arr[a:b + 1][bad[a:b + 1]]).all() else "NaN/Inf"
+            n = int(bad[a : b + 1].sum())
+            kind = "NaN" if np.isnan(arr[a : b + 1][bad[a : b + 1]]).all() else "NaN/Inf"
             return f"{n} {kind} values in {path} at {frames_text(a, b)}"
 
         yield from run_hits(path, per_frame, describe)
@@ -64,17 +65,20 @@ def out_of_range(view: EpisodeView):
     unit, a wrong scale or a sensor glitch. NaN is V101's, not counted here.
     """
     import numpy as np
+
     for path, spec, arr, lo, hi in _ranged(view):
         with np.errstate(invalid="ignore"):
             outside = (arr < lo) | (arr > hi)
         per_frame = outside.any(axis=1)
 
         def describe(a: int, b: int, arr=arr, outside=outside, path=path, lo=lo, hi=hi, spec=spec) -> str:
-            seg = np.where(outside[a:b + 1], arr[a:b + 1], np.nan)
-            dims = sorted(set(np.nonzero(outside[a:b + 1])[1].tolist()))
+            seg = np.where(outside[a : b + 1], arr[a : b + 1], np.nan)
+            dims = sorted(set(np.nonzero(outside[a : b + 1])[1].tolist()))
             worst = float(np.nanmax(np.abs(seg)))
-            return (f"values outside {_bounds_text(spec, lo, hi, dims)} in {path} at {frames_text(a, b)} "
-                    f"(dimension {', '.join(map(str, dims))}; largest magnitude {worst:.4g})")
+            return (
+                f"values outside {_bounds_text(spec, lo, hi, dims)} in {path} at {frames_text(a, b)} "
+                f"(dimension {', '.join(map(str, dims))}; largest magnitude {worst:.4g})"
+            )
 
         yield from run_hits(path, per_frame, describe)
 
@@ -89,6 +93,7 @@ def saturation(view: EpisodeView):
     operator's intent. Binary and discrete keys (grippers) are never "saturated".
     """
     import numpy as np
+
     for path, spec, arr, lo, hi in _ranged(view, continuous_only=True):
         tol = 1e-6 * (hi - lo)
         with np.errstate(invalid="ignore"):
@@ -98,20 +103,24 @@ def saturation(view: EpisodeView):
         if dims.size:
             worst = int(dims[np.argmax(share[dims])])
             label = f" ({spec.names[worst]})" if spec.names and arr.shape[1] == len(spec.names) else ""
-            yield Hit(path, f"{path} is at a range bound in {share[worst]:.0%} of frames in dimension {worst}{label} "
-                            f"(dimensions {', '.join(map(str, dims.tolist()))} over "
-                            f"{view.contract.saturation_fraction:.0%}): clipped")
+            yield Hit(
+                path,
+                f"{path} is at a range bound in {share[worst]:.0%} of frames in dimension {worst}{label} "
+                f"(dimensions {', '.join(map(str, dims.tolist()))} over "
+                f"{view.contract.saturation_fraction:.0%}): clipped",
+            )
 
 
 def _quaternion_deviation(view: EpisodeView):
     import numpy as np
+
     for path, spec in view.value_keys():
         if spec is None or spec.quaternion is None:
             continue
         arr = view.values(path)
         if arr is None:
             continue
-        q = arr[:, spec.quaternion.start:spec.quaternion.stop]
+        q = arr[:, spec.quaternion.start : spec.quaternion.stop]
         with np.errstate(invalid="ignore"):
             dev = np.abs(np.linalg.norm(q, axis=1) - 1.0)
         yield path, np.where(np.isfinite(dev), dev, 0.0)
@@ -119,8 +128,9 @@ def _quaternion_deviation(view: EpisodeView):
 
 def _describe_norm(path: str, dev: np.ndarray):
     def describe(a: int, b: int) -> str:
-        worst = float(dev[a:b + 1].max())
+        worst = float(dev[a : b + 1].max())
         return f"quaternion norm of {path} off 1 by up to {worst:.3g} at {frames_text(a, b)}"
+
     return describe
 
 
@@ -150,6 +160,7 @@ def _constant_merge(merged, partial):
     """Per key: elementwise min and max and the frame count; a key whose width differs between
     episodes (a schema finding) is dropped whichever episode comes first."""
     import numpy as np
+
     merged = {} if merged is None else merged
     for path, (lo, hi, frames) in partial.items():
         lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
@@ -166,6 +177,7 @@ def _constant_merge(merged, partial):
 
 def _constant_finish(merged, contract, severity):
     import numpy as np
+
     for path, acc in sorted((merged or {}).items()):
         if acc is None:
             continue
@@ -173,9 +185,15 @@ def _constant_finish(merged, contract, severity):
         if frames < 2:
             continue
         for dim in np.flatnonzero(lo == hi).tolist():
-            yield Finding("V201", severity, None, path,  None,
-                          f"dimension {dim} of {path} is {lo[dim]:.6g} in every frame of every episode "
-                          f"({frames} frames): it carries no information")
+            yield Finding(
+                "V201",
+                severity,
+                None,
+                path,
+                None,
+                f"dimension {dim} of {path} is {lo[dim]:.6g} in every frame of every episode "
+                f"({frames} frames): it carries no information",
+            )
 
 
 @dataset_rule("V201", "values.constant_dimension", "warning", merge=_constant_merge, finish=_constant_finish)
@@ -187,6 +205,7 @@ def constant_dimension(view: EpisodeView):
     breaks mean/std normalisation. Judged across the dataset, never one episode.
     """
     import numpy as np
+
     partial = {}
     for path, _spec in view.value_keys():
         arr = view.values(path)
@@ -209,6 +228,7 @@ def degenerate_action(view: EpisodeView):
     them learns nothing. Binary and discrete keys (a gripper that stays open) are exempt.
     """
     import numpy as np
+
     for path, spec in view.value_keys():
         if not path.startswith("actions/") or (spec is not None and spec.kind != "continuous"):
             continue
@@ -216,12 +236,18 @@ def degenerate_action(view: EpisodeView):
         if arr is None or len(arr) < 2 or not np.isfinite(arr).all():
             continue  # NaN is V101's
         if (arr == arr[0]).all():
-            yield Hit(path, f"{path} is {_vector_text(arr[0])} in every one of its {len(arr)} frames: "
-                            "a frozen command", (0, len(arr) - 1))
+            yield Hit(
+                path,
+                f"{path} is {_vector_text(arr[0])} in every one of its {len(arr)} frames: a frozen command",
+                (0, len(arr) - 1),
+            )
         elif arr.shape[1] > 1 and (arr == arr[:, :1]).all():
-            yield Hit(path, f"every component of {path} is the same number in each of its {len(arr)} frames "
-                            f"({arr.shape[1]} copies of one value): a scalar broadcast into the vector",
-                      (0, len(arr) - 1))
+            yield Hit(
+                path,
+                f"every component of {path} is the same number in each of its {len(arr)} frames "
+                f"({arr.shape[1]} copies of one value): a scalar broadcast into the vector",
+                (0, len(arr) - 1),
+            )
 
 
 def _vector_text(v) -> str:
@@ -260,14 +286,19 @@ def _duplicate_finish(merged, contract, severity):
                 if j not in groups[root]:
                     groups[root].append(j)
         for root, members in sorted(groups.items()):
-            yield Finding("V203", severity, None, path, None,
-                          f"dimensions {', '.join(map(str, sorted(members)))} of {path} are exactly equal in "
-                          "every frame of every episode: one signal written twice (a duplicated channel "
-                          "or a copy-paste in the recorder)")
+            yield Finding(
+                "V203",
+                severity,
+                None,
+                path,
+                None,
+                f"dimensions {', '.join(map(str, sorted(members)))} of {path} are exactly equal in "
+                "every frame of every episode: one signal written twice (a duplicated channel "
+                "or a copy-paste in the recorder)",
+            )
 
 
-@dataset_rule("V203", "values.duplicate_dimension", "warning", merge=_duplicate_partial_merge,
-              finish=_duplicate_finish)
+@dataset_rule("V203", "values.duplicate_dimension", "warning", merge=_duplicate_partial_merge, finish=_duplicate_finish)
 def duplicate_dimension(view: EpisodeView):
     """Two dimensions of an action key are exactly equal in every frame of every episode.
 
@@ -277,6 +308,7 @@ def duplicate_dimension(view: EpisodeView):
     is V201's).
     """
     import numpy as np
+
     partial = {}
     for path, spec in view.value_keys():
         if not path.startswith("actions/"):
@@ -289,6 +321,6 @@ def duplicate_dimension(view: EpisodeView):
         groups: dict[bytes, list[int]] = {}
         for d in range(cols.shape[0]):
             groups.setdefault(cols[d].tobytes(), []).append(d)
-        pairs = [(a, b) for members in groups.values() for k, a in enumerate(members) for b in members[k + 1:]]
+        pairs = [(a, b) for members in groups.values() for k, a in enumerate(members) for b in members[k + 1 :]]
         partial[path] = (pairs, varying, int(arr.shape[1]))
     return partial

@@ -51,6 +51,7 @@ class EpisodeView:
     def read(self, path: str) -> np.ndarray | None:
         """The whole array, or None when it is absent or failed to read (recorded for F105)."""
         import numpy as np
+
         if path in self._cache:
             return self._cache[path]
         value = None
@@ -70,8 +71,11 @@ class EpisodeView:
         ts = self.episode.arrays.get("timestamps")
         if ts is not None and len(ts.shape) == 1:
             return ts.shape[0]
-        lengths = [info.frames for path, info in self.episode.arrays.items()
-                   if path.split("/", 1)[0] in ("observations", "actions") and info.shape]
+        lengths = [
+            info.frames
+            for path, info in self.episode.arrays.items()
+            if path.split("/", 1)[0] in ("observations", "actions") and info.shape
+        ]
         if not lengths:
             return None
         return Counter(lengths).most_common(1)[0][0]
@@ -91,6 +95,7 @@ class EpisodeView:
         """A usable key as a (T, D) float64 array (or None), for value rules: converted once and
         shared, so a rule must not write into it."""
         import numpy as np
+
         if path in self._values:
             return self._values[path]
         value = None
@@ -114,6 +119,7 @@ class EpisodeView:
     @cached_property
     def timestamps(self) -> np.ndarray | None:
         import numpy as np
+
         if "timestamps" not in self.episode.arrays or self.episode.arrays["timestamps"].frame_shape != ():
             return None
         ts = self.read("timestamps")
@@ -123,6 +129,7 @@ class EpisodeView:
     def clean_timestamps(self) -> np.ndarray | None:
         """Timestamps fit for derivatives: finite and strictly increasing, at least 2."""
         import numpy as np
+
         ts = self.timestamps
         if ts is None or len(ts) < 2 or not np.isfinite(ts).all() or not (np.diff(ts) > 0).all():
             return None
@@ -156,5 +163,5 @@ class EpisodeView:
         for ref in self.contract.positions:
             arr = self.values(f"observations/{ref.key}")
             if arr is not None:
-                out.append((f"observations/{ref.key}", arr[:, ref.start:ref.stop]))
+                out.append((f"observations/{ref.key}", arr[:, ref.start : ref.stop]))
         return out

@@ -11,9 +11,12 @@ import typer
 from democli.cli import common
 from democli.cli.app import _Group, app
 
-annotate_app = typer.Typer(cls=_Group, no_args_is_help=True,
-                           help="Success labels and sub-task segments as per-episode sidecars: machine proposals, "
-                                "Label Studio round trips, agreement.")
+annotate_app = typer.Typer(
+    cls=_Group,
+    no_args_is_help=True,
+    help="Success labels and sub-task segments as per-episode sidecars: machine proposals, "
+    "Label Studio round trips, agreement.",
+)
 app.add_typer(annotate_app, name="annotate")
 
 
@@ -22,15 +25,21 @@ app.add_typer(annotate_app, name="annotate")
 def auto_command(
     input: Path = typer.Argument(..., help="A version folder (or, without -o, any readable input)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the version with the proposals here."),
-    contract=None, new_contract=False, run=None, report=None,  # given by stage_options
+    contract=None,
+    new_contract=False,
+    run=None,
+    report=None,  # given by stage_options
 ) -> None:
     """Propose success (the contract's criterion) and sub-task segments (gripper changes, speed minima)."""
     from democli.pipeline.annotate import auto
 
     result = auto(input, out=out, contract=contract, new_contract=new_contract, run=run)
     p = result.report["annotate"]["proposals"]
-    typer.echo(f"annotate auto: success {p['success']}, failure {p['failure']}, unknown {p['unknown']}; "
-               f"segmented {p['segmented']}", err=True)
+    typer.echo(
+        f"annotate auto: success {p['success']}, failure {p['failure']}, unknown {p['unknown']}; "
+        f"segmented {p['segmented']}",
+        err=True,
+    )
     common.finish(result, report, f"wrote {result.out}")
 
 
@@ -39,13 +48,19 @@ def auto_command(
 def export_command(
     input: Path = typer.Argument(..., help="A version folder."),
     out: Path = typer.Option(..., "-o", "--out", help="Folder for tasks.json, labeling_config.xml and videos/."),
-    label_studio: bool = typer.Option(False, "--label-studio", help="Write a Label Studio import (the only "
-                                                                    "format so far; required)."),
-    url_prefix: str = typer.Option("/data/local-files/?d=", "--url-prefix",
-                                   help="Prepended to videos/<id>.mp4 in each task (Label Studio local files: "
-                                        "set LOCAL_FILES_DOCUMENT_ROOT to OUT)."),
+    label_studio: bool = typer.Option(
+        False, "--label-studio", help="Write a Label Studio import (the only format so far; required)."
+    ),
+    url_prefix: str = typer.Option(
+        "/data/local-files/?d=",
+        "--url-prefix",
+        help="Prepended to videos/<id>.mp4 in each task (Label Studio local files: "
+        "set LOCAL_FILES_DOCUMENT_ROOT to OUT).",
+    ),
     video: bool = typer.Option(True, "--video/--no-video", help="Render each episode's cameras to MP4."),
-    contract=None, new_contract=False, run=None,  # given by stage_options
+    contract=None,
+    new_contract=False,
+    run=None,  # given by stage_options
 ) -> None:
     """Write a Label Studio project import: tasks with video and the machine proposals as predictions."""
     from democli.errors import UsageError
@@ -53,8 +68,9 @@ def export_command(
 
     if not label_studio:
         raise UsageError("name the target format: --label-studio")
-    result = export_label_studio(input, out=out, url_prefix=url_prefix, video=video, contract=contract,
-                                 new_contract=new_contract, run=run)
+    result = export_label_studio(
+        input, out=out, url_prefix=url_prefix, video=video, contract=contract, new_contract=new_contract, run=run
+    )
     a = result.report["annotate"]
     typer.echo(f"annotate export: {a['tasks']} tasks, {a['videos']} videos; wrote {result.out}", err=True)
 
@@ -64,9 +80,9 @@ def import_command(
     input: Path = typer.Argument(..., help="The version the tasks were exported from."),
     export_file: Path = typer.Argument(..., help="The Label Studio project's JSON export."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the version with the annotations here."),
-    adjudicator: Optional[str] = typer.Option(None, "--adjudicator",
-                                              help="This annotator's labels settle disagreements (email or "
-                                                   "user_ID)."),
+    adjudicator: Optional[str] = typer.Option(
+        None, "--adjudicator", help="This annotator's labels settle disagreements (email or user_ID)."
+    ),
     contract: Optional[Path] = common.CONTRACT,
     report_format: str = common.REPORT_FORMAT,
     report_file: Optional[Path] = common.REPORT_FILE,
@@ -78,8 +94,15 @@ def import_command(
     from democli.pipeline.annotate import import_label_studio
 
     report = common.report_output(input, report_format, report_file, fail_on)
-    result = import_label_studio(input, export_file, out=out, adjudicator=adjudicator, contract=contract,
-                                 new_contract=new_contract, run=common.run_options(0, "local", force))
+    result = import_label_studio(
+        input,
+        export_file,
+        out=out,
+        adjudicator=adjudicator,
+        contract=contract,
+        new_contract=new_contract,
+        run=common.run_options(0, "local", force),
+    )
     a = result.report["annotate"]
     typer.echo(f"annotate import: {a['episodes']} episodes from {len(a['annotators'])} annotators", err=True)
     if a["unknown_episodes"]:
@@ -91,11 +114,12 @@ def import_command(
 @annotate_app.command("agreement")
 def agreement_command(
     input: Path = typer.Argument(..., help="A version folder with imported annotations."),
-    tolerance: Optional[int] = typer.Option(None, "--tolerance", help="Boundary tolerance in frames (default: "
-                                                                       "the contract's, else 5)."),
-    min_agreement: Optional[float] = typer.Option(None, "--min-agreement",
-                                                  help="Exit 1 below this success agreement (default: the "
-                                                       "contract's, else 0.95)."),
+    tolerance: Optional[int] = typer.Option(
+        None, "--tolerance", help="Boundary tolerance in frames (default: the contract's, else 5)."
+    ),
+    min_agreement: Optional[float] = typer.Option(
+        None, "--min-agreement", help="Exit 1 below this success agreement (default: the contract's, else 0.95)."
+    ),
     report_format: str = typer.Option("table", "--report-format", help="table | json, to standard output."),
     report_file: Optional[Path] = common.REPORT_FILE,
     contract: Optional[Path] = common.CONTRACT,
@@ -106,10 +130,10 @@ def agreement_command(
 
     common.check_choice(report_format, ("table", "json"), "--report-format")
     common.report_output(input, "json", report_file)
-    result = agreement(input, contract=contract, new_contract=new_contract, tolerance=tolerance,
-                       threshold=min_agreement)
-    text = (json.dumps(result.report, indent=2, sort_keys=True) + "\n" if report_format == "json"
-            else _table(result))
+    result = agreement(
+        input, contract=contract, new_contract=new_contract, tolerance=tolerance, threshold=min_agreement
+    )
+    text = json.dumps(result.report, indent=2, sort_keys=True) + "\n" if report_format == "json" else _table(result)
     if report_file is not None:
         common.write_report_file(report_file, text)
     else:
@@ -129,13 +153,17 @@ def _num(x) -> str:
 def _table(result) -> str:
     a = result.agreement
     s, b = a["success"], a["boundaries"]
-    lines = [f"annotators: {', '.join(a['annotators']) or 'none'}; episodes with annotations: {a['episodes']}",
-             f"success: raw agreement {_pct(s['raw_agreement'])} over {s['comparisons']} pairwise comparisons, "
-             f"kappa {_num(s['kappa'])} (threshold {result.threshold:.0%})"]
+    lines = [
+        f"annotators: {', '.join(a['annotators']) or 'none'}; episodes with annotations: {a['episodes']}",
+        f"success: raw agreement {_pct(s['raw_agreement'])} over {s['comparisons']} pairwise comparisons, "
+        f"kappa {_num(s['kappa'])} (threshold {result.threshold:.0%})",
+    ]
     for p in a["pairs"]:
-        lines.append(f"  {p['annotators'][0]} / {p['annotators'][1]}: {p['episodes']} episodes, raw "
-                     f"{_pct(p['raw_agreement'])}, kappa {_num(p['kappa'])}, boundaries "
-                     f"{_pct(p['boundary_agreement'])}")
+        lines.append(
+            f"  {p['annotators'][0]} / {p['annotators'][1]}: {p['episodes']} episodes, raw "
+            f"{_pct(p['raw_agreement'])}, kappa {_num(p['kappa'])}, boundaries "
+            f"{_pct(p['boundary_agreement'])}"
+        )
     lines.append(f"boundaries within ±{b['tolerance_frames']} frames: {_pct(b['agreement'])} of {b['comparisons']}")
     for label, row in b["by_label"].items():
         lines.append(f"  {label}: {row['agree']}/{row['comparisons']}")
@@ -148,7 +176,12 @@ def _table(result) -> str:
             for row in d["boundaries"]:
                 parts.append(f"{row['label']} " + ", ".join(f"{k}={v}" for k, v in row.items() if k != "label"))
             lines.append(f"  {d['episode']}: {'; '.join(parts)}")
-    verdict = "ok" if result.passed else "BELOW THRESHOLD" if s["raw_agreement"] is not None else \
-        "no episode has success labels from two annotators"
+    verdict = (
+        "ok"
+        if result.passed
+        else "BELOW THRESHOLD"
+        if s["raw_agreement"] is not None
+        else "no episode has success labels from two annotators"
+    )
     lines.append(f"agreement: {verdict}")
     return "\n".join(lines) + "\n"

@@ -75,8 +75,11 @@ def _version(value: bool) -> None:
 
 
 @app.callback()
-def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
-                                       help="Print the version and exit.")) -> None:
+def _root(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
     pass
 
 
@@ -133,7 +136,9 @@ def main() -> None:
     except Exception as exc:
         if os.environ.get("DEMOCLI_DEBUG"):
             raise
-        typer.echo(f"Error: internal error: {type(exc).__name__}: {exc}\n"
-                   "  This is a bug in democli; rerun with DEMOCLI_DEBUG=1 for the traceback and report it.",
-                   err=True)
+        typer.echo(
+            f"Error: internal error: {type(exc).__name__}: {exc}\n"
+            "  This is a bug in democli; rerun with DEMOCLI_DEBUG=1 for the traceback and report it.",
+            err=True,
+        )
         sys.exit(2)

@@ -4,22 +4,55 @@ in which `democli --help` lists the commands (the pipeline's, then the tools aro
 from __future__ import annotations
 
 # Stages first, in the order `make dataset` runs them; then looking, lineage, rules, the rest.
-ORDER = ("validate", "clean", "trim", "dedup", "merge", "filter", "split", "normalize", "export", "status",
-         "info", "show", "report", "summary", "log", "diff", "verify", "rules", "contract", "probe",
-         "annotate", "append", "synth")
+ORDER = (
+    "validate",
+    "clean",
+    "trim",
+    "dedup",
+    "merge",
+    "filter",
+    "split",
+    "normalize",
+    "export",
+    "status",
+    "info",
+    "show",
+    "report",
+    "summary",
+    "log",
+    "diff",
+    "verify",
+    "rules",
+    "contract",
+    "probe",
+    "annotate",
+    "append",
+    "synth",
+)
 
-STAGE_EXIT = ("Exit codes:\n  0  done (with -o: OUT is complete, whatever was found)\n"
-              "  1  without -o: a finding reached --fail-on\n  2  usage or input error")
+STAGE_EXIT = (
+    "Exit codes:\n  0  done (with -o: OUT is complete, whatever was found)\n"
+    "  1  without -o: a finding reached --fail-on\n  2  usage or input error"
+)
 PLAIN_EXIT = "Exit codes:\n  0  done\n  2  usage or input error"
 
 # command path -> (exit codes, examples)
 HELP: dict[str, tuple[str, tuple[str, ...]]] = {
-    "validate": (STAGE_EXIT, ("democli validate ./data --contract contracts/tabletop-pick-place.yaml",
-                              "democli validate ./data -o build/01-validate --report-file build/01-validate.txt")),
-    "clean": (STAGE_EXIT, ("democli clean build/01-validate -o build/02-clean",
-                           "democli clean build/01-validate --statistics")),
-    "dedup": (STAGE_EXIT, ("democli dedup build/02-clean -o build/03-dedup",
-                           "democli dedup new_batch/ --against build/06-normalize")),
+    "validate": (
+        STAGE_EXIT,
+        (
+            "democli validate ./data --contract contracts/tabletop-pick-place.yaml",
+            "democli validate ./data -o build/01-validate --report-file build/01-validate.txt",
+        ),
+    ),
+    "clean": (
+        STAGE_EXIT,
+        ("democli clean build/01-validate -o build/02-clean", "democli clean build/01-validate --statistics"),
+    ),
+    "dedup": (
+        STAGE_EXIT,
+        ("democli dedup build/02-clean -o build/03-dedup", "democli dedup new_batch/ --against build/06-normalize"),
+    ),
     "filter": (STAGE_EXIT, ("democli filter build/03-dedup -o build/04-filter --drop-bottom 0.2",)),
     "split": (STAGE_EXIT, ("democli split build/04-filter -o build/05-split",)),
     "normalize": (STAGE_EXIT, ("democli normalize build/05-split -o build/06-normalize",)),
@@ -28,20 +61,28 @@ HELP: dict[str, tuple[str, tuple[str, ...]]] = {
     "append": (STAGE_EXIT, ("democli append build/06-normalize new_batch/ -o build/06-appended",)),
     "status": (PLAIN_EXIT, ("democli status build", "make dataset   # prints democli status build first")),
     "info": (PLAIN_EXIT, ("democli info build/06-normalize", "democli info build/06-normalize --episodes")),
-    "show": (PLAIN_EXIT, ("democli show build/06-normalize --list",
-                          "democli show build/06-normalize episode_000000 -o ep.png")),
-    "report": (PLAIN_EXIT, ("democli report build/06-normalize -o report.html",
-                            "democli report build/06-normalize --report-format json")),
+    "show": (
+        PLAIN_EXIT,
+        ("democli show build/06-normalize --list", "democli show build/06-normalize episode_000000 -o ep.png"),
+    ),
+    "report": (
+        PLAIN_EXIT,
+        ("democli report build/06-normalize -o report.html", "democli report build/06-normalize --report-format json"),
+    ),
     "summary": (PLAIN_EXIT, ("democli summary build/06-normalize",)),
     "log": (PLAIN_EXIT, ("democli log build/06-normalize",)),
     "diff": (PLAIN_EXIT, ("democli diff build/01-validate build/06-normalize",)),
-    "verify": ("Exit codes:\n  0  every hash matches\n  1  something differs\n  2  usage or input error",
-               ("democli verify build/06-normalize",)),
+    "verify": (
+        "Exit codes:\n  0  every hash matches\n  1  something differs\n  2  usage or input error",
+        ("democli verify build/06-normalize",),
+    ),
     "rules": (PLAIN_EXIT, ("democli rules", "democli rules V103")),
     "contract check": (PLAIN_EXIT, ("democli contract check contracts/tabletop-pick-place.yaml",)),
     "contract infer": (PLAIN_EXIT, ("democli contract infer ./data > my-contract.yaml",)),
-    "annotate agreement": ("Exit codes:\n  0  agreement at or above --min-agreement\n  1  below it\n"
-                           "  2  usage or input error", ("democli annotate agreement build/06-annotated --min-agreement 0.8",)),
+    "annotate agreement": (
+        "Exit codes:\n  0  agreement at or above --min-agreement\n  1  below it\n  2  usage or input error",
+        ("democli annotate agreement build/06-annotated --min-agreement 0.8",),
+    ),
     "synth": (PLAIN_EXIT, ("democli synth build/00-sample --episodes 40",)),
 }
 

@@ -10,10 +10,13 @@ from democli.cli.app import app
 
 
 @app.command()
-def info(version: Path = typer.Argument(..., help="A version folder (it holds dataset.json)."),
-         plain: bool = typer.Option(False, "--plain", help="Plain text lines instead of tables."),
-         episodes: bool = typer.Option(False, "--episodes", help="List every episode: id, frames, duration, "
-                                                                 "task, operator, success, split.")) -> None:
+def info(
+    version: Path = typer.Argument(..., help="A version folder (it holds dataset.json)."),
+    plain: bool = typer.Option(False, "--plain", help="Plain text lines instead of tables."),
+    episodes: bool = typer.Option(
+        False, "--episodes", help="List every episode: id, frames, duration, task, operator, success, split."
+    ),
+) -> None:
     """Summarise a version folder from its manifest, reports and sidecars: episodes, findings by rule,
     splits, statistics; `democli report` draws the figures."""
     from democli.summary import format_summary, render_summary, sidecar_facts, summarize

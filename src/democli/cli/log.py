@@ -22,9 +22,11 @@ def log(version: Path = typer.Argument(..., help="A version folder.")) -> None:
 
 
 @app.command("diff")
-def diff_cmd(a: Path = typer.Argument(..., help="The older version."),
-             b: Path = typer.Argument(..., help="The newer version."),
-             json_out: bool = typer.Option(False, "--json", help="Print the diff as JSON.")) -> None:
+def diff_cmd(
+    a: Path = typer.Argument(..., help="The older version."),
+    b: Path = typer.Argument(..., help="The newer version."),
+    json_out: bool = typer.Option(False, "--json", help="Print the diff as JSON."),
+) -> None:
     """List episodes added, removed (with the stage and reason) and changed between two versions."""
     import json
 
@@ -37,10 +39,14 @@ def diff_cmd(a: Path = typer.Argument(..., help="The older version."),
     for eid in d["added"]:
         typer.echo(f"added    {eid}")
     for r in d["removed"]:
-        why = f" by {r['stage']} ({r['reason']}{': ' + ','.join(r['codes']) if r.get('codes') else ''})" \
-            if r["stage"] else ""
+        why = (
+            f" by {r['stage']} ({r['reason']}{': ' + ','.join(r['codes']) if r.get('codes') else ''})"
+            if r["stage"]
+            else ""
+        )
         typer.echo(f"removed  {r['episode']}{why}")
     for eid in d["changed"]:
         typer.echo(f"changed  {eid}")
-    typer.echo(f"{len(d['added'])} added, {len(d['removed'])} removed, {len(d['changed'])} changed, "
-               f"{d['unchanged']} unchanged")
+    typer.echo(
+        f"{len(d['added'])} added, {len(d['removed'])} removed, {len(d['changed'])} changed, {d['unchanged']} unchanged"
+    )

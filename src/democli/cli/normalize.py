@@ -16,16 +16,30 @@ from democli.cli.app import app
 def normalize(
     input: Path = typer.Argument(..., help="A version folder with splits.json."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the new version (with stats.json) here."),
-    all_episodes: bool = typer.Option(False, "--all-episodes", help="Use every episode, not only train "
-                                                                    "(recorded in stats.json)."),
-    contract=None, new_contract=False, input_format="auto", run=None, report=None,  # given by stage_options
+    all_episodes: bool = typer.Option(
+        False, "--all-episodes", help="Use every episode, not only train (recorded in stats.json)."
+    ),
+    contract=None,
+    new_contract=False,
+    input_format="auto",
+    run=None,
+    report=None,  # given by stage_options
 ) -> None:
     """Per-feature statistics (LeRobot's keys) over the train split; episode files are never rewritten."""
     from democli.pipeline.normalize import normalize as run_normalize
 
-    result = run_normalize(input, out=out, contract=contract, all_episodes=all_episodes,
-                           new_contract=new_contract, input_format=input_format,
-                           run=run)
-    typer.echo(f"normalize: {len(result.stats['features'])} features over {result.stats['episode_count']} "
-               f"{result.stats['episodes']} episodes", err=True)
+    result = run_normalize(
+        input,
+        out=out,
+        contract=contract,
+        all_episodes=all_episodes,
+        new_contract=new_contract,
+        input_format=input_format,
+        run=run,
+    )
+    typer.echo(
+        f"normalize: {len(result.stats['features'])} features over {result.stats['episode_count']} "
+        f"{result.stats['episodes']} episodes",
+        err=True,
+    )
     common.finish(result, report, f"wrote {result.out}")

@@ -1,6 +1,6 @@
 """The command reference in the README, generated from --help (a test keeps it current).
 
-    python -m democli.cli.reference   rewrites the README's reference section in place
+python -m democli.cli.reference   rewrites the README's reference section in place
 """
 
 from __future__ import annotations
@@ -38,8 +38,7 @@ def reference_markdown() -> str:
     from democli.cli.app import app
 
     runner = CliRunner()
-    parts = [START, "", "## Command reference", "",
-             "Generated from `--help` by `python -m democli.cli.reference`.", ""]
+    parts = [START, "", "## Command reference", "", "Generated from `--help` by `python -m democli.cli.reference`.", ""]
     for args in commands():
         result = runner.invoke(app, args + ["--help"], env={"COLUMNS": "100", "TERM": "dumb"})
         text = result.output.rstrip().replace("Usage: root", "Usage: democli")

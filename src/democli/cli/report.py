@@ -16,11 +16,13 @@ from democli.cli.app import app
 def report_cmd(
     version: Path = typer.Argument(..., help="A version folder."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the self-contained HTML report here."),
-    report_format: str = typer.Option("table", "--report-format",
-                                      help="table (a short summary) | json (every figure's numbers), "
-                                           "to standard output."),
+    report_format: str = typer.Option(
+        "table", "--report-format", help="table (a short summary) | json (every figure's numbers), to standard output."
+    ),
     report_file: Optional[Path] = common.REPORT_FILE,
-    contract=None, new_contract=False, run=None,  # given by stage_options
+    contract=None,
+    new_contract=False,
+    run=None,  # given by stage_options
 ) -> None:
     """Figures of a version: histograms, workspace and coverage, operators, quality, splits and
     statistics, as one HTML page (-o) or as JSON for dashboards; nothing in the version changes."""
@@ -30,8 +32,9 @@ def report_cmd(
     if out is not None and out.suffix.lower() not in (".html", ".htm"):
         from democli.errors import UsageError
 
-        raise UsageError(f"-o {out}: the report is an HTML page; name it *.html",
-                         hint="for the numbers use --report-format json")
+        raise UsageError(
+            f"-o {out}: the report is an HTML page; name it *.html", hint="for the numbers use --report-format json"
+        )
     from democli.pipeline import check_output
 
     check_output(version, report_file, "--report-file")
@@ -45,16 +48,22 @@ def report_cmd(
             typer.echo(text, nl=False)
     else:
         s = doc["summary"]
-        lines = [f"report: {s['episodes']} episodes, {s['frames']} frames, {s['hours']:.2f} h "
-                 f"(contract {doc['contract']['name']} {doc['contract']['version']})",
-                 "  findings   " + (", ".join(f"{v} {k}" for k, v in doc["findings"]["by_severity"].items())
-                                     or "none"),
-                 f"  coverage   {len(doc['coverage']['under_filled'])} of {len(doc['coverage']['cells'])} cells "
-                 f"under min_per_cell {doc['coverage']['min_per_cell']}",
-                 "  operators  " + (", ".join(op for op, r in doc["operators"]["rows"].items() if r["flags"])
-                                    or "none") + f" flagged over this version's {s['episodes']} episodes"]
-        flagged = [f"{p}[{d['dim']}]" for p, e in doc["histograms"].items() for d in e["dims"]
-                   if d.get("saturated") or d.get("bimodal")]
+        lines = [
+            f"report: {s['episodes']} episodes, {s['frames']} frames, {s['hours']:.2f} h "
+            f"(contract {doc['contract']['name']} {doc['contract']['version']})",
+            "  findings   " + (", ".join(f"{v} {k}" for k, v in doc["findings"]["by_severity"].items()) or "none"),
+            f"  coverage   {len(doc['coverage']['under_filled'])} of {len(doc['coverage']['cells'])} cells "
+            f"under min_per_cell {doc['coverage']['min_per_cell']}",
+            "  operators  "
+            + (", ".join(op for op, r in doc["operators"]["rows"].items() if r["flags"]) or "none")
+            + f" flagged over this version's {s['episodes']} episodes",
+        ]
+        flagged = [
+            f"{p}[{d['dim']}]"
+            for p, e in doc["histograms"].items()
+            for d in e["dims"]
+            if d.get("saturated") or d.get("bimodal")
+        ]
         lines.append("  dimensions " + (", ".join(flagged) or "none") + " saturated or bimodal")
         text = "\n".join(lines) + "\n"
         if report_file is not None:

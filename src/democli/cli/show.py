@@ -15,12 +15,18 @@ from democli.cli.app import app
 def show(
     version: Path = typer.Argument(..., help="A version folder."),
     episode: Optional[str] = typer.Argument(None, help="The episode id (as in dataset.json; --list prints them)."),
-    list_: bool = typer.Option(False, "--list", help="List the version's episodes (id, frames, duration, task, "
-                                                     "operator, success, split) instead of drawing one."),
-    out: Optional[Path] = typer.Option(None, "-o", "--out",
-                                       help="EPISODE.png (default: a contact sheet) or EPISODE.mp4 (a playback)."),
-    every: int = typer.Option(1, "--every", help="In an .mp4, draw every Nth frame (played at the control "
-                                                 "rate divided by N)."),
+    list_: bool = typer.Option(
+        False,
+        "--list",
+        help="List the version's episodes (id, frames, duration, task, "
+        "operator, success, split) instead of drawing one.",
+    ),
+    out: Optional[Path] = typer.Option(
+        None, "-o", "--out", help="EPISODE.png (default: a contact sheet) or EPISODE.mp4 (a playback)."
+    ),
+    every: int = typer.Option(
+        1, "--every", help="In an .mp4, draw every Nth frame (played at the control rate divided by N)."
+    ),
     contract: Optional[Path] = common.CONTRACT,
     force: bool = common.FORCE,
     new_contract: bool = common.NEW_CONTRACT,
@@ -40,8 +46,7 @@ def show(
         return
     from democli.pipeline.report import show as run_show
 
-    result = run_show(version, episode, out=out, contract=contract, new_contract=new_contract, force=force,
-                      every=every)
+    result = run_show(version, episode, out=out, contract=contract, new_contract=new_contract, force=force, every=every)
     extra = f", {result.video_frames} video frames" if result.video_frames is not None else ""
     typer.echo(f"wrote {result.out} ({result.episode}: {result.frames} frames{extra})", err=True)
 
@@ -51,5 +56,7 @@ def _require_version(version: Path) -> None:
     from democli.version import MANIFEST
 
     if not (Path(version) / MANIFEST).is_file():
-        raise UsageError(f"{version} is not a version folder (it has no dataset.json)",
-                         hint=f"make one first: democli validate {version} -o VERSION")
+        raise UsageError(
+            f"{version} is not a version folder (it has no dataset.json)",
+            hint=f"make one first: democli validate {version} -o VERSION",
+        )

@@ -14,8 +14,9 @@ def synth(
     out: Path = typer.Argument(..., help="Folder to create with the synthetic episodes."),
     episodes: int = typer.Option(50, "--episodes", "-n", help="How many episodes."),
     seed: int = typer.Option(0, "--seed", help="Same seed, same bytes."),
-    faults: str = typer.Option("none", "--faults",
-                               help="none | all | realistic | kind=rate,... (--list-faults shows the kinds)."),
+    faults: str = typer.Option(
+        "none", "--faults", help="none | all | realistic | kind=rate,... (--list-faults shows the kinds)."
+    ),
     workers: int = typer.Option(1, "--workers", "-j", help="Worker processes."),
     list_faults: bool = typer.Option(False, "--list-faults", help="List the fault kinds and their rule codes."),
 ) -> None:

@@ -17,13 +17,28 @@ def validate(
     input: Path = typer.Argument(..., help="Raw episode folder, an episode file, or a version folder."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the first version folder here."),
     deep: bool = typer.Option(False, "--deep", help="Also decompress every image frame."),
-    against: Optional[Path] = typer.Option(None, "--against", help="An existing version: use its contract and "
-                                           "report episodes that duplicate one of its episodes."),
-    contract=None, new_contract=False, input_format="auto", run=None, report=None,  # given by stage_options
+    against: Optional[Path] = typer.Option(
+        None,
+        "--against",
+        help="An existing version: use its contract and report episodes that duplicate one of its episodes.",
+    ),
+    contract=None,
+    new_contract=False,
+    input_format="auto",
+    run=None,
+    report=None,  # given by stage_options
 ) -> None:
     """Check every episode against the contract; with -o, write the first version folder."""
     from democli.pipeline.validate import validate as run_validate
 
-    result = run_validate(input, out=out, contract=contract, input_format=input_format, deep=deep,
-                          new_contract=new_contract, against=against, run=run)
+    result = run_validate(
+        input,
+        out=out,
+        contract=contract,
+        input_format=input_format,
+        deep=deep,
+        new_contract=new_contract,
+        against=against,
+        run=run,
+    )
     common.finish(result, report, f"wrote {result.out} ({result.episodes} episodes)")

@@ -10,8 +10,10 @@ from democli.cli.app import app
 
 
 @app.command()
-def verify(version: Path = typer.Argument(..., help="The version folder to check."),
-           json_out: bool = typer.Option(False, "--json", help="Print the result as JSON.")) -> None:
+def verify(
+    version: Path = typer.Argument(..., help="The version folder to check."),
+    json_out: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
     """Re-hash every episode file and sidecar against the manifest; exit 1 when anything differs."""
     import json
 

@@ -42,13 +42,13 @@ class WorkerStartError(DemocliError):
 class Executor(Protocol):
     workers: int
 
-    def map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
-            context: Any = None) -> Iterator[tuple[int, Any]]:
+    def map(
+        self, fn: Callable[[Any, Any], Any], items: Sequence[Any], context: Any = None
+    ) -> Iterator[tuple[int, Any]]:
         """Yield (index, fn(context, item) or Failure) as results arrive, each index once."""
         ...
 
-    def close(self) -> None:
-        ...
+    def close(self) -> None: ...
 
     # Executors that subclass this protocol inherit these, so every one is a context manager.
     def __enter__(self) -> Any:
@@ -70,10 +70,12 @@ _WRITE_ONLY = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG}
 # .OUT.clean-PID).
 _ON_OUTPUT = _WRITE_ONLY | {errno.EIO, errno.EACCES, errno.EPERM}
 _OUTPUT_SIDE = re.compile(r"(?P<dir>.*?)/?\.(?P<name>[^/]+?)\.(?:tmp|clean)-\d+(?:[/.]|$)")
-_HINTS = {errno.ENOSPC: "free some space on that filesystem, or choose another -o",
-          errno.EDQUOT: "your disk quota is used up; free some space, or choose another -o",
-          errno.EROFS: "that filesystem is read-only; choose another -o",
-          errno.EIO: "the device reported an input/output error; check it, or choose another -o"}
+_HINTS = {
+    errno.ENOSPC: "free some space on that filesystem, or choose another -o",
+    errno.EDQUOT: "your disk quota is used up; free some space, or choose another -o",
+    errno.EROFS: "that filesystem is read-only; choose another -o",
+    errno.EIO: "the device reported an input/output error; check it, or choose another -o",
+}
 
 
 def item_failure(exc: BaseException) -> Failure:
@@ -96,8 +98,11 @@ def item_failure(exc: BaseException) -> Failure:
         if m:
             out = os.path.join(m["dir"], m["name"]) if m["dir"] else m["name"]
     if err in _WRITE_ONLY or (err in _ON_OUTPUT and out is not None):
-        return Failure("environment", f"cannot write {out or 'the output'}: {os.strerror(err)}",
-                       _HINTS.get(err, "check the permissions of the output folder, or choose another -o"))
+        return Failure(
+            "environment",
+            f"cannot write {out or 'the output'}: {os.strerror(err)}",
+            _HINTS.get(err, "check the permissions of the output folder, or choose another -o"),
+        )
     return Failure("error", describe_exception(exc))
 
 
@@ -131,12 +136,14 @@ class SerialExecutor(Executor):
     def __init__(self, limits: Limits | None = None):
         self.limits = limits or Limits()
 
-    def map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
-            context: Any = None) -> Iterator[tuple[int, Any]]:
+    def map(
+        self, fn: Callable[[Any, Any], Any], items: Sequence[Any], context: Any = None
+    ) -> Iterator[tuple[int, Any]]:
         return environment_errors(self._map(fn, items, context))
 
-    def _map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
-             context: Any = None) -> Iterator[tuple[int, Any]]:
+    def _map(
+        self, fn: Callable[[Any, Any], Any], items: Sequence[Any], context: Any = None
+    ) -> Iterator[tuple[int, Any]]:
         for index, item in enumerate(items):
             try:
                 outcome = fn(context, item)

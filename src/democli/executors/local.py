@@ -21,7 +21,13 @@ from multiprocessing.connection import wait
 from typing import Any, Callable, Iterator, Sequence
 
 from democli.executors.base import (
-    Executor, Failure, Limits, WorkerStartError, describe_exception, environment_errors, item_failure,
+    Executor,
+    Failure,
+    Limits,
+    WorkerStartError,
+    describe_exception,
+    environment_errors,
+    item_failure,
     memory_failure,
 )
 
@@ -47,6 +53,7 @@ def _die_with_parent(parent_pid: int) -> None:
     if sys.platform.startswith("linux"):
         try:
             import ctypes
+
             ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
         except (OSError, AttributeError):
             pass
@@ -148,8 +155,9 @@ def _start_ignoring_sigint(proc: Any) -> None:
 class _Worker:
     def __init__(self, ctx: Any, setup: bytes, memory_mb: int | None):
         self.conn, child_conn = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main, name="democli-worker", daemon=True,
-                                args=(child_conn, os.getpid(), memory_mb))
+        self.proc = ctx.Process(
+            target=_worker_main, name="democli-worker", daemon=True, args=(child_conn, os.getpid(), memory_mb)
+        )
         _start_ignoring_sigint(self.proc)
         child_conn.close()  # so our end sees EOF when the worker dies
         self.queue: deque[int] = deque()  # items sent, in order: the head is running
@@ -177,8 +185,9 @@ class LocalExecutor(Executor):
         self._setup: bytes | None = None  # the (fn, context) the pool's workers hold
         self._running = False
 
-    def map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
-            context: Any = None) -> Iterator[tuple[int, Any]]:
+    def map(
+        self, fn: Callable[[Any, Any], Any], items: Sequence[Any], context: Any = None
+    ) -> Iterator[tuple[int, Any]]:
         # Pickled here, not in the generator, so an unpicklable context fails at the call.
         return environment_errors(self._run(pickle.dumps((fn, context), _PROTOCOL), items))
 

@@ -23,8 +23,9 @@ def _import_ray() -> Any:
     try:
         import ray
     except ImportError:
-        raise UsageError("--executor ray needs Ray, which is not installed",
-                         hint="pip install 'democli[ray]'") from None
+        raise UsageError(
+            "--executor ray needs Ray, which is not installed", hint="pip install 'democli[ray]'"
+        ) from None
     return ray
 
 
@@ -47,8 +48,7 @@ class RayExecutor(Executor):
         self.limits = limits or Limits()
         self._started_here = False
         if not self.ray.is_initialized():
-            options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
-                                       "configure_logging": False}
+            options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
             if address:
                 options["address"] = address
             else:
@@ -56,8 +56,10 @@ class RayExecutor(Executor):
             try:
                 self.ray.init(**options)
             except ConnectionError as exc:
-                raise UsageError(f"cannot reach the Ray cluster at {address}: {exc}",
-                                 hint="start it with `ray start --head`, or pass --ray-address auto") from None
+                raise UsageError(
+                    f"cannot reach the Ray cluster at {address}: {exc}",
+                    hint="start it with `ray start --head`, or pass --ray-address auto",
+                ) from None
             self._started_here = True
         self._remote = self.ray.remote(max_retries=0, num_cpus=1)(_call)
 
@@ -76,12 +78,14 @@ class RayExecutor(Executor):
             return item_failure(cause if cause is not None else exc)
         return Failure("error", describe_exception(exc))
 
-    def map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
-            context: Any = None) -> Iterator[tuple[int, Any]]:
+    def map(
+        self, fn: Callable[[Any, Any], Any], items: Sequence[Any], context: Any = None
+    ) -> Iterator[tuple[int, Any]]:
         return environment_errors(self._map(fn, items, context))
 
-    def _map(self, fn: Callable[[Any, Any], Any], items: Sequence[Any],
-             context: Any = None) -> Iterator[tuple[int, Any]]:
+    def _map(
+        self, fn: Callable[[Any, Any], Any], items: Sequence[Any], context: Any = None
+    ) -> Iterator[tuple[int, Any]]:
         ray = self.ray
         context_ref = ray.put(context)
         pending: dict[Any, tuple[int, float]] = {}
@@ -108,8 +112,11 @@ class RayExecutor(Executor):
                         node, outcome = ray.get(ref)
                         LAST_NODES[node] = LAST_NODES.get(node, 0) + 1
                     except Exception as exc:
-                        outcome = (Failure("timeout", f"exceeded {self.limits.timeout_s:g} s")
-                                   if ref in timed_out else self._failure(exc))
+                        outcome = (
+                            Failure("timeout", f"exceeded {self.limits.timeout_s:g} s")
+                            if ref in timed_out
+                            else self._failure(exc)
+                        )
                     timed_out.discard(ref)
                     yield index, outcome
         finally:

@@ -66,9 +66,9 @@ class Job:
     contract: Any
     layout: Layout
     name: str
-    episodes: list[EpisodeInfo]            # export order
-    refs: dict[str, Any]                   # id -> EpisodeRef
-    stats: dict[str, dict[str, Any]]       # train statistics by export feature name (lists)
+    episodes: list[EpisodeInfo]  # export order
+    refs: dict[str, Any]  # id -> EpisodeRef
+    stats: dict[str, dict[str, Any]]  # train statistics by export feature name (lists)
     video: bool = False
     codec: str = "libsvtav1"
     chunk: int = 16
@@ -90,15 +90,15 @@ class Exporter:
     name: str
     write: Callable[[Job, Path, list[EpisodeInfo]], dict[str, dict[str, Any]]]
     description: str
-    consumer: str                      # what loads it, for the card and --verify
+    consumer: str  # what loads it, for the card and --verify
     verify: Callable[[Path, Path], dict] | None = None
-    extra: str | None = None           # the pip extra that installs the consumer
-    consumer_verified: bool = True     # False: layout-checked only (the consumer is not on a registry)
-    video: bool = False                # supports --video
-    split_folders: bool = False        # always one folder per split (--split-layout has nothing to change)
-    requires: tuple[str, ...] = ()     # modules --verify imports: checked before anything is written
-    distribution: str | None = None    # the installed package whose version a verification names
-    checks: tuple[str, ...] = ()       # what --verify compares, for reports/export.json "verified"
+    extra: str | None = None  # the pip extra that installs the consumer
+    consumer_verified: bool = True  # False: layout-checked only (the consumer is not on a registry)
+    video: bool = False  # supports --video
+    split_folders: bool = False  # always one folder per split (--split-layout has nothing to change)
+    requires: tuple[str, ...] = ()  # modules --verify imports: checked before anything is written
+    distribution: str | None = None  # the installed package whose version a verification names
+    checks: tuple[str, ...] = ()  # what --verify compares, for reports/export.json "verified"
     drops: Callable[[Job], list[dict]] | None = None  # what this format cannot hold: [{field, reason}]
 
     @property
@@ -185,8 +185,13 @@ QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 def exact_stats(x: np.ndarray) -> dict[str, list]:
     """LeRobot's statistics of a (N, D) array, computed exactly (population std, true quantiles)."""
     x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
-    out = {"count": [int(len(x))], "min": x.min(axis=0).tolist(), "max": x.max(axis=0).tolist(),
-           "mean": x.mean(axis=0).tolist(), "std": x.std(axis=0).tolist()}
+    out = {
+        "count": [int(len(x))],
+        "min": x.min(axis=0).tolist(),
+        "max": x.max(axis=0).tolist(),
+        "mean": x.mean(axis=0).tolist(),
+        "std": x.std(axis=0).tolist(),
+    }
     for name, q in QUANTILES.items():
         out[name] = np.quantile(x, q, axis=0).tolist()
     return out

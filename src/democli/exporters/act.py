@@ -46,8 +46,13 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
             images = obs.create_group("images")
             for path, cam in job.layout.images:
                 frames = np.asarray(episode.read(path))
-                images.create_dataset(cam, data=frames, chunks=(1, *frames.shape[1:]) if len(frames) else None,
-                                      compression="gzip", compression_opts=1)
+                images.create_dataset(
+                    cam,
+                    data=frames,
+                    chunks=(1, *frames.shape[1:]) if len(frames) else None,
+                    compression="gzip",
+                    compression_opts=1,
+                )
             f.create_dataset("action", data=fr.action)
             f.create_dataset("timestamp_measured", data=fr.measured.astype(np.float32))
         places[info.id] = {"index": index, "split": info.split, "file": rel}
@@ -97,17 +102,29 @@ def check_layout(out: Path, source: Path) -> dict:
     return {"episodes": len(emap), "frames": frames, "splits": splits}
 
 
-EXPORTER = Exporter("act", write, "ACT/ALOHA per-episode HDF5, one folder per split",
-                    "ACT (tonyzhaozh/act) load_data", verify=check_layout, consumer_verified=False,
-                    split_folders=True, distribution="h5py",
-                    checks=("h5py: every episode's /observations/qpos, /action and images equal the source; qvel "
-                            "shaped as qpos; @sim present; episode_N.hdf5 numbered 0..N-1 per split",),
-                    drops=lambda job: drops(job))
+EXPORTER = Exporter(
+    "act",
+    write,
+    "ACT/ALOHA per-episode HDF5, one folder per split",
+    "ACT (tonyzhaozh/act) load_data",
+    verify=check_layout,
+    consumer_verified=False,
+    split_folders=True,
+    distribution="h5py",
+    checks=(
+        "h5py: every episode's /observations/qpos, /action and images equal the source; qvel "
+        "shaped as qpos; @sim present; episode_N.hdf5 numbered 0..N-1 per split",
+    ),
+    drops=lambda job: drops(job),
+)
 
 
 def drops(job: Job) -> list[dict]:
-    out = [{"field": f, "reason": "ACT's episode files hold only qpos, qvel, images and action"}
-           for f in ("dimension names", "robot_type", "task text") if f != "dimension names" or declares_names(job)]
+    out = [
+        {"field": f, "reason": "ACT's episode files hold only qpos, qvel, images and action"}
+        for f in ("dimension names", "robot_type", "task text")
+        if f != "dimension names" or declares_names(job)
+    ]
     held = {k for e in job.episodes for k, v in e.metadata.items() if v is not None}
     out += [{"field": f"metadata.{k}", "reason": "ACT's episode files have no metadata"} for k in sorted(held)]
     return out

@@ -26,25 +26,47 @@ EPOCH_MIN = 946684800.0  # 2000-01-01: smaller first timestamps are a relative c
 SESSION_DATE = re.compile(r"(?<!\d)(20\d\d)[-_]?(0[1-9]|1[0-2])[-_]?(0[1-9]|[12]\d|3[01])(?!\d)")
 
 # The guide's list, as the card's section titles, in its order.
-FIELDS = ("Robot platform and end effector", "Cameras: models and calibration", "Teleoperation interface",
-          "Action space", "Episodes and hours", "Episodes per task", "Operators", "Collection date range",
-          "Known biases and limitations", "Licence")
+FIELDS = (
+    "Robot platform and end effector",
+    "Cameras: models and calibration",
+    "Teleoperation interface",
+    "Action space",
+    "Episodes and hours",
+    "Episodes per task",
+    "Operators",
+    "Collection date range",
+    "Known biases and limitations",
+    "Licence",
+)
 # Where each human-supplied field lives in the contract.
-CARD_KEYS = {"teleoperation": "card.teleoperation", "license": "card.license",
-             "known_biases": "card.known_biases", "known_limitations": "card.known_limitations",
-             "operator_demographics": "card.operator_demographics", "collection_dates": "card.collection_dates",
-             "operator_count": "card.operator_count"}
+CARD_KEYS = {
+    "teleoperation": "card.teleoperation",
+    "license": "card.license",
+    "known_biases": "card.known_biases",
+    "known_limitations": "card.known_limitations",
+    "operator_demographics": "card.operator_demographics",
+    "collection_dates": "card.collection_dates",
+    "operator_count": "card.operator_count",
+}
 
 LOAD_HINT = {
-    "lerobot": ("```python\nfrom lerobot.datasets.lerobot_dataset import LeRobotDataset\n"
-                "ds = LeRobotDataset('democli/{name}', root='{root}', episodes={example})  # one split\n```"),
-    "rlds": ("```python\nimport tensorflow_datasets as tfds\n"
-             "ds = tfds.builder_from_directory('{root}/{rlds_dir}').as_dataset(split='train')\n```"),
-    "robomimic": ("robomimic config: `train.data = '{root}/dataset.hdf5'`, `train.hdf5_filter_key = 'train'`, "
-                  "`train.hdf5_validation_filter_key = 'valid'`."),
+    "lerobot": (
+        "```python\nfrom lerobot.datasets.lerobot_dataset import LeRobotDataset\n"
+        "ds = LeRobotDataset('democli/{name}', root='{root}', episodes={example})  # one split\n```"
+    ),
+    "rlds": (
+        "```python\nimport tensorflow_datasets as tfds\n"
+        "ds = tfds.builder_from_directory('{root}/{rlds_dir}').as_dataset(split='train')\n```"
+    ),
+    "robomimic": (
+        "robomimic config: `train.data = '{root}/dataset.hdf5'`, `train.hdf5_filter_key = 'train'`, "
+        "`train.hdf5_validation_filter_key = 'valid'`."
+    ),
     "act": "ACT's `load_data(dataset_dir='{root}/train', num_episodes=N, ...)` reads `episode_N.hdf5`.",
-    "diffusion-policy": ("```python\nfrom diffusion_policy.common.replay_buffer import ReplayBuffer\n"
-                         "rb = ReplayBuffer.copy_from_path('{root}/replay_buffer.zarr')\n```"),
+    "diffusion-policy": (
+        "```python\nfrom diffusion_policy.common.replay_buffer import ReplayBuffer\n"
+        "rb = ReplayBuffer.copy_from_path('{root}/replay_buffer.zarr')\n```"
+    ),
 }
 
 _MD_SPECIAL = re.compile(r"([\\`*\[\]|~])|(?<![0-9A-Za-z])_|_(?![0-9A-Za-z])")
@@ -122,16 +144,25 @@ def removed_by_stage(root: Path | None) -> list[tuple[str, int, str]]:
         for r in removed:
             codes = r.get("codes") or []
             why.update(codes if codes else [str(r.get("reason") or "unstated")])
-        rows.append((str(step.manifest["stage"]["command"]), len(removed),
-                     ", ".join(f"{k} x{v}" for k, v in sorted(why.items()))))
+        rows.append(
+            (
+                str(step.manifest["stage"]["command"]),
+                len(removed),
+                ", ".join(f"{k} x{v}" for k, v in sorted(why.items())),
+            )
+        )
     return rows
 
 
 def _robot(c) -> list[str]:
     robot = c.robot or {}
-    rows = [("platform", md(robot["platform"]) if _known(robot.get("platform")) else unknown("robot.platform")),
-            ("end effector", md(robot["end_effector"]) if _known(robot.get("end_effector"))
-             else unknown("robot.end_effector"))]
+    rows = [
+        ("platform", md(robot["platform"]) if _known(robot.get("platform")) else unknown("robot.platform")),
+        (
+            "end effector",
+            md(robot["end_effector"]) if _known(robot.get("end_effector")) else unknown("robot.end_effector"),
+        ),
+    ]
     rows += [(md(k), md(v)) for k, v in sorted(robot.items()) if k not in ("platform", "end_effector")]
     return [_table(rows, ("field", "value"))]
 
@@ -145,8 +176,10 @@ def _cameras(c, lay) -> list[str]:
     for cam in names:
         spec = declared.get(cam) or {}
         shape = "x".join(map(str, lay.image_shapes[cam])) if cam in lay.image_shapes else "not exported"
-        cells = [md(spec[f]) if _known(spec.get(f)) else unknown(f"cameras.{cam}.{f}")
-                 for f in ("model", "intrinsics", "extrinsics")]
+        cells = [
+            md(spec[f]) if _known(spec.get(f)) else unknown(f"cameras.{cam}.{f}")
+            for f in ("model", "intrinsics", "extrinsics")
+        ]
         rows.append((md(cam), shape, *cells))
     return [_table(rows, ("camera", "shape (HxWxC)", "model", "intrinsics", "extrinsics"))]
 
@@ -160,13 +193,24 @@ def _action_space(c, lay) -> list[str]:
         units = md(p.units) if p.units else ("binary (0/1, no unit)" if binary else unknown(f"{field}.units"))
         frame = md(p.frame) if p.frame else ("not applicable (binary)" if binary else unknown(f"{field}.frame"))
         rng = f"[{_num(spec.range[0])}, {_num(spec.range[1])}]" if spec.range else unknown(f"{field}.range")
-        rows.append((f"{p.start}:{p.stop}", md(spec.name), units, frame, md(spec.kind),
-                     md(spec.action_type) if spec.action_type else "-", rng))
+        rows.append(
+            (
+                f"{p.start}:{p.stop}",
+                md(spec.name),
+                units,
+                frame,
+                md(spec.kind),
+                md(spec.action_type) if spec.action_type else "-",
+                rng,
+            )
+        )
     if not rows:
         return ["This export carries no action vector."]
-    return [f"One action vector of {lay.action_dim} dimensions per frame at {lay.hz:g} Hz "
-            f"(`action` in every format):", "",
-            _table(rows, ("dims", "key", "units", "coordinate frame", "kind", "action type", "range"))]
+    return [
+        f"One action vector of {lay.action_dim} dimensions per frame at {lay.hz:g} Hz (`action` in every format):",
+        "",
+        _table(rows, ("dims", "key", "units", "coordinate frame", "kind", "action type", "range")),
+    ]
 
 
 def _card_text(card: dict, key: str) -> str:
@@ -186,16 +230,27 @@ def _stats_rows(job: Job) -> list[tuple]:
                 if st is None:
                     rows.append((name, md(dim), md(policy), "-", "-", "-", "-", "-", "-"))
                     continue
-                rows.append((name, md(dim), md(policy), *(_num(st[k][d]) for k in ("mean", "std", "min", "max",
-                                                                                     "q01", "q99"))))
+                rows.append(
+                    (name, md(dim), md(policy), *(_num(st[k][d]) for k in ("mean", "std", "min", "max", "q01", "q99")))
+                )
     for _path, cam in lay.images:
         st = job.stats.get(f"observation.images.{cam}")
         if st:
             means, stds = _flat(st["mean"]), _flat(st["std"])
             for ch in range(len(means)):
-                rows.append((f"observation.images.{md(cam)}", f"channel {ch}", "[0, 1] per channel",
-                             _num(means[ch]), _num(stds[ch]), _num(_flat(st["min"])[ch]), _num(_flat(st["max"])[ch]),
-                             _num(_flat(st["q01"])[ch]), _num(_flat(st["q99"])[ch])))
+                rows.append(
+                    (
+                        f"observation.images.{md(cam)}",
+                        f"channel {ch}",
+                        "[0, 1] per channel",
+                        _num(means[ch]),
+                        _num(stds[ch]),
+                        _num(_flat(st["min"])[ch]),
+                        _num(_flat(st["max"])[ch]),
+                        _num(_flat(st["q01"])[ch]),
+                        _num(_flat(st["q99"])[ch]),
+                    )
+                )
     return rows
 
 
@@ -207,8 +262,14 @@ def _export_report(report: dict | None, key: str):
     return (report.get("export") or {}).get(key)
 
 
-def render(job: Job, exporter: Exporter, episodes: list[EpisodeInfo], provenance: dict, split: str | None,
-           report: dict | None = None) -> str:
+def render(
+    job: Job,
+    exporter: Exporter,
+    episodes: list[EpisodeInfo],
+    provenance: dict,
+    split: str | None,
+    report: dict | None = None,
+) -> str:
     from democli.exporters import package
 
     c, lay = job.contract, job.layout
@@ -216,11 +277,15 @@ def render(job: Job, exporter: Exporter, episodes: list[EpisodeInfo], provenance
     frames = sum(e.frames for e in episodes)
     hours = frames / lay.hz / 3600.0
     title = md(job.name) + (f" ({split} split)" if split else "")
-    out = [f"# {title}", "",
-           f"Exported by democli {provenance['democli']} as **{exporter.name}** ({exporter.description}) from "
-           f"the version {md(provenance['source']['name'])} (dataset.json sha256 "
-           f"`{provenance['source']['manifest_sha256']}`), contract {md(c.name)} {md(c.version)} "
-           f"(sha256 `{c.sha256}`).", ""]
+    out = [
+        f"# {title}",
+        "",
+        f"Exported by democli {provenance['democli']} as **{exporter.name}** ({exporter.description}) from "
+        f"the version {md(provenance['source']['name'])} (dataset.json sha256 "
+        f"`{provenance['source']['manifest_sha256']}`), contract {md(c.name)} {md(c.version)} "
+        f"(sha256 `{c.sha256}`).",
+        "",
+    ]
 
     out += [f"## {FIELDS[0]}", "", *_robot(c), ""]
     out += [f"## {FIELDS[1]}", "", *_cameras(c, lay), ""]
@@ -228,23 +293,45 @@ def render(job: Job, exporter: Exporter, episodes: list[EpisodeInfo], provenance
     out += [f"## {FIELDS[3]}", "", *_action_space(c, lay), ""]
 
     splits = Counter(e.split for e in episodes)
-    out += [f"## {FIELDS[4]}", "",
-            f"{len(episodes)} episodes, {frames} frames, {hours:.3f} hours of data at the {lay.hz:g} Hz control "
-            "rate.", "",
-            _table([(s, splits[s], sum(e.frames for e in episodes if e.split == s),
-                     f"{sum(e.frames for e in episodes if e.split == s) / lay.hz / 3600.0:.3f}")
-                    for s in ("train", "val", "test") if splits[s]], ("split", "episodes", "frames", "hours")), ""]
+    out += [
+        f"## {FIELDS[4]}",
+        "",
+        f"{len(episodes)} episodes, {frames} frames, {hours:.3f} hours of data at the {lay.hz:g} Hz control rate.",
+        "",
+        _table(
+            [
+                (
+                    s,
+                    splits[s],
+                    sum(e.frames for e in episodes if e.split == s),
+                    f"{sum(e.frames for e in episodes if e.split == s) / lay.hz / 3600.0:.3f}",
+                )
+                for s in ("train", "val", "test")
+                if splits[s]
+            ],
+            ("split", "episodes", "frames", "hours"),
+        ),
+        "",
+    ]
     succ = Counter(str(e.metadata.get("success")) for e in episodes if "success" in e.metadata)
     if succ:
         out += ["Success flags: " + ", ".join(f"{md(k)}: {v}" for k, v in sorted(succ.items())) + ".", ""]
 
     tasks = Counter(e.task for e in episodes)
-    out += [f"## {FIELDS[5]}", "", _table([(md(t) if t else "(no task text)", n) for t, n in sorted(tasks.items())],
-                                          ("task", "episodes")), ""]
+    out += [
+        f"## {FIELDS[5]}",
+        "",
+        _table([(md(t) if t else "(no task text)", n) for t, n in sorted(tasks.items())], ("task", "episodes")),
+        "",
+    ]
     variants = Counter(str(e.metadata.get("task_variant")) for e in episodes)
     if any("task_variant" in e.metadata for e in episodes) and dict(variants) != dict(tasks):
-        out += ["Per task variant:", "", _table([(md(k), v) for k, v in sorted(variants.items())],
-                                                ("task_variant", "episodes")), ""]
+        out += [
+            "Per task variant:",
+            "",
+            _table([(md(k), v) for k, v in sorted(variants.items())], ("task_variant", "episodes")),
+            "",
+        ]
 
     ops = Counter(str(e.metadata["operator_id"]) for e in episodes if e.metadata.get("operator_id") is not None)
     untagged = sum(1 for e in episodes if e.metadata.get("operator_id") is None)
@@ -254,9 +341,14 @@ def render(job: Job, exporter: Exporter, episodes: list[EpisodeInfo], provenance
         count = md(card["operator_count"]) + " operators (from the contract)"
     else:
         count = unknown(CARD_KEYS["operator_count"]) + " (no episode names its operator_id)"
-    out += [f"## {FIELDS[6]}", "", count
-            + (f"; {untagged} episodes name no operator" if ops and untagged else "") + ".", "",
-            "Demographics: " + _card_text(card, "operator_demographics"), ""]
+    out += [
+        f"## {FIELDS[6]}",
+        "",
+        count + (f"; {untagged} episodes name no operator" if ops and untagged else "") + ".",
+        "",
+        "Demographics: " + _card_text(card, "operator_demographics"),
+        "",
+    ]
     if ops:
         out += [_table([(md(k), v) for k, v in sorted(ops.items())], ("operator", "episodes")), ""]
 
@@ -266,12 +358,17 @@ def render(job: Job, exporter: Exporter, episodes: list[EpisodeInfo], provenance
     elif dates:
         when = f"{dates[0]} ({dates[1]})"
     else:
-        when = unknown(CARD_KEYS["collection_dates"]) + " (the timestamps are not wall-clock seconds and the " \
-                                                        "session ids hold no date)"
+        when = (
+            unknown(CARD_KEYS["collection_dates"]) + " (the timestamps are not wall-clock seconds and the "
+            "session ids hold no date)"
+        )
     out += [f"## {FIELDS[7]}", "", when, ""]
 
-    verified = "consumer-verified by " + exporter.consumer if exporter.consumer_verified else \
-        "layout-checked, not consumer-verified (" + exporter.consumer + " is not on a package registry)"
+    verified = (
+        "consumer-verified by " + exporter.consumer
+        if exporter.consumer_verified
+        else "layout-checked, not consumer-verified (" + exporter.consumer + " is not on a package registry)"
+    )
     out += [f"## {FIELDS[8]}", ""]
     for key, label in (("known_biases", "Known biases"), ("known_limitations", "Known limitations")):
         v = card.get(key)
@@ -279,11 +376,16 @@ def render(job: Job, exporter: Exporter, episodes: list[EpisodeInfo], provenance
         out += [f"{label}:", ""] + ([f"- {md(x)}" for x in items] or [f"- {unknown(CARD_KEYS[key])}"]) + [""]
     out += ["What the export itself imposes:", "", f"- This format is {verified}."]
     if job.video:
-        out += [f"- Video frames are lossy ({job.codec_name}); pixel values differ from the source within the "
-                "tolerance stated in docs/export.md."]
+        out += [
+            f"- Video frames are lossy ({job.codec_name}); pixel values differ from the source within the "
+            "tolerance stated in docs/export.md."
+        ]
     if provenance.get("float64_narrowed"):
-        out += ["- float64 source keys are stored as float32: " + ", ".join(md(p) for p in
-                                                                             provenance["float64_narrowed"]) + "."]
+        out += [
+            "- float64 source keys are stored as float32: "
+            + ", ".join(md(p) for p in provenance["float64_narrowed"])
+            + "."
+        ]
     for item in _export_report(report, "not_carried") or []:
         out += [f"- Not carried into this format: {md(item.get('field'))} ({md(item.get('reason'))})."]
     out += [""]
@@ -297,82 +399,145 @@ def render(job: Job, exporter: Exporter, episodes: list[EpisodeInfo], provenance
     for vec, parts in (("state", lay.state), ("action", lay.action)):
         for p in parts:
             spec = c.keys[p.path]
-            rows.append((vec, f"{p.start}:{p.stop}", md(p.path), md(p.units) if p.units else "-",
-                         md(p.frame) if p.frame else "-",
-                         md(spec.kind) if spec.group == "actions" else "", md(spec.dtype)))
-    out += ["## Observation–action contract", "",
-            f"Contract {md(c.name)} {md(c.version)} (sha256 `{c.sha256}`, its text is the source version's "
-            f"contract.yaml). Frame i is at i / {lay.hz:g} s; the measured times (seconds since each episode's "
-            "first frame) travel as an extra feature (`timestamp_measured`).", "",
-            _table(rows, ("vector", "dims", "key", "units", "frame", "kind", "source dtype")), "",
-            "Dimension names: state " + ", ".join(md(n) for n in lay.state_names) + "; action "
-            + ", ".join(md(n) for n in lay.action_names) + ".", ""]
+            rows.append(
+                (
+                    vec,
+                    f"{p.start}:{p.stop}",
+                    md(p.path),
+                    md(p.units) if p.units else "-",
+                    md(p.frame) if p.frame else "-",
+                    md(spec.kind) if spec.group == "actions" else "",
+                    md(spec.dtype),
+                )
+            )
+    out += [
+        "## Observation–action contract",
+        "",
+        f"Contract {md(c.name)} {md(c.version)} (sha256 `{c.sha256}`, its text is the source version's "
+        f"contract.yaml). Frame i is at i / {lay.hz:g} s; the measured times (seconds since each episode's "
+        "first frame) travel as an extra feature (`timestamp_measured`).",
+        "",
+        _table(rows, ("vector", "dims", "key", "units", "frame", "kind", "source dtype")),
+        "",
+        "Dimension names: state "
+        + ", ".join(md(n) for n in lay.state_names)
+        + "; action "
+        + ", ".join(md(n) for n in lay.action_names)
+        + ".",
+        "",
+    ]
     if lay.images:
         out += ["Images: " + ", ".join(f"{md(path)} as camera {md(cam)}" for path, cam in lay.images) + ".", ""]
     ee = package.end_effector(c, lay)
     if ee:
-        out += [f"End-effector position: state dims {ee['start']}:{ee['stop']} ({md(ee['key'])}, metres, frame "
-                f"{md(ee['frame'] or 'unstated')}).", ""]
+        out += [
+            f"End-effector position: state dims {ee['start']}:{ee['stop']} ({md(ee['key'])}, metres, frame "
+            f"{md(ee['frame'] or 'unstated')}).",
+            "",
+        ]
 
     st = provenance["stats"]
-    out += ["## Normalisation statistics", "",
-            "Statistics are over the **train** split only and are the same in every split's export, so evaluation "
-            "normalises like training. Per-key policies: default " + md(c.normalize_default)
-            + ("; " + ", ".join(f"{md(k)}: {md(v)}" for k, v in sorted(c.normalize_keys.items()))
-               if c.normalize_keys else "")
-            + ". std is the population std; image statistics are per channel in [0, 1], shaped (3, 1, 1).",
-            "",
-            "Quantiles (q01 … q99) come from democli normalize's fixed-width histogram over all train frames "
-            "(within the recorded bin width of the true quantile; not lerobot's average of per-episode "
-            "quantiles); keys normalize skipped (policy none: " + (", ".join(md(x) for x in st["computed_by_export"])
-                                                                   or "none")
-            + ") were measured by export with the same accumulator. Per-episode statistics in the "
-            "export's episode metadata are exact. All of them: `export_stats.json` (by vector) and `stats.json` "
-            "(by key).", "",
-            _table(_stats_rows(job), ("vector", "dimension", "policy", "mean", "std", "min", "max", "q01", "q99")),
-            ""]
+    out += [
+        "## Normalisation statistics",
+        "",
+        "Statistics are over the **train** split only and are the same in every split's export, so evaluation "
+        "normalises like training. Per-key policies: default "
+        + md(c.normalize_default)
+        + (
+            "; " + ", ".join(f"{md(k)}: {md(v)}" for k, v in sorted(c.normalize_keys.items()))
+            if c.normalize_keys
+            else ""
+        )
+        + ". std is the population std; image statistics are per channel in [0, 1], shaped (3, 1, 1).",
+        "",
+        "Quantiles (q01 … q99) come from democli normalize's fixed-width histogram over all train frames "
+        "(within the recorded bin width of the true quantile; not lerobot's average of per-episode "
+        "quantiles); keys normalize skipped (policy none: "
+        + (", ".join(md(x) for x in st["computed_by_export"]) or "none")
+        + ") were measured by export with the same accumulator. Per-episode statistics in the "
+        "export's episode metadata are exact. All of them: `export_stats.json` (by vector) and `stats.json` "
+        "(by key).",
+        "",
+        _table(_stats_rows(job), ("vector", "dimension", "policy", "mean", "std", "min", "max", "q01", "q99")),
+        "",
+    ]
 
     lineage_rows = removed_by_stage(job.root)
     out += ["## What each stage removed", ""]
     if lineage_rows:
-        out += [_table([(md(s), n, md(why) if why else "-") for s, n, why in lineage_rows], ("stage", "episodes removed", "why")), "",
-                "`democli log` on the source version prints the lineage; `democli diff` names every episode.", ""]
+        out += [
+            _table(
+                [(md(s), n, md(why) if why else "-") for s, n, why in lineage_rows],
+                ("stage", "episodes removed", "why"),
+            ),
+            "",
+            "`democli log` on the source version prints the lineage; `democli diff` names every episode.",
+            "",
+        ]
     else:
         out += ["The source is not a version folder: no stage has removed anything yet.", ""]
     refused = [f for f in (report or {}).get("findings") or [] if f.get("episode")]
     if refused:
-        out += [f"Refused by the export: {len(refused)} episodes ("
-                + ", ".join(f"{md(k)} x{v}" for k, v in sorted(Counter(f['code'] for f in refused).items()))
-                + "), listed in `reports/export.json`.", ""]
+        out += [
+            f"Refused by the export: {len(refused)} episodes ("
+            + ", ".join(f"{md(k)} x{v}" for k, v in sorted(Counter(f["code"] for f in refused).items()))
+            + "), listed in `reports/export.json`.",
+            "",
+        ]
 
     verified_doc = _export_report(report, "verified")
     if verified_doc:
-        out += ["## Verified", "",
-                f"Loaded by {md(verified_doc.get('consumer'))} {md(verified_doc.get('version') or '')}: "
-                + md(", ".join(map(str, verified_doc.get("checks") or [])) or "no checks listed") + ".", ""]
+        out += [
+            "## Verified",
+            "",
+            f"Loaded by {md(verified_doc.get('consumer'))} {md(verified_doc.get('version') or '')}: "
+            + md(", ".join(map(str, verified_doc.get("checks") or [])) or "no checks listed")
+            + ".",
+            "",
+        ]
 
     spec = package.spec_of(job, exporter.name)
     safe = re.sub(r"[^0-9A-Za-z_.-]", "_", job.name)  # inside code: nothing of the name may close the fence
-    load = LOAD_HINT.get(exporter.name, "").format(name=safe, root="OUT", example="[0, 1, 2]",
-                                                   rlds_dir=spec["rlds_dir"])
-    out += ["## How to load", "",
-            f"`{package.LOADER}` beside this card is a standalone PyTorch `Dataset` and `make_loader()` "
-            f"(torch, numpy and {package.READERS[exporter.name]}; nothing of democli): observation history, action "
-            "chunks (`chunk_size`), image transforms, this card's train statistics, one split at a time.", "",
-            "```", f"python {package.LOADER} --split {split or 'train'} --batch-size 8 --chunk-size {job.chunk}", "```",
-            "", "```python", "from load_dataset import make_loader",
-            f"loader = make_loader(split='{split or 'train'}', batch_size=32, chunk_size={job.chunk}, "
-            f"history={job.history})",
-            "```", "",
-            f"`{package.NOTEBOOK}` renders {package.NOTEBOOK_EPISODES} random episodes: RGB frames, the end-effector "
-            "trajectory, the action profiles.", "",
-            f"With the format's own consumer ({md(exporter.consumer)}):", "", load, "",
-            "Episodes are written train, then val, then test (each in id order); `episode_map.json` maps each "
-            "democli episode id to its place in this export and `splits.json` is the source's assignment."]
+    load = LOAD_HINT.get(exporter.name, "").format(
+        name=safe, root="OUT", example="[0, 1, 2]", rlds_dir=spec["rlds_dir"]
+    )
+    out += [
+        "## How to load",
+        "",
+        f"`{package.LOADER}` beside this card is a standalone PyTorch `Dataset` and `make_loader()` "
+        f"(torch, numpy and {package.READERS[exporter.name]}; nothing of democli): observation history, action "
+        "chunks (`chunk_size`), image transforms, this card's train statistics, one split at a time.",
+        "",
+        "```",
+        f"python {package.LOADER} --split {split or 'train'} --batch-size 8 --chunk-size {job.chunk}",
+        "```",
+        "",
+        "```python",
+        "from load_dataset import make_loader",
+        f"loader = make_loader(split='{split or 'train'}', batch_size=32, chunk_size={job.chunk}, "
+        f"history={job.history})",
+        "```",
+        "",
+        f"`{package.NOTEBOOK}` renders {package.NOTEBOOK_EPISODES} random episodes: RGB frames, the end-effector "
+        "trajectory, the action profiles.",
+        "",
+        f"With the format's own consumer ({md(exporter.consumer)}):",
+        "",
+        load,
+        "",
+        "Episodes are written train, then val, then test (each in id order); `episode_map.json` maps each "
+        "democli episode id to its place in this export and `splits.json` is the source's assignment.",
+    ]
     if exporter.name == "lerobot":
-        out += ["", "lerobot reads nothing from `info.json`'s `splits`: " + (
-            "this is one split's own dataset." if split else
-            "load one split by passing its episode indices (the ranges in `meta/info.json` `splits`) as "
-            "`episodes=[...]`, or export with `--split-layout separate`.")]
+        out += [
+            "",
+            "lerobot reads nothing from `info.json`'s `splits`: "
+            + (
+                "this is one split's own dataset."
+                if split
+                else "load one split by passing its episode indices (the ranges in `meta/info.json` `splits`) as "
+                "`episodes=[...]`, or export with `--split-layout separate`."
+            ),
+        ]
     out += [""]
     return "\n".join(out)

@@ -31,8 +31,9 @@ IMAGE_CHUNK = 16
 
 def config(job: Job, episodes: list[EpisodeInfo]) -> dict:
     lay = job.layout
-    obs: dict[str, Any] = {cam: {"shape": [lay.image_shapes[cam][2], *lay.image_shapes[cam][:2]], "type": "rgb"}
-                           for cam in lay.cameras}
+    obs: dict[str, Any] = {
+        cam: {"shape": [lay.image_shapes[cam][2], *lay.image_shapes[cam][:2]], "type": "rgb"} for cam in lay.cameras
+    }
     obs["state"] = {"shape": [lay.state_dim], "type": "low_dim"}
     ranges: dict[str, list[int]] = {}
     pos = 0
@@ -44,10 +45,18 @@ def config(job: Job, episodes: list[EpisodeInfo]) -> dict:
     stats = {"state": job.stats.get("observation.state"), "action": job.stats.get("action")}
     for cam in lay.cameras:
         stats[cam] = job.stats.get(f"observation.images.{cam}")
-    return {"dataset_path": ZARR, "shape_meta": {"obs": obs, "action": {"shape": [lay.action_dim]}},
-            "horizon": job.chunk, "n_obs_steps": job.history, "n_action_steps": max(1, job.chunk // 2),
-            "fps": lay.hz, "state_names": lay.state_names, "action_names": lay.action_names,
-            "episode_splits": ranges, "normalizer": {k: v for k, v in stats.items() if v is not None}}
+    return {
+        "dataset_path": ZARR,
+        "shape_meta": {"obs": obs, "action": {"shape": [lay.action_dim]}},
+        "horizon": job.chunk,
+        "n_obs_steps": job.history,
+        "n_action_steps": max(1, job.chunk // 2),
+        "fps": lay.hz,
+        "state_names": lay.state_names,
+        "action_names": lay.action_names,
+        "episode_splits": ranges,
+        "normalizer": {k: v for k, v in stats.items() if v is not None},
+    }
 
 
 def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[str, Any]]:
@@ -56,9 +65,11 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     lay = job.layout
     root = zarr2.group(out / ZARR)
     data, meta = zarr2.group(root / "data"), zarr2.group(root / "meta")
-    writers = {"state": zarr2.ArrayWriter(data / "state", (lay.state_dim,), np.float32, LOW_DIM_CHUNK),
-               "action": zarr2.ArrayWriter(data / "action", (lay.action_dim,), np.float32, LOW_DIM_CHUNK),
-               "timestamp_measured": zarr2.ArrayWriter(data / "timestamp_measured", (), np.float32, LOW_DIM_CHUNK)}
+    writers = {
+        "state": zarr2.ArrayWriter(data / "state", (lay.state_dim,), np.float32, LOW_DIM_CHUNK),
+        "action": zarr2.ArrayWriter(data / "action", (lay.action_dim,), np.float32, LOW_DIM_CHUNK),
+        "timestamp_measured": zarr2.ArrayWriter(data / "timestamp_measured", (), np.float32, LOW_DIM_CHUNK),
+    }
     for cam in lay.cameras:
         writers[cam] = zarr2.ArrayWriter(data / cam, lay.image_shapes[cam], np.uint8, IMAGE_CHUNK)
     ends: list[int] = []
@@ -78,8 +89,9 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     for w in writers.values():
         w.close()
     zarr2.array(meta / "episode_ends", np.asarray(ends, dtype=np.int64), max(1, len(ends)))
-    (out / "config.yaml").write_text(yaml.safe_dump(json.loads(json.dumps(config(job, episodes))), sort_keys=True),
-                                     encoding="utf-8")
+    (out / "config.yaml").write_text(
+        yaml.safe_dump(json.loads(json.dumps(config(job, episodes))), sort_keys=True), encoding="utf-8"
+    )
     return places
 
 
@@ -123,16 +135,27 @@ def check_layout(out: Path, source: Path) -> dict:
             bad = np.flatnonzero(~(got == arr).reshape(len(arr), -1).all(axis=1)) if got.shape == arr.shape else [0]
             if len(bad):
                 raise Mismatch(f"data/{cam}", eid, int(bad[0]))
-    return {"episodes": len(emap), "frames": int(ends[-1]), "reader": "zarr " + zarr.__version__ if zarr else
-            "democli zarr2 (zarr not installed)"}
+    return {
+        "episodes": len(emap),
+        "frames": int(ends[-1]),
+        "reader": "zarr " + zarr.__version__ if zarr else "democli zarr2 (zarr not installed)",
+    }
 
 
-EXPORTER = Exporter("diffusion-policy", write, "Diffusion Policy zarr v2 replay buffer",
-                    "diffusion_policy ReplayBuffer", verify=check_layout, consumer_verified=False,
-                    distribution="zarr",
-                    checks=("zarr v2 groups and arrays; meta/episode_ends consistent with the data; every "
-                            "episode's data/state, data/action and cameras equal the source",),
-                    drops=lambda job: drops(job))
+EXPORTER = Exporter(
+    "diffusion-policy",
+    write,
+    "Diffusion Policy zarr v2 replay buffer",
+    "diffusion_policy ReplayBuffer",
+    verify=check_layout,
+    consumer_verified=False,
+    distribution="zarr",
+    checks=(
+        "zarr v2 groups and arrays; meta/episode_ends consistent with the data; every "
+        "episode's data/state, data/action and cameras equal the source",
+    ),
+    drops=lambda job: drops(job),
+)
 
 
 def drops(job: Job) -> list[dict]:

@@ -33,7 +33,7 @@ VIDEO_FILE_MB = 200
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 STAT_NAMES = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
-STATS_COVER = "stats_cover"      # info.json key: the episodes meta/stats.json covers
+STATS_COVER = "stats_cover"  # info.json key: the episodes meta/stats.json covers
 MEASURED = "timestamp_measured"  # not observation.*: lerobot would take it for a second state input
 
 
@@ -48,8 +48,12 @@ def fps_value(hz: float):
 def stats_cover(episodes: list[EpisodeInfo]) -> dict[str, Any]:
     """What meta/stats.json covers: the train split, as export indices (train comes first)."""
     n = sum(1 for e in episodes if e.split == "train")
-    return {"split": "train", "episodes": n, "episode_index": [0, n],
-            "frames": sum(e.frames for e in episodes if e.split == "train")}
+    return {
+        "split": "train",
+        "episodes": n,
+        "episode_index": [0, n],
+        "frames": sum(e.frames for e in episodes if e.split == "train"),
+    }
 
 
 def features(job: Job, video: bool) -> dict[str, dict]:
@@ -60,16 +64,31 @@ def features(job: Job, video: bool) -> dict[str, dict]:
     }
     for cam in lay.cameras:
         h, w, c = lay.image_shapes[cam]
-        ft: dict[str, Any] = {"dtype": "video" if video else "image", "shape": [h, w, c],
-                              "names": ["height", "width", "channels"]}
+        ft: dict[str, Any] = {
+            "dtype": "video" if video else "image",
+            "shape": [h, w, c],
+            "names": ["height", "width", "channels"],
+        }
         if video:
-            ft["info"] = {"video.height": h, "video.width": w, "video.codec": job.codec_name,
-                          "video.pix_fmt": "yuv420p", "video.is_depth_map": False,
-                          "video.fps": fps_value(lay.hz), "video.channels": c, "has_audio": False}
+            ft["info"] = {
+                "video.height": h,
+                "video.width": w,
+                "video.codec": job.codec_name,
+                "video.pix_fmt": "yuv420p",
+                "video.is_depth_map": False,
+                "video.fps": fps_value(lay.hz),
+                "video.channels": c,
+                "has_audio": False,
+            }
         out[image_key(cam)] = ft
     out[MEASURED] = {"dtype": "float32", "shape": [1], "names": None}  # lerobot yields float32 anyway
-    for name, dtype in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
-                        ("index", "int64"), ("task_index", "int64")):
+    for name, dtype in (
+        ("timestamp", "float32"),
+        ("frame_index", "int64"),
+        ("episode_index", "int64"),
+        ("index", "int64"),
+        ("task_index", "int64"),
+    ):
         out[name] = {"dtype": dtype, "shape": [1], "names": None}
     return out
 
@@ -89,8 +108,7 @@ def _vector_column(arr: np.ndarray):
     return pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1), type=pa.float32()), n)
 
 
-def _table(job: Job, fr, images: dict[str, list[bytes]], episode_index: int, start: int, task_index: int,
-           video: bool):
+def _table(job: Job, fr, images: dict[str, list[bytes]], episode_index: int, start: int, task_index: int, video: bool):
     import pyarrow as pa
 
     n = fr.frames
@@ -99,7 +117,8 @@ def _table(job: Job, fr, images: dict[str, list[bytes]], episode_index: int, sta
         for cam in job.layout.cameras:
             cols[image_key(cam)] = pa.StructArray.from_arrays(
                 [pa.array(images[cam], type=pa.binary()), pa.array([None] * n, type=pa.string())],
-                names=["bytes", "path"])
+                names=["bytes", "path"],
+            )
     frame_index = np.arange(n, dtype=np.int64)
     cols[MEASURED] = pa.array(fr.measured.astype(np.float32), type=pa.float32())
     cols["timestamp"] = pa.array((frame_index / job.layout.hz).astype(np.float32), type=pa.float32())
@@ -132,24 +151,38 @@ class _Files:
 
 def _pandas_meta(index: str, columns: list[tuple[str, str, str]]) -> bytes:
     """The schema metadata pandas writes, so ``pd.read_parquet`` restores ``index`` as the index."""
-    return json.dumps({
-        "index_columns": [index],
-        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
-                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
-        "columns": [{"name": n, "field_name": n, "pandas_type": pt, "numpy_type": nt, "metadata": None}
-                    for n, pt, nt in columns],
-        "creator": {"library": "pyarrow", "version": "democli"}, "pandas_version": "2.2.3",
-    }).encode()
+    return json.dumps(
+        {
+            "index_columns": [index],
+            "column_indexes": [
+                {
+                    "name": None,
+                    "field_name": None,
+                    "pandas_type": "unicode",
+                    "numpy_type": "object",
+                    "metadata": {"encoding": "UTF-8"},
+                }
+            ],
+            "columns": [
+                {"name": n, "field_name": n, "pandas_type": pt, "numpy_type": nt, "metadata": None}
+                for n, pt, nt in columns
+            ],
+            "creator": {"library": "pyarrow", "version": "democli"},
+            "pandas_version": "2.2.3",
+        }
+    ).encode()
 
 
 def write_tasks(root: Path, tasks: list[str]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    table = pa.table({"task_index": pa.array(np.arange(len(tasks), dtype=np.int64)),
-                      "task": pa.array(tasks, type=pa.string())})
-    table = table.replace_schema_metadata({b"pandas": _pandas_meta(
-        "task", [("task_index", "int64", "int64"), ("task", "unicode", "object")])})
+    table = pa.table(
+        {"task_index": pa.array(np.arange(len(tasks), dtype=np.int64)), "task": pa.array(tasks, type=pa.string())}
+    )
+    table = table.replace_schema_metadata(
+        {b"pandas": _pandas_meta("task", [("task_index", "int64", "int64"), ("task", "unicode", "object")])}
+    )
     (root / "meta").mkdir(parents=True, exist_ok=True)
     pq.write_table(table, root / "meta" / "tasks.parquet")
 
@@ -183,8 +216,9 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
             job.extra.setdefault("video_copy", {})[image_key(cam)] = plan.reason or "stream copy"
             if plan.reason is None:
                 feats[image_key(cam)]["info"]["video.codec"] = plan.codec
-        encoders = {cam: VideoFiles(out, image_key(cam), job.layout.hz, job.codec, VIDEO_FILE_MB)
-                    for cam in job.layout.cameras}
+        encoders = {
+            cam: VideoFiles(out, image_key(cam), job.layout.hz, job.codec, VIDEO_FILE_MB) for cam in job.layout.cameras
+        }
     rows: list[dict] = []
     places: dict[str, dict[str, Any]] = {}
     start = 0
@@ -217,8 +251,14 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
                 writers.clear()
                 writers[place] = pq.ParquetWriter(path, table.schema)
             writers[place].write_table(table)
-            row.update({"data/chunk_index": place[0], "data/file_index": place[1],
-                        "dataset_from_index": start, "dataset_to_index": start + fr.frames})
+            row.update(
+                {
+                    "data/chunk_index": place[0],
+                    "data/file_index": place[1],
+                    "dataset_from_index": start,
+                    "dataset_to_index": start + fr.frames,
+                }
+            )
             row.update(video_cols)
             for feature in ("observation.state", "action", *[image_key(c) for c in job.layout.cameras]):
                 stats = info.stats.get(feature) or {}
@@ -234,17 +274,25 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
             row["meta/episodes/file_index"] = 0
             if any_annotation:  # docs/annotations.md: columns only in exports of annotated versions
                 fields = export_fields(job.root, info.id, fr.metadata) or {
-                    "success": fr.metadata.get("success"), "success_source": "metadata",
-                    "failure_mode": fr.metadata.get("failure_mode"), "segments": [], "segments_set_by": None}
+                    "success": fr.metadata.get("success"),
+                    "success_source": "metadata",
+                    "failure_mode": fr.metadata.get("failure_mode"),
+                    "segments": [],
+                    "segments_set_by": None,
+                }
                 row["annotation/success"] = fields["success"] if isinstance(fields["success"], bool) else None
                 row["annotation/success_source"] = fields["success_source"]
                 row["annotation/failure_mode"] = fields["failure_mode"]
                 row["annotation/subtasks"] = subtasks_json(fields["segments"])
                 row["annotation/subtasks_set_by"] = fields["segments_set_by"]
             rows.append(row)
-            places[info.id] = {"index": index, "split": info.split,
-                               "data": DATA_PATH.format(chunk_index=place[0], file_index=place[1]),
-                               "from_index": start, "to_index": start + fr.frames}
+            places[info.id] = {
+                "index": index,
+                "split": info.split,
+                "data": DATA_PATH.format(chunk_index=place[0], file_index=place[1]),
+                "from_index": start,
+                "to_index": start + fr.frames,
+            }
             start += fr.frames
     finally:
         for w in writers.values():
@@ -264,11 +312,19 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
             splits[split] = f"{pos}:{pos + n}"
             pos += n
     info = {
-        "codebase_version": "v3.0", "robot_type": job.extra.get("robot_type") or "unknown",
-        "total_episodes": len(episodes), "total_frames": start, "total_tasks": len(tasks),
-        "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILE_MB, "video_files_size_in_mb": VIDEO_FILE_MB,
-        "fps": fps_value(job.layout.hz), "splits": splits, "data_path": DATA_PATH,
-        "video_path": VIDEO_PATH if video else None, "features": feats,
+        "codebase_version": "v3.0",
+        "robot_type": job.extra.get("robot_type") or "unknown",
+        "total_episodes": len(episodes),
+        "total_frames": start,
+        "total_tasks": len(tasks),
+        "chunks_size": CHUNKS_SIZE,
+        "data_files_size_in_mb": DATA_FILE_MB,
+        "video_files_size_in_mb": VIDEO_FILE_MB,
+        "fps": fps_value(job.layout.hz),
+        "splits": splits,
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH if video else None,
+        "features": feats,
         # meta/stats.json is over the train split only; readers (democli's F205) check it against those rows.
         STATS_COVER: stats_cover(episodes),
     }
@@ -286,6 +342,7 @@ def metadata_columns(episodes: list[EpisodeInfo]) -> list[str]:
 
 # -- verification with lerobot itself -------------------------------------------------------------
 
+
 def verify(out: Path, source: Path) -> dict:
     """Load ``out`` with ``LeRobotDataset`` and compare every frame with the source version."""
     from democli.exporters import consumer
@@ -296,8 +353,11 @@ def verify(out: Path, source: Path) -> dict:
 
     out = Path(out)
     src = SourceEpisodes(source)
-    roots = [out] if (out / "meta" / "info.json").is_file() else \
-        [out / s for s in ("train", "val", "test") if (out / s / "meta" / "info.json").is_file()]
+    roots = (
+        [out]
+        if (out / "meta" / "info.json").is_file()
+        else [out / s for s in ("train", "val", "test") if (out / s / "meta" / "info.json").is_file()]
+    )
     if not roots:
         raise Mismatch("meta/info.json", "-", None, f"{out} holds no LeRobot dataset")
     checked: dict = {"datasets": 0, "episodes": 0, "frames": 0}
@@ -306,8 +366,12 @@ def verify(out: Path, source: Path) -> dict:
         emap = json.loads((root / "episode_map.json").read_text(encoding="utf-8"))["episodes"]
         ds = LeRobotDataset("democli/export", root=root)
         if ds.num_episodes != len(emap):
-            raise Mismatch("meta/info.json total_episodes", "-", None,
-                           f"lerobot sees {ds.num_episodes} episodes, the export map has {len(emap)}")
+            raise Mismatch(
+                "meta/info.json total_episodes",
+                "-",
+                None,
+                f"lerobot sees {ds.num_episodes} episodes, the export map has {len(emap)}",
+            )
         video = bool(ds.meta.video_keys)
         for eid, place in sorted(emap.items(), key=lambda kv: kv[1]["index"]):
             want = src.frames(eid)
@@ -337,16 +401,25 @@ def verify(out: Path, source: Path) -> dict:
                     tol = src.video_tolerance if video else 0.0
                     worst = max(worst, float(diff.mean()))
                     if diff.mean() > tol:
-                        raise Mismatch(image_key(cam), eid, i, f"mean absolute pixel error {diff.mean():.3f} "
-                                       f"over the tolerance {tol}")
+                        raise Mismatch(
+                            image_key(cam),
+                            eid,
+                            i,
+                            f"mean absolute pixel error {diff.mean():.3f} over the tolerance {tol}",
+                        )
                     if video:  # lossy, so also: the decoded frame is nearest its own source frame
                         for j in (i - 1, i + 1):
                             if 0 <= j < want.frames:
                                 other = float(np.abs(got8 - frames[j].astype(np.float64)).mean())
                                 apart = float(np.abs(frames[j].astype(np.float64) - frames[i]).mean())
                                 if apart > 2 * tol and other < diff.mean():
-                                    raise Mismatch(image_key(cam), eid, i, f"the decoded frame is nearer source "
-                                                   f"frame {j} ({other:.2f}) than its own ({diff.mean():.2f})")
+                                    raise Mismatch(
+                                        image_key(cam),
+                                        eid,
+                                        i,
+                                        f"the decoded frame is nearer source "
+                                        f"frame {j} ({other:.2f}) than its own ({diff.mean():.2f})",
+                                    )
             checked["episodes"] += 1
             checked["frames"] += want.frames
         checked["datasets"] += 1
@@ -355,9 +428,18 @@ def verify(out: Path, source: Path) -> dict:
 
 
 EXPORTER = Exporter(
-    "lerobot", write, "LeRobot v3.0 dataset (parquet, PNG images or AV1/h264 video)",
-    "lerobot 0.6.1 LeRobotDataset", verify=verify, extra="lerobot", video=True,
-    requires=("lerobot",), distribution="lerobot",
-    checks=("LeRobotDataset(root=OUT): every frame's observation.state, action, frame_index, episode_index, "
-            "timestamp, timestamp_measured and task equal the source", "images exact (PNG) or within the "
-            "video tolerance and nearest their own source frame"))
+    "lerobot",
+    write,
+    "LeRobot v3.0 dataset (parquet, PNG images or AV1/h264 video)",
+    "lerobot 0.6.1 LeRobotDataset",
+    verify=verify,
+    extra="lerobot",
+    video=True,
+    requires=("lerobot",),
+    distribution="lerobot",
+    checks=(
+        "LeRobotDataset(root=OUT): every frame's observation.state, action, frame_index, episode_index, "
+        "timestamp, timestamp_measured and task equal the source",
+        "images exact (PNG) or within the video tolerance and nearest their own source frame",
+    ),
+)

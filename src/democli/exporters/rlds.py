@@ -29,10 +29,9 @@ from democli.formats.protobuf import encode_example
 from democli.formats.tfrecord import masked_crc
 
 TEMPLATE = "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"
-SHARD_EPISODES = 64       # at most this many episodes per shard ...
-MIN_SHARDS = 4            # ... and at least this many shards (when there are episodes enough), to shuffle
-META_TEXT = ("episode_id", "task_id", "task_variant", "operator_id", "session_id", "object_id",
-             "environment_config")
+SHARD_EPISODES = 64  # at most this many episodes per shard ...
+MIN_SHARDS = 4  # ... and at least this many shards (when there are episodes enough), to shuffle
+META_TEXT = ("episode_id", "task_id", "task_variant", "operator_id", "session_id", "object_id", "environment_config")
 CLS = "tensorflow_datasets.core.features."
 SUCCESS_UNKNOWN = -1
 METADATA = "metadata.json"  # beside dataset_info.json: what tfds's metadata file holds; tfds ignores unknown keys
@@ -63,9 +62,10 @@ def _text() -> dict:
 
 
 def _image(shape) -> dict:
-    return {"pythonClassName": CLS + "image_feature.Image",
-            "image": {"shape": {"dimensions": [str(int(d)) for d in shape]}, "dtype": "uint8",
-                      "encodingFormat": "png"}}
+    return {
+        "pythonClassName": CLS + "image_feature.Image",
+        "image": {"shape": {"dimensions": [str(int(d)) for d in shape]}, "dtype": "uint8", "encodingFormat": "png"},
+    }
 
 
 def _dict(features: dict) -> dict:
@@ -77,19 +77,33 @@ def features_json(job: Job) -> dict:
     obs = {"state": _tensor((lay.state_dim,), "float32"), "timestamp_measured": _scalar("float32")}
     for cam in lay.cameras:
         obs[cam] = _image(lay.image_shapes[cam])
-    steps = _dict({"observation": _dict(obs), "action": _tensor((lay.action_dim,), "float32"),
-                   "reward": _scalar("float32"), "discount": _scalar("float32"),
-                   "is_first": _scalar("bool"), "is_last": _scalar("bool"), "is_terminal": _scalar("bool"),
-                   "language_instruction": _text()})
+    steps = _dict(
+        {
+            "observation": _dict(obs),
+            "action": _tensor((lay.action_dim,), "float32"),
+            "reward": _scalar("float32"),
+            "discount": _scalar("float32"),
+            "is_first": _scalar("bool"),
+            "is_last": _scalar("bool"),
+            "is_terminal": _scalar("bool"),
+            "language_instruction": _text(),
+        }
+    )
     meta = {k: _text() for k in META_TEXT}
     meta["success"] = _scalar("int32")  # 1 true, 0 false, -1 unknown (a bool cannot say unknown)
     if annotated(job):  # docs/annotations.md: only exports of annotated versions grow these
         for k in ANNOTATION_TEXT:
             meta[k] = _text()
         steps["featuresDict"]["features"]["subtask"] = _text()
-    return _dict({"steps": {"pythonClassName": CLS + "dataset_feature.Dataset",
-                            "sequence": {"feature": steps, "length": "-1"}},
-                  "episode_metadata": _dict(meta)})
+    return _dict(
+        {
+            "steps": {
+                "pythonClassName": CLS + "dataset_feature.Dataset",
+                "sequence": {"feature": steps, "length": "-1"},
+            },
+            "episode_metadata": _dict(meta),
+        }
+    )
 
 
 def annotated(job: Job) -> bool:
@@ -120,18 +134,24 @@ def encode_episode(job: Job, info: EpisodeInfo, episode) -> bytes:
         "steps/observation/state": fr.state.reshape(-1),
         "steps/observation/timestamp_measured": fr.measured.astype(np.float32),
         "steps/action": fr.action.reshape(-1),
-        "steps/reward": reward, "steps/discount": np.ones(n, dtype=np.float32),
-        "steps/is_first": first, "steps/is_last": last, "steps/is_terminal": last,
+        "steps/reward": reward,
+        "steps/discount": np.ones(n, dtype=np.float32),
+        "steps/is_first": first,
+        "steps/is_last": last,
+        "steps/is_terminal": last,
         "steps/language_instruction": [fr.task.encode("utf-8")] * n,
         "episode_metadata/episode_id": [info.id.encode("utf-8")],
-        "episode_metadata/success": np.asarray([SUCCESS_UNKNOWN if success is None else int(success)],
-                                               dtype=np.int64),
+        "episode_metadata/success": np.asarray([SUCCESS_UNKNOWN if success is None else int(success)], dtype=np.int64),
     }
     for k in META_TEXT[1:]:
         feats[f"episode_metadata/{k}"] = [_text_bytes(fr.metadata.get(k))]
     if annotated(job):
-        f = fields or {"success_source": None, "failure_mode": fr.metadata.get("failure_mode"), "segments": [],
-                       "segments_set_by": None}
+        f = fields or {
+            "success_source": None,
+            "failure_mode": fr.metadata.get("failure_mode"),
+            "segments": [],
+            "segments_set_by": None,
+        }
         feats["episode_metadata/success_source"] = [_text_bytes(f["success_source"])]
         feats["episode_metadata/failure_mode"] = [_text_bytes(f["failure_mode"])]
         feats["episode_metadata/subtasks"] = [subtasks_json(f["segments"]).encode("utf-8")]
@@ -169,46 +189,74 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
                     data = _record(encode_episode(job, info, episode))
                 handles[shard].write(data)
                 nbytes += len(data)
-                places[info.id] = {"index": index, "split": split, "shard": shard, "record": lengths[shard],
-                                   "locator": f"{split}:{shard}:{lengths[shard]}", "split_index": i}
+                places[info.id] = {
+                    "index": index,
+                    "split": split,
+                    "shard": shard,
+                    "record": lengths[shard],
+                    "locator": f"{split}:{shard}:{lengths[shard]}",
+                    "split_index": i,
+                }
                 lengths[shard] += 1
                 index += 1
         finally:
             for h in handles:
                 h.close()
-        splits.append({"name": split, "shardLengths": [str(n) for n in lengths], "numBytes": str(nbytes),
-                       "filepathTemplate": TEMPLATE})
-    info = {"name": name, "version": version, "fileFormat": "tfrecord", "splits": splits,
-            "description": f"{job.name} exported by democli from contract {job.contract.name} "
-                           f"{job.contract.version} at {job.layout.hz:g} Hz (metadata.json: control_hz); "
-                           "see README.md beside this folder.",
-            "releaseNotes": {version: "exported by democli"}}
+        splits.append(
+            {
+                "name": split,
+                "shardLengths": [str(n) for n in lengths],
+                "numBytes": str(nbytes),
+                "filepathTemplate": TEMPLATE,
+            }
+        )
+    info = {
+        "name": name,
+        "version": version,
+        "fileFormat": "tfrecord",
+        "splits": splits,
+        "description": f"{job.name} exported by democli from contract {job.contract.name} "
+        f"{job.contract.version} at {job.layout.hz:g} Hz (metadata.json: control_hz); "
+        "see README.md beside this folder.",
+        "releaseNotes": {version: "exported by democli"},
+    }
     (root / "dataset_info.json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     (root / METADATA).write_text(json.dumps(metadata_of(job), indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    (root / "features.json").write_text(json.dumps(features_json(job), indent=2, sort_keys=True) + "\n",
-                                        encoding="utf-8")
+    (root / "features.json").write_text(
+        json.dumps(features_json(job), indent=2, sort_keys=True) + "\n", encoding="utf-8"
+    )
     return places
 
 
 def metadata_of(job: Job) -> dict[str, Any]:
     """What RLDS features cannot say: the rate, the robot, the dimension names, what success -1 means."""
     lay = job.layout
-    return {"control_hz": lay.hz, "robot_type": job.extra.get("robot_type"),
-            "state_names": lay.state_names, "action_names": lay.action_names,
-            "success": {"1": True, "0": False, str(SUCCESS_UNKNOWN): None},
-            "reward": "1 on the last step of a successful episode, 0 of a failed one, NaN when success is unknown",
-            "clock": "steps/observation/timestamp_measured: seconds since the episode's first frame"}
+    return {
+        "control_hz": lay.hz,
+        "robot_type": job.extra.get("robot_type"),
+        "state_names": lay.state_names,
+        "action_names": lay.action_names,
+        "success": {"1": True, "0": False, str(SUCCESS_UNKNOWN): None},
+        "reward": "1 on the last step of a successful episode, 0 of a failed one, NaN when success is unknown",
+        "clock": "steps/observation/timestamp_measured: seconds since the episode's first frame",
+    }
 
 
 def drops(job: Job) -> list[dict]:
     out = []
     if any(success_of(job.root, e.id, e.metadata) is None for e in job.episodes):
-        out.append({"field": "steps/reward", "reason": "an episode of unknown success has episode_metadata/success "
-                                                       "-1 and a NaN reward on its last step (metadata.json)"})
+        out.append(
+            {
+                "field": "steps/reward",
+                "reason": "an episode of unknown success has episode_metadata/success "
+                "-1 and a NaN reward on its last step (metadata.json)",
+            }
+        )
     return out
 
 
 # -- verification with tensorflow-datasets ---------------------------------------------------------
+
 
 def _dataset_dirs(out: Path) -> list[Path]:
     return sorted(p.parent for p in Path(out).glob("**/dataset_info.json"))
@@ -292,10 +340,20 @@ def verify(out: Path, source: Path) -> dict:
     return checked
 
 
-EXPORTER = Exporter("rlds", write, "RLDS episodes in a TFDS folder (TFRecord shards, PNG images)",
-                    "tensorflow-datasets builder_from_directory", verify=verify, extra="rlds",
-                    requires=("tensorflow_datasets", "tensorflow"), distribution="tensorflow-datasets",
-                    checks=("builder_from_directory(...).as_dataset per split: every step's state, action, "
-                            "timestamp_measured, images, is_first/is_last, language_instruction and the "
-                            "episode's id and success equal the source", "tfds.builder by name and a "
-                            "percent slice"), drops=drops)
+EXPORTER = Exporter(
+    "rlds",
+    write,
+    "RLDS episodes in a TFDS folder (TFRecord shards, PNG images)",
+    "tensorflow-datasets builder_from_directory",
+    verify=verify,
+    extra="rlds",
+    requires=("tensorflow_datasets", "tensorflow"),
+    distribution="tensorflow-datasets",
+    checks=(
+        "builder_from_directory(...).as_dataset per split: every step's state, action, "
+        "timestamp_measured, images, is_first/is_last, language_instruction and the "
+        "episode's id and success equal the source",
+        "tfds.builder by name and a percent slice",
+    ),
+    drops=drops,
+)

@@ -36,8 +36,16 @@ def obs_keys(job: Job) -> tuple[list[str], list[str]]:
 
 
 WRITTEN = ("obs", "next_obs", "actions", "rewards", "dones", "timestamp_measured")
-META_ATTRS = ("task_id", "task_variant", "operator_id", "session_id", "object_id", "environment_config",
-              "failure_mode", "language")
+META_ATTRS = (
+    "task_id",
+    "task_variant",
+    "operator_id",
+    "session_id",
+    "object_id",
+    "environment_config",
+    "failure_mode",
+    "language",
+)
 
 
 def _robomimic_source(job: Job, episode_id: str) -> tuple[Path, str] | None:
@@ -91,16 +99,18 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
                 obs, nxt = g.create_group("obs"), g.create_group("next_obs")
                 for part in job.layout.state:
                     name = part.path.split("/", 1)[1]
-                    arr = fr.state[:, part.start:part.stop]
+                    arr = fr.state[:, part.start : part.stop]
                     obs.create_dataset(name, data=arr)
                     nxt.create_dataset(name, data=_next(arr))
                 for path, cam in job.layout.images:
                     frames = np.asarray(episode.read(path))
                     chunks = (1, *frames.shape[1:]) if n else None
-                    obs.create_dataset(f"{cam}_image", data=frames, chunks=chunks, compression="gzip",
-                                       compression_opts=1)
-                    nxt.create_dataset(f"{cam}_image", data=_next(frames), chunks=chunks, compression="gzip",
-                                       compression_opts=1)
+                    obs.create_dataset(
+                        f"{cam}_image", data=frames, chunks=chunks, compression="gzip", compression_opts=1
+                    )
+                    nxt.create_dataset(
+                        f"{cam}_image", data=_next(frames), chunks=chunks, compression="gzip", compression_opts=1
+                    )
             g.create_dataset("actions", data=fr.action)
             rewards = np.zeros(n, dtype=np.float64)
             dones = np.zeros(n, dtype=np.int64)
@@ -139,10 +149,17 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
         for k, v in kept.items():
             data.attrs[k] = v
         if "env_args" not in kept:
-            data.attrs["env_args"] = json.dumps({
-                "env_name": job.contract.name, "type": 2,
-                "env_kwargs": {"note": "recorded demonstrations exported by democli; no simulator",
-                               "control_freq": job.layout.hz}}, sort_keys=True)
+            data.attrs["env_args"] = json.dumps(
+                {
+                    "env_name": job.contract.name,
+                    "type": 2,
+                    "env_kwargs": {
+                        "note": "recorded demonstrations exported by democli; no simulator",
+                        "control_freq": job.layout.hz,
+                    },
+                },
+                sort_keys=True,
+            )
         mask = f.create_group("mask")
         for name, demos in masks.items():
             if demos:
@@ -163,23 +180,43 @@ def _source_data_attrs(h5py, job: Job, episodes: list[EpisodeInfo]) -> dict:
 def drops(job: Job) -> list[dict]:
     out = [{"field": "robot_type", "reason": "robomimic has no robot field (env_args names the environment)"}]
     if declares_names(job):
-        out.append({"field": "dimension names", "reason": "robomimic keeps each key apart but has no "
-                                                          "per-dimension names; the card lists them"})
-    if any(_robomimic_source(job, e.id) is None for e in job.episodes) and \
-            any(_robomimic_source(job, e.id) is not None for e in job.episodes):
-        out.append({"field": "env_args", "reason": "the episodes come from more than one source: "
-                                                   "env_args is democli's, not the source's"})
+        out.append(
+            {
+                "field": "dimension names",
+                "reason": "robomimic keeps each key apart but has no per-dimension names; the card lists them",
+            }
+        )
+    if any(_robomimic_source(job, e.id) is None for e in job.episodes) and any(
+        _robomimic_source(job, e.id) is not None for e in job.episodes
+    ):
+        out.append(
+            {
+                "field": "env_args",
+                "reason": "the episodes come from more than one source: env_args is democli's, not the source's",
+            }
+        )
     srcs = {s[0] for s in (_robomimic_source(job, e.id) for e in job.episodes) if s}
     if len(srcs) > 1:
-        out.append({"field": "demo ids", "reason": "the episodes come from several robomimic files: demos are "
-                                                   "renumbered demo_<export index> (episode_map.json maps them)"})
+        out.append(
+            {
+                "field": "demo ids",
+                "reason": "the episodes come from several robomimic files: demos are "
+                "renumbered demo_<export index> (episode_map.json maps them)",
+            }
+        )
     if any(success_of(job.root, e.id, e.metadata) is None for e in job.episodes):
-        out.append({"field": "rewards", "reason": "robomimic's reward cannot say unknown: an episode of unknown "
-                                                  "success has no @success attribute and rewards 0"})
+        out.append(
+            {
+                "field": "rewards",
+                "reason": "robomimic's reward cannot say unknown: an episode of unknown "
+                "success has no @success attribute and rewards 0",
+            }
+        )
     return out
 
 
 # -- verification with robomimic's SequenceDataset -------------------------------------------------
+
 
 def verify(out: Path, source: Path) -> dict:
     """Load ``out`` with robomimic's SequenceDataset (train and valid filter keys), compare every value."""
@@ -205,11 +242,22 @@ def verify(out: Path, source: Path) -> dict:
             filters = [k for k in ("train", "valid", "test") if k in f.get("mask", {})]
         obs_utils.initialize_obs_utils_with_obs_specs({"obs": {"low_dim": low, "rgb": images}})
         for filt in filters:
-            ds = SequenceDataset(hdf5_path=str(path), obs_keys=tuple(low + images),
-                                 dataset_keys=("actions", "rewards", "dones"), frame_stack=1, seq_length=1,
-                                 pad_frame_stack=True, pad_seq_length=True, get_pad_mask=False, goal_mode=None,
-                                 hdf5_cache_mode=None, hdf5_use_swmr=True, hdf5_normalize_obs=False,
-                                 filter_by_attribute=filt, load_next_obs=True)
+            ds = SequenceDataset(
+                hdf5_path=str(path),
+                obs_keys=tuple(low + images),
+                dataset_keys=("actions", "rewards", "dones"),
+                frame_stack=1,
+                seq_length=1,
+                pad_frame_stack=True,
+                pad_seq_length=True,
+                get_pad_mask=False,
+                goal_mode=None,
+                hdf5_cache_mode=None,
+                hdf5_use_swmr=True,
+                hdf5_normalize_obs=False,
+                filter_by_attribute=filt,
+                load_next_obs=True,
+            )
             index = 0
             for demo in ds.demos:
                 eid = by_demo[demo]
@@ -223,11 +271,11 @@ def verify(out: Path, source: Path) -> dict:
                     for part in src.layout.state:
                         name = part.path.split("/", 1)[1]
                         got = np.asarray(item["obs"][name])[0]
-                        if not np.array_equal(got, want.state[i, part.start:part.stop]):
+                        if not np.array_equal(got, want.state[i, part.start : part.stop]):
                             raise Mismatch(f"obs/{name}", eid, i, f"{got.tolist()}")
                         got_next = np.asarray(item["next_obs"][name])[0]
                         j = min(i + 1, want.frames - 1)
-                        if not np.array_equal(got_next, want.state[j, part.start:part.stop]):
+                        if not np.array_equal(got_next, want.state[j, part.start : part.stop]):
                             raise Mismatch(f"next_obs/{name}", eid, i)
                     if not np.array_equal(np.asarray(item["actions"])[0], want.action[i]):
                         raise Mismatch("actions", eid, i, f"{np.asarray(item['actions'])[0].tolist()}")
@@ -245,8 +293,14 @@ def verify(out: Path, source: Path) -> dict:
         # A batch, as a training loop draws it.
         import torch.utils.data
 
-        ds = SequenceDataset(hdf5_path=str(path), obs_keys=tuple(low + images), dataset_keys=("actions",),
-                             frame_stack=2, seq_length=4, filter_by_attribute="train")
+        ds = SequenceDataset(
+            hdf5_path=str(path),
+            obs_keys=tuple(low + images),
+            dataset_keys=("actions",),
+            frame_stack=2,
+            seq_length=4,
+            filter_by_attribute="train",
+        )
         batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=8, shuffle=True)))
         span = 2 - 1 + 4  # robomimic fetches frame_stack - 1 + seq_length steps
         if tuple(batch["actions"].shape) != (8, span, src.layout.action_dim):
@@ -260,9 +314,19 @@ def verify(out: Path, source: Path) -> dict:
     return checked
 
 
-EXPORTER = Exporter("robomimic", write, "robomimic HDF5 (one file, train/valid/test masks)",
-                    "robomimic 0.3.0 SequenceDataset", verify=verify, extra="robomimic",
-                    requires=("robomimic", "torch"), distribution="robomimic",
-                    checks=("SequenceDataset with each filter key (train, valid, test): every sample's obs, "
-                            "next_obs and actions equal the source", "a DataLoader batch (frame_stack 2, "
-                            "seq_length 4) has the source's shapes"), drops=drops)
+EXPORTER = Exporter(
+    "robomimic",
+    write,
+    "robomimic HDF5 (one file, train/valid/test masks)",
+    "robomimic 0.3.0 SequenceDataset",
+    verify=verify,
+    extra="robomimic",
+    requires=("robomimic", "torch"),
+    distribution="robomimic",
+    checks=(
+        "SequenceDataset with each filter key (train, valid, test): every sample's obs, "
+        "next_obs and actions equal the source",
+        "a DataLoader batch (frame_stack 2, seq_length 4) has the source's shapes",
+    ),
+    drops=drops,
+)

@@ -18,7 +18,7 @@ class SourceFacts:
     formats: tuple[str, ...] = ()
     robot_type: str | None = None
     fps: float | None = None
-    cameras: tuple[str, ...] = ()                            # declared camera features, source names
+    cameras: tuple[str, ...] = ()  # declared camera features, source names
     robomimic_attrs: dict[str, Any] = field(default_factory=dict)  # /data attributes but total
     robomimic_files: tuple[str, ...] = ()
 
@@ -61,8 +61,9 @@ def source_facts(root: Path, refs) -> SourceFacts:
             if isinstance(info.get("fps"), (int, float)) and not isinstance(info.get("fps"), bool):
                 facts.fps = float(info["fps"])
             feats = info.get("features") or {}
-            facts.cameras = tuple(sorted(k for k, v in feats.items()
-                                         if isinstance(v, dict) and v.get("dtype") in ("video", "image")))
+            facts.cameras = tuple(
+                sorted(k for k, v in feats.items() if isinstance(v, dict) and v.get("dtype") in ("video", "image"))
+            )
         elif fmt == "rlds" and facts.fps is None:
             meta = _json((Path(root) / ref.path).parent / "metadata.json")
             hz = meta.get("control_hz")

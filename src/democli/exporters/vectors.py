@@ -29,7 +29,7 @@ VECTOR_DTYPE = np.float32  # every consumer trains on float32; float64 sources a
 class Part:
     """One contract key's slice of an exported vector."""
 
-    path: str            # dataset path, e.g. observations/joint_positions
+    path: str  # dataset path, e.g. observations/joint_positions
     start: int
     stop: int
     names: tuple[str, ...]
@@ -43,9 +43,9 @@ class Layout:
     hz: float
     state: tuple[Part, ...]
     action: tuple[Part, ...]
-    images: tuple[tuple[str, str], ...]          # (dataset path, camera name), contract order
+    images: tuple[tuple[str, str], ...]  # (dataset path, camera name), contract order
     image_shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)  # by camera
-    language: str | None = None                  # metadata field, or a fixed task text
+    language: str | None = None  # metadata field, or a fixed task text
     max_gap_periods: float = 2.0
 
     @property
@@ -98,8 +98,15 @@ def layout_of(contract: Contract) -> Layout:
         action = [s for _k, s in sorted(act.items())]
         images = [(s.path, s.camera or s.name) for _k, s in sorted(obs.items()) if s.is_image]
     shapes = {cam: tuple(contract.keys[path].shape) for path, cam in images}
-    return Layout(float(contract.control_hz), _parts(state), _parts(action), tuple(images), shapes,
-                  contract.metadata_language, float(contract.max_gap_periods))
+    return Layout(
+        float(contract.control_hz),
+        _parts(state),
+        _parts(action),
+        tuple(images),
+        shapes,
+        contract.metadata_language,
+        float(contract.max_gap_periods),
+    )
 
 
 def metadata_of(episode) -> dict[str, Any]:
@@ -134,10 +141,10 @@ class Frames:
     """One episode in export form; images are read on demand (they dominate memory)."""
 
     id: str
-    state: np.ndarray            # (T, S) float32
-    action: np.ndarray           # (T, A) float32
-    measured: np.ndarray         # (T,) float64 seconds since the first frame
-    start_time: float | None     # the first timestamp (seconds since the epoch when recorded so)
+    state: np.ndarray  # (T, S) float32
+    action: np.ndarray  # (T, A) float32
+    measured: np.ndarray  # (T,) float64 seconds since the first frame
+    start_time: float | None  # the first timestamp (seconds since the epoch when recorded so)
     metadata: dict[str, Any]
     task: str
 
@@ -150,8 +157,15 @@ def read_frames(episode, layout: Layout) -> Frames:
     ts = np.asarray(episode.read("timestamps"), dtype=np.float64)
     frames = len(ts)
     meta = metadata_of(episode)
-    return Frames(episode.id, concat(episode, layout.state, frames), concat(episode, layout.action, frames),
-                  ts - ts[0] if frames else ts, float(ts[0]) if frames else None, meta, task_text(meta, layout))
+    return Frames(
+        episode.id,
+        concat(episode, layout.state, frames),
+        concat(episode, layout.action, frames),
+        ts - ts[0] if frames else ts,
+        float(ts[0]) if frames else None,
+        meta,
+        task_text(meta, layout),
+    )
 
 
 def images_of(episode, path: str) -> np.ndarray:
@@ -183,8 +197,10 @@ def downsample_factor(control_hz: float, fps: float | None) -> int:
     if abs(k - round(k)) > 1e-9 or round(k) < 1:
         rates = [control_hz / d for d in range(1, 13) if control_hz / d >= 1]
         whole = [x for x in rates if x == int(x)] or rates
-        raise ValueError(f"--fps {fps:g} does not divide the control rate {control_hz:g} Hz by a whole number; "
-                         f"choose one of {', '.join(f'{x:g}' for x in whole)}")
+        raise ValueError(
+            f"--fps {fps:g} does not divide the control rate {control_hz:g} Hz by a whole number; "
+            f"choose one of {', '.join(f'{x:g}' for x in whole)}"
+        )
     return int(round(k))
 
 
@@ -203,15 +219,17 @@ class Downsampled:
         from dataclasses import replace
 
         self._episode, self._k = episode, k
-        self.arrays = {p: (replace(a, shape=(-(-a.shape[0] // k),) + tuple(a.shape[1:]))
-                           if strided(p) and a.shape else a) for p, a in episode.arrays.items()}
+        self.arrays = {
+            p: (replace(a, shape=(-(-a.shape[0] // k),) + tuple(a.shape[1:])) if strided(p) and a.shape else a)
+            for p, a in episode.arrays.items()
+        }
 
     def __getattr__(self, name: str):
         return getattr(self._episode, name)
 
     def read(self, path: str) -> np.ndarray:
         value = self._episode.read(path)
-        return value[::self._k] if strided(path) else value
+        return value[:: self._k] if strided(path) else value
 
     def read_slice(self, path: str, start: int, stop: int) -> np.ndarray:
         if not strided(path):

@@ -34,7 +34,7 @@ GRID_TOLERANCE_S = 1e-6
 class CopyPlan:
     """Whether one camera's episodes are copied as encoded packets, and why not when they are not."""
 
-    codec: str | None   # the source codec when copied
+    codec: str | None  # the source codec when copied
     reason: str | None  # None when copied
 
 
@@ -62,8 +62,11 @@ def copy_plan(job, path: str, episodes) -> CopyPlan:
         if shape is None:
             shape = (index.codec, index.width, index.height)
         elif shape != (index.codec, index.width, index.height):
-            return CopyPlan(None, f"{info.id}: {path} is {index.codec} {index.width}x{index.height}, an earlier "
-                                  f"episode {shape[0]} {shape[1]}x{shape[2]}: one file cannot hold both")
+            return CopyPlan(
+                None,
+                f"{info.id}: {path} is {index.codec} {index.width}x{index.height}, an earlier "
+                f"episode {shape[0]} {shape[1]}x{shape[2]}: one file cannot hold both",
+            )
         if stop - first != rows:
             return CopyPlan(None, f"{info.id}: the video holds {stop - first} frames for {rows} rows")
         times = index.times[first:stop]
@@ -84,8 +87,10 @@ def _av():
     except ImportError:
         from democli.errors import UsageError
 
-        raise UsageError("--video needs PyAV, which is not installed",
-                         hint="pip install av (a dependency of democli), or export without --video (PNG images)") from None
+        raise UsageError(
+            "--video needs PyAV, which is not installed",
+            hint="pip install av (a dependency of democli), or export without --video (PNG images)",
+        ) from None
     return av
 
 
@@ -126,8 +131,12 @@ class VideoFiles:
         self.frame += len(frames)
         self.queue.put((place, frames))
         k = f"videos/{self.key}"
-        return {f"{k}/chunk_index": place[0], f"{k}/file_index": place[1],
-                f"{k}/from_timestamp": start / self.hz, f"{k}/to_timestamp": self.frame / self.hz}
+        return {
+            f"{k}/chunk_index": place[0],
+            f"{k}/file_index": place[1],
+            f"{k}/from_timestamp": start / self.hz,
+            f"{k}/to_timestamp": self.frame / self.hz,
+        }
 
     def add_copy(self, episode, path: str, frames: int) -> dict:
         """Queue one episode's encoded segment of ``path`` for copying; its metadata columns."""
@@ -140,11 +149,25 @@ class VideoFiles:
             self.placed, self.frame = place, 0
         start = self.frame
         self.frame += frames
-        self.queue.put((place, ("copy", file, float(index.times[first]),
-                                float(index.times[stop]) if stop < len(index.times) else None, start)))
+        self.queue.put(
+            (
+                place,
+                (
+                    "copy",
+                    file,
+                    float(index.times[first]),
+                    float(index.times[stop]) if stop < len(index.times) else None,
+                    start,
+                ),
+            )
+        )
         k = f"videos/{self.key}"
-        return {f"{k}/chunk_index": place[0], f"{k}/file_index": place[1],
-                f"{k}/from_timestamp": start / self.hz, f"{k}/to_timestamp": self.frame / self.hz}
+        return {
+            f"{k}/chunk_index": place[0],
+            f"{k}/file_index": place[1],
+            f"{k}/from_timestamp": start / self.hz,
+            f"{k}/to_timestamp": self.frame / self.hz,
+        }
 
     def _copy(self, container, stream, job):
         """Mux one segment's packets, presentation times moved so its frame ``i`` sits at

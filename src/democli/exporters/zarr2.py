@@ -38,7 +38,7 @@ class ArrayWriter:
         rest = ".0" * len(self.frame_shape)
         pos = 0
         while len(data) - pos >= self.chunk0 or (final and pos < len(data)):
-            block = data[pos:pos + self.chunk0]
+            block = data[pos : pos + self.chunk0]
             if len(block) < self.chunk0:
                 pad = np.zeros((self.chunk0 - len(block), *self.frame_shape), dtype=self.dtype)
                 block = np.concatenate([block, pad])
@@ -60,9 +60,16 @@ class ArrayWriter:
     def close(self) -> None:
         self._flush(True)
         fill = 0 if self.dtype.kind in "iub" else 0.0
-        meta = {"chunks": [self.chunk0, *self.frame_shape], "compressor": None, "dtype": self.dtype.str,
-                "fill_value": fill, "filters": None, "order": "C", "shape": [self.rows, *self.frame_shape],
-                "zarr_format": 2}
+        meta = {
+            "chunks": [self.chunk0, *self.frame_shape],
+            "compressor": None,
+            "dtype": self.dtype.str,
+            "fill_value": fill,
+            "filters": None,
+            "order": "C",
+            "shape": [self.rows, *self.frame_shape],
+            "zarr_format": 2,
+        }
         (self.path / ".zarray").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n", encoding="utf-8")
 
 
@@ -82,5 +89,5 @@ def read(path: Path) -> np.ndarray:
     rest = ".0" * (len(shape) - 1)
     for i, start in enumerate(range(0, shape[0], chunks[0])):
         block = np.frombuffer((path / f"{i}{rest}").read_bytes(), dtype=dtype).reshape(chunks)
-        out[start:start + chunks[0]] = block[:shape[0] - start]
+        out[start : start + chunks[0]] = block[: shape[0] - start]
     return out

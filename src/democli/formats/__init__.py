@@ -24,17 +24,17 @@ class Listing:
     """What a reader found in an input: episodes, files that must travel with them, facts."""
 
     refs: tuple[EpisodeRef, ...]
-    support: tuple[str, ...] = ()   # metadata files (relative to root) a version must carry along
-    facts: dict | None = None       # format-level facts for checks/format_level.py
-    root: Path | None = None        # the dataset's own root when it differs from the input path
+    support: tuple[str, ...] = ()  # metadata files (relative to root) a version must carry along
+    facts: dict | None = None  # format-level facts for checks/format_level.py
+    root: Path | None = None  # the dataset's own root when it differs from the input path
 
 
 @dataclass(frozen=True)
 class Reader:
     name: str
     open: Callable[[Path, EpisodeRef], Episode]
-    list: Callable[[Path, bool], Listing] | None = None   # (input path, IN is one file) -> Listing
-    unit: str = "episode"   # "source": episodes of one source file are read together (TFRecord shards)
+    list: Callable[[Path, bool], Listing] | None = None  # (input path, IN is one file) -> Listing
+    unit: str = "episode"  # "source": episodes of one source file are read together (TFRecord shards)
     open_many: Callable[[Path, list[EpisodeRef]], Iterator[Episode]] | None = None
     # Files beside the episode's source that its values are read from too (a LeRobot episode's
     # videos): a result cached for the episode is keyed on them as well.
@@ -75,8 +75,8 @@ class Input:
     refs: tuple[EpisodeRef, ...]
     manifest: dict | None = None
     outside_links: tuple[str, ...] = field(default=())  # symlinks leading out of the input, not followed
-    facts: dict | None = None       # format-level facts (LeRobot info.json totals, RLDS shard lengths, ...)
-    support: tuple[str, ...] = ()   # metadata files carried into a version under sources/
+    facts: dict | None = None  # format-level facts (LeRobot info.json totals, RLDS shard lengths, ...)
+    support: tuple[str, ...] = ()  # metadata files carried into a version under sources/
 
     def open(self, ref: EpisodeRef, contract=None) -> Episode:
         return open_episode(self.root, ref, contract)
@@ -135,11 +135,15 @@ def unique(refs: Iterable[EpisodeRef]) -> tuple[EpisodeRef, ...]:
     for ref in refs:
         if ref.id in by_id:
             other = by_id[ref.id]
-            where = (f"{other.path} and {ref.path}" if other.locator is None and ref.locator is None else
-                     f"{other.path} {other.locator or ''} and {ref.path} {ref.locator or ''}")
+            where = (
+                f"{other.path} and {ref.path}"
+                if other.locator is None and ref.locator is None
+                else f"{other.path} {other.locator or ''} and {ref.path} {ref.locator or ''}"
+            )
             what = "episode files" if other.locator is None and ref.locator is None else "episodes"
-            raise InputError(f"two {what} give the id {ref.id!r}: {where}",
-                             hint="rename one of them; ids must be unique")
+            raise InputError(
+                f"two {what} give the id {ref.id!r}: {where}", hint="rename one of them; ids must be unique"
+            )
         by_id[ref.id] = ref
     return tuple(sorted(by_id.values(), key=lambda r: r.id))
 
@@ -166,8 +170,13 @@ def _walk(root: Path, follow_symlinks: bool) -> tuple[list[str], list[str]]:
 
 
 # HDF5 layouts each file reader handles; a folder of files may mix the per-episode variants.
-HDF5_FORMATS = {"canonical": "canonical", "actions-dataset": "canonical", "aloha": "aloha",
-                "grouped": "grouped", "robomimic": "robomimic"}
+HDF5_FORMATS = {
+    "canonical": "canonical",
+    "actions-dataset": "canonical",
+    "aloha": "aloha",
+    "grouped": "grouped",
+    "robomimic": "robomimic",
+}
 
 
 def _classify(root: Path, files: list[str]) -> dict[str, str]:
@@ -198,17 +207,21 @@ def open_input(path: Path, input_format: str = "auto", *, follow_symlinks: bool 
     from democli.version import is_version, read_manifest
 
     if input_format != "auto" and (input_format not in READERS or input_format == "unknown"):
-        raise UsageError(f"unknown input format {input_format!r}; choose auto or one of: "
-                         f"{', '.join(FORMAT_NAMES)}")
+        raise UsageError(f"unknown input format {input_format!r}; choose auto or one of: {', '.join(FORMAT_NAMES)}")
     if not path.exists():
         raise UsageError(f"{path}: no such file or folder")
     if path.is_dir() and is_version(path):
         manifest = read_manifest(path)
         cache: dict[str, str] = {}
-        refs = tuple(EpisodeRef(e["id"], e["source"]["path"], e["source"].get("locator"),
-                                e.get("format") or _version_format(path, e["source"]["path"],
-                                                                    e["source"].get("locator"), cache))
-                     for e in manifest["episodes"])
+        refs = tuple(
+            EpisodeRef(
+                e["id"],
+                e["source"]["path"],
+                e["source"].get("locator"),
+                e.get("format") or _version_format(path, e["source"]["path"], e["source"].get("locator"), cache),
+            )
+            for e in manifest["episodes"]
+        )
         facts = None
         if cache.get("sources"):
             listing = READERS[cache["sources"]].list(path / "sources", False)
@@ -235,8 +248,10 @@ def open_input(path: Path, input_format: str = "auto", *, follow_symlinks: bool 
         root = path
         files, outside = _walk(path, follow_symlinks)
     if not files:
-        raise InputError(f"{path}: no episode files found (looked for *.h5 and *.hdf5)",
-                         hint="point democli at the folder that holds the episode files")
+        raise InputError(
+            f"{path}: no episode files found (looked for *.h5 and *.hdf5)",
+            hint="point democli at the folder that holds the episode files",
+        )
     kinds = _classify(root, files)
     if fmt == "auto":
         foreign = describe_foreign(path, [root / f for f, k in kinds.items() if k not in HDF5_FORMATS])
@@ -244,8 +259,10 @@ def open_input(path: Path, input_format: str = "auto", *, follow_symlinks: bool 
             from democli.formats.detect import DESCRIPTIONS, UNKNOWN_HINT
 
             known = any(k in DESCRIPTIONS for k in kinds.values())
-            raise InputError(f"{path}: found {foreign}; democli cannot read this layout",
-                             hint="see docs/readers.md for the layouts democli reads" if known else UNKNOWN_HINT)
+            raise InputError(
+                f"{path}: found {foreign}; democli cannot read this layout",
+                hint="see docs/readers.md for the layouts democli reads" if known else UNKNOWN_HINT,
+            )
     refs: list[EpisodeRef] = []
     facts: dict = {}
     one_file = path.is_file()

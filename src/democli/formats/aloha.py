@@ -55,8 +55,9 @@ class AlohaEpisode(MappedH5Episode):
             clock = isinstance(handle.get(CLOCK), h5py.Dataset) and len(handle[CLOCK].shape) == 1
             if clock:
                 mapping["timestamps"] = f"/{CLOCK}"
-            super().__init__(ref, file_path, mapping, native, attrs_json(handle.attrs),
-                             derived_clock=not clock, handle=handle)
+            super().__init__(
+                ref, file_path, mapping, native, attrs_json(handle.attrs), derived_clock=not clock, handle=handle
+            )
             self._own = True
             self._compressed: dict[str, np.ndarray] = {}
             if "compress_len" in handle:
@@ -67,8 +68,9 @@ class AlohaEpisode(MappedH5Episode):
                     if info is not None and len(info.shape) == 2 and i < len(lengths):
                         self._compressed[path] = lengths[i].astype(np.int64)
                         first = self._decode(path, 0, 1)
-                        self.arrays[path] = ArrayInfo((info.shape[0],) + first.shape[1:], str(first.dtype),
-                                                      None, "jpeg")
+                        self.arrays[path] = ArrayInfo(
+                            (info.shape[0],) + first.shape[1:], str(first.dtype), None, "jpeg"
+                        )
         except Exception:
             handle.close()
             raise

@@ -41,8 +41,9 @@ def _text(value) -> str:
     return value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
 
 
-def _dataset_problem(h5py, dcpl, path: str, itemsize: int = 1, layout: int | None = None,
-                     filters: list | None = None) -> Blocked | None:
+def _dataset_problem(
+    h5py, dcpl, path: str, itemsize: int = 1, layout: int | None = None, filters: list | None = None
+) -> Blocked | None:
     """Why a dataset must not be read, from its creation properties alone (nothing is opened).
     ``layout`` and ``filters`` (each ``dcpl.get_filter(i)``) when the caller has them already."""
     if layout is None:
@@ -51,8 +52,9 @@ def _dataset_problem(h5py, dcpl, path: str, itemsize: int = 1, layout: int | Non
         for i in range(dcpl.get_virtual_count()):
             source = _text(dcpl.get_virtual_filename(i))
             if source not in (".", ""):
-                return Blocked(path, "external", f"virtual dataset with a source in another file ({source}); "
-                                                 "not followed")
+                return Blocked(
+                    path, "external", f"virtual dataset with a source in another file ({source}); not followed"
+                )
     if dcpl.get_external_count():
         name = _text(dcpl.get_external(0)[0])
         return Blocked(path, "external", f"external raw storage in another file ({name}); not read")
@@ -60,15 +62,22 @@ def _dataset_problem(h5py, dcpl, path: str, itemsize: int = 1, layout: int | Non
         filters = [dcpl.get_filter(i) for i in range(dcpl.get_nfilters())]
     for code, _flags, _values, name in filters:
         if not h5py.h5z.filter_avail(code):
-            return Blocked(path, "filter",
-                           f"needs HDF5 filter {code} ({_text(name) or 'unknown'}), which is not built in; "
-                           "dynamically loaded filter plugins are disabled")
+            return Blocked(
+                path,
+                "filter",
+                f"needs HDF5 filter {code} ({_text(name) or 'unknown'}), which is not built in; "
+                "dynamically loaded filter plugins are disabled",
+            )
     if layout == h5py.h5d.CHUNKED and filters:
         chunk = tuple(int(n) for n in dcpl.get_chunk())
         size = int(np.prod(chunk, dtype=np.float64)) * max(1, itemsize)
         if size > MAX_CHUNK_BYTES:
-            return Blocked(path, "chunk", f"compressed chunks of shape {chunk} decompress to {size / 2**20:,.0f} MiB "
-                                          f"each (limit {MAX_CHUNK_BYTES >> 20} MiB); not read")
+            return Blocked(
+                path,
+                "chunk",
+                f"compressed chunks of shape {chunk} decompress to {size / 2**20:,.0f} MiB "
+                f"each (limit {MAX_CHUNK_BYTES >> 20} MiB); not read",
+            )
     return None
 
 
@@ -87,8 +96,7 @@ def describe_dataset(h5py, path: str, dsid) -> ArrayInfo | Blocked:
         return problem
     chunks = tuple(dcpl.get_chunk()) if layout == h5py.h5d.CHUNKED else None
     compression = next((_FILTER_NAMES.get(f[0], str(f[0])) for f in filters if f[0] not in (2, 3)), None)
-    return ArrayInfo(shape=tuple(int(n) for n in dsid.shape), dtype=str(dtype), chunks=chunks,
-                     compression=compression)
+    return ArrayInfo(shape=tuple(int(n) for n in dsid.shape), dtype=str(dtype), chunks=chunks, compression=compression)
 
 
 class CanonicalEpisode(Episode):
@@ -114,8 +122,9 @@ class CanonicalEpisode(Episode):
             name = raw.decode("utf-8", "replace")
             if info.type == h5py.h5l.TYPE_EXTERNAL:
                 filename, target = fid.links.get_val(raw)
-                self.blocked[name] = Blocked(name, "external", f"external link to {_text(filename)}:"
-                                                               f"{_text(target)}; not followed")
+                self.blocked[name] = Blocked(
+                    name, "external", f"external link to {_text(filename)}:{_text(target)}; not followed"
+                )
             elif info.type == h5py.h5l.TYPE_SOFT:
                 soft.append((name, _text(fid.links.get_val(raw))))
             elif info.type == h5py.h5l.TYPE_HARD:

@@ -11,7 +11,7 @@ from democli.safepath import h5_open, is_inside
 HDF5_SUFFIXES = (".h5", ".hdf5", ".hdf")
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 SAMPLE_FILES = 5
-TREE_ENTRIES = 12   # groups and datasets shown when describing a layout democli does not know
+TREE_ENTRIES = 12  # groups and datasets shown when describing a layout democli does not know
 
 
 def is_hdf5_name(path: Path) -> bool:
@@ -27,8 +27,11 @@ def classify_hdf5(path: Path) -> str:
     try:
         with h5_open(h5py, path) as f:
             keys = set(f.keys())
-            if "data" in keys and isinstance(f.get("data", getlink=True), h5py.HardLink) \
-                    and isinstance(f["data"], h5py.Group):
+            if (
+                "data" in keys
+                and isinstance(f.get("data", getlink=True), h5py.HardLink)
+                and isinstance(f["data"], h5py.Group)
+            ):
                 demos = sorted(k for k in f["data"].keys() if k.startswith("demo"))
                 if demos:
                     first = f["data"][demos[0]]
@@ -43,8 +46,11 @@ def classify_hdf5(path: Path) -> str:
                 obs = f["observations"]
                 if isinstance(obs, h5py.Group) and "qpos" in obs:
                     return "aloha"
-            if "actions" in keys and isinstance(f.get("actions", getlink=True), h5py.HardLink) \
-                    and isinstance(f["actions"], h5py.Dataset):
+            if (
+                "actions" in keys
+                and isinstance(f.get("actions", getlink=True), h5py.HardLink)
+                and isinstance(f["actions"], h5py.Dataset)
+            ):
                 return "actions-dataset"
             if not keys or (looks_canonical(f) and _canonical_shape(h5py, f)):
                 return "canonical"
@@ -113,17 +119,23 @@ def describe_tree(path: Path, limit: int = TREE_ENTRIES) -> str:
     return ", ".join(shown) + (f", ... ({more[0]} more)" if more[0] else "")
 
 
-UNKNOWN_HINT = ("name where each contract key lives with source: (e.g. source: traj/joint_pos, see "
-                "docs/readers.md) and read the file with --input-format canonical, or convert it to a layout "
-                "democli reads; --input-format names the readers")
+UNKNOWN_HINT = (
+    "name where each contract key lives with source: (e.g. source: traj/joint_pos, see "
+    "docs/readers.md) and read the file with --input-format canonical, or convert it to a layout "
+    "democli reads; --input-format names the readers"
+)
 
 DESCRIPTIONS = {
-    "robosuite-raw": ("a robosuite raw demonstration file (/data/demo_N with states and actions but no obs/ "
-                      "group): not robomimic's layout. Convert it with robomimic's dataset_states_to_obs.py "
-                      "first"),
-    "legacy-robosuite": ("a legacy robosuite 0.x demonstration file (/data/demo_N without actions or obs/): "
-                         "not robomimic's layout. Replay it with robosuite and convert it with robomimic's "
-                         "dataset_states_to_obs.py first"),
+    "robosuite-raw": (
+        "a robosuite raw demonstration file (/data/demo_N with states and actions but no obs/ "
+        "group): not robomimic's layout. Convert it with robomimic's dataset_states_to_obs.py "
+        "first"
+    ),
+    "legacy-robosuite": (
+        "a legacy robosuite 0.x demonstration file (/data/demo_N without actions or obs/): "
+        "not robomimic's layout. Replay it with robosuite and convert it with robomimic's "
+        "dataset_states_to_obs.py first"
+    ),
 }
 
 
@@ -140,8 +152,11 @@ def _subfolders(top: Path, folder: Path) -> list[Path]:
         entries = sorted(os.scandir(folder), key=lambda e: e.name)
     except OSError:
         return []
-    return [Path(e.path) for e in entries
-            if not e.name.startswith(".") and e.is_dir() and (not e.is_symlink() or is_inside(top, e.path))]
+    return [
+        Path(e.path)
+        for e in entries
+        if not e.name.startswith(".") and e.is_dir() and (not e.is_symlink() or is_inside(top, e.path))
+    ]
 
 
 def rlds_root(path: Path) -> Path | None:
@@ -151,8 +166,11 @@ def rlds_root(path: Path) -> Path | None:
     for _depth in range(3):
         for folder in level:
             hit = folder / "dataset_info.json"
-            if hit.is_file() and is_inside(path, hit) and (
-                    (folder / "features.json").is_file() or any(folder.glob("*.tfrecord*"))):
+            if (
+                hit.is_file()
+                and is_inside(path, hit)
+                and ((folder / "features.json").is_file() or any(folder.glob("*.tfrecord*")))
+            ):
                 return folder
         level = [sub for folder in level for sub in _subfolders(path, folder)]
     return None

@@ -65,7 +65,7 @@ class Episode:
 
     def paths(self, group: str) -> list[str]:
         prefix = group + "/"
-        return sorted(p for p in self.arrays if p.startswith(prefix) and "/" not in p[len(prefix):])
+        return sorted(p for p in self.arrays if p.startswith(prefix) and "/" not in p[len(prefix) :])
 
     def raw_streams(self) -> list[str]:
         names = set()

@@ -61,8 +61,17 @@ class MappedH5Episode(Episode):
     ones a contract's ``source:`` uses) onto the canonical paths.
     """
 
-    def __init__(self, ref: EpisodeRef, file_path: Path, mapping: dict[str, str], native: dict[str, str],
-                 metadata_raw: str | None, *, derived_clock: bool = False, handle=None):
+    def __init__(
+        self,
+        ref: EpisodeRef,
+        file_path: Path,
+        mapping: dict[str, str],
+        native: dict[str, str],
+        metadata_raw: str | None,
+        *,
+        derived_clock: bool = False,
+        handle=None,
+    ):
         super().__init__(ref)
         h5py = _h5py()
         self._file = handle if handle is not None else h5_open(h5py, file_path)
@@ -84,8 +93,9 @@ class MappedH5Episode(Episode):
         for i in range(1, len(parts) + 1):
             link = f.get("/".join(parts[:i]), getlink=True)
             if isinstance(link, h5py.ExternalLink):
-                self.blocked[path] = Blocked(path, "external",
-                                             f"external link to {link.filename}:{link.path}; not followed")
+                self.blocked[path] = Blocked(
+                    path, "external", f"external link to {link.filename}:{link.path}; not followed"
+                )
                 return
             if link is None or isinstance(link, h5py.SoftLink):
                 return  # absent, or a soft link: treated as absent rather than followed
@@ -110,8 +120,9 @@ class MappedH5Episode(Episode):
             self._file.close()
 
 
-def group_arrays(h5py, group, prefix: str, canonical_group: str, *, nested: bool = False,
-                 _key: str = "") -> tuple[dict[str, str], dict[str, str]]:
+def group_arrays(
+    h5py, group, prefix: str, canonical_group: str, *, nested: bool = False, _key: str = ""
+) -> tuple[dict[str, str], dict[str, str]]:
     """Datasets under ``group`` as (canonical path -> HDF5 path, native name -> canonical path).
 
     Only those directly under it, unless ``nested``: then a dataset in a subgroup
@@ -167,8 +178,7 @@ def _grouped_episode(h5py, handle, ref: EpisodeRef, file_path: Path) -> MappedH5
             m, n = group_arrays(h5py, g[sub], sub, group_name)
             mapping.update(m)
             native.update(n)
-    for name, canonical in (("actions", "actions/action"), ("action", "actions/action"),
-                            ("timestamps", "timestamps")):
+    for name, canonical in (("actions", "actions/action"), ("action", "actions/action"), ("timestamps", "timestamps")):
         if name in g and isinstance(g.get(name, getlink=True), h5py.HardLink) and isinstance(g[name], h5py.Dataset):
             mapping[canonical] = f"{g.name}/{name}"
             native[name] = canonical
@@ -179,8 +189,9 @@ def _grouped_episode(h5py, handle, ref: EpisodeRef, file_path: Path) -> MappedH5
         metadata = text_of(g.attrs["metadata"])
     else:
         metadata = attrs_json(g.attrs)
-    return MappedH5Episode(ref, file_path, mapping, native, metadata,
-                           derived_clock="timestamps" not in mapping, handle=handle)
+    return MappedH5Episode(
+        ref, file_path, mapping, native, metadata, derived_clock="timestamps" not in mapping, handle=handle
+    )
 
 
 def open_grouped(root: Path, ref: EpisodeRef) -> Episode:

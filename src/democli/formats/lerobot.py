@@ -29,7 +29,7 @@ from democli.safepath import UnsafePath, check_component, check_template, read_r
 from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef
 
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
-JSONL_LIMIT = 1 << 30   # meta/*.jsonl: a million episodes' rows fit; a FIFO or /dev/zero does not
+JSONL_LIMIT = 1 << 30  # meta/*.jsonl: a million episodes' rows fit; a FIFO or /dev/zero does not
 STATS_SAMPLE = 5  # episodes whose statistics are recomputed from the data
 _TABLES: dict[tuple, object] = {}  # one decoded data file per process: v3 files hold many episodes
 
@@ -38,9 +38,9 @@ def canonical_name(feature: str) -> str:
     if feature == "action":
         return "actions/action"
     if feature.startswith("action."):
-        return "actions/" + feature[len("action."):]
+        return "actions/" + feature[len("action.") :]
     if feature.startswith("observation."):
-        return "observations/" + feature[len("observation."):]
+        return "observations/" + feature[len("observation.") :]
     return "observations/" + feature
 
 
@@ -72,8 +72,9 @@ def frame_shape(feature: dict) -> tuple[int, ...]:
 
 
 def _read_json(path: Path) -> dict:
-    return read_json(path, message=f"{path}: cannot read LeRobot metadata",
-                     hint="a LeRobot dataset needs a readable meta/info.json")
+    return read_json(
+        path, message=f"{path}: cannot read LeRobot metadata", hint="a LeRobot dataset needs a readable meta/info.json"
+    )
 
 
 def valid_fps(fps) -> bool:
@@ -91,13 +92,17 @@ def _jsonl(path: Path) -> list[dict]:
             if line.strip():
                 rows.append(json.loads(line))
     except RecursionError:
-        raise InputError(f"{path}:{n}: cannot read LeRobot metadata: JSON nested too deeply",
-                         hint="restore the file from the original dataset") from None
+        raise InputError(
+            f"{path}:{n}: cannot read LeRobot metadata: JSON nested too deeply",
+            hint="restore the file from the original dataset",
+        ) from None
     except InputError as exc:
         raise InputError(f"{path}: cannot read LeRobot metadata: {exc.message}", hint=exc.hint) from None
     except (OSError, ValueError) as exc:
-        raise InputError(f"{path}:{n}: cannot read LeRobot metadata: {exc}",
-                         hint="each line must be one JSON object; restore the file from the original dataset") from None
+        raise InputError(
+            f"{path}:{n}: cannot read LeRobot metadata: {exc}",
+            hint="each line must be one JSON object; restore the file from the original dataset",
+        ) from None
     return rows
 
 
@@ -127,9 +132,10 @@ def _find_root(root: Path, here: Path) -> Path:
 
 
 INFO_HINT = "fix meta/info.json (LeRobot's own writer gives every field its type) or re-export the dataset"
-TEMPLATE_FIELDS = {"data_path": {"chunk_index": 0, "file_index": 0, "episode_chunk": 0, "episode_index": 0},
-                   "video_path": {"chunk_index": 0, "file_index": 0, "episode_chunk": 0, "episode_index": 0,
-                                  "video_key": "k"}}
+TEMPLATE_FIELDS = {
+    "data_path": {"chunk_index": 0, "file_index": 0, "episode_chunk": 0, "episode_index": 0},
+    "video_path": {"chunk_index": 0, "file_index": 0, "episode_chunk": 0, "episode_index": 0, "video_key": "k"},
+}
 
 
 def _is_int(value) -> bool:
@@ -142,6 +148,7 @@ def _check_info(info, where: Path) -> None:
     Only what locating and decoding depend on is checked here; declared totals and splits of
     the wrong type are findings (F201, F202), since the data itself can still be read.
     """
+
     def bad(what: str) -> InputError:
         return InputError(f"{where}: {what}", hint=INFO_HINT)
 
@@ -177,8 +184,10 @@ def _check_info(info, where: Path) -> None:
         if template is None and key == "video_path":
             continue
         if not isinstance(template, str) or not template:
-            raise bad(f"{key} is {template!r:.40}, not a path template like "
-                      f"'data/chunk-{{chunk_index:03d}}/file-{{file_index:03d}}.parquet'")
+            raise bad(
+                f"{key} is {template!r:.40}, not a path template like "
+                f"'data/chunk-{{chunk_index:03d}}/file-{{file_index:03d}}.parquet'"
+            )
         # Checked before it is ever formatted: no field outside the allowed ones, no width that
         # would allocate gigabytes ({file_index:>300000000}), no attribute or index access.
         try:
@@ -188,8 +197,10 @@ def _check_info(info, where: Path) -> None:
         try:
             rel = template.format(**fields)
         except (KeyError, ValueError, IndexError, AttributeError) as exc:
-            raise bad(f"{key} {template[:80]!r} is not a path template LeRobot writes ({type(exc).__name__}: "
-                      f"{str(exc)[:80]}); it may use {', '.join('{' + f + '}' for f in sorted(fields))}") from None
+            raise bad(
+                f"{key} {template[:80]!r} is not a path template LeRobot writes ({type(exc).__name__}: "
+                f"{str(exc)[:80]}); it may use {', '.join('{' + f + '}' for f in sorted(fields))}"
+            ) from None
         if Path(rel).is_absolute() or ".." in Path(rel).parts:
             raise bad(f"{key} {template[:80]!r} leads outside the dataset folder")
     for name, feature in features.items():
@@ -249,10 +260,12 @@ class Meta:
         try:
             return int(ep.get(f"{prefix}chunk_index") or 0), int(ep.get(f"{prefix}file_index") or 0)
         except (TypeError, ValueError):
-            raise InputError(f"{self.root / 'meta' / 'episodes'}: episode {index} names its {prefix}chunk_index/"
-                             f"file_index as {ep.get(prefix + 'chunk_index')!r:.20}/"
-                             f"{ep.get(prefix + 'file_index')!r:.20}, not numbers",
-                             hint="re-write the episode metadata with LeRobot or re-export the dataset") from None
+            raise InputError(
+                f"{self.root / 'meta' / 'episodes'}: episode {index} names its {prefix}chunk_index/"
+                f"file_index as {ep.get(prefix + 'chunk_index')!r:.20}/"
+                f"{ep.get(prefix + 'file_index')!r:.20}, not numbers",
+                hint="re-write the episode metadata with LeRobot or re-export the dataset",
+            ) from None
 
     def _inside(self, rel: str, what: str) -> str:
         """rel, refused (UnsafePath, exit 2) when the built path would leave the dataset folder."""
@@ -265,8 +278,7 @@ class Meta:
             chunk, file = self._file_of(index, "data/")
             rel = template.format(chunk_index=chunk, file_index=file, episode_chunk=chunk, episode_index=index)
         else:
-            rel = template.format(episode_chunk=index // self.chunks, episode_index=index, chunk_index=0,
-                                  file_index=0)
+            rel = template.format(episode_chunk=index // self.chunks, episode_index=index, chunk_index=0, file_index=0)
         return self._inside(rel, "data_path")
 
     def video_keys(self) -> list[str]:
@@ -276,11 +288,13 @@ class Meta:
         template = self.info.get("video_path") or ""
         if self.v3:
             chunk, file = self._file_of(index, f"videos/{key}/")
-            rel = template.format(video_key=key, chunk_index=chunk, file_index=file, episode_chunk=chunk,
-                                  episode_index=index)
+            rel = template.format(
+                video_key=key, chunk_index=chunk, file_index=file, episode_chunk=chunk, episode_index=index
+            )
         else:
-            rel = template.format(episode_chunk=index // self.chunks, video_key=key, episode_index=index,
-                                  chunk_index=0, file_index=0)
+            rel = template.format(
+                episode_chunk=index // self.chunks, video_key=key, episode_index=index, chunk_index=0, file_index=0
+            )
         return self._inside(rel, "video_path")
 
 
@@ -291,8 +305,9 @@ class ParquetUnreadable(ValueError):
 BATCH_ROWS = 1 << 16  # rows decoded at a time: an episode's slice spans at most two batches
 
 
-def read_parquet(path: Path, columns: list[str] | None = None, schema_filter: bool = False,
-                 row_groups: tuple[int, ...] | None = None):
+def read_parquet(
+    path: Path, columns: list[str] | None = None, schema_filter: bool = False, row_groups: tuple[int, ...] | None = None
+):
     """The columns of ``path`` (those it holds, with ``schema_filter``) from the given row groups
     (all when None), decoded on one thread.
 
@@ -312,8 +327,14 @@ def read_parquet(path: Path, columns: list[str] | None = None, schema_filter: bo
             if absent and not schema_filter:
                 raise ParquetUnreadable(f"it has no column {absent[0]}")
             columns = [c for c in columns if c in schema.names]
-        batches = list(f.iter_batches(batch_size=BATCH_ROWS, columns=columns, use_threads=False,
-                                      row_groups=list(row_groups) if row_groups is not None else None))
+        batches = list(
+            f.iter_batches(
+                batch_size=BATCH_ROWS,
+                columns=columns,
+                use_threads=False,
+                row_groups=list(row_groups) if row_groups is not None else None,
+            )
+        )
         if batches:
             return pa.Table.from_batches(batches)
         empty = schema.empty_table()
@@ -331,8 +352,9 @@ def _parquet_rows(path: Path, skip_prefix: str | None = None) -> list[dict]:
             columns = [n for n in _parquet_file(path).schema_arrow.names if not n.startswith(skip_prefix)]
         return read_parquet(path, columns).to_pylist()
     except ParquetUnreadable as exc:
-        raise InputError(f"{path}: cannot read LeRobot metadata: {exc}",
-                         hint="restore this file from the original dataset") from None
+        raise InputError(
+            f"{path}: cannot read LeRobot metadata: {exc}", hint="restore this file from the original dataset"
+        ) from None
 
 
 def _row_index(row, key: str, path: Path) -> int:
@@ -342,8 +364,9 @@ def _row_index(row, key: str, path: Path) -> int:
             return int(value)
     except (TypeError, ValueError, OverflowError):
         pass
-    raise InputError(f"{path}: a row has {key} {value!r:.30}, not an index",
-                     hint="restore this file from the original dataset")
+    raise InputError(
+        f"{path}: a row has {key} {value!r:.30}, not an index", hint="restore this file from the original dataset"
+    )
 
 
 def _first_line(exc: BaseException) -> str:
@@ -399,8 +422,11 @@ def _groups_holding(path: Path, ident: tuple, index: int | None) -> tuple[int, .
     ranges, by_index = found
     if len(ranges) == 1:
         return None
-    hits = by_index.get(index, ()) if by_index is not None else \
-        tuple(i for i, (lo, hi) in enumerate(ranges) if lo <= index <= hi)
+    hits = (
+        by_index.get(index, ())
+        if by_index is not None
+        else tuple(i for i, (lo, hi) in enumerate(ranges) if lo <= index <= hi)
+    )
     return hits if len(hits) < len(ranges) else None
 
 
@@ -456,8 +482,13 @@ def _episode_ranges_of_groups(path: Path) -> list[tuple[int, int]] | None:
                 if column.path_in_schema == "episode_index":
                     stats = column.statistics
                     break
-            if stats is None or not stats.has_min_max or stats.null_count or \
-                    not isinstance(stats.min, int) or not isinstance(stats.max, int):
+            if (
+                stats is None
+                or not stats.has_min_max
+                or stats.null_count
+                or not isinstance(stats.min, int)
+                or not isinstance(stats.max, int)
+            ):
                 return None  # no usable statistics in one group: read the whole file
             out.append((stats.min, stats.max))
         return out
@@ -477,9 +508,15 @@ def _row_ranges(table) -> dict[int, tuple[int, int]] | None:
     if idx.dtype.kind in "iu" and idx[0] == idx[-1] and (idx == idx[0]).all():  # one episode's row group
         return {int(idx[0]): (0, len(idx))}
     if idx.dtype.kind not in "iu":  # nulls or floats in a malformed file: match each episode as stored
-        return {int(v): (int(np.flatnonzero(idx == v)[0]), int(np.flatnonzero(idx == v)[-1]) + 1)
-                for v in np.unique(idx[np.isfinite(idx)]).tolist() if float(v).is_integer()} \
-            if idx.dtype.kind == "f" else None
+        return (
+            {
+                int(v): (int(np.flatnonzero(idx == v)[0]), int(np.flatnonzero(idx == v)[-1]) + 1)
+                for v in np.unique(idx[np.isfinite(idx)]).tolist()
+                if float(v).is_integer()
+            }
+            if idx.dtype.kind == "f"
+            else None
+        )
     values, first = np.unique(idx, return_index=True)
     _, last_rev = np.unique(idx[::-1], return_index=True)
     last = len(idx) - 1 - last_rev
@@ -606,7 +643,6 @@ class LeRobotEpisode(Episode):
         arr = column_array(col)
         return arr.astype(np.float64) if path == "timestamps" else arr
 
-
     def content_parts(self):
         """The episode's arrays in path order for its content hash; image columns as their stored
         bytes, so a corrupt image is F105's finding (the view reads it) rather than a failure of
@@ -617,8 +653,13 @@ class LeRobotEpisode(Episode):
                 continue
             if info.compression == "image":
                 col = self._table.column(self._columns[path])
-                yield path, [v["bytes"] if isinstance(v, dict) and isinstance(v.get("bytes"), bytes) else b""
-                             for v in col.to_pylist()]
+                yield (
+                    path,
+                    [
+                        v["bytes"] if isinstance(v, dict) and isinstance(v.get("bytes"), bytes) else b""
+                        for v in col.to_pylist()
+                    ],
+                )
             else:
                 yield path, self.read(path)
 
@@ -672,15 +713,19 @@ class LeRobotEpisode(Episode):
         file, index, (t0, t1) = self.video_segment(path)
         first, end = index.segment(t0, t1)
         if stop > end - first:
-            raise VideoError(f"{file.name}: holds {end - first} frames of episode_{self.index:06d}, "
-                             f"frames {start}-{stop - 1} were asked for")
+            raise VideoError(
+                f"{file.name}: holds {end - first} frames of episode_{self.index:06d}, "
+                f"frames {start}-{stop - 1} were asked for"
+            )
         if stop <= start:
             return np.zeros((0,) + self.arrays[path].frame_shape, dtype=np.uint8)
-        times = index.times[first + start:first + stop]
+        times = index.times[first + start : first + stop]
         frames = [f for _t, f in decode(file, float(times[0]), float(times[-1]) + index.frame_s)]
         if len(frames) != stop - start:
-            raise VideoError(f"{file.name}: decoded {len(frames)} frames where frames {start}-{stop - 1} of "
-                             f"episode_{self.index:06d} should be")
+            raise VideoError(
+                f"{file.name}: decoded {len(frames)} frames where frames {start}-{stop - 1} of "
+                f"episode_{self.index:06d} should be"
+            )
         return np.stack(frames)
 
 
@@ -719,8 +764,12 @@ def list_lerobot(path: Path, one_file: bool):
     if not refs and not missing:
         # no episode metadata: fall back to what the data files hold
         refs = _refs_from_data(path)
-    support = tuple(sorted([p.relative_to(path).as_posix() for p in (path / "meta").rglob("*") if p.is_file()]
-                           + video_files(path, meta, refs)))
+    support = tuple(
+        sorted(
+            [p.relative_to(path).as_posix() for p in (path / "meta").rglob("*") if p.is_file()]
+            + video_files(path, meta, refs)
+        )
+    )
     facts = gather(path, meta, refs)
     facts["data_missing"] = {rel: ids for rel, ids in sorted(missing.items())}
     return Listing(tuple(refs), support, facts)

@@ -75,13 +75,17 @@ def _shapes(root: Path, meta: Meta, refs) -> list[dict]:
             info = feature.get("info") or {}
             hwc = [info.get("video.height"), info.get("video.width"), info.get("video.channels")]
             if all(hwc) and sorted(declared) != sorted(int(x) for x in hwc):
-                problems.append({"feature": name, "message": f"{name} declares shape {declared} but its "
-                                 f"video info says {hwc[0]}x{hwc[1]} with {hwc[2]} channels"})
+                problems.append(
+                    {
+                        "feature": name,
+                        "message": f"{name} declares shape {declared} but its "
+                        f"video info says {hwc[0]}x{hwc[1]} with {hwc[2]} channels",
+                    }
+                )
             continue
         names = flat_names(feature.get("names"))
         if names is not None and declared and len(names) != declared[-1]:
-            problems.append({"feature": name, "message": f"{name} declares {len(names)} names for "
-                             f"shape {declared}"})
+            problems.append({"feature": name, "message": f"{name} declares {len(names)} names for shape {declared}"})
     if not refs:
         return problems
     first = root / refs[0].path
@@ -92,8 +96,9 @@ def _shapes(root: Path, meta: Meta, refs) -> list[dict]:
         return problems
     for name, feature in sorted(meta.features.items()):
         if feature.get("dtype") != "video" and name not in table.column_names:
-            problems.append({"feature": name, "message": f"{name} is declared in info.json but "
-                             f"{refs[0].path} has no such column"})
+            problems.append(
+                {"feature": name, "message": f"{name} is declared in info.json but {refs[0].path} has no such column"}
+            )
     for name in table.column_names if table.num_rows else ():  # no rows: no stored shape to compare
         if name not in meta.features or meta.features[name].get("dtype") in ("video", "image"):
             continue
@@ -110,13 +115,25 @@ def _shapes(root: Path, meta: Meta, refs) -> list[dict]:
             continue
         found = arr.shape[1:]
         if found != frame_shape(feature) and found != declared:
-            problems.append({"feature": name, "message": f"{name} holds frames of shape {list(found)} in "
-                             f"{refs[0].path}, info.json declares {list(declared)}"})
+            problems.append(
+                {
+                    "feature": name,
+                    "message": f"{name} holds frames of shape {list(found)} in "
+                    f"{refs[0].path}, info.json declares {list(declared)}",
+                }
+            )
         want = feature.get("dtype")
-        if want not in (None, "string", "image", "video") and str(arr.dtype) != want \
-                and not (want == "bool" and arr.dtype == np.bool_):
-            problems.append({"feature": name, "message": f"{name} is stored as {arr.dtype} in "
-                             f"{refs[0].path}, info.json declares {want}"})
+        if (
+            want not in (None, "string", "image", "video")
+            and str(arr.dtype) != want
+            and not (want == "bool" and arr.dtype == np.bool_)
+        ):
+            problems.append(
+                {
+                    "feature": name,
+                    "message": f"{name} is stored as {arr.dtype} in {refs[0].path}, info.json declares {want}",
+                }
+            )
     return problems
 
 
@@ -212,12 +229,16 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
         except ValueError as exc:
             facts["problems"].append({"feature": None, "message": f"meta/stats.json is not JSON: {exc}"})
         if not isinstance(glob, dict):
-            facts["problems"].append({"feature": None, "message": "meta/stats.json is not an object of "
-                                      "feature name -> statistics"})
+            facts["problems"].append(
+                {"feature": None, "message": "meta/stats.json is not an object of feature name -> statistics"}
+            )
             glob = {}
     glob = {k: v for k, v in glob.items() if isinstance(v, dict)}
-    numeric = [n for n, f in sorted(meta.features.items())
-               if f.get("dtype") not in ("video", "image", "string") and n not in INDEX_COLUMNS]
+    numeric = [
+        n
+        for n, f in sorted(meta.features.items())
+        if f.get("dtype") not in ("video", "image", "string") and n not in INDEX_COLUMNS
+    ]
     # Statistics over a declared subset (info.json stats_cover: democli's train-only export) count that
     # subset's frames and bound its episodes; a copy other tools re-counted over all rows passes too.
     cover = _cover(meta.info)
@@ -225,11 +246,15 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
         count = (glob.get(name) or {}).get("count")
         counted = _first_number(count)
         if count is not None and counted != total_rows and not (cover and counted == cover[2]):
-            facts["problems"].append({"feature": name, "message": f"meta/stats.json counts "
-                                      f"{counted if counted is not None else repr(count)} frames of {name}, "
-                                      f"the data holds {total_rows}"
-                                      + (f" ({cover[2]} in the episodes info.json stats_cover names)"
-                                         if cover else "")})
+            facts["problems"].append(
+                {
+                    "feature": name,
+                    "message": f"meta/stats.json counts "
+                    f"{counted if counted is not None else repr(count)} frames of {name}, "
+                    f"the data holds {total_rows}"
+                    + (f" ({cover[2]} in the episodes info.json stats_cover names)" if cover else ""),
+                }
+            )
     for ref in refs[:STATS_SAMPLE]:
         index = int(ref.locator)
         try:
@@ -248,24 +273,41 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
                 continue
             arr = arr.reshape(len(arr), -1)
             noise = stats_tolerance(arr, stored.dtype)
-            found = {"min": arr.min(axis=0), "max": arr.max(axis=0), "mean": arr.mean(axis=0),
-                     "std": arr.std(axis=0)}
+            found = {"min": arr.min(axis=0), "max": arr.max(axis=0), "mean": arr.mean(axis=0), "std": arr.std(axis=0)}
             declared = (per_episode.get(index) or {}).get(name) or {}
-            stale = [s for s in ("min", "max", "mean", "std")
-                     if s in declared and not _close(declared[s], found[s], noise[s])]
+            stale = [
+                s
+                for s in ("min", "max", "mean", "std")
+                if s in declared and not _close(declared[s], found[s], noise[s])
+            ]
             if stale:
-                facts["problems"].append({"feature": name, "episode": ref.id, "message":
-                                          f"declared {'/'.join(stale)} of {name} for {ref.id} differ from the "
-                                          f"data (recomputed on {len(arr)} frames)"})
+                facts["problems"].append(
+                    {
+                        "feature": name,
+                        "episode": ref.id,
+                        "message": f"declared {'/'.join(stale)} of {name} for {ref.id} differ from the "
+                        f"data (recomputed on {len(arr)} frames)",
+                    }
+                )
             g = {} if cover and not cover[0] <= index < cover[1] else glob.get(name) or {}
             tol = noise["max"] + RTOL * np.abs(found["max"])
             g_min, g_max = _numbers(g.get("min")), _numbers(g.get("max"))
             if g_min is not None and g_min.shape == found["min"].shape and (g_min > found["min"] + tol).any():
-                facts["problems"].append({"feature": name, "episode": ref.id, "message":
-                                          f"meta/stats.json min of {name} is above values in {ref.id}"})
+                facts["problems"].append(
+                    {
+                        "feature": name,
+                        "episode": ref.id,
+                        "message": f"meta/stats.json min of {name} is above values in {ref.id}",
+                    }
+                )
             if g_max is not None and g_max.shape == found["max"].shape and (g_max < found["max"] - tol).any():
-                facts["problems"].append({"feature": name, "episode": ref.id, "message":
-                                          f"meta/stats.json max of {name} is below values in {ref.id}"})
+                facts["problems"].append(
+                    {
+                        "feature": name,
+                        "episode": ref.id,
+                        "message": f"meta/stats.json max of {name} is below values in {ref.id}",
+                    }
+                )
     return facts
 
 
@@ -326,12 +368,17 @@ def _video_mismatches(root: Path, meta: Meta, refs, key: str, rows: dict[int, in
             continue
         frames = sum(rows.get(i, 0) for i in indices)
         if meta.v3:
-            ends = [e for e in (_numbers(meta.episodes.get(i, {}).get(f"videos/{key}/to_timestamp", 0.0))
-                                for i in indices) if e is not None and e.size == 1]
+            ends = [
+                e
+                for e in (_numbers(meta.episodes.get(i, {}).get(f"videos/{key}/to_timestamp", 0.0)) for i in indices)
+                if e is not None and e.size == 1
+            ]
             ends = [float(e[0]) for e in ends]
             if fps and ends and found.duration_s + 1.0 / fps < max(ends) - 1e-6:
-                out.append(f"{rel}: video lasts {found.duration_s:.3f} s but episodes in it are declared up to "
-                           f"{max(ends):.3f} s")
+                out.append(
+                    f"{rel}: video lasts {found.duration_s:.3f} s but episodes in it are declared up to "
+                    f"{max(ends):.3f} s"
+                )
             elif found.frames < frames:
                 out.append(f"{rel}: video has {found.frames} frames, its {len(indices)} episodes have {frames}")
         elif found.frames != frames:
@@ -368,10 +415,18 @@ def _layout(root: Path, meta: Meta, refs) -> dict:
                 missing.setdefault(col, []).append(rel)
         if "__index_level_0__" in names:
             stray.append(rel)
-    return {"templates": templates, "missing_columns": missing, "stray_index": stray,
-            "schemas_read": min(len(files), SCHEMA_SAMPLE), "data_files": len(files),
-            "episodes_stats_missing": (not meta.v3 and (root / "meta" / "episodes.jsonl").is_file()
-                                       and not (root / "meta" / "episodes_stats.jsonl").is_file())}
+    return {
+        "templates": templates,
+        "missing_columns": missing,
+        "stray_index": stray,
+        "schemas_read": min(len(files), SCHEMA_SAMPLE),
+        "data_files": len(files),
+        "episodes_stats_missing": (
+            not meta.v3
+            and (root / "meta" / "episodes.jsonl").is_file()
+            and not (root / "meta" / "episodes_stats.jsonl").is_file()
+        ),
+    }
 
 
 def gather(root: Path, meta: Meta, refs) -> dict:
@@ -382,31 +437,49 @@ def gather(root: Path, meta: Meta, refs) -> dict:
     for key in video_keys:
         declared = sorted({meta.video_rel(int(r.locator), key) for r in refs})
         missing = [rel for rel in declared if not (root / rel).is_file()]
-        videos[key] = {"declared": len(declared), "missing": missing,
-                       "mismatched": _video_mismatches(root, meta, refs, key, rows, set(missing))}
+        videos[key] = {
+            "declared": len(declared),
+            "missing": missing,
+            "mismatched": _video_mismatches(root, meta, refs, key, rows, set(missing)),
+        }
     lengths = []
     for index, ep in sorted(meta.episodes.items()):
         declared = ep.get("length")
         found = rows.get(index, 0)
         if declared is not None and _count(declared) != found:
-            lengths.append({"episode": f"episode_{index:06d}", "found": found,
-                            "declared": _count(declared) if _count(declared) is not None else repr(declared)})
+            lengths.append(
+                {
+                    "episode": f"episode_{index:06d}",
+                    "found": found,
+                    "declared": _count(declared) if _count(declared) is not None else repr(declared),
+                }
+            )
         if meta.v3 and "dataset_from_index" in ep and "dataset_to_index" in ep:
             a, b = _count(ep["dataset_from_index"]), _count(ep["dataset_to_index"])
-            span = b - a if a is not None and b is not None else \
-                f"{ep['dataset_from_index']!r}:{ep['dataset_to_index']!r}"
+            span = (
+                b - a if a is not None and b is not None else f"{ep['dataset_from_index']!r}:{ep['dataset_to_index']!r}"
+            )
             if span != found:
-                lengths.append({"episode": f"episode_{index:06d}", "declared": span, "found": found,
-                                "what": "dataset_from_index:dataset_to_index"})
+                lengths.append(
+                    {
+                        "episode": f"episode_{index:06d}",
+                        "declared": span,
+                        "found": found,
+                        "what": "dataset_from_index:dataset_to_index",
+                    }
+                )
     total_rows = sum(rows.values())
     listed = {r.path for r in refs}
     facts = {
         "format": "lerobot",
         "version": meta.version,
         "declared": {k: info.get(k) for k in ("total_episodes", "total_frames", "total_videos", "splits")},
-        "found": {"episodes_meta": len(meta.episodes), "episodes_data": len(rows), "frames": total_rows,
-                  "videos": len(refs) * len(video_keys) if not meta.v3 else
-                  sum(v["declared"] for v in videos.values())},
+        "found": {
+            "episodes_meta": len(meta.episodes),
+            "episodes_data": len(rows),
+            "frames": total_rows,
+            "videos": len(refs) * len(video_keys) if not meta.v3 else sum(v["declared"] for v in videos.values()),
+        },
         "episode_indices": sorted(set(meta.episodes) | set(rows)),
         "unreadable": unreadable,
         # An unreadable file no listed episode points to is seen by no worker: format_level says it.

@@ -27,7 +27,7 @@ VIDEO_PREFIX = "video:"  # ``source: video:observation.images.top``: a camera st
 def parse_source(text: str) -> tuple[str, int | None, int | None]:
     text = text.strip()
     if text.startswith(VIDEO_PREFIX):  # the camera reads like any other key; the prefix documents where
-        text = text[len(VIDEO_PREFIX):].strip()
+        text = text[len(VIDEO_PREFIX) :].strip()
     m = SOURCE_RE.match(text)
     if not m:
         raise ValueError(f"source {text!r} is not NAME or NAME[a:b]")
@@ -151,8 +151,9 @@ class BoundEpisode(Episode):
 def _length(arrays: dict[str, ArrayInfo]) -> int | None:
     from collections import Counter
 
-    lengths = [info.frames for p, info in arrays.items()
-               if p.split("/", 1)[0] in ("observations", "actions") and info.shape]
+    lengths = [
+        info.frames for p, info in arrays.items() if p.split("/", 1)[0] in ("observations", "actions") and info.shape
+    ]
     return Counter(lengths).most_common(1)[0][0] if lengths else None
 
 

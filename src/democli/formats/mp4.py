@@ -77,7 +77,7 @@ def _track(data: bytes, start: int, end: int, budget: list[int]):
             if kind in CONTAINERS:
                 walk(body, stop)
             elif kind == b"hdlr" and stop - body >= 12:
-                is_video = data[body + 8:body + 12] == b"vide"
+                is_video = data[body + 8 : body + 12] == b"vide"
             elif kind == b"mdhd":
                 version = data[body]
                 if version == 1:

@@ -43,13 +43,13 @@ def fields(buf: bytes):
             length, pos = _varint(buf, pos)
             if pos + length > n:
                 raise DecodeError("truncated length-delimited field")
-            value = buf[pos:pos + length]
+            value = buf[pos : pos + length]
             pos += length
         elif wire == 5:
-            value = buf[pos:pos + 4]
+            value = buf[pos : pos + 4]
             pos += 4
         elif wire == 1:
-            value = buf[pos:pos + 8]
+            value = buf[pos : pos + 8]
             pos += 8
         else:
             raise DecodeError(f"unsupported wire type {wire}")

@@ -46,12 +46,20 @@ def feature_specs(features_json: dict) -> dict[str, dict]:
             walk(node["sequence"]["feature"], prefix)
         elif "image" in node:
             im = node["image"]
-            out[prefix] = {"kind": "image", "shape": [int(d) for d in im["shape"]["dimensions"]],
-                           "dtype": im.get("dtype", "uint8"), "encoding": im.get("encodingFormat", "png")}
+            out[prefix] = {
+                "kind": "image",
+                "shape": [int(d) for d in im["shape"]["dimensions"]],
+                "dtype": im.get("dtype", "uint8"),
+                "encoding": im.get("encodingFormat", "png"),
+            }
         elif "tensor" in node:
             t = node["tensor"]
-            out[prefix] = {"kind": "tensor", "shape": [int(d) for d in t["shape"].get("dimensions", [])],
-                           "dtype": t.get("dtype", "float32"), "encoding": t.get("encoding", "none")}
+            out[prefix] = {
+                "kind": "tensor",
+                "shape": [int(d) for d in t["shape"].get("dimensions", [])],
+                "dtype": t.get("dtype", "float32"),
+                "encoding": t.get("encoding", "none"),
+            }
         elif "text" in node:
             out[prefix] = {"kind": "text", "shape": [], "dtype": "string"}
 
@@ -70,8 +78,8 @@ def canonical_name(native: str) -> str | None:
     return None
 
 
-META_LIMIT = 64 << 20   # dataset_info.json, features.json, metadata.json: JSON, never this large
-MAX_SHARDS = 100_000     # per split; a bigger shardLengths list is an attack, not a dataset
+META_LIMIT = 64 << 20  # dataset_info.json, features.json, metadata.json: JSON, never this large
+MAX_SHARDS = 100_000  # per split; a bigger shardLengths list is an attack, not a dataset
 
 
 def _read_json(path: Path, *, required: bool = True):
@@ -142,12 +150,22 @@ class Layout:
         try:
             self.specs = feature_specs(raw) if raw is not None else {}
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise InputError(f"{features}: not a TFDS features description ({type(exc).__name__}: "
-                             f"{str(exc)[:80]})", hint="fix or regenerate it (tfds writes it)") from None
+            raise InputError(
+                f"{features}: not a TFDS features description ({type(exc).__name__}: {str(exc)[:80]})",
+                hint="fix or regenerate it (tfds writes it)",
+            ) from None
         except RecursionError:
             raise InputError(f"{features}: features nested too deeply") from None
-        self.clock = next((k for k in CLOCK_FEATURES if self.specs.get(k, {}).get("kind") == "tensor"
-                           and not self.specs[k]["shape"] and str(self.specs[k]["dtype"]).startswith("float")), None)
+        self.clock = next(
+            (
+                k
+                for k in CLOCK_FEATURES
+                if self.specs.get(k, {}).get("kind") == "tensor"
+                and not self.specs[k]["shape"]
+                and str(self.specs[k]["dtype"]).startswith("float")
+            ),
+            None,
+        )
         self.metadata = {}
         try:  # tfds's metadata file; democli's export writes control_hz there
             meta = _read_json(root / "metadata.json", required=False)
@@ -168,8 +186,12 @@ class Layout:
         for p in sorted(self.root.glob("*.tfrecord-*-of-*")):
             m = SHARD_RE.match(p.name)
             if m:
-                found[p.name] = {"file": p.name, "split": m.group("split"), "shard": int(m.group("x")),
-                                 "declared": None}
+                found[p.name] = {
+                    "file": p.name,
+                    "split": m.group("split"),
+                    "shard": int(m.group("x")),
+                    "declared": None,
+                }
         for split in self.info.get("splits", []):
             lengths = [int(x) for x in split.get("shardLengths", [])]
             for i, n in enumerate(lengths):
@@ -341,8 +363,7 @@ def list_rlds(path: Path, one_file: bool):
         for r in records:
             n = counters.get(s["split"], 0)
             counters[s["split"]] = n + 1
-            refs.append(EpisodeRef(f"{s['split']}_{n:06d}", s["file"], f"{s['split']}:{s['shard']}:{r.index}",
-                                   "rlds"))
+            refs.append(EpisodeRef(f"{s['split']}_{n:06d}", s["file"], f"{s['split']}:{s['shard']}:{r.index}", "rlds"))
     support = tuple(n for n in ("dataset_info.json", "features.json") if (root / n).is_file())
     facts = {"format": "rlds", "derived_clock": layout.clock is None, "shards": shards}
     if layout.fps is not None:

@@ -38,8 +38,9 @@ def _masks(h5py, f) -> dict[str, list[str]]:
         for key in sorted(f["mask"].keys()):
             dset = f["mask"][key]
             if isinstance(dset, h5py.Dataset):
-                out[key] = [plain(v) if not isinstance(v, bytes) else v.decode("utf-8", "replace")
-                            for v in dset[()].tolist()]
+                out[key] = [
+                    plain(v) if not isinstance(v, bytes) else v.decode("utf-8", "replace") for v in dset[()].tolist()
+                ]
     return out
 
 
@@ -71,9 +72,15 @@ def open_robomimic(root: Path, ref: EpisodeRef) -> Episode:
         clock = CLOCK in demo and isinstance(demo[CLOCK], h5py.Dataset) and len(demo[CLOCK].shape) == 1
         if clock:
             mapping["timestamps"] = f"{demo.name}/{CLOCK}"
-        episode = MappedH5Episode(ref, root / ref.path, mapping, native,
-                                  json.dumps(meta, sort_keys=True, default=str),
-                                  derived_clock=not clock, handle=handle)
+        episode = MappedH5Episode(
+            ref,
+            root / ref.path,
+            mapping,
+            native,
+            json.dumps(meta, sort_keys=True, default=str),
+            derived_clock=not clock,
+            handle=handle,
+        )
     except Exception:
         handle.close()
         raise
@@ -87,9 +94,15 @@ def inspect_robomimic(file_path: Path) -> dict:
         demos = _demos(h5py, f)
         total = f["data"].attrs.get("total")
         clocked = bool(demos) and all(CLOCK in f["data"][d] for d in demos)
-        facts = {"format": "robomimic", "derived_clock": not clocked, "demos": demos,
-                 "total": None if total is None else int(plain(total)),
-                 "num_samples": {}, "actions": {}, "masks": _masks(h5py, f)}
+        facts = {
+            "format": "robomimic",
+            "derived_clock": not clocked,
+            "demos": demos,
+            "total": None if total is None else int(plain(total)),
+            "num_samples": {},
+            "actions": {},
+            "masks": _masks(h5py, f),
+        }
         for d in demos:
             g = f["data"][d]
             n = g.attrs.get("num_samples")

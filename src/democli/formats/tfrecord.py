@@ -54,7 +54,7 @@ def masked_crc(data: bytes) -> int:
 @dataclass(frozen=True)
 class Record:
     index: int
-    offset: int   # of the payload
+    offset: int  # of the payload
     length: int
 
 
@@ -113,8 +113,10 @@ def iter_records(path: Path) -> Iterator[tuple[int, bytes | RecordError]]:
                 raise RecordError(f"record {index}: file ends inside its payload")
             payload = data[:length]
             if masked_crc(payload) != struct.unpack("<I", data[length:])[0]:
-                yield index, RecordError(f"record {index}: the payload's CRC32C does not match "
-                                         "(bytes changed after writing)")
+                yield (
+                    index,
+                    RecordError(f"record {index}: the payload's CRC32C does not match (bytes changed after writing)"),
+                )
             else:
                 yield index, payload
             index += 1

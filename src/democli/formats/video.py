@@ -35,9 +35,9 @@ class VideoIndex:
     codec: str
     width: int
     height: int
-    times: np.ndarray      # (N,) float64 presentation times, seconds, sorted
+    times: np.ndarray  # (N,) float64 presentation times, seconds, sorted
     keyframes: np.ndarray  # (K,) float64 presentation times of the keyframes, sorted
-    frame_s: float         # the nominal frame duration (1 / average rate), seconds
+    frame_s: float  # the nominal frame duration (1 / average rate), seconds
 
     def segment(self, start_s: float, stop_s: float | None) -> tuple[int, int]:
         """[first, stop) indices of the frames presented in ``[start_s, stop_s)``, half a frame of slack."""
@@ -98,10 +98,14 @@ def read_index(path: Path) -> VideoIndex:
                     keys.append(t)
         except av.error.FFmpegError as exc:
             raise VideoError(f"{path.name}: the container is corrupt after {len(times)} packets ({exc})") from None
-        index = VideoIndex(codec, int(stream.codec_context.width), int(stream.codec_context.height),
-                           np.sort(np.asarray(times, dtype=np.float64)), np.asarray(sorted(keys), dtype=np.float64),
-                           1.0 / float(rate) if rate else (float(np.median(np.diff(np.sort(times))))
-                                                           if len(times) > 1 else 0.0))
+        index = VideoIndex(
+            codec,
+            int(stream.codec_context.width),
+            int(stream.codec_context.height),
+            np.sort(np.asarray(times, dtype=np.float64)),
+            np.asarray(sorted(keys), dtype=np.float64),
+            1.0 / float(rate) if rate else (float(np.median(np.diff(np.sort(times)))) if len(times) > 1 else 0.0),
+        )
     finally:
         container.close()
     if len(_INDEX_CACHE) > 64:
@@ -110,8 +114,15 @@ def read_index(path: Path) -> VideoIndex:
     return index
 
 
-def decode(path: Path, start_s: float, stop_s: float | None, *, gray: bool = False,
-           size: tuple[int, int] | None = None, threads: int = DECODE_THREADS) -> Iterator[tuple[float, np.ndarray]]:
+def decode(
+    path: Path,
+    start_s: float,
+    stop_s: float | None,
+    *,
+    gray: bool = False,
+    size: tuple[int, int] | None = None,
+    threads: int = DECODE_THREADS,
+) -> Iterator[tuple[float, np.ndarray]]:
     """(presentation time, frame) for the frames presented in ``[start_s, stop_s)`` (half a frame
     of slack, as ``VideoIndex.segment``): RGB (H, W, 3) uint8, or luminance (H, W) with ``gray``;
     resized to ``size`` = (H, W) when given. Seeks to the keyframe at or before ``start_s``."""

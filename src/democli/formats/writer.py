@@ -19,13 +19,17 @@ import numpy as np
 ArrayOrLink = Any  # np.ndarray, or an h5py link object stored as-is
 
 
-def write_episode(path: Path, *, timestamps: np.ndarray,
-                  observations: Mapping[str, ArrayOrLink],
-                  actions: Mapping[str, ArrayOrLink] | np.ndarray,
-                  metadata: dict | str | None,
-                  observation_timestamps: Mapping[str, np.ndarray] | None = None,
-                  raw: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None,
-                  compression_level: int = 4) -> None:
+def write_episode(
+    path: Path,
+    *,
+    timestamps: np.ndarray,
+    observations: Mapping[str, ArrayOrLink],
+    actions: Mapping[str, ArrayOrLink] | np.ndarray,
+    metadata: dict | str | None,
+    observation_timestamps: Mapping[str, np.ndarray] | None = None,
+    raw: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None,
+    compression_level: int = 4,
+) -> None:
     """Write an episode file at ``path``, atomically.
 
     ``actions`` as a single array writes the seeds' variant (``/actions`` as one dataset).
@@ -48,8 +52,7 @@ def write_episode(path: Path, *, timestamps: np.ndarray,
             if observation_timestamps:
                 group = f.create_group("observation_timestamps")
                 for key in sorted(observation_timestamps):
-                    _put(group, key, np.asarray(observation_timestamps[key], dtype=np.float64),
-                         compression_level)
+                    _put(group, key, np.asarray(observation_timestamps[key], dtype=np.float64), compression_level)
             if isinstance(actions, Mapping):
                 group = f.create_group("actions")
                 for key in sorted(actions):
@@ -62,11 +65,9 @@ def write_episode(path: Path, *, timestamps: np.ndarray,
                     data, stamps = raw[stream]
                     sub = group.create_group(stream)
                     _put(sub, "data", data, compression_level)
-                    _put(sub, "timestamps", np.asarray(stamps, dtype=np.float64),
-                         compression_level)
+                    _put(sub, "timestamps", np.asarray(stamps, dtype=np.float64), compression_level)
             if metadata is not None:
-                text = metadata if isinstance(metadata, str) else json.dumps(metadata,
-                                                                             sort_keys=True)
+                text = metadata if isinstance(metadata, str) else json.dumps(metadata, sort_keys=True)
                 f.attrs.create("metadata", text, dtype=h5py.string_dtype("utf-8"))
         os.replace(tmp, path)
     except BaseException:
@@ -78,8 +79,7 @@ def is_image(array: np.ndarray) -> bool:
     """Whether an array is a stack of frames (colour uint8 or depth) that is stored compressed."""
     if array.dtype == np.uint8 and array.ndim == 4 and array.shape[-1] == 3:
         return True
-    return (array.dtype in (np.uint16, np.float32) and array.ndim == 3
-            and array.shape[1] >= 16 and array.shape[2] >= 16)
+    return array.dtype in (np.uint16, np.float32) and array.ndim == 3 and array.shape[1] >= 16 and array.shape[2] >= 16
 
 
 def _put(group, name: str, value: ArrayOrLink, compression_level: int) -> None:
@@ -91,9 +91,15 @@ def _put(group, name: str, value: ArrayOrLink, compression_level: int) -> None:
     array = np.asarray(value)
     # An empty stack cannot be chunked one frame per chunk; it holds nothing to compress.
     if is_image(array) and array.shape[0] > 0:
-        group.create_dataset(name, data=array, chunks=(1, *array.shape[1:]),
-                             compression="gzip", compression_opts=compression_level,
-                             shuffle=True, track_times=False)
+        group.create_dataset(
+            name,
+            data=array,
+            chunks=(1, *array.shape[1:]),
+            compression="gzip",
+            compression_opts=compression_level,
+            shuffle=True,
+            track_times=False,
+        )
     else:
         # Small numeric arrays stay contiguous and uncompressed: checks read them whole.
         group.create_dataset(name, data=array, track_times=False)

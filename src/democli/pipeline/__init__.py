@@ -94,8 +94,16 @@ class Removal:
     metrics: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"episode": self.episode, "reason": self.reason, "codes": list(self.codes), "message": self.message,
-                "kept": self.kept, "distance": self.distance, "score": self.score, "metrics": dict(self.metrics)}
+        return {
+            "episode": self.episode,
+            "reason": self.reason,
+            "codes": list(self.codes),
+            "message": self.message,
+            "kept": self.kept,
+            "distance": self.distance,
+            "score": self.score,
+            "metrics": dict(self.metrics),
+        }
 
 
 def removed_sidecar(stage: str, removed) -> dict[str, Any]:
@@ -116,8 +124,11 @@ def read_failures(results, consequence: str) -> list[dict[str, Any]]:
     """One F106 finding per failed result, saying what the stage did with the episode instead."""
     from democli.checks import emit
 
-    return [emit("F106", f"reading the episode failed: {r['error']}; {consequence}", episode=r["id"])
-            for r in results if r.get("error")]
+    return [
+        emit("F106", f"reading the episode failed: {r['error']}; {consequence}", episode=r["id"])
+        for r in results
+        if r.get("error")
+    ]
 
 
 def selection(contract: Contract | None, run: RunOptions):
@@ -127,22 +138,34 @@ def selection(contract: Contract | None, run: RunOptions):
     return Selection(run.select, run.ignore, dict(contract.rules) if contract is not None else {})
 
 
-def stage_report(stage: str, contract: Contract | dict | None, checked: int, findings,
-                 run: RunOptions | None = None, **sections: Any) -> dict[str, Any]:
+def stage_report(
+    stage: str, contract: Contract | dict | None, checked: int, findings, run: RunOptions | None = None, **sections: Any
+) -> dict[str, Any]:
     """DESIGN §5's report of a stage: its findings after the selection, counted; ``sections``
     are the stage's own keys (``filter``, ``split``, ...)."""
-    info = contract.info() if isinstance(contract, Contract) else contract or {
-        "name": "(none)", "version": "-", "sha256": None}
+    info = (
+        contract.info()
+        if isinstance(contract, Contract)
+        else contract or {"name": "(none)", "version": "-", "sha256": None}
+    )
     kept = selection(contract if isinstance(contract, Contract) else None, run or RunOptions()).keep(
-        f.to_dict() if hasattr(f, "to_dict") else f for f in findings)
+        f.to_dict() if hasattr(f, "to_dict") else f for f in findings
+    )
     from democli.report import REPORT_SCHEMA, episode_counts
 
     counts: dict[str, int] = {}
     for f in kept:
         counts[f["code"]] = counts.get(f["code"], 0) + 1
-    return {"schema": REPORT_SCHEMA, "democli": __version__, "stage": stage, "contract": info,
-            "episodes": episode_counts(kept, checked),
-            "counts": dict(sorted(counts.items())), "findings": kept, **sections}
+    return {
+        "schema": REPORT_SCHEMA,
+        "democli": __version__,
+        "stage": stage,
+        "contract": info,
+        "episodes": episode_counts(kept, checked),
+        "counts": dict(sorted(counts.items())),
+        "findings": kept,
+        **sections,
+    }
 
 
 def check_output(input_path: Path | None, out: Path | None, option: str = "-o") -> None:
@@ -153,13 +176,17 @@ def check_output(input_path: Path | None, out: Path | None, option: str = "-o") 
         return
     src, dst = Path(input_path).resolve(), Path(out).resolve()
     if dst == src or src in dst.parents:
-        raise UsageError(f"{option} {out} is inside the input {input_path}; nothing is written into the input",
-                         hint="write it beside the input, e.g. -o build/01-validate")
+        raise UsageError(
+            f"{option} {out} is inside the input {input_path}; nothing is written into the input",
+            hint="write it beside the input, e.g. -o build/01-validate",
+        )
     for ancestor in _lineage(src):
         if dst == ancestor or ancestor in dst.parents:
-            raise UsageError(f"{option} {out} is {ancestor.name}, a version {input_path} was made from; "
-                             "replacing it would break the lineage",
-                             hint="write the new version beside it, e.g. under another name")
+            raise UsageError(
+                f"{option} {out} is {ancestor.name}, a version {input_path} was made from; "
+                "replacing it would break the lineage",
+                hint="write the new version beside it, e.g. under another name",
+            )
 
 
 def _lineage(root: Path) -> list[Path]:
@@ -187,8 +214,9 @@ class ResolvedContract:
     source: str  # where it came from, for messages
 
 
-def resolve_contract(inp: Input, given: Path | None, new_contract: bool,
-                     input_path: Path | None = None) -> ResolvedContract:
+def resolve_contract(
+    inp: Input, given: Path | None, new_contract: bool, input_path: Path | None = None
+) -> ResolvedContract:
     """--contract PATH, else the input version's frozen contract, else IN/contract.yaml (DESIGN §1).
 
     IN is the folder the user named (``input_path``); a reader may have found its data below it.
@@ -200,9 +228,9 @@ def resolve_contract(inp: Input, given: Path | None, new_contract: bool,
             frozen = load_contract(recorded)
             if frozen.sha256 != contract.sha256:
                 raise UsageError(
-                    f"{given} differs from the contract recorded in {inp.root} "
-                    f"({frozen.name} {frozen.version})",
-                    hint="pass --new-contract to check this version against the new contract")
+                    f"{given} differs from the contract recorded in {inp.root} ({frozen.name} {frozen.version})",
+                    hint="pass --new-contract to check this version against the new contract",
+                )
         return ResolvedContract(contract, Path(given).read_text(encoding="utf-8"), str(given))
     candidates = [recorded] if recorded is not None else []
     if input_path is not None and Path(input_path).is_dir():
@@ -210,21 +238,24 @@ def resolve_contract(inp: Input, given: Path | None, new_contract: bool,
     candidates.append(inp.root / "contract.yaml")
     for candidate in candidates:
         if candidate.is_file():
-            return ResolvedContract(load_contract(candidate), candidate.read_text(encoding="utf-8"),
-                                    str(candidate))
-    raise UsageError(f"no contract for {inp.root}: pass --contract PATH or put a contract.yaml in the folder",
-                     hint="democli contract check FILE checks one; contracts/ has a reference")
+            return ResolvedContract(load_contract(candidate), candidate.read_text(encoding="utf-8"), str(candidate))
+    raise UsageError(
+        f"no contract for {inp.root}: pass --contract PATH or put a contract.yaml in the folder",
+        hint="democli contract check FILE checks one; contracts/ has a reference",
+    )
 
 
-def run_map(fn, context: Any, refs: list[EpisodeRef], run: RunOptions,
-            on_failure: Callable[[EpisodeRef, Failure], dict]) -> list[dict]:
+def run_map(
+    fn, context: Any, refs: list[EpisodeRef], run: RunOptions, on_failure: Callable[[EpisodeRef, Failure], dict]
+) -> list[dict]:
     """Map fn over refs on the chosen executor; results in the order of refs, worker failures
     turned into results by on_failure."""
     return list(run_map_ordered(fn, context, refs, run, on_failure))
 
 
-def run_map_ordered(fn, context: Any, refs: list[EpisodeRef], run: RunOptions,
-                    on_failure: Callable[[EpisodeRef, Failure], dict]) -> Iterator[dict]:
+def run_map_ordered(
+    fn, context: Any, refs: list[EpisodeRef], run: RunOptions, on_failure: Callable[[EpisodeRef, Failure], dict]
+) -> Iterator[dict]:
     """Like run_map, but yield results one by one in the order of refs, as soon as each one's
     predecessors are in: a reduce can fold them in a fixed order (deterministic floating-point
     sums) without holding every partial result at once. Only results that arrived ahead of a
@@ -248,8 +279,9 @@ def run_map_ordered(fn, context: Any, refs: list[EpisodeRef], run: RunOptions,
         pass
 
 
-def _map_ordered(fn, context: Any, refs: list[EpisodeRef], run: RunOptions,
-                 on_failure: Callable[[EpisodeRef, Failure], dict]) -> Iterator[dict]:
+def _map_ordered(
+    fn, context: Any, refs: list[EpisodeRef], run: RunOptions, on_failure: Callable[[EpisodeRef, Failure], dict]
+) -> Iterator[dict]:
     limits = Limits(memory_mb=run.max_memory_mb, timeout_s=run.timeout_s)
     pending: dict[int, dict] = {}
     following = 0
@@ -297,8 +329,11 @@ def outside_links(root: str | None, refs: list[EpisodeRef], run: RunOptions) -> 
         if recorded is None:
             recorded = _recorded_hashes(Path(root))
         if not _vouched(recorded, ref, Path(real), run):
-            refused[index] = Failure("symlink", f"{ref.path} is a symbolic link to a file outside {root}; "
-                                                "not followed (pass --follow-symlinks to follow it)")
+            refused[index] = Failure(
+                "symlink",
+                f"{ref.path} is a symbolic link to a file outside {root}; "
+                "not followed (pass --follow-symlinks to follow it)",
+            )
     return refused
 
 
@@ -315,8 +350,10 @@ def _recorded_hashes(root: Path) -> dict:
         manifest = read_manifest(root) if (root / MANIFEST).is_file() else {}
     except DemocliError:
         manifest = {}
-    return {"episodes": {e["id"]: e.get("hash") for e in manifest.get("episodes", [])},
-            "sidecars": dict(manifest.get("sidecars", {}))}
+    return {
+        "episodes": {e["id"]: e.get("hash") for e in manifest.get("episodes", [])},
+        "sidecars": dict(manifest.get("sidecars", {})),
+    }
 
 
 def _vouched(recorded: dict, ref: EpisodeRef, real: Path, run: RunOptions) -> bool:
@@ -375,9 +412,18 @@ def carried_sidecars(inp: Input) -> dict[str, bytes]:
     return out
 
 
-def open_stage(stage: str, input_path: Path, out: Path | None, *, contract: Path | None, new_contract: bool,
-               run: RunOptions, input_format: str = "auto", version_needed: bool = True,
-               contract_optional: bool = False) -> tuple[Input, ResolvedContract | None]:
+def open_stage(
+    stage: str,
+    input_path: Path,
+    out: Path | None,
+    *,
+    contract: Path | None,
+    new_contract: bool,
+    run: RunOptions,
+    input_format: str = "auto",
+    version_needed: bool = True,
+    contract_optional: bool = False,
+) -> tuple[Input, ResolvedContract | None]:
     """What every stage does first: refuse an -o inside the input or its lineage, open the input,
     require a version folder when it writes one, and resolve the contract (``contract_optional``:
     a raw folder without one gives None)."""
@@ -404,14 +450,21 @@ def _check_rule_overrides(resolved: ResolvedContract) -> None:
     c = resolved.contract
     for code in c.rules:
         if code not in REGISTRY:
-            raise ContractError(f"no rule {code}", path=resolved.source, line=c.line_of(f"rules.{code}"),
-                                field=f"rules.{code}", hint="democli rules lists the codes")
+            raise ContractError(
+                f"no rule {code}",
+                path=resolved.source,
+                line=c.line_of(f"rules.{code}"),
+                field=f"rules.{code}",
+                hint="democli rules lists the codes",
+            )
 
 
 def require_version(inp: Input, stage: str) -> None:
     if inp.manifest is None:
-        raise UsageError(f"{stage} -o needs a version folder as input; {inp.root} has no dataset.json",
-                         hint=f"make one first: democli validate {inp.root} -o VERSION")
+        raise UsageError(
+            f"{stage} -o needs a version folder as input; {inp.root} has no dataset.json",
+            hint=f"make one first: democli validate {inp.root} -o VERSION",
+        )
 
 
 def _parent_sources(out: Path, plan: VersionPlan) -> dict[str, Path]:
@@ -435,8 +488,10 @@ def write_version(out: Path, plan: VersionPlan, force: bool) -> list[Path]:
     files.update({rel: src for rel, src in _parent_sources(out, plan).items() if rel not in files})
     for _rel, src in sorted(files.items()):
         if os.path.abspath(src) in _REFUSED_LINKS:
-            raise InputError(f"{src} is a symbolic link to a file outside the input; it is not linked into {out}",
-                             hint="pass --follow-symlinks to follow it, or replace the link with the file")
+            raise InputError(
+                f"{src} is a symbolic link to a file outside the input; it is not linked into {out}",
+                hint="pass --follow-symlinks to follow it, or replace the link with the file",
+            )
     with VersionWriter(out, force=force) as writer:
         for rel, src in sorted(files.items()):
             writer.add_episode_file(src, rel)
@@ -448,8 +503,14 @@ def write_version(out: Path, plan: VersionPlan, force: bool) -> list[Path]:
                 writer.write_text(rel, data)
             else:
                 writer.write_json(rel, json.loads(json.dumps(data)))
-        writer.commit(build_manifest(
-            name=plan.name, contract=plan.contract.contract.info(), parent=plan.parent,
-            stage={"command": plan.stage, "options": plan.options, "democli": __version__},
-            sidecars={}, episodes=plan.episodes))
+        writer.commit(
+            build_manifest(
+                name=plan.name,
+                contract=plan.contract.contract.info(),
+                parent=plan.parent,
+                stage={"command": plan.stage, "options": plan.options, "democli": __version__},
+                sidecars={},
+                episodes=plan.episodes,
+            )
+        )
         return list(writer.cleaned)

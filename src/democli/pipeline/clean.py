@@ -14,10 +14,20 @@ from democli.errors import UsageError
 from democli.executors import Failure
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (Removal, RunOptions, VersionPlan, carried_sidecars, open_stage, parent_ref,
-                              removed_sidecar, run_map, selection, stage_report, write_version)
-from democli.stages.clean import (DATASET_DEFAULT, DATASET_POLICY, REPAIRS, RepairContext, drop_decision,
-                                  repair_episode)
+from democli.pipeline import (
+    Removal,
+    RunOptions,
+    VersionPlan,
+    carried_sidecars,
+    open_stage,
+    parent_ref,
+    removed_sidecar,
+    run_map,
+    selection,
+    stage_report,
+    write_version,
+)
+from democli.stages.clean import DATASET_DEFAULT, DATASET_POLICY, REPAIRS, RepairContext, drop_decision, repair_episode
 from democli.version import sha256_file
 
 DROP_ON = ("error", "warning")
@@ -28,7 +38,7 @@ class CleanResult:
     report: dict[str, Any]
     removed: list[dict[str, Any]]
     out: Path | None
-    checks: str                     # "reused": IN's reports/validate.json; "rerun": checked again
+    checks: str  # "reused": IN's reports/validate.json; "rerun": checked again
     cleaned: list[Path] = field(default_factory=list)
 
     @property
@@ -64,16 +74,28 @@ def _stored_report(inp: Input, contract_sha: str) -> dict | None:
         return None
     ids = {e["id"] for e in inp.manifest["episodes"]}
     named = {f["episode"] for f in report.get("findings", []) if f.get("episode") is not None}
-    if (report.get("contract", {}).get("sha256") != contract_sha or report.get("democli") != __version__
-            or report.get("episodes", {}).get("checked") != len(ids) or not named <= ids):
+    if (
+        report.get("contract", {}).get("sha256") != contract_sha
+        or report.get("democli") != __version__
+        or report.get("episodes", {}).get("checked") != len(ids)
+        or not named <= ids
+    ):
         return None
     return report
 
 
-def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
-          drop_on: str = "error", repairs: tuple[str, ...] = (), input_format: str = "auto",
-          new_contract: bool = False, max_bridge_s: float | None = None,
-          run: RunOptions | None = None) -> CleanResult:
+def clean(
+    input_path: Path,
+    *,
+    out: Path | None = None,
+    contract: Path | None = None,
+    drop_on: str = "error",
+    repairs: tuple[str, ...] = (),
+    input_format: str = "auto",
+    new_contract: bool = False,
+    max_bridge_s: float | None = None,
+    run: RunOptions | None = None,
+) -> CleanResult:
     """Drop episodes with findings at or above ``drop_on``; repair the rest as asked."""
     from democli.pipeline.validate import validate
 
@@ -86,15 +108,22 @@ def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     for r in repairs:
         if r not in REPAIRS:
             raise UsageError(f"--repair: unknown repair {r!r}; choose from {', '.join(REPAIRS)}")
-    inp, resolved = open_stage("clean", input_path, out, contract=contract, new_contract=new_contract,
-                               run=run, input_format=input_format)
+    inp, resolved = open_stage(
+        "clean", input_path, out, contract=contract, new_contract=new_contract, run=run, input_format=input_format
+    )
     report = _stored_report(inp, resolved.contract.sha256)
     checks = "reused"
     if report is None:
         checks = "rerun"
         # validate reports a raw folder's links that lead outside it (F108), as clean must.
-        report = validate(Path(input_path), contract=contract, input_format=input_format,
-                          follow_symlinks=run.follow_symlinks, new_contract=new_contract, run=run).report
+        report = validate(
+            Path(input_path),
+            contract=contract,
+            input_format=input_format,
+            follow_symlinks=run.follow_symlinks,
+            new_contract=new_contract,
+            run=run,
+        ).report
 
     frames = {e["id"]: e["frames"] for e in inp.manifest["episodes"]} if inp.manifest else {}
     by_episode: dict[str, list[dict]] = {}
@@ -120,8 +149,9 @@ def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     try:
         repaired: dict[str, dict] = {}
         if repairs and keep:
-            ctx = RepairContext(str(inp.root), resolved.contract, repairs, str(scratch) if scratch else None,
-                                max_bridge_s)
+            ctx = RepairContext(
+                str(inp.root), resolved.contract, repairs, str(scratch) if scratch else None, max_bridge_s
+            )
             results = run_map(repair_episode, ctx, keep, run, _failure)
             for r in sorted(results, key=lambda r: r["id"]):
                 if r["drop"] is not None:
@@ -134,10 +164,18 @@ def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = 
         result = CleanResult(clean_report, removed, None, checks)
         if out is not None:
             result.out = Path(out)
-            result.cleaned = _write(inp, Path(out), resolved, [r for r in keep if r.id not in gone],
-                                    repaired, scratch, clean_report, removed,
-                                    {"drop_on": drop_on, "repair": list(repairs), "max_bridge_s": max_bridge_s},
-                                    run.force)
+            result.cleaned = _write(
+                inp,
+                Path(out),
+                resolved,
+                [r for r in keep if r.id not in gone],
+                repaired,
+                scratch,
+                clean_report,
+                removed,
+                {"drop_on": drop_on, "repair": list(repairs), "max_bridge_s": max_bridge_s},
+                run.force,
+            )
         return result
     finally:
         if scratch is not None:
@@ -145,41 +183,80 @@ def clean(input_path: Path, *, out: Path | None = None, contract: Path | None = 
 
 
 def _failure(ref: EpisodeRef, failure: Failure) -> dict:
-    return {"id": ref.id, "repairs": {}, "file": None,
-            "drop": {"codes": ["F106"], "message": f"F106: repairing {ref.path} failed: {failure.message} "
-                                                   f"({failure.kind})"}}
+    return {
+        "id": ref.id,
+        "repairs": {},
+        "file": None,
+        "drop": {
+            "codes": ["F106"],
+            "message": f"F106: repairing {ref.path} failed: {failure.message} ({failure.kind})",
+        },
+    }
 
 
 def _removal(episode: str, codes: list[str], message: str) -> dict[str, Any]:
     return Removal(episode, "finding", message, tuple(codes)).to_dict()
 
 
-def _clean_report(report: dict, resolved, removed: list[dict], repaired: dict[str, dict], drop_on: str,
-                  repairs: tuple[str, ...], checks: str, run: RunOptions) -> dict[str, Any]:
+def _clean_report(
+    report: dict,
+    resolved,
+    removed: list[dict],
+    repaired: dict[str, dict],
+    drop_on: str,
+    repairs: tuple[str, ...],
+    checks: str,
+    run: RunOptions,
+) -> dict[str, Any]:
     return stage_report(
-        "clean", resolved.contract, report["episodes"]["checked"], report["findings"], run,
-        checks=checks, drop_on=drop_on, repair=list(repairs),
+        "clean",
+        resolved.contract,
+        report["episodes"]["checked"],
+        report["findings"],
+        run,
+        checks=checks,
+        drop_on=drop_on,
+        repair=list(repairs),
         removed=[{"episode": r["episode"], "codes": r["codes"]} for r in removed],
-        dataset_errors=[{"code": f["code"], "key": f["key"], "action": DATASET_POLICY.get(f["code"], DATASET_DEFAULT)}
-                        for f in report["findings"] if f.get("episode") is None and f["severity"] == "error"],
+        dataset_errors=[
+            {"code": f["code"], "key": f["key"], "action": DATASET_POLICY.get(f["code"], DATASET_DEFAULT)}
+            for f in report["findings"]
+            if f.get("episode") is None and f["severity"] == "error"
+        ],
         repaired={eid: r["repairs"] for eid, r in sorted(repaired.items()) if r["repairs"]},
-        clock=_clock_summary(repaired, removed))
+        clock=_clock_summary(repaired, removed),
+    )
 
 
 def _clock_summary(repaired: dict[str, dict], removed: list[dict]) -> dict[str, Any]:
     """Every episode the clock repairs changed, with its worst discrepancy, and those they refused."""
-    resampled = {eid: r["repairs"]["resample"]["control"] for eid, r in sorted(repaired.items())
-                 if "control" in (r["repairs"].get("resample") or {})}
+    resampled = {
+        eid: r["repairs"]["resample"]["control"]
+        for eid, r in sorted(repaired.items())
+        if "control" in (r["repairs"].get("resample") or {})
+    }
     retimed = {eid: r["repairs"]["retime"] for eid, r in sorted(repaired.items()) if "retime" in r["repairs"]}
     worst = max((a["worst_discrepancy_ms"] for a in resampled.values()), default=None)
-    return {"resampled": {eid: a["worst_discrepancy_ms"] for eid, a in resampled.items()},
-            "retimed": {eid: a["max_shift_s"] for eid, a in retimed.items()},
-            "worst_discrepancy_ms": worst,
-            "refused": [r["episode"] for r in removed if "may bridge" in r["message"]]}
+    return {
+        "resampled": {eid: a["worst_discrepancy_ms"] for eid, a in resampled.items()},
+        "retimed": {eid: a["max_shift_s"] for eid, a in retimed.items()},
+        "worst_discrepancy_ms": worst,
+        "refused": [r["episode"] for r in removed if "may bridge" in r["message"]],
+    }
 
 
-def _write(inp: Input, out: Path, resolved, kept: list[EpisodeRef], repaired: dict[str, dict],
-           scratch: Path | None, report: dict, removed: list[dict], options: dict, force: bool) -> list[Path]:
+def _write(
+    inp: Input,
+    out: Path,
+    resolved,
+    kept: list[EpisodeRef],
+    repaired: dict[str, dict],
+    scratch: Path | None,
+    report: dict,
+    removed: list[dict],
+    options: dict,
+    force: bool,
+) -> list[Path]:
     entries = {e["id"]: e for e in inp.manifest["episodes"]}
     episodes, files = [], {}
     for ref in kept:
@@ -188,8 +265,15 @@ def _write(inp: Input, out: Path, resolved, kept: list[EpisodeRef], repaired: di
         if new is not None:
             rel = f"episodes/{ref.id}.h5"
             files[rel] = scratch / new["name"]
-            episodes.append({"id": ref.id, "source": {"path": rel, "locator": None}, "hash": new["hash"],
-                             "frames": new["frames"], "bytes": new["bytes"]})
+            episodes.append(
+                {
+                    "id": ref.id,
+                    "source": {"path": rel, "locator": None},
+                    "hash": new["hash"],
+                    "frames": new["frames"],
+                    "bytes": new["bytes"],
+                }
+            )
         else:
             rel = entry["source"]["path"]
             files[rel] = inp.root / rel
@@ -197,6 +281,7 @@ def _write(inp: Input, out: Path, resolved, kept: list[EpisodeRef], repaired: di
     sidecars: dict[str, Any] = dict(carried_sidecars(inp))
     sidecars["reports/clean.json"] = report
     sidecars["removed.json"] = removed_sidecar("clean", removed)
-    plan = VersionPlan("clean", options, inp.manifest["name"], resolved, episodes, files, sidecars,
-                       parent_ref(inp, out))
+    plan = VersionPlan(
+        "clean", options, inp.manifest["name"], resolved, episodes, files, sidecars, parent_ref(inp, out)
+    )
     return write_version(out, plan, force)

@@ -13,9 +13,19 @@ from democli.checks import emit
 from democli.errors import UsageError
 from democli.formats import Input, open_input
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (Removal, RunOptions, VersionPlan, carried_sidecars, failed, open_stage, parent_ref,
-                              removed_sidecar, stage_report,
-                              run_map, write_version)
+from democli.pipeline import (
+    Removal,
+    RunOptions,
+    VersionPlan,
+    carried_sidecars,
+    failed,
+    open_stage,
+    parent_ref,
+    removed_sidecar,
+    stage_report,
+    run_map,
+    write_version,
+)
 from democli.pipeline.links import outside_link_findings
 from democli.stages import dedup as stage
 
@@ -46,18 +56,35 @@ def _splits(inp: Input) -> dict[str, str]:
     return out
 
 
-def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = None,
-          exact_resolution: float = 0.01, near_threshold: float = stage.NEAR_THRESHOLD,
-          keep: str = "first", contract: Path | None = None, input_format: str = "auto",
-          new_contract: bool = False, run: RunOptions | None = None) -> DedupResult:
+def dedup(
+    input_path: Path,
+    *,
+    out: Path | None = None,
+    against: Path | None = None,
+    exact_resolution: float = 0.01,
+    near_threshold: float = stage.NEAR_THRESHOLD,
+    keep: str = "first",
+    contract: Path | None = None,
+    input_format: str = "auto",
+    new_contract: bool = False,
+    run: RunOptions | None = None,
+) -> DedupResult:
     """Find exact and near duplicates in IN (and against ``against``); with ``out``, drop them."""
     run = run or RunOptions()
     if keep not in KEEP:
         raise UsageError(f"--keep must be one of {', '.join(KEEP)}; got {keep!r}")
     if not exact_resolution > 0 or not near_threshold >= 0:
         raise UsageError("--exact-resolution must be above 0 and --near-threshold 0 or more")
-    inp, resolved = open_stage("dedup", input_path, out, contract=contract, new_contract=new_contract, run=run,
-                               input_format=input_format, contract_optional=True)
+    inp, resolved = open_stage(
+        "dedup",
+        input_path,
+        out,
+        contract=contract,
+        new_contract=new_contract,
+        run=run,
+        input_format=input_format,
+        contract_optional=True,
+    )
     other = open_input(Path(against), "auto", follow_symlinks=run.follow_symlinks) if against is not None else None
 
     ctx = stage.FingerprintContext(str(inp.root), exact_resolution)
@@ -130,27 +157,47 @@ def dedup(input_path: Path, *, out: Path | None = None, against: Path | None = N
     removed = []
     for i, (j, d) in sorted(removed_idx.items(), key=lambda kv: ids[kv[0]]):
         kind = kinds[(min(i, j), max(i, j))] if (min(i, j), max(i, j)) in kinds else "near"
-        removed.append(Removal(
-            ids[i], "duplicate", f"{'exact' if kind == 'exact' else 'near'} duplicate of {ids[j]}"
-                                 + (" (--against dataset)" if protected[j] else ""),
-            ("Q304" if protected[j] else ("Q301" if kind == "exact" else "Q302"),), kept=ids[j],
-            distance=round(d, 6), score=round(scores[i], 6) if scores is not None else None).to_dict())
-    report = stage_report("dedup", resolved.contract if resolved else None, len(inp.refs) + len(inp.outside_links),
-                          [f for _, f in findings], run, skipped=skipped, near_threshold=near_threshold,
-                          exact_resolution=exact_resolution, keep=keep)
+        removed.append(
+            Removal(
+                ids[i],
+                "duplicate",
+                f"{'exact' if kind == 'exact' else 'near'} duplicate of {ids[j]}"
+                + (" (--against dataset)" if protected[j] else ""),
+                ("Q304" if protected[j] else ("Q301" if kind == "exact" else "Q302"),),
+                kept=ids[j],
+                distance=round(d, 6),
+                score=round(scores[i], 6) if scores is not None else None,
+            ).to_dict()
+        )
+    report = stage_report(
+        "dedup",
+        resolved.contract if resolved else None,
+        len(inp.refs) + len(inp.outside_links),
+        [f for _, f in findings],
+        run,
+        skipped=skipped,
+        near_threshold=near_threshold,
+        exact_resolution=exact_resolution,
+        keep=keep,
+    )
     on = {(f["episode"], f["code"]) for f in report["findings"]}
     report["dedup"] = {"pairs": [p for p in pairs if (p["episode"], p["code"]) in on]}
     result = DedupResult(report, removed, None, candidates)
     if out is not None:
         result.out = Path(out)
-        options = {"exact_resolution": exact_resolution, "near_threshold": near_threshold, "keep": keep,
-                   "against": _name(other, against) if other is not None else None}
+        options = {
+            "exact_resolution": exact_resolution,
+            "near_threshold": near_threshold,
+            "keep": keep,
+            "against": _name(other, against) if other is not None else None,
+        }
         result.cleaned = _write(inp, Path(out), resolved, report, removed, options, run.force)
     return result
 
 
-def _unread(items: list[tuple[str, dict]], inp: Input, input_path: Path, other: Input | None,
-            against: Path | None) -> list[dict]:
+def _unread(
+    items: list[tuple[str, dict]], inp: Input, input_path: Path, other: Input | None, against: Path | None
+) -> list[dict]:
     """F106 for each episode whose fingerprint could not be read and F108 for each link left
     out: none of them was compared, so a duplicate among them would go unseen. An --against
     episode's finding has no episode (its id is not one of IN's) and names the folder instead."""
@@ -160,11 +207,17 @@ def _unread(items: list[tuple[str, dict]], inp: Input, input_path: Path, other: 
             continue
         error = f"{p['error']} ({p['kind']})"
         if origin == "":
-            out.append(emit("F106", f"reading the episode failed: {error}; not compared for duplicates",
-                            episode=p["id"]))
+            out.append(
+                emit("F106", f"reading the episode failed: {error}; not compared for duplicates", episode=p["id"])
+            )
         else:
-            out.append(emit("F106", f"--against {_name(other, against)}: reading episode {p['id']} failed: "
-                                    f"{error}; not compared for duplicates"))
+            out.append(
+                emit(
+                    "F106",
+                    f"--against {_name(other, against)}: reading episode {p['id']} failed: "
+                    f"{error}; not compared for duplicates",
+                )
+            )
     out += outside_link_findings(inp, input_path)
     if other is not None:
         out += outside_link_findings(other, f"the --against folder {_name(other, against)}", episodes=False)
@@ -193,8 +246,12 @@ def measure_quality(ctx: QualityContext, ref: EpisodeRef) -> dict[str, Any]:
         metadata, _ = view.metadata
         metadata = metadata if isinstance(metadata, dict) else {}
         success, _source = resolve_success(metadata)
-        return {"id": ref.id, "variant": metadata.get("task_variant"), "success": success,
-                "metrics": episode_metrics(view)}
+        return {
+            "id": ref.id,
+            "variant": metadata.get("task_variant"),
+            "success": success,
+            "metrics": episode_metrics(view),
+        }
 
 
 def _scores(inp: Input, resolved, prints: list[dict], protected: list[bool], run: RunOptions) -> list[float]:
@@ -204,18 +261,24 @@ def _scores(inp: Input, resolved, prints: list[dict], protected: list[bool], run
     from democli.stages.metrics import score_episodes
 
     if resolved is None:
-        raise UsageError("--keep best needs a contract to compute quality metrics",
-                         hint="pass --contract PATH, or use --keep first")
+        raise UsageError(
+            "--keep best needs a contract to compute quality metrics", hint="pass --contract PATH, or use --keep first"
+        )
     ctx = QualityContext(str(inp.root), resolved.contract)
-    records = run_map(measure_quality, ctx, list(inp.refs), run,
-                      lambda ref, f: {"id": ref.id, "variant": None, "success": None, "metrics": {}})
+    records = run_map(
+        measure_quality,
+        ctx,
+        list(inp.refs),
+        run,
+        lambda ref, f: {"id": ref.id, "variant": None, "success": None, "metrics": {}},
+    )
     scored = score_episodes(records)
-    return [0.0 if prot else float(scored.get(p["id"], {}).get("score", 0.0))
-            for p, prot in zip(prints, protected)]
+    return [0.0 if prot else float(scored.get(p["id"], {}).get("score", 0.0)) for p, prot in zip(prints, protected)]
 
 
-def _write(inp: Input, out: Path, resolved, report: dict, removed: list[dict], options: dict,
-           force: bool) -> list[Path]:
+def _write(
+    inp: Input, out: Path, resolved, report: dict, removed: list[dict], options: dict, force: bool
+) -> list[Path]:
     gone = {r["episode"] for r in removed}
     episodes, files = [], {}
     for entry in inp.manifest["episodes"]:
@@ -226,6 +289,7 @@ def _write(inp: Input, out: Path, resolved, report: dict, removed: list[dict], o
     sidecars: dict[str, Any] = dict(carried_sidecars(inp))
     sidecars["reports/dedup.json"] = report
     sidecars["removed.json"] = removed_sidecar("dedup", removed)
-    plan = VersionPlan("dedup", options, inp.manifest["name"], resolved, episodes, files, sidecars,
-                       parent_ref(inp, out))
+    plan = VersionPlan(
+        "dedup", options, inp.manifest["name"], resolved, episodes, files, sidecars, parent_ref(inp, out)
+    )
     return write_version(out, plan, force)

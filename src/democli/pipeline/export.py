@@ -43,10 +43,18 @@ from democli.pipeline import failed, open_stage, stage_report
 from democli.version import AtomicFolder
 
 SPLIT_ORDER = ("train", "val", "test")
-IMAGE_STAT_FRAMES = 8       # per-episode image statistics, as normalize samples them
+IMAGE_STAT_FRAMES = 8  # per-episode image statistics, as normalize samples them
 EXPORT_MANIFEST = "export.json"
-CARD_METADATA = ("task_id", "task_variant", "operator_id", "session_id", "success", "object_id",
-                 "environment_config", "failure_mode")
+CARD_METADATA = (
+    "task_id",
+    "task_variant",
+    "operator_id",
+    "session_id",
+    "success",
+    "object_id",
+    "environment_config",
+    "failure_mode",
+)
 
 
 @dataclass
@@ -67,10 +75,10 @@ class FactsContext:
     root: str
     contract: Any
     layout: Layout
-    stats_for: frozenset          # ids whose per-episode statistics the format stores
-    partial_keys: tuple           # (path, Feature) of keys stats.json lacks, measured on train episodes
+    stats_for: frozenset  # ids whose per-episode statistics the format stores
+    partial_keys: tuple  # (path, Feature) of keys stats.json lacks, measured on train episodes
     train: frozenset
-    stride: int = 1               # --fps: every stride-th frame is exported
+    stride: int = 1  # --fps: every stride-th frame is exported
 
 
 @dataclass
@@ -106,10 +114,17 @@ def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
             for path, feature in ctx.partial_keys:
                 partials[path] = nstage.vector_partial(feature, np.asarray(episode.read(path)))
         meta = {k: fr.metadata.get(k) for k in CARD_METADATA if k in fr.metadata}
-        return {"id": ref.id, "frames": fr.frames, "clock": problem, "task": fr.task,
-                "start": fr.start_time, "metadata": meta, "stats": stats, "partials": partials,
-                "float64": [p.path for p in (*lay.state, *lay.action)
-                            if str(episode.arrays[p.path].dtype) == "float64"]}
+        return {
+            "id": ref.id,
+            "frames": fr.frames,
+            "clock": problem,
+            "task": fr.task,
+            "start": fr.start_time,
+            "metadata": meta,
+            "stats": stats,
+            "partials": partials,
+            "float64": [p.path for p in (*lay.state, *lay.action) if str(episode.arrays[p.path].dtype) == "float64"],
+        }
 
 
 def _read_json(path: Path, what: str) -> dict | None:
@@ -138,11 +153,26 @@ def is_export(path: Path) -> bool:
 MAX_REFUSED = 0.10  # share of the episodes export may leave out as off the clock before it fails the run
 
 
-def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single", video: bool = False,
-           codec: str = "libsvtav1", chunk: int = 16, history: int = 2, verify: bool = False,
-           contract: Path | None = None, new_contract: bool = False, input_format: str = "auto",
-           strict: bool = False, max_refused: float = MAX_REFUSED, card_only: bool = False,
-           fps: float | None = None, run: RunOptions | None = None) -> ExportResult:
+def export(
+    input_path: Path,
+    *,
+    to: str,
+    out: Path,
+    split_layout: str = "single",
+    video: bool = False,
+    codec: str = "libsvtav1",
+    chunk: int = 16,
+    history: int = 2,
+    verify: bool = False,
+    contract: Path | None = None,
+    new_contract: bool = False,
+    input_format: str = "auto",
+    strict: bool = False,
+    max_refused: float = MAX_REFUSED,
+    card_only: bool = False,
+    fps: float | None = None,
+    run: RunOptions | None = None,
+) -> ExportResult:
     """Write input_path as format ``to`` into ``out`` (DESIGN §6 export); see docs/export.md.
 
     An episode off the export clock is refused: left out, with its T finding in the export's
@@ -170,32 +200,46 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
     if codec not in CODECS:
         raise UsageError(f"--codec must be one of {', '.join(CODECS)}; got {codec!r}")
     if video and not exporter.video:
-        raise UsageError(f"--video is not supported by --to {to}: it stores frames as images",
-                         hint="drop --video")
+        raise UsageError(f"--video is not supported by --to {to}: it stores frames as images", hint="drop --video")
     if chunk < 1 or history < 1:
         raise UsageError("--chunk and --history must be at least 1")
     if verify and exporter.missing():
-        raise UsageError(f"--verify loads the export with {exporter.consumer}, and {exporter.missing()} is not "
-                         "installed here", hint=f"install it with {exporter.install}, or drop --verify")
-    inp, resolved = open_stage("export", input_path, out, contract=contract, new_contract=new_contract, run=run,
-                               input_format=input_format, version_needed=False)
+        raise UsageError(
+            f"--verify loads the export with {exporter.consumer}, and {exporter.missing()} is not installed here",
+            hint=f"install it with {exporter.install}, or drop --verify",
+        )
+    inp, resolved = open_stage(
+        "export",
+        input_path,
+        out,
+        contract=contract,
+        new_contract=new_contract,
+        run=run,
+        input_format=input_format,
+        version_needed=False,
+    )
     c = resolved.contract
     layout = layout_of(c)
     try:
         stride = downsample_factor(float(c.control_hz), fps)
     except ValueError as exc:
-        raise UsageError(str(exc), hint="export --fps takes every k-th frame; resample to another rate is not "
-                                        "done here") from None
+        raise UsageError(
+            str(exc), hint="export --fps takes every k-th frame; resample to another rate is not done here"
+        ) from None
     if stride > 1:
         if verify:
-            raise UsageError("--verify compares every frame with the source, which --fps leaves out",
-                             hint="drop --verify, or export at the control rate")
+            raise UsageError(
+                "--verify compares every frame with the source, which --fps leaves out",
+                hint="drop --verify, or export at the control rate",
+            )
         from dataclasses import replace
 
         layout = replace(layout, hz=float(c.control_hz) / stride)
     if not layout.state and not layout.action:
-        raise UsageError(f"the contract {c.name} exports no state and no action keys",
-                         hint="name them in the contract's export: block (state: [...], action: [...])")
+        raise UsageError(
+            f"the contract {c.name} exports no state and no action keys",
+            hint="name them in the contract's export: block (state: [...], action: [...])",
+        )
     splits_doc = _read_json(inp.root / "splits.json", "split") if inp.manifest is not None else None
     stats_doc = _read_json(inp.root / "stats.json", "normalize") if inp.manifest is not None else None
     assigned = (splits_doc or {}).get("episodes") or {}
@@ -221,38 +265,56 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
         for part in (*layout.state, *layout.action):
             if part.path not in have and part.path in ep0.arrays:
                 spec = c.keys[part.path]
-                missing.append((part.path, nstage.plan_feature(
-                    part.path, "vector", "none", spec.range, np.asarray(ep0.read(part.path)),
-                    part.stop - part.start)))
+                missing.append(
+                    (
+                        part.path,
+                        nstage.plan_feature(
+                            part.path,
+                            "vector",
+                            "none",
+                            spec.range,
+                            np.asarray(ep0.read(part.path)),
+                            part.stop - part.start,
+                        ),
+                    )
+                )
     ctx = FactsContext(str(inp.root), c, layout, frozenset(r.id for r in refs), tuple(missing), train, stride)
     facts = run_map(episode_facts, ctx, refs, run, failed)
     by_id = {f["id"]: f for f in facts}
     broken = [f for f in facts if f.get("error")]
     if broken:
         f = broken[0]
-        raise InputError(f"episode {f['id']} cannot be read: {f['error']}",
-                         hint="validate and clean the version first; export needs every episode readable")
+        raise InputError(
+            f"episode {f['id']} cannot be read: {f['error']}",
+            hint="validate and clean the version first; export needs every episode readable",
+        )
     off = [(r.id, by_id[r.id]["clock"]) for r in refs if by_id[r.id]["clock"]]
     if not 0 <= max_refused <= 1:
         raise UsageError(f"--max-refused must be a share from 0 to 1, got {max_refused:g}")
     if off and (strict or len(off) > max_refused * len(refs)):
         lines = "; ".join(f"{i}: {p['code']} {p['message']}" for i, p in off[:5])
         more = f" (and {len(off) - 5} more)" if len(off) > 5 else ""
-        share = "" if strict else (f" ({len(off)} of {len(refs)}, over the --max-refused share "
-                                   f"{max_refused:g})")
+        share = "" if strict else (f" ({len(off)} of {len(refs)}, over the --max-refused share {max_refused:g})")
         fixes = sorted({p["repair"] for _i, p in off if p.get("repair")})
-        raise InputError(f"{len(off)} episode(s) are off the {layout.hz:g} Hz export clock{share}: {lines}{more}",
-                         hint=(f"repair them with democli clean --repair {','.join(fixes)}" if fixes else
-                               "drop them with democli clean") + " before exporting")
-    refused = [emit(p["code"], f"refused from the export: {p['message']}", episode=i, key="timestamps")
-               for i, p in off]
+        raise InputError(
+            f"{len(off)} episode(s) are off the {layout.hz:g} Hz export clock{share}: {lines}{more}",
+            hint=(
+                f"repair them with democli clean --repair {','.join(fixes)}"
+                if fixes
+                else "drop them with democli clean"
+            )
+            + " before exporting",
+        )
+    refused = [emit(p["code"], f"refused from the export: {p['message']}", episode=i, key="timestamps") for i, p in off]
     refs = [r for r in refs if not by_id[r.id]["clock"]]
     # A raw folder's links out of it were left out by open_input; the report says so (no paths: it is in OUT).
     checked = len(refs) + len(refused) + len(inp.outside_links)
     refused = sorted(refused + outside_link_findings(inp, None), key=lambda f: f["episode"])
     if not any(r.id in train for r in refs):
-        raise UsageError(f"{input_path}: every train episode is off the {layout.hz:g} Hz export clock",
-                         hint="repair them with democli clean --repair resample (or retime, as their T finding says)")
+        raise UsageError(
+            f"{input_path}: every train episode is off the {layout.hz:g} Hz export clock",
+            hint="repair them with democli clean --repair resample (or retime, as their T finding says)",
+        )
     # Train statistics of each exported feature: stats.json's where it has the key, else measured here.
     per_key: dict[str, dict] = {p: dict(have[p]) for p in have}
     computed = []
@@ -272,41 +334,89 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
     for path, cam in layout.images:
         if path in per_key:
             stats[f"observation.images.{cam}"] = {k: v for k, v in per_key[path].items() if k != "policy"}
-    infos = [EpisodeInfo(r.id, split_of[r.id], by_id[r.id]["frames"], by_id[r.id]["task"], by_id[r.id]["start"],
-                         by_id[r.id]["metadata"], by_id[r.id]["stats"]) for r in refs]
+    infos = [
+        EpisodeInfo(
+            r.id,
+            split_of[r.id],
+            by_id[r.id]["frames"],
+            by_id[r.id]["task"],
+            by_id[r.id]["start"],
+            by_id[r.id]["metadata"],
+            by_id[r.id]["stats"],
+        )
+        for r in refs
+    ]
     job = (DownsampledJob if stride > 1 else Job)(
-        inp.root, c, layout, inp.manifest["name"] if inp.manifest else Path(input_path).name, infos,
-        {r.id: r for r in refs}, stats, video=video, codec=codec, chunk=chunk, history=history,
-        **({"stride": stride} if stride > 1 else {}))
+        inp.root,
+        c,
+        layout,
+        inp.manifest["name"] if inp.manifest else Path(input_path).name,
+        infos,
+        {r.id: r for r in refs},
+        stats,
+        video=video,
+        codec=codec,
+        chunk=chunk,
+        history=history,
+        **({"stride": stride} if stride > 1 else {}),
+    )
     facts_of_source = source_facts(inp.root, refs)
     job.extra.update(source=facts_of_source, robot_type=robot_type(c, facts_of_source))
-    dropped = not_carried([*left_out, *(exporter.drops(job) if exporter.drops else ()),
-                           *common_drops(job, facts_of_source)])
+    dropped = not_carried(
+        [*left_out, *(exporter.drops(job) if exporter.drops else ()), *common_drops(job, facts_of_source)]
+    )
     float64 = sorted({p for f in facts for p in f.get("float64", [])})
     source_hash = None
     if inp.manifest is not None:
         from democli.version import MANIFEST, sha256_file
 
         source_hash = sha256_file(inp.root / MANIFEST)
-    provenance = {"democli": __version__, "format": to, "source": {"name": job.name, "manifest_sha256": source_hash,
-                                                                    "contract": c.info()},
-                  "options": {"split_layout": split_layout, "video": video, "codec": codec if video else None,
-                              "chunk": chunk, "history": history, "fps": fps},
-                  "rate": {"control_hz": float(c.control_hz), "fps": layout.hz, "every": stride,
-                           "frames": "0, k, 2k, ... of each episode (k = every)"},
-                  "stats": {"from_stats_json": sorted(p for p in have), "computed_by_export": sorted(computed)},
-                  "float64_narrowed": float64, "not_carried": dropped,
-                  "stats_cover": {"split": "train", "episodes": sum(1 for i in infos if i.split == "train")}}
+    provenance = {
+        "democli": __version__,
+        "format": to,
+        "source": {"name": job.name, "manifest_sha256": source_hash, "contract": c.info()},
+        "options": {
+            "split_layout": split_layout,
+            "video": video,
+            "codec": codec if video else None,
+            "chunk": chunk,
+            "history": history,
+            "fps": fps,
+        },
+        "rate": {
+            "control_hz": float(c.control_hz),
+            "fps": layout.hz,
+            "every": stride,
+            "frames": "0, k, 2k, ... of each episode (k = every)",
+        },
+        "stats": {"from_stats_json": sorted(p for p in have), "computed_by_export": sorted(computed)},
+        "float64_narrowed": float64,
+        "not_carried": dropped,
+        "stats_cover": {"split": "train", "episodes": sum(1 for i in infos if i.split == "train")},
+    }
     total_frames = sum(i.frames for i in infos)
-    report = stage_report("export", c, checked, refused, run,
-                          export={"format": to, "episodes": len(refs), "frames": total_frames,
-                                  "splits": {s: sum(1 for i in infos if i.split == s) for s in SPLIT_ORDER}})
+    report = stage_report(
+        "export",
+        c,
+        checked,
+        refused,
+        run,
+        export={
+            "format": to,
+            "episodes": len(refs),
+            "frames": total_frames,
+            "splits": {s: sum(1 for i in infos if i.split == s) for s in SPLIT_ORDER},
+        },
+    )
     report["not_carried"] = dropped
     report["verified"] = None
     if exporter.split_folders:
         split_layout = "single"
-    groups = [(None, infos)] if split_layout == "single" else \
-        [(s, [i for i in infos if i.split == s]) for s in SPLIT_ORDER if any(i.split == s for i in infos)]
+    groups = (
+        [(None, infos)]
+        if split_layout == "single"
+        else [(s, [i for i in infos if i.split == s]) for s in SPLIT_ORDER if any(i.split == s for i in infos)]
+    )
     if prior is not None:
         return _rewrite_card(Path(out), prior, job, exporter, groups, infos, split_layout, source_hash)
     episode_map: dict[str, Any] = {}
@@ -328,21 +438,33 @@ def export(input_path: Path, *, to: str, out: Path, split_layout: str = "single"
             provenance["verified"] = report["verified"] = verified
         for split, eps, _root in written:
             text = card_mod.render(job, exporter, eps, provenance, split, report)
-            for rel, data in (("README.md", text), (EXPORT_MANIFEST, provenance),
-                              ("splits.json", splits_doc or {"episodes": split_of, "note": "no splits.json: all train"}),
-                              ("stats.json", stats_doc or {"features": {}, "note": "no stats.json in the source"}),
-                              ("export_stats.json", stats), *package.files(job, to).items()):
+            for rel, data in (
+                ("README.md", text),
+                (EXPORT_MANIFEST, provenance),
+                ("splits.json", splits_doc or {"episodes": split_of, "note": "no splits.json: all train"}),
+                ("stats.json", stats_doc or {"features": {}, "note": "no stats.json in the source"}),
+                ("export_stats.json", stats),
+                *package.files(job, to).items(),
+            ):
                 output.write_document(rel if split is None else f"{split}/{rel}", data)
         if split_layout == "separate":
             text = card_mod.render(job, exporter, infos, provenance, None, report)
             output.write_document("README.md", text)
             output.write_document(EXPORT_MANIFEST, provenance)
-            output.write_document("episode_map.json",
-                                  {"format": to, "episodes": dict(sorted(episode_map.items()))})
+            output.write_document("episode_map.json", {"format": to, "episodes": dict(sorted(episode_map.items()))})
         output.write_document("reports/export.json", report)
         output.commit()
-    return ExportResult(report, Path(out), to, len(refs), total_frames, card=text, episode_map=episode_map,
-                        verify=verified, not_carried=dropped)
+    return ExportResult(
+        report,
+        Path(out),
+        to,
+        len(refs),
+        total_frames,
+        card=text,
+        episode_map=episode_map,
+        verify=verified,
+        not_carried=dropped,
+    )
 
 
 def source_keys_left_out(episode, layout: Layout, contract) -> list[dict[str, str]]:
@@ -354,8 +476,11 @@ def source_keys_left_out(episode, layout: Layout, contract) -> list[dict[str, st
             continue
         camera = len(info.frame_shape) >= 2 and info.dtype in ("uint8", "uint16")
         what = "a camera" if camera else "a key"
-        why = "the contract does not declare it" if path not in contract.keys else \
-            "the contract's export: block does not name it"
+        why = (
+            "the contract does not declare it"
+            if path not in contract.keys
+            else "the contract's export: block does not name it"
+        )
         out.append({"field": path, "reason": f"{what} of the source that {why}"})
     return out
 
@@ -371,13 +496,22 @@ def robot_type(contract, facts) -> str | None:
 def common_drops(job: Job, facts) -> list[dict[str, str]]:
     out = []
     if job.extra.get("robot_type") is None:
-        out.append({"field": "robot_type", "reason": "neither the contract's robot.platform nor the source "
-                                                     "declares it: written as unknown"})
+        out.append(
+            {
+                "field": "robot_type",
+                "reason": "neither the contract's robot.platform nor the source declares it: written as unknown",
+            }
+        )
     known = [e for e in job.episodes if success_of(job.root, e.id, e.metadata) is not None]
     if len(known) < len(job.episodes) and job.episodes:
-        out.append({"field": "success", "reason": f"unknown for {len(job.episodes) - len(known)} of "
-                                                  f"{len(job.episodes)} episodes (no label in the source); "
-                                                  "see docs/export.md for how each format says unknown"})
+        out.append(
+            {
+                "field": "success",
+                "reason": f"unknown for {len(job.episodes) - len(known)} of "
+                f"{len(job.episodes)} episodes (no label in the source); "
+                "see docs/export.md for how each format says unknown",
+            }
+        )
     from democli.formats.lerobot import canonical_name
 
     carried = set()
@@ -385,8 +519,13 @@ def common_drops(job: Job, facts) -> list[dict[str, str]]:
         carried |= {path, job.contract.keys[path].source}
     for cam in facts.cameras:
         if canonical_name(cam) not in carried and cam not in carried:
-            out.append({"field": cam, "reason": "a camera the source declares that this export does not carry "
-                                                "(its frames are absent, or the contract leaves it out)"})
+            out.append(
+                {
+                    "field": cam,
+                    "reason": "a camera the source declares that this export does not carry "
+                    "(its frames are absent, or the contract leaves it out)",
+                }
+            )
     return out
 
 
@@ -394,15 +533,18 @@ def _prior_export(out: Path, to: str) -> dict:
     """OUT's export.json, for --card-only: OUT must be a democli export in format ``to``."""
     doc = _read_json(out / EXPORT_MANIFEST, "export")
     if doc is None:
-        raise InputError(f"{out} is not a democli export (no {EXPORT_MANIFEST})",
-                         hint="--card-only rewrites the card of an existing export; export without it first")
+        raise InputError(
+            f"{out} is not a democli export (no {EXPORT_MANIFEST})",
+            hint="--card-only rewrites the card of an existing export; export without it first",
+        )
     if doc.get("format") != to:
         raise UsageError(f"{out} is an export to {doc.get('format')}, not {to}", hint=f"pass --to {doc.get('format')}")
     return doc
 
 
-def _rewrite_card(out: Path, prior: dict, job: Job, exporter, groups, infos, split_layout: str,
-                  source_hash: str | None) -> ExportResult:
+def _rewrite_card(
+    out: Path, prior: dict, job: Job, exporter, groups, infos, split_layout: str, source_hash: str | None
+) -> ExportResult:
     """--card-only: README.md, load_dataset.py and the notebook of each dataset root, each replaced
     atomically under OUT's lock; nothing else in OUT changes."""
     from democli.exporters import card as card_mod
@@ -410,14 +552,18 @@ def _rewrite_card(out: Path, prior: dict, job: Job, exporter, groups, infos, spl
     from democli.version import OutputLock, tmp_write
 
     if (prior.get("source") or {}).get("manifest_sha256") != source_hash:
-        raise InputError(f"{out} was exported from another version than {job.root} (its dataset.json differs)",
-                         hint="pass the version it was exported from, or export again without --card-only")
+        raise InputError(
+            f"{out} was exported from another version than {job.root} (its dataset.json differs)",
+            hint="pass the version it was exported from, or export again without --card-only",
+        )
     roots = [(out if split is None else out / split, split, eps) for split, eps in groups]
     for root, _split, eps in roots:
         have = set(((_read_json(root / "episode_map.json", "export") or {}).get("episodes") or {}))
         if have != {e.id for e in eps}:
-            raise InputError(f"{root / 'episode_map.json'} lists other episodes than {job.root} exports now",
-                             hint="export again without --card-only")
+            raise InputError(
+                f"{root / 'episode_map.json'} lists other episodes than {job.root} exports now",
+                hint="export again without --card-only",
+            )
     report = _read_json(out / "reports" / EXPORT_MANIFEST, "export") or {}
     lock = OutputLock(Path(os.path.abspath(out)), shown=out)
     lock.acquire()
@@ -445,10 +591,20 @@ def run_verify(to: str, out: Path, source: Path) -> dict[str, Any]:
     except ConsumerMissing as exc:  # importable at the start, gone since: still no verification
         raise UsageError(str(exc), hint=f"install it with {exporter.install}, or drop --verify") from None
     except Mismatch as exc:
-        return {**base, "status": "mismatch", "message": str(exc),
-                "key": exc.key, "episode": exc.episode, "frame": exc.frame}
+        return {
+            **base,
+            "status": "mismatch",
+            "message": str(exc),
+            "key": exc.key,
+            "episode": exc.episode,
+            "frame": exc.frame,
+        }
     if not exporter.consumer_verified:
-        return {**base, "status": "layout-checked", **checked,
-                "message": f"{exporter.consumer} is not on a package registry: its loader's expectations were "
-                           "checked value by value, not the loader itself"}
+        return {
+            **base,
+            "status": "layout-checked",
+            **checked,
+            "message": f"{exporter.consumer} is not on a package registry: its loader's expectations were "
+            "checked value by value, not the loader itself",
+        }
     return {**base, "status": "ok", **checked}

@@ -10,8 +10,20 @@ from democli import __version__
 from democli.errors import UsageError
 from democli.formats.episode import EpisodeRef
 from democli.checks import emit
-from democli.pipeline import (StageContext, episode_view, RunOptions, VersionPlan, carried_sidecars, failed, open_stage, parent_ref,
-                              read_failures, run_map, stage_report, write_version)
+from democli.pipeline import (
+    StageContext,
+    episode_view,
+    RunOptions,
+    VersionPlan,
+    carried_sidecars,
+    failed,
+    open_stage,
+    parent_ref,
+    read_failures,
+    run_map,
+    stage_report,
+    write_version,
+)
 from democli.pipeline.links import outside_link_findings
 from democli.pipeline.split import same_episodes_plan
 from democli.stages import filter as stage
@@ -35,11 +47,20 @@ def measure(ctx: StageContext, ref: EpisodeRef) -> dict[str, Any]:
         return {"id": ref.id, "metadata": metadata, "metrics": episode_metrics(view)}
 
 
-def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
-                    drop_bottom: float | None = None, weights: str | None = None, keep_failures: bool = False,
-                    keep_ids: Path | None = None, drop_ids: Path | None = None,
-                    new_contract: bool = False, input_format: str = "auto",
-                    run: RunOptions | None = None) -> FilterResult:
+def filter_episodes(
+    input_path: Path,
+    *,
+    out: Path | None = None,
+    contract: Path | None = None,
+    drop_bottom: float | None = None,
+    weights: str | None = None,
+    keep_failures: bool = False,
+    keep_ids: Path | None = None,
+    drop_ids: Path | None = None,
+    new_contract: bool = False,
+    input_format: str = "auto",
+    run: RunOptions | None = None,
+) -> FilterResult:
     """Score every episode, decide drops (DESIGN §6); with ``out``, write the filtered version.
 
     ``keep_ids`` / ``drop_ids``: a file of episode ids (``read_id_list``); the list alone then
@@ -51,22 +72,28 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
     listed = keep_ids if keep_ids is not None else drop_ids
     option = "--keep-ids" if keep_ids is not None else "--drop-ids"
     if listed is not None and (drop_bottom is not None or keep_failures):
-        raise UsageError(f"{option} decides alone what is dropped; it cannot be combined with "
-                         "--drop-bottom or --keep-failures", hint="run filter twice: once by list, once by score")
+        raise UsageError(
+            f"{option} decides alone what is dropped; it cannot be combined with --drop-bottom or --keep-failures",
+            hint="run filter twice: once by list, once by score",
+        )
     ids = read_id_list(listed, option) if listed is not None else None
     w = parse_weights(weights)
     run = run or RunOptions()
-    inp, resolved = open_stage("filter", input_path, out, contract=contract, new_contract=new_contract,
-                               run=run, input_format=input_format)
+    inp, resolved = open_stage(
+        "filter", input_path, out, contract=contract, new_contract=new_contract, run=run, input_format=input_format
+    )
     c = resolved.contract
     if ids is not None:  # before anything is read or written
-        check_ids(ids, {r.id for r in inp.refs} | {e["id"] for e in (inp.manifest or {}).get("episodes", [])},
-                  option, listed)
+        check_ids(
+            ids, {r.id for r in inp.refs} | {e["id"] for e in (inp.manifest or {}).get("episodes", [])}, option, listed
+        )
     raw = run_map(measure, StageContext(str(inp.root), c), list(inp.refs), run, failed)
     findings = read_failures(raw, "kept, unscored")
     links = outside_link_findings(inp, input_path)
     findings = sorted(findings + links, key=lambda f: f["episode"])
-    records = stage.prepare([{**r, "annotation": read_annotation(inp.root, r["id"])} for r in raw if not r.get("error")])
+    records = stage.prepare(
+        [{**r, "annotation": read_annotation(inp.root, r["id"])} for r in raw if not r.get("error")]
+    )
     if ids is not None:  # the list decides alone: nothing dropped by score or as a failure
         drop_bottom, keep_failures = 0.0, True
     decisions = stage.decide(records, w, drop_bottom, keep_failures)
@@ -79,48 +106,111 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
     coverage = stage.coverage_report(kept_records, c.coverage_axes, c.metadata_allowed, c.min_per_cell)
     for op, row in operators.items():
         if row["flags"]:
-            findings.append(emit("Q201", key="metadata/operator_id",
-                                 message=f"operator {op}: {'; '.join(row['flags'])} ({row['episodes']} episodes)"))
+            findings.append(
+                emit(
+                    "Q201",
+                    key="metadata/operator_id",
+                    message=f"operator {op}: {'; '.join(row['flags'])} ({row['episodes']} episodes)",
+                )
+            )
     for cell in coverage["under_filled"]:
         name = ",".join(f"{k}={v}" for k, v in cell["cell"].items())
-        findings.append(emit("Q202", key=f"coverage/{name}",
-                             message=f"{cell['episodes']} episodes in {name}; {cell['needed']} more needed "
-                                 f"(min_per_cell {coverage['min_per_cell']})"))
+        findings.append(
+            emit(
+                "Q202",
+                key=f"coverage/{name}",
+                message=f"{cell['episodes']} episodes in {name}; {cell['needed']} more needed "
+                f"(min_per_cell {coverage['min_per_cell']})",
+            )
+        )
     episodes_q, removed = {}, []
     for r in records:
         d = decisions[r["id"]]
-        entry = {"metrics": r["metrics"], "success": r["success"], "success_source": r["success_source"],
-                 "variant": r["variant"], "operator": r["operator"], "failure_mode": r["failure_mode"],
-                 **{k: v for k, v in d.items() if k != "dropped"}}
+        entry = {
+            "metrics": r["metrics"],
+            "success": r["success"],
+            "success_source": r["success_source"],
+            "variant": r["variant"],
+            "operator": r["operator"],
+            "failure_mode": r["failure_mode"],
+            **{k: v for k, v in d.items() if k != "dropped"},
+        }
         if d["dropped"] is None:
             episodes_q[r["id"]] = entry
         else:
-            message = ("" if d["dropped"] == "list"  # said below, for every list drop
-                       else "failed and not tagged as an intended failure (no failure_mode)" if d["dropped"] == "failure"
-                       else f"score {d['score']:.4f} in the bottom {basis[r['variant']]['drop_bottom']:g} of "
-                            f"{r['variant']}")
-            removed.append({"episode": r["id"], "reason": d["dropped"], "codes": [], "message": message,
-                            "kept": None, "distance": None, "score": d.get("score"),
-                            "metrics": {**r["metrics"], **{k: v for k, v in entry.items() if k != "metrics"}}})
+            message = (
+                ""
+                if d["dropped"] == "list"  # said below, for every list drop
+                else "failed and not tagged as an intended failure (no failure_mode)"
+                if d["dropped"] == "failure"
+                else f"score {d['score']:.4f} in the bottom {basis[r['variant']]['drop_bottom']:g} of {r['variant']}"
+            )
+            removed.append(
+                {
+                    "episode": r["id"],
+                    "reason": d["dropped"],
+                    "codes": [],
+                    "message": message,
+                    "kept": None,
+                    "distance": None,
+                    "score": d.get("score"),
+                    "metrics": {**r["metrics"], **{k: v for k, v in entry.items() if k != "metrics"}},
+                }
+            )
     unread = sorted(listed_out - {r["id"] for r in records})  # could not be read: dropped by the list all the same
-    removed += [{"episode": eid, "reason": "list", "codes": [], "message": "", "kept": None, "distance": None,
-                 "score": None, "metrics": {}} for eid in unread]
+    removed += [
+        {
+            "episode": eid,
+            "reason": "list",
+            "codes": [],
+            "message": "",
+            "kept": None,
+            "distance": None,
+            "score": None,
+            "metrics": {},
+        }
+        for eid in unread
+    ]
     for x in removed:
         if x["reason"] == "list":
-            x["message"] = (f"not in {option} {Path(listed).name}" if keep_ids is not None
-                            else f"listed in {option} {Path(listed).name}")
+            x["message"] = (
+                f"not in {option} {Path(listed).name}"
+                if keep_ids is not None
+                else f"listed in {option} {Path(listed).name}"
+            )
     removed.sort(key=lambda x: x["episode"])
-    quality = {"democli": __version__, "weights": w, "drop_bottom": drop_bottom, "keep_failures": keep_failures,
-               "episodes": episodes_q, "operators": operators, "unknown_operators": stage.unknown_operators(records),
-               "score_basis": basis, "coverage": coverage}
-    counts = {"failure": sum(1 for x in removed if x["reason"] == "failure"),
-              "score": sum(1 for x in removed if x["reason"] == "score")}
+    quality = {
+        "democli": __version__,
+        "weights": w,
+        "drop_bottom": drop_bottom,
+        "keep_failures": keep_failures,
+        "episodes": episodes_q,
+        "operators": operators,
+        "unknown_operators": stage.unknown_operators(records),
+        "score_basis": basis,
+        "coverage": coverage,
+    }
+    counts = {
+        "failure": sum(1 for x in removed if x["reason"] == "failure"),
+        "score": sum(1 for x in removed if x["reason"] == "score"),
+    }
     if ids is not None:
         counts["list"] = len(removed)
-    report = stage_report("filter", c, len(raw) + len(inp.outside_links), findings, run,
-                          filter={"kept": len(episodes_q), "removed": counts, "operators": operators,
-                                  "unknown_operators": quality["unknown_operators"], "score_basis": basis,
-                                  "under_filled": coverage["under_filled"]})
+    report = stage_report(
+        "filter",
+        c,
+        len(raw) + len(inp.outside_links),
+        findings,
+        run,
+        filter={
+            "kept": len(episodes_q),
+            "removed": counts,
+            "operators": operators,
+            "unknown_operators": quality["unknown_operators"],
+            "score_basis": basis,
+            "under_filled": coverage["under_filled"],
+        },
+    )
     result = FilterResult(report, quality, removed)
     if out is not None:
         result.out = Path(out)
@@ -136,8 +226,9 @@ def filter_episodes(input_path: Path, *, out: Path | None = None, contract: Path
         options = {"drop_bottom": drop_bottom, "weights": w, "keep_failures": keep_failures}
         if ids is not None:
             options["keep_ids" if keep_ids is not None else "drop_ids"] = sorted(ids)
-        plan = VersionPlan("filter", options, inp.manifest["name"], resolved, episodes_m, files, sidecars,
-                           parent_ref(inp, Path(out)))
+        plan = VersionPlan(
+            "filter", options, inp.manifest["name"], resolved, episodes_m, files, sidecars, parent_ref(inp, Path(out))
+        )
         result.cleaned = write_version(Path(out), plan, run.force)
     return result
 
@@ -158,18 +249,24 @@ def read_id_list(path: Path, option: str) -> list[str]:
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"{option} {path} cannot be read: {exc}", hint="give a text file with one episode id a line") from None
+        raise UsageError(
+            f"{option} {path} cannot be read: {exc}", hint="give a text file with one episode id a line"
+        ) from None
     stripped = text.lstrip()
     if stripped[:1] in ("[", "{"):
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
-            raise UsageError(f"{option} {path} is not valid JSON (line {exc.lineno}: {exc.msg})",
-                             hint="give one episode id a line, or the JSON that democli report prints") from None
+            raise UsageError(
+                f"{option} {path} is not valid JSON (line {exc.lineno}: {exc.msg})",
+                hint="give one episode id a line, or the JSON that democli report prints",
+            ) from None
         ids = _json_ids(data)
         if not ids:
-            raise UsageError(f"{option} {path} holds no episode ids",
-                             hint="a JSON list of ids, or an object with 'episode' entries (democli report's JSON)")
+            raise UsageError(
+                f"{option} {path} holds no episode ids",
+                hint="a JSON list of ids, or an object with 'episode' entries (democli report's JSON)",
+            )
     else:
         ids = [line.split("#", 1)[0].strip() for line in text.splitlines()]
         ids = [i for i in ids if i]
@@ -213,6 +310,7 @@ def check_ids(ids: list[str], known: set[str], option: str, path: Path) -> None:
         near = difflib.get_close_matches(i, sorted(known), n=3, cutoff=0.6)
         shown.append(f"{i} (nearest: {', '.join(near)})" if near else i)
     more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
-    raise UsageError(f"{option} {path}: {len(unknown)} id(s) not in the input: {'; '.join(shown)}{more}; "
-                     "nothing was written",
-                     hint="democli info IN lists the episode ids; fix or remove these lines")
+    raise UsageError(
+        f"{option} {path}: {len(unknown)} id(s) not in the input: {'; '.join(shown)}{more}; nothing was written",
+        hint="democli info IN lists the episode ids; fix or remove these lines",
+    )

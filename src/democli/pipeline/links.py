@@ -15,12 +15,10 @@ from democli.formats import Input, episode_id
 
 def link_message(rel: str, root: Path | str | None = None) -> str:
     where = str(root) if root is not None else "the input folder"
-    return (f"{rel} is a symbolic link to a file outside {where}; not followed "
-            "(pass --follow-symlinks to follow it)")
+    return f"{rel} is a symbolic link to a file outside {where}; not followed (pass --follow-symlinks to follow it)"
 
 
-def outside_link_findings(inp: Input, root: Path | str | None = None, *,
-                          episodes: bool = True) -> list[dict[str, Any]]:
+def outside_link_findings(inp: Input, root: Path | str | None = None, *, episodes: bool = True) -> list[dict[str, Any]]:
     """One F108 finding per link ``inp`` left out, sorted by file (the stage's report applies the
     contract's severity).
 
@@ -31,5 +29,7 @@ def outside_link_findings(inp: Input, root: Path | str | None = None, *,
     """
     from democli.checks import emit
 
-    return [emit("F108", link_message(rel, root), episode=episode_id(rel) if episodes else None)
-            for rel in sorted(inp.outside_links)]
+    return [
+        emit("F108", link_message(rel, root), episode=episode_id(rel) if episodes else None)
+        for rel in sorted(inp.outside_links)
+    ]

@@ -14,9 +14,20 @@ import yaml
 
 from democli.checks import emit
 from democli.errors import UsageError
-from democli.pipeline import (Removal, RunOptions, VersionPlan, check_output, failed, read_failures,
-                              removed_sidecar, require_version, resolve_contract, run_map, stage_report,
-                              write_version)
+from democli.pipeline import (
+    Removal,
+    RunOptions,
+    VersionPlan,
+    check_output,
+    failed,
+    read_failures,
+    removed_sidecar,
+    require_version,
+    resolve_contract,
+    run_map,
+    stage_report,
+    write_version,
+)
 from democli.stages import dedup as dedup_stage
 from democli.stages.merge import RenameContext, differences, mapped_contract, read_map, rename_episode
 
@@ -53,11 +64,15 @@ def _names(inputs: list[Path], names: str | None) -> list[str]:
         out = [re.sub(r"[^A-Za-z0-9_-]", "_", Path(os.path.abspath(p)).name)[:32] or "source" for p in inputs]
     for n in out:
         if not NAME.match(n) or "__" in n:
-            raise UsageError(f"source name {n!r} cannot prefix episode ids",
-                             hint="--names a,b: letters, digits, '-' and '_' (no '__'), at most 32")
+            raise UsageError(
+                f"source name {n!r} cannot prefix episode ids",
+                hint="--names a,b: letters, digits, '-' and '_' (no '__'), at most 32",
+            )
     if len(set(out)) != len(out):
-        raise UsageError(f"two inputs have the name {sorted(n for n in out if out.count(n) > 1)[0]!r}",
-                         hint="name them with --names a,b")
+        raise UsageError(
+            f"two inputs have the name {sorted(n for n in out if out.count(n) > 1)[0]!r}",
+            hint="name them with --names a,b",
+        )
     return out
 
 
@@ -67,17 +82,29 @@ def _maps(maps: list[str], names: list[str]) -> dict[str, Path]:
     for given in maps:
         name, _, file = given.partition("=") if "=" in given else (Path(given).stem, "", given)
         if name not in names:
-            raise UsageError(f"--map {given}: no input is named {name!r} (inputs: {', '.join(names)})",
-                             hint="give --map NAME=FILE with NAME one of the inputs' names")
+            raise UsageError(
+                f"--map {given}: no input is named {name!r} (inputs: {', '.join(names)})",
+                hint="give --map NAME=FILE with NAME one of the inputs' names",
+            )
         if name == names[0]:
-            raise UsageError(f"--map {given}: {name} is the first input, whose names the merge keeps",
-                             hint="map the other inputs onto the first")
+            raise UsageError(
+                f"--map {given}: {name} is the first input, whose names the merge keeps",
+                hint="map the other inputs onto the first",
+            )
         out[name] = Path(file)
     return out
 
 
-def merge(inputs: list[Path], *, out: Path | None = None, names: str | None = None, maps: tuple[str, ...] = (),
-          drop_duplicates: bool = False, name: str | None = None, run: RunOptions | None = None) -> MergeResult:
+def merge(
+    inputs: list[Path],
+    *,
+    out: Path | None = None,
+    names: str | None = None,
+    maps: tuple[str, ...] = (),
+    drop_duplicates: bool = False,
+    name: str | None = None,
+    run: RunOptions | None = None,
+) -> MergeResult:
     """Merge version folders into one: the first's contract, every other's equal to it (after its
     --map), ids ``<source>__<id>``, exact duplicates across sources Q304 (dropped when asked)."""
     run = run or RunOptions()
@@ -106,18 +133,25 @@ def merge(inputs: list[Path], *, out: Path | None = None, names: str | None = No
             doc = mapped_contract(doc, s.mapping)
         diffs = differences(base, doc)
         if diffs:
-            lines = "; ".join(f"{f}: {first.name} has {json.dumps(a, default=str)}, {s.name} has "
-                              f"{json.dumps(b, default=str)}" for f, a, b in diffs[:5])
+            lines = "; ".join(
+                f"{f}: {first.name} has {json.dumps(a, default=str)}, {s.name} has {json.dumps(b, default=str)}"
+                for f, a, b in diffs[:5]
+            )
             more = f" and {len(diffs) - 5} more" if len(diffs) > 5 else ""
             rate = any(f == "control_hz" for f, _, _ in diffs)
-            raise UsageError(f"{s.name}'s contract differs from {first.name}'s: {lines}{more}; nothing was written",
-                             hint="resample to one rate first (clean --repair resample)" if rate else
-                             "rename keys and cameras with --map NAME=FILE; other fields must agree")
+            raise UsageError(
+                f"{s.name}'s contract differs from {first.name}'s: {lines}{more}; nothing was written",
+                hint="resample to one rate first (clean --repair resample)"
+                if rate
+                else "rename keys and cameras with --map NAME=FILE; other fields must agree",
+            )
         for entry in s.inp.manifest["episodes"]:
             if entry["source"].get("locator") is not None:
-                raise UsageError(f"{s.name}: episode {entry['id']} lives inside a multi-episode source "
-                                 f"({entry['source']['path']}); merge takes versions of one-episode files",
-                                 hint="export it to canonical episodes first")
+                raise UsageError(
+                    f"{s.name}: episode {entry['id']} lives inside a multi-episode source "
+                    f"({entry['source']['path']}); merge takes versions of one-episode files",
+                    hint="export it to canonical episodes first",
+                )
 
     # Exact duplicates across sources (dedup's exact fingerprint); the earlier source's copy stays.
     seen: dict[str, str] = {}
@@ -134,8 +168,9 @@ def merge(inputs: list[Path], *, out: Path | None = None, names: str | None = No
         for s in sources:
             ctx = dedup_stage.FingerprintContext(str(s.inp.root), 0.01, keep_sequences=False)
             prints = run_map(dedup_stage.fingerprint, ctx, list(s.inp.refs), run, failed)
-            findings += read_failures([{**p, "id": f"{s.name}__{p['id']}"} for p in prints if p.get("error")],
-                                      "not compared for duplicates")
+            findings += read_failures(
+                [{**p, "id": f"{s.name}__{p['id']}"} for p in prints if p.get("error")], "not compared for duplicates"
+            )
             dropped = set()
             for p in prints:
                 if p.get("error"):
@@ -143,12 +178,16 @@ def merge(inputs: list[Path], *, out: Path | None = None, names: str | None = No
                 new_id = f"{s.name}__{p['id']}"
                 twin = seen.get(p["hash"])
                 if twin is not None and twin.split("__", 1)[0] != s.name:
-                    findings.append(emit("Q304", f"exact duplicate of {twin} (source {twin.split('__', 1)[0]})",
-                                         episode=new_id))
+                    findings.append(
+                        emit("Q304", f"exact duplicate of {twin} (source {twin.split('__', 1)[0]})", episode=new_id)
+                    )
                     if drop_duplicates:
                         dropped.add(p["id"])
-                        removed.append(Removal(new_id, "duplicate", f"exact duplicate of {twin}", ("Q304",),
-                                               kept=twin, distance=0.0).to_dict())
+                        removed.append(
+                            Removal(
+                                new_id, "duplicate", f"exact duplicate of {twin}", ("Q304",), kept=twin, distance=0.0
+                            ).to_dict()
+                        )
                 else:
                     seen.setdefault(p["hash"], new_id)
             per_source[s.name] = dropped
@@ -167,8 +206,15 @@ def merge(inputs: list[Path], *, out: Path | None = None, names: str | None = No
                 if e["id"] in renamed:
                     f = renamed[e["id"]]
                     files[rel] = scratch / f["name"]
-                    episodes.append({"id": new_id, "source": {"path": rel, "locator": None}, "hash": f["hash"],
-                                     "frames": f["frames"], "bytes": f["bytes"]})
+                    episodes.append(
+                        {
+                            "id": new_id,
+                            "source": {"path": rel, "locator": None},
+                            "hash": f["hash"],
+                            "frames": f["frames"],
+                            "bytes": f["bytes"],
+                        }
+                    )
                 else:
                     files[rel] = s.inp.root / e["source"]["path"]
                     episodes.append({**e, "id": new_id, "source": {"path": rel, "locator": None}})
@@ -179,20 +225,28 @@ def merge(inputs: list[Path], *, out: Path | None = None, names: str | None = No
         removed.sort(key=lambda r: r["episode"])
         findings.sort(key=lambda f: (f["episode"] or "", f["code"]))
         total = sum(len(s.inp.manifest["episodes"]) for s in sources)
-        section = {"sources": [{"name": s.name, "episodes": len(s.inp.manifest["episodes"]),
-                                "mapped": s.mapping or None} for s in sources],
-                   "episodes": total - len(removed), "duplicates": sum(1 for f in findings if f["code"] == "Q304"),
-                   "dropped": len(removed)}
+        section = {
+            "sources": [
+                {"name": s.name, "episodes": len(s.inp.manifest["episodes"]), "mapped": s.mapping or None}
+                for s in sources
+            ],
+            "episodes": total - len(removed),
+            "duplicates": sum(1 for f in findings if f["code"] == "Q304"),
+            "dropped": len(removed),
+        }
         report = stage_report("merge", first.resolved.contract, total, findings, run, merge=section)
         result = MergeResult(report, removed)
         if out is not None:
             result.out = Path(out)
             sidecars["reports/merge.json"] = report
             sidecars["removed.json"] = removed_sidecar("merge", removed)
-            options = {"sources": [{"name": s.name, "map": s.mapping} for s in sources],
-                       "drop_duplicates": drop_duplicates}
-            plan = VersionPlan("merge", options, name or first.inp.manifest["name"], first.resolved, episodes,
-                               files, sidecars, None)
+            options = {
+                "sources": [{"name": s.name, "map": s.mapping} for s in sources],
+                "drop_duplicates": drop_duplicates,
+            }
+            plan = VersionPlan(
+                "merge", options, name or first.inp.manifest["name"], first.resolved, episodes, files, sidecars, None
+            )
             result.cleaned = write_version(Path(out), plan, run.force)
         return result
     finally:
@@ -204,5 +258,7 @@ def _rename_failed(item, failure) -> dict:
     from democli.errors import InputError
 
     ref = item[0]
-    raise InputError(f"rewriting episode {ref.id} with its keys renamed failed: {failure.message} ({failure.kind})",
-                     hint="check it with democli validate; nothing was written")
+    raise InputError(
+        f"rewriting episode {ref.id} with its keys renamed failed: {failure.message} ({failure.kind})",
+        hint="check it with democli validate; nothing was written",
+    )

@@ -15,8 +15,18 @@ from democli.errors import InputError, UsageError
 from democli.formats import Input, open_episode
 from democli.formats.episode import EpisodeRef
 from democli.checks import emit
-from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, failed, open_stage, parent_ref,
-                              read_failures, run_map_ordered, stage_report, write_version)
+from democli.pipeline import (
+    RunOptions,
+    VersionPlan,
+    carried_sidecars,
+    failed,
+    open_stage,
+    parent_ref,
+    read_failures,
+    run_map_ordered,
+    stage_report,
+    write_version,
+)
 from democli.pipeline.links import outside_link_findings
 from democli.pipeline.split import same_episodes_plan
 from democli.stages import normalize as stage
@@ -74,8 +84,10 @@ def _train_ids(inp: Input, all_episodes: bool) -> tuple[list[str], str]:
         return ids, "all"
     path = inp.root / "splits.json"
     if inp.manifest is None or not path.is_file():
-        raise UsageError(f"{inp.root} has no splits.json: statistics are computed on the train split only",
-                         hint="run democli split first, or pass --all-episodes to use every episode")
+        raise UsageError(
+            f"{inp.root} has no splits.json: statistics are computed on the train split only",
+            hint="run democli split first, or pass --all-episodes to use every episode",
+        )
     try:
         splits = json.loads(path.read_text(encoding="utf-8"))["episodes"]
     except (ValueError, KeyError, TypeError) as exc:
@@ -91,25 +103,35 @@ def _plan(inp: Input, contract: Contract, first: EpisodeRef) -> list[stage.Featu
     with inp.open(first) as episode:
         for path, kind, policy in features_of(contract):
             spec = contract.keys[path]
-            dims = spec.shape[-1] if kind != "vector" and len(spec.shape) == 3 else (
-                1 if kind != "vector" else int(np.prod(spec.shape)))
+            dims = (
+                spec.shape[-1]
+                if kind != "vector" and len(spec.shape) == 3
+                else (1 if kind != "vector" else int(np.prod(spec.shape)))
+            )
             sample = None
             if kind == "vector" and spec.range is None and path in episode.arrays:
                 sample = np.asarray(episode.read(path))
             elif kind == "depth" and path in episode.arrays:
                 sample = np.asarray(episode.read_slice(path, 0, 1))
-            plans.append(stage.plan_feature(path, kind, policy, spec.range if kind == "vector" else None,
-                                            sample, dims))
+            plans.append(stage.plan_feature(path, kind, policy, spec.range if kind == "vector" else None, sample, dims))
     return plans
 
 
-def normalize(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
-              all_episodes: bool = False, new_contract: bool = False, input_format: str = "auto",
-              run: RunOptions | None = None) -> NormalizeResult:
+def normalize(
+    input_path: Path,
+    *,
+    out: Path | None = None,
+    contract: Path | None = None,
+    all_episodes: bool = False,
+    new_contract: bool = False,
+    input_format: str = "auto",
+    run: RunOptions | None = None,
+) -> NormalizeResult:
     """Statistics over the train episodes of input_path (DESIGN §6); with ``out``, write the version."""
     run = run or RunOptions()
-    inp, resolved = open_stage("normalize", input_path, out, contract=contract, new_contract=new_contract,
-                               run=run, input_format=input_format)
+    inp, resolved = open_stage(
+        "normalize", input_path, out, contract=contract, new_contract=new_contract, run=run, input_format=input_format
+    )
     ids, which = _train_ids(inp, all_episodes)
     wanted = set(ids)
     refs = [ref for ref in inp.refs if ref.id in wanted]
@@ -118,8 +140,9 @@ def normalize(input_path: Path, *, out: Path | None = None, contract: Path | Non
     accs = {f.path: stage.Accumulator(f) for f in features}
     findings = []
     # Partials are folded in episode-id order as they arrive, never all held at once.
-    for r in run_map_ordered(episode_partials, NormalizeContext(str(inp.root), tuple(features), resolved.contract), refs, run,
-                             failed):
+    for r in run_map_ordered(
+        episode_partials, NormalizeContext(str(inp.root), tuple(features), resolved.contract), refs, run, failed
+    ):
         findings += read_failures([r], "left out of the statistics")
         for path, p in r.get("partials", {}).items():
             accs[path].add(p)
@@ -134,28 +157,48 @@ def normalize(input_path: Path, *, out: Path | None = None, contract: Path | Non
         dims = stage.zero_variance(accs[f.path])
         if dims:
             zero[f.path] = dims
-            findings.append(emit("V201", key=f.path, message=f"dimension {', '.join(map(str, dims))} of {f.path} never varies over "
-                                        f"the {which} episodes: std is 0 (see zero_variance_policy in stats.json)"))
+            findings.append(
+                emit(
+                    "V201",
+                    key=f.path,
+                    message=f"dimension {', '.join(map(str, dims))} of {f.path} never varies over "
+                    f"the {which} episodes: std is 0 (see zero_variance_policy in stats.json)",
+                )
+            )
     from democli.report import REPORT_SCHEMA
 
     stats = {
-        "schema": REPORT_SCHEMA, "democli": __version__, "episodes": which, "episode_count": len(refs),
+        "schema": REPORT_SCHEMA,
+        "democli": __version__,
+        "episodes": which,
+        "episode_count": len(refs),
         "features": feats,
         "quantiles": {
             "method": "fixed-width sparse histogram",
             "bound": "each quantile lies within bin_width of the interval between the two order statistics "
-                     "that numpy.quantile (linear) interpolates between; colour images are exact",
+            "that numpy.quantile (linear) interpolates between; colour images are exact",
             "bin_width": {f.path: list(f.width) for f in features if f.path in feats},
         },
-        "images": {"frames_per_episode": stage.IMAGE_FRAMES, "sampling": "evenly spaced, first and last included",
-                   "scale": "uint8 colour divided by 255; depth in its own units"},
-        "zero_variance": zero, "zero_variance_policy": stage.ZERO_VARIANCE_POLICY,
+        "images": {
+            "frames_per_episode": stage.IMAGE_FRAMES,
+            "sampling": "evenly spaced, first and last included",
+            "scale": "uint8 colour divided by 255; depth in its own units",
+        },
+        "zero_variance": zero,
+        "zero_variance_policy": stage.ZERO_VARIANCE_POLICY,
     }
     # A link left out of a raw folder is named, never dropped without a word (F108).
-    findings = sorted(findings + outside_link_findings(inp, input_path),
-                      key=lambda f: (f["episode"] is not None, f["episode"] or ""))
-    report = stage_report("normalize", resolved.contract, len(refs) + len(inp.outside_links), findings, run,
-                          normalize={"episodes": which, "features": sorted(feats), "zero_variance": zero})
+    findings = sorted(
+        findings + outside_link_findings(inp, input_path), key=lambda f: (f["episode"] is not None, f["episode"] or "")
+    )
+    report = stage_report(
+        "normalize",
+        resolved.contract,
+        len(refs) + len(inp.outside_links),
+        findings,
+        run,
+        normalize={"episodes": which, "features": sorted(feats), "zero_variance": zero},
+    )
     res = NormalizeResult(report, stats)
     if out is not None:
         res.out = Path(out)
@@ -163,7 +206,15 @@ def normalize(input_path: Path, *, out: Path | None = None, contract: Path | Non
         sidecars: dict[str, Any] = dict(carried_sidecars(inp))
         sidecars["stats.json"] = stats
         sidecars["reports/normalize.json"] = report
-        plan = VersionPlan("normalize", {"all_episodes": all_episodes}, inp.manifest["name"], resolved,
-                           episodes_m, files, sidecars, parent_ref(inp, Path(out)))
+        plan = VersionPlan(
+            "normalize",
+            {"all_episodes": all_episodes},
+            inp.manifest["name"],
+            resolved,
+            episodes_m,
+            files,
+            sidecars,
+            parent_ref(inp, Path(out)),
+        )
         res.cleaned = write_version(Path(out), plan, run.force)
     return res

@@ -26,8 +26,8 @@ from democli.version import atomic_file, write_file_atomically
 from democli.visual import accumulate as acc
 from democli.annotations.sidecar import read as read_annotation
 
-WORST = 10            # episodes with the most findings that get a section of their own
-TRACE_POINTS = 300    # samples per action dimension kept for a worst episode's plot
+WORST = 10  # episodes with the most findings that get a section of their own
+TRACE_POINTS = 300  # samples per action dimension kept for a worst episode's plot
 SEVERITY_WEIGHT = {"error": 100, "warning": 10, "info": 1}
 SPLITS = ("train", "val", "test")
 
@@ -51,16 +51,19 @@ def _range_counts(arr: np.ndarray, lo, hi, continuous: bool, fraction: float) ->
     with np.errstate(invalid="ignore"):
         at = (np.abs(arr - lo) <= tol) | (np.abs(arr - hi) <= tol)
         clipped = (at.mean(axis=0) > fraction) if continuous and len(arr) else np.zeros(arr.shape[1], dtype=bool)
-        return {"below": (arr < lo - tol).sum(axis=0).tolist(), "above": (arr > hi + tol).sum(axis=0).tolist(),
-                "at_bound": at.sum(axis=0).tolist(), "saturated_episodes": clipped.astype(int).tolist()}
+        return {
+            "below": (arr < lo - tol).sum(axis=0).tolist(),
+            "above": (arr > hi + tol).sum(axis=0).tolist(),
+            "at_bound": at.sum(axis=0).tolist(),
+            "saturated_episodes": clipped.astype(int).tolist(),
+        }
 
 
 def _trace(ts: np.ndarray | None, arrays: dict[str, np.ndarray], frames: int) -> dict[str, Any]:
     step = max(1, -(-frames // TRACE_POINTS))
     rows = np.arange(0, frames, step)
     t = ts[rows].tolist() if ts is not None and len(ts) == frames else (rows.astype(float)).tolist()
-    return {"frames": rows.tolist(), "t": t,
-            "keys": {p: a[rows].tolist() for p, a in sorted(arrays.items())}}
+    return {"frames": rows.tolist(), "t": t, "keys": {p: a[rows].tolist() for p, a in sorted(arrays.items())}}
 
 
 def episode_partial(ctx: ReportContext, ref: EpisodeRef) -> dict[str, Any]:
@@ -81,8 +84,9 @@ def episode_partial(ctx: ReportContext, ref: EpisodeRef) -> dict[str, Any]:
                 continue
             hist[path] = [acc.dyadic_partial(arr[:, d]) for d in range(arr.shape[1])]
             if spec.range is not None:
-                ranges[path] = _range_counts(arr, *spec.bounds(arr.shape[1]), spec.kind == "continuous",
-                                             ctx.contract.saturation_fraction)
+                ranges[path] = _range_counts(
+                    arr, *spec.bounds(arr.shape[1]), spec.kind == "continuous", ctx.contract.saturation_fraction
+                )
             if path.startswith("actions/"):
                 actions[path] = arr
         occupancy: list[list[int]] = []
@@ -90,8 +94,15 @@ def episode_partial(ctx: ReportContext, ref: EpisodeRef) -> dict[str, Any]:
             if pos.shape[1] == 3:
                 occupancy.extend(acc.occupancy_partial(pos))
         frames = int(view.frames or 0)
-        out = {"id": ref.id, "metadata": metadata, "frames": frames, "hist": hist, "ranges": ranges,
-               "occupancy": occupancy, "metrics": episode_metrics(view)}
+        out = {
+            "id": ref.id,
+            "metadata": metadata,
+            "frames": frames,
+            "hist": hist,
+            "ranges": ranges,
+            "occupancy": occupancy,
+            "metrics": episode_metrics(view),
+        }
         if ref.id in ctx.traced and frames:
             out["trace"] = _trace(view.timestamps, actions, frames)
         return out
@@ -118,16 +129,35 @@ def _lineage_section(version: Path) -> tuple[list[dict[str, Any]], list[dict[str
         stage = m["stage"]["command"]
         removed = step.removed
         reasons = Counter(code for r in removed for code in (r.get("codes") or [r["reason"]]))
-        rows.append({"version": step.path.name, "stage": stage, "episodes": len(m["episodes"]),
-                     "options": m["stage"]["options"], "removed": len(removed),
-                     "reasons": dict(sorted(reasons.items())),
-                     "removed_episodes": [{"episode": r["episode"], "reason": r["reason"],
-                                           "codes": r.get("codes") or [], "message": r.get("message", ""),
-                                           "kept": r.get("kept")} for r in removed]})
+        rows.append(
+            {
+                "version": step.path.name,
+                "stage": stage,
+                "episodes": len(m["episodes"]),
+                "options": m["stage"]["options"],
+                "removed": len(removed),
+                "reasons": dict(sorted(reasons.items())),
+                "removed_episodes": [
+                    {
+                        "episode": r["episode"],
+                        "reason": r["reason"],
+                        "codes": r.get("codes") or [],
+                        "message": r.get("message", ""),
+                        "kept": r.get("kept"),
+                    }
+                    for r in removed
+                ],
+            }
+        )
         for rel in sorted(m.get("sidecars", {})):
             if rel.startswith("reports/") and rel.endswith(".json") and (step.path / rel).is_file():
-                reports.append({"version": step.path.name, "stage": rel[len("reports/"):-len(".json")],
-                                "report": _read_json(step.path / rel)})
+                reports.append(
+                    {
+                        "version": step.path.name,
+                        "stage": rel[len("reports/") : -len(".json")],
+                        "report": _read_json(step.path / rel),
+                    }
+                )
         if stage == "filter":
             filter_removed = {"version": step.path.name, "removed": removed}
     return rows, reports, filter_removed
@@ -142,71 +172,116 @@ def _findings_section(reports: list[dict[str, Any]], present: set[str]) -> dict[
     for entry in reports:
         r = entry["report"]
         label = f"{entry['stage']} ({entry['version']})"
-        stages.append({"stage": entry["stage"], "version": entry["version"], "label": label,
-                       "episodes": r.get("episodes"), "counts": dict(r.get("counts", {}))})
+        stages.append(
+            {
+                "stage": entry["stage"],
+                "version": entry["version"],
+                "label": label,
+                "episodes": r.get("episodes"),
+                "counts": dict(r.get("counts", {})),
+            }
+        )
         for f in r.get("findings", []):
-            row = by_code.setdefault(f["code"], {"code": f["code"], "name": getattr(REGISTRY.get(f["code"]), "name", ""),
-                                                 "severity": f["severity"], "counts": {}, "episodes": set()})
+            row = by_code.setdefault(
+                f["code"],
+                {
+                    "code": f["code"],
+                    "name": getattr(REGISTRY.get(f["code"]), "name", ""),
+                    "severity": f["severity"],
+                    "counts": {},
+                    "episodes": set(),
+                },
+            )
             row["counts"][label] = row["counts"].get(label, 0) + 1
             if f.get("episode"):
                 row["episodes"].add(f["episode"])
-            key = (f["code"], f.get("episode"), f.get("key"), tuple(f["frames"]) if f.get("frames") else None,
-                   f["message"])
+            key = (
+                f["code"],
+                f.get("episode"),
+                f.get("key"),
+                tuple(f["frames"]) if f.get("frames") else None,
+                f["message"],
+            )
             unique.setdefault(key, f)  # a later stage repeating an earlier one's finding counts once
     per_episode: dict[str, dict[str, Any]] = {}
     for f in unique.values():
         eid = f.get("episode")
         if not eid:
             continue
-        e = per_episode.setdefault(eid, {"episode": eid, "error": 0, "warning": 0, "info": 0, "codes": set(),
-                                         "findings": []})
+        e = per_episode.setdefault(
+            eid, {"episode": eid, "error": 0, "warning": 0, "info": 0, "codes": set(), "findings": []}
+        )
         e[f["severity"]] = e.get(f["severity"], 0) + 1
         e["codes"].add(f["code"])
         e["findings"].append(f)
-    ranked = sorted(per_episode.values(),
-                    key=lambda e: (-sum(SEVERITY_WEIGHT[s] * e[s] for s in SEVERITY_WEIGHT), e["episode"]))
+    ranked = sorted(
+        per_episode.values(), key=lambda e: (-sum(SEVERITY_WEIGHT[s] * e[s] for s in SEVERITY_WEIGHT), e["episode"])
+    )
     worst = []
     for e in ranked:
         if e["episode"] in present and len(worst) < WORST:
-            worst.append({"episode": e["episode"], "errors": e["error"], "warnings": e["warning"],
-                          "infos": e["info"], "codes": sorted(e["codes"]),
-                          "findings": sorted(e["findings"], key=lambda f: (f["frames"] or [-1])[0])})
+            worst.append(
+                {
+                    "episode": e["episode"],
+                    "errors": e["error"],
+                    "warnings": e["warning"],
+                    "infos": e["info"],
+                    "codes": sorted(e["codes"]),
+                    "findings": sorted(e["findings"], key=lambda f: (f["frames"] or [-1])[0]),
+                }
+            )
     by_severity: dict[str, int] = {}
     for f in unique.values():
         by_severity[f["severity"]] = by_severity.get(f["severity"], 0) + 1
     codes = [{**row, "episodes": len(row["episodes"])} for _c, row in sorted(by_code.items())]
-    return {"stages": stages, "by_code": codes, "by_severity": dict(sorted(by_severity.items())),
-            "worst": worst}
+    return {"stages": stages, "by_code": codes, "by_severity": dict(sorted(by_severity.items())), "worst": worst}
 
 
-def _histogram_section(contract: Contract, hists: dict[str, list[acc.Histogram]],
-                       ranges: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+def _histogram_section(
+    contract: Contract, hists: dict[str, list[acc.Histogram]], ranges: dict[str, dict[str, np.ndarray]]
+) -> dict[str, Any]:
     out = {}
     for path in sorted(hists):
         spec = contract.keys.get(path)
         dims = []
         for d, h in enumerate(hists[path]):
             edges, counts = h.display()
-            row: dict[str, Any] = {"dim": d, "name": spec.names[d] if spec and spec.names and d < len(spec.names)
-                                   else None, "edges": edges, "counts": counts, "total": h.total,
-                                   "nonfinite": h.nonfinite, "min": h.min if h.total else None,
-                                   "max": h.max if h.total else None, "saturated": False,
-                                   "bimodal": bool(spec is not None and spec.kind == "continuous"
-                                                   and is_bimodal(counts))}
+            row: dict[str, Any] = {
+                "dim": d,
+                "name": spec.names[d] if spec and spec.names and d < len(spec.names) else None,
+                "edges": edges,
+                "counts": counts,
+                "total": h.total,
+                "nonfinite": h.nonfinite,
+                "min": h.min if h.total else None,
+                "max": h.max if h.total else None,
+                "saturated": False,
+                "bimodal": bool(spec is not None and spec.kind == "continuous" and is_bimodal(counts)),
+            }
             if path in ranges:
                 r = ranges[path]
                 share = float(r["at_bound"][d]) / h.total if h.total else 0.0
                 clipped = int(r["saturated_episodes"][d])
-                row.update({"below": int(r["below"][d]), "above": int(r["above"][d]),
-                            "at_bound": int(r["at_bound"][d]), "at_bound_share": share,
-                            "saturated_episodes": clipped,
-                            # the dataset's call, by the contract's saturation_fraction over all its
-                            # frames; the episodes clipped past it (V103's call) are counted apart
-                            "saturated": bool(spec.kind == "continuous" and share > contract.saturation_fraction)})
+                row.update(
+                    {
+                        "below": int(r["below"][d]),
+                        "above": int(r["above"][d]),
+                        "at_bound": int(r["at_bound"][d]),
+                        "at_bound_share": share,
+                        "saturated_episodes": clipped,
+                        # the dataset's call, by the contract's saturation_fraction over all its
+                        # frames; the episodes clipped past it (V103's call) are counted apart
+                        "saturated": bool(spec.kind == "continuous" and share > contract.saturation_fraction),
+                    }
+                )
             dims.append(row)
-        out[path] = {"units": spec.units if spec else None, "kind": spec.kind if spec else None,
-                     "range": list(spec.range) if spec and spec.range else None, "dims": dims,
-                     "group": path.split("/", 1)[0]}
+        out[path] = {
+            "units": spec.units if spec else None,
+            "kind": spec.kind if spec else None,
+            "range": list(spec.range) if spec and spec.range else None,
+            "dims": dims,
+            "group": path.split("/", 1)[0],
+        }
     return out
 
 
@@ -236,20 +311,34 @@ def _quality_section(quality: dict | None, filter_removed: dict | None, present:
     labels: dict[str, int] = {}
     for q in kept.values():
         labels[q.get("label", "ranked")] = labels.get(q.get("label", "ranked"), 0) + 1
-    return {"drop_bottom": quality.get("drop_bottom"), "weights": quality.get("weights"), "variants": out,
-            "labels": dict(sorted(labels.items())), "scores": {eid: kept[eid].get("score") for eid in sorted(kept)}}
+    return {
+        "drop_bottom": quality.get("drop_bottom"),
+        "weights": quality.get("weights"),
+        "variants": out,
+        "labels": dict(sorted(labels.items())),
+        "scores": {eid: kept[eid].get("score") for eid in sorted(kept)},
+    }
 
 
-def report(version: Path, *, out: Path | None = None, contract: Path | None = None,
-           new_contract: bool = False, force: bool = False, run: RunOptions | None = None) -> ReportResult:
+def report(
+    version: Path,
+    *,
+    out: Path | None = None,
+    contract: Path | None = None,
+    new_contract: bool = False,
+    force: bool = False,
+    run: RunOptions | None = None,
+) -> ReportResult:
     """Every figure's numbers for ``version``; with ``out``, the self-contained HTML page too."""
     run = run or RunOptions()
     version = Path(version)
     check_output(version, out)
     inp = open_input(version)
     if inp.manifest is None:
-        raise UsageError(f"report needs a version folder; {version} has no dataset.json",
-                         hint=f"make one first: democli validate {version} -o VERSION")
+        raise UsageError(
+            f"report needs a version folder; {version} has no dataset.json",
+            hint=f"make one first: democli validate {version} -o VERSION",
+        )
     if out is not None and Path(out).exists() and not force:
         raise OutputExistsError(f"{out} already exists", hint="pass --force to replace it")
     resolved = resolve_contract(inp, contract, new_contract)
@@ -289,10 +378,36 @@ def report(version: Path, *, out: Path | None = None, contract: Path | None = No
         grid.add(p["occupancy"])
         if "trace" in p:
             traces[p["id"]] = p["trace"]
-        records.append({"id": p["id"], "metadata": p["metadata"], "metrics": p["metrics"], "frames": p["frames"],
-                        "annotation": read_annotation(inp.root, p["id"]), "split": split})
-    document = _document(version, manifest, c, lineage_rows, findings, records, hists, per_split, ranges, grid,
-                         quality, filter_removed, present, splits_doc, reports, stats, traces, failures)
+        records.append(
+            {
+                "id": p["id"],
+                "metadata": p["metadata"],
+                "metrics": p["metrics"],
+                "frames": p["frames"],
+                "annotation": read_annotation(inp.root, p["id"]),
+                "split": split,
+            }
+        )
+    document = _document(
+        version,
+        manifest,
+        c,
+        lineage_rows,
+        findings,
+        records,
+        hists,
+        per_split,
+        ranges,
+        grid,
+        quality,
+        filter_removed,
+        present,
+        splits_doc,
+        reports,
+        stats,
+        traces,
+        failures,
+    )
     result = ReportResult(document, failures=failures)
     if out is not None:
         from democli.visual.html import render_html
@@ -311,8 +426,26 @@ def _count(values) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
-def _document(version, manifest, c, lineage_rows, findings, records, hists, per_split, ranges, grid, quality,
-              filter_removed, present, splits_doc, reports, stats, traces, failures) -> dict[str, Any]:
+def _document(
+    version,
+    manifest,
+    c,
+    lineage_rows,
+    findings,
+    records,
+    hists,
+    per_split,
+    ranges,
+    grid,
+    quality,
+    filter_removed,
+    present,
+    splits_doc,
+    reports,
+    stats,
+    traces,
+    failures,
+) -> dict[str, Any]:
     from democli.stages.filter import coverage_report, operator_report, prepare
 
     frames = sum(e["frames"] for e in manifest["episodes"])
@@ -336,43 +469,74 @@ def _document(version, manifest, c, lineage_rows, findings, records, hists, per_
     split_report = next((r["report"].get("split") for r in reversed(reports) if r["stage"] == "split"), None)
     workspace = None
     if c.positions:
-        workspace = {"keys": [str(p) for p in c.positions], "cell_m": grid.cell, "frames": grid.total,
-                     "display_cell_m": grid.cell * grid.factor() if grid.cells else None,
-                     "occupied_cells": len(grid.cells), "projections": grid.projections()}
+        workspace = {
+            "keys": [str(p) for p in c.positions],
+            "cell_m": grid.cell,
+            "frames": grid.total,
+            "display_cell_m": grid.cell * grid.factor() if grid.cells else None,
+            "occupied_cells": len(grid.cells),
+            "projections": grid.projections(),
+        }
     worst = []
     by_id = {r["id"]: r for r in records}
     for w in findings["worst"]:
         r = by_id.get(w["episode"])
-        worst.append({**w, "metadata": r["metadata"] if r else None, "metrics": r["metrics"] if r else None,
-                      "trace": traces.get(w["episode"])})
+        worst.append(
+            {
+                **w,
+                "metadata": r["metadata"] if r else None,
+                "metrics": r["metrics"] if r else None,
+                "trace": traces.get(w["episode"]),
+            }
+        )
     findings = {**findings, "worst": worst}
     return {
         "schema": REPORT_SCHEMA,
         "democli": __version__,
-        "version": {"name": manifest["name"], "folder": Path(version).name, "path": Path(version).as_posix(),
-                    "stage": manifest["stage"]["command"]},
+        "version": {
+            "name": manifest["name"],
+            "folder": Path(version).name,
+            "path": Path(version).as_posix(),
+            "stage": manifest["stage"]["command"],
+        },
         "contract": c.info(),
-        "summary": {"episodes": len(manifest["episodes"]), "frames": frames, "hours": seconds / 3600.0,
-                    "control_hz": c.control_hz,
-                    "by_task": _count(m.get("task_id") for m in md),
-                    "by_variant": _count(m.get("task_variant") for m in md),
-                    "by_operator": _count(m.get("operator_id") for m in md if m.get("operator_id") is not None),
-                    "operator_unknown": sum(1 for m in md if m.get("operator_id") is None),
-                    "by_split": dict(sorted(splits_doc["counts"].items())) if splits_doc else None,
-                    "lineage": lineage_rows, "unreadable": failures},
+        "summary": {
+            "episodes": len(manifest["episodes"]),
+            "frames": frames,
+            "hours": seconds / 3600.0,
+            "control_hz": c.control_hz,
+            "by_task": _count(m.get("task_id") for m in md),
+            "by_variant": _count(m.get("task_variant") for m in md),
+            "by_operator": _count(m.get("operator_id") for m in md if m.get("operator_id") is not None),
+            "operator_unknown": sum(1 for m in md if m.get("operator_id") is None),
+            "by_split": dict(sorted(splits_doc["counts"].items())) if splits_doc else None,
+            "lineage": lineage_rows,
+            "unreadable": failures,
+        },
         "findings": findings,
         "histograms": _histogram_section(c, hists, ranges),
         "workspace": workspace,
         "coverage": coverage,
-        "operators": {"min_success": c.min_operator_success, "max_duration_cv": c.max_duration_variance,
-                      "rows": operators},
+        "operators": {
+            "min_success": c.min_operator_success,
+            "max_duration_cv": c.max_duration_variance,
+            "rows": operators,
+        },
         "quality": _quality_section(quality, filter_removed, present),
-        "splits": None if splits_doc is None else {
-            "counts": dict(sorted(splits_doc["counts"].items())), "emd": emd_rows,
-            "recorded": split_report.get("action_distance") if split_report else None},
-        "normalization": None if stats is None else {
-            "episodes": stats.get("episodes"), "episode_count": stats.get("episode_count"),
-            "features": stats.get("features", {})},
+        "splits": None
+        if splits_doc is None
+        else {
+            "counts": dict(sorted(splits_doc["counts"].items())),
+            "emd": emd_rows,
+            "recorded": split_report.get("action_distance") if split_report else None,
+        },
+        "normalization": None
+        if stats is None
+        else {
+            "episodes": stats.get("episodes"),
+            "episode_count": stats.get("episode_count"),
+            "features": stats.get("features", {}),
+        },
     }
 
 
@@ -389,9 +553,13 @@ def _finite(value: Any) -> Any:
 
 def render_json(document: dict[str, Any]) -> str:
     """The figures' numbers as canonical JSON (the worst episodes' plot traces left out)."""
-    slim = {**document, "findings": {**document["findings"],
-                                     "worst": [{k: v for k, v in w.items() if k != "trace"}
-                                               for w in document["findings"]["worst"]]}}
+    slim = {
+        **document,
+        "findings": {
+            **document["findings"],
+            "worst": [{k: v for k, v in w.items() if k != "trace"} for w in document["findings"]["worst"]],
+        },
+    }
     return json.dumps(_finite(slim), sort_keys=True, indent=2, ensure_ascii=False, allow_nan=False) + "\n"
 
 
@@ -406,24 +574,36 @@ class ShowResult:
     video_frames: int | None = None
 
 
-def show(version: Path, episode: str, *, out: Path | None = None, contract: Path | None = None,
-         new_contract: bool = False, force: bool = False, every: int = 1) -> ShowResult:
+def show(
+    version: Path,
+    episode: str,
+    *,
+    out: Path | None = None,
+    contract: Path | None = None,
+    new_contract: bool = False,
+    force: bool = False,
+    every: int = 1,
+) -> ShowResult:
     """One episode as a picture (``.png``) or a playback (``.mp4``), with its findings marked."""
     from democli.visual import show as render
 
     version = Path(version)
     inp = open_input(version)
     if inp.manifest is None:
-        raise UsageError(f"show needs a version folder; {version} has no dataset.json",
-                         hint=f"make one first: democli validate {version} -o VERSION")
+        raise UsageError(
+            f"show needs a version folder; {version} has no dataset.json",
+            hint=f"make one first: democli validate {version} -o VERSION",
+        )
     refs = {ref.id: ref for ref in inp.refs}
     if episode not in refs:
         from democli.summary import nearest_ids
 
         close = nearest_ids(episode, sorted(refs))
-        raise UsageError(f"{version} has no episode {episode!r}" + (f"; nearest: {', '.join(close)}" if close else ""),
-                         hint=f"democli show {version} --list lists its episodes; democli diff OLDER {version} "
-                              "says which stage removed one and why")
+        raise UsageError(
+            f"{version} has no episode {episode!r}" + (f"; nearest: {', '.join(close)}" if close else ""),
+            hint=f"democli show {version} --list lists its episodes; democli diff OLDER {version} "
+            "says which stage removed one and why",
+        )
     out = Path(out) if out is not None else Path(f"{episode}.png")
     check_output(version, out)
     suffix = out.suffix.lower()

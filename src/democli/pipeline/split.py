@@ -13,8 +13,20 @@ from democli.contract import Contract
 from democli.errors import InputError, UsageError
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import (StageContext, episode_view, RunOptions, VersionPlan, carried_sidecars, failed, open_stage, parent_ref,
-                              read_failures, run_map, stage_report, write_version)
+from democli.pipeline import (
+    StageContext,
+    episode_view,
+    RunOptions,
+    VersionPlan,
+    carried_sidecars,
+    failed,
+    open_stage,
+    parent_ref,
+    read_failures,
+    run_map,
+    stage_report,
+    write_version,
+)
 from democli.pipeline.links import outside_link_findings
 from democli.stages import split as stage
 from democli.version import MANIFEST, read_manifest
@@ -55,16 +67,22 @@ def parse_ratios(text: str | None, default: dict[str, float]) -> dict[str, float
     return out
 
 
-def make_policy(contract: Contract, seed: int | None, ratios: str | None, group_by: str | None,
-                stratify_by: str | None) -> stage.Policy:
+def make_policy(
+    contract: Contract, seed: int | None, ratios: str | None, group_by: str | None, stratify_by: str | None
+) -> stage.Policy:
     s = contract.split or {}
-    strat = tuple(x.strip() for x in stratify_by.split(",") if x.strip()) if stratify_by is not None \
+    strat = (
+        tuple(x.strip() for x in stratify_by.split(",") if x.strip())
+        if stratify_by is not None
         else tuple(s.get("stratify_by", ()))
-    return stage.Policy(ratios=parse_ratios(ratios, s.get("ratios") or {"train": 0.8, "val": 0.1, "test": 0.1}),
-                        stratify_by=strat,
-                        group_by=(group_by or None) if group_by is not None else s.get("group_by"),
-                        holdout={k: tuple(v) for k, v in (s.get("holdout") or {}).items()},
-                        seed=int(s.get("seed", 0)) if seed is None else seed)
+    )
+    return stage.Policy(
+        ratios=parse_ratios(ratios, s.get("ratios") or {"train": 0.8, "val": 0.1, "test": 0.1}),
+        stratify_by=strat,
+        group_by=(group_by or None) if group_by is not None else s.get("group_by"),
+        holdout={k: tuple(v) for k, v in (s.get("holdout") or {}).items()},
+        seed=int(s.get("seed", 0)) if seed is None else seed,
+    )
 
 
 def previous_splits(inp: Input, extra: Path | None) -> tuple[dict[str, str], str | None]:
@@ -132,14 +150,25 @@ def _annotated_success(inp: Input, episodes: list[dict[str, Any]]) -> int:
     return count
 
 
-def split(input_path: Path, *, out: Path | None = None, contract: Path | None = None,
-          seed: int | None = None, ratios: str | None = None, group_by: str | None = None,
-          stratify_by: str | None = None, previous: Path | None = None, new_contract: bool = False,
-          input_format: str = "auto", run: RunOptions | None = None) -> SplitResult:
+def split(
+    input_path: Path,
+    *,
+    out: Path | None = None,
+    contract: Path | None = None,
+    seed: int | None = None,
+    ratios: str | None = None,
+    group_by: str | None = None,
+    stratify_by: str | None = None,
+    previous: Path | None = None,
+    new_contract: bool = False,
+    input_format: str = "auto",
+    run: RunOptions | None = None,
+) -> SplitResult:
     """Assign every episode of input_path to a split (DESIGN §6); with ``out``, write the version."""
     run = run or RunOptions()
-    inp, resolved = open_stage("split", input_path, out, contract=contract, new_contract=new_contract,
-                               run=run, input_format=input_format)
+    inp, resolved = open_stage(
+        "split", input_path, out, contract=contract, new_contract=new_contract, run=run, input_format=input_format
+    )
     policy = make_policy(resolved.contract, seed, ratios, group_by, stratify_by)
     old, old_source = previous_splits(inp, previous)
     facts = run_map(episode_facts, StageContext(str(inp.root), resolved.contract), list(inp.refs), run, failed)
@@ -157,12 +186,23 @@ def split(input_path: Path, *, out: Path | None = None, contract: Path | None = 
     findings = sorted(findings + links, key=lambda f: f["episode"])
     findings += [emit("Q210", f"{why}; left empty", key=f"splits/{k}") for k, why in empty.items()]
     kept = sum(1 for i in result if i in old)
-    report = stage_report("split", resolved.contract, len(result) + len(inp.outside_links), findings, run, split={
-        "counts": doc["counts"], "groups": len(groups), "policy": policy.to_dict(),
-        "kept_from_previous": kept, "previous": old_source, "empty": sorted(empty),
-        "strata": stage.strata_deviation(groups, result, policy),
-        "action_distance": stage.action_distances({f["id"]: f.get("samples", {}) for f in facts}, result),
-    })
+    report = stage_report(
+        "split",
+        resolved.contract,
+        len(result) + len(inp.outside_links),
+        findings,
+        run,
+        split={
+            "counts": doc["counts"],
+            "groups": len(groups),
+            "policy": policy.to_dict(),
+            "kept_from_previous": kept,
+            "previous": old_source,
+            "empty": sorted(empty),
+            "strata": stage.strata_deviation(groups, result, policy),
+            "action_distance": stage.action_distances({f["id"]: f.get("samples", {}) for f in facts}, result),
+        },
+    )
     if annotated:
         report["split"]["success_from_annotations"] = annotated
     res = SplitResult(report, doc)
@@ -172,9 +212,13 @@ def split(input_path: Path, *, out: Path | None = None, contract: Path | None = 
         sidecars: dict[str, Any] = dict(carried_sidecars(inp))
         sidecars["splits.json"] = doc
         sidecars["reports/split.json"] = report
-        options = {"seed": policy.seed, "policy": policy.to_dict(),
-                   "previous": "given" if previous is not None else None}
-        plan = VersionPlan("split", options, inp.manifest["name"], resolved, episodes_m, files, sidecars,
-                           parent_ref(inp, Path(out)))
+        options = {
+            "seed": policy.seed,
+            "policy": policy.to_dict(),
+            "previous": "given" if previous is not None else None,
+        }
+        plan = VersionPlan(
+            "split", options, inp.manifest["name"], resolved, episodes_m, files, sidecars, parent_ref(inp, Path(out))
+        )
         res.cleaned = write_version(Path(out), plan, run.force)
     return res

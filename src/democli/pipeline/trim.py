@@ -12,8 +12,19 @@ from typing import Any
 import numpy as np
 
 from democli.errors import UsageError
-from democli.pipeline import (RunOptions, VersionPlan, carried_sidecars, failed, open_stage,
-                              parent_ref, read_failures, removed_sidecar, run_map, stage_report, write_version)
+from democli.pipeline import (
+    RunOptions,
+    VersionPlan,
+    carried_sidecars,
+    failed,
+    open_stage,
+    parent_ref,
+    read_failures,
+    removed_sidecar,
+    run_map,
+    stage_report,
+    write_version,
+)
 from democli.stages.trim import TrimContext, trim_annotation, trim_episode
 
 DEFAULT_KEEP_PAUSE_S = 0.5
@@ -30,9 +41,17 @@ class TrimResult:
         return self.report["episodes"]["checked"]
 
 
-def trim(input_path: Path, *, out: Path | None = None, contract: Path | None = None, inside: bool = False,
-         keep_pause_s: float | None = None, new_contract: bool = False, input_format: str = "auto",
-         run: RunOptions | None = None) -> TrimResult:
+def trim(
+    input_path: Path,
+    *,
+    out: Path | None = None,
+    contract: Path | None = None,
+    inside: bool = False,
+    keep_pause_s: float | None = None,
+    new_contract: bool = False,
+    input_format: str = "auto",
+    run: RunOptions | None = None,
+) -> TrimResult:
     """Cut the idle head and tail of every episode (``inside``: also shorten inner idle stretches to
     ``keep_pause_s``); every stream cut alike, each cut in the report and trim.json."""
     run = run or RunOptions()
@@ -41,8 +60,9 @@ def trim(input_path: Path, *, out: Path | None = None, contract: Path | None = N
     keep = DEFAULT_KEEP_PAUSE_S if keep_pause_s is None else keep_pause_s
     if not (keep >= 0 and np.isfinite(keep)):
         raise UsageError(f"--keep-pause must be 0 or more seconds, got {keep:g}")
-    inp, resolved = open_stage("trim", input_path, out, contract=contract, new_contract=new_contract,
-                               run=run, input_format=input_format)
+    inp, resolved = open_stage(
+        "trim", input_path, out, contract=contract, new_contract=new_contract, run=run, input_format=input_format
+    )
     scratch = None
     if out is not None:
         absolute = Path(os.path.abspath(out))
@@ -53,28 +73,52 @@ def trim(input_path: Path, *, out: Path | None = None, contract: Path | None = N
         ctx = TrimContext(str(inp.root), resolved.contract, inside, keep, str(scratch) if scratch else None)
         results = run_map(trim_episode, ctx, list(inp.refs), run, failed)
         findings = read_failures(results, "kept untrimmed")
-        cuts = {r["id"]: {k: r[k] for k in ("frames_before", "frames_removed", "seconds_removed", "cuts", "note")}
-                | ({"raw_removed": r["raw_removed"]} if r.get("raw_removed") else {})
-                for r in results if not r.get("error")}
-        section = {"inside": inside, "keep_pause_s": keep if inside else None,
-                   "frames_removed": sum(c["frames_removed"] for c in cuts.values()),
-                   "seconds_removed": round(sum(c["seconds_removed"] for c in cuts.values()), 4),
-                   "trimmed": sum(1 for c in cuts.values() if c["frames_removed"]),
-                   "episodes": {eid: c for eid, c in sorted(cuts.items()) if c["frames_removed"] or c["note"]}}
+        cuts = {
+            r["id"]: {k: r[k] for k in ("frames_before", "frames_removed", "seconds_removed", "cuts", "note")}
+            | ({"raw_removed": r["raw_removed"]} if r.get("raw_removed") else {})
+            for r in results
+            if not r.get("error")
+        }
+        section = {
+            "inside": inside,
+            "keep_pause_s": keep if inside else None,
+            "frames_removed": sum(c["frames_removed"] for c in cuts.values()),
+            "seconds_removed": round(sum(c["seconds_removed"] for c in cuts.values()), 4),
+            "trimmed": sum(1 for c in cuts.values() if c["frames_removed"]),
+            "episodes": {eid: c for eid, c in sorted(cuts.items()) if c["frames_removed"] or c["note"]},
+        }
         report = stage_report("trim", resolved.contract, len(results), findings, run, trim=section)
         result = TrimResult(report)
         if out is not None:
             result.out = Path(out)
-            result.cleaned = _write(inp, Path(out), resolved, results, scratch, report, section,
-                                    {"inside": inside, "keep_pause_s": keep if inside else None}, run.force)
+            result.cleaned = _write(
+                inp,
+                Path(out),
+                resolved,
+                results,
+                scratch,
+                report,
+                section,
+                {"inside": inside, "keep_pause_s": keep if inside else None},
+                run.force,
+            )
         return result
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _write(inp, out: Path, resolved, results: list[dict], scratch: Path, report: dict, section: dict,
-           options: dict, force: bool) -> list[Path]:
+def _write(
+    inp,
+    out: Path,
+    resolved,
+    results: list[dict],
+    scratch: Path,
+    report: dict,
+    section: dict,
+    options: dict,
+    force: bool,
+) -> list[Path]:
     entries = {e["id"]: e for e in inp.manifest["episodes"]}
     by_id = {r["id"]: r for r in results}
     episodes, files = [], {}
@@ -88,8 +132,15 @@ def _write(inp, out: Path, resolved, results: list[dict], scratch: Path, report:
             continue
         rel = f"episodes/{eid}.h5"
         files[rel] = scratch / new["name"]
-        episodes.append({"id": eid, "source": {"path": rel, "locator": None}, "hash": new["hash"],
-                         "frames": new["frames"], "bytes": new["bytes"]})
+        episodes.append(
+            {
+                "id": eid,
+                "source": {"path": rel, "locator": None},
+                "hash": new["hash"],
+                "frames": new["frames"],
+                "bytes": new["bytes"],
+            }
+        )
         note = f"annotations/{eid}.json"
         if note in sidecars:  # its segments follow the frames
             doc = json.loads(sidecars[note])
@@ -97,9 +148,12 @@ def _write(inp, out: Path, resolved, results: list[dict], scratch: Path, report:
     for rel in ("stats.json",):  # statistics of the untrimmed frames no longer describe this version
         sidecars.pop(rel, None)
     sidecars["reports/trim.json"] = report
-    sidecars["trim.json"] = {"stage": "trim", "inside": section["inside"], "keep_pause_s": section["keep_pause_s"],
-                             "episodes": section["episodes"]}
+    sidecars["trim.json"] = {
+        "stage": "trim",
+        "inside": section["inside"],
+        "keep_pause_s": section["keep_pause_s"],
+        "episodes": section["episodes"],
+    }
     sidecars["removed.json"] = removed_sidecar("trim", [])
-    plan = VersionPlan("trim", options, inp.manifest["name"], resolved, episodes, files, sidecars,
-                       parent_ref(inp, out))
+    plan = VersionPlan("trim", options, inp.manifest["name"], resolved, episodes, files, sidecars, parent_ref(inp, out))
     return write_version(out, plan, force)

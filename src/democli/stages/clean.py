@@ -23,20 +23,23 @@ from democli.formats.episode import EpisodeRef
 from democli.stages import repair
 
 REPAIRS = ("cast", "quaternions", "resample", "retime", "trim-idle")
-CASTS = {("float64", "float32")}   # stored -> declared dtype pairs the cast repair may narrow
+CASTS = {("float64", "float32")}  # stored -> declared dtype pairs the cast repair may narrow
 
 # What clean does about each dataset-level error (a finding with no episode; docs/clean.md).
 DATASET_POLICY = {
     "F101": "not carried: the unreadable file belongs to no listed episode, so no episode is dropped for it",
-    "F203": ("an episode whose declared video is missing has the camera key absent (S101) and is dropped for "
-             "that; an episode whose data file is missing is not listed, so it is not in the version"),
-    "F204": ("a column stored unlike its declaration is absent to the contract (S101) or of another dtype "
-             "(S103): dropped for that, or narrowed by --repair cast (float64 to a declared float32)"),
+    "F203": (
+        "an episode whose declared video is missing has the camera key absent (S101) and is dropped for "
+        "that; an episode whose data file is missing is not listed, so it is not in the version"
+    ),
+    "F204": (
+        "a column stored unlike its declaration is absent to the contract (S101) or of another dtype "
+        "(S103): dropped for that, or narrowed by --repair cast (float64 to a declared float32)"
+    ),
 }
 # What a clock repair resolves (the policy is checks.timing.clock_verdict): a gap, dropped
 # frames or jitter off the grid by resampling; a regular clock at another rate by retiming.
-CLOCK_FINDINGS = {"T102": {"resample"}, "T103": {"resample", "retime"}, "T110": {"resample"},
-                  "T109": {"retime"}}
+CLOCK_FINDINGS = {"T102": {"resample"}, "T103": {"resample", "retime"}, "T110": {"resample"}, "T109": {"retime"}}
 DATASET_DEFAULT = "carried: democli writes its own manifest, and an export writes the target's metadata afresh"
 MAX_MESSAGES = 5  # finding messages quoted per removed episode; the codes list them all
 
@@ -59,11 +62,15 @@ def resolved_by(repairs: tuple[str, ...], finding: dict, frames: int | None) -> 
     return False
 
 
-def drop_decision(findings: list[dict], drop_on: str, repairs: tuple[str, ...],
-                  frames: int | None) -> tuple[list[str], str] | None:
+def drop_decision(
+    findings: list[dict], drop_on: str, repairs: tuple[str, ...], frames: int | None
+) -> tuple[list[str], str] | None:
     """(codes, message) when the episode's findings reach ``drop_on``, else None."""
-    bad = [f for f in findings if SEVERITY_ORDER[f["severity"]] >= SEVERITY_ORDER[drop_on]
-           and not resolved_by(repairs, f, frames)]
+    bad = [
+        f
+        for f in findings
+        if SEVERITY_ORDER[f["severity"]] >= SEVERITY_ORDER[drop_on] and not resolved_by(repairs, f, frames)
+    ]
     if not bad:
         return None
     codes = sorted({f["code"] for f in bad})
@@ -78,8 +85,8 @@ class RepairContext:
     root: str
     contract: Contract
     repairs: tuple[str, ...]
-    scratch: str | None      # where repaired files go; None: work out the repairs, write nothing
-    max_bridge_s: float | None = None   # the longest step the control resample bridges; None: 5 periods
+    scratch: str | None  # where repaired files go; None: work out the repairs, write nothing
+    max_bridge_s: float | None = None  # the longest step the control resample bridges; None: 5 periods
 
 
 def idle_mask(view: EpisodeView) -> np.ndarray | None:
@@ -90,15 +97,20 @@ def idle_mask(view: EpisodeView) -> np.ndarray | None:
 def _read_all(view: EpisodeView) -> dict[str, Any]:
     ep = view.episode
     arrays = {p: view.read(p) for p in sorted(ep.arrays)}
-    out = {"timestamps": arrays.get("timestamps"), "observations": {}, "observation_timestamps": {},
-           "actions": {}, "raw": {}}
+    out = {
+        "timestamps": arrays.get("timestamps"),
+        "observations": {},
+        "observation_timestamps": {},
+        "actions": {},
+        "raw": {},
+    }
     for path, value in arrays.items():
         parts = path.split("/")
         if len(parts) == 2 and parts[0] in ("observations", "observation_timestamps", "actions"):
             out[parts[0]][parts[1]] = value
         elif len(parts) == 3 and parts[0] == "raw" and parts[2] == "data":
             out["raw"][parts[1]] = (value, arrays.get(f"raw/{parts[1]}/timestamps"))
-    if "actions" in arrays:          # the seeds' variant: /actions as one dataset
+    if "actions" in arrays:  # the seeds' variant: /actions as one dataset
         out["actions"] = arrays["actions"]
     return out
 
@@ -153,7 +165,7 @@ def _clock_repair(ctx: RepairContext, content: dict, done: dict) -> str | None:
     keys: dict[str, tuple] = {}
     for group in ("observations", "actions", "observation_timestamps"):
         arrays = content[group]
-        if isinstance(arrays, np.ndarray):        # the seeds' variant: /actions as one dataset
+        if isinstance(arrays, np.ndarray):  # the seeds' variant: /actions as one dataset
             keys[group] = (arrays, "linear", None)
             continue
         for k, arr in arrays.items():
@@ -161,8 +173,11 @@ def _clock_repair(ctx: RepairContext, content: dict, done: dict) -> str | None:
                 continue
             spec = c.keys.get(f"{'observations' if group == 'observation_timestamps' else group}/{k}")
             how = _how(spec, arr)
-            q = (spec.quaternion.start, spec.quaternion.stop) if (
-                group != "observation_timestamps" and spec is not None and spec.quaternion is not None) else None
+            q = (
+                (spec.quaternion.start, spec.quaternion.stop)
+                if (group != "observation_timestamps" and spec is not None and spec.quaternion is not None)
+                else None
+            )
             keys[f"{group}/{k}"] = (arr, how, q)
     bridge = ctx.max_bridge_s if ctx.max_bridge_s is not None else repair.MAX_BRIDGE_PERIODS / c.control_hz
     ticks, values, account = repair.resample_control(ts, c.control_hz, keys, bridge)
@@ -201,17 +216,24 @@ def repair_episode(ctx: RepairContext, ref: EpisodeRef) -> dict[str, Any]:
                 if head or tail:
                     ts = content["timestamps"]
                     n = len(ts)
-                    done["trim-idle"] = {"head_frames": head, "tail_frames": tail,
-                                         "head_s": round(float(ts[head] - ts[0]), 4),
-                                         "tail_s": round(float(ts[n - 1] - ts[n - 1 - tail]), 4)}
+                    done["trim-idle"] = {
+                        "head_frames": head,
+                        "tail_frames": tail,
+                        "head_s": round(float(ts[head] - ts[0]), 4),
+                        "tail_s": round(float(ts[n - 1] - ts[n - 1 - tail]), 4),
+                    }
                     _trim(content, head, tail)
                     changed = True
         if "resample" in ctx.repairs or "retime" in ctx.repairs:
             before = content["timestamps"]
             refused = _clock_repair(ctx, content, done)
             if refused is not None:
-                return {"id": ref.id, "repairs": done, "file": None,
-                        "drop": {"codes": [refused.split(":", 1)[0]], "message": refused}}
+                return {
+                    "id": ref.id,
+                    "repairs": done,
+                    "file": None,
+                    "drop": {"codes": [refused.split(":", 1)[0]], "message": refused},
+                }
             changed = changed or content["timestamps"] is not before
         if "cast" in ctx.repairs:
             for path, spec in sorted(ctx.contract.keys.items()):
@@ -222,12 +244,19 @@ def repair_episode(ctx: RepairContext, ref: EpisodeRef) -> dict[str, Any]:
                     continue
                 narrowed, worst = repair.narrow(value, np.dtype(spec.dtype))
                 if narrowed is None:
-                    return {"id": ref.id, "repairs": done, "file": None,
-                            "drop": {"codes": ["S103"], "message": (
-                                f"S103: {path} is {value.dtype} with values beyond {spec.dtype}'s range; not cast")}}
+                    return {
+                        "id": ref.id,
+                        "repairs": done,
+                        "file": None,
+                        "drop": {
+                            "codes": ["S103"],
+                            "message": (
+                                f"S103: {path} is {value.dtype} with values beyond {spec.dtype}'s range; not cast"
+                            ),
+                        },
+                    }
                 arrays[key] = narrowed
-                done.setdefault("cast", {})[path] = {"from": str(value.dtype), "to": spec.dtype,
-                                                     "max_rounding": worst}
+                done.setdefault("cast", {})[path] = {"from": str(value.dtype), "to": spec.dtype, "max_rounding": worst}
                 changed = True
         if "quaternions" in ctx.repairs:
             for path, spec in sorted(ctx.contract.keys.items()):
@@ -235,17 +264,28 @@ def repair_episode(ctx: RepairContext, ref: EpisodeRef) -> dict[str, Any]:
                 arrays = content.get(group)
                 if spec.quaternion is None or not isinstance(arrays, dict) or arrays.get(key) is None:
                     continue
-                fixed, account = repair.renormalize_quaternions(arrays[key], spec.quaternion.start,
-                                                                spec.quaternion.stop, QUATERNION_ERROR)
+                fixed, account = repair.renormalize_quaternions(
+                    arrays[key], spec.quaternion.start, spec.quaternion.stop, QUATERNION_ERROR
+                )
                 if account["beyond_tolerance"]:
-                    return {"id": ref.id, "repairs": done, "file": None,
-                            "drop": {"codes": ["V105"], "message": (
+                    return {
+                        "id": ref.id,
+                        "repairs": done,
+                        "file": None,
+                        "drop": {
+                            "codes": ["V105"],
+                            "message": (
                                 f"V105: quaternion norm of {path} is off 1 by more than {QUATERNION_ERROR:g} in "
-                                f"{account['beyond_tolerance']} frames; not repaired")}}
+                                f"{account['beyond_tolerance']} frames; not repaired"
+                            ),
+                        },
+                    }
                 if account["frames"]:
                     arrays[key] = fixed
                     done.setdefault("quaternions", {})[path] = {
-                        "frames": account["frames"], "max_deviation": round(account["max_deviation"], 6)}
+                        "frames": account["frames"],
+                        "max_deviation": round(account["max_deviation"], 6),
+                    }
                     changed = True
         if "resample" in ctx.repairs and content["raw"] and content["timestamps"] is not None:
             ticks = np.asarray(content["timestamps"], dtype=np.float64)
@@ -266,9 +306,23 @@ def repair_episode(ctx: RepairContext, ref: EpisodeRef) -> dict[str, Any]:
             return {"id": ref.id, "repairs": done, "drop": None, "file": None}
         metadata = episode.metadata_raw
     target = Path(ctx.scratch) / f"{ref.id}.h5"
-    write_episode(target, timestamps=content["timestamps"], observations=content["observations"],
-                  actions=content["actions"], metadata=metadata,
-                  observation_timestamps=content["observation_timestamps"] or None, raw=content["raw"] or None)
-    return {"id": ref.id, "repairs": done, "drop": None,
-            "file": {"name": target.name, "hash": file_hash(target), "frames": int(len(content["timestamps"])),
-                     "bytes": target.stat().st_size}}
+    write_episode(
+        target,
+        timestamps=content["timestamps"],
+        observations=content["observations"],
+        actions=content["actions"],
+        metadata=metadata,
+        observation_timestamps=content["observation_timestamps"] or None,
+        raw=content["raw"] or None,
+    )
+    return {
+        "id": ref.id,
+        "repairs": done,
+        "drop": None,
+        "file": {
+            "name": target.name,
+            "hash": file_hash(target),
+            "frames": int(len(content["timestamps"])),
+            "bytes": target.stat().st_size,
+        },
+    }

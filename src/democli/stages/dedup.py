@@ -21,16 +21,16 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from democli.formats.episode import EpisodeRef
 
-SIGNATURE_POINTS = 16      # resampled length of a signature, per action dimension
-BAND = 0.1                 # Sakoe-Chiba half-width as a share of the longer sequence
+SIGNATURE_POINTS = 16  # resampled length of a signature, per action dimension
+BAND = 0.1  # Sakoe-Chiba half-width as a share of the longer sequence
 # Default near-duplicate threshold on the DTW distance (mean per-step Euclidean distance of
 # aligned action vectors, normalised by n + m); docs/dedup.md tells how it was chosen.
 NEAR_THRESHOLD = 0.01
 # Candidates: signatures within SIGNATURE_RADIUS_FACTOR x the threshold (docs/dedup.md: near
 # duplicates measured at most 1.4 x the default threshold, distinct episodes at least 4 x).
 SIGNATURE_RADIUS_FACTOR = 3.0
-GRID_AXES = 6              # principal directions of the candidate grid (3^6 / 2 neighbour cells)
-PCA_SAMPLE = 4096          # signatures the principal directions are computed from (evenly spaced)
+GRID_AXES = 6  # principal directions of the candidate grid (3^6 / 2 neighbour cells)
+PCA_SAMPLE = 4096  # signatures the principal directions are computed from (evenly spaced)
 
 
 @dataclass(frozen=True)
@@ -62,7 +62,7 @@ def exact_hash(seq: np.ndarray, resolution: float) -> str:
     return h.hexdigest()
 
 
-REST_TOLERANCE = 0.05      # action change under which leading and trailing frames are rest
+REST_TOLERANCE = 0.05  # action change under which leading and trailing frames are rest
 
 
 def _crossing(deviation: np.ndarray, tol: float) -> float:
@@ -119,12 +119,18 @@ def fingerprint(ctx: FingerprintContext, ref: EpisodeRef) -> dict[str, Any]:
         return {"id": ref.id, "error": "no action keys of one length"}
     if not np.isfinite(seq).all():
         return {"id": ref.id, "error": "non-finite actions"}
-    return {"id": ref.id, "hash": exact_hash(seq, ctx.resolution), "frames": int(len(seq)),
-            "dims": int(seq.shape[1]), "signature": signature(seq).tolist(),
-            "sequence": seq.astype(np.float32) if ctx.keep_sequences else None}
+    return {
+        "id": ref.id,
+        "hash": exact_hash(seq, ctx.resolution),
+        "frames": int(len(seq)),
+        "dims": int(seq.shape[1]),
+        "signature": signature(seq).tolist(),
+        "sequence": seq.astype(np.float32) if ctx.keep_sequences else None,
+    }
 
 
 # --- DTW ----------------------------------------------------------------------------------
+
 
 def _band(n: int, m: int) -> int:
     return max(2, int(math.ceil(BAND * max(n, m))))
@@ -141,12 +147,12 @@ def _dtw_numpy(a: np.ndarray, b: np.ndarray, w: int) -> float:
         lo, hi = max(1, int(math.floor(centre - w))), min(m, int(math.ceil(centre + w)))
         cur = np.full(m + 1, np.inf)
         if lo <= hi:
-            c = np.sqrt(((b[lo - 1:hi] - a[i - 1]) ** 2).sum(axis=1))
-            best = np.minimum(prev[lo - 1:hi], prev[lo:hi + 1])
+            c = np.sqrt(((b[lo - 1 : hi] - a[i - 1]) ** 2).sum(axis=1))
+            best = np.minimum(prev[lo - 1 : hi], prev[lo : hi + 1])
             A = c + best
             C = np.cumsum(c)
             # left neighbour of the band's first cell is outside the band: infinite
-            cur[lo:hi + 1] = np.minimum.accumulate(A - C) + C
+            cur[lo : hi + 1] = np.minimum.accumulate(A - C) + C
         prev = cur
     return float(prev[m]) / (n + m)
 
@@ -213,8 +219,10 @@ def dtw_distance(a: np.ndarray, b: np.ndarray, *, use_numba: bool = True) -> flo
 
 # --- candidates ---------------------------------------------------------------------------
 
-def candidate_pairs(signatures: np.ndarray, radius: float, axes: int = GRID_AXES,
-                    sample: int = PCA_SAMPLE) -> tuple[np.ndarray, int]:
+
+def candidate_pairs(
+    signatures: np.ndarray, radius: float, axes: int = GRID_AXES, sample: int = PCA_SAMPLE
+) -> tuple[np.ndarray, int]:
     """Every pair (i < j) whose signatures are within ``radius``, as a (P, 2) array, and the
     number of pairs the grid proposed before the exact distance check.
 
@@ -270,8 +278,8 @@ def candidate_pairs(signatures: np.ndarray, radius: float, axes: int = GRID_AXES
     close = np.empty(len(pairs), dtype=bool)
     chunk = 1 << 18
     for s in range(0, len(pairs), chunk):
-        p = pairs[s:s + chunk]
-        close[s:s + len(p)] = ((signatures[p[:, 0]] - signatures[p[:, 1]]) ** 2).sum(axis=1) <= radius * radius
+        p = pairs[s : s + chunk]
+        close[s : s + len(p)] = ((signatures[p[:, 0]] - signatures[p[:, 1]]) ** 2).sum(axis=1) <= radius * radius
     pairs = pairs[close]
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))], proposed
 
@@ -279,13 +287,16 @@ def candidate_pairs(signatures: np.ndarray, radius: float, axes: int = GRID_AXES
 def keep_order(ids: list[str], protected: list[bool], scores: list[float] | None) -> list[int]:
     """Indices in the order episodes claim to be kept: protected (--against) first, then by
     score descending (best) or episode id (first); ties by id, so the choice is deterministic."""
+
     def key(i: int):
         return (not protected[i], -(scores[i] if scores is not None else 0.0), ids[i])
+
     return sorted(range(len(ids)), key=key)
 
 
-def resolve_duplicates(order: list[int], edges: dict[int, list[tuple[int, float]]],
-                       protected: list[bool]) -> dict[int, tuple[int, float]]:
+def resolve_duplicates(
+    order: list[int], edges: dict[int, list[tuple[int, float]]], protected: list[bool]
+) -> dict[int, tuple[int, float]]:
     """removed index -> (kept twin, distance). Walking the keep order, an episode with an
     already-kept neighbour is a duplicate of the nearest such one; protected ones are never removed."""
     kept: set[int] = set()

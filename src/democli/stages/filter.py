@@ -16,7 +16,7 @@ from democli.annotations.sidecar import for_filter, human_failure_mode
 from democli.stages.metrics import SIGNAL_METRIC, resolve_success, score_episodes
 
 DEFAULT_DROP_BOTTOM = 0.10
-MIN_SIGNALS = 2   # a score resting on fewer informative signals drops nothing unless asked to
+MIN_SIGNALS = 2  # a score resting on fewer informative signals drops nothing unless asked to
 
 
 UNKNOWN = "(unknown)"  # a missing or null metadata value: unknown, never a value called "null"
@@ -36,8 +36,16 @@ def prepare(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
         # A sidecar (docs/annotations.md): a person's label outranks metadata, a machine's does not.
         success, source = resolve_success(md, for_filter(r.get("annotation")))
         failure_mode = human_failure_mode(r.get("annotation")) or md.get("failure_mode")
-        out.append({**r, "success": success, "success_source": source, "variant": _text(md.get("task_variant")),
-                    "operator": md.get("operator_id"), "failure_mode": failure_mode})
+        out.append(
+            {
+                **r,
+                "success": success,
+                "success_source": source,
+                "variant": _text(md.get("task_variant")),
+                "operator": md.get("operator_id"),
+                "failure_mode": failure_mode,
+            }
+        )
     return out
 
 
@@ -59,8 +67,9 @@ def signals(group: list[dict[str, Any]], weights: dict[str, float]) -> list[str]
     return out
 
 
-def decide(records: list[dict[str, Any]], weights: dict[str, float], drop_bottom: float | None,
-           keep_failures: bool) -> dict[str, dict[str, Any]]:
+def decide(
+    records: list[dict[str, Any]], weights: dict[str, float], drop_bottom: float | None, keep_failures: bool
+) -> dict[str, dict[str, Any]]:
     """Per id: ``{"label", "dropped" (None | "failure" | "score"), "score", ...}``.
 
     Failures not tagged as intended (``failure_mode`` set, or ``keep_failures``) are
@@ -75,8 +84,11 @@ def decide(records: list[dict[str, Any]], weights: dict[str, float], drop_bottom
     for r in records:
         if r["success"] is False:
             intended = bool(r["failure_mode"]) or keep_failures
-            out[r["id"]] = {"label": "intended_failure" if intended else "failure",
-                            "dropped": None if intended else "failure", "score": None}
+            out[r["id"]] = {
+                "label": "intended_failure" if intended else "failure",
+                "dropped": None if intended else "failure",
+                "score": None,
+            }
         else:
             ranked.append(r)
     scores = score_episodes(ranked, weights)
@@ -86,17 +98,20 @@ def decide(records: list[dict[str, Any]], weights: dict[str, float], drop_bottom
     for variant, group in sorted(by_variant.items()):
         order = sorted(group, key=lambda r: (scores[r["id"]]["score"], r["id"]))
         used = signals(group, weights)
-        share = drop_bottom if drop_bottom is not None else (
-            DEFAULT_DROP_BOTTOM if len(used) >= MIN_SIGNALS else 0.0)
+        share = drop_bottom if drop_bottom is not None else (DEFAULT_DROP_BOTTOM if len(used) >= MIN_SIGNALS else 0.0)
         cut = math.floor(share * len(group) + 1e-9)
         for rank, r in enumerate(order):
-            out[r["id"]] = {"label": "ranked", "dropped": "score" if rank < cut else None,
-                            "rank_in_variant": rank, "signals": used, **scores[r["id"]]}
+            out[r["id"]] = {
+                "label": "ranked",
+                "dropped": "score" if rank < cut else None,
+                "rank_in_variant": rank,
+                "signals": used,
+                **scores[r["id"]],
+            }
     return out
 
 
-def score_basis(records: list[dict[str, Any]], weights: dict[str, float],
-                drop_bottom: float | None) -> dict[str, Any]:
+def score_basis(records: list[dict[str, Any]], weights: dict[str, float], drop_bottom: float | None) -> dict[str, Any]:
     """Per variant, the signals its score rests on, the share dropped by score and why."""
     by_variant: dict[str, list[dict]] = {}
     for r in records:
@@ -110,9 +125,14 @@ def score_basis(records: list[dict[str, Any]], weights: dict[str, float],
         elif len(used) >= MIN_SIGNALS:
             share, why = DEFAULT_DROP_BOTTOM, f"default: the score rests on {len(used)} signals"
         else:
-            share, why = 0.0, (f"the score rests on {len(used)} signal{'s' if len(used) != 1 else ''}"
-                               f"{' (' + ', '.join(used) + ')' if used else ''}; nothing is dropped by score "
-                               f"unless --drop-bottom is given")
+            share, why = (
+                0.0,
+                (
+                    f"the score rests on {len(used)} signal{'s' if len(used) != 1 else ''}"
+                    f"{' (' + ', '.join(used) + ')' if used else ''}; nothing is dropped by score "
+                    f"unless --drop-bottom is given"
+                ),
+            )
         out[variant] = {"signals": used, "drop_bottom": share, "reason": why}
     return out
 
@@ -139,8 +159,14 @@ def operator_report(records: list[dict[str, Any]], min_success: float, max_cv: f
             flags.append(f"success rate {rate:.0%} under {min_success:.0%}")
         if cv is not None and cv > max_cv:
             flags.append(f"duration coefficient of variation {cv:.2f} over {max_cv:g}")
-        out[op] = {"episodes": len(rs), "success_rate": rate, "mean_duration_s": mean, "duration_cv": cv,
-                   "smoothness": float(np.mean(smooth)) if smooth else None, "flags": flags}
+        out[op] = {
+            "episodes": len(rs),
+            "success_rate": rate,
+            "mean_duration_s": mean,
+            "duration_cv": cv,
+            "smoothness": float(np.mean(smooth)) if smooth else None,
+            "flags": flags,
+        }
     return out
 
 
@@ -148,8 +174,9 @@ def unknown_operators(records: list[dict[str, Any]]) -> int:
     return sum(1 for r in records if r["operator"] is None)
 
 
-def coverage_report(records: list[dict[str, Any]], axes: tuple[str, ...], allowed: dict[str, tuple],
-                    min_per_cell: int) -> dict[str, Any]:
+def coverage_report(
+    records: list[dict[str, Any]], axes: tuple[str, ...], allowed: dict[str, tuple], min_per_cell: int
+) -> dict[str, Any]:
     """Counts over the Cartesian product of the axes' values (declared allowed values plus those seen)."""
     if not axes:
         return {"axes": [], "cells": [], "under_filled": [], "min_per_cell": min_per_cell}

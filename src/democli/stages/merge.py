@@ -24,18 +24,21 @@ from democli.errors import UsageError
 from democli.formats import READERS
 from democli.formats.episode import EpisodeRef
 
-IGNORED = ("contract", "version")   # a contract's own name and version: the merged version takes the first's
+IGNORED = ("contract", "version")  # a contract's own name and version: the merged version takes the first's
 
 
 def read_map(path: Path) -> dict[str, dict[str, str]]:
     try:
         doc = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise UsageError(f"--map {path} cannot be read: {exc}",
-                         hint="a YAML file with keys: {old: new} and cameras: {old: new}") from None
+        raise UsageError(
+            f"--map {path} cannot be read: {exc}", hint="a YAML file with keys: {old: new} and cameras: {old: new}"
+        ) from None
     if not isinstance(doc, dict) or set(doc) - {"keys", "cameras"}:
-        raise UsageError(f"--map {path}: only 'keys' and 'cameras' may be given, got {sorted(doc) if isinstance(doc, dict) else doc!r}",
-                         hint="keys: {old: new}, cameras: {old: new}")
+        raise UsageError(
+            f"--map {path}: only 'keys' and 'cameras' may be given, got {sorted(doc) if isinstance(doc, dict) else doc!r}",
+            hint="keys: {old: new}, cameras: {old: new}",
+        )
     out: dict[str, dict[str, str]] = {}
     for part in ("keys", "cameras"):
         value = doc.get(part) or {}
@@ -71,10 +74,15 @@ def mapped_contract(doc: dict[str, Any], mapping: dict[str, dict[str, str]]) -> 
     if isinstance(doc.get("cameras"), dict):
         out["cameras"] = {cams.get(k, k): v for k, v in doc["cameras"].items()}
     if isinstance(doc.get("quality"), dict) and isinstance(doc["quality"].get("position"), list):
-        out["quality"] = {**doc["quality"], "position": [_rename_position(p, keys) if isinstance(p, str) else p
-                                                         for p in doc["quality"]["position"]]}
+        out["quality"] = {
+            **doc["quality"],
+            "position": [_rename_position(p, keys) if isinstance(p, str) else p for p in doc["quality"]["position"]],
+        }
     if isinstance(doc.get("normalize"), dict) and isinstance(doc["normalize"].get("keys"), dict):
-        out["normalize"] = {**doc["normalize"], "keys": {keys.get(k, k): v for k, v in doc["normalize"]["keys"].items()}}
+        out["normalize"] = {
+            **doc["normalize"],
+            "keys": {keys.get(k, k): v for k, v in doc["normalize"]["keys"].items()},
+        }
     if isinstance(doc.get("export"), dict):
         export = dict(doc["export"])
         for part in ("state", "action"):
@@ -105,7 +113,7 @@ def differences(first: Any, other: Any, where: str = "") -> list[tuple[str, Any,
 @dataclass(frozen=True)
 class RenameContext:
     root: str
-    keys: tuple[tuple[str, str], ...]   # (old, new) observation / action key names
+    keys: tuple[tuple[str, str], ...]  # (old, new) observation / action key names
     scratch: str
 
 
@@ -129,9 +137,22 @@ def rename_episode(ctx: RenameContext, item: tuple[EpisodeRef, str]) -> dict[str
             raw.setdefault(parts[1], [None, None])[0 if parts[2] == "data" else 1] = value
     actions: Any = arrays["actions"] if "actions" in arrays else groups["actions"]
     target = Path(ctx.scratch) / f"{new_id}.h5"
-    write_episode(target, timestamps=arrays["timestamps"], observations=groups["observations"], actions=actions,
-                  metadata=metadata, observation_timestamps=groups["observation_timestamps"] or None,
-                  raw={k: (v[0], v[1]) for k, v in raw.items() if v[0] is not None and v[1] is not None} or None)
-    return {"id": ref.id, "new_id": new_id, "file": {"name": target.name, "hash": file_hash(target),
-                                                     "frames": int(len(arrays["timestamps"])),
-                                                     "bytes": target.stat().st_size}}
+    write_episode(
+        target,
+        timestamps=arrays["timestamps"],
+        observations=groups["observations"],
+        actions=actions,
+        metadata=metadata,
+        observation_timestamps=groups["observation_timestamps"] or None,
+        raw={k: (v[0], v[1]) for k, v in raw.items() if v[0] is not None and v[1] is not None} or None,
+    )
+    return {
+        "id": ref.id,
+        "new_id": new_id,
+        "file": {
+            "name": target.name,
+            "hash": file_hash(target),
+            "frames": int(len(arrays["timestamps"])),
+            "bytes": target.stat().st_size,
+        },
+    }

@@ -51,10 +51,10 @@ from democli.checks.timing import idle_mask
 from democli.checks.view import EpisodeView
 from democli.errors import UsageError
 
-MIN_PAUSE_S = 1.0        # an idle stretch shorter than this is a hold, not a pause
-STOP_SHARE = 0.1         # slower than this share of the 95th-percentile speed: a stop between moves
-OUTLIER_Z = 3.0          # action magnitude beyond this many sigma of the dataset: outlier
-FLOOR = 1e-6             # smallest component, so one zero does not erase the other weights
+MIN_PAUSE_S = 1.0  # an idle stretch shorter than this is a hold, not a pause
+STOP_SHARE = 0.1  # slower than this share of the 95th-percentile speed: a stop between moves
+OUTLIER_Z = 3.0  # action magnitude beyond this many sigma of the dataset: outlier
+FLOOR = 1e-6  # smallest component, so one zero does not erase the other weights
 DEFAULT_WEIGHTS = {"success": 0.2, "smoothness": 0.25, "efficiency": 0.2, "duration": 0.2, "pauses": 0.15}
 
 # metric -> (value transform, +1 when larger is better else -1, smallest spread in transformed units).
@@ -82,8 +82,7 @@ def parse_weights(text: str | None) -> dict[str, float]:
         name, sep, value = part.partition("=")
         name = name.strip()
         if not sep or name not in DEFAULT_WEIGHTS:
-            raise UsageError(f"--weights: {part!r} should be NAME=NUMBER with NAME one of "
-                             f"{', '.join(DEFAULT_WEIGHTS)}")
+            raise UsageError(f"--weights: {part!r} should be NAME=NUMBER with NAME one of {', '.join(DEFAULT_WEIGHTS)}")
         try:
             w = float(value)
         except ValueError:
@@ -125,9 +124,16 @@ def _finite(x: np.ndarray) -> bool:
 def episode_metrics(view: EpisodeView) -> dict[str, Any]:
     """The raw quality metrics of one episode (see the module docstring)."""
     ts = view.clean_timestamps
-    out: dict[str, Any] = {"frames": int(view.frames or 0), "duration_s": None, "mean_jerk": None,
-                           "smoothness": None, "path_efficiency": None, "path_length": None,
-                           "pauses": None, "pause_s": None}
+    out: dict[str, Any] = {
+        "frames": int(view.frames or 0),
+        "duration_s": None,
+        "mean_jerk": None,
+        "smoothness": None,
+        "path_efficiency": None,
+        "path_length": None,
+        "pauses": None,
+        "pause_s": None,
+    }
     if ts is not None:
         out["duration_s"] = float(ts[-1] - ts[0])
         positions = [(p, x) for p, x in view.positions() if _finite(x)]
@@ -161,7 +167,7 @@ def _path(xs: np.ndarray) -> tuple[float, float]:
     if steps.size == 0:
         return 0.0, 0.0
     slow = steps < STOP_SHARE * float(np.percentile(steps, 95))
-    stops = sorted({0, len(xs) - 1, *(a + int(np.argmin(steps[a:b + 1])) for a, b in runs(slow))})
+    stops = sorted({0, len(xs) - 1, *(a + int(np.argmin(steps[a : b + 1])) for a, b in runs(slow))})
     straight = sum(float(np.linalg.norm(xs[b] - xs[a])) for a, b in zip(stops, stops[1:]))
     return float(steps.sum()), straight
 
@@ -227,8 +233,9 @@ def _transform(fn, v):
     return float(v)
 
 
-def score_episodes(records: Iterable[dict[str, Any]], weights: dict[str, float] | None = None
-                   ) -> dict[str, dict[str, Any]]:
+def score_episodes(
+    records: Iterable[dict[str, Any]], weights: dict[str, float] | None = None
+) -> dict[str, dict[str, Any]]:
     """Composite score and dataset-relative metrics of each record (see the module docstring)."""
     weights = dict(DEFAULT_WEIGHTS if weights is None else weights)
     records = sorted(records, key=lambda r: r["id"])
@@ -245,8 +252,10 @@ def score_episodes(records: Iterable[dict[str, Any]], weights: dict[str, float] 
         for r, p in zip(group, _midranks([r["metrics"].get("duration_s") for r in group])):
             out[r["id"]]["duration_percentile"] = p
 
-    mags = np.array([r["metrics"]["action_magnitude"] for r in records
-                     if r["metrics"].get("action_magnitude") is not None], dtype=np.float64)
+    mags = np.array(
+        [r["metrics"]["action_magnitude"] for r in records if r["metrics"].get("action_magnitude") is not None],
+        dtype=np.float64,
+    )
     mean, std = (float(mags.mean()), float(mags.std())) if mags.size else (0.0, 0.0)
     total = sum(weights.values())
     for r in records:

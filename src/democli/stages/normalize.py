@@ -26,24 +26,27 @@ from typing import Any
 import numpy as np
 
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
-HIST_BINS = 1 << 14   # bins across a declared range (or across the first episode's spread)
-IMAGE_FRAMES = 8      # frames per episode, evenly spaced, that image statistics are taken over
-ZERO_VARIANCE_POLICY = ("std is recorded as computed (0 for a dimension that never varies); "
-                        "a consumer divides by max(std, 1e-8) as LeRobot does, or leaves the dimension "
-                        "unnormalised; min_max and quantile policies likewise must not divide by a zero span")
+HIST_BINS = 1 << 14  # bins across a declared range (or across the first episode's spread)
+IMAGE_FRAMES = 8  # frames per episode, evenly spaced, that image statistics are taken over
+ZERO_VARIANCE_POLICY = (
+    "std is recorded as computed (0 for a dimension that never varies); "
+    "a consumer divides by max(std, 1e-8) as LeRobot does, or leaves the dimension "
+    "unnormalised; min_max and quantile policies likewise must not divide by a zero span"
+)
 
 
 @dataclass(frozen=True)
 class Feature:
     path: str
-    kind: str                    # "vector" | "image" | "depth"
+    kind: str  # "vector" | "image" | "depth"
     policy: str
-    origin: tuple[float, ...]    # histogram anchor per dimension
-    width: tuple[float, ...]     # histogram bin width per dimension
+    origin: tuple[float, ...]  # histogram anchor per dimension
+    width: tuple[float, ...]  # histogram bin width per dimension
 
 
-def plan_feature(path: str, kind: str, policy: str, rng: tuple[float, float] | None,
-                 first: np.ndarray | None, dims: int) -> Feature:
+def plan_feature(
+    path: str, kind: str, policy: str, rng: tuple[float, float] | None, first: np.ndarray | None, dims: int
+) -> Feature:
     """Fix the histogram grid before the map so every worker bins alike.
 
     A declared range gives HIST_BINS bins across it; otherwise the first episode (in id
@@ -73,8 +76,13 @@ def _moments(x: np.ndarray, raw: np.ndarray | None = None) -> dict[str, Any]:
     n = x.shape[0]
     mean = x.mean(axis=0)
     d = x - mean
-    return {"n": int(n), "mean": mean.tolist(), "m2": np.einsum("ij,ij->j", d, d).tolist(),
-            "min": raw.min(axis=0).tolist(), "max": raw.max(axis=0).tolist()}
+    return {
+        "n": int(n),
+        "mean": mean.tolist(),
+        "m2": np.einsum("ij,ij->j", d, d).tolist(),
+        "min": raw.min(axis=0).tolist(),
+        "max": raw.max(axis=0).tolist(),
+    }
 
 
 def vector_partial(feature: Feature, arr: np.ndarray) -> dict[str, Any] | None:
@@ -113,7 +121,7 @@ def image_partial(feature: Feature, episode, path: str, frames: int) -> dict[str
         return None
     idx = np.unique(np.linspace(0, frames - 1, min(IMAGE_FRAMES, frames)).round().astype(int))
     sample = np.stack([np.asarray(episode.read_slice(path, int(i), int(i) + 1))[0] for i in idx])
-    if sample.ndim == 3:          # depth (T, H, W): one channel
+    if sample.ndim == 3:  # depth (T, H, W): one channel
         sample = sample[..., None]
     channels = sample.shape[-1]
     raw = sample.reshape(-1, channels)
@@ -125,10 +133,14 @@ def image_partial(feature: Feature, episode, path: str, frames: int) -> dict[str
         mean = counts @ levels / n
         m2 = np.array([counts[c] @ (levels - mean[c]) ** 2 for c in range(channels)])
         present = counts > 0
-        out = {"n": int(n), "mean": mean.tolist(), "m2": m2.tolist(),
-               "min": [float(levels[np.argmax(p)]) for p in present],
-               "max": [float(levels[255 - np.argmax(p[::-1])]) for p in present],
-               "hist": _level_counts(counts)}
+        out = {
+            "n": int(n),
+            "mean": mean.tolist(),
+            "m2": m2.tolist(),
+            "min": [float(levels[np.argmax(p)]) for p in present],
+            "max": [float(levels[255 - np.argmax(p[::-1])]) for p in present],
+            "hist": _level_counts(counts),
+        }
         return out
     return vector_partial(feature, raw)
 
@@ -187,7 +199,7 @@ class Histogram:
         base, dense = lo - pad, np.zeros((self.dims, need + 2 * pad), dtype=np.int64)
         if self.dense is not None:
             at = self.base - base
-            dense[:, at:at + self.dense.shape[1]] = self.dense
+            dense[:, at : at + self.dense.shape[1]] = self.dense
         self.base, self.dense = base, dense
 
     def _spill(self, dims: np.ndarray, keys: np.ndarray, counts: np.ndarray) -> None:
@@ -291,8 +303,13 @@ class Accumulator:
         mean[constant] = self.min[constant]
         std[constant] = 0.0
         dims = len(self.mean)
-        out = {"count": [int(self.n)], "mean": mean.tolist(), "std": std.tolist(),
-               "min": self.min.tolist(), "max": self.max.tolist()}
+        out = {
+            "count": [int(self.n)],
+            "mean": mean.tolist(),
+            "std": std.tolist(),
+            "min": self.min.tolist(),
+            "max": self.max.tolist(),
+        }
         occupied = [self.hist.occupied(d) for d in range(dims)]
         for name, q in QUANTILES.items():
             out[name] = [self.quantile(d, q, occupied[d]) for d in range(dims)]

@@ -31,12 +31,13 @@ class Config:
     batch: int = 256
     lr: float = 1e-3
     seed: int = 0
-    scan_epochs: int = 10       # the shift scan's 11 trainings each run this many epochs
-    scan_frames: int = 20000    # and on at most this many training rows (evenly spaced)
+    scan_epochs: int = 10  # the shift scan's 11 trainings each run this many epochs
+    scan_frames: int = 20000  # and on at most this many training rows (evenly spaced)
     backend: str = "numpy"
 
 
 # ---------------------------------------------------------------- normalisation
+
 
 @dataclass(frozen=True)
 class Scaler:
@@ -81,8 +82,10 @@ def scaler_of(parts: Sequence[tuple[str, int]], stats: dict[str, Any]) -> Scaler
 
 # ---------------------------------------------------------------- rows
 
-def rows(episodes: Iterable[tuple[np.ndarray, np.ndarray]], shift: int = 0, stride: int = 1
-         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+
+def rows(
+    episodes: Iterable[tuple[np.ndarray, np.ndarray]], shift: int = 0, stride: int = 1
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(state[t], action[t + shift]) over the frames every shift shares, and the row's episode index."""
     xs, ys, owner = [], [], []
     for i, (state, action) in enumerate(episodes):
@@ -107,6 +110,7 @@ def every_nth(n: int, cap: int) -> np.ndarray:
 
 # ---------------------------------------------------------------- the network
 
+
 def init_weights(sizes: Sequence[int], seed: int, run: int) -> list[np.ndarray]:
     """He-uniform weights, zero biases: [W1, b1, W2, b2, W3, b3]."""
     rng = np.random.default_rng([seed, run, 0])
@@ -125,7 +129,7 @@ def _forward(w: list[np.ndarray], x: np.ndarray):
 
 
 def predict(w: list[np.ndarray], x: np.ndarray, batch: int = 8192) -> np.ndarray:
-    out = [_forward(w, x[i:i + batch])[2] for i in range(0, len(x), batch)]
+    out = [_forward(w, x[i : i + batch])[2] for i in range(0, len(x), batch)]
     return np.concatenate(out) if out else np.zeros((0, w[5].size), DTYPE)
 
 
@@ -133,7 +137,7 @@ def mse(pred: np.ndarray, y: np.ndarray) -> float:
     if y.size == 0:
         return float("nan")
     with np.errstate(over="ignore", invalid="ignore"):
-        d = (pred.astype(np.float64) - y)
+        d = pred.astype(np.float64) - y
         return float(np.mean(d * d))
 
 
@@ -149,11 +153,12 @@ def _grads(w: list[np.ndarray], x: np.ndarray, y: np.ndarray) -> list[np.ndarray
 
 def batches(n: int, batch: int, seed: int, run: int, epoch: int) -> list[np.ndarray]:
     order = np.random.default_rng([seed, run, epoch + 1]).permutation(n)
-    return [order[i:i + batch] for i in range(0, n, batch)]
+    return [order[i : i + batch] for i in range(0, n, batch)]
 
 
-def train(x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndarray, cfg: Config, run: int,
-          epochs: int | None = None) -> tuple[list[np.ndarray], list[float], list[float]]:
+def train(
+    x: np.ndarray, y: np.ndarray, xv: np.ndarray, yv: np.ndarray, cfg: Config, run: int, epochs: int | None = None
+) -> tuple[list[np.ndarray], list[float], list[float]]:
     """Adam on MSE; returns the weights and the train and val loss after every epoch."""
     epochs = cfg.epochs if epochs is None else epochs
     w = init_weights([x.shape[1], cfg.hidden, cfg.hidden, y.shape[1]], cfg.seed, run)
@@ -173,7 +178,7 @@ def _train_numpy(w, x, y, xv, yv, cfg: Config, run: int, epochs: int):
             for idx in batches(len(x), cfg.batch, cfg.seed, run, epoch):
                 step += 1
                 grads = _grads(w, x[idx], y[idx])
-                lr = cfg.lr * math.sqrt(1 - b2 ** step) / (1 - b1 ** step)
+                lr = cfg.lr * math.sqrt(1 - b2**step) / (1 - b1**step)
                 for p, g, mp, vp in zip(w, grads, m, v):
                     mp *= b1
                     mp += (1 - b1) * g
@@ -235,9 +240,9 @@ def torch_available() -> bool:
 
 # ---------------------------------------------------------------- verdicts
 
-PLATEAU_WINDOW = 10      # epochs over which the val loss is judged flat
-PLATEAU_CHANGE = 0.05    # ... when it moves by less than this share of its level
-BASELINE_MARGIN = 0.9    # a policy must beat the mean action's val loss by 10% to count as learning
+PLATEAU_WINDOW = 10  # epochs over which the val loss is judged flat
+PLATEAU_CHANGE = 0.05  # ... when it moves by less than this share of its level
+BASELINE_MARGIN = 0.9  # a policy must beat the mean action's val loss by 10% to count as learning
 
 
 DIVERGED_OVER_BASELINE = 10.0  # a val loss this many times the mean action's is a blow-up, not a failure to learn
@@ -277,7 +282,7 @@ def verdict(train_curve: list[float], val_curve: list[float], baseline: float) -
 
 def r2(pred: np.ndarray, y: np.ndarray, mean: np.ndarray) -> list[float | None]:
     """Per action dimension, 1 - SSE / SS around the train mean; None where the val target never varies."""
-    d = (pred.astype(np.float64) - y)
+    d = pred.astype(np.float64) - y
     sse = (d * d).sum(0)
     c = y.astype(np.float64) - mean
     sst = (c * c).sum(0)
@@ -314,8 +319,8 @@ def ridge_fit(f: np.ndarray, y: np.ndarray, alpha: float = 1e-3):
     return lambda g: (g.astype(np.float64) - mf) @ coef + my
 
 
-LAG_TOLERANCE = 0        # frames: a best shift within this of 0 is a convention, not a bug
-LAG_GAIN = 0.05          # the best shift must beat shift 0's val loss by this share
+LAG_TOLERANCE = 0  # frames: a best shift within this of 0 is a convention, not a bug
+LAG_GAIN = 0.05  # the best shift must beat shift 0's val loss by this share
 
 
 def best_shift(losses: dict[int, float], baseline: float, tolerance: int = LAG_TOLERANCE) -> int:
@@ -336,8 +341,8 @@ def moments(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return x.mean(0), x.std(0)
 
 
-STATS_MEAN_TOL = 0.05    # |mean difference| over this share of the train std (or of 1e-6) is a mismatch
-STATS_STD_TOL = 0.05     # |std ratio - 1| over this is a mismatch
+STATS_MEAN_TOL = 0.05  # |mean difference| over this share of the train std (or of 1e-6) is a mismatch
+STATS_STD_TOL = 0.05  # |std ratio - 1| over this is a mismatch
 
 
 def stats_mismatch(recorded: dict[str, Any], path: str, mean: np.ndarray, std: np.ndarray) -> list[dict]:
@@ -357,9 +362,9 @@ def stats_mismatch(recorded: dict[str, Any], path: str, mean: np.ndarray, std: n
     return out
 
 
-GROUP_Z = 6.0            # a group's mean residual must sit this many standard errors from the rest
-GROUP_EFFECT = 0.2       # and this far (in normalised action units, i.e. train stds)
-GROUP_MIN_EPISODES = 3   # a group of fewer episodes is not judged
+GROUP_Z = 6.0  # a group's mean residual must sit this many standard errors from the rest
+GROUP_EFFECT = 0.2  # and this far (in normalised action units, i.e. train stds)
+GROUP_MIN_EPISODES = 3  # a group of fewer episodes is not judged
 
 
 def group_offsets(episode_residuals: np.ndarray, groups: dict[str, list[int]]) -> list[dict]:
@@ -385,12 +390,20 @@ def group_offsets(episode_residuals: np.ndarray, groups: dict[str, list[int]]) -
         z = diff / (spread / math.sqrt(inside.sum()) + spread / math.sqrt((~inside).sum()))
         hit = np.flatnonzero((np.abs(z) > GROUP_Z) & (np.abs(diff) > GROUP_EFFECT))
         if len(hit):
-            out.append({"group": name, "episodes": int(inside.sum()), "dims": hit.tolist(),
-                        "offset": [float(diff[d]) for d in hit], "z": [float(z[d]) for d in hit]})
+            out.append(
+                {
+                    "group": name,
+                    "episodes": int(inside.sum()),
+                    "dims": hit.tolist(),
+                    "offset": [float(diff[d]) for d in hit],
+                    "z": [float(z[d]) for d in hit],
+                }
+            )
     return out
 
 
 # ---------------------------------------------------------------- BLAS threads
+
 
 def _openblas():
     """numpy's bundled OpenBLAS (its thread setter), or None where numpy links another BLAS."""
@@ -404,8 +417,10 @@ def _openblas():
             lib = ctypes.CDLL(path)
         except OSError:
             continue
-        for get, put in (("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-                         ("openblas_get_num_threads", "openblas_set_num_threads")):
+        for get, put in (
+            ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+            ("openblas_get_num_threads", "openblas_set_num_threads"),
+        ):
             if hasattr(lib, get) and hasattr(lib, put):
                 return getattr(lib, get), getattr(lib, put)
     return None

@@ -32,8 +32,11 @@ def renormalize_quaternions(arr: np.ndarray, start: int, stop: int, tolerance: f
     out = arr.copy()
     if fix.any():
         out[fix, start:stop] = (q[fix] / norm[fix, None]).astype(arr.dtype)
-    return out, {"frames": int(fix.sum()), "max_deviation": float(dev[fix].max()) if fix.any() else 0.0,
-                 "beyond_tolerance": int(beyond.sum())}
+    return out, {
+        "frames": int(fix.sum()),
+        "max_deviation": float(dev[fix].max()) if fix.any() else 0.0,
+        "beyond_tolerance": int(beyond.sum()),
+    }
 
 
 def idle_ends(idle: np.ndarray) -> tuple[int, int]:
@@ -42,7 +45,7 @@ def idle_ends(idle: np.ndarray) -> tuple[int, int]:
     n = len(idle)
     if n == 0 or idle.all():
         return 0, 0
-    first = int(np.argmin(idle))            # first moving frame
+    first = int(np.argmin(idle))  # first moving frame
     last = n - 1 - int(np.argmin(idle[::-1]))
     return max(0, first - 1), max(0, n - 2 - last)
 
@@ -101,7 +104,7 @@ def resample_stream(t_src: np.ndarray, data: np.ndarray, t: np.ndarray) -> tuple
     order = np.argsort(t_src, kind="stable")
     t_src, data = t_src[order], data[order]
     kind = stream_kind(data)
-    after = np.searchsorted(t_src, t, side="right")     # first sample after each tick
+    after = np.searchsorted(t_src, t, side="right")  # first sample after each tick
     earlier = np.clip(after - 1, 0, len(t_src) - 1)
     if kind == "image":
         values = data[earlier]
@@ -110,11 +113,14 @@ def resample_stream(t_src: np.ndarray, data: np.ndarray, t: np.ndarray) -> tuple
     else:
         nxt = np.clip(after, 0, len(t_src) - 1)
         discrepancy = np.minimum(np.abs(t - t_src[earlier]), np.abs(t_src[nxt] - t))
-        values = (_slerp(t_src, data, t) if kind == "quaternion" else _interp_linear(t_src, data, t))
+        values = _slerp(t_src, data, t) if kind == "quaternion" else _interp_linear(t_src, data, t)
         values = values.astype(data.dtype if data.dtype.kind == "f" else np.float32)
         source = t.copy()
-    return values, source, {"kind": kind, "samples": int(len(t_src)),
-                            "worst_discrepancy_ms": round(float(discrepancy.max()) * 1000.0, 3)}
+    return (
+        values,
+        source,
+        {"kind": kind, "samples": int(len(t_src)), "worst_discrepancy_ms": round(float(discrepancy.max()) * 1000.0, 3)},
+    )
 
 
 def narrow(arr: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray | None, float]:
@@ -131,7 +137,7 @@ def narrow(arr: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray | None, float]:
     return out, worst
 
 
-MAX_BRIDGE_PERIODS = 5.0   # the longest step (in control periods) the control resample may bridge by default
+MAX_BRIDGE_PERIODS = 5.0  # the longest step (in control periods) the control resample may bridge by default
 
 
 def control_grid(ts: np.ndarray, hz: float) -> np.ndarray:
@@ -140,8 +146,9 @@ def control_grid(ts: np.ndarray, hz: float) -> np.ndarray:
     return ts[0] + np.arange(n, dtype=np.float64) / hz
 
 
-def resample_key(t_src: np.ndarray, arr: np.ndarray, t: np.ndarray, how: str,
-                 quaternion: tuple[int, int] | None = None) -> np.ndarray:
+def resample_key(
+    t_src: np.ndarray, arr: np.ndarray, t: np.ndarray, how: str, quaternion: tuple[int, int] | None = None
+) -> np.ndarray:
     """One key of the control stream on the ticks ``t``.
 
     ``how``: "linear" (continuous; a quaternion slice, when given, by slerp), "hold" (binary and
@@ -168,8 +175,9 @@ def resample_key(t_src: np.ndarray, arr: np.ndarray, t: np.ndarray, how: str,
     return out.astype(arr.dtype if arr.dtype.kind == "f" else np.float32)
 
 
-def resample_control(ts: np.ndarray, hz: float, keys: dict[str, tuple[np.ndarray, str, tuple | None]],
-                     max_bridge_s: float) -> tuple[np.ndarray | None, dict[str, np.ndarray], dict]:
+def resample_control(
+    ts: np.ndarray, hz: float, keys: dict[str, tuple[np.ndarray, str, tuple | None]], max_bridge_s: float
+) -> tuple[np.ndarray | None, dict[str, np.ndarray], dict]:
     """Every key of the control stream onto the grid ``ts[0] + i / hz``: (ticks, values, account),
     or (None, {}, account with ``refused``) when a step is longer than ``max_bridge_s`` (a gap
     that long is missing data, not jitter: nothing is invented across it).
@@ -183,8 +191,9 @@ def resample_control(ts: np.ndarray, hz: float, keys: dict[str, tuple[np.ndarray
     account = {"frames_before": int(len(ts)), "longest_step_s": round(longest, 6)}
     if longest > max_bridge_s:
         i = int(np.argmax(steps))
-        account["refused"] = (f"a step of {longest:.3f} s after frame {i} is longer than the {max_bridge_s:g} s "
-                              f"the resample may bridge")
+        account["refused"] = (
+            f"a step of {longest:.3f} s after frame {i} is longer than the {max_bridge_s:g} s the resample may bridge"
+        )
         return None, {}, account
     t = control_grid(ts, hz)
     after = np.searchsorted(ts, t, side="right")
@@ -192,8 +201,9 @@ def resample_control(ts: np.ndarray, hz: float, keys: dict[str, tuple[np.ndarray
     later = np.clip(after, 0, len(ts) - 1)
     nearest = np.minimum(np.abs(t - ts[earlier]), np.abs(ts[later] - t))
     values = {path: resample_key(ts, arr, t, how, q) for path, (arr, how, q) in sorted(keys.items())}
-    account.update({"frames_after": int(len(t)), "hz": hz,
-                    "worst_discrepancy_ms": round(float(nearest.max()) * 1000.0, 3)})
+    account.update(
+        {"frames_after": int(len(t)), "hz": hz, "worst_discrepancy_ms": round(float(nearest.max()) * 1000.0, 3)}
+    )
     return t, values, account
 
 
@@ -205,5 +215,8 @@ def retime(ts: np.ndarray, hz: float) -> tuple[np.ndarray, dict]:
     new = ts[0] + np.arange(len(ts), dtype=np.float64) / hz
     d = np.diff(ts)
     measured = 1.0 / float(np.median(d)) if len(d) and np.median(d) > 0 else None
-    return new, {"measured_hz": round(measured, 4) if measured else None, "hz": hz,
-                 "max_shift_s": round(float(np.abs(new - ts).max()), 6)}
+    return new, {
+        "measured_hz": round(measured, 4) if measured else None,
+        "hz": hz,
+        "max_shift_s": round(float(np.abs(new - ts).max()), 6),
+    }

@@ -30,9 +30,13 @@ class Policy:
     seed: int = 0
 
     def to_dict(self) -> dict[str, Any]:
-        return {"ratios": {k: self.ratios.get(k, 0.0) for k in SPLITS}, "stratify_by": list(self.stratify_by),
-                "group_by": self.group_by, "holdout": {k: list(v) for k, v in sorted(self.holdout.items())},
-                "seed": self.seed}
+        return {
+            "ratios": {k: self.ratios.get(k, 0.0) for k in SPLITS},
+            "stratify_by": list(self.stratify_by),
+            "group_by": self.group_by,
+            "holdout": {k: list(v) for k, v in sorted(self.holdout.items())},
+            "seed": self.seed,
+        }
 
 
 def _value(metadata: dict | None, name: str) -> Any:
@@ -68,8 +72,10 @@ def build_groups(episodes: list[dict[str, Any]], policy: Policy, previous: dict[
     members: dict[str, list[dict]] = {}
     for ep in episodes:
         if ep["id"] in seen:
-            raise UsageError(f"episode id {ep['id']!r} appears twice in the input",
-                             hint="episode ids must be unique; fix the manifest (democli verify)")
+            raise UsageError(
+                f"episode id {ep['id']!r} appears twice in the input",
+                hint="episode ids must be unique; fix the manifest (democli verify)",
+            )
         seen.add(ep["id"])
         g = _value(ep["metadata"], policy.group_by) if policy.group_by else None
         # An episode without a group value is a group of its own: it cannot leak into another.
@@ -78,8 +84,9 @@ def build_groups(episodes: list[dict[str, Any]], policy: Policy, previous: dict[
     groups = []
     for name in sorted(members):
         eps = sorted(members[name], key=lambda e: e["id"])
-        strata = Counter("|".join(f"{k}={_stratum_text(_value(e['metadata'], k))}" for k in policy.stratify_by)
-                         for e in eps)
+        strata = Counter(
+            "|".join(f"{k}={_stratum_text(_value(e['metadata'], k))}" for k in policy.stratify_by) for e in eps
+        )
         top = max(strata.values())
         stratum = min(s for s, c in strata.items() if c == top)
         held = any(_value(e["metadata"], k) in values for e in eps for k, values in policy.holdout.items())
@@ -145,17 +152,21 @@ def empty_splits(counts: dict[str, int], policy: Policy, groups: int) -> dict[st
     out = {}
     for k in SPLITS:
         if policy.ratios.get(k, 0.0) > 0 and counts.get(k, 0) == 0:
-            why = (f"split {k!r} is empty: {groups} {unit} cannot fill ratios "
-                   + ", ".join(f"{s} {policy.ratios.get(s, 0.0):g}" for s in SPLITS))
+            why = f"split {k!r} is empty: {groups} {unit} cannot fill ratios " + ", ".join(
+                f"{s} {policy.ratios.get(s, 0.0):g}" for s in SPLITS
+            )
             if k == "train":
-                raise UsageError(why.replace("is empty", "would be empty"),
-                                 hint="collect more groups, or lower the holdout and the other ratios")
+                raise UsageError(
+                    why.replace("is empty", "would be empty"),
+                    hint="collect more groups, or lower the holdout and the other ratios",
+                )
             out[k] = why
     return out
 
 
-def split_episodes(episodes: list[dict[str, Any]], policy: Policy,
-                   previous: dict[str, str] | None = None) -> tuple[dict[str, str], list[Group], dict[str, str]]:
+def split_episodes(
+    episodes: list[dict[str, Any]], policy: Policy, previous: dict[str, str] | None = None
+) -> tuple[dict[str, str], list[Group], dict[str, str]]:
     """Episode id -> split, the groups it was decided on, and the empty splits (name -> why)."""
     previous = previous or {}
     groups = build_groups(episodes, policy, previous)
@@ -230,5 +241,11 @@ def splits_document(result: dict[str, str], policy: Policy, version: str) -> dic
     counts = Counter(result.values())
     from democli.report import REPORT_SCHEMA
 
-    return {"schema": REPORT_SCHEMA, "democli": version, "seed": policy.seed, "policy": policy.to_dict(),
-            "episodes": dict(sorted(result.items())), "counts": {k: counts.get(k, 0) for k in SPLITS}}
+    return {
+        "schema": REPORT_SCHEMA,
+        "democli": version,
+        "seed": policy.seed,
+        "policy": policy.to_dict(),
+        "episodes": dict(sorted(result.items())),
+        "counts": {k: counts.get(k, 0) for k in SPLITS},
+    }

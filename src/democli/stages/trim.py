@@ -29,9 +29,9 @@ from democli.stages.clean import _read_all
 class TrimContext:
     root: str
     contract: Contract
-    inside: bool            # also shorten idle stretches inside the episode
-    keep_pause_s: float     # what an inside stretch keeps
-    scratch: str | None     # where trimmed files go; None: work out the cuts, write nothing
+    inside: bool  # also shorten idle stretches inside the episode
+    keep_pause_s: float  # what an inside stretch keeps
+    scratch: str | None  # where trimmed files go; None: work out the cuts, write nothing
 
 
 def rest_mask(view: EpisodeView, ts: np.ndarray) -> np.ndarray:
@@ -44,7 +44,7 @@ def rest_mask(view: EpisodeView, ts: np.ndarray) -> np.ndarray:
         p = np.asarray(pos, dtype=np.float64)
         with np.errstate(invalid="ignore", divide="ignore"):
             fast = np.linalg.norm(np.diff(p, axis=0), axis=1) / np.where(dt > 0, dt, np.inf) >= timing.IDLE_SPEED
-        rest[1:] &= ~fast   # a frame moves when it is somewhere else than the frame before
+        rest[1:] &= ~fast  # a frame moves when it is somewhere else than the frame before
     return rest
 
 
@@ -66,8 +66,9 @@ def idle_runs(idle: np.ndarray, rest: np.ndarray) -> list[tuple[int, int]]:
     return out
 
 
-def plan_cuts(stretches: list[tuple[int, int]], n: int, hz: float, inside: bool,
-              keep_pause_s: float) -> list[tuple[str, int, int]]:
+def plan_cuts(
+    stretches: list[tuple[int, int]], n: int, hz: float, inside: bool, keep_pause_s: float
+) -> list[tuple[str, int, int]]:
     """(where, first, last) frame spans to cut: a stretch touching the start ("head") or the end
     ("tail") goes whole; with ``inside``, a stretch longer than ``keep_pause_s`` keeps its first
     frames covering that long a pause and loses the rest. An episode idle throughout is left alone."""
@@ -91,7 +92,7 @@ def _shift_for(ts: np.ndarray, cuts: list[tuple[str, int, int]]) -> np.ndarray:
     shift = np.zeros(len(ts))
     for where, a, b in cuts:
         if where == "inside":
-            shift[b + 1:] += ts[b + 1] - ts[a]
+            shift[b + 1 :] += ts[b + 1] - ts[a]
     return shift
 
 
@@ -122,7 +123,7 @@ def remap_segments(segments: list[dict[str, Any]], kept: np.ndarray) -> list[dic
     out = []
     for seg in segments:
         s, e = int(seg["start"]), min(int(seg["end"]), len(kept) - 1)
-        inside = np.flatnonzero(kept[s:e + 1]) + s if s <= e else np.array([], dtype=int)
+        inside = np.flatnonzero(kept[s : e + 1]) + s if s <= e else np.array([], dtype=int)
         if len(inside):
             out.append({**seg, "start": int(new_index[inside[0]]), "end": int(new_index[inside[-1]])})
     return out
@@ -136,9 +137,14 @@ def trim_annotation(doc: dict[str, Any], kept: np.ndarray) -> dict[str, Any]:
     if isinstance(out.get("proposal"), dict) and out["proposal"].get("segments"):
         out["proposal"] = {**out["proposal"], "segments": remap_segments(out["proposal"]["segments"], kept)}
     if isinstance(out.get("annotators"), dict):
-        out["annotators"] = {name: ({**e, "segments": remap_segments(e["segments"], kept)}
-                                    if isinstance(e, dict) and e.get("segments") else e)
-                             for name, e in out["annotators"].items()}
+        out["annotators"] = {
+            name: (
+                {**e, "segments": remap_segments(e["segments"], kept)}
+                if isinstance(e, dict) and e.get("segments")
+                else e
+            )
+            for name, e in out["annotators"].items()
+        }
     return out
 
 
@@ -150,8 +156,16 @@ def trim_episode(ctx: TrimContext, ref: EpisodeRef) -> dict[str, Any]:
 
     with READERS[ref.format].open(Path(ctx.root), ref) as episode:
         view = EpisodeView(episode, ctx.contract)
-        result: dict[str, Any] = {"id": ref.id, "cuts": [], "frames_before": None, "frames_removed": 0,
-                                  "seconds_removed": 0.0, "file": None, "kept": None, "note": None}
+        result: dict[str, Any] = {
+            "id": ref.id,
+            "cuts": [],
+            "frames_before": None,
+            "frames_removed": 0,
+            "seconds_removed": 0.0,
+            "file": None,
+            "kept": None,
+            "note": None,
+        }
         ts = view.clean_timestamps
         if ts is None:
             result["note"] = "timestamps not clean (T101-T103): not trimmed"
@@ -163,17 +177,19 @@ def trim_episode(ctx: TrimContext, ref: EpisodeRef) -> dict[str, Any]:
         if idle is None:
             result["note"] = "no finite positions (quality.position) to judge motion by: not trimmed"
             return result
-        spans = plan_cuts(idle_runs(idle, rest_mask(view, ts)), n, ctx.contract.control_hz, ctx.inside,
-                          ctx.keep_pause_s)
+        spans = plan_cuts(
+            idle_runs(idle, rest_mask(view, ts)), n, ctx.contract.control_hz, ctx.inside, ctx.keep_pause_s
+        )
         if not spans:
             return result
         kept = np.ones(n, dtype=bool)
         for where, a, b in spans:
-            kept[a:b + 1] = False
+            kept[a : b + 1] = False
             end = ts[b + 1] if b + 1 < n else ts[b] + 1.0 / ctx.contract.control_hz
             seconds = float(end - ts[a])
-            result["cuts"].append({"where": where, "start": a, "end": b, "frames": b - a + 1,
-                                   "seconds": round(seconds, 4)})
+            result["cuts"].append(
+                {"where": where, "start": a, "end": b, "frames": b - a + 1, "seconds": round(seconds, 4)}
+            )
         result["frames_removed"] = int(n - kept.sum())
         result["seconds_removed"] = round(sum(c["seconds"] for c in result["cuts"]), 4)
         result["kept"] = kept.tolist()
@@ -185,8 +201,10 @@ def trim_episode(ctx: TrimContext, ref: EpisodeRef) -> dict[str, Any]:
     first, last = int(np.argmax(kept)), int(n - 1 - np.argmax(kept[::-1]))
     new_ts = ts[kept] - shift[kept]
     observations = {k: v[kept] if v is not None and len(v) == n else v for k, v in content["observations"].items()}
-    captures = {k: (np.asarray(v, dtype=np.float64)[kept] - shift[kept]) if v is not None and len(v) == n else v
-                for k, v in content["observation_timestamps"].items()}
+    captures = {
+        k: (np.asarray(v, dtype=np.float64)[kept] - shift[kept]) if v is not None and len(v) == n else v
+        for k, v in content["observation_timestamps"].items()
+    }
     acts = content["actions"]
     actions = acts[kept] if isinstance(acts, np.ndarray) else {k: v[kept] for k, v in acts.items()}
     raw = {}
@@ -198,8 +216,19 @@ def trim_episode(ctx: TrimContext, ref: EpisodeRef) -> dict[str, Any]:
         raw[name] = (d, s)
         result.setdefault("raw_removed", {})[name] = gone
     target = Path(ctx.scratch) / f"{ref.id}.h5"
-    write_episode(target, timestamps=new_ts, observations=observations, actions=actions, metadata=metadata,
-                  observation_timestamps=captures or None, raw=raw or None)
-    result["file"] = {"name": target.name, "hash": file_hash(target), "frames": int(kept.sum()),
-                      "bytes": target.stat().st_size}
+    write_episode(
+        target,
+        timestamps=new_ts,
+        observations=observations,
+        actions=actions,
+        metadata=metadata,
+        observation_timestamps=captures or None,
+        raw=raw or None,
+    )
+    result["file"] = {
+        "name": target.name,
+        "hash": file_hash(target),
+        "frames": int(kept.sum()),
+        "bytes": target.stat().st_size,
+    }
     return result

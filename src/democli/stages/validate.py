@@ -80,26 +80,42 @@ def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = N
     if hit is not None:
         if opened is not None:
             opened.close()
-        return {**hit, "id": ref.id, "findings": [{**f, "episode": ref.id} for f in hit["findings"]],
-                "cached": True}
+        return {**hit, "id": ref.id, "findings": [{**f, "episode": ref.id} for f in hit["findings"]], "cached": True}
     try:
         episode = opened if opened is not None else open_episode(Path(ctx.root), ref, ctx.contract)
     except MemoryError:
         raise
     except Exception as exc:
         code = getattr(exc, "code", "F101")
-        findings = [Finding(code, REGISTRY[code].severity, ref.id, None, None,
-                            f"cannot open {ref.path}{' ' + ref.locator if ref.locator else ''}: {_reason(exc)}")]
-        result = {"hash": digest if ref.locator is None else None, "frames": 0, "bytes": size,
-                  "findings": [f.to_dict() for f in findings], "partials": {}}
+        findings = [
+            Finding(
+                code,
+                REGISTRY[code].severity,
+                ref.id,
+                None,
+                None,
+                f"cannot open {ref.path}{' ' + ref.locator if ref.locator else ''}: {_reason(exc)}",
+            )
+        ]
+        result = {
+            "hash": digest if ref.locator is None else None,
+            "frames": 0,
+            "bytes": size,
+            "findings": [f.to_dict() for f in findings],
+            "partials": {},
+        }
     else:
         with episode:
             view = EpisodeView(episode, ctx.contract, ctx.deep)
             findings, partials = run_rules(view)
             episode_hash = digest if ref.locator is None else (content_hash(episode) if hashes else None)
-            result = {"hash": episode_hash, "frames": int(view.frames or 0),
-                      "bytes": size if ref.locator is None else _episode_bytes(episode),
-                      "findings": [f.to_dict() for f in findings], "partials": partials}
+            result = {
+                "hash": episode_hash,
+                "frames": int(view.frames or 0),
+                "bytes": size if ref.locator is None else _episode_bytes(episode),
+                "findings": [f.to_dict() for f in findings],
+                "partials": partials,
+            }
     cache.put_result(key, {**result, "findings": [{**f, "episode": None} for f in result["findings"]]})
     return {**result, "id": ref.id, "cached": False}
 
@@ -113,9 +129,15 @@ def check_unit(ctx: CheckContext, unit: tuple[EpisodeRef, ...]) -> dict[str, Any
         for episode in open_unit(Path(ctx.root), list(unit), ctx.contract):
             error = getattr(episode, "error", None)
             if error is not None:  # one bad record; the shard's framing still holds
-                results.append(failure_result(episode.ref, getattr(error, "code", "F101"),
-                                              f"cannot read {episode.ref.path} record {episode.ref.locator}: "
-                                              f"{_reason(error)}", digest=None, size=0))
+                results.append(
+                    failure_result(
+                        episode.ref,
+                        getattr(error, "code", "F101"),
+                        f"cannot read {episode.ref.path} record {episode.ref.locator}: {_reason(error)}",
+                        digest=None,
+                        size=0,
+                    )
+                )
             else:
                 results.append(check_episode(ctx, episode.ref, episode))
             done.add(episode.ref.id)
@@ -125,8 +147,15 @@ def check_unit(ctx: CheckContext, unit: tuple[EpisodeRef, ...]) -> dict[str, Any
         code = getattr(exc, "code", "F101")
         for rest in unit:
             if rest.id not in done:
-                results.append(failure_result(rest, code, f"cannot read {rest.path} record {rest.locator}: "
-                                                          f"{_reason(exc)}", digest=None, size=0))
+                results.append(
+                    failure_result(
+                        rest,
+                        code,
+                        f"cannot read {rest.path} record {rest.locator}: {_reason(exc)}",
+                        digest=None,
+                        size=0,
+                    )
+                )
     return {"id": unit[0].id, "results": results}
 
 
@@ -174,8 +203,15 @@ def _reason(exc: Exception) -> str:
 
 def failure_result(ref: EpisodeRef, code: str, message: str, *, digest: str | None, size: int) -> dict[str, Any]:
     f = Finding(code, REGISTRY[code].severity, ref.id, None, None, message)
-    return {"id": ref.id, "hash": digest, "frames": 0, "bytes": size, "findings": [f.to_dict()],
-            "partials": {}, "cached": False}
+    return {
+        "id": ref.id,
+        "hash": digest,
+        "frames": 0,
+        "bytes": size,
+        "findings": [f.to_dict()],
+        "partials": {},
+        "cached": False,
+    }
 
 
 class ReportBuilder:
@@ -196,8 +232,14 @@ class ReportBuilder:
         self.findings.extend(Finding.from_dict(f) for f in result["findings"])
         merge_partials(self.merged, result.get("partials", {}))
 
-    def report(self, contract: Contract, selection: Selection, input_format: str, facts: dict | None = None,
-               extra: Iterable[Finding] = ()) -> dict[str, Any]:
+    def report(
+        self,
+        contract: Contract,
+        selection: Selection,
+        input_format: str,
+        facts: dict | None = None,
+        extra: Iterable[Finding] = (),
+    ) -> dict[str, Any]:
         """``extra``: findings made outside the rules' map (duplicates of an existing dataset)."""
         findings = [*self.findings, *finish_dataset(self.merged, contract), *format_findings(facts), *extra]
         findings = selection.apply(findings)

@@ -24,8 +24,7 @@ from ..errors import OutputExistsError, UsageError
 from .episode import generate
 from .faults import DEFAULT_RATE, FAULT_KINDS, Injection, assign, parse_faults
 
-__all__ = ["FAULT_KINDS", "DEFAULT_RATE", "SynthResult", "make_episode", "parse_faults",
-           "phase_truth", "synthesize"]
+__all__ = ["FAULT_KINDS", "DEFAULT_RATE", "SynthResult", "make_episode", "parse_faults", "phase_truth", "synthesize"]
 
 PHASES = ("reach", "grasp", "transport", "place")
 
@@ -63,16 +62,16 @@ def phase_truth(episode) -> dict:
     plan = episode.plan
     t = np.asarray(episode.timestamps, dtype=np.float64) - episode.t0
     n = len(t)
-    first = [int(min(n, np.searchsorted(t, x))) for x in
-             (plan.close_time, plan.transport[0], plan.transport[1])]
+    first = [int(min(n, np.searchsorted(t, x))) for x in (plan.close_time, plan.transport[0], plan.transport[1])]
     starts = [0, *first]
     ends = [*(s - 1 for s in first), n - 1]
-    return {"frames": n, "segments": [{"label": label, "start": a, "end": b}
-                                      for label, a, b in zip(PHASES, starts, ends)]}
+    return {
+        "frames": n,
+        "segments": [{"label": label, "start": a, "end": b} for label, a, b in zip(PHASES, starts, ends)],
+    }
 
 
-def synthesize(out: Path, *, episodes: int, seed: int = 0, faults: str = "none",
-               workers: int = 1) -> SynthResult:
+def synthesize(out: Path, *, episodes: int, seed: int = 0, faults: str = "none", workers: int = 1) -> SynthResult:
     """Write ``episodes`` synthetic episodes into the new folder ``out``.
 
     ``faults``: ``none``, ``all`` (every kind exactly once on distinct episodes when there
@@ -131,9 +130,15 @@ def _write(folder: Path, seed: int, index: int, kind: str | None) -> tuple[dict 
 
     episode, injection = make_episode(seed, index, kind)
     path = Path(folder) / f"{episode_id(index)}.h5"
-    write_episode(path, timestamps=episode.timestamps, observations=episode.observations,
-                  actions=episode.actions, metadata=episode.metadata,
-                  observation_timestamps=episode.observation_timestamps, raw=episode.raw)
+    write_episode(
+        path,
+        timestamps=episode.timestamps,
+        observations=episode.observations,
+        actions=episode.actions,
+        metadata=episode.metadata,
+        observation_timestamps=episode.observation_timestamps,
+        raw=episode.raw,
+    )
     phases = phase_truth(episode)
     if injection is None:
         return None, phases

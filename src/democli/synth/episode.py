@@ -45,10 +45,10 @@ class Episode:
     actions: dict
     raw: dict
     metadata: dict | str | None
-    truth_position: np.ndarray          # (T, 3) noise-free ee position at each timestamp
+    truth_position: np.ndarray  # (T, 3) noise-free ee position at each timestamp
     plan: motion.Plan
     hz: float
-    t0: float                           # the clock's nominal first tick, before jitter
+    t0: float  # the clock's nominal first tick, before jitter
 
     @property
     def frames(self) -> int:
@@ -70,9 +70,11 @@ def session_table(seed: int) -> dict:
     table = {}
     for o in range(len(motion.OPERATORS)):
         for s in range(SESSIONS_PER_OPERATOR):
-            table[o, s] = {"start": EPOCH + rng.uniform(0.0, 1.5e7),
-                           "speed": rng.uniform(0.95, 1.05),
-                           "force_bias": rng.normal(0.0, [0.5, 0.5, 0.8, 0.02, 0.02, 0.01])}
+            table[o, s] = {
+                "start": EPOCH + rng.uniform(0.0, 1.5e7),
+                "speed": rng.uniform(0.95, 1.05),
+                "force_bias": rng.normal(0.0, [0.5, 0.5, 0.8, 0.02, 0.02, 0.01]),
+            }
     return table
 
 
@@ -89,8 +91,15 @@ def coverage_cell(seed: int, index: int) -> tuple[int, int, int]:
     return cell // 9, (cell // 3) % 3, cell % 3
 
 
-def generate(seed: int, index: int, *, hz: float = CONTROL_HZ, min_duration: float = 0.0,
-             idle_pause: bool = False, tick_hook=None) -> tuple[Episode, np.random.Generator]:
+def generate(
+    seed: int,
+    index: int,
+    *,
+    hz: float = CONTROL_HZ,
+    min_duration: float = 0.0,
+    idle_pause: bool = False,
+    tick_hook=None,
+) -> tuple[Episode, np.random.Generator]:
     """Generate episode ``index`` clean; returns it with its generator, for fault draws.
 
     ``tick_hook(rng, jitter)`` may adjust the clock jitter before anything is sampled
@@ -112,8 +121,7 @@ def generate(seed: int, index: int, *, hz: float = CONTROL_HZ, min_duration: flo
 
     obj = motion.OBJECTS[variant]
     speed = min(0.3, operator.speed * session["speed"] * rng.uniform(0.93, 1.07))
-    plan, scene = motion.make_plan(rng, operator, speed, obj, hz=hz,
-                                   min_duration=min_duration, idle_pause=idle_pause)
+    plan, scene = motion.make_plan(rng, operator, speed, obj, hz=hz, min_duration=min_duration, idle_pause=idle_pause)
 
     n = int(math.floor(plan.duration * hz)) + 1
     jitter = rng.uniform(-TICK_JITTER_S, TICK_JITTER_S, n)
@@ -131,7 +139,7 @@ def generate(seed: int, index: int, *, hz: float = CONTROL_HZ, min_duration: flo
     delta = motion.delta_command(pos, quat)
     if plan.pause_frames is not None:
         a, b = plan.pause_frames
-        delta[a:b + 1] = 0.0        # nothing is commanded while the operator waits
+        delta[a : b + 1] = 0.0  # nothing is commanded while the operator waits
     pos, yaw, roll, pitch, quat = pos[:-1], yaw[:-1], roll[:-1], pitch[:-1], quat[:-1]
 
     ee_pose = np.concatenate([pos + rng.normal(0.0, POSITION_NOISE_M, pos.shape), quat], axis=1)
@@ -141,9 +149,19 @@ def generate(seed: int, index: int, *, hz: float = CONTROL_HZ, min_duration: flo
     holding = _holding(rng, plan, failure_mode)
     obj_pos, obj_yaw = _object_track(plan, scene, obj, holding, t_rel)
     wrist, external = render.render(
-        rng, env=env, object_id=object_id, shape=obj.shape, radius=obj.radius, height=obj.height,
-        ee=pos, yaw=yaw, opening=_finger_opening(plan, t_rel), obj=obj_pos, obj_yaw=obj_yaw,
-        target_xy=scene["target_xy"])
+        rng,
+        env=env,
+        object_id=object_id,
+        shape=obj.shape,
+        radius=obj.radius,
+        height=obj.height,
+        ee=pos,
+        yaw=yaw,
+        opening=_finger_opening(plan, t_rel),
+        obj=obj_pos,
+        obj_yaw=obj_yaw,
+        target_xy=scene["target_xy"],
+    )
 
     latency = rng.uniform(0.003, 0.008, 2)
     capture = {
@@ -153,20 +171,32 @@ def generate(seed: int, index: int, *, hz: float = CONTROL_HZ, min_duration: flo
     force = _wrist_force(rng, plan, holding, obj, session["force_bias"], t0, t_rel)
 
     metadata = {
-        "task_id": TASK_ID, "task_variant": variant, "language": LANGUAGE[variant],
-        "operator_id": operator.id, "session_id": f"{operator.id}-s{s_index + 1:02d}",
-        "environment_config": env, "object_id": object_id, "success": success,
+        "task_id": TASK_ID,
+        "task_variant": variant,
+        "language": LANGUAGE[variant],
+        "operator_id": operator.id,
+        "session_id": f"{operator.id}-s{s_index + 1:02d}",
+        "environment_config": env,
+        "object_id": object_id,
+        "success": success,
         "failure_mode": failure_mode,
     }
     episode = Episode(
         timestamps=timestamps,
-        observations={"image_wrist": wrist, "image_external": external,
-                      "joint_positions": joints.astype(np.float32),
-                      "ee_pose": ee_pose.astype(np.float32)},
+        observations={
+            "image_wrist": wrist,
+            "image_external": external,
+            "joint_positions": joints.astype(np.float32),
+            "ee_pose": ee_pose.astype(np.float32),
+        },
         observation_timestamps=capture,
         actions={"delta_ee": delta.astype(np.float32), "gripper": gripper.astype(np.float32)},
         raw={"wrist_force": force},
-        metadata=metadata, truth_position=pos, plan=plan, hz=hz, t0=t0,
+        metadata=metadata,
+        truth_position=pos,
+        plan=plan,
+        hz=hz,
+        t0=t0,
     )
     return episode, rng
 
@@ -189,8 +219,9 @@ def _finger_opening(plan: motion.Plan, t: np.ndarray) -> np.ndarray:
     return 1.0 - closing + opening
 
 
-def _object_track(plan: motion.Plan, scene: dict, obj: motion.ObjectModel,
-                  holding: tuple[float, float], t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _object_track(
+    plan: motion.Plan, scene: dict, obj: motion.ObjectModel, holding: tuple[float, float], t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     start, end = holding
     rest = np.array([*scene["object_xy"], 0.0])
     yaw0 = scene["grasp_yaw"]
@@ -205,14 +236,19 @@ def _object_track(plan: motion.Plan, scene: dict, obj: motion.ObjectModel,
     held = (t >= start) & (t < end)
     after = t >= end
     pos = np.where(held[:, None], ee + offset, np.where(after[:, None], placed, rest))
-    yaw = np.where(held, yaw0 + ee_yaw - grasp_yaw[0],
-                   np.where(after, yaw0 + drop_yaw[0] - grasp_yaw[0], yaw0))
+    yaw = np.where(held, yaw0 + ee_yaw - grasp_yaw[0], np.where(after, yaw0 + drop_yaw[0] - grasp_yaw[0], yaw0))
     return pos, yaw
 
 
-def _wrist_force(rng: np.random.Generator, plan: motion.Plan, holding: tuple[float, float],
-                 obj: motion.ObjectModel, bias: np.ndarray, t0: float,
-                 t_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _wrist_force(
+    rng: np.random.Generator,
+    plan: motion.Plan,
+    holding: tuple[float, float],
+    obj: motion.ObjectModel,
+    bias: np.ndarray,
+    t0: float,
+    t_rel: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """A 6-axis wrist force/torque stream at 100 Hz on its own clock, covering the episode."""
     first, last = t_rel[0] - 0.05, t_rel[-1] + 0.05
     n = int(math.floor((last - first) * FORCE_HZ)) + 1

@@ -54,7 +54,7 @@ DEFAULT_RATE = 0.03
 # ends of the moves around it; a smoothed jerk spike spreads over its neighbours.
 TOLERANCE = {"idle_pause": 3, "jerk": 3}
 
-GAP_MIN_FRAMES = 125            # 2 lost frames stay under the 2% drop limit
+GAP_MIN_FRAMES = 125  # 2 lost frames stay under the 2% drop limit
 FRAME_DROP_SHARE = 0.08
 DURATION_FRAMES = 15
 FAST_HZ = 30.0
@@ -62,18 +62,37 @@ RAW_GAP_SAMPLES = 30
 # Clock jitter forced on the two neighbours of a removed (or repeated) frame, so the
 # interval that spans it is at most 2·period − 2 ms, never over the 2.0-period limit.
 _NEIGHBOUR_JITTER = (0.001, 0.002)
-_FAULT_KEY = 1                  # spawn key of the stream that assigns faults to episodes
+_FAULT_KEY = 1  # spawn key of the stream that assigns faults to episodes
 
 
 # What a real collection campaign looks like: most episodes are fine, timing and operator
 # faults are the common ones, broken files and schema slips are rare. About 1 in 5 faulty.
 REALISTIC = {
-    "corrupt": 0.005, "empty": 0.005, "external_link": 0.0025, "unequal_length": 0.005,
-    "missing_key": 0.005, "wrong_shape": 0.0025, "wrong_dtype": 0.005, "unexpected_key": 0.01,
-    "nan": 0.01, "out_of_range": 0.01, "saturation": 0.015, "quaternion_scale": 0.01,
-    "quaternion_invalid": 0.005, "not_increasing": 0.005, "gap": 0.02, "frame_drop": 0.015,
-    "duration": 0.01, "capture_skew": 0.02, "raw_gap": 0.01, "idle_pause": 0.03, "control_rate": 0.005,
-    "jerk": 0.01, "metadata_invalid": 0.005, "metadata_missing": 0.01, "metadata_not_allowed": 0.01,
+    "corrupt": 0.005,
+    "empty": 0.005,
+    "external_link": 0.0025,
+    "unequal_length": 0.005,
+    "missing_key": 0.005,
+    "wrong_shape": 0.0025,
+    "wrong_dtype": 0.005,
+    "unexpected_key": 0.01,
+    "nan": 0.01,
+    "out_of_range": 0.01,
+    "saturation": 0.015,
+    "quaternion_scale": 0.01,
+    "quaternion_invalid": 0.005,
+    "not_increasing": 0.005,
+    "gap": 0.02,
+    "frame_drop": 0.015,
+    "duration": 0.01,
+    "capture_skew": 0.02,
+    "raw_gap": 0.01,
+    "idle_pause": 0.03,
+    "control_rate": 0.005,
+    "jerk": 0.01,
+    "metadata_invalid": 0.005,
+    "metadata_missing": 0.01,
+    "metadata_not_allowed": 0.01,
 }
 
 
@@ -99,11 +118,12 @@ def parse_faults(spec: str) -> dict[str, float]:
         kind, sep, value = part.partition("=")
         kind = kind.strip()
         if kind in ("all", "none", "realistic"):
-            raise UsageError(f"fault spec {spec!r}: '{kind}' cannot be combined with other kinds",
-                             hint="use it alone, or list the kinds")
+            raise UsageError(
+                f"fault spec {spec!r}: '{kind}' cannot be combined with other kinds",
+                hint="use it alone, or list the kinds",
+            )
         if kind not in FAULT_KINDS:
-            raise UsageError(f"unknown fault kind {kind!r} in {spec!r}",
-                             hint="known kinds: " + ", ".join(FAULT_KINDS))
+            raise UsageError(f"unknown fault kind {kind!r} in {spec!r}", hint="known kinds: " + ", ".join(FAULT_KINDS))
         if kind in rates:
             raise UsageError(f"fault kind {kind!r} given twice in {spec!r}")
         rate = DEFAULT_RATE
@@ -113,13 +133,16 @@ def parse_faults(spec: str) -> dict[str, float]:
             except ValueError:
                 rate = math.nan
             if not 0.0 < rate <= 1.0:
-                raise UsageError(f"fault rate for {kind!r} must be a number in (0, 1], got {value.strip()!r}",
-                                 hint="e.g. nan=0.05")
+                raise UsageError(
+                    f"fault rate for {kind!r} must be a number in (0, 1], got {value.strip()!r}", hint="e.g. nan=0.05"
+                )
         rates[kind] = rate
     total = sum(rates.values())
     if total > 1.0 + 1e-9:
-        raise UsageError(f"fault rates in {spec!r} add up to {total:g}; at most 1",
-                         hint="an episode carries one fault, so the rates share the episodes")
+        raise UsageError(
+            f"fault rates in {spec!r} add up to {total:g}; at most 1",
+            hint="an episode carries one fault, so the rates share the episodes",
+        )
     return rates
 
 
@@ -128,8 +151,9 @@ def assign(spec: str, rates: dict[str, float], episodes: int, seed: int) -> list
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(_FAULT_KEY,)))
     kinds: list[str | None] = [None] * episodes
     if (spec or "").strip() == "all" and episodes >= len(FAULT_KINDS):
-        for index, kind in zip(rng.choice(episodes, len(FAULT_KINDS), replace=False).tolist(),
-                               rng.permutation(list(FAULT_KINDS)).tolist()):
+        for index, kind in zip(
+            rng.choice(episodes, len(FAULT_KINDS), replace=False).tolist(), rng.permutation(list(FAULT_KINDS)).tolist()
+        ):
             kinds[index] = kind
         return kinds
     names = list(rates)
@@ -191,16 +215,22 @@ class Injection:
             os.truncate(path, path.stat().st_size // 2)
 
     def record(self, episode_id: str) -> dict:
-        return {"episode": episode_id, "kind": self.kind, "code": self.code, "key": self.key,
-                "frames": self.frames, "tolerance": TOLERANCE.get(self.kind, 0)}
+        return {
+            "episode": episode_id,
+            "kind": self.kind,
+            "code": self.code,
+            "key": self.key,
+            "frames": self.frames,
+            "tolerance": TOLERANCE.get(self.kind, 0),
+        }
 
     # One method per kind; each leaves every other rule satisfied.
 
     def _corrupt(self, ep, rng):
-        pass            # the written file is cut short: see after_write
+        pass  # the written file is cut short: see after_write
 
     def _control_rate(self, ep, rng):
-        pass            # the episode is generated at FAST_HZ: see options
+        pass  # the episode is generated at FAST_HZ: see options
 
     def _empty(self, ep, rng):
         ep.keep_frames(np.zeros(ep.frames, dtype=bool))
@@ -267,13 +297,13 @@ class Injection:
         (k,) = self._chosen
         ep.timestamps[k] = ep.timestamps[k - 1]
         for stamps in ep.observation_timestamps.values():
-            stamps[k] = stamps[k - 1] + 0.0005       # cameras stamp by the same clock
+            stamps[k] = stamps[k - 1] + 0.0005  # cameras stamp by the same clock
         self.frames = [k, k]
 
     def _gap(self, ep, rng):
         i = int(rng.integers(ep.frames // 4, 3 * ep.frames // 4))
         keep = np.ones(ep.frames, dtype=bool)
-        keep[i:i + 2] = False
+        keep[i : i + 2] = False
         ep.keep_frames(keep)
         self.frames = [i - 1, i]
 
@@ -297,7 +327,7 @@ class Injection:
         data, stamps = ep.raw["wrist_force"]
         j = int(rng.integers(len(stamps) // 4, 3 * len(stamps) // 4))
         keep = np.ones(len(stamps), dtype=bool)
-        keep[j:j + RAW_GAP_SAMPLES] = False
+        keep[j : j + RAW_GAP_SAMPLES] = False
         ep.raw["wrist_force"] = (data[keep], stamps[keep])
         self.frames = [j - 1, j]
 
@@ -322,4 +352,3 @@ class Injection:
     def _metadata_not_allowed(self, ep, rng):
         ep.metadata["task_variant"] = "pick_banana"
         ep.metadata["language"] = "pick up the banana and put it on the mat"
-

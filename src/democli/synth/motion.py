@@ -16,21 +16,21 @@ import numpy as np
 
 MIN_SEGMENT_S = 0.8
 MAX_SEGMENT_M = 0.35
-YAW_RATE = 1.0               # rad/s, the operator's peak wrist turn rate
-DURATION_S = (6.3, 14.7)     # clean episodes, inside the brief's 6-15 s with jitter to spare
-PAUSE_FRAMES = 40            # the idle_pause fault: 4.0 s at 10 Hz
+YAW_RATE = 1.0  # rad/s, the operator's peak wrist turn rate
+DURATION_S = (6.3, 14.7)  # clean episodes, inside the brief's 6-15 s with jitter to spare
+PAUSE_FRAMES = 40  # the idle_pause fault: 4.0 s at 10 Hz
 # delta_ee is a normalised command: these per-step sizes map to 1.0. The peak speed
 # (≤ 0.3 m/s) and turn rate (≤ 1 rad/s) keep clean commands below ~0.8 and ~0.6.
 TRANSLATION_PER_UNIT = 0.04  # m per control step
-ROTATION_PER_UNIT = 0.2      # rad per control step
+ROTATION_PER_UNIT = 0.2  # rad per control step
 
 
 @dataclass(frozen=True)
 class Operator:
     id: str
-    speed: float       # m/s, peak hand speed
-    approach: float    # m, hover height above the object's top before descending
-    hold: float        # s, how long they keep the gripper closed before lifting
+    speed: float  # m/s, peak hand speed
+    approach: float  # m, hover height above the object's top before descending
+    hold: float  # s, how long they keep the gripper closed before lifting
 
 
 OPERATORS = (
@@ -45,10 +45,10 @@ OPERATORS = (
 @dataclass(frozen=True)
 class ObjectModel:
     shape: str
-    height: float      # m, top of the object above the table
-    radius: float      # m, footprint
-    grasp_z: float     # m, end-effector height when grasping it
-    mass: float        # kg
+    height: float  # m, top of the object above the table
+    radius: float  # m, footprint
+    grasp_z: float  # m, end-effector height when grasping it
+    mass: float  # kg
 
 
 OBJECTS = {
@@ -62,14 +62,14 @@ OBJECTS = {
 class Plan:
     """Waypoints and their times; everything in seconds from the episode's first tick."""
 
-    knots: np.ndarray            # (S+1,) segment boundaries
-    points: np.ndarray           # (S+1, 3) end-effector positions, m
-    yaws: np.ndarray             # (S+1,) rad
-    close_time: float            # gripper commanded closed
-    open_time: float             # gripper commanded open again
+    knots: np.ndarray  # (S+1,) segment boundaries
+    points: np.ndarray  # (S+1, 3) end-effector positions, m
+    yaws: np.ndarray  # (S+1,) rad
+    close_time: float  # gripper commanded closed
+    open_time: float  # gripper commanded open again
     transport: tuple[float, float]
     duration: float
-    wobble: np.ndarray           # (2, 3): roll/pitch amplitude, frequency, phase
+    wobble: np.ndarray  # (2, 3): roll/pitch amplitude, frequency, phase
     pauses: list[tuple[float, float]] = field(default_factory=list)
     pause_frames: tuple[int, int] | None = None
 
@@ -87,11 +87,18 @@ def segment_time(rng: np.random.Generator, distance: float, turn: float, speed: 
     return base * (1.0 + rng.uniform(0.0, 0.15))
 
 
-def make_plan(rng: np.random.Generator, operator: Operator, speed: float, obj: ObjectModel,
-              *, hz: float, min_duration: float = 0.0, idle_pause: bool = False) -> tuple[Plan, dict]:
+def make_plan(
+    rng: np.random.Generator,
+    operator: Operator,
+    speed: float,
+    obj: ObjectModel,
+    *,
+    hz: float,
+    min_duration: float = 0.0,
+    idle_pause: bool = False,
+) -> tuple[Plan, dict]:
     """Draw a scene (object, target, start) and the operator's path through it."""
-    start = np.array([0.42 + rng.uniform(-0.03, 0.03), rng.uniform(-0.04, 0.04),
-                      0.30 + rng.uniform(-0.02, 0.02)])
+    start = np.array([0.42 + rng.uniform(-0.03, 0.03), rng.uniform(-0.04, 0.04), 0.30 + rng.uniform(-0.02, 0.02)])
     obj_xy = np.array([rng.uniform(0.38, 0.60), rng.uniform(-0.20, 0.20)])
     while True:
         r, a = rng.uniform(0.14, 0.28), rng.uniform(-math.pi, math.pi)
@@ -124,7 +131,7 @@ def make_plan(rng: np.random.Generator, operator: Operator, speed: float, obj: O
             yaws.append(y0 + (yaw - y0) * k / pieces)
             times.append(segment_time(rng, distance / pieces, (yaw - y0) / pieces, speed))
 
-    hold(rng.uniform(0.3, 0.6))                                   # operator settles
+    hold(rng.uniform(0.3, 0.6))  # operator settles
     move([*obj_xy, hover], grasp_yaw)
     move([*obj_xy, obj.grasp_z], grasp_yaw)
     marks["close"] = len(times)
@@ -167,19 +174,31 @@ def make_plan(rng: np.random.Generator, operator: Operator, speed: float, obj: O
         shift = (tick + 0.5) / hz - end
         knots[j:] += shift
         pause = PAUSE_FRAMES / hz
-        knots = np.concatenate([knots[:j + 1], knots[j:] + pause])
+        knots = np.concatenate([knots[: j + 1], knots[j:] + pause])
         points_a = np.insert(points_a, j, points_a[j], axis=0)
         yaws_a = np.insert(yaws_a, j, yaws_a[j])
         pauses.append((knots[j], knots[j + 1]))
         pause_frames = (tick + 1, tick + PAUSE_FRAMES)
         for name in ("transport_end", "open"):
             marks[name] += 1
-    wobble = np.array([[rng.uniform(0.012, 0.035), rng.uniform(0.1, 0.3), rng.uniform(0, 6.3)],
-                       [rng.uniform(0.012, 0.035), rng.uniform(0.1, 0.3), rng.uniform(0, 6.3)]])
-    plan = Plan(knots=knots, points=points_a, yaws=yaws_a,
-                close_time=float(knots[marks["close"]]), open_time=float(knots[marks["open"]]),
-                transport=(float(knots[marks["transport"]]), float(knots[marks["transport_end"]])),
-                duration=float(knots[-1]), wobble=wobble, pauses=pauses, pause_frames=pause_frames)
+    wobble = np.array(
+        [
+            [rng.uniform(0.012, 0.035), rng.uniform(0.1, 0.3), rng.uniform(0, 6.3)],
+            [rng.uniform(0.012, 0.035), rng.uniform(0.1, 0.3), rng.uniform(0, 6.3)],
+        ]
+    )
+    plan = Plan(
+        knots=knots,
+        points=points_a,
+        yaws=yaws_a,
+        close_time=float(knots[marks["close"]]),
+        open_time=float(knots[marks["open"]]),
+        transport=(float(knots[marks["transport"]]), float(knots[marks["transport_end"]])),
+        duration=float(knots[-1]),
+        wobble=wobble,
+        pauses=pauses,
+        pause_frames=pause_frames,
+    )
     scene = {"object_xy": obj_xy, "target_xy": target_xy, "grasp_yaw": grasp_yaw}
     return plan, scene
 
@@ -191,7 +210,7 @@ def path(plan: Plan, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     idx = np.clip(np.searchsorted(plan.knots, t, side="right") - 1, 0, last)
     t0 = plan.knots[idx]
     tau = np.clip((t - t0) / (plan.knots[idx + 1] - t0), 0.0, 1.0)
-    s = tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
+    s = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
     pos = plan.points[idx] + (plan.points[idx + 1] - plan.points[idx]) * s[:, None]
     yaw = plan.yaws[idx] + (plan.yaws[idx + 1] - plan.yaws[idx]) * s
     return pos, yaw
@@ -213,13 +232,19 @@ def gripper_command(plan: Plan, t: np.ndarray) -> np.ndarray:
 
 # Quaternions are (x, y, z, w), as the contract's ee_pose stores them.
 
+
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ax, ay, az, aw = np.moveaxis(a, -1, 0)
     bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
@@ -262,19 +287,21 @@ def delta_command(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
     return np.concatenate([translation, rotation], axis=-1)
 
 
-def joint_positions(pos: np.ndarray, yaw: np.ndarray, roll: np.ndarray,
-                    pitch: np.ndarray) -> np.ndarray:
+def joint_positions(pos: np.ndarray, yaw: np.ndarray, roll: np.ndarray, pitch: np.ndarray) -> np.ndarray:
     """A smooth stand-in for inverse kinematics; stays within about ±2.4 rad."""
     x, y, z = pos[:, 0], pos[:, 1], pos[:, 2]
     r = np.hypot(x, y) - 0.3
     h = z - 0.2
     base = np.arctan2(y, x)
-    return np.stack([
-        base,
-        -0.4 + 2.2 * r - 1.1 * h,
-        0.15 * np.sin(1.3 * yaw) + 0.3 * y,
-        -2.3 + 1.9 * r + 1.2 * h,
-        0.1 * np.sin(base) + 2.0 * roll,
-        1.9 + 0.8 * r + 0.9 * h + pitch,
-        0.785 + yaw - base,
-    ], axis=-1)
+    return np.stack(
+        [
+            base,
+            -0.4 + 2.2 * r - 1.1 * h,
+            0.15 * np.sin(1.3 * yaw) + 0.3 * y,
+            -2.3 + 1.9 * r + 1.2 * h,
+            0.1 * np.sin(base) + 2.0 * roll,
+            1.9 + 0.8 * r + 0.9 * h + pitch,
+            0.785 + yaw - base,
+        ],
+        axis=-1,
+    )

@@ -17,9 +17,15 @@ SIZE = 96
 TABLE_COLOURS = {"table_a": (152, 112, 74), "table_b": (128, 130, 134), "table_c": (206, 204, 196)}
 MAT_COLOURS = {"table_a": (92, 120, 84), "table_b": (70, 72, 90), "table_c": (170, 150, 120)}
 OBJECT_COLOURS = {
-    "mug_1": (196, 44, 38), "mug_2": (150, 30, 62), "mug_3": (222, 118, 40),
-    "block_1": (40, 80, 200), "block_2": (30, 150, 210), "block_3": (92, 60, 182),
-    "bottle_1": (40, 160, 70), "bottle_2": (22, 110, 60), "bottle_3": (140, 190, 60),
+    "mug_1": (196, 44, 38),
+    "mug_2": (150, 30, 62),
+    "mug_3": (222, 118, 40),
+    "block_1": (40, 80, 200),
+    "block_2": (30, 150, 210),
+    "block_3": (92, 60, 182),
+    "bottle_1": (40, 160, 70),
+    "bottle_2": (22, 110, 60),
+    "bottle_3": (140, 190, 60),
 }
 GRIPPER_COLOUR = (46, 46, 52)
 
@@ -34,10 +40,10 @@ _TEX_X0, _TEX_Y0, _TEX_N = -0.05, -0.55, 550
 _NORM = np.linspace(-1.0, 1.0, SIZE, dtype=np.float32)
 # External camera: fixed, looking down on the workspace; x = 0.46 - 0.26·row, y = 0.28·col.
 _EXT_CX, _EXT_HX, _EXT_HY = 0.46, 0.26, 0.28
-_CAMERA_HEIGHT = 1.2           # m above the table; nearer things look larger
+_CAMERA_HEIGHT = 1.2  # m above the table; nearer things look larger
 # Wrist camera: straight down from just above the fingertips, turning with the hand.
-_WRIST_UP = 0.16               # m
-_WRIST_FOV = 0.6               # half-width of the view per metre of depth
+_WRIST_UP = 0.16  # m
+_WRIST_FOV = 0.6  # half-width of the view per metre of depth
 
 
 @lru_cache(maxsize=None)
@@ -68,7 +74,7 @@ def _scene_texture(env: str, target_xy: np.ndarray, gain: float) -> np.ndarray:
     tex = _table(env).copy()
     i, j = int((target_xy[0] - _TEX_X0) / _TEX_RES), int((target_xy[1] - _TEX_Y0) / _TEX_RES)
     half = int(0.045 / _TEX_RES)
-    tex[i - half:i + half, j - half:j + half] = MAT_COLOURS[env]
+    tex[i - half : i + half, j - half : j + half] = MAT_COLOURS[env]
     light = np.clip(np.arange(256) * gain, _LOW, _HIGH).astype(np.uint8)
     return np.take(light, tex.reshape(-1, 3))
 
@@ -99,8 +105,7 @@ def _external_map(centre: np.ndarray, heading: np.ndarray, height: np.ndarray):
     return back @ scale, np.einsum("tij,tj->ti", back, offset)
 
 
-def _wrist_map(cam: np.ndarray, yaw: np.ndarray, depth: np.ndarray,
-               centre: np.ndarray, heading: np.ndarray):
+def _wrist_map(cam: np.ndarray, yaw: np.ndarray, depth: np.ndarray, centre: np.ndarray, heading: np.ndarray):
     """The same for the wrist camera at ``cam`` (T, 2), looking at a plane ``depth`` below."""
     half = _WRIST_FOV * np.maximum(depth, 0.02)
     back = np.swapaxes(_rot(heading), -1, -2)
@@ -110,8 +115,10 @@ def _wrist_map(cam: np.ndarray, yaw: np.ndarray, depth: np.ndarray,
 def _paint(labels: np.ndarray, P: np.ndarray, p: np.ndarray, reach: float, draw) -> None:
     """Call ``draw(k, sub, u, v)`` on frame k's window of pixels within ``reach`` of the shape."""
     det = P[:, 0, 0] * P[:, 1, 1] - P[:, 0, 1] * P[:, 1, 0]
-    Q = np.stack([np.stack([P[:, 1, 1], -P[:, 0, 1]], -1),
-                  np.stack([-P[:, 1, 0], P[:, 0, 0]], -1)], -2) / det[:, None, None]
+    Q = (
+        np.stack([np.stack([P[:, 1, 1], -P[:, 0, 1]], -1), np.stack([-P[:, 1, 0], P[:, 0, 0]], -1)], -2)
+        / det[:, None, None]
+    )
     centre = -np.einsum("tij,tj->ti", Q, p)
     spread = reach * np.abs(Q).sum(axis=2)
     to_px = (SIZE - 1) / 2.0
@@ -129,29 +136,46 @@ def _paint(labels: np.ndarray, P: np.ndarray, p: np.ndarray, reach: float, draw)
 
 def _object_drawer(shape: str, r: float):
     if shape == "block":
+
         def draw(_k, sub, u, v):
             au, av = np.abs(u), np.abs(v)
             sub[(au < r) & (av < r)] = _SHADE
             sub[(au < 0.8 * r) & (av < 0.8 * r)] = _BODY
+
         return draw, 1.0 * r
     if shape == "mug":
+
         def draw(_k, sub, u, v):
             d2 = u * u + v * v
             sub[(u - 1.15 * r) ** 2 + v * v < (0.35 * r) ** 2] = _HANDLE
             sub[d2 < r * r] = _BODY
             sub[d2 < (0.75 * r) ** 2] = _SHADE
+
         return draw, 1.5 * r
 
     def draw(_k, sub, u, v):
         d2 = u * u + v * v
         sub[d2 < r * r] = _BODY
         sub[d2 < (0.42 * r) ** 2] = _CAP
+
     return draw, r
 
 
-def render(rng: np.random.Generator, *, env: str, object_id: str, shape: str, radius: float,
-           height: float, ee: np.ndarray, yaw: np.ndarray, opening: np.ndarray,
-           obj: np.ndarray, obj_yaw: np.ndarray, target_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def render(
+    rng: np.random.Generator,
+    *,
+    env: str,
+    object_id: str,
+    shape: str,
+    radius: float,
+    height: float,
+    ee: np.ndarray,
+    yaw: np.ndarray,
+    opening: np.ndarray,
+    obj: np.ndarray,
+    obj_yaw: np.ndarray,
+    target_xy: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """(wrist, external) uint8 stacks (T, 96, 96, 3).
 
     ``ee`` (T, 3) and ``yaw`` are the gripper's true pose, ``opening`` in [0, 1] its fingers,
@@ -174,9 +198,10 @@ def render(rng: np.random.Generator, *, env: str, object_id: str, shape: str, ra
 
     def draw_gripper(k, sub, u, v):
         w = fingers[k]
-        sub[u * u + v * v < 0.016 ** 2] = _GRIP
+        sub[u * u + v * v < 0.016**2] = _GRIP
         for side in (-w, w):
-            sub[u * u + (v - side) ** 2 < 0.008 ** 2] = _FINGER
+            sub[u * u + (v - side) ** 2 < 0.008**2] = _FINGER
+
     _paint(labels, P, p, 0.016 + 0.045, draw_gripper)
     i = ((_EXT_CX - _EXT_HX * _NORM - _TEX_X0) / _TEX_RES).astype(np.int64)
     j = ((_EXT_HY * _NORM - _TEX_Y0) / _TEX_RES).astype(np.int64)

@@ -15,8 +15,9 @@ def pyplot():
     except ImportError:
         from democli.errors import UsageError
 
-        raise UsageError("drawing the report needs matplotlib, which is not installed",
-                         hint="pip install 'democli[report]'") from None
+        raise UsageError(
+            "drawing the report needs matplotlib, which is not installed", hint="pip install 'democli[report]'"
+        ) from None
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 

@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
-EPISODE_BINS = 256     # bins one episode's partial may use per dimension
-MAX_BINS = 4096        # bins the merged histogram may hold before it coarsens
-MIN_EXP = -40          # finest bin width, 2**-40: a dimension that never varies
-DISPLAY_BINS = 48      # at most this many bars per dimension in a figure
-CELL_M = 0.01          # occupancy grid cell, metres
+EPISODE_BINS = 256  # bins one episode's partial may use per dimension
+MAX_BINS = 4096  # bins the merged histogram may hold before it coarsens
+MIN_EXP = -40  # finest bin width, 2**-40: a dimension that never varies
+DISPLAY_BINS = 48  # at most this many bars per dimension in a figure
+CELL_M = 0.01  # occupancy grid cell, metres
 
 
 def dyadic_partial(x: np.ndarray) -> dict[str, Any]:
@@ -32,12 +32,12 @@ def dyadic_partial(x: np.ndarray) -> dict[str, Any]:
     lo, hi = float(finite.min()), float(finite.max())
     span = hi - lo
     k = MIN_EXP if span <= 0 else max(MIN_EXP, math.ceil(math.log2(span / (EPISODE_BINS - 1))))
-    idx = np.floor(finite / 2.0 ** k).astype(np.int64)
+    idx = np.floor(finite / 2.0**k).astype(np.int64)
     start = int(idx.min())
     counts = np.bincount(idx - start)
     while counts.size > EPISODE_BINS + 1:  # float rounding at the edges
         k += 1
-        idx = np.floor(finite / 2.0 ** k).astype(np.int64)
+        idx = np.floor(finite / 2.0**k).astype(np.int64)
         start = int(idx.min())
         counts = np.bincount(idx - start)
     return {"k": k, "start": start, "counts": counts.tolist(), "nonfinite": nonfinite, "min": lo, "max": hi}
@@ -84,8 +84,8 @@ class Histogram:
         lo = min(self.start, start)
         hi = max(self.start + self.counts.size, start + counts.size)
         merged = np.zeros(hi - lo, dtype=np.int64)
-        merged[self.start - lo:self.start - lo + self.counts.size] += self.counts
-        merged[start - lo:start - lo + counts.size] += counts
+        merged[self.start - lo : self.start - lo + self.counts.size] += self.counts
+        merged[start - lo : start - lo + counts.size] += counts
         self.start, self.counts = lo, merged
 
     def _cap(self) -> None:
@@ -107,11 +107,11 @@ class Histogram:
         while counts.size > bins:
             start, counts = _rebin(start, counts, 1)
             k += 1
-        width = 2.0 ** k
+        width = 2.0**k
         # trim empty bins at either end (the anchor at 0 can leave one)
         nz = np.flatnonzero(counts)
         first, last = int(nz[0]), int(nz[-1])
-        counts = counts[first:last + 1]
+        counts = counts[first : last + 1]
         start += first
         return [float((start + i) * width) for i in range(counts.size + 1)], [int(c) for c in counts]
 
@@ -142,9 +142,9 @@ def emd(a: Histogram, b: Histogram) -> float | None:
     hi = max(sa + ca.size, sb + cb.size)
     pa = np.zeros(hi - lo)
     pb = np.zeros(hi - lo)
-    pa[sa - lo:sa - lo + ca.size] = ca / ca.sum()
-    pb[sb - lo:sb - lo + cb.size] = cb / cb.sum()
-    return float(np.abs(np.cumsum(pa) - np.cumsum(pb)).sum() * 2.0 ** k)
+    pa[sa - lo : sa - lo + ca.size] = ca / ca.sum()
+    pb[sb - lo : sb - lo + cb.size] = cb / cb.sum()
+    return float(np.abs(np.cumsum(pa) - np.cumsum(pb)).sum() * 2.0**k)
 
 
 def is_bimodal(counts: list[int]) -> bool:
@@ -155,16 +155,18 @@ def is_bimodal(counts: list[int]) -> bool:
     if c.size < 5 or c.sum() == 0:
         return False
     s = np.convolve(np.pad(c, 1, mode="edge"), [0.25, 0.5, 0.25], mode="valid")
-    peaks = [i for i in range(s.size) if s[i] > 0 and (i == 0 or s[i] > s[i - 1]) and (i == s.size - 1 or s[i] >= s[i + 1])]
+    peaks = [
+        i for i in range(s.size) if s[i] > 0 and (i == 0 or s[i] > s[i - 1]) and (i == s.size - 1 or s[i] >= s[i + 1])
+    ]
     total = c.sum()
-    strong = [i for i in peaks if c[max(0, i - 2):i + 3].sum() >= 0.1 * total]
+    strong = [i for i in peaks if c[max(0, i - 2) : i + 3].sum() >= 0.1 * total]
     if len(strong) < 2:
         return False
     strong.sort(key=lambda i: -s[i])
     a, b = sorted(strong[:2])
     if b - a < 3:
         return False
-    return bool(s[a:b + 1].min() < 0.5 * min(s[a], s[b]))
+    return bool(s[a : b + 1].min() < 0.5 * min(s[a], s[b]))
 
 
 def occupancy_partial(pos: np.ndarray, cell: float = CELL_M) -> list[list[int]]:
@@ -222,15 +224,19 @@ class Occupancy:
         for name, (a, b) in (("xy", (0, 1)), ("xz", (0, 2)), ("yz", (1, 2))):
             grid = np.zeros((size[b], size[a]), dtype=np.int64)
             np.add.at(grid, (idx[:, b] - lo[b], idx[:, a] - lo[a]), n)
-            out[name] = {"cell_m": cell, "x_edges": [float((lo[a] + i) * cell) for i in range(size[a] + 1)],
-                         "y_edges": [float((lo[b] + i) * cell) for i in range(size[b] + 1)],
-                         "counts": grid.tolist(), "sparse": sparse_cells(grid)}
+            out[name] = {
+                "cell_m": cell,
+                "x_edges": [float((lo[a] + i) * cell) for i in range(size[a] + 1)],
+                "y_edges": [float((lo[b] + i) * cell) for i in range(size[b] + 1)],
+                "counts": grid.tolist(),
+                "sparse": sparse_cells(grid),
+            }
         return out
 
 
 DISPLAY_FACTORS = (1, 2, 3, 4, 5, 10, 20, 50, 100)
-MAX_DISPLAY_CELLS = 60      # display cells along the widest axis
-MIN_FRAMES_PER_CELL = 20    # mean frames per visited xy display cell
+MAX_DISPLAY_CELLS = 60  # display cells along the widest axis
+MIN_FRAMES_PER_CELL = 20  # mean frames per visited xy display cell
 SPARSE_SHARE = 0.05  # a visited cell with fewer frames than this share of the busy cells' count
 
 

@@ -57,7 +57,7 @@ def histogram(path: str, entry: dict[str, Any]) -> bytes:
         ax.set_xlabel(f"value{_units(entry)}", fontsize=8)
         ax.set_ylabel("frames", fontsize=8)
         ax.tick_params(labelsize=7)
-    for ax in list(axes.flat)[len(dims):]:
+    for ax in list(axes.flat)[len(dims) :]:
         ax.axis("off")
     note = f"  (dashed: contract range {rng[0]:g} to {rng[1]:g})" if rng else ""
     fig.suptitle(f"{path}{note}", fontsize=10)
@@ -80,8 +80,16 @@ def _bounds(ax, lo: float, hi: float, rng: list[float]) -> None:
             off.append(f"{bound:g}")
     ax.set_xlim(view_lo, view_hi)
     if off:
-        ax.text(0.98, 0.95, f"bound {', '.join(off)} off scale", transform=ax.transAxes, ha="right", va="top",
-                fontsize=6, color=RANGE_COLOUR)
+        ax.text(
+            0.98,
+            0.95,
+            f"bound {', '.join(off)} off scale",
+            transform=ax.transAxes,
+            ha="right",
+            va="top",
+            fontsize=6,
+            color=RANGE_COLOUR,
+        )
 
 
 def workspace(ws: dict[str, Any]) -> bytes:
@@ -103,8 +111,14 @@ def workspace(ws: dict[str, Any]) -> bytes:
         xe, ye = np.asarray(p["x_edges"]), np.asarray(p["y_edges"])
         if p["sparse"]:
             rc = np.asarray(p["sparse"])
-            ax.scatter((xe[rc[:, 1]] + xe[rc[:, 1] + 1]) / 2, (ye[rc[:, 0]] + ye[rc[:, 0] + 1]) / 2,
-                       marker="x", s=10, color=RANGE_COLOUR, linewidths=0.8)
+            ax.scatter(
+                (xe[rc[:, 1]] + xe[rc[:, 1] + 1]) / 2,
+                (ye[rc[:, 0]] + ye[rc[:, 0] + 1]) / 2,
+                marker="x",
+                s=10,
+                color=RANGE_COLOUR,
+                linewidths=0.8,
+            )
         ax.set_xlabel(labels[name][0], fontsize=8)
         ax.set_ylabel(labels[name][1], fontsize=8)
         ax.set_title(f"{name} projection", fontsize=9)
@@ -112,8 +126,10 @@ def workspace(ws: dict[str, Any]) -> bytes:
         ax.tick_params(labelsize=7)
     if mesh is not None:
         fig.colorbar(mesh, ax=list(axes), shrink=0.8, label="frames per cell")
-    fig.suptitle(f"end-effector workspace ({', '.join(ws['keys'])}; {ws['display_cell_m'] * 100:g} cm cells; red crosses: sparse cells)",
-                 fontsize=10)
+    fig.suptitle(
+        f"end-effector workspace ({', '.join(ws['keys'])}; {ws['display_cell_m'] * 100:g} cm cells; red crosses: sparse cells)",
+        fontsize=10,
+    )
     return png(fig)
 
 
@@ -144,9 +160,16 @@ def coverage(cov: dict[str, Any]) -> bytes | None:
     for i in range(grid.shape[0]):
         for j in range(grid.shape[1]):
             low = grid[i, j] < cov["min_per_cell"]
-            ax.text(j, i, str(grid[i, j]), ha="center", va="center", fontsize=7,
-                    color=RANGE_COLOUR if low else ("white" if grid[i, j] > vmax * 0.6 else "black"),
-                    fontweight="bold" if low else "normal")
+            ax.text(
+                j,
+                i,
+                str(grid[i, j]),
+                ha="center",
+                va="center",
+                fontsize=7,
+                color=RANGE_COLOUR if low else ("white" if grid[i, j] > vmax * 0.6 else "black"),
+                fontweight="bold" if low else "normal",
+            )
             if low:
                 ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor=RANGE_COLOUR, linewidth=1.2))
     ax.set_xticks(range(len(col_keys)), col_keys, fontsize=8)
@@ -173,8 +196,13 @@ def quality(q: dict[str, Any]) -> bytes | None:
     fig, axes = plt.subplots(rows, cols, figsize=(WIDTH_IN, 2.8 * rows + 0.5), squeeze=False)
     bins = np.linspace(0, 1, 26)
     for ax, (name, v) in zip(axes.flat, variants.items()):
-        ax.hist([v["kept"], v["removed"]], bins=bins, stacked=True, color=["#2e86c1", "#aab7b8"],
-                label=[f"kept ({len(v['kept'])})", f"dropped by score ({len(v['removed'])})"])
+        ax.hist(
+            [v["kept"], v["removed"]],
+            bins=bins,
+            stacked=True,
+            color=["#2e86c1", "#aab7b8"],
+            label=[f"kept ({len(v['kept'])})", f"dropped by score ({len(v['removed'])})"],
+        )
         if v["cut"] is not None:
             ax.axvline(v["cut"], color=RANGE_COLOUR, linestyle="--", linewidth=1.2, label=f"cut {v['cut']:.3f}")
         ax.set_title(name, fontsize=9)
@@ -202,8 +230,13 @@ def split_distance(emd: dict[str, dict[str, list]], units: dict[str, str | None]
         for offset, split in ((-0.2, "val"), (0.2, "test")):
             values = emd[key].get(split)
             if values:
-                ax.bar(np.arange(len(values)) + offset, [v or 0 for v in values], width=0.4,
-                       color=SPLIT_COLOUR[split], label=split)
+                ax.bar(
+                    np.arange(len(values)) + offset,
+                    [v or 0 for v in values],
+                    width=0.4,
+                    color=SPLIT_COLOUR[split],
+                    label=split,
+                )
         dims = max(len(v) for v in emd[key].values())
         ax.set_xticks(range(dims))
         ax.set_xlim(-0.7, dims - 0.3)
@@ -212,7 +245,7 @@ def split_distance(emd: dict[str, dict[str, list]], units: dict[str, str | None]
         ax.set_ylabel(f"EMD to train{' (' + units[key] + ')' if units.get(key) else ''}", fontsize=8)
         ax.legend(fontsize=7)
         ax.tick_params(labelsize=7)
-    for ax in list(axes.flat)[len(keys):]:
+    for ax in list(axes.flat)[len(keys) :]:
         ax.axis("off")
     fig.suptitle("split comparison: earth mover's distance of each split to train, per dimension", fontsize=10)
     fig.tight_layout()

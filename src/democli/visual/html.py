@@ -57,8 +57,11 @@ def _table(head: list[str], rows: list[list[str]], numeric: set[int] | None = No
         if row and isinstance(row[0], tuple):  # (row class, first cell)
             cls, first = row[0]
             row = [first] + row[1:]
-        out.append(f"<tr class=\"{cls}\">" + "".join(
-            f"<td class=\"n\">{c}</td>" if i in numeric else f"<td>{c}</td>" for i, c in enumerate(row)) + "</tr>")
+        out.append(
+            f'<tr class="{cls}">'
+            + "".join(f'<td class="n">{c}</td>' if i in numeric else f"<td>{c}</td>" for i, c in enumerate(row))
+            + "</tr>"
+        )
     out.append("</table>")
     return "".join(out)
 
@@ -70,14 +73,19 @@ def anchor(episode: str) -> str:
 def _counts_table(title: str, counts: dict[str, int] | None) -> str:
     if not counts:
         return ""
-    return f"<h3>{escape(title)}</h3>" + _table(["value", "episodes"],
-                                                [[escape(k), str(v)] for k, v in counts.items()], {1})
+    return f"<h3>{escape(title)}</h3>" + _table(
+        ["value", "episodes"], [[escape(k), str(v)] for k, v in counts.items()], {1}
+    )
 
 
 def _summary(doc: dict[str, Any]) -> str:
     s = doc["summary"]
-    cards = [("episodes", s["episodes"]), ("frames", s["frames"]), ("hours", f"{s['hours']:.2f}"),
-             ("control rate", f"{s['control_hz']:g} Hz")]
+    cards = [
+        ("episodes", s["episodes"]),
+        ("frames", s["frames"]),
+        ("hours", f"{s['hours']:.2f}"),
+        ("control rate", f"{s['control_hz']:g} Hz"),
+    ]
     if s.get("by_split"):
         cards.append(("train / val / test", " / ".join(str(s["by_split"].get(k, 0)) for k in ("train", "val", "test"))))
     parts = ['<section id="summary"><h2>Summary</h2><div class="cards">']
@@ -88,22 +96,37 @@ def _summary(doc: dict[str, Any]) -> str:
         parts.append(f"<div>{_counts_table(title, s.get(key))}</div>")
     parts.append("</div>")
     if s.get("unreadable"):
-        parts.append("<h3>Episodes that could not be read</h3>" + _table(
-            ["episode", "why"], [[escape(u["episode"]), escape(u["message"])] for u in s["unreadable"]]))
+        parts.append(
+            "<h3>Episodes that could not be read</h3>"
+            + _table(["episode", "why"], [[escape(u["episode"]), escape(u["message"])] for u in s["unreadable"]])
+        )
     rows = []
     for step in s["lineage"]:
         why = ", ".join(f"{escape(k)} ×{v}" for k, v in step["reasons"].items())
-        rows.append([escape(step["version"]), escape(step["stage"]), str(step["episodes"]), str(step["removed"]),
-                     why or "–"])
+        rows.append(
+            [escape(step["version"]), escape(step["stage"]), str(step["episodes"]), str(step["removed"]), why or "–"]
+        )
     parts.append("<h3>Lineage: what each stage removed and why</h3>")
     parts.append(_table(["version", "stage", "episodes", "removed", "reasons"], rows, {2, 3}))
     removed = [(step, r) for step in s["lineage"] for r in step["removed_episodes"]]
     if removed:
-        parts.append("<details><summary>every removed episode</summary>" + _table(
-            ["stage", "episode", "reason", "codes", "message"],
-            [[escape(st["stage"]), escape(r["episode"]), escape(r["reason"]), escape(", ".join(r["codes"])),
-              escape(r["message"][:160]) + (f" (kept twin {escape(r['kept'])})" if r.get("kept") else "")]
-             for st, r in removed]) + "</details>")
+        parts.append(
+            "<details><summary>every removed episode</summary>"
+            + _table(
+                ["stage", "episode", "reason", "codes", "message"],
+                [
+                    [
+                        escape(st["stage"]),
+                        escape(r["episode"]),
+                        escape(r["reason"]),
+                        escape(", ".join(r["codes"])),
+                        escape(r["message"][:160]) + (f" (kept twin {escape(r['kept'])})" if r.get("kept") else ""),
+                    ]
+                    for st, r in removed
+                ],
+            )
+            + "</details>"
+        )
     parts.append("</section>")
     return "".join(parts)
 
@@ -115,15 +138,29 @@ def _findings(doc: dict[str, Any]) -> str:
     sev = ", ".join(f'<span class="{escape(k)}">{v} {escape(k)}</span>' for k, v in f["by_severity"].items())
     parts.append(f"<p>Distinct findings across the lineage: {sev or 'none'}.</p>")
     if f["by_code"]:
-        rows = [[f"<b>{escape(r['code'])}</b>", escape(r["name"]), f'<span class="{escape(r["severity"])}">'
-                 f'{escape(r["severity"])}</span>', str(r["episodes"] or "–")] + [str(r["counts"].get(lab, "")) for lab in labels]
-                for r in f["by_code"]]
-        parts.append(_table(["code", "rule", "severity", "episodes"] + labels, rows,
-                            set(range(3, 4 + len(labels)))))
+        rows = [
+            [
+                f"<b>{escape(r['code'])}</b>",
+                escape(r["name"]),
+                f'<span class="{escape(r["severity"])}">{escape(r["severity"])}</span>',
+                str(r["episodes"] or "–"),
+            ]
+            + [str(r["counts"].get(lab, "")) for lab in labels]
+            for r in f["by_code"]
+        ]
+        parts.append(_table(["code", "rule", "severity", "episodes"] + labels, rows, set(range(3, 4 + len(labels)))))
     if f["worst"]:
         parts.append("<h3>Worst episodes still in this version</h3>")
-        rows = [[f'<a href="#{anchor(w["episode"])}">{escape(w["episode"])}</a>', str(w["errors"]), str(w["warnings"]),
-                 str(w["infos"]), escape(", ".join(w["codes"]))] for w in f["worst"]]
+        rows = [
+            [
+                f'<a href="#{anchor(w["episode"])}">{escape(w["episode"])}</a>',
+                str(w["errors"]),
+                str(w["warnings"]),
+                str(w["infos"]),
+                escape(", ".join(w["codes"])),
+            ]
+            for w in f["worst"]
+        ]
         parts.append(_table(["episode", "errors", "warnings", "info", "codes"], rows, {1, 2, 3}))
     parts.append("</section>")
     return "".join(parts)
@@ -133,25 +170,49 @@ def _histograms(doc: dict[str, Any], group: str, title: str, section: str) -> st
     entries = {p: e for p, e in doc["histograms"].items() if e["group"] == group}
     if not entries:
         return ""
-    parts = [f'<section id="{section}"><h2>{escape(title)}</h2>',
-             '<p class="muted">Frame counts per dimension; dashed red lines are the contract\'s range. '
-             'A dimension is <span class="error">saturated</span> when more than the contract\'s '
-             'saturation_fraction of all its frames sit at a bound; the episodes where more than that share of '
-             'their own frames do (rule V103) are counted apart. <span class="warning">Bimodal</span> '
-             'when two separated modes each hold over 10% of the frames.</p>']
+    parts = [
+        f'<section id="{section}"><h2>{escape(title)}</h2>',
+        '<p class="muted">Frame counts per dimension; dashed red lines are the contract\'s range. '
+        'A dimension is <span class="error">saturated</span> when more than the contract\'s '
+        "saturation_fraction of all its frames sit at a bound; the episodes where more than that share of "
+        'their own frames do (rule V103) are counted apart. <span class="warning">Bimodal</span> '
+        "when two separated modes each hold over 10% of the frames.</p>",
+    ]
     flagged = []
     for path, e in entries.items():
         parts.append(_img(figures.histogram(path, e), f"histograms of {path}"))
         for d in e["dims"]:
             if d.get("saturated") or d.get("bimodal") or d.get("below") or d.get("above") or d.get("nonfinite"):
-                flagged.append([escape(f"{path}[{d['dim']}]"), _num(d.get("at_bound_share")),
-                                _num(d.get("saturated_episodes")), _num(d.get("below")),
-                                _num(d.get("above")), _num(d["nonfinite"]), _num(d.get("saturated")),
-                                _num(d.get("bimodal"))])
+                flagged.append(
+                    [
+                        escape(f"{path}[{d['dim']}]"),
+                        _num(d.get("at_bound_share")),
+                        _num(d.get("saturated_episodes")),
+                        _num(d.get("below")),
+                        _num(d.get("above")),
+                        _num(d["nonfinite"]),
+                        _num(d.get("saturated")),
+                        _num(d.get("bimodal")),
+                    ]
+                )
     if flagged:
-        parts.append("<h3>Dimensions called out</h3>" + _table(
-            ["dimension", "share of frames at a bound", "episodes clipped", "frames below range",
-             "frames above range", "non-finite", "saturated", "bimodal"], flagged, {1, 2, 3, 4, 5}))
+        parts.append(
+            "<h3>Dimensions called out</h3>"
+            + _table(
+                [
+                    "dimension",
+                    "share of frames at a bound",
+                    "episodes clipped",
+                    "frames below range",
+                    "frames above range",
+                    "non-finite",
+                    "saturated",
+                    "bimodal",
+                ],
+                flagged,
+                {1, 2, 3, 4, 5},
+            )
+        )
     parts.append("</section>")
     return "".join(parts)
 
@@ -160,29 +221,40 @@ def _workspace(doc: dict[str, Any]) -> str:
     ws = doc.get("workspace")
     if not ws or not ws["projections"]:
         return ""
-    return ('<section id="workspace"><h2>Workspace coverage</h2>'
-            f'<p class="muted">End-effector positions binned in a 3-D grid of {ws["cell_m"] * 100:g} cm cells '
-            f'({ws["occupied_cells"]} cells visited, {ws["frames"]} frames), projected onto three planes in '
-            f'{ws["display_cell_m"] * 100:g} cm cells. '
-            'Crosses mark sparse cells: visited, but with under 5% of the frames of a busy (90th-percentile) '
-            'cell.</p>' + _img(figures.workspace(ws), "workspace coverage heatmaps") + "</section>")
+    return (
+        '<section id="workspace"><h2>Workspace coverage</h2>'
+        f'<p class="muted">End-effector positions binned in a 3-D grid of {ws["cell_m"] * 100:g} cm cells '
+        f"({ws['occupied_cells']} cells visited, {ws['frames']} frames), projected onto three planes in "
+        f"{ws['display_cell_m'] * 100:g} cm cells. "
+        "Crosses mark sparse cells: visited, but with under 5% of the frames of a busy (90th-percentile) "
+        "cell.</p>" + _img(figures.workspace(ws), "workspace coverage heatmaps") + "</section>"
+    )
 
 
 def _coverage(doc: dict[str, Any]) -> str:
     cov = doc["coverage"]
     if not cov["axes"]:
-        return ('<section id="coverage"><h2>Coverage tracker</h2><p>The contract declares no coverage.axes.</p>'
-                "</section>")
-    parts = ['<section id="coverage"><h2>Coverage tracker</h2>',
-             f"<p>Every combination of {escape(', '.join(cov['axes']))}; cells under min_per_cell = "
-             f"{cov['min_per_cell']} are the next collection quota ({len(cov['under_filled'])} of "
-             f"{len(cov['cells'])} cells).</p>", _img(figures.coverage(cov), "coverage tracker heatmap")]
+        return (
+            '<section id="coverage"><h2>Coverage tracker</h2><p>The contract declares no coverage.axes.</p></section>'
+        )
+    parts = [
+        '<section id="coverage"><h2>Coverage tracker</h2>',
+        f"<p>Every combination of {escape(', '.join(cov['axes']))}; cells under min_per_cell = "
+        f"{cov['min_per_cell']} are the next collection quota ({len(cov['under_filled'])} of "
+        f"{len(cov['cells'])} cells).</p>",
+        _img(figures.coverage(cov), "coverage tracker heatmap"),
+    ]
     if cov["under_filled"]:
-        rows = [[escape(", ".join(f"{k}={v}" for k, v in c["cell"].items())), str(c["episodes"]), str(c["needed"])]
-                for c in cov["under_filled"]]
+        rows = [
+            [escape(", ".join(f"{k}={v}" for k, v in c["cell"].items())), str(c["episodes"]), str(c["needed"])]
+            for c in cov["under_filled"]
+        ]
         need = sum(c["needed"] for c in cov["under_filled"])
-        parts.append(f"<details><summary>Collection quota: {need} more episodes over {len(rows)} cells</summary>"
-                     + _table(["cell", "episodes", "needed"], rows, {1, 2}) + "</details>")
+        parts.append(
+            f"<details><summary>Collection quota: {need} more episodes over {len(rows)} cells</summary>"
+            + _table(["cell", "episodes", "needed"], rows, {1, 2})
+            + "</details>"
+        )
     parts.append("</section>")
     return "".join(parts)
 
@@ -191,34 +263,51 @@ def _operators(doc: dict[str, Any]) -> str:
     o = doc["operators"]
     rows = []
     for op, r in o["rows"].items():
-        cells = [escape(op), str(r["episodes"]), _num(r["success_rate"], 3), _num(r["mean_duration_s"], 3),
-                 _num(r["duration_cv"], 3), _num(r["smoothness"], 3), escape("; ".join(r["flags"])) or "–"]
+        cells = [
+            escape(op),
+            str(r["episodes"]),
+            _num(r["success_rate"], 3),
+            _num(r["mean_duration_s"], 3),
+            _num(r["duration_cv"], 3),
+            _num(r["smoothness"], 3),
+            escape("; ".join(r["flags"])) or "–",
+        ]
         rows.append([("flag" if r["flags"] else "", cells[0])] + cells[1:])
-    return ('<section id="operators"><h2>Operators</h2>'
-            f'<p class="muted">Flagged (Q201): success rate under {o["min_success"]:.0%} or a coefficient of '
-            f'variation of durations over {o["max_duration_cv"]:g}. Smoothness is 1 / (1 + mean jerk in m/s³).</p>'
-            + _table(["operator", "episodes", "success rate", "mean duration (s)", "duration CV", "smoothness",
-                      "flags"], rows, {1, 2, 3, 4, 5}) + "</section>")
+    return (
+        '<section id="operators"><h2>Operators</h2>'
+        f'<p class="muted">Flagged (Q201): success rate under {o["min_success"]:.0%} or a coefficient of '
+        f"variation of durations over {o['max_duration_cv']:g}. Smoothness is 1 / (1 + mean jerk in m/s³).</p>"
+        + _table(
+            ["operator", "episodes", "success rate", "mean duration (s)", "duration CV", "smoothness", "flags"],
+            rows,
+            {1, 2, 3, 4, 5},
+        )
+        + "</section>"
+    )
 
 
 def _quality(doc: dict[str, Any]) -> str:
     q = doc.get("quality")
     if not q:
-        return ('<section id="quality"><h2>Quality scores</h2><p>No quality.json in this version: '
-                "run democli filter.</p></section>")
+        return (
+            '<section id="quality"><h2>Quality scores</h2><p>No quality.json in this version: '
+            "run democli filter.</p></section>"
+        )
     rows = [[escape(v), str(len(d["kept"])), str(len(d["removed"])), _num(d["cut"])] for v, d in q["variants"].items()]
-    return ('<section id="quality"><h2>Quality scores</h2>'
-            '<p class="muted">The filter\'s composite score per episode (docs/filter.md); the dashed line is its '
-            'cut between the highest dropped and the lowest kept score of each task variant.</p>'
-            + _img(figures.quality(q), "quality score distribution")
-            + _table(["task variant", "kept", "dropped by score", "cut"], rows, {1, 2, 3}) + "</section>")
+    return (
+        '<section id="quality"><h2>Quality scores</h2>'
+        '<p class="muted">The filter\'s composite score per episode (docs/filter.md); the dashed line is its '
+        "cut between the highest dropped and the lowest kept score of each task variant.</p>"
+        + _img(figures.quality(q), "quality score distribution")
+        + _table(["task variant", "kept", "dropped by score", "cut"], rows, {1, 2, 3})
+        + "</section>"
+    )
 
 
 def _splits(doc: dict[str, Any]) -> str:
     sp = doc.get("splits")
     if not sp:
-        return ('<section id="splits"><h2>Splits</h2><p>No splits.json in this version: run democli split.</p>'
-                "</section>")
+        return '<section id="splits"><h2>Splits</h2><p>No splits.json in this version: run democli split.</p></section>'
     units = {p: e.get("units") for p, e in doc["histograms"].items()}
     rows = []
     for key, per in sorted(sp["emd"].items()):
@@ -226,12 +315,14 @@ def _splits(doc: dict[str, Any]) -> str:
             rows.append([escape(key), escape(split)] + [_num(v, 3) for v in values])
     width = max((len(r) for r in rows), default=2) - 2
     rows = [r + [""] * (width + 2 - len(r)) for r in rows]
-    return ('<section id="splits"><h2>Split comparison</h2>'
-            f'<p>{", ".join(f"{escape(k)} {v}" for k, v in sp["counts"].items())}. Earth mover\'s distance of each '
-            'split\'s per-dimension distribution to train\'s, in the key\'s units (0: identical).</p>'
-            + _img(figures.split_distance(sp["emd"], units), "split comparison")
-            + _table(["key", "split"] + [f"[{d}]" for d in range(width)], rows, set(range(2, width + 2)))
-            + "</section>")
+    return (
+        '<section id="splits"><h2>Split comparison</h2>'
+        f"<p>{', '.join(f'{escape(k)} {v}' for k, v in sp['counts'].items())}. Earth mover's distance of each "
+        "split's per-dimension distribution to train's, in the key's units (0: identical).</p>"
+        + _img(figures.split_distance(sp["emd"], units), "split comparison")
+        + _table(["key", "split"] + [f"[{d}]" for d in range(width)], rows, set(range(2, width + 2)))
+        + "</section>"
+    )
 
 
 def _flat(values: Any) -> list:
@@ -248,14 +339,18 @@ STAT_ROWS = ("count", "mean", "std", "min", "q01", "q50", "q99", "max")
 def _normalization(doc: dict[str, Any]) -> str:
     n = doc.get("normalization")
     if not n:
-        return ('<section id="normalization"><h2>Normalisation statistics</h2><p>No stats.json in this version: '
-                "run democli normalize.</p></section>")
-    parts = ['<section id="normalization"><h2>Normalisation statistics</h2>',
-             f"<p>From stats.json: over the {escape(str(n['episodes']))} split, {n['episode_count']} episodes.</p>"]
+        return (
+            '<section id="normalization"><h2>Normalisation statistics</h2><p>No stats.json in this version: '
+            "run democli normalize.</p></section>"
+        )
+    parts = [
+        '<section id="normalization"><h2>Normalisation statistics</h2>',
+        f"<p>From stats.json: over the {escape(str(n['episodes']))} split, {n['episode_count']} episodes.</p>",
+    ]
     for path, f in sorted(n["features"].items()):
         dims = len(_flat(f.get("mean", [])))
         rows = [[escape(stat)] + [_num(v) for v in _flat(f.get(stat, []))] for stat in STAT_ROWS if stat in f]
-        parts.append(f"<h3>{escape(path)} <span class=\"muted\">({escape(str(f.get('policy')))})</span></h3>")
+        parts.append(f'<h3>{escape(path)} <span class="muted">({escape(str(f.get("policy")))})</span></h3>')
         parts.append(_table(["statistic"] + [f"[{d}]" for d in range(dims)], rows, set(range(1, dims + 1))))
     parts.append("</section>")
     return "".join(parts)
@@ -271,36 +366,69 @@ def _episodes(doc: dict[str, Any]) -> str:
     for w in worst:
         md = w.get("metadata") or {}
         parts.append(f'<h3 id="{anchor(w["episode"])}">{escape(w["episode"])}</h3>')
-        facts = ", ".join(f"{escape(k)}: {escape(json.dumps(md[k]) if not isinstance(md[k], str) else md[k])}"
-                          for k in ("task_variant", "operator_id", "session_id", "object_id", "success") if k in md)
-        parts.append(f'<p class="muted">{facts}. Look closer: <code>democli show {escape(shlex.quote(version))} {escape(w["episode"])} '
-                     f'-o {escape(w["episode"])}.png</code></p>')
+        facts = ", ".join(
+            f"{escape(k)}: {escape(json.dumps(md[k]) if not isinstance(md[k], str) else md[k])}"
+            for k in ("task_variant", "operator_id", "session_id", "object_id", "success")
+            if k in md
+        )
+        parts.append(
+            f'<p class="muted">{facts}. Look closer: <code>democli show {escape(shlex.quote(version))} {escape(w["episode"])} '
+            f"-o {escape(w['episode'])}.png</code></p>"
+        )
         parts.append(_img(figures.episode_trace(w, units), f"actions of {w['episode']}"))
-        rows = [[escape(f["code"]), f'<span class="{escape(f["severity"])}">{escape(f["severity"])}</span>',
-                 escape(f.get("key") or ""), escape("-".join(map(str, f["frames"])) if f.get("frames") else ""),
-                 escape(f["message"])] for f in w["findings"]]
+        rows = [
+            [
+                escape(f["code"]),
+                f'<span class="{escape(f["severity"])}">{escape(f["severity"])}</span>',
+                escape(f.get("key") or ""),
+                escape("-".join(map(str, f["frames"])) if f.get("frames") else ""),
+                escape(f["message"]),
+            ]
+            for f in w["findings"]
+        ]
         parts.append(_table(["code", "severity", "key", "frames", "message"], rows))
     parts.append("</section>")
     return "".join(parts)
 
 
-SECTIONS = (("summary", "Summary"), ("findings", "Findings"), ("actions", "Actions"), ("states", "States"),
-            ("workspace", "Workspace"), ("coverage", "Coverage"), ("operators", "Operators"),
-            ("quality", "Quality"), ("splits", "Splits"), ("normalization", "Normalisation"),
-            ("episodes", "Worst episodes"))
+SECTIONS = (
+    ("summary", "Summary"),
+    ("findings", "Findings"),
+    ("actions", "Actions"),
+    ("states", "States"),
+    ("workspace", "Workspace"),
+    ("coverage", "Coverage"),
+    ("operators", "Operators"),
+    ("quality", "Quality"),
+    ("splits", "Splits"),
+    ("normalization", "Normalisation"),
+    ("episodes", "Worst episodes"),
+)
 
 
 def render_html(doc: dict[str, Any]) -> str:
-    body = [_summary(doc), _findings(doc), _histograms(doc, "actions", "Action histograms", "actions"),
-            _histograms(doc, "observations", "Proprioceptive state histograms", "states"), _workspace(doc),
-            _coverage(doc), _operators(doc), _quality(doc), _splits(doc), _normalization(doc), _episodes(doc)]
+    body = [
+        _summary(doc),
+        _findings(doc),
+        _histograms(doc, "actions", "Action histograms", "actions"),
+        _histograms(doc, "observations", "Proprioceptive state histograms", "states"),
+        _workspace(doc),
+        _coverage(doc),
+        _operators(doc),
+        _quality(doc),
+        _splits(doc),
+        _normalization(doc),
+        _episodes(doc),
+    ]
     present = {s for s, _t in SECTIONS if f'id="{s}"' in "".join(body)}
     nav = "".join(f'<a href="#{s}">{escape(t)}</a>' for s, t in SECTIONS if s in present)
     v, c = doc["version"], doc["contract"]
-    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
-            f"<title>democli report: {escape(v['name'])} ({escape(v['folder'])})</title>"
-            f"<style>{STYLE}</style></head><body>"
-            f"<header><h1>{escape(v['name'])} — {escape(v['folder'])}</h1>"
-            f"<p>made by democli {escape(v['stage'])}; contract {escape(c['name'])} {escape(c['version'])} "
-            f"(sha256 {escape(c['sha256'][:12])}); report by democli {escape(doc['democli'])}</p></header>"
-            f"<nav>{nav}</nav><main>{''.join(body)}</main></body></html>\n")
+    return (
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+        f"<title>democli report: {escape(v['name'])} ({escape(v['folder'])})</title>"
+        f"<style>{STYLE}</style></head><body>"
+        f"<header><h1>{escape(v['name'])} — {escape(v['folder'])}</h1>"
+        f"<p>made by democli {escape(v['stage'])}; contract {escape(c['name'])} {escape(c['version'])} "
+        f"(sha256 {escape(c['sha256'][:12])}); report by democli {escape(doc['democli'])}</p></header>"
+        f"<nav>{nav}</nav><main>{''.join(body)}</main></body></html>\n"
+    )

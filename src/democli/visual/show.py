@@ -14,9 +14,9 @@ from democli.checks.view import EpisodeView
 from democli.visual import pyplot
 
 DPI = 100
-SHEET_IN = (14.0, 10.0)   # the PNG: 1400 x 1000 pixels
-VIDEO_IN = (12.8, 7.2)    # the MP4: 1280 x 720 pixels (even, as yuv420p needs)
-SHEET_COLUMNS = 8         # camera frames across the contact sheet
+SHEET_IN = (14.0, 10.0)  # the PNG: 1400 x 1000 pixels
+VIDEO_IN = (12.8, 7.2)  # the MP4: 1280 x 720 pixels (even, as yuv420p needs)
+SHEET_COLUMNS = 8  # camera frames across the contact sheet
 FINDING_COLOUR = "#c0392b"
 
 
@@ -48,9 +48,18 @@ def load(view: EpisodeView) -> dict[str, Any]:
         rts = view.read(f"raw/{stream}/timestamps") if f"raw/{stream}/timestamps" in view.episode.arrays else None
         if rts is not None and rts.ndim == 1 and len(rts):
             raw_t[f"raw/{stream}"] = np.asarray(rts, dtype=float) - t0
-    return {"id": view.id, "frames": frames, "t": np.asarray(t, dtype=float), "cameras": cameras,
-            "actions": actions, "units": units, "position": positions[0] if positions else None,
-            "metadata": metadata or {}, "hz": view.contract.control_hz, "raw_t": raw_t}
+    return {
+        "id": view.id,
+        "frames": frames,
+        "t": np.asarray(t, dtype=float),
+        "cameras": cameras,
+        "actions": actions,
+        "units": units,
+        "position": positions[0] if positions else None,
+        "metadata": metadata or {},
+        "hz": view.contract.control_hz,
+        "raw_t": raw_t,
+    }
 
 
 def span(data: dict[str, Any], f: dict) -> tuple[int, int]:
@@ -92,9 +101,16 @@ def _trajectory(ax, data: dict[str, Any], findings: list[dict]) -> None:
     for f in findings:
         if f.get("frames"):
             a, b = span(data, f)
-            seg = p[a:b + 1]
-            ax.scatter(seg[:, 0], seg[:, 1], seg[:, 2], color=FINDING_COLOUR, s=18, marker="x",
-                       label=None if marked else "findings")
+            seg = p[a : b + 1]
+            ax.scatter(
+                seg[:, 0],
+                seg[:, 1],
+                seg[:, 2],
+                color=FINDING_COLOUR,
+                s=18,
+                marker="x",
+                label=None if marked else "findings",
+            )
             ax.text(*p[a], f["code"], color=FINDING_COLOUR, fontsize=7)
             marked = True
     ax.set_xlabel("x (m)", fontsize=8)
@@ -135,8 +151,17 @@ def contact_sheet(data: dict[str, Any], findings: list[dict], out: Path) -> None
     cams = sorted(data["cameras"])
     n_act = max(1, len(data["actions"]))
     top = max(1, len(cams))
-    gs = GridSpec(top + 1, 1, figure=fig, height_ratios=[1.0] * top + [2.6 * max(1, top) / 2 + 1.2],
-                  left=0.05, right=0.98, top=0.93, bottom=0.06, hspace=0.35)
+    gs = GridSpec(
+        top + 1,
+        1,
+        figure=fig,
+        height_ratios=[1.0] * top + [2.6 * max(1, top) / 2 + 1.2],
+        left=0.05,
+        right=0.98,
+        top=0.93,
+        bottom=0.06,
+        hspace=0.35,
+    )
     frames = data["frames"]
     picks = np.unique(np.linspace(0, max(frames - 1, 0), SHEET_COLUMNS).round().astype(int)) if frames else []
     for row, cam in enumerate(cams):
@@ -161,10 +186,17 @@ def contact_sheet(data: dict[str, Any], findings: list[dict], out: Path) -> None
     for c in cursors:
         c.set_visible(False)
     fig.suptitle(_title(data), fontsize=11)
-    codes = "; ".join(f"{f['code']} {f['severity']}" + (f" frames {f['frames'][0]}-{f['frames'][1]}" if f.get("frames") else "")
-                      for f in findings[:12]) + ("; ..." if len(findings) > 12 else "")
-    fig.text(0.05, 0.015, f"findings: {codes}" if codes else "no findings", fontsize=8,
-             color=FINDING_COLOUR if codes else "black")
+    codes = "; ".join(
+        f"{f['code']} {f['severity']}" + (f" frames {f['frames'][0]}-{f['frames'][1]}" if f.get("frames") else "")
+        for f in findings[:12]
+    ) + ("; ..." if len(findings) > 12 else "")
+    fig.text(
+        0.05,
+        0.015,
+        f"findings: {codes}" if codes else "no findings",
+        fontsize=8,
+        color=FINDING_COLOUR if codes else "black",
+    )
     fig.savefig(out, format="png", dpi=DPI, metadata={"Software": None})
     plt.close(fig)
 
@@ -175,8 +207,10 @@ def _av():
     except ImportError:
         from democli.errors import UsageError
 
-        raise UsageError("an .mp4 playback needs PyAV, which is not installed",
-                         hint="pip install 'democli[video]', or write a picture: -o EPISODE.png") from None
+        raise UsageError(
+            "an .mp4 playback needs PyAV, which is not installed",
+            hint="pip install 'democli[video]', or write a picture: -o EPISODE.png",
+        ) from None
     return av
 
 
@@ -189,8 +223,17 @@ def playback(data: dict[str, Any], findings: list[dict], out: Path, every: int =
     fig = plt.figure(figsize=VIDEO_IN, dpi=DPI)
     cams = sorted(data["cameras"])
     n_act = max(1, len(data["actions"]))
-    gs = GridSpec(max(1, len(cams)), 3, figure=fig, width_ratios=[0.8, 1.3, 1.6], left=0.04, right=0.98,
-                  top=0.9, bottom=0.08, wspace=0.35)
+    gs = GridSpec(
+        max(1, len(cams)),
+        3,
+        figure=fig,
+        width_ratios=[0.8, 1.3, 1.6],
+        left=0.04,
+        right=0.98,
+        top=0.9,
+        bottom=0.08,
+        wspace=0.35,
+    )
     images = []
     for row, cam in enumerate(cams):
         ax = fig.add_subplot(gs[row, 0])
@@ -204,7 +247,7 @@ def playback(data: dict[str, Any], findings: list[dict], out: Path, every: int =
     marker = None
     if data["position"] is not None:
         p0 = data["position"][0]
-        marker, = ax3.plot([p0[0]], [p0[1]], [p0[2]], marker="o", color="#e67e22", markersize=8)
+        (marker,) = ax3.plot([p0[0]], [p0[1]], [p0[2]], marker="o", color="#e67e22", markersize=8)
     right = gs[:, 2].subgridspec(n_act, 1, hspace=0.15)
     act_axes = [fig.add_subplot(right[i]) for i in range(len(data["actions"]))]
     cursors = _actions(act_axes, data, findings)
@@ -226,7 +269,9 @@ def playback(data: dict[str, Any], findings: list[dict], out: Path, every: int =
             for c in cursors:
                 c.set_xdata([data["t"][i], data["t"][i]])
             hits = sorted({f["code"] for f in findings if f.get("frames") and f["frames"][0] <= i <= f["frames"][1]})
-            clock.set_text(f"frame {i}  t = {data['t'][i]:.2f} s" + (f"   findings here: {', '.join(hits)}" if hits else ""))
+            clock.set_text(
+                f"frame {i}  t = {data['t'][i]:.2f} s" + (f"   findings here: {', '.join(hits)}" if hits else "")
+            )
             clock.set_color(FINDING_COLOUR if hits else "black")
             fig.canvas.draw()
             rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]

@@ -24,9 +24,13 @@ NOTEBOOK_SEED = 0
 NOTEBOOK_EPISODES = 5
 
 # What each format's load_dataset.py reads with (the card names it).
-READERS = {"lerobot": "pyarrow (parquet), Pillow (PNG frames) or PyAV (a --video export)",
-           "rlds": "a TFRecord reader inside the script (no TensorFlow) and Pillow (PNG frames)",
-           "robomimic": "h5py", "act": "h5py", "diffusion-policy": "zarr 2"}
+READERS = {
+    "lerobot": "pyarrow (parquet), Pillow (PNG frames) or PyAV (a --video export)",
+    "rlds": "a TFRecord reader inside the script (no TensorFlow) and Pillow (PNG frames)",
+    "robomimic": "h5py",
+    "act": "h5py",
+    "diffusion-policy": "zarr 2",
+}
 
 
 def end_effector(contract, layout) -> dict[str, Any] | None:
@@ -34,8 +38,13 @@ def end_effector(contract, layout) -> dict[str, Any] | None:
     for ref in getattr(contract, "positions", ()) or ():
         for part in layout.state:
             if part.path.split("/", 1)[1] == ref.key:
-                return {"key": part.path, "start": part.start + ref.start, "stop": part.start + ref.stop,
-                        "units": "m", "frame": part.frame}
+                return {
+                    "key": part.path,
+                    "start": part.start + ref.start,
+                    "stop": part.start + ref.stop,
+                    "units": "m",
+                    "frame": part.frame,
+                }
     return None
 
 
@@ -46,15 +55,30 @@ def spec_of(job, exporter_name: str) -> dict[str, Any]:
     lay, c = job.layout, job.contract
 
     def parts(ps):
-        return [{"path": p.path, "key": p.path.split("/", 1)[1], "start": p.start, "stop": p.stop,
-                 "units": p.units, "frame": p.frame} for p in ps]
+        return [
+            {
+                "path": p.path,
+                "key": p.path.split("/", 1)[1],
+                "start": p.start,
+                "stop": p.stop,
+                "units": p.units,
+                "frame": p.frame,
+            }
+            for p in ps
+        ]
 
     return {
-        "format": exporter_name, "contract": {"name": c.name, "version": c.version},
-        "hz": lay.hz, "chunk": job.chunk, "history": job.history,
-        "state": parts(lay.state), "action": parts(lay.action),
-        "state_dim": lay.state_dim, "action_dim": lay.action_dim,
-        "state_names": lay.state_names, "action_names": lay.action_names,
+        "format": exporter_name,
+        "contract": {"name": c.name, "version": c.version},
+        "hz": lay.hz,
+        "chunk": job.chunk,
+        "history": job.history,
+        "state": parts(lay.state),
+        "action": parts(lay.action),
+        "state_dim": lay.state_dim,
+        "action_dim": lay.action_dim,
+        "state_names": lay.state_names,
+        "action_names": lay.action_names,
         "cameras": [{"camera": cam, "key": path, "shape": list(lay.image_shapes[cam])} for path, cam in lay.images],
         "end_effector": end_effector(c, lay),
         "rlds_dir": f"{snake(job.name)}/{version_of(job)}" if exporter_name == "rlds" else None,
@@ -132,20 +156,33 @@ SHOW = """for e in picks:
 
 
 def _cell(i: int, kind: str, text: str) -> dict[str, Any]:
-    cell: dict[str, Any] = {"cell_type": kind, "id": f"cell-{i}", "metadata": {},
-                            "source": text.splitlines(keepends=True)}
+    cell: dict[str, Any] = {
+        "cell_type": kind,
+        "id": f"cell-{i}",
+        "metadata": {},
+        "source": text.splitlines(keepends=True),
+    }
     if kind == "code":
         cell.update({"execution_count": None, "outputs": []})
     return cell
 
 
 def notebook_text() -> str:
-    cells = [("markdown", INTRO.format(seed=NOTEBOOK_SEED)),
-             ("code", SETUP.format(seed=NOTEBOOK_SEED, n=NOTEBOOK_EPISODES)), ("code", DRAW), ("code", SHOW)]
-    nb = {"cells": [_cell(i, kind, text) for i, (kind, text) in enumerate(cells)],
-          "metadata": {"kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"},
-                       "language_info": {"name": "python"}},
-          "nbformat": 4, "nbformat_minor": 5}
+    cells = [
+        ("markdown", INTRO.format(seed=NOTEBOOK_SEED)),
+        ("code", SETUP.format(seed=NOTEBOOK_SEED, n=NOTEBOOK_EPISODES)),
+        ("code", DRAW),
+        ("code", SHOW),
+    ]
+    nb = {
+        "cells": [_cell(i, kind, text) for i, (kind, text) in enumerate(cells)],
+        "metadata": {
+            "kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"},
+            "language_info": {"name": "python"},
+        },
+        "nbformat": 4,
+        "nbformat_minor": 5,
+    }
     return json.dumps(nb, indent=1, sort_keys=True, ensure_ascii=True) + "\n"
 
 

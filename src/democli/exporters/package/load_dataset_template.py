@@ -37,6 +37,7 @@ ROOT = Path(__file__).resolve().parent
 
 # -- readers: one per format, each returning an episode's raw vectors and frames -------------------
 
+
 def _png(data: bytes) -> np.ndarray:
     import io
 
@@ -84,8 +85,9 @@ class LeRobotReader:
         import av
 
         row, fps = self.videos[place["index"]], float(self.info["fps"])
-        path = self.root / self.info["video_path"].format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
-                                                          file_index=row[f"videos/{key}/file_index"])
+        path = self.root / self.info["video_path"].format(
+            video_key=key, chunk_index=row[f"videos/{key}/chunk_index"], file_index=row[f"videos/{key}/file_index"]
+        )
         first, n = round(row[f"videos/{key}/from_timestamp"] * fps), place["to_index"] - place["from_index"]
         frames = []
         with av.open(str(path)) as container:
@@ -122,11 +124,11 @@ def _fields(buf: bytes):
             value, pos = _varint(buf, pos)
         elif wire == 2:
             n, pos = _varint(buf, pos)
-            value, pos = buf[pos:pos + n], pos + n
+            value, pos = buf[pos : pos + n], pos + n
         elif wire == 5:
-            value, pos = buf[pos:pos + 4], pos + 4
+            value, pos = buf[pos : pos + 4], pos + 4
         elif wire == 1:
-            value, pos = buf[pos:pos + 8], pos + 8
+            value, pos = buf[pos : pos + 8], pos + 8
         else:
             raise ValueError(f"unsupported protobuf wire type {wire}")
         yield number, wire, value
@@ -144,8 +146,9 @@ def parse_example(buf: bytes) -> dict:
                 if kind == 1:
                     out[key] = [v for n, _w5, v in _fields(lst) if n == 1]
                 elif kind == 2:
-                    out[key] = np.concatenate([np.frombuffer(v, "<f4") for n, _w5, v in _fields(lst) if n == 1]
-                                              or [np.zeros(0, np.float32)])
+                    out[key] = np.concatenate(
+                        [np.frombuffer(v, "<f4") for n, _w5, v in _fields(lst) if n == 1] or [np.zeros(0, np.float32)]
+                    )
                 elif kind == 3:
                     ints = []
                     for n, w, v in _fields(lst):
@@ -205,8 +208,17 @@ class RobomimicReader:
 
     def vectors(self, place: dict):
         demo = self.file["data"][place["demo"]]
-        state = np.concatenate([np.asarray(demo["obs"][p["key"]], np.float32).reshape(len(demo["actions"]), -1)
-                                for p in SPEC["state"]], axis=1) if SPEC["state"] else None
+        state = (
+            np.concatenate(
+                [
+                    np.asarray(demo["obs"][p["key"]], np.float32).reshape(len(demo["actions"]), -1)
+                    for p in SPEC["state"]
+                ],
+                axis=1,
+            )
+            if SPEC["state"]
+            else None
+        )
         return state, np.asarray(demo["actions"], np.float32)
 
     def images(self, place: dict, camera: str) -> np.ndarray:
@@ -243,14 +255,20 @@ class DiffusionPolicyReader:
         return np.asarray(self.data["state"][a:b], np.float32), np.asarray(self.data["action"][a:b], np.float32)
 
     def images(self, place: dict, camera: str) -> np.ndarray:
-        return np.asarray(self.data[camera][place["from_index"]:place["to_index"]])
+        return np.asarray(self.data[camera][place["from_index"] : place["to_index"]])
 
 
-READERS = {"lerobot": LeRobotReader, "rlds": RLDSReader, "robomimic": RobomimicReader, "act": ACTReader,
-           "diffusion-policy": DiffusionPolicyReader}
+READERS = {
+    "lerobot": LeRobotReader,
+    "rlds": RLDSReader,
+    "robomimic": RobomimicReader,
+    "act": ACTReader,
+    "diffusion-policy": DiffusionPolicyReader,
+}
 
 
 # -- the dataset -----------------------------------------------------------------------------------
+
 
 def normaliser(stats: dict | None):
     """x -> normalised x for one key's stats.json entry (its ``policy`` decides)."""
@@ -268,9 +286,16 @@ def normaliser(stats: dict | None):
 
 
 class EpisodeDataset(Dataset):
-    def __init__(self, root=ROOT, split: str | None = "train", chunk_size: int = SPEC.get("chunk", 16),
-                 history: int = SPEC.get("history", 2), normalize: bool = True, image_transform=None,
-                 images: bool = True):
+    def __init__(
+        self,
+        root=ROOT,
+        split: str | None = "train",
+        chunk_size: int = SPEC.get("chunk", 16),
+        history: int = SPEC.get("history", 2),
+        normalize: bool = True,
+        image_transform=None,
+        images: bool = True,
+    ):
         if chunk_size < 1 or history < 1:
             raise ValueError("chunk_size and history must be at least 1")
         self.root = Path(root)
@@ -278,8 +303,9 @@ class EpisodeDataset(Dataset):
         splits = {i: p.get("split", "train") for i, p in places.items()}
         if split is not None and split not in set(splits.values()):
             raise ValueError(f"no episode in split {split!r}; this export has {sorted(set(splits.values()))}")
-        self.episodes = sorted(((i, p) for i, p in places.items() if split is None or splits[i] == split),
-                               key=lambda e: e[1]["index"])
+        self.episodes = sorted(
+            ((i, p) for i, p in places.items() if split is None or splits[i] == split), key=lambda e: e[1]["index"]
+        )
         self.reader = READERS[SPEC["format"]](self.root)
         self.chunk, self.history, self.image_transform = chunk_size, history, image_transform
         self.cameras = [c["camera"] for c in SPEC["cameras"]] if images else []
@@ -302,8 +328,9 @@ class EpisodeDataset(Dataset):
         if normalize:
             for name, parts, x in (("state", SPEC["state"], state), ("action", SPEC["action"], action)):
                 if parts:
-                    out[name] = np.concatenate([self.norm[p["path"]](x[:, p["start"]:p["stop"]]) for p in parts],
-                                               axis=1).astype(np.float32)
+                    out[name] = np.concatenate(
+                        [self.norm[p["path"]](x[:, p["start"] : p["stop"]]) for p in parts], axis=1
+                    ).astype(np.float32)
         for cam in self.cameras:
             out["images"][cam] = self.reader.images(place, cam)
         return out
@@ -324,25 +351,45 @@ class EpisodeDataset(Dataset):
         obs_pad, act_pad = obs_idx < 0, act_idx >= n
         obs_idx, act_idx = np.clip(obs_idx, 0, n - 1), np.clip(act_idx, 0, n - 1)
         v = self._vectors(e)
-        item = {"observation.state": torch.from_numpy(np.ascontiguousarray(v["state"][obs_idx])),
-                "action": torch.from_numpy(np.ascontiguousarray(v["action"][act_idx])),
-                "observation_pad": torch.from_numpy(obs_pad), "action_pad": torch.from_numpy(act_pad),
-                "episode": self.episodes[e][0], "frame_index": t}
+        item = {
+            "observation.state": torch.from_numpy(np.ascontiguousarray(v["state"][obs_idx])),
+            "action": torch.from_numpy(np.ascontiguousarray(v["action"][act_idx])),
+            "observation_pad": torch.from_numpy(obs_pad),
+            "action_pad": torch.from_numpy(act_pad),
+            "episode": self.episodes[e][0],
+            "frame_index": t,
+        }
         for cam in self.cameras:
-            frames = torch.from_numpy(np.ascontiguousarray(v["images"][cam][obs_idx])).permute(0, 3, 1, 2).float() / 255.0
-            item[f"observation.images.{cam}"] = \
-                self.image_transform(frames) if self.image_transform else frames
+            frames = (
+                torch.from_numpy(np.ascontiguousarray(v["images"][cam][obs_idx])).permute(0, 3, 1, 2).float() / 255.0
+            )
+            item[f"observation.images.{cam}"] = self.image_transform(frames) if self.image_transform else frames
         return item
 
 
-def make_loader(split: str | None = "train", batch_size: int = 32, chunk_size: int = SPEC.get("chunk", 16),
-                history: int = SPEC.get("history", 2), image_transform=None, normalize: bool = True,
-                shuffle: bool | None = None, num_workers: int = 0, seed: int = 0, root=ROOT) -> DataLoader:
+def make_loader(
+    split: str | None = "train",
+    batch_size: int = 32,
+    chunk_size: int = SPEC.get("chunk", 16),
+    history: int = SPEC.get("history", 2),
+    image_transform=None,
+    normalize: bool = True,
+    shuffle: bool | None = None,
+    num_workers: int = 0,
+    seed: int = 0,
+    root=ROOT,
+) -> DataLoader:
     """A DataLoader over one split (shuffled for train unless told), seeded."""
-    ds = EpisodeDataset(root, split=split, chunk_size=chunk_size, history=history, normalize=normalize,
-                        image_transform=image_transform)
-    return DataLoader(ds, batch_size=batch_size, shuffle=(split == "train") if shuffle is None else shuffle,
-                      num_workers=num_workers, generator=torch.Generator().manual_seed(seed))
+    ds = EpisodeDataset(
+        root, split=split, chunk_size=chunk_size, history=history, normalize=normalize, image_transform=image_transform
+    )
+    return DataLoader(
+        ds,
+        batch_size=batch_size,
+        shuffle=(split == "train") if shuffle is None else shuffle,
+        num_workers=num_workers,
+        generator=torch.Generator().manual_seed(seed),
+    )
 
 
 def main(argv=None) -> int:
@@ -354,8 +401,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     loader = make_loader(args.split, args.batch_size, args.chunk_size, args.history)
     batch = next(iter(loader))
-    print(f"{len(loader.dataset)} items in split {args.split} "
-          f"({len(loader.dataset.episodes)} episodes); one batch:")
+    print(f"{len(loader.dataset)} items in split {args.split} ({len(loader.dataset.episodes)} episodes); one batch:")
     for k, v in batch.items():
         if isinstance(v, torch.Tensor):
             print(f"  {k}: {tuple(v.shape)} {str(v.dtype).replace('torch.', '')}")
