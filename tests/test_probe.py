@@ -200,3 +200,19 @@ def test_scaler_follows_each_policy():
     s = stage.scaler_of([("a", 1), ("b", 2), ("c", 1)], stats)
     np.testing.assert_allclose(s(np.array([[3.0, 2.0, 0.0, 5.0]], np.float32)), [[1.0, 1.0, -1.0, 5.0]])
     assert math.isnan(stage.ridge_loss(np.zeros((0, 1)), np.zeros((0, 1)), np.zeros((1, 1)), np.zeros((1, 1))))
+
+
+def test_the_report_of_a_probed_version_has_a_probe_section(tmp_path):
+    """`democli report` on the version probe -o wrote shows the verdict, the losses, the best shift and
+    the probe's findings; a version never probed has no such section."""
+    from democli.pipeline.report import report
+    from democli.visual.html import render_html
+
+    version = probe_data.lagged(tmp_path / "v", 3)
+    probe(version, out=tmp_path / "probed", epochs=10, run=probe_data.RUN)
+    doc = report(tmp_path / "probed", run=probe_data.RUN).document
+    p = doc["probe"]
+    assert p["best_shift"] == 3 and p["epochs"] == 10 and [f["code"] for f in p["findings"]] == ["T112"]
+    html = render_html(doc)
+    assert '<section id="probe">' in html and "best action shift 3 frames" in html and "T112 actions lag" in html
+    assert report(version, run=probe_data.RUN).document["probe"] is None

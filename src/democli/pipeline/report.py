@@ -467,6 +467,7 @@ def _document(
             if hs:
                 emd_rows.setdefault(path, {})[other] = [acc.emd(a, b) for a, b in zip(train, hs)]
     split_report = next((r["report"].get("split") for r in reversed(reports) if r["stage"] == "split"), None)
+    probe_report = next((r["report"] for r in reversed(reports) if r["stage"] == "probe"), None)
     workspace = None
     if c.positions:
         workspace = {
@@ -537,6 +538,27 @@ def _document(
             "episode_count": stats.get("episode_count"),
             "features": stats.get("features", {}),
         },
+        "probe": _probe_section(probe_report),
+    }
+
+
+def _probe_section(report: dict[str, Any] | None) -> dict[str, Any] | None:
+    """What ``democli probe`` found on this version or an ancestor (reports/probe.json), or None."""
+    if not report or not isinstance(report.get("probe"), dict):
+        return None
+    p = report["probe"]
+    alignment = p.get("alignment") or {}
+    return {
+        "verdict": p.get("verdict"),
+        "val_loss": (p.get("val_loss") or [None])[-1],
+        "baseline_val_loss": p.get("baseline_val_loss"),
+        "epochs": len(p.get("val_loss") or []),
+        "r2": p.get("r2") or {},
+        "best_shift": alignment.get("best_shift"),
+        "shift_judged": alignment.get("judged"),
+        "findings": [
+            {"code": f["code"], "key": f.get("key"), "message": f["message"]} for f in report.get("findings", [])
+        ],
     }
 
 

@@ -356,6 +356,25 @@ def _normalization(doc: dict[str, Any]) -> str:
     return "".join(parts)
 
 
+def _probe(doc: dict[str, Any]) -> str:
+    p = doc.get("probe")
+    if not p:
+        return ""
+    shift = p["best_shift"]
+    judged = "" if p["shift_judged"] else " (absolute actions: reported, not judged)"
+    rows = [[escape(name), _num(r2, 3)] for name, r2 in sorted(p["r2"].items())]
+    found = "".join(f"<li>{escape(f['code'])} {escape(f['message'])}</li>" for f in p["findings"])
+    return (
+        '<section id="probe"><h2>Behaviour-cloning probe</h2>'
+        f"<p>Verdict <b>{escape(str(p['verdict']))}</b> after {p['epochs']} epochs: val loss "
+        f"{_num(p['val_loss'])} against {_num(p['baseline_val_loss'])} for the mean action; best action "
+        f"shift {escape(str(shift))} frames{escape(judged)} (docs/probe.md).</p>"
+        + (f"<ul>{found}</ul>" if found else "<p>No probe finding.</p>")
+        + _table(["action dimension", "R²"], rows, {1})
+        + "</section>"
+    )
+
+
 def _episodes(doc: dict[str, Any]) -> str:
     worst = doc["findings"]["worst"]
     if not worst:
@@ -402,6 +421,7 @@ SECTIONS = (
     ("quality", "Quality"),
     ("splits", "Splits"),
     ("normalization", "Normalisation"),
+    ("probe", "Probe"),
     ("episodes", "Worst episodes"),
 )
 
@@ -418,6 +438,7 @@ def render_html(doc: dict[str, Any]) -> str:
         _quality(doc),
         _splits(doc),
         _normalization(doc),
+        _probe(doc),
         _episodes(doc),
     ]
     present = {s for s, _t in SECTIONS if f'id="{s}"' in "".join(body)}
