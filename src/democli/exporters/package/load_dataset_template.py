@@ -394,11 +394,15 @@ def make_loader(
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--split", default="train")
+    ap.add_argument("--split", default=None, help="train, val or test (default: train, else the export's own split)")
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--chunk-size", type=int, default=SPEC.get("chunk", 16))
     ap.add_argument("--history", type=int, default=SPEC.get("history", 2))
     args = ap.parse_args(argv)
+    if args.split is None:  # an export written per split (--split-layout separate) may hold val alone
+        places = json.loads((Path(ROOT) / "episode_map.json").read_text(encoding="utf-8"))["episodes"]
+        held = sorted({p.get("split", "train") for p in places.values()})
+        args.split = "train" if "train" in held or not held else held[0]
     loader = make_loader(args.split, args.batch_size, args.chunk_size, args.history)
     batch = next(iter(loader))
     print(f"{len(loader.dataset)} items in split {args.split} ({len(loader.dataset.episodes)} episodes); one batch:")
