@@ -20,11 +20,13 @@ from democli.pipeline import (
     open_stage,
     parent_ref,
     read_failures,
+    removed_sidecar,
     run_map,
     stage_report,
     write_version,
 )
 from democli.pipeline.links import outside_link_findings
+from democli.report import REPORT_SCHEMA
 from democli.pipeline.split import same_episodes_plan
 from democli.stages import filter as stage
 from democli.stages.metrics import episode_metrics, parse_weights
@@ -180,6 +182,7 @@ def filter_episodes(
             )
     removed.sort(key=lambda x: x["episode"])
     quality = {
+        "schema": REPORT_SCHEMA,
         "democli": __version__,
         "weights": w,
         "drop_bottom": drop_bottom,
@@ -221,7 +224,7 @@ def filter_episodes(
             if rel.startswith("annotations/") and Path(rel).stem in dropped:
                 del sidecars[rel]
         sidecars["quality.json"] = quality
-        sidecars["removed.json"] = {"stage": "filter", "removed": removed}
+        sidecars["removed.json"] = removed_sidecar("filter", removed)
         sidecars["reports/filter.json"] = report
         options = {"drop_bottom": drop_bottom, "weights": w, "keep_failures": keep_failures}
         if ids is not None:
