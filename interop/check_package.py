@@ -128,7 +128,9 @@ def notebook(folder: Path) -> tuple[int, str | None]:
         for out in cell.get("outputs", [])
         if "image/png" in out.get("data", {})
     )
-    return figures, None if figures == 5 else f"the notebook drew {figures} figures, not 5"
+    held = len(json.loads((folder / "episode_map.json").read_text(encoding="utf-8"))["episodes"])
+    want = min(5, held)  # five episodes, or every episode of a folder that holds fewer
+    return figures, None if figures == want else f"the notebook drew {figures} figures, not {want}"
 
 
 def main(argv) -> int:
