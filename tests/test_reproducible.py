@@ -69,7 +69,9 @@ def test_make_dataset_from_a_fresh_clone_then_nothing_to_do(tmp_path):
     assert "democli run: 30 episodes in" in first.stdout
     second = subprocess.run(args, cwd=clone, env=env, capture_output=True, text=True)
     assert second.returncode == 0
-    assert "Nothing to be done for 'dataset'" in second.stdout, second.stdout
+    # make prints democli status first (every version up to date), and no stage runs again
+    assert "all 6 versions up to date" in second.stdout, second.stdout
+    assert ".venv/bin/democli" not in second.stdout, second.stdout
 
 
 def test_make_reruns_validate_when_data_changes_even_if_older_than_the_build(tmp_path):
