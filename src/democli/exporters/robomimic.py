@@ -29,12 +29,6 @@ FILE = "dataset.hdf5"
 MASKS = {"train": "train", "val": "valid", "test": "test"}
 
 
-def obs_keys(job: Job) -> tuple[list[str], list[str]]:
-    """(low-dim keys, image keys) as the file names them."""
-    low = [p.path.split("/", 1)[1] for p in job.layout.state]
-    return low, [f"{cam}_image" for cam in job.layout.cameras]
-
-
 WRITTEN = ("obs", "next_obs", "actions", "rewards", "dones", "timestamp_measured")
 META_ATTRS = (
     "task_id",

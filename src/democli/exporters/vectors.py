@@ -168,10 +168,6 @@ def read_frames(episode, layout: Layout) -> Frames:
     )
 
 
-def images_of(episode, path: str) -> np.ndarray:
-    return np.asarray(episode.read(path))
-
-
 def clock_problem(timestamps: np.ndarray, hz: float, max_gap_periods: float) -> dict | None:
     """A T finding when the episode is not on the ``control_hz`` grid; None when it is: the one
     clock policy of ``checks.timing.clock_verdict``, which validate's T rules and clean's

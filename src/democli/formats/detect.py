@@ -9,7 +9,6 @@ from pathlib import Path
 from democli.safepath import h5_open, is_inside
 
 HDF5_SUFFIXES = (".h5", ".hdf5", ".hdf")
-HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 SAMPLE_FILES = 5
 TREE_ENTRIES = 12  # groups and datasets shown when describing a layout democli does not know
 

@@ -59,14 +59,6 @@ def _rows_per_episode(root: Path) -> tuple[dict[int, int], dict[str, str]]:
     return rows, unreadable
 
 
-def _split_range(text) -> tuple[int, int] | None:
-    try:
-        a, b = str(text).split(":")
-        return int(a), int(b)
-    except ValueError:
-        return None
-
-
 def _shapes(root: Path, meta: Meta, refs) -> list[dict]:
     problems = []
     for name, feature in sorted(meta.features.items()):

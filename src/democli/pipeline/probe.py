@@ -17,7 +17,6 @@ import numpy as np
 from democli import __version__
 from democli.contract import Contract
 from democli.errors import InputError, UsageError
-from democli.executors import Failure
 from democli.exporters.vectors import Layout, concat, layout_of, metadata_of
 from democli.formats import Input, open_episode
 from democli.formats.episode import EpisodeRef
@@ -25,6 +24,7 @@ from democli.pipeline import (
     RunOptions,
     VersionPlan,
     carried_sidecars,
+    failed,
     open_stage,
     parent_ref,
     run_map_ordered,
@@ -75,10 +75,6 @@ def episode_vectors(ctx: ProbeContext, ref: EpisodeRef) -> dict[str, Any]:
         meta = metadata_of(episode)
         groups = {k: str(meta[k]) for k in GROUP_FIELDS if meta.get(k) is not None}
         return {"id": ref.id, "state": state, "action": action, "groups": groups}
-
-
-def _failed(ref: EpisodeRef, failure: Failure) -> dict:
-    return {"id": ref.id, "error": failure.message}
 
 
 def _finding(code: str, key: str | None, message: str, episode: str | None = None) -> dict:
@@ -180,7 +176,7 @@ def probe(
     skipped: dict[str, str] = {}
     episodes: dict[str, list[dict]] = {"train": [], "val": []}
     ctx = ProbeContext(str(inp.root), layout, c)
-    for r in run_map_ordered(episode_vectors, ctx, refs, run, _failed):
+    for r in run_map_ordered(episode_vectors, ctx, refs, run, failed):
         if r.get("error"):
             f = _finding("F106", None, f"reading the episode failed: {r['error']}; left out of the probe", r["id"])
             findings += [f] if f else []
