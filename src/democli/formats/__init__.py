@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 from democli.errors import InputError, UsageError
 from democli.formats.detect import classify_hdf5, describe_foreign, detect_folder, is_hdf5_name
@@ -25,7 +25,7 @@ class Listing:
 
     refs: tuple[EpisodeRef, ...]
     support: tuple[str, ...] = ()  # metadata files (relative to root) a version must carry along
-    facts: dict | None = None  # format-level facts for checks/format_level.py
+    facts: dict[str, Any] | None = None  # format-level facts for checks/format_level.py
     root: Path | None = None  # the dataset's own root when it differs from the input path
 
 
@@ -73,10 +73,20 @@ class Input:
     root: Path
     format: str
     refs: tuple[EpisodeRef, ...]
-    manifest: dict | None = None
+    manifest: dict[str, Any] | None = None
     outside_links: tuple[str, ...] = field(default=())  # symlinks leading out of the input, not followed
     facts: dict | None = None  # format-level facts (LeRobot info.json totals, RLDS shard lengths, ...)
     support: tuple[str, ...] = ()  # metadata files carried into a version under sources/
+
+    @property
+    def version(self) -> dict[str, Any]:
+        """The manifest of a version folder (a stage that writes a version has checked it is one)."""
+        if self.manifest is None:
+            raise UsageError(
+                f"{self.root} has no dataset.json: it is not a version folder",
+                hint=f"make one first: democli validate {self.root} -o VERSION",
+            )
+        return self.manifest
 
     def open(self, ref: EpisodeRef, contract=None) -> Episode:
         return open_episode(self.root, ref, contract)

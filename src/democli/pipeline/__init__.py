@@ -21,7 +21,7 @@ import contextlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Literal, Sequence, overload
 
 from democli import __version__
 from democli.cache import default_cache_dir
@@ -32,7 +32,13 @@ from democli.formats import Input
 from democli.formats.episode import EpisodeRef
 from democli.version import MANIFEST, VersionWriter, build_manifest, crash_point, read_manifest, sha256_file
 
+if TYPE_CHECKING:
+    from democli.checks import Selection
+
 Progress = Callable[[int, int], None]  # (done, total)
+Result = dict[str, Any]  # what a stage's per-episode function returns for one episode
+EpisodeFn = Callable[[Any, Any], Result]  # (context, item) -> result, run in a worker
+OnFailure = Callable[[Any, Failure], Result]  # a worker's failure on an item, as its result
 
 
 def default_workers() -> int:
@@ -106,7 +112,7 @@ class Removal:
         }
 
 
-def removed_sidecar(stage: str, removed) -> dict[str, Any]:
+def removed_sidecar(stage: str, removed: Iterable[Removal | dict[str, Any]]) -> dict[str, Any]:
     """removed.json of a stage: its Removals in episode order."""
     from democli.report import REPORT_SCHEMA
 
@@ -120,7 +126,7 @@ def failed(ref: EpisodeRef, failure: Failure) -> dict[str, Any]:
     return {"id": ref.id, "error": failure.message, "kind": failure.kind}
 
 
-def read_failures(results, consequence: str) -> list[dict[str, Any]]:
+def read_failures(results: Iterable[dict[str, Any]], consequence: str) -> list[dict[str, Any]]:
     """One F106 finding per failed result, saying what the stage did with the episode instead."""
     from democli.checks import emit
 
@@ -131,7 +137,7 @@ def read_failures(results, consequence: str) -> list[dict[str, Any]]:
     ]
 
 
-def selection(contract: Contract | None, run: RunOptions):
+def selection(contract: Contract | None, run: RunOptions) -> Selection:
     """The contract's rules: and the run's --select/--ignore, applied once to every stage's report."""
     from democli.checks import Selection
 
@@ -139,7 +145,12 @@ def selection(contract: Contract | None, run: RunOptions):
 
 
 def stage_report(
-    stage: str, contract: Contract | dict | None, checked: int, findings, run: RunOptions | None = None, **sections: Any
+    stage: str,
+    contract: Contract | dict[str, Any] | None,
+    checked: int,
+    findings: Iterable[Any],
+    run: RunOptions | None = None,
+    **sections: Any,
 ) -> dict[str, Any]:
     """DESIGN §5's report of a stage: its findings after the selection, counted; ``sections``
     are the stage's own keys (``filter``, ``split``, ...)."""
@@ -245,17 +256,15 @@ def resolve_contract(
     )
 
 
-def run_map(
-    fn, context: Any, refs: list[EpisodeRef], run: RunOptions, on_failure: Callable[[EpisodeRef, Failure], dict]
-) -> list[dict]:
+def run_map(fn: EpisodeFn, context: Any, refs: Sequence[Any], run: RunOptions, on_failure: OnFailure) -> list[Result]:
     """Map fn over refs on the chosen executor; results in the order of refs, worker failures
     turned into results by on_failure."""
     return list(run_map_ordered(fn, context, refs, run, on_failure))
 
 
 def run_map_ordered(
-    fn, context: Any, refs: list[EpisodeRef], run: RunOptions, on_failure: Callable[[EpisodeRef, Failure], dict]
-) -> Iterator[dict]:
+    fn: EpisodeFn, context: Any, refs: Sequence[Any], run: RunOptions, on_failure: OnFailure
+) -> Iterator[Result]:
     """Like run_map, but yield results one by one in the order of refs, as soon as each one's
     predecessors are in: a reduce can fold them in a fixed order (deterministic floating-point
     sums) without holding every partial result at once. Only results that arrived ahead of a
@@ -280,10 +289,10 @@ def run_map_ordered(
 
 
 def _map_ordered(
-    fn, context: Any, refs: list[EpisodeRef], run: RunOptions, on_failure: Callable[[EpisodeRef, Failure], dict]
-) -> Iterator[dict]:
+    fn: EpisodeFn, context: Any, refs: Sequence[Any], run: RunOptions, on_failure: OnFailure
+) -> Iterator[Result]:
     limits = Limits(memory_mb=run.max_memory_mb, timeout_s=run.timeout_s)
-    pending: dict[int, dict] = {}
+    pending: dict[int, Result] = {}
     following = 0
     if run.progress:
         run.progress(0, len(refs))
@@ -304,7 +313,7 @@ def _map_ordered(
 _REFUSED_LINKS: set[str] = set()
 
 
-def outside_links(root: str | None, refs: list[EpisodeRef], run: RunOptions) -> dict[int, Failure]:
+def outside_links(root: str | None, refs: Sequence[Any], run: RunOptions) -> dict[int, Failure]:
     """Refs of a version whose file resolves to outside it (a symbolic link, or a folder that is
     one), as Failures: not read unless --follow-symlinks.
 
@@ -317,7 +326,7 @@ def outside_links(root: str | None, refs: list[EpisodeRef], run: RunOptions) -> 
     if root is None or not refs or not os.path.isfile(os.path.join(root, MANIFEST)):
         return {}
     real_root = os.path.realpath(root)
-    recorded: dict | None = None
+    recorded: dict[str, Any] | None = None
     refused: dict[int, Failure] = {}
     for index, item in enumerate(refs):
         ref = _first_ref(item)
@@ -337,14 +346,14 @@ def outside_links(root: str | None, refs: list[EpisodeRef], run: RunOptions) -> 
     return refused
 
 
-def _first_ref(item) -> EpisodeRef | None:
+def _first_ref(item: Any) -> EpisodeRef | None:
     """An item is one episode, or a unit of episodes sharing one file (validate's TFRecord shard)."""
     if isinstance(item, tuple) and item:
         item = item[0]
     return item if isinstance(item, EpisodeRef) else None
 
 
-def _recorded_hashes(root: Path) -> dict:
+def _recorded_hashes(root: Path) -> dict[str, Any]:
     """What a version's manifest vouches for: episode id -> hash, and sidecar path -> sha256."""
     try:
         manifest = read_manifest(root) if (root / MANIFEST).is_file() else {}
@@ -356,7 +365,7 @@ def _recorded_hashes(root: Path) -> dict:
     }
 
 
-def _vouched(recorded: dict, ref: EpisodeRef, real: Path, run: RunOptions) -> bool:
+def _vouched(recorded: dict[str, Any], ref: EpisodeRef, real: Path, run: RunOptions) -> bool:
     from democli.cache import ResultCache
     from democli.version import file_hash
 
@@ -410,6 +419,36 @@ def carried_sidecars(inp: Input) -> dict[str, bytes]:
         if rel in CARRIED or top in CARRIED_DIRS:
             out[rel] = (inp.root / rel).read_bytes()
     return out
+
+
+@overload
+def open_stage(
+    stage: str,
+    input_path: Path,
+    out: Path | None,
+    *,
+    contract: Path | None,
+    new_contract: bool,
+    run: RunOptions,
+    input_format: str = ...,
+    version_needed: bool = ...,
+    contract_optional: Literal[False] = ...,
+) -> tuple[Input, ResolvedContract]: ...
+
+
+@overload
+def open_stage(
+    stage: str,
+    input_path: Path,
+    out: Path | None,
+    *,
+    contract: Path | None,
+    new_contract: bool,
+    run: RunOptions,
+    input_format: str = ...,
+    version_needed: bool = ...,
+    contract_optional: bool,
+) -> tuple[Input, ResolvedContract | None]: ...
 
 
 def open_stage(

@@ -25,6 +25,7 @@ from democli.errors import InputError, UsageError
 from democli.formats import Input, open_episode
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (
+    ResolvedContract,
     StageContext,
     episode_view,
     RunOptions,
@@ -104,7 +105,7 @@ def propose(ctx: AutoContext, ref: EpisodeRef) -> dict[str, Any]:
                 "evidence": {"reason": "timestamps are unusable"},
                 "tests": {},
             }
-        segments: list[dict] = []
+        segments: list[dict[str, Any]] = []
         evidence: dict[str, Any] = {"reason": "no gripper key or no end-effector position"}
         if gripper is not None and positions:
             segments, evidence = auto_mod.segment(t, positions[0][1], gripper, spec.subtasks)
@@ -127,7 +128,14 @@ def propose(ctx: AutoContext, ref: EpisodeRef) -> dict[str, Any]:
 
 
 def _write(
-    inp: Input, out: Path, resolved, command: str, options: dict, docs: dict[str, dict], report: dict, run: RunOptions
+    inp: Input,
+    out: Path,
+    resolved: ResolvedContract,
+    command: str,
+    options: dict[str, Any],
+    docs: dict[str, dict[str, Any]],
+    report: dict[str, Any],
+    run: RunOptions,
 ) -> list[Path]:
     episodes_m, files = same_episodes_plan(inp)
     sidecars: dict[str, Any] = dict(carried_sidecars(inp))
@@ -135,7 +143,7 @@ def _write(
         sidecars[sidecar.relpath(eid)] = doc
     sidecars[f"reports/{command.replace(' ', '-')}.json"] = report
     plan = VersionPlan(
-        command, options, inp.manifest["name"], resolved, episodes_m, files, sidecars, parent_ref(inp, Path(out))
+        command, options, inp.version["name"], resolved, episodes_m, files, sidecars, parent_ref(inp, Path(out))
     )
     return write_version(Path(out), plan, run.force)
 
@@ -147,7 +155,7 @@ def _open(
     new_contract: bool,
     stage: str,
     needs_version: bool = False,
-):
+) -> tuple[Input, ResolvedContract]:
     inp, resolved = open_stage(stage, input_path, out, contract=contract, new_contract=new_contract, run=RunOptions())
     if needs_version:
         require_version(inp, stage)
@@ -168,8 +176,8 @@ def auto(
     c = resolved.contract
     spec = spec_of(c)
     results = run_map(propose, AutoContext(str(inp.root), c, spec), list(inp.refs), run, failed)
-    docs: dict[str, dict] = {}
-    unsegmented: list[dict] = []
+    docs: dict[str, dict[str, Any]] = {}
+    unsegmented: list[dict[str, Any]] = []
     counts = {"success": 0, "failure": 0, "unknown": 0, "segmented": 0}
     for r in sorted(results, key=lambda r: r["id"]):
         if r.get("error"):
@@ -228,10 +236,10 @@ def import_label_studio(
             f"{export_file} is not valid JSON: {exc}", hint="export the Label Studio project as JSON"
         ) from None
     parsed = labelstudio.parse_export(data, str(export_file))
-    known = {e["id"] for e in inp.manifest["episodes"]}  # type: ignore[index]
+    known = {e["id"] for e in inp.version["episodes"]}
     unknown = sorted(set(parsed) - known)
     allowed = set(spec.subtasks)
-    docs: dict[str, dict] = {}
+    docs: dict[str, dict[str, Any]] = {}
     for eid in sorted(set(parsed) & known):
         doc = sidecar.read(inp.root, eid) or sidecar.empty(eid)
         annotators = dict(doc.get("annotators", {}))
@@ -297,7 +305,7 @@ def agreement(
     need = spec.min_agreement if threshold is None else threshold
     if not 0 <= need <= 1:
         raise UsageError(f"--min-agreement must be between 0 and 1, got {need:g}")
-    docs = sidecar.read_all(inp.root, [e["id"] for e in inp.manifest["episodes"]])
+    docs = sidecar.read_all(inp.root, [e["id"] for e in inp.version["episodes"]])
     figures = measure_agreement(docs, tol)
     raw = figures["success"]["raw_agreement"]
     passed = raw is not None and raw >= need
@@ -391,7 +399,7 @@ def export_label_studio(
                 "democli": __version__,
                 "format": "label-studio",
                 "source": {
-                    "name": inp.manifest["name"] if inp.manifest else Path(input_path).name,
+                    "name": inp.version["name"] if inp.manifest else Path(input_path).name,
                     "contract": c.info(),
                 },
                 "cameras": list(cameras),

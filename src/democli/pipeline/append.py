@@ -61,9 +61,9 @@ def append(
     # Every new episode joins, findings and all, as with validate -o: clean decides what goes.
     report = {**checked.report, "stage": "append"}
     fresh = open_input(Path(batch), follow_symlinks=run.follow_symlinks)
-    existing = {e["id"] for e in base.manifest["episodes"]}
-    episodes = [dict(e) for e in base.manifest["episodes"]]
-    files = {e["source"]["path"]: base.root / e["source"]["path"] for e in base.manifest["episodes"]}
+    existing = {e["id"] for e in base.version["episodes"]}
+    episodes = [dict(e) for e in base.version["episodes"]]
+    files = {e["source"]["path"]: base.root / e["source"]["path"] for e in base.version["episodes"]}
     results = {r["id"]: r for r in checked.episode_facts}
     added = []
     for ref in fresh.refs:
@@ -96,7 +96,7 @@ def append(
     plan = VersionPlan(
         "append",
         {"id_prefix": id_prefix},
-        base.manifest["name"],
+        base.version["name"],
         resolved,
         episodes,
         files,

@@ -15,6 +15,7 @@ from democli.executors import Failure
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (
+    ResolvedContract,
     Removal,
     RunOptions,
     VersionPlan,
@@ -43,13 +44,13 @@ class CleanResult:
 
     @property
     def episodes(self) -> int:
-        return self.report["episodes"]["checked"] - len(self.removed)
+        return int(self.report["episodes"]["checked"]) - len(self.removed)
 
 
 def parse_repairs(text: str | None) -> tuple[str, ...]:
     if not text:
         return ()
-    out = []
+    out: list[str] = []
     for part in text.split(","):
         part = part.strip()
         if not part:
@@ -60,7 +61,7 @@ def parse_repairs(text: str | None) -> tuple[str, ...]:
     return tuple(sorted(set(out)))
 
 
-def _stored_report(inp: Input, contract_sha: str) -> dict | None:
+def _stored_report(inp: Input, contract_sha: str) -> dict[str, Any] | None:
     """IN's validate report when it still describes IN: same contract, democli and episodes."""
     if inp.manifest is None:
         return None
@@ -69,10 +70,10 @@ def _stored_report(inp: Input, contract_sha: str) -> dict | None:
     if not path.is_file() or recorded is None or sha256_file(path) != recorded:
         return None
     try:
-        report = json.loads(path.read_text(encoding="utf-8"))
+        report: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
     except ValueError:
         return None
-    ids = {e["id"] for e in inp.manifest["episodes"]}
+    ids = {e["id"] for e in inp.version["episodes"]}
     named = {f["episode"] for f in report.get("findings", []) if f.get("episode") is not None}
     if (
         report.get("contract", {}).get("sha256") != contract_sha
@@ -125,8 +126,8 @@ def clean(
             run=run,
         ).report
 
-    frames = {e["id"]: e["frames"] for e in inp.manifest["episodes"]} if inp.manifest else {}
-    by_episode: dict[str, list[dict]] = {}
+    frames = {e["id"]: e["frames"] for e in inp.version["episodes"]} if inp.manifest else {}
+    by_episode: dict[str, list[dict[str, Any]]] = {}
     report = {**report, "findings": selection(resolved.contract, run).keep(report["findings"])}
     for f in report["findings"]:
         if f.get("episode") is not None:
@@ -147,17 +148,17 @@ def clean(
         shutil.rmtree(scratch, ignore_errors=True)
         scratch.mkdir(parents=True)
     try:
-        repaired: dict[str, dict] = {}
+        repaired: dict[str, dict[str, Any]] = {}
         if repairs and keep:
             ctx = RepairContext(
                 str(inp.root), resolved.contract, repairs, str(scratch) if scratch else None, max_bridge_s
             )
             results = run_map(repair_episode, ctx, keep, run, _failure)
-            for r in sorted(results, key=lambda r: r["id"]):
-                if r["drop"] is not None:
-                    removed.append(_removal(r["id"], r["drop"]["codes"], r["drop"]["message"]))
-                elif r["repairs"] or r["file"]:
-                    repaired[r["id"]] = r
+            for res in sorted(results, key=lambda x: str(x["id"])):
+                if res["drop"] is not None:
+                    removed.append(_removal(res["id"], res["drop"]["codes"], res["drop"]["message"]))
+                elif res["repairs"] or res["file"]:
+                    repaired[res["id"]] = res
         removed.sort(key=lambda r: r["episode"])
         gone = {r["episode"] for r in removed}
         clean_report = _clean_report(report, resolved, removed, repaired, drop_on, repairs, checks, run)
@@ -182,7 +183,7 @@ def clean(
             shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _failure(ref: EpisodeRef, failure: Failure) -> dict:
+def _failure(ref: EpisodeRef, failure: Failure) -> dict[str, Any]:
     return {
         "id": ref.id,
         "repairs": {},
@@ -199,10 +200,10 @@ def _removal(episode: str, codes: list[str], message: str) -> dict[str, Any]:
 
 
 def _clean_report(
-    report: dict,
-    resolved,
-    removed: list[dict],
-    repaired: dict[str, dict],
+    report: dict[str, Any],
+    resolved: ResolvedContract,
+    removed: list[dict[str, Any]],
+    repaired: dict[str, dict[str, Any]],
     drop_on: str,
     repairs: tuple[str, ...],
     checks: str,
@@ -228,7 +229,7 @@ def _clean_report(
     )
 
 
-def _clock_summary(repaired: dict[str, dict], removed: list[dict]) -> dict[str, Any]:
+def _clock_summary(repaired: dict[str, dict[str, Any]], removed: list[dict[str, Any]]) -> dict[str, Any]:
     """Every episode the clock repairs changed, with its worst discrepancy, and those they refused."""
     resampled = {
         eid: r["repairs"]["resample"]["control"]
@@ -248,16 +249,16 @@ def _clock_summary(repaired: dict[str, dict], removed: list[dict]) -> dict[str, 
 def _write(
     inp: Input,
     out: Path,
-    resolved,
+    resolved: ResolvedContract,
     kept: list[EpisodeRef],
-    repaired: dict[str, dict],
+    repaired: dict[str, dict[str, Any]],
     scratch: Path | None,
-    report: dict,
-    removed: list[dict],
-    options: dict,
+    report: dict[str, Any],
+    removed: list[dict[str, Any]],
+    options: dict[str, Any],
     force: bool,
 ) -> list[Path]:
-    entries = {e["id"]: e for e in inp.manifest["episodes"]}
+    entries = {e["id"]: e for e in inp.version["episodes"]}
     episodes, files = [], {}
     for ref in kept:
         entry = entries[ref.id]
@@ -281,7 +282,5 @@ def _write(
     sidecars: dict[str, Any] = dict(carried_sidecars(inp))
     sidecars["reports/clean.json"] = report
     sidecars["removed.json"] = removed_sidecar("clean", removed)
-    plan = VersionPlan(
-        "clean", options, inp.manifest["name"], resolved, episodes, files, sidecars, parent_ref(inp, out)
-    )
+    plan = VersionPlan("clean", options, inp.version["name"], resolved, episodes, files, sidecars, parent_ref(inp, out))
     return write_version(out, plan, force)

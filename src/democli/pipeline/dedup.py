@@ -15,6 +15,7 @@ from democli.formats import Input, open_input
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (
     Removal,
+    ResolvedContract,
     RunOptions,
     VersionPlan,
     carried_sidecars,
@@ -42,7 +43,7 @@ class DedupResult:
 
     @property
     def episodes(self) -> int:
-        return self.report["episodes"]["checked"] - len(self.removed)
+        return int(self.report["episodes"]["checked"]) - len(self.removed)
 
 
 def _splits(inp: Input) -> dict[str, str]:
@@ -120,9 +121,9 @@ def dedup(
             members = [i for i, (_, p) in enumerate(usable) if p["dims"] == dim]
             sigs = np.array([usable[i][1]["signature"] for i in members])
             radius = max(near_threshold, 1e-6) * stage.SIGNATURE_RADIUS_FACTOR
-            pairs, _proposed = stage.candidate_pairs(sigs, radius)
-            candidates += len(pairs)
-            for a, b in pairs.tolist():
+            near, _proposed = stage.candidate_pairs(sigs, radius)
+            candidates += len(near)
+            for a, b in near.tolist():
                 i, j = members[a], members[b]
                 if (min(i, j), max(i, j)) in kinds:
                     continue
@@ -134,7 +135,8 @@ def dedup(
     removed_idx = stage.resolve_duplicates(order, edges, protected)
 
     splits = _splits(inp)
-    findings, pairs = [], []
+    findings: list[tuple[str, dict[str, Any]]] = []
+    pairs: list[dict[str, Any]] = []
     for (i, j), kind in sorted(kinds.items(), key=lambda kv: (ids[kv[0][0]], ids[kv[0][1]])):
         if protected[i] and protected[j]:
             continue
@@ -191,17 +193,18 @@ def dedup(
             "keep": keep,
             "against": _name(other, against) if other is not None else None,
         }
+        assert resolved is not None  # -o needs a version folder, and every version holds its contract
         result.cleaned = _write(inp, Path(out), resolved, report, removed, options, run.force)
     return result
 
 
 def _unread(
-    items: list[tuple[str, dict]], inp: Input, input_path: Path, other: Input | None, against: Path | None
-) -> list[dict]:
+    items: list[tuple[str, dict[str, Any]]], inp: Input, input_path: Path, other: Input | None, against: Path | None
+) -> list[dict[str, Any]]:
     """F106 for each episode whose fingerprint could not be read and F108 for each link left
     out: none of them was compared, so a duplicate among them would go unseen. An --against
     episode's finding has no episode (its id is not one of IN's) and names the folder instead."""
-    out = []
+    out: list[dict[str, Any]] = []
     for origin, p in items:
         if "error" not in p:
             continue
@@ -224,9 +227,11 @@ def _unread(
     return out
 
 
-def _name(other: Input, against: Path) -> str:
+def _name(other: Input | None, against: Path | None) -> str:
     """How the --against dataset is named in what dedup writes: never a machine path."""
-    return other.manifest["name"] if other.manifest else Path(against).name
+    if other is not None and other.manifest:
+        return str(other.manifest["name"])
+    return Path(against).name if against is not None else "(--against)"
 
 
 @dataclass(frozen=True)
@@ -254,7 +259,9 @@ def measure_quality(ctx: QualityContext, ref: EpisodeRef) -> dict[str, Any]:
         }
 
 
-def _scores(inp: Input, resolved, prints: list[dict], protected: list[bool], run: RunOptions) -> list[float]:
+def _scores(
+    inp: Input, resolved: ResolvedContract | None, prints: list[dict[str, Any]], protected: list[bool], run: RunOptions
+) -> list[float]:
     """Composite quality score (democli.stages.metrics, as filter computes it) of each usable
     episode; IN's episodes are scored against the others of their variant in IN. ``--against``
     episodes are kept whatever their score, so they get 0."""
@@ -277,11 +284,17 @@ def _scores(inp: Input, resolved, prints: list[dict], protected: list[bool], run
 
 
 def _write(
-    inp: Input, out: Path, resolved, report: dict, removed: list[dict], options: dict, force: bool
+    inp: Input,
+    out: Path,
+    resolved: ResolvedContract,
+    report: dict[str, Any],
+    removed: list[dict[str, Any]],
+    options: dict[str, Any],
+    force: bool,
 ) -> list[Path]:
     gone = {r["episode"] for r in removed}
     episodes, files = [], {}
-    for entry in inp.manifest["episodes"]:
+    for entry in inp.version["episodes"]:
         if entry["id"] in gone:
             continue
         files[entry["source"]["path"]] = inp.root / entry["source"]["path"]
@@ -289,7 +302,5 @@ def _write(
     sidecars: dict[str, Any] = dict(carried_sidecars(inp))
     sidecars["reports/dedup.json"] = report
     sidecars["removed.json"] = removed_sidecar("dedup", removed)
-    plan = VersionPlan(
-        "dedup", options, inp.manifest["name"], resolved, episodes, files, sidecars, parent_ref(inp, out)
-    )
+    plan = VersionPlan("dedup", options, inp.version["name"], resolved, episodes, files, sidecars, parent_ref(inp, out))
     return write_version(out, plan, force)

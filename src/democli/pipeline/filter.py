@@ -8,6 +8,7 @@ from typing import Any
 
 from democli import __version__
 from democli.errors import UsageError
+from democli.formats import Input
 from democli.formats.episode import EpisodeRef
 from democli.checks import emit
 from democli.pipeline import (
@@ -85,7 +86,7 @@ def filter_episodes(
         "filter", input_path, out, contract=contract, new_contract=new_contract, run=run, input_format=input_format
     )
     c = resolved.contract
-    if ids is not None:  # before anything is read or written
+    if ids is not None and listed is not None:  # before anything is read or written
         check_ids(
             ids, {r.id for r in inp.refs} | {e["id"] for e in (inp.manifest or {}).get("episodes", [])}, option, listed
         )
@@ -173,12 +174,11 @@ def filter_episodes(
         }
         for eid in unread
     ]
+    listed_name = Path(listed).name if listed is not None else ""
     for x in removed:
         if x["reason"] == "list":
             x["message"] = (
-                f"not in {option} {Path(listed).name}"
-                if keep_ids is not None
-                else f"listed in {option} {Path(listed).name}"
+                f"not in {option} {listed_name}" if keep_ids is not None else f"listed in {option} {listed_name}"
             )
     removed.sort(key=lambda x: x["episode"])
     quality = {
@@ -218,7 +218,7 @@ def filter_episodes(
     if out is not None:
         result.out = Path(out)
         dropped = {x["episode"] for x in removed}
-        episodes_m, files = same_episodes_plan(inp, {e["id"] for e in inp.manifest["episodes"]} - dropped)
+        episodes_m, files = same_episodes_plan(inp, {e["id"] for e in inp.version["episodes"]} - dropped)
         sidecars: dict[str, Any] = dict(carried_sidecars(inp))
         for rel in list(sidecars):  # a dropped episode's annotation leaves with it
             if rel.startswith("annotations/") and Path(rel).stem in dropped:
@@ -226,17 +226,17 @@ def filter_episodes(
         sidecars["quality.json"] = quality
         sidecars["removed.json"] = removed_sidecar("filter", removed)
         sidecars["reports/filter.json"] = report
-        options = {"drop_bottom": drop_bottom, "weights": w, "keep_failures": keep_failures}
+        options: dict[str, Any] = {"drop_bottom": drop_bottom, "weights": w, "keep_failures": keep_failures}
         if ids is not None:
             options["keep_ids" if keep_ids is not None else "drop_ids"] = sorted(ids)
         plan = VersionPlan(
-            "filter", options, inp.manifest["name"], resolved, episodes_m, files, sidecars, parent_ref(inp, Path(out))
+            "filter", options, inp.version["name"], resolved, episodes_m, files, sidecars, parent_ref(inp, Path(out))
         )
         result.cleaned = write_version(Path(out), plan, run.force)
     return result
 
 
-def _listed_drops(inp, ids: list[str], keep: bool) -> set[str]:
+def _listed_drops(inp: Input, ids: list[str], keep: bool) -> set[str]:
     """The input's episodes a --keep-ids (not listed) or --drop-ids (listed) list drops."""
     every = {r.id for r in inp.refs} | {e["id"] for e in (inp.manifest or {}).get("episodes", [])}
     chosen = set(ids)

@@ -14,6 +14,7 @@ import yaml
 
 from democli.checks import emit
 from democli.errors import UsageError
+from democli.executors import Failure
 from democli.pipeline import (
     Removal,
     RunOptions,
@@ -43,7 +44,7 @@ class MergeResult:
 
     @property
     def episodes(self) -> int:
-        return self.report["merge"]["episodes"]
+        return int(self.report["merge"]["episodes"])
 
 
 @dataclass
@@ -145,7 +146,7 @@ def merge(
                 if rate
                 else "rename keys and cameras with --map NAME=FILE; other fields must agree",
             )
-        for entry in s.inp.manifest["episodes"]:
+        for entry in s.inp.version["episodes"]:
             if entry["source"].get("locator") is not None:
                 raise UsageError(
                     f"{s.name}: episode {entry['id']} lives inside a multi-episode source "
@@ -193,7 +194,7 @@ def merge(
             per_source[s.name] = dropped
             if out is None:
                 continue
-            kept_entries = [e for e in s.inp.manifest["episodes"] if e["id"] not in dropped]
+            kept_entries = [e for e in s.inp.version["episodes"] if e["id"] not in dropped]
             renamed = {}
             if s.mapping and s.mapping["keys"]:
                 refs = {r.id: r for r in s.inp.refs}
@@ -224,10 +225,10 @@ def merge(
                     sidecars[f"annotations/{new_id}.json"] = {**doc, "episode": new_id}
         removed.sort(key=lambda r: r["episode"])
         findings.sort(key=lambda f: (f["episode"] or "", f["code"]))
-        total = sum(len(s.inp.manifest["episodes"]) for s in sources)
+        total = sum(len(s.inp.version["episodes"]) for s in sources)
         section = {
             "sources": [
-                {"name": s.name, "episodes": len(s.inp.manifest["episodes"]), "mapped": s.mapping or None}
+                {"name": s.name, "episodes": len(s.inp.version["episodes"]), "mapped": s.mapping or None}
                 for s in sources
             ],
             "episodes": total - len(removed),
@@ -245,7 +246,7 @@ def merge(
                 "drop_duplicates": drop_duplicates,
             }
             plan = VersionPlan(
-                "merge", options, name or first.inp.manifest["name"], first.resolved, episodes, files, sidecars, None
+                "merge", options, name or first.inp.version["name"], first.resolved, episodes, files, sidecars, None
             )
             result.cleaned = write_version(Path(out), plan, run.force)
         return result
@@ -254,7 +255,7 @@ def merge(
             shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _rename_failed(item, failure) -> dict:
+def _rename_failed(item: Any, failure: Failure) -> dict[str, Any]:
     from democli.errors import InputError
 
     ref = item[0]

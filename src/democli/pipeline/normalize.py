@@ -199,9 +199,9 @@ def normalize(
         run,
         normalize={"episodes": which, "features": sorted(feats), "zero_variance": zero},
     )
-    res = NormalizeResult(report, stats)
+    result = NormalizeResult(report, stats)
     if out is not None:
-        res.out = Path(out)
+        result.out = Path(out)
         episodes_m, files = same_episodes_plan(inp)
         sidecars: dict[str, Any] = dict(carried_sidecars(inp))
         sidecars["stats.json"] = stats
@@ -209,12 +209,12 @@ def normalize(
         plan = VersionPlan(
             "normalize",
             {"all_episodes": all_episodes},
-            inp.manifest["name"],
+            inp.version["name"],
             resolved,
             episodes_m,
             files,
             sidecars,
             parent_ref(inp, Path(out)),
         )
-        res.cleaned = write_version(Path(out), plan, run.force)
-    return res
+        result.cleaned = write_version(Path(out), plan, run.force)
+    return result

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -33,6 +33,9 @@ from democli.pipeline import (
 )
 from democli.pipeline.split import same_episodes_plan
 from democli.stages import probe as stage
+
+Episodes = Sequence[tuple[np.ndarray, np.ndarray]]  # (state, action) frames of each episode
+Scalers = tuple[Callable[[np.ndarray], np.ndarray], ...]  # state, state change, action
 
 MAX_FRAMES = 200_000  # train + val frames read; beyond it, evenly spaced episodes of each split
 GROUP_FIELDS = ("session_id", "operator_id")
@@ -77,7 +80,7 @@ def episode_vectors(ctx: ProbeContext, ref: EpisodeRef) -> dict[str, Any]:
         return {"id": ref.id, "state": state, "action": action, "groups": groups}
 
 
-def _finding(code: str, key: str | None, message: str, episode: str | None = None) -> dict:
+def _finding(code: str, key: str | None, message: str, episode: str | None = None) -> dict[str, Any]:
     """A finding of the registered rule; stage_report applies the contract's rules: and --select/--ignore."""
     from democli.checks import emit
 
@@ -154,7 +157,7 @@ def probe(
             hint="name them in the contract's export: block (state: [...], action: [...])",
         )
     splits = _splits(inp)
-    frames = {e["id"]: int(e.get("frames") or 0) for e in inp.manifest["episodes"]}
+    frames = {e["id"]: int(e.get("frames") or 0) for e in inp.version["episodes"]}
     by_split: dict[str, list[EpisodeRef]] = {}
     for ref in sorted(inp.refs, key=lambda r: r.id):
         if splits.get(ref.id) in ("train", "val"):
@@ -172,9 +175,9 @@ def probe(
         sampled = sampled or cut
     refs = sorted(chosen["train"] + chosen["val"], key=lambda r: r.id)
 
-    findings: list[dict] = []
+    findings: list[dict[str, Any]] = []
     skipped: dict[str, str] = {}
-    episodes: dict[str, list[dict]] = {"train": [], "val": []}
+    episodes: dict[str, list[dict[str, Any]]] = {"train": [], "val": []}
     ctx = ProbeContext(str(inp.root), layout, c)
     for r in run_map_ordered(episode_vectors, ctx, refs, run, failed):
         if r.get("error"):
@@ -224,31 +227,31 @@ def probe(
             "lag_tolerance": lag_tolerance,
         }
         plan = VersionPlan(
-            "probe", options, inp.manifest["name"], resolved, episodes_m, files, sidecars, parent_ref(inp, Path(out))
+            "probe", options, inp.version["name"], resolved, episodes_m, files, sidecars, parent_ref(inp, Path(out))
         )
         res.cleaned = write_version(Path(out), plan, run.force)
     return res
 
 
-def _parts(layout_parts) -> list[tuple[str, int]]:
+def _parts(layout_parts: Iterable[Any]) -> list[tuple[str, int]]:
     return [(p.path, p.stop - p.start) for p in layout_parts]
 
 
-def _rounded(values, digits: int = 6) -> list:
+def _rounded(values: Iterable[Any], digits: int = 6) -> list[Any]:
     return [None if v is None or not np.isfinite(v) else round(float(v), digits) for v in values]
 
 
 def _analyse(
     c: Contract,
     layout: Layout,
-    episodes: dict[str, list[dict]],
-    stats: dict | None,
+    episodes: dict[str, list[dict[str, Any]]],
+    stats: dict[str, Any] | None,
     cfg: stage.Config,
     lag_tolerance: int,
 ) -> dict[str, Any]:
     train = [(e["state"], e["action"]) for e in episodes["train"]]
     val = [(e["state"], e["action"]) for e in episodes["val"]]
-    findings: list[dict | None] = []
+    findings: list[dict[str, Any] | None] = []
     # What the train split itself says, beside what stats.json recorded.
     s_all = np.concatenate([s for s, _ in train])
     a_all = np.concatenate([a for _, a in train])
@@ -307,7 +310,7 @@ def _analyse(
         stage.Scaler.identity(a_all.shape[1]),
     )
 
-    def bc(eps, scalers, shift=0):
+    def bc(eps: Episodes, scalers: Scalers, shift: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """BC inputs: the state and its change since the previous frame (an observation horizon of 2)."""
         fx, fd, fy = scalers
         x, y, owner = stage.rows(
@@ -321,7 +324,7 @@ def _analyse(
     judged = [p for p in layout.action if getattr(c.keys.get(p.path), "action_type", None) == "delta"]
     cols = np.concatenate([np.arange(p.start, p.stop) for p in (judged or layout.action)])
 
-    def inverse(eps, shift):
+    def inverse(eps: Episodes, shift: int) -> tuple[np.ndarray, np.ndarray]:
         """Inverse-dynamics inputs: the state and its next change, against the action ``shift`` away."""
         x, y, _ = stage.rows(
             [(np.concatenate([sx(s[:-1]), sd(np.diff(s, axis=0))], axis=1), sy(a[:-1])[:, cols]) for s, a in eps], shift
@@ -361,7 +364,7 @@ def _analyse(
         # Frame consistency: each group's mean residual against the other episodes'.
         all_eps = episodes["train"] + episodes["val"]
         xa, ya, owner = bc([(e["state"], e["action"]) for e in all_eps], (sx, sd, sy))
-        offsets: list[dict] = []
+        offsets: list[dict[str, Any]] = []
         if verdict not in ("diverged", "no_better_than_baseline"):  # residuals of a policy that learnt
             resid = ya.astype(np.float64) - stage.predict(w, xa)
             per_episode = np.stack(
@@ -482,9 +485,9 @@ def _observation_offsets(
     sx: stage.Scaler,
     groups: dict[str, list[int]],
     cfg: stage.Config,
-) -> list[dict]:
+) -> list[dict[str, Any]]:
     """Groups whose level of one state key differs from what the other state keys predict."""
-    out: list[dict] = []
+    out: list[dict[str, Any]] = []
     if len(layout.state) < 2:
         return out
     train = np.concatenate([sx(s) for s in train_states])

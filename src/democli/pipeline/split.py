@@ -94,7 +94,8 @@ def previous_splits(inp: Input, extra: Path | None) -> tuple[dict[str, str], str
         return _read_splits(path), str(extra)
     if inp.manifest is None:
         return {}, None
-    root, manifest, hops = inp.root, inp.manifest, 0
+    root, hops = inp.root, 0
+    manifest: dict[str, Any] | None = inp.manifest
     while manifest is not None and hops < 1000:
         if (root / "splits.json").is_file() and "splits.json" in manifest.get("sidecars", {}):
             return _read_splits(root / "splits.json"), "lineage"
@@ -118,10 +119,10 @@ def _read_splits(path: Path) -> dict[str, str]:
     return dict(episodes)
 
 
-def same_episodes_plan(inp: Input, keep: set[str] | None = None) -> tuple[list[dict], dict[str, Path]]:
+def same_episodes_plan(inp: Input, keep: set[str] | None = None) -> tuple[list[dict[str, Any]], dict[str, Path]]:
     """The input's manifest entries (those in ``keep``, or all) and their files, linked not copied."""
     episodes, files = [], {}
-    for e in inp.manifest["episodes"]:
+    for e in inp.version["episodes"]:
         if keep is not None and e["id"] not in keep:
             continue
         episodes.append(e)
@@ -174,7 +175,7 @@ def split(
     facts = run_map(episode_facts, StageContext(str(inp.root), resolved.contract), list(inp.refs), run, failed)
     ids = [ref.id for ref in inp.refs]
     if inp.manifest is not None:
-        ids = [e["id"] for e in inp.manifest["episodes"]]
+        ids = [e["id"] for e in inp.version["episodes"]]
     by_id = {f["id"]: f for f in facts}
     episodes = [{"id": i, "metadata": by_id[i].get("metadata") if i in by_id else None} for i in ids]
     annotated = _annotated_success(inp, episodes)
@@ -218,7 +219,7 @@ def split(
             "previous": "given" if previous is not None else None,
         }
         plan = VersionPlan(
-            "split", options, inp.manifest["name"], resolved, episodes_m, files, sidecars, parent_ref(inp, Path(out))
+            "split", options, inp.version["name"], resolved, episodes_m, files, sidecars, parent_ref(inp, Path(out))
         )
         res.cleaned = write_version(Path(out), plan, run.force)
     return res

@@ -12,7 +12,9 @@ from typing import Any
 import numpy as np
 
 from democli.errors import UsageError
+from democli.formats import Input
 from democli.pipeline import (
+    ResolvedContract,
     RunOptions,
     VersionPlan,
     carried_sidecars,
@@ -38,7 +40,7 @@ class TrimResult:
 
     @property
     def episodes(self) -> int:
-        return self.report["episodes"]["checked"]
+        return int(self.report["episodes"]["checked"])
 
 
 def trim(
@@ -89,7 +91,7 @@ def trim(
         }
         report = stage_report("trim", resolved.contract, len(results), findings, run, trim=section)
         result = TrimResult(report)
-        if out is not None:
+        if out is not None and scratch is not None:
             result.out = Path(out)
             result.cleaned = _write(
                 inp,
@@ -109,17 +111,17 @@ def trim(
 
 
 def _write(
-    inp,
+    inp: Input,
     out: Path,
-    resolved,
-    results: list[dict],
+    resolved: ResolvedContract,
+    results: list[dict[str, Any]],
     scratch: Path,
-    report: dict,
-    section: dict,
-    options: dict,
+    report: dict[str, Any],
+    section: dict[str, Any],
+    options: dict[str, Any],
     force: bool,
 ) -> list[Path]:
-    entries = {e["id"]: e for e in inp.manifest["episodes"]}
+    entries = {e["id"]: e for e in inp.version["episodes"]}
     by_id = {r["id"]: r for r in results}
     episodes, files = [], {}
     sidecars: dict[str, Any] = dict(carried_sidecars(inp))
@@ -155,5 +157,5 @@ def _write(
         "episodes": section["episodes"],
     }
     sidecars["removed.json"] = removed_sidecar("trim", [])
-    plan = VersionPlan("trim", options, inp.manifest["name"], resolved, episodes, files, sidecars, parent_ref(inp, out))
+    plan = VersionPlan("trim", options, inp.version["name"], resolved, episodes, files, sidecars, parent_ref(inp, out))
     return write_version(out, plan, force)

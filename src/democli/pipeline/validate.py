@@ -5,7 +5,7 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from democli.checks import Finding
 from democli.errors import UsageError
@@ -40,11 +40,11 @@ class ValidateResult:
 
     @property
     def episodes(self) -> int:
-        return self.report["episodes"]["checked"]
+        return int(self.report["episodes"]["checked"])
 
 
-def _worker_failure(root: Path, hashes: bool):
-    def convert(unit: tuple[EpisodeRef, ...], failure: Failure) -> dict:
+def _worker_failure(root: Path, hashes: bool) -> Callable[[tuple[EpisodeRef, ...], Failure], dict[str, Any]]:
+    def convert(unit: tuple[EpisodeRef, ...], failure: Failure) -> dict[str, Any]:
         results = []
         for ref in unit:
             path = root / ref.path
@@ -174,14 +174,14 @@ def _write_validate_version(
     input_path: Path,
     out: Path,
     resolved: ResolvedContract,
-    facts: list[tuple],
-    report: dict,
-    options: dict,
+    facts: list[tuple[Any, ...]],
+    report: dict[str, Any],
+    options: dict[str, Any],
     force: bool,
 ) -> list[Path]:
     by_id = {f[0]: f for f in facts}
     name = (
-        inp.manifest["name"]
+        inp.version["name"]
         if inp.manifest is not None
         else (input_path.resolve().name if input_path.is_dir() else input_path.stem)
     )
