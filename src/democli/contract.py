@@ -15,7 +15,7 @@ import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, overload
 
 import yaml
 
@@ -76,7 +76,7 @@ class KeySpec:
     def path(self) -> str:
         return f"{self.group}/{self.name}"
 
-    def bounds(self, width: int):
+    def bounds(self, width: int) -> tuple[Any, Any]:
         """(low, high) as float64 arrays over the ``width`` flattened dimensions of a frame: a
         per-dimension range repeats along the leading axes, one pair fills every dimension."""
         import numpy as np
@@ -264,7 +264,9 @@ class Contract:
         return {"name": self.name, "version": self.version, "sha256": self.sha256}
 
     def dump_yaml(self) -> str:
-        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None, allow_unicode=True, width=100)
+        return str(
+            yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None, allow_unicode=True, width=100)
+        )
 
 
 # --------------------------------------------------------------------------- loading
@@ -358,6 +360,30 @@ class _Schema:
                 )
         return value
 
+    @overload
+    def number(
+        self,
+        value: Any,
+        dotted: str,
+        *,
+        positive: bool = ...,
+        minimum: float | None = ...,
+        maximum: float | None = ...,
+        optional: Literal[False] = ...,
+    ) -> float: ...
+
+    @overload
+    def number(
+        self,
+        value: Any,
+        dotted: str,
+        *,
+        positive: bool = ...,
+        minimum: float | None = ...,
+        maximum: float | None = ...,
+        optional: bool,
+    ) -> float | None: ...
+
     def number(
         self,
         value: Any,
@@ -387,6 +413,28 @@ class _Schema:
             raise self.fail(f"must be at least {minimum}, got {value}", dotted)
         return value
 
+    @overload
+    def string(
+        self,
+        value: Any,
+        dotted: str,
+        *,
+        choices: tuple[str, ...] | None = ...,
+        optional: Literal[False] = ...,
+        pattern: re.Pattern[str] | None = ...,
+    ) -> str: ...
+
+    @overload
+    def string(
+        self,
+        value: Any,
+        dotted: str,
+        *,
+        choices: tuple[str, ...] | None = ...,
+        optional: bool,
+        pattern: re.Pattern[str] | None = ...,
+    ) -> str | None: ...
+
     def string(
         self,
         value: Any,
@@ -394,7 +442,7 @@ class _Schema:
         *,
         choices: tuple[str, ...] | None = None,
         optional: bool = False,
-        pattern: re.Pattern | None = None,
+        pattern: re.Pattern[str] | None = None,
     ) -> str | None:
         if value is None and optional:
             return None
@@ -497,7 +545,9 @@ class _Schema:
             raise self.fail(f"range low {lo} must be below high {hi}", dotted)
         return lo, hi
 
-    def _range(self, r: Any, dotted: str, shape: list[int]):
+    def _range(
+        self, r: Any, dotted: str, shape: list[int]
+    ) -> tuple[tuple[float, float] | None, tuple[tuple[float, float], ...] | None]:
         """``[low, high]`` for every dimension, or ``[[low, high], ...]``, one per dimension of the
         last axis: (the envelope, the per-dimension bounds or None)."""
         if r is None:
