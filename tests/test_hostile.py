@@ -1046,6 +1046,24 @@ DISK_FULL_RUNS = {
     "export": lambda v1, mnt: ["export", v1, "--to", "lerobot", "-o", mnt / "out"],
     "report -o": lambda v1, mnt: ["report", v1, "-o", mnt / "out.html"],
     "--report-file": lambda v1, mnt: ["validate", v1, "--report-file", mnt / "out"],
+    "dedup": lambda v1, mnt: ["dedup", v1, "-o", mnt / "out"],
+    "filter": lambda v1, mnt: ["filter", v1, "-o", mnt / "out"],
+    "split": lambda v1, mnt: [
+        "split",
+        v1,
+        "--group-by",
+        "",
+        "--ratios",
+        "train=0.5,val=0.25,test=0.25",
+        "-o",
+        mnt / "out",
+    ],
+    "normalize": lambda v1, mnt: ["normalize", v1, "--all-episodes", "-o", mnt / "out"],
+    "append": lambda v1, mnt: ["append", v1, v1.parent / "raw", "--id-prefix", "b_", "-o", mnt / "out"],
+    "annotate auto": lambda v1, mnt: ["annotate", "auto", v1, "-o", mnt / "out"],
+    "trim": lambda v1, mnt: ["trim", v1, "-o", mnt / "out"],
+    "merge": lambda v1, mnt: ["merge", v1, v1, "--names", "a,b", "-o", mnt / "out"],
+    "export rlds": lambda v1, mnt: ["export", v1, "--to", "rlds", "-o", mnt / "out"],
 }
 
 
@@ -1064,17 +1082,34 @@ def test_a_full_disk_is_exit_2_and_leaves_nothing(full_tmpfs, v1_of_three, run):
     assert (tree_hash(v1_of_three.parent / "raw"), tree_hash(v1_of_three)) == before
 
 
-@pytest.mark.parametrize("workers", ["1", "2"])
+@pytest.mark.parametrize("workers", ["0", "1", "2"])
 def test_a_disk_filling_during_clean_repair_drops_no_episode(full_tmpfs, v1_of_three, workers):
+    """-j 0 too: HDF5 meeting the full disk in process once crashed the interpreter (SIGSEGV) at
+    exit after the error line; the episode is now built in memory and written by os.write."""
     fill(full_tmpfs, leave_kb=200)  # room for the lock and links, not for the repaired episode
     r = democli("clean", v1_of_three, "--repair", "quaternions", "-o", full_tmpfs / "out", "-j", workers)
     assert r.returncode == 2, r.stderr
+    assert "Exception ignored" not in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert r.stderr.endswith(
         f"Error: cannot write {full_tmpfs / 'out'}: No space left on device\n"
         "  free some space on that filesystem, or choose another -o\n"
     ), r.stderr
     assert "F106" not in r.stdout + r.stderr
     assert os.listdir(full_tmpfs) == ["fill"]
+
+
+@pytest.mark.parametrize("workers", ["0", "2"])
+def test_a_disk_filling_during_trim_is_exit_2_naming_the_output(full_tmpfs, v1_of_three, workers):
+    """trim writes every episode into its scratch folder beside OUT (as clean --repair and merge
+    --map do, version.scratch_folder): a full disk there is the output's, named as OUT."""
+    fill(full_tmpfs, leave_kb=200)
+    r = democli("trim", v1_of_three, "-o", full_tmpfs / "out", "-j", workers)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr == (
+        f"Error: cannot write {full_tmpfs / 'out'}: No space left on device\n"
+        "  free some space on that filesystem, or choose another -o\n"
+    ), r.stderr
+    assert "F106" not in r.stdout and os.listdir(full_tmpfs) == ["fill"]
 
 
 @pytest.mark.parametrize(

@@ -429,21 +429,45 @@ def _check_shape(m: dict[str, Any]) -> None:
         )
 
 
+# Stages that rewrite episodes (clean's repairs, trim, merge --map) write them into a scratch
+# folder ``.OUT.KIND-PID`` beside OUT before the VersionWriter links them into the output.
+SCRATCH_KINDS = ("clean", "trim", "merge")
+
+
+def scratch_folder(out: Path, kind: str) -> Path:
+    """A new, empty ``.OUT.KIND-PID`` beside OUT (KIND one of SCRATCH_KINDS): the caller removes
+    it when done; ``clean_leftovers`` removes it once its writer is dead. A filesystem that
+    cannot hold it is the run's WriteError (exit 2), like any other write of the output."""
+    assert kind in SCRATCH_KINDS, kind
+    absolute = Path(os.path.abspath(out))
+    scratch = absolute.parent / f".{absolute.name}.{kind}-{os.getpid()}"
+    try:
+        absolute.parent.mkdir(parents=True, exist_ok=True)
+        if os.path.islink(scratch) or (os.path.lexists(scratch) and not scratch.is_dir()):
+            os.unlink(scratch)  # never write through, or refuse to run because of, a planted name
+        shutil.rmtree(scratch, ignore_errors=True)
+        os.mkdir(scratch)
+    except OSError as e:
+        raise write_error(e, Path(out)) from e
+    return scratch
+
+
 def clean_leftovers(out: Path) -> list[Path]:
     """Remove what dead writers of OUT left beside it; call it holding OUT's lock.
 
-    ``.OUT.tmp-PID`` is a half-written output and ``.OUT.clean-PID`` the scratch folder of clean's
-    repaired episodes (both removed); ``.OUT.old-PID`` with no OUT is a --force replace killed
+    ``.OUT.tmp-PID`` is a half-written output and ``.OUT.KIND-PID`` (``scratch_folder``) a stage's
+    rewritten episodes (both removed); ``.OUT.old-PID`` with no OUT is a --force replace killed
     between its two renames (renamed back, so the old output survives)."""
     out = Path(os.path.abspath(out))
-    pat = re.compile(rf"\.{re.escape(out.name)}\.(tmp|old|clean)-(\d+)(\.[A-Za-z0-9]+)?")
+    kinds = "|".join(("tmp", "old", *SCRATCH_KINDS))
+    pat = re.compile(rf"\.{re.escape(out.name)}\.({kinds})-(\d+)(\.[A-Za-z0-9]+)?")
     cleaned = []
     for p in sorted(out.parent.iterdir()):
         m = pat.fullmatch(p.name)
         if not m or (int(m[2]) != os.getpid() and _pid_alive(int(m[2]))):
             continue
-        if m[1] == "clean" and int(m[2]) == os.getpid():
-            continue  # this run's own scratch: clean is linking its repaired episodes from it
+        if m[1] in SCRATCH_KINDS and int(m[2]) == os.getpid():
+            continue  # this run's own scratch: the stage is linking its rewritten episodes from it
         if m[1] == "old" and not os.path.lexists(out):
             os.rename(p, out)
         elif p.is_dir() and not p.is_symlink():

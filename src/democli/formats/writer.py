@@ -40,38 +40,60 @@ def write_episode(
     import h5py  # heavy; keep `democli --help` fast
 
     path = Path(path)
-    # A unique name beside the target: h5py creates it with the user's usual permissions
-    # (mkstemp would leave it 0600), and a crash leaves no half-written file under `path`.
+    # HDF5 builds the file in memory and never touches the disk: a write that fails inside HDF5
+    # (a full disk) leaves the library with a half-closed file it tries to flush again at exit,
+    # which crashed an in-process run (-j 0) with SIGSEGV after its error line. The bytes are
+    # identical to a file HDF5 writes itself; the disk is written below by plain os.write, where
+    # a full disk is an ordinary OSError (a run error, docs/security.md).
+    with h5py.File(f"democli-{os.getpid()}-{secrets.token_hex(8)}", "w", driver="core", backing_store=False) as f:
+        _put(f, "timestamps", np.asarray(timestamps, dtype=np.float64), compression_level)
+        group = f.create_group("observations")
+        for key in sorted(observations):
+            _put(group, key, observations[key], compression_level)
+        if observation_timestamps:
+            group = f.create_group("observation_timestamps")
+            for key in sorted(observation_timestamps):
+                _put(group, key, np.asarray(observation_timestamps[key], dtype=np.float64), compression_level)
+        if isinstance(actions, Mapping):
+            group = f.create_group("actions")
+            for key in sorted(actions):
+                _put(group, key, actions[key], compression_level)
+        else:
+            _put(f, "actions", actions, compression_level)
+        if raw:
+            group = f.create_group("raw")
+            for stream in sorted(raw):
+                data, stamps = raw[stream]
+                sub = group.create_group(stream)
+                _put(sub, "data", data, compression_level)
+                _put(sub, "timestamps", np.asarray(stamps, dtype=np.float64), compression_level)
+        if metadata is not None:
+            text = metadata if isinstance(metadata, str) else json.dumps(metadata, sort_keys=True)
+            f.attrs.create("metadata", text, dtype=h5py.string_dtype("utf-8"))
+        f.flush()
+        image = memoryview(f.id.get_file_image())
+    _write_file(path, image)
+
+
+def _write_file(path: Path, data: memoryview) -> None:
+    """data as the file at path, atomically: written to a unique name beside it (created
+    O_EXCL, never through a link, with the user's usual permissions; mkstemp would leave it
+    0600), then renamed over path. On any error the temporary file is removed and the error
+    raised, so a crash or a full disk leaves no half-written file under path."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o666)
     try:
-        with h5py.File(tmp, "w") as f:
-            _put(f, "timestamps", np.asarray(timestamps, dtype=np.float64), compression_level)
-            group = f.create_group("observations")
-            for key in sorted(observations):
-                _put(group, key, observations[key], compression_level)
-            if observation_timestamps:
-                group = f.create_group("observation_timestamps")
-                for key in sorted(observation_timestamps):
-                    _put(group, key, np.asarray(observation_timestamps[key], dtype=np.float64), compression_level)
-            if isinstance(actions, Mapping):
-                group = f.create_group("actions")
-                for key in sorted(actions):
-                    _put(group, key, actions[key], compression_level)
-            else:
-                _put(f, "actions", actions, compression_level)
-            if raw:
-                group = f.create_group("raw")
-                for stream in sorted(raw):
-                    data, stamps = raw[stream]
-                    sub = group.create_group(stream)
-                    _put(sub, "data", data, compression_level)
-                    _put(sub, "timestamps", np.asarray(stamps, dtype=np.float64), compression_level)
-            if metadata is not None:
-                text = metadata if isinstance(metadata, str) else json.dumps(metadata, sort_keys=True)
-                f.attrs.create("metadata", text, dtype=h5py.string_dtype("utf-8"))
+        try:
+            done = 0
+            while done < len(data):
+                done += os.write(fd, data[done:])
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.filename is None:
+            exc.filename = str(tmp)  # os.write names no file; the run error names the output
         raise
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +27,7 @@ from democli.pipeline import (
     write_version,
 )
 from democli.stages.clean import DATASET_DEFAULT, DATASET_POLICY, REPAIRS, RepairContext, drop_decision, repair_episode
-from democli.version import sha256_file
+from democli.version import scratch_folder, sha256_file
 
 DROP_ON = ("error", "warning")
 
@@ -140,12 +139,7 @@ def clean(
         else:
             removed.append(_removal(ref.id, *decision))
 
-    scratch = None
-    if out is not None and repairs:
-        absolute = Path(os.path.abspath(out))
-        scratch = absolute.parent / f".{absolute.name}.clean-{os.getpid()}"
-        shutil.rmtree(scratch, ignore_errors=True)
-        scratch.mkdir(parents=True)
+    scratch = scratch_folder(out, "clean") if out is not None and repairs else None
     try:
         repaired: dict[str, dict] = {}
         if repairs and keep:

@@ -30,6 +30,7 @@ from democli.pipeline import (
 )
 from democli.stages import dedup as dedup_stage
 from democli.stages.merge import RenameContext, differences, mapped_contract, read_map, rename_episode
+from democli.version import scratch_folder
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,31}$")
 
@@ -156,12 +157,7 @@ def merge(
     # Exact duplicates across sources (dedup's exact fingerprint); the earlier source's copy stays.
     seen: dict[str, str] = {}
     findings, removed = [], []
-    scratch = None
-    if out is not None:
-        absolute = Path(os.path.abspath(out))
-        scratch = absolute.parent / f".{absolute.name}.merge-{os.getpid()}"
-        shutil.rmtree(scratch, ignore_errors=True)
-        scratch.mkdir(parents=True)
+    scratch = scratch_folder(out, "merge") if out is not None else None
     try:
         episodes, files, sidecars = [], {}, {}
         per_source = {}

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +25,7 @@ from democli.pipeline import (
     write_version,
 )
 from democli.stages.trim import TrimContext, trim_annotation, trim_episode
+from democli.version import scratch_folder
 
 DEFAULT_KEEP_PAUSE_S = 0.5
 
@@ -63,12 +63,7 @@ def trim(
     inp, resolved = open_stage(
         "trim", input_path, out, contract=contract, new_contract=new_contract, run=run, input_format=input_format
     )
-    scratch = None
-    if out is not None:
-        absolute = Path(os.path.abspath(out))
-        scratch = absolute.parent / f".{absolute.name}.trim-{os.getpid()}"
-        shutil.rmtree(scratch, ignore_errors=True)
-        scratch.mkdir(parents=True)
+    scratch = scratch_folder(out, "trim") if out is not None else None
     try:
         ctx = TrimContext(str(inp.root), resolved.contract, inside, keep, str(scratch) if scratch else None)
         results = run_map(trim_episode, ctx, list(inp.refs), run, failed)
