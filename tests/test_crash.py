@@ -105,6 +105,8 @@ def stages(base: Path) -> dict[str, tuple[list, bool]]:
         "normalize": (["normalize", base / "v2"], True),
         "append": (["append", base / "v1", base / "batch", "--id-prefix", "b_"], True),
         "annotate": (["annotate", "auto", base / "v1"], True),
+        "trim": (["trim", base / "v1"], True),
+        "merge": (["merge", base / "v1", base / "v1", "--names", "a,b"], True),
         "export-lerobot": (["export", base / "v3", "--to", "lerobot"], False),
         "export-rlds": (["export", base / "v3", "--to", "rlds"], False),
         "annotate-export": (["annotate", "export", base / "v1", "--label-studio", "--no-video"], False),
@@ -233,6 +235,8 @@ def test_a_kill_with_worker_processes_leaves_no_partial_output(lineage):
         "normalize",
         "append",
         "annotate",
+        "trim",
+        "merge",
         "export-lerobot",
         "export-rlds",
         "annotate-export",
@@ -241,6 +245,25 @@ def test_a_kill_with_worker_processes_leaves_no_partial_output(lineage):
 def test_kill_points_of_every_stage(lineage, stage):
     fresh = fresh_points(lineage, stage)
     assert run_matrix(lineage, stage, fresh, REPLACE) == len(fresh) + len(REPLACE)
+
+
+@pytest.mark.parametrize("stage", ["clean", "trim", "merge"])
+def test_a_kill_while_episodes_are_rewritten_leaves_no_scratch_folder(lineage, stage):
+    """clean --repair, trim and merge write episodes into ``.OUT.KIND-PID`` beside OUT
+    (version.scratch_folder); killed, they leave it, and the next writer of OUT removes it. trim's
+    and merge's were once left for ever: clean_leftovers knew only clean's."""
+    argv, _ = stages(lineage)[stage]
+    out = lineage / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    assert cli([*argv, "-o", out, "-j", "0"]) == 0
+    reference = snapshot(out)
+    shutil.rmtree(out)
+    assert cli([*argv, "-o", out, "-j", "0"], kill="result:1") == -signal.SIGKILL
+    left = leftovers(out)
+    assert len(left) == 1 and left[0].startswith(f".out.{stage}-"), left
+    assert cli([*argv, "-o", out, "-j", "0"]) == 0
+    assert snapshot(out) == reference and leftovers(out) == []
+    shutil.rmtree(out)
 
 
 def test_kill_points_of_synth(tmp_path):
@@ -313,7 +336,23 @@ def interrupt_at(argv: list, point: str, cwd: Path) -> tuple[int, str, str]:
     return p.returncode, out, err
 
 
-@pytest.mark.parametrize("stage", ["validate", "clean", "split", "normalize", "export-lerobot"])
+@pytest.mark.parametrize(
+    "stage",
+    [
+        "validate",
+        "clean",
+        "dedup",
+        "filter",
+        "split",
+        "normalize",
+        "append",
+        "annotate",
+        "trim",
+        "merge",
+        "export-lerobot",
+        "export-rlds",
+    ],
+)
 def test_ctrl_c_is_exit_130_one_line_and_nothing_written(lineage, tmp_path, stage):
     argv, _ = stages(lineage)[stage]
     before = snapshot(lineage)
