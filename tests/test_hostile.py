@@ -1127,3 +1127,138 @@ def test_an_out_that_cannot_be_created_is_exit_2(tmp_path, clean_sample, out, me
         assert r.stderr.startswith("Error: cannot write ") and message in r.stderr, r.stderr
         assert "internal error" not in r.stderr
     assert sorted(os.listdir(tmp_path)) == ["raw"]
+
+
+# -- links out of a LeRobot or RLDS folder: F108, never read, hashed or carried (docs/security.md) --
+
+
+def link_out_of(folder, rel, tmp_path):
+    """Move folder/rel outside the folder and leave a symbolic link to it: its bytes are the real
+    file's, so a reader that followed the link would read (and hash) them without error."""
+    from democli.version import file_hash
+
+    target = tmp_path / "elsewhere" / rel.replace("/", "__")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(folder / rel, target)
+    (folder / rel).symlink_to(target)
+    return file_hash(target)
+
+
+def f108_and_codes(report):
+    f108 = sorted((f["episode"], f["message"]) for f in report["findings"] if f["code"] == "F108")
+    others = sorted(
+        (f["code"], f["episode"] or "", f.get("key") or "") for f in report["findings"] if f["code"] != "F108"
+    )
+    return f108, others
+
+
+LEROBOT_LINKS = {
+    # version -> kind -> (file to link out, the episodes it leaves out)
+    "v2.1": {
+        "data": ("data/chunk-000/episode_000001.parquet", ["episode_000001"]),
+        "video": ("videos/chunk-000/observation.images.top/episode_000001.mp4", ["episode_000001"]),
+    },
+    "v3.0": {
+        "data": ("data/chunk-000/file-000.parquet", ["episode_000000", "episode_000001", "episode_000002"]),
+        "video": (
+            "videos/observation.image/chunk-000/file-000.mp4",
+            ["episode_000000", "episode_000001", "episode_000002"],
+        ),
+    },
+}
+
+
+@pytest.mark.parametrize("kind", ["data", "video"])
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_a_lerobot_file_linked_out_is_f108_and_never_read(tmp_path, version, kind):
+    """Each episode the file serves is F108 naming it and nothing else changes; the version holds
+    neither the file nor its hash, and verify finds it intact without it."""
+    folder = lerobot_of(version, tmp_path / "in")
+    args = ["--contract", CONTRACT, "-j", "0", "--no-cache", "--report-format", "json"]
+    baseline = json.loads(CliRunner().invoke(app, ["validate", str(folder), *args]).stdout)
+    rel, left_out = LEROBOT_LINKS[version][kind]
+    digest = link_out_of(folder, rel, tmp_path)
+    r = CliRunner().invoke(app, ["validate", str(folder), *args, "-o", str(tmp_path / "v1")])
+    assert r.exit_code == 0, r.output
+    report = json.loads(r.stdout)
+    f108, others = f108_and_codes(report)
+    message = f"{rel} is a symbolic link to a file outside {folder}; not followed"
+    assert f108 == [(eid, message) for eid in left_out]
+    _, before = f108_and_codes(baseline)
+    # Nothing changes on any other episode. The declared counts the unread rows were to match
+    # (F201 lengths and totals, F205 statistics) are reported, dataset rules over no rows are not.
+    new, gone = set(others) - set(before), set(before) - set(others)
+    assert all(code in ("F201", "F205") and (eid in left_out or eid == "") for code, eid, _ in new), new
+    assert all(eid in left_out or eid == "" for _, eid, _ in gone), gone
+    assert report["episodes"]["checked"] == baseline["episodes"]["checked"]
+    manifest = (tmp_path / "v1" / "dataset.json").read_text()
+    assert digest not in manifest and rel not in manifest
+    assert not [p for p in (tmp_path / "v1").rglob("*") if p.is_symlink()]
+    from democli.verify import verify
+
+    assert verify(tmp_path / "v1").ok
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_lerobot_metadata_linked_out_is_exit_2_naming_it(tmp_path, version):
+    folder = lerobot_of(version, tmp_path / "in")
+    rel = "meta/tasks.jsonl" if version == "v2.1" else "meta/tasks.parquet"
+    link_out_of(folder, rel, tmp_path)
+    before = tree_hash(tmp_path)
+    r = CliRunner().invoke(
+        app, ["validate", str(folder), "--contract", CONTRACT, "-j", "0", "-o", str(tmp_path / "v1")]
+    )
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(
+        f"Error: {folder / rel}: a symbolic link to a file outside {folder}; democli reads no LeRobot "
+        "metadata from outside the dataset folder"
+    ), r.output
+    assert tree_hash(tmp_path) == before and not (tmp_path / "v1").exists()
+
+
+def test_a_lerobot_link_that_stays_inside_is_read(tmp_path):
+    """A link inside the folder is followed: it discloses nothing the folder does not hold."""
+    folder = lerobot_of("v2.1", tmp_path / "in")
+    rel = "data/chunk-000/episode_000001.parquet"
+    (folder / "spare").mkdir()
+    shutil.move(folder / rel, folder / "spare" / "ep1.parquet")
+    (folder / rel).symlink_to(os.path.join("..", "..", "spare", "ep1.parquet"))
+    report = validate(folder, contract=CONTRACT, run=run_opts()).report
+    assert "F108" not in {f["code"] for f in report["findings"]}
+    assert "episode_000001" not in {f["episode"] for f in report["findings"] if f["code"].startswith("F1")}
+
+
+def rlds_real_copy(tmp_path):
+    from conftest import shared_data
+
+    src = shared_data("rlds/bridge_debug/1.0.0")
+    folder = tmp_path / "in" / "bridge" / "1.0.0"
+    folder.mkdir(parents=True)
+    for p in src.iterdir():
+        shutil.copyfile(p, folder / p.name)
+    return folder
+
+
+def test_an_rlds_shard_linked_out_is_f108_and_never_read(tmp_path):
+    """The real bridge sample with its val shard a link out: each record dataset_info.json declares
+    for it is F108 (train keeps its ids), the shard is not scanned, hashed or carried."""
+    folder = rlds_real_copy(tmp_path)
+    args = ["-j", "0", "--no-cache", "--report-format", "json", "--contract", CONTRACT]
+    baseline = json.loads(CliRunner().invoke(app, ["validate", str(folder), *args]).stdout)
+    shard = next(p.name for p in folder.iterdir() if "-val.tfrecord" in p.name)
+    info = json.loads((folder / "dataset_info.json").read_text())
+    declared = int(next(s for s in info["splits"] if s["name"] == "val")["shardLengths"][0])
+    digest = link_out_of(folder, shard, tmp_path)
+    r = CliRunner().invoke(app, ["validate", str(folder), *args, "-o", str(tmp_path / "v1")])
+    assert r.exit_code == 0, r.output
+    report = json.loads(r.stdout)
+    f108, others = f108_and_codes(report)
+    message = f"{shard} is a symbolic link to a file outside {folder}; not followed"
+    assert f108 == [(f"val_{i:06d}", message) for i in range(declared)]
+    _, before = f108_and_codes(baseline)
+    assert others == sorted(o for o in before if not o[1].startswith("val_")), others
+    manifest = (tmp_path / "v1" / "dataset.json").read_text()
+    assert digest not in manifest and shard not in manifest
+    from democli.verify import verify
+
+    assert verify(tmp_path / "v1").ok

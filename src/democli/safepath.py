@@ -149,6 +149,43 @@ def is_inside(root: str | os.PathLike, path: str | os.PathLike) -> bool:
     return real == real_root or real.startswith(real_root.rstrip(os.sep) + os.sep)
 
 
+def walk_files(root: str | os.PathLike, top: str | os.PathLike | None = None) -> tuple[list[str], list[str]]:
+    """The files below ``top`` (default: root) as paths relative to root, sorted, names starting
+    with '.' left out; and, apart, every entry that is a symbolic link leading outside root (to a
+    file or a folder): the one listing every reader uses, so a link out of the input is never
+    read, hashed or carried, whatever the format (F108, docs/security.md). Folders are never
+    entered through a link; a link that stays inside root is listed like the file it names."""
+    root = Path(root)
+    files: list[str] = []
+    outside: list[str] = []
+    start = Path(top) if top is not None else root
+    if not start.is_dir() or not is_inside(root, start):
+        return files, outside
+    for dirpath, dirnames, filenames in os.walk(start, followlinks=False):
+        here = Path(dirpath)
+        keep = []
+        for d in sorted(dirnames):
+            if d.startswith("."):
+                continue
+            if os.path.islink(here / d) and not is_inside(root, here / d):
+                outside.append((here / d).relative_to(root).as_posix())
+            else:
+                keep.append(d)  # a link inside root is not entered: what it names is walked itself
+        dirnames[:] = [d for d in keep if not os.path.islink(here / d)]
+        for name in sorted(filenames):
+            if name.startswith("."):
+                continue
+            full = here / name
+            rel = full.relative_to(root).as_posix()
+            (outside if os.path.islink(full) and not is_inside(root, full) else files).append(rel)
+    return sorted(files), sorted(outside)
+
+
+def leads_out(root: str | os.PathLike, rel: str) -> bool:
+    """Whether root/rel, links resolved at every level, is outside root."""
+    return not is_inside(root, Path(root) / rel)
+
+
 def safe_join(root: str | os.PathLike, *parts: str, what: str = "path") -> Path:
     """root / parts, refused (UnsafePath) when a part is empty, absolute, holds a NUL or a
     ``..`` component, or when the result's real path (links resolved) is outside root."""

@@ -296,6 +296,8 @@ def shard_lengths(facts: dict):
     """
     for f in _parts(facts, "rlds"):
         for s in f["shards"]:
+            if s.get("link_out"):
+                continue  # a link out of the folder, not read: F108 names it
             if s.get("missing"):
                 yield None, s["file"], f"declared shard {s['file']} is missing"
             elif s.get("declared") is not None and s["declared"] != s["records"]:

@@ -9,7 +9,6 @@ totals, declared files, shard lengths) for the F2xx rules. Readers are chosen by
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
@@ -27,6 +26,9 @@ class Listing:
     support: tuple[str, ...] = ()  # metadata files (relative to root) a version must carry along
     facts: dict | None = None  # format-level facts for checks/format_level.py
     root: Path | None = None  # the dataset's own root when it differs from the input path
+    # (episode id, file) for each episode left out because a file it is read from is a symbolic
+    # link leading outside the input (safepath.walk_files): reported as F108, never read
+    outside_links: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -74,7 +76,8 @@ class Input:
     format: str
     refs: tuple[EpisodeRef, ...]
     manifest: dict | None = None
-    outside_links: tuple[str, ...] = field(default=())  # symlinks leading out of the input, not followed
+    # (episode id, file) per episode whose file is a symbolic link leading out of the input, not followed
+    outside_links: tuple[tuple[str, str], ...] = field(default=())
     facts: dict | None = None  # format-level facts (LeRobot info.json totals, RLDS shard lengths, ...)
     support: tuple[str, ...] = ()  # metadata files carried into a version under sources/
 
@@ -148,25 +151,17 @@ def unique(refs: Iterable[EpisodeRef]) -> tuple[EpisodeRef, ...]:
     return tuple(sorted(by_id.values(), key=lambda r: r.id))
 
 
-def _walk(root: Path, follow_symlinks: bool) -> tuple[list[str], list[str]]:
-    """Episode files below root in sorted order, and symlinks that lead outside it."""
-    real_root = root.resolve()
-    files: list[str] = []
-    outside: list[str] = []
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
-        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
-        for name in sorted(filenames):
-            if name.startswith(".") or not is_hdf5_name(Path(name)):
-                continue
-            full = Path(dirpath) / name
-            rel = full.relative_to(root).as_posix()
-            if full.is_symlink() and not follow_symlinks:
-                target = full.resolve()
-                if target != real_root and real_root not in target.parents:
-                    outside.append(rel)
-                    continue
-            files.append(rel)
-    return files, outside
+def _walk(root: Path, follow_symlinks: bool) -> tuple[list[str], list[tuple[str, str]]]:
+    """Episode files below root in sorted order, and (id, file) of those that are symbolic links
+    leading outside it (safepath.walk_files, the listing every format shares)."""
+    from democli.safepath import walk_files
+
+    files, outside = walk_files(root)
+    files = [rel for rel in files if is_hdf5_name(Path(rel))]
+    outside = [rel for rel in outside if is_hdf5_name(Path(rel)) and not (root / rel).is_dir()]
+    if follow_symlinks:
+        return sorted(files + outside), []
+    return files, [(episode_id(rel), rel) for rel in outside]
 
 
 # HDF5 layouts each file reader handles; a folder of files may mix the per-episode variants.
@@ -236,7 +231,7 @@ def open_input(path: Path, input_format: str = "auto", *, follow_symlinks: bool 
         if fmt in ("lerobot", "rlds"):
             listing = READERS[fmt].list(path, False)
             root = listing.root or path
-            return Input(root, fmt, listing.refs, None, (), listing.facts, listing.support)
+            return Input(root, fmt, listing.refs, None, listing.outside_links, listing.facts, listing.support)
 
     if fmt in ("lerobot", "rlds"):
         raise UsageError(f"--input-format {fmt} needs the dataset folder, not {path}")

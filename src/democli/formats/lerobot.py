@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from democli.errors import InputError, read_json
-from democli.safepath import UnsafePath, check_component, check_template, read_regular, safe_join
+from democli.safepath import UnsafePath, check_component, check_template, read_regular, safe_join, walk_files
 from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef
 
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -217,11 +217,33 @@ def _layout_version(root: Path) -> str:
     return "v3.0" if any((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")) else "v2.1"
 
 
+class LinkOut(UnsafePath):
+    """An episode's data or video file is a symbolic link leading outside the dataset folder: the
+    listing leaves the episode out as F108 (``rel`` names the file); anywhere else it is exit 2."""
+
+    def __init__(self, rel: str, root: Path):
+        super().__init__(
+            f"{rel} is a symbolic link to a file outside {root}; not followed",
+            hint="put the file itself in the dataset folder",
+        )
+        self.rel = rel
+
+
 class Meta:
     """info.json and the per-episode metadata of either version."""
 
     def __init__(self, root: Path):
         self.root = root
+        # The one listing every format shares (safepath.walk_files): nothing is read through a
+        # link out of the folder. Metadata is the whole dataset's: a link out under meta/ is exit 2.
+        self.links_out = tuple(walk_files(root)[1])
+        meta_out = [rel for rel in self.links_out if rel == "meta" or rel.startswith("meta/")]
+        if meta_out:
+            raise InputError(
+                f"{root / meta_out[0]}: a symbolic link to a file outside {root}; democli reads no "
+                "LeRobot metadata from outside the dataset folder",
+                hint="put the file itself in the dataset folder",
+            )
         self.info = _read_json(root / "meta" / "info.json")
         _check_info(self.info, root / "meta" / "info.json")
         declared = self.info.get("codebase_version")
@@ -267,8 +289,15 @@ class Meta:
                 hint="re-write the episode metadata with LeRobot or re-export the dataset",
             ) from None
 
+    def leads_out(self, rel: str) -> bool:
+        """Whether rel is, or lies below, a symbolic link leading outside the dataset folder."""
+        return any(rel == link or rel.startswith(link + "/") for link in self.links_out)
+
     def _inside(self, rel: str, what: str) -> str:
-        """rel, refused (UnsafePath, exit 2) when the built path would leave the dataset folder."""
+        """rel, refused (UnsafePath, exit 2) when the built path would leave the dataset folder;
+        LinkOut when it is a file reached through a symbolic link out of it (F108 in a listing)."""
+        if self.leads_out(rel):
+            raise LinkOut(rel, self.root)
         safe_join(self.root, rel, what=f"{self.root / 'meta' / 'info.json'}: {what}")
         return rel
 
@@ -750,10 +779,16 @@ def list_lerobot(path: Path, one_file: bool):
     from democli.formats.lerobot_facts import gather
 
     meta = Meta(path)
-    refs, missing = [], {}
+    refs, missing, outside = [], {}, []
     present: dict[str, bool] = {}  # thousands of v3.0 episodes share a few data files: one stat each
     for index in sorted(meta.episodes):
-        rel = meta.data_rel(index)
+        try:
+            rel = meta.data_rel(index)
+            for key in meta.video_keys():
+                meta.video_rel(index, key)
+        except LinkOut as exc:  # never read, hashed or carried: F108 names the file
+            outside.append((f"episode_{index:06d}", exc.rel))
+            continue
         if rel not in present:
             present[rel] = (path / rel).is_file()
         ref = EpisodeRef(f"episode_{index:06d}", rel, str(index), "lerobot")
@@ -761,9 +796,9 @@ def list_lerobot(path: Path, one_file: bool):
             refs.append(ref)
         else:  # nothing to open: F203 names the file once, not one F101 per episode
             missing.setdefault(rel, []).append(ref.id)
-    if not refs and not missing:
+    if not refs and not missing and not outside:
         # no episode metadata: fall back to what the data files hold
-        refs = _refs_from_data(path)
+        refs, outside = _refs_from_data(path)
     support = tuple(
         sorted(
             [p.relative_to(path).as_posix() for p in (path / "meta").rglob("*") if p.is_file()]
@@ -772,7 +807,7 @@ def list_lerobot(path: Path, one_file: bool):
     )
     facts = gather(path, meta, refs)
     facts["data_missing"] = {rel: ids for rel, ids in sorted(missing.items())}
-    return Listing(tuple(refs), support, facts)
+    return Listing(tuple(refs), support, facts, outside_links=tuple(outside))
 
 
 def video_files(path: Path, meta: Meta, refs) -> list[str]:
@@ -791,9 +826,14 @@ def video_files(path: Path, meta: Meta, refs) -> list[str]:
     return [rel for rel, present in found.items() if present]
 
 
-def _refs_from_data(path: Path) -> list[EpisodeRef]:
+def _refs_from_data(path: Path) -> tuple[list[EpisodeRef], list[tuple[str, str]]]:
+    """The episodes the data files hold, and (id, file) of each data file that is a link out of
+    the folder (not read, so its episodes are unknown: the file's own id stands for them)."""
+    from democli.formats import episode_id
+
     refs = []
-    for f in sorted((path / "data").rglob("*.parquet")):
+    files, outside = walk_files(path, path / "data")
+    for f in (path / rel for rel in files if rel.endswith(".parquet")):
         try:
             idx = column_array(read_parquet(f, ["episode_index"], schema_filter=True).column("episode_index"))
         except (ParquetUnreadable, KeyError, ValueError):  # gather() records the file as unreadable
@@ -802,7 +842,7 @@ def _refs_from_data(path: Path) -> list[EpisodeRef]:
             continue
         for i in sorted({int(v) for v in idx.tolist() if v == v and float(v).is_integer()}):
             refs.append(EpisodeRef(f"episode_{i:06d}", f.relative_to(path).as_posix(), str(i), "lerobot"))
-    return refs
+    return refs, [(episode_id(rel), rel) for rel in outside if rel.endswith(".parquet")]
 
 
 def episode_videos(root: Path, ref: EpisodeRef) -> list[str]:

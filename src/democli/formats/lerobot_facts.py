@@ -30,6 +30,7 @@ from democli.formats.lerobot import (
     read_parquet,
     unpresentable,
 )
+from democli.safepath import walk_files
 
 RTOL, ATOL = 1e-3, 1e-5  # statistics are stored in float32 by most writers
 
@@ -37,8 +38,9 @@ RTOL, ATOL = 1e-3, 1e-5  # statistics are stored in float32 by most writers
 def _rows_per_episode(root: Path) -> tuple[dict[int, int], dict[str, str]]:
     rows: dict[int, int] = {}
     unreadable: dict[str, str] = {}
-    for f in sorted((root / "data").rglob("*.parquet")):
-        rel = f.relative_to(root).as_posix()
+    # the shared listing: a data file that is a link out of the folder is F108's, never read here
+    for rel in (r for r in walk_files(root, root / "data")[0] if r.endswith(".parquet")):
+        f = root / rel
         try:
             table = read_parquet(f, ["episode_index"], schema_filter=True)
             if not table.num_columns:

@@ -343,16 +343,30 @@ def open_many_rlds(root: Path, refs: list[EpisodeRef]) -> Iterator[Episode]:
 
 
 def list_rlds(path: Path, one_file: bool):
-    from democli.formats import Listing
+    from democli.formats import Listing, episode_id
     from democli.formats.detect import rlds_root
+    from democli.safepath import walk_files
 
     root = rlds_root(path)
     layout = Layout(root)
-    refs, shards = [], []
+    refs, shards, outside = [], [], []
     counters: dict[str, int] = {}
+    links_out = set(walk_files(root)[1])  # the listing every format shares: links out are never read
     for s in layout.shards():
         file = root / s["file"]
         entry = dict(s)
+        if s["file"] in links_out:
+            # F108 for each record it declares (the ids after it keep their numbers), or for the
+            # file itself when dataset_info.json declares none; F206 does not count it.
+            entry.update(link_out=True, records=0)
+            shards.append(entry)
+            n = counters.get(s["split"], 0)
+            declared = s.get("declared") or 0
+            outside += [(f"{s['split']}_{n + k:06d}", s["file"]) for k in range(declared)] or [
+                (episode_id(s["file"]), s["file"])
+            ]
+            counters[s["split"]] = n + declared
+            continue
         if not file.is_file():
             entry.update(missing=True, records=0)
             shards.append(entry)
@@ -368,7 +382,7 @@ def list_rlds(path: Path, one_file: bool):
     facts = {"format": "rlds", "derived_clock": layout.clock is None, "shards": shards}
     if layout.fps is not None:
         facts["fps"] = layout.fps
-    return Listing(tuple(refs), support, facts, root)
+    return Listing(tuple(refs), support, facts, root, tuple(outside))
 
 
 def _reader():

@@ -10,12 +10,17 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from democli.formats import Input, episode_id
+from democli.formats import Input
 
 
 def link_message(rel: str, root: Path | str | None = None) -> str:
+    """F108's message. --follow-symlinks applies to the episode files of HDF5 folders; a LeRobot
+    data or video file and an RLDS shard that lead out are never followed (docs/security.md)."""
+    from democli.formats.detect import is_hdf5_name
+
     where = str(root) if root is not None else "the input folder"
-    return f"{rel} is a symbolic link to a file outside {where}; not followed (pass --follow-symlinks to follow it)"
+    follow = " (pass --follow-symlinks to follow it)" if is_hdf5_name(Path(rel)) else ""
+    return f"{rel} is a symbolic link to a file outside {where}; not followed{follow}"
 
 
 def outside_link_findings(inp: Input, root: Path | str | None = None, *, episodes: bool = True) -> list[dict[str, Any]]:
@@ -30,6 +35,6 @@ def outside_link_findings(inp: Input, root: Path | str | None = None, *, episode
     from democli.checks import emit
 
     return [
-        emit("F108", link_message(rel, root), episode=episode_id(rel) if episodes else None)
-        for rel in sorted(inp.outside_links)
+        emit("F108", link_message(rel, root), episode=eid if episodes else None)
+        for eid, rel in sorted(inp.outside_links, key=lambda link: (link[1], link[0]))
     ]

@@ -10,7 +10,7 @@ from typing import Any
 from democli.checks import Finding
 from democli.errors import UsageError
 from democli.executors import Failure
-from democli.formats import Input, episode_id, open_input, units
+from democli.formats import Input, open_input, units
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import (
     ResolvedContract,
@@ -124,8 +124,8 @@ def validate(
     # Results are folded into the report as they arrive; only each episode's facts are kept.
     builder, facts = ReportBuilder(), []
     links = [
-        failure_result(EpisodeRef(episode_id(rel), rel), "F108", link_message(rel, input_path), digest=None, size=0)
-        for rel in inp.outside_links
+        failure_result(EpisodeRef(eid, rel), "F108", link_message(rel, input_path), digest=None, size=0)
+        for eid, rel in inp.outside_links
     ]
     unit_results = run_map_ordered(check_unit, ctx, units(inp.refs), run, _worker_failure(inp.root, hashes))
     for r in itertools.chain((r for u in unit_results for r in u["results"]), links):
