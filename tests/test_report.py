@@ -331,3 +331,48 @@ def test_cli_help_does_not_import_matplotlib():
     code = "import sys; from democli.cli.app import app; print('matplotlib' in sys.modules)"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert res.stdout.strip() == "False"
+
+
+def test_a_raw_stream_finding_is_shaded_at_its_time(tmp_path, monkeypatch):
+    """T106 counts the raw stream's own samples: the trace shades it at those samples' times on
+    the episode's clock, not at a control frame of the same number (clamped to the last)."""
+    from democli.pipeline.report import report
+    from democli.pipeline.validate import validate
+    from democli.synth import synthesize
+    from democli.visual import figures
+
+    raw = tmp_path / "raw"
+    synthesize(raw, episodes=3, seed=2, faults="none", workers=1)
+    target = raw / "episode_000001.h5"
+    gap_from, gap_to = 1.50, 1.80  # seconds after the first control tick: the stream is silent here
+    with h5py.File(target, "r+") as f:
+        t0 = float(f["timestamps"][0])
+        data, stamps = f["raw/wrist_force/data"][()], f["raw/wrist_force/timestamps"][()]
+        keep = (stamps - t0 < gap_from) | (stamps - t0 >= gap_to)
+        for name, arr in (("data", data[keep]), ("timestamps", stamps[keep])):
+            del f[f"raw/wrist_force/{name}"]
+            f[f"raw/wrist_force/{name}"] = arr
+        before = float(stamps[keep][stamps[keep] - t0 < gap_from][-1])  # the last sample before the gap
+    validate(raw, out=tmp_path / "v1", run=RUN)
+    doc = report(tmp_path / "v1", run=RUN).document
+    w = next(w for w in doc["findings"]["worst"] if w["episode"] == "episode_000001")
+    t106 = [f for f in w["findings"] if f["code"] == "T106"]
+    assert len(t106) == 1 and t106[0]["key"] == "raw/wrist_force"
+    # its frames are raw samples: far past the episode's control frames, which is how the bug clamped it
+    assert t106[0]["frames"][0] > w["trace"]["frames"][-1]
+    assert w["codes"] == ["T106"]  # nothing else flagged
+    (span,) = figures.finding_spans(w)
+    assert span[0] == pytest.approx(before - t0, abs=1e-6)
+    assert span[1] == pytest.approx(gap_to, abs=0.02)  # the first one after it
+    assert span[1] < w["trace"]["t"][-1] - t0 - 1.0  # not at the episode's end
+    # the figure draws exactly those spans
+    pytest.importorskip("matplotlib")
+    import matplotlib.axes
+
+    drawn = []
+    original = matplotlib.axes.Axes.axvspan
+    monkeypatch.setattr(
+        matplotlib.axes.Axes, "axvspan", lambda self, a, b, **kw: drawn.append((a, b)) or original(self, a, b, **kw)
+    )
+    assert figures.episode_trace(w, {}) is not None
+    assert set(drawn) == {span}

@@ -44,6 +44,9 @@ class ReportContext:
     root: str
     contract: Contract
     traced: frozenset[str]  # episodes whose action traces the report draws
+    # per traced episode, the raw-stream samples its findings name ({"raw/force": (17, 18)}):
+    # a raw stream's finding (T106) counts that stream's own samples, so its times come from its clock
+    raw_samples: dict[str, dict[str, tuple[int, ...]]] = field(default_factory=dict)
 
 
 def _range_counts(arr: np.ndarray, lo, hi, continuous: bool, fraction: float) -> dict[str, list[int]]:
@@ -64,6 +67,35 @@ def _trace(ts: np.ndarray | None, arrays: dict[str, np.ndarray], frames: int) ->
     rows = np.arange(0, frames, step)
     t = ts[rows].tolist() if ts is not None and len(ts) == frames else (rows.astype(float)).tolist()
     return {"frames": rows.tolist(), "t": t, "keys": {p: a[rows].tolist() for p, a in sorted(arrays.items())}}
+
+
+def _raw_times(view: EpisodeView, wanted: dict[str, tuple[int, ...]]) -> dict[str, dict[str, float]]:
+    """The times, on the episode's clock, of the raw-stream samples its findings name:
+    {"raw/force": {"17": 2.31, ...}} (a sample the stream does not have is left out)."""
+    out: dict[str, dict[str, float]] = {}
+    for key, samples in sorted(wanted.items()):
+        path = f"{key}/timestamps"
+        if path not in view.episode.arrays:
+            continue
+        rts = view.read(path)
+        if rts is None or rts.ndim != 1:
+            continue
+        times = {str(i): float(rts[i]) for i in samples if 0 <= i < len(rts) and np.isfinite(rts[i])}
+        if times:
+            out[key] = times
+    return out
+
+
+def _raw_samples(worst: list[dict[str, Any]]) -> dict[str, dict[str, tuple[int, ...]]]:
+    """Per worst episode, the samples of each raw stream its findings' frames name."""
+    out: dict[str, dict[str, tuple[int, ...]]] = {}
+    for w in worst:
+        for f in w["findings"]:
+            key = str(f.get("key") or "")
+            if key.startswith("raw/") and f.get("frames"):
+                have = out.setdefault(w["episode"], {}).get(key, ())
+                out[w["episode"]][key] = tuple(sorted({*have, *(int(x) for x in f["frames"])}))
+    return out
 
 
 def episode_partial(ctx: ReportContext, ref: EpisodeRef) -> dict[str, Any]:
@@ -105,6 +137,8 @@ def episode_partial(ctx: ReportContext, ref: EpisodeRef) -> dict[str, Any]:
         }
         if ref.id in ctx.traced and frames:
             out["trace"] = _trace(view.timestamps, actions, frames)
+            if ctx.raw_samples.get(ref.id):
+                out["trace"]["raw_t"] = _raw_times(view, ctx.raw_samples[ref.id])
         return out
 
 
@@ -358,7 +392,7 @@ def report(
     grid = acc.Occupancy()
     records, failures, traces = [], [], {}
     traced = frozenset(w["episode"] for w in findings["worst"])
-    ctx = ReportContext(str(inp.root), c, traced)
+    ctx = ReportContext(str(inp.root), c, traced, _raw_samples(findings["worst"]))
     for p in run_map_ordered(episode_partial, ctx, list(inp.refs), run, failed):
         if p.get("error"):
             failures.append({"episode": p["id"], "message": p["error"]})

@@ -252,6 +252,34 @@ def split_distance(emd: dict[str, dict[str, list]], units: dict[str, str | None]
     return png(fig)
 
 
+def finding_spans(w: dict[str, Any]) -> list[tuple[float, float]]:
+    """The seconds (from the episode's first control tick) a worst episode's trace shades, one
+    span per finding with frames: control frames at their timestamps; a raw stream's finding
+    (T106, whose frames are that stream's own samples) at those samples' times on the same clock."""
+    trace = w.get("trace") or {}
+    t = np.asarray(trace.get("t", []), dtype=float)
+    rows = np.asarray(trace.get("frames", []))
+    if not t.size or not rows.size:
+        return []
+    t0 = t[0]
+    spans = []
+    for f in w["findings"]:
+        if not f.get("frames"):
+            continue
+        a, b = f["frames"]
+        key = str(f.get("key") or "")
+        if key.startswith("raw/"):
+            times = (trace.get("raw_t") or {}).get(key, {})
+            if str(a) not in times or str(b) not in times:
+                continue  # no clock for it: listed below the figure, not shaded at a wrong time
+            ta, tb = times[str(a)] - t0, times[str(b)] - t0
+        else:
+            ta = t[min(np.searchsorted(rows, a), len(t) - 1)] - t0
+            tb = t[min(np.searchsorted(rows, b), len(t) - 1)] - t0
+        spans.append((float(ta), float(max(tb, ta + 0.05))))
+    return spans
+
+
 def episode_trace(w: dict[str, Any], units: dict[str, str | None]) -> bytes | None:
     """A worst episode's action dimensions over time, its findings' frames shaded."""
     trace = w.get("trace")
@@ -262,21 +290,13 @@ def episode_trace(w: dict[str, Any], units: dict[str, str | None]) -> bytes | No
     fig, axes = plt.subplots(1, len(keys), figsize=(WIDTH_IN, 2.6), squeeze=False)
     t = np.asarray(trace["t"], dtype=float)
     t0 = t[0] if t.size else 0.0
-    rows = np.asarray(trace["frames"])
+    spans = finding_spans(w)
     for ax, key in zip(axes.flat, keys):
         values = np.asarray(trace["keys"][key], dtype=float)
         for d in range(values.shape[1]):
             ax.plot(t - t0, values[:, d], linewidth=0.9, label=f"[{d}]")
-        for f in w["findings"]:
-            # a raw stream's finding (T106) counts that stream's own samples, not control frames:
-            # the trace has no clock for it, so it is listed below the figure, not shaded at a wrong time
-            if str(f.get("key") or "").startswith("raw/"):
-                continue
-            if f.get("frames") and rows.size:
-                a, b = f["frames"]
-                ta = t[min(np.searchsorted(rows, a), len(t) - 1)] - t0
-                tb = t[min(np.searchsorted(rows, b), len(t) - 1)] - t0
-                ax.axvspan(ta, max(tb, ta + 0.05), color=RANGE_COLOUR, alpha=0.2)
+        for ta, tb in spans:
+            ax.axvspan(ta, tb, color=RANGE_COLOUR, alpha=0.2)
         ax.set_title(key, fontsize=9)
         ax.set_xlabel("time (s)", fontsize=8)
         ax.set_ylabel(f"value{' (' + units[key] + ')' if units.get(key) else ''}", fontsize=8)
