@@ -150,42 +150,167 @@ def test_github_annotations_attach_to_the_episode_file(small_faulty):
     )
 
 
-# Top-level keys of each stage's JSON report at schema 1: a change here needs REPORT_SCHEMA bumped.
+# Top-level keys of every JSON report and sidecar at schema 1: a change here needs REPORT_SCHEMA bumped.
+STAGE_KEYS = {"schema", "democli", "stage", "contract", "episodes", "counts", "findings"}
 REPORT_KEYS = {
-    "validate": {"schema", "democli", "stage", "contract", "input_format", "episodes", "counts", "findings"},
-    "clean": {
+    "validate": STAGE_KEYS | {"input_format"},
+    "clean": STAGE_KEYS | {"checks", "clock", "dataset_errors", "drop_on", "removed", "repair", "repaired"},
+    "trim": STAGE_KEYS | {"trim"},
+    "dedup": STAGE_KEYS | {"dedup", "exact_resolution", "keep", "near_threshold", "skipped"},
+    "filter": STAGE_KEYS | {"filter"},
+    "split": STAGE_KEYS | {"split"},
+    "normalize": STAGE_KEYS | {"normalize"},
+    "export": STAGE_KEYS | {"export", "not_carried", "verified"},
+    "probe": STAGE_KEYS | {"probe"},
+    "annotate-auto": STAGE_KEYS | {"annotate"},
+    "append": STAGE_KEYS | {"input_format"},
+    "merge": STAGE_KEYS | {"merge"},
+}
+SIDECAR_KEYS = {
+    "removed.json": {"schema", "stage", "removed"},
+    "quality.json": {
         "schema",
         "democli",
-        "stage",
-        "contract",
+        "weights",
+        "drop_bottom",
+        "keep_failures",
         "episodes",
-        "counts",
-        "findings",
-        "checks",
-        "clock",
-        "dataset_errors",
-        "drop_on",
-        "removed",
-        "repair",
-        "repaired",
+        "operators",
+        "unknown_operators",
+        "score_basis",
+        "coverage",
     },
+    "splits.json": {"schema", "democli", "counts", "episodes", "policy", "seed"},
+    "stats.json": {
+        "schema",
+        "democli",
+        "episode_count",
+        "episodes",
+        "features",
+        "images",
+        "quantiles",
+        "zero_variance",
+        "zero_variance_policy",
+    },
+    "trim.json": {"schema", "stage", "inside", "keep_pause_s", "episodes"},
 }
+# democli report --report-format json: the figures' document
+DOCUMENT_KEYS = {
+    "schema",
+    "democli",
+    "version",
+    "contract",
+    "summary",
+    "findings",
+    "histograms",
+    "workspace",
+    "coverage",
+    "operators",
+    "quality",
+    "splits",
+    "normalization",
+    "probe",
+}
+ANNOTATION = """
+annotation:
+  subtasks: [reach, grasp, transport, place]
+  success:
+    gripper: gripper
+    open_at_end: true
+"""
 
 
-def test_json_reports_carry_the_schema_and_its_shape_is_pinned(small_faulty, tmp_path):
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory):
+    """Every stage that writes a report or a sidecar, once, on 24 synthetic episodes with every
+    kind of fault (seed 7): validate, clean (with make dataset's repairs), trim, dedup, filter,
+    split, normalize, export, probe, annotate auto, append (3 new episodes) and merge."""
+    from importlib import resources
+
+    from democli.pipeline import RunOptions
+    from democli.pipeline import annotate
+    from democli.pipeline.append import append
+    from democli.pipeline.clean import clean
+    from democli.pipeline.dedup import dedup
+    from democli.pipeline.export import export
+    from democli.pipeline.filter import filter_episodes
+    from democli.pipeline.merge import merge
+    from democli.pipeline.normalize import normalize
+    from democli.pipeline.probe import probe
+    from democli.pipeline.split import split
+    from democli.pipeline.trim import trim
+    from democli.pipeline.validate import validate
+    from democli.synth import synthesize
+
+    run = RunOptions(workers=2, cache_dir=None)
+    base = tmp_path_factory.mktemp("chain")
+    contract = resources.files("democli").joinpath("contracts", "tabletop-pick-place.yaml").read_text("utf-8")
+    synthesize(base / "raw", episodes=24, seed=7, faults="all", workers=2)
+    synthesize(base / "batch", episodes=3, seed=8, faults="none", workers=1)
+    for folder in ("raw", "batch"):  # annotate auto needs the contract's annotation block
+        (base / folder / "contract.yaml").write_text(contract + ANNOTATION, encoding="utf-8")
+    validate(base / "raw", out=base / "v1", run=run)
+    clean(base / "v1", out=base / "v2", repairs=("quaternions", "resample", "retime"), run=run)
+    trim(base / "v2", out=base / "v2-trim", run=run)
+    dedup(base / "v2", out=base / "v3", run=run)
+    filter_episodes(base / "v3", out=base / "v4", run=run)
+    split(base / "v4", out=base / "v5", run=run)
+    normalize(base / "v5", out=base / "v6", run=run)
+    export(base / "v6", to="robomimic", out=base / "export", run=run)
+    probe(base / "v6", out=base / "probe", epochs=3, run=run)
+    annotate.auto(base / "v6", out=base / "annotated", run=run)
+    append(base / "v6", base / "batch", out=base / "appended", id_prefix="new_", run=run)
+    merge([base / "v6", base / "v2-trim"], out=base / "merged", run=run)
+    return base
+
+
+def test_json_reports_carry_the_schema_and_their_shape_is_pinned(chain):
     import json
 
     from democli.report import REPORT_SCHEMA
 
-    v1 = tmp_path / "v1"
-    assert invoke("validate", small_faulty, "-o", v1, "-j", "0", "--report-file", tmp_path / "r.txt").exit_code == 0
-    assert invoke("clean", v1, "-o", tmp_path / "v2", "-j", "0", "--report-file", tmp_path / "r2.txt").exit_code == 0
-    for stage, folder in (("validate", v1), ("clean", tmp_path / "v2")):
-        report = json.loads((folder / "reports" / f"{stage}.json").read_text())
-        assert report["schema"] == REPORT_SCHEMA == 1
+    assert REPORT_SCHEMA == 1
+    written = {
+        "validate": "v1",
+        "clean": "v2",
+        "trim": "v2-trim",
+        "dedup": "v3",
+        "filter": "v4",
+        "split": "v5",
+        "normalize": "v6",
+        "export": "export",
+        "probe": "probe",
+        "annotate-auto": "annotated",
+        "append": "appended",
+        "merge": "merged",
+    }
+    assert set(written) == set(REPORT_KEYS)
+    for stage, folder in written.items():
+        report = json.loads((chain / folder / "reports" / f"{stage}.json").read_text())
+        assert report["schema"] == REPORT_SCHEMA, stage
         assert set(report) == REPORT_KEYS[stage], f"{stage}'s report changed shape: bump REPORT_SCHEMA"
-    removed = json.loads((tmp_path / "v2" / "removed.json").read_text())
-    assert removed["schema"] == 1 and removed["stage"] == "clean" and len(removed["removed"]) == 6
+        assert set(report["episodes"]) == {
+            "checked",
+            "with_errors",
+            "with_warnings",
+            "dataset_errors",
+            "dataset_warnings",
+        }, stage
+    seen = set()
+    for folder in sorted(p for p in chain.iterdir() if (p / "dataset.json").is_file()):
+        for name, keys in SIDECAR_KEYS.items():
+            if (folder / name).is_file():
+                doc = json.loads((folder / name).read_text())
+                assert doc["schema"] == REPORT_SCHEMA, f"{folder.name}/{name}"
+                assert set(doc) == keys, f"{folder.name}/{name} changed shape: bump REPORT_SCHEMA"
+                seen.add(name)
+    assert seen == set(SIDECAR_KEYS)  # every sidecar was written and checked somewhere
+    removed = json.loads((chain / "v2" / "removed.json").read_text())
+    assert removed["stage"] == "clean" and removed["removed"]
+    r = invoke("report", chain / "v6", "--report-format", "json", "-j", "0")
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["schema"] == REPORT_SCHEMA and set(doc) == DOCUMENT_KEYS, "the report document changed shape"
 
 
 def test_episode_listing_and_nearest_ids(small_faulty, tmp_path):

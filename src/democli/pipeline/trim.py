@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from democli.report import REPORT_SCHEMA
 from democli.errors import UsageError
 from democli.pipeline import (
     RunOptions,
@@ -149,6 +150,7 @@ def _write(
         sidecars.pop(rel, None)
     sidecars["reports/trim.json"] = report
     sidecars["trim.json"] = {
+        "schema": REPORT_SCHEMA,
         "stage": "trim",
         "inside": section["inside"],
         "keep_pause_s": section["keep_pause_s"],
