@@ -220,10 +220,35 @@ annotation:
 """
 
 
+def _fail_two_episodes(raw):
+    """Two fault-free episodes of the operator with the most become untagged failures: filter drops
+    them, so that operator's success rate is under min_operator_success over the episodes filter
+    scored (Q201), and not over the ones it kept. Returns that operator."""
+    import json
+
+    import h5py
+
+    faulty = {f["episode"] for f in json.loads((raw / "faults.json").read_text())["faults"]}
+    by_op: dict[str, list] = {}
+    for path in sorted(raw.glob("episode_*.h5")):
+        if path.stem not in faulty:
+            with h5py.File(path, "r") as f:
+                by_op.setdefault(json.loads(f.attrs["metadata"])["operator_id"], []).append(path)
+    op = max(sorted(by_op), key=lambda o: len(by_op[o]))
+    for path in by_op[op][:2]:
+        with h5py.File(path, "r+") as f:
+            md = json.loads(f.attrs["metadata"])
+            md["success"] = False
+            md.pop("failure_mode", None)
+            f.attrs["metadata"] = json.dumps(md)
+    (raw.parent / "failed_operator.txt").write_text(op)
+    return op
+
+
 @pytest.fixture(scope="module")
 def chain(tmp_path_factory):
-    """Every stage that writes a report or a sidecar, once, on 24 synthetic episodes with every
-    kind of fault (seed 7): validate, clean (with make dataset's repairs), trim, dedup, filter,
+    """Every stage that writes a report or a sidecar, once, on 30 synthetic episodes with every
+    kind of fault (seed 7) and two failed episodes of one operator: validate, clean (with make dataset's repairs), trim, dedup, filter,
     split, normalize, export, probe, annotate auto, append (3 new episodes) and merge."""
     from importlib import resources
 
@@ -245,7 +270,8 @@ def chain(tmp_path_factory):
     run = RunOptions(workers=2, cache_dir=None)
     base = tmp_path_factory.mktemp("chain")
     contract = resources.files("democli").joinpath("contracts", "tabletop-pick-place.yaml").read_text("utf-8")
-    synthesize(base / "raw", episodes=24, seed=7, faults="all", workers=2)
+    synthesize(base / "raw", episodes=30, seed=7, faults="all", workers=2)
+    _fail_two_episodes(base / "raw")
     synthesize(base / "batch", episodes=3, seed=8, faults="none", workers=1)
     for folder in ("raw", "batch"):  # annotate auto needs the contract's annotation block
         (base / folder / "contract.yaml").write_text(contract + ANNOTATION, encoding="utf-8")
@@ -409,3 +435,114 @@ def test_a_raw_stream_finding_is_drawn_at_its_time_not_the_last_control_frame():
     assert span(data, t106) == (44, 46)
     assert span(data, {"code": "V101", "key": "actions/delta_ee", "frames": [17, 19]}) == (17, 19)
     assert span(data, {"code": "V101", "key": "actions/delta_ee", "frames": [95, 140]}) == (95, 99)
+
+
+def test_no_two_commands_disagree_about_a_count(chain):
+    """validate, filter, info, report, summary and status on one chain: episodes checked, with
+    errors and with warnings, the flagged operators, episodes per operator and per split are
+    the same numbers wherever they are printed."""
+    import json
+    import re
+    from collections import Counter
+
+    def run(*args):
+        r = invoke(*args)
+        assert r.exit_code in (0, 1), (args, r.output)
+        return r.stdout
+
+    def report_of(folder, stage):
+        return json.loads((chain / folder / "reports" / f"{stage}.json").read_text())
+
+    def info_counts(folder, stage):
+        line = next(x for x in run("info", chain / folder, "--plain").splitlines() if x.startswith(f"  {stage} "))
+        m = re.fullmatch(rf"  {stage} +(\d+) checked: (\d+) with errors, (\d+) with warnings(?: \((.*)\))?", line)
+        assert m, line
+        return (int(m[1]), int(m[2]), int(m[3]), m[4])
+
+    def fact(folder, name):
+        line = next(x for x in run("info", chain / folder, "--plain").splitlines() if x.startswith(f"  {name} "))
+        return line[len(f"  {name} ") :].strip()
+
+    doc = json.loads(run("report", chain / "v6", "--report-format", "json", "-j", "0"))
+    staged = {s["stage"]: s["episodes"] for s in doc["findings"]["stages"]}
+    summary = run("summary", chain / "v6").splitlines()
+
+    # validate: a report-only run, the version's report, info, the report page and the run summary
+    e = report_of("v1", "validate")["episodes"]
+    asked = json.loads(run("validate", chain / "raw", "--report-format", "json", "-j", "2", "--no-cache"))
+    assert asked["episodes"] == e and asked["counts"] == report_of("v1", "validate")["counts"]
+    assert e["with_errors"] > 0 and e["with_warnings"] > 0  # the faults are there to count
+    assert info_counts("v1", "validate")[:3] == (e["checked"], e["with_errors"], e["with_warnings"])
+    assert staged["validate"] == e
+    line = next(x for x in summary if x.startswith("  validate "))
+    assert line.endswith(
+        f"{e['checked']} episodes   {e['with_errors']} with errors, {e['with_warnings']} with warnings"
+    )
+
+    # filter: its warnings are dataset-level (Q201 operators, Q202 coverage cells) and counted as such
+    rep = report_of("v4", "filter")
+    asked = json.loads(run("filter", chain / "v3", "--report-format", "json", "-j", "2", "--no-cache"))
+    assert asked["episodes"] == rep["episodes"] and asked["filter"] == rep["filter"]
+    dataset_warnings = [f for f in rep["findings"] if f["episode"] is None and f["severity"] == "warning"]
+    assert dataset_warnings and rep["episodes"]["dataset_warnings"] == len(dataset_warnings)
+    checked, errs, warns, extra = info_counts("v4", "filter")
+    assert (checked, errs, warns) == (rep["episodes"]["checked"], 0, 0)
+    assert extra == f"{len(dataset_warnings)} dataset-level warnings"
+    assert staged["filter"] == rep["episodes"]
+
+    # operators: Q201's, the filter's table, info's and the report's are one set
+    q201 = {re.match(r"operator (\S+):", f["message"])[1] for f in rep["findings"] if f["code"] == "Q201"}
+    failed = (chain / "failed_operator.txt").read_text()
+    assert failed in q201 and rep["filter"]["removed"]["failure"] == 2
+    # over the episodes filter kept, that operator's success rate is 100%: a table computed there
+    # (the report's, before) flagged fewer operators than Q201 and info did
+    from democli.contract import load_contract
+    from democli.stages.filter import operator_report
+
+    c = load_contract(chain / "v6" / "contract.yaml")
+    kept = [{**q, "id": eid} for eid, q in json.loads((chain / "v6" / "quality.json").read_text())["episodes"].items()]
+    assert operator_report(kept, c.min_operator_success, c.max_duration_variance)[failed]["success_rate"] == 1.0
+    assert {op for op, r in rep["filter"]["operators"].items() if r["flags"]} == q201
+    assert doc["operators"]["flagged"] == sorted(q201)
+    assert {op for op, r in doc["operators"]["rows"].items() if r["flags"]} == q201
+    flagged_text = ", ".join(sorted(q201))
+    assert fact("v6", "operators").startswith(f"{flagged_text} flagged by filter over the ")
+    table = run("report", chain / "v6", "-j", "0").splitlines()
+    assert next(x for x in table if x.startswith("  operators ")) == "  operators  " + fact("v6", "operators")
+
+    # episodes, per operator and per split: the manifest, info, info --episodes, the report, summary
+    manifest = json.loads((chain / "v6" / "dataset.json").read_text())
+    rows = [x.split() for x in run("info", chain / "v6", "--episodes").splitlines()[1:]]
+    n = len(manifest["episodes"])
+    assert len(rows) == n == doc["summary"]["episodes"]
+    assert fact("v6", "episodes").startswith(f"{n} (")
+    assert next(x for x in summary if x.startswith("  normalize ")).endswith(f" {n} episodes")
+    assert doc["summary"]["by_operator"] == dict(Counter(r[4] for r in rows if r[4] != "-"))
+    splits = json.loads((chain / "v6" / "splits.json").read_text())["counts"]
+    assert dict(Counter(r[6] for r in rows)) == {k: v for k, v in splits.items() if v}
+    assert doc["summary"]["by_split"] == doc["splits"]["counts"] == dict(sorted(splits.items()))
+    in_order = ", ".join(f"{k} {splits[k]}" for k in ("train", "val", "test"))
+    assert fact("v6", "splits") == in_order
+    assert next(x for x in summary if x.startswith("  splits ")) == "  splits     " + in_order
+
+    # status: every version of the chain, each once, up to date
+    versions = sorted(p.name for p in chain.iterdir() if (p / "dataset.json").is_file())
+    lines = run("status", chain).splitlines()
+    assert [x.split()[0].rsplit("/", 1)[1] for x in lines[:-1]] == versions
+    assert all(x.endswith("up to date") for x in lines[:-1])
+    assert lines[-1] == f"all {len(versions)} versions up to date"
+
+
+def test_a_stage_run_without_a_contract_says_so(tmp_path):
+    """dedup's summary line on a folder with no contract: '(no contract)', not '(contract (none) -)'."""
+    from democli.synth import synthesize
+
+    raw = tmp_path / "raw"
+    synthesize(raw, episodes=3, seed=1, faults="none", workers=1)
+    (raw / "contract.yaml").unlink()
+    r = invoke("dedup", raw, "-j", "0")
+    assert r.exit_code == 0, r.output
+    assert (
+        r.output.splitlines()[-1]
+        == "dedup: 3 episodes checked, 0 with errors, 0 with warnings, 0 findings (no contract)"
+    )

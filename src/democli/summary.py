@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,7 @@ def summarize(version_dir: Path) -> dict[str, Any]:
         "frames": frames,
         "bytes": size,
         "reports": reports,
+        "facts": sidecar_facts(version_dir),
     }
 
 
@@ -47,6 +49,7 @@ def format_summary(s: dict[str, Any]) -> str:
         f"  contract   {c['name']} {c['version']} (sha256 {c['sha256'][:12]}…)",
         f"  episodes   {s['episodes']} ({s['frames']} frames, {s['bytes'] / 1e6:.1f} MB)",
     ]
+    lines += [f"  {name:<10} {text}" for name, text in _fact_rows(s["facts"])]
     for stage, report in s["reports"].items():
         e = report["episodes"]
         lines.append(f"  {stage:<10} {e['checked']} checked: {counts_text(e)}")
@@ -114,6 +117,48 @@ def run_summary(final: Path, exports: list[Path]) -> str:
     return "\n".join(lines)
 
 
+def operator_table(
+    quality: dict[str, Any] | None,
+    records: Sequence[dict[str, Any]] = (),
+    min_success: float = 0.0,
+    max_cv: float = float("inf"),
+) -> dict[str, Any]:
+    """A version's operator table, the one every command shows (info, report): the filter's, from
+    the quality.json the version carries — the operators its Q201 findings name, judged over the
+    episodes it scored, before it dropped any (dropping failures would make every success rate
+    look better) — else ``operator_report`` over the version's episode records.
+    ``{"source": "quality.json" | "episodes", "episodes": n judged, "rows": {op: row},
+    "flagged": [op, ...]}``."""
+    if quality is not None and isinstance(quality.get("operators"), dict):
+        rows = quality["operators"]
+        unknown = int(quality.get("unknown_operators") or 0)
+        source = "quality.json"
+    else:
+        from democli.stages.filter import operator_report, prepare, unknown_operators
+
+        prepared = prepare(list(records))
+        rows = operator_report(prepared, min_success, max_cv)
+        unknown = unknown_operators(prepared)
+        source = "episodes"
+    return {
+        "source": source,
+        "episodes": sum(int(r["episodes"]) for r in rows.values()) + unknown,
+        "unknown": unknown,
+        "rows": rows,
+        "flagged": sorted(op for op, r in rows.items() if r.get("flags")),
+    }
+
+
+def operators_text(table: dict[str, Any]) -> str:
+    """``op_2, op_4 flagged by filter over the 181 episodes it scored (quality.json)``."""
+    who = ", ".join(table["flagged"]) or "none"
+    if table["source"] == "quality.json":
+        return (
+            f"{who} flagged by filter over the {table['episodes']} episodes it scored, before its drops (quality.json)"
+        )
+    return f"{who} flagged over this version's {table['episodes']} episodes"
+
+
 def sidecar_facts(version_dir: Path) -> dict[str, Any]:
     """What the version's sidecars say in a few numbers: split counts, statistics, kept/dropped."""
     root = Path(version_dir)
@@ -133,16 +178,47 @@ def sidecar_facts(version_dir: Path) -> dict[str, Any]:
         q = json.loads((root / "quality.json").read_text("utf-8"))
         out["quality"] = {
             "scored": len(q.get("episodes", {})),
-            "flagged_operators": sorted(op for op, r in q.get("operators", {}).items() if r.get("flags")),
             "under_filled": len(q.get("coverage", {}).get("under_filled", [])),
         }
+        out["operators"] = operator_table(q)
     removed = root / "removed.json"
     if removed.is_file():
         out["removed"] = len(json.loads(removed.read_text("utf-8")).get("removed", []))
     return out
 
 
-def render_summary(s: dict[str, Any], facts: dict[str, Any], console) -> None:
+def _fact_rows(facts: dict[str, Any]) -> list[tuple[str, str]]:
+    """The sidecars' facts as (name, text) rows, the same for the tables and the plain lines."""
+    rows = []
+    if "removed" in facts:
+        rows.append(("removed", f"{facts['removed']} here (removed.json)"))
+    if "splits" in facts:
+        order = {"train": 0, "val": 1, "test": 2}  # as democli summary and the report list them
+        splits = sorted(facts["splits"].items(), key=lambda kv: (order.get(kv[0], 3), kv[0]))
+        rows.append(("splits", ", ".join(f"{k} {v}" for k, v in splits)))
+    if "stats" in facts:
+        st = facts["stats"]
+        rows.append(
+            (
+                "statistics",
+                f"{len(st['features'])} features over {st['episode_count']} {st['episodes']} episodes (stats.json)",
+            )
+        )
+    if "quality" in facts:
+        q = facts["quality"]
+        rows.append(
+            (
+                "quality",
+                f"{q['scored']} kept by filter with their scores (quality.json); "
+                f"{q['under_filled']} coverage cells under-filled",
+            )
+        )
+    if facts.get("operators"):
+        rows.append(("operators", operators_text(facts["operators"])))
+    return rows
+
+
+def render_summary(s: dict[str, Any], console) -> None:
     """The summary as rich tables, for a terminal (democli info)."""
     from rich.markup import escape
     from rich.table import Table
@@ -155,26 +231,9 @@ def render_summary(s: dict[str, Any], facts: dict[str, Any], console) -> None:
     overview.add_row("made by", f"democli {s['stage']['command']} (democli {s['stage']['democli']})")
     overview.add_row("contract", f"{c['name']} {c['version']} (sha256 {c['sha256'][:12]}…)")
     overview.add_row("episodes", f"{s['episodes']} ({s['frames']} frames, {s['bytes'] / 1e6:.1f} MB)")
-    if "removed" in facts:
-        overview.add_row("removed here", f"{facts['removed']} (removed.json)")
-    if "splits" in facts:
-        overview.add_row("splits", ", ".join(f"{k} {v}" for k, v in sorted(facts["splits"].items())))
-    if "stats" in facts:
-        st = facts["stats"]
-        overview.add_row(
-            "statistics",
-            f"{len(st['features'])} features over {st['episode_count']} {st['episodes']} episodes (stats.json)",
-        )
-    if "quality" in facts:
-        q = facts["quality"]
-        # quality.json describes the episodes filter scored (before it dropped any): say so, so that
-        # `democli report`'s operator flags over this version's episodes do not read as a contradiction
-        overview.add_row(
-            "quality",
-            f"{q['scored']} scored by filter, before its drops (quality.json); flagged "
-            f"operators there: {', '.join(q['flagged_operators']) or 'none'}; "
-            f"{q['under_filled']} coverage cells under-filled",
-        )
+    facts = s["facts"]
+    for name, text in _fact_rows(facts):
+        overview.add_row(name, escape(text))
     console.print(overview)
     for stage, report in s["reports"].items():
         e = report["episodes"]

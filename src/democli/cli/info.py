@@ -19,7 +19,7 @@ def info(
 ) -> None:
     """Summarise a version folder from its manifest, reports and sidecars: episodes, findings by rule,
     splits, statistics; `democli report` draws the figures."""
-    from democli.summary import format_summary, render_summary, sidecar_facts, summarize
+    from democli.summary import format_summary, render_summary, summarize
 
     if episodes:
         from democli.cli.show import _require_version
@@ -34,4 +34,4 @@ def info(
         return
     from rich.console import Console
 
-    render_summary(s, sidecar_facts(version), Console(soft_wrap=False))
+    render_summary(s, Console(soft_wrap=False))

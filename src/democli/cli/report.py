@@ -27,6 +27,7 @@ def report_cmd(
     """Figures of a version: histograms, workspace and coverage, operators, quality, splits and
     statistics, as one HTML page (-o) or as JSON for dashboards; nothing in the version changes."""
     from democli.pipeline.report import render_json, report
+    from democli.summary import operators_text
 
     common.check_choice(report_format, ("table", "json"), "--report-format")
     if out is not None and out.suffix.lower() not in (".html", ".htm"):
@@ -54,9 +55,7 @@ def report_cmd(
             "  findings   " + (", ".join(f"{v} {k}" for k, v in doc["findings"]["by_severity"].items()) or "none"),
             f"  coverage   {len(doc['coverage']['under_filled'])} of {len(doc['coverage']['cells'])} cells "
             f"under min_per_cell {doc['coverage']['min_per_cell']}",
-            "  operators  "
-            + (", ".join(op for op, r in doc["operators"]["rows"].items() if r["flags"]) or "none")
-            + f" flagged over this version's {s['episodes']} episodes",
+            "  operators  " + operators_text(doc["operators"]),
         ]
         flagged = [
             f"{p}[{d['dim']}]"

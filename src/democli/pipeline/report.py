@@ -480,7 +480,8 @@ def _document(
     traces,
     failures,
 ) -> dict[str, Any]:
-    from democli.stages.filter import coverage_report, operator_report, prepare
+    from democli.stages.filter import coverage_report
+    from democli.summary import operator_table
 
     frames = sum(e["frames"] for e in manifest["episodes"])
     seconds = 0.0
@@ -488,8 +489,8 @@ def _document(
         d = r["metrics"].get("duration_s")
         seconds += d if d is not None else r["frames"] / c.control_hz
     md = [r["metadata"] or {} for r in records]
-    prepared = prepare(records)
-    operators = operator_report(prepared, c.min_operator_success, c.max_duration_variance)
+    # the one operator table info shows too: the filter's (quality.json) when the version has one
+    operators = operator_table(quality, records, c.min_operator_success, c.max_duration_variance)
     coverage = coverage_report(records, c.coverage_axes, c.metadata_allowed, c.min_per_cell)
     emd_rows: dict[str, dict[str, list]] = {}
     for path in sorted(hists):
@@ -555,7 +556,7 @@ def _document(
         "operators": {
             "min_success": c.min_operator_success,
             "max_duration_cv": c.max_duration_variance,
-            "rows": operators,
+            **operators,
         },
         "quality": _quality_section(quality, filter_removed, present),
         "splits": None
