@@ -144,14 +144,25 @@ def test_histograms_count_every_frame_and_call_out_clipping(chain, built):
     assert not gripper["saturated"] and not gripper["bimodal"]  # binary keys are never either
 
 
-def test_operator_table_matches_the_filter_on_the_same_episodes(chain, built):
+def test_operator_table_is_the_filters_judged_before_its_drops(chain, built):
     quality = _read(chain / "v5" / "quality.json")
-    rows = built.document["operators"]["rows"]
-    assert sum(r["episodes"] for r in rows.values()) == built.document["summary"]["episodes"]
-    # the version holds the filter's kept episodes: their durations give the same per-operator mean
-    for op, row in rows.items():
-        durations = [q["metrics"]["duration_s"] for q in quality["episodes"].values() if q["operator"] == op]
-        assert row["mean_duration_s"] == pytest.approx(np.mean(durations))
+    report = _read(chain / "v3" / "reports" / "filter.json")
+    ops = built.document["operators"]
+    # the one table info shows too: the filter's, over every episode it scored, before its drops
+    assert ops["source"] == "quality.json" and ops["rows"] == quality["operators"]
+    assert ops["episodes"] == report["episodes"]["checked"] > built.document["summary"]["episodes"]
+    q201 = sorted(f["message"].split(":")[0].split()[1] for f in report["findings"] if f["code"] == "Q201")
+    assert ops["flagged"] == q201
+
+
+def test_operator_table_before_filter_is_over_the_versions_episodes(chain):
+    from democli.pipeline.report import report
+
+    doc = report(chain / "v2", run=RUN).document
+    ops = doc["operators"]
+    assert ops["source"] == "episodes"
+    assert sum(r["episodes"] for r in ops["rows"].values()) + ops["unknown"] == doc["summary"]["episodes"]
+    assert {op: r["episodes"] for op, r in ops["rows"].items()} == doc["summary"]["by_operator"]
 
 
 class _Refs(HTMLParser):
@@ -376,3 +387,40 @@ def test_a_raw_stream_finding_is_shaded_at_its_time(tmp_path, monkeypatch):
     )
     assert figures.episode_trace(w, {}) is not None
     assert set(drawn) == {span}
+
+
+def test_two_clipped_episodes_do_not_make_every_dimension_saturated(tmp_path):
+    """Issue 20 bug 5: two clipped episodes (about 1% of the version's frames) are counted per
+    dimension as V103's episodes, but no dimension of the version is called saturated; a dimension
+    is saturated when over saturation_fraction of all its frames sit at a bound (here: dim 5)."""
+    from democli.contract import load_contract
+    from democli.pipeline.report import report
+    from democli.pipeline.validate import validate
+    from democli.synth import synthesize
+
+    raw = tmp_path / "raw"
+    synthesize(raw, episodes=12, seed=4, faults="none", workers=1)
+    frames = {}
+    for path in sorted(raw.glob("episode_*.h5")):
+        with h5py.File(path, "r+") as f:
+            a = f["actions/delta_ee"][()]
+            n = len(a)
+            frames[path.stem] = n
+            a[: int(0.08 * n) + 1, 5] = 1.0  # every episode: dim 5 at its upper bound for 8% of its frames
+            if path.stem in ("episode_000003", "episode_000007"):
+                a[n - int(0.07 * n) - 1 :, :5] = -1.0  # two episodes clipped in every other dimension
+            f["actions/delta_ee"][...] = a
+    validate(raw, out=tmp_path / "v1", run=RUN)
+    v103 = [f for f in _read(tmp_path / "v1" / "reports" / "validate.json")["findings"] if f["code"] == "V103"]
+    assert len({f["episode"] for f in v103}) == 12
+    doc = report(tmp_path / "v1", run=RUN).document
+    dims = doc["histograms"]["actions/delta_ee"]["dims"]
+    fraction = load_contract(tmp_path / "v1" / "contract.yaml").saturation_fraction
+    total = sum(frames.values())
+    clipped = int(0.07 * frames["episode_000003"]) + 1 + int(0.07 * frames["episode_000007"]) + 1
+    for d in dims[:5]:
+        assert d["saturated_episodes"] == 2 and d["at_bound"] == clipped
+        assert d["at_bound_share"] == pytest.approx(clipped / total) and d["at_bound_share"] < fraction / 2
+        assert not d["saturated"], d["dim"]
+    assert dims[5]["saturated_episodes"] == 12 and dims[5]["saturated"]
+    assert dims[5]["at_bound"] == sum(int(0.08 * n) + 1 for n in frames.values())
