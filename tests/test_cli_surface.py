@@ -411,6 +411,44 @@ def test_every_help_ends_with_exit_codes_and_commands_come_in_pipeline_order():
     stages = ["validate", "clean", "trim", "dedup", "merge", "filter", "split", "normalize", "export"]
     assert [n for n in listed if n in stages] == stages and listed[: len(stages)] == stages
     assert "--install-completion" in invoke("--help").output
+    root = runner.invoke(app, ["--help"], env={"COLUMNS": "100"}).output
+    assert "    validate -> clean [-> trim] -> dedup [-> merge] -> filter -> split -> normalize -> export\n" in root
+    assert "\n  Exit codes (each command's --help has its own):\n    0  done\n" in root
+    assert "\n  Examples:\n    democli validate ./data --contract my-contract.yaml\n" in root
+
+
+def test_metavars_name_the_choices():
+    from democli.exporters import names
+
+    def option_line(args, option):
+        out = runner.invoke(app, args + ["--help"], env={"COLUMNS": "100"}).output
+        return next(line.split()[:2] for line in out.splitlines() if line.strip().startswith(option + " "))
+
+    assert option_line(["export"], "--to") == ["--to", "|".join(names())]
+    cases = {
+        ("clean", "--drop-on"): "error|warning",
+        ("dedup", "--keep"): "first|best",
+        ("export", "--split-layout"): "single|separate",
+        ("export", "--codec"): "libsvtav1|h264",
+        ("probe", "--backend"): "auto|numpy|torch",
+        ("report", "--report-format"): "table|json",
+        ("annotate agreement", "--report-format"): "table|json",
+        ("contract infer", "--input-format"): "auto|canonical|grouped|robomimic|aloha|lerobot|rlds",
+        ("validate", "--report-format"): "lines|table|json|junit|github",
+        ("merge", "--map"): "NAME=FILE",
+    }
+    for (command, option), metavar in cases.items():
+        assert option_line(command.split(), option) == [option, metavar], (command, option)
+    # the choices each names are the ones it accepts
+    r = invoke("dedup", "x", "--keep", "last")
+    assert r.exit_code == 2 and "first" in r.output and "best" in r.output
+
+
+def test_exit_codes_in_help_say_what_exit_1_means():
+    out = runner.invoke(app, ["export", "--help"], env={"COLUMNS": "100"}).output
+    assert "\n    1  --verify: the consumer read values unlike the source\n" in out
+    out = runner.invoke(app, ["log", "--help"], env={"COLUMNS": "100"}).output
+    assert "\n    1  a parent is missing or was rewritten after its child was made\n" in out
 
 
 def test_info_examples_are_cut_with_an_ellipsis():

@@ -120,7 +120,9 @@ def agreement_command(
     min_agreement: Optional[float] = typer.Option(
         None, "--min-agreement", help="Exit 1 below this success agreement (default: the contract's, else 0.95)."
     ),
-    report_format: str = typer.Option("table", "--report-format", help="table | json, to standard output."),
+    report_format: str = typer.Option(
+        "table", "--report-format", metavar="table|json", help="table or json, to standard output."
+    ),
     report_file: Optional[Path] = common.REPORT_FILE,
     contract: Optional[Path] = common.CONTRACT,
     new_contract: bool = common.NEW_CONTRACT,

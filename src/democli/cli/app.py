@@ -74,7 +74,13 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
-@app.callback()
+def _root_epilog() -> str:
+    from democli.cli.help import ROOT_EPILOG
+
+    return ROOT_EPILOG
+
+
+@app.callback(epilog=_root_epilog())
 def _root(
     version: bool = typer.Option(
         False, "--version", callback=_version, is_eager=True, help="Print the version and exit."

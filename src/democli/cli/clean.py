@@ -17,7 +17,10 @@ def clean(
     input: Path = typer.Argument(..., help="A version folder (with -o), or any readable input (report only)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the cleaned version folder here."),
     drop_on: str = typer.Option(
-        "error", "--drop-on", help="Drop episodes with a finding at or above this severity: error | warning."
+        "error",
+        "--drop-on",
+        metavar="error|warning",
+        help="Drop episodes with a finding at or above this severity: error | warning.",
     ),
     repair: Optional[str] = typer.Option(
         None,

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import typer
 
+from democli.cli import common
 from democli.cli.app import contract_app
 
 
@@ -22,9 +23,7 @@ def check(file: Path = typer.Argument(..., help="The contract YAML to check.")) 
 @contract_app.command("infer")
 def infer(
     input: Path = typer.Argument(..., help="An episode folder or file, a LeRobot or RLDS folder, a version."),
-    input_format: str = typer.Option(
-        "auto", "--input-format", help="Layout of IN: auto, canonical, grouped, robomimic, aloha, lerobot, rlds."
-    ),
+    input_format: str = common.INPUT_FORMAT,
     sample: int = typer.Option(100, "--sample", help="Episodes to look at, spread over the input."),
     name: str = typer.Option(None, "--name", help="The contract's name (default: the input's folder name)."),
 ) -> None:

@@ -25,7 +25,9 @@ def dedup(
     near_threshold: float = typer.Option(
         0.01, "--near-threshold", help="DTW distance under which two episodes are near duplicates."
     ),
-    keep: str = typer.Option("first", "--keep", help="Which copy stays: first (by episode id) | best."),
+    keep: str = typer.Option(
+        "first", "--keep", metavar="first|best", help="Which copy stays: first (by episode id) | best."
+    ),
     contract=None,
     new_contract=False,
     input_format="auto",

@@ -15,17 +15,28 @@ from democli.cli.app import app
 @common.stage_options("export")
 def export(
     input: Path = typer.Argument(..., help="A version folder (splits.json and stats.json are carried)."),
-    to: str = typer.Option(..., "--to", help="lerobot | rlds | robomimic | act | diffusion-policy."),
+    to: str = typer.Option(
+        ...,
+        "--to",
+        metavar="lerobot|rlds|robomimic|act|diffusion-policy",
+        help="The training format to write: LeRobot v3.0, RLDS, robomimic, ACT or Diffusion Policy.",
+    ),
     out: Path = typer.Option(..., "-o", "--out", help="The export folder to write."),
     split_layout: str = typer.Option(
         "single",
         "--split-layout",
+        metavar="single|separate",
         help="single (one dataset, splits as a sidecar or the format's own) | separate (OUT/train, OUT/val, OUT/test).",
     ),
     video: bool = typer.Option(
         False, "--video/--no-video", help="LeRobot: cameras as MP4 video (PyAV) instead of PNG images."
     ),
-    codec: str = typer.Option("libsvtav1", "--codec", help="With --video: libsvtav1 (AV1, lerobot's default) or h264."),
+    codec: str = typer.Option(
+        "libsvtav1",
+        "--codec",
+        metavar="libsvtav1|h264",
+        help="With --video: libsvtav1 (AV1, lerobot's default) or h264.",
+    ),
     chunk: int = typer.Option(16, "--chunk", help="Action chunk length (Diffusion Policy horizon, the loader)."),
     history: int = typer.Option(2, "--history", help="Observation history length (n_obs_steps)."),
     verify: bool = typer.Option(

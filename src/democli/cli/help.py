@@ -53,10 +53,25 @@ HELP: dict[str, tuple[str, tuple[str, ...]]] = {
         STAGE_EXIT,
         ("democli dedup build/02-clean -o build/03-dedup", "democli dedup new_batch/ --against build/06-normalize"),
     ),
+    "trim": (
+        STAGE_EXIT,
+        ("democli trim build/02-clean -o build/02-trim", "democli trim build/02-clean --inside --keep-pause 0.5"),
+    ),
+    "merge": (
+        STAGE_EXIT,
+        ("democli merge lab_a/06-normalize lab_b/06-normalize -o build/merged --names lab_a,lab_b",),
+    ),
     "filter": (STAGE_EXIT, ("democli filter build/03-dedup -o build/04-filter --drop-bottom 0.2",)),
     "split": (STAGE_EXIT, ("democli split build/04-filter -o build/05-split",)),
     "normalize": (STAGE_EXIT, ("democli normalize build/05-split -o build/06-normalize",)),
-    "export": (STAGE_EXIT, ("democli export build/06-normalize --to lerobot -o build/07-export-lerobot",)),
+    "export": (
+        "Exit codes:\n  0  OUT is complete\n  1  --verify: the consumer read values unlike the source\n"
+        "  2  usage or input error (an episode off the export clock past --max-refused, OUT exists, ...)",
+        (
+            "democli export build/06-normalize --to lerobot -o build/07-export-lerobot",
+            "democli export build/06-normalize --to rlds -o build/07-export-rlds --verify",
+        ),
+    ),
     "probe": (STAGE_EXIT, ("democli probe build/06-normalize",)),
     "append": (STAGE_EXIT, ("democli append build/06-normalize new_batch/ -o build/06-appended",)),
     "status": (PLAIN_EXIT, ("democli status build", "make dataset   # prints democli status build first")),
@@ -70,7 +85,11 @@ HELP: dict[str, tuple[str, tuple[str, ...]]] = {
         ("democli report build/06-normalize -o report.html", "democli report build/06-normalize --report-format json"),
     ),
     "summary": (PLAIN_EXIT, ("democli summary build/06-normalize",)),
-    "log": (PLAIN_EXIT, ("democli log build/06-normalize",)),
+    "log": (
+        "Exit codes:\n  0  every parent is there, unchanged since its child was made\n"
+        "  1  a parent is missing or was rewritten after its child was made\n  2  usage or input error",
+        ("democli log build/06-normalize",),
+    ),
     "diff": (PLAIN_EXIT, ("democli diff build/01-validate build/06-normalize",)),
     "verify": (
         "Exit codes:\n  0  every hash matches\n  1  something differs\n  2  usage or input error",
@@ -79,12 +98,33 @@ HELP: dict[str, tuple[str, tuple[str, ...]]] = {
     "rules": (PLAIN_EXIT, ("democli rules", "democli rules V103")),
     "contract check": (PLAIN_EXIT, ("democli contract check contracts/tabletop-pick-place.yaml",)),
     "contract infer": (PLAIN_EXIT, ("democli contract infer ./data > my-contract.yaml",)),
+    "annotate auto": (STAGE_EXIT, ("democli annotate auto build/06-normalize -o build/06-annotated",)),
+    "annotate export": (
+        PLAIN_EXIT,
+        ("democli annotate export build/06-annotated --label-studio -o label-studio/",),
+    ),
+    "annotate import": (
+        PLAIN_EXIT,
+        ("democli annotate import build/06-annotated export.json -o build/06-labelled --adjudicator NAME",),
+    ),
     "annotate agreement": (
         "Exit codes:\n  0  agreement at or above --min-agreement\n  1  below it\n  2  usage or input error",
         ("democli annotate agreement build/06-annotated --min-agreement 0.8",),
     ),
     "synth": (PLAIN_EXIT, ("democli synth build/00-sample --episodes 40",)),
 }
+
+
+# democli --help: the stages in the order make dataset runs them, the exit codes every command shares
+ROOT_EPILOG = (
+    "\b\nThe stages, in pipeline order (with -o, each writes the next version folder):\n"
+    "  validate -> clean [-> trim] -> dedup [-> merge] -> filter -> split -> normalize -> export\n"
+    "make dataset runs those not in brackets; democli status BUILD says which a rerun would redo.\n\n"
+    "\b\nExit codes (each command's --help has its own):\n  0  done\n"
+    "  1  found something: a finding at --fail-on without -o, a hash that differs (verify), ...\n"
+    "  2  usage or input error\n\n"
+    "\b\nExamples:\n  democli validate ./data --contract my-contract.yaml\n  democli COMMAND --help"
+)
 
 
 def epilog(path: str, stage_like: bool = False) -> str:

@@ -22,6 +22,7 @@ def merge(
     map_: Optional[List[str]] = typer.Option(
         None,
         "--map",
+        metavar="NAME=FILE",
         help="NAME=FILE (or FILE named after a source, e.g. "
         "b.yaml): that source's keys and cameras renamed (docs/merge.md).",
     ),

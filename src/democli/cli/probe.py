@@ -18,7 +18,9 @@ def probe(
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write a new version (with reports/probe.json) here."),
     epochs: int = typer.Option(50, "--epochs", help="Training epochs of the policy."),
     seed: int = typer.Option(0, "--seed", help="Seed of the weights and the minibatch order."),
-    backend: str = typer.Option("auto", "--backend", help="auto (torch if importable, else numpy), numpy or torch."),
+    backend: str = typer.Option(
+        "auto", "--backend", metavar="auto|numpy|torch", help="auto (torch if importable, else numpy), numpy or torch."
+    ),
     max_frames: int = typer.Option(
         200_000,
         "--max-frames",

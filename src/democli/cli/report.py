@@ -17,7 +17,10 @@ def report_cmd(
     version: Path = typer.Argument(..., help="A version folder."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the self-contained HTML report here."),
     report_format: str = typer.Option(
-        "table", "--report-format", help="table (a short summary) | json (every figure's numbers), to standard output."
+        "table",
+        "--report-format",
+        metavar="table|json",
+        help="table (a short summary) | json (every figure's numbers), to standard output.",
     ),
     report_file: Optional[Path] = common.REPORT_FILE,
     contract=None,
