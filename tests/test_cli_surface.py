@@ -150,42 +150,193 @@ def test_github_annotations_attach_to_the_episode_file(small_faulty):
     )
 
 
-# Top-level keys of each stage's JSON report at schema 1: a change here needs REPORT_SCHEMA bumped.
+# Top-level keys of every JSON report and sidecar at schema 1: a change here needs REPORT_SCHEMA bumped.
+STAGE_KEYS = {"schema", "democli", "stage", "contract", "episodes", "counts", "findings"}
 REPORT_KEYS = {
-    "validate": {"schema", "democli", "stage", "contract", "input_format", "episodes", "counts", "findings"},
-    "clean": {
+    "validate": STAGE_KEYS | {"input_format"},
+    "clean": STAGE_KEYS | {"checks", "clock", "dataset_errors", "drop_on", "removed", "repair", "repaired"},
+    "trim": STAGE_KEYS | {"trim"},
+    "dedup": STAGE_KEYS | {"dedup", "exact_resolution", "keep", "near_threshold", "skipped"},
+    "filter": STAGE_KEYS | {"filter"},
+    "split": STAGE_KEYS | {"split"},
+    "normalize": STAGE_KEYS | {"normalize"},
+    "export": STAGE_KEYS | {"export", "not_carried", "verified"},
+    "probe": STAGE_KEYS | {"probe"},
+    "annotate-auto": STAGE_KEYS | {"annotate"},
+    "append": STAGE_KEYS | {"input_format"},
+    "merge": STAGE_KEYS | {"merge"},
+}
+SIDECAR_KEYS = {
+    "removed.json": {"schema", "stage", "removed"},
+    "quality.json": {
         "schema",
         "democli",
-        "stage",
-        "contract",
+        "weights",
+        "drop_bottom",
+        "keep_failures",
         "episodes",
-        "counts",
-        "findings",
-        "checks",
-        "clock",
-        "dataset_errors",
-        "drop_on",
-        "removed",
-        "repair",
-        "repaired",
+        "operators",
+        "unknown_operators",
+        "score_basis",
+        "coverage",
     },
+    "splits.json": {"schema", "democli", "counts", "episodes", "policy", "seed"},
+    "stats.json": {
+        "schema",
+        "democli",
+        "episode_count",
+        "episodes",
+        "features",
+        "images",
+        "quantiles",
+        "zero_variance",
+        "zero_variance_policy",
+    },
+    "trim.json": {"schema", "stage", "inside", "keep_pause_s", "episodes"},
 }
+# democli report --report-format json: the figures' document
+DOCUMENT_KEYS = {
+    "schema",
+    "democli",
+    "version",
+    "contract",
+    "summary",
+    "findings",
+    "histograms",
+    "workspace",
+    "coverage",
+    "operators",
+    "quality",
+    "splits",
+    "normalization",
+    "probe",
+}
+ANNOTATION = """
+annotation:
+  subtasks: [reach, grasp, transport, place]
+  success:
+    gripper: gripper
+    open_at_end: true
+"""
 
 
-def test_json_reports_carry_the_schema_and_its_shape_is_pinned(small_faulty, tmp_path):
+def _fail_two_episodes(raw):
+    """Two fault-free episodes of the operator with the most become untagged failures: filter drops
+    them, so that operator's success rate is under min_operator_success over the episodes filter
+    scored (Q201), and not over the ones it kept. Returns that operator."""
+    import json
+
+    import h5py
+
+    faulty = {f["episode"] for f in json.loads((raw / "faults.json").read_text())["faults"]}
+    by_op: dict[str, list] = {}
+    for path in sorted(raw.glob("episode_*.h5")):
+        if path.stem not in faulty:
+            with h5py.File(path, "r") as f:
+                by_op.setdefault(json.loads(f.attrs["metadata"])["operator_id"], []).append(path)
+    op = max(sorted(by_op), key=lambda o: len(by_op[o]))
+    for path in by_op[op][:2]:
+        with h5py.File(path, "r+") as f:
+            md = json.loads(f.attrs["metadata"])
+            md["success"] = False
+            md.pop("failure_mode", None)
+            f.attrs["metadata"] = json.dumps(md)
+    (raw.parent / "failed_operator.txt").write_text(op)
+    return op
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory):
+    """Every stage that writes a report or a sidecar, once, on 30 synthetic episodes with every
+    kind of fault (seed 7) and two failed episodes of one operator: validate, clean (with make dataset's repairs), trim, dedup, filter,
+    split, normalize, export, probe, annotate auto, append (3 new episodes) and merge."""
+    from importlib import resources
+
+    from democli.pipeline import RunOptions
+    from democli.pipeline import annotate
+    from democli.pipeline.append import append
+    from democli.pipeline.clean import clean
+    from democli.pipeline.dedup import dedup
+    from democli.pipeline.export import export
+    from democli.pipeline.filter import filter_episodes
+    from democli.pipeline.merge import merge
+    from democli.pipeline.normalize import normalize
+    from democli.pipeline.probe import probe
+    from democli.pipeline.split import split
+    from democli.pipeline.trim import trim
+    from democli.pipeline.validate import validate
+    from democli.synth import synthesize
+
+    run = RunOptions(workers=2, cache_dir=None)
+    base = tmp_path_factory.mktemp("chain")
+    contract = resources.files("democli").joinpath("contracts", "tabletop-pick-place.yaml").read_text("utf-8")
+    synthesize(base / "raw", episodes=30, seed=7, faults="all", workers=2)
+    _fail_two_episodes(base / "raw")
+    synthesize(base / "batch", episodes=3, seed=8, faults="none", workers=1)
+    for folder in ("raw", "batch"):  # annotate auto needs the contract's annotation block
+        (base / folder / "contract.yaml").write_text(contract + ANNOTATION, encoding="utf-8")
+    validate(base / "raw", out=base / "v1", run=run)
+    clean(base / "v1", out=base / "v2", repairs=("quaternions", "resample", "retime"), run=run)
+    trim(base / "v2", out=base / "v2-trim", run=run)
+    dedup(base / "v2", out=base / "v3", run=run)
+    filter_episodes(base / "v3", out=base / "v4", run=run)
+    split(base / "v4", out=base / "v5", run=run)
+    normalize(base / "v5", out=base / "v6", run=run)
+    export(base / "v6", to="robomimic", out=base / "export", run=run)
+    probe(base / "v6", out=base / "probe", epochs=3, run=run)
+    annotate.auto(base / "v6", out=base / "annotated", run=run)
+    append(base / "v6", base / "batch", out=base / "appended", id_prefix="new_", run=run)
+    merge([base / "v6", base / "v2-trim"], out=base / "merged", run=run)
+    return base
+
+
+def test_json_reports_carry_the_schema_and_their_shape_is_pinned(chain):
     import json
 
     from democli.report import REPORT_SCHEMA
 
-    v1 = tmp_path / "v1"
-    assert invoke("validate", small_faulty, "-o", v1, "-j", "0", "--report-file", tmp_path / "r.txt").exit_code == 0
-    assert invoke("clean", v1, "-o", tmp_path / "v2", "-j", "0", "--report-file", tmp_path / "r2.txt").exit_code == 0
-    for stage, folder in (("validate", v1), ("clean", tmp_path / "v2")):
-        report = json.loads((folder / "reports" / f"{stage}.json").read_text())
-        assert report["schema"] == REPORT_SCHEMA == 1
+    assert REPORT_SCHEMA == 1
+    written = {
+        "validate": "v1",
+        "clean": "v2",
+        "trim": "v2-trim",
+        "dedup": "v3",
+        "filter": "v4",
+        "split": "v5",
+        "normalize": "v6",
+        "export": "export",
+        "probe": "probe",
+        "annotate-auto": "annotated",
+        "append": "appended",
+        "merge": "merged",
+    }
+    assert set(written) == set(REPORT_KEYS)
+    for stage, folder in written.items():
+        report = json.loads((chain / folder / "reports" / f"{stage}.json").read_text())
+        assert report["schema"] == REPORT_SCHEMA, stage
         assert set(report) == REPORT_KEYS[stage], f"{stage}'s report changed shape: bump REPORT_SCHEMA"
-    removed = json.loads((tmp_path / "v2" / "removed.json").read_text())
-    assert removed["schema"] == 1 and removed["stage"] == "clean" and len(removed["removed"]) == 6
+        assert set(report["episodes"]) == {
+            "checked",
+            "with_errors",
+            "with_warnings",
+            "dataset_errors",
+            "dataset_warnings",
+        }, stage
+    seen = set()
+    for folder in sorted(p for p in chain.iterdir() if (p / "dataset.json").is_file()):
+        for name, keys in SIDECAR_KEYS.items():
+            if (folder / name).is_file():
+                doc = json.loads((folder / name).read_text())
+                assert doc["schema"] == REPORT_SCHEMA, f"{folder.name}/{name}"
+                assert set(doc) == keys, f"{folder.name}/{name} changed shape: bump REPORT_SCHEMA"
+                seen.add(name)
+    assert seen == set(SIDECAR_KEYS)  # every sidecar was written and checked somewhere
+    removed = json.loads((chain / "v2" / "removed.json").read_text())
+    assert removed["stage"] == "clean" and removed["removed"]
+    r = invoke("report", chain / "v6", "--report-format", "json", "-j", "0")
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["schema"] == REPORT_SCHEMA and set(doc) == DOCUMENT_KEYS, "the report document changed shape"
 
 
 def test_episode_listing_and_nearest_ids(small_faulty, tmp_path):
@@ -260,6 +411,44 @@ def test_every_help_ends_with_exit_codes_and_commands_come_in_pipeline_order():
     stages = ["validate", "clean", "trim", "dedup", "merge", "filter", "split", "normalize", "export"]
     assert [n for n in listed if n in stages] == stages and listed[: len(stages)] == stages
     assert "--install-completion" in invoke("--help").output
+    root = runner.invoke(app, ["--help"], env={"COLUMNS": "100"}).output
+    assert "    validate -> clean [-> trim] -> dedup [-> merge] -> filter -> split -> normalize -> export\n" in root
+    assert "\n  Exit codes (each command's --help has its own):\n    0  done\n" in root
+    assert "\n  Examples:\n    democli validate ./data --contract my-contract.yaml\n" in root
+
+
+def test_metavars_name_the_choices():
+    from democli.exporters import names
+
+    def option_line(args, option):
+        out = runner.invoke(app, args + ["--help"], env={"COLUMNS": "100"}).output
+        return next(line.split()[:2] for line in out.splitlines() if line.strip().startswith(option + " "))
+
+    assert option_line(["export"], "--to") == ["--to", "|".join(names())]
+    cases = {
+        ("clean", "--drop-on"): "error|warning",
+        ("dedup", "--keep"): "first|best",
+        ("export", "--split-layout"): "single|separate",
+        ("export", "--codec"): "libsvtav1|h264",
+        ("probe", "--backend"): "auto|numpy|torch",
+        ("report", "--report-format"): "table|json",
+        ("annotate agreement", "--report-format"): "table|json",
+        ("contract infer", "--input-format"): "auto|canonical|grouped|robomimic|aloha|lerobot|rlds",
+        ("validate", "--report-format"): "lines|table|json|junit|github",
+        ("merge", "--map"): "NAME=FILE",
+    }
+    for (command, option), metavar in cases.items():
+        assert option_line(command.split(), option) == [option, metavar], (command, option)
+    # the choices each names are the ones it accepts
+    r = invoke("dedup", "x", "--keep", "last")
+    assert r.exit_code == 2 and "first" in r.output and "best" in r.output
+
+
+def test_exit_codes_in_help_say_what_exit_1_means():
+    out = runner.invoke(app, ["export", "--help"], env={"COLUMNS": "100"}).output
+    assert "\n    1  --verify: the consumer read values unlike the source\n" in out
+    out = runner.invoke(app, ["log", "--help"], env={"COLUMNS": "100"}).output
+    assert "\n    1  a parent is missing or was rewritten after its child was made\n" in out
 
 
 def test_info_examples_are_cut_with_an_ellipsis():
@@ -284,3 +473,114 @@ def test_a_raw_stream_finding_is_drawn_at_its_time_not_the_last_control_frame():
     assert span(data, t106) == (44, 46)
     assert span(data, {"code": "V101", "key": "actions/delta_ee", "frames": [17, 19]}) == (17, 19)
     assert span(data, {"code": "V101", "key": "actions/delta_ee", "frames": [95, 140]}) == (95, 99)
+
+
+def test_no_two_commands_disagree_about_a_count(chain):
+    """validate, filter, info, report, summary and status on one chain: episodes checked, with
+    errors and with warnings, the flagged operators, episodes per operator and per split are
+    the same numbers wherever they are printed."""
+    import json
+    import re
+    from collections import Counter
+
+    def run(*args):
+        r = invoke(*args)
+        assert r.exit_code in (0, 1), (args, r.output)
+        return r.stdout
+
+    def report_of(folder, stage):
+        return json.loads((chain / folder / "reports" / f"{stage}.json").read_text())
+
+    def info_counts(folder, stage):
+        line = next(x for x in run("info", chain / folder, "--plain").splitlines() if x.startswith(f"  {stage} "))
+        m = re.fullmatch(rf"  {stage} +(\d+) checked: (\d+) with errors, (\d+) with warnings(?: \((.*)\))?", line)
+        assert m, line
+        return (int(m[1]), int(m[2]), int(m[3]), m[4])
+
+    def fact(folder, name):
+        line = next(x for x in run("info", chain / folder, "--plain").splitlines() if x.startswith(f"  {name} "))
+        return line[len(f"  {name} ") :].strip()
+
+    doc = json.loads(run("report", chain / "v6", "--report-format", "json", "-j", "0"))
+    staged = {s["stage"]: s["episodes"] for s in doc["findings"]["stages"]}
+    summary = run("summary", chain / "v6").splitlines()
+
+    # validate: a report-only run, the version's report, info, the report page and the run summary
+    e = report_of("v1", "validate")["episodes"]
+    asked = json.loads(run("validate", chain / "raw", "--report-format", "json", "-j", "2", "--no-cache"))
+    assert asked["episodes"] == e and asked["counts"] == report_of("v1", "validate")["counts"]
+    assert e["with_errors"] > 0 and e["with_warnings"] > 0  # the faults are there to count
+    assert info_counts("v1", "validate")[:3] == (e["checked"], e["with_errors"], e["with_warnings"])
+    assert staged["validate"] == e
+    line = next(x for x in summary if x.startswith("  validate "))
+    assert line.endswith(
+        f"{e['checked']} episodes   {e['with_errors']} with errors, {e['with_warnings']} with warnings"
+    )
+
+    # filter: its warnings are dataset-level (Q201 operators, Q202 coverage cells) and counted as such
+    rep = report_of("v4", "filter")
+    asked = json.loads(run("filter", chain / "v3", "--report-format", "json", "-j", "2", "--no-cache"))
+    assert asked["episodes"] == rep["episodes"] and asked["filter"] == rep["filter"]
+    dataset_warnings = [f for f in rep["findings"] if f["episode"] is None and f["severity"] == "warning"]
+    assert dataset_warnings and rep["episodes"]["dataset_warnings"] == len(dataset_warnings)
+    checked, errs, warns, extra = info_counts("v4", "filter")
+    assert (checked, errs, warns) == (rep["episodes"]["checked"], 0, 0)
+    assert extra == f"{len(dataset_warnings)} dataset-level warnings"
+    assert staged["filter"] == rep["episodes"]
+
+    # operators: Q201's, the filter's table, info's and the report's are one set
+    q201 = {re.match(r"operator (\S+):", f["message"])[1] for f in rep["findings"] if f["code"] == "Q201"}
+    failed = (chain / "failed_operator.txt").read_text()
+    assert failed in q201 and rep["filter"]["removed"]["failure"] == 2
+    # over the episodes filter kept, that operator's success rate is 100%: a table computed there
+    # (the report's, before) flagged fewer operators than Q201 and info did
+    from democli.contract import load_contract
+    from democli.stages.filter import operator_report
+
+    c = load_contract(chain / "v6" / "contract.yaml")
+    kept = [{**q, "id": eid} for eid, q in json.loads((chain / "v6" / "quality.json").read_text())["episodes"].items()]
+    assert operator_report(kept, c.min_operator_success, c.max_duration_variance)[failed]["success_rate"] == 1.0
+    assert {op for op, r in rep["filter"]["operators"].items() if r["flags"]} == q201
+    assert doc["operators"]["flagged"] == sorted(q201)
+    assert {op for op, r in doc["operators"]["rows"].items() if r["flags"]} == q201
+    flagged_text = ", ".join(sorted(q201))
+    assert fact("v6", "operators").startswith(f"{flagged_text} flagged by filter over the ")
+    table = run("report", chain / "v6", "-j", "0").splitlines()
+    assert next(x for x in table if x.startswith("  operators ")) == "  operators  " + fact("v6", "operators")
+
+    # episodes, per operator and per split: the manifest, info, info --episodes, the report, summary
+    manifest = json.loads((chain / "v6" / "dataset.json").read_text())
+    rows = [x.split() for x in run("info", chain / "v6", "--episodes").splitlines()[1:]]
+    n = len(manifest["episodes"])
+    assert len(rows) == n == doc["summary"]["episodes"]
+    assert fact("v6", "episodes").startswith(f"{n} (")
+    assert next(x for x in summary if x.startswith("  normalize ")).endswith(f" {n} episodes")
+    assert doc["summary"]["by_operator"] == dict(Counter(r[4] for r in rows if r[4] != "-"))
+    splits = json.loads((chain / "v6" / "splits.json").read_text())["counts"]
+    assert dict(Counter(r[6] for r in rows)) == {k: v for k, v in splits.items() if v}
+    assert doc["summary"]["by_split"] == doc["splits"]["counts"] == dict(sorted(splits.items()))
+    in_order = ", ".join(f"{k} {splits[k]}" for k in ("train", "val", "test"))
+    assert fact("v6", "splits") == in_order
+    assert next(x for x in summary if x.startswith("  splits ")) == "  splits     " + in_order
+
+    # status: every version of the chain, each once, up to date
+    versions = sorted(p.name for p in chain.iterdir() if (p / "dataset.json").is_file())
+    lines = run("status", chain).splitlines()
+    assert [x.split()[0].rsplit("/", 1)[1] for x in lines[:-1]] == versions
+    assert all(x.endswith("up to date") for x in lines[:-1])
+    assert lines[-1] == f"all {len(versions)} versions up to date"
+
+
+def test_a_stage_run_without_a_contract_says_so(tmp_path):
+    """dedup's summary line on a folder with no contract: '(no contract)', not '(contract (none) -)'."""
+    from democli.synth import synthesize
+
+    raw = tmp_path / "raw"
+    synthesize(raw, episodes=3, seed=1, faults="none", workers=1)
+    (raw / "contract.yaml").unlink()
+    r = invoke("dedup", raw, "-j", "0")
+    assert r.exit_code == 0, r.output
+    assert (
+        r.output.splitlines()[-1]
+        == "dedup: 3 episodes checked, 0 with errors, 0 with warnings, 0 findings (no contract)"
+    )

@@ -144,14 +144,25 @@ def test_histograms_count_every_frame_and_call_out_clipping(chain, built):
     assert not gripper["saturated"] and not gripper["bimodal"]  # binary keys are never either
 
 
-def test_operator_table_matches_the_filter_on_the_same_episodes(chain, built):
+def test_operator_table_is_the_filters_judged_before_its_drops(chain, built):
     quality = _read(chain / "v5" / "quality.json")
-    rows = built.document["operators"]["rows"]
-    assert sum(r["episodes"] for r in rows.values()) == built.document["summary"]["episodes"]
-    # the version holds the filter's kept episodes: their durations give the same per-operator mean
-    for op, row in rows.items():
-        durations = [q["metrics"]["duration_s"] for q in quality["episodes"].values() if q["operator"] == op]
-        assert row["mean_duration_s"] == pytest.approx(np.mean(durations))
+    report = _read(chain / "v3" / "reports" / "filter.json")
+    ops = built.document["operators"]
+    # the one table info shows too: the filter's, over every episode it scored, before its drops
+    assert ops["source"] == "quality.json" and ops["rows"] == quality["operators"]
+    assert ops["episodes"] == report["episodes"]["checked"] > built.document["summary"]["episodes"]
+    q201 = sorted(f["message"].split(":")[0].split()[1] for f in report["findings"] if f["code"] == "Q201")
+    assert ops["flagged"] == q201
+
+
+def test_operator_table_before_filter_is_over_the_versions_episodes(chain):
+    from democli.pipeline.report import report
+
+    doc = report(chain / "v2", run=RUN).document
+    ops = doc["operators"]
+    assert ops["source"] == "episodes"
+    assert sum(r["episodes"] for r in ops["rows"].values()) + ops["unknown"] == doc["summary"]["episodes"]
+    assert {op: r["episodes"] for op, r in ops["rows"].items()} == doc["summary"]["by_operator"]
 
 
 class _Refs(HTMLParser):
@@ -331,3 +342,85 @@ def test_cli_help_does_not_import_matplotlib():
     code = "import sys; from democli.cli.app import app; print('matplotlib' in sys.modules)"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert res.stdout.strip() == "False"
+
+
+def test_a_raw_stream_finding_is_shaded_at_its_time(tmp_path, monkeypatch):
+    """T106 counts the raw stream's own samples: the trace shades it at those samples' times on
+    the episode's clock, not at a control frame of the same number (clamped to the last)."""
+    from democli.pipeline.report import report
+    from democli.pipeline.validate import validate
+    from democli.synth import synthesize
+    from democli.visual import figures
+
+    raw = tmp_path / "raw"
+    synthesize(raw, episodes=3, seed=2, faults="none", workers=1)
+    target = raw / "episode_000001.h5"
+    gap_from, gap_to = 1.50, 1.80  # seconds after the first control tick: the stream is silent here
+    with h5py.File(target, "r+") as f:
+        t0 = float(f["timestamps"][0])
+        data, stamps = f["raw/wrist_force/data"][()], f["raw/wrist_force/timestamps"][()]
+        keep = (stamps - t0 < gap_from) | (stamps - t0 >= gap_to)
+        for name, arr in (("data", data[keep]), ("timestamps", stamps[keep])):
+            del f[f"raw/wrist_force/{name}"]
+            f[f"raw/wrist_force/{name}"] = arr
+        before = float(stamps[keep][stamps[keep] - t0 < gap_from][-1])  # the last sample before the gap
+    validate(raw, out=tmp_path / "v1", run=RUN)
+    doc = report(tmp_path / "v1", run=RUN).document
+    w = next(w for w in doc["findings"]["worst"] if w["episode"] == "episode_000001")
+    t106 = [f for f in w["findings"] if f["code"] == "T106"]
+    assert len(t106) == 1 and t106[0]["key"] == "raw/wrist_force"
+    # its frames are raw samples: far past the episode's control frames, which is how the bug clamped it
+    assert t106[0]["frames"][0] > w["trace"]["frames"][-1]
+    assert w["codes"] == ["T106"]  # nothing else flagged
+    (span,) = figures.finding_spans(w)
+    assert span[0] == pytest.approx(before - t0, abs=1e-6)
+    assert span[1] == pytest.approx(gap_to, abs=0.02)  # the first one after it
+    assert span[1] < w["trace"]["t"][-1] - t0 - 1.0  # not at the episode's end
+    # the figure draws exactly those spans
+    pytest.importorskip("matplotlib")
+    import matplotlib.axes
+
+    drawn = []
+    original = matplotlib.axes.Axes.axvspan
+    monkeypatch.setattr(
+        matplotlib.axes.Axes, "axvspan", lambda self, a, b, **kw: drawn.append((a, b)) or original(self, a, b, **kw)
+    )
+    assert figures.episode_trace(w, {}) is not None
+    assert set(drawn) == {span}
+
+
+def test_two_clipped_episodes_do_not_make_every_dimension_saturated(tmp_path):
+    """Issue 20 bug 5: two clipped episodes (about 1% of the version's frames) are counted per
+    dimension as V103's episodes, but no dimension of the version is called saturated; a dimension
+    is saturated when over saturation_fraction of all its frames sit at a bound (here: dim 5)."""
+    from democli.contract import load_contract
+    from democli.pipeline.report import report
+    from democli.pipeline.validate import validate
+    from democli.synth import synthesize
+
+    raw = tmp_path / "raw"
+    synthesize(raw, episodes=12, seed=4, faults="none", workers=1)
+    frames = {}
+    for path in sorted(raw.glob("episode_*.h5")):
+        with h5py.File(path, "r+") as f:
+            a = f["actions/delta_ee"][()]
+            n = len(a)
+            frames[path.stem] = n
+            a[: int(0.08 * n) + 1, 5] = 1.0  # every episode: dim 5 at its upper bound for 8% of its frames
+            if path.stem in ("episode_000003", "episode_000007"):
+                a[n - int(0.07 * n) - 1 :, :5] = -1.0  # two episodes clipped in every other dimension
+            f["actions/delta_ee"][...] = a
+    validate(raw, out=tmp_path / "v1", run=RUN)
+    v103 = [f for f in _read(tmp_path / "v1" / "reports" / "validate.json")["findings"] if f["code"] == "V103"]
+    assert len({f["episode"] for f in v103}) == 12
+    doc = report(tmp_path / "v1", run=RUN).document
+    dims = doc["histograms"]["actions/delta_ee"]["dims"]
+    fraction = load_contract(tmp_path / "v1" / "contract.yaml").saturation_fraction
+    total = sum(frames.values())
+    clipped = int(0.07 * frames["episode_000003"]) + 1 + int(0.07 * frames["episode_000007"]) + 1
+    for d in dims[:5]:
+        assert d["saturated_episodes"] == 2 and d["at_bound"] == clipped
+        assert d["at_bound_share"] == pytest.approx(clipped / total) and d["at_bound_share"] < fraction / 2
+        assert not d["saturated"], d["dim"]
+    assert dims[5]["saturated_episodes"] == 12 and dims[5]["saturated"]
+    assert dims[5]["at_bound"] == sum(int(0.08 * n) + 1 for n in frames.values())

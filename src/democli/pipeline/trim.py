@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from democli.report import REPORT_SCHEMA
 from democli.errors import UsageError
 from democli.formats import Input
 from democli.pipeline import (
@@ -146,6 +147,7 @@ def _write(
         sidecars.pop(rel, None)
     sidecars["reports/trim.json"] = report
     sidecars["trim.json"] = {
+        "schema": REPORT_SCHEMA,
         "stage": "trim",
         "inside": section["inside"],
         "keep_pause_s": section["keep_pause_s"],
