@@ -26,7 +26,7 @@ def main(argv):
     stats = json.loads((version / "stats.json").read_text())["features"]
     jp = stats["observations/joint_positions"]
     index = 0
-    for e, ref in enumerate(raw.refs):
+    for ref in raw.refs:
         want = src.frames(ref.id)
         for t in range(want.frames):
             item = raw[index]

@@ -4,7 +4,6 @@ Label Studio round trips, agreement against a hand computation, and the pipeline
 from __future__ import annotations
 
 import json
-import subprocess
 from pathlib import Path
 
 import numpy as np

@@ -14,7 +14,7 @@ from democli.checks.base import REGISTRY, Finding, Rule, Selection, emit, parse_
 # Every rule module registers its rules on import; helpers (base, view, smoothing) register none.
 for _module in sorted(m.name for m in pkgutil.iter_modules(__path__)):
     importlib.import_module(f"democli.checks.{_module}")
-from democli.checks.view import EpisodeView
+from democli.checks.view import EpisodeView  # noqa: E402  (after the rules have registered)
 
 # Structural faults that make every other rule meaningless for the episode.
 STOP_AFTER = ("F102",)

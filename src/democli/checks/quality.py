@@ -27,7 +27,7 @@ def jerk(view: EpisodeView):
         j = smoothing.jerk_magnitude(ts, pos, view.grid)
         limit = view.contract.max_jerk
 
-        def describe(a: int, b: int, j=j, path=path) -> str:
+        def describe(a: int, b: int, j=j, path=path, limit=limit) -> str:
             return f"jerk of {path} up to {float(j[a : b + 1].max()):.0f} m/s³ at {frames_text(a, b)} (limit {limit:g})"
 
         yield from run_hits(path, j > limit, describe)

@@ -88,7 +88,7 @@ def _jsonl(path: Path) -> list[dict]:
     rows, n = [], 0
     try:
         text = read_regular(path, JSONL_LIMIT, follow_symlinks=True, what="LeRobot metadata file").decode("utf-8")
-        for n, line in enumerate(text.splitlines(), 1):
+        for n, line in enumerate(text.splitlines(), 1):  # noqa: B007  (n names the line on a failure)
             if line.strip():
                 rows.append(json.loads(line))
     except RecursionError:

@@ -61,12 +61,12 @@ def _signed(v: int) -> int:
 
 
 def _feature(buf: bytes):
-    for number, wire, value in fields(buf):
+    for number, _wire, value in fields(buf):
         if number == 1:
-            return [v for n, w, v in fields(value) if n == 1]
+            return [v for n, _w, v in fields(value) if n == 1]
         if number == 2:
             parts = []
-            for n, w, v in fields(value):
+            for n, _w, v in fields(value):
                 if n == 1:
                     parts.append(np.frombuffer(v, dtype="<f4"))
             return np.concatenate(parts) if parts else np.zeros(0, dtype=np.float32)

@@ -95,7 +95,7 @@ def decide(
     by_variant: dict[str, list[dict]] = {}
     for r in ranked:
         by_variant.setdefault(r["variant"], []).append(r)
-    for variant, group in sorted(by_variant.items()):
+    for _variant, group in sorted(by_variant.items()):
         order = sorted(group, key=lambda r: (scores[r["id"]]["score"], r["id"]))
         used = signals(group, weights)
         share = drop_bottom if drop_bottom is not None else (DEFAULT_DROP_BOTTOM if len(used) >= MIN_SIGNALS else 0.0)

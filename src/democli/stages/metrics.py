@@ -8,7 +8,8 @@ Public interface (kept stable; other stages import it):
     smoothing of ``checks.smoothing``), ``smoothness`` (``1 / (1 + mean_jerk)``),
     ``path_efficiency`` (straight-line distance / path length of the smoothed positions,
     measured between consecutive stops and summed, mean over arms: a pick-and-place is a
-    chain of intended moves, and its start-to-end line says nothing about detours), ``path_length`` (m), ``duration_s``, ``pauses`` and ``pause_s`` (idle
+    chain of intended moves, and its start-to-end line says nothing about detours),
+    ``path_length`` (m), ``duration_s``, ``pauses`` and ``pause_s`` (idle
     stretches of at least ``MIN_PAUSE_S``, idle as rule T107 defines it), ``action_magnitude``
     (mean L2 norm per frame of the continuous action keys), ``saturation`` (share of
     continuous-key samples at a range bound), ``frames``. A metric that cannot be computed
