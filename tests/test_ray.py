@@ -22,7 +22,7 @@ def ray_executor():
     old = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (tests, old) if p)
     try:
-        with get_executor("ray", 2, Limits(timeout_s=5)) as ex:
+        with get_executor("ray", 2, Limits(timeout_s=None)) as ex:
             yield ex
     finally:
         if old is None:
@@ -39,7 +39,12 @@ def test_results_equal_serial(ray_executor):
 
 @pytest.mark.parametrize("action, kind", [("raise", "error"), ("sleep", "timeout"), ("exit", "crash")])
 def test_failures_are_reported_and_the_rest_succeed(ray_executor, action, kind):
-    got = dict(ray_executor.map(executor_tasks.misbehave, list(range(6)), (3, action)))
+    # Only the sleeping item needs a time limit: the others are judged by the event itself (an
+    # exception, a dead worker), never by a budget that a loaded machine's worker restart exceeds.
+    # The second executor shares the fixture's Ray session.
+    limits = Limits(timeout_s=5 if action == "sleep" else None)
+    with get_executor("ray", 2, limits) as ex:
+        got = dict(ex.map(executor_tasks.misbehave, list(range(6)), (3, action)))
     assert isinstance(got[3], Failure) and got[3].kind == kind, got[3]
     assert [got[i] for i in (0, 1, 2, 4, 5)] == [0, 10, 20, 40, 50]
 

@@ -88,7 +88,10 @@ class RayExecutor(Executor):
     ) -> Iterator[tuple[int, Any]]:
         ray = self.ray
         context_ref = ray.put(context)
-        pending: dict[Any, tuple[int, float]] = {}
+        # index, and when the task could start: its --timeout counts from when one of the
+        # workers was free for it (at most `workers` run at once), not from its submission, so
+        # a task queued behind a slow or crashed one is not charged for the wait.
+        pending: dict[Any, tuple[int, float | None]] = {}
         next_index = 0
         limit = self.workers * IN_FLIGHT_PER_WORKER
         timed_out: set[Any] = set()
@@ -97,13 +100,17 @@ class RayExecutor(Executor):
             while next_index < len(items) or pending:
                 while next_index < len(items) and len(pending) < limit:
                     ref = self._remote.remote(fn, context_ref, items[next_index])
-                    pending[ref] = (next_index, time.monotonic())
+                    pending[ref] = (next_index, None)
                     next_index += 1
+                now = time.monotonic()
+                for ref in list(pending)[: self.workers]:  # submitted first, so run first
+                    if pending[ref][1] is None:
+                        pending[ref] = (pending[ref][0], now)
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
                 if self.limits.timeout_s is not None:
                     now = time.monotonic()
                     for ref, (_, started) in pending.items():
-                        if ref not in timed_out and now - started > self.limits.timeout_s:
+                        if ref not in timed_out and started is not None and now - started > self.limits.timeout_s:
                             ray.cancel(ref, force=True)
                             timed_out.add(ref)
                 for ref in ready:
