@@ -13,6 +13,9 @@ SEED     ?= 0
 FAULTS   ?= realistic
 WORKERS  ?= 2
 PYTEST_ARGS ?=
+# make test runs the test files on TEST_JOBS processes (pytest-xdist, one file per process);
+# TEST_JOBS=0 runs them all in one process.
+TEST_JOBS   ?= 2
 
 FORMATS  ?= lerobot rlds
 # Options of each stage; changing one re-runs that stage and everything after it.
@@ -157,7 +160,7 @@ dataset-status: | $(STAMP)
 dataset: dataset-status $(OUT)/summary.txt $(OUT)/report.html $(if $(strip $(PROBE)),$(OUT)/06-probe,)
 
 test: $(STAMP) test-chromium
-	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile $(PYTEST_ARGS)
 
 # The HTML report is rendered in headless Chromium by the tests; under CI=true that test fails
 # rather than skips, so CI installs Debian's chromium where it may (as root with apt-get).
