@@ -58,6 +58,17 @@ def export(
         "--fps",
         help="Export at this rate: control_hz divided by a whole number k keeps every k-th frame (docs/export.md).",
     ),
+    image_size: Optional[str] = typer.Option(
+        None,
+        "--image-size",
+        metavar="HxW",
+        help="Resize every exported camera to H by W pixels (area average; docs/export.md).",
+    ),
+    image_fit: str = typer.Option(
+        "pad",
+        "--image-fit",
+        help="With --image-size: pad (aspect kept, black borders) | crop (aspect kept, centre cut) | stretch.",
+    ),
     contract=None,
     new_contract=False,
     input_format="auto",
@@ -85,6 +96,8 @@ def export(
         max_refused=max_refused,
         card_only=card_only,
         fps=fps,
+        image_size=image_size,
+        image_fit=image_fit,
         run=run,
     )
     if card_only:

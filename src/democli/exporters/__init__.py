@@ -74,6 +74,8 @@ class Job:
     chunk: int = 16
     history: int = 2
     extra: dict[str, Any] = field(default_factory=dict)
+    stride: int = 1  # export --fps: every stride-th frame
+    resize: dict[str, Any] = field(default_factory=dict)  # export --image-size: dataset path -> resize.Placement
 
     @property
     def codec_name(self) -> str:
@@ -82,7 +84,18 @@ class Job:
     def open(self, episode_id: str):
         from democli.formats import open_episode
 
-        return open_episode(self.root, self.refs[episode_id], self.contract)
+        return view(open_episode(self.root, self.refs[episode_id], self.contract), self.stride, self.resize)
+
+
+def view(episode, stride: int = 1, resize: dict[str, Any] | None = None):
+    """An opened episode as the export sees it: every ``stride``-th frame (--fps), cameras resized
+    (--image-size). Every exporter and the export's statistics read through this one view."""
+    from democli.exporters.resize import Resized
+    from democli.exporters.vectors import Downsampled
+
+    if stride > 1:
+        episode = Downsampled(episode, stride)
+    return Resized(episode, resize) if resize else episode
 
 
 @dataclass(frozen=True)

@@ -184,6 +184,32 @@ def _cameras(c, lay) -> list[str]:
     return [_table(rows, ("camera", "shape (HxWxC)", "model", "intrinsics", "extrinsics"))]
 
 
+def _resized(provenance: dict) -> list[str]:
+    """export --image-size: what each camera was resized from, and how (the shapes above are the exported ones)."""
+    doc = provenance.get("image_size")
+    if not doc:
+        return []
+    h, w = doc["size"]
+    lines = [
+        f"Images were resized to {h}x{w} by export (`--image-size {h}x{w} --image-fit {doc['fit']}`, "
+        "area average); the image statistics are computed on the resized frames."
+    ]
+    for cam, p in sorted(doc["cameras"].items()):
+        if isinstance(p, str):
+            lines.append(f"- {md(cam)}: {p}.")
+        else:
+            pad = p["pad"]
+            how = {
+                "pad": f"scaled to {p['scaled'][0]}x{p['scaled'][1]}, padded with black "
+                f"(top {pad['top']}, bottom {pad['bottom']}, left {pad['left']}, right {pad['right']})",
+                "crop": f"its centre {p['crop'][2]}x{p['crop'][3]} (from row {p['crop'][0]}, column {p['crop'][1]}) "
+                "scaled to fill",
+                "stretch": "stretched (each axis scaled on its own)",
+            }[p["fit"]]
+            lines.append(f"- {md(cam)}: from {p['from'][0]}x{p['from'][1]}, {how}.")
+    return [*lines, ""]
+
+
 def _action_space(c, lay) -> list[str]:
     rows = []
     for p in lay.action:
@@ -288,7 +314,7 @@ def render(
     ]
 
     out += [f"## {FIELDS[0]}", "", *_robot(c), ""]
-    out += [f"## {FIELDS[1]}", "", *_cameras(c, lay), ""]
+    out += [f"## {FIELDS[1]}", "", *_cameras(c, lay), "", *_resized(provenance)]
     out += [f"## {FIELDS[2]}", "", _card_text(card, "teleoperation"), ""]
     out += [f"## {FIELDS[3]}", "", *_action_space(c, lay), ""]
 

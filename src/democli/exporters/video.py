@@ -46,6 +46,15 @@ def copy_plan(job, path: str, episodes) -> CopyPlan:
     from democli.formats.video import VideoError
 
     want = DECODED_CODECS.get(job.codec, ())
+    if path in job.resize:
+        p = job.resize[path]
+        return CopyPlan(
+            None,
+            f"{path} is resized from {p.source[0]}x{p.source[1]} to {p.size[0]}x{p.size[1]} (--image-size): "
+            "its frames are decoded, resized and re-encoded",
+        )
+    if job.stride > 1:
+        return CopyPlan(None, f"--fps keeps every {job.stride}th frame: the frames are decoded and re-encoded")
     shape = None
     for info in episodes:
         with job.open(info.id) as ep:

@@ -31,9 +31,11 @@ from democli.exporters import (
     names,
     not_carried,
     success_of,
+    view,
 )
 from democli.exporters.source import source_facts
-from democli.exporters.vectors import Downsampled, Layout, clock_problem, downsample_factor, layout_of, read_frames
+from democli.exporters import resize as resize_mod
+from democli.exporters.vectors import Layout, clock_problem, downsample_factor, layout_of, read_frames
 from democli.formats import open_episode
 from democli.formats.episode import EpisodeRef
 from democli.pipeline import RunOptions, run_map
@@ -79,16 +81,7 @@ class FactsContext:
     partial_keys: tuple  # (path, Feature) of keys stats.json lacks, measured on train episodes
     train: frozenset
     stride: int = 1  # --fps: every stride-th frame is exported
-
-
-@dataclass
-class DownsampledJob(Job):
-    """A Job whose episodes every exporter reads at every ``stride``-th frame (export --fps)."""
-
-    stride: int = 1
-
-    def open(self, episode_id: str):
-        return Downsampled(super().open(episode_id), self.stride)
+    resize: tuple = ()  # --image-size: (dataset path, resize.Placement) of each resized camera
 
 
 def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
@@ -97,7 +90,7 @@ def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
 
     lay = ctx.layout
     with open_episode(Path(ctx.root), ref, ctx.contract) as opened:
-        episode = Downsampled(opened, ctx.stride) if ctx.stride > 1 else opened
+        episode = view(opened, ctx.stride, dict(ctx.resize))
         ts = np.asarray(episode.read("timestamps"), dtype=np.float64)
         problem = clock_problem(ts, lay.hz, lay.max_gap_periods)
         fr = read_frames(episode, lay)
@@ -112,7 +105,10 @@ def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
         partials = {}
         if ref.id in ctx.train:
             for path, feature in ctx.partial_keys:
-                partials[path] = nstage.vector_partial(feature, np.asarray(episode.read(path)))
+                if feature.kind == "vector":
+                    partials[path] = nstage.vector_partial(feature, np.asarray(episode.read(path)))
+                else:  # a resized camera: normalize's sample of frames, taken from the exported frames
+                    partials[path] = nstage.image_partial(feature, episode, path, fr.frames)
         meta = {k: fr.metadata.get(k) for k in CARD_METADATA if k in fr.metadata}
         return {
             "id": ref.id,
@@ -171,6 +167,8 @@ def export(
     max_refused: float = MAX_REFUSED,
     card_only: bool = False,
     fps: float | None = None,
+    image_size: str | None = None,
+    image_fit: str = "pad",
     run: RunOptions | None = None,
 ) -> ExportResult:
     """Write input_path as format ``to`` into ``out`` (DESIGN §6 export); see docs/export.md.
@@ -195,6 +193,8 @@ def export(
         split_layout, video = opts.get("split_layout", split_layout), bool(opts.get("video", video))
         codec, chunk, history = opts.get("codec") or codec, opts.get("chunk", chunk), opts.get("history", history)
         fps = opts.get("fps", fps)
+        image_size = opts.get("image_size", image_size)
+        image_fit = opts.get("image_fit") or image_fit
     if split_layout not in ("single", "separate"):
         raise UsageError(f"--split-layout must be single or separate; got {split_layout!r}")
     if codec not in CODECS:
@@ -203,6 +203,18 @@ def export(
         raise UsageError(f"--video is not supported by --to {to}: it stores frames as images", hint="drop --video")
     if chunk < 1 or history < 1:
         raise UsageError("--chunk and --history must be at least 1")
+    try:
+        size = None if image_size is None else resize_mod.parse_size(image_size)
+        resize_mod.place((1, 1), (1, 1), image_fit)
+    except ValueError as exc:
+        raise UsageError(
+            str(exc), hint=f"--image-fit is one of {', '.join(resize_mod.FITS)} (docs/export.md)"
+        ) from None
+    if size is not None and verify:
+        raise UsageError(
+            "--verify compares every frame with the source's pixels, which --image-size changes",
+            hint="drop --verify, or export at the source's image size",
+        )
     if verify and exporter.missing():
         raise UsageError(
             f"--verify loads the export with {exporter.consumer}, and {exporter.missing()} is not installed here",
@@ -235,6 +247,8 @@ def export(
         from dataclasses import replace
 
         layout = replace(layout, hz=float(c.control_hz) / stride)
+    placements = resize_mod.plans(layout, size, image_fit)
+    layout = resize_mod.resized_layout(layout, size)
     if not layout.state and not layout.action:
         raise UsageError(
             f"the contract {c.name} exports no state and no action keys",
@@ -257,11 +271,16 @@ def export(
     have = (stats_doc or {}).get("features") or {}
     if stride > 1:  # stats.json describes every frame; the vectors' statistics are computed on what is exported
         have = {p: v for p, v in have.items() if p in {path for path, _cam in layout.images}}
+    have = {p: v for p, v in have.items() if p not in placements}  # a resized camera's are measured here
     missing: list = []
     first_train = next(r for r in refs if r.id in train)
     with open_episode(inp.root, first_train, c) as opened0:
-        ep0 = Downsampled(opened0, stride) if stride > 1 else opened0
+        ep0 = view(opened0, stride, placements)
         left_out = source_keys_left_out(ep0, layout, c)
+        for path, _cam in layout.images:
+            if path in placements and path in ep0.arrays:
+                channels = ep0.arrays[path].shape[3] if len(ep0.arrays[path].shape) > 3 else 1
+                missing.append((path, nstage.plan_feature(path, "image", "none", None, None, channels)))
         for part in (*layout.state, *layout.action):
             if part.path not in have and part.path in ep0.arrays:
                 spec = c.keys[part.path]
@@ -278,7 +297,16 @@ def export(
                         ),
                     )
                 )
-    ctx = FactsContext(str(inp.root), c, layout, frozenset(r.id for r in refs), tuple(missing), train, stride)
+    ctx = FactsContext(
+        str(inp.root),
+        c,
+        layout,
+        frozenset(r.id for r in refs),
+        tuple(missing),
+        train,
+        stride,
+        tuple(sorted(placements.items())),
+    )
     facts = run_map(episode_facts, ctx, refs, run, failed)
     by_id = {f["id"]: f for f in facts}
     broken = [f for f in facts if f.get("error")]
@@ -346,7 +374,7 @@ def export(
         )
         for r in refs
     ]
-    job = (DownsampledJob if stride > 1 else Job)(
+    job = Job(
         inp.root,
         c,
         layout,
@@ -358,7 +386,8 @@ def export(
         codec=codec,
         chunk=chunk,
         history=history,
-        **({"stride": stride} if stride > 1 else {}),
+        stride=stride,
+        resize=placements,
     )
     facts_of_source = source_facts(inp.root, refs)
     job.extra.update(source=facts_of_source, robot_type=robot_type(c, facts_of_source))
@@ -382,12 +411,25 @@ def export(
             "chunk": chunk,
             "history": history,
             "fps": fps,
+            "image_size": image_size,
+            "image_fit": image_fit if size is not None else None,
         },
         "rate": {
             "control_hz": float(c.control_hz),
             "fps": layout.hz,
             "every": stride,
             "frames": "0, k, 2k, ... of each episode (k = every)",
+        },
+        "image_size": None
+        if size is None
+        else {
+            "size": list(size),
+            "fit": image_fit,
+            "method": "area average (docs/export.md)",
+            "cameras": {
+                cam: (placements[path].info() if path in placements else "already this size: not resized")
+                for path, cam in layout.images
+            },
         },
         "stats": {"from_stats_json": sorted(p for p in have), "computed_by_export": sorted(computed)},
         "float64_narrowed": float64,
@@ -410,6 +452,7 @@ def export(
     )
     report["not_carried"] = dropped
     report["verified"] = None
+    report["image_size"] = provenance["image_size"]
     if exporter.split_folders:
         split_layout = "single"
     groups = (
@@ -433,6 +476,8 @@ def export(
             output.write_document("episode_map.json" if split is None else f"{split}/episode_map.json", emap)
             written.append((split, eps, root))
             episode_map.update(emap["episodes"])
+        if job.extra.get("video_copy"):  # LeRobot --video: per camera, "stream copy" or why it was re-encoded
+            provenance["video_copy"] = report["video_copy"] = dict(sorted(job.extra["video_copy"].items()))
         if verify:  # before the card and the report, so both say what was verified
             verified = run_verify(to, tmp, Path(input_path))
             provenance["verified"] = report["verified"] = verified
