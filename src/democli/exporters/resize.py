@@ -93,7 +93,8 @@ def place(source: tuple[int, int], size: tuple[int, int], fit: str) -> Placement
 
 
 def _area_axis(x: np.ndarray, n_out: int, axis: int) -> np.ndarray:
-    """Area average of float64 ``x`` along ``axis`` to ``n_out`` samples (from running sums)."""
+    """Area sums of float64 ``x`` along ``axis`` over ``n_out`` equal intervals (from running sums):
+    not yet divided by the interval's length, so whole-factor sums of integers stay exact."""
     n = x.shape[axis]
     if n == n_out:
         return x
@@ -103,16 +104,17 @@ def _area_axis(x: np.ndarray, n_out: int, axis: int) -> np.ndarray:
     k = np.minimum(np.floor(edges).astype(np.int64), n - 1)
     frac = (edges - k).reshape(-1, *([1] * (x.ndim - 1)))
     integral = sums[k] + frac * x[k]  # the integral of the piecewise-constant row from 0 to each edge
-    out = (integral[1:] - integral[:-1]) * (n_out / n)
-    return np.moveaxis(out, 0, axis)
+    return np.moveaxis(integral[1:] - integral[:-1], 0, axis)
 
 
 def area_resize(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(T, h, w, ...) frames area-averaged to (T, H, W, ...), in the source's dtype."""
     frames = np.asarray(frames)
-    x = frames.astype(np.float64)
-    x = _area_axis(x, size[0], 1)
-    x = _area_axis(x, size[1], 2)
+    h, w = frames.shape[1:3]
+    x = _area_axis(_area_axis(frames.astype(np.float64), size[0], 1), size[1], 2)
+    # one division by the covered area, h*w / (H*W): a block mean of integers is then correctly
+    # rounded, and a mean that is exactly a half rounds up, not to whichever side float error says
+    x = x * (size[0] * size[1]) / (h * w)
     if frames.dtype.kind in "ui":
         info = np.iinfo(frames.dtype)
         x = np.clip(np.floor(x + 0.5), info.min, info.max)
