@@ -65,6 +65,10 @@ def report_cmd(
             if d.get("saturated") or d.get("bimodal")
         ]
         lines.append("  dimensions " + (", ".join(flagged) or "none") + " saturated or bimodal")
+        worst = doc["findings"]["worst"]
+        if worst:
+            lines.append(f"  worst      {', '.join(w['episode'] for w in worst)}; to drop them:")
+            lines.append(f"    {doc['findings']['drop_command']}")
         text = "\n".join(lines) + "\n"
         if report_file is not None:
             common.write_report_file(report_file, text)

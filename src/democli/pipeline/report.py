@@ -237,6 +237,21 @@ def _findings_section(reports: list[dict[str, Any]], present: set[str]) -> dict[
     return {"stages": stages, "by_code": codes, "by_severity": dict(sorted(by_severity.items())), "worst": worst}
 
 
+def drop_command(version: Path, ids: list[str]) -> str | None:
+    """The shell command that drops ``ids`` from ``version`` into a sibling version: the ids go to a
+    file of one id a line (what ``filter --drop-ids`` reads), then filter runs on it; None without ids."""
+    import shlex
+
+    if not ids:
+        return None
+    out = version.parent / f"{version.absolute().name}-pruned"
+    listed = " ".join(shlex.quote(i) for i in ids)
+    return (
+        f"printf '%s\\n' {listed} > worst-episodes.txt && democli filter {shlex.quote(version.as_posix())} "
+        f"-o {shlex.quote(out.as_posix())} --drop-ids worst-episodes.txt"
+    )
+
+
 def _histogram_section(
     contract: Contract, hists: dict[str, list[acc.Histogram]], ranges: dict[str, dict[str, np.ndarray]]
 ) -> dict[str, Any]:
@@ -490,7 +505,7 @@ def _document(
                 "trace": traces.get(w["episode"]),
             }
         )
-    findings = {**findings, "worst": worst}
+    findings = {**findings, "worst": worst, "drop_command": drop_command(Path(version), [w["episode"] for w in worst])}
     return {
         "schema": REPORT_SCHEMA,
         "democli": __version__,

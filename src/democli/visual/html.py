@@ -162,6 +162,11 @@ def _findings(doc: dict[str, Any]) -> str:
             for w in f["worst"]
         ]
         parts.append(_table(["episode", "errors", "warnings", "info", "codes"], rows, {1, 2, 3}))
+        if f.get("drop_command"):
+            parts.append(
+                '<p class="muted">Drop these episodes into a new version (copy into a shell):</p>'
+                f"<pre><code>{escape(f['drop_command'])}</code></pre>"
+            )
     parts.append("</section>")
     return "".join(parts)
 
