@@ -88,9 +88,11 @@ def lineage(tmp_path_factory):
     write_one(base / "raw", 5, 2, "quaternion_scale")  # so clean --repair writes a repaired episode
     shutil.copy(CONTRACT, base / "raw" / "contract.yaml")
     synthesize(base / "batch", episodes=2, seed=9, faults="none", workers=1)
+    shutil.copy(CONTRACT, base / "batch" / "contract.yaml")  # one contract, so v1 and vb merge
     assert cli(["validate", base / "raw", "-o", base / "v1", "-j", "0"]) == 0
     assert cli(["split", base / "v1", *SPLIT, "-o", base / "v2", "-j", "0"]) == 0
     assert cli(["normalize", base / "v2", "-o", base / "v3", "-j", "0"]) == 0
+    assert cli(["validate", base / "batch", "-o", base / "vb", "-j", "0"]) == 0
     return base
 
 
@@ -108,6 +110,10 @@ def stages(base: Path) -> dict[str, tuple[list, bool]]:
         "export-lerobot": (["export", base / "v3", "--to", "lerobot"], False),
         "export-rlds": (["export", base / "v3", "--to", "rlds"], False),
         "annotate-export": (["annotate", "export", base / "v1", "--label-studio", "--no-video"], False),
+        "trim": (["trim", base / "v1", "--inside"], True),
+        "merge": (["merge", base / "v1", base / "vb"], True),
+        "export-fps": (["export", base / "v3", "--to", "lerobot", "--fps", "5"], False),
+        "export-image-size": (["export", base / "v3", "--to", "rlds", "--image-size", "32x48"], False),
     }
 
 
@@ -115,6 +121,8 @@ def results(base: Path, stage: str) -> int:
     """How many episode results the stage's map merges: its kill points after the first, half, last."""
     if stage == "append":
         return 2  # only the batch is checked
+    if stage == "merge":  # both sources' episodes
+        return EPISODES + 2
     if stage == "normalize":  # statistics come from train only
         splits = json.loads((base / "v2" / "splits.json").read_text())["episodes"]
         return sum(1 for s in splits.values() if s == "train")
@@ -154,7 +162,7 @@ def check_kill(
     workers: str = "0",
 ) -> None:
     out = base / "out"
-    before = {name: snapshot(base / name) for name in ("raw", "batch", "v1", "v2", "v3")}
+    before = {name: snapshot(base / name) for name in ("raw", "batch", "v1", "v2", "v3", "vb")}
     force = ["--force"] if replacing is not None else []
     code = cli([*argv, "-o", out, "-j", workers, *force], kill=point)
     assert code == -signal.SIGKILL, f"{point} was never reached (exit {code})"
@@ -236,11 +244,23 @@ def test_a_kill_with_worker_processes_leaves_no_partial_output(lineage):
         "export-lerobot",
         "export-rlds",
         "annotate-export",
+        "trim",
+        "merge",
+        "export-fps",
+        "export-image-size",
     ],
 )
 def test_kill_points_of_every_stage(lineage, stage):
     fresh = fresh_points(lineage, stage)
     assert run_matrix(lineage, stage, fresh, REPLACE) == len(fresh) + len(REPLACE)
+
+
+@pytest.mark.parametrize("stage", ["trim", "merge", "export-fps", "export-image-size"])
+def test_a_kill_in_the_surgery_stages_leaves_no_partial_output(lineage, stage):
+    """The quick subset for trim, merge, export --fps and --image-size (every point runs in the slow
+    matrix above): a kill mid-map, and one just before the rename into place."""
+    fresh = [f"result:{results(lineage, stage) // 2}", "rename:1"]
+    assert run_matrix(lineage, stage, fresh, []) == 2
 
 
 def test_kill_points_of_synth(tmp_path):

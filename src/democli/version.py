@@ -429,21 +429,25 @@ def _check_shape(m: dict[str, Any]) -> None:
         )
 
 
+SCRATCH = ("clean", "trim", "merge")  # stages that write episodes into .OUT.<stage>-PID before linking them
+
+
 def clean_leftovers(out: Path) -> list[Path]:
     """Remove what dead writers of OUT left beside it; call it holding OUT's lock.
 
-    ``.OUT.tmp-PID`` is a half-written output and ``.OUT.clean-PID`` the scratch folder of clean's
-    repaired episodes (both removed); ``.OUT.old-PID`` with no OUT is a --force replace killed
+    ``.OUT.tmp-PID`` is a half-written output, ``.OUT.clean-PID`` the scratch folder of clean's
+    repaired episodes, ``.OUT.trim-PID`` and ``.OUT.merge-PID`` those of trim's and merge's
+    rewritten ones (all removed); ``.OUT.old-PID`` with no OUT is a --force replace killed
     between its two renames (renamed back, so the old output survives)."""
     out = Path(os.path.abspath(out))
-    pat = re.compile(rf"\.{re.escape(out.name)}\.(tmp|old|clean)-(\d+)(\.[A-Za-z0-9]+)?")
+    pat = re.compile(rf"\.{re.escape(out.name)}\.(tmp|old|{'|'.join(SCRATCH)})-(\d+)(\.[A-Za-z0-9]+)?")
     cleaned = []
     for p in sorted(out.parent.iterdir()):
         m = pat.fullmatch(p.name)
         if not m or (int(m[2]) != os.getpid() and _pid_alive(int(m[2]))):
             continue
-        if m[1] == "clean" and int(m[2]) == os.getpid():
-            continue  # this run's own scratch: clean is linking its repaired episodes from it
+        if m[1] in SCRATCH and int(m[2]) == os.getpid():
+            continue  # this run's own scratch: the stage is linking its rewritten episodes from it
         if m[1] == "old" and not os.path.lexists(out):
             os.rename(p, out)
         elif p.is_dir() and not p.is_symlink():

@@ -67,9 +67,9 @@ def describe_exception(exc: BaseException) -> str:
 _WRITE_ONLY = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG}
 # These can come from reading an input too (then they are about that episode, F106): they are
 # the environment's only when the file named is inside democli's own output (.OUT.tmp-PID,
-# .OUT.clean-PID).
+# .OUT.clean-PID, .OUT.trim-PID, .OUT.merge-PID).
 _ON_OUTPUT = _WRITE_ONLY | {errno.EIO, errno.EACCES, errno.EPERM}
-_OUTPUT_SIDE = re.compile(r"(?P<dir>.*?)/?\.(?P<name>[^/]+?)\.(?:tmp|clean)-\d+(?:[/.]|$)")
+_OUTPUT_SIDE = re.compile(r"(?P<dir>.*?)/?\.(?P<name>[^/]+?)\.(?:tmp|clean|trim|merge)-\d+(?:[/.]|$)")
 _HINTS = {
     errno.ENOSPC: "free some space on that filesystem, or choose another -o",
     errno.EDQUOT: "your disk quota is used up; free some space, or choose another -o",
