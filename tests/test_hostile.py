@@ -1092,3 +1092,71 @@ def test_an_out_that_cannot_be_created_is_exit_2(tmp_path, clean_sample, out, me
         assert r.stderr.startswith("Error: cannot write ") and message in r.stderr, r.stderr
         assert "internal error" not in r.stderr
     assert sorted(os.listdir(tmp_path)) == ["raw"]
+
+
+# -- episode surgery (trim, merge, export --fps / --image-size): the same refusals as every stage --
+
+SURGERY_RUNS = {
+    "trim": lambda v: ["trim", v, "--inside"],
+    "merge": lambda v: ["merge", v, v.parent / "v1"],
+    "export --fps": lambda v: ["export", v, "--to", "rlds", "--fps", "5"],
+    "export --image-size": lambda v: ["export", v, "--to", "lerobot", "--image-size", "32x48", "--image-fit", "crop"],
+}
+
+
+def surgery_run(run, version, *extra):
+    argv = [str(a) for a in SURGERY_RUNS[run](version)]
+    return CliRunner().invoke(app, [*argv, "-j", "0", "--report-format", "json", *extra])
+
+
+@pytest.mark.parametrize("run", sorted(SURGERY_RUNS))
+def test_surgery_does_not_read_a_symlink_out_of_the_version(split_version, run):
+    link_out(split_version, "episode_000002")  # another episode's bytes: not what the manifest records
+    out = split_version.parent / "out"
+    before = tree_hash(split_version.parent)
+    r = surgery_run(run, split_version, "-o", str(out))
+    assert r.exit_code == 2, r.output
+    assert "episode_000001.h5 is a symbolic link to a file outside" in r.output
+    assert "Traceback" not in r.output
+    assert not out.exists() and tree_hash(split_version.parent) == before
+
+
+@pytest.mark.parametrize("run", sorted(SURGERY_RUNS))
+def test_surgery_refuses_an_escaping_id_before_reading(split_version, run):
+    manifest_with_id(split_version, "../v1/episodes/episode_000001")
+    before = tree_hash(split_version.parent)
+    out = split_version.parent / "out"
+    r = surgery_run(run, split_version, "-o", str(out))
+    assert r.exit_code == 2, r.output
+    assert "unsafe episode id '../v1/episodes/episode_000001'" in r.output
+    assert tree_hash(split_version.parent) == before and not out.exists()
+
+
+@pytest.mark.parametrize("run", sorted(SURGERY_RUNS))
+def test_surgery_on_a_truncated_episode_is_a_message_not_a_traceback(split_version, run):
+    path = split_version / "episodes" / "episode_000001.h5"
+    data = path.read_bytes()
+    path.unlink()  # a hard link to v1's file: write a new file, so v1 keeps its bytes
+    path.write_bytes(data[: len(data) // 3])
+    out = split_version.parent / "out"
+    r = surgery_run(run, split_version, "-o", str(out))
+    assert "Traceback" not in r.output and "internal error" not in r.output, r.output
+    if r.exit_code == 0:  # trim and merge record it like any stage: a finding naming the episode
+        doc = json.loads((out / "reports" / f"{run.split()[0]}.json").read_text())
+        named = [f["code"] for f in doc["findings"] if (f["episode"] or "").endswith("episode_000001")]
+        assert named[:1] == ["F106"], doc["findings"]  # merge names it with its source's prefix
+    else:
+        assert r.exit_code == 2 and "episode_000001" in r.output, r.output
+        assert not out.exists()
+
+
+@pytest.mark.parametrize("run", sorted(SURGERY_RUNS))
+def test_surgery_onto_a_full_disk_is_exit_2_and_leaves_nothing(full_tmpfs, split_version, run):
+    fill(full_tmpfs)
+    before = tree_hash(split_version.parent)
+    r = democli(*SURGERY_RUNS[run](split_version), "-o", full_tmpfs / "out", "-j", "0")
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.startswith(f"Error: cannot write {full_tmpfs}/"), r.stderr
+    assert "No space left on device" in r.stderr and "Traceback" not in r.stderr
+    assert os.listdir(full_tmpfs) == ["fill"]
+    assert tree_hash(split_version.parent) == before
