@@ -222,9 +222,30 @@ def test_refusals_exit_2_and_write_nothing(version, tmp_path):
         r = CliRunner().invoke(app, ["export", str(version), "--to", "act", "-o", str(tmp_path / "x"), *args])
         assert r.exit_code == 2 and message in r.output, r.output
         assert not (tmp_path / "x").exists()
-    with pytest.raises(UsageError, match="--verify compares every frame with the source's pixels"):
-        export(version, to="act", out=tmp_path / "y", image_size="64x64", verify=True, run=RUN)
+    with pytest.raises(UsageError, match="--image-size takes HEIGHTxWIDTH"):
+        export(version, to="act", out=tmp_path / "y", image_size="64x64x3", run=RUN)
     assert not (tmp_path / "y").exists()
+
+
+@pytest.mark.parametrize("to", ["act", "diffusion-policy"])
+def test_verify_compares_with_the_source_as_resized_and_downsampled(version, tmp_path, to):
+    # ACT and Diffusion Policy are checked value by value by democli (no installable consumer): the
+    # check reads the source through the export's view, so a resized, downsampled export verifies,
+    # and one changed pixel does not.
+    import h5py
+
+    from democli.exporters import EXPORTERS, Mismatch
+
+    out = tmp_path / to
+    result = export(version, to=to, out=out, image_size="48x40", fps=5, verify=True, run=RUN)
+    assert result.verify["status"] == "layout-checked", result.verify
+    if to == "act":
+        eid, _source = _first(version)
+        rel = json.loads((out / "episode_map.json").read_text())["episodes"][eid]["file"]
+        with h5py.File(out / rel, "r+") as f:
+            f["observations/images/wrist"][0, 0, 0, 0] ^= 1
+        with pytest.raises(Mismatch):
+            EXPORTERS[to].verify(out, version)
 
 
 def test_the_source_size_is_left_as_it_is(version, tmp_path):

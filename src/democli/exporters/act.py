@@ -67,7 +67,7 @@ def check_layout(out: Path, source: Path) -> dict:
 
     from democli.exporters.check import SourceEpisodes
 
-    src = SourceEpisodes(source)
+    src = SourceEpisodes(source, export=out)
     emap = json.loads((Path(out) / "episode_map.json").read_text(encoding="utf-8"))["episodes"]
     frames = 0
     for eid, place in sorted(emap.items(), key=lambda kv: kv[1]["index"]):

@@ -1,5 +1,7 @@
 """The source side of every consumer check: a version folder read with democli's own reader,
-turned into export vectors by the same contract, so a check compares like with like."""
+turned into export vectors by the same contract, so a check compares like with like. Given the
+export, it reads the source as that export did (``export.json``: every k-th frame with ``--fps``,
+cameras resized with ``--image-size``), through the export's own episode view."""
 
 from __future__ import annotations
 
@@ -17,8 +19,11 @@ class SourceEpisodes:
     # source frame) catches an off-by-one frame, which a tolerance alone would not.
     video_tolerance = 10.0
 
-    def __init__(self, version: Path):
+    def __init__(self, version: Path, export: Path | None = None):
+        from dataclasses import replace
+
         from democli.contract import load_contract
+        from democli.exporters import resize
         from democli.formats import open_input
 
         self.input = open_input(Path(version))
@@ -26,11 +31,21 @@ class SourceEpisodes:
         self.contract = load_contract(Path(version) / "contract.yaml")
         self.layout = layout_of(self.contract)
         self.refs = {r.id: r for r in self.input.refs}
+        doc = _export_doc(export)
+        self.stride = int((doc.get("rate") or {}).get("every") or 1)
+        if self.stride > 1:
+            self.layout = replace(self.layout, hz=self.layout.hz / self.stride)
+        opts = doc.get("options") or {}
+        size = resize.parse_size(opts["image_size"]) if opts.get("image_size") else None
+        self.placements = resize.plans(self.layout, size, opts.get("image_fit") or "pad")
+        self.layout = resize.resized_layout(self.layout, size)
 
     def open(self, episode_id: str):
+        from democli.exporters import view
         from democli.formats import open_episode
 
-        return open_episode(self.input.root, self.refs[episode_id], self.contract)
+        episode = open_episode(self.input.root, self.refs[episode_id], self.contract)
+        return view(episode, self.stride, self.placements)
 
     def frames(self, episode_id: str) -> Frames:
         with self.open(episode_id) as episode:
@@ -42,3 +57,15 @@ class SourceEpisodes:
 
     def metadata(self, episode_id: str) -> dict:
         return self.frames(episode_id).metadata
+
+
+def _export_doc(export: Path | None) -> dict:
+    """The export's export.json (at its top, or one level up for a split's folder); {} without one."""
+    import json
+
+    if export is None:
+        return {}
+    for folder in (Path(export), Path(export).parent):
+        if (folder / "export.json").is_file():
+            return json.loads((folder / "export.json").read_text(encoding="utf-8"))
+    return {}

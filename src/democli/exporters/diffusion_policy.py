@@ -100,7 +100,7 @@ def check_layout(out: Path, source: Path) -> dict:
     from democli.exporters.check import SourceEpisodes
 
     out = Path(out)
-    src = SourceEpisodes(source)
+    src = SourceEpisodes(source, export=out)
     emap = json.loads((out / "episode_map.json").read_text(encoding="utf-8"))["episodes"]
     try:
         import zarr  # the real zarr 2.x, when installed

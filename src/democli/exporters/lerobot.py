@@ -352,7 +352,7 @@ def verify(out: Path, source: Path) -> dict:
     from democli.exporters.check import SourceEpisodes
 
     out = Path(out)
-    src = SourceEpisodes(source)
+    src = SourceEpisodes(source, export=out)
     roots = (
         [out]
         if (out / "meta" / "info.json").is_file()

@@ -312,7 +312,7 @@ def verify(out: Path, source: Path) -> dict:
         import tensorflow_datasets as tfds
     from democli.exporters.check import SourceEpisodes
 
-    src = SourceEpisodes(source)
+    src = SourceEpisodes(source, export=out)
     checked = {"datasets": 0, "episodes": 0, "frames": 0, "splits": []}
     for ddir in _dataset_dirs(out):
         top = ddir.parent.parent

@@ -223,7 +223,7 @@ def verify(out: Path, source: Path) -> dict:
 
     from democli.exporters.check import SourceEpisodes
 
-    src = SourceEpisodes(source)
+    src = SourceEpisodes(source, export=out)
     checked = {"datasets": 0, "episodes": 0, "frames": 0, "filters": []}
     for path in sorted(Path(out).glob(f"**/{FILE}")):
         top = path.parent

@@ -210,11 +210,6 @@ def export(
         raise UsageError(
             str(exc), hint=f"--image-fit is one of {', '.join(resize_mod.FITS)} (docs/export.md)"
         ) from None
-    if size is not None and verify:
-        raise UsageError(
-            "--verify compares every frame with the source's pixels, which --image-size changes",
-            hint="drop --verify, or export at the source's image size",
-        )
     if verify and exporter.missing():
         raise UsageError(
             f"--verify loads the export with {exporter.consumer}, and {exporter.missing()} is not installed here",
@@ -239,11 +234,6 @@ def export(
             str(exc), hint="export --fps takes every k-th frame; resample to another rate is not done here"
         ) from None
     if stride > 1:
-        if verify:
-            raise UsageError(
-                "--verify compares every frame with the source, which --fps leaves out",
-                hint="drop --verify, or export at the control rate",
-            )
         from dataclasses import replace
 
         layout = replace(layout, hz=float(c.control_hz) / stride)
@@ -479,6 +469,9 @@ def export(
         if job.extra.get("video_copy"):  # LeRobot --video: per camera, "stream copy" or why it was re-encoded
             provenance["video_copy"] = report["video_copy"] = dict(sorted(job.extra["video_copy"].items()))
         if verify:  # before the card and the report, so both say what was verified
+            # the check reads the source as this export did (--fps, --image-size): from export.json,
+            # written now and again below with the verification in it
+            output.write_document(EXPORT_MANIFEST, provenance)
             verified = run_verify(to, tmp, Path(input_path))
             provenance["verified"] = report["verified"] = verified
         for split, eps, _root in written:
