@@ -194,7 +194,7 @@ TRAIN_ARGS = --dataset.repo_id=democli/export --dataset.root=$(INTEROP_OUT)/lero
 # pip's messages when a registry cannot be reached: the only reason a consumer may be skipped.
 NET_ERRORS := NewConnectionError|Max retries exceeded|Temporary failure in name resolution|Could not fetch URL|ConnectTimeout|ReadTimeoutError|Network is unreachable|No matching distribution found
 
-.PHONY: test-interop interop-ffmpeg interop-venvs interop-data interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-layouts interop-labelstudio interop-package interop-real interop-real-check
+.PHONY: test-interop interop-ffmpeg interop-venvs interop-data interop-lerobot interop-lerobot-train interop-rlds interop-robomimic interop-layouts interop-labelstudio interop-package interop-real interop-real-check interop-surgery-data
 
 # Makes (or reuses) $(INTEROP)/<name> from interop/requirements-<name>.txt with interpreter $(2).
 # Leaves $(INTEROP)/<name>/.installed on success, $(INTEROP)/<name>/.skipped when pip failed.
@@ -241,6 +241,28 @@ interop-data: $(STAMP)
 	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to robomimic -o $(INTEROP_OUT)/robomimic
 	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to act -o $(INTEROP_OUT)/act
 	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to diffusion-policy -o $(INTEROP_OUT)/diffusion-policy
+	$(MAKE) --no-print-directory interop-surgery-data
+
+# Episode surgery (docs/trim.md, docs/merge.md, export --fps / --image-size): a trimmed and a merged
+# version, each split and normalised again, and the version downsampled and resized at export.
+SURGERY := $(INTEROP_OUT)/surgery
+interop-surgery-data:
+	$(BIN)/democli trim $(INTEROP_OUT)/01-validate --inside -o $(SURGERY)/trim-1 --workers $(WORKERS)
+	$(BIN)/democli split $(SURGERY)/trim-1 -o $(SURGERY)/trim-2 --workers $(WORKERS)
+	$(BIN)/democli normalize $(SURGERY)/trim-2 -o $(SURGERY)/trim-3 --workers $(WORKERS)
+	$(BIN)/democli synth $(SURGERY)/batch-raw --episodes 6 --seed 11 --faults none --workers $(WORKERS)
+	$(BIN)/democli validate $(SURGERY)/batch-raw -o $(SURGERY)/batch-1 --workers $(WORKERS)
+	$(BIN)/democli merge $(INTEROP_OUT)/01-validate $(SURGERY)/batch-1 -o $(SURGERY)/merge-1 --workers $(WORKERS)
+	$(BIN)/democli split $(SURGERY)/merge-1 -o $(SURGERY)/merge-2 --workers $(WORKERS)
+	$(BIN)/democli normalize $(SURGERY)/merge-2 -o $(SURGERY)/merge-3 --workers $(WORKERS)
+	for v in trim merge; do \
+		$(BIN)/democli export $(SURGERY)/$$v-3 --to lerobot -o $(SURGERY)/$$v-lerobot && \
+		$(BIN)/democli export $(SURGERY)/$$v-3 --to rlds -o $(SURGERY)/$$v-rlds || exit 1; done
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to lerobot --fps 5 -o $(SURGERY)/fps-lerobot
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to rlds --fps 5 -o $(SURGERY)/fps-rlds
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to lerobot --image-size 64x48 -o $(SURGERY)/size-lerobot
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to lerobot --video --image-size 64x48 --image-fit crop -o $(SURGERY)/size-lerobot-video
+	$(BIN)/democli export $(INTEROP_OUT)/03-normalize --to rlds --image-size 48x64 --image-fit stretch -o $(SURGERY)/size-rlds
 
 # Runs one consumer check unless its venv was skipped. $(1)=venv, $(2)=script and arguments.
 define interop_check
@@ -256,6 +278,11 @@ interop-lerobot:
 	$(call interop_check,lerobot,interop/check_lerobot.py $(INTEROP_OUT)/lerobot-separate $(INTEROP_OUT)/03-normalize)
 	$(call interop_check,lerobot,interop/check_lerobot.py $(INTEROP_OUT)/lerobot-video $(INTEROP_OUT)/03-normalize)
 	$(call interop_check,lerobot,interop/check_lerobot.py $(INTEROP_OUT)/lerobot-h264 $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,lerobot,interop/check_lerobot.py $(SURGERY)/trim-lerobot $(SURGERY)/trim-3)
+	$(call interop_check,lerobot,interop/check_lerobot.py $(SURGERY)/merge-lerobot $(SURGERY)/merge-3)
+	$(call interop_check,lerobot,interop/check_lerobot.py $(SURGERY)/fps-lerobot $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,lerobot,interop/check_lerobot.py $(SURGERY)/size-lerobot $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,lerobot,interop/check_lerobot.py $(SURGERY)/size-lerobot-video $(INTEROP_OUT)/03-normalize)
 
 # The strongest proof that policies train on the export: two CPU steps of ACT and of Diffusion
 # Policy with lerobot-train, offline, backbones initialised randomly (no download).
@@ -266,6 +293,10 @@ interop-lerobot-train:
 interop-rlds:
 	$(call interop_check,rlds,interop/check_rlds.py $(INTEROP_OUT)/rlds $(INTEROP_OUT)/03-normalize)
 	$(call interop_check,rlds,interop/check_rlds.py $(INTEROP_OUT)/rlds-separate $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,rlds,interop/check_rlds.py $(SURGERY)/trim-rlds $(SURGERY)/trim-3)
+	$(call interop_check,rlds,interop/check_rlds.py $(SURGERY)/merge-rlds $(SURGERY)/merge-3)
+	$(call interop_check,rlds,interop/check_rlds.py $(SURGERY)/fps-rlds $(INTEROP_OUT)/03-normalize)
+	$(call interop_check,rlds,interop/check_rlds.py $(SURGERY)/size-rlds $(INTEROP_OUT)/03-normalize)
 
 interop-robomimic:
 	$(call interop_check,robomimic,interop/check_robomimic.py $(INTEROP_OUT)/robomimic $(INTEROP_OUT)/03-normalize)

@@ -3,7 +3,8 @@
     python interop/check_lerobot.py EXPORT SOURCE_VERSION
 
 Runs in the lerobot venv (make interop-venvs). Exits 1 naming key, episode and frame at the
-first mismatch. Then runs ``lerobot-edit-dataset`` split and delete_episodes on a copy of the
+first mismatch (a downsampled or resized export is compared with the source read as export.json
+says: every k-th frame, cameras resized). Then runs ``lerobot-edit-dataset`` split and delete_episodes on a copy of the
 export and loads their outputs, so lerobot's own tools accept it too.
 """
 
@@ -72,6 +73,26 @@ def edit_dataset(root: Path) -> None:
     print(f"lerobot-edit-dataset split and delete_episodes ran on {root}")
 
 
+def check_rate_and_size(root: Path) -> None:
+    """An export with --fps or --image-size: lerobot's own fps, feature shapes and decoded frames say
+    the rate and size export.json records (the values were compared with the source read the same way)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    doc = json.loads(((root if (root / "export.json").is_file() else root.parent) / "export.json").read_text())
+    size, fps = doc.get("image_size"), doc["rate"]["fps"]
+    if doc["rate"]["every"] == 1 and not size:
+        return
+    ds = LeRobotDataset("democli/export", root=root)
+    assert ds.fps == fps, f"lerobot reads fps {ds.fps}, the export says {fps}"
+    item = ds[len(ds) - 1]
+    for key in ds.meta.camera_keys:
+        h, w, c = ds.meta.features[key]["shape"]
+        if size:
+            assert [h, w] == size["size"], f"{key}: lerobot's feature shape {h}x{w}, the export says {size['size']}"
+        assert tuple(item[key].shape) == (c, h, w), f"{key}: lerobot decodes {tuple(item[key].shape)}"
+    print(f"lerobot reads {root} at {ds.fps} Hz" + (f", cameras {size['size'][0]}x{size['size'][1]}" if size else ""))
+
+
 def main(argv: list[str]) -> int:
     if len(argv) != 3:
         print(__doc__, file=sys.stderr)
@@ -91,6 +112,8 @@ def main(argv: list[str]) -> int:
         else [out / s for s in ("train", "val", "test") if (out / s / "meta").is_dir()]
     )
     biggest = max(roots, key=lambda r: json.loads((r / "meta" / "info.json").read_text())["total_episodes"])
+    for root in roots:
+        check_rate_and_size(root)
     edit_dataset(biggest)
     return 0
 

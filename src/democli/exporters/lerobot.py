@@ -397,6 +397,8 @@ def verify(out: Path, source: Path) -> dict:
                 for cam, frames in images.items():
                     got = item[image_key(cam)].numpy()  # (C, H, W) float in [0, 1]
                     got8 = np.round(np.moveaxis(got, 0, -1) * 255.0)
+                    if got8.shape != frames[i].shape:
+                        raise Mismatch(image_key(cam), eid, i, f"lerobot {got8.shape} != source {frames[i].shape}")
                     diff = np.abs(got8 - frames[i].astype(np.float64))
                     tol = src.video_tolerance if video else 0.0
                     worst = max(worst, float(diff.mean()))
