@@ -44,6 +44,25 @@ def test_fractional_and_enlarging_resizes_weight_by_covered_area():
     assert area_resize(depth, (1, 1)).tolist() == [[[2.0]]]
 
 
+@pytest.mark.parametrize("size", [(17, 23), (33, 70), (49, 69), (77, 91), (120, 50), (3, 140)])
+def test_any_size_equals_the_area_average_by_its_definition(size):
+    # The definition, written out: a weight per (output, source) pixel pair, the length of the source
+    # pixel the output interval covers, divided by the interval's length.
+    rng = np.random.default_rng(7)
+    img = rng.integers(0, 256, (2, 50, 70, 3), dtype=np.uint8)
+
+    def weights(n, m):
+        edges = np.arange(m + 1) * n / m
+        j = np.arange(n)
+        return np.clip(np.minimum(edges[1:, None], j + 1) - np.maximum(edges[:-1, None], j), 0, None) * m / n
+
+    want = np.einsum("ih,thwc,jw->tijc", weights(50, size[0]), img.astype(np.float64), weights(70, size[1]))
+    got = area_resize(img, size)
+    off = got.astype(np.float64) != np.floor(want + 0.5)
+    # the only disagreements allowed are float ties: a mean within 1e-9 of a half, rounded either way
+    assert np.all(np.abs(want[off] - np.floor(want[off]) - 0.5) < 1e-9)
+
+
 def test_fit_pad_crop_and_stretch_place_the_image():
     p = place((480, 640), (224, 224), "pad")
     assert (p.scaled, p.offset) == ((168, 224), (28, 0))

@@ -93,28 +93,49 @@ def place(source: tuple[int, int], size: tuple[int, int], fit: str) -> Placement
 
 
 def _area_axis(x: np.ndarray, n_out: int, axis: int) -> np.ndarray:
-    """Area sums of float64 ``x`` along ``axis`` over ``n_out`` equal intervals (from running sums):
-    not yet divided by the interval's length, so whole-factor sums of integers stay exact."""
+    """Area sums of ``x`` along ``axis`` over ``n_out`` equal intervals, not yet divided by the
+    interval's length: sums of integers over whole pixels stay exact (integers; else float64).
+
+    Interval ``i`` is ``[i * n / n_out, (i + 1) * n / n_out)``; it covers at most
+    ``ceil(n / n_out) + 1`` source pixels from ``floor(i * n / n_out)`` on, each weighted by the
+    length of it covered (1 for a whole pixel). A whole factor is plain block sums."""
     n = x.shape[axis]
     if n == n_out:
         return x
-    x = np.moveaxis(x, axis, 0)
-    sums = np.concatenate([np.zeros((1, *x.shape[1:])), np.cumsum(x, axis=0)])
-    edges = np.arange(n_out + 1) * n / n_out  # exact where n / n_out is a whole number
-    k = np.minimum(np.floor(edges).astype(np.int64), n - 1)
-    frac = (edges - k).reshape(-1, *([1] * (x.ndim - 1)))
-    integral = sums[k] + frac * x[k]  # the integral of the piecewise-constant row from 0 to each edge
-    return np.moveaxis(integral[1:] - integral[:-1], 0, axis)
+    if n % n_out == 0:  # every f-th row (or column) added: strided views, no copy of the input
+        f = n // n_out
+        acc = (np.uint32 if x.dtype.itemsize <= 2 else np.int64) if x.dtype.kind in "ui" else np.float64
+        pick = [slice(None)] * x.ndim
+        pick[axis] = slice(0, None, f)
+        out = x[tuple(pick)].astype(acc)
+        for tap in range(1, f):
+            pick[axis] = slice(tap, None, f)
+            out += x[tuple(pick)]
+        return out
+    edges = np.arange(n_out + 1) * n / n_out
+    lo, hi = edges[:-1], edges[1:]
+    first = np.floor(lo).astype(np.int64)
+    along = [1] * x.ndim
+    along[axis] = n_out
+    out = None
+    for tap in range(-(-n // n_out) + 1):
+        j = first + tap
+        weight = np.clip(np.minimum(hi, j + 1) - np.maximum(lo, j), 0.0, None)
+        if not weight.any():
+            continue
+        term = np.take(x, np.minimum(j, n - 1), axis=axis) * weight.reshape(along)
+        out = term if out is None else out + term
+    return out
 
 
 def area_resize(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(T, h, w, ...) frames area-averaged to (T, H, W, ...), in the source's dtype."""
     frames = np.asarray(frames)
     h, w = frames.shape[1:3]
-    x = _area_axis(_area_axis(frames.astype(np.float64), size[0], 1), size[1], 2)
+    x = _area_axis(_area_axis(frames, size[0], 1), size[1], 2)
     # one division by the covered area, h*w / (H*W): a block mean of integers is then correctly
     # rounded, and a mean that is exactly a half rounds up, not to whichever side float error says
-    x = x * (size[0] * size[1]) / (h * w)
+    x = x.astype(np.float64) * (size[0] * size[1]) / (h * w)
     if frames.dtype.kind in "ui":
         info = np.iinfo(frames.dtype)
         x = np.clip(np.floor(x + 0.5), info.min, info.max)
