@@ -84,3 +84,30 @@ def test_a_rate_that_is_not_a_whole_divisor_is_refused(version_30hz, tmp_path):
     with pytest.raises(UsageError, match=r"--fps 12 does not divide the control rate 30 Hz.*15, 10"):
         export(root / "v1", to="robomimic", out=tmp_path / "e", fps=12, run=RUN)
     assert not (tmp_path / "e").exists()
+
+
+def test_a_robomimic_sources_states_and_control_freq_follow_the_rate(tmp_path):
+    # A robomimic file's own per-frame `states` travel with the demo: at --fps they keep the exported
+    # frames (0, 2, 4, ...), and env_args' control_freq says the exported rate.
+    from democli.infer import infer_contract
+    from democli.synth import make_episode
+
+    from reader_samples import robomimic_file
+
+    path = robomimic_file(tmp_path / "demos.hdf5", [make_episode(3, i)[0] for i in range(2)])
+    env = {"env_name": "Lift", "type": 1, "env_kwargs": {"control_freq": 10}}
+    with h5py.File(path, "r+") as f:
+        f["data"].attrs["env_args"] = json.dumps(env)
+        for name in f["data"]:
+            n = f["data"][name].attrs["num_samples"]
+            f["data"][name].create_dataset("states", data=np.arange(n * 2, dtype=np.float64).reshape(n, 2))
+    draft = tmp_path / "c.yaml"
+    draft.write_text(infer_contract(path).text)
+    validate(path, contract=draft, out=tmp_path / "v1", run=RUN)
+    export(tmp_path / "v1", to="robomimic", out=tmp_path / "rm", fps=5, run=RUN)
+    with h5py.File(path, "r") as src, h5py.File(tmp_path / "rm" / "dataset.hdf5", "r") as f:
+        assert json.loads(f["data"].attrs["env_args"])["env_kwargs"]["control_freq"] == 5
+        for name in src["data"]:
+            want = src["data"][name]["states"][()][::2]
+            np.testing.assert_array_equal(f["data"][name]["states"][()], want)
+            assert f["data"][name]["actions"].shape[0] == len(want)

@@ -59,12 +59,18 @@ def demo_names(job: Job, episodes: list[EpisodeInfo]) -> list[str]:
     return [f"demo_{i}" for i in range(len(episodes))]
 
 
-def _copy_source_demo(h5py, src, g, n: int) -> None:
+def _copy_source_demo(h5py, src, g, n: int, stride: int = 1) -> None:
     """What the source demo holds beyond what the export writes: ``states``, ``initial_state``,
-    the demo's attributes (``model_file``, ...), copied as they are."""
+    the demo's attributes (``model_file``, ...), copied as they are; with export --fps a per-frame
+    dataset (one row per source frame, as ``states``) keeps the exported frames only."""
+    frames = src.attrs.get("num_samples")
     for name in src:
         if name not in WRITTEN and name not in g:
-            src.file.copy(src[name], g, name=name)
+            item = src[name]
+            if stride > 1 and isinstance(item, h5py.Dataset) and item.shape[:1] == (frames,):
+                g.create_dataset(name, data=item[()][::stride])
+            else:
+                src.file.copy(item, g, name=name)
     for k, v in src.attrs.items():
         if k not in g.attrs and k != "num_samples":
             g.attrs[k] = v
@@ -129,7 +135,7 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
             source = _robomimic_source(job, info.id)
             if source is not None:
                 with h5py.File(source[0], "r") as sf:
-                    _copy_source_demo(h5py, sf["data"][source[1]], g, n)
+                    _copy_source_demo(h5py, sf["data"][source[1]], g, n, job.stride)
             if annotated is not None:  # docs/annotations.md; absent without a sidecar
                 g.attrs["success_source"] = annotated["success_source"] or ""
                 g.attrs["failure_mode"] = annotated["failure_mode"] or ""
@@ -168,7 +174,16 @@ def _source_data_attrs(h5py, job: Job, episodes: list[EpisodeInfo]) -> dict:
     if len(files) != 1 or any(_robomimic_source(job, e.id) is None for e in episodes):
         return {}
     with h5py.File(next(iter(files)), "r") as sf:
-        return {k: v for k, v in sf["data"].attrs.items() if k != "total"}
+        kept = {k: v for k, v in sf["data"].attrs.items() if k != "total"}
+    if job.stride > 1 and "env_args" in kept:  # export --fps: the rate env_args states is the exported one
+        try:
+            env = json.loads(kept["env_args"])
+        except (TypeError, ValueError):
+            env = None
+        if isinstance(env, dict) and isinstance(env.get("env_kwargs"), dict) and "control_freq" in env["env_kwargs"]:
+            env["env_kwargs"]["control_freq"] = job.layout.hz
+            kept["env_args"] = json.dumps(env)
+    return kept
 
 
 def drops(job: Job) -> list[dict]:
