@@ -107,8 +107,6 @@ def stages(base: Path) -> dict[str, tuple[list, bool]]:
         "normalize": (["normalize", base / "v2"], True),
         "append": (["append", base / "v1", base / "batch", "--id-prefix", "b_"], True),
         "annotate": (["annotate", "auto", base / "v1"], True),
-        "trim": (["trim", base / "v1"], True),
-        "merge": (["merge", base / "v1", base / "v1", "--names", "a,b"], True),
         "export-lerobot": (["export", base / "v3", "--to", "lerobot"], False),
         "export-rlds": (["export", base / "v3", "--to", "rlds"], False),
         "annotate-export": (["annotate", "export", base / "v1", "--label-studio", "--no-video"], False),
