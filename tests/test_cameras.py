@@ -208,3 +208,65 @@ def test_a_changed_video_is_not_answered_from_the_result_cache(tmp_path):
     changed = validate(folder, contract=contract, select=("C",), run=run)
     assert changed.cached == 0
     assert [f["code"] for f in changed.report["findings"]] == ["C103"]
+
+
+def _skewed(tmp_path: Path, offsets: dict[str, float], frames=(50, 80)) -> dict:
+    """Three clean synthetic episodes; episode 1's cameras captured ``offsets`` (seconds) off
+    their ticks over ``frames``; validated with the timing and cross-camera rules only."""
+    import h5py
+
+    from democli.synth import synthesize
+
+    synthesize(tmp_path / "raw", episodes=3, seed=3, faults="none")
+    a, b = frames
+    with h5py.File(tmp_path / "raw" / "episode_000001.h5", "r+") as f:
+        ts = f["timestamps"][()]
+        for key, offset in offsets.items():
+            d = f[f"observation_timestamps/{key}"]
+            cap = d[()]
+            cap[a : b + 1] = ts[a : b + 1] + offset
+            d[...] = cap
+    return validate(tmp_path / "raw", contract=CONTRACT, select=("T105", "C3"), run=RUN).report
+
+
+def test_camera_skew_finds_the_injected_run_and_nothing_else(tmp_path):
+    """Cameras 24 ms apart over frames 50-80, each 12 ms off its tick (inside T105's 15 ms):
+    one C301 with exactly that range; the other episodes and frames stay quiet."""
+    report = _skewed(tmp_path, {"image_wrist": 0.012, "image_external": -0.012})
+    got = [(f["code"], f["episode"], f["key"], f["frames"]) for f in report["findings"]]
+    assert got == [("C301", "episode_000001", "observations/image_external", [50, 80])]
+    assert "up to 24.0 ms apart at frames 50-80 (limit 15 ms)" in report["findings"][0]["message"]
+
+
+def test_one_late_camera_is_t105_not_also_c301(tmp_path):
+    """+40 ms on the wrist camera over frames 50-80: the camera is off its own tick, which is
+    T105's finding; C301 does not report the same fault a second time."""
+    report = _skewed(tmp_path, {"image_wrist": 0.040})
+    got = [(f["code"], f["episode"], f["key"], f["frames"]) for f in report["findings"]]
+    assert got == [("T105", "episode_000001", "observation_timestamps/image_wrist", [50, 80])]
+
+
+def test_camera_skew_limit_comes_from_the_contract(tmp_path):
+    """quality.cameras.max_camera_skew_ms replaces the 15 ms: at 30 ms the 24 ms pass."""
+    import yaml
+
+    from democli.synth import synthesize
+
+    d = yaml.safe_load(CONTRACT.read_text())
+    d.setdefault("quality", {}).setdefault("cameras", {})["max_camera_skew_ms"] = 30
+    contract = tmp_path / "c.yaml"
+    contract.write_text(yaml.safe_dump(d))
+    synthesize(tmp_path / "raw", episodes=1, seed=3, faults="none")
+    import h5py
+
+    with h5py.File(tmp_path / "raw" / "episode_000000.h5", "r+") as f:
+        ts = f["timestamps"][()]
+        for key, offset in (("image_wrist", 0.012), ("image_external", -0.012)):
+            f[f"observation_timestamps/{key}"][10:20] = ts[10:20] + offset
+    assert validate(tmp_path / "raw", contract=contract, select=("C3",), run=RUN).report["findings"] == []
+
+
+def test_camera_skew_is_quiet_on_clean_synthetic_data(clean_sample):
+    """50 clean synthetic episodes (two cameras, capture latencies of 3-8 ms each): no C301."""
+    report = validate(clean_sample, contract=CONTRACT, select=("C3",), run=RUN).report
+    assert report["episodes"]["checked"] == 50 and report["findings"] == []

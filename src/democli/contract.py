@@ -37,6 +37,7 @@ CAMERA_DEFAULTS = {
     "black_luma": 16.0,
     "blank_spread": 2.0,
     "saturated_luma": 245.0,
+    "max_camera_skew_ms": None,  # C301; unset: timestamps.max_sync_skew_ms
 }
 KEY_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
 SLICE_RE = re.compile(r"^(?P<key>[A-Za-z_][A-Za-z0-9_.\-]*)(\[(?P<a>\d+):(?P<b>\d+)\])?$")

@@ -409,3 +409,63 @@ def saturated_frames(view: EpisodeView):
             mask,
             lambda a, b, path=path: f"{path}: {frames_text(a, b)} are saturated (mean luminance over {high:g})",
         )
+
+
+def capture_times(view: EpisodeView) -> dict[str, np.ndarray]:
+    """Camera key -> its per-frame capture times (``/observation_timestamps/<key>``), float64,
+    for every camera that carries them over the episode's length."""
+    import numpy as np
+
+    out = {}
+    for path in cameras(view):
+        cap_path = "observation_timestamps/" + path.split("/", 1)[1]
+        info = view.episode.arrays.get(cap_path)
+        if info is None or info.frame_shape != () or not view.length_ok(cap_path):
+            continue
+        cap = view.read(cap_path)
+        if cap is not None and cap.dtype.kind in "fi":
+            out[path] = cap.astype(np.float64, copy=False)
+    return out
+
+
+@rule("C301", "camera.camera_skew", "warning")
+def camera_skew(view: EpisodeView):
+    """Two cameras captured the same control frame further apart than
+    ``quality.cameras.max_camera_skew_ms`` (unset: ``timestamps.max_sync_skew_ms``, 15 ms), each
+    camera still within that limit of its own control tick.
+
+    A multi-view policy sees the wrist and the external view of different moments; a camera
+    that is itself off its tick is T105's (one fault, one finding), so C301 judges only the
+    frames where both cameras of a pair pass T105 and still disagree — two cameras each a
+    little late in opposite directions. Needs per-frame capture times
+    (``/observation_timestamps/<key>`` of two or more cameras); a LeRobot video's presentation
+    times are checked against the parquet clock by C102 instead. One finding per pair of
+    cameras and run of frames, keyed by the pair's first camera.
+    Bad: wrist captured 12 ms after its tick and external 12 ms before it over frames 50-80
+    (24 ms apart). Good: both within a few ms of each other.
+    """
+    import numpy as np
+
+    ts = view.timestamps
+    caps = capture_times(view)
+    if ts is None or len(caps) < 2:
+        return
+    own = view.contract.camera_quality.get("max_camera_skew_ms")
+    limit = (view.contract.max_sync_skew_ms if own is None else float(own)) / 1000.0
+    tick = view.contract.max_sync_skew_ms / 1000.0
+    names = sorted(caps)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            apart = np.abs(caps[a] - caps[b])
+            with np.errstate(invalid="ignore"):
+                on_tick = (np.abs(caps[a] - ts) <= tick) & (np.abs(caps[b] - ts) <= tick)
+                bad = on_tick & (apart > limit)
+
+            def describe(x: int, y: int, a=a, b=b, apart=apart) -> str:
+                worst = float(np.nanmax(apart[x : y + 1])) * 1000
+                return (
+                    f"{a.split('/', 1)[1]} and {b.split('/', 1)[1]} were captured up to {worst:.1f} ms apart "
+                    f"at {frames_text(x, y)} (limit {limit * 1000:g} ms)"
+                )
+
+            yield from run_hits(a, bad, describe)
