@@ -101,7 +101,9 @@ def _batches(view: EpisodeView, path: str, starts: list[int], n: int):
     """(first frame, frames, subsampling step) batches to measure; a read that fails ends the
     batches with (the frame it failed at, the exception, 0). A video with --deep is decoded in one
     pass, scaled down by the decoder (1/LUMA_STEP a side) so no full-size frame is converted or
-    held; otherwise the reader's slices (sampled frames, or HDF5 batches subsampled by ``_luma``)."""
+    held; a video's sample is the luminance of its frames at ``starts`` (keyframes, see ``scan``),
+    read from the decoded Y plane in one opening of the file; otherwise the reader's slices (sampled frames, or HDF5 batches
+    subsampled by ``_luma``)."""
     import numpy as np
 
     if view.deep and path in video_keys(view):
@@ -130,6 +132,24 @@ def _batches(view: EpisodeView, path: str, starts: list[int], n: int):
                 0,
             )
         return
+    if not starts:
+        return
+    if path in video_keys(view):  # the sample: one container opened, keyframes, luminance of the Y plane
+        from democli.formats.video import decode_at
+
+        file, index, (t0, t1) = view.episode.video_segment(path)
+        first, _stop = index.segment(t0, t1)
+        wanted = index.times[first + np.asarray(starts, dtype=int)]
+        done = 0
+        try:
+            for _t, frame in decode_at(file, wanted, luma_step=LUMA_STEP, frame_s=index.frame_s):
+                yield starts[done], frame[None], 1
+                done += 1
+        except MemoryError:
+            raise
+        except Exception as exc:  # a corrupt packet: C101
+            yield starts[min(done, len(starts) - 1)], exc, 0
+        return
     for s in starts:
         stop = min(n, s + BATCH) if view.deep else s + 1
         try:
@@ -157,6 +177,13 @@ def scan(view: EpisodeView, path: str) -> Scan:
     if view.deep:
         starts = list(range(0, n, BATCH))
         indices = np.arange(n)
+    elif n and path in video_keys(view):
+        from democli.formats.video import keyframe_picks
+
+        _file, index, (t0, t1) = view.episode.video_segment(path)
+        first, _stop = index.segment(t0, t1)
+        indices = keyframe_picks(index, first, first + n, SAMPLE_FRAMES)
+        starts = [int(i) for i in indices]
     else:
         indices = np.unique(np.linspace(0, n - 1, min(n, SAMPLE_FRAMES)).round().astype(int)) if n else np.arange(0)
         starts = [int(i) for i in indices]

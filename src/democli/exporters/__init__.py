@@ -197,12 +197,46 @@ def exact_stats(x: np.ndarray) -> dict[str, list]:
     return out
 
 
+def _uint8_stats(flat: np.ndarray) -> dict[str, list]:
+    """``exact_stats(flat / 255.0)`` of uint8 (N, C) values from one 256-bin count per channel:
+    the same min, max and linearly interpolated quantiles (numpy's default method, on the
+    sorted values the counts stand for), mean and population std from the counts — without
+    converting or sorting millions of pixels (8 full-size frames are 7 M values)."""
+    n, c = flat.shape
+    levels = np.arange(256, dtype=np.float64) / 255.0
+    planes = np.ascontiguousarray(flat.T)  # one channel's values contiguous for bincount
+    counts = np.stack([np.bincount(planes[k], minlength=256) for k in range(c)]).astype(np.float64)
+    ends = np.cumsum(counts, axis=1)  # ends[k, v]: how many values of channel k are <= v
+    mean = counts @ levels / n
+    var = np.array([counts[k] @ (levels - mean[k]) ** 2 for k in range(c)]) / n
+    out: dict[str, list] = {
+        "count": [int(n)],
+        "min": [float(levels[np.flatnonzero(counts[k])[0]]) for k in range(c)],
+        "max": [float(levels[np.flatnonzero(counts[k])[-1]]) for k in range(c)],
+        "mean": mean.tolist(),
+        "std": np.sqrt(var).tolist(),
+    }
+
+    def value(k: int, i: np.ndarray) -> np.ndarray:  # the i-th smallest value of channel k
+        return levels[np.searchsorted(ends[k], i, side="right")]
+
+    for name, q in QUANTILES.items():
+        h = (n - 1) * q
+        lo = np.floor(h)
+        row = []
+        for k in range(c):
+            a, b = value(k, np.array([lo, min(lo + 1, n - 1)]))
+            row.append(float(a + (h - lo) * (b - a)))
+        out[name] = row
+    return out
+
+
 def image_stats(frames: np.ndarray) -> dict[str, list]:
     """Per-channel statistics of uint8 (N, H, W, C) frames scaled to [0, 1], shaped (C, 1, 1)."""
     x = np.asarray(frames)
     c = x.shape[-1]
     flat = x.reshape(-1, c)
-    out = exact_stats(flat.astype(np.float64) / 255.0)
+    out = _uint8_stats(flat) if flat.dtype == np.uint8 and len(flat) else exact_stats(flat.astype(np.float64) / 255.0)
     shaped: dict[str, list] = {"count": [int(x.shape[0])]}
     for k, v in out.items():
         if k != "count":

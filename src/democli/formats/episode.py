@@ -87,6 +87,11 @@ class Episode:
     def read_slice(self, path: str, start: int, stop: int) -> np.ndarray:
         return self.read(path)[start:stop]
 
+    def read_frames(self, path: str, indices) -> np.ndarray:
+        """The frames at ``indices`` (sorted), stacked: a few frames of a camera without reading
+        the whole array (a video reader decodes them in one opening of its file)."""
+        return np.stack([self.read_slice(path, int(i), int(i) + 1)[0] for i in indices])
+
     def close(self) -> None:
         pass
 

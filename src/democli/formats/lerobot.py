@@ -705,6 +705,21 @@ class LeRobotEpisode(Episode):
         for _t, frame in decode(file, float(times[0]), float(times[-1]) + index.frame_s, size=size):
             yield frame
 
+    def read_frames(self, path: str, indices) -> np.ndarray:
+        """A video-backed key's frames at ``indices`` decoded in one opening of the file."""
+        if self.arrays[path].compression != "video" or not len(indices):
+            return super().read_frames(path, indices)
+        from democli.formats.video import VideoError, decode_at
+
+        file, index, (t0, t1) = self.video_segment(path)
+        first, end = index.segment(t0, t1)
+        idx = np.asarray(indices, dtype=int)
+        if idx.min() < 0 or idx.max() >= end - first:
+            raise VideoError(
+                f"{file.name}: holds {end - first} frames of episode_{self.index:06d}, frame {idx.max()} was asked for"
+            )
+        return np.stack([f for _t, f in decode_at(file, index.times[first + idx], frame_s=index.frame_s)])
+
     def _decode_video(self, name: str, start: int, stop: int) -> np.ndarray:
         """Frames [start, stop) of this episode from its video, decoded with PyAV (threaded)."""
         from democli.formats.video import VideoError, decode

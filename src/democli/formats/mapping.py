@@ -121,6 +121,12 @@ class BoundEpisode(Episode):
             return src if a is None and b is None else None
         return path
 
+    def read_frames(self, path: str, indices) -> np.ndarray:
+        src = self._whole(path)
+        if src is None or (path == "timestamps" and self._period is not None):
+            return super().read_frames(path, indices)
+        return self.inner.read_frames(src, indices)
+
     def frame_times(self, path: str):
         fn, src = getattr(self.inner, "frame_times", None), self._whole(path)
         return fn(src) if fn is not None and src is not None else None

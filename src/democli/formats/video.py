@@ -154,3 +154,94 @@ def decode(
             raise VideoError(f"{path.name}: decoding failed near {start_s:.3f} s ({exc})") from None
     finally:
         container.close()
+
+
+def keyframe_picks(index: VideoIndex, first: int, stop: int, count: int) -> np.ndarray:
+    """``count`` frame indices of the segment ``[first, stop)`` (relative to ``first``) spread
+    over it as evenly as its keyframes allow: each even position moved to the nearest keyframe
+    (a keyframe decodes alone, so a sample costs one frame, not the run from the keyframe
+    before it). Positions without a keyframe in the segment stay where they are."""
+    n = stop - first
+    if n <= 0 or count <= 0:
+        return np.zeros(0, dtype=int)
+    even = np.unique(np.linspace(0, n - 1, min(n, count)).round().astype(int))
+    times = index.times[first:stop]
+    keys = np.flatnonzero(np.isin(times, index.keyframes))
+    if not len(keys):
+        return even
+    pos = np.clip(np.searchsorted(keys, even), 1, len(keys) - 1) if len(keys) > 1 else np.zeros(len(even), int)
+    lo, hi = keys[np.maximum(pos - 1, 0)], keys[pos]
+    picks = np.where(np.abs(lo - even) <= np.abs(hi - even), lo, hi)
+    return np.unique(picks)
+
+
+def decode_at(
+    path: Path,
+    times: np.ndarray,
+    *,
+    size: tuple[int, int] | None = None,
+    luma_step: int | None = None,
+    frame_s: float,
+) -> Iterator[tuple[float, np.ndarray]]:
+    """The frames presented at ``times`` (sorted seconds, from the container index): RGB, resized
+    to ``size`` = (H, W) when given; or, with ``luma_step``, the luminance of every
+    ``luma_step``-th pixel of every ``luma_step``-th row as float32 0-255 (``luma``). The file is
+    opened once, seeked once per wanted frame that is not a few frames ahead of the last one
+    decoded, with one decoder thread (frame threading would decode ahead of every seek for
+    nothing)."""
+    av = _av()
+    path = Path(path)
+    container = _open(path)
+    try:
+        stream = container.streams.video[0]
+        stream.codec_context.thread_count = 1
+        tb = float(stream.time_base)
+        half = 0.5 * frame_s
+        kw = {} if size is None else {"height": int(size[0]), "width": int(size[1])}
+        frames = None
+        last = -np.inf
+        try:
+            for t in times:
+                t = float(t)
+                if frames is None or t - last > 4 * frame_s:
+                    container.seek(max(0, int((t - half) / tb)), stream=stream, backward=True, any_frame=False)
+                    frames = container.decode(stream)
+                for frame in frames:
+                    if frame.pts is None:
+                        continue
+                    last = frame.pts * tb
+                    if last >= t - half:
+                        break
+                else:
+                    raise VideoError(f"{path.name}: no frame decodes at {t:.3f} s")
+                if last > t + half:
+                    raise VideoError(
+                        f"{path.name}: the frame at {t:.3f} s does not decode (the next is at {last:.3f} s)"
+                    )
+                yield last, luma(frame, luma_step) if luma_step else frame.to_ndarray(format="rgb24", **kw)
+        except av.error.FFmpegError as exc:
+            raise VideoError(f"{path.name}: decoding failed near {last:.3f} s ({exc})") from None
+    finally:
+        container.close()
+
+
+RGB_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+def luma(frame, step: int) -> np.ndarray:
+    """A decoded frame's luminance, 0-255 float32, on every ``step``-th pixel and row. For the
+    planar YUV formats video codecs decode to, that is the Y plane itself (limited-range Y'
+    16-235 stretched to 0-255), read without any colour conversion; other formats go through
+    RGB and ``0.299 R + 0.587 G + 0.114 B``."""
+    name = frame.format.name
+    if name.startswith(("yuv", "yuvj", "gray", "nv12")) and "p10" not in name and "p12" not in name:
+        plane = frame.planes[0]
+        y = np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[
+            : frame.height : step, : frame.width : step
+        ]
+        y = y.astype(np.float32)
+        if not name.startswith("yuvj") and int(getattr(frame, "color_range", 0) or 0) != 2:  # 2: full range
+            y = np.clip((y - 16.0) * (255.0 / 219.0), 0.0, 255.0)
+        return y
+    rgb = frame.to_ndarray(format="rgb24")[::step, ::step]
+    return rgb.astype(np.float32) @ RGB_LUMA

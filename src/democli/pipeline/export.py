@@ -107,7 +107,7 @@ def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
             stats["action"] = exact_stats(fr.action)
             picks = np.unique(np.linspace(0, fr.frames - 1, IMAGE_STAT_FRAMES).round().astype(int))
             for path, cam in lay.images:
-                frames = np.stack([episode.read_slice(path, int(i), int(i) + 1)[0] for i in picks])
+                frames = opened.read_frames(path, picks * ctx.stride)  # Downsampled row i is row i*stride
                 stats[f"observation.images.{cam}"] = image_stats(frames)
         partials = {}
         if ref.id in ctx.train:
