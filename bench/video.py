@@ -11,15 +11,19 @@
   re-encode (``--codec h264`` over the AV1 source); target >= 20.
 
 Both sides run as fresh processes, best of ``--repeat``; nothing is written outside a temporary
-folder.
+folder. ``--baseline REF`` measures the same commands with the sources of git revision REF too
+(``git archive`` into the temporary folder), alternating the two trees run by run so a change in
+the machine's load weighs on both; the output then holds both sets of figures and the load
+average and CPU model of the run.
 
-    PYTHONPATH=src python bench/video.py [--repeat 3]
+    PYTHONPATH=src python bench/video.py [--repeat 3] [--baseline REF]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -33,10 +37,10 @@ sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "tests"))
 
 
-def run(cmd: list[str], ok=(0, 1)) -> float:
+def run(cmd: list[str], ok=(0, 1), src: Path = ROOT / "src") -> float:
     import os
 
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    env = {**os.environ, "PYTHONPATH": str(src)}
     t = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     elapsed = time.perf_counter() - t
@@ -49,10 +53,24 @@ def best(cmd: list[str], repeat: int, ok=(0, 1)) -> float:
     return min(run(cmd, ok) for _ in range(repeat))
 
 
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return f"{line.split(':', 1)[1].strip()} x {os.cpu_count()}"
+    except OSError:
+        pass
+    import platform
+
+    return f"{platform.processor() or platform.machine()} x {os.cpu_count()}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--baseline", metavar="REF", help="also measure the sources of this git revision")
     args = ap.parse_args()
+    load_start = os.getloadavg()
     if not DATA.is_dir():
         raise SystemExit(f"{DATA} is not here")
     if shutil.which("ffmpeg") is None:
@@ -66,6 +84,15 @@ def main() -> None:
     democli = [sys.executable, "-m", "democli"]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
+        trees = {"current": ROOT / "src"}
+        if args.baseline:
+            base = tmp / "baseline"
+            base.mkdir()
+            archive = subprocess.run(
+                ["git", "-C", str(ROOT), "archive", args.baseline, "src"], capture_output=True, check=True
+            ).stdout
+            subprocess.run(["tar", "-x", "-C", str(base)], input=archive, check=True)
+            trees["baseline"] = base / "src"
         contract = tmp / "c.yaml"
         contract.write_text(infer_contract(DATA).text)
         check = democli + [
@@ -92,10 +119,19 @@ def main() -> None:
             args.repeat,
             ok=(0,),
         )
-        deep = best(check + ["--deep"], args.repeat)
-        default = best(check, args.repeat)
 
-        # export: a version of two episodes put on the 10 Hz clock (camera_samples.dobot_copy)
+        def alternate(make, repeat: int) -> dict[str, float]:
+            """Best of ``repeat`` per tree, the trees taking turns."""
+            times: dict[str, list[float]] = {name: [] for name in trees}
+            for i in range(repeat):
+                for name, src in trees.items():
+                    times[name].append(make(name, src, i))
+            return {name: min(ts) for name, ts in times.items()}
+
+        deep = alternate(lambda _n, src, _i: run(check + ["--deep"], src=src), args.repeat)
+        default = alternate(lambda _n, src, _i: run(check, src=src), args.repeat)
+
+        # export: the ten episodes put on the 10 Hz clock (camera_samples.dobot_copy)
         import pytest  # noqa: F401  (camera_samples imports conftest, which imports pytest)
         from camera_samples import contract_for, dobot_copy
 
@@ -109,28 +145,49 @@ def main() -> None:
         for cmd in env_cmds:
             run(cmd, ok=(0,))
 
-        def export(codec: str, i: int) -> float:
-            out = tmp / f"e-{codec}-{i}"
-            return run(
-                democli + ["export", str(tmp / "v3"), "--to", "lerobot", "--video", "--codec", codec, "-o", str(out)],
-                ok=(0,),
-            )
+        def export(codec: str):
+            def one(name: str, src: Path, i: int) -> float:
+                out = tmp / f"e-{name}-{codec}-{i}"
+                cmd = democli + [
+                    "export",
+                    str(tmp / "v3"),
+                    "--to",
+                    "lerobot",
+                    "--video",
+                    "--codec",
+                    codec,
+                    "-o",
+                    str(out),
+                ]
+                return run(cmd, ok=(0,), src=src)
 
-        copy = min(export("libsvtav1", i) for i in range(args.repeat))
-        reencode = min(export("h264", i) for i in range(max(1, args.repeat - 1)))
+            return one
+
+        copy = alternate(export("libsvtav1"), args.repeat)
+        reencode = alternate(export("h264"), max(1, args.repeat - 1))
+    figures = {
+        name: {
+            "deep_s": round(deep[name], 2),
+            "deep_vs_ffmpeg": round(ffmpeg / deep[name], 2),
+            "default_s": round(default[name], 2),
+            "default_x_realtime": round(seconds / default[name], 1),
+            "export_copy_s": round(copy[name], 2),
+            "export_reencode_h264_s": round(reencode[name], 2),
+            "copy_speedup": round(reencode[name] / copy[name], 1),
+        }
+        for name in trees
+    }
     result = {
         "videos": len(videos),
         "frames": frames,
         "video_seconds": round(seconds, 1),
         "decoder_threads": DECODE_THREADS,
         "ffmpeg_decode_s": round(ffmpeg, 2),
-        "deep_s": round(deep, 2),
-        "deep_vs_ffmpeg": round(ffmpeg / deep, 2),
-        "default_s": round(default, 2),
-        "default_x_realtime": round(seconds / default, 1),
-        "export_copy_s": round(copy, 2),
-        "export_reencode_h264_s": round(reencode, 2),
-        "copy_speedup": round(reencode / copy, 1),
+        **figures["current"],
+        **({"baseline": {"revision": args.baseline, **figures["baseline"]}} if args.baseline else {}),
+        "load_average_start": [round(x, 2) for x in load_start],
+        "load_average_end": [round(x, 2) for x in os.getloadavg()],
+        "cpu": cpu_model(),
     }
     print(json.dumps(result, indent=2))
 
