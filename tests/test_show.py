@@ -78,3 +78,80 @@ def test_cli_errors_name_what_to_do(version, tmp_path):
     assert res.exit_code == 0 and out.is_file()
     res = runner.invoke(app, ["show", str(version), episode, "-o", str(out)])
     assert res.exit_code == 2 and "--force" in res.output
+
+
+# --- video-backed cameras (the real AV1 sample) -------------------------------------------
+
+FROZEN = "#2e86c1"  # visual.show.CAMERA_CODES["C201"]
+
+
+def _real_version(tmp_path, edit=None):
+    """Episode 0 of lerobot/dobot_cr5_v21 (rows on its 10 Hz video clock) as a version, its
+    video re-encoded through ``edit`` first when given; validated at the default level (no C201)."""
+    from camera_samples import VIDEO, contract_for, dobot_copy, reencode
+
+    from democli.pipeline.validate import validate
+
+    folder = dobot_copy(tmp_path, (0,))
+    contract = contract_for(folder, tmp_path)
+    if edit is not None:
+        reencode(folder / VIDEO.format(0), edit)
+    validate(folder, contract=contract, out=tmp_path / "v1", run=RunOptions(workers=0, cache_dir=None))
+    return tmp_path / "v1"
+
+
+def _colour_columns(png, colour: str) -> int:
+    """How many pixel columns of the picture hold the colour (the camera timeline's spans)."""
+    from PIL import Image
+
+    rgb = tuple(int(colour[i : i + 2], 16) for i in (1, 3, 5))
+    with Image.open(png) as im:
+        a = np.asarray(im.convert("RGB")).astype(int)
+    hit = (np.abs(a - np.array(rgb)).sum(axis=2) <= 12).any(axis=0)
+    return int(hit.sum())
+
+
+def test_real_video_contact_sheet_holds_decoded_frames(tmp_path):
+    """The contact sheet of a video-backed camera shows the video's decoded frames (the
+    thumbnails' colours are the source frames'), and marks nothing on a healthy camera."""
+    from PIL import Image
+
+    from camera_samples import VIDEO, decoded
+    from democli.pipeline.report import show
+
+    version = _real_version(tmp_path)
+    out = tmp_path / "ep.png"
+    result = show(version, "episode_000000", out=out)
+    assert result.frames == 197 and result.marked == []
+    with Image.open(out) as im:
+        sheet = np.asarray(im.convert("RGB"))
+    strip = sheet[: sheet.shape[0] // 4].reshape(-1, 3)
+    assert len(np.unique(strip, axis=0)) > 2000  # photographs, not a blank canvas
+    # the yellow banana and the dark table of the real frames are on the sheet
+    source = decoded(tmp_path / "dobot" / VIDEO.format(0))
+    picks = np.unique(np.linspace(0, 196, 8).round().astype(int))
+    want = np.mean([source[i].reshape(-1, 3).mean(0) for i in picks], axis=0)
+    assert _colour_columns(out, FROZEN) == 0
+    thumbs = sheet[80:220, 60:1380].reshape(-1, 3)  # the thumbnail row, white margins included
+    non_white = thumbs[thumbs.min(axis=1) < 235]
+    assert np.abs(non_white.mean(0) - want).max() < 25, (non_white.mean(0), want)
+
+
+def test_frozen_segment_is_marked_on_the_camera_timeline(tmp_path):
+    """Frame 50 of the real video repeated for 2 s (frames 50-69): show marks C201 at exactly
+    that range on the camera's timeline, a span about 20/197 of the strip wide."""
+    from camera_samples import KEY
+    from democli.pipeline.report import show
+
+    version = _real_version(tmp_path, lambda frames: frames[:50] + [frames[50]] * 20 + frames[70:])
+    out = tmp_path / "ep.png"
+    result = show(version, "episode_000000", out=out)
+    assert result.marked == [("C201", KEY, 50, 69)]
+    strip = _colour_columns(out, FROZEN)
+    width = 0.93 * 1400  # the timeline spans the sheet's drawing width (left 0.05, right 0.98)
+    assert abs(strip - 20 / 197.0 * width) < 0.2 * 20 / 197.0 * width, strip
+    # the playback draws the same timeline and moves through the video-backed frames
+    pytest.importorskip("av")
+    mp4 = tmp_path / "ep.mp4"
+    played = show(version, "episode_000000", out=mp4, every=20)
+    assert played.video_frames == 10 and played.marked == result.marked

@@ -594,6 +594,7 @@ class ShowResult:
     episode: str
     frames: int
     video_frames: int | None = None
+    marked: list[tuple[str, str, int, int]] = field(default_factory=list)  # camera timeline: code, key, frames
 
 
 def show(
@@ -643,13 +644,16 @@ def show(
             if f.get("episode") == episode:
                 unique.setdefault((f["code"], f.get("key"), tuple(f["frames"] or ()), f["message"]), f)
     findings = sorted(unique.values(), key=lambda f: ((f["frames"] or [-1])[0], f["code"]))
-    with open_episode(inp.root, refs[episode], resolved.contract) as ep:
-        data = render.load(EpisodeView(ep, resolved.contract))
-    with atomic_file(out, force=force) as tmp:  # rendered whole beside OUT, then renamed into place
+    # the episode stays open while drawing: cameras are read when drawn, never whole
+    with open_episode(inp.root, refs[episode], resolved.contract) as ep, atomic_file(out, force=force) as tmp:
+        view = EpisodeView(ep, resolved.contract)
+        data = render.load(view)
+        data["camera_findings"] = render.camera_findings(view, findings)
+        marked = [(f["code"], f["key"], int(f["frames"][0]), int(f["frames"][1])) for f in data["camera_findings"]]
         if suffix == ".png":
             render.contact_sheet(data, findings, tmp)
-            result = ShowResult(out, episode, data["frames"])
+            result = ShowResult(out, episode, data["frames"], marked=marked)
         else:
             n = render.playback(data, findings, tmp, every=every)
-            result = ShowResult(out, episode, data["frames"], n)
+            result = ShowResult(out, episode, data["frames"], n, marked)
     return result

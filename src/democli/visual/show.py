@@ -1,6 +1,14 @@
-"""One episode on screen: a contact sheet of its cameras, the end-effector path in 3-D with the
-findings at their frames, every action dimension over time; or the same as an MP4 playback
-whose plots advance with the frames."""
+"""One episode on screen: a contact sheet of its cameras with each camera's timeline (frozen,
+black and saturated stretches marked), the end-effector path in 3-D with the findings at their
+frames, every action dimension over time; or the same as an MP4 playback whose plots advance
+with the frames.
+
+Cameras are read when drawn — the contact sheet's few frames, the playback's frames a batch at a
+time — from HDF5 image streams and video-backed cameras (LeRobot MP4s) alike, so memory does
+not grow with the episode. The camera timeline marks the C201 (frozen), C202 (black or blank)
+and C203 (saturated) runs the version's reports recorded, and those the rules find when run
+here on every frame of this one episode (``--deep``'s level: show decodes the cameras anyway).
+"""
 
 from __future__ import annotations
 
@@ -18,6 +26,65 @@ SHEET_IN = (14.0, 10.0)  # the PNG: 1400 x 1000 pixels
 VIDEO_IN = (12.8, 7.2)  # the MP4: 1280 x 720 pixels (even, as yuv420p needs)
 SHEET_COLUMNS = 8  # camera frames across the contact sheet
 FINDING_COLOUR = "#c0392b"
+CAMERA_CODES = {"C201": ("frozen", "#2e86c1"), "C202": ("black/blank", "#17202a"), "C203": ("saturated", "#f1c40f")}
+BATCH = 16  # playback: frames read per step
+
+
+class Frames:
+    """One camera's frames, read when drawn: never the whole episode at once."""
+
+    def __init__(self, episode, path: str, frames: int):
+        self.episode, self.path, self.frames = episode, path, frames
+        self.error: str | None = None
+
+    def pick(self, indices) -> np.ndarray | None:
+        """The frames at ``indices``, or None (and ``error`` set) when they cannot be read."""
+        try:
+            return np.asarray(self.episode.read_frames(self.path, [int(i) for i in indices]))
+        except MemoryError:
+            raise
+        except Exception as exc:  # a corrupt video or chunk: drawn as a note, not a traceback
+            self.error = f"{type(exc).__name__}: {exc}"
+            return None
+
+    def rows(self, rows: list[int]):
+        """The frames at ``rows`` (sorted), read a batch at a time; None for each row past a read error."""
+        wanted = iter(rows)
+        nxt = next(wanted, None)
+        start = 0
+        try:
+            for batch in self.episode.iter_frames(self.path, BATCH):
+                while nxt is not None and nxt < start + len(batch):
+                    yield batch[nxt - start]
+                    nxt = next(wanted, None)
+                start += len(batch)
+                if nxt is None:
+                    return
+        except MemoryError:
+            raise
+        except Exception as exc:
+            self.error = f"{type(exc).__name__}: {exc}"
+        while nxt is not None:
+            yield None
+            nxt = next(wanted, None)
+
+
+def camera_findings(view: EpisodeView, findings: list[dict]) -> list[dict]:
+    """The camera-content findings to mark: C201-C203 as recorded in ``findings``, plus what those
+    rules find on every frame of this episode now (the contract's ``rules:`` severities apply)."""
+    from democli.checks import REGISTRY, EpisodeView as View, Selection
+
+    deep = View(view.episode, view.contract, deep=True)
+    selection = Selection(overrides=dict(getattr(view.contract, "rules", {}) or {}))
+    live = []
+    for code in sorted(CAMERA_CODES):
+        for hit in REGISTRY[code].func(deep):
+            live.append(REGISTRY[code].finding(hit.message, episode=view.id, key=hit.key, frames=hit.frames))
+    out: dict[tuple, dict] = {}
+    for f in [*findings, *selection.keep(live)]:
+        if f.get("code") in CAMERA_CODES and f.get("frames"):
+            out.setdefault((f["code"], f.get("key"), tuple(f["frames"])), f)
+    return [out[k] for k in sorted(out)]
 
 
 def load(view: EpisodeView) -> dict[str, Any]:
@@ -27,10 +94,9 @@ def load(view: EpisodeView) -> dict[str, Any]:
     t = ts - ts[0] if ts is not None and len(ts) == frames and frames else np.arange(frames) / view.contract.control_hz
     cameras = {}
     for path in view.episode.paths("observations"):
-        if view.is_image(path) and view.length_ok(path):
-            arr = view.read(path)
-            if arr is not None and arr.ndim in (3, 4):
-                cameras[path] = arr
+        info = view.episode.arrays[path]
+        if view.is_image(path) and view.length_ok(path) and len(info.frame_shape) in (2, 3):
+            cameras[path] = Frames(view.episode, path, frames)
     actions = {}
     units = {}
     for path, spec in view.value_keys():
@@ -59,6 +125,7 @@ def load(view: EpisodeView) -> dict[str, Any]:
         "metadata": metadata or {},
         "hz": view.contract.control_hz,
         "raw_t": raw_t,
+        "camera_findings": [],
     }
 
 
@@ -143,6 +210,49 @@ def _actions(axes, data: dict[str, Any], findings: list[dict]) -> list:
     return cursors
 
 
+def camera_segments(data: dict[str, Any], cam: str) -> list[tuple[str, int, int]]:
+    """(code, first, last) of the camera-content runs marked on ``cam``'s timeline."""
+    return sorted(
+        (f["code"], int(f["frames"][0]), int(f["frames"][1]))
+        for f in data.get("camera_findings", [])
+        if f.get("key") == cam and f.get("frames")
+    )
+
+
+def camera_timeline(ax, data: dict[str, Any], cam: str, picks=(), cursor: bool = False):
+    """A strip over the episode's time: frozen, black and saturated runs of ``cam`` as coloured
+    spans (from the frame's start to the next one's), the contact sheet's frames as ticks; with
+    ``cursor`` a line the playback moves. Returns the cursor (or None)."""
+    t = data["t"]
+    step = 1.0 / data["hz"]
+    end = (t[-1] if len(t) else 0.0) + step
+    ax.set_xlim(0.0, end)
+    ax.set_ylim(0, 1)
+    ax.set_yticks([])
+    ax.tick_params(labelsize=6, length=2, pad=1)
+    seen = set()
+    for code, a, b in camera_segments(data, cam):
+        name, colour = CAMERA_CODES[code]
+        ax.axvspan(t[a], (t[b + 1] if b + 1 < len(t) else t[b] + step), color=colour, lw=0)
+        ax.text(t[a], 1.05, f"{code} {name}: frames {a}-{b}", fontsize=6, color="#2c3e50", va="bottom", clip_on=False)
+        seen.add(code)
+    for i in picks:
+        ax.axvline(t[int(i)], color="#7f8c8d", linewidth=0.6, ymax=0.35)
+    if not seen:
+        ax.text(
+            0.995,
+            0.5,
+            "no frozen, black or saturated frames",
+            transform=ax.transAxes,
+            ha="right",
+            va="center",
+            fontsize=6,
+            color="#7f8c8d",
+        )
+    ax.set_facecolor("#eaf2f8")
+    return ax.axvline(t[0] if len(t) else 0.0, color="#e67e22", linewidth=1.2) if cursor else None
+
+
 def contact_sheet(data: dict[str, Any], findings: list[dict], out: Path) -> None:
     plt = pyplot()
     from matplotlib.gridspec import GridSpec
@@ -165,10 +275,15 @@ def contact_sheet(data: dict[str, Any], findings: list[dict], out: Path) -> None
     frames = data["frames"]
     picks = np.unique(np.linspace(0, max(frames - 1, 0), SHEET_COLUMNS).round().astype(int)) if frames else []
     for row, cam in enumerate(cams):
-        sub = gs[row].subgridspec(1, SHEET_COLUMNS, wspace=0.05)
-        for col, i in enumerate(picks):
-            ax = fig.add_subplot(sub[col])
-            img, cmap = _as_rgb(data["cameras"][cam][i])
+        sub = gs[row].subgridspec(2, SHEET_COLUMNS, wspace=0.05, hspace=0.05, height_ratios=[1.0, 0.22])
+        shown = data["cameras"][cam].pick(picks) if len(picks) else None
+        if shown is None:
+            ax = fig.add_subplot(sub[0, :])
+            ax.axis("off")
+            ax.text(0.5, 0.5, f"{cam}: {data['cameras'][cam].error or 'no frames'}", ha="center", fontsize=8)
+        for col, i in enumerate(picks if shown is not None else []):
+            ax = fig.add_subplot(sub[0, col])
+            img, cmap = _as_rgb(shown[col])
             ax.imshow(img, cmap=cmap)
             ax.set_xticks([])
             ax.set_yticks([])
@@ -176,6 +291,7 @@ def contact_sheet(data: dict[str, Any], findings: list[dict], out: Path) -> None
             ax.set_title(f"frame {i}, {data['t'][i]:.1f} s", fontsize=7, color=FINDING_COLOUR if hit else "black")
             if col == 0:
                 ax.set_ylabel(cam.split("/", 1)[1], fontsize=8)
+        camera_timeline(fig.add_subplot(sub[1, :]), data, cam, picks)
     bottom = gs[top].subgridspec(n_act, 2, width_ratios=[1, 1.5], wspace=0.18, hspace=0.15)
     ax3 = fig.add_subplot(bottom[:, 0], projection="3d")
     _trajectory(ax3, data, findings)
@@ -223,6 +339,7 @@ def playback(data: dict[str, Any], findings: list[dict], out: Path, every: int =
     fig = plt.figure(figsize=VIDEO_IN, dpi=DPI)
     cams = sorted(data["cameras"])
     n_act = max(1, len(data["actions"]))
+    timeline_cursors: list = []
     gs = GridSpec(
         max(1, len(cams)),
         3,
@@ -234,14 +351,21 @@ def playback(data: dict[str, Any], findings: list[dict], out: Path, every: int =
         bottom=0.08,
         wspace=0.35,
     )
+    rows = list(range(0, data["frames"], every))
     images = []
     for row, cam in enumerate(cams):
-        ax = fig.add_subplot(gs[row, 0])
-        img, cmap = _as_rgb(data["cameras"][cam][0])
-        images.append((cam, ax.imshow(img, cmap=cmap)))
+        sub = gs[row, 0].subgridspec(2, 1, hspace=0.08, height_ratios=[1.0, 0.16])
+        ax = fig.add_subplot(sub[0])
+        frames = data["cameras"][cam].rows(rows)
+        first = next(frames, None) if rows else None
+        info = data["cameras"][cam]
+        blank = np.zeros(info.episode.arrays[cam].frame_shape, dtype=np.uint8)
+        img, cmap = _as_rgb(first if first is not None else blank)
+        images.append((cam, ax.imshow(img, cmap=cmap, vmin=0, vmax=255), frames, first, blank))
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(cam.split("/", 1)[1], fontsize=8)
+        timeline_cursors.append(camera_timeline(fig.add_subplot(sub[1]), data, cam, cursor=True))
     ax3 = fig.add_subplot(gs[:, 1], projection="3d")
     _trajectory(ax3, data, findings)
     marker = None
@@ -254,15 +378,17 @@ def playback(data: dict[str, Any], findings: list[dict], out: Path, every: int =
     fig.suptitle(_title(data), fontsize=10)
     clock = fig.text(0.04, 0.02, "", fontsize=9)
     rate = Fraction(data["hz"] / every).limit_denominator(1000)
-    rows = list(range(0, data["frames"], every))
     width, height = int(VIDEO_IN[0] * DPI), int(VIDEO_IN[1] * DPI)
     codec = "libx264" if "libx264" in av.codecs_available else "mpeg4"
     with av.open(str(out), mode="w", format="mp4") as container:
         stream = container.add_stream(codec, rate=rate)
         stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
-        for i in rows:
-            for cam, artist in images:
-                artist.set_data(_as_rgb(data["cameras"][cam][i])[0])
+        for n, i in enumerate(rows):
+            for _cam, artist, frames, first, blank in images:
+                frame = first if n == 0 else next(frames, None)
+                artist.set_data(_as_rgb(frame if frame is not None else blank)[0])
+            for c in timeline_cursors:
+                c.set_xdata([data["t"][i], data["t"][i]])
             if marker is not None:
                 p = data["position"][i]
                 marker.set_data_3d([p[0]], [p[1]], [p[2]])
