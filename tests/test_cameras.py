@@ -270,3 +270,57 @@ def test_camera_skew_is_quiet_on_clean_synthetic_data(clean_sample):
     """50 clean synthetic episodes (two cameras, capture latencies of 3-8 ms each): no C301."""
     report = validate(clean_sample, contract=CONTRACT, select=("C3",), run=RUN).report
     assert report["episodes"]["checked"] == 50 and report["findings"] == []
+
+
+def _hashes(version: Path) -> dict[str, str]:
+    return {e["id"]: e["hash"] for e in json.loads((version / "dataset.json").read_text())["episodes"]}
+
+
+def test_content_hash_covers_video_backed_cameras(tmp_path):
+    """Two copies of the real sample that differ only in episode 1's video (a black second
+    re-encoded in; parquet and metadata untouched): episode 1 hashes apart, episode 0 — the same
+    files — hashes alike, every run; democli diff names episode 1 changed, not unchanged."""
+    from camera_samples import VIDEO, contract_for, dobot_copy, reencode
+    from democli.lineage import diff
+
+    a = dobot_copy(tmp_path / "a", (0, 1))
+    b = dobot_copy(tmp_path / "b", (0, 1))
+    contract = contract_for(a, tmp_path)
+
+    def black(frames):
+        return frames[:40] + [np.zeros_like(f) for f in frames[40:50]] + frames[50:]
+
+    reencode(b / VIDEO.format(1), black)
+    for name, src in (("va1", a), ("va2", a), ("vb", b)):
+        validate(src, contract=contract, out=tmp_path / name, run=RUN)
+    ha, again, hb = _hashes(tmp_path / "va1"), _hashes(tmp_path / "va2"), _hashes(tmp_path / "vb")
+    assert ha == again
+    assert ha["episode_000000"] == hb["episode_000000"]
+    assert ha["episode_000001"] != hb["episode_000001"]
+    d = diff(tmp_path / "va1", tmp_path / "vb")
+    assert d["changed"] == ["episode_000001"] and d["unchanged"] == 1
+
+
+def test_content_hash_reads_only_the_container_index(tmp_path, monkeypatch):
+    """Hashing a video-backed camera decodes nothing: the packets' digests come from the index."""
+    from camera_samples import contract_for, dobot_copy
+
+    import democli.formats.video as video
+
+    folder = dobot_copy(tmp_path, (0,))
+    contract = contract_for(folder, tmp_path)
+
+    def no_decoding(*args, **kwargs):
+        raise AssertionError("decoded a frame to hash an episode")
+
+    monkeypatch.setattr(video, "decode", no_decoding)
+    monkeypatch.setattr(video, "decode_at", no_decoding)
+    from democli.contract import load_contract
+    from democli.formats import open_episode, open_input
+    from democli.stages.validate import content_hash
+
+    inp = open_input(folder)
+    with open_episode(inp.root, inp.refs[0], load_contract(contract)) as ep:
+        first = content_hash(ep)
+    with open_episode(inp.root, inp.refs[0], load_contract(contract)) as ep:
+        assert content_hash(ep) == first

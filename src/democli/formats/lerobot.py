@@ -646,10 +646,17 @@ class LeRobotEpisode(Episode):
     def content_parts(self):
         """The episode's arrays in path order for its content hash; image columns as their stored
         bytes, so a corrupt image is F105's finding (the view reads it) rather than a failure of
-        the hash, and hashing decodes no JPEG. Videos live in their own files: not hashed here."""
+        the hash, and hashing decodes no JPEG. A video-backed camera is its segment's encoded
+        packets — each frame's packet digest and presentation time from the episode's start, from
+        the container index (nothing decoded; the C rules read the same index) — so episodes that
+        differ only in a camera hash apart; a video that cannot be indexed hashes as its error
+        (C101 names it)."""
+        from democli.formats.video import segment_parts
+
         for path in sorted(self.arrays):
             info = self.arrays[path]
             if info.compression == "video":
+                yield path, segment_parts(self, path)
                 continue
             if info.compression == "image":
                 col = self._table.column(self._columns[path])

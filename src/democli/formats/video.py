@@ -38,6 +38,7 @@ class VideoIndex:
     times: np.ndarray  # (N,) float64 presentation times, seconds, sorted
     keyframes: np.ndarray  # (K,) float64 presentation times of the keyframes, sorted
     frame_s: float  # the nominal frame duration (1 / average rate), seconds
+    digests: np.ndarray | None = None  # (N,) uint64 xxh3-64 of each frame's encoded packet, in ``times`` order
 
     def segment(self, start_s: float, stop_s: float | None) -> tuple[int, int]:
         """[first, stop) indices of the frames presented in ``[start_s, stop_s)``, half a frame of slack."""
@@ -68,7 +69,9 @@ def _open(path: Path):
 
 
 def read_index(path: Path) -> VideoIndex:
-    """Demux every packet of the first video stream (no decoding); cached per file and mtime."""
+    """Demux every packet of the first video stream (no decoding): presentation times, keyframes
+    and a digest of each packet's bytes (an episode's content hash covers its video through
+    them); cached per file and mtime."""
     path = Path(path)
     try:
         st = path.stat()
@@ -87,24 +90,29 @@ def read_index(path: Path) -> VideoIndex:
             raise VideoError(f"{path.name}: its codec cannot be decoded by this PyAV build") from None
         tb = float(stream.time_base)
         rate = stream.average_rate or stream.guessed_rate
-        times, keys = [], []
+        import xxhash
+
+        times, keys, digests = [], [], []
         try:
             for packet in container.demux(stream):
                 if packet.pts is None:
                     continue  # the flush packet
                 t = packet.pts * tb
                 times.append(t)
+                digests.append(xxhash.xxh3_64_intdigest(bytes(packet)))
                 if packet.is_keyframe:
                     keys.append(t)
         except av.error.FFmpegError as exc:
             raise VideoError(f"{path.name}: the container is corrupt after {len(times)} packets ({exc})") from None
+        order = np.argsort(np.asarray(times, dtype=np.float64), kind="stable")
         index = VideoIndex(
             codec,
             int(stream.codec_context.width),
             int(stream.codec_context.height),
-            np.sort(np.asarray(times, dtype=np.float64)),
+            np.asarray(times, dtype=np.float64)[order],
             np.asarray(sorted(keys), dtype=np.float64),
             1.0 / float(rate) if rate else (float(np.median(np.diff(np.sort(times)))) if len(times) > 1 else 0.0),
+            np.asarray(digests, dtype=np.uint64)[order],
         )
     finally:
         container.close()
@@ -245,3 +253,17 @@ def luma(frame, step: int) -> np.ndarray:
         return y
     rgb = frame.to_ndarray(format="rgb24")[::step, ::step]
     return rgb.astype(np.float32) @ RGB_LUMA
+
+
+def segment_parts(episode, path: str) -> list[bytes]:
+    """A video-backed key's share of its episode's content hash: per frame of the episode's
+    segment, its encoded packet's digest and its presentation time from the episode's start
+    (container index, nothing decoded). A video that cannot be indexed is its error's text
+    (C101 names it), so the hash is still defined and still changes when the file does."""
+    try:
+        _file, index, (t0, t1) = episode.video_segment(path)
+    except VideoError as exc:
+        return [f"unreadable: {exc}".encode()]
+    first, stop = index.segment(t0, t1)
+    times = np.asarray(index.times[first:stop] - t0, dtype="<f8")
+    return [int(d).to_bytes(8, "little") + t.tobytes() for d, t in zip(index.digests[first:stop], times)]

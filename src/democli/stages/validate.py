@@ -179,8 +179,12 @@ def content_hash(episode: Episode) -> str:
         for path in sorted(episode.arrays):
             info = episode.arrays[path]
             h.update(f"{path}\0{info.dtype}{info.shape}".encode("utf-8"))
-            if info.compression == "video":
-                continue  # frames live in a separate video file, linked on its own
+            if info.compression == "video":  # the segment's encoded packets, from the container index
+                from democli.formats.video import segment_parts
+
+                for v in segment_parts(episode, path):
+                    h.update(len(v).to_bytes(8, "little") + v)
+                continue
             arr = np.ascontiguousarray(episode.read(path))
             h.update(arr.tobytes())
     h.update((episode.metadata_raw or "").encode("utf-8"))
