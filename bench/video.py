@@ -11,10 +11,13 @@
   re-encode (``--codec h264`` over the AV1 source); target >= 20.
 
 Both sides run as fresh processes, best of ``--repeat``; nothing is written outside a temporary
-folder. ``--baseline REF`` measures the same commands with the sources of git revision REF too
-(``git archive`` into the temporary folder), alternating the two trees run by run so a change in
-the machine's load weighs on both; the output then holds both sets of figures and the load
-average and CPU model of the run.
+folder. Each run's CPU seconds (user + system of the process and its workers) are reported
+beside its wall time, with the same ratios on CPU time: on a shared, loaded machine wall time
+is mostly the share of the cores a run got, CPU time the work it did. ``--baseline REF``
+measures the same commands with the sources of git revision REF too (``git archive`` into the
+temporary folder), alternating the two trees run by run so a change in the machine's load
+weighs on both; the output then holds both sets of figures and the load average and CPU model
+of the run.
 
     PYTHONPATH=src python bench/video.py [--repeat 3] [--baseline REF]
 """
@@ -37,15 +40,22 @@ sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "tests"))
 
 
+CPU: dict[float, float] = {}  # wall seconds of a run -> its CPU seconds (user + system, all its processes)
+
+
 def run(cmd: list[str], ok=(0, 1), src: Path = ROOT / "src") -> float:
-    import os
+    """Wall seconds of one fresh process (its CPU seconds, children included, kept in ``CPU``)."""
+    import resource
 
     env = {**os.environ, "PYTHONPATH": str(src)}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     elapsed = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode not in ok:
         raise SystemExit(f"{' '.join(cmd)} exited {proc.returncode}: {proc.stderr[-2000:]}")
+    CPU[elapsed] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return elapsed
 
 
@@ -126,7 +136,7 @@ def main() -> None:
             for i in range(repeat):
                 for name, src in trees.items():
                     times[name].append(make(name, src, i))
-            return {name: min(ts) for name, ts in times.items()}
+            return {name: (min(ts), min(CPU[t] for t in ts)) for name, ts in times.items()}
 
         deep = alternate(lambda _n, src, _i: run(check + ["--deep"], src=src), args.repeat)
         default = alternate(lambda _n, src, _i: run(check, src=src), args.repeat)
@@ -165,15 +175,27 @@ def main() -> None:
 
         copy = alternate(export("libsvtav1"), args.repeat)
         reencode = alternate(export("h264"), max(1, args.repeat - 1))
+    cpu_ffmpeg = CPU[ffmpeg]
     figures = {
         name: {
-            "deep_s": round(deep[name], 2),
-            "deep_vs_ffmpeg": round(ffmpeg / deep[name], 2),
-            "default_s": round(default[name], 2),
-            "default_x_realtime": round(seconds / default[name], 1),
-            "export_copy_s": round(copy[name], 2),
-            "export_reencode_h264_s": round(reencode[name], 2),
-            "copy_speedup": round(reencode[name] / copy[name], 1),
+            "deep_s": round(deep[name][0], 2),
+            "deep_vs_ffmpeg": round(ffmpeg / deep[name][0], 2),
+            "default_s": round(default[name][0], 2),
+            "default_x_realtime": round(seconds / default[name][0], 1),
+            "export_copy_s": round(copy[name][0], 2),
+            "export_reencode_h264_s": round(reencode[name][0], 2),
+            "copy_speedup": round(reencode[name][0] / copy[name][0], 1),
+            "cpu_s": {
+                "deep": round(deep[name][1], 2),
+                "default": round(default[name][1], 2),
+                "export_copy": round(copy[name][1], 2),
+                "export_reencode_h264": round(reencode[name][1], 2),
+            },
+            "cpu_ratios": {
+                "deep_vs_ffmpeg": round(cpu_ffmpeg / deep[name][1], 2),
+                "default_x_realtime": round(seconds / default[name][1], 1),
+                "copy_speedup": round(reencode[name][1] / copy[name][1], 1),
+            },
         }
         for name in trees
     }
@@ -183,6 +205,7 @@ def main() -> None:
         "video_seconds": round(seconds, 1),
         "decoder_threads": DECODE_THREADS,
         "ffmpeg_decode_s": round(ffmpeg, 2),
+        "ffmpeg_decode_cpu_s": round(cpu_ffmpeg, 2),
         **figures["current"],
         **({"baseline": {"revision": args.baseline, **figures["baseline"]}} if args.baseline else {}),
         "load_average_start": [round(x, 2) for x in load_start],

@@ -67,7 +67,8 @@ def _trace(ts: np.ndarray | None, arrays: dict[str, np.ndarray], frames: int) ->
 
 
 def episode_partial(ctx: ReportContext, ref: EpisodeRef) -> dict[str, Any]:
-    """One episode's share of every figure (runs in a worker; images are never read)."""
+    """One episode's share of every figure (runs in a worker; images are read only for the few
+    worst episodes' camera strips)."""
     from democli.stages.metrics import episode_metrics
 
     with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
@@ -104,7 +105,10 @@ def episode_partial(ctx: ReportContext, ref: EpisodeRef) -> dict[str, Any]:
             "metrics": episode_metrics(view),
         }
         if ref.id in ctx.traced and frames:
+            from democli.visual.show import thumbnails
+
             out["trace"] = _trace(view.timestamps, actions, frames)
+            out["trace"]["cameras"] = thumbnails(view)  # a few frames a camera, for the worst episodes only
         return out
 
 

@@ -286,3 +286,90 @@ def episode_trace(w: dict[str, Any], units: dict[str, str | None]) -> bytes | No
     fig.suptitle(f"{w['episode']}: actions over time (shaded: frames with findings)", fontsize=10)
     fig.tight_layout()
     return png(fig)
+
+
+CAMERA_CODES = {"C201": ("frozen", "#2e86c1"), "C202": ("black/blank", "#17202a"), "C203": ("saturated", "#f1c40f")}
+
+
+def camera_strip(w: dict[str, Any]) -> bytes | None:
+    """A worst episode's cameras: a few frames each (HDF5 image streams and videos alike) over a
+    timeline of the episode with its recorded frozen (C201), black (C202) and saturated (C203)
+    runs marked."""
+    trace = w.get("trace") or {}
+    cams = trace.get("cameras") or {}
+    if not cams:
+        return None
+    plt = pyplot()
+    from matplotlib.gridspec import GridSpec
+
+    frames = int(w.get("frames") or 0) or (max(max(c["frames"]) for c in cams.values()) + 1)
+    names = sorted(cams)
+    columns = max(len(cams[n]["frames"]) for n in names)
+    height = 1.25 * len(names) + 0.55
+    fig = plt.figure(figsize=(WIDTH_IN, height))
+    gs = GridSpec(
+        2 * len(names),
+        columns,
+        figure=fig,
+        height_ratios=[1.0, 0.22] * len(names),
+        hspace=0.45,
+        wspace=0.04,
+        top=1 - 0.5 / height,
+        bottom=0.3 / height,
+        left=0.06,
+        right=0.98,
+    )
+    for r, name in enumerate(names):
+        cam = cams[name]
+        for c, (i, img) in enumerate(zip(cam["frames"], cam["images"])):
+            ax = fig.add_subplot(gs[2 * r, c])
+            img = np.asarray(img)
+            ax.imshow(
+                img if img.ndim == 3 and img.shape[-1] == 3 else img.reshape(img.shape[:2]),
+                cmap=None if img.ndim == 3 and img.shape[-1] == 3 else "gray",
+            )
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(f"frame {i}", fontsize=7)
+            if c == 0:
+                ax.set_ylabel(name.split("/", 1)[-1], fontsize=7)
+        ax = fig.add_subplot(gs[2 * r + 1, :])
+        ax.set_xlim(0, max(frames, 1))
+        ax.set_ylim(0, 1)
+        ax.set_yticks([])
+        ax.set_facecolor("#eaf2f8")
+        ax.tick_params(labelsize=6, length=2, pad=1)
+        marked = False
+        for f in w.get("findings", []):
+            if f.get("code") in CAMERA_CODES and f.get("key") == name and f.get("frames"):
+                label, colour = CAMERA_CODES[f["code"]]
+                a, b = f["frames"]
+                ax.axvspan(a, b + 1, color=colour, lw=0)
+                ax.text(
+                    a,
+                    1.05,
+                    f"{f['code']} {label}: frames {a}-{b}",
+                    fontsize=6,
+                    color="#2c3e50",
+                    va="bottom",
+                    clip_on=False,
+                )
+                marked = True
+        for i in cam["frames"]:
+            ax.axvline(i + 0.5, color="#7f8c8d", linewidth=0.6, ymax=0.35)
+        if not marked:
+            ax.text(
+                0.995,
+                0.5,
+                "no frozen, black or saturated frames recorded",
+                transform=ax.transAxes,
+                ha="right",
+                va="center",
+                fontsize=6,
+                color="#7f8c8d",
+            )
+    ax.set_xlabel("frame", fontsize=7, labelpad=1)
+    fig.suptitle(
+        f"{w['episode']}: cameras (timeline: frozen, black and saturated runs)", fontsize=10, y=1 - 0.05 / height
+    )
+    return png(fig)

@@ -395,6 +395,7 @@ def _episodes(doc: dict[str, Any]) -> str:
             f"-o {escape(w['episode'])}.png</code></p>"
         )
         parts.append(_img(figures.episode_trace(w, units), f"actions of {w['episode']}"))
+        parts.append(_img(figures.camera_strip(w), f"cameras of {w['episode']}"))
         rows = [
             [
                 escape(f["code"]),

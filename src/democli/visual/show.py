@@ -69,6 +69,24 @@ class Frames:
             nxt = next(wanted, None)
 
 
+def thumbnails(view: EpisodeView, count: int = 6, height: int = 60) -> dict[str, dict[str, Any]]:
+    """A few frames of each camera, spread over the episode and shrunk by striding to about
+    ``height`` pixels: the report's camera strip of a worst episode. A camera whose frames cannot
+    be read is left out (its C101 or F105 finding says why)."""
+    frames = int(view.frames or 0)
+    out: dict[str, dict[str, Any]] = {}
+    if not frames:
+        return out
+    picks = np.unique(np.linspace(0, frames - 1, min(frames, count)).round().astype(int))
+    for path, cam in load(view)["cameras"].items():
+        shown = cam.pick(picks)
+        if shown is None:
+            continue
+        step = max(1, shown.shape[1] // height)
+        out[path] = {"frames": picks.tolist(), "images": np.ascontiguousarray(shown[:, ::step, ::step])}
+    return out
+
+
 def camera_findings(view: EpisodeView, findings: list[dict]) -> list[dict]:
     """The camera-content findings to mark: C201-C203 as recorded in ``findings``, plus what those
     rules find on every frame of this episode now (the contract's ``rules:`` severities apply)."""
