@@ -85,9 +85,10 @@ def test_cli_errors_name_what_to_do(version, tmp_path):
 FROZEN = "#2e86c1"  # visual.show.CAMERA_CODES["C201"]
 
 
-def _real_version(tmp_path, edit=None):
+def _real_version(tmp_path, edit=None, deep=False):
     """Episode 0 of lerobot/dobot_cr5_v21 (rows on its 10 Hz video clock) as a version, its
-    video re-encoded through ``edit`` first when given; validated at the default level (no C201)."""
+    video re-encoded through ``edit`` first when given; validated at the default level (no C201)
+    unless ``deep``."""
     from camera_samples import VIDEO, contract_for, dobot_copy, reencode
 
     from democli.pipeline.validate import validate
@@ -96,7 +97,7 @@ def _real_version(tmp_path, edit=None):
     contract = contract_for(folder, tmp_path)
     if edit is not None:
         reencode(folder / VIDEO.format(0), edit)
-    validate(folder, contract=contract, out=tmp_path / "v1", run=RunOptions(workers=0, cache_dir=None))
+    validate(folder, contract=contract, out=tmp_path / "v1", deep=deep, run=RunOptions(workers=0, cache_dir=None))
     return tmp_path / "v1"
 
 
@@ -155,3 +156,26 @@ def test_frozen_segment_is_marked_on_the_camera_timeline(tmp_path):
     mp4 = tmp_path / "ep.mp4"
     played = show(version, "episode_000000", out=mp4, every=20)
     assert played.video_frames == 10 and played.marked == result.marked
+
+
+def test_report_draws_the_worst_episodes_cameras_with_their_frozen_run(tmp_path):
+    """The report's worst-episode section carries the real video's frames (decoded, not blank)
+    and a camera timeline with the C201 run validate --deep recorded, at its frames."""
+    from camera_samples import KEY
+    from democli.pipeline.report import report
+    from democli.visual.figures import WIDTH_IN, camera_strip
+    from democli.visual.html import render_html
+
+    version = _real_version(tmp_path, lambda frames: frames[:50] + [frames[50]] * 20 + frames[70:], deep=True)
+    doc = report(version, run=RunOptions(workers=0, cache_dir=None)).document
+    (w,) = [w for w in doc["findings"]["worst"] if w["episode"] == "episode_000000"]
+    assert [(f["code"], f["frames"]) for f in w["findings"] if f["code"].startswith("C2")] == [("C201", [50, 69])]
+    cams = w["trace"]["cameras"]
+    assert list(cams) == [KEY] and cams[KEY]["frames"] == [0, 39, 78, 118, 157, 196]
+    images = np.asarray(cams[KEY]["images"])
+    assert images.shape[0] == 6 and images.dtype == np.uint8 and images.std() > 20  # photographs
+    png = tmp_path / "strip.png"
+    png.write_bytes(camera_strip(w))
+    width = 0.92 * WIDTH_IN * 100  # the timeline spans the strip's drawing width (left 0.06, right 0.98)
+    assert abs(_colour_columns(png, FROZEN) - 20 / 197 * width) < 0.2 * 20 / 197 * width
+    assert 'alt="cameras of episode_000000"' in render_html(doc)
