@@ -1,9 +1,11 @@
 """C: cameras — C1xx decoding and timing of video-backed cameras against the control clock,
-C2xx what any camera shows (video or HDF5 image stream): frozen, black or blank, saturated.
+C2xx what any camera shows (video or HDF5 image stream): frozen, black or blank, saturated;
+C3xx across cameras: capture times of one control frame apart.
 
 Cost levels. By default a video is checked from its container index (frame count and every
 frame's presentation time, no decoding) plus ``SAMPLE_FRAMES`` decoded frames spread over the
-episode; an HDF5 image stream gets the same sample. ``--deep`` decodes every frame, which
+episode, each at the keyframe nearest its even position (one decoded frame a sample); an HDF5
+image stream gets the same even sample. ``--deep`` decodes every frame, which
 frozen-run detection needs (C201 runs only then). Frames are streamed a batch at a time and
 reduced to a small luminance image (``LUMA_STEP`` × smaller), so memory does not grow with the
 episode. Thresholds live in the contract's ``quality.cameras`` (defaults in
@@ -101,9 +103,9 @@ def _batches(view: EpisodeView, path: str, starts: list[int], n: int):
     """(first frame, frames, subsampling step) batches to measure; a read that fails ends the
     batches with (the frame it failed at, the exception, 0). A video with --deep is decoded in one
     pass, scaled down by the decoder (1/LUMA_STEP a side) so no full-size frame is converted or
-    held; a video's sample is the luminance of its frames at ``starts`` (keyframes, see ``scan``),
-    read from the decoded Y plane in one opening of the file; otherwise the reader's slices (sampled frames, or HDF5 batches
-    subsampled by ``_luma``)."""
+    held; a video's sample is the luminance of its frames at ``starts`` (keyframes, see
+    ``scan``), read from the decoded Y plane in one opening of the file; otherwise the reader's
+    slices (sampled frames, or HDF5 batches subsampled by ``_luma``)."""
     import numpy as np
 
     if view.deep and path in video_keys(view):
