@@ -324,3 +324,27 @@ def test_content_hash_reads_only_the_container_index(tmp_path, monkeypatch):
         first = content_hash(ep)
     with open_episode(inp.root, inp.refs[0], load_contract(contract)) as ep:
         assert content_hash(ep) == first
+
+
+def test_sampled_frames_are_the_frames_of_a_full_decode(video_lerobot):
+    """decode_at (the default level's sample, show's contact sheet, the export's statistics)
+    returns, for an episode in the middle of a v3.0 file, the very frames a sequential decode of
+    its segment gives, at the picked indices; the picks sit on keyframes."""
+    from democli.formats.video import decode_at, keyframe_picks
+
+    inp = open_input(video_lerobot)
+    ref = inp.refs[2]  # its segment starts well inside the concatenated file
+    with open_episode(inp.root, ref) as ep:
+        path = ep.video_keys()[0]
+        file, index, (t0, t1) = ep.video_segment(path)
+        first, stop = index.segment(t0, t1)
+        assert first > 0
+        n = stop - first
+        every = ep.read_slice(path, 0, n)
+        picks = keyframe_picks(index, first, stop, 8)
+        assert len(picks) == 8 and np.isin(index.times[first + picks], index.keyframes).all()
+        got = ep.read_frames(path, [0, 3, n // 2, n - 1])
+        assert np.array_equal(got, every[[0, 3, n // 2, n - 1]])
+        lumas = [y for _t, y in decode_at(file, index.times[first + picks], luma_step=4, frame_s=index.frame_s)]
+        want = every[picks][:, ::4, ::4].astype(np.float32) @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
+        assert len(lumas) == 8 and np.abs(np.stack(lumas) - want).mean() < 3.0  # Y plane vs RGB: rounding only
