@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from democli.pipeline import RunOptions
+from democli.visual import CAMERA_CODES
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +83,7 @@ def test_cli_errors_name_what_to_do(version, tmp_path):
 
 # --- video-backed cameras (the real AV1 sample) -------------------------------------------
 
-FROZEN = "#2e86c1"  # visual.show.CAMERA_CODES["C201"]
+FROZEN = CAMERA_CODES["C201"][1]  # the frozen runs' colour on a camera timeline
 
 
 def _real_version(tmp_path, edit=None, deep=False):

@@ -7,6 +7,10 @@ functions that draw, never when the CLI starts.
 
 from __future__ import annotations
 
+# The camera-content runs a camera timeline marks (show's contact sheet and playback, the
+# report's worst-episode strips): code -> (label, colour).
+CAMERA_CODES = {"C201": ("frozen", "#2e86c1"), "C202": ("black/blank", "#17202a"), "C203": ("saturated", "#f1c40f")}
+
 
 def pyplot():
     """matplotlib's pyplot on the Agg backend (no display needed), or a usage error naming the extra."""

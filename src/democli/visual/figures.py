@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from democli.visual import pyplot
+from democli.visual import CAMERA_CODES, pyplot
 
 DPI = 100
 WIDTH_IN = 10.0
@@ -286,9 +286,6 @@ def episode_trace(w: dict[str, Any], units: dict[str, str | None]) -> bytes | No
     fig.suptitle(f"{w['episode']}: actions over time (shaded: frames with findings)", fontsize=10)
     fig.tight_layout()
     return png(fig)
-
-
-CAMERA_CODES = {"C201": ("frozen", "#2e86c1"), "C202": ("black/blank", "#17202a"), "C203": ("saturated", "#f1c40f")}
 
 
 def camera_strip(w: dict[str, Any]) -> bytes | None:

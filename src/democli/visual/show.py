@@ -19,14 +19,13 @@ from typing import Any
 import numpy as np
 
 from democli.checks.view import EpisodeView
-from democli.visual import pyplot
+from democli.visual import CAMERA_CODES, pyplot
 
 DPI = 100
 SHEET_IN = (14.0, 10.0)  # the PNG: 1400 x 1000 pixels
 VIDEO_IN = (12.8, 7.2)  # the MP4: 1280 x 720 pixels (even, as yuv420p needs)
 SHEET_COLUMNS = 8  # camera frames across the contact sheet
 FINDING_COLOUR = "#c0392b"
-CAMERA_CODES = {"C201": ("frozen", "#2e86c1"), "C202": ("black/blank", "#17202a"), "C203": ("saturated", "#f1c40f")}
 BATCH = 16  # playback: frames read per step
 
 
