@@ -208,3 +208,143 @@ def test_a_changed_video_is_not_answered_from_the_result_cache(tmp_path):
     changed = validate(folder, contract=contract, select=("C",), run=run)
     assert changed.cached == 0
     assert [f["code"] for f in changed.report["findings"]] == ["C103"]
+
+
+def _skewed(tmp_path: Path, offsets: dict[str, float], frames=(50, 80)) -> dict:
+    """Three clean synthetic episodes; episode 1's cameras captured ``offsets`` (seconds) off
+    their ticks over ``frames``; validated with the timing and cross-camera rules only."""
+    import h5py
+
+    from democli.synth import synthesize
+
+    synthesize(tmp_path / "raw", episodes=3, seed=3, faults="none")
+    a, b = frames
+    with h5py.File(tmp_path / "raw" / "episode_000001.h5", "r+") as f:
+        ts = f["timestamps"][()]
+        for key, offset in offsets.items():
+            d = f[f"observation_timestamps/{key}"]
+            cap = d[()]
+            cap[a : b + 1] = ts[a : b + 1] + offset
+            d[...] = cap
+    return validate(tmp_path / "raw", contract=CONTRACT, select=("T105", "C3"), run=RUN).report
+
+
+def test_camera_skew_finds_the_injected_run_and_nothing_else(tmp_path):
+    """Cameras 24 ms apart over frames 50-80, each 12 ms off its tick (inside T105's 15 ms):
+    one C301 with exactly that range; the other episodes and frames stay quiet."""
+    report = _skewed(tmp_path, {"image_wrist": 0.012, "image_external": -0.012})
+    got = [(f["code"], f["episode"], f["key"], f["frames"]) for f in report["findings"]]
+    assert got == [("C301", "episode_000001", "observations/image_external", [50, 80])]
+    assert "up to 24.0 ms apart at frames 50-80 (limit 15 ms)" in report["findings"][0]["message"]
+
+
+def test_one_late_camera_is_t105_not_also_c301(tmp_path):
+    """+40 ms on the wrist camera over frames 50-80: the camera is off its own tick, which is
+    T105's finding; C301 does not report the same fault a second time."""
+    report = _skewed(tmp_path, {"image_wrist": 0.040})
+    got = [(f["code"], f["episode"], f["key"], f["frames"]) for f in report["findings"]]
+    assert got == [("T105", "episode_000001", "observation_timestamps/image_wrist", [50, 80])]
+
+
+def test_camera_skew_limit_comes_from_the_contract(tmp_path):
+    """quality.cameras.max_camera_skew_ms replaces the 15 ms: at 30 ms the 24 ms pass."""
+    import yaml
+
+    from democli.synth import synthesize
+
+    d = yaml.safe_load(CONTRACT.read_text())
+    d.setdefault("quality", {}).setdefault("cameras", {})["max_camera_skew_ms"] = 30
+    contract = tmp_path / "c.yaml"
+    contract.write_text(yaml.safe_dump(d))
+    synthesize(tmp_path / "raw", episodes=1, seed=3, faults="none")
+    import h5py
+
+    with h5py.File(tmp_path / "raw" / "episode_000000.h5", "r+") as f:
+        ts = f["timestamps"][()]
+        for key, offset in (("image_wrist", 0.012), ("image_external", -0.012)):
+            f[f"observation_timestamps/{key}"][10:20] = ts[10:20] + offset
+    assert validate(tmp_path / "raw", contract=contract, select=("C3",), run=RUN).report["findings"] == []
+
+
+def test_camera_skew_is_quiet_on_clean_synthetic_data(clean_sample):
+    """50 clean synthetic episodes (two cameras, capture latencies of 3-8 ms each): no C301."""
+    report = validate(clean_sample, contract=CONTRACT, select=("C3",), run=RUN).report
+    assert report["episodes"]["checked"] == 50 and report["findings"] == []
+
+
+def _hashes(version: Path) -> dict[str, str]:
+    return {e["id"]: e["hash"] for e in json.loads((version / "dataset.json").read_text())["episodes"]}
+
+
+def test_content_hash_covers_video_backed_cameras(tmp_path):
+    """Two copies of the real sample that differ only in episode 1's video (a black second
+    re-encoded in; parquet and metadata untouched): episode 1 hashes apart, episode 0 — the same
+    files — hashes alike, every run; democli diff names episode 1 changed, not unchanged."""
+    from camera_samples import VIDEO, contract_for, dobot_copy, reencode
+    from democli.lineage import diff
+
+    a = dobot_copy(tmp_path / "a", (0, 1))
+    b = dobot_copy(tmp_path / "b", (0, 1))
+    contract = contract_for(a, tmp_path)
+
+    def black(frames):
+        return frames[:40] + [np.zeros_like(f) for f in frames[40:50]] + frames[50:]
+
+    reencode(b / VIDEO.format(1), black)
+    for name, src in (("va1", a), ("va2", a), ("vb", b)):
+        validate(src, contract=contract, out=tmp_path / name, run=RUN)
+    ha, again, hb = _hashes(tmp_path / "va1"), _hashes(tmp_path / "va2"), _hashes(tmp_path / "vb")
+    assert ha == again
+    assert ha["episode_000000"] == hb["episode_000000"]
+    assert ha["episode_000001"] != hb["episode_000001"]
+    d = diff(tmp_path / "va1", tmp_path / "vb")
+    assert d["changed"] == ["episode_000001"] and d["unchanged"] == 1
+
+
+def test_content_hash_reads_only_the_container_index(tmp_path, monkeypatch):
+    """Hashing a video-backed camera decodes nothing: the packets' digests come from the index."""
+    from camera_samples import contract_for, dobot_copy
+
+    import democli.formats.video as video
+
+    folder = dobot_copy(tmp_path, (0,))
+    contract = contract_for(folder, tmp_path)
+
+    def no_decoding(*args, **kwargs):
+        raise AssertionError("decoded a frame to hash an episode")
+
+    monkeypatch.setattr(video, "decode", no_decoding)
+    monkeypatch.setattr(video, "decode_at", no_decoding)
+    from democli.contract import load_contract
+    from democli.formats import open_episode, open_input
+    from democli.stages.validate import content_hash
+
+    inp = open_input(folder)
+    with open_episode(inp.root, inp.refs[0], load_contract(contract)) as ep:
+        first = content_hash(ep)
+    with open_episode(inp.root, inp.refs[0], load_contract(contract)) as ep:
+        assert content_hash(ep) == first
+
+
+def test_sampled_frames_are_the_frames_of_a_full_decode(video_lerobot):
+    """decode_at (the default level's sample, show's contact sheet, the export's statistics)
+    returns, for an episode in the middle of a v3.0 file, the very frames a sequential decode of
+    its segment gives, at the picked indices; the picks sit on keyframes."""
+    from democli.formats.video import decode_at, keyframe_picks
+
+    inp = open_input(video_lerobot)
+    ref = inp.refs[2]  # its segment starts well inside the concatenated file
+    with open_episode(inp.root, ref) as ep:
+        path = ep.video_keys()[0]
+        file, index, (t0, t1) = ep.video_segment(path)
+        first, stop = index.segment(t0, t1)
+        assert first > 0
+        n = stop - first
+        every = ep.read_slice(path, 0, n)
+        picks = keyframe_picks(index, first, stop, 8)
+        assert len(picks) == 8 and np.isin(index.times[first + picks], index.keyframes).all()
+        got = ep.read_frames(path, [0, 3, n // 2, n - 1])
+        assert np.array_equal(got, every[[0, 3, n // 2, n - 1]])
+        lumas = [y for _t, y in decode_at(file, index.times[first + picks], luma_step=4, frame_s=index.frame_s)]
+        want = every[picks][:, ::4, ::4].astype(np.float32) @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
+        assert len(lumas) == 8 and np.abs(np.stack(lumas) - want).mean() < 3.0  # Y plane vs RGB: rounding only

@@ -1,9 +1,11 @@
 """C: cameras — C1xx decoding and timing of video-backed cameras against the control clock,
-C2xx what any camera shows (video or HDF5 image stream): frozen, black or blank, saturated.
+C2xx what any camera shows (video or HDF5 image stream): frozen, black or blank, saturated;
+C3xx across cameras: capture times of one control frame apart.
 
 Cost levels. By default a video is checked from its container index (frame count and every
 frame's presentation time, no decoding) plus ``SAMPLE_FRAMES`` decoded frames spread over the
-episode; an HDF5 image stream gets the same sample. ``--deep`` decodes every frame, which
+episode, each at the keyframe nearest its even position (one decoded frame a sample); an HDF5
+image stream gets the same even sample. ``--deep`` decodes every frame, which
 frozen-run detection needs (C201 runs only then). Frames are streamed a batch at a time and
 reduced to a small luminance image (``LUMA_STEP`` × smaller), so memory does not grow with the
 episode. Thresholds live in the contract's ``quality.cameras`` (defaults in
@@ -101,7 +103,9 @@ def _batches(view: EpisodeView, path: str, starts: list[int], n: int):
     """(first frame, frames, subsampling step) batches to measure; a read that fails ends the
     batches with (the frame it failed at, the exception, 0). A video with --deep is decoded in one
     pass, scaled down by the decoder (1/LUMA_STEP a side) so no full-size frame is converted or
-    held; otherwise the reader's slices (sampled frames, or HDF5 batches subsampled by ``_luma``)."""
+    held; a video's sample is the luminance of its frames at ``starts`` (keyframes, see
+    ``scan``), read from the decoded Y plane in one opening of the file; otherwise the reader's
+    slices (sampled frames, or HDF5 batches subsampled by ``_luma``)."""
     import numpy as np
 
     if view.deep and path in video_keys(view):
@@ -130,6 +134,24 @@ def _batches(view: EpisodeView, path: str, starts: list[int], n: int):
                 0,
             )
         return
+    if not starts:
+        return
+    if path in video_keys(view):  # the sample: one container opened, keyframes, luminance of the Y plane
+        from democli.formats.video import decode_at
+
+        file, index, (t0, t1) = view.episode.video_segment(path)
+        first, _stop = index.segment(t0, t1)
+        wanted = index.times[first + np.asarray(starts, dtype=int)]
+        done = 0
+        try:
+            for _t, frame in decode_at(file, wanted, luma_step=LUMA_STEP, frame_s=index.frame_s):
+                yield starts[done], frame[None], 1
+                done += 1
+        except MemoryError:
+            raise
+        except Exception as exc:  # a corrupt packet: C101
+            yield starts[min(done, len(starts) - 1)], exc, 0
+        return
     for s in starts:
         stop = min(n, s + BATCH) if view.deep else s + 1
         try:
@@ -157,6 +179,13 @@ def scan(view: EpisodeView, path: str) -> Scan:
     if view.deep:
         starts = list(range(0, n, BATCH))
         indices = np.arange(n)
+    elif n and path in video_keys(view):
+        from democli.formats.video import keyframe_picks
+
+        _file, index, (t0, t1) = view.episode.video_segment(path)
+        first, _stop = index.segment(t0, t1)
+        indices = keyframe_picks(index, first, first + n, SAMPLE_FRAMES)
+        starts = [int(i) for i in indices]
     else:
         indices = np.unique(np.linspace(0, n - 1, min(n, SAMPLE_FRAMES)).round().astype(int)) if n else np.arange(0)
         starts = [int(i) for i in indices]
@@ -409,3 +438,63 @@ def saturated_frames(view: EpisodeView):
             mask,
             lambda a, b, path=path: f"{path}: {frames_text(a, b)} are saturated (mean luminance over {high:g})",
         )
+
+
+def capture_times(view: EpisodeView) -> dict[str, np.ndarray]:
+    """Camera key -> its per-frame capture times (``/observation_timestamps/<key>``), float64,
+    for every camera that carries them over the episode's length."""
+    import numpy as np
+
+    out = {}
+    for path in cameras(view):
+        cap_path = "observation_timestamps/" + path.split("/", 1)[1]
+        info = view.episode.arrays.get(cap_path)
+        if info is None or info.frame_shape != () or not view.length_ok(cap_path):
+            continue
+        cap = view.read(cap_path)
+        if cap is not None and cap.dtype.kind in "fi":
+            out[path] = cap.astype(np.float64, copy=False)
+    return out
+
+
+@rule("C301", "camera.camera_skew", "warning")
+def camera_skew(view: EpisodeView):
+    """Two cameras captured the same control frame further apart than
+    ``quality.cameras.max_camera_skew_ms`` (unset: ``timestamps.max_sync_skew_ms``, 15 ms), each
+    camera still within that limit of its own control tick.
+
+    A multi-view policy sees the wrist and the external view of different moments; a camera
+    that is itself off its tick is T105's (one fault, one finding), so C301 judges only the
+    frames where both cameras of a pair pass T105 and still disagree — two cameras each a
+    little late in opposite directions. Needs per-frame capture times
+    (``/observation_timestamps/<key>`` of two or more cameras); a LeRobot video's presentation
+    times are checked against the parquet clock by C102 instead. One finding per pair of
+    cameras and run of frames, keyed by the pair's first camera.
+    Bad: wrist captured 12 ms after its tick and external 12 ms before it over frames 50-80
+    (24 ms apart). Good: both within a few ms of each other.
+    """
+    import numpy as np
+
+    ts = view.timestamps
+    caps = capture_times(view)
+    if ts is None or len(caps) < 2:
+        return
+    own = view.contract.camera_quality.get("max_camera_skew_ms")
+    limit = (view.contract.max_sync_skew_ms if own is None else float(own)) / 1000.0
+    tick = view.contract.max_sync_skew_ms / 1000.0
+    names = sorted(caps)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            apart = np.abs(caps[a] - caps[b])
+            with np.errstate(invalid="ignore"):
+                on_tick = (np.abs(caps[a] - ts) <= tick) & (np.abs(caps[b] - ts) <= tick)
+                bad = on_tick & (apart > limit)
+
+            def describe(x: int, y: int, a=a, b=b, apart=apart) -> str:
+                worst = float(np.nanmax(apart[x : y + 1])) * 1000
+                return (
+                    f"{a.split('/', 1)[1]} and {b.split('/', 1)[1]} were captured up to {worst:.1f} ms apart "
+                    f"at {frames_text(x, y)} (limit {limit * 1000:g} ms)"
+                )
+
+            yield from run_hits(a, bad, describe)

@@ -675,10 +675,17 @@ class LeRobotEpisode(Episode):
     def content_parts(self):
         """The episode's arrays in path order for its content hash; image columns as their stored
         bytes, so a corrupt image is F105's finding (the view reads it) rather than a failure of
-        the hash, and hashing decodes no JPEG. Videos live in their own files: not hashed here."""
+        the hash, and hashing decodes no JPEG. A video-backed camera is its segment's encoded
+        packets — each frame's packet digest and presentation time from the episode's start, from
+        the container index (nothing decoded; the C rules read the same index) — so episodes that
+        differ only in a camera hash apart; a video that cannot be indexed hashes as its error
+        (C101 names it)."""
+        from democli.formats.video import segment_parts
+
         for path in sorted(self.arrays):
             info = self.arrays[path]
             if info.compression == "video":
+                yield path, segment_parts(self, path)
                 continue
             if info.compression == "image":
                 col = self._table.column(self._columns[path])
@@ -733,6 +740,21 @@ class LeRobotEpisode(Episode):
         times = index.times[first:stop]
         for _t, frame in decode(file, float(times[0]), float(times[-1]) + index.frame_s, size=size):
             yield frame
+
+    def read_frames(self, path: str, indices) -> np.ndarray:
+        """A video-backed key's frames at ``indices`` decoded in one opening of the file."""
+        if self.arrays[path].compression != "video" or not len(indices):
+            return super().read_frames(path, indices)
+        from democli.formats.video import VideoError, decode_at
+
+        file, index, (t0, t1) = self.video_segment(path)
+        first, end = index.segment(t0, t1)
+        idx = np.asarray(indices, dtype=int)
+        if idx.min() < 0 or idx.max() >= end - first:
+            raise VideoError(
+                f"{file.name}: holds {end - first} frames of episode_{self.index:06d}, frame {idx.max()} was asked for"
+            )
+        return np.stack([f for _t, f in decode_at(file, index.times[first + idx], frame_s=index.frame_s)])
 
     def _decode_video(self, name: str, start: int, stop: int) -> np.ndarray:
         """Frames [start, stop) of this episode from its video, decoded with PyAV (threaded)."""
