@@ -56,6 +56,7 @@ class EpisodeInfo:
     start_time: float | None
     metadata: dict[str, Any]
     stats: dict[str, dict[str, Any]]  # per-episode statistics by export feature name
+    steps: tuple[str, ...] = ()  # the per-step signals the source holds (reward, done, success)
 
 
 @dataclass
@@ -166,6 +167,27 @@ def success_of(root: Path, episode_id: str, metadata: dict[str, Any]) -> bool | 
     fields = export_fields(root, episode_id, metadata)
     value = metadata.get("success") if fields is None else fields["success"]
     return value if isinstance(value, bool) else None
+
+
+STEP_DTYPES = {"reward": "float32", "done": "bool", "success": "bool"}  # a per-step signal's export dtype
+
+
+def held_steps(episodes: list[EpisodeInfo]) -> list[str]:
+    """The per-step signals every exported episode has (a column or array that spans them all)."""
+    if not episodes:
+        return []
+    return sorted(set.intersection(*(set(e.steps) for e in episodes)) & set(STEP_DTYPES))
+
+
+def step_drops(job: Job, held: tuple[str, ...], where: str) -> list[dict[str, str]]:
+    """The source's per-step signals (``steps/<signal>``) this export does not hold, named; ``held``
+    is what the format writes from the source (``where`` says where)."""
+    have = sorted({s for e in job.episodes for s in e.steps})
+    out = []
+    for signal in have:
+        if signal not in held:
+            out.append({"field": f"steps/{signal}", "reason": f"the source's per-step {signal}: {where}"})
+    return out
 
 
 def declares_names(job: Job) -> bool:

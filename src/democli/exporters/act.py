@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, declares_names
+from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, declares_names, step_drops
 from democli.exporters.vectors import read_frames
 
 
@@ -127,4 +127,4 @@ def drops(job: Job) -> list[dict]:
     ]
     held = {k for e in job.episodes for k, v in e.metadata.items() if v is not None}
     out += [{"field": f"metadata.{k}", "reason": "ACT's episode files have no metadata"} for k in sorted(held)]
-    return out
+    return out + step_drops(job, (), "ACT's episode files hold no per-step signals")

@@ -4,6 +4,7 @@
     replay_buffer.zarr/data/action (N, A) float32
     replay_buffer.zarr/data/<camera> (N, H, W, 3) uint8
     replay_buffer.zarr/data/timestamp_measured (N,) float32
+    replay_buffer.zarr/data/reward, done, success (N,)  the source's per-step signals, when every episode has them
     replay_buffer.zarr/meta/episode_ends (E,) int64    exclusive end of each episode, increasing
     config.yaml                                       keys, shape_meta, horizon / n_obs_steps /
                                                       n_action_steps, the train normalisation statistics
@@ -21,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, zarr2
+from democli.exporters import STEP_DTYPES, EpisodeInfo, Exporter, Job, Mismatch, held_steps, step_drops, zarr2
 from democli.exporters.vectors import read_frames
 
 ZARR = "replay_buffer.zarr"
@@ -72,6 +73,9 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     }
     for cam in lay.cameras:
         writers[cam] = zarr2.ArrayWriter(data / cam, lay.image_shapes[cam], np.uint8, IMAGE_CHUNK)
+    signals = held_steps(episodes)  # the source's reward / done / success, where every episode has it
+    for signal in signals:
+        writers[signal] = zarr2.ArrayWriter(data / signal, (), STEP_DTYPES[signal], LOW_DIM_CHUNK)
     ends: list[int] = []
     places: dict[str, dict[str, Any]] = {}
     total = 0
@@ -83,6 +87,8 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
             writers["timestamp_measured"].append(fr.measured.astype(np.float32))
             for path, cam in lay.images:
                 writers[cam].append(np.asarray(episode.read(path)))
+            for signal in signals:
+                writers[signal].append(fr.steps[signal])
         places[info.id] = {"index": index, "split": info.split, "from_index": total, "to_index": total + fr.frames}
         total += fr.frames
         ends.append(total)
@@ -162,4 +168,5 @@ def drops(job: Job) -> list[dict]:
     out = [{"field": "task text", "reason": "a replay buffer holds arrays only"}]
     held = {k for e in job.episodes for k, v in e.metadata.items() if v is not None}
     out += [{"field": f"metadata.{k}", "reason": "a replay buffer has no per-episode metadata"} for k in sorted(held)]
-    return out
+    held = tuple(held_steps(job.episodes))
+    return out + step_drops(job, held, "a replay buffer's data/<key> spans every episode, and some lack it")

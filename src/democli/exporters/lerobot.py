@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from democli.annotations.sidecar import export_fields, subtasks_json
-from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, success_of
+from democli.exporters import STEP_DTYPES, EpisodeInfo, Exporter, Job, Mismatch, held_steps, step_drops, success_of
 from democli.exporters.vectors import read_frames
 
 CHUNKS_SIZE = 1000
@@ -82,6 +82,8 @@ def features(job: Job, video: bool) -> dict[str, dict]:
             }
         out[image_key(cam)] = ft
     out[MEASURED] = {"dtype": "float32", "shape": [1], "names": None}  # lerobot yields float32 anyway
+    for signal in held_steps(job.episodes):  # the source's next.reward / next.done / next.success
+        out[f"next.{signal}"] = {"dtype": STEP_DTYPES[signal], "shape": [1], "names": None}
     for name, dtype in (
         ("timestamp", "float32"),
         ("frame_index", "int64"),
@@ -91,6 +93,11 @@ def features(job: Job, video: bool) -> dict[str, dict]:
     ):
         out[name] = {"dtype": dtype, "shape": [1], "names": None}
     return out
+
+
+def drops(job: Job) -> list[dict]:
+    held = tuple(held_steps(job.episodes))
+    return step_drops(job, held, "a LeRobot feature is in every row, and some episodes lack it")
 
 
 def png_bytes(frame: np.ndarray) -> bytes:
@@ -121,6 +128,8 @@ def _table(job: Job, fr, images: dict[str, list[bytes]], episode_index: int, sta
             )
     frame_index = np.arange(n, dtype=np.int64)
     cols[MEASURED] = pa.array(fr.measured.astype(np.float32), type=pa.float32())
+    for signal in held_steps(job.episodes):
+        cols[f"next.{signal}"] = pa.array(fr.steps[signal].astype(STEP_DTYPES[signal]))
     cols["timestamp"] = pa.array((frame_index / job.layout.hz).astype(np.float32), type=pa.float32())
     cols["frame_index"] = pa.array(frame_index)
     cols["episode_index"] = pa.array(np.full(n, episode_index, dtype=np.int64))
@@ -437,6 +446,7 @@ EXPORTER = Exporter(
     video=True,
     requires=("lerobot",),
     distribution="lerobot",
+    drops=drops,
     checks=(
         "LeRobotDataset(root=OUT): every frame's observation.state, action, frame_index, episode_index, "
         "timestamp, timestamp_measured and task equal the source",

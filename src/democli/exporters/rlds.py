@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from democli.annotations.sidecar import export_fields, frame_labels, subtasks_json
-from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, success_of
+from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, step_drops, success_of
 from democli.exporters.lerobot import png_bytes
 from democli.exporters.vectors import read_frames
 from democli.formats.protobuf import encode_example
@@ -130,6 +130,11 @@ def encode_episode(job: Job, info: EpisodeInfo, episode) -> bytes:
     # The last step's reward: 1 success, 0 failure, NaN unknown (never 0 for a missing label).
     reward = last.astype(np.float32) * (np.float32("nan") if success is None else np.float32(success))
     reward[:-1] = 0.0
+    terminal = last
+    if "reward" in fr.steps:  # the source's own per-step reward and done, as they are
+        reward = fr.steps["reward"].astype(np.float32)
+    if "done" in fr.steps:
+        terminal = fr.steps["done"].astype(np.int64)
     feats: dict[str, Any] = {
         "steps/observation/state": fr.state.reshape(-1),
         "steps/observation/timestamp_measured": fr.measured.astype(np.float32),
@@ -138,7 +143,7 @@ def encode_episode(job: Job, info: EpisodeInfo, episode) -> bytes:
         "steps/discount": np.ones(n, dtype=np.float32),
         "steps/is_first": first,
         "steps/is_last": last,
-        "steps/is_terminal": last,
+        "steps/is_terminal": terminal,
         "steps/language_instruction": [fr.task.encode("utf-8")] * n,
         "episode_metadata/episode_id": [info.id.encode("utf-8")],
         "episode_metadata/success": np.asarray([SUCCESS_UNKNOWN if success is None else int(success)], dtype=np.int64),
@@ -237,14 +242,15 @@ def metadata_of(job: Job) -> dict[str, Any]:
         "state_names": lay.state_names,
         "action_names": lay.action_names,
         "success": {"1": True, "0": False, str(SUCCESS_UNKNOWN): None},
-        "reward": "1 on the last step of a successful episode, 0 of a failed one, NaN when success is unknown",
+        "reward": "the source's per-step reward (and is_terminal its done) where it has one; else 1 on the "
+        "last step of a successful episode, 0 of a failed one, NaN when success is unknown",
         "clock": "steps/observation/timestamp_measured: seconds since the episode's first frame",
     }
 
 
 def drops(job: Job) -> list[dict]:
-    out = []
-    if any(success_of(job.root, e.id, e.metadata) is None for e in job.episodes):
+    out = step_drops(job, ("reward", "done"), "RLDS steps hold reward and is_terminal, not a per-step success")
+    if any(success_of(job.root, e.id, e.metadata) is None and "reward" not in e.steps for e in job.episodes):
         out.append(
             {
                 "field": "steps/reward",

@@ -9,8 +9,9 @@
     /mask/train, /mask/valid, /mask/test                   demo names as byte strings (val is "valid")
 
 ``next_obs`` is ``obs`` shifted one step, the last frame repeated (robomimic's SequenceDataset
-loads it by default). The reward is 1 on the last step of a successful episode, else 0;
-``dones`` is 1 on the last step.
+loads it by default). ``rewards`` and ``dones`` are the source's own (``steps/reward``,
+``steps/done``) where it has them; else the reward is 1 on the last step of a successful
+episode, 0 otherwise, and ``dones`` is 1 on the last step.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from democli.annotations.sidecar import export_fields, subtasks_json
-from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, declares_names, success_of
+from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, declares_names, step_drops, success_of
 from democli.exporters.vectors import read_frames
 
 FILE = "dataset.hdf5"
@@ -113,6 +114,10 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
             if n:
                 dones[-1] = 1
                 rewards[-1] = 1.0 if success else 0.0  # robomimic's sparse reward; unknown: no @success
+            if "reward" in fr.steps:  # the source's own per-step signals, as they are
+                rewards = fr.steps["reward"].astype(np.float64)
+            if "done" in fr.steps:
+                dones = fr.steps["done"].astype(np.int64)
             g.create_dataset("rewards", data=rewards)
             g.create_dataset("dones", data=dones)
             g.create_dataset("timestamp_measured", data=fr.measured.astype(np.float32))
@@ -198,7 +203,8 @@ def drops(job: Job) -> list[dict]:
                 "renumbered demo_<export index> (episode_map.json maps them)",
             }
         )
-    if any(success_of(job.root, e.id, e.metadata) is None for e in job.episodes):
+    out += step_drops(job, ("reward", "done"), "robomimic holds rewards and dones per step, not a success")
+    if any(success_of(job.root, e.id, e.metadata) is None and "reward" not in e.steps for e in job.episodes):
         out.append(
             {
                 "field": "rewards",

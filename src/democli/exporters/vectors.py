@@ -147,10 +147,32 @@ class Frames:
     start_time: float | None  # the first timestamp (seconds since the epoch when recorded so)
     metadata: dict[str, Any]
     task: str
+    steps: dict[str, np.ndarray] = field(default_factory=dict)  # the source's per-step signals
 
     @property
     def frames(self) -> int:
         return len(self.state)
+
+
+def step_signals(episode, frames: int) -> dict[str, np.ndarray]:
+    """The source's per-step signals (``steps/reward``, ``steps/done``, ``steps/success``) by
+    signal name, where the episode has one value per frame, every one finite: an export writes
+    these instead of making them up from the success label (an RLDS export's NaN reward says
+    "unknown", which the label already carries)."""
+    from democli.formats.episode import STEPS
+
+    out = {}
+    for path in episode.paths(STEPS) if hasattr(episode, "paths") else ():
+        info = episode.arrays[path]
+        if info.shape not in ((frames,), (frames, 1)) or info.dtype not in _SIGNAL_DTYPES:
+            continue
+        value = np.asarray(episode.read(path)).reshape(frames)
+        if np.isfinite(value.astype(np.float64)).all():
+            out[path.split("/", 1)[1]] = value
+    return out
+
+
+_SIGNAL_DTYPES = ("bool", "uint8", "int8", "int16", "int32", "int64", "float16", "float32", "float64")
 
 
 def read_frames(episode, layout: Layout) -> Frames:
@@ -165,6 +187,7 @@ def read_frames(episode, layout: Layout) -> Frames:
         float(ts[0]) if frames else None,
         meta,
         task_text(meta, layout),
+        step_signals(episode, frames),
     )
 
 
@@ -179,7 +202,7 @@ def clock_problem(timestamps: np.ndarray, hz: float, max_gap_periods: float) -> 
 
 # --- export --fps: every k-th frame of the control stream --------------------------------------
 
-STRIDED_GROUPS = ("observations/", "actions/", "observation_timestamps/")
+STRIDED_GROUPS = ("observations/", "actions/", "observation_timestamps/", "steps/")
 
 
 def downsample_factor(control_hz: float, fps: float | None) -> int:

@@ -2,8 +2,11 @@
 
 A dataset path names one array the way the canonical layout stores it: ``timestamps``,
 ``observations/<key>``, ``actions/<key>``, ``observation_timestamps/<key>``,
-``raw/<stream>/data``, ``raw/<stream>/timestamps``. Checks speak only in these paths, so a
-reader for another layout only has to map its arrays onto them.
+``raw/<stream>/data``, ``raw/<stream>/timestamps``, and ``steps/<signal>`` for the per-step
+signals of a learning layout that are neither observation nor action: ``steps/reward``,
+``steps/done`` and ``steps/success`` (robomimic's ``rewards``/``dones``, LeRobot's
+``next.reward``/``next.done``/``next.success``, RLDS's ``reward``/``is_terminal``). Checks speak
+only in these paths, so a reader for another layout only has to map its arrays onto them.
 """
 
 from __future__ import annotations
@@ -12,6 +15,27 @@ from dataclasses import dataclass, field
 from typing import Iterator
 
 import numpy as np
+
+STEPS = "steps"
+# A layout's name for a per-step signal (its last path part, LeRobot's ``next.`` dropped) -> the signal.
+_STEP_SIGNALS = {
+    "reward": "reward",
+    "rewards": "reward",
+    "done": "done",
+    "dones": "done",
+    "is_terminal": "done",
+    "success": "success",
+    "successes": "success",
+}
+
+
+def step_signal(native: str) -> str | None:
+    """``steps/<signal>`` for a layout's per-step reward, done or success array, else None."""
+    name = native.rsplit("/", 1)[-1]
+    if name.startswith("next."):
+        name = name[len("next.") :]
+    signal = _STEP_SIGNALS.get(name)
+    return None if signal is None else f"{STEPS}/{signal}"
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,8 @@ data file, row range, video files and time ranges, per-episode stats), data in
 
 Episodes are ``episode_NNNNNN`` with the episode index as locator. Features are presented as
 ``observation.<x>`` -> ``observations/<x>``, ``action`` -> ``actions/action``, ``action.<x>``
--> ``actions/<x>``, other per-frame features -> ``observations/<name>``; ``timestamp``
+-> ``actions/<x>``, ``next.reward``/``next.done``/``next.success`` -> ``steps/<signal>``, other
+per-frame features -> ``observations/<name>``; ``timestamp``
 becomes the control clock. Native names are LeRobot's feature names (``source:
 observation.state[0:7]``). Video features are checked for presence, not decoded: a present
 video is listed with its declared frame shape (height × width × channels), a missing one is
@@ -26,7 +27,7 @@ import numpy as np
 
 from democli.errors import InputError, read_json
 from democli.safepath import UnsafePath, check_component, check_template, read_regular, safe_join
-from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef
+from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef, step_signal
 
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 JSONL_LIMIT = 1 << 30  # meta/*.jsonl: a million episodes' rows fit; a FIFO or /dev/zero does not
@@ -35,6 +36,8 @@ _TABLES: dict[tuple, object] = {}  # one decoded data file per process: v3 files
 
 
 def canonical_name(feature: str) -> str:
+    if not feature.startswith(("observation.", "action")) and step_signal(feature):
+        return step_signal(feature)  # next.reward, next.done, next.success: steps/<signal>
     if feature == "action":
         return "actions/action"
     if feature.startswith("action."):

@@ -4,8 +4,9 @@
 
 Episodes are ``<split>_NNNNNN`` (record index in shard order across the split) with locator
 ``split:shard:record``. ``steps/observation/<k>`` is presented as ``observations/<k>``,
-``steps/action`` as ``actions/action`` (a dict of actions as ``actions/<k>``); the other step
-fields (reward, discount, is_first, language_embedding, …) keep their native names
+``steps/action`` as ``actions/action`` (a dict of actions as ``actions/<k>``), ``steps/reward``
+as ``steps/reward`` and ``steps/is_terminal`` as ``steps/done``; the other step
+fields (discount, is_first, language_embedding, …) keep their native names
 (``steps/reward``) for a contract's ``source:``; ``episode_metadata/*`` and the language
 instruction become the episode's metadata. RLDS stores no clock: timestamps are derived.
 JPEG images are decoded (Pillow) only when pixels are read. A TFRecord cannot seek to one
@@ -24,7 +25,7 @@ from typing import Iterator
 import numpy as np
 
 from democli.errors import InputError
-from democli.formats.episode import ArrayInfo, Episode, EpisodeRef
+from democli.formats.episode import ArrayInfo, Episode, EpisodeRef, step_signal
 from democli.formats.protobuf import parse_example
 from democli.formats.tfrecord import RecordError, iter_records, scan
 
@@ -75,6 +76,8 @@ def canonical_name(native: str) -> str | None:
         return f"observations/{parts[2]}"
     if parts[1] == "action":
         return "actions/action" if len(parts) == 2 else f"actions/{parts[2]}"
+    if len(parts) == 2:
+        return step_signal(parts[1])  # reward, is_terminal: steps/reward, steps/done
     return None
 
 

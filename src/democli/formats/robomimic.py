@@ -1,7 +1,9 @@
 """robomimic: one HDF5 file, ``/data/demo_N/{obs/<key>, actions, ...}``, demos numbered from 0 or 1.
 
 Each demo is an episode (locator ``demo_N``). ``obs/<key>`` is presented as
-``observations/<key>`` and ``actions`` as ``actions/action``; native names are robomimic's
+``observations/<key>``, ``actions`` as ``actions/action`` and the per-step ``rewards`` and ``dones``
+as ``steps/reward`` and ``steps/done`` (what they are: no contract key, no check's input, carried
+by the exports that hold them); native names are robomimic's
 own (``obs/eef_pos``, ``actions``), which a contract's ``source:`` uses. Keys nested below
 ``obs/`` (MimicGen's ``obs/datagen_info/eef_pose``) are presented with dots
 (``observations/datagen_info.eef_pose``) and reached by their path (``source: obs/datagen_info/eef_pose``). The file has no
@@ -18,7 +20,7 @@ import re
 from pathlib import Path
 
 from democli.formats.canonical import _h5py
-from democli.formats.episode import Episode, EpisodeRef
+from democli.formats.episode import Episode, EpisodeRef, step_signal
 from democli.formats.grouped import MappedH5Episode, group_arrays, plain, text_of
 from democli.safepath import h5_open
 
@@ -65,10 +67,11 @@ def open_robomimic(root: Path, ref: EpisodeRef) -> Episode:
         for k in sorted(demo.attrs):
             meta[k] = plain(demo.attrs[k])
         meta["filter_keys"] = [k for k, demos in _masks(h5py, handle).items() if ref.locator in demos]
-        for name in ("rewards", "dones"):
-            if name in demo and isinstance(demo[name], h5py.Dataset):
-                mapping[f"observations/{name}"] = f"{demo.name}/{name}"
-                native[name] = f"observations/{name}"
+        for name in sorted(demo.keys()):  # rewards, dones: per-step signals, never observations
+            path = step_signal(name)
+            if path is not None and path not in mapping and isinstance(demo[name], h5py.Dataset):
+                mapping[path] = f"{demo.name}/{name}"
+                native[name] = path
         clock = CLOCK in demo and isinstance(demo[CLOCK], h5py.Dataset) and len(demo[CLOCK].shape) == 1
         if clock:
             mapping["timestamps"] = f"{demo.name}/{CLOCK}"

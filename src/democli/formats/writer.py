@@ -29,6 +29,7 @@ def write_episode(
     observation_timestamps: Mapping[str, np.ndarray] | None = None,
     raw: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None,
     compression_level: int = 4,
+    steps: Mapping[str, np.ndarray] | None = None,
 ) -> None:
     """Write an episode file at ``path``, atomically.
 
@@ -59,6 +60,10 @@ def write_episode(
                     _put(group, key, actions[key], compression_level)
             else:
                 _put(f, "actions", actions, compression_level)
+            if steps:  # per-step signals (reward, done, success): /steps/<signal>
+                group = f.create_group("steps")
+                for key in sorted(steps):
+                    _put(group, key, np.asarray(steps[key]), compression_level)
             if raw:
                 group = f.create_group("raw")
                 for stream in sorted(raw):

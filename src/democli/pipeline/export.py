@@ -124,6 +124,7 @@ def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
             "stats": stats,
             "partials": partials,
             "float64": [p.path for p in (*lay.state, *lay.action) if str(episode.arrays[p.path].dtype) == "float64"],
+            "steps": sorted(fr.steps),
         }
 
 
@@ -343,6 +344,7 @@ def export(
             by_id[r.id]["start"],
             by_id[r.id]["metadata"],
             by_id[r.id]["stats"],
+            tuple(by_id[r.id].get("steps", ())),
         )
         for r in refs
     ]

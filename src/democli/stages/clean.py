@@ -102,11 +102,12 @@ def _read_all(view: EpisodeView) -> dict[str, Any]:
         "observations": {},
         "observation_timestamps": {},
         "actions": {},
+        "steps": {},
         "raw": {},
     }
     for path, value in arrays.items():
         parts = path.split("/")
-        if len(parts) == 2 and parts[0] in ("observations", "observation_timestamps", "actions"):
+        if len(parts) == 2 and parts[0] in ("observations", "observation_timestamps", "actions", "steps"):
             out[parts[0]][parts[1]] = value
         elif len(parts) == 3 and parts[0] == "raw" and parts[2] == "data":
             out["raw"][parts[1]] = (value, arrays.get(f"raw/{parts[1]}/timestamps"))
@@ -119,7 +120,7 @@ def _trim(content: dict, head: int, tail: int) -> None:
     n = len(content["timestamps"])
     keep = slice(head, n - tail)
     content["timestamps"] = content["timestamps"][keep]
-    for group in ("observations", "observation_timestamps"):
+    for group in ("observations", "observation_timestamps", "steps"):
         content[group] = {k: v[keep] for k, v in content[group].items()}
     acts = content["actions"]
     content["actions"] = acts[keep] if isinstance(acts, np.ndarray) else {k: v[keep] for k, v in acts.items()}
@@ -163,7 +164,7 @@ def _clock_repair(ctx: RepairContext, content: dict, done: dict) -> str | None:
         done["retime"] = {"finding": verdict["code"], **account}
         return None
     keys: dict[str, tuple] = {}
-    for group in ("observations", "actions", "observation_timestamps"):
+    for group in ("observations", "actions", "observation_timestamps", "steps"):
         arrays = content[group]
         if isinstance(arrays, np.ndarray):  # the seeds' variant: /actions as one dataset
             keys[group] = (arrays, "linear", None)
@@ -172,7 +173,7 @@ def _clock_repair(ctx: RepairContext, content: dict, done: dict) -> str | None:
             if arr is None or len(arr) != len(ts):
                 continue
             spec = c.keys.get(f"{'observations' if group == 'observation_timestamps' else group}/{k}")
-            how = _how(spec, arr)
+            how = "nearest" if group == "steps" else _how(spec, arr)  # a reward or done is not interpolated
             q = (
                 (spec.quaternion.start, spec.quaternion.stop)
                 if (group != "observation_timestamps" and spec is not None and spec.quaternion is not None)
@@ -314,6 +315,7 @@ def repair_episode(ctx: RepairContext, ref: EpisodeRef) -> dict[str, Any]:
         metadata=metadata,
         observation_timestamps=content["observation_timestamps"] or None,
         raw=content["raw"] or None,
+        steps=content["steps"] or None,
     )
     return {
         "id": ref.id,

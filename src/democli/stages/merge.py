@@ -127,7 +127,7 @@ def rename_episode(ctx: RenameContext, item: tuple[EpisodeRef, str]) -> dict[str
     with READERS[ref.format].open(Path(ctx.root), ref) as episode:
         arrays = {p: episode.read(p) for p in sorted(episode.arrays)}
         metadata = episode.metadata_raw
-    groups: dict[str, dict[str, Any]] = {"observations": {}, "observation_timestamps": {}, "actions": {}}
+    groups: dict[str, dict[str, Any]] = {"observations": {}, "observation_timestamps": {}, "actions": {}, "steps": {}}
     raw: dict[str, list] = {}
     for path, value in arrays.items():
         parts = path.split("/")
@@ -145,6 +145,7 @@ def rename_episode(ctx: RenameContext, item: tuple[EpisodeRef, str]) -> dict[str
         metadata=metadata,
         observation_timestamps=groups["observation_timestamps"] or None,
         raw={k: (v[0], v[1]) for k, v in raw.items() if v[0] is not None and v[1] is not None} or None,
+        steps=groups["steps"] or None,
     )
     return {
         "id": ref.id,

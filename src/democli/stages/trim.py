@@ -207,6 +207,7 @@ def trim_episode(ctx: TrimContext, ref: EpisodeRef) -> dict[str, Any]:
     }
     acts = content["actions"]
     actions = acts[kept] if isinstance(acts, np.ndarray) else {k: v[kept] for k, v in acts.items()}
+    steps = {k: v[kept] if v is not None and len(v) == n else v for k, v in content["steps"].items()}
     raw = {}
     for name, (data, stamps) in sorted(content["raw"].items()):
         if data is None or stamps is None or len(stamps) != len(data):
@@ -224,6 +225,7 @@ def trim_episode(ctx: TrimContext, ref: EpisodeRef) -> dict[str, Any]:
         metadata=metadata,
         observation_timestamps=captures or None,
         raw=raw or None,
+        steps=steps or None,
     )
     result["file"] = {
         "name": target.name,
