@@ -32,7 +32,7 @@ UNREADABLE = {
     "robosuite/lift_panda_v1.hdf5": "robosuite raw demonstration file",
     "robosuite/sawyer_lift_v03.hdf5": "legacy robosuite 0.x demonstration file",
 }
-EXPORTS = ["lerobot", "rlds", "robomimic", "act"]
+EXPORTS = ["lerobot", "rlds", "robomimic", "act", "diffusion-policy"]
 
 
 def _cli(*args):
@@ -204,7 +204,147 @@ def test_democlis_own_exports_round_trip(to, version, tmp_path):
 
     out = tmp_path / f"07-export-{to}"
     export(version, to=to, out=out, run=RunOptions(workers=1, cache_dir=None))
-    infer = _cli("contract", "infer", out)
+    infer = _cli("contract", "infer", _readable(out, to))
     assert infer.returncode == 0, infer.stderr
-    assert f'contract: "dataset-07-export-{to}"' in infer.stdout
-    round_trip(out, tmp_path)
+    if to != "rlds":  # an RLDS export is read from its dataset folder, named after the dataset
+        assert f'contract: "dataset-07-export-{to}"' in infer.stdout
+    round_trip(_readable(out, to), tmp_path)
+
+
+# -- the round-trip property (issue 17, item 17): export, infer, validate adds no finding ---------
+
+def _run():
+    from democli.pipeline import RunOptions
+
+    return RunOptions(workers=1, cache_dir=None)
+
+
+def _readable(out: Path, to: str) -> Path:
+    """The folder democli's readers open for an export: the RLDS dataset folder, else OUT."""
+    return next(out.glob("*/*/dataset_info.json")).parent if to == "rlds" else out
+
+
+def _codes(report: dict) -> set[str]:
+    return {f["code"] for f in report["findings"]}
+
+
+def _with_rewards(tmp_path: Path) -> Path:
+    """A robomimic file whose demos hold dense rewards and dones (robomimic's own datasets do)."""
+    path = robomimic_file(tmp_path / "rewarded.hdf5", _episodes(4))
+    with h5py.File(path, "r+") as f:
+        for i, name in enumerate(sorted(f["data"])):
+            n = f[f"data/{name}/actions"].shape[0]
+            done = np.zeros(n, dtype=np.int64)
+            done[-1] = 1
+            f.create_dataset(f"data/{name}/rewards", data=np.linspace(0.0, 1.0, n) * (i + 1))
+            f.create_dataset(f"data/{name}/dones", data=done)
+    return path
+
+
+def _dobot_without_videos(tmp_path: Path) -> Path:
+    copy = tmp_path / "dobot_cr5_v21"
+    shutil.copytree(shared_data("lerobot/dobot_cr5_v21"), copy, ignore=shutil.ignore_patterns("videos"))
+    return copy
+
+
+# Every real sample with actions (dobot's 480x640 camera makes every export gigabytes of pixels:
+# the test uses it without its videos; make test-interop's interop-real takes it with them), and
+# a robomimic file with rewards and dones.
+SOURCES = {
+    "lerobot/reachy2_apple_storage_v30": lambda tmp: shared_data("lerobot/reachy2_apple_storage_v30"),
+    "lerobot/unitree_g1_inspire_v21": lambda tmp: shared_data("lerobot/unitree_g1_inspire_v21"),
+    "lerobot/dobot_cr5_v21 without videos": _dobot_without_videos,
+    "rlds/bridge_debug": lambda tmp: shared_data("rlds/bridge_debug"),
+    "robomimic with rewards": _with_rewards,
+}
+
+
+@pytest.fixture(scope="module", params=sorted(SOURCES))
+def first_version(request, tmp_path_factory):
+    """(the source validated with its unedited inferred draft into v1, the codes it found)."""
+    from democli.infer import infer_contract
+    from democli.pipeline.validate import validate
+
+    tmp = tmp_path_factory.mktemp("source")
+    path = SOURCES[request.param](tmp)
+    draft = tmp / "draft.yaml"
+    draft.write_text(infer_contract(path).text)
+    result = validate(path, contract=draft, out=tmp / "v1", run=_run())
+    return tmp / "v1", _codes(result.report)
+
+
+@pytest.mark.parametrize("to", EXPORTS)
+def test_round_trip_adds_no_finding_on_every_sample_and_format(first_version, to, tmp_path):
+    from democli.infer import infer_contract
+    from democli.pipeline.export import export
+    from democli.pipeline.validate import validate
+
+    v1, before = first_version
+    out = tmp_path / f"x-{to}"
+    export(v1, to=to, out=out, run=_run())
+    target = _readable(out, to)
+    draft = tmp_path / "again.yaml"
+    draft.write_text(infer_contract(target).text)
+    report = validate(target, contract=draft, run=_run()).report
+    assert report["episodes"]["checked"] > 0
+    after = _codes(report)
+    assert after <= before, (sorted(after - before), [f for f in report["findings"] if f["code"] not in before][:5])
+
+
+def test_rewards_and_dones_are_read_as_steps_and_carried_by_the_exports_that_hold_them(tmp_path):
+    import pyarrow.parquet as pq
+
+    from democli.formats import open_input
+    from democli.infer import infer_contract
+    from democli.pipeline.export import export
+    from democli.pipeline.validate import validate
+
+    path = _with_rewards(tmp_path)
+    with h5py.File(path, "r") as f:
+        truth = {d: (f[f"data/{d}/rewards"][()], f[f"data/{d}/dones"][()]) for d in sorted(f["data"])}
+    inp = open_input(path)
+    with inp.open(inp.refs[1]) as ep:
+        assert ep.paths("steps") == ["steps/done", "steps/reward"]
+        assert "observations/rewards" not in ep.arrays and np.array_equal(ep.read("steps/reward"), truth["demo_1"][0])
+    text = infer_contract(path).text
+    assert "rewards" not in text and "dones" not in text  # neither an observation nor an action
+    validate(path, contract=_write(tmp_path / "c.yaml", text), out=tmp_path / "v1", run=_run())
+    v1 = tmp_path / "v1"
+    results = {to: export(v1, to=to, out=tmp_path / to, run=_run()) for to in EXPORTS}
+    emap = json.loads((tmp_path / "robomimic" / "episode_map.json").read_text())["episodes"]
+    demo_of = {eid: eid for eid in emap}  # IN is the one file: an episode's id is its demo
+    assert sorted(demo_of) == sorted(truth)
+    with h5py.File(tmp_path / "robomimic" / "dataset.hdf5", "r") as f:
+        for eid, place in emap.items():
+            r, d = truth[demo_of[eid]]
+            assert np.array_equal(f[f"data/{place['demo']}/rewards"][()], r)
+            assert np.array_equal(f[f"data/{place['demo']}/dones"][()], d)
+    rlds = open_input(_readable(tmp_path / "rlds", "rlds"))
+    got = {}
+    for ref in rlds.refs:
+        with rlds.open(ref) as ep:
+            got[json.loads(ep.metadata_raw)["episode_id"]] = (ep.read("steps/reward"), ep.read("steps/done"))
+    for eid, (r, d) in got.items():
+        assert np.allclose(r, truth[demo_of[eid]][0].astype(np.float32)) and np.array_equal(d, truth[demo_of[eid]][1])
+    rows = pq.read_table(sorted((tmp_path / "lerobot" / "data").rglob("*.parquet"))[0]).to_pydict()
+    lemap = json.loads((tmp_path / "lerobot" / "episode_map.json").read_text())["episodes"]
+    for eid, place in lemap.items():
+        mine = [i for i, e in enumerate(rows["episode_index"]) if e == place["index"]]
+        r, d = truth[demo_of[eid]]
+        assert np.allclose([rows["next.reward"][i] for i in mine], r.astype(np.float32))
+        assert [rows["next.done"][i] for i in mine] == d.astype(bool).tolist()
+    dp = open_input(tmp_path / "diffusion-policy")
+    assert dp.format == "diffusion-policy"
+    dmap = json.loads((tmp_path / "diffusion-policy" / "episode_map.json").read_text())["episodes"]
+    for eid, place in dmap.items():
+        with dp.open(dp.refs[place["index"]]) as ep:
+            assert np.allclose(ep.read("steps/reward"), truth[demo_of[eid]][0].astype(np.float32))
+    # ACT holds no per-step signal: it says so; the others carry both and say nothing.
+    assert {e["field"] for e in results["act"].not_carried} >= {"steps/reward", "steps/done"}
+    for to in ("lerobot", "rlds", "robomimic", "diffusion-policy"):
+        assert not [e for e in results[to].not_carried if e["field"].startswith(("steps/", "rewards"))], to
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path

@@ -2,7 +2,8 @@
 
 What the draft holds, and where each part comes from:
 
-- keys, shapes and dtypes as the reader presents them (with ``source:`` naming the native
+- keys, shapes and dtypes as the reader presents them (per-step rewards, dones and success,
+  ``steps/*``, are no contract key; with ``source:`` naming the native
   array for foreign layouts), each filed by its role: a feature named like an action
   (``action``, ``actions``, ``action_*``) is an action wherever the layout put it; the rest
   (``observation.*``, ``state``, ``qpos``, ``image``, ``eef_*``, ``joint_*``...) are observations;
@@ -13,7 +14,8 @@ What the draft holds, and where each part comes from:
   as the bound, exactly, so validate reports the clipping (V103) instead of the draft hiding it;
 - quaternions: a 4-slice of a vector whose norm is 1 in every sampled frame;
 - the control rate and robot the dataset declares (LeRobot ``meta/info.json`` ``fps`` and
-  ``robot_type``, robomimic ``env_args``), else the median timestamp step; when the timestamps
+  ``robot_type``, robomimic ``env_args``, a replay buffer's ``config.yaml``), else the median
+  timestamp step; when the timestamps
   disagree with the declared rate the draft says so in a comment (validate's timing rules
   report it);
 - duration bounds widened to half the shortest and twice the longest sampled episode, and the
@@ -199,6 +201,8 @@ def _declared(inp) -> Declared:
         )
     if facts.get("format") == "rlds" and facts.get("fps"):  # democli's own RLDS export: metadata.json
         return Declared(float(facts["fps"]), None, "metadata.json")
+    if facts.get("format") == "diffusion-policy" and facts.get("fps"):  # democli's own DP export
+        return Declared(float(facts["fps"]), None, "config.yaml")
     if facts.get("format") == "rlds":
         info_path = Path(inp.root) / "dataset_info.json"
         try:

@@ -51,17 +51,18 @@ def register_reader(reader: Reader) -> None:
 
 
 def _register_builtin() -> None:
-    from democli.formats import aloha, grouped, lerobot, rlds, robomimic
+    from democli.formats import aloha, diffusion_policy, grouped, lerobot, rlds, robomimic
 
     from democli.formats.detect import open_unknown
 
     register_reader(Reader("canonical", grouped.open_canonical_or_variant))
     register_reader(Reader("unknown", open_unknown))  # never chosen by name: detection only
-    for module in (grouped, robomimic, aloha, lerobot, rlds):
+    for module in (grouped, robomimic, aloha, lerobot, rlds, diffusion_policy):
         register_reader(module.READER)
 
 
-FORMAT_NAMES = ("canonical", "grouped", "robomimic", "aloha", "lerobot", "rlds")
+FORMAT_NAMES = ("canonical", "grouped", "robomimic", "aloha", "lerobot", "rlds", "diffusion-policy")
+FOLDER_FORMATS = ("lerobot", "rlds", "diffusion-policy")  # a dataset folder, not a set of episode files
 
 _register_builtin()
 
@@ -233,12 +234,12 @@ def open_input(path: Path, input_format: str = "auto", *, follow_symlinks: bool 
         folder_format = detect_folder(path)
         if fmt == "auto" and folder_format:
             fmt = folder_format
-        if fmt in ("lerobot", "rlds"):
+        if fmt in FOLDER_FORMATS:
             listing = READERS[fmt].list(path, False)
             root = listing.root or path
             return Input(root, fmt, listing.refs, None, (), listing.facts, listing.support)
 
-    if fmt in ("lerobot", "rlds"):
+    if fmt in FOLDER_FORMATS:
         raise UsageError(f"--input-format {fmt} needs the dataset folder, not {path}")
     if path.is_file():
         if not is_hdf5_name(path):

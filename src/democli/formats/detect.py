@@ -176,13 +176,18 @@ def rlds_root(path: Path) -> Path | None:
 
 
 def detect_folder(path: Path) -> str | None:
-    """The folder layouts: a LeRobot dataset (meta/info.json) or an RLDS/TFDS folder."""
+    """The folder layouts: a LeRobot dataset (meta/info.json), an RLDS/TFDS folder or a Diffusion
+    Policy zarr v2 replay buffer (the store, or a folder holding one ``*.zarr`` store)."""
     if not path.is_dir():
         return None
     if lerobot_root(path):
         return "lerobot"
     if rlds_root(path) is not None:
         return "rlds"
+    from democli.formats.diffusion_policy import store_of
+
+    if store_of(path) is not None:
+        return "diffusion-policy"
     return None
 
 
