@@ -213,6 +213,7 @@ def test_democlis_own_exports_round_trip(to, version, tmp_path):
 
 # -- the round-trip property (issue 17, item 17): export, infer, validate adds no finding ---------
 
+
 def _run():
     from democli.pipeline import RunOptions
 
@@ -261,8 +262,10 @@ SOURCES = {
 
 @pytest.fixture(scope="module", params=sorted(SOURCES))
 def first_version(request, tmp_path_factory):
-    """(the source validated with its unedited inferred draft into v1, the codes it found)."""
+    """(the source validated with its unedited inferred draft and cleaned with make dataset's
+    repairs, as export gets it; the codes validate found in the source)."""
     from democli.infer import infer_contract
+    from democli.pipeline.clean import clean
     from democli.pipeline.validate import validate
 
     tmp = tmp_path_factory.mktemp("source")
@@ -270,7 +273,8 @@ def first_version(request, tmp_path_factory):
     draft = tmp / "draft.yaml"
     draft.write_text(infer_contract(path).text)
     result = validate(path, contract=draft, out=tmp / "v1", run=_run())
-    return tmp / "v1", _codes(result.report)
+    clean(tmp / "v1", out=tmp / "v2", repairs=("quaternions", "resample", "retime"), run=_run())
+    return tmp / "v2", _codes(result.report)
 
 
 @pytest.mark.parametrize("to", EXPORTS)
@@ -348,3 +352,32 @@ def test_rewards_and_dones_are_read_as_steps_and_carried_by_the_exports_that_hol
 def _write(path: Path, text: str) -> Path:
     path.write_text(text)
     return path
+
+
+def test_a_real_rlds_samples_step_fields_are_carried_or_named(tmp_path):
+    # BridgeData: steps/reward and is_terminal are per-step signals the RLDS export writes back as
+    # they are (all 0 and False: the episodes are cut to 10 steps); discount and language_embedding
+    # no contract key reads, so every export names them instead of dropping them silently.
+    from democli.formats import open_input
+    from democli.infer import infer_contract
+    from democli.pipeline.export import export
+    from democli.pipeline.validate import validate
+
+    src = shared_data("rlds/bridge_debug")
+    draft = _write(tmp_path / "c.yaml", infer_contract(src).text)
+    validate(src, contract=draft, out=tmp_path / "v1", run=_run())
+    inp = open_input(src)
+    with inp.open(inp.refs[0]) as ep:
+        assert ep.paths("steps") == ["steps/done", "steps/reward"]
+        want_reward, want_done = ep.read("steps/reward"), ep.read("steps/done")
+    assert not want_done.any()  # cut episodes: no terminal step, and the export must not invent one
+    for to in ("rlds", "act"):
+        r = export(tmp_path / "v1", to=to, out=tmp_path / to, run=_run())
+        named = {e["field"] for e in r.not_carried}
+        assert {"steps/discount", "steps/language_embedding"} <= named
+        assert ("steps/reward" in named) == (to == "act")
+    back = open_input(_readable(tmp_path / "rlds", "rlds"))
+    emap = json.loads((tmp_path / "rlds" / "episode_map.json").read_text())["episodes"]
+    first = next(ref for ref in back.refs if ref.locator == emap[inp.refs[0].id]["locator"])
+    with back.open(first) as ep:
+        assert np.array_equal(ep.read("steps/reward"), want_reward) and np.array_equal(ep.read("steps/done"), want_done)

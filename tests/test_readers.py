@@ -537,3 +537,102 @@ def test_lerobot_episode_reads_only_the_row_groups_that_hold_it(reachy, statisti
             for p, arr in whole[ref.id].items():
                 np.testing.assert_array_equal(ep.read(p), arr)
     assert _codes(validate(folder, contract=contract, run=RUN).report) == REACHY_KNOWN
+
+
+# -- Diffusion Policy replay buffers (zarr v2, read with numpy alone) ------------------------------
+
+
+def _zarr_array(path, data, chunks, *, order="C", sep=".", compressor=None):
+    """A zarr v2 array written by hand the way zarr 2.x lays it out (edge chunks padded)."""
+    import itertools
+
+    path.mkdir(parents=True)
+    meta = {
+        "zarr_format": 2,
+        "shape": list(data.shape),
+        "chunks": list(chunks),
+        "dtype": data.dtype.str,
+        "compressor": compressor,
+        "fill_value": 0,
+        "filters": None,
+        "order": order,
+        "dimension_separator": sep,
+    }
+    (path / ".zarray").write_text(json.dumps(meta))
+    grid = [range(-(-s // c)) for s, c in zip(data.shape, chunks)]
+    for index in itertools.product(*grid):
+        block = np.zeros(chunks, dtype=data.dtype)
+        part = data[tuple(slice(i * c, (i + 1) * c) for i, c in zip(index, chunks))]
+        block[tuple(slice(0, n) for n in part.shape)] = part
+        name = sep.join(map(str, index))
+        (path / name).parent.mkdir(parents=True, exist_ok=True)
+        (path / name).write_bytes(block.tobytes(order=order))
+
+
+def _replay_buffer(root, lengths=(7, 5, 9)):
+    """diffusion_policy's common layout (pusht-like): data/img, data/state, data/action and
+    meta/episode_ends, no clock; the image chunked across rows and width, the state in F order."""
+    rng = np.random.default_rng(3)
+    n = sum(lengths)
+    truth = {
+        "img": rng.integers(0, 255, (n, 6, 8, 3), dtype=np.uint8),
+        "state": rng.normal(size=(n, 5)).astype(np.float32),
+        "action": rng.normal(size=(n, 2)).astype(np.float32),
+        "keypoint": rng.normal(size=(n, 9, 2)).astype(np.float32),
+    }
+    root.mkdir()
+    (root / ".zgroup").write_text('{"zarr_format": 2}')
+    for group in ("data", "meta"):
+        (root / group).mkdir()
+        (root / group / ".zgroup").write_text('{"zarr_format": 2}')
+    _zarr_array(root / "data" / "img", truth["img"], (4, 6, 5, 3), sep="/")
+    _zarr_array(root / "data" / "state", truth["state"], (6, 5), order="F")
+    _zarr_array(root / "data" / "action", truth["action"], (100, 2))
+    _zarr_array(root / "data" / "keypoint", truth["keypoint"], (8, 9, 2), compressor={"id": "blosc", "cname": "lz4"})
+    _zarr_array(root / "meta" / "episode_ends", np.cumsum(lengths).astype(np.int64), (len(lengths),))
+    return truth, lengths
+
+
+def test_a_replay_buffer_is_detected_and_read_value_for_value(tmp_path):
+    store = tmp_path / "pusht_cchi_v7_replay.zarr"
+    truth, lengths = _replay_buffer(store)
+    for path in (store, tmp_path):  # the store itself, or the folder holding it
+        inp = open_input(path)
+        assert inp.format == "diffusion-policy" and [r.id for r in inp.refs] == [f"episode_{i:06d}" for i in range(3)]
+    inp = open_input(store)
+    starts = np.concatenate([[0], np.cumsum(lengths)])
+    for i, ref in enumerate(inp.refs):
+        with inp.open(ref) as ep:
+            lo, hi = starts[i], starts[i + 1]
+            assert np.array_equal(ep.read("observations/img"), truth["img"][lo:hi])
+            assert np.array_equal(ep.read("observations/state"), truth["state"][lo:hi])
+            assert np.array_equal(ep.read("actions/action"), truth["action"][lo:hi])
+            assert np.array_equal(ep.read_slice("observations/img", 2, 4), truth["img"][lo + 2 : lo + 4])
+            # a compressed array is blocked with its codec named, never read as garbage
+            assert "observations/keypoint" not in ep.arrays and "blosc" in ep.blocked["observations/keypoint"].message
+            assert ep.derived_clock and "timestamps" not in ep.arrays
+
+
+def test_a_replay_buffer_goes_through_infer_and_validate(tmp_path):
+    store = tmp_path / "buffer.zarr"
+    _replay_buffer(store)
+    text = infer_contract(store).text
+    assert "img: {shape: [6, 8, 3]" in text and "action: {shape: [2]" in text and "keypoint" not in text
+    report = _validate_with_inferred(tmp_path, store).report
+    assert report["episodes"]["checked"] == 3
+    codes = {f["code"] for f in report["findings"]}
+    assert not {c for c in codes if c.startswith("S")} and "F210" in codes  # no clock stored: said once
+
+
+def test_a_damaged_replay_buffer_is_a_message_not_a_traceback(tmp_path):
+    store = tmp_path / "buffer.zarr"
+    _replay_buffer(store)
+    (store / "meta" / "episode_ends" / ".zarray").write_text("{not json")
+    proc = subprocess.run(
+        [sys.executable, "-m", "democli", "validate", str(store), "--contract", str(CONTRACT)],
+        capture_output=True,
+        text=True,
+        env={"PYTHONPATH": str(ROOT / "src"), "PATH": ""},
+    )
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "meta/episode_ends/.zarray: cannot read it" in proc.stderr

@@ -125,7 +125,19 @@ def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
             "partials": partials,
             "float64": [p.path for p in (*lay.state, *lay.action) if str(episode.arrays[p.path].dtype) == "float64"],
             "steps": sorted(fr.steps),
+            "uncarried": _uncarried(opened),
         }
+
+
+STRUCTURAL = ("steps/is_first", "steps/is_last")  # every format rebuilds these from the episode's bounds
+
+
+def _uncarried(episode) -> list[str]:
+    """The source's arrays no contract key reads and no reader presents (an RLDS step's
+    ``discount`` or ``language_embedding``): no export writes them, so the card names them."""
+    inner = getattr(episode, "inner", episode)
+    read = {src for src, _a, _b in getattr(episode, "_views", {}).values()}
+    return sorted(set(getattr(inner, "hidden", {}) or {}) - read - set(STRUCTURAL))
 
 
 def _read_json(path: Path, what: str) -> dict | None:
@@ -364,6 +376,7 @@ def export(
     )
     facts_of_source = source_facts(inp.root, refs)
     job.extra.update(source=facts_of_source, robot_type=robot_type(c, facts_of_source))
+    job.extra["uncarried"] = sorted({name for f in facts for name in f.get("uncarried", [])})
     dropped = not_carried(
         [*left_out, *(exporter.drops(job) if exporter.drops else ()), *common_drops(job, facts_of_source)]
     )
@@ -512,6 +525,13 @@ def common_drops(job: Job, facts) -> list[dict[str, str]]:
                 "reason": f"unknown for {len(job.episodes) - len(known)} of "
                 f"{len(job.episodes)} episodes (no label in the source); "
                 "see docs/export.md for how each format says unknown",
+            }
+        )
+    for name in job.extra.get("uncarried", ()):
+        out.append(
+            {
+                "field": name,
+                "reason": "a field of the source no contract key reads: name it with source: to carry it",
             }
         )
     from democli.formats.lerobot import canonical_name
