@@ -296,26 +296,31 @@ interop-package:
 interop-layouts: $(STAMP)
 	$(BIN)/python interop/check_layouts.py $(INTEROP_OUT) $(INTEROP_OUT)/03-normalize
 
-# A real LeRobot dataset with its AV1 camera, as a new user runs it: the inferred draft contract,
-# unedited, through `make dataset`; lerobot and tensorflow-datasets then load both exports and
-# compare every value (state, action, timestamps, task, frames) with the resampled version.
-REAL_LEROBOT ?= ../shared/data/lerobot/dobot_cr5_v21
+# Every real sample with actions, as a new user runs it: the inferred draft contract, unedited,
+# through `make dataset`; lerobot and tensorflow-datasets then load both exports and compare every
+# value (state, action, timestamps, task, frames, the source's reward/done) with the version
+# exported. The dobot sample brings a real AV1 camera; the others are a few hundred to 36k frames.
+REAL_DATA    ?= ../shared/data
+REAL_SAMPLES ?= lerobot/dobot_cr5_v21 lerobot/reachy2_apple_storage_v30 lerobot/unitree_g1_inspire_v21 rlds/bridge_debug
 REAL_OUT     := $(INTEROP_OUT)/real
 interop-real: $(STAMP)
-	@if [ ! -d $(REAL_LEROBOT) ]; then \
-		if [ "$$CI" = true ]; then echo "FAILED: $(REAL_LEROBOT) is absent (the shared real samples)"; exit 1; fi; \
-		echo "SKIPPED: $(REAL_LEROBOT) is absent: the real-sample interop check needs ../shared/data"; exit 0; fi; \
-	rm -rf $(REAL_OUT) && mkdir -p $(REAL_OUT) && \
-	$(BIN)/democli contract infer $(REAL_LEROBOT) > $(REAL_OUT)/contract.yaml && \
-	$(MAKE) --no-print-directory dataset DATA=$(REAL_LEROBOT) CONTRACT=$(REAL_OUT)/contract.yaml \
-		OUT=$(REAL_OUT)/build WORKERS=$(WORKERS) > $(REAL_OUT)/make.log 2>&1 || { tail -20 $(REAL_OUT)/make.log; exit 1; }; \
-	tail -14 $(REAL_OUT)/build/summary.txt
-	@if [ -d $(REAL_OUT)/build/07-export-lerobot ]; then \
-		$(MAKE) --no-print-directory interop-real-check; fi
+	@if [ ! -d $(REAL_DATA) ]; then \
+		if [ "$$CI" = true ]; then echo "FAILED: $(REAL_DATA) is absent (the shared real samples)"; exit 1; fi; \
+		echo "SKIPPED: $(REAL_DATA) is absent: the real-sample interop check needs ../shared/data"; exit 0; fi; \
+	rm -rf $(REAL_OUT); \
+	for s in $(REAL_SAMPLES); do \
+		out=$(REAL_OUT)/$$(basename $$s); mkdir -p $$out && echo "== real sample $$s" && \
+		$(BIN)/democli contract infer $(REAL_DATA)/$$s > $$out/contract.yaml && \
+		$(MAKE) --no-print-directory dataset DATA=$(REAL_DATA)/$$s CONTRACT=$$out/contract.yaml \
+			OUT=$$out/build WORKERS=$(WORKERS) > $$out/make.log 2>&1 || { tail -20 $$out/make.log; exit 1; }; \
+		tail -14 $$out/build/summary.txt; \
+		$(MAKE) --no-print-directory interop-real-check REAL_BUILD=$$out/build || exit 1; \
+	done
 
+REAL_BUILD ?= $(REAL_OUT)/dobot_cr5_v21/build
 interop-real-check:
-	$(call interop_check,lerobot,interop/check_lerobot.py $(REAL_OUT)/build/07-export-lerobot $(REAL_OUT)/build/06-normalize)
-	$(call interop_check,rlds,interop/check_rlds.py $(REAL_OUT)/build/07-export-rlds $(REAL_OUT)/build/06-normalize)
+	$(call interop_check,lerobot,interop/check_lerobot.py $(REAL_BUILD)/07-export-lerobot $(REAL_BUILD)/06-normalize)
+	$(call interop_check,rlds,interop/check_rlds.py $(REAL_BUILD)/07-export-rlds $(REAL_BUILD)/06-normalize)
 
 # lerobot's torchcodec decoder needs the system's FFmpeg libraries; without them lerobot falls
 # back to PyAV (with a long warning), so a missing ffmpeg is a note, never a skip.

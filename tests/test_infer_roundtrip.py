@@ -381,3 +381,54 @@ def test_a_real_rlds_samples_step_fields_are_carried_or_named(tmp_path):
     first = next(ref for ref in back.refs if ref.locator == emap[inp.refs[0].id]["locator"])
     with back.open(first) as ep:
         assert np.array_equal(ep.read("steps/reward"), want_reward) and np.array_equal(ep.read("steps/done"), want_done)
+
+
+def test_rlds_verification_compares_the_sources_reward_and_done(tmp_path):
+    # The comparison make test-interop runs after tensorflow-datasets loads an export, fed here
+    # with the same steps read back by democli's reader: equal passes, one changed reward is named.
+    from democli.exporters import Mismatch
+    from democli.exporters.check import SourceEpisodes
+    from democli.exporters.rlds import _compare
+    from democli.formats import open_input
+    from democli.infer import infer_contract
+    from democli.pipeline.export import export
+    from democli.pipeline.validate import validate
+
+    path = _with_rewards(tmp_path)
+    validate(path, contract=_write(tmp_path / "c.yaml", infer_contract(path).text), out=tmp_path / "v1", run=_run())
+    export(tmp_path / "v1", to="rlds", out=tmp_path / "rlds", run=_run())
+    back = open_input(_readable(tmp_path / "rlds", "rlds"))
+    src = SourceEpisodes(tmp_path / "v1")
+    with back.open(back.refs[0]) as ep:
+        meta = json.loads(ep.metadata_raw)
+        cols = {k: ep.read(k) for k in ("observations/state", "actions/action", "steps/reward")}
+        cols["measured"] = ep.read("timestamps").astype(np.float32)  # the export's clock, read as timestamps
+        cols.update({k: ep.read(k).astype(bool) for k in ("steps/is_first", "steps/is_last", "steps/done")})
+    n = len(cols["actions/action"])
+
+    def got(reward):
+        steps = [
+            {
+                "observation": {
+                    "state": cols["observations/state"][i],
+                    "timestamp_measured": cols["measured"][i],
+                },
+                "action": cols["actions/action"][i],
+                "is_first": cols["steps/is_first"][i],
+                "is_last": cols["steps/is_last"][i],
+                "is_terminal": cols["steps/done"][i],
+                "reward": reward[i],
+                "language_instruction": meta.get("language_instruction", "").encode(),
+            }
+            for i in range(n)
+        ]
+        success = meta.get("success")
+        code = -1 if success is None else int(success)
+        return {"steps": steps, "episode_metadata": {"episode_id": meta["episode_id"].encode(), "success": code}}
+
+    assert _compare(meta["episode_id"], got(cols["steps/reward"]), src, {}) == n
+    changed = cols["steps/reward"].copy()
+    changed[3] += 1.0
+    with pytest.raises(Mismatch) as err:
+        _compare(meta["episode_id"], got(changed), src, {})
+    assert "steps/reward" in str(err.value) and "3" in str(err.value)

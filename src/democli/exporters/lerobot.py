@@ -403,6 +403,10 @@ def verify(out: Path, source: Path) -> dict:
                     raise Mismatch(MEASURED, eid, i)
                 if item["task"] != want.task:
                     raise Mismatch("task", eid, i, f"{item['task']!r} != {want.task!r}")
+                for signal, values in want.steps.items():  # the source's next.reward / next.done
+                    key = f"next.{signal}"
+                    if key in ds.features and float(item[key]) != float(values[i].astype(STEP_DTYPES[signal])):
+                        raise Mismatch(key, eid, i, f"lerobot {float(item[key])} != source {values[i]}")
                 for cam, frames in images.items():
                     got = item[image_key(cam)].numpy()  # (C, H, W) float in [0, 1]
                     got8 = np.round(np.moveaxis(got, 0, -1) * 255.0)

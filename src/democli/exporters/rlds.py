@@ -294,6 +294,14 @@ def _compare(eid: str, got: dict, src, images: dict) -> int:
         bad = np.flatnonzero(~(a == frames).reshape(len(a), -1).all(axis=1)) if a.shape == frames.shape else [0]
         if len(bad):
             raise Mismatch(f"steps/observation/{cam}", eid, int(bad[0]))
+    for signal, key in (("reward", "reward"), ("done", "is_terminal")):  # the source's own, where it has them
+        if signal in want.steps:
+            theirs = want.steps[signal].astype(np.float32 if signal == "reward" else bool)
+            bad = np.flatnonzero(np.asarray(steps[key]) != theirs)
+            if len(bad):
+                raise Mismatch(
+                    f"steps/{key}", eid, int(bad[0]), f"tfds {steps[key][bad[0]]} != source {theirs[bad[0]]}"
+                )
     first = steps["is_first"]
     if not first[0] or first[1:].any() or not steps["is_last"][-1] or steps["is_last"][:-1].any():
         raise Mismatch("steps/is_first|is_last", eid, None)
