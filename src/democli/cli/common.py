@@ -36,8 +36,8 @@ CONTRACT = typer.Option(
 INPUT_FORMAT = typer.Option(
     "auto",
     "--input-format",
-    metavar="auto|canonical|grouped|robomimic|aloha|lerobot|rlds",
-    help="Layout of IN: auto, canonical, grouped, robomimic, aloha, lerobot or rlds.",
+    metavar="auto|canonical|grouped|robomimic|aloha|lerobot|rlds|diffusion-policy",
+    help="Layout of IN: auto, canonical, grouped, robomimic, aloha, lerobot, rlds or diffusion-policy.",
 )
 WORKERS = typer.Option(None, "--workers", "-j", help="Worker processes (default: one per core; 0 runs in-process).")
 EXECUTOR = typer.Option(

@@ -21,9 +21,13 @@ def check(file: Path = typer.Argument(..., help="The contract YAML to check.")) 
 
 @contract_app.command("infer")
 def infer(
-    input: Path = typer.Argument(..., help="An episode folder or file, a LeRobot or RLDS folder, a version."),
+    input: Path = typer.Argument(
+        ..., help="An episode folder or file, a LeRobot, RLDS or replay-buffer folder, a version."
+    ),
     input_format: str = typer.Option(
-        "auto", "--input-format", help="Layout of IN: auto, canonical, grouped, robomimic, aloha, lerobot, rlds."
+        "auto",
+        "--input-format",
+        help="Layout of IN: auto, canonical, grouped, robomimic, aloha, lerobot, rlds, diffusion-policy.",
     ),
     sample: int = typer.Option(100, "--sample", help="Episodes to look at, spread over the input."),
     name: str = typer.Option(None, "--name", help="The contract's name (default: the input's folder name)."),
