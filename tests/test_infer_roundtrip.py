@@ -432,3 +432,33 @@ def test_rlds_verification_compares_the_sources_reward_and_done(tmp_path):
     with pytest.raises(Mismatch) as err:
         _compare(meta["episode_id"], got(changed), src, {})
     assert "steps/reward" in str(err.value) and "3" in str(err.value)
+
+
+def test_clean_resample_keeps_the_per_step_signals(tmp_path):
+    # A wall-clock episode with its reward and done per step (/steps/<signal> in the canonical
+    # layout): clean's resample puts them on the grid with the nearest sample, never interpolated.
+    from conftest import CONTRACT
+    from democli.formats import open_input
+    from democli.pipeline.clean import clean
+    from democli.pipeline.validate import validate
+    from test_clock import jittered
+
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    wall, _obs, _acts = jittered(raw, 0, np.random.default_rng(0))  # jitter and a 0.25 s gap: T102
+    n = len(wall)
+    reward = np.arange(n, dtype=np.float64) / n
+    done = np.zeros(n, dtype=np.int64)
+    done[-1] = 1
+    with h5py.File(raw / "episode_000000.h5", "r+") as f:
+        f.create_dataset("steps/reward", data=reward)
+        f.create_dataset("steps/done", data=done)
+    validate(raw, contract=CONTRACT, out=tmp_path / "v1", run=_run())
+    clean(tmp_path / "v1", out=tmp_path / "v2", repairs=("resample",), run=_run())
+    inp = open_input(tmp_path / "v2")
+    with inp.open(inp.refs[0]) as ep:
+        ticks = ep.read("timestamps")
+        assert np.allclose(np.diff(ticks), 0.1) and not np.allclose(np.diff(wall), 0.1)  # resampled onto 10 Hz
+        nearest = np.abs(wall[None, :] - ticks[:, None]).argmin(axis=1)
+        assert np.array_equal(ep.read("steps/reward"), reward[nearest])
+        assert np.array_equal(ep.read("steps/done"), done[nearest]) and ep.read("steps/done")[-1] == 1
