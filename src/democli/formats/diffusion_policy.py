@@ -139,6 +139,15 @@ class ZArray:
         return out
 
 
+def _files(store: Path) -> list[Path]:
+    """Every regular file of the store, sorted; links are not followed (nothing outside IN is read)."""
+    out = []
+    for dirpath, dirnames, filenames in os.walk(store, followlinks=False):
+        dirnames.sort()
+        out.extend(Path(dirpath) / f for f in sorted(filenames) if not os.path.islink(os.path.join(dirpath, f)))
+    return out
+
+
 def _keys(store: Path) -> list[str]:
     data = store / "data"
     return sorted(
@@ -252,11 +261,7 @@ def list_replay_buffer(path: Path, one_file: bool):
     marker = f"{rel}/.zgroup" if rel != "." else ".zgroup"
     ends = _ends(store)
     refs = tuple(EpisodeRef(f"episode_{i:06d}", marker, str(i), "diffusion-policy") for i in range(len(ends)))
-    support = sorted(
-        p.relative_to(path).as_posix()
-        for p in store.rglob("*")
-        if p.is_file() and not p.is_symlink() and p.relative_to(path).as_posix() != marker
-    )
+    support = sorted(p.relative_to(path).as_posix() for p in _files(store) if p.relative_to(path).as_posix() != marker)
     if (path / CONFIG).is_file() and store != path:
         support.append(CONFIG)
     config = _config(store.parent) if store != path else {}
@@ -274,11 +279,7 @@ def companions(root: Path, ref: EpisodeRef) -> list[str]:
     """Every file of the store: an episode's rows live in the shared chunk files."""
     store = _locate(root, ref)
     marker = Path(ref.path).as_posix()
-    return sorted(
-        p.relative_to(root).as_posix()
-        for p in store.rglob("*")
-        if p.is_file() and not p.is_symlink() and p.relative_to(root).as_posix() != marker
-    )
+    return sorted(p.relative_to(root).as_posix() for p in _files(store) if p.relative_to(root).as_posix() != marker)
 
 
 def _reader():
