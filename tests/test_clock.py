@@ -199,7 +199,14 @@ def test_the_dobot_sample_goes_through_clean_to_the_export_clock(tmp_path):
     sample = shared_data("lerobot/dobot_cr5_v21")
     text = infer_contract(sample).text
     # the camera travels on the LeRobot reader's video path, not this test's business
-    text = "\n".join(line for line in text.splitlines() if "images.top" not in line and line != "cameras:") + "\n"
+    text = (
+        "\n".join(
+            line
+            for line in text.splitlines()
+            if "images.top" not in line and not line.startswith("  top:") and line != "cameras:"
+        )
+        + "\n"
+    )
     contract = tmp_path / "c.yaml"
     contract.write_text(text)
     report = validate(sample, contract=contract, out=tmp_path / "v1", run=RUN).report

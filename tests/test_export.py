@@ -795,7 +795,7 @@ def test_a_declared_camera_is_named_only_when_the_export_leaves_it_out(tmp_path)
     facts = source_facts(inp.root, inp.refs)
     assert facts.robot_type == "cr5" and facts.cameras == ("observation.images.top",)
     text = infer_contract(path).text
-    without = re.sub(r"\ncameras:\n  images\.top:[^\n]*|\n  images\.top: \{shape[^\n]*", "", text)
+    without = re.sub(r"\ncameras:\n  top:[^\n]*|\n  images\.top: \{shape[^\n]*", "", text)
     assert "images.top" in text and "images.top" not in without
     for draft, named in ((text, []), (without, ["observation.images.top"])):
         c = parse_contract(draft)

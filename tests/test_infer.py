@@ -316,7 +316,9 @@ def test_a_camera_whose_videos_are_all_absent_is_left_out_with_a_comment(tmp_pat
 
 def test_a_present_camera_is_declared(tmp_path):
     _, c = _draft(tmp_path, shared_data(DOBOT))
-    assert c.observations["images.top"].shape == (480, 640, 3) and "images.top" in c.cameras
+    # The camera keeps the source's name: every export writes it back as observation.images.top.
+    spec = c.observations["images.top"]
+    assert spec.shape == (480, 640, 3) and spec.camera == "top" and list(c.cameras) == ["top"]
 
 
 # ------------------------------------------------------------------ 6. unknown layouts

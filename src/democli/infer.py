@@ -442,11 +442,30 @@ def _ranges(k: KeyStats, margin: float) -> tuple[list, list[str]]:
     return pairs, notes
 
 
+CAMERA_NAMESPACES = ("observation.images.", "observations/images/")  # LeRobot's and ALOHA's camera names
+
+
+def _cameras(keys: dict[str, KeyStats]) -> dict[str, str]:
+    """Each image key's camera: the source's own camera name (LeRobot ``observation.images.top``,
+    ALOHA ``observations/images/top`` -> ``top``), which every export puts back in its namespace
+    (LeRobot ``observation.images.<camera>``), else the key's name; the key's name where two
+    keys would share one."""
+    names = {}
+    for p, k in sorted(keys.items()):
+        if not k.image:
+            continue
+        src = (k.source or "").removeprefix("video:")
+        ns = next((n for n in CAMERA_NAMESPACES if src.startswith(n) and len(src) > len(n)), None)
+        names[p] = NAME_RE.sub("_", src[len(ns) :]) if ns else _key_name(p)
+    taken = list(names.values())
+    return {p: (name if taken.count(name) == 1 else _key_name(p)) for p, name in names.items()}
+
+
 def _camera_lines(keys: dict[str, KeyStats], omitted: dict[str, str]) -> list[str]:
     """The ``cameras:`` block: one entry per image key the draft declares, and a comment for each
     declared camera left out because its videos are absent."""
     lines = []
-    cameras = sorted(_key_name(p) for p, k in keys.items() if k.image)
+    cameras = sorted(_cameras(keys).values())
     if cameras:
         lines.append("cameras:")
         for cam in cameras:
@@ -497,6 +516,7 @@ def _render(
         )
     lines.extend(_camera_lines(keys, omitted))
     margin = MARGIN if sampled < total else MARGIN / 2.5
+    camera_of = _cameras(keys)
     for group in ("observations", "actions"):
         lines.append(f"{group}:")
         for p, k in sorted(keys.items(), key=lambda kv: _key_name(kv[0])):
@@ -506,7 +526,7 @@ def _render(
             notes: list[str] = []
             comment = "" if k.image else "   # CONFIRM: units and the range's limits"
             if k.image:
-                spec["camera"] = _key_name(p)
+                spec["camera"] = camera_of[p]
             elif k.lo is not None and np.isfinite(k.lo).all() and np.isfinite(k.hi).all():
                 if k.binary:
                     spec["range"] = [0.0, 1.0]
