@@ -636,3 +636,24 @@ def test_a_damaged_replay_buffer_is_a_message_not_a_traceback(tmp_path):
     )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "meta/episode_ends/.zarray: cannot read it" in proc.stderr
+
+
+def test_a_replay_buffer_never_reads_outside_it_nor_a_huge_declared_chunk(tmp_path):
+    store = tmp_path / "in" / "buffer.zarr"
+    (tmp_path / "in").mkdir()
+    _replay_buffer(store)
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(np.zeros((6, 5), dtype=np.float32).tobytes())
+    chunk = store / "data" / "state" / "0.0"
+    chunk.unlink()
+    chunk.symlink_to(secret)  # a chunk that leads out of IN
+    meta = json.loads((store / "data" / "action" / ".zarray").read_text())
+    meta["chunks"] = [1 << 40, 2]  # a chunk nobody could hold: refused from its metadata alone
+    (store / "data" / "action" / ".zarray").write_text(json.dumps(meta))
+    inp = open_input(store)
+    with inp.open(inp.refs[0]) as ep:
+        assert "MiB" in ep.blocked["actions/action"].message and "actions/action" not in ep.arrays
+        with pytest.raises(Exception) as err:
+            ep.read("observations/state")
+        assert "link" in str(err.value)  # refused, not followed
+    assert f"{inp.refs[0].path}" == ".zgroup" and all(not p.startswith("..") for p in inp.support)
