@@ -12,17 +12,19 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from democli import __version__
+from democli.contract import Contract
 from democli.errors import InputError, UsageError, read_json
 from democli.exporters import (
     CODECS,
     EXPORTERS,
     ConsumerMissing,
     EpisodeInfo,
+    Exporter,
     Job,
     Mismatch,
     exact_stats,
@@ -77,11 +79,11 @@ class FactsContext:
     root: str
     contract: Any
     layout: Layout
-    stats_for: frozenset  # ids whose per-episode statistics the format stores
-    partial_keys: tuple  # (path, Feature) of keys stats.json lacks, measured on train episodes
-    train: frozenset
+    stats_for: frozenset[str]  # ids whose per-episode statistics the format stores
+    partial_keys: tuple[Any, ...]  # (path, Feature) of keys stats.json lacks, measured on train episodes
+    train: frozenset[str]
     stride: int = 1  # --fps: every stride-th frame is exported
-    resize: tuple = ()  # --image-size: (dataset path, resize.Placement) of each resized camera
+    resize: tuple[Any, ...] = ()  # --image-size: (dataset path, resize.Placement) of each resized camera
 
 
 def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
@@ -128,7 +130,7 @@ def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
 STRUCTURAL = ("steps/is_first", "steps/is_last")  # every format rebuilds these from the episode's bounds
 
 
-def _uncarried(episode) -> list[str]:
+def _uncarried(episode: Any) -> list[str]:
     """The source's arrays no contract key reads and no reader presents (an RLDS step's
     ``discount`` or ``language_embedding``): no export writes them, so the card names them."""
     inner = getattr(episode, "inner", episode)
@@ -136,17 +138,20 @@ def _uncarried(episode) -> list[str]:
     return sorted(set(getattr(inner, "hidden", {}) or {}) - read - set(STRUCTURAL))
 
 
-def _read_json(path: Path, what: str) -> dict | None:
+def _read_json(path: Path, what: str) -> dict[str, Any] | None:
     if not path.is_file():
         return None
-    return read_json(path, message=f"{path} is not valid JSON", hint=f"re-run democli {what} to rewrite it")
+    doc: dict[str, Any] = read_json(
+        path, message=f"{path} is not valid JSON", hint=f"re-run democli {what} to rewrite it"
+    )
+    return doc
 
 
-def _concat_stats(parts, per_key: dict[str, dict]) -> dict[str, list]:
+def _concat_stats(parts: Sequence[Any], per_key: dict[str, dict[str, Any]]) -> dict[str, list[Any]]:
     """A vector's statistics from its keys' (count taken as the smallest)."""
-    out: dict[str, list] = {}
+    out: dict[str, list[Any]] = {}
     for stat in ("min", "max", "mean", "std", "q01", "q10", "q50", "q90", "q99"):
-        vals: list = []
+        vals: list[Any] = []
         for p in parts:
             vals.extend(np.ravel(per_key[p.path][stat]).tolist())
         out[stat] = vals
@@ -275,7 +280,7 @@ def export(
     if stride > 1:  # stats.json describes every frame; the vectors' statistics are computed on what is exported
         have = {p: v for p, v in have.items() if p in {path for path, _cam in layout.images}}
     have = {p: v for p, v in have.items() if p not in placements}  # a resized camera's are measured here
-    missing: list = []
+    missing: list[Any] = []
     first_train = next(r for r in refs if r.id in train)
     with open_episode(inp.root, first_train, c) as opened0:
         ep0 = view(opened0, stride, placements)
@@ -347,7 +352,7 @@ def export(
             hint="repair them with democli clean --repair resample (or retime, as their T finding says)",
         )
     # Train statistics of each exported feature: stats.json's where it has the key, else measured here.
-    per_key: dict[str, dict] = {p: dict(have[p]) for p in have}
+    per_key: dict[str, dict[str, Any]] = {p: dict(have[p]) for p in have}
     computed = []
     for path, feature in missing:
         acc = nstage.Accumulator(feature)
@@ -358,7 +363,7 @@ def export(
         if res is not None:
             per_key[path] = res
             computed.append(path)
-    stats: dict[str, dict] = {}
+    stats: dict[str, dict[str, Any]] = {}
     for name, parts in (("observation.state", layout.state), ("action", layout.action)):
         if parts and all(p.path in per_key for p in parts):
             stats[name] = _concat_stats(parts, per_key)
@@ -382,7 +387,7 @@ def export(
         inp.root,
         c,
         layout,
-        inp.manifest["name"] if inp.manifest else Path(input_path).name,
+        inp.version["name"] if inp.manifest else Path(input_path).name,
         infos,
         {r.id: r for r in refs},
         stats,
@@ -477,7 +482,7 @@ def export(
         for split, eps in groups:
             root = tmp if split is None else tmp / split
             places = exporter.write(job, root, eps)
-            emap = {"format": to, "episodes": {k: places[k] for k in sorted(places)}}
+            emap: dict[str, Any] = {"format": to, "episodes": {k: places[k] for k in sorted(places)}}
             output.write_document("episode_map.json" if split is None else f"{split}/episode_map.json", emap)
             written.append((split, eps, root))
             episode_map.update(emap["episodes"])
@@ -520,7 +525,7 @@ def export(
     )
 
 
-def source_keys_left_out(episode, layout: Layout, contract) -> list[dict[str, str]]:
+def source_keys_left_out(episode: Any, layout: Layout, contract: Contract) -> list[dict[str, str]]:
     """The source's observation and action keys (cameras included) no exported vector or image holds."""
     exported = {p.path for p in (*layout.state, *layout.action)} | {path for path, _cam in layout.images}
     out = []
@@ -538,15 +543,15 @@ def source_keys_left_out(episode, layout: Layout, contract) -> list[dict[str, st
     return out
 
 
-def robot_type(contract, facts) -> str | None:
+def robot_type(contract: Contract, facts: Any) -> str | None:
     """The contract's robot.platform, else what the source declares; None when neither says."""
     platform = (contract.robot or {}).get("platform")
     if platform and str(platform).lower() != "unknown":
         return str(platform)
-    return facts.robot_type
+    return None if facts.robot_type is None else str(facts.robot_type)
 
 
-def common_drops(job: Job, facts) -> list[dict[str, str]]:
+def common_drops(job: Job, facts: Any) -> list[dict[str, str]]:
     out = []
     if job.extra.get("robot_type") is None:
         out.append(
@@ -589,7 +594,7 @@ def common_drops(job: Job, facts) -> list[dict[str, str]]:
     return out
 
 
-def _prior_export(out: Path, to: str) -> dict:
+def _prior_export(out: Path, to: str) -> dict[str, Any]:
     """OUT's export.json, for --card-only: OUT must be a democli export in format ``to``."""
     doc = _read_json(out / EXPORT_MANIFEST, "export")
     if doc is None:
@@ -603,7 +608,14 @@ def _prior_export(out: Path, to: str) -> dict:
 
 
 def _rewrite_card(
-    out: Path, prior: dict, job: Job, exporter, groups, infos, split_layout: str, source_hash: str | None
+    out: Path,
+    prior: dict[str, Any],
+    job: Job,
+    exporter: Exporter,
+    groups: Sequence[tuple[str | None, list[Any]]],
+    infos: list[Any],
+    split_layout: str,
+    source_hash: str | None,
 ) -> ExportResult:
     """--card-only: README.md, load_dataset.py and the notebook of each dataset root, each replaced
     atomically under OUT's lock; nothing else in OUT changes."""
@@ -646,6 +658,8 @@ def run_verify(to: str, out: Path, source: Path) -> dict[str, Any]:
     consumer and version (reports/export.json ``verified``). A missing consumer is refused before writing."""
     exporter = EXPORTERS[to]
     base = {"consumer": exporter.consumer, "version": exporter.consumer_version(), "checks": list(exporter.checks)}
+    if exporter.verify is None:
+        raise UsageError(f"--verify: the {to} export has no consumer check", hint="drop --verify")
     try:
         checked = exporter.verify(out, source)
     except ConsumerMissing as exc:  # importable at the start, gone since: still no verification

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -49,7 +49,7 @@ class ReportContext:
     raw_samples: dict[str, dict[str, tuple[int, ...]]] = field(default_factory=dict)
 
 
-def _range_counts(arr: np.ndarray, lo, hi, continuous: bool, fraction: float) -> dict[str, list[int]]:
+def _range_counts(arr: np.ndarray, lo: Any, hi: Any, continuous: bool, fraction: float) -> dict[str, list[int]]:
     tol = 1e-6 * (hi - lo)  # V103's notion of "at a bound"
     with np.errstate(invalid="ignore"):
         at = (np.abs(arr - lo) <= tol) | (np.abs(arr - hi) <= tol)
@@ -106,7 +106,7 @@ def episode_partial(ctx: ReportContext, ref: EpisodeRef) -> dict[str, Any]:
     with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
         view = EpisodeView(episode, ctx.contract)
         metadata, _ = view.metadata
-        hist: dict[str, list[dict]] = {}
+        hist: dict[str, list[dict[str, Any]]] = {}
         ranges: dict[str, dict[str, list[int]]] = {}
         actions: dict[str, np.ndarray] = {}
         for path, spec in view.value_keys():
@@ -127,7 +127,7 @@ def episode_partial(ctx: ReportContext, ref: EpisodeRef) -> dict[str, Any]:
             if pos.shape[1] == 3:
                 occupancy.extend(acc.occupancy_partial(pos))
         frames = int(view.frames or 0)
-        out = {
+        out: dict[str, Any] = {
             "id": ref.id,
             "metadata": metadata,
             "frames": frames,
@@ -206,7 +206,7 @@ def _findings_section(reports: list[dict[str, Any]], present: set[str]) -> dict[
 
     by_code: dict[str, dict[str, Any]] = {}
     stages = []
-    unique: dict[tuple, dict] = {}
+    unique: dict[tuple[Any, ...], dict[str, Any]] = {}
     for entry in reports:
         r = entry["report"]
         label = f"{entry['stage']} ({entry['version']})"
@@ -255,7 +255,7 @@ def _findings_section(reports: list[dict[str, Any]], present: set[str]) -> dict[
     ranked = sorted(
         per_episode.values(), key=lambda e: (-sum(SEVERITY_WEIGHT[s] * e[s] for s in SEVERITY_WEIGHT), e["episode"])
     )
-    worst = []
+    worst: list[dict[str, Any]] = []
     for e in ranked:
         if e["episode"] in present and len(worst) < WORST:
             worst.append(
@@ -324,7 +324,9 @@ def _histogram_section(
                         "saturated_episodes": clipped,
                         # the dataset's call, by the contract's saturation_fraction over all its
                         # frames; the episodes clipped past it (V103's call) are counted apart
-                        "saturated": bool(spec.kind == "continuous" and share > contract.saturation_fraction),
+                        "saturated": bool(
+                            spec is not None and spec.kind == "continuous" and share > contract.saturation_fraction
+                        ),
                     }
                 )
             dims.append(row)
@@ -342,12 +344,14 @@ def is_bimodal(counts: list[int]) -> bool:
     return acc.is_bimodal(counts)
 
 
-def _quality_section(quality: dict | None, filter_removed: dict | None, present: set[str]) -> dict[str, Any] | None:
+def _quality_section(
+    quality: dict[str, Any] | None, filter_removed: dict[str, Any] | None, present: set[str]
+) -> dict[str, Any] | None:
     if quality is None:
         return None
     kept = {eid: q for eid, q in quality.get("episodes", {}).items() if eid in present}
     removed = [r for r in (filter_removed or {}).get("removed", []) if r.get("reason") == "score"]
-    variants: dict[str, dict[str, list]] = {}
+    variants: dict[str, dict[str, list[Any]]] = {}
     for _eid, q in sorted(kept.items()):
         if q.get("score") is not None:
             variants.setdefault(_text(q.get("variant")), {"kept": [], "removed": []})["kept"].append(q["score"])
@@ -472,7 +476,7 @@ def report(
     return result
 
 
-def _count(values) -> dict[str, int]:
+def _count(values: Iterable[Any]) -> dict[str, int]:
     out: dict[str, int] = {}
     for v in values:
         out[_text(v)] = out.get(_text(v), 0) + 1
@@ -480,24 +484,24 @@ def _count(values) -> dict[str, int]:
 
 
 def _document(
-    version,
-    manifest,
-    c,
-    lineage_rows,
-    findings,
-    records,
-    hists,
-    per_split,
-    ranges,
-    grid,
-    quality,
-    filter_removed,
-    present,
-    splits_doc,
-    reports,
-    stats,
-    traces,
-    failures,
+    version: Path,
+    manifest: dict[str, Any],
+    c: Contract,
+    lineage_rows: Any,
+    findings: Any,
+    records: list[dict[str, Any]],
+    hists: dict[str, Any],
+    per_split: dict[str, Any],
+    ranges: dict[str, Any],
+    grid: Any,
+    quality: Any,
+    filter_removed: Any,
+    present: Any,
+    splits_doc: Any,
+    reports: Any,
+    stats: Any,
+    traces: dict[str, Any],
+    failures: Any,
 ) -> dict[str, Any]:
     from democli.stages.filter import coverage_report
     from democli.summary import operator_table
@@ -511,7 +515,7 @@ def _document(
     # the one operator table info shows too: the filter's (quality.json) when the version has one
     operators = operator_table(quality, records, c.min_operator_success, c.max_duration_variance)
     coverage = coverage_report(records, c.coverage_axes, c.metadata_allowed, c.min_per_cell)
-    emd_rows: dict[str, dict[str, list]] = {}
+    emd_rows: dict[str, dict[str, list[Any]]] = {}
     for path in sorted(hists):
         train = per_split["train"].get(path)
         if not train:
@@ -532,15 +536,15 @@ def _document(
             "occupied_cells": len(grid.cells),
             "projections": grid.projections(),
         }
-    worst = []
+    worst: list[dict[str, Any]] = []
     by_id = {r["id"]: r for r in records}
     for w in findings["worst"]:
-        r = by_id.get(w["episode"])
+        rec = by_id.get(w["episode"])
         worst.append(
             {
                 **w,
-                "metadata": r["metadata"] if r else None,
-                "metrics": r["metrics"] if r else None,
+                "metadata": rec["metadata"] if rec else None,
+                "metrics": rec["metrics"] if rec else None,
                 "trace": traces.get(w["episode"]),
             }
         )
@@ -692,7 +696,7 @@ def show(
         raise OutputExistsError(f"{out} already exists", hint="pass --force to replace it")
     resolved = resolve_contract(inp, contract, new_contract)
     _rows, reports, _ = _lineage_section(version)
-    unique: dict[tuple, dict] = {}
+    unique: dict[tuple[Any, ...], dict[str, Any]] = {}
     for entry in reports:
         for f in entry["report"].get("findings", []):
             if f.get("episode") == episode:
