@@ -9,11 +9,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
 from conftest import snapshot, shared_data
-from dedup_data import build
+from dedup_data import build, write_actions
 from democli.pipeline import RunOptions
 from democli.pipeline.dedup import dedup
 from democli.stages import dedup as stage
@@ -61,6 +62,42 @@ def test_against_never_removes_the_other_dataset(dup_folder, tmp_path):
     }
     assert {r["episode"] for r in result.removed} == {"zz_exact_0", "zz_near_0"}
     assert snapshot(old) == before
+
+
+def test_empty_actions_are_skipped_with_a_reason_and_nothing_else_changes(dup_folder, tmp_path):
+    """An episode of 0 frames, one whose action keys have 0 dimensions and one with a NaN action
+    used to raise in the action reader (or in the report); each is now left out of the comparison,
+    named in ``skipped`` with why, and every injected duplicate is still found, nothing more."""
+    folder, truth = dup_folder
+    work = tmp_path / "raw"
+    shutil.copytree(folder, work)
+    ep = h5py.File(work / "ep_000.h5", "r")
+    meta = ep.attrs["metadata"]
+    ep.close()
+    actions = {"delta_ee": np.zeros((0, 6), np.float32), "gripper": np.zeros((0, 1), np.float32)}
+    write_actions(work, "empty_frames", np.zeros(0), actions, json.loads(meta))
+    wide0 = {"delta_ee": np.zeros((50, 0), np.float32)}
+    write_actions(work, "empty_width", np.arange(50) * 0.1, wide0, json.loads(meta))
+    nan = {"delta_ee": np.full((50, 6), np.nan, np.float32)}
+    write_actions(work, "nan_actions", np.arange(50) * 0.1, nan, json.loads(meta))
+    result = dedup(work, run=RUN)
+    assert result.report["dedup"]["skipped"] == {
+        "empty_frames": "0 frames of actions",
+        "empty_width": "the action keys have 0 dimensions",
+        "nan_actions": "non-finite actions",
+    }
+    assert result.report["skipped"] == ["empty_frames", "empty_width", "nan_actions"]
+    assert result.report["findings"] and not [f for f in result.report["findings"] if f["code"] == "F106"]
+    found = {p["episode"]: (p["twin"], p["code"]) for p in result.report["dedup"]["pairs"]}
+    assert found == {copy: (orig, "Q301" if kind == "exact" else "Q302") for copy, (orig, kind) in truth.items()}
+    # The same through the CLI: exit 0 (nothing is an error), no traceback, the reasons in the JSON.
+    from typer.testing import CliRunner
+
+    from democli.cli.app import app
+
+    res = CliRunner().invoke(app, ["dedup", str(work), "--report-format", "json", "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["dedup"]["skipped"]["empty_frames"] == "0 frames of actions"
 
 
 def test_dtw_numpy_and_numba_agree_and_band_tolerates_shift():

@@ -94,8 +94,10 @@ def dedup(
     if other is not None:
         octx = stage.FingerprintContext(str(other.root), exact_resolution)
         items += [("against", p) for p in run_map(stage.fingerprint, octx, list(other.refs), run, failed)]
-    usable = [(origin, p) for origin, p in items if "error" not in p]
-    skipped = sorted(p["id"] for origin, p in items if "error" in p and origin == "")
+    usable = [(origin, p) for origin, p in items if "error" not in p and "skip" not in p]
+    skipped = sorted(p["id"] for origin, p in items if ("error" in p or "skip" in p) and origin == "")
+    # Episodes read but with nothing to compare (0 frames, 0 action dimensions): why, per id.
+    skip_reasons = {p["id"]: p["skip"] for origin, p in sorted(items, key=lambda op: op[1]["id"]) if "skip" in p and origin == ""}
     ids = [p["id"] for _, p in usable]
     protected = [origin == "against" for origin, _ in usable]
 
@@ -183,7 +185,7 @@ def dedup(
         keep=keep,
     )
     on = {(f["episode"], f["code"]) for f in report["findings"]}
-    report["dedup"] = {"pairs": [p for p in pairs if (p["episode"], p["code"]) in on]}
+    report["dedup"] = {"pairs": [p for p in pairs if (p["episode"], p["code"]) in on], "skipped": skip_reasons}
     result = DedupResult(report, removed, None, candidates)
     if out is not None:
         result.out = Path(out)

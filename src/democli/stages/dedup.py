@@ -41,15 +41,34 @@ class FingerprintContext:
 
 
 def action_sequence(episode) -> np.ndarray | None:
-    """(T, D) float64 of every action key in path order, or None when there are none."""
+    """(T, D) float64 of every action key in path order, or None when there are none. T or D
+    may be 0 (an empty episode, a key of no dimensions): ``unusable`` says so."""
     if "actions" in episode.arrays:
         arrays = [np.asarray(episode.read("actions"))]
     else:
         arrays = [np.asarray(episode.read(p)) for p in episode.paths("actions")]
-    arrays = [a.reshape(len(a), -1).astype(np.float64) for a in arrays if a.dtype.kind in "fiub" and a.ndim >= 1]
+    # Frame width from the shape, not reshape(T, -1): -1 is ambiguous for an array of 0 frames.
+    arrays = [
+        a.reshape(len(a), int(np.prod(a.shape[1:], dtype=np.int64))).astype(np.float64)
+        for a in arrays
+        if a.dtype.kind in "fiub" and a.ndim >= 1
+    ]
     if not arrays or len({len(a) for a in arrays}) != 1:
         return None
     return np.concatenate(arrays, axis=1)
+
+
+def unusable(seq: np.ndarray | None) -> str | None:
+    """Why an action sequence cannot be compared for duplicates, or None when it can."""
+    if seq is None:
+        return "no action keys of one length"
+    if len(seq) == 0:
+        return "0 frames of actions"
+    if seq.shape[1] == 0:
+        return "the action keys have 0 dimensions"
+    if not np.isfinite(seq).all():
+        return "non-finite actions"
+    return None
 
 
 def exact_hash(seq: np.ndarray, resolution: float) -> str:
@@ -110,15 +129,16 @@ def signature(seq: np.ndarray, points: int = SIGNATURE_POINTS) -> np.ndarray:
 
 
 def fingerprint(ctx: FingerprintContext, ref: EpisodeRef) -> dict[str, Any]:
-    """One episode's exact hash, signature and (float32) action sequence; "error" if unusable."""
+    """One episode's exact hash, signature and (float32) action sequence; "skip" (the reason) when
+    its actions cannot be compared (none, 0 frames, 0 dimensions, non-finite values)."""
     from democli.formats import READERS
 
     with READERS[ref.format].open(Path(ctx.root), ref) as episode:
         seq = action_sequence(episode)
-    if seq is None or len(seq) == 0:
-        return {"id": ref.id, "error": "no action keys of one length"}
-    if not np.isfinite(seq).all():
-        return {"id": ref.id, "error": "non-finite actions"}
+    reason = unusable(seq)
+    if reason is not None:  # not a read failure: the episode is left out of the comparison, and says why
+        return {"id": ref.id, "skip": reason}
+    assert seq is not None
     return {
         "id": ref.id,
         "hash": exact_hash(seq, ctx.resolution),
