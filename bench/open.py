@@ -6,6 +6,10 @@ episode; with --against SRC the same runs alternate with an older democli's src/
 path, so a change's before and after share the load. CPU time, not wall time, is compared: the
 load average is printed beside it.
 
+The same process also times dedup's worker function (``fingerprint``: open for the actions, read,
+hash, signature) and the open it does (the actions alone where the reader can, else the whole
+episode), so dedup's open share is a ratio of two figures of one process.
+
     python bench/open.py FOLDER [--against SRC] [--repeats 5] [--passes 3] [--json PATH]
 """
 
@@ -37,22 +41,42 @@ def readable(f):
     except OSError:
         return False
 
-files = [f for f in sorted(Path(sys.argv[1]).glob("*.h5")) if readable(f)]
-per = []
-for _ in range(int(sys.argv[2])):
-    t = time.process_time()
-    for f in files:
-        CanonicalEpisode(EpisodeRef(f.stem, f.name), f).close()
-    per.append((time.process_time() - t) / len(files))
-print(min(per[1:]) * 1e3, len(files))
+folder = Path(sys.argv[1])
+files = [f for f in sorted(folder.glob("*.h5")) if readable(f)]
+refs = [EpisodeRef(f.stem, f.name) for f in files]
+
+def per_episode(fn):
+    per = []
+    for _ in range(int(sys.argv[2])):
+        t = time.process_time()
+        for ref, f in zip(refs, files):
+            fn(ref, f)
+        per.append((time.process_time() - t) / len(files))
+    return min(per[1:]) * 1e3
+
+try:  # dedup's own open, as its worker does it
+    from democli.formats import open_groups
+    def dedup_open(ref, f):
+        open_groups(folder, ref, ("actions",)).close()
+except ImportError:  # a democli before the actions-only open
+    def dedup_open(ref, f):
+        CanonicalEpisode(ref, f).close()
+
+from democli.stages.dedup import FingerprintContext, fingerprint
+ctx = FingerprintContext(str(folder), 0.01)
+full = per_episode(lambda ref, f: CanonicalEpisode(ref, f).close())
+opened = per_episode(dedup_open)
+worker = per_episode(lambda ref, f: fingerprint(ctx, ref))
+print(full, opened, worker, len(files))
 """
 
 
-def run(folder: Path, passes: int, environ: dict) -> tuple[float, int]:
+def run(folder: Path, passes: int, environ: dict) -> tuple[float, float, float, int]:
+    """CPU ms an episode of the full open, of dedup's open and of dedup's worker, and the count."""
     out = subprocess.run(
         [sys.executable, "-c", PROBE, str(folder), str(passes)], env=environ, check=True, capture_output=True, text=True
     ).stdout.split()
-    return float(out[0]), int(out[1])
+    return float(out[0]), float(out[1]), float(out[2]), int(out[3])
 
 
 def main() -> None:
@@ -68,26 +92,39 @@ def main() -> None:
         trees["against"] = env({"PYTHONPATH": str(args.against.resolve())})
     load = [os.getloadavg()[0]]
     ms: dict[str, list[float]] = {t: [] for t in trees}
+    dedup_open: dict[str, list[float]] = {t: [] for t in trees}
+    worker: dict[str, list[float]] = {t: [] for t in trees}
     n = 0
     for _ in range(args.repeats):
         for t, environ in trees.items():
-            x, n = run(args.folder, args.passes, environ)
+            x, o, w, n = run(args.folder, args.passes, environ)
             ms[t].append(x)
+            dedup_open[t].append(o)
+            worker[t].append(w)
     load.append(os.getloadavg()[0])
+    med = statistics.median
     out = {
         "episodes": n,
         "cpu": cpu_model(),
         "load": load,
         "under_load": loaded(load),
-        "open_ms_cpu": {t: statistics.median(v) for t, v in ms.items()},
-        "all": ms,
+        "open_ms_cpu": {t: med(v) for t, v in ms.items()},
+        "dedup_open_ms_cpu": {t: med(v) for t, v in dedup_open.items()},
+        "dedup_worker_ms_cpu": {t: med(v) for t, v in worker.items()},
+        # each run's open / worker, then the median: both figures come from one process
+        "dedup_open_share": {t: med(o / w for o, w in zip(dedup_open[t], worker[t])) for t in trees},
+        "all": {"open": ms, "dedup_open": dedup_open, "dedup_worker": worker},
     }
     print(
         f"opening {n} canonical episodes, {cpu_model()}, load {load[0]:.1f} -> {load[1]:.1f}"
         + (" UNDER LOAD" if out["under_load"] else "")
     )
     for t, v in ms.items():
-        print(f"  {t}: {statistics.median(v):.3f} ms CPU an episode ({min(v):.3f}-{max(v):.3f})")
+        print(f"  {t}: {med(v):.3f} ms CPU an episode ({min(v):.3f}-{max(v):.3f})")
+        print(
+            f"  {t}: dedup's open {med(dedup_open[t]):.3f} ms of its worker's {med(worker[t]):.3f} ms CPU "
+            f"an episode: share {out['dedup_open_share'][t]:.0%} (target at most a third)"
+        )
     if args.against:
         out["this / against"] = out["open_ms_cpu"]["this"] / out["open_ms_cpu"]["against"]
         print(f"  this / against: {out['this / against']:.2f}x CPU")

@@ -537,3 +537,42 @@ def test_lerobot_episode_reads_only_the_row_groups_that_hold_it(reachy, statisti
             for p, arr in whole[ref.id].items():
                 np.testing.assert_array_equal(ep.read(p), arr)
     assert _codes(validate(folder, contract=contract, run=RUN).report) == REACHY_KNOWN
+
+
+def test_canonical_open_of_the_actions_alone_reads_what_a_full_open_reads(tmp_path):
+    """dedup opens a canonical episode for its actions only (nothing else is described, no
+    metadata read); every array it presents reads byte for byte as h5py reads it, whatever its
+    dtype or byte order, through a soft link too, and a slice past the end is clipped as h5py does."""
+    from democli.formats.canonical import CanonicalEpisode
+    from democli.formats.episode import EpisodeRef
+    from democli.formats.writer import write_episode
+
+    ep, _ = make_episode(4, 0)
+    path = tmp_path / "ep.h5"
+    write_episode(
+        path, timestamps=ep.timestamps, observations=ep.observations, actions=ep.actions, metadata=ep.metadata
+    )
+    n = len(ep.timestamps)
+    with h5py.File(path, "r+") as f:
+        f.create_dataset("actions/big_endian", data=np.arange(n * 2, dtype=">f8").reshape(n, 2))
+        f.create_dataset("actions/counts", data=np.arange(n, dtype=np.int16), chunks=(7,), compression="gzip")
+        f.create_dataset("actions/label", data=np.array([b"x"] * n))
+        f["actions/alias"] = h5py.SoftLink("/observations/ee_pose")
+        f["observations/elsewhere"] = h5py.ExternalLink("other.h5", "/x")
+    ref = EpisodeRef("ep", "ep.h5")
+    with CanonicalEpisode(ref, path) as full, CanonicalEpisode(ref, path, ("actions",)) as part:
+        actions = {p for p in full.arrays if p.startswith("actions/")}
+        assert set(part.arrays) == actions | {"observations/ee_pose"}  # the soft link's target
+        assert all(part.arrays[p] == full.arrays[p] for p in part.arrays)
+        assert part.metadata_raw is None and json.loads(full.metadata_raw) == ep.metadata
+        assert set(part.blocked) == set(full.blocked) == {"observations/elsewhere"}
+        with h5py.File(path, "r") as f:
+            for p in sorted(actions):
+                for got, want in (
+                    (part.read(p), f[p][()]),
+                    (full.read(p), f[p][()]),
+                    (part.read_slice(p, 3, 9), f[p][3:9]),
+                    (part.read_slice(p, n - 2, n + 50), f[p][n - 2 : n + 50]),
+                    (part.read_slice(p, 5, 5), f[p][5:5]),
+                ):
+                    assert got.dtype == want.dtype and got.shape == want.shape and got.tobytes() == want.tobytes(), p

@@ -41,6 +41,9 @@ class Reader:
     # Files beside the episode's source that its values are read from too (a LeRobot episode's
     # videos): a result cached for the episode is keyed on them as well.
     companions: Callable[[Path, EpisodeRef], list[str]] | None = None
+    # Open presenting only the arrays under some top-level groups (("actions",)), without the
+    # metadata: for a stage that reads nothing else. Readers without it open the whole episode.
+    open_groups: Callable[[Path, EpisodeRef, tuple[str, ...]], Episode] | None = None
 
 
 READERS: dict[str, Reader] = {}
@@ -57,7 +60,9 @@ def _register_builtin() -> None:
 
     from democli.formats.detect import open_unknown
 
-    register_reader(Reader("canonical", grouped.open_canonical_or_variant))
+    register_reader(
+        Reader("canonical", grouped.open_canonical_or_variant, open_groups=grouped.open_canonical_or_variant)
+    )
     register_reader(Reader("unknown", open_unknown))  # never chosen by name: detection only
     for module in (grouped, robomimic, aloha, lerobot, rlds):
         register_reader(module.READER)
@@ -103,6 +108,15 @@ def open_episode(root: Path, ref: EpisodeRef, contract=None) -> Episode:
     from democli.formats.mapping import bind
 
     return bind(episode, contract)
+
+
+def open_groups(root: Path, ref: EpisodeRef, groups: tuple[str, ...]) -> Episode:
+    """Open one episode for its arrays under ``groups`` only (Reader.open_groups), or whole when
+    its reader cannot do less. No contract mapping applies."""
+    reader = READERS[ref.format]
+    if reader.open_groups is not None:
+        return reader.open_groups(Path(root), ref, groups)
+    return reader.open(Path(root), ref)
 
 
 def companion_files(root: Path, ref: EpisodeRef) -> list[str]:

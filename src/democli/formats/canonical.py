@@ -84,6 +84,18 @@ def _dataset_problem(
 _FILTER_NAMES = {1: "gzip", 2: "shuffle", 3: "fletcher32", 4: "szip", 32000: "lzf"}
 
 
+_DTYPE_NAMES: dict[np.dtype, str] = {}  # str(dtype) of the plain numeric dtypes seen: 12 us a call
+
+
+def _dtype_name(dtype: np.dtype) -> str:
+    if dtype.fields is not None or dtype.metadata is not None:  # compound, enum, string: as they are
+        return str(dtype)
+    name = _DTYPE_NAMES.get(dtype)
+    if name is None:
+        name = _DTYPE_NAMES[dtype] = str(dtype)
+    return name
+
+
 def describe_dataset(h5py, path: str, dsid) -> ArrayInfo | Blocked:
     """Shape, dtype, chunks and compression of a low-level dataset id, or why it must not be read.
     Each creation property is read once (opening is most of a small episode's cost)."""
@@ -96,27 +108,90 @@ def describe_dataset(h5py, path: str, dsid) -> ArrayInfo | Blocked:
         return problem
     chunks = tuple(dcpl.get_chunk()) if layout == h5py.h5d.CHUNKED else None
     compression = next((_FILTER_NAMES.get(f[0], str(f[0])) for f in filters if f[0] not in (2, 3)), None)
-    return ArrayInfo(shape=tuple(int(n) for n in dsid.shape), dtype=str(dtype), chunks=chunks, compression=compression)
+    return ArrayInfo(
+        shape=tuple(int(n) for n in dsid.shape), dtype=_dtype_name(dtype), chunks=chunks, compression=compression
+    )
+
+
+class _Handle:
+    """A dataset opened low-level while indexing. Plain integer and float arrays (what h5py's own
+    fast path reads) are read with one H5Dread into a new array, the way h5py reads them, without
+    building an h5py.Dataset (its construction cost as much as the read of a small array); anything
+    else (strings, compounds, enums, scalars, empty arrays, a slice out of bounds) is read by h5py."""
+
+    __slots__ = ("dsid", "shape", "dtype", "plain", "_wrapped")
+
+    def __init__(self, dsid, info: ArrayInfo):
+        self.dsid = dsid
+        self.shape = info.shape
+        self.dtype = dsid.dtype
+        self.plain = (
+            len(self.shape) >= 1
+            and self.dtype.kind in "iuf"
+            and self.dtype.fields is None
+            and self.dtype.metadata is None
+            and all(n > 0 for n in self.shape)
+        )
+        self._wrapped = None
+
+    def dataset(self):
+        if self._wrapped is None:
+            import h5py
+
+            self._wrapped = h5py.Dataset(self.dsid)
+        return self._wrapped
+
+    def read(self) -> np.ndarray:
+        if not self.plain:
+            return self.dataset()[()]
+        import h5py
+
+        out = np.empty(self.shape, self.dtype)
+        self.dsid.read(h5py.h5s.ALL, h5py.h5s.ALL, out)
+        return out
+
+    def read_rows(self, start: int, stop: int) -> np.ndarray:
+        if not (self.plain and 0 <= start < stop <= self.shape[0]):
+            return self.dataset()[start:stop]
+        import h5py
+
+        rows = (stop - start,) + self.shape[1:]
+        space = self.dsid.get_space()
+        space.select_hyperslab((start,) + (0,) * (len(self.shape) - 1), rows)
+        out = np.empty(rows, self.dtype)
+        self.dsid.read(h5py.h5s.create_simple(rows), space, out)
+        return out
+
+
+def _within(name: str, groups: tuple[str, ...] | None) -> bool:
+    return groups is None or any(name == g or name.startswith(g + "/") for g in groups)
 
 
 class CanonicalEpisode(Episode):
-    def __init__(self, ref: EpisodeRef, file_path: Path):
+    """One canonical episode file. With ``groups`` (top-level names, e.g. ``("actions",)``) only
+    the datasets at or under them are opened and described, and the metadata is not read: for a
+    stage that reads nothing else (dedup). ``arrays`` and ``blocked`` then hold that part only
+    (external links are listed wherever they are: listing them opens nothing)."""
+
+    def __init__(self, ref: EpisodeRef, file_path: Path, groups: tuple[str, ...] | None = None):
         super().__init__(ref)
         h5py = _h5py()
         self._file = h5_open(h5py, file_path)
-        self._datasets: dict[str, object] = {}
+        self._datasets: dict[str, _Handle] = {}
         try:
-            self._index(h5py)
-            self._read_metadata(h5py)
+            self._index(h5py, groups)
+            if groups is None:
+                self._read_metadata(h5py)
         except Exception:
             self._file.close()
             raise
 
-    def _index(self, h5py) -> None:
+    def _index(self, h5py, groups: tuple[str, ...] | None = None) -> None:
         """List every link with the low-level API: nothing is resolved or opened except plain
         datasets reached by hard links, and those only to read their creation properties."""
         fid = self._file.id
         soft: list[tuple[str, str]] = []
+        hard: list[tuple[str, bytes]] = []
 
         def visit(raw: bytes, info) -> None:
             name = raw.decode("utf-8", "replace")
@@ -128,18 +203,17 @@ class CanonicalEpisode(Episode):
             elif info.type == h5py.h5l.TYPE_SOFT:
                 soft.append((name, _text(fid.links.get_val(raw))))
             elif info.type == h5py.h5l.TYPE_HARD:
-                # Opened as a dataset straight away: asking the object's type first (h5o.get_info)
-                # cost as much again for every dataset. A group or named type refuses to open;
-                # only then is its type asked, so a dataset that fails to open still raises.
-                try:
-                    dsid = h5py.h5d.open(fid, raw)
-                except Exception:
-                    if h5py.h5o.get_info(fid, raw).type == h5py.h5o.TYPE_DATASET:
-                        raise
-                    return
-                self._add(h5py, name, dsid)
+                hard.append((name, raw))
 
         fid.links.visit(visit, info=True)
+        # A hard link with links below it is a group: not opened (a refused open costs as much as
+        # a dataset's). The visit reaches every group through its own hard link, so a member's
+        # parent is always one of these names.
+        parents = {name.rsplit("/", 1)[0] for name, _ in hard if "/" in name}
+        wanted = {target.lstrip("/") for name, target in soft if _within(name, groups)}
+        for name, raw in hard:
+            if name not in parents and (_within(name, groups) or name in wanted):
+                self._open(h5py, name, raw)
         # A soft link is followed only onto a plain dataset of this file already indexed,
         # so it can never lead through an external link.
         for name, target in soft:
@@ -150,21 +224,22 @@ class CanonicalEpisode(Episode):
             elif target in self.blocked:
                 self.blocked[name] = self.blocked[target]
 
-    def _add(self, h5py, name: str, dsid) -> None:
+    def _open(self, h5py, name: str, raw: bytes) -> None:
+        # Opened as a dataset straight away: asking the object's type first (h5o.get_info) cost
+        # as much again for every dataset. A group or named type refuses to open; only then is
+        # its type asked, so a dataset that fails to open still raises.
+        try:
+            dsid = h5py.h5d.open(self._file.id, raw)
+        except Exception:
+            if h5py.h5o.get_info(self._file.id, raw).type == h5py.h5o.TYPE_DATASET:
+                raise
+            return
         described = describe_dataset(h5py, name, dsid)
         if isinstance(described, Blocked):
             self.blocked[name] = described
         else:
-            self._datasets[name] = dsid
+            self._datasets[name] = _Handle(dsid, described)
             self.arrays[name] = described
-
-    def _dataset(self, path: str):
-        import h5py
-
-        dset = self._datasets[path]
-        if not isinstance(dset, h5py.Dataset):  # opened low-level while indexing; wrapped on first read
-            dset = self._datasets[path] = h5py.Dataset(dset)
-        return dset
 
     def _metadata_text(self, h5py) -> str | None:
         """The metadata attribute read low-level when it is what writers make it, a scalar
@@ -214,10 +289,10 @@ class CanonicalEpisode(Episode):
             self.metadata_error = f"the metadata attribute is {type(value).__name__}, not a JSON string"
 
     def read(self, path: str) -> np.ndarray:
-        return self._dataset(path)[()]
+        return self._datasets[path].read()
 
     def read_slice(self, path: str, start: int, stop: int) -> np.ndarray:
-        return self._dataset(path)[start:stop]
+        return self._datasets[path].read_rows(start, stop)
 
     def close(self) -> None:
         self._file.close()

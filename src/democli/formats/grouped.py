@@ -149,9 +149,10 @@ def group_arrays(
 # ---------------------------------------------------------------- the seeds' per-episode variant
 
 
-def open_canonical_or_variant(root: Path, ref: EpisodeRef) -> Episode:
-    """The canonical reader, which also takes the seeds' variants of it (DESIGN §3)."""
-    episode = CanonicalEpisode(ref, root / ref.path)
+def open_canonical_or_variant(root: Path, ref: EpisodeRef, groups: tuple[str, ...] | None = None) -> Episode:
+    """The canonical reader, which also takes the seeds' variants of it (DESIGN §3). With
+    ``groups``, only those top-level groups are indexed and the metadata is not read."""
+    episode = CanonicalEpisode(ref, root / ref.path, groups)
     episode.native = {}
     if "actions" in episode.arrays:  # /actions as one dataset
         episode.arrays["actions/action"] = episode.arrays.pop("actions")
@@ -161,7 +162,7 @@ def open_canonical_or_variant(root: Path, ref: EpisodeRef) -> Episode:
         episode.blocked["actions/action"] = episode.blocked.pop("actions")
     for path in episode.arrays:
         episode.native.setdefault(path, path)
-    if episode.metadata_raw is None and episode.metadata_error is None:
+    if groups is None and episode.metadata_raw is None and episode.metadata_error is None:
         episode.metadata_raw = attrs_json(episode._file.attrs)
     return episode
 

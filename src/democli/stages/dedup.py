@@ -131,9 +131,9 @@ def signature(seq: np.ndarray, points: int = SIGNATURE_POINTS) -> np.ndarray:
 def fingerprint(ctx: FingerprintContext, ref: EpisodeRef) -> dict[str, Any]:
     """One episode's exact hash, signature and (float32) action sequence; "skip" (the reason) when
     its actions cannot be compared (none, 0 frames, 0 dimensions, non-finite values)."""
-    from democli.formats import READERS
+    from democli.formats import open_groups
 
-    with READERS[ref.format].open(Path(ctx.root), ref) as episode:
+    with open_groups(Path(ctx.root), ref, ("actions",)) as episode:  # the actions are all it reads
         seq = action_sequence(episode)
     reason = unusable(seq)
     if reason is not None:  # not a read failure: the episode is left out of the comparison, and says why
