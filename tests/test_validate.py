@@ -259,3 +259,61 @@ def test_append_without_a_cache_still_records_hashes(tmp_path):
     for new_id in result.added:
         path = tmp_path / "batch" / f"{new_id.removeprefix('b__')}.h5"
         assert manifest[new_id]["hash"] == file_hash(path)
+
+
+def test_what_rules_share_is_computed_once_and_alike(faulty_sample):
+    """The jerk and idle rules share one resampling of each position, and T103/T109/T110 one clock
+    verdict whose medians are taken by finite_median: on every faulty episode (jitter, drops, spikes,
+    idle stretches, other clocks) and the real LeRobot sample's clocks, each shared result is bit for
+    bit what the rule computed on its own before, and the verdict is computed once."""
+    import numpy as np
+
+    from democli.checks import REGISTRY, EpisodeView, smoothing, timing
+    from democli.contract import load_contract
+    from democli.formats import open_input
+
+    contract = load_contract(faulty_sample / "contract.yaml")
+    inp = open_input(faulty_sample)
+    compared = 0
+    for ref in inp.refs:
+        try:
+            episode = inp.open(ref, contract)
+        except Exception:
+            continue  # the unreadable files are F101's
+        with episode:
+            view = EpisodeView(episode, contract)
+            ts = view.clean_timestamps
+            if ts is None or len(ts) < 5:
+                continue
+            steps = np.diff(ts)
+            offset = ts - np.arange(len(ts)) / contract.control_hz
+            assert smoothing.finite_median(steps) == np.median(steps)
+            assert smoothing.finite_median(offset) == np.median(offset)
+            for path, pos in view.positions():
+                if not np.isfinite(pos).all():
+                    continue
+                shared = view.on_grid(path, pos)
+                assert shared is view.on_grid(path, pos) and not shared.flags.writeable
+                alone = smoothing.jerk_magnitude(ts, pos, view.grid)
+                assert smoothing.jerk_magnitude(ts, pos, view.grid, shared).tobytes() == alone.tobytes()
+                alone = smoothing.speed(ts, pos, grid=view.grid)
+                assert smoothing.speed(ts, pos, grid=view.grid, resampled=shared).tobytes() == alone.tobytes()
+                compared += 1
+            fresh = EpisodeView(episode, contract)
+            calls = []
+            real = timing.clock_verdict
+            timing.clock_verdict = lambda *a: calls.append(a) or real(*a)
+            try:
+                for code in ("T103", "T109", "T110"):
+                    list(REGISTRY[code].func(fresh))
+            finally:
+                timing.clock_verdict = real
+            assert len(calls) == 1
+            assert timing._verdict(fresh) == real(ts, contract.control_hz, contract.max_gap_periods)
+    assert compared >= 40
+    real_clock = open_input(shared_data("lerobot/reachy2_apple_storage_v30"))
+    for ref in real_clock.refs:
+        with real_clock.open(ref) as episode:
+            ts = np.asarray(episode.read("timestamps"), dtype=np.float64)
+            steps = np.diff(ts)
+            assert smoothing.finite_median(steps) == np.median(steps)

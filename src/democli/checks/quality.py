@@ -24,7 +24,7 @@ def jerk(view: EpisodeView):
     for path, pos in view.positions():
         if not np.isfinite(pos).all():
             continue
-        j = smoothing.jerk_magnitude(ts, pos, view.grid)
+        j = smoothing.jerk_magnitude(ts, pos, view.grid, view.on_grid(path, pos))
         limit = view.contract.max_jerk
 
         def describe(a: int, b: int, j=j, path=path) -> str:

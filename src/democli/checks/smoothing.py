@@ -82,20 +82,26 @@ def to_frames(t: np.ndarray, grid: np.ndarray, values: np.ndarray) -> np.ndarray
 Grid = tuple  # (grid points, step) as uniform_grid returns them
 
 
-def smoothed(t: np.ndarray, x: np.ndarray, grid: Grid | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+def smoothed(
+    t: np.ndarray, x: np.ndarray, grid: Grid | None = None, resampled: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, float]:
     points, dt = grid if grid is not None else uniform_grid(t)
-    return points, gaussian_smooth(resample(t, x, points), SMOOTHING_SIGMA_S / dt), dt
+    xs = resampled if resampled is not None else resample(t, x, points)
+    return points, gaussian_smooth(xs, SMOOTHING_SIGMA_S / dt), dt
 
 
-def jerk_magnitude(t: np.ndarray, x: np.ndarray, grid: Grid | None = None) -> np.ndarray:
+def jerk_magnitude(
+    t: np.ndarray, x: np.ndarray, grid: Grid | None = None, resampled: np.ndarray | None = None
+) -> np.ndarray:
     """|d³x/dt³| per original frame, after the documented smoothing; zeros when too short.
 
-    ``grid`` is ``uniform_grid(t)`` when the caller already has it (it is the costly part)."""
+    ``grid`` is ``uniform_grid(t)`` when the caller already has it (it is the costly part), and
+    ``resampled`` is ``resample(t, x, grid[0])`` when the caller has that (the idle rule needs it too)."""
     import numpy as np
 
     if len(t) < 5:
         return np.zeros(len(t))
-    grid, xs, dt = smoothed(t, x, grid)
+    grid, xs, dt = smoothed(t, x, grid, resampled)
     if len(grid) < 5:
         return np.zeros(len(t))
     # A centred third difference over 4 samples sits between samples i+1 and i+2; assign it to both.
@@ -107,14 +113,21 @@ def jerk_magnitude(t: np.ndarray, x: np.ndarray, grid: Grid | None = None) -> np
     return to_frames(t, grid, on_grid)
 
 
-def speed(t: np.ndarray, x: np.ndarray, window_s: float = 0.5, grid: Grid | None = None) -> np.ndarray:
-    """Speed per frame as displacement over a window of about ``window_s``: robust to sensor noise."""
+def speed(
+    t: np.ndarray,
+    x: np.ndarray,
+    window_s: float = 0.5,
+    grid: Grid | None = None,
+    resampled: np.ndarray | None = None,
+) -> np.ndarray:
+    """Speed per frame as displacement over a window of about ``window_s``: robust to sensor noise.
+    ``grid`` and ``resampled`` as for ``jerk_magnitude``."""
     import numpy as np
 
     if len(t) < 2:
         return np.zeros(len(t))
     grid, dt = grid if grid is not None else uniform_grid(t)
-    xs = resample(t, x, grid)
+    xs = resampled if resampled is not None else resample(t, x, grid)
     half = max(1, int(round(window_s / dt / 2)))
     ahead = np.concatenate([xs[half:], np.repeat(xs[-1:], half, axis=0)])
     behind = np.concatenate([np.repeat(xs[:1], half, axis=0), xs[:-half]])

@@ -51,7 +51,9 @@ def clock_verdict(timestamps, hz: float, max_gap_periods: float) -> dict | None:
         }
     period = 1.0 / hz
     measured = rate_of(ts)
-    regular = steps.max() <= REGULAR_STEP * float(np.median(steps))
+    # Every step is finite and positive here, every offset below finite: finite_median is
+    # np.median bit for bit at a fraction of its cost.
+    regular = steps.max() <= REGULAR_STEP * smoothing.finite_median(steps)
     if measured is not None and regular and abs(measured / hz - 1.0) > RATE_TOLERANCE:
         return {
             "code": "T108",
@@ -78,7 +80,7 @@ def clock_verdict(timestamps, hz: float, max_gap_periods: float) -> dict | None:
             "message": f"a gap of {steps[i]:.4g} s after frame {i} (over {max_gap_periods:g} periods at {hz:g} Hz)",
         }
     offset = ts - np.arange(len(ts)) * period
-    dev = np.abs(offset - np.median(offset))
+    dev = np.abs(offset - smoothing.finite_median(offset))
     bad = np.flatnonzero(dev > GRID_SHARE * period)
     if len(bad):
         i, j = int(bad[0]), int(bad[-1])
@@ -101,9 +103,19 @@ def rate_of(ts) -> float | None:
     return None if d.size == 0 else 1.0 / smoothing.finite_median(d)
 
 
+def _verdict(view: EpisodeView) -> dict | None:
+    """``clock_verdict`` of the view's timestamps, computed once per episode for T103, T109, T110."""
+    cache = view.memo
+    if "clock_verdict" not in cache:
+        ts = view.timestamps
+        cache["clock_verdict"] = (
+            None if ts is None else clock_verdict(ts, view.contract.control_hz, view.contract.max_gap_periods)
+        )
+    return cache["clock_verdict"]
+
+
 def _regular_other_rate(view: EpisodeView) -> bool:
-    ts = view.timestamps
-    verdict = clock_verdict(ts, view.contract.control_hz, view.contract.max_gap_periods) if ts is not None else None
+    verdict = _verdict(view)
     return verdict is not None and verdict["code"] == "T109"
 
 
@@ -318,7 +330,7 @@ def idle_mask(view: EpisodeView) -> np.ndarray | None:
     for _path, pos in view.positions():
         if not np.isfinite(pos).all():
             return None
-        still &= smoothing.speed(ts, pos, grid=view.grid) < IDLE_SPEED
+        still &= smoothing.speed(ts, pos, grid=view.grid, resampled=view.on_grid(_path, pos)) < IDLE_SPEED
     return still & _no_command(view, len(ts))
 
 
@@ -382,7 +394,7 @@ def other_clock(view: EpisodeView):
     ts = view.timestamps
     if ts is None:
         return
-    verdict = clock_verdict(ts, view.contract.control_hz, view.contract.max_gap_periods)
+    verdict = _verdict(view)
     if verdict is None or verdict["code"] != "T109":
         return
     videos = sorted(p for p, info in view.episode.arrays.items() if getattr(info, "compression", None) == "video")
@@ -407,7 +419,7 @@ def off_grid(view: EpisodeView):
     ts = view.timestamps
     if ts is None:
         return
-    verdict = clock_verdict(ts, view.contract.control_hz, view.contract.max_gap_periods)
+    verdict = _verdict(view)
     if verdict is not None and verdict["code"] == "T110" and _frame_drop(view) is None:
         yield Hit(
             "timestamps", verdict["message"] + "; clean --repair resample puts it on the grid", tuple(verdict["frames"])

@@ -29,6 +29,8 @@ class EpisodeView:
         self.read_errors: dict[str, str] = {}
         self._cache: dict[str, np.ndarray | None] = {}
         self._values: dict[str, np.ndarray | None] = {}
+        self._on_grid: dict[tuple, np.ndarray] = {}
+        self.memo: dict[str, object] = {}  # what several rules derive alike, computed once per episode
 
     @property
     def id(self) -> str:
@@ -141,6 +143,23 @@ class EpisodeView:
         from democli.checks.smoothing import uniform_grid
 
         return uniform_grid(self.clean_timestamps) if self.clean_timestamps is not None else None
+
+    def on_grid(self, path: str, x: np.ndarray) -> np.ndarray | None:
+        """``x`` (a position of ``path``, from ``positions``) linearly resampled onto ``grid``:
+        computed once for the jerk and the idle rules. None without a grid. Shared: not to be
+        written into."""
+        if self.grid is None:
+            return None
+        # The same slice of the same shared (read-only) values array: two quality.position
+        # entries on one key with other dimensions are two slices, two resamplings.
+        key = (path, x.__array_interface__["data"][0], x.shape, x.strides)
+        if key not in self._on_grid:
+            from democli.checks.smoothing import resample
+
+            xs = resample(self.clean_timestamps, x, self.grid[0])
+            xs.flags.writeable = False
+            self._on_grid[key] = xs
+        return self._on_grid[key]
 
     @cached_property
     def metadata(self) -> tuple[dict | None, str | None]:
