@@ -648,6 +648,18 @@ def _targets(results: dict) -> list[str]:
                 "file's metadata on first touch), and runs the rules",
             )
         )
+        c = (v.get("cpu_ratios") or {}).get("j0 / baseline-sampled")
+        if c is not None:
+            out.append(
+                _target(
+                    c <= 1.3,
+                    f"canonical validate -j 0 at most 1.3x the CPU time of the h5py loop reading what it reads "
+                    f"(the sampled camera frames included) at {v['episodes']} synthetic episodes: {c:.2f}x",
+                    "per episode the rules, the sampled frames' luminance and the index of every dataset's "
+                    "creation properties on top of the reads; democli's start-up on top of that (RESULTS.md, "
+                    "Speed round 2)",
+                )
+            )
     return out
 
 

@@ -4,7 +4,9 @@
 
 For each size: generates synthetic episodes (two 96x96 cameras, realistic faults), then
 times, in one process run and alternating so both see the same page cache:
-  baseline       a plain h5py loop reading exactly the arrays validate reads (no pixels)
+  baseline       a plain h5py loop reading every non-image array and the metadata (no pixels)
+  baseline-sampled  the same plus the frames the default level decodes for C202/C203 (8 a camera,
+                 evenly spaced, as checks/cameras.py picks them): exactly what validate reads
   baseline-deep  the same plus every image chunk (what --deep reads)
   democli -j1/-j2, and --deep -j2, as subprocesses with the cache off
 and samples the peak RSS of democli's whole process tree (driver plus workers).
@@ -32,8 +34,18 @@ ROOT = Path(__file__).resolve().parent.parent
 DEMOCLI = [sys.executable, "-m", "democli"]
 
 
-def baseline(folder: Path, deep: bool) -> int:
-    """Read what validate reads: every non-image array and the metadata; with deep, every image frame."""
+def sampled_frames(n: int) -> list[int]:
+    """The frames validate's default level decodes of an n-frame camera (checks/cameras.py)."""
+    import numpy as np
+
+    from democli.checks.cameras import SAMPLE_FRAMES
+
+    return np.unique(np.linspace(0, n - 1, min(n, SAMPLE_FRAMES)).round().astype(int)).tolist() if n else []
+
+
+def baseline(folder: Path, deep: bool, sampled: bool = False) -> int:
+    """Read what validate reads: every non-image array and the metadata; with deep, every image
+    frame; with sampled, the frames the default level decodes of each camera."""
     n = 0
     for path in sorted(folder.glob("*.h5")):
         try:
@@ -51,6 +63,9 @@ def baseline(folder: Path, deep: bool) -> int:
                     elif deep:
                         for i in range(0, obj.shape[0], 16):
                             obj[i : i + 16]
+                    elif sampled:
+                        for i in sampled_frames(obj.shape[0]):
+                            obj[i : i + 1]
 
             try:
                 f.visititems(visit)
@@ -83,7 +98,9 @@ def bench_size(n: int, repeats: int, work: Path, deep: bool = True) -> dict:
         )
         print(f"  generated {n} episodes in {time.perf_counter() - t0:.1f} s", flush=True)
     baseline(folder, deep=True)  # warm the page cache for everyone (and read every image once)
-    keys = ("baseline", "baseline-deep", "j1", "j2", "deep-j2") if deep else ("baseline", "j1", "j2")
+    keys = ("baseline", "baseline-sampled") + (
+        ("baseline-deep", "j0", "j1", "j2", "deep-j2") if deep else ("j0", "j1", "j2")
+    )
     times: dict[str, list[float]] = {k: [] for k in keys}
     cpu: dict[str, list[float]] = {k: [] for k in keys}
     rss: dict[str, list[float]] = {k: [] for k in keys if not k.startswith("baseline")}
@@ -94,12 +111,17 @@ def bench_size(n: int, repeats: int, work: Path, deep: bool = True) -> dict:
         baseline(folder, deep=False)
         times["baseline"].append(time.perf_counter() - t0)
         cpu["baseline"].append(time.process_time() - c0)
+        t0, c0 = time.perf_counter(), time.process_time()
+        baseline(folder, deep=False, sampled=True)
+        times["baseline-sampled"].append(time.perf_counter() - t0)
+        cpu["baseline-sampled"].append(time.process_time() - c0)
         if deep:
             t0, c0 = time.perf_counter(), time.process_time()
             baseline(folder, deep=True)
             times["baseline-deep"].append(time.perf_counter() - t0)
             cpu["baseline-deep"].append(time.process_time() - c0)
-        runs = [("j1", ["-j", "1"]), ("j2", ["-j", "2"])] + ([("deep-j2", ["-j", "2", "--deep"])] if deep else [])
+        runs = [("j0", ["-j", "0"]), ("j1", ["-j", "1"]), ("j2", ["-j", "2"])]
+        runs += [("deep-j2", ["-j", "2", "--deep"])] if deep else []
         for key, extra in runs:
             elapsed, spent, peak = run_democli(common + extra)
             times[key].append(elapsed)
@@ -115,12 +137,16 @@ def bench_size(n: int, repeats: int, work: Path, deep: bool = True) -> dict:
         if key in rss:
             line += f"   peak RSS MB: {stats(rss[key])}"
         print(line)
-    ratios = {"j1 / baseline": med["j1"] / med["baseline"], "j2 / baseline": med["j2"] / med["baseline"]}
+    ratios = {
+        f"{run} / {base}": med[run] / med[base]
+        for base in ("baseline", "baseline-sampled")
+        for run in ("j0", "j1", "j2")
+    }
     if deep:
         ratios["deep-j2 / baseline-deep"] = med["deep-j2"] / med["baseline-deep"]
     cpu_ratios = {k: cmed[k.split(" / ")[0]] / cmed[k.split(" / ")[1]] for k in ratios}
     for name, value in ratios.items():
-        print(f"  ratio {name:<24} {value:5.2f}x wall  {cpu_ratios[name]:5.2f}x CPU")
+        print(f"  ratio {name:<28} {value:5.2f}x wall  {cpu_ratios[name]:5.2f}x CPU")
     print(
         f"  1-minute load {load[0]:.1f} -> {load[1]:.1f} on {os.cpu_count()} cores"
         + ("  (UNDER LOAD: wall times are not quiet figures)" if loaded(load) else "")
