@@ -97,7 +97,9 @@ def dedup(
     usable = [(origin, p) for origin, p in items if "error" not in p and "skip" not in p]
     skipped = sorted(p["id"] for origin, p in items if ("error" in p or "skip" in p) and origin == "")
     # Episodes read but with nothing to compare (0 frames, 0 action dimensions): why, per id.
-    skip_reasons = {p["id"]: p["skip"] for origin, p in sorted(items, key=lambda op: op[1]["id"]) if "skip" in p and origin == ""}
+    skip_reasons = {
+        p["id"]: p["skip"] for origin, p in sorted(items, key=lambda op: op[1]["id"]) if "skip" in p and origin == ""
+    }
     ids = [p["id"] for _, p in usable]
     protected = [origin == "against" for origin, _ in usable]
 
