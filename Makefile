@@ -92,10 +92,8 @@ $(STAMP): pyproject.toml constraints.txt
 constraints: $(STAMP)
 	$(BIN)/python .ci/constraints.py > constraints.txt
 
-# What ruff checks and formats: every Python file is formatted; `ruff check` covers the layers
-# held strictly so far (the rest of the tree joins it once its ~15 B0xx findings are fixed).
-LINT_PATHS   ?= src/democli/pipeline src/democli/cli src/democli/version.py src/democli/checks/base.py \
-	src/democli/executors tests/test_stage_framework.py .ci/constraints.py
+# What ruff checks and formats: every Python file.
+LINT_PATHS   ?= src tests bench fuzz interop .ci
 FORMAT_PATHS ?= src tests bench fuzz interop .ci
 
 lint: $(STAMP)

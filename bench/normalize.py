@@ -88,7 +88,9 @@ def main() -> None:
             synthesize(raw, episodes=n, seed=0, faults="none", workers=args.workers)
             validate(raw, out=version, run=RunOptions(workers=args.workers, cache_dir=None))
         base, ours, peaks = interleaved(
-            lambda: baseline(version), lambda: run_democli(version, work / f"v2-{n}", args.workers), args.repeats
+            lambda v=version: baseline(v),
+            lambda v=version, n=n: run_democli(v, work / f"v2-{n}", args.workers),
+            args.repeats,
         )
         rss_by_size[n] = max(peaks)
         print(

@@ -103,7 +103,8 @@ def main() -> None:
     }
     print(
         f"probe on {args.episodes} episodes ({p['rows']['train']} train rows, {p['rows']['val']} val): "
-        f"{fmt(results['s'])} wall, {fmt(results['cpu_s'])} CPU (1-min load {results['load_1min']:.1f}), peak PSS {results['pss_mb']['max']:.0f} MB; {p['verdict']}, best shift "
+        f"{fmt(results['s'])} wall, {fmt(results['cpu_s'])} CPU (1-min load {results['load_1min']:.1f}), "
+        f"peak PSS {results['pss_mb']['max']:.0f} MB; {p['verdict']}, best shift "
         f"{p['alignment']['best_shift']:+d}, findings {results['findings'] or 'none'}; "
         f"target under 60 s: {'met' if results['ok'] else 'MISSED'}",
         flush=True,

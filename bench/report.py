@@ -91,8 +91,8 @@ def main() -> None:
     for n in args.episodes:
         version = prepare(work, n, args.workers)
         base, ours, peaks = interleaved(
-            lambda: baseline(version),
-            lambda: run_democli(version, work / f"report-{n}.html", args.workers),
+            lambda v=version: baseline(v),
+            lambda v=version, n=n: run_democli(v, work / f"report-{n}.html", args.workers),
             args.repeats,
         )
         rss_by_size[n] = max(peaks)

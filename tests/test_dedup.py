@@ -204,7 +204,10 @@ def test_signature_ignores_a_few_frames_of_shift_and_noise():
     from dedup_data import action_episode, rerecord
 
     rng = np.random.default_rng(1)
-    sig = lambda a: stage.signature(np.concatenate([a["delta_ee"], a["gripper"]], 1).astype(np.float64))
+
+    def sig(a):
+        return stage.signature(np.concatenate([a["delta_ee"], a["gripper"]], 1).astype(np.float64))
+
     radius = stage.NEAR_THRESHOLD * stage.SIGNATURE_RADIUS_FACTOR
     others = []
     for i in range(12):

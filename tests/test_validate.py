@@ -302,7 +302,7 @@ def test_what_rules_share_is_computed_once_and_alike(faulty_sample):
             fresh = EpisodeView(episode, contract)
             calls = []
             real = timing.clock_verdict
-            timing.clock_verdict = lambda *a: calls.append(a) or real(*a)
+            timing.clock_verdict = lambda *a, calls=calls, real=real: calls.append(a) or real(*a)
             try:
                 for code in ("T103", "T109", "T110"):
                     list(REGISTRY[code].func(fresh))

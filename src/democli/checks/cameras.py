@@ -210,7 +210,10 @@ def scan(view: EpisodeView, path: str) -> Scan:
                 if d >= same:
                     prev = frame
                 changes.append(d)
-    cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)
+
+    def cat(xs: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate(xs) if xs else np.zeros(0)
+
     result = Scan(
         cat(done).astype(int),
         cat(means),

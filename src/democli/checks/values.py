@@ -31,7 +31,7 @@ def nan_inf(view: EpisodeView):
         bad = ~np.isfinite(arr)
         per_frame = bad.any(axis=1)
 
-        def describe(a: int, b: int, bad=bad, path=path) -> str:
+        def describe(a: int, b: int, bad=bad, path=path, arr=arr) -> str:
             n = int(bad[a : b + 1].sum())
             kind = "NaN" if np.isnan(arr[a : b + 1][bad[a : b + 1]]).all() else "NaN/Inf"
             return f"{n} {kind} values in {path} at {frames_text(a, b)}"
@@ -285,7 +285,7 @@ def _duplicate_finish(merged, contract, severity):
                 groups.setdefault(root, [root])
                 if j not in groups[root]:
                     groups[root].append(j)
-        for root, members in sorted(groups.items()):
+        for _root, members in sorted(groups.items()):
             yield Finding(
                 "V203",
                 severity,
@@ -310,7 +310,7 @@ def duplicate_dimension(view: EpisodeView):
     import numpy as np
 
     partial = {}
-    for path, spec in view.value_keys():
+    for path, _spec in view.value_keys():
         if not path.startswith("actions/"):
             continue
         arr = view.values(path)
