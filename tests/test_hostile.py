@@ -1185,10 +1185,10 @@ def test_a_lerobot_file_linked_out_is_f108_and_never_read(tmp_path, version, kin
     message = f"{rel} is a symbolic link to a file outside {folder}; not followed"
     assert f108 == [(eid, message) for eid in left_out]
     _, before = f108_and_codes(baseline)
-    # Nothing changes on any other episode. The declared counts the unread rows were to match
-    # (F201 lengths and totals, F205 statistics) are reported, dataset rules over no rows are not.
+    # Nothing changes on any other episode, and nothing new is said of the dataset: the declared
+    # counts (F201 totals and lengths, F205's frame count) count the unread episodes as declared.
     new, gone = set(others) - set(before), set(before) - set(others)
-    assert all(code in ("F201", "F205") and (eid in left_out or eid == "") for code, eid, _ in new), new
+    assert not new, new
     assert all(eid in left_out or eid == "" for _, eid, _ in gone), gone
     assert report["episodes"]["checked"] == baseline["episodes"]["checked"]
     manifest = (tmp_path / "v1" / "dataset.json").read_text()
@@ -1262,3 +1262,59 @@ def test_an_rlds_shard_linked_out_is_f108_and_never_read(tmp_path):
     from democli.verify import verify
 
     assert verify(tmp_path / "v1").ok
+
+
+def validate_json(folder):
+    args = ["--contract", CONTRACT, "-j", "0", "--no-cache", "--report-format", "json"]
+    r = CliRunner().invoke(app, ["validate", str(folder), *args])
+    assert r.exit_code in (0, 1), r.output
+    return json.loads(r.stdout)
+
+
+def test_a_published_v30_file_linked_out_keeps_its_real_f201_and_adds_none(tmp_path):
+    """The real v3.0 sample as published (info.json keeps total_frames 14983 from the full dataset;
+    its 3 episodes hold 899 rows) with its one data file a link out: the 3 episodes are F108 and the
+    real F201 still says 899, the unread episodes counted at the lengths their metadata declares.
+    No count is compared with rows that were not read (no F201 per episode or for meta/episodes, no
+    F205 frame count). The missing video was those episodes' (F203 is said of listed episodes)."""
+    from conftest import shared_data
+
+    folder = tmp_path / "in"
+    shutil.copytree(shared_data("lerobot/reachy2_apple_storage_v30"), folder)
+    for p in folder.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    _, before = f108_and_codes(validate_json(folder))
+    link_out_of(folder, "data/chunk-000/file-000.parquet", tmp_path)
+    report = validate_json(folder)
+    f108, after = f108_and_codes(report)
+    assert [eid for eid, _ in f108] == ["episode_000000", "episode_000001", "episode_000002"]
+    assert [f["message"] for f in report["findings"] if f["code"] == "F201"] == [
+        "info.json declares total_frames 14983, the data holds 899 frames, counting the 3 episodes left out "
+        "(F108) at their declared length"
+    ]
+    assert set(after) - set(before) == set(), after
+    # what the format rules no longer say: their missing video (the data rules, over no rows, say nothing)
+    gone = set(before) - set(after)
+    assert {o for o in gone if o[1] == "" and o[0].startswith("F")} == {("F203", "", "observation.image")}
+
+
+def test_a_left_out_episode_without_a_declared_length_leaves_total_frames_uncompared(tmp_path):
+    """v2.1 (the real dobot sample, 2 of its 10 episodes present): episode 1's data file linked out.
+    With its declared length it counts as declared (the same total as when it was read); without
+    one, total_frames cannot be counted and is not compared; total_episodes still is."""
+    folder = lerobot_of("v2.1", tmp_path / "in")
+
+    def totals(report):
+        return sorted(
+            f["message"].split(",")[0] for f in report["findings"] if f["code"] == "F201" and f["episode"] is None
+        )
+
+    read = totals(validate_json(folder))
+    assert "info.json declares total_frames 2280" in read  # 8 episodes' data files are absent (F203)
+    link_out_of(folder, "data/chunk-000/episode_000001.parquet", tmp_path)
+    assert totals(validate_json(folder)) == read
+    path = folder / "meta" / "episodes.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    rows[1].pop("length")
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert totals(validate_json(folder)) == [t for t in read if "total_frames" not in t]

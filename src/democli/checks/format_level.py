@@ -59,23 +59,31 @@ def declared_totals(facts: dict):
     """
     for f in _parts(facts, "lerobot"):
         d, found = f["declared"], f["found"]
+        # Episodes left out as F108 (a data file leading out of the folder) were never read: they
+        # count as their metadata declares them, and a total that cannot be counted is not compared.
+        unread = (f.get("unread") or {}).get("episodes")
+        also = f", counting the {unread} episodes left out (F108) at their declared length" if unread else ""
         for key, have, what in (
             ("total_episodes", found["episodes_data"], "the data holds {} episodes"),
             ("total_frames", found["frames"], "the data holds {} frames"),
             ("total_videos", found["videos"], "the episodes and video features give {}"),
         ):
             value = d.get(key)
-            if value is None:
+            if value is None or have is None:
                 continue
             if not _is_count(value):
                 yield (
                     None,
                     "meta/info.json",
-                    (f"info.json declares {key} {value!r:.40}, not a count; " + what.format(have)),
+                    (f"info.json declares {key} {value!r:.40}, not a count; " + what.format(have) + also),
                 )
             elif int(value) != have:
-                yield None, "meta/info.json", f"info.json declares {key} {value}, " + what.format(have)
-        if found["episodes_meta"] and found["episodes_meta"] != found["episodes_data"]:
+                yield None, "meta/info.json", f"info.json declares {key} {value}, " + what.format(have) + also
+        if (
+            found["episodes_meta"]
+            and found["episodes_data"] is not None
+            and found["episodes_meta"] != found["episodes_data"]
+        ):
             yield (
                 None,
                 "meta/episodes",

@@ -780,6 +780,7 @@ def list_lerobot(path: Path, one_file: bool):
 
     meta = Meta(path)
     refs, missing, outside = [], {}, []
+    left_out: list[int] | None = []
     present: dict[str, bool] = {}  # thousands of v3.0 episodes share a few data files: one stat each
     for index in sorted(meta.episodes):
         try:
@@ -788,6 +789,7 @@ def list_lerobot(path: Path, one_file: bool):
                 meta.video_rel(index, key)
         except LinkOut as exc:  # never read, hashed or carried: F108 names the file
             outside.append((f"episode_{index:06d}", exc.rel))
+            left_out.append(index)
             continue
         if rel not in present:
             present[rel] = (path / rel).is_file()
@@ -799,13 +801,14 @@ def list_lerobot(path: Path, one_file: bool):
     if not refs and not missing and not outside:
         # no episode metadata: fall back to what the data files hold
         refs, outside = _refs_from_data(path)
+        left_out = None if outside else []  # a data file's episodes no metadata names: unknown
     support = tuple(
         sorted(
             [p.relative_to(path).as_posix() for p in (path / "meta").rglob("*") if p.is_file()]
             + video_files(path, meta, refs)
         )
     )
-    facts = gather(path, meta, refs)
+    facts = gather(path, meta, refs, None if left_out is None else tuple(left_out))
     facts["data_missing"] = {rel: ids for rel, ids in sorted(missing.items())}
     return Listing(tuple(refs), support, facts, outside_links=tuple(outside))
 

@@ -210,7 +210,7 @@ def _close(a, b, tol: np.ndarray | float = ATOL) -> bool:
     return bool(ok.all())
 
 
-def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
+def _stats(root: Path, meta: Meta, refs, total_rows: int | None) -> dict:
     from democli.formats.lerobot import LeRobotEpisode, canonical_name
 
     global_path = root / "meta" / "stats.json"
@@ -239,6 +239,8 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int) -> dict:
     for name in numeric:
         count = (glob.get(name) or {}).get("count")
         counted = _first_number(count)
+        if total_rows is None:  # episodes left out with no declared length: nothing to count against
+            continue
         if count is not None and counted != total_rows and not (cover and counted == cover[2]):
             facts["problems"].append(
                 {
@@ -423,21 +425,52 @@ def _layout(root: Path, meta: Meta, refs) -> dict:
     }
 
 
-def gather(root: Path, meta: Meta, refs) -> dict:
+def _unread(meta: Meta, rows: dict[int, int], left_out: tuple[int, ...] | None) -> dict:
+    """The episodes left out as F108 whose rows were not read (their data file leads out of the
+    folder), counted at the length their metadata declares: the declared totals are compared with
+    the rows read plus these, never with rows that were not read. ``frames`` is None when a length
+    is not declared (or, for data files listed without episode metadata, the episodes are unknown):
+    the frame totals are then not compared at all."""
+    if left_out is None:
+        return {"episodes": None, "frames": None}
+    unread = sorted(i for i in set(left_out) if i not in rows)
+    lengths = [_count(meta.episodes.get(i, {}).get("length")) for i in unread]
+    return {"episodes": len(unread), "frames": None if None in lengths else sum(lengths), "indices": unread}
+
+
+def _video_rel(meta: Meta, index: int, key: str) -> str:
+    """An episode's video file as its metadata names it, a link out of the folder or not."""
+    from democli.formats.lerobot import LinkOut
+
+    try:
+        return meta.video_rel(index, key)
+    except LinkOut as exc:
+        return exc.rel
+
+
+def gather(root: Path, meta: Meta, refs, left_out: tuple[int, ...] | None = ()) -> dict:
+    """The facts the F2xx rules compare. ``left_out``: the episode indices the listing left out as
+    F108 (None when data files leading out hold episodes no metadata names)."""
     rows, unreadable = _rows_per_episode(root)
+    unread = _unread(meta, rows, left_out)
+    skipped = set(unread.get("indices", ()))
     info = meta.info
     video_keys = meta.video_keys()
     videos = {}
     for key in video_keys:
         declared = sorted({meta.video_rel(int(r.locator), key) for r in refs})
+        # a left-out episode's video is declared all the same (total_videos counts it), never opened
+        counted = {_video_rel(meta, i, key) for i in (left_out or ())} | set(declared)
         missing = [rel for rel in declared if not (root / rel).is_file()]
         videos[key] = {
-            "declared": len(declared),
+            "declared": len(counted),
             "missing": missing,
             "mismatched": _video_mismatches(root, meta, refs, key, rows, set(missing)),
         }
     lengths = []
     for index, ep in sorted(meta.episodes.items()):
+        if index in skipped:  # its rows were never read: nothing to compare its length with
+            continue
         declared = ep.get("length")
         found = rows.get(index, 0)
         if declared is not None and _count(declared) != found:
@@ -463,6 +496,10 @@ def gather(root: Path, meta: Meta, refs) -> dict:
                     }
                 )
     total_rows = sum(rows.values())
+    # what the declared totals are compared with: the rows read, and the unread episodes as declared
+    counted_rows = None if unread["frames"] is None else total_rows + unread["frames"]
+    counted_episodes = None if unread["episodes"] is None else len(rows) + unread["episodes"]
+    listed_episodes = len(refs) + len(left_out) if left_out is not None else None
     listed = {r.path for r in refs}
     facts = {
         "format": "lerobot",
@@ -470,10 +507,18 @@ def gather(root: Path, meta: Meta, refs) -> dict:
         "declared": {k: info.get(k) for k in ("total_episodes", "total_frames", "total_videos", "splits")},
         "found": {
             "episodes_meta": len(meta.episodes),
-            "episodes_data": len(rows),
-            "frames": total_rows,
-            "videos": len(refs) * len(video_keys) if not meta.v3 else sum(v["declared"] for v in videos.values()),
+            "episodes_data": counted_episodes,
+            "frames": counted_rows,
+            "videos": (
+                sum(v["declared"] for v in videos.values())
+                if meta.v3
+                else None
+                if listed_episodes is None
+                else listed_episodes * len(video_keys)
+            ),
         },
+        # episodes left out as F108 whose rows were not read; the totals count them as declared
+        "unread": {k: v for k, v in unread.items() if k != "indices"},
         "episode_indices": sorted(set(meta.episodes) | set(rows)),
         "unreadable": unreadable,
         # An unreadable file no listed episode points to is seen by no worker: format_level says it.
@@ -481,7 +526,7 @@ def gather(root: Path, meta: Meta, refs) -> dict:
         "lengths": lengths,
         "videos": videos,
         "shapes": _shapes(root, meta, refs),
-        "stats": _stats(root, meta, refs, total_rows),
+        "stats": _stats(root, meta, refs, counted_rows),
         "layout": _layout(root, meta, refs),
         # fps 0, negative, NaN or Inf (F216): kept as its spelling, since NaN is no JSON
         "fps_invalid": None if info.get("fps") is None or meta.fps is not None else repr(info.get("fps")),
