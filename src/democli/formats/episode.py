@@ -58,6 +58,9 @@ class Episode:
     blocked: dict[str, Blocked] = field(default_factory=dict)
     metadata_raw: str | None = None
     metadata_error: str | None = None  # set when the metadata exists but is not text
+    # An episode inside a multi-episode file: its bytes on disk (the manifest's ``bytes``: its
+    # share of the files it is read from, docs/formats.md). None: the reader does not know it.
+    stored_bytes: int | None = None
 
     @property
     def id(self) -> str:

@@ -83,6 +83,8 @@ class MappedH5Episode(Episode):
         try:
             for path, h5path in sorted(mapping.items()):
                 self._add(h5py, path, h5path)
+            if ref.locator is not None:  # one demo of a shared file: what its arrays take on disk
+                self.stored_bytes = sum(int(d.id.get_storage_size()) for d in self._datasets.values())
         except Exception:
             self.close()
             raise

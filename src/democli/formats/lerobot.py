@@ -310,6 +310,33 @@ class Meta:
             rel = template.format(episode_chunk=index // self.chunks, episode_index=index, chunk_index=0, file_index=0)
         return self._inside(rel, "data_path")
 
+    def video_shares(self, key: str) -> dict[str, tuple[dict[int, tuple[int, int]], int]]:
+        """Each video file of ``key`` -> the span (lo, hi) of each episode it holds on a scale of
+        ``whole``: its declared lengths laid end to end in index order, or one unit each when
+        any length is not declared. An episode's share of the file's bytes is that span's. Built once."""
+        cache = self.__dict__.setdefault("_video_shares", {})
+        if key not in cache:
+            members: dict[str, list[tuple[int, int]]] = {}
+            for index in sorted(self.episodes):
+                try:
+                    rel = self.video_rel(index, key)
+                except (InputError, KeyError, ValueError, IndexError):
+                    continue
+                length = self.episodes[index].get("length")
+                ok = isinstance(length, int) and not isinstance(length, bool) and length > 0
+                members.setdefault(rel, []).append((index, length if ok else 0))
+            shares = {}
+            for rel, eps in members.items():
+                if any(w == 0 for _, w in eps):
+                    eps = [(i, 1) for i, _ in eps]
+                spans, at = {}, 0
+                for i, w in eps:
+                    spans[i] = (at, at + w)
+                    at += w
+                shares[rel] = (spans, at)
+            cache[key] = shares
+        return cache[key]
+
     def video_keys(self) -> list[str]:
         return sorted(k for k, v in self.features.items() if v.get("dtype") == "video")
 
@@ -649,6 +676,7 @@ class LeRobotEpisode(Episode):
                 shape = sample.shape[1:] if sample is not None else frame_shape(feature)
                 dtype = str(sample.dtype) if sample is not None else str(feature.get("dtype"))
                 self.arrays[path] = ArrayInfo((n,) + tuple(shape), dtype)
+        self.stored_bytes = self._stored_bytes(table.num_rows)
         tasks = ep.get("tasks")
         tasks = [t for t in tasks if isinstance(t, str)] if isinstance(tasks, (list, tuple)) else []
         if not tasks and "task_index" in self._table.column_names and n:
@@ -656,6 +684,28 @@ class LeRobotEpisode(Episode):
             tasks = [self.meta.tasks[t]] if isinstance(t, int) and t in self.meta.tasks else []
         meta = {"episode_index": self.index, "tasks": tasks, "task": tasks[0] if tasks else None}
         self.metadata_raw = json.dumps(meta, sort_keys=True)
+
+    def _stored_bytes(self, table_rows: int) -> int:
+        """The episode's bytes on disk (the manifest's ``bytes``, docs/formats.md): its share of its
+        data file, in proportion to its rows, and of each present video file, in proportion to the
+        lengths its episode metadata declares (a v2.1 file of one episode counts whole). Shares are
+        spans of the file rounded down at both ends, so a file's episodes add up to its size."""
+
+        def span(size: int, lo: int, hi: int, whole: int) -> int:
+            return size if whole <= 0 else size * hi // whole - size * lo // whole
+
+        size = self._path.stat().st_size
+        total = _parquet_file(self._path).metadata.num_rows
+        if table_rows == total:  # the whole file was decoded: the rows' places are the file's
+            out = span(size, self._start, self._stop, total)
+        else:  # only some row groups: their share, without their place
+            out = span(size, 0, self._stop - self._start, total)
+        for key in self._videos.values():
+            rel = self.meta.video_rel(self.index, key)
+            spans, whole = self.meta.video_shares(key).get(rel) or ({self.index: (0, 1)}, 1)
+            lo, hi = spans.get(self.index, (0, whole))
+            out += span((self.meta.root / rel).stat().st_size, lo, hi, whole)
+        return out
 
     def read(self, path: str) -> np.ndarray:
         return self.read_slice(path, 0, self.arrays[path].frames)

@@ -204,6 +204,7 @@ class Layout:
 class RLDSEpisode(Episode):
     def __init__(self, ref: EpisodeRef, payload: bytes, specs: dict[str, dict], clock: str | None = None):
         super().__init__(ref)
+        self.stored_bytes = len(payload) + 16  # the record as framed in its shard: length, CRCs, payload
         self.derived_clock = clock is None
         self.native: dict[str, str] = {}
         self.hidden: dict[str, ArrayInfo] = {}

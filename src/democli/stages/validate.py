@@ -75,7 +75,10 @@ def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = N
         companions = [cache.file_hash(Path(ctx.root) / rel, file_hash) for rel in companion_files(Path(ctx.root), ref)]
     else:
         companions = []
-    key = cache.result_key("validate", digest, ref.locator, ctx.contract.sha256, __version__, ctx.deep, *companions)
+    # "stored-bytes": a result cached while a shared file's episode counted its decoded size is not reused
+    key = cache.result_key(
+        "validate", "stored-bytes", digest, ref.locator, ctx.contract.sha256, __version__, ctx.deep, *companions
+    )
     hit = cache.get_result(key)
     if hit is not None:
         if opened is not None:
@@ -112,7 +115,7 @@ def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = N
             result = {
                 "hash": episode_hash,
                 "frames": int(view.frames or 0),
-                "bytes": size if ref.locator is None else _episode_bytes(episode),
+                "bytes": size if ref.locator is None else _episode_bytes(episode, size),
                 "findings": [f.to_dict() for f in findings],
                 "partials": partials,
             }
@@ -187,13 +190,10 @@ def content_hash(episode: Episode) -> str:
     return f"xxh3_128:{h.hexdigest()}"
 
 
-def _episode_bytes(episode: Episode) -> int:
-    import numpy as np
-
-    total = 0
-    for info in episode.arrays.values():
-        total += int(np.prod(info.shape, dtype=np.int64)) * np.dtype(info.dtype).itemsize
-    return total
+def _episode_bytes(episode: Episode, file_size: int) -> int:
+    """An episode inside a multi-episode file: its bytes on disk as its reader counts them (its share
+    of the files it is read from), else the file's size. Never a decoded size."""
+    return episode.stored_bytes if episode.stored_bytes is not None else file_size
 
 
 def _reason(exc: Exception) -> str:
