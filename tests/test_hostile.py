@@ -1318,3 +1318,149 @@ def test_a_left_out_episode_without_a_declared_length_leaves_total_frames_uncomp
     rows[1].pop("length")
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert totals(validate_json(folder)) == [t for t in read if "total_frames" not in t]
+
+
+# ---- issue 19, the second adversarial pass (docs/security.md section 7)
+
+
+def hostile_named_file(tmp_path, kind):
+    """A file a user names with an option: a FIFO with no writer, a device, binary bytes or a folder."""
+    if kind == "device":
+        return "/dev/zero", "a character device, not a regular file; democli reads only regular files"
+    path = tmp_path / f"named.{kind}"
+    if kind == "fifo":
+        os.mkfifo(path)
+        return str(path), "a FIFO (named pipe), not a regular file; democli reads only regular files"
+    if kind == "folder":
+        path.mkdir()
+        return str(path), "a folder, not a regular file; democli reads only regular files"
+    path.write_bytes(b"ep\xd0\x00\xff" * 100)
+    return str(path), None
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device", "binary", "folder"])
+@pytest.mark.parametrize("option", ["--drop-ids", "--keep-ids", "--map"])
+def test_an_id_list_or_map_that_is_no_text_file_is_exit_2_at_once(split_version, tmp_path, option, kind):
+    """filter's id lists and merge's --map read their file with safepath.read_named_text: a FIFO
+    (read_text blocked on it for ever) or /dev/zero (read for ever) is refused before a byte is
+    read, binary bytes are "not UTF-8", and nothing is written."""
+    (tmp_path / "named").mkdir()
+    path, reason = hostile_named_file(tmp_path / "named", kind)
+    v1, out = tmp_path / "v1", tmp_path / "out"
+    if option == "--map":
+        argv = ["merge", v1, split_version, "--names", "a,b", "--map", f"b={path}", "-o", out, "-j", "0"]
+    else:
+        argv = ["filter", v1, option, path, "-o", out, "-j", "0"]
+    before = tree_hash(tmp_path)
+    r = democli(*argv)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    shown = f"Error: {option} {path}"
+    if reason is None:
+        assert r.stderr.startswith(f"{shown} is not UTF-8 text (byte 2)"), r.stderr
+    else:
+        assert r.stderr.startswith(f"{shown} cannot be read: {reason}"), r.stderr
+    assert tree_hash(tmp_path) == before and not out.exists()
+
+
+def test_an_id_list_over_its_limit_is_refused_naming_it(split_version, tmp_path, monkeypatch):
+    from democli.pipeline import filter as pfilter
+
+    monkeypatch.setattr(pfilter, "ID_LIST_LIMIT", 100)
+    ids = tmp_path / "ids.txt"
+    ids.write_text("episode_000001\n" * 7)  # 105 bytes
+    r = CliRunner().invoke(app, ["filter", str(tmp_path / "v1"), "--drop-ids", str(ids), "-o", str(tmp_path / "o")])
+    assert r.exit_code == 2
+    assert r.output.startswith(f"Error: --drop-ids {ids}: over 100 bytes; a --drop-ids file is at most 100"), r.output
+    ids.write_text("episode_000001\n" * 6)  # 90 bytes: read, and the one id dropped
+    r = CliRunner().invoke(
+        app, ["filter", str(tmp_path / "v1"), "--drop-ids", str(ids), "-o", str(tmp_path / "o"), "-j", "0"]
+    )
+    assert r.exit_code == 0, r.output
+    kept = {e["id"] for e in json.loads((tmp_path / "o" / "dataset.json").read_text())["episodes"]}
+    assert kept == {"episode_000000", "episode_000002", "episode_000003"}
+
+
+@pytest.mark.parametrize("plant", ["link out", "fifo"])
+@pytest.mark.parametrize("stage", ["normalize", "filter", "dedup"])
+def test_a_version_sidecar_planted_as_a_link_out_or_a_fifo_is_exit_2(split_version, tmp_path, stage, plant):
+    """splits.json of a version replaced by a link to a file outside it (its bytes the real ones, so
+    a reader following it would go on without error) or a FIFO: normalize read the link (statistics
+    from outside the dataset) and said "no splits.json" of the FIFO; filter and dedup carried the
+    linked bytes into their output. version.read_sidecar reads sidecars as regular files inside."""
+    sidecar = split_version / "splits.json"
+    outside = tmp_path / "elsewhere.json"
+    shutil.move(sidecar, outside)
+    if plant == "fifo":
+        os.mkfifo(sidecar)
+    else:
+        sidecar.symlink_to(outside)
+    before = tree_hash(tmp_path)
+    r = democli(stage, split_version, "-o", tmp_path / "out", "-j", "0", "--no-cache")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    if plant == "fifo":
+        expected = f"Error: {sidecar}: a FIFO (named pipe), not a regular file; democli reads only regular files"
+    else:
+        expected = (
+            f"Error: {split_version}: sidecar 'splits.json': leads out of {split_version} through a symbolic link"
+        )
+    assert r.stderr.startswith(expected), r.stderr
+    assert tree_hash(tmp_path) == before and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("plant", ["fifo", "folder", "link"])
+def test_a_thing_planted_at_the_lock_name_is_exit_2_naming_it(split_version, tmp_path, plant):
+    """.OUT.lock planted as a FIFO, a folder or a link (to a file outside) was an internal error:
+    the run now stops naming it, writes nothing and leaves it as it was."""
+    lock = tmp_path / ".out.lock"
+    outside = tmp_path / "precious.txt"
+    outside.write_text("precious")
+    {"fifo": lambda: os.mkfifo(lock), "folder": lock.mkdir, "link": lambda: lock.symlink_to(outside)}[plant]()
+    before = tree_hash(tmp_path)
+    r = CliRunner().invoke(app, ["filter", str(split_version), "-o", str(tmp_path / "out"), "-j", "0"])
+    assert r.exit_code == 2, r.output
+    what = {"fifo": "a FIFO", "folder": "a folder", "link": "a symbolic link"}[plant]
+    assert r.output.startswith(
+        f"Error: {tmp_path / 'out'}: its lock file {lock} is {what}, not a lock democli made; nothing was written"
+    ), r.output
+    assert tree_hash(tmp_path) == before
+
+
+def test_report_o_onto_a_folder_is_exit_2_and_keeps_it(split_version, tmp_path):
+    """`report -o page.html --force` where page.html is a folder was an internal error (the rename
+    failed with EISDIR after the page was built); atomic_file now refuses a folder at once."""
+    page = tmp_path / "page.html"
+    page.mkdir()
+    (page / "keep.txt").write_text("mine")
+    before = tree_hash(tmp_path)
+    r = CliRunner().invoke(app, ["report", str(split_version), "-o", str(page), "--force"])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"Error: {page} is a folder, not a file"), r.output
+    assert tree_hash(tmp_path) == before
+
+
+@pytest.mark.parametrize("plant", ["link to a folder outside", "link to a file outside", "file"])
+@pytest.mark.parametrize("stage", ["trim", "merge"])
+def test_a_thing_planted_at_a_scratch_folders_name_is_never_written_through(split_version, tmp_path, stage, plant):
+    """`.OUT.trim-PID` / `.OUT.merge-PID` planted (in-process, so PID is this one) as a link to a
+    folder or a file outside, or as a file: version.scratch_folder removes the planted name (the
+    link, not its target) and makes its own folder; the outside stays byte-identical, the output
+    is complete and verified, and no scratch is left."""
+    from democli.verify import verify
+
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "keep.txt").write_text("precious")
+    scratch = tmp_path / f".out.{stage}-{os.getpid()}"
+    if plant == "file":
+        scratch.write_text("planted")
+    else:
+        scratch.symlink_to(outside if "folder" in plant else outside / "keep.txt")
+    before = tree_hash(outside)
+    argv = [stage, str(split_version)] if stage == "trim" else ["merge", str(tmp_path / "v1"), str(split_version)]
+    if stage == "merge":
+        argv += ["--names", "a,b"]
+    r = CliRunner().invoke(app, [*argv, "-o", str(tmp_path / "out"), "-j", "0", "--no-cache"])
+    assert r.exit_code == 0, r.output
+    assert tree_hash(outside) == before and (outside / "keep.txt").read_text() == "precious"
+    assert not os.path.lexists(scratch)
+    assert verify(tmp_path / "out").ok

@@ -29,6 +29,7 @@ except ImportError as exc:  # pragma: no cover - depends on the environment
     raise ImportError(f"democli.loader needs PyTorch ({exc}); install it with pip install torch") from None
 
 from democli.errors import InputError, UsageError
+from democli.version import has_sidecar, read_sidecar
 
 
 def _normaliser(stats: dict[str, Any] | None, dims: int) -> Callable[[np.ndarray], np.ndarray]:
@@ -72,20 +73,18 @@ class EpisodeDataset(Dataset):
         self.chunk, self.history, self.image_transform = chunk, history, image_transform
         refs = list(self.input.refs)
         if split is not None:
-            path = self.root / "splits.json"
-            if not path.is_file():
+            if not has_sidecar(self.root, "splits.json"):
                 raise UsageError(f"{self.root} has no splits.json; pass split=None for every episode")
-            assigned = json.loads(path.read_text(encoding="utf-8"))["episodes"]
+            assigned = json.loads(read_sidecar(self.root, "splits.json"))["episodes"]
             refs = [r for r in refs if assigned.get(r.id) == split]
             if not refs:
                 raise InputError(f"{self.root}: no episode in split {split!r}")
         self.refs = refs
         stats = {}
         if normalize:
-            spath = self.root / "stats.json"
-            if not spath.is_file():
+            if not has_sidecar(self.root, "stats.json"):
                 raise UsageError(f"{self.root} has no stats.json; run democli normalize, or pass normalize=False")
-            stats = json.loads(spath.read_text(encoding="utf-8"))["features"]
+            stats = json.loads(read_sidecar(self.root, "stats.json"))["features"]
         self._norm = {
             p.path: _normaliser(stats.get(p.path), p.stop - p.start) for p in (*self.layout.state, *self.layout.action)
         }

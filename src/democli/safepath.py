@@ -120,6 +120,34 @@ def read_regular(path: str | os.PathLike, limit: int, *, follow_symlinks: bool =
     return b"".join(chunks)
 
 
+def read_named_text(path: str | os.PathLike, limit: int, *, option: str, hint: str) -> str:
+    """The text of a file the user named with ``option`` (an id list, a --map file): a regular
+    file (a link is followed: the user named it), at most ``limit`` bytes, UTF-8. Anything else
+    is a UsageError naming the option and the file, at once: a FIFO or /dev/zero is never read."""
+    from democli.errors import UsageError
+
+    shown = f"{option} {os.fspath(path)}"
+    try:
+        return read_regular(path, limit, follow_symlinks=True, what=f"{option} file").decode("utf-8")
+    except FileTooLarge:
+        raise UsageError(f"{shown}: over {limit} bytes; a {option} file is at most {limit}", hint=hint) from None
+    except NotRegularFile as exc:
+        raise UsageError(f"{shown} cannot be read: {exc.message.split(': ', 1)[-1]}", hint=hint) from None
+    except UnicodeDecodeError as exc:
+        raise UsageError(f"{shown} is not UTF-8 text (byte {exc.start})", hint=hint) from None
+    except OSError as exc:
+        raise UsageError(f"{shown} cannot be read: {exc.strerror or exc}", hint=hint) from None
+
+
+def read_inside(root: str | os.PathLike, rel: str, limit: int, *, what: str) -> bytes:
+    """The bytes of ``root/rel``, a file democli itself wrote inside a folder (a version's sidecar):
+    it must lie inside root (no ``..``, no folder on the way that leads out) and be a regular file
+    itself, never a link (democli writes sidecars as files) nor a FIFO or device. InputError
+    (exit 2) naming it otherwise; at most ``limit`` bytes."""
+    path = safe_join(root, *rel.split("/"), what=f"{os.fspath(root)}: {what}")
+    return read_regular(path, limit, follow_symlinks=False, what=what)
+
+
 @contextmanager
 def h5_source(path: str | os.PathLike) -> Iterator[str]:
     """The name to hand h5py.File for the episode file at path, valid inside the with block.

@@ -452,6 +452,24 @@ def scratch_folder(out: Path, kind: str) -> Path:
     return scratch
 
 
+SIDECAR_LIMIT = 1 << 30  # the largest sidecar democli reads back (quality.json of a million episodes is ~0.5 GB)
+
+
+def read_sidecar(root: Path, rel: str) -> bytes:
+    """A sidecar of the version at root (splits.json, stats.json, a report) as democli wrote it: a
+    regular file inside the version, never a link (it would read a file outside the dataset, and
+    carry it into the next version), a FIFO or a device (exit 2 naming it: safepath.read_inside)."""
+    from democli.safepath import read_inside
+
+    return read_inside(root, safe_relpath(rel), SIDECAR_LIMIT, what="sidecar")
+
+
+def has_sidecar(root: Path, rel: str) -> bool:
+    """Whether anything is at a sidecar's name: a FIFO or a link there is read_sidecar's refusal,
+    not "no such sidecar"."""
+    return os.path.lexists(Path(root) / rel)
+
+
 def clean_leftovers(out: Path) -> list[Path]:
     """Remove what dead writers of OUT left beside it; call it holding OUT's lock.
 
@@ -535,6 +553,27 @@ class OutputLock:
             hint="wait for it to finish, or remove the lock file if that process is gone",
         )
 
+    def _not_a_lock(self) -> LockedError:
+        """Something democli did not make sits at the lock's name: never written through or
+        read, never removed (it may be anything); the run stops naming it."""
+        try:
+            mode = os.lstat(self.path).st_mode
+            what = (
+                "a symbolic link"
+                if stat.S_ISLNK(mode)
+                else "a folder"
+                if stat.S_ISDIR(mode)
+                else "a FIFO"
+                if stat.S_ISFIFO(mode)
+                else "not a regular file"
+            )
+        except OSError:
+            what = "not a regular file"
+        return LockedError(
+            f"{self.shown}: its lock file {self.path} is {what}, not a lock democli made; nothing was written",
+            hint="remove it yourself if no democli run is writing there",
+        )
+
     @staticmethod
     def _holder(fd: int) -> dict[str, Any]:
         try:
@@ -568,9 +607,16 @@ class OutputLock:
             except FileExistsError:
                 created = False
                 try:
-                    fd = os.open(self.path, os.O_RDWR | os.O_NOFOLLOW)
+                    fd = os.open(self.path, os.O_RDWR | os.O_NOFOLLOW | os.O_NONBLOCK)
                 except FileNotFoundError:
                     continue  # released between our two opens
+                except OSError as e:  # a link (ELOOP) or a folder (EISDIR) planted at the lock's name
+                    if e.errno in _PLACE_ERRNOS:
+                        raise
+                    raise self._not_a_lock() from None
+                if not stat.S_ISREG(os.fstat(fd).st_mode):  # a FIFO or a device planted there
+                    os.close(fd)
+                    raise self._not_a_lock()
             try:
                 if self._own(fd, me):
                     self._fd = fd
@@ -661,6 +707,8 @@ def _atomic_file(path: Path, absolute: Path, force: bool) -> Iterator[Path]:
     with OutputLock(absolute, shown=path):
         if not force and os.path.lexists(absolute):
             raise OutputExistsError(f"{path} already exists", hint="pass --force to replace it")
+        if absolute.is_dir() and not absolute.is_symlink():  # --force replaces a file, never a folder
+            raise OutputExistsError(f"{path} is a folder, not a file", hint="remove it yourself, or choose another name")
         clean_leftovers(absolute)
         tmp = absolute.parent / f".{absolute.name}.tmp-{os.getpid()}{absolute.suffix}"
         os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644))

@@ -30,7 +30,15 @@ from democli.errors import DemocliError, InputError, UsageError
 from democli.executors import Failure, Limits, get_executor
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
-from democli.version import MANIFEST, VersionWriter, build_manifest, crash_point, read_manifest, sha256_file
+from democli.version import (
+    MANIFEST,
+    VersionWriter,
+    build_manifest,
+    crash_point,
+    read_manifest,
+    read_sidecar,
+    sha256_file,
+)
 
 if TYPE_CHECKING:
     from democli.checks import Selection
@@ -417,7 +425,7 @@ def carried_sidecars(inp: Input) -> dict[str, bytes]:
     for rel in inp.manifest.get("sidecars", {}):
         top = rel.split("/", 1)[0]
         if rel in CARRIED or top in CARRIED_DIRS:
-            out[rel] = (inp.root / rel).read_bytes()
+            out[rel] = read_sidecar(inp.root, rel)
     return out
 
 

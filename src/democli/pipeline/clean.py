@@ -28,7 +28,7 @@ from democli.pipeline import (
     write_version,
 )
 from democli.stages.clean import DATASET_DEFAULT, DATASET_POLICY, REPAIRS, RepairContext, drop_decision, repair_episode
-from democli.version import scratch_folder, sha256_file
+from democli.version import read_sidecar, scratch_folder, sha256_file
 
 DROP_ON = ("error", "warning")
 
@@ -69,7 +69,7 @@ def _stored_report(inp: Input, contract_sha: str) -> dict[str, Any] | None:
     if not path.is_file() or recorded is None or sha256_file(path) != recorded:
         return None
     try:
-        report: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+        report: dict[str, Any] = json.loads(read_sidecar(inp.root, "reports/validate.json"))
     except ValueError:
         return None
     ids = {e["id"] for e in inp.version["episodes"]}

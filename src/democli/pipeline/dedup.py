@@ -29,6 +29,7 @@ from democli.pipeline import (
 )
 from democli.pipeline.links import outside_link_findings
 from democli.stages import dedup as stage
+from democli.version import read_sidecar
 
 KEEP = ("first", "best")
 
@@ -48,7 +49,7 @@ class DedupResult:
 
 def _splits(inp: Input) -> dict[str, str]:
     if inp.manifest is not None and "splits.json" in inp.manifest.get("sidecars", {}):
-        data = json.loads((inp.root / "splits.json").read_text(encoding="utf-8"))
+        data = json.loads(read_sidecar(inp.root, "splits.json"))
         return dict(data.get("episodes", data.get("splits", {})))  # splits.json: {"episodes": {id: split}}
     out = {}
     for ref in inp.refs:  # a reader's split locator: "train:3:12" (split, shard, record)

@@ -243,18 +243,19 @@ def _listed_drops(inp: Input, ids: list[str], keep: bool) -> set[str]:
     return {i for i in every if (i not in chosen) == keep}
 
 
+ID_LIST_LIMIT = 64 << 20  # ~2.5 million ids of 25 characters
+
+
 def read_id_list(path: Path, option: str) -> list[str]:
     """Episode ids from ``path``: one id a line (blank lines and ``#`` comments skipped), or JSON —
     a list of ids, or an object whose ``episode`` values at any depth are the ids (what ``report``
     and ``diff`` print: findings, worst-episodes tables) or whose ``episodes`` is a manifest's list."""
     import json
 
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(
-            f"{option} {path} cannot be read: {exc}", hint="give a text file with one episode id a line"
-        ) from None
+    from democli.safepath import read_named_text
+
+    # a regular file of at most ID_LIST_LIMIT bytes: a FIFO or /dev/zero is refused, never read
+    text = read_named_text(path, ID_LIST_LIMIT, option=option, hint="give a text file with one episode id a line")
     stripped = text.lstrip()
     if stripped[:1] in ("[", "{"):
         try:

@@ -31,7 +31,7 @@ from democli.pipeline import (
 )
 from democli.stages import dedup as dedup_stage
 from democli.stages.merge import RenameContext, differences, mapped_contract, read_map, rename_episode
-from democli.version import scratch_folder
+from democli.version import read_sidecar, scratch_folder
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,31}$")
 
@@ -216,8 +216,8 @@ def merge(
                     files[rel] = s.inp.root / e["source"]["path"]
                     episodes.append({**e, "id": new_id, "source": {"path": rel, "locator": None}})
                 note = s.inp.root / "annotations" / f"{e['id']}.json"
-                if f"annotations/{e['id']}.json" in s.inp.manifest.get("sidecars", {}) and note.is_file():
-                    doc = json.loads(note.read_text(encoding="utf-8"))
+                if f"annotations/{e['id']}.json" in s.inp.manifest.get("sidecars", {}) and os.path.lexists(note):
+                    doc = json.loads(read_sidecar(s.inp.root, f"annotations/{e['id']}.json"))
                     sidecars[f"annotations/{new_id}.json"] = {**doc, "episode": new_id}
         removed.sort(key=lambda r: r["episode"])
         findings.sort(key=lambda f: (f["episode"] or "", f["code"]))

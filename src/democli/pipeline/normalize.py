@@ -30,6 +30,7 @@ from democli.pipeline import (
 from democli.pipeline.links import outside_link_findings
 from democli.pipeline.split import same_episodes_plan
 from democli.stages import normalize as stage
+from democli.version import has_sidecar, read_sidecar
 
 
 @dataclass
@@ -83,13 +84,13 @@ def _train_ids(inp: Input, all_episodes: bool) -> tuple[list[str], str]:
     if all_episodes:
         return ids, "all"
     path = inp.root / "splits.json"
-    if inp.manifest is None or not path.is_file():
+    if inp.manifest is None or not has_sidecar(inp.root, "splits.json"):
         raise UsageError(
             f"{inp.root} has no splits.json: statistics are computed on the train split only",
             hint="run democli split first, or pass --all-episodes to use every episode",
         )
     try:
-        splits = json.loads(path.read_text(encoding="utf-8"))["episodes"]
+        splits = json.loads(read_sidecar(inp.root, "splits.json"))["episodes"]
     except (ValueError, KeyError, TypeError) as exc:
         raise InputError(f"{path} is not a democli splits.json: {exc}") from None
     train = [i for i in ids if splits.get(i) == "train"]

@@ -33,6 +33,7 @@ from democli.pipeline import (
 )
 from democli.pipeline.split import same_episodes_plan
 from democli.stages import probe as stage
+from democli.version import has_sidecar, read_sidecar
 
 Episodes = Sequence[tuple[np.ndarray, np.ndarray]]  # (state, action) frames of each episode
 Scalers = tuple[Callable[[np.ndarray], np.ndarray], ...]  # state, state change, action
@@ -89,23 +90,23 @@ def _finding(code: str, key: str | None, message: str, episode: str | None = Non
 
 def _splits(inp: Input) -> dict[str, str]:
     path = inp.root / "splits.json"
-    if inp.manifest is None or not path.is_file():
+    if inp.manifest is None or not has_sidecar(inp.root, "splits.json"):
         raise UsageError(
             f"{inp.root} has no splits.json: the probe trains on train and evaluates on val",
             hint="run democli split (and normalize) first",
         )
     try:
-        return dict(json.loads(path.read_text(encoding="utf-8"))["episodes"])
+        return dict(json.loads(read_sidecar(inp.root, "splits.json"))["episodes"])
     except (ValueError, KeyError, TypeError) as exc:
         raise InputError(f"{path} is not a democli splits.json: {exc}") from None
 
 
 def _stats(inp: Input) -> dict[str, Any] | None:
     path = inp.root / "stats.json"
-    if not path.is_file():
+    if not has_sidecar(inp.root, "stats.json"):
         return None
     try:
-        stats = json.loads(path.read_text(encoding="utf-8"))
+        stats = json.loads(read_sidecar(inp.root, "stats.json"))
         return stats if isinstance(stats.get("features"), dict) else None
     except ValueError as exc:
         raise InputError(f"{path} is not JSON: {exc}", hint="rerun democli normalize") from None

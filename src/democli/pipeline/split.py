@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,8 @@ from democli.pipeline import (
 )
 from democli.pipeline.links import outside_link_findings
 from democli.stages import split as stage
-from democli.version import MANIFEST, read_manifest
+from democli.safepath import read_named_text
+from democli.version import MANIFEST, SIDECAR_LIMIT, read_manifest, read_sidecar
 
 
 @dataclass
@@ -89,16 +91,17 @@ def previous_splits(inp: Input, extra: Path | None) -> tuple[dict[str, str], str
     """Assignments to keep: --previous (a version or a splits.json), else the lineage's nearest splits.json."""
     if extra is not None:
         path = Path(extra) / "splits.json" if Path(extra).is_dir() else Path(extra)
-        if not path.is_file():
+        if not os.path.lexists(path):
             raise UsageError(f"--previous {extra}: no splits.json there")
-        return _read_splits(path), str(extra)
+        text = read_named_text(path, SIDECAR_LIMIT, option="--previous", hint="a version folder or its splits.json")
+        return _read_splits(text.encode("utf-8"), path), str(extra)
     if inp.manifest is None:
         return {}, None
     root, hops = inp.root, 0
     manifest: dict[str, Any] | None = inp.manifest
     while manifest is not None and hops < 1000:
-        if (root / "splits.json").is_file() and "splits.json" in manifest.get("sidecars", {}):
-            return _read_splits(root / "splits.json"), "lineage"
+        if os.path.lexists(root / "splits.json") and "splits.json" in manifest.get("sidecars", {}):
+            return _read_splits(read_sidecar(root, "splits.json"), root / "splits.json"), "lineage"
         parent = manifest.get("parent")
         if not parent:
             break
@@ -108,9 +111,9 @@ def previous_splits(inp: Input, extra: Path | None) -> tuple[dict[str, str], str
     return {}, None
 
 
-def _read_splits(path: Path) -> dict[str, str]:
+def _read_splits(data: bytes, path: Path) -> dict[str, str]:
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = json.loads(data)
         episodes = doc["episodes"]
         if not isinstance(episodes, dict) or not all(v in stage.SPLITS for v in episodes.values()):
             raise ValueError("episodes must map ids to train, val or test")

@@ -24,13 +24,18 @@ from democli.errors import UsageError
 from democli.formats import READERS
 from democli.formats.episode import EpisodeRef
 
+MAP_LIMIT = 1 << 20  # a --map file renames keys and cameras: a few hundred bytes
 IGNORED = ("contract", "version")  # a contract's own name and version: the merged version takes the first's
 
 
 def read_map(path: Path) -> dict[str, dict[str, str]]:
+    from democli.safepath import read_named_text
+
+    hint = "a YAML file with keys: {old: new} and cameras: {old: new}"
+    text = read_named_text(path, MAP_LIMIT, option="--map", hint=hint)  # a FIFO or /dev/zero: refused at once
     try:
-        doc = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        doc = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
         raise UsageError(
             f"--map {path} cannot be read: {exc}", hint="a YAML file with keys: {old: new} and cameras: {old: new}"
         ) from None
