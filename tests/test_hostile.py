@@ -1464,3 +1464,35 @@ def test_a_thing_planted_at_a_scratch_folders_name_is_never_written_through(spli
     assert tree_hash(outside) == before and (outside / "keep.txt").read_text() == "precious"
     assert not os.path.lexists(scratch)
     assert verify(tmp_path / "out").ok
+
+
+@pytest.mark.parametrize(
+    "value, shown", [("abc", "'abc'"), (np.array([1e300]), "1e+300"), (np.nan, "nan"), (True, "True")]
+)
+def test_robomimic_counts_that_are_no_numbers_are_f208_naming_the_episode(tmp_path, value, shown):
+    """`/data@total` or a demo's `@num_samples` holding text, 1e300, NaN or a boolean was an
+    internal error (int() of the attribute while the input was listed): now F208 says it is not a
+    count, on the episode id the manifest uses (a folder's `a__demo_0`, which F208 misspelled as
+    `a.hdf5__demo_0` for every count mismatch), and nothing else changes."""
+    from reader_samples import robomimic_file
+
+    from democli.synth import make_episode
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    path = robomimic_file(folder / "a.hdf5", [make_episode(30, i)[0] for i in range(2)])
+    baseline = validate(folder, contract=CONTRACT, input_format="robomimic", run=run_opts()).report
+    with h5py.File(path, "a") as f:
+        f["data"].attrs["total"] = value
+        f["data/demo_1"].attrs["num_samples"] = value
+        actions = int(f["data/demo_1/actions"].shape[0])
+        total = actions + int(f["data/demo_0/actions"].shape[0])
+    report = validate(folder, contract=CONTRACT, input_format="robomimic", run=run_opts()).report
+    f208 = sorted((f["episode"] or "", f["message"]) for f in report["findings"] if f["code"] == "F208")
+    assert f208 == [
+        ("", f"/data@total is {shown}, not a count; the demos hold {total} actions"),
+        ("a__demo_1", f"demo_1@num_samples is {shown}, not a count; its actions hold {actions}"),
+    ]
+    assert {f["episode"] for f in report["findings"]} <= {f["episode"] for f in baseline["findings"]} | {None}
+    others = sorted((f["code"], f["episode"] or "") for f in report["findings"] if f["code"] != "F208")
+    assert others == sorted((f["code"], f["episode"] or "") for f in baseline["findings"])

@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Callable, Iterable, Iterator
 
 from democli.checks.base import REGISTRY, Finding, framework_rule
+from democli.formats import episode_id
 
 MAX_LISTED = 3  # file names quoted in one message before "and N more"
 
@@ -338,13 +339,23 @@ def robomimic_counts(facts: dict):
     past a demo's end or skip frames.
     """
     for f in _parts(facts, "robomimic"):
-        prefix = f"{f['file']}__" if f.get("file") else ""
+        # a folder's episode ids are the file's id and the demo (formats.list_input): a.hdf5 -> a__demo_0
+        prefix = f"{episode_id(f['file'])}__" if f.get("file") else ""
         counted = sum(f["actions"].values())
-        if f.get("total") is not None and f["total"] != counted:
-            yield None, "data@total", f"/data@total is {f['total']}, the demos hold {counted} actions"
+        total = f.get("total")
+        if isinstance(total, str):  # not a whole number: its spelling (formats.robomimic.declared_count)
+            yield None, "data@total", f"/data@total is {total}, not a count; the demos hold {counted} actions"
+        elif total is not None and total != counted:
+            yield None, "data@total", f"/data@total is {total}, the demos hold {counted} actions"
         for demo in f["demos"]:
             n, a = f["num_samples"].get(demo), f["actions"].get(demo)
-            if n is not None and a is not None and n != a:
+            if isinstance(n, str):
+                yield (
+                    prefix + demo,
+                    f"{demo}@num_samples",
+                    f"{demo}@num_samples is {n}, not a count; its actions hold {a}",
+                )
+            elif n is not None and a is not None and n != a:
                 yield prefix + demo, f"{demo}@num_samples", f"{demo}@num_samples is {n}, its actions hold {a}"
 
 

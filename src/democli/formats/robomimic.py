@@ -88,6 +88,22 @@ def open_robomimic(root: Path, ref: EpisodeRef) -> Episode:
     return episode
 
 
+def declared_count(value) -> int | str | None:
+    """An attribute that declares a count (``@total``, ``@num_samples``): the whole number, or, when
+    it is none (text, a list, NaN, 1e300, a boolean), its spelling cut short for F208 to name:
+    never an int() of whatever the file holds (that was an internal error)."""
+    if value is None:
+        return None
+    v = plain(value)
+    if isinstance(v, list) and len(v) == 1:
+        v = v[0]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return repr(v)[:40]
+    if isinstance(v, float) and not (v == v and abs(v) < 2**63 and v.is_integer()):
+        return repr(v)[:40]
+    return int(v)
+
+
 def inspect_robomimic(file_path: Path) -> dict:
     h5py = _h5py()
     with h5_open(h5py, file_path) as f:
@@ -98,7 +114,7 @@ def inspect_robomimic(file_path: Path) -> dict:
             "format": "robomimic",
             "derived_clock": not clocked,
             "demos": demos,
-            "total": None if total is None else int(plain(total)),
+            "total": declared_count(total),
             "num_samples": {},
             "actions": {},
             "masks": _masks(h5py, f),
@@ -106,7 +122,7 @@ def inspect_robomimic(file_path: Path) -> dict:
         for d in demos:
             g = f["data"][d]
             n = g.attrs.get("num_samples")
-            facts["num_samples"][d] = None if n is None else int(plain(n))
+            facts["num_samples"][d] = declared_count(n)
             if "actions" in g and isinstance(g["actions"], h5py.Dataset):
                 facts["actions"][d] = int(g["actions"].shape[0]) if g["actions"].shape else 0
     return facts
