@@ -31,6 +31,13 @@ def dataset_rules() -> list[Rule]:
 def run_rules(view: EpisodeView) -> tuple[list[Finding], dict[str, object]]:
     """All per-episode findings (default severities) and each dataset rule's partial result."""
     findings: list[Finding] = []
+    if getattr(
+        view.episode, "blocked_whole", False
+    ):  # the episode is an HDF5 external link: nothing was read, F103 says so
+        for r in episode_rules(view.deep):
+            if r.code == "F103":
+                findings.extend(Finding(r.code, r.severity, view.id, h.key, h.frames, h.message) for h in r.func(view))
+        return findings, {}
     for r in episode_rules(view.deep):
         hits = list(r.func(view))
         findings.extend(Finding(r.code, r.severity, view.id, h.key, h.frames, h.message) for h in hits)

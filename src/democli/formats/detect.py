@@ -33,7 +33,9 @@ def classify_hdf5(path: Path) -> str:
             ):
                 demos = sorted(k for k in f["data"].keys() if k.startswith("demo"))
                 if demos:
-                    first = f["data"][demos[0]]
+                    from democli.formats.grouped import hard_child
+
+                    first = hard_child(h5py, f["data"], demos[0])  # never an external link's file
                     if isinstance(first, h5py.Group) and "obs" in first:
                         return "robomimic"
                     if isinstance(first, h5py.Group) and "actions" not in first:
@@ -42,7 +44,9 @@ def classify_hdf5(path: Path) -> str:
             if any(k.startswith("episode_") for k in keys) and "timestamps" not in keys:
                 return "grouped"
             if "observations" in keys and "action" in keys:
-                obs = f["observations"]
+                from democli.formats.grouped import hard_child
+
+                obs = hard_child(h5py, f, "observations")
                 if isinstance(obs, h5py.Group) and "qpos" in obs:
                     return "aloha"
             if (

@@ -61,6 +61,9 @@ class Episode:
     # An episode inside a multi-episode file: its bytes on disk (the manifest's ``bytes``: its
     # share of the files it is read from, docs/formats.md). None: the reader does not know it.
     stored_bytes: int | None = None
+    # The episode's own group is a link out of the file (an HDF5 external link): nothing of it is
+    # read, its one finding is F103 naming the link (checks.run_rules runs no other rule on it).
+    blocked_whole: bool = False
 
     @property
     def id(self) -> str:

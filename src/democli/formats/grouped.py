@@ -22,6 +22,42 @@ from democli.formats.episode import Blocked, Episode, EpisodeRef
 from democli.safepath import h5_open
 
 
+def hard_child(h5py, group, name: str):
+    """``group[name]`` when ``name`` is a hard link of group (an object of this very file), else
+    None: an external link is never resolved (resolving it opens the other file, outside the
+    dataset), nor a soft link (its path may itself pass through an external link)."""
+    try:
+        link = group.get(name, getlink=True)
+    except (KeyError, ValueError, OSError):
+        return None
+    return group.get(name) if isinstance(link, h5py.HardLink) else None
+
+
+def episode_groups(h5py, group, names) -> list[str]:
+    """The names (of ``names``, in group) that are episodes: groups of this file, and external
+    links, listed so that the episode is reported (F103) rather than silently missing; neither
+    is resolved to decide (h5py's ``group[name]`` would open an external link's file)."""
+    out = []
+    for name in names:
+        link = group.get(name, getlink=True)
+        if isinstance(link, h5py.ExternalLink) or isinstance(hard_child(h5py, group, name), h5py.Group):
+            out.append(name)
+    return out
+
+
+def external_episode(h5py, handle, group, name: str, ref: EpisodeRef, file_path: Path):
+    """The episode at ``group/name`` when it is an external link: no arrays, the link blocked
+    (F103 names it), the other file never opened. None when it is not one."""
+    link = group.get(name, getlink=True)
+    if not isinstance(link, h5py.ExternalLink):
+        return None
+    episode = MappedH5Episode(ref, file_path, {}, {}, None, handle=handle)
+    where = f"{group.name.rstrip('/')}/{name}"
+    episode.blocked[where] = Blocked(where, "external", f"external link to {link.filename}:{link.path}; not followed")
+    episode.blocked_whole = True
+    return episode
+
+
 def plain(value):
     """An HDF5 attribute value as JSON-able Python."""
     if isinstance(value, bytes):
@@ -172,12 +208,18 @@ def open_canonical_or_variant(root: Path, ref: EpisodeRef) -> Episode:
 
 
 def _grouped_episode(h5py, handle, ref: EpisodeRef, file_path: Path) -> MappedH5Episode:
-    g = handle[ref.locator]
+    outside = external_episode(h5py, handle, handle, ref.locator, ref, file_path)
+    if outside is not None:
+        return outside
+    g = hard_child(h5py, handle, ref.locator)
+    if not isinstance(g, h5py.Group):
+        raise KeyError(f"{ref.locator} is not a group of this file")
     mapping: dict[str, str] = {}
     native: dict[str, str] = {}
     for sub, group_name in (("obs", "observations"), ("observations", "observations"), ("actions", "actions")):
-        if sub in g and isinstance(g[sub], h5py.Group):
-            m, n = group_arrays(h5py, g[sub], sub, group_name)
+        sub_group = hard_child(h5py, g, sub)
+        if isinstance(sub_group, h5py.Group):
+            m, n = group_arrays(h5py, sub_group, sub, group_name)
             mapping.update(m)
             native.update(n)
     for name, canonical in (("actions", "actions/action"), ("action", "actions/action"), ("timestamps", "timestamps")):
@@ -185,7 +227,7 @@ def _grouped_episode(h5py, handle, ref: EpisodeRef, file_path: Path) -> MappedH5
             mapping[canonical] = f"{g.name}/{name}"
             native[name] = canonical
     metadata = None
-    if "metadata" in g and isinstance(g["metadata"], h5py.Dataset):
+    if isinstance(hard_child(h5py, g, "metadata"), h5py.Dataset):
         metadata = text_of(g["metadata"][()])
     elif "metadata" in g.attrs:
         metadata = text_of(g.attrs["metadata"])
@@ -213,8 +255,8 @@ def list_grouped(file_path: Path, one_file: bool):
 
     h5py = _h5py()
     with h5_open(h5py, file_path) as f:
-        groups = sorted(k for k in f.keys() if k.startswith("episode_") and isinstance(f[k], h5py.Group))
-        clock = any("timestamps" in f[k] for k in groups)
+        groups = episode_groups(h5py, f, sorted(k for k in f.keys() if k.startswith("episode_")))
+        clock = any("timestamps" in (hard_child(h5py, f, k) or {}) for k in groups)
     refs = tuple(EpisodeRef(g, "", g, "grouped") for g in groups)
     return Listing(refs, facts=None if clock else {"derived_clock": True})
 

@@ -62,6 +62,7 @@ class BoundEpisode(Episode):
         self.metadata_raw = inner.metadata_raw
         self.metadata_error = inner.metadata_error
         self.stored_bytes = inner.stored_bytes
+        self.blocked_whole = inner.blocked_whole
         self.native = dict(getattr(inner, "native", {}) or {})
         self._views: dict[str, tuple[str, int | None, int | None]] = {}
         self._period: float | None = None

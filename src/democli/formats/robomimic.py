@@ -19,7 +19,15 @@ from pathlib import Path
 
 from democli.formats.canonical import _h5py
 from democli.formats.episode import Episode, EpisodeRef
-from democli.formats.grouped import MappedH5Episode, group_arrays, plain, text_of
+from democli.formats.grouped import (
+    MappedH5Episode,
+    episode_groups,
+    external_episode,
+    group_arrays,
+    hard_child,
+    plain,
+    text_of,
+)
 from democli.safepath import h5_open
 
 DEMO_RE = re.compile(r"^demo_(\d+)$")
@@ -28,15 +36,16 @@ CLOCK = "timestamp_measured"  # a demo's measured seconds (democli's robomimic e
 
 def _demos(h5py, f) -> list[str]:
     data = f["data"]
-    names = [k for k in data.keys() if DEMO_RE.match(k) and isinstance(data[k], h5py.Group)]
+    names = episode_groups(h5py, data, [k for k in data.keys() if DEMO_RE.match(k)])
     return sorted(names, key=lambda k: int(DEMO_RE.match(k).group(1)))
 
 
 def _masks(h5py, f) -> dict[str, list[str]]:
     out: dict[str, list[str]] = {}
-    if "mask" in f and isinstance(f["mask"], h5py.Group):
-        for key in sorted(f["mask"].keys()):
-            dset = f["mask"][key]
+    masks = hard_child(h5py, f, "mask")
+    if isinstance(masks, h5py.Group):
+        for key in sorted(masks.keys()):
+            dset = hard_child(h5py, masks, key)
             if isinstance(dset, h5py.Dataset):
                 out[key] = [
                     plain(v) if not isinstance(v, bytes) else v.decode("utf-8", "replace") for v in dset[()].tolist()
@@ -48,10 +57,17 @@ def open_robomimic(root: Path, ref: EpisodeRef) -> Episode:
     h5py = _h5py()
     handle = h5_open(h5py, root / ref.path)
     try:
-        demo = handle["data"][ref.locator]
+        outside = external_episode(h5py, handle, handle["data"], ref.locator, ref, root / ref.path)
+        if outside is not None:
+            outside._own = True
+            return outside
+        demo = hard_child(h5py, handle["data"], ref.locator)
+        if not isinstance(demo, h5py.Group):
+            raise KeyError(f"/data/{ref.locator} is not a group of this file")
         mapping, native = {}, {}
-        if "obs" in demo and isinstance(demo["obs"], h5py.Group):
-            mapping, native = group_arrays(h5py, demo["obs"], "obs", "observations", nested=True)
+        obs = hard_child(h5py, demo, "obs")
+        if isinstance(obs, h5py.Group):
+            mapping, native = group_arrays(h5py, obs, "obs", "observations", nested=True)
         if "actions" in demo:
             mapping["actions/action"] = f"{demo.name}/actions"
             native["actions"] = "actions/action"
@@ -66,10 +82,11 @@ def open_robomimic(root: Path, ref: EpisodeRef) -> Episode:
             meta[k] = plain(demo.attrs[k])
         meta["filter_keys"] = [k for k, demos in _masks(h5py, handle).items() if ref.locator in demos]
         for name in ("rewards", "dones"):
-            if name in demo and isinstance(demo[name], h5py.Dataset):
+            if isinstance(hard_child(h5py, demo, name), h5py.Dataset):
                 mapping[f"observations/{name}"] = f"{demo.name}/{name}"
                 native[name] = f"observations/{name}"
-        clock = CLOCK in demo and isinstance(demo[CLOCK], h5py.Dataset) and len(demo[CLOCK].shape) == 1
+        stamps = hard_child(h5py, demo, CLOCK)
+        clock = isinstance(stamps, h5py.Dataset) and len(stamps.shape) == 1
         if clock:
             mapping["timestamps"] = f"{demo.name}/{CLOCK}"
         episode = MappedH5Episode(
@@ -109,7 +126,8 @@ def inspect_robomimic(file_path: Path) -> dict:
     with h5_open(h5py, file_path) as f:
         demos = _demos(h5py, f)
         total = f["data"].attrs.get("total")
-        clocked = bool(demos) and all(CLOCK in f["data"][d] for d in demos)
+        groups = {d: hard_child(h5py, f["data"], d) for d in demos}  # None: an external link (F103)
+        clocked = bool(demos) and all(g is not None and CLOCK in g for g in groups.values())
         facts = {
             "format": "robomimic",
             "derived_clock": not clocked,
@@ -119,12 +137,14 @@ def inspect_robomimic(file_path: Path) -> dict:
             "actions": {},
             "masks": _masks(h5py, f),
         }
-        for d in demos:
-            g = f["data"][d]
+        for d, g in groups.items():
+            if g is None:
+                continue
             n = g.attrs.get("num_samples")
             facts["num_samples"][d] = declared_count(n)
-            if "actions" in g and isinstance(g["actions"], h5py.Dataset):
-                facts["actions"][d] = int(g["actions"].shape[0]) if g["actions"].shape else 0
+            actions = hard_child(h5py, g, "actions")
+            if isinstance(actions, h5py.Dataset):
+                facts["actions"][d] = int(actions.shape[0]) if actions.shape else 0
     return facts
 
 
