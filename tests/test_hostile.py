@@ -1496,3 +1496,55 @@ def test_robomimic_counts_that_are_no_numbers_are_f208_naming_the_episode(tmp_pa
     assert {f["episode"] for f in report["findings"]} <= {f["episode"] for f in baseline["findings"]} | {None}
     others = sorted((f["code"], f["episode"] or "") for f in report["findings"] if f["code"] != "F208")
     assert others == sorted((f["code"], f["episode"] or "") for f in baseline["findings"])
+
+
+def grouped_or_robomimic(folder, layout, link_target):
+    """Two episodes of ``layout`` in folder/a.hdf5 and a third that is an HDF5 external link to
+    ``link_target`` (its group /episode_000009 or /data/demo_9); returns that episode's id and link path."""
+    from reader_samples import robomimic_file
+
+    from democli.synth import make_episode
+
+    episodes = [make_episode(20, i)[0] for i in range(2)]
+    path = folder / "a.hdf5"
+    if layout == "robomimic":
+        robomimic_file(path, episodes)
+        with h5py.File(path, "a") as f:
+            f["data/demo_9"] = h5py.ExternalLink(str(link_target), "/data/demo_0")
+        return "a__demo_9", "/data/demo_9"
+    with h5py.File(path, "w") as f:
+        for i, ep in enumerate(episodes):
+            g = f.create_group(f"episode_{i:06d}")
+            g.create_dataset("timestamps", data=ep.timestamps)
+            for k, v in ep.observations.items():
+                g.create_dataset(f"obs/{k}", data=v)
+            for k, v in ep.actions.items():
+                g.create_dataset(f"actions/{k}", data=v)
+        f["episode_000009"] = h5py.ExternalLink(str(link_target), "/episode_000000")
+    return "a__episode_000009", "/episode_000009"
+
+
+@pytest.mark.parametrize("layout", ["grouped", "robomimic"])
+def test_an_episode_group_that_is_an_external_link_is_f103_and_its_file_never_opened(tmp_path, layout):
+    """A grouped file's /episode_N or a robomimic /data/demo_N that is an HDF5 external link: the
+    listing resolved it (`isinstance(f[k], h5py.Group)`), so HDF5 opened the file outside the
+    dataset. The link target here is a FIFO with no writer: opening it would block, so a run that
+    ends at all never opened it. The episode is listed with the one finding F103 naming the link;
+    the other episodes' findings are those of the file without it."""
+    folder = tmp_path / "in"
+    folder.mkdir()
+    fifo = tmp_path / "outside.h5"
+    os.mkfifo(fifo)
+    eid, where = grouped_or_robomimic(folder, layout, fifo)
+    args = ["--input-format", layout, "--contract", CONTRACT, "-j", "0", "--no-cache", "--report-format", "json"]
+    r = democli("validate", folder, *args)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    findings = json.loads(r.stdout)["findings"]
+    mine = [(f["code"], f["message"]) for f in findings if f["episode"] == eid]
+    assert mine == [("F103", f"{where}: external link to {fifo}:{where.replace('9', '0')}; not followed")]
+    with h5py.File(folder / "a.hdf5", "a") as f:
+        del f[where]
+    baseline = validate(folder, contract=CONTRACT, input_format=layout, run=run_opts()).report["findings"]
+    assert sorted((f["code"], f["episode"] or "") for f in findings if f["episode"] != eid) == sorted(
+        (f["code"], f["episode"] or "") for f in baseline
+    )
