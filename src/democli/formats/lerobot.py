@@ -20,12 +20,21 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
 
 from democli.errors import InputError, read_json
-from democli.safepath import UnsafePath, check_component, check_template, read_regular, safe_join, walk_files
+from democli.safepath import (
+    UnsafePath,
+    check_component,
+    check_template,
+    h5_source,
+    read_regular,
+    safe_join,
+    walk_files,
+)
 from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef
 
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -508,11 +517,18 @@ def _parquet_file(path: Path):
     if key not in _OPEN:
         close_files()
         try:
-            _OPEN[key] = pq.ParquetFile(path, buffer_size=1 << 20, pre_buffer=False)
+            # opened by the name of the descriptor safepath checked: a FIFO or device at a data
+            # file's name (open() blocked on a FIFO for ever) is an unreadable file, F101
+            with h5_source(path) as name:
+                _OPEN[key] = pq.ParquetFile(name, buffer_size=1 << 20, pre_buffer=False)
         except MemoryError:
             raise
         except Exception as exc:
-            raise ParquetUnreadable(_first_line(exc).replace(str(path), path.name)) from None
+            text = _first_line(exc)
+            text = text.split(": ", 1)[-1] if isinstance(exc, InputError) else text
+            raise ParquetUnreadable(
+                re.sub(r"/proc/self/fd/\d+", path.name, text.replace(str(path), path.name))
+            ) from None
     return _OPEN[key]
 
 

@@ -18,6 +18,7 @@ import numpy as np
 from democli.formats.lerobot import (
     _TABLES,
     INDEX_COLUMNS,
+    JSONL_LIMIT,
     STATS_SAMPLE,
     Meta,
     ParquetUnreadable,
@@ -30,7 +31,8 @@ from democli.formats.lerobot import (
     read_parquet,
     unpresentable,
 )
-from democli.safepath import walk_files
+from democli.errors import JSON_LIMIT
+from democli.safepath import h5_source, read_regular, walk_files
 
 RTOL, ATOL = 1e-3, 1e-5  # statistics are stored in float32 by most writers
 
@@ -164,7 +166,9 @@ def _episode_stats(root: Path, meta: Meta, wanted: set[int]) -> tuple[dict[int, 
     if not path.is_file():
         return {}, False
     declared = False
-    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+    # the one regular-file read (a FIFO here blocked for ever): exit 2 naming it otherwise
+    text = read_regular(path, JSONL_LIMIT, follow_symlinks=True, what="LeRobot metadata file")
+    for line in text.decode("utf-8", errors="replace").splitlines():
         try:
             row = json.loads(line) if line.strip() else None
             if isinstance(row, dict) and isinstance(row.get("stats"), dict):
@@ -219,7 +223,7 @@ def _stats(root: Path, meta: Meta, refs, total_rows: int | None) -> dict:
     glob = {}
     if global_path.is_file():
         try:
-            glob = json.loads(global_path.read_text(encoding="utf-8"))
+            glob = json.loads(read_regular(global_path, JSON_LIMIT, follow_symlinks=True, what="LeRobot metadata file"))
         except ValueError as exc:
             facts["problems"].append({"feature": None, "message": f"meta/stats.json is not JSON: {exc}"})
         if not isinstance(glob, dict):
@@ -403,7 +407,8 @@ def _layout(root: Path, meta: Meta, refs) -> dict:
     files = sorted({r.path for r in refs})
     for rel in files[:SCHEMA_SAMPLE]:
         try:
-            names = set(pq.read_schema(root / rel).names)
+            with h5_source(root / rel) as name:  # a FIFO or device is refused, never opened
+                names = set(pq.read_schema(name).names)
         except Exception:  # unreadable files are F101/F203's; this check only reads schemas
             continue
         for col in REQUIRED_COLUMNS:

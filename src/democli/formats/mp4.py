@@ -98,7 +98,10 @@ def _track(data: bytes, start: int, end: int, budget: list[int]):
 
 
 def video_facts(path: Path) -> VideoFacts:
-    data = Path(path).read_bytes()
+    from democli.safepath import open_regular
+
+    with open(open_regular(path, follow_symlinks=True), "rb") as fh:  # a FIFO or device: refused, never read
+        data = fh.read()
     found = _video_track(data, 0, len(data), [MAX_BOXES])
     if found is None:
         raise Mp4Error(f"{path}: no measurable video track (moov/trak with mdhd and stts)")

@@ -20,6 +20,8 @@ from typing import Iterator
 
 import numpy as np
 
+from democli.errors import InputError
+
 DECODE_THREADS = 2  # per worker: frame threading; workers already spread episodes over the cores
 _INDEX_CACHE: dict[tuple, "VideoIndex"] = {}  # v3.0: thousands of episodes share a few files
 
@@ -56,9 +58,14 @@ def _av():
 
 
 def _open(path: Path):
+    from democli.safepath import h5_source
+
     av = _av()
     try:
-        container = av.open(str(path))
+        with h5_source(path) as name:  # the regular file safepath checked: a FIFO is refused, never opened
+            container = av.open(name)
+    except InputError as exc:
+        raise VideoError(f"{path.name}: {exc.message.split(': ', 1)[-1]}") from None
     except (av.error.FFmpegError, OSError, ValueError) as exc:
         raise VideoError(f"{path.name}: cannot be opened as a video ({exc})") from None
     if not container.streams.video:
