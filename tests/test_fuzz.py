@@ -513,3 +513,106 @@ def test_atheris_harness_finds_no_crash(name, fuzz_corpus, tmp_path):
     )
     assert done or "libFuzzer: timeout" in r.stderr
     print(f"fuzz_{name}: {done[1] if done else 'stopped at a hang after some'} runs in {FUZZ_SECONDS} s")
+
+
+# -- hostile folders: links out, special files, template widths, hostile names (issue 19) ----------
+
+PLANTS = ("link out", "dangling link", "fifo", "folder", "link to a device")
+
+
+def plant(folder: Path, rel: str, how: str) -> None:
+    """Put ``how`` where folder/rel was: a link to a copy of junk outside the folder (its bytes
+    are not the file's, so a reader that followed it would report an unreadable file, not F108),
+    a link to nothing, a FIFO with no writer, a folder, or a link to /dev/zero."""
+    path = folder / rel
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif os.path.lexists(path):
+        path.unlink()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    junk = folder.parent / "outside-junk"
+    junk.write_bytes(b"not this file " * 64)
+    {
+        "link out": lambda: path.symlink_to(junk),
+        "dangling link": lambda: path.symlink_to(folder.parent / "nothing-here"),
+        "fifo": lambda: os.mkfifo(path),
+        "folder": path.mkdir,
+        "link to a device": lambda: path.symlink_to("/dev/zero"),
+    }[how]()
+
+
+def lerobot_episode_files(folder: Path, sample: str) -> dict[str, list[str]]:
+    """Each episode data file (and the v3.0 video) -> the episodes it serves, from the metadata."""
+    if sample == "v30":
+        ids = [f"episode_{i:06d}" for i in range(3)]
+        return {"data/chunk-000/file-000.parquet": ids, "videos/observation.image/chunk-000/file-000.mp4": ids}
+    return {p.relative_to(folder).as_posix(): [p.stem] for p in parquet_files(folder)}
+
+
+def assert_hostile_outcome(r, folder, rel, how, served):
+    """No traceback, exit 0/1/2, exit 2 an Error line; a link out of an episode file is F108 on
+    exactly the episodes it serves, naming it, and no other finding names it."""
+    assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    assert r.exit_code in (0, 1, 2), r.output
+    if r.exit_code == 2:
+        assert r.output.startswith("Error: ") and "Traceback" not in r.output, r.output
+        return
+    findings = json.loads(r.stdout)["findings"]
+    if how in ("link out", "dangling link", "link to a device") and served is not None:
+        f108 = sorted(f["episode"] for f in findings if f["code"] == "F108")
+        assert f108 == sorted(served), (rel, how, f108)
+        assert all(rel in f["message"] for f in findings if f["code"] == "F108")
+        assert not [f for f in findings if f["code"] == "F101" and rel in f["message"]], findings
+
+
+@pytest.mark.parametrize("how", PLANTS)
+@pytest.mark.parametrize("sample", ["v30", "v21"])
+def test_every_planting_at_a_lerobot_episode_file_is_f108_or_a_finding(lerobot_pristine, tmp_path_factory, sample, how):
+    """The real samples with one episode file (v3.0: the data file, and the declared video) replaced
+    by each planting: a link out (to junk), a dangling link and a link to /dev/zero are F108 on the
+    episodes it serves; a FIFO (it blocked the listing for ever) or a folder is a finding."""
+    folders, contracts = lerobot_pristine
+    for rel, served in sorted(lerobot_episode_files(folders[sample], sample).items())[:2]:
+        folder = fresh_copy(folders[sample], tmp_path_factory)
+        plant(folder, rel, how)
+        r = CliRunner().invoke(
+            app,
+            ["validate", str(folder), "--contract", str(contracts[sample]), "-j", "0", "--no-cache"]
+            + ["--report-format", "json"],
+        )
+        assert_hostile_outcome(r, folder, rel, how, served)
+
+
+@pytest.mark.slow
+@FUZZ
+@given(data=st.data(), sample=st.sampled_from(["v30", "v21", "rlds"]))
+def test_hostile_plantings_and_metadata_never_crash(data, sample, lerobot_pristine, rlds_pristine, tmp_path_factory):
+    """Up to three plantings at once on any file or folder of the folder (metadata included), and,
+    for LeRobot, info.json templates with widths and hostile feature names: exit 0, 1 or 2, never
+    an uncaught exception; a lone link out of an episode file is F108 on its episodes."""
+    if sample == "rlds":
+        pristine, contract = rlds_pristine
+    else:
+        folders, contracts = lerobot_pristine
+        pristine, contract = folders[sample], contracts[sample]
+    folder = fresh_copy(pristine, tmp_path_factory)
+    entries = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*"))
+    chosen = data.draw(st.lists(st.sampled_from(entries), min_size=1, max_size=3, unique=True), label="targets")
+    hows = [data.draw(st.sampled_from(PLANTS), label=f"plant {rel}") for rel in chosen]
+    edited = sample != "rlds" and data.draw(st.booleans(), label="hostile info.json") and "meta/info.json" not in chosen
+    if edited:
+        path = folder / "meta" / "info.json"
+        info = json.loads(path.read_text())
+        width = data.draw(st.sampled_from([0, 6, 32, 33, 300000000]), label="width")
+        info["data_path"] = info["data_path"].replace("{episode_index:06d}", f"{{episode_index:>{width}}}")
+        name = data.draw(st.sampled_from(["../../x", "a/b", "\x00", ".", "..", "ok", "x" * 300]), label="name")
+        info["features"][name] = {"dtype": "float32", "shape": [1], "names": None}
+        path.write_text(json.dumps(info))
+    for rel, how in sorted(zip(chosen, hows), key=lambda x: -len(x[0])):  # deepest first
+        if os.path.lexists(folder / rel):
+            plant(folder, rel, how)
+    r = run_validate(folder, contract)
+    served = None
+    if sample != "rlds" and len(chosen) == 1 and not edited:  # templates edited: the file may not be named
+        served = lerobot_episode_files(pristine, sample).get(chosen[0])
+    assert_hostile_outcome(r, folder, chosen[0], hows[0], served)
