@@ -1548,3 +1548,19 @@ def test_an_episode_group_that_is_an_external_link_is_f103_and_its_file_never_op
     assert sorted((f["code"], f["episode"] or "") for f in findings if f["episode"] != eid) == sorted(
         (f["code"], f["episode"] or "") for f in baseline
     )
+
+
+def test_a_link_loop_in_the_input_is_no_internal_error(tmp_path, clean_sample):
+    """A link to itself (`loopy -> loopy`) beside the episodes made layout detection raise ELOOP
+    (os.DirEntry.is_dir raises where Path.is_dir says False): an internal error. Found by the fuzz
+    planting programs; now the loop is no folder and the episodes validate as without it."""
+    raw = three_episodes(tmp_path, clean_sample)
+    baseline = validate(raw, contract=CONTRACT, run=run_opts()).report
+    (raw / "loopy").symlink_to("loopy")
+    r = CliRunner().invoke(
+        app, ["validate", str(raw), "--contract", str(CONTRACT), "-j", "0", "--report-format", "json"]
+    )
+    assert r.exit_code in (0, 1), r.output
+    report = json.loads(r.stdout)
+    assert report["episodes"] == baseline["episodes"]
+    assert sorted(f["code"] for f in report["findings"]) == sorted(f["code"] for f in baseline["findings"])

@@ -158,8 +158,17 @@ def _subfolders(top: Path, folder: Path) -> list[Path]:
     return [
         Path(e.path)
         for e in entries
-        if not e.name.startswith(".") and e.is_dir() and (not e.is_symlink() or is_inside(top, e.path))
+        if not e.name.startswith(".") and _is_dir(e) and (not e.is_symlink() or is_inside(top, e.path))
     ]
+
+
+def _is_dir(entry: os.DirEntry) -> bool:
+    """entry.is_dir(), False for a link loop (ELOOP: a link to a path through itself), which
+    DirEntry raises where Path.is_dir says False; found by fuzz/common.py's planting programs."""
+    try:
+        return entry.is_dir()
+    except OSError:
+        return False
 
 
 def rlds_root(path: Path) -> Path | None:
