@@ -69,6 +69,52 @@ def check_folder(folder: Path, the_contract) -> None:
         check_unit(ctx, unit)
 
 
+PLANT_MARK = b"\xffPLANT"  # an input starting with this is a planting program, not file bytes
+PLANTS = ("link out", "dangling link", "fifo", "folder", "link to a device", "link inside")
+
+
+def plant_program(folder: Path, pristine: dict, data: bytes) -> None:
+    """Restore ``pristine`` (relative path -> bytes) and apply the planting program after
+    PLANT_MARK: byte pairs (entry, kind), each replacing one file or folder of ``folder`` (sorted
+    listing, index modulo its length) by a link out of it to junk, a dangling link, a FIFO, a
+    folder, a link to /dev/zero or a link to another entry inside. docs/security.md section 7."""
+    if folder.exists():
+        shutil.rmtree(folder)
+    for rel, content in pristine.items():
+        (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+        (folder / rel).write_bytes(content)
+    program = data[len(PLANT_MARK) :][:6]
+    junk = folder.parent / "outside-junk"
+    junk.write_bytes(b"outside the folder " * 16)
+    for entry, kind in zip(program[::2], program[1::2]):
+        entries = sorted(p for p in folder.rglob("*"))
+        if not entries:
+            return
+        path = entries[entry % len(entries)]
+        other = entries[(entry + 1) % len(entries)]
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+        how = PLANTS[kind % len(PLANTS)]
+        if how == "link out":
+            path.symlink_to(junk)
+        elif how == "dangling link":
+            path.symlink_to(folder.parent / "nothing-here")
+        elif how == "fifo":
+            os.mkfifo(path)
+        elif how == "folder":
+            path.mkdir()
+        elif how == "link to a device":
+            path.symlink_to("/dev/zero")
+        elif other != path:
+            path.symlink_to(os.path.relpath(other, path.parent))
+
+
+def pristine_of(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
 def accepted(exc: BaseException) -> bool:
     from democli.errors import DemocliError
 

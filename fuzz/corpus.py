@@ -109,6 +109,13 @@ def _hostile_seeds(out: Path, work: Path) -> None:
         (out / "lerobot" / f"info-{name}.json").write_text(json.dumps(doc))
     (out / "lerobot" / "info-fps-nan.json").write_text(json.dumps({**info, "fps": float("nan")}))
     (out / "lerobot" / "info-nested.json").write_text("{" + '"a":[' * 50_000 + "]" * 50_000 + "}")
+    # planting programs (fuzz/common.py plant_program): each kind at a few entries, metadata included
+    from common import PLANT_MARK, PLANTS
+
+    for kind in range(len(PLANTS)):
+        for entry in (0, 3, 7):
+            for harness in ("lerobot", "tfrecord"):
+                (out / harness / f"plant-{entry}-{kind}.bin").write_bytes(PLANT_MARK + bytes([entry, kind]))
     manifest = json.loads((work / "v1" / "dataset.json").read_text())
     if manifest.get("episodes"):
         manifest["episodes"][0]["id"] = "../raw/episode_000000"

@@ -1,5 +1,6 @@
-"""Fuzz the LeRobot v3.0 reader: an input starting with '{' replaces meta/info.json, any other
-replaces the data parquet file.
+"""Fuzz the LeRobot v3.0 reader: an input starting with '{' replaces meta/info.json, one starting
+with common.PLANT_MARK plants links out, FIFOs, folders and device links in the folder
+(common.plant_program), any other replaces the data parquet file.
 
 python fuzz/fuzz_lerobot.py CORPUS_DIR [libFuzzer flags]   (seeds: corpus.py OUT/lerobot)
 """
@@ -27,6 +28,12 @@ def one_input(data: bytes) -> None:
             data=sorted((folder / "data").rglob("*.parquet"))[0],
         )
         _state["pristine"] = {p: p.read_bytes() for p in (_state["info"], _state["data"])}
+        _state["tree"] = common.pristine_of(folder)
+    if data.startswith(common.PLANT_MARK):
+        common.plant_program(_state["folder"], _state["tree"], data)
+        common.check_folder(_state["folder"], _state["contract"])
+        common.plant_program(_state["folder"], _state["tree"], common.PLANT_MARK)  # restored
+        return
     for path, content in _state["pristine"].items():  # the other file stays valid
         path.write_bytes(content)
     (_state["info"] if data[:1] == b"{" else _state["data"]).write_bytes(data)

@@ -20,7 +20,12 @@ def one_input(data: bytes) -> None:
     if not _state:
         folder = common.workdir("rlds")
         shard = sorted(folder.rglob("*.tfrecord-*"))[0]
-        _state.update(folder=folder, shard=shard, contract=common.contract())
+        _state.update(folder=folder, shard=shard, contract=common.contract(), tree=common.pristine_of(folder))
+    if data.startswith(common.PLANT_MARK):  # links out, FIFOs, folders in the RLDS folder
+        common.plant_program(_state["folder"], _state["tree"], data)
+        common.check_folder(_state["folder"], _state["contract"])
+        common.plant_program(_state["folder"], _state["tree"], common.PLANT_MARK)  # restored
+        return
     _state["shard"].write_bytes(data)
     try:  # the framing and decoder raise ValueErrors with a message; the readers turn them into F207
         for _index, payload in iter_records(_state["shard"]):

@@ -616,3 +616,19 @@ def test_hostile_plantings_and_metadata_never_crash(data, sample, lerobot_pristi
     if sample != "rlds" and len(chosen) == 1 and not edited:  # templates edited: the file may not be named
         served = lerobot_episode_files(pristine, sample).get(chosen[0])
     assert_hostile_outcome(r, folder, chosen[0], hows[0], served)
+
+
+@pytest.mark.parametrize("harness", ["lerobot", "tfrecord"])
+def test_the_planting_seeds_replay_through_their_harness(harness, fuzz_corpus):
+    """corpus.py's planting programs (links out, FIFOs, folders, device links, links inside, at
+    data, video and metadata entries) pass through the atheris harness without a crash, and the
+    harness restores its folder after each."""
+    module = importlib.import_module(f"fuzz_{harness}")
+    common = importlib.import_module("common")
+    seeds = sorted((fuzz_corpus / harness).glob("plant-*.bin"))
+    assert len(seeds) == 3 * len(common.PLANTS)
+    for seed in seeds:
+        common.guarded(module.one_input)(seed.read_bytes())
+    folder = module._state["folder"]
+    assert common.pristine_of(folder) == module._state["tree"]
+    assert not [p for p in folder.rglob("*") if p.is_symlink() or not (p.is_file() or p.is_dir())]
