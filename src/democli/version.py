@@ -614,9 +614,9 @@ class OutputLock:
                     if e.errno in _PLACE_ERRNOS:
                         raise
                     raise self._not_a_lock() from None
-                if not stat.S_ISREG(os.fstat(fd).st_mode):  # a FIFO or a device planted there
-                    os.close(fd)
-                    raise self._not_a_lock()
+            if not created and not stat.S_ISREG(os.fstat(fd).st_mode):  # a FIFO or a device planted there
+                os.close(fd)
+                raise self._not_a_lock()
             try:
                 if self._own(fd, me):
                     self._fd = fd
@@ -708,7 +708,9 @@ def _atomic_file(path: Path, absolute: Path, force: bool) -> Iterator[Path]:
         if not force and os.path.lexists(absolute):
             raise OutputExistsError(f"{path} already exists", hint="pass --force to replace it")
         if absolute.is_dir() and not absolute.is_symlink():  # --force replaces a file, never a folder
-            raise OutputExistsError(f"{path} is a folder, not a file", hint="remove it yourself, or choose another name")
+            raise OutputExistsError(
+                f"{path} is a folder, not a file", hint="remove it yourself, or choose another name"
+            )
         clean_leftovers(absolute)
         tmp = absolute.parent / f".{absolute.name}.tmp-{os.getpid()}{absolute.suffix}"
         os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644))
