@@ -1185,10 +1185,10 @@ def test_a_lerobot_file_linked_out_is_f108_and_never_read(tmp_path, version, kin
     message = f"{rel} is a symbolic link to a file outside {folder}; not followed"
     assert f108 == [(eid, message) for eid in left_out]
     _, before = f108_and_codes(baseline)
-    # Nothing changes on any other episode. The declared counts the unread rows were to match
-    # (F201 lengths and totals, F205 statistics) are reported, dataset rules over no rows are not.
+    # Nothing changes on any other episode, and nothing new is said of the dataset: the declared
+    # counts (F201 totals and lengths, F205's frame count) count the unread episodes as declared.
     new, gone = set(others) - set(before), set(before) - set(others)
-    assert all(code in ("F201", "F205") and (eid in left_out or eid == "") for code, eid, _ in new), new
+    assert not new, new
     assert all(eid in left_out or eid == "" for _, eid, _ in gone), gone
     assert report["episodes"]["checked"] == baseline["episodes"]["checked"]
     manifest = (tmp_path / "v1" / "dataset.json").read_text()
@@ -1330,3 +1330,305 @@ def test_surgery_onto_a_full_disk_is_exit_2_and_leaves_nothing(full_tmpfs, split
     assert "No space left on device" in r.stderr and "Traceback" not in r.stderr
     assert os.listdir(full_tmpfs) == ["fill"]
     assert tree_hash(split_version.parent) == before
+
+
+def validate_json(folder):
+    args = ["--contract", CONTRACT, "-j", "0", "--no-cache", "--report-format", "json"]
+    r = CliRunner().invoke(app, ["validate", str(folder), *args])
+    assert r.exit_code in (0, 1), r.output
+    return json.loads(r.stdout)
+
+
+def test_a_published_v30_file_linked_out_keeps_its_real_f201_and_adds_none(tmp_path):
+    """The real v3.0 sample as published (info.json keeps total_frames 14983 from the full dataset;
+    its 3 episodes hold 899 rows) with its one data file a link out: the 3 episodes are F108 and the
+    real F201 still says 899, the unread episodes counted at the lengths their metadata declares.
+    No count is compared with rows that were not read (no F201 per episode or for meta/episodes, no
+    F205 frame count). The missing video was those episodes' (F203 is said of listed episodes)."""
+    from conftest import shared_data
+
+    folder = tmp_path / "in"
+    shutil.copytree(shared_data("lerobot/reachy2_apple_storage_v30"), folder)
+    for p in folder.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    _, before = f108_and_codes(validate_json(folder))
+    link_out_of(folder, "data/chunk-000/file-000.parquet", tmp_path)
+    report = validate_json(folder)
+    f108, after = f108_and_codes(report)
+    assert [eid for eid, _ in f108] == ["episode_000000", "episode_000001", "episode_000002"]
+    assert [f["message"] for f in report["findings"] if f["code"] == "F201"] == [
+        "info.json declares total_frames 14983, the data holds 899 frames, counting the 3 episodes left out "
+        "(F108) at their declared length"
+    ]
+    assert set(after) - set(before) == set(), after
+    # what the format rules no longer say: their missing video (the data rules, over no rows, say nothing)
+    gone = set(before) - set(after)
+    assert {o for o in gone if o[1] == "" and o[0].startswith("F")} == {("F203", "", "observation.image")}
+
+
+def test_a_left_out_episode_without_a_declared_length_leaves_total_frames_uncompared(tmp_path):
+    """v2.1 (the real dobot sample, 2 of its 10 episodes present): episode 1's data file linked out.
+    With its declared length it counts as declared (the same total as when it was read); without
+    one, total_frames cannot be counted and is not compared; total_episodes still is."""
+    folder = lerobot_of("v2.1", tmp_path / "in")
+
+    def totals(report):
+        return sorted(
+            f["message"].split(",")[0] for f in report["findings"] if f["code"] == "F201" and f["episode"] is None
+        )
+
+    read = totals(validate_json(folder))
+    assert "info.json declares total_frames 2280" in read  # 8 episodes' data files are absent (F203)
+    link_out_of(folder, "data/chunk-000/episode_000001.parquet", tmp_path)
+    assert totals(validate_json(folder)) == read
+    path = folder / "meta" / "episodes.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    rows[1].pop("length")
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert totals(validate_json(folder)) == [t for t in read if "total_frames" not in t]
+
+
+# ---- issue 19, the second adversarial pass (docs/security.md section 7)
+
+
+def hostile_named_file(tmp_path, kind):
+    """A file a user names with an option: a FIFO with no writer, a device, binary bytes or a folder."""
+    if kind == "device":
+        return "/dev/zero", "a character device, not a regular file; democli reads only regular files"
+    path = tmp_path / f"named.{kind}"
+    if kind == "fifo":
+        os.mkfifo(path)
+        return str(path), "a FIFO (named pipe), not a regular file; democli reads only regular files"
+    if kind == "folder":
+        path.mkdir()
+        return str(path), "a folder, not a regular file; democli reads only regular files"
+    path.write_bytes(b"ep\xd0\x00\xff" * 100)
+    return str(path), None
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device", "binary", "folder"])
+@pytest.mark.parametrize("option", ["--drop-ids", "--keep-ids", "--map"])
+def test_an_id_list_or_map_that_is_no_text_file_is_exit_2_at_once(split_version, tmp_path, option, kind):
+    """filter's id lists and merge's --map read their file with safepath.read_named_text: a FIFO
+    (read_text blocked on it for ever) or /dev/zero (read for ever) is refused before a byte is
+    read, binary bytes are "not UTF-8", and nothing is written."""
+    (tmp_path / "named").mkdir()
+    path, reason = hostile_named_file(tmp_path / "named", kind)
+    v1, out = tmp_path / "v1", tmp_path / "out"
+    if option == "--map":
+        argv = ["merge", v1, split_version, "--names", "a,b", "--map", f"b={path}", "-o", out, "-j", "0"]
+    else:
+        argv = ["filter", v1, option, path, "-o", out, "-j", "0"]
+    before = tree_hash(tmp_path)
+    r = democli(*argv)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    shown = f"Error: {option} {path}"
+    if reason is None:
+        assert r.stderr.startswith(f"{shown} is not UTF-8 text (byte 2)"), r.stderr
+    else:
+        assert r.stderr.startswith(f"{shown} cannot be read: {reason}"), r.stderr
+    assert tree_hash(tmp_path) == before and not out.exists()
+
+
+def test_an_id_list_over_its_limit_is_refused_naming_it(split_version, tmp_path, monkeypatch):
+    from democli.pipeline import filter as pfilter
+
+    monkeypatch.setattr(pfilter, "ID_LIST_LIMIT", 100)
+    ids = tmp_path / "ids.txt"
+    ids.write_text("episode_000001\n" * 7)  # 105 bytes
+    r = CliRunner().invoke(app, ["filter", str(tmp_path / "v1"), "--drop-ids", str(ids), "-o", str(tmp_path / "o")])
+    assert r.exit_code == 2
+    assert r.output.startswith(f"Error: --drop-ids {ids}: over 100 bytes; a --drop-ids file is at most 100"), r.output
+    ids.write_text("episode_000001\n" * 6)  # 90 bytes: read, and the one id dropped
+    r = CliRunner().invoke(
+        app, ["filter", str(tmp_path / "v1"), "--drop-ids", str(ids), "-o", str(tmp_path / "o"), "-j", "0"]
+    )
+    assert r.exit_code == 0, r.output
+    kept = {e["id"] for e in json.loads((tmp_path / "o" / "dataset.json").read_text())["episodes"]}
+    assert kept == {"episode_000000", "episode_000002", "episode_000003"}
+
+
+@pytest.mark.parametrize("plant", ["link out", "fifo"])
+@pytest.mark.parametrize("stage", ["normalize", "filter", "dedup"])
+def test_a_version_sidecar_planted_as_a_link_out_or_a_fifo_is_exit_2(split_version, tmp_path, stage, plant):
+    """splits.json of a version replaced by a link to a file outside it (its bytes the real ones, so
+    a reader following it would go on without error) or a FIFO: normalize read the link (statistics
+    from outside the dataset) and said "no splits.json" of the FIFO; filter and dedup carried the
+    linked bytes into their output. version.read_sidecar reads sidecars as regular files inside."""
+    sidecar = split_version / "splits.json"
+    outside = tmp_path / "elsewhere.json"
+    shutil.move(sidecar, outside)
+    if plant == "fifo":
+        os.mkfifo(sidecar)
+    else:
+        sidecar.symlink_to(outside)
+    before = tree_hash(tmp_path)
+    r = democli(stage, split_version, "-o", tmp_path / "out", "-j", "0", "--no-cache")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    if plant == "fifo":
+        expected = f"Error: {sidecar}: a FIFO (named pipe), not a regular file; democli reads only regular files"
+    else:
+        expected = (
+            f"Error: {split_version}: sidecar 'splits.json': leads out of {split_version} through a symbolic link"
+        )
+    assert r.stderr.startswith(expected), r.stderr
+    assert tree_hash(tmp_path) == before and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("plant", ["fifo", "folder", "link"])
+def test_a_thing_planted_at_the_lock_name_is_exit_2_naming_it(split_version, tmp_path, plant):
+    """.OUT.lock planted as a FIFO, a folder or a link (to a file outside) was an internal error:
+    the run now stops naming it, writes nothing and leaves it as it was."""
+    lock = tmp_path / ".out.lock"
+    outside = tmp_path / "precious.txt"
+    outside.write_text("precious")
+    {"fifo": lambda: os.mkfifo(lock), "folder": lock.mkdir, "link": lambda: lock.symlink_to(outside)}[plant]()
+    before = tree_hash(tmp_path)
+    r = CliRunner().invoke(app, ["filter", str(split_version), "-o", str(tmp_path / "out"), "-j", "0"])
+    assert r.exit_code == 2, r.output
+    what = {"fifo": "a FIFO", "folder": "a folder", "link": "a symbolic link"}[plant]
+    assert r.output.startswith(
+        f"Error: {tmp_path / 'out'}: its lock file {lock} is {what}, not a lock democli made; nothing was written"
+    ), r.output
+    assert tree_hash(tmp_path) == before
+
+
+def test_report_o_onto_a_folder_is_exit_2_and_keeps_it(split_version, tmp_path):
+    """`report -o page.html --force` where page.html is a folder was an internal error (the rename
+    failed with EISDIR after the page was built); atomic_file now refuses a folder at once."""
+    page = tmp_path / "page.html"
+    page.mkdir()
+    (page / "keep.txt").write_text("mine")
+    before = tree_hash(tmp_path)
+    r = CliRunner().invoke(app, ["report", str(split_version), "-o", str(page), "--force"])
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith(f"Error: {page} is a folder, not a file"), r.output
+    assert tree_hash(tmp_path) == before
+
+
+@pytest.mark.parametrize("plant", ["link to a folder outside", "link to a file outside", "file"])
+@pytest.mark.parametrize("stage", ["trim", "merge"])
+def test_a_thing_planted_at_a_scratch_folders_name_is_never_written_through(split_version, tmp_path, stage, plant):
+    """`.OUT.trim-PID` / `.OUT.merge-PID` planted (in-process, so PID is this one) as a link to a
+    folder or a file outside, or as a file: version.scratch_folder removes the planted name (the
+    link, not its target) and makes its own folder; the outside stays byte-identical, the output
+    is complete and verified, and no scratch is left."""
+    from democli.verify import verify
+
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "keep.txt").write_text("precious")
+    scratch = tmp_path / f".out.{stage}-{os.getpid()}"
+    if plant == "file":
+        scratch.write_text("planted")
+    else:
+        scratch.symlink_to(outside if "folder" in plant else outside / "keep.txt")
+    before = tree_hash(outside)
+    argv = [stage, str(split_version)] if stage == "trim" else ["merge", str(tmp_path / "v1"), str(split_version)]
+    if stage == "merge":
+        argv += ["--names", "a,b"]
+    r = CliRunner().invoke(app, [*argv, "-o", str(tmp_path / "out"), "-j", "0", "--no-cache"])
+    assert r.exit_code == 0, r.output
+    assert tree_hash(outside) == before and (outside / "keep.txt").read_text() == "precious"
+    assert not os.path.lexists(scratch)
+    assert verify(tmp_path / "out").ok
+
+
+@pytest.mark.parametrize(
+    "value, shown", [("abc", "'abc'"), (np.array([1e300]), "1e+300"), (np.nan, "nan"), (True, "True")]
+)
+def test_robomimic_counts_that_are_no_numbers_are_f208_naming_the_episode(tmp_path, value, shown):
+    """`/data@total` or a demo's `@num_samples` holding text, 1e300, NaN or a boolean was an
+    internal error (int() of the attribute while the input was listed): now F208 says it is not a
+    count, on the episode id the manifest uses (a folder's `a__demo_0`, which F208 misspelled as
+    `a.hdf5__demo_0` for every count mismatch), and nothing else changes."""
+    from reader_samples import robomimic_file
+
+    from democli.synth import make_episode
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    path = robomimic_file(folder / "a.hdf5", [make_episode(30, i)[0] for i in range(2)])
+    baseline = validate(folder, contract=CONTRACT, input_format="robomimic", run=run_opts()).report
+    with h5py.File(path, "a") as f:
+        f["data"].attrs["total"] = value
+        f["data/demo_1"].attrs["num_samples"] = value
+        actions = int(f["data/demo_1/actions"].shape[0])
+        total = actions + int(f["data/demo_0/actions"].shape[0])
+    report = validate(folder, contract=CONTRACT, input_format="robomimic", run=run_opts()).report
+    f208 = sorted((f["episode"] or "", f["message"]) for f in report["findings"] if f["code"] == "F208")
+    assert f208 == [
+        ("", f"/data@total is {shown}, not a count; the demos hold {total} actions"),
+        ("a__demo_1", f"demo_1@num_samples is {shown}, not a count; its actions hold {actions}"),
+    ]
+    assert {f["episode"] for f in report["findings"]} <= {f["episode"] for f in baseline["findings"]} | {None}
+    others = sorted((f["code"], f["episode"] or "") for f in report["findings"] if f["code"] != "F208")
+    assert others == sorted((f["code"], f["episode"] or "") for f in baseline["findings"])
+
+
+def grouped_or_robomimic(folder, layout, link_target):
+    """Two episodes of ``layout`` in folder/a.hdf5 and a third that is an HDF5 external link to
+    ``link_target`` (its group /episode_000009 or /data/demo_9); returns that episode's id and link path."""
+    from reader_samples import robomimic_file
+
+    from democli.synth import make_episode
+
+    episodes = [make_episode(20, i)[0] for i in range(2)]
+    path = folder / "a.hdf5"
+    if layout == "robomimic":
+        robomimic_file(path, episodes)
+        with h5py.File(path, "a") as f:
+            f["data/demo_9"] = h5py.ExternalLink(str(link_target), "/data/demo_0")
+        return "a__demo_9", "/data/demo_9"
+    with h5py.File(path, "w") as f:
+        for i, ep in enumerate(episodes):
+            g = f.create_group(f"episode_{i:06d}")
+            g.create_dataset("timestamps", data=ep.timestamps)
+            for k, v in ep.observations.items():
+                g.create_dataset(f"obs/{k}", data=v)
+            for k, v in ep.actions.items():
+                g.create_dataset(f"actions/{k}", data=v)
+        f["episode_000009"] = h5py.ExternalLink(str(link_target), "/episode_000000")
+    return "a__episode_000009", "/episode_000009"
+
+
+@pytest.mark.parametrize("layout", ["grouped", "robomimic"])
+def test_an_episode_group_that_is_an_external_link_is_f103_and_its_file_never_opened(tmp_path, layout):
+    """A grouped file's /episode_N or a robomimic /data/demo_N that is an HDF5 external link: the
+    listing resolved it (`isinstance(f[k], h5py.Group)`), so HDF5 opened the file outside the
+    dataset. The link target here is a FIFO with no writer: opening it would block, so a run that
+    ends at all never opened it. The episode is listed with the one finding F103 naming the link;
+    the other episodes' findings are those of the file without it."""
+    folder = tmp_path / "in"
+    folder.mkdir()
+    fifo = tmp_path / "outside.h5"
+    os.mkfifo(fifo)
+    eid, where = grouped_or_robomimic(folder, layout, fifo)
+    args = ["--input-format", layout, "--contract", CONTRACT, "-j", "0", "--no-cache", "--report-format", "json"]
+    r = democli("validate", folder, *args)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    findings = json.loads(r.stdout)["findings"]
+    mine = [(f["code"], f["message"]) for f in findings if f["episode"] == eid]
+    assert mine == [("F103", f"{where}: external link to {fifo}:{where.replace('9', '0')}; not followed")]
+    with h5py.File(folder / "a.hdf5", "a") as f:
+        del f[where]
+    baseline = validate(folder, contract=CONTRACT, input_format=layout, run=run_opts()).report["findings"]
+    assert sorted((f["code"], f["episode"] or "") for f in findings if f["episode"] != eid) == sorted(
+        (f["code"], f["episode"] or "") for f in baseline
+    )
+
+
+def test_a_link_loop_in_the_input_is_no_internal_error(tmp_path, clean_sample):
+    """A link to itself (`loopy -> loopy`) beside the episodes made layout detection raise ELOOP
+    (os.DirEntry.is_dir raises where Path.is_dir says False): an internal error. Found by the fuzz
+    planting programs; now the loop is no folder and the episodes validate as without it."""
+    raw = three_episodes(tmp_path, clean_sample)
+    baseline = validate(raw, contract=CONTRACT, run=run_opts()).report
+    (raw / "loopy").symlink_to("loopy")
+    r = CliRunner().invoke(
+        app, ["validate", str(raw), "--contract", str(CONTRACT), "-j", "0", "--report-format", "json"]
+    )
+    assert r.exit_code in (0, 1), r.output
+    report = json.loads(r.stdout)
+    assert report["episodes"] == baseline["episodes"]
+    assert sorted(f["code"] for f in report["findings"]) == sorted(f["code"] for f in baseline["findings"])

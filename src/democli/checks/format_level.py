@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Callable, Iterable, Iterator
 
 from democli.checks.base import REGISTRY, Finding, framework_rule
+from democli.formats import episode_id
 
 MAX_LISTED = 3  # file names quoted in one message before "and N more"
 
@@ -59,23 +60,31 @@ def declared_totals(facts: dict):
     """
     for f in _parts(facts, "lerobot"):
         d, found = f["declared"], f["found"]
+        # Episodes left out as F108 (a data file leading out of the folder) were never read: they
+        # count as their metadata declares them, and a total that cannot be counted is not compared.
+        unread = (f.get("unread") or {}).get("episodes")
+        also = f", counting the {unread} episodes left out (F108) at their declared length" if unread else ""
         for key, have, what in (
             ("total_episodes", found["episodes_data"], "the data holds {} episodes"),
             ("total_frames", found["frames"], "the data holds {} frames"),
             ("total_videos", found["videos"], "the episodes and video features give {}"),
         ):
             value = d.get(key)
-            if value is None:
+            if value is None or have is None:
                 continue
             if not _is_count(value):
                 yield (
                     None,
                     "meta/info.json",
-                    (f"info.json declares {key} {value!r:.40}, not a count; " + what.format(have)),
+                    (f"info.json declares {key} {value!r:.40}, not a count; " + what.format(have) + also),
                 )
             elif int(value) != have:
-                yield None, "meta/info.json", f"info.json declares {key} {value}, " + what.format(have)
-        if found["episodes_meta"] and found["episodes_meta"] != found["episodes_data"]:
+                yield None, "meta/info.json", f"info.json declares {key} {value}, " + what.format(have) + also
+        if (
+            found["episodes_meta"]
+            and found["episodes_data"] is not None
+            and found["episodes_meta"] != found["episodes_data"]
+        ):
             yield (
                 None,
                 "meta/episodes",
@@ -330,13 +339,23 @@ def robomimic_counts(facts: dict):
     past a demo's end or skip frames.
     """
     for f in _parts(facts, "robomimic"):
-        prefix = f"{f['file']}__" if f.get("file") else ""
+        # a folder's episode ids are the file's id and the demo (formats.list_input): a.hdf5 -> a__demo_0
+        prefix = f"{episode_id(f['file'])}__" if f.get("file") else ""
         counted = sum(f["actions"].values())
-        if f.get("total") is not None and f["total"] != counted:
-            yield None, "data@total", f"/data@total is {f['total']}, the demos hold {counted} actions"
+        total = f.get("total")
+        if isinstance(total, str):  # not a whole number: its spelling (formats.robomimic.declared_count)
+            yield None, "data@total", f"/data@total is {total}, not a count; the demos hold {counted} actions"
+        elif total is not None and total != counted:
+            yield None, "data@total", f"/data@total is {total}, the demos hold {counted} actions"
         for demo in f["demos"]:
             n, a = f["num_samples"].get(demo), f["actions"].get(demo)
-            if n is not None and a is not None and n != a:
+            if isinstance(n, str):
+                yield (
+                    prefix + demo,
+                    f"{demo}@num_samples",
+                    f"{demo}@num_samples is {n}, not a count; its actions hold {a}",
+                )
+            elif n is not None and a is not None and n != a:
                 yield prefix + demo, f"{demo}@num_samples", f"{demo}@num_samples is {n}, its actions hold {a}"
 
 

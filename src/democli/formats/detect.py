@@ -33,7 +33,9 @@ def classify_hdf5(path: Path) -> str:
             ):
                 demos = sorted(k for k in f["data"].keys() if k.startswith("demo"))
                 if demos:
-                    first = f["data"][demos[0]]
+                    from democli.formats.grouped import hard_child
+
+                    first = hard_child(h5py, f["data"], demos[0])  # never an external link's file
                     if isinstance(first, h5py.Group) and "obs" in first:
                         return "robomimic"
                     if isinstance(first, h5py.Group) and "actions" not in first:
@@ -42,7 +44,9 @@ def classify_hdf5(path: Path) -> str:
             if any(k.startswith("episode_") for k in keys) and "timestamps" not in keys:
                 return "grouped"
             if "observations" in keys and "action" in keys:
-                obs = f["observations"]
+                from democli.formats.grouped import hard_child
+
+                obs = hard_child(h5py, f, "observations")
                 if isinstance(obs, h5py.Group) and "qpos" in obs:
                     return "aloha"
             if (
@@ -154,8 +158,17 @@ def _subfolders(top: Path, folder: Path) -> list[Path]:
     return [
         Path(e.path)
         for e in entries
-        if not e.name.startswith(".") and e.is_dir() and (not e.is_symlink() or is_inside(top, e.path))
+        if not e.name.startswith(".") and _is_dir(e) and (not e.is_symlink() or is_inside(top, e.path))
     ]
+
+
+def _is_dir(entry: os.DirEntry) -> bool:
+    """entry.is_dir(), False for a link loop (ELOOP: a link to a path through itself), which
+    DirEntry raises where Path.is_dir says False; found by fuzz/common.py's planting programs."""
+    try:
+        return entry.is_dir()
+    except OSError:
+        return False
 
 
 def rlds_root(path: Path) -> Path | None:

@@ -82,6 +82,12 @@ class Episode:
     blocked: dict[str, Blocked] = field(default_factory=dict)
     metadata_raw: str | None = None
     metadata_error: str | None = None  # set when the metadata exists but is not text
+    # An episode inside a multi-episode file: its bytes on disk (the manifest's ``bytes``: its
+    # share of the files it is read from, docs/formats.md). None: the reader does not know it.
+    stored_bytes: int | None = None
+    # The episode's own group is a link out of the file (an HDF5 external link): nothing of it is
+    # read, its one finding is F103 naming the link (checks.run_rules runs no other rule on it).
+    blocked_whole: bool = False
 
     @property
     def id(self) -> str:

@@ -21,7 +21,15 @@ from pathlib import Path
 
 from democli.formats.canonical import _h5py
 from democli.formats.episode import Episode, EpisodeRef, step_signal
-from democli.formats.grouped import MappedH5Episode, group_arrays, plain, text_of
+from democli.formats.grouped import (
+    MappedH5Episode,
+    episode_groups,
+    external_episode,
+    group_arrays,
+    hard_child,
+    plain,
+    text_of,
+)
 from democli.safepath import h5_open
 
 DEMO_RE = re.compile(r"^demo_(\d+)$")
@@ -30,15 +38,16 @@ CLOCK = "timestamp_measured"  # a demo's measured seconds (democli's robomimic e
 
 def _demos(h5py, f) -> list[str]:
     data = f["data"]
-    names = [k for k in data.keys() if DEMO_RE.match(k) and isinstance(data[k], h5py.Group)]
+    names = episode_groups(h5py, data, [k for k in data.keys() if DEMO_RE.match(k)])
     return sorted(names, key=lambda k: int(DEMO_RE.match(k).group(1)))
 
 
 def _masks(h5py, f) -> dict[str, list[str]]:
     out: dict[str, list[str]] = {}
-    if "mask" in f and isinstance(f["mask"], h5py.Group):
-        for key in sorted(f["mask"].keys()):
-            dset = f["mask"][key]
+    masks = hard_child(h5py, f, "mask")
+    if isinstance(masks, h5py.Group):
+        for key in sorted(masks.keys()):
+            dset = hard_child(h5py, masks, key)
             if isinstance(dset, h5py.Dataset):
                 out[key] = [
                     plain(v) if not isinstance(v, bytes) else v.decode("utf-8", "replace") for v in dset[()].tolist()
@@ -50,10 +59,17 @@ def open_robomimic(root: Path, ref: EpisodeRef) -> Episode:
     h5py = _h5py()
     handle = h5_open(h5py, root / ref.path)
     try:
-        demo = handle["data"][ref.locator]
+        outside = external_episode(h5py, handle, handle["data"], ref.locator, ref, root / ref.path)
+        if outside is not None:
+            outside._own = True
+            return outside
+        demo = hard_child(h5py, handle["data"], ref.locator)
+        if not isinstance(demo, h5py.Group):
+            raise KeyError(f"/data/{ref.locator} is not a group of this file")
         mapping, native = {}, {}
-        if "obs" in demo and isinstance(demo["obs"], h5py.Group):
-            mapping, native = group_arrays(h5py, demo["obs"], "obs", "observations", nested=True)
+        obs = hard_child(h5py, demo, "obs")
+        if isinstance(obs, h5py.Group):
+            mapping, native = group_arrays(h5py, obs, "obs", "observations", nested=True)
         if "actions" in demo:
             mapping["actions/action"] = f"{demo.name}/actions"
             native["actions"] = "actions/action"
@@ -69,10 +85,11 @@ def open_robomimic(root: Path, ref: EpisodeRef) -> Episode:
         meta["filter_keys"] = [k for k, demos in _masks(h5py, handle).items() if ref.locator in demos]
         for name in sorted(demo.keys()):  # rewards, dones: per-step signals, never observations
             path = step_signal(name)
-            if path is not None and path not in mapping and isinstance(demo[name], h5py.Dataset):
+            if path is not None and path not in mapping and isinstance(hard_child(h5py, demo, name), h5py.Dataset):
                 mapping[path] = f"{demo.name}/{name}"
                 native[name] = path
-        clock = CLOCK in demo and isinstance(demo[CLOCK], h5py.Dataset) and len(demo[CLOCK].shape) == 1
+        stamps = hard_child(h5py, demo, CLOCK)
+        clock = isinstance(stamps, h5py.Dataset) and len(stamps.shape) == 1
         if clock:
             mapping["timestamps"] = f"{demo.name}/{CLOCK}"
         episode = MappedH5Episode(
@@ -91,27 +108,46 @@ def open_robomimic(root: Path, ref: EpisodeRef) -> Episode:
     return episode
 
 
+def declared_count(value) -> int | str | None:
+    """An attribute that declares a count (``@total``, ``@num_samples``): the whole number, or, when
+    it is none (text, a list, NaN, 1e300, a boolean), its spelling cut short for F208 to name:
+    never an int() of whatever the file holds (that was an internal error)."""
+    if value is None:
+        return None
+    v = plain(value)
+    if isinstance(v, list) and len(v) == 1:
+        v = v[0]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return repr(v)[:40]
+    if isinstance(v, float) and not (v == v and abs(v) < 2**63 and v.is_integer()):
+        return repr(v)[:40]
+    return int(v)
+
+
 def inspect_robomimic(file_path: Path) -> dict:
     h5py = _h5py()
     with h5_open(h5py, file_path) as f:
         demos = _demos(h5py, f)
         total = f["data"].attrs.get("total")
-        clocked = bool(demos) and all(CLOCK in f["data"][d] for d in demos)
+        groups = {d: hard_child(h5py, f["data"], d) for d in demos}  # None: an external link (F103)
+        clocked = bool(demos) and all(g is not None and CLOCK in g for g in groups.values())
         facts = {
             "format": "robomimic",
             "derived_clock": not clocked,
             "demos": demos,
-            "total": None if total is None else int(plain(total)),
+            "total": declared_count(total),
             "num_samples": {},
             "actions": {},
             "masks": _masks(h5py, f),
         }
-        for d in demos:
-            g = f["data"][d]
+        for d, g in groups.items():
+            if g is None:
+                continue
             n = g.attrs.get("num_samples")
-            facts["num_samples"][d] = None if n is None else int(plain(n))
-            if "actions" in g and isinstance(g["actions"], h5py.Dataset):
-                facts["actions"][d] = int(g["actions"].shape[0]) if g["actions"].shape else 0
+            facts["num_samples"][d] = declared_count(n)
+            actions = hard_child(h5py, g, "actions")
+            if isinstance(actions, h5py.Dataset):
+                facts["actions"][d] = int(actions.shape[0]) if actions.shape else 0
     return facts
 
 
