@@ -433,7 +433,7 @@ def test_metavars_name_the_choices():
         ("probe", "--backend"): "auto|numpy|torch",
         ("report", "--report-format"): "table|json",
         ("annotate agreement", "--report-format"): "table|json",
-        ("contract infer", "--input-format"): "auto|canonical|grouped|robomimic|aloha|lerobot|rlds",
+        ("contract infer", "--input-format"): "auto|canonical|grouped|robomimic|aloha|lerobot|rlds|diffusion-policy",
         ("validate", "--report-format"): "lines|table|json|junit|github",
         ("merge", "--map"): "NAME=FILE",
     }

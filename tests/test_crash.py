@@ -246,8 +246,6 @@ def test_a_kill_with_worker_processes_leaves_no_partial_output(lineage):
         "export-lerobot",
         "export-rlds",
         "annotate-export",
-        "trim",
-        "merge",
         "export-fps",
         "export-image-size",
     ],

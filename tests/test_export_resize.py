@@ -176,7 +176,7 @@ def test_every_target_holds_the_area_averaged_frames_and_says_their_shape(versio
     assert doc["options"]["image_size"] == size and doc["image_size"]["fit"] == fit
     assert doc["image_size"]["cameras"]["wrist"]["from"] == [96, 96]
     report = json.loads((out / "reports" / "export.json").read_text())
-    assert report["image_size"] == doc["image_size"]
+    assert report["export"]["image_size"] == doc["image_size"]
     card = (out / "README.md").read_text()
     assert f"| wrist | {h}x{w}x3 |" in card and f"--image-size {h}x{w} --image-fit {fit}" in card
     # the format's own record of the shape
@@ -287,12 +287,12 @@ def test_a_real_av1_camera_is_decoded_resized_and_re_encoded(tmp_path):
     contract = contract_for(folder, tmp_path)
     out = tmp_path / "lr"
     export(folder, to="lerobot", out=out, video=True, image_size="96x128", contract=contract, run=RUN)
-    key = "observation.images.images.top"
+    key = "observation.images.top"
     info = json.loads((out / "meta" / "info.json").read_text())["features"][key]
     assert info["shape"] == [96, 128, 3]
     assert (info["info"]["video.height"], info["info"]["video.width"]) == (96, 128)
     report = json.loads((out / "reports" / "export.json").read_text())
-    assert report["video_copy"] == {
+    assert report["export"]["video_copy"] == {
         key: f"{KEY} is resized from 480x640 to 96x128 (--image-size): its frames are decoded, resized and re-encoded"
     }
     src = np.stack(decoded(folder / "videos/chunk-000/observation.images.top/episode_000000.mp4"))

@@ -57,6 +57,9 @@ def classify_hdf5(path: Path) -> str:
                 return "actions-dataset"
             if not keys or (looks_canonical(f) and _canonical_shape(h5py, f)):
                 return "canonical"
+            entries = keys & {"timestamps", "observations", "actions"}
+            if entries and not any(isinstance(f.get(k, getlink=True), h5py.HardLink) for k in entries):
+                return "canonical"  # the canonical entries, but as links: where they lead is F103's to report
             return "unknown"
     except Exception:  # a damaged file is the canonical reader's to report (F101), never a crash here
         return "unreadable"

@@ -462,7 +462,7 @@ def export(
     )
     report["not_carried"] = dropped
     report["verified"] = None
-    report["image_size"] = provenance["image_size"]
+    report["export"]["image_size"] = provenance["image_size"]  # --image-size: per camera, from / to / fit
     if exporter.split_folders:
         split_layout = "single"
     groups = (
@@ -487,7 +487,7 @@ def export(
             written.append((split, eps, root))
             episode_map.update(emap["episodes"])
         if job.extra.get("video_copy"):  # LeRobot --video: per camera, "stream copy" or why it was re-encoded
-            provenance["video_copy"] = report["video_copy"] = dict(sorted(job.extra["video_copy"].items()))
+            provenance["video_copy"] = report["export"]["video_copy"] = dict(sorted(job.extra["video_copy"].items()))
         if verify:  # before the card and the report, so both say what was verified
             # the check reads the source as this export did (--fps, --image-size): from export.json,
             # written now and again below with the verification in it
