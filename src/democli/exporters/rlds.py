@@ -333,15 +333,27 @@ def verify(out: Path, source: Path) -> dict:
         emap = json.loads((top / "episode_map.json").read_text(encoding="utf-8"))["episodes"]
         builder = tfds.builder_from_directory(str(ddir))
         for split in builder.info.splits:
-            ids = sorted((k for k, v in emap.items() if v["split"] == split), key=lambda k: emap[k]["index"])
+            ids = {k for k, v in emap.items() if v["split"] == split}
             ds = tfds.as_numpy(builder.as_dataset(split=split, shuffle_files=False))
-            n = 0
-            for eid, got in zip(ids, ds):
+            # Each episode is matched by its episode_metadata/episode_id, not by its place: with more
+            # than one shard, tfds interleaves the shards' records (16 from each in turn) even unshuffled.
+            seen: set[str] = set()
+            for got in ds:
+                eid = got["episode_metadata"]["episode_id"].decode("utf-8")
+                if eid not in ids or eid in seen:
+                    why = "a second time" if eid in seen else "but the export map does not list it in this split"
+                    raise Mismatch(f"split {split}", eid, None, f"tfds yields episode {eid} {why}")
+                seen.add(eid)
                 checked["frames"] += _compare(eid, got, src, src.images(eid))
-                n += 1
-            if n != len(ids):
-                raise Mismatch(f"split {split}", "-", None, f"tfds yields {n} episodes, the export map has {len(ids)}")
-            checked["episodes"] += n
+            if seen != ids:
+                missing = sorted(ids - seen)
+                raise Mismatch(
+                    f"split {split}",
+                    missing[0],
+                    None,
+                    f"tfds yields {len(seen)} episodes, the export map has {len(ids)}",
+                )
+            checked["episodes"] += len(seen)
             checked["splits"].append(split)
         # The registry-free lookup by name, and percent slicing, as training code uses them.
         named = tfds.builder(ddir.parent.name, data_dir=str(top), version=ddir.name)
