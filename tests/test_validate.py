@@ -317,3 +317,22 @@ def test_what_rules_share_is_computed_once_and_alike(faulty_sample):
             ts = np.asarray(episode.read("timestamps"), dtype=np.float64)
             steps = np.diff(ts)
             assert smoothing.finite_median(steps) == np.median(steps)
+
+
+def test_a_clock_that_is_not_numbers_is_f105_not_a_crash(tmp_path, clean_sample):
+    """A raw stream's timestamps stored as HDF5 object references (a damaged or foreign file, found
+    by fuzz_canonical) read as no clock: F105 names the array; no rule crashes on it."""
+    import h5py
+
+    folder = copy_tree(clean_sample, tmp_path / "raw")
+    target = folder / "episode_000004.h5"
+    with h5py.File(target, "a") as f:
+        stamps = f["raw/wrist_force/timestamps"]
+        n = stamps.shape[0]
+        del f["raw/wrist_force/timestamps"]
+        refs = f.create_dataset("raw/wrist_force/timestamps", (n,), dtype=h5py.ref_dtype)
+        refs[:] = [f["actions"].ref] * n
+    report = validate(folder, run=RunOptions(workers=0, cache_dir=None)).report
+    got = {(f["episode"], f["code"], f["key"]) for f in report["findings"]}
+    assert ("episode_000004", "F105", "raw/wrist_force/timestamps") in got
+    assert {e for e, _c, _k in got} == {"episode_000004"}, got

@@ -11,7 +11,6 @@ from __future__ import annotations
 from typing import Callable, Iterable, Iterator
 
 from democli.checks.base import REGISTRY, Finding, framework_rule
-from democli.formats import episode_id
 
 MAX_LISTED = 3  # file names quoted in one message before "and N more"
 
@@ -340,6 +339,8 @@ def robomimic_counts(facts: dict):
     """
     for f in _parts(facts, "robomimic"):
         # a folder's episode ids are the file's id and the demo (formats.list_input): a.hdf5 -> a__demo_0
+        from democli.formats import episode_id  # the readers' package: imported when a fact needs it
+
         prefix = f"{episode_id(f['file'])}__" if f.get("file") else ""
         counted = sum(f["actions"].values())
         total = f.get("total")

@@ -64,6 +64,11 @@ class EpisodeView:
                 raise
             except Exception as exc:  # a corrupt chunk, a decompression error: F105's business
                 self.read_errors[path] = f"{type(exc).__name__}: {exc}"
+            clock = path.rsplit("/", 1)[-1] == "timestamps" or path.startswith("observation_timestamps/")
+            if value is not None and clock and value.dtype.kind not in "iuf":
+                # a clock of object references or strings (a damaged or foreign file) reads as no clock
+                self.read_errors[path] = f"its dtype {value.dtype} is not a number"
+                value = None
         self._cache[path] = value
         return value
 

@@ -12,9 +12,10 @@ only in these paths, so a reader for another layout only has to map its arrays o
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
-import numpy as np
+if TYPE_CHECKING:  # numpy is imported where arrays are read: `democli --help` and the rules list stay light
+    import numpy as np
 
 STEPS = "steps"
 # A layout's name for a per-step signal (its last path part, LeRobot's ``next.`` dropped) -> the signal.
@@ -120,6 +121,8 @@ class Episode:
     def read_frames(self, path: str, indices) -> np.ndarray:
         """The frames at ``indices`` (sorted), stacked: a few frames of a camera without reading
         the whole array (a video reader decodes them in one opening of its file)."""
+        import numpy as np
+
         return np.stack([self.read_slice(path, int(i), int(i) + 1)[0] for i in indices])
 
     def close(self) -> None:
