@@ -1632,3 +1632,38 @@ def test_a_link_loop_in_the_input_is_no_internal_error(tmp_path, clean_sample):
     report = json.loads(r.stdout)
     assert report["episodes"] == baseline["episodes"]
     assert sorted(f["code"] for f in report["findings"]) == sorted(f["code"] for f in baseline["findings"])
+
+
+@pytest.mark.parametrize("kind", ["fifo", "link-out"])
+def test_a_version_manifest_that_is_not_a_regular_file_is_refused_by_every_reader_of_it(tmp_path, clean_sample, kind):
+    """dataset.json as a FIFO hung every stage and `democli status`; as a link out of the version it was
+    read (and trusted). Both are exit 2 naming the file, from the one manifest reader."""
+    from democli.version import MANIFEST
+
+    import subprocess
+    import sys
+
+    v1 = tmp_path / "build" / "01-validate"
+    validate(clean_sample, out=v1, run=run_opts())
+    manifest = v1 / MANIFEST
+    outside = tmp_path / "elsewhere.json"
+    outside.write_bytes(manifest.read_bytes())
+    manifest.unlink()
+    if kind == "fifo":
+        os.mkfifo(manifest)
+    else:
+        manifest.symlink_to(outside)
+    for argv in (["info", str(v1)], ["split", str(v1), "-o", str(tmp_path / "s")]):
+        r = subprocess.run([sys.executable, "-m", "democli", *argv], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2, (argv, r.returncode, r.stderr)
+        assert "dataset.json" in r.stderr and "Traceback" not in r.stderr, (argv, r.stderr)
+    assert not (tmp_path / "s").exists()
+    # status names the folder as unreadable (a link) or passes it by (a FIFO is no version), never reads it
+    r = subprocess.run(
+        [sys.executable, "-m", "democli", "status", str(tmp_path / "build")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert ("unreadable" in r.stdout) if kind == "link-out" else ("no version folders" in r.stdout), r.stdout

@@ -359,10 +359,17 @@ def is_version(path: PathLike) -> bool:
     return Path(path).is_dir() and (Path(path) / MANIFEST).is_file()
 
 
+MANIFEST_LIMIT = 1 << 30  # a million episodes' entries fit; /dev/zero does not
+
+
 def read_manifest(version_dir: Path) -> dict[str, Any]:
+    """The version's dataset.json, read only as the regular file it is (a FIFO, a device or a link
+    out of the folder is refused: safepath.read_regular), checked for shape and safe paths."""
+    from democli.safepath import read_regular
+
     path = Path(version_dir) / MANIFEST
     try:
-        m = json.loads(path.read_text(encoding="utf-8"))
+        m = json.loads(read_regular(path, MANIFEST_LIMIT, what="democli manifest").decode("utf-8"))
     except FileNotFoundError:
         raise InputError(
             f"{path} not found: {version_dir} is not a democli version folder",
