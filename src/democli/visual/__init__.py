@@ -12,6 +12,20 @@ from __future__ import annotations
 CAMERA_CODES = {"C201": ("frozen", "#2e86c1"), "C202": ("black/blank", "#17202a"), "C203": ("saturated", "#f1c40f")}
 
 
+def mark_camera_runs(ax, runs, ticks, empty: str) -> None:
+    """A camera timeline's marks, for show and report alike: each ``(code, x0, x1, first, last)`` run
+    as a coloured span labelled with its code and frames, a tick at each drawn frame, and ``empty``
+    when there is no run."""
+    for code, x0, x1, a, b in runs:
+        label, colour = CAMERA_CODES[code]
+        ax.axvspan(x0, x1, color=colour, lw=0)
+        ax.text(x0, 1.05, f"{code} {label}: frames {a}-{b}", fontsize=6, color="#2c3e50", va="bottom", clip_on=False)
+    for x in ticks:
+        ax.axvline(x, color="#7f8c8d", linewidth=0.6, ymax=0.35)
+    if not runs:
+        ax.text(0.995, 0.5, empty, transform=ax.transAxes, ha="right", va="center", fontsize=6, color="#7f8c8d")
+
+
 def pyplot():
     """matplotlib's pyplot on the Agg backend (no display needed), or a usage error naming the extra."""
     try:

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from democli.visual import CAMERA_CODES, pyplot
+from democli.visual import CAMERA_CODES, mark_camera_runs, pyplot
 
 DPI = 100
 WIDTH_IN = 10.0
@@ -356,35 +356,12 @@ def camera_strip(w: dict[str, Any]) -> bytes | None:
         ax.set_yticks([])
         ax.set_facecolor("#eaf2f8")
         ax.tick_params(labelsize=6, length=2, pad=1)
-        marked = False
-        for f in w.get("findings", []):
-            if f.get("code") in CAMERA_CODES and f.get("key") == name and f.get("frames"):
-                label, colour = CAMERA_CODES[f["code"]]
-                a, b = f["frames"]
-                ax.axvspan(a, b + 1, color=colour, lw=0)
-                ax.text(
-                    a,
-                    1.05,
-                    f"{f['code']} {label}: frames {a}-{b}",
-                    fontsize=6,
-                    color="#2c3e50",
-                    va="bottom",
-                    clip_on=False,
-                )
-                marked = True
-        for i in cam["frames"]:
-            ax.axvline(i + 0.5, color="#7f8c8d", linewidth=0.6, ymax=0.35)
-        if not marked:
-            ax.text(
-                0.995,
-                0.5,
-                "no frozen, black or saturated frames recorded",
-                transform=ax.transAxes,
-                ha="right",
-                va="center",
-                fontsize=6,
-                color="#7f8c8d",
-            )
+        runs = [
+            (f["code"], f["frames"][0], f["frames"][1] + 1, *f["frames"])
+            for f in w.get("findings", [])
+            if f.get("code") in CAMERA_CODES and f.get("key") == name and f.get("frames")
+        ]
+        mark_camera_runs(ax, runs, [i + 0.5 for i in cam["frames"]], "no frozen, black or saturated frames recorded")
     ax.set_xlabel("frame", fontsize=7, labelpad=1)
     fig.suptitle(
         f"{w['episode']}: cameras (timeline: frozen, black and saturated runs)", fontsize=10, y=1 - 0.05 / height

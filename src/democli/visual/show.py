@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from democli.checks.view import EpisodeView
-from democli.visual import CAMERA_CODES, pyplot
+from democli.visual import CAMERA_CODES, mark_camera_runs, pyplot
 
 DPI = 100
 SHEET_IN = (14.0, 10.0)  # the PNG: 1400 x 1000 pixels
@@ -247,25 +247,10 @@ def camera_timeline(ax, data: dict[str, Any], cam: str, picks=(), cursor: bool =
     ax.set_ylim(0, 1)
     ax.set_yticks([])
     ax.tick_params(labelsize=6, length=2, pad=1)
-    seen = set()
-    for code, a, b in camera_segments(data, cam):
-        name, colour = CAMERA_CODES[code]
-        ax.axvspan(t[a], (t[b + 1] if b + 1 < len(t) else t[b] + step), color=colour, lw=0)
-        ax.text(t[a], 1.05, f"{code} {name}: frames {a}-{b}", fontsize=6, color="#2c3e50", va="bottom", clip_on=False)
-        seen.add(code)
-    for i in picks:
-        ax.axvline(t[int(i)], color="#7f8c8d", linewidth=0.6, ymax=0.35)
-    if not seen:
-        ax.text(
-            0.995,
-            0.5,
-            "no frozen, black or saturated frames",
-            transform=ax.transAxes,
-            ha="right",
-            va="center",
-            fontsize=6,
-            color="#7f8c8d",
-        )
+    runs = [
+        (code, t[a], (t[b + 1] if b + 1 < len(t) else t[b] + step), a, b) for code, a, b in camera_segments(data, cam)
+    ]
+    mark_camera_runs(ax, runs, [t[int(i)] for i in picks], "no frozen, black or saturated frames")
     ax.set_facecolor("#eaf2f8")
     return ax.axvline(t[0] if len(t) else 0.0, color="#e67e22", linewidth=1.2) if cursor else None
 
