@@ -127,8 +127,8 @@ def test_bring_in_falls_back_to_a_relative_reference(tmp_path, monkeypatch):
     def cross_device(src, dst, **kw):
         raise OSError(errno.EXDEV, os.strerror(errno.EXDEV))
 
-    monkeypatch.setattr(version, "_reflink", no_reflink)
-    monkeypatch.setattr(version.os, "link", cross_device)
+    monkeypatch.setattr(version.links, "_reflink", no_reflink)
+    monkeypatch.setattr(version.links.os, "link", cross_device)
     src = tmp_path / "v1" / "episodes" / "ep.h5"
     src.parent.mkdir(parents=True)
     src.write_bytes(b"payload")
@@ -146,7 +146,7 @@ def test_bring_in_never_falls_back_on_a_real_failure(tmp_path, monkeypatch):
     def full(src, dst, **kw):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(version, "_reflink", full)
+    monkeypatch.setattr(version.links, "_reflink", full)
     src = tmp_path / "a.h5"
     src.write_bytes(b"a")
     with pytest.raises(OSError) as e:
@@ -306,7 +306,7 @@ def test_a_failed_replace_keeps_the_old_version(tmp_path, monkeypatch):
             raise OSError(errno.EACCES, os.strerror(errno.EACCES), str(a))
         real_rename(a, b)
 
-    monkeypatch.setattr(version.os, "rename", refuse_new)
+    monkeypatch.setattr(version.writer.os, "rename", refuse_new)
     with pytest.raises(WriteError, match=rf"cannot write {out}: Permission denied"):
         write_simple(out, {"run": 2}, force=True)
     monkeypatch.undo()
@@ -384,7 +384,7 @@ def test_a_stale_lock_is_taken_over_and_its_temp_folder_cleaned(tmp_path):
 def test_a_zombie_holder_is_dead(tmp_path):
     z = subprocess.Popen([sys.executable, "-c", "pass"])
     deadline = time.monotonic() + 10
-    while version._pid_alive(z.pid) and time.monotonic() < deadline:
+    while version.lock.pid_alive(z.pid) and time.monotonic() < deadline:
         time.sleep(0.01)  # exited but not reaped: a zombie until z.wait()
     try:
         os.kill(z.pid, 0)  # still answers signals
@@ -501,7 +501,7 @@ def test_a_forked_worker_does_not_keep_a_killed_writers_lock(tmp_path):
     try:
         os.kill(child.pid, signal.SIGKILL)
         child.join()  # no timeout: the worker holds the sentinel pipe, so reap directly
-        assert version._pid_alive(worker.value)
+        assert version.lock.pid_alive(worker.value)
         write_simple(out)
         assert is_version(out)
     finally:
@@ -515,7 +515,7 @@ def test_an_injected_disk_full_names_the_path_and_leaves_nothing(tmp_path, monke
     def full(path, data):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(version, "_write_file", full)
+    monkeypatch.setattr(version.writer, "write_file", full)
     out = tmp_path / "v8"
     with pytest.raises(WriteError) as e:
         write_simple(out)
