@@ -52,6 +52,29 @@ def test_hash_ignores_comments_and_spelling_of_defaults():
     assert c.sha256 != a.sha256
 
 
+def test_every_default_is_what_a_contract_that_leaves_it_out_gets():
+    """contract.DEFAULTS is the one place a default is written: a contract that leaves each field
+    out reads it from there, and so does a Contract built in code (the dataclasses' defaults)."""
+    from democli.contract import DEFAULTS, AnnotationSpec, Contract, KeySpec, Quaternion, SuccessCriterion
+
+    text = MINIMAL.replace("range: [-3, 3]}", "range: [-3, 3], quaternion: {slice: [0, 4]}}")
+    parsed = parse_contract(text + "annotation: {success: {load: {stream: ft, min: 1.0}}}\n").to_dict()
+    q = KeySpec("q", "observations", (7,), "float32", range=(-3.0, 3.0), quaternion=Quaternion(0, 4, "xyzw"))
+    a = KeySpec("a", "actions", (2,), "float32")
+    annotation = AnnotationSpec(success=SuccessCriterion(load=("ft", 0, 1.0)))
+    built = Contract("mini", "0.1.0", 10.0, {"q": q}, {"a": a}, annotation=annotation).to_dict()
+    # the loader fills these in; in code they are given (a Quaternion's order, a load's axis, split)
+    not_dataclass_defaults = ("key.quaternion.order", "annotation.success.load.axis", "split.ratios", "split.seed")
+    for d, paths in ((parsed, DEFAULTS), (built, [p for p in DEFAULTS if p not in not_dataclass_defaults])):
+        d["key"] = d["observations"]["q"]
+        for dotted in paths:
+            value = d
+            for part in dotted.split("."):
+                value = value[part]
+            default = DEFAULTS[dotted]
+            assert value == (list(default) if isinstance(default, tuple) else default), dotted
+
+
 def test_normalised_form_round_trips():
     c = load_contract(CONTRACT)
     again = parse_contract(c.dump_yaml())

@@ -1,44 +1,34 @@
-"""The observation-action contract: a typed model, a strict loader, a canonical hash.
-
-The loader composes the YAML into nodes first so that every schema error can name the
-line it came from, refuses duplicate keys (YAML silently keeps the last one), and
-expands aliases under a budget so an alias bomb is refused instead of eating memory.
-"""
+"""The contract's schema: one parsed mapping checked field by field (types, choices, ranges, keys
+that must be declared) and built into the model, with the defaults of ``defaults``."""
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
-import os
 import re
-from dataclasses import dataclass, field
-from functools import cached_property
-from pathlib import Path
-from typing import Any, Literal, overload
+from typing import TYPE_CHECKING, Any, Literal, overload
 
-import yaml
-
+from democli.contract.defaults import CAMERA_DEFAULTS, DEFAULTS
+from democli.contract.model import (
+    ACTION_TYPES,
+    DTYPES,
+    KINDS,
+    NORMALIZE_POLICIES,
+    SEVERITIES,
+    AnnotationSpec,
+    Contract,
+    KeySpec,
+    PositionRef,
+    Quaternion,
+    SuccessCriterion,
+)
 from democli.errors import ContractError
 
-MAX_CONTRACT_BYTES = 1_000_000
-MAX_NODES = 100_000
-DTYPES = ("uint8", "uint16", "int8", "int16", "int32", "int64", "float16", "float32", "float64", "bool")
-KINDS = ("continuous", "binary", "discrete")
-ACTION_TYPES = ("delta", "absolute")
-SEVERITIES = ("error", "warning", "info", "off")
-NORMALIZE_POLICIES = ("mean_std", "min_max", "quantile", "none")
+if TYPE_CHECKING:
+    import yaml
+
+    from democli.contract.nodes import Nodes
+
 CODE_RE = re.compile(r"^[FSVTMQCP][0-9]{3}$")
-# quality.cameras: the camera rules' thresholds (checks/cameras.py documents each), with their defaults
-CAMERA_DEFAULTS = {
-    "video_tolerance_s": 1e-4,
-    "max_frozen_s": 1.0,
-    "frozen_diff": 1.0,
-    "black_luma": 16.0,
-    "blank_spread": 2.0,
-    "saturated_luma": 245.0,
-    "max_camera_skew_ms": None,  # C301; unset: timestamps.max_sync_skew_ms
-}
 KEY_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
 SLICE_RE = re.compile(r"^(?P<key>[A-Za-z_][A-Za-z0-9_.\-]*)(\[(?P<a>\d+):(?P<b>\d+)\])?$")
 NAME_HELP = (
@@ -48,287 +38,10 @@ NAME_HELP = (
 VERSION_RE = re.compile(r"^\d+\.\d+\.\d+([.\-+][0-9A-Za-z.\-]+)?$")
 
 
-@dataclass(frozen=True)
-class Quaternion:
-    start: int
-    stop: int
-    order: str  # "xyzw" or "wxyz"
-
-
-@dataclass(frozen=True)
-class KeySpec:
-    name: str
-    group: str  # "observations" or "actions"
-    shape: tuple[int, ...]
-    dtype: str
-    units: str | None = None
-    frame: str | None = None
-    range: tuple[float, float] | None = None  # the envelope [low, high] over every dimension
-    camera: str | None = None
-    quaternion: Quaternion | None = None
-    kind: str = "continuous"
-    action_type: str | None = None
-    source: str | None = None
-    names: tuple[str, ...] | None = None
-    description: str | None = None
-    ranges: tuple[tuple[float, float], ...] | None = None  # per dimension of the last axis, when declared so
-
-    @property
-    def path(self) -> str:
-        return f"{self.group}/{self.name}"
-
-    def bounds(self, width: int) -> tuple[Any, Any]:
-        """(low, high) as float64 arrays over the ``width`` flattened dimensions of a frame: a
-        per-dimension range repeats along the leading axes, one pair fills every dimension."""
-        import numpy as np
-
-        if self.range is None:
-            raise ValueError(f"{self.path} declares no range")
-        if self.ranges is None:
-            return np.full(width, self.range[0]), np.full(width, self.range[1])
-        pairs = np.asarray(self.ranges, dtype=np.float64)
-        reps = max(1, width // len(pairs))
-        return np.tile(pairs[:, 0], reps), np.tile(pairs[:, 1], reps)
-
-    @property
-    def is_image(self) -> bool:
-        """Camera streams: colour H×W×C uint8 or depth H×W; their pixels are read only with --deep."""
-        if self.camera is not None:
-            return True
-        return len(self.shape) == 3 and self.shape[-1] in (1, 3, 4) and self.dtype == "uint8"
-
-
-@dataclass(frozen=True)
-class PositionRef:
-    key: str
-    start: int
-    stop: int
-
-    def __str__(self) -> str:
-        return f"{self.key}[{self.start}:{self.stop}]"
-
-
-SUBTASKS = ("reach", "grasp", "transport", "place")
-
-
-@dataclass(frozen=True)
-class SuccessCriterion:
-    """What ``annotate auto`` proposes as success, from the data alone (docs/annotations.md)."""
-
-    gripper: str | None = None  # binary action key, 1 open (None: the only binary action)
-    open_at_end: bool = True  # released in the last frame, after closing at least once
-    region: tuple[PositionRef, tuple[float, ...], tuple[float, ...]] | None = None  # last position in a box
-    load: tuple[str, int, float] | None = None  # (raw stream, axis, min change) held through transport
-
-    def to_dict(self) -> dict[str, Any]:
-        d: dict[str, Any] = {"gripper": self.gripper, "open_at_end": self.open_at_end}
-        if self.region is not None:
-            d["region"] = {"position": str(self.region[0]), "min": list(self.region[1]), "max": list(self.region[2])}
-        if self.load is not None:
-            d["load"] = {"stream": self.load[0], "axis": self.load[1], "min": self.load[2]}
-        return d
-
-
-@dataclass(frozen=True)
-class AnnotationSpec:
-    min_agreement: float = 0.95
-    boundary_tolerance_frames: int = 5
-    subtasks: tuple[str, ...] = SUBTASKS
-    success: SuccessCriterion = field(default_factory=SuccessCriterion)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "min_agreement": self.min_agreement,
-            "boundary_tolerance_frames": self.boundary_tolerance_frames,
-            "subtasks": list(self.subtasks),
-            "success": self.success.to_dict(),
-        }
-
-
-@dataclass(frozen=True)
-class Contract:
-    name: str
-    version: str
-    control_hz: float
-    observations: dict[str, KeySpec]
-    actions: dict[str, KeySpec]
-    robot: dict[str, Any] = field(default_factory=dict)
-    duration_min: float | None = None
-    duration_max: float | None = None
-    max_gap_periods: float = 2.0
-    max_sync_skew_ms: float = 15.0
-    cameras: dict[str, dict[str, Any]] = field(default_factory=dict)
-    metadata_required: tuple[str, ...] = ()
-    metadata_allowed: dict[str, tuple[Any, ...]] = field(default_factory=dict)
-    metadata_language: str | None = None
-    positions: tuple[PositionRef, ...] = ()
-    max_pause_s: float = 3.0
-    max_jerk: float = 50.0
-    max_frame_drop: float = 0.02
-    saturation_fraction: float = 0.05
-    min_operator_success: float = 0.8
-    max_duration_variance: float = 0.2
-    camera_quality: dict[str, float] = field(default_factory=dict)  # quality.cameras: the C rules' thresholds
-    coverage_axes: tuple[str, ...] = ()
-    min_per_cell: int = 1
-    split: dict[str, Any] = field(default_factory=dict)
-    normalize_default: str = "mean_std"
-    normalize_keys: dict[str, str] = field(default_factory=dict)
-    export: dict[str, Any] = field(default_factory=dict)
-    rules: dict[str, str] = field(default_factory=dict)
-    card: dict[str, Any] = field(default_factory=dict)
-    annotation: "AnnotationSpec | None" = None
-    path: str | None = field(default=None, compare=False)
-    lines: dict[str, int] = field(default_factory=dict, compare=False, repr=False)
-
-    @cached_property
-    def keys(self) -> dict[str, KeySpec]:
-        """Every declared key by its dataset path (``observations/x``, ``actions/y``)."""
-        out = {spec.path: spec for spec in self.observations.values()}
-        out.update({spec.path: spec for spec in self.actions.values()})
-        return out
-
-    def line_of(self, dotted: str) -> int | None:
-        return self.lines.get(dotted)
-
-    def to_dict(self) -> dict[str, Any]:
-        """The normalised form: every field with defaults applied, in the reference order."""
-
-        def key_dict(spec: KeySpec) -> dict[str, Any]:
-            d: dict[str, Any] = {"shape": list(spec.shape), "dtype": spec.dtype}
-            for name in ("units", "frame", "camera", "source", "description"):
-                value = getattr(spec, name)
-                if value is not None:
-                    d[name] = value
-            if spec.ranges is not None:
-                d["range"] = [list(r) for r in spec.ranges]
-            elif spec.range is not None:
-                d["range"] = list(spec.range)
-            if spec.quaternion is not None:
-                d["quaternion"] = {
-                    "slice": [spec.quaternion.start, spec.quaternion.stop],
-                    "order": spec.quaternion.order,
-                }
-            if not spec.is_image:
-                d["kind"] = spec.kind
-            if spec.action_type is not None:
-                d["action_type"] = spec.action_type
-            if spec.names is not None:
-                d["names"] = list(spec.names)
-            return d
-
-        out = {
-            "contract": self.name,
-            "version": self.version,
-            "robot": dict(self.robot),
-            "control_hz": self.control_hz,
-            "duration_s": {"min": self.duration_min, "max": self.duration_max},
-            "timestamps": {"max_gap_periods": self.max_gap_periods, "max_sync_skew_ms": self.max_sync_skew_ms},
-            "cameras": {k: dict(v) for k, v in self.cameras.items()},
-            "observations": {k: key_dict(v) for k, v in self.observations.items()},
-            "actions": {k: key_dict(v) for k, v in self.actions.items()},
-            "metadata": {
-                "required": list(self.metadata_required),
-                "allowed": {k: list(v) for k, v in self.metadata_allowed.items()},
-                "language": self.metadata_language,
-            },
-            "quality": {
-                "position": [str(p) for p in self.positions],
-                "max_pause_s": self.max_pause_s,
-                "max_jerk": self.max_jerk,
-                "max_frame_drop": self.max_frame_drop,
-                "saturation_fraction": self.saturation_fraction,
-                "min_operator_success": self.min_operator_success,
-                "max_duration_variance": self.max_duration_variance,
-                **({"cameras": dict(self.camera_quality)} if self.camera_quality else {}),
-            },
-            "coverage": {"axes": list(self.coverage_axes), "min_per_cell": self.min_per_cell},
-            "split": self.split,
-            "normalize": {"default": self.normalize_default, "keys": dict(self.normalize_keys)},
-            "export": self.export,
-            "rules": dict(self.rules),
-            "card": dict(self.card),
-        }
-        if self.annotation is not None:  # only when declared: older contracts keep their hash
-            out["annotation"] = self.annotation.to_dict()
-        return out
-
-    @cached_property
-    def sha256(self) -> str:
-        """Hash of the normalised form, so comments, key order and spelling of defaults don't matter.
-
-        Computed once: every episode's result cache key carries it."""
-        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"), ensure_ascii=False)
-        return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-    def info(self) -> dict[str, str]:
-        return {"name": self.name, "version": self.version, "sha256": self.sha256}
-
-    def dump_yaml(self) -> str:
-        return str(
-            yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None, allow_unicode=True, width=100)
-        )
-
-
-# --------------------------------------------------------------------------- loading
-
-
-class _Nodes:
-    """Turns composed YAML nodes into Python values, remembering each value's line."""
-
-    def __init__(self, path: str | None):
-        self.path = path
-        self.lines: dict[str, int] = {}
-        self.visited = 0
-        self._scalars = yaml.constructor.SafeConstructor()
-
-    def fail(self, message: str, node: yaml.Node | None, dotted: str | None) -> ContractError:
-        line = node.start_mark.line + 1 if node is not None else None
-        return ContractError(message, path=self.path, line=line, field=dotted or None)
-
-    def value(self, node: yaml.Node, dotted: str) -> Any:
-        self.visited += 1
-        if self.visited > MAX_NODES:
-            raise self.fail(
-                f"more than {MAX_NODES} values after expanding aliases; a contract is a short file (alias bomb?)",
-                node,
-                None,
-            )
-        self.lines.setdefault(dotted, node.start_mark.line + 1)
-        if isinstance(node, yaml.MappingNode):
-            out: dict[str, Any] = {}
-            for key_node, value_node in node.value:
-                if not isinstance(key_node, yaml.ScalarNode):
-                    raise self.fail("mapping keys must be plain scalars", key_node, dotted)
-                key = self._scalar(key_node, dotted)
-                if not isinstance(key, (str, int, float, bool)) or key is None:
-                    raise self.fail("mapping keys must be plain scalars", key_node, dotted)
-                key = str(key)
-                child = f"{dotted}.{key}" if dotted else key
-                if key in out:
-                    raise self.fail(f"duplicate key {key!r}", key_node, child)
-                out[key] = self.value(value_node, child)
-            return out
-        if isinstance(node, yaml.SequenceNode):
-            return [self.value(item, f"{dotted}[{i}]") for i, item in enumerate(node.value)]
-        return self._scalar(node, dotted)
-
-    def _scalar(self, node: yaml.Node, dotted: str | None) -> Any:
-        try:
-            return self._scalars.construct_object(node)
-        except yaml.YAMLError as exc:  # an unknown tag (!python/object, !0): never constructed
-            problem = getattr(exc, "problem", None) or str(exc)
-            raise self.fail(f"cannot read this value: {problem}", node, dotted) from None
-        except ValueError:  # Python refuses int() of over 4300 digits: no contract value is that long
-            raise self.fail(
-                f"a number of {len(str(node.value))} digits; a contract's numbers are short", node, dotted
-            ) from None
-
-
-class _Schema:
+class Schema:
     """Checks one parsed mapping against the contract's schema, field by field."""
 
-    def __init__(self, nodes: _Nodes, root_node: yaml.Node):
+    def __init__(self, nodes: Nodes, root_node: yaml.Node):
         self.nodes = nodes
         self.root_node = root_node
 
@@ -344,7 +57,7 @@ class _Schema:
         if value is None:
             value = {}
         if not isinstance(value, dict):
-            raise self.fail(f"expected a mapping, got {_kind(value)}", dotted)
+            raise self.fail(f"expected a mapping, got {kind_of(value)}", dotted)
         if allowed is not None:
             for key in value:
                 if key not in allowed:
@@ -398,7 +111,7 @@ class _Schema:
         if value is None and optional:
             return None
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise self.fail(f"expected a number, got {_kind(value)}", dotted)
+            raise self.fail(f"expected a number, got {kind_of(value)}", dotted)
         if positive and value <= 0:
             raise self.fail(f"must be greater than 0, got {value}", dotted)
         if minimum is not None and value < minimum:
@@ -409,7 +122,7 @@ class _Schema:
 
     def integer(self, value: Any, dotted: str, minimum: int = 0) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(f"expected a whole number, got {_kind(value)}", dotted)
+            raise self.fail(f"expected a whole number, got {kind_of(value)}", dotted)
         if value < minimum:
             raise self.fail(f"must be at least {minimum}, got {value}", dotted)
         return value
@@ -450,7 +163,7 @@ class _Schema:
         if isinstance(value, (int, float)) and not isinstance(value, bool) and choices is None and pattern is None:
             value = str(value)
         if not isinstance(value, str):
-            raise self.fail(f"expected a string, got {_kind(value)}", dotted)
+            raise self.fail(f"expected a string, got {kind_of(value)}", dotted)
         if choices is not None and value not in choices:
             raise self.fail(f"must be one of {', '.join(choices)}; got {value!r}", dotted)
         if pattern is not None and not pattern.match(value):
@@ -461,7 +174,7 @@ class _Schema:
         if value is None:
             return ()
         if not isinstance(value, list):
-            raise self.fail(f"expected a list, got {_kind(value)}", dotted)
+            raise self.fail(f"expected a list, got {kind_of(value)}", dotted)
         return tuple(self.string(v, f"{dotted}[{i}]") for i, v in enumerate(value))
 
     def key_spec(self, name: str, value: Any, group: str) -> KeySpec:
@@ -506,7 +219,9 @@ class _Schema:
                     f"quaternion slice must be [a, a+4] inside the last dimension ({shape[-1]})",
                     f"{dotted}.quaternion.slice",
                 )
-            order = self.string(q.get("order", "xyzw"), f"{dotted}.quaternion.order", choices=("xyzw", "wxyz"))
+            order = self.string(
+                q.get("order", DEFAULTS["key.quaternion.order"]), f"{dotted}.quaternion.order", choices=("xyzw", "wxyz")
+            )
             quat = Quaternion(s[0], s[1], order)
         names = None
         if v.get("names") is not None:
@@ -530,7 +245,7 @@ class _Schema:
             ranges=ranges,
             camera=camera,
             quaternion=quat,
-            kind=self.string(v.get("kind", "continuous"), f"{dotted}.kind", choices=KINDS),
+            kind=self.string(v.get("kind", DEFAULTS["key.kind"]), f"{dotted}.kind", choices=KINDS),
             action_type=action_type,
             source=self.string(v.get("source"), f"{dotted}.source", optional=True),
             names=names,
@@ -584,7 +299,7 @@ class _Schema:
             "annotation",
         )
         if not isinstance(raw, dict):
-            raise ContractError(f"a contract is a mapping of fields, got {_kind(raw)}", path=path, line=1)
+            raise ContractError(f"a contract is a mapping of fields, got {kind_of(raw)}", path=path, line=1)
         d = self.mapping(raw, "", top, required=("contract", "version", "control_hz", "observations", "actions"))
         name = self.string(d["contract"], "contract")
         if not KEY_RE.match(name):
@@ -670,8 +385,16 @@ class _Schema:
                 sev = "off"
             rules[code] = self.string(sev, f"rules.{code}", choices=SEVERITIES)
 
-        ts_gap = self.number(ts.get("max_gap_periods", 2.0), "timestamps.max_gap_periods", positive=True)
-        ts_skew = self.number(ts.get("max_sync_skew_ms", 15.0), "timestamps.max_sync_skew_ms", positive=True)
+        ts_gap = self.number(
+            ts.get("max_gap_periods", DEFAULTS["timestamps.max_gap_periods"]),
+            "timestamps.max_gap_periods",
+            positive=True,
+        )
+        ts_skew = self.number(
+            ts.get("max_sync_skew_ms", DEFAULTS["timestamps.max_sync_skew_ms"]),
+            "timestamps.max_sync_skew_ms",
+            positive=True,
+        )
         return Contract(
             name=name,
             version=version,
@@ -688,24 +411,41 @@ class _Schema:
             metadata_allowed=allowed,
             metadata_language=self.string(md.get("language"), "metadata.language", optional=True),
             positions=tuple(positions),
-            max_pause_s=self.number(q.get("max_pause_s", 3.0), "quality.max_pause_s", positive=True),
-            max_jerk=self.number(q.get("max_jerk", 50.0), "quality.max_jerk", positive=True),
-            max_frame_drop=self.number(q.get("max_frame_drop", 0.02), "quality.max_frame_drop", minimum=0, maximum=1),
+            max_pause_s=self.number(
+                q.get("max_pause_s", DEFAULTS["quality.max_pause_s"]), "quality.max_pause_s", positive=True
+            ),
+            max_jerk=self.number(q.get("max_jerk", DEFAULTS["quality.max_jerk"]), "quality.max_jerk", positive=True),
+            max_frame_drop=self.number(
+                q.get("max_frame_drop", DEFAULTS["quality.max_frame_drop"]),
+                "quality.max_frame_drop",
+                minimum=0,
+                maximum=1,
+            ),
             saturation_fraction=self.number(
-                q.get("saturation_fraction", 0.05), "quality.saturation_fraction", minimum=0, maximum=1
+                q.get("saturation_fraction", DEFAULTS["quality.saturation_fraction"]),
+                "quality.saturation_fraction",
+                minimum=0,
+                maximum=1,
             ),
             min_operator_success=self.number(
-                q.get("min_operator_success", 0.8), "quality.min_operator_success", minimum=0, maximum=1
+                q.get("min_operator_success", DEFAULTS["quality.min_operator_success"]),
+                "quality.min_operator_success",
+                minimum=0,
+                maximum=1,
             ),
             max_duration_variance=self.number(
-                q.get("max_duration_variance", 0.2), "quality.max_duration_variance", minimum=0
+                q.get("max_duration_variance", DEFAULTS["quality.max_duration_variance"]),
+                "quality.max_duration_variance",
+                minimum=0,
             ),
             camera_quality=camera_quality,
             coverage_axes=self.strings(cov.get("axes"), "coverage.axes"),
-            min_per_cell=self.integer(cov.get("min_per_cell", 1), "coverage.min_per_cell"),
+            min_per_cell=self.integer(
+                cov.get("min_per_cell", DEFAULTS["coverage.min_per_cell"]), "coverage.min_per_cell"
+            ),
             split=split,
             normalize_default=self.string(
-                norm.get("default", "mean_std"), "normalize.default", choices=NORMALIZE_POLICIES
+                norm.get("default", DEFAULTS["normalize.default"]), "normalize.default", choices=NORMALIZE_POLICIES
             ),
             normalize_keys=norm_keys,
             export=export,
@@ -733,7 +473,7 @@ class _Schema:
     def _split(self, value: Any) -> dict[str, Any]:
         s = self.mapping(value, "split", ("ratios", "stratify_by", "group_by", "holdout", "seed"))
         ratios_raw = self.mapping(
-            s.get("ratios", {"train": 0.8, "val": 0.1, "test": 0.1}), "split.ratios", ("train", "val", "test")
+            s.get("ratios", dict(DEFAULTS["split.ratios"])), "split.ratios", ("train", "val", "test")
         )
         ratios = {k: self.number(v, f"split.ratios.{k}", minimum=0, maximum=1) for k, v in ratios_raw.items()}
         if ratios and abs(sum(ratios.values()) - 1.0) > 1e-6:
@@ -749,12 +489,12 @@ class _Schema:
             "stratify_by": list(self.strings(s.get("stratify_by"), "split.stratify_by")),
             "group_by": self.string(s.get("group_by"), "split.group_by", optional=True),
             "holdout": holdout,
-            "seed": self.integer(s.get("seed", 0), "split.seed"),
+            "seed": self.integer(s.get("seed", DEFAULTS["split.seed"]), "split.seed"),
         }
 
     def _annotation(self, value: Any, groups: dict[str, dict[str, KeySpec]]) -> AnnotationSpec:
         a = self.mapping(value, "annotation", ("min_agreement", "boundary_tolerance_frames", "subtasks", "success"))
-        subtasks = self.strings(a.get("subtasks", list(SUBTASKS)), "annotation.subtasks")
+        subtasks = self.strings(a.get("subtasks", list(DEFAULTS["annotation.subtasks"])), "annotation.subtasks")
         if not subtasks:
             raise self.fail("list at least one sub-task label", "annotation.subtasks")
         for i, label in enumerate(subtasks):
@@ -772,9 +512,9 @@ class _Schema:
                 raise self.fail(f"{gripper!r} is not a declared action key", "annotation.success.gripper")
             if spec.kind != "binary":
                 raise self.fail(f"{gripper!r} must be a binary action (kind: binary)", "annotation.success.gripper")
-        open_at_end = s.get("open_at_end", True)
+        open_at_end = s.get("open_at_end", DEFAULTS["annotation.success.open_at_end"])
         if not isinstance(open_at_end, bool):
-            raise self.fail(f"expected true/false, got {_kind(open_at_end)}", "annotation.success.open_at_end")
+            raise self.fail(f"expected true/false, got {kind_of(open_at_end)}", "annotation.success.open_at_end")
         region = None
         if s.get("region") is not None:
             where = "annotation.success.region"
@@ -799,13 +539,19 @@ class _Schema:
             ld = self.mapping(s["load"], where, ("stream", "axis", "min"), required=("stream", "min"))
             load = (
                 self.string(ld["stream"], f"{where}.stream", pattern=KEY_RE),
-                self.integer(ld.get("axis", 0), f"{where}.axis"),
+                self.integer(ld.get("axis", DEFAULTS["annotation.success.load.axis"]), f"{where}.axis"),
                 self.number(ld["min"], f"{where}.min", positive=True),
             )
         return AnnotationSpec(
-            min_agreement=self.number(a.get("min_agreement", 0.95), "annotation.min_agreement", minimum=0, maximum=1),
+            min_agreement=self.number(
+                a.get("min_agreement", DEFAULTS["annotation.min_agreement"]),
+                "annotation.min_agreement",
+                minimum=0,
+                maximum=1,
+            ),
             boundary_tolerance_frames=self.integer(
-                a.get("boundary_tolerance_frames", 5), "annotation.boundary_tolerance_frames"
+                a.get("boundary_tolerance_frames", DEFAULTS["annotation.boundary_tolerance_frames"]),
+                "annotation.boundary_tolerance_frames",
             ),
             subtasks=subtasks,
             success=SuccessCriterion(gripper=gripper, open_at_end=open_at_end, region=region, load=load),
@@ -829,7 +575,7 @@ class _Schema:
         return {"state": list(state), "action": list(action), "images": dict(images)}
 
 
-def _kind(value: Any) -> str:
+def kind_of(value: Any) -> str:
     if value is None:
         return "nothing (null)"
     return {
@@ -840,65 +586,3 @@ def _kind(value: Any) -> str:
         int: "a number",
         float: "a number",
     }.get(type(value), type(value).__name__)
-
-
-def parse_contract(text: str, path: str | None = None) -> Contract:
-    """Parse contract text; every failure is a ContractError naming file, line and field."""
-    nodes = _Nodes(path)
-    try:
-        return _parse(nodes, text, path)
-    except RecursionError:  # YAML's composer recurses once per level: [[[[...]]]] 50,000 deep
-        raise ContractError("nested too deeply; a contract is a few levels of mappings and lists", path=path) from None
-
-
-def _parse(nodes: _Nodes, text: str, path: str | None) -> Contract:
-    try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        line = mark.line + 1 if mark is not None else None
-        problem = exc.problem or exc.context or "invalid YAML"
-        if (
-            exc.context
-            and exc.context_mark is not None
-            and exc.problem_mark is not None
-            and exc.context_mark.line != exc.problem_mark.line
-        ):
-            problem += f" ({exc.context} started on line {exc.context_mark.line + 1})"
-        raise ContractError(f"YAML syntax error: {problem}", path=path, line=line) from None
-    except yaml.YAMLError as exc:
-        raise ContractError(f"YAML syntax error: {exc}", path=path) from None
-    if root is None:
-        raise ContractError("the contract is empty", path=path, line=1)
-    raw = nodes.value(root, "")
-    return _Schema(nodes, root).contract(raw, path)
-
-
-def load_contract(path: str | Path) -> Contract:
-    """The contract in the file at path. Only a regular file is read (a FIFO or /dev/zero is
-    refused at once, not read), and at most MAX_CONTRACT_BYTES + 1 of its bytes."""
-    from democli.safepath import FileTooLarge, NotRegularFile, read_regular
-
-    shown = str(path)
-    try:
-        data = read_regular(path, MAX_CONTRACT_BYTES, follow_symlinks=True, what="contract")
-    except FileTooLarge:
-        raise ContractError(
-            f"over {MAX_CONTRACT_BYTES} bytes; a contract is at most {MAX_CONTRACT_BYTES}", path=shown
-        ) from None
-    except NotRegularFile as exc:
-        if os.path.isdir(path):
-            raise ContractError("is a folder, not a contract file", path=shown) from None
-        raise ContractError(exc.message.split(": ", 1)[-1], path=shown, hint=exc.hint) from None
-    except FileNotFoundError:
-        raise ContractError("no such file", path=shown) from None
-    except IsADirectoryError:
-        raise ContractError("is a folder, not a contract file", path=shown) from None
-    except OSError as exc:
-        raise ContractError(f"cannot read: {exc.strerror}", path=shown) from None
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        line = data[: exc.start].count(b"\n") + 1
-        raise ContractError("not UTF-8 text", path=shown, line=line) from None
-    return parse_contract(text, shown)
