@@ -44,7 +44,7 @@ def show(
         _require_version(version)
         typer.echo(format_rows(episode_rows(version)), nl=False)
         return
-    from democli.pipeline.report import show as run_show
+    from democli.pipeline.show import show as run_show
 
     result = run_show(version, episode, out=out, contract=contract, new_contract=new_contract, force=force, every=every)
     extra = f", {result.video_frames} video frames" if result.video_frames is not None else ""

@@ -1,5 +1,10 @@
-"""Figures of a version and of one episode: the report's accumulators, matplotlib figures,
-the self-contained HTML page and the episode viewer (docs/report.md).
+"""What ``democli report`` and ``democli show`` present (docs/report.md); their runners are
+``pipeline/report.py`` and ``pipeline/show.py``, which only read the version and fold it:
+
+- ``accumulate``: the report's mergeable partials (histograms, workspace occupancy, EMD).
+- ``document``: the report's document (every figure's numbers, its JSON) from the folded parts.
+- ``figures`` and ``html``: the document drawn with matplotlib, as one self-contained page.
+- ``show``: one episode drawn as a contact sheet or a playback.
 
 matplotlib is an optional dependency (the ``report`` extra); it is imported only by the
 functions that draw, never when the CLI starts.
