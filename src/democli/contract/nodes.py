@@ -101,7 +101,7 @@ def _parse(nodes: Nodes, text: str, path: str | None) -> Contract:
     if root is None:
         raise ContractError("the contract is empty", path=path, line=1)
     raw = nodes.value(root, "")
-    return Schema(nodes, root).contract(raw, path)
+    return Schema(nodes.path, nodes.lines).contract(raw, path)
 
 
 def load_contract(path: str | Path) -> Contract:

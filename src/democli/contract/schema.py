@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 import re
-from typing import TYPE_CHECKING, Any, Literal, overload
+from typing import Any, Literal, overload
 
 from democli.contract.defaults import CAMERA_DEFAULTS, DEFAULTS
 from democli.contract.model import (
@@ -23,11 +23,6 @@ from democli.contract.model import (
 )
 from democli.errors import ContractError
 
-if TYPE_CHECKING:
-    import yaml
-
-    from democli.contract.nodes import Nodes
-
 CODE_RE = re.compile(r"^[FSVTMQCP][0-9]{3}$")
 KEY_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
 SLICE_RE = re.compile(r"^(?P<key>[A-Za-z_][A-Za-z0-9_.\-]*)(\[(?P<a>\d+):(?P<b>\d+)\])?$")
@@ -41,15 +36,15 @@ VERSION_RE = re.compile(r"^\d+\.\d+\.\d+([.\-+][0-9A-Za-z.\-]+)?$")
 class Schema:
     """Checks one parsed mapping against the contract's schema, field by field."""
 
-    def __init__(self, nodes: Nodes, root_node: yaml.Node):
-        self.nodes = nodes
-        self.root_node = root_node
+    def __init__(self, path: str | None, lines: dict[str, int]):
+        self.path = path
+        self.lines = lines  # each value's line, by its dotted field (the YAML nodes')
 
     def fail(self, message: str, dotted: str) -> ContractError:
-        line = self.nodes.lines.get(dotted)
+        line = self.lines.get(dotted)
         if line is None and "." in dotted:
-            line = self.nodes.lines.get(dotted.rsplit(".", 1)[0])
-        return ContractError(message, path=self.nodes.path, line=line, field=dotted)
+            line = self.lines.get(dotted.rsplit(".", 1)[0])
+        return ContractError(message, path=self.path, line=line, field=dotted)
 
     def mapping(
         self, value: Any, dotted: str, allowed: tuple[str, ...] | None, required: tuple[str, ...] = ()
@@ -68,8 +63,8 @@ class Schema:
                 where = f"{dotted}.{key}" if dotted else key
                 raise ContractError(
                     "required field is missing",
-                    path=self.nodes.path,
-                    line=self.nodes.lines.get(dotted, 1) if dotted else None,
+                    path=self.path,
+                    line=self.lines.get(dotted, 1) if dotted else None,
                     field=where,
                 )
         return value
@@ -453,7 +448,7 @@ class Schema:
             card=self.mapping(d.get("card"), "card", None),
             annotation=self._annotation(d["annotation"], groups) if "annotation" in d else None,
             path=path,
-            lines=dict(self.nodes.lines),
+            lines=dict(self.lines),
         )
 
     def _position(self, ref: str, dotted: str, observations: dict[str, KeySpec]) -> PositionRef:
