@@ -63,7 +63,7 @@ stamp = $(if $(DRY_RUN),$(shell printf '%s\n' $(stamp_text) | cmp -s - $(STAMPS)
 EXPORTS := $(foreach f,$(FORMATS),$(OUT)/07-export-$(f))
 FINAL   := $(OUT)/06-normalize
 
-.PHONY: all dataset dataset-status probe test test-chromium venv clean bench bench-quick help lint constraints FORCE
+.PHONY: all dataset dataset-status probe test fuzz test-chromium venv clean bench bench-quick help lint constraints FORCE
 FORCE:
 all: dataset
 
@@ -74,6 +74,7 @@ help:
 	@echo "make test      run the test suite"
 	@echo "make lint      ruff (check and format), mypy and the import layers (pyproject.toml)"
 	@echo "make bench     run the benchmarks (bench/RESULTS.md); make bench-quick the small sizes"
+	@echo "make fuzz      search anew for crashes (atheris, hypothesis) FUZZ_SECONDS each; make test replays a fixed search"
 	@echo "make clean     remove $(OUT)/ (the build outputs) and nothing else"
 
 venv: $(STAMP)
@@ -162,6 +163,12 @@ test: $(STAMP) test-chromium
 
 # The HTML report is rendered in headless Chromium by the tests; under CI=true that test fails
 # rather than skips, so CI installs Debian's chromium where it may (as root with apt-get).
+# An open-ended search: the atheris harnesses for FUZZ_SECONDS each from a random seed and the
+# property tests drawing new examples (make test replays a fixed search).
+FUZZ_SECONDS ?= 300
+fuzz: $(STAMP)
+	DEMOCLI_FUZZ_SECONDS=$(FUZZ_SECONDS) $(BIN)/python -m pytest -q -s tests/test_fuzz.py $(PYTEST_ARGS)
+
 test-chromium:
 	@if command -v chromium >/dev/null 2>&1; then echo "chromium: $$(command -v chromium)"; \
 	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \

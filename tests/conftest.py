@@ -8,10 +8,18 @@ import shutil
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 ROOT = Path(__file__).resolve().parent.parent
 SHARED_DATA = ROOT.parent / "shared" / "data"
 CONTRACT = ROOT / "contracts" / "tabletop-pick-place.yaml"
+
+# The property tests draw the same examples on every run of the suite, so a run passes or fails
+# on the code alone; DEMOCLI_FUZZ_SECONDS (`make fuzz`) lets them draw new ones, as it lets the
+# atheris harnesses search (tests/test_fuzz.py).
+settings.register_profile("suite", derandomize=True)
+settings.register_profile("search", derandomize=False)
+settings.load_profile("search" if os.environ.get("DEMOCLI_FUZZ_SECONDS") else "suite")
 
 
 @pytest.fixture(autouse=True)

@@ -411,7 +411,12 @@ from conftest import ROOT
 
 FUZZ_DIR = ROOT / "fuzz"
 HARNESSES = ["canonical", "tfrecord", "lerobot", "contract", "manifest"]
-FUZZ_SECONDS = 15
+# The test suite replays a fixed search: libFuzzer's seed and run count are set, so a run finds
+# the same inputs on a quiet machine as under load (about 15 s each, quiet). DEMOCLI_FUZZ_SECONDS
+# turns it into an open-ended search of that many seconds from a random seed (`make fuzz`).
+FUZZ_SEED = 1
+FUZZ_RUNS = {"canonical": 2000, "tfrecord": 300, "lerobot": 400, "contract": 2500, "manifest": 4000}
+FUZZ_SECONDS = int(os.environ.get("DEMOCLI_FUZZ_SECONDS", "0"))
 # Crashes found and not fixed yet, each in another developer's file (see fuzz/README.md).
 OPEN_CRASHES: dict[str, str] = {}
 
@@ -485,7 +490,11 @@ def test_atheris_harness_finds_no_crash(name, fuzz_corpus, tmp_path):
             sys.executable,
             str(FUZZ_DIR / f"fuzz_{name}.py"),
             str(seeds),
-            f"-max_total_time={FUZZ_SECONDS}",
+            *(
+                [f"-max_total_time={FUZZ_SECONDS}"]
+                if FUZZ_SECONDS
+                else [f"-seed={FUZZ_SEED}", f"-runs={FUZZ_RUNS[name]}"]
+            ),
             "-timeout=20",
             "-rss_limit_mb=3072",
             f"-artifact_prefix={tmp_path}/",
@@ -493,7 +502,7 @@ def test_atheris_harness_finds_no_crash(name, fuzz_corpus, tmp_path):
         env=env,
         capture_output=True,
         text=True,
-        timeout=FUZZ_SECONDS + 120,
+        timeout=(FUZZ_SECONDS or 15) * 40 + 120,  # a bound on a hung libFuzzer, never reached in a normal run
     )
     done = re.search(r"Done (\d+) runs", r.stderr)
     crashes = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(("crash-", "oom-")))
@@ -512,7 +521,7 @@ def test_atheris_harness_finds_no_crash(name, fuzz_corpus, tmp_path):
         f"fuzz_{name} found {crashes}: copy it under fuzz/regressions/{name}/ and fix it\n{r.stderr[-3000:]}"
     )
     assert done or "libFuzzer: timeout" in r.stderr
-    print(f"fuzz_{name}: {done[1] if done else 'stopped at a hang after some'} runs in {FUZZ_SECONDS} s")
+    print(f"fuzz_{name}: {done[1] if done else 'stopped at a hang after some'} runs")
 
 
 # -- hostile folders: links out, special files, template widths, hostile names (issue 19) ----------

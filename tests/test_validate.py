@@ -336,3 +336,22 @@ def test_a_clock_that_is_not_numbers_is_f105_not_a_crash(tmp_path, clean_sample)
     got = {(f["episode"], f["code"], f["key"]) for f in report["findings"]}
     assert ("episode_000004", "F105", "raw/wrist_force/timestamps") in got
     assert {e for e, _c, _k in got} == {"episode_000004"}, got
+
+
+def test_a_clock_with_a_gap_of_billions_of_steps_is_a_gap_not_a_crash(tmp_path, clean_sample):
+    """One timestamp garbled to 10^12 s (found by fuzz_canonical): the smoothing grid of the jerk
+    and idle rules would need 3×10^13 points (numpy: "Maximum allowed size exceeded"); the clock is
+    left to the timing rules, which report the gap on that episode alone."""
+    import h5py
+
+    folder = copy_tree(clean_sample, tmp_path / "raw")
+    target = folder / "episode_000004.h5"
+    with h5py.File(target, "a") as f:
+        stamps = f["timestamps"][:]
+        stamps[-1] = 1e12
+        f["timestamps"][:] = stamps
+    report = validate(folder, run=RunOptions(workers=0, cache_dir=None)).report
+    got = {(f["episode"], f["code"]) for f in report["findings"]}
+    assert {e for e, _c in got} == {"episode_000004"}, got
+    assert not any(c == "F106" for _e, c in got), got
+    assert any(c.startswith("T") for _e, c in got), got

@@ -540,8 +540,10 @@ def tiny_tmpfs(tmp_path):
     r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or 'not root'})")
-    yield mnt
-    subprocess.run(["umount", str(mnt)], check=True)
+    try:
+        yield mnt
+    finally:  # unmounted whatever the test did
+        subprocess.run(["umount", "-l", str(mnt)], check=True)
 
 
 def test_a_real_disk_full(tiny_tmpfs):

@@ -21,6 +21,11 @@ if TYPE_CHECKING:  # numpy and the readers load with the first episode, not with
 LENGTH_GROUPS = ("observations", "actions", "observation_timestamps")
 
 
+def max_grid_points(frames: int) -> int:
+    """The most points the uniform smoothing grid of ``frames`` frames may have."""
+    return 16 * frames + 100_000
+
+
 class EpisodeView:
     def __init__(self, episode: Episode, contract: Contract, deep: bool = False):
         self.episode = episode
@@ -134,11 +139,19 @@ class EpisodeView:
 
     @cached_property
     def clean_timestamps(self) -> np.ndarray | None:
-        """Timestamps fit for derivatives: finite and strictly increasing, at least 2."""
+        """Timestamps fit for derivatives: finite and strictly increasing, at least 2, and with
+        gaps the smoothing grid can span (``max_grid_points``): a clock whose gaps hold millions
+        of its median steps (a pause of hours in a 30 Hz episode, or a garbled value) is left to
+        the timing rules that report the gap."""
         import numpy as np
 
+        from democli.checks.smoothing import finite_median
+
         ts = self.timestamps
-        if ts is None or len(ts) < 2 or not np.isfinite(ts).all() or not (np.diff(ts) > 0).all():
+        if ts is None or len(ts) < 2 or not np.isfinite(ts).all():
+            return None
+        steps = np.diff(ts)
+        if not (steps > 0).all() or (ts[-1] - ts[0]) / finite_median(steps) > max_grid_points(len(ts)):
             return None
         return ts
 
