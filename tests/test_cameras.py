@@ -348,3 +348,63 @@ def test_sampled_frames_are_the_frames_of_a_full_decode(video_lerobot):
         lumas = [y for _t, y in decode_at(file, index.times[first + picks], luma_step=4, frame_s=index.frame_s)]
         want = every[picks][:, ::4, ::4].astype(np.float32) @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
         assert len(lumas) == 8 and np.abs(np.stack(lumas) - want).mean() < 3.0  # Y plane vs RGB: rounding only
+
+
+def test_seeking_to_a_frame_gives_that_frame_with_b_frames_and_late_landings(tmp_path, monkeypatch):
+    """decode_at seeks to the wanted frame's own time. In an h264 file with B-frames (keyframes
+    decoded before they are presented), and with a demuxer that lands after the time asked for
+    (here: every seek moved 0.35 s later, so decode_at must seek again earlier), every frame
+    asked for (keyframes, frames between them, all of them) is the frame a sequential decode
+    gives at that time."""
+    import av
+
+    from democli.formats import video
+    from democli.formats.video import decode_at, read_index
+
+    path = tmp_path / "bframes.mp4"
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=10, options={"g": "6", "bf": "3", "preset": "medium"})
+        s.width, s.height, s.pix_fmt = 64, 48, "yuv420p"
+        for k in range(40):  # every frame its own grey level and bar length
+            img = np.full((48, 64, 3), (k * 6) % 256, np.uint8)
+            img[:8, : 8 + k] = 255 - img[0, 0]
+            vf = av.VideoFrame.from_ndarray(img, format="rgb24")
+            vf.pts = k
+            for p in s.encode(vf):
+                c.mux(p)
+        for p in s.encode(None):
+            c.mux(p)
+    with av.open(str(path)) as c:
+        st = c.streams.video[0]
+        late = [p for p in c.demux(st) if p.pts is not None and p.is_keyframe and p.dts < p.pts]
+        assert late, "the fixture must have keyframes decoded before they are presented"
+        tb = float(st.time_base)
+        c.seek(0)
+        full = {round(f.pts * tb, 6): f.to_ndarray(format="rgb24") for f in c.decode(st)}
+    index = read_index(path)
+    assert len(full) == len(index.times) == 40
+
+    def check() -> None:
+        for wanted in (index.keyframes, index.times[[3, 11, 20, 33]], index.times):
+            got = list(decode_at(path, np.asarray(wanted), frame_s=index.frame_s))
+            assert [round(t, 6) for t, _f in got] == [round(float(t), 6) for t in wanted]
+            assert all(np.array_equal(f, full[round(t, 6)]) for t, f in got)
+
+    check()
+
+    class Late:  # a container whose seeks land 0.35 s after the time asked for
+        def __init__(self, inner):
+            self.inner, self.streams = inner, inner.streams
+
+        def seek(self, target, **kw):
+            return self.inner.seek(target + int(0.35 / tb), **kw)
+
+        def decode(self, *a):
+            return self.inner.decode(*a)
+
+        def close(self):
+            self.inner.close()
+
+    real_open = video._open
+    monkeypatch.setattr(video, "_open", lambda p: Late(real_open(p)))
+    check()

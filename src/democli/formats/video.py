@@ -14,6 +14,7 @@ file) is a ``VideoError`` naming the file; the C1xx rules turn it into a finding
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -203,7 +204,10 @@ def decode_at(
     ``luma_step``-th pixel of every ``luma_step``-th row as float32 0-255 (``luma``). The file is
     opened once, seeked once per wanted frame that is not a few frames ahead of the last one
     decoded, with one decoder thread (frame threading would decode ahead of every seek for
-    nothing)."""
+    nothing). A seek aims at the wanted frame's own time, so a keyframe decodes alone (aiming
+    half a frame early would land on the keyframe before it and decode the run between); when
+    the demuxer lands after the frame (its index keyed by decoding times), it seeks again
+    earlier."""
     av = _av()
     path = Path(path)
     container = _open(path)
@@ -215,12 +219,28 @@ def decode_at(
         kw = {} if size is None else {"height": int(size[0]), "width": int(size[1])}
         frames = None
         last = -np.inf
+
+        def seek(t: float):
+            """Frames decoded from the keyframe at or before ``t``: aimed at ``t`` itself, then
+            earlier (half a frame, a second, the start) while the first frame out lies after ``t``."""
+            for back in (0.0, half, 1.0, None):
+                target = 0 if back is None else max(0, int(round((t - back) / tb)))
+                container.seek(target, stream=stream, backward=True, any_frame=False)
+                decoded = container.decode(stream)
+                for head in decoded:
+                    if head.pts is not None:
+                        break
+                else:
+                    return iter(())
+                if head.pts * tb <= t + half or back is None or target == 0:
+                    return itertools.chain((head,), decoded)
+            raise AssertionError("unreachable")  # the last try seeks to the start
+
         try:
             for t in times:
                 t = float(t)
                 if frames is None or t - last > 4 * frame_s:
-                    container.seek(max(0, int((t - half) / tb)), stream=stream, backward=True, any_frame=False)
-                    frames = container.decode(stream)
+                    frames = seek(t)
                 for frame in frames:
                     if frame.pts is None:
                         continue
