@@ -87,7 +87,7 @@ class Scan:
     # still run it extends (inf where a new picture starts)
     error: str | None = None  # decoding stopped here: C101
     error_frame: int | None = None
-    digests: list[str] | None = None  # --deep video: a digest per decoded (scaled) frame, for V202
+    digests: list[str] | None = None  # --deep video: a digest per decoded frame (its luminance sample), for V202
 
 
 def _luma(frames: np.ndarray, step: int = LUMA_STEP) -> np.ndarray:
@@ -96,24 +96,33 @@ def _luma(frames: np.ndarray, step: int = LUMA_STEP) -> np.ndarray:
     small = np.asarray(frames)[:, ::step, ::step]
     if small.ndim == 4 and small.shape[-1] == 3:
         return small @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
-    return small.reshape(small.shape[:3]).astype(np.float32)
+    return small.reshape(small.shape[:3]).astype(np.float32, copy=False)
 
 
 def _batches(view: EpisodeView, path: str, starts: list[int], n: int):
     """(first frame, frames, subsampling step) batches to measure; a read that fails ends the
     batches with (the frame it failed at, the exception, 0). A video with --deep is decoded in one
-    pass, scaled down by the decoder (1/LUMA_STEP a side) so no full-size frame is converted or
-    held; a video's sample is the luminance of its frames at ``starts`` (keyframes, see
-    ``scan``), read from the decoded Y plane in one opening of the file; otherwise the reader's
-    slices (sampled frames, or HDF5 batches subsampled by ``_luma``)."""
+    pass, each frame reduced to the luminance of every LUMA_STEP-th pixel and row read from the
+    decoded Y plane (no colour conversion, no scaler, no full-size frame held), as the default
+    level's sample is: the luminance of its frames at ``starts`` (keyframes, see ``scan``) in one
+    opening of the file; otherwise the reader's slices (sampled frames, or HDF5 batches
+    subsampled by ``_luma``)."""
     import numpy as np
 
     if view.deep and path in video_keys(view):
-        h, w = view.episode.arrays[path].frame_shape[:2]
-        size = (max(1, h // LUMA_STEP), max(1, w // LUMA_STEP))
+        from democli.formats.video import decode
+
         batch, first = [], 0
         try:
-            for frame in view.episode.iter_video(path, size):
+            file, index, (t0, t1) = view.episode.video_segment(path)
+            seg, stop = index.segment(t0, t1)
+            times = index.times[seg:stop]
+            frames = (
+                decode(file, float(times[0]), float(times[-1]) + index.frame_s, luma_step=LUMA_STEP)
+                if len(times)
+                else iter(())
+            )
+            for _t, frame in frames:
                 batch.append(frame)
                 if len(batch) == BATCH:
                     yield first, np.stack(batch), 1

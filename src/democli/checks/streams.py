@@ -60,7 +60,7 @@ def constant_stream(view: EpisodeView):
     camera that delivered one frame and froze looks healthy in each episode; a policy given it
     as input learns nothing from it and wastes capacity. Frames are compared by the digest of
     their stored bytes when the reader has them cheaply (encoded RLDS images); otherwise only
-    with ``--deep`` (a video's frames by the digest of their decoded, 4× scaled-down pixels).
+    with ``--deep`` (a video's frames by the digest of their decoded luminance, every 4th pixel and row).
     """
     partial = {}
     for group in ("observations",):

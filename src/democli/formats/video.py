@@ -137,11 +137,14 @@ def decode(
     *,
     gray: bool = False,
     size: tuple[int, int] | None = None,
+    luma_step: int | None = None,
     threads: int = DECODE_THREADS,
 ) -> Iterator[tuple[float, np.ndarray]]:
     """(presentation time, frame) for the frames presented in ``[start_s, stop_s)`` (half a frame
     of slack, as ``VideoIndex.segment``): RGB (H, W, 3) uint8, or luminance (H, W) with ``gray``;
-    resized to ``size`` = (H, W) when given. Seeks to the keyframe at or before ``start_s``."""
+    resized to ``size`` = (H, W) when given; or, with ``luma_step``, ``luma`` of every
+    ``luma_step``-th pixel and row (the decoded Y plane itself: no conversion, no scaler). Seeks
+    to the keyframe at or before ``start_s``."""
     av = _av()
     path = Path(path)
     container = _open(path)
@@ -165,7 +168,7 @@ def decode(
                     continue
                 if stop_s is not None and t >= stop_s - half:
                     break
-                yield t, frame.to_ndarray(format=fmt, **kw)
+                yield t, luma(frame, luma_step) if luma_step else frame.to_ndarray(format=fmt, **kw)
         except av.error.FFmpegError as exc:
             raise VideoError(f"{path.name}: decoding failed near {start_s:.3f} s ({exc})") from None
     finally:
