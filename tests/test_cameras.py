@@ -408,3 +408,29 @@ def test_seeking_to_a_frame_gives_that_frame_with_b_frames_and_late_landings(tmp
     real_open = video._open
     monkeypatch.setattr(video, "_open", lambda p: Late(real_open(p)))
     check()
+
+
+def test_video_facts_reads_the_sample_tables_not_the_media_data(monkeypatch):
+    """The F2xx facts of a real AV1 video (frame count, duration) come from its moov box alone:
+    the bytes read are the moov box and the top-level box headers, a small share of the file
+    (whose media data grows with the episode), and the facts are the container's."""
+    import io
+
+    from democli.formats import mp4
+    from democli.formats.video import read_index
+
+    video = shared_data(DOBOT) / "videos/chunk-000/observation.images.top/episode_000003.mp4"
+    read = [0]
+
+    class Counting(io.FileIO):
+        def read(self, size=-1):
+            data = super().read(size)
+            read[0] += len(data)
+            return data
+
+    monkeypatch.setattr(mp4, "open", lambda fd, mode: Counting(fd, "rb", closefd=True), raising=False)
+    facts = mp4.video_facts(video)
+    index = read_index(video)
+    assert facts.frames == len(index.times) == 209
+    assert abs(facts.duration_s - len(index.times) * index.frame_s) < 1e-9
+    assert 0 < read[0] < video.stat().st_size / 20

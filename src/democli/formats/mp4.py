@@ -7,6 +7,7 @@ compare a LeRobot dataset's videos with its metadata without a decoder.
 
 from __future__ import annotations
 
+import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,12 +98,50 @@ def _track(data: bytes, start: int, end: int, budget: list[int]):
     return facts["timescale"], facts["duration"], facts["frames"]
 
 
+def _top_boxes(fh, end: int, budget: list[int]):
+    """(kind, start, size) of the file's top-level boxes, read from their headers alone (the
+    media data, most of the file, is skipped, so memory does not grow with the video)."""
+    pos = 0
+    while pos + 8 <= end:
+        budget[0] -= 1
+        if budget[0] < 0:
+            raise Mp4Error("too many boxes")
+        fh.seek(pos)
+        head = fh.read(16)
+        size, kind = struct.unpack_from(">I4s", head, 0)
+        header = 8
+        if size == 1:
+            if pos + 16 > end:
+                raise Mp4Error("truncated box header")
+            size = struct.unpack_from(">Q", head, 8)[0]
+            header = 16
+        elif size == 0:
+            size = end - pos
+        if size < header or pos + size > end:
+            raise Mp4Error(f"box {kind!r} at byte {pos} runs past its parent")
+        yield kind, pos, size
+        pos += size
+
+
 def video_facts(path: Path) -> VideoFacts:
+    """Frames and duration of the first video track. Only the ``moov`` box (the sample tables)
+    is read into memory; the media data is skipped by seeking over it."""
     from democli.safepath import open_regular
 
+    found = None
+    budget = [MAX_BOXES]
     with open(open_regular(path, follow_symlinks=True), "rb") as fh:  # a FIFO or device: refused, never read
-        data = fh.read()
-    found = _video_track(data, 0, len(data), [MAX_BOXES])
+        end = os.fstat(fh.fileno()).st_size
+        for kind, start, size in _top_boxes(fh, end, budget):
+            if kind not in (b"moov", b"trak"):
+                continue
+            fh.seek(start)
+            data = fh.read(size)
+            if len(data) != size:
+                raise Mp4Error(f"box {kind!r} at byte {start} runs past the end of the file")
+            found = _video_track(data, 0, len(data), budget)
+            if found is not None:
+                break
     if found is None:
         raise Mp4Error(f"{path}: no measurable video track (moov/trak with mdhd and stts)")
     timescale, duration, frames = found
