@@ -10,6 +10,12 @@
 - LeRobot -> LeRobot export with ``--video`` by stream copy against the same export forced to
   re-encode (``--codec h264`` over the AV1 source); target >= 20.
 
+- ``--memory``: peak resident memory of ``--deep`` on one episode of the sample (197 frames)
+  and on the same episode made 10x longer (its frames played 10 times, 1,970 frames, the
+  parquet tiled to match), both re-encoded the same way (h264, PyAV) in the temporary folder;
+  the largest process of the run (driver or worker). Frames are streamed, so the ratio should
+  stay near 1.
+
 Both sides run as fresh processes, best of ``--repeat``; nothing is written outside a temporary
 folder. Each run's CPU seconds (user + system of the process and its workers) are reported
 beside its wall time, with the same ratios on CPU time: on a shared, loaded machine wall time
@@ -19,7 +25,7 @@ temporary folder), alternating the two trees run by run so a change in the machi
 weighs on both; the output then holds both sets of figures and the load average and CPU model
 of the run.
 
-    PYTHONPATH=src python bench/video.py [--repeat 3] [--baseline REF]
+    PYTHONPATH=src python bench/video.py [--repeat 3] [--baseline REF] [--memory]
 """
 
 from __future__ import annotations
@@ -59,6 +65,70 @@ def run(cmd: list[str], ok=(0, 1), src: Path = ROOT / "src") -> float:
     return elapsed
 
 
+def peak_rss_mb(cmd: list[str], src: Path) -> float:
+    """Largest resident set (MiB) of any process of one fresh run of ``cmd`` (driver, workers)."""
+    probe = (
+        "import resource, subprocess, sys; "
+        "rc = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode; "
+        "print(rc, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)"
+    )
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    out = subprocess.run([sys.executable, "-c", probe, *cmd], capture_output=True, text=True, env=env, check=True)
+    rc, kb = out.stdout.split()
+    if int(rc) not in (0, 1):
+        raise SystemExit(f"{' '.join(cmd)} exited {rc}")
+    return int(kb) / 1024
+
+
+def long_episode(tmp: Path, times: int) -> Path:
+    """Episode 0 of the sample with its frames played ``times`` times over (h264, 10 Hz) and its
+    parquet tiled to match, in ``tmp``; ``times=1`` is the episode re-encoded the same way."""
+    from fractions import Fraction
+
+    import av
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from camera_samples import DATA, FPS, VIDEO, dobot_copy
+
+    folder = dobot_copy(tmp, (0,))
+    video, data = folder / VIDEO.format(0), folder / DATA.format(0)
+    with av.open(str(video)) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(c.streams.video[0])]
+    with av.open(str(video.with_suffix(".tmp.mp4")), "w") as c:
+        s = c.add_stream("libx264", rate=FPS, options={"preset": "ultrafast", "crf": "18", "g": "10"})
+        s.width, s.height, s.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+        s.time_base = Fraction(1, FPS)
+        for k in range(times * len(frames)):
+            vf = av.VideoFrame.from_ndarray(frames[k % len(frames)], format="rgb24")
+            vf.pts, vf.time_base = k, Fraction(1, FPS)
+            for packet in s.encode(vf):
+                c.mux(packet)
+        for packet in s.encode():
+            c.mux(packet)
+    video.with_suffix(".tmp.mp4").replace(video)
+    table = pq.read_table(data)
+    table = pa.concat_tables([table] * times)
+    n = table.num_rows
+    for name, values in (
+        ("timestamp", pa.array((np.arange(n) / FPS).astype(np.float32))),
+        ("frame_index", pa.array(np.arange(n, dtype=np.int64))),
+        ("index", pa.array(np.arange(n, dtype=np.int64))),
+    ):
+        table = table.set_column(table.column_names.index(name), name, values)
+    pq.write_table(table, data)
+    episodes = folder / "meta" / "episodes.jsonl"
+    rows = [json.loads(line) for line in episodes.read_text().splitlines() if line.strip()]
+    for row in rows:
+        if row["episode_index"] == 0:
+            row["length"] = n
+    episodes.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    meta = json.loads((folder / "meta" / "info.json").read_text())
+    meta.update(total_episodes=1, total_frames=n, total_videos=1)
+    (folder / "meta" / "info.json").write_text(json.dumps(meta, indent=4))
+    return folder
+
+
 def best(cmd: list[str], repeat: int, ok=(0, 1)) -> float:
     return min(run(cmd, ok) for _ in range(repeat))
 
@@ -79,6 +149,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--baseline", metavar="REF", help="also measure the sources of this git revision")
+    ap.add_argument("--memory", action="store_true", help="also measure --deep's peak memory, short vs 10x long")
     args = ap.parse_args()
     load_start = os.getloadavg()
     if not DATA.is_dir():
@@ -175,6 +246,31 @@ def main() -> None:
 
         copy = alternate(export("libsvtav1"), args.repeat)
         reencode = alternate(export("h264"), max(1, args.repeat - 1))
+        memory: dict[str, dict[str, float]] = {}
+        if args.memory:
+            folders = {}
+            for times in (1, 10):
+                (tmp / f"m{times}").mkdir()
+                folder = long_episode(tmp / f"m{times}", times)
+                folders[times] = (folder, contract_for(folder, tmp / f"m{times}"))
+            for name, src in trees.items():
+                peaks = {
+                    times: min(
+                        peak_rss_mb(
+                            democli
+                            + ["validate", str(f), "--contract", str(c), "--select", "C", "--deep", "--workers", "1"]
+                            + ["--no-cache", "--report-format", "json"],
+                            src,
+                        )
+                        for _ in range(max(1, args.repeat - 1))
+                    )
+                    for times, (f, c) in folders.items()
+                }
+                memory[name] = {
+                    "deep_peak_rss_mb_197_frames": round(peaks[1], 1),
+                    "deep_peak_rss_mb_1970_frames": round(peaks[10], 1),
+                    "deep_peak_rss_long_vs_short": round(peaks[10] / peaks[1], 2),
+                }
     cpu_ffmpeg = CPU[ffmpeg]
     figures = {
         name: {
@@ -196,6 +292,7 @@ def main() -> None:
                 "default_x_realtime": round(seconds / default[name][1], 1),
                 "copy_speedup": round(reencode[name][1] / copy[name][1], 1),
             },
+            **memory.get(name, {}),
         }
         for name in trees
     }
