@@ -17,8 +17,10 @@
   stay near 1.
 
 Both sides run as fresh processes, best of ``--repeat``; nothing is written outside a temporary
-folder. Each run's CPU seconds (user + system of the process and its workers) are reported
-beside its wall time, with the same ratios on CPU time: on a shared, loaded machine wall time
+folder. Each source tree is copied there and byte-compiled first (``compileall``), so no run
+pays for compiling its modules, whatever ``PYTHONDONTWRITEBYTECODE`` says. Each run's CPU
+seconds (user + system of the process and its workers) are reported beside its wall time,
+with the same ratios on CPU time: on a shared, loaded machine wall time
 is mostly the share of the cores a run got, CPU time the work it did. ``--baseline REF``
 measures the same commands with the sources of git revision REF too (``git archive`` into the
 temporary folder), alternating the two trees run by run so a change in the machine's load
@@ -174,6 +176,11 @@ def main() -> None:
             ).stdout
             subprocess.run(["tar", "-x", "-C", str(base)], input=archive, check=True)
             trees["baseline"] = base / "src"
+        for name in list(trees):  # each tree copied and byte-compiled alike: no run pays for compiling
+            copy = tmp / f"tree-{name}" / "src"
+            shutil.copytree(trees[name], copy, ignore=shutil.ignore_patterns("__pycache__"))
+            subprocess.run([sys.executable, "-m", "compileall", "-q", str(copy)], check=True)
+            trees[name] = copy
         contract = tmp / "c.yaml"
         contract.write_text(infer_contract(DATA).text)
         check = democli + [
