@@ -172,7 +172,7 @@ def main() -> None:
             base = tmp / "baseline"
             base.mkdir()
             archive = subprocess.run(
-                ["git", "-C", str(ROOT), "archive", args.baseline, "src"], capture_output=True, check=True
+                ["git", "-C", str(ROOT), "archive", args.baseline, "src", "contracts"], capture_output=True, check=True
             ).stdout
             subprocess.run(["tar", "-x", "-C", str(base)], input=archive, check=True)
             trees["baseline"] = base / "src"
