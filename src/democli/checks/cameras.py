@@ -14,7 +14,6 @@ episode. Thresholds live in the contract's ``quality.cameras`` (defaults in
 
 from __future__ import annotations
 
-import hashlib
 import weakref
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -208,7 +207,9 @@ def scan(view: EpisodeView, path: str) -> Scan:
             error, error_frame = f"{type(frames).__name__}: {frames}", s
             break
         if digests is not None:
-            digests.extend(hashlib.blake2b(f.tobytes(), digest_size=8).hexdigest() for f in frames)
+            import xxhash  # a digest per frame, compared for equality only (V202): the fast one
+
+            digests.extend(f"{xxhash.xxh3_64_intdigest(np.ascontiguousarray(f)):016x}" for f in frames)
         luma = _luma(frames, step)
         means.append(luma.mean(axis=(1, 2)))
         spreads.append(luma.std(axis=(1, 2)))
