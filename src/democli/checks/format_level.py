@@ -211,7 +211,7 @@ def required_columns(facts: dict):
     """A LeRobot data file lacks a column the loader indexes rows by: ``index`` (the global row),
     ``frame_index`` (the row within its episode) or ``task_index`` (its task).
 
-    Checked on the schemas of the first data files (``SCHEMA_SAMPLE`` in lerobot_facts): a
+    Checked on the schemas of the first data files (``SCHEMA_SAMPLE`` in formats/lerobot/facts.py): a
     writer that drops a column drops it everywhere. A column info.json declares but the data
     lacks is F204's; this rule names the ones missing from both. The episode's rows can still be read by
     democli; LeRobot fails when it builds its index.

@@ -26,12 +26,11 @@ import numpy as np
 from democli.annotations.sidecar import export_fields, subtasks_json
 from democli.exporters import STEP_DTYPES, EpisodeInfo, Exporter, Job, Mismatch, held_steps, step_drops, success_of
 from democli.exporters.vectors import read_frames
+from democli.formats.lerobot.paths import DATA_PATH, VIDEO_PATH
 
 CHUNKS_SIZE = 1000
 DATA_FILE_MB = 100
 VIDEO_FILE_MB = 200
-DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 STAT_NAMES = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
 STATS_COVER = "stats_cover"  # info.json key: the episodes meta/stats.json covers
 MEASURED = "timestamp_measured"  # not observation.*: lerobot would take it for a second state input

@@ -5,6 +5,10 @@ folder, RLDS folder) or a version folder (dataset.json); each gives a sorted lis
 EpisodeRef, a way to open one, and the format-level facts its reader gathered (declared
 totals, declared files, shard lengths) for the F2xx rules. Readers are chosen by
 ``--input-format`` or detected (``auto``).
+
+One module per format; a format with more than one concern is a package of modules by concern
+(``lerobot/``: paths, meta, parquet, episode, facts), whose ``__init__`` lists the input and
+registers the reader.
 """
 
 from __future__ import annotations

@@ -15,25 +15,23 @@ from struct import error as struct_error
 
 import numpy as np
 
-from democli.formats.lerobot import (
+from democli.errors import JSON_LIMIT
+from democli.safepath import h5_source, read_regular, walk_files
+from democli.formats.lerobot.episode import LeRobotEpisode
+from democli.formats.lerobot.meta import INDEX_COLUMNS, JSONL_LIMIT, Meta, canonical_name, flat_names, frame_shape
+from democli.formats.lerobot.parquet import (
     _TABLES,
-    INDEX_COLUMNS,
-    JSONL_LIMIT,
-    STATS_SAMPLE,
-    Meta,
     ParquetUnreadable,
     _parquet_file,
     _table,
     close_files,
     column_array,
-    flat_names,
-    frame_shape,
     read_parquet,
     unpresentable,
 )
-from democli.errors import JSON_LIMIT
-from democli.safepath import h5_source, read_regular, walk_files
+from democli.formats.lerobot.paths import LinkOut
 
+STATS_SAMPLE = 5  # episodes whose statistics are recomputed from the data
 RTOL, ATOL = 1e-3, 1e-5  # statistics are stored in float32 by most writers
 
 
@@ -215,8 +213,6 @@ def _close(a, b, tol: np.ndarray | float = ATOL) -> bool:
 
 
 def _stats(root: Path, meta: Meta, refs, total_rows: int | None) -> dict:
-    from democli.formats.lerobot import LeRobotEpisode, canonical_name
-
     global_path = root / "meta" / "stats.json"
     per_episode, declared_any = _episode_stats(root, meta, {int(r.locator) for r in refs[:STATS_SAMPLE]})
     facts: dict = {"global": global_path.is_file(), "per_episode": declared_any, "problems": []}
@@ -445,8 +441,6 @@ def _unread(meta: Meta, rows: dict[int, int], left_out: tuple[int, ...] | None) 
 
 def _video_rel(meta: Meta, index: int, key: str) -> str:
     """An episode's video file as its metadata names it, a link out of the folder or not."""
-    from democli.formats.lerobot import LinkOut
-
     try:
         return meta.video_rel(index, key)
     except LinkOut as exc:
