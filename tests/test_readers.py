@@ -507,15 +507,61 @@ def test_lerobot_ragged_vectors_are_F204(reachy):
     ]
 
 
+def test_lerobot_one_episodes_null_rows_leave_the_others_as_they_read(reachy):
+    """Columns convert to numpy once per decoded table, except where some episode's rows could not
+    be presented (here null rows of observation.state in episode_000001 only): that episode's key
+    is blocked as before, and the other two read the same values and dtype as from the intact file."""
+    import pyarrow as pa
+
+    folder, contract = reachy
+    inp = open_input(folder)
+    intact = {}
+    for ref in inp.refs:
+        with inp.open(ref) as ep:
+            intact[ref.id] = (ep.read("observations/state"), ep.read("timestamps"), ep.read("actions/action"))
+
+    def nulls(t):
+        i = t.column_names.index("observation.state")
+        rows = t.column(i).to_pylist()
+        episode = t.column("episode_index").to_pylist()
+        rows = [None if e == 1 and k % 7 == 0 else r for k, (r, e) in enumerate(zip(rows, episode))]
+        return t.set_column(i, "observation.state", pa.array(rows, t.schema.field(i).type))
+
+    _rewrite_data(folder, nulls)
+    inp = open_input(folder)
+    for ref in inp.refs:
+        with inp.open(ref) as ep:
+            if ref.id == "episode_000001":
+                assert "observations/state" not in ep.arrays
+                assert ep.blocked["observations/state"].message == "column observation.state has empty (null) rows"
+                continue
+            for got, want in zip(
+                (ep.read("observations/state"), ep.read("timestamps"), ep.read("actions/action")), intact[ref.id]
+            ):
+                np.testing.assert_array_equal(got, want)
+                assert got.dtype == want.dtype and got.shape == want.shape
+            np.testing.assert_array_equal(ep.read_slice("observations/state", 5, 9), intact[ref.id][0][5:9])
+    r = validate(folder, contract=contract, run=RUN).report
+    assert _codes(r) == sorted(REACHY_KNOWN + [("F204", "observation.state")])
+    assert [f["message"] for f in r["findings"] if f["code"] == "F204"] == [
+        f"observation.state in {REACHY_DATA} has empty (null) rows"
+    ]
+
+
+@pytest.mark.parametrize("window", [0, None])
 @pytest.mark.parametrize("statistics", [True, False])
-def test_lerobot_episode_reads_only_the_row_groups_that_hold_it(reachy, statistics):
+def test_lerobot_episode_reads_only_the_row_groups_that_hold_it(reachy, statistics, window, monkeypatch):
     """Row groups of 100 rows cut across episodes (299, 300, 300 frames): an episode must read as
-    from the one-row-group file, decoding only its groups when the file has episode_index
-    statistics and the whole file when it has none."""
+    from the one-row-group file, decoding only its groups (and, with a window, the groups after
+    them up to WINDOW_ROWS rows) when the file has episode_index statistics and the whole file
+    when it has none; its share of the file's bytes is the same either way."""
     import pyarrow.parquet as pq
 
     from democli.formats import lerobot
+    from democli.formats.lerobot import parquet
 
+    if window is not None:
+        monkeypatch.setattr(parquet, "WINDOW_ROWS", window)
     folder, contract = reachy
     path = folder / REACHY_DATA
     inp = open_input(folder)
@@ -526,16 +572,27 @@ def test_lerobot_episode_reads_only_the_row_groups_that_hold_it(reachy, statisti
     table = pq.read_table(path)
     pq.write_table(table, path, row_group_size=100, write_statistics=statistics)
     assert pq.ParquetFile(path).metadata.num_row_groups == 9
+    own = {"episode_000000": 300, "episode_000001": 400, "episode_000002": 399}  # rows of its groups
     inp = open_input(folder)
+    stored = {}
     for ref in inp.refs:
         with inp.open(ref) as ep:
             held = next(iter(lerobot._TABLES.values()))[0].num_rows
-            assert held == (
-                899 if not statistics else {"episode_000000": 300, "episode_000001": 400, "episode_000002": 399}[ref.id]
-            )
+            if not statistics:
+                assert held == 899
+            elif window == 0:
+                assert held == own[ref.id]
+            else:  # the first episode's decode holds the file's 899 rows; the others read from it
+                assert held == 899
+            stored[ref.id] = ep.stored_bytes
             assert sorted(whole[ref.id]) == sorted(p for p in ep.arrays if ep.arrays[p].compression is None)
             for p, arr in whole[ref.id].items():
                 np.testing.assert_array_equal(ep.read(p), arr)
+                assert ep.read(p).dtype == arr.dtype
+    if statistics:
+        # only some groups decoded: an episode's share is its rows' (299, 300, 300), window or not
+        size = path.stat().st_size
+        assert stored == {k: size * v // 899 for k, v in zip(sorted(own), (299, 300, 300))}
     assert _codes(validate(folder, contract=contract, run=RUN).report) == REACHY_KNOWN
 
 

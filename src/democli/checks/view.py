@@ -30,6 +30,7 @@ class EpisodeView:
         self._cache: dict[str, np.ndarray | None] = {}
         self._values: dict[str, np.ndarray | None] = {}
         self._on_grid: dict[tuple, np.ndarray] = {}
+        self._value_keys: list[tuple[str, KeySpec | None]] | None = None
         self.memo: dict[str, object] = {}  # what several rules derive alike, computed once per episode
 
     @property
@@ -115,13 +116,16 @@ class EpisodeView:
         return value
 
     def value_keys(self) -> list[tuple[str, KeySpec | None]]:
-        """Non-image observation and action keys in the file, with their contract spec if any."""
-        out = []
-        for group in ("observations", "actions"):
-            for path in self.episode.paths(group):
-                if not self.is_image(path):
-                    out.append((path, self.spec(path)))
-        return out
+        """Non-image observation and action keys in the file, with their contract spec if any:
+        found once per episode (a dozen rules ask). Shared: not to be changed."""
+        if self._value_keys is None:
+            out = []
+            for group in ("observations", "actions"):
+                for path in self.episode.paths(group):
+                    if not self.is_image(path):
+                        out.append((path, self.spec(path)))
+            self._value_keys = out
+        return self._value_keys
 
     @cached_property
     def timestamps(self) -> np.ndarray | None:

@@ -11,7 +11,7 @@ import numpy as np
 
 from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef
 from democli.formats.lerobot.meta import INDEX_COLUMNS, Meta, _meta, canonical_name, frame_shape
-from democli.formats.lerobot.parquet import _parquet_file, _table, column_array, unpresentable
+from democli.formats.lerobot.parquet import _parquet_file, column_array, decoded, unpresentable, whole_column
 from democli.formats.lerobot.paths import dataset_root
 
 
@@ -27,12 +27,15 @@ class LeRobotEpisode(Episode):
         self._path = root / ref.path
         ep = self.meta.episodes.get(self.index, {})
         features = self.meta.features
-        table, ranges = _table(self._path, sorted(set(features) | set(INDEX_COLUMNS)), self.index)
+        table, ranges, self._whole, exact_rows = decoded(
+            self._path, sorted(set(features) | set(INDEX_COLUMNS)), self.index
+        )
         if ranges is None:
             self._start, self._stop = (0, table.num_rows) if "episode_index" not in table.column_names else (0, 0)
         else:
             self._start, self._stop = ranges.get(self.index, (0, 0))
         self._table = table.slice(self._start, self._stop - self._start)
+        self._decoded = table  # the rows it was sliced from: columns convert to numpy once for all
         n = self._table.num_rows
         if "timestamp" in self._table.column_names:
             self.arrays["timestamps"] = ArrayInfo((n,), "float64")
@@ -52,19 +55,23 @@ class LeRobotEpisode(Episode):
                 continue
             if name not in self._table.column_names:
                 continue
-            problem = unpresentable(self._table.column(name), feature)
+            whole = whole_column(self._whole, table, name, feature) if n else None
+            problem = None if whole is not None else unpresentable(self._table.column(name), feature)
             if problem:  # F204 names it against info.json; the contract's rules see the key as absent
                 self.blocked[path] = Blocked(path, "type", f"column {name} {problem}")
                 continue
             self._columns[path] = name
-            sample = column_array(self._table.column(name).slice(0, 1)) if n else None
+            if whole is not None:
+                sample = whole[self._start : self._start + 1]
+            else:
+                sample = column_array(self._table.column(name).slice(0, 1)) if n else None
             if feature.get("dtype") == "image":
                 self.arrays[path] = ArrayInfo((n,) + frame_shape(feature), "uint8", None, "image")
             else:
                 shape = sample.shape[1:] if sample is not None else frame_shape(feature)
                 dtype = str(sample.dtype) if sample is not None else str(feature.get("dtype"))
                 self.arrays[path] = ArrayInfo((n,) + tuple(shape), dtype)
-        self.stored_bytes = self._stored_bytes(table.num_rows)
+        self.stored_bytes = self._stored_bytes(exact_rows)
         tasks = ep.get("tasks")
         tasks = [t for t in tasks if isinstance(t, str)] if isinstance(tasks, (list, tuple)) else []
         if not tasks and "task_index" in self._table.column_names and n:
@@ -102,7 +109,15 @@ class LeRobotEpisode(Episode):
         info = self.arrays[path]
         if info.compression == "video":
             return self._decode_video(self._videos[path], start, stop)
-        col = self._table.column(self._columns[path]).slice(start, stop - start)
+        name = self._columns[path]
+        n = self._table.num_rows
+        if info.compression is None and 0 <= start < min(stop, n):
+            feature = self.meta.features.get(name) or {}
+            whole = whole_column(self._whole, self._decoded, name, feature if isinstance(feature, dict) else {})
+            if whole is not None:  # this episode's rows of the column converted once for the table
+                arr = whole[self._start + start : self._start + min(stop, n)]
+                return arr.astype(np.float64) if path == "timestamps" else arr
+        col = self._table.column(name).slice(start, stop - start)
         if info.compression == "image":
             from democli.formats.aloha import decode_jpeg
 

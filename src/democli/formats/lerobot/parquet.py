@@ -80,32 +80,105 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def _table(path: Path, columns: list[str], index: int | None = None):
-    """The decoded rows of ``path`` that can hold episode ``index`` (every row when None), and
-    their episode row ranges. One such table is kept per process: the episodes of one row group
-    are read from one decode.
+WINDOW_ROWS = BATCH_ROWS  # rows of consecutive row groups decoded together for the episodes in them
 
-    Only the row groups whose ``episode_index`` statistics admit the episode are decoded: a
-    writer that starts a row group per episode (or per few) then costs one episode's rows, not
-    the file's. A file of one row group, as lerobot writes them, is decoded whole, as before.
+
+def _table(path: Path, columns: list[str], index: int | None = None):
+    """The decoded rows of ``path`` that hold episode ``index`` (every row when None), and their
+    episode row ranges: ``decoded(...)`` without the rest."""
+    table, ranges, _arrays, _exact = decoded(path, columns, index)
+    return table, ranges
+
+
+def decoded(path: Path, columns: list[str], index: int | None = None):
+    """(table, row ranges, numpy columns, rows of the episode's own groups) for episode ``index``
+    of ``path``. One such table is kept per process: the episodes of a window are read from one
+    decode, and each column is converted to numpy once per table (``whole_column``), not once
+    per episode.
+
+    Only the row groups whose ``episode_index`` statistics admit the episode are decoded, with
+    the row groups that follow it up to ``WINDOW_ROWS`` rows: a writer that starts a row group
+    per episode (democli's exporter, the bench generator) then costs one decode per window of
+    about 200 episodes, not one per episode, and a worker holds at most a window's rows. A file
+    of one row group, as lerobot writes them, is decoded whole, as before. The last element is
+    how many rows the episode's own groups hold (the file's, when it is decoded whole): its
+    share of the file's bytes is reckoned on those, whatever else the window holds.
     """
     st = path.stat()
     ident = (str(path), st.st_size, st.st_mtime_ns)
     groups = _groups_holding(path, ident, index)
-    key = (*ident, tuple(columns), groups)
-    if key not in _TABLES:
-        import pyarrow as pa
+    cols = tuple(columns)
+    for key, entry in _TABLES.items():
+        window = key[4]
+        if key[:4] == (*ident, cols) and (window == groups or _within(groups, window)):
+            return entry[0], entry[1], entry[2], _exact_rows(path, groups, entry[0])
+    window = _window(path, groups)
+    import pyarrow as pa
 
-        if any(k[0] != ident[0] for k in _TABLES):
-            # The previous file's pages: mimalloc keeps them. Not between row groups of one
-            # file: the next decode would fault every page in afresh (0.4 ms an episode).
-            pa.default_memory_pool().release_unused()
-        _TABLES.clear()
-        # One thread: democli already runs one reader per core; decoding threads on top only
-        # contend for the same cores and each keeps its own allocator arena (~25 MB a file).
-        table = read_parquet(path, columns, schema_filter=True, row_groups=groups)
-        _TABLES[key] = (table, _row_ranges(table))
-    return _TABLES[key]
+    if any(k[0] != ident[0] for k in _TABLES):
+        # The previous file's pages: mimalloc keeps them. Not between row groups of one
+        # file: the next decode would fault every page in afresh (0.4 ms an episode).
+        pa.default_memory_pool().release_unused()
+    _TABLES.clear()
+    # One thread: democli already runs one reader per core; decoding threads on top only
+    # contend for the same cores and each keeps its own allocator arena (~25 MB a file).
+    table = read_parquet(path, columns, schema_filter=True, row_groups=window)
+    entry = (table, _row_ranges(table), {})
+    _TABLES[(*ident, cols, window)] = entry
+    return entry[0], entry[1], entry[2], _exact_rows(path, groups, table)
+
+
+def _consecutive(groups: tuple[int, ...] | None) -> bool:
+    return bool(groups) and list(groups) == list(range(groups[0], groups[-1] + 1))  # type: ignore[index]
+
+
+def _within(groups: tuple[int, ...] | None, window: tuple[int, ...] | None) -> bool:
+    """Whether a decoded window holds all of an episode's (consecutive) groups."""
+    return _consecutive(groups) and window is not None and groups[0] >= window[0] and groups[-1] <= window[-1]  # type: ignore[index]
+
+
+def _window(path: Path, groups: tuple[int, ...] | None) -> tuple[int, ...] | None:
+    """``groups`` and the row groups after them up to ``WINDOW_ROWS`` rows in all. Groups that are
+    not consecutive (a malformed file) are decoded alone: rows between them would join the
+    episode's row range."""
+    if not _consecutive(groups):
+        return groups
+    assert groups is not None
+    meta = _parquet_file(path).metadata
+    last, rows = groups[-1], sum(meta.row_group(g).num_rows for g in groups)
+    while last + 1 < meta.num_row_groups and rows + meta.row_group(last + 1).num_rows <= WINDOW_ROWS:
+        last += 1
+        rows += meta.row_group(last).num_rows
+    return tuple(range(groups[0], last + 1))
+
+
+def _exact_rows(path: Path, groups: tuple[int, ...] | None, table) -> int:
+    if groups is None:
+        return int(table.num_rows)
+    meta = _parquet_file(path).metadata
+    return sum(meta.row_group(g).num_rows for g in groups)
+
+
+def whole_column(arrays: dict, table, name: str, feature: dict) -> np.ndarray | None:
+    """Column ``name`` of a decoded table as one read-only numpy array, converted once per table
+    and kept in ``arrays`` (``decoded``'s third element); None when the column must be taken
+    episode by episode: not a numeric feature, nulls anywhere (an episode without them converts
+    to another dtype), lists of unequal lengths or any other reason ``unpresentable`` gives.
+    When it is not None, every episode's rows of the column are presentable and their
+    ``column_array`` is this array's rows."""
+    if name not in arrays:
+        arr = None
+        if name in table.column_names and feature.get("dtype") not in ("string", "image", "video"):
+            column = table.column(name)
+            if _numeric(column.type) and not column.null_count and unpresentable(column, feature) is None:
+                try:
+                    arr = column_array(column)
+                except ValueError:
+                    arr = None
+                if arr is not None:
+                    arr.flags.writeable = False
+        arrays[name] = arr
+    return arrays[name]
 
 
 # file -> each row group's episode_index (min, max), and the groups of each index when narrow
