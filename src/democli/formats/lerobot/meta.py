@@ -244,7 +244,10 @@ class Meta:
         LinkOut when it is a file reached through a symbolic link out of it (F108 in a listing)."""
         if self.leads_out(rel):
             raise LinkOut(rel, self.root)
-        safe_join(self.root, rel, what=f"{self.root / 'meta' / 'info.json'}: {what}")
+        joined = self.__dict__.setdefault("_joined", set())  # thousands of episodes share a few files
+        if (rel, what) not in joined:
+            safe_join(self.root, rel, what=f"{self.root / 'meta' / 'info.json'}: {what}")
+            joined.add((rel, what))
         return rel
 
     def data_rel(self, index: int) -> str:
