@@ -10,7 +10,7 @@ process, timed with its whole process tree's peak RSS sampled:
   pyarrow         a plain pyarrow read of exactly what democli validate reads (every data file's
                   feature and index columns, the episode metadata, each episode's arrays as numpy)
   democli         `democli validate -j 2 --no-cache` with the dataset's contract; near duplicates are
-                  dedup's job (`democli dedup`, timed on its own)
+                  dedup's job (`democli dedup`, timed on its own); democli-j0 the same in-process
   lerobot-doctor  `lerobot-doctor check DIR --json` (0.2.0)
   lerobot-lint    `lelint check DIR --no-video --json F` (0.1.1), only up to --lint-max episodes: it
                   opens one LeRobotDataset per episode
@@ -235,11 +235,17 @@ def bench_faults(n: int, repeats: int, work: Path, peers: Path | None, lint_max:
         "--report-format",
         "json",
     ]
+    validate_j0_cmd = [
+        *validate_cmd[: validate_cmd.index("-j") + 1],
+        "0",
+        *validate_cmd[validate_cmd.index("-j") + 2 :],
+    ]
     dedup_cmd = DEMOCLI + ["dedup", str(folder), "--contract", str(contract), "-j", "2", "--report-format", "json"]
     tools = [
         ("pyarrow", baseline_cmd, None),
         ("pyarrow-bulk", baseline_cmd[:-2] + ["--baseline-bulk", str(folder)], None),
         ("democli", validate_cmd, None),
+        ("democli-j0", validate_j0_cmd, None),
         ("democli-dedup", dedup_cmd, None),
     ]
     if peers is not None:
@@ -299,6 +305,7 @@ def bench_faults(n: int, repeats: int, work: Path, peers: Path | None, lint_max:
     out["ratios"] = {
         "democli / pyarrow": med["democli"] / med["pyarrow"],
         "democli / pyarrow-bulk": med["democli"] / med["pyarrow-bulk"],
+        "democli-j0 / pyarrow": med["democli-j0"] / med["pyarrow"],
     }
     for peer in ("lerobot-doctor", "lerobot-lint"):
         if peer in med:
@@ -442,6 +449,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="100 episodes, 2 repeats, lerobot-lint once")
     ap.add_argument("--work", type=Path, default=None, help="keep generated data here between runs")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    ap.add_argument("--validate-only", action="store_true", help="skip the normalize comparison")
     ap.add_argument("--baseline", type=Path, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--baseline-bulk", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -469,6 +477,8 @@ def main() -> None:
             print(f"  {tool:<15} found {len(kinds)}/{len(lerobot_data.KINDS)} kinds: {', '.join(kinds)}")
         for name, value in r["ratios"].items():
             print(f"  ratio {name:<26} {value:6.2f}x")
+        if args.validate_only:
+            continue
         print(f"\nnormalize vs lerobot recompute_stats, {n} episodes", flush=True)
         nr = bench_normalize(n, args.repeats, work, peers)
         results["normalize"].append(nr)
