@@ -48,7 +48,10 @@ def _ranged(view: EpisodeView, continuous_only: bool = False):
         arr = view.values(path)
         if arr is None or not len(arr):
             continue
-        yield path, spec, arr, *spec.bounds(arr.shape[1])
+        key = f"bounds:{path}"  # V102 and V103 both ask: built once per episode
+        if key not in view.memo:
+            view.memo[key] = spec.bounds(arr.shape[1])
+        yield path, spec, arr, *view.memo[key]
 
 
 def _bounds_text(spec, lo, hi, dims) -> str:
@@ -98,7 +101,7 @@ def saturation(view: EpisodeView):
         tol = 1e-6 * (hi - lo)
         with np.errstate(invalid="ignore"):
             at_bound = (np.abs(arr - lo) <= tol) | (np.abs(arr - hi) <= tol)
-        share = at_bound.mean(axis=0)
+        share = np.count_nonzero(at_bound, axis=0) / len(arr)  # at_bound.mean(axis=0), bit for bit
         dims = np.flatnonzero(share > view.contract.saturation_fraction)
         if dims.size:
             worst = int(dims[np.argmax(share[dims])])
