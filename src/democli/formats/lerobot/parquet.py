@@ -80,7 +80,7 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-WINDOW_ROWS = BATCH_ROWS  # rows of consecutive row groups decoded together for the episodes in them
+WINDOW_ROWS = 1 << 14  # rows of consecutive row groups decoded together (~55 episodes of 300 frames)
 
 
 def _table(path: Path, columns: list[str], index: int | None = None):
@@ -99,7 +99,7 @@ def decoded(path: Path, columns: list[str], index: int | None = None):
     Only the row groups whose ``episode_index`` statistics admit the episode are decoded, with
     the row groups that follow it up to ``WINDOW_ROWS`` rows: a writer that starts a row group
     per episode (democli's exporter, the bench generator) then costs one decode per window of
-    about 200 episodes, not one per episode, and a worker holds at most a window's rows. A file
+    about 55 episodes, not one per episode, and a worker holds at most a window's rows. A file
     of one row group, as lerobot writes them, is decoded whole, as before. The last element is
     how many rows the episode's own groups hold (the file's, when it is decoded whole): its
     share of the file's bytes is reckoned on those, whatever else the window holds.
