@@ -17,7 +17,6 @@ stage's logic (in ``stages/<stage>.py``) through it, in this order:
 
 from __future__ import annotations
 
-import contextlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +29,12 @@ from democli.errors import DemocliError, InputError, UsageError
 from democli.executors import Failure, Limits, get_executor
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
+from democli.stages.base import Outcome as Outcome
+from democli.stages.base import Removal as Removal
+from democli.stages.base import Setup as Setup
+from democli.stages.base import Stage as Stage
+from democli.stages.base import StageContext as StageContext
+from democli.stages.base import episode_view as episode_view
 from democli.version import (
     MANIFEST,
     VersionWriter,
@@ -73,51 +78,6 @@ class RunOptions:
     # --select / --ignore: which rules the report keeps (with the contract's rules:), every stage.
     select: tuple[str, ...] = ()
     ignore: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class StageContext:
-    """What a stage's per-episode function gets in its worker: the input's root and the
-    contract (a stage that needs more subclasses it)."""
-
-    root: str
-    contract: Contract
-
-
-@contextlib.contextmanager
-def episode_view(ctx: StageContext, ref: EpisodeRef) -> Iterator[Any]:
-    """Open one episode of ``ctx.root`` and view it through the contract (in a worker)."""
-    from democli.checks.view import EpisodeView
-    from democli.formats import open_episode
-
-    with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
-        yield EpisodeView(episode, ctx.contract)
-
-
-@dataclass(frozen=True)
-class Removal:
-    """One episode a stage removed, as every removed.json lists it (DESIGN §2)."""
-
-    episode: str
-    reason: str  # "finding" (clean), "duplicate" (dedup), "failure" | "score" | "list" (filter)
-    message: str
-    codes: tuple[str, ...] = ()
-    kept: str | None = None  # dedup: the copy that stays
-    distance: float | None = None  # dedup: DTW distance to it
-    score: float | None = None  # filter, dedup --keep best: the composite score
-    metrics: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "episode": self.episode,
-            "reason": self.reason,
-            "codes": list(self.codes),
-            "message": self.message,
-            "kept": self.kept,
-            "distance": self.distance,
-            "score": self.score,
-            "metrics": dict(self.metrics),
-        }
 
 
 def removed_sidecar(stage: str, removed: Iterable[Removal | dict[str, Any]]) -> dict[str, Any]:
@@ -561,3 +521,97 @@ def write_version(out: Path, plan: VersionPlan, force: bool) -> list[Path]:
             )
         )
         return list(writer.cleaned)
+
+
+def run_stage(
+    stage: Stage,
+    input_path: Path,
+    out: Path | None = None,
+    *,
+    contract: Path | None = None,
+    new_contract: bool = False,
+    input_format: str = "auto",
+    run: RunOptions | None = None,
+) -> Any:
+    """Run one stage (``democli.stages.base``) in the order of this module's docstring and return
+    its result object, with ``out`` and ``cleaned`` set when it wrote a version."""
+    run = run or RunOptions()
+    try:
+        inp, resolved = open_stage(
+            stage.name,
+            input_path,
+            out,
+            contract=contract,
+            new_contract=new_contract,
+            run=run,
+            input_format=input_format,
+            version_needed=stage.version_needed,
+            contract_optional=stage.contract_optional,
+        )
+
+        def mapper(
+            fn: EpisodeFn, context: Any, items: Sequence[Any], on_failure: OnFailure | None = None
+        ) -> Iterator[Result]:
+            return run_map_ordered(fn, context, items, run, on_failure or stage.on_failure)
+
+        setup = Setup(inp, resolved, Path(input_path), Path(out) if out is not None else None, run, mapper)
+        stage.prepare(setup)
+        items = stage.items(setup)
+        fn = type(stage).map
+        results: Iterator[Result] = (
+            iter(()) if fn is None or items is None else _unread(stage, setup, mapper(fn, stage.context(setup), items))
+        )
+        outcome = stage.reduce(setup, results)
+
+        def make(findings: Iterable[Any], checked: int, **sections: Any) -> dict[str, Any]:
+            return stage_report(stage.name, resolved.contract if resolved else None, checked, findings, run, **sections)
+
+        report = stage.report(setup, outcome, make)
+        result = stage.result(setup, outcome, report)
+        if out is not None:
+            result.out = Path(out)
+            result.cleaned = write_version(Path(out), _plan(stage, setup, outcome, report), run.force)
+        return result
+    finally:
+        stage.close()
+
+
+def _unread(stage: Stage, setup: Setup, results: Iterator[Result]) -> Iterator[Result]:
+    """Pass the results on; F106 for each failed one, then F108 for each link IN left out, into
+    ``setup.unread`` sorted by episode (filled once the results are consumed)."""
+    from democli.checks import emit
+    from democli.pipeline.links import outside_link_findings
+
+    failures = []
+    for r in results:
+        if r.get("error"):
+            failures.append(emit("F106", stage.failure_message(r), episode=r["id"]))
+        yield r
+    setup.unread[:] = sorted(failures + outside_link_findings(setup.inp, setup.input_path), key=lambda f: f["episode"])
+
+
+def _plan(stage: Stage, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> VersionPlan:
+    """The output version: the kept episodes and their files, the input's carried sidecars (less
+    a removed episode's annotation), the stage's own, its report and its removed.json."""
+    inp = setup.inp
+    gone = {r.episode for r in outcome.removals}
+    episodes = outcome.episodes
+    if episodes is None:
+        episodes = [e for e in inp.version["episodes"] if e["id"] not in gone]
+    files = outcome.files
+    if files is None:
+        files = {e["source"]["path"]: inp.root / e["source"]["path"] for e in episodes}
+    sidecars: dict[str, Any] = {
+        rel: data
+        for rel, data in carried_sidecars(inp).items()
+        if not (rel.startswith("annotations/") and Path(rel).stem in gone)
+    }
+    sidecars.update(outcome.sidecars)
+    sidecars[f"reports/{stage.name}.json"] = report
+    if stage.removes:
+        sidecars["removed.json"] = removed_sidecar(stage.name, outcome.removals)
+    name = outcome.name if outcome.name is not None else inp.version["name"]
+    assert setup.out is not None and setup.resolved is not None  # -o: a version, which holds its contract
+    return VersionPlan(
+        stage.name, outcome.options, name, setup.resolved, episodes, files, sidecars, parent_ref(inp, setup.out)
+    )

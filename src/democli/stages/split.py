@@ -1,6 +1,7 @@
 """split: groups to train / val / test, leak-free and sticky (docs/split.md).
 
-Pure functions of per-episode facts (id, metadata, a few action samples) and a policy.
+Pure functions of per-episode facts (id, metadata, a few action samples) and a policy, and
+the stage (``SplitStage``) that maps ``episode_facts`` over a version and reduces them.
 The unit is the group (``group_by``, e.g. a session): a group never straddles splits.
 """
 
@@ -8,13 +9,23 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, Iterable
 
 import numpy as np
 
-from democli.errors import UsageError
+from democli import __version__
+from democli.checks import emit
+from democli.contract import Contract
+from democli.errors import InputError, UsageError
+from democli.formats import Input
+from democli.formats.episode import EpisodeRef
+from democli.safepath import read_named_text
+from democli.stages.base import Outcome, Setup, Stage, StageContext, episode_view
+from democli.version import MANIFEST, SIDECAR_LIMIT, read_manifest, read_sidecar
 
 SPLITS = ("train", "val", "test")
 UNKNOWN = "(unknown)"  # the stratum of episodes without the field: success null is unknown, not a value
@@ -249,3 +260,183 @@ def splits_document(result: dict[str, str], policy: Policy, version: str) -> dic
         "episodes": dict(sorted(result.items())),
         "counts": {k: counts.get(k, 0) for k in SPLITS},
     }
+
+
+# -- the stage ---------------------------------------------------------------------------------
+
+
+def episode_facts(ctx: StageContext, ref: EpisodeRef) -> dict[str, Any]:
+    """Metadata and a few action frames of one episode (runs in a worker)."""
+    with episode_view(ctx, ref) as view:
+        metadata, _ = view.metadata
+        arrays = {p: view.values(p) for p, _spec in view.value_keys() if p.startswith("actions/")}
+        return {"id": ref.id, "metadata": metadata, "samples": sample_actions(arrays)}
+
+
+def parse_ratios(text: str | None, default: dict[str, float]) -> dict[str, float]:
+    if not text:
+        return {k: float(default.get(k, 0.0)) for k in SPLITS}
+    out = {k: 0.0 for k in SPLITS}
+    for part in text.split(","):
+        name, sep, value = part.strip().partition("=")
+        if not sep or name not in SPLITS:
+            raise UsageError(f"--ratios: {part.strip()!r} should be NAME=NUMBER with NAME train, val or test")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise UsageError(f"--ratios: {name}={value!r} is not a number") from None
+        if not 0 <= out[name] <= 1:
+            raise UsageError(f"--ratios: {name} must be between 0 and 1, got {value}")
+    if abs(sum(out.values()) - 1.0) > 1e-6:
+        raise UsageError(f"--ratios must add up to 1, they add up to {sum(out.values()):g}")
+    return out
+
+
+def make_policy(
+    contract: Contract, seed: int | None, ratios: str | None, group_by: str | None, stratify_by: str | None
+) -> Policy:
+    s = contract.split or {}
+    strat = (
+        tuple(x.strip() for x in stratify_by.split(",") if x.strip())
+        if stratify_by is not None
+        else tuple(s.get("stratify_by", ()))
+    )
+    return Policy(
+        ratios=parse_ratios(ratios, s.get("ratios") or {"train": 0.8, "val": 0.1, "test": 0.1}),
+        stratify_by=strat,
+        group_by=(group_by or None) if group_by is not None else s.get("group_by"),
+        holdout={k: tuple(v) for k, v in (s.get("holdout") or {}).items()},
+        seed=int(s.get("seed", 0)) if seed is None else seed,
+    )
+
+
+def previous_splits(inp: Input, extra: Path | None) -> tuple[dict[str, str], str | None]:
+    """Assignments to keep: --previous (a version or a splits.json), else the lineage's nearest splits.json."""
+    if extra is not None:
+        path = Path(extra) / "splits.json" if Path(extra).is_dir() else Path(extra)
+        if not os.path.lexists(path):
+            raise UsageError(f"--previous {extra}: no splits.json there")
+        text = read_named_text(path, SIDECAR_LIMIT, option="--previous", hint="a version folder or its splits.json")
+        return _read_splits(text.encode("utf-8"), path), str(extra)
+    if inp.manifest is None:
+        return {}, None
+    root, hops = inp.root, 0
+    manifest: dict[str, Any] | None = inp.manifest
+    while manifest is not None and hops < 1000:
+        if os.path.lexists(root / "splits.json") and "splits.json" in manifest.get("sidecars", {}):
+            return _read_splits(read_sidecar(root, "splits.json"), root / "splits.json"), "lineage"
+        parent = manifest.get("parent")
+        if not parent:
+            break
+        root = (root / parent["path"]).resolve()
+        manifest = read_manifest(root) if (root / MANIFEST).is_file() else None
+        hops += 1
+    return {}, None
+
+
+def _read_splits(data: bytes, path: Path) -> dict[str, str]:
+    try:
+        doc = json.loads(data)
+        episodes = doc["episodes"]
+        if not isinstance(episodes, dict) or not all(v in SPLITS for v in episodes.values()):
+            raise ValueError("episodes must map ids to train, val or test")
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path} is not a democli splits.json: {exc}") from None
+    return dict(episodes)
+
+
+def _annotated_success(inp: Input, episodes: list[dict[str, Any]]) -> int:
+    """Where an episode has an annotation sidecar, its ``success`` as filter resolves it (an
+    adjudicated or agreed label, else metadata, else the machine proposal) replaces the
+    metadata's, so ``--stratify-by success`` balances the labels people checked. Returns how
+    many episodes had one."""
+    if inp.manifest is None or not (inp.root / "annotations").is_dir():
+        return 0
+    from democli.annotations.sidecar import for_filter, read
+    from democli.stages.metrics import resolve_success
+
+    count = 0
+    for ep in episodes:
+        doc = read(inp.root, ep["id"])
+        if doc is None:
+            continue
+        value, _source = resolve_success(ep["metadata"], for_filter(doc))
+        ep["metadata"] = {**(ep["metadata"] or {}), "success": value}
+        count += 1
+    return count
+
+
+@dataclass
+class SplitResult:
+    report: dict[str, Any]
+    splits: dict[str, Any]
+    out: Path | None = None
+    cleaned: list[Path] = field(default_factory=list)
+
+
+class SplitStage(Stage):
+    """Every episode to train / val / test (DESIGN §6); with -o, splits.json in a new version."""
+
+    name = "split"
+    unread = "assigned by its id alone"
+    map = episode_facts
+
+    def __init__(
+        self,
+        seed: int | None = None,
+        ratios: str | None = None,
+        group_by: str | None = None,
+        stratify_by: str | None = None,
+        previous: Path | None = None,
+    ) -> None:
+        self.seed, self.ratios, self.group_by, self.stratify_by = seed, ratios, group_by, stratify_by
+        self.previous = previous
+
+    def prepare(self, setup: Setup) -> None:
+        self.policy = make_policy(setup.contract, self.seed, self.ratios, self.group_by, self.stratify_by)
+        self.old, self.old_source = previous_splits(setup.inp, self.previous)
+
+    def context(self, setup: Setup) -> StageContext:
+        return StageContext(str(setup.inp.root), setup.contract)
+
+    def reduce(self, setup: Setup, results: Iterable[dict[str, Any]]) -> Outcome:
+        inp, policy, old = setup.inp, self.policy, self.old
+        facts = list(results)
+        ids = [ref.id for ref in inp.refs]
+        if inp.manifest is not None:
+            ids = [e["id"] for e in inp.version["episodes"]]
+        by_id = {f["id"]: f for f in facts}
+        episodes = [{"id": i, "metadata": by_id[i].get("metadata") if i in by_id else None} for i in ids]
+        annotated = _annotated_success(inp, episodes)
+        result, groups, empty = split_episodes(episodes, policy, old)
+        doc = splits_document(result, policy, __version__)
+        # A link left out is not assigned: the split is of the episodes that were read.
+        findings = list(setup.unread)
+        findings += [emit("Q210", f"{why}; left empty", key=f"splits/{k}") for k, why in empty.items()]
+        section: dict[str, Any] = {
+            "counts": doc["counts"],
+            "groups": len(groups),
+            "policy": policy.to_dict(),
+            "kept_from_previous": sum(1 for i in result if i in old),
+            "previous": self.old_source,
+            "empty": sorted(empty),
+            "strata": strata_deviation(groups, result, policy),
+            "action_distance": action_distances({f["id"]: f.get("samples", {}) for f in facts}, result),
+        }
+        if annotated:
+            section["success_from_annotations"] = annotated
+        return Outcome(
+            len(result) + len(inp.outside_links),
+            findings,
+            sections={"split": section},
+            sidecars={"splits.json": doc},
+            options={
+                "seed": policy.seed,
+                "policy": policy.to_dict(),
+                "previous": "given" if self.previous is not None else None,
+            },
+            extra={"splits": doc},
+        )
+
+    def result(self, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> SplitResult:
+        return SplitResult(report, outcome.extra["splits"])

@@ -1,0 +1,152 @@
+"""The Stage protocol: what one stage declares, and what ``pipeline.run_stage`` does with it.
+
+A stage is a subclass of ``Stage`` in ``stages/<stage>.py``. It names
+
+- ``name`` (the command, the report's ``stage``, ``reports/<name>.json``) and what the run
+  needs (``version_needed``: -o takes a version folder; ``contract_optional``);
+- ``prepare(setup)``: check its options against the opened input, before anything is read;
+- ``items(setup)`` and ``context(setup)``: what its per-episode function maps over (None: no
+  map) and the picklable context a worker gets;
+- ``map``: the per-episode function, module-level so a worker can import it, returning one
+  dict per item; ``on_failure(item, failure)``: a worker's failure as a result (the default,
+  ``{"id", "error", "kind"}``, becomes an F106 finding saying ``unread``);
+- ``reduce(setup, results) -> Outcome``: the findings, the ``Removal`` of each episode it
+  takes out, its sidecars and report sections, in episode-id order;
+- ``result(setup, outcome, report)``: the stage's result object (it has ``out`` and ``cleaned``).
+
+Everything else is the runner's, in the same order for every stage: the output check, the
+input and its contract, the map with the run's limits and progress, the F106 and F108
+findings (``setup.unread``), the report with the contract's ``rules:`` and --select/--ignore,
+the episodes in / kept / removed by reason, and the atomic version write.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, ClassVar, Iterable, Iterator
+
+from democli.contract import Contract
+from democli.formats import Input
+from democli.formats.episode import EpisodeRef
+
+Result = dict[str, Any]
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What a stage's per-episode function gets in its worker: the input's root and the
+    contract (a stage that needs more subclasses it)."""
+
+    root: str
+    contract: Contract
+
+
+@contextlib.contextmanager
+def episode_view(ctx: StageContext, ref: EpisodeRef) -> Iterator[Any]:
+    """Open one episode of ``ctx.root`` and view it through the contract (in a worker)."""
+    from democli.checks.view import EpisodeView
+    from democli.formats import open_episode
+
+    with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
+        yield EpisodeView(episode, ctx.contract)
+
+
+@dataclass(frozen=True)
+class Removal:
+    """One episode a stage removed, as every removed.json lists it (DESIGN §2)."""
+
+    episode: str
+    reason: str  # "finding" (clean), "duplicate" (dedup), "failure" | "score" | "list" (filter)
+    message: str
+    codes: tuple[str, ...] = ()
+    kept: str | None = None  # dedup: the copy that stays
+    distance: float | None = None  # dedup: DTW distance to it
+    score: float | None = None  # filter, dedup --keep best: the composite score
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "episode": self.episode,
+            "reason": self.reason,
+            "codes": list(self.codes),
+            "message": self.message,
+            "kept": self.kept,
+            "distance": self.distance,
+            "score": self.score,
+            "metrics": dict(self.metrics),
+        }
+
+
+@dataclass
+class Setup:
+    """What the runner opened for a stage: the input, its contract, where the output goes and
+    the run's options; ``map`` maps another function with the same executor and limits
+    (``map(fn, context, items, on_failure=None)`` yields results in the order of items)."""
+
+    inp: Input
+    resolved: Any  # pipeline.ResolvedContract, or None for a stage whose contract is optional
+    input_path: Path
+    out: Path | None
+    run: Any  # pipeline.RunOptions
+    map: Callable[..., Iterator[Result]]
+    unread: list[dict[str, Any]] = field(default_factory=list)  # F106 / F108 findings, by episode
+
+    @property
+    def contract(self) -> Any:
+        return self.resolved.contract if self.resolved is not None else None
+
+
+@dataclass
+class Outcome:
+    """What a stage's reduce decided. ``episodes`` / ``files``: the output's manifest entries and
+    the files they point at; None keeps the input's entries less the removed episodes."""
+
+    checked: int
+    findings: list[Any]
+    sections: dict[str, Any] = field(default_factory=dict)  # the stage's own report keys
+    removals: list[Removal] = field(default_factory=list)
+    sidecars: dict[str, Any] = field(default_factory=dict)  # besides reports/<name>.json and removed.json
+    options: dict[str, Any] = field(default_factory=dict)  # recorded in the manifest's stage
+    episodes: list[dict[str, Any]] | None = None
+    files: dict[str, Path] | None = None
+    name: str | None = None  # the version's name; None: the input version's
+    extra: dict[str, Any] = field(default_factory=dict)  # anything the stage's result object needs
+
+
+class Stage:
+    name: ClassVar[str] = ""
+    version_needed: ClassVar[bool] = True  # with -o, IN must be a version folder
+    contract_optional: ClassVar[bool] = False  # a raw folder without a contract runs without one
+    removes: ClassVar[bool] = False  # writes removed.json
+    unread: ClassVar[str] = "left out"  # what the stage did with an episode it could not read (F106)
+    map: ClassVar[Callable[[Any, Any], Result] | None] = None
+
+    def prepare(self, setup: Setup) -> None:
+        """Check the options against the opened input, before anything is read or written."""
+
+    def items(self, setup: Setup) -> list[Any] | None:
+        return list(setup.inp.refs)
+
+    def context(self, setup: Setup) -> Any:
+        return None
+
+    def on_failure(self, item: Any, failure: Any) -> Result:
+        return {"id": item.id, "error": failure.message, "kind": failure.kind}
+
+    def failure_message(self, result: Result) -> str:
+        return f"reading the episode failed: {result['error']}; {self.unread}"
+
+    def reduce(self, setup: Setup, results: Iterable[Result]) -> Outcome:
+        raise NotImplementedError
+
+    def report(self, setup: Setup, outcome: Outcome, make: Callable[..., dict[str, Any]]) -> dict[str, Any]:
+        """The report; ``make(findings, checked, **sections)`` is the runner's (selection applied)."""
+        return make(outcome.findings, outcome.checked, **outcome.sections)
+
+    def result(self, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> Any:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Called once the run ends, written or not (scratch files)."""
