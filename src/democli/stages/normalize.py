@@ -19,11 +19,22 @@ between. ``w`` is recorded per dimension in stats.json. Colour images are 8-bit,
 
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
 
 import numpy as np
+
+from democli import __version__
+from democli.checks import emit
+from democli.contract import Contract
+from democli.errors import InputError, UsageError
+from democli.formats import Input, open_episode
+from democli.formats.episode import EpisodeRef
+from democli.stages.base import Outcome, Setup, Stage
+from democli.version import has_sidecar, read_sidecar
 
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 HIST_BINS = 1 << 14  # bins across a declared range (or across the first episode's spread)
@@ -323,3 +334,179 @@ def zero_variance(acc: Accumulator) -> list[int]:
     if acc.m2 is None:
         return []
     return [int(d) for d in np.flatnonzero(acc.max == acc.min)]
+
+
+# -- the stage ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NormalizeContext:
+    root: str
+    features: tuple[Feature, ...]
+    contract: Contract | None = None  # applies a foreign layout's source: mappings
+
+
+def features_of(contract: Contract) -> list[tuple[str, str, str]]:
+    """(path, kind, policy) of every declared key whose normalisation policy is not ``none``."""
+    out = []
+    for spec in sorted(contract.keys.values(), key=lambda s: s.path):
+        policy = contract.normalize_keys.get(spec.name, contract.normalize_default)
+        if policy == "none":
+            continue
+        kind = "vector"
+        if spec.is_image:
+            kind = "image" if len(spec.shape) == 3 and spec.shape[-1] == 3 and spec.dtype == "uint8" else "depth"
+        out.append((spec.path, kind, policy))
+    return out
+
+
+def episode_partials(ctx: NormalizeContext, ref: EpisodeRef) -> dict[str, Any]:
+    """Each feature's partial for one episode (runs in a worker; images a few frames at a time)."""
+    with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
+        out: dict[str, Any] = {}
+        for f in ctx.features:
+            info = episode.arrays.get(f.path)
+            if info is None or not info.shape:
+                continue
+            if f.kind in ("image", "depth"):
+                out[f.path] = image_partial(f, episode, f.path, info.frames)
+            else:
+                arr = np.asarray(episode.read(f.path))
+                if arr.dtype.kind in "fiub":
+                    out[f.path] = vector_partial(f, arr)
+        return {"id": ref.id, "partials": out}
+
+
+def train_ids(inp: Input, all_episodes: bool) -> tuple[list[str], str]:
+    ids = [ref.id for ref in inp.refs]
+    if all_episodes:
+        return ids, "all"
+    path = inp.root / "splits.json"
+    if inp.manifest is None or not has_sidecar(inp.root, "splits.json"):
+        raise UsageError(
+            f"{inp.root} has no splits.json: statistics are computed on the train split only",
+            hint="run democli split first, or pass --all-episodes to use every episode",
+        )
+    try:
+        splits = json.loads(read_sidecar(inp.root, "splits.json"))["episodes"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path} is not a democli splits.json: {exc}") from None
+    train = [i for i in ids if splits.get(i) == "train"]
+    if not train:
+        raise UsageError(f"{path} puts no episode of {inp.root} in train; nothing to compute statistics on")
+    return train, "train"
+
+
+def plan_features(inp: Input, contract: Contract, first: EpisodeRef) -> list[Feature]:
+    plans = []
+    with inp.open(first) as episode:
+        for path, kind, policy in features_of(contract):
+            spec = contract.keys[path]
+            dims = (
+                spec.shape[-1]
+                if kind != "vector" and len(spec.shape) == 3
+                else (1 if kind != "vector" else int(np.prod(spec.shape)))
+            )
+            sample = None
+            if kind == "vector" and spec.range is None and path in episode.arrays:
+                sample = np.asarray(episode.read(path))
+            elif kind == "depth" and path in episode.arrays:
+                sample = np.asarray(episode.read_slice(path, 0, 1))
+            plans.append(plan_feature(path, kind, policy, spec.range if kind == "vector" else None, sample, dims))
+    return plans
+
+
+@dataclass
+class NormalizeResult:
+    report: dict[str, Any]
+    stats: dict[str, Any]
+    out: Path | None = None
+    cleaned: list[Path] = field(default_factory=list)
+
+
+class NormalizeStage(Stage):
+    """Train-only statistics of every normalised feature (DESIGN §6); with -o, stats.json in a new version."""
+
+    name = "normalize"
+    unread = "left out of the statistics"
+    map = episode_partials
+
+    def __init__(self, all_episodes: bool = False) -> None:
+        self.all_episodes = all_episodes
+
+    def prepare(self, setup: Setup) -> None:
+        inp = setup.inp
+        ids, self.which = train_ids(inp, self.all_episodes)
+        wanted = set(ids)
+        refs = [ref for ref in inp.refs if ref.id in wanted]
+        self.features = plan_features(inp, setup.contract, refs[0])
+        self.refs = sorted(refs, key=lambda ref: ref.id)
+
+    def items(self, setup: Setup) -> list[Any]:
+        return self.refs
+
+    def context(self, setup: Setup) -> NormalizeContext:
+        return NormalizeContext(str(setup.inp.root), tuple(self.features), setup.contract)
+
+    def reduce(self, setup: Setup, results: Iterable[dict[str, Any]]) -> Outcome:
+        features, which = self.features, self.which
+        accs = {f.path: Accumulator(f) for f in features}
+        # Partials are folded in episode-id order as they arrive, never all held at once.
+        for r in results:
+            for path, p in r.get("partials", {}).items():
+                accs[path].add(p)
+        feats: dict[str, Any] = {}
+        zero: dict[str, list[int]] = {}
+        findings = []
+        for f in features:
+            res = accs[f.path].result()
+            if res is None:
+                continue
+            res["policy"] = f.policy
+            feats[f.path] = res
+            dims = zero_variance(accs[f.path])
+            if dims:
+                zero[f.path] = dims
+                findings.append(
+                    emit(
+                        "V201",
+                        key=f.path,
+                        message=f"dimension {', '.join(map(str, dims))} of {f.path} never varies over "
+                        f"the {which} episodes: std is 0 (see zero_variance_policy in stats.json)",
+                    )
+                )
+        from democli.report import REPORT_SCHEMA
+
+        stats = {
+            "schema": REPORT_SCHEMA,
+            "democli": __version__,
+            "episodes": which,
+            "episode_count": len(self.refs),
+            "features": feats,
+            "quantiles": {
+                "method": "fixed-width sparse histogram",
+                "bound": "each quantile lies within bin_width of the interval between the two order statistics "
+                "that numpy.quantile (linear) interpolates between; colour images are exact",
+                "bin_width": {f.path: list(f.width) for f in features if f.path in feats},
+            },
+            "images": {
+                "frames_per_episode": IMAGE_FRAMES,
+                "sampling": "evenly spaced, first and last included",
+                "scale": "uint8 colour divided by 255; depth in its own units",
+            },
+            "zero_variance": zero,
+            "zero_variance_policy": ZERO_VARIANCE_POLICY,
+        }
+        # Dataset-level findings first, then each episode's; a link left out of a raw folder is
+        # named, never dropped without a word (F108).
+        return Outcome(
+            len(self.refs) + len(setup.inp.outside_links),
+            findings + setup.unread,
+            sections={"normalize": {"episodes": which, "features": sorted(feats), "zero_variance": zero}},
+            sidecars={"stats.json": stats},
+            options={"all_episodes": self.all_episodes},
+            extra={"stats": stats},
+        )
+
+    def result(self, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> NormalizeResult:
+        return NormalizeResult(report, outcome.extra["stats"])
