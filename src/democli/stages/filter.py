@@ -1,6 +1,7 @@
 """filter: which episodes to drop, the operator report and the coverage report (docs/filter.md).
 
-Pure functions of per-episode records ``{"id", "metadata", "annotation", "metrics"}``.
+Pure functions of per-episode records ``{"id", "metadata", "annotation", "metrics"}``, and the
+stage (``FilterStage``) that maps ``measure`` over a version and decides from them.
 """
 
 from __future__ import annotations
@@ -8,12 +9,22 @@ from __future__ import annotations
 import itertools
 import json
 import math
-from typing import Any
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
 
 import numpy as np
 
+from democli import __version__
 from democli.annotations.sidecar import for_filter, human_failure_mode
-from democli.stages.metrics import SIGNAL_METRIC, resolve_success, score_episodes
+from democli.annotations.sidecar import read as read_annotation
+from democli.checks import emit
+from democli.errors import UsageError
+from democli.formats import Input
+from democli.formats.episode import EpisodeRef
+from democli.report import REPORT_SCHEMA
+from democli.stages.base import Outcome, Removal, Setup, Stage, StageContext, episode_view
+from democli.stages.metrics import SIGNAL_METRIC, episode_metrics, resolve_success, score_episodes
 
 DEFAULT_DROP_BOTTOM = 0.10
 MIN_SIGNALS = 2  # a score resting on fewer informative signals drops nothing unless asked to
@@ -197,3 +208,183 @@ def coverage_report(
         if n < min_per_cell:
             under.append({**row, "needed": min_per_cell - n})
     return {"axes": list(axes), "min_per_cell": min_per_cell, "cells": cells, "under_filled": under}
+
+
+# -- the stage ---------------------------------------------------------------------------------
+
+
+def measure(ctx: StageContext, ref: EpisodeRef) -> dict[str, Any]:
+    """Metadata and raw quality metrics of one episode (runs in a worker)."""
+    with episode_view(ctx, ref) as view:
+        metadata, _ = view.metadata
+        return {"id": ref.id, "metadata": metadata, "metrics": episode_metrics(view)}
+
+
+def check_ids(ids: list[str], known: set[str], option: str, path: Path) -> None:
+    """Refuse ids the input does not hold, each with the nearest known ids."""
+    import difflib
+
+    unknown = [i for i in ids if i not in known]
+    if not unknown:
+        return
+    shown = []
+    for i in unknown[:5]:
+        near = difflib.get_close_matches(i, sorted(known), n=3, cutoff=0.6)
+        shown.append(f"{i} (nearest: {', '.join(near)})" if near else i)
+    more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
+    raise UsageError(
+        f"{option} {path}: {len(unknown)} id(s) not in the input: {'; '.join(shown)}{more}; nothing was written",
+        hint="democli info IN lists the episode ids; fix or remove these lines",
+    )
+
+
+def _every_id(inp: Input) -> set[str]:
+    return {r.id for r in inp.refs} | {e["id"] for e in (inp.manifest or {}).get("episodes", [])}
+
+
+@dataclass
+class FilterResult:
+    report: dict[str, Any]
+    quality: dict[str, Any]
+    removed: list[dict[str, Any]]
+    out: Path | None = None
+    cleaned: list[Path] = field(default_factory=list)
+
+
+class FilterStage(Stage):
+    """Score every episode and decide drops (DESIGN §6); with -o, a version without them.
+
+    ``ids``: a --keep-ids (``keep``) or --drop-ids list, which then alone decides what is
+    dropped (reason ``list``), every id checked against the input first."""
+
+    name = "filter"
+    removes = True
+    unread = "kept, unscored"
+    map = measure
+
+    def __init__(
+        self,
+        weights: dict[str, float],
+        drop_bottom: float | None = None,
+        keep_failures: bool = False,
+        ids: list[str] | None = None,
+        keep: bool = False,
+        listed: Path | None = None,
+        option: str = "",
+    ) -> None:
+        self.weights, self.drop_bottom, self.keep_failures = weights, drop_bottom, keep_failures
+        self.ids, self.keep, self.listed, self.option = ids, keep, listed, option
+
+    def prepare(self, setup: Setup) -> None:
+        if self.ids is not None and self.listed is not None:  # before anything is read or written
+            check_ids(self.ids, _every_id(setup.inp), self.option, self.listed)
+
+    def context(self, setup: Setup) -> StageContext:
+        return StageContext(str(setup.inp.root), setup.contract)
+
+    def reduce(self, setup: Setup, results: Iterable[dict[str, Any]]) -> Outcome:
+        inp, c, w, ids = setup.inp, setup.contract, self.weights, self.ids
+        raw = list(results)
+        findings = list(setup.unread)
+        records = prepare([{**r, "annotation": read_annotation(inp.root, r["id"])} for r in raw if not r.get("error")])
+        drop_bottom, keep_failures = self.drop_bottom, self.keep_failures
+        if ids is not None:  # the list decides alone: nothing dropped by score or as a failure
+            drop_bottom, keep_failures = 0.0, True
+        decisions = decide(records, w, drop_bottom, keep_failures)
+        chosen = set(ids or ())
+        listed_out = {i for i in _every_id(inp) if (i not in chosen) == self.keep} if ids is not None else set()
+        for eid in listed_out & set(decisions):
+            decisions[eid]["dropped"] = "list"
+        basis = score_basis(records, w, drop_bottom)
+        operators = operator_report(records, c.min_operator_success, c.max_duration_variance)
+        kept_records = [r for r in records if decisions[r["id"]]["dropped"] is None]
+        coverage = coverage_report(kept_records, c.coverage_axes, c.metadata_allowed, c.min_per_cell)
+        for op, row in operators.items():
+            if row["flags"]:
+                findings.append(
+                    emit(
+                        "Q201",
+                        key="metadata/operator_id",
+                        message=f"operator {op}: {'; '.join(row['flags'])} ({row['episodes']} episodes)",
+                    )
+                )
+        for cell in coverage["under_filled"]:
+            name = ",".join(f"{k}={v}" for k, v in cell["cell"].items())
+            findings.append(
+                emit(
+                    "Q202",
+                    key=f"coverage/{name}",
+                    message=f"{cell['episodes']} episodes in {name}; {cell['needed']} more needed "
+                    f"(min_per_cell {coverage['min_per_cell']})",
+                )
+            )
+        listed_name = self.listed.name if self.listed is not None else ""
+        said = f"not in {self.option} {listed_name}" if self.keep else f"listed in {self.option} {listed_name}"
+        episodes_q, removed = {}, []
+        for r in records:
+            d = decisions[r["id"]]
+            entry = {
+                "metrics": r["metrics"],
+                "success": r["success"],
+                "success_source": r["success_source"],
+                "variant": r["variant"],
+                "operator": r["operator"],
+                "failure_mode": r["failure_mode"],
+                **{k: v for k, v in d.items() if k != "dropped"},
+            }
+            if d["dropped"] is None:
+                episodes_q[r["id"]] = entry
+            else:
+                message = (
+                    said
+                    if d["dropped"] == "list"
+                    else "failed and not tagged as an intended failure (no failure_mode)"
+                    if d["dropped"] == "failure"
+                    else f"score {d['score']:.4f} in the bottom {basis[r['variant']]['drop_bottom']:g} of {r['variant']}"
+                )
+                metrics = {**r["metrics"], **{k: v for k, v in entry.items() if k != "metrics"}}
+                removed.append(Removal(r["id"], d["dropped"], message, score=d.get("score"), metrics=metrics))
+        # An episode that could not be read is dropped by the list all the same.
+        removed += [Removal(eid, "list", said) for eid in sorted(listed_out - {r["id"] for r in records})]
+        removed.sort(key=lambda x: x.episode)
+        quality = {
+            "schema": REPORT_SCHEMA,
+            "democli": __version__,
+            "weights": w,
+            "drop_bottom": drop_bottom,
+            "keep_failures": keep_failures,
+            "episodes": episodes_q,
+            "operators": operators,
+            "unknown_operators": unknown_operators(records),
+            "score_basis": basis,
+            "coverage": coverage,
+        }
+        counts = {
+            "failure": sum(1 for x in removed if x.reason == "failure"),
+            "score": sum(1 for x in removed if x.reason == "score"),
+        }
+        if ids is not None:
+            counts["list"] = len(removed)
+        options: dict[str, Any] = {"drop_bottom": drop_bottom, "weights": w, "keep_failures": keep_failures}
+        if ids is not None:
+            options["keep_ids" if self.keep else "drop_ids"] = sorted(ids)
+        section = {
+            "kept": len(episodes_q),
+            "removed": counts,
+            "operators": operators,
+            "unknown_operators": quality["unknown_operators"],
+            "score_basis": basis,
+            "under_filled": coverage["under_filled"],
+        }
+        return Outcome(
+            len(raw) + len(inp.outside_links),
+            findings,
+            sections={"filter": section},
+            removals=removed,
+            sidecars={"quality.json": quality},
+            options=options,
+            extra={"quality": quality},
+        )
+
+    def result(self, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> FilterResult:
+        return FilterResult(report, outcome.extra["quality"], [r.to_dict() for r in outcome.removals])
