@@ -1,18 +1,26 @@
 """Run a stage: open the input, resolve the contract, map over episodes on an executor,
 reduce in episode-id order, and write the output version atomically.
 
-This module is the one runner every stage goes through; ``pipeline/<stage>.py`` wires one
-stage's logic (in ``stages/<stage>.py``) through it, in this order:
+``run_stage(stage, IN, OUT, ...)`` is the one runner; a stage is a ``democli.stages.base.Stage``
+subclass in ``stages/<stage>.py`` and ``pipeline/<stage>.py`` is its public function (option
+checks, then ``run_stage``). In this order, for every stage:
 
 1. ``open_stage``: refuse an ``-o`` that is the input, inside it or a version of its lineage
    (``check_output``), open the input, require a version when writing one, resolve the contract;
-2. ``run_map`` / ``run_map_ordered`` with the stage's per-episode function: the executor, its
-   limits, refused links, progress; a worker's failure becomes ``failed(ref, failure)``;
-3. the stage's reduce, its findings made by ``checks.emit(code, ...)`` (``read_failures`` for
-   F106), its removals as ``Removal``;
+   then the stage's ``prepare`` checks its options against the input;
+2. ``run_map_ordered`` of the stage's ``map`` over its ``items``: the executor, its limits,
+   refused links, progress; a worker's failure becomes ``stage.on_failure(item, failure)``
+   (by default ``failed``, which becomes an F106 finding; F108 for each link IN left out),
+   into ``setup.unread``;
+3. the stage's ``reduce``: its findings made by ``checks.emit(code, ...)``, its removals as
+   ``Removal``, its sidecars and report sections;
 4. ``stage_report``: DESIGN §5's report with the contract's ``rules:`` and --select/--ignore;
-5. ``write_version`` of a ``VersionPlan`` (episodes, linked files, sidecars) through the one
-   atomic writer (``version.AtomicFolder``).
+5. ``write_version`` of a ``VersionPlan`` (episodes, linked files, carried sidecars less a
+   removed episode's annotation, the stage's own, its report and removed.json) through the
+   one atomic writer (``version.AtomicFolder``).
+
+Stages not yet on ``run_stage`` (export, probe, annotate, trim, merge, append) call these
+pieces themselves in the same order.
 """
 
 from __future__ import annotations
@@ -554,7 +562,8 @@ def run_stage(
         ) -> Iterator[Result]:
             return run_map_ordered(fn, context, items, run, on_failure or stage.on_failure)
 
-        setup = Setup(inp, resolved, Path(input_path), Path(out) if out is not None else None, run, mapper)
+        chosen = selection(resolved.contract if resolved is not None else None, run)
+        setup = Setup(inp, resolved, Path(input_path), Path(out) if out is not None else None, run, mapper, chosen)
         stage.prepare(setup)
         items = stage.items(setup)
         fn = type(stage).map

@@ -83,7 +83,8 @@ class Removal:
 class Setup:
     """What the runner opened for a stage: the input, its contract, where the output goes and
     the run's options; ``map`` maps another function with the same executor and limits
-    (``map(fn, context, items, on_failure=None)`` yields results in the order of items)."""
+    (``map(fn, context, items, on_failure=None)`` yields results in the order of items);
+    ``selection.keep`` keeps the findings the report keeps, at their severities."""
 
     inp: Input
     resolved: Any  # pipeline.ResolvedContract, or None for a stage whose contract is optional
@@ -91,6 +92,7 @@ class Setup:
     out: Path | None
     run: Any  # pipeline.RunOptions
     map: Callable[..., Iterator[Result]]
+    selection: Any  # checks.Selection: the contract's rules: and --select/--ignore
     unread: list[dict[str, Any]] = field(default_factory=list)  # F106 / F108 findings, by episode
 
     @property
@@ -150,3 +152,30 @@ class Stage:
 
     def close(self) -> None:
         """Called once the run ends, written or not (scratch files)."""
+
+
+def link_message(rel: str, root: Path | str | None = None) -> str:
+    """F108's message. --follow-symlinks applies to the episode files of HDF5 folders; a LeRobot
+    data or video file and an RLDS shard that lead out are never followed (docs/security.md)."""
+    from democli.formats.detect import is_hdf5_name
+
+    where = str(root) if root is not None else "the input folder"
+    follow = " (pass --follow-symlinks to follow it)" if is_hdf5_name(Path(rel)) else ""
+    return f"{rel} is a symbolic link to a file outside {where}; not followed{follow}"
+
+
+def outside_link_findings(inp: Input, root: Path | str | None = None, *, episodes: bool = True) -> list[dict[str, Any]]:
+    """One F108 finding per link ``inp`` left out, sorted by file (the stage's report applies the
+    contract's severity).
+
+    ``root`` is the folder as the user named it, for the message (None: "the input folder",
+    for reports written into an output, which hold no machine paths). ``episodes=False`` for
+    a folder other than IN's (dedup's --against): its ids are not IN's episodes, so the
+    finding names the file in its message only.
+    """
+    from democli.checks import emit
+
+    return [
+        emit("F108", link_message(rel, root), episode=eid if episodes else None)
+        for eid, rel in sorted(inp.outside_links, key=lambda link: (link[1], link[0]))
+    ]

@@ -2,25 +2,32 @@
 
 ``drop_decision`` is pure over findings; ``repair_episode`` runs in a worker, applies the
 requested repairs to one episode and, when something changed and a scratch folder is
-given, writes the repaired episode there as a new canonical file.
+given, writes the repaired episode there as a new canonical file. ``CleanStage`` is the stage.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterable
 
 import numpy as np
+
+from democli import __version__
 
 from democli.checks import timing
 from democli.checks.base import SEVERITY_ORDER
 from democli.checks.values import QUATERNION_ERROR
 from democli.checks.view import EpisodeView
 from democli.contract import Contract
-from democli.formats import READERS
+from democli.errors import UsageError
+from democli.formats import READERS, Input
 from democli.formats.episode import EpisodeRef
 from democli.stages import repair
+from democli.stages.base import Outcome, Removal, Setup, Stage
+from democli.version import read_sidecar, scratch_folder, sha256_file
 
 REPAIRS = ("cast", "quaternions", "resample", "retime", "trim-idle")
 CASTS = {("float64", "float32")}  # stored -> declared dtype pairs the cast repair may narrow
@@ -327,4 +334,201 @@ def repair_episode(ctx: RepairContext, ref: EpisodeRef) -> dict[str, Any]:
             "frames": int(len(content["timestamps"])),
             "bytes": target.stat().st_size,
         },
+    }
+
+
+# -- the stage ---------------------------------------------------------------------------------
+
+DROP_ON = ("error", "warning")
+
+
+def stored_report(inp: Input, contract_sha: str) -> dict[str, Any] | None:
+    """IN's validate report when it still describes IN: same contract, democli and episodes."""
+    if inp.manifest is None:
+        return None
+    path = inp.root / "reports" / "validate.json"
+    recorded = inp.manifest.get("sidecars", {}).get("reports/validate.json")
+    if not path.is_file() or recorded is None or sha256_file(path) != recorded:
+        return None
+    try:
+        report: dict[str, Any] = json.loads(read_sidecar(inp.root, "reports/validate.json"))
+    except ValueError:
+        return None
+    ids = {e["id"] for e in inp.version["episodes"]}
+    named = {f["episode"] for f in report.get("findings", []) if f.get("episode") is not None}
+    if (
+        report.get("contract", {}).get("sha256") != contract_sha
+        or report.get("democli") != __version__
+        or report.get("episodes", {}).get("checked") != len(ids)
+        or not named <= ids
+    ):
+        return None
+    return report
+
+
+@dataclass
+class CleanResult:
+    report: dict[str, Any]
+    removed: list[dict[str, Any]]
+    out: Path | None
+    checks: str  # "reused": IN's reports/validate.json; "rerun": checked again
+    cleaned: list[Path] = field(default_factory=list)
+
+    @property
+    def episodes(self) -> int:
+        return int(self.report["episodes"]["checked"]) - len(self.removed)
+
+
+class CleanStage(Stage):
+    """Drop the episodes whose findings reach ``drop_on`` and repair the rest as asked.
+
+    The findings are IN's validate report when it still describes IN, else ``recheck()``'s
+    (validate run again on IN)."""
+
+    name = "clean"
+    removes = True
+    map = repair_episode
+
+    def __init__(
+        self,
+        recheck: Callable[[], dict[str, Any]],
+        drop_on: str = "error",
+        repairs: tuple[str, ...] = (),
+        max_bridge_s: float | None = None,
+    ) -> None:
+        if drop_on not in DROP_ON:
+            raise UsageError(f"--drop-on must be one of {', '.join(DROP_ON)}; got {drop_on!r}")
+        repairs = tuple(sorted(set(repairs)))
+        if max_bridge_s is not None and not max_bridge_s > 0:
+            raise UsageError(f"--max-bridge must be a positive number of seconds, got {max_bridge_s:g}")
+        for r in repairs:
+            if r not in REPAIRS:
+                raise UsageError(f"--repair: unknown repair {r!r}; choose from {', '.join(REPAIRS)}")
+        self.recheck, self.drop_on, self.repairs, self.max_bridge_s = recheck, drop_on, repairs, max_bridge_s
+        self.scratch: Path | None = None
+
+    def prepare(self, setup: Setup) -> None:
+        inp = setup.inp
+        report = stored_report(inp, setup.contract.sha256)
+        self.checks = "reused"
+        if report is None:
+            self.checks = "rerun"
+            report = self.recheck()
+        frames = {e["id"]: e["frames"] for e in inp.version["episodes"]} if inp.manifest else {}
+        by_episode: dict[str, list[dict[str, Any]]] = {}
+        self.validated = {**report, "findings": setup.selection.keep(report["findings"])}
+        for f in self.validated["findings"]:
+            if f.get("episode") is not None:
+                by_episode.setdefault(f["episode"], []).append(f)
+        self.removed: list[Removal] = []
+        self.keep: list[EpisodeRef] = []
+        for ref in inp.refs:
+            decision = drop_decision(by_episode.get(ref.id, []), self.drop_on, self.repairs, frames.get(ref.id))
+            if decision is None:
+                self.keep.append(ref)
+            else:
+                self.removed.append(Removal(ref.id, "finding", decision[1], tuple(decision[0])))
+        if setup.out is not None and self.repairs:
+            self.scratch = scratch_folder(setup.out, "clean")
+
+    def items(self, setup: Setup) -> list[Any] | None:
+        return self.keep if self.repairs and self.keep else None
+
+    def context(self, setup: Setup) -> RepairContext:
+        scratch = str(self.scratch) if self.scratch else None
+        return RepairContext(str(setup.inp.root), setup.contract, self.repairs, scratch, self.max_bridge_s)
+
+    def on_failure(self, item: Any, failure: Any) -> dict[str, Any]:
+        return {
+            "id": item.id,
+            "repairs": {},
+            "file": None,
+            "drop": {
+                "codes": ["F106"],
+                "message": f"F106: repairing {item.path} failed: {failure.message} ({failure.kind})",
+            },
+        }
+
+    def reduce(self, setup: Setup, results: Iterable[dict[str, Any]]) -> Outcome:
+        inp, removed = setup.inp, self.removed
+        repaired: dict[str, dict[str, Any]] = {}
+        for res in sorted(results, key=lambda x: str(x["id"])):
+            if res["drop"] is not None:
+                removed.append(Removal(res["id"], "finding", res["drop"]["message"], tuple(res["drop"]["codes"])))
+            elif res["repairs"] or res["file"]:
+                repaired[res["id"]] = res
+        removed.sort(key=lambda r: r.episode)
+        gone = {r.episode for r in removed}
+        report = self.validated
+        sections = {
+            "checks": self.checks,
+            "drop_on": self.drop_on,
+            "repair": list(self.repairs),
+            "removed": [{"episode": r.episode, "codes": list(r.codes)} for r in removed],
+            "dataset_errors": [
+                {"code": f["code"], "key": f["key"], "action": DATASET_POLICY.get(f["code"], DATASET_DEFAULT)}
+                for f in report["findings"]
+                if f.get("episode") is None and f["severity"] == "error"
+            ],
+            "repaired": {eid: r["repairs"] for eid, r in sorted(repaired.items()) if r["repairs"]},
+            "clock": _clock_summary(repaired, removed),
+        }
+        episodes, files = None, None
+        if setup.out is not None:
+            entries = {e["id"]: e for e in inp.version["episodes"]}
+            episodes, files = [], {}
+            for ref in self.keep:
+                if ref.id in gone:
+                    continue
+                new = repaired.get(ref.id, {}).get("file")
+                if new is not None:
+                    assert self.scratch is not None  # a repaired file is written only with a scratch folder
+                    rel = f"episodes/{ref.id}.h5"
+                    files[rel] = self.scratch / new["name"]
+                    source = {"path": rel, "locator": None}
+                    episodes.append(
+                        {
+                            "id": ref.id,
+                            "source": source,
+                            "hash": new["hash"],
+                            "frames": new["frames"],
+                            "bytes": new["bytes"],
+                        }
+                    )
+                else:
+                    entry = entries[ref.id]
+                    files[entry["source"]["path"]] = inp.root / entry["source"]["path"]
+                    episodes.append(entry)
+        return Outcome(
+            report["episodes"]["checked"],
+            report["findings"],
+            sections=sections,
+            removals=removed,
+            options={"drop_on": self.drop_on, "repair": list(self.repairs), "max_bridge_s": self.max_bridge_s},
+            episodes=episodes,
+            files=files,
+        )
+
+    def result(self, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> CleanResult:
+        return CleanResult(report, [r.to_dict() for r in outcome.removals], None, self.checks)
+
+    def close(self) -> None:
+        if self.scratch is not None:
+            shutil.rmtree(self.scratch, ignore_errors=True)
+
+
+def _clock_summary(repaired: dict[str, dict[str, Any]], removed: list[Removal]) -> dict[str, Any]:
+    """Every episode the clock repairs changed, with its worst discrepancy, and those they refused."""
+    resampled = {
+        eid: r["repairs"]["resample"]["control"]
+        for eid, r in sorted(repaired.items())
+        if "control" in (r["repairs"].get("resample") or {})
+    }
+    retimed = {eid: r["repairs"]["retime"] for eid, r in sorted(repaired.items()) if "retime" in r["repairs"]}
+    worst = max((a["worst_discrepancy_ms"] for a in resampled.values()), default=None)
+    return {
+        "resampled": {eid: a["worst_discrepancy_ms"] for eid, a in resampled.items()},
+        "retimed": {eid: a["max_shift_s"] for eid, a in retimed.items()},
+        "worst_discrepancy_ms": worst,
+        "refused": [r.episode for r in removed if "may bridge" in r.message],
     }

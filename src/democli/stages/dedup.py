@@ -3,23 +3,27 @@
 Per episode (in a worker): the action sequence (every action key, concatenated in path
 order, as float64), its exact hash at a resolution, and a fixed-length signature. In the
 driver: candidate pairs from a grid over the signatures' principal directions (never all
-pairs), DTW only on the candidates, then a deterministic keep order.
+pairs), DTW only on the candidates, then a deterministic keep order. ``DedupStage`` is the
+stage: it maps ``fingerprint`` over IN (and --against) and reduces the prints to pairs.
 """
 
 from __future__ import annotations
 
 import itertools
+import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from democli.formats.episode import EpisodeRef
+from democli.checks import emit
+from democli.errors import UsageError
+from democli.formats import Input, open_input
+from democli.formats.episode import EpisodeRef
+from democli.stages.base import Outcome, Removal, Setup, Stage, outside_link_findings
+from democli.version import read_sidecar
 
 SIGNATURE_POINTS = 16  # resampled length of a signature, per action dimension
 BAND = 0.1  # Sakoe-Chiba half-width as a share of the longer sequence
@@ -329,3 +333,266 @@ def resolve_duplicates(
         else:
             kept.add(i)
     return removed
+
+
+# -- the stage ---------------------------------------------------------------------------------
+
+KEEP = ("first", "best")
+
+
+@dataclass(frozen=True)
+class QualityContext:
+    root: str
+    contract: Any
+
+
+def measure_quality(ctx: QualityContext, ref: EpisodeRef) -> dict[str, Any]:
+    """Variant, success and raw quality metrics of one episode (runs in a worker), as filter's."""
+    from democli.checks.view import EpisodeView
+    from democli.formats import READERS
+    from democli.stages.metrics import episode_metrics, resolve_success
+
+    with READERS[ref.format].open(Path(ctx.root), ref) as episode:
+        view = EpisodeView(episode, ctx.contract)
+        metadata, _ = view.metadata
+        metadata = metadata if isinstance(metadata, dict) else {}
+        success, _source = resolve_success(metadata)
+        return {
+            "id": ref.id,
+            "variant": metadata.get("task_variant"),
+            "success": success,
+            "metrics": episode_metrics(view),
+        }
+
+
+def split_of(inp: Input) -> dict[str, str]:
+    """Each episode's split: the version's splits.json, else a reader's split locator."""
+    if inp.manifest is not None and "splits.json" in inp.manifest.get("sidecars", {}):
+        data = json.loads(read_sidecar(inp.root, "splits.json"))
+        return dict(data.get("episodes", data.get("splits", {})))  # splits.json: {"episodes": {id: split}}
+    out = {}
+    for ref in inp.refs:  # a reader's split locator: "train:3:12" (split, shard, record)
+        if ref.locator and ref.locator.count(":") == 2:
+            out[ref.id] = ref.locator.split(":", 1)[0]
+    return out
+
+
+@dataclass
+class DedupResult:
+    report: dict[str, Any]
+    removed: list[dict[str, Any]]
+    out: Path | None
+    candidates: int = 0
+    cleaned: list[Path] = field(default_factory=list)
+
+    @property
+    def episodes(self) -> int:
+        return int(self.report["episodes"]["checked"]) - len(self.removed)
+
+
+class DedupStage(Stage):
+    """Exact and near duplicates in IN (and against ``against``); with -o, a version without them."""
+
+    name = "dedup"
+    removes = True
+    contract_optional = True
+    unread = "not compared for duplicates"
+    map = fingerprint
+
+    def __init__(
+        self,
+        against: Path | None = None,
+        exact_resolution: float = 0.01,
+        near_threshold: float = NEAR_THRESHOLD,
+        keep: str = "first",
+    ) -> None:
+        if keep not in KEEP:
+            raise UsageError(f"--keep must be one of {', '.join(KEEP)}; got {keep!r}")
+        if not exact_resolution > 0 or not near_threshold >= 0:
+            raise UsageError("--exact-resolution must be above 0 and --near-threshold 0 or more")
+        self.against, self.exact_resolution, self.near_threshold, self.keep = (
+            against,
+            exact_resolution,
+            near_threshold,
+            keep,
+        )
+
+    def failure_message(self, result: dict[str, Any]) -> str:
+        return f"reading the episode failed: {result['error']} ({result['kind']}); {self.unread}"
+
+    def prepare(self, setup: Setup) -> None:
+        self.other = (
+            open_input(Path(self.against), "auto", follow_symlinks=setup.run.follow_symlinks)
+            if self.against is not None
+            else None
+        )
+
+    def context(self, setup: Setup) -> FingerprintContext:
+        return FingerprintContext(str(setup.inp.root), self.exact_resolution)
+
+    def reduce(self, setup: Setup, results: Iterable[dict[str, Any]]) -> Outcome:
+        inp, other, near_threshold = setup.inp, self.other, self.near_threshold
+        items = [("", p) for p in results]
+        if other is not None:
+            octx = FingerprintContext(str(other.root), self.exact_resolution)
+            items += [("against", p) for p in setup.map(fingerprint, octx, list(other.refs))]
+        usable = [(origin, p) for origin, p in items if "error" not in p and "skip" not in p]
+        skipped = sorted(p["id"] for origin, p in items if ("error" in p or "skip" in p) and origin == "")
+        # Episodes read but with nothing to compare (0 frames, 0 action dimensions): why, per id.
+        skip_reasons = {
+            p["id"]: p["skip"]
+            for origin, p in sorted(items, key=lambda op: op[1]["id"])
+            if "skip" in p and origin == ""
+        }
+        ids = [p["id"] for _, p in usable]
+        protected = [origin == "against" for origin, _ in usable]
+
+        # Edges: exact (same hash) and near (DTW only on the candidate pairs of the signature grid).
+        edges: dict[int, list[tuple[int, float]]] = {}
+        kinds: dict[tuple[int, int], str] = {}
+
+        def add(i: int, j: int, d: float, kind: str) -> None:
+            edges.setdefault(i, []).append((j, d))
+            edges.setdefault(j, []).append((i, d))
+            kinds[(min(i, j), max(i, j))] = kind
+
+        by_hash: dict[str, list[int]] = {}
+        for i, (_, p) in enumerate(usable):
+            by_hash.setdefault(p["hash"], []).append(i)
+        for group in by_hash.values():
+            for a in group[1:]:
+                add(group[0], a, 0.0, "exact")
+        candidates = 0
+        if len(usable) > 1:
+            dims = {p["dims"] for _, p in usable}
+            for dim in sorted(dims):
+                members = [i for i, (_, p) in enumerate(usable) if p["dims"] == dim]
+                sigs = np.array([usable[i][1]["signature"] for i in members])
+                radius = max(near_threshold, 1e-6) * SIGNATURE_RADIUS_FACTOR
+                near, _proposed = candidate_pairs(sigs, radius)
+                candidates += len(near)
+                for a, b in near.tolist():
+                    i, j = members[a], members[b]
+                    if (min(i, j), max(i, j)) in kinds:
+                        continue
+                    d = dtw_distance(usable[i][1]["sequence"], usable[j][1]["sequence"])
+                    if d < near_threshold:
+                        add(i, j, d, "near")
+        scores = self._scores(setup, [p for _, p in usable], protected) if self.keep == "best" else None
+        order = keep_order(ids, protected, scores)
+        removed_idx = resolve_duplicates(order, edges, protected)
+
+        splits = split_of(inp)
+        findings: list[tuple[str, dict[str, Any]]] = []
+        pairs: list[dict[str, Any]] = []
+        for (i, j), kind in sorted(kinds.items(), key=lambda kv: (ids[kv[0][0]], ids[kv[0][1]])):
+            if protected[i] and protected[j]:
+                continue
+            # The finding sits on the episode that would go: the unprotected one, else the later id.
+            a, b = (i, j) if (protected[j] or (not protected[i] and ids[i] > ids[j])) else (j, i)
+            d = next(dd for jj, dd in edges[a] if jj == b)
+            what = (
+                "exact duplicate" if kind == "exact" else f"near duplicate (DTW distance {d:.4g} < {near_threshold:g})"
+            )
+            if protected[b]:
+                code, suffix = "Q304", " of the --against dataset"
+            elif splits.get(ids[a]) and splits.get(ids[b]) and splits[ids[a]] != splits[ids[b]]:
+                code, suffix = (
+                    "Q303",
+                    f" ({ids[a]} is in {splits[ids[a]]}, {ids[b]} in {splits[ids[b]]}): split leakage",
+                )
+            else:
+                code, suffix = ("Q301" if kind == "exact" else "Q302"), ""
+            findings.append((ids[b], emit(code, f"{what} of {ids[b]}{suffix}", episode=ids[a])))
+            pairs.append({"episode": ids[a], "twin": ids[b], "code": code, "distance": round(d, 6)})
+        findings += [("", f) for f in setup.unread + self._against_unread(items)]
+        # --against's own problems (no episode of IN) first, then by episode.
+        findings.sort(key=lambda tf: (tf[1]["episode"] is not None, tf[1]["episode"] or "", tf[1]["code"], tf[0]))
+        pairs.sort(key=lambda p: (p["episode"], p["code"], p["twin"]))
+        removed = []
+        for i, (j, d) in sorted(removed_idx.items(), key=lambda kv: ids[kv[0]]):
+            kind = kinds[(min(i, j), max(i, j))] if (min(i, j), max(i, j)) in kinds else "near"
+            removed.append(
+                Removal(
+                    ids[i],
+                    "duplicate",
+                    f"{'exact' if kind == 'exact' else 'near'} duplicate of {ids[j]}"
+                    + (" (--against dataset)" if protected[j] else ""),
+                    ("Q304" if protected[j] else ("Q301" if kind == "exact" else "Q302"),),
+                    kept=ids[j],
+                    distance=round(d, 6),
+                    score=round(scores[i], 6) if scores is not None else None,
+                )
+            )
+        return Outcome(
+            len(inp.refs) + len(inp.outside_links),
+            [f for _, f in findings],
+            sections={
+                "skipped": skipped,
+                "near_threshold": near_threshold,
+                "exact_resolution": self.exact_resolution,
+                "keep": self.keep,
+            },
+            removals=removed,
+            options={
+                "exact_resolution": self.exact_resolution,
+                "near_threshold": near_threshold,
+                "keep": self.keep,
+                "against": self._name() if other is not None else None,
+            },
+            extra={"pairs": pairs, "skipped": skip_reasons, "candidates": candidates},
+        )
+
+    def report(self, setup: Setup, outcome: Outcome, make: Callable[..., dict[str, Any]]) -> dict[str, Any]:
+        report = make(outcome.findings, outcome.checked, **outcome.sections)
+        on = {(f["episode"], f["code"]) for f in report["findings"]}  # the pairs of the findings kept
+        pairs = [p for p in outcome.extra["pairs"] if (p["episode"], p["code"]) in on]
+        report["dedup"] = {"pairs": pairs, "skipped": outcome.extra["skipped"]}
+        return report
+
+    def result(self, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> DedupResult:
+        removed = [r.to_dict() for r in outcome.removals]
+        return DedupResult(report, removed, None, outcome.extra["candidates"])
+
+    def _against_unread(self, items: list[tuple[str, dict[str, Any]]]) -> list[dict[str, Any]]:
+        """F106 for each --against episode whose fingerprint could not be read and F108 for each
+        link left out of that folder: none of them was compared, so a duplicate among them would
+        go unseen. Their findings have no episode (its id is not one of IN's) and name the folder."""
+        out = [
+            emit(
+                "F106",
+                f"--against {self._name()}: reading episode {p['id']} failed: "
+                f"{p['error']} ({p['kind']}); not compared for duplicates",
+            )
+            for origin, p in items
+            if origin == "against" and "error" in p
+        ]
+        if self.other is not None:
+            out += outside_link_findings(self.other, f"the --against folder {self._name()}", episodes=False)
+        return out
+
+    def _name(self) -> str:
+        """How the --against dataset is named in what dedup writes: never a machine path."""
+        if self.other is not None and self.other.manifest:
+            return str(self.other.manifest["name"])
+        return Path(self.against).name if self.against is not None else "(--against)"
+
+    def _scores(self, setup: Setup, prints: list[dict[str, Any]], protected: list[bool]) -> list[float]:
+        """Composite quality score (democli.stages.metrics, as filter computes it) of each usable
+        episode; IN's episodes are scored against the others of their variant in IN. ``--against``
+        episodes are kept whatever their score, so they get 0."""
+        from democli.stages.metrics import score_episodes
+
+        if setup.resolved is None:
+            raise UsageError(
+                "--keep best needs a contract to compute quality metrics",
+                hint="pass --contract PATH, or use --keep first",
+            )
+        records = setup.map(
+            measure_quality,
+            QualityContext(str(setup.inp.root), setup.contract),
+            list(setup.inp.refs),
+            lambda ref, f: {"id": ref.id, "variant": None, "success": None, "metrics": {}},
+        )
+        scored = score_episodes(list(records))
+        return [0.0 if prot else float(scored.get(p["id"], {}).get("score", 0.0)) for p, prot in zip(prints, protected)]

@@ -2,13 +2,15 @@
 
 ``check_episode`` runs in a worker process; it gets only picklable arguments and returns a
 small plain dict, so any executor can run it. Results are cached by content hash.
+``ValidateStage`` is the stage: it maps ``check_unit`` and folds the results into the report.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import itertools
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 from democli import __version__
 from democli.cache import ResultCache
@@ -18,8 +20,9 @@ from democli.checks.format_level import format_findings
 from democli.errors import InputError
 from democli.contract import Contract
 from democli.report import REPORT_SCHEMA, episode_counts
-from democli.formats import READERS, open_episode, open_unit
+from democli.formats import READERS, open_episode, open_unit, units
 from democli.formats.episode import Episode, EpisodeRef
+from democli.stages.base import Outcome, Setup, Stage, link_message
 from democli.version import file_hash
 
 
@@ -269,3 +272,125 @@ def worst_severity(report: dict[str, Any]) -> str | None:
         if worst is None or SEVERITY_ORDER[f["severity"]] > SEVERITY_ORDER[worst]:
             worst = f["severity"]
     return worst
+
+
+# -- the stage ---------------------------------------------------------------------------------
+
+
+@dataclass
+class ValidateResult:
+    report: dict[str, Any]
+    out: Path | None
+    input_format: str
+    cached: int
+    cleaned: list[Path] = field(default_factory=list)
+    episode_facts: list[dict[str, Any]] = field(default_factory=list)  # id, hash (None unless hashed), frames, bytes
+
+    @property
+    def episodes(self) -> int:
+        return int(self.report["episodes"]["checked"])
+
+
+class ValidateStage(Stage):
+    """Every rule on every episode; with -o, the first version folder (IN may be raw data).
+
+    A unit of the map is one episode, or every record of a TFRecord shard (it cannot seek to
+    one); results are folded into the report as they arrive, only each episode's facts kept.
+    ``duplicates(setup)``: the Q304 findings of IN against an existing version (--against)."""
+
+    name = "validate"
+    version_needed = False
+    map = check_unit
+
+    def __init__(
+        self,
+        deep: bool = False,
+        hashes: bool = True,
+        duplicates: Callable[[Setup], list[Finding]] | None = None,
+    ) -> None:
+        self.deep, self.hashes, self.duplicates = deep, hashes, duplicates
+
+    def items(self, setup: Setup) -> list[Any]:
+        return list(units(setup.inp.refs))
+
+    def context(self, setup: Setup) -> CheckContext:
+        cache = str(setup.run.cache_dir) if setup.run.cache_dir is not None else None
+        self.root = setup.inp.root
+        return CheckContext(str(setup.inp.root), setup.contract, self.deep, cache, self.hashes)
+
+    def on_failure(self, item: Any, failure: Any) -> dict[str, Any]:
+        results = []
+        for ref in item:
+            path = self.root / ref.path
+            try:
+                size = path.stat().st_size
+                digest = file_hash(path) if ref.locator is None and self.hashes else None
+            except OSError:
+                size, digest = 0, None
+            where = f"{ref.path}{' ' + ref.locator if ref.locator else ''}"
+            message = f"reading {where} failed: {failure.message} ({failure.kind})"
+            results.append(failure_result(ref, "F106", message, digest=digest, size=size))
+        return {"id": item[0].id, "results": results}
+
+    def reduce(self, setup: Setup, results: Iterable[dict[str, Any]]) -> Outcome:
+        inp = setup.inp
+        builder, facts = ReportBuilder(), []
+        links = [
+            failure_result(EpisodeRef(eid, rel), "F108", link_message(rel, setup.input_path), digest=None, size=0)
+            for eid, rel in inp.outside_links
+        ]
+        for r in itertools.chain((r for u in results for r in u["results"]), links):
+            builder.add(r)
+            facts.append((r["id"], r["hash"], r["frames"], r["bytes"]))  # a tuple: a quarter of a dict's size
+        facts.sort(key=lambda f: f[0])
+        extra = self.duplicates(setup) if self.duplicates is not None else []
+        options = {
+            "deep": self.deep,
+            "select": list(setup.run.select),
+            "ignore": list(setup.run.ignore),
+            "input_format": inp.format,
+        }
+        outcome = Outcome(builder.checked, extra, options=options, extra={"builder": builder, "facts": facts})
+        if setup.out is not None:
+            self._plan(setup, outcome, facts)
+        return outcome
+
+    def report(self, setup: Setup, outcome: Outcome, make: Callable[..., dict[str, Any]]) -> dict[str, Any]:
+        builder: ReportBuilder = outcome.extra["builder"]
+        return builder.report(setup.contract, setup.selection, setup.inp.format, setup.inp.facts, outcome.findings)
+
+    def result(self, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> ValidateResult:
+        result = ValidateResult(report, None, setup.inp.format, outcome.extra["builder"].cached)
+        result.episode_facts = [dict(zip(("id", "hash", "frames", "bytes"), f)) for f in outcome.extra["facts"]]
+        return result
+
+    def _plan(self, setup: Setup, outcome: Outcome, facts: list[tuple[Any, ...]]) -> None:
+        """The first version: each episode file linked under episodes/, a multi-episode source
+        once under sources/ (episodes point into it), with the reader metadata it needs."""
+        inp, input_path = setup.inp, setup.input_path
+        by_id = {f[0]: f for f in facts}
+        outcome.name = (
+            inp.version["name"]
+            if inp.manifest is not None
+            else (input_path.resolve().name if input_path.is_dir() else input_path.stem)
+        )
+        episodes, files = [], {}
+        for ref in inp.refs:
+            if ref.locator is None:
+                rel = f"episodes/{ref.id}.h5"
+            elif inp.manifest is not None:
+                rel = ref.path  # already placed by the version it comes from
+            else:
+                rel = f"sources/{ref.path}"
+            files[rel] = inp.root / ref.path
+            _, digest, frames, size = by_id[ref.id]
+            source = {"path": rel, "locator": ref.locator}
+            episodes.append({"id": ref.id, "source": source, "hash": digest, "frames": frames, "bytes": size})
+        if inp.manifest is None:
+            for rel in inp.support:  # the metadata a foreign layout needs to be read again from sources/
+                files[f"sources/{rel}"] = inp.root / rel
+        elif (inp.root / "sources").is_dir():
+            for p in sorted((inp.root / "sources").rglob("*")):
+                if p.is_file():
+                    files[p.relative_to(inp.root).as_posix()] = p
+        outcome.episodes, outcome.files = episodes, files
