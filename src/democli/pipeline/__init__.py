@@ -16,10 +16,10 @@ checks, then ``run_stage``). In this order, for every stage:
    ``Removal``, its sidecars and report sections;
 4. ``stage_report``: DESIGN §5's report with the contract's ``rules:`` and --select/--ignore;
 5. ``write_version`` of a ``VersionPlan`` (episodes, linked files, carried sidecars less a
-   removed episode's annotation, the stage's own, its report and removed.json) through the
-   one atomic writer (``version.AtomicFolder``).
+   removed episode's annotation and those the stage sets to None, the stage's own, its report
+   and removed.json) through the one atomic writer (``version.AtomicFolder``).
 
-Stages not yet on ``run_stage`` (export, probe, annotate, trim, merge, append) call these
+Stages not yet on ``run_stage`` (export, probe, annotate, merge, append) call these
 pieces themselves in the same order.
 """
 
@@ -616,6 +616,7 @@ def _plan(stage: Stage, setup: Setup, outcome: Outcome, report: dict[str, Any]) 
         if not (rel.startswith("annotations/") and Path(rel).stem in gone)
     }
     sidecars.update(outcome.sidecars)
+    sidecars = {rel: data for rel, data in sidecars.items() if data is not None}  # None: not carried
     sidecars[f"reports/{stage.name}.json"] = report
     if stage.removes:
         sidecars["removed.json"] = removed_sidecar(stage.name, outcome.removals)

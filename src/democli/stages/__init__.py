@@ -1,8 +1,16 @@
-"""Each stage's domain logic: per-episode functions (run in workers), decisions and reductions.
+"""Each stage's logic, one module per stage: ``stages/<stage>.py``.
 
-``stages/<stage>.py`` knows what the stage computes and nothing of how it is run: the
-executor, the contract's resolution, the output check, the report's selection and the atomic
-write are ``democli.pipeline``'s, which calls these functions. Where a stage's per-episode
-function still lives in ``pipeline/<stage>.py`` (filter, split, normalize, export, report), it
-is moved here as that stage's logic is next changed.
+A stage module holds its per-episode function (module-level and picklable: it runs in a
+worker), its pure decisions and reductions, its result class and a ``Stage`` subclass that
+names them (``stages/base.py``: ``Stage``, ``Outcome``, ``Removal``, ``Setup``). It knows
+what the stage computes and nothing of how it is run: the output check, the contract's
+resolution, the executor and its limits, F106/F108, the report's selection and the atomic
+write are ``democli.pipeline.run_stage``'s, which calls the stage's methods.
+
+How to add a stage: copy the stage part of ``stages/split.py`` (``episode_facts``,
+``SplitResult``, ``SplitStage``) into ``stages/<name>.py``, add ``pipeline/<name>.py`` with the
+public function (its option checks, then ``run_stage(NameStage(...), ...)``) and its CLI line
+(``cli/<name>.py`` with ``common.stage_options``). validate, clean, dedup, filter, split,
+normalize and trim are written this way; export, probe, annotate, merge and append still call
+the runner's pieces (``open_stage``, ``run_map``, ``stage_report``, ``write_version``) by hand.
 """

@@ -109,7 +109,8 @@ class Outcome:
     findings: list[Any]
     sections: dict[str, Any] = field(default_factory=dict)  # the stage's own report keys
     removals: list[Removal] = field(default_factory=list)
-    sidecars: dict[str, Any] = field(default_factory=dict)  # besides reports/<name>.json and removed.json
+    # besides reports/<name>.json and removed.json; None: a sidecar of the input not carried
+    sidecars: dict[str, Any] = field(default_factory=dict)
     options: dict[str, Any] = field(default_factory=dict)  # recorded in the manifest's stage
     episodes: list[dict[str, Any]] | None = None
     files: dict[str, Path] | None = None

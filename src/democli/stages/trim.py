@@ -11,18 +11,24 @@ episode as a new canonical file, as clean's repairs do.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 
 from democli.checks import timing
 from democli.checks.view import EpisodeView
 from democli.contract import Contract
+from democli.errors import UsageError
 from democli.formats import READERS
 from democli.formats.episode import EpisodeRef
+from democli.report import REPORT_SCHEMA
+from democli.stages.base import Outcome, Setup, Stage
 from democli.stages.clean import _read_all
+from democli.version import read_sidecar, scratch_folder
 
 
 @dataclass(frozen=True)
@@ -234,3 +240,114 @@ def trim_episode(ctx: TrimContext, ref: EpisodeRef) -> dict[str, Any]:
         "bytes": target.stat().st_size,
     }
     return result
+
+
+# -- the stage ---------------------------------------------------------------------------------
+
+DEFAULT_KEEP_PAUSE_S = 0.5
+
+
+@dataclass
+class TrimResult:
+    report: dict[str, Any]
+    out: Path | None = None
+    cleaned: list[Path] = field(default_factory=list)
+
+    @property
+    def episodes(self) -> int:
+        return int(self.report["episodes"]["checked"])
+
+
+class TrimStage(Stage):
+    """Cut the idle head and tail of every episode (``inside``: also shorten inner idle stretches
+    to ``keep_pause_s``); every stream cut alike, each cut in the report and trim.json."""
+
+    name = "trim"
+    removes = True  # an empty removed.json: trim keeps every episode
+    unread = "kept untrimmed"
+    map = trim_episode
+
+    def __init__(self, inside: bool = False, keep_pause_s: float | None = None) -> None:
+        if keep_pause_s is not None and not inside:
+            raise UsageError("--keep-pause applies to --inside only", hint="add --inside to shorten inner pauses")
+        keep = DEFAULT_KEEP_PAUSE_S if keep_pause_s is None else keep_pause_s
+        if not (keep >= 0 and np.isfinite(keep)):
+            raise UsageError(f"--keep-pause must be 0 or more seconds, got {keep:g}")
+        self.inside, self.keep = inside, keep
+        self.scratch: Path | None = None
+
+    def prepare(self, setup: Setup) -> None:
+        self.scratch = scratch_folder(setup.out, "trim") if setup.out is not None else None
+
+    def context(self, setup: Setup) -> TrimContext:
+        scratch = str(self.scratch) if self.scratch else None
+        return TrimContext(str(setup.inp.root), setup.contract, self.inside, self.keep, scratch)
+
+    def reduce(self, setup: Setup, results: Iterable[dict[str, Any]]) -> Outcome:
+        results = list(results)
+        cuts = {
+            r["id"]: {k: r[k] for k in ("frames_before", "frames_removed", "seconds_removed", "cuts", "note")}
+            | ({"raw_removed": r["raw_removed"]} if r.get("raw_removed") else {})
+            for r in results
+            if not r.get("error")
+        }
+        section = {
+            "inside": self.inside,
+            "keep_pause_s": self.keep if self.inside else None,
+            "frames_removed": sum(c["frames_removed"] for c in cuts.values()),
+            "seconds_removed": round(sum(c["seconds_removed"] for c in cuts.values()), 4),
+            "trimmed": sum(1 for c in cuts.values() if c["frames_removed"]),
+            "episodes": {eid: c for eid, c in sorted(cuts.items()) if c["frames_removed"] or c["note"]},
+        }
+        outcome = Outcome(
+            len(results),
+            list(setup.unread),
+            sections={"trim": section},
+            options={"inside": self.inside, "keep_pause_s": section["keep_pause_s"]},
+        )
+        if setup.out is not None:
+            self._plan(setup, outcome, results, section)
+        return outcome
+
+    def _plan(self, setup: Setup, outcome: Outcome, results: list[dict[str, Any]], section: dict[str, Any]) -> None:
+        """Each trimmed episode's new file from the scratch folder, its annotation's segments
+        following its frames; the statistics of the untrimmed frames are not carried."""
+        inp = setup.inp
+        assert self.scratch is not None
+        entries = {e["id"]: e for e in inp.version["episodes"]}
+        recorded = inp.manifest.get("sidecars", {}) if inp.manifest is not None else {}
+        by_id = {r["id"]: r for r in results}
+        episodes, files = [], {}
+        sidecars: dict[str, Any] = {"stats.json": None}
+        for eid, entry in sorted(entries.items()):
+            r = by_id.get(eid, {})
+            new = r.get("file")
+            if new is None:
+                files[entry["source"]["path"]] = inp.root / entry["source"]["path"]
+                episodes.append(entry)
+                continue
+            rel = f"episodes/{eid}.h5"
+            files[rel] = self.scratch / new["name"]
+            source = {"path": rel, "locator": None}
+            episodes.append(
+                {"id": eid, "source": source, "hash": new["hash"], "frames": new["frames"], "bytes": new["bytes"]}
+            )
+            note = f"annotations/{eid}.json"
+            if note in recorded:  # its segments follow the frames
+                doc = json.loads(read_sidecar(inp.root, note))
+                sidecars[note] = trim_annotation(doc, np.asarray(r["kept"], dtype=bool))
+        sidecars["trim.json"] = {
+            "schema": REPORT_SCHEMA,
+            "stage": "trim",
+            "inside": section["inside"],
+            "keep_pause_s": section["keep_pause_s"],
+            "episodes": section["episodes"],
+        }
+        outcome.episodes, outcome.files, outcome.sidecars = episodes, files, sidecars
+
+    def result(self, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> TrimResult:
+        return TrimResult(report)
+
+    def close(self) -> None:
+        if self.scratch is not None:
+            shutil.rmtree(self.scratch, ignore_errors=True)
