@@ -321,6 +321,8 @@ def test_json_reports_carry_the_schema_and_their_shape_is_pinned(chain):
             "with_warnings",
             "dataset_errors",
             "dataset_warnings",
+            "kept",
+            "removed",
         }, stage
     seen = set()
     for folder in sorted(p for p in chain.iterdir() if (p / "dataset.json").is_file()):

@@ -277,3 +277,128 @@ def test_dedup_of_a_split_version_reports_leakage_across_splits(chain):
     assert finding["code"] == ("Q303" if leaked else "Q301") and finding["episode"] == "episode_000004"
     if leaked:
         assert splits["episode_000002"] in finding["message"] and splits["episode_000004"] in finding["message"]
+
+
+# -- a stage is one module: a toy stage gets everything else from the runner -----------------------
+
+from democli.stages.base import Outcome, Removal, Stage, StageContext, episode_view  # noqa: E402
+
+BROKEN = "episode_000003"  # the toy map raises for this one
+
+
+def toy_frames(ctx, ref):
+    """The toy stage's per-episode function (module-level: a worker imports it)."""
+    if ref.id == BROKEN:
+        raise ValueError("the toy stage cannot read this one")
+    with episode_view(ctx, ref) as view:
+        return {"id": ref.id, "frames": view.episode.arrays["timestamps"].frames}
+
+
+class ToyStage(Stage):
+    """Counts frames; drops the episodes with an odd number in their id (reason "odd")."""
+
+    name = "toy"
+    removes = True
+    unread = "not counted"
+    map = toy_frames
+
+    def __init__(self, sidecar=None):
+        self.sidecar = sidecar if sidecar is not None else {"note": "toy"}
+
+    def context(self, setup):
+        return StageContext(str(setup.inp.root), setup.contract)
+
+    def reduce(self, setup, results):
+        results = list(results)
+        odd = [Removal(r["id"], "odd", "an odd id") for r in results if int(r["id"][-1]) % 2]
+        frames = {r["id"]: r["frames"] for r in results if "frames" in r}
+        return Outcome(
+            len(results),
+            list(setup.unread),
+            sections={"toy": {"frames": frames}},
+            removals=odd,
+            sidecars={"toy.json": self.sidecar},
+            options={"toy": True},
+            extra={"frames": frames},
+        )
+
+    def result(self, setup, outcome, report):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(report=report, frames=outcome.extra["frames"], out=None, cleaned=[])
+
+
+def run_toy(version, out=None, stage=None, **options):
+    from democli.pipeline import RunOptions, run_stage
+
+    run = RunOptions(workers=0, cache_dir=None, **{k: v for k, v in options.items() if k in ("select", "ignore")})
+    extra = {k: v for k, v in options.items() if k not in ("select", "ignore")}
+    return run_stage(stage or ToyStage(), version, out, run=run, **extra)
+
+
+def test_a_toy_stage_gets_the_output_check(chain):
+    from democli.errors import UsageError
+
+    before = listing(chain)
+    for out in (chain / "v2", chain / "v2" / "sub", chain / "v1"):
+        with pytest.raises(UsageError):
+            run_toy(chain / "v2", out)
+    assert listing(chain) == before
+
+
+def test_a_toy_stage_gets_f106_the_selection_and_the_counts(chain, tmp_path):
+    result = run_toy(chain / "v2")
+    report = result.report
+    assert report["stage"] == "toy" and report["schema"] == 1
+    (f,) = report["findings"]
+    assert (f["code"], f["severity"], f["episode"]) == ("F106", "error", BROKEN)
+    assert "the toy stage cannot read this one" in f["message"] and f["message"].endswith("; not counted")
+    assert report["counts"] == {"F106": 1}
+    assert report["episodes"] == {
+        "checked": 5,
+        "with_errors": 1,
+        "with_warnings": 0,
+        "dataset_errors": 0,
+        "dataset_warnings": 0,
+        "kept": 3,
+        "removed": {"odd": 2},
+    }
+    # every episode read but the broken one, with its true frame count
+    manifest = json.loads((chain / "v2" / "dataset.json").read_text())
+    assert result.frames == {e["id"]: e["frames"] for e in manifest["episodes"] if e["id"] != BROKEN}
+    # the contract's rules: and --select / --ignore, without a line of the toy stage
+    contract, off = variants(chain / "v2", tmp_path)
+    warned = run_toy(chain / "v2", contract=contract, new_contract=True).report
+    assert [(f["code"], f["severity"]) for f in warned["findings"]] == [("F106", "warning")]
+    assert warned["episodes"]["with_warnings"] == 1 and warned["episodes"]["with_errors"] == 0
+    assert run_toy(chain / "v2", contract=off, new_contract=True).report["findings"] == []
+    ignored = run_toy(chain / "v2", ignore=("F106",)).report
+    assert ignored["findings"] == [] and ignored["counts"] == {}
+    assert run_toy(chain / "v2", select=("Q",)).report["findings"] == []
+
+
+def test_a_toy_stage_writes_a_version_atomically(chain, tmp_path):
+    from democli.verify import verify
+
+    out = tmp_path / "v3"
+    result = run_toy(chain / "v2", out)
+    assert result.out == out
+    manifest = json.loads((out / "dataset.json").read_text())
+    assert [e["id"] for e in manifest["episodes"]] == ["episode_000000", "episode_000002", "episode_000004"]
+    assert manifest["stage"]["command"] == "toy" and manifest["stage"]["options"] == {"toy": True}
+    assert manifest["parent"]["path"] == os.path.relpath(chain / "v2", out)
+    assert json.loads((out / "reports" / "toy.json").read_text()) == result.report
+    assert json.loads((out / "toy.json").read_text()) == {"note": "toy"}
+    assert (out / "splits.json").read_bytes() == (chain / "v2" / "splits.json").read_bytes()  # carried
+    removed = json.loads((out / "removed.json").read_text())
+    assert removed["stage"] == "toy"
+    assert [(r["episode"], r["reason"]) for r in removed["removed"]] == [
+        ("episode_000001", "odd"),
+        ("episode_000003", "odd"),
+    ]
+    assert verify(out).ok
+    # a write that fails half-way (a sidecar that is not JSON) leaves nothing behind
+    broken = tmp_path / "v4"
+    with pytest.raises(TypeError):
+        run_toy(chain / "v2", broken, stage=ToyStage(sidecar={"not json": {1, 2}}))
+    assert not broken.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["v3"]

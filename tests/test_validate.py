@@ -31,6 +31,8 @@ def test_clean_sample_has_no_findings(clean_sample):
         "with_warnings": 0,
         "dataset_errors": 0,
         "dataset_warnings": 0,
+        "kept": 50,
+        "removed": {},
     }
     assert report["findings"] == []
 

@@ -14,7 +14,8 @@ checks, then ``run_stage``). In this order, for every stage:
    into ``setup.unread``;
 3. the stage's ``reduce``: its findings made by ``checks.emit(code, ...)``, its removals as
    ``Removal``, its sidecars and report sections;
-4. ``stage_report``: DESIGN §5's report with the contract's ``rules:`` and --select/--ignore;
+4. ``stage_report``: DESIGN §5's report with the contract's ``rules:`` and --select/--ignore,
+   its ``episodes`` block counting the episodes kept and removed by reason (``episode_flow``);
 5. ``write_version`` of a ``VersionPlan`` (episodes, linked files, carried sidecars less a
    removed episode's annotation and those the stage sets to None, the stage's own, its report
    and removed.json) through the one atomic writer (``version.AtomicFolder``).
@@ -148,11 +149,20 @@ def stage_report(
         "democli": __version__,
         "stage": stage,
         "contract": info,
-        "episodes": episode_counts(kept, checked),
+        "episodes": {**episode_counts(kept, checked), **episode_flow(checked, ())},
         "counts": dict(sorted(counts.items())),
         "findings": kept,
         **sections,
     }
+
+
+def episode_flow(checked: int, removals: Iterable[Removal]) -> dict[str, Any]:
+    """The ``episodes`` block's flow, the same in every stage's report: how many of the episodes
+    in are kept, and how many each reason removed (docs/reports.md)."""
+    removed: dict[str, int] = {}
+    for r in removals:
+        removed[r.reason] = removed.get(r.reason, 0) + 1
+    return {"kept": checked - sum(removed.values()), "removed": dict(sorted(removed.items()))}
 
 
 def check_output(input_path: Path | None, out: Path | None, option: str = "-o") -> None:
@@ -576,6 +586,7 @@ def run_stage(
             return stage_report(stage.name, resolved.contract if resolved else None, checked, findings, run, **sections)
 
         report = stage.report(setup, outcome, make)
+        report["episodes"].update(episode_flow(outcome.checked, outcome.removals))
         result = stage.result(setup, outcome, report)
         if out is not None:
             result.out = Path(out)
