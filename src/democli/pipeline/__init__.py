@@ -38,6 +38,7 @@ from democli.errors import DemocliError, InputError, UsageError
 from democli.executors import Failure, Limits, get_executor
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
+from democli.stages.base import R
 from democli.stages.base import Outcome as Outcome
 from democli.stages.base import Removal as Removal
 from democli.stages.base import Setup as Setup
@@ -542,7 +543,7 @@ def write_version(out: Path, plan: VersionPlan, force: bool) -> list[Path]:
 
 
 def run_stage(
-    stage: Stage,
+    stage: Stage[R],
     input_path: Path,
     out: Path | None = None,
     *,
@@ -550,7 +551,7 @@ def run_stage(
     new_contract: bool = False,
     input_format: str = "auto",
     run: RunOptions | None = None,
-) -> Any:
+) -> R:
     """Run one stage (``democli.stages.base``) in the order of this module's docstring and return
     its result object, with ``out`` and ``cleaned`` set when it wrote a version."""
     run = run or RunOptions()
@@ -589,14 +590,15 @@ def run_stage(
         report["episodes"].update(episode_flow(outcome.checked, outcome.removals))
         result = stage.result(setup, outcome, report)
         if out is not None:
-            result.out = Path(out)
-            result.cleaned = write_version(Path(out), _plan(stage, setup, outcome, report), run.force)
+            written: Any = result  # every stage's result class has out and cleaned
+            written.out = Path(out)
+            written.cleaned = write_version(Path(out), _plan(stage, setup, outcome, report), run.force)
         return result
     finally:
         stage.close()
 
 
-def _unread(stage: Stage, setup: Setup, results: Iterator[Result]) -> Iterator[Result]:
+def _unread(stage: Stage[Any], setup: Setup, results: Iterator[Result]) -> Iterator[Result]:
     """Pass the results on; F106 for each failed one, then F108 for each link IN left out, into
     ``setup.unread`` sorted by episode (filled once the results are consumed)."""
     from democli.checks import emit
@@ -610,7 +612,7 @@ def _unread(stage: Stage, setup: Setup, results: Iterator[Result]) -> Iterator[R
     setup.unread[:] = sorted(failures + outside_link_findings(setup.inp, setup.input_path), key=lambda f: f["episode"])
 
 
-def _plan(stage: Stage, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> VersionPlan:
+def _plan(stage: Stage[Any], setup: Setup, outcome: Outcome, report: dict[str, Any]) -> VersionPlan:
     """The output version: the kept episodes and their files, the input's carried sidecars (less
     a removed episode's annotation), the stage's own, its report and its removed.json."""
     inp = setup.inp

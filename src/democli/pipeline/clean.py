@@ -56,7 +56,6 @@ def clean(
         ).report
 
     stage = CleanStage(recheck, drop_on, repairs, max_bridge_s)
-    result: CleanResult = run_stage(
+    return run_stage(
         stage, input_path, out, contract=contract, new_contract=new_contract, input_format=input_format, run=run
     )
-    return result

@@ -26,7 +26,6 @@ def dedup(
 ) -> DedupResult:
     """Find exact and near duplicates in IN (and against ``against``); with ``out``, drop them."""
     stage = DedupStage(against, exact_resolution, near_threshold, keep)
-    result: DedupResult = run_stage(
+    return run_stage(
         stage, input_path, out, contract=contract, new_contract=new_contract, input_format=input_format, run=run
     )
-    return result

@@ -45,10 +45,9 @@ def filter_episodes(
         )
     ids = read_id_list(listed, option) if listed is not None else None
     stage = FilterStage(parse_weights(weights), drop_bottom, keep_failures, ids, keep_ids is not None, listed, option)
-    result: FilterResult = run_stage(
+    return run_stage(
         stage, input_path, out, contract=contract, new_contract=new_contract, input_format=input_format, run=run
     )
-    return result
 
 
 ID_LIST_LIMIT = 64 << 20  # ~2.5 million ids of 25 characters

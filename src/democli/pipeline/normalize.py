@@ -20,13 +20,7 @@ def normalize(
     run: RunOptions | None = None,
 ) -> NormalizeResult:
     """Statistics over the train episodes of input_path (DESIGN §6); with ``out``, write the version."""
-    result: NormalizeResult = run_stage(
-        NormalizeStage(all_episodes=all_episodes),
-        input_path,
-        out,
-        contract=contract,
-        new_contract=new_contract,
-        input_format=input_format,
-        run=run,
+    stage = NormalizeStage(all_episodes=all_episodes)
+    return run_stage(
+        stage, input_path, out, contract=contract, new_contract=new_contract, input_format=input_format, run=run
     )
-    return result

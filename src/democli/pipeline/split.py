@@ -42,7 +42,6 @@ def split(
 ) -> SplitResult:
     """Assign every episode of input_path to a split (DESIGN §6); with ``out``, write the version."""
     stage = SplitStage(seed=seed, ratios=ratios, group_by=group_by, stratify_by=stratify_by, previous=previous)
-    result: SplitResult = run_stage(
+    return run_stage(
         stage, input_path, out, contract=contract, new_contract=new_contract, input_format=input_format, run=run
     )
-    return result

@@ -23,13 +23,7 @@ def trim(
 ) -> TrimResult:
     """Cut the idle head and tail of every episode (``inside``: also shorten inner idle stretches to
     ``keep_pause_s``); every stream cut alike, each cut in the report and trim.json."""
-    result: TrimResult = run_stage(
-        TrimStage(inside, keep_pause_s),
-        input_path,
-        out,
-        contract=contract,
-        new_contract=new_contract,
-        input_format=input_format,
-        run=run,
+    stage = TrimStage(inside, keep_pause_s)
+    return run_stage(
+        stage, input_path, out, contract=contract, new_contract=new_contract, input_format=input_format, run=run
     )
-    return result

@@ -70,7 +70,6 @@ def validate(
         return [Finding.from_dict(f) for f in report["findings"] if f["code"] == "Q304"]
 
     stage = ValidateStage(deep, hashes, duplicates if against is not None else None)
-    result: ValidateResult = run_stage(
+    return run_stage(
         stage, input_path, out, contract=contract, new_contract=new_contract, input_format=input_format, run=run
     )
-    return result

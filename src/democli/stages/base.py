@@ -25,13 +25,14 @@ from __future__ import annotations
 import contextlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Iterable, Iterator
+from typing import Any, Callable, ClassVar, Generic, Iterable, Iterator, TypeVar
 
 from democli.contract import Contract
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
 
 Result = dict[str, Any]
+R = TypeVar("R")  # a stage's result class
 
 
 @dataclass(frozen=True)
@@ -118,7 +119,7 @@ class Outcome:
     extra: dict[str, Any] = field(default_factory=dict)  # anything the stage's result object needs
 
 
-class Stage:
+class Stage(Generic[R]):
     name: ClassVar[str] = ""
     version_needed: ClassVar[bool] = True  # with -o, IN must be a version folder
     contract_optional: ClassVar[bool] = False  # a raw folder without a contract runs without one
@@ -148,7 +149,7 @@ class Stage:
         """The report; ``make(findings, checked, **sections)`` is the runner's (selection applied)."""
         return make(outcome.findings, outcome.checked, **outcome.sections)
 
-    def result(self, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> Any:
+    def result(self, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> R:
         raise NotImplementedError
 
     def close(self) -> None:

@@ -379,7 +379,7 @@ class CleanResult:
         return int(self.report["episodes"]["checked"]) - len(self.removed)
 
 
-class CleanStage(Stage):
+class CleanStage(Stage[CleanResult]):
     """Drop the episodes whose findings reach ``drop_on`` and repair the rest as asked.
 
     The findings are IN's validate report when it still describes IN, else ``recheck()``'s

@@ -390,7 +390,7 @@ class DedupResult:
         return int(self.report["episodes"]["checked"]) - len(self.removed)
 
 
-class DedupStage(Stage):
+class DedupStage(Stage[DedupResult]):
     """Exact and near duplicates in IN (and against ``against``); with -o, a version without them."""
 
     name = "dedup"

@@ -251,7 +251,7 @@ class FilterResult:
     cleaned: list[Path] = field(default_factory=list)
 
 
-class FilterStage(Stage):
+class FilterStage(Stage[FilterResult]):
     """Score every episode and decide drops (DESIGN §6); with -o, a version without them.
 
     ``ids``: a --keep-ids (``keep``) or --drop-ids list, which then alone decides what is

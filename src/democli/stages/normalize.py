@@ -424,7 +424,7 @@ class NormalizeResult:
     cleaned: list[Path] = field(default_factory=list)
 
 
-class NormalizeStage(Stage):
+class NormalizeStage(Stage[NormalizeResult]):
     """Train-only statistics of every normalised feature (DESIGN §6); with -o, stats.json in a new version."""
 
     name = "normalize"

@@ -374,7 +374,7 @@ class SplitResult:
     cleaned: list[Path] = field(default_factory=list)
 
 
-class SplitStage(Stage):
+class SplitStage(Stage[SplitResult]):
     """Every episode to train / val / test (DESIGN §6); with -o, splits.json in a new version."""
 
     name = "split"

@@ -258,7 +258,7 @@ class TrimResult:
         return int(self.report["episodes"]["checked"])
 
 
-class TrimStage(Stage):
+class TrimStage(Stage[TrimResult]):
     """Cut the idle head and tail of every episode (``inside``: also shorten inner idle stretches
     to ``keep_pause_s``); every stream cut alike, each cut in the report and trim.json."""
 

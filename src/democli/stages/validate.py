@@ -291,7 +291,7 @@ class ValidateResult:
         return int(self.report["episodes"]["checked"])
 
 
-class ValidateStage(Stage):
+class ValidateStage(Stage[ValidateResult]):
     """Every rule on every episode; with -o, the first version folder (IN may be raw data).
 
     A unit of the map is one episode, or every record of a TFRecord shard (it cannot seek to
