@@ -20,7 +20,7 @@ checks, then ``run_stage``). In this order, for every stage:
    removed episode's annotation and those the stage sets to None, the stage's own, its report
    and removed.json) through the one atomic writer (``version.AtomicFolder``).
 
-Stages not yet on ``run_stage`` (export, probe, annotate, merge, append) call these
+Stages not yet on ``run_stage`` (export, probe, annotate, merge) call these
 pieces themselves in the same order.
 """
 
