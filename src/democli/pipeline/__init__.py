@@ -1,23 +1,31 @@
 """Run a stage: open the input, resolve the contract, map over episodes on an executor,
 reduce in episode-id order, and write the output version atomically.
 
-This module is the one runner every stage goes through; ``pipeline/<stage>.py`` wires one
-stage's logic (in ``stages/<stage>.py``) through it, in this order:
+``run_stage(stage, IN, OUT, ...)`` is the one runner; a stage is a ``democli.stages.base.Stage``
+subclass in ``stages/<stage>.py`` and ``pipeline/<stage>.py`` is its public function (option
+checks, then ``run_stage``). In this order, for every stage:
 
 1. ``open_stage``: refuse an ``-o`` that is the input, inside it or a version of its lineage
    (``check_output``), open the input, require a version when writing one, resolve the contract;
-2. ``run_map`` / ``run_map_ordered`` with the stage's per-episode function: the executor, its
-   limits, refused links, progress; a worker's failure becomes ``failed(ref, failure)``;
-3. the stage's reduce, its findings made by ``checks.emit(code, ...)`` (``read_failures`` for
-   F106), its removals as ``Removal``;
-4. ``stage_report``: DESIGN §5's report with the contract's ``rules:`` and --select/--ignore;
-5. ``write_version`` of a ``VersionPlan`` (episodes, linked files, sidecars) through the one
-   atomic writer (``version.AtomicFolder``).
+   then the stage's ``prepare`` checks its options against the input;
+2. ``run_map_ordered`` of the stage's ``map`` over its ``items``: the executor, its limits,
+   refused links, progress; a worker's failure becomes ``stage.on_failure(item, failure)``
+   (by default ``failed``, which becomes an F106 finding; F108 for each link IN left out),
+   into ``setup.unread``;
+3. the stage's ``reduce``: its findings made by ``checks.emit(code, ...)``, its removals as
+   ``Removal``, its sidecars and report sections;
+4. ``stage_report``: DESIGN §5's report with the contract's ``rules:`` and --select/--ignore,
+   its ``episodes`` block counting the episodes kept and removed by reason (``episode_flow``);
+5. ``write_version`` of a ``VersionPlan`` (episodes, linked files, carried sidecars less a
+   removed episode's annotation and those the stage sets to None, the stage's own, its report
+   and removed.json) through the one atomic writer (``version.AtomicFolder``).
+
+Stages not yet on ``run_stage`` (export, probe, annotate, merge) call these
+pieces themselves in the same order.
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +38,13 @@ from democli.errors import DemocliError, InputError, UsageError
 from democli.executors import Failure, Limits, get_executor
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
+from democli.stages.base import R
+from democli.stages.base import Outcome as Outcome
+from democli.stages.base import Removal as Removal
+from democli.stages.base import Setup as Setup
+from democli.stages.base import Stage as Stage
+from democli.stages.base import StageContext as StageContext
+from democli.stages.base import episode_view as episode_view
 from democli.version import (
     MANIFEST,
     VersionWriter,
@@ -73,51 +88,6 @@ class RunOptions:
     # --select / --ignore: which rules the report keeps (with the contract's rules:), every stage.
     select: tuple[str, ...] = ()
     ignore: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class StageContext:
-    """What a stage's per-episode function gets in its worker: the input's root and the
-    contract (a stage that needs more subclasses it)."""
-
-    root: str
-    contract: Contract
-
-
-@contextlib.contextmanager
-def episode_view(ctx: StageContext, ref: EpisodeRef) -> Iterator[Any]:
-    """Open one episode of ``ctx.root`` and view it through the contract (in a worker)."""
-    from democli.checks.view import EpisodeView
-    from democli.formats import open_episode
-
-    with open_episode(Path(ctx.root), ref, ctx.contract) as episode:
-        yield EpisodeView(episode, ctx.contract)
-
-
-@dataclass(frozen=True)
-class Removal:
-    """One episode a stage removed, as every removed.json lists it (DESIGN §2)."""
-
-    episode: str
-    reason: str  # "finding" (clean), "duplicate" (dedup), "failure" | "score" | "list" (filter)
-    message: str
-    codes: tuple[str, ...] = ()
-    kept: str | None = None  # dedup: the copy that stays
-    distance: float | None = None  # dedup: DTW distance to it
-    score: float | None = None  # filter, dedup --keep best: the composite score
-    metrics: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "episode": self.episode,
-            "reason": self.reason,
-            "codes": list(self.codes),
-            "message": self.message,
-            "kept": self.kept,
-            "distance": self.distance,
-            "score": self.score,
-            "metrics": dict(self.metrics),
-        }
 
 
 def removed_sidecar(stage: str, removed: Iterable[Removal | dict[str, Any]]) -> dict[str, Any]:
@@ -180,11 +150,20 @@ def stage_report(
         "democli": __version__,
         "stage": stage,
         "contract": info,
-        "episodes": episode_counts(kept, checked),
+        "episodes": {**episode_counts(kept, checked), **episode_flow(checked, ())},
         "counts": dict(sorted(counts.items())),
         "findings": kept,
         **sections,
     }
+
+
+def episode_flow(checked: int, removals: Iterable[Removal]) -> dict[str, Any]:
+    """The ``episodes`` block's flow, the same in every stage's report: how many of the episodes
+    in are kept, and how many each reason removed (docs/reports.md)."""
+    removed: dict[str, int] = {}
+    for r in removals:
+        removed[r.reason] = removed.get(r.reason, 0) + 1
+    return {"kept": checked - sum(removed.values()), "removed": dict(sorted(removed.items()))}
 
 
 def check_output(input_path: Path | None, out: Path | None, option: str = "-o") -> None:
@@ -561,3 +540,101 @@ def write_version(out: Path, plan: VersionPlan, force: bool) -> list[Path]:
             )
         )
         return list(writer.cleaned)
+
+
+def run_stage(
+    stage: Stage[R],
+    input_path: Path,
+    out: Path | None = None,
+    *,
+    contract: Path | None = None,
+    new_contract: bool = False,
+    input_format: str = "auto",
+    run: RunOptions | None = None,
+) -> R:
+    """Run one stage (``democli.stages.base``) in the order of this module's docstring and return
+    its result object, with ``out`` and ``cleaned`` set when it wrote a version."""
+    run = run or RunOptions()
+    try:
+        inp, resolved = open_stage(
+            stage.name,
+            input_path,
+            out,
+            contract=contract,
+            new_contract=new_contract,
+            run=run,
+            input_format=input_format,
+            version_needed=stage.version_needed,
+            contract_optional=stage.contract_optional,
+        )
+
+        def mapper(
+            fn: EpisodeFn, context: Any, items: Sequence[Any], on_failure: OnFailure | None = None
+        ) -> Iterator[Result]:
+            return run_map_ordered(fn, context, items, run, on_failure or stage.on_failure)
+
+        chosen = selection(resolved.contract if resolved is not None else None, run)
+        setup = Setup(inp, resolved, Path(input_path), Path(out) if out is not None else None, run, mapper, chosen)
+        stage.prepare(setup)
+        items = stage.items(setup)
+        fn = type(stage).map
+        results: Iterator[Result] = (
+            iter(()) if fn is None or items is None else _unread(stage, setup, mapper(fn, stage.context(setup), items))
+        )
+        outcome = stage.reduce(setup, results)
+
+        def make(findings: Iterable[Any], checked: int, **sections: Any) -> dict[str, Any]:
+            return stage_report(stage.name, resolved.contract if resolved else None, checked, findings, run, **sections)
+
+        report = stage.report(setup, outcome, make)
+        report["episodes"].update(episode_flow(outcome.checked, outcome.removals))
+        result = stage.result(setup, outcome, report)
+        if out is not None:
+            written: Any = result  # every stage's result class has out and cleaned
+            written.out = Path(out)
+            written.cleaned = write_version(Path(out), _plan(stage, setup, outcome, report), run.force)
+        return result
+    finally:
+        stage.close()
+
+
+def _unread(stage: Stage[Any], setup: Setup, results: Iterator[Result]) -> Iterator[Result]:
+    """Pass the results on; F106 for each failed one, then F108 for each link IN left out, into
+    ``setup.unread`` sorted by episode (filled once the results are consumed)."""
+    from democli.checks import emit
+    from democli.pipeline.links import outside_link_findings
+
+    failures = []
+    for r in results:
+        if r.get("error"):
+            failures.append(emit("F106", stage.failure_message(r), episode=r["id"]))
+        yield r
+    setup.unread[:] = sorted(failures + outside_link_findings(setup.inp, setup.input_path), key=lambda f: f["episode"])
+
+
+def _plan(stage: Stage[Any], setup: Setup, outcome: Outcome, report: dict[str, Any]) -> VersionPlan:
+    """The output version: the kept episodes and their files, the input's carried sidecars (less
+    a removed episode's annotation), the stage's own, its report and its removed.json."""
+    inp = setup.inp
+    gone = {r.episode for r in outcome.removals}
+    episodes = outcome.episodes
+    if episodes is None:
+        episodes = [e for e in inp.version["episodes"] if e["id"] not in gone]
+    files = outcome.files
+    if files is None:
+        files = {e["source"]["path"]: inp.root / e["source"]["path"] for e in episodes}
+    sidecars: dict[str, Any] = {
+        rel: data
+        for rel, data in carried_sidecars(inp).items()
+        if not (rel.startswith("annotations/") and Path(rel).stem in gone)
+    }
+    sidecars.update(outcome.sidecars)
+    sidecars = {rel: data for rel, data in sidecars.items() if data is not None}  # None: not carried
+    sidecars[f"reports/{stage.name}.json"] = report
+    if stage.removes:
+        sidecars["removed.json"] = removed_sidecar(stage.name, outcome.removals)
+    name = outcome.name if outcome.name is not None else inp.version["name"]
+    assert setup.out is not None and setup.resolved is not None  # -o: a version, which holds its contract
+    return VersionPlan(
+        stage.name, outcome.options, name, setup.resolved, episodes, files, sidecars, parent_ref(inp, setup.out)
+    )
