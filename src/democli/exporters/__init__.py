@@ -14,7 +14,7 @@ from __future__ import annotations
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -77,10 +77,39 @@ class Job:
     extra: dict[str, Any] = field(default_factory=dict)
     stride: int = 1  # export --fps: every stride-th frame
     resize: dict[str, Any] = field(default_factory=dict)  # export --image-size: dataset path -> resize.Placement
+    # The driver's ordered map over the workers (fn, context, items) -> results in item order, set by
+    # the pipeline; None: ``encoded`` encodes here, one episode after another. Never sent to a worker.
+    mapper: Callable[..., Iterator[dict[str, Any]]] | None = field(default=None, repr=False, compare=False)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["mapper"] = None
+        return state
 
     @property
     def codec_name(self) -> str:
         return CODECS[self.codec]
+
+    def encoded(self, format: str, tasks: list[Any]) -> Iterator[dict[str, Any]]:
+        """The format's per-episode encoding (``stages.export.encode_episode``) of each
+        ``EncodeTask``, yielded in the order of ``tasks`` whichever worker finished first."""
+        from democli.errors import InputError
+        from democli.stages.export import EncodeContext, encode_episode
+
+        ctx = EncodeContext(str(self.root), self, format)
+        items = [(self.refs[t.info.id], t) for t in tasks]
+        results = (
+            self.mapper(encode_episode, ctx, items)
+            if self.mapper is not None
+            else (encode_episode(ctx, item) for item in items)
+        )
+        for task, result in zip(tasks, results):
+            if result.get("error"):
+                raise InputError(
+                    f"episode {task.info.id} cannot be exported: {result['error']}",
+                    hint="validate and clean the version first; export needs every episode readable",
+                )
+            yield result
 
     def open(self, episode_id: str):
         from democli.formats import open_episode
@@ -114,6 +143,9 @@ class Exporter:
     distribution: str | None = None  # the installed package whose version a verification names
     checks: tuple[str, ...] = ()  # what --verify compares, for reports/export.json "verified"
     drops: Callable[[Job], list[dict]] | None = None  # what this format cannot hold: [{field, reason}]
+    # (job, stages.export.EncodeTask, opened episode) -> what ``write`` needs of that episode, encoded:
+    # run in the workers (``Job.encoded``) so the writer only writes finished bytes in episode order.
+    encode: Callable[[Job, Any, Any], dict[str, Any]] | None = None
 
     @property
     def install(self) -> str:

@@ -21,42 +21,52 @@ import numpy as np
 
 from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, declares_names, step_drops
 from democli.exporters.vectors import read_frames
+from democli.stages.export import EncodeTask
 
 
 def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[str, Any]]:
-    import h5py
-
     places: dict[str, dict[str, Any]] = {}
     counters: dict[str, int] = {}
+    work = []
     for index, info in enumerate(episodes):
         i = counters.get(info.split, 0)
         counters[info.split] = i + 1
         rel = f"{info.split}/episode_{i}.hdf5"
         (out / info.split).mkdir(parents=True, exist_ok=True)
-        with job.open(info.id) as episode, h5py.File(out / rel, "w") as f:
-            fr = read_frames(episode, job.layout)
-            f.attrs["sim"] = False
-            f.attrs["democli_episode"] = info.id
-            obs = f.create_group("observations")
-            obs.create_dataset("qpos", data=fr.state)
-            qvel = np.zeros_like(fr.state)
-            if fr.frames > 1:
-                qvel[1:] = np.diff(fr.state, axis=0) * np.float32(job.layout.hz)
-            obs.create_dataset("qvel", data=qvel)
-            images = obs.create_group("images")
-            for path, cam in job.layout.images:
-                frames = np.asarray(episode.read(path))
-                images.create_dataset(
-                    cam,
-                    data=frames,
-                    chunks=(1, *frames.shape[1:]) if len(frames) else None,
-                    compression="gzip",
-                    compression_opts=1,
-                )
-            f.create_dataset("action", data=fr.action)
-            f.create_dataset("timestamp_measured", data=fr.measured.astype(np.float32))
+        work.append(EncodeTask(index, info, {"file": str(out / rel)}))
         places[info.id] = {"index": index, "split": info.split, "file": rel}
+    for _done in job.encoded("act", work):  # each worker writes its episodes' files
+        pass
     return places
+
+
+def encode(job: Job, task: EncodeTask, episode) -> dict[str, Any]:
+    """One episode's HDF5 file, written where ``write`` placed it (runs in a worker)."""
+    import h5py
+
+    with h5py.File(task.args["file"], "w") as f:
+        fr = read_frames(episode, job.layout)
+        f.attrs["sim"] = False
+        f.attrs["democli_episode"] = task.info.id
+        obs = f.create_group("observations")
+        obs.create_dataset("qpos", data=fr.state)
+        qvel = np.zeros_like(fr.state)
+        if fr.frames > 1:
+            qvel[1:] = np.diff(fr.state, axis=0) * np.float32(job.layout.hz)
+        obs.create_dataset("qvel", data=qvel)
+        images = obs.create_group("images")
+        for path, cam in job.layout.images:
+            frames = np.asarray(episode.read(path))
+            images.create_dataset(
+                cam,
+                data=frames,
+                chunks=(1, *frames.shape[1:]) if len(frames) else None,
+                compression="gzip",
+                compression_opts=1,
+            )
+        f.create_dataset("action", data=fr.action)
+        f.create_dataset("timestamp_measured", data=fr.measured.astype(np.float32))
+    return {"file": task.args["file"]}
 
 
 def check_layout(out: Path, source: Path) -> dict:
@@ -116,6 +126,7 @@ EXPORTER = Exporter(
         "shaped as qpos; @sim present; episode_N.hdf5 numbered 0..N-1 per split",
     ),
     drops=lambda job: drops(job),
+    encode=encode,
 )
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from democli.annotations.sidecar import export_fields, subtasks_json
 from democli.exporters import STEP_DTYPES, EpisodeInfo, Exporter, Job, Mismatch, held_steps, step_drops, success_of
 from democli.exporters.vectors import read_frames
+from democli.stages.export import EncodeTask, camera_stats
 
 CHUNKS_SIZE = 1000
 DATA_FILE_MB = 100
@@ -100,12 +101,68 @@ def drops(job: Job) -> list[dict]:
     return step_drops(job, held, "a LeRobot feature is in every row, and some episodes lack it")
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+PNG_COLOUR = {1: 0, 2: 4, 3: 2, 4: 6}  # 8-bit channels -> PNG colour type: grey, grey+alpha, RGB, RGBA
+
+
 def png_bytes(frame: np.ndarray) -> bytes:
+    """One frame as PNG, which decodes to exactly its pixels (``png_frames`` of one frame)."""
+    return png_frames(np.asarray(frame)[None])[0]
+
+
+def png_frames(frames: np.ndarray) -> list[bytes]:
+    """Each (H, W[, C]) frame as PNG bytes. 8-bit frames are written here: every row with PNG's Up
+    filter (the byte minus the one above it, modulo 256; taken for the whole episode at once) and
+    deflated at level 1 — a third of Pillow's time with its per-row filter search, files as small
+    on camera frames. Other dtypes and shapes go through Pillow."""
+    import struct
+    import zlib
+
+    x = np.asarray(frames)
+    channels = 1 if x.ndim == 3 else (x.shape[3] if x.ndim == 4 else 0)
+    if x.dtype != np.uint8 or channels not in PNG_COLOUR or 0 in x.shape[1:3]:
+        return [_pillow_png(f) for f in x]
+    n, h, w = x.shape[:3]
+    rows = x.reshape(n, h, w * channels)
+    raw = np.empty((n, h, w * channels + 1), dtype=np.uint8)
+    raw[:, :, 0] = 2  # filter type Up on every row; the first row's "above" is zeros
+    raw[:, 0, 1:] = rows[:, 0]
+    np.subtract(rows[:, 1:], rows[:, :-1], out=raw[:, 1:, 1:])
+    head = _png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, PNG_COLOUR[channels], 0, 0, 0))
+    tail = _png_chunk(b"IEND", b"")
+    return [PNG_SIGNATURE + head + _png_chunk(b"IDAT", zlib.compress(raw[i], 1)) + tail for i in range(n)]
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    import struct
+    import zlib
+
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(data, zlib.crc32(kind)))
+
+
+def _pillow_png(frame: np.ndarray) -> bytes:
     from PIL import Image
 
     buf = io.BytesIO()
     Image.fromarray(frame).save(buf, format="PNG", compress_level=1)
     return buf.getvalue()
+
+
+def encode(job: Job, task: EncodeTask, episode) -> dict[str, Any]:
+    """One episode's data table (PNG images in it, unless --video) and its per-episode image
+    statistics from the same frames (runs in a worker; ``write`` writes them in episode order)."""
+    fr = read_frames(episode, job.layout)
+    images: dict[str, list[bytes]] = {}
+    stats: dict[str, Any] = {}
+    for path, cam in job.layout.images:
+        frames = None
+        if not job.video:  # with --video the driver's video files take the frames
+            frames = np.asarray(episode.read(path))
+            images[cam] = png_frames(frames)
+        if fr.frames:
+            stats[image_key(cam)] = camera_stats(job, episode, path, fr.frames, frames)
+    table = _table(job, fr, images, task.index, task.args["start"], task.args["task_index"], job.video)
+    return {"table": table, "frames": fr.frames, "metadata": fr.metadata, "stats": stats}
 
 
 def _vector_column(arr: np.ndarray):
@@ -234,23 +291,25 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     any_annotation = any((job.root / "annotations" / f"{e.id}.json").is_file() for e in episodes)
     any_success = any(success_of(job.root, e.id, e.metadata) is not None for e in episodes)
     carried = metadata_columns(episodes)
+    firsts = np.cumsum([0] + [e.frames for e in episodes])
+    work = [
+        EncodeTask(index, info, {"start": int(firsts[index]), "task_index": tasks.index(info.task)})
+        for index, info in enumerate(episodes)
+    ]
     try:
-        for index, info in enumerate(episodes):
-            with job.open(info.id) as episode:
-                fr = read_frames(episode, job.layout)
-                images: dict[str, list[bytes]] = {}
-                row: dict[str, Any] = {"episode_index": index, "tasks": [info.task], "length": fr.frames}
-                video_cols: dict[str, Any] = {}
-                for path, cam in job.layout.images:
-                    if video and plans[cam].reason is None:  # encoded packets copied, nothing decoded
-                        video_cols.update(encoders[cam].add_copy(episode, path, fr.frames))
-                        continue
-                    frames = np.asarray(episode.read(path))
-                    if video:
-                        video_cols.update(encoders[cam].add(frames))
-                    else:
-                        images[cam] = [png_bytes(f) for f in frames]
-            table = _table(job, fr, images, index, start, tasks.index(info.task), video)
+        for index, (info, done) in enumerate(zip(episodes, job.encoded("lerobot", work))):
+            table, frames, metadata = done["table"], done["frames"], done["metadata"]
+            if frames != info.frames:  # the episode changed between the two reads
+                raise RuntimeError(f"episode {info.id}: {frames} frames encoded, {info.frames} counted")
+            row: dict[str, Any] = {"episode_index": index, "tasks": [info.task], "length": frames}
+            video_cols: dict[str, Any] = {}
+            if video:  # the video files run across episodes: fed here, in episode order
+                with job.open(info.id) as episode:
+                    for path, cam in job.layout.images:
+                        if plans[cam].reason is None:  # encoded packets copied, nothing decoded
+                            video_cols.update(encoders[cam].add_copy(episode, path, frames))
+                        else:
+                            video_cols.update(encoders[cam].add(np.asarray(episode.read(path))))
             place = data_files.place(table.nbytes)
             if place not in writers:
                 for w in writers.values():
@@ -265,27 +324,28 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
                     "data/chunk_index": place[0],
                     "data/file_index": place[1],
                     "dataset_from_index": start,
-                    "dataset_to_index": start + fr.frames,
+                    "dataset_to_index": start + frames,
                 }
             )
             row.update(video_cols)
+            episode_stats = {**info.stats, **done["stats"]}
             for feature in ("observation.state", "action", *[image_key(c) for c in job.layout.cameras]):
-                stats = info.stats.get(feature) or {}
+                stats = episode_stats.get(feature) or {}
                 for stat in STAT_NAMES:
                     if stat in stats:
                         row[f"stats/{feature}/{stat}"] = stats[stat]
             if any_success:  # null where unknown: never False for a missing label
-                row["success"] = success_of(job.root, info.id, fr.metadata)
+                row["success"] = success_of(job.root, info.id, metadata)
             for k in carried:  # the source's per-episode metadata, as text (null where absent)
                 v = info.metadata.get(k)
                 row[f"metadata/{k}"] = None if v is None else str(v)
             row["meta/episodes/chunk_index"] = 0
             row["meta/episodes/file_index"] = 0
             if any_annotation:  # docs/annotations.md: columns only in exports of annotated versions
-                fields = export_fields(job.root, info.id, fr.metadata) or {
-                    "success": fr.metadata.get("success"),
+                fields = export_fields(job.root, info.id, metadata) or {
+                    "success": metadata.get("success"),
                     "success_source": "metadata",
-                    "failure_mode": fr.metadata.get("failure_mode"),
+                    "failure_mode": metadata.get("failure_mode"),
                     "segments": [],
                     "segments_set_by": None,
                 }
@@ -300,9 +360,9 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
                 "split": info.split,
                 "data": DATA_PATH.format(chunk_index=place[0], file_index=place[1]),
                 "from_index": start,
-                "to_index": start + fr.frames,
+                "to_index": start + frames,
             }
-            start += fr.frames
+            start += frames
     finally:
         for w in writers.values():
             w.close()
@@ -453,6 +513,7 @@ EXPORTER = Exporter(
     requires=("lerobot",),
     distribution="lerobot",
     drops=drops,
+    encode=encode,
     checks=(
         "LeRobotDataset(root=OUT): every frame's observation.state, action, frame_index, episode_index, "
         "timestamp, timestamp_measured and task equal the source",

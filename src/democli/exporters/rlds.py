@@ -23,10 +23,11 @@ import numpy as np
 
 from democli.annotations.sidecar import export_fields, frame_labels, subtasks_json
 from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, step_drops, success_of
-from democli.exporters.lerobot import png_bytes
+from democli.exporters.lerobot import png_frames
 from democli.exporters.vectors import read_frames
 from democli.formats.protobuf import encode_example
 from democli.formats.tfrecord import masked_crc
+from democli.stages.export import EncodeTask
 
 TEMPLATE = "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"
 SHARD_EPISODES = 64  # at most this many episodes per shard ...
@@ -163,8 +164,13 @@ def encode_episode(job: Job, info: EpisodeInfo, episode) -> bytes:
         feats["episode_metadata/subtasks_set_by"] = [_text_bytes(f["segments_set_by"])]
         feats["steps/subtask"] = [x.encode("utf-8") for x in frame_labels(f["segments"], n)]
     for path, cam in lay.images:
-        feats[f"steps/observation/{cam}"] = [png_bytes(f) for f in np.asarray(episode.read(path))]
+        feats[f"steps/observation/{cam}"] = png_frames(np.asarray(episode.read(path)))
     return encode_example(feats)
+
+
+def encode(job: Job, task: EncodeTask, episode) -> dict[str, Any]:
+    """One episode as its framed TFRecord record (runs in a worker; ``write`` writes them in order)."""
+    return {"record": _record(encode_episode(job, task.info, episode))}
 
 
 def _record(payload: bytes) -> bytes:
@@ -179,8 +185,11 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     places: dict[str, dict[str, Any]] = {}
     splits = []
     index = 0
+    by_split = {split: [e for e in episodes if e.split == split] for split in ("train", "val", "test")}
+    ordered = [e for split in ("train", "val", "test") for e in by_split[split]]  # the export order, by split
+    records = job.encoded("rlds", [EncodeTask(i, info) for i, info in enumerate(ordered)])
     for split in ("train", "val", "test"):
-        eps = [e for e in episodes if e.split == split]
+        eps = by_split[split]
         if not eps:
             continue
         shards = min(len(eps), max(MIN_SHARDS, -(-len(eps) // SHARD_EPISODES)))
@@ -190,8 +199,7 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
         try:
             for i, info in enumerate(eps):
                 shard = i * shards // len(eps)
-                with job.open(info.id) as episode:
-                    data = _record(encode_episode(job, info, episode))
+                data = next(records)["record"]
                 handles[shard].write(data)
                 nbytes += len(data)
                 places[info.id] = {
@@ -382,4 +390,5 @@ EXPORTER = Exporter(
         "tfds.builder by name and a percent slice",
     ),
     drops=drops,
+    encode=encode,
 )

@@ -29,7 +29,6 @@ from democli.exporters import (
     Mismatch,
     exact_stats,
     get,
-    image_stats,
     names,
     not_carried,
     success_of,
@@ -40,14 +39,14 @@ from democli.exporters import resize as resize_mod
 from democli.exporters.vectors import Layout, clock_problem, downsample_factor, layout_of, read_frames
 from democli.formats import open_episode
 from democli.formats.episode import EpisodeRef
-from democli.pipeline import RunOptions, run_map
+from democli.stages.export import IMAGE_STAT_FRAMES  # noqa: F401  (its public name here, as before)
+from democli.pipeline import RunOptions, run_map, run_map_ordered
 from democli.pipeline.links import outside_link_findings
 from democli.checks import emit
 from democli.pipeline import failed, open_stage, stage_report
 from democli.version import AtomicFolder
 
 SPLIT_ORDER = ("train", "val", "test")
-IMAGE_STAT_FRAMES = 8  # per-episode image statistics, as normalize samples them
 EXPORT_MANIFEST = "export.json"
 CARD_METADATA = (
     "task_id",
@@ -87,7 +86,8 @@ class FactsContext:
 
 
 def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
-    """One episode's clock, metadata and statistics (runs in a worker)."""
+    """One episode's clock, metadata and vector statistics (runs in a worker); its frames are read
+    once, later, by the format's encoder (``stages.export``), which takes the image statistics."""
     from democli.stages import normalize as nstage
 
     lay = ctx.layout
@@ -99,11 +99,7 @@ def episode_facts(ctx: FactsContext, ref: EpisodeRef) -> dict[str, Any]:
         stats: dict[str, Any] = {}
         if fr.frames and ref.id in ctx.stats_for:
             stats["observation.state"] = exact_stats(fr.state)
-            stats["action"] = exact_stats(fr.action)
-            picks = np.unique(np.linspace(0, fr.frames - 1, IMAGE_STAT_FRAMES).round().astype(int))
-            for path, cam in lay.images:
-                frames = opened.read_frames(path, picks * ctx.stride)  # Downsampled row i is row i*stride
-                stats[f"observation.images.{cam}"] = image_stats(frames)
+            stats["action"] = exact_stats(fr.action)  # the cameras': in the encoding pass (stages/export.py)
         partials = {}
         if ref.id in ctx.train:
             for path, feature in ctx.partial_keys:
@@ -398,6 +394,7 @@ def export(
         stride=stride,
         resize=placements,
     )
+    job.mapper = lambda fn, context, items: run_map_ordered(fn, context, items, run, _encode_failed)
     facts_of_source = source_facts(inp.root, refs)
     job.extra.update(source=facts_of_source, robot_type=robot_type(c, facts_of_source))
     job.extra["uncarried"] = sorted({name for f in facts for name in f.get("uncarried", [])})
@@ -523,6 +520,11 @@ def export(
         verify=verified,
         not_carried=dropped,
     )
+
+
+def _encode_failed(item: Any, failure: Any) -> dict[str, Any]:
+    """An encoding worker's failure, as the runner's failed result of the episode (item: (ref, task))."""
+    return failed(item[0], failure)
 
 
 def source_keys_left_out(episode: Any, layout: Layout, contract: Contract) -> list[dict[str, str]]:
