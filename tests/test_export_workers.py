@@ -73,7 +73,7 @@ def test_real_av1_sample_same_bytes_with_zero_one_or_two_workers(dobot, tmp_path
     assert any(rel.startswith("data/") and rel.endswith(".parquet") for rel in files)
 
 
-@pytest.mark.parametrize("to", ["lerobot", "rlds", "act"])
+@pytest.mark.parametrize("to", ["lerobot", "rlds", "act", "robomimic"])
 def test_same_bytes_with_zero_one_or_two_workers(version, tmp_path, to):
     files = _same_bytes_for_any_workers(version, to, tmp_path)
     assert len(files) > 5

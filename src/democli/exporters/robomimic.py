@@ -25,8 +25,10 @@ import numpy as np
 from democli.annotations.sidecar import export_fields, subtasks_json
 from democli.exporters import EpisodeInfo, Exporter, Job, Mismatch, declares_names, step_drops, success_of
 from democli.exporters.vectors import read_frames
+from democli.stages.export import EncodeTask
 
 FILE = "dataset.hdf5"
+IMAGE_LEVEL = 1  # gzip level of the camera datasets
 MASKS = {"train": "train", "val": "valid", "test": "test"}
 
 
@@ -81,6 +83,32 @@ def _next(a: np.ndarray) -> np.ndarray:
     return np.concatenate([a[1:], a[-1:]], axis=0) if len(a) else a
 
 
+def encode(job: Job, task: EncodeTask, episode) -> dict[str, Any]:
+    """One episode's vectors and its cameras' frames deflated as HDF5 chunks of one frame each
+    (gzip level 1, what h5py's filter writes) (runs in a worker; ``write`` stores them in order)."""
+    import zlib
+
+    fr = read_frames(episode, job.layout)
+    images = {}
+    for path, cam in job.layout.images:
+        frames = np.asarray(episode.read(path))
+        blobs = [zlib.compress(frame, IMAGE_LEVEL) for frame in np.ascontiguousarray(frames)]
+        images[cam] = (frames.shape, frames.dtype.str, blobs)
+    return {"frames": fr, "images": images}
+
+
+def _image_dataset(group, name: str, shape: tuple[int, ...], dtype: str, blobs: list[bytes]) -> None:
+    """A camera's (T, H, W[, C]) dataset, one gzip chunk per frame, from chunks already deflated."""
+    if not shape[0]:
+        group.create_dataset(name, data=np.zeros(shape, dtype=dtype), compression="gzip", compression_opts=IMAGE_LEVEL)
+        return
+    ds = group.create_dataset(
+        name, shape=shape, dtype=dtype, chunks=(1, *shape[1:]), compression="gzip", compression_opts=IMAGE_LEVEL
+    )
+    for i, blob in enumerate(blobs):
+        ds.id.write_direct_chunk((i,) + (0,) * (len(shape) - 1), blob)
+
+
 def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[str, Any]]:
     import h5py
 
@@ -89,29 +117,24 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     masks: dict[str, list[bytes]] = {m: [] for m in MASKS.values()}
     total = 0
     names = demo_names(job, episodes)
+    work = [EncodeTask(index, info) for index, info in enumerate(episodes)]
     with h5py.File(out / FILE, "w", track_order=True) as f:
         data = f.create_group("data", track_order=True)
-        for index, info in enumerate(episodes):
+        for index, (info, done) in enumerate(zip(episodes, job.encoded("robomimic", work))):
             demo = names[index]
             g = data.create_group(demo)
-            with job.open(info.id) as episode:
-                fr = read_frames(episode, job.layout)
-                n = fr.frames
-                obs, nxt = g.create_group("obs"), g.create_group("next_obs")
-                for part in job.layout.state:
-                    name = part.path.split("/", 1)[1]
-                    arr = fr.state[:, part.start : part.stop]
-                    obs.create_dataset(name, data=arr)
-                    nxt.create_dataset(name, data=_next(arr))
-                for path, cam in job.layout.images:
-                    frames = np.asarray(episode.read(path))
-                    chunks = (1, *frames.shape[1:]) if n else None
-                    obs.create_dataset(
-                        f"{cam}_image", data=frames, chunks=chunks, compression="gzip", compression_opts=1
-                    )
-                    nxt.create_dataset(
-                        f"{cam}_image", data=_next(frames), chunks=chunks, compression="gzip", compression_opts=1
-                    )
+            fr = done["frames"]
+            n = fr.frames
+            obs, nxt = g.create_group("obs"), g.create_group("next_obs")
+            for part in job.layout.state:
+                name = part.path.split("/", 1)[1]
+                arr = fr.state[:, part.start : part.stop]
+                obs.create_dataset(name, data=arr)
+                nxt.create_dataset(name, data=_next(arr))
+            for _path, cam in job.layout.images:
+                shape, dtype, blobs = done["images"][cam]
+                _image_dataset(obs, f"{cam}_image", shape, dtype, blobs)
+                _image_dataset(nxt, f"{cam}_image", shape, dtype, blobs[1:] + blobs[-1:])  # obs one step on
             g.create_dataset("actions", data=fr.action)
             rewards = np.zeros(n, dtype=np.float64)
             dones = np.zeros(n, dtype=np.int64)
@@ -344,4 +367,5 @@ EXPORTER = Exporter(
         "a DataLoader batch (frame_stack 2, seq_length 4) has the source's shapes",
     ),
     drops=drops,
+    encode=encode,
 )
