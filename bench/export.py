@@ -11,8 +11,11 @@ Builds a synthetic version (two 96x96 cameras; validate, split, normalize), then
   democli rlds             democli export --to rlds, steps/s
   tfds builder             a GeneratorBasedBuilder yielding the same episodes, download_and_prepare,
                            in the rlds venv
-Prints each rate and democli's ratio to the baseline. A baseline whose venv is missing is skipped
-(make interop-venvs makes them). Targets: lerobot >= 3x, rlds >= 2x.
+Prints each rate and democli's ratio to the baseline, by wall clock and by CPU time (democli's: user +
+sys of the process and its workers; a baseline's: its process's CPU time while it writes), and
+democli's LeRobot export at -j 1 against -j 2. A baseline whose venv is missing is skipped (make
+interop-venvs makes them). Targets: lerobot >= 8x, rlds >= 2x, -j 2 >= 1.8x -j 1. On a shared
+machine the CPU ratios are the ones to read (the load is printed before and after).
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ for cam in lay.cameras:
     feats[f"observation.images.{cam}"] = {"dtype": "video" if video else "image", "shape": lay.image_shapes[cam],
                                          "names": ["height", "width", "channels"]}
 eps = [(src.frames(i), src.images(i)) for i in sorted(src.refs)]   # read before the clock starts
-t = time.perf_counter()
+t, c = time.perf_counter(), time.process_time()
 ds = LeRobotDataset.create("bench/lerobot", fps=int(lay.hz), features=feats, root=sys.argv[2], use_videos=video)
 n = 0
 for fr, pix in eps:
@@ -54,7 +57,7 @@ for fr, pix in eps:
         n += 1
     ds.save_episode()
 ds.finalize()
-print("RESULT", n, time.perf_counter() - t)
+print("RESULT", n, time.perf_counter() - t, time.process_time() - c)
 """
 
 TFDS_BUILDER = r"""
@@ -85,9 +88,9 @@ class BenchSet(tfds.core.GeneratorBasedBuilder):
                                  "action": fr.action[t], "is_first": t == 0, "is_last": t == fr.frames - 1,
                                  "language_instruction": fr.task} for t in range(fr.frames)]}
 
-t = time.perf_counter()
+t, c = time.perf_counter(), time.process_time()
 BenchSet(data_dir=sys.argv[2]).download_and_prepare()
-print("RESULT", sum(eps[i][0].frames for i in ids), time.perf_counter() - t)
+print("RESULT", sum(eps[i][0].frames for i in ids), time.perf_counter() - t, time.process_time() - c)
 """
 
 
@@ -95,15 +98,27 @@ def run(cmd, env=None) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **(env or {})})
 
 
+def _children_cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def democli(args, env) -> float:
-    t = time.perf_counter()
+    return democli_timed(args, env)[0]
+
+
+def democli_timed(args, env) -> tuple[float, float]:
+    """(wall, CPU) seconds of one democli run, its workers' CPU included."""
+    t, c = time.perf_counter(), _children_cpu()
     r = run(DEMOCLI + args, env)
     if r.returncode:
         raise SystemExit(r.stderr)
-    return time.perf_counter() - t
+    return time.perf_counter() - t, _children_cpu() - c
 
 
-def baseline(python: Path, script: str, args: list[str], workdir: Path) -> tuple[int, float] | None:
+def baseline(python: Path, script: str, args: list[str], workdir: Path) -> tuple[int, float, float] | None:
     if not python.is_file():
         print(f"  (skipped: {python} not found; make interop-venvs)")
         return None
@@ -120,8 +135,8 @@ def baseline(python: Path, script: str, args: list[str], workdir: Path) -> tuple
     if not line:
         print("  baseline failed:", (r.stderr or r.stdout)[-800:])
         return None
-    _, n, secs = line[-1].split()
-    return int(n), float(secs)
+    _, n, secs, cpu = line[-1].split()
+    return int(n), float(secs), float(cpu)
 
 
 def main() -> None:
@@ -147,51 +162,59 @@ def main() -> None:
             democli(args, env)
     frames = json.loads((v / "dataset.json").read_text())["episodes"]
     total = sum(e["frames"] for e in frames)
-    print(f"{len(frames)} episodes, {total} frames, two 96x96 cameras")
+    print(f"{len(frames)} episodes, {total} frames, two 96x96 cameras; load {os.getloadavg()[0]:.2f}")
     results = {}
-    for label, extra, mode in (("lerobot", [], "image"), ("lerobot --video", ["--video"], "video")):
-        out = work / f"out-{mode}"
+
+    def export_args(to: str, out: Path, workers: int, *extra: str) -> list[str]:
         shutil.rmtree(out, ignore_errors=True)
-        secs = democli(
-            [
-                "export",
-                str(v),
-                "--to",
-                "lerobot",
-                "-o",
-                str(out),
-                "--workers",
-                "2",
-                "--report-file",
-                "/dev/null",
-                *extra,
-            ],
-            env,
-        )
-        ours = total / secs
-        print(f"democli {label:16s} {ours:9.1f} frames/s")
+        return [
+            "export",
+            str(v),
+            "--to",
+            to,
+            "-o",
+            str(out),
+            "--workers",
+            str(workers),
+            "--report-file",
+            "/dev/null",
+            *extra,
+        ]
+
+    for label, extra, mode in (("lerobot", [], "image"), ("lerobot --video", ["--video"], "video")):
+        secs, cpu = democli_timed(export_args("lerobot", work / f"out-{mode}", 2, *extra), env)
+        print(f"democli {label:16s} {total / secs:9.1f} frames/s wall {secs:7.2f} s  CPU {cpu:7.2f} s")
         ref_out = work / f"lerobot-{mode}"
         shutil.rmtree(ref_out, ignore_errors=True)
         b = baseline(a.lerobot_python, LEROBOT_WRITER, [str(v), str(ref_out), mode], work)
         if b:
-            theirs = b[0] / b[1]
-            print(f"lerobot writer {mode:10s} {theirs:9.1f} frames/s   ratio democli/lerobot = {ours / theirs:.2f}")
-            results[label] = ours / theirs
-    out = work / "out-rlds"
-    shutil.rmtree(out, ignore_errors=True)
-    secs = democli(
-        ["export", str(v), "--to", "rlds", "-o", str(out), "--workers", "2", "--report-file", "/dev/null"], env
+            print(
+                f"lerobot writer {mode:10s} {b[0] / b[1]:9.1f} frames/s wall {b[1]:7.2f} s  CPU {b[2]:7.2f} s   "
+                f"democli/lerobot: wall {b[1] / secs:.2f}, CPU {b[2] / cpu:.2f}"
+            )
+            results[label] = round(b[1] / secs, 2)
+            results[f"{label} (CPU)"] = round(b[2] / cpu, 2)
+    one = democli_timed(export_args("lerobot", work / "out-j1", 1), env)
+    two = democli_timed(export_args("lerobot", work / "out-j2", 2), env)
+    print(
+        f"democli lerobot -j 1 wall {one[0]:.2f} s CPU {one[1]:.2f} s; -j 2 wall {two[0]:.2f} s CPU {two[1]:.2f} s; "
+        f"-j 2 / -j 1 wall {one[0] / two[0]:.2f}"
     )
-    ours = total / secs
-    print(f"democli rlds             {ours:9.1f} steps/s")
+    results["lerobot -j 2 / -j 1 (wall)"] = round(one[0] / two[0], 2)
+    secs, cpu = democli_timed(export_args("rlds", work / "out-rlds", 2), env)
+    print(f"democli rlds             {total / secs:9.1f} steps/s  wall {secs:7.2f} s  CPU {cpu:7.2f} s")
     ref_out = work / "tfds"
     shutil.rmtree(ref_out, ignore_errors=True)
     b = baseline(a.rlds_python, TFDS_BUILDER, [str(v), str(ref_out)], work)
     if b:
-        theirs = b[0] / b[1]
-        print(f"tfds builder             {theirs:9.1f} steps/s   ratio democli/tfds = {ours / theirs:.2f}")
-        results["rlds"] = ours / theirs
-    print(json.dumps({k: round(x, 2) for k, x in results.items()}))
+        print(
+            f"tfds builder             {b[0] / b[1]:9.1f} steps/s  wall {b[1]:7.2f} s  CPU {b[2]:7.2f} s   "
+            f"democli/tfds: wall {b[1] / secs:.2f}, CPU {b[2] / cpu:.2f}"
+        )
+        results["rlds"] = round(b[1] / secs, 2)
+        results["rlds (CPU)"] = round(b[2] / cpu, 2)
+    print(f"load {os.getloadavg()[0]:.2f}")
+    print(json.dumps(results))
 
 
 if __name__ == "__main__":
