@@ -108,8 +108,11 @@ def features_json(job: Job) -> dict:
 
 
 def annotated(job: Job) -> bool:
-    """Whether any exported episode has an annotation sidecar (then every episode gets the fields)."""
-    return any((job.root / "annotations" / f"{e.id}.json").is_file() for e in job.episodes)
+    """Whether any exported episode has an annotation sidecar (then every episode gets the fields);
+    looked up once per process (each episode's encoding asks)."""
+    if "rlds_annotated" not in job.extra:
+        job.extra["rlds_annotated"] = any((job.root / "annotations" / f"{e.id}.json").is_file() for e in job.episodes)
+    return bool(job.extra["rlds_annotated"])
 
 
 def _text_bytes(v) -> bytes:
