@@ -115,6 +115,19 @@ class Schema:
             raise self.fail(f"must be at most {maximum}, got {value}", dotted)
         return float(value)
 
+    def setting(
+        self,
+        block: dict[str, Any],
+        dotted: str,
+        *,
+        positive: bool = False,
+        minimum: float | None = None,
+        maximum: float | None = None,
+    ) -> float:
+        """The number a contract sets at ``dotted`` (``block`` holds its last part), else its default."""
+        value = block.get(dotted.rsplit(".", 1)[1], DEFAULTS[dotted])
+        return self.number(value, dotted, positive=positive, minimum=minimum, maximum=maximum)
+
     def integer(self, value: Any, dotted: str, minimum: int = 0) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.fail(f"expected a whole number, got {kind_of(value)}", dotted)
@@ -380,16 +393,8 @@ class Schema:
                 sev = "off"
             rules[code] = self.string(sev, f"rules.{code}", choices=SEVERITIES)
 
-        ts_gap = self.number(
-            ts.get("max_gap_periods", DEFAULTS["timestamps.max_gap_periods"]),
-            "timestamps.max_gap_periods",
-            positive=True,
-        )
-        ts_skew = self.number(
-            ts.get("max_sync_skew_ms", DEFAULTS["timestamps.max_sync_skew_ms"]),
-            "timestamps.max_sync_skew_ms",
-            positive=True,
-        )
+        ts_gap = self.setting(ts, "timestamps.max_gap_periods", positive=True)
+        ts_skew = self.setting(ts, "timestamps.max_sync_skew_ms", positive=True)
         return Contract(
             name=name,
             version=version,
@@ -406,33 +411,12 @@ class Schema:
             metadata_allowed=allowed,
             metadata_language=self.string(md.get("language"), "metadata.language", optional=True),
             positions=tuple(positions),
-            max_pause_s=self.number(
-                q.get("max_pause_s", DEFAULTS["quality.max_pause_s"]), "quality.max_pause_s", positive=True
-            ),
-            max_jerk=self.number(q.get("max_jerk", DEFAULTS["quality.max_jerk"]), "quality.max_jerk", positive=True),
-            max_frame_drop=self.number(
-                q.get("max_frame_drop", DEFAULTS["quality.max_frame_drop"]),
-                "quality.max_frame_drop",
-                minimum=0,
-                maximum=1,
-            ),
-            saturation_fraction=self.number(
-                q.get("saturation_fraction", DEFAULTS["quality.saturation_fraction"]),
-                "quality.saturation_fraction",
-                minimum=0,
-                maximum=1,
-            ),
-            min_operator_success=self.number(
-                q.get("min_operator_success", DEFAULTS["quality.min_operator_success"]),
-                "quality.min_operator_success",
-                minimum=0,
-                maximum=1,
-            ),
-            max_duration_variance=self.number(
-                q.get("max_duration_variance", DEFAULTS["quality.max_duration_variance"]),
-                "quality.max_duration_variance",
-                minimum=0,
-            ),
+            max_pause_s=self.setting(q, "quality.max_pause_s", positive=True),
+            max_jerk=self.setting(q, "quality.max_jerk", positive=True),
+            max_frame_drop=self.setting(q, "quality.max_frame_drop", minimum=0, maximum=1),
+            saturation_fraction=self.setting(q, "quality.saturation_fraction", minimum=0, maximum=1),
+            min_operator_success=self.setting(q, "quality.min_operator_success", minimum=0, maximum=1),
+            max_duration_variance=self.setting(q, "quality.max_duration_variance", minimum=0),
             camera_quality=camera_quality,
             coverage_axes=self.strings(cov.get("axes"), "coverage.axes"),
             min_per_cell=self.integer(
@@ -538,12 +522,7 @@ class Schema:
                 self.number(ld["min"], f"{where}.min", positive=True),
             )
         return AnnotationSpec(
-            min_agreement=self.number(
-                a.get("min_agreement", DEFAULTS["annotation.min_agreement"]),
-                "annotation.min_agreement",
-                minimum=0,
-                maximum=1,
-            ),
+            min_agreement=self.setting(a, "annotation.min_agreement", minimum=0, maximum=1),
             boundary_tolerance_frames=self.integer(
                 a.get("boundary_tolerance_frames", DEFAULTS["annotation.boundary_tolerance_frames"]),
                 "annotation.boundary_tolerance_frames",
