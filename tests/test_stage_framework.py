@@ -402,3 +402,42 @@ def test_a_toy_stage_writes_a_version_atomically(chain, tmp_path):
     with pytest.raises(TypeError):
         run_toy(chain / "v2", broken, stage=ToyStage(sidecar={"not json": {1, 2}}))
     assert not broken.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["v3"]
+
+
+class FolderStage(ToyStage):
+    """The toy stage writing a plain folder of its own (as export does) instead of a version."""
+
+    name = "folder"
+    version_needed = False
+
+    def write(self, setup, outcome, report, result):
+        from democli.version import AtomicFolder
+
+        output = AtomicFolder(setup.out, force=setup.run.force, kind="folder")
+        with output:
+            output.write_document("frames.json", outcome.extra["frames"])
+            output.write_document("reports/folder.json", report)
+            output.commit()
+        result.wrote = "frames.json"
+        return list(output.cleaned)
+
+
+def test_a_stage_that_writes_another_kind_of_output_gets_the_runner_but_not_the_version_write(chain, tmp_path):
+    out = tmp_path / "folder"
+    result = run_toy(chain / "v2", out, stage=FolderStage())
+    assert result.out == out and result.cleaned == [] and result.wrote == "frames.json"
+    # its own files only: no dataset.json, contract.yaml, removed.json or carried sidecars
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()) == [
+        "frames.json",
+        "reports/folder.json",
+    ]
+    assert json.loads((out / "frames.json").read_text()) == result.frames
+    report = json.loads((out / "reports" / "folder.json").read_text())
+    assert report == result.report and report["stage"] == "folder"
+    assert report["counts"] == {"F106": 1} and report["episodes"]["removed"] == {"odd": 2}  # the runner's report
+    # the runner's output check still runs before the stage's write
+    from democli.errors import UsageError
+
+    with pytest.raises(UsageError):
+        run_toy(chain / "v2", chain / "v2" / "inside", stage=FolderStage())
+    assert not (chain / "v2" / "inside").exists()

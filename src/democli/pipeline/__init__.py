@@ -18,9 +18,10 @@ checks, then ``run_stage``). In this order, for every stage:
    its ``episodes`` block counting the episodes kept and removed by reason (``episode_flow``);
 5. ``write_version`` of a ``VersionPlan`` (episodes, linked files, carried sidecars less a
    removed episode's annotation and those the stage sets to None, the stage's own, its report
-   and removed.json) through the one atomic writer (``version.AtomicFolder``).
+   and removed.json) through the one atomic writer (``version.AtomicFolder``); a stage that
+   writes something else (export's folder) does so in its ``write``, through the same writer.
 
-Stages not yet on ``run_stage`` (export, probe, annotate, merge) call these
+Stages not yet on ``run_stage`` (probe, annotate, merge) call these
 pieces themselves in the same order.
 """
 
@@ -591,8 +592,11 @@ def run_stage(
         result = stage.result(setup, outcome, report)
         if out is not None:
             written: Any = result  # every stage's result class has out and cleaned
+            cleaned = stage.write(setup, outcome, report, result)  # None: the version write
+            if cleaned is None:
+                cleaned = write_version(Path(out), _plan(stage, setup, outcome, report), run.force)
             written.out = Path(out)
-            written.cleaned = write_version(Path(out), _plan(stage, setup, outcome, report), run.force)
+            written.cleaned = cleaned
         return result
     finally:
         stage.close()

@@ -12,12 +12,17 @@ A stage is a subclass of ``Stage`` in ``stages/<stage>.py``. It names
   ``{"id", "error", "kind"}``, becomes an F106 finding saying ``unread``);
 - ``reduce(setup, results) -> Outcome``: the findings, the ``Removal`` of each episode it
   takes out, its sidecars and report sections, in episode-id order;
-- ``result(setup, outcome, report)``: the stage's result object (it has ``out`` and ``cleaned``).
+- ``result(setup, outcome, report)``: the stage's result object (it has ``out`` and ``cleaned``);
+- ``write(setup, outcome, report, result)``: with -o, what the stage writes. The default, None,
+  is the runner's version write; a stage that writes something other than a version (export's
+  folder) writes it here through the one atomic writer (``version.AtomicFolder``), may fill in
+  ``result`` what writing learned, and returns the leftover temporary folders it cleaned.
 
 Everything else is the runner's, in the same order for every stage: the output check, the
 input and its contract, the map with the run's limits and progress, the F106 and F108
 findings (``setup.unread``), the report with the contract's ``rules:`` and --select/--ignore,
-the episodes in / kept / removed by reason, and the atomic version write.
+the episodes in / kept / removed by reason, and the atomic version write (unless ``write``
+writes another kind of output).
 """
 
 from __future__ import annotations
@@ -151,6 +156,11 @@ class Stage(Generic[R]):
 
     def result(self, setup: Setup, outcome: Outcome, report: dict[str, Any]) -> R:
         raise NotImplementedError
+
+    def write(self, setup: Setup, outcome: Outcome, report: dict[str, Any], result: R) -> list[Path] | None:
+        """With -o: None lets the runner write the version (``pipeline.write_version``); a stage
+        that writes another kind of output writes it here and returns the temp folders cleaned."""
+        return None
 
     def close(self) -> None:
         """Called once the run ends, written or not (scratch files)."""
