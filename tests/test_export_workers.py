@@ -80,7 +80,7 @@ def test_same_bytes_with_zero_one_or_two_workers(version, tmp_path, to):
 
 
 def test_every_episode_is_encoded_once_through_the_ordered_map(version, tmp_path, monkeypatch):
-    import democli.pipeline.export as pe
+    import democli.pipeline as pe  # the runner's ordered map, which run_stage's setup.map calls
     from democli.stages.export import encode_episode
 
     seen: list[tuple[object, list[str]]] = []
@@ -98,7 +98,7 @@ def test_every_episode_is_encoded_once_through_the_ordered_map(version, tmp_path
 
 
 def test_a_failed_encoding_names_the_episode_and_writes_nothing(version, tmp_path, monkeypatch):
-    import democli.pipeline.export as pe
+    import democli.pipeline as pe  # the runner's ordered map, which run_stage's setup.map calls
     from democli.executors import Failure
 
     real = pe.run_map_ordered
