@@ -224,3 +224,90 @@ def test_dataset_level_errors_are_counted_and_clean_says_what_it_did(tmp_path):
     cleaned = clean(tmp_path / "v1", run=RUN).report
     actions = {d["code"]: d["action"] for d in cleaned["dataset_errors"]}
     assert actions["F101"].startswith("not carried")
+
+
+def _cameras(path: Path) -> dict[str, tuple[np.ndarray, list[bytes], int]]:
+    """Each colour camera of an episode file: (frames, each frame's stored chunk, gzip level)."""
+    out = {}
+    with h5py.File(path) as f:
+        for name, ds in f["observations"].items():
+            if ds.dtype == np.uint8 and ds.ndim == 4:
+                chunks = [ds.id.read_direct_chunk((i, 0, 0, 0))[1] for i in range(len(ds))]
+                out[name] = (ds[()], chunks, ds.compression_opts)
+    return out
+
+
+def test_repairs_copy_camera_frames_as_stored_and_pick_the_right_ones(faulty_version, tmp_path, monkeypatch):
+    """clean's rewrite keeps each camera frame it keeps as the very chunk the source stored (no
+    decoding, no compressing again), picked as the resample says: on an episode whose control
+    clock is resampled, frame k of the output is the source frame nearest tick k; elsewhere the
+    frames are the source's. A camera stored another way (gzip level 1 here) is decoded and
+    written as the writer writes, to the same pixels."""
+    from democli.contract import load_contract
+    from democli.formats.episode import EpisodeRef
+    from democli.stages.clean import RepairContext, repair_episode
+
+    src = faulty_version / "episodes"
+    result = clean(faulty_version, out=tmp_path / "v2", repairs=("resample",), run=RUN)
+    repaired = result.report["repaired"]
+    control = sorted(e for e, r in repaired.items() if "control" in r.get("resample", {}))
+    assert control and len(repaired) > len(control)
+    for eid in sorted(repaired)[:6] + control[:3]:
+        before, after = _cameras(src / f"{eid}.h5"), _cameras(tmp_path / "v2" / "episodes" / f"{eid}.h5")
+        assert before and set(after) == set(before)
+        if eid in control:
+            with h5py.File(src / f"{eid}.h5") as f:
+                ts = f["timestamps"][()]
+            with h5py.File(tmp_path / "v2" / "episodes" / f"{eid}.h5") as f:
+                ticks = f["timestamps"][()]
+            pick = repair.resample_key(ts, np.arange(len(ts)), ticks, "nearest")
+        else:
+            pick = np.arange(len(next(iter(before.values()))[0]))
+        for name, (frames, chunks, _level) in before.items():
+            assert np.array_equal(after[name][0], frames[pick]), (eid, name)
+            assert after[name][1] == [chunks[i] for i in pick], (eid, name)
+
+    # In a worker's place: the episodes stored as the writer stores them are rewritten without
+    # decoding one frame.
+    from democli.formats.writer import StoredFrames
+
+    def decoded(*_args, **_kwargs):
+        raise AssertionError("a frame was decoded")
+
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    ctx = RepairContext(
+        str(faulty_version), load_contract(faulty_version / "contract.yaml"), ("resample",), str(scratch)
+    )
+    with monkeypatch.context() as m:
+        m.setattr(StoredFrames, "__array__", decoded)
+        for eid in control[:1] + sorted(repaired)[:1]:
+            res = repair_episode(ctx, EpisodeRef(eid, f"episodes/{eid}.h5"))
+            got, want = _cameras(scratch / res["file"]["name"]), _cameras(tmp_path / "v2" / "episodes" / f"{eid}.h5")
+            assert set(got) == set(want) and all(got[k][1] == want[k][1] for k in want)
+
+    # One camera stored at gzip level 1: not the writer's storage, so decoded and written anew,
+    # to the same pixels and chunks as the copy above.
+    eid = sorted(repaired)[0]
+    alt = tmp_path / "alt"
+    (alt / "episodes").mkdir(parents=True)
+    (alt / "scratch").mkdir()
+    name = sorted(_cameras(src / f"{eid}.h5"))[0]
+    with h5py.File(src / f"{eid}.h5") as f, h5py.File(alt / "episodes" / f"{eid}.h5", "w") as g:
+        for key in f:
+            f.copy(key, g)
+        for key, value in f.attrs.items():
+            g.attrs[key] = value
+        frames = g[f"observations/{name}"][()]
+        del g[f"observations/{name}"]
+        g.create_dataset(
+            f"observations/{name}", data=frames, chunks=(1, *frames.shape[1:]), compression="gzip", compression_opts=1
+        )
+    assert _cameras(alt / "episodes" / f"{eid}.h5")[name][2] == 1
+    ctx = RepairContext(
+        str(alt), load_contract(faulty_version / "contract.yaml"), ("resample",), str(alt / "scratch"), None
+    )
+    res = repair_episode(ctx, EpisodeRef(eid, f"episodes/{eid}.h5"))
+    rewritten = _cameras(alt / "scratch" / res["file"]["name"])[name]
+    reference = _cameras(tmp_path / "v2" / "episodes" / f"{eid}.h5")[name]
+    assert rewritten[2] == 4 and np.array_equal(rewritten[0], reference[0]) and rewritten[1] == reference[1]

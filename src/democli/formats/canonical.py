@@ -11,11 +11,15 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from democli.formats.episode import ArrayInfo, Blocked, Episode, EpisodeRef
 from democli.safepath import h5_open
+
+if TYPE_CHECKING:
+    from democli.formats.writer import StoredFrames
 
 # HDF5 decompresses a whole chunk to read any element of it, so a compressed chunk larger than
 # this (a few KB of gzip'd zeros can declare gigabytes) is refused from its declared shape,
@@ -293,6 +297,17 @@ class CanonicalEpisode(Episode):
 
     def read_slice(self, path: str, start: int, stop: int) -> np.ndarray:
         return self._datasets[path].read_rows(start, stop)
+
+    def stored_frames(self, path: str) -> StoredFrames | None:
+        """``path`` as ``writer.StoredFrames`` when it is an image stack chunked a frame a chunk
+        (its frames then copied, not decoded, by a rewrite), else None. Valid while the file is open."""
+        from democli.formats.writer import StoredFrames
+
+        handle = self._datasets.get(path)
+        if handle is None or not handle.plain or len(handle.shape) < 3:
+            return None
+        frames = StoredFrames(handle.dataset())
+        return frames if frames.dataset.chunks == (1, *handle.shape[1:]) else None
 
     def close(self) -> None:
         self._file.close()

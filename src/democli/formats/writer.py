@@ -102,11 +102,68 @@ def _write_file(path: Path, data: memoryview) -> None:
         raise
 
 
-def is_image(array: np.ndarray) -> bool:
+def is_image(array: np.ndarray | StoredFrames) -> bool:
     """Whether an array is a stack of frames (colour uint8 or depth) that is stored compressed."""
     if array.dtype == np.uint8 and array.ndim == 4 and array.shape[-1] == 3:
         return True
     return array.dtype in (np.uint16, np.float32) and array.ndim == 3 and array.shape[1] >= 16 and array.shape[2] >= 16
+
+
+class StoredFrames:
+    """Frames of an image stack still compressed in an open file, by index: what a stage that
+    rewrites an episode (clean's repairs) passes for a camera whose frames it only keeps, drops,
+    repeats or reorders. Indexing by a slice or an integer array gives another ``StoredFrames``;
+    ``write_episode`` copies the frames' compressed chunks as they are (neither decompressed nor
+    compressed again: most of a rewrite's cost) when the stack is stored as it stores one, a
+    frame a chunk, gzip at its level, shuffled; anything else reads them (``np.asarray``)."""
+
+    def __init__(self, dataset: Any, index: np.ndarray | None = None):
+        self.dataset = dataset  # an h5py.Dataset of the open source file
+        self.index = np.arange(dataset.shape[0], dtype=np.int64) if index is None else index
+        self.dtype = dataset.dtype
+        self.shape = (len(self.index), *dataset.shape[1:])
+        self.ndim = len(self.shape)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, key: Any) -> Any:
+        if isinstance(key, slice) or (isinstance(key, np.ndarray) and key.ndim == 1 and key.dtype.kind in "iu"):
+            return StoredFrames(self.dataset, self.index[key])
+        return np.asarray(self)[key]
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        whole = self.dataset[()]
+        frames = whole if np.array_equal(self.index, np.arange(len(whole))) else whole[self.index]
+        return frames if dtype is None else frames.astype(dtype)
+
+    def copyable(self, compression_level: int) -> bool:
+        ds = self.dataset
+        return bool(
+            is_image(self)
+            and ds.chunks == (1, *ds.shape[1:])
+            and ds.compression == "gzip"
+            and ds.compression_opts == compression_level
+            and ds.shuffle
+            and not ds.fletcher32
+            and ds.scaleoffset is None
+        )
+
+    def copy_into(self, group: Any, name: str, compression_level: int) -> None:
+        out = group.create_dataset(
+            name,
+            shape=self.shape,
+            dtype=self.dtype,
+            chunks=(1, *self.shape[1:]),
+            compression="gzip",
+            compression_opts=compression_level,
+            shuffle=True,
+            track_times=False,
+        )
+        rest = (0,) * (self.ndim - 1)
+        for i, j in enumerate(self.index.tolist()):
+            mask, chunk = self.dataset.id.read_direct_chunk((j, *rest))
+            out.id.write_direct_chunk((i, *rest), chunk, mask)
 
 
 def _put(group, name: str, value: ArrayOrLink, compression_level: int) -> None:
@@ -115,6 +172,11 @@ def _put(group, name: str, value: ArrayOrLink, compression_level: int) -> None:
     if isinstance(value, (h5py.ExternalLink, h5py.SoftLink)):
         group[name] = value
         return
+    if isinstance(value, StoredFrames):
+        if len(value) and value.copyable(compression_level):
+            value.copy_into(group, name, compression_level)
+            return
+        value = np.asarray(value)
     array = np.asarray(value)
     # An empty stack cannot be chunked one frame per chunk; it holds nothing to compress.
     if is_image(array) and array.shape[0] > 0:

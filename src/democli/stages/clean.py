@@ -25,6 +25,7 @@ from democli.contract import Contract
 from democli.errors import UsageError
 from democli.formats import READERS, Input
 from democli.formats.episode import EpisodeRef
+from democli.formats.writer import is_image
 from democli.stages import repair
 from democli.stages.base import Outcome, Removal, Setup, Stage
 from democli.version import read_sidecar, scratch_folder, sha256_file
@@ -102,8 +103,15 @@ def idle_mask(view: EpisodeView) -> np.ndarray | None:
 
 
 def _read_all(view: EpisodeView) -> dict[str, Any]:
+    """Every array of the episode by group; an image stack stored a frame a chunk stays in the
+    file (``StoredFrames``): the repairs only keep, drop, repeat or reorder frames, and the
+    rewrite copies their compressed chunks instead of decoding and compressing each again."""
     ep = view.episode
-    arrays = {p: view.read(p) for p in sorted(ep.arrays)}
+    stored = getattr(ep, "stored_frames", None)
+    arrays: dict[str, Any] = {}
+    for p in sorted(ep.arrays):
+        frames = stored(p) if stored is not None and p not in view.read_errors else None
+        arrays[p] = frames if frames is not None and is_image(frames) else view.read(p)
     out = {
         "timestamps": arrays.get("timestamps"),
         "observations": {},
@@ -312,18 +320,17 @@ def repair_episode(ctx: RepairContext, ref: EpisodeRef) -> dict[str, Any]:
                 changed = True
         if not changed or ctx.scratch is None:
             return {"id": ref.id, "repairs": done, "drop": None, "file": None}
-        metadata = episode.metadata_raw
-    target = Path(ctx.scratch) / f"{ref.id}.h5"
-    write_episode(
-        target,
-        timestamps=content["timestamps"],
-        observations=content["observations"],
-        actions=content["actions"],
-        metadata=metadata,
-        observation_timestamps=content["observation_timestamps"] or None,
-        raw=content["raw"] or None,
-        steps=content["steps"] or None,
-    )
+        target = Path(ctx.scratch) / f"{ref.id}.h5"
+        write_episode(  # in the open file: the frames kept as they are stored are copied from it
+            target,
+            timestamps=content["timestamps"],
+            observations=content["observations"],
+            actions=content["actions"],
+            metadata=episode.metadata_raw,
+            observation_timestamps=content["observation_timestamps"] or None,
+            raw=content["raw"] or None,
+            steps=content["steps"] or None,
+        )
     return {
         "id": ref.id,
         "repairs": done,
