@@ -128,8 +128,8 @@ class StoredFrames:
         return len(self.index)
 
     def __getitem__(self, key: Any) -> Any:
-        if isinstance(key, slice) or (isinstance(key, np.ndarray) and key.ndim == 1 and key.dtype.kind in "iu"):
-            return StoredFrames(self.dataset, self.index[key])
+        if isinstance(key, slice) or (isinstance(key, np.ndarray) and key.ndim == 1 and key.dtype.kind in "iub"):
+            return StoredFrames(self.dataset, self.index[key])  # a slice, indices or a mask of frames
         return np.asarray(self)[key]
 
     def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:

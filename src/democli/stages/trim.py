@@ -203,36 +203,36 @@ def trim_episode(ctx: TrimContext, ref: EpisodeRef) -> dict[str, Any]:
             return result
         content = _read_all(view)
         metadata = episode.metadata_raw
-    shift = _shift_for(ts, spans)
-    first, last = int(np.argmax(kept)), int(n - 1 - np.argmax(kept[::-1]))
-    new_ts = ts[kept] - shift[kept]
-    observations = {k: v[kept] if v is not None and len(v) == n else v for k, v in content["observations"].items()}
-    captures = {
-        k: (np.asarray(v, dtype=np.float64)[kept] - shift[kept]) if v is not None and len(v) == n else v
-        for k, v in content["observation_timestamps"].items()
-    }
-    acts = content["actions"]
-    actions = acts[kept] if isinstance(acts, np.ndarray) else {k: v[kept] for k, v in acts.items()}
-    steps = {k: v[kept] if v is not None and len(v) == n else v for k, v in content["steps"].items()}
-    raw = {}
-    for name, (data, stamps) in sorted(content["raw"].items()):
-        if data is None or stamps is None or len(stamps) != len(data):
-            raw[name] = (data, stamps)
-            continue
-        d, s, gone = _cut_raw(stamps, data, ts, spans, first, last)
-        raw[name] = (d, s)
-        result.setdefault("raw_removed", {})[name] = gone
-    target = Path(ctx.scratch) / f"{ref.id}.h5"
-    write_episode(
-        target,
-        timestamps=new_ts,
-        observations=observations,
-        actions=actions,
-        metadata=metadata,
-        observation_timestamps=captures or None,
-        raw=raw or None,
-        steps=steps or None,
-    )
+        shift = _shift_for(ts, spans)
+        first, last = int(np.argmax(kept)), int(n - 1 - np.argmax(kept[::-1]))
+        new_ts = ts[kept] - shift[kept]
+        observations = {k: v[kept] if v is not None and len(v) == n else v for k, v in content["observations"].items()}
+        captures = {
+            k: (np.asarray(v, dtype=np.float64)[kept] - shift[kept]) if v is not None and len(v) == n else v
+            for k, v in content["observation_timestamps"].items()
+        }
+        acts = content["actions"]
+        actions = acts[kept] if isinstance(acts, np.ndarray) else {k: v[kept] for k, v in acts.items()}
+        steps = {k: v[kept] if v is not None and len(v) == n else v for k, v in content["steps"].items()}
+        raw = {}
+        for name, (data, stamps) in sorted(content["raw"].items()):
+            if data is None or stamps is None or len(stamps) != len(data):
+                raw[name] = (data, stamps)
+                continue
+            d, s, gone = _cut_raw(stamps, data, ts, spans, first, last)
+            raw[name] = (d, s)
+            result.setdefault("raw_removed", {})[name] = gone
+        target = Path(ctx.scratch) / f"{ref.id}.h5"
+        write_episode(  # in the open file: StoredFrames copy their chunks from it
+            target,
+            timestamps=new_ts,
+            observations=observations,
+            actions=actions,
+            metadata=metadata,
+            observation_timestamps=captures or None,
+            raw=raw or None,
+            steps=steps or None,
+        )
     result["file"] = {
         "name": target.name,
         "hash": file_hash(target),
