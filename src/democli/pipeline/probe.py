@@ -20,6 +20,7 @@ from democli.errors import InputError, UsageError
 from democli.exporters.vectors import Layout, concat, layout_of, metadata_of
 from democli.formats import Input, open_episode
 from democli.formats.episode import EpisodeRef
+from democli.stages.base import version_splits
 from democli.pipeline import (
     RunOptions,
     VersionPlan,
@@ -89,16 +90,9 @@ def _finding(code: str, key: str | None, message: str, episode: str | None = Non
 
 
 def _splits(inp: Input) -> dict[str, str]:
-    path = inp.root / "splits.json"
-    if inp.manifest is None or not has_sidecar(inp.root, "splits.json"):
-        raise UsageError(
-            f"{inp.root} has no splits.json: the probe trains on train and evaluates on val",
-            hint="run democli split (and normalize) first",
-        )
-    try:
-        return dict(json.loads(read_sidecar(inp.root, "splits.json"))["episodes"])
-    except (ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"{path} is not a democli splits.json: {exc}") from None
+    return version_splits(
+        inp, "the probe trains on train and evaluates on val", "run democli split (and normalize) first"
+    )
 
 
 def _stats(inp: Input) -> dict[str, Any] | None:

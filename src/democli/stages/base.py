@@ -191,3 +191,20 @@ def outside_link_findings(inp: Input, root: Path | str | None = None, *, episode
         emit("F108", link_message(rel, root), episode=eid if episodes else None)
         for eid, rel in sorted(inp.outside_links, key=lambda link: (link[1], link[0]))
     ]
+
+
+def version_splits(inp: Input, needed_for: str, hint: str) -> dict[str, str]:
+    """Each episode's split from the version's splits.json, for a stage that needs one: a usage
+    error saying what it is ``needed_for`` when there is none, an input error when it is not one."""
+    import json
+
+    from democli.errors import InputError, UsageError
+    from democli.version import has_sidecar, read_sidecar
+
+    path = inp.root / "splits.json"
+    if inp.manifest is None or not has_sidecar(inp.root, "splits.json"):
+        raise UsageError(f"{inp.root} has no splits.json: {needed_for}", hint=hint)
+    try:
+        return dict(json.loads(read_sidecar(inp.root, "splits.json"))["episodes"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path} is not a democli splits.json: {exc}") from None

@@ -19,7 +19,6 @@ between. ``w`` is recorded per dimension in stats.json. Colour images are 8-bit,
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,11 +29,10 @@ import numpy as np
 from democli import __version__
 from democli.checks import emit
 from democli.contract import Contract
-from democli.errors import InputError, UsageError
+from democli.errors import UsageError
 from democli.formats import Input, open_episode
 from democli.formats.episode import EpisodeRef
-from democli.stages.base import Outcome, Setup, Stage
-from democli.version import has_sidecar, read_sidecar
+from democli.stages.base import Outcome, Setup, Stage, version_splits
 
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 HIST_BINS = 1 << 14  # bins across a declared range (or across the first episode's spread)
@@ -381,19 +379,16 @@ def train_ids(inp: Input, all_episodes: bool) -> tuple[list[str], str]:
     ids = [ref.id for ref in inp.refs]
     if all_episodes:
         return ids, "all"
-    path = inp.root / "splits.json"
-    if inp.manifest is None or not has_sidecar(inp.root, "splits.json"):
-        raise UsageError(
-            f"{inp.root} has no splits.json: statistics are computed on the train split only",
-            hint="run democli split first, or pass --all-episodes to use every episode",
-        )
-    try:
-        splits = json.loads(read_sidecar(inp.root, "splits.json"))["episodes"]
-    except (ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"{path} is not a democli splits.json: {exc}") from None
+    splits = version_splits(
+        inp,
+        "statistics are computed on the train split only",
+        "run democli split first, or pass --all-episodes to use every episode",
+    )
     train = [i for i in ids if splits.get(i) == "train"]
     if not train:
-        raise UsageError(f"{path} puts no episode of {inp.root} in train; nothing to compute statistics on")
+        raise UsageError(
+            f"{inp.root / 'splits.json'} puts no episode of {inp.root} in train; nothing to compute statistics on"
+        )
     return train, "train"
 
 
