@@ -362,3 +362,23 @@ def test_id_lists_refuse_bad_combinations(dataset, tmp_path):
     (tmp_path / "empty.json").write_text("{}")
     with pytest.raises(UsageError, match="no episode ids"):
         filter_episodes(root / "v1", drop_ids=tmp_path / "empty.json", run=RUN)
+
+
+def test_a_real_sample_without_task_variants_is_named_as_such(tmp_path):
+    """dobot_cr5_v21 (LeRobot v2.1) has no task_variant and one score signal: the note names the
+    group of episodes it is about, not a variant called "(unknown)"."""
+    from typer.testing import CliRunner
+
+    from conftest import shared_data
+    from democli.cli.app import app
+
+    sample = shared_data("lerobot/dobot_cr5_v21")
+    runner = CliRunner()
+    inferred = runner.invoke(app, ["contract", "infer", str(sample)])
+    assert inferred.exit_code == 0, inferred.output
+    contract = tmp_path / "contract.yaml"
+    contract.write_text(inferred.stdout)
+    result = runner.invoke(app, ["filter", str(sample), "--contract", str(contract), "--workers", "0", "--no-cache"])
+    assert result.exit_code == 0, result.output
+    assert "filter: episodes without a task_variant: the score rests on 1 signal (duration)" in result.output
+    assert "(unknown)" not in result.output

@@ -43,6 +43,7 @@ def filter_command(
 ) -> None:
     """Score episodes (success, smoothness, efficiency, duration, pauses); drop failures and the bottom share."""
     from democli.pipeline.filter import filter_episodes
+    from democli.stages.filter import UNKNOWN
 
     result = filter_episodes(
         input,
@@ -65,5 +66,6 @@ def filter_command(
     )
     for variant, basis in f["score_basis"].items():
         if len(basis["signals"]) < 2:
-            typer.echo(f"filter: {variant}: {basis['reason']}", err=True)
+            group = "episodes without a task_variant" if variant == UNKNOWN else f"task variant {variant}"
+            typer.echo(f"filter: {group}: {basis['reason']}", err=True)
     common.finish(result, report, f"wrote {result.out}")
