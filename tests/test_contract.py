@@ -75,6 +75,30 @@ def test_every_default_is_what_a_contract_that_leaves_it_out_gets():
             assert value == (list(default) if isinstance(default, tuple) else default), dotted
 
 
+def test_defaults_written_in_the_docs_and_the_help_are_the_defaults():
+    """The annotation block's example in docs/annotations.md (it says "the defaults below apply")
+    and the "else N" of annotate agreement's help and docs state contract.DEFAULTS' values."""
+    import yaml
+    from typer.testing import CliRunner
+
+    from conftest import ROOT
+    from democli.cli.app import app
+    from democli.contract import DEFAULTS
+
+    text = (ROOT / "docs" / "annotations.md").read_text(encoding="utf-8")
+    block = text.split("## The contract's `annotation:` block", 1)[1].split("```yaml", 1)[1].split("```", 1)[0]
+    example = yaml.safe_load(block)["annotation"]
+    for field in ("min_agreement", "boundary_tolerance_frames", "subtasks"):
+        assert example[field] == (list if field == "subtasks" else type(example[field]))(
+            DEFAULTS[f"annotation.{field}"]
+        ), field
+    assert example["success"]["open_at_end"] == DEFAULTS["annotation.success.open_at_end"]
+    helped = CliRunner().invoke(app, ["annotate", "agreement", "--help"], terminal_width=400).output
+    for field in ("boundary_tolerance_frames", "min_agreement"):
+        said = re.compile(rf"else {re.escape(str(DEFAULTS[f'annotation.{field}']))}(?![0-9.])")
+        assert said.search(" ".join(helped.split())) and said.search(" ".join(text.split())), field
+
+
 def test_normalised_form_round_trips():
     c = load_contract(CONTRACT)
     again = parse_contract(c.dump_yaml())
