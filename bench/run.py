@@ -44,8 +44,18 @@ SCRIPTS = {
     "ray": (["--episodes", "500", "--repeats", "3"], ["--quick"], True, 400),
     "probe": ([], ["--quick"], True, 600),
     "startup": (["--repeats", "5"], ["--quick"], True, 300),
+    "dataset": ([], ["--quick"], True, 900),
 }
-WORKS = {"peers", "validate", "normalize", "export", "ray", "probe", "startup"}  # scripts that take --work DIR
+WORKS = {
+    "peers",
+    "validate",
+    "normalize",
+    "export",
+    "ray",
+    "probe",
+    "startup",
+    "dataset",
+}  # scripts that take --work DIR
 MEMORY_SIZES = {"full": [500, 5000], "quick": [100, 500]}
 
 
@@ -283,7 +293,7 @@ def render(results: dict, info: dict) -> str:
     md += _ray_section(results.get("ray"))
     md += _validate_section(results.get("validate"))
     md += _startup_section(results.get("startup"))
-    for name in ("normalize", "dedup", "export", "readers", "report"):
+    for name in ("dataset", "normalize", "dedup", "export", "readers", "report"):
         r = results.get(name)
         if r is None:
             continue
@@ -660,6 +670,21 @@ def _targets(results: dict) -> list[str]:
                     "Speed round 2)",
                 )
             )
+    ds = (results.get("dataset") or {}).get("figures")
+    if ds:
+        stages = ds["runs"][0]["stages"]
+        top = sorted(stages, key=lambda n: -stages[n]["cpu_s"])[:4]
+        out.append(
+            _target(
+                ds["wall_s"] <= 40,
+                f"`make dataset` on the embedded default at most 40 s after the venv exists: {ds['wall_s']:.0f} s wall, "
+                f"{ds['cpu_s']:.0f} s CPU" + (" (under load)" if ds.get("under_load") else ""),
+                "the stages run one after another, most of them on small work where the workers' "
+                "start-up shows; by CPU time the largest are "
+                + ", ".join(f"{n} {stages[n]['cpu_s']:.1f} s" for n in top)
+                + " (the dataset section above has every stage)",
+            )
+        )
     return out
 
 
