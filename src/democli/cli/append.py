@@ -17,16 +17,12 @@ def append(
     batch: Path = typer.Argument(..., help="A folder of new episode files."),
     out: Path = typer.Option(..., "-o", "--out", help="The new version folder."),
     id_prefix: str = typer.Option("", "--id-prefix", help="Put before every new episode id (keeps ids unique)."),
-    contract=None,
-    new_contract=False,
-    run=None,
+    given=None,  # the input and run options, given by stage_options
     report=None,  # given by stage_options
 ) -> None:
     """Add a batch of new episodes to a version, validating only the new ones; a later split keeps
     every existing assignment and assigns only the new groups."""
     from democli.pipeline.append import append as run_append
 
-    result = run_append(
-        version, batch, out=out, id_prefix=id_prefix, contract=contract, new_contract=new_contract, run=run
-    )
+    result = run_append(version, batch, out=out, id_prefix=id_prefix, **given)
     common.finish(result, report, f"wrote {result.out} ({len(result.added)} episodes added)")

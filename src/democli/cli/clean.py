@@ -32,10 +32,7 @@ def clean(
         "--max-bridge",
         help="The longest step (seconds) --repair resample may bridge on the control clock (default 5 periods).",
     ),
-    contract=None,
-    new_contract=False,
-    input_format="auto",
-    run=None,
+    given=None,  # the input and run options, given by stage_options
     report=None,  # given by stage_options
 ) -> None:
     """Drop episodes with errors (or warnings) and apply opt-in safe repairs; with -o, write a version."""
@@ -46,13 +43,10 @@ def clean(
     result = run_clean(
         input,
         out=out,
-        contract=contract,
         drop_on=drop_on,
         repairs=parse_repairs(repair),
         max_bridge_s=max_bridge,
-        input_format=input_format,
-        new_contract=new_contract,
-        run=run,
+        **given,
     )
     verb = "dropped" if result.out is not None else "would drop"
     typer.echo(

@@ -1,7 +1,8 @@
 """Option bundles shared by stages, and report output.
 
-``stage_options`` declares the run options (and the report options) once: a stage command
-lists only its own options and receives ``run`` (RunOptions) and ``report`` (ReportOutput).
+``stage_options`` declares the input options, the run options (and the report options) once: a
+stage command lists only its own options and receives ``given`` (the input options and ``run``, a
+RunOptions, as keyword arguments for its pipeline function) and ``report`` (ReportOutput).
 """
 
 from __future__ import annotations
@@ -100,9 +101,10 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
     """Add the input options (--contract, --new-contract, --input-format), the run options
     and, with ``report``, the report options to a stage command.
 
-    The command declares ``run`` (and ``report``) parameters, and ``contract``,
-    ``new_contract`` (and ``input_format``) ones without defaults; it gets a RunOptions with a
-    progress bar labelled ``stage`` (and a checked ReportOutput). Its first parameter is the
+    The command declares a ``given`` (and a ``report``) parameter without a default; ``given`` is
+    the keyword arguments every pipeline function takes — ``contract``, ``new_contract`` (and
+    ``input_format``) as the user gave them and ``run``, a RunOptions with a progress bar labelled
+    ``stage`` — so the command passes ``**given`` on (and gets a checked ReportOutput). Its first parameter is the
     input: a --report-file inside it is refused before anything runs. ``cache=False``: the
     stage never uses the result cache (no --no-cache); ``input_format=False``: the input is a
     version folder, whose layout is known."""
@@ -112,7 +114,7 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
         inputs = dict(_INPUT_PARAMS)
         if not input_format:
             del inputs["input_format"]
-        own = [p for p in sig.parameters.values() if p.name not in ("run", "report", *_INPUT_PARAMS)]
+        own = [p for p in sig.parameters.values() if p.name not in ("given", "run", "report", *_INPUT_PARAMS)]
         own += [
             inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=ann)
             for name, (ann, option) in inputs.items()
@@ -140,7 +142,7 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
                     statistics=values["statistics"],
                 )
             with progress(stage) as update:
-                kwargs["run"] = run_options(
+                run = run_options(
                     values["workers"],
                     values["executor"],
                     values["force"],
@@ -153,6 +155,10 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
                     select=values["select"],
                     ignore=values["ignore"],
                 )
+                if "given" in sig.parameters:
+                    kwargs["given"] = {**{name: kwargs.pop(name) for name in inputs}, "run": run}
+                else:
+                    kwargs["run"] = run
                 return func(**kwargs)
 
         command.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
@@ -160,7 +166,7 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
             **func.__annotations__,
             **{name: ann for name, (ann, _) in {**inputs, **added}.items()},
         }
-        for name in ("run", "report"):
+        for name in ("given", "run", "report"):
             command.__annotations__.pop(name, None)
         return command
 

@@ -28,10 +28,7 @@ def dedup(
     keep: str = typer.Option(
         "first", "--keep", metavar="first|best", help="Which copy stays: first (by episode id) | best."
     ),
-    contract=None,
-    new_contract=False,
-    input_format="auto",
-    run=None,
+    given=None,  # the input and run options, given by stage_options
     report=None,  # given by stage_options
 ) -> None:
     """Find exact and near duplicate episodes; with -o, write a version without them."""
@@ -45,9 +42,6 @@ def dedup(
         exact_resolution=exact_resolution,
         near_threshold=near_threshold,
         keep=keep,
-        contract=contract,
-        input_format=input_format,
-        new_contract=new_contract,
-        run=run,
+        **given,
     )
     common.finish(result, report, f"wrote {result.out} ({result.episodes} episodes, {len(result.removed)} removed)")

@@ -35,10 +35,7 @@ def filter_command(
     drop_ids: Optional[Path] = typer.Option(
         None, "--drop-ids", help="Drop the episodes listed in this file (one id a line, or democli report's JSON)."
     ),
-    contract=None,
-    new_contract=False,
-    input_format="auto",
-    run=None,
+    given=None,  # the input and run options, given by stage_options
     report=None,  # given by stage_options
 ) -> None:
     """Score episodes (success, smoothness, efficiency, duration, pauses); drop failures and the bottom share."""
@@ -48,15 +45,12 @@ def filter_command(
     result = filter_episodes(
         input,
         out=out,
-        contract=contract,
         drop_bottom=drop_bottom,
         weights=weights,
         keep_failures=keep_failures,
         keep_ids=keep_ids,
         drop_ids=drop_ids,
-        new_contract=new_contract,
-        input_format=input_format,
-        run=run,
+        **given,
     )
     f = result.report["filter"]
     typer.echo(

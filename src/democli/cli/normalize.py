@@ -19,10 +19,7 @@ def normalize(
     all_episodes: bool = typer.Option(
         False, "--all-episodes", help="Use every episode, not only train (recorded in stats.json)."
     ),
-    contract=None,
-    new_contract=False,
-    input_format="auto",
-    run=None,
+    given=None,  # the input and run options, given by stage_options
     report=None,  # given by stage_options
 ) -> None:
     """Per-feature statistics (LeRobot's keys) over the train split; episode files are never rewritten."""
@@ -31,11 +28,8 @@ def normalize(
     result = run_normalize(
         input,
         out=out,
-        contract=contract,
         all_episodes=all_episodes,
-        new_contract=new_contract,
-        input_format=input_format,
-        run=run,
+        **given,
     )
     typer.echo(
         f"normalize: {len(result.stats['features'])} features over {result.stats['episode_count']} "

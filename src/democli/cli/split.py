@@ -27,10 +27,7 @@ def split(
     previous: Optional[Path] = typer.Option(
         None, "--previous", help="Keep the assignments of this version or splits.json (default: IN's lineage)."
     ),
-    contract=None,
-    new_contract=False,
-    input_format="auto",
-    run=None,
+    given=None,  # the input and run options, given by stage_options
     report=None,  # given by stage_options
 ) -> None:
     """Assign episodes to train / val / test by group, stratified, sticky on growth; writes splits.json."""
@@ -39,15 +36,12 @@ def split(
     result = run_split(
         input,
         out=out,
-        contract=contract,
         seed=seed,
         ratios=ratios,
         group_by=group_by,
         stratify_by=stratify_by,
         previous=previous,
-        new_contract=new_contract,
-        input_format=input_format,
-        run=run,
+        **given,
     )
     c = result.splits["counts"]
     typer.echo(f"split: train {c['train']}, val {c['val']}, test {c['test']}", err=True)

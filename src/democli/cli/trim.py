@@ -20,10 +20,7 @@ def trim(
     keep_pause: Optional[float] = typer.Option(
         None, "--keep-pause", help="With --inside: seconds of each inner idle stretch to keep (default 0.5)."
     ),
-    contract=None,
-    new_contract=False,
-    input_format="auto",
-    run=None,
+    given=None,  # the input and run options, given by stage_options
     report=None,  # given by stage_options
 ) -> None:
     """Cut idle stretches (T107's idle) at each episode's start and end, and with --inside within it."""
@@ -32,12 +29,9 @@ def trim(
     result = run_trim(
         input,
         out=out,
-        contract=contract,
         inside=inside,
         keep_pause_s=keep_pause,
-        new_contract=new_contract,
-        input_format=input_format,
-        run=run,
+        **given,
     )
     t = result.report["trim"]
     verb = "cut" if result.out is not None else "would cut"

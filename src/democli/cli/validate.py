@@ -22,10 +22,7 @@ def validate(
         "--against",
         help="An existing version: use its contract and report episodes that duplicate one of its episodes.",
     ),
-    contract=None,
-    new_contract=False,
-    input_format="auto",
-    run=None,
+    given=None,  # the input and run options, given by stage_options
     report=None,  # given by stage_options
 ) -> None:
     """Check every episode against the contract; with -o, write the first version folder."""
@@ -34,11 +31,8 @@ def validate(
     result = run_validate(
         input,
         out=out,
-        contract=contract,
-        input_format=input_format,
         deep=deep,
-        new_contract=new_contract,
         against=against,
-        run=run,
+        **given,
     )
     common.finish(result, report, f"wrote {result.out} ({result.episodes} episodes)")
