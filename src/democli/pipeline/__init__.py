@@ -7,6 +7,7 @@ checks, then ``run_stage``). In this order, for every stage:
 
 1. ``open_stage``: refuse an ``-o`` that is the input, inside it or a version of its lineage
    (``check_output``), open the input, require a version when writing one, resolve the contract;
+   the same for each of ``more_inputs`` (merge's other versions), into ``setup.inputs``;
    then the stage's ``prepare`` checks its options against the input;
 2. ``run_map_ordered`` of the stage's ``map`` over its ``items``: the executor, its limits,
    refused links, progress; a worker's failure becomes ``stage.on_failure(item, failure)``
@@ -21,8 +22,7 @@ checks, then ``run_stage``). In this order, for every stage:
    and removed.json) through the one atomic writer (``version.AtomicFolder``); a stage that
    writes something else (export's folder) does so in its ``write``, through the same writer.
 
-Stages not yet on ``run_stage`` (probe, annotate, merge) call these
-pieces themselves in the same order.
+Stages not yet on ``run_stage`` (probe) call these pieces themselves in the same order.
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ from democli.executors import Failure, Limits, get_executor
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
 from democli.stages.base import R
+from democli.stages.base import Opened as Opened
 from democli.stages.base import Outcome as Outcome
 from democli.stages.base import Removal as Removal
 from democli.stages.base import Setup as Setup
@@ -421,6 +422,7 @@ def open_stage(
     input_format: str = ...,
     version_needed: bool = ...,
     contract_optional: Literal[False] = ...,
+    version_always: bool = ...,
 ) -> tuple[Input, ResolvedContract]: ...
 
 
@@ -436,6 +438,7 @@ def open_stage(
     input_format: str = ...,
     version_needed: bool = ...,
     contract_optional: bool,
+    version_always: bool = ...,
 ) -> tuple[Input, ResolvedContract | None]: ...
 
 
@@ -450,15 +453,16 @@ def open_stage(
     input_format: str = "auto",
     version_needed: bool = True,
     contract_optional: bool = False,
+    version_always: bool = False,
 ) -> tuple[Input, ResolvedContract | None]:
     """What every stage does first: refuse an -o inside the input or its lineage, open the input,
-    require a version folder when it writes one, and resolve the contract (``contract_optional``:
-    a raw folder without one gives None)."""
+    require a version folder when it writes one (``version_always``: even when it only reports),
+    and resolve the contract (``contract_optional``: a raw folder without one gives None)."""
     from democli.formats import open_input
 
     check_output(input_path, out)
     inp = open_input(Path(input_path), input_format, follow_symlinks=run.follow_symlinks)
-    if out is not None and version_needed:
+    if version_always or (out is not None and version_needed):
         require_version(inp, stage)
     try:
         resolved = resolve_contract(inp, contract, new_contract, Path(input_path))
@@ -552,22 +556,29 @@ def run_stage(
     new_contract: bool = False,
     input_format: str = "auto",
     run: RunOptions | None = None,
+    more_inputs: Sequence[Path] = (),
 ) -> R:
     """Run one stage (``democli.stages.base``) in the order of this module's docstring and return
-    its result object, with ``out`` and ``cleaned`` set when it wrote a version."""
+    its result object, with ``out`` and ``cleaned`` set when it wrote a version. ``more_inputs``:
+    the further inputs of a stage that takes several (merge), each opened and checked like IN."""
     run = run or RunOptions()
     try:
-        inp, resolved = open_stage(
-            stage.name,
-            input_path,
-            out,
-            contract=contract,
-            new_contract=new_contract,
-            run=run,
-            input_format=input_format,
-            version_needed=stage.version_needed,
-            contract_optional=stage.contract_optional,
-        )
+        opened = []
+        for path in (input_path, *more_inputs):
+            one, its = open_stage(
+                stage.command or stage.name,
+                path,
+                out,
+                contract=contract,
+                new_contract=new_contract,
+                run=run,
+                input_format=input_format,
+                version_needed=stage.version_needed,
+                contract_optional=stage.contract_optional,
+                version_always=stage.version_always,
+            )
+            opened.append(Opened(Path(path), one, its))
+        inp, resolved = opened[0].inp, opened[0].resolved
 
         def mapper(
             fn: EpisodeFn, context: Any, items: Sequence[Any], on_failure: OnFailure | None = None
@@ -576,6 +587,14 @@ def run_stage(
 
         chosen = selection(resolved.contract if resolved is not None else None, run)
         setup = Setup(inp, resolved, Path(input_path), Path(out) if out is not None else None, run, mapper, chosen)
+        setup.inputs = opened
+
+        def reader(
+            fn: EpisodeFn, context: Any, items: Sequence[Any], on_failure: OnFailure | None = None
+        ) -> Iterator[Result]:
+            return _unread(stage, setup, mapper(fn, context, items, on_failure), links=False)
+
+        setup.read = reader
         stage.prepare(setup)
         items = stage.items(setup)
         fn = type(stage).map
@@ -602,9 +621,9 @@ def run_stage(
         stage.close()
 
 
-def _unread(stage: Stage[Any], setup: Setup, results: Iterator[Result]) -> Iterator[Result]:
-    """Pass the results on; F106 for each failed one, then F108 for each link IN left out, into
-    ``setup.unread`` sorted by episode (filled once the results are consumed)."""
+def _unread(stage: Stage[Any], setup: Setup, results: Iterator[Result], links: bool = True) -> Iterator[Result]:
+    """Pass the results on; F106 for each failed one, then F108 for each link IN left out (``links``),
+    added to ``setup.unread`` sorted by episode (filled once the results are consumed)."""
     from democli.checks import emit
     from democli.pipeline.links import outside_link_findings
 
@@ -613,7 +632,8 @@ def _unread(stage: Stage[Any], setup: Setup, results: Iterator[Result]) -> Itera
         if r.get("error"):
             failures.append(emit("F106", stage.failure_message(r), episode=r["id"]))
         yield r
-    setup.unread[:] = sorted(failures + outside_link_findings(setup.inp, setup.input_path), key=lambda f: f["episode"])
+    found = failures + (outside_link_findings(setup.inp, setup.input_path) if links else [])
+    setup.unread[:] = sorted(setup.unread + found, key=lambda f: f["episode"])
 
 
 def _plan(stage: Stage[Any], setup: Setup, outcome: Outcome, report: dict[str, Any]) -> VersionPlan:
@@ -629,16 +649,16 @@ def _plan(stage: Stage[Any], setup: Setup, outcome: Outcome, report: dict[str, A
         files = {e["source"]["path"]: inp.root / e["source"]["path"] for e in episodes}
     sidecars: dict[str, Any] = {
         rel: data
-        for rel, data in carried_sidecars(inp).items()
+        for rel, data in (carried_sidecars(inp) if stage.descends else {}).items()
         if not (rel.startswith("annotations/") and Path(rel).stem in gone)
     }
     sidecars.update(outcome.sidecars)
     sidecars = {rel: data for rel, data in sidecars.items() if data is not None}  # None: not carried
-    sidecars[f"reports/{stage.name}.json"] = report
+    command = stage.command or stage.name
+    sidecars[f"reports/{command.replace(' ', '-')}.json"] = report
     if stage.removes:
         sidecars["removed.json"] = removed_sidecar(stage.name, outcome.removals)
     name = outcome.name if outcome.name is not None else inp.version["name"]
     assert setup.out is not None and setup.resolved is not None  # -o: a version, which holds its contract
-    return VersionPlan(
-        stage.name, outcome.options, name, setup.resolved, episodes, files, sidecars, parent_ref(inp, setup.out)
-    )
+    parent = parent_ref(inp, setup.out) if stage.descends else None
+    return VersionPlan(command, outcome.options, name, setup.resolved, episodes, files, sidecars, parent)

@@ -3,7 +3,10 @@
 A stage is a subclass of ``Stage`` in ``stages/<stage>.py``. It names
 
 - ``name`` (the command, the report's ``stage``, ``reports/<name>.json``) and what the run
-  needs (``version_needed``: -o takes a version folder; ``contract_optional``);
+  needs (``version_needed``: -o takes a version folder; ``version_always``: so does a report-only
+  run; ``contract_optional``); a subcommand (``annotate auto``) names itself in ``command``: the
+  manifest's command, the version-needed message and ``reports/<command, '-' for ' '>.json``,
+  while the report's ``stage`` stays ``name``;
 - ``prepare(setup)``: check its options against the opened input, before anything is read;
 - ``items(setup)`` and ``context(setup)``: what its per-episode function maps over (None: no
   map) and the picklable context a worker gets;
@@ -17,6 +20,13 @@ A stage is a subclass of ``Stage`` in ``stages/<stage>.py``. It names
   is the runner's version write; a stage that writes something other than a version (export's
   folder) writes it here through the one atomic writer (``version.AtomicFolder``), may fill in
   ``result`` what writing learned, and returns the leftover temporary folders it cleaned.
+
+A stage of several inputs (merge) is given the others as ``run_stage(..., more_inputs=[...])``:
+the runner opens and checks each one after IN exactly like IN (the same ``check_output`` against
+OUT, its version, its own contract), into ``setup.inputs`` (IN first, as ``Opened``). It maps over
+them itself with ``setup.read``, which is ``setup.map`` with the F106 of each failed result put
+into ``setup.unread`` like the runner's own map; ``descends = False`` says its version has no
+single parent and carries none of IN's sidecars.
 
 Everything else is the runner's, in the same order for every stage: the output check, the
 input and its contract, the map with the run's limits and progress, the F106 and F108
@@ -85,6 +95,15 @@ class Removal:
         }
 
 
+@dataclass(frozen=True)
+class Opened:
+    """One input as the runner opened it: the folder as given, the input, its resolved contract."""
+
+    path: Path
+    inp: Input
+    resolved: Any  # pipeline.ResolvedContract, or None
+
+
 @dataclass
 class Setup:
     """What the runner opened for a stage: the input, its contract, where the output goes and
@@ -100,6 +119,9 @@ class Setup:
     map: Callable[..., Iterator[Result]]
     selection: Any  # checks.Selection: the contract's rules: and --select/--ignore
     unread: list[dict[str, Any]] = field(default_factory=list)  # F106 / F108 findings, by episode
+    inputs: list[Opened] = field(default_factory=list)  # IN, then run_stage's more_inputs
+    # read(fn, context, items, on_failure=None): map, with each failed result's F106 into unread
+    read: Callable[..., Iterator[Result]] | None = None
 
     @property
     def contract(self) -> Any:
@@ -126,9 +148,12 @@ class Outcome:
 
 class Stage(Generic[R]):
     name: ClassVar[str] = ""
+    command: ClassVar[str] = ""  # a subcommand's words (annotate auto); "": the name
     version_needed: ClassVar[bool] = True  # with -o, IN must be a version folder
+    version_always: ClassVar[bool] = False  # without -o too (merge, annotate import and agreement)
     contract_optional: ClassVar[bool] = False  # a raw folder without a contract runs without one
     removes: ClassVar[bool] = False  # writes removed.json
+    descends: ClassVar[bool] = True  # IN is the version's parent, its CARRIED sidecars follow
     unread: ClassVar[str] = "left out"  # what the stage did with an episode it could not read (F106)
     map: ClassVar[Callable[[Any, Any], Result] | None] = None
 
