@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 from democli.cli.app import app
 
 SPLIT_ARGS = ["--group-by", "", "--ratios", "train=0.5,val=0.25,test=0.25"]
+LABEL_STUDIO = os.path.join(os.path.dirname(__file__), "annotate_data", "label_studio_export.json")
 
 
 def invoke(*argv, env=None):
@@ -50,6 +51,8 @@ WRITERS = {
     "export": ("v2", ["--to", "lerobot"], None),
     "annotate auto": ("v2", [], None),
     "annotate export": ("v2", ["--label-studio", "--no-video"], None),
+    "annotate import": ("v2", [LABEL_STUDIO], None),
+    "merge": ("v2", ["{v1}"], None),
     "append": ("v2", ["{raw}"], None),
     "report": ("v2", [], "report.html"),
     "show": ("v2", ["episode_000000"], "sheet.png"),
@@ -58,7 +61,7 @@ WRITERS = {
 
 def writer_argv(chain, stage, out):
     name, extra, _ = WRITERS[stage]
-    return [*stage.split(), chain / name, *[a.format(raw=chain / "raw") for a in extra], "-o", out]
+    return [*stage.split(), chain / name, *[a.format(raw=chain / "raw", v1=chain / "v1") for a in extra], "-o", out]
 
 
 @pytest.mark.parametrize("stage", sorted(WRITERS))
@@ -74,6 +77,20 @@ def test_an_output_in_the_input_is_refused_and_nothing_is_written(chain, stage, 
     assert r.exit_code == 2, r.output
     assert "is inside the input" in r.output and "Traceback" not in r.output
     assert listing(chain) == before
+
+
+@pytest.mark.parametrize("where", ["equal", "inside"])
+def test_an_output_in_merges_second_input_is_refused_and_nothing_is_written(chain, tmp_path, where):
+    # merge's other inputs are opened and checked by the runner exactly like IN
+    other = tmp_path / "other"
+    shutil.copytree(chain / "v2", other, symlinks=True)
+    (tmp_path / "v1").symlink_to(chain / "v1")
+    out = other if where == "equal" else other / "sub" / "out"
+    before = listing(tmp_path)
+    r = invoke("merge", chain / "v2", other, "-o", out, "--force")
+    assert r.exit_code == 2, r.output
+    assert f"-o {out} is inside the input {other}" in r.output and "Traceback" not in r.output
+    assert listing(tmp_path) == before
 
 
 def test_an_output_through_a_symlink_into_the_input_is_refused(chain, tmp_path):
@@ -441,3 +458,47 @@ def test_a_stage_that_writes_another_kind_of_output_gets_the_runner_but_not_the_
     with pytest.raises(UsageError):
         run_toy(chain / "v2", chain / "v2" / "inside", stage=FolderStage())
     assert not (chain / "v2" / "inside").exists()
+
+
+# -- merge: F106 of any source's episode, from the runner, at the first source's contract's severity --
+
+
+@pytest.fixture(scope="module")
+def merged_sources(chain, tmp_path_factory):
+    """For each of the contract as is, F106 at warning and F106 off: a version of the raw episodes (a)
+    and a copy of it (b) whose episode_000004 is a link out of it the manifest does not vouch for."""
+    root = tmp_path_factory.mktemp("merge-f106")
+    contract, off = variants(chain / "v2", root)
+    outside = root / "outside.h5"
+    shutil.copy(chain / "raw" / "episode_000001.h5", outside)
+    pairs = {}
+    for rules, given in (("as-is", []), ("warning", ["--contract", contract]), ("off", ["--contract", off])):
+        a, b = root / rules / "a", root / rules / "b"
+        r = invoke("validate", chain / "raw", *given, "-o", a, "-j", "0")
+        assert r.exit_code == 0, r.output
+        shutil.copytree(a, b, symlinks=True)
+        episode = b / "episodes" / "episode_000004.h5"
+        episode.unlink()
+        episode.symlink_to(os.path.relpath(outside, episode.parent))
+        pairs[rules] = (b, a)
+    return pairs
+
+
+def merge_f106(pair, *extra):
+    r = invoke("merge", *pair, "--names", "b,a", "-j", "0", "--no-cache", "--report-format", "json", *extra)
+    assert r.exit_code in (0, 1), r.output
+    findings = json.loads(r.stdout)["findings"]
+    return [(f["code"], f["severity"], f["episode"], f["message"]) for f in findings if f["code"] == "F106"]
+
+
+def test_merge_f106_is_the_runners_at_the_contracts_severity_and_can_be_silenced(merged_sources):
+    ((code, severity, episode, message),) = merge_f106(merged_sources["as-is"])
+    assert (code, severity, episode) == ("F106", "error", "b__episode_000004")  # the merged id
+    assert message.startswith("reading the episode failed: ") and "symbolic link" in message
+    assert message.endswith("; not compared for duplicates")
+    assert [f[:3] for f in merge_f106(merged_sources["warning"])] == [("F106", "warning", "b__episode_000004")]
+    assert merge_f106(merged_sources["off"]) == []
+    assert merge_f106(merged_sources["as-is"], "--ignore", "F106") == []
+    assert [f[:3] for f in merge_f106(merged_sources["as-is"], "--select", "F1")] == [
+        ("F106", "error", "b__episode_000004")
+    ]
