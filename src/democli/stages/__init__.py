@@ -11,6 +11,7 @@ How to add a stage: copy the stage part of ``stages/split.py`` (``episode_facts`
 ``SplitResult``, ``SplitStage``) into ``stages/<name>.py``, add ``pipeline/<name>.py`` with the
 public function (its option checks, then ``run_stage(NameStage(...), ...)``) and its CLI line
 (``cli/<name>.py`` with ``common.stage_options``). validate, clean, dedup, filter, split,
-normalize, trim and append are written this way; export, probe, annotate and merge still call
-the runner's pieces (``open_stage``, ``run_map``, ``stage_report``, ``write_version``) by hand.
+normalize, trim, append, export, annotate (one stage per subcommand) and merge (several inputs)
+are written this way; probe still calls the runner's pieces (``open_stage``, ``run_map``,
+``stage_report``, ``write_version``) by hand.
 """
