@@ -127,3 +127,7 @@ def test_duplicates_across_sources_are_q304_and_dropped_when_asked(sources, tmp_
         (f"again__episode_00000{i}", "duplicate", f"a__episode_00000{i}") for i in range(4)
     ]
     assert result.episodes == 4
+    # the report's episodes block is the runner's, as in every stage: 8 in, 4 kept, 4 removed as duplicates
+    episodes = json.loads((tmp_path / "m" / "reports" / "merge.json").read_text())["episodes"]
+    assert (episodes["checked"], episodes["kept"], episodes["removed"]) == (8, 4, {"duplicate": 4})
+    assert result.report["episodes"] == episodes
