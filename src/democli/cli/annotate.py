@@ -25,15 +25,13 @@ app.add_typer(annotate_app, name="annotate")
 def auto_command(
     input: Path = typer.Argument(..., help="A version folder (or, without -o, any readable input)."),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="Write the version with the proposals here."),
-    contract=None,
-    new_contract=False,
-    run=None,
+    given=None,  # the input and run options, given by stage_options
     report=None,  # given by stage_options
 ) -> None:
     """Propose success (the contract's criterion) and sub-task segments (gripper changes, speed minima)."""
     from democli.pipeline.annotate import auto
 
-    result = auto(input, out=out, contract=contract, new_contract=new_contract, run=run)
+    result = auto(input, out=out, **given)
     p = result.report["annotate"]["proposals"]
     typer.echo(
         f"annotate auto: success {p['success']}, failure {p['failure']}, unknown {p['unknown']}; "
@@ -58,9 +56,7 @@ def export_command(
         "set LOCAL_FILES_DOCUMENT_ROOT to OUT).",
     ),
     video: bool = typer.Option(True, "--video/--no-video", help="Render each episode's cameras to MP4."),
-    contract=None,
-    new_contract=False,
-    run=None,  # given by stage_options
+    given=None,  # the input and run options, given by stage_options
 ) -> None:
     """Write a Label Studio project import: tasks with video and the machine proposals as predictions."""
     from democli.errors import UsageError
@@ -68,9 +64,7 @@ def export_command(
 
     if not label_studio:
         raise UsageError("name the target format: --label-studio")
-    result = export_label_studio(
-        input, out=out, url_prefix=url_prefix, video=video, contract=contract, new_contract=new_contract, run=run
-    )
+    result = export_label_studio(input, out=out, url_prefix=url_prefix, video=video, **given)
     a = result.report["annotate"]
     typer.echo(f"annotate export: {a['tasks']} tasks, {a['videos']} videos; wrote {result.out}", err=True)
 

@@ -32,22 +32,20 @@ def merge(
         help="Drop a later source's exact duplicates of an earlier source's episodes (Q304).",
     ),
     name: Optional[str] = typer.Option(None, "--name", help="The merged dataset's name (default: the first's)."),
-    contract=None,
-    new_contract=False,
-    run=None,
+    given=None,  # the input and run options, given by stage_options
     report=None,  # given by stage_options
 ) -> None:
     """Merge versions with one contract (or --map onto it) into one version, ids namespaced by source."""
     from democli.errors import UsageError
     from democli.pipeline.merge import merge as run_merge
 
-    if contract is not None or new_contract:
+    if given.pop("contract") is not None or given.pop("new_contract"):
         raise UsageError(
             "merge uses its inputs' own contracts; --contract and --new-contract do not apply",
             hint="rename keys and cameras with --map NAME=FILE",
         )
     result = run_merge(
-        list(inputs), out=out, names=names, maps=tuple(map_ or ()), drop_duplicates=drop_duplicates, name=name, run=run
+        list(inputs), out=out, names=names, maps=tuple(map_ or ()), drop_duplicates=drop_duplicates, name=name, **given
     )
     m = result.report["merge"]
     typer.echo(
