@@ -218,18 +218,31 @@ def outside_link_findings(inp: Input, root: Path | str | None = None, *, episode
     ]
 
 
+SPLITS = ("train", "val", "test")  # DESIGN §6
+
+
+def parse_splits(data: bytes | str, path: Path) -> dict[str, str]:
+    """A splits.json's episode -> split map (``path`` names it in the error): an input error
+    when it is not one, or assigns an episode to anything but train, val or test."""
+    import json
+
+    from democli.errors import InputError
+
+    try:
+        episodes = json.loads(data)["episodes"]
+        if not isinstance(episodes, dict) or not all(v in SPLITS for v in episodes.values()):
+            raise ValueError("episodes must map ids to train, val or test")
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path} is not a democli splits.json: {exc}") from None
+    return dict(episodes)
+
+
 def version_splits(inp: Input, needed_for: str, hint: str) -> dict[str, str]:
     """Each episode's split from the version's splits.json, for a stage that needs one: a usage
     error saying what it is ``needed_for`` when there is none, an input error when it is not one."""
-    import json
-
-    from democli.errors import InputError, UsageError
+    from democli.errors import UsageError
     from democli.version import has_sidecar, read_sidecar
 
-    path = inp.root / "splits.json"
     if inp.manifest is None or not has_sidecar(inp.root, "splits.json"):
         raise UsageError(f"{inp.root} has no splits.json: {needed_for}", hint=hint)
-    try:
-        return dict(json.loads(read_sidecar(inp.root, "splits.json"))["episodes"])
-    except (ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"{path} is not a democli splits.json: {exc}") from None
+    return parse_splits(read_sidecar(inp.root, "splits.json"), inp.root / "splits.json")

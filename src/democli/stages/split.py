@@ -20,14 +20,13 @@ import numpy as np
 from democli import __version__
 from democli.checks import emit
 from democli.contract import Contract
-from democli.errors import InputError, UsageError
+from democli.errors import UsageError
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
 from democli.safepath import read_named_text
-from democli.stages.base import Outcome, Setup, Stage, StageContext, episode_view
+from democli.stages.base import SPLITS, Outcome, Setup, Stage, StageContext, episode_view, parse_splits
 from democli.version import MANIFEST, SIDECAR_LIMIT, read_manifest, read_sidecar
 
-SPLITS = ("train", "val", "test")
 UNKNOWN = "(unknown)"  # the stratum of episodes without the field: success null is unknown, not a value
 ACTION_SAMPLES = 50  # frames per episode, evenly spaced, kept for the distribution distance
 
@@ -317,14 +316,14 @@ def previous_splits(inp: Input, extra: Path | None) -> tuple[dict[str, str], str
         if not os.path.lexists(path):
             raise UsageError(f"--previous {extra}: no splits.json there")
         text = read_named_text(path, SIDECAR_LIMIT, option="--previous", hint="a version folder or its splits.json")
-        return _read_splits(text.encode("utf-8"), path), str(extra)
+        return parse_splits(text.encode("utf-8"), path), str(extra)
     if inp.manifest is None:
         return {}, None
     root, hops = inp.root, 0
     manifest: dict[str, Any] | None = inp.manifest
     while manifest is not None and hops < 1000:
         if os.path.lexists(root / "splits.json") and "splits.json" in manifest.get("sidecars", {}):
-            return _read_splits(read_sidecar(root, "splits.json"), root / "splits.json"), "lineage"
+            return parse_splits(read_sidecar(root, "splits.json"), root / "splits.json"), "lineage"
         parent = manifest.get("parent")
         if not parent:
             break
@@ -332,17 +331,6 @@ def previous_splits(inp: Input, extra: Path | None) -> tuple[dict[str, str], str
         manifest = read_manifest(root) if (root / MANIFEST).is_file() else None
         hops += 1
     return {}, None
-
-
-def _read_splits(data: bytes, path: Path) -> dict[str, str]:
-    try:
-        doc = json.loads(data)
-        episodes = doc["episodes"]
-        if not isinstance(episodes, dict) or not all(v in SPLITS for v in episodes.values()):
-            raise ValueError("episodes must map ids to train, val or test")
-    except (ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"{path} is not a democli splits.json: {exc}") from None
-    return dict(episodes)
 
 
 def _annotated_success(inp: Input, episodes: list[dict[str, Any]]) -> int:
