@@ -51,6 +51,7 @@ WRITERS = {
     "annotate auto": ("v2", [], None),
     "annotate export": ("v2", ["--label-studio", "--no-video"], None),
     "append": ("v2", ["{raw}"], None),
+    "probe": ("v2", ["--epochs", "1"], None),
     "report": ("v2", [], "report.html"),
     "show": ("v2", ["episode_000000"], "sheet.png"),
 }
@@ -112,7 +113,7 @@ def test_a_report_file_inside_the_input_is_refused(chain, stage):
     assert listing(chain) == before
 
 
-@pytest.mark.parametrize("stage", ["validate", "dedup", "filter", "split", "normalize", "export", "report"])
+@pytest.mark.parametrize("stage", ["validate", "dedup", "filter", "split", "normalize", "export", "report", "probe"])
 def test_negative_workers_are_refused(chain, tmp_path, stage):
     argv = {"split": SPLIT_ARGS, "export": ["--to", "lerobot", "-o", tmp_path / "e"]}.get(stage, [])
     r = invoke(stage, chain / "v2", *argv, "--workers", "-1")
@@ -138,6 +139,7 @@ def test_every_stage_takes_the_same_run_options():
         "export",
         "append",
         "report",
+        "probe",
         "annotate auto",
         "annotate export",
     ):
@@ -176,7 +178,16 @@ TIMED = {
     "split": SPLIT_ARGS,
     "normalize": ["--all-episodes"],
     "annotate auto": [],
+    "probe": ["--epochs", "1"],
 }
+NO_CACHE = {"probe"}  # stages that never use the result cache (no --no-cache)
+# The episode each stage reads last, and its item number: episode_000004, the fifth, except for
+# probe, which reads the train and val episodes only (episode_000004 is v2's test episode).
+LAST_READ = {"probe": ("episode_000003", 4)}
+
+
+def last_read(stage):
+    return LAST_READ.get(stage, ("episode_000004", 5))
 
 
 def variants(version, root):
@@ -190,8 +201,8 @@ def variants(version, root):
 
 @pytest.fixture(scope="module")
 def stuck(chain, tmp_path_factory):
-    """A copy of v2 whose last episode the worker never answers: DEMOCLI_STOP_AT=worker-item:5 makes
-    the one worker stop itself on its fifth item, until the time limit ends it (an event, not a race)."""
+    """A copy of v2 whose last episode read the worker never answers: DEMOCLI_STOP_AT=worker-item:N makes
+    the one worker stop itself on its N-th item (last_read), until the time limit ends it (an event, not a race)."""
     root = tmp_path_factory.mktemp("stuck")
     version = root / "v2"
     shutil.copytree(chain / "v2", version, symlinks=True)
@@ -199,48 +210,88 @@ def stuck(chain, tmp_path_factory):
     return version, *variants(version, root)
 
 
-@pytest.fixture(scope="module")
-def refused(chain, tmp_path_factory):
-    """A copy of v2 whose last episode is a link out of it to a file the manifest does not vouch
-    for: every stage refuses to read it, a worker failure (F106) at once."""
+def refused_copy(chain, tmp_path_factory, broken):
+    """A copy of v2 whose episode ``broken`` is a link out of it to a file the manifest does not
+    vouch for: every stage refuses to read it, a worker failure (F106) at once."""
     root = tmp_path_factory.mktemp("refused")
     version = root / "v2"
     shutil.copytree(chain / "v2", version, symlinks=True)
     (root / "v1").symlink_to(chain / "v1")
     outside = root / "outside.h5"
     shutil.copy(chain / "raw" / "episode_000001.h5", outside)
-    episode = version / "episodes" / "episode_000004.h5"
+    episode = version / "episodes" / f"{broken}.h5"
     episode.unlink()
     episode.symlink_to(os.path.relpath(outside, episode.parent))
     return version, *variants(version, root)
 
 
+@pytest.fixture(scope="module")
+def refused(chain, tmp_path_factory):
+    """v2 with its last episode, episode_000004, refused."""
+    return refused_copy(chain, tmp_path_factory, "episode_000004")
+
+
+@pytest.fixture(scope="module")
+def refused_train(chain, tmp_path_factory):
+    """v2 with the last train episode, episode_000003, refused (for the probe, which reads train and val)."""
+    return refused_copy(chain, tmp_path_factory, "episode_000003")
+
+
 def f106(stage, version, *extra, env=None):
-    r = invoke(*stage.split(), version, *TIMED[stage], "--no-cache", "--report-format", "json", *extra, env=env)
+    cache = [] if stage in NO_CACHE else ["--no-cache"]
+    r = invoke(*stage.split(), version, *TIMED[stage], *cache, "--report-format", "json", *extra, env=env)
     assert r.exit_code in (0, 1), r.output
     return [(f["code"], f["severity"], f["episode"]) for f in json.loads(r.stdout)["findings"] if f["code"] == "F106"]
 
 
 @pytest.mark.parametrize("stage", sorted(TIMED))
-def test_a_worker_failure_is_f106_at_the_contracts_severity_and_can_be_silenced(refused, stage):
-    version, contract, off = refused
-    assert f106(stage, version, "-j", "0") == [("F106", "error", "episode_000004")]
-    assert f106(stage, version, "-j", "0", "--contract", contract, "--new-contract") == [
-        ("F106", "warning", "episode_000004")
-    ]
+def test_a_worker_failure_is_f106_at_the_contracts_severity_and_can_be_silenced(request, stage):
+    broken, _ = last_read(stage)
+    version, contract, off = request.getfixturevalue("refused_train" if stage == "probe" else "refused")
+    assert f106(stage, version, "-j", "0") == [("F106", "error", broken)]
+    assert f106(stage, version, "-j", "0", "--contract", contract, "--new-contract") == [("F106", "warning", broken)]
     assert f106(stage, version, "-j", "0", "--contract", off, "--new-contract") == []
     assert f106(stage, version, "-j", "0", "--ignore", "F106") == []
-    assert f106(stage, version, "-j", "0", "--select", "F1") == [("F106", "error", "episode_000004")]
+    assert f106(stage, version, "-j", "0", "--select", "F1") == [("F106", "error", broken)]
 
 
 @pytest.mark.parametrize("stage", sorted(TIMED))
 def test_a_timeout_is_f106_at_the_contracts_severity(stuck, stage):
     # The limit is generous for a real episode (a few hundred ms here); only the stopped worker trips it.
     version, contract, _ = stuck
-    stop = {"DEMOCLI_STOP_AT": "worker-item:5"}
+    broken, item = last_read(stage)
+    stop = {"DEMOCLI_STOP_AT": f"worker-item:{item}"}
     assert f106(stage, version, "-j", "1", "--timeout", "8", "--contract", contract, "--new-contract", env=stop) == [
-        ("F106", "warning", "episode_000004")
+        ("F106", "warning", broken)
     ]
+
+
+def report_f106(version, *extra):
+    """The report of a version: its stage report's F106 (the warnings it prints) and the document's unreadable."""
+    r = invoke("report", version, "-j", "0", "--report-format", "json", *extra)
+    assert r.exit_code == 0, r.output
+    warned = [line.split()[1] for line in r.stderr.splitlines() if line.startswith("warning:")]
+    unreadable = [u["episode"] for u in json.loads(r.stdout)["summary"]["unreadable"]]
+    return warned, unreadable
+
+
+def test_the_reports_unreadable_episode_is_f106_at_the_contracts_severity_and_can_be_silenced(refused):
+    from democli.pipeline import RunOptions
+    from democli.pipeline.report import report
+
+    version, contract, off = refused
+    result = report(version, run=RunOptions(workers=0))
+    assert [(f["code"], f["severity"], f["episode"]) for f in result.report["findings"]] == [
+        ("F106", "error", "episode_000004")
+    ]
+    assert "left out of the report" in result.report["findings"][0]["message"]
+    assert result.report["episodes"]["checked"] == 5
+    result = report(version, contract=contract, new_contract=True, run=RunOptions(workers=0))
+    assert [f["severity"] for f in result.report["findings"]] == ["warning"]
+    # the warning follows the selection; the document lists the episode it could not read either way
+    assert report_f106(version) == (["episode_000004"], ["episode_000004"])
+    assert report_f106(version, "--ignore", "F106") == ([], ["episode_000004"])
+    assert report_f106(version, "--contract", off, "--new-contract") == ([], ["episode_000004"])
 
 
 def test_rules_code_prints_the_whole_documentation_with_its_example():
