@@ -19,9 +19,10 @@ checks, then ``run_stage``). In this order, for every stage:
 5. ``write_version`` of a ``VersionPlan`` (episodes, linked files, carried sidecars less a
    removed episode's annotation and those the stage sets to None, the stage's own, its report
    and removed.json) through the one atomic writer (``version.AtomicFolder``); a stage that
-   writes something else (export's folder) does so in its ``write``, through the same writer.
+   writes something else (export's folder, report's page) does so in its ``write``, through
+   the same writer family (``AtomicFolder``, ``write_file_atomically`` for one file).
 
-Stages not yet on ``run_stage`` (probe, annotate, merge) call these
+Stages not yet on ``run_stage`` (annotate, merge) call these
 pieces themselves in the same order.
 """
 

@@ -15,8 +15,9 @@ A stage is a subclass of ``Stage`` in ``stages/<stage>.py``. It names
 - ``result(setup, outcome, report)``: the stage's result object (it has ``out`` and ``cleaned``);
 - ``write(setup, outcome, report, result)``: with -o, what the stage writes. The default, None,
   is the runner's version write; a stage that writes something other than a version (export's
-  folder) writes it here through the one atomic writer (``version.AtomicFolder``), may fill in
-  ``result`` what writing learned, and returns the leftover temporary folders it cleaned.
+  folder) writes it here through the one atomic writer (``version.AtomicFolder``; report's one
+  page through ``version.write_file_atomically``), may fill in ``result`` what writing
+  learned, and returns the leftover temporary folders it cleaned.
 
 Everything else is the runner's, in the same order for every stage: the output check, the
 input and its contract, the map with the run's limits and progress, the F106 and F108
