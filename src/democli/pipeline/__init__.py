@@ -11,7 +11,7 @@ checks, then ``run_stage``). In this order, for every stage:
    then the stage's ``prepare`` checks its options against the input;
 2. ``run_map_ordered`` of the stage's ``map`` over its ``items``: the executor, its limits,
    refused links, progress; a worker's failure becomes ``stage.on_failure(item, failure)``
-   (by default ``failed``, which becomes an F106 finding; F108 for each link IN left out),
+   (by default ``{id, error, kind}``, which becomes an F106 finding; F108 for each link IN left out),
    into ``setup.unread``;
 3. the stage's ``reduce``: its findings made by ``checks.emit(code, ...)``, its removals as
    ``Removal``, its sidecars and report sections;
@@ -20,9 +20,8 @@ checks, then ``run_stage``). In this order, for every stage:
 5. ``write_version`` of a ``VersionPlan`` (episodes, linked files, carried sidecars less a
    removed episode's annotation and those the stage sets to None, the stage's own, its report
    and removed.json) through the one atomic writer (``version.AtomicFolder``); a stage that
-   writes something else (export's folder) does so in its ``write``, through the same writer.
-
-Stages not yet on ``run_stage`` (probe) call these pieces themselves in the same order.
+   writes something else (export's folder, report's page) does so in its ``write``, through
+   the same writer family (``AtomicFolder``, ``write_file_atomically`` for one file).
 """
 
 from __future__ import annotations
@@ -98,23 +97,6 @@ def removed_sidecar(stage: str, removed: Iterable[Removal | dict[str, Any]]) -> 
 
     rows = [r.to_dict() if isinstance(r, Removal) else r for r in removed]
     return {"schema": REPORT_SCHEMA, "stage": stage, "removed": rows}
-
-
-def failed(ref: EpisodeRef, failure: Failure) -> dict[str, Any]:
-    """The result of an episode whose worker failed (crashed, timed out, out of memory, refused
-    link), for every stage: ``read_failures`` turns these into F106 findings."""
-    return {"id": ref.id, "error": failure.message, "kind": failure.kind}
-
-
-def read_failures(results: Iterable[dict[str, Any]], consequence: str) -> list[dict[str, Any]]:
-    """One F106 finding per failed result, saying what the stage did with the episode instead."""
-    from democli.checks import emit
-
-    return [
-        emit("F106", f"reading the episode failed: {r['error']}; {consequence}", episode=r["id"])
-        for r in results
-        if r.get("error")
-    ]
 
 
 def selection(contract: Contract | None, run: RunOptions) -> Selection:

@@ -18,8 +18,9 @@ A stage is a subclass of ``Stage`` in ``stages/<stage>.py``. It names
 - ``result(setup, outcome, report)``: the stage's result object (it has ``out`` and ``cleaned``);
 - ``write(setup, outcome, report, result)``: with -o, what the stage writes. The default, None,
   is the runner's version write; a stage that writes something other than a version (export's
-  folder) writes it here through the one atomic writer (``version.AtomicFolder``), may fill in
-  ``result`` what writing learned, and returns the leftover temporary folders it cleaned.
+  folder) writes it here through the one atomic writer (``version.AtomicFolder``; report's one
+  page through ``version.write_file_atomically``), may fill in ``result`` what writing
+  learned, and returns the leftover temporary folders it cleaned.
 
 A stage of several inputs (merge) is given the others as ``run_stage(..., more_inputs=[...])``:
 the runner opens and checks each one after IN exactly like IN (the same ``check_output`` against
