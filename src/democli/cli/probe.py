@@ -29,10 +29,7 @@ def probe(
     lag_tolerance: int = typer.Option(
         0, "--lag-tolerance", help="A best action shift within this many frames of 0 is not reported (T112)."
     ),
-    contract=None,
-    new_contract=False,
-    input_format="auto",
-    run=None,
+    given=None,  # the input and run options, given by stage_options
     report=None,  # given by stage_options
 ) -> None:
     """Train a small behaviour-cloning policy on the train split and evaluate it on val: loss curves,
@@ -42,15 +39,12 @@ def probe(
     result = run_probe(
         input,
         out=out,
-        contract=contract,
         epochs=epochs,
         seed=seed,
         backend=backend,
         max_frames=max_frames,
         lag_tolerance=lag_tolerance,
-        new_contract=new_contract,
-        input_format=input_format,
-        run=run,
+        **given,
     )
     p = result.probe
     typer.echo(

@@ -23,9 +23,7 @@ def report_cmd(
         help="table (a short summary) | json (every figure's numbers), to standard output.",
     ),
     report_file: Optional[Path] = common.REPORT_FILE,
-    contract=None,
-    new_contract=False,
-    run=None,  # given by stage_options
+    given=None,  # the input and run options, given by stage_options
 ) -> None:
     """Figures of a version: histograms, workspace and coverage, operators, quality, splits and
     statistics, as one HTML page (-o) or as JSON for dashboards; nothing in the version changes."""
@@ -42,7 +40,7 @@ def report_cmd(
     from democli.pipeline import check_output
 
     check_output(version, report_file, "--report-file")
-    result = report(version, out=out, contract=contract, new_contract=new_contract, force=run.force, run=run)
+    result = report(version, out=out, force=given["run"].force, **given)
     doc = result.document
     if report_format == "json":
         text = render_json(doc)
