@@ -357,3 +357,39 @@ def test_a_clock_with_a_gap_of_billions_of_steps_is_a_gap_not_a_crash(tmp_path, 
     assert {e for e, _c in got} == {"episode_000004"}, got
     assert not any(c == "F106" for _e, c in got), got
     assert any(c.startswith("T") for _e, c in got), got
+
+
+def _reachy_report(tmp_path, monkeypatch, window_rows, runs=True, workers=1):
+    """validate's JSON report of the real LeRobot v3.0 sample (three episodes of 299-300 frames in
+    one data file) with its map units cut at ``window_rows`` rows (or one episode a unit)."""
+    import dataclasses
+
+    import democli.formats.lerobot as lerobot
+    from democli.formats import READERS, units
+    from democli.infer import infer_contract
+
+    path = shared_data("lerobot/reachy2_apple_storage_v30")
+    draft = tmp_path / "draft.yaml"
+    draft.write_text(infer_contract(path).text)
+    monkeypatch.setattr(lerobot, "WINDOW_ROWS", window_rows)
+    if not runs:
+        monkeypatch.setitem(READERS, "lerobot", dataclasses.replace(READERS["lerobot"], runs=None))
+    result = validate(path, contract=draft, run=run_opts(workers=workers))
+    from democli.formats import open_input
+
+    inp = open_input(path)
+    cut = [[r.id for r in u] for u in units(inp.refs, inp.root)]
+    return json.dumps(result.report, sort_keys=True), cut
+
+
+def test_lerobot_episodes_of_one_data_file_are_mapped_in_runs_with_the_same_report(tmp_path, monkeypatch):
+    ids = ["episode_000000", "episode_000001", "episode_000002"]
+    whole, cut = _reachy_report(tmp_path, monkeypatch, 1 << 14)
+    assert cut == [ids]  # 899 rows: one window, one unit
+    split, cut = _reachy_report(tmp_path, monkeypatch, 600)
+    assert cut == [ids[:2], ids[2:]]  # 299 + 300 rows fit 600; the third starts the next run
+    alone, cut = _reachy_report(tmp_path, monkeypatch, 1 << 14, runs=False, workers=0)
+    assert cut == [[i] for i in ids]
+    assert whole == split == alone
+    assert '"F2' in whole  # the sample's known defects (its totals and splits) are still named
+

@@ -41,6 +41,9 @@ class Reader:
     open: Callable[[Path, EpisodeRef], Episode]
     list: Callable[[Path, bool], Listing] | None = None  # (input path, IN is one file) -> Listing
     unit: str = "episode"  # "source": episodes of one source file are read together (TFRecord shards)
+    # Consecutive episodes of one file grouped into a map unit (a LeRobot v3.0 data file's row-group
+    # window): a worker decodes what they share once, and two workers do not both decode it.
+    runs: Callable[[Path, list[EpisodeRef]], list[tuple[EpisodeRef, ...]]] | None = None
     open_many: Callable[[Path, list[EpisodeRef]], Iterator[Episode]] | None = None
     # Files beside the episode's source that its values are read from too (a LeRobot episode's
     # videos): a result cached for the episode is keyed on them as well.
@@ -146,13 +149,39 @@ def open_unit(root: Path, refs: list[EpisodeRef], contract=None) -> Iterator[Epi
         yield bind(episode, contract)
 
 
-def units(refs: Iterable[EpisodeRef]) -> list[tuple[EpisodeRef, ...]]:
-    """Group refs into map units: a shard's episodes together when its reader cannot seek."""
+def units(refs: Iterable[EpisodeRef], root: Path | None = None) -> list[tuple[EpisodeRef, ...]]:
+    """Group refs into map units, in the order of refs: a shard's episodes together when its reader
+    cannot seek; with ``root``, consecutive episodes of one file in the runs their reader cuts
+    (``Reader.runs``); every other episode alone."""
     groups: dict[tuple, list[EpisodeRef]] = {}
+    out: list[tuple[EpisodeRef, ...]] = []
+    run: list[EpisodeRef] = []
     for ref in refs:
-        key = (ref.format, ref.path) if READERS[ref.format].unit == "source" else (ref.format, ref.path, ref.id)
-        groups.setdefault(key, []).append(ref)
-    return [tuple(g) for g in groups.values()]
+        reader = READERS[ref.format]
+        if root is not None and reader.runs is not None and ref.locator is not None:
+            if run and (run[-1].format, run[-1].path) != (ref.format, ref.path):
+                out.extend(_runs(root, run))
+                run = []
+            run.append(ref)
+            continue
+        if run:
+            out.extend(_runs(root, run))
+            run = []
+        key = (ref.format, ref.path) if reader.unit == "source" else (ref.format, ref.path, ref.id)
+        if key not in groups:
+            groups[key] = []
+            out.append(())  # its place, filled below
+        groups[key].append(ref)
+    if run:
+        out.extend(_runs(root, run))
+    filled = iter(tuple(g) for g in groups.values())
+    return [u if u else next(filled) for u in out]
+
+
+def _runs(root: Path | None, refs: list[EpisodeRef]) -> list[tuple[EpisodeRef, ...]]:
+    runs = READERS[refs[0].format].runs
+    assert root is not None and runs is not None
+    return runs(Path(root), refs)
 
 
 def episode_id(rel: str) -> str:

@@ -127,9 +127,10 @@ def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = N
 
 
 def check_unit(ctx: CheckContext, unit: tuple[EpisodeRef, ...]) -> dict[str, Any]:
-    """One map unit: a file's episode, or every record of a TFRecord shard read in one pass."""
-    if len(unit) == 1 and READERS[unit[0].format].open_many is None:
-        return {"id": unit[0].id, "results": [check_episode(ctx, unit[0])]}
+    """One map unit: a file's episode, a run of episodes of one file (``formats.units``), or every
+    record of a TFRecord shard read in one pass."""
+    if READERS[unit[0].format].open_many is None:  # each opened as alone: one's failure is its own
+        return {"id": unit[0].id, "results": [check_episode(ctx, ref) for ref in unit]}
     results, done = [], set()
     try:
         for episode in open_unit(Path(ctx.root), list(unit), ctx.contract):
@@ -294,8 +295,9 @@ class ValidateResult:
 class ValidateStage(Stage[ValidateResult]):
     """Every rule on every episode; with -o, the first version folder (IN may be raw data).
 
-    A unit of the map is one episode, or every record of a TFRecord shard (it cannot seek to
-    one); results are folded into the report as they arrive, only each episode's facts kept.
+    A unit of the map is one episode, a run of consecutive episodes of one file (a LeRobot v3.0
+    data file's window), or every record of a TFRecord shard (it cannot seek to one); results
+    are folded into the report as they arrive, only each episode's facts kept.
     ``duplicates(setup)``: the Q304 findings of IN against an existing version (--against)."""
 
     name = "validate"
@@ -311,7 +313,7 @@ class ValidateStage(Stage[ValidateResult]):
         self.deep, self.hashes, self.duplicates = deep, hashes, duplicates
 
     def items(self, setup: Setup) -> list[Any]:
-        return list(units(setup.inp.refs))
+        return list(units(setup.inp.refs, setup.inp.root))
 
     def context(self, setup: Setup) -> CheckContext:
         cache = str(setup.run.cache_dir) if setup.run.cache_dir is not None else None

@@ -44,6 +44,7 @@ from democli.formats.lerobot.meta import (
 )
 from democli.formats.lerobot.parquet import (
     _TABLES as _TABLES,
+    WINDOW_ROWS,
     ParquetUnreadable,
     close_files,
     column_array,
@@ -165,10 +166,38 @@ def episode_videos(root: Path, ref: EpisodeRef) -> list[str]:
     return sorted({f"{prefix}/{rel}" if prefix else rel for rel in rels if rel and (data_root / rel).is_file()})
 
 
+RUN_EPISODES = 64  # at most this many episodes in one map unit, whatever their lengths
+
+
+def episode_runs(root: Path, refs: list[EpisodeRef]) -> list[tuple[EpisodeRef, ...]]:
+    """Consecutive episodes of one data file cut into map units of about one decoded window:
+    ``WINDOW_ROWS`` rows by their declared lengths (at most ``RUN_EPISODES`` episodes). A worker
+    then decodes a window once for all its episodes, where one episode at a time had two workers
+    decoding the same rows."""
+    try:
+        episodes = _meta(dataset_root(root, refs[0].path)).episodes
+    except (OSError, ValueError, InputError):
+        episodes = {}
+    out: list[tuple[EpisodeRef, ...]] = []
+    run: list[EpisodeRef] = []
+    rows = 0
+    for ref in refs:
+        length = episodes.get(int(ref.locator), {}).get("length") if str(ref.locator).isdigit() else None
+        length = length if isinstance(length, int) and not isinstance(length, bool) and length > 0 else 0
+        if run and (rows + length > WINDOW_ROWS or len(run) >= RUN_EPISODES):
+            out.append(tuple(run))
+            run, rows = [], 0
+        run.append(ref)
+        rows += length
+    if run:
+        out.append(tuple(run))
+    return out
+
+
 def _reader():
     from democli.formats import Reader
 
-    return Reader("lerobot", open_lerobot, list_lerobot, companions=episode_videos)
+    return Reader("lerobot", open_lerobot, list_lerobot, companions=episode_videos, runs=episode_runs)
 
 
 READER = _reader()
