@@ -284,7 +284,7 @@ def _map_ordered(
     following = 0
     if run.progress:
         run.progress(0, len(refs))
-    workers = min(run.workers, len(refs)) if run.workers > 0 else 0
+    workers = pool_size(run.workers, refs, getattr(context, "root", None))
     with get_executor(run.executor, workers, limits, run.ray_address) as executor:
         for done, (index, result) in enumerate(executor.map(fn, refs, context), start=1):
             pending[index] = on_failure(refs[index], result) if isinstance(result, Failure) else result
@@ -294,6 +294,41 @@ def _map_ordered(
             while following in pending:
                 yield pending.pop(following)
                 following += 1
+
+
+# Bytes of input a worker process must have to read before starting it pays: a spawned worker
+# imports democli and reads the dataset's metadata again (~0.4 CPU s), which about 16 MiB of
+# LeRobot data files (~1 s of validate) repays. Measured in bench/peers.py (issue 22).
+POOL_BYTES_PER_WORKER = 16 << 20
+
+
+def pool_size(requested: int, items: Sequence[Any], root: str | None) -> int:
+    """How many worker processes a map over ``items`` starts, for every stage: 0 (in-process)
+    only when asked (``-j 0``); else no more than the items, nor than the distinct files they
+    are read from (under ``root``) hold ``POOL_BYTES_PER_WORKER`` bytes each, and at least one:
+    a small input is read by one worker, under the same limits, instead of paying for ``-j N``.
+    Items that name no episode file keep the workers asked for."""
+    if requested <= 0 or not items:
+        return 0
+    workers = min(requested, len(items))
+    if workers <= 1 or root is None:
+        return workers
+    seen: set[str] = set()
+    total = 0
+    for item in items:
+        ref = _first_ref(item)
+        if ref is None:
+            return workers
+        if ref.path in seen:
+            continue
+        seen.add(ref.path)
+        try:
+            total += os.stat(os.path.join(root, ref.path)).st_size
+        except OSError:
+            continue
+        if total >= workers * POOL_BYTES_PER_WORKER:
+            return workers
+    return max(1, min(workers, total // POOL_BYTES_PER_WORKER))
 
 
 # Episode files refused by outside_links in this process: write_version will not link them into an
