@@ -427,9 +427,15 @@ def off_grid(view: EpisodeView):
 
 
 def _rate_merge(merged, partial):
-    """Per episode (its median rate, the declared rate): kept as a sorted tuple (order-free)."""
-    merged = merged or ()
-    return tuple(sorted(tuple(merged) + ((tuple(partial),) if partial else ())))
+    """Per episode (its median rate, the declared rate): kept as a sorted list (order-free), each
+    partial put in its place: re-sorting every partial so far on each merge was quadratic in the
+    episodes (0.2 ms an episode of the driver's time at 2,000)."""
+    import bisect
+
+    merged = [] if merged is None else merged if isinstance(merged, list) else sorted(merged)
+    if partial:
+        bisect.insort(merged, tuple(partial))
+    return merged
 
 
 def _rate_finish(merged, contract, severity):
