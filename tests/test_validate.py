@@ -394,18 +394,19 @@ def test_lerobot_episodes_of_one_data_file_are_mapped_in_runs_with_the_same_repo
     assert '"F2' in whole  # the sample's known defects (its totals and splits) are still named
 
 
-def test_a_small_input_is_mapped_on_one_worker_under_the_same_limits(tmp_path, monkeypatch):
-    import democli.pipeline as pipeline
+def test_a_small_input_is_mapped_on_one_worker_under_the_same_limits(tmp_path):
     from democli.formats.episode import EpisodeRef
+    from democli.pipeline import pool_size
 
     (tmp_path / "a.h5").write_bytes(b"x" * 1000)
     (tmp_path / "b.h5").write_bytes(b"x" * 3000)
     refs = [EpisodeRef("a", "a.h5"), EpisodeRef("b", "b.h5")]
-    assert pipeline.pool_size(2, refs, str(tmp_path)) == 1  # 4 kB: one worker repays nothing more
-    assert pipeline.pool_size(0, refs, str(tmp_path)) == 0  # -j 0 alone runs in-process
-    assert pipeline.pool_size(4, ["not an episode"] * 3, str(tmp_path)) == 3  # nothing to weigh
-    monkeypatch.setattr(pipeline, "POOL_BYTES_PER_WORKER", 1000)
-    assert pipeline.pool_size(8, refs, str(tmp_path)) == 2  # no more workers than items
-    assert pipeline.pool_size(2, [(refs[0], refs[0])], str(tmp_path)) == 1  # a unit of one file
-    monkeypatch.setattr(pipeline, "POOL_BYTES_PER_WORKER", 2000)
-    assert pipeline.pool_size(4, refs, str(tmp_path)) == 2  # 4 kB at 2 kB a worker
+    root = str(tmp_path)
+    assert pool_size(2, refs, root, 16 << 20) == 1  # 4 kB: one worker repays nothing more
+    assert pool_size(0, refs, root, 16 << 20) == 0  # -j 0 alone runs in-process
+    assert pool_size(4, refs, root, None) == 2  # a stage that states no cost: the workers asked (<= items)
+    assert pool_size(4, ["not an episode"] * 3, root, 1000) == 3  # nothing to weigh
+    assert pool_size(8, refs, root, 1000) == 2  # no more workers than items
+    assert pool_size(2, [(refs[0], refs[0])], root, 1000) == 1  # one unit of one file
+    assert pool_size(4, refs, root, 2000) == 2  # 4 kB at 2 kB a worker
+    assert pool_size(4, refs, root, 3000) == 1

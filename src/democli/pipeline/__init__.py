@@ -284,7 +284,7 @@ def _map_ordered(
     following = 0
     if run.progress:
         run.progress(0, len(refs))
-    workers = pool_size(run.workers, refs, getattr(context, "root", None))
+    workers = pool_size(run.workers, refs, getattr(context, "root", None), getattr(context, "pool_bytes", None))
     with get_executor(run.executor, workers, limits, run.ray_address) as executor:
         for done, (index, result) in enumerate(executor.map(fn, refs, context), start=1):
             pending[index] = on_failure(refs[index], result) if isinstance(result, Failure) else result
@@ -296,22 +296,19 @@ def _map_ordered(
                 following += 1
 
 
-# Bytes of input a worker process must have to read before starting it pays: a spawned worker
-# imports democli and reads the dataset's metadata again (~0.4 CPU s), which about 16 MiB of
-# LeRobot data files (~1 s of validate) repays. Measured in bench/peers.py (issue 22).
-POOL_BYTES_PER_WORKER = 16 << 20
-
-
-def pool_size(requested: int, items: Sequence[Any], root: str | None) -> int:
-    """How many worker processes a map over ``items`` starts, for every stage: 0 (in-process)
-    only when asked (``-j 0``); else no more than the items, nor than the distinct files they
-    are read from (under ``root``) hold ``POOL_BYTES_PER_WORKER`` bytes each, and at least one:
-    a small input is read by one worker, under the same limits, instead of paying for ``-j N``.
-    Items that name no episode file keep the workers asked for."""
+def pool_size(requested: int, items: Sequence[Any], root: str | None, bytes_per_worker: int | None) -> int:
+    """How many worker processes a map over ``items`` starts, decided here for every stage: 0
+    (in-process) only when asked (``-j 0``); else no more than the items and, when the stage's
+    context says how many bytes of input repay a worker's start (``pool_bytes``: a spawned worker
+    imports democli and reads the dataset's metadata again), no more than the distinct files the
+    items are read from (under ``root``) hold, and at least one: a small input is read by one
+    worker, under the same limits, instead of paying for ``-j N``. Items that name no episode
+    file, and stages that state no ``pool_bytes`` (their work per byte differs: export encodes
+    images), keep the workers asked for."""
     if requested <= 0 or not items:
         return 0
     workers = min(requested, len(items))
-    if workers <= 1 or root is None:
+    if workers <= 1 or root is None or not bytes_per_worker:
         return workers
     seen: set[str] = set()
     total = 0
@@ -326,9 +323,9 @@ def pool_size(requested: int, items: Sequence[Any], root: str | None) -> int:
             total += os.stat(os.path.join(root, ref.path)).st_size
         except OSError:
             continue
-        if total >= workers * POOL_BYTES_PER_WORKER:
+        if total >= workers * bytes_per_worker:
             return workers
-    return max(1, min(workers, total // POOL_BYTES_PER_WORKER))
+    return max(1, min(workers, total // bytes_per_worker))
 
 
 # Episode files refused by outside_links in this process: write_version will not link them into an

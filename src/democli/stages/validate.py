@@ -26,7 +26,8 @@ from democli.stages.base import Outcome, Setup, Stage, link_message
 from democli.version import file_hash
 
 
-_FILE_DIGESTS: dict[tuple, str] = {}  # the last multi-episode source file hashed in this process
+_FILE_DIGESTS: dict[tuple, str] = {}
+POOL_BYTES = 16 << 20  # the last multi-episode source file hashed in this process
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,10 @@ class CheckContext:
     deep: bool
     cache_dir: str | None
     hashes: bool = True  # hash every episode (a version's manifest, append); a cache always needs them
+    # Input bytes that repay a worker's start (pipeline.pool_size): a spawned worker costs ~0.4 CPU s
+    # (imports, the dataset's metadata read again), about what 16 MiB of LeRobot data files cost to
+    # check (issue 22, bench/peers.py); a smaller input is read by one worker whatever -j asks.
+    pool_bytes: int = POOL_BYTES
 
 
 def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = None) -> dict[str, Any]:
