@@ -26,7 +26,8 @@ from democli.stages.base import Outcome, Setup, Stage, link_message
 from democli.version import file_hash
 
 
-_FILE_DIGESTS: dict[tuple, str] = {}  # the last multi-episode source file hashed in this process
+_FILE_DIGESTS: dict[tuple, str] = {}
+POOL_BYTES = 16 << 20  # the last multi-episode source file hashed in this process
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,10 @@ class CheckContext:
     deep: bool
     cache_dir: str | None
     hashes: bool = True  # hash every episode (a version's manifest, append); a cache always needs them
+    # Input bytes that repay a worker's start (pipeline.pool_size): a spawned worker costs ~0.4 CPU s
+    # (imports, the dataset's metadata read again), about what 16 MiB of LeRobot data files cost to
+    # check (issue 22, bench/peers.py); a smaller input is read by one worker whatever -j asks.
+    pool_bytes: int = POOL_BYTES
 
 
 def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = None) -> dict[str, Any]:
@@ -127,9 +132,10 @@ def check_episode(ctx: CheckContext, ref: EpisodeRef, opened: Episode | None = N
 
 
 def check_unit(ctx: CheckContext, unit: tuple[EpisodeRef, ...]) -> dict[str, Any]:
-    """One map unit: a file's episode, or every record of a TFRecord shard read in one pass."""
-    if len(unit) == 1 and READERS[unit[0].format].open_many is None:
-        return {"id": unit[0].id, "results": [check_episode(ctx, unit[0])]}
+    """One map unit: a file's episode, a run of episodes of one file (``formats.units``), or every
+    record of a TFRecord shard read in one pass."""
+    if READERS[unit[0].format].open_many is None:  # each opened as alone: one's failure is its own
+        return {"id": unit[0].id, "results": [check_episode(ctx, ref) for ref in unit]}
     results, done = [], set()
     try:
         for episode in open_unit(Path(ctx.root), list(unit), ctx.contract):
@@ -294,8 +300,9 @@ class ValidateResult:
 class ValidateStage(Stage[ValidateResult]):
     """Every rule on every episode; with -o, the first version folder (IN may be raw data).
 
-    A unit of the map is one episode, or every record of a TFRecord shard (it cannot seek to
-    one); results are folded into the report as they arrive, only each episode's facts kept.
+    A unit of the map is one episode, a run of consecutive episodes of one file (a LeRobot v3.0
+    data file's window), or every record of a TFRecord shard (it cannot seek to one); results
+    are folded into the report as they arrive, only each episode's facts kept.
     ``duplicates(setup)``: the Q304 findings of IN against an existing version (--against)."""
 
     name = "validate"
@@ -311,7 +318,7 @@ class ValidateStage(Stage[ValidateResult]):
         self.deep, self.hashes, self.duplicates = deep, hashes, duplicates
 
     def items(self, setup: Setup) -> list[Any]:
-        return list(units(setup.inp.refs))
+        return list(units(setup.inp.refs, setup.inp.root))
 
     def context(self, setup: Setup) -> CheckContext:
         cache = str(setup.run.cache_dir) if setup.run.cache_dir is not None else None
