@@ -35,6 +35,7 @@ NEAR_THRESHOLD = 0.01
 SIGNATURE_RADIUS_FACTOR = 3.0
 GRID_AXES = 6  # principal directions of the candidate grid (3^6 / 2 neighbour cells)
 PCA_SAMPLE = 4096  # signatures the principal directions are computed from (evenly spaced)
+CHECK_BYTES = 8 << 20  # signature differences of proposed pairs checked at once
 
 
 @dataclass(frozen=True)
@@ -275,6 +276,11 @@ def candidate_pairs(
     order = np.argsort(keys, kind="stable")
     sorted_keys = keys[order]
     found = []
+    proposed = 0
+    # Proposed pairs are checked as each offset proposes them, a bounded chunk at a time: the
+    # proposals grow faster than the episodes, and their signature differences (dim floats a pair)
+    # held all at once were most of the driver's memory.
+    chunk = max(1, CHECK_BYTES // (8 * dim))
     for offset in itertools.product((-1, 0, 1), repeat=m):
         offset = np.asarray(offset)
         nonzero = np.flatnonzero(offset)
@@ -294,17 +300,17 @@ def candidate_pairs(
         if not len(nonzero):
             keep = dst > src
             src, dst = src[keep], dst[keep]
-        found.append(np.stack([np.minimum(src, dst), np.maximum(src, dst)], axis=1))
+        a, b = np.minimum(src, dst), np.maximum(src, dst)
+        proposed += len(a)
+        close = np.empty(len(a), dtype=bool)
+        for s in range(0, len(a), chunk):
+            pa, pb = a[s : s + chunk], b[s : s + chunk]
+            close[s : s + len(pa)] = ((signatures[pa] - signatures[pb]) ** 2).sum(axis=1) <= radius * radius
+        if close.any():
+            found.append(np.stack([a[close], b[close]], axis=1))
     if not found:
-        return empty, 0
+        return empty, proposed
     pairs = np.concatenate(found)
-    proposed = len(pairs)
-    close = np.empty(len(pairs), dtype=bool)
-    chunk = 1 << 18
-    for s in range(0, len(pairs), chunk):
-        p = pairs[s : s + chunk]
-        close[s : s + len(p)] = ((signatures[p[:, 0]] - signatures[p[:, 1]]) ** 2).sum(axis=1) <= radius * radius
-    pairs = pairs[close]
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))], proposed
 
 
