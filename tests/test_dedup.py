@@ -44,6 +44,30 @@ def test_finds_every_injected_duplicate_and_no_hard_negative(dup_folder):
     assert result.candidates < n * (n - 1) / 2 / 3
 
 
+def test_pairs_equal_all_pairs_dtw_and_do_not_depend_on_workers(dup_folder):
+    """The driver keeps signatures only and reads a candidate pair's actions again to compare
+    them: what it finds is what DTW on every pair of the held sequences finds, at any -j."""
+    from democli.formats import open_input
+
+    folder, truth = dup_folder
+    inp = open_input(folder)
+    ids = [ref.id for ref in inp.refs]
+    seqs = [stage.dtw_sequence(inp.root, ref) for ref in inp.refs]
+    hashes = [stage.exact_hash(s.astype(np.float64), 0.01) for s in seqs]
+    expected = {}
+    for i in range(len(seqs)):
+        for j in range(i + 1, len(seqs)):
+            d = 0.0 if hashes[i] == hashes[j] else stage.dtw_distance(seqs[i], seqs[j])
+            if d < stage.NEAR_THRESHOLD:
+                expected[(ids[j], ids[i])] = round(d, 6)  # the later id is the one the finding is on
+    assert len(expected) == len(truth)
+    serial = dedup(folder, run=RunOptions(workers=0, cache_dir=None))
+    parallel = dedup(folder, run=RUN)
+    assert {(p["episode"], p["twin"]): p["distance"] for p in serial.report["dedup"]["pairs"]} == expected
+    assert json.dumps(serial.report, sort_keys=True) == json.dumps(parallel.report, sort_keys=True)
+    assert serial.removed == parallel.removed
+
+
 def test_against_never_removes_the_other_dataset(dup_folder, tmp_path):
     folder, truth = dup_folder
     new = tmp_path / "new"

@@ -163,7 +163,7 @@ def merge(
         episodes, files, sidecars = [], {}, {}
         per_source = {}
         for s in sources:
-            ctx = dedup_stage.FingerprintContext(str(s.inp.root), 0.01, keep_sequences=False)
+            ctx = dedup_stage.FingerprintContext(str(s.inp.root), 0.01)
             prints = run_map(dedup_stage.fingerprint, ctx, list(s.inp.refs), run, failed)
             findings += read_failures(
                 [{**p, "id": f"{s.name}__{p['id']}"} for p in prints if p.get("error")], "not compared for duplicates"

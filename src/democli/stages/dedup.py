@@ -1,10 +1,13 @@
 """dedup: action fingerprints, candidate pairs from a signature grid, banded DTW, and who is kept.
 
 Per episode (in a worker): the action sequence (every action key, concatenated in path
-order, as float64), its exact hash at a resolution, and a fixed-length signature. In the
-driver: candidate pairs from a grid over the signatures' principal directions (never all
-pairs), DTW only on the candidates, then a deterministic keep order. ``DedupStage`` is the
-stage: it maps ``fingerprint`` over IN (and --against) and reduces the prints to pairs.
+order, as float64), its exact hash at a resolution, and a fixed-length signature; the
+sequence itself stays in the worker. In the driver: candidate pairs from a grid over the
+signatures' principal directions (never all pairs), DTW only on the candidates, each pair's
+actions read again from its files when it is compared (``pair_distances``), then a
+deterministic keep order. The driver holds one fixed-size signature per episode, never a
+sequence. ``DedupStage`` is the stage: it maps ``fingerprint`` over IN (and --against) and
+reduces the prints to pairs.
 """
 
 from __future__ import annotations
@@ -42,7 +45,6 @@ CHECK_BYTES = 8 << 20  # signature differences of proposed pairs checked at once
 class FingerprintContext:
     root: str
     resolution: float
-    keep_sequences: bool = True
 
 
 def action_sequence(episode) -> np.ndarray | None:
@@ -133,13 +135,19 @@ def signature(seq: np.ndarray, points: int = SIGNATURE_POINTS) -> np.ndarray:
     return (means / math.sqrt(points)).ravel()
 
 
-def fingerprint(ctx: FingerprintContext, ref: EpisodeRef) -> dict[str, Any]:
-    """One episode's exact hash, signature and (float32) action sequence; "skip" (the reason) when
-    its actions cannot be compared (none, 0 frames, 0 dimensions, non-finite values)."""
+def read_sequence(root: str | Path, ref: EpisodeRef) -> np.ndarray | None:
+    """The episode's action sequence (``action_sequence``), opened for its actions alone."""
     from democli.formats import open_groups
 
-    with open_groups(Path(ctx.root), ref, ("actions",)) as episode:  # the actions are all it reads
-        seq = action_sequence(episode)
+    with open_groups(Path(root), ref, ("actions",)) as episode:  # the actions are all it reads
+        return action_sequence(episode)
+
+
+def fingerprint(ctx: FingerprintContext, ref: EpisodeRef) -> dict[str, Any]:
+    """One episode's exact hash and signature (a float64 array of SIGNATURE_POINTS x dims); "skip"
+    (the reason) when its actions cannot be compared (none, 0 frames, 0 dimensions, non-finite
+    values). Small and of fixed size: the sequence is read again by ``pair_distances`` if needed."""
+    seq = read_sequence(ctx.root, ref)
     reason = unusable(seq)
     if reason is not None:  # not a read failure: the episode is left out of the comparison, and says why
         return {"id": ref.id, "skip": reason}
@@ -149,9 +157,38 @@ def fingerprint(ctx: FingerprintContext, ref: EpisodeRef) -> dict[str, Any]:
         "hash": exact_hash(seq, ctx.resolution),
         "frames": int(len(seq)),
         "dims": int(seq.shape[1]),
-        "signature": signature(seq).tolist(),
-        "sequence": seq.astype(np.float32) if ctx.keep_sequences else None,
+        "signature": signature(seq),
     }
+
+
+def dtw_sequence(root: str | Path, ref: EpisodeRef) -> np.ndarray:
+    """The sequence DTW compares: the action sequence stored as float32 (what the distances in
+    docs/dedup.md were measured on). An episode that no longer reads as it was fingerprinted fails."""
+    seq = read_sequence(root, ref)
+    reason = unusable(seq)
+    if reason is not None:
+        raise ValueError(f"its actions changed since they were fingerprinted: {reason}")
+    assert seq is not None
+    return seq.astype(np.float32)
+
+
+@dataclass(frozen=True)
+class PairContext:
+    roots: tuple[str, ...]  # by origin: IN's root, then --against's
+
+
+PAIRS_PER_ITEM = 32  # candidate twins of one episode per pair_distances item
+
+
+def pair_distances(
+    ctx: PairContext, item: tuple[int, EpisodeRef, tuple[tuple[int, EpisodeRef], ...]]
+) -> dict[str, Any]:
+    """DTW distance (``dtw_distance``) from one episode to each of its candidate twins, in a
+    worker that reads their actions itself. ``item``: (origin, ref, ((origin, ref), ...)), an
+    origin indexing ``ctx.roots``; the result's "distances" are in the twins' order."""
+    origin, ref, twins = item
+    a = dtw_sequence(ctx.roots[origin], ref)
+    return {"id": ref.id, "distances": [dtw_distance(a, dtw_sequence(ctx.roots[o], r)) for o, r in twins]}
 
 
 # --- DTW ----------------------------------------------------------------------------------
@@ -383,6 +420,66 @@ def split_of(inp: Input) -> dict[str, str]:
     return out
 
 
+class _Rows:
+    """Float64 rows of one width, appended one at a time into a buffer reserved for ``capacity``
+    rows: the reserve is address space only until rows are written, so memory grows with them."""
+
+    def __init__(self, capacity: int, width: int) -> None:
+        self._buffer = np.empty((max(1, capacity), width))
+        self._n = 0
+
+    def append(self, row: np.ndarray) -> None:
+        if self._n == len(self._buffer):
+            grown = np.empty((2 * len(self._buffer), self._buffer.shape[1]))
+            grown[: self._n] = self._buffer
+            self._buffer = grown
+        self._buffer[self._n] = row
+        self._n += 1
+
+    def rows(self) -> np.ndarray:
+        return self._buffer[: self._n]
+
+
+class _Prints:
+    """The fingerprints of IN (origin 0) and --against (origin 1) in compact columns, in the
+    order they were added: for each comparable episode its id, ref, origin and hash; its
+    signature in the rows of its dimension (``members[dims]`` the episodes of those rows)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.ids: list[str] = []
+        self.refs: list[EpisodeRef] = []
+        self.origins: list[int] = []
+        self.hashes: list[str] = []
+        self.members: dict[int, list[int]] = {}
+        self.signatures: dict[int, _Rows] = {}
+        self.skipped: list[str] = []  # IN's episodes not compared: failed or nothing to compare
+        self.skip_reasons: dict[str, str] = {}  # IN's episodes with nothing to compare: why
+        self.against_failed: list[dict[str, Any]] = []  # --against's failures
+
+    def add(self, origin: int, refs: Iterable[EpisodeRef], results: Iterable[dict[str, Any]]) -> None:
+        # results first: zip then drains them, so a wrapper that acts at their end (the F106 list) runs
+        for p, ref in zip(results, refs):
+            if "error" in p or "skip" in p:
+                if origin == 0:
+                    self.skipped.append(p["id"])
+                    if "skip" in p:
+                        self.skip_reasons[p["id"]] = p["skip"]
+                elif "error" in p:
+                    self.against_failed.append(p)
+                continue
+            dims, sig = p["dims"], p["signature"]
+            rows = self.signatures.get(dims)
+            if rows is None:
+                rows = self.signatures[dims] = _Rows(self.capacity, len(sig))
+            rows.append(sig)
+            self.members.setdefault(dims, []).append(len(self.ids))
+            self.ids.append(p["id"])
+            self.refs.append(ref)
+            self.origins.append(origin)
+            self.hashes.append(p["hash"])
+
+
 @dataclass
 class DedupResult:
     report: dict[str, Any]
@@ -438,20 +535,18 @@ class DedupStage(Stage[DedupResult]):
 
     def reduce(self, setup: Setup, results: Iterable[dict[str, Any]]) -> Outcome:
         inp, other, near_threshold = setup.inp, self.other, self.near_threshold
-        items = [("", p) for p in results]
+        prints = _Prints(len(inp.refs) + (len(other.refs) if other is not None else 0))
+        prints.add(0, inp.refs, results)
+        roots = [str(inp.root)]
         if other is not None:
             octx = FingerprintContext(str(other.root), self.exact_resolution)
-            items += [("against", p) for p in setup.map(fingerprint, octx, list(other.refs))]
-        usable = [(origin, p) for origin, p in items if "error" not in p and "skip" not in p]
-        skipped = sorted(p["id"] for origin, p in items if ("error" in p or "skip" in p) and origin == "")
+            prints.add(1, other.refs, setup.map(fingerprint, octx, list(other.refs)))
+            roots.append(str(other.root))
+        skipped = sorted(prints.skipped)
         # Episodes read but with nothing to compare (0 frames, 0 action dimensions): why, per id.
-        skip_reasons = {
-            p["id"]: p["skip"]
-            for origin, p in sorted(items, key=lambda op: op[1]["id"])
-            if "skip" in p and origin == ""
-        }
-        ids = [p["id"] for _, p in usable]
-        protected = [origin == "against" for origin, _ in usable]
+        skip_reasons = dict(sorted(prints.skip_reasons.items()))
+        ids = prints.ids
+        protected = [origin == 1 for origin in prints.origins]
 
         # Edges: exact (same hash) and near (DTW only on the candidate pairs of the signature grid).
         edges: dict[int, list[tuple[int, float]]] = {}
@@ -463,28 +558,32 @@ class DedupStage(Stage[DedupResult]):
             kinds[(min(i, j), max(i, j))] = kind
 
         by_hash: dict[str, list[int]] = {}
-        for i, (_, p) in enumerate(usable):
-            by_hash.setdefault(p["hash"], []).append(i)
+        for i, h in enumerate(prints.hashes):
+            by_hash.setdefault(h, []).append(i)
         for group in by_hash.values():
             for a in group[1:]:
                 add(group[0], a, 0.0, "exact")
+        del by_hash
         candidates = 0
-        if len(usable) > 1:
-            dims = {p["dims"] for _, p in usable}
-            for dim in sorted(dims):
-                members = [i for i, (_, p) in enumerate(usable) if p["dims"] == dim]
-                sigs = np.array([usable[i][1]["signature"] for i in members])
-                radius = max(near_threshold, 1e-6) * SIGNATURE_RADIUS_FACTOR
+        compare: list[tuple[int, int]] = []  # candidate pairs not exact duplicates, in the order found
+        if len(ids) > 1:
+            radius = max(near_threshold, 1e-6) * SIGNATURE_RADIUS_FACTOR
+            for dim in sorted(prints.signatures):
+                members, sigs = prints.members[dim], prints.signatures.pop(dim).rows()
                 near, _proposed = candidate_pairs(sigs, radius)
+                del sigs
                 candidates += len(near)
                 for a, b in near.tolist():
                     i, j = members[a], members[b]
-                    if (min(i, j), max(i, j)) in kinds:
-                        continue
-                    d = dtw_distance(usable[i][1]["sequence"], usable[j][1]["sequence"])
-                    if d < near_threshold:
-                        add(i, j, d, "near")
-        scores = self._scores(setup, [p for _, p in usable], protected) if self.keep == "best" else None
+                    # Two --against episodes are both kept whatever their distance: not compared.
+                    if (min(i, j), max(i, j)) not in kinds and not (protected[i] and protected[j]):
+                        compare.append((i, j))
+        prints.signatures.clear()
+        failed_pairs: list[dict[str, Any]] = []
+        for (i, j), d in zip(compare, self._distances(prints, roots, compare, failed_pairs)):
+            if d < near_threshold:
+                add(i, j, d, "near")
+        scores = self._scores(setup, ids, protected) if self.keep == "best" else None
         order = keep_order(ids, protected, scores)
         removed_idx = resolve_duplicates(order, edges, protected)
 
@@ -511,7 +610,7 @@ class DedupStage(Stage[DedupResult]):
                 code, suffix = ("Q301" if kind == "exact" else "Q302"), ""
             findings.append((ids[b], emit(code, f"{what} of {ids[b]}{suffix}", episode=ids[a])))
             pairs.append({"episode": ids[a], "twin": ids[b], "code": code, "distance": round(d, 6)})
-        findings += [("", f) for f in setup.unread + self._against_unread(items)]
+        findings += [("", f) for f in setup.unread + failed_pairs + self._against_unread(prints.against_failed)]
         # --against's own problems (no episode of IN) first, then by episode.
         findings.sort(key=lambda tf: (tf[1]["episode"] is not None, tf[1]["episode"] or "", tf[1]["code"], tf[0]))
         pairs.sort(key=lambda p: (p["episode"], p["code"], p["twin"]))
@@ -560,7 +659,48 @@ class DedupStage(Stage[DedupResult]):
         removed = [r.to_dict() for r in outcome.removals]
         return DedupResult(report, removed, None, outcome.extra["candidates"])
 
-    def _against_unread(self, items: list[tuple[str, dict[str, Any]]]) -> list[dict[str, Any]]:
+    def _distances(
+        self, prints: _Prints, roots: list[str], pairs: list[tuple[int, int]], failed: list[dict[str, Any]]
+    ) -> list[float]:
+        """The DTW distance of each pair (i < j), computed by ``pair_distances`` in this process,
+        each item one episode and up to PAIRS_PER_ITEM of its twins. A failed item's
+        pairs are not compared (infinite distance) and its episode gets an F106 in ``failed``."""
+        ids, refs, origins = prints.ids, prints.refs, prints.origins
+        twins: dict[int, list[int]] = {}
+        for i, j in pairs:
+            twins.setdefault(i, []).append(j)
+        items, spans = [], []
+        for i, js in twins.items():
+            for s in range(0, len(js), PAIRS_PER_ITEM):
+                chunk = js[s : s + PAIRS_PER_ITEM]
+                items.append((origins[i], refs[i], tuple((origins[j], refs[j]) for j in chunk)))
+                spans.append((i, chunk))
+        if not items:
+            return []
+
+        # In this process, once the fingerprint workers are gone, not in workers: each would import
+        # numba for the kernel (~110 MB more a worker), and at 5,000 episodes (-j 2) the run took
+        # 447 MB (process tree RSS) and 20.6 CPU s with them, 205 MB and 15.5 s without.
+        from democli.executors.base import Failure, SerialExecutor
+
+        found: dict[tuple[int, int], float] = {}
+        for k, r in SerialExecutor().map(pair_distances, items, PairContext(tuple(roots))):
+            i, chunk = spans[k]
+            if isinstance(r, Failure):
+                failed.append(
+                    emit(
+                        "F106",
+                        f"reading the actions of it or of its {len(chunk)} candidate twin(s) again for DTW failed: "
+                        f"{r.message} ({r.kind}); not compared for near duplicates",
+                        episode=ids[i],
+                    )
+                )
+                continue
+            for j, d in zip(chunk, r["distances"]):
+                found[(i, j)] = d
+        return [found.get(p, math.inf) for p in pairs]
+
+    def _against_unread(self, failed: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """F106 for each --against episode whose fingerprint could not be read and F108 for each
         link left out of that folder: none of them was compared, so a duplicate among them would
         go unseen. Their findings have no episode (its id is not one of IN's) and name the folder."""
@@ -570,8 +710,7 @@ class DedupStage(Stage[DedupResult]):
                 f"--against {self._name()}: reading episode {p['id']} failed: "
                 f"{p['error']} ({p['kind']}); not compared for duplicates",
             )
-            for origin, p in items
-            if origin == "against" and "error" in p
+            for p in failed
         ]
         if self.other is not None:
             out += outside_link_findings(self.other, f"the --against folder {self._name()}", episodes=False)
@@ -583,7 +722,7 @@ class DedupStage(Stage[DedupResult]):
             return str(self.other.manifest["name"])
         return Path(self.against).name if self.against is not None else "(--against)"
 
-    def _scores(self, setup: Setup, prints: list[dict[str, Any]], protected: list[bool]) -> list[float]:
+    def _scores(self, setup: Setup, ids: list[str], protected: list[bool]) -> list[float]:
         """Composite quality score (democli.stages.metrics, as filter computes it) of each usable
         episode; IN's episodes are scored against the others of their variant in IN. ``--against``
         episodes are kept whatever their score, so they get 0."""
@@ -601,4 +740,4 @@ class DedupStage(Stage[DedupResult]):
             lambda ref, f: {"id": ref.id, "variant": None, "success": None, "metrics": {}},
         )
         scored = score_episodes(list(records))
-        return [0.0 if prot else float(scored.get(p["id"], {}).get("score", 0.0)) for p, prot in zip(prints, protected)]
+        return [0.0 if prot else float(scored.get(i, {}).get("score", 0.0)) for i, prot in zip(ids, protected)]
