@@ -4,9 +4,10 @@ Each size N is a folder of N HDF5 episodes holding only timestamps, actions, ee_
 metadata (tests/dedup_data.py: the synthetic generator's motion without images): 94% distinct
 episodes (hard negatives of each other: same task, other starts), 5% re-recordings of one of
 them (-3..+5 frames of time shift, 0.002 action noise, 0.3 mm position noise), 1% exact copies.
-For each size, in a fresh process: wall time and peak RSS (this process and its workers) of the
-whole report-only ``democli.pipeline.dedup.dedup`` (reading, fingerprints, candidates, DTW),
-candidate pairs per episode, recall of the injected near and exact duplicates, and false
+For each size, in a fresh process: wall time, CPU time and peak memory (RSS and PSS summed over
+the process tree, sampled by common.measure: the driver and its workers, not the generator) of
+the whole report-only ``democli.pipeline.dedup.dedup`` (reading, fingerprints, candidates, DTW)
+run in a child process of its own, candidate pairs per episode, recall of the injected near and exact duplicates, and false
 findings (any pair not injected). At the smallest size, all-pairs DTW on the same sequences
 is timed too and the ratio printed. The scaling exponent is log(t2/t1)/log(N2/N1) of the two
 largest sizes (all-pairs is 2).
@@ -19,7 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import resource
+import os
 import subprocess
 import sys
 import tempfile
@@ -27,7 +28,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT / "src"), str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT / "src"), str(ROOT / "tests"), str(ROOT / "bench")]
 
 import numpy as np  # noqa: E402
 
@@ -56,9 +57,19 @@ def build(folder: Path, n: int, seed: int = 7) -> dict:
     return truth
 
 
-def one(n: int, workers: int, baseline: bool) -> dict:
+def run_dedup(folder: Path, workers: int) -> None:
+    """The measured child: dedup's run on ``folder``, its findings and candidates as JSON."""
     from democli.pipeline import RunOptions
     from democli.pipeline.dedup import dedup
+
+    result = dedup(folder, run=RunOptions(workers=workers, cache_dir=None))
+    pairs = {p["episode"]: p["twin"] for p in result.report["dedup"]["pairs"]}
+    print(json.dumps({"pairs": pairs, "candidates": result.candidates}))
+
+
+def one(n: int, workers: int, baseline: bool) -> dict:
+    from common import measure
+
     from democli.stages import dedup as stage
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -67,11 +78,12 @@ def one(n: int, workers: int, baseline: bool) -> dict:
         t = time.perf_counter()
         truth = build(folder, n)
         build_s = time.perf_counter() - t
-        stage.dtw_distance(np.zeros((3, 2)), np.zeros((3, 2)))  # compile numba outside the timing
-        t = time.perf_counter()
-        result = dedup(folder, run=RunOptions(workers=workers, cache_dir=None))
-        wall = time.perf_counter() - t
-        pairs = {f["episode"]: f["twin"] for f in result.report["findings"]}
+        stage.dtw_distance(np.zeros((3, 2)), np.zeros((3, 2)))  # numba's cache filled outside the timing
+        cmd = [sys.executable, __file__, "--dedup", str(folder), "--workers", str(workers)]
+        run = measure(cmd, ok=(0,), environ={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path[:2])})
+        wall = run["s"]
+        done = json.loads(run["stdout"])
+        pairs = done["pairs"]
         # A copy whose source was copied twice may be paired with the other copy: also right.
         source = {c: o for c, (o, _) in truth.items()}
 
@@ -86,25 +98,20 @@ def one(n: int, workers: int, baseline: bool) -> dict:
             "n": n,
             "build_s": round(build_s, 1),
             "wall_s": round(wall, 2),
-            "candidates_per_episode": round(result.candidates / n, 4),
+            "cpu_s": round(run["cpu_s"], 2),
+            "load": [round(x, 1) for x in run["load"]],
+            "candidates_per_episode": round(done["candidates"] / n, 4),
             "near_recall": sum(map(right, near)) / max(1, len(near)),
             "exact_recall": sum(map(right, exact)) / max(1, len(exact)),
             "false_findings": len(false),
-            "peak_rss_mb": round(
-                (
-                    resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-                    + resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-                )
-                / 1024,
-                1,
-            ),
+            "peak_rss_mb": round(run["rss_mb"], 1),
+            "peak_pss_mb": round(run["pss_mb"], 1),
         }
         if baseline:
             from democli.formats import open_input
 
             inp = open_input(folder)
-            ctx = stage.FingerprintContext(str(inp.root), 0.01)
-            seqs = [stage.fingerprint(ctx, ref)["sequence"] for ref in inp.refs]
+            seqs = [stage.dtw_sequence(inp.root, ref) for ref in inp.refs]
             t = time.perf_counter()
             for i in range(len(seqs)):
                 for j in range(i + 1, len(seqs)):
@@ -120,10 +127,14 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--baseline", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--dedup", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--quick", action="store_true", help="sizes 500,2000")
     args = parser.parse_args()
     if args.quick:
         args.sizes = "500,2000"
+    if args.dedup is not None:
+        run_dedup(args.dedup, args.workers)
+        return
     if args.one is not None:
         print(json.dumps(one(args.one, args.workers, args.baseline)))
         return
