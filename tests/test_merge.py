@@ -131,3 +131,25 @@ def test_duplicates_across_sources_are_q304_and_dropped_when_asked(sources, tmp_
     episodes = json.loads((tmp_path / "m" / "reports" / "merge.json").read_text())["episodes"]
     assert (episodes["checked"], episodes["kept"], episodes["removed"]) == (8, 4, {"duplicate": 4})
     assert result.report["episodes"] == episodes
+
+
+def test_an_episode_whose_actions_cannot_be_compared_is_merged_not_compared(tmp_path):
+    """An episode with a NaN action (V101 in its version) has no exact hash: merge keeps it and
+    compares the others (it raised KeyError: 'hash' before)."""
+    synthesize(tmp_path / "a-raw", episodes=3, seed=1, faults="nan=1.0")
+    synthesize(tmp_path / "b-raw", episodes=2, seed=2, faults="none")
+    for name in ("a", "b"):
+        validate(tmp_path / f"{name}-raw", out=tmp_path / name, run=RUN)
+    result = merge([tmp_path / "a", tmp_path / "a", tmp_path / "b"], out=tmp_path / "m", names="a,again,b", run=RUN)
+    manifest = json.loads((tmp_path / "m" / "dataset.json").read_text())
+    assert len(manifest["episodes"]) == 8 and result.episodes == 8
+    # the NaN episodes of a and again are not duplicates of each other by hash: nothing to compare
+    findings = json.loads((tmp_path / "a" / "reports" / "validate.json").read_text())["findings"]
+    nan_ids = {f["episode"] for f in findings if f["code"] == "V101"}
+    assert nan_ids  # the fault is there
+    q304 = {f["episode"] for f in result.report["findings"] if f["code"] == "Q304"}
+    assert q304 == {f"again__{e}" for e in manifest_ids(tmp_path / "a")} - {f"again__{i}" for i in nan_ids}
+
+
+def manifest_ids(version: Path) -> list[str]:
+    return [e["id"] for e in json.loads((version / "dataset.json").read_text())["episodes"]]

@@ -287,11 +287,11 @@ class MergeStage(Stage[MergeResult]):
         files: dict[str, Path] = {}
         sidecars: dict[str, Any] = {}
         for s in self.sources:
-            ctx = dedup_stage.FingerprintContext(str(s.inp.root), 0.01, keep_sequences=False)
+            ctx = dedup_stage.FingerprintContext(str(s.inp.root), 0.01)
             prints = list(setup.read(dedup_stage.fingerprint, ctx, list(s.inp.refs), _Unread(s.name)))
             dropped = set()
             for p in prints:
-                if p.get("error"):
+                if p.get("error") or p.get("skip"):  # unreadable (F106), or actions that cannot be compared
                     continue
                 new_id = f"{s.name}__{p['id']}"
                 twin = seen.get(p["hash"])
