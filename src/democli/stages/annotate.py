@@ -26,13 +26,13 @@ from democli.contract import AnnotationSpec, Contract
 from democli.errors import InputError, UsageError
 from democli.formats import open_episode
 from democli.formats.episode import EpisodeRef
-from democli.stages.base import Outcome, Result, Setup, Stage, StageContext, episode_view
+from democli.stages.base import Outcome, Result, Setup, Stage, StageContext, StageResult, episode_view
 
 AUTO_BY = "democli annotate auto"
 
 
 @dataclass
-class AnnotateResult:
+class AnnotateResult(StageResult):
     report: dict[str, Any]
     annotations: dict[str, dict[str, Any]]
     out: Path | None = None

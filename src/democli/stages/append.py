@@ -14,11 +14,11 @@ from typing import Any, Callable, Iterable
 
 from democli.errors import InputError, UsageError
 from democli.formats import open_input
-from democli.stages.base import Outcome, Setup, Stage
+from democli.stages.base import Outcome, Setup, Stage, StageResult
 
 
 @dataclass
-class AppendResult:
+class AppendResult(StageResult):
     report: dict[str, Any]
     out: Path
     added: list[str]

@@ -147,6 +147,18 @@ class Outcome:
     extra: dict[str, Any] = field(default_factory=dict)  # anything the stage's result object needs
 
 
+class StageResult:
+    """The base of a stage's result object: each is a dataclass with ``report`` (the stage's
+    report), ``out`` and ``cleaned`` (set by the runner when it wrote), and its own fields;
+    ``episodes`` is how many episodes the output keeps, as the report's episodes block counts."""
+
+    report: dict[str, Any]
+
+    @property
+    def episodes(self) -> int:
+        return int(self.report["episodes"]["kept"])
+
+
 class Stage(Generic[R]):
     name: ClassVar[str] = ""
     command: ClassVar[str] = ""  # a subcommand's words (annotate auto); "": the name

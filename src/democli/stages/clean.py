@@ -27,7 +27,7 @@ from democli.formats import READERS, Input
 from democli.formats.episode import EpisodeRef
 from democli.formats.writer import is_image
 from democli.stages import repair
-from democli.stages.base import Outcome, Removal, Setup, Stage
+from democli.stages.base import Outcome, Removal, Setup, Stage, StageResult
 from democli.version import read_sidecar, scratch_folder, sha256_file
 
 REPAIRS = ("cast", "quaternions", "resample", "retime", "trim-idle")
@@ -374,16 +374,12 @@ def stored_report(inp: Input, contract_sha: str) -> dict[str, Any] | None:
 
 
 @dataclass
-class CleanResult:
+class CleanResult(StageResult):
     report: dict[str, Any]
     removed: list[dict[str, Any]]
     out: Path | None
     checks: str  # "reused": IN's reports/validate.json; "rerun": checked again
     cleaned: list[Path] = field(default_factory=list)
-
-    @property
-    def episodes(self) -> int:
-        return int(self.report["episodes"]["checked"]) - len(self.removed)
 
 
 class CleanStage(Stage[CleanResult]):

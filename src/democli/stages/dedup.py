@@ -25,7 +25,7 @@ from democli.checks import emit
 from democli.errors import UsageError
 from democli.formats import Input, open_input
 from democli.formats.episode import EpisodeRef
-from democli.stages.base import Outcome, Removal, Setup, Stage, outside_link_findings
+from democli.stages.base import Outcome, Removal, Setup, Stage, StageResult, outside_link_findings
 from democli.version import read_sidecar
 
 SIGNATURE_POINTS = 16  # resampled length of a signature, per action dimension
@@ -481,16 +481,12 @@ class _Prints:
 
 
 @dataclass
-class DedupResult:
+class DedupResult(StageResult):
     report: dict[str, Any]
     removed: list[dict[str, Any]]
     out: Path | None
     candidates: int = 0
     cleaned: list[Path] = field(default_factory=list)
-
-    @property
-    def episodes(self) -> int:
-        return int(self.report["episodes"]["checked"]) - len(self.removed)
 
 
 class DedupStage(Stage[DedupResult]):

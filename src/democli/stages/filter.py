@@ -23,7 +23,7 @@ from democli.errors import UsageError
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
 from democli.report import REPORT_SCHEMA
-from democli.stages.base import Outcome, Removal, Setup, Stage, StageContext, episode_view
+from democli.stages.base import Outcome, Removal, Setup, Stage, StageContext, StageResult, episode_view
 from democli.stages.metrics import SIGNAL_METRIC, episode_metrics, resolve_success, score_episodes
 
 DEFAULT_DROP_BOTTOM = 0.10
@@ -243,7 +243,7 @@ def _every_id(inp: Input) -> set[str]:
 
 
 @dataclass
-class FilterResult:
+class FilterResult(StageResult):
     report: dict[str, Any]
     quality: dict[str, Any]
     removed: list[dict[str, Any]]

@@ -29,7 +29,7 @@ from democli.errors import InputError, UsageError
 from democli.executors import Failure
 from democli.formats import READERS
 from democli.formats.episode import EpisodeRef
-from democli.stages.base import Opened, Outcome, Removal, Setup, Stage
+from democli.stages.base import Opened, Outcome, Removal, Setup, Stage, StageResult
 
 MAP_LIMIT = 1 << 20  # a --map file renames keys and cameras: a few hundred bytes
 IGNORED = ("contract", "version")  # a contract's own name and version: the merged version takes the first's
@@ -180,15 +180,11 @@ def _rename_failed(item: Any, failure: Failure) -> dict[str, Any]:
 
 
 @dataclass
-class MergeResult:
+class MergeResult(StageResult):
     report: dict[str, Any]
     removed: list[dict[str, Any]]
     out: Path | None = None
     cleaned: list[Path] = field(default_factory=list)
-
-    @property
-    def episodes(self) -> int:
-        return int(self.report["merge"]["episodes"])
 
 
 @dataclass

@@ -32,7 +32,7 @@ from democli.contract import Contract
 from democli.errors import UsageError
 from democli.formats import Input, open_episode
 from democli.formats.episode import EpisodeRef
-from democli.stages.base import Outcome, Setup, Stage, version_splits
+from democli.stages.base import Outcome, Setup, Stage, StageResult, version_splits
 
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 HIST_BINS = 1 << 14  # bins across a declared range (or across the first episode's spread)
@@ -412,7 +412,7 @@ def plan_features(inp: Input, contract: Contract, first: EpisodeRef) -> list[Fea
 
 
 @dataclass
-class NormalizeResult:
+class NormalizeResult(StageResult):
     report: dict[str, Any]
     stats: dict[str, Any]
     out: Path | None = None

@@ -32,7 +32,7 @@ from democli.errors import InputError, UsageError
 from democli.exporters.vectors import Layout, concat, layout_of, metadata_of
 from democli.formats import Input, open_episode
 from democli.formats.episode import EpisodeRef
-from democli.stages.base import Outcome, Setup, Stage, version_splits
+from democli.stages.base import Outcome, Setup, Stage, StageResult, version_splits
 from democli.version import has_sidecar, read_sidecar
 
 MAX_SHIFT = 5
@@ -472,7 +472,7 @@ GROUP_FIELDS = ("session_id", "operator_id")
 
 
 @dataclass
-class ProbeResult:
+class ProbeResult(StageResult):
     report: dict[str, Any]
     probe: dict[str, Any]
     out: Path | None = None

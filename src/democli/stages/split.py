@@ -24,7 +24,7 @@ from democli.errors import UsageError
 from democli.formats import Input
 from democli.formats.episode import EpisodeRef
 from democli.safepath import read_named_text
-from democli.stages.base import SPLITS, Outcome, Setup, Stage, StageContext, episode_view, parse_splits
+from democli.stages.base import SPLITS, Outcome, Setup, Stage, StageContext, StageResult, episode_view, parse_splits
 from democli.version import MANIFEST, SIDECAR_LIMIT, read_manifest, read_sidecar
 
 UNKNOWN = "(unknown)"  # the stratum of episodes without the field: success null is unknown, not a value
@@ -355,7 +355,7 @@ def _annotated_success(inp: Input, episodes: list[dict[str, Any]]) -> int:
 
 
 @dataclass
-class SplitResult:
+class SplitResult(StageResult):
     report: dict[str, Any]
     splits: dict[str, Any]
     out: Path | None = None

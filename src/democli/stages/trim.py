@@ -26,7 +26,7 @@ from democli.errors import UsageError
 from democli.formats import READERS
 from democli.formats.episode import EpisodeRef
 from democli.report import REPORT_SCHEMA
-from democli.stages.base import Outcome, Setup, Stage
+from democli.stages.base import Outcome, Setup, Stage, StageResult
 from democli.stages.clean import _read_all
 from democli.version import read_sidecar, scratch_folder
 
@@ -248,14 +248,10 @@ DEFAULT_KEEP_PAUSE_S = 0.5
 
 
 @dataclass
-class TrimResult:
+class TrimResult(StageResult):
     report: dict[str, Any]
     out: Path | None = None
     cleaned: list[Path] = field(default_factory=list)
-
-    @property
-    def episodes(self) -> int:
-        return int(self.report["episodes"]["checked"])
 
 
 class TrimStage(Stage[TrimResult]):

@@ -22,7 +22,7 @@ from democli.contract import Contract
 from democli.report import REPORT_SCHEMA, episode_counts
 from democli.formats import READERS, open_episode, open_unit, units
 from democli.formats.episode import Episode, EpisodeRef
-from democli.stages.base import Outcome, Setup, Stage, link_message
+from democli.stages.base import Outcome, Setup, Stage, StageResult, link_message
 from democli.version import file_hash
 
 
@@ -284,17 +284,13 @@ def worst_severity(report: dict[str, Any]) -> str | None:
 
 
 @dataclass
-class ValidateResult:
+class ValidateResult(StageResult):
     report: dict[str, Any]
     out: Path | None
     input_format: str
     cached: int
     cleaned: list[Path] = field(default_factory=list)
     episode_facts: list[dict[str, Any]] = field(default_factory=list)  # id, hash (None unless hashed), frames, bytes
-
-    @property
-    def episodes(self) -> int:
-        return int(self.report["episodes"]["checked"])
 
 
 class ValidateStage(Stage[ValidateResult]):
