@@ -90,6 +90,25 @@ def test_idle_workers_are_reused_by_the_next_map_of_the_same_task():
     assert live_workers() == []
 
 
+def test_the_next_map_of_another_task_runs_on_the_same_workers():
+    """A stage's second pass (export's encoding after its facts) pays no worker start-up again."""
+    with LocalExecutor(2, QUICK) as executor:
+        first = dict(executor.map(tasks.pid, range(4)))
+        assert dict(executor.map(tasks.square_plus, range(4), 1)) == {i: i * i + 1 for i in range(4)}
+        third = dict(executor.map(tasks.pid, range(4)))
+        assert set(third.values()) == set(first.values()) and len(set(first.values())) == 2
+        assert len(live_workers()) == 2
+    assert live_workers() == []
+
+
+def test_a_new_task_a_worker_cannot_load_raises_and_stops_the_pool():
+    executor = LocalExecutor(1, QUICK)
+    assert dict(executor.map(tasks.pid, range(2)))
+    with pytest.raises(WorkerStartError, match="ImportError: cannot load this in a worker"):
+        dict(executor.map(tasks.square_plus, [1, 2], tasks.ExplodesInWorker()))
+    assert live_workers() == []
+
+
 def misbehaving_run(action, limits=QUICK, workers=2):
     items = list(range(6))
     results = run(LocalExecutor(workers, limits), tasks.misbehave, items, (3, action))

@@ -4,11 +4,14 @@ concurrent.futures marks the whole pool broken when a worker dies; parsing untru
 means workers will die (segfaults in C readers, memory limits), so this pool owns its
 processes: each holds at most two items (one running, one waiting in its pipe), and a dead
 or overdue one is replaced lazily; the item it was running fails, the waiting one runs elsewhere.
+
+A map with another function or context on the same executor (a stage's second pass) gives the
+idle workers the new task instead of starting new ones: they keep what they imported, so a run
+pays each worker's start-up once, not once per map.
 """
 
 from __future__ import annotations
 
-import itertools
 import multiprocessing
 import os
 import pickle
@@ -38,6 +41,7 @@ _PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
 # (~0.2 ms an item, 10-20% of a LeRobot episode's validate). More would only delay the
 # items a crash sends back to the queue.
 QUEUE_DEPTH = 2
+RETASK = b"T"  # first byte of a message holding a new (fn, context); an item's pickle starts with 0x80
 
 
 class _StartupFailed:
@@ -96,16 +100,26 @@ def _worker_main(conn: Any, parent_pid: int, memory_mb: int | None) -> None:
     except Exception as exc:
         conn.send_bytes(pickle.dumps(_StartupFailed(describe_exception(exc)), _PROTOCOL))
         return
+    # A message starting with RETASK (a pickle never does) carries a new (fn, context): see LocalExecutor._run.
     # A test hook like version.crash_point's (tests/test_stage_framework.py): DEMOCLI_STOP_AT=
     # "worker-item:N" makes a worker SIGSTOP itself on its N-th item, so a test trips --timeout
     # on an event (a worker that never answers) rather than on a slow episode racing the clock.
     stop_at = os.environ.get("DEMOCLI_STOP_AT", "")
     stop_item = int(stop_at.rpartition(":")[2]) if stop_at.startswith("worker-item:") else 0
-    for done in itertools.count(1):
+    done = 0
+    while True:
         try:
             data = conn.recv_bytes()
         except EOFError:  # the parent closed our pipe: no more work
             return
+        if data[:1] == RETASK:
+            try:
+                fn, context = pickle.loads(memoryview(data)[1:])
+            except Exception as exc:
+                conn.send_bytes(pickle.dumps(_StartupFailed(describe_exception(exc)), _PROTOCOL))
+                return
+            continue
+        done += 1
         if done == stop_item:
             os.kill(os.getpid(), signal.SIGSTOP)
         try:
@@ -209,8 +223,12 @@ class LocalExecutor(Executor):
         self._running = True
         finished = False
         try:
-            if setup != self._setup:  # workers hold the old fn and context: start afresh
-                self.close()
+            if setup != self._setup:  # workers hold the old fn and context: they are idle, so retask them
+                for w in list(self._pool):
+                    try:
+                        w.conn.send_bytes(RETASK + setup)
+                    except OSError:  # it died since: replaced when a worker is wanted
+                        self._discard(w)
                 self._setup = setup
             todo = deque(range(len(items)))
             while todo or any(w.queue for w in self._pool):

@@ -11,7 +11,8 @@ checks, then ``run_stage``). In this order, for every stage:
 2. ``run_map_ordered`` of the stage's ``map`` over its ``items``: the executor, its limits,
    refused links, progress; a worker's failure becomes ``stage.on_failure(item, failure)``
    (by default ``failed``, which becomes an F106 finding; F108 for each link IN left out),
-   into ``setup.unread``;
+   into ``setup.unread``; a stage with ``keep_executor`` has one executor for the whole run
+   (``KeptExecutor``), its map and its ``setup.map`` calls, closed when the run ends;
 3. the stage's ``reduce``: its findings made by ``checks.emit(code, ...)``, its removals as
    ``Removal``, its sidecars and report sections;
 4. ``stage_report``: DESIGN §5's report with the contract's ``rules:`` and --select/--ignore,
@@ -27,6 +28,7 @@ pieces themselves in the same order.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -251,12 +253,17 @@ def run_map(fn: EpisodeFn, context: Any, refs: Sequence[Any], run: RunOptions, o
 
 
 def run_map_ordered(
-    fn: EpisodeFn, context: Any, refs: Sequence[Any], run: RunOptions, on_failure: OnFailure
+    fn: EpisodeFn,
+    context: Any,
+    refs: Sequence[Any],
+    run: RunOptions,
+    on_failure: OnFailure,
+    kept: KeptExecutor | None = None,
 ) -> Iterator[Result]:
     """Like run_map, but yield results one by one in the order of refs, as soon as each one's
     predecessors are in: a reduce can fold them in a fixed order (deterministic floating-point
     sums) without holding every partial result at once. Only results that arrived ahead of a
-    slower predecessor are buffered."""
+    slower predecessor are buffered. ``kept``: map on the run's executor instead of a new one."""
     root = getattr(context, "root", None)
     refused = {} if run.follow_symlinks else outside_links(root, refs, run)
     if root is not None:  # this run's verdict on each file replaces an earlier run's in this process
@@ -266,10 +273,10 @@ def run_map_ordered(
                 path = os.path.abspath(os.path.join(root, ref.path))
                 (_REFUSED_LINKS.add if index in refused else _REFUSED_LINKS.discard)(path)
     if not refused:
-        yield from _map_ordered(fn, context, refs, run, on_failure)
+        yield from _map_ordered(fn, context, refs, run, on_failure, kept)
         return
     # Refused in the driver, before any worker opens them; the others keep their places.
-    results = _map_ordered(fn, context, [r for i, r in enumerate(refs) if i not in refused], run, on_failure)
+    results = _map_ordered(fn, context, [r for i, r in enumerate(refs) if i not in refused], run, on_failure, kept)
     for index, ref in enumerate(refs):
         yield on_failure(ref, refused[index]) if index in refused else next(results)
     for _ in results:
@@ -277,7 +284,7 @@ def run_map_ordered(
 
 
 def _map_ordered(
-    fn: EpisodeFn, context: Any, refs: Sequence[Any], run: RunOptions, on_failure: OnFailure
+    fn: EpisodeFn, context: Any, refs: Sequence[Any], run: RunOptions, on_failure: OnFailure, kept: KeptExecutor | None
 ) -> Iterator[Result]:
     limits = Limits(memory_mb=run.max_memory_mb, timeout_s=run.timeout_s)
     pending: dict[int, Result] = {}
@@ -285,7 +292,12 @@ def _map_ordered(
     if run.progress:
         run.progress(0, len(refs))
     workers = min(run.workers, len(refs)) if run.workers > 0 else 0
-    with get_executor(run.executor, workers, limits, run.ray_address) as executor:
+    opened = (
+        contextlib.nullcontext(kept.get(limits))
+        if kept is not None
+        else get_executor(run.executor, workers, limits, run.ray_address)
+    )
+    with opened as executor:
         for done, (index, result) in enumerate(executor.map(fn, refs, context), start=1):
             pending[index] = on_failure(refs[index], result) if isinstance(result, Failure) else result
             crash_point("result")
@@ -294,6 +306,28 @@ def _map_ordered(
             while following in pending:
                 yield pending.pop(following)
                 following += 1
+
+
+class KeptExecutor:
+    """One executor for every map of a run (``Stage.keep_executor``): started at the first map
+    with the run's workers (a local pool starts them as items need them) and closed by
+    ``close`` when the run ends; the workers of one map take the next map's function and
+    context (``executors.local``). Maps on it run one after another, never two at once."""
+
+    def __init__(self, run: RunOptions):
+        self.run = run
+        self.executor: Any = None
+
+    def get(self, limits: Limits) -> Any:
+        if self.executor is None:
+            run = self.run
+            self.executor = get_executor(run.executor, max(run.workers, 0), limits, run.ray_address)
+        return self.executor
+
+    def close(self) -> None:
+        if self.executor is not None:
+            self.executor.close()
+            self.executor = None
 
 
 # Episode files refused by outside_links in this process: write_version will not link them into an
@@ -556,6 +590,7 @@ def run_stage(
     """Run one stage (``democli.stages.base``) in the order of this module's docstring and return
     its result object, with ``out`` and ``cleaned`` set when it wrote a version."""
     run = run or RunOptions()
+    kept = KeptExecutor(run) if stage.keep_executor else None
     try:
         inp, resolved = open_stage(
             stage.name,
@@ -572,7 +607,7 @@ def run_stage(
         def mapper(
             fn: EpisodeFn, context: Any, items: Sequence[Any], on_failure: OnFailure | None = None
         ) -> Iterator[Result]:
-            return run_map_ordered(fn, context, items, run, on_failure or stage.on_failure)
+            return run_map_ordered(fn, context, items, run, on_failure or stage.on_failure, kept)
 
         chosen = selection(resolved.contract if resolved is not None else None, run)
         setup = Setup(inp, resolved, Path(input_path), Path(out) if out is not None else None, run, mapper, chosen)
@@ -599,6 +634,8 @@ def run_stage(
             written.cleaned = cleaned
         return result
     finally:
+        if kept is not None:
+            kept.close()
         stage.close()
 
 

@@ -6,7 +6,8 @@ The stage is ``democli.stages.export.ExportStage``; ``export`` is its option che
 The map (on the executor) reads each episode's clock, metadata and per-episode statistics;
 the stage's reduce refuses an export whose clocks are off ``control_hz``, settles the order
 (train, then val, then test, each by id) and the train statistics of every exported vector,
-then its write runs the format's writer, whose encode pass is on the same executor.
+then its write runs the format's writer, whose encode pass is on the same executor and its
+workers (``Stage.keep_executor``).
 """
 
 from __future__ import annotations

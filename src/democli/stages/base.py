@@ -10,6 +10,9 @@ A stage is a subclass of ``Stage`` in ``stages/<stage>.py``. It names
 - ``map``: the per-episode function, module-level so a worker can import it, returning one
   dict per item; ``on_failure(item, failure)``: a worker's failure as a result (the default,
   ``{"id", "error", "kind"}``, becomes an F106 finding saying ``unread``);
+- ``keep_executor``: True for a stage that maps more than once (its ``map``, then ``setup.map``
+  calls, never two at once): the runner keeps one executor for the run, so the workers started
+  for the first map run the later ones too (export: the facts pass, then the encode pass);
 - ``reduce(setup, results) -> Outcome``: the findings, the ``Removal`` of each episode it
   takes out, its sidecars and report sections, in episode-id order;
 - ``result(setup, outcome, report)``: the stage's result object (it has ``out`` and ``cleaned``);
@@ -129,6 +132,7 @@ class Stage(Generic[R]):
     version_needed: ClassVar[bool] = True  # with -o, IN must be a version folder
     contract_optional: ClassVar[bool] = False  # a raw folder without a contract runs without one
     removes: ClassVar[bool] = False  # writes removed.json
+    keep_executor: ClassVar[bool] = False  # one executor for the map and every setup.map (module docstring)
     unread: ClassVar[str] = "left out"  # what the stage did with an episode it could not read (F106)
     map: ClassVar[Callable[[Any, Any], Result] | None] = None
 

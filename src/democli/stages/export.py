@@ -376,6 +376,7 @@ class ExportStage(Stage[ExportResult]):
 
     name = "export"
     version_needed = False  # IN may be a raw folder; OUT is an export folder
+    keep_executor = True  # the encode pass runs on the facts pass's workers: their start-up is paid once
     map = episode_facts
 
     def __init__(
