@@ -24,6 +24,7 @@ import numpy as np
 
 from democli.exporters import STEP_DTYPES, EpisodeInfo, Exporter, Job, Mismatch, held_steps, step_drops, zarr2
 from democli.exporters.vectors import read_frames
+from democli.stages.export import EncodeTask
 
 ZARR = "replay_buffer.zarr"
 LOW_DIM_CHUNK = 4096
@@ -60,6 +61,31 @@ def config(job: Job, episodes: list[EpisodeInfo]) -> dict:
     }
 
 
+def encode(job: Job, task: EncodeTask, episode) -> dict[str, Any]:
+    """One episode's rows of every data/ array, read and cast to the array's dtype (runs in a
+    worker). The arrays are uncompressed, so a chunk is its rows' bytes: the chunks that lie
+    inside this episode are written here, where ``write`` made their array's folder; the rows
+    of the chunks it shares with the episodes before and after it go back to ``write``, which
+    joins them in episode order (``zarr2.write_chunks``)."""
+    lay = job.layout
+    fr = read_frames(episode, lay)
+    rows: dict[str, np.ndarray] = {
+        "state": np.ascontiguousarray(fr.state, dtype=np.float32),
+        "action": np.ascontiguousarray(fr.action, dtype=np.float32),
+        "timestamp_measured": np.ascontiguousarray(fr.measured, dtype=np.float32),
+    }
+    for path, cam in lay.images:
+        rows[cam] = np.ascontiguousarray(episode.read(path), dtype=np.uint8)
+    for signal in task.args["signals"]:
+        rows[signal] = np.ascontiguousarray(fr.steps[signal], dtype=STEP_DTYPES[signal])
+    start = task.args["start"]
+    parts = {
+        name: zarr2.write_chunks(Path(task.args["arrays"][name][0]), data, start, task.args["arrays"][name][1])
+        for name, data in rows.items()
+    }
+    return {"parts": parts, "frames": fr.frames}
+
+
 def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[str, Any]]:
     import yaml
 
@@ -79,18 +105,22 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     ends: list[int] = []
     places: dict[str, dict[str, Any]] = {}
     total = 0
-    for index, info in enumerate(episodes):
-        with job.open(info.id) as episode:
-            fr = read_frames(episode, lay)
-            writers["state"].append(fr.state)
-            writers["action"].append(fr.action)
-            writers["timestamp_measured"].append(fr.measured.astype(np.float32))
-            for path, cam in lay.images:
-                writers[cam].append(np.asarray(episode.read(path)))
-            for signal in signals:
-                writers[signal].append(fr.steps[signal])
-        places[info.id] = {"index": index, "split": info.split, "from_index": total, "to_index": total + fr.frames}
-        total += fr.frames
+    arrays = {name: (str(w.path), w.chunk0) for name, w in writers.items()}
+    firsts = np.cumsum([0] + [e.frames for e in episodes])
+    work = [
+        EncodeTask(index, info, {"signals": tuple(signals), "start": int(firsts[index]), "arrays": arrays})
+        for index, info in enumerate(episodes)
+    ]
+    for index, (info, done) in enumerate(zip(episodes, job.encoded("diffusion-policy", work))):
+        frames = done["frames"]
+        if frames != info.frames:  # the episode changed between the two reads: its chunks are misplaced
+            raise RuntimeError(f"episode {info.id}: {frames} frames encoded, {info.frames} counted")
+        for name, (head, chunks, tail) in done["parts"].items():
+            writers[name].append(head)
+            writers[name].skip(chunks)
+            writers[name].append(tail)
+        places[info.id] = {"index": index, "split": info.split, "from_index": total, "to_index": total + frames}
+        total += frames
         ends.append(total)
     for w in writers.values():
         w.close()
@@ -161,6 +191,7 @@ EXPORTER = Exporter(
         "episode's data/state, data/action and cameras equal the source",
     ),
     drops=lambda job: drops(job),
+    encode=encode,
 )
 
 

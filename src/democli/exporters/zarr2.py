@@ -57,6 +57,14 @@ class ArrayWriter:
         if self.held >= self.chunk0:
             self._flush(False)
 
+    def skip(self, chunks: int) -> None:
+        """``chunks`` whole chunks written elsewhere (``write_chunks``) follow the rows appended so far,
+        which must end on a chunk boundary."""
+        if chunks and self.held:
+            raise ValueError(f"{self.path}: {self.held} rows pending before chunks written elsewhere")
+        self.index += chunks
+        self.rows += chunks * self.chunk0
+
     def close(self) -> None:
         self._flush(True)
         fill = 0 if self.dtype.kind in "iub" else 0.0
@@ -71,6 +79,23 @@ class ArrayWriter:
             "zarr_format": 2,
         }
         (self.path / ".zarray").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+
+
+def write_chunks(path: Path, rows: np.ndarray, start: int, chunk0: int) -> tuple[np.ndarray, int, np.ndarray]:
+    """The whole chunks of an array's rows ``start`` .. ``start + len(rows)`` written into ``path``
+    (as ``ArrayWriter`` writes them); returns the rows before the first of them, how many there
+    are, and the rows after the last: an ``ArrayWriter`` appends the first, ``skip``s the chunks
+    and appends the last, so the array's bytes are the same as if it had appended every row."""
+    first = -(-start // chunk0) * chunk0  # the first chunk boundary at or after start
+    end = start + len(rows)
+    last = (end // chunk0) * chunk0
+    if first >= last:  # no whole chunk inside these rows
+        return rows, 0, rows[:0]
+    rest = ".0" * (rows.ndim - 1)
+    for lo in range(first, last, chunk0):
+        block = np.ascontiguousarray(rows[lo - start : lo - start + chunk0])
+        (path / f"{lo // chunk0}{rest}").write_bytes(block.tobytes())
+    return rows[: first - start], (last - first) // chunk0, rows[last - start :]
 
 
 def array(path: Path, data: np.ndarray, chunk0: int) -> None:
