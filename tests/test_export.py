@@ -267,6 +267,15 @@ def test_diffusion_policy_zarr_v2_with_real_zarr(version, tmp_path, source):
     assert diffusion_policy.check_layout(out, version)["reader"].startswith("zarr 2.")
 
 
+def test_diffusion_policy_spelled_with_an_underscore_is_the_same_format(version, tmp_path):
+    from democli.exporters import canonical
+
+    assert canonical("diffusion_policy") == "diffusion-policy" and canonical("parquet") == "parquet"
+    out = tmp_path / "dp"
+    export(version, to="diffusion_policy", out=out, run=RUN)
+    assert json.loads((out / "export.json").read_text())["format"] == "diffusion-policy"
+
+
 # -- card, refusals, CLI -----------------------------------------------------------------------------
 
 

@@ -197,6 +197,13 @@ def get(name: str) -> Exporter:
     return EXPORTERS[name]
 
 
+def canonical(name: str) -> str:
+    """A format as ``--to`` may spell it: ``diffusion_policy`` is ``diffusion-policy`` (the name
+    every export records); an unknown name is returned as given."""
+    spelled = name.replace("_", "-")
+    return spelled if spelled in names() else name
+
+
 def names() -> tuple[str, ...]:
     if not EXPORTERS:
         _register_builtin()

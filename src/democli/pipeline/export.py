@@ -15,7 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from democli.errors import UsageError
-from democli.exporters import CODECS, get, names
+from democli.exporters import CODECS, canonical, get, names
 from democli.exporters import resize as resize_mod
 from democli.pipeline import RunOptions, run_stage
 from democli.stages.export import CARD_METADATA as CARD_METADATA
@@ -67,6 +67,7 @@ def export(
     input_path; only its card, load_dataset.py and notebook are written again (with the
     options it was exported with)."""
     run = run or RunOptions()
+    to = canonical(to)
     if to not in names():
         raise UsageError(f"--to must be one of {', '.join(names())}; got {to!r}")
     exporter = get(to)
