@@ -73,10 +73,69 @@ def test_real_av1_sample_same_bytes_with_zero_one_or_two_workers(dobot, tmp_path
     assert any(rel.startswith("data/") and rel.endswith(".parquet") for rel in files)
 
 
-@pytest.mark.parametrize("to", ["lerobot", "rlds", "act", "robomimic"])
+@pytest.mark.parametrize("to", ["lerobot", "rlds", "act", "robomimic", "diffusion-policy"])
 def test_same_bytes_with_zero_one_or_two_workers(version, tmp_path, to):
     files = _same_bytes_for_any_workers(version, to, tmp_path)
     assert len(files) > 5
+
+
+@pytest.mark.parametrize("lengths", [[5, 11, 16, 1, 40, 3], [16, 16, 32], [0, 7, 9, 0, 25], [3]])
+def test_zarr_chunks_written_per_episode_are_the_bytes_of_one_writer(tmp_path, lengths):
+    """Diffusion Policy's workers write the chunks inside their episode (zarr2.write_chunks) and the
+    driver the ones episodes share: the array is the one a single ArrayWriter of every row writes."""
+    from democli.exporters import zarr2
+
+    rows = np.random.default_rng(0).integers(0, 255, (sum(lengths), 2, 3), dtype=np.uint8)
+    zarr2.array(tmp_path / "one", rows, 8)
+    split = zarr2.ArrayWriter(tmp_path / "parts", (2, 3), np.uint8, 8)
+    start = 0
+    for n in lengths:
+        head, chunks, tail = zarr2.write_chunks(split.path, rows[start : start + n], start, 8)
+        split.append(head)
+        split.skip(chunks)
+        split.append(tail)
+        start += n
+    split.close()
+    assert _files(tmp_path / "one") == _files(tmp_path / "parts")
+
+
+def test_row_groups_encoded_apart_are_the_bytes_of_one_parquet_writer(tmp_path):
+    """LeRobot's workers encode each episode's row group (rowgroups.encode_table) and the driver joins
+    them: the file is the one pyarrow's ParquetWriter writes from the same tables, and reads back."""
+    pa = pytest.importorskip("pyarrow")
+    pq = pytest.importorskip("pyarrow.parquet")
+    from democli.exporters.rowgroups import RowGroupFile, encode_table
+
+    rng = np.random.default_rng(1)
+    tables = []
+    for n in (5, 300, 1, 77):
+        blobs = [rng.integers(0, 255, int(rng.integers(0, 3000)), dtype=np.uint8).tobytes() for _ in range(n)]
+        tables.append(
+            pa.table(
+                {
+                    "state": pa.FixedSizeListArray.from_arrays(pa.array(rng.normal(size=3 * n), type=pa.float32()), 3),
+                    "image": pa.StructArray.from_arrays(
+                        [pa.array(blobs, type=pa.binary()), pa.array([None] * n, type=pa.string())],
+                        names=["bytes", "path"],
+                    ),
+                    "index": pa.array(np.arange(n, dtype=np.int64)),
+                }
+            )
+        )
+    with pq.ParquetWriter(tmp_path / "one.parquet", tables[0].schema) as writer:
+        for t in tables:
+            writer.write_table(t)
+    joined = RowGroupFile(tmp_path / "joined.parquet")
+    for t in tables:
+        joined.add(encode_table(t))
+    joined.close()
+    assert (tmp_path / "joined.parquet").read_bytes() == (tmp_path / "one.parquet").read_bytes()
+    assert pq.read_table(tmp_path / "joined.parquet").equals(pa.concat_tables(tables))
+    other = RowGroupFile(tmp_path / "other.parquet")
+    other.add(encode_table(tables[0]))
+    with pytest.raises(ValueError, match="schema differs"):
+        other.add(encode_table(tables[0].drop_columns(["index"])))
+    other.close()
 
 
 def test_every_episode_is_encoded_once_through_the_ordered_map(version, tmp_path, monkeypatch):

@@ -25,6 +25,7 @@ import numpy as np
 
 from democli.annotations.sidecar import export_fields, subtasks_json
 from democli.exporters import STEP_DTYPES, EpisodeInfo, Exporter, Job, Mismatch, held_steps, step_drops, success_of
+from democli.exporters.rowgroups import RowGroupFile, encode_table
 from democli.exporters.vectors import read_frames
 from democli.formats.lerobot.paths import DATA_PATH, VIDEO_PATH
 from democli.stages.export import EncodeTask, camera_stats
@@ -148,8 +149,9 @@ def _pillow_png(frame: np.ndarray) -> bytes:
 
 
 def encode(job: Job, task: EncodeTask, episode) -> dict[str, Any]:
-    """One episode's data table (PNG images in it, unless --video) and its per-episode image
-    statistics from the same frames (runs in a worker; ``write`` writes them in episode order)."""
+    """One episode's data table (PNG images in it, unless --video) encoded as its data file's
+    parquet row group, and its per-episode image statistics from the same frames (runs in a
+    worker; ``write`` appends the row groups in episode order)."""
     fr = read_frames(episode, job.layout)
     images: dict[str, list[bytes]] = {}
     stats: dict[str, Any] = {}
@@ -161,7 +163,9 @@ def encode(job: Job, task: EncodeTask, episode) -> dict[str, Any]:
         if fr.frames:
             stats[image_key(cam)] = camera_stats(job, episode, path, fr.frames, frames)
     table = _table(job, fr, images, task.index, task.args["start"], task.args["task_index"], job.video)
-    return {"table": table, "frames": fr.frames, "metadata": fr.metadata, "stats": stats}
+    # the data file's row group, encoded here: the driver appends its bytes (exporters.rowgroups)
+    parquet = encode_table(table)
+    return {"parquet": parquet, "nbytes": table.nbytes, "frames": fr.frames, "metadata": fr.metadata, "stats": stats}
 
 
 def _vector_column(arr: np.ndarray):
@@ -270,7 +274,7 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
         if ep.task not in tasks:
             tasks.append(ep.task)
     data_files = _Files(DATA_FILE_MB)
-    writers: dict[tuple[int, int], Any] = {}
+    writers: dict[tuple[int, int], RowGroupFile] = {}
     encoders = {}
     plans = {}
     if video:
@@ -297,7 +301,7 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
     ]
     try:
         for index, (info, done) in enumerate(zip(episodes, job.encoded("lerobot", work))):
-            table, frames, metadata = done["table"], done["frames"], done["metadata"]
+            frames, metadata = done["frames"], done["metadata"]
             if frames != info.frames:  # the episode changed between the two reads
                 raise RuntimeError(f"episode {info.id}: {frames} frames encoded, {info.frames} counted")
             row: dict[str, Any] = {"episode_index": index, "tasks": [info.task], "length": frames}
@@ -309,15 +313,15 @@ def write(job: Job, out: Path, episodes: list[EpisodeInfo]) -> dict[str, dict[st
                             video_cols.update(encoders[cam].add_copy(episode, path, frames))
                         else:
                             video_cols.update(encoders[cam].add(np.asarray(episode.read(path))))
-            place = data_files.place(table.nbytes)
+            place = data_files.place(done["nbytes"])
             if place not in writers:
                 for w in writers.values():
                     w.close()
                 path = out / DATA_PATH.format(chunk_index=place[0], file_index=place[1])
                 path.parent.mkdir(parents=True, exist_ok=True)
                 writers.clear()
-                writers[place] = pq.ParquetWriter(path, table.schema)
-            writers[place].write_table(table)
+                writers[place] = RowGroupFile(path)
+            writers[place].add(done["parquet"])
             row.update(
                 {
                     "data/chunk_index": place[0],
