@@ -145,10 +145,10 @@ def test_every_episode_is_encoded_once_through_the_ordered_map(version, tmp_path
     seen: list[tuple[object, list[str]]] = []
     real = pe.run_map_ordered
 
-    def spy(fn, context, items, run, on_failure):
+    def spy(fn, context, items, run, on_failure, *kept):
         if fn is encode_episode:
             seen.append((context.format, [task.info.id for _ref, task in items]))
-        return real(fn, context, items, run, on_failure)
+        return real(fn, context, items, run, on_failure, *kept)
 
     monkeypatch.setattr(pe, "run_map_ordered", spy)
     export(version, to="rlds", out=tmp_path / "rlds", run=RUN)
@@ -163,8 +163,8 @@ def test_a_failed_encoding_names_the_episode_and_writes_nothing(version, tmp_pat
     real = pe.run_map_ordered
     victim: list[str] = []
 
-    def failing(fn, context, items, run, on_failure):
-        results = real(fn, context, items, run, on_failure)
+    def failing(fn, context, items, run, on_failure, *kept):
+        results = real(fn, context, items, run, on_failure, *kept)
         if getattr(context, "format", None) is None:  # the facts pass
             yield from results
             return
