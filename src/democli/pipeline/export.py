@@ -6,7 +6,8 @@ The stage is ``democli.stages.export.ExportStage``; ``export`` is its option che
 The map (on the executor) reads each episode's clock, metadata and per-episode statistics;
 the stage's reduce refuses an export whose clocks are off ``control_hz``, settles the order
 (train, then val, then test, each by id) and the train statistics of every exported vector,
-then its write runs the format's writer, whose encode pass is on the same executor.
+then its write runs the format's writer, whose encode pass is on the same executor and its
+workers (``Stage.keep_executor``).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from democli.errors import UsageError
-from democli.exporters import CODECS, get, names
+from democli.exporters import CODECS, canonical, get, names
 from democli.exporters import resize as resize_mod
 from democli.pipeline import RunOptions, run_stage
 from democli.stages.export import CARD_METADATA as CARD_METADATA
@@ -66,6 +67,7 @@ def export(
     input_path; only its card, load_dataset.py and notebook are written again (with the
     options it was exported with)."""
     run = run or RunOptions()
+    to = canonical(to)
     if to not in names():
         raise UsageError(f"--to must be one of {', '.join(names())}; got {to!r}")
     exporter = get(to)
