@@ -101,11 +101,11 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
     """Add the input options (--contract, --new-contract, --input-format), the run options
     and, with ``report``, the report options to a stage command.
 
-    The command declares a ``given`` (and a ``report``) parameter without a default; ``given`` is
-    the keyword arguments every pipeline function takes — ``contract``, ``new_contract`` (and
-    ``input_format``) as the user gave them and ``run``, a RunOptions with a progress bar labelled
-    ``stage`` — so the command passes ``**given`` on (and gets a checked ReportOutput). Its first parameter is the
-    input: a --report-file inside it is refused before anything runs. ``cache=False``: the
+    The command declares ``given=None`` (and ``report=None``); ``given`` becomes the keyword
+    arguments every pipeline function takes — ``contract``, ``new_contract`` (and
+    ``input_format``) as the user gave them and ``run``, a RunOptions with a progress bar
+    labelled ``stage`` — which the command passes on as ``**given`` (``report``: a checked
+    ReportOutput). Its first parameter is the input: a --report-file inside it is refused before anything runs. ``cache=False``: the
     stage never uses the result cache (no --no-cache); ``input_format=False``: the input is a
     version folder, whose layout is known."""
 
@@ -114,7 +114,7 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
         inputs = dict(_INPUT_PARAMS)
         if not input_format:
             del inputs["input_format"]
-        own = [p for p in sig.parameters.values() if p.name not in ("given", "run", "report", *_INPUT_PARAMS)]
+        own = [p for p in sig.parameters.values() if p.name not in ("given", "report")]
         own += [
             inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=ann)
             for name, (ann, option) in inputs.items()
@@ -155,10 +155,7 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
                     select=values["select"],
                     ignore=values["ignore"],
                 )
-                if "given" in sig.parameters:
-                    kwargs["given"] = {**{name: kwargs.pop(name) for name in inputs}, "run": run}
-                else:
-                    kwargs["run"] = run
+                kwargs["given"] = {**{name: kwargs.pop(name) for name in inputs}, "run": run}
                 return func(**kwargs)
 
         command.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
@@ -166,7 +163,7 @@ def stage_options(stage: str, *, report: bool = True, cache: bool = True, input_
             **func.__annotations__,
             **{name: ann for name, (ann, _) in {**inputs, **added}.items()},
         }
-        for name in ("given", "run", "report"):
+        for name in ("given", "report"):
             command.__annotations__.pop(name, None)
         return command
 

@@ -80,10 +80,7 @@ def export(
         "--image-fit",
         help="With --image-size: pad (aspect kept, black borders) | crop (aspect kept, centre cut) | stretch.",
     ),
-    contract=None,
-    new_contract=False,
-    input_format="auto",
-    run=None,
+    given=None,  # the input and run options, given by stage_options
     report=None,  # given by stage_options
 ) -> None:
     """Write a training format (LeRobot v3.0, RLDS, robomimic, ACT, Diffusion Policy) with splits, train
@@ -100,16 +97,13 @@ def export(
         chunk=chunk,
         history=history,
         verify=verify,
-        contract=contract,
-        new_contract=new_contract,
-        input_format=input_format,
         strict=strict,
         max_refused=max_refused,
         card_only=card_only,
         fps=fps,
         image_size=image_size,
         image_fit=image_fit,
-        run=run,
+        **given,
     )
     if card_only:
         common.finish(result, report, f"wrote the card, load_dataset.py and visualize_episodes.ipynb of {result.out}")
