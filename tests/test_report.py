@@ -243,6 +243,22 @@ def test_same_numbers_with_any_worker_count(chain, built):
     assert render_json(serial.document) == render_json(built.document)
 
 
+def test_page_has_the_same_bytes_whichever_process_draws_its_figures(chain, built):
+    from democli.visual.html import render_html
+
+    drawn_here = render_html(built.document)  # no run: every figure in this process
+    assert drawn_here.encode("utf-8") == (chain / "report.html").read_bytes()  # built's on 2 workers
+    assert drawn_here.count('src="data:image/png;base64,') >= 10
+
+
+def test_a_figure_that_fails_in_a_worker_raises_its_own_error_here():
+    from democli.visual import figures
+
+    broken = ("coverage", ({"axes": ["task"], "cells": [{"episodes": 1}]},))  # a cell without its "cell"
+    with pytest.raises(KeyError, match="cell"):
+        figures.draw_all([broken, broken], RunOptions(workers=2, cache_dir=None))
+
+
 def test_dyadic_histograms_merge_exactly_in_any_order():
     rng = np.random.default_rng(3)
     parts = [

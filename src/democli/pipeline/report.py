@@ -244,7 +244,7 @@ def report(
     if out is not None:
         from democli.visual.html import render_html
 
-        html = render_html(document)
+        html = render_html(document, run)
         out = Path(out)
         write_file_atomically(out, html, force=force)  # a reader never sees half a page
         result.out = out

@@ -367,3 +367,34 @@ def camera_strip(w: dict[str, Any]) -> bytes | None:
         f"{w['episode']}: cameras (timeline: frozen, black and saturated runs)", fontsize=10, y=1 - 0.05 / height
     )
     return png(fig)
+
+
+def draw(_context: Any, job: tuple[str, tuple[Any, ...]]) -> bytes | None:
+    """One figure of the page: ``job`` is a drawing function's name in this module and its
+    arguments (a module-level function of (context, item), as an executor maps)."""
+    name, args = job
+    return DRAWINGS[name](*args)
+
+
+DRAWINGS = {
+    f.__name__: f for f in (histogram, workspace, coverage, quality, split_distance, episode_trace, camera_strip)
+}
+
+
+def draw_all(jobs: list[tuple[str, tuple[Any, ...]]], run: Any = None) -> list[bytes | None]:
+    """Every figure of ``jobs``, in their order: on ``run``'s workers (a ``RunOptions``) when it
+    has two or more and there are two or more figures, else in this process (a worker would only
+    add its start-up). The figures do not depend on one another, and a figure has the same bytes
+    whichever process draws it. A figure whose worker failed is drawn again here, so that its
+    error is the one drawing it in this process gives."""
+    workers = min(getattr(run, "workers", 0) or 0, len(jobs))
+    if workers < 2:
+        return [draw(None, job) for job in jobs]
+    from democli.executors import Failure, Limits, get_executor
+
+    limits = Limits(memory_mb=run.max_memory_mb, timeout_s=run.timeout_s)
+    out: list[bytes | None] = [None] * len(jobs)
+    with get_executor(run.executor, workers, limits, run.ray_address) as executor:
+        for index, result in executor.map(draw, jobs):
+            out[index] = draw(None, jobs[index]) if isinstance(result, Failure) else result
+    return out

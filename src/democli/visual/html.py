@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import base64
 import json
+import re
+import secrets
 import shlex
 from html import escape
 from typing import Any
@@ -29,6 +31,30 @@ th{background:#f0f3f7} td.n{text-align:right;font-variant-numeric:tabular-nums}
 .card b{display:block;font-size:20px} img{max-width:100%;height:auto;display:block;margin:6px 0}
 .muted{color:#707b7c;font-size:12px}
 """
+
+
+class _Figures:
+    """The page's figures, asked for while the text is written and drawn afterwards, all at once:
+    ``img`` records a figure (a ``figures`` function's name and arguments) and returns a marker
+    for its place; ``fill`` draws them with ``figures.draw_all`` (on the run's workers, the
+    results in the order asked) and puts each PNG in its place, so the page has the same bytes
+    whatever the number of workers."""
+
+    def __init__(self) -> None:
+        self.jobs: list[tuple[str, tuple[Any, ...]]] = []
+        self.alts: list[str] = []
+        self.mark = f"\x00figure-{secrets.token_hex(8)}-"  # no text of the page can hold it
+
+    def img(self, alt: str, name: str, *args: Any) -> str:
+        self.jobs.append((name, args))
+        self.alts.append(alt)
+        return f"{self.mark}{len(self.jobs) - 1}\x00"
+
+    def fill(self, text: str, run: Any) -> str:
+        pngs = figures.draw_all(self.jobs, run)
+        return re.sub(
+            re.escape(self.mark) + "([0-9]+)\x00", lambda m: _img(pngs[int(m[1])], self.alts[int(m[1])]), text
+        )
 
 
 def _img(data: bytes | None, alt: str) -> str:
@@ -171,7 +197,7 @@ def _findings(doc: dict[str, Any]) -> str:
     return "".join(parts)
 
 
-def _histograms(doc: dict[str, Any], group: str, title: str, section: str) -> str:
+def _histograms(doc: dict[str, Any], figs: _Figures, group: str, title: str, section: str) -> str:
     entries = {p: e for p, e in doc["histograms"].items() if e["group"] == group}
     if not entries:
         return ""
@@ -185,7 +211,7 @@ def _histograms(doc: dict[str, Any], group: str, title: str, section: str) -> st
     ]
     flagged = []
     for path, e in entries.items():
-        parts.append(_img(figures.histogram(path, e), f"histograms of {path}"))
+        parts.append(figs.img(f"histograms of {path}", "histogram", path, e))
         for d in e["dims"]:
             if d.get("saturated") or d.get("bimodal") or d.get("below") or d.get("above") or d.get("nonfinite"):
                 flagged.append(
@@ -222,7 +248,7 @@ def _histograms(doc: dict[str, Any], group: str, title: str, section: str) -> st
     return "".join(parts)
 
 
-def _workspace(doc: dict[str, Any]) -> str:
+def _workspace(doc: dict[str, Any], figs: _Figures) -> str:
     ws = doc.get("workspace")
     if not ws or not ws["projections"]:
         return ""
@@ -232,11 +258,11 @@ def _workspace(doc: dict[str, Any]) -> str:
         f"({ws['occupied_cells']} cells visited, {ws['frames']} frames), projected onto three planes in "
         f"{ws['display_cell_m'] * 100:g} cm cells. "
         "Crosses mark sparse cells: visited, but with under 5% of the frames of a busy (90th-percentile) "
-        "cell.</p>" + _img(figures.workspace(ws), "workspace coverage heatmaps") + "</section>"
+        "cell.</p>" + figs.img("workspace coverage heatmaps", "workspace", ws) + "</section>"
     )
 
 
-def _coverage(doc: dict[str, Any]) -> str:
+def _coverage(doc: dict[str, Any], figs: _Figures) -> str:
     cov = doc["coverage"]
     if not cov["axes"]:
         return (
@@ -247,7 +273,7 @@ def _coverage(doc: dict[str, Any]) -> str:
         f"<p>Every combination of {escape(', '.join(cov['axes']))}; cells under min_per_cell = "
         f"{cov['min_per_cell']} are the next collection quota ({len(cov['under_filled'])} of "
         f"{len(cov['cells'])} cells).</p>",
-        _img(figures.coverage(cov), "coverage tracker heatmap"),
+        figs.img("coverage tracker heatmap", "coverage", cov),
     ]
     if cov["under_filled"]:
         rows = [
@@ -291,7 +317,7 @@ def _operators(doc: dict[str, Any]) -> str:
     )
 
 
-def _quality(doc: dict[str, Any]) -> str:
+def _quality(doc: dict[str, Any], figs: _Figures) -> str:
     q = doc.get("quality")
     if not q:
         return (
@@ -303,13 +329,13 @@ def _quality(doc: dict[str, Any]) -> str:
         '<section id="quality"><h2>Quality scores</h2>'
         '<p class="muted">The filter\'s composite score per episode (docs/filter.md); the dashed line is its '
         "cut between the highest dropped and the lowest kept score of each task variant.</p>"
-        + _img(figures.quality(q), "quality score distribution")
+        + figs.img("quality score distribution", "quality", q)
         + _table(["task variant", "kept", "dropped by score", "cut"], rows, {1, 2, 3})
         + "</section>"
     )
 
 
-def _splits(doc: dict[str, Any]) -> str:
+def _splits(doc: dict[str, Any], figs: _Figures) -> str:
     sp = doc.get("splits")
     if not sp:
         return '<section id="splits"><h2>Splits</h2><p>No splits.json in this version: run democli split.</p></section>'
@@ -324,7 +350,7 @@ def _splits(doc: dict[str, Any]) -> str:
         '<section id="splits"><h2>Split comparison</h2>'
         f"<p>{', '.join(f'{escape(k)} {v}' for k, v in sp['counts'].items())}. Earth mover's distance of each "
         "split's per-dimension distribution to train's, in the key's units (0: identical).</p>"
-        + _img(figures.split_distance(sp["emd"], units), "split comparison")
+        + figs.img("split comparison", "split_distance", sp["emd"], units)
         + _table(["key", "split"] + [f"[{d}]" for d in range(width)], rows, set(range(2, width + 2)))
         + "</section>"
     )
@@ -380,7 +406,7 @@ def _probe(doc: dict[str, Any]) -> str:
     )
 
 
-def _episodes(doc: dict[str, Any]) -> str:
+def _episodes(doc: dict[str, Any], figs: _Figures) -> str:
     worst = doc["findings"]["worst"]
     if not worst:
         return ""
@@ -399,8 +425,8 @@ def _episodes(doc: dict[str, Any]) -> str:
             f'<p class="muted">{facts}. Look closer: <code>democli show {escape(shlex.quote(version))} {escape(w["episode"])} '
             f"-o {escape(w['episode'])}.png</code></p>"
         )
-        parts.append(_img(figures.episode_trace(w, units), f"actions of {w['episode']}"))
-        parts.append(_img(figures.camera_strip(w), f"cameras of {w['episode']}"))
+        parts.append(figs.img(f"actions of {w['episode']}", "episode_trace", w, units))
+        parts.append(figs.img(f"cameras of {w['episode']}", "camera_strip", w))
         rows = [
             [
                 escape(f["code"]),
@@ -432,20 +458,23 @@ SECTIONS = (
 )
 
 
-def render_html(doc: dict[str, Any]) -> str:
+def render_html(doc: dict[str, Any], run: Any = None) -> str:
+    """The page of ``doc``; its figures are drawn on ``run``'s workers (a ``RunOptions``: workers,
+    executor, ray_address, limits), in this process when it is None or has fewer than two."""
+    figs = _Figures()
     body = [
         _summary(doc),
         _findings(doc),
-        _histograms(doc, "actions", "Action histograms", "actions"),
-        _histograms(doc, "observations", "Proprioceptive state histograms", "states"),
-        _workspace(doc),
-        _coverage(doc),
+        _histograms(doc, figs, "actions", "Action histograms", "actions"),
+        _histograms(doc, figs, "observations", "Proprioceptive state histograms", "states"),
+        _workspace(doc, figs),
+        _coverage(doc, figs),
         _operators(doc),
-        _quality(doc),
-        _splits(doc),
+        _quality(doc, figs),
+        _splits(doc, figs),
         _normalization(doc),
         _probe(doc),
-        _episodes(doc),
+        _episodes(doc, figs),
     ]
     present = {s for s, _t in SECTIONS if f'id="{s}"' in "".join(body)}
     nav = "".join(f'<a href="#{s}">{escape(t)}</a>' for s, t in SECTIONS if s in present)
@@ -457,5 +486,5 @@ def render_html(doc: dict[str, Any]) -> str:
         f"<header><h1>{escape(v['name'])} — {escape(v['folder'])}</h1>"
         f"<p>made by democli {escape(v['stage'])}; contract {escape(c['name'])} {escape(c['version'])} "
         f"(sha256 {escape(c['sha256'][:12])}); report by democli {escape(doc['democli'])}</p></header>"
-        f"<nav>{nav}</nav><main>{''.join(body)}</main></body></html>\n"
+        f"<nav>{nav}</nav><main>{figs.fill(''.join(body), run)}</main></body></html>\n"
     )
