@@ -244,5 +244,5 @@ class ReportStage(Stage[ReportResult]):
         from democli.visual.html import render_html
 
         assert setup.out is not None
-        write_file_atomically(setup.out, render_html(result.document), force=setup.run.force)
+        write_file_atomically(setup.out, render_html(result.document, setup.run), force=setup.run.force)
         return []
