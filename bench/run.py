@@ -556,18 +556,14 @@ def _targets(results: dict) -> list[str]:
             _target(
                 ratio <= 2.0,
                 f"democli validate within 2x of the plain pyarrow read at {n} x 300: {ratio:.1f}x{bulk_text}",
-                "the read itself is a fraction of democli's time. Per episode, in "
-                "one process, validate costs about 1.5 ms (-j 0 on these 2,000 episodes: 3.1 s): 48 "
-                "rules as numpy calls on 300-frame arrays about 1 ms of it (the jerk and idle rules' "
-                "resampling and smoothing the biggest), opening the episode about 0.4 ms (pyarrow's "
-                "decode of its row group 0.12 ms of that); two workers on two cores reach about 1.6x "
-                "one, the driver taking about 0.2 ms of a core per episode to receive and fold each "
-                "result. On top: about 0.3 s of interpreter and CLI imports, 0.3 s for the spawned "
-                "workers to import numpy and pyarrow, 0.2 s of listing (episode metadata, F2xx facts). "
-                "This round took it from 3.7x to the figure above: a per-row-group release of "
-                "pyarrow's pool that made every decode fault its pages in afresh (0.74 -> 0.16 ms an "
-                "episode), two items in flight per worker, values converted once per episode. Next: "
-                "vectorise the per-key value and timing rules across keys, several episodes per task",
+                "the read is a fraction of democli's time. Profile of the 2026-12-23 round (one "
+                "process, 2,000 episodes): about 3 ms an episode, of which the rules about 1.5 ms "
+                "(numpy calls per key on 300-frame arrays: Q101 jerk, T107 idle and V103 the largest), "
+                "opening the episode and converting its columns most of the rest; each spawned worker "
+                "costs 0.35-0.45 CPU s of imports; the driver receives and folds each result. Since "
+                "the last run: a data file's episodes dealt in runs of one decoded window (two "
+                "workers no longer decode the same row groups), T111's merge no longer quadratic. "
+                "Next: the rules over a batch of episodes at once, with bit-identical results",
             )
         )
         pss = big.get("pss_mb", {}).get("democli", {}).get("max")
