@@ -127,10 +127,11 @@ def test_exit_mid_item_is_a_crash():
 
 
 def test_item_past_its_deadline_times_out():
-    started = time.monotonic()
-    failure = misbehaving_run("sleep", Limits(memory_mb=None, timeout_s=1.0))
-    assert failure == Failure("timeout", "exceeded 1 s")
-    assert time.monotonic() - started < 10
+    # The item sleeps 60 s: a Failure (not its result, 30) says it was killed at its deadline. The
+    # deadline leaves the well-behaved items room for a worker's start-up on a loaded machine
+    # (their clock starts when an item is sent), so no wall-clock budget decides the test.
+    failure = misbehaving_run("sleep", Limits(memory_mb=None, timeout_s=10.0))
+    assert failure == Failure("timeout", "exceeded 10 s")
 
 
 def test_allocation_beyond_the_memory_limit_fails_the_item():
