@@ -92,6 +92,11 @@ class RunOptions:
     select: tuple[str, ...] = ()
     ignore: tuple[str, ...] = ()
 
+    @property
+    def limits(self) -> Limits:
+        """Each worker's limits (--max-memory-mb, --timeout), for every executor the run starts."""
+        return Limits(memory_mb=self.max_memory_mb, timeout_s=self.timeout_s)
+
 
 def removed_sidecar(stage: str, removed: Iterable[Removal | dict[str, Any]]) -> dict[str, Any]:
     """removed.json of a stage: its Removals in episode order."""
@@ -269,14 +274,14 @@ def run_map_ordered(
 def _map_ordered(
     fn: EpisodeFn, context: Any, refs: Sequence[Any], run: RunOptions, on_failure: OnFailure, kept: KeptExecutor | None
 ) -> Iterator[Result]:
-    limits = Limits(memory_mb=run.max_memory_mb, timeout_s=run.timeout_s)
+    limits = run.limits
     pending: dict[int, Result] = {}
     following = 0
     if run.progress:
         run.progress(0, len(refs))
     workers = pool_size(run.workers, refs, getattr(context, "root", None), getattr(context, "pool_bytes", None))
     opened = (
-        contextlib.nullcontext(kept.get(limits))
+        contextlib.nullcontext(kept.get())
         if kept is not None
         else get_executor(run.executor, workers, limits, run.ray_address)
     )
@@ -333,10 +338,10 @@ class KeptExecutor:
         self.run = run
         self.executor: Any = None
 
-    def get(self, limits: Limits) -> Any:
+    def get(self) -> Any:
         if self.executor is None:
             run = self.run
-            self.executor = get_executor(run.executor, max(run.workers, 0), limits, run.ray_address)
+            self.executor = get_executor(run.executor, max(run.workers, 0), run.limits, run.ray_address)
         return self.executor
 
     def close(self) -> None:

@@ -390,11 +390,10 @@ def draw_all(jobs: list[tuple[str, tuple[Any, ...]]], run: Any = None) -> list[b
     workers = min(getattr(run, "workers", 0) or 0, len(jobs))
     if workers < 2:
         return [draw(None, job) for job in jobs]
-    from democli.executors import Failure, Limits, get_executor
+    from democli.executors import Failure, get_executor
 
-    limits = Limits(memory_mb=run.max_memory_mb, timeout_s=run.timeout_s)
     out: list[bytes | None] = [None] * len(jobs)
-    with get_executor(run.executor, workers, limits, run.ray_address) as executor:
+    with get_executor(run.executor, workers, run.limits, run.ray_address) as executor:
         for index, result in executor.map(draw, jobs):
             out[index] = draw(None, jobs[index]) if isinstance(result, Failure) else result
     return out
