@@ -17,6 +17,8 @@ import struct
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from democli.formats.protobuf import read_varint, varint
+
 MAGIC = b"PAR1"
 
 # Thrift compact types
@@ -43,13 +45,8 @@ class _Reader:
         return b
 
     def varint(self) -> int:
-        shift = out = 0
-        while True:
-            b = self.byte()
-            out |= (b & 0x7F) << shift
-            if not b & 0x80:
-                return out
-            shift += 7
+        out, self.pos = read_varint(self.data, self.pos)
+        return out
 
     def zigzag(self) -> int:
         n = self.varint()
@@ -95,18 +92,8 @@ class _Reader:
             last = fid
 
 
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        if n < 0x80:
-            out.append(n)
-            return bytes(out)
-        out.append((n & 0x7F) | 0x80)
-        n >>= 7
-
-
 def _zigzag(n: int) -> bytes:
-    return _varint((n << 1) ^ (n >> 63))
+    return varint((n << 1) ^ (n >> 63))
 
 
 def _value(kind: int, value: Any) -> bytes:
@@ -119,10 +106,10 @@ def _value(kind: int, value: Any) -> bytes:
     if kind == _DOUBLE:
         return bytes(value)
     if kind == _BINARY:
-        return _varint(len(value)) + bytes(value)
+        return varint(len(value)) + bytes(value)
     if kind in (_LIST, _SET):
         elem, items = value
-        head = bytes([(len(items) << 4) | elem]) if len(items) < 15 else bytes([0xF0 | elem]) + _varint(len(items))
+        head = bytes([(len(items) << 4) | elem]) if len(items) < 15 else bytes([0xF0 | elem]) + varint(len(items))
         return head + b"".join(_value(elem, v) for v in items)
     if kind == _STRUCT:
         return _struct(value)

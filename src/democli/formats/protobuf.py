@@ -16,7 +16,8 @@ class DecodeError(ValueError):
     pass
 
 
-def _varint(buf: bytes, pos: int) -> tuple[int, int]:
+def read_varint(buf: bytes, pos: int) -> tuple[int, int]:
+    """The unsigned LEB128 varint at ``pos`` and the position after it (protobuf's, Thrift compact's)."""
     result = shift = 0
     while True:
         if pos >= len(buf):
@@ -35,12 +36,12 @@ def fields(buf: bytes):
     """(field number, wire type, value) of each field: ints for varints, bytes for the rest."""
     pos, n = 0, len(buf)
     while pos < n:
-        key, pos = _varint(buf, pos)
+        key, pos = read_varint(buf, pos)
         number, wire = key >> 3, key & 7
         if wire == 0:
-            value, pos = _varint(buf, pos)
+            value, pos = read_varint(buf, pos)
         elif wire == 2:
-            length, pos = _varint(buf, pos)
+            length, pos = read_varint(buf, pos)
             if pos + length > n:
                 raise DecodeError("truncated length-delimited field")
             value = buf[pos : pos + length]
@@ -78,7 +79,7 @@ def _feature(buf: bytes):
                 if w == 2:
                     pos = 0
                     while pos < len(v):
-                        x, pos = _varint(v, pos)
+                        x, pos = read_varint(v, pos)
                         out.append(_signed(x))
                 else:
                     out.append(_signed(v))
@@ -107,10 +108,11 @@ def parse_example(buf: bytes) -> dict:
 
 
 def _key(number: int, wire: int) -> bytes:
-    return _enc_varint((number << 3) | wire)
+    return varint((number << 3) | wire)
 
 
-def _enc_varint(v: int) -> bytes:
+def varint(v: int) -> bytes:
+    """``v`` as an unsigned LEB128 varint (a negative one as its 64-bit two's complement)."""
     v &= (1 << 64) - 1
     out = bytearray()
     while True:
@@ -124,7 +126,7 @@ def _enc_varint(v: int) -> bytes:
 
 
 def _ld(number: int, payload: bytes) -> bytes:
-    return _key(number, 2) + _enc_varint(len(payload)) + payload
+    return _key(number, 2) + varint(len(payload)) + payload
 
 
 def encode_example(features: dict) -> bytes:
@@ -139,7 +141,7 @@ def encode_example(features: dict) -> bytes:
             if arr.dtype.kind == "f":
                 feature = _ld(2, _ld(1, arr.astype("<f4").tobytes()))
             else:
-                feature = _ld(3, _ld(1, b"".join(_enc_varint(int(x)) for x in arr.ravel())))
+                feature = _ld(3, _ld(1, b"".join(varint(int(x)) for x in arr.ravel())))
         entries += _ld(1, _ld(1, name.encode("utf-8")) + _ld(2, feature))
     return _ld(1, entries)
 
